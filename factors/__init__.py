@@ -1,0 +1,22 @@
+"""GTSAM-facing factors of gtsam-mig (installed as ``gtsam_mig.factors``).
+
+Every factor here is an ordinary GTSAM factor and can be added to any user's
+``gtsam.NonlinearFactorGraph``; keys are the user's choice (:mod:`.keys` has defaults).
+"""
+
+from gtsam_mig.factors.keys import ground_key, parameter_key
+from gtsam_mig.factors.projection import (
+    batched_projection_factor,
+    explicit_projection_factor,
+    projection_factor,
+    sensor_parameter_prior,
+)
+
+__all__ = [
+    "batched_projection_factor",
+    "explicit_projection_factor",
+    "ground_key",
+    "parameter_key",
+    "projection_factor",
+    "sensor_parameter_prior",
+]

@@ -1,0 +1,159 @@
+"""Pushbroom (any sensor model) projection factors on a ground point, for any GTSAM graph.
+
+Settergren & Merickel (2017), sec 2.1-2.2. Three forms, all on a ground point held as a Point3
+in a :class:`~gtsam_mig.frames.LocalFrame` (ENU metres):
+
+(a) :func:`projection_factor` -- one image, sensor-parameter noise folded into the weight:
+    error W^(1/2) (g(X) - x) with W = (C_m + A C_p A')^-1 (eq 5, 7); A and B are re-evaluated at
+    every linearisation, W is held fixed within one (the paper's iterative MIG, sec 2.1).
+(b) :func:`explicit_projection_factor` -- one image on (ground point, parameter corrections p)
+    with noise C_m, plus :func:`sensor_parameter_prior` (C_p) on p. Images' p can be shared by
+    many ground points (bundle adjustment); eliminating p gives back (a) (Schur complement).
+(c) :func:`batched_projection_factor` -- all n images of one ground point in one factor and one
+    vectorised numpy call (the "integrated factor" pattern): the same error as n factors (a),
+    without n Python callbacks and n copies of the optimizer's Values.
+
+The Jacobians are analytic: L^-1 B for (a)/(c) (with W = L^-T L^-1), [B, A] for (b); every shape
+is checked before it reaches GTSAM, where a wrong-height Jacobian would crash the interpreter.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import partial
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.errors import CovarianceError, ShapeError
+from gtsam_mig.frames import LocalFrame
+from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.sensors.base import SensorModel
+
+
+def checked_jacobian(matrix: NDArray[np.float64], rows: int, cols: int, what: str) -> NDArray[np.float64]:
+    """`matrix` as a C-contiguous float (rows x cols) array, or a ShapeError."""
+    if matrix.shape != (rows, cols):
+        raise ShapeError(f"{what}: Jacobian of shape {matrix.shape}, the factor needs ({rows}, {cols})")
+    if not np.all(np.isfinite(matrix)):
+        raise ShapeError(f"{what}: Jacobian contains NaN or infinite values")
+    return np.ascontiguousarray(matrix, dtype=float)
+
+
+def _folded_error(
+    observations: ObservationSet,
+    frame: LocalFrame,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: list[NDArray[np.float64]] | None,
+) -> NDArray[np.float64]:
+    """Whitened error L_i^-1 (g_i(X) - x_i) of all images, stacked (2n,).
+
+    :param observations: the images of the ground point
+    :param frame: the local frame of the ground point variable
+    :param this: the factor, whose only key is the ground point
+    :param values: the current estimate
+    :param jacobians: if not None, receives d(error)/dX (2n x 3) at index 0
+    :returns: the whitened error (the noise model is the unit model)
+    """
+    linearization = observations.linearize(frame, values.atPoint3(this.keys()[0]))
+    error = linearization.whitened_residual.ravel()
+    if jacobians is not None:
+        jacobians[0] = checked_jacobian(
+            linearization.whitened_partials.reshape(-1, 3), error.size, 3, "folded projection factor"
+        )
+    return error
+
+
+def batched_projection_factor(
+    observations: Sequence[ImageObservation] | ObservationSet, frame: LocalFrame, ground_key: int
+) -> gtsam.CustomFactor:
+    """Form (c): one factor holding the n rays of one ground point (eq 4-7).
+
+    Parameters
+    ----------
+    observations : sequence of ImageObservation, or ObservationSet
+        The n images of the point.
+    frame : LocalFrame
+        The frame in which the Point3 at `ground_key` is expressed.
+    ground_key : int
+        The ground point's key.
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        Error dimension 2n, unit noise model; ``factor.error(values)`` = 0.5 sum_i r_i' W_i r_i.
+    """
+    bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
+    return gtsam.CustomFactor(
+        gtsam.noiseModel.Unit.Create(2 * len(bundle)), [ground_key], partial(_folded_error, bundle, frame)
+    )
+
+
+def projection_factor(observation: ImageObservation, frame: LocalFrame, ground_key: int) -> gtsam.CustomFactor:
+    """Form (a): one image's folded-weight factor on the ground point (eq 5, 7)."""
+    return batched_projection_factor([observation], frame, ground_key)
+
+
+def _explicit_error(
+    observation: ImageObservation,
+    frame: LocalFrame,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: list[NDArray[np.float64]] | None,
+) -> NDArray[np.float64]:
+    """Unwhitened error g(p, X) - x of one image (noise model C_m).
+
+    :param this: the factor; keys (ground point, parameter corrections)
+    :param jacobians: if not None, receives B (2 x 3, ENU) and A (2 x k)
+    :returns: the unwhitened error (2,)
+    """
+    ground_key, parameter_key = this.keys()
+    sensor = observation.sensor
+    x = values.atPoint3(ground_key)
+    p = values.atVector(parameter_key)
+    projection = sensor.project(frame.to_crs(x, sensor.crs)[None, :], p)
+    error = projection.image[0] - observation.measurement
+    if jacobians is not None:
+        jacobians[0] = checked_jacobian(
+            projection.ground_partials[0] @ frame.jacobian_to_crs(x, sensor.crs), 2, 3, "explicit factor (ground)"
+        )
+        jacobians[1] = checked_jacobian(
+            projection.sensor_partials[0], 2, sensor.n_parameters, "explicit factor (parameters)"
+        )
+    return error
+
+
+def explicit_projection_factor(
+    observation: ImageObservation, frame: LocalFrame, ground_key: int, parameter_key: int
+) -> gtsam.CustomFactor:
+    """Form (b): one image on (ground point, parameter corrections p), noise C_m (eq 2-3).
+
+    Add :func:`sensor_parameter_prior` once per image for C_p; many ground points of the image
+    then share its `parameter_key`.
+
+    Raises
+    ------
+    CovarianceError
+        When C_m is singular (e.g. zero, as in the reference testbed): this form needs a proper
+        measurement noise; use the folded forms (a) or (c) instead.
+    """
+    covariance = observation.measurement_covariance
+    if np.linalg.eigvalsh(covariance)[0] <= 1e-12 * max(np.trace(covariance), np.finfo(float).tiny):
+        raise CovarianceError(
+            f"image {observation.image_id or '?'}: the explicit-parameter factor needs a positive definite "
+            "measurement covariance C_m; with C_m = 0 use the folded factor"
+        )
+    return gtsam.CustomFactor(
+        gtsam.noiseModel.Gaussian.Covariance(covariance),
+        [ground_key, parameter_key],
+        partial(_explicit_error, observation, frame),
+    )
+
+
+def sensor_parameter_prior(sensor: SensorModel, parameter_key: int) -> gtsam.PriorFactorVector:
+    """The prior p ~ N(0, C_p) on an image's parameter corrections (the W^p term of Phi, sec 2.1)."""
+    return gtsam.PriorFactorVector(
+        parameter_key, np.zeros(sensor.n_parameters), gtsam.noiseModel.Gaussian.Covariance(sensor.parameter_covariance)
+    )

@@ -1,0 +1,136 @@
+"""The ``gtsam-mig`` command line.
+
+``gtsam-mig testbed``
+    MIG on the shipped 1000-image WorldView-1 testbed for n = 10, 100, 1000 (the README's main
+    command): point, error vs truth, CE90/LE90, reference variance.
+``gtsam-mig locate FILE [--json]``
+    MIG of one ground point from a projector log (``HOURMIG`` lines, ``.txt`` or ``.txt.xz``) or
+    a gtsam-mig JSON observation document (:mod:`gtsam_mig.observation_file`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from gtsam_mig import datasets
+from gtsam_mig.errors import FileFormatError, MigError
+from gtsam_mig.mig import GeopositionResult, geoposition
+from gtsam_mig.observation_file import read_observation_file
+from gtsam_mig.sensors.projector_log import read_projector_log
+
+
+def _is_json(path: Path) -> bool:
+    if path.suffix.lower() == ".json":
+        return True
+    try:
+        with path.open("rb") as handle:
+            return handle.read(64).lstrip().startswith(b"{")
+    except OSError as exc:
+        raise FileFormatError(f"cannot read the file: {exc}", path) from exc
+
+
+def locate_file(path: str | Path, evaluation: int = 0, factor: str = "batched") -> GeopositionResult:
+    """MIG from a projector log or a JSON observation document."""
+    path = Path(path)
+    if not path.exists():
+        raise FileFormatError("no such file", path)
+    if _is_json(path):
+        document = read_observation_file(path)
+        return geoposition(document.observations, document.initial_point, crs=document.crs, factor=factor)  # type: ignore[arg-type]
+    log = read_projector_log(path)
+    return geoposition(log.observations(evaluation=evaluation), log.start_point, crs=log.crs, factor=factor)  # type: ignore[arg-type]
+
+
+def format_result(result: GeopositionResult, truth: np.ndarray | None = None) -> str:
+    """A readable report of one MIG result."""
+    e, n, u = result.sigmas_enu
+    lat, lon, h = result.point_geodetic
+    lines = [
+        f"images                  {result.n_images}",
+        f"point ({result.crs.name})  " + "  ".join(f"{v:.4f}" for v in result.point),
+        f"geodetic                {lat:.9f} N  {lon:.9f} E  {h:.4f} m",
+        f"sigma E, N, U (m)       {e:.4f}  {n:.4f}  {u:.4f}",
+        f"CE90 (m)                {result.ce90:.4f}   (circular-equivalent {result.ce90_circular:.4f})",
+        f"LE90 (m)                {result.le90:.4f}",
+        f"reference variance      {result.reference_variance.value:.4f}   "
+        f"(dof {result.reference_variance.dof}, p = {result.reference_variance.p_value:.3f})",
+        f"iterations              {result.iterations}   converged: {result.converged} ({result.convergence_reason})",
+        f"Theorem 1               delta {result.theorem1.delta:.4g}, lambda_1 {result.theorem1.lambda_1:.4g} "
+        f">= bound {result.theorem1.bound:.4g}: {result.theorem1.holds}",
+    ]
+    if truth is not None:
+        lines.insert(2, "error vs truth          " + "  ".join(f"{v:+.4f}" for v in result.point - truth))
+    return "\n".join(lines)
+
+
+def testbed_table(sizes: Sequence[int] = (10, 100, 1000)) -> tuple[list[GeopositionResult], str]:
+    """MIG on balanced subsets of the shipped testbed, and the table printed by ``testbed``."""
+    log = datasets.reference_testbed()
+    results = [
+        geoposition(log.observations(datasets.balanced_subset(n)), crs=log.crs) for n in sizes
+    ]
+    header = (
+        f"{'n':>5} {'easting':>13} {'northing':>14} {'height':>10} "
+        f"{'dE':>8} {'dN':>8} {'dH':>8} {'CE90':>7} {'LE90':>7} {'refvar':>7} {'p':>6}"
+    )
+    rows = [
+        "MIG on the reference WorldView-1 testbed (UTM 11N, m; truth 455000 3984000 1700)",
+        header,
+        "-" * len(header),
+    ]
+    for n, r in zip(sizes, results):
+        d = r.point - datasets.REFERENCE_TRUTH
+        rows.append(
+            f"{n:>5} {r.point[0]:13.4f} {r.point[1]:14.4f} {r.point[2]:10.4f} "
+            f"{d[0]:+8.4f} {d[1]:+8.4f} {d[2]:+8.4f} {r.ce90:7.3f} {r.le90:7.3f} "
+            f"{r.reference_variance.value:7.3f} {r.reference_variance.p_value:6.3f}"
+        )
+    rows.append(
+        f"paper, n = 1000: error ({', '.join(f'{v:+.4f}' for v in datasets.PAPER_ERROR_N1000)}), "
+        f"CE90 {datasets.PAPER_CE90_N1000} m, LE90 {datasets.PAPER_LE90_N1000} m"
+    )
+    return results, "\n".join(rows)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gtsam-mig", description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    testbed = commands.add_parser("testbed", help="MIG on the shipped 1000-image testbed, n = 10, 100, 1000")
+    testbed.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    locate = commands.add_parser("locate", help="MIG of one ground point from an observation file")
+    locate.add_argument("file", type=Path, help="projector log (.txt, .txt.xz) or JSON observation document")
+    locate.add_argument("--json", action="store_true", help="print one JSON object")
+    locate.add_argument("--evaluation", type=int, default=0, help="projector log: which pass's partials (default 0)")
+    locate.add_argument(
+        "--factor", choices=("batched", "per_image", "explicit"), default="batched", help="graph form (default batched)"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``gtsam-mig`` console script."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "testbed":
+            results, table = testbed_table()
+            if args.json:
+                print(json.dumps([r.to_dict() for r in results], indent=2))
+            else:
+                print(table)
+        elif args.command == "locate":
+            result = locate_file(args.file, args.evaluation, args.factor)
+            print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
+    except MigError as exc:
+        print(f"gtsam-mig: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

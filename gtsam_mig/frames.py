@@ -1,0 +1,181 @@
+"""Coordinate frames, all through pyproj: geodetic, ECEF, UTM and a local topocentric ENU frame.
+
+MIG is solved in a :class:`LocalFrame`: East-North-Up metres about a reference point, where the
+unknown is well scaled and "horizontal" and "vertical" mean what CE90 and LE90 need. Sensor
+models keep their own ground frame (UTM for the reference testbed, ECEF for a physical
+pushbroom model, geodetic for RPC); the frame converts points and supplies the Jacobian that
+carries ground partials and covariances between the two.
+
+Conventions
+-----------
+* Every CRS is three-dimensional; the third coordinate of a geographic or projected CRS is the
+  height above the WGS84 ellipsoid in metres (:func:`as_3d_crs` promotes a 2D CRS).
+* Geographic coordinates are in the pyproj ``always_xy`` order: longitude, latitude (degrees),
+  then height. :meth:`LocalFrame.to_geodetic` is the exception that returns the human order
+  latitude, longitude, height, as reports print them.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pyproj import CRS, Transformer
+from pyproj.enums import TransformDirection
+
+from gtsam_mig.errors import InputError
+from gtsam_mig.validation import finite_array
+
+#: WGS84 geocentric (ECEF) X, Y, Z in metres.
+ECEF = CRS.from_epsg(4978)
+#: WGS84 geographic 3D: longitude, latitude (degrees), ellipsoidal height (m), always_xy order.
+GEODETIC = CRS.from_epsg(4979)
+
+#: Step (m) of the central differences that give frame Jacobians. pyproj's round trips are
+#: good to ~1e-8 m, so the rounding error of the quotient is ~1e-9 relative; the truncation error
+#: of the map projections' third derivatives (~1/R^2) is ~1e-13. PROJ exposes no Jacobian of a
+#: general conversion, hence the differences.
+JACOBIAN_STEP_M = 10.0
+
+
+def as_3d_crs(crs: CRS | str | int) -> CRS:
+    """Return `crs` as a pyproj CRS with an ellipsoidal-height third axis.
+
+    Raises
+    ------
+    InputError
+        When pyproj does not understand `crs`.
+    """
+    try:
+        parsed = CRS.from_user_input(crs)
+    except Exception as exc:  # pyproj raises CRSError, a subclass of its own exception tree
+        raise InputError(f"unknown coordinate reference system {crs!r}: {exc}") from exc
+    if parsed.is_geocentric:
+        return parsed
+    return parsed if len(parsed.axis_info) == 3 else parsed.to_3d()
+
+
+def crs_label(crs: CRS) -> str:
+    """A short user-input string for `crs` that :func:`as_3d_crs` reads back (e.g. "EPSG:32611")."""
+    authority = crs.to_authority() or (None if crs.is_geocentric else crs.to_2d().to_authority())
+    return f"{authority[0]}:{authority[1]}" if authority else crs.to_wkt()
+
+
+def utm_crs(zone: int, north: bool = True) -> CRS:
+    """WGS84 / UTM `zone` (north or south) with ellipsoidal height, e.g. EPSG:32611 for 11N."""
+    if not 1 <= int(zone) <= 60:
+        raise InputError(f"UTM zone must be 1..60, got {zone}")
+    return as_3d_crs((32600 if north else 32700) + int(zone))
+
+
+def utm_crs_for(longitude: float, latitude: float) -> CRS:
+    """The WGS84 UTM CRS (3D) of the zone holding (`longitude`, `latitude`) in degrees."""
+    zone = int(np.floor((longitude + 180.0) / 6.0)) % 60 + 1
+    return utm_crs(zone, north=latitude >= 0.0)
+
+
+@lru_cache(maxsize=64)
+def _transformer(source: CRS, target: CRS) -> Transformer:
+    return Transformer.from_crs(source, target, always_xy=True)
+
+
+def _as_points(points: ArrayLike, name: str) -> tuple[NDArray[np.float64], bool]:
+    array = np.asarray(points, dtype=float)
+    single = array.ndim == 1
+    array = finite_array(array.reshape(1, -1) if single else array, (None, 3), name)
+    return array, single
+
+
+def transform(points: ArrayLike, source: CRS, target: CRS) -> NDArray[np.float64]:
+    """Transform (3,) or (m, 3) `points` from `source` to `target` (both 3D CRS)."""
+    array, single = _as_points(points, "points")
+    if source == target:
+        out = array.copy()
+    else:
+        x, y, z = _transformer(source, target).transform(array[:, 0], array[:, 1], array[:, 2])
+        out = np.column_stack([x, y, z])
+    if not np.all(np.isfinite(out)):
+        raise InputError(f"points fall outside the domain of {target.name}")
+    return out[0] if single else out
+
+
+class LocalFrame:
+    """A local topocentric East-North-Up frame (metres) about an origin on or near the ground.
+
+    The conversion ECEF <-> ENU is PROJ's ``+proj=topocentric`` on the WGS84 ellipsoid.
+
+    Parameters
+    ----------
+    origin_ecef : array_like, shape (3,)
+        The origin in ECEF metres.
+
+    Examples
+    --------
+    >>> frame = LocalFrame.at([455000.0, 3984000.0, 1700.0], utm_crs(11))
+    >>> np.round(frame.from_crs([455001.0, 3984000.0, 1700.0], utm_crs(11)), 4)
+    array([1.0006, 0.0051, 0.    ])
+    """
+
+    def __init__(self, origin_ecef: ArrayLike):
+        self.origin_ecef = finite_array(origin_ecef, (3,), "origin_ecef")
+        lon, lat, h = (float(v) for v in transform(self.origin_ecef, ECEF, GEODETIC))
+        self.origin_lonlath = np.array([lon, lat, h])
+        self._topocentric = Transformer.from_pipeline(
+            f"+proj=topocentric +ellps=WGS84 +lon_0={lon!r} +lat_0={lat!r} +h_0={h!r}"
+        )
+
+    @classmethod
+    def at(cls, point: ArrayLike, crs: CRS) -> LocalFrame:
+        """The ENU frame whose origin is `point`, given in `crs`."""
+        return cls(transform(point, as_3d_crs(crs), ECEF))
+
+    def __repr__(self) -> str:
+        lon, lat, h = self.origin_lonlath
+        return f"LocalFrame(lat={lat:.9f}, lon={lon:.9f}, h={h:.4f})"
+
+    def from_ecef(self, xyz: ArrayLike) -> NDArray[np.float64]:
+        """ECEF (3,) or (m, 3) -> ENU."""
+        array, single = _as_points(xyz, "ECEF points")
+        e, n, u = self._topocentric.transform(array[:, 0], array[:, 1], array[:, 2])
+        out = np.column_stack([e, n, u])
+        return out[0] if single else out
+
+    def to_ecef(self, enu: ArrayLike) -> NDArray[np.float64]:
+        """ENU (3,) or (m, 3) -> ECEF."""
+        array, single = _as_points(enu, "ENU points")
+        x, y, z = self._topocentric.transform(
+            array[:, 0], array[:, 1], array[:, 2], direction=TransformDirection.INVERSE
+        )
+        out = np.column_stack([x, y, z])
+        return out[0] if single else out
+
+    def from_crs(self, points: ArrayLike, crs: CRS) -> NDArray[np.float64]:
+        """Points in `crs` -> ENU."""
+        return self.from_ecef(transform(points, crs, ECEF))
+
+    def to_crs(self, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
+        """ENU -> points in `crs`."""
+        return transform(self.to_ecef(enu), ECEF, crs)
+
+    def to_geodetic(self, enu: ArrayLike) -> NDArray[np.float64]:
+        """ENU -> latitude, longitude (degrees), ellipsoidal height (m), in that order."""
+        lonlath = self.to_crs(enu, GEODETIC)
+        return lonlath[..., [1, 0, 2]]
+
+    def jacobian_to_crs(self, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
+        """d(coordinates in `crs`) / d(ENU) at `enu`, shape (3, 3) (or (m, 3, 3)).
+
+        Central differences through pyproj with :data:`JACOBIAN_STEP_M` (see there).
+        """
+        array, single = _as_points(enu, "ENU points")
+        steps = JACOBIAN_STEP_M * np.eye(3)
+        probes = np.concatenate([array[:, None, :] + steps, array[:, None, :] - steps], axis=1)
+        mapped = self.to_crs(probes.reshape(-1, 3), crs).reshape(len(array), 6, 3)
+        jacobian = (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
+        return jacobian[0] if single else jacobian
+
+    def covariance_to_crs(self, covariance_enu: ArrayLike, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
+        """Propagate a 3x3 ENU covariance at `enu` into `crs`: J C J^T."""
+        jacobian = self.jacobian_to_crs(enu, crs)
+        return jacobian @ np.asarray(covariance_enu, dtype=float) @ jacobian.T

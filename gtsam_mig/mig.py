@@ -1,0 +1,361 @@
+"""Least-squares Multi-Image Geopositioning as a GTSAM factor-graph optimisation.
+
+Settergren & Merickel (2017), sec 2.1-2.2: minimise sum_i r_i' W_i r_i over the ground point X,
+r_i = x_i - g_i(X), W_i = (C_m,i + A_i C_p,i A_i')^-1 (eq 5, 7); the normal equations
+B' W B Delta = B' W f (eq 4) are what GTSAM's elimination solves at every iteration, and the
+ground covariance C^g = (B' W B)^-1 (eq 6) is the ground point's ``gtsam.Marginals`` covariance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gtsam
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pyproj import CRS
+
+from gtsam_mig import accuracy
+from gtsam_mig.accuracy import ReferenceVariance
+from gtsam_mig.errors import (
+    ConvergenceError,
+    DegenerateGeometryError,
+    InputError,
+    TooFewImagesError,
+)
+from gtsam_mig.factors import (
+    batched_projection_factor,
+    explicit_projection_factor,
+    ground_key,
+    parameter_key,
+    projection_factor,
+    sensor_parameter_prior,
+)
+from gtsam_mig.frames import ECEF, LocalFrame, as_3d_crs, crs_label
+from gtsam_mig.observations import ImageObservation, ObservationSet, RayLinearization
+from gtsam_mig.rays import RayBundle, ray_directions
+from gtsam_mig.validation import finite_array
+
+FactorForm = Literal["batched", "per_image", "explicit"]
+
+#: Default largest condition number of B' W B accepted before the rays count as parallel. For
+#: two rays meeting at angle theta the condition number is ~2/theta^2: 1e10 is theta ~ 3 arcsec.
+MAX_CONDITION = 1e10
+
+
+@dataclass(frozen=True)
+class Theorem1Diagnostic:
+    """Settergren & Merickel (2017), Theorem 1 and eq (8)-(10), for the images in input order.
+
+    Attributes
+    ----------
+    delta : float
+        Eq (8): min_i lambda_1(B_i' W_i B_i + B_{i+1}' W_{i+1} B_{i+1}) over consecutive images.
+    lambda_1 : float
+        Smallest eigenvalue of B' W B = sum_i B_i' W_i B_i.
+    bound : float
+        Theorem 1's lower bound on `lambda_1`: n delta / 2 (n even), (n - 1) delta / 2 (n odd).
+    max_variance_bound : float
+        Eq (10): every eigenvalue of C^g is at most 1 / bound.
+    """
+
+    delta: float
+    lambda_1: float
+    bound: float
+
+    @property
+    def max_variance_bound(self) -> float:
+        return 1.0 / self.bound if self.bound > 0 else float("inf")
+
+    @property
+    def holds(self) -> bool:
+        """lambda_1 >= bound (to rounding)."""
+        return self.lambda_1 >= self.bound * (1.0 - 1e-9)
+
+    @classmethod
+    def from_normal_terms(cls, terms: NDArray[np.float64]) -> Theorem1Diagnostic:
+        """From the per-image terms B_i' W_i B_i, shape (n, 3, 3), n >= 2."""
+        n = len(terms)
+        delta = float(np.linalg.eigvalsh(terms[:-1] + terms[1:])[:, 0].min())
+        lambda_1 = float(np.linalg.eigvalsh(terms.sum(axis=0))[0])
+        return cls(delta=delta, lambda_1=lambda_1, bound=(n - n % 2) * delta / 2.0)
+
+
+@dataclass(frozen=True)
+class GeopositionResult:
+    """A MIG ground point with its covariance and diagnostics.
+
+    Attributes
+    ----------
+    point : (3,)
+        The estimate in :attr:`crs` (the input frame).
+    crs : CRS
+    point_ecef : (3,)
+    point_geodetic : (3,)
+        Latitude, longitude (degrees), ellipsoidal height (m).
+    covariance : (3, 3)
+        C^g (eq 6) in :attr:`crs` units.
+    covariance_enu : (3, 3)
+        C^g in the ENU frame at the estimate (m^2), from ``gtsam.Marginals``.
+    frame : LocalFrame
+        ENU frame at the estimate.
+    reference_variance : ReferenceVariance
+        r' W r / (2n - 3) and its chi-square p-value.
+    residuals : (n, 2)
+        x_i - g_i(X), image units (measured minus predicted, as the log's RES).
+    standardized_residuals : (n, 2)
+        Residuals over the square roots of the diagonal of their covariance W_i^-1 - B_i C^g B_i'.
+    image_ids : list of str
+    iterations : int
+    converged : bool
+    convergence_reason : str
+    ce90, ce90_circular, le90 : float
+        Metres; CE90 exact for the elliptical horizontal error, the circular-equivalent figure
+        2.1460 sqrt((s_E^2 + s_N^2)/2), LE90 = 1.6449 s_U.
+    theorem1 : Theorem1Diagnostic
+    initial_point : (3,)
+        The start of the iteration, in :attr:`crs`.
+    """
+
+    point: NDArray[np.float64]
+    crs: CRS
+    point_ecef: NDArray[np.float64]
+    point_geodetic: NDArray[np.float64]
+    covariance: NDArray[np.float64]
+    covariance_enu: NDArray[np.float64]
+    frame: LocalFrame
+    reference_variance: ReferenceVariance
+    residuals: NDArray[np.float64]
+    standardized_residuals: NDArray[np.float64]
+    image_ids: list[str]
+    iterations: int
+    converged: bool
+    convergence_reason: str
+    ce90: float
+    ce90_circular: float
+    le90: float
+    theorem1: Theorem1Diagnostic
+    initial_point: NDArray[np.float64]
+
+    @property
+    def n_images(self) -> int:
+        return len(self.residuals)
+
+    @property
+    def sigmas_enu(self) -> NDArray[np.float64]:
+        """Standard deviations (m) in East, North, Up."""
+        return np.sqrt(np.diag(self.covariance_enu))
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready summary (the ``gtsam-mig locate --json`` object)."""
+        return {
+            "point": self.point.tolist(),
+            "crs": crs_label(self.crs),
+            "covariance": self.covariance.tolist(),
+            "point_ecef": self.point_ecef.tolist(),
+            "point_geodetic": dict(zip(("latitude", "longitude", "height"), self.point_geodetic.tolist())),
+            "covariance_enu": self.covariance_enu.tolist(),
+            "reference_variance": self.reference_variance.value,
+            "reference_variance_p_value": self.reference_variance.p_value,
+            "dof": self.reference_variance.dof,
+            "ce90": self.ce90,
+            "ce90_circular": self.ce90_circular,
+            "le90": self.le90,
+            "n_images": self.n_images,
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "convergence_reason": self.convergence_reason,
+            "theorem1": {
+                "delta": self.theorem1.delta,
+                "lambda_1": self.theorem1.lambda_1,
+                "bound": self.theorem1.bound,
+                "holds": self.theorem1.holds,
+            },
+            "residuals": {i: r.tolist() for i, r in zip(self.image_ids, self.residuals)},
+            "standardized_residuals": {i: r.tolist() for i, r in zip(self.image_ids, self.standardized_residuals)},
+        }
+
+
+def build_graph(
+    observations: ObservationSet, frame: LocalFrame, key: int, form: FactorForm
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The MIG factor graph of one ground point at the origin of `frame`, and its initial Values."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    values.insertPoint3(key, np.zeros(3))
+    if form == "batched":
+        graph.add(batched_projection_factor(observations, frame, key))
+    elif form == "per_image":
+        for observation in observations.observations:
+            graph.add(projection_factor(observation, frame, key))
+    elif form == "explicit":
+        for i, observation in enumerate(observations.observations):
+            graph.add(explicit_projection_factor(observation, frame, key, parameter_key(i)))
+            graph.add(sensor_parameter_prior(observation.sensor, parameter_key(i)))
+            values.insert(parameter_key(i), np.zeros(observation.sensor.n_parameters))
+    else:
+        raise InputError(f"unknown factor form {form!r}; use 'batched', 'per_image' or 'explicit'")
+    return graph, values
+
+
+def _check_geometry(linearization: RayLinearization, max_condition: float) -> None:
+    normal = linearization.normal_terms().sum(axis=0)
+    eigenvalues = np.linalg.eigvalsh(normal)
+    if eigenvalues[0] <= 0 or eigenvalues[-1] > max_condition * eigenvalues[0]:
+        directions = ray_directions(linearization.ground_partials)
+        mean = directions[0]
+        spread = np.degrees(np.arccos(np.clip(np.abs(directions @ mean), 0.0, 1.0))).max()
+        raise DegenerateGeometryError(
+            f"the {len(directions)} rays are (nearly) parallel (largest angle to the first ray "
+            f"{spread:.3g} deg): B'WB has condition number "
+            f"{eigenvalues[-1] / max(eigenvalues[0], np.finfo(float).tiny):.3g} > {max_condition:.3g}"
+        )
+
+
+def _gauss_newton_step(linearization: RayLinearization) -> NDArray[np.float64]:
+    """Delta of eq (4) at the current point: (B'WB)^-1 B'W f with f = x - g."""
+    wb = linearization.whitened_partials.reshape(-1, 3)
+    wf = -linearization.whitened_residual.ravel()
+    return np.linalg.solve(wb.T @ wb, wb.T @ wf)
+
+
+def geoposition(
+    observations: Sequence[ImageObservation],
+    initial: ArrayLike | None = None,
+    *,
+    crs: CRS | str | int | None = None,
+    factor: FactorForm = "batched",
+    max_iterations: int = 50,
+    step_tolerance: float = 1e-6,
+    max_condition: float = MAX_CONDITION,
+) -> GeopositionResult:
+    """Multi-image geoposition one ground point, with covariance from ``gtsam.Marginals``.
+
+    Parameters
+    ----------
+    observations : sequence of ImageObservation
+        n >= 2 images of the point.
+    initial : (3,), optional
+        Starting point in `crs`; default: the least-squares intersection of the rays.
+    crs : CRS, optional
+        The input frame for `initial` and the result; default: the first sensor's frame.
+    factor : {'batched', 'per_image', 'explicit'}
+        Graph form: one batched factor (c), one factor per image (a), or explicit parameter
+        variables with priors (b); all give the same solution.
+    max_iterations : int
+        Levenberg-Marquardt iterations at most.
+    step_tolerance : float
+        Convergence: the Gauss-Newton correction Delta (eq 4) at the final point is shorter than
+        this (metres).
+    max_condition : float
+        Largest accepted condition number of B' W B (see :data:`MAX_CONDITION`).
+
+    Returns
+    -------
+    GeopositionResult
+
+    Raises
+    ------
+    TooFewImagesError
+        Fewer than two images.
+    DegenerateGeometryError
+        (Near-)parallel rays: B' W B singular or worse conditioned than `max_condition`.
+    CovarianceError, ShapeError, NonFiniteError
+        Bad inputs.
+    ConvergenceError
+        The optimiser produced a non-finite estimate.
+    """
+    bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
+    if len(bundle) < 2:
+        raise TooFewImagesError(f"MIG needs at least 2 images, got {len(bundle)}")
+    crs = bundle.crs_list[0] if crs is None else as_3d_crs(crs)
+    if initial is None:
+        start = RayBundle.from_observations(bundle, crs).closest_point()
+    else:
+        start = finite_array(initial, (3,), "initial point")
+    key = ground_key(0)
+
+    frame = LocalFrame.at(start, crs)
+    _check_geometry(bundle.linearize(frame, np.zeros(3)), max_condition)
+    graph, values = build_graph(bundle, frame, key, factor)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    iterations = 0
+    previous = np.zeros(3)
+    while iterations < max_iterations:
+        optimizer.iterate()
+        iterations += 1
+        current = optimizer.values().atPoint3(key)
+        if not np.all(np.isfinite(current)):
+            raise ConvergenceError(f"the optimiser diverged to a non-finite point after {iterations} iterations")
+        moved = float(np.linalg.norm(current - previous))
+        previous = current
+        if moved < step_tolerance:
+            break
+    solution = frame.to_crs(previous, crs)
+
+    # Marginals, residuals and diagnostics in the ENU frame at the solution.
+    frame = LocalFrame.at(solution, crs)
+    linearization = bundle.linearize(frame, np.zeros(3))
+    _check_geometry(linearization, max_condition)
+    remaining = float(np.linalg.norm(_gauss_newton_step(linearization)))
+    converged = remaining <= step_tolerance
+    if converged:
+        reason = f"Gauss-Newton correction {remaining:.2e} m <= tolerance {step_tolerance:.0e} m"
+    elif iterations >= max_iterations:
+        reason = f"maximum of {max_iterations} iterations reached; remaining correction {remaining:.3g} m"
+    else:
+        reason = f"Levenberg-Marquardt stalled with remaining correction {remaining:.3g} m (lambda {optimizer.lambda_():.3g})"
+    graph, values = build_graph(bundle, frame, key, factor)
+    covariance_enu = gtsam.Marginals(graph, values).marginalCovariance(key)
+    covariance_enu = 0.5 * (covariance_enu + covariance_enu.T)
+
+    return _result(bundle, crs, frame, linearization, covariance_enu, iterations, converged, reason, start)
+
+
+def _result(
+    bundle: ObservationSet,
+    crs: CRS,
+    frame: LocalFrame,
+    linearization: RayLinearization,
+    covariance_enu: NDArray[np.float64],
+    iterations: int,
+    converged: bool,
+    reason: str,
+    start: NDArray[np.float64],
+) -> GeopositionResult:
+    n = len(bundle)
+    origin = np.zeros(3)
+    residuals = -linearization.residual
+    reference_variance = ReferenceVariance.from_chi_square(linearization.chi_square(), 2 * n - 3)
+    # Residual covariance of an image inside the fit: W_i^-1 - B_i C^g B_i'.
+    b = linearization.ground_partials
+    residual_covariance = linearization.image_covariance - b @ covariance_enu @ np.transpose(b, (0, 2, 1))
+    variance = np.diagonal(residual_covariance, axis1=1, axis2=2)
+    floor = 1e-15 * np.diagonal(linearization.image_covariance, axis1=1, axis2=2)
+    standardized = residuals / np.sqrt(np.maximum(variance, floor))
+    horizontal = covariance_enu[:2, :2]
+    return GeopositionResult(
+        point=frame.to_crs(origin, crs),
+        crs=crs,
+        point_ecef=frame.to_crs(origin, ECEF),
+        point_geodetic=frame.to_geodetic(origin),
+        covariance=frame.covariance_to_crs(covariance_enu, origin, crs),
+        covariance_enu=covariance_enu,
+        frame=frame,
+        reference_variance=reference_variance,
+        residuals=residuals,
+        standardized_residuals=standardized,
+        image_ids=list(bundle.image_ids),
+        iterations=iterations,
+        converged=converged,
+        convergence_reason=reason,
+        ce90=accuracy.ce90(horizontal),
+        ce90_circular=accuracy.ce90_circular(horizontal),
+        le90=accuracy.le90(covariance_enu[2, 2]),
+        theorem1=Theorem1Diagnostic.from_normal_terms(linearization.normal_terms()),
+        initial_point=start,
+    )

@@ -1,0 +1,182 @@
+"""The gtsam-mig JSON observation format (``gtsam-mig locate FILE.json``).
+
+One document lists the images of one ground point::
+
+    {
+      "format": "gtsam-mig-observations",
+      "version": 1,
+      "crs": "EPSG:32611",                  # ground frame (pyproj user input; 3rd axis: ellipsoidal height)
+      "initial_point": [455000, 3984000, 1700],            # optional, in "crs"
+      "images": [
+        {
+          "id": "07DEC19182720_ERROR00",                   # optional
+          "measurement": [30511.245, 7271.582],            # image coordinates
+          "measurement_covariance": [[0, 0], [0, 0]],      # optional, default zero (image units^2)
+          "sensor": {
+            "type": "linearized",                          # g = x0 + B (X - X0) + A p
+            "image_point": [30511.245, 7271.582],          # x0
+            "ground_point": [455002.59, 3984002.32, 1699.998],  # X0, in "crs" unless "crs" is given here
+            "ground_partials": [[...3...], [...3...]],     # B (2 x 3)
+            "sensor_partials": [[...k...], [...k...]],     # A (2 x k)
+            "parameter_sigmas": [...k...]                  # or "parameter_covariance": k x k
+          }
+        }
+      ]
+    }
+
+Sensor types are registered in :data:`SENSOR_READERS`; relative paths inside a sensor entry are
+resolved against the document's folder.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pyproj import CRS
+
+from gtsam_mig.errors import FileFormatError, MigError
+from gtsam_mig.frames import as_3d_crs, crs_label
+from gtsam_mig.observations import ImageObservation
+from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.sensors.linearized import LinearizedSensorModel
+from gtsam_mig.validation import finite_array, positive_sigmas
+
+FORMAT_NAME = "gtsam-mig-observations"
+FORMAT_VERSION = 1
+
+SensorReader = Callable[[dict[str, Any], Path, CRS], SensorModel]
+
+
+def _linearized(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
+    partials = finite_array(spec["sensor_partials"], (2, None), "sensor_partials")
+    k = partials.shape[1]
+    if "parameter_covariance" in spec:
+        covariance = spec["parameter_covariance"]
+    else:
+        covariance = np.diag(positive_sigmas(spec["parameter_sigmas"], k, "parameter_sigmas") ** 2)
+    return LinearizedSensorModel(
+        image_point=spec["image_point"],
+        ground_point=spec["ground_point"],
+        ground_partials=spec["ground_partials"],
+        sensor_partials=partials,
+        parameter_covariance=covariance,
+        crs=spec.get("crs", crs),
+    )
+
+
+#: Builders of sensor models from their JSON entry, by ``"type"``.
+SENSOR_READERS: dict[str, SensorReader] = {"linearized": _linearized}
+
+
+@dataclass(frozen=True)
+class ObservationFile:
+    """A parsed observation document."""
+
+    observations: list[ImageObservation]
+    crs: CRS
+    initial_point: NDArray[np.float64] | None
+    path: str
+
+
+def read_observation_file(path: str | Path) -> ObservationFile:
+    """Read a gtsam-mig JSON observation document.
+
+    Raises
+    ------
+    FileFormatError
+        Not JSON, wrong format name or version, a missing or malformed entry (the message names
+        the image and the key), an unknown sensor type.
+    """
+    path = Path(path)
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise FileFormatError(f"cannot read the file: {exc}", path) from exc
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"not valid JSON: {exc.msg}", path, exc.lineno) from exc
+    if not isinstance(document, dict) or document.get("format") != FORMAT_NAME:
+        raise FileFormatError(f'not a gtsam-mig observation document (need "format": "{FORMAT_NAME}")', path)
+    if document.get("version") != FORMAT_VERSION:
+        raise FileFormatError(f"unsupported version {document.get('version')!r} (this reader: {FORMAT_VERSION})", path)
+    try:
+        crs = as_3d_crs(document["crs"])
+        images = document["images"]
+        if not isinstance(images, list) or not images:
+            raise FileFormatError('"images" must be a non-empty list', path)
+        observations = [_observation(entry, i, path.parent, crs) for i, entry in enumerate(images)]
+        initial = document.get("initial_point")
+        initial = None if initial is None else finite_array(initial, (3,), "initial_point")
+    except FileFormatError:
+        raise
+    except KeyError as exc:
+        raise FileFormatError(f"missing key {exc.args[0]!r}", path) from exc
+    except (MigError, TypeError, ValueError) as exc:
+        raise FileFormatError(str(exc), path) from exc
+    return ObservationFile(observations, crs, initial, str(path))
+
+
+def _observation(entry: Any, index: int, base: Path, crs: CRS) -> ImageObservation:
+    if not isinstance(entry, dict):
+        raise FileFormatError(f"image {index}: an entry must be an object")
+    name = str(entry.get("id", index))
+    try:
+        spec = entry["sensor"]
+        reader = SENSOR_READERS.get(spec.get("type"))
+        if reader is None:
+            raise FileFormatError(
+                f"image {name}: unknown sensor type {spec.get('type')!r} (known: {sorted(SENSOR_READERS)})"
+            )
+        return ImageObservation(
+            sensor=reader(spec, base, crs),
+            measurement=entry["measurement"],
+            measurement_covariance=entry.get("measurement_covariance", np.zeros((2, 2))),
+            image_id=name,
+        )
+    except FileFormatError:
+        raise
+    except KeyError as exc:
+        raise FileFormatError(f"image {name}: missing key {exc.args[0]!r}") from exc
+    except (MigError, TypeError, ValueError, AttributeError) as exc:
+        raise FileFormatError(f"image {name}: {exc}") from exc
+
+
+def observation_document(
+    observations: Sequence[ImageObservation], crs: CRS, initial_point: Sequence[float] | None = None
+) -> dict[str, Any]:
+    """The JSON document of observations with :class:`LinearizedSensorModel` sensors."""
+    images = []
+    for obs in observations:
+        sensor = obs.sensor
+        if not isinstance(sensor, LinearizedSensorModel):
+            raise FileFormatError(f"image {obs.image_id}: only linearized sensors can be written")
+        images.append(
+            {
+                "id": obs.image_id,
+                "measurement": obs.measurement.tolist(),
+                "measurement_covariance": obs.measurement_covariance.tolist(),
+                "sensor": {
+                    "type": "linearized",
+                    "image_point": sensor.image_point.tolist(),
+                    "ground_point": sensor.ground_point.tolist(),
+                    "ground_partials": sensor.ground_partials.tolist(),
+                    "sensor_partials": sensor.sensor_partials.tolist(),
+                    "parameter_covariance": sensor.parameter_covariance.tolist(),
+                    "crs": crs_label(sensor.crs),
+                },
+            }
+        )
+    document: dict[str, Any] = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "crs": crs_label(as_3d_crs(crs)),
+        "images": images,
+    }
+    if initial_point is not None:
+        document["initial_point"] = [float(v) for v in initial_point]
+    return document

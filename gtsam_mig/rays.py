@@ -1,0 +1,123 @@
+"""Image rays of one ground point: each measurement's line of sight as two points at two heights.
+
+A ray bundle is what Hourglassing sweeps (Settergren & Merickel 2017, sec 3.2: the points
+(x_+^i, y_+^i, z_+) and (x_-^i, y_-^i, z_-)) and what seeds an iterative MIG.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pyproj import CRS
+
+from gtsam_mig.errors import DegenerateGeometryError, TooFewImagesError
+from gtsam_mig.frames import ECEF, LocalFrame, as_3d_crs, transform
+from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.validation import finite_array
+
+#: Half the height separation (m) of the two planes a ray is sampled at, about the sensors'
+#: reference height: large enough that the direction is well resolved, small enough to stay in
+#: an RPC's validity box.
+DEFAULT_HALF_SEPARATION_M = 50.0
+
+
+@dataclass(frozen=True)
+class RayBundle:
+    """n rays, each given by its points on two height planes, in a 3D CRS.
+
+    Attributes
+    ----------
+    upper : (n, 3)
+        Points at the upper height z_+.
+    lower : (n, 3)
+        Points at the lower height z_-.
+    crs : CRS
+    """
+
+    upper: NDArray[np.float64]
+    lower: NDArray[np.float64]
+    crs: CRS
+
+    def __post_init__(self) -> None:
+        upper = finite_array(self.upper, (None, 3), "upper ray points")
+        lower = finite_array(self.lower, (len(upper), 3), "lower ray points")
+        object.__setattr__(self, "upper", upper)
+        object.__setattr__(self, "lower", lower)
+        object.__setattr__(self, "crs", as_3d_crs(self.crs))
+
+    def __len__(self) -> int:
+        return len(self.upper)
+
+    @classmethod
+    def from_observations(
+        cls,
+        observations: Sequence[ImageObservation] | ObservationSet,
+        crs: CRS | None = None,
+        heights: tuple[float, float] | None = None,
+    ) -> RayBundle:
+        """Rays through each measurement by image-to-ground at two heights.
+
+        Parameters
+        ----------
+        crs : CRS, optional
+            Frame of the output points (default: the first sensor's).
+        heights : (z_plus, z_minus), optional
+            Default: the median sensor reference height +/- :data:`DEFAULT_HALF_SEPARATION_M`.
+        """
+        bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
+        crs = bundle.crs_list[0] if crs is None else as_3d_crs(crs)
+        if heights is None:
+            middle = float(np.median([o.sensor.reference_height for o in bundle.observations]))
+            heights = (middle + DEFAULT_HALF_SEPARATION_M, middle - DEFAULT_HALF_SEPARATION_M)
+        ends = np.empty((2, len(bundle), 3))
+        for indices, stack in bundle.groups:
+            for end, height in zip(ends, heights):
+                end[indices] = transform(stack.image_to_ground(bundle.measurements[indices], height), stack.crs, crs)
+        return cls(ends[0], ends[1], crs)
+
+    def in_frame(self, frame: LocalFrame) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The upper and lower points in the ENU metres of `frame`."""
+        return frame.from_crs(self.upper, self.crs), frame.from_crs(self.lower, self.crs)
+
+    def closest_point(self) -> NDArray[np.float64]:
+        """The point (in :attr:`crs`) minimising the sum of squared distances to all rays.
+
+        Solves sum_i (I - d_i d_i') (X - P_i) = 0 in a local ENU frame, d_i the unit directions.
+
+        Raises
+        ------
+        TooFewImagesError
+            For fewer than two rays.
+        DegenerateGeometryError
+            When the rays are (nearly) parallel.
+        """
+        if len(self) < 2:
+            raise TooFewImagesError(f"intersecting rays needs at least 2, got {len(self)}")
+        frame = LocalFrame(transform(self.lower.mean(axis=0), self.crs, ECEF))
+        upper, lower = self.in_frame(frame)
+        direction = upper - lower
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        projector = np.eye(3) - direction[:, :, None] * direction[:, None, :]
+        normal = projector.sum(axis=0)
+        eigenvalues = np.linalg.eigvalsh(normal)
+        # eigenvalue_min ~ n * (angular spread of the directions)^2: 1e-10 is ~1e-5 rad of spread.
+        if eigenvalues[0] <= 1e-10 * eigenvalues[-1]:
+            raise DegenerateGeometryError(
+                f"the {len(self)} rays are (nearly) parallel: ray-intersection normal matrix has "
+                f"eigenvalues {eigenvalues.tolist()}"
+            )
+        point = np.linalg.solve(normal, np.einsum("nij,nj->i", projector, lower))
+        return frame.to_crs(point, self.crs)
+
+
+def ray_directions(ground_partials: ArrayLike) -> NDArray[np.float64]:
+    """Unit line-of-sight directions (n, 3): the null vectors of each B_i (sec 2.2).
+
+    The cross product of B_i's rows is the eigenvector of B_i' W_i B_i with zero eigenvalue.
+    """
+    b = finite_array(ground_partials, (None, 2, 3), "ground partials")
+    direction = np.cross(b[:, 0, :], b[:, 1, :])
+    return direction / np.linalg.norm(direction, axis=1, keepdims=True)

@@ -1,0 +1,124 @@
+"""Frames through pyproj: round trips and independent checks of ENU and the frame Jacobians."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pyproj import Proj
+
+from gtsam_mig.errors import InputError, NonFiniteError, ShapeError
+from gtsam_mig.frames import (
+    ECEF,
+    GEODETIC,
+    LocalFrame,
+    as_3d_crs,
+    crs_label,
+    transform,
+    utm_crs,
+    utm_crs_for,
+)
+
+UTM11 = utm_crs(11)
+TRUTH = np.array([455000.0, 3984000.0, 1700.0])
+
+
+def textbook_enu_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
+    """ECEF -> ENU rotation from the geodetic latitude and longitude (standard formula)."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    return np.array(
+        [
+            [-np.sin(lon), np.cos(lon), 0.0],
+            [-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)],
+            [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)],
+        ]
+    )
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return LocalFrame.at(TRUTH, UTM11)
+
+
+def test_origin_maps_to_zero(frame):
+    np.testing.assert_allclose(frame.from_crs(TRUTH, UTM11), 0.0, atol=1e-7)
+    lat, lon, h = frame.to_geodetic(np.zeros(3))
+    assert 35.9 < lat < 36.1 and -117.6 < lon < -117.4
+    assert h == pytest.approx(1700.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("crs", [UTM11, ECEF, GEODETIC])
+def test_round_trip_crs_enu_crs(frame, crs):
+    rng = np.random.default_rng(1)
+    enu = rng.uniform(-5000, 5000, size=(50, 3)) * [1, 1, 0.2]
+    back = frame.from_crs(frame.to_crs(enu, crs), crs)
+    np.testing.assert_allclose(back, enu, atol=1e-6)
+
+
+def test_round_trip_utm_ecef_geodetic():
+    rng = np.random.default_rng(2)
+    points = TRUTH + rng.uniform(-1e4, 1e4, size=(20, 3)) * [1, 1, 0.05]
+    ecef = transform(points, UTM11, ECEF)
+    geo = transform(ecef, ECEF, GEODETIC)
+    np.testing.assert_allclose(transform(geo, GEODETIC, UTM11), points, atol=1e-6)
+
+
+def test_enu_agrees_with_textbook_rotation(frame):
+    """pyproj's topocentric conversion is R (X - X0) with the textbook ENU rotation."""
+    lon, lat, _ = frame.origin_lonlath
+    rotation = textbook_enu_rotation(lat, lon)
+    rng = np.random.default_rng(3)
+    ecef = frame.origin_ecef + rng.normal(0, 1000, size=(10, 3))
+    np.testing.assert_allclose(frame.from_ecef(ecef), (ecef - frame.origin_ecef) @ rotation.T, atol=1e-6)
+    np.testing.assert_allclose(frame.jacobian_to_crs(np.zeros(3), ECEF), rotation.T, atol=1e-9)
+
+
+def test_utm_jacobian_is_scale_times_convergence_rotation(frame):
+    """d(UTM E, N)/d(ENU E, N) = k R(gamma) scaled by radius / (radius + h) at height h.
+
+    k and gamma are PROJ's own point scale and meridian convergence; a metre at height h spans
+    the angle of radius / (radius + h) metres on the ellipsoid (prime-vertical radius east,
+    meridional radius north).
+    """
+    lon, lat, h = frame.origin_lonlath
+    factors = Proj(UTM11.to_2d()).get_factors(lon, lat)
+    a, e2 = 6378137.0, 0.00669437999014
+    w = 1.0 - e2 * np.sin(np.radians(lat)) ** 2
+    prime_vertical, meridional = a / np.sqrt(w), a * (1 - e2) / w**1.5
+    jacobian = frame.jacobian_to_crs(np.zeros(3), UTM11)
+    horizontal = jacobian[:2, :2]
+    k = factors.meridional_scale
+    np.testing.assert_allclose(np.linalg.norm(horizontal[:, 0]), k * prime_vertical / (prime_vertical + h), rtol=1e-8)
+    np.testing.assert_allclose(np.linalg.norm(horizontal[:, 1]), k * meridional / (meridional + h), rtol=1e-8)
+    angle = np.degrees(np.arctan2(horizontal[1, 0], horizontal[0, 0]))
+    assert abs(angle) == pytest.approx(abs(factors.meridian_convergence), abs=1e-7)
+    np.testing.assert_allclose(jacobian[2], [0.0, 0.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(jacobian[:2, 2], 0.0, atol=1e-9)
+
+
+def test_jacobian_vectorised_and_covariance_propagation(frame):
+    points = np.array([[0.0, 0.0, 0.0], [100.0, -50.0, 3.0]])
+    stacked = frame.jacobian_to_crs(points, UTM11)
+    assert stacked.shape == (2, 3, 3)
+    np.testing.assert_allclose(stacked[1], frame.jacobian_to_crs(points[1], UTM11))
+    covariance = np.diag([1.0, 4.0, 9.0])
+    j = stacked[0]
+    np.testing.assert_allclose(frame.covariance_to_crs(covariance, points[0], UTM11), j @ covariance @ j.T)
+
+
+def test_crs_helpers():
+    assert crs_label(UTM11) == "EPSG:32611"
+    assert as_3d_crs(crs_label(UTM11)) == UTM11
+    assert crs_label(utm_crs_for(-117.5, 36.0)) == "EPSG:32611"
+    assert crs_label(utm_crs_for(5.4, -43.0)) == "EPSG:32731"
+    assert len(as_3d_crs(4326).axis_info) == 3
+
+
+def test_frame_bad_input(frame):
+    with pytest.raises(InputError):
+        as_3d_crs("EPSG:999999")
+    with pytest.raises(InputError):
+        utm_crs(61)
+    with pytest.raises(NonFiniteError):
+        frame.to_crs([np.nan, 0, 0], UTM11)
+    with pytest.raises(ShapeError):
+        frame.to_crs([0, 0], UTM11)
