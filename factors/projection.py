@@ -57,7 +57,7 @@ def _folded_error(
     :param jacobians: if not None, receives d(error)/dX (2n x 3) at index 0
     :returns: the whitened error (the noise model is the unit model)
     """
-    linearization = observations.linearize(frame, values.atPoint3(this.keys()[0]))
+    linearization = observations.linearize(frame, values.atPoint3(this.keys()[0]), jacobians is not None)
     error = linearization.whitened_residual.ravel()
     if jacobians is not None:
         jacobians[0] = checked_jacobian(

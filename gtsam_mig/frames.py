@@ -17,14 +17,12 @@ Conventions
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
 from pyproj.enums import TransformDirection
 
-from gtsam_mig.errors import InputError
+from gtsam_mig.errors import InputError, ShapeError
 from gtsam_mig.validation import finite_array
 
 #: WGS84 geocentric (ECEF) X, Y, Z in metres.
@@ -75,9 +73,21 @@ def utm_crs_for(longitude: float, latitude: float) -> CRS:
     return utm_crs(zone, north=latitude >= 0.0)
 
 
-@lru_cache(maxsize=64)
-def _transformer(source: CRS, target: CRS) -> Transformer:
-    return Transformer.from_crs(source, target, always_xy=True)
+# Transformers by the identity of their CRS pair. CRS equality and hashing go through WKT and
+# cost ~15 us, more than a transform; the entries keep their CRS alive, so ids are not reused.
+_TRANSFORMERS: dict[tuple[int, int], tuple[CRS, CRS, Transformer | None]] = {}
+_MAX_TRANSFORMERS = 256
+
+
+def _transformer(source: CRS, target: CRS) -> Transformer | None:
+    """The always_xy transformer from `source` to `target`, or None when they are the same CRS."""
+    entry = _TRANSFORMERS.get((id(source), id(target)))
+    if entry is None:
+        if len(_TRANSFORMERS) >= _MAX_TRANSFORMERS:
+            _TRANSFORMERS.clear()
+        operation = None if source == target else Transformer.from_crs(source, target, always_xy=True)
+        entry = _TRANSFORMERS[(id(source), id(target))] = (source, target, operation)
+    return entry[2]
 
 
 def _as_points(points: ArrayLike, name: str) -> tuple[NDArray[np.float64], bool]:
@@ -87,16 +97,26 @@ def _as_points(points: ArrayLike, name: str) -> tuple[NDArray[np.float64], bool]
     return array, single
 
 
+def _apply(operation: Transformer | None, array: NDArray[np.float64], inverse: bool = False) -> NDArray[np.float64]:
+    """Run `operation` on validated (m, 3) points (None: identity)."""
+    if operation is None:
+        return array.copy()
+    out = np.empty_like(array)
+    direction = TransformDirection.INVERSE if inverse else TransformDirection.FORWARD
+    out[:, 0], out[:, 1], out[:, 2] = operation.transform(array[:, 0], array[:, 1], array[:, 2], direction=direction)
+    return out
+
+
+def _finite_output(out: NDArray[np.float64], target: CRS) -> NDArray[np.float64]:
+    if not np.all(np.isfinite(out)):
+        raise InputError(f"points fall outside the domain of {target.name}")
+    return out
+
+
 def transform(points: ArrayLike, source: CRS, target: CRS) -> NDArray[np.float64]:
     """Transform (3,) or (m, 3) `points` from `source` to `target` (both 3D CRS)."""
     array, single = _as_points(points, "points")
-    if source == target:
-        out = array.copy()
-    else:
-        x, y, z = _transformer(source, target).transform(array[:, 0], array[:, 1], array[:, 2])
-        out = np.column_stack([x, y, z])
-    if not np.all(np.isfinite(out)):
-        raise InputError(f"points fall outside the domain of {target.name}")
+    out = _finite_output(_apply(_transformer(source, target), array), target)
     return out[0] if single else out
 
 
@@ -137,41 +157,53 @@ class LocalFrame:
     def from_ecef(self, xyz: ArrayLike) -> NDArray[np.float64]:
         """ECEF (3,) or (m, 3) -> ENU."""
         array, single = _as_points(xyz, "ECEF points")
-        e, n, u = self._topocentric.transform(array[:, 0], array[:, 1], array[:, 2])
-        out = np.column_stack([e, n, u])
+        out = _apply(self._topocentric, array)
         return out[0] if single else out
 
     def to_ecef(self, enu: ArrayLike) -> NDArray[np.float64]:
         """ENU (3,) or (m, 3) -> ECEF."""
         array, single = _as_points(enu, "ENU points")
-        x, y, z = self._topocentric.transform(
-            array[:, 0], array[:, 1], array[:, 2], direction=TransformDirection.INVERSE
-        )
-        out = np.column_stack([x, y, z])
+        out = _apply(self._topocentric, array, inverse=True)
         return out[0] if single else out
 
     def from_crs(self, points: ArrayLike, crs: CRS) -> NDArray[np.float64]:
         """Points in `crs` -> ENU."""
         return self.from_ecef(transform(points, crs, ECEF))
 
+    def _to_crs(self, enu: NDArray[np.float64], crs: CRS) -> NDArray[np.float64]:
+        ecef = _apply(self._topocentric, enu, inverse=True)
+        return _finite_output(_apply(_transformer(ECEF, crs), ecef), crs)
+
     def to_crs(self, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
-        """ENU -> points in `crs`."""
-        return transform(self.to_ecef(enu), ECEF, crs)
+        """ENU (3,) or (m, 3) -> points in `crs`."""
+        array, single = _as_points(enu, "ENU points")
+        out = self._to_crs(array, crs)
+        return out[0] if single else out
 
     def to_geodetic(self, enu: ArrayLike) -> NDArray[np.float64]:
         """ENU -> latitude, longitude (degrees), ellipsoidal height (m), in that order."""
         lonlath = self.to_crs(enu, GEODETIC)
         return lonlath[..., [1, 0, 2]]
 
-    def jacobian_to_crs(self, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
-        """d(coordinates in `crs`) / d(ENU) at `enu`, shape (3, 3) (or (m, 3, 3)).
+    def point_and_jacobian(self, enu: ArrayLike, crs: CRS) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The point (3,) `enu` in `crs`, and d(coordinates in `crs`) / d(ENU) there (3, 3).
 
-        Central differences through pyproj with :data:`JACOBIAN_STEP_M` (see there).
+        Central differences through pyproj with :data:`JACOBIAN_STEP_M` (see there); the point and
+        its six probes go through pyproj in one call.
         """
+        array, _ = _as_points(enu, "ENU point")
+        if len(array) != 1:
+            raise ShapeError("point_and_jacobian takes one point")
+        steps = JACOBIAN_STEP_M * np.eye(3)
+        mapped = self._to_crs(np.concatenate([array, array + steps, array - steps]), crs)
+        return mapped[0], (mapped[1:4] - mapped[4:7]).T / (2 * JACOBIAN_STEP_M)
+
+    def jacobian_to_crs(self, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
+        """d(coordinates in `crs`) / d(ENU) at `enu`, shape (3, 3) (or (m, 3, 3)); see :meth:`point_and_jacobian`."""
         array, single = _as_points(enu, "ENU points")
         steps = JACOBIAN_STEP_M * np.eye(3)
         probes = np.concatenate([array[:, None, :] + steps, array[:, None, :] - steps], axis=1)
-        mapped = self.to_crs(probes.reshape(-1, 3), crs).reshape(len(array), 6, 3)
+        mapped = self._to_crs(probes.reshape(-1, 3), crs).reshape(len(array), 6, 3)
         jacobian = (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
         return jacobian[0] if single else jacobian
 

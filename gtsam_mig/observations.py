@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -115,12 +116,12 @@ class RayLinearization:
     image_covariance: NDArray[np.float64]
     whitener: NDArray[np.float64]
 
-    @property
+    @cached_property
     def whitened_residual(self) -> NDArray[np.float64]:
         """L_i^-1 (g_i(X) - x_i), (n, 2)."""
         return np.einsum("nij,nj->ni", self.whitener, self.residual)
 
-    @property
+    @cached_property
     def whitened_partials(self) -> NDArray[np.float64]:
         """L_i^-1 B_i, (n, 2, 3)."""
         return self.whitener @ self.ground_partials
@@ -130,6 +131,7 @@ class RayLinearization:
         """W_i (n, 2, 2)."""
         return np.transpose(self.whitener, (0, 2, 1)) @ self.whitener
 
+    @cached_property
     def normal_terms(self) -> NDArray[np.float64]:
         """B_i' W_i B_i, (n, 3, 3): image i's term of the normal matrix (eq 7)."""
         wb = self.whitened_partials
@@ -171,6 +173,9 @@ class ObservationSet:
             (np.array(indices), cls.stack([observations[i].sensor for i in indices]))
             for (cls, _), indices in groups.items()
         ]
+        # The last linearisation, keyed by (frame, point, with_partials): the solver asks again for
+        # the one GTSAM's Marginals just made through the factor.
+        self._last: tuple[LocalFrame, bytes, bool, RayLinearization] | None = None
 
     def __len__(self) -> int:
         return len(self.observations)
@@ -185,8 +190,12 @@ class ObservationSet:
         """(indices into the observations, their sensor stack) per sensor class and frame."""
         return list(self._groups)
 
-    def linearize(self, frame: LocalFrame, ground_enu: ArrayLike) -> RayLinearization:
+    def linearize(self, frame: LocalFrame, ground_enu: ArrayLike, with_partials: bool = True) -> RayLinearization:
         """Evaluate every observation at the ground point `ground_enu` of `frame`.
+
+        With `with_partials` False the ground partials are not carried into ENU (their
+        :attr:`RayLinearization.ground_partials` stay in the sensors' frames): enough for the
+        residuals and weights, and one frame Jacobian cheaper.
 
         Raises
         ------
@@ -194,20 +203,29 @@ class ObservationSet:
             When some image's combined covariance is not positive definite.
         """
         x = finite_array(ground_enu, (3,), "ground point (ENU)")
+        last = self._last
+        if last is not None and last[0] is frame and last[1] == x.tobytes() and (last[2] or not with_partials):
+            return last[3]
         n = len(self)
         image = np.empty((n, 2))
         partials = np.empty((n, 2, 3))
         covariance = self.measurement_covariances.copy()
         for indices, stack in self._groups:
-            jacobian = frame.jacobian_to_crs(x, stack.crs)
-            evaluated = stack.project(frame.to_crs(x, stack.crs))
+            if with_partials:
+                point, jacobian = frame.point_and_jacobian(x, stack.crs)
+                evaluated = stack.project(point)
+                partials[indices] = evaluated.ground_partials @ jacobian
+            else:
+                evaluated = stack.project(frame.to_crs(x, stack.crs))
+                partials[indices] = evaluated.ground_partials
             image[indices] = evaluated.image
-            partials[indices] = evaluated.ground_partials @ jacobian
             covariance[indices] += evaluated.parameter_image_covariance
         lower = cholesky_2x2(covariance, self.image_ids)
-        return RayLinearization(
+        linearization = RayLinearization(
             residual=image - self.measurements,
             ground_partials=partials,
             image_covariance=covariance,
             whitener=inverse_lower_2x2(lower),
         )
+        self._last = (frame, x.tobytes(), with_partials, linearization)
+        return linearization

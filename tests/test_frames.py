@@ -122,3 +122,12 @@ def test_frame_bad_input(frame):
         frame.to_crs([np.nan, 0, 0], UTM11)
     with pytest.raises(ShapeError):
         frame.to_crs([0, 0], UTM11)
+
+
+def test_point_and_jacobian_in_one_pass(frame):
+    enu = np.array([12.0, -7.0, 3.0])
+    point, jacobian = frame.point_and_jacobian(enu, UTM11)
+    np.testing.assert_allclose(point, frame.to_crs(enu, UTM11), atol=1e-9)
+    np.testing.assert_allclose(jacobian, frame.jacobian_to_crs(enu, UTM11), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ShapeError):
+        frame.point_and_jacobian(np.zeros((2, 3)), UTM11)

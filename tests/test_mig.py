@@ -141,3 +141,16 @@ def test_result_frames_are_consistent(result10):
     assert np.trace(result10.covariance) == pytest.approx(np.trace(result10.covariance_enu), rel=2e-3)
     d = result10.to_dict()
     assert set(d) >= {"point", "covariance", "reference_variance", "ce90", "le90", "n_images", "iterations", "converged"}
+
+
+def test_closed_form_smallest_eigenvalue():
+    from gtsam_mig.mig import smallest_eigenvalues_3x3
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(200, 3, 3))
+    matrices = a @ np.transpose(a, (0, 2, 1))
+    matrices[:50, :, 2] = matrices[:50, 2, :] = 0.0  # singular ones
+    matrices[50:60] = np.eye(3) * 2.5  # triple eigenvalue
+    expected = np.linalg.eigvalsh(matrices)[:, 0]
+    scale = np.linalg.eigvalsh(matrices)[:, -1]
+    np.testing.assert_allclose(smallest_eigenvalues_3x3(matrices), expected, atol=1e-12 * scale.max())
