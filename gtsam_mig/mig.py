@@ -23,6 +23,7 @@ from gtsam_mig.accuracy import ReferenceVariance
 from gtsam_mig.errors import (
     ConvergenceError,
     DegenerateGeometryError,
+    GeometryError,
     InputError,
     TooFewImagesError,
 )
@@ -35,6 +36,7 @@ from gtsam_mig.factors import (
     sensor_parameter_prior,
 )
 from gtsam_mig.frames import LocalFrame, as_3d_crs, crs_label
+from gtsam_mig.hourglass import hourglass
 from gtsam_mig.observations import ImageObservation, ObservationSet, RayLinearization
 from gtsam_mig.rays import RayBundle, ray_directions
 from gtsam_mig.validation import finite_array
@@ -135,6 +137,8 @@ class GeopositionResult:
     theorem1 : Theorem1Diagnostic
     initial_point : (3,)
         The start of the iteration, in :attr:`crs`.
+    initial_method : str
+        How the start was found: "given", "hourglass" or "ray intersection".
     """
 
     point: NDArray[np.float64]
@@ -156,6 +160,7 @@ class GeopositionResult:
     le90: float
     theorem1: Theorem1Diagnostic
     initial_point: NDArray[np.float64]
+    initial_method: str
 
     @property
     def n_images(self) -> int:
@@ -185,6 +190,8 @@ class GeopositionResult:
             "iterations": self.iterations,
             "converged": self.converged,
             "convergence_reason": self.convergence_reason,
+            "initial_point": self.initial_point.tolist(),
+            "initial_method": self.initial_method,
             "theorem1": {
                 "delta": self.theorem1.delta,
                 "lambda_1": self.theorem1.lambda_1,
@@ -216,6 +223,26 @@ def build_graph(
     else:
         raise InputError(f"unknown factor form {form!r}; use 'batched', 'per_image' or 'explicit'")
     return graph, values
+
+
+def _initial_point(
+    bundle: ObservationSet, crs: CRS, initial: ArrayLike | None
+) -> tuple[NDArray[np.float64], str]:
+    """The start of the iteration and how it was found.
+
+    Default: the Hourglass point of the rays (sec 3), which needs no covariance and lands near
+    the MIG solution; with two images, or a bundle Hourglassing refuses (e.g. coplanar rays),
+    the least-squares intersection of the rays.
+    """
+    if initial is not None:
+        return finite_array(initial, (3,), "initial point"), "given"
+    rays = RayBundle.from_observations(bundle, crs)
+    if len(rays) >= 3:
+        try:
+            return hourglass(rays).point, "hourglass"
+        except GeometryError:
+            pass
+    return rays.closest_point(), "ray intersection"
 
 
 def _check_geometry(linearization: RayLinearization, max_condition: float) -> None:
@@ -311,7 +338,8 @@ def geoposition(
     observations : sequence of ImageObservation
         n >= 2 images of the point.
     initial : (3,), optional
-        Starting point in `crs`; default: the least-squares intersection of the rays.
+        Starting point in `crs`; default: the Hourglass point of the rays (the least-squares ray
+        intersection for two images).
     crs : CRS, optional
         The input frame for `initial` and the result; default: the first sensor's frame.
     factor : {'batched', 'per_image', 'explicit'}
@@ -344,10 +372,7 @@ def geoposition(
     if len(bundle) < 2:
         raise TooFewImagesError(f"MIG needs at least 2 images, got {len(bundle)}")
     crs = bundle.crs_list[0] if crs is None else as_3d_crs(crs)
-    if initial is None:
-        start = RayBundle.from_observations(bundle, crs).closest_point()
-    else:
-        start = finite_array(initial, (3,), "initial point")
+    start, seed = _initial_point(bundle, crs, initial)
     key = ground_key(0)
 
     frame = LocalFrame.at(start, crs)
@@ -373,7 +398,7 @@ def geoposition(
         reason = f"no step along the Gauss-Newton direction decreases the error; remaining correction {remaining:.3g} m"
     else:
         reason = f"maximum of {max_iterations} iterations reached; remaining correction {remaining:.3g} m"
-    return _result(bundle, crs, frame, linearization, covariance_enu, state.iterations, converged, reason, start)
+    return _result(bundle, crs, frame, linearization, covariance_enu, state.iterations, converged, reason, start, seed)
 
 
 def _result(
@@ -386,6 +411,7 @@ def _result(
     converged: bool,
     reason: str,
     start: NDArray[np.float64],
+    seed: str,
 ) -> GeopositionResult:
     n = len(bundle)
     origin = np.zeros(3)
@@ -420,4 +446,5 @@ def _result(
         le90=accuracy.le90(covariance_enu[2, 2]),
         theorem1=Theorem1Diagnostic.from_normal_terms(linearization.normal_terms),
         initial_point=start,
+        initial_method=seed,
     )

@@ -126,10 +126,13 @@ def test_converges_from_far_start(log10, result10):
     np.testing.assert_allclose(result.initial_point, start)
 
 
-def test_default_start_is_the_ray_intersection(log10, result10):
+def test_default_start_is_the_hourglass_point(log10, result10):
     result = geoposition(log10.observations())
-    assert np.linalg.norm(result.initial_point - result10.point) < 10.0
+    assert result.initial_method == "hourglass"
+    assert np.linalg.norm(result.initial_point - result10.point) < 1.0
     np.testing.assert_allclose(result.point, result10.point, atol=1e-6)
+    pair = geoposition(log10.observations([0, 4]))
+    assert pair.initial_method == "ray intersection" and pair.converged
 
 
 def test_result_frames_are_consistent(result10):
@@ -154,3 +157,13 @@ def test_closed_form_smallest_eigenvalue():
     expected = np.linalg.eigvalsh(matrices)[:, 0]
     scale = np.linalg.eigvalsh(matrices)[:, -1]
     np.testing.assert_allclose(smallest_eigenvalues_3x3(matrices), expected, atol=1e-12 * scale.max())
+
+
+def test_hourglass_seed_beats_a_far_start(testbed):
+    """A start 1 km off costs iterations that the default Hourglass seed does not."""
+    observations = testbed.observations(datasets.balanced_subset(100))
+    seeded = geoposition(observations)
+    far = geoposition(observations, seeded.initial_point + [800.0, -600.0, 0.0])
+    assert seeded.initial_method == "hourglass" and seeded.converged and far.converged
+    assert far.iterations > seeded.iterations
+    np.testing.assert_allclose(far.point, seeded.point, atol=1e-5)

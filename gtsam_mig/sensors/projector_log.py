@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from gtsam_mig.errors import FileFormatError, InputError
 from gtsam_mig.frames import utm_crs
 from gtsam_mig.observations import ImageObservation
+from gtsam_mig.rays import RayBundle
 from gtsam_mig.sensors.linearized import LinearizedSensorModel
 from gtsam_mig.validation import positive_sigmas
 
@@ -141,6 +142,12 @@ class ProjectorLog:
             parameter_covariance=np.diag(sigmas**2),
             crs=REFERENCE_CRS,
         )
+
+    def ray_bundle(self, indices: ArrayLike | None = None) -> RayBundle:
+        """The logged rays (GPHI at truth + 10 m, GPLO at truth - 10 m) of the chosen images."""
+        chosen = slice(None) if indices is None else np.asarray(indices, dtype=int).ravel()
+        rays = np.array([image.ray for image in self.images])[chosen]
+        return RayBundle(rays[:, 0], rays[:, 2], REFERENCE_CRS)
 
     def observations(
         self,

@@ -1,0 +1,315 @@
+"""Hourglassing: the closed-form plane sweep of Settergren & Merickel (2017), sec 3.
+
+A bundle of rays is cut by horizontal planes; the plane where the cut is least spread (the
+waist of the hourglass) gives the height, the mean of the cut the horizontal position. With
+the rays given by their points (x_+^i, y_+^i) at z_+ and (x_-^i, y_-^i) at z_-, the cut at
+z(lambda) = lambda z_+ + (1 - lambda) z_- has covariance M(lambda) whose entries are quadratics
+in lambda (eq 11-16), and the spread d(lambda) = |M(lambda)| is a quartic (eq 17).
+
+No a priori covariance is needed; :mod:`gtsam_mig.self_projected` turns subsample spread into an
+error estimate (eq 18).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.polynomial import polynomial as P
+from numpy.typing import NDArray
+from pyproj import CRS
+
+from gtsam_mig.errors import DegenerateGeometryError, TooFewImagesError
+from gtsam_mig.frames import ECEF, LocalFrame, transform
+from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.rays import RayBundle
+
+#: Rays whose cuts at both planes lie within this spread (m) count as coincident.
+COINCIDENT_SPREAD_M = 1e-6
+#: Rays whose direction differences spread less than this (radians) count as parallel.
+PARALLEL_SPREAD_RAD = 1e-9
+#: Imaginary part (relative to 1 + |root|) below which a root of d'(lambda) counts as real; the
+#: roots of a near-triple root split by ~eps^(1/3) = 6e-6 into the complex plane.
+REAL_ROOT_TOL = 1e-4
+#: The second pass cuts the bundle at z_min +/- this fraction of the first separation, to pin
+#: down a flat (multiple-root) minimum; d as a function of height does not depend on the planes.
+REFINE_FRACTION = 1e-3
+
+
+@dataclass(frozen=True)
+class SpreadQuadratics:
+    """Eq (14)-(16): var x(lambda), var y(lambda), cov(x, y)(lambda) as (c, b, a) coefficients.
+
+    Population (1/n) moments of the cuts; the normalisation does not move the minimum.
+    """
+
+    var_x: NDArray[np.float64]
+    var_y: NDArray[np.float64]
+    cov_xy: NDArray[np.float64]
+
+    @classmethod
+    def from_cuts(cls, upper: NDArray[np.float64], lower: NDArray[np.float64]) -> SpreadQuadratics:
+        """From the cuts (n, 2) at z_+ and z_-.
+
+        With u = cut(z_+) - cut(z_-) and v = cut(z_-), cut(lambda) = v + lambda u, so
+        var x(lambda) = var(v_x) + 2 lambda cov(u_x, v_x) + lambda^2 var(u_x): this is eq (11),
+        whose lambda (1 - lambda) term carries cov(x_+, x_-) + cov(x_-, x_+), regrouped.
+        """
+        u = (upper - upper.mean(axis=0)) - (lower - lower.mean(axis=0))
+        v = lower - lower.mean(axis=0)
+        n = len(upper)
+
+        def quadratic(i: int, j: int) -> NDArray[np.float64]:
+            return np.array(
+                [v[:, i] @ v[:, j], u[:, i] @ v[:, j] + v[:, i] @ u[:, j], u[:, i] @ u[:, j]]
+            ) / n
+
+        return cls(quadratic(0, 0), quadratic(1, 1), quadratic(0, 1))
+
+    def spread(self) -> NDArray[np.float64]:
+        """Coefficients (d0 .. d4, lowest first) of d(lambda) = var x var y - cov^2 (eq 17).
+
+        In the paper's names (a: lambda^2, b: lambda, c: constant):
+        d4 = a_x a_y - a_xy^2, d3 = a_x b_y + b_x a_y - 2 a_xy b_xy,
+        d2 = a_x c_y + b_x b_y + c_x a_y - 2 a_xy c_xy - b_xy^2,
+        d1 = b_x c_y + c_x b_y - 2 b_xy c_xy, d0 = c_x c_y - c_xy^2.
+        The issue tracker reports a misprinted cubic coefficient in the published eq (17); the
+        seed text we have agrees with this derivation, which the tests check against the
+        polynomial product.
+        """
+        (cx, bx, ax), (cy, by, ay), (cxy, bxy, axy) = self.var_x, self.var_y, self.cov_xy
+        return np.array(
+            [
+                cx * cy - cxy**2,
+                bx * cy + cx * by - 2 * bxy * cxy,
+                ax * cy + bx * by + cx * ay - 2 * axy * cxy - bxy**2,
+                ax * by + bx * ay - 2 * axy * bxy,
+                ax * ay - axy**2,
+            ]
+        )
+
+
+@dataclass(frozen=True)
+class HourglassResult:
+    """The waist of a ray bundle.
+
+    Attributes
+    ----------
+    point : (3,)
+        The mean of the cut at the spread-minimising plane, in :attr:`crs`.
+    crs : CRS
+    lambda_min : float
+        The global minimiser of d (lambda = 0 at z_-, 1 at z_+).
+    height : float
+        z(lambda_min) in the (rotated) local frame, metres above the bundle centre.
+    spread : float
+        d(lambda_min) = |M(lambda_min)| (m^4).
+    coefficients : (5,)
+        d0 .. d4 of the quartic (eq 17), lowest first, in lambda of the first pass.
+    stationary_points : (k,)
+        The real roots of d'(lambda), k in 1..3.
+    minima : (k,)
+        The local minima of d, sorted by d.
+    ambiguity : float
+        d at the second local minimum minus d at the global one (0 when unique), sec 3.4.
+    cut_covariance : (2, 2)
+        M(lambda_min), the spread of the cut (m^2).
+    rotation : (3, 3)
+        Rotation from the local ENU frame to the swept frame (identity without rotation).
+    """
+
+    point: NDArray[np.float64]
+    crs: CRS
+    lambda_min: float
+    height: float
+    spread: float
+    coefficients: NDArray[np.float64]
+    stationary_points: NDArray[np.float64]
+    minima: NDArray[np.float64]
+    ambiguity: float
+    cut_covariance: NDArray[np.float64]
+    rotation: NDArray[np.float64]
+
+    @property
+    def n_minima(self) -> int:
+        return len(self.minima)
+
+    @property
+    def degenerate(self) -> bool:
+        """Several local minima of d(lambda) (sec 3.4)."""
+        return self.n_minima > 1
+
+
+def rotation_to_vertical(direction: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The rotation taking unit `direction` to +z by the shortest arc (Rodrigues)."""
+    d = direction / np.linalg.norm(direction)
+    if d[2] < 0:
+        d = -d
+    axis = np.cross(d, [0.0, 0.0, 1.0])
+    s, c = np.linalg.norm(axis), d[2]
+    if s < 1e-15:
+        return np.eye(3)
+    k = axis / s
+    skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * skew + (1 - c) * skew @ skew
+
+
+def _cuts(lower: NDArray[np.float64], upper: NDArray[np.float64], z: float) -> NDArray[np.float64]:
+    """Where each ray (lower -> upper, swept frame) meets the plane at height z: (n, 2)."""
+    t = (z - lower[:, 2]) / (upper[:, 2] - lower[:, 2])
+    return (lower + t[:, None] * (upper - lower))[:, :2]
+
+
+def _stationary_points(coefficients: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Distinct real roots of d'(lambda), polished by Newton steps on d'."""
+    derivative = P.polyder(coefficients)
+    scale = np.max(np.abs(derivative))
+    trimmed = derivative.copy()
+    while len(trimmed) > 1 and abs(trimmed[-1]) <= 1e-12 * scale:
+        trimmed = trimmed[:-1]
+    roots = P.polyroots(trimmed) if len(trimmed) > 1 else np.array([])
+    real = np.sort(roots[np.abs(roots.imag) <= REAL_ROOT_TOL * (1 + np.abs(roots.real))].real)
+    merged: list[list[float]] = []
+    for root in real:
+        if merged and root - merged[-1][-1] <= REAL_ROOT_TOL * (1 + abs(root)):
+            merged[-1].append(root)
+        else:
+            merged.append([root])
+    points = np.array([np.mean(group) for group in merged])
+    second = P.polyder(derivative)
+    for i, x in enumerate(points):
+        for _ in range(4):
+            slope = P.polyval(x, second)
+            if slope == 0:
+                break
+            step = P.polyval(x, derivative) / slope
+            if abs(step) > 1e-3 * (1 + abs(x)) or abs(P.polyval(x - step, derivative)) >= abs(P.polyval(x, derivative)):
+                break
+            x -= step
+        points[i] = x
+    return points
+
+
+def _local_minima(coefficients: NDArray[np.float64], stationary: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Stationary points where d' changes sign from - to +, sorted by d."""
+    derivative = P.polyder(coefficients)
+    gaps = np.diff(stationary)
+    probes = np.concatenate([[stationary[0] - 1.0], stationary[:-1] + gaps / 2, [stationary[-1] + 1.0]])
+    signs = np.sign(P.polyval(probes, derivative))
+    minima = stationary[(signs[:-1] < 0) & (signs[1:] > 0)]
+    return minima[np.argsort(P.polyval(minima, coefficients))]
+
+
+def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
+    """Locate the waist of a ray bundle (sec 3.2-3.4).
+
+    Parameters
+    ----------
+    bundle : RayBundle
+        n >= 3 rays (two points per ray).
+    rotate : bool
+        Rotate the bundle so its mean line is vertical before sweeping (sec 3.2), so that the
+        sweep planes are perpendicular to the bundle; the cuts are then exactly horizontal in
+        the rotated frame.
+
+    Returns
+    -------
+    HourglassResult
+
+    Raises
+    ------
+    TooFewImagesError
+        Fewer than 3 rays (with two, every cut is two points and d vanishes at every height).
+    DegenerateGeometryError
+        Horizontal rays (they never cross a sweep plane), coincident rays (no spread anywhere),
+        parallel rays (the same spread at every height), coplanar rays (every cut is collinear,
+        so d = 0 at every height).
+    """
+    n = len(bundle)
+    if n < 3:
+        raise TooFewImagesError(f"Hourglassing needs at least 3 rays, got {n}")
+    frame = LocalFrame(transform(0.5 * (bundle.upper + bundle.lower).mean(axis=0), bundle.crs, ECEF))
+    upper, lower = bundle.in_frame(frame)
+    centre = 0.5 * (upper.mean(axis=0) + lower.mean(axis=0))
+    axis = upper.mean(axis=0) - lower.mean(axis=0)
+    rotation = rotation_to_vertical(axis) if rotate else np.eye(3)
+    upper = (upper - centre) @ rotation.T
+    lower = (lower - centre) @ rotation.T
+    rise = upper[:, 2] - lower[:, 2]
+    length = np.linalg.norm(upper - lower, axis=1)
+    if np.any(np.abs(rise) <= 1e-6 * length):
+        i = int(np.argmin(np.abs(rise) / length))
+        raise DegenerateGeometryError(f"ray {i} is horizontal in the sweep frame: it never crosses a sweep plane")
+    z_plus, z_minus = float(upper[:, 2].mean()), float(lower[:, 2].mean())
+    if not rotate and z_plus <= z_minus:
+        z_plus, z_minus = z_minus, z_plus
+    half = 0.5 * (z_plus - z_minus)
+
+    first = SpreadQuadratics.from_cuts(_cuts(lower, upper, z_plus), _cuts(lower, upper, z_minus))
+    _check_spread(first, 2 * half)
+    coefficients = first.spread()
+    stationary = _stationary_points(coefficients)
+    if len(stationary) == 0:
+        raise DegenerateGeometryError("the spread d(lambda) has no stationary point")
+    minima = _local_minima(coefficients, stationary)
+    if len(minima) == 0:
+        raise DegenerateGeometryError("the spread d(lambda) has no minimum")
+    values = P.polyval(minima, coefficients)
+    z_min = z_minus + float(minima[0]) * (z_plus - z_minus)
+
+    # Second pass on planes close around the waist: the same d(z), better conditioned.
+    near = REFINE_FRACTION * half
+    top, bottom = _cuts(lower, upper, z_min + near), _cuts(lower, upper, z_min - near)
+    fine = SpreadQuadratics.from_cuts(top, bottom).spread()
+    fine_minima = _local_minima(fine, _stationary_points(fine))
+    if len(fine_minima):
+        candidate = z_min - near + float(fine_minima[0]) * 2 * near
+        if abs(candidate - z_min) <= 2 * near:
+            z_min = candidate
+    cut = _cuts(lower, upper, z_min)
+    centred = cut - cut.mean(axis=0)
+    swept = np.array([*cut.mean(axis=0), z_min])
+    point = frame.to_crs(centre + rotation.T @ swept, bundle.crs)
+    return HourglassResult(
+        point=point,
+        crs=bundle.crs,
+        lambda_min=(z_min - z_minus) / (z_plus - z_minus),
+        height=z_min,
+        spread=float(np.linalg.det(centred.T @ centred / n)),
+        coefficients=coefficients,
+        stationary_points=stationary,
+        minima=minima,
+        ambiguity=float(values[1] - values[0]) if len(minima) > 1 else 0.0,
+        cut_covariance=centred.T @ centred / n,
+        rotation=rotation,
+    )
+
+
+def _check_spread(quadratics: SpreadQuadratics, separation: float) -> None:
+    """Refuse bundles whose spread cannot have a proper minimum."""
+    (cx, bx, ax), (cy, by, ay) = quadratics.var_x, quadratics.var_y
+    trace_lower, trace_upper = cx + cy, ax + bx + cx + ay + by + cy
+    if max(trace_lower, trace_upper) <= COINCIDENT_SPREAD_M**2:
+        raise DegenerateGeometryError(
+            f"the rays are coincident: their cuts spread less than {COINCIDENT_SPREAD_M:g} m at both planes"
+        )
+    if np.sqrt(max(ax + ay, 0.0)) <= PARALLEL_SPREAD_RAD * separation:
+        raise DegenerateGeometryError("the rays are parallel: their spread is the same at every height")
+    d = quadratics.spread()
+    # d = 0 at every height: each cut is collinear (all rays in one plane).
+    typical = max(trace_lower, trace_upper) ** 2
+    if np.max(np.abs(P.polyval(np.linspace(-1.0, 2.0, 7), d))) <= 1e-14 * typical:
+        raise DegenerateGeometryError(
+            "the rays are coplanar: every cut is collinear and the spread |M| vanishes at every height"
+        )
+
+
+def hourglass_observations(
+    observations: Sequence[ImageObservation] | ObservationSet,
+    crs: CRS | None = None,
+    heights: tuple[float, float] | None = None,
+    rotate: bool = True,
+) -> HourglassResult:
+    """Hourglass of the rays of `observations` (image-to-ground at two heights)."""
+    return hourglass(RayBundle.from_observations(observations, crs, heights), rotate)
