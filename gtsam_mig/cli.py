@@ -6,6 +6,9 @@
 ``gtsam-mig locate FILE [--json]``
     MIG of one ground point from a projector log (``HOURMIG`` lines, ``.txt`` or ``.txt.xz``) or
     a gtsam-mig JSON observation document (:mod:`gtsam_mig.observation_file`).
+``gtsam-mig experiment [--quick] [--out DIR] [--workers N]``
+    The paper's subset and self-projected covariance experiments (Figures 1-6) with CSVs and a
+    markdown summary (:mod:`gtsam_mig.experiments.settergren2017`).
 """
 
 from __future__ import annotations
@@ -110,7 +113,27 @@ def _parser() -> argparse.ArgumentParser:
     locate.add_argument(
         "--factor", choices=("batched", "per_image", "explicit"), default="batched", help="graph form (default batched)"
     )
+    experiment = commands.add_parser("experiment", help="the paper's experiments: Figures 1-6, CSV, summary")
+    experiment.add_argument("--quick", action="store_true", help="a small run (seconds) instead of the paper's")
+    experiment.add_argument("--out", type=Path, default=Path("output/experiment"), help="output folder")
+    experiment.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    experiment.add_argument("--seed", type=int, default=2017)
+    experiment.add_argument("--no-figures", action="store_true", help="skip the PNG figures (no matplotlib needed)")
     return parser
+
+
+def run_experiment(args: argparse.Namespace) -> None:
+    """The ``experiment`` command."""
+    from dataclasses import replace
+
+    from gtsam_mig.experiments import settergren2017 as paper
+
+    config = paper.ExperimentConfig.quick(args.workers) if args.quick else paper.ExperimentConfig(workers=args.workers)
+    config = replace(config, seed=args.seed)
+    results = paper.run(config, paper.ProgressBar())
+    written = paper.write_outputs(results, args.out, with_figures=not args.no_figures)
+    print(paper.summary_markdown(results))
+    print("wrote " + ", ".join(str(p) for p in written))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -126,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.command == "locate":
             result = locate_file(args.file, args.evaluation, args.factor)
             print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
+        elif args.command == "experiment":
+            run_experiment(args)
     except MigError as exc:
         print(f"gtsam-mig: error: {exc}", file=sys.stderr)
         return 2

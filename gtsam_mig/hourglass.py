@@ -13,7 +13,7 @@ error estimate (eq 18).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.polynomial import polynomial as P
@@ -98,7 +98,8 @@ class HourglassResult:
     ----------
     point : (3,)
         The mean of the cut at the spread-minimising plane, in :attr:`crs`.
-    crs : CRS
+    crs : CRS or None
+        None when the rays were given in a local metric frame (:func:`sweep`).
     lambda_min : float
         The global minimiser of d (lambda = 0 at z_-, 1 at z_+).
     height : float
@@ -120,7 +121,7 @@ class HourglassResult:
     """
 
     point: NDArray[np.float64]
-    crs: CRS
+    crs: CRS | None
     lambda_min: float
     height: float
     spread: float
@@ -210,12 +211,13 @@ def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
         n >= 3 rays (two points per ray).
     rotate : bool
         Rotate the bundle so its mean line is vertical before sweeping (sec 3.2), so that the
-        sweep planes are perpendicular to the bundle; the cuts are then exactly horizontal in
-        the rotated frame.
+        sweep planes are perpendicular to the bundle. Without rotation the planes are horizontal
+        in the local ENU frame at the bundle's centre.
 
     Returns
     -------
     HourglassResult
+        With :attr:`~HourglassResult.point` in the bundle's CRS.
 
     Raises
     ------
@@ -226,11 +228,22 @@ def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
         parallel rays (the same spread at every height), coplanar rays (every cut is collinear,
         so d = 0 at every height).
     """
-    n = len(bundle)
-    if n < 3:
-        raise TooFewImagesError(f"Hourglassing needs at least 3 rays, got {n}")
+    if len(bundle) < 3:
+        raise TooFewImagesError(f"Hourglassing needs at least 3 rays, got {len(bundle)}")
     frame = LocalFrame(transform(0.5 * (bundle.upper + bundle.lower).mean(axis=0), bundle.crs, ECEF))
     upper, lower = bundle.in_frame(frame)
+    result = sweep(upper, lower, rotate)
+    return replace(result, point=frame.to_crs(result.point, bundle.crs), crs=bundle.crs)
+
+
+def sweep(upper: NDArray[np.float64], lower: NDArray[np.float64], rotate: bool = True) -> HourglassResult:
+    """:func:`hourglass` on rays given by (n, 3) points in a local metric frame (e.g. ENU).
+
+    The returned point is in that frame and :attr:`HourglassResult.crs` is None.
+    """
+    n = len(upper)
+    if n < 3:
+        raise TooFewImagesError(f"Hourglassing needs at least 3 rays, got {n}")
     centre = 0.5 * (upper.mean(axis=0) + lower.mean(axis=0))
     axis = upper.mean(axis=0) - lower.mean(axis=0)
     rotation = rotation_to_vertical(axis) if rotate else np.eye(3)
@@ -270,10 +283,9 @@ def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
     cut = _cuts(lower, upper, z_min)
     centred = cut - cut.mean(axis=0)
     swept = np.array([*cut.mean(axis=0), z_min])
-    point = frame.to_crs(centre + rotation.T @ swept, bundle.crs)
     return HourglassResult(
-        point=point,
-        crs=bundle.crs,
+        point=centre + rotation.T @ swept,
+        crs=None,
         lambda_min=(z_min - z_minus) / (z_plus - z_minus),
         height=z_min,
         spread=float(np.linalg.det(centred.T @ centred / n)),

@@ -180,6 +180,25 @@ class ObservationSet:
     def __len__(self) -> int:
         return len(self.observations)
 
+    def subset(self, indices: ArrayLike) -> ObservationSet:
+        """The observations at `indices` (in that order), sharing this set's stacked models."""
+        chosen = np.asarray(indices, dtype=np.intp).ravel()
+        if chosen.size == 0 or chosen.min() < 0 or chosen.max() >= len(self) or len(np.unique(chosen)) != chosen.size:
+            raise ShapeError(f"subset indices must be distinct and in 0..{len(self) - 1}")
+        part = object.__new__(ObservationSet)
+        part.observations = tuple(self.observations[i] for i in chosen)
+        part.measurements = self.measurements[chosen]
+        part.measurement_covariances = self.measurement_covariances[chosen]
+        part.image_ids = [self.image_ids[i] for i in chosen]
+        part._groups = []
+        for indices_in_group, stack in self._groups:
+            mask = np.isin(chosen, indices_in_group)
+            if mask.any():
+                positions = np.searchsorted(indices_in_group, chosen[mask])
+                part._groups.append((np.nonzero(mask)[0], stack.subset(positions)))
+        part._last = None
+        return part
+
     @property
     def crs_list(self) -> list[CRS]:
         """The ground frames of the sensor groups."""

@@ -78,6 +78,11 @@ class RayBundle:
                 end[indices] = transform(stack.image_to_ground(bundle.measurements[indices], height), stack.crs, crs)
         return cls(ends[0], ends[1], crs)
 
+    def subset(self, indices: ArrayLike) -> RayBundle:
+        """The rays at `indices`."""
+        chosen = np.asarray(indices, dtype=np.intp).ravel()
+        return RayBundle(self.upper[chosen], self.lower[chosen], self.crs)
+
     def in_frame(self, frame: LocalFrame) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The upper and lower points in the ENU metres of `frame`."""
         return frame.from_crs(self.upper, self.crs), frame.from_crs(self.lower, self.crs)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from gtsam_mig import datasets
+from gtsam_mig.errors import ShapeError
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.mig import geoposition
 from gtsam_mig.observations import ObservationSet
@@ -167,3 +168,22 @@ def test_hourglass_seed_beats_a_far_start(testbed):
     assert seeded.initial_method == "hourglass" and seeded.converged and far.converged
     assert far.iterations > seeded.iterations
     np.testing.assert_allclose(far.point, seeded.point, atol=1e-5)
+    # on a budget of one iteration the seeded MIG converges and the far one does not
+    assert geoposition(observations, max_iterations=1).converged
+    short = geoposition(observations, far.initial_point, max_iterations=1)
+    assert not short.converged and "maximum of 1 iterations" in short.convergence_reason
+
+
+def test_subsets_share_the_stacked_models(testbed):
+    full = ObservationSet(testbed.observations())
+    chosen = np.array([907, 3, 450, 12])
+    part = full.subset(chosen)
+    direct = ObservationSet(testbed.observations(chosen))
+    frame = LocalFrame.at(datasets.REFERENCE_TRUTH, testbed.crs)
+    a, b = part.linearize(frame, np.ones(3)), direct.linearize(frame, np.ones(3))
+    np.testing.assert_allclose(a.residual, b.residual)
+    np.testing.assert_allclose(a.ground_partials, b.ground_partials)
+    np.testing.assert_allclose(a.image_covariance, b.image_covariance)
+    assert part.image_ids == direct.image_ids
+    with pytest.raises(ShapeError, match="distinct"):
+        full.subset([1, 1])

@@ -136,6 +136,10 @@ class SensorStack(ABC):
     def project(self, ground: NDArray[np.float64]) -> StackProjection:
         """Evaluate all n models at one ground point (3,) in :attr:`crs`."""
 
+    def subset(self, positions: NDArray[np.intp]) -> SensorStack:
+        """The stack of the models at `positions`."""
+        return type(self)([self.models[int(i)] for i in positions])
+
     def image_to_ground(self, images: NDArray[np.float64], height: float) -> NDArray[np.float64]:
         """Image-to-ground of image point i (n, 2) in model i at ellipsoidal `height`, (n, 3)."""
         return np.array([m.image_to_ground(x, height) for m, x in zip(self.models, images)])

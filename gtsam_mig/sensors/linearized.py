@@ -114,6 +114,13 @@ class _LinearizedStack(SensorStack):
             [m.sensor_partials @ m.parameter_covariance @ m.sensor_partials.T for m in self.models]
         )
 
+    def subset(self, positions: NDArray[np.intp]) -> SensorStack:
+        part = object.__new__(_LinearizedStack)
+        part.models = tuple(self.models[int(i)] for i in positions)
+        part.crs = self.crs
+        part._x0, part._X0, part._b, part._acat = (a[positions] for a in (self._x0, self._X0, self._b, self._acat))
+        return part
+
     def project(self, ground: NDArray[np.float64]) -> StackProjection:
         image = self._x0 + np.einsum("nij,nj->ni", self._b, ground - self._X0)
         return StackProjection(image, self._b, self._acat)
