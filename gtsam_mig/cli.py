@@ -9,6 +9,8 @@
 ``gtsam-mig experiment [--quick] [--out DIR] [--workers N]``
     The paper's subset and self-projected covariance experiments (Figures 1-6) with CSVs and a
     markdown summary (:mod:`gtsam_mig.experiments.settergren2017`).
+``gtsam-mig landsat [--quick] [--json] [--sets N]``
+    Levine (1981), Tables 1 and 3-6, next to the paper's numbers (:mod:`gtsam_mig.landsat.tables`).
 """
 
 from __future__ import annotations
@@ -119,6 +121,12 @@ def _parser() -> argparse.ArgumentParser:
     experiment.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     experiment.add_argument("--seed", type=int, default=2017)
     experiment.add_argument("--no-figures", action="store_true", help="skip the PNG figures (no matplotlib needed)")
+    landsat = commands.add_parser("landsat", help="Levine (1981): Tables 1, 3-6 of the MSS control-point filter")
+    landsat.add_argument("--quick", action="store_true", help="fewer samples and Table 6 cells (seconds)")
+    landsat.add_argument("--json", action="store_true", help="print the tables as one JSON object")
+    landsat.add_argument("--sets", type=int, default=400, help="random CP sets per Table 6 cell (paper: 300-500)")
+    landsat.add_argument("--samples", type=int, default=500, help="Monte Carlo samples per Table 4 example")
+    landsat.add_argument("--seed", type=int, default=1981)
     return parser
 
 
@@ -151,6 +159,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
         elif args.command == "experiment":
             run_experiment(args)
+        elif args.command == "landsat":
+            from gtsam_mig.landsat.tables import format_report, reproduce
+
+            report = reproduce(args.sets, args.samples, args.quick, args.seed)
+            print(json.dumps(report, indent=2, default=float) if args.json else format_report(report))
     except MigError as exc:
         print(f"gtsam-mig: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,110 @@
+"""Landsat SOM frame and MSS geometry: pyproj round trips and the partials' structure (sec IV)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gtsam_mig.errors import InputError, OutsideImageError
+from gtsam_mig.landsat.mss import DEVIATIONS, MSSGeometry
+from gtsam_mig.landsat.som import LandsatOrbit, SceneFrame
+
+
+@pytest.fixture(scope="module")
+def geometry():
+    return MSSGeometry(SceneFrame(5, 44, 34))
+
+
+def test_wrs2_scene_centres():
+    equator = SceneFrame(5, 44, 60)
+    lon, lat = equator.centre_lonlat
+    assert lat == pytest.approx(0.0, abs=1e-9)
+    # the descending node of path 44: 64.60 W for path 1, 360/233 deg west per path
+    assert lon == pytest.approx(-64.60 - 43 * 360 / 233, abs=0.05)
+    lon, lat = SceneFrame(5, 44, 34).centre_lonlat
+    assert lat == pytest.approx(37.5, abs=0.3) and lon == pytest.approx(-122.2, abs=0.3)  # San Francisco Bay
+    assert SceneFrame(4, 1, 60).centre_lonlat[0] == pytest.approx(-64.6, abs=0.05)
+
+
+def test_orbit_is_the_soms():
+    """The sub-satellite track is the SOM's ground track: it meets the equator at the nodes."""
+    orbit = LandsatOrbit(44)
+    lon, lat = orbit.subsatellite([0.0, np.pi]).T
+    assert lat == pytest.approx([0.0, 0.0], abs=1e-9)
+    assert (lon[0] - np.degrees(orbit.node_longitude) + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-9)
+    assert np.linalg.norm(orbit.position(1.0)) == pytest.approx(6378137.0 + 705e3)
+
+
+def test_local_round_trip(geometry):
+    rng = np.random.default_rng(0)
+    local = rng.uniform(-1, 1, (50, 2)) * geometry.half_size
+    lonlat = geometry.scene.from_local(local)
+    np.testing.assert_allclose(geometry.scene.to_local(lonlat[:, 0], lonlat[:, 1]), local, atol=0.02)
+
+
+def test_nadir_track_and_scene_timing(geometry):
+    t = np.linspace(-12.0, 12.0, 9)
+    nadir = geometry.image(t, np.zeros_like(t))
+    # the track bends away from its tangent at the centre (the local along-track axis) by a few
+    # tens of metres at the frame ends, symmetrically
+    assert np.abs(nadir[:, 0]).max() < 60.0
+    np.testing.assert_allclose(nadir[:, 0], nadir[::-1, 0], atol=1.0)
+    np.testing.assert_allclose(nadir[:, 1], geometry.scene.ground_speed * t, rtol=2e-3, atol=1e-3)
+    assert geometry.duration == pytest.approx(25.0, abs=0.3)
+    assert 6700 < geometry.scene.ground_speed < 6900
+
+
+def test_time_and_angle_inverts_the_imaging(geometry):
+    points = np.vstack([geometry.grid(5), [[10e3, -3e3]]])
+    t, theta = geometry.time_and_angle(points)
+    np.testing.assert_allclose(geometry.image(t, theta), points, atol=1e-3)
+    assert np.degrees(np.abs(theta)).max() == pytest.approx(7.4, abs=0.2)  # 185 km swath from 705 km
+
+
+def test_partials_structure(geometry):
+    """Sec IV: mu for R and P nearly constant; for Y and RAD growing along each scan line, opposite signs."""
+    grid = geometry.grid(9)
+    mu = geometry.partials(grid)
+    r, p, y, rad = (DEVIATIONS.index(n) for n in ("R", "P", "Y", "RAD"))
+    ct_roll, at_pitch = mu[:, 0, r], mu[:, 1, p]
+    assert np.ptp(ct_roll) / np.abs(ct_roll).mean() < 0.03
+    assert np.ptp(at_pitch) / np.abs(at_pitch).mean() < 0.03
+    # ~ the spacecraft height per radian (705 km plus the ellipsoid's drop at 37.5 N), in m/urad
+    height = np.linalg.norm(geometry.scene.orbit.position(geometry.scene.centre_u)) - 6370.3e3
+    centre = geometry.partials([[0.0, 0.0]])[0]
+    assert abs(centre[0, r]) == pytest.approx(height * 1e-6, rel=5e-3)
+    assert abs(centre[1, p]) == pytest.approx(height * 1e-6, rel=5e-3)
+    x1 = grid[:, 0]
+    for column, row in ((y, 1), (rad, 0)):
+        values = mu[:, row, column]
+        assert np.corrcoef(values, x1)[0, 1] ** 2 > 0.999  # proportional to the cross-track position
+        ends = values[x1 == x1.max()], values[x1 == x1.min()]
+        assert np.all(np.sign(ends[0]) == -np.sign(ends[1]))
+    # at the scan ends: yaw 92.5 km x 1 urad; radial tan(theta) = 92.5 / 705
+    assert np.abs(mu[:, 1, y]).max() == pytest.approx(0.0925, rel=0.01)
+    assert np.abs(mu[:, 0, rad]).max() == pytest.approx(92.5 / 712.0, rel=0.02)
+
+
+def test_partials_are_differences_of_the_geometry(geometry):
+    """mu equals a one-sided difference with a different step (the geometry is linear at this scale)."""
+    point = np.array([[60e3, -40e3]])
+    mu = geometry.partials(point)[0]
+    t, theta = geometry.time_and_angle(point)
+    base = geometry.image(t, theta)[0]
+    for j, step in enumerate([2.0, 2.0, 2.0, 3.0, 3.0, 3.0]):
+        delta = np.zeros(6)
+        delta[j] = step
+        np.testing.assert_allclose((geometry.image(t, theta, delta)[0] - base) / step, mu[:, j], atol=2e-3)
+
+
+def test_bad_scene_and_points(geometry):
+    with pytest.raises(InputError):
+        SceneFrame(3, 44, 34)
+    with pytest.raises(InputError):
+        SceneFrame(5, 234, 34)
+    with pytest.raises(InputError):
+        SceneFrame(5, 44, 249)
+    with pytest.raises(OutsideImageError, match="outside"):
+        geometry.time_and_angle([[120e3, 0.0]])
+    with pytest.raises(InputError, match="unknown deviations"):
+        geometry.partials([[0.0, 0.0]], ("P", "Q"))
