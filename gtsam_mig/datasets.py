@@ -56,3 +56,7 @@ def balanced_subset(n: int) -> np.ndarray:
         raise InputError(f"n must be a multiple of {N_BASE_IMAGES} in 10..1000, got {n}")
     per_base = n // N_BASE_IMAGES
     return (np.arange(N_BASE_IMAGES)[:, None] * N_PERTURBATIONS + np.arange(per_base)[None, :]).ravel()
+
+
+#: The real WorldView-1 ISD files shipped with the package.
+WORLDVIEW1_FILES = ("sensors/wv1_2017_belgium.xml", "sensors/wv1_2012_india.xml")
