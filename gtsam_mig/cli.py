@@ -9,6 +9,9 @@
 ``gtsam-mig experiment [--quick] [--out DIR] [--workers N]``
     The paper's subset and self-projected covariance experiments (Figures 1-6) with CSVs and a
     markdown summary (:mod:`gtsam_mig.experiments.settergren2017`).
+``gtsam-mig synthetic [--seed N] [--save FILE] [--json]``
+    The synthetic 1000-image testbed on physical pushbroom models (:mod:`gtsam_mig.synthetic`):
+    the same table as ``testbed``; ``locate FILE.npz`` runs MIG on a saved one.
 ``gtsam-mig landsat [--quick] [--json] [--sets N]``
     Levine (1981), Tables 1 and 3-6, next to the paper's numbers (:mod:`gtsam_mig.landsat.tables`).
 """
@@ -45,6 +48,10 @@ def locate_file(path: str | Path, evaluation: int = 0, factor: str = "batched") 
     path = Path(path)
     if not path.exists():
         raise FileFormatError("no such file", path)
+    if path.suffix == ".npz":
+        from gtsam_mig.synthetic import SyntheticTestbed
+
+        return geoposition(SyntheticTestbed.load(path).observations(), factor=factor)  # type: ignore[arg-type]
     if _is_json(path):
         document = read_observation_file(path)
         return geoposition(document.observations, document.initial_point, crs=document.crs, factor=factor)  # type: ignore[arg-type]
@@ -72,6 +79,25 @@ def format_result(result: GeopositionResult, truth: np.ndarray | None = None) ->
     if truth is not None:
         lines.insert(2, "error vs truth          " + "  ".join(f"{v:+.4f}" for v in result.point - truth))
     return "\n".join(lines)
+
+
+def synthetic_table(seed: int = 2017, sizes: Sequence[int] = (10, 100, 1000)) -> tuple[list[GeopositionResult], str]:
+    """MIG on balanced subsets of the synthetic testbed, and the table printed by ``synthetic``."""
+    from gtsam_mig.frames import LocalFrame
+    from gtsam_mig.synthetic import SyntheticTestbed, balanced_indices
+
+    testbed = SyntheticTestbed.generate(seed)
+    bundle = testbed.observation_set()
+    truth = LocalFrame(testbed.truth_ecef)
+    results = [geoposition(bundle.subset(balanced_indices(n))) for n in sizes]
+    header = f"{'n':>5} {'dE':>8} {'dN':>8} {'dU':>8} {'CE90':>7} {'LE90':>7} {'refvar':>7} {'p':>6} {'iter':>5}"
+    rows = [f"MIG on the synthetic WorldView-1 testbed (physical pushbroom models, seed {seed}); "
+            "errors vs truth 36N 117.5W 1700 m, ENU metres", header, "-" * len(header)]
+    for n, r in zip(sizes, results):
+        e, nn, u = truth.from_ecef(r.point_ecef)
+        rows.append(f"{n:>5} {e:+8.4f} {nn:+8.4f} {u:+8.4f} {r.ce90:7.3f} {r.le90:7.3f} "
+                    f"{r.reference_variance.value:7.3f} {r.reference_variance.p_value:6.3f} {r.iterations:>5}")
+    return results, "\n".join(rows)
 
 
 def testbed_table(sizes: Sequence[int] = (10, 100, 1000)) -> tuple[list[GeopositionResult], str]:
@@ -121,6 +147,10 @@ def _parser() -> argparse.ArgumentParser:
     experiment.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     experiment.add_argument("--seed", type=int, default=2017)
     experiment.add_argument("--no-figures", action="store_true", help="skip the PNG figures (no matplotlib needed)")
+    synthetic = commands.add_parser("synthetic", help="MIG on the synthetic 1000-image pushbroom testbed")
+    synthetic.add_argument("--seed", type=int, default=2017)
+    synthetic.add_argument("--save", type=Path, help="also write the testbed (.npz) for `locate`")
+    synthetic.add_argument("--json", action="store_true")
     landsat = commands.add_parser("landsat", help="Levine (1981): Tables 1, 3-6 of the MSS control-point filter")
     landsat.add_argument("--quick", action="store_true", help="fewer samples and Table 6 cells (seconds)")
     landsat.add_argument("--json", action="store_true", help="print the tables as one JSON object")
@@ -159,6 +189,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
         elif args.command == "experiment":
             run_experiment(args)
+        elif args.command == "synthetic":
+            if args.save:
+                from gtsam_mig.synthetic import SyntheticTestbed
+
+                SyntheticTestbed.generate(args.seed).save(args.save)
+            results, table = synthetic_table(args.seed)
+            print(json.dumps([r.to_dict() for r in results], indent=2) if args.json else table)
         elif args.command == "landsat":
             from gtsam_mig.landsat.tables import format_report, reproduce
 

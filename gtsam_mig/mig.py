@@ -268,6 +268,9 @@ class _IterationState:
 
 #: Step halvings tried before the damped Gauss-Newton iteration gives up on a direction.
 MAX_HALVINGS = 30
+#: Relative error increase accepted as rounding: physical sensor models iterate their own
+#: ground-to-image to ~1e-7 pixel, which leaves ~1e-10 of noise in the error near the optimum.
+ERROR_NOISE = 1e-9
 
 
 def _iterate(
@@ -282,18 +285,21 @@ def _iterate(
     """
     error = graph.error(state.values)
     while state.iterations < max_iterations:
-        delta = graph.linearize(state.values).optimize()
+        linear = graph.linearize(state.values)
+        delta = linear.optimize()
         state.iterations += 1
         step = float(np.linalg.norm(delta.at(key)))
         if not np.isfinite(step):
             raise ConvergenceError(f"the Gauss-Newton step is not finite at iteration {state.iterations}")
-        if step <= step_tolerance:
+        # For the linearised problem error(0) - error(Delta) = Delta' N Delta / 2.
+        in_sigmas = float(np.sqrt(max(0.0, 2.0 * (linear.error(delta.scale(0.0)) - linear.error(delta)))))
+        if _negligible(step, in_sigmas, step_tolerance):
             state.values = state.values.retract(delta)
             return
         for _ in range(MAX_HALVINGS):
             candidate = state.values.retract(delta)
             candidate_error = graph.error(candidate)
-            if candidate_error <= error:
+            if candidate_error <= error * (1.0 + ERROR_NOISE) + ERROR_NOISE:
                 break
             delta.scaleInPlace(0.5)
         else:
@@ -314,11 +320,23 @@ def _explained_singularity(
         raise DegenerateGeometryError(f"GTSAM could not {what}: {exc}") from exc
 
 
-def _gauss_newton_step(linearization: RayLinearization) -> NDArray[np.float64]:
-    """Delta of eq (4) at the current point: (B'WB)^-1 B'W f with f = x - g."""
+#: A correction smaller than this fraction of the estimate's own standard deviation is converged,
+#: whatever its length in metres (weak geometries are noisy at the micrometre level).
+SIGMA_TOLERANCE = 1e-6
+
+
+def _negligible(step: float, in_sigmas: float, step_tolerance: float) -> bool:
+    """The convergence test: |Delta| <= tolerance (m), or Delta' N Delta <= SIGMA_TOLERANCE^2."""
+    return step <= step_tolerance or in_sigmas <= SIGMA_TOLERANCE
+
+
+def _gauss_newton_step(linearization: RayLinearization) -> tuple[float, float]:
+    """|Delta| (m) and sqrt(Delta' N Delta) of eq (4) at the current point, Delta = (B'WB)^-1 B'W f."""
     wb = linearization.whitened_partials.reshape(-1, 3)
     wf = -linearization.whitened_residual.ravel()
-    return np.linalg.solve(wb.T @ wb, wb.T @ wf)
+    normal = wb.T @ wb
+    delta = np.linalg.solve(normal, wb.T @ wf)
+    return float(np.linalg.norm(delta)), float(np.sqrt(max(0.0, delta @ normal @ delta)))
 
 
 def geoposition(
@@ -349,7 +367,7 @@ def geoposition(
         Gauss-Newton iterations at most.
     step_tolerance : float
         Convergence: the Gauss-Newton correction Delta (eq 4) at the final point is shorter than
-        this (metres).
+        this (metres), or smaller than :data:`SIGMA_TOLERANCE` of a standard deviation.
     max_condition : float
         Largest accepted condition number of B' W B (see :data:`MAX_CONDITION`).
 
@@ -390,10 +408,10 @@ def geoposition(
     covariance_enu = 0.5 * (covariance_enu + covariance_enu.T)
     linearization = bundle.linearize(frame, np.zeros(3))
     _check_geometry(linearization, max_condition)
-    remaining = float(np.linalg.norm(_gauss_newton_step(linearization)))
-    converged = remaining <= step_tolerance
+    remaining, in_sigmas = _gauss_newton_step(linearization)
+    converged = _negligible(remaining, in_sigmas, step_tolerance)
     if converged:
-        reason = f"Gauss-Newton correction {remaining:.2e} m <= tolerance {step_tolerance:.0e} m"
+        reason = f"Gauss-Newton correction {remaining:.2e} m ({in_sigmas:.1e} sigma) is negligible"
     elif state.stalled:
         reason = f"no step along the Gauss-Newton direction decreases the error; remaining correction {remaining:.3g} m"
     else:

@@ -24,6 +24,14 @@ One document lists the images of one ground point::
       ]
     }
 
+Other sensor types:
+
+* ``{"type": "digitalglobe_isd", "path": "image.xml"}``: the physical pushbroom model of a
+  DigitalGlobe ISD file (measurement = (sample, line) in that image); optional
+  ``"parameters"`` (18 values, the model's nominal corrections), ``"parameter_sigmas"`` or
+  ``"parameter_covariance"`` (default: the file's own EPH/ATT covariance), ``"corrections"``
+  (``{"aberration": true, "light_time": true, "refraction": true}``).
+
 Sensor types are registered in :data:`SENSOR_READERS`; relative paths inside a sensor entry are
 resolved against the document's folder.
 """
@@ -56,10 +64,9 @@ SensorReader = Callable[[dict[str, Any], Path, CRS], SensorModel]
 def _linearized(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
     partials = finite_array(spec["sensor_partials"], (2, None), "sensor_partials")
     k = partials.shape[1]
-    if "parameter_covariance" in spec:
-        covariance = spec["parameter_covariance"]
-    else:
-        covariance = np.diag(positive_sigmas(spec["parameter_sigmas"], k, "parameter_sigmas") ** 2)
+    if "parameter_covariance" not in spec and "parameter_sigmas" not in spec:
+        raise KeyError("parameter_sigmas")
+    covariance = _parameter_covariance(spec, k, np.zeros((k, k)))
     return LinearizedSensorModel(
         image_point=spec["image_point"],
         ground_point=spec["ground_point"],
@@ -70,8 +77,29 @@ def _linearized(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
     )
 
 
+def _parameter_covariance(spec: dict[str, Any], k: int, default: NDArray[np.float64]) -> NDArray[np.float64]:
+    if "parameter_covariance" in spec:
+        return np.asarray(spec["parameter_covariance"], dtype=float)
+    if "parameter_sigmas" in spec:
+        return np.diag(positive_sigmas(spec["parameter_sigmas"], k, "parameter_sigmas") ** 2)
+    return default
+
+
+def _digitalglobe_isd(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
+    from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
+    from gtsam_mig.sensors.pushbroom import N_PARAMETERS, Corrections, PushbroomModel
+
+    path = Path(spec["path"])
+    image = read_digitalglobe_isd(path if path.is_absolute() else base / path, Corrections(**spec.get("corrections", {})))
+    model = image.model()
+    return PushbroomModel(
+        model.geometry, spec.get("parameters"),
+        _parameter_covariance(spec, N_PARAMETERS, image.parameter_covariance), model.reference_height,
+    )
+
+
 #: Builders of sensor models from their JSON entry, by ``"type"``.
-SENSOR_READERS: dict[str, SensorReader] = {"linearized": _linearized}
+SENSOR_READERS: dict[str, SensorReader] = {"linearized": _linearized, "digitalglobe_isd": _digitalglobe_isd}
 
 
 @dataclass(frozen=True)

@@ -73,7 +73,8 @@ class DigitalGlobeImage:
     def model(self, corrections: Corrections | None = None) -> PushbroomModel:
         """The pushbroom model with the file's own covariance (and optionally other corrections)."""
         geometry = self.geometry if corrections is None else self.geometry.with_corrections(corrections)
-        return PushbroomModel(geometry, parameter_covariance=self.parameter_covariance)
+        height = 0.0 if self.rpc is None else self.rpc.coefficients.height_offset
+        return PushbroomModel(geometry, parameter_covariance=self.parameter_covariance, reference_height=height)
 
     @property
     def err_bias(self) -> float | None:

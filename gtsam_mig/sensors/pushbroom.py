@@ -12,7 +12,7 @@ Ground-to-image (the function MIG linearises) for an ECEF ground point X:
    along-track coordinate x_fp(t) of X equals the array's DETORIGINX. Newton's method on
    f(t) = (x_fp(t) - x0) / pitch (detector pixels), with the derivative from a one-line
    difference (a physical step, never a tiny one) and the stopping rule on the *line step*
-   |delta line| < 1e-9, with step halving on overshoot: the failures of usgscsm issues #433
+   |delta line| < 1e-7, with step halving on overshoot: the failures of usgscsm issues #433
    (a stopping rule on f that can stop early or iterate on noise with WorldView's ~2e6-pixel
    focal length) and #357 (overshooting steps) cannot occur.
 2. The sample from the focal-plane across-track coordinate: (y0 - y_fp) / pitch.
@@ -55,9 +55,11 @@ PARAMETER_UNITS = ("m",) * 3 + ("m/s",) * 3 + ("m/s^2",) * 3 + ("rad",) * 3 + ("
 #: The paper's error model (sec 2.3): 1 m, 0.1 m/s, 0.01 m/s^2; 5 urad, 0.5 urad/s, 0.05 urad/s^2.
 PAPER_PARAMETER_SIGMAS = np.repeat([1.0, 0.1, 0.01, 5e-6, 0.5e-6, 0.05e-6], 3)
 
-#: Central-difference steps of the sensor partials A, per parameter: a tenth of a paper sigma or
-#: so. g is smooth and nearly linear over them; the truncation error is O(step^2).
-PARAMETER_STEPS = np.repeat([1.0, 0.1, 0.01, 1e-6, 1e-7, 1e-8], 3)
+#: Central-difference steps of the sensor partials A, per parameter (m, m/s, m/s^2, rad, rad/s,
+#: rad/s^2). g is linear in the rate and acceleration terms to ~1e-9 over these steps and smooth
+#: in the rest (truncation O(step^2)); each moves the image by up to a pixel or two, far above
+#: the line-time tolerance, so the quotient's rounding stays below 1e-7 pixel per unit.
+PARAMETER_STEPS = np.repeat([1.0, 1.0, 1.0, 1e-6, 1e-6, 1e-6], 3)
 #: Central-difference step of the ground partials B (m).
 GROUND_STEP = 1.0
 
@@ -71,8 +73,9 @@ WGS84_A = 6378137.0
 WGS84_B = 6356752.314245179
 WGS84_E2 = 1.0 - (WGS84_B / WGS84_A) ** 2
 
-#: Line-time iteration: stop when the line step is below this (lines); at most this many steps.
-LINE_TOLERANCE = 1e-9
+#: Line-time iteration: stop when the line step is below this (lines, ~50 nm on the ground; the
+#: focal-plane offset itself is computed to ~1e-9 pixel); at most MAX_ITERATIONS steps.
+LINE_TOLERANCE = 1e-7
 MAX_ITERATIONS = 40
 
 
@@ -490,6 +493,8 @@ class PushbroomModel(SensorModel):
         builds a thousand models as one geometry with different values.
     parameter_covariance : (18, 18), optional
         C_p of the corrections p (positive semidefinite); default the paper's error model.
+    reference_height : float
+        A typical ellipsoidal height of the scene (m), where rays are sampled for seeding.
     """
 
     crs = ECEF
@@ -499,8 +504,10 @@ class PushbroomModel(SensorModel):
         geometry: PushbroomGeometry,
         parameters: ArrayLike | None = None,
         parameter_covariance: ArrayLike | None = None,
+        reference_height: float = 0.0,
     ):
         self.geometry = geometry
+        self._reference_height = float(reference_height)
         self.parameters = np.zeros(N_PARAMETERS) if parameters is None else finite_array(parameters, (N_PARAMETERS,), "parameters")
         covariance = np.diag(PAPER_PARAMETER_SIGMAS**2) if parameter_covariance is None else parameter_covariance
         self._covariance = covariance_matrix(covariance, N_PARAMETERS, "parameter_covariance", allow_singular=True)
@@ -515,12 +522,12 @@ class PushbroomModel(SensorModel):
 
     @property
     def reference_height(self) -> float:
-        return 0.0
+        return self._reference_height
 
     def with_parameters(self, parameters: ArrayLike, parameter_covariance: ArrayLike | None = None) -> PushbroomModel:
         """The same image with other nominal parameter values (and covariance)."""
         cov = self._covariance if parameter_covariance is None else parameter_covariance
-        return PushbroomModel(self.geometry, parameters, cov)
+        return PushbroomModel(self.geometry, parameters, cov, self._reference_height)
 
     def _parameters(self, parameters: ArrayLike | None, m: int) -> NDArray[np.float64]:
         return np.broadcast_to(self.parameters + self.checked_parameters(parameters), (m, N_PARAMETERS)).copy()

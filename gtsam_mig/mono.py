@@ -1,0 +1,66 @@
+"""Single-image geopositioning at a known height, with the covariance the image implies.
+
+With the ground point's height known, eq (6) of Settergren & Merickel (2017) loses its vertical
+unknown: the horizontal covariance is (B_h' W B_h)^-1 with B_h the East and North columns of B
+(in the local ENU frame at the point) and W = (C_m + A C_p A')^-1 (eq 5). This is the accuracy of
+one image on known terrain, the figure vendors quote as CE90.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from pyproj import CRS
+
+from gtsam_mig import accuracy
+from gtsam_mig.frames import LocalFrame, as_3d_crs
+from gtsam_mig.observations import ImageObservation, ObservationSet
+
+
+@dataclass(frozen=True)
+class MonoResult:
+    """The ground point of one image measurement at a known height.
+
+    Attributes
+    ----------
+    point : (3,)
+        In :attr:`crs`.
+    crs : CRS
+    point_geodetic : (3,)
+        Latitude, longitude (deg), ellipsoidal height (m).
+    covariance_horizontal : (2, 2)
+        East/North covariance (m^2) in the ENU frame at the point.
+    ce90 : float
+        Exact CE90 of that covariance (m).
+    ce90_circular : float
+    """
+
+    point: NDArray[np.float64]
+    crs: CRS
+    point_geodetic: NDArray[np.float64]
+    covariance_horizontal: NDArray[np.float64]
+    ce90: float
+    ce90_circular: float
+
+
+def locate_at_height(observation: ImageObservation, height: float, crs: CRS | None = None) -> MonoResult:
+    """Image-to-ground of `observation` at ellipsoidal `height`, with its horizontal covariance."""
+    sensor = observation.sensor
+    crs = sensor.crs if crs is None else as_3d_crs(crs)
+    ground = sensor.image_to_ground(observation.measurement, height)
+    frame = LocalFrame.at(ground, sensor.crs)
+    linearization = ObservationSet([observation]).linearize(frame, np.zeros(3))
+    b = linearization.whitened_partials[0][:, :2]
+    covariance = np.linalg.inv(b.T @ b)
+    covariance = 0.5 * (covariance + covariance.T)
+    lon, lat, h = frame.origin_lonlath
+    return MonoResult(
+        point=frame.to_crs(np.zeros(3), crs),
+        crs=crs,
+        point_geodetic=np.array([lat, lon, h]),
+        covariance_horizontal=covariance,
+        ce90=accuracy.ce90(covariance),
+        ce90_circular=accuracy.ce90_circular(covariance),
+    )

@@ -1,0 +1,247 @@
+"""The paper's synthetic 1000-image testbed, rebuilt on the physical pushbroom model (sec 2.3).
+
+Ten WorldView-1-like base images see the ground truth 36 N 117.5 W 1700 m HAE: five passes of a
+496 km, 97.5 deg sun-synchronous orbit on the descending node, each with a forward and an aft
+look (five stereo pairs of different azimuth and obliquity, up to ~45 deg off nadir). The camera
+is WorldView-1's (7949.165 mm principal distance, 35,180 detectors of 8 um, 24,000 lines/s); the
+satellite slews so that its line of sight sweeps the ground at one pixel per line, as WorldView
+collects do. Each base image is perturbed 99 times with very large parameter changes: the 1000
+*truth* models. The truth point's projections through them are the measurements. The
+*perturbed* set P draws an error from the paper's model (1 m, 0.1 m/s, 0.01 m/s^2;
+5 urad, 0.5 urad/s, 0.05 urad/s^2) for every model; MIG sees the perturbed models, the truth
+measurements, and the same error model as C_p.
+
+The base images are deterministic; everything random comes from one seed, so the testbed is
+regenerated in a second or saved compactly (:meth:`SyntheticTestbed.save`: parameters and
+measurements, ~0.3 MB).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import optimize
+from scipy.spatial.transform import Rotation
+
+from gtsam_mig.errors import FileFormatError, InputError
+from gtsam_mig.frames import ECEF, GEODETIC, LocalFrame, transform
+from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.sensors.pushbroom import (
+    EARTH_ROTATION,
+    N_PARAMETERS,
+    PAPER_PARAMETER_SIGMAS,
+    Attitude,
+    Ephemeris,
+    LinearArrayCamera,
+    PushbroomGeometry,
+    PushbroomModel,
+)
+
+#: Ground truth of the paper's testbed: latitude, longitude (deg), ellipsoidal height (m).
+TRUTH_LATLONH = (36.0, -117.5, 1700.0)
+GM = 3.986004418e14
+ALTITUDE = 496e3
+INCLINATION_DEG = 97.5
+#: WorldView-1's camera (the real ISD files' GEO section) and image size.
+PRINCIPAL_DISTANCE_MM = 7949.165
+PITCH_MM = 0.008
+N_SAMPLES = 35180
+N_LINES = 26828
+LINE_RATE = 24000.0
+#: Five stereo pairs: (cross-track look angle, in-track look angle of the forward/aft images), deg.
+PAIRS = ((0.0, 18.0), (12.0, 22.0), (-20.0, 22.0), (26.0, 20.0), (-25.0, 26.0))
+#: Sigmas of the "very large" perturbations that turn each base image into 100 truth models.
+PERTURBATION_SIGMAS = np.repeat([300.0, 0.5, 0.02, 200e-6, 5e-6, 0.2e-6], 3)
+N_BASE = 10
+N_PER_BASE = 100
+
+
+def _truth_ecef() -> NDArray[np.float64]:
+    lat, lon, h = TRUTH_LATLONH
+    return transform(np.array([lon, lat, h]), GEODETIC, ECEF)
+
+
+def _rotate_z(angle: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    return np.column_stack([c[:, 0] * v[:, 0] - s[:, 0] * v[:, 1], s[:, 0] * v[:, 0] + c[:, 0] * v[:, 1], v[:, 2]])
+
+
+def base_geometry(cross_deg: float, in_track_deg: float, name: str) -> PushbroomGeometry:
+    """One WorldView-1-like image of the truth point (module docstring).
+
+    The orbit's ground track passes the truth point at the cross-track look angle; the image's
+    middle line is taken when the in-track look angle reaches `in_track_deg` (positive: forward).
+    """
+    truth = _truth_ecef()
+    frame = LocalFrame(truth)
+    radius = 6378137.0 + ALTITUDE
+    lat = np.radians(TRUTH_LATLONH[0])
+    heading = np.pi + np.arcsin(np.cos(np.radians(INCLINATION_DEG)) / np.cos(lat))  # descending, SSW
+    along_enu = np.array([np.sin(heading), np.cos(heading), 0.0])
+    right_enu = np.array([along_enu[1], -along_enu[0], 0.0])  # to the right of the motion
+    rotation = frame.jacobian_to_crs(np.zeros(3), ECEF)  # ENU -> ECEF directions
+    along, right = rotation @ along_enu, rotation @ right_enu
+    up = truth / np.linalg.norm(truth)
+    r_truth = np.linalg.norm(truth)
+
+    def nadir_angle(gamma: float) -> float:  # look angle from a satellite gamma radians of arc away
+        return np.arctan2(r_truth * np.sin(gamma), radius - r_truth * np.cos(gamma))
+
+    def arc_for(angle_deg: float) -> float:
+        target = np.radians(abs(angle_deg))
+        gamma = optimize.brentq(lambda g: nadir_angle(g) - target, 0.0, 0.5) if target > 0 else 0.0
+        return np.sign(angle_deg) * gamma
+
+    cross_arc = arc_for(cross_deg)
+    # abeam point: the satellite is to the left of the point for a positive (rightward) look
+    abeam = np.cos(cross_arc) * up - np.sin(cross_arc) * right
+    motion = np.sqrt(GM / radius**3)  # rad/s
+    # in-track: the middle line is when the satellite is `arc` before (forward look) the abeam point
+    t_mid = -arc_for(in_track_deg) / motion
+    duration = N_LINES / LINE_RATE
+    times = np.arange(t_mid - duration / 2 - 1.0, t_mid + duration / 2 + 1.0, 0.02)
+    angle = motion * times
+    inertial = radius * (np.cos(angle)[:, None] * abeam + np.sin(angle)[:, None] * along)
+    inertial_v = radius * motion * (-np.sin(angle)[:, None] * abeam + np.cos(angle)[:, None] * along)
+    position = _rotate_z(-EARTH_ROTATION * times, inertial)
+    velocity = _rotate_z(-EARTH_ROTATION * times, inertial_v) - EARTH_ROTATION * np.column_stack(
+        [-position[:, 1], position[:, 0], np.zeros(len(times))]
+    )
+    # attitude: the boresight tracks a ground line through the truth point at one pixel per line
+    slant = np.linalg.norm(position[np.argmin(np.abs(times - t_mid))] - truth)
+    sweep = slant * PITCH_MM / PRINCIPAL_DISTANCE_MM * LINE_RATE
+    aim = truth + np.outer((times - t_mid) * sweep, along)
+    z = aim - position
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    x = along - (z @ along)[:, None] * z
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    quaternions = Rotation.from_matrix(np.stack([x, y, z], axis=2)).as_quat()
+    camera = LinearArrayCamera(PRINCIPAL_DISTANCE_MM, 0.0, PITCH_MM * N_SAMPLES / 2, PITCH_MM, N_SAMPLES)
+    return PushbroomGeometry(
+        Ephemeris(times - times[0], position, velocity),
+        Attitude(times - times[0], quaternions),
+        camera,
+        first_line_time=t_mid - duration / 2 - times[0],
+        line_rate=LINE_RATE,
+        n_lines=N_LINES,
+        name=name,
+    )
+
+
+def base_geometries() -> list[PushbroomGeometry]:
+    """The ten base images, forward and aft of each pair."""
+    return [
+        base_geometry(cross, sign * in_track, f"pair{k}-{'fwd' if sign > 0 else 'aft'}")
+        for k, (cross, in_track) in enumerate(PAIRS)
+        for sign in (1.0, -1.0)
+    ]
+
+
+@dataclass(frozen=True)
+class SyntheticTestbed:
+    """The 1000 truth models, their measurements of the truth point and the perturbed set P.
+
+    Attributes
+    ----------
+    seed : int
+    truth_parameters : (1000, 18)
+        Model i = base image i // 100 with these parameters (row 100 b is the base itself).
+    errors : (1000, 18)
+        The draws of the paper's error model: P's models have truth_parameters + errors.
+    measurements : (1000, 2)
+        The truth point through the truth models, (sample, line).
+    """
+
+    seed: int
+    truth_parameters: NDArray[np.float64]
+    errors: NDArray[np.float64]
+    measurements: NDArray[np.float64]
+
+    @classmethod
+    def generate(cls, seed: int = 2017) -> SyntheticTestbed:
+        rng = np.random.default_rng(seed)
+        truth = rng.normal(0.0, PERTURBATION_SIGMAS, size=(N_BASE * N_PER_BASE, N_PARAMETERS))
+        truth[::N_PER_BASE] = 0.0
+        errors = rng.normal(0.0, PAPER_PARAMETER_SIGMAS, size=truth.shape)
+        measurements = np.empty((len(truth), 2))
+        point = _truth_ecef()
+        for b, geometry in enumerate(_geometries()):
+            rows = slice(b * N_PER_BASE, (b + 1) * N_PER_BASE)
+            measurements[rows] = geometry.ground_to_image(np.tile(point, (N_PER_BASE, 1)), truth[rows])
+        return cls(seed, truth, errors, measurements)
+
+    def save(self, path: str | Path) -> None:
+        """Parameters and measurements as a compressed .npz (the geometry is regenerated)."""
+        np.savez_compressed(path, seed=self.seed, truth_parameters=self.truth_parameters, errors=self.errors, measurements=self.measurements)
+
+    @classmethod
+    def load(cls, path: str | Path) -> SyntheticTestbed:
+        """Read a testbed written by :meth:`save`.
+
+        Raises
+        ------
+        FileFormatError
+            Not such a file, or arrays of the wrong shape.
+        """
+        try:
+            with np.load(path) as data:
+                fields = {k: data[k] for k in ("seed", "truth_parameters", "errors", "measurements")}
+        except (OSError, ValueError, KeyError) as exc:
+            raise FileFormatError(f"not a synthetic testbed file: {exc}", path) from exc
+        n = N_BASE * N_PER_BASE
+        if fields["truth_parameters"].shape != (n, N_PARAMETERS) or fields["errors"].shape != (n, N_PARAMETERS) or fields["measurements"].shape != (n, 2):
+            raise FileFormatError("synthetic testbed arrays have the wrong shapes", path)
+        return cls(int(fields["seed"]), fields["truth_parameters"], fields["errors"], fields["measurements"])
+
+    @property
+    def truth_ecef(self) -> NDArray[np.float64]:
+        return _truth_ecef()
+
+    def base_index(self, i: int) -> int:
+        return i // N_PER_BASE
+
+    @cached_property
+    def geometries(self) -> list[PushbroomGeometry]:
+        return _geometries()
+
+    def truth_model(self, i: int) -> PushbroomModel:
+        return PushbroomModel(self.geometries[self.base_index(i)], self.truth_parameters[i], reference_height=TRUTH_LATLONH[2])
+
+    def perturbed_model(self, i: int) -> PushbroomModel:
+        """Model i of the perturbed set P, with the paper's error model as C_p."""
+        return PushbroomModel(
+            self.geometries[self.base_index(i)], self.truth_parameters[i] + self.errors[i], reference_height=TRUTH_LATLONH[2]
+        )
+
+    def observations(self, indices: NDArray[np.intp] | None = None) -> list[ImageObservation]:
+        """MIG input: the perturbed models and the truth measurements (no measurement noise)."""
+        chosen = range(len(self.measurements)) if indices is None else np.asarray(indices, dtype=int).ravel()
+        return [
+            ImageObservation(self.perturbed_model(int(i)), self.measurements[int(i)], image_id=f"{self.geometries[self.base_index(int(i))].name}-{int(i) % N_PER_BASE:02d}")
+            for i in chosen
+        ]
+
+    def observation_set(self) -> ObservationSet:
+        return ObservationSet(self.observations())
+
+
+_GEOMETRY_CACHE: list[PushbroomGeometry] = []
+
+
+def _geometries() -> list[PushbroomGeometry]:
+    """The base geometries, built once per process (they are deterministic)."""
+    if not _GEOMETRY_CACHE:
+        _GEOMETRY_CACHE.extend(base_geometries())
+    return _GEOMETRY_CACHE
+
+
+def balanced_indices(n: int) -> NDArray[np.intp]:
+    """n / 10 perturbations of each base image (n a multiple of 10)."""
+    if n % N_BASE or not 0 < n <= N_BASE * N_PER_BASE:
+        raise InputError(f"n must be a multiple of {N_BASE} in 10..1000, got {n}")
+    return (np.arange(N_BASE)[:, None] * N_PER_BASE + np.arange(n // N_BASE)[None, :]).ravel()
