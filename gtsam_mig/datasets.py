@@ -60,3 +60,5 @@ def balanced_subset(n: int) -> np.ndarray:
 
 #: The real WorldView-1 ISD files shipped with the package.
 WORLDVIEW1_FILES = ("sensors/wv1_2017_belgium.xml", "sensors/wv1_2012_india.xml")
+#: The Pleiades-1A triplet over Marseille (s2p test data): three DIMAP RPC files.
+PLEIADES_TRIPLET = tuple(f"sensors/pleiades_triplet/rpc_0{k}.xml" for k in (1, 2, 3))

@@ -10,10 +10,12 @@ catch them all at once or pick the specific case. Input problems also derive fro
     ├── InputError (ValueError)
     │   ├── ShapeError                 wrong array shape
     │   ├── NonFiniteError             NaN or inf in an input
-    │   └── CovarianceError            covariance not symmetric positive (semi)definite
+    │   ├── CovarianceError            covariance not symmetric positive (semi)definite
+    │   └── UnknownAccuracyError       an image's error model is unknown (RPC ERR_BIAS = -1)
     ├── GeometryError
     │   ├── TooFewImagesError          fewer images (rays, control points) than the problem needs
-    │   └── DegenerateGeometryError    (near-)parallel rays, singular normal matrix
+    │   ├── DegenerateGeometryError    (near-)parallel rays, singular normal matrix
+    │   └── GaugeError                 a bundle adjustment with no control and no priors
     ├── ConvergenceError               an iteration did not converge
     ├── OutsideImageError              a ground point does not project into the image
     └── FileFormatError (ValueError)   malformed or truncated input file
@@ -44,6 +46,10 @@ class CovarianceError(InputError):
     """A covariance (or weight) matrix is not symmetric positive (semi)definite."""
 
 
+class UnknownAccuracyError(InputError):
+    """An image's accuracy is unknown (e.g. RPC00B ERR_BIAS = -1) and no assumption was given."""
+
+
 class GeometryError(MigError):
     """The observations cannot determine the unknowns."""
 
@@ -54,6 +60,10 @@ class TooFewImagesError(GeometryError):
 
 class DegenerateGeometryError(GeometryError):
     """The normal matrix is (nearly) singular, e.g. the rays are (nearly) parallel."""
+
+
+class GaugeError(GeometryError):
+    """The datum of a bundle adjustment is free: no control points and no parameter priors."""
 
 
 class ConvergenceError(MigError):

@@ -219,6 +219,12 @@ def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
     HourglassResult
         With :attr:`~HourglassResult.point` in the bundle's CRS.
 
+    Notes
+    -----
+    With three rays every cut is a triangle and d is its squared area, which vanishes at both
+    heights where the three cuts line up, one of which need not be near the rays' crossing: use
+    four or more rays (the paper starts at n = 4), or the least-squares ray intersection.
+
     Raises
     ------
     TooFewImagesError

@@ -231,13 +231,14 @@ def _initial_point(
     """The start of the iteration and how it was found.
 
     Default: the Hourglass point of the rays (sec 3), which needs no covariance and lands near
-    the MIG solution; with two images, or a bundle Hourglassing refuses (e.g. coplanar rays),
-    the least-squares intersection of the rays.
+    the MIG solution; with fewer than four images (three cuts are a triangle whose area vanishes
+    wherever they line up, not only at the intersection), or a bundle Hourglassing refuses
+    (e.g. coplanar rays), the least-squares intersection of the rays.
     """
     if initial is not None:
         return finite_array(initial, (3,), "initial point"), "given"
     rays = RayBundle.from_observations(bundle, crs)
-    if len(rays) >= 3:
+    if len(rays) >= 4:
         try:
             return hourglass(rays).point, "hourglass"
         except GeometryError:

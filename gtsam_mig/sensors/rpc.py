@@ -199,9 +199,12 @@ class RPCModel(SensorModel):
         return image[0] if array.ndim == 1 else image
 
     def image_to_ground(
-        self, image: ArrayLike, height: float, parameters: ArrayLike | None = None, tolerance: float = 1e-9
+        self, image: ArrayLike, height: float, parameters: ArrayLike | None = None, tolerance: float = 1e-6
     ) -> NDArray[np.float64]:
         """Newton's method on (lon, lat) at ellipsoidal `height`, from the RPC's offsets.
+
+        `tolerance` is in pixels: a micro-pixel is far below any use and well above the rounding
+        floor (an ulp of a longitude is ~1e-14 deg, ~4e-9 pixel at 3e5 pixels per degree).
 
         Raises
         ------

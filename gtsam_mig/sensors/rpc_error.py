@@ -1,0 +1,155 @@
+"""The RPC00B error model as adjustable image-space parameters.
+
+RPC00B carries two accuracy fields, both RMS metres per horizontal ground axis, -1 when unknown:
+ERR_BIAS, the error common to every point of the image, and ERR_RAND, the point-to-point error.
+An RPC image here becomes g(X, p) = rpc(X) + p_offset (+ an optional affine term
+M(p) n(rpc(X)), n the RPC's normalised image coordinates): the bias is a per-image parameter
+whose prior is ERR_BIAS carried into pixels by the RPC's own ground partials,
+C_offset = B_h (ERR_BIAS^2 I) B_h', and ERR_RAND likewise becomes the measurement covariance.
+Folded (factor a/c) and explicit (factor b) forms then work as for any sensor.
+
+An unknown error (-1 or absent) is never taken as zero: building the model raises
+:class:`~gtsam_mig.errors.UnknownAccuracyError` unless an assumed value is given, in which case a
+warning says so and :attr:`BiasedRPCModel.error_source` records it. Hourglassing needs no error
+model at all (:func:`gtsam_mig.hourglass.hourglass_observations` works on bare RPCs).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gtsam_mig.errors import UnknownAccuracyError
+from gtsam_mig.frames import GEODETIC, LocalFrame
+from gtsam_mig.observations import ImageObservation
+from gtsam_mig.sensors.base import Projection, SensorModel
+from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.validation import finite_array
+
+
+class AssumedAccuracyWarning(UserWarning):
+    """An image's RPC accuracy is unknown and an assumed value is used instead."""
+
+
+def ground_to_pixel_scale(rpc: RPCModel) -> NDArray[np.float64]:
+    """B_h (2 x 2): pixels per metre East and North at the RPC's reference point."""
+    c = rpc.coefficients
+    point = np.array([c.lon_offset, c.lat_offset, c.height_offset])
+    frame = LocalFrame.at(point, GEODETIC)
+    b = rpc.project(point[None, :]).ground_partials[0] @ frame.jacobian_to_crs(np.zeros(3), GEODETIC)
+    return b[:, :2]
+
+
+def _accuracy(value: float | None, assumed: float | None, field: str, name: str) -> tuple[float, str]:
+    if value is not None:
+        return value, f"{field} {value:g} m (file)"
+    if assumed is None:
+        raise UnknownAccuracyError(
+            f"{field} of {name or 'the image'} is unknown (-1 or absent); it is not taken as zero. Pass an assumed "
+            "value, or locate by Hourglassing, which needs no error model"
+        )
+    warnings.warn(f"{field} of {name or 'the image'} is unknown; assuming {assumed:g} m", AssumedAccuracyWarning, stacklevel=4)
+    return float(assumed), f"{field} {assumed:g} m (assumed; file: unknown)"
+
+
+class BiasedRPCModel(SensorModel):
+    """An RPC with image-space bias parameters whose prior comes from ERR_BIAS.
+
+    Parameters
+    ----------
+    rpc : RPCModel
+    affine : bool
+        Add four affine parameters (pixels per normalised image coordinate).
+    assumed_bias_m, assumed_rand_m : float, optional
+        Used only where the file's ERR_BIAS / ERR_RAND are unknown.
+    affine_sigma : float
+        Prior sigma (pixels at the image edge) of the affine terms.
+    parameters : (2,) or (6,), optional
+        Nominal parameter values (default zero).
+    """
+
+    crs = GEODETIC
+
+    def __init__(
+        self,
+        rpc: RPCModel,
+        affine: bool = False,
+        assumed_bias_m: float | None = None,
+        assumed_rand_m: float | None = None,
+        affine_sigma: float = 1.0,
+        parameters: ArrayLike | None = None,
+    ):
+        self.rpc = rpc
+        self.affine = affine
+        c = rpc.coefficients
+        bias, bias_source = _accuracy(c.err_bias, assumed_bias_m, "ERR_BIAS", rpc.name)
+        rand, rand_source = _accuracy(c.err_rand, assumed_rand_m, "ERR_RAND", rpc.name)
+        self.error_source = f"{bias_source}; {rand_source}"
+        scale = ground_to_pixel_scale(rpc)
+        k = 6 if affine else 2
+        covariance = np.zeros((k, k))
+        covariance[:2, :2] = bias**2 * scale @ scale.T
+        if affine:
+            covariance[2:, 2:] = np.eye(4) * float(affine_sigma) ** 2
+        self._covariance = covariance
+        #: ERR_RAND in pixels: the measurement covariance of a point in this image.
+        self.random_covariance = rand**2 * scale @ scale.T
+        self.parameters = np.zeros(k) if parameters is None else finite_array(parameters, (k,), "parameters")
+
+    @property
+    def n_parameters(self) -> int:
+        return len(self.parameters)
+
+    @property
+    def parameter_covariance(self) -> NDArray[np.float64]:
+        return self._covariance
+
+    @property
+    def reference_height(self) -> float:
+        return self.rpc.reference_height
+
+    def _normalised(self, image: NDArray[np.float64]) -> NDArray[np.float64]:
+        c = self.rpc.coefficients
+        return np.column_stack([(image[:, 0] - c.samp_offset) / c.samp_scale, (image[:, 1] - c.line_offset) / c.line_scale])
+
+    def project(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> Projection:
+        p = self.parameters + self.checked_parameters(parameters)
+        base = self.rpc.project(ground)
+        m = len(base.image)
+        image = base.image + p[:2]
+        b = base.ground_partials
+        a = np.zeros((m, 2, self.n_parameters))
+        a[:, 0, 0] = a[:, 1, 1] = 1.0
+        if self.affine:
+            c = self.rpc.coefficients
+            n = self._normalised(base.image)
+            mixing = p[2:].reshape(2, 2)
+            image = image + n @ mixing.T
+            a[:, 0, 2:4] = n
+            a[:, 1, 4:6] = n
+            b = (np.eye(2) + mixing / np.array([c.samp_scale, c.line_scale])) @ b
+        return Projection(image, b, a)
+
+    def image_to_ground(self, image: ArrayLike, height: float, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Remove the bias (a fixed point for the affine term, a contraction), then the RPC's."""
+        p = self.parameters + self.checked_parameters(parameters)
+        x = finite_array(image, (2,), "image point") - p[:2]
+        raw = x.copy()
+        if self.affine:
+            mixing = p[2:].reshape(2, 2)
+            for _ in range(50):
+                updated = x - self._normalised(raw[None, :])[0] @ mixing.T
+                if np.max(np.abs(updated - raw)) < 1e-10:
+                    break
+                raw = updated
+        return self.rpc.image_to_ground(raw, height)
+
+
+def rpc_observation(
+    model: BiasedRPCModel, measurement: ArrayLike, pixel_sigma: float = 0.0, image_id: str = ""
+) -> ImageObservation:
+    """An image measurement with C_m = ERR_RAND in pixels plus `pixel_sigma`^2 I (the matching)."""
+    covariance = model.random_covariance + float(pixel_sigma) ** 2 * np.eye(2)
+    return ImageObservation(model, measurement, covariance, image_id or model.rpc.name)

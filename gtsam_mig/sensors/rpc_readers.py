@@ -1,0 +1,243 @@
+"""Readers for RPC00B models in the formats satellite products ship them in.
+
+:func:`read_rpc` detects the format from the content:
+
+* DigitalGlobe/Maxar ISD XML (``<isd>``: the ``RPB`` section; ERRBIAS/ERRRAND in metres);
+* ``KEY: value`` RPC text files (IKONOS, Planet, SkySat; ``LINE_NUM_COEFF_1`` ...; ERR_BIAS,
+  ERR_RAND when present);
+* Airbus DIMAP v2 (Pleiades, SPOT 6/7; ``Rational_Function_Model``): the *Inverse_Model* is the
+  ground-to-image RPC. DIMAP counts pixels from 1 (its direct-model validity domain starts at
+  FIRST_ROW = FIRST_COL = 1), so LINE_OFF and SAMP_OFF are shifted by -1 to the zero-based
+  convention of the package (GDAL does the same). DIMAP's ERR_BIAS_ROW/COL/X/Y are the rational
+  function's fit residuals to Airbus' rigorous model, not RPC00B accuracies: the reader records
+  the image's accuracy as unknown;
+* GDAL VRT with an ``RPC`` metadata domain (``<MDI key="LINE_NUM_COEFF">`` 20 values);
+* JSON with an ``"rpc"`` object of ``row_*``/``col_*``/``lat_*``/``lon_*``/``alt_*`` fields
+  (the DFC2019 / Sat-NeRF crops).
+
+Every reader returns an :class:`RPCFile`, with the image corners on the ground when the file
+states them (used by the tests to check normalisation and coefficient order).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.errors import FileFormatError, InputError
+from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
+
+_KEYS = ("LINE_OFF", "SAMP_OFF", "LAT_OFF", "LONG_OFF", "HEIGHT_OFF", "LINE_SCALE", "SAMP_SCALE", "LAT_SCALE", "LONG_SCALE", "HEIGHT_SCALE")
+_POLYNOMIALS = ("LINE_NUM_COEFF", "LINE_DEN_COEFF", "SAMP_NUM_COEFF", "SAMP_DEN_COEFF")
+
+
+@dataclass(frozen=True)
+class RPCFile:
+    """An RPC read from a file.
+
+    Attributes
+    ----------
+    model : RPCModel
+    format : str
+        "digitalglobe_isd", "rpc_text", "dimap", "gdal_vrt" or "json".
+    image_size : (columns, rows) or None
+    corners : (4, 2) image points and (4, 3) lon, lat, h, or None
+        Image corners and where the file says they are on the ground.
+    path : str
+    """
+
+    model: RPCModel
+    format: str
+    image_size: tuple[int, int] | None
+    corners: tuple[NDArray[np.float64], NDArray[np.float64]] | None
+    path: str
+
+
+def _coefficients(values: dict[str, object], path: Path, err_bias: float | None, err_rand: float | None, pixel_origin: float = 0.0) -> RPCCoefficients:
+    try:
+        numbers = {k: float(values[k]) for k in _KEYS}  # type: ignore[arg-type]
+        polys = {k: np.asarray(values[k], dtype=float) for k in _POLYNOMIALS}
+    except KeyError as exc:
+        raise FileFormatError(f"missing RPC field {exc.args[0]}", path) from exc
+    except (TypeError, ValueError) as exc:
+        raise FileFormatError(f"a field is not numeric: {exc}", path) from exc
+    for name, poly in polys.items():
+        if poly.shape != (20,):
+            raise FileFormatError(f"{name} needs 20 coefficients, has {poly.size}", path)
+    try:
+        return RPCCoefficients(
+            line_num=polys["LINE_NUM_COEFF"], line_den=polys["LINE_DEN_COEFF"],
+            samp_num=polys["SAMP_NUM_COEFF"], samp_den=polys["SAMP_DEN_COEFF"],
+            line_offset=numbers["LINE_OFF"] - pixel_origin, line_scale=numbers["LINE_SCALE"],
+            samp_offset=numbers["SAMP_OFF"] - pixel_origin, samp_scale=numbers["SAMP_SCALE"],
+            lat_offset=numbers["LAT_OFF"], lat_scale=numbers["LAT_SCALE"],
+            lon_offset=numbers["LONG_OFF"], lon_scale=numbers["LONG_SCALE"],
+            height_offset=numbers["HEIGHT_OFF"], height_scale=numbers["HEIGHT_SCALE"],
+            err_bias=err_bias, err_rand=err_rand,
+        )
+    except InputError as exc:
+        raise FileFormatError(str(exc), path) from exc
+
+
+def _error(value: object) -> float | None:
+    """RPC00B ERR_BIAS / ERR_RAND: -1 (or absent) means unknown, never zero."""
+    if value is None:
+        return None
+    number = float(value)  # type: ignore[arg-type]
+    return None if number < 0 else number
+
+
+def _read_text(path: Path, text: str) -> RPCFile:
+    values: dict[str, object] = {}
+    numbered: dict[str, dict[int, float]] = {k: {} for k in _POLYNOMIALS}
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        if ":" not in line:
+            raise FileFormatError(f"expected 'KEY: value', found {line!r}", path, number)
+        key, _, rest = line.partition(":")
+        key = key.strip().upper()
+        token = rest.split()[0] if rest.split() else ""
+        try:
+            value = float(token)
+        except ValueError:
+            raise FileFormatError(f"{key}: not a number {token!r}", path, number) from None
+        match = re.fullmatch(r"(LINE|SAMP)_(NUM|DEN)_COEFF_(\d+)", key)
+        if match:
+            numbered[f"{match[1]}_{match[2]}_COEFF"][int(match[3])] = value
+        else:
+            values[key] = value
+    for name, terms in numbered.items():
+        if sorted(terms) != list(range(1, 21)):
+            raise FileFormatError(f"{name}_1..20 incomplete (found {len(terms)})", path)
+        values[name] = [terms[k] for k in range(1, 21)]
+    coefficients = _coefficients(values, path, _error(values.get("ERR_BIAS")), _error(values.get("ERR_RAND")))
+    return RPCFile(RPCModel(coefficients, name=path.name), "rpc_text", None, None, str(path))
+
+
+def _read_dimap(path: Path, root: ET.Element) -> RPCFile:
+    inverse = root.find(".//Rational_Function_Model/Global_RFM/Inverse_Model")
+    validity = root.find(".//Rational_Function_Model/Global_RFM/RFM_Validity")
+    if inverse is None or validity is None:
+        raise FileFormatError("DIMAP file without Global_RFM/Inverse_Model and RFM_Validity", path)
+    values: dict[str, object] = {}
+    for name in _POLYNOMIALS:
+        try:
+            values[name] = [float(inverse.findtext(f"{name}_{k}")) for k in range(1, 21)]  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise FileFormatError(f"Inverse_Model {name}_1..20 missing or not numeric", path) from None
+    for key in _KEYS:
+        values[key] = validity.findtext(key)
+    domain = validity.find("Direct_Model_Validity_Domain")
+    size = None
+    if domain is not None:
+        first = [float(domain.findtext(k, "nan")) for k in ("FIRST_COL", "FIRST_ROW")]
+        last = [float(domain.findtext(k, "nan")) for k in ("LAST_COL", "LAST_ROW")]
+        if all(np.isfinite(first + last)):
+            size = (int(last[0] - first[0] + 1), int(last[1] - first[1] + 1))
+    # ERR_BIAS_* of DIMAP are fit residuals, not accuracies: the error is unknown
+    coefficients = _coefficients(values, path, None, None, pixel_origin=1.0)
+    return RPCFile(RPCModel(coefficients, name=path.name), "dimap", size, None, str(path))
+
+
+def _read_isd(path: Path, root: ET.Element) -> RPCFile:
+    image = root.find("RPB/IMAGE")
+    if image is None:
+        raise FileFormatError("ISD file without an RPB/IMAGE section", path)
+    values: dict[str, object] = {}
+    for key in _KEYS:  # LINE_OFF -> LINEOFFSET, LONG_SCALE -> LONGSCALE
+        values[key] = image.findtext(key.replace("_OFF", "OFFSET").replace("_SCALE", "SCALE"))
+    for name in _POLYNOMIALS:
+        tag = name.replace("_", "")[:-1]  # LINE_NUM_COEFF -> LINENUMCOEF
+        text = image.findtext(f"{tag}List/{tag}")
+        if text is None:
+            raise FileFormatError(f"missing <{tag}List>", path)
+        values[name] = text.split()
+    coefficients = _coefficients(values, path, _error(image.findtext("ERRBIAS")), _error(image.findtext("ERRRAND")))
+    rows, cols = root.findtext("IMD/NUMROWS"), root.findtext("IMD/NUMCOLUMNS")
+    size = (int(float(cols)), int(float(rows))) if rows and cols else None
+    corners = None
+    imd = root.find("IMD")
+    bands = [] if imd is None else [b for b in imd if b.tag.startswith("BAND_") and b.find("ULLON") is not None]
+    band = bands[0] if bands else None
+    if band is not None and size is not None:
+        try:
+            ground = np.array([[float(band.findtext(f"{c}{k}")) for k in ("LON", "LAT", "HAE")] for c in ("UL", "UR", "LR", "LL")])  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            ground = None
+        if ground is not None:
+            w, h = size[0] - 1, size[1] - 1
+            corners = (np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]), ground)
+    return RPCFile(RPCModel(coefficients, name=path.name), "digitalglobe_isd", size, corners, str(path))
+
+
+def _read_vrt(path: Path, root: ET.Element) -> RPCFile:
+    domain = next((m for m in root.iter("Metadata") if m.get("domain") == "RPC"), None)
+    if domain is None:
+        raise FileFormatError("GDAL VRT without a Metadata domain=\"RPC\"", path)
+    values: dict[str, object] = {mdi.get("key", ""): (mdi.text or "").strip() for mdi in domain.iter("MDI")}
+    for name in _POLYNOMIALS:
+        if name in values:
+            values[name] = str(values[name]).split()
+    size = None
+    if root.get("rasterXSize") and root.get("rasterYSize"):
+        size = (int(root.get("rasterXSize")), int(root.get("rasterYSize")))  # type: ignore[arg-type]
+    coefficients = _coefficients(values, path, _error(values.get("ERR_BIAS")), _error(values.get("ERR_RAND")))
+    return RPCFile(RPCModel(coefficients, name=path.name), "gdal_vrt", size, None, str(path))
+
+
+def _read_json(path: Path, text: str) -> RPCFile:
+    try:
+        document = json.loads(text)
+        rpc = document["rpc"]
+        values: dict[str, object] = {
+            "LINE_OFF": rpc["row_offset"], "SAMP_OFF": rpc["col_offset"], "LAT_OFF": rpc["lat_offset"],
+            "LONG_OFF": rpc["lon_offset"], "HEIGHT_OFF": rpc["alt_offset"], "LINE_SCALE": rpc["row_scale"],
+            "SAMP_SCALE": rpc["col_scale"], "LAT_SCALE": rpc["lat_scale"], "LONG_SCALE": rpc["lon_scale"],
+            "HEIGHT_SCALE": rpc["alt_scale"], "LINE_NUM_COEFF": rpc["row_num"], "LINE_DEN_COEFF": rpc["row_den"],
+            "SAMP_NUM_COEFF": rpc["col_num"], "SAMP_DEN_COEFF": rpc["col_den"],
+        }
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"not valid JSON: {exc.msg}", path, exc.lineno) from exc
+    except (KeyError, TypeError) as exc:
+        raise FileFormatError(f"JSON RPC without the field {exc}", path) from exc
+    size = (int(document["width"]), int(document["height"])) if "width" in document and "height" in document else None
+    # the crops' "geojson" footprints are not the exact image corners (they miss them by ~20 px)
+    return RPCFile(RPCModel(_coefficients(values, path, None, None), name=path.name), "json", size, None, str(path))
+
+
+def read_rpc(path: str | Path) -> RPCFile:
+    """Read an RPC00B model from any of the supported formats (module docstring).
+
+    Raises
+    ------
+    FileFormatError
+        Unreadable, unknown format, missing or malformed fields.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise FileFormatError(f"cannot read the file: {exc}", path) from exc
+    stripped = text.lstrip()
+    if stripped.startswith("{"):
+        return _read_json(path, text)
+    if stripped.startswith("<"):
+        try:
+            root = ET.fromstring(text)
+        except ET.ParseError as exc:
+            raise FileFormatError(f"malformed or truncated XML: {exc}", path, exc.position[0]) from exc
+        tag = root.tag.split("}")[-1]
+        readers = {"isd": _read_isd, "Dimap_Document": _read_dimap, "VRTDataset": _read_vrt}
+        if tag not in readers:
+            raise FileFormatError(f"unknown RPC XML format <{tag}>", path)
+        return readers[tag](path, root)
+    if re.search(r"^\s*LINE_NUM_COEFF_1\s*:", text, re.MULTILINE):
+        return _read_text(path, text)
+    raise FileFormatError("unknown RPC format (not ISD, DIMAP, GDAL VRT, JSON or KEY: value text)", path)

@@ -1,0 +1,177 @@
+"""RPC00B: every reader on real files, the files' own corners, partials, and the RPC error model."""
+
+from __future__ import annotations
+
+import warnings
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import numericalDerivative11
+
+from gtsam_mig import datasets
+from gtsam_mig.errors import DegenerateGeometryError, FileFormatError, OutsideImageError, UnknownAccuracyError
+from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel, RPCValidityWarning
+from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel, rpc_observation
+from gtsam_mig.sensors.rpc_readers import read_rpc
+
+DATA = Path(__file__).parent / "data" / "rpc"
+FILES = {
+    "rpc_IKONOS.txt": "rpc_text", "rpc_PLANET_L1A.txt": "rpc_text", "rpc_PLANET_L1B.txt": "rpc_text",
+    "20191015_073816_ssc1d3_0011_basic_l1a_panchromatic_dn_RPC.TXT": "rpc_text",
+    "rpc_PLEIADES.xml": "dimap", "rpc_SPOT6.xml": "dimap", "rpc_WV2.xml": "digitalglobe_isd",
+    "rpc_unsupported.xml": "gdal_vrt", "JAX_068_001_RGB.json": "json",
+}
+
+
+@pytest.mark.parametrize("name, kind", FILES.items())
+def test_every_format_reads_and_round_trips(name, kind):
+    rpc = read_rpc(DATA / name)
+    assert rpc.format == kind
+    model = rpc.model
+    c = model.coefficients
+    centre = np.array([c.samp_offset, c.line_offset])
+    ground = model.image_to_ground(centre + [10.3, -7.9], c.height_offset + 0.3 * c.height_scale)
+    np.testing.assert_allclose(model.ground_to_image(ground), centre + [10.3, -7.9], atol=1e-6)
+
+
+@pytest.mark.parametrize("path", [datasets.data_path(f) for f in datasets.WORLDVIEW1_FILES] + [DATA / "rpc_WV2.xml"], ids=lambda p: p.name)
+def test_digitalglobe_corners(path):
+    """The IMD corner coordinates land on the image corners: normalisation and term order hold."""
+    rpc = read_rpc(path)
+    image, ground = rpc.corners
+    np.testing.assert_allclose(rpc.model.ground_to_image(ground), image, atol=0.15)
+
+
+def _dimap_direct(path: Path, col: float, row: float, height: float) -> np.ndarray:
+    """Airbus' own image-to-ground polynomial (the Direct_Model), 1-based pixels."""
+    root = ET.parse(path).getroot()
+    direct = root.find(".//Direct_Model")
+    v = root.find(".//RFM_Validity")
+    get = lambda t: float(v.findtext(t))  # noqa: E731
+    x = (col - get("SAMP_OFF")) / get("SAMP_SCALE")
+    y = (row - get("LINE_OFF")) / get("LINE_SCALE")
+    h = (height - get("HEIGHT_OFF")) / get("HEIGHT_SCALE")
+    from gtsam_mig.sensors.rpc import _terms
+
+    terms = _terms(np.array([x]), np.array([y]), np.array([h]))[:, 0]
+    coef = lambda n: np.array([float(direct.findtext(f"{n}_{k}")) for k in range(1, 21)])  # noqa: E731
+    lon = coef("SAMP_NUM_COEFF") @ terms / (coef("SAMP_DEN_COEFF") @ terms) * get("LONG_SCALE") + get("LONG_OFF")
+    lat = coef("LINE_NUM_COEFF") @ terms / (coef("LINE_DEN_COEFF") @ terms) * get("LAT_SCALE") + get("LAT_OFF")
+    return np.array([lon, lat])
+
+
+@pytest.mark.parametrize("path", [DATA / "rpc_PLEIADES.xml"] + [datasets.data_path(f) for f in datasets.PLEIADES_TRIPLET], ids=lambda p: p.parent.name + p.name)
+def test_dimap_inverse_agrees_with_its_direct_model(path):
+    """Our zero-based reading of the Inverse_Model inverts Airbus' 1-based Direct_Model."""
+    model = read_rpc(path).model
+    c = model.coefficients
+    for dx, dy, dh in ((0, 0, 0), (300, -200, 40), (-250, 400, -50)):
+        col0, row0 = c.samp_offset + dx, c.line_offset + dy
+        lonlat = _dimap_direct(path, col0 + 1.0, row0 + 1.0, c.height_offset + dh)
+        back = model.ground_to_image([lonlat[0], lonlat[1], c.height_offset + dh])
+        np.testing.assert_allclose(back, [col0, row0], atol=0.05)
+
+
+def test_pleiades_triplet_sees_the_config_centre():
+    """The s2p configs' ground-box centre (43.2617 N 5.4429 E) lands near pixel (510, 500) in all
+    three at Marseille's terrain height (~100 m; the stereo base moves it ~0.2 px per metre)."""
+    for f in datasets.PLEIADES_TRIPLET:
+        model = read_rpc(datasets.data_path(f)).model
+        np.testing.assert_allclose(model.ground_to_image([5.4429, 43.2617, 100.0]), [510, 500], atol=40)
+
+
+def test_planet_l1b_is_l1a_rescaled():
+    """Same polynomials, other image offsets and scales: L1B = (L1A - off_A) scale_B / scale_A + off_B."""
+    a, b = read_rpc(DATA / "rpc_PLANET_L1A.txt").model, read_rpc(DATA / "rpc_PLANET_L1B.txt").model
+    ca, cb = a.coefficients, b.coefficients
+    ground = [[151.7593, -32.85, 31.0], [151.77, -32.84, 300.0]]
+    off_a, off_b = np.array([ca.samp_offset, ca.line_offset]), np.array([cb.samp_offset, cb.line_offset])
+    ratio = np.array([cb.samp_scale / ca.samp_scale, cb.line_scale / ca.line_scale])
+    np.testing.assert_allclose(b.ground_to_image(ground), (a.ground_to_image(ground) - off_a) * ratio + off_b, atol=1e-9)
+
+
+def test_analytic_partials_match_numerical_derivatives():
+    model = read_rpc(DATA / "rpc_IKONOS.txt").model
+    c = model.coefficients
+    point = np.array([c.lon_offset + 0.01, c.lat_offset - 0.02, c.height_offset + 30.0])
+    numeric = numericalDerivative11(lambda x: model.ground_to_image(x), point, 1e-6)
+    np.testing.assert_allclose(model.project(point[None, :]).ground_partials[0], numeric, rtol=1e-6, atol=1e-6)
+
+
+def test_error_fields_and_unknowns():
+    ikonos = read_rpc(DATA / "rpc_IKONOS.txt").model
+    assert (ikonos.coefficients.err_bias, ikonos.coefficients.err_rand) == (3.31, 0.5)
+    pleiades = read_rpc(DATA / "rpc_PLEIADES.xml").model
+    assert pleiades.coefficients.err_bias is None  # DIMAP fit residuals are not accuracies
+    with pytest.raises(UnknownAccuracyError, match="not taken as zero"):
+        BiasedRPCModel(pleiades)
+    with pytest.warns(AssumedAccuracyWarning) as caught:
+        model = BiasedRPCModel(pleiades, assumed_bias_m=4.0, assumed_rand_m=0.2)
+    assert ["ERR_BIAS" in str(w.message) and "assuming 4" in str(w.message) for w in caught][0]
+    assert "assumed" in model.error_source
+    text = (DATA / "rpc_IKONOS.txt").read_text().replace("ERR_BIAS: 0003.31", "ERR_BIAS: -1")
+    path = Path(pytest.importorskip("tempfile").mkdtemp()) / "minus_one.txt"
+    path.write_text(text)
+    assert read_rpc(path).model.coefficients.err_bias is None
+
+
+def test_biased_model_partials_and_prior():
+    rpc = read_rpc(DATA / "rpc_IKONOS.txt").model
+    model = BiasedRPCModel(rpc, affine=True, parameters=[0.5, -0.3, 0.01, -0.02, 0.03, 0.005])
+    c = rpc.coefficients
+    point = np.array([c.lon_offset + 0.005, c.lat_offset + 0.01, c.height_offset])
+    projection = model.project(point[None, :])
+    b = numericalDerivative11(lambda x: model.ground_to_image(x), point, 1e-6)
+    a = numericalDerivative11(lambda p: model.ground_to_image(point, p), np.zeros(6), 1e-3)
+    np.testing.assert_allclose(projection.ground_partials[0], b, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(projection.sensor_partials[0], a, atol=1e-9)
+    np.testing.assert_allclose(model.image_to_ground(projection.image[0], point[2]), point, atol=1e-9)
+    # ERR_BIAS 3.31 m per axis at IKONOS' ~0.82 m GSD: a few pixels of prior bias
+    sigma_px = np.sqrt(np.diag(model.parameter_covariance)[:2])
+    assert np.all((2.0 < sigma_px) & (sigma_px < 6.0))
+    obs = rpc_observation(model, projection.image[0], pixel_sigma=0.2)
+    assert np.all(np.diag(obs.measurement_covariance) > 0.04)
+
+
+def test_validity_box_and_denominators():
+    rpc = read_rpc(DATA / "rpc_IKONOS.txt").model
+    c = rpc.coefficients
+    far = [c.lon_offset + 2 * c.lon_scale, c.lat_offset, c.height_offset]
+    with pytest.warns(RPCValidityWarning, match="outside the RPC validity box"):
+        rpc.ground_to_image(far)
+    strict = RPCModel(c, validity="raise")
+    with pytest.raises(OutsideImageError, match="validity box"):
+        strict.ground_to_image(far)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        RPCModel(c, validity="ignore").ground_to_image(far)
+    zero_den = np.zeros(20)
+    zero_den[1] = 1.0  # Den = L: zero on the central meridian of the box
+    singular = RPCModel(RPCCoefficients(c.line_num, zero_den, c.samp_num, c.samp_den, c.line_offset, c.line_scale,
+                                        c.samp_offset, c.samp_scale, c.lat_offset, c.lat_scale, c.lon_offset,
+                                        c.lon_scale, c.height_offset, c.height_scale))
+    with pytest.raises(DegenerateGeometryError, match="denominator"):
+        singular.ground_to_image([c.lon_offset, c.lat_offset, c.height_offset])
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("LINE_NUM_COEFF_1: 1\nNOT A PAIR\n", "expected 'KEY: value'"),
+        ("LINE_OFF: 1\nLINE_NUM_COEFF_1: 2\n", "incomplete"),
+        ("<isd><IMD/></isd>", "without an RPB"),
+        ("<Dimap_Document/>", "without Global_RFM"),
+        ("<VRTDataset/>", "Metadata domain"),
+        ("<other/>", "unknown RPC XML format"),
+        ("{\"rpc\": {}}", "without the field"),
+        ("<isd><RPB>", "malformed or truncated"),
+        ("hello", "unknown RPC format"),
+    ],
+)
+def test_malformed_rpc_files(tmp_path, content, message):
+    path = tmp_path / "bad.txt"
+    path.write_text(content)
+    with pytest.raises(FileFormatError, match=message):
+        read_rpc(path)
