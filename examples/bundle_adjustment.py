@@ -1,0 +1,61 @@
+"""Bundle-adjust many RPC images with shared bias parameters, and report ground-point accuracy.
+
+A block of RPC images (fitted to WorldView-1-like physical models; ERR_BIAS 2 m, ERR_RAND 0.2 m)
+sees a few hundred tie points and a handful of surveyed control points. The script adjusts it
+three ways -- the fast vectorised solver, GTSAM's own Levenberg-Marquardt on the factor graph,
+and ISAM2 adding the images one by one -- and prints the points' CE90/LE90 and the recovered
+image biases.
+
+    python examples/bundle_adjustment.py [--images 20 --points 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gtsam
+import numpy as np
+
+from gtsam_mig.bundle import build_graph, point_key, solve_bundle, solve_incremental
+from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--images", type=int, default=20)
+    parser.add_argument("--points", type=int, default=200)
+    parser.add_argument("--quick", action="store_true", help="8 images, 60 points")
+    args = parser.parse_args(argv)
+    n_images, n_points = (8, 60) if args.quick else (args.images, args.points)
+
+    problem, truth = rpc_bundle_testbed(n_images, n_points, n_control=4)
+    print(f"{n_images} images, {n_points} points ({len(problem.control)} control), {problem.n_observations} observations")
+
+    start = time.perf_counter()
+    solution = solve_bundle(problem)
+    print(f"vectorised LM + GTSAM elimination: {time.perf_counter() - start:.2f} s, {solution.iterations} iterations, "
+          f"reference variance {solution.reference_variance:.3f} ({solution.reason})")
+    for r in solution.report([0, n_points // 2, n_points - 1]):
+        error = r.enu - truth.points[r.index]
+        print(f"  point {r.index:>4}: CE90 {r.ce90:.3f} m, LE90 {r.le90:.3f} m, true error "
+              f"({error[0]:+.3f}, {error[1]:+.3f}, {error[2]:+.3f}) m")
+    bias_error = np.array(solution.parameters) - truth.biases
+    sigma = np.sqrt([np.diag(solution.parameter_covariance(i)) for i in range(n_images)])
+    print(f"  image biases: RMS error {np.sqrt(np.mean(bias_error**2)):.3f} px, mean sigma {sigma.mean():.3f} px")
+
+    start = time.perf_counter()
+    graph, values = build_graph(problem)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+    points = np.array([result.atPoint3(point_key(j)) for j in range(n_points)])
+    print(f"GTSAM LM on {graph.size()} factors: {time.perf_counter() - start:.2f} s, "
+          f"max difference {np.abs(points - solution.points).max():.1e} m")
+
+    start = time.perf_counter()
+    incremental, _ = solve_incremental(problem)
+    print(f"ISAM2, one image at a time: {time.perf_counter() - start:.2f} s, "
+          f"max difference {np.abs(incremental - solution.points).max():.1e} m")
+
+
+if __name__ == "__main__":
+    main()

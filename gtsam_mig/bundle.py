@@ -1,0 +1,389 @@
+"""Bundle adjustment: many ground points seen by many images that share their sensor parameters.
+
+The unknowns are every ground point (ENU metres in one :class:`~gtsam_mig.frames.LocalFrame`) and
+every image's parameter corrections p_i; each measurement is the explicit-parameter residual of
+Settergren & Merickel (2017), eq (2): x - g_i(p_i, X_j), with noise C_m; images carry their prior
+p_i ~ N(0, C_p,i) and control points a prior on X_j.
+
+Two routes to the same least-squares solution and marginals (tested equal):
+
+* :func:`solve_bundle` -- for scale. Each Levenberg-Marquardt iteration linearises all
+  observations at once with numpy (one vectorised sensor call per image), hands GTSAM one
+  two-key ``JacobianFactor`` per observation plus the priors and the damping, and lets GTSAM's
+  sparse elimination (COLAMD ordering, points eliminated into the reduced camera system) solve
+  it; ``gtsam.Marginals`` of the final linear graph gives the covariances.
+* :func:`build_graph` -- for composition: the same problem as ordinary nonlinear factors
+  (:func:`~gtsam_mig.factors.explicit_projection_factor`, one ``CustomFactor`` per observation)
+  in a ``gtsam.NonlinearFactorGraph`` with the caller's keys, for GTSAM's own optimisers and
+  for :func:`solve_incremental` (ISAM2, images added one at a time).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gtsam_mig import accuracy
+from gtsam_mig.errors import ConvergenceError, GaugeError, InputError, ShapeError
+from gtsam_mig.factors import explicit_projection_factor, sensor_parameter_prior
+from gtsam_mig.frames import LocalFrame
+from gtsam_mig.observations import ImageObservation, cholesky_2x2, inverse_lower_2x2
+from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.validation import covariance_matrix, finite_array
+
+
+def point_key(j: int) -> int:
+    """Key of ground point j: ``gtsam.symbol('g', j)``."""
+    return gtsam.symbol("g", j)
+
+
+def image_key(i: int) -> int:
+    """Key of image i's parameter corrections: ``gtsam.symbol('p', i)``."""
+    return gtsam.symbol("p", i)
+
+
+def _prior_square_root(covariance: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows R with R' R = C^+ on C's range: the whitening of a (possibly singular) prior."""
+    eigenvalues, vectors = np.linalg.eigh(covariance)
+    keep = eigenvalues > 1e-12 * max(eigenvalues.max(), np.finfo(float).tiny)
+    return (vectors[:, keep] / np.sqrt(eigenvalues[keep])).T
+
+
+@dataclass
+class BundleProblem:
+    """Images, ground points and measurements of one adjustment.
+
+    Attributes
+    ----------
+    images : list of SensorModel
+        Image i's model; its parameter_covariance is the prior C_p,i (zero: no prior).
+    frame : LocalFrame
+        The ENU frame of the ground points.
+    image_index, point_index : (M,)
+        Which image and which ground point each measurement belongs to.
+    measurements : (M, 2)
+    measurement_covariances : (M, 2, 2)
+    initial_points : (P, 3)
+        Starting ground points, ENU.
+    control : dict point index -> (mean (3,), covariance (3, 3)) in ENU
+    """
+
+    images: list[SensorModel]
+    frame: LocalFrame
+    image_index: NDArray[np.intp]
+    point_index: NDArray[np.intp]
+    measurements: NDArray[np.float64]
+    measurement_covariances: NDArray[np.float64]
+    initial_points: NDArray[np.float64]
+    control: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        m = len(self.image_index)
+        self.image_index = np.asarray(self.image_index, dtype=np.intp)
+        self.point_index = np.asarray(self.point_index, dtype=np.intp)
+        if self.point_index.shape != (m,):
+            raise ShapeError("image_index and point_index must have the same length")
+        self.measurements = finite_array(self.measurements, (m, 2), "measurements")
+        self.measurement_covariances = finite_array(self.measurement_covariances, (m, 2, 2), "measurement covariances")
+        self.initial_points = finite_array(self.initial_points, (None, 3), "initial points")
+        n_points = len(self.initial_points)
+        if m == 0 or self.image_index.min() < 0 or self.image_index.max() >= len(self.images):
+            raise InputError("measurements must reference images 0..n_images-1")
+        if self.point_index.min() < 0 or self.point_index.max() >= n_points:
+            raise InputError("measurements must reference points 0..n_points-1")
+        self.control = {
+            int(j): (finite_array(mean, (3,), f"control point {j}"), covariance_matrix(cov, 3, f"control point {j} covariance"))
+            for j, (mean, cov) in self.control.items()
+        }
+        views = np.zeros(n_points, dtype=int)
+        np.add.at(views, np.unique(np.column_stack([self.point_index, self.image_index]), axis=0)[:, 0], 1)
+        lonely = [j for j in np.flatnonzero(views < 2) if j not in self.control]
+        if lonely:
+            raise InputError(
+                f"tie point {lonely[0]} is seen by {views[lonely[0]]} image(s): a tie point needs two views "
+                f"({len(lonely)} such points; drop them or give them a control prior)"
+            )
+        has_prior = any(np.any(img.parameter_covariance) for img in self.images if img.n_parameters)
+        if not self.control and not has_prior and any(img.n_parameters for img in self.images):
+            raise GaugeError(
+                "the adjustment has no datum: no control points and no image parameter priors, so the whole "
+                "block can shift freely; add control points or parameter priors"
+            )
+
+    @property
+    def n_points(self) -> int:
+        return len(self.initial_points)
+
+    @property
+    def n_observations(self) -> int:
+        return len(self.image_index)
+
+
+@dataclass(frozen=True)
+class PointReport:
+    """One ground point's estimate and accuracy."""
+
+    index: int
+    enu: NDArray[np.float64]
+    geodetic: NDArray[np.float64]
+    covariance_enu: NDArray[np.float64]
+    ce90: float
+    le90: float
+
+
+@dataclass
+class BundleSolution:
+    """The adjusted points and image parameters, with access to their marginals."""
+
+    problem: BundleProblem
+    points: NDArray[np.float64]
+    parameters: list[NDArray[np.float64]]
+    iterations: int
+    converged: bool
+    reason: str
+    chi_square: float
+    marginals: gtsam.Marginals = field(repr=False)
+
+    @property
+    def dof(self) -> int:
+        """Redundancy: measurement, prior and control rows minus unknowns."""
+        p = self.problem
+        rows = 2 * p.n_observations + 3 * len(p.control)
+        rows += sum(len(_prior_square_root(img.parameter_covariance)) for img in p.images if img.n_parameters)
+        return rows - 3 * p.n_points - sum(img.n_parameters for img in p.images)
+
+    @property
+    def reference_variance(self) -> float:
+        """chi^2 / dof: near 1 when the measurement and prior covariances are right."""
+        return self.chi_square / self.dof
+
+    def point_covariance(self, j: int) -> NDArray[np.float64]:
+        return self.marginals.marginalCovariance(point_key(j))
+
+    def parameter_covariance(self, i: int) -> NDArray[np.float64]:
+        return self.marginals.marginalCovariance(image_key(i))
+
+    def report(self, indices: Sequence[int]) -> list[PointReport]:
+        """Covariance, CE90 and LE90 of the chosen points."""
+        out = []
+        for j in indices:
+            cov = self.point_covariance(int(j))
+            out.append(PointReport(int(j), self.points[j].copy(), self.problem.frame.to_geodetic(self.points[j]), cov,
+                                   accuracy.ce90(cov[:2, :2]), accuracy.le90(cov[2, 2])))
+        return out
+
+
+class _Linearizer:
+    """Vectorised evaluation of every observation: residuals and whitened Jacobian blocks."""
+
+    def __init__(self, problem: BundleProblem):
+        self.problem = problem
+        self.by_image = [np.flatnonzero(problem.image_index == i) for i in range(len(problem.images))]
+        self.whitener = inverse_lower_2x2(cholesky_2x2(problem.measurement_covariances))
+        self.prior_roots = [_prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in problem.images]
+        self.control = [(j, np.linalg.inv(np.linalg.cholesky(cov)), mean) for j, (mean, cov) in problem.control.items()]
+
+    def evaluate(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]], partials: bool):
+        p = self.problem
+        residual = np.empty((p.n_observations, 2))
+        b = np.empty((p.n_observations, 2, 3)) if partials else None
+        a = [None] * len(p.images)
+        frame = p.frame
+        for i, rows in enumerate(self.by_image):
+            if len(rows) == 0:
+                continue
+            sensor = p.images[i]
+            enu = points[p.point_index[rows]]
+            native = frame.to_crs(enu, sensor.crs)
+            if partials:
+                projection = sensor.project(native, parameters[i])
+                residual[rows] = projection.image - p.measurements[rows]
+                b[rows] = projection.ground_partials @ frame.jacobian_to_crs(enu, sensor.crs)
+                a[i] = projection.sensor_partials
+            else:
+                residual[rows] = sensor.ground_to_image(native, parameters[i]) - p.measurements[rows]
+        whitened = np.einsum("mij,mj->mi", self.whitener, residual)
+        return whitened, (None if b is None else self.whitener @ b), a
+
+    def cost(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> float:
+        whitened, _, _ = self.evaluate(points, parameters, partials=False)
+        total = float(np.sum(whitened**2))
+        for root, p_i in zip(self.prior_roots, parameters):
+            total += float(np.sum((root @ p_i) ** 2)) if root.size else 0.0
+        for j, root, mean in self.control:
+            total += float(np.sum((root @ (points[j] - mean)) ** 2))
+        return total
+
+    def graph(self, points, parameters, damping: float = 0.0) -> tuple[gtsam.GaussianFactorGraph, float]:
+        """The linearised problem as GTSAM factors (with Levenberg-Marquardt damping), and its cost."""
+        p = self.problem
+        whitened, wb, a = self.evaluate(points, parameters, partials=True)
+        graph = gtsam.GaussianFactorGraph()
+        unit = gtsam.noiseModel.Unit.Create(2)
+        cost = float(np.sum(whitened**2))
+        diag_points = np.zeros((p.n_points, 3))
+        np.add.at(diag_points, p.point_index, np.sum(wb**2, axis=1))
+        diag_images = [np.zeros(img.n_parameters) for img in p.images]
+        for i, rows in enumerate(self.by_image):
+            if len(rows) == 0:
+                continue
+            wa = self.whitener[rows] @ a[i] if p.images[i].n_parameters else None
+            ik = image_key(i)
+            for r, row in enumerate(rows):
+                pk = point_key(int(p.point_index[row]))
+                if wa is None:
+                    graph.add(gtsam.JacobianFactor(pk, wb[row], -whitened[row], unit))
+                else:
+                    graph.add(gtsam.JacobianFactor(pk, wb[row], ik, wa[r], -whitened[row], unit))
+            if wa is not None:
+                diag_images[i] += np.sum(wa**2, axis=(0, 1))
+        for i, (root, p_i) in enumerate(zip(self.prior_roots, parameters)):
+            if root.size:
+                graph.add(gtsam.JacobianFactor(image_key(i), root, -root @ p_i, gtsam.noiseModel.Unit.Create(len(root))))
+                cost += float(np.sum((root @ p_i) ** 2))
+                diag_images[i] += np.sum(root**2, axis=0)
+        for j, root, mean in self.control:
+            graph.add(gtsam.JacobianFactor(point_key(j), root, -root @ (points[j] - mean), gtsam.noiseModel.Unit.Create(3)))
+            cost += float(np.sum((root @ (points[j] - mean)) ** 2))
+            diag_points[j] += np.sum(root**2, axis=0)
+        if damping > 0:  # Marquardt: lambda diag(J'J)
+            for j in range(p.n_points):
+                d = np.sqrt(damping * np.maximum(diag_points[j], 1e-12))
+                graph.add(gtsam.JacobianFactor(point_key(j), np.diag(d), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))
+            for i, d_i in enumerate(diag_images):
+                if len(d_i):
+                    d = np.sqrt(damping * np.maximum(d_i, 1e-12))
+                    graph.add(gtsam.JacobianFactor(image_key(i), np.diag(d), np.zeros(len(d)), gtsam.noiseModel.Unit.Create(len(d))))
+        return graph, cost
+
+
+def _vector_values(points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> gtsam.VectorValues:
+    values = gtsam.VectorValues()
+    for j, x in enumerate(points):
+        values.insert(point_key(j), x)
+    for i, p_i in enumerate(parameters):
+        if len(p_i):
+            values.insert(image_key(i), p_i)
+    return values
+
+
+def solve_bundle(
+    problem: BundleProblem, max_iterations: int = 50, relative_tolerance: float = 1e-10, initial_damping: float = 1e-4
+) -> BundleSolution:
+    """Levenberg-Marquardt on vectorised linearisations solved by GTSAM's elimination (module docstring).
+
+    Raises
+    ------
+    ConvergenceError
+        When the iteration produces non-finite values.
+    """
+    lin = _Linearizer(problem)
+    points = problem.initial_points.copy()
+    parameters = [np.zeros(img.n_parameters) for img in problem.images]
+    cost = lin.cost(points, parameters)
+    damping, iterations, converged, reason = initial_damping, 0, False, ""
+    while iterations < max_iterations:
+        iterations += 1
+        graph, _ = lin.graph(points, parameters, damping)
+        delta = graph.optimize()
+        new_points = points + np.array([delta.at(point_key(j)) for j in range(problem.n_points)])
+        new_parameters = [p_i + delta.at(image_key(i)) if len(p_i) else p_i for i, p_i in enumerate(parameters)]
+        if not np.all(np.isfinite(new_points)):
+            raise ConvergenceError(f"bundle adjustment diverged at iteration {iterations}")
+        new_cost = lin.cost(new_points, new_parameters)
+        if new_cost <= cost * (1 + 1e-12):
+            decrease = (cost - new_cost) / max(cost, np.finfo(float).tiny)
+            points, parameters, cost = new_points, new_parameters, new_cost
+            damping = max(damping / 10.0, 1e-12)
+            if decrease < relative_tolerance:
+                converged, reason = True, f"relative cost decrease {decrease:.1e} < {relative_tolerance:.0e}"
+                break
+        else:
+            damping *= 10.0
+            if damping > 1e12:
+                reason = "no damped step decreases the cost"
+                break
+    else:
+        reason = f"maximum of {max_iterations} iterations reached"
+    graph, cost = lin.graph(points, parameters)
+    marginals = gtsam.Marginals(graph, _vector_values(np.zeros_like(points), [np.zeros_like(p) for p in parameters]))
+    return BundleSolution(problem, points, parameters, iterations, converged, reason, cost, marginals)
+
+
+def build_graph(
+    problem: BundleProblem,
+    point_keys: Sequence[int] | None = None,
+    image_keys: Sequence[int] | None = None,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The problem as ordinary GTSAM nonlinear factors with the caller's keys (default g_j, p_i).
+
+    One explicit-parameter factor per observation (noise C_m), one parameter prior per image
+    with a prior, one ``PriorFactorPoint3`` per control point; Values at the initial guesses.
+    """
+    pk = [point_key(j) for j in range(problem.n_points)] if point_keys is None else list(point_keys)
+    ik = [image_key(i) for i in range(len(problem.images))] if image_keys is None else list(image_keys)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for j, x in enumerate(problem.initial_points):
+        values.insertPoint3(pk[j], x)
+    for i, img in enumerate(problem.images):
+        if img.n_parameters:
+            values.insert(ik[i], np.zeros(img.n_parameters))
+            if np.any(img.parameter_covariance):
+                graph.add(sensor_parameter_prior(img, ik[i]))
+    for row in range(problem.n_observations):
+        i, j = int(problem.image_index[row]), int(problem.point_index[row])
+        obs = ImageObservation(problem.images[i], problem.measurements[row], problem.measurement_covariances[row])
+        graph.add(explicit_projection_factor(obs, problem.frame, pk[j], ik[i]))
+    for j, (mean, cov) in problem.control.items():
+        graph.add(gtsam.PriorFactorPoint3(pk[j], mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
+    return graph, values
+
+
+def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, relinearize_threshold: float = 0.01) -> tuple[NDArray[np.float64], gtsam.ISAM2]:
+    """ISAM2, adding the images one at a time (`order`, default 0..n-1).
+
+    A tie point enters the graph with its second view (one view leaves it undetermined); a
+    control point enters with its first. Returns the final ENU points and the ISAM2 object (for
+    ``marginalCovariance`` and further updates).
+    """
+    order = np.arange(len(problem.images)) if order is None else np.asarray(order, dtype=int)
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = 1
+    isam = gtsam.ISAM2(params)
+    entered = np.zeros(problem.n_points, dtype=bool)
+    pending: dict[int, list[int]] = {}
+    for i in order:
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        img = problem.images[i]
+        if img.n_parameters:
+            values.insert(image_key(int(i)), np.zeros(img.n_parameters))
+            if np.any(img.parameter_covariance):
+                graph.add(sensor_parameter_prior(img, image_key(int(i))))
+        for row in np.flatnonzero(problem.image_index == i):
+            j = int(problem.point_index[row])
+            pending.setdefault(j, []).append(int(row))
+            ready = entered[j] or j in problem.control or len({int(problem.image_index[r]) for r in pending[j]}) >= 2
+            if not ready:
+                continue
+            if not entered[j]:
+                values.insertPoint3(point_key(j), problem.initial_points[j])
+                if j in problem.control:
+                    mean, cov = problem.control[j]
+                    graph.add(gtsam.PriorFactorPoint3(point_key(j), mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
+                entered[j] = True
+            for r in pending.pop(j):
+                k = int(problem.image_index[r])
+                obs = ImageObservation(problem.images[k], problem.measurements[r], problem.measurement_covariances[r])
+                graph.add(explicit_projection_factor(obs, problem.frame, point_key(j), image_key(k)))
+        isam.update(graph, values)
+    for _ in range(3):
+        isam.update()
+    estimate = isam.calculateEstimate()
+    points = np.array([estimate.atPoint3(point_key(j)) if entered[j] else problem.initial_points[j] for j in range(problem.n_points)])
+    return points, isam

@@ -1,0 +1,85 @@
+"""A bundle-adjustment testbed of RPC images, for tests and the scale benchmark.
+
+Images are RPCs fitted (:func:`~gtsam_mig.sensors.rpc_fit.fit_rpc`, ~0.005 px) to the physical
+WorldView-1-like models of :mod:`gtsam_mig.synthetic` (ten base geometries, each perturbed), with
+RPC00B accuracies ERR_BIAS / ERR_RAND. Each image gets a true image-space bias drawn from its
+ERR_BIAS prior; tie points are scattered over +/- 2 km around 36 N 117.5 W 1700 m; each image sees
+each point with a given probability; measurements are the biased projections plus ERR_RAND and
+matching noise; a few points are control points with 0.1 m priors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.bundle import BundleProblem
+from gtsam_mig.frames import GEODETIC, LocalFrame
+from gtsam_mig.sensors.pushbroom import PushbroomModel
+from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+from gtsam_mig.sensors.rpc_fit import fit_rpc
+from gtsam_mig.synthetic import PERTURBATION_SIGMAS, TRUTH_LATLONH, _geometries
+
+#: The fitting box of the RPCs: +/- 0.03 deg longitude, +/- 0.025 deg latitude, 1500..1900 m.
+BOX = ((TRUTH_LATLONH[1] - 0.03, TRUTH_LATLONH[1] + 0.03), (TRUTH_LATLONH[0] - 0.025, TRUTH_LATLONH[0] + 0.025), (1500.0, 1900.0))
+
+
+@dataclass(frozen=True)
+class BundleTruth:
+    """What the testbed knows and the adjustment must find."""
+
+    points: NDArray[np.float64]         # (P, 3) ENU
+    biases: NDArray[np.float64]         # (N, 2) true image-space biases, pixels
+    rpc_fit_error: float                # worst RPC fit error over all images, pixels
+
+
+def rpc_images(n_images: int, seed: int = 0, err_bias: float = 2.0, err_rand: float = 0.2) -> tuple[list[BiasedRPCModel], float]:
+    """n RPC images fitted to perturbed synthetic WorldView-1 geometries, and the worst fit error."""
+    rng = np.random.default_rng([seed, 1])
+    geometries = _geometries()
+    images, worst = [], 0.0
+    for i in range(n_images):
+        truth = rng.normal(0.0, PERTURBATION_SIGMAS) * (0.0 if i < len(geometries) else 1.0)
+        physical = PushbroomModel(geometries[i % len(geometries)], truth)
+        fit = fit_rpc(physical, *BOX, grid=9, layers=4, err_bias=err_bias, err_rand=err_rand)
+        worst = max(worst, fit.max_error)
+        images.append(BiasedRPCModel(RPCModel(fit.coefficients, validity="ignore", name=f"image{i:03d}")))
+    return images, worst
+
+
+def rpc_bundle_testbed(
+    n_images: int = 10,
+    n_points: int = 100,
+    visibility: float = 0.6,
+    n_control: int = 4,
+    seed: int = 0,
+    matching_sigma: float = 0.1,
+    initial_error: float = 3.0,
+) -> tuple[BundleProblem, BundleTruth]:
+    """The problem and its truth (module docstring)."""
+    images, worst = rpc_images(n_images, seed)
+    rng = np.random.default_rng([seed, 2])
+    lat, lon, h = TRUTH_LATLONH
+    frame = LocalFrame.at([lon, lat, h], GEODETIC)
+    points = np.column_stack([rng.uniform(-2000, 2000, (n_points, 2)), rng.uniform(-60, 60, n_points)])
+    biases = np.array([rng.multivariate_normal(np.zeros(2), img.parameter_covariance) for img in images])
+    seen = rng.random((n_images, n_points)) < visibility
+    for j in np.flatnonzero(seen.sum(axis=0) < 2):  # every tie point gets two views
+        seen[rng.choice(n_images, 2, replace=False), j] = True
+    image_index, point_index = np.nonzero(seen)
+    geodetic = frame.to_crs(points, GEODETIC)
+    measurements = np.empty((len(image_index), 2))
+    covariances = np.empty((len(image_index), 2, 2))
+    for i, img in enumerate(images):
+        rows = np.flatnonzero(image_index == i)
+        cov = img.random_covariance + matching_sigma**2 * np.eye(2)
+        noise = rng.multivariate_normal(np.zeros(2), cov, size=len(rows))
+        measurements[rows] = img.rpc.ground_to_image(geodetic[point_index[rows]]) + biases[i] + noise
+        covariances[rows] = cov
+    control = {j: (points[j] + rng.normal(0, 0.1, 3), 0.01 * np.eye(3)) for j in range(n_control)}
+    initial = points + rng.normal(0.0, initial_error, points.shape)
+    problem = BundleProblem(images, frame, image_index, point_index, measurements, covariances, initial, control)
+    return problem, BundleTruth(points, biases, worst)
