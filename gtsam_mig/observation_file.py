@@ -32,6 +32,13 @@ Other sensor types:
   ``"parameter_covariance"`` (default: the file's own EPH/ATT covariance), ``"corrections"``
   (``{"aberration": true, "light_time": true, "refraction": true}``).
 
+* ``{"type": "rpc", "path": "image_rpc.xml"}``: an RPC00B in any format
+  :func:`~gtsam_mig.sensors.rpc_readers.read_rpc` reads, with image-space bias parameters whose
+  prior is the file's ERR_BIAS (:class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`); optional
+  ``"affine"``, ``"assumed_bias_m"`` and ``"assumed_rand_m"`` (used only where the file's values
+  are unknown), ``"parameters"``. Without a ``"measurement_covariance"`` the measurement gets the
+  file's ERR_RAND in pixels.
+
 Sensor types are registered in :data:`SENSOR_READERS`; relative paths inside a sensor entry are
 resolved against the document's folder.
 """
@@ -98,8 +105,20 @@ def _digitalglobe_isd(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel
     )
 
 
+def _rpc(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
+    from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+    from gtsam_mig.sensors.rpc_readers import read_rpc
+
+    path = Path(spec["path"])
+    rpc = read_rpc(path if path.is_absolute() else base / path).model
+    return BiasedRPCModel(
+        rpc, affine=bool(spec.get("affine", False)), assumed_bias_m=spec.get("assumed_bias_m"),
+        assumed_rand_m=spec.get("assumed_rand_m"), parameters=spec.get("parameters"),
+    )
+
+
 #: Builders of sensor models from their JSON entry, by ``"type"``.
-SENSOR_READERS: dict[str, SensorReader] = {"linearized": _linearized, "digitalglobe_isd": _digitalglobe_isd}
+SENSOR_READERS: dict[str, SensorReader] = {"linearized": _linearized, "digitalglobe_isd": _digitalglobe_isd, "rpc": _rpc}
 
 
 @dataclass(frozen=True)
@@ -160,10 +179,12 @@ def _observation(entry: Any, index: int, base: Path, crs: CRS) -> ImageObservati
             raise FileFormatError(
                 f"image {name}: unknown sensor type {spec.get('type')!r} (known: {sorted(SENSOR_READERS)})"
             )
+        sensor = reader(spec, base, crs)
+        default = getattr(sensor, "random_covariance", np.zeros((2, 2)))  # RPC: ERR_RAND in pixels
         return ImageObservation(
-            sensor=reader(spec, base, crs),
+            sensor=sensor,
             measurement=entry["measurement"],
-            measurement_covariance=entry.get("measurement_covariance", np.zeros((2, 2))),
+            measurement_covariance=entry.get("measurement_covariance", default),
             image_id=name,
         )
     except FileFormatError:

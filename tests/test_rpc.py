@@ -175,3 +175,37 @@ def test_malformed_rpc_files(tmp_path, content, message):
     path.write_text(content)
     with pytest.raises(FileFormatError, match=message):
         read_rpc(path)
+
+
+def test_mig_on_the_pleiades_triplet_folded_and_explicit(tmp_path, capsys):
+    """MIG on three real RPCs with assumed accuracies: both factor forms, and `locate` on JSON."""
+    import json
+
+    from gtsam_mig.cli import main
+    from gtsam_mig.mig import geoposition
+
+    with pytest.warns(AssumedAccuracyWarning):
+        models = [BiasedRPCModel(read_rpc(datasets.data_path(f)).model, assumed_bias_m=4.0, assumed_rand_m=0.3)
+                  for f in datasets.PLEIADES_TRIPLET]
+    truth = np.array([5.4429, 43.2617, 100.0])
+    observations = [rpc_observation(m, m.ground_to_image(truth), pixel_sigma=0.2) for m in models]
+    folded = geoposition(observations)
+    explicit = geoposition(observations, factor="explicit")
+    np.testing.assert_allclose(folded.point, truth, atol=1e-7)
+    np.testing.assert_allclose(explicit.covariance_enu, folded.covariance_enu, rtol=1e-6)
+    assert folded.sigmas_enu[2] > 3 * folded.sigmas_enu[0]  # a narrow along-track triplet: height is weak
+    document = {
+        "format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979",
+        "images": [
+            {"id": f"v{k}", "measurement": obs.measurement.tolist(),
+             "sensor": {"type": "rpc", "path": str(datasets.data_path(f)), "assumed_bias_m": 4.0, "assumed_rand_m": 0.3}}
+            for k, (f, obs) in enumerate(zip(datasets.PLEIADES_TRIPLET, observations))
+        ],
+    }
+    path = tmp_path / "triplet.json"
+    path.write_text(json.dumps(document))
+    with pytest.warns(AssumedAccuracyWarning):
+        assert main(["locate", str(path), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(result["point"], truth, atol=1e-7)
+    assert result["n_images"] == 3
