@@ -13,6 +13,7 @@ import argparse
 import time
 
 import numpy as np
+from timing import best_time
 
 from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
 from gtsam_mig.landsat.mss import MSSGeometry
@@ -28,10 +29,8 @@ def numpy_solve(mu: np.ndarray, dx: np.ndarray, sigmas: np.ndarray) -> tuple[np.
 
 
 def per_call(function, repeats: int = 300) -> float:
-    start = time.perf_counter()
-    for _ in range(repeats):
-        function()
-    return (time.perf_counter() - start) / repeats
+    """Mean seconds per call over `repeats` calls (best of three such batches)."""
+    return best_time(lambda: [function() for _ in range(repeats)])[0] / repeats
 
 
 def main() -> None:

@@ -13,10 +13,9 @@ All start at the same point and share the same vectorised sensor evaluation
 from __future__ import annotations
 
 import argparse
-import time
-from collections.abc import Callable
 
 import numpy as np
+from timing import best_time
 
 from gtsam_mig import datasets
 from gtsam_mig.frames import LocalFrame
@@ -43,15 +42,6 @@ def numpy_mig(bundle: ObservationSet, frame: LocalFrame, tolerance: float = 1e-6
     return frame.to_crs(x, bundle.crs_list[0]), covariance, refvar
 
 
-def best_time(function: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
@@ -63,9 +53,9 @@ def main() -> None:
         start = RayBundle.from_observations(bundle).closest_point()
         frame = LocalFrame.at(start, testbed.crs)
         point, _, _ = numpy_mig(bundle, frame)
-        t_numpy = best_time(lambda: numpy_mig(bundle, frame), args.repeats)
-        t_batched = best_time(lambda: geoposition(bundle, start, factor="batched"), args.repeats)
-        t_single = best_time(lambda: geoposition(bundle, start, factor="per_image"), max(1, args.repeats // 3))
+        t_numpy, _ = best_time(lambda: numpy_mig(bundle, frame), args.repeats)
+        t_batched, _ = best_time(lambda: geoposition(bundle, start, factor="batched"), args.repeats)
+        t_single, _ = best_time(lambda: geoposition(bundle, start, factor="per_image"), max(1, args.repeats // 3))
         agree = max(
             np.abs(geoposition(bundle, start, factor=form).point - point).max() for form in ("batched", "per_image")
         )

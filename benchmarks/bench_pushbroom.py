@@ -6,9 +6,8 @@ time, and MIG with n = 10, 100, 1000 synthetic physical models against the linea
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
+from timing import best_time
 
 from gtsam_mig import datasets
 from gtsam_mig.mig import geoposition
@@ -16,15 +15,6 @@ from gtsam_mig.observations import ObservationSet
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.pushbroom import _image_to_ground
 from gtsam_mig.synthetic import SyntheticTestbed, balanced_indices
-
-
-def best(function, repeats: int = 3) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main() -> None:
@@ -35,10 +25,10 @@ def main() -> None:
     pixels = np.column_stack([rng.uniform(0, g.camera.n_samples - 1, 200), rng.uniform(0, g.n_lines - 1, 200)])
     ground = _image_to_ground(g, pixels, 83.0, np.zeros((200, 18)))
 
-    t_vec = best(lambda: model.ground_to_image(ground)) / 200
-    t_one = best(lambda: [model.ground_to_image(p) for p in ground[:40]]) / 40
-    p_vec = best(lambda: model.project(ground)) / 200
-    p_one = best(lambda: [model.project(p[None, :]) for p in ground[:40]]) / 40
+    t_vec = best_time(lambda: model.ground_to_image(ground))[0] / 200
+    t_one = best_time(lambda: [model.ground_to_image(p) for p in ground[:40]])[0] / 40
+    p_vec = best_time(lambda: model.project(ground))[0] / 200
+    p_one = best_time(lambda: [model.project(p[None, :]) for p in ground[:40]])[0] / 40
     print("WorldView-1 physical model, per ground point (us):")
     print(f"{'':>22} {'vectorised':>11} {'one at a time':>14} {'ratio':>6}")
     print(f"{'ground-to-image':>22} {1e6 * t_vec:11.1f} {1e6 * t_one:14.1f} {t_one / t_vec:6.1f}")
@@ -50,8 +40,8 @@ def main() -> None:
     print("\nMIG wall time (s): synthetic physical models vs the linearized reference testbed")
     print(f"{'n':>5} {'physical':>9} {'linearized':>11} {'ratio':>7}")
     for n in (10, 100, 1000):
-        t_phys = best(lambda: geoposition(physical.subset(balanced_indices(n))), 1)
-        t_lin = best(lambda: geoposition(reference.subset(datasets.balanced_subset(n))), 3)
+        t_phys, _ = best_time(lambda: geoposition(physical.subset(balanced_indices(n))), 1)
+        t_lin, _ = best_time(lambda: geoposition(reference.subset(datasets.balanced_subset(n))), 3)
         print(f"{n:>5} {t_phys:9.3f} {t_lin:11.4f} {t_phys / t_lin:7.0f}")
 
 

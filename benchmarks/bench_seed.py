@@ -8,9 +8,8 @@ For n = 10, 100, 1000 testbed images: the default (Hourglass seed) and a start 8
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
+from timing import best_time
 
 from gtsam_mig import datasets
 from gtsam_mig.hourglass import hourglass_observations
@@ -20,24 +19,15 @@ from gtsam_mig.observations import ObservationSet
 OFFSET = np.array([800.0, -600.0, 0.0])  # 1 km
 
 
-def best(function, repeats: int = 5) -> tuple[float, object]:
-    times, out = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = function()
-        times.append(time.perf_counter() - start)
-    return min(times), out
-
-
 def main() -> None:
     testbed = datasets.reference_testbed()
     print(f"{'n':>5} {'start':>10} {'iterations':>10} {'solve ms':>9} {'ratio':>6} {'seeding ms':>11}  converged in 1 iteration")
     for n in (10, 100, 1000):
         bundle = ObservationSet(testbed.observations(datasets.balanced_subset(n)))
-        t_glass, glass = best(lambda: hourglass_observations(bundle))
+        t_glass, glass = best_time(lambda: hourglass_observations(bundle))
         seed = glass.point
-        t_seed, seeded = best(lambda: geoposition(bundle, seed))
-        t_far, far = best(lambda: geoposition(bundle, seed + OFFSET))
+        t_seed, seeded = best_time(lambda: geoposition(bundle, seed))
+        t_far, far = best_time(lambda: geoposition(bundle, seed + OFFSET))
         one_seed = geoposition(bundle, seed, max_iterations=1).converged
         one_far = geoposition(bundle, seed + OFFSET, max_iterations=1).converged
         print(f"{n:>5} {'hourglass':>10} {seeded.iterations:>10} {1e3 * t_seed:9.2f} {1.0:6.2f} {1e3 * t_glass:11.2f}  {one_seed}")
