@@ -21,7 +21,7 @@ FILES = {
     "rpc_IKONOS.txt": "rpc_text", "rpc_PLANET_L1A.txt": "rpc_text", "rpc_PLANET_L1B.txt": "rpc_text",
     "20191015_073816_ssc1d3_0011_basic_l1a_panchromatic_dn_RPC.TXT": "rpc_text",
     "rpc_PLEIADES.xml": "dimap", "rpc_SPOT6.xml": "dimap", "rpc_WV2.xml": "digitalglobe_isd",
-    "rpc_unsupported.xml": "gdal_vrt", "JAX_068_001_RGB.json": "json",
+    "rpc_unsupported.xml": "gdal_vrt", "JAX_068_001_RGB.json": "json", "enmap_l1b_metadata.xml.xz": "enmap",
 }
 
 
@@ -42,6 +42,18 @@ def test_digitalglobe_corners(path):
     rpc = read_rpc(path)
     image, ground = rpc.corners
     np.testing.assert_allclose(rpc.model.ground_to_image(ground), image, atol=0.15)
+
+
+def test_enmap_corners():
+    """EnMAP's scene corners (no heights given: at the RPC's mean height) land on the corner pixels
+    of the VNIR band to about a pixel of 30 m; a SWIR band sits 20 lines away (another detector)."""
+    vnir = read_rpc(DATA / "enmap_l1b_metadata.xml.xz", band=1)
+    image, ground = vnir.corners
+    np.testing.assert_allclose(vnir.model.ground_to_image(ground), image, atol=1.5)
+    swir = read_rpc(DATA / "enmap_l1b_metadata.xml.xz", band=200)
+    assert np.mean(swir.model.ground_to_image(ground)[:, 1] - image[:, 1]) == pytest.approx(-20.0, abs=1.5)
+    with pytest.raises(FileFormatError, match="band 999"):
+        read_rpc(DATA / "enmap_l1b_metadata.xml.xz", band=999)
 
 
 def _dimap_direct(path: Path, col: float, row: float, height: float) -> np.ndarray:

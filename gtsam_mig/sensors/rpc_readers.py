@@ -13,7 +13,12 @@
   the image's accuracy as unknown;
 * GDAL VRT with an ``RPC`` metadata domain (``<MDI key="LINE_NUM_COEFF">`` 20 values);
 * JSON with an ``"rpc"`` object of ``row_*``/``col_*``/``lat_*``/``lon_*``/``alt_*`` fields
-  (the DFC2019 / Sat-NeRF crops).
+  (the DFC2019 / Sat-NeRF crops);
+* DLR EnMAP metadata (``<level_X>``): one RPC per spectral band (``ROW_NUM_01`` ... under
+  ``specific/.../RPC/bandID``), chosen by ``band`` (default 1), with the scene's corner
+  coordinates from ``base/spatialCoverage``.
+
+Files ending in ``.xz`` are decompressed on the fly.
 
 Every reader returns an :class:`RPCFile`, with the image corners on the ground when the file
 states them (used by the tests to check normalisation and coefficient order).
@@ -22,6 +27,7 @@ states them (used by the tests to check normalisation and coefficient order).
 from __future__ import annotations
 
 import json
+import lzma
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -45,7 +51,7 @@ class RPCFile:
     ----------
     model : RPCModel
     format : str
-        "digitalglobe_isd", "rpc_text", "dimap", "gdal_vrt" or "json".
+        "digitalglobe_isd", "rpc_text", "dimap", "gdal_vrt", "json" or "enmap".
     image_size : (columns, rows) or None
     corners : (4, 2) image points and (4, 3) lon, lat, h, or None
         Image corners and where the file says they are on the ground.
@@ -212,8 +218,35 @@ def _read_json(path: Path, text: str) -> RPCFile:
     return RPCFile(RPCModel(_coefficients(values, path, None, None), name=path.name), "json", size, None, str(path))
 
 
-def read_rpc(path: str | Path) -> RPCFile:
+def _read_enmap(path: Path, root: ET.Element, band: int) -> RPCFile:
+    entry = next((b for b in root.iter("bandID") if b.get("number") == str(band) and b.find("ROW_NUM_01") is not None), None)
+    if entry is None:
+        raise FileFormatError(f"EnMAP metadata without an RPC for band {band}", path)
+    names = {"LINE_OFF": "ROW_OFF", "SAMP_OFF": "COL_OFF", "LINE_SCALE": "ROW_SCALE", "SAMP_SCALE": "COL_SCALE"}
+    values: dict[str, object] = {key: entry.findtext(names.get(key, key)) for key in _KEYS}
+    for name, tag in zip(_POLYNOMIALS, ("ROW_NUM", "ROW_DEN", "COL_NUM", "COL_DEN")):
+        values[name] = [entry.findtext(f"{tag}_{k:02d}") for k in range(1, 21)]
+    coefficients = _coefficients(values, path, None, None)
+    corners = None
+    polygon = root.find("base/spatialCoverage/boundingPolygon")
+    if polygon is not None:
+        where = {p.findtext("frame"): (float(p.findtext("longitude")), float(p.findtext("latitude"))) for p in polygon.iter("point")}  # type: ignore[arg-type]
+        if {"upper_left", "upper_right", "lower_right", "lower_left"} <= set(where):
+            # the scene is 2 COL_OFF x 2 ROW_OFF pixels; its corners are the corner pixels' centres
+            w, h = 2 * coefficients.samp_offset - 1, 2 * coefficients.line_offset - 1
+            image = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
+            ground = np.array([[*where[c], coefficients.height_offset] for c in ("upper_left", "upper_right", "lower_right", "lower_left")])
+            corners = (image, ground)
+    return RPCFile(RPCModel(coefficients, name=f"{path.name} band {band}"), "enmap", None, corners, str(path))
+
+
+def read_rpc(path: str | Path, band: int = 1) -> RPCFile:
     """Read an RPC00B model from any of the supported formats (module docstring).
+
+    Parameters
+    ----------
+    band : int
+        The spectral band, for formats with one RPC per band (EnMAP).
 
     Raises
     ------
@@ -222,8 +255,12 @@ def read_rpc(path: str | Path) -> RPCFile:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
+        if path.suffix == ".xz":
+            with lzma.open(path, "rt", encoding="utf-8", errors="replace") as handle:
+                text = handle.read()
+        else:
+            text = path.read_text(encoding="utf-8", errors="replace")
+    except (OSError, lzma.LZMAError) as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
     stripped = text.lstrip()
     if stripped.startswith("{"):
@@ -234,6 +271,8 @@ def read_rpc(path: str | Path) -> RPCFile:
         except ET.ParseError as exc:
             raise FileFormatError(f"malformed or truncated XML: {exc}", path, exc.position[0]) from exc
         tag = root.tag.split("}")[-1]
+        if tag == "level_X":
+            return _read_enmap(path, root, band)
         readers = {"isd": _read_isd, "Dimap_Document": _read_dimap, "VRTDataset": _read_vrt}
         if tag not in readers:
             raise FileFormatError(f"unknown RPC XML format <{tag}>", path)
