@@ -126,11 +126,6 @@ class RayLinearization:
         """L_i^-1 B_i, (n, 2, 3)."""
         return self.whitener @ self.ground_partials
 
-    @property
-    def weights(self) -> NDArray[np.float64]:
-        """W_i (n, 2, 2)."""
-        return np.transpose(self.whitener, (0, 2, 1)) @ self.whitener
-
     @cached_property
     def normal_terms(self) -> NDArray[np.float64]:
         """B_i' W_i B_i, (n, 3, 3): image i's term of the normal matrix (eq 7)."""

@@ -16,7 +16,6 @@ from gtsam_mig.sensors.pushbroom import (
     Attitude,
     Corrections,
     Ephemeris,
-    PushbroomModel,
     refraction_displacement,
 )
 
