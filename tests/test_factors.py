@@ -128,3 +128,37 @@ def test_jacobian_shape_guard():
         checked_jacobian(np.zeros((2, 3)), 4, 3, "test")
     with pytest.raises(ShapeError, match="NaN"):
         checked_jacobian(np.full((2, 3), np.nan), 2, 3, "test")
+
+
+@pytest.fixture(scope="module")
+def worldview():
+    from gtsam_mig import datasets
+    from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
+
+    image = read_digitalglobe_isd(datasets.data_path(datasets.WORLDVIEW1_FILES[0]))
+    model = image.model().with_parameters(np.zeros(18), np.diag(np.repeat([1.0, 0.1, 0.01, 5e-6, 0.5e-6, 0.05e-6], 3) ** 2))
+    ground = model.image_to_ground([15000.0, 11000.0], 80.0)
+    from gtsam_mig.observations import ImageObservation
+
+    observation = ImageObservation(model, model.ground_to_image(ground) + [0.7, -0.4], 0.25 * np.eye(2))
+    return observation, LocalFrame(ground)
+
+
+def test_explicit_factor_jacobians_on_the_physical_model(worldview):
+    """Both blocks of form (b) on the WorldView-1 pushbroom model, per-component steps for the
+    18 parameters of mixed units."""
+    from gtsam_mig.sensors.pushbroom import PARAMETER_STEPS
+
+    observation, frame = worldview
+    factor = explicit_projection_factor(observation, frame, G, parameter_key(1))
+    p = np.repeat([0.5, 0.05, 0.005, 2e-6, 2e-7, 2e-8], 3)
+    values = _values([0.4, -0.3, 0.2], [(parameter_key(1), p)])
+    assert_factor_jacobians(factor, values, {G: 0.3, parameter_key(1): 0.3 * PARAMETER_STEPS}, rtol=1e-5, atol=1e-6)
+
+
+def test_folded_factor_on_the_physical_model_holds_w_within_a_linearisation(worldview):
+    """Form (a) differentiates g with W held fixed (the paper's iteration); on the physical model
+    W changes with X, but so little that the full derivative differs by < 1e-5."""
+    observation, frame = worldview
+    factor = projection_factor(observation, frame, G)
+    assert_factor_jacobians(factor, _values([0.4, -0.3, 0.2]), GROUND_STEP | {G: 0.3}, rtol=1e-5, atol=1e-5)
