@@ -281,8 +281,9 @@ def _iterate(
 
     Each Delta solves the normal equations (eq 4) by GTSAM's elimination of the linearised graph;
     a step that would increase the error is halved (damped Gauss-Newton), which keeps far
-    starts safe. Stopping on |Delta| itself, rather than on a stalled error decrease as GTSAM's
-    optimizers do, saves the extra iteration those spend confirming convergence.
+    starts safe. Stopping on Delta itself (in metres, or in standard deviations of the estimate)
+    rather than on a stalled error decrease, as GTSAM's optimizers do, saves the extra
+    iteration those spend confirming convergence.
     """
     error = graph.error(state.values)
     while state.iterations < max_iterations:
