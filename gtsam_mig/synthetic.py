@@ -39,6 +39,7 @@ from gtsam_mig.sensors.pushbroom import (
     LinearArrayCamera,
     PushbroomGeometry,
     PushbroomModel,
+    rotate_z,
 )
 
 #: Ground truth of the paper's testbed: latitude, longitude (deg), ellipsoidal height (m).
@@ -63,11 +64,6 @@ N_PER_BASE = 100
 def _truth_ecef() -> NDArray[np.float64]:
     lat, lon, h = TRUTH_LATLONH
     return transform(np.array([lon, lat, h]), GEODETIC, ECEF)
-
-
-def _rotate_z(angle: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    return np.column_stack([c[:, 0] * v[:, 0] - s[:, 0] * v[:, 1], s[:, 0] * v[:, 0] + c[:, 0] * v[:, 1], v[:, 2]])
 
 
 def base_geometry(cross_deg: float, in_track_deg: float, name: str) -> PushbroomGeometry:
@@ -107,8 +103,8 @@ def base_geometry(cross_deg: float, in_track_deg: float, name: str) -> Pushbroom
     angle = motion * times
     inertial = radius * (np.cos(angle)[:, None] * abeam + np.sin(angle)[:, None] * along)
     inertial_v = radius * motion * (-np.sin(angle)[:, None] * abeam + np.cos(angle)[:, None] * along)
-    position = _rotate_z(-EARTH_ROTATION * times, inertial)
-    velocity = _rotate_z(-EARTH_ROTATION * times, inertial_v) - EARTH_ROTATION * np.column_stack(
+    position = rotate_z(-EARTH_ROTATION * times, inertial)
+    velocity = rotate_z(-EARTH_ROTATION * times, inertial_v) - EARTH_ROTATION * np.column_stack(
         [-position[:, 1], position[:, 0], np.zeros(len(times))]
     )
     # attitude: the boresight tracks a ground line through the truth point at one pixel per line

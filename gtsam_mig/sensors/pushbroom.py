@@ -260,7 +260,7 @@ def _surface(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
     return _ellipsoid_normal(points), transform(points, ECEF, GEODETIC)[:, 2]
 
 
-def _rotate_z(angle: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+def rotate_z(angle: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rotate vectors v (m, 3) about the z axis by angles (m,): the Earth's turn during light time."""
     c, s = np.cos(angle), np.sin(angle)
     return np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]])
@@ -368,7 +368,7 @@ class PushbroomGeometry:
             target = ground + refraction_displacement(zenith, height)[:, None] * away
         if self.corrections.light_time:
             delay = np.linalg.norm(target - position, axis=1) / SPEED_OF_LIGHT
-            target = _rotate_z(-EARTH_ROTATION * delay, target)
+            target = rotate_z(-EARTH_ROTATION * delay, target)
         u = target - position
         u /= np.linalg.norm(u, axis=1, keepdims=True)
         if self.corrections.aberration:
