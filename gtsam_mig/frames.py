@@ -29,6 +29,10 @@ from gtsam_mig.validation import finite_array
 ECEF = CRS.from_epsg(4978)
 #: WGS84 geographic 3D: longitude, latitude (degrees), ellipsoidal height (m), always_xy order.
 GEODETIC = CRS.from_epsg(4979)
+#: The WGS84 ellipsoid's semi-axes (m) and first eccentricity squared, as pyproj defines them.
+WGS84_A: float = GEODETIC.ellipsoid.semi_major_metre
+WGS84_B: float = GEODETIC.ellipsoid.semi_minor_metre
+WGS84_E2 = 1.0 - (WGS84_B / WGS84_A) ** 2
 
 #: Step (m) of the central differences that give frame Jacobians. pyproj's round trips are
 #: good to ~1e-8 m, so the rounding error of the quotient is ~1e-9 relative; the truncation error

@@ -28,7 +28,7 @@ from scipy import optimize
 from scipy.spatial.transform import Rotation
 
 from gtsam_mig.errors import FileFormatError, InputError
-from gtsam_mig.frames import ECEF, GEODETIC, LocalFrame, transform
+from gtsam_mig.frames import ECEF, GEODETIC, WGS84_A, LocalFrame, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
 from gtsam_mig.sensors.pushbroom import (
     EARTH_ROTATION,
@@ -74,7 +74,7 @@ def base_geometry(cross_deg: float, in_track_deg: float, name: str) -> Pushbroom
     """
     truth = _truth_ecef()
     frame = LocalFrame(truth)
-    radius = 6378137.0 + ALTITUDE
+    radius = WGS84_A + ALTITUDE
     lat = np.radians(TRUTH_LATLONH[0])
     heading = np.pi + np.arcsin(np.cos(np.radians(INCLINATION_DEG)) / np.cos(lat))  # descending, SSW
     along_enu = np.array([np.sin(heading), np.cos(heading), 0.0])

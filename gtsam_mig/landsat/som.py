@@ -23,14 +23,12 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import Proj
 
 from gtsam_mig.errors import InputError
+from gtsam_mig.frames import WGS84_A, WGS84_E2
 from gtsam_mig.validation import finite_array
 
 WRS2_PATHS = 233
 WRS2_ROWS = 248
 EQUATOR_ROW = 60
-#: WGS84 semi-major axis and first eccentricity squared.
-WGS84_A = 6378137.0
-WGS84_E2 = 0.00669437999014
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from gtsam_mig.errors import ConvergenceError, InputError, OutsideImageError
-from gtsam_mig.frames import ECEF, GEODETIC, transform
+from gtsam_mig.frames import ECEF, GEODETIC, WGS84_A, WGS84_B, WGS84_E2, transform
 from gtsam_mig.sensors.base import Projection, SensorModel, SensorStack, StackProjection
 from gtsam_mig.validation import covariance_matrix, finite_array
 
@@ -69,9 +69,6 @@ EARTH_ROTATION = 7.2921150e-5  # rad/s (IERS)
 #: scale height (m) of the lower atmosphere.
 REFRACTIVITY = 2.77e-4
 SCALE_HEIGHT = 8400.0
-WGS84_A = 6378137.0
-WGS84_B = 6356752.314245179
-WGS84_E2 = 1.0 - (WGS84_B / WGS84_A) ** 2
 
 #: Line-time iteration: stop when the line step is below this (lines, ~50 nm on the ground; the
 #: focal-plane offset itself is computed to ~1e-9 pixel); at most MAX_ITERATIONS steps.
