@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
 from pyproj.enums import TransformDirection
 
-from gtsam_mig.errors import InputError, ShapeError
+from gtsam_mig.errors import InputError, OutsideImageError, ShapeError
 from gtsam_mig.validation import finite_array
 
 #: WGS84 geocentric (ECEF) X, Y, Z in metres.
@@ -215,3 +215,23 @@ class LocalFrame:
         """Propagate a 3x3 ENU covariance at `enu` into `crs`: J C J^T."""
         jacobian = self.jacobian_to_crs(enu, crs)
         return jacobian @ np.asarray(covariance_enu, dtype=float) @ jacobian.T
+
+
+def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float64], height: float) -> NDArray[np.float64]:
+    """First intersection of ECEF rays (origins and directions, (m, 3)) with the WGS84 ellipsoid
+    raised by `height` (an approximation of the surface at ellipsoidal height h: exact on the
+    axes, within centimetres over an image). The quadratic is solved in closed form because PROJ
+    has no ray intersection.
+
+    Raises
+    ------
+    OutsideImageError
+        When a ray misses the raised ellipsoid.
+    """
+    scale = np.array([1 / (WGS84_A + height), 1 / (WGS84_A + height), 1 / (WGS84_B + height)])
+    o, d = origin * scale, direction * scale
+    a, b, c = np.sum(d * d, axis=1), 2 * np.sum(o * d, axis=1), np.sum(o * o, axis=1) - 1
+    disc = b * b - 4 * a * c
+    if np.any(disc < 0):
+        raise OutsideImageError("the line of sight misses the Earth")
+    return origin + ((-b - np.sqrt(disc)) / (2 * a))[:, None] * direction

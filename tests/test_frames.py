@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 from pyproj import Proj
 
-from gtsam_mig.errors import InputError, NonFiniteError, ShapeError
+from gtsam_mig.errors import InputError, NonFiniteError, OutsideImageError, ShapeError
 from gtsam_mig.frames import (
     ECEF,
     GEODETIC,
     LocalFrame,
     as_3d_crs,
     crs_label,
+    intersect_ellipsoid,
     transform,
     utm_crs,
     utm_crs_for,
@@ -131,3 +132,17 @@ def test_point_and_jacobian_in_one_pass(frame):
     np.testing.assert_allclose(jacobian, frame.jacobian_to_crs(enu, UTM11), rtol=1e-12, atol=1e-12)
     with pytest.raises(ShapeError):
         frame.point_and_jacobian(np.zeros((2, 3)), UTM11)
+
+
+@pytest.mark.parametrize("height", [0.0, 1700.0])
+def test_intersect_ellipsoid_along_the_normal(height):
+    """Rays down the ellipsoid normal from 700 km hit the foot point at `height` (pyproj's geodetic)."""
+    lonlat = np.array([[-117.5, 36.0], [5.4, -43.0], [0.0, 89.0], [100.0, 0.0]])
+    ground = transform(np.column_stack([lonlat, np.full(4, height)]), GEODETIC, ECEF)
+    above = transform(np.column_stack([lonlat, np.full(4, height + 700e3)]), GEODETIC, ECEF)
+    hit = intersect_ellipsoid(above, ground - above, height)
+    geodetic = transform(hit, ECEF, GEODETIC)
+    np.testing.assert_allclose(geodetic[:, :2], lonlat, atol=1e-9)
+    np.testing.assert_allclose(geodetic[:, 2], height, atol=0.02 if height else 1e-6)
+    with pytest.raises(OutsideImageError, match="misses the Earth"):  # perpendicular to the radius
+        intersect_ellipsoid(above, np.cross(above, [0.0, 0.0, 1.0]), height)

@@ -106,5 +106,7 @@ def test_bad_scene_and_points(geometry):
         SceneFrame(5, 44, 249)
     with pytest.raises(OutsideImageError, match="outside"):
         geometry.time_and_angle([[120e3, 0.0]])
+    with pytest.raises(OutsideImageError, match="misses the Earth"):  # beyond the limb, ~64 deg
+        geometry.image([0.0], [np.radians(70.0)])
     with pytest.raises(InputError, match="unknown deviations"):
         geometry.partials([[0.0, 0.0]], ("P", "Q"))

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pyproj import Transformer
 
 from gtsam_mig.errors import ConvergenceError, InputError, OutsideImageError
+from gtsam_mig.frames import ECEF, GEODETIC, intersect_ellipsoid, transform
 from gtsam_mig.landsat.som import SceneFrame
 from gtsam_mig.validation import finite_array
 
@@ -34,11 +34,6 @@ UNITS = {"P": "urad", "R": "urad", "Y": "urad", "AT": "m", "CT": "m", "RAD": "m"
 #: Table 2: initial uncertainties (1 sigma) of the deviations (urad, m) and their rates (per s).
 TABLE2_DEVIATIONS = {"P": 350.0, "R": 350.0, "Y": 350.0, "AT": 550.0, "CT": 110.0, "RAD": 37.0}
 TABLE2_RATES = {"P": 0.81, "R": 0.81, "Y": 0.81, "AT": 0.16, "CT": 0.065, "RAD": 0.65}
-
-WGS84_A = 6378137.0
-WGS84_B = 6356752.314245179
-_GEODETIC_TO_ECEF = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
-_ECEF_TO_GEODETIC = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
 
 #: Central-difference steps: 10 urad (7 m on the ground) and 10 m. The SOM's round trip is good
 #: to ~5 mm, far below the 7 m displacement, and mu is linear to 1e-5 over the step.
@@ -134,16 +129,7 @@ class MSSGeometry:
         rotation = (delta[:, 0:1] * c + delta[:, 1:2] * a - delta[:, 2:3] * r) * 1e-6
         look = _rotate(look, rotation)
         origin = position + delta[:, 3:4] * a + delta[:, 4:5] * c + delta[:, 5:6] * r
-        # ray / ellipsoid: |D (o + s l)|^2 = 1 with D = diag(1/a, 1/a, 1/b)
-        scale = np.array([1 / WGS84_A, 1 / WGS84_A, 1 / WGS84_B])
-        o, l_ = origin * scale, look * scale
-        qa, qb, qc = np.sum(l_ * l_, axis=1), 2 * np.sum(o * l_, axis=1), np.sum(o * o, axis=1) - 1
-        disc = qb * qb - 4 * qa * qc
-        if np.any(disc < 0):
-            raise OutsideImageError("a look direction misses the Earth")
-        s = (-qb - np.sqrt(disc)) / (2 * qa)
-        ground = origin + s[:, None] * look
-        lon, lat, _ = _ECEF_TO_GEODETIC.transform(ground[:, 0], ground[:, 1], ground[:, 2])
+        lon, lat, _ = transform(intersect_ellipsoid(origin, look, 0.0), ECEF, GEODETIC).T
         return self.scene.to_local(lon, lat)
 
     def time_and_angle(self, points: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

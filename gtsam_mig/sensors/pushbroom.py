@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from gtsam_mig.errors import ConvergenceError, InputError, OutsideImageError
-from gtsam_mig.frames import ECEF, GEODETIC, WGS84_A, WGS84_B, WGS84_E2, transform
+from gtsam_mig.frames import ECEF, GEODETIC, WGS84_E2, intersect_ellipsoid, transform
 from gtsam_mig.sensors.base import Projection, SensorModel, SensorStack, StackProjection
 from gtsam_mig.validation import covariance_matrix, finite_array
 
@@ -465,18 +465,6 @@ class PushbroomGeometry:
         look = np.column_stack([xy, np.full(len(xy), self.camera.principal_distance)])
         look = np.einsum("mij,mj->mi", body, look)
         return position, look / np.linalg.norm(look, axis=1, keepdims=True)
-
-
-def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float64], height: float) -> NDArray[np.float64]:
-    """First intersection of rays with the ellipsoid raised by `height` (an approximation of the
-    surface at ellipsoidal height h: exact on the axes, within centimetres over an image)."""
-    scale = np.array([1 / (WGS84_A + height), 1 / (WGS84_A + height), 1 / (WGS84_B + height)])
-    o, d = origin * scale, direction * scale
-    a, b, c = np.sum(d * d, axis=1), 2 * np.sum(o * d, axis=1), np.sum(o * o, axis=1) - 1
-    disc = b * b - 4 * a * c
-    if np.any(disc < 0):
-        raise OutsideImageError("the line of sight misses the Earth")
-    return origin + ((-b - np.sqrt(disc)) / (2 * a))[:, None] * direction
 
 
 class PushbroomModel(SensorModel):
