@@ -226,7 +226,7 @@ def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float
     Raises
     ------
     OutsideImageError
-        When a ray misses the raised ellipsoid.
+        When a ray misses the raised ellipsoid, or meets it only behind its origin.
     """
     scale = np.array([1 / (WGS84_A + height), 1 / (WGS84_A + height), 1 / (WGS84_B + height)])
     o, d = origin * scale, direction * scale
@@ -234,4 +234,7 @@ def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float
     disc = b * b - 4 * a * c
     if np.any(disc < 0):
         raise OutsideImageError("the line of sight misses the Earth")
-    return origin + ((-b - np.sqrt(disc)) / (2 * a))[:, None] * direction
+    s = (-b - np.sqrt(disc)) / (2 * a)
+    if np.any(s < 0):  # the line meets the ellipsoid, the ray does not: it points away
+        raise OutsideImageError("the line of sight points away from the Earth")
+    return origin + s[:, None] * direction

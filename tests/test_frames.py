@@ -146,3 +146,5 @@ def test_intersect_ellipsoid_along_the_normal(height):
     np.testing.assert_allclose(geodetic[:, 2], height, atol=0.02 if height else 1e-6)
     with pytest.raises(OutsideImageError, match="misses the Earth"):  # perpendicular to the radius
         intersect_ellipsoid(above, np.cross(above, [0.0, 0.0, 1.0]), height)
+    with pytest.raises(OutsideImageError, match="points away"):
+        intersect_ellipsoid(above, above - ground, height)
