@@ -209,14 +209,17 @@ class _Linearizer:
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         return whitened, (None if b is None else self.whitener @ b), a
 
+    def prior_terms(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]):
+        """Whitened residuals of the parameter priors, as (image i, square root, residual), and of
+        the control points, as (point j, square root, residual): one definition for cost and graph."""
+        images = [(i, root, root @ p_i) for i, (root, p_i) in enumerate(zip(self.prior_roots, parameters)) if root.size]
+        control = [(j, root, root @ (points[j] - mean)) for j, root, mean in self.control]
+        return images, control
+
     def cost(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> float:
         whitened, _, _ = self.evaluate(points, parameters, partials=False)
-        total = float(np.sum(whitened**2))
-        for root, p_i in zip(self.prior_roots, parameters):
-            total += float(np.sum((root @ p_i) ** 2)) if root.size else 0.0
-        for j, root, mean in self.control:
-            total += float(np.sum((root @ (points[j] - mean)) ** 2))
-        return total
+        images, control = self.prior_terms(points, parameters)
+        return float(np.sum(whitened**2)) + sum(float(np.sum(r**2)) for _, _, r in images + control)
 
     def graph(self, points, parameters, damping: float = 0.0) -> tuple[gtsam.GaussianFactorGraph, float]:
         """The linearised problem as GTSAM factors (with Levenberg-Marquardt damping), and its cost."""
@@ -241,14 +244,14 @@ class _Linearizer:
                     graph.add(gtsam.JacobianFactor(pk, wb[row], ik, wa[r], -whitened[row], unit))
             if wa is not None:
                 diag_images[i] += np.sum(wa**2, axis=(0, 1))
-        for i, (root, p_i) in enumerate(zip(self.prior_roots, parameters)):
-            if root.size:
-                graph.add(gtsam.JacobianFactor(image_key(i), root, -root @ p_i, gtsam.noiseModel.Unit.Create(len(root))))
-                cost += float(np.sum((root @ p_i) ** 2))
-                diag_images[i] += np.sum(root**2, axis=0)
-        for j, root, mean in self.control:
-            graph.add(gtsam.JacobianFactor(point_key(j), root, -root @ (points[j] - mean), gtsam.noiseModel.Unit.Create(3)))
-            cost += float(np.sum((root @ (points[j] - mean)) ** 2))
+        images, control = self.prior_terms(points, parameters)
+        for i, root, r in images:
+            graph.add(gtsam.JacobianFactor(image_key(i), root, -r, gtsam.noiseModel.Unit.Create(len(root))))
+            cost += float(np.sum(r**2))
+            diag_images[i] += np.sum(root**2, axis=0)
+        for j, root, r in control:
+            graph.add(gtsam.JacobianFactor(point_key(j), root, -r, gtsam.noiseModel.Unit.Create(3)))
+            cost += float(np.sum(r**2))
             diag_points[j] += np.sum(root**2, axis=0)
         if damping > 0:  # Marquardt: lambda diag(J'J)
             for j in range(p.n_points):
