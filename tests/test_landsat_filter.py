@@ -6,7 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig.errors import CovarianceError, DegenerateGeometryError, InputError, OutsideImageError, TooFewImagesError
+from gtsam_mig.errors import (
+    CovarianceError,
+    DegenerateGeometryError,
+    InputError,
+    NonFiniteError,
+    OutsideImageError,
+    TooFewImagesError,
+)
 from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
 
@@ -183,6 +190,8 @@ def test_bad_inputs(geometry, layout):
         filt.fit(_points([[200e3, 0.0], [0.0, 0.0]], np.zeros((2, 2))))
     with pytest.raises(CovarianceError):
         ControlPointFilter(geometry, -1.0, S2)
+    with pytest.raises(NonFiniteError):
+        ControlPointFilter(geometry, S1, np.nan)
     with pytest.raises(InputError, match="estimate"):
         ControlPointFilter(geometry, S1, S2, ("P", "Q"))
     with pytest.raises(CovarianceError):

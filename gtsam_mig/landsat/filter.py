@@ -32,10 +32,10 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.errors import CovarianceError, DegenerateGeometryError, InputError, TooFewImagesError
+from gtsam_mig.errors import DegenerateGeometryError, InputError, TooFewImagesError
 from gtsam_mig.factors.landsat import control_point_factor, control_point_rate_factor, deviation_prior
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, positive_sigmas
 
 ALPHA = gtsam.symbol("a", 0)
 BETA = gtsam.symbol("b", 0)
@@ -78,10 +78,7 @@ def sigmas_for(names: Sequence[str], sigmas: Mapping[str, float]) -> NDArray[np.
     missing = [n for n in names if n not in sigmas]
     if missing:
         raise InputError(f"no prior sigma for {missing}")
-    values = np.array([float(sigmas[n]) for n in names])
-    if np.any(~np.isfinite(values)) or np.any(values <= 0):
-        raise CovarianceError(f"prior sigmas must be positive and finite, got {dict(zip(names, values))}")
-    return values
+    return positive_sigmas([sigmas[n] for n in names], len(names), f"prior sigmas of {', '.join(names)}")
 
 
 @dataclass(frozen=True)
@@ -216,9 +213,7 @@ class ControlPointFilter:
         rate_prior: Mapping[str, float] | None = None,
     ):
         self.geometry = geometry or MSSGeometry()
-        self.sigmas = np.array([sigma1, sigma2], dtype=float)
-        if not np.all(np.isfinite(self.sigmas)) or np.any(self.sigmas <= 0):
-            raise CovarianceError(f"measurement sigmas must be positive, got sigma1={sigma1}, sigma2={sigma2}")
+        self.sigmas = positive_sigmas([sigma1, sigma2], 2, "measurement sigmas (sigma1, sigma2)")
         self.names = tuple(estimate)
         unknown = set(self.names) - set(DEVIATIONS)
         if unknown or not self.names or len(set(self.names)) != len(self.names):
