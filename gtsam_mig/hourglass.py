@@ -266,8 +266,8 @@ def sweep(upper: NDArray[np.float64], lower: NDArray[np.float64], rotate: bool =
     half = 0.5 * (z_plus - z_minus)
 
     first = SpreadQuadratics.from_cuts(_cuts(lower, upper, z_plus), _cuts(lower, upper, z_minus))
-    _check_spread(first, 2 * half)
     coefficients = first.spread()
+    _check_spread(first, coefficients, 2 * half)
     stationary = _stationary_points(coefficients)
     if len(stationary) == 0:
         raise DegenerateGeometryError("the spread d(lambda) has no stationary point")
@@ -288,24 +288,25 @@ def sweep(upper: NDArray[np.float64], lower: NDArray[np.float64], rotate: bool =
             z_min = candidate
     cut = _cuts(lower, upper, z_min)
     centred = cut - cut.mean(axis=0)
+    cut_covariance = centred.T @ centred / n
     swept = np.array([*cut.mean(axis=0), z_min])
     return HourglassResult(
         point=centre + rotation.T @ swept,
         crs=None,
         lambda_min=(z_min - z_minus) / (z_plus - z_minus),
         height=z_min,
-        spread=float(np.linalg.det(centred.T @ centred / n)),
+        spread=float(np.linalg.det(cut_covariance)),
         coefficients=coefficients,
         stationary_points=stationary,
         minima=minima,
         ambiguity=float(values[1] - values[0]) if len(minima) > 1 else 0.0,
-        cut_covariance=centred.T @ centred / n,
+        cut_covariance=cut_covariance,
         rotation=rotation,
     )
 
 
-def _check_spread(quadratics: SpreadQuadratics, separation: float) -> None:
-    """Refuse bundles whose spread cannot have a proper minimum."""
+def _check_spread(quadratics: SpreadQuadratics, d: NDArray[np.float64], separation: float) -> None:
+    """Refuse bundles whose spread (quadratics, and their quartic d) cannot have a proper minimum."""
     (cx, bx, ax), (cy, by, ay) = quadratics.var_x, quadratics.var_y
     trace_lower, trace_upper = cx + cy, ax + bx + cx + ay + by + cy
     if max(trace_lower, trace_upper) <= COINCIDENT_SPREAD_M**2:
@@ -314,7 +315,6 @@ def _check_spread(quadratics: SpreadQuadratics, separation: float) -> None:
         )
     if np.sqrt(max(ax + ay, 0.0)) <= PARALLEL_SPREAD_RAD * separation:
         raise DegenerateGeometryError("the rays are parallel: their spread is the same at every height")
-    d = quadratics.spread()
     # d = 0 at every height: each cut is collinear (all rays in one plane).
     typical = max(trace_lower, trace_upper) ** 2
     if np.max(np.abs(P.polyval(np.linspace(-1.0, 2.0, 7), d))) <= 1e-14 * typical:
