@@ -30,6 +30,7 @@ from gtsam_mig import datasets
 from gtsam_mig.errors import FileFormatError, MigError
 from gtsam_mig.mig import GeopositionResult, geoposition
 from gtsam_mig.observation_file import read_observation_file
+from gtsam_mig.progress import ProgressBar
 from gtsam_mig.sensors.projector_log import read_projector_log
 
 
@@ -168,7 +169,7 @@ def run_experiment(args: argparse.Namespace) -> None:
 
     config = paper.ExperimentConfig.quick(args.workers) if args.quick else paper.ExperimentConfig(workers=args.workers)
     config = replace(config, seed=args.seed)
-    results = paper.run(config, paper.ProgressBar())
+    results = paper.run(config, ProgressBar())
     written = paper.write_outputs(results, args.out, with_figures=not args.no_figures)
     print(paper.summary_markdown(results))
     print("wrote " + ", ".join(str(p) for p in written))

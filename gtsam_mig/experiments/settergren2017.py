@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import csv
 import multiprocessing
-import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -30,6 +29,7 @@ from gtsam_mig import datasets
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.hourglass import HourglassResult, sweep
 from gtsam_mig.mig import GeopositionResult, geoposition
+from gtsam_mig.progress import Progress, ProgressBar
 from gtsam_mig.observations import ObservationSet
 from gtsam_mig.self_projected import self_projected_covariance
 
@@ -37,8 +37,6 @@ from gtsam_mig.self_projected import self_projected_covariance
 PAPER_SIZES = tuple(range(4, 101)) + tuple(range(105, 1000, 5))
 #: The paper's degeneracy count: 26 of 27,600 Hourglass computations, all at n <= 8 (sec 3.4).
 PAPER_DEGENERACIES = {4: 16, 5: 7, 6: 1, 7: 1, 8: 1}
-
-Progress = Callable[[int, int, str], None]
 
 
 @dataclass(frozen=True)
@@ -430,19 +428,3 @@ def write_outputs(results: ExperimentResults, directory: Path, with_figures: boo
     if with_figures:
         written += figures(results, directory)
     return written
-
-
-class ProgressBar:
-    """A one-line progress bar with an ETA on stderr (a :data:`Progress` callback)."""
-
-    def __init__(self) -> None:
-        self.started = time.perf_counter()
-
-    def __call__(self, done: int, total: int, label: str) -> None:
-        elapsed = time.perf_counter() - self.started
-        eta = elapsed / done * (total - done)
-        bar = "#" * int(30 * done / total)
-        sys.stderr.write(f"\r[{bar:<30}] {done}/{total} {label:<24} {elapsed:5.0f}s, eta {eta:4.0f}s")
-        if done == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
