@@ -15,6 +15,13 @@ in a :class:`~gtsam_mig.frames.LocalFrame` (ENU metres):
 
 The Jacobians are analytic: L^-1 B for (a)/(c) (with W = L^-T L^-1), [B, A] for (b); every shape
 is checked before it reaches GTSAM, where a wrong-height Jacobian would crash the interpreter.
+
+Noise models: every factor takes ``loss=`` (a :class:`~gtsam_mig.losses.RobustLoss` or its name),
+which wraps the factor's noise model in ``gtsam.noiseModel.Robust`` on the whitened error norm of
+one image (in sigmas), and (a), (b) and the prior take ``noise_model=`` to replace the default
+one (GTSAM's ``CustomFactor`` has no ``clone``, so ``cloneWithNewNoiseModel`` cannot do it
+afterwards). The batched form (c) refuses a loss: GTSAM's kernel would act on the norm of all 2n
+rows together and down-weight every image of the point at once.
 """
 
 from __future__ import annotations
@@ -26,8 +33,9 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import CovarianceError, ShapeError
+from gtsam_mig.errors import CovarianceError, InputError, ShapeError
 from gtsam_mig.frames import LocalFrame
+from gtsam_mig.losses import RobustLoss, as_loss
 from gtsam_mig.observations import ImageObservation, ObservationSet
 from gtsam_mig.sensors.base import SensorModel
 
@@ -66,8 +74,28 @@ def _folded_error(
     return error
 
 
+def _noise(
+    default: gtsam.noiseModel.Base, noise_model: gtsam.noiseModel.Base | None, loss: RobustLoss | str | None, what: str
+) -> gtsam.noiseModel.Base:
+    """The factor's noise model: `noise_model` (checked against the error dimension) or
+    `default`, wrapped in GTSAM's robust kernel when a loss is given."""
+    model = default
+    if noise_model is not None:
+        if not isinstance(noise_model, gtsam.noiseModel.Base):
+            raise InputError(f"{what}: noise_model must be a gtsam.noiseModel, got {type(noise_model).__name__}")
+        if noise_model.dim() != default.dim():
+            raise ShapeError(f"{what}: noise model of dimension {noise_model.dim()}, the factor needs {default.dim()}")
+        model = noise_model
+    robust = as_loss(loss)
+    return model if robust is None else robust.wrap(model)
+
+
 def batched_projection_factor(
-    observations: Sequence[ImageObservation] | ObservationSet, frame: LocalFrame, ground_key: int
+    observations: Sequence[ImageObservation] | ObservationSet,
+    frame: LocalFrame,
+    ground_key: int,
+    *,
+    loss: RobustLoss | str | None = None,
 ) -> gtsam.CustomFactor:
     """Form (c): one factor holding the n rays of one ground point (eq 4-7).
 
@@ -80,20 +108,47 @@ def batched_projection_factor(
     ground_key : int
         The ground point's key.
 
+    loss : None
+        Refused for n > 1 (module docstring): use :func:`projection_factor` per image for a
+        robust graph.
+
     Returns
     -------
     gtsam.CustomFactor
         Error dimension 2n, unit noise model; ``factor.error(values)`` = 0.5 sum_i r_i' W_i r_i.
     """
     bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
+    if loss is not None and len(bundle) > 1:
+        raise InputError(
+            "a robust loss on the batched factor would act on all images of the point together; "
+            "use one projection_factor per image (or gtsam_mig.mig's robust estimation)"
+        )
     return gtsam.CustomFactor(
-        gtsam.noiseModel.Unit.Create(2 * len(bundle)), [ground_key], partial(_folded_error, bundle, frame)
+        _noise(gtsam.noiseModel.Unit.Create(2 * len(bundle)), None, loss, "batched projection factor"),
+        [ground_key],
+        partial(_folded_error, bundle, frame),
     )
 
 
-def projection_factor(observation: ImageObservation, frame: LocalFrame, ground_key: int) -> gtsam.CustomFactor:
-    """Form (a): one image's folded-weight factor on the ground point (eq 5, 7)."""
-    return batched_projection_factor([observation], frame, ground_key)
+def projection_factor(
+    observation: ImageObservation,
+    frame: LocalFrame,
+    ground_key: int,
+    *,
+    noise_model: gtsam.noiseModel.Base | None = None,
+    loss: RobustLoss | str | None = None,
+) -> gtsam.CustomFactor:
+    """Form (a): one image's folded-weight factor on the ground point (eq 5, 7).
+
+    The error is already whitened by W^(1/2), so its noise model is the 2-D unit model; a
+    `noise_model` given here scales that whitened error (e.g. ``Isotropic.Sigma(2, s)`` inflates
+    the image's covariance by s^2), and `loss` makes it robust (threshold in sigmas).
+    """
+    return gtsam.CustomFactor(
+        _noise(gtsam.noiseModel.Unit.Create(2), noise_model, loss, "projection factor"),
+        [ground_key],
+        partial(_folded_error, ObservationSet([observation]), frame),
+    )
 
 
 def _explicit_error(
@@ -126,12 +181,19 @@ def _explicit_error(
 
 
 def explicit_projection_factor(
-    observation: ImageObservation, frame: LocalFrame, ground_key: int, parameter_key: int
+    observation: ImageObservation,
+    frame: LocalFrame,
+    ground_key: int,
+    parameter_key: int,
+    *,
+    noise_model: gtsam.noiseModel.Base | None = None,
+    loss: RobustLoss | str | None = None,
 ) -> gtsam.CustomFactor:
     """Form (b): one image on (ground point, parameter corrections p), noise C_m (eq 2-3).
 
     Add :func:`sensor_parameter_prior` once per image for C_p; many ground points of the image
-    then share its `parameter_key`.
+    then share its `parameter_key`. `noise_model` replaces the default
+    ``Gaussian.Covariance(C_m)``; `loss` wraps it in a robust kernel (threshold in sigmas).
 
     Raises
     ------
@@ -146,14 +208,26 @@ def explicit_projection_factor(
             "measurement covariance C_m; with C_m = 0 use the folded factor"
         )
     return gtsam.CustomFactor(
-        gtsam.noiseModel.Gaussian.Covariance(covariance),
+        _noise(gtsam.noiseModel.Gaussian.Covariance(covariance), noise_model, loss, "explicit projection factor"),
         [ground_key, parameter_key],
         partial(_explicit_error, observation, frame),
     )
 
 
-def sensor_parameter_prior(sensor: SensorModel, parameter_key: int) -> gtsam.PriorFactorVector:
-    """The prior p ~ N(0, C_p) on an image's parameter corrections (the W^p term of Phi, sec 2.1)."""
+def sensor_parameter_prior(
+    sensor: SensorModel,
+    parameter_key: int,
+    *,
+    noise_model: gtsam.noiseModel.Base | None = None,
+    loss: RobustLoss | str | None = None,
+) -> gtsam.PriorFactorVector:
+    """The prior p ~ N(0, C_p) on an image's parameter corrections (the W^p term of Phi, sec 2.1).
+
+    `noise_model` replaces ``Gaussian.Covariance(C_p)``; `loss` makes the prior robust (a wrong
+    ERR_BIAS, say), threshold in sigmas of the whole k-vector.
+    """
     return gtsam.PriorFactorVector(
-        parameter_key, np.zeros(sensor.n_parameters), gtsam.noiseModel.Gaussian.Covariance(sensor.parameter_covariance)
+        parameter_key,
+        np.zeros(sensor.n_parameters),
+        _noise(gtsam.noiseModel.Gaussian.Covariance(sensor.parameter_covariance), noise_model, loss, "parameter prior"),
     )

@@ -1,0 +1,189 @@
+"""The gtsam-mig tie-point file: image measurements of ground points across a stack of images.
+
+A CSV file with a header row; ``#`` starts a comment line::
+
+    # gtsam-mig tie points v1
+    point_id,image_id,col,row,sigma_col,sigma_row
+    t0001,img_01,512.25,300.75,0.3,0.3
+    t0001,img_02,498.10,301.02,0.3,0.3
+
+* ``col``, ``row``: the measurement in pixels, ``col`` = sample (x, across the image), ``row`` =
+  line (y, down); **0-based with (0, 0) the centre of the first pixel** (GDAL's RPC convention
+  and the package's; DIMAP's 1-based pixels are shifted when read). These are the sensor models'
+  measurement order, ``[sample, line]``.
+* ``sigma_col``, ``sigma_row``: optional columns (both or neither), the measurement's standard
+  deviations in pixels; a row may leave them empty to use the caller's default.
+* ``image_id`` names an image of the stack by the id the caller gives it (the CLI uses the file
+  name without its extension); ``point_id`` is any string.
+
+A (point, image) pair may appear once. Points seen in one image only are kept (the estimators
+decide what to do with them) and counted in :attr:`TiePoints.views`.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.errors import FileFormatError, InputError
+from gtsam_mig.validation import finite_array
+
+HEADER = ("point_id", "image_id", "col", "row")
+SIGMA_COLUMNS = ("sigma_col", "sigma_row")
+MAGIC = "# gtsam-mig tie points v1"
+
+
+@dataclass(frozen=True)
+class TiePoints:
+    """Measurements of ground points in images.
+
+    Attributes
+    ----------
+    point_ids, image_ids : list of str
+        The distinct points and images, in order of first appearance.
+    point_index, image_index : (M,) int
+        Each measurement's point and image (indices into the lists above).
+    pixels : (M, 2)
+        (col, row) = (sample, line), 0-based pixel centres.
+    sigmas : (M, 2)
+        Standard deviations in pixels; NaN where the file gives none.
+    """
+
+    point_ids: list[str]
+    image_ids: list[str]
+    point_index: NDArray[np.intp]
+    image_index: NDArray[np.intp]
+    pixels: NDArray[np.float64]
+    sigmas: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        m = len(self.point_index)
+        if self.image_index.shape != (m,) or self.pixels.shape != (m, 2) or self.sigmas.shape != (m, 2):
+            raise InputError("tie point arrays must all have one row per measurement")
+        pairs = np.column_stack([self.point_index, self.image_index])
+        if m and len(np.unique(pairs, axis=0)) != m:
+            _, first, counts = np.unique(pairs, axis=0, return_index=True, return_counts=True)
+            row = int(first[np.argmax(counts > 1)])
+            raise InputError(
+                f"point {self.point_ids[self.point_index[row]]!r} is measured more than once in image "
+                f"{self.image_ids[self.image_index[row]]!r}"
+            )
+
+    @property
+    def n_measurements(self) -> int:
+        return len(self.point_index)
+
+    @property
+    def views(self) -> NDArray[np.intp]:
+        """Number of images that see each point."""
+        return np.bincount(self.point_index, minlength=len(self.point_ids))
+
+    def with_default_sigma(self, sigma: float) -> NDArray[np.float64]:
+        """(M, 2) sigmas with `sigma` where the file gives none."""
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise InputError(f"the default pixel sigma must be positive, got {sigma}")
+        return np.where(np.isnan(self.sigmas), sigma, self.sigmas)
+
+    @classmethod
+    def from_rows(
+        cls,
+        point_ids: Sequence[str],
+        image_ids: Sequence[str],
+        pixels: Sequence[Sequence[float]],
+        sigmas: Sequence[Sequence[float]] | None = None,
+    ) -> TiePoints:
+        """From one (point id, image id, (col, row)[, (sigma_col, sigma_row)]) per measurement."""
+        points: dict[str, int] = {}
+        images: dict[str, int] = {}
+        pi = np.array([points.setdefault(str(p), len(points)) for p in point_ids], dtype=np.intp)
+        ii = np.array([images.setdefault(str(i), len(images)) for i in image_ids], dtype=np.intp)
+        m = len(pi)
+        px = finite_array(np.reshape(np.asarray(pixels, dtype=float), (m, 2)), (m, 2), "tie point pixels")
+        sg = np.full((m, 2), np.nan) if sigmas is None else np.asarray(sigmas, dtype=float).reshape(m, 2)
+        bad = ~np.isnan(sg) & ~(np.isfinite(sg) & (sg > 0))
+        if bad.any():
+            raise InputError(f"tie point sigmas must be positive, got {sg[bad][0]} in measurement {int(np.argmax(bad.any(axis=1)))}")
+        return cls(list(points), list(images), pi, ii, px, sg)
+
+
+def read_tiepoints(path: str | Path) -> TiePoints:
+    """Read a tie-point file (module docstring).
+
+    Raises
+    ------
+    FileFormatError
+        Missing columns, a non-numeric or non-finite pixel, a non-positive sigma, a duplicated
+        (point, image) pair; the message names the file and line.
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FileFormatError(f"cannot read the tie-point file: {exc}", path) from exc
+    numbered = [(k + 1, line) for k, line in enumerate(lines) if line.strip() and not line.lstrip().startswith("#")]
+    if not numbered:
+        raise FileFormatError("no header row and no tie points", path)
+    header_line, header = numbered[0]
+    columns = [c.strip() for c in next(csv.reader([header]))]
+    missing = [c for c in HEADER if c not in columns]
+    if missing:
+        raise FileFormatError(f"the header lacks column(s) {', '.join(missing)} (need {','.join(HEADER)})", path, header_line)
+    has_sigma = [c in columns for c in SIGMA_COLUMNS]
+    if any(has_sigma) and not all(has_sigma):
+        raise FileFormatError("give both sigma_col and sigma_row, or neither", path, header_line)
+    at = {c: columns.index(c) for c in columns}
+    point_ids, image_ids, pixels, sigmas = [], [], [], []
+    seen: dict[tuple[str, str], int] = {}
+    for number, line in numbered[1:]:
+        fields = [f.strip() for f in next(csv.reader([line]))]
+        if len(fields) != len(columns):
+            raise FileFormatError(f"{len(fields)} fields where the header has {len(columns)}", path, number)
+        point, image = fields[at["point_id"]], fields[at["image_id"]]
+        if not point or not image:
+            raise FileFormatError("empty point_id or image_id", path, number)
+        if (point, image) in seen:
+            raise FileFormatError(f"point {point!r} is measured again in image {image!r} (first on line {seen[point, image]})", path, number)
+        seen[point, image] = number
+        try:
+            pixel = [float(fields[at["col"]]), float(fields[at["row"]])]
+            sigma = [float(fields[at[c]]) if fields[at[c]] else np.nan for c in SIGMA_COLUMNS] if all(has_sigma) else [np.nan, np.nan]
+        except ValueError as exc:
+            raise FileFormatError(f"not a number: {exc}", path, number) from exc
+        if not np.all(np.isfinite(pixel)):
+            raise FileFormatError(f"pixel ({fields[at['col']]}, {fields[at['row']]}) is not finite", path, number)
+        if any(not np.isnan(s) and not (np.isfinite(s) and s > 0) for s in sigma):
+            raise FileFormatError(f"sigmas must be positive pixels, got {sigma}", path, number)
+        point_ids.append(point)
+        image_ids.append(image)
+        pixels.append(pixel)
+        sigmas.append(sigma)
+    if not point_ids:
+        raise FileFormatError("the file holds no tie points", path)
+    return TiePoints.from_rows(point_ids, image_ids, pixels, sigmas)
+
+
+def write_tiepoints(path: str | Path, ties: TiePoints, comment: str | None = None) -> Path:
+    """Write `ties` in the tie-point format (sigma columns only where some are known)."""
+    path = Path(path)
+    with_sigma = not np.all(np.isnan(ties.sigmas))
+    try:
+        with path.open("w", newline="", encoding="utf-8") as out:
+            out.write(MAGIC + "\n")
+            for line in (comment or "").splitlines():
+                out.write(f"# {line}\n")
+            writer = csv.writer(out, lineterminator="\n")
+            writer.writerow(HEADER + (SIGMA_COLUMNS if with_sigma else ()))
+            for k in range(ties.n_measurements):
+                row = [ties.point_ids[ties.point_index[k]], ties.image_ids[ties.image_index[k]],
+                       repr(float(ties.pixels[k, 0])), repr(float(ties.pixels[k, 1]))]
+                if with_sigma:
+                    row += ["" if np.isnan(s) else repr(float(s)) for s in ties.sigmas[k]]
+                writer.writerow(row)
+    except OSError as exc:
+        raise FileFormatError(f"cannot write the tie-point file: {exc}", path) from exc
+    return path
