@@ -217,18 +217,19 @@ class LocalFrame:
         return jacobian @ np.asarray(covariance_enu, dtype=float) @ jacobian.T
 
 
-def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float64], height: float) -> NDArray[np.float64]:
+def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float64], height: ArrayLike) -> NDArray[np.float64]:
     """First intersection of ECEF rays (origins and directions, (m, 3)) with the WGS84 ellipsoid
     raised by `height` (an approximation of the surface at ellipsoidal height h: exact on the
     axes, within centimetres over an image). The quadratic is solved in closed form because PROJ
-    has no ray intersection.
+    has no ray intersection. `height` is one number or one per ray, (m,).
 
     Raises
     ------
     OutsideImageError
         When a ray misses the raised ellipsoid, or meets it only behind its origin.
     """
-    scale = np.array([1 / (WGS84_A + height), 1 / (WGS84_A + height), 1 / (WGS84_B + height)])
+    h = np.asarray(height, dtype=float)
+    scale = 1.0 / (np.array([WGS84_A, WGS84_A, WGS84_B]) + (h[:, None] if h.ndim else h))
     o, d = origin * scale, direction * scale
     a, b, c = np.sum(d * d, axis=1), 2 * np.sum(o * d, axis=1), np.sum(o * o, axis=1) - 1
     disc = b * b - 4 * a * c

@@ -85,16 +85,85 @@ def test_partials_structure(geometry):
     assert np.abs(mu[:, 0, rad]).max() == pytest.approx(92.5 / 712.0, rel=0.02)
 
 
+def _spherical_relief(geometry, point, height):
+    """h tan(i), i the incidence angle on a sphere of the local radius: sin i = |p| / R sin(theta)."""
+    theta = geometry.time_and_angle(point, height)[1][0]
+    orbit_radius = np.linalg.norm(geometry.scene.orbit.position(geometry.scene.centre_u))
+    incidence = np.arcsin(orbit_radius / 6370.3e3 * np.sin(theta))
+    return height * np.tan(incidence)
+
+
+def _imaged_at(geometry, point, height, delta):
+    """Eq (1) the long way: where the h = 0 systematically corrected image shows `point` (height
+    `height`) when the spacecraft deviates by `delta` -- Newton through the ray/ellipsoid
+    intersection, no partials."""
+    t, theta = geometry.time_and_angle(point, height, delta)
+    return geometry.image(t, theta)
+
+
 def test_partials_are_differences_of_the_geometry(geometry):
-    """mu equals a one-sided difference with a different step (the geometry is linear at this scale)."""
+    """mu equals a one-sided difference of eq (1) with a different step (linear at this scale)."""
     point = np.array([[60e3, -40e3]])
     mu = geometry.partials(point)[0]
-    t, theta = geometry.time_and_angle(point)
-    base = geometry.image(t, theta)[0]
+    base = _imaged_at(geometry, point, 0.0, np.zeros(6))[0]
+    np.testing.assert_allclose(base, point[0], atol=1e-3)
     for j, step in enumerate([2.0, 2.0, 2.0, 3.0, 3.0, 3.0]):
         delta = np.zeros(6)
         delta[j] = step
-        np.testing.assert_allclose((geometry.image(t, theta, delta)[0] - base) / step, mu[:, j], atol=2e-3)
+        np.testing.assert_allclose((_imaged_at(geometry, point, 0.0, delta)[0] - base) / step, mu[:, j], atol=2e-3)
+
+
+@pytest.mark.parametrize("height", [0.0, 500.0, 2000.0])
+def test_heights_enter_the_geometry(geometry, height):
+    """Displacement of a CP at height h = relief(h) + mu(h) delta, against the intersection itself
+    (Newton with the deviations on the h-raised ellipsoid, then the h = 0 correction)."""
+    rng = np.random.default_rng(int(height))
+    points = np.array([[88e3, 60e3], [-88e3, -75e3], [10e3, 5e3], [-45e3, 80e3]])
+    delta = rng.normal(0.0, [350.0, 350.0, 350.0, 550.0, 110.0, 37.0])
+    truth = _imaged_at(geometry, points, height, delta) - points
+    predicted = geometry.relief_displacement(points, height) + geometry.partials(points, DEVIATIONS, height) @ delta
+    np.testing.assert_allclose(predicted, truth, atol=0.5)  # second order in 250 m shifts: decimetres
+    flat = geometry.partials(points, DEVIATIONS) @ delta
+    if height == 0.0:
+        np.testing.assert_allclose(geometry.relief_displacement(points, height), 0.0)
+        np.testing.assert_allclose(flat, truth, atol=0.5)
+    else:  # the h = 0 model misses the relief: ~h tan(theta) across the track at the scan edge
+        assert np.abs(truth - flat)[0, 0] == pytest.approx(_spherical_relief(geometry, points[:1], height), rel=0.01)
+
+
+def test_relief_displacement_at_the_scan_edge(geometry):
+    """The issue's numbers: 500 m at the edge shifts 72 m cross-track, 1 km twice that."""
+    edge = np.array([[92e3, 0.0]])
+    r500, r1000 = geometry.relief_displacement(edge, 500.0)[0], geometry.relief_displacement(edge, 1000.0)[0]
+    assert r500[0] == pytest.approx(_spherical_relief(geometry, edge, 500.0), rel=0.01)
+    assert r500[0] == pytest.approx(72.0, abs=1.0) and r1000[0] == pytest.approx(2 * r500[0], rel=1e-3)
+
+
+def test_inertial_body_frame_mixes_pitch_and_roll():
+    """The inertial body frame is yawed by the skew kappa between the orbit plane and the ground
+    track: all image displacements turn by kappa, so pitch and roll mix."""
+    scene = SceneFrame(5, 44, 34)
+    fixed, inertial = MSSGeometry(scene), MSSGeometry(scene, body_frame="inertial")
+    # kappa from spherical orbit mechanics: the Earth's turn (omega/n of the orbital rate) at
+    # latitude phi, projected across an inertial heading psi with sin(psi) = cos(i) / cos(phi)
+    phi = np.radians(scene.centre_lonlat[1])
+    orbit = scene.orbit
+    ratio = orbit.rotation_ratio
+    sin_psi = np.cos(np.radians(orbit.inclination_deg)) / np.cos(phi)
+    kappa = np.arctan(ratio * np.cos(phi) * np.sqrt(1 - sin_psi**2) / (1 - ratio * np.cos(phi) * sin_psi))
+    assert np.degrees(kappa) == pytest.approx(3.05, abs=0.05)
+    points = fixed.grid(3)
+    mu_f, mu_i = fixed.partials(points), inertial.partials(points)
+    turn = np.array([[np.cos(kappa), -np.sin(kappa)], [np.sin(kappa), np.cos(kappa)]])
+    # every deviation's image displacement turns by kappa against the track ...
+    np.testing.assert_allclose(mu_i, turn @ mu_f, atol=2e-3)
+    p, r = DEVIATIONS.index("P"), DEVIATIONS.index("R")
+    # ... which for the attitude pair is a mix of the Earth-fixed P and R columns
+    mixed = mu_f[:, :, [p, r]] @ np.array([[np.cos(kappa), -np.sin(kappa)], [np.sin(kappa), np.cos(kappa)]])
+    np.testing.assert_allclose(mu_i[:, :, [p, r]], mixed, atol=2e-3)
+    assert np.abs(mu_i[:, 0, p]).min() > 0.03  # pitch now moves the image across the track
+    with pytest.raises(InputError, match="body_frame"):
+        MSSGeometry(scene, body_frame="orbital")
 
 
 def test_bad_scene_and_points(geometry):
@@ -110,3 +179,5 @@ def test_bad_scene_and_points(geometry):
         geometry.image([0.0], [np.radians(70.0)])
     with pytest.raises(InputError, match="unknown deviations"):
         geometry.partials([[0.0, 0.0]], ("P", "Q"))
+    with pytest.raises(InputError, match="heights"):
+        geometry.partials([[0.0, 0.0]], heights=[12000.0])
