@@ -16,7 +16,7 @@ import argparse
 import numpy as np
 
 from gtsam_mig.landsat.filter import ControlPoint, ControlPointFilter
-from gtsam_mig.landsat.maximal import CORNER_DEVIATIONS, DistanceError, corner_partials, error_covariance, maximal_errors, select_estimates
+from gtsam_mig.landsat.maximal import CORNER_DEVIATIONS, DistanceError, corner_partials, error_covariance, maximal_errors
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, UNITS, MSSGeometry
 from gtsam_mig.landsat.som import SceneFrame
 from gtsam_mig.landsat.tables import random_layout
@@ -44,18 +44,21 @@ def main(argv: list[str] | None = None) -> None:
 
     truth4 = np.array([TABLE2_DEVIATIONS[d] for d in CORNER_DEVIATIONS])
     corners = corner_partials(geometry)
-    selection = select_estimates(geometry.partials(locations, CORNER_DEVIATIONS), sigmas, truth4, corners)
-    print(f"automatic selection (sec V): estimate {', '.join(selection.names)}")
-
-    filt = ControlPointFilter(geometry, *sigmas, selection.names)
-    solution, rejected = filt.fit_rejecting_outliers(points)
-    print(f"rejected as outliers (chi-square 99%): {[cp.name for cp in rejected] or 'none'}")
+    filt = ControlPointFilter(geometry, *sigmas, estimate="auto")  # sec V, exact 90% quantiles
+    result = filt.fit_rejecting_outliers(points)
+    solution = result.solution
+    print(f"automatic selection (sec V): estimate {', '.join(solution.names)}")
+    for reason in solution.selection.reasons:
+        print(f"  {reason}")
+    print(f"rejected as outliers (chi-square 99%): {[cp.name for cp in result.rejected] or 'none'}")
     for name, value, sd in zip(solution.names, solution.alpha, solution.standard_deviations):
         print(f"  {name:>3} = {value:9.1f} +/- {sd:6.1f} {UNITS[name]}")
+    rv = solution.reference_variance
+    print(f"global test: sigma0^2 = {rv.value:.2f} with {rv.dof} degrees of freedom, p = {rv.p_value:.2f}")
 
-    kept = [cp for cp in points if cp not in rejected]
+    kept = [cp for cp in points if cp not in result.rejected]
     cov = error_covariance(geometry.partials(np.array([cp.location for cp in kept]), CORNER_DEVIATIONS), sigmas,
-                           [d in selection.names for d in CORNER_DEVIATIONS], truth4)
+                           [d in solution.names for d in CORNER_DEVIATIONS], truth4)
     g1, g2 = maximal_errors(cov, corners)
     print(f"predicted 90% maximal errors: cross-track {g1.quantile(0.9):.1f} m, along-track {g2.quantile(0.9):.1f} m, "
           f"distance {DistanceError(g1, g2).quantile(0.9):.1f} m")

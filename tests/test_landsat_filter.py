@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from gtsam_mig.errors import (
     CovarianceError,
@@ -114,35 +115,196 @@ def test_monte_carlo_estimate_and_residual_covariances(geometry, layout):
         solution = filt.solve(_points(layout, dx), mu, times)
         errors.append(solution.alpha - truth)
         residuals.append(solution.residuals[0])
-        statistics.append(solution.outlier_statistics())
+        statistics.append(solution.statistics().statistic)
         new_dx = mu_new @ truth + rng.normal(0, [S1, S2])
         predictions.append(new_dx - mu_new @ solution.alpha)
     errors = np.array(errors)
+    in_fit = solution.measurement_covariances() - solution.explained_covariances()
     assert np.all(np.abs(errors.mean(axis=0)) < 4 * np.sqrt(np.diag(solution.covariance) / 1500))
     np.testing.assert_allclose(np.cov(errors, rowvar=False), solution.covariance, rtol=0.12, atol=0.05 * np.abs(solution.covariance).max())
     for samples, expected in (
-        (np.array(residuals), solution.residual_covariance_in_fit()[0]),
+        (np.array(residuals), in_fit[0]),
         (np.array(predictions), solution.prediction_covariance(new_point)[0]),
     ):
         # 1500 draws: variances to ~4% (1 sd), covariances to sqrt(s11 s22 / 1500)
         np.testing.assert_allclose(np.cov(samples, rowvar=False), expected, rtol=0.12, atol=3 * np.sqrt(np.prod(np.diag(expected)) / 1500))
     # in-fit and left-out covariances differ by 2 mu C mu': the distinction matters
-    assert np.all(np.diag(solution.prediction_covariance(layout[:1])[0] - solution.residual_covariance_in_fit()[0]) > 5.0)
+    assert np.all(np.diag(solution.prediction_covariance(layout[:1])[0] - in_fit[0]) > 5.0)
     stats = np.concatenate(statistics)
     assert stats.mean() == pytest.approx(2.0, abs=0.1)
     assert np.mean(stats > 9.21) == pytest.approx(0.01, abs=0.004)
 
 
-@pytest.mark.parametrize("leave_one_out", [False, True])
-def test_outlier_rejection(geometry, layout, leave_one_out):
-    rng = np.random.default_rng(5)
+def _blundered(geometry, locations, seed, blunder_at=7, filt=None, blunder=(90.0, -70.0)):
+    rng = np.random.default_rng(seed)
+    filt = filt or ControlPointFilter(geometry, S1, S2)
+    dx = geometry.partials(locations, FOUR_ESTIMATES) @ np.array([40.0, -25.0, 150.0, 20.0])
+    dx = dx + rng.normal(0, [S1, S2], size=(len(locations), 2))
+    dx[blunder_at] += blunder  # a bad measurement
+    return filt, _points(locations, dx)
+
+
+def test_outlier_rejection(geometry, layout):
+    filt, points = _blundered(geometry, layout, 5)
+    result = filt.fit_rejecting_outliers(points)
+    assert [cp.location.tolist() for cp in result.rejected] == [layout[7].tolist()]
+    assert len(result.solution.residuals) == len(layout) - 1
+    assert result.report.identifiable and result.report.rejected[0].statistic > 9.21
+    assert result.report.global_before.p_value < 1e-3 < result.report.global_after.p_value
+    assert result.threshold == pytest.approx(9.21)
+    # alpha = 0.01 is the same test as the 99% threshold 9.21
+    by_alpha = filt.fit_rejecting_outliers(points, alpha=0.01)
+    assert by_alpha.report.rejected_indices == result.report.rejected_indices
+    assert by_alpha.threshold == pytest.approx(9.2103, abs=1e-4)
+
+
+def test_in_fit_statistic_is_the_leave_one_out_prediction_statistic(geometry, layout):
+    """Linear model: e_k' (R - J C J')^-1 e_k from the full fit equals the statistic of point k
+    withheld from the fit of the others, (Delta X_k - J x_(-k))' (R + J C_(-k) J')^-1 (...) (eq 17)."""
+    filt, points = _blundered(geometry, layout, 5)
+    full = filt.fit(points)
+    inside = full.statistics().statistic
+    for k in (0, 7, 11):
+        others = filt.fit(points[:k] + points[k + 1:])
+        cp = points[k]
+        e = cp.displacement - others.correction(cp.location)[0]
+        q = others.prediction_covariance(cp.location)[0]
+        assert float(e @ np.linalg.solve(q, e)) == pytest.approx(inside[k], rel=1e-8)
+
+
+@pytest.mark.parametrize("n,names", [(3, FOUR_ESTIMATES), (2, ("P", "R"))])
+def test_outliers_are_not_identifiable_at_redundancy_two(geometry, layout, n, names):
+    """2N - p = 2: every in-fit statistic equals the global chi-square; nothing is removed and
+    the global test still reports the blunder (the issue's N = 3 P,R,Y,RAD and N = 2 P,R)."""
+    locations = layout[[0, 4, 9][:n]]
+    filt = ControlPointFilter(geometry, S1, S2, names)
+    probe = filt.fit(_points(locations, np.zeros((n, 2))))
+    q = (probe.measurement_covariances() - probe.explained_covariances())[1]
+    checked = np.linalg.eigh(q)[1][:, -1]  # the direction the other points check
+    filt, points = _blundered(geometry, locations, 8, blunder_at=1, filt=filt, blunder=150.0 * checked)
+    result = filt.fit_rejecting_outliers(points)
+    stats = result.report.statistics.statistic
+    np.testing.assert_allclose(stats, result.solution.chi_square, rtol=1e-6)
+    assert result.rejected == [] and not result.report.identifiable
+    assert "global test only" in result.report.stopped
+    assert result.report.global_after.p_value < 0.01
+    assert np.abs(result.solution.residuals).max() > 10.0  # the blunder is still visible
+    with pytest.raises(TooFewImagesError, match="no redundancy"):
+        ControlPointFilter(geometry, S1, S2).fit_rejecting_outliers(points[:2])
+
+
+def test_ties_are_resolved_by_the_lowest_index(geometry, layout):
+    """Two identical blundered points tie exactly: the first goes, the tie is recorded, then the other."""
+    filt, points = _blundered(geometry, layout, 9, blunder_at=3)
+    twin = ControlPoint(points[3].location, points[3].displacement, "twin")
+    result = filt.fit_rejecting_outliers(points[:9] + [twin] + points[9:])
+    assert result.report.rejected_indices[:2] == [3, 9]
+    assert result.report.rejected[0].tied_with == (9,)
+    refused = filt.fit_rejecting_outliers(points[:9] + [twin] + points[9:], refuse_ties=True)
+    assert refused.rejected == [] and "tie" in refused.report.stopped
+
+
+@pytest.mark.parametrize("bad", [np.nan, -1.0, 0.0, np.inf])
+def test_outlier_thresholds_are_validated(geometry, layout, bad):
+    filt, points = _blundered(geometry, layout, 5)
+    with pytest.raises(InputError):
+        filt.fit_rejecting_outliers(points, bad)
+    with pytest.raises(InputError):
+        filt.fit_rejecting_outliers(points, alpha=bad)
+    with pytest.raises(InputError, match="not both"):
+        filt.fit_rejecting_outliers(points, 9.21, alpha=0.01)
+
+
+def test_global_test_and_variance_factor_monte_carlo(geometry, layout):
+    """chi-square of the fit ~ chi-square(2N - p); with sigmas half the truth sigma0^2 ~ 4 and the
+    scaled covariance is the estimates' actual scatter."""
+    rng = np.random.default_rng(11)
     filt = ControlPointFilter(geometry, S1, S2)
-    dx = filt.design(layout)[0] @ np.array([40.0, -25.0, 150.0, 20.0]) + rng.normal(0, [S1, S2], size=(len(layout), 2))
-    dx[7] += [90.0, -70.0]  # a bad measurement
-    points = _points(layout, dx)
-    solution, rejected = filt.fit_rejecting_outliers(points, leave_one_out=leave_one_out)
-    assert [cp.location.tolist() for cp in rejected] == [layout[7].tolist()]
-    assert len(solution.residuals) == len(layout) - 1
+    mu, times = filt.design(layout)
+    truth = np.array([40.0, -25.0, 150.0, 20.0])
+    chi2, factors, errors = [], [], []
+    wrong = ControlPointFilter(geometry, S1 / 2, S2 / 2)
+    for _ in range(400):
+        dx = mu @ truth + rng.normal(0, [S1, S2], size=(len(layout), 2))
+        solution = filt.solve(_points(layout, dx), mu, times)
+        chi2.append(solution.chi_square)
+        low = wrong.solve(_points(layout, dx), mu, times)
+        factors.append(low.variance_factor)
+        errors.append(low.alpha - truth)
+    dof = 2 * len(layout) - 4
+    assert solution.dof == dof
+    e = solution.residuals / solution.design.sigmas
+    assert solution.chi_square == pytest.approx(np.sum(e**2), rel=1e-9)
+    assert stats.kstest(chi2, stats.chi2(dof).cdf).pvalue > 0.01
+    assert np.mean(factors) == pytest.approx(4.0, rel=0.05)
+    assert not low.global_test().passed and solution.global_test(0.001).passed
+    scaled = low.scaled()
+    np.testing.assert_allclose(scaled.covariance, low.covariance * low.variance_factor)
+    empirical = np.cov(np.array(errors), rowvar=False)
+    np.testing.assert_allclose(np.diag(empirical), np.diag(low.covariance) * np.mean(factors), rtol=0.2)
+    assert np.all(np.diag(empirical) > 3 * np.diag(low.covariance))  # the a-priori covariance is too small
+    assert ControlPointFilter(geometry, S1 / 2, S2 / 2, scale_covariance=True).solve(
+        _points(layout, dx), mu, times).variance_factor_applied
+    lo, hi = solution.global_test(0.1).interval
+    assert stats.chi2(dof).cdf(lo * dof) == pytest.approx(0.05) and stats.chi2(dof).cdf(hi * dof) == pytest.approx(0.95)
+
+
+def test_automatic_selection_inside_the_filter(geometry):
+    from gtsam_mig.landsat.tables import LAYOUTS_KM
+
+    narrow = np.array(LAYOUTS_KM["A"]) * 1e3
+    wide = np.array(LAYOUTS_KM["E"]) * 1e3
+    auto = ControlPointFilter(geometry, 10.0, 10.0, "auto")
+    a = auto.fit(_points(narrow, np.zeros((3, 2))))
+    e = auto.fit(_points(wide, np.zeros((4, 2))))
+    assert a.names == ("P", "R") and e.names == ("P", "R", "Y")
+    assert e.selection.rule == "exact" and len(e.selection.reasons) == 3
+    assert "Y estimated" in e.selection.reasons[1] and "RAD not estimated" in e.selection.reasons[2]
+    rule36 = ControlPointFilter(geometry, 10.0, 10.0, "auto", selection_rule="eq36").fit(_points(wide, np.zeros((4, 2))))
+    assert rule36.names == e.names
+    # eq (36) overestimates the exact quantile by a few percent
+    assert 1.0 < rule36.selection.gamma2_with_y / e.selection.gamma2_with_y < 1.08
+    one = auto.fit(_points(wide[:1], np.zeros((1, 2))))
+    assert one.names == ("P", "R") and "one control point" in one.selection.reasons[0]
+    with pytest.raises(InputError, match="rates"):
+        ControlPointFilter(geometry, estimate="auto", rates=True)
+    with pytest.raises(InputError, match="selection_rule"):
+        ControlPointFilter(geometry, estimate="auto", selection_rule="eq37")
+
+
+def test_heights_in_the_filter(geometry, layout):
+    """CPs at 0-2000 m: displacements from the intersection itself; the filter with heights
+    recovers the deviations, the h = 0 filter is off by the relief and fails the global test."""
+    rng = np.random.default_rng(12)
+    heights = rng.uniform(0.0, 2000.0, len(layout))
+    delta = np.zeros(6)
+    delta[[0, 1, 2, 5]] = [40.0, -25.0, 150.0, 20.0]
+    t, theta = geometry.time_and_angle(layout, heights, delta)
+    dx = geometry.image(t, theta) - layout + rng.normal(0, [S1, S2], size=(len(layout), 2))
+    filt = ControlPointFilter(geometry, S1, S2)
+    with_h = filt.fit([ControlPoint(p, d, height=h) for p, d, h in zip(layout, dx, heights)])
+    flat = filt.fit(_points(layout, dx))
+    z = (with_h.alpha - delta[[0, 1, 2, 5]]) / with_h.standard_deviations
+    assert np.all(np.abs(z) < 4)
+    assert with_h.global_test(0.001).passed and not flat.global_test(0.001).passed
+    # the heights may come from a DEM-like callable instead
+    lonlat = geometry.scene.from_local(layout)
+    table = dict(zip(map(tuple, np.round(lonlat, 9)), heights))
+    dem = ControlPointFilter(geometry, S1, S2, height_at=lambda lon, lat: [table[(round(a, 9), round(b, 9))] for a, b in zip(lon, lat)])
+    np.testing.assert_allclose(dem.fit(_points(layout, dx)).alpha, with_h.alpha, rtol=1e-9)
+
+
+def test_per_point_sigmas(geometry, layout):
+    rng = np.random.default_rng(13)
+    dx = rng.normal(0, 30, (len(layout), 2))
+    own = np.where(np.arange(len(layout))[:, None] % 2, [S1, S2], [3 * S1, 2 * S2])
+    solution = ControlPointFilter(geometry, S1, S2).fit(
+        [ControlPoint(p, d, sigmas=s) for p, d, s in zip(layout, dx, own)])
+    a = solution.mu.reshape(-1, 4)
+    w = own.ravel() ** -2.0
+    normal = a.T @ (a * w[:, None])
+    np.testing.assert_allclose(solution.alpha, np.linalg.solve(normal, a.T @ (w * dx.ravel())), rtol=1e-8)
+    np.testing.assert_allclose(solution.covariance, np.linalg.inv(normal), rtol=1e-8)
 
 
 def test_six_deviations_are_nearly_inseparable(geometry):

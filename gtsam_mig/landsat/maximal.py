@@ -1,5 +1,5 @@
 """Maximal residual errors of the MSS filter (Levine 1981, sec III) and the automatic selection
-of estimates (sec V).
+of estimates (sec V, with the exact 90% quantile or the paper's eq 36 rule).
 
 At the frame corners only four partials matter (P, R, Y, RAD = deviations 1..4):
 epsilon_1 ~ mu_12 Delta_2 + mu_14 Delta_4 and epsilon_2 ~ mu_21 Delta_1 + mu_23 Delta_3, and since
@@ -193,27 +193,29 @@ def error_covariance(
     truth_sigmas: ArrayLike,
     prior_sigmas: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
-    """Covariance of Delta = delta - delta_hat over the 4 deviations P, R, Y, RAD.
+    """Covariance of Delta = delta - delta_hat over k deviations (P, R, Y, RAD in sec III).
 
     Deviations not estimated are not corrected (delta_hat = 0 there), so their error is their
     own true value, drawn from `truth_sigmas`, and it leaks into the estimated ones through
     Delta X = mu delta + xi. With `prior_sigmas` (of the estimated ones) the estimate is the MAP.
+    Any linear unknowns work: the scene report adds the rates with design t mu.
 
     Parameters
     ----------
-    mu : (N, 2, 4)
-        Partials of the control points for P, R, Y, RAD.
-    sigmas : (2,)
-        sigma1, sigma2.
-    estimated : (4,) bool
-    truth_sigmas : (4,)
-        Initial uncertainties of P, R, Y, RAD.
+    mu : (N, 2, k)
+        Partials of the control points.
+    sigmas : (2,) or (N, 2)
+        sigma1, sigma2 (of each point).
+    estimated : (k,) bool
+    truth_sigmas : (k,)
+        Initial uncertainties of the k deviations.
     """
     mu = np.asarray(mu, dtype=float)
+    n, _, k = mu.shape
     est = np.asarray(estimated, dtype=bool)
     truth = np.asarray(truth_sigmas, dtype=float)
-    noise = np.tile(np.asarray(sigmas, dtype=float) ** 2, len(mu))
-    design = mu.reshape(-1, 4)
+    noise = (np.broadcast_to(np.asarray(sigmas, dtype=float), (n, 2)) ** 2).ravel()
+    design = mu.reshape(-1, k)
     a_s, a_n = design[:, est], design[:, ~est]
     normal = a_s.T @ (a_s / noise[:, None])
     if prior_sigmas is not None:
@@ -221,48 +223,102 @@ def error_covariance(
     gain = np.linalg.solve(normal, (a_s / noise[:, None]).T)  # delta_hat_s = gain Delta X
     # Delta = T z with z = (delta, xi) ~ N(0, diag(truth^2, noise)): Delta_s = delta_s - gain Delta X,
     # Delta_n = delta_n.
-    s, n = np.flatnonzero(est), np.flatnonzero(~est)
-    t = np.zeros((4, 4 + len(noise)))
+    s, u = np.flatnonzero(est), np.flatnonzero(~est)
+    t = np.zeros((k, k + len(noise)))
     if prior_sigmas is not None:  # for maximum likelihood I - gain a_s = 0 exactly
         t[np.ix_(s, s)] = np.eye(len(s)) - gain @ a_s
-    t[np.ix_(s, n)] = -gain @ a_n
-    t[s, 4:] = -gain
-    t[n, n] = 1.0
+    t[np.ix_(s, u)] = -gain @ a_n
+    t[s, k:] = -gain
+    t[u, u] = 1.0
     return (t * np.concatenate([truth**2, noise])) @ t.T
+
+
+#: The 90% maximal error compared by the automatic selection: the exact quantile or eq (36).
+SELECTION_RULES = ("exact", "eq36")
 
 
 @dataclass(frozen=True)
 class Selection:
-    """Sec V: the chosen estimate set and the eq (36) 90% errors that chose it."""
+    """Sec V: the chosen estimate set and the 90% maximal errors that chose it (m).
+
+    NaN errors: not computed (one control point: only P and R can be estimated).
+    """
 
     names: tuple[str, ...]
     gamma1_with_rad: float
     gamma1_without_rad: float
     gamma2_with_y: float
     gamma2_without_y: float
+    rule: str = "exact"
+
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        """Why each deviation is or is not in the set, with the numbers."""
+        if np.isnan(self.gamma1_with_rad):
+            return ("P, R: one control point gives two equations, so only pitch and roll (sec V)",)
+        how = "exact 90% quantile" if self.rule == "exact" else "eq (36) 90% rule"
+        out = ["P, R: always (their initial uncertainties exceed any estimate's error, sec V)"]
+        for name, axis, with_, without, kept in (
+            ("Y", "gamma_2 (along-track)", self.gamma2_with_y, self.gamma2_without_y, "Y" in self.names),
+            ("RAD", "gamma_1 (cross-track)", self.gamma1_with_rad, self.gamma1_without_rad, "RAD" in self.names),
+        ):
+            verdict = "estimated" if kept else "not estimated"
+            relation = "<" if with_ < without else ">="
+            out.append(f"{name} {verdict}: {how} of the maximal {axis} error {with_:.1f} m with it {relation} "
+                       f"{without:.1f} m without it (its error then its initial uncertainty)")
+        return tuple(out)
+
+    def to_dict(self) -> dict:
+        return {"names": list(self.names), "rule": self.rule, "gamma1_with_rad": self.gamma1_with_rad,
+                "gamma1_without_rad": self.gamma1_without_rad, "gamma2_with_y": self.gamma2_with_y,
+                "gamma2_without_y": self.gamma2_without_y, "reasons": list(self.reasons)}
 
 
 def select_estimates(
-    mu: ArrayLike, sigmas: ArrayLike, truth_sigmas: ArrayLike, corners: dict[str, float]
+    mu: ArrayLike,
+    sigmas: ArrayLike,
+    truth_sigmas: ArrayLike,
+    corners: dict[str, float],
+    rule: str = "exact",
+    prior_sigmas: ArrayLike | None = None,
 ) -> Selection:
     """Automatic selection of estimates (sec V).
 
-    P and R are always estimated. RAD is estimated when it lowers the 90% gamma_1 (eq 36) of
+    P and R are always estimated. RAD is estimated when it lowers the 90% gamma_1 of
     {P, R, Y, RAD} against {P, R, Y}, where the unestimated RAD's error is its initial
     uncertainty; Y likewise by gamma_2 of {P, R, Y, RAD} against {P, R, RAD}. With one control
     point only P and R can be estimated.
+
+    Parameters
+    ----------
+    mu : (N, 2, 4)
+        Partials of P, R, Y, RAD at the control points.
+    sigmas : (2,) or (N, 2)
+    truth_sigmas : (4,)
+        Initial uncertainties of P, R, Y, RAD.
+    rule : {"exact", "eq36"}
+        The exact 90% quantile of gamma (:meth:`MaximalError.quantile`) or the paper's eq (36)
+        (:attr:`MaximalError.rule90`, 3-5% high).
+    prior_sigmas : (4,), optional
+        The filter's prior on P, R, Y, RAD (MAP instead of maximum likelihood).
     """
+    if rule not in SELECTION_RULES:
+        raise InputError(f"rule must be one of {SELECTION_RULES}, got {rule!r}")
     mu = np.asarray(mu, dtype=float)
     if len(mu) < 2:
-        return Selection(("P", "R"), np.nan, np.nan, np.nan, np.nan)
+        return Selection(("P", "R"), np.nan, np.nan, np.nan, np.nan, rule)
+    prior = None if prior_sigmas is None else np.asarray(prior_sigmas, dtype=float)
 
     def gammas(mask: Sequence[bool]) -> tuple[MaximalError, MaximalError]:
-        return maximal_errors(error_covariance(mu, sigmas, mask, truth_sigmas), corners)
+        m = np.asarray(mask)
+        return maximal_errors(error_covariance(mu, sigmas, m, truth_sigmas, None if prior is None else prior[m]), corners)
+
+    def q90(g: MaximalError) -> float:
+        return g.quantile(0.9) if rule == "exact" else g.rule90
 
     full = gammas([True, True, True, True])
     no_rad = gammas([True, True, True, False])
     no_y = gammas([True, True, False, True])
-    use_rad = full[0].rule90 < no_rad[0].rule90
-    use_y = full[1].rule90 < no_y[1].rule90
-    names = ("P", "R") + (("Y",) if use_y else ()) + (("RAD",) if use_rad else ())
-    return Selection(names, full[0].rule90, no_rad[0].rule90, full[1].rule90, no_y[1].rule90)
+    g1_with, g1_without, g2_with, g2_without = q90(full[0]), q90(no_rad[0]), q90(full[1]), q90(no_y[1])
+    names = ("P", "R") + (("Y",) if g2_with < g2_without else ()) + (("RAD",) if g1_with < g1_without else ())
+    return Selection(names, g1_with, g1_without, g2_with, g2_without, rule)

@@ -230,7 +230,7 @@ def table6_cell(geometry: MSSGeometry, n: int, sigma1: float, sets: int = 400, s
     truth4 = _truth(TABLE2_DEVIATIONS, CORNER_DEVIATIONS)
     residuals, chosen = [], {}
     for k in range(sets):
-        selection = select_estimates(mu6[k][:, :, corner_columns], sigmas, truth4, corners)
+        selection = select_estimates(mu6[k][:, :, corner_columns], sigmas, truth4, corners, rule="eq36")  # the paper's
         names = selection.names
         chosen[",".join(names)] = chosen.get(",".join(names), 0) + 1
         columns = [DEVIATIONS.index(d) for d in names]
