@@ -371,6 +371,10 @@ class FilterSolution:
         return out
 
 
+def _names(points: Sequence[ControlPoint]) -> tuple[str, ...]:
+    return tuple(cp.name or f"CP{k}" for k, cp in enumerate(points))
+
+
 def residuals_of(solution: FilterSolution, design: ControlPointDesign) -> NDArray[np.float64]:
     """Delta X - r - J x_hat (N, 2) of `solution` at the control points of `design` (in the fit or not)."""
     j = solution._jacobians(design.columns(solution.names), design.times)
@@ -392,12 +396,22 @@ class OutlierResult:
         test before and after, why the removal stopped, and whether it could identify a point.
     threshold : float
         The chi-square(2) threshold equivalent to the report's alpha.
+    design : ControlPointDesign
+        All the control points, rejected ones included.
+    point_names : tuple of str
     """
 
     solution: FilterSolution
     rejected: list[ControlPoint]
     report: SnoopingReport
     threshold: float
+    design: ControlPointDesign = field(repr=False)
+    point_names: tuple[str, ...] = ()
+
+    @property
+    def residuals(self) -> NDArray[np.float64]:
+        """Delta X - r - J x_hat (N, 2) of the final fit at *every* control point."""
+        return residuals_of(self.solution, self.design)
 
 
 class ControlPointFilter:
@@ -515,11 +529,13 @@ class ControlPointFilter:
     def graph(self, design: ControlPointDesign, names: Sequence[str]) -> gtsam.GaussianFactorGraph:
         """The linear factor graph: one factor per control point, plus the priors if any."""
         graph = gtsam.GaussianFactorGraph()
+        models: dict[tuple[float, float], gtsam.noiseModel.Diagonal] = {}  # one per distinct (sigma1, sigma2)
         for m, t, y, s in zip(design.columns(names), design.times, design.observed, design.sigmas):
+            model = models.setdefault((s[0], s[1]), gtsam.noiseModel.Diagonal.Sigmas(s))
             if self.rates:
-                graph.add(control_point_rate_factor(m, t, y, s, ALPHA, BETA))
+                graph.add(control_point_rate_factor(m, t, y, None, ALPHA, BETA, noise_model=model))
             else:
-                graph.add(control_point_factor(m, y, s, ALPHA))
+                graph.add(control_point_factor(m, y, None, ALPHA, noise_model=model))
         if self.prior is not None:
             graph.add(deviation_prior(sigmas_for(names, self.prior), ALPHA))
         if self.rate_prior is not None:
@@ -581,7 +597,7 @@ class ControlPointFilter:
             A control point outside the frame.
         """
         points = list(points)
-        return self.solve_design(self.prepare(points), tuple(cp.name for cp in points))
+        return self.solve_design(self.prepare(points), _names(points))
 
     def solve(self, points: Sequence[ControlPoint], mu: NDArray[np.float64], times: NDArray[np.float64]) -> FilterSolution:
         """:meth:`fit` on the h = 0 ellipsoid with the partials (of :attr:`names`) and times known."""
@@ -598,7 +614,7 @@ class ControlPointFilter:
             observed=np.array([cp.displacement for cp in points]).reshape(n, 2),
             sigmas=np.array([self.sigmas if cp.sigmas is None else cp.sigmas for cp in points]).reshape(n, 2),
         )
-        return self.solve_design(design, tuple(cp.name for cp in points), names=self.names)
+        return self.solve_design(design, _names(points), names=self.names)
 
     def solve_design(
         self, design: ControlPointDesign, point_names: Sequence[str] = (), names: Sequence[str] | None = None,
@@ -692,7 +708,7 @@ class ControlPointFilter:
         threshold = float(stats.chi2.isf(alpha, 2))
         points = list(points)
         design = self.prepare(points)
-        point_names = tuple(cp.name for cp in points)
+        point_names = _names(points)
         first = self._solve(design, point_names, None, None)
         if first.dof < 1:
             raise TooFewImagesError(
@@ -718,4 +734,4 @@ class ControlPointFilter:
                                  min_inliers=min_inliers, refuse_ties=refuse_ties)
         if self.scale_covariance and solution.dof >= 1:
             solution = solution.scaled()
-        return OutlierResult(solution, [points[r.index] for r in report.rejected], report, threshold)
+        return OutlierResult(solution, [points[r.index] for r in report.rejected], report, threshold, design, point_names)

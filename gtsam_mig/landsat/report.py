@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import optimize, stats
+from scipy import optimize, special, stats
 
 from gtsam_mig.accuracy import _probability_within, circular_error
 from gtsam_mig.errors import InputError, MigError
@@ -130,8 +130,9 @@ def error_covariance12(
     return error_covariance(_design12(solution.design.mu, solution.times), sigmas, estimated, truth, prior)
 
 
-def _mixture_quantile(cdfs, probability: float, high: float) -> float:
-    return float(optimize.brentq(lambda a: np.mean([f(a) for f in cdfs]) - probability, 0.0, high, xtol=1e-6))
+def _mixture_quantile(cdf, probability: float, high: float) -> float:
+    """A with mean over pixels of cdf(A) = probability (`cdf` gives every pixel's probability)."""
+    return float(optimize.brentq(lambda a: np.mean(cdf(a)) - probability, 0.0, high, xtol=1e-6))
 
 
 def scene_report(
@@ -176,10 +177,11 @@ def scene_report(
     radial = np.array([circular_error(c, probability) for c in cov])
     high = 3 * max(radial.max(), 1e-9)
     eigen = [np.linalg.eigvalsh(c) for c in cov]
+    within = [_probability_within(max(l1, 1e-12), max(l2, 1e-12)) for l1, l2 in eigen]
     scene90 = {
-        "ct": _mixture_quantile([lambda a, s=s: 2 * stats.norm.cdf(a / s) - 1 for s in np.sqrt(cov[:, 0, 0])], probability, high),
-        "at": _mixture_quantile([lambda a, s=s: 2 * stats.norm.cdf(a / s) - 1 for s in np.sqrt(cov[:, 1, 1])], probability, high),
-        "dist": _mixture_quantile([_probability_within(max(l1, 1e-12), max(l2, 1e-12)) for l1, l2 in eigen], probability, high),
+        "ct": _mixture_quantile(lambda a: 2 * special.ndtr(a / np.sqrt(cov[:, 0, 0])) - 1, probability, high),
+        "at": _mixture_quantile(lambda a: 2 * special.ndtr(a / np.sqrt(cov[:, 1, 1])) - 1, probability, high),
+        "dist": _mixture_quantile(lambda a: np.array([f(a) for f in within]), probability, high),
     }
 
     # worst pixel: brute-force maximum of the Gaussian field over the grid
