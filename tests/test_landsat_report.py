@@ -96,3 +96,14 @@ def test_bad_report_inputs(geometry, layout):
         scene_report(solution, probability=1.5)
     with pytest.raises(InputError):
         scene_report(solution, grid=1)
+
+
+def test_error_map_names_the_extra_without_matplotlib(geometry, layout, tmp_path, monkeypatch):
+    import sys
+
+    from gtsam_mig.errors import MigError
+
+    report = scene_report(ControlPointFilter(geometry, *SIGMAS, "auto").fit(_zero_points(layout)), grid=5, samples=200)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(MigError, match=r"gtsam-mig\[plots\]"):
+        plot_error_map(report, tmp_path / "map.png")

@@ -443,7 +443,8 @@ class ControlPointFilter:
         Ellipsoidal heights (m) of control points that carry none, e.g. from a DEM (degrees in,
         vectorised over arrays).
     scale_covariance : bool
-        Multiply the covariance by the a-posteriori variance factor (module docstring).
+        Multiply the covariance by the a-posteriori variance factor (module docstring); a fit
+        without redundancy (2N - p = 0) has none and stays unscaled.
     """
 
     def __init__(

@@ -39,8 +39,6 @@ from gtsam_mig.landsat.filter import FilterSolution, sigmas_for
 from gtsam_mig.landsat.maximal import CORNER_DEVIATIONS, DistanceError, corner_partials, error_covariance, maximal_errors
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES
 
-_Z90 = stats.norm.ppf(0.95)
-
 
 @dataclass(frozen=True)
 class SceneReport:
