@@ -38,11 +38,17 @@ import csv
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.errors import FileFormatError
+
+if TYPE_CHECKING:  # the landsat package imports nothing from here; keep the import one-way at run time
+    from gtsam_mig.landsat.filter import ControlPoint, FilterSolution, OutlierResult
+    from gtsam_mig.landsat.report import SceneReport
+    from gtsam_mig.landsat.som import SceneFrame
 
 MAGIC = "# gtsam-mig control points v1"
 REQUIRED = ("id", "lat", "lon")
@@ -95,7 +101,7 @@ class ControlPointTable:
     scene: dict[str, int] | None = None
     image: ImageGrid | None = None
 
-    def control_points(self, scene) -> list:
+    def control_points(self, scene: SceneFrame) -> list[ControlPoint]:
         """:class:`~gtsam_mig.landsat.filter.ControlPoint` s in `scene` (a SceneFrame):
         location = the reference point in local SOM, displacement = image - reference."""
         from gtsam_mig.landsat.filter import ControlPoint
@@ -266,7 +272,7 @@ RESIDUAL_COLUMNS = ("id", "x", "y", "height", "dx", "dy", "relief_x", "relief_y"
                     "statistic", "p_value", "redundancy", "inlier")
 
 
-def write_residuals(path: str | Path, result) -> Path:
+def write_residuals(path: str | Path, result: OutlierResult | FilterSolution) -> Path:
     """One CSV row per control point of an :class:`~gtsam_mig.landsat.filter.OutlierResult` (or a
     FilterSolution): reference position (local SOM m), height, measured displacement, relief,
     residual against the final fit, the outlier statistic (in-fit for inliers, withheld for the
@@ -295,7 +301,7 @@ def write_residuals(path: str | Path, result) -> Path:
     return path
 
 
-def filter_document(result, report=None) -> dict:
+def filter_document(result: OutlierResult | FilterSolution, report: SceneReport | None = None) -> dict:
     """The JSON document of one filter run: the solution, its global test and selection, the
     outlier report with every point's residual, and the scene report if given."""
     from gtsam_mig.landsat.filter import FilterSolution

@@ -13,7 +13,7 @@ track.
 roll across it. An attitude control that keeps the frame on the *inertial* velocity
 (``body_frame="inertial"``: v + omega x p, omega the Earth's turn relative to the orbit plane)
 is yawed from it by the skew between the orbit plane and the ground track (3.05 deg on WRS-2
-row 34, 37.5 deg N; ~4 deg at the equator): every image displacement turns by that angle against
+row 34, 37.5 deg N; 3.85 deg at the equator): every image displacement turns by that angle against
 the track, so pitch and roll each move the image partly along and partly across it (P and R mix;
 Y and RAD turn by the same ~5%).
 
