@@ -107,3 +107,13 @@ def test_error_map_names_the_extra_without_matplotlib(geometry, layout, tmp_path
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(MigError, match=r"gtsam-mig\[plots\]"):
         plot_error_map(report, tmp_path / "map.png")
+
+
+def test_report_of_a_solve_with_known_partials(geometry, layout):
+    """ControlPointFilter.solve (partials of the estimated deviations only) gives the same report as fit."""
+    filt = ControlPointFilter(geometry, *SIGMAS, ("P", "R", "Y"))
+    fitted = filt.fit(_zero_points(layout))
+    solved = filt.solve(_zero_points(layout), *filt.design(layout))
+    a, b = scene_report(fitted, grid=5, samples=200), scene_report(solved, grid=5, samples=200)
+    np.testing.assert_allclose(a.covariances, b.covariances, rtol=1e-9)
+    assert a.worst90 == b.worst90

@@ -124,8 +124,11 @@ def error_covariance12(
     truth = np.concatenate([sigmas_for(DEVIATIONS, initial),
                             sigmas_for(DEVIATIONS, initial_rates) if include_rates else np.zeros(6)])
     estimated, prior = _unknowns(solution)
-    sigmas = solution.design.sigmas * (np.sqrt(solution.variance_factor) if solution.variance_factor_applied else 1.0)
-    return error_covariance(_design12(solution.design.mu, solution.times), sigmas, estimated, truth, prior)
+    design = solution.design
+    sigmas = design.sigmas * (np.sqrt(solution.variance_factor) if solution.variance_factor_applied else 1.0)
+    # all six partials from the geometry: a solution from ControlPointFilter.solve knows only the estimated ones
+    mu6 = solution.geometry.partials(design.locations, DEVIATIONS, design.heights)
+    return error_covariance(_design12(mu6, solution.times), sigmas, estimated, truth, prior)
 
 
 def _mixture_quantile(cdf, probability: float, high: float) -> float:
@@ -196,12 +199,11 @@ def scene_report(
     worst90 = dict(zip(("ct", "at", "dist"), (float(v) for v in np.quantile(m, probability, axis=0))))
 
     # sec III: gamma_1, gamma_2, d_m from the four corner deviations alone (the paper's theory)
-    four = np.array([DEVIATIONS.index(n) for n in CORNER_DEVIATIONS])
     sigmas = solution.design.sigmas * (np.sqrt(solution.variance_factor) if solution.variance_factor_applied else 1.0)
     prior = None
     if solution.prior is not None:
         prior = np.array([dict(zip(solution.names, solution.prior))[n] for n in CORNER_DEVIATIONS if n in solution.names])
-    cov4 = error_covariance(solution.design.mu[:, :, four], sigmas, [n in solution.names for n in CORNER_DEVIATIONS],
+    cov4 = error_covariance(geometry.partials(solution.design.locations, CORNER_DEVIATIONS, solution.design.heights), sigmas, [n in solution.names for n in CORNER_DEVIATIONS],
                             sigmas_for(CORNER_DEVIATIONS, initial), prior)
     g1, g2 = maximal_errors(cov4, corner_partials(geometry))
     levine90 = {"ct": g1.quantile(probability), "at": g2.quantile(probability), "dist": DistanceError(g1, g2).quantile(probability)}
