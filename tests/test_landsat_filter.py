@@ -292,6 +292,8 @@ def test_heights_in_the_filter(geometry, layout):
     table = dict(zip(map(tuple, np.round(lonlat, 9)), heights))
     dem = ControlPointFilter(geometry, S1, S2, height_at=lambda lon, lat: [table[(round(a, 9), round(b, 9))] for a, b in zip(lon, lat)])
     np.testing.assert_allclose(dem.fit(_points(layout, dx)).alpha, with_h.alpha, rtol=1e-9)
+    with pytest.raises(NonFiniteError, match="height_at"):  # a DEM without coverage must not pass for 0 m
+        ControlPointFilter(geometry, S1, S2, height_at=lambda lon, lat: np.full(len(lon), np.nan)).fit(_points(layout, dx))
 
 
 def test_per_point_sigmas(geometry, layout):

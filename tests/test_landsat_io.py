@@ -121,7 +121,10 @@ def test_cli_landsat_filter_needs_a_scene(table, tmp_path, capsys):
     path = write_control_points(tmp_path / "bare.csv", bare)
     assert main(["landsat-filter", str(path)]) == 2
     assert "--scene" in capsys.readouterr().err
-    assert main(["landsat-filter", str(path), "--scene", "5", "44", "34", "--sigma", "15", "18"]) == 0
+    assert main(["landsat-filter", str(path), "--scene", "5", "44", "34", "--sigma", "15", "18", "--body-frame", "inertial"]) == 0
+    assert "inertial body frame" in capsys.readouterr().out
+    assert main(["landsat-filter", str(path), "--scene", "5", "44", "34", "--alpha", "nan"]) == 2
+    assert "alpha" in capsys.readouterr().err
 
 
 def test_cli_error_map(table, tmp_path, capsys):
