@@ -3,6 +3,8 @@ partials against numerical derivatives, agreement with the files' own RPCs, and 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11
@@ -75,18 +77,61 @@ def test_attitude_checks(belgium):
         Attitude(att.times, bad)
 
 
-def test_agrees_with_the_files_rpc(isd):
-    """Over an 11 x 11 image grid at five heights, the physical model and the RPC agree < 1 px."""
+#: Measured disagreement (max, RMS; px) of the physical model and the file's RPC on the 50 x 50
+#: grid below, with a little headroom: 0.441 / 0.115 px (2017), 0.091 / 0.054 px (2012).
+RPC_AGREEMENT = {"wv1_2017_belgium.xml": (0.46, 0.125), "wv1_2012_india.xml": (0.10, 0.065)}
+
+
+def test_agrees_with_the_files_rpc_on_a_dense_grid(isd):
+    """On a 50 x 50 image grid at the bottom and top of the RPC's height range, the physical model
+    and the RPC agree to the measured 0.44 px (2017) / 0.09 px (2012). The 2017 file's worst
+    points are at lines ~100-1600: its attitude samples there carry a 55-63 urad/s rate step,
+    which slerp follows and the smooth cubic RPC cannot; everywhere else both files agree to
+    0.15 px (an 11 x 11 grid, which misses those lines, saw only 0.14 px)."""
     c = isd.rpc.coefficients
     model = isd.model()
-    grid = _grid(isd.geometry, 11)
-    errors = []
-    for h in c.height_offset + c.height_scale * np.array([-1.0, -0.5, 0.0, 0.5, 1.0]):
+    grid = _grid(isd.geometry, 50)
+    distance = []
+    for h in c.height_offset + c.height_scale * np.array([-1.0, 1.0]):
         ground = _i2g(model, grid, h)
-        errors.append(isd.rpc.ground_to_image(transform(ground, ECEF, GEODETIC)) - grid)
-    distance = np.linalg.norm(np.concatenate(errors), axis=1)
-    assert distance.max() < 1.0, distance.max()
-    assert np.sqrt(np.mean(distance**2)) < 0.3
+        distance.append(np.linalg.norm(isd.rpc.ground_to_image(transform(ground, ECEF, GEODETIC)) - grid, axis=1))
+    distance = np.concatenate(distance)
+    worst, rms = RPC_AGREEMENT[Path(isd.path).name]
+    assert distance.max() < worst, distance.max()
+    assert np.sqrt(np.mean(distance**2)) < rms
+    lines = np.tile(grid[:, 1], 2)
+    assert distance[lines > 2000].max() < 0.15
+    if Path(isd.path).name.startswith("wv1_2017"):
+        assert distance.max() > 0.4 and 100 < lines[np.argmax(distance)] < 1600
+
+
+def test_the_2017_attitude_rate_step(belgium):
+    """The cause of the 2017 file's worst RPC disagreement: between the attitude samples around line
+    0 the body rate jumps by 54-63 urad/s; between all other samples over the image it changes by
+    less than 5 urad/s."""
+    from scipy.spatial.transform import Rotation
+
+    g, att = belgium.geometry, belgium.geometry.attitude
+    rotations = Rotation.from_quat(att.quaternions)
+    rates = (rotations[:-1].inv() * rotations[1:]).as_rotvec() / np.diff(att.times)[:, None]
+    change = np.linalg.norm(np.diff(rates, axis=0), axis=1)
+    line = (att.times[1:-1] - g.first_line_time) * g.line_rate  # the sample between two rate intervals
+    over_image = (line > -1000) & (line < g.n_lines + 1000)
+    step = over_image & (change > 50e-6)
+    assert np.all(change[step] < 65e-6) and np.all(np.abs(line[step]) < 600) and step.sum() == 2
+    assert np.all(change[over_image & ~step] < 5e-6)
+
+
+@pytest.mark.parametrize("height", [-500.0, 0.0, 2000.0, 3500.0, 4750.0, 6000.0, 9000.0])
+def test_image_to_ground_from_below_sea_level_to_mountain_tops(isd, height):
+    """Image-to-ground over the whole image (a 7 x 7 grid including the corners) at heights from
+    -500 m to 9,000 m lands exactly at the height and projects back onto the pixel."""
+    model = isd.model()
+    grid = _grid(isd.geometry, 7)
+    ground = _i2g(model, grid, height)
+    np.testing.assert_allclose(transform(ground, ECEF, GEODETIC)[:, 2], height, atol=1e-6)
+    np.testing.assert_allclose(model.ground_to_image(ground), grid, atol=1e-6)
+    np.testing.assert_allclose(model.image_to_ground(grid[-1], height), ground[-1], atol=1e-6)
 
 
 def _i2g(model, images, height):

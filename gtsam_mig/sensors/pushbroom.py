@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from gtsam_mig.errors import ConvergenceError, InputError, OutsideImageError
-from gtsam_mig.frames import ECEF, GEODETIC, WGS84_E2, intersect_ellipsoid, transform
+from gtsam_mig.frames import ECEF, GEODETIC, WGS84_A, WGS84_E2, intersect_ellipsoid, transform
 from gtsam_mig.sensors.base import Projection, SensorModel, SensorStack, StackProjection
 from gtsam_mig.validation import covariance_matrix, finite_array
 
@@ -554,28 +554,44 @@ def _project_with_partials(geometry: PushbroomGeometry, ground: NDArray[np.float
     return image[0], b, a
 
 
+#: Image-to-ground stops when the Newton step on the ground is below this (m): ~2e-7 pixel.
+GROUND_TOLERANCE = 1e-7
+#: Newton iterations of image-to-ground at most (it converges in 3-5 from the straight ray).
+GROUND_ITERATIONS = 12
+
+
 def _image_to_ground(geometry: PushbroomGeometry, image: NDArray[np.float64], height: float, p: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Newton on g in the local tangent plane at fixed ellipsoidal height, from the straight ray."""
+    """Newton on g over (longitude, latitude) at exactly the ellipsoidal `height`, from the straight ray.
+
+    The unknowns are geodetic, so every iterate is a point *at* `height` by construction (one
+    geodetic -> ECEF evaluation, no ECEF -> geodetic round trip): re-projecting an ECEF iterate
+    onto the height surface instead moves it by up to ~7e-7 m at 9 km (PROJ's inverse is iterative),
+    more than the step tolerance, and the iteration then cycles without converging. The Jacobian
+    is g's change per metre East and North (one-metre probes), and the step in metres is
+    turned into degrees by the meridian and prime-vertical radii of curvature at the iterate.
+    """
     origin, look = geometry.straight_ray(image, p)
-    ground = intersect_ellipsoid(origin, look, height)
-    for _ in range(10):
-        lonlath = transform(ground, ECEF, GEODETIC)
-        lonlath[:, 2] = height
-        ground = transform(lonlath, GEODETIC, ECEF)
-        normal = _ellipsoid_normal(ground)
-        east = np.cross([0.0, 0.0, 1.0], normal)
-        east /= np.linalg.norm(east, axis=1, keepdims=True)
-        north = np.cross(normal, east)
+    lonlat = transform(intersect_ellipsoid(origin, look, height), ECEF, GEODETIC)[:, :2]
+    m = len(image)
+    for _ in range(GROUND_ITERATIONS):
+        ground = transform(np.column_stack([lonlat, np.full(m, height)]), GEODETIC, ECEF)
+        lon, lat = np.radians(lonlat[:, 0]), np.radians(lonlat[:, 1])
+        east = np.column_stack([-np.sin(lon), np.cos(lon), np.zeros(m)])
+        north = np.column_stack([-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)])
         probes = np.concatenate([ground, ground + east, ground + north])
-        g = geometry.ground_to_image(probes, np.concatenate([p, p, p]), check_bounds=False).reshape(3, len(ground), 2)
-        jac = np.stack([g[1] - g[0], g[2] - g[0]], axis=-1)  # per metre east / north
+        g = geometry.ground_to_image(probes, np.concatenate([p, p, p]), check_bounds=False).reshape(3, m, 2)
+        jac = np.stack([g[1] - g[0], g[2] - g[0]], axis=-1)  # pixels per metre East / North
         step = np.linalg.solve(jac, (image - g[0])[:, :, None])[:, :, 0]
-        ground = ground + step[:, 0:1] * east + step[:, 1:2] * north
-        if np.max(np.abs(step)) < 1e-7:
-            lonlath = transform(ground, ECEF, GEODETIC)
-            lonlath[:, 2] = height
-            return transform(lonlath, GEODETIC, ECEF)
-    raise ConvergenceError("pushbroom image-to-ground did not converge")
+        w = 1.0 - WGS84_E2 * np.sin(lat) ** 2
+        prime_vertical = WGS84_A / np.sqrt(w) + height
+        meridian = WGS84_A * (1.0 - WGS84_E2) / w**1.5 + height
+        lonlat = lonlat + np.degrees(np.column_stack([step[:, 0] / (prime_vertical * np.cos(lat)), step[:, 1] / meridian]))
+        if np.max(np.abs(step)) < GROUND_TOLERANCE:
+            return transform(np.column_stack([lonlat, np.full(m, height)]), GEODETIC, ECEF)
+    raise ConvergenceError(
+        f"pushbroom image-to-ground did not converge in {GROUND_ITERATIONS} iterations at h = {height:g} m "
+        f"(last step {np.max(np.abs(step)):.2e} m)"
+    )
 
 
 class PushbroomStack(SensorStack):
