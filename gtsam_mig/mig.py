@@ -39,7 +39,7 @@ from gtsam_mig.frames import LocalFrame, as_3d_crs, crs_label
 from gtsam_mig.hourglass import hourglass
 from gtsam_mig.observations import ImageObservation, ObservationSet, RayLinearization
 from gtsam_mig.rays import RayBundle, ray_directions
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, finite_number
 
 FactorForm = Literal["batched", "per_image", "explicit"]
 
@@ -383,11 +383,16 @@ def geoposition(
         Fewer than two images.
     DegenerateGeometryError
         (Near-)parallel rays: B' W B singular or worse conditioned than `max_condition`.
-    CovarianceError, ShapeError, NonFiniteError
-        Bad inputs.
+    CovarianceError, ShapeError, NonFiniteError, InputError
+        Bad inputs (also a non-positive or NaN `step_tolerance`, a `max_condition` <= 1), or a
+        sensor returning NaN or overflowing partials (the message names the image).
     ConvergenceError
         The optimiser produced a non-finite estimate.
     """
+    step_tolerance = finite_number(step_tolerance, "step_tolerance", minimum=0.0, strict=True)
+    max_condition = finite_number(max_condition, "max_condition", minimum=1.0, strict=True)
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise InputError(f"max_iterations must be a positive integer, got {max_iterations!r}")
     bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
     if len(bundle) < 2:
         raise TooFewImagesError(f"MIG needs at least 2 images, got {len(bundle)}")

@@ -16,10 +16,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 
-from gtsam_mig.errors import CovarianceError, ShapeError
+from gtsam_mig.errors import CovarianceError, NonFiniteError, ShapeError
 from gtsam_mig.frames import LocalFrame
-from gtsam_mig.sensors.base import SensorModel, SensorStack
-from gtsam_mig.validation import covariance_matrix, finite_array
+from gtsam_mig.sensors.base import SensorModel, SensorStack, StackProjection
+from gtsam_mig.validation import covariance_matrix, finite_array, index_array
 
 # S_22 - S_21^2 / S_11 must exceed this fraction of S_22 for W = S^-1 to count as positive definite.
 _PD_RTOL = 1e-12
@@ -175,11 +175,38 @@ class ObservationSet:
     def __len__(self) -> int:
         return len(self.observations)
 
+    def _name(self, i: int) -> str:
+        return f"image {i}" + (f" ({self.image_ids[i]})" if self.image_ids[i] else "")
+
+    def _checked(self, evaluated: StackProjection, indices: NDArray[np.intp], stack: SensorStack) -> StackProjection:
+        """A sensor stack's output with the shapes the package needs and finite values, or an
+        error naming the first image (and sensor class) at fault: a NaN from a sensor is reported
+        where it arises, not as a failed solve downstream."""
+        n = len(indices)
+        for what, value, shape in (
+            ("image coordinates", evaluated.image, (n, 2)),
+            ("ground partials", evaluated.ground_partials, (n, 2, 3)),
+            ("parameter covariance in image space A C_p A'", evaluated.parameter_image_covariance, (n, 2, 2)),
+        ):
+            value = np.asarray(value)
+            if value.shape != shape:
+                raise ShapeError(
+                    f"{type(stack.models[0]).__name__} returned {what} of shape {value.shape} for {n} image(s); expected {shape}"
+                )
+            bad = ~np.all(np.isfinite(value.reshape(n, -1)), axis=1)
+            if np.any(bad):
+                k = int(np.argmax(bad))
+                raise NonFiniteError(
+                    f"{self._name(int(indices[k]))}: its {type(stack.models[k]).__name__} returned non-finite {what} "
+                    f"{value[k].tolist()}"
+                )
+        return evaluated
+
     def subset(self, indices: ArrayLike) -> ObservationSet:
         """The observations at `indices` (in that order), sharing this set's stacked models."""
-        chosen = np.asarray(indices, dtype=np.intp).ravel()
-        if chosen.size == 0 or chosen.min() < 0 or chosen.max() >= len(self) or len(np.unique(chosen)) != chosen.size:
-            raise ShapeError(f"subset indices must be distinct and in 0..{len(self) - 1}")
+        chosen = index_array(indices, len(self), "subset indices", distinct=True)
+        if chosen.size == 0:
+            raise ShapeError("a subset needs at least one index")
         part = object.__new__(ObservationSet)
         part.observations = tuple(self.observations[i] for i in chosen)
         part.measurements = self.measurements[chosen]
@@ -215,6 +242,9 @@ class ObservationSet:
         ------
         CovarianceError
             When some image's combined covariance is not positive definite.
+        NonFiniteError, ShapeError
+            When a sensor returns NaN, infinite or wrongly shaped values (naming the image), or
+            the normal matrix B' W B overflows.
         """
         x = finite_array(ground_enu, (3,), "ground point (ENU)")
         last = self._last
@@ -227,10 +257,10 @@ class ObservationSet:
         for indices, stack in self._groups:
             if with_partials:
                 point, jacobian = frame.point_and_jacobian(x, stack.crs)
-                evaluated = stack.project(point)
+                evaluated = self._checked(stack.project(point), indices, stack)
                 partials[indices] = evaluated.ground_partials @ jacobian
             else:
-                evaluated = stack.project(frame.to_crs(x, stack.crs))
+                evaluated = self._checked(stack.project(frame.to_crs(x, stack.crs)), indices, stack)
                 partials[indices] = evaluated.ground_partials
             image[indices] = evaluated.image
             covariance[indices] += evaluated.parameter_image_covariance
@@ -241,5 +271,13 @@ class ObservationSet:
             image_covariance=covariance,
             whitener=inverse_lower_2x2(lower),
         )
+        if with_partials:
+            terms = linearization.normal_terms
+            if not np.all(np.isfinite(terms.sum(axis=0))):
+                i = int(np.argmin(np.all(np.isfinite(terms), axis=(1, 2))))  # 0 when only the sum overflows
+                raise NonFiniteError(
+                    f"{self._name(i)}: the normal matrix B' W B overflows (ground partials "
+                    f"{np.abs(partials[i]).max():.3g} per metre, combined covariance {np.abs(covariance[i]).max():.3g})"
+                )
         self._last = (frame, x.tobytes(), with_partials, linearization)
         return linearization

@@ -16,7 +16,7 @@ from pyproj import CRS
 from gtsam_mig.errors import DegenerateGeometryError, TooFewImagesError
 from gtsam_mig.frames import ECEF, LocalFrame, as_3d_crs, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, index_array
 
 #: Half the height separation (m) of the two planes a ray is sampled at, about the sensors'
 #: reference height: large enough that the direction is well resolved, small enough to stay in
@@ -80,7 +80,7 @@ class RayBundle:
 
     def subset(self, indices: ArrayLike) -> RayBundle:
         """The rays at `indices`."""
-        chosen = np.asarray(indices, dtype=np.intp).ravel()
+        chosen = index_array(indices, len(self), "ray indices")
         return RayBundle(self.upper[chosen], self.lower[chosen], self.crs)
 
     def in_frame(self, frame: LocalFrame) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

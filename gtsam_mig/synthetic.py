@@ -18,6 +18,8 @@ measurements, ~0.3 MB).
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -27,7 +29,7 @@ from numpy.typing import NDArray
 from scipy import optimize
 from scipy.spatial.transform import Rotation
 
-from gtsam_mig.errors import FileFormatError, InputError
+from gtsam_mig.errors import FileFormatError, InputError, MigError
 from gtsam_mig.frames import ECEF, GEODETIC, WGS84_A, LocalFrame, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
 from gtsam_mig.sensors.pushbroom import (
@@ -41,6 +43,7 @@ from gtsam_mig.sensors.pushbroom import (
     PushbroomModel,
     rotate_z,
 )
+from gtsam_mig.validation import finite_array, index_array
 
 #: Ground truth of the paper's testbed: latitude, longitude (deg), ellipsoidal height (m).
 TRUTH_LATLONH = (36.0, -117.5, 1700.0)
@@ -187,12 +190,18 @@ class SyntheticTestbed:
         try:
             with np.load(path) as data:
                 fields = {k: data[k] for k in ("seed", "truth_parameters", "errors", "measurements")}
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
             raise FileFormatError(f"not a synthetic testbed file: {exc}", path) from exc
         n = N_BASE * N_PER_BASE
-        if fields["truth_parameters"].shape != (n, N_PARAMETERS) or fields["errors"].shape != (n, N_PARAMETERS) or fields["measurements"].shape != (n, 2):
-            raise FileFormatError("synthetic testbed arrays have the wrong shapes", path)
-        return cls(int(fields["seed"]), fields["truth_parameters"], fields["errors"], fields["measurements"])
+        shapes = {"truth_parameters": (n, N_PARAMETERS), "errors": (n, N_PARAMETERS), "measurements": (n, 2)}
+        try:
+            arrays = {k: finite_array(fields[k], shape, k) for k, shape in shapes.items()}
+            seed = index_array(fields["seed"].reshape(-1), np.iinfo(np.int32).max, "seed")
+        except MigError as exc:
+            raise FileFormatError(f"not a synthetic testbed file: {exc}", path) from exc
+        if seed.shape != (1,):
+            raise FileFormatError("not a synthetic testbed file: seed must be one integer", path)
+        return cls(int(seed[0]), arrays["truth_parameters"], arrays["errors"], arrays["measurements"])
 
     @property
     def truth_ecef(self) -> NDArray[np.float64]:
@@ -216,7 +225,7 @@ class SyntheticTestbed:
 
     def observations(self, indices: NDArray[np.intp] | None = None) -> list[ImageObservation]:
         """MIG input: the perturbed models and the truth measurements (no measurement noise)."""
-        chosen = range(len(self.measurements)) if indices is None else np.asarray(indices, dtype=int).ravel()
+        chosen = range(len(self.measurements)) if indices is None else index_array(indices, len(self.measurements), "image indices")
         return [
             ImageObservation(self.perturbed_model(int(i)), self.measurements[int(i)], image_id=f"{self.geometries[self.base_index(int(i))].name}-{int(i) % N_PER_BASE:02d}")
             for i in chosen

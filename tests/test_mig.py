@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gtsam_mig import datasets
-from gtsam_mig.errors import ShapeError
+from gtsam_mig.errors import InputError
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.mig import geoposition
 from gtsam_mig.observations import ObservationSet
@@ -185,5 +185,5 @@ def test_subsets_share_the_stacked_models(testbed):
     np.testing.assert_allclose(a.ground_partials, b.ground_partials)
     np.testing.assert_allclose(a.image_covariance, b.image_covariance)
     assert part.image_ids == direct.image_ids
-    with pytest.raises(ShapeError, match="distinct"):
+    with pytest.raises(InputError, match="distinct"):
         full.subset([1, 1])

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from gtsam_mig.errors import FileFormatError, MigError
+from gtsam_mig.errors import FileFormatError, InputError, MigError
 from gtsam_mig.sensors.pushbroom import (
     N_PARAMETERS,
     Attitude,
@@ -36,6 +36,7 @@ from gtsam_mig.sensors.pushbroom import (
     PushbroomModel,
 )
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
+from gtsam_mig.sensors.rpc_readers import accuracy_field
 
 _UPPER3 = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 _UPPER4 = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
@@ -98,10 +99,12 @@ class _Reader:
             raise FileFormatError(f"not a DigitalGlobe ISD file (root element <{self.root.tag}>, expected <isd>)", path)
 
     def element(self, where: str) -> ET.Element:
-        found = self.root.find(where)
-        if found is None:
+        found = self.root.findall(where)
+        if not found:
             raise FileFormatError(f"missing <{where}>", self.path)
-        return found
+        if len(found) > 1:
+            raise FileFormatError(f"<{where}> appears {len(found)} times", self.path)
+        return found[0]
 
     def text(self, where: str) -> str:
         value = self.element(where).text
@@ -117,6 +120,13 @@ class _Reader:
         if not np.isfinite(value):
             raise FileFormatError(f"<{where}> is not finite", self.path)
         return value
+
+    def count(self, where: str) -> int:
+        """A positive whole number (NUMPOINTS, NUMROWS): 3.5 is refused, not truncated."""
+        value = self.number(where)
+        if value != round(value) or value < 1:
+            raise FileFormatError(f"<{where}> must be a positive whole number, got {self.text(where)!r}", self.path)
+        return int(value)
 
     def time(self, where: str) -> np.datetime64:
         try:
@@ -165,13 +175,13 @@ def read_rpb(reader: _Reader, where: str = "RPB/IMAGE") -> RPCCoefficients:
         return values
 
     def error(name: str) -> float | None:
-        found = reader.root.find(f"{where}/{name}")
-        if found is None or found.text is None:
-            return None
-        value = float(found.text)
-        return None if value < 0 else value  # RPC00B: -1 means unknown, never zero
+        found = reader.root.findall(f"{where}/{name}")
+        if len(found) > 1:
+            raise FileFormatError(f"<{where}/{name}> appears {len(found)} times", reader.path)
+        # absent or -1: unknown; empty or not a number: malformed (as read_rpc says it)
+        return accuracy_field(None if not found else found[0].text or "", name, reader.path)
 
-    return RPCCoefficients(
+    fields = dict(
         line_num=coefficients("LINENUMCOEF"), line_den=coefficients("LINEDENCOEF"),
         samp_num=coefficients("SAMPNUMCOEF"), samp_den=coefficients("SAMPDENCOEF"),
         line_offset=reader.number(f"{where}/LINEOFFSET"), line_scale=reader.number(f"{where}/LINESCALE"),
@@ -181,6 +191,10 @@ def read_rpb(reader: _Reader, where: str = "RPB/IMAGE") -> RPCCoefficients:
         height_offset=reader.number(f"{where}/HEIGHTOFFSET"), height_scale=reader.number(f"{where}/HEIGHTSCALE"),
         err_bias=error("ERRBIAS"), err_rand=error("ERRRAND"),
     )
+    try:
+        return RPCCoefficients(**fields)
+    except InputError as exc:  # e.g. all-zero coefficients, a zero scale
+        raise FileFormatError(str(exc), reader.path) from exc
 
 
 def read_digitalglobe_isd(path: str | Path, corrections: Corrections = Corrections()) -> DigitalGlobeImage:
@@ -197,21 +211,26 @@ def read_digitalglobe_isd(path: str | Path, corrections: Corrections = Correctio
     r = _Reader(path)
     epoch = r.time("EPH/STARTTIME")
 
-    n_eph = int(r.number("EPH/NUMPOINTS"))
+    n_eph = r.count("EPH/NUMPOINTS")
     eph = r.rows("EPH/EPHEMLISTList", "EPHEMLIST", 13, n_eph)
     att_start = _seconds(r.time("ATT/STARTTIME"), epoch)
-    n_att = int(r.number("ATT/NUMPOINTS"))
+    n_att = r.count("ATT/NUMPOINTS")
     att = r.rows("ATT/ATTLISTList", "ATTLIST", 15, n_att)
     eph_dt, att_dt = r.number("EPH/TIMEINTERVAL"), r.number("ATT/TIMEINTERVAL")
 
-    lines, samples = int(r.number("IMD/NUMROWS")), int(r.number("IMD/NUMCOLUMNS"))
+    lines, samples = r.count("IMD/NUMROWS"), r.count("IMD/NUMCOLUMNS")
     first = _seconds(r.time("IMD/IMAGE/FIRSTLINETIME"), epoch)
     rate = r.number("IMD/IMAGE/AVGLINERATE")
+    if rate <= 0:
+        raise FileFormatError(f"<IMD/IMAGE/AVGLINERATE> must be positive (lines per second), got {rate:g}", path)
     tlc = r.root.find("IMD/IMAGE/TLCLISTList")
     if tlc is not None:
-        for entry in tlc.findall("TLCLIST"):
-            line, seconds = (float(v) for v in (entry.text or "0 0").split()[:2])
-            if abs(seconds - line / rate) > 1e-6:
+        for k, entry in enumerate(tlc.findall("TLCLIST"), 1):
+            try:
+                line, seconds = (float(v) for v in (entry.text or "").split())
+            except ValueError:
+                raise FileFormatError(f"<TLCLIST> {k} needs two numbers (line, seconds), got {entry.text!r}", path) from None
+            if not (np.isfinite(line) and np.isfinite(seconds)) or abs(seconds - line / rate) > 1e-6:
                 raise FileFormatError(
                     f"non-uniform line timing (TLC line {line:g} at {seconds:.6f} s, AVGLINERATE gives {line / rate:.6f} s) "
                     "is not supported", path)
@@ -219,7 +238,11 @@ def read_digitalglobe_isd(path: str | Path, corrections: Corrections = Correctio
     if int(r.number("GEO/OPTICAL_DISTORTION/POLYORDER")) > 0:
         raise FileFormatError("optical distortion polynomials (POLYORDER > 0) are not supported", path)
     detector = "GEO/DETECTOR_MOUNTING/BAND_P/DETECTOR_ARRAY"
-    quaternion = [r.number(f"GEO/CAMERA_ATTITUDE/QCS{k}") for k in range(1, 5)]
+    quaternion = np.array([r.number(f"GEO/CAMERA_ATTITUDE/QCS{k}") for k in range(1, 5)])
+    if abs(np.linalg.norm(quaternion) - 1.0) > 1e-6:
+        raise FileFormatError(
+            f"<GEO/CAMERA_ATTITUDE> QCS1..4 is not a unit quaternion (norm {np.linalg.norm(quaternion):.9f})", path
+        )
     centre = np.array([r.number(f"GEO/PERSPECTIVE_CENTER/C{a}") for a in "XYZ"])
     try:
         camera = LinearArrayCamera(

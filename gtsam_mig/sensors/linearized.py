@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 
-from gtsam_mig.errors import DegenerateGeometryError, InputError
+from gtsam_mig.errors import DegenerateGeometryError, InputError, NonFiniteError
 from gtsam_mig.frames import as_3d_crs
 from gtsam_mig.sensors.base import Projection, SensorModel, SensorStack, StackProjection
 from gtsam_mig.validation import covariance_matrix, finite_array
@@ -59,6 +59,15 @@ class LinearizedSensorModel(SensorModel):
         self.sensor_partials = finite_array(sensor_partials, (2, None), "sensor_partials")
         k = self.sensor_partials.shape[1]
         self._parameter_covariance = covariance_matrix(parameter_covariance, k, "parameter_covariance")
+        # Finite entries can still overflow the products every estimator forms (B' W B, A C_p A').
+        with np.errstate(over="ignore", invalid="ignore"):
+            products = {
+                "ground_partials (B B')": self.ground_partials @ self.ground_partials.T,
+                "sensor_partials (A C_p A')": self.sensor_partials @ self._parameter_covariance @ self.sensor_partials.T,
+            }
+        for what, product in products.items():
+            if not np.all(np.isfinite(product)):
+                raise NonFiniteError(f"{what} overflows: the partials are too large to be a sensor's")
 
     @property
     def n_parameters(self) -> int:

@@ -30,7 +30,7 @@ from gtsam_mig.frames import utm_crs
 from gtsam_mig.observations import ImageObservation
 from gtsam_mig.rays import RayBundle
 from gtsam_mig.sensors.linearized import LinearizedSensorModel
-from gtsam_mig.validation import positive_sigmas
+from gtsam_mig.validation import index_array, positive_sigmas
 
 #: Ground frame of the testbed: WGS84 / UTM zone 11N easting, northing, ellipsoidal height.
 REFERENCE_CRS = utm_crs(11, north=True)
@@ -41,6 +41,8 @@ REFERENCE_CRS = utm_crs(11, north=True)
 REFERENCE_PARAMETER_SIGMAS = np.repeat([1.0, 0.1, 0.01, 4.24e-6, 0.424e-6, 0.0424e-6], 3)
 
 _SWAP = [1, 0]  # (b, a) -> (a, b)
+#: Relative agreement required of RES and IPXY - G2IXY (the shipped logs: 1e-10 px at 3e4 px).
+RES_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -126,13 +128,13 @@ class ProjectorLog:
         parameter_sigmas : (18,)
             The a priori sigmas of the parameter corrections.
         """
-        image = self.images[index]
-        try:
-            logged = image.evaluations[evaluation]
-        except IndexError:
+        image = self.images[int(index_array([index], len(self.images), "image index")[0])]
+        if isinstance(evaluation, (bool, np.bool_)) or not isinstance(evaluation, (int, np.integer)) or not 0 <= evaluation < len(image.evaluations):
             raise InputError(
-                f"evaluation {evaluation} does not exist: the log has {len(image.evaluations)} passes"
-            ) from None
+                f"evaluation {evaluation!r} does not exist: the log has {len(image.evaluations)} passes, "
+                f"numbered 0..{len(image.evaluations) - 1}"
+            )
+        logged = image.evaluations[int(evaluation)]
         sigmas = positive_sigmas(parameter_sigmas, logged.sensor_partials.shape[1], "parameter_sigmas")
         return LinearizedSensorModel(
             image_point=image.measurement,
@@ -145,7 +147,7 @@ class ProjectorLog:
 
     def ray_bundle(self, indices: ArrayLike | None = None) -> RayBundle:
         """The logged rays (GPHI at truth + 10 m, GPLO at truth - 10 m) of the chosen images."""
-        chosen = slice(None) if indices is None else np.asarray(indices, dtype=int).ravel()
+        chosen = slice(None) if indices is None else index_array(indices, len(self.images), "image indices")
         rays = np.array([image.ray for image in self.images])[chosen]
         return RayBundle(rays[:, 0], rays[:, 2], REFERENCE_CRS)
 
@@ -156,7 +158,7 @@ class ProjectorLog:
         parameter_sigmas: ArrayLike = REFERENCE_PARAMETER_SIGMAS,
     ) -> list[ImageObservation]:
         """Image observations (zero measurement covariance, as in the log) of the chosen images."""
-        chosen = range(len(self.images)) if indices is None else np.asarray(indices, dtype=int).ravel()
+        chosen = range(len(self.images)) if indices is None else index_array(indices, len(self.images), "image indices")
         return [
             ImageObservation(
                 sensor=self.sensor_model(int(i), evaluation, parameter_sigmas),
@@ -214,12 +216,19 @@ class _Lines:
         self.pos += 1
 
 
-def _read_block(cursor: _Lines, tokens: list[str], n_images: int) -> tuple[int, dict]:
-    """One ``HOURMIG_G2IXY`` block: projection, partials, W, Winv, RES and (optional) bwwb/bwwf."""
+def _read_block(
+    cursor: _Lines, tokens: list[str], n_images: int, measurements: dict[int, NDArray[np.float64]]
+) -> tuple[int, LoggedEvaluation]:
+    """One ``HOURMIG_G2IXY`` block: projection, partials, W, Winv, RES and (optional) bwwb/bwwf.
+
+    RES must equal the image's IPXY minus this G2IXY (the logs agree to 1e-10 px): a corrupt
+    number in either (1e300, say) would otherwise be taken as a measurement and move the point.
+    """
     values = cursor.numbers(tokens[1:], 3, "HOURMIG_G2IXY")
     index = int(values[0])
     if index != values[0] or not 0 <= index < n_images:
         raise cursor.error(f"HOURMIG_G2IXY names image {values[0]:g}, but the log has {n_images} images")
+    measurement = measurements.get(index)
     cursor.expect_header("ground partials (2x3)")
     b = cursor.matrix("ground partials (2x3)", 2, 3)
     cursor.expect_header("sensor partials (18x2)")
@@ -237,6 +246,11 @@ def _read_block(cursor: _Lines, tokens: list[str], n_images: int) -> tuple[int, 
     res = cursor.numbers(res_tokens[2:], 4, "HOURMIG RES")
     if int(res[0]) != index:
         raise cursor.error(f"RES line names image {res[0]:g} inside the block of image {index}")
+    if measurement is not None and np.any(np.abs(measurement - values[1:3] - res[1:3]) > RES_TOLERANCE * (1.0 + np.abs(measurement))):
+        raise cursor.error(
+            f"image {index}: RES {res[1:3].tolist()} is not IPXY {measurement.tolist()} minus G2IXY "
+            f"{values[1:3].tolist()}: the measurement, the projection or the residual is corrupt"
+        )
     # bwwb_i / bwwf_i (only in the passes before a correction) are derived numbers: skip them.
     for header, cols in (("bwwb_i (3x3)", 3), ("bwwf_i (3x1)", 1)):
         if cursor.pos < len(cursor.lines) and cursor.lines[cursor.pos].strip() == header:
@@ -259,7 +273,7 @@ def _read_text(path: Path) -> str:
             with lzma.open(path, "rt", encoding="utf-8", errors="replace") as handle:
                 return handle.read()
         return path.read_text(encoding="utf-8", errors="replace")
-    except (OSError, lzma.LZMAError) as exc:
+    except (OSError, EOFError, lzma.LZMAError) as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
 
 
@@ -309,7 +323,7 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
         elif tag == "HOURMIG_G2IXY":
             if declared is None:
                 raise cursor.error("an evaluation block before the NIMG line")
-            index, evaluation = _read_block(cursor, tokens, len(names))
+            index, evaluation = _read_block(cursor, tokens, len(names), measurements)
             if index in passes[-1]:
                 raise cursor.error(f"image {index} evaluated twice in one pass")
             passes[-1][index] = evaluation

@@ -93,6 +93,9 @@ class RPCCoefficients:
     def __post_init__(self) -> None:
         for name in ("line_num", "line_den", "samp_num", "samp_den"):
             object.__setattr__(self, name, finite_array(getattr(self, name), (20,), name))
+            if not np.any(getattr(self, name)):
+                kind = "numerator: the image coordinate would not depend on the ground" if "num" in name else "denominator"
+                raise InputError(f"RPC {name.upper()} coefficients are all zero (a degenerate {kind})")
         for name in ("line_offset", "line_scale", "samp_offset", "samp_scale", "lat_offset", "lat_scale",
                      "lon_offset", "lon_scale", "height_offset", "height_scale"):
             value = float(getattr(self, name))
@@ -210,6 +213,8 @@ class RPCModel(SensorModel):
         ------
         ConvergenceError
             When the image point is not reached to `tolerance` pixels in 30 iterations.
+        DegenerateGeometryError
+            When the RPC's horizontal partials are singular on the way.
         """
         target = finite_array(image, (2,), "image point")
         c = self.coefficients
@@ -219,6 +224,12 @@ class RPCModel(SensorModel):
             residual = target - projection.image[0]
             if np.max(np.abs(residual)) < tolerance:
                 return ground[0]
-            step = np.linalg.solve(projection.ground_partials[0][:, :2], residual)
+            horizontal = projection.ground_partials[0][:, :2]
+            if abs(np.linalg.det(horizontal)) <= 1e-12 * np.sum(horizontal**2):
+                raise DegenerateGeometryError(
+                    f"the RPC of {self.name or 'the image'} does not vary with longitude and latitude at "
+                    f"{ground[0].tolist()}: its horizontal ground partials are singular"
+                )
+            step = np.linalg.solve(horizontal, residual)
             ground[0, :2] += step
         raise ConvergenceError(f"RPC image-to-ground did not converge for image point {target.tolist()} at h = {height}")

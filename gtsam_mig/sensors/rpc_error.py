@@ -21,12 +21,12 @@ import warnings
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.errors import UnknownAccuracyError
+from gtsam_mig.errors import InputError, UnknownAccuracyError
 from gtsam_mig.frames import GEODETIC, LocalFrame
 from gtsam_mig.observations import ImageObservation
 from gtsam_mig.sensors.base import Projection, SensorModel
 from gtsam_mig.sensors.rpc import RPCModel
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, finite_number
 
 
 class AssumedAccuracyWarning(UserWarning):
@@ -81,18 +81,23 @@ class BiasedRPCModel(SensorModel):
         affine_sigma: float = 1.0,
         parameters: ArrayLike | None = None,
     ):
+        if not isinstance(rpc, RPCModel):
+            raise InputError(f"rpc must be an RPCModel, got {type(rpc).__name__}")
         self.rpc = rpc
-        self.affine = affine
+        self.affine = bool(affine)
         c = rpc.coefficients
+        assumed_bias_m = None if assumed_bias_m is None else finite_number(assumed_bias_m, "assumed_bias_m", minimum=0.0)
+        assumed_rand_m = None if assumed_rand_m is None else finite_number(assumed_rand_m, "assumed_rand_m", minimum=0.0)
+        affine_sigma = finite_number(affine_sigma, "affine_sigma", minimum=0.0)
         bias, bias_source = _accuracy(c.err_bias, assumed_bias_m, "ERR_BIAS", rpc.name)
         rand, rand_source = _accuracy(c.err_rand, assumed_rand_m, "ERR_RAND", rpc.name)
         self.error_source = f"{bias_source}; {rand_source}"
         scale = ground_to_pixel_scale(rpc)
-        k = 6 if affine else 2
+        k = 6 if self.affine else 2
         covariance = np.zeros((k, k))
         covariance[:2, :2] = bias**2 * scale @ scale.T
-        if affine:
-            covariance[2:, 2:] = np.eye(4) * float(affine_sigma) ** 2
+        if self.affine:
+            covariance[2:, 2:] = np.eye(4) * affine_sigma**2
         self._covariance = covariance
         #: ERR_RAND in pixels: the measurement covariance of a point in this image.
         self.random_covariance = rand**2 * scale @ scale.T
@@ -151,5 +156,5 @@ def rpc_observation(
     model: BiasedRPCModel, measurement: ArrayLike, pixel_sigma: float = 0.0, image_id: str = ""
 ) -> ImageObservation:
     """An image measurement with C_m = ERR_RAND in pixels plus `pixel_sigma`^2 I (the matching)."""
-    covariance = model.random_covariance + float(pixel_sigma) ** 2 * np.eye(2)
+    covariance = model.random_covariance + finite_number(pixel_sigma, "pixel_sigma", minimum=0.0) ** 2 * np.eye(2)
     return ImageObservation(model, measurement, covariance, image_id or model.rpc.name)

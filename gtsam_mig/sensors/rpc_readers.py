@@ -66,13 +66,18 @@ class RPCFile:
 
 
 def _coefficients(values: dict[str, object], path: Path, err_bias: float | None, err_rand: float | None, pixel_origin: float = 0.0) -> RPCCoefficients:
-    try:
-        numbers = {k: float(values[k]) for k in _KEYS}  # type: ignore[arg-type]
-        polys = {k: np.asarray(values[k], dtype=float) for k in _POLYNOMIALS}
-    except KeyError as exc:
-        raise FileFormatError(f"missing RPC field {exc.args[0]}", path) from exc
-    except (TypeError, ValueError) as exc:
-        raise FileFormatError(f"a field is not numeric: {exc}", path) from exc
+    numbers: dict[str, float] = {}
+    polys: dict[str, NDArray[np.float64]] = {}
+    for key in _KEYS + _POLYNOMIALS:
+        if values.get(key) is None:
+            raise FileFormatError(f"missing RPC field {key}", path)
+        try:
+            if key in _POLYNOMIALS:
+                polys[key] = np.asarray(values[key], dtype=float)
+            else:
+                numbers[key] = float(values[key])  # type: ignore[arg-type]
+        except (TypeError, ValueError) as exc:
+            raise FileFormatError(f"RPC field {key} is not numeric: {exc}", path) from exc
     for name, poly in polys.items():
         if poly.shape != (20,):
             raise FileFormatError(f"{name} needs 20 coefficients, has {poly.size}", path)
@@ -91,12 +96,48 @@ def _coefficients(values: dict[str, object], path: Path, err_bias: float | None,
         raise FileFormatError(str(exc), path) from exc
 
 
-def _error(value: object) -> float | None:
-    """RPC00B ERR_BIAS / ERR_RAND: -1 (or absent) means unknown, never zero."""
+def accuracy_field(value: object, field: str, path: str | Path) -> float | None:
+    """An RPC00B ERR_BIAS / ERR_RAND value as read from a file: None when unknown.
+
+    Absent (``None``) or negative (RPC00B writes -1) means unknown, never zero. A field that is
+    present but empty or not a number (``<ERRBIAS></ERRBIAS>``, ``n/a``) is malformed: every
+    reader (text, VRT, ISD here and :func:`~gtsam_mig.sensors.dg_isd.read_digitalglobe_isd`)
+    refuses it alike rather than guessing.
+
+    Raises
+    ------
+    FileFormatError
+        Naming the file and the field.
+    """
     if value is None:
         return None
-    number = float(value)  # type: ignore[arg-type]
+    try:
+        number = float(value.strip() if isinstance(value, str) else value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise FileFormatError(f"{field} is not a number: {value!r} (write -1 for unknown)", path) from None
+    if not np.isfinite(number):
+        raise FileFormatError(f"{field} is not finite: {value!r}", path)
     return None if number < 0 else number
+
+
+def _integer_field(value: object, field: str, path: Path, positive: bool = True) -> int:
+    """An image size (rows, columns; positive) or pixel bound (any sign) field: a whole number."""
+    try:
+        number = float(str(value).strip())
+    except ValueError:
+        raise FileFormatError(f"{field} is not a number: {value!r}", path) from None
+    if not np.isfinite(number) or number != round(number) or (positive and number <= 0):
+        raise FileFormatError(f"{field} must be a {'positive ' if positive else ''}whole number, got {value!r}", path)
+    return int(number)
+
+
+def _unique_text(root: ET.Element, where: str, path: Path) -> str | None:
+    """The text of the one element at `where` (None when absent); a repeated field is an error,
+    since which copy a reader takes is arbitrary."""
+    found = root.findall(where)
+    if len(found) > 1:
+        raise FileFormatError(f"<{where}> appears {len(found)} times", path)
+    return None if not found else (found[0].text or "")
 
 
 def _read_text(path: Path, text: str) -> RPCFile:
@@ -115,15 +156,16 @@ def _read_text(path: Path, text: str) -> RPCFile:
         except ValueError:
             raise FileFormatError(f"{key}: not a number {token!r}", path, number) from None
         match = re.fullmatch(r"(LINE|SAMP)_(NUM|DEN)_COEFF_(\d+)", key)
-        if match:
-            numbered[f"{match[1]}_{match[2]}_COEFF"][int(match[3])] = value
-        else:
-            values[key] = value
+        target, name = (numbered[f"{match[1]}_{match[2]}_COEFF"], int(match[3])) if match else (values, key)
+        if name in target:
+            raise FileFormatError(f"{key} is given twice", path, number)
+        target[name] = value
     for name, terms in numbered.items():
         if sorted(terms) != list(range(1, 21)):
             raise FileFormatError(f"{name}_1..20 incomplete (found {len(terms)})", path)
         values[name] = [terms[k] for k in range(1, 21)]
-    coefficients = _coefficients(values, path, _error(values.get("ERR_BIAS")), _error(values.get("ERR_RAND")))
+    errors = (accuracy_field(values.get(k), k, path) for k in ("ERR_BIAS", "ERR_RAND"))
+    coefficients = _coefficients(values, path, *errors)
     return RPCFile(RPCModel(coefficients, name=path.name), "rpc_text", None, None, str(path))
 
 
@@ -135,18 +177,21 @@ def _read_dimap(path: Path, root: ET.Element) -> RPCFile:
     values: dict[str, object] = {}
     for name in _POLYNOMIALS:
         try:
-            values[name] = [float(inverse.findtext(f"{name}_{k}")) for k in range(1, 21)]  # type: ignore[arg-type]
+            values[name] = [float(_unique_text(inverse, f"{name}_{k}", path)) for k in range(1, 21)]  # type: ignore[arg-type]
         except (TypeError, ValueError):
             raise FileFormatError(f"Inverse_Model {name}_1..20 missing or not numeric", path) from None
     for key in _KEYS:
-        values[key] = validity.findtext(key)
+        values[key] = _unique_text(validity, key, path)
     domain = validity.find("Direct_Model_Validity_Domain")
     size = None
     if domain is not None:
-        first = [float(domain.findtext(k, "nan")) for k in ("FIRST_COL", "FIRST_ROW")]
-        last = [float(domain.findtext(k, "nan")) for k in ("LAST_COL", "LAST_ROW")]
-        if all(np.isfinite(first + last)):
-            size = (int(last[0] - first[0] + 1), int(last[1] - first[1] + 1))
+        bounds = {k: _unique_text(domain, k, path) for k in ("FIRST_COL", "FIRST_ROW", "LAST_COL", "LAST_ROW")}
+        if all(v is not None for v in bounds.values()):
+            first = [_integer_field(bounds[k], k, path, positive=False) for k in ("FIRST_COL", "FIRST_ROW")]
+            last = [_integer_field(bounds[k], k, path, positive=False) for k in ("LAST_COL", "LAST_ROW")]
+            size = (last[0] - first[0] + 1, last[1] - first[1] + 1)
+            if min(size) <= 0:
+                raise FileFormatError(f"the validity domain is empty: FIRST/LAST_COL/ROW {bounds}", path)
     # ERR_BIAS_* of DIMAP are fit residuals, not accuracies: the error is unknown
     coefficients = _coefficients(values, path, None, None, pixel_origin=1.0)
     return RPCFile(RPCModel(coefficients, name=path.name), "dimap", size, None, str(path))
@@ -158,16 +203,19 @@ def _read_isd(path: Path, root: ET.Element) -> RPCFile:
         raise FileFormatError("ISD file without an RPB/IMAGE section", path)
     values: dict[str, object] = {}
     for key in _KEYS:  # LINE_OFF -> LINEOFFSET, LONG_SCALE -> LONGSCALE
-        values[key] = image.findtext(key.replace("_OFF", "OFFSET").replace("_SCALE", "SCALE"))
+        values[key] = _unique_text(image, key.replace("_OFF", "OFFSET").replace("_SCALE", "SCALE"), path)
     for name in _POLYNOMIALS:
         tag = name.replace("_", "")[:-1]  # LINE_NUM_COEFF -> LINENUMCOEF
-        text = image.findtext(f"{tag}List/{tag}")
+        text = _unique_text(image, f"{tag}List/{tag}", path)
         if text is None:
             raise FileFormatError(f"missing <{tag}List>", path)
         values[name] = text.split()
-    coefficients = _coefficients(values, path, _error(image.findtext("ERRBIAS")), _error(image.findtext("ERRRAND")))
-    rows, cols = root.findtext("IMD/NUMROWS"), root.findtext("IMD/NUMCOLUMNS")
-    size = (int(float(cols)), int(float(rows))) if rows and cols else None
+    errors = (accuracy_field(_unique_text(image, k, path), k, path) for k in ("ERRBIAS", "ERRRAND"))
+    coefficients = _coefficients(values, path, *errors)
+    rows, cols = _unique_text(root, "IMD/NUMROWS", path), _unique_text(root, "IMD/NUMCOLUMNS", path)
+    size = None
+    if rows is not None and cols is not None:
+        size = (_integer_field(cols, "IMD/NUMCOLUMNS", path), _integer_field(rows, "IMD/NUMROWS", path))
     corners = None
     imd = root.find("IMD")
     bands = [] if imd is None else [b for b in imd if b.tag.startswith("BAND_") and b.find("ULLON") is not None]
@@ -187,21 +235,51 @@ def _read_vrt(path: Path, root: ET.Element) -> RPCFile:
     domain = next((m for m in root.iter("Metadata") if m.get("domain") == "RPC"), None)
     if domain is None:
         raise FileFormatError("GDAL VRT without a Metadata domain=\"RPC\"", path)
-    values: dict[str, object] = {mdi.get("key", ""): (mdi.text or "").strip() for mdi in domain.iter("MDI")}
+    values: dict[str, object] = {}
+    for mdi in domain.iter("MDI"):
+        key = mdi.get("key", "")
+        if key in values:
+            raise FileFormatError(f'<MDI key="{key}"> is given twice', path)
+        values[key] = (mdi.text or "").strip()
     for name in _POLYNOMIALS:
         if name in values:
             values[name] = str(values[name]).split()
     size = None
-    if root.get("rasterXSize") and root.get("rasterYSize"):
-        size = (int(root.get("rasterXSize")), int(root.get("rasterYSize")))  # type: ignore[arg-type]
-    coefficients = _coefficients(values, path, _error(values.get("ERR_BIAS")), _error(values.get("ERR_RAND")))
+    if root.get("rasterXSize") is not None and root.get("rasterYSize") is not None:
+        size = (_integer_field(root.get("rasterXSize"), "rasterXSize", path), _integer_field(root.get("rasterYSize"), "rasterYSize", path))
+    errors = (accuracy_field(values.get(k), k, path) for k in ("ERR_BIAS", "ERR_RAND"))
+    coefficients = _coefficients(values, path, *errors)
     return RPCFile(RPCModel(coefficients, name=path.name), "gdal_vrt", size, None, str(path))
 
 
-def _read_json(path: Path, text: str) -> RPCFile:
+def strict_json(text: str, path: str | Path) -> object:
+    """Parse JSON, refusing what :func:`json.loads` silently accepts or lets escape: a key given
+    twice in one object (the last would win), and nesting too deep for the parser.
+
+    Raises
+    ------
+    FileFormatError
+        Invalid JSON, a duplicated key (named), or too deep nesting.
+    """
+    def unique(pairs: list[tuple[str, object]]) -> dict[str, object]:
+        keys = [k for k, _ in pairs]
+        repeated = sorted({k for k in keys if keys.count(k) > 1})
+        if repeated:
+            raise FileFormatError(f"JSON key {repeated[0]!r} is given twice in one object", path)
+        return dict(pairs)
+
     try:
-        document = json.loads(text)
-        rpc = document["rpc"]
+        return json.loads(text, object_pairs_hook=unique)
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"not valid JSON: {exc.msg}", path, exc.lineno) from exc
+    except RecursionError:
+        raise FileFormatError("JSON nested too deeply", path) from None
+
+
+def _read_json(path: Path, text: str) -> RPCFile:
+    document = strict_json(text, path)
+    try:
+        rpc = document["rpc"]  # type: ignore[index]
         values: dict[str, object] = {
             "LINE_OFF": rpc["row_offset"], "SAMP_OFF": rpc["col_offset"], "LAT_OFF": rpc["lat_offset"],
             "LONG_OFF": rpc["lon_offset"], "HEIGHT_OFF": rpc["alt_offset"], "LINE_SCALE": rpc["row_scale"],
@@ -209,11 +287,11 @@ def _read_json(path: Path, text: str) -> RPCFile:
             "HEIGHT_SCALE": rpc["alt_scale"], "LINE_NUM_COEFF": rpc["row_num"], "LINE_DEN_COEFF": rpc["row_den"],
             "SAMP_NUM_COEFF": rpc["col_num"], "SAMP_DEN_COEFF": rpc["col_den"],
         }
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg}", path, exc.lineno) from exc
     except (KeyError, TypeError) as exc:
         raise FileFormatError(f"JSON RPC without the field {exc}", path) from exc
-    size = (int(document["width"]), int(document["height"])) if "width" in document and "height" in document else None
+    size = None
+    if "width" in document and "height" in document:  # type: ignore[operator]
+        size = (_integer_field(document["width"], "width", path), _integer_field(document["height"], "height", path))  # type: ignore[index]
     # the crops' "geojson" footprints are not the exact image corners (they miss them by ~20 px)
     return RPCFile(RPCModel(_coefficients(values, path, None, None), name=path.name), "json", size, None, str(path))
 
@@ -223,14 +301,17 @@ def _read_enmap(path: Path, root: ET.Element, band: int) -> RPCFile:
     if entry is None:
         raise FileFormatError(f"EnMAP metadata without an RPC for band {band}", path)
     names = {"LINE_OFF": "ROW_OFF", "SAMP_OFF": "COL_OFF", "LINE_SCALE": "ROW_SCALE", "SAMP_SCALE": "COL_SCALE"}
-    values: dict[str, object] = {key: entry.findtext(names.get(key, key)) for key in _KEYS}
+    values: dict[str, object] = {key: _unique_text(entry, names.get(key, key), path) for key in _KEYS}
     for name, tag in zip(_POLYNOMIALS, ("ROW_NUM", "ROW_DEN", "COL_NUM", "COL_DEN")):
-        values[name] = [entry.findtext(f"{tag}_{k:02d}") for k in range(1, 21)]
+        values[name] = [_unique_text(entry, f"{tag}_{k:02d}", path) for k in range(1, 21)]
     coefficients = _coefficients(values, path, None, None)
     corners = None
     polygon = root.find("base/spatialCoverage/boundingPolygon")
     if polygon is not None:
-        where = {p.findtext("frame"): (float(p.findtext("longitude")), float(p.findtext("latitude"))) for p in polygon.iter("point")}  # type: ignore[arg-type]
+        try:
+            where = {p.findtext("frame"): (float(p.findtext("longitude")), float(p.findtext("latitude"))) for p in polygon.iter("point")}  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise FileFormatError("spatialCoverage/boundingPolygon: a point without numeric longitude and latitude", path) from None
         if {"upper_left", "upper_right", "lower_right", "lower_left"} <= set(where):
             # the scene is 2 COL_OFF x 2 ROW_OFF pixels; its corners are the corner pixels' centres
             w, h = 2 * coefficients.samp_offset - 1, 2 * coefficients.line_offset - 1
@@ -260,7 +341,7 @@ def read_rpc(path: str | Path, band: int = 1) -> RPCFile:
                 text = handle.read()
         else:
             text = path.read_text(encoding="utf-8", errors="replace")
-    except (OSError, lzma.LZMAError) as exc:
+    except (OSError, EOFError, lzma.LZMAError) as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
     stripped = text.lstrip()
     if stripped.startswith("{"):
