@@ -45,7 +45,6 @@ resolved against the document's folder.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +56,7 @@ from pyproj import CRS
 
 from gtsam_mig.errors import FileFormatError, MigError
 from gtsam_mig.frames import as_3d_crs, crs_label
+from gtsam_mig.io.strict_json import boolean, check_keys, load as load_json
 from gtsam_mig.observations import ImageObservation
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.linearized import LinearizedSensorModel
@@ -68,7 +68,14 @@ FORMAT_VERSION = 1
 SensorReader = Callable[[dict[str, Any], Path, CRS], SensorModel]
 
 
+#: The keys of each part of a document; anything else (a misspelling) is an error.
+DOCUMENT_KEYS = ("format", "version", "crs", "initial_point", "images")
+IMAGE_KEYS = ("id", "measurement", "measurement_covariance", "sensor")
+_PRIOR_KEYS = ("parameter_sigmas", "parameter_covariance")
+
+
 def _linearized(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
+    check_keys(spec, ("type", "image_point", "ground_point", "ground_partials", "sensor_partials", "crs") + _PRIOR_KEYS, "linearized sensor")
     partials = finite_array(spec["sensor_partials"], (2, None), "sensor_partials")
     k = partials.shape[1]
     if "parameter_covariance" not in spec and "parameter_sigmas" not in spec:
@@ -85,6 +92,8 @@ def _linearized(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
 
 
 def _parameter_covariance(spec: dict[str, Any], k: int, default: NDArray[np.float64]) -> NDArray[np.float64]:
+    if "parameter_covariance" in spec and "parameter_sigmas" in spec:
+        raise FileFormatError("give parameter_sigmas or parameter_covariance, not both")
     if "parameter_covariance" in spec:
         return np.asarray(spec["parameter_covariance"], dtype=float)
     if "parameter_sigmas" in spec:
@@ -96,8 +105,16 @@ def _digitalglobe_isd(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel
     from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
     from gtsam_mig.sensors.pushbroom import N_PARAMETERS, Corrections, PushbroomModel
 
-    path = Path(spec["path"])
-    image = read_digitalglobe_isd(path if path.is_absolute() else base / path, Corrections(**spec.get("corrections", {})))
+    check_keys(spec, ("type", "path", "parameters", "corrections") + _PRIOR_KEYS, "digitalglobe_isd sensor")
+    corrections = spec.get("corrections", {})
+    if not isinstance(corrections, dict):
+        raise FileFormatError(f'"corrections" must be an object, got {corrections!r}')
+    check_keys(corrections, ("aberration", "light_time", "refraction"), "corrections")
+    path = _path(spec)
+    image = read_digitalglobe_isd(
+        path if path.is_absolute() else base / path,
+        Corrections(**{k: boolean(v, f"corrections.{k}") for k, v in corrections.items()}),
+    )
     model = image.model()
     return PushbroomModel(
         model.geometry, spec.get("parameters"),
@@ -109,15 +126,23 @@ def _rpc(spec: dict[str, Any], base: Path, crs: CRS) -> SensorModel:
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
     from gtsam_mig.sensors.rpc_readers import read_rpc
 
-    path = Path(spec["path"])
+    check_keys(spec, ("type", "path", "affine", "assumed_bias_m", "assumed_rand_m", "parameters"), "rpc sensor")
+    path = _path(spec)
     rpc = read_rpc(path if path.is_absolute() else base / path).model
     return BiasedRPCModel(
-        rpc, affine=bool(spec.get("affine", False)), assumed_bias_m=spec.get("assumed_bias_m"),
+        rpc, affine=boolean(spec.get("affine", False), "affine"), assumed_bias_m=spec.get("assumed_bias_m"),
         assumed_rand_m=spec.get("assumed_rand_m"), parameters=spec.get("parameters"),
     )
 
 
-#: Builders of sensor models from their JSON entry, by ``"type"``.
+def _path(spec: dict[str, Any]) -> Path:
+    if not isinstance(spec["path"], str) or not spec["path"]:
+        raise FileFormatError(f'"path" must be a file name, got {spec["path"]!r}')
+    return Path(spec["path"])
+
+
+#: Builders of sensor models from their JSON entry, by ``"type"``. Each refuses keys it does not
+#: know (:func:`~gtsam_mig.io.strict_json.check_keys`).
 SENSOR_READERS: dict[str, SensorReader] = {"linearized": _linearized, "digitalglobe_isd": _digitalglobe_isd, "rpc": _rpc}
 
 
@@ -141,17 +166,13 @@ def read_observation_file(path: str | Path) -> ObservationFile:
         the image and the key), an unknown sensor type.
     """
     path = Path(path)
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise FileFormatError(f"cannot read the file: {exc}", path) from exc
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg}", path, exc.lineno) from exc
+    document = load_json(path)
     if not isinstance(document, dict) or document.get("format") != FORMAT_NAME:
         raise FileFormatError(f'not a gtsam-mig observation document (need "format": "{FORMAT_NAME}")', path)
     if document.get("version") != FORMAT_VERSION:
         raise FileFormatError(f"unsupported version {document.get('version')!r} (this reader: {FORMAT_VERSION})", path)
     try:
+        check_keys(document, DOCUMENT_KEYS, "document")
         crs = as_3d_crs(document["crs"])
         images = document["images"]
         if not isinstance(images, list) or not images:
@@ -159,8 +180,10 @@ def read_observation_file(path: str | Path) -> ObservationFile:
         observations = [_observation(entry, i, path.parent, crs) for i, entry in enumerate(images)]
         initial = document.get("initial_point")
         initial = None if initial is None else finite_array(initial, (3,), "initial_point")
-    except FileFormatError:
-        raise
+    except FileFormatError as exc:
+        if exc.path is not None:
+            raise
+        raise FileFormatError(str(exc), path) from exc
     except KeyError as exc:
         raise FileFormatError(f"missing key {exc.args[0]!r}", path) from exc
     except (MigError, TypeError, ValueError) as exc:
@@ -173,7 +196,10 @@ def _observation(entry: Any, index: int, base: Path, crs: CRS) -> ImageObservati
         raise FileFormatError(f"image {index}: an entry must be an object")
     name = str(entry.get("id", index))
     try:
+        check_keys(entry, IMAGE_KEYS, f"image {name}")
         spec = entry["sensor"]
+        if not isinstance(spec, dict):
+            raise FileFormatError(f"image {name}: \"sensor\" must be an object")
         reader = SENSOR_READERS.get(spec.get("type"))
         if reader is None:
             raise FileFormatError(
@@ -187,8 +213,10 @@ def _observation(entry: Any, index: int, base: Path, crs: CRS) -> ImageObservati
             measurement_covariance=entry.get("measurement_covariance", default),
             image_id=name,
         )
-    except FileFormatError:
-        raise
+    except FileFormatError as exc:
+        if exc.path is not None or str(exc).startswith(f"image {name}"):
+            raise
+        raise FileFormatError(f"image {name}: {exc}") from exc
     except KeyError as exc:
         raise FileFormatError(f"image {name}: missing key {exc.args[0]!r}") from exc
     except (MigError, TypeError, ValueError, AttributeError) as exc:

@@ -26,7 +26,6 @@ states them (used by the tests to check normalisation and coefficient order).
 
 from __future__ import annotations
 
-import json
 import lzma
 import re
 import xml.etree.ElementTree as ET
@@ -37,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.errors import FileFormatError, InputError
+from gtsam_mig.io import strict_json
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
 
 _KEYS = ("LINE_OFF", "SAMP_OFF", "LAT_OFF", "LONG_OFF", "HEIGHT_OFF", "LINE_SCALE", "SAMP_SCALE", "LAT_SCALE", "LONG_SCALE", "HEIGHT_SCALE")
@@ -252,32 +252,8 @@ def _read_vrt(path: Path, root: ET.Element) -> RPCFile:
     return RPCFile(RPCModel(coefficients, name=path.name), "gdal_vrt", size, None, str(path))
 
 
-def strict_json(text: str, path: str | Path) -> object:
-    """Parse JSON, refusing what :func:`json.loads` silently accepts or lets escape: a key given
-    twice in one object (the last would win), and nesting too deep for the parser.
-
-    Raises
-    ------
-    FileFormatError
-        Invalid JSON, a duplicated key (named), or too deep nesting.
-    """
-    def unique(pairs: list[tuple[str, object]]) -> dict[str, object]:
-        keys = [k for k, _ in pairs]
-        repeated = sorted({k for k in keys if keys.count(k) > 1})
-        if repeated:
-            raise FileFormatError(f"JSON key {repeated[0]!r} is given twice in one object", path)
-        return dict(pairs)
-
-    try:
-        return json.loads(text, object_pairs_hook=unique)
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg}", path, exc.lineno) from exc
-    except RecursionError:
-        raise FileFormatError("JSON nested too deeply", path) from None
-
-
 def _read_json(path: Path, text: str) -> RPCFile:
-    document = strict_json(text, path)
+    document = strict_json.loads(text, path)
     try:
         rpc = document["rpc"]  # type: ignore[index]
         values: dict[str, object] = {
