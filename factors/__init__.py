@@ -8,6 +8,7 @@ from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.projection import (
     batched_projection_factor,
     explicit_projection_factor,
+    prior_square_root,
     projection_factor,
     sensor_parameter_prior,
 )
@@ -17,6 +18,7 @@ __all__ = [
     "explicit_projection_factor",
     "ground_key",
     "parameter_key",
+    "prior_square_root",
     "projection_factor",
     "sensor_parameter_prior",
 ]

@@ -38,6 +38,7 @@ from gtsam_mig.frames import LocalFrame
 from gtsam_mig.losses import RobustLoss, as_loss
 from gtsam_mig.observations import ImageObservation, ObservationSet
 from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.validation import covariance_matrix
 
 
 def checked_jacobian(matrix: NDArray[np.float64], rows: int, cols: int, what: str) -> NDArray[np.float64]:
@@ -214,6 +215,32 @@ def explicit_projection_factor(
     )
 
 
+#: Eigenvalues of C_p's correlation matrix below this count as zero (no prior in that direction).
+PRIOR_RANK_RTOL = 1e-12
+
+
+def prior_square_root(covariance: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows R (r x k, r = rank C_p) whose R' R is the information of a possibly singular prior.
+
+    The prior constrains the range of C_p only; a direction of zero variance gets no prior
+    (the convention of :mod:`gtsam_mig.bundle`, where C_p = 0 means "no prior"). The rank is
+    decided on the correlation matrix P = D^-1 C_p D^-1 (D the standard deviations), since the
+    parameters mix units (metres and radians per second squared: the testbed's variances span
+    15 orders of magnitude, all genuine): R = P^(+1/2) D^-1 on the parameters with a variance.
+    For a C_p whose non-zero-variance block is regular (zero-variance parameters, the usual
+    case) R' R is exactly that block's inverse.
+    """
+    k = len(covariance)
+    sigma = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
+    used = np.flatnonzero(sigma > 0)
+    correlation = covariance[np.ix_(used, used)] / np.outer(sigma[used], sigma[used])
+    eigenvalues, vectors = np.linalg.eigh(correlation)
+    keep = eigenvalues > PRIOR_RANK_RTOL * max(float(eigenvalues.max(initial=0.0)), np.finfo(float).tiny)
+    root = np.zeros((int(keep.sum()), k))
+    root[:, used] = (vectors[:, keep] / np.sqrt(eigenvalues[keep])).T / sigma[used]
+    return root
+
+
 def sensor_parameter_prior(
     sensor: SensorModel,
     parameter_key: int,
@@ -223,11 +250,25 @@ def sensor_parameter_prior(
 ) -> gtsam.PriorFactorVector:
     """The prior p ~ N(0, C_p) on an image's parameter corrections (the W^p term of Phi, sec 2.1).
 
-    `noise_model` replaces ``Gaussian.Covariance(C_p)``; `loss` makes the prior robust (a wrong
-    ERR_BIAS, say), threshold in sigmas of the whole k-vector.
+    A singular C_p (e.g. ``BiasedRPCModel(..., affine=True, affine_sigma=0)``, or an ISD file's
+    EPH/ATT covariance, which says nothing of rates) constrains its range only, through the
+    square-root information :func:`prior_square_root` padded with zero rows -- the same prior
+    :func:`~gtsam_mig.bundle.solve_bundle` uses; ``Gaussian.Covariance`` of it would be NaN.
+    `noise_model` replaces this default; `loss` makes the prior robust (a wrong ERR_BIAS, say),
+    threshold in sigmas of the whole k-vector.
+
+    Raises
+    ------
+    CovarianceError
+        C_p is not symmetric positive semidefinite, or all zero (no prior: add no factor).
     """
-    return gtsam.PriorFactorVector(
-        parameter_key,
-        np.zeros(sensor.n_parameters),
-        _noise(gtsam.noiseModel.Gaussian.Covariance(sensor.parameter_covariance), noise_model, loss, "parameter prior"),
-    )
+    k = sensor.n_parameters
+    covariance = covariance_matrix(sensor.parameter_covariance, k, "parameter covariance C_p", allow_singular=True)
+    root = prior_square_root(covariance)
+    if len(root) == 0 and noise_model is None:
+        raise CovarianceError("C_p is zero: the image has no parameter prior, so add no prior factor")
+    if len(root) == k:
+        default = gtsam.noiseModel.Gaussian.Covariance(covariance)
+    else:
+        default = gtsam.noiseModel.Gaussian.SqrtInformation(np.vstack([root, np.zeros((k - len(root), k))]), False)
+    return gtsam.PriorFactorVector(parameter_key, np.zeros(k), _noise(default, noise_model, loss, "parameter prior"))

@@ -25,15 +25,24 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig import accuracy
-from gtsam_mig.errors import ConvergenceError, GaugeError, InputError, ShapeError
-from gtsam_mig.factors import explicit_projection_factor, sensor_parameter_prior
+from gtsam_mig.errors import (
+    ConvergenceError,
+    CovarianceError,
+    DegenerateGeometryError,
+    GaugeError,
+    InputError,
+    NonFiniteError,
+    ShapeError,
+)
+from gtsam_mig.factors import explicit_projection_factor, prior_square_root, sensor_parameter_prior
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.observations import ImageObservation, cholesky_2x2, inverse_lower_2x2
 from gtsam_mig.sensors.base import SensorModel
-from gtsam_mig.validation import covariance_matrix, finite_array
+from gtsam_mig.validation import SYMMETRY_RTOL, covariance_matrix, finite_array, index_array
 
 
 def point_key(j: int) -> int:
@@ -47,10 +56,128 @@ def image_key(i: int) -> int:
 
 
 def _prior_square_root(covariance: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Rows R with R' R = C^+ on C's range: the whitening of a (possibly singular) prior."""
-    eigenvalues, vectors = np.linalg.eigh(covariance)
-    keep = eigenvalues > 1e-12 * max(eigenvalues.max(), np.finfo(float).tiny)
-    return (vectors[:, keep] / np.sqrt(eigenvalues[keep])).T
+    """The whitening rows of a (possibly singular) prior: the one definition the factors use."""
+    return prior_square_root(covariance)
+
+
+def _measurement_covariances(value: ArrayLike, m: int) -> NDArray[np.float64]:
+    """(m, 2, 2) finite, symmetric, positive definite measurement covariances (vectorised): an
+    asymmetric one would be used with its upper triangle silently ignored."""
+    cov = finite_array(value, (m, 2, 2), "measurement covariances")
+    scale = np.maximum(np.abs(cov).max(axis=(1, 2)), np.finfo(float).tiny)
+    asymmetric = np.abs(cov[:, 0, 1] - cov[:, 1, 0]) > SYMMETRY_RTOL * scale
+    if np.any(asymmetric):
+        r = int(np.argmax(asymmetric))
+        raise CovarianceError(f"measurement covariance of observation {r} is not symmetric: {cov[r].tolist()}")
+    determinant = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    indefinite = (cov[:, 0, 0] <= 0) | (determinant <= 1e-12 * scale**2)
+    if np.any(indefinite):
+        r = int(np.argmax(indefinite))
+        raise CovarianceError(f"measurement covariance of observation {r} is not positive definite: {cov[r].tolist()}")
+    return 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+
+
+def _refuse_repeated_observations(image_index: NDArray[np.intp], point_index: NDArray[np.intp], n_points: int) -> None:
+    """A point measured twice in one image would be weighted twice without a word."""
+    pair = image_index * n_points + point_index
+    order = np.argsort(pair, kind="stable")
+    repeated = np.flatnonzero(np.diff(pair[order]) == 0)
+    if repeated.size:
+        first, second = sorted(order[repeated[0] : repeated[0] + 2])
+        raise InputError(
+            f"observations {first} and {second} both measure point {point_index[first]} in image {image_index[first]} "
+            f"({repeated.size} repeated pairs); merge them into one measurement"
+        )
+
+
+#: A direction of the image parameters whose reduced normal matrix (in correlation form) has an
+#: eigenvalue below this is free: the adjustment has no datum there. Measured on the RPC testbed
+#: (6 images, 40 points, 4 km): well-posed problems 3e-3..0.08; free blocks 1e-12..3e-7 (offsets
+#: with no control, a shift; affine images with one control point, a rotation and scale), not
+#: zero only because the RPCs are not affine; affine images with two control points 4e-5.
+DATUM_RTOL = 1e-6
+
+
+def _check_datum(problem: BundleProblem) -> None:
+    """Refuse a problem whose datum is free, by the rank of its normal matrix at the start.
+
+    The points are eliminated in closed form (each a 3x3 block), leaving the reduced normal
+    matrix S of the image parameters (the reduced camera system); the adjustment is determined
+    iff every point block and S are positive definite. "Any prior or any control point" is not
+    enough: affine image parameters with no priors and one control point leave a rotation and
+    scale of the whole block free. Evaluating the sensors here also checks their output shapes
+    and values, naming the image.
+
+    Raises
+    ------
+    GaugeError
+        S is singular: the message says which images' parameters are free.
+    DegenerateGeometryError
+        A tie point's rays are (nearly) parallel.
+    ShapeError, NonFiniteError
+        A sensor returns wrongly shaped or non-finite values.
+    """
+    n_obs = problem.n_observations
+    counts = np.array([img.n_parameters for img in problem.images])
+    observed = np.bincount(problem.image_index, minlength=len(problem.images)) > 0
+    offsets = np.concatenate([[0], np.cumsum(np.where(observed, counts, 0))])
+    total = int(offsets[-1])
+    whitener = inverse_lower_2x2(cholesky_2x2(problem.measurement_covariances))
+    wb = np.empty((n_obs, 2, 3))
+    wa = np.zeros((n_obs, 2, total))
+    for i in np.flatnonzero(observed):
+        img, rows = problem.images[i], np.flatnonzero(problem.image_index == i)
+        enu = problem.initial_points[problem.point_index[rows]]
+        projection = img.project(problem.frame.to_crs(enu, img.crs))
+        for what, value, shape in (
+            ("image coordinates", projection.image, (len(rows), 2)),
+            ("ground partials", projection.ground_partials, (len(rows), 2, 3)),
+            ("sensor partials", projection.sensor_partials, (len(rows), 2, counts[i])),
+        ):
+            if np.shape(value) != shape:
+                raise ShapeError(f"image {i} ({type(img).__name__}) returned {what} of shape {np.shape(value)}, expected {shape}")
+            if not np.all(np.isfinite(value)):
+                raise NonFiniteError(f"image {i} ({type(img).__name__}) returned non-finite {what} at the initial points")
+        b = projection.ground_partials @ problem.frame.jacobian_to_crs(enu, img.crs)
+        wb[rows] = whitener[rows] @ b
+        wa[rows, :, offsets[i] : offsets[i + 1]] = whitener[rows] @ projection.sensor_partials
+    # Point blocks N_XX,j = sum B' W B (+ the control prior), factored as L_j L_j'.
+    blocks = np.zeros((problem.n_points, 3, 3))
+    np.add.at(blocks, problem.point_index, np.transpose(wb, (0, 2, 1)) @ wb)
+    for j, (_, cov) in problem.control.items():
+        blocks[j] += np.linalg.inv(cov)
+    eigenvalues = np.linalg.eigvalsh(blocks)
+    flat = eigenvalues[:, 0] <= 1e-12 * eigenvalues[:, 2]
+    if np.any(flat):
+        j = int(np.argmax(flat))
+        raise DegenerateGeometryError(f"tie point {j}: its rays are (nearly) parallel, so the images cannot locate it")
+    if total == 0:
+        return
+    # S = N_pp - sum_j N_pX,j N_XX,j^-1 N_Xp,j, with Z_j = L_j^-1 sum_r (W B_r)' (W A_r).
+    reduced = np.einsum("rki,rkj->ij", wa, wa)
+    for i in np.flatnonzero(observed & (counts > 0)):
+        root = prior_square_root(problem.images[i].parameter_covariance)
+        reduced[offsets[i] : offsets[i + 1], offsets[i] : offsets[i + 1]] += root.T @ root
+    coupling = np.zeros((problem.n_points, 3, total))
+    np.add.at(coupling, problem.point_index, np.transpose(wb, (0, 2, 1)) @ wa)
+    z = np.linalg.solve(np.linalg.cholesky(blocks), coupling).reshape(-1, total)
+    reduced -= z.T @ z
+    scale = np.sqrt(np.maximum(np.diag(reduced), 0.0))
+    unused = scale <= 1e-12 * max(scale.max(), np.finfo(float).tiny)
+    correlation = reduced / np.outer(np.where(unused, 1.0, scale), np.where(unused, 1.0, scale))
+    smallest, vectors = scipy.linalg.eigh(correlation, subset_by_index=[0, min(total, 12) - 1])
+    free = smallest <= DATUM_RTOL
+    if np.any(unused) or np.any(free):
+        direction = np.abs(vectors[:, 0]) if not np.any(unused) else unused.astype(float)
+        owner = np.searchsorted(offsets, np.arange(total), side="right") - 1
+        weight = np.bincount(owner, weights=direction**2, minlength=len(problem.images))
+        images = [int(i) for i in np.argsort(weight)[::-1][:5] if weight[i] > 1e-3 * weight.max()]
+        raise GaugeError(
+            f"the adjustment has no datum: {max(int(free.sum()), int(unused.sum()))} direction(s) of the image "
+            f"parameters are free (smallest eigenvalue of the reduced normal matrix in correlation form "
+            f"{smallest[0]:.2e}; mostly images {images}); add control points or parameter priors"
+        )
+
 
 
 @dataclass
@@ -82,23 +209,37 @@ class BundleProblem:
     control: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        m = len(self.image_index)
-        self.image_index = np.asarray(self.image_index, dtype=np.intp)
-        self.point_index = np.asarray(self.point_index, dtype=np.intp)
-        if self.point_index.shape != (m,):
-            raise ShapeError("image_index and point_index must have the same length")
-        self.measurements = finite_array(self.measurements, (m, 2), "measurements")
-        self.measurement_covariances = finite_array(self.measurement_covariances, (m, 2, 2), "measurement covariances")
+        self.images = list(self.images)
+        for i, img in enumerate(self.images):
+            if not isinstance(img, SensorModel):
+                raise InputError(f"image {i} is a {type(img).__name__}, not a SensorModel")
+        if not isinstance(self.frame, LocalFrame):
+            raise InputError(f"frame must be a LocalFrame, got {type(self.frame).__name__}")
         self.initial_points = finite_array(self.initial_points, (None, 3), "initial points")
         n_points = len(self.initial_points)
-        if m == 0 or self.image_index.min() < 0 or self.image_index.max() >= len(self.images):
-            raise InputError("measurements must reference images 0..n_images-1")
-        if self.point_index.min() < 0 or self.point_index.max() >= n_points:
-            raise InputError("measurements must reference points 0..n_points-1")
-        self.control = {
-            int(j): (finite_array(mean, (3,), f"control point {j}"), covariance_matrix(cov, 3, f"control point {j} covariance"))
-            for j, (mean, cov) in self.control.items()
-        }
+        self.image_index = index_array(self.image_index, len(self.images), "image_index (measurements must reference images 0..n_images-1)")
+        self.point_index = index_array(self.point_index, n_points, "point_index (measurements must reference points 0..n_points-1)")
+        m = len(self.image_index)
+        if self.point_index.shape != (m,):
+            raise ShapeError("image_index and point_index must have the same length")
+        if m == 0:
+            raise InputError("a bundle adjustment needs measurements")
+        self.measurements = finite_array(self.measurements, (m, 2), "measurements")
+        self.measurement_covariances = _measurement_covariances(self.measurement_covariances, m)
+        _refuse_repeated_observations(self.image_index, self.point_index, n_points)
+        if not isinstance(self.control, dict):
+            raise InputError(f"control must be a dict point index -> (mean, covariance), got {type(self.control).__name__}")
+        control = {}
+        for j, entry in self.control.items():
+            (index,) = index_array([j], n_points, "control point index") if not isinstance(j, (bool, np.bool_)) else [None]
+            if index is None:
+                raise InputError(f"control point index must be an integer, got {j!r}")
+            try:
+                mean, cov = entry
+            except (TypeError, ValueError):
+                raise InputError(f"control point {j}: expected (mean (3,), covariance (3, 3))") from None
+            control[int(index)] = (finite_array(mean, (3,), f"control point {j}"), covariance_matrix(cov, 3, f"control point {j} covariance"))
+        self.control = control
         views = np.zeros(n_points, dtype=int)
         np.add.at(views, np.unique(np.column_stack([self.point_index, self.image_index]), axis=0)[:, 0], 1)
         lonely = [j for j in np.flatnonzero(views < 2) if j not in self.control]
@@ -107,12 +248,7 @@ class BundleProblem:
                 f"tie point {lonely[0]} is seen by {views[lonely[0]]} image(s): a tie point needs two views "
                 f"({len(lonely)} such points; drop them or give them a control prior)"
             )
-        has_prior = any(np.any(img.parameter_covariance) for img in self.images if img.n_parameters)
-        if not self.control and not has_prior and any(img.n_parameters for img in self.images):
-            raise GaugeError(
-                "the adjustment has no datum: no control points and no image parameter priors, so the whole "
-                "block can shift freely; add control points or parameter priors"
-            )
+        _check_datum(self)
 
     @property
     def n_points(self) -> int:
@@ -150,11 +286,16 @@ class BundleSolution:
 
     @property
     def dof(self) -> int:
-        """Redundancy: measurement, prior and control rows minus unknowns."""
+        """Redundancy: measurement, prior and control rows minus unknowns.
+
+        Only observed images count: an image no measurement refers to is not adjusted (its
+        parameters keep their prior), so neither its prior rows nor its unknowns enter.
+        """
         p = self.problem
+        observed = [p.images[i] for i in np.unique(p.image_index) if p.images[i].n_parameters]
         rows = 2 * p.n_observations + 3 * len(p.control)
-        rows += sum(len(_prior_square_root(img.parameter_covariance)) for img in p.images if img.n_parameters)
-        return rows - 3 * p.n_points - sum(img.n_parameters for img in p.images)
+        rows += sum(len(prior_square_root(img.parameter_covariance)) for img in observed)
+        return rows - 3 * p.n_points - sum(img.n_parameters for img in observed)
 
     @property
     def reference_variance(self) -> float:
@@ -162,10 +303,38 @@ class BundleSolution:
         return self.chi_square / self.dof
 
     def point_covariance(self, j: int) -> NDArray[np.float64]:
-        return self.marginals.marginalCovariance(point_key(j))
+        """The marginal covariance (3, 3) of ground point j (ENU m^2).
+
+        Raises
+        ------
+        InputError
+            `j` is not a point index.
+        """
+        (j,) = index_array([j], self.problem.n_points, "point index")
+        return self._marginal(point_key(int(j)), f"point {j}")
 
     def parameter_covariance(self, i: int) -> NDArray[np.float64]:
-        return self.marginals.marginalCovariance(image_key(i))
+        """The marginal covariance (k, k) of image i's parameter corrections.
+
+        Raises
+        ------
+        InputError
+            `i` is not an image index, the image has no parameters, or it has neither
+            observations nor a prior, so its parameters are not part of the adjustment.
+        """
+        (i,) = index_array([i], len(self.problem.images), "image index")
+        img = self.problem.images[i]
+        if not img.n_parameters:
+            raise InputError(f"image {i} has no adjustable parameters")
+        if not np.any(self.problem.image_index == i) and not np.any(img.parameter_covariance):
+            raise InputError(f"image {i} has no observations and no prior: its parameters are not part of the adjustment")
+        return self._marginal(image_key(int(i)), f"image {i}")
+
+    def _marginal(self, key: int, what: str) -> NDArray[np.float64]:
+        try:
+            return self.marginals.marginalCovariance(key)
+        except RuntimeError as exc:
+            raise DegenerateGeometryError(f"GTSAM could not compute the marginal covariance of {what}: {exc}") from exc
 
     def report(self, indices: Sequence[int]) -> list[PointReport]:
         """Covariance, CE90 and LE90 of the chosen points."""
@@ -351,10 +520,19 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
     """ISAM2, adding the images one at a time (`order`, default 0..n-1).
 
     A tie point enters the graph with its second view (one view leaves it undetermined); a
-    control point enters with its first. Returns the final ENU points and the ISAM2 object (for
-    ``marginalCovariance`` and further updates).
+    control point enters with its first; an image with neither observations nor a prior does not
+    enter. Returns the final ENU points and the ISAM2 object (for ``marginalCovariance`` and
+    further updates).
+
+    Raises
+    ------
+    GaugeError
+        When an update leaves some variable undetermined (GTSAM's IndeterminantLinearSystem):
+        the images added so far do not fix their own datum.
+    InputError
+        `order` is not a permutation-like list of distinct image indices.
     """
-    order = np.arange(len(problem.images)) if order is None else np.asarray(order, dtype=int)
+    order = np.arange(len(problem.images)) if order is None else index_array(order, len(problem.images), "order", distinct=True)
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
     params.relinearizeSkip = 1
@@ -364,7 +542,8 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
     for i in order:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         img = problem.images[i]
-        if img.n_parameters:
+        observed = bool(np.any(problem.image_index == i))
+        if img.n_parameters and (observed or np.any(img.parameter_covariance)):  # else: not part of the adjustment
             values.insert(image_key(int(i)), np.zeros(img.n_parameters))
             if np.any(img.parameter_covariance):
                 graph.add(sensor_parameter_prior(img, image_key(int(i))))
@@ -384,7 +563,14 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
                 k = int(problem.image_index[r])
                 obs = ImageObservation(problem.images[k], problem.measurements[r], problem.measurement_covariances[r])
                 graph.add(explicit_projection_factor(obs, problem.frame, point_key(j), image_key(k)))
-        isam.update(graph, values)
+        try:
+            isam.update(graph, values)
+        except RuntimeError as exc:
+            raise GaugeError(
+                f"ISAM2 could not add image {int(i)}: the images added so far do not yet determine their parameters "
+                "and points (e.g. a parameter without a prior, seen with no control point). Add first the images whose "
+                f"priors or control points fix the datum (order=), or use solve_bundle. GTSAM: {str(exc).strip().splitlines()[0]}"
+            ) from exc
     for _ in range(3):
         isam.update()
     estimate = isam.calculateEstimate()

@@ -22,6 +22,7 @@ from gtsam_mig import accuracy
 from gtsam_mig.accuracy import ReferenceVariance
 from gtsam_mig.errors import (
     ConvergenceError,
+    CovarianceError,
     DegenerateGeometryError,
     GeometryError,
     InputError,
@@ -29,6 +30,7 @@ from gtsam_mig.errors import (
 )
 from gtsam_mig.factors import (
     batched_projection_factor,
+    prior_square_root,
     explicit_projection_factor,
     ground_key,
     parameter_key,
@@ -217,6 +219,11 @@ def build_graph(
             graph.add(projection_factor(observation, frame, key))
     elif form == "explicit":
         for i, observation in enumerate(observations.observations):
+            if len(prior_square_root(observation.sensor.parameter_covariance)) < observation.sensor.n_parameters:
+                raise CovarianceError(
+                    f"image {i} ({observation.image_id or '?'}): the explicit form needs a full-rank C_p. A zero-variance "
+                    "direction of C_p is exactly known in the folded forms but would be free here; use factor='batched'"
+                )
             graph.add(explicit_projection_factor(observation, frame, key, parameter_key(i)))
             graph.add(sensor_parameter_prior(observation.sensor, parameter_key(i)))
             values.insert(parameter_key(i), np.zeros(observation.sensor.n_parameters))
