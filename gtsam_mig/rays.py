@@ -44,6 +44,14 @@ class RayBundle:
     def __post_init__(self) -> None:
         upper = finite_array(self.upper, (None, 3), "upper ray points")
         lower = finite_array(self.lower, (len(upper), 3), "lower ray points")
+        # a ray needs two distinct points: a zero-length one has no direction (NaN downstream)
+        coincide = np.all(np.abs(upper - lower) <= 1e-12 * np.maximum(1.0, np.abs(upper)), axis=1)
+        if np.any(coincide):
+            i = int(np.argmax(coincide))
+            raise DegenerateGeometryError(
+                f"ray {i} has zero length: its upper and lower points coincide at {upper[i].tolist()} "
+                f"({int(coincide.sum())} such rays)"
+            )
         object.__setattr__(self, "upper", upper)
         object.__setattr__(self, "lower", lower)
         object.__setattr__(self, "crs", as_3d_crs(self.crs))
