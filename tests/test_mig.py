@@ -20,10 +20,12 @@ def result10(log10):
 
 
 def test_reproduces_the_logged_ten_image_solution(log10, result10):
+    """To what is achieved (0.29 mm, 0.16% and 5.2e-6 of the log's 1.1380126766), with 2x headroom:
+    the log's FINAL/COV/REFVAR come from its own last pass, we linearise at the first."""
     logged = log10.solution
-    np.testing.assert_allclose(result10.point, logged.point, atol=1e-3)
-    np.testing.assert_allclose(result10.covariance, logged.covariance, rtol=5e-3)
-    assert result10.reference_variance.value == pytest.approx(logged.reference_variance, abs=5e-3)
+    np.testing.assert_allclose(result10.point, logged.point, atol=6e-4)
+    np.testing.assert_allclose(result10.covariance, logged.covariance, rtol=3.5e-3)
+    assert result10.reference_variance.value == pytest.approx(logged.reference_variance, abs=1e-5)
     assert result10.reference_variance.dof == 17
     assert result10.converged and result10.iterations >= 1
 

@@ -112,6 +112,34 @@ def test_analytic_partials_match_numerical_derivatives():
     np.testing.assert_allclose(model.project(point[None, :]).ground_partials[0], numeric, rtol=1e-6, atol=1e-6)
 
 
+def _random_rpc(seed: int = 5) -> RPCCoefficients:
+    """All 20 terms non-zero (real files leave some, e.g. H^3, at zero, which would hide a wrong
+    derivative of them); denominators 1 + small terms stay far from zero over the box."""
+    rng = np.random.default_rng(seed)
+    den = lambda: np.concatenate([[1.0], rng.normal(0, 0.02, 19)])  # noqa: E731
+    return RPCCoefficients(rng.normal(0, 1, 20), den(), rng.normal(0, 1, 20), den(), 5000.0, 5000.0, 6000.0, 6000.0,
+                           36.0, 0.05, -117.5, 0.06, 1700.0, 500.0)
+
+
+@pytest.mark.parametrize("name", ["random", "rpc_IKONOS.txt", "rpc_WV2.xml", "rpc_PLEIADES.xml"])
+def test_analytic_partials_over_the_whole_validity_box(name):
+    """Every one of the 20 terms' derivatives matters somewhere: a wrong third-order term hides at
+    the box centre (where the cubes vanish) and is 40x over tolerance at a corner. Central
+    differences on a 5 x 5 x 5 grid of the box (|L|, |P|, |H| <= 1.1, corners included)."""
+    c = _random_rpc() if name == "random" else read_rpc(DATA / name).model.coefficients
+    model = RPCModel(c, validity="ignore")
+    axis = np.linspace(-1.1, 1.1, 5)
+    normal = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    offset, scale = np.array([c.lon_offset, c.lat_offset, c.height_offset]), np.array([c.lon_scale, c.lat_scale, c.height_scale])
+    ground = offset + normal * scale
+    analytic = model.project(ground).ground_partials
+    step = 1e-4 * scale  # in normalised units 1e-4: the cubic's truncation error ~1e-9 of the partial
+    numeric = np.stack([(model.ground_to_image(ground + step * e) - model.ground_to_image(ground - step * e)) / (2 * step @ e)
+                        for e in np.eye(3)], axis=-1)
+    row_scale = np.abs(numeric).max(axis=(0, 2))  # per image coordinate, over the box
+    np.testing.assert_allclose(analytic / row_scale[:, None], numeric / row_scale[:, None], rtol=0, atol=1e-7)
+
+
 def test_error_fields_and_unknowns():
     ikonos = read_rpc(DATA / "rpc_IKONOS.txt").model
     assert (ikonos.coefficients.err_bias, ikonos.coefficients.err_rand) == (3.31, 0.5)
