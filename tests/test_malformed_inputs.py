@@ -17,11 +17,17 @@ import numpy as np
 import pytest
 
 from gtsam_mig import datasets
-from gtsam_mig.errors import FileFormatError, InputError, MigError
+from gtsam_mig.errors import FileFormatError, InputError, MigError, NonFiniteError
+from gtsam_mig.mig import geoposition
 from gtsam_mig.observation_file import observation_document, read_observation_file
+from gtsam_mig.observations import ImageObservation
+from gtsam_mig.sensors.base import Projection, SensorModel
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
-from gtsam_mig.sensors.projector_log import read_projector_log
+from gtsam_mig.sensors.linearized import LinearizedSensorModel
+from gtsam_mig.sensors.projector_log import REFERENCE_CRS, read_projector_log
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
 from gtsam_mig.sensors.rpc_readers import read_rpc
+from gtsam_mig.synthetic import SyntheticTestbed
 
 RPC_DATA = Path(__file__).parent / "data" / "rpc"
 ISD_2017 = datasets.data_path(datasets.WORLDVIEW1_FILES[0])
@@ -224,3 +230,81 @@ def test_rpc_sensor_entries(tmp_path):
         error = _refused(read_observation_file, path)
         assert expected in str(error), str(error)
     assert Path(rpc).exists()
+
+
+# --- the Python API ---------------------------------------------------------------------------
+
+
+class _NaNSensor(SensorModel):
+    """A third-party sensor (evaluated through the generic loop) that returns NaN."""
+
+    crs = REFERENCE_CRS
+
+    def __init__(self, base):
+        self.base = base
+
+    n_parameters = property(lambda self: self.base.n_parameters)
+    parameter_covariance = property(lambda self: self.base.parameter_covariance)
+    reference_height = property(lambda self: self.base.reference_height)
+
+    def project(self, ground, parameters=None):
+        good = self.base.project(ground, parameters)
+        return Projection(good.image * np.nan, good.ground_partials, good.sensor_partials)
+
+    def image_to_ground(self, image, height, parameters=None):
+        return self.base.image_to_ground(image, height, parameters)
+
+
+def test_api_refusals(tmp_path):
+    log = read_projector_log(LOG)
+    observations = log.observations()
+    cases = {
+        "step_tolerance nan": lambda: geoposition(observations, step_tolerance=float("nan")),
+        "step_tolerance 0": lambda: geoposition(observations, step_tolerance=0.0),
+        "max_condition nan": lambda: geoposition(observations, max_condition=float("nan")),
+        "max_condition 0.5": lambda: geoposition(observations, max_condition=0.5),
+        "max_iterations 2.5": lambda: geoposition(observations, max_iterations=2.5),
+        "partials 1e200": lambda: LinearizedSensorModel(
+            [0, 0], [0, 0, 0], np.full((2, 3), 1e200), np.zeros((2, 18)), np.eye(18), REFERENCE_CRS),
+        "sensor partials 1e200": lambda: LinearizedSensorModel(
+            [0, 0], [0, 0, 0], np.eye(2, 3), np.full((2, 18), 1e200), np.eye(18), REFERENCE_CRS),
+        "measurement [True, False]": lambda: ImageObservation(observations[0].sensor, [True, False]),
+        "corrupt npz": lambda: SyntheticTestbed.load(_corrupt_npz(tmp_path)),
+    }
+    for name, call in cases.items():
+        with pytest.raises(MigError):
+            call()
+            pytest.fail(f"{name} was accepted")
+    rpc = read_rpc(RPC_DATA / "rpc_IKONOS.txt").model
+    for kwargs in ({"assumed_bias_m": -1.0}, {"affine": True, "affine_sigma": -1.0}):
+        with pytest.raises(InputError, match="must be >= 0"):
+            BiasedRPCModel(read_rpc(RPC_DATA / "rpc_PLEIADES.xml").model, assumed_rand_m=1.0, **kwargs)
+    with pytest.raises(InputError, match="pixel_sigma must be >= 0"):
+        rpc_observation(BiasedRPCModel(rpc), [5000.0, 5000.0], pixel_sigma=-0.3)
+
+
+def test_a_nan_from_a_sensor_is_named_where_it_arises():
+    """Not "GTSAM could not solve the normal equations": the image and the sensor class."""
+    log = read_projector_log(LOG)
+    observations = log.observations()
+    broken = ImageObservation(_NaNSensor(observations[3].sensor), observations[3].measurement, image_id="img3")
+    with pytest.raises(NonFiniteError, match=r"image 3 \(img3\): its _NaNSensor returned non-finite image coordinates"):
+        geoposition(observations[:3] + [broken] + observations[4:], log.start_point)
+
+
+def _corrupt_npz(tmp_path: Path) -> Path:
+    good = tmp_path / "good.npz"
+    np.savez(good, seed=1, truth_parameters=np.zeros(3))
+    bad = tmp_path / "corrupt.npz"
+    bad.write_bytes(good.read_bytes()[:60])
+    return bad
+
+
+def test_corrupt_saved_testbeds(tmp_path):
+    _refused(SyntheticTestbed.load, _corrupt_npz(tmp_path), "not a synthetic testbed")
+    wrong = tmp_path / "wrong.npz"
+    n = 1000
+    np.savez(wrong, seed=np.array([1.5]), truth_parameters=np.zeros((n, 18)), errors=np.zeros((n, 18)), measurements=np.zeros((n, 2)))
+    _refused(SyntheticTestbed.load, wrong, "seed")
+    np.savez(wrong, seed=1, truth_parameters=np.zeros((n, 18)), errors=np.full((n, 18), np.nan), measurements=np.zeros((n, 2)))
+    _refused(SyntheticTestbed.load, wrong, "errors")
