@@ -124,7 +124,7 @@ def _check_datum(problem: BundleProblem) -> None:
     total = int(offsets[-1])
     whitener = inverse_lower_2x2(cholesky_2x2(problem.measurement_covariances))
     wb = np.empty((n_obs, 2, 3))
-    wa = np.zeros((n_obs, 2, total))
+    wa: dict[int, NDArray[np.float64]] = {}  # image i -> (rows of i, 2, k_i): W A of its observations
     for i in np.flatnonzero(observed):
         img, rows = problem.images[i], np.flatnonzero(problem.image_index == i)
         enu = problem.initial_points[problem.point_index[rows]]
@@ -140,7 +140,7 @@ def _check_datum(problem: BundleProblem) -> None:
                 raise NonFiniteError(f"image {i} ({type(img).__name__}) returned non-finite {what} at the initial points")
         b = projection.ground_partials @ problem.frame.jacobian_to_crs(enu, img.crs)
         wb[rows] = whitener[rows] @ b
-        wa[rows, :, offsets[i] : offsets[i + 1]] = whitener[rows] @ projection.sensor_partials
+        wa[int(i)] = whitener[rows] @ projection.sensor_partials
     # Point blocks N_XX,j = sum B' W B (+ the control prior), factored as L_j L_j'.
     blocks = np.zeros((problem.n_points, 3, 3))
     np.add.at(blocks, problem.point_index, np.transpose(wb, (0, 2, 1)) @ wb)
@@ -153,13 +153,16 @@ def _check_datum(problem: BundleProblem) -> None:
         raise DegenerateGeometryError(f"tie point {j}: its rays are (nearly) parallel, so the images cannot locate it")
     if total == 0:
         return
-    # S = N_pp - sum_j N_pX,j N_XX,j^-1 N_Xp,j, with Z_j = L_j^-1 sum_r (W B_r)' (W A_r).
-    reduced = np.einsum("rki,rkj->ij", wa, wa)
-    for i in np.flatnonzero(observed & (counts > 0)):
-        root = prior_square_root(problem.images[i].parameter_covariance)
-        reduced[offsets[i] : offsets[i + 1], offsets[i] : offsets[i + 1]] += root.T @ root
+    # S = N_pp - sum_j N_pX,j N_XX,j^-1 N_Xp,j, with Z_j = L_j^-1 N_Xp,j. N_pp is block diagonal;
+    # N_Xp,j has one 3 x k_i block per image i seeing point j (each pair is one observation).
+    reduced = np.zeros((total, total))
     coupling = np.zeros((problem.n_points, 3, total))
-    np.add.at(coupling, problem.point_index, np.transpose(wb, (0, 2, 1)) @ wa)
+    for i in np.flatnonzero(observed & (counts > 0)):
+        block = slice(offsets[i], offsets[i + 1])
+        root = prior_square_root(problem.images[i].parameter_covariance)
+        reduced[block, block] = np.einsum("rki,rkj->ij", wa[int(i)], wa[int(i)]) + root.T @ root
+        rows = problem.image_index == i
+        coupling[problem.point_index[rows], :, block] = np.transpose(wb[rows], (0, 2, 1)) @ wa[int(i)]
     z = np.linalg.solve(np.linalg.cholesky(blocks), coupling).reshape(-1, total)
     reduced -= z.T @ z
     scale = np.sqrt(np.maximum(np.diag(reduced), 0.0))
