@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from gtsam_mig import datasets
-from gtsam_mig.errors import FileFormatError, InputError, MigError, NonFiniteError
+from gtsam_mig.errors import CovarianceError, FileFormatError, InputError, MigError, NonFiniteError
 from gtsam_mig.mig import geoposition
 from gtsam_mig.observation_file import observation_document, read_observation_file
 from gtsam_mig.observations import ImageObservation
@@ -149,6 +149,8 @@ LOG = datasets.data_path("hourmig10.txt")
         (r"HOURMIG IPXY\t30511.2450000000", "HOURMIG IPXY\t1e300", "IPXY"),  # RES no longer IPXY - G2IXY
         (r"HOURMIG IPXY\t30511.2450000000", "HOURMIG IPXY\t30521.2450000000", "corrupt"),
         (r"HOURMIG IPXY\t30511.2450000000", "HOURMIG IPXY\tnan", "NaN"),
+        (r"HOURMIG IPXY\t30511.2450000000", "HOURMIG IPXY\t30511.0 7271.0\nHOURMIG IPXY\t30511.2450000000", "second IPXY"),
+        (r"HOURMIG NIMG\t10", "HOURMIG NIMG\t10\nHOURMIG NIMG\t11", "second HOURMIG NIMG"),
     ],
 )
 def test_malformed_projector_logs(tmp_path, old, new, field):
@@ -308,3 +310,19 @@ def test_corrupt_saved_testbeds(tmp_path):
     _refused(SyntheticTestbed.load, wrong, "seed")
     np.savez(wrong, seed=1, truth_parameters=np.zeros((n, 18)), errors=np.full((n, 18), np.nan), measurements=np.zeros((n, 2)))
     _refused(SyntheticTestbed.load, wrong, "errors")
+
+
+def test_explicit_mig_refuses_a_singular_parameter_covariance():
+    """The folded forms hold a zero-variance parameter exactly; the explicit form would leave it
+    free (a different estimator, or GTSAM's IndeterminantLinearSystem): refused in our words."""
+    testbed = SyntheticTestbed.generate()
+    sigmas = np.sqrt(np.diag(testbed.perturbed_model(0).parameter_covariance)).copy()
+    sigmas[12:] = 0.0  # no prior knowledge of the attitude rates and accelerations: "known exactly"
+    observations = [
+        ImageObservation(testbed.perturbed_model(i).with_parameters(testbed.perturbed_model(i).parameters, np.diag(sigmas**2)),
+                         testbed.measurements[i], 0.01 * np.eye(2))
+        for i in (0, 100, 200, 300)
+    ]
+    assert geoposition(observations).converged
+    with pytest.raises(CovarianceError, match="explicit form needs a full-rank C_p"):
+        geoposition(observations, factor="explicit")

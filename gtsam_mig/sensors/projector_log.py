@@ -283,7 +283,7 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
     Raises
     ------
     FileFormatError
-        On any malformed, missing or inconsistent record, with its line number: no images,
+        On any malformed, missing, repeated or inconsistent record, with its line number: no images,
         an image without IPXY or without its three ray points, a count ``NIMG`` that differs
         from the images listed, a truncated or misnumbered matrix block, a block for an
         unknown image, passes of unequal length, FINAL without COV and REFVAR.
@@ -298,6 +298,7 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
     start = None
     declared = None
     final: dict[str, object] = {}
+    once: dict[str, int] = {}  # records that appear once per log -> their line
 
     for line in cursor:
         if not line.startswith("HOURMIG"):
@@ -312,13 +313,19 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
             if not names:
                 raise cursor.error(f"{tag} before any IMG line")
             current = len(names) - 1
+            if tag in rays.get(current, {}) or (tag == "IPXY" and current in measurements):
+                raise cursor.error(f"image {current} has a second {tag} line (the last would silently win)")
             if tag == "IPXY":
                 measurements[current] = cursor.numbers(tokens[2:], 2, tag)
             else:
                 rays.setdefault(current, {})[tag] = cursor.numbers(tokens[2:], 3, tag)
+        elif tag in ("NIMG", "G0", "FINAL", "COV", "REFVAR") and tag in once:
+            raise cursor.error(f"a second HOURMIG {tag} line (first on line {once[tag]})")
         elif tag == "NIMG":
+            once[tag] = cursor.pos
             declared = int(cursor.numbers(tokens[2:], 1, tag)[0])
         elif tag == "G0":
+            once[tag] = cursor.pos
             start = cursor.numbers(tokens[2:], 3, tag)
         elif tag == "HOURMIG_G2IXY":
             if declared is None:
@@ -333,11 +340,14 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
             corrections.append(cursor.numbers(tokens[4:], 3, "iter delta"))
             passes.append({})
         elif tag == "FINAL":
+            once[tag] = cursor.pos
             final["point"] = cursor.numbers(tokens[2:], 3, tag)
         elif tag == "COV":
+            once[tag] = cursor.pos
             xx, xy, xz, yy, yz, zz = cursor.numbers(tokens[2:], 6, tag)
             final["covariance"] = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
         elif tag == "REFVAR":
+            once[tag] = cursor.pos
             final["reference_variance"] = float(cursor.numbers(tokens[2:], 1, tag)[0])
 
     if not names:
