@@ -15,8 +15,10 @@ from numpy.typing import NDArray
 from pyproj import CRS
 
 from gtsam_mig import accuracy
+from gtsam_mig.errors import DegenerateGeometryError, InputError
 from gtsam_mig.frames import LocalFrame, as_3d_crs
 from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.validation import finite_number
 
 
 @dataclass(frozen=True)
@@ -47,13 +49,20 @@ class MonoResult:
 
 def locate_at_height(observation: ImageObservation, height: float, crs: CRS | None = None) -> MonoResult:
     """Image-to-ground of `observation` at ellipsoidal `height`, with its horizontal covariance."""
+    if not isinstance(observation, ImageObservation):
+        raise InputError(f"observation must be an ImageObservation, got {type(observation).__name__}")
+    height = finite_number(height, "height")
     sensor = observation.sensor
     crs = sensor.crs if crs is None else as_3d_crs(crs)
     ground = sensor.image_to_ground(observation.measurement, height)
     frame = LocalFrame.at(ground, sensor.crs)
     linearization = ObservationSet([observation]).linearize(frame, np.zeros(3))
     b = linearization.whitened_partials[0][:, :2]
-    covariance = np.linalg.inv(b.T @ b)
+    normal = b.T @ b
+    eigenvalues = np.linalg.eigvalsh(normal)
+    if eigenvalues[0] <= 1e-12 * eigenvalues[1]:
+        raise DegenerateGeometryError("the image's horizontal partials are singular at that height: its ray is horizontal")
+    covariance = np.linalg.inv(normal)
     covariance = 0.5 * (covariance + covariance.T)
     lon, lat, h = frame.origin_lonlath
     return MonoResult(

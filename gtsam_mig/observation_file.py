@@ -169,7 +169,7 @@ def read_observation_file(path: str | Path) -> ObservationFile:
     document = load_json(path)
     if not isinstance(document, dict) or document.get("format") != FORMAT_NAME:
         raise FileFormatError(f'not a gtsam-mig observation document (need "format": "{FORMAT_NAME}")', path)
-    if document.get("version") != FORMAT_VERSION:
+    if type(document.get("version")) is not int or document.get("version") != FORMAT_VERSION:  # true == 1
         raise FileFormatError(f"unsupported version {document.get('version')!r} (this reader: {FORMAT_VERSION})", path)
     try:
         check_keys(document, DOCUMENT_KEYS, "document")

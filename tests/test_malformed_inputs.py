@@ -19,6 +19,7 @@ import pytest
 from gtsam_mig import datasets
 from gtsam_mig.errors import CovarianceError, FileFormatError, InputError, MigError, NonFiniteError
 from gtsam_mig.mig import geoposition
+from gtsam_mig.mono import locate_at_height
 from gtsam_mig.observation_file import observation_document, read_observation_file
 from gtsam_mig.observations import ImageObservation
 from gtsam_mig.sensors.base import Projection, SensorModel
@@ -196,6 +197,7 @@ def _write(tmp_path: Path, document: dict) -> Path:
         (lambda d: d["images"][0]["sensor"].update(parameter_sigmas=[1.0] * 18), "not both"),
         (lambda d: d["images"][2].update(sensor=[1, 2]), "must be an object"),
         (lambda d: d["images"][0].update(measurement_covariance=[[1.0, 0.5], [0.0, 1.0]]), "not symmetric"),
+        (lambda d: d.update(version=True), "unsupported version True"),
     ],
 )
 def test_malformed_observation_documents(tmp_path, document, edit, expected):
@@ -272,6 +274,8 @@ def test_api_refusals(tmp_path):
             [0, 0], [0, 0, 0], np.eye(2, 3), np.full((2, 18), 1e200), np.eye(18), REFERENCE_CRS),
         "measurement [True, False]": lambda: ImageObservation(observations[0].sensor, [True, False]),
         "corrupt npz": lambda: SyntheticTestbed.load(_corrupt_npz(tmp_path)),
+        "locate at NaN height": lambda: locate_at_height(observations[0], float("nan")),
+        "locate a non-observation": lambda: locate_at_height(observations[0].sensor, 1700.0),
     }
     for name, call in cases.items():
         with pytest.raises(MigError):
