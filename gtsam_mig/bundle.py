@@ -159,7 +159,8 @@ def _check_datum(problem: BundleProblem) -> None:
     coupling = np.zeros((problem.n_points, 3, total))
     for i in np.flatnonzero(observed & (counts > 0)):
         block = slice(offsets[i], offsets[i + 1])
-        root = prior_square_root(problem.images[i].parameter_covariance)
+        prior = covariance_matrix(problem.images[i].parameter_covariance, counts[i], f"image {i} parameter covariance", allow_singular=True)
+        root = prior_square_root(prior)
         reduced[block, block] = np.einsum("rki,rkj->ij", wa[int(i)], wa[int(i)]) + root.T @ root
         rows = problem.image_index == i
         coupling[problem.point_index[rows], :, block] = np.transpose(wb[rows], (0, 2, 1)) @ wa[int(i)]
@@ -234,9 +235,9 @@ class BundleProblem:
             raise InputError(f"control must be a dict point index -> (mean, covariance), got {type(self.control).__name__}")
         control = {}
         for j, entry in self.control.items():
-            (index,) = index_array([j], n_points, "control point index") if not isinstance(j, (bool, np.bool_)) else [None]
-            if index is None:
+            if isinstance(j, (bool, np.bool_)):
                 raise InputError(f"control point index must be an integer, got {j!r}")
+            (index,) = index_array([j], n_points, "control point index")
             try:
                 mean, cov = entry
             except (TypeError, ValueError):

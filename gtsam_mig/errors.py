@@ -15,7 +15,7 @@ catch them all at once or pick the specific case. Input problems also derive fro
     ├── GeometryError
     │   ├── TooFewImagesError          fewer images (rays, control points) than the problem needs
     │   ├── DegenerateGeometryError    (near-)parallel rays, singular normal matrix
-    │   └── GaugeError                 a bundle adjustment with no control and no priors
+    │   └── GaugeError                 a bundle adjustment whose datum is free (by rank)
     ├── ConvergenceError               an iteration did not converge
     ├── OutsideImageError              a ground point does not project into the image
     └── FileFormatError (ValueError)   malformed or truncated input file
@@ -63,7 +63,7 @@ class DegenerateGeometryError(GeometryError):
 
 
 class GaugeError(GeometryError):
-    """The datum of a bundle adjustment is free: no control points and no parameter priors."""
+    """The datum of a bundle adjustment is free: too few control points and priors to fix it."""
 
 
 class ConvergenceError(MigError):
