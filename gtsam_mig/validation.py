@@ -118,7 +118,7 @@ def index_array(value: ArrayLike, size: int, name: str, *, distinct: bool = Fals
         As above, or repeated indices when `distinct`.
     """
     raw = np.asarray(value)
-    if raw.dtype.kind == "b" or raw.dtype.kind not in "iuf" and raw.size:
+    if raw.dtype.kind == "b" or (raw.dtype.kind not in "iuf" and raw.size):
         raise InputError(f"{name} must be integer indices, got {raw.dtype} values")
     flat = raw.ravel()
     if raw.dtype.kind == "f" and not np.all(np.isfinite(flat) & (flat == np.round(flat))):
