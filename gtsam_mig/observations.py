@@ -193,6 +193,8 @@ class ObservationSet:
                 raise ShapeError(
                     f"{type(stack.models[0]).__name__} returned {what} of shape {value.shape} for {n} image(s); expected {shape}"
                 )
+            if np.isfinite(value).all():
+                continue
             bad = ~np.all(np.isfinite(value.reshape(n, -1)), axis=1)
             if np.any(bad):
                 k = int(np.argmax(bad))
@@ -271,10 +273,14 @@ class ObservationSet:
             image_covariance=covariance,
             whitener=inverse_lower_2x2(lower),
         )
+        # B' W B is finite iff its trace, the sum of squares of the whitened partials, is (it is
+        # positive semidefinite, so no entry exceeds the trace).
         if with_partials:
-            terms = linearization.normal_terms
-            if not np.all(np.isfinite(terms.sum(axis=0))):
-                i = int(np.argmin(np.all(np.isfinite(terms), axis=(1, 2))))  # 0 when only the sum overflows
+            with np.errstate(over="ignore"):
+                squares = np.sum(linearization.whitened_partials**2, axis=(1, 2))
+                overflow = not np.isfinite(squares.sum())
+            if overflow:
+                i = int(np.argmin(np.isfinite(squares)))  # 0 when only the sum overflows
                 raise NonFiniteError(
                     f"{self._name(i)}: the normal matrix B' W B overflows (ground partials "
                     f"{np.abs(partials[i]).max():.3g} per metre, combined covariance {np.abs(covariance[i]).max():.3g})"

@@ -330,3 +330,16 @@ def test_explicit_mig_refuses_a_singular_parameter_covariance():
     assert geoposition(observations).converged
     with pytest.raises(CovarianceError, match="explicit form needs a full-rank C_p"):
         geoposition(observations, factor="explicit")
+
+
+def test_an_overflowing_normal_matrix_is_named():
+    """B of 1e100 px/m and a covariance of 1e-200 px^2 are each representable, B' W B (1e400) is
+    not: the image is named (this was numpy's LinAlgError)."""
+    log = read_projector_log(LOG)
+    observations = log.observations()
+    sensor = observations[2].sensor
+    huge = LinearizedSensorModel(sensor.image_point, sensor.ground_point, sensor.ground_partials * 1e100,
+                                 sensor.sensor_partials * 1e-100, sensor.parameter_covariance, sensor.crs)
+    broken = observations[:2] + [ImageObservation(huge, observations[2].measurement, 1e-200 * np.eye(2), "huge")] + observations[3:]
+    with pytest.raises(MigError, match=r"image 2 \(huge\)"):
+        geoposition(broken, log.start_point)
