@@ -22,6 +22,7 @@ from gtsam_mig import accuracy
 from gtsam_mig.accuracy import ReferenceVariance
 from gtsam_mig.errors import (
     ConvergenceError,
+    CovarianceError,
     DegenerateGeometryError,
     GeometryError,
     InputError,
@@ -29,6 +30,7 @@ from gtsam_mig.errors import (
 )
 from gtsam_mig.factors import (
     batched_projection_factor,
+    prior_square_root,
     explicit_projection_factor,
     ground_key,
     parameter_key,
@@ -39,7 +41,7 @@ from gtsam_mig.frames import LocalFrame, as_3d_crs, crs_label
 from gtsam_mig.hourglass import hourglass
 from gtsam_mig.observations import ImageObservation, ObservationSet, RayLinearization
 from gtsam_mig.rays import RayBundle, ray_directions
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, finite_number
 
 FactorForm = Literal["batched", "per_image", "explicit"]
 
@@ -217,6 +219,11 @@ def build_graph(
             graph.add(projection_factor(observation, frame, key))
     elif form == "explicit":
         for i, observation in enumerate(observations.observations):
+            if len(prior_square_root(observation.sensor.parameter_covariance)) < observation.sensor.n_parameters:
+                raise CovarianceError(
+                    f"image {i} ({observation.image_id or '?'}): the explicit form needs a full-rank C_p. A zero-variance "
+                    "direction of C_p is exactly known in the folded forms but would be free here; use factor='batched'"
+                )
             graph.add(explicit_projection_factor(observation, frame, key, parameter_key(i)))
             graph.add(sensor_parameter_prior(observation.sensor, parameter_key(i)))
             values.insert(parameter_key(i), np.zeros(observation.sensor.n_parameters))
@@ -383,11 +390,16 @@ def geoposition(
         Fewer than two images.
     DegenerateGeometryError
         (Near-)parallel rays: B' W B singular or worse conditioned than `max_condition`.
-    CovarianceError, ShapeError, NonFiniteError
-        Bad inputs.
+    CovarianceError, ShapeError, NonFiniteError, InputError
+        Bad inputs (also a non-positive or NaN `step_tolerance`, a `max_condition` <= 1), or a
+        sensor returning NaN or overflowing partials (the message names the image).
     ConvergenceError
         The optimiser produced a non-finite estimate.
     """
+    step_tolerance = finite_number(step_tolerance, "step_tolerance", minimum=0.0, strict=True)
+    max_condition = finite_number(max_condition, "max_condition", minimum=1.0, strict=True)
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise InputError(f"max_iterations must be a positive integer, got {max_iterations!r}")
     bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
     if len(bundle) < 2:
         raise TooFewImagesError(f"MIG needs at least 2 images, got {len(bundle)}")

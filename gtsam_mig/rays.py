@@ -16,7 +16,7 @@ from pyproj import CRS
 from gtsam_mig.errors import DegenerateGeometryError, TooFewImagesError
 from gtsam_mig.frames import ECEF, LocalFrame, as_3d_crs, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, index_array
 
 #: Half the height separation (m) of the two planes a ray is sampled at, about the sensors'
 #: reference height: large enough that the direction is well resolved, small enough to stay in
@@ -44,6 +44,14 @@ class RayBundle:
     def __post_init__(self) -> None:
         upper = finite_array(self.upper, (None, 3), "upper ray points")
         lower = finite_array(self.lower, (len(upper), 3), "lower ray points")
+        # a ray needs two distinct points: a zero-length one has no direction (NaN downstream)
+        coincide = np.all(np.abs(upper - lower) <= 1e-12 * np.maximum(1.0, np.abs(upper)), axis=1)
+        if np.any(coincide):
+            i = int(np.argmax(coincide))
+            raise DegenerateGeometryError(
+                f"ray {i} has zero length: its upper and lower points coincide at {upper[i].tolist()} "
+                f"({int(coincide.sum())} such rays)"
+            )
         object.__setattr__(self, "upper", upper)
         object.__setattr__(self, "lower", lower)
         object.__setattr__(self, "crs", as_3d_crs(self.crs))
@@ -80,7 +88,7 @@ class RayBundle:
 
     def subset(self, indices: ArrayLike) -> RayBundle:
         """The rays at `indices`."""
-        chosen = np.asarray(indices, dtype=np.intp).ravel()
+        chosen = index_array(indices, len(self), "ray indices")
         return RayBundle(self.upper[chosen], self.lower[chosen], self.crs)
 
     def in_frame(self, frame: LocalFrame) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

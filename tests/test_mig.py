@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gtsam_mig import datasets
-from gtsam_mig.errors import ShapeError
+from gtsam_mig.errors import InputError
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.mig import geoposition
 from gtsam_mig.observations import ObservationSet
@@ -20,10 +20,12 @@ def result10(log10):
 
 
 def test_reproduces_the_logged_ten_image_solution(log10, result10):
+    """To what is achieved (0.29 mm, 0.16% and 5.2e-6 of the log's 1.1380126766), with 2x headroom:
+    the log's FINAL/COV/REFVAR come from its own last pass, we linearise at the first."""
     logged = log10.solution
-    np.testing.assert_allclose(result10.point, logged.point, atol=1e-3)
-    np.testing.assert_allclose(result10.covariance, logged.covariance, rtol=5e-3)
-    assert result10.reference_variance.value == pytest.approx(logged.reference_variance, abs=5e-3)
+    np.testing.assert_allclose(result10.point, logged.point, atol=6e-4)
+    np.testing.assert_allclose(result10.covariance, logged.covariance, rtol=3.5e-3)
+    assert result10.reference_variance.value == pytest.approx(logged.reference_variance, abs=1e-5)
     assert result10.reference_variance.dof == 17
     assert result10.converged and result10.iterations >= 1
 
@@ -185,5 +187,5 @@ def test_subsets_share_the_stacked_models(testbed):
     np.testing.assert_allclose(a.ground_partials, b.ground_partials)
     np.testing.assert_allclose(a.image_covariance, b.image_covariance)
     assert part.image_ids == direct.image_ids
-    with pytest.raises(ShapeError, match="distinct"):
+    with pytest.raises(InputError, match="distinct"):
         full.subset([1, 1])
