@@ -8,6 +8,7 @@ from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.projection import (
     batched_projection_factor,
     explicit_projection_factor,
+    linearized_projection_factor,
     projection_factor,
     sensor_parameter_prior,
 )
@@ -16,6 +17,7 @@ __all__ = [
     "batched_projection_factor",
     "explicit_projection_factor",
     "ground_key",
+    "linearized_projection_factor",
     "parameter_key",
     "projection_factor",
     "sensor_parameter_prior",

@@ -13,6 +13,9 @@ in a :class:`~gtsam_mig.frames.LocalFrame` (ENU metres):
     vectorised numpy call (the "integrated factor" pattern): the same error as n factors (a),
     without n Python callbacks and n copies of the optimizer's Values.
 
+:func:`linearized_projection_factor` is (a) linearised at a point as a built-in GTSAM factor,
+for optimizers that clone factors (``gtsam.GncLMOptimizer``).
+
 The Jacobians are analytic: L^-1 B for (a)/(c) (with W = L^-T L^-1), [B, A] for (b); every shape
 is checked before it reaches GTSAM, where a wrong-height Jacobian would crash the interpreter.
 
@@ -149,6 +152,34 @@ def projection_factor(
         [ground_key],
         partial(_folded_error, ObservationSet([observation]), frame),
     )
+
+
+def linearized_projection_factor(
+    observation: ImageObservation,
+    frame: LocalFrame,
+    ground_key: int,
+    at: NDArray[np.float64] | None = None,
+    *,
+    loss: RobustLoss | str | None = None,
+) -> gtsam.PriorFactorPoint3:
+    """Form (a) linearised at `at` (ENU of `frame`, default its origin), as a GTSAM ``PriorFactorPoint3``.
+
+    Its whitened error is R (X - P) with the rank-2 square-root information R = [L^-1 B; 0]
+    (3 x 3, last row zero) and P = at - (L^-1 B)^+ L^-1 (g(at) - x): at `at` it equals form (a)'s
+    whitened error and Jacobian (plus a zero row); away from `at` it differs by the sensor's
+    nonlinearity (for linearized sensor models only the map projection's, ~1e-6 over metres):
+    rebuild it at the new point and repeat (Gauss-Newton). Unlike the CustomFactor
+    forms it can be cloned, which ``gtsam.GncLMOptimizer`` needs: GNC re-weights every factor by
+    ``cloneWithNewNoiseModel``, and GTSAM's CustomFactor has no ``clone``. Each factor carries 2
+    degrees of freedom, not the 3 of its dimension: set GNC's inlier thresholds from chi-square(2).
+    """
+    point = np.zeros(3) if at is None else np.asarray(at, dtype=float)
+    linearization = ObservationSet([observation]).linearize(frame, point)
+    whitened_partials = linearization.whitened_partials[0]
+    prior = point - np.linalg.pinv(whitened_partials) @ linearization.whitened_residual[0]
+    root_information = np.vstack([whitened_partials, np.zeros((1, 3))])
+    default = gtsam.noiseModel.Gaussian.SqrtInformation(root_information)
+    return gtsam.PriorFactorPoint3(ground_key, prior, _noise(default, None, loss, "linearized projection factor"))
 
 
 def _explicit_error(

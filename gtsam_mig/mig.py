@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import gtsam
 import numpy as np
@@ -31,17 +31,21 @@ from gtsam_mig.factors import (
     batched_projection_factor,
     explicit_projection_factor,
     ground_key,
+    linearized_projection_factor,
     parameter_key,
     projection_factor,
     sensor_parameter_prior,
 )
 from gtsam_mig.frames import LocalFrame, as_3d_crs, crs_label
 from gtsam_mig.hourglass import hourglass
+from gtsam_mig.losses import RobustLoss
 from gtsam_mig.observations import ImageObservation, ObservationSet, RayLinearization
 from gtsam_mig.rays import RayBundle, ray_directions
 from gtsam_mig.validation import finite_array
 
 FactorForm = Literal["batched", "per_image", "explicit"]
+#: The graph forms of :func:`build_graph`: the solver's, and 'linearized' for optimizers that clone factors.
+GraphForm = Literal["batched", "per_image", "explicit", "linearized"]
 
 #: Default largest condition number of B' W B accepted before the rays count as parallel. For
 #: two rays meeting at angle theta the condition number is ~2/theta^2: 1e10 is theta ~ 3 arcsec.
@@ -204,24 +208,41 @@ class GeopositionResult:
 
 
 def build_graph(
-    observations: ObservationSet, frame: LocalFrame, key: int, form: FactorForm
+    observations: ObservationSet,
+    frame: LocalFrame,
+    key: int,
+    form: GraphForm,
+    *,
+    loss: RobustLoss | str | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-    """The MIG factor graph of one ground point at the origin of `frame`, and its initial Values."""
+    """The MIG factor graph of one ground point at the origin of `frame`, and its initial Values.
+
+    With `loss`, every image's factor gets GTSAM's robust kernel (threshold in sigmas of that
+    image); the parameter priors of the explicit form stay Gaussian, and the batched form
+    refuses a loss (:func:`~gtsam_mig.factors.batched_projection_factor`). For
+    ``gtsam.GncLMOptimizer`` build the plain 'linearized' graph (one
+    :func:`~gtsam_mig.factors.linearized_projection_factor` per image, linearised at the origin
+    of `frame`): GNC weights its factors itself by cloning them, which the CustomFactor forms
+    cannot do.
+    """
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     values.insertPoint3(key, np.zeros(3))
     if form == "batched":
-        graph.add(batched_projection_factor(observations, frame, key))
+        graph.add(batched_projection_factor(observations, frame, key, loss=loss))
     elif form == "per_image":
         for observation in observations.observations:
-            graph.add(projection_factor(observation, frame, key))
+            graph.add(projection_factor(observation, frame, key, loss=loss))
+    elif form == "linearized":
+        for observation in observations.observations:
+            graph.add(linearized_projection_factor(observation, frame, key, loss=loss))
     elif form == "explicit":
         for i, observation in enumerate(observations.observations):
-            graph.add(explicit_projection_factor(observation, frame, key, parameter_key(i)))
+            graph.add(explicit_projection_factor(observation, frame, key, parameter_key(i), loss=loss))
             graph.add(sensor_parameter_prior(observation.sensor, parameter_key(i)))
             values.insert(parameter_key(i), np.zeros(observation.sensor.n_parameters))
     else:
-        raise InputError(f"unknown factor form {form!r}; use 'batched', 'per_image' or 'explicit'")
+        raise InputError(f"unknown factor form {form!r}; use 'batched', 'per_image', 'explicit' or 'linearized'")
     return graph, values
 
 
@@ -391,6 +412,8 @@ def geoposition(
     bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
     if len(bundle) < 2:
         raise TooFewImagesError(f"MIG needs at least 2 images, got {len(bundle)}")
+    if factor not in get_args(FactorForm):
+        raise InputError(f"unknown factor form {factor!r}; use 'batched', 'per_image' or 'explicit'")
     crs = bundle.crs_list[0] if crs is None else as_3d_crs(crs)
     start, seed = _initial_point(bundle, crs, initial)
     key = ground_key(0)
