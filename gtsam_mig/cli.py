@@ -6,6 +6,9 @@
 ``gtsam-mig locate FILE [--json]``
     MIG of one ground point from a projector log (``HOURMIG`` lines, ``.txt`` or ``.txt.xz``) or
     a gtsam-mig JSON observation document (:mod:`gtsam_mig.observation_file`).
+``gtsam-mig locate --robust [--loss cauchy] [--threshold K] [--alpha A] FILE``
+    Robust MIG with data snooping (:mod:`gtsam_mig.robust`): the rejected images with their
+    statistics, the global test before and after, and the inliers' MIG.
 ``gtsam-mig experiment [--quick] [--out DIR] [--workers N]``
     The paper's subset and self-projected covariance experiments (Figures 1-6) with CSVs and a
     markdown summary (:mod:`gtsam_mig.experiments.settergren2017`).
@@ -27,10 +30,11 @@ from pathlib import Path
 import numpy as np
 
 from gtsam_mig import datasets
-from gtsam_mig.errors import FileFormatError, MigError
+from gtsam_mig.errors import FileFormatError, InputError, MigError
 from gtsam_mig.mig import GeopositionResult, geoposition
 from gtsam_mig.observation_file import read_observation_file
 from gtsam_mig.progress import ProgressBar
+from gtsam_mig.robust import RobustGeopositionResult, geoposition_robust
 from gtsam_mig.sensors.projector_log import read_projector_log
 
 
@@ -58,6 +62,56 @@ def locate_file(path: str | Path, evaluation: int = 0, factor: str = "batched") 
         return geoposition(document.observations, document.initial_point, crs=document.crs, factor=factor)  # type: ignore[arg-type]
     log = read_projector_log(path)
     return geoposition(log.observations(evaluation=evaluation), log.start_point, crs=log.crs, factor=factor)  # type: ignore[arg-type]
+
+
+def _read_observations(path: Path, evaluation: int = 0) -> tuple[list, np.ndarray | None, object]:
+    """The observations, starting point (or None) and frame of an observation file (see `locate_file`)."""
+    if not path.exists():
+        raise FileFormatError("no such file", path)
+    if path.suffix == ".npz":
+        from gtsam_mig.synthetic import SyntheticTestbed
+
+        return list(SyntheticTestbed.load(path).observations()), None, None
+    if _is_json(path):
+        document = read_observation_file(path)
+        return list(document.observations), document.initial_point, document.crs
+    log = read_projector_log(path)
+    return log.observations(evaluation=evaluation), log.start_point, log.crs
+
+
+def locate_file_robust(
+    path: str | Path, loss: str = "cauchy", threshold: float | None = None, alpha: float = 0.001,
+    evaluation: int = 0, factor: str = "batched",
+) -> RobustGeopositionResult:
+    """Robust MIG with data snooping from any file `locate` reads; `loss` 'none': snooping only."""
+    from gtsam_mig.losses import RobustLoss
+
+    observations, initial, crs = _read_observations(Path(path), evaluation)
+    kernel = None if loss == "none" else RobustLoss(loss, threshold)  # type: ignore[arg-type]
+    return geoposition_robust(observations, initial, loss=kernel, alpha=alpha, crs=crs, factor=factor)  # type: ignore[arg-type]
+
+
+def format_robust(robust: RobustGeopositionResult) -> str:
+    """The robust report: kernel, global tests, rejected images, then the inliers' MIG."""
+    report = robust.report
+    kernel = "none (data snooping only)" if robust.loss is None else f"{robust.loss.kind} at {robust.loss.threshold:g} sigma"
+
+    def test(t) -> str:
+        return f"{t.value:.4f}   (dof {t.dof}, p = {t.p_value:.3g})"
+
+    lines = [
+        f"robust loss             {kernel}; per-image test alpha = {report.alpha:g}",
+        f"reference variance, all {test(report.global_before)}",
+        f"reference variance, in  {test(report.global_after)}",
+        f"rejected images         {len(report.rejected)} of {len(robust.image_ids)}"
+        + ("" if report.identifiable else "   (redundancy too low to single out an image: global test only)"),
+    ]
+    if report.rejected:
+        width = max(len(i) for i in robust.rejected_image_ids)
+        lines.append(f"  {'image':<{width}}  {'statistic':>10}  {'p-value':>9}  {'redundancy':>10}")
+        for image_id, r in zip(robust.rejected_image_ids, report.rejected):
+            lines.append(f"  {image_id:<{width}}  {r.statistic:10.2f}  {r.p_value:9.2e}  {r.redundancy:10.3f}")
+    return "\n".join(lines) + "\n" + format_result(robust.result)
 
 
 def format_result(result: GeopositionResult, truth: np.ndarray | None = None) -> str:
@@ -142,6 +196,7 @@ def _parser() -> argparse.ArgumentParser:
     locate.add_argument(
         "--factor", choices=("batched", "per_image", "explicit"), default="batched", help="graph form (default batched)"
     )
+    _add_robust_arguments(locate)
     experiment = commands.add_parser("experiment", help="the paper's experiments: Figures 1-6, CSV, summary")
     experiment.add_argument("--quick", action="store_true", help="a small run (seconds) instead of the paper's")
     experiment.add_argument("--out", type=Path, default=Path("output/experiment"), help="output folder")
@@ -159,6 +214,22 @@ def _parser() -> argparse.ArgumentParser:
     landsat.add_argument("--samples", type=int, default=500, help="Monte Carlo samples per Table 4 example")
     landsat.add_argument("--seed", type=int, default=1981)
     return parser
+
+
+def _add_robust_arguments(locate: argparse.ArgumentParser) -> None:
+    from gtsam_mig.losses import DEFAULT_THRESHOLDS
+
+    locate.add_argument("--robust", action="store_true", help="robust loss + data snooping: reject blundered images")
+    locate.add_argument("--loss", choices=(*sorted(DEFAULT_THRESHOLDS), "none"), help="robust kernel (default cauchy)")
+    locate.add_argument("--threshold", type=float, help="kernel threshold in sigmas (default: the kernel's own)")
+    locate.add_argument("--alpha", type=float, help="per-image test level (default 0.001)")
+
+
+def run_locate_robust(args: argparse.Namespace) -> None:
+    """The ``locate --robust`` command."""
+    robust = locate_file_robust(args.file, args.loss or "cauchy", args.threshold,
+                                0.001 if args.alpha is None else args.alpha, args.evaluation, args.factor)
+    print(json.dumps(robust.to_dict(), indent=2) if args.json else format_robust(robust))
 
 
 def run_experiment(args: argparse.Namespace) -> None:
@@ -185,7 +256,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(json.dumps([r.to_dict() for r in results], indent=2))
             else:
                 print(table)
+        elif args.command == "locate" and args.robust:
+            run_locate_robust(args)
         elif args.command == "locate":
+            if (args.loss, args.threshold, args.alpha) != (None, None, None):
+                raise InputError("--loss, --threshold and --alpha need --robust")
             result = locate_file(args.file, args.evaluation, args.factor)
             print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
         elif args.command == "experiment":

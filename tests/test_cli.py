@@ -93,3 +93,32 @@ def test_testbed_table(capsys):
     rows = [line for line in out.splitlines() if line.strip().startswith(("10 ", "100 ", "1000 "))]
     assert len(rows) == 3
     assert "-0.0049" in rows[-1] and "-0.0330" in rows[-1] and "+0.0378" in rows[-1]
+
+
+def test_locate_robust_names_the_blundered_image(tmp_path, capsys, log10):
+    from gtsam_mig.experiments.blunders import with_blunders
+
+    observations = with_blunders(log10.observations(), [3], np.array([60.0]), np.random.default_rng(0))
+    path = tmp_path / "blundered.json"
+    path.write_text(json.dumps(observation_document(observations, log10.crs, log10.start_point)))
+    code, out, _ = _run(capsys, "locate", "--robust", str(path))
+    assert code == 0
+    assert "rejected images         1 of 10" in out and observations[3].image_id in out
+    assert "reference variance, all" in out and "images                  9" in out
+    code, out, _ = _run(capsys, "locate", "--robust", "--loss", "tukey", "--alpha", "0.01", "--json", str(path))
+    robust = json.loads(out)["robust"]
+    assert [r["image_id"] for r in robust["rejected"]] == [observations[3].image_id]
+    assert robust["loss"]["kind"] == "tukey" and robust["alpha"] == 0.01
+    rows = {r["image_id"]: r for r in robust["images"]}
+    assert not rows[observations[3].image_id]["inlier"] and rows[observations[3].image_id]["p_value"] < 1e-6
+    assert sum(r["inlier"] for r in rows.values()) == 9 and robust["global_before"]["p_value"] < 1e-6
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--robust", "--threshold", "-1"], "threshold"),
+    (["--robust", "--alpha", "1.5"], "alpha"),
+    (["--alpha", "0.01"], "need --robust"),
+])
+def test_locate_robust_bad_options(capsys, argv, message):
+    code, _, err = _run(capsys, "locate", *argv, str(datasets.data_path("hourmig10.txt")))
+    assert code == 2 and message in err
