@@ -34,11 +34,10 @@ images for the same reason.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
@@ -75,6 +74,8 @@ from gtsam_mig.snooping import (
 
 #: Fewest images a fit may keep: two rays still fix the point (one degree of freedom).
 MIN_IMAGES = 2
+#: Fewest images whose fit can single out a blunder: redundancy 2n - 3 must exceed an image's 2.
+MIN_TESTABLE_IMAGES = 3
 
 
 def fit_diagnostics(observations: ObservationSet, result: GeopositionResult) -> FitDiagnostics:
@@ -296,7 +297,13 @@ def robust_solve(
         key = ground_key(0)
         graph, values = build_graph(bundle, frame, key, factor, loss=robust)
         state = _IterationState(values)
-        _iterate(graph, state, key, max_iterations, step_tolerance)
+        try:
+            _iterate(graph, state, key, max_iterations, step_tolerance)
+        except RuntimeError as exc:  # GTSAM's IndeterminantLinearSystemException
+            raise ConvergenceError(
+                f"the {robust.kind} weights leave the point undetermined: the start is too far from the point "
+                f"for threshold {robust.threshold:g} sigma ({exc})"
+            ) from exc
         enu, iterations = state.values.atPoint3(key), state.iterations
     if not np.all(np.isfinite(enu)):
         raise ConvergenceError("the robust solve produced a non-finite point")
@@ -356,17 +363,18 @@ def geoposition_robust(
         raise TooFewImagesError(f"MIG needs at least {MIN_IMAGES} images, got {n}")
     crs = bundle.crs_list[0] if crs is None else as_3d_crs(crs)
 
+    everything = np.ones(n, dtype=bool)
+    fits: dict[bytes, tuple[GeopositionResult, FitDiagnostics]] = {}
     if robust is None:
         weights, iterations = np.ones(n), 0
-        anchor = geoposition(bundle, initial, crs=crs, factor=factor, max_iterations=max_iterations,
-                             step_tolerance=step_tolerance)
-        robust_point, start, method = anchor.point, anchor.initial_point, anchor.initial_method
+        plain = geoposition(bundle, initial, crs=crs, factor=factor, max_iterations=max_iterations,
+                            step_tolerance=step_tolerance)
+        fits[everything.tobytes()] = plain, fit_diagnostics(bundle, plain)
+        robust_point, start, method = plain.point, plain.initial_point, plain.initial_method
     else:
         robust_point, weights, iterations, start, method = robust_solve(
             bundle, robust, initial, crs=crs, factor=factor, max_iterations=max_iterations, step_tolerance=step_tolerance
         )
-
-    fits: dict[bytes, tuple[GeopositionResult, FitDiagnostics]] = {}
 
     def fit(mask: NDArray[np.bool_]) -> tuple[GeopositionResult, FitDiagnostics]:
         """Plain MIG of the images in `mask`, started at the robust point (each mask fitted once)."""
@@ -376,7 +384,6 @@ def geoposition_robust(
             fits[mask.tobytes()] = result, fit_diagnostics(bundle, result)
         return fits[mask.tobytes()]
 
-    everything = np.ones(n, dtype=bool)
     _, diagnostics = fit(everything)
     before = ReferenceVariance.from_chi_square(diagnostics.chi_square, diagnostics.dof)
     mask, order = everything, {}
@@ -414,7 +421,7 @@ def geoposition_robust(
 
 def _withhold_robust_outliers(
     bundle: ObservationSet,
-    fit,
+    fit: Callable[[NDArray[np.bool_]], tuple[GeopositionResult, FitDiagnostics]],
     robust_point: NDArray[np.float64],
     crs: CRS,
     alpha: float,
@@ -423,7 +430,7 @@ def _withhold_robust_outliers(
     """Images failing s_i^2 ~ chi-square(2) at the robust point, less those that pass their
     withheld test against the plain fit of the others (readmitted until none does).
 
-    Withholding stops short of leaving a fit without redundancy to test (2n' - 3 <= 2).
+    Nothing is withheld when fewer than :data:`MIN_TESTABLE_IMAGES` would remain.
     """
     n = len(bundle)
     linearization = bundle.linearize(LocalFrame.at(robust_point, crs), np.zeros(3))
@@ -433,7 +440,7 @@ def _withhold_robust_outliers(
     if max_rejections is not None:
         suspects = suspects[:max_rejections]
     mask = np.ones(n, dtype=bool)
-    if n - len(suspects) < 3:
+    if n - len(suspects) < MIN_TESTABLE_IMAGES:
         return mask, {}
     mask[suspects] = False
     while True:
