@@ -7,16 +7,21 @@ A blundered image (a mismatched tie point, wrong metadata) pulls the least-squar
    whitened residual norm in sigmas (W_i = L_i^-T L_i^-1, eq 5, 7), with one of GTSAM's
    ``noiseModel.mEstimator`` kernels (:mod:`gtsam_mig.losses`). Each step is the IRLS normal
    equations sum_i w_i B_i' W_i B_i Delta = -sum_i w_i B_i' W_i r_i, w_i = rho'(s_i) / s_i, which
-   is what GTSAM's ``noiseModel.Robust`` linearises a per-image factor to; the 'per_image' and
-   'explicit' forms let GTSAM do it on a graph of robust factors, the 'batched' form does it with
-   numpy (the same weights, tested equal);
+   is what GTSAM's ``noiseModel.Robust`` linearises a per-image factor to: the 'per_image' form
+   lets GTSAM do it on a graph of robust factors, the 'batched' form does it with numpy (the same
+   weights and point, tested equal). In the 'explicit' form the kernel sees only each image's
+   C_m-whitened residual, the parameter corrections and their Gaussian priors absorbing the rest:
+   another robust estimate, which feeds the same snooping;
 2. **data snooping** (Baarda; :func:`gtsam_mig.snooping.snoop`) with plain least-squares fits:
    images are the 2-dof blocks, an image inside the fit has residual covariance
    Q_v,i = W_i^-1 - B_i C^g B_i' and a withheld one W_i^-1 + B_i C^g B_i' (C^g = (B' W B)^-1 of
    the fit, eq 6), the fit's redundancy is 2n' - 3. The robust point chooses where removal
    starts -- images failing T_i = s_i^2 ~ chi-square(2) at the robust point are withheld first,
    and readmitted if they pass their withheld test against the plain fit of the others -- so that
-   several blunders cannot hide each other (masking) in the first plain fit;
+   several blunders cannot hide each other (masking) in the first plain fit. On clean data this
+   adds no rejections: near the least-squares point s_i^2 = v_i' W_i v_i <= v_i' Q_v,i^-1 v_i
+   (Q_v,i <= W_i^-1), so an image failing at the robust point fails Baarda's test too. Images
+   withheld at the end that pass their withheld test come back and the snooping is rerun;
 3. **the final covariance** from a plain Gaussian MIG of the inlier set.
 
 Why not the robust fit's Marginals: they are the inverse of sum_i w_i B_i' W_i B_i, the
@@ -276,7 +281,8 @@ def robust_solve(
         Start in `crs` (default: the Hourglass point, as :func:`~gtsam_mig.mig.geoposition`).
     factor : {'batched', 'per_image', 'explicit'}
         'batched': numpy IRLS; 'per_image' / 'explicit': GTSAM's ``noiseModel.Robust`` on one
-        factor per image (:func:`~gtsam_mig.mig.build_graph` with `loss`), solved by the MIG iteration.
+        factor per image (:func:`~gtsam_mig.mig.build_graph` with `loss`), solved by the MIG
+        iteration (the explicit form's kernel acts on the C_m-whitened residual, module docstring).
 
     Returns
     -------
