@@ -109,8 +109,10 @@ def test_blunders_rejected_in_order_with_global_tests(testbed):
     document = json.loads(json.dumps(robust.to_dict()))
     assert [r["image_id"] for r in document["robust"]["rejected"]] == robust.rejected_image_ids
     assert len(document["robust"]["images"]) == 20
-    # Plain snooping (no loss) finds the same two here.
+    # Plain snooping (no loss) finds the same two here; a cap of one keeps the worst.
     assert set(geoposition_robust(bad, loss=None).rejected_image_ids) == set(robust.rejected_image_ids)
+    capped = geoposition_robust(bad, max_rejections=1)
+    assert capped.rejected_image_ids == [bad[11].image_id] and capped.report.global_after.p_value < 1e-3
 
 
 def test_solvers_agree_numpy_irls_and_gtsam_robust_factors(testbed):
