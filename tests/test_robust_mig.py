@@ -51,10 +51,11 @@ def test_in_fit_statistic_is_the_leave_one_out_prediction_test(testbed):
 def test_false_rejection_rate_on_clean_testbed_subsets(testbed):
     """Clean 6-image subsets (redundancy 9, r_i ~ 1.5): the rejected fraction is alpha.
 
-    Band: 3 binomial sd of the testbed's 1000 images, which every subset draws from. Leaving out
-    the explained covariance B C^g B' (Q_v = W^-1) would give ~0.018 here, outside the band.
+    Band: 3 binomial sd of the 900 tests (fewer than the testbed's 1000 images every subset
+    draws from), [0.028, 0.072]. Leaving out the explained covariance B C^g B' (Q_v = W^-1) would
+    reject 0.025 here; the leave-one-out test above pins Q_v itself.
     """
-    study = blunders.false_rejection_study(testbed, 6, 120, alpha=0.05)
+    study = blunders.false_rejection_study(testbed, 6, 150, alpha=0.05)
     assert abs(study.z) < 3.0, study
 
 
@@ -62,7 +63,7 @@ def test_power_matches_noncentral_chi_square(testbed):
     """Simulated Gaussian measurements on four testbed models; no blunder, and 3 sigma on one image.
 
     The band is 3 binomial sd of 300 trials (the benchmark runs 4000 per k: within 3 points).
-    lambda = b' W Q_v W b is ~0.6 k^2 here; the naive lambda = k^2 is 20 points off.
+    lambda = b' W Q_v W b is 0.67 k^2 here (power 0.58); the naive lambda = k^2 predicts 0.77.
     """
     clean, blundered = blunders.power_study(testbed, (0.0, 3.0), 300, 0.05, images=[0, 100, 400, 700])
     assert clean.predicted == pytest.approx(0.05)
