@@ -5,7 +5,8 @@
 2. Detection power for a k-sigma blunder (simulated Gaussian measurements on the testbed's
    linearized models, 10 images) against the noncentral chi-square prediction.
 3. 10% of the images of 1000 random 20-subsets given 10-100 px blunders: distances to the clean
-   solution, CE90/LE90 coverage, precision and recall of the rejected images.
+   solution, CE90/LE90 coverage, precision and recall of the rejected images (alpha = 0.001,
+   and 0.01 for the trade-off).
 4. The seed: how far the blunders pull the Hourglass start, and whether the robust solve from
    it lands where it lands from the clean solution (every kernel, 10% and 30% blunders).
 
@@ -56,9 +57,9 @@ def power(testbed, trials: int) -> None:
               f"{100 * (row.detected - row.predicted):+11.2f} {100 * row.binomial_sd:10.2f} {row.identified:11.4f}")
 
 
-def blunder_table(testbed, subsets: int) -> None:
-    study = blunders.blunder_study(testbed, 20, subsets, progress=ProgressBar())
-    print(f"\n3. {study.blundered} of 20 images blundered by 10-100 px, {subsets} random subsets, Cauchy, alpha = 0.001")
+def blunder_table(testbed, subsets: int, alpha: float) -> None:
+    study = blunders.blunder_study(testbed, 20, subsets, alpha=alpha, progress=ProgressBar())
+    print(f"\n3. {study.blundered} of 20 images blundered by 10-100 px, {subsets} random subsets, Cauchy, alpha = {alpha:g}")
     print("distance to the clean subset's MIG, in its sigmas (Mahalanobis 3-D; worst axis |d_k| / sigma_k)")
     print(f"{'point':>7} {'median':>7} {'90%':>7} {'99%':>7} {'max':>7} {'<=1 (3-D)':>10} {'<=1 (axis)':>11}")
     for name in ("seed", "plain", "robust", "final", "oracle"):
@@ -113,7 +114,8 @@ def main() -> None:
     started = time.perf_counter()
     false_rejections(testbed, 1000 // scale)
     power(testbed, 4000 // scale)
-    blunder_table(testbed, 1000 // scale)
+    for alpha in (0.001, 0.01):
+        blunder_table(testbed, 1000 // scale, alpha)
     seed_table(testbed, 100 // scale)
     print(f"\nwall time {time.perf_counter() - started:.0f} s (shared 2-core machine)")
 
