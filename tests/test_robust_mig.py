@@ -238,6 +238,7 @@ def test_linearized_factor_is_the_per_image_factor_at_its_point(testbed):
     al, _ = linear.linearize(values).jacobian()
     np.testing.assert_allclose(al[:2], a, rtol=1e-9, atol=1e-12)
     assert linear.error(values) == pytest.approx(folded.error(values), rel=1e-9)
+    assert_factor_jacobians(linear, values, delta=1e-2)
     # For a linearized sensor model only the map projection's curvature separates them elsewhere.
     elsewhere = gtsam.Values()
     elsewhere.insertPoint3(key, at + [5.0, 4.0, -7.0])
