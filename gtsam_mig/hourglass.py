@@ -1,7 +1,12 @@
 """Hourglassing: the closed-form plane sweep of Settergren & Merickel (2017), sec 3.
 
 A bundle of rays is cut by horizontal planes; the plane where the cut is least spread (the
-waist of the hourglass) gives the height, the mean of the cut the horizontal position. With
+waist of the hourglass) gives the height, the mean of the cut the horizontal position.
+Horizontal planes (in the local ENU frame at the bundle's centre) are the paper's method and
+its authors' code, and the default; ``rotate=True`` first turns the bundle so its mean ray is
+vertical (the option of sec 3.2), which on the reference testbed (mean ray tilt 14 deg) moves
+the 10-image point by 0.45 m and changes 6 of the 500 degeneracy verdicts at n <= 8 (see the
+README). With
 the rays given by their points (x_+^i, y_+^i) at z_+ and (x_-^i, y_-^i) at z_-, the cut at
 z(lambda) = lambda z_+ + (1 - lambda) z_- has covariance M(lambda) whose entries are quadratics
 in lambda (eq 11-16), and the spread d(lambda) = |M(lambda)| is a quartic (eq 17).
@@ -32,8 +37,11 @@ PARALLEL_SPREAD_RAD = 1e-9
 #: Imaginary part (relative to 1 + |root|) below which a root of d'(lambda) counts as real; the
 #: roots of a near-triple root split by ~eps^(1/3) = 6e-6 into the complex plane.
 REAL_ROOT_TOL = 1e-4
-#: The second pass cuts the bundle at z_min +/- this fraction of the first separation, to pin
-#: down a flat (multiple-root) minimum; d as a function of height does not depend on the planes.
+#: The second pass cuts the bundle at z_min +/- this fraction of the first separation: d as a
+#: function of height does not depend on the planes, but its quartic in lambda is computed from
+#: cuts far from the waist and loses digits for a narrow fan (a 14-ray fan of 1.2 mrad: one
+#: pass is 3e-5 m off with the waist between the planes, 1.2 mm with it 850 m below; two
+#: passes 3e-8 m; tests/test_hourglass.py).
 REFINE_FRACTION = 1e-3
 
 
@@ -202,7 +210,7 @@ def _local_minima(coefficients: NDArray[np.float64], stationary: NDArray[np.floa
     return minima[np.argsort(P.polyval(minima, coefficients))]
 
 
-def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
+def hourglass(bundle: RayBundle, rotate: bool = False) -> HourglassResult:
     """Locate the waist of a ray bundle (sec 3.2-3.4).
 
     Parameters
@@ -210,9 +218,11 @@ def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
     bundle : RayBundle
         n >= 3 rays (two points per ray).
     rotate : bool
-        Rotate the bundle so its mean line is vertical before sweeping (sec 3.2), so that the
-        sweep planes are perpendicular to the bundle. Without rotation the planes are horizontal
-        in the local ENU frame at the bundle's centre.
+        False (default, the paper's experiment and its authors' code): the sweep planes are
+        horizontal in the local ENU frame at the bundle's centre. True: rotate the bundle so its
+        mean line is vertical before sweeping (the option of sec 3.2), so that the planes are
+        perpendicular to the bundle; the waist found then differs (by 0.45 m on the testbed's
+        ten real images, whose mean ray is tilted 14 deg).
 
     Returns
     -------
@@ -242,7 +252,7 @@ def hourglass(bundle: RayBundle, rotate: bool = True) -> HourglassResult:
     return replace(result, point=frame.to_crs(result.point, bundle.crs), crs=bundle.crs)
 
 
-def sweep(upper: NDArray[np.float64], lower: NDArray[np.float64], rotate: bool = True) -> HourglassResult:
+def sweep(upper: NDArray[np.float64], lower: NDArray[np.float64], rotate: bool = False) -> HourglassResult:
     """:func:`hourglass` on rays given by (n, 3) points in a local metric frame (e.g. ENU).
 
     The returned point is in that frame and :attr:`HourglassResult.crs` is None.
@@ -327,7 +337,7 @@ def hourglass_observations(
     observations: Sequence[ImageObservation] | ObservationSet,
     crs: CRS | None = None,
     heights: tuple[float, float] | None = None,
-    rotate: bool = True,
+    rotate: bool = False,
 ) -> HourglassResult:
     """Hourglass of the rays of `observations` (image-to-ground at two heights)."""
     return hourglass(RayBundle.from_observations(observations, crs, heights), rotate)

@@ -10,7 +10,7 @@ from scipy import optimize
 from gtsam_mig import datasets
 from gtsam_mig.errors import DegenerateGeometryError, NonFiniteError, TooFewImagesError
 from gtsam_mig.frames import ECEF, LocalFrame, utm_crs
-from gtsam_mig.hourglass import SpreadQuadratics, hourglass, rotation_to_vertical
+from gtsam_mig.hourglass import SpreadQuadratics, hourglass, rotation_to_vertical, sweep
 from gtsam_mig.mig import geoposition
 from gtsam_mig.rays import RayBundle
 
@@ -34,6 +34,11 @@ def _directions(rng: np.random.Generator, n: int, tilt: float = 0.6) -> np.ndarr
 def brute_force_sweep(bundle: RayBundle, frame: LocalFrame, heights: np.ndarray):
     """The test oracle: cut the bundle at many heights, |cov| of each cut, then refine the best."""
     upper, lower = bundle.in_frame(frame)
+    return brute_force_sweep_local(upper, lower, heights)
+
+
+def brute_force_sweep_local(upper: np.ndarray, lower: np.ndarray, heights: np.ndarray):
+    """:func:`brute_force_sweep` on rays given by (n, 3) points in a local metric frame."""
 
     def spread(z: float) -> float:
         t = (z - lower[:, 2]) / (upper[:, 2] - lower[:, 2])
@@ -108,6 +113,24 @@ def test_exact_four_ray_intersection(rotate):
     np.testing.assert_allclose(d, d[4] * np.array([lam**4, -4 * lam**3, 6 * lam**2, -4 * lam, 1.0]), rtol=1e-3, atol=1e-9 * d[4])
 
 
+@pytest.mark.parametrize("waist", [0.0, -850.0])
+def test_narrow_fan_needs_the_second_pass(waist):
+    """A 14-ray fan of 1.2 mrad about a 17 deg slope, crossing within 2 um, planes 500 m apart.
+
+    The quartic from the first planes loses digits (its one-pass minimiser is 3e-5 m off with
+    the waist between the planes, 1.2 mm off with it 850 m below them); the second pass, on
+    planes close around the waist, lands on the brute-force minimiser to 3e-8 m.
+    """
+    rng = np.random.default_rng(0)
+    n, half = 14, 250.0
+    points = np.array([0.0, 0.0, waist]) + rng.normal(0, 2e-6, size=(n, 3))
+    directions = np.column_stack([0.3 + rng.uniform(-6e-4, 6e-4, n), rng.uniform(-6e-4, 6e-4, n), np.ones(n)])
+    upper = points + (half - points[:, 2:3]) * directions
+    lower = points + (-half - points[:, 2:3]) * directions
+    oracle, _ = brute_force_sweep_local(upper, lower, np.linspace(-1500, 1500, 3001))
+    np.testing.assert_allclose(sweep(upper, lower).point, oracle, atol=1e-6)
+
+
 def test_two_cluster_bundle_is_degenerate():
     """Two clusters meeting at two heights, fanned across each other: two local minima of d.
 
@@ -143,6 +166,16 @@ def test_rotation_to_vertical():
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
         assert np.linalg.det(r) == pytest.approx(1.0)
         np.testing.assert_allclose(r @ (d * np.sign(d[2])) / np.linalg.norm(d), [0, 0, 1], atol=1e-12)
+
+
+def test_default_sweeps_horizontal_planes(testbed):
+    """The paper's method (and its authors' code) by default; rotation only when asked."""
+    bundle = testbed.ray_bundle(datasets.balanced_subset(10))
+    default, horizontal, rotated = hourglass(bundle), hourglass(bundle, rotate=False), hourglass(bundle, rotate=True)
+    np.testing.assert_array_equal(default.rotation, np.eye(3))
+    np.testing.assert_array_equal(default.point, horizontal.point)
+    # the testbed's mean ray is tilted 14 deg: the rotated sweep finds another waist
+    assert 0.3 < np.linalg.norm(rotated.point - default.point) < 0.6
 
 
 def test_hourglass_is_close_to_mig_on_the_testbed(testbed):
