@@ -8,6 +8,10 @@ Self-projected covariance (Figure 6): for n in {100, 200, 400}, r = 100 times, d
 MIG on it, then k = 100 subsets of size m = n/4 with MIG and Hourglass and project their spread
 with eq (18).
 
+Hourglass sweeps horizontal planes, as the paper and its authors' code do
+(``ExperimentConfig(rotate=True)``, ``gtsam-mig experiment --rotate``: planes perpendicular to
+the mean ray).
+
 ``gtsam-mig experiment`` runs both, writes ``subsets.csv``, ``self_projected.csv``,
 ``summary.md`` and ``figure1.png`` .. ``figure6.png``.
 """
@@ -26,10 +30,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig import datasets
+from gtsam_mig.errors import MigError
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.hourglass import HourglassResult, sweep
 from gtsam_mig.mig import GeopositionResult, geoposition
-from gtsam_mig.progress import Progress, ProgressBar
+from gtsam_mig.progress import Progress
 from gtsam_mig.observations import ObservationSet
 from gtsam_mig.self_projected import self_projected_covariance
 
@@ -50,10 +55,13 @@ class ExperimentConfig:
     subsamples: int = 100
     seed: int = 2017
     workers: int = 2
+    #: Hourglass planes perpendicular to the mean ray instead of the paper's horizontal ones.
+    rotate: bool = False
 
     @classmethod
     def quick(cls, workers: int = 1) -> ExperimentConfig:
-        """A small run for tests and a first look (seconds)."""
+        """A small run for tests and a first look (seconds; one process is faster than two here,
+        as starting a worker and loading the testbed in it costs more than the whole run)."""
         return cls(
             sizes=(4, 5, 8, 20, 100, 500, 995), k=12, self_projected_sizes=(100,), repetitions=3, subsamples=12,
             workers=workers,
@@ -135,9 +143,9 @@ class _Testbed:
         # the logged rays in ENU at the truth, once: Hourglass then needs no pyproj per subset
         self.upper, self.lower = log.ray_bundle().in_frame(self.truth_frame)
 
-    def locate(self, indices: NDArray[np.intp]) -> tuple[GeopositionResult, HourglassResult]:
+    def locate(self, indices: NDArray[np.intp], rotate: bool = False) -> tuple[GeopositionResult, HourglassResult]:
         """MIG seeded by Hourglass on the images at `indices`; the Hourglass point in UTM."""
-        glass = sweep(self.upper[indices], self.lower[indices])
+        glass = sweep(self.upper[indices], self.lower[indices], rotate)
         glass = replace(glass, point=self.truth_frame.to_crs(glass.point, self.crs), crs=self.crs)
         return geoposition(self.observations.subset(indices), glass.point, crs=self.crs), glass
 
@@ -152,13 +160,13 @@ def _testbed() -> _Testbed:
     return _TESTBED
 
 
-def _subset_task(n: int, k: int, seed: int) -> list[SubsetRow]:
+def _subset_task(n: int, k: int, seed: int, rotate: bool) -> list[SubsetRow]:
     bed = _testbed()
     rng = np.random.default_rng([seed, n])
     rows = []
     for j in range(k):
         indices = np.sort(rng.choice(len(bed.observations), n, replace=False))
-        result, glass = bed.locate(indices)
+        result, glass = bed.locate(indices, rotate)
         error = result.point - datasets.REFERENCE_TRUTH
         enu = bed.truth_frame.from_crs(result.point, bed.crs)
         c = result.covariance_enu
@@ -173,16 +181,16 @@ def _subset_task(n: int, k: int, seed: int) -> list[SubsetRow]:
     return rows
 
 
-def _self_projected_task(n: int, repetition: int, subsamples: int, seed: int) -> SelfProjectedRow:
+def _self_projected_task(n: int, repetition: int, subsamples: int, seed: int, rotate: bool) -> SelfProjectedRow:
     bed = _testbed()
     rng = np.random.default_rng([seed, n, repetition])
     images = np.sort(rng.choice(len(bed.observations), n, replace=False))
-    full, _ = bed.locate(images)
+    full, _ = bed.locate(images, rotate)
     m = n // 4
     mig_points, hg_points = [], []
     for _ in range(subsamples):
         chosen = images[np.sort(rng.choice(n, m, replace=False))]
-        result, glass = bed.locate(chosen)
+        result, glass = bed.locate(chosen, rotate)
         mig_points.append(result.point)
         hg_points.append(glass.point)
     to_enu = full.frame.from_crs
@@ -192,15 +200,23 @@ def _self_projected_task(n: int, repetition: int, subsamples: int, seed: int) ->
 
 
 def run(config: ExperimentConfig = ExperimentConfig(), progress: Progress | None = None) -> ExperimentResults:
-    """Run the subset and self-projected experiments, in `config.workers` processes."""
+    """Run the subset and self-projected experiments, in `config.workers` processes.
+
+    `progress` is called once before the first task (the testbed and the workers take a few
+    seconds to start) and after each task.
+    """
     started = time.perf_counter()
-    tasks: list[tuple[Callable, tuple, str]] = [(_subset_task, (n, config.k, config.seed), f"n={n}") for n in config.sizes]
+    tasks: list[tuple[Callable, tuple, str]] = [
+        (_subset_task, (n, config.k, config.seed, config.rotate), f"n={n}") for n in config.sizes
+    ]
     tasks += [
-        (_self_projected_task, (n, r, config.subsamples, config.seed), f"self-projected n={n}")
+        (_self_projected_task, (n, r, config.subsamples, config.seed, config.rotate), f"self-projected n={n}")
         for n in config.self_projected_sizes
         for r in range(config.repetitions)
     ]
     outputs: list = []
+    if progress:
+        progress(0, len(tasks), "loading the testbed" if config.workers <= 1 else f"starting {config.workers} workers")
     if config.workers <= 1:
         for done, (function, args, label) in enumerate(tasks, 1):
             outputs.append(function(*args))
@@ -217,7 +233,7 @@ def run(config: ExperimentConfig = ExperimentConfig(), progress: Progress | None
     subsets = sorted((row for out in outputs if isinstance(out, list) for row in out), key=lambda r: (r.n, r.subset))
     projected = sorted((out for out in outputs if isinstance(out, SelfProjectedRow)), key=lambda r: (r.n, r.repetition))
     bed = _testbed()
-    full, _ = bed.locate(np.arange(len(bed.observations)))
+    full, _ = bed.locate(np.arange(len(bed.observations)), config.rotate)
     return ExperimentResults(config, subsets, projected, full, time.perf_counter() - started)
 
 
@@ -230,8 +246,10 @@ class SizeSummary:
     mean_hg_error: NDArray[np.float64]         # (sizes, 3) Hourglass, UTM
     predicted_ce90: NDArray[np.float64]        # mean over subsets
     predicted_le90: NDArray[np.float64]
-    measured_ce90: NDArray[np.float64]         # 90th percentile of the horizontal error, with FPC
+    measured_ce90: NDArray[np.float64]         # 90th percentile of the horizontal error vs truth, with FPC
     measured_le90: NDArray[np.float64]
+    measured_ce90_full: NDArray[np.float64]    # the same against the full-set estimate (NaN if not given)
+    measured_le90_full: NDArray[np.float64]
     fpc: NDArray[np.float64]                   # sqrt((N - 1) / (N - n))
     within_ce90: NDArray[np.float64]           # fraction with horizontal error <= its predicted CE90
     within_le90: NDArray[np.float64]
@@ -239,8 +257,15 @@ class SizeSummary:
     degenerate: NDArray[np.int_]               # Hourglass bundles with several minima
 
 
-def summarize(rows: Sequence[SubsetRow], population: int = 1000) -> SizeSummary:
-    """The per-n statistics behind Figures 2-4 and the calibration table."""
+def summarize(rows: Sequence[SubsetRow], population: int = 1000, full_enu: NDArray[np.float64] | None = None) -> SizeSummary:
+    """The per-n statistics behind Figures 2-4 and the calibration table.
+
+    The finite-population correction sqrt((N - 1) / (N - n)) (the paper's [15]) holds for the
+    deviation of an n-subset's estimate from the full set's (the population mean), not for its
+    error against truth: that error also carries the one fixed full-set error, which the
+    correction blows up as n -> N (x 14 at n = 995). With `full_enu` (the full-set MIG point in
+    the rows' ENU frame) the measured CE90/LE90 are also computed against it.
+    """
     by_n: dict[int, list[SubsetRow]] = {}
     for row in rows:
         by_n.setdefault(row.n, []).append(row)
@@ -254,10 +279,15 @@ def summarize(rows: Sequence[SubsetRow], population: int = 1000) -> SizeSummary:
         vertical = np.abs([r.up for r in group])
         ce, le = np.array([r.ce90 for r in group]), np.array([r.le90 for r in group])
         fpc = np.sqrt((population - 1) / (population - n))
+        if full_enu is None:
+            against_full = (np.nan, np.nan)
+        else:
+            enu = np.array([[r.east, r.north, r.up] for r in group]) - full_enu
+            against_full = (np.quantile(np.hypot(enu[:, 0], enu[:, 1]), 0.9) * fpc, np.quantile(np.abs(enu[:, 2]), 0.9) * fpc)
         stats.append(
             (
                 mig.mean(axis=0), hg.mean(axis=0), ce.mean(), le.mean(),
-                np.quantile(horizontal, 0.9) * fpc, np.quantile(vertical, 0.9) * fpc, fpc,
+                np.quantile(horizontal, 0.9) * fpc, np.quantile(vertical, 0.9) * fpc, *against_full, fpc,
                 np.mean(horizontal <= ce), np.mean(vertical <= le),
                 np.mean([r.refvar for r in group]), sum(r.hg_minima > 1 for r in group),
             )
@@ -266,28 +296,35 @@ def summarize(rows: Sequence[SubsetRow], population: int = 1000) -> SizeSummary:
     return SizeSummary(sizes, *(np.array(c) for c in columns))
 
 
+def full_set_enu(results: ExperimentResults) -> NDArray[np.float64]:
+    """The full-set MIG point in the subset rows' ENU frame (at the truth)."""
+    crs = results.full.crs
+    return LocalFrame.at(datasets.REFERENCE_TRUTH, crs).from_crs(results.full.point, crs)
+
+
 def write_csv(rows: Sequence, path: Path) -> None:
-    """One row per record, header from the dataclass fields."""
+    """One row per record, header from the dataclass fields; floats at full precision (repr)."""
     if not rows:
-        raise ValueError("nothing to write")
+        raise MigError("nothing to write")
     names = [f.name for f in fields(rows[0])]
     with path.open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(names)
         for row in rows:
-            writer.writerow([f"{v:.10g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v for v in asdict(row).values()])
+            writer.writerow([repr(float(v)) if isinstance(v, float) else int(v) if isinstance(v, bool) else v for v in asdict(row).values()])
 
 
 def summary_markdown(results: ExperimentResults) -> str:
     """Degeneracies per n, calibration and the figures' key numbers, as markdown."""
-    s = summarize(results.subsets)
+    s = summarize(results.subsets, full_enu=full_set_enu(results))
     total = len(results.subsets)
+    planes = "perpendicular to the mean ray (--rotate)" if results.config.rotate else "horizontal (the paper's)"
     lines = [
         "# Settergren & Merickel (2017) experiment, reproduced",
         "",
         f"{total} subset MIG + Hourglass runs (k = {results.config.k} per n, seed {results.config.seed}), "
         f"{len(results.self_projected)} self-projected repetitions, {results.seconds:.1f} s "
-        f"with {results.config.workers} worker(s).",
+        f"with {results.config.workers} worker(s). Hourglass sweep planes: {planes}.",
         "",
         f"MIG with all 1000 images: error vs truth ({', '.join(f'{v:+.4f}' for v in results.full.point - datasets.REFERENCE_TRUTH)}) m "
         f"(paper: {', '.join(f'{v:+.4f}' for v in datasets.PAPER_ERROR_N1000)}), CE90 {results.full.ce90:.3f} m, LE90 {results.full.le90:.3f} m.",
@@ -309,20 +346,28 @@ def summary_markdown(results: ExperimentResults) -> str:
         "",
         "## Calibration: fraction of subsets inside their predicted CE90 / LE90 (honest answer: 0.90)",
         "",
-        "| n | within CE90 | within LE90 | mean refvar | predicted CE90 | measured CE90 (FPC) | predicted LE90 | measured LE90 (FPC) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "Measured: the 90% quantile of the subsets' errors times the finite-population correction "
+        "sqrt((N - 1) / (N - n)), against truth (as the paper) and against the full-set estimate.",
+        "",
+        "| n | within CE90 | within LE90 | mean refvar | predicted CE90 | measured CE90 vs truth | vs full set "
+        "| predicted LE90 | measured LE90 vs truth | vs full set |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for n in (4, 5, 8, 10, 20, 50, 100, 200, 300, 500, 700, 900, 950, 995):
         if n in s.n:
             i = int(np.nonzero(s.n == n)[0][0])
             lines.append(
                 f"| {n} | {s.within_ce90[i]:.2f} | {s.within_le90[i]:.2f} | {s.mean_refvar[i]:.3f} | "
-                f"{s.predicted_ce90[i]:.3f} | {s.measured_ce90[i]:.3f} | {s.predicted_le90[i]:.3f} | {s.measured_le90[i]:.3f} |"
+                f"{s.predicted_ce90[i]:.3f} | {s.measured_ce90[i]:.3f} | {s.measured_ce90_full[i]:.3f} | "
+                f"{s.predicted_le90[i]:.3f} | {s.measured_le90[i]:.3f} | {s.measured_le90_full[i]:.3f} |"
             )
     lines.append(
         f"\nOver all n: {np.mean(s.within_ce90):.3f} within CE90, {np.mean(s.within_le90):.3f} within LE90. "
         "Near n = N = 1000 the subsets share most images, so their errors are no longer independent draws: "
-        "all converge to the full set's own error and the fractions drift from 0.90 (the finite-population effect)."
+        "all converge to the full set's own error and the fractions drift from 0.90. The correction is exact "
+        "for the deviation from the full-set estimate (the population mean); the error against truth also "
+        "holds the one full-set error, which the correction inflates (x 14 at n = 995): that, not the 90% "
+        "statistic, turns the measured values against truth up near n = 1000."
     )
     if results.self_projected:
         lines += ["", "## Self-projected covariance (eq 18), mean over repetitions (m^2)", "",
@@ -339,13 +384,24 @@ def summary_markdown(results: ExperimentResults) -> str:
 
 
 def figures(results: ExperimentResults, directory: Path) -> list[Path]:
-    """Figures 1-6 of the paper as PNG files (needs matplotlib, the ``plots`` extra)."""
-    import matplotlib
+    """Figures 1-6 of the paper as PNG files (needs matplotlib, the ``plots`` extra).
+
+    Raises
+    ------
+    MigError
+        matplotlib is not installed (the message names the extra to install).
+    """
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise MigError(
+            "Figures 1-6 need matplotlib: pip install 'gtsam-mig[plots]' (or pass --no-figures)"
+        ) from exc
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s = summarize(results.subsets)
+    s = summarize(results.subsets, full_enu=full_set_enu(results))
     rows = results.subsets
     n_all = np.array([r.n for r in rows])
     paths = []
@@ -377,23 +433,31 @@ def figures(results: ExperimentResults, directory: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(7, 4))
         k = np.sqrt(s.n) if scaled else 1.0
         ax.plot(s.n, s.predicted_ce90 * k, "C0-", label="predicted CE90")
-        ax.plot(s.n, s.measured_ce90 * k, "C0.", ms=3, label="measured CE90")
+        ax.plot(s.n, s.measured_ce90 * k, "C0.", ms=3, label="measured CE90 vs truth")
+        ax.plot(s.n, s.measured_ce90_full * k, "C0x", ms=3, mew=0.7, label="measured CE90 vs full set")
         ax.plot(s.n, s.predicted_le90 * k, "C3-", label="predicted LE90")
-        ax.plot(s.n, s.measured_le90 * k, "C3.", ms=3, label="measured LE90")
+        ax.plot(s.n, s.measured_le90 * k, "C3.", ms=3, label="measured LE90 vs truth")
+        ax.plot(s.n, s.measured_le90_full * k, "C3x", ms=3, mew=0.7, label="measured LE90 vs full set")
         ax.set(xscale="log", yscale="linear" if scaled else "log", xlabel="n images",
                ylabel="m x sqrt(n)" if scaled else "m", title=title)
-        ax.legend()
+        ax.legend(fontsize=7)
         save(fig, name)
 
-    fig, axes = plt.subplots(2, 3, figsize=(11, 7))
+    fig, axes = plt.subplots(2, 3, figsize=(12, 7.5))
     mig = np.array([[r.mig_dx, r.mig_dy, r.mig_dz] for r in rows])
     hg = np.array([[r.hg_dx, r.hg_dy, r.hg_dz] for r in rows])
-    for row_axes, mask, label in ((axes[0], n_all <= 100, "4 <= n <= 100"), (axes[1], n_all > 100, "n > 100")):
+    # the paper's rows: its 700 points are n = 4..10 (its caption's "n <= 100" is a misprint)
+    for row_axes, mask, label in ((axes[0], n_all <= 10, "4 <= n <= 10"), (axes[1], n_all > 10, "10 < n < 1000")):
         for i, ax in enumerate(row_axes):
-            ax.scatter(mig[mask, i], hg[mask, i], s=2, alpha=0.4)
-            lim = np.abs(np.concatenate([mig[mask, i], hg[mask, i]])).max()
+            x, y = mig[mask, i], hg[mask, i]
+            lim = figure5_limit(x, y)
+            outside = int(np.sum((np.abs(x) > lim) | (np.abs(y) > lim)))
+            ax.scatter(np.clip(x, -lim, lim), np.clip(y, -lim, lim), s=2, alpha=0.4)
             ax.plot([-lim, lim], [-lim, lim], "k-", lw=0.6)
-            ax.set(xlabel=f"MIG {'XYZ'[i]} error (m)", ylabel=f"Hourglass {'XYZ'[i]} error (m)", title=label)
+            ax.set(xlim=(-lim, lim), ylim=(-lim, lim), xlabel=f"MIG {'XYZ'[i]} error (m)",
+                   ylabel=f"Hourglass {'XYZ'[i]} error (m)",
+                   title=f"{label}: {mask.sum()} points" + (f" ({outside} clipped)" if outside else ""))
+            ax.title.set_fontsize(9)
     fig.suptitle("Fig. 5: MIG vs Hourglass errors")
     save(fig, "figure5.png")
 
@@ -416,8 +480,18 @@ def figures(results: ExperimentResults, directory: Path) -> list[Path]:
     return paths
 
 
+def figure5_limit(x: NDArray[np.float64], y: NDArray[np.float64]) -> float:
+    """Half-width of a Fig. 5 panel: 1.2 x the 99.5% quantile of |error|, so that a few far
+    (degenerate) points do not squash the rest; points beyond it are drawn on the edge."""
+    return 1.2 * float(np.quantile(np.abs(np.concatenate([x, y])), 0.995))
+
+
 def write_outputs(results: ExperimentResults, directory: Path, with_figures: bool = True) -> list[Path]:
-    """The CSVs, the markdown summary and (optionally) the figures in `directory`."""
+    """The CSVs, the markdown summary and (optionally) the figures in `directory`.
+
+    The CSVs and the summary are written first, so a missing matplotlib (the :class:`MigError`
+    of :func:`figures`) leaves them in place.
+    """
     directory.mkdir(parents=True, exist_ok=True)
     written = [directory / "subsets.csv", directory / "summary.md"]
     write_csv(results.subsets, written[0])
@@ -426,5 +500,8 @@ def write_outputs(results: ExperimentResults, directory: Path, with_figures: boo
         write_csv(results.self_projected, written[-1])
     written[1].write_text(summary_markdown(results))
     if with_figures:
-        written += figures(results, directory)
+        try:
+            written += figures(results, directory)
+        except MigError as exc:
+            raise MigError(f"{exc}; wrote {', '.join(str(p) for p in written)}") from exc
     return written
