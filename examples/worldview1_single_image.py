@@ -30,7 +30,7 @@ def report(path) -> None:
     height = image.rpc.coefficients.height_offset
     located = locate_at_height(ImageObservation(model, centre, image_id=str(path)), height)
     rpc_pixel = image.rpc.ground_to_image(transform(model.image_to_ground(centre, height), ECEF, GEODETIC))
-    lat, lon, h = located.point_geodetic
+    lon, lat, h = located.point_geodetic
     print(f"{image.satellite} {path.name}: {g.camera.n_samples} x {g.n_lines} px, off-nadir {image.view['OffNadirViewAngle']:.1f} deg")
     print(f"  centre pixel at h = {height:.0f} m: {lat:.6f} N {lon:.6f} E   (physical model vs RPC: "
           f"{np.linalg.norm(rpc_pixel - centre):.3f} px)")

@@ -14,6 +14,12 @@
     the same table as ``testbed``; ``locate FILE.npz`` runs MIG on a saved one.
 ``gtsam-mig landsat [--quick] [--json] [--sets N]``
     Levine (1981), Tables 1 and 3-6, next to the paper's numbers (:mod:`gtsam_mig.landsat.tables`).
+``gtsam-mig convert FILE OUT.json``
+    A projector log as a JSON observation document (what
+    :func:`~gtsam_mig.observation_file.observation_document` writes).
+
+Geodetic coordinates are printed and returned as longitude, latitude (degrees), ellipsoidal
+height (m), the order of pyproj's ``always_xy`` and of the sensors.
 """
 
 from __future__ import annotations
@@ -26,12 +32,24 @@ from pathlib import Path
 
 import numpy as np
 
+from pyproj import CRS
+
 from gtsam_mig import datasets
-from gtsam_mig.errors import FileFormatError, MigError
+from gtsam_mig.errors import CovarianceError, FileFormatError, InputError, MigError
+from gtsam_mig.frames import crs_label
 from gtsam_mig.mig import GeopositionResult, geoposition
-from gtsam_mig.observation_file import read_observation_file
-from gtsam_mig.progress import ProgressBar
+from gtsam_mig.observation_file import observation_document, read_observation_file
+from gtsam_mig.observations import ImageObservation
+from gtsam_mig.progress import Progress, ProgressBar
 from gtsam_mig.sensors.projector_log import read_projector_log
+
+#: What `locate` reads; sensor-model files it recognises get a hint on how to wrap them.
+SENSOR_FILE_HINT = (
+    "locate needs the point's measurement in each image, not only a sensor model: write a JSON observation "
+    'document, e.g. {{"format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979", "images": '
+    '[{{"measurement": [sample, line], "sensor": {{"type": "{kind}", "path": "{name}"}}}}, ...]}} '
+    "(schema: gtsam_mig/observation_file.py; README, 'The JSON observation format')"
+)
 
 
 def _is_json(path: Path) -> bool:
@@ -44,30 +62,102 @@ def _is_json(path: Path) -> bool:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
 
 
-def locate_file(path: str | Path, evaluation: int = 0, factor: str = "batched") -> GeopositionResult:
-    """MIG from a projector log or a JSON observation document."""
+def _sensor_file_kind(path: Path) -> tuple[str, str] | None:
+    """(what the file is, JSON sensor type) for an RPC, ISD or GeoTIFF file; None otherwise."""
+    with path.open("rb") as handle:
+        head = handle.read(4096)
+    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return "a TIFF/GeoTIFF image", "rpc"
+    text = head.decode("latin-1")
+    if "<isd" in text or "<IMD" in text:
+        return "a DigitalGlobe ISD file", "digitalglobe_isd"
+    markers = ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "<Dimap_Document", "RPC00B", '"rpc"')
+    if any(marker in text for marker in markers) or path.suffix.lower() == ".rpb":
+        return "an RPC file", "rpc"
+    return None
+
+
+def read_observations(path: str | Path, evaluation: int = 0) -> tuple[list[ImageObservation], np.ndarray | None, CRS | None]:
+    """The observations, initial point and CRS of a projector log, ``.npz`` testbed or JSON document.
+
+    Raises
+    ------
+    FileFormatError
+        Missing, unreadable or unknown files; a sensor-model file (RPC, ISD, GeoTIFF) gets a hint
+        on how to wrap it in a JSON observation document.
+    """
     path = Path(path)
     if not path.exists():
         raise FileFormatError("no such file", path)
     if path.suffix == ".npz":
         from gtsam_mig.synthetic import SyntheticTestbed
 
-        return geoposition(SyntheticTestbed.load(path).observations(), factor=factor)  # type: ignore[arg-type]
+        return SyntheticTestbed.load(path).observations(), None, None
     if _is_json(path):
         document = read_observation_file(path)
-        return geoposition(document.observations, document.initial_point, crs=document.crs, factor=factor)  # type: ignore[arg-type]
+        return document.observations, document.initial_point, document.crs
+    kind = _sensor_file_kind(path)
+    if kind is not None:
+        what, sensor_type = kind
+        raise FileFormatError(f"{what}, not observations. " + SENSOR_FILE_HINT.format(kind=sensor_type, name=path.name), path)
     log = read_projector_log(path)
-    return geoposition(log.observations(evaluation=evaluation), log.start_point, crs=log.crs, factor=factor)  # type: ignore[arg-type]
+    return log.observations(evaluation=evaluation), log.start_point, log.crs
+
+
+def _check_explicit_form(observations: Sequence[ImageObservation], path: Path) -> None:
+    """--factor explicit carries only C_m on each measurement: refuse C_m = 0 before solving."""
+    singular = [
+        obs.image_id or str(i)
+        for i, obs in enumerate(observations)
+        if np.linalg.eigvalsh(obs.measurement_covariance)[0] <= 1e-12 * max(np.trace(obs.measurement_covariance), 1e-300)
+    ]
+    if singular:
+        raise CovarianceError(
+            f"{path.name}: --factor explicit needs a positive definite measurement covariance C_m in every image, "
+            f"and {len(singular)} of {len(observations)} images have none (e.g. {singular[0]}; every file shipped "
+            "with gtsam-mig has C_m = 0, all error being in C_p); use the folded form, --factor batched (the "
+            "default) or per_image, which weights each image by W = (C_m + A C_p A')^-1"
+        )
+
+
+def locate_file(
+    path: str | Path, evaluation: int = 0, factor: str = "batched", progress: Progress | None = None
+) -> GeopositionResult:
+    """MIG from a projector log, a saved synthetic testbed (``.npz``) or a JSON observation document."""
+    observations, initial, crs = read_observations(path, evaluation)
+    if factor == "explicit":
+        _check_explicit_form(observations, Path(path))
+    return geoposition(observations, initial, crs=crs, factor=factor, progress=progress)  # type: ignore[arg-type]
+
+
+def crs_name(crs: CRS) -> str:
+    """A label for printed coordinates: ECEF says so (pyproj names EPSG:4978 just "WGS 84")."""
+    if crs.is_geocentric:
+        return "ECEF, EPSG:4978" if crs_label(crs) == "EPSG:4978" else f"ECEF, {crs.name}"
+    label = crs_label(crs)
+    return crs.name if label.startswith(("PROJCRS", "GEOGCRS", "COMPOUNDCRS", "BOUNDCRS")) else f"{crs.name}, {label}"
+
+
+def convert_file(path: str | Path, output: str | Path, evaluation: int = 0) -> dict:
+    """Write the observations of `path` as a JSON observation document at `output`; returns it."""
+    if Path(path).suffix == ".npz":
+        raise FileFormatError(
+            "a synthetic testbed's physical pushbroom models have no JSON form; `gtsam-mig locate` reads the .npz", path
+        )
+    observations, initial, crs = read_observations(path, evaluation)
+    document = observation_document(observations, crs or observations[0].sensor.crs, initial)
+    Path(output).write_text(json.dumps(document, indent=1))
+    return document
 
 
 def format_result(result: GeopositionResult, truth: np.ndarray | None = None) -> str:
     """A readable report of one MIG result."""
     e, n, u = result.sigmas_enu
-    lat, lon, h = result.point_geodetic
+    lon, lat, h = result.point_geodetic
     lines = [
         f"images                  {result.n_images}",
-        f"point ({result.crs.name})  " + "  ".join(f"{v:.4f}" for v in result.point),
-        f"geodetic                {lat:.9f} N  {lon:.9f} E  {h:.4f} m",
+        f"point ({crs_name(result.crs)})  " + "  ".join(f"{v:.4f}" for v in result.point),
+        f"lon, lat, h (WGS 84)    {lon:.9f}  {lat:.9f} deg  {h:.4f} m",
         f"sigma E, N, U (m)       {e:.4f}  {n:.4f}  {u:.4f}",
         f"CE90 (m)                {result.ce90:.4f}   (circular-equivalent {result.ce90_circular:.4f})",
         f"LE90 (m)                {result.le90:.4f}",
@@ -82,15 +172,30 @@ def format_result(result: GeopositionResult, truth: np.ndarray | None = None) ->
     return "\n".join(lines)
 
 
-def synthetic_table(seed: int = 2017, sizes: Sequence[int] = (10, 100, 1000)) -> tuple[list[GeopositionResult], str]:
-    """MIG on balanced subsets of the synthetic testbed, and the table printed by ``synthetic``."""
+def synthetic_table(
+    seed: int = 2017, sizes: Sequence[int] = (10, 100, 1000), progress: Progress | None = None
+) -> tuple[list[GeopositionResult], str]:
+    """MIG on balanced subsets of the synthetic testbed, and the table printed by ``synthetic``.
+
+    `progress` is called after the testbed is built and after each MIG (the 1000-image one
+    dominates: each physical model iterates its own ground-to-image).
+    """
     from gtsam_mig.frames import LocalFrame
     from gtsam_mig.synthetic import SyntheticTestbed, balanced_indices
 
+    steps = 1 + len(sizes)
+    if progress:
+        progress(0, steps, "building the testbed")
     testbed = SyntheticTestbed.generate(seed)
     bundle = testbed.observation_set()
     truth = LocalFrame(testbed.truth_ecef)
-    results = [geoposition(bundle.subset(balanced_indices(n))) for n in sizes]
+    results = []
+    for k, n in enumerate(sizes):
+        if progress:
+            progress(1 + k, steps, f"MIG n={n}")
+        results.append(geoposition(bundle.subset(balanced_indices(n))))
+    if progress:
+        progress(steps, steps, "done")
     header = f"{'n':>5} {'dE':>8} {'dN':>8} {'dU':>8} {'CE90':>7} {'LE90':>7} {'refvar':>7} {'p':>6} {'iter':>5}"
     rows = [f"MIG on the synthetic WorldView-1 testbed (physical pushbroom models, seed {seed}); "
             "errors vs truth 36N 117.5W 1700 m, ENU metres", header, "-" * len(header)]
@@ -130,34 +235,104 @@ def testbed_table(sizes: Sequence[int] = (10, 100, 1000)) -> tuple[list[Geoposit
     return results, "\n".join(rows)
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _output_file(path: Path, option: str) -> Path:
+    """Refuse an output path whose folder does not exist before the work starts."""
+    folder = path.parent
+    if not folder.is_dir():
+        raise InputError(f"{option} {path}: the folder {folder} does not exist")
+    if path.is_dir():
+        raise InputError(f"{option} {path}: that is a folder")
+    return path
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gtsam-mig", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="gtsam-mig",
+        description="Multi-Image Geopositioning with honest error estimates (Settergren & Merickel 2017), "
+        "Hourglassing, and the Landsat-D MSS control-point filter (Levine 1981), on GTSAM. "
+        "`gtsam-mig COMMAND -h` describes each command.",
+    )
     commands = parser.add_subparsers(dest="command", required=True)
-    testbed = commands.add_parser("testbed", help="MIG on the shipped 1000-image testbed, n = 10, 100, 1000")
+    testbed = commands.add_parser(
+        "testbed", help="MIG on the shipped 1000-image testbed, n = 10, 100, 1000",
+        description="MIG on the authors' real 1000-image WorldView-1 testbed (shipped): the ten real images, "
+        "100 and all 1000; point, error vs truth, CE90/LE90, reference variance, next to the paper's result.",
+    )
     testbed.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    locate = commands.add_parser("locate", help="MIG of one ground point from an observation file")
-    locate.add_argument("file", type=Path, help="projector log (.txt, .txt.xz) or JSON observation document")
+    locate = commands.add_parser(
+        "locate", help="MIG of one ground point from an observation file",
+        description="MIG of one ground point: its point, covariance, CE90/LE90 and reference variance from a "
+        "projector log (the testbed format, .txt or .txt.xz), a saved synthetic testbed (.npz) or a JSON "
+        "observation document (gtsam-mig convert writes one; an RPC or ISD file alone is a sensor model, "
+        "not observations: wrap it in a JSON document). Geodetic output is longitude, latitude, height.",
+    )
+    locate.add_argument("file", type=Path, help="projector log (.txt, .txt.xz), synthetic testbed (.npz) or JSON observation document")
     locate.add_argument("--json", action="store_true", help="print one JSON object")
     locate.add_argument("--evaluation", type=int, default=0, help="projector log: which pass's partials (default 0)")
     locate.add_argument(
-        "--factor", choices=("batched", "per_image", "explicit"), default="batched", help="graph form (default batched)"
+        "--factor", choices=("batched", "per_image", "explicit"), default="batched",
+        help="graph form: batched (default; one vectorised factor, folded weight W = (C_m + A C_p A')^-1), "
+        "per_image (one Python factor per image, the same weight; slow for many physical models) or explicit "
+        "(sensor parameters as variables with prior C_p; needs a positive definite C_m in every image, which "
+        "no shipped file has)",
     )
-    experiment = commands.add_parser("experiment", help="the paper's experiments: Figures 1-6, CSV, summary")
+    experiment = commands.add_parser(
+        "experiment", help="the paper's experiments: Figures 1-6, CSV, summary",
+        description="Settergren & Merickel (2017) on the 1000-image testbed: MIG and Hourglass on 100 random "
+        "subsets for each n in 4..100, 105..995 (27,600 of each) and the self-projected covariance study; "
+        "writes subsets.csv, self_projected.csv, summary.md and figure1-6.png (figures need the 'plots' extra: "
+        "pip install 'gtsam-mig[plots]').",
+    )
     experiment.add_argument("--quick", action="store_true", help="a small run (seconds) instead of the paper's")
     experiment.add_argument("--out", type=Path, default=Path("output/experiment"), help="output folder")
-    experiment.add_argument("--workers", type=int, default=2, help="processes (default 2)")
-    experiment.add_argument("--seed", type=int, default=2017)
+    experiment.add_argument(
+        "--workers", type=_positive_int, default=None, help="processes (default: 1 with --quick, where starting a worker "
+        "costs more than the run, else 2)"
+    )
+    experiment.add_argument("--seed", type=int, default=2017, help="random subsets' seed (default 2017)")
     experiment.add_argument("--no-figures", action="store_true", help="skip the PNG figures (no matplotlib needed)")
-    synthetic = commands.add_parser("synthetic", help="MIG on the synthetic 1000-image pushbroom testbed")
-    synthetic.add_argument("--seed", type=int, default=2017)
+    experiment.add_argument(
+        "--rotate", action="store_true", help="Hourglass on planes perpendicular to the mean ray instead of the "
+        "paper's horizontal planes"
+    )
+    synthetic = commands.add_parser(
+        "synthetic", help="MIG on the synthetic 1000-image pushbroom testbed",
+        description="The paper's synthetic testbed rebuilt on physical pushbroom models (ten WorldView-1-like "
+        "images x 100 perturbations, seeded): MIG on 10, 100 and 1000 of them, errors vs truth in ENU metres.",
+    )
+    synthetic.add_argument("--seed", type=int, default=2017, help="seed of the perturbations (default 2017)")
     synthetic.add_argument("--save", type=Path, help="also write the testbed (.npz) for `locate`")
-    synthetic.add_argument("--json", action="store_true")
-    landsat = commands.add_parser("landsat", help="Levine (1981): Tables 1, 3-6 of the MSS control-point filter")
+    synthetic.add_argument("--json", action="store_true", help="print the three results as JSON")
+    landsat = commands.add_parser(
+        "landsat", help="Levine (1981): Tables 1, 3-6 of the MSS control-point filter",
+        description="Levine (1981), the Landsat-D MSS control-point filter: Tables 1 and 3-6 reproduced next "
+        "to the paper's numbers.",
+    )
     landsat.add_argument("--quick", action="store_true", help="fewer samples and Table 6 cells (seconds)")
     landsat.add_argument("--json", action="store_true", help="print the tables as one JSON object")
-    landsat.add_argument("--sets", type=int, default=400, help="random CP sets per Table 6 cell (paper: 300-500)")
-    landsat.add_argument("--samples", type=int, default=500, help="Monte Carlo samples per Table 4 example")
-    landsat.add_argument("--seed", type=int, default=1981)
+    landsat.add_argument("--sets", type=_positive_int, default=400, help="random CP sets per Table 6 cell (paper: 300-500)")
+    landsat.add_argument("--samples", type=_positive_int, default=500, help="Monte Carlo samples per Table 4 example")
+    landsat.add_argument("--seed", type=int, default=1981, help="random control-point seed (default 1981)")
+    convert = commands.add_parser(
+        "convert", help="write a projector log as a JSON observation document",
+        description="Write the observations of a projector log (or a JSON document, normalised) as a gtsam-mig "
+        "JSON observation document, the format `locate` reads and observation_document() writes; edit it to "
+        "add or drop images. Only linearized sensors have a JSON form (a .npz testbed's pushbroom models do not).",
+    )
+    convert.add_argument("file", type=Path, help="projector log (.txt, .txt.xz) or JSON observation document")
+    convert.add_argument("output", type=Path, help="the JSON document to write")
+    convert.add_argument("--evaluation", type=int, default=0, help="projector log: which pass's partials (default 0)")
     return parser
 
 
@@ -167,11 +342,11 @@ def run_experiment(args: argparse.Namespace) -> None:
 
     from gtsam_mig.experiments import settergren2017 as paper
 
-    config = paper.ExperimentConfig.quick(args.workers) if args.quick else paper.ExperimentConfig(workers=args.workers)
-    config = replace(config, seed=args.seed)
+    config = paper.ExperimentConfig.quick() if args.quick else paper.ExperimentConfig()
+    config = replace(config, seed=args.seed, rotate=args.rotate, workers=args.workers or config.workers)
     results = paper.run(config, ProgressBar())
-    written = paper.write_outputs(results, args.out, with_figures=not args.no_figures)
     print(paper.summary_markdown(results))
+    written = paper.write_outputs(results, args.out, with_figures=not args.no_figures)
     print("wrote " + ", ".join(str(p) for p in written))
 
 
@@ -186,7 +361,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 print(table)
         elif args.command == "locate":
-            result = locate_file(args.file, args.evaluation, args.factor)
+            result = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
             print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
         elif args.command == "experiment":
             run_experiment(args)
@@ -194,16 +369,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.save:
                 from gtsam_mig.synthetic import SyntheticTestbed
 
+                _output_file(args.save, "--save")
                 SyntheticTestbed.generate(args.seed).save(args.save)
-            results, table = synthetic_table(args.seed)
+                print(f"wrote the synthetic testbed (seed {args.seed}) to {args.save}; `gtsam-mig locate {args.save}` "
+                      "runs MIG on it", file=sys.stderr)
+            results, table = synthetic_table(args.seed, progress=ProgressBar())
             print(json.dumps([r.to_dict() for r in results], indent=2) if args.json else table)
         elif args.command == "landsat":
             from gtsam_mig.landsat.tables import format_report, reproduce
 
-            report = reproduce(args.sets, args.samples, args.quick, args.seed)
+            report = reproduce(args.sets, args.samples, args.quick, args.seed, progress=ProgressBar(delay=2.0))
             print(json.dumps(report, indent=2, default=float) if args.json else format_report(report))
+        elif args.command == "convert":
+            convert_file(args.file, _output_file(args.output, "output"), args.evaluation)
+            print(f"wrote {args.output}", file=sys.stderr)
     except MigError as exc:
         print(f"gtsam-mig: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"gtsam-mig: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     return 0
 

@@ -10,9 +10,9 @@ Conventions
 -----------
 * Every CRS is three-dimensional; the third coordinate of a geographic or projected CRS is the
   height above the WGS84 ellipsoid in metres (:func:`as_3d_crs` promotes a 2D CRS).
-* Geographic coordinates are in the pyproj ``always_xy`` order: longitude, latitude (degrees),
-  then height. :meth:`LocalFrame.to_geodetic` is the exception that returns the human order
-  latitude, longitude, height, as reports print them.
+* Geographic coordinates are in the pyproj ``always_xy`` order everywhere: longitude, latitude
+  (degrees), then height, as the sensors take them and results report them
+  (:attr:`~gtsam_mig.mig.GeopositionResult.point_geodetic`, :meth:`LocalFrame.to_geodetic`).
 """
 
 from __future__ import annotations
@@ -185,9 +185,8 @@ class LocalFrame:
         return out[0] if single else out
 
     def to_geodetic(self, enu: ArrayLike) -> NDArray[np.float64]:
-        """ENU -> latitude, longitude (degrees), ellipsoidal height (m), in that order."""
-        lonlath = self.to_crs(enu, GEODETIC)
-        return lonlath[..., [1, 0, 2]]
+        """ENU -> longitude, latitude (degrees), ellipsoidal height (m), in that order (always_xy)."""
+        return self.to_crs(enu, GEODETIC)
 
     def point_and_jacobian(self, enu: ArrayLike, crs: CRS) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The point (3,) `enu` in `crs`, and d(coordinates in `crs`) / d(ENU) there (3, 3).

@@ -38,6 +38,7 @@ from gtsam_mig.factors import (
 from gtsam_mig.frames import LocalFrame, as_3d_crs, crs_label
 from gtsam_mig.hourglass import hourglass
 from gtsam_mig.observations import ImageObservation, ObservationSet, RayLinearization
+from gtsam_mig.progress import Progress
 from gtsam_mig.rays import RayBundle, ray_directions
 from gtsam_mig.validation import finite_array
 
@@ -114,7 +115,8 @@ class GeopositionResult:
     crs : CRS
     point_ecef : (3,)
     point_geodetic : (3,)
-        Latitude, longitude (degrees), ellipsoidal height (m).
+        Longitude, latitude (degrees), ellipsoidal height (m): pyproj's ``always_xy`` order, as
+        the sensors take it (:meth:`to_dict` names the keys).
     covariance : (3, 3)
         C^g (eq 6) in :attr:`crs` units.
     covariance_enu : (3, 3)
@@ -178,7 +180,7 @@ class GeopositionResult:
             "crs": crs_label(self.crs),
             "covariance": self.covariance.tolist(),
             "point_ecef": self.point_ecef.tolist(),
-            "point_geodetic": dict(zip(("latitude", "longitude", "height"), self.point_geodetic.tolist())),
+            "point_geodetic": dict(zip(("longitude", "latitude", "height"), self.point_geodetic.tolist())),
             "covariance_enu": self.covariance_enu.tolist(),
             "reference_variance": self.reference_variance.value,
             "reference_variance_p_value": self.reference_variance.p_value,
@@ -275,7 +277,8 @@ ERROR_NOISE = 1e-9
 
 
 def _iterate(
-    graph: gtsam.NonlinearFactorGraph, state: _IterationState, key: int, max_iterations: int, step_tolerance: float
+    graph: gtsam.NonlinearFactorGraph, state: _IterationState, key: int, max_iterations: int, step_tolerance: float,
+    progress: Progress | None = None,
 ) -> None:
     """The paper's iteration (sec 2.1) on the factor graph: X^k = X^(k-1) + Delta^k until Delta is small.
 
@@ -291,6 +294,9 @@ def _iterate(
         delta = linear.optimize()
         state.iterations += 1
         step = float(np.linalg.norm(delta.at(key)))
+        if progress:
+            # one more stage at least (the marginals); its time is about one iteration's
+            progress(state.iterations, state.iterations + 1, f"Gauss-Newton step {state.iterations}: {step:.2g} m")
         if not np.isfinite(step):
             raise ConvergenceError(f"the Gauss-Newton step is not finite at iteration {state.iterations}")
         # For the linearised problem error(0) - error(Delta) = Delta' N Delta / 2.
@@ -350,6 +356,7 @@ def geoposition(
     max_iterations: int = 50,
     step_tolerance: float = 1e-6,
     max_condition: float = MAX_CONDITION,
+    progress: Progress | None = None,
 ) -> GeopositionResult:
     """Multi-image geoposition one ground point, with covariance from ``gtsam.Marginals``.
 
@@ -372,6 +379,9 @@ def geoposition(
         this (metres), or smaller than :data:`SIGMA_TOLERANCE` of a standard deviation.
     max_condition : float
         Largest accepted condition number of B' W B (see :data:`MAX_CONDITION`).
+    progress : Progress, optional
+        Called after each Gauss-Newton step and once the marginals are computed (a run of 1000
+        per-image factors on physical models takes minutes).
 
     Returns
     -------
@@ -399,7 +409,7 @@ def geoposition(
     graph, values = build_graph(bundle, frame, key, factor)
     state = _IterationState(values)
     with _explained_singularity(bundle, frame, lambda: state.values.atPoint3(key), max_condition, "solve the normal equations"):
-        _iterate(graph, state, key, max_iterations, step_tolerance)
+        _iterate(graph, state, key, max_iterations, step_tolerance, progress)
     solution = frame.to_crs(state.values.atPoint3(key), crs)
 
     # Marginals, residuals and diagnostics in the ENU frame at the solution.
@@ -407,6 +417,8 @@ def geoposition(
     graph, values = build_graph(bundle, frame, key, factor)
     with _explained_singularity(bundle, frame, lambda: np.zeros(3), max_condition, "compute the marginals"):
         covariance_enu = gtsam.Marginals(graph, values).marginalCovariance(key)
+    if progress:
+        progress(state.iterations + 1, state.iterations + 1, "marginals")
     covariance_enu = 0.5 * (covariance_enu + covariance_enu.T)
     linearization = bundle.linearize(frame, np.zeros(3))
     _check_geometry(linearization, max_condition)
@@ -445,12 +457,11 @@ def _result(
     standardized = residuals / np.sqrt(np.maximum(variance, floor))
     horizontal = covariance_enu[:2, :2]
     point, jacobian = frame.point_and_jacobian(origin, crs)
-    lon, lat, h = frame.origin_lonlath
     return GeopositionResult(
         point=point,
         crs=crs,
         point_ecef=frame.origin_ecef.copy(),
-        point_geodetic=np.array([lat, lon, h]),
+        point_geodetic=frame.origin_lonlath.copy(),
         covariance=jacobian @ covariance_enu @ jacobian.T,
         covariance_enu=covariance_enu,
         frame=frame,

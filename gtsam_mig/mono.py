@@ -29,7 +29,8 @@ class MonoResult:
         In :attr:`crs`.
     crs : CRS
     point_geodetic : (3,)
-        Latitude, longitude (deg), ellipsoidal height (m).
+        Longitude, latitude (deg), ellipsoidal height (m): pyproj's ``always_xy`` order, as the
+        sensors take it.
     covariance_horizontal : (2, 2)
         East/North covariance (m^2) in the ENU frame at the point.
     ce90 : float
@@ -55,11 +56,10 @@ def locate_at_height(observation: ImageObservation, height: float, crs: CRS | No
     b = linearization.whitened_partials[0][:, :2]
     covariance = np.linalg.inv(b.T @ b)
     covariance = 0.5 * (covariance + covariance.T)
-    lon, lat, h = frame.origin_lonlath
     return MonoResult(
         point=frame.to_crs(np.zeros(3), crs),
         crs=crs,
-        point_geodetic=np.array([lat, lon, h]),
+        point_geodetic=frame.origin_lonlath.copy(),
         covariance_horizontal=covariance,
         ce90=accuracy.ce90(covariance),
         ce90_circular=accuracy.ce90_circular(covariance),

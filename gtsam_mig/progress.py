@@ -16,18 +16,27 @@ Progress = Callable[[int, int, str], None]
 
 
 class ProgressBar:
-    """A one-line progress bar with an ETA on `stream` (default stderr), usable as a :data:`Progress`."""
+    """A one-line progress bar with an ETA on `stream` (default stderr), usable as a :data:`Progress`.
 
-    def __init__(self, stream: TextIO | None = None, width: int = 30) -> None:
+    With `delay` > 0 nothing is drawn until that many seconds have passed, so that runs which
+    turn out short stay quiet.
+    """
+
+    def __init__(self, stream: TextIO | None = None, width: int = 30, delay: float = 0.0) -> None:
         self.started = time.perf_counter()
         self.stream = sys.stderr if stream is None else stream
         self.width = width
+        self.delay = delay
+        self.drawn = False
 
     def __call__(self, done: int, total: int, label: str) -> None:
         elapsed = time.perf_counter() - self.started
-        eta = elapsed / done * (total - done) if done else float("nan")
+        if not self.drawn and elapsed < self.delay:
+            return
+        self.drawn = True
+        eta = f"{elapsed / done * (total - done):4.0f}s" if done else "    ?"
         bar = "#" * int(self.width * done / max(total, 1))
-        self.stream.write(f"\r[{bar:<{self.width}}] {done}/{total} {label:<24} {elapsed:5.0f}s, eta {eta:4.0f}s")
+        self.stream.write(f"\r[{bar:<{self.width}}] {done}/{total} {label:<24} {elapsed:5.0f}s, eta {eta}")
         if done >= total:
             self.stream.write("\n")
         self.stream.flush()

@@ -68,7 +68,7 @@ def test_covariances_are_honest_over_seeds():
 
 def test_report(solution):
     report = solution.report([0, 5])
-    assert report[0].geodetic[0] == pytest.approx(36.0, abs=0.05)
+    assert report[0].geodetic[1] == pytest.approx(36.0, abs=0.05)  # (lon, lat, h)
     assert 0 < report[1].ce90 < 1.0 and 0 < report[1].le90 < 2.0
 
 

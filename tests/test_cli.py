@@ -93,3 +93,110 @@ def test_testbed_table(capsys):
     rows = [line for line in out.splitlines() if line.strip().startswith(("10 ", "100 ", "1000 "))]
     assert len(rows) == 3
     assert "-0.0049" in rows[-1] and "-0.0330" in rows[-1] and "+0.0378" in rows[-1]
+
+
+def test_every_command_and_option_is_described():
+    import argparse
+
+    from gtsam_mig.cli import _parser
+
+    parser = _parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert {"testbed", "locate", "experiment", "synthetic", "landsat", "convert"} <= set(commands.choices)
+    for name, sub in commands.choices.items():
+        assert sub.description and len(sub.description) > 40, name
+        for action in sub._actions:
+            assert action.help, f"{name} {action.dest}"
+
+
+def test_explicit_factor_is_refused_up_front_with_the_folded_form(capsys):
+    code, _, err = _run(capsys, "locate", str(datasets.data_path("hourmig10.txt")), "--factor", "explicit")
+    assert code == 2
+    assert "10 of 10 images" in err and "C_m" in err and "--factor batched" in err
+    with pytest.raises(SystemExit):
+        main(["locate", "-h"])
+    assert "positive definite" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "name, content, expected",
+    [
+        ("image.xml", None, '"type": "digitalglobe_isd"'),                    # the shipped WorldView-1 ISD
+        ("rpc.txt", "LINE_OFF: 12\nSAMP_OFF: 8\nLINE_NUM_COEFF_1: 0.1\n", '"type": "rpc"'),
+        ("scene.tif", b"II*\x00" + bytes(60), "GeoTIFF"),
+    ],
+)
+def test_sensor_model_files_get_a_hint(tmp_path, capsys, name, content, expected):
+    path = datasets.data_path("sensors/wv1_2017_belgium.xml") if content is None else tmp_path / name
+    if content is not None:
+        path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    code, _, err = _run(capsys, "locate", str(path))
+    assert code == 2
+    assert expected in err and "JSON observation document" in err and "not a projector log" not in err
+
+
+def test_ecef_points_are_labelled_ecef_and_geodetic_is_lon_lat_h(log10):
+    from pyproj import Transformer
+
+    from gtsam_mig.cli import format_result
+    from gtsam_mig.frames import ECEF
+    from gtsam_mig.mig import geoposition
+
+    result = geoposition(log10.observations(), crs=ECEF)
+    text = format_result(result)
+    assert "point (ECEF, EPSG:4978)" in text and "point (WGS 84)" not in text
+    lon, lat, h = Transformer.from_crs(ECEF, "EPSG:4979", always_xy=True).transform(*result.point_ecef)
+    np.testing.assert_allclose(result.point_geodetic, [lon, lat, h], atol=1e-9)
+    assert list(result.to_dict()["point_geodetic"]) == ["longitude", "latitude", "height"]
+    assert result.to_dict()["point_geodetic"]["longitude"] == pytest.approx(lon)
+    assert f"{lon:.9f}  {lat:.9f}" in text
+
+
+def test_locate_reports_progress(log10):
+    from gtsam_mig.cli import locate_file
+
+    calls = []
+    locate_file(datasets.data_path("hourmig10.txt"), factor="per_image", progress=lambda *a: calls.append(a))
+    assert any("Gauss-Newton" in label for _, _, label in calls)
+    assert calls[-1][0] == calls[-1][1] and calls[-1][2] == "marginals"
+
+
+def test_synthetic_save(tmp_path, capsys, monkeypatch):
+    import gtsam_mig.cli as cli
+
+    code, _, err = _run(capsys, "synthetic", "--save", str(tmp_path / "no" / "such" / "x.npz"))
+    assert code == 2 and "does not exist" in err
+    monkeypatch.setattr(cli, "synthetic_table", lambda seed, progress=None: ([], "table"))
+    code, out, err = _run(capsys, "synthetic", "--save", str(tmp_path / "bed.npz"))
+    assert code == 0 and (tmp_path / "bed.npz").exists()
+    assert f"wrote the synthetic testbed (seed 2017) to {tmp_path / 'bed.npz'}" in err
+
+
+@pytest.mark.parametrize("option", ["--sets", "--samples"])
+def test_landsat_counts_must_be_positive(capsys, option):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["landsat", option, "0"])
+    assert exit_info.value.code == 2 and "must be at least 1" in capsys.readouterr().err
+
+
+def test_landsat_reproduce_refuses_zero_sets():
+    from gtsam_mig.errors import InputError
+    from gtsam_mig.landsat.tables import reproduce
+
+    with pytest.raises(InputError, match="sets=0"):
+        reproduce(sets=0)
+
+
+def test_convert_writes_the_json_document(tmp_path, capsys, log10):
+    out = tmp_path / "obs.json"
+    code, _, err = _run(capsys, "convert", str(datasets.data_path("hourmig10.txt")), str(out))
+    assert code == 0 and f"wrote {out}" in err
+    document = read_observation_file(out)
+    assert len(document.observations) == 10 and document.crs.to_2d().to_epsg() == 32611
+    code, located, _ = _run(capsys, "locate", str(out), "--json")
+    assert code == 0
+    np.testing.assert_allclose(json.loads(located)["point"], log10.solution.point, atol=1e-3)
+    code, _, err = _run(capsys, "convert", str(datasets.data_path("hourmig10.txt")), str(tmp_path / "none" / "x.json"))
+    assert code == 2 and "does not exist" in err
+    code, _, err = _run(capsys, "convert", str(tmp_path / "bed.npz"), str(out))
+    assert code == 2 and "no JSON form" in err

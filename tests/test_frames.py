@@ -42,7 +42,7 @@ def frame():
 
 def test_origin_maps_to_zero(frame):
     np.testing.assert_allclose(frame.from_crs(TRUTH, UTM11), 0.0, atol=1e-7)
-    lat, lon, h = frame.to_geodetic(np.zeros(3))
+    lon, lat, h = frame.to_geodetic(np.zeros(3))  # always_xy order
     assert 35.9 < lat < 36.1 and -117.6 < lon < -117.4
     assert h == pytest.approx(1700.0, abs=1e-6)
 

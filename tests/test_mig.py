@@ -139,7 +139,7 @@ def test_default_start_is_the_hourglass_point(log10, result10):
 def test_result_frames_are_consistent(result10):
     assert result10.frame.to_crs(np.zeros(3), result10.crs) == pytest.approx(result10.point, abs=1e-6)
     np.testing.assert_allclose(result10.frame.origin_ecef, result10.point_ecef, atol=1e-6)
-    lat, lon, h = result10.point_geodetic
+    lon, lat, h = result10.point_geodetic  # always_xy order, as the sensors
     assert lat == pytest.approx(35.99943, abs=1e-4) and lon == pytest.approx(-117.49929, abs=1e-4)
     # ENU and UTM covariances differ by the meridian convergence and the UTM scale only
     assert np.trace(result10.covariance) == pytest.approx(np.trace(result10.covariance_enu), rel=2e-3)

@@ -26,6 +26,7 @@ from gtsam_mig.landsat.maximal import (
     select_estimates,
 )
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, MSSGeometry
+from gtsam_mig.progress import Progress
 
 #: Table 1: standard deviations of the six estimates, N = 50, sigma = 10 / 12 m (urad, m).
 PAPER_TABLE1 = {"P": 2591.0, "R": 34.0, "Y": 375.0, "AT": 2059.0, "CT": 299.0, "RAD": 20.0}
@@ -247,16 +248,36 @@ def table6_cell(geometry: MSSGeometry, n: int, sigma1: float, sets: int = 400, s
     )
 
 
-def reproduce(sets: int = 400, samples: int = 500, quick: bool = False, seed: int = 1981) -> dict:
-    """Every reproduced table as plain data (the ``gtsam-mig landsat --json`` document)."""
+def reproduce(
+    sets: int = 400, samples: int = 500, quick: bool = False, seed: int = 1981, progress: Progress | None = None
+) -> dict:
+    """Every reproduced table as plain data (the ``gtsam-mig landsat --json`` document).
+
+    `progress` is called after each Table 4 example and each Table 6 cell.
+
+    Raises
+    ------
+    InputError
+        `sets` or `samples` below 1.
+    """
+    if sets < 1 or samples < 1:
+        raise InputError(f"need at least one CP set and one sample, got sets={sets}, samples={samples}")
     geometry = MSSGeometry()
     if quick:
         sets, samples = min(sets, 60), min(samples, 120)
     cells = [(n, s) for n in TABLE6_N for s in TABLE6_SIGMA1]
     if quick:
         cells = [(1, 10.0), (4, 10.0), (4, 20.0), (15, 40.0)]
-    examples = [run_example(k, geometry, samples, seed) for k in sorted(EXAMPLES)]
-    table6 = [table6_cell(geometry, n, s, sets, seed) for n, s in cells]
+    steps = len(EXAMPLES) + len(cells)
+    examples, table6 = [], []
+    for k in sorted(EXAMPLES):
+        examples.append(run_example(k, geometry, samples, seed))
+        if progress:
+            progress(len(examples), steps, f"Table 4 example {k}")
+    for n, s in cells:
+        table6.append(table6_cell(geometry, n, s, sets, seed))
+        if progress:
+            progress(len(examples) + len(table6), steps, f"Table 6 N={n} sigma1={s:g}")
     claim = [c for c in table6 if c.sigma1 <= 20 and c.n >= 4]
     return {
         "scene": {"lsat": geometry.scene.lsat, "path": geometry.scene.path, "row": geometry.scene.row,
