@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> None:
     sigma = np.sqrt([np.diag(solution.parameter_covariance(i)) for i in range(n_images)])
     print(f"  image biases: RMS error {np.sqrt(np.mean(bias_error**2)):.3f} px, mean sigma {sigma.mean():.3f} px")
 
+    print("GTSAM LM on the factor graph (one Python factor per observation) ...", flush=True)
     start = time.perf_counter()
     graph, values = build_graph(problem)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
@@ -51,6 +52,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"GTSAM LM on {graph.size()} factors: {time.perf_counter() - start:.2f} s, "
           f"max difference {np.abs(points - solution.points).max():.1e} m")
 
+    # the longest part (a minute or more at the default size); it reports nothing until done
+    print(f"ISAM2, adding the {n_images} images one at a time ...", flush=True)
     start = time.perf_counter()
     incremental, _ = solve_incremental(problem)
     print(f"ISAM2, one image at a time: {time.perf_counter() - start:.2f} s, "

@@ -11,6 +11,8 @@ RPCs. Their ERR_BIAS_ROW/COL fields are the rational function's fit to Airbus' r
    i.e. 4 m per horizontal axis of bias, 0.3 m random), reported as an assumption;
 3. prints each point with its covariance, CE90 and LE90.
 
+The measurements are simulated: ground points projected through the RPCs plus 0.3 px noise.
+
     python examples/pleiades_triplet.py [--points 3]
 """
 

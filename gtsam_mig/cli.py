@@ -31,14 +31,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-
 from pyproj import CRS
 
 from gtsam_mig import datasets
 from gtsam_mig.errors import CovarianceError, FileFormatError, InputError, MigError
 from gtsam_mig.frames import crs_label
 from gtsam_mig.mig import GeopositionResult, geoposition
-from gtsam_mig.observation_file import observation_document, read_observation_file
+from gtsam_mig.observation_file import FORMAT_NAME, observation_document, read_observation_file
 from gtsam_mig.observations import ImageObservation
 from gtsam_mig.progress import Progress, ProgressBar
 from gtsam_mig.sensors.projector_log import read_projector_log
@@ -62,19 +61,23 @@ def _is_json(path: Path) -> bool:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
 
 
-def _sensor_file_kind(path: Path) -> tuple[str, str] | None:
-    """(what the file is, JSON sensor type) for an RPC, ISD or GeoTIFF file; None otherwise."""
+def _sensor_file_hint(path: Path) -> str | None:
+    """How to wrap an RPC, ISD or GeoTIFF file in a JSON observation document; None for other files."""
     with path.open("rb") as handle:
         head = handle.read(4096)
-    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
-        return "a TIFF/GeoTIFF image", "rpc"
     text = head.decode("latin-1")
-    if "<isd" in text or "<IMD" in text:
-        return "a DigitalGlobe ISD file", "digitalglobe_isd"
-    markers = ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "<Dimap_Document", "RPC00B", '"rpc"')
-    if any(marker in text for marker in markers) or path.suffix.lower() == ".rpb":
-        return "an RPC file", "rpc"
-    return None
+    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        what, kind, name = "a TIFF/GeoTIFF image", "rpc", f"{path.stem}.vrt"
+        tail = f" (`gdal_translate -of VRT {path.name} {path.stem}.vrt` writes its RPC tags into a VRT the rpc sensor reads)"
+    elif "<isd" in text or "<IMD" in text:
+        what, kind, name, tail = "a DigitalGlobe ISD file", "digitalglobe_isd", path.name, ""
+    elif path.suffix.lower() == ".rpb" or any(
+        marker in text for marker in ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "RPC00B", '"rpc"')
+    ):
+        what, kind, name, tail = "an RPC file", "rpc", path.name, ""
+    else:
+        return None
+    return f"{what}, not observations. " + SENSOR_FILE_HINT.format(kind=kind, name=name) + tail
 
 
 def read_observations(path: str | Path, evaluation: int = 0) -> tuple[list[ImageObservation], np.ndarray | None, CRS | None]:
@@ -93,13 +96,17 @@ def read_observations(path: str | Path, evaluation: int = 0) -> tuple[list[Image
         from gtsam_mig.synthetic import SyntheticTestbed
 
         return SyntheticTestbed.load(path).observations(), None, None
+    hint = _sensor_file_hint(path)
     if _is_json(path):
-        document = read_observation_file(path)
+        try:
+            document = read_observation_file(path)
+        except FileFormatError as exc:
+            if hint is None or FORMAT_NAME in path.read_text(encoding="latin-1"):
+                raise  # an observation document's own error, not a sensor file
+            raise FileFormatError(hint, path) from exc
         return document.observations, document.initial_point, document.crs
-    kind = _sensor_file_kind(path)
-    if kind is not None:
-        what, sensor_type = kind
-        raise FileFormatError(f"{what}, not observations. " + SENSOR_FILE_HINT.format(kind=sensor_type, name=path.name), path)
+    if hint is not None:
+        raise FileFormatError(hint, path)
     log = read_projector_log(path)
     return log.observations(evaluation=evaluation), log.start_point, log.crs
 

@@ -123,7 +123,8 @@ def test_explicit_factor_is_refused_up_front_with_the_folded_form(capsys):
     [
         ("image.xml", None, '"type": "digitalglobe_isd"'),                    # the shipped WorldView-1 ISD
         ("rpc.txt", "LINE_OFF: 12\nSAMP_OFF: 8\nLINE_NUM_COEFF_1: 0.1\n", '"type": "rpc"'),
-        ("scene.tif", b"II*\x00" + bytes(60), "GeoTIFF"),
+        ("scene.tif", b"II*\x00" + bytes(60), "gdal_translate -of VRT scene.tif scene.vrt"),
+        ("crop.json", '{"rpc": {"row_offset": 1}}', '"type": "rpc"'),
     ],
 )
 def test_sensor_model_files_get_a_hint(tmp_path, capsys, name, content, expected):
@@ -133,6 +134,14 @@ def test_sensor_model_files_get_a_hint(tmp_path, capsys, name, content, expected
     code, _, err = _run(capsys, "locate", str(path))
     assert code == 2
     assert expected in err and "JSON observation document" in err and "not a projector log" not in err
+
+
+def test_a_broken_observation_document_keeps_its_own_error(tmp_path, capsys):
+    path = tmp_path / "obs.json"
+    path.write_text('{"format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979", '
+                    '"images": [{"measurement": [1, 2], "sensor": {"type": "rpc"}}]}')
+    code, _, err = _run(capsys, "locate", str(path))
+    assert code == 2 and "missing key 'path'" in err and "not observations" not in err
 
 
 def test_ecef_points_are_labelled_ecef_and_geodetic_is_lon_lat_h(log10):
