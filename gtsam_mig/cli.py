@@ -42,6 +42,8 @@ from gtsam_mig.observations import ImageObservation
 from gtsam_mig.progress import Progress, ProgressBar
 from gtsam_mig.sensors.projector_log import read_projector_log
 
+#: Words that mark an RPC file in its first 4 kB (text, RPB, DIMAP, VRT, JSON crops).
+RPC_MARKERS = ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "RPC00B", '"rpc"')
 #: What `locate` reads; sensor-model files it recognises get a hint on how to wrap them.
 SENSOR_FILE_HINT = (
     "locate needs the point's measurement in each image, not only a sensor model: write a JSON observation "
@@ -71,9 +73,7 @@ def _sensor_file_hint(path: Path) -> str | None:
         tail = f" (`gdal_translate -of VRT {path.name} {path.stem}.vrt` writes its RPC tags into a VRT the rpc sensor reads)"
     elif "<isd" in text or "<IMD" in text:
         what, kind, name, tail = "a DigitalGlobe ISD file", "digitalglobe_isd", path.name, ""
-    elif path.suffix.lower() == ".rpb" or any(
-        marker in text for marker in ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "RPC00B", '"rpc"')
-    ):
+    elif path.suffix.lower() == ".rpb" or any(marker in text for marker in RPC_MARKERS):
         what, kind, name, tail = "an RPC file", "rpc", path.name, ""
     else:
         return None
@@ -284,7 +284,9 @@ def _parser() -> argparse.ArgumentParser:
         "observation document (gtsam-mig convert writes one; an RPC or ISD file alone is a sensor model, "
         "not observations: wrap it in a JSON document). Geodetic output is longitude, latitude, height.",
     )
-    locate.add_argument("file", type=Path, help="projector log (.txt, .txt.xz), synthetic testbed (.npz) or JSON observation document")
+    locate.add_argument(
+        "file", type=Path, help="projector log (.txt, .txt.xz), synthetic testbed (.npz) or JSON observation document"
+    )
     locate.add_argument("--json", action="store_true", help="print one JSON object")
     locate.add_argument("--evaluation", type=int, default=0, help="projector log: which pass's partials (default 0)")
     locate.add_argument(

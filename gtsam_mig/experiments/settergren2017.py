@@ -283,7 +283,8 @@ def summarize(rows: Sequence[SubsetRow], population: int = 1000, full_enu: NDArr
             against_full = (np.nan, np.nan)
         else:
             enu = np.array([[r.east, r.north, r.up] for r in group]) - full_enu
-            against_full = (np.quantile(np.hypot(enu[:, 0], enu[:, 1]), 0.9) * fpc, np.quantile(np.abs(enu[:, 2]), 0.9) * fpc)
+            horizontal_full, vertical_full = np.hypot(enu[:, 0], enu[:, 1]), np.abs(enu[:, 2])
+            against_full = (np.quantile(horizontal_full, 0.9) * fpc, np.quantile(vertical_full, 0.9) * fpc)
         stats.append(
             (
                 mig.mean(axis=0), hg.mean(axis=0), ce.mean(), le.mean(),
