@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
 from gtsam_mig.errors import InputError
@@ -123,3 +123,46 @@ class ReferenceVariance:
             dof=dof,
             p_value=float(special.gammaincc(0.5 * dof, 0.5 * chi_square)),
         )
+
+
+def ce90_many(covariances_2d: ArrayLike, probability: float = 0.9) -> NDArray[np.float64]:
+    """:func:`circular_error` of many horizontal covariances (N, 2, 2) at once.
+
+    The same probability integral (the midpoint rule of :func:`horizontal_error_probability`,
+    with at least as many nodes, rounded up to a power of two so that points share them) and a
+    safeguarded Newton iteration on P(r) = `probability` between the same brackets, to 1e-13
+    relative where :func:`circular_error`'s Brent search stops at 1e-12.
+    """
+    cov = np.asarray(covariances_2d, dtype=float)
+    a, b, c = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
+    half_gap = np.hypot(0.5 * (a - c), b)
+    l1 = np.maximum(0.5 * (a + c) - half_gap, 0.0)
+    l2 = 0.5 * (a + c) + half_gap
+    k = np.sqrt(-2.0 * np.log1p(-probability))
+    low, high = k * np.sqrt(l1), k * np.sqrt(l2)
+    radius = high.copy()
+    elliptic = ~np.isclose(low, high, rtol=1e-12) & (l1 > 0)
+    with np.errstate(divide="ignore"):
+        needed = np.ceil(_NODES_PER_WIDTH * 0.5 * np.pi * np.sqrt(l2 / np.where(l1 > 0, l1, 1.0)))
+    nodes = np.minimum(_MAX_NODES, 2 ** np.ceil(np.log2(np.maximum(32, needed)))).astype(np.int64)
+    for count in np.unique(nodes[elliptic]):
+        group = np.nonzero(elliptic & (nodes == count))[0]
+        phi = (np.arange(count) + 0.5) * (0.5 * np.pi / count)
+        for part in np.array_split(group, max(1, len(group) * int(count) // (1 << 21))):
+            half_inverse = -0.5 / (l1[part, None] * np.cos(phi) ** 2 + l2[part, None] * np.sin(phi) ** 2)
+            lo, hi = low[part].copy(), high[part].copy()
+            r = 0.5 * (lo + hi)
+            for _ in range(100):
+                e = np.exp(r[:, None] ** 2 * half_inverse)
+                f = (-np.expm1(r[:, None] ** 2 * half_inverse)).mean(axis=1) - probability
+                slope = (-2.0 * r[:, None] * half_inverse * e).mean(axis=1)
+                lo, hi = np.where(f < 0, r, lo), np.where(f < 0, hi, r)
+                step = r - f / slope
+                inside = (step > lo) & (step < hi)
+                updated = np.where(inside, step, 0.5 * (lo + hi))
+                if np.all(np.abs(updated - r) <= 1e-13 * hi):
+                    r = updated
+                    break
+                r = updated
+            radius[part] = r
+    return radius

@@ -238,3 +238,94 @@ def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float
     if np.any(s < 0):  # the line meets the ellipsoid, the ray does not: it points away
         raise OutsideImageError("the line of sight points away from the Earth")
     return origin + s[:, None] * direction
+
+
+class LocalFrames:
+    """Many East-North-Up frames at once, one per ground point, for vectorised estimators.
+
+    Each frame is the :class:`LocalFrame` at its origin: PROJ's ``+proj=topocentric`` is the
+    rotation ENU = R (X - X0) about the origin X0 that PROJ recomputes from the origin's
+    geodetic coordinates; here R and X0 are arrays (the geodetic coordinates still come from
+    pyproj), so a million frames cost two pyproj calls, not a million transformer objects.
+
+    Parameters
+    ----------
+    origins_ecef : (N, 3)
+        The origins in ECEF metres.
+    """
+
+    def __init__(self, origins_ecef: ArrayLike):
+        origins = finite_array(origins_ecef, (None, 3), "frame origins (ECEF)")
+        self.origin_lonlath = transform(origins, ECEF, GEODETIC) if len(origins) else np.empty((0, 3))
+        self.origin_ecef = transform(self.origin_lonlath, GEODETIC, ECEF) if len(origins) else np.empty((0, 3))
+        lon, lat = np.radians(self.origin_lonlath[:, 0]), np.radians(self.origin_lonlath[:, 1])
+        self.rotation = _enu_rotation(lon, lat)
+
+    @classmethod
+    def at(cls, points: ArrayLike, crs: CRS) -> LocalFrames:
+        """The frames whose origins are `points` (N, 3), given in `crs`."""
+        return cls(transform(points, as_3d_crs(crs), ECEF))
+
+    def __len__(self) -> int:
+        return len(self.origin_ecef)
+
+    def to_ecef(self, enu: NDArray[np.float64], frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
+        """ENU points (m, 3), point k in frame ``frame[k]`` (default: frame k) -> ECEF."""
+        chosen = slice(None) if frame is None else frame
+        return self.origin_ecef[chosen] + np.einsum("mji,mj->mi", self.rotation[chosen], enu)
+
+    def from_ecef(self, ecef: NDArray[np.float64], frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
+        """ECEF points (m, 3) -> ENU of frame ``frame[k]`` (default: frame k)."""
+        chosen = slice(None) if frame is None else frame
+        return np.einsum("mij,mj->mi", self.rotation[chosen], ecef - self.origin_ecef[chosen])
+
+    def to_crs(self, enu: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
+        """ENU points (m, 3) -> `crs`."""
+        return transform(self.to_ecef(enu, frame), ECEF, crs)
+
+    def from_crs(self, points: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
+        """Points (m, 3) in `crs` -> ENU."""
+        return self.from_ecef(transform(points, crs, ECEF), frame)
+
+    def point_and_jacobian(
+        self, enu: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The points (m, 3) in `crs` and d(coordinates in `crs`)/d(ENU) there, (m, 3, 3).
+
+        Closed form for geodetic (longitude, latitude in degrees, height) and ECEF coordinates,
+        d(lon, lat, h)/dX = [e'/((N + h) cos(lat)), n'/(M + h), u'] (radians to degrees) with N, M
+        the prime-vertical and meridian radii of curvature; for any other CRS the central
+        differences of :meth:`LocalFrame.point_and_jacobian`.
+        """
+        chosen = slice(None) if frame is None else frame
+        ecef = self.to_ecef(enu, frame)
+        to_enu = self.rotation[chosen]  # d(ENU)/d(ECEF); its transpose is d(ECEF)/d(ENU)
+        if crs == ECEF:
+            return ecef, np.swapaxes(to_enu, 1, 2).copy()
+        points = transform(ecef, ECEF, crs)
+        if crs == GEODETIC:
+            lon, lat, h = np.radians(points[:, 0]), np.radians(points[:, 1]), points[:, 2]
+            w2 = 1.0 - WGS84_E2 * np.sin(lat) ** 2
+            prime = WGS84_A / np.sqrt(w2)
+            meridian = WGS84_A * (1.0 - WGS84_E2) / w2**1.5
+            local = _enu_rotation(lon, lat)  # the point's own east, north, up rows
+            per_ecef = local * np.column_stack([
+                np.degrees(1.0 / ((prime + h) * np.cos(lat))), np.degrees(1.0 / (meridian + h)), np.ones(len(h))
+            ])[:, :, None]
+            return points, per_ecef @ np.swapaxes(to_enu, 1, 2)
+        steps = JACOBIAN_STEP_M * np.eye(3)
+        probes = np.concatenate([enu[:, None, :] + steps, enu[:, None, :] - steps], axis=1)
+        repeated = np.repeat(np.arange(len(enu)) if frame is None else np.asarray(frame), 6)
+        mapped = self.to_crs(probes.reshape(-1, 3), crs, repeated).reshape(len(enu), 6, 3)
+        return points, (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
+
+
+def _enu_rotation(lon: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows east, north, up (in ECEF) at geodetic `lon`, `lat` (radians): (N, 3, 3)."""
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    zero = np.zeros_like(lon)
+    return np.stack([
+        np.stack([-sl, cl, zero], axis=1),
+        np.stack([-sp * cl, -sp * sl, cp], axis=1),
+        np.stack([cp * cl, cp * sl, sp], axis=1),
+    ], axis=1)

@@ -331,3 +331,174 @@ def hourglass_observations(
 ) -> HourglassResult:
     """Hourglass of the rays of `observations` (image-to-ground at two heights)."""
     return hourglass(RayBundle.from_observations(observations, crs, heights), rotate)
+
+
+def _horner(x: NDArray[np.float64], coefficients: NDArray[np.float64]) -> NDArray[np.float64]:
+    """P.polyval for many polynomials at once: x (N, k), coefficients (N, c) lowest first -> (N, k)."""
+    value = coefficients[:, -1:] + x * 0
+    for i in range(2, coefficients.shape[1] + 1):
+        value = coefficients[:, -i : coefficients.shape[1] - i + 1] + value * x
+    return value
+
+
+def _stationary_points_many(coefficients: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """:func:`_stationary_points` of N quartics (N, 5): roots (N, 3), NaN-padded, sorted.
+
+    The second array flags the quartics the vectorised route leaves to the scalar one: a cubic
+    d' whose leading coefficient is trimmed, or real roots close enough to be merged.
+    """
+    derivative = coefficients[:, 1:] * np.arange(1, 5)
+    second = derivative[:, 1:] * np.arange(1, 4)
+    scale = np.max(np.abs(derivative), axis=1)
+    usable = np.abs(derivative[:, -1]) > 1e-12 * scale
+    safe = np.where(usable[:, None], derivative, [0.0, 0.0, 0.0, 1.0])
+    companion = np.zeros((len(safe), 3, 3))
+    companion[:, 1, 0] = companion[:, 2, 1] = 1.0
+    companion[:, :, -1] -= safe[:, :-1] / safe[:, -1:]
+    roots = np.sort(np.linalg.eigvals(companion), axis=1)
+    real = np.abs(roots.imag) <= REAL_ROOT_TOL * (1 + np.abs(roots.real))
+    points = np.sort(np.where(real, roots.real, np.nan), axis=1)  # NaN last
+    gaps = np.diff(points, axis=1)
+    merge = np.any(gaps <= REAL_ROOT_TOL * (1 + np.abs(points[:, 1:])), axis=1)  # NaN compares False
+    alive = ~np.isnan(points)
+    for _ in range(4):
+        slope = _horner(np.nan_to_num(points), second)
+        slope_ok = alive & (slope != 0)
+        value = _horner(np.nan_to_num(points), derivative)
+        step = np.where(slope_ok, value / np.where(slope_ok, slope, 1.0), 0.0)
+        moved = np.nan_to_num(points) - step
+        ok = slope_ok & (np.abs(step) <= 1e-3 * (1 + np.abs(np.nan_to_num(points))))
+        ok &= np.abs(_horner(moved, derivative)) < np.abs(value)
+        points = np.where(ok, moved, points)
+        alive = ok
+    return points, ~usable | merge
+
+
+def _global_minima_many(coefficients: NDArray[np.float64], stationary: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`_local_minima`'s first entry for N quartics: the lowest local minimum, NaN if none."""
+    derivative = coefficients[:, 1:] * np.arange(1, 5)
+    count = np.sum(~np.isnan(stationary), axis=1)
+    best = np.full(len(stationary), np.nan)
+    for k in (1, 2, 3):
+        rows = np.nonzero(count == k)[0]
+        if not len(rows):
+            continue
+        s = stationary[rows, :k]
+        probes = np.concatenate([s[:, :1] - 1.0, s[:, :-1] + np.diff(s, axis=1) / 2, s[:, -1:] + 1.0], axis=1)
+        signs = np.sign(_horner(probes, derivative[rows]))
+        minimum = (signs[:, :-1] < 0) & (signs[:, 1:] > 0)
+        values = np.where(minimum, _horner(s, coefficients[rows]), np.inf)
+        first = np.argmin(values, axis=1)
+        best[rows] = np.where(minimum.any(axis=1), s[np.arange(len(rows)), first], np.nan)
+    return best
+
+
+def _segment_sum(values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+    return np.add.reduceat(values, starts[:-1], axis=0)
+
+
+def _quartics_many(lower: NDArray[np.float64], upper: NDArray[np.float64], top: NDArray[np.float64],
+                   bottom: NDArray[np.float64], starts: NDArray[np.intp], point: NDArray[np.intp]) -> tuple:
+    """:meth:`SpreadQuadratics.spread` of the cuts at heights `top`, `bottom` (per bundle), (N, 5),
+    and the (c, b, a) coefficients of var x and var y (N,) each, for the degeneracy checks."""
+    counts = np.diff(starts)[:, None]
+    cut_top, cut_bottom = _cuts_many(lower, upper, top[point]), _cuts_many(lower, upper, bottom[point])
+    v = cut_bottom - (_segment_sum(cut_bottom, starts) / counts)[point]
+    u = (cut_top - (_segment_sum(cut_top, starts) / counts)[point]) - v
+    quadratic = {}
+    for i, j in ((0, 0), (1, 1), (0, 1)):
+        quadratic[i, j] = np.column_stack([
+            v[:, i] * v[:, j], u[:, i] * v[:, j] + v[:, i] * u[:, j], u[:, i] * u[:, j]
+        ])
+    (cx, bx, ax), (cy, by, ay), (cxy, bxy, axy) = (
+        (_segment_sum(quadratic[key], starts) / counts).T for key in ((0, 0), (1, 1), (0, 1))
+    )
+    return np.column_stack([
+        cx * cy - cxy**2,
+        bx * cy + cx * by - 2 * bxy * cxy,
+        ax * cy + bx * by + cx * ay - 2 * axy * cxy - bxy**2,
+        ax * by + bx * ay - 2 * axy * bxy,
+        ax * ay - axy**2,
+    ]), (cx, bx, ax), (cy, by, ay)
+
+
+def _cuts_many(lower: NDArray[np.float64], upper: NDArray[np.float64], z: NDArray[np.float64]) -> NDArray[np.float64]:
+    t = (z - lower[:, 2]) / (upper[:, 2] - lower[:, 2])
+    return (lower + t[:, None] * (upper - lower))[:, :2]
+
+
+def sweep_many(
+    upper: NDArray[np.float64], lower: NDArray[np.float64], starts: NDArray[np.intp]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """:func:`sweep` (with rotation) of N ray bundles at once, for batch geopositioning.
+
+    Parameters
+    ----------
+    upper, lower : (m, 3)
+        The rays of all bundles in local metric frames, bundle k in rows ``starts[k]:starts[k+1]``
+        (each with at least 3 rays).
+    starts : (N + 1,)
+        Row offsets of the bundles.
+
+    Returns
+    -------
+    points : (N, 3)
+        The waists, in each bundle's frame (NaN where not done).
+    done : (N,) bool
+        False for bundles this vectorised route does not settle -- any degeneracy check, a
+        trimmed or multiple-root derivative, no minimum: run :func:`sweep` on those, which
+        gives the point or the precise error.
+    """
+    counts = np.diff(starts)
+    n = len(counts)
+    point = np.repeat(np.arange(n), counts)
+    mean_upper = _segment_sum(upper, starts) / counts[:, None]
+    mean_lower = _segment_sum(lower, starts) / counts[:, None]
+    centre = 0.5 * (mean_upper + mean_lower)
+    axis = mean_upper - mean_lower
+    d = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+    d = np.where(d[:, 2:] < 0, -d, d)
+    cross = np.column_stack([d[:, 1], -d[:, 0], np.zeros(n)])  # d x (0, 0, 1)
+    s, c = np.linalg.norm(cross, axis=1), d[:, 2]
+    k = cross / np.where(s < 1e-15, 1.0, s)[:, None]
+    skew = np.zeros((n, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    skew -= np.swapaxes(skew, 1, 2)
+    rotation = np.eye(3) + s[:, None, None] * skew + (1 - c)[:, None, None] * skew @ skew
+    rotation[s < 1e-15] = np.eye(3)
+    up = np.einsum("mij,mj->mi", rotation[point], upper - centre[point])
+    low = np.einsum("mij,mj->mi", rotation[point], lower - centre[point])
+    rise = up[:, 2] - low[:, 2]
+    steep = np.abs(rise) > 1e-6 * np.linalg.norm(up - low, axis=1)
+    done = np.logical_and.reduceat(steep, starts[:-1])
+    z_plus, z_minus = _segment_sum(up[:, 2], starts) / counts, _segment_sum(low[:, 2], starts) / counts
+    half = 0.5 * (z_plus - z_minus)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coefficients, (cx, bx, ax), (cy, by, ay) = _quartics_many(low, up, z_plus, z_minus, starts, point)
+        # _check_spread's refusals, left to the scalar route for their messages.
+        trace_lower, trace_upper = cx + cy, ax + bx + cx + ay + by + cy
+        typical = np.maximum(trace_lower, trace_upper) ** 2
+        samples = _horner(np.tile(np.linspace(-1.0, 2.0, 7), (n, 1)), coefficients)
+        done &= np.maximum(trace_lower, trace_upper) > COINCIDENT_SPREAD_M**2
+        done &= np.sqrt(np.maximum(ax + ay, 0.0)) > PARALLEL_SPREAD_RAD * 2 * half
+        done &= np.max(np.abs(samples), axis=1) > 1e-14 * typical
+        stationary, scalar = _stationary_points_many(coefficients)
+        done &= ~scalar
+        lowest = _global_minima_many(coefficients, stationary)
+        done &= ~np.isnan(lowest)
+        z_min = z_minus + lowest * (z_plus - z_minus)
+
+        near = REFINE_FRACTION * half
+        fine, _, _ = _quartics_many(low, up, z_min + near, z_min - near, starts, point)
+        fine_stationary, scalar = _stationary_points_many(fine)
+        done &= ~scalar & ~np.all(np.isnan(fine_stationary), axis=1)
+        fine_lowest = _global_minima_many(fine, fine_stationary)
+        candidate = z_min - near + fine_lowest * 2 * near
+        refine = ~np.isnan(fine_lowest) & (np.abs(candidate - z_min) <= 2 * near)
+        z_min = np.where(refine, candidate, z_min)
+        cut = _cuts_many(low, up, z_min[point])
+    swept = np.column_stack([_segment_sum(cut, starts) / counts[:, None], z_min])
+    points = centre + np.einsum("nji,nj->ni", rotation, swept)
+    points[~done] = np.nan
+    return points, done

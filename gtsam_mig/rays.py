@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 
 from gtsam_mig.errors import DegenerateGeometryError, TooFewImagesError
-from gtsam_mig.frames import ECEF, LocalFrame, as_3d_crs, transform
+from gtsam_mig.frames import ECEF, LocalFrame, LocalFrames, as_3d_crs, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
 from gtsam_mig.validation import finite_array
 
@@ -126,3 +126,29 @@ def ray_directions(ground_partials: ArrayLike) -> NDArray[np.float64]:
     b = finite_array(ground_partials, (None, 2, 3), "ground partials")
     direction = np.cross(b[:, 0, :], b[:, 1, :])
     return direction / np.linalg.norm(direction, axis=1, keepdims=True)
+
+
+def closest_points(
+    upper: NDArray[np.float64], lower: NDArray[np.float64], crs: CRS, starts: NDArray[np.intp]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """:meth:`RayBundle.closest_point` of N bundles at once (bundle k: rows ``starts[k]:starts[k+1]``).
+
+    Returns the points (N, 3) in `crs` and a mask of the bundles whose rays are (nearly)
+    parallel (for which :meth:`RayBundle.closest_point` raises; their points are NaN).
+    """
+    counts = np.diff(starts)
+    point = np.repeat(np.arange(len(counts)), counts)
+    frames = LocalFrames.at(np.add.reduceat(lower, starts[:-1], axis=0) / counts[:, None], crs)
+    up, low = frames.from_crs(upper, crs, point), frames.from_crs(lower, crs, point)
+    direction = up - low
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    projector = np.eye(3) - direction[:, :, None] * direction[:, None, :]
+    normal = np.add.reduceat(projector, starts[:-1], axis=0)
+    rhs = np.add.reduceat(np.einsum("nij,nj->ni", projector, low), starts[:-1], axis=0)
+    eigenvalues = np.linalg.eigvalsh(normal)
+    parallel = eigenvalues[:, 0] <= 1e-10 * eigenvalues[:, -1]
+    normal[parallel] = np.eye(3)
+    enu = np.linalg.solve(normal, rhs[:, :, None])[:, :, 0]
+    points = frames.to_crs(enu, crs)
+    points[parallel] = np.nan
+    return points, parallel

@@ -99,6 +99,17 @@ class SensorModel(ABC):
     ) -> NDArray[np.float64]:
         """The point (3,) in :attr:`crs` where the ray of `image` meets ellipsoidal `height`."""
 
+    def image_to_ground_many(self, images: ArrayLike, height: float) -> NDArray[np.float64]:
+        """:meth:`image_to_ground` of (m, 2) image points at one `height`, (m, 3).
+
+        The default goes through this class's :class:`SensorStack` of m copies of the model
+        (vectorised where the class has a stack); models with a faster route override it.
+        """
+        targets = finite_array(images, (None, 2), "image points")
+        if not len(targets):
+            return np.empty((0, 3))
+        return type(self).stack([self] * len(targets)).image_to_ground(targets, float(height))
+
     def ground_to_image(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
         """g(p, X) for (3,) or (m, 3) ground points."""
         array = np.asarray(ground, dtype=float)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,21 +39,35 @@ class RPCValidityWarning(UserWarning):
 
 
 def _terms(l: NDArray[np.float64], p: NDArray[np.float64], h: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The 20 RPC00B monomials (20, m)."""
-    one = np.ones_like(l)
-    return np.stack([
-        one, l, p, h, l * p, l * h, p * h, l * l, p * p, h * h,
-        p * l * h, l**3, l * p * p, l * h * h, l * l * p, p**3, p * h * h, l * l * h, p * p * h, h**3,
-    ])
+    """The 20 RPC00B monomials (20, m), each cubic as a product of a quadratic one."""
+    out = np.empty((20, len(l)))
+    out[0], out[1], out[2], out[3] = 1.0, l, p, h
+    out[4], out[5], out[6] = l * p, l * h, p * h
+    out[7], out[8], out[9] = l * l, p * p, h * h
+    out[10], out[11], out[12], out[13] = out[4] * h, out[7] * l, l * out[8], l * out[9]
+    out[14], out[15], out[16] = out[7] * p, out[8] * p, p * out[9]
+    out[17], out[18], out[19] = out[7] * h, out[8] * h, out[9] * h
+    return out
 
 
-def _term_gradients(l: NDArray[np.float64], p: NDArray[np.float64], h: NDArray[np.float64]) -> NDArray[np.float64]:
-    """d(monomials)/d(L, P, H): (3, 20, m)."""
-    zero, one = np.zeros_like(l), np.ones_like(l)
-    d_l = [zero, one, zero, zero, p, h, zero, 2 * l, zero, zero, p * h, 3 * l * l, p * p, h * h, 2 * l * p, zero, zero, 2 * l * h, zero, zero]
-    d_p = [zero, zero, one, zero, l, zero, h, zero, 2 * p, zero, l * h, zero, 2 * l * p, zero, l * l, 3 * p * p, h * h, zero, 2 * p * h, zero]
-    d_h = [zero, zero, zero, one, zero, l, p, zero, zero, 2 * h, p * l, zero, zero, 2 * l * h, zero, zero, 2 * p * h, l * l, p * p, 3 * h * h]
-    return np.stack([np.stack(d_l), np.stack(d_p), np.stack(d_h)])
+def _derivative_maps() -> NDArray[np.float64]:
+    """d(monomial k)/d(L, P, H) as combinations of the first ten (degree <= 2) monomials: (3, 20, 10).
+
+    A polynomial's gradient is then its coefficients times this map, applied to ten monomials
+    already computed for the value: three small matrix products instead of 60 monomials.
+    """
+    maps = np.zeros((3, 20, 10))
+    # (monomial, derivative monomial, factor) per axis, in the order of _terms.
+    d_l = [(1, 0, 1), (4, 2, 1), (5, 3, 1), (7, 1, 2), (10, 6, 1), (11, 7, 3), (12, 8, 1), (13, 9, 1), (14, 4, 2), (17, 5, 2)]
+    d_p = [(2, 0, 1), (4, 1, 1), (6, 3, 1), (8, 2, 2), (10, 5, 1), (12, 4, 2), (14, 7, 1), (15, 8, 3), (16, 9, 1), (18, 6, 2)]
+    d_h = [(3, 0, 1), (5, 1, 1), (6, 2, 1), (9, 3, 2), (10, 4, 1), (13, 5, 2), (16, 6, 2), (17, 7, 1), (18, 8, 1), (19, 9, 3)]
+    for axis, entries in enumerate((d_l, d_p, d_h)):
+        for k, j, factor in entries:
+            maps[axis, k, j] = factor
+    return maps
+
+
+_DERIVATIVES = _derivative_maps()
 
 
 @dataclass(frozen=True)
@@ -165,10 +180,19 @@ class RPCModel(SensorModel):
             warnings.warn(message, RPCValidityWarning, stacklevel=3)
         return normal
 
+    @cached_property
+    def _polynomials(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The four polynomials (samp num, samp den, line num, line den) as rows (4, 20), and their
+        gradients over the degree-2 monomials (3 axes x 4 polynomials, 10)."""
+        c = self.coefficients
+        rows = np.stack([c.samp_num, c.samp_den, c.line_num, c.line_den])
+        return rows, np.concatenate([rows @ _DERIVATIVES[axis] for axis in range(3)])
+
     def _evaluate(self, normal: NDArray[np.float64], with_partials: bool) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
         c = self.coefficients
+        rows, gradient_rows = self._polynomials
         terms = _terms(*normal)
-        values = np.stack([c.samp_num @ terms, c.samp_den @ terms, c.line_num @ terms, c.line_den @ terms])
+        values = rows @ terms
         small = np.abs(values[[1, 3]]) < MIN_DENOMINATOR
         if np.any(small):
             raise DegenerateGeometryError(
@@ -179,13 +203,13 @@ class RPCModel(SensorModel):
         image = np.column_stack([x, y])
         if not with_partials:
             return image, None
-        grads = _term_gradients(*normal)  # (3, 20, m)
-        partials = np.empty((len(x), 2, 3))
-        scales = np.array([c.lon_scale, c.lat_scale, c.height_scale])
-        for row, (num, den, scale) in enumerate(((c.samp_num, c.samp_den, c.samp_scale), (c.line_num, c.line_den, c.line_scale))):
-            n_val, d_val = num @ terms, den @ terms
-            dn, dd = np.einsum("k,gkm->gm", num, grads), np.einsum("k,gkm->gm", den, grads)
-            partials[:, row, :] = (scale * (dn * d_val - n_val * dd) / d_val**2 / scales[:, None]).T
+        gradients = (gradient_rows @ terms[:10]).reshape(3, 4, -1)  # axis, polynomial, point
+        numerators, denominators = values[[0, 2]], values[[1, 3]]
+        image_scales = np.array([c.samp_scale, c.line_scale])[:, None]
+        ground_scales = np.array([c.lon_scale, c.lat_scale, c.height_scale])[:, None, None]
+        # Quotient rule, (3 axes, 2 image coordinates, m).
+        quotient = (gradients[:, [0, 2]] * denominators - numerators * gradients[:, [1, 3]]) / denominators**2
+        partials = np.ascontiguousarray((quotient * (image_scales / ground_scales)).transpose(2, 1, 0))
         return image, partials
 
     def project(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> Projection:
@@ -222,3 +246,28 @@ class RPCModel(SensorModel):
             step = np.linalg.solve(projection.ground_partials[0][:, :2], residual)
             ground[0, :2] += step
         raise ConvergenceError(f"RPC image-to-ground did not converge for image point {target.tolist()} at h = {height}")
+
+    def image_to_ground_many(self, images: ArrayLike, height: float, tolerance: float = 1e-6) -> NDArray[np.float64]:
+        """:meth:`image_to_ground` of (m, 2) image points at one `height`: the same Newton
+        iteration for all points at once, each stopping when it reaches `tolerance` pixels.
+
+        Raises
+        ------
+        ConvergenceError
+            Naming the first image point not reached in 30 iterations.
+        """
+        targets = finite_array(images, (None, 2), "image points")
+        c = self.coefficients
+        ground = np.tile([c.lon_offset, c.lat_offset, float(height)], (len(targets), 1))
+        active = np.arange(len(targets))
+        for _ in range(30):
+            projection = self.project(ground[active])
+            residual = targets[active] - projection.image
+            moving = np.max(np.abs(residual), axis=1) >= tolerance
+            active, residual, b = active[moving], residual[moving], projection.ground_partials[moving, :, :2]
+            if not len(active):
+                return ground
+            ground[active, :2] += np.linalg.solve(b, residual[:, :, None])[:, :, 0]
+        raise ConvergenceError(
+            f"RPC image-to-ground did not converge for image point {targets[active[0]].tolist()} at h = {height}"
+        )

@@ -146,6 +146,23 @@ class BiasedRPCModel(SensorModel):
                 raw = updated
         return self.rpc.image_to_ground(raw, height)
 
+    def image_to_ground_many(self, images: ArrayLike, height: float) -> NDArray[np.float64]:
+        """:meth:`image_to_ground` of (m, 2) image points, vectorised (the same fixed point per point)."""
+        p = self.parameters
+        x = finite_array(images, (None, 2), "image points") - p[:2]
+        raw = x.copy()
+        if self.affine:
+            mixing = p[2:].reshape(2, 2)
+            active = np.arange(len(x))
+            for _ in range(50):
+                updated = x[active] - self._normalised(raw[active]) @ mixing.T
+                moving = np.max(np.abs(updated - raw[active]), axis=1) >= 1e-10
+                raw[active[moving]] = updated[moving]
+                active = active[moving]
+                if not len(active):
+                    break
+        return self.rpc.image_to_ground_many(raw, height)
+
 
 def rpc_observation(
     model: BiasedRPCModel, measurement: ArrayLike, pixel_sigma: float = 0.0, image_id: str = ""

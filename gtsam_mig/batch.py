@@ -1,0 +1,934 @@
+"""Batch multi-image geopositioning: many ground points, each with its own images, solved together.
+
+Every point is the MIG problem of :func:`gtsam_mig.mig.geoposition` (Settergren & Merickel
+2017, sec 2.1-2.2), and the batch solves it the same way -- the same start (the Hourglass point
+of the rays for four or more images, sec 3, else the least-squares ray intersection), the same
+damped Gauss-Newton iteration in the ENU frame of the start, the same convergence test, the
+covariance C^g = (B' W B)^-1 (eq 6) in the ENU frame of the solution -- but with numpy over all
+points at once instead of one GTSAM graph per point:
+
+* the observations are a flat (ragged) table, one row per (point, image) measurement;
+* each sensor is evaluated once per iteration for all the rows it sees (vectorised ``project``);
+* the 3x3 normal equations B' W B Delta = B' W f (eq 4) of all points are solved by one
+  vectorised closed-form Cholesky factorisation;
+* frames, CE90/LE90, reference variances and data-snooping statistics are arrays too.
+
+Points are processed in chunks of ``chunk_size`` (the memory bound, and the unit of work that
+:mod:`gtsam_mig.distributed` sends to Dask workers). A point that cannot be geopositioned -- one
+image, a NaN measurement, parallel rays, a sensor that fails on it -- gets a status and a message
+of its own; the rest of the batch goes on. Results are structured numpy arrays
+(:data:`POINT_DTYPE`, :data:`OBSERVATION_DTYPE`) in a :class:`BatchResult`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pyproj import CRS
+from scipy import special
+
+from gtsam_mig import accuracy, snooping
+from gtsam_mig.errors import (
+    ConvergenceError,
+    CovarianceError,
+    DegenerateGeometryError,
+    GeometryError,
+    InputError,
+    MigError,
+    NonFiniteError,
+    ShapeError,
+    TooFewImagesError,
+)
+from gtsam_mig.frames import ECEF, LocalFrames, as_3d_crs, crs_label, transform
+from gtsam_mig.hourglass import sweep, sweep_many
+from gtsam_mig.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
+from gtsam_mig.progress import Progress
+from gtsam_mig.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
+from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.validation import covariance_matrix
+
+#: Points per chunk unless told: ~5 images each keep a chunk's arrays at a few tens of MB.
+DEFAULT_CHUNK_SIZE = 20_000
+
+#: How each point's iteration was started (the ``initial_method`` field), as in GeopositionResult.
+INITIAL_METHODS = ("", "hourglass", "ray intersection", "given")
+
+POINT_DTYPE = np.dtype([
+    ("status", "U32"),                 # "ok", or the MigError class that stopped this point
+    ("n_images", "i4"),
+    ("point", "f8", (3,)),              # in the result's CRS
+    ("point_geodetic", "f8", (3,)),     # latitude, longitude (deg), ellipsoidal height (m)
+    ("point_ecef", "f8", (3,)),
+    ("covariance", "f8", (3, 3)),       # C^g in the result's CRS units
+    ("covariance_enu", "f8", (3, 3)),   # C^g in the ENU frame at the point (m^2)
+    ("sigmas_enu", "f8", (3,)),
+    ("ce90", "f8"),
+    ("ce90_circular", "f8"),
+    ("le90", "f8"),
+    ("chi_square", "f8"),
+    ("dof", "i4"),
+    ("reference_variance", "f8"),
+    ("reference_variance_p_value", "f8"),
+    ("iterations", "i4"),
+    ("converged", "?"),
+    ("stalled", "?"),                  # no step along the Gauss-Newton direction decreased the error
+    ("remaining_correction", "f8"),    # |Delta| (m) of one more Gauss-Newton step at the solution
+    ("initial_point", "f8", (3,)),
+    ("initial_method", "U16"),
+    ("worst_observation", "i8"),       # row (input order) with the largest snooping statistic
+    ("worst_statistic", "f8"),
+    ("worst_p_value", "f8"),
+    ("identifiable", "?"),             # redundancy 2n - 3 > 2: a single blunder can be located
+])
+
+OBSERVATION_DTYPE = np.dtype([
+    ("point", "i8"),
+    ("image", "i4"),
+    ("residual", "f8", (2,)),                  # x_i - g_i(X), measured minus predicted
+    ("standardized_residual", "f8", (2,)),
+    ("statistic", "f8"),                       # T_i = v' Q_v^+ v, Q_v = W^-1 - B C^g B'
+    ("statistic_dof", "i4"),
+    ("p_value", "f8"),
+    ("redundancy", "f8"),
+])
+
+
+@dataclass(frozen=True)
+class BatchObservations:
+    """The image measurements of N ground points: one row per (point, image).
+
+    Attributes
+    ----------
+    sensors : sequence of SensorModel
+        The images' sensor models; rows refer to them by index.
+    point_index : (M,) int
+        The ground point of each row, 0..N-1 (rows of a point need not be adjacent).
+    image_index : (M,) int
+        The sensor of each row.
+    measurements : (M, 2)
+        x_i in the image coordinates of the row's sensor (NaN rows are reported per point).
+    measurement_covariances : (M, 2, 2)
+        C_m,i (image units squared); zeros where the sensor's parameter covariance alone explains
+        the error.
+    image_ids : sequence of str, optional
+        One name per sensor (default "0", "1", ...).
+    point_ids : sequence of str, optional
+        One name per point (default "0", "1", ...).
+    n_points : int, optional
+        N; default max(point_index) + 1.
+
+    Raises
+    ------
+    ShapeError
+        Arrays of different lengths, indices out of range, a wrong number of ids.
+    """
+
+    sensors: Sequence[SensorModel]
+    point_index: NDArray[np.intp]
+    image_index: NDArray[np.intp]
+    measurements: NDArray[np.float64]
+    measurement_covariances: NDArray[np.float64]
+    image_ids: Sequence[str] | None = None
+    point_ids: Sequence[str] | None = None
+    n_points: int | None = None
+
+    def __post_init__(self) -> None:
+        sensors = tuple(self.sensors)
+        if not sensors:
+            raise ShapeError("at least one sensor is needed")
+        for sensor in sensors:
+            if not isinstance(sensor, SensorModel):
+                raise ShapeError(f"sensors must be SensorModel instances, got {type(sensor).__name__}")
+        point = _index_array(self.point_index, "point_index")
+        m = len(point)
+        image = _index_array(self.image_index, "image_index")
+        if len(image) != m:
+            raise ShapeError(f"image_index has {len(image)} rows, point_index {m}")
+        measurements = np.asarray(self.measurements, dtype=float)
+        if measurements.shape != (m, 2):
+            raise ShapeError(f"measurements must have shape ({m}, 2), got {measurements.shape}")
+        covariances = np.asarray(self.measurement_covariances, dtype=float)
+        if covariances.shape != (m, 2, 2):
+            raise ShapeError(f"measurement_covariances must have shape ({m}, 2, 2), got {covariances.shape}")
+        if m and (image.min() < 0 or image.max() >= len(sensors)):
+            raise ShapeError(f"image_index must be in 0..{len(sensors) - 1}, got {image.min()}..{image.max()}")
+        n = int(point.max()) + 1 if self.n_points is None and m else int(self.n_points or 0)
+        if m and (point.min() < 0 or point.max() >= n):
+            raise ShapeError(f"point_index must be in 0..{n - 1}, got {point.min()}..{point.max()}")
+        image_ids = [str(i) for i in range(len(sensors))] if self.image_ids is None else [str(i) for i in self.image_ids]
+        point_ids = [str(i) for i in range(n)] if self.point_ids is None else [str(i) for i in self.point_ids]
+        if len(image_ids) != len(sensors):
+            raise ShapeError(f"{len(image_ids)} image ids for {len(sensors)} sensors")
+        if len(point_ids) != n:
+            raise ShapeError(f"{len(point_ids)} point ids for {n} points")
+        for name, value in (("sensors", sensors), ("point_index", point), ("image_index", image),
+                            ("measurements", measurements), ("measurement_covariances", covariances),
+                            ("image_ids", image_ids), ("point_ids", point_ids), ("n_points", n)):
+            object.__setattr__(self, name, value)
+
+    def __len__(self) -> int:
+        return len(self.point_index)
+
+    @classmethod
+    def from_counts(
+        cls,
+        sensors: Sequence[SensorModel],
+        counts: ArrayLike,
+        image_index: ArrayLike,
+        measurements: ArrayLike,
+        measurement_covariances: ArrayLike,
+        **ids: Any,
+    ) -> BatchObservations:
+        """From rows grouped by point: the first ``counts[0]`` rows are point 0's, and so on.
+
+        Raises
+        ------
+        ShapeError
+            When the counts do not add up to the number of rows, or one is negative.
+        """
+        n_images = _index_array(counts, "counts")
+        rows = len(np.asarray(image_index).reshape(-1))
+        if np.any(n_images < 0) or int(n_images.sum()) != rows:
+            raise ShapeError(f"the per-point image counts add up to {int(n_images.sum())}, but there are {rows} rows")
+        point = np.repeat(np.arange(len(n_images)), n_images)
+        return cls(sensors, point, image_index, measurements, measurement_covariances, n_points=len(n_images), **ids)
+
+    @classmethod
+    def from_tiepoints(
+        cls,
+        ties: Any,
+        sensors: Mapping[str, SensorModel],
+        pixel_sigma: float = 0.5,
+        measurement_covariances: Mapping[str, ArrayLike] | None = None,
+    ) -> BatchObservations:
+        """From a :class:`~gtsam_mig.io.tiepoints.TiePoints` table and sensors by image id.
+
+        C_m of a row is diag(sigma_col^2, sigma_row^2) from the file (`pixel_sigma` where it
+        gives none), plus ``measurement_covariances[image_id]`` when given (e.g. a
+        :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`'s ``random_covariance``).
+
+        Raises
+        ------
+        InputError
+            An image id of the tie points with no sensor.
+        """
+        missing = [i for i in ties.image_ids if i not in sensors]
+        if missing:
+            raise InputError(f"no sensor model for image(s) {missing} of the tie points (have {sorted(sensors)})")
+        sigmas = ties.with_default_sigma(pixel_sigma)
+        covariances = np.zeros((ties.n_measurements, 2, 2))
+        covariances[:, 0, 0], covariances[:, 1, 1] = sigmas[:, 0] ** 2, sigmas[:, 1] ** 2
+        if measurement_covariances:
+            for k, image_id in enumerate(ties.image_ids):
+                if image_id in measurement_covariances:
+                    covariances[ties.image_index == k] += np.asarray(measurement_covariances[image_id], dtype=float)
+        return cls(
+            [sensors[i] for i in ties.image_ids], ties.point_index, ties.image_index, ties.pixels, covariances,
+            image_ids=ties.image_ids, point_ids=ties.point_ids, n_points=len(ties.point_ids),
+        )
+
+
+def _index_array(value: ArrayLike, name: str) -> NDArray[np.intp]:
+    array = np.asarray(value)
+    if array.ndim != 1:
+        raise ShapeError(f"{name} must be one-dimensional, got shape {array.shape}")
+    if array.size and not np.issubdtype(array.dtype, np.integer):
+        raise ShapeError(f"{name} must hold integers, got {array.dtype}")
+    return array.astype(np.intp)
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Geopositions of N ground points with covariances and diagnostics, as structured arrays.
+
+    Attributes
+    ----------
+    points : (N,) structured array of :data:`POINT_DTYPE`
+        Fields of failed points (status other than "ok") are NaN / zero except n_images.
+    observations : (M,) structured array of :data:`OBSERVATION_DTYPE`, in input row order
+    crs : CRS
+        The frame of ``points["point"]`` and ``points["covariance"]``.
+    point_ids, image_ids : list of str
+    errors : dict
+        Point index -> the message of the error that stopped it.
+    alpha : float
+        The significance level of the blunder tests.
+    """
+
+    points: NDArray[np.void]
+    observations: NDArray[np.void]
+    crs: CRS
+    point_ids: list[str]
+    image_ids: list[str]
+    errors: dict[int, str] = field(default_factory=dict)
+    alpha: float = snooping.DEFAULT_ALPHA
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @property
+    def ok(self) -> NDArray[np.bool_]:
+        """Points that were geopositioned (converged or not: see the ``converged`` field)."""
+        return self.points["status"] == "ok"
+
+    @property
+    def suspect(self) -> NDArray[np.bool_]:
+        """Points whose worst image fails its data-snooping test at :attr:`alpha` (a blunder is
+        likely; when not ``identifiable`` the test cannot say which image)."""
+        return self.ok & (self.points["worst_p_value"] < self.alpha)
+
+    def summary(self) -> dict[str, Any]:
+        """Counts and medians for reports."""
+        ok = self.ok
+        statuses, counts = np.unique(self.points["status"], return_counts=True)
+        good = self.points[ok]
+        return {
+            "points": len(self),
+            "observations": len(self.observations),
+            "status": dict(zip(statuses.tolist(), counts.tolist())),
+            "converged": int(np.sum(good["converged"])),
+            "suspect": int(np.sum(self.suspect)),
+            "median_ce90": float(np.median(good["ce90"])) if len(good) else float("nan"),
+            "median_le90": float(np.median(good["le90"])) if len(good) else float("nan"),
+            "crs": crs_label(self.crs),
+        }
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """The options of :func:`geoposition_many` that travel with every chunk."""
+
+    crs: CRS
+    max_iterations: int = 50
+    step_tolerance: float = 1e-6
+    max_condition: float = MAX_CONDITION
+    alpha: float = snooping.DEFAULT_ALPHA
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """A self-contained piece of a batch: points ``first .. first + n - 1`` and their rows.
+
+    Rows are sorted by point (stably, so a point's images keep their input order);
+    ``rows`` maps them back to the input rows.
+    """
+
+    first: int
+    n_images: NDArray[np.intp]
+    rows: NDArray[np.intp]
+    image_index: NDArray[np.intp]
+    measurements: NDArray[np.float64]
+    measurement_covariances: NDArray[np.float64]
+    initial: NDArray[np.float64] | None = None
+
+
+def chunks(observations: BatchObservations, chunk_size: int, initial: NDArray[np.float64] | None = None) -> list[Chunk]:
+    """Split a batch into chunks of at most `chunk_size` points (only views and one argsort)."""
+    if int(chunk_size) < 1:
+        raise InputError(f"chunk_size must be a positive integer, got {chunk_size}")
+    order = np.argsort(observations.point_index, kind="stable")
+    n_images = np.bincount(observations.point_index, minlength=observations.n_points)
+    starts = np.concatenate([[0], np.cumsum(n_images)])
+    out = []
+    for first in range(0, observations.n_points, int(chunk_size)):
+        last = min(first + int(chunk_size), observations.n_points)
+        rows = order[starts[first]:starts[last]]
+        out.append(Chunk(
+            first=first,
+            n_images=n_images[first:last],
+            rows=rows,
+            image_index=observations.image_index[rows],
+            measurements=observations.measurements[rows],
+            measurement_covariances=observations.measurement_covariances[rows],
+            initial=None if initial is None else initial[first:last],
+        ))
+    return out
+
+
+def geoposition_many(
+    observations: BatchObservations,
+    initial: ArrayLike | None = None,
+    *,
+    crs: CRS | str | int | None = None,
+    max_iterations: int = 50,
+    step_tolerance: float = 1e-6,
+    max_condition: float = MAX_CONDITION,
+    alpha: float = snooping.DEFAULT_ALPHA,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    progress: Progress | None = None,
+    client: Any = None,
+) -> BatchResult:
+    """Multi-image geoposition N ground points, each with covariance and blunder statistics.
+
+    Per point the same estimate as :func:`gtsam_mig.mig.geoposition` (to ~1e-10 relative: the
+    differences are rounding, and the finite differences of that route's frame Jacobians).
+
+    Parameters
+    ----------
+    observations : BatchObservations
+    initial : (N, 3), optional
+        Starting points in `crs`; default per point as :func:`gtsam_mig.mig.geoposition`.
+    crs : CRS, optional
+        The frame of `initial` and of the results; default: the first sensor's frame.
+    max_iterations, step_tolerance, max_condition
+        As :func:`gtsam_mig.mig.geoposition`.
+    alpha : float
+        Significance level of the per-image data-snooping tests.
+    chunk_size : int
+        Points solved together; memory grows linearly with it (about 10 kB per image of a
+        point), never with N.
+    progress : Progress, optional
+        Called after each chunk with (points done, N, label).
+    client : dask.distributed.Client, optional
+        Run the chunks on this Dask cluster (:func:`gtsam_mig.distributed.map_chunks`); the
+        results are the same as in one process.
+
+    Returns
+    -------
+    BatchResult
+
+    Raises
+    ------
+    ShapeError, InputError
+        For the call (wrong shapes, an `initial` that is not (N, 3), a bad chunk size). Problems
+        of single points are reported in the result instead.
+    """
+    if not isinstance(observations, BatchObservations):
+        raise InputError(f"observations must be BatchObservations, got {type(observations).__name__}")
+    settings = BatchSettings(
+        crs=observations.sensors[0].crs if crs is None else as_3d_crs(crs),
+        max_iterations=int(max_iterations),
+        step_tolerance=float(step_tolerance),
+        max_condition=float(max_condition),
+        alpha=snooping.check_alpha(alpha),
+    )
+    start = None
+    if initial is not None:
+        start = np.asarray(initial, dtype=float)
+        if start.shape != (observations.n_points, 3):
+            raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
+    pieces = chunks(observations, chunk_size, start)
+    if client is not None:
+        from gtsam_mig.distributed import map_chunks
+
+        solved = map_chunks(client, observations.sensors, pieces, settings, progress)
+    else:
+        solved = []
+        for piece in pieces:
+            solved.append(solve_chunk(observations.sensors, piece, settings))
+            if progress is not None:
+                progress(piece.first + len(piece.n_images), observations.n_points, "geopositioning")
+    return assemble(observations, settings, pieces, solved)
+
+
+def assemble(
+    observations: BatchObservations, settings: BatchSettings, pieces: Sequence[Chunk], solved: Sequence[tuple]
+) -> BatchResult:
+    """The :class:`BatchResult` of solved chunks (in the order of `pieces`)."""
+    rows = np.zeros(len(observations), OBSERVATION_DTYPE)
+    errors: dict[int, str] = {}
+    for piece, (chunk_points, chunk_rows, chunk_errors) in zip(pieces, solved):
+        worst = chunk_points["worst_observation"]
+        worst[worst >= 0] = piece.rows[worst[worst >= 0]]  # chunk rows -> input rows
+        rows[piece.rows] = chunk_rows
+        errors.update({piece.first + k: message for k, message in chunk_errors.items()})
+    rows["point"] = observations.point_index
+    rows["image"] = observations.image_index
+    points = np.concatenate([s[0] for s in solved]) if solved else np.zeros(0, POINT_DTYPE)
+    return BatchResult(points, rows, settings.crs, list(observations.point_ids), list(observations.image_ids),
+                       errors, settings.alpha)
+
+
+# ---------------------------------------------------------------------------------------------
+# One chunk.
+
+
+class _Failures:
+    """Per-point errors of one chunk: the first error of a point is the one reported."""
+
+    def __init__(self, n: int):
+        self.status = np.full(n, "ok", dtype="U32")
+        self.messages: dict[int, str] = {}
+
+    def add(self, points: ArrayLike, error: MigError | type[MigError], message: str | None = None) -> None:
+        kind = error if isinstance(error, type) else type(error)
+        for k in np.unique(np.asarray(points, dtype=np.intp)):
+            if self.status[k] == "ok":
+                self.status[k] = kind.__name__
+                self.messages[int(k)] = message if message is not None else str(error)
+
+    @property
+    def alive(self) -> NDArray[np.bool_]:
+        return self.status == "ok"
+
+
+def _guarded(evaluate: Callable[[NDArray[np.intp]], Any], rows: NDArray[np.intp], failures: _Failures,
+             row_point: NDArray[np.intp]) -> list[tuple[NDArray[np.intp], Any]]:
+    """`evaluate` on `rows`, splitting in halves around rows that raise a MigError.
+
+    A sensor refuses a whole vectorised call for one bad point (outside its domain, a
+    non-converging image-to-ground); bisection finds those rows in O(k log m) calls, fails
+    their points with the sensor's own message, and keeps the results of all other rows.
+    """
+    try:
+        return [(rows, evaluate(rows))]
+    except MigError as error:
+        if len(rows) == 1:
+            failures.add(row_point[rows], error)
+            return []
+        half = len(rows) // 2
+        return _guarded(evaluate, rows[:half], failures, row_point) + _guarded(evaluate, rows[half:], failures, row_point)
+
+
+class _ChunkSolver:
+    """The MIG iteration of :mod:`gtsam_mig.mig` for all points of one chunk.
+
+    The linearisation of every row lives in chunk-sized arrays, overwritten each time a point is
+    evaluated, so that a point's accepted candidate step is also its next linearisation (one
+    sensor evaluation per Gauss-Newton iteration, where GTSAM's route needs two).
+    """
+
+    def __init__(self, sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings):
+        self.sensors = sensors
+        self.chunk = chunk
+        self.settings = settings
+        self.n = len(chunk.n_images)
+        self.row_point = np.repeat(np.arange(self.n), chunk.n_images)
+        self.failures = _Failures(self.n)
+        # One representative CRS per distinct sensor frame, so each point is transformed once.
+        self.frames_used: list[CRS] = []
+        self.frame_of_sensor: list[int] = []
+        for sensor in sensors:
+            match = next((k for k, known in enumerate(self.frames_used) if known is sensor.crs or known == sensor.crs), None)
+            if match is None:
+                self.frames_used.append(sensor.crs)
+                match = len(self.frames_used) - 1
+            self.frame_of_sensor.append(match)
+        self.parameter_covariances = [np.asarray(s.parameter_covariance, dtype=float) for s in sensors]
+        m = len(self.row_point)
+        # The current linearisation of every row (module docstring of observations.py).
+        self.residual = np.zeros((m, 2))          # g(X) - x
+        self.partials = np.zeros((m, 2, 3))       # B in ENU
+        self.covariance = np.zeros((m, 2, 2))     # W^-1 = C_m + A C_p A'
+        self.whitened_residual = np.zeros((m, 2))
+        self.whitened_partials = np.zeros((m, 2, 3))
+
+    def rows_of(self, points: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """The rows of `points` (ascending) and their segment offsets."""
+        mask = np.zeros(self.n, dtype=bool)
+        mask[points] = True
+        rows = np.nonzero(mask[self.row_point])[0]
+        return rows, np.concatenate([[0], np.cumsum(self.chunk.n_images[points])])
+
+    def alive(self, points: NDArray[np.intp]) -> NDArray[np.intp]:
+        return points[self.failures.alive[points]]
+
+    # -- input checks ----------------------------------------------------------------------------
+    def check_inputs(self) -> None:
+        c = self.chunk
+        for k in np.nonzero(c.n_images < 2)[0]:
+            self.failures.add([k], TooFewImagesError, f"MIG needs at least 2 images, got {int(c.n_images[k])}")
+        finite = np.all(np.isfinite(c.measurements), axis=1)
+        self.failures.add(self.row_point[~finite], NonFiniteError, "a measurement contains NaN or infinite values")
+        cov = c.measurement_covariances
+        finite_cov = np.all(np.isfinite(cov), axis=(1, 2))
+        self.failures.add(self.row_point[~finite_cov], NonFiniteError,
+                          "a measurement covariance contains NaN or infinite values")
+        # A quick screen for validation.covariance_matrix(allow_singular=True), which then
+        # decides and words the error for the rows it flags.
+        safe = np.where(finite_cov[:, None, None], cov, 0.0)
+        c11, c22, c12, c21 = safe[:, 0, 0], safe[:, 1, 1], safe[:, 0, 1], safe[:, 1, 0]
+        scale = np.maximum(np.max(np.abs(safe), axis=(1, 2)), np.finfo(float).tiny)
+        suspicious = finite_cov & (
+            (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0) | (c11 * c22 - c12 * c21 <= 1e-9 * c11 * c22)
+        )
+        for row in np.nonzero(suspicious)[0]:
+            try:
+                covariance_matrix(cov[row], 2, "measurement_covariance", allow_singular=True)
+            except MigError as error:
+                self.failures.add([self.row_point[row]], error)
+
+    # -- sensors --------------------------------------------------------------------------------
+    def evaluate(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp]) -> NDArray[np.intp]:
+        """Linearise the rows of `points` (ascending) at ENU points `enu` (len(points), 3) of
+        their frames, into the row arrays; returns the points that evaluated."""
+        grounds = self._grounds(frames, enu, points)
+        if grounds is None:
+            alive = self.failures.alive[points]
+            return self.evaluate(frames, enu[alive], points[alive]) if alive.any() else points[:0]
+        c = self.chunk
+        position = np.full(self.n, -1)
+        position[points] = np.arange(len(points))
+        rows, _ = self.rows_of(points)
+        covariance = c.measurement_covariances[rows].copy()
+        image_of_row = c.image_index[rows]
+        for j in np.unique(image_of_row):
+            local = np.nonzero(image_of_row == j)[0]
+            ground, jacobian = grounds[self.frame_of_sensor[j]]
+            sensor, which = self.sensors[j], position[self.row_point[rows[local]]]
+
+            def project(sub: NDArray[np.intp], sensor=sensor, ground=ground, which=which):
+                return sensor.project(ground[which[sub]])
+
+            for sub, projection in _guarded(project, np.arange(len(local)), self.failures, self.row_point[rows[local]]):
+                target = rows[local[sub]]
+                self.residual[target] = projection.image - c.measurements[target]
+                self.partials[target] = projection.ground_partials @ jacobian[which[sub]]
+                a = projection.sensor_partials
+                if a.shape[2]:
+                    covariance[local[sub]] += a @ self.parameter_covariances[j] @ np.swapaxes(a, 1, 2)
+        # W_i = L^-T L^-1 with L L' = W_i^-1, as observations.cholesky_2x2 / inverse_lower_2x2.
+        s11, s21, s22 = covariance[:, 0, 0], covariance[:, 1, 0], covariance[:, 1, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.sqrt(s11)
+            b = s21 / a
+            c2 = s22 - b * b
+        definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
+        for k in np.nonzero(~definite & self.failures.alive[self.row_point[rows]])[0]:
+            self.failures.add([self.row_point[rows[k]]], CovarianceError,
+                              f"image {int(image_of_row[k])}: the combined image covariance C_m + A C_p A' = "
+                              f"{covariance[k].tolist()} is not positive definite")
+        a, c = np.where(definite, a, 1.0), np.sqrt(np.where(definite, c2, 1.0))
+        whitener = np.zeros((len(rows), 2, 2))
+        whitener[:, 0, 0], whitener[:, 1, 1], whitener[:, 1, 0] = 1.0 / a, 1.0 / c, -b / (a * c)
+        whitener[~definite] = 0.0
+        self.covariance[rows] = covariance
+        self.whitened_residual[rows] = np.einsum("mij,mj->mi", whitener, self.residual[rows])
+        self.whitened_partials[rows] = whitener @ self.partials[rows]
+        return self.alive(points)
+
+    def _grounds(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp]):
+        """Per distinct sensor CRS: the points in it and d(crs)/d(ENU); None (with the failures
+        recorded) when some point is outside a CRS's domain."""
+        try:
+            return [frames.frames.point_and_jacobian(enu, crs, frames.index(points)) for crs in self.frames_used]
+        except MigError:
+            def convert(sub: NDArray[np.intp]):
+                return [frames.frames.point_and_jacobian(enu[sub], crs, frames.index(points[sub])) for crs in self.frames_used]
+
+            _guarded(convert, np.arange(len(points)), self.failures, points)
+            return None
+
+    def normal_equations(self, points: NDArray[np.intp]):
+        """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
+        rows, starts = self.rows_of(points)
+        wr, wb = self.whitened_residual[rows], self.whitened_partials[rows]
+        normal = np.add.reduceat(np.einsum("mki,mkj->mij", wb, wb), starts[:-1], axis=0)
+        gradient = np.add.reduceat(np.einsum("mki,mk->mi", wb, -wr), starts[:-1], axis=0)
+        chi_square = np.add.reduceat(np.sum(wr**2, axis=1), starts[:-1])
+        return normal, gradient, chi_square, rows, starts
+
+    # -- the start (mig._initial_point) ---------------------------------------------------------
+    def initial_points(self, points: NDArray[np.intp], start: NDArray[np.float64], method: NDArray[np.intp]) -> None:
+        """Fill `start` (n, 3, result CRS) and `method` (index into :data:`INITIAL_METHODS`) of `points`."""
+        c, crs = self.chunk, self.settings.crs
+        if c.initial is not None:
+            start[points] = c.initial[points]
+            bad = ~np.all(np.isfinite(start[points]), axis=1)
+            self.failures.add(points[bad], NonFiniteError, "the initial point contains NaN or infinite values")
+            method[points] = INITIAL_METHODS.index("given")
+            return
+        rows, _ = self.rows_of(points)
+        image = c.image_index[rows]
+        reference = np.array([s.reference_height for s in self.sensors])[image]
+        middle = _segment_median(reference, self.row_point[rows])
+        ends = np.full((2, len(c.image_index), 3), np.nan)
+        for end, sign in ((0, 1.0), (1, -1.0)):
+            height = middle + sign * DEFAULT_HALF_SEPARATION_M
+            for j in np.unique(image):
+                for h in np.unique(height[image == j]):
+                    local = rows[(image == j) & (height == h)]
+                    sensor = self.sensors[j]
+
+                    def rays(sub: NDArray[np.intp], sensor=sensor, local=local, h=h):
+                        ground = sensor.image_to_ground_many(c.measurements[local[sub]], h)
+                        return transform(ground, sensor.crs, crs)
+
+                    for sub, ground in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
+                        ends[end, local[sub]] = ground
+        points = self.alive(points)
+        hourglass_ok = np.zeros(self.n, dtype=bool)
+        many = points[c.n_images[points] >= 4]
+        if len(many):
+            rows, starts = self.rows_of(many)
+            found, done = _hourglass(ends[0, rows], ends[1, rows], starts, crs)
+            start[many[done]] = found[done]
+            hourglass_ok[many[done]] = True
+        method[points[hourglass_ok[points]]] = INITIAL_METHODS.index("hourglass")
+        rest = points[~hourglass_ok[points]]
+        if len(rest):
+            rows, starts = self.rows_of(rest)
+            found, parallel = closest_points(ends[0, rows], ends[1, rows], crs, starts)
+            start[rest] = found
+            method[rest] = INITIAL_METHODS.index("ray intersection")
+            rays = np.diff(starts)
+            for k in np.nonzero(parallel)[0]:
+                self.failures.add([rest[k]], DegenerateGeometryError,
+                                  f"the {rays[k]} rays are (nearly) parallel: the ray-intersection normal matrix is singular")
+
+    # -- the iteration (mig._iterate) -----------------------------------------------------------
+    def iterate(self, frames: _Frames, x: NDArray[np.float64], iterations: NDArray[np.intp], stalled: NDArray[np.bool_]) -> None:
+        """X <- X + Delta (eq 4) until Delta is negligible, halving steps that increase the error."""
+        s = self.settings
+        points = np.nonzero(self.failures.alive)[0]
+        points = self.evaluate(frames, x[points], points)
+        error = np.zeros(self.n)
+        error[points] = 0.5 * self.normal_equations(points)[2]
+        while len(points):
+            points = points[iterations[points] < s.max_iterations]
+            if not len(points):
+                return
+            normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+            delta, solvable = solve_3x3(normal, gradient)
+            iterations[points] += 1
+            step = np.linalg.norm(delta, axis=1)
+            self.failures.add(points[~solvable], DegenerateGeometryError,
+                              "the normal equations B'WB are singular: the rays are (nearly) parallel")
+            infinite = solvable & ~np.isfinite(step)
+            for k in np.nonzero(infinite)[0]:
+                self.failures.add([points[k]], ConvergenceError,
+                                  f"the Gauss-Newton step is not finite at iteration {iterations[points[k]]}")
+            good = solvable & ~infinite
+            # The linearised error drop error(0) - error(Delta) = Delta' N Delta / 2, formed as
+            # GTSAM's linear.error differences are (mig._iterate).
+            owner = np.repeat(np.arange(len(points)), np.diff(starts))
+            safe = np.where(good[:, None], delta, 0.0)
+            predicted = np.einsum("mki,mi->mk", self.whitened_partials[rows], safe[owner]) + self.whitened_residual[rows]
+            drop = 0.5 * chi_square - 0.5 * np.add.reduceat(np.sum(predicted**2, axis=1), starts[:-1])
+            in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * drop))
+            negligible = good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))
+            x[points[negligible]] += delta[negligible]
+            trial, trial_delta = points[good & ~negligible], delta[good & ~negligible]
+            accepted = []
+            for _ in range(MAX_HALVINGS):
+                if not len(trial):
+                    break
+                candidate = x[trial] + trial_delta
+                survivors = self.evaluate(frames, candidate, trial)
+                keep = np.isin(trial, survivors)
+                trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
+                if not len(trial):
+                    break
+                candidate_error = 0.5 * self.normal_equations(trial)[2]
+                accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
+                x[trial[accept]] = candidate[accept]
+                error[trial[accept]] = candidate_error[accept]
+                accepted.append(trial[accept])
+                trial, trial_delta = trial[~accept], 0.5 * trial_delta[~accept]
+            stalled[trial] = True
+            points = np.sort(np.concatenate(accepted)) if accepted else points[:0]
+            points = self.alive(points)
+
+    # -- the solution's covariance and diagnostics (mig.geoposition after the iteration) ----------
+    def finish(self, points: NDArray[np.intp], solution: NDArray[np.float64], out: NDArray[np.void], rows_out: NDArray[np.void]) -> None:
+        s, crs = self.settings, self.settings.crs
+        ecef = transform(solution, crs, ECEF)
+        frames = _Frames(LocalFrames(ecef), points, self.n)
+        points = self.evaluate(frames, np.zeros((len(points), 3)), points)
+        if not len(points):
+            return
+        normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+        inverse, solvable = inverse_3x3(normal)
+        eigenvalues = np.linalg.eigvalsh(np.where(solvable[:, None, None], normal, np.eye(3)))
+        degenerate = ~solvable | (eigenvalues[:, 0] <= 0) | (eigenvalues[:, -1] > s.max_condition * eigenvalues[:, 0])
+        for k in np.nonzero(degenerate)[0]:  # mig._check_geometry's message
+            directions = ray_directions(self.partials[rows[starts[k]:starts[k + 1]]])
+            spread = np.degrees(np.arccos(np.clip(np.abs(directions @ directions[0]), 0.0, 1.0))).max()
+            lam = eigenvalues[k]
+            self.failures.add([points[k]], DegenerateGeometryError,
+                              f"the {len(directions)} rays are (nearly) parallel (largest angle to the first ray "
+                              f"{spread:.3g} deg): B'WB has condition number "
+                              f"{lam[-1] / max(lam[0], np.finfo(float).tiny):.3g} > {s.max_condition:.3g}")
+        if degenerate.any():
+            points = points[~degenerate]
+            if not len(points):
+                return
+            normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+            inverse = inverse[~degenerate]
+        covariance_enu = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
+        remaining = np.einsum("nij,nj->ni", covariance_enu, gradient)
+        step = np.linalg.norm(remaining, axis=1)
+        in_sigmas = np.sqrt(np.maximum(0.0, np.einsum("ni,nij,nj->n", remaining, normal, remaining)))
+
+        n_images = np.diff(starts)
+        owner = np.repeat(np.arange(len(points)), n_images)
+        residuals = -self.residual[rows]
+        image_covariance = self.covariance[rows]
+        b = self.partials[rows]
+        explained = b @ covariance_enu[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
+        variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
+        floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
+        statistics = snooping.block_statistics(residuals, image_covariance, explained)
+        worst_statistic = np.maximum.reduceat(statistics.statistic, starts[:-1])
+        is_worst = statistics.statistic == worst_statistic[owner]
+        worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])
+
+        index = frames.index(points)
+        point, jacobian = frames.frames.point_and_jacobian(np.zeros((len(points), 3)), crs, index)
+        horizontal = covariance_enu[:, :2, :2]
+        dof = 2 * n_images - 3
+        o = out[points]
+        o["point"] = point
+        o["point_ecef"] = ecef[index]
+        o["point_geodetic"] = frames.frames.origin_lonlath[index][:, [1, 0, 2]]
+        o["covariance"] = jacobian @ covariance_enu @ np.swapaxes(jacobian, 1, 2)
+        o["covariance_enu"] = covariance_enu
+        o["sigmas_enu"] = np.sqrt(np.diagonal(covariance_enu, axis1=1, axis2=2))
+        o["ce90"] = accuracy.ce90_many(horizontal)
+        o["ce90_circular"] = accuracy.CE90_CIRCULAR_FACTOR * np.sqrt(0.5 * np.trace(horizontal, axis1=1, axis2=2))
+        o["le90"] = accuracy.LE90_FACTOR * np.sqrt(covariance_enu[:, 2, 2])
+        o["chi_square"] = chi_square
+        o["dof"] = dof
+        o["reference_variance"] = chi_square / dof
+        o["reference_variance_p_value"] = special.gammaincc(0.5 * dof, 0.5 * chi_square)
+        o["converged"] = (step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE)
+        o["remaining_correction"] = step
+        o["worst_observation"] = rows[worst]  # chunk rows here; assemble() maps them to input rows
+        o["worst_statistic"] = statistics.statistic[worst]
+        o["worst_p_value"] = statistics.p_value[worst]
+        o["identifiable"] = dof > 2
+        out[points] = o
+        r = rows_out[rows]
+        r["residual"] = residuals
+        r["standardized_residual"] = residuals / np.sqrt(np.maximum(variance, floor))
+        r["statistic"] = statistics.statistic
+        r["statistic_dof"] = statistics.dof
+        r["p_value"] = statistics.p_value
+        r["redundancy"] = statistics.redundancy
+        rows_out[rows] = r
+
+    def solve(self) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:
+        """Points (POINT_DTYPE), rows (OBSERVATION_DTYPE, chunk order) and errors of the chunk."""
+        self.check_inputs()
+        out = np.zeros(self.n, POINT_DTYPE)
+        out["n_images"] = self.chunk.n_images
+        out["worst_observation"] = -1
+        rows_out = np.zeros(len(self.row_point), OBSERVATION_DTYPE)
+        start = np.full((self.n, 3), np.nan)
+        method = np.zeros(self.n, dtype=np.intp)
+        x = np.zeros((self.n, 3))
+        iterations = np.zeros(self.n, dtype=np.intp)
+        stalled = np.zeros(self.n, dtype=bool)
+        points = np.nonzero(self.failures.alive)[0]
+        if len(points):
+            self.initial_points(points, start, method)
+        points = np.nonzero(self.failures.alive)[0]
+        if len(points):
+            frames = _Frames(LocalFrames.at(start[points], self.settings.crs), points, self.n)
+            self.iterate(frames, x, iterations, stalled)
+            points = np.nonzero(self.failures.alive)[0]
+            if len(points):
+                solution = frames.frames.to_crs(x[points], self.settings.crs, frames.index(points))
+                self.finish(points, solution, out, rows_out)
+        out["initial_point"] = start
+        out["initial_method"] = np.array(INITIAL_METHODS)[method]
+        out["iterations"] = iterations
+        out["stalled"] = stalled
+        out["status"] = self.failures.status
+        failed = ~self.failures.alive
+        for name in POINT_DTYPE.names:
+            if out.dtype[name].kind == "f":
+                out[name][failed] = np.nan
+        out["converged"][failed] = False
+        out["worst_observation"][failed] = -1
+        rows_failed = failed[self.row_point]
+        for name in ("residual", "standardized_residual", "statistic", "p_value", "redundancy"):
+            rows_out[name][rows_failed] = np.nan
+        return out, rows_out, self.failures.messages
+
+
+def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
+    """The median of `values` over each run of equal `owner`, broadcast back to the rows."""
+    starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    counts = np.diff(np.r_[starts, len(owner)])
+    lowest, highest = np.minimum.reduceat(values, starts), np.maximum.reduceat(values, starts)
+    median = lowest.copy()
+    for k in np.nonzero(lowest != highest)[0]:  # sensors that disagree on the reference height
+        median[k] = np.median(values[starts[k]:starts[k] + counts[k]])
+    return np.repeat(median, counts)
+
+
+def _hourglass(upper: NDArray[np.float64], lower: NDArray[np.float64], starts: NDArray[np.intp], crs: CRS):
+    """:func:`gtsam_mig.hourglass.hourglass` of bundles of >= 4 rays (in `crs`): points (N, 3) in
+    `crs` and which bundles it settled (the others, refused by Hourglassing, are NaN)."""
+    counts = np.diff(starts)
+    owner = np.repeat(np.arange(len(counts)), counts)
+    frames = LocalFrames.at(np.add.reduceat(0.5 * (upper + lower), starts[:-1], axis=0) / counts[:, None], crs)
+    up, low = frames.from_crs(upper, crs, owner), frames.from_crs(lower, crs, owner)
+    local, done = sweep_many(up, low, starts)
+    for k in np.nonzero(~done)[0]:
+        try:
+            local[k] = sweep(up[starts[k]:starts[k + 1]], low[starts[k]:starts[k + 1]]).point
+            done[k] = True
+        except GeometryError:
+            pass
+    out = np.full((len(counts), 3), np.nan)
+    if done.any():
+        out[done] = frames.to_crs(local[done], crs, np.nonzero(done)[0])
+    return out, done
+
+
+class _Frames:
+    """LocalFrames for a subset of a chunk's points, addressed by the points' chunk indices."""
+
+    def __init__(self, frames: LocalFrames, points: NDArray[np.intp], n: int):
+        self.frames = frames
+        self._index = np.full(n, -1)
+        self._index[points] = np.arange(len(points))
+
+    def index(self, points: NDArray[np.intp]) -> NDArray[np.intp]:
+        return self._index[points]
+
+
+def solve_chunk(sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings):
+    """Geoposition one chunk: (points (n,) POINT_DTYPE, rows in chunk order, errors by local index)."""
+    return _ChunkSolver(sensors, chunk, settings).solve()
+
+
+def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Lower Cholesky factors of symmetric 3x3 matrices (n, 3, 3) in closed form, and which are
+    positive definite (the others get an identity factor)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l11 = np.sqrt(a[:, 0, 0])
+        l21 = a[:, 1, 0] / l11
+        l31 = a[:, 2, 0] / l11
+        l22 = np.sqrt(a[:, 1, 1] - l21**2)
+        l32 = (a[:, 2, 1] - l31 * l21) / l22
+        l33 = np.sqrt(a[:, 2, 2] - l31**2 - l32**2)
+    lower = np.zeros_like(a)
+    lower[:, 0, 0], lower[:, 1, 0], lower[:, 2, 0] = l11, l21, l31
+    lower[:, 1, 1], lower[:, 2, 1], lower[:, 2, 2] = l22, l32, l33
+    ok = np.all(np.isfinite(lower), axis=(1, 2)) & (l11 > 0) & (l22 > 0) & (l33 > 0)
+    lower[~ok] = np.eye(3)
+    return lower, ok
+
+
+def solve_3x3(normal: NDArray[np.float64], rhs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Solve N Delta = rhs for n symmetric positive definite 3x3 systems by Cholesky (eq 4)."""
+    lower, ok = _cholesky_3x3(normal)
+    y = np.empty_like(rhs)
+    y[:, 0] = rhs[:, 0] / lower[:, 0, 0]
+    y[:, 1] = (rhs[:, 1] - lower[:, 1, 0] * y[:, 0]) / lower[:, 1, 1]
+    y[:, 2] = (rhs[:, 2] - lower[:, 2, 0] * y[:, 0] - lower[:, 2, 1] * y[:, 1]) / lower[:, 2, 2]
+    x = np.empty_like(rhs)
+    x[:, 2] = y[:, 2] / lower[:, 2, 2]
+    x[:, 1] = (y[:, 1] - lower[:, 2, 1] * x[:, 2]) / lower[:, 1, 1]
+    x[:, 0] = (y[:, 0] - lower[:, 1, 0] * x[:, 1] - lower[:, 2, 0] * x[:, 2]) / lower[:, 0, 0]
+    return x, ok
+
+
+def inverse_3x3(normal: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """(B'WB)^-1 = L^-T L^-1 of n symmetric positive definite 3x3 matrices (eq 6)."""
+    lower, ok = _cholesky_3x3(normal)
+    inv = np.zeros_like(lower)
+    inv[:, 0, 0] = 1.0 / lower[:, 0, 0]
+    inv[:, 1, 1] = 1.0 / lower[:, 1, 1]
+    inv[:, 2, 2] = 1.0 / lower[:, 2, 2]
+    inv[:, 1, 0] = -lower[:, 1, 0] * inv[:, 0, 0] * inv[:, 1, 1]
+    inv[:, 2, 1] = -lower[:, 2, 1] * inv[:, 1, 1] * inv[:, 2, 2]
+    inv[:, 2, 0] = -(lower[:, 2, 0] * inv[:, 0, 0] + lower[:, 2, 1] * inv[:, 1, 0]) * inv[:, 2, 2]
+    return np.swapaxes(inv, 1, 2) @ inv, ok
