@@ -831,7 +831,7 @@ class _ChunkSolver:
         out["status"] = self.failures.status
         failed = ~self.failures.alive
         for name in POINT_DTYPE.names:
-            if out.dtype[name].kind == "f":
+            if out.dtype[name].base.kind == "f":
                 out[name][failed] = np.nan
         out["converged"][failed] = False
         out["worst_observation"][failed] = -1

@@ -30,6 +30,8 @@ from scipy.spatial.transform import Rotation
 from gtsam_mig.errors import FileFormatError, InputError
 from gtsam_mig.frames import ECEF, GEODETIC, WGS84_A, LocalFrame, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.sensors.rpc_fit import fit_rpc
 from gtsam_mig.sensors.pushbroom import (
     EARTH_ROTATION,
     N_PARAMETERS,
@@ -241,3 +243,67 @@ def balanced_indices(n: int) -> NDArray[np.intp]:
     if n % N_BASE or not 0 < n <= N_BASE * N_PER_BASE:
         raise InputError(f"n must be a multiple of {N_BASE} in 10..1000, got {n}")
     return (np.arange(N_BASE)[:, None] * N_PER_BASE + np.arange(n // N_BASE)[None, :]).ravel()
+
+
+def rpc_images(n_images: int = 5, half_size_deg: float = 0.02, err_bias: float = 1.0, err_rand: float = 0.3) -> list[RPCModel]:
+    """RPC00B fits of the first `n_images` base images over a box around the truth point.
+
+    The box is +/- `half_size_deg` in latitude and longitude and 1500-1900 m in height; the fit
+    residuals are micro-pixels (:func:`~gtsam_mig.sensors.rpc_fit.fit_rpc`). `err_bias` and
+    `err_rand` (m) fill the RPC's accuracy fields, so that a
+    :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel` needs no assumption.
+    """
+    if not 1 <= n_images <= N_BASE:
+        raise InputError(f"n_images must be in 1..{N_BASE}, got {n_images}")
+    lat, lon, _ = TRUTH_LATLONH
+    models = []
+    for geometry in _geometries()[:n_images]:
+        fit = fit_rpc(
+            PushbroomModel(geometry, reference_height=TRUTH_LATLONH[2]),
+            (lon - half_size_deg, lon + half_size_deg), (lat - half_size_deg, lat + half_size_deg), (1500.0, 1900.0),
+            err_bias=err_bias, err_rand=err_rand,
+        )
+        models.append(RPCModel(fit.coefficients, name=geometry.name))
+    return models
+
+
+def rpc_block(
+    n_points: int, n_images: int = 5, pixel_sigma: float = 0.3, seed: int = 0, half_size_deg: float = 0.015
+) -> tuple[BatchObservations, NDArray[np.float64]]:
+    """A simulated block: `n_points` ground points, each measured in all `n_images` RPC images.
+
+    Ground truth is uniform over +/- `half_size_deg` around the truth point and 1600-1800 m;
+    the measurements are its projections plus N(0, `pixel_sigma`^2) matching noise. The sensors
+    are :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel` of :func:`rpc_images`; C_m is their
+    ERR_RAND in pixels plus the matching noise.
+
+    Returns
+    -------
+    observations : BatchObservations
+    truth : (n_points, 3)
+        Longitude, latitude (degrees), ellipsoidal height (m).
+    """
+    from gtsam_mig.batch import BatchObservations
+    from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+
+    rpcs = rpc_images(n_images)
+    models = [BiasedRPCModel(r) for r in rpcs]
+    rng = np.random.default_rng(seed)
+    lat, lon, _ = TRUTH_LATLONH
+    truth = np.column_stack([
+        lon + rng.uniform(-half_size_deg, half_size_deg, n_points),
+        lat + rng.uniform(-half_size_deg, half_size_deg, n_points),
+        rng.uniform(1600.0, 1800.0, n_points),
+    ])
+    measurements = np.stack([r.ground_to_image(truth) for r in rpcs], axis=1)
+    measurements += rng.normal(0.0, pixel_sigma, measurements.shape)
+    covariances = np.stack([m.random_covariance + pixel_sigma**2 * np.eye(2) for m in models])
+    observations = BatchObservations(
+        models,
+        np.repeat(np.arange(n_points), n_images),
+        np.tile(np.arange(n_images), n_points),
+        measurements.reshape(-1, 2),
+        np.tile(covariances, (n_points, 1, 1)),
+        image_ids=[r.name for r in rpcs],
+    )
+    return observations, truth

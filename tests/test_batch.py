@@ -1,0 +1,259 @@
+"""Batch geopositioning agrees with per-point MIG through GTSAM, point by point, and fails per point."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from gtsam_mig import datasets, snooping
+from gtsam_mig.batch import BatchObservations, chunks, geoposition_many
+from gtsam_mig.errors import InputError, ShapeError
+from gtsam_mig.frames import LocalFrame
+from gtsam_mig.mig import geoposition
+from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel
+from gtsam_mig.sensors.rpc_readers import read_rpc
+from gtsam_mig.synthetic import SyntheticTestbed, rpc_block
+
+RTOL = 1e-9
+
+
+def observations_of(batch: BatchObservations, k: int) -> list[ImageObservation]:
+    """Point k of a batch as the per-point route's input, in the batch's row order."""
+    rows = np.nonzero(batch.point_index == k)[0]
+    return [
+        ImageObservation(batch.sensors[batch.image_index[r]], batch.measurements[r], batch.measurement_covariances[r],
+                         batch.image_ids[batch.image_index[r]])
+        for r in rows
+    ]
+
+
+def assert_same_as_geoposition(batch: BatchObservations, result, points, rtol: float = RTOL) -> None:
+    """Every listed point of `result` equals geoposition() of its observations (`rtol` relative)."""
+    for k in points:
+        single = geoposition(observations_of(batch, k), crs=result.crs)
+        row = result.points[k]
+        assert row["status"] == "ok"
+        assert row["initial_method"] == single.initial_method
+        assert row["iterations"] == single.iterations
+        assert bool(row["converged"]) == single.converged
+        frame = LocalFrame.at(single.point, single.crs)
+        # metres: 1e-7 m is 1e-14 of the geocentric coordinates and 1e-7 of the standard deviations
+        assert np.linalg.norm(frame.from_crs(row["point"], result.crs)) < 100 * rtol
+        np.testing.assert_allclose(row["initial_point"], single.initial_point, rtol=1e-12, atol=1e-9)
+        for name, value in (("covariance_enu", single.covariance_enu), ("covariance", single.covariance)):
+            assert np.abs(row[name] - value).max() <= rtol * np.abs(value).max(), name
+        np.testing.assert_allclose([row["ce90"], row["ce90_circular"], row["le90"]],
+                                   [single.ce90, single.ce90_circular, single.le90], rtol=rtol)
+        np.testing.assert_allclose(row["reference_variance"], single.reference_variance.value, rtol=rtol, atol=1e-12)
+        np.testing.assert_allclose(row["reference_variance_p_value"], single.reference_variance.p_value, rtol=10 * rtol, atol=1e-12)
+        np.testing.assert_allclose(row["point_geodetic"], single.point_geodetic, rtol=1e-13, atol=100 * rtol)
+        rows = result.observations[result.observations["point"] == k]
+        np.testing.assert_allclose(rows["residual"], single.residuals, atol=10 * rtol)  # pixels
+        np.testing.assert_allclose(rows["standardized_residual"], single.standardized_residuals, atol=100 * rtol)
+
+
+@pytest.fixture(scope="module")
+def block():
+    batch, truth = rpc_block(40, n_images=5, seed=3)
+    return batch, truth, geoposition_many(batch, chunk_size=16)
+
+
+def test_five_rpc_images_equal_per_point_mig(block):
+    """Hourglass start (n = 5), RPC sensors with ERR_BIAS parameters folded into W."""
+    batch, _, result = block
+    assert np.all(result.ok) and np.all(result.points["converged"])
+    assert set(result.points["initial_method"]) == {"hourglass"}
+    assert_same_as_geoposition(batch, result, [0, 17, 39])
+
+
+def test_errors_are_consistent_with_the_covariances(block):
+    """Monte Carlo over the block's points: the normalised errors are chi-square(3) within a
+    generous band (only matching noise is simulated, the common bias is not, so the errors are
+    well inside their covariances; the test is that they are not outside)."""
+    batch, truth, result = block
+    errors = np.array([LocalFrame.at(p, result.crs).from_crs(t, result.crs) for p, t in zip(result.points["point"], truth)])
+    mahalanobis = np.einsum("ni,nij,nj->n", errors, np.linalg.inv(result.points["covariance_enu"]), errors)
+    assert np.mean(mahalanobis) < 3.0
+    assert np.all(result.points["ce90"] > result.points["ce90_circular"] * 0.5)
+
+
+def test_real_pleiades_triplet_with_ragged_views():
+    """Three real DIMAP RPCs; points seen in two or three of them (ray-intersection start)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumedAccuracyWarning)
+        rpcs = [read_rpc(datasets.data_path(f)).model for f in datasets.PLEIADES_TRIPLET]
+        models = [BiasedRPCModel(r, assumed_bias_m=4.0, assumed_rand_m=0.3) for r in rpcs]
+    c = rpcs[0].coefficients
+    rng = np.random.default_rng(5)
+    ground = np.column_stack([c.lon_offset + 0.3 * c.lon_scale * rng.uniform(-1, 1, 6),
+                              c.lat_offset + 0.3 * c.lat_scale * rng.uniform(-1, 1, 6),
+                              c.height_offset + rng.uniform(-50, 50, 6)])
+    views = [[0, 1, 2], [2, 0], [1, 2], [0, 1, 2], [0, 2], [2, 1, 0]]
+    point = np.concatenate([[k] * len(v) for k, v in enumerate(views)])
+    image = np.concatenate(views)
+    measured = np.array([rpcs[j].ground_to_image(ground[k]) for k, j in zip(point, image)]) + rng.normal(0, 0.3, (len(point), 2))
+    covariance = np.array([models[j].random_covariance + 0.09 * np.eye(2) for j in image])
+    batch = BatchObservations(models, point, image, measured, covariance, image_ids=["a", "b", "c"])
+    result = geoposition_many(batch)
+    assert np.all(result.ok)
+    assert_same_as_geoposition(batch, result, range(6))
+
+
+def test_linearized_sensors_ragged_subsets_of_the_testbed(testbed):
+    """The authors' testbed (linearized sensors in UTM, zero C_m): every point a different
+    ragged subset of 2..9 images, so both starts and the generic frame Jacobian are exercised."""
+    rng = np.random.default_rng(1)
+    sizes = [2, 3, 4, 6, 9, 5]
+    chosen = [rng.choice(1000, n, replace=False) for n in sizes]
+    used = np.unique(np.concatenate(chosen))
+    observations = testbed.observations(used)
+    position = {int(i): k for k, i in enumerate(used)}
+    image = np.array([position[int(i)] for c in chosen for i in c])
+    point = np.repeat(np.arange(len(sizes)), sizes)
+    batch = BatchObservations([o.sensor for o in observations], point, image,
+                              np.array([observations[j].measurement for j in image]), np.zeros((len(image), 2, 2)))
+    result = geoposition_many(batch)
+    assert np.all(result.ok)
+    assert set(result.points["initial_method"]) == {"hourglass", "ray intersection"}
+    assert_same_as_geoposition(batch, result, range(len(sizes)))
+
+
+def test_physical_pushbroom_models():
+    """The synthetic WorldView-1-like pushbroom testbed (18 parameters each, ECEF frame).
+
+    The model's partials are central differences of an iterated line time (converged to 1e-7
+    lines), so they carry ~1e-9 of relative noise of their own that depends on where the
+    iteration starts: the two routes agree to 1e-8 here, the model's floor.
+    """
+    testbed = SyntheticTestbed.generate(2017)
+    picks = [[0, 150, 320], [5, 405, 610, 880], [7, 207]]
+    used = sorted({i for p in picks for i in p})
+    observations = testbed.observations(np.array(used))
+    image = np.array([used.index(i) for p in picks for i in p])
+    point = np.repeat(np.arange(len(picks)), [len(p) for p in picks])
+    measured = np.array([observations[j].measurement for j in image])
+    batch = BatchObservations([o.sensor for o in observations], point, image, measured, np.zeros((len(image), 2, 2)))
+    result = geoposition_many(batch)
+    assert_same_as_geoposition(batch, result, range(len(picks)), rtol=1e-8)
+
+
+def test_snooping_statistics_and_a_planted_blunder(block):
+    batch, _, clean = block
+    k, bad_row = 7, int(np.nonzero(batch.point_index == 7)[0][2])
+    shifted = batch.measurements.copy()
+    shifted[bad_row] += [24.0, -16.0]  # pixels; W^-1 holds the ERR_BIAS of 1 m, ~2 px
+    blundered = BatchObservations(batch.sensors, batch.point_index, batch.image_index, shifted,
+                                  batch.measurement_covariances)
+    result = geoposition_many(blundered)
+    assert result.points["worst_observation"][k] == bad_row
+    assert result.points["worst_p_value"][k] < 1e-6 and result.suspect[k]
+    assert result.points["identifiable"][k]
+    assert np.sum(result.suspect) <= 2  # the clean points (at alpha = 0.001) stay clean
+    # The statistics are block_statistics of the per-point solution (Q_v = W^-1 - B C^g B').
+    single = geoposition(observations_of(blundered, k))
+    linearization = ObservationSet(observations_of(blundered, k)).linearize(single.frame, np.zeros(3))
+    b = linearization.ground_partials
+    expected = snooping.block_statistics(single.residuals, linearization.image_covariance,
+                                         b @ single.covariance_enu @ np.transpose(b, (0, 2, 1)))
+    rows = result.observations[result.observations["point"] == k]
+    np.testing.assert_allclose(rows["statistic"], expected.statistic, rtol=1e-7)
+    np.testing.assert_allclose(rows["redundancy"], expected.redundancy, rtol=1e-7)
+    assert abs(np.sum(rows["redundancy"]) - (2 * 5 - 3)) < 1e-6  # the redundancy numbers add up to the dof
+
+
+def test_chunking_does_not_change_the_results(block):
+    batch, _, result = block
+    again = geoposition_many(batch, chunk_size=7)
+    for name in ("point", "covariance", "ce90", "worst_observation", "iterations"):
+        np.testing.assert_allclose(again.points[name], result.points[name], rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(again.observations["statistic"], result.observations["statistic"])
+
+
+def test_progress_is_reported_per_chunk(block):
+    batch, _, _ = block
+    calls = []
+    geoposition_many(batch, chunk_size=15, progress=lambda done, total, label: calls.append((done, total)))
+    assert calls == [(15, 40), (30, 40), (40, 40)]
+
+
+# --- bad input: per-call errors for the call, per-point errors for points -----------------------
+
+
+def _small(block):
+    batch, _, result = block
+    rows = batch.point_index < 6
+    return BatchObservations(batch.sensors, batch.point_index[rows], batch.image_index[rows],
+                             batch.measurements[rows], batch.measurement_covariances[rows]), result
+
+
+def test_ragged_arrays_that_do_not_add_up(block):
+    batch, _ = _small(block)
+    with pytest.raises(ShapeError, match="add up to 31, but there are 30 rows"):
+        BatchObservations.from_counts(batch.sensors, [5, 5, 5, 5, 5, 6], batch.image_index,
+                                      batch.measurements, batch.measurement_covariances)
+    with pytest.raises(ShapeError, match="measurements must have shape"):
+        BatchObservations(batch.sensors, batch.point_index, batch.image_index, batch.measurements[:-1],
+                          batch.measurement_covariances)
+    with pytest.raises(ShapeError, match="image_index must be in 0..4"):
+        BatchObservations(batch.sensors, batch.point_index, batch.image_index + 1, batch.measurements,
+                          batch.measurement_covariances)
+    with pytest.raises(ShapeError, match="must hold integers"):
+        BatchObservations(batch.sensors, batch.point_index.astype(float), batch.image_index, batch.measurements,
+                          batch.measurement_covariances)
+    with pytest.raises(ShapeError, match="initial must have shape"):
+        geoposition_many(batch, initial=np.zeros((5, 3)))
+    with pytest.raises(InputError, match="chunk_size"):
+        geoposition_many(batch, chunk_size=0)
+
+
+def test_bad_points_are_reported_per_point_and_do_not_stop_the_batch(block):
+    batch, full = _small(block)
+    keep = ~((batch.point_index == 1) & (batch.image_index > 0))  # point 1: one image left
+    measurements = batch.measurements[keep].copy()
+    point, image = batch.point_index[keep], batch.image_index[keep]
+    measurements[np.nonzero(point == 3)[0][1]] = np.nan  # point 3: a NaN row
+    covariances = batch.measurement_covariances[keep].copy()
+    covariances[np.nonzero(point == 4)[0][0]] = [[1.0, 2.0], [2.0, 1.0]]  # point 4: not a covariance
+    # point 5: all five rows from one image -> five identical (parallel) rays
+    image = image.copy()
+    same = np.nonzero(point == 5)[0]
+    image[same], measurements[same] = 0, measurements[same[0]]
+    bad = BatchObservations(batch.sensors, point, image, measurements, covariances)
+    result = geoposition_many(bad, chunk_size=4)
+    assert list(result.points["status"]) == ["ok", "TooFewImagesError", "ok", "NonFiniteError", "CovarianceError",
+                                             "DegenerateGeometryError"]
+    assert "at least 2 images, got 1" in result.errors[1]
+    assert "NaN" in result.errors[3]
+    assert "parallel" in result.errors[5]
+    assert np.all(np.isnan(result.points["covariance"][~result.ok]))
+    assert not np.any(result.points["converged"][~result.ok])
+    for k in (0, 2):  # the good points are untouched by their bad neighbours
+        np.testing.assert_allclose(result.points["point"][k], full.points["point"][k], rtol=1e-13)
+        np.testing.assert_allclose(result.points["covariance"][k], full.points["covariance"][k], rtol=1e-12)
+
+
+def test_a_sensor_failing_on_one_point_fails_only_that_point(block):
+    batch, full = _small(block)
+    strict = [BiasedRPCModel(RPCModel(s.rpc.coefficients, validity="raise", name=s.rpc.name), assumed_bias_m=1.0)
+              for s in batch.sensors]
+    measurements = batch.measurements.copy()
+    measurements[batch.point_index == 2] += 3e4  # far outside every image's validity box
+    result = geoposition_many(BatchObservations(strict, batch.point_index, batch.image_index, measurements,
+                                                batch.measurement_covariances))
+    assert result.points["status"][2] in ("OutsideImageError", "ConvergenceError", "DegenerateGeometryError")
+    assert 2 in result.errors
+    others = np.arange(6) != 2
+    assert np.all(result.ok[others])
+    np.testing.assert_allclose(result.points["point"][others], full.points["point"][:6][others], rtol=1e-13)
+
+
+def test_chunks_bound_the_memory(block):
+    batch, _, _ = block
+    pieces = chunks(batch, 16)
+    assert [len(p.n_images) for p in pieces] == [16, 16, 8]
+    assert max(len(p.rows) for p in pieces) == 16 * 5
+    assert sorted(np.concatenate([p.rows for p in pieces])) == list(range(len(batch)))
