@@ -22,6 +22,7 @@ of its own; the rest of the batch goes on. Results are structured numpy arrays
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -360,6 +361,8 @@ def geoposition_many(
     alpha: float = snooping.DEFAULT_ALPHA,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     progress: Progress | None = None,
+    workers: int = 1,
+    scheduler: str | None = None,
     client: Any = None,
 ) -> BatchResult:
     """Multi-image geoposition N ground points, each with covariance and blunder statistics.
@@ -383,9 +386,15 @@ def geoposition_many(
         point), never with N.
     progress : Progress, optional
         Called after each chunk with (points done, N, label).
+    workers : int
+        More than one: run the chunks on an embedded Dask ``LocalCluster`` of that many worker
+        processes (:mod:`gtsam_mig.distributed`); without dask installed, one process and a
+        warning.
+    scheduler : str, optional
+        The address of an existing Dask scheduler to run the chunks on.
     client : dask.distributed.Client, optional
-        Run the chunks on this Dask cluster (:func:`gtsam_mig.distributed.map_chunks`); the
-        results are the same as in one process.
+        Run the chunks on this client's cluster. On any cluster the results are the same as in
+        one process.
 
     Returns
     -------
@@ -396,6 +405,8 @@ def geoposition_many(
     ShapeError, InputError
         For the call (wrong shapes, an `initial` that is not (N, 3), a bad chunk size). Problems
         of single points are reported in the result instead.
+    MigError
+        When a `scheduler` is given but dask.distributed is not installed.
     """
     if not isinstance(observations, BatchObservations):
         raise InputError(f"observations must be BatchObservations, got {type(observations).__name__}")
@@ -412,10 +423,17 @@ def geoposition_many(
         if start.shape != (observations.n_points, 3):
             raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
     pieces = chunks(observations, chunk_size, start)
-    if client is not None:
-        from gtsam_mig.distributed import map_chunks
+    from gtsam_mig import distributed
 
-        solved = map_chunks(client, observations.sensors, pieces, settings, progress)
+    if client is None and scheduler is None and int(workers) > 1 and not distributed.dask_available():
+        warnings.warn("dask.distributed is not installed (pip install gtsam-mig[dask]): running in one process",
+                      RuntimeWarning, stacklevel=2)
+        workers = 1
+    if client is not None:
+        solved = distributed.map_chunks(client, observations.sensors, pieces, settings, progress)
+    elif scheduler is not None or int(workers) > 1:
+        with distributed.dask_client(scheduler, int(workers)) as own:
+            solved = distributed.map_chunks(own, observations.sensors, pieces, settings, progress)
     else:
         solved = []
         for piece in pieces:

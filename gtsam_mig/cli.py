@@ -6,7 +6,10 @@
 ``gtsam-mig locate FILE [--json]``
     MIG of one ground point from a projector log (``HOURMIG`` lines, ``.txt`` or ``.txt.xz``) or
     a gtsam-mig JSON observation document (:mod:`gtsam_mig.observation_file`).
-``gtsam-mig experiment [--quick] [--out DIR] [--workers N]``
+``gtsam-mig locate-many TIE_FILE --images RPC... --out results.csv``
+    Batch MIG of every tie point (:mod:`gtsam_mig.batch`); image ids are the RPC files' names
+    without their last extension; CSV, ``.npz`` or Parquet by the suffix of ``--out``.
+``gtsam-mig experiment [--quick] [--out DIR] [--workers N] [--scheduler ADDRESS]``
     The paper's subset and self-projected covariance experiments (Figures 1-6) with CSVs and a
     markdown summary (:mod:`gtsam_mig.experiments.settergren2017`).
 ``gtsam-mig synthetic [--seed N] [--save FILE] [--json]``
@@ -145,9 +148,11 @@ def _parser() -> argparse.ArgumentParser:
     experiment = commands.add_parser("experiment", help="the paper's experiments: Figures 1-6, CSV, summary")
     experiment.add_argument("--quick", action="store_true", help="a small run (seconds) instead of the paper's")
     experiment.add_argument("--out", type=Path, default=Path("output/experiment"), help="output folder")
-    experiment.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    experiment.add_argument("--workers", type=int, default=2, help="Dask worker processes (default 2)")
+    experiment.add_argument("--scheduler", help="run on the Dask cluster at this address instead")
     experiment.add_argument("--seed", type=int, default=2017)
     experiment.add_argument("--no-figures", action="store_true", help="skip the PNG figures (no matplotlib needed)")
+    _locate_many_parser(commands)
     synthetic = commands.add_parser("synthetic", help="MIG on the synthetic 1000-image pushbroom testbed")
     synthetic.add_argument("--seed", type=int, default=2017)
     synthetic.add_argument("--save", type=Path, help="also write the testbed (.npz) for `locate`")
@@ -161,6 +166,62 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _locate_many_parser(commands: argparse._SubParsersAction) -> None:
+    many = commands.add_parser("locate-many", help="batch MIG of every point of a tie-point file")
+    many.add_argument("tie_file", type=Path, help="tie-point CSV (point_id,image_id,col,row[,sigma_col,sigma_row])")
+    many.add_argument("--images", type=Path, nargs="+", required=True,
+                      help="RPC files; image id = file name without its last extension (rpc_01.xml -> rpc_01)")
+    many.add_argument("--out", type=Path, required=True, help="results: .csv, .npz or .parquet")
+    many.add_argument("--pixel-sigma", type=float, default=0.5, help="pixels, where the file gives none (default 0.5)")
+    many.add_argument("--error-model", choices=("rpc", "matching"), default="rpc",
+                      help="rpc: the files' ERR_BIAS/ERR_RAND as sensor-parameter and measurement covariance "
+                           "(default); matching: only the tie points' pixel sigmas (relative accuracy)")
+    many.add_argument("--assumed-bias", type=float, help="ERR_BIAS (m) to assume where a file has none")
+    many.add_argument("--assumed-rand", type=float, help="ERR_RAND (m) to assume where a file has none")
+    many.add_argument("--crs", help="result frame, e.g. EPSG:32631 (default EPSG:4979, the RPCs' own)")
+    many.add_argument("--chunk-size", type=int, default=20_000, help="points solved together (default 20000)")
+    many.add_argument("--workers", type=int, default=1, help="Dask worker processes on a local cluster (default 1: no Dask)")
+    many.add_argument("--scheduler", help="run on the Dask cluster at this address")
+
+
+def run_locate_many(args: argparse.Namespace) -> None:
+    """The ``locate-many`` command: tie points + RPC files -> one result row per point."""
+    from gtsam_mig.batch import BatchObservations, geoposition_many
+    from gtsam_mig.errors import InputError
+    from gtsam_mig.io.batch_results import write_batch_results
+    from gtsam_mig.io.tiepoints import read_tiepoints
+    from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+    from gtsam_mig.sensors.rpc_readers import read_rpc
+
+    sensors, extra = {}, {}
+    for path in args.images:
+        image_id = path.stem
+        if image_id in sensors:
+            raise InputError(f"two RPC files have the image id {image_id!r} (the file name without its extension)")
+        rpc = read_rpc(path).model
+        if args.error_model == "rpc":
+            model = BiasedRPCModel(rpc, assumed_bias_m=args.assumed_bias, assumed_rand_m=args.assumed_rand)
+            extra[image_id] = model.random_covariance
+            sensors[image_id] = model
+        else:
+            sensors[image_id] = rpc
+    ties = read_tiepoints(args.tie_file)
+    observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
+    result = geoposition_many(observations, crs=args.crs, chunk_size=args.chunk_size, progress=ProgressBar(),
+                              workers=args.workers, scheduler=args.scheduler)
+    write_batch_results(args.out, result)
+    summary = result.summary()
+    print(f"{summary['points']} points from {summary['observations']} measurements in {len(sensors)} images: "
+          + ", ".join(f"{k} {v}" for k, v in summary["status"].items())
+          + f"; converged {summary['converged']}, suspect {summary['suspect']}; median CE90 "
+          f"{summary['median_ce90']:.3f} m, LE90 {summary['median_le90']:.3f} m ({summary['crs']})")
+    for k, message in list(result.errors.items())[:10]:
+        print(f"  point {result.point_ids[k]}: {result.points['status'][k]}: {message}")
+    if len(result.errors) > 10:
+        print(f"  ... and {len(result.errors) - 10} more (see the message column)")
+    print(f"wrote {args.out}")
+
+
 def run_experiment(args: argparse.Namespace) -> None:
     """The ``experiment`` command."""
     from dataclasses import replace
@@ -169,7 +230,7 @@ def run_experiment(args: argparse.Namespace) -> None:
 
     config = paper.ExperimentConfig.quick(args.workers) if args.quick else paper.ExperimentConfig(workers=args.workers)
     config = replace(config, seed=args.seed)
-    results = paper.run(config, ProgressBar())
+    results = paper.run(config, ProgressBar(), scheduler=args.scheduler)
     written = paper.write_outputs(results, args.out, with_figures=not args.no_figures)
     print(paper.summary_markdown(results))
     print("wrote " + ", ".join(str(p) for p in written))
@@ -190,6 +251,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
         elif args.command == "experiment":
             run_experiment(args)
+        elif args.command == "locate-many":
+            run_locate_many(args)
         elif args.command == "synthetic":
             if args.save:
                 from gtsam_mig.synthetic import SyntheticTestbed

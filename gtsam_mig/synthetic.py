@@ -19,7 +19,7 @@ measurements, ~0.3 MB).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -251,8 +251,13 @@ def rpc_images(n_images: int = 5, half_size_deg: float = 0.02, err_bias: float =
     The box is +/- `half_size_deg` in latitude and longitude and 1500-1900 m in height; the fit
     residuals are micro-pixels (:func:`~gtsam_mig.sensors.rpc_fit.fit_rpc`). `err_bias` and
     `err_rand` (m) fill the RPC's accuracy fields, so that a
-    :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel` needs no assumption.
+    :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel` needs no assumption. Cached: the fits take about a second.
     """
+    return list(_rpc_images(n_images, half_size_deg, err_bias, err_rand))
+
+
+@lru_cache(maxsize=4)
+def _rpc_images(n_images: int, half_size_deg: float, err_bias: float, err_rand: float) -> tuple[RPCModel, ...]:
     if not 1 <= n_images <= N_BASE:
         raise InputError(f"n_images must be in 1..{N_BASE}, got {n_images}")
     lat, lon, _ = TRUTH_LATLONH
@@ -264,7 +269,7 @@ def rpc_images(n_images: int = 5, half_size_deg: float = 0.02, err_bias: float =
             err_bias=err_bias, err_rand=err_rand,
         )
         models.append(RPCModel(fit.coefficients, name=geometry.name))
-    return models
+    return tuple(models)
 
 
 def rpc_block(

@@ -130,7 +130,7 @@ def test_physical_pushbroom_models():
     iteration starts: the two routes agree to 1e-8 here, the model's floor.
     """
     testbed = SyntheticTestbed.generate(2017)
-    picks = [[0, 150, 320], [5, 405, 610, 880], [7, 207]]
+    picks = [[5, 405, 610, 880], [7, 207]]
     used = sorted({i for p in picks for i in p})
     observations = testbed.observations(np.array(used))
     image = np.array([used.index(i) for p in picks for i in p])

@@ -15,17 +15,18 @@ with eq (18).
 from __future__ import annotations
 
 import csv
-import multiprocessing
 import time
+import warnings
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig import datasets
+from gtsam_mig import datasets, distributed
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.hourglass import HourglassResult, sweep
 from gtsam_mig.mig import GeopositionResult, geoposition
@@ -173,6 +174,11 @@ def _subset_task(n: int, k: int, seed: int) -> list[SubsetRow]:
     return rows
 
 
+def _run_task(function: Callable, args: tuple) -> Any:
+    """One experiment task on a worker (the task functions are module-level, so they pickle)."""
+    return function(*args)
+
+
 def _self_projected_task(n: int, repetition: int, subsamples: int, seed: int) -> SelfProjectedRow:
     bed = _testbed()
     rng = np.random.default_rng([seed, n, repetition])
@@ -191,8 +197,20 @@ def _self_projected_task(n: int, repetition: int, subsamples: int, seed: int) ->
     return SelfProjectedRow(n, repetition, m, *np.diag(full.covariance_enu), *sp_mig, *sp_hg)
 
 
-def run(config: ExperimentConfig = ExperimentConfig(), progress: Progress | None = None) -> ExperimentResults:
-    """Run the subset and self-projected experiments, in `config.workers` processes."""
+def run(
+    config: ExperimentConfig = ExperimentConfig(),
+    progress: Progress | None = None,
+    *,
+    scheduler: str | None = None,
+    client: Any = None,
+) -> ExperimentResults:
+    """Run the subset and self-projected experiments.
+
+    With `config.workers` > 1 the tasks run on an embedded Dask ``LocalCluster`` of that many
+    processes (one process, with a warning, when dask is not installed); `scheduler` (an
+    address) or `client` run them on an existing cluster (:mod:`gtsam_mig.distributed`). Every
+    task is seeded, so the results do not depend on where it ran.
+    """
     started = time.perf_counter()
     tasks: list[tuple[Callable, tuple, str]] = [(_subset_task, (n, config.k, config.seed), f"n={n}") for n in config.sizes]
     tasks += [
@@ -200,20 +218,22 @@ def run(config: ExperimentConfig = ExperimentConfig(), progress: Progress | None
         for n in config.self_projected_sizes
         for r in range(config.repetitions)
     ]
-    outputs: list = []
-    if config.workers <= 1:
+    workers = config.workers
+    if client is None and scheduler is None and workers > 1 and not distributed.dask_available():
+        warnings.warn("dask.distributed is not installed (pip install gtsam-mig[dask]): running in one process",
+                      RuntimeWarning, stacklevel=2)
+        workers = 1
+    labels = [label for _, _, label in tasks]
+    if client is not None or scheduler is not None or workers > 1:
+        with nullcontext(client) if client is not None else distributed.dask_client(scheduler, workers) as cluster:
+            outputs = distributed.map_tasks(cluster, _run_task, [(function, args) for function, args, _ in tasks],
+                                            labels, progress)
+    else:
+        outputs = []
         for done, (function, args, label) in enumerate(tasks, 1):
             outputs.append(function(*args))
             if progress:
                 progress(done, len(tasks), label)
-    else:
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=config.workers, mp_context=context) as pool:
-            futures = {pool.submit(function, *args): label for function, args, label in tasks}
-            for done, future in enumerate(as_completed(futures), 1):
-                outputs.append(future.result())
-                if progress:
-                    progress(done, len(tasks), futures[future])
     subsets = sorted((row for out in outputs if isinstance(out, list) for row in out), key=lambda r: (r.n, r.subset))
     projected = sorted((out for out in outputs if isinstance(out, SelfProjectedRow)), key=lambda r: (r.n, r.repetition))
     bed = _testbed()

@@ -1,0 +1,92 @@
+"""``gtsam-mig locate-many``: tie points and RPC files in, one row per ground point out."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+
+from gtsam_mig import datasets
+from gtsam_mig.cli import main
+from gtsam_mig.io.batch_results import read_batch_npz
+from gtsam_mig.io.tiepoints import TiePoints, read_tiepoints, write_tiepoints
+from gtsam_mig.mig import geoposition
+from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel, rpc_observation
+from gtsam_mig.sensors.rpc_readers import read_rpc
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """The Pleiades triplet's RPC files (copied: ids are their stems) and a tie-point file."""
+    folder = tmp_path_factory.mktemp("locate_many")
+    paths = []
+    for name in datasets.PLEIADES_TRIPLET:
+        paths.append(folder / name.split("/")[-1])
+        shutil.copy(datasets.data_path(name), paths[-1])
+    rpcs = [read_rpc(p).model for p in paths]
+    c = rpcs[0].coefficients
+    rng = np.random.default_rng(11)
+    ground = np.column_stack([c.lon_offset + 0.2 * c.lon_scale * rng.uniform(-1, 1, 4),
+                              c.lat_offset + 0.2 * c.lat_scale * rng.uniform(-1, 1, 4),
+                              np.full(4, c.height_offset)])
+    views = {"p1": [0, 1, 2], "p2": [0, 2], "lonely": [1], "p3": [2, 1, 0]}
+    point_ids, image_ids, pixels = [], [], []
+    for k, (name, images) in enumerate(views.items()):
+        for j in images:
+            point_ids.append(name)
+            image_ids.append(paths[j].stem)
+            pixels.append(rpcs[j].ground_to_image(ground[k]) + rng.normal(0, 0.3, 2))
+    ties = write_tiepoints(folder / "ties.csv", TiePoints.from_rows(point_ids, image_ids, pixels))
+    return folder, paths, ties, rpcs
+
+
+def test_locate_many_writes_csv_and_npz(scene, capsys):
+    folder, paths, ties, rpcs = scene
+    out = folder / "results.csv"
+    argv = ["locate-many", str(ties), "--images", *map(str, paths), "--pixel-sigma", "0.3",
+            "--assumed-bias", "4", "--assumed-rand", "0.3", "--out"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumedAccuracyWarning)
+        assert main([*argv, str(out)]) == 0
+        assert main([*argv, str(folder / "results.npz")]) == 0
+    printed = capsys.readouterr()
+    assert "4 points from 9 measurements in 3 images" in printed.out and "TooFewImagesError" in printed.out
+    assert "geopositioning" in printed.err  # the progress bar
+    with out.open() as handle:
+        rows = {r["point_id"]: r for r in csv.DictReader(handle)}
+    assert rows["lonely"]["status"] == "TooFewImagesError" and "got 1" in rows["lonely"]["message"]
+    assert rows["lonely"]["ce90"] == ""
+    # point p2 (images 1 and 3) equals the per-point route
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumedAccuracyWarning)
+        models = [BiasedRPCModel(r, assumed_bias_m=4.0, assumed_rand_m=0.3) for r in rpcs]
+    table = read_tiepoints(ties)
+    k = table.point_ids.index("p2")
+    obs = [rpc_observation(models[[p.stem for p in paths].index(table.image_ids[j])], table.pixels[r], 0.3)
+           for r, j in enumerate(table.image_index) if table.point_index[r] == k]
+    single = geoposition(obs)
+    row = rows["p2"]
+    np.testing.assert_allclose([float(row["x"]), float(row["y"]), float(row["z"])], single.point, rtol=1e-12)
+    np.testing.assert_allclose(float(row["ce90"]), single.ce90, rtol=1e-9)
+    np.testing.assert_allclose(float(row["cov_uu"]), single.covariance_enu[2, 2], rtol=1e-9)
+    assert row["crs"] == "EPSG:4979" and row["converged"] == "true"
+    data = read_batch_npz(folder / "results.npz")
+    assert list(data["point_ids"]) == ["p1", "p2", "lonely", "p3"]
+    np.testing.assert_allclose(data["points"]["covariance_enu"][1], single.covariance_enu, rtol=0,
+                               atol=1e-9 * np.abs(single.covariance_enu).max())
+    assert data["observations"].shape == (9,)
+
+
+def test_locate_many_refuses_unknown_images_and_formats(scene, capsys):
+    folder, paths, ties, _ = scene
+    code = main(["locate-many", str(ties), "--images", str(paths[0]), "--out", str(folder / "r.csv"),
+                 "--error-model", "matching"])
+    assert code == 2 and "no sensor model for image(s)" in capsys.readouterr().err
+    code = main(["locate-many", str(ties), "--images", *map(str, paths), "--out", str(folder / "r.xlsx"),
+                 "--error-model", "matching"])
+    assert code == 2 and "unknown result format '.xlsx'" in capsys.readouterr().err
+    code = main(["locate-many", str(ties), "--images", *map(str, paths), "--out", str(folder / "r.csv")])
+    assert code == 2 and "ERR_BIAS" in capsys.readouterr().err  # unknown accuracy is not taken as zero
