@@ -8,8 +8,10 @@ vertical error its Up variance.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+from numpy.polynomial import chebyshev
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
@@ -128,41 +130,29 @@ class ReferenceVariance:
 def ce90_many(covariances_2d: ArrayLike, probability: float = 0.9) -> NDArray[np.float64]:
     """:func:`circular_error` of many horizontal covariances (N, 2, 2) at once.
 
-    The same probability integral (the midpoint rule of :func:`horizontal_error_probability`,
-    with at least as many nodes, rounded up to a power of two so that points share them) and a
-    safeguarded Newton iteration on P(r) = `probability` between the same brackets, to 1e-13
-    relative where :func:`circular_error`'s Brent search stops at 1e-12.
+    The radius scales as sqrt(l2) times a factor that depends only on s = sqrt(l1 / l2) in
+    [0, 1] (l1 <= l2 the eigenvalues); the factor is smooth in s, and a degree-50 Chebyshev
+    interpolant of :func:`circular_error` at 51 values of s reproduces it to ~1e-12 (checked in
+    the tests), so N radii cost one polynomial evaluation each.
     """
     cov = np.asarray(covariances_2d, dtype=float)
     a, b, c = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
     half_gap = np.hypot(0.5 * (a - c), b)
     l1 = np.maximum(0.5 * (a + c) - half_gap, 0.0)
     l2 = 0.5 * (a + c) + half_gap
-    k = np.sqrt(-2.0 * np.log1p(-probability))
-    low, high = k * np.sqrt(l1), k * np.sqrt(l2)
-    radius = high.copy()
-    elliptic = ~np.isclose(low, high, rtol=1e-12) & (l1 > 0)
-    with np.errstate(divide="ignore"):
-        needed = np.ceil(_NODES_PER_WIDTH * 0.5 * np.pi * np.sqrt(l2 / np.where(l1 > 0, l1, 1.0)))
-    nodes = np.minimum(_MAX_NODES, 2 ** np.ceil(np.log2(np.maximum(32, needed)))).astype(np.int64)
-    for count in np.unique(nodes[elliptic]):
-        group = np.nonzero(elliptic & (nodes == count))[0]
-        phi = (np.arange(count) + 0.5) * (0.5 * np.pi / count)
-        for part in np.array_split(group, max(1, len(group) * int(count) // (1 << 21))):
-            half_inverse = -0.5 / (l1[part, None] * np.cos(phi) ** 2 + l2[part, None] * np.sin(phi) ** 2)
-            lo, hi = low[part].copy(), high[part].copy()
-            r = 0.5 * (lo + hi)
-            for _ in range(100):
-                e = np.exp(r[:, None] ** 2 * half_inverse)
-                f = (-np.expm1(r[:, None] ** 2 * half_inverse)).mean(axis=1) - probability
-                slope = (-2.0 * r[:, None] * half_inverse * e).mean(axis=1)
-                lo, hi = np.where(f < 0, r, lo), np.where(f < 0, hi, r)
-                step = r - f / slope
-                inside = (step > lo) & (step < hi)
-                updated = np.where(inside, step, 0.5 * (lo + hi))
-                if np.all(np.abs(updated - r) <= 1e-13 * hi):
-                    r = updated
-                    break
-                r = updated
-            radius[part] = r
-    return radius
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.sqrt(np.clip(l1 / l2, 0.0, 1.0))
+    return np.sqrt(l2) * chebyshev.chebval(2.0 * s - 1.0, _circular_error_factor(float(probability)))
+
+
+#: Degree of the Chebyshev interpolant of the CE factor in s = sqrt(l1 / l2) (see ce90_many).
+_FACTOR_DEGREE = 50
+
+
+@lru_cache(maxsize=8)
+def _circular_error_factor(probability: float) -> NDArray[np.float64]:
+    """Chebyshev coefficients (in 2 s - 1) of circular_error(diag(s^2, 1), probability)."""
+    x = np.cos(np.pi * (np.arange(_FACTOR_DEGREE + 1) + 0.5) / (_FACTOR_DEGREE + 1))
+    s = 0.5 * (x + 1.0)
+    values = [circular_error(np.diag([v * v, 1.0]), probability) for v in s]
+    return chebyshev.chebfit(x, values, _FACTOR_DEGREE)

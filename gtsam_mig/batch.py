@@ -59,7 +59,7 @@ DEFAULT_CHUNK_SIZE = 20_000
 INITIAL_METHODS = ("", "hourglass", "ray intersection", "given")
 
 POINT_DTYPE = np.dtype([
-    ("status", "U32"),                 # "ok", or the MigError class that stopped this point
+    ("status", "U24"),                 # "ok", or the MigError class that stopped this point
     ("n_images", "i4"),
     ("point", "f8", (3,)),              # in the result's CRS
     ("point_geodetic", "f8", (3,)),     # latitude, longitude (deg), ellipsoidal height (m)
@@ -469,7 +469,7 @@ class _Failures:
     """Per-point errors of one chunk: the first error of a point is the one reported."""
 
     def __init__(self, n: int):
-        self.status = np.full(n, "ok", dtype="U32")
+        self.status = np.full(n, "ok", dtype="U24")
         self.messages: dict[int, str] = {}
 
     def add(self, points: ArrayLike, error: MigError | type[MigError], message: str | None = None) -> None:
@@ -527,6 +527,7 @@ class _ChunkSolver:
                 match = len(self.frames_used) - 1
             self.frame_of_sensor.append(match)
         self.parameter_covariances = [np.asarray(s.parameter_covariance, dtype=float) for s in sensors]
+        self.rows_by_sensor = [np.nonzero(chunk.image_index == j)[0] for j in range(len(sensors))]
         m = len(self.row_point)
         # The current linearisation of every row (module docstring of observations.py).
         self.residual = np.zeros((m, 2))          # g(X) - x
@@ -578,46 +579,55 @@ class _ChunkSolver:
         if grounds is None:
             alive = self.failures.alive[points]
             return self.evaluate(frames, enu[alive], points[alive]) if alive.any() else points[:0]
-        c = self.chunk
         position = np.full(self.n, -1)
         position[points] = np.arange(len(points))
-        rows, _ = self.rows_of(points)
-        covariance = c.measurement_covariances[rows].copy()
-        image_of_row = c.image_index[rows]
-        for j in np.unique(image_of_row):
-            local = np.nonzero(image_of_row == j)[0]
+        for j, sensor_rows in enumerate(self.rows_by_sensor):
+            which = position[self.row_point[sensor_rows]]
+            taken = which >= 0
+            if not taken.any():
+                continue
+            rows, which = sensor_rows[taken], which[taken]
             ground, jacobian = grounds[self.frame_of_sensor[j]]
-            sensor, which = self.sensors[j], position[self.row_point[rows[local]]]
 
-            def project(sub: NDArray[np.intp], sensor=sensor, ground=ground, which=which):
+            def project(sub: NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which):
                 return sensor.project(ground[which[sub]])
 
-            for sub, projection in _guarded(project, np.arange(len(local)), self.failures, self.row_point[rows[local]]):
-                target = rows[local[sub]]
-                self.residual[target] = projection.image - c.measurements[target]
-                self.partials[target] = projection.ground_partials @ jacobian[which[sub]]
+            for sub, projection in _guarded(project, np.arange(len(rows)), self.failures, self.row_point[rows]):
+                covariance = self.chunk.measurement_covariances[rows[sub]]
                 a = projection.sensor_partials
-                if a.shape[2]:
-                    covariance[local[sub]] += a @ self.parameter_covariances[j] @ np.swapaxes(a, 1, 2)
-        # W_i = L^-T L^-1 with L L' = W_i^-1, as observations.cholesky_2x2 / inverse_lower_2x2.
+                if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
+                    ac = (a.reshape(-1, a.shape[2]) @ self.parameter_covariances[j]).reshape(a.shape)
+                    covariance = covariance + ac @ np.swapaxes(a, 1, 2)
+                self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
+                            projection.ground_partials @ jacobian[which[sub]], covariance)
+        return self.alive(points)
+
+    def _store(self, rows: NDArray[np.intp], residual: NDArray[np.float64], partials: NDArray[np.float64],
+               covariance: NDArray[np.float64]) -> None:
+        """Keep a linearisation of `rows` and its whitened form: W_i = L^-T L^-1 with L L' = W_i^-1
+        (observations.cholesky_2x2), applied elementwise."""
         s11, s21, s22 = covariance[:, 0, 0], covariance[:, 1, 0], covariance[:, 1, 1]
         with np.errstate(divide="ignore", invalid="ignore"):
             a = np.sqrt(s11)
             b = s21 / a
             c2 = s22 - b * b
         definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
-        for k in np.nonzero(~definite & self.failures.alive[self.row_point[rows]])[0]:
-            self.failures.add([self.row_point[rows[k]]], CovarianceError,
-                              f"image {int(image_of_row[k])}: the combined image covariance C_m + A C_p A' = "
-                              f"{covariance[k].tolist()} is not positive definite")
-        a, c = np.where(definite, a, 1.0), np.sqrt(np.where(definite, c2, 1.0))
-        whitener = np.zeros((len(rows), 2, 2))
-        whitener[:, 0, 0], whitener[:, 1, 1], whitener[:, 1, 0] = 1.0 / a, 1.0 / c, -b / (a * c)
-        whitener[~definite] = 0.0
+        if not definite.all():
+            for k in np.nonzero(~definite & self.failures.alive[self.row_point[rows]])[0]:
+                self.failures.add([self.row_point[rows[k]]], CovarianceError,
+                                  f"image {int(self.chunk.image_index[rows[k]])}: the combined image covariance "
+                                  f"C_m + A C_p A' = {covariance[k].tolist()} is not positive definite")
+            a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
+        inv_a, inv_c = 1.0 / a, 1.0 / np.sqrt(c2)
+        first = residual[:, 0] * inv_a
+        first_row = partials[:, 0, :] * inv_a[:, None]
+        self.residual[rows] = residual
+        self.partials[rows] = partials
         self.covariance[rows] = covariance
-        self.whitened_residual[rows] = np.einsum("mij,mj->mi", whitener, self.residual[rows])
-        self.whitened_partials[rows] = whitener @ self.partials[rows]
-        return self.alive(points)
+        self.whitened_residual[rows, 0] = first
+        self.whitened_residual[rows, 1] = (residual[:, 1] - b * first) * inv_c
+        self.whitened_partials[rows, 0] = first_row
+        self.whitened_partials[rows, 1] = (partials[:, 1, :] - b[:, None] * first_row) * inv_c[:, None]
 
     def _grounds(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp]):
         """Per distinct sensor CRS: the points in it and d(crs)/d(ENU); None (with the failures
@@ -630,6 +640,11 @@ class _ChunkSolver:
 
             _guarded(convert, np.arange(len(points)), self.failures, points)
             return None
+
+    def chi_square(self, points: NDArray[np.intp]) -> NDArray[np.float64]:
+        """sum_i r_i' W_i r_i of each point (twice GTSAM's graph error)."""
+        rows, starts = self.rows_of(points)
+        return np.add.reduceat(np.sum(self.whitened_residual[rows] ** 2, axis=1), starts[:-1])
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
@@ -695,7 +710,7 @@ class _ChunkSolver:
         points = np.nonzero(self.failures.alive)[0]
         points = self.evaluate(frames, x[points], points)
         error = np.zeros(self.n)
-        error[points] = 0.5 * self.normal_equations(points)[2]
+        error[points] = 0.5 * self.chi_square(points)
         while len(points):
             points = points[iterations[points] < s.max_iterations]
             if not len(points):
@@ -731,7 +746,7 @@ class _ChunkSolver:
                 trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
                 if not len(trial):
                     break
-                candidate_error = 0.5 * self.normal_equations(trial)[2]
+                candidate_error = 0.5 * self.chi_square(trial)
                 accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
                 x[trial[accept]] = candidate[accept]
                 error[trial[accept]] = candidate_error[accept]

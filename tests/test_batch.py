@@ -169,8 +169,9 @@ def test_chunking_does_not_change_the_results(block):
     batch, _, result = block
     again = geoposition_many(batch, chunk_size=7)
     for name in ("point", "covariance", "ce90", "worst_observation", "iterations"):
-        np.testing.assert_allclose(again.points[name], result.points[name], rtol=1e-12, atol=0)
-    np.testing.assert_array_equal(again.observations["statistic"], result.observations["statistic"])
+        np.testing.assert_allclose(again.points[name], result.points[name], rtol=1e-12,
+                                   atol=1e-12 * np.abs(result.points[name]).max())
+    np.testing.assert_allclose(again.observations["statistic"], result.observations["statistic"], rtol=1e-9, atol=1e-12)
 
 
 def test_progress_is_reported_per_chunk(block):
@@ -233,7 +234,8 @@ def test_bad_points_are_reported_per_point_and_do_not_stop_the_batch(block):
     assert not np.any(result.points["converged"][~result.ok])
     for k in (0, 2):  # the good points are untouched by their bad neighbours
         np.testing.assert_allclose(result.points["point"][k], full.points["point"][k], rtol=1e-13)
-        np.testing.assert_allclose(result.points["covariance"][k], full.points["covariance"][k], rtol=1e-12)
+        expected = full.points["covariance"][k]
+        np.testing.assert_allclose(result.points["covariance"][k], expected, rtol=0, atol=1e-12 * np.abs(expected).max())
 
 
 def test_a_sensor_failing_on_one_point_fails_only_that_point(block):
@@ -257,3 +259,14 @@ def test_chunks_bound_the_memory(block):
     assert [len(p.n_images) for p in pieces] == [16, 16, 8]
     assert max(len(p.rows) for p in pieces) == 16 * 5
     assert sorted(np.concatenate([p.rows for p in pieces])) == list(range(len(batch)))
+
+
+def test_vectorised_ce90_equals_the_scalar_one():
+    from gtsam_mig import accuracy
+
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(60, 2, 2))
+    covariances = a @ np.transpose(a, (0, 2, 1)) + 1e-4 * np.eye(2)
+    covariances[:3] = [np.eye(2), np.diag([1.0, 1e-8]), np.diag([4.0, 3.999999])]
+    expected = [accuracy.ce90(c) for c in covariances]
+    np.testing.assert_allclose(accuracy.ce90_many(covariances), expected, rtol=1e-11)

@@ -267,7 +267,9 @@ class RPCModel(SensorModel):
             active, residual, b = active[moving], residual[moving], projection.ground_partials[moving, :, :2]
             if not len(active):
                 return ground
-            ground[active, :2] += np.linalg.solve(b, residual[:, :, None])[:, :, 0]
+            det = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]  # 2x2 solve by Cramer's rule
+            ground[active, 0] += (b[:, 1, 1] * residual[:, 0] - b[:, 0, 1] * residual[:, 1]) / det
+            ground[active, 1] += (b[:, 0, 0] * residual[:, 1] - b[:, 1, 0] * residual[:, 0]) / det
         raise ConvergenceError(
             f"RPC image-to-ground did not converge for image point {targets[active[0]].tolist()} at h = {height}"
         )

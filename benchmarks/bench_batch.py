@@ -1,0 +1,123 @@
+"""Batch geopositioning: N ground points x 5 RPC images, against its own sensor evaluations.
+
+The block is simulated (:func:`gtsam_mig.synthetic.rpc_block`: RPC00B fits of five
+WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0.3 m plus
+0.3 px matching noise). One run measures
+
+  batch        geoposition_many(): start, iteration, covariances, CE90/LE90, snooping statistics
+  sensors      the time spent inside the sensor models during that run (ground-to-image with
+               partials, image-to-ground for the start), measured by wrapping each model
+  per point    geoposition() (GTSAM) on the first --baseline points, extrapolated to N
+  dask         (--dask) the batch on an embedded LocalCluster of 1 and of 2 worker processes
+
+and prints the ratios batch / sensors and per point / batch, and the peak memory. Run:
+
+    python benchmarks/bench_batch.py [--points 1000000] [--chunk-size 20000] [--dask]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+import warnings
+
+import numpy as np
+
+from gtsam_mig.batch import BatchObservations, geoposition_many
+from gtsam_mig.mig import geoposition
+from gtsam_mig.observations import ImageObservation
+from gtsam_mig.progress import ProgressBar
+from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.synthetic import rpc_block
+
+
+class TimedSensor(SensorModel):
+    """A sensor model that adds the wall time of its evaluations to a shared clock."""
+
+    def __init__(self, model: SensorModel, clock: list[float]):
+        self.model, self.clock, self.crs = model, clock, model.crs
+
+    n_parameters = property(lambda self: self.model.n_parameters)
+    parameter_covariance = property(lambda self: self.model.parameter_covariance)
+    reference_height = property(lambda self: self.model.reference_height)
+
+    def _timed(self, function, *args):
+        start = time.perf_counter()
+        try:
+            return function(*args)
+        finally:
+            self.clock[0] += time.perf_counter() - start
+
+    def project(self, ground, parameters=None):
+        return self._timed(self.model.project, ground, parameters)
+
+    def image_to_ground(self, image, height, parameters=None):
+        return self._timed(self.model.image_to_ground, image, height, parameters)
+
+    def image_to_ground_many(self, images, height):
+        return self._timed(self.model.image_to_ground_many, images, height)
+
+
+def per_point_seconds(batch: BatchObservations, count: int) -> float:
+    """Mean wall time of geoposition() over the first `count` points of the block."""
+    rows = np.argsort(batch.point_index, kind="stable")
+    started = time.perf_counter()
+    for k in range(count):
+        mine = rows[batch.point_index[rows] == k]
+        geoposition([ImageObservation(batch.sensors[batch.image_index[r]], batch.measurements[r],
+                                      batch.measurement_covariances[r]) for r in mine])
+    return (time.perf_counter() - started) / count
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--points", type=int, default=1_000_000)
+    parser.add_argument("--images", type=int, default=5)
+    parser.add_argument("--chunk-size", type=int, default=20_000)
+    parser.add_argument("--baseline", type=int, default=200, help="points run through geoposition() (default 200)")
+    parser.add_argument("--dask", action="store_true", help="also run on 1 and 2 Dask worker processes")
+    parser.add_argument("--dask-points", type=int, default=200_000)
+    args = parser.parse_args()
+    warnings.simplefilter("ignore")
+
+    started = time.perf_counter()
+    batch, _ = rpc_block(args.points, args.images, seed=1)
+    print(f"block: {args.points} points x {args.images} images ({len(batch)} measurements), "
+          f"simulated in {time.perf_counter() - started:.1f} s")
+    clock = [0.0]
+    timed = BatchObservations([TimedSensor(s, clock) for s in batch.sensors], batch.point_index, batch.image_index,
+                              batch.measurements, batch.measurement_covariances)
+    started = time.perf_counter()
+    result = geoposition_many(timed, chunk_size=args.chunk_size, progress=ProgressBar())
+    total = time.perf_counter() - started
+    per_point = per_point_seconds(batch, args.baseline)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    summary = result.summary()
+    print(f"\n{'':<34}{'seconds':>10}{'ratio':>10}")
+    print(f"{'batch (geoposition_many)':<34}{total:>10.2f}{1.0:>10.2f}")
+    print(f"{'  of which in the sensor models':<34}{clock[0]:>10.2f}{clock[0] / total:>10.2f}")
+    print(f"{'batch / sensor evaluations':<34}{'':>10}{total / clock[0]:>10.2f}")
+    print(f"{'per point, geoposition() x N':<34}{per_point * args.points:>10.1f}{per_point * args.points / total:>10.1f}")
+    print(f"points/s: batch {args.points / total:,.0f}, per point {1 / per_point:,.0f}; peak RSS {peak:.2f} GB; "
+          f"status {summary['status']}, converged {summary['converged']}, median CE90 {summary['median_ce90']:.3f} m")
+
+    if args.dask:
+        from gtsam_mig.distributed import dask_client
+
+        part, _ = rpc_block(args.dask_points, args.images, seed=2)
+        reference = geoposition_many(part, chunk_size=args.chunk_size)
+        print(f"\nDask, {args.dask_points} points (cluster start-up excluded):")
+        print(f"{'workers':>8}{'seconds':>10}{'points/s':>12}{'identical':>11}")
+        for workers in (1, 2):
+            with dask_client(workers=workers) as client:
+                geoposition_many(rpc_block(2 * workers, args.images)[0], client=client)  # warm the workers up
+                started = time.perf_counter()
+                out = geoposition_many(part, chunk_size=args.chunk_size, client=client)
+                seconds = time.perf_counter() - started
+            same = all(np.array_equal(out.points[n], reference.points[n]) for n in out.points.dtype.names)
+            print(f"{workers:>8}{seconds:>10.2f}{args.dask_points / seconds:>12,.0f}{str(same):>11}")
+
+
+if __name__ == "__main__":
+    main()
