@@ -84,6 +84,7 @@ POINT_DTYPE = np.dtype([
     ("worst_statistic", "f8"),
     ("worst_p_value", "f8"),
     ("identifiable", "?"),             # redundancy 2n - 3 > 2: a single blunder can be located
+    ("n_rejected", "i4"),              # images removed by data snooping (max_rejections > 0)
 ])
 
 OBSERVATION_DTYPE = np.dtype([
@@ -95,6 +96,7 @@ OBSERVATION_DTYPE = np.dtype([
     ("statistic_dof", "i4"),
     ("p_value", "f8"),
     ("redundancy", "f8"),
+    ("rejected", "?"),                         # removed by data snooping; statistics from the fit that removed it
 ])
 
 
@@ -359,6 +361,7 @@ def geoposition_many(
     step_tolerance: float = 1e-6,
     max_condition: float = MAX_CONDITION,
     alpha: float = snooping.DEFAULT_ALPHA,
+    max_rejections: int = 0,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     progress: Progress | None = None,
     workers: int = 1,
@@ -381,6 +384,11 @@ def geoposition_many(
         As :func:`gtsam_mig.mig.geoposition`.
     alpha : float
         Significance level of the per-image data-snooping tests.
+    max_rejections : int
+        Data snooping with removal (as :func:`gtsam_mig.snooping.snoop`, for all points at
+        once): up to this many rounds in which every point whose worst image fails its test
+        at `alpha`, and is identifiable (2n - 3 > 2), loses that image and is solved again.
+        0 (default): test only, every image stays in.
     chunk_size : int
         Points solved together; memory grows linearly with it (about 10 kB per image of a
         point), never with N.
@@ -422,17 +430,24 @@ def geoposition_many(
         start = np.asarray(initial, dtype=float)
         if start.shape != (observations.n_points, 3):
             raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
+    result = _solve(observations, settings, chunk_size, start, progress, int(workers), scheduler, client)
+    return _snoop_many(observations, result, settings, int(max_rejections), chunk_size, start)
+
+
+def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size: int, start: NDArray[np.float64] | None,
+           progress: Progress | None, workers: int, scheduler: str | None, client: Any) -> BatchResult:
+    """All chunks, in this process or on a Dask cluster, assembled."""
     pieces = chunks(observations, chunk_size, start)
     from gtsam_mig import distributed
 
-    if client is None and scheduler is None and int(workers) > 1 and not distributed.dask_available():
+    if client is None and scheduler is None and workers > 1 and not distributed.dask_available():
         warnings.warn("dask.distributed is not installed (pip install gtsam-mig[dask]): running in one process",
-                      RuntimeWarning, stacklevel=2)
+                      RuntimeWarning, stacklevel=3)
         workers = 1
     if client is not None:
         solved = distributed.map_chunks(client, observations.sensors, pieces, settings, progress)
-    elif scheduler is not None or int(workers) > 1:
-        with distributed.dask_client(scheduler, int(workers)) as own:
+    elif scheduler is not None or workers > 1:
+        with distributed.dask_client(scheduler, workers) as own:
             solved = distributed.map_chunks(own, observations.sensors, pieces, settings, progress)
     else:
         solved = []
@@ -441,6 +456,39 @@ def geoposition_many(
             if progress is not None:
                 progress(piece.first + len(piece.n_images), observations.n_points, "geopositioning")
     return assemble(observations, settings, pieces, solved)
+
+
+def _snoop_many(observations: BatchObservations, result: BatchResult, settings: BatchSettings, rounds: int,
+                chunk_size: int, start: NDArray[np.float64] | None) -> BatchResult:
+    """Iterative removal of the worst failing image of every identifiable point (``max_rejections``)."""
+    points, rows = result.points, result.observations
+    inlier = np.ones(len(observations), dtype=bool)
+    for _ in range(rounds):
+        failing = (points["status"] == "ok") & points["identifiable"] & (points["worst_p_value"] < settings.alpha)
+        if not failing.any():
+            break
+        chosen = np.nonzero(failing)[0]
+        worst = points["worst_observation"][chosen]
+        inlier[worst] = False
+        rows["rejected"][worst] = True
+        kept = np.nonzero(inlier & failing[observations.point_index])[0]
+        renumber = np.full(observations.n_points, -1)
+        renumber[chosen] = np.arange(len(chosen))
+        again = _solve(BatchObservations(
+            observations.sensors, renumber[observations.point_index[kept]], observations.image_index[kept],
+            observations.measurements[kept], observations.measurement_covariances[kept], n_points=len(chosen),
+        ), settings, chunk_size, None if start is None else start[chosen], None, 1, None, None)
+        solved = again.points
+        has_worst = solved["worst_observation"] >= 0
+        solved["worst_observation"][has_worst] = kept[solved["worst_observation"][has_worst]]
+        solved["n_rejected"] = points["n_rejected"][chosen] + 1
+        points[chosen] = solved
+        refit = again.observations
+        refit["point"], refit["image"] = observations.point_index[kept], observations.image_index[kept]
+        rows[kept] = refit
+        for k, message in again.errors.items():
+            result.errors[int(chosen[k])] = message
+    return result
 
 
 def assemble(

@@ -270,3 +270,25 @@ def test_vectorised_ce90_equals_the_scalar_one():
     covariances[:3] = [np.eye(2), np.diag([1.0, 1e-8]), np.diag([4.0, 3.999999])]
     expected = [accuracy.ce90(c) for c in covariances]
     np.testing.assert_allclose(accuracy.ce90_many(covariances), expected, rtol=1e-11)
+
+
+def test_rejection_removes_the_planted_blunder_and_refits(block):
+    batch, _, clean = block
+    k = 11
+    bad_row = int(np.nonzero(batch.point_index == k)[0][1])
+    shifted = batch.measurements.copy()
+    shifted[bad_row] += [-20.0, 25.0]
+    blundered = BatchObservations(batch.sensors, batch.point_index, batch.image_index, shifted,
+                                  batch.measurement_covariances)
+    result = geoposition_many(blundered, max_rejections=2, chunk_size=16)
+    assert result.observations["rejected"][bad_row]
+    row = result.points[k]
+    assert row["n_rejected"] == 1 and row["n_images"] == 4 and not result.suspect[k]
+    kept = [o for o, r in zip(observations_of(blundered, k), np.nonzero(batch.point_index == k)[0]) if r != bad_row]
+    single = geoposition(kept)
+    np.testing.assert_allclose(row["covariance_enu"], single.covariance_enu, rtol=0,
+                               atol=1e-9 * np.abs(single.covariance_enu).max())
+    assert np.linalg.norm(LocalFrame.at(single.point, single.crs).from_crs(row["point"], result.crs)) < 1e-7
+    untouched = (result.points["n_rejected"] == 0)
+    np.testing.assert_array_equal(result.points["point"][untouched], clean.points["point"][untouched])
+    assert np.sum(result.observations["rejected"]) == np.sum(result.points["n_rejected"])
