@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,6 +44,9 @@ from gtsam_mig.sensors.pushbroom import (
     PushbroomModel,
     rotate_z,
 )
+
+if TYPE_CHECKING:
+    from gtsam_mig.batch import BatchObservations
 
 #: Ground truth of the paper's testbed: latitude, longitude (deg), ellipsoidal height (m).
 TRUTH_LATLONH = (36.0, -117.5, 1700.0)
