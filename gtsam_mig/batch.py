@@ -390,8 +390,8 @@ def geoposition_many(
         at `alpha`, and is identifiable (2n - 3 > 2), loses that image and is solved again.
         0 (default): test only, every image stays in.
     chunk_size : int
-        Points solved together; memory grows linearly with it (about 10 kB per image of a
-        point), never with N.
+        Points solved together: the working memory grows with it, not with N (only the input
+        and the returned arrays, ~1.3 kB per point of 5 images, grow with N).
     progress : Progress, optional
         Called after each chunk with (points done, N, label).
     workers : int
