@@ -519,17 +519,16 @@ class _Failures:
     def __init__(self, n: int):
         self.status = np.full(n, "ok", dtype="U24")
         self.messages: dict[int, str] = {}
+        #: Points not failed (yet).
+        self.alive = np.ones(n, dtype=bool)
 
     def add(self, points: ArrayLike, error: MigError | type[MigError], message: str | None = None) -> None:
         kind = error if isinstance(error, type) else type(error)
         for k in np.unique(np.asarray(points, dtype=np.intp)):
-            if self.status[k] == "ok":
+            if self.alive[k]:
+                self.alive[k] = False
                 self.status[k] = kind.__name__
                 self.messages[int(k)] = message if message is not None else str(error)
-
-    @property
-    def alive(self) -> NDArray[np.bool_]:
-        return self.status == "ok"
 
 
 def _guarded(evaluate: Callable[[NDArray[np.intp]], Any], rows: NDArray[np.intp], failures: _Failures,
@@ -610,8 +609,10 @@ class _ChunkSolver:
         safe = np.where(finite_cov[:, None, None], cov, 0.0)
         c11, c22, c12, c21 = safe[:, 0, 0], safe[:, 1, 1], safe[:, 0, 1], safe[:, 1, 0]
         scale = np.maximum(np.max(np.abs(safe), axis=(1, 2)), np.finfo(float).tiny)
+        # (a zero C_m, as in the reference testbed, is valid and not flagged)
         suspicious = finite_cov & (
-            (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0) | (c11 * c22 - c12 * c21 <= 1e-9 * c11 * c22)
+            (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
+            | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
         )
         for row in np.nonzero(suspicious)[0]:
             try:
