@@ -90,3 +90,17 @@ def test_locate_many_refuses_unknown_images_and_formats(scene, capsys):
     assert code == 2 and "unknown result format '.xlsx'" in capsys.readouterr().err
     code = main(["locate-many", str(ties), "--images", *map(str, paths), "--out", str(folder / "r.csv")])
     assert code == 2 and "ERR_BIAS" in capsys.readouterr().err  # unknown accuracy is not taken as zero
+
+
+def test_parquet_where_pyarrow_is_installed(scene, capsys):
+    folder, paths, ties, _ = scene
+    out = folder / "r.parquet"
+    code = main(["locate-many", str(ties), "--images", *map(str, paths), "--out", str(out), "--error-model", "matching"])
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        assert code == 2 and "pip install pyarrow" in capsys.readouterr().err
+        return
+    assert code == 0
+    table = pq.read_table(out).to_pydict()
+    assert table["point_id"] == ["p1", "p2", "lonely", "p3"] and table["status"][2] == "TooFewImagesError"
