@@ -645,7 +645,7 @@ class _ChunkSolver:
                 covariance = self.chunk.measurement_covariances[rows[sub]]
                 a = projection.sensor_partials
                 if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
-                    ac = (a.reshape(-1, a.shape[2]) @ self.parameter_covariances[j]).reshape(a.shape)
+                    ac = np.einsum("mik,kl->mil", a, self.parameter_covariances[j])  # not BLAS: see rpc.py
                     covariance = covariance + ac @ np.swapaxes(a, 1, 2)
                 self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
                             projection.ground_partials @ jacobian[which[sub]], covariance)

@@ -341,6 +341,33 @@ def _horner(x: NDArray[np.float64], coefficients: NDArray[np.float64]) -> NDArra
     return value
 
 
+def _cubic_roots(a: NDArray[np.float64], b: NDArray[np.float64], c: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Roots of x^3 + a x^2 + b x + c (N each) in closed form: real parts and imaginary parts (N, 3).
+
+    What ``numpy.polynomial.polynomial.polyroots`` gets from the companion matrix's eigenvalues,
+    without a LAPACK call per cubic: the trigonometric solution when all three roots are real,
+    Cardano's otherwise (one real root and a conjugate pair). The callers polish the real roots
+    by Newton steps, so the closed forms' rounding near multiple roots does not survive.
+    """
+    shift = a / 3.0
+    p = b - a * shift
+    q = c - b * shift + 2.0 * shift**3
+    discriminant = (q / 2.0) ** 2 + (p / 3.0) ** 3
+    three = discriminant <= 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        radius = 2.0 * np.sqrt(np.where(three, -p / 3.0, 0.0))
+        cosine = np.where(three & (radius > 0), 4.0 * q / np.where(radius > 0, radius, 1.0) ** 3, 0.0)
+        angle = np.arccos(np.clip(-cosine, -1.0, 1.0)) / 3.0
+    trig = radius[:, None] * np.cos(angle[:, None] - 2.0 * np.pi * np.arange(3) / 3.0)
+    root = np.sqrt(np.where(three, 0.0, discriminant))
+    u, v = np.cbrt(-q / 2.0 + root), np.cbrt(-q / 2.0 - root)
+    single = np.column_stack([u + v, -(u + v) / 2.0, -(u + v) / 2.0])
+    pair = np.sqrt(3.0) / 2.0 * np.abs(u - v)
+    real_parts = np.where(three[:, None], trig, single) - shift[:, None]
+    imaginary = np.where(three[:, None], 0.0, np.column_stack([np.zeros_like(pair), pair, -pair]))
+    return real_parts, imaginary
+
+
 def _stationary_points_many(coefficients: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """:func:`_stationary_points` of N quartics (N, 5): roots (N, 3), NaN-padded, sorted.
 
@@ -352,12 +379,9 @@ def _stationary_points_many(coefficients: NDArray[np.float64]) -> tuple[NDArray[
     scale = np.max(np.abs(derivative), axis=1)
     usable = np.abs(derivative[:, -1]) > 1e-12 * scale
     safe = np.where(usable[:, None], derivative, [0.0, 0.0, 0.0, 1.0])
-    companion = np.zeros((len(safe), 3, 3))
-    companion[:, 1, 0] = companion[:, 2, 1] = 1.0
-    companion[:, :, -1] -= safe[:, :-1] / safe[:, -1:]
-    roots = np.sort(np.linalg.eigvals(companion), axis=1)
-    real = np.abs(roots.imag) <= REAL_ROOT_TOL * (1 + np.abs(roots.real))
-    points = np.sort(np.where(real, roots.real, np.nan), axis=1)  # NaN last
+    real_parts, imaginary = _cubic_roots(safe[:, 2] / safe[:, 3], safe[:, 1] / safe[:, 3], safe[:, 0] / safe[:, 3])
+    real = np.abs(imaginary) <= REAL_ROOT_TOL * (1 + np.abs(real_parts))
+    points = np.sort(np.where(real, real_parts, np.nan), axis=1)  # NaN last
     gaps = np.diff(points, axis=1)
     merge = np.any(gaps <= REAL_ROOT_TOL * (1 + np.abs(points[:, 1:])), axis=1)  # NaN compares False
     alive = ~np.isnan(points)

@@ -192,7 +192,9 @@ class RPCModel(SensorModel):
         c = self.coefficients
         rows, gradient_rows = self._polynomials
         terms = _terms(*normal)
-        values = rows @ terms
+        # einsum, not matmul: OpenBLAS threads a (4 x 20) @ (20 x m) product, and on a busy
+        # machine its thread start-up costs ~10x the product itself.
+        values = np.einsum("kj,jm->km", rows, terms)
         small = np.abs(values[[1, 3]]) < MIN_DENOMINATOR
         if np.any(small):
             raise DegenerateGeometryError(
@@ -203,7 +205,7 @@ class RPCModel(SensorModel):
         image = np.column_stack([x, y])
         if not with_partials:
             return image, None
-        gradients = (gradient_rows @ terms[:10]).reshape(3, 4, -1)  # axis, polynomial, point
+        gradients = np.einsum("kj,jm->km", gradient_rows, terms[:10]).reshape(3, 4, -1)  # axis, polynomial, point
         numerators, denominators = values[[0, 2]], values[[1, 3]]
         image_scales = np.array([c.samp_scale, c.line_scale])[:, None]
         ground_scales = np.array([c.lon_scale, c.lat_scale, c.height_scale])[:, None, None]
