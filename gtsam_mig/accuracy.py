@@ -8,9 +8,11 @@ vertical error its Up variance.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.polynomial import chebyshev
+from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
 from gtsam_mig.errors import InputError
@@ -123,3 +125,34 @@ class ReferenceVariance:
             dof=dof,
             p_value=float(special.gammaincc(0.5 * dof, 0.5 * chi_square)),
         )
+
+
+def ce90_many(covariances_2d: ArrayLike, probability: float = 0.9) -> NDArray[np.float64]:
+    """:func:`circular_error` of many horizontal covariances (N, 2, 2) at once.
+
+    The radius scales as sqrt(l2) times a factor that depends only on s = sqrt(l1 / l2) in
+    [0, 1] (l1 <= l2 the eigenvalues); the factor is smooth in s, and a degree-50 Chebyshev
+    interpolant of :func:`circular_error` at 51 values of s reproduces it to ~1e-12 (checked in
+    the tests), so N radii cost one polynomial evaluation each.
+    """
+    cov = np.asarray(covariances_2d, dtype=float)
+    a, b, c = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
+    half_gap = np.hypot(0.5 * (a - c), b)
+    l1 = np.maximum(0.5 * (a + c) - half_gap, 0.0)
+    l2 = 0.5 * (a + c) + half_gap
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.sqrt(np.clip(l1 / l2, 0.0, 1.0))
+    return np.sqrt(l2) * chebyshev.chebval(2.0 * s - 1.0, _circular_error_factor(float(probability)))
+
+
+#: Degree of the Chebyshev interpolant of the CE factor in s = sqrt(l1 / l2) (see ce90_many).
+_FACTOR_DEGREE = 50
+
+
+@lru_cache(maxsize=8)
+def _circular_error_factor(probability: float) -> NDArray[np.float64]:
+    """Chebyshev coefficients (in 2 s - 1) of circular_error(diag(s^2, 1), probability)."""
+    x = np.cos(np.pi * (np.arange(_FACTOR_DEGREE + 1) + 0.5) / (_FACTOR_DEGREE + 1))
+    s = 0.5 * (x + 1.0)
+    values = [circular_error(np.diag([v * v, 1.0]), probability) for v in s]
+    return chebyshev.chebfit(x, values, _FACTOR_DEGREE)

@@ -9,7 +9,10 @@
 ``gtsam-mig locate --robust [--loss cauchy] [--threshold K] [--alpha A] FILE``
     Robust MIG with data snooping (:mod:`gtsam_mig.robust`): the rejected images with their
     statistics, the global test before and after, and the inliers' MIG.
-``gtsam-mig experiment [--quick] [--out DIR] [--workers N]``
+``gtsam-mig locate-many TIE_FILE --images RPC... --out results.csv``
+    Batch MIG of every tie point (:mod:`gtsam_mig.batch`); image ids are the RPC files' names
+    without their last extension; CSV, ``.npz`` or Parquet by the suffix of ``--out``.
+``gtsam-mig experiment [--quick] [--out DIR] [--workers N] [--scheduler ADDRESS] [--rotate]``
     The paper's subset and self-projected covariance experiments (Figures 1-6) with CSVs and a
     markdown summary (:mod:`gtsam_mig.experiments.settergren2017`).
 ``gtsam-mig synthetic [--seed N] [--save FILE] [--json]``
@@ -352,12 +355,14 @@ def _parser() -> argparse.ArgumentParser:
         "--workers", type=_positive_int, default=None, help="processes (default: 1 with --quick, where starting a worker "
         "costs more than the run, else 2)"
     )
+    experiment.add_argument("--scheduler", help="run on the Dask cluster at this address instead of local processes")
     experiment.add_argument("--seed", type=int, default=2017, help="random subsets' seed (default 2017)")
     experiment.add_argument("--no-figures", action="store_true", help="skip the PNG figures (no matplotlib needed)")
     experiment.add_argument(
         "--rotate", action="store_true", help="Hourglass on planes perpendicular to the mean ray instead of the "
         "paper's horizontal planes"
     )
+    _locate_many_parser(commands)
     synthetic = commands.add_parser(
         "synthetic", help="MIG on the synthetic 1000-image pushbroom testbed",
         description="The paper's synthetic testbed rebuilt on physical pushbroom models (ten WorldView-1-like "
@@ -485,6 +490,74 @@ def run_locate_robust(args: argparse.Namespace) -> None:
     print(json.dumps(robust.to_dict(), indent=2) if args.json else format_robust(robust))
 
 
+def _locate_many_parser(commands: argparse._SubParsersAction) -> None:
+    many = commands.add_parser(
+        "locate-many", help="batch MIG of every point of a tie-point file",
+        description="Geoposition every point of a tie-point CSV seen in RPC images, all points solved together "
+        "(gtsam_mig.batch): one row per point with its position, covariance, CE90/LE90, reference variance, "
+        "convergence and worst image by data snooping; points that cannot be solved get a status, not an abort.",
+    )
+    many.add_argument("tie_file", type=Path, help="tie-point CSV (point_id,image_id,col,row[,sigma_col,sigma_row])")
+    many.add_argument("--images", type=Path, nargs="+", required=True,
+                      help="RPC files; image id = file name without its last extension (rpc_01.xml -> rpc_01)")
+    many.add_argument("--out", type=Path, required=True, help="results: .csv, .npz or .parquet")
+    many.add_argument("--pixel-sigma", type=float, default=0.5, help="pixels, where the file gives none (default 0.5)")
+    many.add_argument("--error-model", choices=("rpc", "matching"), default="rpc",
+                      help="rpc: the files' ERR_BIAS/ERR_RAND as sensor-parameter and measurement covariance "
+                           "(default); matching: only the tie points' pixel sigmas (relative accuracy)")
+    many.add_argument("--assumed-bias", type=float, help="ERR_BIAS (m) to assume where a file has none")
+    many.add_argument("--assumed-rand", type=float, help="ERR_RAND (m) to assume where a file has none")
+    many.add_argument("--crs", help="result frame, e.g. EPSG:32631 (default EPSG:4979, the RPCs' own)")
+    many.add_argument("--chunk-size", type=int, default=20_000, help="points solved together (default 20000)")
+    many.add_argument("--workers", type=int, default=None,
+                      help="Dask worker processes on an embedded local cluster (default: 2 when dask is installed "
+                           "and there is more than one chunk, else 1 = no Dask)")
+    many.add_argument("--scheduler", help="run on the Dask cluster at this address")
+
+
+def run_locate_many(args: argparse.Namespace) -> None:
+    """The ``locate-many`` command: tie points + RPC files -> one result row per point."""
+    from gtsam_mig.batch import BatchObservations, geoposition_many
+    from gtsam_mig.errors import InputError
+    from gtsam_mig.io.batch_results import write_batch_results
+    from gtsam_mig.io.tiepoints import read_tiepoints
+    from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+    from gtsam_mig.sensors.rpc_readers import read_rpc
+
+    sensors, extra = {}, {}
+    for path in args.images:
+        image_id = path.stem
+        if image_id in sensors:
+            raise InputError(f"two RPC files have the image id {image_id!r} (the file name without its extension)")
+        rpc = read_rpc(path).model
+        if args.error_model == "rpc":
+            model = BiasedRPCModel(rpc, assumed_bias_m=args.assumed_bias, assumed_rand_m=args.assumed_rand)
+            extra[image_id] = model.random_covariance
+            sensors[image_id] = model
+        else:
+            sensors[image_id] = rpc
+    ties = read_tiepoints(args.tie_file)
+    observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
+    workers = args.workers
+    if workers is None:
+        from gtsam_mig.distributed import dask_available
+
+        workers = 2 if dask_available() and observations.n_points > args.chunk_size else 1
+    result = geoposition_many(observations, crs=args.crs, chunk_size=args.chunk_size, progress=ProgressBar(),
+                              workers=workers, scheduler=args.scheduler)
+    write_batch_results(args.out, result)
+    summary = result.summary()
+    print(f"{summary['points']} points from {summary['observations']} measurements in {len(sensors)} images: "
+          + ", ".join(f"{k} {v}" for k, v in summary["status"].items())
+          + f"; converged {summary['converged']}, suspect {summary['suspect']}; median CE90 "
+          f"{summary['median_ce90']:.3f} m, LE90 {summary['median_le90']:.3f} m ({summary['crs']})")
+    for k, message in list(result.errors.items())[:10]:
+        print(f"  point {result.point_ids[k]}: {result.points['status'][k]}: {message}")
+    if len(result.errors) > 10:
+        print(f"  ... and {len(result.errors) - 10} more (see the message column)")
+    print(f"wrote {args.out}")
+
+
 def run_experiment(args: argparse.Namespace) -> None:
     """The ``experiment`` command."""
     from dataclasses import replace
@@ -493,7 +566,7 @@ def run_experiment(args: argparse.Namespace) -> None:
 
     config = paper.ExperimentConfig.quick() if args.quick else paper.ExperimentConfig()
     config = replace(config, seed=args.seed, rotate=args.rotate, workers=args.workers or config.workers)
-    results = paper.run(config, ProgressBar())
+    results = paper.run(config, ProgressBar(), scheduler=args.scheduler)
     print(paper.summary_markdown(results))
     written = paper.write_outputs(results, args.out, with_figures=not args.no_figures)
     print("wrote " + ", ".join(str(p) for p in written))
@@ -518,6 +591,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
         elif args.command == "experiment":
             run_experiment(args)
+        elif args.command == "locate-many":
+            run_locate_many(args)
         elif args.command == "synthetic":
             if args.save:
                 from gtsam_mig.synthetic import SyntheticTestbed

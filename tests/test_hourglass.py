@@ -216,3 +216,25 @@ def test_bad_bundles():
         hourglass(RayBundle(upper, lower, UTM), rotate=False)
     with pytest.raises(NonFiniteError):
         RayBundle(np.full((3, 3), np.nan), np.zeros((3, 3)), ECEF)
+
+
+@pytest.mark.parametrize("rotate", [False, True])
+def test_sweep_many_equals_sweep_bundle_by_bundle(rotate):
+    """The vectorised sweep of batch geopositioning is the scalar one, in either plane choice."""
+    from gtsam_mig.hourglass import sweep_many
+
+    rng = np.random.default_rng(8)
+    counts = rng.integers(4, 9, size=12)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    upper, lower = [], []
+    for n in counts:
+        waist = rng.normal(0, 30, 3)
+        directions = _directions(rng, int(n))
+        upper.append(waist + 400 * directions + rng.normal(0, 0.5, (n, 3)))
+        lower.append(waist - 300 * directions + rng.normal(0, 0.5, (n, 3)))
+    upper, lower = np.concatenate(upper), np.concatenate(lower)
+    points, done = sweep_many(upper, lower, starts, rotate)
+    assert done.all()
+    for k in range(len(counts)):
+        rows = slice(starts[k], starts[k + 1])
+        np.testing.assert_allclose(points[k], sweep(upper[rows], lower[rows], rotate).point, atol=1e-8)

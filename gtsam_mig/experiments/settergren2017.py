@@ -19,23 +19,24 @@ the mean ray).
 from __future__ import annotations
 
 import csv
-import multiprocessing
 import time
+import warnings
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig import datasets
+from gtsam_mig import datasets, distributed
 from gtsam_mig.errors import MigError
 from gtsam_mig.frames import LocalFrame
 from gtsam_mig.hourglass import HourglassResult, sweep
 from gtsam_mig.mig import GeopositionResult, geoposition
-from gtsam_mig.progress import Progress
 from gtsam_mig.observations import ObservationSet
+from gtsam_mig.progress import Progress
 from gtsam_mig.self_projected import self_projected_covariance
 
 #: The paper's subset sizes (sec 2.3).
@@ -181,6 +182,11 @@ def _subset_task(n: int, k: int, seed: int, rotate: bool) -> list[SubsetRow]:
     return rows
 
 
+def _run_task(function: Callable, args: tuple) -> Any:
+    """One experiment task on a worker (the task functions are module-level, so they pickle)."""
+    return function(*args)
+
+
 def _self_projected_task(n: int, repetition: int, subsamples: int, seed: int, rotate: bool) -> SelfProjectedRow:
     bed = _testbed()
     rng = np.random.default_rng([seed, n, repetition])
@@ -199,8 +205,19 @@ def _self_projected_task(n: int, repetition: int, subsamples: int, seed: int, ro
     return SelfProjectedRow(n, repetition, m, *np.diag(full.covariance_enu), *sp_mig, *sp_hg)
 
 
-def run(config: ExperimentConfig = ExperimentConfig(), progress: Progress | None = None) -> ExperimentResults:
-    """Run the subset and self-projected experiments, in `config.workers` processes.
+def run(
+    config: ExperimentConfig = ExperimentConfig(),
+    progress: Progress | None = None,
+    *,
+    scheduler: str | None = None,
+    client: Any = None,
+) -> ExperimentResults:
+    """Run the subset and self-projected experiments.
+
+    With `config.workers` > 1 the tasks run on an embedded Dask ``LocalCluster`` of that many
+    processes (one process, with a warning, when dask is not installed); `scheduler` (an
+    address) or `client` run them on an existing cluster (:mod:`gtsam_mig.distributed`). Every
+    task is seeded, so the results do not depend on where it ran.
 
     `progress` is called once before the first task (the testbed and the workers take a few
     seconds to start) and after each task.
@@ -214,22 +231,25 @@ def run(config: ExperimentConfig = ExperimentConfig(), progress: Progress | None
         for n in config.self_projected_sizes
         for r in range(config.repetitions)
     ]
-    outputs: list = []
+    workers = config.workers
+    if client is None and scheduler is None and workers > 1 and not distributed.dask_available():
+        warnings.warn("dask.distributed is not installed (pip install gtsam-mig[dask]): running in one process",
+                      RuntimeWarning, stacklevel=2)
+        workers = 1
+    labels = [label for _, _, label in tasks]
+    local = client is None and scheduler is None and workers <= 1
     if progress:
-        progress(0, len(tasks), "loading the testbed" if config.workers <= 1 else f"starting {config.workers} workers")
-    if config.workers <= 1:
+        progress(0, len(tasks), "loading the testbed" if local else "starting the Dask workers")
+    if not local:
+        with nullcontext(client) if client is not None else distributed.dask_client(scheduler, workers) as cluster:
+            outputs = distributed.map_tasks(cluster, _run_task, [(function, args) for function, args, _ in tasks],
+                                            labels, progress)
+    else:
+        outputs = []
         for done, (function, args, label) in enumerate(tasks, 1):
             outputs.append(function(*args))
             if progress:
                 progress(done, len(tasks), label)
-    else:
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=config.workers, mp_context=context) as pool:
-            futures = {pool.submit(function, *args): label for function, args, label in tasks}
-            for done, future in enumerate(as_completed(futures), 1):
-                outputs.append(future.result())
-                if progress:
-                    progress(done, len(tasks), futures[future])
     subsets = sorted((row for out in outputs if isinstance(out, list) for row in out), key=lambda r: (r.n, r.subset))
     projected = sorted((out for out in outputs if isinstance(out, SelfProjectedRow)), key=lambda r: (r.n, r.repetition))
     bed = _testbed()
