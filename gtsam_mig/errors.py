@@ -18,6 +18,7 @@ catch them all at once or pick the specific case. Input problems also derive fro
     │   └── GaugeError                 a bundle adjustment with no control and no priors
     ├── ConvergenceError               an iteration did not converge
     ├── OutsideImageError              a ground point does not project into the image
+    ├── MatchingError                  feature matching found no (or too few) tie points
     └── FileFormatError (ValueError)   malformed or truncated input file
 """
 
@@ -72,6 +73,10 @@ class ConvergenceError(MigError):
 
 class OutsideImageError(MigError):
     """A ground point projects outside the image, or lies behind the sensor."""
+
+
+class MatchingError(MigError):
+    """Feature matching found no tie points (no overlap, no texture, or a wrong height range)."""
 
 
 class FileFormatError(MigError, ValueError):

@@ -17,6 +17,7 @@ model at all (:func:`gtsam_mig.hourglass.hourglass_observations` works on bare R
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -25,7 +26,7 @@ from gtsam_mig.errors import UnknownAccuracyError
 from gtsam_mig.frames import GEODETIC, LocalFrame
 from gtsam_mig.observations import ImageObservation
 from gtsam_mig.sensors.base import Projection, SensorModel
-from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
 from gtsam_mig.validation import finite_array
 
 
@@ -153,3 +154,57 @@ def rpc_observation(
     """An image measurement with C_m = ERR_RAND in pixels plus `pixel_sigma`^2 I (the matching)."""
     covariance = model.random_covariance + float(pixel_sigma) ** 2 * np.eye(2)
     return ImageObservation(model, measurement, covariance, image_id or model.rpc.name)
+
+
+@dataclass(frozen=True)
+class FoldedRPC:
+    """An RPC with an adjustment's parameters built into its coefficients.
+
+    Attributes
+    ----------
+    coefficients : RPCCoefficients
+    exact : bool
+        True when the folded RPC equals the biased model everywhere (to rounding).
+    max_error, rms_error : float
+        Pixels between the folded RPC and the biased model (0 when exact; otherwise over the
+        refitting grid).
+    note : str
+        How the parameters were folded.
+    """
+
+    coefficients: RPCCoefficients
+    exact: bool
+    max_error: float
+    rms_error: float
+    note: str
+
+
+def fold_parameters(model: BiasedRPCModel, parameters: ArrayLike | None = None, height_range: tuple[float, float] | None = None) -> FoldedRPC:
+    """The RPC00B coefficients that reproduce `model` with `parameters` (default its nominal ones).
+
+    With x = N_S / D_S * SAMP_SCALE + SAMP_OFF (and likewise the line), the bias p = (dx, dy) is
+    exactly SAMP_OFF + dx, LINE_OFF + dy. The affine term adds M n with n = (N_S / D_S, N_L / D_L):
+    its diagonal is exactly SAMP_SCALE + M_00, LINE_SCALE + M_11, but an off-diagonal term adds
+    the *line* ratio to the sample (two different denominators), which no single RPC00B ratio
+    represents; then the biased model is refitted (:func:`~gtsam_mig.sensors.rpc_fit.fit_rpc`)
+    over the RPC's ground box and `height_range` (default its height validity), and the fit's
+    error is reported.
+    """
+    from dataclasses import replace
+
+    p = model.parameters + model.checked_parameters(parameters)
+    c = model.rpc.coefficients
+    folded = replace(c, samp_offset=c.samp_offset + p[0], line_offset=c.line_offset + p[1])
+    if not model.affine:
+        return FoldedRPC(folded, True, 0.0, 0.0, "bias folded into SAMP_OFF / LINE_OFF (exact)")
+    m = p[2:].reshape(2, 2)
+    folded = replace(folded, samp_scale=c.samp_scale + m[0, 0], line_scale=c.line_scale + m[1, 1])
+    if m[0, 1] == 0 and m[1, 0] == 0:
+        return FoldedRPC(folded, True, 0.0, 0.0, "bias into SAMP_OFF / LINE_OFF, affine scale into SAMP_SCALE / LINE_SCALE (exact)")
+    from gtsam_mig.sensors.rpc_fit import fit_rpc
+
+    heights = (c.height_offset - c.height_scale, c.height_offset + c.height_scale) if height_range is None else height_range
+    fit = fit_rpc(model, (c.lon_offset - c.lon_scale, c.lon_offset + c.lon_scale), (c.lat_offset - c.lat_scale, c.lat_offset + c.lat_scale),
+                  heights, err_bias=c.err_bias, err_rand=c.err_rand, parameters=model.checked_parameters(parameters))
+    return FoldedRPC(fit.coefficients, False, fit.max_error, fit.rms_error,
+                     f"affine cross terms are not RPC00B ratios: refitted (max {fit.max_error:.3g} px, RMS {fit.rms_error:.3g} px)")
