@@ -1,0 +1,165 @@
+"""Ground control point files in the format NASA Ames Stereo Pipeline's ``bundle_adjust`` reads.
+
+One GCP per line, fields separated by spaces or commas, ``#`` starts a comment::
+
+    id lat lon height sigma_x sigma_y sigma_z  image col row sigma_col sigma_row  [image col row ...]
+
+* ``lat``, ``lon`` in degrees, ``height`` in metres above the datum -- here the WGS84 ellipsoid
+  (ASP's ``--datum WGS_1984``);
+* ``sigma_x sigma_y sigma_z``: standard deviations in metres. ASP applies them to the
+  Earth-centred x, y, z (ECEF) by default, and to latitude, longitude and height (in that
+  order, metres) with ``--use-lon-lat-height-gcp-error``; :meth:`GroundControlPoint.covariance_enu`
+  does either (``sigma_frame="ecef"`` or ``"lat_lon_height"``);
+* per image: the image file name (matched to the stack by full name, file name or stem), the
+  column and row (0-based, pixel centres: the package's convention and ASP's "starting from
+  0"), and their standard deviations in pixels.
+
+ASP expects integer ids; this reader accepts any token and the writer writes them as given.
+Reference: ASP documentation, "Ground control points" (docs/bundle_adjustment.rst, ``bagcp``).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.errors import FileFormatError, InputError
+from gtsam_mig.frames import ECEF, GEODETIC, LocalFrame
+
+SIGMA_FRAMES = ("ecef", "lat_lon_height")
+
+
+@dataclass(frozen=True)
+class GroundControlPoint:
+    """A surveyed ground point and where it is measured in images.
+
+    Attributes
+    ----------
+    gcp_id : str
+    lat, lon, height : float
+        Degrees, degrees, metres above the WGS84 ellipsoid.
+    sigmas : (3,)
+        Metres (module docstring for their frame).
+    images : tuple of str
+        Image names as in the file.
+    pixels : (k, 2)
+        (col, row), 0-based pixel centres.
+    pixel_sigmas : (k, 2)
+    """
+
+    gcp_id: str
+    lat: float
+    lon: float
+    height: float
+    sigmas: NDArray[np.float64]
+    images: tuple[str, ...]
+    pixels: NDArray[np.float64]
+    pixel_sigmas: NDArray[np.float64]
+
+    @property
+    def lonlath(self) -> NDArray[np.float64]:
+        return np.array([self.lon, self.lat, self.height])
+
+    def covariance_enu(self, frame: LocalFrame, sigma_frame: str = "ecef") -> NDArray[np.float64]:
+        """The GCP's 3x3 covariance in `frame` (ENU metres).
+
+        ``"ecef"``: diag(sigma^2) on ECEF x, y, z rotated into ENU, R diag R' (ASP's default);
+        ``"lat_lon_height"``: sigmas on north, east, up.
+        """
+        if sigma_frame not in SIGMA_FRAMES:
+            raise InputError(f"sigma_frame must be one of {SIGMA_FRAMES}, got {sigma_frame!r}")
+        s2 = self.sigmas**2
+        if sigma_frame == "lat_lon_height":
+            return np.diag([s2[1], s2[0], s2[2]])
+        at = frame.from_crs(self.lonlath, GEODETIC)
+        rotation = frame.jacobian_to_crs(at, ECEF)  # d(ECEF) / d(ENU): a rotation
+        return rotation.T @ np.diag(s2) @ rotation
+
+
+def _number(token: str, what: str, path: Path, line: int) -> float:
+    try:
+        value = float(token)
+    except ValueError:
+        raise FileFormatError(f"{what}: not a number {token!r}", path, line) from None
+    if not np.isfinite(value):
+        raise FileFormatError(f"{what} is not finite", path, line)
+    return value
+
+
+def read_gcp_file(path: str | Path) -> list[GroundControlPoint]:
+    """Read an ASP GCP file (module docstring).
+
+    Raises
+    ------
+    FileFormatError
+        A line with fewer than 7 fields or a partial image group, a non-numeric or non-finite
+        number, a non-positive sigma, a latitude outside [-90, 90], a repeated id; the message
+        names the file and line.
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FileFormatError(f"cannot read the GCP file: {exc}", path) from exc
+    gcps: list[GroundControlPoint] = []
+    seen: dict[str, int] = {}
+    for number, raw in enumerate(lines, 1):
+        text = raw.split("#", 1)[0].strip()
+        if not text:
+            continue
+        fields = [f for f in re.split(r"[\s,]+", text) if f]
+        if len(fields) < 7 or (len(fields) - 7) % 5:
+            raise FileFormatError(
+                f"{len(fields)} fields: need id lat lon height sigma_x sigma_y sigma_z, then groups of "
+                "image col row sigma_col sigma_row", path, number)
+        gcp_id = fields[0]
+        if gcp_id in seen:
+            raise FileFormatError(f"GCP id {gcp_id!r} repeated (first on line {seen[gcp_id]})", path, number)
+        seen[gcp_id] = number
+        lat, lon, height = (_number(fields[k], name, path, number) for k, name in ((1, "latitude"), (2, "longitude"), (3, "height")))
+        if abs(lat) > 90:
+            raise FileFormatError(f"latitude {lat} is outside [-90, 90] (the order is id lat lon height)", path, number)
+        sigmas = np.array([_number(f, "ground sigma", path, number) for f in fields[4:7]])
+        groups = [fields[k:k + 5] for k in range(7, len(fields), 5)]
+        pixels = np.array([[_number(g[1], "column", path, number), _number(g[2], "row", path, number)] for g in groups]).reshape(-1, 2)
+        pixel_sigmas = np.array([[_number(g[3], "column sigma", path, number), _number(g[4], "row sigma", path, number)] for g in groups]).reshape(-1, 2)
+        if np.any(sigmas <= 0) or np.any(pixel_sigmas <= 0):
+            raise FileFormatError(f"GCP {gcp_id!r}: sigmas must be positive", path, number)
+        gcps.append(GroundControlPoint(gcp_id, lat, lon, height, sigmas, tuple(g[0] for g in groups), pixels, pixel_sigmas))
+    if not gcps:
+        raise FileFormatError("the file holds no ground control points", path)
+    return gcps
+
+
+def write_gcp_file(path: str | Path, gcps: Sequence[GroundControlPoint]) -> Path:
+    """Write GCPs in the ASP format (one line each; numbers with full precision)."""
+    path = Path(path)
+    lines = ["# id lat lon height sigma_x sigma_y sigma_z [image col row sigma_col sigma_row]... (ASP bundle_adjust; WGS84)"]
+    for g in gcps:
+        if re.search(r"[\s,#]", g.gcp_id):
+            raise InputError(f"GCP id {g.gcp_id!r} holds a separator")
+        fields = [g.gcp_id, repr(g.lat), repr(g.lon), repr(g.height), *(repr(float(s)) for s in g.sigmas)]
+        for name, pixel, sigma in zip(g.images, g.pixels, g.pixel_sigmas):
+            if re.search(r"[\s,#]", name):
+                raise InputError(f"image name {name!r} holds a separator")
+            fields += [name, repr(float(pixel[0])), repr(float(pixel[1])), repr(float(sigma[0])), repr(float(sigma[1]))]
+        lines.append(" ".join(fields))
+    try:
+        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise FileFormatError(f"cannot write the GCP file: {exc}", path) from exc
+    return path
+
+
+def image_lookup(names: Sequence[str], stack_ids: Sequence[str], stack_paths: Sequence[str]) -> list[int | None]:
+    """Position in the stack of each image name (full path, file name or stem), None if absent."""
+    keys: dict[str, int] = {}
+    for k, (image_id, full) in enumerate(zip(stack_ids, stack_paths)):
+        for key in (full, Path(full).name, Path(full).stem, image_id):
+            keys.setdefault(key, k)
+    return [keys.get(n, keys.get(Path(n).name, keys.get(Path(n).stem))) for n in names]

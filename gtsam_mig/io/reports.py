@@ -1,0 +1,100 @@
+"""Report files of a bundle adjustment: per-image and per-point CSV, GeoJSON error ellipses.
+
+* per-image CSV: observations, inliers, mean and RMS residual (col, row; px) before and after,
+  the estimated bias (px) with its standard deviations and correlation;
+* per-point CSV: ``point_id, kind, lon, lat, height, sigma_e, sigma_n, sigma_u, ce90, le90,
+  n_views, residual_rms_px, inlier`` (+ ``dem_dh`` with a DEM); heights are ellipsoidal (m),
+  sigmas and CE90/LE90 in metres;
+* GeoJSON (RFC 7946, WGS84 lon/lat): for every point a ``Point`` feature with the CSV's fields
+  and a ``Polygon`` feature tracing its 90% horizontal error ellipse -- the contour
+  x' C^-1 x = chi^2_2(0.90) = -2 ln 0.1 of the East/North covariance (an ellipse holding 90% of
+  the probability; CE90 is the radius of the *circle* that does);
+* per-GCP CSV: ground offsets (adjusted - surveyed, E N U m), CE90/LE90, image residuals.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.errors import FileFormatError
+from gtsam_mig.frames import GEODETIC, LocalFrame
+
+#: sqrt(chi^2_2(0.90)): the 90% ellipse's semi-axes per standard deviation along them.
+ELLIPSE90_SCALE = float(np.sqrt(-2.0 * np.log(0.1)))
+
+
+def ellipse90(frame: LocalFrame, enu: NDArray[np.float64], covariance_en: NDArray[np.float64], vertices: int = 36) -> NDArray[np.float64]:
+    """(vertices + 1, 2) lon/lat ring of the 90% ellipse of `covariance_en` about `enu` (closed)."""
+    values, vectors = np.linalg.eigh(0.5 * (covariance_en + covariance_en.T))
+    if np.linalg.det(vectors) < 0:  # a rotation, so the ring runs counter-clockwise (RFC 7946)
+        vectors[:, 1] *= -1
+    angle = np.linspace(0.0, 2 * np.pi, vertices + 1)
+    unit = np.column_stack([np.cos(angle), np.sin(angle)]) * (ELLIPSE90_SCALE * np.sqrt(np.maximum(values, 0.0)))
+    offsets = unit @ vectors.T
+    ring = np.column_stack([enu[0] + offsets[:, 0], enu[1] + offsets[:, 1], np.full(len(angle), enu[2])])
+    lonlat = frame.to_crs(ring, GEODETIC)[:, :2]
+    lonlat[-1] = lonlat[0]
+    return lonlat
+
+
+def _open(path: Path):
+    try:
+        return path.open("w", newline="", encoding="utf-8")
+    except OSError as exc:
+        raise FileFormatError(f"cannot write the report: {exc}", path) from exc
+
+
+def write_csv(path: str | Path, header: Sequence[str], rows: Sequence[Sequence[object]]) -> Path:
+    """A CSV with a header row (floats with full precision)."""
+    path = Path(path)
+    with _open(path) as out:
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(header)
+        for row in rows:
+            writer.writerow(["" if isinstance(v, float) and np.isnan(v) else (repr(v) if isinstance(v, float) else v) for v in row])
+    return path
+
+
+POINT_HEADER = ("point_id", "kind", "lon", "lat", "height", "sigma_e", "sigma_n", "sigma_u", "ce90", "le90",
+                "n_views", "residual_rms_px", "inlier")
+
+
+def point_rows(ids, kinds, lonlath, covariances, ce90, le90, views, residual_rms, inlier, dem_dh=None) -> list[list[object]]:
+    """The per-point CSV rows (module docstring)."""
+    sigmas = np.sqrt(np.maximum(np.diagonal(covariances, axis1=1, axis2=2), 0.0))
+    rows = []
+    for j in range(len(ids)):
+        row = [ids[j], kinds[j], float(lonlath[j, 0]), float(lonlath[j, 1]), float(lonlath[j, 2]),
+               *(float(s) for s in sigmas[j]), float(ce90[j]), float(le90[j]), int(views[j]), float(residual_rms[j]), int(bool(inlier[j]))]
+        if dem_dh is not None:
+            row.append(float(dem_dh[j]))
+        rows.append(row)
+    return rows
+
+
+def write_points_geojson(path: str | Path, frame: LocalFrame, enu: NDArray[np.float64], header: Sequence[str],
+                         rows: Sequence[Sequence[object]], covariances: NDArray[np.float64]) -> Path:
+    """Point features (properties: the CSV row) and their 90% ellipses (module docstring)."""
+    path = Path(path)
+    features = []
+    for j, row in enumerate(rows):
+        properties = dict(zip(header, row))
+        properties = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in properties.items()}
+        lon, lat, height = properties["lon"], properties["lat"], properties["height"]
+        features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [lon, lat, height]}, "properties": properties})
+        ring = ellipse90(frame, enu[j], covariances[j][:2, :2])
+        features.append({
+            "type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring.tolist()]},
+            "properties": {"point_id": properties["point_id"], "kind": "ellipse90", "probability": 0.9},
+        })
+    try:
+        path.write_text(json.dumps({"type": "FeatureCollection", "features": features}), encoding="utf-8")
+    except OSError as exc:
+        raise FileFormatError(f"cannot write the GeoJSON: {exc}", path) from exc
+    return path
