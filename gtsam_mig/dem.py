@@ -387,12 +387,32 @@ def height_prior(dem: DEM, frame: LocalFrame, enu: ArrayLike, sigma: float | Non
     return mean, 0.5 * (covariance + covariance.T)
 
 
-def height_priors(dem: DEM, frame: LocalFrame, points_enu: ArrayLike, sigma: float | None = None) -> dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    """:func:`height_prior` of every point with a valid DEM height, keyed by point index."""
+def height_priors(dem: DEM, frame: LocalFrame, points_enu: ArrayLike, sigma: float | None = None,
+                  gate: float | None = 3.0, indices: ArrayLike | None = None) -> dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """:func:`height_prior` of the points with a valid DEM height, keyed by point index.
+
+    Parameters
+    ----------
+    gate : float or None
+        Leave out points whose height differs from the DEM's by more than `gate` sigma (a
+        mismatched tie point, or a roof against a terrain model): a Gaussian prior would drag
+        them, and their images, towards the wrong surface. ASP attenuates them with a robust
+        loss instead (``--heights-from-dem-robust-threshold``). None: no gate.
+    indices : optional
+        Only these points (e.g. the set that passed the gate at the first linearisation).
+    """
     points = finite_array(points_enu, (None, 3), "ENU points")
+    sigma = dem.sigma if sigma is None else float(sigma)
+    chosen = range(len(points)) if indices is None else [int(j) for j in np.ravel(indices)]
     priors = {}
-    for j, point in enumerate(points):
-        prior = height_prior(dem, frame, point, sigma)
-        if prior is not None:
-            priors[j] = prior
+    for j in chosen:
+        prior = height_prior(dem, frame, points[j], sigma)
+        if prior is None:
+            continue
+        if gate is not None and indices is None:
+            height = frame.to_crs(points[j], GEODETIC)[2]
+            surface = dem.height_at(frame.to_crs(points[j], GEODETIC)[None, :2])[0]
+            if abs(height - surface) > gate * sigma:
+                continue
+        priors[j] = prior
     return priors

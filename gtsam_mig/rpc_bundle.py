@@ -166,6 +166,7 @@ def build_problem(
     assumed_rand_m: float | None = None,
     affine: bool = False,
     gcp_sigma_frame: str = "ecef",
+    dem_gate: float | None = 3.0,
 ) -> BundleSetup:
     """The bundle problem of the module docstring, step 2.
 
@@ -178,6 +179,9 @@ def build_problem(
         without them such an image raises :class:`~gtsam_mig.errors.UnknownAccuracyError`.
     dem_sigma : float, optional
         Vertical sigma of the DEM prior (default the DEM's own).
+    dem_gate : float or None
+        Tie points further than this many sigma from the DEM get no prior
+        (:func:`~gtsam_mig.dem.height_priors`).
 
     Raises
     ------
@@ -257,10 +261,14 @@ def build_problem(
     is_gcp_array = np.array(is_gcp)
     initial_points = np.array(initial)
     if dem is not None:
-        priors = height_priors(dem, frame, initial_points[~is_gcp_array], dem_sigma)
+        ties_only = np.flatnonzero(~is_gcp_array)
+        valid = int(np.sum(np.isfinite(dem.height_at(frame.to_crs(initial_points[ties_only], GEODETIC)[:, :2]))))
+        priors = height_priors(dem, frame, initial_points, dem_sigma, dem_gate, indices=None)
+        priors = {j: c for j, c in priors.items() if not is_gcp_array[j]}
         control.update(priors)
-        notes.append(f"DEM height prior on {len(priors)} of {int(np.sum(~is_gcp_array))} tie points (sigma "
-                     f"{dem.sigma if dem_sigma is None else dem_sigma:g} m)")
+        notes.append(f"DEM height prior on {len(priors)} of {len(ties_only)} tie points (sigma "
+                     f"{dem.sigma if dem_sigma is None else dem_sigma:g} m; {valid - len(priors)} over valid posts "
+                     f"differ from the DEM by more than {dem_gate} sigma and got none)")
     problem = BundleProblem(models, frame, image_index, point_index, pixels, covariances, initial_points, control)
     initial_residuals = np.concatenate([geometry.residuals, np.full((len(extra_images), 2), np.nan)])
     return BundleSetup(problem, images, models, point_ids, is_gcp_array, gcp_list, np.reshape(gcp_enu, (-1, 3)), dem,
@@ -426,7 +434,8 @@ def adjust(setup: BundleSetup, loss: str | None = "cauchy", dem_iterations: int 
         solution, inlier, robust, estimator = _solve(problem, loss, progress)
         if setup.dem is not None:
             for _ in range(max(dem_iterations - 1, 0)):
-                priors = height_priors(setup.dem, problem.frame, solution.points[~setup.is_gcp], setup.dem_sigma)
+                with_prior = [j for j in problem.control if not setup.is_gcp[j]]
+                priors = height_priors(setup.dem, problem.frame, solution.points, setup.dem_sigma, indices=with_prior)
                 control = {j: c for j, c in problem.control.items() if setup.is_gcp[j]}
                 control.update(priors)
                 moved = np.max(np.abs(solution.points - problem.initial_points))

@@ -1,0 +1,99 @@
+"""Tie points from the real Pleiades crops: keypoint positions, RPC-guided matching, tracks."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("cv2")
+pytest.importorskip("rasterio")
+
+from gtsam_mig.errors import InputError, MatchingError  # noqa: E402
+from gtsam_mig.io.geotiff import open_geotiff  # noqa: E402
+from gtsam_mig.io.tiepoints import read_tiepoints, write_tiepoints  # noqa: E402
+from gtsam_mig.matching import (  # noqa: E402
+    PairMatches, build_tracks, epipolar_curves, image_to_ground, match_images, sift_keypoints, triangulate_tracks,
+)
+
+DATA = Path(__file__).parent / "data" / "pleiades"
+PAIR_HEIGHTS = (2000.0, 2600.0)  # La Reunion: the pair's ground is at 2280-2370 m
+
+
+@pytest.fixture(scope="module")
+def pair():
+    images = [open_geotiff(DATA / "pair" / f"img_0{k}.tif") for k in (1, 2)]
+    ties, report = match_images(images, PAIR_HEIGHTS, epipolar_threshold=3.0)
+    return images, ties, report
+
+
+def test_keypoints_are_pixel_centres():
+    """A Gaussian blob centred at a known sub-pixel position is found there (0-based pixel centres)."""
+    yy, xx = np.mgrid[0:64, 0:64].astype(float)
+    for centre in ([30.3, 33.7], [25.0, 40.5]):
+        blob = 40 + 180 * np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * 3.0**2))
+        points, descriptors = sift_keypoints(blob.astype(np.uint8))
+        nearest = points[np.argmin(np.linalg.norm(points - centre, axis=1))]
+        assert descriptors.shape[1] == 128
+        assert np.linalg.norm(nearest - centre) < 0.05
+
+
+def test_vectorised_image_to_ground_equals_the_rpc_own(pair):
+    rpc = pair[0][0].rpc
+    pixels = np.array([[10.0, 20.0], [300.5, 150.25], [160.0, 310.0]])
+    many = image_to_ground(rpc, pixels, 2300.0)
+    for pixel, ground in zip(pixels, many):
+        assert np.allclose(ground, rpc.image_to_ground(pixel, 2300.0), atol=1e-10)
+
+
+def test_epipolar_curve_passes_through_the_true_match(pair):
+    """A ground point seen in A lies on A's epipolar curve in B at its own height."""
+    (a, b), _, _ = pair
+    ground = np.array([[*a.rpc.image_to_ground(np.array([150.0, 170.0]), 2310.0)[:2], 2310.0]])
+    x_b = b.rpc.ground_to_image(ground)[0]
+    curve = epipolar_curves(a.rpc, b.rpc, [[150.0, 170.0]], (2300.0, 2320.0), samples=3)[0]
+    assert np.allclose(curve[1], x_b, atol=1e-6)
+    assert np.linalg.norm(curve[2] - curve[0]) > 5  # 20 m of height moves the point by pixels: stereo
+
+
+def test_pair_matches_follow_the_rpcs(pair):
+    images, ties, report = pair
+    assert report.pairs[0].candidates > 500 and len(report.pairs[0]) > 300
+    assert ties.image_ids == ["img_01", "img_02"] and np.all(ties.views == 2)
+    assert np.median(report.pairs[0].epipolar_distance) < 1.5
+    geometry = triangulate_tracks(ties, [im.rpc for im in images], PAIR_HEIGHTS)
+    assert geometry.max_residual.max() <= 3.0
+    # two views cannot expose a mismatch along the epipolar curve: a few points get wrong heights
+    assert np.mean((geometry.points_lonlath[:, 2] > 2250) & (geometry.points_lonlath[:, 2] < 2400)) > 0.97
+    # the pair's relative pointing error: equal and opposite mean residuals, ~0.3 px across track
+    mean = [geometry.residuals[ties.image_index == i].mean(axis=0) for i in (0, 1)]
+    assert np.allclose(mean[0], -mean[1], atol=0.02) and 0.15 < abs(mean[0][0]) < 0.6
+
+
+def test_tie_points_round_trip_through_the_file(pair, tmp_path):
+    _, ties, _ = pair
+    back = read_tiepoints(write_tiepoints(tmp_path / "ties.csv", ties, comment="gtsam-mig match (test)"))
+    assert back.point_ids == ties.point_ids and np.array_equal(back.pixels, ties.pixels)
+
+
+def test_tracks_chain_pairs_and_drop_inconsistent_ones():
+    def m(a, b, ia, ib):
+        return PairMatches(a, b, np.array(ia), np.array(ib), np.zeros(len(ia)), np.zeros(len(ia)), 0, 0, 0)
+
+    # 0:0 - 1:5 - 2:7 chain into one 3-view track; 0:1 - 1:2 and 1:2 - 2:3 and 0:4 - 2:3 make 0 hold two keypoints
+    matches = [m(0, 1, [0, 1], [5, 2]), m(1, 2, [5, 2], [7, 3]), m(0, 2, [4], [3])]
+    tracks, inconsistent = build_tracks(matches, [10, 10, 10])
+    assert inconsistent == 1
+    assert [t.tolist() for t in tracks] == [[[0, 0], [1, 5], [2, 7]]]
+
+
+def test_images_that_do_not_overlap_give_no_matches():
+    far = [open_geotiff(DATA / "pair" / "img_01.tif"), open_geotiff(DATA / "triplet" / "img_01.tif", image_id="marseille")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(MatchingError, match="no tie points"):
+            match_images(far, (100.0, 300.0))
+    with pytest.raises(InputError, match="at least two"):
+        match_images(far[:1])
