@@ -8,7 +8,7 @@ bilinear between posts (the posts are the pixel centres, GDAL's pixel-is-area co
 * :func:`locate_on_dem` -- the ray of one image measurement meets the surface: the heights of
   the grid's range are swept from the top, the first sign change of h - D(ray(h)) with both ends
   on valid posts is the visible surface (later crossings are occluded; their number is
-  reported), and bisection on the sensor's own image-to-ground refines it. A crossing inside a
+  reported), and regula falsi (Illinois) on the sensor's own image-to-ground refines it. A crossing inside a
   hole or a ray that leaves the grid is refused, never guessed.
   Its covariance treats the DEM as a measurement: unknowns X = (E, N, U) at the point, the
   image eq. with weight W = (C_m + A C_p A')^-1 (Settergren & Merickel 2017, eq 5) and the
@@ -101,6 +101,7 @@ class DEM:
         object.__setattr__(self, "crs", crs)
         object.__setattr__(self, "sigma", float(self.sigma))
         object.__setattr__(self, "_to_grid", to_grid)
+        object.__setattr__(self, "_to_lonlat", Transformer.from_crs(crs, CRS.from_epsg(4326), always_xy=True))
 
     @staticmethod
     def _centre_lonlat(t: NDArray[np.float64], shape: tuple[int, int], crs: CRS) -> tuple[float, float]:
@@ -149,8 +150,9 @@ class DEM:
                 lon = np.array([bounds[0], bounds[2], bounds[2], bounds[0]])
                 lat = np.array([bounds[1], bounds[1], bounds[3], bounds[3]])
                 x, y = to_grid.transform(lon, lat)
-                inverse = ~dataset.transform
-                cols, rows = inverse * (np.asarray(x), np.asarray(y))
+                a, b, c, d, e, f = (dataset.transform[k] for k in range(6))
+                dx, dy = np.asarray(x) - c, np.asarray(y) - f
+                cols, rows = (e * dx - b * dy) / (a * e - b * d), (-d * dx + a * dy) / (a * e - b * d)
                 c0, c1 = int(np.floor(np.min(cols))) - margin, int(np.ceil(np.max(cols))) + margin
                 r0, r1 = int(np.floor(np.min(rows))) - margin, int(np.ceil(np.max(rows))) + margin
                 c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, dataset.width), min(r1, dataset.height)
@@ -222,9 +224,8 @@ class DEM:
         """One post spacing in metres near `enu` (the grid may be in degrees)."""
         lon, lat, _ = frame.to_crs(enu, GEODETIC)
         x, y = self._to_grid.transform(lon, lat)  # type: ignore[attr-defined]
-        back = Transformer.from_crs(self.crs, CRS.from_epsg(4326), always_xy=True)
         t = self.transform
-        ends = np.array([[lon, lat], back.transform(x + t[1], y + t[4])])
+        ends = np.array([[lon, lat], self._to_lonlat.transform(x + t[1], y + t[4])])  # type: ignore[attr-defined]
         enu_ends = frame.from_crs(np.column_stack([ends, np.zeros(2)]), GEODETIC)
         return float(np.linalg.norm(enu_ends[1, :2] - enu_ends[0, :2]))
 
@@ -283,7 +284,7 @@ def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 
     low, high = dem.height_range()
     low, high = low - SWEEP_MARGIN_M, high + SWEEP_MARGIN_M
     # the ray at a few heights (an RPC ray bends slightly), resampled every half post
-    knots = np.linspace(high, low, 5)
+    knots = np.linspace(high, low, 3)
     ray = np.array([_ray_point(sensor, x, h) for h in knots])
     frame = LocalFrame.at(ray[0], GEODETIC)
     knots_enu = frame.from_crs(ray, GEODETIC)
@@ -322,18 +323,24 @@ def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 
     f_top, f_bottom = surface_gap(top), surface_gap(bottom)
     if not (np.isfinite(f_top) and np.isfinite(f_bottom)) or f_top < 0 or f_bottom > 0:
         raise GeometryError(f"the ray of pixel {x.tolist()} meets the DEM next to a hole (NaN)")
-    for _ in range(100):  # bisection: robust where the bilinear surface has kinks
-        middle = 0.5 * (top + bottom)
+    # Illinois regula falsi: bracketing (robust where the bilinear surface has kinks), superlinear
+    side = 0
+    for _ in range(100):
+        middle = (top * (-f_bottom) + bottom * f_top) / (f_top - f_bottom) if f_top != f_bottom else 0.5 * (top + bottom)
         f_middle = surface_gap(middle)
         if not np.isfinite(f_middle):
             raise GeometryError(f"the ray of pixel {x.tolist()} meets the DEM next to a hole (NaN)")
         if f_middle >= 0:
-            top = middle
+            top, f_top = middle, f_middle
+            f_bottom = 0.5 * f_bottom if side == 1 else f_bottom
+            side = 1
         else:
-            bottom = middle
-        if top - bottom < tolerance_m:
+            bottom, f_bottom = middle, f_middle
+            f_top = 0.5 * f_top if side == -1 else f_top
+            side = -1
+        if abs(f_middle) < tolerance_m or top - bottom < tolerance_m:
             break
-    point = _ray_point(sensor, x, 0.5 * (top + bottom))
+    point = _ray_point(sensor, x, middle)
     return _with_covariance(observation, dem, point, crossings, bool(np.any(first_gap < k)))
 
 

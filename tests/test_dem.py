@@ -1,0 +1,195 @@
+"""DEM geopositioning: ray-surface intersection, its covariance (closed form, Monte Carlo), CRS handling, holes."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pyproj import CRS, Transformer
+
+from gtsam_mig.dem import DEM, height_prior, locate_on_dem
+from gtsam_mig.errors import GeometryError, InputError, OutsideImageError
+from gtsam_mig.frames import GEODETIC, LocalFrame
+from gtsam_mig.mono import locate_at_height
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
+from gtsam_mig.sensors.rpc_readers import read_rpc
+from gtsam_mig import datasets
+
+DATA = Path(__file__).parent / "data" / "pleiades" / "triplet"
+pytestmark = [pytest.mark.filterwarnings("ignore::PendingDeprecationWarning"),  # rasterio's own window arithmetic
+              pytest.mark.filterwarnings("ignore:Dataset has no geotransform")]
+UTM = CRS.from_epsg(32631)
+CENTRE_UTM = (698269.3, 4792770.3)  # the s2p DSM's centre
+
+
+@pytest.fixture(scope="module")
+def model():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return BiasedRPCModel(read_rpc(datasets.data_path(datasets.PLEIADES_TRIPLET[1])).model, assumed_bias_m=4.0, assumed_rand_m=0.3)
+
+
+def plane_dem(slope=(0.3, -0.2), height=200.0, crs=UTM, sigma=1.0, posts=81, spacing=2.0) -> DEM:
+    """A plane h = height + s_e (x - x0) + s_n (y - y0) in UTM metres, sampled on a grid in `crs`."""
+    x0, y0 = CENTRE_UTM
+    half = posts * spacing / 2
+    to_utm = Transformer.from_crs(crs, UTM, always_xy=True)
+    if CRS.from_user_input(crs).is_geographic:
+        lon0, lat0 = Transformer.from_crs(UTM, crs, always_xy=True).transform(x0, y0)
+        step = spacing / 111_000.0
+        transform = np.array([lon0 - posts / 2 * step, step, 0.0, lat0 + posts / 2 * step, 0.0, -step])
+    else:
+        transform = np.array([x0 - half, spacing, 0.0, y0 + half, 0.0, -spacing])
+    cols, rows = np.meshgrid(np.arange(posts) + 0.5, np.arange(posts) + 0.5)
+    gx, gy = transform[0] + transform[1] * cols, transform[3] + transform[5] * rows
+    x, y = to_utm.transform(gx, gy)
+    return DEM(height + slope[0] * (np.asarray(x) - x0) + slope[1] * (np.asarray(y) - y0), transform, crs, sigma)
+
+
+def pixel_at_centre(model, height=200.0):
+    lon, lat = Transformer.from_crs(UTM, CRS.from_epsg(4326), always_xy=True).transform(*CENTRE_UTM)
+    return model.rpc.ground_to_image(np.array([lon, lat, height]))
+
+
+def test_bilinear_heights_reproduce_a_plane():
+    dem = plane_dem()
+    to_lonlat = Transformer.from_crs(UTM, CRS.from_epsg(4326), always_xy=True)
+    x = CENTRE_UTM[0] + np.array([-30.3, 12.7, 55.1])
+    y = CENTRE_UTM[1] + np.array([10.1, -40.2, 3.3])
+    lon, lat = to_lonlat.transform(x, y)
+    expected = 200.0 + 0.3 * (x - CENTRE_UTM[0]) - 0.2 * (y - CENTRE_UTM[1])
+    assert np.allclose(dem.height_at(np.column_stack([lon, lat])), expected, atol=1e-6)
+    assert np.isnan(dem.height_at([[lon[0] + 0.01, lat[0]]]))[0]  # off the grid
+
+
+def test_intersection_lies_on_the_ray_and_on_the_surface(model):
+    dem = plane_dem()
+    pixel = pixel_at_centre(model) + [7.0, -5.0]
+    located = locate_on_dem(rpc_observation(model, pixel, 0.3), dem)
+    assert np.allclose(model.ground_to_image(located.point_lonlath), pixel, atol=1e-4)
+    assert abs(located.point_lonlath[2] - dem.height_at(located.point_lonlath[None, :2])[0]) < 1e-3
+    # the slope in ENU: the UTM grid is rotated (meridian convergence, ~1.7 deg here) and scaled
+    frame = LocalFrame.at(located.point_lonlath, GEODETIC)
+    grid_per_enu = frame.jacobian_to_crs(np.zeros(3), CRS.from_user_input("EPSG:32631").to_3d())[:2, :2]
+    assert located.crossings == 1 and np.allclose(located.dem_gradient, np.array([0.3, -0.2]) @ grid_per_enu, atol=1e-4)
+
+
+def test_flat_exact_dem_gives_the_known_height_covariance(model):
+    """sigma_d -> 0 on flat ground: C_X's horizontal block is mono's (B_h' W B_h)^-1."""
+    dem = plane_dem(slope=(0.0, 0.0), sigma=1e-4)
+    observation = rpc_observation(model, pixel_at_centre(model), 0.3)
+    located = locate_on_dem(observation, dem)
+    mono = locate_at_height(observation, located.point_lonlath[2])
+    assert np.allclose(located.covariance_enu[:2, :2], mono.covariance_horizontal, rtol=1e-6)
+    assert abs(located.covariance_enu[2, 2] - 1e-8) < 1e-10 and np.isclose(located.ce90, mono.ce90, rtol=1e-5)
+
+
+def test_covariance_matches_monte_carlo_on_a_slope(model):
+    """Pixel errors ~ N(0, C_m + C_p) and a DEM offset ~ N(0, sigma_d^2): the located points scatter as C_X."""
+    sigma_d = 1.5
+    dem = plane_dem(slope=(0.4, 0.25), sigma=sigma_d)
+    pixel = pixel_at_centre(model)
+    observation = rpc_observation(model, pixel, 0.3)
+    predicted = locate_on_dem(observation, dem)
+    frame = LocalFrame.at(predicted.point_lonlath, GEODETIC)
+    rng = np.random.default_rng(7)
+    image_cov = observation.measurement_covariance + model.parameter_covariance
+    errors = []
+    for _ in range(100):
+        shifted = DEM(dem.heights + rng.normal(0, sigma_d), dem.transform, dem.crs, sigma_d)
+        noisy = rpc_observation(model, pixel + rng.multivariate_normal(np.zeros(2), image_cov), 0.3)
+        errors.append(frame.from_crs(locate_on_dem(noisy, shifted).point_lonlath, GEODETIC))
+    errors = np.array(errors)
+    whitened = np.einsum("ni,ij,nj->n", errors, np.linalg.inv(predicted.covariance_enu), errors)
+    assert 2.4 < whitened.mean() < 3.6  # chi-square with 3 dof; its mean's sd here is 0.25
+    assert np.allclose(np.var(errors, axis=0), np.diag(predicted.covariance_enu), rtol=0.3)
+    assert predicted.covariance_enu[2, 2] > sigma_d**2  # the slope carries horizontal error into height
+
+
+def test_a_geographic_dem_gives_the_same_point_as_a_projected_one(model):
+    pixel = pixel_at_centre(model) + [3.0, 4.0]
+    observation = rpc_observation(model, pixel, 0.3)
+    in_utm = locate_on_dem(observation, plane_dem())
+    in_degrees = locate_on_dem(observation, plane_dem(crs=CRS.from_epsg(4326)))
+    frame = LocalFrame.at(in_utm.point_lonlath, GEODETIC)
+    assert np.linalg.norm(frame.from_crs(in_degrees.point_lonlath, GEODETIC)) < 0.01
+    assert np.allclose(in_degrees.covariance_enu, in_utm.covariance_enu, rtol=0.01)
+
+
+def test_occlusion_returns_the_first_crossing_from_the_sensor(model):
+    """A wall between the sensor and the ground: the ray crosses the surface three times; the first is kept."""
+    dem = plane_dem(slope=(0.0, 0.0))
+    pixel = pixel_at_centre(model)
+    ground = locate_on_dem(rpc_observation(model, pixel, 0.3), dem)
+    heights = dem.heights.copy()
+    col, row = (np.array(dem._grid_xy(ground.point_lonlath[None, :2])).ravel() + 0.5).astype(int)
+    heights[row - 3:row + 4, col - 3:col + 4] = 215.0  # a 15 m block on the point
+    blocked = locate_on_dem(rpc_observation(model, pixel, 0.3), DEM(heights, dem.transform, dem.crs, 1.0))
+    assert abs(blocked.point_lonlath[2] - 215.0) < 1e-3 and blocked.crossings >= 1
+
+
+def test_real_dsm_intersections_and_holes(model):
+    pytest.importorskip("rasterio")
+    from gtsam_mig.io.geotiff import open_geotiff
+
+    image = open_geotiff(DATA / "img_02.tif")
+    dsm = DEM.open(DATA / "s2p_dsm.tif", sigma=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        biased = BiasedRPCModel(image.rpc, assumed_bias_m=4.0, assumed_rand_m=0.3)
+    found = holes = 0
+    for col in range(65, 260, 30):
+        for row in range(65, 260, 30):
+            try:
+                located = locate_on_dem(rpc_observation(biased, [col, row], 0.3), dsm)
+            except GeometryError as exc:
+                assert "hole" in str(exc)
+                holes += 1
+                continue
+            found += 1
+            assert abs(located.point_lonlath[2] - dsm.height_at(located.point_lonlath[None, :2])[0]) < 1e-3
+            assert np.allclose(biased.ground_to_image(located.point_lonlath), [col, row], atol=1e-4)
+            assert located.le90 > 1.6 * 1.0  # at least the DSM's own sigma
+    assert found > 25 and holes > 2  # 18% of this DSM piece is NaN
+    with pytest.raises(OutsideImageError, match="does not pass over the DEM"):
+        locate_on_dem(rpc_observation(biased, [0.0, 0.0], 0.3), dsm)  # the crop's corner is beyond the DSM piece
+
+
+def test_dem_files_refused_clearly(tmp_path):
+    rasterio = pytest.importorskip("rasterio")
+    with pytest.raises(InputError, match="no CRS"):
+        path = tmp_path / "nocrs.tif"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with rasterio.open(path, "w", driver="GTiff", width=4, height=4, count=1, dtype="float32") as dst:
+                dst.write(np.zeros((4, 4), np.float32), 1)
+        DEM.open(path, sigma=1.0)
+    with pytest.raises(InputError, match="does not cover"):
+        DEM.open(DATA / "s2p_dsm.tif", sigma=1.0, bounds=(5.0, 43.0, 5.01, 43.01))
+    part = DEM.open(DATA / "s2p_dsm.tif", sigma=1.0, bounds=(5.4425, 43.2615, 5.4430, 43.2620))
+    assert part.heights.shape[0] < 320 and part.heights.shape[1] < 320  # only the window is read
+    with pytest.raises(InputError, match="vertical datum"):
+        plane_dem(crs=CRS.from_user_input("EPSG:32631+5773"))
+    with pytest.raises(InputError, match="sigma"):
+        DEM(np.zeros((3, 3)), np.array([0, 1, 0, 0, 0, -1.0]), UTM, sigma=0.0)
+    with pytest.raises(InputError, match="no valid height"):
+        DEM(np.full((3, 3), np.nan), np.array([0, 1, 0, 0, 0, -1.0]), UTM, sigma=1.0)
+
+
+def test_height_prior_is_the_linearised_height_residual():
+    dem = plane_dem(slope=(0.3, -0.2), sigma=2.0)
+    lon, lat = Transformer.from_crs(UTM, CRS.from_epsg(4326), always_xy=True).transform(*CENTRE_UTM)
+    frame = LocalFrame.at([lon, lat, 200.0], GEODETIC)
+    x0 = np.array([5.0, -8.0, 12.0])
+    mean, covariance = height_prior(dem, frame, x0)
+    g = np.array([*-dem.gradient_enu(frame, x0)[0], 1.0])
+    rng = np.random.default_rng(3)
+    for x in x0 + rng.normal(0, 3, (5, 3)):
+        lonlath = frame.to_crs(x, GEODETIC)
+        residual = lonlath[2] - dem.height_at(lonlath[None, :2])[0]
+        assert abs(g @ (x - mean) - residual) < 2e-3  # exact for a plane up to the ENU-vs-height curvature
+    information = np.linalg.inv(covariance)
+    assert np.allclose(information, np.outer(g, g) / 4.0 + np.eye(3) / 1000.0**2, rtol=1e-6, atol=1e-12)
+    assert height_prior(dem, frame, [5000.0, 0.0, 0.0]) is None  # off the grid: no prior
