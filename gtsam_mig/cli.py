@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -189,6 +190,7 @@ def _add_bundle_parser(commands) -> None:
                         help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
     bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights): height prior on tie points")
     bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's vertical sigma, m (required with --dem)")
+    bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0, help="the DEM's horizontal registration sigma, m")
     bundle.add_argument("--pixel-sigma", type=float, default=0.3, help="matching sigma, px, where the file gives none")
     bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
     bundle.add_argument("--assumed-rand-m", type=float, help="ERR_RAND (m) for RPCs that do not state it")
@@ -209,7 +211,10 @@ def run_match(args: argparse.Namespace) -> dict:
     if args.dem and height_range is None:
         from gtsam_mig.dem import DEM
 
-        low, high = DEM.open(args.dem, sigma=1.0).height_range()
+        from gtsam_mig.rpc_bundle import StackImage, footprint
+
+        stack = [StackImage(im.image_id, str(im.path), im.rpc, im.size, True) for im in images]
+        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(stack)).height_range()
         height_range = (low - 10.0, high + 10.0)
     ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
     comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."
@@ -226,7 +231,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
     from gtsam_mig.errors import InputError
     from gtsam_mig.io.gcp import read_gcp_file
     from gtsam_mig.io.tiepoints import read_tiepoints
-    from gtsam_mig.rpc_bundle import adjust, build_problem, load_images, write_outputs
+    from gtsam_mig.rpc_bundle import adjust, build_problem, footprint, load_images, write_outputs
+    from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
     bar = ProgressBar()
     images = load_images(args.images)
@@ -236,10 +242,14 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if args.dem:
         if args.dem_sigma is None:
             raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
-        dem = DEM.open(args.dem, sigma=args.dem_sigma)
+        dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images), horizontal_sigma=args.dem_horizontal_sigma)  # only the window under the images
     bar(1, 4, "inputs read")
-    setup = build_problem(images, ties, gcps, dem, pixel_sigma=args.pixel_sigma, assumed_bias_m=args.assumed_bias_m,
-                          assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas)
+    with warnings.catch_warnings(record=True) as assumed:
+        warnings.simplefilter("always", AssumedAccuracyWarning)
+        setup = build_problem(images, ties, gcps, dem, pixel_sigma=args.pixel_sigma, assumed_bias_m=args.assumed_bias_m,
+                              assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas)
+    if assumed:
+        print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
     bar(2, 4, "problem built")
     result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss)
     bar(3, 4, "adjusted")

@@ -12,11 +12,13 @@ bilinear between posts (the posts are the pixel centres, GDAL's pixel-is-area co
   hole or a ray that leaves the grid is refused, never guessed.
   Its covariance treats the DEM as a measurement: unknowns X = (E, N, U) at the point, the
   image eq. with weight W = (C_m + A C_p A')^-1 (Settergren & Merickel 2017, eq 5) and the
-  surface U = D(E, N) + e_d, e_d ~ N(0, sigma_d^2), linearised with g = (-dD/dE, -dD/dN, 1):
+  surface U = D(E, N) + e_d, linearised with g = (-dD/dE, -dD/dN, 1):
 
-      C_X = (B' W B + g g' / sigma_d^2)^-1
+      C_X = (B' W B + g g' / s^2)^-1,   s^2 = sigma_d^2 + |grad D|^2 sigma_xy^2
 
-  (eq 6 with one more row). sigma_d -> 0 on flat ground gives the known-height covariance of
+  (eq 6 with one more row). s^2 is the variance of the DEM's height at a fixed place: its
+  vertical error plus, through the slope, its horizontal registration error sigma_xy (per
+  axis; 0 unless given). s -> 0 on flat ground gives the known-height covariance of
   :func:`gtsam_mig.mono.locate_at_height`; a slope couples height and horizontal error.
 * :func:`height_priors` -- the DEM as a height prior on tie points in bundle adjustment (as ASP's
   ``--heights-from-dem`` with ``--heights-from-dem-uncertainty``), in the Gaussian control-prior
@@ -63,6 +65,8 @@ class DEM:
     sigma : float
         Vertical standard deviation of the heights (m).
     path : str
+    horizontal_sigma : float
+        Standard deviation (m, per axis) of the grid's horizontal registration.
     """
 
     heights: NDArray[np.float64]
@@ -70,6 +74,7 @@ class DEM:
     crs: CRS
     sigma: float
     path: str = ""
+    horizontal_sigma: float = 0.0
 
     def __post_init__(self) -> None:
         heights = np.asarray(self.heights, dtype=float)
@@ -83,6 +88,8 @@ class DEM:
             raise InputError("the DEM geotransform is singular")
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise InputError(f"the DEM's vertical sigma must be positive metres, got {self.sigma}")
+        if not (np.isfinite(self.horizontal_sigma) and self.horizontal_sigma >= 0):
+            raise InputError(f"the DEM's horizontal sigma must be non-negative metres, got {self.horizontal_sigma}")
         crs = CRS.from_user_input(self.crs)
         if crs.is_vertical or (crs.is_compound and any(sub.is_vertical for sub in crs.sub_crs_list)):
             raise InputError(
@@ -112,7 +119,7 @@ class DEM:
 
     @classmethod
     def open(cls, path: str | Path, sigma: float, bounds: tuple[float, float, float, float] | None = None,
-             margin: int = 2) -> DEM:
+             margin: int = 2, horizontal_sigma: float = 0.0) -> DEM:
         """Read a GeoTIFF (any GDAL raster) DEM, only the window covering `bounds` when given.
 
         Parameters
@@ -162,7 +169,12 @@ class DEM:
                 window = Window(c0, r0, c1 - c0, r1 - r0)
             heights = dataset.read(1, window=window, masked=True).astype(float).filled(np.nan)
             t = dataset.window_transform(window)
-        return cls(heights, np.array([t.c, t.a, t.b, t.f, t.d, t.e]), crs, sigma, str(path))
+        return cls(heights, np.array([t.c, t.a, t.b, t.f, t.d, t.e]), crs, sigma, str(path), horizontal_sigma)
+
+    def height_variance(self, gradient: ArrayLike) -> NDArray[np.float64]:
+        """s^2 = sigma_d^2 + |grad D|^2 sigma_xy^2 for gradients (n, 2) (module docstring)."""
+        gradient = np.atleast_2d(np.asarray(gradient, dtype=float))
+        return self.sigma**2 + np.sum(gradient**2, axis=1) * self.horizontal_sigma**2
 
     @property
     def post_spacing(self) -> float:
@@ -352,7 +364,7 @@ def _with_covariance(observation: ImageObservation, dem: DEM, point: NDArray[np.
     if not np.all(np.isfinite(gradient)):
         gradient = np.zeros(2)  # next to a hole: the cell's own slope is unknown; flat
     g = np.array([-gradient[0], -gradient[1], 1.0])
-    normal = wb.T @ wb + np.outer(g, g) / dem.sigma**2
+    normal = wb.T @ wb + np.outer(g, g) / dem.height_variance(gradient)[0]
     covariance = np.linalg.inv(normal)
     covariance = 0.5 * (covariance + covariance.T)
     direction = np.cross(wb[0], wb[1])
@@ -370,33 +382,20 @@ def height_prior(dem: DEM, frame: LocalFrame, enu: ArrayLike, sigma: float | Non
     """The DEM's height at a point as a Gaussian prior (mean (3,), covariance (3, 3)) in `frame`.
 
     The height observation U - D(E, N) = e_d, linearised at `enu` with g = (-dD/dE, -dD/dN, 1),
-    is the information g g' / sigma^2 about X; adding (1 / PRIOR_HORIZONTAL_SIGMA_M^2) I makes it
-    a proper Gaussian whose mean m = X0 - g r0 / |g|^2 (r0 = U0 - D(E0, N0)) satisfies
+    is the information g g' / s^2 about X (s^2 = sigma^2 + |grad D|^2 sigma_xy^2); adding (1 / PRIOR_HORIZONTAL_SIGMA_M^2) I makes it
+    a proper Gaussian whose mean m = X0 - g r0 / |g|^2 (r0 = h0 - D(E0, N0)) satisfies
     g'(X - m) = g'(X - X0) + r0: the same linearised height residual. The caller relinearises
     (re-evaluates the prior at the new point) until the points stop moving.
 
     Returns None where the DEM has no valid height (a hole, or off the grid).
     """
-    point = finite_array(enu, (3,), "ENU point")
-    sigma = dem.sigma if sigma is None else float(sigma)
-    surface = dem.height_at(frame.to_crs(point, GEODETIC)[None, :2])[0]
-    if not np.isfinite(surface):
-        return None
-    gradient = dem.gradient_enu(frame, point)[0]
-    if not np.all(np.isfinite(gradient)):
-        gradient = np.zeros(2)
-    g = np.array([-gradient[0], -gradient[1], 1.0])
-    lonlath = frame.to_crs(point, GEODETIC)
-    r0 = lonlath[2] - surface
-    mean = point - g * r0 / (g @ g)
-    information = np.outer(g, g) / sigma**2 + np.eye(3) / PRIOR_HORIZONTAL_SIGMA_M**2
-    covariance = np.linalg.inv(information)
-    return mean, 0.5 * (covariance + covariance.T)
+    priors = height_priors(dem, frame, finite_array(enu, (3,), "ENU point")[None, :], sigma, gate=None)
+    return priors.get(0)
 
 
 def height_priors(dem: DEM, frame: LocalFrame, points_enu: ArrayLike, sigma: float | None = None,
                   gate: float | None = 3.0, indices: ArrayLike | None = None) -> dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    """:func:`height_prior` of the points with a valid DEM height, keyed by point index.
+    """:func:`height_prior` of the points with a valid DEM height, keyed by point index (vectorised).
 
     Parameters
     ----------
@@ -406,20 +405,25 @@ def height_priors(dem: DEM, frame: LocalFrame, points_enu: ArrayLike, sigma: flo
         them, and their images, towards the wrong surface. ASP attenuates them with a robust
         loss instead (``--heights-from-dem-robust-threshold``). None: no gate.
     indices : optional
-        Only these points (e.g. the set that passed the gate at the first linearisation).
+        Only these points, ungated (e.g. the set that passed the gate at the first linearisation).
     """
     points = finite_array(points_enu, (None, 3), "ENU points")
     sigma = dem.sigma if sigma is None else float(sigma)
-    chosen = range(len(points)) if indices is None else [int(j) for j in np.ravel(indices)]
-    priors = {}
-    for j in chosen:
-        prior = height_prior(dem, frame, points[j], sigma)
-        if prior is None:
-            continue
-        if gate is not None and indices is None:
-            height = frame.to_crs(points[j], GEODETIC)[2]
-            surface = dem.height_at(frame.to_crs(points[j], GEODETIC)[None, :2])[0]
-            if abs(height - surface) > gate * sigma:
-                continue
-        priors[j] = prior
-    return priors
+    chosen = np.arange(len(points)) if indices is None else np.asarray(indices, dtype=np.intp).ravel()
+    if len(chosen) == 0:
+        return {}
+    lonlath = frame.to_crs(points[chosen], GEODETIC).reshape(-1, 3)
+    residual = lonlath[:, 2] - dem.height_at(lonlath[:, :2])
+    keep = np.isfinite(residual)
+    gradient = dem.gradient_enu(frame, points[chosen])
+    gradient = np.where(np.isfinite(gradient), gradient, 0.0)  # a cell touching a hole: flat
+    if gate is not None and indices is None:
+        spread = np.sqrt(sigma**2 + np.sum(gradient**2, axis=1) * dem.horizontal_sigma**2)
+        keep &= np.abs(np.where(keep, residual, 0.0)) <= gate * spread
+    g = np.column_stack([-gradient, np.ones(len(chosen))])
+    means = points[chosen] - g * (residual / np.sum(g * g, axis=1))[:, None]
+    variance = sigma**2 + np.sum(gradient**2, axis=1) * dem.horizontal_sigma**2
+    information = g[:, :, None] * g[:, None, :] / variance[:, None, None] + np.eye(3) / PRIOR_HORIZONTAL_SIGMA_M**2
+    covariances = np.linalg.inv(information)
+    covariances = 0.5 * (covariances + np.swapaxes(covariances, 1, 2))
+    return {int(j): (means[k], covariances[k]) for k, j in enumerate(chosen) if keep[k]}

@@ -34,7 +34,7 @@ from gtsam_mig.errors import InputError, OutsideImageError
 from gtsam_mig.frames import GEODETIC, LocalFrame
 from gtsam_mig.io.gcp import GroundControlPoint, image_lookup
 from gtsam_mig.io.tiepoints import TiePoints
-from gtsam_mig.matching import default_height_range, triangulate_tracks
+from gtsam_mig.matching import default_height_range, image_to_ground, triangulate_tracks
 from gtsam_mig.progress import Progress
 from gtsam_mig.sensors.rpc import RPCModel, RPCValidityWarning
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, FoldedRPC, fold_parameters
@@ -74,6 +74,25 @@ class StackImage:
             return np.all((pixels >= -0.5) & (pixels <= np.array(self.size) - 0.5), axis=1)
         c = self.rpc.coefficients
         return (np.abs(pixels[:, 0] - c.samp_offset) <= abs(c.samp_scale)) & (np.abs(pixels[:, 1] - c.line_offset) <= abs(c.line_scale))
+
+
+def footprint(images: Sequence[StackImage], height_range: tuple[float, float] | None = None, margin_deg: float = 1e-3) -> tuple[float, float, float, float]:
+    """(lon_min, lat_min, lon_max, lat_max) of the images' corners at the ends of `height_range`
+    (default the RPCs' common height range): the part of a DEM the adjustment may touch."""
+    heights = default_height_range([im.rpc for im in images]) if height_range is None else height_range
+    ground = []
+    for im in images:
+        if im.size is not None:
+            w, h = im.size[0] - 0.5, im.size[1] - 0.5
+            corners = np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]])
+        else:
+            c = im.rpc.coefficients
+            corners = np.array([[c.samp_offset + sx * c.samp_scale, c.line_offset + sy * c.line_scale] for sx in (-1, 1) for sy in (-1, 1)])
+        for height in heights:
+            ground.append(image_to_ground(im.rpc, corners, height))
+    ground = np.concatenate(ground)
+    return (float(ground[:, 0].min() - margin_deg), float(ground[:, 1].min() - margin_deg),
+            float(ground[:, 0].max() + margin_deg), float(ground[:, 1].max() + margin_deg))
 
 
 def load_images(paths: Sequence[str | Path]) -> list[StackImage]:

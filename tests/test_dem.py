@@ -31,7 +31,7 @@ def model():
         return BiasedRPCModel(read_rpc(datasets.data_path(datasets.PLEIADES_TRIPLET[1])).model, assumed_bias_m=4.0, assumed_rand_m=0.3)
 
 
-def plane_dem(slope=(0.3, -0.2), height=200.0, crs=UTM, sigma=1.0, posts=81, spacing=2.0) -> DEM:
+def plane_dem(slope=(0.3, -0.2), height=200.0, crs=UTM, sigma=1.0, posts=81, spacing=2.0, horizontal_sigma=0.0) -> DEM:
     """A plane h = height + s_e (x - x0) + s_n (y - y0) in UTM metres, sampled on a grid in `crs`."""
     x0, y0 = CENTRE_UTM
     half = posts * spacing / 2
@@ -45,7 +45,8 @@ def plane_dem(slope=(0.3, -0.2), height=200.0, crs=UTM, sigma=1.0, posts=81, spa
     cols, rows = np.meshgrid(np.arange(posts) + 0.5, np.arange(posts) + 0.5)
     gx, gy = transform[0] + transform[1] * cols, transform[3] + transform[5] * rows
     x, y = to_utm.transform(gx, gy)
-    return DEM(height + slope[0] * (np.asarray(x) - x0) + slope[1] * (np.asarray(y) - y0), transform, crs, sigma)
+    return DEM(height + slope[0] * (np.asarray(x) - x0) + slope[1] * (np.asarray(y) - y0), transform, crs, sigma,
+               horizontal_sigma=horizontal_sigma)
 
 
 def pixel_at_centre(model, height=200.0):
@@ -87,9 +88,10 @@ def test_flat_exact_dem_gives_the_known_height_covariance(model):
 
 
 def test_covariance_matches_monte_carlo_on_a_slope(model):
-    """Pixel errors ~ N(0, C_m + C_p) and a DEM offset ~ N(0, sigma_d^2): the located points scatter as C_X."""
-    sigma_d = 1.5
-    dem = plane_dem(slope=(0.4, 0.25), sigma=sigma_d)
+    """Pixel errors ~ N(0, C_m + C_p), a DEM offset ~ N(0, sigma_d^2) and a horizontal DEM shift ~ N(0, sigma_xy^2 I):
+    the located points scatter as C_X."""
+    sigma_d, sigma_xy, slope = 1.5, 2.0, np.array([0.4, 0.25])
+    dem = plane_dem(slope=tuple(slope), sigma=sigma_d, horizontal_sigma=sigma_xy)
     pixel = pixel_at_centre(model)
     observation = rpc_observation(model, pixel, 0.3)
     predicted = locate_on_dem(observation, dem)
@@ -98,7 +100,9 @@ def test_covariance_matches_monte_carlo_on_a_slope(model):
     image_cov = observation.measurement_covariance + model.parameter_covariance
     errors = []
     for _ in range(100):
-        shifted = DEM(dem.heights + rng.normal(0, sigma_d), dem.transform, dem.crs, sigma_d)
+        # a plane moved by d horizontally is the plane lowered by slope . d
+        shift = rng.normal(0, sigma_d) - slope @ rng.normal(0, sigma_xy, 2)
+        shifted = DEM(dem.heights + shift, dem.transform, dem.crs, sigma_d)
         noisy = rpc_observation(model, pixel + rng.multivariate_normal(np.zeros(2), image_cov), 0.3)
         errors.append(frame.from_crs(locate_on_dem(noisy, shifted).point_lonlath, GEODETIC))
     errors = np.array(errors)
@@ -106,6 +110,8 @@ def test_covariance_matches_monte_carlo_on_a_slope(model):
     assert 2.4 < whitened.mean() < 3.6  # chi-square with 3 dof; its mean's sd here is 0.25
     assert np.allclose(np.var(errors, axis=0), np.diag(predicted.covariance_enu), rtol=0.3)
     assert predicted.covariance_enu[2, 2] > sigma_d**2  # the slope carries horizontal error into height
+    flat_registration = locate_on_dem(observation, plane_dem(slope=tuple(slope), sigma=sigma_d))
+    assert predicted.covariance_enu[2, 2] > flat_registration.covariance_enu[2, 2]
 
 
 def test_a_geographic_dem_gives_the_same_point_as_a_projected_one(model):

@@ -1,0 +1,169 @@
+"""The RPC bundle pipeline: truth recovered on the real Pleiades RPCs, real matches, the CLI, bad input."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rasterio = pytest.importorskip("rasterio")
+pytest.importorskip("cv2")
+
+from gtsam_mig.cli import main  # noqa: E402
+from gtsam_mig.dem import DEM  # noqa: E402
+from gtsam_mig.errors import FileFormatError, InputError, OutsideImageError, UnknownAccuracyError  # noqa: E402
+from gtsam_mig.frames import GEODETIC  # noqa: E402
+from gtsam_mig.io.gcp import GroundControlPoint, write_gcp_file  # noqa: E402
+from gtsam_mig.io.reports import ELLIPSE90_SCALE  # noqa: E402
+from gtsam_mig.io.tiepoints import TiePoints, write_tiepoints  # noqa: E402
+from gtsam_mig.matching import match_images  # noqa: E402
+from gtsam_mig.rpc_bundle import adjust, build_problem, load_images  # noqa: E402
+from gtsam_mig.sensors.rpc_readers import read_rpc  # noqa: E402
+
+DATA = Path(__file__).parent / "data" / "pleiades" / "triplet"
+PATHS = [DATA / f"img_0{k}.tif" for k in (1, 2, 3)]
+pytestmark = [pytest.mark.filterwarnings("ignore::UserWarning"), pytest.mark.filterwarnings("ignore::PendingDeprecationWarning")]
+
+
+@pytest.fixture(scope="module")
+def images():
+    return load_images(PATHS)
+
+
+@pytest.fixture(scope="module")
+def real_ties(tmp_path_factory):
+    from gtsam_mig.io.geotiff import open_geotiff
+
+    ties, _ = match_images([open_geotiff(p) for p in PATHS], (100.0, 300.0), epipolar_threshold=3.0)
+    return ties, write_tiepoints(tmp_path_factory.mktemp("ties") / "ties.csv", ties)
+
+
+def synthetic(images, biases, sigma=0.2, n=60, seed=5):
+    """Ground truth on the crops' footprint: tie points and 4 GCPs measured through the real RPCs + biases + noise."""
+    rng = np.random.default_rng(seed)
+    centre = images[1].rpc.image_to_ground(np.array([160.0, 160.0]), 200.0)
+    truth = np.column_stack([centre[0] + rng.uniform(-6e-4, 6e-4, n), centre[1] + rng.uniform(-6e-4, 6e-4, n), rng.uniform(150, 260, n)])
+    rows = [(f"t{j}", im.image_id, im.rpc.ground_to_image(x) + b + rng.normal(0, sigma, 2))
+            for j, x in enumerate(truth[4:]) for im, b in zip(images, biases)]
+    ties = TiePoints.from_rows(*zip(*rows))
+    gcps = [GroundControlPoint(f"g{j}", x[1], x[0], x[2], np.array([0.05, 0.05, 0.05]), tuple(im.image_id for im in images),
+                               np.array([im.rpc.ground_to_image(x) + b + rng.normal(0, sigma, 2) for im, b in zip(images, biases)]),
+                               np.full((3, 2), sigma)) for j, x in enumerate(truth[:4])]
+    return truth, ties, gcps
+
+
+def test_pipeline_recovers_known_biases_and_honest_covariances(images):
+    biases = np.array([[3.6, -2.2], [2.95, -1.63], [2.42, -2.15]])  # a common offset plus the triplet's relative one
+    truth, ties, gcps = synthetic(images, biases)
+    setup = build_problem(images, ties, gcps, pixel_sigma=0.2, assumed_bias_m=4.0, assumed_rand_m=1e-3)
+    result = adjust(setup, loss=None)
+    for stats, b in zip(result.images, biases):
+        whitened = (stats.bias - b) @ np.linalg.inv(stats.bias_covariance) @ (stats.bias - b)
+        assert whitened < 13.8  # chi-square(2) at 0.999
+        assert np.allclose(stats.mean_after, 0, atol=0.05) and np.all(stats.rms_after < 0.3)
+    # the point errors against truth, whitened by their own covariances: chi-square(3) on average
+    frame = setup.problem.frame
+    errors = result.solution.points[:len(truth) - 4] - frame.from_crs(truth[4:], GEODETIC)
+    chi = np.einsum("ni,nij,nj->n", errors, np.linalg.inv(result.covariances_enu[:len(truth) - 4]), errors)
+    assert 2.0 < chi.mean() < 4.2
+    assert 0.6 < result.reference_variance < 1.5
+    assert all(abs(g["height_offset_m"]) < 0.2 and g["horizontal_offset_m"] < 0.2 for g in result.gcp_rows)
+
+
+def test_real_triplet_relative_pointing_error_is_removed(images, real_ties):
+    ties, _ = real_ties
+    setup = build_problem(images, ties, pixel_sigma=0.3, assumed_bias_m=4.0, assumed_rand_m=0.3)
+    result = adjust(setup, loss=None)
+    before = np.array([s.mean_before for s in result.images])
+    after = np.array([s.mean_after for s in result.images])
+    assert abs(before[0, 0] - before[2, 0]) > 0.7  # img_01 and img_03 disagree by ~1 px across track
+    assert np.abs(after).max() < 0.02
+    assert all(np.all(s.rms_after < s.rms_before + 1e-9) for s in result.images)
+    assert result.to_dict()["median_ce90_m"] > 5.0  # dominated by the assumed 4 m bias: no GCP here
+
+
+def test_dem_prior_pulls_heights_onto_the_dsm(images, real_ties):
+    ties, _ = real_ties
+    dem = DEM.open(DATA / "s2p_dsm.tif", sigma=1.0)
+    setup = build_problem(images, ties, dem=dem, pixel_sigma=0.3, assumed_bias_m=4.0, assumed_rand_m=0.3)
+    result = adjust(setup, loss=None)
+    summary = result.to_dict()["dem_height_difference"]
+    assert summary["n"] > 500 and abs(summary["median_m"]) < 0.3 and summary["nmad_m"] < 1.0
+    with_prior = [j for j in setup.problem.control]
+    assert np.median(result.le90[with_prior]) < 5.0  # the DSM's 1 m sigma fixes heights the triplet sees poorly
+
+
+def test_cli_bundle_writes_rpcs_gdal_reads_and_reports(tmp_path, capsys, real_ties):
+    _, ties_file = real_ties
+    out = tmp_path / "run"
+    code = main(["bundle", *map(str, PATHS), "--ties", str(ties_file), "--assumed-bias-m", "4", "--assumed-rand-m", "0.3",
+                 "--out", str(out), "--json", "--loss", "none"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert max(summary["rpc_check_max_px"].values()) < 1e-6
+    bias = summary["images"][0]["bias_px"]
+    rpc = read_rpc(out / "img_01_rpc.txt").model.coefficients
+    with rasterio.open(PATHS[0]) as src, rasterio.open(out / "img_01.vrt") as vrt:
+        assert np.isclose(vrt.rpcs.samp_off, src.rpcs.samp_off + bias[0]) and np.isclose(vrt.rpcs.line_off, src.rpcs.line_off + bias[1])
+        assert np.isclose(rpc.samp_offset, src.rpcs.samp_off + bias[0])
+        assert vrt.rpcs.err_bias == -1  # the prior was an assumption: the file says "unknown"
+    points = np.genfromtxt(out / "points.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert len(points) == summary["tie_points"] and np.all(points["ce90"] > 0) and set(points["n_views"]) <= {2, 3}
+    geojson = json.loads((out / "points.geojson").read_text())
+    ring = np.array(geojson["features"][1]["geometry"]["coordinates"][0])
+    assert geojson["features"][1]["properties"]["kind"] == "ellipse90" and np.allclose(ring[0], ring[-1])
+    # every vertex of the 90% ellipse lies on x' C^-1 x = chi2_2(0.9)
+    from gtsam_mig.frames import LocalFrame
+
+    centre = np.array(geojson["features"][0]["geometry"]["coordinates"])
+    frame = LocalFrame.at(centre, GEODETIC)
+    enu = frame.from_crs(np.column_stack([ring, np.full(len(ring), centre[2])]), GEODETIC)[:, :2]
+    sigma = points[0]
+    covariance = np.diag([sigma["sigma_e"] ** 2, sigma["sigma_n"] ** 2])
+    radius = np.sqrt(np.einsum("ni,ij,nj->n", enu, np.linalg.inv(covariance), enu))
+    assert np.all(radius < ELLIPSE90_SCALE * 1.2) and np.all(radius > ELLIPSE90_SCALE * 0.5)  # diagonal-only approximation
+    assert (out / "images.csv").read_text().startswith("image,observations,inliers")
+
+
+def test_bad_input_is_refused_clearly(images, tmp_path, capsys):
+    ties = TiePoints.from_rows(["a", "a"], ["img_01", "img_09"], [[10.0, 10.0], [12.0, 11.0]])
+    with pytest.raises(InputError, match="img_09"):
+        build_problem(images, ties, assumed_bias_m=4.0, assumed_rand_m=0.3)
+    truth, good_ties, _ = synthetic(images, np.zeros((3, 2)), n=10)
+    with pytest.raises(UnknownAccuracyError):
+        build_problem(images, good_ties)
+    far = GroundControlPoint("far", 43.5, 5.0, 100.0, np.ones(3), ("img_01",), np.array([[10.0, 10.0]]), np.ones((1, 2)))
+    with pytest.raises(OutsideImageError, match="outside every given image"):
+        build_problem(images, good_ties, [far], assumed_bias_m=4.0, assumed_rand_m=0.3)
+    plain = tmp_path / "plain.tif"
+    with rasterio.open(plain, "w", driver="GTiff", width=8, height=8, count=1, dtype="uint8") as dst:
+        dst.write(np.zeros((8, 8), np.uint8), 1)
+    with pytest.raises(FileFormatError, match="no RPC"):
+        load_images([plain])
+    # the CLI turns each into a message and exit status 2
+    ties_file = write_tiepoints(tmp_path / "t.csv", ties)
+    assert main(["bundle", *map(str, PATHS), "--ties", str(ties_file), "--assumed-bias-m", "4", "--assumed-rand-m", "0.3",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "img_09" in capsys.readouterr().err
+    gcp_file = write_gcp_file(tmp_path / "far.gcp", [far])
+    assert main(["bundle", *map(str, PATHS), "--ties", str(write_tiepoints(tmp_path / "g.csv", good_ties)), "--gcp", str(gcp_file),
+                 "--assumed-bias-m", "4", "--assumed-rand-m", "0.3", "--out", str(tmp_path / "o")]) == 2
+    assert "outside every given image" in capsys.readouterr().err
+    assert main(["bundle", *map(str, PATHS), "--ties", str(ties_file), "--dem", str(DATA / "s2p_dsm.tif"), "--out", str(tmp_path / "o")]) == 2
+    assert "--dem-sigma" in capsys.readouterr().err
+
+
+def test_cli_match_reports_and_refuses_zero_matches(tmp_path, capsys):
+    import shutil
+
+    pair = Path(__file__).parent / "data" / "pleiades" / "pair"
+    marseille = shutil.copy(PATHS[0], tmp_path / "marseille.tif")
+    out = tmp_path / "ties.csv"
+    assert main(["match", str(pair / "img_01.tif"), str(pair / "img_02.tif"), "--height-range", "2000", "2600", "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["tie_points"] > 300 and out.exists()
+    assert main(["match", str(pair / "img_01.tif"), str(marseille), "--height-range", "100", "300", "--out", str(out)]) == 2
+    assert "no tie points" in capsys.readouterr().err
