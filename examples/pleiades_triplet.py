@@ -1,76 +1,92 @@
-"""Multi-image geopositioning from three real Pleiades RPCs, whose files say nothing of accuracy.
+"""Real tie points on the Pleiades-1A triplet over Marseille: matching, bundle adjustment, MIG, the s2p DSM.
 
-The Pleiades-1A triplet over Marseille (forward, near-nadir, backward; 2013-04-17) ships DIMAP
-RPCs. Their ERR_BIAS_ROW/COL fields are the rational function's fit to Airbus' rigorous model
-(a thousandth of a pixel), not an accuracy, so the script
+Every measurement here is real: keypoints matched between the three images by the package
+(RPC-guided SIFT), not projected truth. The script
 
-1. locates ground points seen in all three images by intersecting their rays, which needs no
-   error model (Hourglassing needs four or more images: three cuts are a triangle whose area
-   also vanishes where the cuts line up);
-2. runs MIG with an *assumed* accuracy (the vendor's 8.5 m CE90 specification for Pleiades,
-   i.e. 4 m per horizontal axis of bias, 0.3 m random), reported as an assumption;
-3. prints each point with its covariance, CE90 and LE90.
+1. matches the images (GeoTIFFs with their RPCs in the tags) into 2- and 3-view tie points;
+2. shows the relative pointing error the RPCs carry: the mean reprojection residual per image
+   of the rays intersected with the RPCs as given;
+3. bundle-adjusts an image-space bias per image and shows the residuals after;
+4. prints a few tie points with their CE90/LE90 from the adjustment's marginals, and compares
+   the heights of all of them with the s2p DSM (another program's product, not truth).
 
-    python examples/pleiades_triplet.py [--points 3]
+The Pleiades DIMAP files give no accuracy (their ERR_BIAS fields are fit residuals), so an
+assumed 4 m bias / 0.3 m random per axis (Airbus' 8.5 m CE90 specification) is used and said.
+
+    python examples/pleiades_triplet.py [--images DIR]   # DIR with img_01.tif .. img_03.tif (+ s2p_dsm.tif)
+
+Without --images it runs on the 320 x 320 crops shipped in tests/data/pleiades/triplet.
 """
 
 from __future__ import annotations
 
 import argparse
 import warnings
+from pathlib import Path
 
 import numpy as np
 
-from gtsam_mig import datasets
-from gtsam_mig.frames import GEODETIC, as_3d_crs, transform
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ImageObservation
-from gtsam_mig.rays import RayBundle
-from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel, rpc_observation
-from gtsam_mig.sensors.rpc_readers import read_rpc
+from gtsam_mig.dem import DEM
+from gtsam_mig.io.geotiff import open_geotiff
+from gtsam_mig.matching import match_images
+from gtsam_mig.rpc_bundle import adjust, build_problem, load_images
+from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
 ASSUMED_BIAS_M = 4.0  # 8.5 m CE90 (Pleiades primary geolocation specification) / 2.146
 ASSUMED_RAND_M = 0.3
 MATCHING_SIGMA_PX = 0.3
+HEIGHTS = (0.0, 700.0)  # Marseille's ground, ellipsoidal (m): the epipolar search range
+CROPS = Path(__file__).resolve().parent.parent / "tests" / "data" / "pleiades" / "triplet"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--points", type=int, default=3, help="ground points per side of the grid (default 3)")
-    parser.add_argument("--quick", action="store_true", help="two points per side")
+    parser.add_argument("--images", type=Path, default=CROPS, help="folder with img_01.tif .. img_03.tif")
+    parser.add_argument("--points", type=int, default=5, help="tie points to print (default 5)")
+    parser.add_argument("--quick", action="store_true", help="the shipped crops, 800 keypoints per image, 3 points")
     args = parser.parse_args(argv)
-    side = 2 if args.quick else args.points
+    folder = CROPS if args.quick else args.images
+    n_points = 3 if args.quick else args.points
 
-    files = [read_rpc(datasets.data_path(f)) for f in datasets.PLEIADES_TRIPLET]
-    rpcs = [f.model for f in files]
-    for f in files:
-        c = f.model.coefficients
-        print(f"{f.path.split('/')[-1]}: {f.format}, image offsets ({c.samp_offset:.1f}, {c.line_offset:.1f}) px, "
-              f"ERR_BIAS {'unknown' if c.err_bias is None else c.err_bias}")
-    with warnings.catch_warnings(record=True) as caught:
+    paths = [folder / f"img_0{k}.tif" for k in (1, 2, 3)]
+    ties, report = match_images([open_geotiff(p) for p in paths], HEIGHTS, epipolar_threshold=3.0,
+                                max_features=800 if args.quick else 5000)
+    print(f"matched {folder}:\n{report.summary()}\n")
+
+    images = load_images(paths)
+    with warnings.catch_warnings(record=True) as assumed:
         warnings.simplefilter("always", AssumedAccuracyWarning)
-        models = [BiasedRPCModel(r, assumed_bias_m=ASSUMED_BIAS_M, assumed_rand_m=ASSUMED_RAND_M) for r in rpcs]
-    print(f"{len(caught)} accuracy assumptions made: {models[0].error_source}\n")
+        setup = build_problem(images, ties, pixel_sigma=MATCHING_SIGMA_PX, assumed_bias_m=ASSUMED_BIAS_M, assumed_rand_m=ASSUMED_RAND_M)
+    print(f"{len(assumed)} accuracy assumptions: {setup.models[0].error_source}")
+    dsm_path = folder / "s2p_dsm.tif"
+    dsm = DEM.open(dsm_path, sigma=1.0) if dsm_path.exists() else None
+    result = adjust(setup, loss=None, compare_dem=dsm)
+    print(f"bundle adjustment ({result.estimator}): reference variance {result.reference_variance:.3f}, dof {result.solution.dof}")
+    print(f"{'image':<8} {'n':>5}  {'mean before (px)':>17}  {'RMS before':>13}  {'mean after':>15}  {'RMS after':>13}  {'bias (px)':>15}")
+    for s in result.images:
+        print(f"{s.image_id:<8} {s.inliers:>5}  {s.mean_before[0]:+8.3f} {s.mean_before[1]:+8.3f}  {s.rms_before[0]:6.3f} "
+              f"{s.rms_before[1]:6.3f}  {s.mean_after[0]:+7.3f} {s.mean_after[1]:+7.3f}  {s.rms_after[0]:6.3f} "
+              f"{s.rms_after[1]:6.3f}  {s.bias[0]:+7.3f} {s.bias[1]:+7.3f}")
 
-    # ground points of the s2p region of interest (UTM 31N box), at the scene's mean height
-    utm = as_3d_crs(32631)
-    east = np.linspace(698053.0, 698485.5, side + 2)[1:-1]
-    north = np.linspace(4792556.6, 4792984.1, side + 2)[1:-1]
-    height = rpcs[0].coefficients.height_offset
-    rng = np.random.default_rng(0)
-    for e in east:
-        for n in north:
-            truth = transform([e, n, height], utm, GEODETIC)
-            pixels = [r.ground_to_image(truth) + rng.normal(0.0, MATCHING_SIGMA_PX, 2) for r in rpcs]
-            rays = RayBundle.from_observations([ImageObservation(r, x) for r, x in zip(rpcs, pixels)])
-            observations = [rpc_observation(m, x, MATCHING_SIGMA_PX) for m, x in zip(models, pixels)]
-            result = geoposition(observations)
-            found = transform(result.point, GEODETIC, utm)
-            crossing = transform(rays.closest_point(), GEODETIC, utm)
-            e_sd, n_sd, u_sd = result.sigmas_enu
-            print(f"point UTM {e:.1f} {n:.1f} {height:.1f}: MIG {found[0]:.2f} {found[1]:.2f} {found[2]:.2f} "
-                  f"(sigma E N U {e_sd:.2f} {n_sd:.2f} {u_sd:.2f} m, CE90 {result.ce90:.2f} m, LE90 {result.le90:.2f} m, "
-                  f"refvar {result.reference_variance.value:.2f}); ray crossing {crossing[0]:.2f} {crossing[1]:.2f} {crossing[2]:.2f}")
+    # a few three-view tie points as the adjustment located them (the marginals of the bundle)
+    views = np.bincount(setup.problem.point_index, minlength=setup.problem.n_points)
+    shown = 0
+    for j in np.flatnonzero(views == 3):
+        lon, lat, h = result.points_lonlath[j]
+        surface = dsm.height_at([[lon, lat]])[0] if dsm is not None else np.nan
+        if dsm is not None and not np.isfinite(surface):
+            continue
+        versus = f", s2p DSM {surface:.2f} m" if dsm is not None else ""
+        print(f"tie point {setup.point_ids[j]}: {lat:.7f} N {lon:.7f} E {h:.2f} m, CE90 {result.ce90[j]:.2f} m, "
+              f"LE90 {result.le90[j]:.2f} m, residual RMS {result.residual_rms[j]:.2f} px{versus}")
+        shown += 1
+        if shown == n_points:
+            break
+    if result.dem_difference is not None:
+        d = result.dem_difference[np.isfinite(result.dem_difference)]
+        median = np.median(d)
+        print(f"adjusted tie-point heights - s2p DSM: median {median:+.3f} m, NMAD {1.4826 * np.median(np.abs(d - median)):.3f} m "
+              f"over {len(d)} points")
 
 
 if __name__ == "__main__":

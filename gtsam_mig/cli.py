@@ -191,6 +191,7 @@ def _add_bundle_parser(commands) -> None:
     bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights): height prior on tie points")
     bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's vertical sigma, m (required with --dem)")
     bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0, help="the DEM's horizontal registration sigma, m")
+    bundle.add_argument("--compare-dem", type=Path, help="DEM/DSM to compare the adjusted heights with (not a prior)")
     bundle.add_argument("--pixel-sigma", type=float, default=0.3, help="matching sigma, px, where the file gives none")
     bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
     bundle.add_argument("--assumed-rand-m", type=float, help="ERR_RAND (m) for RPCs that do not state it")
@@ -243,6 +244,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
         if args.dem_sigma is None:
             raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
         dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images), horizontal_sigma=args.dem_horizontal_sigma)  # only the window under the images
+    compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
     bar(1, 4, "inputs read")
     with warnings.catch_warnings(record=True) as assumed:
         warnings.simplefilter("always", AssumedAccuracyWarning)
@@ -251,7 +253,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if assumed:
         print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
     bar(2, 4, "problem built")
-    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss)
+    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare)
     bar(3, 4, "adjusted")
     summary = write_outputs(result, args.out)
     bar(4, 4, "written")

@@ -83,7 +83,9 @@ def sift_keypoints(pixels: NDArray, max_features: int = 0) -> tuple[NDArray[np.f
     """SIFT on one array: (N, 2) pixel-centre coordinates and (N, 128) descriptors.
 
     OpenCV's precise 2x upscaling is used when available (OpenCV >= 4.8): without it the
-    upscaled octave shifts keypoints by a quarter pixel.
+    upscaled octave shifts keypoints by a quarter pixel. SIFT gives a keypoint one descriptor
+    per dominant orientation; only the first is kept, so one image feature never makes two
+    (perfectly correlated) tie points.
     """
     cv2 = _require_cv2()
     try:
@@ -94,7 +96,10 @@ def sift_keypoints(pixels: NDArray, max_features: int = 0) -> tuple[NDArray[np.f
     keypoints, descriptors = sift.detectAndCompute(image, None)
     if not keypoints:
         return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
-    return np.array([k.pt for k in keypoints], dtype=float), descriptors.astype(np.float32)
+    points = np.array([k.pt for k in keypoints], dtype=float)
+    _, first = np.unique(np.round(points, 3), axis=0, return_index=True)
+    first = np.sort(first)
+    return points[first], descriptors[first].astype(np.float32)
 
 
 def detect_features(

@@ -438,13 +438,17 @@ def _point_covariances(solution: BundleSolution) -> NDArray[np.float64]:
     return np.array([solution.point_covariance(j) for j in range(solution.problem.n_points)])
 
 
-def adjust(setup: BundleSetup, loss: str | None = "cauchy", dem_iterations: int = 2, progress: Progress | None = None) -> AdjustmentResult:
+def adjust(setup: BundleSetup, loss: str | None = "cauchy", dem_iterations: int = 2, progress: Progress | None = None,
+           compare_dem: DEM | None = None) -> AdjustmentResult:
     """Solve, relinearise the DEM priors (`dem_iterations` passes), and report (module docstring).
 
     Parameters
     ----------
     loss : str or None
         Robust loss of the robust estimator (None: plain least squares, every observation kept).
+    compare_dem : DEM, optional
+        A surface to compare the adjusted heights with (default the prior's DEM, if any),
+        without constraining them.
     """
     problem = setup.problem
     notes = list(setup.notes)
@@ -463,10 +467,11 @@ def adjust(setup: BundleSetup, loss: str | None = "cauchy", dem_iterations: int 
                 solution, inlier, robust, estimator = _solve(problem, loss, progress)
                 notes.append(f"DEM priors relinearised (points had moved up to {moved:.3f} m)")
     setup.problem = problem
-    return _report(setup, solution, inlier, robust, estimator, notes)
+    return _report(setup, solution, inlier, robust, estimator, notes, setup.dem if compare_dem is None else compare_dem)
 
 
-def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.bool_], robust, estimator: str, notes: list[str]) -> AdjustmentResult:
+def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.bool_], robust, estimator: str, notes: list[str],
+            compare_dem: DEM | None) -> AdjustmentResult:
     problem = setup.problem
     frame: LocalFrame = problem.frame
     residual = np.empty((problem.n_observations, 2))
@@ -500,8 +505,8 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     le90 = np.array([accuracy.le90(c[2, 2]) for c in covariances])
     lonlath = frame.to_crs(solution.points, GEODETIC)
     dem_difference = None
-    if setup.dem is not None:
-        dem_difference = lonlath[:, 2] - setup.dem.height_at(lonlath[:, :2])
+    if compare_dem is not None:
+        dem_difference = lonlath[:, 2] - compare_dem.height_at(lonlath[:, :2])
     gcp_rows = []
     for g, (gcp, surveyed) in enumerate(zip(setup.gcps, setup.gcp_enu)):
         j = int(np.flatnonzero(setup.is_gcp)[g])
