@@ -47,7 +47,7 @@ EPIPOLAR_SAMPLES = 7
 def _require_cv2():
     try:
         import cv2
-    except ImportError as exc:  # pragma: no cover - exercised only without the extra
+    except ImportError as exc:
         raise MigError("feature matching needs OpenCV: pip install gtsam-mig[match]") from exc
     return cv2
 

@@ -31,7 +31,7 @@ def require_rasterio():
     """Import rasterio, or raise a MigError naming the extra to install."""
     try:
         import rasterio
-    except ImportError as exc:  # pragma: no cover - exercised only without the extra
+    except ImportError as exc:
         raise MigError("reading GeoTIFFs needs rasterio: pip install gtsam-mig[raster]") from exc
     return rasterio
 
