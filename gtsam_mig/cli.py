@@ -189,8 +189,11 @@ def _add_bundle_parser(commands) -> None:
     bundle.add_argument("--gcp-sigmas", choices=("ecef", "lat_lon_height"), default="ecef",
                         help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
     bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights): height prior on tie points")
-    bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's vertical sigma, m (required with --dem)")
-    bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0, help="the DEM's horizontal registration sigma, m")
+    bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's random vertical sigma, m (required with --dem)")
+    bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0,
+                        help="the DEM's horizontal registration sigma, m per axis (adjusted as a shift; default 0: exact)")
+    bundle.add_argument("--dem-offset-sigma", type=float, default=0.0,
+                        help="sigma of a vertical offset common to the DEM, m (adjusted; default 0: none)")
     bundle.add_argument("--compare-dem", type=Path, help="DEM/DSM to compare the adjusted heights with (not a prior)")
     bundle.add_argument("--pixel-sigma", type=float, default=0.3, help="matching sigma, px, where the file gives none")
     bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
@@ -243,7 +246,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if args.dem:
         if args.dem_sigma is None:
             raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
-        dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images), horizontal_sigma=args.dem_horizontal_sigma)  # only the window under the images
+        dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images),  # only the window under the images
+                       horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma)
     compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
     bar(1, 4, "inputs read")
     with warnings.catch_warnings(record=True) as assumed:
@@ -274,6 +278,9 @@ def format_bundle(summary: dict) -> str:
                      f"{s['bias_sigma_px'][0]:5.2f} {s['bias_sigma_px'][1]:5.2f}")
     lines.append(f"tie points {summary['inlier_tie_points']} of {summary['tie_points']} inliers; median CE90 "
                  f"{summary['median_ce90_m']:.2f} m, LE90 {summary['median_le90_m']:.2f} m ({summary['accuracy'][0]})")
+    if "dem_shift_enu_m" in summary:
+        shift, sd = summary["dem_shift_enu_m"], summary["dem_shift_sigma_m"]
+        lines.append("DEM shift E N U " + " ".join(f"{v:+.3f}" for v in shift) + " m (sigma " + " ".join(f"{v:.3f}" for v in sd) + ")")
     if "dem_height_difference" in summary:
         d = summary["dem_height_difference"]
         lines.append(f"height - DEM: median {d['median_m']:+.3f} m, NMAD {d['nmad_m']:.3f} m over {d['n']} points")

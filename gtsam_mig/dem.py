@@ -14,15 +14,16 @@ bilinear between posts (the posts are the pixel centres, GDAL's pixel-is-area co
   image eq. with weight W = (C_m + A C_p A')^-1 (Settergren & Merickel 2017, eq 5) and the
   surface U = D(E, N) + e_d, linearised with g = (-dD/dE, -dD/dN, 1):
 
-      C_X = (B' W B + g g' / s^2)^-1,   s^2 = sigma_d^2 + |grad D|^2 sigma_xy^2
+      C_X = (B' W B + g g' / s^2)^-1,   s^2 = sigma_d^2 + sigma_z^2 + |grad D|^2 sigma_xy^2
 
   (eq 6 with one more row). s^2 is the variance of the DEM's height at a fixed place: its
-  vertical error plus, through the slope, its horizontal registration error sigma_xy (per
-  axis; 0 unless given). s -> 0 on flat ground gives the known-height covariance of
+  random vertical error sigma_d, its common vertical offset sigma_z and, through the slope, its
+  horizontal registration error sigma_xy (per axis; the last two 0 unless given). s -> 0 on flat ground gives the known-height covariance of
   :func:`gtsam_mig.mono.locate_at_height`; a slope couples height and horizontal error.
-* :func:`height_priors` -- the DEM as a height prior on tie points in bundle adjustment (as ASP's
-  ``--heights-from-dem`` with ``--heights-from-dem-uncertainty``), in the Gaussian control-prior
-  form :class:`~gtsam_mig.bundle.BundleProblem` takes (see there).
+* :class:`DemHeightModel` -- the DEM as a height measurement of tie points in bundle adjustment
+  (ASP's ``--heights-from-dem`` with ``--heights-from-dem-uncertainty``), with the DEM's
+  registration as a shared offset to adjust, so that many points cannot tie the block to the
+  DEM more tightly than the DEM itself is placed.
 
 Reading GeoTIFFs needs the ``raster`` extra (``pip install gtsam-mig[raster]``); a DEM can also
 be built from arrays.
@@ -41,11 +42,12 @@ from gtsam_mig import accuracy
 from gtsam_mig.errors import GeometryError, InputError, OutsideImageError
 from gtsam_mig.frames import GEODETIC, LocalFrame, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.sensors.base import Projection, SensorModel
 from gtsam_mig.validation import finite_array
 
-#: Horizontal standard deviation (m) of the regulariser that makes a height prior a proper 3D
-#: Gaussian: uninformative next to any tie point's metres, and well conditioned.
-PRIOR_HORIZONTAL_SIGMA_M = 1000.0
+#: Posts by which :class:`DemHeightModel` continues the grid's edge, for points the adjustment
+#: moves just off it.
+EDGE_PADDING_POSTS = 32
 #: Extra metres above and below the grid's height range a ray is swept over.
 SWEEP_MARGIN_M = 1.0
 
@@ -66,7 +68,11 @@ class DEM:
         Vertical standard deviation of the heights (m).
     path : str
     horizontal_sigma : float
-        Standard deviation (m, per axis) of the grid's horizontal registration.
+        Standard deviation (m, per axis) of the grid's horizontal registration (common to all
+        posts).
+    offset_sigma : float
+        Standard deviation (m) of a vertical offset common to all posts (the part of the
+        vertical error that does not average out over many points).
     """
 
     heights: NDArray[np.float64]
@@ -75,6 +81,7 @@ class DEM:
     sigma: float
     path: str = ""
     horizontal_sigma: float = 0.0
+    offset_sigma: float = 0.0
 
     def __post_init__(self) -> None:
         heights = np.asarray(self.heights, dtype=float)
@@ -88,8 +95,10 @@ class DEM:
             raise InputError("the DEM geotransform is singular")
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise InputError(f"the DEM's vertical sigma must be positive metres, got {self.sigma}")
-        if not (np.isfinite(self.horizontal_sigma) and self.horizontal_sigma >= 0):
-            raise InputError(f"the DEM's horizontal sigma must be non-negative metres, got {self.horizontal_sigma}")
+        for name in ("horizontal_sigma", "offset_sigma"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise InputError(f"the DEM's {name.replace('_', ' ')} must be non-negative metres, got {value}")
         crs = CRS.from_user_input(self.crs)
         if crs.is_vertical or (crs.is_compound and any(sub.is_vertical for sub in crs.sub_crs_list)):
             raise InputError(
@@ -119,7 +128,7 @@ class DEM:
 
     @classmethod
     def open(cls, path: str | Path, sigma: float, bounds: tuple[float, float, float, float] | None = None,
-             margin: int = 2, horizontal_sigma: float = 0.0) -> DEM:
+             margin: int = 2, horizontal_sigma: float = 0.0, offset_sigma: float = 0.0) -> DEM:
         """Read a GeoTIFF (any GDAL raster) DEM, only the window covering `bounds` when given.
 
         Parameters
@@ -169,12 +178,12 @@ class DEM:
                 window = Window(c0, r0, c1 - c0, r1 - r0)
             heights = dataset.read(1, window=window, masked=True).astype(float).filled(np.nan)
             t = dataset.window_transform(window)
-        return cls(heights, np.array([t.c, t.a, t.b, t.f, t.d, t.e]), crs, sigma, str(path), horizontal_sigma)
+        return cls(heights, np.array([t.c, t.a, t.b, t.f, t.d, t.e]), crs, sigma, str(path), horizontal_sigma, offset_sigma)
 
     def height_variance(self, gradient: ArrayLike) -> NDArray[np.float64]:
-        """s^2 = sigma_d^2 + |grad D|^2 sigma_xy^2 for gradients (n, 2) (module docstring)."""
+        """s^2 = sigma_d^2 + sigma_z^2 + |grad D|^2 sigma_xy^2 at one place, for gradients (n, 2) (module docstring)."""
         gradient = np.atleast_2d(np.asarray(gradient, dtype=float))
-        return self.sigma**2 + np.sum(gradient**2, axis=1) * self.horizontal_sigma**2
+        return self.sigma**2 + self.offset_sigma**2 + np.sum(gradient**2, axis=1) * self.horizontal_sigma**2
 
     @property
     def post_spacing(self) -> float:
@@ -223,14 +232,28 @@ class DEM:
         col, row = self._grid_xy(frame.to_crs(probes, GEODETIC))
         col, row = col.reshape(3, -1), row.reshape(3, -1)
         jacobian = np.stack([np.stack([col[1] - col[0], col[2] - col[0]], -1), np.stack([row[1] - row[0], row[2] - row[0]], -1)], 1)
+        return np.einsum("ni,nij->nj", self._cell_slope(col[0], row[0]), jacobian)
+
+    def gradient_lonlat(self, lonlat: ArrayLike) -> NDArray[np.float64]:
+        """(dD/dlon, dD/dlat) (m per degree) at points (n, 2): the bilinear cell's slope; NaN at holes."""
+        points = np.atleast_2d(np.asarray(lonlat, dtype=float))[:, :2]
+        step = 1e-6  # degrees: the grid coordinates are affine in lon/lat over far more than this
+        col, row = self._grid_xy(np.concatenate([points, points + [step, 0.0], points + [0.0, step]]))
+        col, row = col.reshape(3, -1), row.reshape(3, -1)
+        jacobian = np.stack([np.stack([col[1] - col[0], col[2] - col[0]], -1), np.stack([row[1] - row[0], row[2] - row[0]], -1)], 1) / step
+        return np.einsum("ni,nij->nj", self._cell_slope(col[0], row[0]), jacobian)
+
+    def _cell_slope(self, col: NDArray[np.float64], row: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(dD/dcol, dD/drow) of the bilinear cell holding each (col, row) post coordinate."""
         rows, cols = self.heights.shape
-        c0 = np.clip(np.floor(col[0]).astype(int), 0, cols - 2)
-        r0 = np.clip(np.floor(row[0]).astype(int), 0, rows - 2)
-        fc, fr = col[0] - c0, row[0] - r0
+        c0 = np.clip(np.floor(col).astype(int), 0, cols - 2)
+        r0 = np.clip(np.floor(row).astype(int), 0, rows - 2)
+        fc, fr = col - c0, row - r0
         h = self.heights
         d_col = (1 - fr) * (h[r0, c0 + 1] - h[r0, c0]) + fr * (h[r0 + 1, c0 + 1] - h[r0 + 1, c0])
         d_row = (1 - fc) * (h[r0 + 1, c0] - h[r0, c0]) + fc * (h[r0 + 1, c0 + 1] - h[r0, c0 + 1])
-        return np.einsum("ni,nij->nj", np.column_stack([d_col, d_row]), jacobian)
+        inside = (col >= 0) & (row >= 0) & (col <= cols - 1) & (row <= rows - 1)
+        return np.where(inside[:, None], np.column_stack([d_col, d_row]), np.nan)
 
     def _metric_step(self, frame: LocalFrame, enu: NDArray[np.float64]) -> float:
         """One post spacing in metres near `enu` (the grid may be in degrees)."""
@@ -378,52 +401,115 @@ def _with_covariance(observation: ImageObservation, dem: DEM, point: NDArray[np.
     )
 
 
-def height_prior(dem: DEM, frame: LocalFrame, enu: ArrayLike, sigma: float | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-    """The DEM's height at a point as a Gaussian prior (mean (3,), covariance (3, 3)) in `frame`.
+class DemHeightModel(SensorModel):
+    """The DEM as a measurement of ground points' heights, with a systematic offset to adjust.
 
-    The height observation U - D(E, N) = e_d, linearised at `enu` with g = (-dD/dE, -dD/dN, 1),
-    is the information g g' / s^2 about X (s^2 = sigma^2 + |grad D|^2 sigma_xy^2); adding (1 / PRIOR_HORIZONTAL_SIGMA_M^2) I makes it
-    a proper Gaussian whose mean m = X0 - g r0 / |g|^2 (r0 = h0 - D(E0, N0)) satisfies
-    g'(X - m) = g'(X - X0) + r0: the same linearised height residual. The caller relinearises
-    (re-evaluates the prior at the new point) until the points stop moving.
+    A tie point X seen "by the DEM" contributes the residual h(X) - D(E(X) - dE, N(X) - dN) - dU:
+    the DEM's random error sigma_d per point (its measurement noise), and a shift p = (dE, dN,
+    dU) common to every point (metres, East/North/Up) with prior C_p = diag(sigma_xy^2,
+    sigma_xy^2, sigma_z^2): the DEM's registration. Treating the whole sigma_d as independent
+    per point (ASP's ``--heights-from-dem``) lets a thousand points pin the block's height to a
+    few centimetres of the DEM, whatever the DEM's own bias; the shared shift keeps the datum
+    only as good as the DEM's registration.
 
-    Returns None where the DEM has no valid height (a hole, or off the grid).
-    """
-    priors = height_priors(dem, frame, finite_array(enu, (3,), "ENU point")[None, :], sigma, gate=None)
-    return priors.get(0)
+    Bundle measurements are image-like 2-vectors, so the model's "image" is (height residual, 0):
+    the second component is identically zero with no partials and unit variance, adding nothing
+    to chi-square or any test statistic; only the redundancy count must drop one row per DEM
+    measurement (:func:`gtsam_mig.rpc_bundle.adjust` does). The measurement itself is (0, 0).
 
-
-def height_priors(dem: DEM, frame: LocalFrame, points_enu: ArrayLike, sigma: float | None = None,
-                  gate: float | None = 3.0, indices: ArrayLike | None = None) -> dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    """:func:`height_prior` of the points with a valid DEM height, keyed by point index (vectorised).
+    The shift's components with a zero sigma are fixed (not adjusted); with both zero the model
+    has no parameters and the DEM's position is taken as exact. Points are only measured over
+    valid posts (:func:`valid_heights`); should the adjustment move one into a hole (or just off
+    the grid), the hole reads as its nearest valid post (a flat patch; the grid's edge posts
+    continue for :data:`EDGE_PADDING_POSTS`) rather than stopping the solve.
 
     Parameters
     ----------
-    gate : float or None
-        Leave out points whose height differs from the DEM's by more than `gate` sigma (a
-        mismatched tie point, or a roof against a terrain model): a Gaussian prior would drag
-        them, and their images, towards the wrong surface. ASP attenuates them with a robust
-        loss instead (``--heights-from-dem-robust-threshold``). None: no gate.
-    indices : optional
-        Only these points, ungated (e.g. the set that passed the gate at the first linearisation).
+    dem : DEM
+        sigma_d = ``dem.sigma``, sigma_xy = ``dem.horizontal_sigma``, sigma_z = ``dem.offset_sigma``.
     """
-    points = finite_array(points_enu, (None, 3), "ENU points")
-    sigma = dem.sigma if sigma is None else float(sigma)
-    chosen = np.arange(len(points)) if indices is None else np.asarray(indices, dtype=np.intp).ravel()
-    if len(chosen) == 0:
-        return {}
-    lonlath = frame.to_crs(points[chosen], GEODETIC).reshape(-1, 3)
-    residual = lonlath[:, 2] - dem.height_at(lonlath[:, :2])
-    keep = np.isfinite(residual)
-    gradient = dem.gradient_enu(frame, points[chosen])
-    gradient = np.where(np.isfinite(gradient), gradient, 0.0)  # a cell touching a hole: flat
-    if gate is not None and indices is None:
-        spread = np.sqrt(sigma**2 + np.sum(gradient**2, axis=1) * dem.horizontal_sigma**2)
-        keep &= np.abs(np.where(keep, residual, 0.0)) <= gate * spread
-    g = np.column_stack([-gradient, np.ones(len(chosen))])
-    means = points[chosen] - g * (residual / np.sum(g * g, axis=1))[:, None]
-    variance = sigma**2 + np.sum(gradient**2, axis=1) * dem.horizontal_sigma**2
-    information = g[:, :, None] * g[:, None, :] / variance[:, None, None] + np.eye(3) / PRIOR_HORIZONTAL_SIGMA_M**2
-    covariances = np.linalg.inv(information)
-    covariances = 0.5 * (covariances + np.swapaxes(covariances, 1, 2))
-    return {int(j): (means[k], covariances[k]) for k, j in enumerate(chosen) if keep[k]}
+
+    crs = GEODETIC
+
+    def __init__(self, dem: DEM):
+        from scipy import ndimage
+
+        self.dem = dem
+        holes = np.isnan(dem.heights)
+        nearest = ndimage.distance_transform_edt(holes, return_distances=False, return_indices=True)
+        pad = EDGE_PADDING_POSTS
+        t = dem.transform
+        origin = [t[0] - pad * (t[1] + t[2]), t[1], t[2], t[3] - pad * (t[4] + t[5]), t[4], t[5]]
+        self._surface = DEM(np.pad(dem.heights[tuple(nearest)], pad, mode="edge"), np.array(origin), dem.crs, dem.sigma, dem.path)
+        sigmas = np.array([dem.horizontal_sigma, dem.horizontal_sigma, dem.offset_sigma])
+        self._active = np.flatnonzero(sigmas > 0)
+        self._covariance = np.diag(sigmas[self._active] ** 2)
+        lon, lat = DEM._centre_lonlat(dem.transform, dem.heights.shape, dem.crs)
+        # metres -> degrees at the grid's centre, for the small shift p (metres East, North)
+        frame = LocalFrame.at([lon, lat, 0.0], GEODETIC)
+        self._degrees_per_metre = np.abs(np.diag(frame.jacobian_to_crs(np.zeros(3), GEODETIC))[:2])
+
+    @property
+    def n_parameters(self) -> int:
+        return len(self._active)
+
+    @property
+    def parameter_covariance(self) -> NDArray[np.float64]:
+        return self._covariance
+
+    @property
+    def reference_height(self) -> float:
+        return float(np.nanmedian(self.dem.heights))
+
+    @property
+    def measurement_covariance(self) -> NDArray[np.float64]:
+        """diag(sigma_d^2, 1): the DEM's random error, and the unused second row's unit variance."""
+        return np.diag([self.dem.sigma**2, 1.0])
+
+    def shift(self, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
+        """(dE, dN, dU) in metres of the adjusted parameters (zero where fixed)."""
+        full = np.zeros(3)
+        full[self._active] = self.checked_parameters(parameters)
+        return full
+
+    def project(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> Projection:
+        g = np.atleast_2d(np.asarray(ground, dtype=float))
+        p = self.shift(parameters)
+        shifted = g[:, :2] - p[:2] * self._degrees_per_metre
+        surface = self._surface.height_at(shifted)
+        gradient = self._surface.gradient_lonlat(shifted)  # dD / d(lon, lat)
+        bad = ~np.isfinite(surface) | ~np.all(np.isfinite(gradient), axis=1)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise OutsideImageError(
+                f"ground point (lon {g[k, 0]:.6f}, lat {g[k, 1]:.6f}) is off the DEM {self.dem.path or ''}"
+            )
+        m = len(g)
+        image = np.zeros((m, 2))
+        image[:, 0] = g[:, 2] - surface - p[2]
+        b = np.zeros((m, 2, 3))
+        b[:, 0, :2] = -gradient
+        b[:, 0, 2] = 1.0
+        a = np.zeros((m, 2, 3))
+        a[:, 0, :2] = gradient * self._degrees_per_metre
+        a[:, 0, 2] = -1.0
+        return Projection(image, b, a[:, :, self._active])
+
+    def image_to_ground(self, image: ArrayLike, height: float, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
+        raise InputError("a DEM height measurement has no ray: it cannot be cast to the ground")
+
+
+def valid_heights(dem: DEM, lonlath: ArrayLike, gate: float | None = 3.0) -> NDArray[np.bool_]:
+    """Which points (lon, lat, h) (n, 3) may take a DEM height measurement: a valid bilinear cell
+    under them and, with `gate`, a height within `gate` sigma_d of the DEM's.
+
+    The gate keeps a mismatched tie point (or a roof against a terrain model) from dragging its
+    images towards the wrong surface; ASP attenuates such points with a robust loss instead
+    (``--heights-from-dem-robust-threshold``), which the robust adjustment adds.
+    """
+    points = np.atleast_2d(np.asarray(lonlath, dtype=float))
+    surface = dem.height_at(points[:, :2])
+    ok = np.isfinite(surface)
+    if gate is not None:
+        ok &= np.abs(np.where(ok, points[:, 2] - surface, np.inf)) <= gate * dem.sigma
+    return ok

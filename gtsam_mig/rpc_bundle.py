@@ -6,10 +6,11 @@
 2. :func:`build_problem` -- every image becomes a :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`
    (image-space bias, prior from ERR_BIAS or a stated assumption; ERR_RAND plus the matching
    sigma as measurement noise); tie points are intersected from their rays for a start; GCPs
-   (:mod:`gtsam_mig.io.gcp`) become points with a 3D prior; a DEM (:mod:`gtsam_mig.dem`) adds a
-   height prior to every tie point over valid posts.
-3. :func:`adjust` -- the robust bundle adjustment (:mod:`gtsam_mig.bundle`), relinearising the
-   DEM priors, then per-image residual statistics before and after, the bias with its
+   (:mod:`gtsam_mig.io.gcp`) become points with a 3D prior; a DEM (:mod:`gtsam_mig.dem`) measures
+   the height of every tie point over valid posts (:class:`~gtsam_mig.dem.DemHeightModel`, one
+   more "image" whose parameters are the DEM's registration shift).
+3. :func:`adjust` -- the robust bundle adjustment (:mod:`gtsam_mig.bundle`), then per-image
+   residual statistics before and after, the bias with its
    covariance, every point's CE90/LE90, the per-GCP report, and each image's adjusted RPC
    (:func:`~gtsam_mig.sensors.rpc_error.fold_parameters`).
 
@@ -29,7 +30,7 @@ from numpy.typing import NDArray
 
 from gtsam_mig import accuracy
 from gtsam_mig.bundle import BundleProblem, BundleSolution, solve_bundle
-from gtsam_mig.dem import DEM, height_priors
+from gtsam_mig.dem import DEM, DemHeightModel, valid_heights
 from gtsam_mig.errors import InputError, OutsideImageError
 from gtsam_mig.frames import GEODETIC, LocalFrame
 from gtsam_mig.io.gcp import GroundControlPoint, image_lookup
@@ -132,6 +133,7 @@ class BundleSetup:
     problem : BundleProblem
     images : list of StackImage
     models : list of BiasedRPCModel
+        One per image; the problem's images are these, then the DEM's model if any.
     point_ids : list of str
         Point j's id (tie points, then GCPs).
     is_gcp : (P,) bool
@@ -140,7 +142,7 @@ class BundleSetup:
     gcp_enu : (G, 3)
         The surveyed GCP positions in the problem's frame.
     dem : DEM or None
-    dem_sigma : float or None
+    dem_model : DemHeightModel or None
     height_range : (low, high)
     dropped_single_view : int
         Tie points seen by one image only (not adjusted).
@@ -155,11 +157,16 @@ class BundleSetup:
     gcps: list[GroundControlPoint]
     gcp_enu: NDArray[np.float64]
     dem: DEM | None
-    dem_sigma: float | None
+    dem_model: DemHeightModel | None
     height_range: tuple[float, float]
     dropped_single_view: int
     initial_residuals: NDArray[np.float64]
     notes: list[str] = field(default_factory=list)
+
+    @property
+    def dem_rows(self) -> NDArray[np.bool_]:
+        """Observations that are DEM height measurements."""
+        return self.problem.image_index == len(self.models)
 
 
 def _tie_rows(ties: TiePoints, images: Sequence[StackImage]) -> NDArray[np.intp]:
@@ -179,7 +186,6 @@ def build_problem(
     ties: TiePoints,
     gcps: Sequence[GroundControlPoint] = (),
     dem: DEM | None = None,
-    dem_sigma: float | None = None,
     pixel_sigma: float = 0.3,
     assumed_bias_m: float | None = None,
     assumed_rand_m: float | None = None,
@@ -196,11 +202,12 @@ def build_problem(
     assumed_bias_m, assumed_rand_m : float, optional
         ERR_BIAS / ERR_RAND (m) for images whose RPC does not know them (e.g. Pleiades);
         without them such an image raises :class:`~gtsam_mig.errors.UnknownAccuracyError`.
-    dem_sigma : float, optional
-        Vertical sigma of the DEM prior (default the DEM's own).
+    dem : DEM, optional
+        Its sigma, horizontal_sigma and offset_sigma are the random error and the registration
+        the adjustment uses (:class:`~gtsam_mig.dem.DemHeightModel`).
     dem_gate : float or None
-        Tie points further than this many sigma from the DEM get no prior
-        (:func:`~gtsam_mig.dem.height_priors`).
+        Tie points further than this many sigma from the DEM get no DEM measurement
+        (:func:`~gtsam_mig.dem.valid_heights`).
 
     Raises
     ------
@@ -279,19 +286,27 @@ def build_problem(
     covariances = np.array([models[i].random_covariance for i in image_index]) + sigmas[:, :, None] ** 2 * np.eye(2)
     is_gcp_array = np.array(is_gcp)
     initial_points = np.array(initial)
+    sensors: list = list(models)
+    dem_model = None
     if dem is not None:
         ties_only = np.flatnonzero(~is_gcp_array)
-        valid = int(np.sum(np.isfinite(dem.height_at(frame.to_crs(initial_points[ties_only], GEODETIC)[:, :2]))))
-        priors = height_priors(dem, frame, initial_points, dem_sigma, dem_gate, indices=None)
-        priors = {j: c for j, c in priors.items() if not is_gcp_array[j]}
-        control.update(priors)
-        notes.append(f"DEM height prior on {len(priors)} of {len(ties_only)} tie points (sigma "
-                     f"{dem.sigma if dem_sigma is None else dem_sigma:g} m; {valid - len(priors)} over valid posts "
-                     f"differ from the DEM by more than {dem_gate} sigma and got none)")
-    problem = BundleProblem(models, frame, image_index, point_index, pixels, covariances, initial_points, control)
-    initial_residuals = np.concatenate([geometry.residuals, np.full((len(extra_images), 2), np.nan)])
+        lonlath = frame.to_crs(initial_points[ties_only], GEODETIC)
+        over = valid_heights(dem, lonlath, gate=None)
+        measured = ties_only[valid_heights(dem, lonlath, dem_gate)]
+        dem_model = DemHeightModel(dem)
+        sensors.append(dem_model)
+        image_index = np.concatenate([image_index, np.full(len(measured), len(models), dtype=np.intp)])
+        point_index = np.concatenate([point_index, measured])
+        pixels = np.concatenate([pixels, np.zeros((len(measured), 2))])
+        covariances = np.concatenate([covariances, np.broadcast_to(dem_model.measurement_covariance, (len(measured), 2, 2))])
+        notes.append(f"DEM height measurement of {len(measured)} of {len(ties_only)} tie points (sigma {dem.sigma:g} m, "
+                     f"registration {dem.horizontal_sigma:g} m, offset {dem.offset_sigma:g} m; {int(over.sum()) - len(measured)} "
+                     f"over valid posts differ from it by more than {dem_gate} sigma and got none)")
+    problem = BundleProblem(sensors, frame, image_index, point_index, pixels, covariances, initial_points, control)
+    initial_residuals = np.full((problem.n_observations, 2), np.nan)
+    initial_residuals[:len(geometry.residuals)] = geometry.residuals
     return BundleSetup(problem, images, models, point_ids, is_gcp_array, gcp_list, np.reshape(gcp_enu, (-1, 3)), dem,
-                       dem_sigma, height_range, dropped, initial_residuals, notes)
+                       dem_model, height_range, dropped, initial_residuals, notes)
 
 
 @dataclass(frozen=True)
@@ -362,6 +377,10 @@ class AdjustmentResult:
         Per-GCP report: ground offsets (adjusted - surveyed, ENU m) and image residuals (px).
     estimator : str
     notes : list of str
+    dof : int
+        Redundancy (the DEM measurements' unused rows not counted).
+    reference_variance : float
+        chi^2 / dof.
     """
 
     setup: BundleSetup
@@ -380,10 +399,20 @@ class AdjustmentResult:
     gcp_rows: list[dict]
     estimator: str
     notes: list[str]
+    dof: int
+    reference_variance: float
 
     @property
-    def reference_variance(self) -> float:
-        return self.solution.reference_variance
+    def dem_shift(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The DEM's adjusted registration shift (dE, dN, dU) in metres and its covariance (zero where fixed)."""
+        model = self.setup.dem_model
+        if model is None:
+            return None
+        i = len(self.setup.models)
+        covariance = np.zeros((3, 3))
+        if model.n_parameters:
+            covariance[np.ix_(model._active, model._active)] = self.solution.parameter_covariance(i)
+        return model.shift(self.solution.parameters[i]), covariance
 
     def to_dict(self) -> dict:
         """The ``gtsam-mig bundle --json`` summary."""
@@ -396,20 +425,25 @@ class AdjustmentResult:
             "rejected_observations": int((~self.inlier).sum()),
             "tie_points": int(ties.sum()), "inlier_tie_points": int((self.point_inlier & ties).sum()),
             "gcps": len(self.setup.gcps),
-            "reference_variance": float(self.reference_variance), "dof": int(self.solution.dof),
+            "reference_variance": float(self.reference_variance), "dof": int(self.dof),
             "iterations": int(self.solution.iterations), "converged": bool(self.solution.converged),
-            "median_ce90_m": float(np.median(self.ce90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
-            "median_le90_m": float(np.median(self.le90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
+            "median_ce90_m": float(np.nanmedian(self.ce90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
+            "median_le90_m": float(np.nanmedian(self.le90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
             "accuracy": [m.error_source for m in self.setup.models],
             "gcp_report": self.gcp_rows,
             "notes": self.notes,
         }
+        if self.dem_shift is not None:
+            shift, covariance = self.dem_shift
+            summary["dem_shift_enu_m"] = shift.tolist()
+            summary["dem_shift_sigma_m"] = np.sqrt(np.diag(covariance)).tolist()
         if self.dem_difference is not None:
             d = self.dem_difference[ties & self.point_inlier]
             d = d[np.isfinite(d)]
             summary["dem_height_difference"] = _robust_summary(d)
         if self.robust is not None and hasattr(self.robust, "to_dict"):
-            summary["robust"] = self.robust.to_dict()
+            robust = self.robust.to_dict()
+            summary["robust"] = {k: robust[k] for k in ("loss", "alpha", "passes") if k in robust}
         return summary
 
 
@@ -438,36 +472,22 @@ def _point_covariances(solution: BundleSolution) -> NDArray[np.float64]:
     return np.array([solution.point_covariance(j) for j in range(solution.problem.n_points)])
 
 
-def adjust(setup: BundleSetup, loss: str | None = "cauchy", dem_iterations: int = 2, progress: Progress | None = None,
+def adjust(setup: BundleSetup, loss: str | None = "cauchy", progress: Progress | None = None,
            compare_dem: DEM | None = None) -> AdjustmentResult:
-    """Solve, relinearise the DEM priors (`dem_iterations` passes), and report (module docstring).
+    """Solve and report (module docstring).
 
     Parameters
     ----------
     loss : str or None
         Robust loss of the robust estimator (None: plain least squares, every observation kept).
     compare_dem : DEM, optional
-        A surface to compare the adjusted heights with (default the prior's DEM, if any),
-        without constraining them.
+        A surface to compare the adjusted heights with (default the DEM measuring them, if
+        any), without constraining them.
     """
-    problem = setup.problem
-    notes = list(setup.notes)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RPCValidityWarning)
-        solution, inlier, robust, estimator = _solve(problem, loss, progress)
-        if setup.dem is not None:
-            for _ in range(max(dem_iterations - 1, 0)):
-                with_prior = [j for j in problem.control if not setup.is_gcp[j]]
-                priors = height_priors(setup.dem, problem.frame, solution.points, setup.dem_sigma, indices=with_prior)
-                control = {j: c for j, c in problem.control.items() if setup.is_gcp[j]}
-                control.update(priors)
-                moved = np.max(np.abs(solution.points - problem.initial_points))
-                problem = BundleProblem(problem.images, problem.frame, problem.image_index, problem.point_index,
-                                        problem.measurements, problem.measurement_covariances, solution.points, control)
-                solution, inlier, robust, estimator = _solve(problem, loss, progress)
-                notes.append(f"DEM priors relinearised (points had moved up to {moved:.3f} m)")
-    setup.problem = problem
-    return _report(setup, solution, inlier, robust, estimator, notes, setup.dem if compare_dem is None else compare_dem)
+        solution, inlier, robust, estimator = _solve(setup.problem, loss, progress)
+    return _report(setup, solution, inlier, robust, estimator, list(setup.notes), setup.dem if compare_dem is None else compare_dem)
 
 
 def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.bool_], robust, estimator: str, notes: list[str],
@@ -475,12 +495,13 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     problem = setup.problem
     frame: LocalFrame = problem.frame
     residual = np.empty((problem.n_observations, 2))
-    for i, model in enumerate(setup.models):
+    for i, model in enumerate(problem.images):
         rows = np.flatnonzero(problem.image_index == i)
         if len(rows):
             ground = frame.to_crs(solution.points[problem.point_index[rows]], GEODETIC)
             residual[rows] = problem.measurements[rows] - model.ground_to_image(ground, solution.parameters[i])
-    tie_rows = ~setup.is_gcp[problem.point_index]
+    image_rows = ~setup.dem_rows
+    tie_rows = ~setup.is_gcp[problem.point_index] & image_rows
     stats = []
     for i, image in enumerate(setup.images):
         rows = (problem.image_index == i) & tie_rows
@@ -496,13 +517,15 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
             fold_parameters(setup.models[i], solution.parameters[i], setup.height_range),
         ))
     n_points = problem.n_points
-    views = np.bincount(problem.point_index[inlier], minlength=n_points)
-    squared = np.bincount(problem.point_index[inlier], weights=np.sum(residual[inlier] ** 2, axis=1), minlength=n_points)
+    seen = inlier & image_rows
+    views = np.bincount(problem.point_index[seen], minlength=n_points)
+    squared = np.bincount(problem.point_index[seen], weights=np.sum(residual[seen] ** 2, axis=1), minlength=n_points)
     residual_rms = np.sqrt(squared / np.maximum(views, 1))
     point_inlier = np.where(setup.is_gcp, views >= 1, views >= 2)
     covariances = _point_covariances(solution)
-    ce90 = np.array([accuracy.ce90(c[:2, :2]) for c in covariances])
-    le90 = np.array([accuracy.le90(c[2, 2]) for c in covariances])
+    known = np.all(np.isfinite(covariances), axis=(1, 2))  # a point left with one view has none
+    ce90 = np.array([accuracy.ce90(c[:2, :2]) if ok else np.nan for c, ok in zip(covariances, known)])
+    le90 = np.array([accuracy.le90(c[2, 2]) if ok else np.nan for c, ok in zip(covariances, known)])
     lonlath = frame.to_crs(solution.points, GEODETIC)
     dem_difference = None
     if compare_dem is not None:
@@ -511,14 +534,22 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     for g, (gcp, surveyed) in enumerate(zip(setup.gcps, setup.gcp_enu)):
         j = int(np.flatnonzero(setup.is_gcp)[g])
         offset = solution.points[j] - surveyed
-        rows = np.flatnonzero(problem.point_index == j)
+        rows = np.flatnonzero((problem.point_index == j) & image_rows)
         gcp_rows.append({
             "gcp": gcp.gcp_id, "offset_enu_m": offset.tolist(), "horizontal_offset_m": float(np.hypot(*offset[:2])),
             "height_offset_m": float(offset[2]), "ce90_m": float(ce90[j]), "le90_m": float(le90[j]),
             "image_residuals_px": {setup.images[int(problem.image_index[r])].image_id: residual[r].tolist() for r in rows},
         })
+    dem_rows = setup.dem_rows & solution_rows(solution, inlier)
+    dof = solution.dof - int(dem_rows.sum())  # the DEM measurements' unused second rows
     return AdjustmentResult(setup, solution, inlier, robust, stats, lonlath, covariances, ce90, le90, residual_rms, views,
-                            point_inlier, dem_difference, gcp_rows, estimator, notes)
+                            point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof))
+
+
+def solution_rows(solution: BundleSolution, inlier: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The observations in the solution's fit (its ``used`` mask where it has one)."""
+    used = getattr(solution, "used", None)
+    return inlier if used is None else np.asarray(used, dtype=bool)
 
 
 IMAGE_HEADER = ("image", "observations", "inliers", "mean_col_before_px", "mean_row_before_px", "rms_col_before_px",

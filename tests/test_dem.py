@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pyproj import CRS, Transformer
 
-from gtsam_mig.dem import DEM, height_prior, locate_on_dem
+from gtsam_mig.dem import DEM, DemHeightModel, locate_on_dem
 from gtsam_mig.errors import GeometryError, InputError, OutsideImageError
 from gtsam_mig.frames import GEODETIC, LocalFrame
 from gtsam_mig.mono import locate_at_height
@@ -31,7 +31,7 @@ def model():
         return BiasedRPCModel(read_rpc(datasets.data_path(datasets.PLEIADES_TRIPLET[1])).model, assumed_bias_m=4.0, assumed_rand_m=0.3)
 
 
-def plane_dem(slope=(0.3, -0.2), height=200.0, crs=UTM, sigma=1.0, posts=81, spacing=2.0, horizontal_sigma=0.0) -> DEM:
+def plane_dem(slope=(0.3, -0.2), height=200.0, crs=UTM, sigma=1.0, posts=81, spacing=2.0, horizontal_sigma=0.0, offset_sigma=0.0) -> DEM:
     """A plane h = height + s_e (x - x0) + s_n (y - y0) in UTM metres, sampled on a grid in `crs`."""
     x0, y0 = CENTRE_UTM
     half = posts * spacing / 2
@@ -46,7 +46,7 @@ def plane_dem(slope=(0.3, -0.2), height=200.0, crs=UTM, sigma=1.0, posts=81, spa
     gx, gy = transform[0] + transform[1] * cols, transform[3] + transform[5] * rows
     x, y = to_utm.transform(gx, gy)
     return DEM(height + slope[0] * (np.asarray(x) - x0) + slope[1] * (np.asarray(y) - y0), transform, crs, sigma,
-               horizontal_sigma=horizontal_sigma)
+               horizontal_sigma=horizontal_sigma, offset_sigma=offset_sigma)
 
 
 def pixel_at_centre(model, height=200.0):
@@ -184,18 +184,25 @@ def test_dem_files_refused_clearly(tmp_path):
         DEM(np.full((3, 3), np.nan), np.array([0, 1, 0, 0, 0, -1.0]), UTM, sigma=1.0)
 
 
-def test_height_prior_is_the_linearised_height_residual():
-    dem = plane_dem(slope=(0.3, -0.2), sigma=2.0)
-    lon, lat = Transformer.from_crs(UTM, CRS.from_epsg(4326), always_xy=True).transform(*CENTRE_UTM)
-    frame = LocalFrame.at([lon, lat, 200.0], GEODETIC)
-    x0 = np.array([5.0, -8.0, 12.0])
-    mean, covariance = height_prior(dem, frame, x0)
-    g = np.array([*-dem.gradient_enu(frame, x0)[0], 1.0])
-    rng = np.random.default_rng(3)
-    for x in x0 + rng.normal(0, 3, (5, 3)):
-        lonlath = frame.to_crs(x, GEODETIC)
-        residual = lonlath[2] - dem.height_at(lonlath[None, :2])[0]
-        assert abs(g @ (x - mean) - residual) < 2e-3  # exact for a plane up to the ENU-vs-height curvature
-    information = np.linalg.inv(covariance)
-    assert np.allclose(information, np.outer(g, g) / 4.0 + np.eye(3) / 1000.0**2, rtol=1e-6, atol=1e-12)
-    assert height_prior(dem, frame, [5000.0, 0.0, 0.0]) is None  # off the grid: no prior
+def test_dem_height_model_partials_are_its_derivatives():
+    """Ground and shift partials of the DEM height measurement against numerical derivatives (inside one cell)."""
+    from gtsam.utils.numerical_derivative import numericalDerivative11
+
+    dem = plane_dem(slope=(0.3, -0.2), sigma=1.0, horizontal_sigma=2.0, offset_sigma=0.5)
+    model = DemHeightModel(dem)
+    lon, lat = Transformer.from_crs(UTM, CRS.from_epsg(4326), always_xy=True).transform(CENTRE_UTM[0] + 0.3, CENTRE_UTM[1] + 0.4)
+    ground = np.array([lon, lat, 203.0])
+    shift = np.array([0.2, -0.1, 0.3])
+    projection = model.project(ground[None, :], shift)
+    b = numericalDerivative11(lambda x: model.project(x[None, :], shift).image[0], ground, 1e-8)
+    a = numericalDerivative11(lambda p: model.project(ground[None, :], p).image[0], shift, 1e-4)
+    assert np.allclose(projection.ground_partials[0], b, rtol=1e-5, atol=1e-4)
+    assert np.allclose(projection.sensor_partials[0], a, rtol=1e-5, atol=1e-7)
+    assert projection.image[0, 1] == 0 and np.all(projection.ground_partials[0, 1] == 0)  # the unused row
+    # the residual: height above the shifted plane
+    expected = 203.0 - (200.0 + 0.3 * (0.3 - 0.2) - 0.2 * (0.4 + 0.1)) - 0.3
+    assert abs(projection.image[0, 0] - expected) < 2e-3  # UTM grid vs ENU shift: ~1.7 deg rotation, mm here
+    assert np.allclose(model.parameter_covariance, np.diag([4.0, 4.0, 0.25]))
+    assert DemHeightModel(plane_dem()).n_parameters == 0  # exact registration: nothing to adjust
+    with pytest.raises(OutsideImageError, match="off the DEM"):
+        model.project(np.array([[lon + 0.01, lat, 200.0]]))  # ~800 m: beyond the grid and its padding

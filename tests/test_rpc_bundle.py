@@ -85,15 +85,27 @@ def test_real_triplet_relative_pointing_error_is_removed(images, real_ties):
     assert result.to_dict()["median_ce90_m"] > 5.0  # dominated by the assumed 4 m bias: no GCP here
 
 
-def test_dem_prior_pulls_heights_onto_the_dsm(images, real_ties):
-    ties, _ = real_ties
-    dem = DEM.open(DATA / "s2p_dsm.tif", sigma=1.0)
-    setup = build_problem(images, ties, dem=dem, pixel_sigma=0.3, assumed_bias_m=4.0, assumed_rand_m=0.3)
-    result = adjust(setup, loss=None)
-    summary = result.to_dict()["dem_height_difference"]
-    assert summary["n"] > 500 and abs(summary["median_m"]) < 0.3 and summary["nmad_m"] < 1.0
-    with_prior = [j for j in setup.problem.control]
-    assert np.median(result.le90[with_prior]) < 5.0  # the DSM's 1 m sigma fixes heights the triplet sees poorly
+def test_dem_measures_heights_within_its_registration(images, real_ties):
+    all_ties, _ = real_ties
+    rows = all_ties.point_index < 300  # a sixth of the tie points: the bilinear DSM's kinks make LM creep
+    ties = TiePoints.from_rows([all_ties.point_ids[j] for j in all_ties.point_index[rows]],
+                               [all_ties.image_ids[i] for i in all_ties.image_index[rows]], all_ties.pixels[rows])
+    exact = DEM.open(DATA / "s2p_dsm.tif", sigma=1.0)
+    loose = DEM.open(DATA / "s2p_dsm.tif", sigma=1.0, horizontal_sigma=4.0, offset_sigma=2.0)
+    results = []
+    for dem in (exact, loose):
+        setup = build_problem(images, ties, dem=dem, pixel_sigma=0.3, assumed_bias_m=4.0, assumed_rand_m=0.3)
+        results.append(adjust(setup, loss=None))
+        summary = results[-1].to_dict()["dem_height_difference"]
+        assert summary["n"] > 50 and abs(summary["median_m"]) < 0.5 and summary["nmad_m"] < 1.0
+        assert setup.dem_rows.sum() > 50
+    with_dem = np.unique(setup.problem.point_index[setup.dem_rows])
+    tight, honest = (np.median(r.le90[with_dem]) for r in results)
+    # a DEM taken as exactly placed pins the heights to ~its sigma / sqrt(n); with a 2 m common offset they
+    # cannot be better placed than the offset itself (LE90 >= 1.645 x 2 m)
+    assert tight < 2.0 and honest > 1.6449 * 2.0 * 0.95
+    shift, covariance = results[1].dem_shift
+    assert np.all(np.sqrt(np.diag(covariance)) <= [4.0, 4.0, 2.0]) and results[0].dem_shift[1].sum() == 0
 
 
 def test_cli_bundle_writes_rpcs_gdal_reads_and_reports(tmp_path, capsys, real_ties):
