@@ -257,7 +257,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if assumed:
         print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
     bar(2, 4, "problem built")
-    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare)
+    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare, progress=ProgressBar())
     bar(3, 4, "adjusted")
     summary = write_outputs(result, args.out)
     bar(4, 4, "written")
