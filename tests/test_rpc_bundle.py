@@ -127,17 +127,29 @@ def test_cli_bundle_writes_rpcs_gdal_reads_and_reports(tmp_path, capsys, real_ti
     geojson = json.loads((out / "points.geojson").read_text())
     ring = np.array(geojson["features"][1]["geometry"]["coordinates"][0])
     assert geojson["features"][1]["properties"]["kind"] == "ellipse90" and np.allclose(ring[0], ring[-1])
-    # every vertex of the 90% ellipse lies on x' C^-1 x = chi2_2(0.9)
-    from gtsam_mig.frames import LocalFrame
-
-    centre = np.array(geojson["features"][0]["geometry"]["coordinates"])
-    frame = LocalFrame.at(centre, GEODETIC)
-    enu = frame.from_crs(np.column_stack([ring, np.full(len(ring), centre[2])]), GEODETIC)[:, :2]
-    sigma = points[0]
-    covariance = np.diag([sigma["sigma_e"] ** 2, sigma["sigma_n"] ** 2])
-    radius = np.sqrt(np.einsum("ni,ij,nj->n", enu, np.linalg.inv(covariance), enu))
-    assert np.all(radius < ELLIPSE90_SCALE * 1.2) and np.all(radius > ELLIPSE90_SCALE * 0.5)  # diagonal-only approximation
     assert (out / "images.csv").read_text().startswith("image,observations,inliers")
+
+
+def test_ellipse90_is_the_90_percent_contour():
+    """Every vertex satisfies x' C^-1 x = chi2_2(0.9) = -2 ln 0.1, the ring is closed and counter-clockwise,
+    and 90% of normal samples fall inside it."""
+    from matplotlib.path import Path as Polygon
+
+    from gtsam_mig.frames import LocalFrame
+    from gtsam_mig.io.reports import ellipse90
+
+    frame = LocalFrame.at([5.44, 43.26, 200.0], GEODETIC)
+    covariance = np.array([[4.0, 1.5], [1.5, 2.0]])
+    centre = np.array([3.0, -2.0, 0.0])
+    ring = ellipse90(frame, centre, covariance)
+    enu = frame.from_crs(np.column_stack([ring, np.zeros(len(ring))]), GEODETIC)[:, :2] - centre[:2]
+    radius2 = np.einsum("ni,ij,nj->n", enu, np.linalg.inv(covariance), enu)
+    assert np.allclose(radius2, ELLIPSE90_SCALE**2, rtol=1e-4) and np.allclose(ring[0], ring[-1])
+    x, y = enu[:, 0], enu[:, 1]
+    assert 0.5 * np.sum(x[:-1] * y[1:] - x[1:] * y[:-1]) > 0  # counter-clockwise (RFC 7946)
+    samples = np.random.default_rng(2).multivariate_normal(np.zeros(2), covariance, 20000)
+    inside = Polygon(enu).contains_points(samples).mean()
+    assert abs(inside - 0.9) < 0.01  # the 36-gon is a hair inside the ellipse
 
 
 def test_bad_input_is_refused_clearly(images, tmp_path, capsys):
