@@ -142,9 +142,9 @@ def test_ellipse90_is_the_90_percent_contour():
     covariance = np.array([[4.0, 1.5], [1.5, 2.0]])
     centre = np.array([3.0, -2.0, 0.0])
     ring = ellipse90(frame, centre, covariance)
-    enu = frame.from_crs(np.column_stack([ring, np.zeros(len(ring))]), GEODETIC)[:, :2] - centre[:2]
+    enu = frame.from_crs(np.column_stack([ring, np.full(len(ring), 200.0)]), GEODETIC)[:, :2] - centre[:2]
     radius2 = np.einsum("ni,ij,nj->n", enu, np.linalg.inv(covariance), enu)
-    assert np.allclose(radius2, ELLIPSE90_SCALE**2, rtol=1e-4) and np.allclose(ring[0], ring[-1])
+    assert np.allclose(radius2, ELLIPSE90_SCALE**2, rtol=1e-6) and np.allclose(ring[0], ring[-1])
     x, y = enu[:, 0], enu[:, 1]
     assert 0.5 * np.sum(x[:-1] * y[1:] - x[1:] * y[:-1]) > 0  # counter-clockwise (RFC 7946)
     samples = np.random.default_rng(2).multivariate_normal(np.zeros(2), covariance, 20000)
