@@ -267,8 +267,10 @@ def run_bundle(args: argparse.Namespace) -> dict:
 
 def format_bundle(summary: dict) -> str:
     """A readable report of a ``bundle`` summary."""
-    lines = [f"estimator: {summary['estimator']}; observations {summary['observations']}, rejected "
-             f"{summary['rejected_observations']}; reference variance {summary['reference_variance']:.3f} (dof {summary['dof']})",
+    dem = (f"; DEM heights {summary['dem_measurements']}, rejected {summary['rejected_dem_measurements']}"
+           if summary["dem_measurements"] else "")
+    lines = [f"estimator: {summary['estimator']}; image observations {summary['observations']}, rejected "
+             f"{summary['rejected_observations']}{dem}; reference variance {summary['reference_variance']:.3f} (dof {summary['dof']})",
              f"{'image':<12} {'n':>6} {'mean before (px)':>18} {'rms before':>14} {'mean after':>16} {'rms after':>14} "
              f"{'bias (px)':>16} {'sigma':>12}"]
     for s in summary["images"]:

@@ -416,13 +416,14 @@ class AdjustmentResult:
 
     def to_dict(self) -> dict:
         """The ``gtsam-mig bundle --json`` summary."""
-        p = self.setup.problem
         ties = ~self.setup.is_gcp
+        dem_rows = self.setup.dem_rows
         summary = {
             "estimator": self.estimator,
             "images": [s.to_dict() for s in self.images],
-            "observations": int(p.n_observations), "inlier_observations": int(self.inlier.sum()),
-            "rejected_observations": int((~self.inlier).sum()),
+            "observations": int((~dem_rows).sum()), "inlier_observations": int((self.inlier & ~dem_rows).sum()),
+            "rejected_observations": int((~self.inlier & ~dem_rows).sum()),
+            "dem_measurements": int(dem_rows.sum()), "rejected_dem_measurements": int((~self.inlier & dem_rows).sum()),
             "tie_points": int(ties.sum()), "inlier_tie_points": int((self.point_inlier & ties).sum()),
             "gcps": len(self.setup.gcps),
             "reference_variance": float(self.reference_variance), "dof": int(self.dof),
