@@ -1,4 +1,4 @@
-"""Digital elevation / surface models: single-image geopositioning on the terrain, height priors.
+"""Digital elevation / surface models: single-image geopositioning on the terrain, DEM heights in bundle adjustment.
 
 A :class:`DEM` is a grid of ellipsoidal heights (m) in any horizontal CRS pyproj can relate to
 WGS84 (a UTM DSM, a geographic DEM...), with NaN holes and its own vertical uncertainty sigma_d.

@@ -20,9 +20,10 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -580,8 +581,6 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
     for i, (image, stats, model) in enumerate(zip(setup.images, result.images, setup.models)):
         coefficients = stats.folded.coefficients
         # ERR_BIAS: the prior was an assumption -> unknown (-1); from the file -> the posterior bias in metres
-        from dataclasses import replace
-
         coefficients = replace(coefficients, err_bias=None, err_rand=image.rpc.coefficients.err_rand)
         if image.rpc.coefficients.err_bias is not None:
             coefficients = replace(coefficients, err_bias=_bias_metres(model, stats.bias_covariance[:2, :2]))
@@ -620,8 +619,6 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
     summary = result.to_dict()
     summary["rpc_check_max_px"] = checks
     summary["files"] = written + [str(out / "summary.json")]
-    import json
-
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
     return summary
 

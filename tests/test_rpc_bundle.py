@@ -130,6 +130,16 @@ def test_cli_bundle_writes_rpcs_gdal_reads_and_reports(tmp_path, capsys, real_ti
     assert (out / "images.csv").read_text().startswith("image,observations,inliers")
 
 
+def test_err_bias_written_back_is_the_bias_covariance_in_metres(images):
+    """The prior C = B_h (ERR_BIAS^2 I) B_h' maps back to ERR_BIAS exactly (what an adjusted RPC file states)."""
+    from gtsam_mig.rpc_bundle import _bias_metres
+    from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+
+    model = BiasedRPCModel(images[0].rpc, assumed_bias_m=3.3, assumed_rand_m=0.3)
+    assert np.isclose(_bias_metres(model, model.parameter_covariance), 3.3, rtol=1e-12)
+    assert np.isclose(_bias_metres(model, model.parameter_covariance / 4), 3.3 / 2, rtol=1e-12)
+
+
 def test_ellipse90_is_the_90_percent_contour():
     """Every vertex satisfies x' C^-1 x = chi2_2(0.9) = -2 ln 0.1, the ring is closed and counter-clockwise,
     and 90% of normal samples fall inside it."""
