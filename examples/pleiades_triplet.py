@@ -21,6 +21,7 @@ Without --images it runs on the 320 x 320 crops shipped in tests/data/pleiades/t
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import warnings
 from pathlib import Path
 
@@ -45,6 +46,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--points", type=int, default=5, help="tie points to print (default 5)")
     parser.add_argument("--quick", action="store_true", help="the shipped crops, 800 keypoints per image, 3 points")
     args = parser.parse_args(argv)
+    if importlib.util.find_spec("cv2") is None or importlib.util.find_spec("rasterio") is None:
+        print("this example reads GeoTIFFs and matches keypoints: pip install gtsam-mig[match]")
+        return
     folder = CROPS if args.quick else args.images
     n_points = 3 if args.quick else args.points
 
