@@ -73,6 +73,23 @@ def test_pipeline_recovers_known_biases_and_honest_covariances(images):
     assert all(abs(g["height_offset_m"]) < 0.2 and g["horizontal_offset_m"] < 0.2 for g in result.gcp_rows)
 
 
+def test_cli_bundle_with_a_gcp_file_reports_every_gcp(images, tmp_path, capsys):
+    biases = np.array([[3.0, -2.0], [2.5, -1.5], [2.0, -2.0]])
+    _, ties, gcps = synthetic(images, biases)
+    out = tmp_path / "gcp_run"
+    code = main(["bundle", *map(str, PATHS), "--ties", str(write_tiepoints(tmp_path / "t.csv", ties)),
+                 "--gcp", str(write_gcp_file(tmp_path / "control.gcp", gcps)), "--pixel-sigma", "0.2",
+                 "--assumed-bias-m", "4", "--assumed-rand-m", "0.001", "--out", str(out), "--json", "--loss", "none"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert [g["gcp"] for g in summary["gcp_report"]] == ["g0", "g1", "g2", "g3"]
+    assert all(g["horizontal_offset_m"] < 0.2 and set(g["image_residuals_px"]) == {"img_01", "img_02", "img_03"}
+               for g in summary["gcp_report"])
+    assert np.allclose([s["bias_px"] for s in summary["images"]], biases, atol=0.3)  # absolute now: GCPs place the block
+    table = (out / "gcp_report.csv").read_text().splitlines()
+    assert table[0].startswith("gcp,d_east_m,d_north_m,d_up_m") and len(table) == 5
+
+
 def test_real_triplet_relative_pointing_error_is_removed(images, real_ties):
     ties, _ = real_ties
     setup = build_problem(images, ties, pixel_sigma=0.3, assumed_bias_m=4.0, assumed_rand_m=0.3)

@@ -143,7 +143,7 @@ def write_gcp_file(path: str | Path, gcps: Sequence[GroundControlPoint]) -> Path
     for g in gcps:
         if re.search(r"[\s,#]", g.gcp_id):
             raise InputError(f"GCP id {g.gcp_id!r} holds a separator")
-        fields = [g.gcp_id, repr(g.lat), repr(g.lon), repr(g.height), *(repr(float(s)) for s in g.sigmas)]
+        fields = [g.gcp_id, repr(float(g.lat)), repr(float(g.lon)), repr(float(g.height)), *(repr(float(s)) for s in g.sigmas)]
         for name, pixel, sigma in zip(g.images, g.pixels, g.pixel_sigmas):
             if re.search(r"[\s,#]", name):
                 raise InputError(f"image name {name!r} holds a separator")

@@ -57,7 +57,7 @@ def write_csv(path: str | Path, header: Sequence[str], rows: Sequence[Sequence[o
         writer = csv.writer(out, lineterminator="\n")
         writer.writerow(header)
         for row in rows:
-            writer.writerow(["" if isinstance(v, float) and np.isnan(v) else (repr(v) if isinstance(v, float) else v) for v in row])
+            writer.writerow(["" if isinstance(v, float) and np.isnan(v) else (repr(float(v)) if isinstance(v, float) else v) for v in row])
     return path
 
 
