@@ -5,45 +5,62 @@ every image's parameter corrections p_i; each measurement is the explicit-parame
 Settergren & Merickel (2017), eq (2): x - g_i(p_i, X_j), with noise C_m; images carry their prior
 p_i ~ N(0, C_p,i) and control points a prior on X_j.
 
-Two routes to the same least-squares solution and marginals (tested equal):
+Routes to the same least-squares solution and covariances (tested equal):
 
-* :func:`solve_bundle` -- for scale. Each Levenberg-Marquardt iteration linearises all
-  observations at once with numpy (one vectorised sensor call per image), hands GTSAM one
-  two-key ``JacobianFactor`` per observation plus the priors and the damping, and lets GTSAM's
-  sparse elimination (COLAMD ordering, points eliminated into the reduced camera system) solve
-  it; ``gtsam.Marginals`` of the final linear graph gives the covariances.
+* :func:`solve_bundle` -- for scale. Levenberg-Marquardt whose every linearisation evaluates all
+  observations with numpy (each ground point transformed into each sensor frame once, one
+  vectorised sensor call per image). By default (``method="schur"``) the 3x3 point blocks are
+  eliminated in vectorised numpy and the reduced camera system on the image keys is solved by
+  dense Cholesky or by GTSAM's sparse elimination (:mod:`gtsam_mig.schur`); a rejected step
+  re-solves the same linearisation with more damping. Every point's and every image's covariance
+  comes from one vectorised pass. ``method="factors"`` is the reference route: one two-key
+  ``JacobianFactor`` per observation, GTSAM's elimination and ``gtsam.Marginals``.
 * :func:`build_graph` -- for composition: the same problem as ordinary nonlinear factors
   (:func:`~gtsam_mig.factors.explicit_projection_factor`, one ``CustomFactor`` per observation)
-  in a ``gtsam.NonlinearFactorGraph`` with the caller's keys, for GTSAM's own optimisers and
-  for :func:`solve_incremental` (ISAM2, images added one at a time).
+  in a ``gtsam.NonlinearFactorGraph`` with the caller's keys, for GTSAM's own optimisers
+  (also ``gtsam.GncLMOptimizer``, or robust kernels through ``loss=``) and for
+  :func:`solve_incremental` (ISAM2, images added one at a time).
+
+Blunders (Baarda's data snooping, robust losses, multi-pass outlier removal):
+
+* every solution gives each observation's 2-dof test statistic v' Q_v^-1 v with
+  Q_v = C_m - J C_x J' (in the fit) or C_m + J C_x J' (withheld), where J C_x J' needs only the
+  joint covariance of the observation's (X_j, p_i), never the full covariance
+  (:meth:`BundleSolution.observation_statistics`, through :mod:`gtsam_mig.snooping`); priors and
+  control points enter the fit and its degrees of freedom but are not tested;
+* ``solve_bundle(..., loss=)`` is iteratively reweighted least squares with the weights GTSAM's
+  ``noiseModel.Robust`` applies (:mod:`gtsam_mig.losses`), minimising sum 2 rho(s_m) + priors;
+* :func:`snoop_bundle` removes the worst observation and re-solves while one fails;
+  :func:`adjust_rejecting_outliers` runs the practitioners' passes (robust solve, remove by the
+  statistic, re-solve plain).
+
+A robust-weighted normal matrix is not an honest covariance (its weights depend on the data), so
+covariances here always come from plain Gaussian weights on the observations in the fit: after
+:func:`adjust_rejecting_outliers` that is the plain fit of the inlier set.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig import accuracy
-from gtsam_mig.errors import ConvergenceError, GaugeError, InputError, ShapeError
+from gtsam_mig.errors import ConvergenceError, GaugeError, GeometryError, InputError, ShapeError
 from gtsam_mig.factors import explicit_projection_factor, sensor_parameter_prior
+from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.frames import LocalFrame
+from gtsam_mig.losses import RobustLoss, as_loss
 from gtsam_mig.observations import ImageObservation, cholesky_2x2, inverse_lower_2x2
+from gtsam_mig.progress import Progress
+from gtsam_mig.schur import Layout, NormalEquations, ReducedSystem, sum_by
 from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.snooping import DEFAULT_ALPHA, BlockStatistics, FitDiagnostics, Rejection, SnoopingReport, block_statistics, check_alpha, snoop
 from gtsam_mig.validation import covariance_matrix, finite_array
-
-
-def point_key(j: int) -> int:
-    """Key of ground point j: ``gtsam.symbol('g', j)``."""
-    return gtsam.symbol("g", j)
-
-
-def image_key(i: int) -> int:
-    """Key of image i's parameter corrections: ``gtsam.symbol('p', i)``."""
-    return gtsam.symbol("p", i)
 
 
 def _prior_square_root(covariance: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -137,7 +154,18 @@ class PointReport:
 
 @dataclass
 class BundleSolution:
-    """The adjusted points and image parameters, with access to their marginals."""
+    """The adjusted points and image parameters, with their covariances and test statistics.
+
+    Attributes
+    ----------
+    used : (M,) bool
+        Observations inside the fit: active and on a determined point.
+    determined : (P,) bool
+        Points with two or more views in the fit, or control: the others (left with one view by
+        an observation mask) are held at their starting value and have no covariance.
+    chi_square : float
+        Plain (non-robust) sum of the squared whitened residuals of the fit plus its priors.
+    """
 
     problem: BundleProblem
     points: NDArray[np.float64]
@@ -146,15 +174,17 @@ class BundleSolution:
     converged: bool
     reason: str
     chi_square: float
-    marginals: gtsam.Marginals = field(repr=False)
+    used: NDArray[np.bool_]
+    determined: NDArray[np.bool_]
+    _covariances: _CovarianceEngine = field(repr=False)
 
     @property
     def dof(self) -> int:
         """Redundancy: measurement, prior and control rows minus unknowns."""
         p = self.problem
-        rows = 2 * p.n_observations + 3 * len(p.control)
+        rows = 2 * int(self.used.sum()) + 3 * len(p.control)
         rows += sum(len(_prior_square_root(img.parameter_covariance)) for img in p.images if img.n_parameters)
-        return rows - 3 * p.n_points - sum(img.n_parameters for img in p.images)
+        return rows - 3 * int(self.determined.sum()) - sum(img.n_parameters for img in p.images)
 
     @property
     def reference_variance(self) -> float:
@@ -162,10 +192,44 @@ class BundleSolution:
         return self.chi_square / self.dof
 
     def point_covariance(self, j: int) -> NDArray[np.float64]:
-        return self.marginals.marginalCovariance(point_key(j))
+        if not self.determined[j]:
+            raise GeometryError(f"ground point {j} has fewer than two views in this fit: it has no covariance")
+        return self._covariances.point(j)
 
     def parameter_covariance(self, i: int) -> NDArray[np.float64]:
-        return self.marginals.marginalCovariance(image_key(i))
+        return self._covariances.parameter(i)
+
+    def point_covariances(self) -> NDArray[np.float64]:
+        """Every point's 3x3 ENU covariance, (P, 3, 3), in one vectorised pass; NaN rows for the
+        points that are not :attr:`determined`."""
+        return self._covariances.points()
+
+    def parameter_covariances(self) -> list[NDArray[np.float64]]:
+        """Every image's (k_i, k_i) parameter covariance."""
+        return self._covariances.parameters()
+
+    def residuals(self) -> NDArray[np.float64]:
+        """v = measured - predicted of every observation (M, 2) in pixels, also those out of the fit."""
+        return -self._covariances.evaluation.residual
+
+    def diagnostics(self) -> FitDiagnostics:
+        """Residuals, measurement and explained covariances J C_x J' of every observation (module
+        docstring), chi-square and dof: what :func:`gtsam_mig.snooping.snoop` needs."""
+        explained = self._covariances.explained()
+        return FitDiagnostics(
+            residuals=self.residuals(),
+            measurement_covariances=self.problem.measurement_covariances,
+            explained_covariances=explained,
+            chi_square=self.chi_square,
+            dof=self.dof,
+            testable=self.determined[self.problem.point_index],
+        )
+
+    def observation_statistics(self) -> BlockStatistics:
+        """Every observation's test statistic, p-value and redundancy number: in-fit for the
+        observations in :attr:`used`, withheld for the others."""
+        d = self.diagnostics()
+        return block_statistics(d.residuals, d.measurement_covariances, d.explained_covariances, self.used, d.testable)
 
     def report(self, indices: Sequence[int]) -> list[PointReport]:
         """Covariance, CE90 and LE90 of the chosen points."""
@@ -177,37 +241,63 @@ class BundleSolution:
         return out
 
 
-class _Linearizer:
-    """Vectorised evaluation of every observation: residuals and whitened Jacobian blocks."""
+@dataclass(frozen=True)
+class _Evaluation:
+    """All observations at one estimate: residual g - x (pixels), its whitened form and the
+    whitened Jacobian blocks (parameters padded to the largest k)."""
+
+    residual: NDArray[np.float64]
+    whitened: NDArray[np.float64]
+    wb: NDArray[np.float64] | None
+    wa: NDArray[np.float64] | None
+
+
+class _Evaluator:
+    """Vectorised evaluation of every observation, prior and control point of a problem."""
 
     def __init__(self, problem: BundleProblem):
         self.problem = problem
-        self.by_image = [np.flatnonzero(problem.image_index == i) for i in range(len(problem.images))]
-        self.whitener = inverse_lower_2x2(cholesky_2x2(problem.measurement_covariances))
-        self.prior_roots = [_prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in problem.images]
+        images = problem.images
+        self.by_image = [np.flatnonzero(problem.image_index == i) for i in range(len(images))]
+        self.lower = cholesky_2x2(problem.measurement_covariances)
+        self.whitener = inverse_lower_2x2(self.lower)
+        self.prior_roots = [_prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in images]
         self.control = [(j, np.linalg.inv(np.linalg.cholesky(cov)), mean) for j, (mean, cov) in problem.control.items()]
+        self.k = max(img.n_parameters for img in images)
+        self.padded = np.arange(self.k)[None, :] >= np.array([img.n_parameters for img in images])[:, None]
+        self.layout = Layout(problem.n_points, len(images), self.k, problem.point_index, problem.image_index)
+        crs_of: dict[int, object] = {}
+        for img in images:
+            crs_of.setdefault(id(img.crs), img.crs)
+        self.crs_list = list(crs_of.values())
 
-    def evaluate(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]], partials: bool):
+    def evaluate(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]], partials: bool) -> _Evaluation:
+        """Each point is carried into each sensor frame (and, for partials, its frame Jacobian
+        computed) once for all the images that see it."""
         p = self.problem
+        frame = p.frame
+        native = {id(crs): frame.to_crs(points, crs) for crs in self.crs_list}
+        jacobian = {id(crs): frame.jacobian_to_crs(points, crs) for crs in self.crs_list} if partials else {}
         residual = np.empty((p.n_observations, 2))
         b = np.empty((p.n_observations, 2, 3)) if partials else None
-        a = [None] * len(p.images)
-        frame = p.frame
+        a = np.zeros((p.n_observations, 2, self.k)) if partials else None
         for i, rows in enumerate(self.by_image):
             if len(rows) == 0:
                 continue
             sensor = p.images[i]
-            enu = points[p.point_index[rows]]
-            native = frame.to_crs(enu, sensor.crs)
+            j = p.point_index[rows]
+            ground = native[id(sensor.crs)][j]
             if partials:
-                projection = sensor.project(native, parameters[i])
+                projection = sensor.project(ground, parameters[i])
                 residual[rows] = projection.image - p.measurements[rows]
-                b[rows] = projection.ground_partials @ frame.jacobian_to_crs(enu, sensor.crs)
-                a[i] = projection.sensor_partials
+                b[rows] = projection.ground_partials @ jacobian[id(sensor.crs)][j]
+                a[rows, :, : sensor.n_parameters] = projection.sensor_partials
             else:
-                residual[rows] = sensor.ground_to_image(native, parameters[i]) - p.measurements[rows]
+                residual[rows] = sensor.ground_to_image(ground, parameters[i]) - p.measurements[rows]
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
-        return whitened, (None if b is None else self.whitener @ b), a
+        if not np.all(np.isfinite(whitened)):
+            raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")
+        return _Evaluation(residual, whitened, None if b is None else self.whitener @ b, None if a is None else self.whitener @ a)
 
     def prior_terms(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]):
         """Whitened residuals of the parameter priors, as (image i, square root, residual), and of
@@ -216,132 +306,307 @@ class _Linearizer:
         control = [(j, root, root @ (points[j] - mean)) for j, root, mean in self.control]
         return images, control
 
-    def cost(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> float:
-        whitened, _, _ = self.evaluate(points, parameters, partials=False)
-        images, control = self.prior_terms(points, parameters)
-        return float(np.sum(whitened**2)) + sum(float(np.sum(r**2)) for _, _, r in images + control)
-
-    def graph(self, points, parameters, damping: float = 0.0) -> tuple[gtsam.GaussianFactorGraph, float]:
-        """The linearised problem as GTSAM factors (with Levenberg-Marquardt damping), and its cost."""
+    def fit_set(self, active: ArrayLike | None) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        """(used observations, determined points) for an observation mask (module docstring)."""
         p = self.problem
-        whitened, wb, a = self.evaluate(points, parameters, partials=True)
+        if active is None:
+            mask = np.ones(p.n_observations, dtype=bool)
+        else:
+            mask = np.asarray(active)
+            if mask.shape != (p.n_observations,) or mask.dtype != bool:
+                raise ShapeError(f"the observation mask must be a boolean array of shape ({p.n_observations},)")
+        pairs = np.unique(np.column_stack([p.point_index[mask], p.image_index[mask]]), axis=0)
+        views = np.bincount(pairs[:, 0], minlength=p.n_points) if len(pairs) else np.zeros(p.n_points, dtype=int)
+        determined = views >= 2
+        determined[list(p.control)] = True
+        return mask & determined[p.point_index], determined
+
+    def cost(self, evaluation: _Evaluation, used: NDArray[np.bool_], loss: RobustLoss | None,
+             points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> float:
+        """sum 2 rho(s_m) over the fit (s_m^2 without a loss) plus the priors' squares."""
+        s2 = np.sum(evaluation.whitened[used] ** 2, axis=1)
+        total = float(np.sum(s2)) if loss is None else float(np.sum(2.0 * loss.loss(np.sqrt(s2))))
+        images, control = self.prior_terms(points, parameters)
+        return total + sum(float(np.sum(r**2)) for _, _, r in images + control)
+
+    def weights(self, evaluation: _Evaluation, used: NDArray[np.bool_], loss: RobustLoss | None) -> NDArray[np.float64]:
+        """IRLS weight of every observation: GTSAM's w(s) = rho'(s)/s at the whitened norm, 0 outside the fit."""
+        if loss is None:
+            return used.astype(float)
+        return np.where(used, loss.weights(np.linalg.norm(evaluation.whitened, axis=1)), 0.0)
+
+    def normal_equations(self, evaluation: _Evaluation, weights: NDArray[np.float64], determined: NDArray[np.bool_],
+                         points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> NormalEquations:
+        images, control = self.prior_terms(points, parameters)
+        normal = NormalEquations.assemble(self.layout, evaluation.wb, evaluation.wa, evaluation.whitened, weights,
+                                          control, images, self.padded)
+        normal.h_pp[~determined] = np.eye(3)  # held fixed: a zero step, coupled to nothing
+        normal.g_p[~determined] = 0.0
+        return normal
+
+    def factor_graph(self, evaluation: _Evaluation, weights: NDArray[np.float64], determined: NDArray[np.bool_],
+                     points, parameters, damping: float, diagonal) -> gtsam.GaussianFactorGraph:
+        """The reference route: the linearised problem as one two-key JacobianFactor per observation
+        (rows scaled by sqrt(w), as GTSAM's Robust noise model whitens them), the priors, and
+        Marquardt's damping lambda diag(J'J)."""
+        p = self.problem
         graph = gtsam.GaussianFactorGraph()
         unit = gtsam.noiseModel.Unit.Create(2)
-        cost = float(np.sum(whitened**2))
-        diag_points = np.zeros((p.n_points, 3))
-        np.add.at(diag_points, p.point_index, np.sum(wb**2, axis=1))
-        diag_images = [np.zeros(img.n_parameters) for img in p.images]
+        root_w = np.sqrt(weights)
         for i, rows in enumerate(self.by_image):
-            if len(rows) == 0:
-                continue
-            wa = self.whitener[rows] @ a[i] if p.images[i].n_parameters else None
-            ik = image_key(i)
-            for r, row in enumerate(rows):
-                pk = point_key(int(p.point_index[row]))
-                if wa is None:
-                    graph.add(gtsam.JacobianFactor(pk, wb[row], -whitened[row], unit))
+            k_i = p.images[i].n_parameters
+            for row in rows:
+                if weights[row] == 0.0:
+                    continue
+                pk = ground_key(int(p.point_index[row]))
+                wb, e = root_w[row] * evaluation.wb[row], -root_w[row] * evaluation.whitened[row]
+                if k_i == 0:
+                    graph.add(gtsam.JacobianFactor(pk, wb, e, unit))
                 else:
-                    graph.add(gtsam.JacobianFactor(pk, wb[row], ik, wa[r], -whitened[row], unit))
-            if wa is not None:
-                diag_images[i] += np.sum(wa**2, axis=(0, 1))
+                    graph.add(gtsam.JacobianFactor(pk, wb, parameter_key(i), root_w[row] * evaluation.wa[row, :, :k_i], e, unit))
         images, control = self.prior_terms(points, parameters)
         for i, root, r in images:
-            graph.add(gtsam.JacobianFactor(image_key(i), root, -r, gtsam.noiseModel.Unit.Create(len(root))))
-            cost += float(np.sum(r**2))
-            diag_images[i] += np.sum(root**2, axis=0)
+            graph.add(gtsam.JacobianFactor(parameter_key(i), root, -r, gtsam.noiseModel.Unit.Create(len(root))))
         for j, root, r in control:
-            graph.add(gtsam.JacobianFactor(point_key(j), root, -r, gtsam.noiseModel.Unit.Create(3)))
-            cost += float(np.sum(r**2))
-            diag_points[j] += np.sum(root**2, axis=0)
-        if damping > 0:  # Marquardt: lambda diag(J'J)
+            graph.add(gtsam.JacobianFactor(ground_key(j), root, -r, gtsam.noiseModel.Unit.Create(3)))
+        for j in np.flatnonzero(~determined):
+            graph.add(gtsam.JacobianFactor(ground_key(int(j)), np.eye(3), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))
+        if damping > 0:
+            d_p, d_c = diagonal
             for j in range(p.n_points):
-                d = np.sqrt(damping * np.maximum(diag_points[j], 1e-12))
-                graph.add(gtsam.JacobianFactor(point_key(j), np.diag(d), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))
-            for i, d_i in enumerate(diag_images):
-                if len(d_i):
-                    d = np.sqrt(damping * np.maximum(d_i, 1e-12))
-                    graph.add(gtsam.JacobianFactor(image_key(i), np.diag(d), np.zeros(len(d)), gtsam.noiseModel.Unit.Create(len(d))))
-        return graph, cost
+                d = np.sqrt(damping * np.maximum(d_p[j], 1e-12))
+                graph.add(gtsam.JacobianFactor(ground_key(j), np.diag(d), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))
+            for i, img in enumerate(p.images):
+                if img.n_parameters:
+                    d = np.sqrt(damping * np.maximum(d_c[i, : img.n_parameters], 1e-12))
+                    graph.add(gtsam.JacobianFactor(parameter_key(i), np.diag(d), np.zeros(len(d)), gtsam.noiseModel.Unit.Create(len(d))))
+        return graph
 
 
-def _vector_values(points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> gtsam.VectorValues:
-    values = gtsam.VectorValues()
-    for j, x in enumerate(points):
-        values.insert(point_key(j), x)
-    for i, p_i in enumerate(parameters):
-        if len(p_i):
-            values.insert(image_key(i), p_i)
-    return values
+class _CovarianceEngine:
+    """Covariances of one solution from plain Gaussian weights on the observations in the fit.
+
+    ``schur``: :class:`~gtsam_mig.schur.ReducedSystem` of the undamped normal equations, all
+    covariances in one vectorised pass (cached); ``factors``: ``gtsam.Marginals`` of the
+    per-observation linear graph, queried key by key (the reference)."""
+
+    def __init__(self, evaluator: _Evaluator, evaluation: _Evaluation, used, determined, points, parameters, method: str):
+        self.evaluator, self.evaluation, self.determined, self.method = evaluator, evaluation, determined, method
+        weights = used.astype(float)
+        if method == "schur":
+            self.reduced = evaluator.normal_equations(evaluation, weights, determined, points, parameters).eliminate()
+        else:
+            graph = evaluator.factor_graph(evaluation, weights, determined, points, parameters, 0.0, None)
+            zeros = gtsam.VectorValues()
+            for j in range(evaluator.problem.n_points):
+                zeros.insert(ground_key(j), np.zeros(3))
+            for i, img in enumerate(evaluator.problem.images):
+                if img.n_parameters:
+                    zeros.insert(parameter_key(i), np.zeros(img.n_parameters))
+            self.marginals = gtsam.Marginals(graph, zeros)
+        self._points: NDArray[np.float64] | None = None
+        self._q: NDArray[np.float64] | None = None
+
+    def _cross(self) -> NDArray[np.float64]:
+        if self._q is None:
+            self._q = self.reduced.cross_products()
+        return self._q
+
+    def points(self) -> NDArray[np.float64]:
+        if self.method != "schur":
+            return np.array([self.point(j) if self.determined[j] else np.full((3, 3), np.nan) for j in range(len(self.determined))])
+        if self._points is None:
+            r, lay = self.reduced, self.reduced.layout
+            zcz = sum_by(lay.point_index, self._cross() @ np.swapaxes(r.t, 1, 2), lay.n_points)
+            inner = np.eye(3) + zcz
+            cov = np.swapaxes(r.l_inv, 1, 2) @ inner @ r.l_inv
+            cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+            cov[~self.determined] = np.nan
+            self._points = cov
+        return self._points
+
+    def point(self, j: int) -> NDArray[np.float64]:
+        if self.method != "schur":
+            return self.marginals.marginalCovariance(ground_key(j))
+        return self.points()[j].copy()
+
+    def parameter(self, i: int) -> NDArray[np.float64]:
+        k_i = self.evaluator.problem.images[i].n_parameters
+        if self.method != "schur":
+            return self.marginals.marginalCovariance(parameter_key(i)) if k_i else np.zeros((0, 0))
+        k = self.evaluator.k
+        c = self.reduced.parameter_covariance()
+        return c[i * k : i * k + k_i, i * k : i * k + k_i].copy()
+
+    def parameters(self) -> list[NDArray[np.float64]]:
+        return [self.parameter(i) for i in range(len(self.evaluator.problem.images))]
+
+    def joint_blocks(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Per observation (point j, image i): cov(X_j) (M,3,3), cov(X_j, p_i) (M,3,k), cov(p_i) (M,k,k)."""
+        ev, lay = self.evaluator, self.evaluator.layout
+        m, k = len(lay.point_index), lay.k
+        if self.method == "schur":
+            c_pp = np.nan_to_num(self.points())[lay.point_index]
+            c_xp = -np.swapaxes(self.reduced.l_inv[lay.point_index], 1, 2) @ self._cross()
+            c = self.reduced.parameter_covariance().reshape(lay.n_images, k, lay.n_images, k)
+            c_images = c[np.arange(lay.n_images), :, np.arange(lay.n_images), :]
+            return c_pp, c_xp, c_images[lay.image_index]
+        c_pp, c_xp, c_ii = np.zeros((m, 3, 3)), np.zeros((m, 3, k)), np.zeros((m, k, k))
+        for row in range(m):
+            j, i = int(lay.point_index[row]), int(lay.image_index[row])
+            if not self.determined[j]:
+                continue
+            k_i = ev.problem.images[i].n_parameters
+            if k_i == 0:
+                c_pp[row] = self.marginals.marginalCovariance(ground_key(j))
+                continue
+            joint = self.marginals.jointMarginalCovariance(gtsam.KeyVector([ground_key(j), parameter_key(i)]))
+            c_pp[row] = joint.at(ground_key(j), ground_key(j))
+            c_xp[row, :, :k_i] = joint.at(ground_key(j), parameter_key(i))
+            c_ii[row, :k_i, :k_i] = joint.at(parameter_key(i), parameter_key(i))
+        return c_pp, c_xp, c_ii
+
+    def explained(self) -> NDArray[np.float64]:
+        """J C_x J' of every observation in pixels^2, from the (X_j, p_i) joint block only."""
+        c_pp, c_xp, c_ii = self.joint_blocks()
+        wb, wa = self.evaluation.wb, self.evaluation.wa
+        cross = wb @ c_xp @ np.swapaxes(wa, 1, 2)
+        white = wb @ c_pp @ np.swapaxes(wb, 1, 2) + cross + np.swapaxes(cross, 1, 2) + wa @ c_ii @ np.swapaxes(wa, 1, 2)
+        lower = self.evaluator.lower
+        explained = lower @ white @ np.swapaxes(lower, 1, 2)
+        explained[~self.determined[self.evaluator.problem.point_index]] = 0.0
+        return 0.5 * (explained + np.swapaxes(explained, 1, 2))
+
+
+Method = Literal["schur", "factors"]
 
 
 def solve_bundle(
-    problem: BundleProblem, max_iterations: int = 50, relative_tolerance: float = 1e-10, initial_damping: float = 1e-4
+    problem: BundleProblem,
+    max_iterations: int = 50,
+    relative_tolerance: float = 1e-10,
+    initial_damping: float = 1e-4,
+    *,
+    loss: RobustLoss | str | None = None,
+    active: ArrayLike | None = None,
+    initial: tuple[ArrayLike, Sequence[ArrayLike]] | None = None,
+    method: Method = "schur",
+    progress: Progress | None = None,
 ) -> BundleSolution:
-    """Levenberg-Marquardt on vectorised linearisations solved by GTSAM's elimination (module docstring).
+    """Levenberg-Marquardt on vectorised linearisations (module docstring).
+
+    Parameters
+    ----------
+    loss : RobustLoss or its name, optional
+        Iteratively reweighted least squares with this loss on each observation's whitened norm
+        (in sigmas); the covariances still use plain Gaussian weights.
+    active : (M,) bool, optional
+        The observations in the fit (default all); the others get residuals and withheld
+        statistics. A point left with fewer than two views (and no control) is held fixed.
+    initial : (points (P, 3), parameters list of (k_i,)), optional
+        Starting estimate (default: the problem's initial points, zero parameters).
+    method : {'schur', 'factors'}
+        The linear solver: point-block Schur complement (default), or the reference route of one
+        GTSAM JacobianFactor per observation with ``gtsam.Marginals``.
+    progress : Progress, optional
+        Called after each iteration.
 
     Raises
     ------
     ConvergenceError
         When the iteration produces non-finite values.
+    DegenerateGeometryError
+        When a point or an image parameter is not determined.
     """
-    lin = _Linearizer(problem)
-    points = problem.initial_points.copy()
-    parameters = [np.zeros(img.n_parameters) for img in problem.images]
-    cost = lin.cost(points, parameters)
+    if method not in ("schur", "factors"):
+        raise InputError(f"method must be 'schur' or 'factors', got {method!r}")
+    robust = as_loss(loss)
+    ev = _Evaluator(problem)
+    used, determined = ev.fit_set(active)
+    if initial is None:
+        points, parameters = problem.initial_points.copy(), [np.zeros(img.n_parameters) for img in problem.images]
+    else:
+        points = finite_array(initial[0], (problem.n_points, 3), "initial points").copy()
+        parameters = [finite_array(p_i, (img.n_parameters,), f"initial parameters of image {i}").copy()
+                      for i, (img, p_i) in enumerate(zip(problem.images, initial[1]))]
+    evaluation = ev.evaluate(points, parameters, partials=True)
+    cost = ev.cost(evaluation, used, robust, points, parameters)
     damping, iterations, converged, reason = initial_damping, 0, False, ""
     while iterations < max_iterations:
         iterations += 1
-        graph, _ = lin.graph(points, parameters, damping)
-        delta = graph.optimize()
-        new_points = points + np.array([delta.at(point_key(j)) for j in range(problem.n_points)])
-        new_parameters = [p_i + delta.at(image_key(i)) if len(p_i) else p_i for i, p_i in enumerate(parameters)]
-        if not np.all(np.isfinite(new_points)):
-            raise ConvergenceError(f"bundle adjustment diverged at iteration {iterations}")
-        new_cost = lin.cost(new_points, new_parameters)
-        if new_cost <= cost * (1 + 1e-12):
-            decrease = (cost - new_cost) / max(cost, np.finfo(float).tiny)
-            points, parameters, cost = new_points, new_parameters, new_cost
-            damping = max(damping / 10.0, 1e-12)
-            if decrease < relative_tolerance:
-                converged, reason = True, f"relative cost decrease {decrease:.1e} < {relative_tolerance:.0e}"
+        weights = ev.weights(evaluation, used, robust)
+        normal = ev.normal_equations(evaluation, weights, determined, points, parameters)
+        diagonal = normal.diagonal()
+        while True:  # damping tries on this one linearisation
+            if method == "schur":
+                dx, dp = normal.eliminate(damping, diagonal).solve()
+                new_points = points + dx
+                new_parameters = [p_i + dp[i, : len(p_i)] for i, p_i in enumerate(parameters)]
+            else:
+                delta = ev.factor_graph(evaluation, weights, determined, points, parameters, damping, diagonal).optimize()
+                new_points = points + np.array([delta.at(ground_key(j)) for j in range(problem.n_points)])
+                new_parameters = [p_i + delta.at(parameter_key(i)) if len(p_i) else p_i for i, p_i in enumerate(parameters)]
+            if not np.all(np.isfinite(new_points)):
+                raise ConvergenceError(f"bundle adjustment diverged at iteration {iterations}")
+            new_evaluation = ev.evaluate(new_points, new_parameters, partials=True)
+            new_cost = ev.cost(new_evaluation, used, robust, new_points, new_parameters)
+            if new_cost <= cost * (1 + 1e-12):
                 break
-        else:
             damping *= 10.0
             if damping > 1e12:
-                reason = "no damped step decreases the cost"
                 break
+        if damping > 1e12:
+            reason = "no damped step decreases the cost"
+            break
+        decrease = (cost - new_cost) / max(cost, np.finfo(float).tiny)
+        points, parameters, cost, evaluation = new_points, new_parameters, new_cost, new_evaluation
+        damping = max(damping / 10.0, 1e-12)
+        if progress is not None:
+            progress(iterations, max_iterations, f"LM cost {cost:.6g}")
+        if decrease < relative_tolerance:
+            converged, reason = True, f"relative cost decrease {decrease:.1e} < {relative_tolerance:.0e}"
+            break
     else:
         reason = f"maximum of {max_iterations} iterations reached"
-    graph, cost = lin.graph(points, parameters)
-    marginals = gtsam.Marginals(graph, _vector_values(np.zeros_like(points), [np.zeros_like(p) for p in parameters]))
-    return BundleSolution(problem, points, parameters, iterations, converged, reason, cost, marginals)
+    if progress is not None:
+        progress(max_iterations, max_iterations, reason[:24])
+    chi_square = ev.cost(evaluation, used, None, points, parameters)
+    engine = _CovarianceEngine(ev, evaluation, used, determined, points, parameters, method)
+    return BundleSolution(problem, points, parameters, iterations, converged, reason, chi_square, used, determined, engine)
 
 
 def build_graph(
     problem: BundleProblem,
     point_keys: Sequence[int] | None = None,
     image_keys: Sequence[int] | None = None,
+    *,
+    loss: RobustLoss | str | None = None,
+    active: ArrayLike | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The problem as ordinary GTSAM nonlinear factors with the caller's keys (default g_j, p_i).
 
-    One explicit-parameter factor per observation (noise C_m), one parameter prior per image
-    with a prior, one ``PriorFactorPoint3`` per control point; Values at the initial guesses.
+    One explicit-parameter factor per observation (noise C_m; robust with `loss`, threshold in
+    sigmas; only the `active` ones when a mask is given), then one parameter prior per image with
+    a prior and one ``PriorFactorPoint3`` per control point; Values at the initial guesses. The
+    observation factors come first, so factor index m is observation m when no mask is given
+    (``gtsam.GncLMParams.setKnownInliers`` takes the indices of the priors after them).
     """
-    pk = [point_key(j) for j in range(problem.n_points)] if point_keys is None else list(point_keys)
-    ik = [image_key(i) for i in range(len(problem.images))] if image_keys is None else list(image_keys)
+    pk = [ground_key(j) for j in range(problem.n_points)] if point_keys is None else list(point_keys)
+    ik = [parameter_key(i) for i in range(len(problem.images))] if image_keys is None else list(image_keys)
+    rows = np.arange(problem.n_observations) if active is None else np.flatnonzero(np.asarray(active, dtype=bool))
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for j, x in enumerate(problem.initial_points):
         values.insertPoint3(pk[j], x)
+    for row in rows:
+        i, j = int(problem.image_index[row]), int(problem.point_index[row])
+        obs = ImageObservation(problem.images[i], problem.measurements[row], problem.measurement_covariances[row])
+        graph.add(explicit_projection_factor(obs, problem.frame, pk[j], ik[i], loss=loss))
     for i, img in enumerate(problem.images):
         if img.n_parameters:
             values.insert(ik[i], np.zeros(img.n_parameters))
             if np.any(img.parameter_covariance):
                 graph.add(sensor_parameter_prior(img, ik[i]))
-    for row in range(problem.n_observations):
-        i, j = int(problem.image_index[row]), int(problem.point_index[row])
-        obs = ImageObservation(problem.images[i], problem.measurements[row], problem.measurement_covariances[row])
-        graph.add(explicit_projection_factor(obs, problem.frame, pk[j], ik[i]))
     for j, (mean, cov) in problem.control.items():
         graph.add(gtsam.PriorFactorPoint3(pk[j], mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
     return graph, values
@@ -365,9 +630,9 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         img = problem.images[i]
         if img.n_parameters:
-            values.insert(image_key(int(i)), np.zeros(img.n_parameters))
+            values.insert(parameter_key(int(i)), np.zeros(img.n_parameters))
             if np.any(img.parameter_covariance):
-                graph.add(sensor_parameter_prior(img, image_key(int(i))))
+                graph.add(sensor_parameter_prior(img, parameter_key(int(i))))
         for row in np.flatnonzero(problem.image_index == i):
             j = int(problem.point_index[row])
             pending.setdefault(j, []).append(int(row))
@@ -375,18 +640,214 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
             if not ready:
                 continue
             if not entered[j]:
-                values.insertPoint3(point_key(j), problem.initial_points[j])
+                values.insertPoint3(ground_key(j), problem.initial_points[j])
                 if j in problem.control:
                     mean, cov = problem.control[j]
-                    graph.add(gtsam.PriorFactorPoint3(point_key(j), mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
+                    graph.add(gtsam.PriorFactorPoint3(ground_key(j), mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
                 entered[j] = True
             for r in pending.pop(j):
                 k = int(problem.image_index[r])
                 obs = ImageObservation(problem.images[k], problem.measurements[r], problem.measurement_covariances[r])
-                graph.add(explicit_projection_factor(obs, problem.frame, point_key(j), image_key(k)))
+                graph.add(explicit_projection_factor(obs, problem.frame, ground_key(j), parameter_key(k)))
         isam.update(graph, values)
     for _ in range(3):
         isam.update()
     estimate = isam.calculateEstimate()
-    points = np.array([estimate.atPoint3(point_key(j)) if entered[j] else problem.initial_points[j] for j in range(problem.n_points)])
+    points = np.array([estimate.atPoint3(ground_key(j)) if entered[j] else problem.initial_points[j] for j in range(problem.n_points)])
     return points, isam
+
+
+def snoop_bundle(
+    problem: BundleProblem,
+    alpha: float = DEFAULT_ALPHA,
+    *,
+    max_rejections: int | None = None,
+    refuse_ties: bool = False,
+    initial: NDArray[np.bool_] | None = None,
+    progress: Progress | None = None,
+    **solve_options,
+) -> tuple[BundleSolution, SnoopingReport]:
+    """Baarda's iterative data snooping of the image observations (:func:`gtsam_mig.snooping.snoop`).
+
+    Each round solves the observations still in the fit (starting from the previous solution),
+    tests every observation (2-dof statistic, in-fit or withheld) at level `alpha` and removes
+    the worst failing one. One re-solve per rejection: for many blunders use
+    :func:`adjust_rejecting_outliers`. `solve_options` go to :func:`solve_bundle`.
+    """
+    state: dict[str, BundleSolution] = {}
+
+    def fit(mask: NDArray[np.bool_]) -> tuple[BundleSolution, FitDiagnostics]:
+        previous = state.get("solution")
+        start = None if previous is None else (previous.points, previous.parameters)
+        solution = solve_bundle(problem, active=mask, initial=start, **solve_options)
+        state["solution"] = solution
+        if progress is not None:
+            progress(int((~mask).sum()), problem.n_observations, "observations rejected")
+        return solution, solution.diagnostics()
+
+    return snoop(fit, problem.n_observations, alpha, max_rejections=max_rejections, refuse_ties=refuse_ties, initial=initial)
+
+
+@dataclass(frozen=True)
+class PassReport:
+    """One pass of :func:`adjust_rejecting_outliers`.
+
+    Attributes
+    ----------
+    number : int
+        1-based pass number.
+    robust_iterations, plain_iterations : int
+        Levenberg-Marquardt iterations of the robust solve and of the plain re-solve.
+    removed, readmitted : int
+        Observations newly failing (in the fit) and newly passing (withheld) at this pass.
+    inliers : int
+        Observations in the plain re-solve.
+    reference_variance : float
+        chi^2 / dof of the plain re-solve.
+    rms_per_image : (N,)
+        Per-axis RMS residual (pixels) of each image's inliers after the plain re-solve (NaN for
+        an image with none).
+    """
+
+    number: int
+    robust_iterations: int
+    plain_iterations: int
+    removed: int
+    readmitted: int
+    inliers: int
+    reference_variance: float
+    rms_per_image: NDArray[np.float64]
+
+    def to_dict(self) -> dict:
+        return {
+            "pass": self.number, "robust_iterations": self.robust_iterations, "plain_iterations": self.plain_iterations,
+            "removed": self.removed, "readmitted": self.readmitted, "inliers": self.inliers,
+            "reference_variance": self.reference_variance,
+            "rms_per_image": [None if np.isnan(v) else float(v) for v in self.rms_per_image],
+        }
+
+
+@dataclass
+class RobustBundleResult:
+    """The outcome of :func:`adjust_rejecting_outliers`.
+
+    Attributes
+    ----------
+    solution : BundleSolution
+        The final plain-Gaussian fit of the inliers: its covariances are the honest ones.
+    inlier : (M,) bool
+        Over the problem's observations.
+    statistics : BlockStatistics
+        Of the final fit: in-fit statistics for inliers, withheld ones for rejected observations.
+    rejected : list of Rejection
+        Rejected observations in the order removed (pass by pass, worst first within a pass),
+        with the statistic that removed them.
+    passes : list of PassReport
+    loss : RobustLoss or None
+    alpha : float
+    """
+
+    solution: BundleSolution
+    inlier: NDArray[np.bool_]
+    statistics: BlockStatistics
+    rejected: list[Rejection]
+    passes: list[PassReport]
+    loss: RobustLoss | None
+    alpha: float
+
+    @property
+    def rejected_indices(self) -> list[int]:
+        return [r.index for r in self.rejected]
+
+    def to_dict(self) -> dict:
+        """A JSON-ready summary."""
+        s, sol = self.statistics, self.solution
+        return {
+            "loss": None if self.loss is None else {"kind": self.loss.kind, "threshold": self.loss.threshold},
+            "alpha": self.alpha,
+            "observations": int(len(self.inlier)),
+            "inliers": int(self.inlier.sum()),
+            "rejected": [{"index": r.index, "statistic": r.statistic, "p_value": r.p_value, "redundancy": r.redundancy}
+                         for r in self.rejected],
+            "passes": [p.to_dict() for p in self.passes],
+            "reference_variance": sol.reference_variance,
+            "dof": sol.dof,
+            "converged": sol.converged,
+            "statistic": s.statistic.tolist(),
+            "p_value": s.p_value.tolist(),
+            "redundancy": s.redundancy.tolist(),
+            "inlier": self.inlier.tolist(),
+        }
+
+
+def _rms_per_image(solution: BundleSolution) -> NDArray[np.float64]:
+    p = solution.problem
+    squares = np.sum(solution.residuals() ** 2, axis=1) * solution.used
+    counts = np.bincount(p.image_index, weights=solution.used.astype(float), minlength=len(p.images))
+    sums = np.bincount(p.image_index, weights=squares, minlength=len(p.images))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, np.sqrt(sums / np.maximum(2 * counts, 1)), np.nan)
+
+
+def adjust_rejecting_outliers(
+    problem: BundleProblem,
+    *,
+    loss: RobustLoss | str | None = "cauchy",
+    threshold: float | None = None,
+    alpha: float = DEFAULT_ALPHA,
+    passes: int = 3,
+    progress: Progress | None = None,
+) -> RobustBundleResult:
+    """Multi-pass outlier removal as practitioners run it: robust solve, remove by statistic, re-solve plain.
+
+    Each pass solves the current inliers with the robust `loss` (threshold in sigmas, default the
+    loss's own), computes every observation's 2-dof statistic at that robust estimate (in-fit
+    Q_v = C_m - J C_x J' from plain weights for the inliers, withheld C_m + J C_x J' for the
+    rejected), takes as inliers the observations that pass at level `alpha` (a rejected one that
+    now passes is readmitted), and re-solves them with plain Gaussian weights. Passes stop early
+    when the inlier set no longer changes. The final plain fit gives the solution and the
+    statistics. ``loss=None`` makes every pass a plain solve (bulk data snooping).
+
+    Raises
+    ------
+    InputError
+        For alpha outside (0, 1), passes < 1, or a bad loss or threshold.
+    """
+    alpha = check_alpha(alpha)
+    if int(passes) < 1:
+        raise InputError(f"passes must be >= 1, got {passes}")
+    robust = as_loss(loss)
+    if threshold is not None:
+        if robust is None:
+            raise InputError("a robust threshold needs a loss")
+        robust = RobustLoss(robust.kind, threshold)
+    inlier = np.ones(problem.n_observations, dtype=bool)
+    removed_at: dict[int, Rejection] = {}
+    reports: list[PassReport] = []
+    plain: BundleSolution | None = None
+    for number in range(1, int(passes) + 1):
+        start = None if plain is None else (plain.points, plain.parameters)
+        fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start)
+        statistics = fitted.observation_statistics()
+        passing = ~statistics.failing(alpha)
+        new = passing  # untestable observations never fail
+        removed = np.flatnonzero(inlier & ~new)
+        readmitted = np.flatnonzero(~inlier & new)
+        for m in removed[np.argsort(-statistics.statistic[removed], kind="stable")]:
+            removed_at[int(m)] = Rejection(int(m), float(statistics.statistic[m]), float(statistics.p_value[m]),
+                                           float(statistics.redundancy[m]))
+        for m in readmitted:
+            removed_at.pop(int(m), None)
+        changed = len(removed) + len(readmitted) > 0
+        inlier = new
+        plain = solve_bundle(problem, active=inlier, initial=(fitted.points, fitted.parameters))
+        reports.append(PassReport(number, fitted.iterations, plain.iterations, len(removed), len(readmitted),
+                                  int(plain.used.sum()), plain.reference_variance, _rms_per_image(plain)))
+        if progress is not None:
+            progress(number, int(passes), f"pass {number}: {len(removed_at)} rejected")
+        if not changed:
+            break
+    if progress is not None and len(reports) < int(passes):
+        progress(int(passes), int(passes), "inliers unchanged")
+    assert plain is not None
+    return RobustBundleResult(plain, inlier, plain.observation_statistics(), list(removed_at.values()), reports, robust, alpha)

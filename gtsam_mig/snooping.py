@@ -102,6 +102,7 @@ def block_statistics(
     measurement_covariances: ArrayLike,
     explained_covariances: ArrayLike,
     in_fit: ArrayLike | None = None,
+    testable: ArrayLike | None = None,
 ) -> BlockStatistics:
     """Test statistics of n residual blocks (module docstring).
 
@@ -115,6 +116,9 @@ def block_statistics(
         J_i C_x J_i', the covariance of the fitted value at each block.
     in_fit : (n,) bool, optional
         True (default): the block was in the fit, Q_v = C - J C_x J'; False: withheld, C + J C_x J'.
+    testable : (n,) bool, optional
+        False marks blocks the fit cannot check at all (e.g. the only view left of a bundle
+        adjustment's ground point): dof 0, statistic 0, p-value 1, redundancy 0.
     """
     v = finite_array(residuals, (None, None), "residuals")
     n, d = v.shape
@@ -136,12 +140,18 @@ def block_statistics(
     safe = np.where(keep, eigenvalues, 1.0)
     statistic = np.sum(np.where(keep, along**2 / safe, 0.0), axis=1)
     dof = keep.sum(axis=1).astype(np.intp)
+    redundancy = np.clip(np.trace(q_white, axis1=1, axis2=2), 0.0, None)
+    if testable is not None:
+        checked = np.asarray(testable, dtype=bool)
+        if checked.shape != (n,):
+            raise ShapeError(f"testable must have shape ({n},), got {checked.shape}")
+        statistic, dof, redundancy = np.where(checked, statistic, 0.0), np.where(checked, dof, 0), np.where(checked, redundancy, 0.0)
     p_value = np.where(dof > 0, stats.chi2.sf(statistic, np.maximum(dof, 1)), 1.0)
     return BlockStatistics(
         statistic=statistic,
         dof=dof,
         p_value=p_value,
-        redundancy=np.clip(np.trace(q_white, axis1=1, axis2=2), 0.0, None),
+        redundancy=redundancy,
         in_fit=inside,
     )
 
@@ -162,6 +172,8 @@ class FitDiagnostics:
         The fit's cost: sum over the fitted blocks of v' C^-1 v, plus its priors.
     dof : int
         Redundancy of the fit (rows minus unknowns).
+    testable : (n,) bool, optional
+        Blocks the fit can check (default all; see :func:`block_statistics`).
     """
 
     residuals: NDArray[np.float64]
@@ -169,6 +181,7 @@ class FitDiagnostics:
     explained_covariances: NDArray[np.float64]
     chi_square: float
     dof: int
+    testable: NDArray[np.bool_] | None = None
 
 
 @dataclass(frozen=True)
@@ -284,7 +297,8 @@ def snoop(
     while True:
         d = diagnostics.residuals.shape[1]
         statistics = block_statistics(
-            diagnostics.residuals, diagnostics.measurement_covariances, diagnostics.explained_covariances, mask
+            diagnostics.residuals, diagnostics.measurement_covariances, diagnostics.explained_covariances, mask,
+            diagnostics.testable,
         )
         identifiable = diagnostics.dof > d
         failing = statistics.failing(alpha) & mask

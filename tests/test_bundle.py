@@ -7,7 +7,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig.bundle import BundleProblem, build_graph, image_key, point_key, solve_bundle, solve_incremental
+from gtsam_mig.bundle import BundleProblem, build_graph, solve_bundle, solve_incremental
+from gtsam_mig.factors.keys import ground_key as point_key, parameter_key as image_key
 from gtsam_mig.errors import GaugeError, InputError
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed
 

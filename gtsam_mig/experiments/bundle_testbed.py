@@ -83,3 +83,52 @@ def rpc_bundle_testbed(
     initial = points + rng.normal(0.0, initial_error, points.shape)
     problem = BundleProblem(images, frame, image_index, point_index, measurements, covariances, initial, control)
     return problem, BundleTruth(points, biases, worst)
+
+
+def sparse_bundle_testbed(
+    n_images: int = 2000,
+    n_points: int = 200_000,
+    views: tuple[int, int] = (3, 8),
+    n_control: int = 20,
+    seed: int = 0,
+    distinct_geometries: int = 40,
+    matching_sigma: float = 0.1,
+    initial_error: float = 3.0,
+) -> tuple[BundleProblem, BundleTruth]:
+    """A sparse block: images along a strip, each point seen by 3-8 consecutive images.
+
+    The images are numbered along a strip and point j is seen by `n_j` (uniform in `views`)
+    consecutive images starting at a random one, so an image shares points only with its
+    neighbours within 7 places and the reduced camera system is banded. RPC fitting costs
+    ~0.3 s an image, so `distinct_geometries` fitted RPCs are cycled through the images (each
+    image keeps its own bias parameters and their prior); consecutive images still differ in
+    geometry. Points, biases, noise and control as in :func:`rpc_bundle_testbed`.
+    """
+    distinct, worst = rpc_images(min(distinct_geometries, n_images), seed)
+    images = [distinct[i % len(distinct)] if i < len(distinct) else BiasedRPCModel(distinct[i % len(distinct)].rpc)
+              for i in range(n_images)]
+    rng = np.random.default_rng([seed, 3])
+    lat, lon, h = TRUTH_LATLONH
+    frame = LocalFrame.at([lon, lat, h], GEODETIC)
+    points = np.column_stack([rng.uniform(-2000, 2000, (n_points, 2)), rng.uniform(-60, 60, n_points)])
+    biases = np.array([rng.multivariate_normal(np.zeros(2), img.parameter_covariance) for img in images])
+    counts = rng.integers(views[0], views[1] + 1, n_points)
+    first = rng.integers(0, n_images - views[1] + 1, n_points)
+    point_index = np.repeat(np.arange(n_points), counts)
+    image_index = np.repeat(first, counts) + np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    geodetic = frame.to_crs(points, GEODETIC)
+    measurements = np.empty((len(image_index), 2))
+    covariances = np.empty((len(image_index), 2, 2))
+    order = np.argsort(image_index, kind="stable")
+    bounds = np.searchsorted(image_index[order], np.arange(n_images + 1))
+    for i, img in enumerate(images):
+        rows = order[bounds[i] : bounds[i + 1]]
+        cov = img.random_covariance + matching_sigma**2 * np.eye(2)
+        lower = np.linalg.cholesky(cov)
+        noise = rng.standard_normal((len(rows), 2)) @ lower.T
+        measurements[rows] = img.rpc.ground_to_image(geodetic[point_index[rows]]) + biases[i] + noise
+        covariances[rows] = cov
+    control = {j: (points[j] + rng.normal(0, 0.1, 3), 0.01 * np.eye(3)) for j in range(n_control)}
+    initial = points + rng.normal(0.0, initial_error, points.shape)
+    problem = BundleProblem(images, frame, image_index, point_index, measurements, covariances, initial, control)
+    return problem, BundleTruth(points, biases, worst)
