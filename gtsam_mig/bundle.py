@@ -550,13 +550,14 @@ def solve_bundle(
                 raise ConvergenceError(f"bundle adjustment diverged at iteration {iterations}")
             new_evaluation = ev.evaluate(new_points, new_parameters, partials=True)
             new_cost = ev.cost(new_evaluation, used, robust, new_points, new_parameters)
-            if new_cost <= cost * (1 + 1e-12):
+            if new_cost <= cost * (1 + 1e-12) or new_cost - cost <= relative_tolerance * cost or damping > 1e12:
                 break
             damping *= 10.0
-            if damping > 1e12:
-                break
-        if damping > 1e12:
-            reason = "no damped step decreases the cost"
+        if new_cost > cost * (1 + 1e-12):
+            if new_cost - cost <= relative_tolerance * cost:  # at the rounding floor of the cost
+                converged, reason = True, f"cost within {relative_tolerance:.0e} of its floor"
+            else:
+                reason = "no damped step decreases the cost"
             break
         decrease = (cost - new_cost) / max(cost, np.finfo(float).tiny)
         points, parameters, cost, evaluation = new_points, new_parameters, new_cost, new_evaluation
@@ -698,8 +699,10 @@ class PassReport:
         1-based pass number.
     robust_iterations, plain_iterations : int
         Levenberg-Marquardt iterations of the robust solve and of the plain re-solve.
-    removed, readmitted : int
-        Observations newly failing (in the fit) and newly passing (withheld) at this pass.
+    suspects : int
+        Inliers failing their test at the robust estimate (Q_v from plain weights there).
+    removed : int
+        Suspects that also fail their withheld test against the plain fit of the rest: removed.
     inliers : int
         Observations in the plain re-solve.
     reference_variance : float
@@ -712,8 +715,8 @@ class PassReport:
     number: int
     robust_iterations: int
     plain_iterations: int
+    suspects: int
     removed: int
-    readmitted: int
     inliers: int
     reference_variance: float
     rms_per_image: NDArray[np.float64]
@@ -721,7 +724,7 @@ class PassReport:
     def to_dict(self) -> dict:
         return {
             "pass": self.number, "robust_iterations": self.robust_iterations, "plain_iterations": self.plain_iterations,
-            "removed": self.removed, "readmitted": self.readmitted, "inliers": self.inliers,
+            "suspects": self.suspects, "removed": self.removed, "inliers": self.inliers,
             "reference_variance": self.reference_variance,
             "rms_per_image": [None if np.isnan(v) else float(v) for v in self.rms_per_image],
         }
@@ -801,12 +804,15 @@ def adjust_rejecting_outliers(
     """Multi-pass outlier removal as practitioners run it: robust solve, remove by statistic, re-solve plain.
 
     Each pass solves the current inliers with the robust `loss` (threshold in sigmas, default the
-    loss's own), computes every observation's 2-dof statistic at that robust estimate (in-fit
-    Q_v = C_m - J C_x J' from plain weights for the inliers, withheld C_m + J C_x J' for the
-    rejected), takes as inliers the observations that pass at level `alpha` (a rejected one that
-    now passes is readmitted), and re-solves them with plain Gaussian weights. Passes stop early
-    when the inlier set no longer changes. The final plain fit gives the solution and the
-    statistics. ``loss=None`` makes every pass a plain solve (bulk data snooping).
+    loss's own), which a blunder cannot drag far; the inliers whose 2-dof statistic fails at level
+    `alpha` there (in-fit Q_v = C_m - J C_x J' from plain weights) are suspects. The rest are
+    re-solved with plain Gaussian weights, and a suspect is removed when its withheld statistic
+    (Q_v = C_m + J C_x J') against that plain fit also fails -- for one observation the withheld
+    and the in-fit statistic of the fit containing it are equal, so the decision is the plain
+    least-squares test, with the robust fit only pointing at where to look; the other suspects go
+    back in. A removed observation stays out; passes stop early when one removes nothing. The
+    final plain fit of the inliers gives the solution and the statistics. ``loss=None`` makes the
+    first fit of every pass plain too (bulk data snooping).
 
     Raises
     ------
@@ -822,32 +828,31 @@ def adjust_rejecting_outliers(
             raise InputError("a robust threshold needs a loss")
         robust = RobustLoss(robust.kind, threshold)
     inlier = np.ones(problem.n_observations, dtype=bool)
-    removed_at: dict[int, Rejection] = {}
+    rejected: list[Rejection] = []
     reports: list[PassReport] = []
     plain: BundleSolution | None = None
     for number in range(1, int(passes) + 1):
         start = None if plain is None else (plain.points, plain.parameters)
         fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start)
-        statistics = fitted.observation_statistics()
-        passing = ~statistics.failing(alpha)
-        new = passing  # untestable observations never fail
-        removed = np.flatnonzero(inlier & ~new)
-        readmitted = np.flatnonzero(~inlier & new)
-        for m in removed[np.argsort(-statistics.statistic[removed], kind="stable")]:
-            removed_at[int(m)] = Rejection(int(m), float(statistics.statistic[m]), float(statistics.p_value[m]),
-                                           float(statistics.redundancy[m]))
-        for m in readmitted:
-            removed_at.pop(int(m), None)
-        changed = len(removed) + len(readmitted) > 0
-        inlier = new
-        plain = solve_bundle(problem, active=inlier, initial=(fitted.points, fitted.parameters))
-        reports.append(PassReport(number, fitted.iterations, plain.iterations, len(removed), len(readmitted),
+        suspects = inlier & fitted.observation_statistics().failing(alpha)
+        plain = solve_bundle(problem, active=inlier & ~suspects, initial=(fitted.points, fitted.parameters))
+        withheld = plain.observation_statistics()
+        confirmed = np.flatnonzero(suspects & withheld.failing(alpha))
+        cleared = suspects.sum() - len(confirmed)
+        inlier = inlier.copy()
+        inlier[confirmed] = False
+        if cleared:  # suspects of the robust fit that the plain fit does not reject go back in
+            plain = solve_bundle(problem, active=inlier, initial=(plain.points, plain.parameters))
+        for m in confirmed[np.argsort(-withheld.statistic[confirmed], kind="stable")]:
+            rejected.append(Rejection(int(m), float(withheld.statistic[m]), float(withheld.p_value[m]),
+                                      float(withheld.redundancy[m])))
+        reports.append(PassReport(number, fitted.iterations, plain.iterations, int(suspects.sum()), len(confirmed),
                                   int(plain.used.sum()), plain.reference_variance, _rms_per_image(plain)))
         if progress is not None:
-            progress(number, int(passes), f"pass {number}: {len(removed_at)} rejected")
-        if not changed:
+            progress(number, int(passes), f"pass {number}: {len(rejected)} rejected")
+        if len(confirmed) == 0:
             break
     if progress is not None and len(reports) < int(passes):
         progress(int(passes), int(passes), "inliers unchanged")
     assert plain is not None
-    return RobustBundleResult(plain, inlier, plain.observation_statistics(), list(removed_at.values()), reports, robust, alpha)
+    return RobustBundleResult(plain, inlier, plain.observation_statistics(), rejected, reports, robust, alpha)

@@ -11,6 +11,7 @@ matching noise; a few points are control points with 0.1 m priors.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,18 +37,25 @@ class BundleTruth:
     rpc_fit_error: float                # worst RPC fit error over all images, pixels
 
 
-def rpc_images(n_images: int, seed: int = 0, err_bias: float = 2.0, err_rand: float = 0.2) -> tuple[list[BiasedRPCModel], float]:
-    """n RPC images fitted to perturbed synthetic WorldView-1 geometries, and the worst fit error."""
+@lru_cache(maxsize=8)
+def _fitted_rpcs(n_images: int, seed: int, err_bias: float, err_rand: float) -> tuple[tuple[RPCModel, ...], float]:
+    """The RPC fits (~0.3 s an image), kept for the next call with the same arguments."""
     rng = np.random.default_rng([seed, 1])
     geometries = _geometries()
-    images, worst = [], 0.0
+    rpcs, worst = [], 0.0
     for i in range(n_images):
         truth = rng.normal(0.0, PERTURBATION_SIGMAS) * (0.0 if i < len(geometries) else 1.0)
         physical = PushbroomModel(geometries[i % len(geometries)], truth)
         fit = fit_rpc(physical, *BOX, grid=9, layers=4, err_bias=err_bias, err_rand=err_rand)
         worst = max(worst, fit.max_error)
-        images.append(BiasedRPCModel(RPCModel(fit.coefficients, validity="ignore", name=f"image{i:03d}")))
-    return images, worst
+        rpcs.append(RPCModel(fit.coefficients, validity="ignore", name=f"image{i:03d}"))
+    return tuple(rpcs), worst
+
+
+def rpc_images(n_images: int, seed: int = 0, err_bias: float = 2.0, err_rand: float = 0.2) -> tuple[list[BiasedRPCModel], float]:
+    """n RPC images fitted to perturbed synthetic WorldView-1 geometries, and the worst fit error."""
+    rpcs, worst = _fitted_rpcs(n_images, seed, err_bias, err_rand)
+    return [BiasedRPCModel(rpc) for rpc in rpcs], worst
 
 
 def rpc_bundle_testbed(
@@ -132,3 +140,20 @@ def sparse_bundle_testbed(
     initial = points + rng.normal(0.0, initial_error, points.shape)
     problem = BundleProblem(images, frame, image_index, point_index, measurements, covariances, initial, control)
     return problem, BundleTruth(points, biases, worst)
+
+
+def with_blunders(
+    problem: BundleProblem, fraction: float = 0.02, pixels: tuple[float, float] = (5.0, 100.0), seed: int = 0
+) -> tuple[BundleProblem, NDArray[np.intp]]:
+    """The problem with `fraction` of its measurements moved by |b| ~ U(`pixels`) in a random
+    direction (mismatched tie points), and the (sorted) indices of the moved measurements."""
+    rng = np.random.default_rng([seed, 4])
+    m = problem.n_observations
+    moved = np.sort(rng.choice(m, max(1, int(round(fraction * m))), replace=False))
+    angle = rng.uniform(0.0, 2.0 * np.pi, len(moved))
+    size = rng.uniform(*pixels, len(moved))
+    measurements = problem.measurements.copy()
+    measurements[moved] += size[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+    bad = BundleProblem(problem.images, problem.frame, problem.image_index, problem.point_index, measurements,
+                        problem.measurement_covariances, problem.initial_points, problem.control)
+    return bad, moved

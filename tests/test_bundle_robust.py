@@ -1,0 +1,167 @@
+"""Blunders in bundle adjustment: data snooping, robust losses (IRLS = GTSAM's Robust kernels) and
+multi-pass outlier removal, against independent facts (GTSAM's graph and Marginals, chi-square)."""
+
+from __future__ import annotations
+
+import json
+
+import gtsam
+import numpy as np
+import pytest
+from scipy import stats
+
+from gtsam_mig.bundle import BundleProblem, adjust_rejecting_outliers, build_graph, snoop_bundle, solve_bundle
+from gtsam_mig.errors import InputError
+from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
+from gtsam_mig.factors.keys import ground_key, parameter_key
+from gtsam_mig.losses import as_loss
+from gtsam_mig.snooping import block_statistics
+
+
+@pytest.fixture(scope="module")
+def opening():
+    """The issue's opening example: 5 images x 50 points, one 100 px blunder."""
+    problem, _ = rpc_bundle_testbed(n_images=5, n_points=50, visibility=1.0, seed=3)
+    measurements = problem.measurements.copy()
+    measurements[17, 0] += 100.0
+    bad = BundleProblem(problem.images, problem.frame, problem.image_index, problem.point_index, measurements,
+                        problem.measurement_covariances, problem.initial_points, problem.control)
+    return problem, bad, 17
+
+
+def _sigma_distance(points, reference, covariances):
+    d = points - reference
+    return np.sqrt(np.einsum("pi,pij,pj->p", d, np.linalg.inv(covariances), d))
+
+
+def test_opening_example_is_now_flagged(opening):
+    problem, bad, m = opening
+    clean, plain = solve_bundle(problem), solve_bundle(bad)
+    j = problem.point_index[m]
+    assert plain.converged and plain.reference_variance > 50  # what the issue saw: converged, silent
+    assert np.linalg.norm(plain.points[j] - clean.points[j]) > 5.0
+    statistics = plain.observation_statistics()
+    assert int(np.argmax(statistics.statistic)) == m and statistics.p_value[m] < 1e-12
+    snooped, report = snoop_bundle(bad)
+    assert report.rejected_indices == [m] and report.global_after.value < 1.5 and not report.inlier[m]
+    result = adjust_rejecting_outliers(bad)
+    assert result.rejected_indices == [m] and not result.inlier[m] and result.inlier.sum() == bad.n_observations - 1
+    np.testing.assert_allclose(result.solution.points, snooped.points, atol=1e-6)
+    # the adjustment that never saw the blunder, up to LM's stopping tolerance (relative cost 1e-10)
+    oracle = solve_bundle(problem, active=result.inlier)
+    assert _sigma_distance(result.solution.points, oracle.points, oracle.point_covariances()).max() < 1e-3
+    assert result.statistics.in_fit[m] is np.False_ and result.statistics.p_value[m] < 1e-12
+    summary = json.loads(json.dumps(result.to_dict()))
+    assert summary["rejected"][0]["index"] == m and len(summary["passes"]) == len(result.passes)
+    assert result.passes[0].removed == 1 and len(result.passes[0].rms_per_image) == len(bad.images)
+
+
+def test_statistics_equal_the_composed_graph_route():
+    """GTSAM's own LM and Marginals on build_graph's factors, each factor's whitened Jacobian from
+    its own linearize: the same statistics, redundancy numbers and flags as the vectorised route."""
+    problem, _ = rpc_bundle_testbed(n_images=5, n_points=30, visibility=0.8, seed=4)
+    bad, moved = with_blunders(problem, fraction=0.03, pixels=(3.0, 30.0), seed=1)
+    fast = solve_bundle(bad).observation_statistics()
+    graph, values = build_graph(bad)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    marginals = gtsam.Marginals(graph, result)
+    residuals, explained = [], []
+    for m in range(bad.n_observations):  # factor m is observation m (build_graph's order)
+        j, i = ground_key(int(bad.point_index[m])), parameter_key(int(bad.image_index[m]))
+        a, b = graph.at(m).linearize(result).jacobian()  # whitened [B, A] and -(whitened residual)
+        joint = marginals.jointMarginalCovariance(gtsam.KeyVector([j, i]))
+        c = np.block([[joint.at(j, j), joint.at(j, i)], [joint.at(i, j), joint.at(i, i)]])
+        residuals.append(b)
+        explained.append(a @ c @ a.T)
+    n = bad.n_observations
+    reference = block_statistics(np.array(residuals), np.broadcast_to(np.eye(2), (n, 2, 2)), np.array(explained))
+    # equal up to the two optimisers' stopping tolerances (solutions ~1e-4 m apart)
+    np.testing.assert_allclose(fast.statistic, reference.statistic, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(fast.redundancy, reference.redundancy, rtol=1e-6)
+    assert np.array_equal(fast.failing(0.001), reference.failing(0.001)) and fast.failing(0.001).sum() >= 1
+
+
+def test_false_rejection_rate_on_clean_data_is_alpha():
+    """Clean blocks: in-fit statistics are chi-square(dof) (uniform p-values), the flagged fraction is alpha within
+    binomial noise, and the redundancy numbers add up to the dof less what the priors absorb."""
+    alpha, flagged, tests, p_values = 0.05, 0, 0, []
+    for seed in range(3):
+        problem, _ = rpc_bundle_testbed(n_images=8, n_points=120, visibility=0.6, seed=20 + seed)
+        solution = solve_bundle(problem)
+        statistics = solution.observation_statistics()
+        flagged += int(statistics.failing(alpha).sum())
+        tests += problem.n_observations
+        p_values.append(statistics.p_value)
+        assert np.all(statistics.dof >= 1)  # 1 for the two views of a point seen twice: one redundancy
+        assert solution.dof - 3 * len(problem.control) - 2 * len(problem.images) < statistics.redundancy.sum() < solution.dof
+    sd = np.sqrt(tests * alpha * (1 - alpha))
+    assert abs(flagged - tests * alpha) < 4 * sd
+    assert stats.kstest(np.concatenate(p_values), "uniform").pvalue > 1e-3
+
+
+def test_reduced_blunder_experiment():
+    """2% blunders of 5-100 px (reduced from benchmarks/robust_bundle.py's 100 x 1000): every
+    blunder found, few clean observations lost (alpha = 1e-4 over ~2400 tests), and every point
+    within 0.5 sigma of the adjustment without the blundered observations."""
+    problem, _ = rpc_bundle_testbed(n_images=16, n_points=300, visibility=0.5, n_control=6, seed=5)
+    bad, moved = with_blunders(problem, fraction=0.02, seed=2)
+    result = adjust_rejecting_outliers(bad, alpha=1e-4)
+    rejected, truth = set(result.rejected_indices), set(moved.tolist())
+    assert len(rejected & truth) / len(truth) >= 0.95  # recall
+    assert len(rejected & truth) / len(rejected) >= 0.95  # precision
+    keep = np.ones(bad.n_observations, dtype=bool)
+    keep[moved] = False
+    oracle = solve_bundle(problem, active=keep)
+    assert _sigma_distance(result.solution.points, oracle.points, oracle.point_covariances()).max() < 0.5
+    assert result.solution.reference_variance == pytest.approx(1.0, abs=0.15)
+
+
+def test_irls_equals_gtsam_robust_kernels(opening):
+    """solve_bundle(loss=) minimises what GTSAM's LM does on build_graph(loss=)'s Robust factors."""
+    _, bad, m = opening
+    for loss in ("cauchy", "huber"):
+        fast = solve_bundle(bad, loss=loss)
+        graph, values = build_graph(bad, loss=loss)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-14)
+        params.setAbsoluteErrorTol(1e-14)
+        params.setMaxIterations(200)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        points = np.array([result.atPoint3(ground_key(j)) for j in range(bad.n_points)])
+        np.testing.assert_allclose(points, fast.points, atol=1e-4)
+        engine = fast._covariances
+        robust_cost = engine.evaluator.cost(engine.evaluation, fast.used, as_loss(loss), fast.points, fast.parameters)
+        assert 2 * graph.error(result) == pytest.approx(robust_cost, rel=1e-6)
+
+
+def test_gnc_on_the_composed_graph_is_refused_by_gtsam(opening):
+    """gtsam.GncLMOptimizer re-weights a graph by cloning each factor with a new noise model, and
+    GTSAM's CustomFactor has no clone(): GNC cannot run on these factors (README says so). If a
+    GTSAM release lifts this, this test fails and the README should change."""
+    _, bad, _ = opening
+    graph, values = build_graph(bad)
+    params = gtsam.GncLMParams()
+    params.setKnownInliers(list(range(bad.n_observations, graph.size())))
+    with pytest.raises(RuntimeError, match="clone"):
+        gtsam.GncLMOptimizer(graph, values, params).optimize()
+
+
+def test_bad_input(opening):
+    _, bad, _ = opening
+    with pytest.raises(InputError, match="alpha"):
+        adjust_rejecting_outliers(bad, alpha=1.5)
+    with pytest.raises(InputError, match="passes"):
+        adjust_rejecting_outliers(bad, passes=0)
+    with pytest.raises(InputError, match="threshold"):
+        adjust_rejecting_outliers(bad, threshold=-1.0)
+    with pytest.raises(InputError, match="threshold"):
+        adjust_rejecting_outliers(bad, threshold=float("nan"))
+    with pytest.raises(InputError, match="needs a loss"):
+        adjust_rejecting_outliers(bad, loss=None, threshold=2.0)
+    with pytest.raises(InputError, match="unknown robust loss"):
+        solve_bundle(bad, loss="l1")
+    with pytest.raises(InputError, match="alpha"):
+        snoop_bundle(bad, alpha=0.0)
