@@ -4,7 +4,8 @@ A block of RPC images (fitted to WorldView-1-like physical models; ERR_BIAS 2 m,
 sees a few hundred tie points and a handful of surveyed control points. The script adjusts it
 three ways -- the fast vectorised solver, GTSAM's own Levenberg-Marquardt on the factor graph,
 and ISAM2 adding the images one by one -- and prints the points' CE90/LE90 and the recovered
-image biases.
+image biases. Then 2% of the (simulated) measurements are made blunders of 5-100 px and
+`adjust_rejecting_outliers` finds them.
 
     python examples/bundle_adjustment.py [--images 20 --points 200]
 """
@@ -17,8 +18,9 @@ import time
 import gtsam
 import numpy as np
 
-from gtsam_mig.bundle import build_graph, point_key, solve_bundle, solve_incremental
-from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed
+from gtsam_mig.bundle import adjust_rejecting_outliers, build_graph, solve_bundle, solve_incremental
+from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
+from gtsam_mig.factors.keys import ground_key
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -34,20 +36,20 @@ def main(argv: list[str] | None = None) -> None:
 
     start = time.perf_counter()
     solution = solve_bundle(problem)
-    print(f"vectorised LM + GTSAM elimination: {time.perf_counter() - start:.2f} s, {solution.iterations} iterations, "
+    print(f"Schur-complement LM (vectorised, GTSAM on the reduced camera system): {time.perf_counter() - start:.2f} s, {solution.iterations} iterations, "
           f"reference variance {solution.reference_variance:.3f} ({solution.reason})")
     for r in solution.report([0, n_points // 2, n_points - 1]):
         error = r.enu - truth.points[r.index]
         print(f"  point {r.index:>4}: CE90 {r.ce90:.3f} m, LE90 {r.le90:.3f} m, true error "
               f"({error[0]:+.3f}, {error[1]:+.3f}, {error[2]:+.3f}) m")
     bias_error = np.array(solution.parameters) - truth.biases
-    sigma = np.sqrt([np.diag(solution.parameter_covariance(i)) for i in range(n_images)])
+    sigma = np.sqrt([np.diag(c) for c in solution.parameter_covariances()])
     print(f"  image biases: RMS error {np.sqrt(np.mean(bias_error**2)):.3f} px, mean sigma {sigma.mean():.3f} px")
 
     start = time.perf_counter()
     graph, values = build_graph(problem)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
-    points = np.array([result.atPoint3(point_key(j)) for j in range(n_points)])
+    points = np.array([result.atPoint3(ground_key(j)) for j in range(n_points)])
     print(f"GTSAM LM on {graph.size()} factors: {time.perf_counter() - start:.2f} s, "
           f"max difference {np.abs(points - solution.points).max():.1e} m")
 
@@ -55,6 +57,15 @@ def main(argv: list[str] | None = None) -> None:
     incremental, _ = solve_incremental(problem)
     print(f"ISAM2, one image at a time: {time.perf_counter() - start:.2f} s, "
           f"max difference {np.abs(incremental - solution.points).max():.1e} m")
+
+
+    bad, moved = with_blunders(problem, fraction=0.02)
+    start = time.perf_counter()
+    robust = adjust_rejecting_outliers(bad)
+    found = len(set(robust.rejected_indices) & set(moved.tolist()))
+    print(f"{len(moved)} simulated blunders of 5-100 px: {len(robust.rejected)} observations rejected in "
+          f"{len(robust.passes)} passes ({found} of them blunders), {time.perf_counter() - start:.2f} s, "
+          f"reference variance {robust.solution.reference_variance:.3f}")
 
 
 if __name__ == "__main__":
