@@ -9,7 +9,7 @@ benchmarked before; both must give the same points and covariances.
 
 Sparse strips (`sparse_bundle_testbed`): images along a strip, each point in 3-8 consecutive
 images, growing to 2000 images x 200,000 points (~1.1M observations); each size runs in its own
-process so that its peak memory (ru_maxrss) is its own. Problem generation is not timed.
+process so that its peak memory (VmHWM) is its own. Problem generation is not timed.
 
     python benchmarks/bench_bundle.py [--reference-max 100] [--sparse-max 2000]
 """
@@ -66,6 +66,15 @@ def dense(args: argparse.Namespace) -> None:
               flush=True)
 
 
+def peak_memory_gb() -> float:
+    """This process's peak resident memory (VmHWM: unlike ru_maxrss, not inherited across exec)."""
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024**2
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+
+
 def sparse_child(n_images: int, n_points: int) -> None:
     """One sparse size, in its own process; prints one JSON line."""
     problem, _ = sparse_bundle_testbed(n_images, n_points)
@@ -78,7 +87,7 @@ def sparse_child(n_images: int, n_points: int) -> None:
     reduced = solution._covariances.reduced
     print(json.dumps({
         "images": n_images, "points": n_points, "observations": problem.n_observations, "iterations": solution.iterations,
-        "solve": solved, "total": total, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2,
+        "solve": solved, "total": total, "peak_gb": peak_memory_gb(),
         "refvar": solution.reference_variance, "gtsam": not reduced.dense_s,
         "finite": bool(np.all(np.isfinite(points)) and all(np.all(np.isfinite(p)) for p in parameters)),
     }))
@@ -107,12 +116,14 @@ def main() -> None:
     parser.add_argument("--all-covariances-max", type=int, default=100,
                         help="largest image count for which the reference route computes every covariance")
     parser.add_argument("--sparse-max", type=int, default=2000, help="largest sparse image count (0: none)")
+    parser.add_argument("--no-dense", action="store_true", help="only the sparse strips")
     parser.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         sparse_child(*args.child)
         return
-    dense(args)
+    if not args.no_dense:
+        dense(args)
     sparse(args)
 
 

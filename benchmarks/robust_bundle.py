@@ -84,7 +84,7 @@ def blunders(n_images: int, n_points: int) -> None:
           f"sigma from the blunder-free solution, reference variance {plain.reference_variance:.1f}")
     print(f"   {'alpha':>7} {'passes':>6} {'rejected':>8} {'precision':>9} {'recall':>6} {'max sigma (a)':>13} "
           f"{'max sigma (b)':>13} {'refvar':>7} {'time s':>7}")
-    for alpha in (1e-3, 1e-4):
+    for alpha in (1e-3, 1e-4, 0.05 / bad.n_observations):  # the last: Bonferroni, 5% family-wise
         start = time.perf_counter()
         result = adjust_rejecting_outliers(bad, alpha=alpha, progress=ProgressBar())
         elapsed = time.perf_counter() - start
@@ -92,15 +92,17 @@ def blunders(n_images: int, n_points: int) -> None:
         hits = len(rejected & truth)
         a = sigma_distance(result.solution.points, oracle.points, oracle.point_covariances()).max()
         b = sigma_distance(result.solution.points, clean.points, clean.point_covariances()).max()
-        print(f"   {alpha:7.0e} {len(result.passes):6d} {len(rejected):8d} {hits / len(rejected):9.4f} {hits / len(truth):6.3f} "
+        print(f"   {alpha:7.1e} {len(result.passes):6d} {len(rejected):8d} {hits / len(rejected):9.4f} {hits / len(truth):6.3f} "
               f"{a:13.3f} {b:13.3f} {result.solution.reference_variance:7.3f} {elapsed:7.1f}")
         for p in result.passes:
             rms = p.rms_per_image[np.isfinite(p.rms_per_image)]
             print(f"      pass {p.number}: robust {p.robust_iterations} iterations, {p.suspects} suspects, {p.removed} removed, "
                   f"{p.inliers} inliers, reference variance {p.reference_variance:.3f}, residual RMS per image "
                   f"{rms.min():.3f}-{rms.max():.3f} px")
-    print("   (b) is bounded below by the information the removed observations carried: the blunder-free solution (a)"
-          f" itself lies up to {sigma_distance(oracle.points, clean.points, clean.point_covariances()).max():.3f} sigma from it")
+    print("   (a) grows with the false rejections: a clean observation rejected near the threshold moves its point by")
+    print("   ~0.7 sigma (50 views). (b) is bounded below by the information the blundered observations carried: the")
+    print(f"   blunder-free solution (a) itself lies up to {sigma_distance(oracle.points, clean.points, clean.point_covariances()).max():.3f} "
+          "sigma from (b)")
 
 
 def main() -> None:

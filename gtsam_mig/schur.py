@@ -221,8 +221,8 @@ class ReducedSystem:
         k, K = lay.k, lay.n_parameters
         self.t = self.l_inv[lay.point_index] @ normal.h_pc if k else np.zeros((len(lay.point_index), 3, 0))
         self._c_cc: NDArray[np.float64] | None = None
-        if K == 0:
-            self.s = None
+        if K == 0:  # no image parameters: the points are independent
+            self.s, self.dense_z, self.dense_s = None, True, True
             return
         self.dense_z = lay.n_blocks >= DENSE_FILL * lay.n_points * lay.n_images and 3 * lay.n_points * K <= DENSE_MAX_ENTRIES
         if self.dense_z:
@@ -336,17 +336,12 @@ class ReducedSystem:
         return q
 
 
-def _image_pairs(s, n_images: int, k: int) -> int:
-    """Number of image pairs i < i' with a nonzero block in S."""
-    if isinstance(s, np.ndarray):
-        blocks = np.abs(s).reshape(n_images, k, n_images, k).max(axis=(1, 3)) > 0
-    else:
-        coo = s.tocoo()
-        blocks = scipy.sparse.coo_matrix((np.ones(coo.nnz), (coo.row // k, coo.col // k)), shape=(n_images, n_images)).tocsr()
-        blocks = blocks.toarray() > 0 if n_images <= 4096 else blocks
-        if not isinstance(blocks, np.ndarray):
-            return int((scipy.sparse.triu(blocks, 1) != 0).sum())
-    return int(np.triu(blocks, 1).sum())
+def _image_pairs(s: scipy.sparse.spmatrix, n_images: int, k: int) -> int:
+    """Number of image pairs i < i' with a nonzero block in the sparse S."""
+    coo = s.tocoo()
+    rows, cols = coo.row // k, coo.col // k
+    upper = rows < cols
+    return int(np.unique(rows[upper].astype(np.int64) * n_images + cols[upper]).size)
 
 
 def reduced_camera_graph(s, rhs: NDArray[np.float64], n_images: int, k: int) -> gtsam.GaussianFactorGraph:
