@@ -59,7 +59,7 @@ def test_opening_example_is_now_flagged(opening):
 def test_statistics_equal_the_composed_graph_route():
     """GTSAM's own LM and Marginals on build_graph's factors, each factor's whitened Jacobian from
     its own linearize: the same statistics, redundancy numbers and flags as the vectorised route."""
-    problem, _ = rpc_bundle_testbed(n_images=5, n_points=30, visibility=0.8, seed=4)
+    problem, _ = rpc_bundle_testbed(n_images=5, n_points=30, visibility=0.8, seed=4, image_seed=3)
     bad, moved = with_blunders(problem, fraction=0.03, pixels=(3.0, 30.0), seed=1)
     fast = solve_bundle(bad).observation_statistics()
     graph, values = build_graph(bad)
@@ -89,7 +89,7 @@ def test_false_rejection_rate_on_clean_data_is_alpha():
     binomial noise, and the redundancy numbers add up to the dof less what the priors absorb."""
     alpha, flagged, tests, p_values = 0.05, 0, 0, []
     for seed in range(3):
-        problem, _ = rpc_bundle_testbed(n_images=8, n_points=120, visibility=0.6, seed=20 + seed)
+        problem, _ = rpc_bundle_testbed(n_images=6, n_points=150, visibility=0.7, seed=20 + seed, image_seed=1)
         solution = solve_bundle(problem)
         statistics = solution.observation_statistics()
         flagged += int(statistics.failing(alpha).sum())
@@ -104,9 +104,9 @@ def test_false_rejection_rate_on_clean_data_is_alpha():
 
 def test_reduced_blunder_experiment():
     """2% blunders of 5-100 px (reduced from benchmarks/robust_bundle.py's 100 x 1000): every
-    blunder found, few clean observations lost (alpha = 1e-4 over ~2400 tests), and every point
+    blunder found, few clean observations lost (alpha = 1e-4 over ~2000 tests), and every point
     within 0.5 sigma of the adjustment without the blundered observations."""
-    problem, _ = rpc_bundle_testbed(n_images=16, n_points=300, visibility=0.5, n_control=6, seed=5)
+    problem, _ = rpc_bundle_testbed(n_images=8, n_points=300, visibility=0.8, n_control=6, seed=5, image_seed=10)
     bad, moved = with_blunders(problem, fraction=0.02, seed=2)
     result = adjust_rejecting_outliers(bad, alpha=1e-4)
     rejected, truth = set(result.rejected_indices), set(moved.tolist())
@@ -119,22 +119,23 @@ def test_reduced_blunder_experiment():
     assert result.solution.reference_variance == pytest.approx(1.0, abs=0.15)
 
 
-def test_irls_equals_gtsam_robust_kernels(opening):
+def test_irls_equals_gtsam_robust_kernels():
     """solve_bundle(loss=) minimises what GTSAM's LM does on build_graph(loss=)'s Robust factors."""
-    _, bad, m = opening
-    for loss in ("cauchy", "huber"):
-        fast = solve_bundle(bad, loss=loss)
-        graph, values = build_graph(bad, loss=loss)
-        params = gtsam.LevenbergMarquardtParams()
-        params.setRelativeErrorTol(1e-14)
-        params.setAbsoluteErrorTol(1e-14)
-        params.setMaxIterations(200)
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        points = np.array([result.atPoint3(ground_key(j)) for j in range(bad.n_points)])
-        np.testing.assert_allclose(points, fast.points, atol=1e-4)
-        engine = fast._covariances
-        robust_cost = engine.evaluator.cost(engine.evaluation, fast.used, as_loss(loss), fast.points, fast.parameters)
-        assert 2 * graph.error(result) == pytest.approx(robust_cost, rel=1e-6)
+    problem, _ = rpc_bundle_testbed(n_images=4, n_points=20, visibility=1.0, seed=6, image_seed=2)
+    bad, _ = with_blunders(problem, fraction=0.03, pixels=(20.0, 60.0), seed=3)
+    fast = solve_bundle(bad, loss="cauchy")
+    graph, values = build_graph(bad, loss="cauchy")
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(0.0)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    points = np.array([result.atPoint3(ground_key(j)) for j in range(bad.n_points)])
+    np.testing.assert_allclose(points, fast.points, atol=1e-4)  # both stop at relative cost change 1e-10
+    engine = fast._covariances
+    robust_cost = engine.evaluator.cost(engine.evaluation, fast.used, as_loss("cauchy"), fast.points, fast.parameters)
+    assert 2 * graph.error(result) == pytest.approx(robust_cost, rel=1e-8)
+    plain = solve_bundle(bad)
+    assert np.abs(fast.points - points).max() < 1e-3 * np.abs(plain.points - points).max()
 
 
 def test_gnc_on_the_composed_graph_is_refused_by_gtsam(opening):

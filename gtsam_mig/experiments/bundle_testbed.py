@@ -66,9 +66,11 @@ def rpc_bundle_testbed(
     seed: int = 0,
     matching_sigma: float = 0.1,
     initial_error: float = 3.0,
+    image_seed: int | None = None,
 ) -> tuple[BundleProblem, BundleTruth]:
-    """The problem and its truth (module docstring)."""
-    images, worst = rpc_images(n_images, seed)
+    """The problem and its truth (module docstring); `image_seed` (default `seed`) draws the
+    image geometries, so several blocks can share one set of (cached) RPC fits."""
+    images, worst = rpc_images(n_images, seed if image_seed is None else image_seed)
     rng = np.random.default_rng([seed, 2])
     lat, lon, h = TRUTH_LATLONH
     frame = LocalFrame.at([lon, lat, h], GEODETIC)
