@@ -258,7 +258,8 @@ class _Evaluator:
     def __init__(self, problem: BundleProblem):
         self.problem = problem
         images = problem.images
-        self.by_image = [np.flatnonzero(problem.image_index == i) for i in range(len(images))]
+        order = np.argsort(problem.image_index, kind="stable")
+        self.by_image = np.split(order, np.cumsum(np.bincount(problem.image_index, minlength=len(images)))[:-1])
         self.lower = cholesky_2x2(problem.measurement_covariances)
         self.whitener = inverse_lower_2x2(self.lower)
         self.prior_roots = [_prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in images]
@@ -315,8 +316,11 @@ class _Evaluator:
             mask = np.asarray(active)
             if mask.shape != (p.n_observations,) or mask.dtype != bool:
                 raise ShapeError(f"the observation mask must be a boolean array of shape ({p.n_observations},)")
-        pairs = np.unique(np.column_stack([p.point_index[mask], p.image_index[mask]]), axis=0)
-        views = np.bincount(pairs[:, 0], minlength=p.n_points) if len(pairs) else np.zeros(p.n_points, dtype=int)
+        if self.layout.unique_blocks:  # no image measures a point twice: views are counts
+            views = np.bincount(p.point_index[mask], minlength=p.n_points)
+        else:
+            blocks = np.unique(p.point_index[mask].astype(np.int64) * len(p.images) + p.image_index[mask])
+            views = np.bincount(blocks // len(p.images), minlength=p.n_points)
         determined = views >= 2
         determined[list(p.control)] = True
         return mask & determined[p.point_index], determined

@@ -233,17 +233,15 @@ class ReducedSystem:
                 np.add.at(z, (lay.point_index, slice(None), lay.image_index), self.t)
             self.z = z.reshape(3 * lay.n_points, K)
             with blas_threads(3 * lay.n_points * K * K):
-                s = np.ascontiguousarray(-scipy.linalg.blas.dsyrk(1.0, self.z, trans=1, lower=0))  # upper triangle of -Z'Z
-            blocks = s.reshape(lay.n_images, k, lay.n_images, k)
-            blocks[np.arange(lay.n_images), :, np.arange(lay.n_images), :] += h_cc
-            s = np.triu(s)
-            s = s + np.triu(s, 1).T
+                s = scipy.linalg.blas.dsyrk(-1.0, self.z, trans=1, lower=0)  # -Z'Z, upper triangle only
+            diagonal_rows = (k * np.arange(lay.n_images))[:, None, None] + np.arange(k)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
+            s[diagonal_rows, np.swapaxes(diagonal_rows, 1, 2)] += h_cc  # S = H_cc - Z'Z; Cholesky reads the upper triangle
         else:
             rows = 3 * lay.point_index[:, None, None] + np.arange(3)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
             cols = k * lay.image_index[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, 3, 1), dtype=np.intp)
             self.z = scipy.sparse.coo_matrix((self.t.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * lay.n_points, K)).tocsr()
             s = (scipy.sparse.block_diag(list(h_cc), format="csr") - self.z.T @ self.z).tocsr()
-        self.s = s
+        self.s = s  # dense: upper triangle only
         self.rhs = -normal.g_c.ravel() + self.z.T @ self.u.ravel()
         # Z dense (points see a good fraction of all images) makes S at least as dense
         self.dense_s = self.dense_z or lay.n_images <= DENSE_S_MAX_IMAGES or (

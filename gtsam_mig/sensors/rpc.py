@@ -37,22 +37,42 @@ class RPCValidityWarning(UserWarning):
     """A ground point lies outside the RPC's validity box (|normalised coordinate| > 1.1)."""
 
 
+#: Exponents (of L, P, H) of the 20 RPC00B terms, in order.
+_EXPONENTS = np.array([
+    (0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (2, 0, 0), (0, 2, 0), (0, 0, 2),
+    (1, 1, 1), (3, 0, 0), (1, 2, 0), (1, 0, 2), (2, 1, 0), (0, 3, 0), (0, 1, 2), (2, 0, 1), (0, 2, 1), (0, 0, 3),
+])
+
+
+def _derivative_matrices() -> NDArray[np.float64]:
+    """D (3, 20, 20) with d(terms)/d(L, P, H)[g] = D[g] @ terms: a derivative of a cubic term is a
+    multiple of a term of lower degree, itself one of the 20."""
+    index = {tuple(e): t for t, e in enumerate(_EXPONENTS)}
+    d = np.zeros((3, 20, 20))
+    for t, e in enumerate(_EXPONENTS):
+        for g in range(3):
+            if e[g]:
+                lower = e.copy()
+                lower[g] -= 1
+                d[g, t, index[tuple(lower)]] = e[g]
+    return d
+
+
+_DERIVATIVES = _derivative_matrices()
+
+
 def _terms(l: NDArray[np.float64], p: NDArray[np.float64], h: NDArray[np.float64]) -> NDArray[np.float64]:
     """The 20 RPC00B monomials (20, m)."""
-    one = np.ones_like(l)
-    return np.stack([
-        one, l, p, h, l * p, l * h, p * h, l * l, p * p, h * h,
-        p * l * h, l**3, l * p * p, l * h * h, l * l * p, p**3, p * h * h, l * l * h, p * p * h, h**3,
-    ])
-
-
-def _term_gradients(l: NDArray[np.float64], p: NDArray[np.float64], h: NDArray[np.float64]) -> NDArray[np.float64]:
-    """d(monomials)/d(L, P, H): (3, 20, m)."""
-    zero, one = np.zeros_like(l), np.ones_like(l)
-    d_l = [zero, one, zero, zero, p, h, zero, 2 * l, zero, zero, p * h, 3 * l * l, p * p, h * h, 2 * l * p, zero, zero, 2 * l * h, zero, zero]
-    d_p = [zero, zero, one, zero, l, zero, h, zero, 2 * p, zero, l * h, zero, 2 * l * p, zero, l * l, 3 * p * p, h * h, zero, 2 * p * h, zero]
-    d_h = [zero, zero, zero, one, zero, l, p, zero, zero, 2 * h, p * l, zero, zero, 2 * l * h, zero, zero, 2 * p * h, l * l, p * p, 3 * h * h]
-    return np.stack([np.stack(d_l), np.stack(d_p), np.stack(d_h)])
+    out = np.empty((20, len(l)))
+    out[0] = 1.0
+    out[1], out[2], out[3] = l, p, h
+    out[4], out[5], out[6] = l * p, l * h, p * h
+    out[7], out[8], out[9] = l * l, p * p, h * h
+    out[10] = out[4] * h
+    out[11], out[12], out[13] = out[7] * l, l * out[8], l * out[9]
+    out[14], out[15], out[16] = out[7] * p, out[8] * p, p * out[9]
+    out[17], out[18], out[19] = out[7] * h, out[8] * h, out[9] * h
+    return out
 
 
 @dataclass(frozen=True)
@@ -165,10 +185,21 @@ class RPCModel(SensorModel):
             warnings.warn(message, RPCValidityWarning, stacklevel=3)
         return normal
 
+    def _polynomials(self) -> NDArray[np.float64]:
+        """(16, 20): rows samp_num, samp_den, line_num, line_den, then their d/dL, d/dP, d/dH
+        (coefficients times the derivative matrices), so that one product with the terms gives
+        every polynomial and partial."""
+        if getattr(self, "_polynomial_rows", None) is None:
+            c = self.coefficients
+            values = np.stack([c.samp_num, c.samp_den, c.line_num, c.line_den])
+            self._polynomial_rows = np.concatenate([values] + [values @ _DERIVATIVES[g] for g in range(3)])
+        return self._polynomial_rows
+
     def _evaluate(self, normal: NDArray[np.float64], with_partials: bool) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
         c = self.coefficients
         terms = _terms(*normal)
-        values = np.stack([c.samp_num @ terms, c.samp_den @ terms, c.line_num @ terms, c.line_den @ terms])
+        rows = self._polynomials() if with_partials else self._polynomials()[:4]
+        values = rows @ terms
         small = np.abs(values[[1, 3]]) < MIN_DENOMINATOR
         if np.any(small):
             raise DegenerateGeometryError(
@@ -179,12 +210,11 @@ class RPCModel(SensorModel):
         image = np.column_stack([x, y])
         if not with_partials:
             return image, None
-        grads = _term_gradients(*normal)  # (3, 20, m)
         partials = np.empty((len(x), 2, 3))
         scales = np.array([c.lon_scale, c.lat_scale, c.height_scale])
-        for row, (num, den, scale) in enumerate(((c.samp_num, c.samp_den, c.samp_scale), (c.line_num, c.line_den, c.line_scale))):
-            n_val, d_val = num @ terms, den @ terms
-            dn, dd = np.einsum("k,gkm->gm", num, grads), np.einsum("k,gkm->gm", den, grads)
+        for row, scale in ((0, c.samp_scale), (1, c.line_scale)):
+            n_val, d_val = values[2 * row], values[2 * row + 1]
+            dn, dd = values[4 + 2 * row :: 4], values[5 + 2 * row :: 4]   # (3, m) d/d(L, P, H)
             partials[:, row, :] = (scale * (dn * d_val - n_val * dd) / d_val**2 / scales[:, None]).T
         return image, partials
 
