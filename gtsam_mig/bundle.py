@@ -17,13 +17,15 @@ Routes to the same least-squares solution and covariances (tested equal):
   ``JacobianFactor`` per observation, GTSAM's elimination and ``gtsam.Marginals``.
 * :func:`build_graph` -- for composition: the same problem as ordinary nonlinear factors
   (:func:`~gtsam_mig.factors.explicit_projection_factor`, one ``CustomFactor`` per observation)
-  in a ``gtsam.NonlinearFactorGraph`` with the caller's keys, for GTSAM's own optimisers
-  (also ``gtsam.GncLMOptimizer``, or robust kernels through ``loss=``) and for
+  in a ``gtsam.NonlinearFactorGraph`` with the caller's keys, for GTSAM's own optimisers (robust
+  kernels through ``loss=``; ``gtsam.GncLMOptimizer`` cannot run on them, as GNC re-weights by
+  cloning each factor and GTSAM's ``CustomFactor`` has no ``clone()``) and for
   :func:`solve_incremental` (ISAM2, images added one at a time).
 
 Blunders (Baarda's data snooping, robust losses, multi-pass outlier removal):
 
-* every solution gives each observation's 2-dof test statistic v' Q_v^-1 v with
+* every solution gives each observation's 2-dof test statistic v' Q_v^+ v (1 dof for the two
+  views of a point seen twice: they share one redundancy) with
   Q_v = C_m - J C_x J' (in the fit) or C_m + J C_x J' (withheld), where J C_x J' needs only the
   joint covariance of the observation's (X_j, p_i), never the full covariance
   (:meth:`BundleSolution.observation_statistics`, through :mod:`gtsam_mig.snooping`); priors and
@@ -593,8 +595,7 @@ def build_graph(
     One explicit-parameter factor per observation (noise C_m; robust with `loss`, threshold in
     sigmas; only the `active` ones when a mask is given), then one parameter prior per image with
     a prior and one ``PriorFactorPoint3`` per control point; Values at the initial guesses. The
-    observation factors come first, so factor index m is observation m when no mask is given
-    (``gtsam.GncLMParams.setKnownInliers`` takes the indices of the priors after them).
+    observation factors come first, so factor index m is observation m when no mask is given.
     """
     pk = [ground_key(j) for j in range(problem.n_points)] if point_keys is None else list(point_keys)
     ik = [parameter_key(i) for i in range(len(problem.images))] if image_keys is None else list(image_keys)
@@ -668,7 +669,7 @@ def snoop_bundle(
     *,
     max_rejections: int | None = None,
     refuse_ties: bool = False,
-    initial: NDArray[np.bool_] | None = None,
+    initial_inliers: NDArray[np.bool_] | None = None,
     progress: Progress | None = None,
     **solve_options,
 ) -> tuple[BundleSolution, SnoopingReport]:
@@ -677,7 +678,8 @@ def snoop_bundle(
     Each round solves the observations still in the fit (starting from the previous solution),
     tests every observation (2-dof statistic, in-fit or withheld) at level `alpha` and removes
     the worst failing one. One re-solve per rejection: for many blunders use
-    :func:`adjust_rejecting_outliers`. `solve_options` go to :func:`solve_bundle`.
+    :func:`adjust_rejecting_outliers`. `initial_inliers` (default all) is the first fit's mask;
+    `solve_options` go to :func:`solve_bundle`.
     """
     state: dict[str, BundleSolution] = {}
 
@@ -690,7 +692,8 @@ def snoop_bundle(
             progress(int((~mask).sum()), problem.n_observations, "observations rejected")
         return solution, solution.diagnostics()
 
-    return snoop(fit, problem.n_observations, alpha, max_rejections=max_rejections, refuse_ties=refuse_ties, initial=initial)
+    return snoop(fit, problem.n_observations, alpha, max_rejections=max_rejections, refuse_ties=refuse_ties,
+                 initial=initial_inliers)
 
 
 @dataclass(frozen=True)
