@@ -751,7 +751,7 @@ class RobustBundleResult:
         Of the final fit: in-fit statistics for inliers, withheld ones for rejected observations.
     rejected : list of Rejection
         Rejected observations in the order removed (pass by pass, worst first within a pass),
-        with the statistic that removed them.
+        with the statistic that removed them (withheld; the robust fit's for a point left alone).
     passes : list of PassReport
     loss : RobustLoss or None
     alpha : float
@@ -817,7 +817,8 @@ def adjust_rejecting_outliers(
     (Q_v = C_m + J C_x J') against that plain fit also fails -- for one observation the withheld
     and the in-fit statistic of the fit containing it are equal, so the decision is the plain
     least-squares test, with the robust fit only pointing at where to look; the other suspects go
-    back in. A removed observation stays out; passes stop early when one removes nothing. The
+    back in. A suspect whose point would be left with fewer than two views (a tie point seen
+    twice, whose two views fail together) is removed with its point. A removed observation stays out; passes stop early when one removes nothing. The
     final plain fit of the inliers gives the solution and the statistics. ``loss=None`` makes the
     first fit of every pass plain too (bulk data snooping).
 
@@ -841,18 +842,24 @@ def adjust_rejecting_outliers(
     for number in range(1, int(passes) + 1):
         start = None if plain is None else (plain.points, plain.parameters)
         fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start)
-        suspects = inlier & fitted.observation_statistics().failing(alpha)
+        robust_statistics = fitted.observation_statistics()
+        suspects = inlier & robust_statistics.failing(alpha)
         plain = solve_bundle(problem, active=inlier & ~suspects, initial=(fitted.points, fitted.parameters))
         withheld = plain.observation_statistics()
-        confirmed = np.flatnonzero(suspects & withheld.failing(alpha))
+        # a suspect is removed when the plain fit of the rest rejects it too, or when without the
+        # suspects its point has fewer than two views (a tie point seen twice: both views fail
+        # together, and which one is wrong cannot be told, so the point goes)
+        alone = ~plain.determined[problem.point_index]
+        confirmed = np.flatnonzero(suspects & (withheld.failing(alpha) | alone))
         cleared = suspects.sum() - len(confirmed)
         inlier = inlier.copy()
         inlier[confirmed] = False
         if cleared:  # suspects of the robust fit that the plain fit does not reject go back in
             plain = solve_bundle(problem, active=inlier, initial=(plain.points, plain.parameters))
-        for m in confirmed[np.argsort(-withheld.statistic[confirmed], kind="stable")]:
-            rejected.append(Rejection(int(m), float(withheld.statistic[m]), float(withheld.p_value[m]),
-                                      float(withheld.redundancy[m])))
+        decided = np.where(alone, robust_statistics.statistic, withheld.statistic)
+        for m in confirmed[np.argsort(-decided[confirmed], kind="stable")]:
+            by = robust_statistics if alone[m] else withheld
+            rejected.append(Rejection(int(m), float(by.statistic[m]), float(by.p_value[m]), float(by.redundancy[m])))
         reports.append(PassReport(number, fitted.iterations, plain.iterations, int(suspects.sum()), len(confirmed),
                                   int(plain.used.sum()), plain.reference_variance, _rms_per_image(plain)))
         if progress is not None:

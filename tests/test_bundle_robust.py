@@ -166,3 +166,26 @@ def test_bad_input(opening):
         solve_bundle(bad, loss="l1")
     with pytest.raises(InputError, match="alpha"):
         snoop_bundle(bad, alpha=0.0)
+
+
+def test_plain_passes_progress_and_a_twice_seen_point(opening):
+    """loss=None runs bulk snooping; progress is reported per pass; a blunder on a point seen by
+    two images fails both views (they share one redundancy): the point goes, the rest is clean."""
+    problem, _, _ = opening
+    rows = np.flatnonzero(problem.point_index == 5)
+    keep = np.ones(problem.n_observations, dtype=bool)
+    keep[rows[2:]] = False  # point 5 keeps two views
+    kept = np.flatnonzero(keep)
+    measurements = problem.measurements[kept].copy()
+    twice = int(np.flatnonzero(problem.point_index[kept] == 5)[0])
+    measurements[twice, 1] += 40.0
+    bad = BundleProblem(problem.images, problem.frame, problem.image_index[kept], problem.point_index[kept], measurements,
+                        problem.measurement_covariances[kept], problem.initial_points, problem.control)
+    calls = []
+    result = adjust_rejecting_outliers(bad, loss=None, progress=lambda done, total, label: calls.append((done, total)))
+    assert calls and calls[-1] == (3, 3)
+    views = np.flatnonzero(bad.point_index == 5)
+    assert sorted(result.rejected_indices) == views.tolist() and not result.inlier[views].any()
+    assert not result.solution.determined[5] and np.all(np.isnan(result.solution.point_covariances()[5]))
+    assert result.solution.reference_variance == pytest.approx(1.0, abs=0.3)
+    assert not result.statistics.failing(0.001)[result.inlier].any()
