@@ -365,13 +365,15 @@ class AdjustmentResult:
     robust : object or None
         The robust estimator's own result (its ``to_dict()``), when it ran.
     images : list of ImageStatistics
+    points_enu : (P, 3)
+        Adjusted points in the problem's frame (a point the fit could not estimate: its start).
     points_lonlath : (P, 3)
     covariances_enu : (P, 3, 3)
     ce90, le90, residual_rms : (P,)
     views : (P,) int
         Inlier views of each point.
     point_inlier : (P,) bool
-        At least two inlier views (GCPs: one).
+        Estimated, with at least two inlier views (GCPs: one).
     dem_difference : (P,) or None
         Adjusted height minus the DEM's (NaN where it has none).
     gcp_rows : list of dict
@@ -389,6 +391,7 @@ class AdjustmentResult:
     inlier: NDArray[np.bool_]
     robust: object | None
     images: list[ImageStatistics]
+    points_enu: NDArray[np.float64]
     points_lonlath: NDArray[np.float64]
     covariances_enu: NDArray[np.float64]
     ce90: NDArray[np.float64]
@@ -496,18 +499,23 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
             compare_dem: DEM | None) -> AdjustmentResult:
     problem = setup.problem
     frame: LocalFrame = problem.frame
+    # a point the robust fit left with fewer than two views is not estimated: reported at its start, as an outlier
+    determined = np.asarray(getattr(solution, "determined", np.ones(problem.n_points, dtype=bool)), dtype=bool)
+    determined &= np.all(np.isfinite(solution.points), axis=1)
+    points = np.where(determined[:, None], solution.points, problem.initial_points)
     residual = np.empty((problem.n_observations, 2))
     for i, model in enumerate(problem.images):
         rows = np.flatnonzero(problem.image_index == i)
         if len(rows):
-            ground = frame.to_crs(solution.points[problem.point_index[rows]], GEODETIC)
+            ground = frame.to_crs(points[problem.point_index[rows]], GEODETIC)
             residual[rows] = problem.measurements[rows] - model.ground_to_image(ground, solution.parameters[i])
     image_rows = ~setup.dem_rows
     tie_rows = ~setup.is_gcp[problem.point_index] & image_rows
+    fitted = solution_rows(solution, inlier)  # inliers on points the fit could estimate
     stats = []
     for i, image in enumerate(setup.images):
         rows = (problem.image_index == i) & tie_rows
-        good = rows & inlier
+        good = rows & fitted
         before = setup.initial_residuals[rows]
         after = residual[good]
         nan2 = np.full(2, np.nan)
@@ -519,32 +527,32 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
             fold_parameters(setup.models[i], solution.parameters[i], setup.height_range),
         ))
     n_points = problem.n_points
-    seen = inlier & image_rows
+    seen = fitted & image_rows
     views = np.bincount(problem.point_index[seen], minlength=n_points)
     squared = np.bincount(problem.point_index[seen], weights=np.sum(residual[seen] ** 2, axis=1), minlength=n_points)
     residual_rms = np.sqrt(squared / np.maximum(views, 1))
-    point_inlier = np.where(setup.is_gcp, views >= 1, views >= 2)
+    point_inlier = np.where(setup.is_gcp, views >= 1, views >= 2) & determined
     covariances = _point_covariances(solution)
     known = np.all(np.isfinite(covariances), axis=(1, 2))  # a point left with one view has none
     ce90 = np.array([accuracy.ce90(c[:2, :2]) if ok else np.nan for c, ok in zip(covariances, known)])
     le90 = np.array([accuracy.le90(c[2, 2]) if ok else np.nan for c, ok in zip(covariances, known)])
-    lonlath = frame.to_crs(solution.points, GEODETIC)
+    lonlath = frame.to_crs(points, GEODETIC)
     dem_difference = None
     if compare_dem is not None:
         dem_difference = lonlath[:, 2] - compare_dem.height_at(lonlath[:, :2])
     gcp_rows = []
     for g, (gcp, surveyed) in enumerate(zip(setup.gcps, setup.gcp_enu)):
         j = int(np.flatnonzero(setup.is_gcp)[g])
-        offset = solution.points[j] - surveyed
+        offset = points[j] - surveyed
         rows = np.flatnonzero((problem.point_index == j) & image_rows)
         gcp_rows.append({
             "gcp": gcp.gcp_id, "offset_enu_m": offset.tolist(), "horizontal_offset_m": float(np.hypot(*offset[:2])),
             "height_offset_m": float(offset[2]), "ce90_m": float(ce90[j]), "le90_m": float(le90[j]),
             "image_residuals_px": {setup.images[int(problem.image_index[r])].image_id: residual[r].tolist() for r in rows},
         })
-    dem_rows = setup.dem_rows & solution_rows(solution, inlier)
+    dem_rows = setup.dem_rows & fitted
     dof = solution.dof - int(dem_rows.sum())  # the DEM measurements' unused second rows
-    return AdjustmentResult(setup, solution, inlier, robust, stats, lonlath, covariances, ce90, le90, residual_rms, views,
+    return AdjustmentResult(setup, solution, inlier, robust, stats, points, lonlath, covariances, ce90, le90, residual_rms, views,
                             point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof))
 
 
@@ -609,7 +617,7 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
     rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
                       result.views, result.residual_rms, result.point_inlier, result.dem_difference)
     written.append(str(write_csv(out / "points.csv", header, rows)))
-    written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.solution.points, header, rows,
+    written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.points_enu, header, rows,
                                             result.covariances_enu)))
     if result.gcp_rows:
         gcp_table = [[g["gcp"], *g["offset_enu_m"], g["horizontal_offset_m"], g["ce90_m"], g["le90_m"],

@@ -93,7 +93,12 @@ def test_cli_bundle_with_a_gcp_file_reports_every_gcp(images, tmp_path, capsys):
 def test_real_triplet_relative_pointing_error_is_removed(images, real_ties):
     ties, _ = real_ties
     setup = build_problem(images, ties, pixel_sigma=0.3, assumed_bias_m=4.0, assumed_rand_m=0.3)
-    result = adjust(setup, loss=None)
+    result = adjust(setup)  # robust: real matches hold blunders
+    summary = result.to_dict()
+    assert summary["estimator"].startswith("robust") and 0 < summary["rejected_observations"] < 0.02 * summary["observations"]
+    lost = ~result.point_inlier
+    assert np.all(np.isnan(result.ce90[lost & (result.views < 2)]))  # points left with one view are not estimated
+    assert np.all(np.isfinite(result.points_lonlath))
     before = np.array([s.mean_before for s in result.images])
     after = np.array([s.mean_after for s in result.images])
     assert abs(before[0, 0] - before[2, 0]) > 0.7  # img_01 and img_03 disagree by ~1 px across track

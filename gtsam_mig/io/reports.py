@@ -6,7 +6,7 @@
   n_views, residual_rms_px, inlier`` (+ ``dem_dh`` with a DEM); heights are ellipsoidal (m),
   sigmas and CE90/LE90 in metres;
 * GeoJSON (RFC 7946, WGS84 lon/lat): for every point a ``Point`` feature with the CSV's fields
-  and a ``Polygon`` feature tracing its 90% horizontal error ellipse -- the contour
+  and (when it has a covariance) a ``Polygon`` feature tracing its 90% horizontal error ellipse -- the contour
   x' C^-1 x = chi^2_2(0.90) = -2 ln 0.1 of the East/North covariance (an ellipse holding 90% of
   the probability; CE90 is the radius of the *circle* that does);
 * per-GCP CSV: ground offsets (adjusted - surveyed, E N U m), CE90/LE90, image residuals.
@@ -88,6 +88,8 @@ def write_points_geojson(path: str | Path, frame: LocalFrame, enu: NDArray[np.fl
         properties = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in properties.items()}
         lon, lat, height = properties["lon"], properties["lat"], properties["height"]
         features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [lon, lat, height]}, "properties": properties})
+        if not np.all(np.isfinite(covariances[j][:2, :2])):
+            continue  # a point without a covariance (not estimated) has no ellipse
         ring = ellipse90(frame, enu[j], covariances[j][:2, :2])
         features.append({
             "type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring.tolist()]},
