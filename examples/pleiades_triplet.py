@@ -6,7 +6,8 @@ Every measurement here is real: keypoints matched between the three images by th
 1. matches the images (GeoTIFFs with their RPCs in the tags) into 2- and 3-view tie points;
 2. shows the relative pointing error the RPCs carry: the mean reprojection residual per image
    of the rays intersected with the RPCs as given;
-3. bundle-adjusts an image-space bias per image and shows the residuals after;
+3. bundle-adjusts an image-space bias per image (robustly, rejecting blunders) and shows the
+   residuals after;
 4. prints a few tie points with their CE90/LE90 from the adjustment's marginals, and compares
    the heights of all of them with the s2p DSM (another program's product, not truth).
 
@@ -64,8 +65,10 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{len(assumed)} accuracy assumptions: {setup.models[0].error_source}")
     dsm_path = folder / "s2p_dsm.tif"
     dsm = DEM.open(dsm_path, sigma=1.0) if dsm_path.exists() else None
-    result = adjust(setup, loss=None, compare_dem=dsm)
-    print(f"bundle adjustment ({result.estimator}): reference variance {result.reference_variance:.3f}, dof {result.solution.dof}")
+    result = adjust(setup, compare_dem=dsm)  # robust: real matches hold blunders
+    rejected = int((~result.inlier & ~setup.dem_rows).sum())
+    print(f"bundle adjustment ({result.estimator}): {rejected} of {setup.problem.n_observations} observations rejected, "
+          f"reference variance {result.reference_variance:.3f}, dof {result.dof}")
     print(f"{'image':<8} {'n':>5}  {'mean before (px)':>17}  {'RMS before':>13}  {'mean after':>15}  {'RMS after':>13}  {'bias (px)':>15}")
     for s in result.images:
         print(f"{s.image_id:<8} {s.inliers:>5}  {s.mean_before[0]:+8.3f} {s.mean_before[1]:+8.3f}  {s.rms_before[0]:6.3f} "
