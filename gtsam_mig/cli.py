@@ -188,7 +188,7 @@ def _add_bundle_parser(commands) -> None:
     bundle.add_argument("--gcp", type=Path, action="append", default=[], help="ASP .gcp file (repeatable)")
     bundle.add_argument("--gcp-sigmas", choices=("ecef", "lat_lon_height"), default="ecef",
                         help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
-    bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights): height prior on tie points")
+    bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights) measuring the tie points' heights")
     bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's random vertical sigma, m (required with --dem)")
     bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0,
                         help="the DEM's horizontal registration sigma, m per axis (adjusted as a shift; default 0: exact)")
