@@ -59,7 +59,7 @@ from gtsam_mig.frames import LocalFrame
 from gtsam_mig.losses import RobustLoss, as_loss
 from gtsam_mig.observations import ImageObservation, cholesky_2x2, inverse_lower_2x2
 from gtsam_mig.progress import Progress
-from gtsam_mig.schur import Layout, NormalEquations, ReducedSystem, sum_by
+from gtsam_mig.schur import Layout, NormalEquations, blas_threads, sum_by
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.snooping import DEFAULT_ALPHA, BlockStatistics, FitDiagnostics, Rejection, SnoopingReport, block_statistics, check_alpha, snoop
 from gtsam_mig.validation import covariance_matrix, finite_array
@@ -260,8 +260,12 @@ class _Evaluator:
     def __init__(self, problem: BundleProblem):
         self.problem = problem
         images = problem.images
-        order = np.argsort(problem.image_index, kind="stable")
-        self.by_image = np.split(order, np.cumsum(np.bincount(problem.image_index, minlength=len(images)))[:-1])
+        # observations sorted by image: each image's rows are one contiguous slice
+        self.order = np.argsort(problem.image_index, kind="stable")
+        self.bounds = np.concatenate([[0], np.cumsum(np.bincount(problem.image_index, minlength=len(images)))])
+        self.by_image = [self.order[lo:hi] for lo, hi in zip(self.bounds[:-1], self.bounds[1:])]
+        self.sorted_points = problem.point_index[self.order]
+        self.sorted_measurements = problem.measurements[self.order]
         self.lower = cholesky_2x2(problem.measurement_covariances)
         self.whitener = inverse_lower_2x2(self.lower)
         self.prior_roots = [_prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in images]
@@ -273,30 +277,43 @@ class _Evaluator:
         for img in images:
             crs_of.setdefault(id(img.crs), img.crs)
         self.crs_list = list(crs_of.values())
+        # sorted positions of the observations in each sensor frame (all of them, usually)
+        frame_of = np.array([id(img.crs) for img in images])[problem.image_index[self.order]]
+        self.crs_rows = {key: np.flatnonzero(frame_of == key) for key in crs_of}
 
     def evaluate(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]], partials: bool) -> _Evaluation:
         """Each point is carried into each sensor frame (and, for partials, its frame Jacobian
-        computed) once for all the images that see it."""
+        computed) once for all the images that see it; each image is one sensor call on its slice
+        of the image-sorted observations."""
         p = self.problem
-        frame = p.frame
-        native = {id(crs): frame.to_crs(points, crs) for crs in self.crs_list}
-        jacobian = {id(crs): frame.jacobian_to_crs(points, crs) for crs in self.crs_list} if partials else {}
-        residual = np.empty((p.n_observations, 2))
-        b = np.empty((p.n_observations, 2, 3)) if partials else None
-        a = np.zeros((p.n_observations, 2, self.k)) if partials else None
-        for i, rows in enumerate(self.by_image):
-            if len(rows) == 0:
+        frame, m = p.frame, p.n_observations
+        ground = np.empty((m, 3))
+        for crs in self.crs_list:
+            rows = self.crs_rows[id(crs)]
+            ground[rows] = frame.to_crs(points, crs)[self.sorted_points[rows]]
+        image = np.empty((m, 2))
+        b_native = np.empty((m, 2, 3)) if partials else None
+        a_sorted = np.zeros((m, 2, self.k)) if partials else None
+        for i, (lo, hi) in enumerate(zip(self.bounds[:-1], self.bounds[1:])):
+            if lo == hi:
                 continue
             sensor = p.images[i]
-            j = p.point_index[rows]
-            ground = native[id(sensor.crs)][j]
             if partials:
-                projection = sensor.project(ground, parameters[i])
-                residual[rows] = projection.image - p.measurements[rows]
-                b[rows] = projection.ground_partials @ jacobian[id(sensor.crs)][j]
-                a[rows, :, : sensor.n_parameters] = projection.sensor_partials
+                projection = sensor.project(ground[lo:hi], parameters[i])
+                image[lo:hi] = projection.image
+                b_native[lo:hi] = projection.ground_partials
+                a_sorted[lo:hi, :, : sensor.n_parameters] = projection.sensor_partials
             else:
-                residual[rows] = sensor.ground_to_image(ground, parameters[i]) - p.measurements[rows]
+                image[lo:hi] = sensor.ground_to_image(ground[lo:hi], parameters[i])
+        residual = np.empty((m, 2))
+        residual[self.order] = image - self.sorted_measurements
+        b = a = None
+        if partials:
+            b, a = np.empty((m, 2, 3)), np.empty((m, 2, self.k))
+            for crs in self.crs_list:
+                rows = self.crs_rows[id(crs)]
+                b[self.order[rows]] = b_native[rows] @ frame.jacobian_to_crs(points, crs)[self.sorted_points[rows]]
+            a[self.order] = a_sorted
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
             raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")
@@ -526,7 +543,13 @@ def solve_bundle(
     """
     if method not in ("schur", "factors"):
         raise InputError(f"method must be 'schur' or 'factors', got {method!r}")
-    robust = as_loss(loss)
+    with blas_threads(0):  # one BLAS thread but for the large products (schur.blas_threads)
+        return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
+                             initial, method, progress)
+
+
+def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
+                  progress) -> BundleSolution:
     ev = _Evaluator(problem)
     used, determined = ev.fit_set(active)
     if initial is None:

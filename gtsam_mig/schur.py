@@ -35,7 +35,7 @@ that share a point (sparse blocks: 3-8 images per point, a few dozen pairs each)
 
 from __future__ import annotations
 
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from functools import cache
 
@@ -68,19 +68,26 @@ def _controller() -> ThreadpoolController:
     return ThreadpoolController()
 
 
+@cache
+def _default_threads() -> int:
+    """The BLAS thread count the process started with."""
+    return max([pool.num_threads for pool in _controller().lib_controllers if pool.user_api == "blas"] or [1])
+
+
 #: Matrix products of fewer floating-point operations than this run on one BLAS thread.
 THREADED_PRODUCT_FLOPS = 2e9
 
 
 def blas_threads(flops: float) -> AbstractContextManager:
-    """One BLAS thread for LAPACK's Cholesky routines (call with 0) and for products of fewer than
-    :data:`THREADED_PRODUCT_FLOPS`, the library default above. OpenBLAS's threads collapse when
-    the cores are shared: potrf of n = 200 took 31 ms on two threads under load and 0.4 ms on
-    one (n = 2000: 1.3 s against 0.11 s), a 3000 x 200 Z'Z 40-97 ms against 12 ms, while a
-    3000 x 2000 Z'Z still gains (0.42 s against 0.54 s)."""
-    if flops >= THREADED_PRODUCT_FLOPS:
-        return nullcontext()
-    return _controller().limit(limits=1, user_api="blas")
+    """The BLAS threads for an operation of `flops`: the process default for products of at
+    least :data:`THREADED_PRODUCT_FLOPS`, one otherwise and for LAPACK's Cholesky routines (call
+    with 0). OpenBLAS's threads collapse when the cores are shared: potrf of n = 200 took 31 ms
+    on two threads under load and 0.4 ms on one (n = 2000: 1.3 s against 0.11 s), a 3000 x 200
+    Z'Z 40-97 ms against 12 ms, and numpy's stacks of tiny products (500,000 2x3 by 3x3: 15 ms)
+    took up to 0.2 s when the threads had to be woken, while a 3000 x 2000 Z'Z still gains from
+    two threads (0.42 s against 0.54 s). :func:`gtsam_mig.bundle.solve_bundle` runs on one thread
+    and opens the default only for the large products."""
+    return _controller().limit(limits=_default_threads() if flops >= THREADED_PRODUCT_FLOPS else 1, user_api="blas")
 
 
 @dataclass(frozen=True)
