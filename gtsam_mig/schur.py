@@ -87,7 +87,8 @@ def blas_threads(flops: float) -> AbstractContextManager:
     took up to 0.2 s when the threads had to be woken, while a 3000 x 2000 Z'Z still gains from
     two threads (0.42 s against 0.54 s). :func:`gtsam_mig.bundle.solve_bundle` runs on one thread
     and opens the default only for the large products."""
-    return _controller().limit(limits=_default_threads() if flops >= THREADED_PRODUCT_FLOPS else 1, user_api="blas")
+    default = _default_threads()  # read (and cached) at the first call, before any limit is active
+    return _controller().limit(limits=default if flops >= THREADED_PRODUCT_FLOPS else 1, user_api="blas")
 
 
 @dataclass(frozen=True)
