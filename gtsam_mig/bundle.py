@@ -437,6 +437,10 @@ class _Evaluator:
         self.control = [(j, np.linalg.inv(np.linalg.cholesky(cov)), mean) for j, (mean, cov) in problem.control.items()]
         self.k = max(img.n_parameters for img in images)
         self.padded = np.arange(self.k)[None, :] >= np.array([img.n_parameters for img in images])[:, None]
+        # An image with neither observations nor a prior is not part of the adjustment: its
+        # parameters are held at zero like padded dimensions (unit information, no gradient).
+        self.idle = np.array([not len(rows) and not np.any(img.parameter_covariance) for rows, img in zip(self.by_image, images)])
+        self.padded |= self.idle[:, None]
         self.layout = Layout(problem.n_points, len(images), self.k, problem.point_index, problem.image_index)
         crs_of: dict[int, object] = {}
         for img in images:
@@ -620,6 +624,8 @@ class _CovarianceEngine:
 
     def parameter(self, i: int) -> NDArray[np.float64]:
         k_i = self.evaluator.problem.images[i].n_parameters
+        if self.evaluator.idle[i]:
+            return np.full((k_i, k_i), np.nan)
         if self.method != "schur":
             return self.marginals.marginalCovariance(parameter_key(i)) if k_i else np.zeros((0, 0))
         k = self.evaluator.k

@@ -9,10 +9,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig.bundle import BundleProblem, build_graph, image_key, point_key, solve_bundle, solve_incremental
+from gtsam_mig.bundle import BundleProblem, build_graph, solve_bundle, solve_incremental
 from gtsam_mig.errors import CovarianceError, GaugeError, InputError, NonFiniteError, ShapeError
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed
 from gtsam_mig.factors import sensor_parameter_prior
+from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.sensors.base import Projection
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
@@ -49,7 +50,7 @@ def _lm_points(problem):
     params.setRelativeErrorTol(1e-14)
     params.setAbsoluteErrorTol(1e-14)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    return np.array([result.atPoint3(point_key(j)) for j in range(problem.n_points)]), graph.error(result)
+    return np.array([result.atPoint3(ground_key(j)) for j in range(problem.n_points)]), graph.error(result)
 
 
 def test_a_singular_prior_is_the_same_prior_on_every_route(small):
@@ -59,9 +60,9 @@ def test_a_singular_prior_is_the_same_prior_on_every_route(small):
     problem, truth = small
     images = [BiasedRPCModel(img.rpc, affine=True, affine_sigma=0.0) for img in problem.images]
     singular = _variant(problem, images)
-    prior = sensor_parameter_prior(images[0], image_key(0))
+    prior = sensor_parameter_prior(images[0], parameter_key(0))
     values = gtsam.Values()
-    values.insert(image_key(0), np.array([1.0, -2.0, 5.0, 5.0, 5.0, 5.0]))
+    values.insert(parameter_key(0), np.array([1.0, -2.0, 5.0, 5.0, 5.0, 5.0]))
     offset_only = images[0].parameter_covariance[:2, :2]
     assert prior.error(values) == pytest.approx(0.5 * np.array([1.0, -2.0]) @ np.linalg.solve(offset_only, [1.0, -2.0]), rel=1e-12)
     solution = solve_bundle(singular)
@@ -105,6 +106,9 @@ def test_unobserved_images_are_not_adjusted(small):
             solution.parameter_covariance(bad)
         with pytest.raises(InputError):
             solution.point_covariance(bad)
+    reference = solve_bundle(extended, method="factors")
+    np.testing.assert_allclose(reference.points, solution.points, atol=1e-6)
+    assert reference.dof == solution.dof
     points, _ = solve_incremental(extended)
     np.testing.assert_allclose(points, solution.points, atol=5e-3)
 
