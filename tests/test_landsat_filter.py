@@ -11,12 +11,15 @@ from gtsam_mig.errors import (
     CovarianceError,
     DegenerateGeometryError,
     InputError,
+    MigError,
     NonFiniteError,
     OutsideImageError,
+    ShapeError,
     TooFewImagesError,
 )
 from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
+from gtsam_mig.landsat.som import SceneFrame
 
 S1, S2 = 10.0, 12.0
 
@@ -194,9 +197,10 @@ def test_outliers_are_not_identifiable_at_redundancy_two(geometry, layout, n, na
 
 
 def test_ties_are_resolved_by_the_lowest_index(geometry, layout):
-    """Two identical blundered points tie exactly: the first goes, the tie is recorded, then the other."""
+    """Two blundered points 1 pm apart tie (an identical record is refused as a repeat): the
+    first goes, the tie is recorded, then the other."""
     filt, points = _blundered(geometry, layout, 9, blunder_at=3)
-    twin = ControlPoint(points[3].location, points[3].displacement, "twin")
+    twin = ControlPoint(points[3].location, points[3].displacement + 1e-12, "twin")
     result = filt.fit_rejecting_outliers(points[:9] + [twin] + points[9:])
     assert result.report.rejected_indices[:2] == [3, 9]
     assert result.report.rejected[0].tied_with == (9,)
@@ -346,7 +350,7 @@ def test_bad_inputs(geometry, layout):
     with pytest.raises(TooFewImagesError, match="needs at least 2"):
         filt.fit(_points(layout[:1], np.zeros((1, 2))))
     with pytest.raises(DegenerateGeometryError, match="coincide"):
-        filt.fit(_points(np.tile(layout[0], (4, 1)), np.zeros((4, 2))))
+        filt.fit(_points(np.tile(layout[0], (4, 1)), np.arange(8.0).reshape(4, 2)))
     along = np.column_stack([np.full(5, 30e3), np.linspace(-70e3, 70e3, 5)])
     with pytest.raises(DegenerateGeometryError, match="along-track line"):
         filt.fit(_points(along, np.zeros((5, 2))))
@@ -362,3 +366,96 @@ def test_bad_inputs(geometry, layout):
         ControlPointFilter(geometry, S1, S2, prior={"P": 1, "R": 1, "Y": -1, "RAD": 1})
     with pytest.raises(InputError, match="rates=True"):
         ControlPointFilter(geometry, S1, S2, rate_prior=TABLE2_RATES)
+
+
+def _cps(layout, n=8, **kwargs):
+    return [ControlPoint(p, [3.0 * k, -2.0 * k], f"C{k}", **kwargs) for k, p in enumerate(layout[:n])]
+
+
+def _filter(geometry, **kwargs):
+    return ControlPointFilter(geometry, S1, S2, **kwargs)
+
+
+SIX = ("P", "R", "Y", "AT", "CT", "RAD")
+#: Malformed arguments to the public Landsat API (issue 12): each used to escape as a generic
+#: Python exception (TypeError, AttributeError, ValueError, LinAlgError, CRSError) or to be
+#: accepted; each must now be the package's own error, with a message saying what is wrong.
+MALFORMED = {
+    "geometry not an MSSGeometry": (lambda g, L: ControlPointFilter("scene"), InputError, "MSSGeometry"),
+    "boolean sigma": (lambda g, L: ControlPointFilter(g, True, S2), InputError, "numbers"),
+    "estimate None": (lambda g, L: _filter(g, estimate=None), InputError, "estimate"),
+    "estimate unhashable": (lambda g, L: _filter(g, estimate=[["P"]]), InputError, "estimate"),
+    "rates not a bool": (lambda g, L: _filter(g, rates="yes"), InputError, "rates"),
+    "scale_covariance not a bool": (lambda g, L: _filter(g, scale_covariance="no"), InputError, "scale_covariance"),
+    "prior not a mapping": (lambda g, L: _filter(g, prior=3.0), InputError, "mapping"),
+    "prior misspelled key": (lambda g, L: _filter(g, prior={**TABLE2_DEVIATIONS, "RADD": 1.0}), InputError, "RADD"),
+    "prior zero sigma": (lambda g, L: _filter(g, prior={**TABLE2_DEVIATIONS, "P": 0.0}), CovarianceError, "positive"),
+    "prior NaN sigma": (lambda g, L: _filter(g, prior={**TABLE2_DEVIATIONS, "Y": np.nan}), NonFiniteError, "NaN"),
+    "rate prior negative": (lambda g, L: _filter(g, rates=True, rate_prior={**TABLE2_RATES, "R": -1.0}), CovarianceError, "positive"),
+    "points None": (lambda g, L: _filter(g).fit(None), InputError, "sequence of ControlPoint"),
+    "points an array": (lambda g, L: _filter(g).fit(L), InputError, "sequence of ControlPoint"),
+    "non-ControlPoint item": (lambda g, L: _filter(g).fit(_cps(L)[:3] + [(0.0, 0.0)]), InputError, "control point 3 is a tuple"),
+    "non-ControlPoint in outliers": (lambda g, L: _filter(g).fit_rejecting_outliers([1, 2, 3]), InputError, "not a ControlPoint"),
+    "non-ControlPoint in solve": (lambda g, L: _filter(g).solve([1], np.zeros((1, 2, 4)), np.zeros(1)), InputError, "not a ControlPoint"),
+    "name not a string": (lambda g, L: ControlPoint([0, 0], [0, 0], 7), InputError, "name"),
+    "absurd displacement": (lambda g, L: ControlPoint([0, 0], [1e300, 0]), InputError, "exceeds"),
+    "repeated record": (lambda g, L: _filter(g).fit(_cps(L) + _cps(L)[:1]), InputError, "repeat one record"),
+    "repeated name": (lambda g, L: _filter(g).fit(_cps(L)[:4] + [ControlPoint(L[9], [1, 1], "C0")]), InputError, "same name"),
+    "overflowing normal matrix": (lambda g, L: _filter(g).fit(_cps(L, sigmas=[1e-300, 1e-300])), NonFiniteError, "overflows"),
+    "solve: mu of the wrong width": (lambda g, L: _filter(g).solve(_cps(L), np.ones((8, 2, 3)), np.zeros(8)), ShapeError, r"\(8, 2, 4\)"),
+    "solve: fewer mu than points": (lambda g, L: _filter(g).solve(_cps(L), np.ones((7, 2, 4)), np.zeros(8)), ShapeError, "shape"),
+    "solve: times mismatch": (lambda g, L: _filter(g).solve(_cps(L), np.ones((8, 2, 4)), np.zeros(7)), ShapeError, "times"),
+    "solve: inf partials": (lambda g, L: _filter(g).solve(_cps(L), np.full((8, 2, 4), np.inf), np.zeros(8)), NonFiniteError, "partials"),
+    "solve: 1e200 partials": (lambda g, L: _filter(g).solve(_cps(L), np.full((8, 2, 4), 1e200), np.zeros(8)), NonFiniteError, "overflows"),
+    "solve with estimate=auto": (lambda g, L: _filter(g, estimate="auto").solve(_cps(L), np.ones((8, 2, 4)), np.zeros(8)), InputError, "fit"),
+    "auto on coincident points": (lambda g, L: _filter(g, estimate="auto").fit(
+        [ControlPoint(L[0], [k, 0.0]) for k in range(5)]), DegenerateGeometryError, "singular"),
+    "one CP, rates with a deviation prior only": (lambda g, L: _filter(g, rates=True, prior=TABLE2_DEVIATIONS).fit(_cps(L, 1)),
+                                                  DegenerateGeometryError, "one control point"),
+    "six deviations, ML, coincident": (lambda g, L: _filter(g, estimate=SIX).fit([ControlPoint(L[0], [k, 1.0]) for k in range(4)]),
+                                       DegenerateGeometryError, "coincide"),
+    "max_rejections not an integer": (lambda g, L: _filter(g).fit_rejecting_outliers(_cps(L), max_rejections=1.5), InputError, "max_rejections"),
+    "max_rejections a string": (lambda g, L: _filter(g).fit_rejecting_outliers(_cps(L), max_rejections="2"), InputError, "max_rejections"),
+    "boolean threshold": (lambda g, L: _filter(g).fit_rejecting_outliers(_cps(L), threshold=True), InputError, "threshold"),
+    "height_at raising": (lambda g, L: _filter(g, height_at=lambda lon, lat: 1 / 0).fit(_cps(L)), InputError, "ZeroDivisionError"),
+    "height_at wrong length": (lambda g, L: _filter(g, height_at=lambda lon, lat: [1.0, 2.0]).fit(_cps(L)), InputError, "one height per point"),
+    "height_at strings": (lambda g, L: _filter(g, height_at=lambda lon, lat: "high").fit(_cps(L)), InputError, "numbers"),
+    "height_at NaN names the points": (lambda g, L: _filter(g, height_at=lambda lon, lat: np.where(lon > lon.min(), 0.0, np.nan)).fit(_cps(L)),
+                                       NonFiniteError, r"C\d"),
+    "deviation(t) of a string": (lambda g, L: _filter(g, rates=True).fit(_cps(L)).deviation("t"), InputError, "time"),
+    "deviation_covariance(NaN)": (lambda g, L: _filter(g, rates=True).fit(_cps(L)).deviation_covariance(np.nan), NonFiniteError, "time"),
+    "MSSGeometry scene a string": (lambda g, L: MSSGeometry(scene="44/34"), InputError, "SceneFrame"),
+    "MSSGeometry zero swath": (lambda g, L: MSSGeometry(swath=0.0), InputError, "swath"),
+    "MSSGeometry NaN length": (lambda g, L: MSSGeometry(length=np.nan), NonFiniteError, "length"),
+    "MSSGeometry grid of 0": (lambda g, L: g.grid(0), InputError, "grid"),
+    "SceneFrame path 1.5": (lambda g, L: SceneFrame(5, 1.5, 34), InputError, "path must be an integer"),
+    "SceneFrame path a string": (lambda g, L: SceneFrame(5, "44", 34), InputError, "path must be an integer"),
+    "SceneFrame path None": (lambda g, L: SceneFrame(5, None, 34), InputError, "path"),
+    "SceneFrame lsat 5.0": (lambda g, L: SceneFrame(5.0, 44, 34), InputError, "lsat"),
+    "SceneFrame path True": (lambda g, L: SceneFrame(5, True, 34), InputError, "path"),
+    "SceneFrame row NaN": (lambda g, L: SceneFrame(5, 44, np.nan), InputError, "row"),
+    "to_local of NaN": (lambda g, L: g.scene.to_local(np.nan, 37.0), NonFiniteError, "longitudes"),
+    "to_local of strings": (lambda g, L: g.scene.to_local("a", "b"), ShapeError, "numeric"),
+    "from_local off the Earth": (lambda g, L: g.scene.from_local([[1e9, 1e9]]), OutsideImageError, "off the Earth"),
+}
+
+
+@pytest.mark.parametrize("case", MALFORMED, ids=list(MALFORMED))
+def test_malformed_landsat_inputs_raise_mig_errors(geometry, layout, case):
+    call, error, match = MALFORMED[case]
+    with pytest.raises(error, match=match) as caught:
+        call(geometry, layout)
+    assert isinstance(caught.value, MigError)
+
+
+def test_numpy_integers_and_degenerate_reports_still_work(geometry, layout):
+    """What the checks must not refuse: numpy integer scene numbers, coincident-location CPs with
+    different displacements beside others, a one-CP MAP fit and its scene report."""
+    from gtsam_mig.landsat.report import scene_report
+
+    assert SceneFrame(np.int64(5), np.int32(44), np.int16(34)) == SceneFrame(5, 44, 34)
+    points = _cps(layout) + [ControlPoint(layout[0], [1.0, 1.0], "C0-again")]
+    assert _filter(geometry).fit(points).dof == 2 * 9 - 4
+    single = _filter(geometry, prior=TABLE2_DEVIATIONS).fit(_cps(layout, 1))
+    report = scene_report(single, grid=5, samples=200)
+    assert np.isfinite(report.worst90["dist"]) and report.worst90["dist"] > report.scene90["dist"]

@@ -48,7 +48,7 @@ Corrections to the printed equations (the seed is OCR):
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import gtsam
@@ -57,12 +57,12 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
 from gtsam_mig.accuracy import ReferenceVariance
-from gtsam_mig.errors import DegenerateGeometryError, InputError, TooFewImagesError
+from gtsam_mig.errors import DegenerateGeometryError, InputError, MigError, NonFiniteError, TooFewImagesError
 from gtsam_mig.factors.landsat import control_point_factor, control_point_rate_factor, deviation_prior
 from gtsam_mig.landsat.maximal import CORNER_DEVIATIONS, SELECTION_RULES, Selection, corner_partials, select_estimates
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
 from gtsam_mig.snooping import BlockStatistics, FitDiagnostics, SnoopingReport, block_statistics, check_alpha, snoop
-from gtsam_mig.validation import finite_array, positive_sigmas
+from gtsam_mig.validation import finite_array, finite_number, positive_sigmas
 
 ALPHA = gtsam.symbol("a", 0)
 BETA = gtsam.symbol("b", 0)
@@ -76,6 +76,9 @@ MAX_CONDITION = 1e13
 #: initial uncertainty is not determined by the control points at all (e.g. yaw from points on
 #: one along-track line); Table 1's nearly singular six-deviation set stays below 20.
 MAX_SD_RATIO = 100.0
+#: Largest control-point displacement accepted (m): more than any scene's diagonal, so a larger
+#: one is a wrong record, not a measurement.
+MAX_DISPLACEMENT = 1e6
 
 HeightAt = Callable[[NDArray[np.float64], NDArray[np.float64]], ArrayLike]
 
@@ -104,8 +107,14 @@ class ControlPoint:
     sigmas: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "location", finite_array(self.location, (2,), "control point location"))
-        object.__setattr__(self, "displacement", finite_array(self.displacement, (2,), "control point displacement"))
+        if not isinstance(self.name, str):
+            raise InputError(f"a control point's name must be a string, got {self.name!r}")
+        object.__setattr__(self, "location", finite_array(self.location, (2,), f"location of control point {self.name!r}"))
+        displacement = finite_array(self.displacement, (2,), f"displacement of control point {self.name!r}")
+        if np.any(np.abs(displacement) > MAX_DISPLACEMENT):
+            raise InputError(f"control point {self.name!r}: displacement {displacement.tolist()} m exceeds "
+                             f"{MAX_DISPLACEMENT:g} m, more than the scene")
+        object.__setattr__(self, "displacement", displacement)
         if self.height is not None:
             object.__setattr__(self, "height", float(finite_array(self.height, (), "control point height")))
         if self.sigmas is not None:
@@ -114,6 +123,11 @@ class ControlPoint:
 
 def sigmas_for(names: Sequence[str], sigmas: Mapping[str, float]) -> NDArray[np.float64]:
     """The sigmas of `names` from a name -> sigma mapping (e.g. Table 2)."""
+    if not isinstance(sigmas, Mapping):
+        raise InputError(f"sigmas must be a mapping deviation name -> sigma (e.g. TABLE2_DEVIATIONS), got {type(sigmas).__name__}")
+    unknown = [k for k in sigmas if k not in DEVIATIONS]
+    if unknown:
+        raise InputError(f"unknown deviation name(s) {unknown} in the sigmas; known: {DEVIATIONS}")
     missing = [n for n in names if n not in sigmas]
     if missing:
         raise InputError(f"no prior sigma for {missing}")
@@ -242,10 +256,12 @@ class FilterSolution:
 
     def deviation(self, t: float = 0.0) -> NDArray[np.float64]:
         """delta(t) = alpha + beta t (eq 18)."""
+        t = finite_number(t, "time t (s)")
         return self.alpha if self.beta is None else self.alpha + self.beta * t
 
     def deviation_covariance(self, t: float = 0.0) -> NDArray[np.float64]:
         """cov(delta(t)) = C + t (C' + C'^T) + t^2 C'' (eq 24, corrected; see the module docstring)."""
+        t = finite_number(t, "time t (s)")
         l = len(self.names)
         if self.beta is None:
             return self.covariance
@@ -371,6 +387,23 @@ class FilterSolution:
         return out
 
 
+def _control_points(points: object) -> list[ControlPoint]:
+    """`points` as a list of :class:`ControlPoint`, or an InputError naming the first item that is not one."""
+    if isinstance(points, (str, bytes, np.ndarray)) or not isinstance(points, (Sequence, Iterable)):
+        raise InputError(f"the control points must be a sequence of ControlPoint, got {type(points).__name__}")
+    points = list(points)
+    seen: dict[object, int] = {}
+    for k, cp in enumerate(points):
+        if not isinstance(cp, ControlPoint):
+            raise InputError(f"control point {k} is a {type(cp).__name__}, not a ControlPoint(location, displacement, ...)")
+        # a repeated record would be weighted twice without a word
+        for key in ((tuple(cp.location), tuple(cp.displacement), cp.height), ("name", cp.name) if cp.name else None):
+            if key is not None and seen.setdefault(key, k) != k:
+                raise InputError(f"control points {seen[key]} and {k} ({cp.name or 'unnamed'}) repeat one record"
+                                 + (" (the same name)" if key[0] == "name" else " (the same location and displacement)"))
+    return points
+
+
 def _names(points: Sequence[ControlPoint]) -> tuple[str, ...]:
     return tuple(cp.name or f"CP{k}" for k, cp in enumerate(points))
 
@@ -462,12 +495,20 @@ class ControlPointFilter:
         height_at: HeightAt | None = None,
         scale_covariance: bool = False,
     ):
+        if geometry is not None and not isinstance(geometry, MSSGeometry):
+            raise InputError(f"geometry must be an MSSGeometry, got {type(geometry).__name__}")
         self.geometry = geometry or MSSGeometry()
+        if any(isinstance(s, (bool, np.bool_)) for s in (sigma1, sigma2)):
+            raise InputError(f"sigma1, sigma2 must be numbers (m), got {sigma1!r}, {sigma2!r}")
         self.sigmas = positive_sigmas([sigma1, sigma2], 2, "measurement sigmas (sigma1, sigma2)")
+        for flag, name in ((rates, "rates"), (scale_covariance, "scale_covariance")):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise InputError(f"{name} must be True or False, got {flag!r}")
         self.auto = isinstance(estimate, str) and estimate == "auto"
-        self.names = FOUR_ESTIMATES if self.auto else tuple(estimate)
-        unknown = set(self.names) - set(DEVIATIONS)
-        if isinstance(estimate, str) and not self.auto or unknown or not self.names or len(set(self.names)) != len(self.names):
+        names_ok = not isinstance(estimate, str) and isinstance(estimate, Iterable)
+        self.names = FOUR_ESTIMATES if self.auto else tuple(estimate) if names_ok else ()
+        if not self.auto and (not self.names or not all(isinstance(n, str) and n in DEVIATIONS for n in self.names)
+                              or len(set(self.names)) != len(self.names)):
             raise InputError(f"estimate must be 'auto' or distinct names from {DEVIATIONS}, got {estimate!r}")
         if self.auto and rates:
             raise InputError("the automatic selection (sec V) chooses average deviations; give the set to estimate with rates=True")
@@ -493,18 +534,42 @@ class ControlPointFilter:
         return len(self.names if names is None else names) * (2 if self.rates else 1)
 
     def heights(self, points: Sequence[ControlPoint]) -> NDArray[np.float64]:
-        """Each point's height: its own, else ``height_at`` at its location, else 0."""
+        """Each point's height: its own, else ``height_at`` at its location, else 0.
+
+        Raises
+        ------
+        InputError
+            ``height_at`` failed (its own MigError, e.g. a point off the DEM, passes through) or
+            gave other than one finite height per point (NonFiniteError names the points).
+        """
+        points = _control_points(points)
         given = np.array([np.nan if cp.height is None else cp.height for cp in points])
         missing = np.isnan(given)
         if missing.any() and self.height_at is not None:
             lonlat = self.geometry.scene.from_local(np.array([cp.location for cp in points])[missing])
-            found = np.broadcast_to(np.asarray(self.height_at(lonlat[:, 0], lonlat[:, 1]), dtype=float), (missing.sum(),))
-            given[missing] = finite_array(found, (None,), "heights from height_at")
+            try:
+                found = self.height_at(lonlat[:, 0], lonlat[:, 1])
+            except MigError:
+                raise
+            except Exception as exc:  # a user's callable: say where it failed
+                raise InputError(f"height_at(lon, lat) failed: {type(exc).__name__}: {exc}") from exc
+            try:
+                found = np.asarray(found, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise InputError(f"height_at must return numbers, got {type(found).__name__}") from exc
+            if found.ndim > 1 or found.size not in (1, missing.sum()):
+                raise InputError(f"height_at must return one height per point ({missing.sum()}), got shape {found.shape}")
+            found = np.broadcast_to(found, (missing.sum(),))
+            bad = ~np.isfinite(found)
+            if bad.any():
+                names = np.array(_names(points), dtype=object)[missing][bad]
+                raise NonFiniteError(f"height_at gave no finite height for control point(s) {', '.join(names)}")
+            given[missing] = found
         return np.where(np.isnan(given), 0.0, given)
 
     def prepare(self, points: Sequence[ControlPoint]) -> ControlPointDesign:
         """The geometry at the control points (their heights), for all six deviations."""
-        points = list(points)
+        points = _control_points(points)
         if not points:
             raise TooFewImagesError("the filter needs at least one control point")
         locations = np.array([cp.location for cp in points])
@@ -561,6 +626,10 @@ class ControlPointFilter:
             normal[:l, :l] += np.diag(sigmas_for(names, self.prior) ** -2)
         if self.rate_prior is not None:
             normal[l:, l:] += np.diag(sigmas_for(names, self.rate_prior) ** -2)
+        if not np.all(np.isfinite(normal)):
+            raise NonFiniteError(
+                f"the normal matrix M overflows: partials up to {np.max(np.abs(j)):.3g} over sigmas down to "
+                f"{np.min(design.sigmas):.3g} m are out of range")
         scale = np.sqrt(np.diag(normal))
         eigenvalues = np.linalg.eigvalsh(normal / np.outer(scale, scale)) if np.all(scale > 0) else np.zeros(1)
         condition = float(eigenvalues[-1] / eigenvalues[0]) if eigenvalues[0] > 0 else np.inf
@@ -573,7 +642,9 @@ class ControlPointFilter:
             undetermined = [d for d, sd, ref in zip(labels, sds, reference) if sd > MAX_SD_RATIO * ref]
         if condition > MAX_CONDITION or undetermined:
             spread = np.ptp(design.locations, axis=0)
-            if np.all(spread < 1.0):
+            if len(design.times) == 1:
+                why = "one control point cannot determine them"
+            elif np.all(spread < 1.0):
                 why = "the control points coincide"
             elif spread[0] < 1.0:
                 why = "the control points lie on one along-track line, which cannot separate Y and RAD from P and R"
@@ -597,13 +668,25 @@ class ControlPointFilter:
         OutsideImageError
             A control point outside the frame.
         """
-        points = list(points)
+        points = _control_points(points)
         return self.solve_design(self.prepare(points), _names(points))
 
     def solve(self, points: Sequence[ControlPoint], mu: NDArray[np.float64], times: NDArray[np.float64]) -> FilterSolution:
-        """:meth:`fit` on the h = 0 ellipsoid with the partials (of :attr:`names`) and times known."""
-        points = list(points)
+        """:meth:`fit` on the h = 0 ellipsoid with the partials (of :attr:`names`) and times known.
+
+        Raises
+        ------
+        ShapeError, NonFiniteError
+            `mu` not (N, 2, len(names)) or `times` not (N,), or not finite.
+        InputError
+            With ``estimate="auto"`` (the set is not known in advance).
+        """
+        if self.auto:
+            raise InputError("solve() takes the partials of a fixed estimate set; with estimate='auto' use fit()")
+        points = _control_points(points)
         n = len(points)
+        mu = finite_array(mu, (n, 2, len(self.names)), f"partials mu (N, 2, {len(self.names)}) of {', '.join(self.names)}")
+        times = finite_array(times, (n,), "imaging times")
         mu6 = np.zeros((n, 2, len(DEVIATIONS)))
         mu6[:, :, [DEVIATIONS.index(d) for d in self.names]] = mu
         design = ControlPointDesign(
@@ -694,7 +777,8 @@ class ControlPointFilter:
         Raises
         ------
         InputError
-            Both or a bad threshold / alpha (NaN, negative, outside (0, 1)).
+            Both or a bad threshold / alpha (NaN, negative, outside (0, 1)); a bad max_rejections;
+            items that are not ControlPoints.
         TooFewImagesError
             No redundancy at all (2N - p = 0): neither test is possible.
         """
@@ -702,12 +786,16 @@ class ControlPointFilter:
             raise InputError("give the outlier threshold or alpha, not both")
         if alpha is None:
             threshold = OUTLIER_THRESHOLD_99 if threshold is None else threshold
-            if not isinstance(threshold, (int, float, np.floating, np.integer)) or not np.isfinite(threshold) or threshold <= 0:
+            if (isinstance(threshold, (bool, np.bool_)) or not isinstance(threshold, (int, float, np.floating, np.integer))
+                    or not np.isfinite(threshold) or threshold <= 0):
                 raise InputError(f"the outlier threshold must be a positive chi-square(2) value, got {threshold!r}")
             alpha = float(stats.chi2.sf(threshold, 2))
         alpha = check_alpha(alpha)
         threshold = float(stats.chi2.isf(alpha, 2))
-        points = list(points)
+        if max_rejections is not None and (isinstance(max_rejections, (bool, np.bool_))
+                                           or not isinstance(max_rejections, (int, np.integer)) or max_rejections < 0):
+            raise InputError(f"max_rejections must be a non-negative integer or None, got {max_rejections!r}")
+        points = _control_points(points)
         design = self.prepare(points)
         point_names = _names(points)
         first = self._solve(design, point_names, None, None)

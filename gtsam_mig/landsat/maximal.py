@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
-from gtsam_mig.errors import InputError
+from gtsam_mig.errors import DegenerateGeometryError, InputError
 from gtsam_mig.landsat.mss import MSSGeometry
 from gtsam_mig.validation import covariance_matrix
 
@@ -220,7 +220,12 @@ def error_covariance(
     normal = a_s.T @ (a_s / noise[:, None])
     if prior_sigmas is not None:
         normal = normal + np.diag(np.asarray(prior_sigmas, dtype=float) ** -2)
-    gain = np.linalg.solve(normal, (a_s / noise[:, None]).T)  # delta_hat_s = gain Delta X
+    try:
+        gain = np.linalg.solve(normal, (a_s / noise[:, None]).T)  # delta_hat_s = gain Delta X
+    except np.linalg.LinAlgError as exc:
+        raise DegenerateGeometryError(
+            f"the control points cannot determine {int(est.sum())} deviations (singular normal matrix: coincident "
+            "or collinear points?)") from exc
     # Delta = T z with z = (delta, xi) ~ N(0, diag(truth^2, noise)): Delta_s = delta_s - gain Delta X,
     # Delta_n = delta_n.
     s, u = np.flatnonzero(est), np.flatnonzero(~est)

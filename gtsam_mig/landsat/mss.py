@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 from gtsam_mig.errors import ConvergenceError, InputError, OutsideImageError
 from gtsam_mig.frames import ECEF, GEODETIC, intersect_ellipsoid, transform
 from gtsam_mig.landsat.som import SceneFrame
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, finite_number
 
 #: Levine's deviation names, in the order of Table 1.
 DEVIATIONS = ("P", "R", "Y", "AT", "CT", "RAD")
@@ -95,7 +95,11 @@ class MSSGeometry:
     body_frame: str = "earth_fixed"
 
     def __post_init__(self) -> None:
-        if self.body_frame not in BODY_FRAMES:
+        if not isinstance(self.scene, SceneFrame):
+            raise InputError(f"scene must be a SceneFrame(lsat, path, row), got {type(self.scene).__name__}")
+        for name in ("swath", "length"):
+            finite_number(getattr(self, name), f"the frame's {name} (m)", minimum=0.0, strict=True)
+        if not isinstance(self.body_frame, str) or self.body_frame not in BODY_FRAMES:
             raise InputError(f"body_frame must be one of {BODY_FRAMES}, got {self.body_frame!r}")
 
     @property
@@ -115,6 +119,8 @@ class MSSGeometry:
 
     def grid(self, n: int = 15) -> NDArray[np.float64]:
         """An n x n grid of frame points (n^2, 2), corners included (sec III)."""
+        if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 2:
+            raise InputError(f"the grid needs an integer n >= 2 points per side, got {n!r}")
         u = np.linspace(-1, 1, n) * self.half_size[0]
         v = np.linspace(-1, 1, n) * self.half_size[1]
         return np.array([[a, b] for b in v for a in u])

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import Proj
 
-from gtsam_mig.errors import InputError
+from gtsam_mig.errors import InputError, OutsideImageError
 from gtsam_mig.frames import WGS84_A, WGS84_E2
 from gtsam_mig.validation import finite_array
 
@@ -105,6 +105,11 @@ class SceneFrame:
     _axes: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        for name in ("lsat", "path", "row"):
+            value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+                raise InputError(f"{name} must be an integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
         if self.lsat not in (4, 5):
             raise InputError(f"the MSS filter models Landsat-4 or 5, got lsat={self.lsat}")
         if not 1 <= self.path <= WRS2_PATHS:
@@ -144,7 +149,8 @@ class SceneFrame:
 
     def to_local(self, lon: ArrayLike, lat: ArrayLike) -> NDArray[np.float64]:
         """Geodetic -> local (X1 cross-track, X2 along-track) metres about the scene centre."""
-        xy = self.som_xy(np.column_stack([np.atleast_1d(lon), np.atleast_1d(lat)]))
+        lon = finite_array(np.atleast_1d(lon), (None,), "longitudes")
+        xy = self.som_xy(np.column_stack([lon, finite_array(np.atleast_1d(lat), (len(lon),), "latitudes")]))
         return (xy - self._centre) @ self._axes.T
 
     def from_local(self, local: ArrayLike) -> NDArray[np.float64]:
@@ -152,4 +158,8 @@ class SceneFrame:
         points = finite_array(np.atleast_2d(local), (None, 2), "local SOM points")
         xy = points @ self._axes + self._centre
         lon, lat = self._proj(xy[:, 0], xy[:, 1], inverse=True)
-        return np.column_stack([lon, lat])
+        out = np.column_stack([lon, lat])
+        if not np.all(np.isfinite(out)):
+            raise OutsideImageError(f"local point {points[np.argmax(~np.isfinite(out).all(axis=1))].tolist()} m is off the "
+                                    "Earth in the scene's SOM")
+        return out
