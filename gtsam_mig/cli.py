@@ -20,9 +20,10 @@
     the same table as ``testbed``; ``locate FILE.npz`` runs MIG on a saved one.
 ``gtsam-mig landsat [--quick] [--json] [--sets N]``
     Levine (1981), Tables 1 and 3-6, next to the paper's numbers (:mod:`gtsam_mig.landsat.tables`).
-``gtsam-mig landsat-filter CP_FILE [--json] [--residuals CSV] [--map PNG]``
+``gtsam-mig landsat-filter CP_FILE [--dem DEM] [--json] [--residuals CSV] [--map PNG]``
     The MSS control-point filter on one scene's control points (:mod:`gtsam_mig.io.control_points`):
-    automatic selection, outliers, global test, predicted 90% errors per pixel and worst pixel.
+    automatic selection, outliers, global test, predicted 90% errors per pixel and worst pixel;
+    heights of control points without one from a DEM GeoTIFF (:meth:`gtsam_mig.dem.DEM.valid_height_at`).
 ``gtsam-mig convert FILE OUT.json``
     A projector log as a JSON observation document (what
     :func:`~gtsam_mig.observation_file.observation_document` writes).
@@ -410,6 +411,8 @@ def _landsat_filter_parser(commands: argparse._SubParsersAction) -> None:
         "predicted 90% errors per pixel and at the worst pixel of the scene.",
     )
     sub.add_argument("cp_file", type=Path, help="control-point CSV (gtsam_mig.io.control_points)")
+    sub.add_argument("--dem", type=Path, help="DEM GeoTIFF of ellipsoidal (WGS84) heights for the control points whose "
+                     "height is empty (default: 0 m); a point off the DEM or in a hole is an error")
     sub.add_argument("--json", action="store_true", help="print one JSON object")
     sub.add_argument("--sigma", type=float, nargs=2, default=(10.0, 12.0), metavar=("S1", "S2"),
                      help="cross-/along-track sigmas (m) of points without their own (default 10 12)")
@@ -442,11 +445,23 @@ def run_landsat_filter(args: argparse.Namespace) -> dict:
         raise FileFormatError("no '# scene: lsat= path= row=' line; give --scene LSAT PATH ROW", args.cp_file)
     geometry = MSSGeometry(SceneFrame(lsat, path, row), body_frame=args.body_frame)
     estimate = "auto" if args.estimate == "auto" else tuple(n.strip() for n in args.estimate.split(","))
-    filt = ControlPointFilter(geometry, *args.sigma, estimate, selection_rule=args.rule, scale_covariance=args.scale_covariance)
+    height_at, from_dem = None, []
+    if args.dem:
+        from gtsam_mig.dem import DEM
+
+        missing = np.isnan(table.heights)
+        box = table.lonlat[missing] if missing.any() else table.lonlat  # read the file even if no CP needs it
+        bounds = (*box.min(axis=0), *box.max(axis=0))
+        height_at = DEM.open(args.dem, sigma=1.0, bounds=bounds).valid_height_at  # sigma unused: heights taken as exact
+        from_dem = [name for name, m in zip(table.ids, missing) if m]
+    filt = ControlPointFilter(geometry, *args.sigma, estimate, selection_rule=args.rule, scale_covariance=args.scale_covariance,
+                              height_at=height_at)
     points = table.control_points(geometry.scene)
     result = filt.fit_rejecting_outliers(points, alpha=args.alpha)
     report = scene_report(result.solution)
     document = {"file": str(args.cp_file), "scene": {"lsat": lsat, "path": path, "row": row, "body_frame": args.body_frame}}
+    if args.dem:
+        document["dem"] = {"path": str(args.dem), "heights_of": from_dem}
     document |= filter_document(result, report)
     if args.residuals:
         write_residuals(args.residuals, result)
@@ -463,6 +478,8 @@ def format_landsat_filter(document: dict) -> str:
     sc = document["scene"]
     lines = [f"Landsat-{sc['lsat']} WRS-2 {sc['path']}/{sc['row']} ({sc['body_frame']} body frame), "
              f"{len(out['inlier'])} control points from {document['file']}"]
+    if "dem" in document:
+        lines.append(f"heights of {len(document['dem']['heights_of'])} control points from the DEM {document['dem']['path']}")
     if sol["selection"]:
         lines += ["selection (sec V): " + ", ".join(sol["names"])] + [f"  {r}" for r in sol["selection"]["reasons"]]
     lines.append(f"outliers (alpha {out['alpha']:g}, chi-square(2) {out['threshold']:.2f}): "

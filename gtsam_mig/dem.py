@@ -20,6 +20,8 @@ bilinear between posts (the posts are the pixel centres, GDAL's pixel-is-area co
   random vertical error sigma_d, its common vertical offset sigma_z and, through the slope, its
   horizontal registration error sigma_xy (per axis; the last two 0 unless given). s -> 0 on flat ground gives the known-height covariance of
   :func:`gtsam_mig.mono.locate_at_height`; a slope couples height and horizontal error.
+* :meth:`DEM.valid_height_at` -- heights at (lon, lat) that must exist (off the grid or in a
+  hole is an error): the Landsat filter's ``height_at``.
 * :class:`DemHeightModel` -- the DEM as a height measurement of tie points in bundle adjustment
   (ASP's ``--heights-from-dem`` with ``--heights-from-dem-uncertainty``), with the DEM's
   registration as a shared offset to adjust, so that many points cannot tie the block to the
@@ -213,6 +215,34 @@ class DEM:
         out[inside] = ((1 - fr) * ((1 - fc) * h[r0, c0] + fc * h[r0, c0 + 1])
                        + fr * ((1 - fc) * h[r0 + 1, c0] + fc * h[r0 + 1, c0 + 1]))
         return out
+
+    def valid_height_at(self, lon: ArrayLike, lat: ArrayLike) -> NDArray[np.float64]:
+        """:meth:`height_at` at longitudes, latitudes (n,) that must all have a height: the
+        ``height_at(lon, lat)`` of :class:`~gtsam_mig.landsat.filter.ControlPointFilter`.
+
+        Raises
+        ------
+        ShapeError, NonFiniteError
+            `lon`, `lat` not finite arrays of one length.
+        OutsideImageError
+            A point off the grid (the first is named).
+        GeometryError
+            A point in or next to a hole (NaN post) of the grid.
+        """
+        lon = finite_array(np.atleast_1d(lon), (None,), "longitudes")
+        lonlat = np.column_stack([lon, finite_array(np.atleast_1d(lat), (len(lon),), "latitudes")])
+        heights = self.height_at(lonlat)
+        bad = ~np.isfinite(heights)
+        if bad.any():
+            k = int(np.argmax(bad))
+            where = f"lon {lonlat[k, 0]:.6f}, lat {lonlat[k, 1]:.6f}"
+            others = f" (and {bad.sum() - 1} more)" if bad.sum() > 1 else ""
+            col, row = self._grid_xy(lonlat[k : k + 1])
+            rows, cols = self.heights.shape
+            if not (0 <= col[0] < cols - 1 and 0 <= row[0] < rows - 1):  # as height_at's cells
+                raise OutsideImageError(f"{where}{others} is off the DEM {self.path or ''}")
+            raise GeometryError(f"{where}{others} falls in or next to a hole (NaN) of the DEM {self.path or ''}")
+        return heights
 
     def covers(self, lonlat: ArrayLike) -> NDArray[np.bool_]:
         """Whether each (lon, lat) falls inside the grid (holes included)."""

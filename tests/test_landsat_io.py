@@ -132,3 +132,108 @@ def test_cli_error_map(table, tmp_path, capsys):
     path = write_control_points(tmp_path / "scene.csv", table)
     assert main(["landsat-filter", str(path), "--map", str(tmp_path / "map.png"), "--sigma", "15", "18"]) == 0
     assert (tmp_path / "map.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _plane(lon, lat):
+    """A tilted plane of ellipsoidal heights over the scene (~500-1850 m); bilinear
+    interpolation on a lon/lat grid reproduces it exactly."""
+    return 200.0 + 400.0 * (np.asarray(lon) + 124.0) + 150.0 * (np.asarray(lat) - 36.0)
+
+
+def _write_dem(path, west=-124.0, east=-120.5, south=36.0, north=39.0, step=0.01, holes=None):
+    """A GeoTIFF (EPSG:4326, float64, NaN nodata) of :func:`_plane` with posts at pixel centres;
+    `holes`: (lon, lat) points whose surrounding 3 x 3 posts are NaN."""
+    rasterio = pytest.importorskip("rasterio")
+    from rasterio.transform import from_origin
+
+    cols, rows = round((east - west) / step), round((north - south) / step)
+    lon = west + (np.arange(cols) + 0.5) * step
+    lat = north - (np.arange(rows) + 0.5) * step
+    heights = _plane(lon[None, :], lat[:, None])
+    for hole_lon, hole_lat in holes or ():
+        c, r = int((hole_lon - west) / step), int((north - hole_lat) / step)
+        heights[r - 1 : r + 2, c - 1 : c + 2] = np.nan
+    with rasterio.open(path, "w", driver="GTiff", width=cols, height=rows, count=1, dtype="float64",
+                       crs="EPSG:4326", transform=from_origin(west, north, step, step), nodata=np.nan) as out:
+        out.write(heights, 1)
+    return path
+
+
+@pytest.fixture(scope="module")
+def terrain_table(geometry):
+    """Eight CPs on the plane's terrain (heights from the intersection at those heights), CP03 a blunder."""
+    rng = np.random.default_rng(32)
+    reference = np.array([[-80e3, -70e3], [75e3, -72e3], [-78e3, 71e3], [79e3, 74e3],
+                          [0.0, 0.0], [-30e3, 40e3], [40e3, -20e3], [60e3, 30e3]])
+    lonlat = geometry.scene.from_local(reference)
+    heights = _plane(lonlat[:, 0], lonlat[:, 1])
+    t, theta = geometry.time_and_angle(reference, heights, np.array([-200.0, 150.0, 80.0, 0.0, 0.0, 25.0]))
+    image = geometry.image(t, theta) + rng.normal(0.0, [15.0, 18.0], size=(len(reference), 2))
+    image[3] += [-120.0, 95.0]
+    return ControlPointTable([f"CP{k:02d}" for k in range(len(reference))], image, lonlat, heights,
+                             np.full((len(reference), 2), np.nan), SCENE)
+
+
+def test_heights_from_a_dem(terrain_table, geometry, tmp_path, capsys):
+    """`landsat-filter --dem` gives the CPs without a height the DEM's and gets the solution of
+    the same heights written in the file; a CP's own height wins over the DEM's."""
+    from gtsam_mig.dem import DEM
+
+    table = terrain_table
+    dem_path = _write_dem(tmp_path / "dem.tif")
+    own = table.heights.copy()
+    own[5] = 20.0  # CP05 carries its own height, not the terrain's
+    given = write_control_points(tmp_path / "given.csv", ControlPointTable(table.ids, table.image_xy, table.lonlat, own, table.sigmas, SCENE))
+    empty = np.full(len(own), np.nan)
+    empty[5] = own[5]
+    blank = write_control_points(tmp_path / "blank.csv", ControlPointTable(table.ids, table.image_xy, table.lonlat, empty, table.sigmas, SCENE))
+    assert main(["landsat-filter", str(given), "--json", "--sigma", "15", "18"]) == 0
+    reference = json.loads(capsys.readouterr().out)
+    assert main(["landsat-filter", str(blank), "--json", "--sigma", "15", "18", "--dem", str(dem_path)]) == 0
+    document = json.loads(capsys.readouterr().out)
+    assert document["dem"]["heights_of"] == [i for i in table.ids if i != "CP05"]
+    # the filter looks the DEM up at its location's lon/lat: PROJ's lsat inverse round trip moves
+    # it a few mm, 1e-5 m of height on this slope
+    np.testing.assert_allclose([p["height"] for p in document["solution"]["points"]],
+                               [p["height"] for p in reference["solution"]["points"]], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(document["solution"]["alpha"], reference["solution"]["alpha"], rtol=1e-6)
+    assert document["solution"]["names"] == reference["solution"]["names"]
+    # CP05's own 20 m, ~800 m below the terrain, is detected as well as the blunder
+    assert document["outliers"]["rejected_ids"] == reference["outliers"]["rejected_ids"] == ["CP03", "CP05"]
+    assert np.ptp(own) > 1000.0  # the heights vary: a wrong lookup could not pass for a right one
+    # the same through the library, and the h = 0 filter is not the same
+    dem = DEM.open(dem_path, sigma=1.0)
+    points = read_control_points(blank).control_points(geometry.scene)
+    with_dem = ControlPointFilter(geometry, 15.0, 18.0, "auto", height_at=dem.valid_height_at).fit_rejecting_outliers(points)
+    np.testing.assert_allclose(with_dem.solution.alpha, document["solution"]["alpha"], rtol=1e-12)
+    flat = ControlPointFilter(geometry, 15.0, 18.0, "auto").fit_rejecting_outliers(points)
+    assert not np.allclose(flat.design.heights, with_dem.design.heights)
+    assert main(["landsat-filter", str(blank), "--sigma", "15", "18", "--dem", str(dem_path)]) == 0
+    assert "heights of 7 control points from the DEM" in capsys.readouterr().out
+
+
+def test_dem_holes_and_no_overlap_are_refused(terrain_table, geometry, tmp_path, capsys):
+    from gtsam_mig.dem import DEM
+    from gtsam_mig.errors import GeometryError, InputError, OutsideImageError
+
+    table = terrain_table
+    blank = write_control_points(tmp_path / "blank.csv", ControlPointTable(
+        table.ids, table.image_xy, table.lonlat, np.full(len(table.ids), np.nan), table.sigmas, SCENE))
+    points = read_control_points(blank).control_points(geometry.scene)
+    holed = _write_dem(tmp_path / "holed.tif", holes=[table.lonlat[2]])
+    with pytest.raises(GeometryError, match="hole"):
+        ControlPointFilter(geometry, height_at=DEM.open(holed, sigma=1.0).valid_height_at).fit(points)
+    assert main(["landsat-filter", str(blank), "--dem", str(holed)]) == 2
+    assert f"lon {table.lonlat[2, 0]:.6f}" in capsys.readouterr().err
+    west = _write_dem(tmp_path / "west.tif", east=-122.0)  # covers only the western CPs
+    with pytest.raises(OutsideImageError, match="off the DEM"):
+        ControlPointFilter(geometry, height_at=DEM.open(west, sigma=1.0).valid_height_at).fit(points)
+    assert main(["landsat-filter", str(blank), "--dem", str(west)]) == 2
+    assert "off the DEM" in capsys.readouterr().err
+    elsewhere = _write_dem(tmp_path / "elsewhere.tif", west=10.0, east=12.0, south=45.0, north=46.0)
+    with pytest.raises(InputError, match="does not cover"):
+        DEM.open(elsewhere, sigma=1.0, bounds=(*table.lonlat.min(axis=0), *table.lonlat.max(axis=0)))
+    assert main(["landsat-filter", str(blank), "--dem", str(elsewhere)]) == 2
+    assert "does not cover" in capsys.readouterr().err
+    with pytest.raises(OutsideImageError, match="off the DEM"):  # no window: the whole grid, elsewhere
+        ControlPointFilter(geometry, height_at=DEM.open(elsewhere, sigma=1.0).valid_height_at).fit(points)

@@ -12,7 +12,8 @@ beta t (eq 18-25) the unknowns are (alpha, beta). Here each control point is one
 elimination and the covariance its ``gtsam.Marginals``.
 
 Heights come from the control point (:attr:`ControlPoint.height`), else from a callable
-``height_at(lon, lat)`` given to the filter (a DEM reader), else 0 (the paper's ellipsoid).
+``height_at(lon, lat)`` given to the filter (a DEM: :meth:`gtsam_mig.dem.DEM.valid_height_at`,
+which refuses points off the grid or in its holes), else 0 (the paper's ellipsoid).
 
 **Unknown sigmas.** The fit's chi-square sum e' R^-1 e (+ prior terms) is chi-square(2N - p)
 when sigma1, sigma2 are right (p unknowns; a prior adds its rows): :meth:`FilterSolution.global_test`.
@@ -474,7 +475,7 @@ class ControlPointFilter:
         The error of a deviation the automatic selection leaves unestimated (Table 2).
     height_at : callable (lon, lat) -> heights, optional
         Ellipsoidal heights (m) of control points that carry none, e.g. from a DEM (degrees in,
-        vectorised over arrays).
+        vectorised over arrays): ``DEM.open(path, sigma=1.0).valid_height_at``.
     scale_covariance : bool
         Multiply the covariance by the a-posteriori variance factor (module docstring); a fit
         without redundancy (2N - p = 0) has none and stays unscaled.
