@@ -437,7 +437,41 @@ MALFORMED = {
     "to_local of NaN": (lambda g, L: g.scene.to_local(np.nan, 37.0), NonFiniteError, "longitudes"),
     "to_local of strings": (lambda g, L: g.scene.to_local("a", "b"), ShapeError, "numeric"),
     "from_local off the Earth": (lambda g, L: g.scene.from_local([[1e9, 1e9]]), OutsideImageError, "off the Earth"),
+    "scene_report of None": (lambda g, L: _report(None), InputError, "FilterSolution"),
+    "scene_report grid a string": (lambda g, L: _report(_filter(g).fit(_cps(L)), grid="15"), InputError, "grid"),
+    "scene_report float samples": (lambda g, L: _report(_filter(g).fit(_cps(L)), samples=1000.5), InputError, "samples"),
+    "scene_report probability a string": (lambda g, L: _report(_filter(g).fit(_cps(L)), probability="0.9"), InputError, "probability"),
+    "scene_report heights per wrong grid": (lambda g, L: _report(_filter(g).fit(_cps(L)), grid=5, heights=np.zeros(3)), ShapeError, "25"),
+    "plot_error_map of None": (lambda g, L: _plot(None, "map.png"), InputError, "SceneReport"),
+    "select_estimates mu of 3 columns": (lambda g, L: _select(np.ones((3, 2, 3)), [10.0, 12.0], [1.0] * 4, {}), ShapeError, "4"),
+    "select_estimates zero sigma": (lambda g, L: _select(np.ones((3, 2, 4)), [0.0, 12.0], [1.0] * 4, {}), CovarianceError, "positive"),
+    "select_estimates negative truth": (lambda g, L: _select(np.ones((3, 2, 4)), [10.0, 12.0], [1.0, -1.0, 1.0, 1.0], {}), CovarianceError, "non-negative"),
+    "maximal_errors without corners": (lambda g, L: _maximal(np.eye(4), {}), InputError, "corner_partials"),
 }
+
+
+def _report(*args, **kwargs):
+    from gtsam_mig.landsat.report import scene_report
+
+    return scene_report(*args, **kwargs)
+
+
+def _plot(*args):
+    from gtsam_mig.landsat.report import plot_error_map
+
+    return plot_error_map(*args)
+
+
+def _select(*args):
+    from gtsam_mig.landsat.maximal import select_estimates
+
+    return select_estimates(*args)
+
+
+def _maximal(*args):
+    from gtsam_mig.landsat.maximal import maximal_errors
+
+    return maximal_errors(*args)
 
 
 @pytest.mark.parametrize("case", MALFORMED, ids=list(MALFORMED))

@@ -35,9 +35,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
-from gtsam_mig.errors import DegenerateGeometryError, InputError
+from gtsam_mig.errors import CovarianceError, DegenerateGeometryError, InputError, ShapeError
 from gtsam_mig.landsat.mss import MSSGeometry
-from gtsam_mig.validation import covariance_matrix
+from gtsam_mig.validation import covariance_matrix, finite_array, positive_sigmas
 
 #: The four deviations of section III, in Levine's numbering 1..4.
 CORNER_DEVIATIONS = ("P", "R", "Y", "RAD")
@@ -167,6 +167,10 @@ class DistanceError:
         return float(np.sqrt(stats.gamma.ppf(p, self.shape, scale=self.scale)))
 
 
+#: The corner partials sec III's maximal errors need (:func:`corner_partials`).
+CORNER_KEYS = ("mu12", "mu14", "mu21", "mu23")
+
+
 def corner_partials(geometry: MSSGeometry) -> dict[str, float]:
     """The maximal |mu| over the four frame corners: mu_12, mu_14, mu_21, mu_23 (sec III)."""
     mu = np.abs(geometry.partials(geometry.corners(), CORNER_DEVIATIONS))
@@ -177,6 +181,9 @@ def corner_partials(geometry: MSSGeometry) -> dict[str, float]:
 def maximal_errors(covariance: ArrayLike, corners: dict[str, float]) -> tuple[MaximalError, MaximalError]:
     """gamma_1 (cross-track) and gamma_2 (along-track) from the 4x4 error covariance of P, R, Y, RAD."""
     c = covariance_matrix(covariance, 4, "estimate error covariance", allow_singular=True)
+    missing = [k for k in CORNER_KEYS if k not in corners]
+    if missing:
+        raise InputError(f"corners lacks {missing}: give corner_partials(geometry)")
 
     def pair(i: int, j: int, mi: float, mj: float) -> MaximalError:
         denominator = np.sqrt(c[i, i] * c[j, j])
@@ -210,11 +217,19 @@ def error_covariance(
     truth_sigmas : (k,)
         Initial uncertainties of the k deviations.
     """
-    mu = np.asarray(mu, dtype=float)
+    mu = finite_array(mu, (None, 2, None), "partials mu (N, 2, k)")
     n, _, k = mu.shape
-    est = np.asarray(estimated, dtype=bool)
-    truth = np.asarray(truth_sigmas, dtype=float)
-    noise = (np.broadcast_to(np.asarray(sigmas, dtype=float), (n, 2)) ** 2).ravel()
+    est = np.asarray(estimated)
+    if est.dtype != bool or est.shape != (k,):
+        raise ShapeError(f"estimated must be {k} booleans (one per column of mu), got {est.tolist()!r}")
+    truth = finite_array(truth_sigmas, (k,), "initial uncertainties (truth sigmas)")
+    if np.any(truth < 0):  # 0: a deviation known to be absent
+        raise CovarianceError(f"initial uncertainties must be non-negative, got {truth.tolist()}")
+    s = np.asarray(sigmas, dtype=float)
+    noise = (positive_sigmas(s, 2, "sigmas") if s.ndim == 1 else finite_array(s, (n, 2), "sigmas (N, 2)"))
+    if np.any(noise <= 0):
+        raise CovarianceError("sigmas must be strictly positive")
+    noise = (np.broadcast_to(noise, (n, 2)) ** 2).ravel()
     design = mu.reshape(-1, k)
     a_s, a_n = design[:, est], design[:, ~est]
     normal = a_s.T @ (a_s / noise[:, None])
@@ -309,7 +324,7 @@ def select_estimates(
     """
     if rule not in SELECTION_RULES:
         raise InputError(f"rule must be one of {SELECTION_RULES}, got {rule!r}")
-    mu = np.asarray(mu, dtype=float)
+    mu = finite_array(mu, (None, 2, 4), "partials mu (N, 2, 4) of P, R, Y, RAD")
     if len(mu) < 2:
         return Selection(("P", "R"), np.nan, np.nan, np.nan, np.nan, rule)
     prior = None if prior_sigmas is None else np.asarray(prior_sigmas, dtype=float)

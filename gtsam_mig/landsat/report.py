@@ -34,7 +34,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
 from gtsam_mig.accuracy import _probability_within, circular_error
-from gtsam_mig.errors import InputError, MigError
+from gtsam_mig.errors import InputError, MigError, ShapeError
+from gtsam_mig.validation import finite_number
 from gtsam_mig.landsat.filter import FilterSolution, sigmas_for
 from gtsam_mig.landsat.maximal import CORNER_DEVIATIONS, DistanceError, corner_partials, error_covariance, maximal_errors
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES
@@ -161,12 +162,23 @@ def scene_report(
     samples : int
         Monte Carlo draws of Delta for the worst-pixel figure (its 90% quantile to ~1%).
     """
+    if not isinstance(solution, FilterSolution):
+        raise InputError(f"scene_report needs a FilterSolution (ControlPointFilter.fit), got {type(solution).__name__}")
+    probability = finite_number(probability, "probability")
     if not 0 < probability < 1:
         raise InputError(f"probability must be in (0, 1), got {probability}")
+    for value, name in ((grid, "grid"), (samples, "samples"), (seed, "seed")):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+            raise InputError(f"{name} must be an integer, got {value!r}")
+    if not isinstance(include_rates, (bool, np.bool_)):
+        raise InputError(f"include_rates must be True or False, got {include_rates!r}")
     if grid < 2 or samples < 100:
         raise InputError(f"need grid >= 2 and samples >= 100, got {grid}, {samples}")
     geometry = solution.geometry
     points = geometry.grid(grid)
+    if heights is not None and np.ndim(heights) > 0 and np.shape(heights) != (len(points),):
+        raise ShapeError(f"heights must be one number or one per grid point ({grid} x {grid} = {len(points)}), "
+                         f"got shape {np.shape(heights)}")
     mu6 = geometry.partials(points, DEVIATIONS, heights)
     times = geometry.time_and_angle(points, heights)[0]
     d = _design12(mu6, times)
@@ -219,6 +231,8 @@ def plot_error_map(report: SceneReport, path: str | Path, title: str | None = No
     MigError
         Without matplotlib (``pip install gtsam-mig[plots]``).
     """
+    if not isinstance(report, SceneReport):
+        raise InputError(f"plot_error_map needs a SceneReport (scene_report), got {type(report).__name__}")
     try:
         import matplotlib
 
