@@ -699,10 +699,15 @@ class _ChunkSolver:
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
         rows, starts = self.rows_of(points)
         wr, wb = self.whitened_residual[rows], self.whitened_partials[rows]
-        normal = np.add.reduceat(np.einsum("mki,mkj->mij", wb, wb), starts[:-1], axis=0)
-        gradient = np.add.reduceat(np.einsum("mki,mk->mi", wb, -wr), starts[:-1], axis=0)
-        chi_square = np.add.reduceat(np.sum(wr**2, axis=1), starts[:-1])
-        return normal, gradient, chi_square, rows, starts
+        # The 6 distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one
+        # reduceat sums them per point (einsum over the 2 x 3 blocks is ~5x slower).
+        terms = np.empty((len(rows), 10))
+        terms[:, :6] = wb[:, 0, _UPPER_I] * wb[:, 0, _UPPER_J] + wb[:, 1, _UPPER_I] * wb[:, 1, _UPPER_J]
+        terms[:, 6:9] = -(wb[:, 0, :] * wr[:, :1] + wb[:, 1, :] * wr[:, 1:])
+        terms[:, 9] = wr[:, 0] ** 2 + wr[:, 1] ** 2
+        sums = np.add.reduceat(terms, starts[:-1], axis=0)
+        normal = sums[:, _SYMMETRIC].reshape(-1, 3, 3)
+        return normal, sums[:, 6:9], sums[:, 9], rows, starts
 
     # -- the start (mig._initial_point) ---------------------------------------------------------
     def initial_points(self, points: NDArray[np.intp], start: NDArray[np.float64], method: NDArray[np.intp]) -> None:
@@ -921,6 +926,11 @@ class _ChunkSolver:
         for name in ("residual", "standardized_residual", "statistic", "p_value", "redundancy"):
             rows_out[name][rows_failed] = np.nan
         return out, rows_out, self.failures.messages
+
+
+#: The upper triangle (i <= j) of a 3x3 matrix, and where each of its 9 entries is in that list.
+_UPPER_I, _UPPER_J = np.triu_indices(3)
+_SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]]).reshape(-1)
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:

@@ -506,9 +506,10 @@ def sweep_many(
     mean_lower = _segment_sum(lower, starts) / counts[:, None]
     centre = 0.5 * (mean_upper + mean_lower)
     axis = mean_upper - mean_lower
-    rotation = _rotations_to_vertical(axis) if rotate else np.tile(np.eye(3), (n, 1, 1))
-    up = np.einsum("mij,mj->mi", rotation[point], upper - centre[point])
-    low = np.einsum("mij,mj->mi", rotation[point], lower - centre[point])
+    up, low = upper - centre[point], lower - centre[point]
+    if rotate:
+        rotation = _rotations_to_vertical(axis)
+        up, low = np.einsum("mij,mj->mi", rotation[point], up), np.einsum("mij,mj->mi", rotation[point], low)
     rise = up[:, 2] - low[:, 2]
     steep = np.abs(rise) > 1e-6 * np.linalg.norm(up - low, axis=1)
     done = np.logical_and.reduceat(steep, starts[:-1])
@@ -542,6 +543,6 @@ def sweep_many(
         z_min = np.where(refine, candidate, z_min)
         cut = _cuts_many(low, up, z_min[point])
     swept = np.column_stack([_segment_sum(cut, starts) / counts[:, None], z_min])
-    points = centre + np.einsum("nji,nj->ni", rotation, swept)
+    points = centre + (np.einsum("nji,nj->ni", rotation, swept) if rotate else swept)
     points[~done] = np.nan
     return points, done

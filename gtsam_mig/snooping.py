@@ -40,7 +40,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import stats
+from scipy import special
 
 from gtsam_mig.accuracy import ReferenceVariance
 from gtsam_mig.errors import InputError, ShapeError
@@ -128,25 +128,19 @@ def block_statistics(
     if inside.shape != (n,):
         raise ShapeError(f"in_fit must have shape ({n},), got {inside.shape}")
     q = np.where(inside[:, None, None], c - p, c + p)
-    # Whiten by C_i: Q~ = L^-1 Q L^-T has eigenvalues in [0, 1] (in-fit) -- the directional redundancy.
-    lower = np.linalg.cholesky(c)
-    inv_lower = np.linalg.inv(lower)
-    q_white = inv_lower @ q @ np.swapaxes(inv_lower, 1, 2)
-    q_white = 0.5 * (q_white + np.swapaxes(q_white, 1, 2))
-    eigenvalues, vectors = np.linalg.eigh(q_white)
+    spectrum = _whitened_spectrum_2x2(c, q, v) if d == 2 else None
+    eigenvalues, along, trace = spectrum if spectrum is not None else _whitened_spectrum(c, q, v)
     keep = eigenvalues > REDUNDANCY_FLOOR
-    v_white = np.einsum("nij,nj->ni", inv_lower, v)
-    along = np.einsum("nji,nj->ni", vectors, v_white)  # components on the eigenvectors
     safe = np.where(keep, eigenvalues, 1.0)
     statistic = np.sum(np.where(keep, along**2 / safe, 0.0), axis=1)
     dof = keep.sum(axis=1).astype(np.intp)
-    redundancy = np.clip(np.trace(q_white, axis1=1, axis2=2), 0.0, None)
+    redundancy = np.clip(trace, 0.0, None)
     if testable is not None:
         checked = np.asarray(testable, dtype=bool)
         if checked.shape != (n,):
             raise ShapeError(f"testable must have shape ({n},), got {checked.shape}")
         statistic, dof, redundancy = np.where(checked, statistic, 0.0), np.where(checked, dof, 0), np.where(checked, redundancy, 0.0)
-    p_value = np.where(dof > 0, stats.chi2.sf(statistic, np.maximum(dof, 1)), 1.0)
+    p_value = np.where(dof > 0, special.chdtrc(np.maximum(dof, 1), statistic), 1.0)  # chi2.sf, without its checks
     return BlockStatistics(
         statistic=statistic,
         dof=dof,
@@ -154,6 +148,51 @@ def block_statistics(
         redundancy=redundancy,
         in_fit=inside,
     )
+
+
+def _whitened_spectrum(
+    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Whiten by C_i = L L': Q~ = L^-1 Q L^-T, whose eigenvalues lie in [0, 1] (in-fit) -- the
+    directional redundancies. Returns them (ascending, (n, d)), the whitened residual's
+    components on their eigenvectors (n, d) and tr(Q~) (n,)."""
+    inv_lower = np.linalg.inv(np.linalg.cholesky(c))
+    q_white = inv_lower @ q @ np.swapaxes(inv_lower, 1, 2)
+    q_white = 0.5 * (q_white + np.swapaxes(q_white, 1, 2))
+    eigenvalues, vectors = np.linalg.eigh(q_white)
+    v_white = np.einsum("nij,nj->ni", inv_lower, v)
+    return eigenvalues, np.einsum("nji,nj->ni", vectors, v_white), np.trace(q_white, axis1=1, axis2=2)
+
+
+def _whitened_spectrum_2x2(
+    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """:func:`_whitened_spectrum` of 2x2 blocks (image measurements) in closed form, elementwise
+    over the n blocks: LAPACK's per-matrix calls on a million tiny matrices cost ~10x this.
+    None when some C_i is not positive definite (the general route then raises LinAlgError)."""
+    c11, c21, c22 = c[:, 0, 0], c[:, 1, 0], c[:, 1, 1]  # the lower triangle, as LAPACK reads it
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l11 = np.sqrt(c11)
+        l21 = c21 / l11
+        l22 = np.sqrt(c22 - l21 * l21)
+    if not (np.all(l11 > 0) and np.all(l22 > 0)):
+        return None
+    # L^-1 = [[i11, 0], [i21, i22]]; Q~ = L^-1 Q L^-T, symmetrised as the general route does.
+    i11, i22 = 1.0 / l11, 1.0 / l22
+    i21 = -l21 * i11 * i22
+    q11, q12, q21, q22 = q[:, 0, 0], q[:, 0, 1], q[:, 1, 0], q[:, 1, 1]
+    a = i11 * i11 * q11
+    b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
+    d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
+    # Eigenvalues m -+ r and the eigenvector (cos t, sin t) of the larger, t = atan2(2b, a - d) / 2.
+    mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+    angle = 0.5 * np.arctan2(2.0 * b, a - d)
+    cos, sin = np.cos(angle), np.sin(angle)
+    w1 = i11 * v[:, 0]
+    w2 = i21 * v[:, 0] + i22 * v[:, 1]
+    eigenvalues = np.column_stack([mean - radius, mean + radius])
+    along = np.column_stack([cos * w2 - sin * w1, cos * w1 + sin * w2])
+    return eigenvalues, along, a + d
 
 
 @dataclass(frozen=True)

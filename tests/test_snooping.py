@@ -129,3 +129,24 @@ def test_bad_threshold(threshold):
         RobustLoss("huber", threshold)
     with pytest.raises(InputError):
         RobustLoss("l1")
+
+
+def test_closed_form_2x2_spectrum_equals_lapack():
+    """The elementwise 2x2 route of block_statistics against the general Cholesky + eigh route,
+    on full-rank, rank-one (one redundancy below the floor) and withheld blocks."""
+    from gtsam_mig.snooping import _whitened_spectrum, _whitened_spectrum_2x2
+
+    rng = np.random.default_rng(7)
+    jac, cov, y = linear_problem(rng, n=300)
+    _, diag = make_fit(jac, cov, y)(np.ones(300, dtype=bool))
+    direction = rng.normal(size=(300, 2))
+    rank_one = np.einsum("ni,nj->nij", direction, direction)
+    scale = np.einsum("ni,nij,nj->n", direction, np.linalg.inv(cov), direction)[:, None, None]
+    q_cases = [cov - diag.explained_covariances, cov + diag.explained_covariances, rank_one / scale]
+    for q in q_cases:
+        fast = _whitened_spectrum_2x2(cov, q, diag.residuals)
+        slow = _whitened_spectrum(cov, q, diag.residuals)
+        np.testing.assert_allclose(fast[0], slow[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.abs(fast[1]), np.abs(slow[1]), rtol=1e-9, atol=1e-12)  # eigenvector signs are free
+        np.testing.assert_allclose(fast[2], slow[2], rtol=1e-12)
+    assert _whitened_spectrum_2x2(-cov, q_cases[0], diag.residuals) is None
