@@ -500,13 +500,19 @@ def assemble(
     for piece, (chunk_points, chunk_rows, chunk_errors) in zip(pieces, solved):
         worst = chunk_points["worst_observation"]
         worst[worst >= 0] = piece.rows[worst[worst >= 0]]  # chunk rows -> input rows
-        rows[piece.rows] = chunk_rows
+        _raw(rows)[piece.rows] = _raw(chunk_rows)
         errors.update({piece.first + k: message for k, message in chunk_errors.items()})
     rows["point"] = observations.point_index
     rows["image"] = observations.image_index
-    points = np.concatenate([s[0] for s in solved]) if solved else np.zeros(0, POINT_DTYPE)
+    points = np.concatenate([_raw(s[0]) for s in solved]).view(POINT_DTYPE) if solved else np.zeros(0, POINT_DTYPE)
     return BatchResult(points, rows, settings.crs, list(observations.point_ids), list(observations.image_ids),
                        errors, settings.alpha)
+
+
+def _raw(array: NDArray[np.void]) -> NDArray[np.void]:
+    """A structured array's records as opaque bytes: numpy copies these ~6x faster than the
+    same records field by field, which it does for a structured dtype."""
+    return array.view(np.dtype((np.void, array.dtype.itemsize)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -576,12 +582,14 @@ class _ChunkSolver:
         self.parameter_covariances = [np.asarray(s.parameter_covariance, dtype=float) for s in sensors]
         self.rows_by_sensor = [np.nonzero(chunk.image_index == j)[0] for j in range(len(sensors))]
         m = len(self.row_point)
-        # The current linearisation of every row (module docstring of observations.py).
-        self.residual = np.zeros((m, 2))          # g(X) - x
-        self.partials = np.zeros((m, 2, 3))       # B in ENU
-        self.covariance = np.zeros((m, 2, 2))     # W^-1 = C_m + A C_p A'
-        self.whitened_residual = np.zeros((m, 2))
-        self.whitened_partials = np.zeros((m, 2, 3))
+        # The current linearisation of every row (module docstring of observations.py), packed in
+        # one row of 20 numbers so that storing an evaluation is one scatter, not five.
+        self.linearisation = np.zeros((m, _PACKED))
+        self.residual = self.linearisation[:, _RESIDUAL]                            # g(X) - x
+        self.partials = self.linearisation[:, _PARTIALS].reshape(m, 2, 3)           # B in ENU
+        self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)       # W^-1 = C_m + A C_p A'
+        self.whitened_residual = self.linearisation[:, _WHITENED_RESIDUAL]
+        self.whitened_partials = self.linearisation[:, _WHITENED_PARTIALS].reshape(m, 2, 3)
 
     def rows_of(self, points: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
         """The rows of `points` (ascending) and their segment offsets."""
@@ -668,15 +676,15 @@ class _ChunkSolver:
                                   f"C_m + A C_p A' = {covariance[k].tolist()} is not positive definite")
             a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
         inv_a, inv_c = 1.0 / a, 1.0 / np.sqrt(c2)
-        first = residual[:, 0] * inv_a
-        first_row = partials[:, 0, :] * inv_a[:, None]
-        self.residual[rows] = residual
-        self.partials[rows] = partials
-        self.covariance[rows] = covariance
-        self.whitened_residual[rows, 0] = first
-        self.whitened_residual[rows, 1] = (residual[:, 1] - b * first) * inv_c
-        self.whitened_partials[rows, 0] = first_row
-        self.whitened_partials[rows, 1] = (partials[:, 1, :] - b[:, None] * first_row) * inv_c[:, None]
+        packed = np.empty((len(rows), _PACKED))
+        packed[:, _RESIDUAL] = residual
+        packed[:, _PARTIALS] = partials.reshape(-1, 6)
+        packed[:, _COVARIANCE] = covariance.reshape(-1, 4)
+        first = packed[:, 12] = residual[:, 0] * inv_a
+        packed[:, 13] = (residual[:, 1] - b * first) * inv_c
+        first_row = packed[:, 14:17] = partials[:, 0, :] * inv_a[:, None]
+        packed[:, 17:20] = (partials[:, 1, :] - b[:, None] * first_row) * inv_c[:, None]
+        self.linearisation[rows] = packed
 
     def _grounds(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp]):
         """Per distinct sensor CRS: the points in it and d(crs)/d(ENU); None (with the failures
@@ -698,16 +706,19 @@ class _ChunkSolver:
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
         rows, starts = self.rows_of(points)
-        wr, wb = self.whitened_residual[rows], self.whitened_partials[rows]
-        # The 6 distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one
-        # reduceat sums them per point (einsum over the 2 x 3 blocks is ~5x slower).
-        terms = np.empty((len(rows), 10))
-        terms[:, :6] = wb[:, 0, _UPPER_I] * wb[:, 0, _UPPER_J] + wb[:, 1, _UPPER_I] * wb[:, 1, _UPPER_J]
-        terms[:, 6:9] = -(wb[:, 0, :] * wr[:, :1] + wb[:, 1, :] * wr[:, 1:])
-        terms[:, 9] = wr[:, 0] ** 2 + wr[:, 1] ** 2
-        sums = np.add.reduceat(terms, starts[:-1], axis=0)
-        normal = sums[:, _SYMMETRIC].reshape(-1, 3, 3)
-        return normal, sums[:, 6:9], sums[:, 9], rows, starts
+        # Whitened residual (2) and partials (2 x 3) of the rows as 8 contiguous columns; the 6
+        # distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one reduceat
+        # sums them per point (einsum over the 2 x 3 blocks is ~5x slower).
+        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
+        w = np.ascontiguousarray((self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]).T)
+        r1, r2, first, second = w[0], w[1], w[2:5], w[5:8]
+        terms = np.empty((10, len(rows)))
+        terms[:6] = first[_UPPER_I] * first[_UPPER_J] + second[_UPPER_I] * second[_UPPER_J]
+        terms[6:9] = -(first * r1 + second * r2)
+        terms[9] = r1 * r1 + r2 * r2
+        sums = np.add.reduceat(terms, starts[:-1], axis=1)
+        normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
+        return normal, np.ascontiguousarray(sums[6:9].T), sums[9], rows, starts
 
     # -- the start (mig._initial_point) ---------------------------------------------------------
     def initial_points(self, points: NDArray[np.intp], start: NDArray[np.float64], method: NDArray[np.intp]) -> None:
@@ -858,7 +869,7 @@ class _ChunkSolver:
         point, jacobian = frames.frames.point_and_jacobian(np.zeros((len(points), 3)), crs, index)
         horizontal = covariance_enu[:, :2, :2]
         dof = 2 * n_images - 3
-        o = out[points]
+        o = _raw(out)[points].view(POINT_DTYPE)
         o["point"] = point
         o["point_ecef"] = ecef[index]
         o["point_geodetic"] = frames.frames.origin_lonlath[index]
@@ -878,15 +889,15 @@ class _ChunkSolver:
         o["worst_statistic"] = statistics.statistic[worst]
         o["worst_p_value"] = statistics.p_value[worst]
         o["identifiable"] = dof > 2
-        out[points] = o
-        r = rows_out[rows]
+        _raw(out)[points] = _raw(o)
+        r = _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
         r["residual"] = residuals
         r["standardized_residual"] = residuals / np.sqrt(np.maximum(variance, floor))
         r["statistic"] = statistics.statistic
         r["statistic_dof"] = statistics.dof
         r["p_value"] = statistics.p_value
         r["redundancy"] = statistics.redundancy
-        rows_out[rows] = r
+        _raw(rows_out)[rows] = _raw(r)
 
     def solve(self) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:
         """Points (POINT_DTYPE), rows (OBSERVATION_DTYPE, chunk order) and errors of the chunk."""
@@ -927,6 +938,12 @@ class _ChunkSolver:
             rows_out[name][rows_failed] = np.nan
         return out, rows_out, self.failures.messages
 
+
+#: Columns of a row's packed linearisation (_ChunkSolver.linearisation): g(X) - x, B (ENU, row
+#: major), W^-1, and the whitened residual and partials L^-1 (g(X) - x), L^-1 B with L L' = W^-1.
+_RESIDUAL, _PARTIALS, _COVARIANCE = slice(0, 2), slice(2, 8), slice(8, 12)
+_WHITENED_RESIDUAL, _WHITENED_PARTIALS = slice(12, 14), slice(14, 20)
+_PACKED = 20
 
 #: The upper triangle (i <= j) of a 3x3 matrix, and where each of its 9 entries is in that list.
 _UPPER_I, _UPPER_J = np.triu_indices(3)
