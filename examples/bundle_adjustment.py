@@ -21,6 +21,7 @@ import numpy as np
 from gtsam_mig.bundle import adjust_rejecting_outliers, build_graph, solve_bundle, solve_incremental
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
 from gtsam_mig.factors.keys import ground_key
+from gtsam_mig.progress import ProgressBar
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -54,10 +55,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"GTSAM LM on {graph.size()} factors: {time.perf_counter() - start:.2f} s, "
           f"max difference {np.abs(points - solution.points).max():.1e} m")
 
-    # the longest part (a minute or more at the default size); it reports nothing until done
-    print(f"ISAM2, adding the {n_images} images one at a time ...", flush=True)
+    # the longest part (a minute or more at the default size)
     start = time.perf_counter()
-    incremental, _ = solve_incremental(problem)
+    incremental, _ = solve_incremental(problem, progress=ProgressBar())
     print(f"ISAM2, one image at a time: {time.perf_counter() - start:.2f} s, "
           f"max difference {np.abs(incremental - solution.points).max():.1e} m")
 

@@ -812,8 +812,10 @@ def build_graph(
     return graph, values
 
 
-def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, relinearize_threshold: float = 0.01) -> tuple[NDArray[np.float64], gtsam.ISAM2]:
-    """ISAM2, adding the images one at a time (`order`, default 0..n-1).
+def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, relinearize_threshold: float = 0.01,
+                      progress: Progress | None = None) -> tuple[NDArray[np.float64], gtsam.ISAM2]:
+    """ISAM2, adding the images one at a time (`order`, default 0..n-1; `progress` is called
+    after each image's update).
 
     A tie point enters the graph with its second view (one view leaves it undetermined); a
     control point enters with its first; an image with neither observations nor a prior does not
@@ -835,7 +837,7 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
     isam = gtsam.ISAM2(params)
     entered = np.zeros(problem.n_points, dtype=bool)
     pending: dict[int, list[int]] = {}
-    for i in order:
+    for added, i in enumerate(order, start=1):
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         img = problem.images[i]
         observed = bool(np.any(problem.image_index == i))
@@ -867,6 +869,8 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
                 "and points (e.g. a parameter without a prior, seen with no control point). Add first the images whose "
                 f"priors or control points fix the datum (order=), or use solve_bundle. GTSAM: {str(exc).strip().splitlines()[0]}"
             ) from exc
+        if progress is not None:
+            progress(added, len(order), f"image {int(i)}")
     for _ in range(3):
         isam.update()
     estimate = isam.calculateEstimate()

@@ -115,7 +115,9 @@ def test_rejected_steps_reuse_the_linearisation_and_points_are_transformed_once(
 
 def test_isam2_adding_images_one_by_one(small, solution):
     problem, _ = small
-    points, isam = solve_incremental(problem, order=[3, 0, 5, 1, 4, 2])
+    calls = []
+    points, isam = solve_incremental(problem, order=[3, 0, 5, 1, 4, 2], progress=lambda *call: calls.append(call))
+    assert calls == [(k + 1, 6, f"image {i}") for k, i in enumerate([3, 0, 5, 1, 4, 2])]  # once per image, after its update
     np.testing.assert_allclose(points, solution.points, atol=5e-3)
     np.testing.assert_allclose(isam.marginalCovariance(ground_key(7)), solution.point_covariance(7), rtol=0.05)
 
