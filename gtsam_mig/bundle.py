@@ -32,6 +32,8 @@ Blunders (Baarda's data snooping, robust losses, multi-pass outlier removal):
   control points enter the fit and its degrees of freedom but are not tested;
 * ``solve_bundle(..., loss=)`` is iteratively reweighted least squares with the weights GTSAM's
   ``noiseModel.Robust`` applies (:mod:`gtsam_mig.losses`), minimising sum 2 rho(s_m) + priors;
+  it stops when no unknown moves by 0.01 of its sigma (IRLS converges linearly: the relative
+  cost test of the plain fits would wait hundreds of iterations; :func:`solve_bundle`);
 * :func:`snoop_bundle` removes the worst observation and re-solves while one fails;
   :func:`adjust_rejecting_outliers` runs the practitioners' passes (robust solve, remove by the
   statistic, re-solve plain).
@@ -527,6 +529,31 @@ class _Evaluator:
             return used.astype(float)
         return np.where(used, loss.weights(np.linalg.norm(evaluation.whitened, axis=1)), 0.0)
 
+    def step_in_sigmas(self, evaluation: _Evaluation, used: NDArray[np.bool_], dx: NDArray[np.float64],
+                       dp: list[NDArray[np.float64]], points: NDArray[np.float64],
+                       parameters: list[NDArray[np.float64]]) -> float:
+        """The largest step of any point or image, sqrt(d' H_b d) in the plain information H_b of
+        its own block (observations in the fit with Gaussian weights, plus its prior).
+
+        H_b is the block's information with everything else held, not its marginal, so this is at
+        least the step in marginal sigmas; Gaussian weights, so a downweighted point still
+        measures its step against what its data say."""
+        p = self.problem
+        b, a = evaluation.wb[used], evaluation.wa[used]
+        h_points = sum_by(p.point_index[used], np.einsum("mri,mrj->mij", b, b), p.n_points)
+        h_images = sum_by(p.image_index[used], np.einsum("mri,mrj->mij", a, a), len(p.images))
+        images, control = self.prior_terms(points, parameters)
+        for j, root, _ in control:
+            h_points[j] += root.T @ root
+        for i, root, _ in images:
+            n = root.shape[1]
+            h_images[i, :n, :n] += root.T @ root
+        padded = np.zeros((len(p.images), self.k))
+        for i, d in enumerate(dp):
+            padded[i, : len(d)] = d
+        steps = np.concatenate([np.einsum("pi,pij,pj->p", dx, h_points, dx), np.einsum("ik,ikl,il->i", padded, h_images, padded)])
+        return float(np.sqrt(max(float(steps.max(initial=0.0)), 0.0)))
+
     def normal_equations(self, evaluation: _Evaluation, weights: NDArray[np.float64], determined: NDArray[np.bool_],
                          points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> NormalEquations:
         images, control = self.prior_terms(points, parameters)
@@ -675,6 +702,11 @@ class _CovarianceEngine:
 Method = Literal["schur", "factors"]
 
 
+#: A robust (IRLS) solve has converged when no point or image moves by more than this many of its
+#: sigmas in one iteration (:meth:`_Evaluator.step_in_sigmas`); see :func:`solve_bundle`.
+STEP_TOLERANCE = 1e-2
+
+
 def solve_bundle(
     problem: BundleProblem,
     max_iterations: int = 50,
@@ -682,6 +714,7 @@ def solve_bundle(
     initial_damping: float = 1e-4,
     *,
     loss: RobustLoss | str | None = None,
+    step_tolerance: float = STEP_TOLERANCE,
     active: ArrayLike | None = None,
     initial: tuple[ArrayLike, Sequence[ArrayLike]] | None = None,
     method: Method = "schur",
@@ -702,25 +735,45 @@ def solve_bundle(
     method : {'schur', 'factors'}
         The linear solver: point-block Schur complement (default), or the reference route of one
         GTSAM JacobianFactor per observation with ``gtsam.Marginals``.
+    step_tolerance : float
+        With a loss, the iteration also stops when no point or image moves by more than this
+        many of its sigmas (default 0.01).
     progress : Progress, optional
         Called after each iteration.
+
+    Notes
+    -----
+    Without a loss, Gauss-Newton converges quadratically and the relative cost decrease falls
+    below `relative_tolerance` in a few iterations. IRLS converges only linearly, and slowest
+    where the robust cost is nearly flat: a tie point seen twice whose two residuals straddle
+    the threshold (Cauchy: 2.9 and 3.4 sigma on the Pleiades triplet) sits near a ridge of its
+    cost -- which view to trust is barely determined -- and drifts off it by a few thousandths
+    of a sigma per iteration, moving the cost by about 1e-6 of itself, so the 1e-10 test waits
+    hundreds of iterations (218 on the 1024 px crops) for changes far below the data's
+    precision. The step test ends the robust fit once every unknown is still to 0.01 of its
+    sigma; such a point may keep drifting if iterated on, and only the plain fit of
+    :func:`adjust_rejecting_outliers` decides (``tests/test_bundle_robust.py``).
 
     Raises
     ------
     ConvergenceError
         When the iteration produces non-finite values.
+    InputError
+        For a negative or non-finite `step_tolerance`.
     DegenerateGeometryError
         When a point or an image parameter is not determined.
     """
     if method not in ("schur", "factors"):
         raise InputError(f"method must be 'schur' or 'factors', got {method!r}")
+    if not (np.isfinite(step_tolerance) and step_tolerance >= 0):
+        raise InputError(f"step_tolerance must be a finite number of sigmas >= 0, got {step_tolerance!r}")
     with blas_threads(0):  # one BLAS thread but for the large products (schur.blas_threads)
         return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
-                             initial, method, progress)
+                             initial, method, progress, float(step_tolerance))
 
 
 def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
-                  progress) -> BundleSolution:
+                  progress, step_tolerance) -> BundleSolution:
     ev = _Evaluator(problem)
     used, determined = ev.fit_set(active)
     if initial is None:
@@ -760,12 +813,17 @@ def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, 
                 reason = "no damped step decreases the cost"
             break
         decrease = (cost - new_cost) / max(cost, np.finfo(float).tiny)
+        step = np.inf if robust is None else ev.step_in_sigmas(
+            evaluation, used, new_points - points, [q - p_i for q, p_i in zip(new_parameters, parameters)], points, parameters)
         points, parameters, cost, evaluation = new_points, new_parameters, new_cost, new_evaluation
         damping = max(damping / 10.0, 1e-12)
         if progress is not None:
             progress(iterations, max_iterations, f"LM cost {cost:.6g}")
         if decrease < relative_tolerance:
             converged, reason = True, f"relative cost decrease {decrease:.1e} < {relative_tolerance:.0e}"
+            break
+        if step < step_tolerance:
+            converged, reason = True, f"largest step {step:.1e} sigma < {step_tolerance:.0e}"
             break
     else:
         reason = f"maximum of {max_iterations} iterations reached"

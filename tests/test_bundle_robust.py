@@ -123,7 +123,7 @@ def test_irls_equals_gtsam_robust_kernels():
     """solve_bundle(loss=) minimises what GTSAM's LM does on build_graph(loss=)'s Robust factors."""
     problem, _ = rpc_bundle_testbed(n_images=4, n_points=20, visibility=1.0, seed=6, image_seed=2)
     bad, _ = with_blunders(problem, fraction=0.03, pixels=(20.0, 60.0), seed=3)
-    fast = solve_bundle(bad, loss="cauchy")
+    fast = solve_bundle(bad, loss="cauchy", step_tolerance=0.0)  # GTSAM's stopping rule alone
     graph, values = build_graph(bad, loss="cauchy")
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-10)
@@ -189,3 +189,26 @@ def test_plain_passes_progress_and_a_twice_seen_point(opening):
     assert not result.solution.determined[5] and np.all(np.isnan(result.solution.point_covariances()[5]))
     assert result.solution.reference_variance == pytest.approx(1.0, abs=0.3)
     assert not result.statistics.failing(0.001)[result.inlier].any()
+
+
+def test_robust_fit_converges_on_twice_seen_points_with_moderate_errors():
+    """Three images, mostly twice-seen points, 10% of the measurements off by 3-10 sigma (the
+    Pleiades triplet's heavy tails): points balanced between two disagreeing views creep off a
+    ridge of the Cauchy cost, so the relative cost test alone ran into the 50-iteration cap. The
+    step test stops the fit within 0.05 sigma of a 2000-iteration IRLS, with the same suspects."""
+    problem, _ = rpc_bundle_testbed(n_images=3, n_points=200, visibility=0.7, seed=1, image_seed=1)
+    sigma = np.sqrt(problem.measurement_covariances[:, 0, 0].mean())
+    bad, _ = with_blunders(problem, fraction=0.1, pixels=(3 * sigma, 10 * sigma), seed=7)
+    creeping = solve_bundle(bad, loss="cauchy", step_tolerance=0.0)  # the relative cost test alone
+    assert creeping.iterations == 50 and not creeping.converged
+    fit = solve_bundle(bad, loss="cauchy")
+    assert fit.converged and fit.iterations < 40 and "largest step" in fit.reason
+    limit = solve_bundle(bad, loss="cauchy", max_iterations=2000, step_tolerance=0.0)
+    assert limit.converged and limit.iterations > 50
+    covariances = solve_bundle(bad).point_covariances()
+    assert _sigma_distance(fit.points, limit.points, covariances).max() < 0.05
+    np.testing.assert_array_equal(fit.observation_statistics().failing(1e-3), limit.observation_statistics().failing(1e-3))
+    plain = solve_bundle(bad, step_tolerance=1.0)  # no loss: the step test does not apply
+    assert plain.iterations == solve_bundle(bad).iterations and "relative cost" in plain.reason
+    with pytest.raises(InputError, match="step_tolerance"):
+        solve_bundle(bad, loss="cauchy", step_tolerance=-1.0)
