@@ -32,8 +32,9 @@ Blunders (Baarda's data snooping, robust losses, multi-pass outlier removal):
   control points enter the fit and its degrees of freedom but are not tested;
 * ``solve_bundle(..., loss=)`` is iteratively reweighted least squares with the weights GTSAM's
   ``noiseModel.Robust`` applies (:mod:`gtsam_mig.losses`), minimising sum 2 rho(s_m) + priors;
-  it stops when no unknown moves by 0.01 of its sigma (IRLS converges linearly: the relative
-  cost test of the plain fits would wait hundreds of iterations; :func:`solve_bundle`);
+  it stops when no unknown moves by 0.01 of its sigma and no point is on a ridge of the robust
+  cost (IRLS converges linearly: the relative cost test of the plain fits would wait hundreds
+  of iterations; :func:`solve_bundle`);
 * :func:`snoop_bundle` removes the worst observation and re-solves while one fails;
   :func:`adjust_rejecting_outliers` runs the practitioners' passes (robust solve, remove by the
   statistic, re-solve plain).
@@ -554,6 +555,25 @@ class _Evaluator:
         steps = np.concatenate([np.einsum("pi,pij,pj->p", dx, h_points, dx), np.einsum("ik,ikl,il->i", padded, h_images, padded)])
         return float(np.sqrt(max(float(steps.max(initial=0.0)), 0.0)))
 
+    def ridge_points(self, evaluation: _Evaluation, used: NDArray[np.bool_], determined: NDArray[np.bool_],
+                     loss: RobustLoss, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> int:
+        """How many points are not at a minimum of the robust cost with the images held: their
+        3x3 Hessian sum B' [w (I - u u') + rho''(s) u u'] B (u the unit whitened residual; IRLS
+        keeps only w) has a negative eigenvalue -- e.g. a twice-seen point balanced between two
+        views that disagree, where the Cauchy cost has a ridge."""
+        p = self.problem
+        e, b = evaluation.whitened[used], evaluation.wb[used]
+        s = np.linalg.norm(e, axis=1)
+        u = e / np.maximum(s, np.finfo(float).tiny)[:, None]
+        uu = u[:, :, None] * u[:, None, :]
+        w = loss.weights(s)[:, None, None]
+        curvature = w * (np.eye(2) - uu) + loss.curvature(s)[:, None, None] * uu
+        hessian = sum_by(p.point_index[used], np.transpose(b, (0, 2, 1)) @ curvature @ b, p.n_points)
+        for j, root, _ in self.prior_terms(points, parameters)[1]:
+            hessian[j] += root.T @ root
+        eigenvalues = np.linalg.eigvalsh(hessian[determined])
+        return int(np.sum(eigenvalues[:, 0] < -1e-9 * np.abs(eigenvalues[:, -1])))
+
     def normal_equations(self, evaluation: _Evaluation, weights: NDArray[np.float64], determined: NDArray[np.bool_],
                          points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> NormalEquations:
         images, control = self.prior_terms(points, parameters)
@@ -746,13 +766,17 @@ def solve_bundle(
     Without a loss, Gauss-Newton converges quadratically and the relative cost decrease falls
     below `relative_tolerance` in a few iterations. IRLS converges only linearly, and slowest
     where the robust cost is nearly flat: a tie point seen twice whose two residuals straddle
-    the threshold (Cauchy: 2.9 and 3.4 sigma on the Pleiades triplet) sits near a ridge of its
-    cost -- which view to trust is barely determined -- and drifts off it by a few thousandths
-    of a sigma per iteration, moving the cost by about 1e-6 of itself, so the 1e-10 test waits
-    hundreds of iterations (218 on the 1024 px crops) for changes far below the data's
-    precision. The step test ends the robust fit once every unknown is still to 0.01 of its
-    sigma; such a point may keep drifting if iterated on, and only the plain fit of
-    :func:`adjust_rejecting_outliers` decides (``tests/test_bundle_robust.py``).
+    the threshold (Cauchy: 3.0 and 3.1 sigma on the Pleiades triplet) sits near a ridge of its
+    cost -- which view to trust is barely determined -- and drifts off it, first by thousandths
+    of a sigma per iteration, growing, then decaying slowly; the cost moves by about 1e-6 of
+    itself, so the 1e-10 test waits 200-300 iterations (218 on the 1024 px crops, 261 on the full
+    triplet). With a loss the fit has therefore converged when no point or image moves by more
+    than `step_tolerance` of its sigma and no point is on a ridge (its robust Hessian with the
+    images held, including rho'', has a negative eigenvalue: the small steps there start an
+    escape, not an end). IRLS being linear, the estimate is then within a few hundredths of a
+    sigma of where 2000 iterations take it (up to 0.18 sigma on synthetic tests with 20% errors
+    of 2-5 sigma); :func:`adjust_rejecting_outliers` uses it only to point at suspects, which
+    its plain fit then decides (``tests/test_bundle_robust.py``).
 
     Raises
     ------
@@ -822,11 +846,14 @@ def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, 
         if decrease < relative_tolerance:
             converged, reason = True, f"relative cost decrease {decrease:.1e} < {relative_tolerance:.0e}"
             break
-        if step < step_tolerance:
-            converged, reason = True, f"largest step {step:.1e} sigma < {step_tolerance:.0e}"
-            break
+        if step < step_tolerance:  # small steps also start the slow escape from a ridge: not a minimum
+            ridges = ev.ridge_points(evaluation, used, determined, robust, points, parameters)
+            if not ridges:
+                converged, reason = True, f"largest step {step:.1e} sigma < {step_tolerance:.0e}"
+                break
+            reason = f"{ridges} points on a ridge of the robust cost"
     else:
-        reason = f"maximum of {max_iterations} iterations reached"
+        reason = f"maximum of {max_iterations} iterations reached" + (f" ({reason})" if reason else "")
     if progress is not None:
         progress(max_iterations, max_iterations, reason[:24])
     chi_square = ev.cost(evaluation, used, None, points, parameters)
@@ -1072,6 +1099,12 @@ def _rms_per_image(solution: BundleSolution) -> NDArray[np.float64]:
         return np.where(counts > 0, np.sqrt(sums / np.maximum(2 * counts, 1)), np.nan)
 
 
+#: Iteration cap of the robust fits of :func:`adjust_rejecting_outliers`: IRLS is linear, and the
+#: first pass on the full Pleiades triplet meets the step test of :func:`solve_bundle` at
+#: iteration 93 (README, "Real images").
+ROBUST_MAX_ITERATIONS = 200
+
+
 def adjust_rejecting_outliers(
     problem: BundleProblem,
     *,
@@ -1114,7 +1147,7 @@ def adjust_rejecting_outliers(
     plain: BundleSolution | None = None
     for number in range(1, int(passes) + 1):
         start = None if plain is None else (plain.points, plain.parameters)
-        fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start)
+        fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start, max_iterations=ROBUST_MAX_ITERATIONS)
         robust_statistics = fitted.observation_statistics()
         suspects = inlier & robust_statistics.failing(alpha)
         plain = solve_bundle(problem, active=inlier & ~suspects, initial=(fitted.points, fitted.parameters))

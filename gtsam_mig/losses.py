@@ -96,6 +96,22 @@ class RobustLoss:
             return k**4 / (k**2 + s**2) ** 2
         return np.exp(-((s / k) ** 2))  # welsch
 
+    def curvature(self, distance: ArrayLike) -> NDArray[np.float64]:
+        """rho''(s), the second derivative of the loss along the error (negative where the loss
+        bends over: Cauchy beyond s = k, Tukey beyond k / sqrt(5), ...)."""
+        s = np.abs(np.asarray(distance, dtype=float))
+        k = self.threshold
+        if self.kind == "huber":
+            return np.where(s <= k, 1.0, 0.0)
+        if self.kind == "cauchy":
+            return k**2 * (k**2 - s**2) / (k**2 + s**2) ** 2
+        u = (s / k) ** 2
+        if self.kind == "tukey":
+            return np.where(s <= k, (1.0 - u) * (1.0 - 5.0 * u), 0.0)
+        if self.kind == "geman_mcclure":
+            return k**4 * (k**2 - 3.0 * s**2) / (k**2 + s**2) ** 3
+        return np.exp(-u) * (1.0 - 2.0 * u)  # welsch
+
     def loss(self, distance: ArrayLike) -> NDArray[np.float64]:
         """rho(s), with rho(s) = s^2 / 2 near zero (GTSAM's ``loss``)."""
         s = np.abs(np.asarray(distance, dtype=float))

@@ -195,20 +195,40 @@ def test_robust_fit_converges_on_twice_seen_points_with_moderate_errors():
     """Three images, mostly twice-seen points, 10% of the measurements off by 3-10 sigma (the
     Pleiades triplet's heavy tails): points balanced between two disagreeing views creep off a
     ridge of the Cauchy cost, so the relative cost test alone ran into the 50-iteration cap. The
-    step test stops the fit within 0.05 sigma of a 2000-iteration IRLS, with the same suspects."""
+    step test (with no point left on a ridge) stops the fit within 0.05 sigma of a 2000-iteration
+    IRLS, with the same suspects."""
     problem, _ = rpc_bundle_testbed(n_images=3, n_points=200, visibility=0.7, seed=1, image_seed=1)
     sigma = np.sqrt(problem.measurement_covariances[:, 0, 0].mean())
     bad, _ = with_blunders(problem, fraction=0.1, pixels=(3 * sigma, 10 * sigma), seed=7)
-    creeping = solve_bundle(bad, loss="cauchy", step_tolerance=0.0)  # the relative cost test alone
+    cauchy = as_loss("cauchy")
+    creeping = solve_bundle(bad, loss=cauchy, step_tolerance=0.0)  # the relative cost test alone
     assert creeping.iterations == 50 and not creeping.converged
-    fit = solve_bundle(bad, loss="cauchy")
+    fit = solve_bundle(bad, loss=cauchy)
     assert fit.converged and fit.iterations < 40 and "largest step" in fit.reason
-    limit = solve_bundle(bad, loss="cauchy", max_iterations=2000, step_tolerance=0.0)
+    limit = solve_bundle(bad, loss=cauchy, max_iterations=2000, step_tolerance=0.0)
     assert limit.converged and limit.iterations > 50
     covariances = solve_bundle(bad).point_covariances()
     assert _sigma_distance(fit.points, limit.points, covariances).max() < 0.05
     np.testing.assert_array_equal(fit.observation_statistics().failing(1e-3), limit.observation_statistics().failing(1e-3))
+
+    def ridges(solution):
+        engine = solution._covariances
+        return engine.evaluator.ridge_points(engine.evaluation, solution.used, solution.determined, cauchy,
+                                             solution.points, solution.parameters)
+
+    early = solve_bundle(bad, loss=cauchy, max_iterations=3, step_tolerance=0.0)
+    assert ridges(early) > 0 and ridges(fit) == 0  # a small step on a ridge does not end the fit
     plain = solve_bundle(bad, step_tolerance=1.0)  # no loss: the step test does not apply
     assert plain.iterations == solve_bundle(bad).iterations and "relative cost" in plain.reason
     with pytest.raises(InputError, match="step_tolerance"):
-        solve_bundle(bad, loss="cauchy", step_tolerance=-1.0)
+        solve_bundle(bad, loss=cauchy, step_tolerance=-1.0)
+
+
+@pytest.mark.parametrize("kind", ["huber", "cauchy", "tukey", "geman_mcclure", "welsch"])
+def test_loss_curvature_is_the_second_derivative(kind):
+    loss = as_loss(kind)
+    s = np.linspace(0.05, 4 * loss.threshold, 200)
+    s = s[np.abs(s - loss.threshold) > 1e-3]  # Huber and Tukey have a kink in rho'' there
+    h = 1e-4
+    numerical = (loss.loss(s + h) - 2 * loss.loss(s) + loss.loss(s - h)) / h**2
+    np.testing.assert_allclose(loss.curvature(s), numerical, atol=1e-5)
