@@ -5,7 +5,8 @@ error in standard deviations -- so its threshold is in sigmas whatever the block
 :meth:`RobustLoss.estimator` is the GTSAM kernel (wrap any factor's noise model with
 :meth:`RobustLoss.wrap`); :meth:`RobustLoss.weights` is the same IRLS weight w(s) = rho'(s)/s
 vectorised in numpy, for estimators that build their linear factors themselves (checked against
-GTSAM's ``weight`` in the tests).
+GTSAM's ``weight`` in the tests); :meth:`RobustLoss.curvature` is rho''(s), for telling a
+minimum of the robust cost from a ridge (:func:`gtsam_mig.bundle.solve_bundle`).
 
 A robust loss finds the solution; it does not give an honest covariance. The Marginals of a
 robust-weighted graph describe a problem whose outlying measurements were down-weighted by
