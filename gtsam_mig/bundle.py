@@ -776,7 +776,8 @@ def solve_bundle(
     escape, not an end). IRLS being linear, the estimate is then within a few hundredths of a
     sigma of where 2000 iterations take it (up to 0.18 sigma on synthetic tests with 20% errors
     of 2-5 sigma); :func:`adjust_rejecting_outliers` uses it only to point at suspects, which
-    its plain fit then decides (``tests/test_bundle_robust.py``).
+    its plain fit then decides (``tests/test_bundle_robust.py``), and allows it
+    :data:`ROBUST_MAX_ITERATIONS` (the full triplet's first pass needs 93, over the default 50).
 
     Raises
     ------
