@@ -32,6 +32,9 @@ Blunders (Baarda's data snooping, robust losses, multi-pass outlier removal):
   control points enter the fit and its degrees of freedom but are not tested;
 * ``solve_bundle(..., loss=)`` is iteratively reweighted least squares with the weights GTSAM's
   ``noiseModel.Robust`` applies (:mod:`gtsam_mig.losses`), minimising sum 2 rho(s_m) + priors;
+  it stops when no unknown moves by 0.01 of its sigma and no point is on a ridge of the robust
+  cost (IRLS converges linearly: the relative cost test of the plain fits would wait hundreds
+  of iterations; :func:`solve_bundle`);
 * :func:`snoop_bundle` removes the worst observation and re-solves while one fails;
   :func:`adjust_rejecting_outliers` runs the practitioners' passes (robust solve, remove by the
   statistic, re-solve plain).
@@ -527,6 +530,50 @@ class _Evaluator:
             return used.astype(float)
         return np.where(used, loss.weights(np.linalg.norm(evaluation.whitened, axis=1)), 0.0)
 
+    def step_in_sigmas(self, evaluation: _Evaluation, used: NDArray[np.bool_], dx: NDArray[np.float64],
+                       dp: list[NDArray[np.float64]], points: NDArray[np.float64],
+                       parameters: list[NDArray[np.float64]]) -> float:
+        """The largest step of any point or image, sqrt(d' H_b d) in the plain information H_b of
+        its own block (observations in the fit with Gaussian weights, plus its prior).
+
+        H_b is the block's information with everything else held, not its marginal, so this is at
+        least the step in marginal sigmas; Gaussian weights, so a downweighted point still
+        measures its step against what its data say."""
+        p = self.problem
+        b, a = evaluation.wb[used], evaluation.wa[used]
+        h_points = sum_by(p.point_index[used], np.einsum("mri,mrj->mij", b, b), p.n_points)
+        h_images = sum_by(p.image_index[used], np.einsum("mri,mrj->mij", a, a), len(p.images))
+        images, control = self.prior_terms(points, parameters)
+        for j, root, _ in control:
+            h_points[j] += root.T @ root
+        for i, root, _ in images:
+            n = root.shape[1]
+            h_images[i, :n, :n] += root.T @ root
+        padded = np.zeros((len(p.images), self.k))
+        for i, d in enumerate(dp):
+            padded[i, : len(d)] = d
+        steps = np.concatenate([np.einsum("pi,pij,pj->p", dx, h_points, dx), np.einsum("ik,ikl,il->i", padded, h_images, padded)])
+        return float(np.sqrt(max(float(steps.max(initial=0.0)), 0.0)))
+
+    def ridge_points(self, evaluation: _Evaluation, used: NDArray[np.bool_], determined: NDArray[np.bool_],
+                     loss: RobustLoss, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> int:
+        """How many points are not at a minimum of the robust cost with the images held: their
+        3x3 Hessian sum B' [w (I - u u') + rho''(s) u u'] B (u the unit whitened residual; IRLS
+        keeps only w) has a negative eigenvalue -- e.g. a twice-seen point balanced between two
+        views that disagree, where the Cauchy cost has a ridge."""
+        p = self.problem
+        e, b = evaluation.whitened[used], evaluation.wb[used]
+        s = np.linalg.norm(e, axis=1)
+        u = e / np.maximum(s, np.finfo(float).tiny)[:, None]
+        uu = u[:, :, None] * u[:, None, :]
+        w = loss.weights(s)[:, None, None]
+        curvature = w * (np.eye(2) - uu) + loss.curvature(s)[:, None, None] * uu
+        hessian = sum_by(p.point_index[used], np.transpose(b, (0, 2, 1)) @ curvature @ b, p.n_points)
+        for j, root, _ in self.prior_terms(points, parameters)[1]:
+            hessian[j] += root.T @ root
+        eigenvalues = np.linalg.eigvalsh(hessian[determined])
+        return int(np.sum(eigenvalues[:, 0] < -1e-9 * np.abs(eigenvalues[:, -1])))
+
     def normal_equations(self, evaluation: _Evaluation, weights: NDArray[np.float64], determined: NDArray[np.bool_],
                          points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> NormalEquations:
         images, control = self.prior_terms(points, parameters)
@@ -675,6 +722,11 @@ class _CovarianceEngine:
 Method = Literal["schur", "factors"]
 
 
+#: A robust (IRLS) solve has converged when no point or image moves by more than this many of its
+#: sigmas in one iteration (:meth:`_Evaluator.step_in_sigmas`); see :func:`solve_bundle`.
+STEP_TOLERANCE = 1e-2
+
+
 def solve_bundle(
     problem: BundleProblem,
     max_iterations: int = 50,
@@ -682,6 +734,7 @@ def solve_bundle(
     initial_damping: float = 1e-4,
     *,
     loss: RobustLoss | str | None = None,
+    step_tolerance: float = STEP_TOLERANCE,
     active: ArrayLike | None = None,
     initial: tuple[ArrayLike, Sequence[ArrayLike]] | None = None,
     method: Method = "schur",
@@ -702,25 +755,50 @@ def solve_bundle(
     method : {'schur', 'factors'}
         The linear solver: point-block Schur complement (default), or the reference route of one
         GTSAM JacobianFactor per observation with ``gtsam.Marginals``.
+    step_tolerance : float
+        With a loss, the iteration also stops when no point or image moves by more than this
+        many of its sigmas (default 0.01).
     progress : Progress, optional
         Called after each iteration.
+
+    Notes
+    -----
+    Without a loss, Gauss-Newton converges quadratically and the relative cost decrease falls
+    below `relative_tolerance` in a few iterations. IRLS converges only linearly, and slowest
+    where the robust cost is nearly flat: a tie point seen twice whose two residuals straddle
+    the threshold (Cauchy: 3.0 and 3.1 sigma on the Pleiades triplet) sits near a ridge of its
+    cost -- which view to trust is barely determined -- and drifts off it, first by thousandths
+    of a sigma per iteration, growing, then decaying slowly; the cost moves by about 1e-6 of
+    itself, so the 1e-10 test waits 200-300 iterations (218 on the 1024 px crops, 261 on the full
+    triplet). With a loss the fit has therefore converged when no point or image moves by more
+    than `step_tolerance` of its sigma and no point is on a ridge (its robust Hessian with the
+    images held, including rho'', has a negative eigenvalue: the small steps there start an
+    escape, not an end). IRLS being linear, the estimate is then within a few hundredths of a
+    sigma of where 2000 iterations take it (up to 0.18 sigma on synthetic tests with 20% errors
+    of 2-5 sigma); :func:`adjust_rejecting_outliers` uses it only to point at suspects, which
+    its plain fit then decides (``tests/test_bundle_robust.py``), and allows it
+    :data:`ROBUST_MAX_ITERATIONS` (the full triplet's first pass needs 93, over the default 50).
 
     Raises
     ------
     ConvergenceError
         When the iteration produces non-finite values.
+    InputError
+        For a negative or non-finite `step_tolerance`.
     DegenerateGeometryError
         When a point or an image parameter is not determined.
     """
     if method not in ("schur", "factors"):
         raise InputError(f"method must be 'schur' or 'factors', got {method!r}")
+    if not (np.isfinite(step_tolerance) and step_tolerance >= 0):
+        raise InputError(f"step_tolerance must be a finite number of sigmas >= 0, got {step_tolerance!r}")
     with blas_threads(0):  # one BLAS thread but for the large products (schur.blas_threads)
         return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
-                             initial, method, progress)
+                             initial, method, progress, float(step_tolerance))
 
 
 def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
-                  progress) -> BundleSolution:
+                  progress, step_tolerance) -> BundleSolution:
     ev = _Evaluator(problem)
     used, determined = ev.fit_set(active)
     if initial is None:
@@ -760,6 +838,8 @@ def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, 
                 reason = "no damped step decreases the cost"
             break
         decrease = (cost - new_cost) / max(cost, np.finfo(float).tiny)
+        step = np.inf if robust is None else ev.step_in_sigmas(
+            evaluation, used, new_points - points, [q - p_i for q, p_i in zip(new_parameters, parameters)], points, parameters)
         points, parameters, cost, evaluation = new_points, new_parameters, new_cost, new_evaluation
         damping = max(damping / 10.0, 1e-12)
         if progress is not None:
@@ -767,8 +847,14 @@ def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, 
         if decrease < relative_tolerance:
             converged, reason = True, f"relative cost decrease {decrease:.1e} < {relative_tolerance:.0e}"
             break
+        if step < step_tolerance:  # small steps also start the slow escape from a ridge: not a minimum
+            ridges = ev.ridge_points(evaluation, used, determined, robust, points, parameters)
+            if not ridges:
+                converged, reason = True, f"largest step {step:.1e} sigma < {step_tolerance:.0e}"
+                break
+            reason = f"{ridges} points on a ridge of the robust cost"
     else:
-        reason = f"maximum of {max_iterations} iterations reached"
+        reason = f"maximum of {max_iterations} iterations reached" + (f" ({reason})" if reason else "")
     if progress is not None:
         progress(max_iterations, max_iterations, reason[:24])
     chi_square = ev.cost(evaluation, used, None, points, parameters)
@@ -812,8 +898,10 @@ def build_graph(
     return graph, values
 
 
-def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, relinearize_threshold: float = 0.01) -> tuple[NDArray[np.float64], gtsam.ISAM2]:
-    """ISAM2, adding the images one at a time (`order`, default 0..n-1).
+def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, relinearize_threshold: float = 0.01,
+                      progress: Progress | None = None) -> tuple[NDArray[np.float64], gtsam.ISAM2]:
+    """ISAM2, adding the images one at a time (`order`, default 0..n-1; `progress` is called
+    after each image's update).
 
     A tie point enters the graph with its second view (one view leaves it undetermined); a
     control point enters with its first; an image with neither observations nor a prior does not
@@ -835,7 +923,7 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
     isam = gtsam.ISAM2(params)
     entered = np.zeros(problem.n_points, dtype=bool)
     pending: dict[int, list[int]] = {}
-    for i in order:
+    for added, i in enumerate(order, start=1):
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         img = problem.images[i]
         observed = bool(np.any(problem.image_index == i))
@@ -867,6 +955,8 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
                 "and points (e.g. a parameter without a prior, seen with no control point). Add first the images whose "
                 f"priors or control points fix the datum (order=), or use solve_bundle. GTSAM: {str(exc).strip().splitlines()[0]}"
             ) from exc
+        if progress is not None:
+            progress(added, len(order), f"image {int(i)}")
     for _ in range(3):
         isam.update()
     estimate = isam.calculateEstimate()
@@ -1010,6 +1100,12 @@ def _rms_per_image(solution: BundleSolution) -> NDArray[np.float64]:
         return np.where(counts > 0, np.sqrt(sums / np.maximum(2 * counts, 1)), np.nan)
 
 
+#: Iteration cap of the robust fits of :func:`adjust_rejecting_outliers`: IRLS is linear, and the
+#: first pass on the full Pleiades triplet meets the step test of :func:`solve_bundle` at
+#: iteration 93 (README, "Real images").
+ROBUST_MAX_ITERATIONS = 200
+
+
 def adjust_rejecting_outliers(
     problem: BundleProblem,
     *,
@@ -1052,7 +1148,7 @@ def adjust_rejecting_outliers(
     plain: BundleSolution | None = None
     for number in range(1, int(passes) + 1):
         start = None if plain is None else (plain.points, plain.parameters)
-        fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start)
+        fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start, max_iterations=ROBUST_MAX_ITERATIONS)
         robust_statistics = fitted.observation_statistics()
         suspects = inlier & robust_statistics.failing(alpha)
         plain = solve_bundle(problem, active=inlier & ~suspects, initial=(fitted.points, fitted.parameters))

@@ -5,7 +5,8 @@ error in standard deviations -- so its threshold is in sigmas whatever the block
 :meth:`RobustLoss.estimator` is the GTSAM kernel (wrap any factor's noise model with
 :meth:`RobustLoss.wrap`); :meth:`RobustLoss.weights` is the same IRLS weight w(s) = rho'(s)/s
 vectorised in numpy, for estimators that build their linear factors themselves (checked against
-GTSAM's ``weight`` in the tests).
+GTSAM's ``weight`` in the tests); :meth:`RobustLoss.curvature` is rho''(s), for telling a
+minimum of the robust cost from a ridge (:func:`gtsam_mig.bundle.solve_bundle`).
 
 A robust loss finds the solution; it does not give an honest covariance. The Marginals of a
 robust-weighted graph describe a problem whose outlying measurements were down-weighted by
@@ -95,6 +96,22 @@ class RobustLoss:
         if self.kind == "geman_mcclure":
             return k**4 / (k**2 + s**2) ** 2
         return np.exp(-((s / k) ** 2))  # welsch
+
+    def curvature(self, distance: ArrayLike) -> NDArray[np.float64]:
+        """rho''(s), the second derivative of the loss along the error (negative where the loss
+        bends over: Cauchy beyond s = k, Tukey beyond k / sqrt(5), ...)."""
+        s = np.abs(np.asarray(distance, dtype=float))
+        k = self.threshold
+        if self.kind == "huber":
+            return np.where(s <= k, 1.0, 0.0)
+        if self.kind == "cauchy":
+            return k**2 * (k**2 - s**2) / (k**2 + s**2) ** 2
+        u = (s / k) ** 2
+        if self.kind == "tukey":
+            return np.where(s <= k, (1.0 - u) * (1.0 - 5.0 * u), 0.0)
+        if self.kind == "geman_mcclure":
+            return k**4 * (k**2 - 3.0 * s**2) / (k**2 + s**2) ** 3
+        return np.exp(-u) * (1.0 - 2.0 * u)  # welsch
 
     def loss(self, distance: ArrayLike) -> NDArray[np.float64]:
         """rho(s), with rho(s) = s^2 / 2 near zero (GTSAM's ``loss``)."""
