@@ -108,11 +108,12 @@ def _refuse_repeated_observations(image_index: NDArray[np.intp], point_index: ND
         )
 
 
-#: A direction of the image parameters whose reduced normal matrix (in correlation form) has an
-#: eigenvalue below this is free: the adjustment has no datum there. Measured on the RPC testbed
-#: (6 images, 40 points, 4 km): well-posed problems 3e-3..0.08; free blocks 1e-12..3e-7 (offsets
-#: with no control, a shift; affine images with one control point, a rotation and scale), not
-#: zero only because the RPCs are not affine; affine images with two control points 4e-5.
+#: A direction of the image parameters that no prior reaches is free when the data's reduced
+#: normal matrix there (in correlation form) has an eigenvalue below this. Measured on the RPC
+#: testbed (6 images, 40 points, 4 km): free blocks 1e-12..3e-7 (offsets with no control, a
+#: shift; affine images with one control point, a rotation and scale), not zero only because the
+#: RPCs are not affine; affine images with two control points 4e-5. Directions a prior reaches
+#: are never free, however weak the prior is next to the data.
 DATUM_RTOL = 1e-6
 
 
@@ -120,11 +121,15 @@ def _check_datum(problem: BundleProblem) -> None:
     """Refuse a problem whose datum is free, by the rank of its normal matrix at the start.
 
     The points are eliminated in closed form (each a 3x3 block), leaving the reduced normal
-    matrix S of the image parameters (the reduced camera system); the adjustment is determined
-    iff every point block and S are positive definite. "Any prior or any control point" is not
-    enough: affine image parameters with no priors and one control point leave a rotation and
-    scale of the whole block free. Evaluating the sensors here also checks their output shapes
-    and values, naming the image.
+    matrix S = S_data + P of the image parameters (the reduced camera system; P the priors); the
+    adjustment is determined iff every point block and S are positive definite. Both terms are
+    positive semidefinite, so S v = 0 exactly when P v = 0 and S_data v = 0: the test is S_data
+    on the directions no prior reaches (the null space of P), where only the data can fix the
+    datum. (Testing S itself would call a proper but weak prior, e.g. a 4 m ERR_BIAS beside
+    centimetre measurements, a free datum.) "Any prior or any control point" is not enough:
+    affine image parameters with no priors and one control point leave a rotation and scale of
+    the whole block free. Evaluating the sensors here also checks their output shapes and
+    values, naming the image.
 
     Raises
     ------
@@ -175,23 +180,31 @@ def _check_datum(problem: BundleProblem) -> None:
     # N_Xp,j has one 3 x k_i block per image i seeing point j (each pair is one observation).
     reduced = np.zeros((total, total))
     coupling = np.zeros((problem.n_points, 3, total))
+    unreached = np.zeros((total, total))  # columns: a basis of the null space of P, per image
+    n_free = 0
     for i in np.flatnonzero(observed & (counts > 0)):
         block = slice(offsets[i], offsets[i + 1])
         prior = covariance_matrix(problem.images[i].parameter_covariance, counts[i], f"image {i} parameter covariance", allow_singular=True)
-        root = prior_square_root(prior)
-        reduced[block, block] = np.einsum("rki,rkj->ij", wa[int(i)], wa[int(i)]) + root.T @ root
+        basis = scipy.linalg.null_space(prior_square_root(prior)) if np.any(prior) else np.eye(counts[i])
+        unreached[block, n_free : n_free + basis.shape[1]] = basis
+        n_free += basis.shape[1]
+        reduced[block, block] = np.einsum("rki,rkj->ij", wa[int(i)], wa[int(i)])
         rows = problem.image_index == i
         coupling[problem.point_index[rows], :, block] = np.transpose(wb[rows], (0, 2, 1)) @ wa[int(i)]
-    z = np.linalg.solve(np.linalg.cholesky(blocks), coupling).reshape(-1, total)
-    reduced -= z.T @ z
+    if n_free == 0:
+        return  # every parameter direction has a proper prior
+    unreached = unreached[:, :n_free]
+    z = np.linalg.solve(np.linalg.cholesky(blocks), coupling).reshape(-1, total) @ unreached
+    reduced = unreached.T @ reduced @ unreached - z.T @ z
+    total = n_free
     scale = np.sqrt(np.maximum(np.diag(reduced), 0.0))
     unused = scale <= 1e-12 * max(scale.max(), np.finfo(float).tiny)
     correlation = reduced / np.outer(np.where(unused, 1.0, scale), np.where(unused, 1.0, scale))
     smallest, vectors = scipy.linalg.eigh(correlation, subset_by_index=[0, min(total, 12) - 1])
     free = smallest <= DATUM_RTOL
     if np.any(unused) or np.any(free):
-        direction = np.abs(vectors[:, 0]) if not np.any(unused) else unused.astype(float)
-        owner = np.searchsorted(offsets, np.arange(total), side="right") - 1
+        direction = np.abs(unreached @ (vectors[:, 0] if not np.any(unused) else unused.astype(float)))
+        owner = np.searchsorted(offsets, np.arange(len(direction)), side="right") - 1
         weight = np.bincount(owner, weights=direction**2, minlength=len(problem.images))
         images = [int(i) for i in np.argsort(weight)[::-1][:5] if weight[i] > 1e-3 * weight.max()]
         raise GaugeError(

@@ -89,6 +89,19 @@ def test_the_datum_is_checked_by_rank(small):
     _variant(problem, _without_prior(problem.images, affine=False), dict(control[:1]))  # a shift fixed by one point
 
 
+def test_a_weak_but_proper_prior_fixes_the_datum(small):
+    """A proper prior fixes the datum, however precise the measurements beside it: with no control
+    and measurements of 1e-4 px (like the real triplet's --assumed-rand-m 0.01 case) the check
+    used to call the common shift free, because the priors were weak next to the data. Without
+    the priors it is free."""
+    problem, _ = small
+    precise = _variant(problem, control={}, measurement_covariances=problem.measurement_covariances * 1e-8)
+    solution = solve_bundle(precise)
+    assert solution.converged and np.isfinite(solution.reference_variance)
+    with pytest.raises(GaugeError, match="no datum"):
+        _variant(precise, _without_prior(problem.images, affine=False), {})
+
+
 def test_unobserved_images_are_not_adjusted(small):
     problem, _ = small
     baseline = solve_bundle(problem)
