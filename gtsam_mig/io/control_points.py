@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.errors import FileFormatError
+from gtsam_mig.io.fields import finite_number
 
 if TYPE_CHECKING:  # the landsat package imports nothing from here; keep the import one-way at run time
     from gtsam_mig.landsat.filter import ControlPoint, FilterSolution, OutlierResult
@@ -209,15 +210,7 @@ def read_control_points(path: str | Path) -> ControlPointTable:
 
         def number_in(column: str, optional: bool = False) -> float:
             text = fields[at[column]]
-            if optional and not text:
-                return np.nan
-            try:
-                value = float(text)
-            except ValueError:
-                raise FileFormatError(f"{column} is not a number: {text!r}", path, number) from None
-            if not np.isfinite(value):
-                raise FileFormatError(f"{column} is not finite: {text!r}", path, number)
-            return value
+            return np.nan if optional and not text else finite_number(text, column, path, number)
 
         pos = [number_in(c) for c in POSITION[kind]]
         lat, lon = number_in("lat"), number_in("lon")

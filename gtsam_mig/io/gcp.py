@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from gtsam_mig.errors import FileFormatError, InputError
 from gtsam_mig.frames import ECEF, GEODETIC, LocalFrame
+from gtsam_mig.io.fields import finite_number
 
 SIGMA_FRAMES = ("ecef", "lat_lon_height")
 
@@ -81,16 +82,6 @@ class GroundControlPoint:
         return rotation.T @ np.diag(s2) @ rotation
 
 
-def _number(token: str, what: str, path: Path, line: int) -> float:
-    try:
-        value = float(token)
-    except ValueError:
-        raise FileFormatError(f"{what}: not a number {token!r}", path, line) from None
-    if not np.isfinite(value):
-        raise FileFormatError(f"{what} is not finite", path, line)
-    return value
-
-
 def read_gcp_file(path: str | Path) -> list[GroundControlPoint]:
     """Read an ASP GCP file (module docstring).
 
@@ -121,13 +112,13 @@ def read_gcp_file(path: str | Path) -> list[GroundControlPoint]:
         if gcp_id in seen:
             raise FileFormatError(f"GCP id {gcp_id!r} repeated (first on line {seen[gcp_id]})", path, number)
         seen[gcp_id] = number
-        lat, lon, height = (_number(fields[k], name, path, number) for k, name in ((1, "latitude"), (2, "longitude"), (3, "height")))
+        lat, lon, height = (finite_number(fields[k], name, path, number) for k, name in ((1, "latitude"), (2, "longitude"), (3, "height")))
         if abs(lat) > 90:
             raise FileFormatError(f"latitude {lat} is outside [-90, 90] (the order is id lat lon height)", path, number)
-        sigmas = np.array([_number(f, "ground sigma", path, number) for f in fields[4:7]])
+        sigmas = np.array([finite_number(f, "ground sigma", path, number) for f in fields[4:7]])
         groups = [fields[k:k + 5] for k in range(7, len(fields), 5)]
-        pixels = np.array([[_number(g[1], "column", path, number), _number(g[2], "row", path, number)] for g in groups]).reshape(-1, 2)
-        pixel_sigmas = np.array([[_number(g[3], "column sigma", path, number), _number(g[4], "row sigma", path, number)] for g in groups]).reshape(-1, 2)
+        pixels = np.array([[finite_number(g[1], "column", path, number), finite_number(g[2], "row", path, number)] for g in groups]).reshape(-1, 2)
+        pixel_sigmas = np.array([[finite_number(g[3], "column sigma", path, number), finite_number(g[4], "row sigma", path, number)] for g in groups]).reshape(-1, 2)
         if np.any(sigmas <= 0) or np.any(pixel_sigmas <= 0):
             raise FileFormatError(f"GCP {gcp_id!r}: sigmas must be positive", path, number)
         gcps.append(GroundControlPoint(gcp_id, lat, lon, height, sigmas, tuple(g[0] for g in groups), pixels, pixel_sigmas))
