@@ -99,6 +99,7 @@ def test_missing_matplotlib_names_the_extra_and_keeps_the_csvs(quick, tmp_path, 
 
 
 def test_outputs(quick, tmp_path):
+    pytest.importorskip("matplotlib")  # the figures need the 'plots' extra
     written = write_outputs(quick, tmp_path)
     names = {p.name for p in written}
     assert {"subsets.csv", "self_projected.csv", "summary.md"} <= names
