@@ -304,7 +304,7 @@ class DemLocation:
     point_lonlath : (3,)
         Longitude, latitude (deg), ellipsoidal height (m).
     point_geodetic : (3,)
-        Latitude, longitude, height (the order of the other results).
+        The same longitude, latitude, height, under the name every result of the package uses.
     covariance_enu : (3, 3)
         Module docstring: image weight plus the DEM's sigma, m^2 in the ENU frame at the point.
     ce90, le90 : float
@@ -422,9 +422,8 @@ def _with_covariance(observation: ImageObservation, dem: DEM, point: NDArray[np.
     covariance = 0.5 * (covariance + covariance.T)
     direction = np.cross(wb[0], wb[1])
     cos_incidence = abs(direction @ g) / (np.linalg.norm(direction) * np.linalg.norm(g))
-    lon, lat, h = point
     return DemLocation(
-        point_lonlath=point, point_geodetic=np.array([lat, lon, h]), covariance_enu=covariance,
+        point_lonlath=point, point_geodetic=point.copy(), covariance_enu=covariance,
         ce90=accuracy.ce90(covariance[:2, :2]), le90=accuracy.le90(covariance[2, 2]),
         dem_gradient=gradient, crossings=crossings, incidence=float(np.degrees(np.arccos(np.clip(cos_incidence, 0, 1)))),
         over_hole=over_hole,

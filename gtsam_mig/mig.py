@@ -212,7 +212,7 @@ class GeopositionResult:
 
 
 def build_graph(
-    observations: ObservationSet,
+    observations: Sequence[ImageObservation] | ObservationSet,
     frame: LocalFrame,
     key: int,
     form: GraphForm,
@@ -229,6 +229,7 @@ def build_graph(
     of `frame`): GNC weights its factors itself by cloning them, which the CustomFactor forms
     cannot do.
     """
+    observations = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     values.insertPoint3(key, np.zeros(3))

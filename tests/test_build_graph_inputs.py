@@ -17,9 +17,6 @@ from gtsam_mig.mig import build_graph, geoposition
 from gtsam_mig.observations import ObservationSet
 
 
-@pytest.mark.xfail(strict=True, reason="mig.build_graph's per_image/linearized/explicit forms read "
-                   "observations.observations: a list of ImageObservation (accepted by the batched form "
-                   "and by geoposition) raises AttributeError instead of working or raising a MigError")
 @pytest.mark.parametrize("form", ["per_image", "linearized"])
 def test_build_graph_accepts_a_list_like_the_batched_form(form):
     observations = datasets.reference_testbed().observations()[:10]

@@ -22,8 +22,6 @@ from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
 TRIPLET = Path(__file__).parent / "data" / "pleiades" / "triplet"
 
 
-@pytest.mark.xfail(strict=True, reason="DemLocation.point_geodetic is (lat, lon, h); every other "
-                   "point_geodetic (GeopositionResult, MonoResult, batch) is (lon, lat, h)")
 def test_dem_location_point_geodetic_is_lon_lat_height():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the Pleiades files state no accuracy: assumed below
