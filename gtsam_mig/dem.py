@@ -301,10 +301,8 @@ class DemLocation:
 
     Attributes
     ----------
-    point_lonlath : (3,)
-        Longitude, latitude (deg), ellipsoidal height (m).
     point_geodetic : (3,)
-        The same longitude, latitude, height, under the name every result of the package uses.
+        Longitude, latitude (deg), ellipsoidal height (m), the order of every result.
     covariance_enu : (3, 3)
         Module docstring: image weight plus the DEM's sigma, m^2 in the ENU frame at the point.
     ce90, le90 : float
@@ -320,7 +318,6 @@ class DemLocation:
         have hidden the point.
     """
 
-    point_lonlath: NDArray[np.float64]
     point_geodetic: NDArray[np.float64]
     covariance_enu: NDArray[np.float64]
     ce90: float
@@ -423,7 +420,7 @@ def _with_covariance(observation: ImageObservation, dem: DEM, point: NDArray[np.
     direction = np.cross(wb[0], wb[1])
     cos_incidence = abs(direction @ g) / (np.linalg.norm(direction) * np.linalg.norm(g))
     return DemLocation(
-        point_lonlath=point, point_geodetic=point.copy(), covariance_enu=covariance,
+        point_geodetic=point, covariance_enu=covariance,
         ce90=accuracy.ce90(covariance[:2, :2]), le90=accuracy.le90(covariance[2, 2]),
         dem_gradient=gradient, crossings=crossings, incidence=float(np.degrees(np.arccos(np.clip(cos_incidence, 0, 1)))),
         over_hole=over_hole,

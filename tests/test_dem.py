@@ -69,10 +69,10 @@ def test_intersection_lies_on_the_ray_and_on_the_surface(model):
     dem = plane_dem()
     pixel = pixel_at_centre(model) + [7.0, -5.0]
     located = locate_on_dem(rpc_observation(model, pixel, 0.3), dem)
-    assert np.allclose(model.ground_to_image(located.point_lonlath), pixel, atol=1e-4)
-    assert abs(located.point_lonlath[2] - dem.height_at(located.point_lonlath[None, :2])[0]) < 1e-3
+    assert np.allclose(model.ground_to_image(located.point_geodetic), pixel, atol=1e-4)
+    assert abs(located.point_geodetic[2] - dem.height_at(located.point_geodetic[None, :2])[0]) < 1e-3
     # the slope in ENU: the UTM grid is rotated (meridian convergence, ~1.7 deg here) and scaled
-    frame = LocalFrame.at(located.point_lonlath, GEODETIC)
+    frame = LocalFrame.at(located.point_geodetic, GEODETIC)
     grid_per_enu = frame.jacobian_to_crs(np.zeros(3), CRS.from_user_input("EPSG:32631").to_3d())[:2, :2]
     assert located.crossings == 1 and np.allclose(located.dem_gradient, np.array([0.3, -0.2]) @ grid_per_enu, atol=1e-4)
 
@@ -82,7 +82,7 @@ def test_flat_exact_dem_gives_the_known_height_covariance(model):
     dem = plane_dem(slope=(0.0, 0.0), sigma=1e-4)
     observation = rpc_observation(model, pixel_at_centre(model), 0.3)
     located = locate_on_dem(observation, dem)
-    mono = locate_at_height(observation, located.point_lonlath[2])
+    mono = locate_at_height(observation, located.point_geodetic[2])
     assert np.allclose(located.covariance_enu[:2, :2], mono.covariance_horizontal, rtol=1e-6)
     assert abs(located.covariance_enu[2, 2] - 1e-8) < 1e-10 and np.isclose(located.ce90, mono.ce90, rtol=1e-5)
 
@@ -95,7 +95,7 @@ def test_covariance_matches_monte_carlo_on_a_slope(model):
     pixel = pixel_at_centre(model)
     observation = rpc_observation(model, pixel, 0.3)
     predicted = locate_on_dem(observation, dem)
-    frame = LocalFrame.at(predicted.point_lonlath, GEODETIC)
+    frame = LocalFrame.at(predicted.point_geodetic, GEODETIC)
     rng = np.random.default_rng(7)
     image_cov = observation.measurement_covariance + model.parameter_covariance
     errors = []
@@ -104,7 +104,7 @@ def test_covariance_matches_monte_carlo_on_a_slope(model):
         shift = rng.normal(0, sigma_d) - slope @ rng.normal(0, sigma_xy, 2)
         shifted = DEM(dem.heights + shift, dem.transform, dem.crs, sigma_d)
         noisy = rpc_observation(model, pixel + rng.multivariate_normal(np.zeros(2), image_cov), 0.3)
-        errors.append(frame.from_crs(locate_on_dem(noisy, shifted).point_lonlath, GEODETIC))
+        errors.append(frame.from_crs(locate_on_dem(noisy, shifted).point_geodetic, GEODETIC))
     errors = np.array(errors)
     whitened = np.einsum("ni,ij,nj->n", errors, np.linalg.inv(predicted.covariance_enu), errors)
     assert 2.4 < whitened.mean() < 3.6  # chi-square with 3 dof; its mean's sd here is 0.25
@@ -119,8 +119,8 @@ def test_a_geographic_dem_gives_the_same_point_as_a_projected_one(model):
     observation = rpc_observation(model, pixel, 0.3)
     in_utm = locate_on_dem(observation, plane_dem())
     in_degrees = locate_on_dem(observation, plane_dem(crs=CRS.from_epsg(4326)))
-    frame = LocalFrame.at(in_utm.point_lonlath, GEODETIC)
-    assert np.linalg.norm(frame.from_crs(in_degrees.point_lonlath, GEODETIC)) < 0.01
+    frame = LocalFrame.at(in_utm.point_geodetic, GEODETIC)
+    assert np.linalg.norm(frame.from_crs(in_degrees.point_geodetic, GEODETIC)) < 0.01
     assert np.allclose(in_degrees.covariance_enu, in_utm.covariance_enu, rtol=0.01)
 
 
@@ -130,10 +130,10 @@ def test_occlusion_returns_the_first_crossing_from_the_sensor(model):
     pixel = pixel_at_centre(model)
     ground = locate_on_dem(rpc_observation(model, pixel, 0.3), dem)
     heights = dem.heights.copy()
-    col, row = (np.array(dem._grid_xy(ground.point_lonlath[None, :2])).ravel() + 0.5).astype(int)
+    col, row = (np.array(dem._grid_xy(ground.point_geodetic[None, :2])).ravel() + 0.5).astype(int)
     heights[row - 3:row + 4, col - 3:col + 4] = 215.0  # a 15 m block on the point
     blocked = locate_on_dem(rpc_observation(model, pixel, 0.3), DEM(heights, dem.transform, dem.crs, 1.0))
-    assert abs(blocked.point_lonlath[2] - 215.0) < 1e-3 and blocked.crossings >= 1
+    assert abs(blocked.point_geodetic[2] - 215.0) < 1e-3 and blocked.crossings >= 1
 
 
 def test_real_dsm_intersections_and_holes(model):
@@ -155,8 +155,8 @@ def test_real_dsm_intersections_and_holes(model):
                 holes += 1
                 continue
             found += 1
-            assert abs(located.point_lonlath[2] - dsm.height_at(located.point_lonlath[None, :2])[0]) < 1e-3
-            assert np.allclose(biased.ground_to_image(located.point_lonlath), [col, row], atol=1e-4)
+            assert abs(located.point_geodetic[2] - dsm.height_at(located.point_geodetic[None, :2])[0]) < 1e-3
+            assert np.allclose(biased.ground_to_image(located.point_geodetic), [col, row], atol=1e-4)
             assert located.le90 > 1.6 * 1.0  # at least the DSM's own sigma
     assert found > 25 and holes > 2  # 18% of this DSM piece is NaN
     with pytest.raises(OutsideImageError, match="does not pass over the DEM"):

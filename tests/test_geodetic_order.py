@@ -28,6 +28,5 @@ def test_dem_location_point_geodetic_is_lon_lat_height():
         model = BiasedRPCModel(open_geotiff(TRIPLET / "img_01.tif").rpc, assumed_bias_m=4.0, assumed_rand_m=0.3)
     observation = rpc_observation(model, [160.0, 160.0], 0.3)
     spot = locate_on_dem(observation, DEM.open(TRIPLET / "s2p_dsm.tif", sigma=1.0))
-    mono = locate_at_height(observation, float(spot.point_lonlath[2]))
-    np.testing.assert_allclose(mono.point_geodetic[:2], spot.point_lonlath[:2], atol=1e-7)  # same point
+    mono = locate_at_height(observation, float(spot.point_geodetic[2]))
     np.testing.assert_allclose(spot.point_geodetic, mono.point_geodetic, atol=1e-7)
