@@ -638,11 +638,9 @@ def run_match(args: argparse.Namespace) -> dict:
     height_range = tuple(args.height_range) if args.height_range else None
     if args.dem and height_range is None:
         from gtsam_mig.dem import DEM
+        from gtsam_mig.rpc_bundle import footprint
 
-        from gtsam_mig.rpc_bundle import StackImage, footprint
-
-        stack = [StackImage(im.image_id, str(im.path), im.rpc, im.size, True) for im in images]
-        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(stack)).height_range()
+        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
         height_range = (low - 10.0, high + 10.0)
     ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
     comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."

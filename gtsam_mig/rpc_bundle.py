@@ -35,6 +35,7 @@ from gtsam_mig.dem import DEM, DemHeightModel, valid_heights
 from gtsam_mig.errors import InputError, OutsideImageError
 from gtsam_mig.frames import GEODETIC, LocalFrame
 from gtsam_mig.io.gcp import GroundControlPoint, image_lookup
+from gtsam_mig.io.geotiff import GeoTiffImage, open_geotiff
 from gtsam_mig.io.tiepoints import TiePoints
 from gtsam_mig.matching import default_height_range, image_to_ground, triangulate_tracks
 from gtsam_mig.progress import Progress
@@ -78,9 +79,10 @@ class StackImage:
         return (np.abs(pixels[:, 0] - c.samp_offset) <= abs(c.samp_scale)) & (np.abs(pixels[:, 1] - c.line_offset) <= abs(c.line_scale))
 
 
-def footprint(images: Sequence[StackImage], height_range: tuple[float, float] | None = None, margin_deg: float = 1e-3) -> tuple[float, float, float, float]:
+def footprint(images: Sequence[StackImage | GeoTiffImage], height_range: tuple[float, float] | None = None, margin_deg: float = 1e-3) -> tuple[float, float, float, float]:
     """(lon_min, lat_min, lon_max, lat_max) of the images' corners at the ends of `height_range`
-    (default the RPCs' common height range): the part of a DEM the adjustment may touch."""
+    (default the RPCs' common height range): the part of a DEM the adjustment may touch.
+    Any image with an ``rpc`` and a ``size`` (None: the RPC's image box) will do."""
     heights = default_height_range([im.rpc for im in images]) if height_range is None else height_range
     ground = []
     for im in images:
@@ -110,8 +112,6 @@ def load_images(paths: Sequence[str | Path]) -> list[StackImage]:
     images = []
     for path in map(Path, paths):
         if path.suffix.lower() in RASTER_SUFFIXES:
-            from gtsam_mig.io.geotiff import open_geotiff
-
             tiff = open_geotiff(path)
             images.append(StackImage(tiff.image_id, str(path), tiff.rpc, tiff.size, True, tiff.dtype))
         else:
