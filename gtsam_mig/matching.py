@@ -32,7 +32,7 @@ from itertools import combinations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.errors import ConvergenceError, InputError, MatchingError, MigError
+from gtsam_mig.errors import InputError, MatchingError, MigError
 from gtsam_mig.frames import ECEF, GEODETIC, LocalFrame, transform
 from gtsam_mig.io.geotiff import GeoTiffImage
 from gtsam_mig.io.tiepoints import TiePoints
@@ -138,37 +138,13 @@ def detect_features(
     return Features(image.image_id, np.concatenate(points), np.concatenate(descriptors))
 
 
-def image_to_ground(rpc: RPCModel, pixels: ArrayLike, height: float | ArrayLike, tolerance: float = 1e-6) -> NDArray[np.float64]:
-    """Vectorised RPC image-to-ground: (lon, lat, h) (n, 3) of pixels (n, 2) at ellipsoidal heights.
-
-    Newton's method on (lon, lat) for all points at once (as
-    :meth:`~gtsam_mig.sensors.rpc.RPCModel.image_to_ground` does for one).
-
-    Raises
-    ------
-    ConvergenceError
-        When some point is not reached to `tolerance` pixels in 30 iterations.
-    """
-    target = np.atleast_2d(np.asarray(pixels, dtype=float))
-    n = len(target)
-    c = rpc.coefficients
-    ground = np.column_stack([np.full(n, c.lon_offset), np.full(n, c.lat_offset), np.broadcast_to(np.asarray(height, float), n)])
-    for _ in range(30):
-        projection = rpc.project(ground)
-        residual = target - projection.image
-        if np.max(np.abs(residual)) < tolerance:
-            return ground
-        ground[:, :2] += np.linalg.solve(projection.ground_partials[:, :, :2], residual[:, :, None])[:, :, 0]
-    raise ConvergenceError(f"RPC image-to-ground of {rpc.name or 'the image'} did not converge for {n} points")
-
-
 def epipolar_curves(rpc_a: RPCModel, rpc_b: RPCModel, pixels_a: ArrayLike, height_range: tuple[float, float],
                     samples: int = EPIPOLAR_SAMPLES) -> NDArray[np.float64]:
     """(n, samples, 2): where pixels of A land in B at `samples` heights across `height_range`."""
     pixels = np.atleast_2d(np.asarray(pixels_a, dtype=float))
     curves = np.empty((len(pixels), samples, 2))
     for k, h in enumerate(np.linspace(height_range[0], height_range[1], samples)):
-        curves[:, k] = rpc_b.ground_to_image(image_to_ground(rpc_a, pixels, h))
+        curves[:, k] = rpc_b.ground_to_image(rpc_a.image_to_ground_many(pixels, h))
     return curves
 
 
@@ -384,7 +360,7 @@ def triangulate_tracks(ties: TiePoints, rpcs: Sequence[RPCModel], height_range: 
         rows = np.flatnonzero(ties.image_index == i)
         if len(rows):
             for end, h in zip(ends, height_range):
-                end[rows] = image_to_ground(rpc, ties.pixels[rows], h)
+                end[rows] = rpc.image_to_ground_many(ties.pixels[rows], h)
     middle = transform(np.mean(ends.reshape(-1, 3), axis=0), GEODETIC, ECEF)
     frame = LocalFrame(middle)
     top = frame.from_crs(ends[1], GEODETIC)

@@ -37,7 +37,7 @@ from gtsam_mig.frames import GEODETIC, LocalFrame
 from gtsam_mig.io.gcp import GroundControlPoint, image_lookup
 from gtsam_mig.io.geotiff import GeoTiffImage, open_geotiff
 from gtsam_mig.io.tiepoints import TiePoints
-from gtsam_mig.matching import default_height_range, image_to_ground, triangulate_tracks
+from gtsam_mig.matching import default_height_range, triangulate_tracks
 from gtsam_mig.progress import Progress
 from gtsam_mig.sensors.rpc import RPCModel, RPCValidityWarning
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, FoldedRPC, fold_parameters
@@ -93,7 +93,7 @@ def footprint(images: Sequence[StackImage | GeoTiffImage], height_range: tuple[f
             c = im.rpc.coefficients
             corners = np.array([[c.samp_offset + sx * c.samp_scale, c.line_offset + sy * c.line_scale] for sx in (-1, 1) for sy in (-1, 1)])
         for height in heights:
-            ground.append(image_to_ground(im.rpc, corners, height))
+            ground.append(im.rpc.image_to_ground_many(corners, height))
     ground = np.concatenate(ground)
     return (float(ground[:, 0].min() - margin_deg), float(ground[:, 1].min() - margin_deg),
             float(ground[:, 0].max() + margin_deg), float(ground[:, 1].max() + margin_deg))

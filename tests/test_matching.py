@@ -15,7 +15,7 @@ from gtsam_mig.errors import InputError, MatchingError  # noqa: E402
 from gtsam_mig.io.geotiff import open_geotiff  # noqa: E402
 from gtsam_mig.io.tiepoints import read_tiepoints, write_tiepoints  # noqa: E402
 from gtsam_mig.matching import (  # noqa: E402
-    PairMatches, build_tracks, epipolar_curves, image_to_ground, match_images, sift_keypoints, triangulate_tracks,
+    PairMatches, build_tracks, epipolar_curves, match_images, sift_keypoints, triangulate_tracks,
 )
 
 DATA = Path(__file__).parent / "data" / "pleiades"
@@ -43,7 +43,7 @@ def test_keypoints_are_pixel_centres():
 def test_vectorised_image_to_ground_equals_the_rpc_own(pair):
     rpc = pair[0][0].rpc
     pixels = np.array([[10.0, 20.0], [300.5, 150.25], [160.0, 310.0]])
-    many = image_to_ground(rpc, pixels, 2300.0)
+    many = rpc.image_to_ground_many(pixels, 2300.0)
     for pixel, ground in zip(pixels, many):
         assert np.allclose(ground, rpc.image_to_ground(pixel, 2300.0), atol=1e-10)
 
