@@ -534,8 +534,9 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     point_inlier = np.where(setup.is_gcp, views >= 1, views >= 2) & determined
     covariances = _point_covariances(solution)
     known = np.all(np.isfinite(covariances), axis=(1, 2))  # a point left with one view has none
-    ce90 = np.array([accuracy.ce90(c[:2, :2]) if ok else np.nan for c, ok in zip(covariances, known)])
-    le90 = np.array([accuracy.le90(c[2, 2]) if ok else np.nan for c, ok in zip(covariances, known)])
+    ce90, le90 = np.full(n_points, np.nan), np.full(n_points, np.nan)
+    ce90[known] = accuracy.ce90_many(covariances[known, :2, :2])
+    le90[known] = accuracy.LE90_FACTOR * np.sqrt(covariances[known, 2, 2])
     lonlath = frame.to_crs(points, GEODETIC)
     dem_difference = None
     if compare_dem is not None:
