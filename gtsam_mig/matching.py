@@ -32,11 +32,12 @@ from itertools import combinations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.errors import InputError, MatchingError, MigError
+from gtsam_mig.errors import DegenerateGeometryError, InputError, MatchingError, MigError
 from gtsam_mig.frames import ECEF, GEODETIC, LocalFrame, transform
 from gtsam_mig.io.geotiff import GeoTiffImage
 from gtsam_mig.io.tiepoints import TiePoints
 from gtsam_mig.progress import Progress
+from gtsam_mig.rays import closest_points
 from gtsam_mig.sensors.rpc import RPCModel
 
 #: Heights (per search range) at which the epipolar curve is sampled: the curve of an RPC pair
@@ -348,6 +349,8 @@ def triangulate_tracks(ties: TiePoints, rpcs: Sequence[RPCModel], height_range: 
     ------
     InputError
         When `rpcs` does not match the tie points' images, or a point has fewer than two views.
+    DegenerateGeometryError
+        When a point's rays are (nearly) parallel (:func:`gtsam_mig.rays.closest_points`).
     """
     if len(rpcs) != len(ties.image_ids):
         raise InputError(f"{len(ties.image_ids)} images in the tie points, {len(rpcs)} RPCs given")
@@ -361,20 +364,18 @@ def triangulate_tracks(ties: TiePoints, rpcs: Sequence[RPCModel], height_range: 
         if len(rows):
             for end, h in zip(ends, height_range):
                 end[rows] = rpc.image_to_ground_many(ties.pixels[rows], h)
-    middle = transform(np.mean(ends.reshape(-1, 3), axis=0), GEODETIC, ECEF)
-    frame = LocalFrame(middle)
-    top = frame.from_crs(ends[1], GEODETIC)
-    bottom = frame.from_crs(ends[0], GEODETIC)
-    direction = top - bottom
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    projector = np.eye(3) - direction[:, :, None] * direction[:, None, :]
+    order = np.argsort(ties.point_index, kind="stable")  # closest_points takes each point's rays as one run
+    starts = np.concatenate([[0], np.cumsum(ties.views)])
+    lonlath, parallel = closest_points(ends[1][order], ends[0][order], GEODETIC, starts)
+    if parallel.any():
+        j = int(np.argmax(parallel))
+        raise DegenerateGeometryError(
+            f"tie point {ties.point_ids[j]!r}: its rays are (nearly) parallel, so they cannot be intersected "
+            f"({int(parallel.sum())} such)"
+        )
+    frame = LocalFrame(transform(np.mean(ends.reshape(-1, 3), axis=0), GEODETIC, ECEF))
+    points = frame.from_crs(lonlath, GEODETIC)
     n_points = len(ties.point_ids)
-    normal = np.zeros((n_points, 3, 3))
-    rhs = np.zeros((n_points, 3))
-    np.add.at(normal, ties.point_index, projector)
-    np.add.at(rhs, ties.point_index, np.einsum("mij,mj->mi", projector, bottom))
-    points = np.linalg.solve(normal, rhs[:, :, None])[:, :, 0]
-    lonlath = frame.to_crs(points, GEODETIC)
     residuals = np.empty((m, 2))
     for i, rpc in enumerate(rpcs):
         rows = np.flatnonzero(ties.image_index == i)

@@ -11,9 +11,9 @@ import pytest
 pytest.importorskip("cv2")
 pytest.importorskip("rasterio")
 
-from gtsam_mig.errors import InputError, MatchingError  # noqa: E402
+from gtsam_mig.errors import DegenerateGeometryError, InputError, MatchingError  # noqa: E402
 from gtsam_mig.io.geotiff import open_geotiff  # noqa: E402
-from gtsam_mig.io.tiepoints import read_tiepoints, write_tiepoints  # noqa: E402
+from gtsam_mig.io.tiepoints import TiePoints, read_tiepoints, write_tiepoints  # noqa: E402
 from gtsam_mig.matching import (  # noqa: E402
     PairMatches, build_tracks, epipolar_curves, match_images, sift_keypoints, triangulate_tracks,
 )
@@ -97,3 +97,12 @@ def test_images_that_do_not_overlap_give_no_matches():
             match_images(far, (100.0, 300.0))
     with pytest.raises(InputError, match="at least two"):
         match_images(far[:1])
+
+
+def test_triangulation_refuses_parallel_rays(pair):
+    """One image measured twice for a point gives two identical rays: our error, not numpy's."""
+    images, ties, _ = pair
+    rpc = images[0].rpc
+    twin = TiePoints.from_rows(["p", "p"], ["a", "b"], [[100.0, 120.0], [100.0, 120.0]])
+    with pytest.raises(DegenerateGeometryError, match="'p'.*parallel"):
+        triangulate_tracks(twin, [rpc, rpc], PAIR_HEIGHTS)
