@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 
 from gtsam_mig.errors import DegenerateGeometryError, TooFewImagesError
-from gtsam_mig.frames import ECEF, LocalFrame, LocalFrames, as_3d_crs, transform
+from gtsam_mig.frames import LocalFrame, LocalFrames, as_3d_crs, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
 from gtsam_mig.validation import finite_array, index_array
 
@@ -109,21 +109,12 @@ class RayBundle:
         """
         if len(self) < 2:
             raise TooFewImagesError(f"intersecting rays needs at least 2, got {len(self)}")
-        frame = LocalFrame(transform(self.lower.mean(axis=0), self.crs, ECEF))
-        upper, lower = self.in_frame(frame)
-        direction = upper - lower
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        projector = np.eye(3) - direction[:, :, None] * direction[:, None, :]
-        normal = projector.sum(axis=0)
-        eigenvalues = np.linalg.eigvalsh(normal)
-        # eigenvalue_min ~ n * (angular spread of the directions)^2: 1e-10 is ~1e-5 rad of spread.
-        if eigenvalues[0] <= 1e-10 * eigenvalues[-1]:
+        points, parallel = closest_points(self.upper, self.lower, self.crs, np.array([0, len(self)]))
+        if parallel[0]:
             raise DegenerateGeometryError(
-                f"the {len(self)} rays are (nearly) parallel: ray-intersection normal matrix has "
-                f"eigenvalues {eigenvalues.tolist()}"
+                f"the {len(self)} rays are (nearly) parallel: the ray-intersection normal matrix is singular"
             )
-        point = np.linalg.solve(normal, np.einsum("nij,nj->i", projector, lower))
-        return frame.to_crs(point, self.crs)
+        return points[0]
 
 
 def ray_directions(ground_partials: ArrayLike) -> NDArray[np.float64]:
