@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.errors import InputError
+from gtsam_mig.validation import finite_number
 
 LossKind = Literal["huber", "cauchy", "tukey", "geman_mcclure", "welsch"]
 
@@ -67,13 +68,7 @@ class RobustLoss:
         if self.kind not in _ESTIMATORS:
             raise InputError(f"unknown robust loss {self.kind!r}; use one of {sorted(_ESTIMATORS)}")
         k = DEFAULT_THRESHOLDS[self.kind] if self.threshold is None else self.threshold
-        try:
-            k = float(k)
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"robust threshold must be a positive number of sigmas, got {self.threshold!r}") from exc
-        if not (np.isfinite(k) and k > 0):
-            raise InputError(f"robust threshold must be a positive, finite number of sigmas, got {self.threshold!r}")
-        object.__setattr__(self, "threshold", k)
+        object.__setattr__(self, "threshold", finite_number(k, "robust threshold (sigmas)", minimum=0.0, strict=True))
 
     def estimator(self) -> gtsam.noiseModel.mEstimator.Base:
         """GTSAM's kernel for this loss."""

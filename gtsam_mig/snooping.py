@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -44,7 +44,7 @@ from scipy import special
 
 from gtsam_mig.accuracy import ReferenceVariance
 from gtsam_mig.errors import InputError, ShapeError
-from gtsam_mig.validation import finite_array
+from gtsam_mig.validation import finite_array, finite_number
 
 #: The per-test significance level used unless one is given (1 in 1000 clean blocks rejected).
 DEFAULT_ALPHA = 0.001
@@ -59,11 +59,8 @@ T = TypeVar("T")
 
 def check_alpha(alpha: float, name: str = "alpha") -> float:
     """`alpha` as a float strictly between 0 and 1, or an InputError."""
-    try:
-        value = float(alpha)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name} must be a probability in (0, 1), got {alpha!r}") from exc
-    if not 0.0 < value < 1.0:  # also refuses NaN
+    value = finite_number(alpha, name, minimum=0.0, strict=True)
+    if value >= 1.0:
         raise InputError(f"{name} must be a probability in (0, 1), got {alpha!r}")
     return value
 
