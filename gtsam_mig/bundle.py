@@ -53,6 +53,7 @@ from typing import Literal
 import gtsam
 import numpy as np
 import scipy.linalg
+import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig import accuracy
@@ -143,8 +144,6 @@ def _check_datum(problem: BundleProblem) -> None:
     n_obs = problem.n_observations
     counts = np.array([img.n_parameters for img in problem.images])
     observed = np.bincount(problem.image_index, minlength=len(problem.images)) > 0
-    offsets = np.concatenate([[0], np.cumsum(np.where(observed, counts, 0))])
-    total = int(offsets[-1])
     whitener = inverse_lower_2x2(cholesky_2x2(problem.measurement_covariances))
     wb = np.empty((n_obs, 2, 3))
     wa: dict[int, NDArray[np.float64]] = {}  # image i -> (rows of i, 2, k_i): W A of its observations
@@ -174,37 +173,42 @@ def _check_datum(problem: BundleProblem) -> None:
     if np.any(flat):
         j = int(np.argmax(flat))
         raise DegenerateGeometryError(f"tie point {j}: its rays are (nearly) parallel, so the images cannot locate it")
-    if total == 0:
-        return
-    # S = N_pp - sum_j N_pX,j N_XX,j^-1 N_Xp,j, with Z_j = L_j^-1 N_Xp,j. N_pp is block diagonal;
-    # N_Xp,j has one 3 x k_i block per image i seeing point j (each pair is one observation).
-    reduced = np.zeros((total, total))
-    coupling = np.zeros((problem.n_points, 3, total))
-    unreached = np.zeros((total, total))  # columns: a basis of the null space of P, per image
-    n_free = 0
+    # The directions no prior reaches: per image, a basis of the null space of its prior.
+    bases = {}
     for i in np.flatnonzero(observed & (counts > 0)):
-        block = slice(offsets[i], offsets[i + 1])
         prior = covariance_matrix(problem.images[i].parameter_covariance, counts[i], f"image {i} parameter covariance", allow_singular=True)
         basis = scipy.linalg.null_space(prior_square_root(prior)) if np.any(prior) else np.eye(counts[i])
-        unreached[block, n_free : n_free + basis.shape[1]] = basis
-        n_free += basis.shape[1]
-        reduced[block, block] = np.einsum("rki,rkj->ij", wa[int(i)], wa[int(i)])
-        rows = problem.image_index == i
-        coupling[problem.point_index[rows], :, block] = np.transpose(wb[rows], (0, 2, 1)) @ wa[int(i)]
-    if n_free == 0:
+        if basis.shape[1]:
+            bases[int(i)] = basis
+    if not bases:
         return  # every parameter direction has a proper prior
-    unreached = unreached[:, :n_free]
-    z = np.linalg.solve(np.linalg.cholesky(blocks), coupling).reshape(-1, total) @ unreached
-    reduced = unreached.T @ reduced @ unreached - z.T @ z
-    total = n_free
+    owner = np.concatenate([np.full(basis.shape[1], i) for i, basis in bases.items()])  # image of each free column
+    starts = dict(zip(bases, np.concatenate([[0], np.cumsum([b.shape[1] for b in bases.values()])])))
+    total = len(owner)
+    # S_data = N_pp - sum_j Z_j' Z_j on those directions, Z_j = L_j^-1 N_Xp,j; N_pp is block
+    # diagonal and N_Xp,j has one block per image seeing point j, so Z is sparse (3P x total).
+    l_inv = np.linalg.inv(np.linalg.cholesky(blocks))
+    reduced = np.zeros((total, total))
+    entries = []
+    for i, basis in bases.items():
+        rows = np.flatnonzero(problem.image_index == i)
+        wab = wa[i] @ basis  # (r, 2, f)
+        f, first = basis.shape[1], starts[i]
+        reduced[first : first + f, first : first + f] = np.einsum("rki,rkj->ij", wab, wab)
+        t = l_inv[problem.point_index[rows]] @ (np.transpose(wb[rows], (0, 2, 1)) @ wab)  # (r, 3, f)
+        r_index = 3 * problem.point_index[rows][:, None, None] + np.arange(3)[None, :, None] + np.zeros((1, 1, f), dtype=np.intp)
+        c_index = first + np.arange(f)[None, None, :] + np.zeros((len(rows), 3, 1), dtype=np.intp)
+        entries.append((t.ravel(), r_index.ravel(), c_index.ravel()))
+    values, r_index, c_index = (np.concatenate(parts) for parts in zip(*entries))
+    z = scipy.sparse.coo_matrix((values, (r_index, c_index)), shape=(3 * problem.n_points, total)).tocsr()
+    reduced -= (z.T @ z).toarray()
     scale = np.sqrt(np.maximum(np.diag(reduced), 0.0))
     unused = scale <= 1e-12 * max(scale.max(), np.finfo(float).tiny)
     correlation = reduced / np.outer(np.where(unused, 1.0, scale), np.where(unused, 1.0, scale))
     smallest, vectors = scipy.linalg.eigh(correlation, subset_by_index=[0, min(total, 12) - 1])
     free = smallest <= DATUM_RTOL
     if np.any(unused) or np.any(free):
-        direction = np.abs(unreached @ (vectors[:, 0] if not np.any(unused) else unused.astype(float)))
-        owner = np.searchsorted(offsets, np.arange(len(direction)), side="right") - 1
+        direction = vectors[:, 0] if not np.any(unused) else unused.astype(float)
         weight = np.bincount(owner, weights=direction**2, minlength=len(problem.images))
         images = [int(i) for i in np.argsort(weight)[::-1][:5] if weight[i] > 1e-3 * weight.max()]
         raise GaugeError(
