@@ -590,6 +590,11 @@ class _ChunkSolver:
         self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)       # W^-1 = C_m + A C_p A'
         self.whitened_residual = self.linearisation[:, _WHITENED_RESIDUAL]
         self.whitened_partials = self.linearisation[:, _WHITENED_PARTIALS].reshape(m, 2, 3)
+        #: Where each point's stored linearisation was taken (ENU of the iteration's frame), and
+        #: whether that is its current estimate or a first-order step from it (a rejected trial
+        #: step leaves it at the trial point).
+        self.linearised_at = np.full((self.n, 3), np.nan)
+        self.current = np.zeros(self.n, dtype=bool)
 
     def rows_of(self, points: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
         """The rows of `points` (ascending) and their segment offsets."""
@@ -657,7 +662,17 @@ class _ChunkSolver:
                     covariance = covariance + ac @ np.swapaxes(a, 1, 2)
                 self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
                             projection.ground_partials @ jacobian[which[sub]], covariance)
+        self.linearised_at[points] = enu
         return self.alive(points)
+
+    def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]) -> None:
+        """Move the stored linearisation of `points` by `shift` (ENU, m) to first order,
+        r <- r + B shift: for shifts below the convergence tolerance the second-order remainder
+        is far below the rounding of what finish() reports."""
+        rows, starts = self.rows_of(points)
+        step = shift[np.repeat(np.arange(len(points)), np.diff(starts))]
+        self.linearisation[rows, _RESIDUAL] += np.einsum("mki,mi->mk", self.partials[rows], step)
+        self.linearisation[rows, _WHITENED_RESIDUAL] += np.einsum("mki,mi->mk", self.whitened_partials[rows], step)
 
     def _store(self, rows: NDArray[np.intp], residual: NDArray[np.float64], partials: NDArray[np.float64],
                covariance: NDArray[np.float64]) -> None:
@@ -774,6 +789,7 @@ class _ChunkSolver:
         s = self.settings
         points = np.nonzero(self.failures.alive)[0]
         points = self.evaluate(frames, x[points], points)
+        self.current[points] = True
         error = np.zeros(self.n)
         error[points] = 0.5 * self.chi_square(points)
         while len(points):
@@ -799,7 +815,7 @@ class _ChunkSolver:
             drop = 0.5 * chi_square - 0.5 * np.add.reduceat(np.sum(predicted**2, axis=1), starts[:-1])
             in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * drop))
             negligible = good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))
-            x[points[negligible]] += delta[negligible]
+            x[points[negligible]] += delta[negligible]  # not evaluated there: finish() steps to first order
             trial, trial_delta = points[good & ~negligible], delta[good & ~negligible]
             accepted = []
             for _ in range(MAX_HALVINGS):
@@ -807,6 +823,7 @@ class _ChunkSolver:
                     break
                 candidate = x[trial] + trial_delta
                 survivors = self.evaluate(frames, candidate, trial)
+                self.current[trial] = False
                 keep = np.isin(trial, survivors)
                 trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
                 if not len(trial):
@@ -814,6 +831,7 @@ class _ChunkSolver:
                 candidate_error = 0.5 * self.chi_square(trial)
                 accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
                 x[trial[accept]] = candidate[accept]
+                self.current[trial[accept]] = True
                 error[trial[accept]] = candidate_error[accept]
                 accepted.append(trial[accept])
                 trial, trial_delta = trial[~accept], 0.5 * trial_delta[~accept]
@@ -822,13 +840,27 @@ class _ChunkSolver:
             points = self.alive(points)
 
     # -- the solution's covariance and diagnostics (mig.geoposition after the iteration) ----------
-    def finish(self, points: NDArray[np.intp], solution: NDArray[np.float64], out: NDArray[np.void], rows_out: NDArray[np.void]) -> None:
+    def finish(self, frames: _Frames, x: NDArray[np.float64], points: NDArray[np.intp], out: NDArray[np.void],
+               rows_out: NDArray[np.void]) -> None:
+        """Covariance, CE90/LE90 and statistics of `points` at their solutions `x[points]` (ENU of
+        `frames`), from the last linearisation (points whose last trial step was rejected are
+        evaluated again); C^g is reported in the ENU frame at the solution."""
         s, crs = self.settings, self.settings.crs
-        ecef = transform(solution, crs, ECEF)
-        frames = _Frames(LocalFrames(ecef), points, self.n)
-        points = self.evaluate(frames, np.zeros((len(points), 3)), points)
+        stale = points[~self.current[points]]
+        if len(stale):
+            self.evaluate(frames, x[stale], stale)
+        points = self.alive(points)
         if not len(points):
             return
+        start_index = frames.index(points)
+        ecef = transform(frames.frames.to_crs(x[points], crs, start_index), crs, ECEF)
+        at = LocalFrames(ecef)
+        # The solution's frame origin is its ECEF point after a round trip through geodetic
+        # coordinates (~1e-7 m with PROJ), where mig.geoposition evaluates: step there.
+        self.advance(points, frames.frames.from_ecef(at.origin_ecef, start_index) - self.linearised_at[points])
+        # d(start ENU)/d(solution ENU) = R_start R_solution': B at the solution is B M, so
+        # C^g there is M' C^g M; eigenvalues, steps and statistics do not depend on the frame.
+        to_solution = frames.frames.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
         normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         inverse, solvable = inverse_3x3(normal)
         eigenvalues = np.linalg.eigvalsh(np.where(solvable[:, None, None], normal, np.eye(3)))
@@ -846,9 +878,10 @@ class _ChunkSolver:
             if not len(points):
                 return
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
-            inverse = inverse[~degenerate]
-        covariance_enu = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
-        remaining = np.einsum("nij,nj->ni", covariance_enu, gradient)
+            inverse, ecef, to_solution = inverse[~degenerate], ecef[~degenerate], to_solution[~degenerate]
+            at = LocalFrames(ecef)
+        covariance = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))  # C^g in the start's ENU frame
+        remaining = np.einsum("nij,nj->ni", covariance, gradient)
         step = np.linalg.norm(remaining, axis=1)
         in_sigmas = np.sqrt(np.maximum(0.0, np.einsum("ni,nij,nj->n", remaining, normal, remaining)))
 
@@ -857,7 +890,7 @@ class _ChunkSolver:
         residuals = -self.residual[rows]
         image_covariance = self.covariance[rows]
         b = self.partials[rows]
-        explained = b @ covariance_enu[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
+        explained = b @ covariance[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
         variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
         floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
         statistics = snooping.block_statistics(residuals, image_covariance, explained)
@@ -865,14 +898,16 @@ class _ChunkSolver:
         is_worst = statistics.statistic == worst_statistic[owner]
         worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])
 
-        index = frames.index(points)
-        point, jacobian = frames.frames.point_and_jacobian(np.zeros((len(points), 3)), crs, index)
+        covariance_enu = np.swapaxes(to_solution, 1, 2) @ covariance @ to_solution
+        covariance_enu = 0.5 * (covariance_enu + np.swapaxes(covariance_enu, 1, 2))
+        point, jacobian = at.point_and_jacobian(np.zeros((len(points), 3)), crs)
         horizontal = covariance_enu[:, :2, :2]
         dof = 2 * n_images - 3
-        o = _raw(out)[points].view(POINT_DTYPE)
+        whole = len(points) == self.n  # then write the records in place, not gathered and scattered back
+        o = out if whole else _raw(out)[points].view(POINT_DTYPE)
         o["point"] = point
-        o["point_ecef"] = ecef[index]
-        o["point_geodetic"] = frames.frames.origin_lonlath[index]
+        o["point_ecef"] = ecef
+        o["point_geodetic"] = at.origin_lonlath
         o["covariance"] = jacobian @ covariance_enu @ np.swapaxes(jacobian, 1, 2)
         o["covariance_enu"] = covariance_enu
         o["sigmas_enu"] = np.sqrt(np.diagonal(covariance_enu, axis1=1, axis2=2))
@@ -889,15 +924,17 @@ class _ChunkSolver:
         o["worst_statistic"] = statistics.statistic[worst]
         o["worst_p_value"] = statistics.p_value[worst]
         o["identifiable"] = dof > 2
-        _raw(out)[points] = _raw(o)
-        r = _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
+        if not whole:
+            _raw(out)[points] = _raw(o)
+        r = rows_out if whole else _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
         r["residual"] = residuals
         r["standardized_residual"] = residuals / np.sqrt(np.maximum(variance, floor))
         r["statistic"] = statistics.statistic
         r["statistic_dof"] = statistics.dof
         r["p_value"] = statistics.p_value
         r["redundancy"] = statistics.redundancy
-        _raw(rows_out)[rows] = _raw(r)
+        if not whole:
+            _raw(rows_out)[rows] = _raw(r)
 
     def solve(self) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:
         """Points (POINT_DTYPE), rows (OBSERVATION_DTYPE, chunk order) and errors of the chunk."""
@@ -920,8 +957,7 @@ class _ChunkSolver:
             self.iterate(frames, x, iterations, stalled)
             points = np.nonzero(self.failures.alive)[0]
             if len(points):
-                solution = frames.frames.to_crs(x[points], self.settings.crs, frames.index(points))
-                self.finish(points, solution, out, rows_out)
+                self.finish(frames, x, points, out, rows_out)
         out["initial_point"] = start
         out["initial_method"] = np.array(INITIAL_METHODS)[method]
         out["iterations"] = iterations
