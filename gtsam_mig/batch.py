@@ -32,7 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 from scipy import special
 
-from gtsam_mig import accuracy, snooping
+from gtsam_mig import accuracy, batch_compiled, compiled, snooping
 from gtsam_mig.errors import (
     ConvergenceError,
     CovarianceError,
@@ -655,6 +655,13 @@ class _ChunkSolver:
                 return sensor.project(ground[which[sub]])
 
             for sub, projection in _guarded(project, np.arange(len(rows)), self.failures, self.row_point[rows]):
+                if compiled.enabled():
+                    definite = batch_compiled.store_rows(
+                        self.linearisation, rows[sub], projection.image, self.chunk.measurements,
+                        projection.ground_partials, jacobian, which[sub], projection.sensor_partials,
+                        self.parameter_covariances[j], self.chunk.measurement_covariances)
+                    self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
+                    continue
                 covariance = self.chunk.measurement_covariances[rows[sub]]
                 a = projection.sensor_partials
                 if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
@@ -670,6 +677,9 @@ class _ChunkSolver:
         r <- r + B shift: for shifts below the convergence tolerance the second-order remainder
         is far below the rounding of what finish() reports."""
         rows, starts = self.rows_of(points)
+        if compiled.enabled():
+            batch_compiled.advance(self.linearisation, rows, starts, shift)
+            return
         step = shift[np.repeat(np.arange(len(points)), np.diff(starts))]
         self.linearisation[rows, _RESIDUAL] += np.einsum("mki,mi->mk", self.partials[rows], step)
         self.linearisation[rows, _WHITENED_RESIDUAL] += np.einsum("mki,mi->mk", self.whitened_partials[rows], step)
@@ -685,10 +695,7 @@ class _ChunkSolver:
             c2 = s22 - b * b
         definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
         if not definite.all():
-            for k in np.nonzero(~definite & self.failures.alive[self.row_point[rows]])[0]:
-                self.failures.add([self.row_point[rows[k]]], CovarianceError,
-                                  f"image {int(self.chunk.image_index[rows[k]])}: the combined image covariance "
-                                  f"C_m + A C_p A' = {covariance[k].tolist()} is not positive definite")
+            self._refuse_indefinite(rows[~definite], covariance[~definite])
             a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
         inv_a, inv_c = 1.0 / a, 1.0 / np.sqrt(c2)
         packed = np.empty((len(rows), _PACKED))
@@ -700,6 +707,14 @@ class _ChunkSolver:
         first_row = packed[:, 14:17] = partials[:, 0, :] * inv_a[:, None]
         packed[:, 17:20] = (partials[:, 1, :] - b[:, None] * first_row) * inv_c[:, None]
         self.linearisation[rows] = packed
+
+    def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
+        """Fail the points of `rows`, whose combined covariances are not positive definite."""
+        for row, covariance in zip(rows, covariances):
+            if self.failures.alive[self.row_point[row]]:
+                self.failures.add([self.row_point[row]], CovarianceError,
+                                  f"image {int(self.chunk.image_index[row])}: the combined image covariance "
+                                  f"C_m + A C_p A' = {covariance.tolist()} is not positive definite")
 
     def _grounds(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp]):
         """Per distinct sensor CRS: the points in it and d(crs)/d(ENU); None (with the failures
@@ -716,11 +731,22 @@ class _ChunkSolver:
     def chi_square(self, points: NDArray[np.intp]) -> NDArray[np.float64]:
         """sum_i r_i' W_i r_i of each point (twice GTSAM's graph error)."""
         rows, starts = self.rows_of(points)
+        if compiled.enabled():
+            return batch_compiled.chi_square(self.linearisation, rows, starts)
         return np.add.reduceat(np.sum(self.whitened_residual[rows] ** 2, axis=1), starts[:-1])
+
+    def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta."""
+        if compiled.enabled():
+            return batch_compiled.predicted_chi_square(self.linearisation, rows, starts, delta)
+        predicted = np.einsum("mki,mi->mk", self.whitened_partials[rows], delta[np.repeat(np.arange(len(delta)), np.diff(starts))])
+        return np.add.reduceat(np.sum((predicted + self.whitened_residual[rows]) ** 2, axis=1), starts[:-1])
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
         rows, starts = self.rows_of(points)
+        if compiled.enabled():
+            return (*batch_compiled.normal_equations(self.linearisation, rows, starts), rows, starts)
         # Whitened residual (2) and partials (2 x 3) of the rows as 8 contiguous columns; the 6
         # distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one reduceat
         # sums them per point (einsum over the 2 x 3 blocks is ~5x slower).
@@ -809,10 +835,7 @@ class _ChunkSolver:
             good = solvable & ~infinite
             # The linearised error drop error(0) - error(Delta) = Delta' N Delta / 2, formed as
             # GTSAM's linear.error differences are (mig._iterate).
-            owner = np.repeat(np.arange(len(points)), np.diff(starts))
-            safe = np.where(good[:, None], delta, 0.0)
-            predicted = np.einsum("mki,mi->mk", self.whitened_partials[rows], safe[owner]) + self.whitened_residual[rows]
-            drop = 0.5 * chi_square - 0.5 * np.add.reduceat(np.sum(predicted**2, axis=1), starts[:-1])
+            drop = 0.5 * chi_square - 0.5 * self.predicted_chi_square(np.where(good[:, None], delta, 0.0), rows, starts)
             in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * drop))
             negligible = good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))
             x[points[negligible]] += delta[negligible]  # not evaluated there: finish() steps to first order
@@ -889,8 +912,11 @@ class _ChunkSolver:
         owner = np.repeat(np.arange(len(points)), n_images)
         residuals = -self.residual[rows]
         image_covariance = self.covariance[rows]
-        b = self.partials[rows]
-        explained = b @ covariance[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
+        if compiled.enabled():
+            explained = batch_compiled.explained_covariances(self.linearisation, rows, starts, covariance)
+        else:
+            b = self.partials[rows]
+            explained = b @ covariance[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
         variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
         floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
         statistics = snooping.block_statistics(residuals, image_covariance, explained)

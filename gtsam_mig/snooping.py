@@ -125,11 +125,15 @@ def block_statistics(
     if inside.shape != (n,):
         raise ShapeError(f"in_fit must have shape ({n},), got {inside.shape}")
     q = np.where(inside[:, None, None], c - p, c + p)
-    spectrum = _whitened_spectrum_2x2(c, q, v) if d == 2 else None
-    eigenvalues, along, trace = spectrum if spectrum is not None else _whitened_spectrum(c, q, v)
-    keep = eigenvalues > REDUNDANCY_FLOOR
-    safe = np.where(keep, eigenvalues, 1.0)
-    statistic = np.sum(np.where(keep, along**2 / safe, 0.0), axis=1)
+    closed_form = _statistics_2x2(c, q, v) if d == 2 else None
+    if closed_form is not None:
+        eigenvalues, statistic, trace = closed_form
+        keep = eigenvalues > REDUNDANCY_FLOOR
+    else:
+        eigenvalues, along, trace = _whitened_spectrum(c, q, v)
+        keep = eigenvalues > REDUNDANCY_FLOOR
+        safe = np.where(keep, eigenvalues, 1.0)
+        statistic = np.sum(np.where(keep, along**2 / safe, 0.0), axis=1)
     dof = keep.sum(axis=1).astype(np.intp)
     redundancy = np.clip(trace, 0.0, None)
     if testable is not None:
@@ -161,12 +165,13 @@ def _whitened_spectrum(
     return eigenvalues, np.einsum("nji,nj->ni", vectors, v_white), np.trace(q_white, axis1=1, axis2=2)
 
 
-def _whitened_spectrum_2x2(
+def _whitened_2x2(
     c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
-    """:func:`_whitened_spectrum` of 2x2 blocks (image measurements) in closed form, elementwise
-    over the n blocks: LAPACK's per-matrix calls on a million tiny matrices cost ~10x this.
-    None when some C_i is not positive definite (the general route then raises LinAlgError)."""
+) -> tuple[NDArray[np.float64], ...] | None:
+    """Q~ = L^-1 Q L^-T (entries a, b, d; symmetrised as the general route does) and L^-1 v
+    (w1, w2) of 2x2 blocks with C_i = L L', elementwise over the n blocks: LAPACK's per-matrix
+    calls on a million tiny matrices cost ~10x this. None when some C_i is not positive
+    definite (the general route then raises LinAlgError)."""
     c11, c21, c22 = c[:, 0, 0], c[:, 1, 0], c[:, 1, 1]  # the lower triangle, as LAPACK reads it
     with np.errstate(invalid="ignore", divide="ignore"):
         l11 = np.sqrt(c11)
@@ -174,22 +179,62 @@ def _whitened_spectrum_2x2(
         l22 = np.sqrt(c22 - l21 * l21)
     if not (np.all(l11 > 0) and np.all(l22 > 0)):
         return None
-    # L^-1 = [[i11, 0], [i21, i22]]; Q~ = L^-1 Q L^-T, symmetrised as the general route does.
+    # L^-1 = [[i11, 0], [i21, i22]]
     i11, i22 = 1.0 / l11, 1.0 / l22
     i21 = -l21 * i11 * i22
     q11, q12, q21, q22 = q[:, 0, 0], q[:, 0, 1], q[:, 1, 0], q[:, 1, 1]
     a = i11 * i11 * q11
     b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
     d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
-    # Eigenvalues m -+ r and the eigenvector (cos t, sin t) of the larger, t = atan2(2b, a - d) / 2.
+    return a, b, d, i11 * v[:, 0], i21 * v[:, 0] + i22 * v[:, 1]
+
+
+def _eigen_2x2(a, b, d) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Eigenvalues m -+ r of [[a, b], [b, d]] (n, 2), and (cos t, sin t) of the larger one's
+    eigenvector, t = atan2(2b, a - d) / 2."""
     mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
     angle = 0.5 * np.arctan2(2.0 * b, a - d)
-    cos, sin = np.cos(angle), np.sin(angle)
-    w1 = i11 * v[:, 0]
-    w2 = i21 * v[:, 0] + i22 * v[:, 1]
-    eigenvalues = np.column_stack([mean - radius, mean + radius])
+    return np.column_stack([mean - radius, mean + radius]), np.cos(angle), np.sin(angle)
+
+
+def _whitened_spectrum_2x2(
+    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """:func:`_whitened_spectrum` of 2x2 blocks (image measurements) in closed form, elementwise
+    (None when some C_i is not positive definite)."""
+    whitened = _whitened_2x2(c, q, v)
+    if whitened is None:
+        return None
+    a, b, d, w1, w2 = whitened
+    eigenvalues, cos, sin = _eigen_2x2(a, b, d)
     along = np.column_stack([cos * w2 - sin * w1, cos * w1 + sin * w2])
     return eigenvalues, along, a + d
+
+
+def _statistics_2x2(
+    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """Eigenvalues of Q~ (n, 2), T = v' Q_v^+ v and tr(Q~) of 2x2 blocks (None as above).
+
+    Where both directions are tested T = w' Q~^-1 w with w = L^-1 v, in closed form; only the
+    blocks with a direction below :data:`REDUNDANCY_FLOOR` need the eigenvectors.
+    """
+    whitened = _whitened_2x2(c, q, v)
+    if whitened is None:
+        return None
+    a, b, d, w1, w2 = whitened
+    mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+    eigenvalues = np.column_stack([mean - radius, mean + radius])
+    both = eigenvalues[:, 0] > REDUNDANCY_FLOOR
+    with np.errstate(invalid="ignore", divide="ignore"):
+        statistic = (d * w1 * w1 - 2.0 * b * w1 * w2 + a * w2 * w2) / (a * d - b * b)
+    partial = np.nonzero(~both)[0]
+    if len(partial):
+        _, cos, sin = _eigen_2x2(a[partial], b[partial], d[partial])
+        larger = eigenvalues[partial, 1]
+        along = cos * w1[partial] + sin * w2[partial]
+        statistic[partial] = np.where(larger > REDUNDANCY_FLOOR, along**2 / np.where(larger > REDUNDANCY_FLOOR, larger, 1.0), 0.0)
+    return eigenvalues, statistic, a + d
 
 
 @dataclass(frozen=True)

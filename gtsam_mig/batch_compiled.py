@@ -1,0 +1,164 @@
+"""Compiled (numba) forms of the per-row and per-point loops of :mod:`gtsam_mig.batch`.
+
+Each function here is one loop over the rows of a chunk doing what ``_ChunkSolver`` does with
+numpy passes; :mod:`gtsam_mig.batch` calls these when :func:`gtsam_mig.compiled.enabled` and
+its numpy forms otherwise (tests/test_batch_compiled.py holds the two equal to rounding).
+
+A row's linearisation is packed in 20 numbers (``batch._PACKED``): g(X) - x (2), B in ENU
+(2 x 3, row major), W^-1 = C_m + A C_p A' (2 x 2), and the whitened residual L^-1 (g(X) - x)
+(2) and partials L^-1 B (2 x 3) with L L' = W^-1 (Settergren & Merickel 2017, eq 3-5).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gtsam_mig.compiled import jit
+
+
+@jit
+def store_rows(linearisation, rows, image, measurements, ground_partials, jacobian, which,
+               sensor_partials, parameter_covariance, measurement_covariances):
+    """Linearise rows of one sensor into `linearisation[rows]`; returns which rows have a
+    positive definite W^-1 (the others get zero whitened terms and are failed by the caller).
+
+    Row i: residual g(X) - x = image[i] - measurements[rows[i]]; B = ground_partials[i] @
+    jacobian[which[i]] (d(image)/d(sensor frame) times d(sensor frame)/d(ENU));
+    W^-1 = C_m + A C_p A' (eq 3) with A = sensor_partials[i]; L the lower Cholesky factor of W^-1.
+    """
+    k = sensor_partials.shape[2]
+    definite = np.empty(len(rows), dtype=np.bool_)
+    for i in range(len(rows)):
+        row = rows[i]
+        out = linearisation[row]
+        r0 = image[i, 0] - measurements[row, 0]
+        r1 = image[i, 1] - measurements[row, 1]
+        out[0], out[1] = r0, r1
+        j = jacobian[which[i]]
+        for a in range(2):
+            for b in range(3):
+                out[2 + 3 * a + b] = (ground_partials[i, a, 0] * j[0, b] + ground_partials[i, a, 1] * j[1, b]
+                                      + ground_partials[i, a, 2] * j[2, b])
+        s11 = measurement_covariances[row, 0, 0]
+        s12 = measurement_covariances[row, 0, 1]
+        s21 = measurement_covariances[row, 1, 0]
+        s22 = measurement_covariances[row, 1, 1]
+        if k:
+            p11 = p12 = p21 = p22 = 0.0
+            for m in range(k):
+                ac0 = 0.0
+                ac1 = 0.0
+                for n in range(k):
+                    ac0 += sensor_partials[i, 0, n] * parameter_covariance[n, m]
+                    ac1 += sensor_partials[i, 1, n] * parameter_covariance[n, m]
+                p11 += ac0 * sensor_partials[i, 0, m]
+                p12 += ac0 * sensor_partials[i, 1, m]
+                p21 += ac1 * sensor_partials[i, 0, m]
+                p22 += ac1 * sensor_partials[i, 1, m]
+            s11 += p11
+            s12 += p12
+            s21 += p21
+            s22 += p22
+        out[8], out[9], out[10], out[11] = s11, s12, s21, s22
+        ok = s11 > 0.0
+        if ok:
+            a11 = np.sqrt(s11)
+            b21 = s21 / a11
+            c2 = s22 - b21 * b21
+            ok = c2 > 1e-12 * abs(s22)
+        definite[i] = ok
+        if ok:
+            inv_a = 1.0 / a11
+            inv_c = 1.0 / np.sqrt(c2)
+        else:
+            inv_a, inv_c, b21 = 0.0, 0.0, 0.0
+        first = r0 * inv_a
+        out[12] = first
+        out[13] = (r1 - b21 * first) * inv_c
+        for b in range(3):
+            top = out[2 + b] * inv_a
+            out[14 + b] = top
+            out[17 + b] = (out[5 + b] - b21 * top) * inv_c
+    return definite
+
+
+@jit
+def normal_equations(linearisation, rows, starts):
+    """Per point (rows ``rows[starts[k]:starts[k + 1]]``): N = sum B'WB (eq 4), B'W f with
+    f = x - g(X), and sum r'Wr, from the whitened columns."""
+    n = len(starts) - 1
+    normal = np.zeros((n, 3, 3))
+    gradient = np.zeros((n, 3))
+    chi_square = np.zeros(n)
+    for p in range(n):
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            r0, r1 = w[12], w[13]
+            for a in range(3):
+                fa, sa = w[14 + a], w[17 + a]
+                gradient[p, a] -= fa * r0 + sa * r1
+                for b in range(a, 3):
+                    normal[p, a, b] += fa * w[14 + b] + sa * w[17 + b]
+            chi_square[p] += r0 * r0 + r1 * r1
+        for a in range(3):
+            for b in range(a):
+                normal[p, a, b] = normal[p, b, a]
+    return normal, gradient, chi_square
+
+
+@jit
+def predicted_chi_square(linearisation, rows, starts, delta):
+    """Per point: sum |L^-1 (B Delta + g(X) - x)|^2, the linearised cost after the step Delta."""
+    n = len(starts) - 1
+    out = np.zeros(n)
+    for p in range(n):
+        d0, d1, d2 = delta[p, 0], delta[p, 1], delta[p, 2]
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            e0 = w[14] * d0 + w[15] * d1 + w[16] * d2 + w[12]
+            e1 = w[17] * d0 + w[18] * d1 + w[19] * d2 + w[13]
+            out[p] += e0 * e0 + e1 * e1
+    return out
+
+
+@jit
+def chi_square(linearisation, rows, starts):
+    """Per point: sum r'Wr at the stored linearisation."""
+    n = len(starts) - 1
+    out = np.zeros(n)
+    for p in range(n):
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            out[p] += w[12] * w[12] + w[13] * w[13]
+    return out
+
+
+@jit
+def advance(linearisation, rows, starts, shift):
+    """r <- r + B shift and L^-1 r <- L^-1 r + L^-1 B shift for the rows of each point."""
+    for p in range(len(starts) - 1):
+        d0, d1, d2 = shift[p, 0], shift[p, 1], shift[p, 2]
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            w[0] += w[2] * d0 + w[3] * d1 + w[4] * d2
+            w[1] += w[5] * d0 + w[6] * d1 + w[7] * d2
+            w[12] += w[14] * d0 + w[15] * d1 + w[16] * d2
+            w[13] += w[17] * d0 + w[18] * d1 + w[19] * d2
+
+
+@jit
+def explained_covariances(linearisation, rows, starts, covariance):
+    """B_i C^g B_i' (2 x 2) of every row, C^g = covariance[k] of the row's point (eq 6)."""
+    out = np.empty((len(rows), 2, 2))
+    for p in range(len(starts) - 1):
+        c = covariance[p]
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            for a in range(2):
+                for b in range(2):
+                    total = 0.0
+                    for i in range(3):
+                        bc = w[2 + 3 * a] * c[0, i] + w[3 + 3 * a] * c[1, i] + w[4 + 3 * a] * c[2, i]
+                        total += bc * w[2 + 3 * b + i]
+                    out[q, a, b] = total
+    return out

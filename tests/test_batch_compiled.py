@@ -1,0 +1,126 @@
+"""The compiled (numba) loops of batch geopositioning give the numpy route's results.
+
+tests/test_batch.py holds the batch equal to per-point geoposition() with whichever route is
+active (compiled where numba is installed); here both routes run on the same inputs -- ragged
+views, failing points, rejections, a UTM testbed with the generic frame Jacobian -- and every
+field must agree to rounding.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from gtsam_mig import compiled  # noqa: E402
+from gtsam_mig.batch import BatchObservations, geoposition_many  # noqa: E402
+from gtsam_mig.sensors.base import Projection, SensorModel  # noqa: E402
+from gtsam_mig.synthetic import rpc_block  # noqa: E402
+
+
+def both_routes(monkeypatch, batch: BatchObservations, **options):
+    """geoposition_many with the numpy loops, then with the compiled ones."""
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
+    assert not compiled.enabled()
+    plain = geoposition_many(batch, **options)
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
+    assert compiled.enabled()
+    return plain, geoposition_many(batch, **options)
+
+
+def assert_same(plain, fast, rtol: float = 1e-11) -> None:
+    for table in ("points", "observations"):
+        a, b = getattr(plain, table), getattr(fast, table)
+        for name in a.dtype.names:
+            x, y = a[name], b[name]
+            if name == "remaining_correction":  # rounding-level metres: compare as points
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-10)
+            elif x.dtype.kind == "f":
+                assert np.array_equal(np.isnan(x), np.isnan(y)), name
+                finite = ~np.isnan(x)
+                scale = np.abs(x[finite]).max() if finite.any() else 1.0
+                assert np.all(np.abs(x[finite] - y[finite]) <= rtol * max(scale, 1e-300)), (table, name)
+            else:
+                assert np.array_equal(x, y), (table, name)
+    assert plain.errors == fast.errors
+
+
+@pytest.fixture(scope="module")
+def ragged():
+    """40 points x 5 RPC images, with images dropped to leave 2..5 per point and bad points."""
+    warnings.simplefilter("ignore")
+    batch, _ = rpc_block(40, n_images=5, seed=3)
+    rng = np.random.default_rng(7)
+    keep = rng.random(len(batch)) > 0.3
+    keep[batch.point_index < 3] = True
+    measurements = batch.measurements.copy()
+    covariances = batch.measurement_covariances.copy()
+    measurements[np.nonzero(batch.point_index == 5)[0][0]] = np.nan
+    covariances[np.nonzero(batch.point_index == 6)[0][0]] = [[1.0, 2.0], [2.0, 1.0]]
+    measurements[np.nonzero(batch.point_index == 1)[0][1]] += [40.0, -25.0]  # a blunder
+    return BatchObservations(batch.sensors, batch.point_index[keep], batch.image_index[keep], measurements[keep],
+                             covariances[keep], n_points=batch.n_points)
+
+
+def test_ragged_block_with_failures(monkeypatch, ragged):
+    plain, fast = both_routes(monkeypatch, ragged, chunk_size=16)
+    assert set(plain.points["status"]) > {"ok"}  # the bad points failed, on both routes alike
+    assert_same(plain, fast)
+
+
+def test_rejection_rounds(monkeypatch, ragged):
+    plain, fast = both_routes(monkeypatch, ragged, max_rejections=2)
+    assert plain.points["n_rejected"].sum() > 0
+    assert_same(plain, fast)
+
+
+class UphillPartials(SensorModel):
+    """A sensor whose ground partials point the wrong way on some images: Gauss-Newton steps
+    then raise the error, every halving is rejected and the point stalls (its last
+    linearisation is at a rejected trial point, so the covariance needs a new evaluation)."""
+
+    def __init__(self, model: SensorModel, sign: float):
+        self.model, self.sign, self.crs = model, sign, model.crs
+
+    n_parameters = property(lambda self: self.model.n_parameters)
+    parameter_covariance = property(lambda self: self.model.parameter_covariance)
+    reference_height = property(lambda self: self.model.reference_height)
+
+    def project(self, ground, parameters=None):
+        p = self.model.project(ground, parameters)
+        return Projection(p.image, self.sign * p.ground_partials, p.sensor_partials)
+
+    def image_to_ground(self, image, height, parameters=None):
+        return self.model.image_to_ground(image, height, parameters)
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_given_starts_and_stalled_points(monkeypatch, ragged):
+    start = geoposition_many(ragged).points["point"] + [0.001, -0.001, 300.0]
+    start[~np.isfinite(start)] = 0.0
+    uphill = BatchObservations([UphillPartials(s, -1.0 if j < 3 else 1.0) for j, s in enumerate(ragged.sensors)],
+                               ragged.point_index, ragged.image_index, ragged.measurements,
+                               ragged.measurement_covariances, n_points=ragged.n_points)
+    plain, fast = both_routes(monkeypatch, uphill, initial=start, max_iterations=6)
+    assert plain.points["stalled"].sum() >= 5
+    # residuals of thousands of pixels whose variance C - B C^g B' nearly cancels: 1e-11 of them
+    # is rounding amplified, so this pathological case is held to 1e-9
+    assert_same(plain, fast, rtol=1e-9)
+
+
+def test_linearized_testbed_in_utm(monkeypatch, testbed):
+    rng = np.random.default_rng(2)
+    sizes = [2, 3, 4, 6, 9, 5, 12]
+    chosen = [rng.choice(1000, n, replace=False) for n in sizes]
+    used = np.unique(np.concatenate(chosen))
+    observations = testbed.observations(used)
+    position = {int(i): k for k, i in enumerate(used)}
+    image = np.array([position[int(i)] for c in chosen for i in c])
+    batch = BatchObservations([o.sensor for o in observations], np.repeat(np.arange(len(sizes)), sizes), image,
+                              np.array([observations[j].measurement for j in image]), np.zeros((len(image), 2, 2)))
+    plain, fast = both_routes(monkeypatch, batch)
+    assert np.all(plain.ok)
+    assert_same(plain, fast)
