@@ -450,11 +450,15 @@ def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size:
         with distributed.dask_client(scheduler, workers) as own:
             solved = distributed.map_chunks(own, observations.sensors, pieces, settings, progress)
     else:
+        # Each chunk writes its records straight into the result (no copy of a million records).
+        points = np.zeros(observations.n_points, POINT_DTYPE)
         solved = []
         for piece in pieces:
-            solved.append(solve_chunk(observations.sensors, piece, settings))
+            mine = points[piece.first:piece.first + len(piece.n_images)]
+            solved.append(solve_chunk(observations.sensors, piece, settings, mine))
             if progress is not None:
                 progress(piece.first + len(piece.n_images), observations.n_points, "geopositioning")
+        return assemble(observations, settings, pieces, solved, points)
     return assemble(observations, settings, pieces, solved)
 
 
@@ -492,9 +496,11 @@ def _snoop_many(observations: BatchObservations, result: BatchResult, settings: 
 
 
 def assemble(
-    observations: BatchObservations, settings: BatchSettings, pieces: Sequence[Chunk], solved: Sequence[tuple]
+    observations: BatchObservations, settings: BatchSettings, pieces: Sequence[Chunk], solved: Sequence[tuple],
+    points: NDArray[np.void] | None = None,
 ) -> BatchResult:
-    """The :class:`BatchResult` of solved chunks (in the order of `pieces`)."""
+    """The :class:`BatchResult` of solved chunks (in the order of `pieces`); `points`: the
+    records when the chunks already wrote them there."""
     rows = np.zeros(len(observations), OBSERVATION_DTYPE)
     errors: dict[int, str] = {}
     for piece, (chunk_points, chunk_rows, chunk_errors) in zip(pieces, solved):
@@ -504,7 +510,8 @@ def assemble(
         errors.update({piece.first + k: message for k, message in chunk_errors.items()})
     rows["point"] = observations.point_index
     rows["image"] = observations.image_index
-    points = np.concatenate([_raw(s[0]) for s in solved]).view(POINT_DTYPE) if solved else np.zeros(0, POINT_DTYPE)
+    if points is None:
+        points = np.concatenate([_raw(s[0]) for s in solved]).view(POINT_DTYPE) if solved else np.zeros(0, POINT_DTYPE)
     return BatchResult(points, rows, settings.crs, list(observations.point_ids), list(observations.image_ids),
                        errors, settings.alpha)
 
@@ -962,10 +969,11 @@ class _ChunkSolver:
         if not whole:
             _raw(rows_out)[rows] = _raw(r)
 
-    def solve(self) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:
-        """Points (POINT_DTYPE), rows (OBSERVATION_DTYPE, chunk order) and errors of the chunk."""
+    def solve(self, out: NDArray[np.void] | None = None) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:
+        """Points (POINT_DTYPE, in `out` when given: zeros of length n), rows (OBSERVATION_DTYPE,
+        chunk order) and errors of the chunk."""
         self.check_inputs()
-        out = np.zeros(self.n, POINT_DTYPE)
+        out = np.zeros(self.n, POINT_DTYPE) if out is None else out
         out["n_images"] = self.chunk.n_images
         out["worst_observation"] = -1
         rows_out = np.zeros(len(self.row_point), OBSERVATION_DTYPE)
@@ -1055,9 +1063,10 @@ class _Frames:
         return self._index[points]
 
 
-def solve_chunk(sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings):
-    """Geoposition one chunk: (points (n,) POINT_DTYPE, rows in chunk order, errors by local index)."""
-    return _ChunkSolver(sensors, chunk, settings).solve()
+def solve_chunk(sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings, out: NDArray[np.void] | None = None):
+    """Geoposition one chunk: (points (n,) POINT_DTYPE -- `out` when given --, rows in chunk
+    order, errors by local index)."""
+    return _ChunkSolver(sensors, chunk, settings).solve(out)
 
 
 def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
