@@ -893,7 +893,13 @@ class _ChunkSolver:
         to_solution = frames.frames.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
         normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         inverse, solvable = inverse_3x3(normal)
-        eigenvalues = np.linalg.eigvalsh(np.where(solvable[:, None, None], normal, np.eye(3)))
+        # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
+        # only where tr^3 / (4 det) -- a bound on the condition number, as lambda_max <= tr and
+        # lambda_min >= det / (lambda_mid lambda_max) >= 4 det / tr^2 -- does not settle it.
+        trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
+        unsure = np.nonzero(~solvable | ~(trace**3 <= 4.0 * det * s.max_condition))[0]
+        eigenvalues = np.ones((len(points), 3))
+        eigenvalues[unsure] = np.linalg.eigvalsh(np.where(solvable[unsure, None, None], normal[unsure], np.eye(3)))
         degenerate = ~solvable | (eigenvalues[:, 0] <= 0) | (eigenvalues[:, -1] > s.max_condition * eigenvalues[:, 0])
         for k in np.nonzero(degenerate)[0]:  # mig._check_geometry's message
             directions = ray_directions(self.partials[rows[starts[k]:starts[k + 1]]])
@@ -1099,6 +1105,13 @@ def solve_3x3(normal: NDArray[np.float64], rhs: NDArray[np.float64]) -> tuple[ND
     x[:, 1] = (y[:, 1] - lower[:, 2, 1] * x[:, 2]) / lower[:, 1, 1]
     x[:, 0] = (y[:, 0] - lower[:, 1, 0] * x[:, 1] - lower[:, 2, 0] * x[:, 2]) / lower[:, 0, 0]
     return x, ok
+
+
+def _det_3x3(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Determinants of (n, 3, 3) matrices by cofactors (LAPACK's LU per matrix costs ~10x)."""
+    return (a[:, 0, 0] * (a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 1])
+            - a[:, 0, 1] * (a[:, 1, 0] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 0])
+            + a[:, 0, 2] * (a[:, 1, 0] * a[:, 2, 1] - a[:, 1, 1] * a[:, 2, 0]))
 
 
 def inverse_3x3(normal: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:

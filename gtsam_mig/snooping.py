@@ -124,7 +124,7 @@ def block_statistics(
     inside = np.ones(n, dtype=bool) if in_fit is None else np.asarray(in_fit, dtype=bool)
     if inside.shape != (n,):
         raise ShapeError(f"in_fit must have shape ({n},), got {inside.shape}")
-    q = np.where(inside[:, None, None], c - p, c + p)
+    q = c - p if in_fit is None else np.where(inside[:, None, None], c - p, c + p)
     closed_form = _statistics_2x2(c, q, v) if d == 2 else None
     if closed_form is not None:
         eigenvalues, statistic, trace = closed_form
@@ -141,7 +141,7 @@ def block_statistics(
         if checked.shape != (n,):
             raise ShapeError(f"testable must have shape ({n},), got {checked.shape}")
         statistic, dof, redundancy = np.where(checked, statistic, 0.0), np.where(checked, dof, 0), np.where(checked, redundancy, 0.0)
-    p_value = np.where(dof > 0, special.chdtrc(np.maximum(dof, 1), statistic), 1.0)  # chi2.sf, without its checks
+    p_value = chi_square_sf(statistic, dof)
     return BlockStatistics(
         statistic=statistic,
         dof=dof,
@@ -149,6 +149,19 @@ def block_statistics(
         redundancy=redundancy,
         in_fit=inside,
     )
+
+
+def chi_square_sf(statistic: NDArray[np.float64], dof: NDArray[np.intp]) -> NDArray[np.float64]:
+    """P(chi^2_dof > T) elementwise, 1 where dof is 0: exp(-T/2) for 2 degrees of freedom (an
+    image measurement) and erfc(sqrt(T/2)) for 1 in closed form, scipy's chdtrc otherwise (the
+    incomplete gamma function costs ~10x the closed forms on a million blocks)."""
+    p_value = np.ones(len(statistic))
+    two, one = dof == 2, dof == 1
+    p_value[two] = np.exp(-0.5 * statistic[two])
+    p_value[one] = special.erfc(np.sqrt(0.5 * statistic[one]))
+    other = dof > 2
+    p_value[other] = special.chdtrc(dof[other], statistic[other])
+    return p_value
 
 
 def _whitened_spectrum(

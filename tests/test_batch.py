@@ -292,3 +292,15 @@ def test_rejection_removes_the_planted_blunder_and_refits(block):
     untouched = (result.points["n_rejected"] == 0)
     np.testing.assert_array_equal(result.points["point"][untouched], clean.points["point"][untouched])
     assert np.sum(result.observations["rejected"]) == np.sum(result.points["n_rejected"])
+
+
+def test_condition_limit_fails_exactly_the_ill_conditioned_points(block):
+    """The condition-number bound that skips most eigenvalue calls decides as the eigenvalues do."""
+    batch, _, full = block
+    eigenvalues = np.linalg.eigvalsh(full.points["covariance_enu"])  # C^g = N^-1: the same condition number
+    condition = eigenvalues[:, -1] / eigenvalues[:, 0]
+    limit = float(np.median(condition))
+    result = geoposition_many(batch, max_condition=limit)
+    failed = result.points["status"] == "DegenerateGeometryError"
+    np.testing.assert_array_equal(failed, condition > limit)
+    assert all("condition number" in result.errors[k] for k in np.nonzero(failed)[0])

@@ -150,3 +150,14 @@ def test_closed_form_2x2_spectrum_equals_lapack():
         np.testing.assert_allclose(np.abs(fast[1]), np.abs(slow[1]), rtol=1e-9, atol=1e-12)  # eigenvector signs are free
         np.testing.assert_allclose(fast[2], slow[2], rtol=1e-12)
     assert _whitened_spectrum_2x2(-cov, q_cases[0], diag.residuals) is None
+
+
+def test_chi_square_tail_closed_forms_equal_scipy():
+    from scipy import stats
+
+    from gtsam_mig.snooping import chi_square_sf
+
+    statistic = np.concatenate([[0.0, 1e-12, 0.5, 3.0, 13.8, 60.0, 700.0, 1400.0]] * 4)
+    dof = np.repeat([0, 1, 2, 5], 8)
+    expected = np.where(dof > 0, stats.chi2.sf(statistic, np.maximum(dof, 1)), 1.0)
+    np.testing.assert_allclose(chi_square_sf(statistic, dof), expected, rtol=1e-12, atol=0)
