@@ -628,7 +628,8 @@ class _ChunkSolver:
         # decides and words the error for the rows it flags.
         safe = np.where(finite_cov[:, None, None], cov, 0.0)
         c11, c22, c12, c21 = safe[:, 0, 0], safe[:, 1, 1], safe[:, 0, 1], safe[:, 1, 0]
-        scale = np.maximum(np.max(np.abs(safe), axis=(1, 2)), np.finfo(float).tiny)
+        scale = np.maximum(np.maximum(np.abs(c11), np.abs(c22)), np.maximum(np.abs(c12), np.abs(c21)))
+        scale = np.maximum(scale, np.finfo(float).tiny)
         # (a zero C_m, as in the reference testbed, is valid and not flagged)
         suspicious = finite_cov & (
             (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
@@ -779,23 +780,29 @@ class _ChunkSolver:
             method[points] = INITIAL_METHODS.index("given")
             return
         rows, _ = self.rows_of(points)
-        image = c.image_index[rows]
-        reference = np.array([s.reference_height for s in self.sensors])[image]
-        middle = _segment_median(reference, self.row_point[rows])
+        reference = np.array([s.reference_height for s in self.sensors])[c.image_index[rows]]
+        middle = np.zeros(len(c.image_index))
+        middle[rows] = _segment_median(reference, self.row_point[rows])
+        chosen = np.zeros(self.n, dtype=bool)
+        chosen[points] = True
+        groups = []  # (sensor, the rows it sees, their middle height): one per sensor and height
+        for j, sensor_rows in enumerate(self.rows_by_sensor):
+            mine = sensor_rows[chosen[self.row_point[sensor_rows]]]
+            heights = middle[mine]
+            same = len(mine) and np.all(heights == heights[0])
+            for h in (heights[:1] if same else np.unique(heights)):
+                groups.append((j, mine if same else mine[heights == h], float(h)))
         ends = np.full((2, len(c.image_index), 3), np.nan)
         for end, sign in ((0, 1.0), (1, -1.0)):
-            height = middle + sign * DEFAULT_HALF_SEPARATION_M
-            for j in np.unique(image):
-                for h in np.unique(height[image == j]):
-                    local = rows[(image == j) & (height == h)]
-                    sensor = self.sensors[j]
+            for j, local, h in groups:
+                sensor, height = self.sensors[j], h + sign * DEFAULT_HALF_SEPARATION_M
 
-                    def rays(sub: NDArray[np.intp], sensor=sensor, local=local, h=h):
-                        ground = sensor.image_to_ground_many(c.measurements[local[sub]], h)
-                        return transform(ground, sensor.crs, crs)
+                def rays(sub: NDArray[np.intp], sensor=sensor, local=local, height=height):
+                    ground = sensor.image_to_ground_many(c.measurements[local[sub]], height)
+                    return transform(ground, sensor.crs, crs)
 
-                    for sub, ground in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
-                        ends[end, local[sub]] = ground
+                for sub, ground in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
+                    ends[end, local[sub]] = ground
         points = self.alive(points)
         hourglass_ok = np.zeros(self.n, dtype=bool)
         many = points[c.n_images[points] >= 4]
