@@ -930,15 +930,17 @@ class _ChunkSolver:
 
         n_images = np.diff(starts)
         owner = np.repeat(np.arange(len(points)), n_images)
-        residuals = -self.residual[rows]
-        image_covariance = self.covariance[rows]
         if compiled.enabled():
-            explained = batch_compiled.explained_covariances(self.linearisation, rows, starts, covariance)
+            residuals, image_covariance, explained, standardized = batch_compiled.solution_rows(
+                self.linearisation, rows, starts, covariance)
         else:
+            residuals = -self.residual[rows]
+            image_covariance = self.covariance[rows]
             b = self.partials[rows]
             explained = b @ covariance[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
-        variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
-        floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
+            variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
+            floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
+            standardized = residuals / np.sqrt(np.maximum(variance, floor))
         statistics = snooping.block_statistics(residuals, image_covariance, explained)
         worst_statistic = np.maximum.reduceat(statistics.statistic, starts[:-1])
         is_worst = statistics.statistic == worst_statistic[owner]
@@ -974,7 +976,7 @@ class _ChunkSolver:
             _raw(out)[points] = _raw(o)
         r = rows_out if whole else _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
         r["residual"] = residuals
-        r["standardized_residual"] = residuals / np.sqrt(np.maximum(variance, floor))
+        r["standardized_residual"] = standardized
         r["statistic"] = statistics.statistic
         r["statistic_dof"] = statistics.dof
         r["p_value"] = statistics.p_value

@@ -147,18 +147,29 @@ def advance(linearisation, rows, starts, shift):
 
 
 @jit
-def explained_covariances(linearisation, rows, starts, covariance):
-    """B_i C^g B_i' (2 x 2) of every row, C^g = covariance[k] of the row's point (eq 6)."""
-    out = np.empty((len(rows), 2, 2))
+def solution_rows(linearisation, rows, starts, covariance):
+    """What finish() reports per row: the residual v = x - g(X), C_i = W_i^-1, the explained
+    covariance B_i C^g B_i' (eq 6; C^g = covariance[k] of the row's point) and the residual
+    standardised by sqrt(diag(C_i - B_i C^g B_i')), floored at 1e-15 diag(C_i)."""
+    m = len(rows)
+    residual = np.empty((m, 2))
+    image_covariance = np.empty((m, 2, 2))
+    explained = np.empty((m, 2, 2))
+    standardized = np.empty((m, 2))
     for p in range(len(starts) - 1):
         c = covariance[p]
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
             for a in range(2):
+                residual[q, a] = -w[a]
+                image_covariance[q, a, 0] = w[8 + 2 * a]
+                image_covariance[q, a, 1] = w[9 + 2 * a]
                 for b in range(2):
                     total = 0.0
                     for i in range(3):
                         bc = w[2 + 3 * a] * c[0, i] + w[3 + 3 * a] * c[1, i] + w[4 + 3 * a] * c[2, i]
                         total += bc * w[2 + 3 * b + i]
-                    out[q, a, b] = total
-    return out
+                    explained[q, a, b] = total
+                own = image_covariance[q, a, a]
+                standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[q, a, a], 1e-15 * own))
+    return residual, image_covariance, explained, standardized

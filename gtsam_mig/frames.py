@@ -308,10 +308,9 @@ class LocalFrames:
             w2 = 1.0 - WGS84_E2 * np.sin(lat) ** 2
             prime = WGS84_A / np.sqrt(w2)
             meridian = WGS84_A * (1.0 - WGS84_E2) / w2**1.5
-            local = _enu_rotation(lon, lat)  # the point's own east, north, up rows
-            per_ecef = local * np.column_stack([
-                np.degrees(1.0 / ((prime + h) * np.cos(lat))), np.degrees(1.0 / (meridian + h)), np.ones(len(h))
-            ])[:, :, None]
+            per_ecef = _enu_rotation(lon, lat)  # the point's own east, north, up rows, scaled:
+            per_ecef[:, 0] *= np.degrees(1.0 / ((prime + h) * np.cos(lat)))[:, None]
+            per_ecef[:, 1] *= np.degrees(1.0 / (meridian + h))[:, None]
             return points, per_ecef @ np.swapaxes(to_enu, 1, 2)
         steps = JACOBIAN_STEP_M * np.eye(3)
         probes = np.concatenate([enu[:, None, :] + steps, enu[:, None, :] - steps], axis=1)
@@ -323,9 +322,8 @@ class LocalFrames:
 def _enu_rotation(lon: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rows east, north, up (in ECEF) at geodetic `lon`, `lat` (radians): (N, 3, 3)."""
     sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
-    zero = np.zeros_like(lon)
-    return np.stack([
-        np.stack([-sl, cl, zero], axis=1),
-        np.stack([-sp * cl, -sp * sl, cp], axis=1),
-        np.stack([cp * cl, cp * sl, sp], axis=1),
-    ], axis=1)
+    rows = np.empty((len(lon), 3, 3))
+    rows[:, 0, 0], rows[:, 0, 1], rows[:, 0, 2] = -sl, cl, 0.0
+    rows[:, 1, 0], rows[:, 1, 1], rows[:, 1, 2] = -sp * cl, -sp * sl, cp
+    rows[:, 2, 0], rows[:, 2, 1], rows[:, 2, 2] = cp * cl, cp * sl, sp
+    return rows
