@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import special
 
+from gtsam_mig import compiled
 from gtsam_mig.accuracy import ReferenceVariance
 from gtsam_mig.errors import InputError, ShapeError
 from gtsam_mig.validation import finite_array, finite_number
@@ -124,12 +125,18 @@ def block_statistics(
     inside = np.ones(n, dtype=bool) if in_fit is None else np.asarray(in_fit, dtype=bool)
     if inside.shape != (n,):
         raise ShapeError(f"in_fit must have shape ({n},), got {inside.shape}")
-    q = c - p if in_fit is None else np.where(inside[:, None, None], c - p, c + p)
-    closed_form = _statistics_2x2(c, q, v) if d == 2 else None
+    closed_form = None
+    if d == 2 and compiled.enabled():
+        closed_form = _statistics_2x2_compiled(c, p, inside, v)
+        closed_form = closed_form[1:] if closed_form[0] else None
+    elif d == 2:
+        q = c - p if in_fit is None else np.where(inside[:, None, None], c - p, c + p)
+        closed_form = _statistics_2x2(c, q, v)
     if closed_form is not None:
         eigenvalues, statistic, trace = closed_form
         keep = eigenvalues > REDUNDANCY_FLOOR
     else:
+        q = np.where(inside[:, None, None], c - p, c + p)
         eigenvalues, along, trace = _whitened_spectrum(c, q, v)
         keep = eigenvalues > REDUNDANCY_FLOOR
         safe = np.where(keep, eigenvalues, 1.0)
@@ -248,6 +255,49 @@ def _statistics_2x2(
         along = cos * w1[partial] + sin * w2[partial]
         statistic[partial] = np.where(larger > REDUNDANCY_FLOOR, along**2 / np.where(larger > REDUNDANCY_FLOOR, larger, 1.0), 0.0)
     return eigenvalues, statistic, a + d
+
+
+@compiled.jit
+def _statistics_2x2_compiled(c, p, inside, v):
+    """:func:`_statistics_2x2` in one compiled loop, with Q_v = C -+ J C_x J' formed per block:
+    (all C_i positive definite, eigenvalues, T, tr(Q~))."""
+    n = len(v)
+    eigenvalues = np.empty((n, 2))
+    statistic = np.empty(n)
+    trace = np.empty(n)
+    for i in range(n):
+        sign = -1.0 if inside[i] else 1.0
+        l11 = np.sqrt(c[i, 0, 0]) if c[i, 0, 0] > 0 else 0.0
+        if not l11 > 0:
+            return False, eigenvalues, statistic, trace
+        l21 = c[i, 1, 0] / l11
+        rest = c[i, 1, 1] - l21 * l21
+        l22 = np.sqrt(rest) if rest > 0 else 0.0
+        if not l22 > 0:
+            return False, eigenvalues, statistic, trace
+        i11, i22 = 1.0 / l11, 1.0 / l22
+        i21 = -l21 * i11 * i22
+        q11 = c[i, 0, 0] + sign * p[i, 0, 0]
+        q12 = c[i, 0, 1] + sign * p[i, 0, 1]
+        q21 = c[i, 1, 0] + sign * p[i, 1, 0]
+        q22 = c[i, 1, 1] + sign * p[i, 1, 1]
+        a = i11 * i11 * q11
+        b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
+        d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
+        w1 = i11 * v[i, 0]
+        w2 = i21 * v[i, 0] + i22 * v[i, 1]
+        mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+        eigenvalues[i, 0], eigenvalues[i, 1] = mean - radius, mean + radius
+        trace[i] = a + d
+        if mean - radius > REDUNDANCY_FLOOR:
+            statistic[i] = (d * w1 * w1 - 2.0 * b * w1 * w2 + a * w2 * w2) / (a * d - b * b)
+        elif mean + radius > REDUNDANCY_FLOOR:
+            angle = 0.5 * np.arctan2(2.0 * b, a - d)
+            along = np.cos(angle) * w1 + np.sin(angle) * w2
+            statistic[i] = along * along / (mean + radius)
+        else:
+            statistic[i] = 0.0
+    return True, eigenvalues, statistic, trace
 
 
 @dataclass(frozen=True)

@@ -161,3 +161,33 @@ def test_chi_square_tail_closed_forms_equal_scipy():
     dof = np.repeat([0, 1, 2, 5], 8)
     expected = np.where(dof > 0, stats.chi2.sf(statistic, np.maximum(dof, 1)), 1.0)
     np.testing.assert_allclose(chi_square_sf(statistic, dof), expected, rtol=1e-12, atol=0)
+
+
+def test_compiled_2x2_statistics_equal_the_numpy_ones(monkeypatch):
+    pytest.importorskip("numba")
+    from gtsam_mig.snooping import block_statistics
+
+    rng = np.random.default_rng(5)
+    n = 400
+    root = rng.normal(size=(n, 2, 2))
+    c = root @ np.swapaxes(root, 1, 2) + 0.1 * np.eye(2)
+    share = rng.uniform(0.0, 0.9, size=n)
+    p = share[:, None, None] * c
+    lower = np.linalg.cholesky(c[:100])
+    angle = rng.uniform(0, np.pi, 100)
+    rotation = np.stack([np.stack([np.cos(angle), -np.sin(angle)], 1), np.stack([np.sin(angle), np.cos(angle)], 1)], 1)
+    whitened = rotation @ (np.array([0.5, 1e-9])[None, :, None] * np.swapaxes(rotation, 1, 2))
+    p[:100] = c[:100] - lower @ whitened @ np.swapaxes(lower, 1, 2)  # one direction untested
+    p[100:150] = c[100:150]  # nothing left to test
+    v = rng.normal(size=(n, 2))
+    in_fit = rng.random(n) < 0.7
+    in_fit[:150] = True
+    results = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
+        results[flag] = block_statistics(v, c, p, in_fit)
+    plain, fast = results["0"], results["1"]
+    np.testing.assert_array_equal(plain.dof, fast.dof)
+    assert set(plain.dof[:100]) == {1} and set(plain.dof[100:150]) == {0}
+    for name in ("statistic", "p_value", "redundancy"):
+        np.testing.assert_allclose(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-300)
