@@ -923,10 +923,10 @@ class _ChunkSolver:
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
             inverse, ecef, to_solution = inverse[~degenerate], ecef[~degenerate], to_solution[~degenerate]
             at = LocalFrames(ecef)
-        covariance = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))  # C^g in the start's ENU frame
-        remaining = np.einsum("nij,nj->ni", covariance, gradient)
-        step = np.linalg.norm(remaining, axis=1)
-        in_sigmas = np.sqrt(np.maximum(0.0, np.einsum("ni,nij,nj->n", remaining, normal, remaining)))
+        point, jacobian = at.point_and_jacobian(np.zeros((len(points), 3)), crs)
+        covariance, step, in_sigmas, covariance_enu, covariance_crs = (
+            batch_compiled.point_covariances if compiled.enabled() else point_covariances
+        )(inverse, gradient, normal, to_solution, jacobian)
 
         n_images = np.diff(starts)
         owner = np.repeat(np.arange(len(points)), n_images)
@@ -946,9 +946,6 @@ class _ChunkSolver:
         is_worst = statistics.statistic == worst_statistic[owner]
         worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])
 
-        covariance_enu = np.swapaxes(to_solution, 1, 2) @ covariance @ to_solution
-        covariance_enu = 0.5 * (covariance_enu + np.swapaxes(covariance_enu, 1, 2))
-        point, jacobian = at.point_and_jacobian(np.zeros((len(points), 3)), crs)
         horizontal = covariance_enu[:, :2, :2]
         dof = 2 * n_images - 3
         whole = len(points) == self.n  # then write the records in place, not gathered and scattered back
@@ -956,7 +953,7 @@ class _ChunkSolver:
         o["point"] = point
         o["point_ecef"] = ecef
         o["point_geodetic"] = at.origin_lonlath
-        o["covariance"] = jacobian @ covariance_enu @ np.swapaxes(jacobian, 1, 2)
+        o["covariance"] = covariance_crs
         o["covariance_enu"] = covariance_enu
         o["sigmas_enu"] = np.sqrt(np.diagonal(covariance_enu, axis1=1, axis2=2))
         o["ce90"] = accuracy.ce90_many(horizontal)
@@ -1104,6 +1101,8 @@ def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
 
 def solve_3x3(normal: NDArray[np.float64], rhs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Solve N Delta = rhs for n symmetric positive definite 3x3 systems by Cholesky (eq 4)."""
+    if compiled.enabled():
+        return batch_compiled.solve_3x3(normal, rhs)
     lower, ok = _cholesky_3x3(normal)
     y = np.empty_like(rhs)
     y[:, 0] = rhs[:, 0] / lower[:, 0, 0]
@@ -1116,6 +1115,20 @@ def solve_3x3(normal: NDArray[np.float64], rhs: NDArray[np.float64]) -> tuple[ND
     return x, ok
 
 
+def point_covariances(inverse: NDArray[np.float64], gradient: NDArray[np.float64], normal: NDArray[np.float64],
+                      to_solution: NDArray[np.float64], jacobian: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+    """From N^-1 in the start's ENU frame: C^g there (eq 6, symmetrised), the remaining step
+    |Delta| = |C^g B'W f| and sqrt(Delta' N Delta), C^g = M' C M in the solution's ENU frame
+    (M = `to_solution`) and J C^g J' in the result's CRS (J = `jacobian`, d(CRS)/d(ENU))."""
+    covariance = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
+    remaining = np.einsum("nij,nj->ni", covariance, gradient)
+    step = np.linalg.norm(remaining, axis=1)
+    in_sigmas = np.sqrt(np.maximum(0.0, np.einsum("ni,nij,nj->n", remaining, normal, remaining)))
+    covariance_enu = np.swapaxes(to_solution, 1, 2) @ covariance @ to_solution
+    covariance_enu = 0.5 * (covariance_enu + np.swapaxes(covariance_enu, 1, 2))
+    return covariance, step, in_sigmas, covariance_enu, jacobian @ covariance_enu @ np.swapaxes(jacobian, 1, 2)
+
+
 def _det_3x3(a: NDArray[np.float64]) -> NDArray[np.float64]:
     """Determinants of (n, 3, 3) matrices by cofactors (LAPACK's LU per matrix costs ~10x)."""
     return (a[:, 0, 0] * (a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 1])
@@ -1125,6 +1138,8 @@ def _det_3x3(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def inverse_3x3(normal: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """(B'WB)^-1 = L^-T L^-1 of n symmetric positive definite 3x3 matrices (eq 6)."""
+    if compiled.enabled():
+        return batch_compiled.inverse_3x3(normal)
     lower, ok = _cholesky_3x3(normal)
     inv = np.zeros_like(lower)
     inv[:, 0, 0] = 1.0 / lower[:, 0, 0]

@@ -173,3 +173,111 @@ def solution_rows(linearisation, rows, starts, covariance):
                 own = image_covariance[q, a, a]
                 standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[q, a, a], 1e-15 * own))
     return residual, image_covariance, explained, standardized
+
+
+@jit
+def point_covariances(inverse, gradient, normal, to_solution, jacobian):
+    """:func:`gtsam_mig.batch.point_covariances` in one loop over the points."""
+    n = len(inverse)
+    covariance = np.empty((n, 3, 3))
+    step = np.empty(n)
+    in_sigmas = np.empty(n)
+    covariance_enu = np.empty((n, 3, 3))
+    covariance_crs = np.empty((n, 3, 3))
+    remaining = np.empty(3)
+    rotated = np.empty((3, 3))
+    mapped = np.empty((3, 3))
+    for k in range(n):
+        c = covariance[k]
+        for i in range(3):
+            for j in range(3):
+                c[i, j] = 0.5 * (inverse[k, i, j] + inverse[k, j, i])
+        for i in range(3):  # the remaining step C^g B'W f
+            remaining[i] = c[i, 0] * gradient[k, 0] + c[i, 1] * gradient[k, 1] + c[i, 2] * gradient[k, 2]
+        step[k] = np.sqrt(remaining[0] ** 2 + remaining[1] ** 2 + remaining[2] ** 2)
+        quadratic = 0.0
+        for i in range(3):
+            for j in range(3):
+                quadratic += remaining[i] * normal[k, i, j] * remaining[j]
+        in_sigmas[k] = np.sqrt(max(0.0, quadratic))
+        m = to_solution[k]
+        for i in range(3):  # C M, then M' (C M)
+            for j in range(3):
+                rotated[i, j] = c[i, 0] * m[0, j] + c[i, 1] * m[1, j] + c[i, 2] * m[2, j]
+        e = covariance_enu[k]
+        for i in range(3):
+            for j in range(3):
+                e[i, j] = m[0, i] * rotated[0, j] + m[1, i] * rotated[1, j] + m[2, i] * rotated[2, j]
+        for i in range(3):
+            for j in range(i + 1, 3):
+                e[i, j] = e[j, i] = 0.5 * (e[i, j] + e[j, i])
+        jk = jacobian[k]
+        for i in range(3):  # J E, then (J E) J'
+            for j in range(3):
+                mapped[i, j] = jk[i, 0] * e[0, j] + jk[i, 1] * e[1, j] + jk[i, 2] * e[2, j]
+        for i in range(3):
+            for j in range(3):
+                covariance_crs[k, i, j] = mapped[i, 0] * jk[j, 0] + mapped[i, 1] * jk[j, 1] + mapped[i, 2] * jk[j, 2]
+    return covariance, step, in_sigmas, covariance_enu, covariance_crs
+
+
+@jit
+def _cholesky_3x3(a, lower):
+    """Lower Cholesky factor of the symmetric 3x3 `a` into `lower`; False (and an identity
+    factor) unless positive definite, as :func:`gtsam_mig.batch._cholesky_3x3`."""
+    l11 = np.sqrt(a[0, 0]) if a[0, 0] > 0 else np.nan
+    l21 = a[1, 0] / l11
+    l31 = a[2, 0] / l11
+    d2 = a[1, 1] - l21 * l21
+    l22 = np.sqrt(d2) if d2 > 0 else np.nan
+    l32 = (a[2, 1] - l31 * l21) / l22
+    d3 = a[2, 2] - l31 * l31 - l32 * l32
+    l33 = np.sqrt(d3) if d3 > 0 else np.nan
+    lower[:] = 0.0
+    ok = l11 > 0 and l22 > 0 and l33 > 0 and np.isfinite(l21) and np.isfinite(l31) and np.isfinite(l32)
+    if not ok:
+        lower[0, 0] = lower[1, 1] = lower[2, 2] = 1.0
+        return False
+    lower[0, 0], lower[1, 0], lower[2, 0] = l11, l21, l31
+    lower[1, 1], lower[2, 1], lower[2, 2] = l22, l32, l33
+    return True
+
+
+@jit
+def solve_3x3(normal, rhs):
+    """:func:`gtsam_mig.batch.solve_3x3` (eq 4) in one loop."""
+    n = len(normal)
+    x = np.empty((n, 3))
+    ok = np.empty(n, dtype=np.bool_)
+    lower = np.empty((3, 3))
+    for k in range(n):
+        ok[k] = _cholesky_3x3(normal[k], lower)
+        y0 = rhs[k, 0] / lower[0, 0]
+        y1 = (rhs[k, 1] - lower[1, 0] * y0) / lower[1, 1]
+        y2 = (rhs[k, 2] - lower[2, 0] * y0 - lower[2, 1] * y1) / lower[2, 2]
+        x[k, 2] = y2 / lower[2, 2]
+        x[k, 1] = (y1 - lower[2, 1] * x[k, 2]) / lower[1, 1]
+        x[k, 0] = (y0 - lower[1, 0] * x[k, 1] - lower[2, 0] * x[k, 2]) / lower[0, 0]
+    return x, ok
+
+
+@jit
+def inverse_3x3(normal):
+    """:func:`gtsam_mig.batch.inverse_3x3` (eq 6) in one loop: L^-T L^-1."""
+    n = len(normal)
+    out = np.empty((n, 3, 3))
+    ok = np.empty(n, dtype=np.bool_)
+    lower = np.empty((3, 3))
+    inv = np.zeros((3, 3))
+    for k in range(n):
+        ok[k] = _cholesky_3x3(normal[k], lower)
+        inv[0, 0] = 1.0 / lower[0, 0]
+        inv[1, 1] = 1.0 / lower[1, 1]
+        inv[2, 2] = 1.0 / lower[2, 2]
+        inv[1, 0] = -lower[1, 0] * inv[0, 0] * inv[1, 1]
+        inv[2, 1] = -lower[2, 1] * inv[1, 1] * inv[2, 2]
+        inv[2, 0] = -(lower[2, 0] * inv[0, 0] + lower[2, 1] * inv[1, 0]) * inv[2, 2]
+        for i in range(3):
+            for j in range(3):
+                out[k, i, j] = inv[0, i] * inv[0, j] + inv[1, i] * inv[1, j] + inv[2, i] * inv[2, j]
+    return out, ok

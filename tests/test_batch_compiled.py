@@ -124,3 +124,25 @@ def test_linearized_testbed_in_utm(monkeypatch, testbed):
     plain, fast = both_routes(monkeypatch, batch)
     assert np.all(plain.ok)
     assert_same(plain, fast)
+
+
+def test_3x3_solves_and_inverses(monkeypatch):
+    from gtsam_mig.batch import inverse_3x3, solve_3x3
+
+    rng = np.random.default_rng(4)
+    root = rng.normal(size=(300, 3, 3))
+    normal = root @ np.swapaxes(root, 1, 2)
+    normal[:20] -= 50.0 * np.eye(3)  # indefinite
+    normal[20:25] = 0.0
+    rhs = rng.normal(size=(300, 3))
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
+        out[flag] = (*solve_3x3(normal, rhs), *inverse_3x3(normal))
+    (x0, ok0, inv0, iok0), (x1, ok1, inv1, iok1) = out["0"], out["1"]
+    np.testing.assert_array_equal(ok0, ok1)
+    np.testing.assert_array_equal(iok0, iok1)
+    assert not ok0[:25].any() and ok0[25:].all()
+    np.testing.assert_allclose(x1, x0, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(inv1, inv0, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", normal[25:], x1[25:]), rhs[25:], atol=1e-8)
