@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
 from pyproj.enums import TransformDirection
 
+from gtsam_mig import compiled
 from gtsam_mig.errors import InputError, OutsideImageError, ShapeError
 from gtsam_mig.validation import finite_array
 
@@ -303,6 +304,8 @@ class LocalFrames:
         if crs == ECEF:
             return ecef, np.swapaxes(to_enu, 1, 2).copy()
         points = transform(ecef, ECEF, crs)
+        if crs == GEODETIC and compiled.enabled():
+            return points, _geodetic_jacobian(points, to_enu)
         if crs == GEODETIC:
             lon, lat, h = np.radians(points[:, 0]), np.radians(points[:, 1]), points[:, 2]
             w2 = 1.0 - WGS84_E2 * np.sin(lat) ** 2
@@ -317,6 +320,30 @@ class LocalFrames:
         repeated = np.repeat(np.arange(len(enu)) if frame is None else np.asarray(frame), 6)
         mapped = self.to_crs(probes.reshape(-1, 3), crs, repeated).reshape(len(enu), 6, 3)
         return points, (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
+
+
+@compiled.jit
+def _geodetic_jacobian(lonlath, to_enu):
+    """:meth:`LocalFrames.point_and_jacobian`'s closed form for geodetic coordinates in one
+    compiled loop: d(lon, lat, h)/d(ENU) = diag(scales) R(point) R(frame)'."""
+    n = len(lonlath)
+    out = np.empty((n, 3, 3))
+    point = np.empty((3, 3))
+    for k in range(n):
+        lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
+        sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+        w2 = 1.0 - WGS84_E2 * sp * sp
+        prime = WGS84_A / np.sqrt(w2)
+        meridian = WGS84_A * (1.0 - WGS84_E2) / w2**1.5
+        east, north = np.degrees(1.0 / ((prime + h) * cp)), np.degrees(1.0 / (meridian + h))
+        point[0, 0], point[0, 1], point[0, 2] = -sl * east, cl * east, 0.0
+        point[1, 0], point[1, 1], point[1, 2] = -sp * cl * north, -sp * sl * north, cp * north
+        point[2, 0], point[2, 1], point[2, 2] = cp * cl, cp * sl, sp
+        frame = to_enu[k]
+        for i in range(3):
+            for j in range(3):
+                out[k, i, j] = point[i, 0] * frame[j, 0] + point[i, 1] * frame[j, 1] + point[i, 2] * frame[j, 2]
+    return out
 
 
 def _enu_rotation(lon: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:

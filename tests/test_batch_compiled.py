@@ -146,3 +146,20 @@ def test_3x3_solves_and_inverses(monkeypatch):
     np.testing.assert_allclose(x1, x0, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(inv1, inv0, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(np.einsum("nij,nj->ni", normal[25:], x1[25:]), rhs[25:], atol=1e-8)
+
+
+def test_geodetic_frame_jacobians(monkeypatch):
+    from gtsam_mig.frames import ECEF, GEODETIC, LocalFrames, transform
+
+    rng = np.random.default_rng(8)
+    origins = np.column_stack([rng.uniform(-180, 180, 50), rng.uniform(-85, 85, 50), rng.uniform(-400, 8000, 50)])
+    frames = LocalFrames(transform(origins, GEODETIC, ECEF))
+    enu = rng.normal(scale=800.0, size=(120, 3))
+    which = rng.integers(0, 50, 120)
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
+        out[flag] = frames.point_and_jacobian(enu, GEODETIC, which)
+    np.testing.assert_array_equal(out["0"][0], out["1"][0])
+    scale = np.abs(out["0"][1]).max(axis=2, keepdims=True)  # per row: entries near 0 are rounding
+    assert np.all(np.abs(out["1"][1] - out["0"][1]) <= 1e-13 * scale)
