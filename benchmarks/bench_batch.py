@@ -2,15 +2,20 @@
 
 The block is simulated (:func:`gtsam_mig.synthetic.rpc_block`: RPC00B fits of five
 WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0.3 m plus
-0.3 px matching noise). One run measures
+0.3 px matching noise). One run measures, for the compiled loops (numba, the ``fast`` extra)
+and for the numpy forms (``GTSAM_MIG_NUMBA=0``) in turn,
 
   batch        geoposition_many(): start, iteration, covariances, CE90/LE90, snooping statistics
   sensors      the time spent inside the sensor models during that run (ground-to-image with
                partials, image-to-ground for the start), measured by wrapping each model
+
+then
+
   per point    geoposition() (GTSAM) on the first --baseline points, extrapolated to N
   dask         (--dask) the batch on an embedded LocalCluster of 1 and of 2 worker processes
 
-and prints the ratios batch / sensors and per point / batch, and the peak memory. Run:
+and prints the ratios batch / sensors and per point / batch, and the peak memory. The one-time
+compilation (or loading from numba's cache) of the compiled loops is timed separately. Run:
 
     python benchmarks/bench_batch.py [--points 1000000] [--chunk-size 20000] [--dask]
 """
@@ -18,12 +23,14 @@ and prints the ratios batch / sensors and per point / batch, and the peak memory
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import time
 import warnings
 
 import numpy as np
 
+from gtsam_mig import compiled
 from gtsam_mig.batch import BatchObservations, geoposition_many
 from gtsam_mig.mig import geoposition
 from gtsam_mig.observations import ImageObservation
@@ -78,6 +85,7 @@ def main() -> None:
     parser.add_argument("--baseline", type=int, default=200, help="points run through geoposition() (default 200)")
     parser.add_argument("--dask", action="store_true", help="also run on 1 and 2 Dask worker processes")
     parser.add_argument("--dask-points", type=int, default=200_000)
+    parser.add_argument("--numpy-only", action="store_true", help="skip the compiled loops even where numba is installed")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
 
@@ -88,18 +96,37 @@ def main() -> None:
     clock = [0.0]
     timed = BatchObservations([TimedSensor(s, clock) for s in batch.sensors], batch.point_index, batch.image_index,
                               batch.measurements, batch.measurement_covariances)
-    started = time.perf_counter()
-    result = geoposition_many(timed, chunk_size=args.chunk_size, progress=ProgressBar())
-    total = time.perf_counter() - started
+    routes = ["compiled", "numpy"] if compiled.available() and not args.numpy_only else ["numpy"]
+    if "compiled" in routes:
+        started = time.perf_counter()
+        geoposition_many(rpc_block(50, args.images, seed=3)[0])  # compiles the loops, or loads them from the cache
+        print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
+    rows, first = [], None
+    for route in routes:
+        os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
+        clock[0] = 0.0
+        started = time.perf_counter()
+        result = geoposition_many(timed, chunk_size=args.chunk_size, progress=ProgressBar())
+        rows.append((route, time.perf_counter() - started, clock[0], result.summary()))
+        if first is None:
+            first = result.points
+        else:  # the routes' results, compared
+            moved = np.abs(result.points["point_ecef"] - first["point_ecef"]).max()
+            scale = np.abs(first["covariance_enu"]).max(axis=(1, 2), keepdims=True)
+            relative = (np.abs(result.points["covariance_enu"] - first["covariance_enu"]) / scale).max()
+            print(f"\n{route} vs {routes[0]}: points within {moved:.1e} m, covariances within {relative:.1e} relative")
+        del result
+    os.environ.pop("GTSAM_MIG_NUMBA")
     per_point = per_point_seconds(batch, args.baseline)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    summary = result.summary()
-    print(f"\n{'':<34}{'seconds':>10}{'ratio':>10}")
-    print(f"{'batch (geoposition_many)':<34}{total:>10.2f}{1.0:>10.2f}")
-    print(f"{'  of which in the sensor models':<34}{clock[0]:>10.2f}{clock[0] / total:>10.2f}")
-    print(f"{'batch / sensor evaluations':<34}{'':>10}{total / clock[0]:>10.2f}")
-    print(f"{'per point, geoposition() x N':<34}{per_point * args.points:>10.1f}{per_point * args.points / total:>10.1f}")
-    print(f"points/s: batch {args.points / total:,.0f}, per point {1 / per_point:,.0f}; peak RSS {peak:.2f} GB; "
+    fastest = min(seconds for _, seconds, _, _ in rows)
+    print(f"\n{'':<34}{'seconds':>10}{'sensors':>10}{'batch/sensors':>15}")
+    for route, seconds, sensors, _ in rows:
+        print(f"{'batch, ' + route + ' loops':<34}{seconds:>10.2f}{sensors:>10.2f}{seconds / sensors:>15.2f}")
+    print(f"{'per point, geoposition() x N':<34}{per_point * args.points:>10.1f}"
+          f"{'':>10}{'':>15}  ({per_point * args.points / fastest:.1f}x the fastest batch)")
+    summary = rows[0][3]
+    print(f"points/s: batch {args.points / fastest:,.0f}, per point {1 / per_point:,.0f}; peak RSS {peak:.2f} GB; "
           f"status {summary['status']}, converged {summary['converged']}, median CE90 {summary['median_ce90']:.3f} m")
 
     if args.dask:
