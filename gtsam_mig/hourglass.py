@@ -25,6 +25,7 @@ from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 from pyproj import CRS
 
+from gtsam_mig import compiled
 from gtsam_mig.errors import DegenerateGeometryError, TooFewImagesError
 from gtsam_mig.frames import ECEF, LocalFrame, transform
 from gtsam_mig.observations import ImageObservation, ObservationSet
@@ -498,7 +499,17 @@ def sweep_many(
         False for bundles this vectorised route does not settle -- any degeneracy check, a
         trimmed or multiple-root derivative, no minimum: run :func:`sweep` on those, which
         gives the point or the precise error.
+
+    Notes
+    -----
+    With numba (:func:`gtsam_mig.compiled.enabled`) the compiled twin
+    :func:`gtsam_mig.hourglass_compiled.sweep_many_compiled` runs instead (the same points to
+    rounding, the same flags); the numpy body below is the form without it.
     """
+    if compiled.enabled():
+        from gtsam_mig.hourglass_compiled import sweep_many_compiled
+
+        return sweep_many_compiled(upper, lower, starts, rotate)
     counts = np.diff(starts)
     n = len(counts)
     point = np.repeat(np.arange(n), counts)

@@ -1,0 +1,458 @@
+"""The compiled twin of :func:`gtsam_mig.hourglass.sweep_many`: one loop over the ray bundles.
+
+:func:`~gtsam_mig.hourglass.sweep_many` sweeps N bundles with whole-array numpy passes -- some
+eighty of them over the rays and bundles; here (numba, see :mod:`gtsam_mig.compiled`) each
+bundle is swept start to finish in registers and a few preallocated scratch rows: centre,
+optional rotation, the steep-ray check, the planes z_+ and z_-, the cut quadratics (eq 14-16) and
+the quartic d(lambda) (eq 17), the refusals of ``_check_spread``, the stationary points (the
+closed-form cubic d'(lambda) = 0 and its Newton polish), the lowest local minimum (sec 3.4), the
+second pass on planes near the waist and the mean of the cut there.
+
+The formulas and their order of evaluation are the numpy route's, and so are the sums: numpy
+adds a segment as its first element plus the pairwise sum of the rest (blocks of eight, halves
+beyond 128), which :func:`_sum` repeats, so the horizontal-plane sweep's moments are numpy's to
+the bit. What differs is rounding: numpy's SIMD ``cbrt``, ``arccos`` and ``pow`` against the C
+library's (a few ulp, which the Newton polish removes), and for ``rotate=True`` the order of
+numpy's 3x3 products (einsum, BLAS with fused multiply-add). Points agree to ~1e-12 relative
+and the ``done`` flags are the same (tests/test_hourglass_compiled.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig import compiled
+from gtsam_mig.hourglass import COINCIDENT_SPREAD_M, PARALLEL_SPREAD_RAD, REAL_ROOT_TOL, REFINE_FRACTION
+
+#: numpy's pairwise-summation block (PW_BLOCKSIZE in its loops): runs up to this long are
+#: summed by eight interleaved accumulators, longer ones split in halves.
+_PAIRWISE_BLOCK = 128
+#: Two local minima of d(lambda) closer in d than this fraction of the squared trace of the cut
+#: spread (the scale of d's rounding, as in the coplanar check) are tied: which one the numpy
+#: route takes is decided by the last bits of its SIMD cube root and arccos, so unless both
+#: lead to the same waist (:data:`TIE_AGREEMENT`) the compiled route leaves the bundle to the
+#: scalar sweep (done False). Three skew rays tie: each cut is a triangle and d, its squared
+#: area, vanishes at both minima.
+TIED_MINIMA = 1e-14
+#: Tied minima are harmless when the second pass from either lands on the same waist (to this
+#: fraction of the plane separation): numpy's first pass computes d near the waist from planes
+#: far from it, and its rounding can split one minimum into two a few decimetres apart.
+TIE_AGREEMENT = 1e-12
+
+
+@compiled.jit
+def _block_sum(values, start, stop):
+    """numpy's pairwise sum of a run of at most :data:`_PAIRWISE_BLOCK` values: sequential below
+    eight, else eight interleaved accumulators added as a tree, then the remainder."""
+    n = stop - start
+    if n < 8:
+        total = -0.0
+        for i in range(start, stop):
+            total += values[i]
+        return total
+    r0, r1, r2, r3 = values[start], values[start + 1], values[start + 2], values[start + 3]
+    r4, r5, r6, r7 = values[start + 4], values[start + 5], values[start + 6], values[start + 7]
+    i = start + 8
+    while i < stop - n % 8:
+        r0 += values[i]
+        r1 += values[i + 1]
+        r2 += values[i + 2]
+        r3 += values[i + 3]
+        r4 += values[i + 4]
+        r5 += values[i + 5]
+        r6 += values[i + 6]
+        r7 += values[i + 7]
+        i += 8
+    total = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < stop:
+        total += values[i]
+        i += 1
+    return total
+
+
+@compiled.jit
+def _pairwise(values, start, stop):
+    """numpy's pairwise sum of ``values[start:stop]`` (1-D, any stride).
+
+    Longer runs than a block are split in halves (the first a multiple of eight) and the halves'
+    sums added, recursively in numpy; here by an explicit stack, because numba's on-disk cache
+    of a self-recursive function crashes when it is loaded again (numba 0.68).
+    """
+    if stop - start <= _PAIRWISE_BLOCK:
+        return _block_sum(values, start, stop)
+    # Post-order walk of the halving tree: (start, stop, 0) splits, (start, stop, 1) adds the
+    # two sums on top of `partial`. Depth <= 64 halvings, three entries each.
+    ranges = np.empty((192, 3), dtype=np.int64)
+    partial = np.empty(64)
+    ranges[0, 0], ranges[0, 1], ranges[0, 2] = start, stop, 0
+    pending, done = 1, 0
+    while pending:
+        pending -= 1
+        low, high, combine = ranges[pending, 0], ranges[pending, 1], ranges[pending, 2]
+        if combine:
+            partial[done - 2] = partial[done - 2] + partial[done - 1]
+            done -= 1
+        elif high - low <= _PAIRWISE_BLOCK:
+            partial[done] = _block_sum(values, low, high)
+            done += 1
+        else:
+            half = (high - low) // 2
+            half -= half % 8
+            ranges[pending, 0], ranges[pending, 1], ranges[pending, 2] = low, high, 1
+            ranges[pending + 1, 0], ranges[pending + 1, 1], ranges[pending + 1, 2] = low + half, high, 0
+            ranges[pending + 2, 0], ranges[pending + 2, 1], ranges[pending + 2, 2] = low, low + half, 0
+            pending += 3
+    return partial[0]
+
+
+@compiled.jit
+def _sum(values, n):
+    """``np.add.reduce(values[:n])`` in numpy's order: the first element plus the pairwise rest."""
+    return values[0] + _pairwise(values, 1, n)
+
+
+@compiled.jit
+def _maximum(a, b):
+    """np.maximum of two floats: NaN if either is NaN (the builtin max may drop it)."""
+    return a if (a != a or a >= b) else b
+
+
+@compiled.jit
+def _minimum(a, b):
+    """np.minimum of two floats: NaN if either is NaN."""
+    return a if (a != a or a <= b) else b
+
+
+@compiled.jit
+def _horner(x, coefficients):
+    """The polynomial with `coefficients` (lowest first) at x, as ``hourglass._horner``."""
+    value = coefficients[-1]
+    for i in range(len(coefficients) - 2, -1, -1):
+        value = coefficients[i] + value * x
+    return value
+
+
+@compiled.jit
+def _cut(low, up, i, z):
+    """Where ray i (low -> up) meets the plane at height z: x, y."""
+    t = (z - low[i, 2]) / (up[i, 2] - low[i, 2])
+    return low[i, 0] + t * (up[i, 0] - low[i, 0]), low[i, 1] + t * (up[i, 1] - low[i, 1])
+
+
+@compiled.jit
+def _quartic(low, up, n, top, bottom, cuts, products, moments, quartic):
+    """Eq (14)-(17) for the cuts at heights `top` and `bottom`: d0 .. d4 into `quartic`, and
+    (c, b, a) of var x and of var y (for the degeneracy checks), as ``hourglass._quartics_many``.
+
+    With v the centred cut at `bottom` and u the centred cut at `top` minus v, the cut at lambda
+    is v + lambda u, and the moment of coordinates i, j is the mean of v_i v_j (c), of
+    u_i v_j + v_i u_j (b) and of u_i u_j (a): eq (11), regrouped. `cuts` (>= n, 4),
+    `products` (>= n, 9) and `moments` (9,) are scratch.
+    """
+    for i in range(n):
+        cuts[i, 0], cuts[i, 1] = _cut(low, up, i, top)
+        cuts[i, 2], cuts[i, 3] = _cut(low, up, i, bottom)
+    mean_top_x, mean_top_y = _sum(cuts[:, 0], n) / n, _sum(cuts[:, 1], n) / n
+    mean_bottom_x, mean_bottom_y = _sum(cuts[:, 2], n) / n, _sum(cuts[:, 3], n) / n
+    for i in range(n):
+        vx, vy = cuts[i, 2] - mean_bottom_x, cuts[i, 3] - mean_bottom_y
+        ux, uy = (cuts[i, 0] - mean_top_x) - vx, (cuts[i, 1] - mean_top_y) - vy
+        products[i, 0], products[i, 1], products[i, 2] = vx * vx, ux * vx + vx * ux, ux * ux
+        products[i, 3], products[i, 4], products[i, 5] = vy * vy, uy * vy + vy * uy, uy * uy
+        products[i, 6], products[i, 7], products[i, 8] = vx * vy, ux * vy + vx * uy, ux * uy
+    for c in range(9):
+        moments[c] = _sum(products[:, c], n) / n
+    cx, bx, ax, cy, by, ay = moments[0], moments[1], moments[2], moments[3], moments[4], moments[5]
+    cxy, bxy, axy = moments[6], moments[7], moments[8]
+    quartic[0] = cx * cy - cxy * cxy
+    quartic[1] = bx * cy + cx * by - 2 * bxy * cxy
+    quartic[2] = ax * cy + bx * by + cx * ay - 2 * axy * cxy - bxy * bxy
+    quartic[3] = ax * by + bx * ay - 2 * axy * bxy
+    quartic[4] = ax * ay - axy * axy
+    return cx, bx, ax, cy, by, ay
+
+
+@compiled.jit
+def _cubic_roots(a, b, c, real, imaginary):
+    """Roots of x^3 + a x^2 + b x + c into `real`, `imaginary` (3,), as ``hourglass._cubic_roots``:
+    the trigonometric solution when all three are real, Cardano's otherwise."""
+    shift = a / 3.0
+    p = b - a * shift
+    q = c - b * shift + 2.0 * shift**3.0
+    discriminant = (q / 2.0) * (q / 2.0) + (p / 3.0) ** 3.0
+    if discriminant <= 0:
+        radius = 2.0 * math.sqrt(-p / 3.0)
+        cosine = 4.0 * q / radius**3.0 if radius > 0 else 0.0
+        clipped = -cosine  # np.clip, which keeps NaN
+        if clipped < -1.0:
+            clipped = -1.0
+        elif clipped > 1.0:
+            clipped = 1.0
+        angle = math.acos(clipped) / 3.0
+        for k in range(3):
+            real[k] = radius * math.cos(angle - 2.0 * math.pi * k / 3.0) - shift
+            imaginary[k] = 0.0
+    else:
+        root = math.sqrt(discriminant)
+        u, v = np.cbrt(-q / 2.0 + root), np.cbrt(-q / 2.0 - root)
+        real[0] = u + v - shift
+        real[1] = real[2] = -(u + v) / 2.0 - shift
+        pair = math.sqrt(3.0) / 2.0 * abs(u - v)
+        imaginary[0], imaginary[1], imaginary[2] = 0.0, pair, -pair
+
+
+@compiled.jit
+def _stationary_points(quartic, derivative, second, imaginary, points):
+    """The real roots of d'(lambda) into `points` (3,): sorted, NaN-padded, Newton-polished.
+
+    As ``hourglass._stationary_points_many``; returns True for the quartics it leaves to the
+    scalar route: a cubic d' whose leading coefficient is trimmed (<= 1e-12 of its largest),
+    or real roots close enough to be merged. `derivative` (4,), `second` (3,) and
+    `imaginary` (3,) are scratch.
+    """
+    scale = 0.0
+    for i in range(4):
+        derivative[i] = quartic[i + 1] * (i + 1)
+        scale = max(scale, abs(derivative[i]))
+        if derivative[i] != derivative[i]:
+            return True
+    for i in range(3):
+        second[i] = derivative[i + 1] * (i + 1)
+    if not abs(derivative[3]) > 1e-12 * scale:
+        return True
+    _cubic_roots(derivative[2] / derivative[3], derivative[1] / derivative[3], derivative[0] / derivative[3],
+                 points, imaginary)
+    for k in range(3):
+        if not abs(imaginary[k]) <= REAL_ROOT_TOL * (1 + abs(points[k])):
+            points[k] = np.nan
+    for k in (1, 2, 1):  # sort three, NaN last
+        if points[k - 1] > points[k] or (points[k - 1] != points[k - 1] and points[k] == points[k]):
+            points[k - 1], points[k] = points[k], points[k - 1]
+    for k in (1, 2):
+        if points[k] - points[k - 1] <= REAL_ROOT_TOL * (1 + abs(points[k])):  # NaN compares False
+            return True
+    for k in range(3):
+        x = points[k]
+        if x != x:
+            continue
+        for _ in range(4):
+            slope = _horner(x, second)
+            if slope == 0:
+                break
+            value = _horner(x, derivative)
+            step = value / slope
+            moved = x - step
+            if not (abs(step) <= 1e-3 * (1 + abs(x)) and abs(_horner(moved, derivative)) < abs(value)):
+                break
+            x = moved
+        points[k] = x
+    return False
+
+
+@compiled.jit
+def _lowest_minimum(quartic, derivative, points, tie):
+    """The lowest local minimum of d among the stationary `points` (NaN-padded), NaN if none;
+    the other local minimum if it is within `tie` of it in d (or d is NaN at either), else NaN.
+
+    As ``hourglass._global_minima_many``: a minimum is where d' is negative at the probe to its
+    left and positive at the one to its right (1 beyond the outer points, midway between
+    neighbours); the lowest by d, the first of equals (``np.argmin``). A quartic has at most two.
+    """
+    count = 0
+    while count < 3 and points[count] == points[count]:
+        count += 1
+    if count == 0:
+        return np.nan, np.nan
+    best, best_value = 0, np.inf
+    first, second, first_value, second_value = -1, -1, np.inf, np.inf  # the minima, in order
+    left = _horner(points[0] - 1.0, derivative)
+    for i in range(count):
+        probe = points[i] + 1.0 if i == count - 1 else points[i] + (points[i + 1] - points[i]) / 2
+        right = _horner(probe, derivative)
+        minimum = left < 0 and right > 0
+        value = _horner(points[i], quartic) if minimum else np.inf
+        if i == 0 or (best_value == best_value and (value < best_value or value != value)):
+            best, best_value = i, value
+        if minimum and first < 0:
+            first, first_value = i, value
+        elif minimum:
+            second, second_value = i, value
+        left = right
+    if first < 0:
+        return np.nan, np.nan
+    if second < 0 or abs(second_value - first_value) > tie:  # NaN compares False: tied
+        return points[best], np.nan
+    return points[best], points[second if best == first else first]
+
+
+@compiled.jit
+def _rotation_to_vertical(axis, rotation):
+    """``hourglass.rotation_to_vertical`` of `axis` (3,) into `rotation` (3, 3), by Rodrigues."""
+    norm = math.sqrt(axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2])
+    d0, d1, d2 = axis[0] / norm, axis[1] / norm, axis[2] / norm
+    if d2 < 0:
+        d0, d1, d2 = -d0, -d1, -d2
+    s = math.sqrt(d1 * d1 + d0 * d0)  # |d x (0, 0, 1)| = |(d1, -d0, 0)|
+    if s < 1e-15:
+        for i in range(3):
+            for j in range(3):
+                rotation[i, j] = 1.0 if i == j else 0.0
+        return
+    k0, k1 = d1 / s, -d0 / s
+    skew = ((0.0, 0.0, k1), (0.0, 0.0, -k0), (-k1, k0, 0.0))
+    for i in range(3):
+        for j in range(3):
+            square = skew[i][0] * skew[0][j] + skew[i][1] * skew[1][j] + skew[i][2] * skew[2][j]
+            rotation[i, j] = ((1.0 if i == j else 0.0) + s * skew[i][j]) + (1 - d2) * square
+
+
+@compiled.jit
+def _cut_mean(low, up, n, z, cuts):
+    """The mean of the cut at height z: the waist's x, y. `cuts` (>= n, >= 2) is scratch."""
+    for i in range(n):
+        cuts[i, 0], cuts[i, 1] = _cut(low, up, i, z)
+    return _sum(cuts[:, 0], n) / n, _sum(cuts[:, 1], n) / n
+
+
+@compiled.jit
+def _refine(low, up, n, z_min, near, cuts, products, moments, quartic, derivative, second, imaginary,
+            stationary):
+    """The second pass, on planes z_min +/- near: the same d(z), better conditioned.
+
+    Returns the refined height (z_min when the pass finds no minimum within 2 near) and False
+    where ``sweep_many`` leaves the bundle to the scalar route (see :func:`_stationary_points`;
+    no stationary point) or where the pass has two tied minima (:data:`TIED_MINIMA`).
+    """
+    cx, bx, ax, cy, by, ay = _quartic(low, up, n, z_min + near, z_min - near, cuts, products, moments, quartic)
+    if _stationary_points(quartic, derivative, second, imaginary, stationary):
+        return z_min, False
+    if stationary[0] != stationary[0]:  # no real stationary point
+        return z_min, False
+    trace = _maximum(cx + cy, ax + bx + cx + ay + by + cy)
+    fine_lowest, tied = _lowest_minimum(quartic, derivative, stationary, TIED_MINIMA * trace**2)
+    if tied == tied:
+        return z_min, False
+    candidate = z_min - near + fine_lowest * 2 * near
+    if fine_lowest == fine_lowest and abs(candidate - z_min) <= 2 * near:
+        return candidate, True
+    return z_min, True
+
+
+@compiled.jit
+def _sweep_bundles(upper, lower, starts, rotate, points, done):
+    """The loop of :func:`sweep_many_compiled`: fills `points` (N, 3) and `done` (N,)."""
+    largest = 0
+    for k in range(len(starts) - 1):
+        largest = max(largest, starts[k + 1] - starts[k])
+    up, low = np.empty((largest, 3)), np.empty((largest, 3))
+    cuts, products, moments = np.empty((largest, 4)), np.empty((largest, 9)), np.empty(9)
+    rotation, centre, axis = np.eye(3), np.empty(3), np.empty(3)
+    quartic, derivative, second = np.empty(5), np.empty(4), np.empty(3)
+    stationary, imaginary = np.empty(3), np.empty(3)
+
+    for k in range(len(starts) - 1):
+        first, n = starts[k], starts[k + 1] - starts[k]
+        if n < 3:
+            continue
+        for j in range(3):
+            mean_upper = _sum(upper[first:, j], n) / n
+            mean_lower = _sum(lower[first:, j], n) / n
+            centre[j] = 0.5 * (mean_upper + mean_lower)
+            axis[j] = mean_upper - mean_lower
+        if rotate:
+            _rotation_to_vertical(axis, rotation)
+        steep = True
+        for i in range(n):
+            for j in range(3):
+                up[i, j], low[i, j] = upper[first + i, j] - centre[j], lower[first + i, j] - centre[j]
+            if rotate:
+                u0, u1, u2 = up[i, 0], up[i, 1], up[i, 2]
+                l0, l1, l2 = low[i, 0], low[i, 1], low[i, 2]
+                for j in range(3):
+                    up[i, j] = rotation[j, 0] * u0 + rotation[j, 1] * u1 + rotation[j, 2] * u2
+                    low[i, j] = rotation[j, 0] * l0 + rotation[j, 1] * l1 + rotation[j, 2] * l2
+            dx, dy, rise = up[i, 0] - low[i, 0], up[i, 1] - low[i, 1], up[i, 2] - low[i, 2]
+            steep &= abs(rise) > 1e-6 * math.sqrt(dx * dx + dy * dy + rise * rise)
+        if not steep:  # a ray (nearly) in a sweep plane
+            continue
+        z_plus, z_minus = _sum(up[:, 2], n) / n, _sum(low[:, 2], n) / n
+        if not rotate:  # as sweep(): the upper plane above the lower one
+            z_plus, z_minus = _maximum(z_plus, z_minus), _minimum(z_plus, z_minus)
+        half = 0.5 * (z_plus - z_minus)
+
+        # First pass: the planes z_+, z_- (eq 14-17), then _check_spread's refusals.
+        cx, bx, ax, cy, by, ay = _quartic(low, up, n, z_plus, z_minus, cuts, products, moments, quartic)
+        trace_lower, trace_upper = cx + cy, ax + bx + cx + ay + by + cy
+        largest_trace = _maximum(trace_lower, trace_upper)
+        if not largest_trace > COINCIDENT_SPREAD_M**2:  # coincident rays
+            continue
+        if not math.sqrt(_maximum(ax + ay, 0.0)) > PARALLEL_SPREAD_RAD * 2 * half:  # parallel rays
+            continue
+        samples = 0.0  # coplanar rays: d = 0 at every height
+        for i in range(7):
+            samples = _maximum(samples, abs(_horner(-1.0 + 0.5 * i, quartic)))  # d at linspace(-1, 2, 7)
+        if not samples > 1e-14 * largest_trace**2:
+            continue
+        if _stationary_points(quartic, derivative, second, imaginary, stationary):
+            continue
+        lowest, tied = _lowest_minimum(quartic, derivative, stationary, TIED_MINIMA * largest_trace**2)
+        if lowest != lowest:
+            continue
+        z_min, ok = _refine(low, up, n, z_minus + lowest * (z_plus - z_minus), REFINE_FRACTION * half,
+                            cuts, products, moments, quartic, derivative, second, imaginary, stationary)
+        if not ok:
+            continue
+        x, y = _cut_mean(low, up, n, z_min, cuts)
+        if tied == tied:  # numpy may take either minimum: the waist must not depend on which
+            other_z, ok = _refine(low, up, n, z_minus + tied * (z_plus - z_minus), REFINE_FRACTION * half,
+                                  cuts, products, moments, quartic, derivative, second, imaginary, stationary)
+            other_x, other_y = _cut_mean(low, up, n, other_z, cuts)
+            if not (ok and max(abs(other_x - x), abs(other_y - y), abs(other_z - z_min))
+                    <= TIE_AGREEMENT * (z_plus - z_minus)):
+                continue
+        if rotate:  # back to the bundle's frame: rotation' (x, y, z_min)
+            for j in range(3):
+                points[k, j] = centre[j] + (rotation[0, j] * x + rotation[1, j] * y + rotation[2, j] * z_min)
+        else:
+            points[k, 0], points[k, 1], points[k, 2] = centre[0] + x, centre[1] + y, centre[2] + z_min
+        done[k] = True
+
+
+def sweep_many_compiled(
+    upper: NDArray[np.float64], lower: NDArray[np.float64], starts: NDArray[np.intp], rotate: bool = False
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """:func:`gtsam_mig.hourglass.sweep_many` in one compiled loop over the bundles.
+
+    Parameters
+    ----------
+    upper, lower : (m, 3)
+        The rays of all bundles in local metric frames, bundle k in rows ``starts[k]:starts[k+1]``.
+    starts : (N + 1,)
+        Row offsets of the bundles.
+    rotate : bool
+        Sweep planes perpendicular to each bundle's mean ray instead of horizontal ones.
+
+    Returns
+    -------
+    points : (N, 3)
+        The waists, in each bundle's frame (NaN where not done).
+    done : (N,) bool
+        False where :func:`~gtsam_mig.hourglass.sweep` must decide (a refusal of its degeneracy
+        checks, a trimmed or multiple-root derivative, no minimum, fewer than 3 rays): the same
+        flags as the numpy route.
+
+    Notes
+    -----
+    Needs numba (``pip install gtsam-mig[fast]``); callers go through ``sweep_many``, which
+    dispatches here when :func:`gtsam_mig.compiled.enabled`.
+    """
+    upper = np.ascontiguousarray(upper, dtype=np.float64)
+    lower = np.ascontiguousarray(lower, dtype=np.float64)
+    starts = np.ascontiguousarray(starts, dtype=np.int64)
+    points = np.full((len(starts) - 1, 3), np.nan)
+    done = np.zeros(len(starts) - 1, dtype=np.bool_)
+    _sweep_bundles(upper, lower, starts, bool(rotate), points, done)
+    return points, done
