@@ -35,12 +35,16 @@ def enabled() -> bool:
     return numba is not None and os.environ.get("GTSAM_MIG_NUMBA", "1").strip() not in ("0", "false", "no")
 
 
-def jit(function: F) -> F:
+def jit(function: F | None = None, *, inline: bool = False) -> Any:
     """Compile `function` with numba in nopython mode (cached on disk) when numba is installed.
 
     Without numba the plain Python function is returned: callers dispatch on :func:`enabled`
-    and never run it uncompiled on large inputs.
+    and never run it uncompiled on large inputs. ``@jit(inline=True)`` has numba inline the
+    function into its compiled callers, for small helpers in hot loops (a call from one
+    compiled function to another costs tens of nanoseconds, arrays passed or not).
     """
+    if function is None:
+        return lambda f: jit(f, inline=inline)
     if numba is None:
         return function
-    return numba.njit(cache=True, nogil=True)(function)
+    return numba.njit(cache=True, nogil=True, inline="always" if inline else "never")(function)

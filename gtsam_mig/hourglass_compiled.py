@@ -43,90 +43,74 @@ TIED_MINIMA = 1e-14
 TIE_AGREEMENT = 1e-12
 
 
-@compiled.jit
-def _block_sum(values, start, stop):
-    """numpy's pairwise sum of a run of at most :data:`_PAIRWISE_BLOCK` values: sequential below
-    eight, else eight interleaved accumulators added as a tree, then the remainder."""
+@compiled.jit(inline=True)
+def _block_sum(values, column, start, stop):
+    """numpy's pairwise sum of ``values[start:stop, column]``, a run of at most
+    :data:`_PAIRWISE_BLOCK`: sequential below eight, else eight interleaved accumulators added
+    as a tree, then the remainder."""
     n = stop - start
     if n < 8:
         total = -0.0
         for i in range(start, stop):
-            total += values[i]
+            total += values[i, column]
         return total
-    r0, r1, r2, r3 = values[start], values[start + 1], values[start + 2], values[start + 3]
-    r4, r5, r6, r7 = values[start + 4], values[start + 5], values[start + 6], values[start + 7]
+    r0, r1, r2, r3 = values[start, column], values[start + 1, column], values[start + 2, column], values[start + 3, column]
+    r4, r5 = values[start + 4, column], values[start + 5, column]
+    r6, r7 = values[start + 6, column], values[start + 7, column]
     i = start + 8
     while i < stop - n % 8:
-        r0 += values[i]
-        r1 += values[i + 1]
-        r2 += values[i + 2]
-        r3 += values[i + 3]
-        r4 += values[i + 4]
-        r5 += values[i + 5]
-        r6 += values[i + 6]
-        r7 += values[i + 7]
+        r0 += values[i, column]
+        r1 += values[i + 1, column]
+        r2 += values[i + 2, column]
+        r3 += values[i + 3, column]
+        r4 += values[i + 4, column]
+        r5 += values[i + 5, column]
+        r6 += values[i + 6, column]
+        r7 += values[i + 7, column]
         i += 8
     total = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
     while i < stop:
-        total += values[i]
+        total += values[i, column]
         i += 1
     return total
 
 
-@compiled.jit
-def _pairwise(values, start, stop):
-    """numpy's pairwise sum of ``values[start:stop]`` (1-D, any stride).
+@compiled.jit(inline=True)
+def _pairwise(values, column, start, stop):
+    """numpy's pairwise sum of ``values[start:stop, column]`` for runs of up to a block.
 
-    Longer runs than a block are split in halves (the first a multiple of eight) and the halves'
-    sums added, recursively in numpy; here by an explicit stack, because numba's on-disk cache
-    of a self-recursive function crashes when it is loaded again (numba 0.68).
+    Longer runs numpy splits in halves recursively; here (bundles of more than 129 rays) the
+    blocks' sums are added in sequence, which differs from numpy's order only in rounding: a
+    recursive compiled function cannot be cached (numba 0.68 crashes loading it), and a call
+    to a helper, even one never taken, slows the whole loop by a third.
     """
-    if stop - start <= _PAIRWISE_BLOCK:
-        return _block_sum(values, start, stop)
-    # Post-order walk of the halving tree: (start, stop, 0) splits, (start, stop, 1) adds the
-    # two sums on top of `partial`. Depth <= 64 halvings, three entries each.
-    ranges = np.empty((192, 3), dtype=np.int64)
-    partial = np.empty(64)
-    ranges[0, 0], ranges[0, 1], ranges[0, 2] = start, stop, 0
-    pending, done = 1, 0
-    while pending:
-        pending -= 1
-        low, high, combine = ranges[pending, 0], ranges[pending, 1], ranges[pending, 2]
-        if combine:
-            partial[done - 2] = partial[done - 2] + partial[done - 1]
-            done -= 1
-        elif high - low <= _PAIRWISE_BLOCK:
-            partial[done] = _block_sum(values, low, high)
-            done += 1
-        else:
-            half = (high - low) // 2
-            half -= half % 8
-            ranges[pending, 0], ranges[pending, 1], ranges[pending, 2] = low, high, 1
-            ranges[pending + 1, 0], ranges[pending + 1, 1], ranges[pending + 1, 2] = low + half, high, 0
-            ranges[pending + 2, 0], ranges[pending + 2, 1], ranges[pending + 2, 2] = low, low + half, 0
-            pending += 3
-    return partial[0]
+    total = -0.0  # numpy's empty sum
+    for block in range(start, stop, _PAIRWISE_BLOCK):  # one call site: each inlined copy costs compile time
+        part = _block_sum(values, column, block, min(stop, block + _PAIRWISE_BLOCK))
+        total = part if block == start else total + part
+    return total
 
 
-@compiled.jit
-def _sum(values, n):
-    """``np.add.reduce(values[:n])`` in numpy's order: the first element plus the pairwise rest."""
-    return values[0] + _pairwise(values, 1, n)
+@compiled.jit(inline=True)
+def _sum(values, column, first, n):
+    """``np.add.reduceat``'s sum of ``values[first:first + n, column]``, in its order: the first
+    element plus the pairwise sum of the rest."""
+    return values[first, column] + _pairwise(values, column, first + 1, first + n)
 
 
-@compiled.jit
+@compiled.jit(inline=True)
 def _maximum(a, b):
     """np.maximum of two floats: NaN if either is NaN (the builtin max may drop it)."""
     return a if (a != a or a >= b) else b
 
 
-@compiled.jit
+@compiled.jit(inline=True)
 def _minimum(a, b):
     """np.minimum of two floats: NaN if either is NaN."""
     return a if (a != a or a <= b) else b
 
 
-@compiled.jit
+@compiled.jit(inline=True)
 def _horner(x, coefficients):
     """The polynomial with `coefficients` (lowest first) at x, as ``hourglass._horner``."""
     value = coefficients[-1]
@@ -135,7 +119,7 @@ def _horner(x, coefficients):
     return value
 
 
-@compiled.jit
+@compiled.jit(inline=True)
 def _cut(low, up, i, z):
     """Where ray i (low -> up) meets the plane at height z: x, y."""
     t = (z - low[i, 2]) / (up[i, 2] - low[i, 2])
@@ -155,8 +139,9 @@ def _quartic(low, up, n, top, bottom, cuts, products, moments, quartic):
     for i in range(n):
         cuts[i, 0], cuts[i, 1] = _cut(low, up, i, top)
         cuts[i, 2], cuts[i, 3] = _cut(low, up, i, bottom)
-    mean_top_x, mean_top_y = _sum(cuts[:, 0], n) / n, _sum(cuts[:, 1], n) / n
-    mean_bottom_x, mean_bottom_y = _sum(cuts[:, 2], n) / n, _sum(cuts[:, 3], n) / n
+    for c in range(4):  # the means of the cuts, in moments[:4] until the moments replace them
+        moments[c] = _sum(cuts, c, 0, n) / n
+    mean_top_x, mean_top_y, mean_bottom_x, mean_bottom_y = moments[0], moments[1], moments[2], moments[3]
     for i in range(n):
         vx, vy = cuts[i, 2] - mean_bottom_x, cuts[i, 3] - mean_bottom_y
         ux, uy = (cuts[i, 0] - mean_top_x) - vx, (cuts[i, 1] - mean_top_y) - vy
@@ -164,7 +149,7 @@ def _quartic(low, up, n, top, bottom, cuts, products, moments, quartic):
         products[i, 3], products[i, 4], products[i, 5] = vy * vy, uy * vy + vy * uy, uy * uy
         products[i, 6], products[i, 7], products[i, 8] = vx * vy, ux * vy + vx * uy, ux * uy
     for c in range(9):
-        moments[c] = _sum(products[:, c], n) / n
+        moments[c] = _sum(products, c, 0, n) / n
     cx, bx, ax, cy, by, ay = moments[0], moments[1], moments[2], moments[3], moments[4], moments[5]
     cxy, bxy, axy = moments[6], moments[7], moments[8]
     quartic[0] = cx * cy - cxy * cxy
@@ -314,7 +299,7 @@ def _cut_mean(low, up, n, z, cuts):
     """The mean of the cut at height z: the waist's x, y. `cuts` (>= n, >= 2) is scratch."""
     for i in range(n):
         cuts[i, 0], cuts[i, 1] = _cut(low, up, i, z)
-    return _sum(cuts[:, 0], n) / n, _sum(cuts[:, 1], n) / n
+    return _sum(cuts, 0, 0, n) / n, _sum(cuts, 1, 0, n) / n
 
 
 @compiled.jit
@@ -358,8 +343,8 @@ def _sweep_bundles(upper, lower, starts, rotate, points, done):
         if n < 3:
             continue
         for j in range(3):
-            mean_upper = _sum(upper[first:, j], n) / n
-            mean_lower = _sum(lower[first:, j], n) / n
+            mean_upper = _sum(upper, j, first, n) / n
+            mean_lower = _sum(lower, j, first, n) / n
             centre[j] = 0.5 * (mean_upper + mean_lower)
             axis[j] = mean_upper - mean_lower
         if rotate:
@@ -378,7 +363,7 @@ def _sweep_bundles(upper, lower, starts, rotate, points, done):
             steep &= abs(rise) > 1e-6 * math.sqrt(dx * dx + dy * dy + rise * rise)
         if not steep:  # a ray (nearly) in a sweep plane
             continue
-        z_plus, z_minus = _sum(up[:, 2], n) / n, _sum(low[:, 2], n) / n
+        z_plus, z_minus = _sum(up, 2, 0, n) / n, _sum(low, 2, 0, n) / n
         if not rotate:  # as sweep(): the upper plane above the lower one
             z_plus, z_minus = _maximum(z_plus, z_minus), _minimum(z_plus, z_minus)
         half = 0.5 * (z_plus - z_minus)
