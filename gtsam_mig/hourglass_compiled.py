@@ -34,8 +34,8 @@ _PAIRWISE_BLOCK = 128
 #: spread (the scale of d's rounding, as in the coplanar check) are tied: which one the numpy
 #: route takes is decided by the last bits of its SIMD cube root and arccos, so unless both
 #: lead to the same waist (:data:`TIE_AGREEMENT`) the compiled route leaves the bundle to the
-#: scalar sweep (done False). Three skew rays tie: each cut is a triangle and d, its squared
-#: area, vanishes at both minima.
+#: scalar sweep (done False). Three rays often tie: each cut is a triangle and d, its squared
+#: area, vanishes at both heights where the three cuts line up, when there are two.
 TIED_MINIMA = 1e-14
 #: Tied minima are harmless when the second pass from either lands on the same waist (to this
 #: fraction of the plane separation): numpy's first pass computes d near the waist from planes
