@@ -110,7 +110,7 @@ def _minimum(a, b):
     return a if (a != a or a <= b) else b
 
 
-@compiled.jit(inline=True)
+@compiled.jit
 def _horner(x, coefficients):
     """The polynomial with `coefficients` (lowest first) at x, as ``hourglass._horner``."""
     value = coefficients[-1]
