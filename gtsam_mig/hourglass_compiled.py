@@ -30,6 +30,13 @@ from gtsam_mig.hourglass import COINCIDENT_SPREAD_M, PARALLEL_SPREAD_RAD, REAL_R
 #: numpy's pairwise-summation block (PW_BLOCKSIZE in its loops): runs up to this long are
 #: summed by eight interleaved accumulators, longer ones split in halves.
 _PAIRWISE_BLOCK = 128
+#: numpy's coplanarity check refuses a bundle whose d stays below 1e-14 of its typical size
+#: (the squared trace of the cut spread) everywhere: for an exactly coplanar bundle that is d's
+#: rounding, so the verdict rests on the last bits (and, with ``rotate=True``, the rotated rays
+#: are summed in another order here than in numpy's einsum). The compiled route refuses below
+#: this larger fraction: only more conservative, and a bundle with d < 1e-12 trace^2 has cuts
+#: a millionth as wide as they are long, no waist worth the name.
+COPLANAR_SPREAD = 1e-12
 #: Two local minima of d(lambda) closer in d than this fraction of the squared trace of the cut
 #: spread (the scale of d's rounding, as in the coplanar check) are tied: which one the numpy
 #: route takes is decided by the last bits of its SIMD cube root and arccos, so unless both
@@ -379,7 +386,7 @@ def _sweep_bundles(upper, lower, starts, rotate, points, done):
         samples = 0.0  # coplanar rays: d = 0 at every height
         for i in range(7):
             samples = _maximum(samples, abs(_horner(-1.0 + 0.5 * i, quartic)))  # d at linspace(-1, 2, 7)
-        if not samples > 1e-14 * largest_trace**2:
+        if not samples > COPLANAR_SPREAD * largest_trace**2:
             continue
         if _stationary_points(quartic, derivative, second, imaginary, stationary):
             continue

@@ -14,7 +14,7 @@ pytest.importorskip("numba")
 from gtsam_mig import hourglass, hourglass_compiled  # noqa: E402
 from gtsam_mig.errors import DegenerateGeometryError  # noqa: E402
 from gtsam_mig.frames import ECEF, LocalFrame, transform  # noqa: E402
-from gtsam_mig.hourglass import sweep, sweep_many  # noqa: E402
+from gtsam_mig.hourglass import rotation_to_vertical, sweep, sweep_many  # noqa: E402
 from gtsam_mig.hourglass_compiled import sweep_many_compiled  # noqa: E402
 
 ORBIT_M = 600e3
@@ -59,20 +59,50 @@ def _rows(starts, k):
     return slice(starts[k], starts[k + 1])
 
 
+def _spread_scale(upper, lower, rotate=False):
+    """d's scale, that of its rounding: the squared trace of the larger cut covariance at the
+    sweep's two planes (the mean heights of the rays' points, in the swept frame)."""
+    centre = 0.5 * (upper.mean(axis=0) + lower.mean(axis=0))
+    rotation = rotation_to_vertical(upper.mean(axis=0) - lower.mean(axis=0)) if rotate else np.eye(3)
+    upper, lower = (upper - centre) @ rotation.T, (lower - centre) @ rotation.T
+    traces = []
+    for z in (upper[:, 2].mean(), lower[:, 2].mean()):
+        t = (z - lower[:, 2]) / (upper[:, 2] - lower[:, 2])
+        traces.append(np.trace(np.cov((lower + t[:, None] * (upper - lower))[:, :2].T, bias=True)))
+    return max(traces) ** 2
+
+
+def _flat(upper, lower):
+    """True when the cuts' |covariance| (brute force) stays below 1e-11 of its scale everywhere
+    between twice beyond the planes: a coplanar bundle, whatever its rounding."""
+    if np.any(upper[:, 2] == lower[:, 2]):
+        return False
+    spread = []
+    for z in np.linspace(-3 * PLANES_M, 3 * PLANES_M, 13):
+        t = (z - lower[:, 2]) / (upper[:, 2] - lower[:, 2])
+        spread.append(np.linalg.det(np.cov((lower + t[:, None] * (upper - lower))[:, :2].T, bias=True)))
+    return max(spread) <= 1e-11 * _spread_scale(upper, lower)
+
+
 def _assert_agree(compiled, numpy_route, upper, lower, starts, rotate):
-    """Compiled points equal numpy's wherever both settle; compiled only more conservative, and
-    only on bundles whose two lowest minima of d tie (which numpy breaks by rounding): equal to
-    1e-12 of d's scale, the squared spread of the rays at the planes."""
+    """Compiled points equal numpy's wherever both settle; the compiled flags only more
+    conservative, and only on bundles that are degenerate: sweep() refuses them, or they are
+    coplanar (numpy's verdict on them is rounding), or their two lowest minima of d tie to
+    1e-12 of d's scale (numpy's pick between them is rounding)."""
     (points, done), (expected, expected_done) = compiled, numpy_route
     assert not np.any(done & ~expected_done)
     np.testing.assert_allclose(points[done], expected[done], rtol=0, atol=POINT_TOL_M)
     assert np.all(np.isnan(points[~done]))
     for k in np.nonzero(expected_done & ~done)[0]:
         rows = _rows(starts, k)
-        result = sweep(upper[rows], lower[rows], rotate)
-        spread = max(np.trace(np.cov(upper[rows, :2].T, bias=True)), np.trace(np.cov(lower[rows, :2].T, bias=True)))
+        if _flat(upper[rows], lower[rows]):
+            continue
+        try:
+            result = sweep(upper[rows], lower[rows], rotate)
+        except DegenerateGeometryError:
+            continue
         assert result.degenerate
-        assert result.ambiguity <= 1e-12 * spread**2
+        assert result.ambiguity <= 1e-12 * _spread_scale(upper[rows], lower[rows], rotate)
 
 
 @pytest.mark.parametrize("rotate", [False, True])
@@ -95,17 +125,19 @@ def test_satellite_bundles_agree_with_numpy_and_scalar(rotate, numpy_sweep_many)
 
 def _degenerate_bundles(rng: np.random.Generator):
     """(kind, upper, lower) of each kind of bundle Hourglassing refuses, and three-ray bundles."""
-    vertical = np.column_stack([rng.uniform(-0.3, 0.3, 5), rng.uniform(-0.3, 0.3, 5), np.ones(5)])
+    along = np.array([*rng.uniform(-0.3, 0.3, 2), 1.0])
     horizontal_upper, horizontal_lower = _satellite_rays(rng, 5)
     horizontal_upper[2], horizontal_lower[2] = [400.0, 30.0, 5.0], [-400.0, -30.0, 5.0]
-    fan = np.column_stack([rng.uniform(-0.5, 0.5, 6), np.zeros(6), np.ones(6)])  # all in the plane y = 0
+    heading = rng.uniform(0.0, np.pi)  # all rays in one vertical plane, oblique to the axes
+    fan = np.column_stack([np.outer(rng.uniform(-0.5, 0.5, 6), [np.cos(heading), np.sin(heading)]), np.ones(6)])
     offsets = rng.normal(0.0, 20.0, (6, 3)) * [1, 1, 0]
+    shift = np.outer(rng.normal(0.0, 20.0, 6), [np.cos(heading), np.sin(heading), 0.0])
     three_upper, three_lower = _satellite_rays(rng, 3)
     return [
         ("horizontal", horizontal_upper, horizontal_lower),
         ("coincident", np.tile([30.0, -20.0, PLANES_M], (4, 1)), np.tile([-30.0, 20.0, -PLANES_M], (4, 1))),
-        ("parallel", offsets + PLANES_M * vertical[0], offsets - PLANES_M * vertical[0]),
-        ("coplanar", PLANES_M * fan, -PLANES_M * fan),
+        ("parallel", offsets + PLANES_M * along, offsets - PLANES_M * along),
+        ("coplanar", shift + PLANES_M * fan, shift - PLANES_M * fan),
         ("three rays", three_upper, three_lower),
     ]
 
@@ -125,7 +157,9 @@ def test_degenerate_bundles_among_good_ones(rotate, numpy_sweep_many):
     _assert_agree(compiled, numpy_route, upper, lower, starts, rotate)
     done, expected_done = compiled[1], numpy_route[1]
     refused = np.isin(kinds, ["coincident", "parallel", "coplanar"] + ([] if rotate else ["horizontal"]))
-    assert not done[refused].any() and not expected_done[refused].any()
+    assert not done[refused].any()
+    # numpy's coplanarity threshold is at d's rounding: it settles some coplanar bundles by luck
+    assert not expected_done[refused & (kinds != "coplanar")].any()
     assert np.array_equal(done[kinds == "good"], expected_done[kinds == "good"])
     # where the cuts line up at two heights, d = 0 at both: numpy's pick is rounding, left to sweep()
     three = kinds == "three rays"
