@@ -47,7 +47,9 @@ def satellite_bundles(rng: np.random.Generator, n_bundles: int, n_rays: int, poi
     shape = (n_bundles, n_rays)
     ground = rng.normal(0.0, [100.0, 100.0, 30.0], (n_bundles, 1, 3))
     off_nadir, azimuth = np.radians(rng.uniform(0.0, 30.0, shape)), rng.uniform(0.0, 2 * np.pi, shape)
-    direction = np.stack([np.sin(off_nadir) * np.cos(azimuth), np.sin(off_nadir) * np.sin(azimuth), np.cos(off_nadir)], -1)
+    direction = np.stack(
+        [np.sin(off_nadir) * np.cos(azimuth), np.sin(off_nadir) * np.sin(azimuth), np.cos(off_nadir)], axis=-1
+    )
     through = ground + rng.normal(0.0, pointing_m, shape + (3,))
     direction = ground + 600e3 * direction - through
     upper = through + (500.0 - through[..., 2:]) / direction[..., 2:] * direction

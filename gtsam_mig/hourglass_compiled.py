@@ -1,20 +1,24 @@
 """The compiled twin of :func:`gtsam_mig.hourglass.sweep_many`: one loop over the ray bundles.
 
-:func:`~gtsam_mig.hourglass.sweep_many` sweeps N bundles with whole-array numpy passes -- some
-eighty of them over the rays and bundles; here (numba, see :mod:`gtsam_mig.compiled`) each
-bundle is swept start to finish in registers and a few preallocated scratch rows: centre,
-optional rotation, the steep-ray check, the planes z_+ and z_-, the cut quadratics (eq 14-16) and
-the quartic d(lambda) (eq 17), the refusals of ``_check_spread``, the stationary points (the
-closed-form cubic d'(lambda) = 0 and its Newton polish), the lowest local minimum (sec 3.4), the
-second pass on planes near the waist and the mean of the cut there.
+:func:`~gtsam_mig.hourglass.sweep_many` sweeps N bundles in dozens of whole-array numpy passes;
+here (numba, see :mod:`gtsam_mig.compiled`) each bundle is swept start to finish in registers
+and a few scratch rows allocated once: centre, optional rotation, the steep-ray check, the
+planes z_+ and z_-, the cut quadratics (eq 14-16) and the quartic d(lambda) (eq 17), the
+refusals of ``_check_spread``, the stationary points (the closed-form cubic d'(lambda) = 0 and
+its Newton polish), the lowest local minimum (sec 3.4), the second pass on planes near the
+waist and the mean of the cut there.
 
 The formulas and their order of evaluation are the numpy route's, and so are the sums: numpy
-adds a segment as its first element plus the pairwise sum of the rest (blocks of eight, halves
-beyond 128), which :func:`_sum` repeats, so the horizontal-plane sweep's moments are numpy's to
-the bit. What differs is rounding: numpy's SIMD ``cbrt``, ``arccos`` and ``pow`` against the C
-library's (a few ulp, which the Newton polish removes), and for ``rotate=True`` the order of
-numpy's 3x3 products (einsum, BLAS with fused multiply-add). Points agree to ~1e-12 relative
-and the ``done`` flags are the same (tests/test_hourglass_compiled.py).
+adds a bundle's rows as the first plus the pairwise sum of the rest, which :func:`_sum`
+repeats (exactly up to 129 rays), so the horizontal-plane sweep's moments are numpy's to the
+bit. What differs is rounding: numpy's SIMD ``cbrt``, ``arccos`` and ``pow`` against the C
+library's (a few ulp, which the Newton polish mostly removes), and for ``rotate=True`` the order
+of numpy's 3x3 products (einsum; BLAS with fused multiply-adds). Points agree to ~1e-12
+relative. The ``done`` flags are numpy's except where numpy's verdict itself rests on rounding;
+there the compiled route leaves the bundle to the scalar sweep: two minima of d tied at its
+rounding that lead to different waists (:data:`TIED_MINIMA`), and nearly coplanar bundles
+(:data:`COPLANAR_SPREAD`). tests/test_hourglass_compiled.py checks both against independent
+facts.
 """
 
 from __future__ import annotations
@@ -27,8 +31,8 @@ from numpy.typing import NDArray
 from gtsam_mig import compiled
 from gtsam_mig.hourglass import COINCIDENT_SPREAD_M, PARALLEL_SPREAD_RAD, REAL_ROOT_TOL, REFINE_FRACTION
 
-#: numpy's pairwise-summation block (PW_BLOCKSIZE in its loops): runs up to this long are
-#: summed by eight interleaved accumulators, longer ones split in halves.
+#: numpy's pairwise-summation block (PW_BLOCKSIZE in its loops): runs up to this long it sums
+#: by eight interleaved accumulators, longer ones it splits in halves.
 _PAIRWISE_BLOCK = 128
 #: numpy's coplanarity check refuses a bundle whose d stays below 1e-14 of its typical size
 #: (the squared trace of the cut spread) everywhere: for an exactly coplanar bundle that is d's
@@ -61,9 +65,10 @@ def _block_sum(values, column, start, stop):
         for i in range(start, stop):
             total += values[i, column]
         return total
-    r0, r1, r2, r3 = values[start, column], values[start + 1, column], values[start + 2, column], values[start + 3, column]
-    r4, r5 = values[start + 4, column], values[start + 5, column]
-    r6, r7 = values[start + 6, column], values[start + 7, column]
+    r0, r1, r2, r3 = (
+        values[start, column], values[start + 1, column], values[start + 2, column], values[start + 3, column])
+    r4, r5, r6, r7 = (
+        values[start + 4, column], values[start + 5, column], values[start + 6, column], values[start + 7, column])
     i = start + 8
     while i < stop - n % 8:
         r0 += values[i, column]
@@ -108,13 +113,13 @@ def _sum(values, column, first, n):
 @compiled.jit(inline=True)
 def _maximum(a, b):
     """np.maximum of two floats: NaN if either is NaN (the builtin max may drop it)."""
-    return a if (a != a or a >= b) else b
+    return a if (math.isnan(a) or a >= b) else b
 
 
 @compiled.jit(inline=True)
 def _minimum(a, b):
     """np.minimum of two floats: NaN if either is NaN."""
-    return a if (a != a or a <= b) else b
+    return a if (math.isnan(a) or a <= b) else b
 
 
 @compiled.jit
@@ -209,7 +214,7 @@ def _stationary_points(quartic, derivative, second, imaginary, points):
     for i in range(4):
         derivative[i] = quartic[i + 1] * (i + 1)
         scale = max(scale, abs(derivative[i]))
-        if derivative[i] != derivative[i]:
+        if math.isnan(derivative[i]):
             return True
     for i in range(3):
         second[i] = derivative[i + 1] * (i + 1)
@@ -221,14 +226,14 @@ def _stationary_points(quartic, derivative, second, imaginary, points):
         if not abs(imaginary[k]) <= REAL_ROOT_TOL * (1 + abs(points[k])):
             points[k] = np.nan
     for k in (1, 2, 1):  # sort three, NaN last
-        if points[k - 1] > points[k] or (points[k - 1] != points[k - 1] and points[k] == points[k]):
+        if points[k - 1] > points[k] or (math.isnan(points[k - 1]) and not math.isnan(points[k])):
             points[k - 1], points[k] = points[k], points[k - 1]
     for k in (1, 2):
         if points[k] - points[k - 1] <= REAL_ROOT_TOL * (1 + abs(points[k])):  # NaN compares False
             return True
     for k in range(3):
         x = points[k]
-        if x != x:
+        if math.isnan(x):
             continue
         for _ in range(4):
             slope = _horner(x, second)
@@ -254,7 +259,7 @@ def _lowest_minimum(quartic, derivative, points, tie):
     neighbours); the lowest by d, the first of equals (``np.argmin``). A quartic has at most two.
     """
     count = 0
-    while count < 3 and points[count] == points[count]:
+    while count < 3 and not math.isnan(points[count]):
         count += 1
     if count == 0:
         return np.nan, np.nan
@@ -266,7 +271,7 @@ def _lowest_minimum(quartic, derivative, points, tie):
         right = _horner(probe, derivative)
         minimum = left < 0 and right > 0
         value = _horner(points[i], quartic) if minimum else np.inf
-        if i == 0 or (best_value == best_value and (value < best_value or value != value)):
+        if i == 0 or (not math.isnan(best_value) and (value < best_value or math.isnan(value))):
             best, best_value = i, value
         if minimum and first < 0:
             first, first_value = i, value
@@ -321,14 +326,14 @@ def _refine(low, up, n, z_min, near, cuts, products, moments, quartic, derivativ
     cx, bx, ax, cy, by, ay = _quartic(low, up, n, z_min + near, z_min - near, cuts, products, moments, quartic)
     if _stationary_points(quartic, derivative, second, imaginary, stationary):
         return z_min, False
-    if stationary[0] != stationary[0]:  # no real stationary point
+    if math.isnan(stationary[0]):  # no real stationary point
         return z_min, False
     trace = _maximum(cx + cy, ax + bx + cx + ay + by + cy)
     fine_lowest, tied = _lowest_minimum(quartic, derivative, stationary, TIED_MINIMA * trace**2)
-    if tied == tied:
+    if not math.isnan(tied):
         return z_min, False
     candidate = z_min - near + fine_lowest * 2 * near
-    if fine_lowest == fine_lowest and abs(candidate - z_min) <= 2 * near:
+    if not math.isnan(fine_lowest) and abs(candidate - z_min) <= 2 * near:
         return candidate, True
     return z_min, True
 
@@ -391,14 +396,14 @@ def _sweep_bundles(upper, lower, starts, rotate, points, done):
         if _stationary_points(quartic, derivative, second, imaginary, stationary):
             continue
         lowest, tied = _lowest_minimum(quartic, derivative, stationary, TIED_MINIMA * largest_trace**2)
-        if lowest != lowest:
+        if math.isnan(lowest):
             continue
         z_min, ok = _refine(low, up, n, z_minus + lowest * (z_plus - z_minus), REFINE_FRACTION * half,
                             cuts, products, moments, quartic, derivative, second, imaginary, stationary)
         if not ok:
             continue
         x, y = _cut_mean(low, up, n, z_min, cuts)
-        if tied == tied:  # numpy may take either minimum: the waist must not depend on which
+        if not math.isnan(tied):  # numpy may take either minimum: the waist must not depend on which
             other_z, ok = _refine(low, up, n, z_minus + tied * (z_plus - z_minus), REFINE_FRACTION * half,
                                   cuts, products, moments, quartic, derivative, second, imaginary, stationary)
             other_x, other_y = _cut_mean(low, up, n, other_z, cuts)
@@ -433,12 +438,14 @@ def sweep_many_compiled(
         The waists, in each bundle's frame (NaN where not done).
     done : (N,) bool
         False where :func:`~gtsam_mig.hourglass.sweep` must decide (a refusal of its degeneracy
-        checks, a trimmed or multiple-root derivative, no minimum, fewer than 3 rays): the same
-        flags as the numpy route.
+        checks, a trimmed or multiple-root derivative, no minimum, fewer than 3 rays): the
+        numpy route's flags, and also False where its verdict rests on rounding (tied minima,
+        nearly coplanar rays; see the module docstring).
 
     Notes
     -----
-    Needs numba (``pip install gtsam-mig[fast]``); callers go through ``sweep_many``, which
+    Compiled with numba (``pip install gtsam-mig[fast]``), once, then loaded from numba's cache;
+    without numba it runs as plain Python, slowly. Callers go through ``sweep_many``, which
     dispatches here when :func:`gtsam_mig.compiled.enabled`.
     """
     upper = np.ascontiguousarray(upper, dtype=np.float64)

@@ -9,13 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("numba")
+from gtsam_mig import hourglass, hourglass_compiled
+from gtsam_mig.errors import DegenerateGeometryError
+from gtsam_mig.frames import ECEF, LocalFrame, transform
+from gtsam_mig.hourglass import rotation_to_vertical, sweep, sweep_many
+from gtsam_mig.hourglass_compiled import sweep_many_compiled
 
-from gtsam_mig import hourglass, hourglass_compiled  # noqa: E402
-from gtsam_mig.errors import DegenerateGeometryError  # noqa: E402
-from gtsam_mig.frames import ECEF, LocalFrame, transform  # noqa: E402
-from gtsam_mig.hourglass import rotation_to_vertical, sweep, sweep_many  # noqa: E402
-from gtsam_mig.hourglass_compiled import sweep_many_compiled  # noqa: E402
+pytest.importorskip("numba")
 
 ORBIT_M = 600e3
 PLANES_M = 500.0  # rays given at +/- this height around the ground
@@ -153,7 +153,8 @@ def test_degenerate_bundles_among_good_ones(rotate, numpy_sweep_many):
             kinds += ["good", kind]
     kinds = np.array(kinds)
     upper, lower, starts = _stack(bundles)
-    compiled, numpy_route = sweep_many_compiled(upper, lower, starts, rotate), numpy_sweep_many(upper, lower, starts, rotate)
+    compiled = sweep_many_compiled(upper, lower, starts, rotate)
+    numpy_route = numpy_sweep_many(upper, lower, starts, rotate)
     _assert_agree(compiled, numpy_route, upper, lower, starts, rotate)
     done, expected_done = compiled[1], numpy_route[1]
     refused = np.isin(kinds, ["coincident", "parallel", "coplanar"] + ([] if rotate else ["horizontal"]))
@@ -182,7 +183,8 @@ def test_testbed_bundles(testbed, numpy_sweep_many):
     subsets.append(np.arange(len(all_upper)))
     upper, lower, starts = _stack([(all_upper[s], all_lower[s]) for s in subsets])
     for rotate in (False, True):
-        compiled, numpy_route = sweep_many_compiled(upper, lower, starts, rotate), numpy_sweep_many(upper, lower, starts, rotate)
+        compiled = sweep_many_compiled(upper, lower, starts, rotate)
+        numpy_route = numpy_sweep_many(upper, lower, starts, rotate)
         _assert_agree(compiled, numpy_route, upper, lower, starts, rotate)
         assert compiled[1].all()
         np.testing.assert_allclose(compiled[0][-1], sweep(all_upper, all_lower, rotate).point, rtol=0, atol=1e-8)
