@@ -504,7 +504,8 @@ def sweep_many(
     -----
     With numba (:func:`gtsam_mig.compiled.enabled`) the compiled twin
     :func:`gtsam_mig.hourglass_compiled.sweep_many_compiled` runs instead (the same points to
-    rounding, the same flags); the numpy body below is the form without it.
+    rounding; the same flags, except that it also leaves to :func:`sweep` the bundles whose
+    verdict here rests on rounding); the numpy body below is the form without it.
     """
     if compiled.enabled():
         from gtsam_mig.hourglass_compiled import sweep_many_compiled
