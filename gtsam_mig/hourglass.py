@@ -35,6 +35,11 @@ from gtsam_mig.rays import RayBundle
 COINCIDENT_SPREAD_M = 1e-6
 #: Rays whose direction differences spread less than this (radians) count as parallel.
 PARALLEL_SPREAD_RAD = 1e-9
+#: Rays count as coplanar when the spread d(lambda) stays below this fraction of its typical
+#: size (the squared trace of the cut spread) everywhere: for exactly coplanar rays d is
+#: rounding, which reaches ~1e-14 of that size (1e-14 settled some coplanar bundles), and a
+#: bundle below 1e-12 has cuts a millionth as wide as they are long, no waist worth the name.
+COPLANAR_SPREAD = 1e-12
 #: Imaginary part (relative to 1 + |root|) below which a root of d'(lambda) counts as real; the
 #: roots of a near-triple root split by ~eps^(1/3) = 6e-6 into the complex plane.
 REAL_ROOT_TOL = 1e-4
@@ -328,7 +333,7 @@ def _check_spread(quadratics: SpreadQuadratics, d: NDArray[np.float64], separati
         raise DegenerateGeometryError("the rays are parallel: their spread is the same at every height")
     # d = 0 at every height: each cut is collinear (all rays in one plane).
     typical = max(trace_lower, trace_upper) ** 2
-    if np.max(np.abs(P.polyval(np.linspace(-1.0, 2.0, 7), d))) <= 1e-14 * typical:
+    if np.max(np.abs(P.polyval(np.linspace(-1.0, 2.0, 7), d))) <= COPLANAR_SPREAD * typical:
         raise DegenerateGeometryError(
             "the rays are coplanar: every cut is collinear and the spread |M| vanishes at every height"
         )
@@ -538,7 +543,7 @@ def sweep_many(
         samples = _horner(np.tile(np.linspace(-1.0, 2.0, 7), (n, 1)), coefficients)
         done &= np.maximum(trace_lower, trace_upper) > COINCIDENT_SPREAD_M**2
         done &= np.sqrt(np.maximum(ax + ay, 0.0)) > PARALLEL_SPREAD_RAD * 2 * half
-        done &= np.max(np.abs(samples), axis=1) > 1e-14 * typical
+        done &= np.max(np.abs(samples), axis=1) > COPLANAR_SPREAD * typical
         stationary, scalar = _stationary_points_many(coefficients)
         done &= ~scalar
         lowest = _global_minima_many(coefficients, stationary)

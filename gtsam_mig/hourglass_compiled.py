@@ -14,11 +14,10 @@ repeats (exactly up to 129 rays), so the horizontal-plane sweep's moments are nu
 bit. What differs is rounding: numpy's SIMD ``cbrt``, ``arccos`` and ``pow`` against the C
 library's (a few ulp, which the Newton polish mostly removes), and for ``rotate=True`` the order
 of numpy's 3x3 products (einsum; BLAS with fused multiply-adds). Points agree to ~1e-12
-relative. The ``done`` flags are numpy's except where numpy's verdict itself rests on rounding;
-there the compiled route leaves the bundle to the scalar sweep: two minima of d tied at its
-rounding that lead to different waists (:data:`TIED_MINIMA`), and nearly coplanar bundles
-(:data:`COPLANAR_SPREAD`). tests/test_hourglass_compiled.py checks both against independent
-facts.
+relative. The ``done`` flags are numpy's except where numpy's verdict itself rests on rounding: two
+minima of d tied at its rounding that lead to different waists (:data:`TIED_MINIMA`); there
+the compiled route leaves the bundle to the scalar sweep. tests/test_hourglass_compiled.py
+checks this against independent facts.
 """
 
 from __future__ import annotations
@@ -29,18 +28,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig import compiled
-from gtsam_mig.hourglass import COINCIDENT_SPREAD_M, PARALLEL_SPREAD_RAD, REAL_ROOT_TOL, REFINE_FRACTION
+from gtsam_mig.hourglass import (
+    COINCIDENT_SPREAD_M,
+    COPLANAR_SPREAD,
+    PARALLEL_SPREAD_RAD,
+    REAL_ROOT_TOL,
+    REFINE_FRACTION,
+)
 
 #: numpy's pairwise-summation block (PW_BLOCKSIZE in its loops): runs up to this long it sums
 #: by eight interleaved accumulators, longer ones it splits in halves.
 _PAIRWISE_BLOCK = 128
-#: numpy's coplanarity check refuses a bundle whose d stays below 1e-14 of its typical size
-#: (the squared trace of the cut spread) everywhere: for an exactly coplanar bundle that is d's
-#: rounding, so the verdict rests on the last bits (and, with ``rotate=True``, the rotated rays
-#: are summed in another order here than in numpy's einsum). The compiled route refuses below
-#: this larger fraction: only more conservative, and a bundle with d < 1e-12 trace^2 has cuts
-#: a millionth as wide as they are long, no waist worth the name.
-COPLANAR_SPREAD = 1e-12
 #: Two local minima of d(lambda) closer in d than this fraction of the squared trace of the cut
 #: spread (the scale of d's rounding, as in the coplanar check) are tied: which one the numpy
 #: route takes is decided by the last bits of its SIMD cube root and arccos, so unless both
@@ -439,8 +437,8 @@ def sweep_many_compiled(
     done : (N,) bool
         False where :func:`~gtsam_mig.hourglass.sweep` must decide (a refusal of its degeneracy
         checks, a trimmed or multiple-root derivative, no minimum, fewer than 3 rays): the
-        numpy route's flags, and also False where its verdict rests on rounding (tied minima,
-        nearly coplanar rays; see the module docstring).
+        numpy route's flags, and also False where its verdict rests on rounding (tied minima;
+        see the module docstring).
 
     Notes
     -----

@@ -159,8 +159,7 @@ def test_degenerate_bundles_among_good_ones(rotate, numpy_sweep_many):
     done, expected_done = compiled[1], numpy_route[1]
     refused = np.isin(kinds, ["coincident", "parallel", "coplanar"] + ([] if rotate else ["horizontal"]))
     assert not done[refused].any()
-    # numpy's coplanarity threshold is at d's rounding: it settles some coplanar bundles by luck
-    assert not expected_done[refused & (kinds != "coplanar")].any()
+    assert not expected_done[refused].any()
     assert np.array_equal(done[kinds == "good"], expected_done[kinds == "good"])
     # where the cuts line up at two heights, d = 0 at both: numpy's pick is rounding, left to sweep()
     three = kinds == "three rays"
