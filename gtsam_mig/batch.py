@@ -501,15 +501,16 @@ def assemble(
 ) -> BatchResult:
     """The :class:`BatchResult` of solved chunks (in the order of `pieces`); `points`: the
     records when the chunks already wrote them there."""
-    rows = np.zeros(len(observations), OBSERVATION_DTYPE)
+    rows = np.empty(len(observations), OBSERVATION_DTYPE)  # every row is some chunk's
     errors: dict[int, str] = {}
     for piece, (chunk_points, chunk_rows, chunk_errors) in zip(pieces, solved):
         worst = chunk_points["worst_observation"]
         worst[worst >= 0] = piece.rows[worst[worst >= 0]]  # chunk rows -> input rows
-        _raw(rows)[piece.rows] = _raw(chunk_rows)
+        if len(piece.rows) and np.all(np.diff(piece.rows) == 1):  # input sorted by point: one block
+            _raw(rows)[piece.rows[0]:piece.rows[-1] + 1] = _raw(chunk_rows)
+        else:
+            _raw(rows)[piece.rows] = _raw(chunk_rows)
         errors.update({piece.first + k: message for k, message in chunk_errors.items()})
-    rows["point"] = observations.point_index
-    rows["image"] = observations.image_index
     if points is None:
         points = np.concatenate([_raw(s[0]) for s in solved]).view(POINT_DTYPE) if solved else np.zeros(0, POINT_DTYPE)
     return BatchResult(points, rows, settings.crs, list(observations.point_ids), list(observations.image_ids),
@@ -989,6 +990,8 @@ class _ChunkSolver:
         out["n_images"] = self.chunk.n_images
         out["worst_observation"] = -1
         rows_out = np.zeros(len(self.row_point), OBSERVATION_DTYPE)
+        rows_out["point"] = self.chunk.first + self.row_point
+        rows_out["image"] = self.chunk.image_index
         start = np.full((self.n, 3), np.nan)
         method = np.zeros(self.n, dtype=np.intp)
         x = np.zeros((self.n, 3))

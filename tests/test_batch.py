@@ -304,3 +304,18 @@ def test_condition_limit_fails_exactly_the_ill_conditioned_points(block):
     failed = result.points["status"] == "DegenerateGeometryError"
     np.testing.assert_array_equal(failed, condition > limit)
     assert all("condition number" in result.errors[k] for k in np.nonzero(failed)[0])
+
+
+def test_rows_in_any_order(block):
+    """Rows need not be grouped by point: the same results, in the caller's row order."""
+    batch, _, full = block
+    order = np.random.default_rng(3).permutation(len(batch))
+    shuffled = BatchObservations(batch.sensors, batch.point_index[order], batch.image_index[order],
+                                 batch.measurements[order], batch.measurement_covariances[order])
+    result = geoposition_many(shuffled, chunk_size=16)
+    np.testing.assert_array_equal(result.observations["point"], batch.point_index[order])
+    np.testing.assert_array_equal(result.observations["image"], batch.image_index[order])
+    for name in ("residual", "statistic", "p_value"):
+        np.testing.assert_allclose(result.observations[name], full.observations[name][order], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(result.points["point"], full.points["point"], rtol=1e-15)
+    np.testing.assert_array_equal(order[result.points["worst_observation"]], full.points["worst_observation"])
