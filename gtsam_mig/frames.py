@@ -286,6 +286,10 @@ class LocalFrames:
 
     def from_crs(self, points: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
         """Points (m, 3) in `crs` -> ENU."""
+        if compiled.enabled() and crs == GEODETIC:
+            points = finite_array(points, (None, 3), "points")
+            chosen = np.arange(len(points)) if frame is None else np.asarray(frame, dtype=np.intp)
+            return _geodetic_to_enu(points, self.origin_ecef, self.rotation, chosen)
         return self.from_ecef(transform(points, crs, ECEF), frame)
 
     def point_and_jacobian(
@@ -320,6 +324,30 @@ class LocalFrames:
         repeated = np.repeat(np.arange(len(enu)) if frame is None else np.asarray(frame), 6)
         mapped = self.to_crs(probes.reshape(-1, 3), crs, repeated).reshape(len(enu), 6, 3)
         return points, (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
+
+
+@compiled.jit
+def _geodetic_to_enu(lonlath, origin_ecef, rotation, frame):
+    """:meth:`LocalFrames.from_crs` of WGS84 longitude, latitude, height in one compiled loop.
+
+    Geodetic to ECEF is the closed form PROJ's ``cart`` evaluates, X = (N + h) cos(lat)
+    cos(lon), Y = (N + h) cos(lat) sin(lon), Z = (N (1 - e^2) + h) sin(lat) with N the
+    prime-vertical radius (hand-written only to fuse it with the rotation: it agrees with
+    pyproj to rounding, tests/test_batch_compiled.py), then ENU = R (X - X0).
+    """
+    n = len(lonlath)
+    out = np.empty((n, 3))
+    for k in range(n):
+        lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
+        sp, cp = np.sin(lat), np.cos(lat)
+        prime = WGS84_A / np.sqrt(1.0 - WGS84_E2 * sp * sp)
+        f = frame[k]
+        dx = (prime + h) * cp * np.cos(lon) - origin_ecef[f, 0]
+        dy = (prime + h) * cp * np.sin(lon) - origin_ecef[f, 1]
+        dz = (prime * (1.0 - WGS84_E2) + h) * sp - origin_ecef[f, 2]
+        for i in range(3):
+            out[k, i] = rotation[f, i, 0] * dx + rotation[f, i, 1] * dy + rotation[f, i, 2] * dz
+    return out
 
 
 @compiled.jit

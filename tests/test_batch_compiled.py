@@ -31,13 +31,16 @@ def both_routes(monkeypatch, batch: BatchObservations, **options):
     return plain, geoposition_many(batch, **options)
 
 
-def assert_same(plain, fast, rtol: float = 1e-11) -> None:
+def assert_same(plain, fast, rtol: float = 1e-8) -> None:
+    """Every field equal to `rtol` of its largest value: the compiled start's geodetic to ENU
+    conversion rounds differently from pyproj's (1e-9 m), the iteration stops within its
+    tolerance of the optimum, and residual statistics inherit ~1e-9 of that."""
     for table in ("points", "observations"):
         a, b = getattr(plain, table), getattr(fast, table)
         for name in a.dtype.names:
             x, y = a[name], b[name]
-            if name == "remaining_correction":  # rounding-level metres: compare as points
-                np.testing.assert_allclose(x, y, rtol=0, atol=1e-10)
+            if name == "remaining_correction":  # metres, at the rounding of the start: compare as points
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-8)
             elif x.dtype.kind == "f":
                 assert np.array_equal(np.isnan(x), np.isnan(y)), name
                 finite = ~np.isnan(x)
@@ -106,9 +109,8 @@ def test_given_starts_and_stalled_points(monkeypatch, ragged):
                                ragged.measurement_covariances, n_points=ragged.n_points)
     plain, fast = both_routes(monkeypatch, uphill, initial=start, max_iterations=6)
     assert plain.points["stalled"].sum() >= 5
-    # residuals of thousands of pixels whose variance C - B C^g B' nearly cancels: 1e-11 of them
-    # is rounding amplified, so this pathological case is held to 1e-9
-    assert_same(plain, fast, rtol=1e-9)
+    # residuals of thousands of pixels whose variance C - B C^g B' nearly cancels
+    assert_same(plain, fast, rtol=1e-7)
 
 
 def test_linearized_testbed_in_utm(monkeypatch, testbed):
@@ -163,3 +165,18 @@ def test_geodetic_frame_jacobians(monkeypatch):
     np.testing.assert_array_equal(out["0"][0], out["1"][0])
     scale = np.abs(out["0"][1]).max(axis=2, keepdims=True)  # per row: entries near 0 are rounding
     assert np.all(np.abs(out["1"][1] - out["0"][1]) <= 1e-13 * scale)
+
+
+def test_geodetic_to_enu_agrees_with_pyproj(monkeypatch):
+    from gtsam_mig.frames import ECEF, GEODETIC, LocalFrames, transform
+
+    rng = np.random.default_rng(9)
+    origins = np.column_stack([rng.uniform(-180, 180, 40), rng.uniform(-89, 89, 40), rng.uniform(-400, 8000, 40)])
+    frames = LocalFrames(transform(origins, GEODETIC, ECEF))
+    which = rng.integers(0, 40, 300)
+    points = origins[which] + np.column_stack([rng.normal(scale=0.01, size=(300, 2)), rng.normal(scale=500, size=300)])
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
+        out[flag] = frames.from_crs(points, GEODETIC, which)
+    assert np.abs(out["1"] - out["0"]).max() < 2e-8  # metres: rounding of ~6e6 m coordinates
