@@ -203,7 +203,11 @@ def _stationary_points(coefficients: NDArray[np.float64]) -> NDArray[np.float64]
                 break
             x -= step
         points[i] = x
-    return points
+    # Polishing can carry a merged chain onto its neighbour (a near-double root beside a simple
+    # one): the same stationary point twice would hide the minimum between equal probes.
+    points = np.sort(points)
+    distinct = np.concatenate([[True], np.diff(points) > REAL_ROOT_TOL * (1 + np.abs(points[1:]))])
+    return points[distinct]
 
 
 def _local_minima(coefficients: NDArray[np.float64], stationary: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -509,8 +513,9 @@ def sweep_many(
     -----
     With numba (:func:`gtsam_mig.compiled.enabled`) the compiled twin
     :func:`gtsam_mig.hourglass_compiled.sweep_many_compiled` runs instead (the same points to
-    rounding; the same flags, except that it also leaves to :func:`sweep` the bundles whose
-    verdict here rests on rounding); the numpy body below is the form without it.
+    rounding; it also leaves to :func:`sweep` the bundles whose verdict here rests on rounding,
+    and settles, as :func:`sweep` does, most of those whose d' has merged roots); the numpy
+    body below is the form without it.
     """
     if compiled.enabled():
         from gtsam_mig.hourglass_compiled import sweep_many_compiled

@@ -14,10 +14,14 @@ repeats (exactly up to 129 rays), so the horizontal-plane sweep's moments are nu
 bit. What differs is rounding: numpy's SIMD ``cbrt``, ``arccos`` and ``pow`` against the C
 library's (a few ulp, which the Newton polish mostly removes), and for ``rotate=True`` the order
 of numpy's 3x3 products (einsum; BLAS with fused multiply-adds). Points agree to ~1e-12
-relative. The ``done`` flags are numpy's except where numpy's verdict itself rests on rounding: two
-minima of d tied at its rounding that lead to different waists (:data:`TIED_MINIMA`); there
-the compiled route leaves the bundle to the scalar sweep. tests/test_hourglass_compiled.py
-checks this against independent facts.
+relative. The ``done`` flags differ from numpy's in two ways. Where numpy's verdict rests on rounding --
+two minima of d tied at its rounding that lead to different waists (:data:`TIED_MINIMA`) --
+the compiled route leaves the bundle to the scalar sweep. And where d' has roots close enough
+to merge, which numpy leaves to the scalar sweep, the compiled route merges them as the scalar
+route does and settles the bundle when its minimum is a simple root (then the scalar route's
+point, to rounding); a minimum at a merged root, or polishing that brings two points together,
+it still leaves to the scalar sweep. tests/test_hourglass_compiled.py checks both against
+independent facts and the scalar sweep.
 """
 
 from __future__ import annotations
@@ -200,13 +204,15 @@ def _cubic_roots(a, b, c, real, imaginary):
 
 
 @compiled.jit
-def _stationary_points(quartic, derivative, second, imaginary, points):
+def _stationary_points(quartic, derivative, second, imaginary, points, merged):
     """The real roots of d'(lambda) into `points` (3,): sorted, NaN-padded, Newton-polished.
 
-    As ``hourglass._stationary_points_many``; returns True for the quartics it leaves to the
-    scalar route: a cubic d' whose leading coefficient is trimmed (<= 1e-12 of its largest),
-    or real roots close enough to be merged. `derivative` (4,), `second` (3,) and
-    `imaginary` (3,) are scratch.
+    As ``hourglass._stationary_points`` (the scalar route): real roots closer than
+    REAL_ROOT_TOL are merged into their mean (flagged in `merged` (3,)), then every point is
+    polished. Returns True for the quartics left to the scalar route: a cubic d' whose leading
+    coefficient is trimmed (<= 1e-12 of its largest), or points that polishing brought within
+    the tolerance of each other. `derivative` (4,), `second` (3,) and `imaginary` (3,) are
+    scratch.
     """
     scale = 0.0
     for i in range(4):
@@ -221,18 +227,33 @@ def _stationary_points(quartic, derivative, second, imaginary, points):
     _cubic_roots(derivative[2] / derivative[3], derivative[1] / derivative[3], derivative[0] / derivative[3],
                  points, imaginary)
     for k in range(3):
+        merged[k] = False
         if not abs(imaginary[k]) <= REAL_ROOT_TOL * (1 + abs(points[k])):
             points[k] = np.nan
     for k in (1, 2, 1):  # sort three, NaN last
         if points[k - 1] > points[k] or (math.isnan(points[k - 1]) and not math.isnan(points[k])):
             points[k - 1], points[k] = points[k], points[k - 1]
-    for k in (1, 2):
-        if points[k] - points[k - 1] <= REAL_ROOT_TOL * (1 + abs(points[k])):  # NaN compares False
-            return True
+    # Chains of roots each within the tolerance of the previous one become their mean.
+    count, total, size, last = 0, 0.0, 0, np.nan
     for k in range(3):
+        root = points[k]
+        if math.isnan(root):
+            break
+        if size and root - last <= REAL_ROOT_TOL * (1 + abs(root)):
+            total, size = total + root, size + 1
+        else:
+            if size:
+                points[count], merged[count] = total / size, size > 1
+                count += 1
+            total, size = root, 1
+        last = root
+    if size:
+        points[count], merged[count] = total / size, size > 1
+        count += 1
+    for k in range(count, 3):
+        points[k], merged[k] = np.nan, False
+    for k in range(count):
         x = points[k]
-        if math.isnan(x):
-            continue
         for _ in range(4):
             slope = _horner(x, second)
             if slope == 0:
@@ -244,6 +265,18 @@ def _stationary_points(quartic, derivative, second, imaginary, points):
                 break
             x = moved
         points[k] = x
+    for k in range(1, count):  # polishing took a merged chain onto its neighbour: the scalar route's call
+        if not points[k] - points[k - 1] > REAL_ROOT_TOL * (1 + abs(points[k])):
+            return True
+    return False
+
+
+@compiled.jit
+def _is_merged(value, points, merged):
+    """Whether the stationary point `value` (one of `points`) is a merged chain of roots."""
+    for k in range(3):
+        if merged[k] and points[k] == value:
+            return True
     return False
 
 
@@ -314,21 +347,22 @@ def _cut_mean(low, up, n, z, cuts):
 
 @compiled.jit
 def _refine(low, up, n, z_min, near, cuts, products, moments, quartic, derivative, second, imaginary,
-            stationary):
+            stationary, merged):
     """The second pass, on planes z_min +/- near: the same d(z), better conditioned.
 
     Returns the refined height (z_min when the pass finds no minimum within 2 near) and False
     where ``sweep_many`` leaves the bundle to the scalar route (see :func:`_stationary_points`;
-    no stationary point) or where the pass has two tied minima (:data:`TIED_MINIMA`).
+    no stationary point), where the pass has two tied minima (:data:`TIED_MINIMA`) or where its
+    minimum is a merged root (the mean of the closed form's roots, not of the scalar route's).
     """
     cx, bx, ax, cy, by, ay = _quartic(low, up, n, z_min + near, z_min - near, cuts, products, moments, quartic)
-    if _stationary_points(quartic, derivative, second, imaginary, stationary):
+    if _stationary_points(quartic, derivative, second, imaginary, stationary, merged):
         return z_min, False
     if math.isnan(stationary[0]):  # no real stationary point
         return z_min, False
     trace = _maximum(cx + cy, ax + bx + cx + ay + by + cy)
     fine_lowest, tied = _lowest_minimum(quartic, derivative, stationary, TIED_MINIMA * trace**2)
-    if not math.isnan(tied):
+    if not math.isnan(tied) or _is_merged(fine_lowest, stationary, merged):
         return z_min, False
     candidate = z_min - near + fine_lowest * 2 * near
     if not math.isnan(fine_lowest) and abs(candidate - z_min) <= 2 * near:
@@ -346,7 +380,7 @@ def _sweep_bundles(upper, lower, starts, rotate, points, done):
     cuts, products, moments = np.empty((largest, 4)), np.empty((largest, 9)), np.empty(9)
     rotation, centre, axis = np.eye(3), np.empty(3), np.empty(3)
     quartic, derivative, second = np.empty(5), np.empty(4), np.empty(3)
-    stationary, imaginary = np.empty(3), np.empty(3)
+    stationary, imaginary, merged = np.empty(3), np.empty(3), np.zeros(3, dtype=np.bool_)
 
     for k in range(len(starts) - 1):
         first, n = starts[k], starts[k + 1] - starts[k]
@@ -391,19 +425,19 @@ def _sweep_bundles(upper, lower, starts, rotate, points, done):
             samples = _maximum(samples, abs(_horner(-1.0 + 0.5 * i, quartic)))  # d at linspace(-1, 2, 7)
         if not samples > COPLANAR_SPREAD * largest_trace**2:
             continue
-        if _stationary_points(quartic, derivative, second, imaginary, stationary):
+        if _stationary_points(quartic, derivative, second, imaginary, stationary, merged):
             continue
         lowest, tied = _lowest_minimum(quartic, derivative, stationary, TIED_MINIMA * largest_trace**2)
-        if math.isnan(lowest):
+        if math.isnan(lowest) or _is_merged(lowest, stationary, merged) or _is_merged(tied, stationary, merged):
             continue
         z_min, ok = _refine(low, up, n, z_minus + lowest * (z_plus - z_minus), REFINE_FRACTION * half,
-                            cuts, products, moments, quartic, derivative, second, imaginary, stationary)
+                            cuts, products, moments, quartic, derivative, second, imaginary, stationary, merged)
         if not ok:
             continue
         x, y = _cut_mean(low, up, n, z_min, cuts)
         if not math.isnan(tied):  # numpy may take either minimum: the waist must not depend on which
             other_z, ok = _refine(low, up, n, z_minus + tied * (z_plus - z_minus), REFINE_FRACTION * half,
-                                  cuts, products, moments, quartic, derivative, second, imaginary, stationary)
+                                  cuts, products, moments, quartic, derivative, second, imaginary, stationary, merged)
             other_x, other_y = _cut_mean(low, up, n, other_z, cuts)
             if not (ok and max(abs(other_x - x), abs(other_y - y), abs(other_z - z_min))
                     <= TIE_AGREEMENT * (z_plus - z_minus)):
@@ -436,9 +470,8 @@ def sweep_many_compiled(
         The waists, in each bundle's frame (NaN where not done).
     done : (N,) bool
         False where :func:`~gtsam_mig.hourglass.sweep` must decide (a refusal of its degeneracy
-        checks, a trimmed or multiple-root derivative, no minimum, fewer than 3 rays): the
-        numpy route's flags, and also False where its verdict rests on rounding (tied minima;
-        see the module docstring).
+        checks, a trimmed derivative, a minimum at merged roots, no minimum, fewer than 3 rays,
+        tied minima; see the module docstring).
 
     Notes
     -----

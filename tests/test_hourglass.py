@@ -238,3 +238,28 @@ def test_sweep_many_equals_sweep_bundle_by_bundle(rotate):
     for k in range(len(counts)):
         rows = slice(starts[k], starts[k + 1])
         np.testing.assert_allclose(points[k], sweep(upper[rows], lower[rows], rotate).point, atol=1e-8)
+
+
+def test_a_polished_chain_that_lands_on_its_neighbour_keeps_the_minimum():
+    """d'(lambda) with a near-double root 6e-4 from a simple one (a simulated 5-ray bundle):
+    polishing the double root's mean carries it onto the simple root; counted twice, the
+    minimum there hid between two equal probes ("no minimum")."""
+    from gtsam_mig.hourglass import _local_minima, _stationary_points
+
+    quartic = np.array([float.fromhex(h) for h in (
+        "0x1.93983af47e061p+26", "-0x1.8a3b3ddabd16ap+29", "0x1.20d062c9b9edfp+31",
+        "-0x1.7826c286d7567p+31", "0x1.6f6cb7ea9c54cp+30")])
+    stationary = _stationary_points(quartic)
+    assert len(stationary) == len(np.unique(stationary))
+    minima = _local_minima(quartic, stationary)
+    assert len(minima) == 1
+    derivative = np.polynomial.polynomial.polyder(quartic)
+    assert abs(np.polynomial.polynomial.polyval(minima[0], derivative)) < 1e-6 * np.abs(derivative).max()
+    upper = np.array([[-81.09549963255449, 108.35437548852777, 500.0], [-10.380317871768565, 293.7014751151414, 500.0],
+                      [-155.45150368142814, -29.465432015473134, 500.0], [91.10623221668436, -3.1660804918178727, 500.0],
+                      [-26.572745821910033, 38.56165089826015, 500.0]])
+    lower = np.array([[24.38833301158084, -15.741688024526724, -500.0], [-48.769237245891006, -209.14419798117683, -500.0],
+                      [102.79396704937561, 128.8851684222521, -500.0], [-156.33191447044337, 101.59065701923313, -500.0],
+                      [-32.868075223379705, 58.023911323046455, -500.0]])
+    result = sweep(upper, lower)
+    assert abs(result.lambda_min - minima[0]) < 1e-3

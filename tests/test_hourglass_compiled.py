@@ -85,13 +85,17 @@ def _flat(upper, lower):
 
 
 def _assert_agree(compiled, numpy_route, upper, lower, starts, rotate):
-    """Compiled points equal numpy's wherever both settle; the compiled flags only more
-    conservative, and only on bundles that are degenerate: sweep() refuses them, or they are
-    coplanar (numpy's verdict on them is rounding), or their two lowest minima of d tie to
-    1e-12 of d's scale (numpy's pick between them is rounding)."""
+    """Compiled points equal numpy's wherever both settle, and the scalar sweep's where only
+    the compiled route does (numpy leaves merged roots of d' to sweep()); numpy's flags are
+    only given up on bundles that are degenerate: sweep() refuses them, or they are coplanar
+    (numpy's verdict on them is rounding), or their two lowest minima of d tie to 1e-12 of d's
+    scale (numpy's pick between them is rounding)."""
     (points, done), (expected, expected_done) = compiled, numpy_route
-    assert not np.any(done & ~expected_done)
-    np.testing.assert_allclose(points[done], expected[done], rtol=0, atol=POINT_TOL_M)
+    both = done & expected_done
+    np.testing.assert_allclose(points[both], expected[both], rtol=0, atol=POINT_TOL_M)
+    for k in np.nonzero(done & ~expected_done)[0]:
+        rows = _rows(starts, k)
+        np.testing.assert_allclose(points[k], sweep(upper[rows], lower[rows], rotate).point, rtol=0, atol=POINT_TOL_M)
     assert np.all(np.isnan(points[~done]))
     for k in np.nonzero(expected_done & ~done)[0]:
         rows = _rows(starts, k)
