@@ -23,7 +23,8 @@ of its own; the rest of the batch goes on. Results are structured numpy arrays
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,6 +52,11 @@ from gtsam_mig.progress import Progress
 from gtsam_mig.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.validation import covariance_matrix
+
+try:
+    from numpy._core import multiarray as np_multiarray
+except ImportError:  # numpy < 2
+    from numpy.core import multiarray as np_multiarray
 
 #: Points per chunk unless told: ~5 images each keep a chunk's arrays at a few tens of MB.
 DEFAULT_CHUNK_SIZE = 20_000
@@ -430,8 +436,28 @@ def geoposition_many(
         start = np.asarray(initial, dtype=float)
         if start.shape != (observations.n_points, 3):
             raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
-    result = _solve(observations, settings, chunk_size, start, progress, int(workers), scheduler, client)
-    return _snoop_many(observations, result, settings, int(max_rejections), chunk_size, start)
+    with _normal_pages():
+        result = _solve(observations, settings, chunk_size, start, progress, int(workers), scheduler, client)
+        return _snoop_many(observations, result, settings, int(max_rejections), chunk_size, start)
+
+
+@contextmanager
+def _normal_pages() -> Iterator[None]:
+    """numpy asks Linux for transparent huge pages for every array of 4 MB or more; where the
+    kernel compacts memory to serve them (transparent_hugepage/defrag = madvise, a common
+    default), the first touch of each can stall: the 0.9 GB of results of a million points took
+    2.7 s to first write against 0.3 s with normal pages (and the whole batch 20.6 s against
+    18.4 s, benchmarks/bench_batch.py). Normal pages while the batch allocates; the setting is
+    numpy's, process-wide, and restored afterwards."""
+    setting = getattr(np_multiarray, "_set_madvise_hugepage", None)
+    if setting is None:  # not a numpy that advises huge pages
+        yield
+        return
+    before = setting(False)
+    try:
+        yield
+    finally:
+        setting(before)
 
 
 def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size: int, start: NDArray[np.float64] | None,

@@ -319,3 +319,13 @@ def test_rows_in_any_order(block):
         np.testing.assert_allclose(result.observations[name], full.observations[name][order], rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(result.points["point"], full.points["point"], rtol=1e-15)
     np.testing.assert_array_equal(order[result.points["worst_observation"]], full.points["worst_observation"])
+
+
+def test_numpy_huge_page_setting_is_restored(block):
+    multiarray = pytest.importorskip("numpy._core.multiarray")
+    if not hasattr(multiarray, "_set_madvise_hugepage"):
+        pytest.skip("this numpy does not advise huge pages")
+    batch, _, _ = block
+    before = multiarray._get_madvise_hugepage()
+    geoposition_many(batch)
+    assert multiarray._get_madvise_hugepage() == before
