@@ -336,23 +336,27 @@ class Chunk:
 
 
 def chunks(observations: BatchObservations, chunk_size: int, initial: NDArray[np.float64] | None = None) -> list[Chunk]:
-    """Split a batch into chunks of at most `chunk_size` points (only views and one argsort)."""
+    """Split a batch into chunks of at most `chunk_size` points: views of the input where its rows
+    are grouped by point in ascending order, else copies in that order (one stable argsort)."""
     if int(chunk_size) < 1:
         raise InputError(f"chunk_size must be a positive integer, got {chunk_size}")
-    order = np.argsort(observations.point_index, kind="stable")
-    n_images = np.bincount(observations.point_index, minlength=observations.n_points)
+    point = observations.point_index
+    grouped = bool(np.all(point[1:] >= point[:-1]))
+    order = np.arange(len(point)) if grouped else np.argsort(point, kind="stable")
+    n_images = np.bincount(point, minlength=observations.n_points)
     starts = np.concatenate([[0], np.cumsum(n_images)])
     out = []
     for first in range(0, observations.n_points, int(chunk_size)):
         last = min(first + int(chunk_size), observations.n_points)
         rows = order[starts[first]:starts[last]]
+        taken = slice(starts[first], starts[last]) if grouped else rows
         out.append(Chunk(
             first=first,
             n_images=n_images[first:last],
             rows=rows,
-            image_index=observations.image_index[rows],
-            measurements=observations.measurements[rows],
-            measurement_covariances=observations.measurement_covariances[rows],
+            image_index=observations.image_index[taken],
+            measurements=observations.measurements[taken],
+            measurement_covariances=observations.measurement_covariances[taken],
             initial=None if initial is None else initial[first:last],
         ))
     return out
@@ -645,23 +649,17 @@ class _ChunkSolver:
         c = self.chunk
         for k in np.nonzero(c.n_images < 2)[0]:
             self.failures.add([k], TooFewImagesError, f"MIG needs at least 2 images, got {int(c.n_images[k])}")
-        finite = np.all(np.isfinite(c.measurements), axis=1)
-        self.failures.add(self.row_point[~finite], NonFiniteError, "a measurement contains NaN or infinite values")
         cov = c.measurement_covariances
-        finite_cov = np.all(np.isfinite(cov), axis=(1, 2))
+        if compiled.enabled():
+            flags = batch_compiled.screen_inputs(c.measurements, cov)
+            finite, finite_cov, suspicious = (flags & 1) == 0, (flags & 2) == 0, (flags & 4) != 0
+        else:
+            finite, finite_cov, suspicious = _screen_inputs(c.measurements, cov)
+        self.failures.add(self.row_point[~finite], NonFiniteError, "a measurement contains NaN or infinite values")
         self.failures.add(self.row_point[~finite_cov], NonFiniteError,
                           "a measurement covariance contains NaN or infinite values")
-        # A quick screen for validation.covariance_matrix(allow_singular=True), which then
-        # decides and words the error for the rows it flags.
-        safe = np.where(finite_cov[:, None, None], cov, 0.0)
-        c11, c22, c12, c21 = safe[:, 0, 0], safe[:, 1, 1], safe[:, 0, 1], safe[:, 1, 0]
-        scale = np.maximum(np.maximum(np.abs(c11), np.abs(c22)), np.maximum(np.abs(c12), np.abs(c21)))
-        scale = np.maximum(scale, np.finfo(float).tiny)
-        # (a zero C_m, as in the reference testbed, is valid and not flagged)
-        suspicious = finite_cov & (
-            (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
-            | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
-        )
+        # validation.covariance_matrix(allow_singular=True) decides and words the error for the
+        # rows the screen flags.
         for row in np.nonzero(suspicious)[0]:
             try:
                 covariance_matrix(cov[row], 2, "measurement_covariance", allow_singular=True)
@@ -1059,6 +1057,23 @@ _PACKED = 20
 #: The upper triangle (i <= j) of a 3x3 matrix, and where each of its 9 entries is in that list.
 _UPPER_I, _UPPER_J = np.triu_indices(3)
 _SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]]).reshape(-1)
+
+
+def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.float64]) -> tuple[NDArray[np.bool_], ...]:
+    """Rows with finite measurements, with finite covariances, and those whose covariance may
+    not be symmetric positive semidefinite (asymmetric, a negative variance, |rho| >= 1; a zero
+    C_m, as in the reference testbed, is valid and not flagged)."""
+    finite = np.all(np.isfinite(measurements), axis=1)
+    finite_cov = np.all(np.isfinite(covariances), axis=(1, 2))
+    safe = np.where(finite_cov[:, None, None], covariances, 0.0)
+    c11, c22, c12, c21 = safe[:, 0, 0], safe[:, 1, 1], safe[:, 0, 1], safe[:, 1, 0]
+    scale = np.maximum(np.maximum(np.abs(c11), np.abs(c22)), np.maximum(np.abs(c12), np.abs(c21)))
+    scale = np.maximum(scale, np.finfo(float).tiny)
+    suspicious = finite_cov & (
+        (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
+        | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
+    )
+    return finite, finite_cov, suspicious
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:

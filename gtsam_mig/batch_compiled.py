@@ -281,3 +281,23 @@ def inverse_3x3(normal):
             for j in range(3):
                 out[k, i, j] = inv[0, i] * inv[0, j] + inv[1, i] * inv[1, j] + inv[2, i] * inv[2, j]
     return out, ok
+
+
+@jit
+def screen_inputs(measurements, covariances):
+    """:func:`gtsam_mig.batch._screen_inputs` in one loop, as bit flags per row: 1 a non-finite
+    measurement, 2 a non-finite covariance, 4 a finite covariance that may not be one."""
+    flags = np.zeros(len(measurements), dtype=np.uint8)
+    tiny = np.finfo(np.float64).tiny
+    for i in range(len(measurements)):
+        if not (np.isfinite(measurements[i, 0]) and np.isfinite(measurements[i, 1])):
+            flags[i] |= 1
+        c11, c12, c21, c22 = covariances[i, 0, 0], covariances[i, 0, 1], covariances[i, 1, 0], covariances[i, 1, 1]
+        if not (np.isfinite(c11) and np.isfinite(c12) and np.isfinite(c21) and np.isfinite(c22)):
+            flags[i] |= 2
+            continue
+        scale = max(max(abs(c11), abs(c22)), max(abs(c12), abs(c21)), tiny)
+        if (abs(c12 - c21) > 1e-12 * scale or c11 < 0 or c22 < 0
+                or (c12 != 0 and c12 * c21 >= (1 - 1e-9) * c11 * c22)):
+            flags[i] |= 4
+    return flags

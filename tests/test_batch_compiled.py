@@ -180,3 +180,26 @@ def test_geodetic_to_enu_agrees_with_pyproj(monkeypatch):
         monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
         out[flag] = frames.from_crs(points, GEODETIC, which)
     assert np.abs(out["1"] - out["0"]).max() < 2e-8  # metres: rounding of ~6e6 m coordinates
+
+
+def test_input_screen():
+    from gtsam_mig.batch import _screen_inputs
+    from gtsam_mig.batch_compiled import screen_inputs
+
+    rng = np.random.default_rng(10)
+    measurements = rng.normal(size=(500, 2))
+    measurements[rng.integers(0, 500, 20), rng.integers(0, 2, 20)] = np.nan
+    measurements[3, 1] = np.inf
+    root = rng.normal(size=(500, 2, 2))
+    covariances = root @ np.swapaxes(root, 1, 2)
+    covariances[:30, 0, 1] += 1e-3  # asymmetric
+    covariances[30:40, 1, 1] = -1.0
+    covariances[40:50] = [[1.0, 2.0], [2.0, 1.0]]
+    covariances[50:60] = 0.0
+    covariances[60:70, 0, 0] = np.nan
+    flags = screen_inputs(measurements, covariances)
+    finite, finite_cov, suspicious = _screen_inputs(measurements, covariances)
+    np.testing.assert_array_equal((flags & 1) == 0, finite)
+    np.testing.assert_array_equal((flags & 2) == 0, finite_cov)
+    np.testing.assert_array_equal((flags & 4) != 0, suspicious)
+    assert suspicious[:50].all() and not suspicious[50:70].any() and (~finite_cov[60:70]).all()
