@@ -258,14 +258,16 @@ class LocalFrames:
     def __init__(self, origins_ecef: ArrayLike):
         origins = finite_array(origins_ecef, (None, 3), "frame origins (ECEF)")
         self.origin_lonlath = transform(origins, ECEF, GEODETIC) if len(origins) else np.empty((0, 3))
-        self.origin_ecef = transform(self.origin_lonlath, GEODETIC, ECEF) if len(origins) else np.empty((0, 3))
+        self.origin_ecef = _geodetic_to_ecef(self.origin_lonlath)
         lon, lat = np.radians(self.origin_lonlath[:, 0]), np.radians(self.origin_lonlath[:, 1])
         self.rotation = _enu_rotation(lon, lat)
 
     @classmethod
     def at(cls, points: ArrayLike, crs: CRS) -> LocalFrames:
         """The frames whose origins are `points` (N, 3), given in `crs`."""
-        return cls(transform(points, as_3d_crs(crs), ECEF))
+        crs = as_3d_crs(crs)
+        return cls(_geodetic_to_ecef(finite_array(points, (None, 3), "points")) if crs == GEODETIC
+                   else transform(points, crs, ECEF))
 
     def __len__(self) -> int:
         return len(self.origin_ecef)
@@ -324,6 +326,16 @@ class LocalFrames:
         repeated = np.repeat(np.arange(len(enu)) if frame is None else np.asarray(frame), 6)
         mapped = self.to_crs(probes.reshape(-1, 3), crs, repeated).reshape(len(enu), 6, 3)
         return points, (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
+
+
+def _geodetic_to_ecef(lonlath: NDArray[np.float64]) -> NDArray[np.float64]:
+    """WGS84 longitude, latitude, height (m, 3) -> ECEF: the compiled closed form of
+    :func:`_geodetic_to_enu` where numba is on, pyproj otherwise."""
+    if not len(lonlath):
+        return np.empty((0, 3))
+    if compiled.enabled():
+        return _geodetic_to_enu(lonlath, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(lonlath), dtype=np.intp))
+    return transform(lonlath, GEODETIC, ECEF)
 
 
 @compiled.jit

@@ -141,7 +141,7 @@ def block_statistics(
         keep = eigenvalues > REDUNDANCY_FLOOR
         safe = np.where(keep, eigenvalues, 1.0)
         statistic = np.sum(np.where(keep, along**2 / safe, 0.0), axis=1)
-    dof = keep.sum(axis=1).astype(np.intp)
+    dof = keep[:, 0].astype(np.intp) + keep[:, 1] if d == 2 else keep.sum(axis=1).astype(np.intp)
     redundancy = np.clip(trace, 0.0, None)
     if testable is not None:
         checked = np.asarray(testable, dtype=bool)

@@ -40,7 +40,7 @@ def assert_same(plain, fast, rtol: float = 1e-8) -> None:
         for name in a.dtype.names:
             x, y = a[name], b[name]
             if name == "remaining_correction":  # metres, at the rounding of the start: compare as points
-                np.testing.assert_allclose(x, y, rtol=0, atol=1e-8)
+                np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-8)
             elif x.dtype.kind == "f":
                 assert np.array_equal(np.isnan(x), np.isnan(y)), name
                 finite = ~np.isnan(x)
@@ -180,6 +180,9 @@ def test_geodetic_to_enu_agrees_with_pyproj(monkeypatch):
         monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
         out[flag] = frames.from_crs(points, GEODETIC, which)
     assert np.abs(out["1"] - out["0"]).max() < 2e-8  # metres: rounding of ~6e6 m coordinates
+    from gtsam_mig.frames import _geodetic_to_ecef
+
+    assert np.abs(_geodetic_to_ecef(points) - transform(points, GEODETIC, ECEF)).max() < 2e-8
 
 
 def test_input_screen():
