@@ -17,7 +17,7 @@ then
 and prints the ratios batch / sensors and per point / batch, and the peak memory. The one-time
 compilation (or loading from numba's cache) of the compiled loops is timed separately. Run:
 
-    python benchmarks/bench_batch.py [--points 1000000] [--chunk-size 20000] [--dask]
+    python benchmarks/bench_batch.py [--points 1000000] [--chunk-size 20000] [--phases] [--dask]
 """
 
 from __future__ import annotations
@@ -27,9 +27,11 @@ import os
 import resource
 import time
 import warnings
+from contextlib import contextmanager, nullcontext
 
 import numpy as np
 
+from gtsam_mig import batch as batch_module
 from gtsam_mig import compiled
 from gtsam_mig.batch import BatchObservations, geoposition_many
 from gtsam_mig.mig import geoposition
@@ -40,30 +42,68 @@ from gtsam_mig.synthetic import rpc_block
 
 
 class TimedSensor(SensorModel):
-    """A sensor model that adds the wall time of its evaluations to a shared clock."""
+    """A sensor model that adds the wall time of its evaluations to a shared clock (seconds by
+    kind: "ground-to-image", "image-to-ground")."""
 
-    def __init__(self, model: SensorModel, clock: list[float]):
+    def __init__(self, model: SensorModel, clock: dict[str, float]):
         self.model, self.clock, self.crs = model, clock, model.crs
 
     n_parameters = property(lambda self: self.model.n_parameters)
     parameter_covariance = property(lambda self: self.model.parameter_covariance)
     reference_height = property(lambda self: self.model.reference_height)
 
-    def _timed(self, function, *args):
+    def _timed(self, kind, function, *args):
         start = time.perf_counter()
         try:
             return function(*args)
         finally:
-            self.clock[0] += time.perf_counter() - start
+            self.clock[kind] = self.clock.get(kind, 0.0) + time.perf_counter() - start
 
     def project(self, ground, parameters=None):
-        return self._timed(self.model.project, ground, parameters)
+        return self._timed("ground-to-image", self.model.project, ground, parameters)
 
     def image_to_ground(self, image, height, parameters=None):
-        return self._timed(self.model.image_to_ground, image, height, parameters)
+        return self._timed("image-to-ground", self.model.image_to_ground, image, height, parameters)
 
     def image_to_ground_many(self, images, height):
-        return self._timed(self.model.image_to_ground_many, images, height)
+        return self._timed("image-to-ground", self.model.image_to_ground_many, images, height)
+
+
+#: What --phases times, by wrapping these functions of gtsam_mig.batch: (label, owner, name);
+#: indented rows are part of the row above them.
+PHASES = [
+    ("input checks", batch_module._ChunkSolver, "check_inputs"),
+    ("start: rays and Hourglass", batch_module._ChunkSolver, "initial_points"),
+    ("  Hourglass (frames, sweep, fallbacks)", batch_module, "_hourglass"),
+    ("    sweep_many", batch_module, "sweep_many"),
+    ("Gauss-Newton iteration", batch_module._ChunkSolver, "iterate"),
+    ("covariances and statistics", batch_module._ChunkSolver, "finish"),
+    ("chunking and results", batch_module, "chunks"),
+    ("chunking and results", batch_module, "assemble"),
+]
+
+
+@contextmanager
+def timed_phases(seconds: dict[str, float]):
+    """Wrap the :data:`PHASES` functions so that their wall times add up in `seconds`."""
+    originals = []
+    for label, owner, name in PHASES:
+        function = getattr(owner, name)
+        originals.append((owner, name, function))
+
+        def wrapper(*args, _function=function, _label=label, **kwargs):
+            started = time.perf_counter()
+            try:
+                return _function(*args, **kwargs)
+            finally:
+                seconds[_label] = seconds.get(_label, 0.0) + time.perf_counter() - started
+
+        setattr(owner, name, wrapper)
+    try:
+        yield
+    finally:
+        for owner, name, function in originals:
+            setattr(owner, name, function)
 
 
 def per_point_seconds(batch: BatchObservations, count: int) -> float:
@@ -86,6 +126,7 @@ def main() -> None:
     parser.add_argument("--dask", action="store_true", help="also run on 1 and 2 Dask worker processes")
     parser.add_argument("--dask-points", type=int, default=200_000)
     parser.add_argument("--numpy-only", action="store_true", help="skip the compiled loops even where numba is installed")
+    parser.add_argument("--phases", action="store_true", help="also time the batch's phases (start, iteration, ...)")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
 
@@ -93,7 +134,7 @@ def main() -> None:
     batch, _ = rpc_block(args.points, args.images, seed=1)
     print(f"block: {args.points} points x {args.images} images ({len(batch)} measurements), "
           f"simulated in {time.perf_counter() - started:.1f} s")
-    clock = [0.0]
+    clock: dict[str, float] = {}
     timed = BatchObservations([TimedSensor(s, clock) for s in batch.sensors], batch.point_index, batch.image_index,
                               batch.measurements, batch.measurement_covariances)
     routes = ["compiled", "numpy"] if compiled.available() and not args.numpy_only else ["numpy"]
@@ -101,13 +142,17 @@ def main() -> None:
         started = time.perf_counter()
         geoposition_many(rpc_block(50, args.images, seed=3)[0])  # compiles the loops, or loads them from the cache
         print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
-    rows, first = [], None
+    rows, first, phases = [], None, {}
     for route in routes:
         os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
-        clock[0] = 0.0
-        started = time.perf_counter()
-        result = geoposition_many(timed, chunk_size=args.chunk_size, progress=ProgressBar())
-        rows.append((route, time.perf_counter() - started, clock[0], result.summary()))
+        clock.clear()
+        with timed_phases(phases) if args.phases and route == routes[0] else nullcontext():
+            started = time.perf_counter()
+            result = geoposition_many(timed, chunk_size=args.chunk_size, progress=ProgressBar())
+            seconds = time.perf_counter() - started
+        rows.append((route, seconds, sum(clock.values()), result.summary()))
+        if phases:
+            sensor_clock = dict(clock)
         if first is None:
             first = result.points
         else:  # the routes' results, compared
@@ -125,6 +170,15 @@ def main() -> None:
         print(f"{'batch, ' + route + ' loops':<34}{seconds:>10.2f}{sensors:>10.2f}{seconds / sensors:>15.2f}")
     print(f"{'per point, geoposition() x N':<34}{per_point * args.points:>10.1f}"
           f"{'':>10}{'':>15}  ({per_point * args.points / fastest:.1f}x the fastest batch)")
+    if phases:
+        total = rows[0][1]
+        print(f"\nwhere the {routes[0]} batch's {total:.2f} s went (--phases; indented rows are part of the row above):")
+        within = {"start: rays and Hourglass": "image-to-ground", "Gauss-Newton iteration": "ground-to-image"}
+        for label in dict.fromkeys(label for label, _, _ in PHASES):
+            print(f"  {label:<46}{phases.get(label, 0.0):>8.2f} s{100 * phases.get(label, 0.0) / total:>7.1f}%")
+            if label in within:
+                value = sensor_clock.get(within[label], 0.0)
+                print(f"  {'  sensor models, ' + within[label]:<46}{value:>8.2f} s{100 * value / total:>7.1f}%")
     summary = rows[0][3]
     print(f"points/s: batch {args.points / fastest:,.0f}, per point {1 / per_point:,.0f}; peak RSS {peak:.2f} GB; "
           f"status {summary['status']}, converged {summary['converged']}, median CE90 {summary['median_ce90']:.3f} m")
