@@ -11,7 +11,11 @@ points at once instead of one GTSAM graph per point:
 * each sensor is evaluated once per iteration for all the rows it sees (vectorised ``project``);
 * the 3x3 normal equations B' W B Delta = B' W f (eq 4) of all points are solved by one
   vectorised closed-form Cholesky factorisation;
-* frames, CE90/LE90, reference variances and data-snooping statistics are arrays too.
+* frames, CE90/LE90, reference variances and data-snooping statistics are arrays too;
+* with numba installed (the ``fast`` extra) the per-row and per-point loops run compiled
+  (:mod:`gtsam_mig.batch_compiled`, :mod:`gtsam_mig.hourglass_compiled`), else as numpy passes;
+* the covariance is taken from the last linearisation, moved to the reported point to first
+  order, not from one more sensor evaluation.
 
 Points are processed in chunks of ``chunk_size`` (the memory bound, and the unit of work that
 :mod:`gtsam_mig.distributed` sends to Dask workers). A point that cannot be geopositioned -- one
@@ -401,7 +405,7 @@ def geoposition_many(
         0 (default): test only, every image stays in.
     chunk_size : int
         Points solved together: the working memory grows with it, not with N (only the input
-        and the returned arrays, ~1.3 kB per point of 5 images, grow with N).
+        and the returned arrays, ~1.2 kB per point of 5 images, grow with N).
     progress : Progress, optional
         Called after each chunk with (points done, N, label).
     workers : int
