@@ -484,6 +484,8 @@ def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size:
         with distributed.dask_client(scheduler, workers) as own:
             solved = distributed.map_chunks(own, observations.sensors, pieces, settings, progress)
     else:
+        if progress is not None and compiled.enabled() and not batch_compiled.store_rows.signatures:
+            progress(0, observations.n_points, "geopositioning (numba loads or, once, compiles its loops: ~12 s)")
         # Each chunk writes its records straight into the result (no copy of a million records).
         points = np.zeros(observations.n_points, POINT_DTYPE)
         solved = []
