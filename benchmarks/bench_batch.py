@@ -33,6 +33,7 @@ import numpy as np
 
 from gtsam_mig import batch as batch_module
 from gtsam_mig import compiled
+from gtsam_mig import frames as frames_module
 from gtsam_mig.batch import BatchObservations, geoposition_many
 from gtsam_mig.mig import geoposition
 from gtsam_mig.observations import ImageObservation
@@ -80,6 +81,7 @@ PHASES = [
     ("covariances and statistics", batch_module._ChunkSolver, "finish"),
     ("chunking and results", batch_module, "chunks"),
     ("chunking and results", batch_module, "assemble"),
+    ("pyproj conversions (within the rows above)", frames_module, "_apply"),
 ]
 
 

@@ -2,7 +2,8 @@
 
 Each function here is one loop over the rows of a chunk doing what ``_ChunkSolver`` does with
 numpy passes; :mod:`gtsam_mig.batch` calls these when :func:`gtsam_mig.compiled.enabled` and
-its numpy forms otherwise (tests/test_batch_compiled.py holds the two equal to rounding).
+its numpy forms otherwise (tests/test_batch_compiled.py holds each loop equal to its numpy
+form to rounding, and the two routes' results to 1e-8).
 
 A row's linearisation is packed in 20 numbers (``batch._PACKED``): g(X) - x (2), B in ENU
 (2 x 3, row major), W^-1 = C_m + A C_p A' (2 x 2), and the whitened residual L^-1 (g(X) - x)
