@@ -486,16 +486,27 @@ def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size:
     else:
         if progress is not None and compiled.enabled() and not batch_compiled.store_rows.signatures:
             progress(0, observations.n_points, "geopositioning (numba loads or, once, compiles its loops: ~12 s)")
-        # Each chunk writes its records straight into the result (no copy of a million records).
+        # Each chunk writes its records straight into the result (no copy of millions of records);
+        # its rows too where they are one block of the input.
         points = np.zeros(observations.n_points, POINT_DTYPE)
+        rows = np.zeros(len(observations), OBSERVATION_DTYPE)
         solved = []
         for piece in pieces:
-            mine = points[piece.first:piece.first + len(piece.n_images)]
-            solved.append(solve_chunk(observations.sensors, piece, settings, mine))
+            block = _block(piece.rows)
+            solved.append(solve_chunk(observations.sensors, piece, settings,
+                                      points[piece.first:piece.first + len(piece.n_images)],
+                                      None if block is None else rows[block]))
             if progress is not None:
                 progress(piece.first + len(piece.n_images), observations.n_points, "geopositioning")
-        return assemble(observations, settings, pieces, solved, points)
+        return assemble(observations, settings, pieces, solved, points, rows)
     return assemble(observations, settings, pieces, solved)
+
+
+def _block(rows: NDArray[np.intp]) -> slice | None:
+    """`rows` as a slice when they are consecutive and ascending."""
+    if len(rows) and rows[-1] - rows[0] == len(rows) - 1 and np.all(np.diff(rows) == 1):
+        return slice(int(rows[0]), int(rows[-1]) + 1)
+    return None
 
 
 def _snoop_many(observations: BatchObservations, result: BatchResult, settings: BatchSettings, rounds: int,
@@ -533,19 +544,22 @@ def _snoop_many(observations: BatchObservations, result: BatchResult, settings: 
 
 def assemble(
     observations: BatchObservations, settings: BatchSettings, pieces: Sequence[Chunk], solved: Sequence[tuple],
-    points: NDArray[np.void] | None = None,
+    points: NDArray[np.void] | None = None, rows: NDArray[np.void] | None = None,
 ) -> BatchResult:
-    """The :class:`BatchResult` of solved chunks (in the order of `pieces`); `points`: the
-    records when the chunks already wrote them there."""
-    rows = np.empty(len(observations), OBSERVATION_DTYPE)  # every row is some chunk's
+    """The :class:`BatchResult` of solved chunks (in the order of `pieces`); `points`, `rows`:
+    the result arrays when the chunks already wrote into them (rows: where a chunk's are one
+    block of the input)."""
+    written = rows is not None
+    rows = np.empty(len(observations), OBSERVATION_DTYPE) if rows is None else rows  # every row is some chunk's
     errors: dict[int, str] = {}
     for piece, (chunk_points, chunk_rows, chunk_errors) in zip(pieces, solved):
         worst = chunk_points["worst_observation"]
         worst[worst >= 0] = piece.rows[worst[worst >= 0]]  # chunk rows -> input rows
-        if len(piece.rows) and np.all(np.diff(piece.rows) == 1):  # input sorted by point: one block
-            _raw(rows)[piece.rows[0]:piece.rows[-1] + 1] = _raw(chunk_rows)
-        else:
+        block = _block(piece.rows)
+        if block is None:
             _raw(rows)[piece.rows] = _raw(chunk_rows)
+        elif not written:
+            _raw(rows)[block] = _raw(chunk_rows)
         errors.update({piece.first + k: message for k, message in chunk_errors.items()})
     if points is None:
         points = np.concatenate([_raw(s[0]) for s in solved]).view(POINT_DTYPE) if solved else np.zeros(0, POINT_DTYPE)
@@ -1012,14 +1026,15 @@ class _ChunkSolver:
         if not whole:
             _raw(rows_out)[rows] = _raw(r)
 
-    def solve(self, out: NDArray[np.void] | None = None) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:
+    def solve(self, out: NDArray[np.void] | None = None, rows_out: NDArray[np.void] | None = None
+              ) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:
         """Points (POINT_DTYPE, in `out` when given: zeros of length n), rows (OBSERVATION_DTYPE,
-        chunk order) and errors of the chunk."""
+        chunk order, in `rows_out` when given: zeros) and errors of the chunk."""
         self.check_inputs()
         out = np.zeros(self.n, POINT_DTYPE) if out is None else out
         out["n_images"] = self.chunk.n_images
         out["worst_observation"] = -1
-        rows_out = np.zeros(len(self.row_point), OBSERVATION_DTYPE)
+        rows_out = np.zeros(len(self.row_point), OBSERVATION_DTYPE) if rows_out is None else rows_out
         rows_out["point"] = self.chunk.first + self.row_point
         rows_out["image"] = self.chunk.image_index
         start = np.full((self.n, 3), np.nan)
@@ -1125,10 +1140,11 @@ class _Frames:
         return self._index[points]
 
 
-def solve_chunk(sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings, out: NDArray[np.void] | None = None):
+def solve_chunk(sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings, out: NDArray[np.void] | None = None,
+                rows_out: NDArray[np.void] | None = None):
     """Geoposition one chunk: (points (n,) POINT_DTYPE -- `out` when given --, rows in chunk
-    order, errors by local index)."""
-    return _ChunkSolver(sensors, chunk, settings).solve(out)
+    order -- `rows_out` when given --, errors by local index); `out` and `rows_out` must be zeros."""
+    return _ChunkSolver(sensors, chunk, settings).solve(out, rows_out)
 
 
 def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
