@@ -144,7 +144,7 @@ def main() -> None:
         started = time.perf_counter()
         geoposition_many(rpc_block(50, args.images, seed=3)[0])  # compiles the loops, or loads them from the cache
         print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
-    rows, first, phases = [], None, {}
+    rows, first, phases, setting = [], None, {}, os.environ.get("GTSAM_MIG_NUMBA")
     for route in routes:
         os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
         clock.clear()
@@ -163,7 +163,10 @@ def main() -> None:
             relative = (np.abs(result.points["covariance_enu"] - first["covariance_enu"]) / scale).max()
             print(f"\n{route} vs {routes[0]}: points within {moved:.1e} m, covariances within {relative:.1e} relative")
         del result
-    os.environ.pop("GTSAM_MIG_NUMBA")
+    if setting is None:  # the Dask workers below inherit the caller's choice
+        os.environ.pop("GTSAM_MIG_NUMBA")
+    else:
+        os.environ["GTSAM_MIG_NUMBA"] = setting
     per_point = per_point_seconds(batch, args.baseline)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     fastest = min(seconds for _, seconds, _, _ in rows)

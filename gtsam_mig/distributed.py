@@ -96,7 +96,10 @@ def map_chunks(client: Any, sensors: Sequence[Any], pieces: Sequence[Any], setti
     """
     from gtsam_mig.batch import solve_chunk
 
-    [shared] = client.scatter([tuple(sensors)], broadcast=True)
+    # A fresh key per call (hash=False): under dask's default content hash a second call with
+    # the same sensors reuses the first call's key, and the first's release can then delete the
+    # data under the second's tasks ("lost dependencies", 1 in 20 back-to-back calls).
+    [shared] = client.scatter([tuple(sensors)], broadcast=True, hash=False)
     points = [len(piece.n_images) for piece in pieces]
     total = sum(points)
     done_points = [0]

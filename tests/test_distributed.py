@@ -33,6 +33,28 @@ def test_batch_on_two_workers_equals_one_process(client):
     np.testing.assert_array_equal(there.observations, here.observations)
 
 
+def test_back_to_back_calls_with_the_same_sensors(client, monkeypatch):
+    """Each call scatters its sensors under a fresh key: under dask's content hash the calls
+    shared one, and the first call's release could delete the data under the second's tasks
+    ("lost dependencies": 1 in 20 such pairs failed)."""
+    small, _ = rpc_block(2, seed=5)
+    batch, _ = rpc_block(60, seed=5)  # the same sensors
+    hashes = []
+    scatter = client.scatter
+
+    def spy(*args, **kwargs):
+        hashes.append(kwargs.get("hash", True))
+        return scatter(*args, **kwargs)
+
+    monkeypatch.setattr(client, "scatter", spy)
+    expected = geoposition_many(batch, chunk_size=15)
+    for _ in range(8):
+        geoposition_many(small, client=client)
+        again = geoposition_many(batch, chunk_size=15, client=client)
+        np.testing.assert_array_equal(again.points["covariance"], expected.points["covariance"])
+    assert hashes and not any(hashes)
+
+
 def test_experiment_on_two_workers_equals_one_process(client):
     config = ExperimentConfig(sizes=(4, 10), k=2, self_projected_sizes=(100,), repetitions=1, subsamples=4, workers=1)
     here, there = run(config), run(config, client=client)
