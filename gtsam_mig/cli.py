@@ -534,9 +534,9 @@ def _locate_many_parser(commands: argparse._SubParsersAction) -> None:
     many.add_argument("--assumed-rand", type=float, help="ERR_RAND (m) to assume where a file has none")
     many.add_argument("--crs", help="result frame, e.g. EPSG:32631 (default EPSG:4979, the RPCs' own)")
     many.add_argument("--chunk-size", type=int, default=20_000, help="points solved together (default 20000)")
-    many.add_argument("--workers", type=int, default=None,
-                      help="Dask worker processes on an embedded local cluster (default: 2 when dask is installed "
-                           "and there is more than one chunk, else 1 = no Dask)")
+    many.add_argument("--workers", type=_positive_int, default=1,
+                      help="Dask worker processes on an embedded local cluster (default 1 = no Dask: on one "
+                           "machine the process alone is faster, shipping results back costs more than computing them)")
     many.add_argument("--scheduler", help="run on the Dask cluster at this address")
 
 
@@ -563,13 +563,8 @@ def run_locate_many(args: argparse.Namespace) -> None:
             sensors[image_id] = rpc
     ties = read_tiepoints(args.tie_file)
     observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
-    workers = args.workers
-    if workers is None:
-        from gtsam_mig.distributed import dask_available
-
-        workers = 2 if dask_available() and observations.n_points > args.chunk_size else 1
     result = geoposition_many(observations, crs=args.crs, chunk_size=args.chunk_size, progress=ProgressBar(),
-                              workers=workers, scheduler=args.scheduler)
+                              workers=args.workers, scheduler=args.scheduler)
     write_batch_results(args.out, result)
     summary = result.summary()
     print(f"{summary['points']} points from {summary['observations']} measurements in {len(sensors)} images: "
