@@ -209,35 +209,16 @@ def _whitened_2x2(
     return a, b, d, i11 * v[:, 0], i21 * v[:, 0] + i22 * v[:, 1]
 
 
-def _eigen_2x2(a, b, d) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Eigenvalues m -+ r of [[a, b], [b, d]] (n, 2), and (cos t, sin t) of the larger one's
-    eigenvector, t = atan2(2b, a - d) / 2."""
-    mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
-    angle = 0.5 * np.arctan2(2.0 * b, a - d)
-    return np.column_stack([mean - radius, mean + radius]), np.cos(angle), np.sin(angle)
-
-
-def _whitened_spectrum_2x2(
-    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
-    """:func:`_whitened_spectrum` of 2x2 blocks (image measurements) in closed form, elementwise
-    (None when some C_i is not positive definite)."""
-    whitened = _whitened_2x2(c, q, v)
-    if whitened is None:
-        return None
-    a, b, d, w1, w2 = whitened
-    eigenvalues, cos, sin = _eigen_2x2(a, b, d)
-    along = np.column_stack([cos * w2 - sin * w1, cos * w1 + sin * w2])
-    return eigenvalues, along, a + d
-
-
 def _statistics_2x2(
     c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
-    """Eigenvalues of Q~ (n, 2), T = v' Q_v^+ v and tr(Q~) of 2x2 blocks (None as above).
+    """:func:`_whitened_spectrum` of 2x2 blocks (image measurements) in closed form, elementwise:
+    eigenvalues m -+ r of Q~ (n, 2), T = v' Q_v^+ v and tr(Q~); None when some C_i is not
+    positive definite.
 
-    Where both directions are tested T = w' Q~^-1 w with w = L^-1 v, in closed form; only the
-    blocks with a direction below :data:`REDUNDANCY_FLOOR` need the eigenvectors.
+    Where both directions are tested T = w' Q~^-1 w with w = L^-1 v; only the blocks with a
+    direction below :data:`REDUNDANCY_FLOOR` need the larger eigenvalue's eigenvector
+    (cos t, sin t), t = atan2(2b, a - d) / 2.
     """
     whitened = _whitened_2x2(c, q, v)
     if whitened is None:
@@ -250,9 +231,9 @@ def _statistics_2x2(
         statistic = (d * w1 * w1 - 2.0 * b * w1 * w2 + a * w2 * w2) / (a * d - b * b)
     partial = np.nonzero(~both)[0]
     if len(partial):
-        _, cos, sin = _eigen_2x2(a[partial], b[partial], d[partial])
+        angle = 0.5 * np.arctan2(2.0 * b[partial], a[partial] - d[partial])
         larger = eigenvalues[partial, 1]
-        along = cos * w1[partial] + sin * w2[partial]
+        along = np.cos(angle) * w1[partial] + np.sin(angle) * w2[partial]
         statistic[partial] = np.where(larger > REDUNDANCY_FLOOR, along**2 / np.where(larger > REDUNDANCY_FLOOR, larger, 1.0), 0.0)
     return eigenvalues, statistic, a + d
 

@@ -134,7 +134,7 @@ def test_bad_threshold(threshold):
 def test_closed_form_2x2_spectrum_equals_lapack():
     """The elementwise 2x2 route of block_statistics against the general Cholesky + eigh route,
     on full-rank, rank-one (one redundancy below the floor) and withheld blocks."""
-    from gtsam_mig.snooping import _whitened_spectrum, _whitened_spectrum_2x2
+    from gtsam_mig.snooping import REDUNDANCY_FLOOR, _statistics_2x2, _whitened_spectrum
 
     rng = np.random.default_rng(7)
     jac, cov, y = linear_problem(rng, n=300)
@@ -144,12 +144,15 @@ def test_closed_form_2x2_spectrum_equals_lapack():
     scale = np.einsum("ni,nij,nj->n", direction, np.linalg.inv(cov), direction)[:, None, None]
     q_cases = [cov - diag.explained_covariances, cov + diag.explained_covariances, rank_one / scale]
     for q in q_cases:
-        fast = _whitened_spectrum_2x2(cov, q, diag.residuals)
-        slow = _whitened_spectrum(cov, q, diag.residuals)
-        np.testing.assert_allclose(fast[0], slow[0], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(np.abs(fast[1]), np.abs(slow[1]), rtol=1e-9, atol=1e-12)  # eigenvector signs are free
-        np.testing.assert_allclose(fast[2], slow[2], rtol=1e-12)
-    assert _whitened_spectrum_2x2(-cov, q_cases[0], diag.residuals) is None
+        fast = _statistics_2x2(cov, q, diag.residuals)
+        eigenvalues, along, trace = _whitened_spectrum(cov, q, diag.residuals)
+        keep = eigenvalues > REDUNDANCY_FLOOR
+        statistic = np.sum(np.where(keep, along**2 / np.where(keep, eigenvalues, 1.0), 0.0), axis=1)
+        np.testing.assert_allclose(fast[0], eigenvalues, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast[1], statistic, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(fast[2], trace, rtol=1e-12)
+    assert keep[:, 1].all() and not keep[:, 0].any()  # the rank-one case: the eigenvector route
+    assert _statistics_2x2(-cov, q_cases[0], diag.residuals) is None
 
 
 def test_chi_square_tail_closed_forms_equal_scipy():
