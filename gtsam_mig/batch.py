@@ -327,7 +327,8 @@ class Chunk:
     """A self-contained piece of a batch: points ``first .. first + n - 1`` and their rows.
 
     Rows are sorted by point (stably, so a point's images keep their input order);
-    ``rows`` maps them back to the input rows.
+    ``rows`` maps them back to the input rows, and ``block`` is them as a slice where they are
+    consecutive input rows (input grouped by point).
     """
 
     first: int
@@ -337,6 +338,7 @@ class Chunk:
     measurements: NDArray[np.float64]
     measurement_covariances: NDArray[np.float64]
     initial: NDArray[np.float64] | None = None
+    block: slice | None = None
 
 
 def chunks(observations: BatchObservations, chunk_size: int, initial: NDArray[np.float64] | None = None) -> list[Chunk]:
@@ -353,7 +355,8 @@ def chunks(observations: BatchObservations, chunk_size: int, initial: NDArray[np
     for first in range(0, observations.n_points, int(chunk_size)):
         last = min(first + int(chunk_size), observations.n_points)
         rows = order[starts[first]:starts[last]]
-        taken = slice(starts[first], starts[last]) if grouped else rows
+        block = slice(int(starts[first]), int(starts[last])) if grouped else None
+        taken = rows if block is None else block
         out.append(Chunk(
             first=first,
             n_images=n_images[first:last],
@@ -362,6 +365,7 @@ def chunks(observations: BatchObservations, chunk_size: int, initial: NDArray[np
             measurements=observations.measurements[taken],
             measurement_covariances=observations.measurement_covariances[taken],
             initial=None if initial is None else initial[first:last],
+            block=block,
         ))
     return out
 
@@ -492,21 +496,13 @@ def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size:
         rows = np.zeros(len(observations), OBSERVATION_DTYPE)
         solved = []
         for piece in pieces:
-            block = _block(piece.rows)
             solved.append(solve_chunk(observations.sensors, piece, settings,
                                       points[piece.first:piece.first + len(piece.n_images)],
-                                      None if block is None else rows[block]))
+                                      None if piece.block is None else rows[piece.block]))
             if progress is not None:
                 progress(piece.first + len(piece.n_images), observations.n_points, "geopositioning")
         return assemble(observations, settings, pieces, solved, points, rows)
     return assemble(observations, settings, pieces, solved)
-
-
-def _block(rows: NDArray[np.intp]) -> slice | None:
-    """`rows` as a slice when they are consecutive and ascending."""
-    if len(rows) and rows[-1] - rows[0] == len(rows) - 1 and np.all(np.diff(rows) == 1):
-        return slice(int(rows[0]), int(rows[-1]) + 1)
-    return None
 
 
 def _snoop_many(observations: BatchObservations, result: BatchResult, settings: BatchSettings, rounds: int,
@@ -555,11 +551,10 @@ def assemble(
     for piece, (chunk_points, chunk_rows, chunk_errors) in zip(pieces, solved):
         worst = chunk_points["worst_observation"]
         worst[worst >= 0] = piece.rows[worst[worst >= 0]]  # chunk rows -> input rows
-        block = _block(piece.rows)
-        if block is None:
+        if piece.block is None:
             _raw(rows)[piece.rows] = _raw(chunk_rows)
         elif not written:
-            _raw(rows)[block] = _raw(chunk_rows)
+            _raw(rows)[piece.block] = _raw(chunk_rows)
         errors.update({piece.first + k: message for k, message in chunk_errors.items()})
     if points is None:
         points = np.concatenate([_raw(s[0]) for s in solved]).view(POINT_DTYPE) if solved else np.zeros(0, POINT_DTYPE)
