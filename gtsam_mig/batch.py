@@ -459,8 +459,8 @@ def _normal_pages() -> Iterator[None]:
     kernel compacts memory to serve them (transparent_hugepage/defrag = madvise, a common
     default), the first touch of each can stall: the 0.9 GB of results of a million points took
     2.7 s to first write against 0.3 s with normal pages (and the whole batch 20.6 s against
-    18.4 s, benchmarks/bench_batch.py). Normal pages while the batch allocates; the setting is
-    numpy's, process-wide, and restored afterwards."""
+    18.4 s; one-off runs toggling the setting, README "Batch geopositioning"). Normal pages while
+    the batch allocates; the setting is numpy's, process-wide, and restored afterwards."""
     setting = getattr(np_multiarray, "_set_madvise_hugepage", None)
     if setting is None:  # not a numpy that advises huge pages
         yield
