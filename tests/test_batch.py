@@ -127,7 +127,10 @@ def test_physical_pushbroom_models():
 
     The model's partials are central differences of an iterated line time (converged to 1e-7
     lines), so they carry ~1e-9 of relative noise of their own that depends on where the
-    iteration starts: the two routes agree to 1e-8 here, the model's floor.
+    iteration starts. The two-image point has one degree of freedom and a poorly determined
+    height (286 m^2), which amplifies that noise: geoposition() itself, started from points
+    1 mm to 20 m off, gives covariances that differ by up to 2.3e-8 of their largest entry, and
+    the batch differs from it by 1.6e-8. So the routes are held equal at 5e-8, above that floor.
     """
     testbed = SyntheticTestbed.generate(2017)
     picks = [[5, 405, 610, 880], [7, 207]]
@@ -138,7 +141,7 @@ def test_physical_pushbroom_models():
     measured = np.array([observations[j].measurement for j in image])
     batch = BatchObservations([o.sensor for o in observations], point, image, measured, np.zeros((len(image), 2, 2)))
     result = geoposition_many(batch)
-    assert_same_as_geoposition(batch, result, range(len(picks)), rtol=1e-8)
+    assert_same_as_geoposition(batch, result, range(len(picks)), rtol=5e-8)
 
 
 def test_snooping_statistics_and_a_planted_blunder(block):
