@@ -1,6 +1,6 @@
 """Batch geopositioning: N ground points x 5 RPC images, against its own sensor evaluations.
 
-The block is simulated (:func:`gtsam_mig.synthetic.rpc_block`: RPC00B fits of five
+The block is simulated (:func:`gtsam_mig.experiments.synthetic.rpc_block`: RPC00B fits of five
 WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0.3 m plus
 0.3 px matching noise). One run measures, for the compiled loops (numba, the ``fast`` extra)
 and for the numpy forms (``GTSAM_MIG_NUMBA=0``) in turn,
@@ -31,15 +31,15 @@ from contextlib import contextmanager, nullcontext
 
 import numpy as np
 
-from gtsam_mig import batch as batch_module
-from gtsam_mig import compiled
-from gtsam_mig import frames as frames_module
-from gtsam_mig.batch import BatchObservations, geoposition_many
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ImageObservation
-from gtsam_mig.progress import ProgressBar
+from gtsam_mig.estimation import batch as batch_module
+from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.experiments.synthetic import rpc_block
+from gtsam_mig.geodesy import frames as frames_module
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing.progress import ProgressBar
 from gtsam_mig.sensors.base import SensorModel
-from gtsam_mig.synthetic import rpc_block
 
 
 class TimedSensor(SensorModel):
@@ -70,7 +70,7 @@ class TimedSensor(SensorModel):
         return self._timed("image-to-ground", self.model.image_to_ground_many, images, height)
 
 
-#: What --phases times, by wrapping these functions of gtsam_mig.batch: (label, owner, name);
+#: What --phases times, by wrapping these functions of gtsam_mig.estimation.batch: (label, owner, name);
 #: indented rows are part of the row above them.
 PHASES = [
     ("input checks", batch_module._ChunkSolver, "check_inputs"),
@@ -189,7 +189,7 @@ def main() -> None:
           f"status {summary['status']}, converged {summary['converged']}, median CE90 {summary['median_ce90']:.3f} m")
 
     if args.dask:
-        from gtsam_mig.distributed import dask_client
+        from gtsam_mig.plumbing.distributed import dask_client
 
         part, _ = rpc_block(args.dask_points, args.images, seed=2)
         reference = geoposition_many(part, chunk_size=args.chunk_size)

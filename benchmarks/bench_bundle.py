@@ -26,9 +26,9 @@ import time
 
 import numpy as np
 
-from gtsam_mig.bundle import solve_bundle
+from gtsam_mig.estimation.bundle import solve_bundle
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
-from gtsam_mig.progress import ProgressBar
+from gtsam_mig.plumbing.progress import ProgressBar
 
 SPARSE_SIZES = ((250, 25_000), (500, 50_000), (1000, 100_000), (2000, 200_000))
 

@@ -19,7 +19,7 @@ import time
 import distributed
 import numpy as np
 
-from gtsam_mig.distributed import dask_client
+from gtsam_mig.plumbing.distributed import dask_client
 
 
 def _empty() -> int:

@@ -17,10 +17,10 @@ import time
 import numpy as np
 from timing import best_time
 
+from gtsam_mig.experiments.levine1981 import LAYOUTS_KM, TABLE6_N, TABLE6_SIGMA1, random_layout, table6_cell
 from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
 from gtsam_mig.landsat.mss import MSSGeometry
 from gtsam_mig.landsat.report import scene_report
-from gtsam_mig.landsat.tables import LAYOUTS_KM, TABLE6_N, TABLE6_SIGMA1, random_layout, table6_cell
 
 
 def numpy_solve(mu: np.ndarray, dx: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """RPC-guided candidate search: the resampled epipolar band against one disc per keypoint.
 
 For every keypoint of image A the candidates in image B are the keypoints within the threshold of
-its epipolar curve. `gtsam_mig.matching` resamples each curve every `threshold` pixels and
+its epipolar curve. `gtsam_mig.imagery.matching` resamples each curve every `threshold` pixels and
 searches small balls along it (`_band_candidates`); the obvious alternative searches one disc
 around the curve's middle, as large as the curve is long, and filters the pairs afterwards. Both
 give the same candidates; the disc's work grows with the curve's length (the height range times
@@ -21,8 +21,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from timing import best_time
 
+from gtsam_mig.imagery.matching import _band_candidates, _distance_to_polyline, detect_features, epipolar_curves
 from gtsam_mig.io.geotiff import open_geotiff
-from gtsam_mig.matching import _band_candidates, _distance_to_polyline, detect_features, epipolar_curves
 
 PAIR = Path(__file__).resolve().parent.parent / "tests" / "data" / "pleiades" / "pair"
 THRESHOLD = 3.0

@@ -17,11 +17,11 @@ import argparse
 import numpy as np
 from timing import best_time
 
-from gtsam_mig import datasets
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ObservationSet
-from gtsam_mig.rays import RayBundle
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.geometry.rays import RayBundle
+from gtsam_mig.io import datasets
 
 
 def numpy_mig(bundle: ObservationSet, frame: LocalFrame, tolerance: float = 1e-6, max_iterations: int = 50):

@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 from timing import best_time
 
-from gtsam_mig import datasets
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ObservationSet
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.experiments.synthetic import SyntheticTestbed, balanced_indices
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.io import datasets
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.pushbroom import _image_to_ground
-from gtsam_mig.synthetic import SyntheticTestbed, balanced_indices
 
 
 def main() -> None:

@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 from timing import best_time
 
-from gtsam_mig import datasets
-from gtsam_mig.hourglass import hourglass_observations
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ObservationSet
+from gtsam_mig.estimation.hourglass import hourglass_observations
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.io import datasets
 
 OFFSET = np.array([800.0, -600.0, 0.0])  # 1 km
 

@@ -26,16 +26,16 @@ import time
 import numpy as np
 from timing import best_time
 
-from gtsam_mig import compiled
-from gtsam_mig.errors import GeometryError
-from gtsam_mig.hourglass import sweep, sweep_many
-from gtsam_mig.hourglass_compiled import sweep_many_compiled
+from gtsam_mig.estimation.hourglass import sweep, sweep_many
+from gtsam_mig.estimation.hourglass_compiled import sweep_many_compiled
+from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing.errors import GeometryError
 
 _FIRST_CALL = """
 import time
 import numpy as np
 start = time.perf_counter()
-from gtsam_mig.hourglass_compiled import sweep_many_compiled
+from gtsam_mig.estimation.hourglass_compiled import sweep_many_compiled
 rays = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
 sweep_many_compiled(rays + [0, 0, 500] + 0.1 * rays, rays - [0, 0, 500], np.array([0, 4]))
 print(time.perf_counter() - start)

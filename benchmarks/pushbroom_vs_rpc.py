@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtsam_mig import datasets
-from gtsam_mig.frames import ECEF, GEODETIC, transform
-from gtsam_mig.progress import ProgressBar
+from gtsam_mig.geodesy.frames import ECEF, GEODETIC, transform
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.progress import ProgressBar
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.pushbroom import Corrections, _image_to_ground
 

@@ -20,9 +20,9 @@ import time
 
 import numpy as np
 
-from gtsam_mig.bundle import BundleProblem, adjust_rejecting_outliers, snoop_bundle, solve_bundle
+from gtsam_mig.estimation.bundle import BundleProblem, adjust_rejecting_outliers, snoop_bundle, solve_bundle
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
-from gtsam_mig.progress import ProgressBar
+from gtsam_mig.plumbing.progress import ProgressBar
 
 
 def sigma_distance(points, reference, covariances) -> np.ndarray:

@@ -22,14 +22,14 @@ import time
 
 import numpy as np
 
-from gtsam_mig import datasets
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.estimation.robust import fit_diagnostics, robust_solve
+from gtsam_mig.estimation.snooping import block_statistics
 from gtsam_mig.experiments import blunders
-from gtsam_mig.losses import DEFAULT_THRESHOLDS
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ObservationSet
-from gtsam_mig.progress import ProgressBar
-from gtsam_mig.robust import fit_diagnostics, robust_solve
-from gtsam_mig.snooping import block_statistics
+from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.progress import ProgressBar
 
 
 def false_rejections(testbed, subsets: int) -> None:

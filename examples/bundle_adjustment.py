@@ -18,10 +18,10 @@ import time
 import gtsam
 import numpy as np
 
-from gtsam_mig.bundle import adjust_rejecting_outliers, build_graph, solve_bundle, solve_incremental
+from gtsam_mig.estimation.bundle import adjust_rejecting_outliers, build_graph, solve_bundle, solve_incremental
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
 from gtsam_mig.factors.keys import ground_key
-from gtsam_mig.progress import ProgressBar
+from gtsam_mig.plumbing.progress import ProgressBar
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from gtsam_mig.experiments.levine1981 import random_layout
 from gtsam_mig.io.control_points import ControlPointTable, read_control_points, write_control_points, write_residuals
 from gtsam_mig.landsat.filter import ControlPointFilter
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, UNITS, MSSGeometry
 from gtsam_mig.landsat.report import scene_report
 from gtsam_mig.landsat.som import SceneFrame
-from gtsam_mig.landsat.tables import random_layout
 
 
 def main(argv: list[str] | None = None) -> None:

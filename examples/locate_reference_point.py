@@ -15,11 +15,11 @@ import argparse
 import gtsam
 import numpy as np
 
-from gtsam_mig import datasets
 from gtsam_mig.cli import format_result
+from gtsam_mig.estimation.mig import geoposition
 from gtsam_mig.factors import batched_projection_factor
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.mig import geoposition
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.io import datasets
 
 
 def main(argv: list[str] | None = None) -> None:

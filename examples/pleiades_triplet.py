@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gtsam_mig.dem import DEM
+from gtsam_mig.geometry.dem import DEM
+from gtsam_mig.imagery.matching import match_images
+from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, load_images
 from gtsam_mig.io.geotiff import open_geotiff
-from gtsam_mig.matching import match_images
-from gtsam_mig.rpc_bundle import adjust, build_problem, load_images
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
 ASSUMED_BIAS_M = 4.0  # 8.5 m CE90 (Pleiades primary geolocation specification) / 2.146

@@ -18,13 +18,13 @@ import gtsam
 import numpy as np
 from scipy import stats
 
-from gtsam_mig import datasets
+from gtsam_mig.estimation.mig import build_graph, geoposition
+from gtsam_mig.estimation.robust import geoposition_robust
 from gtsam_mig.experiments.blunders import with_blunders
 from gtsam_mig.factors import projection_factor
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.mig import build_graph, geoposition
-from gtsam_mig.observations import ObservationSet
-from gtsam_mig.robust import geoposition_robust
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.io import datasets
 
 
 def main() -> None:

@@ -14,11 +14,11 @@ import argparse
 
 import numpy as np
 
-from gtsam_mig import datasets
-from gtsam_mig.accuracy import CE90_CIRCULAR_FACTOR
-from gtsam_mig.frames import ECEF, GEODETIC, transform
-from gtsam_mig.mono import locate_at_height
-from gtsam_mig.observations import ImageObservation
+from gtsam_mig.estimation.accuracy import CE90_CIRCULAR_FACTOR
+from gtsam_mig.estimation.mono import locate_at_height
+from gtsam_mig.geodesy.frames import ECEF, GEODETIC, transform
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.io import datasets
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 
 

@@ -1,6 +1,6 @@
 """Key conventions of the gtsam-mig factors.
 
-Ground points are Point3 variables in a :class:`~gtsam_mig.frames.LocalFrame` (ENU metres);
+Ground points are Point3 variables in a :class:`~gtsam_mig.geodesy.frames.LocalFrame` (ENU metres);
 sensor-parameter corrections are Vector variables of length k. Any ``gtsam.Key`` works in the
 factor constructors; these helpers give the package's own defaults, ``g<j>`` and ``p<i>``, which a
 user's graph can avoid or adopt.

@@ -15,7 +15,7 @@ Each takes ``noise_model=`` instead of its sigmas: a ``gtsam.noiseModel.Diagonal
 Unit are Diagonal), the only kind GTSAM's Python ``JacobianFactor`` constructor accepts. **No
 robust kernel**: a ``gtsam.noiseModel.Robust`` cannot ride on a linear JacobianFactor in a
 ``GaussianFactorGraph`` -- elimination is plain least squares and never reweights -- so it is
-refused with an :class:`~gtsam_mig.errors.InputError`; robustness for the filter is the data
+refused with an :class:`~gtsam_mig.plumbing.errors.InputError`; robustness for the filter is the data
 snooping of :meth:`gtsam_mig.landsat.filter.ControlPointFilter.fit_rejecting_outliers`.
 """
 
@@ -25,8 +25,8 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gtsam_mig.errors import InputError, ShapeError
-from gtsam_mig.validation import finite_array, positive_sigmas
+from gtsam_mig.plumbing.errors import InputError, ShapeError
+from gtsam_mig.plumbing.validation import finite_array, positive_sigmas
 
 
 def _noise(

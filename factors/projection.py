@@ -1,7 +1,7 @@
 """Pushbroom (any sensor model) projection factors on a ground point, for any GTSAM graph.
 
 Settergren & Merickel (2017), sec 2.1-2.2. Three forms, all on a ground point held as a Point3
-in a :class:`~gtsam_mig.frames.LocalFrame` (ENU metres):
+in a :class:`~gtsam_mig.geodesy.frames.LocalFrame` (ENU metres):
 
 (a) :func:`projection_factor` -- one image, sensor-parameter noise folded into the weight:
     error W^(1/2) (g(X) - x) with W = (C_m + A C_p A')^-1 (eq 5, 7); A and B are re-evaluated at
@@ -19,7 +19,7 @@ for optimizers that clone factors (``gtsam.GncLMOptimizer``).
 The Jacobians are analytic: L^-1 B for (a)/(c) (with W = L^-T L^-1), [B, A] for (b); every shape
 is checked before it reaches GTSAM, where a wrong-height Jacobian would crash the interpreter.
 
-Noise models: every factor takes ``loss=`` (a :class:`~gtsam_mig.losses.RobustLoss` or its name),
+Noise models: every factor takes ``loss=`` (a :class:`~gtsam_mig.factors.losses.RobustLoss` or its name),
 which wraps the factor's noise model in ``gtsam.noiseModel.Robust`` on the whitened error norm of
 one image (in sigmas), and (a), (b) and the prior take ``noise_model=`` to replace the default
 one (GTSAM's ``CustomFactor`` has no ``clone``, so ``cloneWithNewNoiseModel`` cannot do it
@@ -36,12 +36,12 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import CovarianceError, InputError, ShapeError
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.losses import RobustLoss, as_loss
-from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.factors.losses import RobustLoss, as_loss
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
+from gtsam_mig.plumbing.errors import CovarianceError, InputError, ShapeError
+from gtsam_mig.plumbing.validation import covariance_matrix
 from gtsam_mig.sensors.base import SensorModel
-from gtsam_mig.validation import covariance_matrix
 
 
 def checked_jacobian(matrix: NDArray[np.float64], rows: int, cols: int, what: str) -> NDArray[np.float64]:
@@ -125,7 +125,7 @@ def batched_projection_factor(
     if loss is not None and len(bundle) > 1:
         raise InputError(
             "a robust loss on the batched factor would act on all images of the point together; "
-            "use one projection_factor per image (or gtsam_mig.mig's robust estimation)"
+            "use one projection_factor per image (or gtsam_mig.estimation.mig's robust estimation)"
         )
     return gtsam.CustomFactor(
         _noise(gtsam.noiseModel.Unit.Create(2 * len(bundle)), None, loss, "batched projection factor"),
@@ -254,7 +254,7 @@ def prior_square_root(covariance: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rows R (r x k, r = rank C_p) whose R' R is the information of a possibly singular prior.
 
     The prior constrains the range of C_p only; a direction of zero variance gets no prior
-    (the convention of :mod:`gtsam_mig.bundle`, where C_p = 0 means "no prior"). The rank is
+    (the convention of :mod:`gtsam_mig.estimation.bundle`, where C_p = 0 means "no prior"). The rank is
     decided on the correlation matrix P = D^-1 C_p D^-1 (D the standard deviations), since the
     parameters mix units (metres and radians per second squared: the testbed's variances span
     15 orders of magnitude, all genuine): R = P^(+1/2) D^-1 on the parameters with a variance.
@@ -284,7 +284,7 @@ def sensor_parameter_prior(
     A singular C_p (e.g. ``BiasedRPCModel(..., affine=True, affine_sigma=0)``, or an ISD file's
     EPH/ATT covariance, which says nothing of rates) constrains its range only, through the
     square-root information :func:`prior_square_root` padded with zero rows -- the same prior
-    :func:`~gtsam_mig.bundle.solve_bundle` uses; ``Gaussian.Covariance`` of it would be NaN.
+    :func:`~gtsam_mig.estimation.bundle.solve_bundle` uses; ``Gaussian.Covariance`` of it would be NaN.
     `noise_model` replaces this default; `loss` makes the prior robust (a wrong ERR_BIAS, say),
     threshold in sigmas of the whole k-vector.
 

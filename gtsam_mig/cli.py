@@ -5,33 +5,33 @@
     command): point, error vs truth, CE90/LE90, reference variance.
 ``gtsam-mig locate FILE [--json]``
     MIG of one ground point from a projector log (``HOURMIG`` lines, ``.txt`` or ``.txt.xz``) or
-    a gtsam-mig JSON observation document (:mod:`gtsam_mig.observation_file`).
+    a gtsam-mig JSON observation document (:mod:`gtsam_mig.io.observation_file`).
 ``gtsam-mig locate --robust [--loss cauchy] [--threshold K] [--alpha A] FILE``
-    Robust MIG with data snooping (:mod:`gtsam_mig.robust`): the rejected images with their
+    Robust MIG with data snooping (:mod:`gtsam_mig.estimation.robust`): the rejected images with their
     statistics, the global test before and after, and the inliers' MIG.
 ``gtsam-mig locate-many TIE_FILE --images RPC... --out results.csv``
-    Batch MIG of every tie point (:mod:`gtsam_mig.batch`); image ids are the RPC files' names
+    Batch MIG of every tie point (:mod:`gtsam_mig.estimation.batch`); image ids are the RPC files' names
     without their last extension; CSV, ``.npz`` or Parquet by the suffix of ``--out``.
 ``gtsam-mig experiment [--quick] [--out DIR] [--workers N] [--scheduler ADDRESS] [--rotate]``
     The paper's subset and self-projected covariance experiments (Figures 1-6) with CSVs and a
     markdown summary (:mod:`gtsam_mig.experiments.settergren2017`).
 ``gtsam-mig synthetic [--seed N] [--save FILE] [--json]``
-    The synthetic 1000-image testbed on physical pushbroom models (:mod:`gtsam_mig.synthetic`):
+    The synthetic 1000-image testbed on physical pushbroom models (:mod:`gtsam_mig.experiments.synthetic`):
     the same table as ``testbed``; ``locate FILE.npz`` runs MIG on a saved one.
 ``gtsam-mig landsat [--quick] [--json] [--sets N]``
-    Levine (1981), Tables 1 and 3-6, next to the paper's numbers (:mod:`gtsam_mig.landsat.tables`).
+    Levine (1981), Tables 1 and 3-6, next to the paper's numbers (:mod:`gtsam_mig.experiments.levine1981`).
 ``gtsam-mig landsat-filter CP_FILE [--dem DEM] [--json] [--residuals CSV] [--map PNG]``
     The MSS control-point filter on one scene's control points (:mod:`gtsam_mig.io.control_points`):
     automatic selection, outliers, global test, predicted 90% errors per pixel and worst pixel;
-    heights of control points without one from a DEM GeoTIFF (:meth:`gtsam_mig.dem.DEM.valid_height_at`).
+    heights of control points without one from a DEM GeoTIFF (:meth:`gtsam_mig.geometry.dem.DEM.valid_height_at`).
 ``gtsam-mig convert FILE OUT.json``
     A projector log as a JSON observation document (what
-    :func:`~gtsam_mig.observation_file.observation_document` writes).
+    :func:`~gtsam_mig.io.observation_file.observation_document` writes).
 ``gtsam-mig match IMAGE... --out TIES.csv [--dem DEM] [--height-range LOW HIGH]``
-    Tie points from GeoTIFFs with RPC tags (:mod:`gtsam_mig.matching`).
+    Tie points from GeoTIFFs with RPC tags (:mod:`gtsam_mig.imagery.matching`).
 ``gtsam-mig bundle IMAGE... --ties TIES.csv [--gcp FILE.gcp] [--dem DEM] --out DIR``
     Robust bundle adjustment of RPC images into adjusted RPC files and reports
-    (:mod:`gtsam_mig.rpc_bundle`).
+    (:mod:`gtsam_mig.imagery.rpc_bundle`).
 
 Geodetic coordinates are printed and returned as longitude, latitude (degrees), ellipsoidal
 height (m), the order of pyproj's ``always_xy`` and of the sensors.
@@ -49,15 +49,15 @@ from pathlib import Path
 import numpy as np
 from pyproj import CRS
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import CovarianceError, FileFormatError, InputError, MigError
-from gtsam_mig.frames import crs_label
-from gtsam_mig.mig import GeopositionResult, geoposition
-from gtsam_mig.observation_file import FORMAT_NAME, observation_document, read_observation_file
-from gtsam_mig.observations import ImageObservation
-from gtsam_mig.progress import Progress, ProgressBar
-from gtsam_mig.robust import RobustGeopositionResult, geoposition_robust
-from gtsam_mig.sensors.projector_log import read_projector_log
+from gtsam_mig.estimation.mig import GeopositionResult, geoposition
+from gtsam_mig.estimation.robust import RobustGeopositionResult, geoposition_robust
+from gtsam_mig.geodesy.frames import crs_label
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.io import datasets
+from gtsam_mig.io.observation_file import FORMAT_NAME, observation_document, read_observation_file
+from gtsam_mig.io.projector_log import read_projector_log
+from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, InputError, MigError
+from gtsam_mig.plumbing.progress import Progress, ProgressBar
 
 #: Words that mark an RPC file in its first 4 kB (text, RPB, DIMAP, VRT, JSON crops).
 RPC_MARKERS = ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "RPC00B", '"rpc"')
@@ -66,7 +66,7 @@ SENSOR_FILE_HINT = (
     "locate needs the point's measurement in each image, not only a sensor model: write a JSON observation "
     'document, e.g. {{"format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979", "images": '
     '[{{"measurement": [sample, line], "sensor": {{"type": "{kind}", "path": "{name}"}}}}, ...]}} '
-    "(schema: gtsam_mig/observation_file.py; README, 'The JSON observation format')"
+    "(schema: gtsam_mig/io/observation_file.py; README, 'The JSON observation format')"
 )
 
 
@@ -110,7 +110,7 @@ def read_observations(path: str | Path, evaluation: int = 0) -> tuple[list[Image
     if not path.exists():
         raise FileFormatError("no such file", path)
     if path.suffix == ".npz":
-        from gtsam_mig.synthetic import SyntheticTestbed
+        from gtsam_mig.experiments.synthetic import SyntheticTestbed
 
         return SyntheticTestbed.load(path).observations(), None, None
     hint = _sensor_file_hint(path)
@@ -179,7 +179,7 @@ def locate_file_robust(
     evaluation: int = 0, factor: str = "batched",
 ) -> RobustGeopositionResult:
     """Robust MIG with data snooping from any file `locate` reads; `loss` 'none': snooping only."""
-    from gtsam_mig.losses import RobustLoss
+    from gtsam_mig.factors.losses import RobustLoss
 
     observations, initial, crs = read_observations(path, evaluation)
     kernel = None if loss == "none" else RobustLoss(loss, threshold)  # type: ignore[arg-type]
@@ -239,8 +239,8 @@ def synthetic_table(
     `progress` is called after the testbed is built and after each MIG (the 1000-image one
     dominates: each physical model iterates its own ground-to-image).
     """
-    from gtsam_mig.frames import LocalFrame
-    from gtsam_mig.synthetic import SyntheticTestbed, balanced_indices
+    from gtsam_mig.experiments.synthetic import SyntheticTestbed, balanced_indices
+    from gtsam_mig.geodesy.frames import LocalFrame
 
     steps = 1 + len(sizes)
     if progress:
@@ -447,7 +447,7 @@ def run_landsat_filter(args: argparse.Namespace) -> dict:
     estimate = "auto" if args.estimate == "auto" else tuple(n.strip() for n in args.estimate.split(","))
     height_at, from_dem = None, []
     if args.dem:
-        from gtsam_mig.dem import DEM
+        from gtsam_mig.geometry.dem import DEM
 
         missing = np.isnan(table.heights)
         box = table.lonlat[missing] if missing.any() else table.lonlat  # read the file even if no CP needs it
@@ -500,7 +500,7 @@ def format_landsat_filter(document: dict) -> str:
 
 
 def _add_robust_arguments(locate: argparse.ArgumentParser) -> None:
-    from gtsam_mig.losses import DEFAULT_THRESHOLDS
+    from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS
 
     locate.add_argument("--robust", action="store_true", help="robust loss + data snooping: reject blundered images")
     locate.add_argument("--loss", choices=(*sorted(DEFAULT_THRESHOLDS), "none"), help="robust kernel (default cauchy)")
@@ -519,7 +519,7 @@ def _locate_many_parser(commands: argparse._SubParsersAction) -> None:
     many = commands.add_parser(
         "locate-many", help="batch MIG of every point of a tie-point file",
         description="Geoposition every point of a tie-point CSV seen in RPC images, all points solved together "
-        "(gtsam_mig.batch): one row per point with its position, covariance, CE90/LE90, reference variance, "
+        "(gtsam_mig.estimation.batch): one row per point with its position, covariance, CE90/LE90, reference variance, "
         "convergence and worst image by data snooping; points that cannot be solved get a status, not an abort.",
     )
     many.add_argument("tie_file", type=Path, help="tie-point CSV (point_id,image_id,col,row[,sigma_col,sigma_row])")
@@ -542,10 +542,10 @@ def _locate_many_parser(commands: argparse._SubParsersAction) -> None:
 
 def run_locate_many(args: argparse.Namespace) -> None:
     """The ``locate-many`` command: tie points + RPC files -> one result row per point."""
-    from gtsam_mig.batch import BatchObservations, geoposition_many
-    from gtsam_mig.errors import InputError
+    from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
     from gtsam_mig.io.batch_results import write_batch_results
     from gtsam_mig.io.tiepoints import read_tiepoints
+    from gtsam_mig.plumbing.errors import InputError
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
     from gtsam_mig.sensors.rpc_readers import read_rpc
 
@@ -625,15 +625,15 @@ def _add_bundle_parser(commands: argparse._SubParsersAction) -> None:
 
 def run_match(args: argparse.Namespace) -> dict:
     """The ``match`` command: tie points written to ``--out``; returns the report."""
+    from gtsam_mig.imagery.matching import match_images
     from gtsam_mig.io.geotiff import open_geotiff
     from gtsam_mig.io.tiepoints import write_tiepoints
-    from gtsam_mig.matching import match_images
 
     images = [open_geotiff(p) for p in args.images]
     height_range = tuple(args.height_range) if args.height_range else None
     if args.dem and height_range is None:
-        from gtsam_mig.dem import DEM
-        from gtsam_mig.rpc_bundle import footprint
+        from gtsam_mig.geometry.dem import DEM
+        from gtsam_mig.imagery.rpc_bundle import footprint
 
         low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
         height_range = (low - 10.0, high + 10.0)
@@ -648,11 +648,11 @@ def run_match(args: argparse.Namespace) -> dict:
 
 def run_bundle(args: argparse.Namespace) -> dict:
     """The ``bundle`` command: adjusted RPCs and reports in ``--out``; returns the summary."""
-    from gtsam_mig.dem import DEM
-    from gtsam_mig.errors import InputError
+    from gtsam_mig.geometry.dem import DEM
+    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, footprint, load_images, write_outputs
     from gtsam_mig.io.gcp import read_gcp_file
     from gtsam_mig.io.tiepoints import read_tiepoints
-    from gtsam_mig.rpc_bundle import adjust, build_problem, footprint, load_images, write_outputs
+    from gtsam_mig.plumbing.errors import InputError
     from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
     bar = ProgressBar()
@@ -749,7 +749,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_locate_many(args)
         elif args.command == "synthetic":
             if args.save:
-                from gtsam_mig.synthetic import SyntheticTestbed
+                from gtsam_mig.experiments.synthetic import SyntheticTestbed
 
                 _output_file(args.save, "--save")
                 SyntheticTestbed.generate(args.seed).save(args.save)
@@ -758,7 +758,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results, table = synthetic_table(args.seed, progress=ProgressBar())
             print(json.dumps([r.to_dict() for r in results], indent=2) if args.json else table)
         elif args.command == "landsat":
-            from gtsam_mig.landsat.tables import format_report, reproduce
+            from gtsam_mig.experiments.levine1981 import format_report, reproduce
 
             report = reproduce(args.sets, args.samples, args.quick, args.seed, progress=ProgressBar(delay=2.0))
             print(json.dumps(report, indent=2, default=float) if args.json else format_report(report))

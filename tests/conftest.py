@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from gtsam_mig import datasets
+from gtsam_mig.io import datasets
 
 
 @pytest.fixture(scope="session")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from gtsam_mig.accuracy import (
+from gtsam_mig.estimation.accuracy import (
     CE90_CIRCULAR_FACTOR,
     LE90_FACTOR,
     ReferenceVariance,
@@ -16,8 +16,7 @@ from gtsam_mig.accuracy import (
     horizontal_error_probability,
     le90,
 )
-from gtsam_mig.errors import CovarianceError, InputError
-
+from gtsam_mig.plumbing.errors import CovarianceError, InputError
 
 #: The exact factors from scipy's quantiles: the radius of a circular normal's 90% is the 90%
 #: quantile of chi(2); LE90 the 95% quantile of the standard normal.

@@ -7,7 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gtsam_mig.errors import (
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.geodesy.frames import ECEF, LocalFrame, utm_crs
+from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
+from gtsam_mig.geometry.rays import RayBundle
+from gtsam_mig.plumbing.errors import (
     CovarianceError,
     DegenerateGeometryError,
     InputError,
@@ -16,10 +20,6 @@ from gtsam_mig.errors import (
     ShapeError,
     TooFewImagesError,
 )
-from gtsam_mig.frames import ECEF, LocalFrame, utm_crs
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ImageObservation, ObservationSet
-from gtsam_mig.rays import RayBundle
 from gtsam_mig.sensors.linearized import LinearizedSensorModel
 
 UTM = utm_crs(11)

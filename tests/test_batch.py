@@ -7,16 +7,17 @@ import warnings
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets, snooping
-from gtsam_mig.batch import BatchObservations, chunks, geoposition_many
-from gtsam_mig.errors import InputError, ShapeError
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ImageObservation, ObservationSet
+from gtsam_mig.estimation import snooping
+from gtsam_mig.estimation.batch import BatchObservations, chunks, geoposition_many
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.experiments.synthetic import SyntheticTestbed, rpc_block
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import InputError, ShapeError
 from gtsam_mig.sensors.rpc import RPCModel
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
-from gtsam_mig.synthetic import SyntheticTestbed, rpc_block
 
 RTOL = 1e-9
 
@@ -265,7 +266,7 @@ def test_chunks_bound_the_memory(block):
 
 
 def test_vectorised_ce90_equals_the_scalar_one():
-    from gtsam_mig import accuracy
+    from gtsam_mig.estimation import accuracy
 
     rng = np.random.default_rng(2)
     a = rng.normal(size=(60, 2, 2))

@@ -15,10 +15,10 @@ import pytest
 
 pytest.importorskip("numba")
 
-from gtsam_mig import compiled  # noqa: E402
-from gtsam_mig.batch import BatchObservations, geoposition_many  # noqa: E402
+from gtsam_mig.estimation.batch import BatchObservations, geoposition_many  # noqa: E402
+from gtsam_mig.experiments.synthetic import rpc_block  # noqa: E402
+from gtsam_mig.plumbing import compiled  # noqa: E402
 from gtsam_mig.sensors.base import Projection, SensorModel  # noqa: E402
-from gtsam_mig.synthetic import rpc_block  # noqa: E402
 
 
 def both_routes(monkeypatch, batch: BatchObservations, **options):
@@ -129,7 +129,7 @@ def test_linearized_testbed_in_utm(monkeypatch, testbed):
 
 
 def test_3x3_solves_and_inverses(monkeypatch):
-    from gtsam_mig.batch import inverse_3x3, solve_3x3
+    from gtsam_mig.estimation.batch import inverse_3x3, solve_3x3
 
     rng = np.random.default_rng(4)
     root = rng.normal(size=(300, 3, 3))
@@ -151,7 +151,7 @@ def test_3x3_solves_and_inverses(monkeypatch):
 
 
 def test_geodetic_frame_jacobians(monkeypatch):
-    from gtsam_mig.frames import ECEF, GEODETIC, LocalFrames, transform
+    from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrames, transform
 
     rng = np.random.default_rng(8)
     origins = np.column_stack([rng.uniform(-180, 180, 50), rng.uniform(-85, 85, 50), rng.uniform(-400, 8000, 50)])
@@ -168,7 +168,7 @@ def test_geodetic_frame_jacobians(monkeypatch):
 
 
 def test_geodetic_to_enu_agrees_with_pyproj(monkeypatch):
-    from gtsam_mig.frames import ECEF, GEODETIC, LocalFrames, transform
+    from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrames, transform
 
     rng = np.random.default_rng(9)
     origins = np.column_stack([rng.uniform(-180, 180, 40), rng.uniform(-89, 89, 40), rng.uniform(-400, 8000, 40)])
@@ -180,14 +180,14 @@ def test_geodetic_to_enu_agrees_with_pyproj(monkeypatch):
         monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
         out[flag] = frames.from_crs(points, GEODETIC, which)
     assert np.abs(out["1"] - out["0"]).max() < 2e-8  # metres: rounding of ~6e6 m coordinates
-    from gtsam_mig.frames import _geodetic_to_ecef
+    from gtsam_mig.geodesy.frames import _geodetic_to_ecef
 
     assert np.abs(_geodetic_to_ecef(points) - transform(points, GEODETIC, ECEF)).max() < 2e-8
 
 
 def test_input_screen():
-    from gtsam_mig.batch import _screen_inputs
-    from gtsam_mig.batch_compiled import screen_inputs
+    from gtsam_mig.estimation.batch import _screen_inputs
+    from gtsam_mig.estimation.batch_compiled import screen_inputs
 
     rng = np.random.default_rng(10)
     measurements = rng.normal(size=(500, 2))

@@ -11,10 +11,10 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.mig import build_graph, geoposition
-from gtsam_mig.observations import ObservationSet
+from gtsam_mig.estimation.mig import build_graph, geoposition
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.io import datasets
 
 
 @pytest.mark.parametrize("form", ["per_image", "linearized"])

@@ -7,12 +7,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig import bundle, schur
-from gtsam_mig.bundle import BundleProblem, build_graph, solve_bundle, solve_incremental
-from gtsam_mig.errors import GaugeError, GeometryError, InputError, ShapeError
+from gtsam_mig.estimation import bundle, schur
+from gtsam_mig.estimation.bundle import BundleProblem, build_graph, solve_bundle, solve_incremental
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.factors.keys import ground_key, parameter_key
-from gtsam_mig.frames import LocalFrame
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.plumbing.errors import GaugeError, GeometryError, InputError, ShapeError
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig.bundle import BundleProblem, build_graph, solve_bundle, solve_incremental
-from gtsam_mig.errors import CovarianceError, GaugeError, InputError, NonFiniteError, ShapeError
+from gtsam_mig.estimation.bundle import BundleProblem, build_graph, solve_bundle, solve_incremental
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed
 from gtsam_mig.factors import sensor_parameter_prior
 from gtsam_mig.factors.keys import ground_key, parameter_key
+from gtsam_mig.plumbing.errors import CovarianceError, GaugeError, InputError, NonFiniteError, ShapeError
 from gtsam_mig.sensors.base import Projection
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 

@@ -10,12 +10,18 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from gtsam_mig.bundle import BundleProblem, adjust_rejecting_outliers, build_graph, snoop_bundle, solve_bundle
-from gtsam_mig.errors import InputError
+from gtsam_mig.estimation.bundle import (
+    BundleProblem,
+    adjust_rejecting_outliers,
+    build_graph,
+    snoop_bundle,
+    solve_bundle,
+)
+from gtsam_mig.estimation.snooping import block_statistics
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
 from gtsam_mig.factors.keys import ground_key, parameter_key
-from gtsam_mig.losses import as_loss
-from gtsam_mig.snooping import block_statistics
+from gtsam_mig.factors.losses import as_loss
+from gtsam_mig.plumbing.errors import InputError
 
 
 @pytest.fixture(scope="module")

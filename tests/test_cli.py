@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
 from gtsam_mig.cli import main
-from gtsam_mig.errors import FileFormatError
-from gtsam_mig.observation_file import observation_document, read_observation_file
+from gtsam_mig.io import datasets
+from gtsam_mig.io.observation_file import observation_document, read_observation_file
+from gtsam_mig.plumbing.errors import FileFormatError
 
 
 def _run(capsys, *argv):
@@ -177,8 +177,8 @@ def test_ecef_points_are_labelled_ecef_and_geodetic_is_lon_lat_h(log10):
     from pyproj import Transformer
 
     from gtsam_mig.cli import format_result
-    from gtsam_mig.frames import ECEF
-    from gtsam_mig.mig import geoposition
+    from gtsam_mig.estimation.mig import geoposition
+    from gtsam_mig.geodesy.frames import ECEF
 
     result = geoposition(log10.observations(), crs=ECEF)
     text = format_result(result)
@@ -218,8 +218,8 @@ def test_landsat_counts_must_be_positive(capsys, option):
 
 
 def test_landsat_reproduce_refuses_zero_sets():
-    from gtsam_mig.errors import InputError
-    from gtsam_mig.landsat.tables import reproduce
+    from gtsam_mig.experiments.levine1981 import reproduce
+    from gtsam_mig.plumbing.errors import InputError
 
     with pytest.raises(InputError, match="sets=0"):
         reproduce(sets=0)

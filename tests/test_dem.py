@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from pyproj import CRS, Transformer
 
-from gtsam_mig.dem import DEM, DemHeightModel, locate_on_dem
-from gtsam_mig.errors import GeometryError, InputError, OutsideImageError
-from gtsam_mig.frames import GEODETIC, LocalFrame
-from gtsam_mig.mono import locate_at_height
+from gtsam_mig.estimation.mono import locate_at_height
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geometry.dem import DEM, DemHeightModel, locate_on_dem
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import GeometryError, InputError, OutsideImageError
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
 from gtsam_mig.sensors.rpc_readers import read_rpc
-from gtsam_mig import datasets
 
 DATA = Path(__file__).parent / "data" / "pleiades" / "triplet"
 pytestmark = [pytest.mark.filterwarnings("ignore::PendingDeprecationWarning"),  # rasterio's own window arithmetic

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig import distributed
-from gtsam_mig.batch import geoposition_many
-from gtsam_mig.errors import MigError
+from gtsam_mig.estimation.batch import geoposition_many
 from gtsam_mig.experiments.settergren2017 import ExperimentConfig, run
-from gtsam_mig.synthetic import rpc_block
+from gtsam_mig.experiments.synthetic import rpc_block
+from gtsam_mig.plumbing import distributed
+from gtsam_mig.plumbing.errors import MigError
 
 pytest.importorskip("distributed")
 

@@ -9,12 +9,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
 from gtsam_mig.cli import main
-from gtsam_mig.errors import MigError
 from gtsam_mig.experiments.settergren2017 import (
-    PAPER_SIZES, ExperimentConfig, figure5_limit, full_set_enu, run, summarize, write_csv, write_outputs,
+    PAPER_SIZES,
+    ExperimentConfig,
+    figure5_limit,
+    full_set_enu,
+    run,
+    summarize,
+    write_csv,
+    write_outputs,
 )
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import MigError
 
 
 def test_paper_sizes():

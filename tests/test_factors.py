@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from factor_checks import assert_factor_jacobians
 
-from gtsam_mig.errors import CovarianceError, ShapeError
 from gtsam_mig.factors import (
     batched_projection_factor,
     explicit_projection_factor,
@@ -19,7 +18,8 @@ from gtsam_mig.factors import (
     sensor_parameter_prior,
 )
 from gtsam_mig.factors.projection import checked_jacobian
-from gtsam_mig.frames import LocalFrame
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.plumbing.errors import CovarianceError, ShapeError
 
 G = ground_key(0)
 #: Step of the numerical derivative in the ground point, metres (see factor_checks).
@@ -132,13 +132,13 @@ def test_jacobian_shape_guard():
 
 @pytest.fixture(scope="module")
 def worldview():
-    from gtsam_mig import datasets
+    from gtsam_mig.io import datasets
     from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 
     image = read_digitalglobe_isd(datasets.data_path(datasets.WORLDVIEW1_FILES[0]))
     model = image.model().with_parameters(np.zeros(18), np.diag(np.repeat([1.0, 0.1, 0.01, 5e-6, 0.5e-6, 0.05e-6], 3) ** 2))
     ground = model.image_to_ground([15000.0, 11000.0], 80.0)
-    from gtsam_mig.observations import ImageObservation
+    from gtsam_mig.geometry.observations import ImageObservation
 
     observation = ImageObservation(model, model.ground_to_image(ground) + [0.7, -0.4], 0.25 * np.eye(2))
     return observation, LocalFrame(ground)

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from pyproj import Proj
 
-from gtsam_mig.errors import InputError, NonFiniteError, OutsideImageError, ShapeError
-from gtsam_mig.frames import (
+from gtsam_mig.geodesy.frames import (
     ECEF,
     GEODETIC,
     LocalFrame,
@@ -18,6 +17,7 @@ from gtsam_mig.frames import (
     utm_crs,
     utm_crs_for,
 )
+from gtsam_mig.plumbing.errors import InputError, NonFiniteError, OutsideImageError, ShapeError
 
 UTM11 = utm_crs(11)
 TRUTH = np.array([455000.0, 3984000.0, 1700.0])

@@ -14,9 +14,9 @@ import pytest
 
 pytest.importorskip("rasterio")
 
-from gtsam_mig.dem import DEM, locate_on_dem
+from gtsam_mig.estimation.mono import locate_at_height
+from gtsam_mig.geometry.dem import DEM, locate_on_dem
 from gtsam_mig.io.geotiff import open_geotiff
-from gtsam_mig.mono import locate_at_height
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
 
 TRIPLET = Path(__file__).parent / "data" / "pleiades" / "triplet"

@@ -9,10 +9,10 @@ import pytest
 
 rasterio = pytest.importorskip("rasterio")
 
-from gtsam_mig import datasets  # noqa: E402
-from gtsam_mig.errors import FileFormatError  # noqa: E402
+from gtsam_mig.io import datasets  # noqa: E402
 from gtsam_mig.io.geotiff import open_geotiff  # noqa: E402
 from gtsam_mig.io.rpc_writer import same_coefficients, write_rpc_text, write_rpc_vrt  # noqa: E402
+from gtsam_mig.plumbing.errors import FileFormatError  # noqa: E402
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, fold_parameters  # noqa: E402
 from gtsam_mig.sensors.rpc_readers import read_rpc  # noqa: E402
 

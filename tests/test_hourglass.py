@@ -7,12 +7,12 @@ import pytest
 from numpy.polynomial import polynomial as P
 from scipy import optimize
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import DegenerateGeometryError, NonFiniteError, TooFewImagesError
-from gtsam_mig.frames import ECEF, LocalFrame, utm_crs
-from gtsam_mig.hourglass import SpreadQuadratics, hourglass, rotation_to_vertical, sweep
-from gtsam_mig.mig import geoposition
-from gtsam_mig.rays import RayBundle
+from gtsam_mig.estimation.hourglass import SpreadQuadratics, hourglass, rotation_to_vertical, sweep
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.geodesy.frames import ECEF, LocalFrame, utm_crs
+from gtsam_mig.geometry.rays import RayBundle
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import DegenerateGeometryError, NonFiniteError, TooFewImagesError
 
 UTM = utm_crs(11)
 CENTRE = np.array([455000.0, 3984000.0, 1700.0])
@@ -221,7 +221,7 @@ def test_bad_bundles():
 @pytest.mark.parametrize("rotate", [False, True])
 def test_sweep_many_equals_sweep_bundle_by_bundle(rotate):
     """The vectorised sweep of batch geopositioning is the scalar one, in either plane choice."""
-    from gtsam_mig.hourglass import sweep_many
+    from gtsam_mig.estimation.hourglass import sweep_many
 
     rng = np.random.default_rng(8)
     counts = rng.integers(4, 9, size=12)
@@ -244,7 +244,7 @@ def test_a_polished_chain_that_lands_on_its_neighbour_keeps_the_minimum():
     """d'(lambda) with a near-double root 6e-4 from a simple one (a simulated 5-ray bundle):
     polishing the double root's mean carries it onto the simple root; counted twice, the
     minimum there hid between two equal probes ("no minimum")."""
-    from gtsam_mig.hourglass import _local_minima, _stationary_points
+    from gtsam_mig.estimation.hourglass import _local_minima, _stationary_points
 
     quartic = np.array([float.fromhex(h) for h in (
         "0x1.93983af47e061p+26", "-0x1.8a3b3ddabd16ap+29", "0x1.20d062c9b9edfp+31",

@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig import hourglass, hourglass_compiled
-from gtsam_mig.errors import DegenerateGeometryError
-from gtsam_mig.frames import ECEF, LocalFrame, transform
-from gtsam_mig.hourglass import rotation_to_vertical, sweep, sweep_many
-from gtsam_mig.hourglass_compiled import sweep_many_compiled
+from gtsam_mig.estimation import hourglass, hourglass_compiled
+from gtsam_mig.estimation.hourglass import rotation_to_vertical, sweep, sweep_many
+from gtsam_mig.estimation.hourglass_compiled import sweep_many_compiled
+from gtsam_mig.geodesy.frames import ECEF, LocalFrame, transform
+from gtsam_mig.plumbing.errors import DegenerateGeometryError
 
 pytest.importorskip("numba")
 

@@ -1,4 +1,4 @@
-"""Independent check of batch geopositioning (:func:`gtsam_mig.batch.geoposition_many`).
+"""Independent check of batch geopositioning (:func:`gtsam_mig.estimation.batch.geoposition_many`).
 
 The oracle here is written from Settergren & Merickel (2017), sec 2.1-2.2, without the
 package's frames, MIG or batch code: per ground point X, with image measurements x_i,
@@ -13,7 +13,7 @@ package's frames, MIG or batch code: per ground point X, with image measurements
   of the bivariate normal (not the package's polar form) and root finding; LE90 = z_0.95 sigma_U;
 * the reference variance is chi^2 / (2n - 3), chi^2 = sum_i r_i' W_i r_i.
 
-Only g(X) (the sensors' public ``project()``), :func:`gtsam_mig.synthetic.rpc_block` (the
+Only g(X) (the sensors' public ``project()``), :func:`gtsam_mig.experiments.synthetic.rpc_block` (the
 data) and the BatchObservations container come from the package. Geodesy is pyproj's
 EPSG:4979 -> EPSG:4978; the ENU rotation is built here from the ellipsoid normal.
 
@@ -30,8 +30,8 @@ import pytest
 from pyproj import Transformer
 from scipy import integrate, optimize, special, stats
 
-from gtsam_mig.batch import BatchObservations, geoposition_many
-from gtsam_mig.synthetic import rpc_block
+from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
+from gtsam_mig.experiments.synthetic import rpc_block
 
 _TO_ECEF = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
 

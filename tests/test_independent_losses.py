@@ -1,4 +1,4 @@
-"""Independent check of :class:`gtsam_mig.losses.RobustLoss`: IRLS with its weights minimises sum rho(s_i).
+"""Independent check of :class:`gtsam_mig.factors.losses.RobustLoss`: IRLS with its weights minimises sum rho(s_i).
 
 The losses rho are written here from the M-estimator literature (Huber 1964; Holland & Welsch
 1977; Zhang 1997, "Parameter estimation techniques", Table 1, with the constant k scaling s):
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from gtsam_mig.losses import DEFAULT_THRESHOLDS, RobustLoss
+from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS, RobustLoss
 
 SIGMA = 0.5
 

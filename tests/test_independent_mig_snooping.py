@@ -1,4 +1,4 @@
-"""Independent check of robust MIG's data snooping (:func:`gtsam_mig.robust.geoposition_robust`).
+"""Independent check of robust MIG's data snooping (:func:`gtsam_mig.estimation.robust.geoposition_robust`).
 
 Everything the package computes is recomputed here in plain numpy from Settergren & Merickel
 (2017) and Baarda's data snooping, on the linearized testbed models g_i = x0_i + B_i (X - X0_i)
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from gtsam_mig import datasets
-from gtsam_mig.observations import ImageObservation
-from gtsam_mig.robust import geoposition_robust
+from gtsam_mig.estimation.robust import geoposition_robust
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.io import datasets
 
 ALPHA = 0.001
 

@@ -6,8 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig.errors import CovarianceError, InputError, ShapeError
 from gtsam_mig.factors.landsat import control_point_factor, control_point_rate_factor, deviation_prior
+from gtsam_mig.plumbing.errors import CovarianceError, InputError, ShapeError
 
 MU = np.array([[0.1, 0.72, 0.01, -0.12], [-0.71, 0.0, 0.09, 0.0]])
 DX = np.array([31.0, -12.0])

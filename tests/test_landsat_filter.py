@@ -7,7 +7,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from gtsam_mig.errors import (
+from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
+from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
+from gtsam_mig.landsat.som import SceneFrame
+from gtsam_mig.plumbing.errors import (
     CovarianceError,
     DegenerateGeometryError,
     InputError,
@@ -17,9 +20,6 @@ from gtsam_mig.errors import (
     ShapeError,
     TooFewImagesError,
 )
-from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
-from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
-from gtsam_mig.landsat.som import SceneFrame
 
 S1, S2 = 10.0, 12.0
 
@@ -254,7 +254,7 @@ def test_global_test_and_variance_factor_monte_carlo(geometry, layout):
 
 
 def test_automatic_selection_inside_the_filter(geometry):
-    from gtsam_mig.landsat.tables import LAYOUTS_KM
+    from gtsam_mig.experiments.levine1981 import LAYOUTS_KM
 
     narrow = np.array(LAYOUTS_KM["A"]) * 1e3
     wide = np.array(LAYOUTS_KM["E"]) * 1e3

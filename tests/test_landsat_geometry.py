@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig.errors import InputError, OutsideImageError
 from gtsam_mig.landsat.mss import DEVIATIONS, MSSGeometry
 from gtsam_mig.landsat.som import LandsatOrbit, SceneFrame
+from gtsam_mig.plumbing.errors import InputError, OutsideImageError
 
 
 @pytest.fixture(scope="module")

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from gtsam_mig.cli import main
-from gtsam_mig.errors import FileFormatError
 from gtsam_mig.io.control_points import ControlPointTable, ImageGrid, read_control_points, write_control_points
 from gtsam_mig.landsat.filter import ControlPointFilter
 from gtsam_mig.landsat.mss import MSSGeometry
 from gtsam_mig.landsat.som import SceneFrame
+from gtsam_mig.plumbing.errors import FileFormatError
 
 SCENE = {"lsat": 5, "path": 44, "row": 34}
 
@@ -177,7 +177,7 @@ def terrain_table(geometry):
 def test_heights_from_a_dem(terrain_table, geometry, tmp_path, capsys):
     """`landsat-filter --dem` gives the CPs without a height the DEM's and gets the solution of
     the same heights written in the file; a CP's own height wins over the DEM's."""
-    from gtsam_mig.dem import DEM
+    from gtsam_mig.geometry.dem import DEM
 
     table = terrain_table
     dem_path = _write_dem(tmp_path / "dem.tif")
@@ -213,8 +213,8 @@ def test_heights_from_a_dem(terrain_table, geometry, tmp_path, capsys):
 
 
 def test_dem_holes_and_no_overlap_are_refused(terrain_table, geometry, tmp_path, capsys):
-    from gtsam_mig.dem import DEM
-    from gtsam_mig.errors import GeometryError, InputError, OutsideImageError
+    from gtsam_mig.geometry.dem import DEM
+    from gtsam_mig.plumbing.errors import GeometryError, InputError, OutsideImageError
 
     table = terrain_table
     blank = write_control_points(tmp_path / "blank.csv", ControlPointTable(

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from gtsam_mig.errors import InputError
+from gtsam_mig.experiments.levine1981 import LAYOUTS_KM
 from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
 from gtsam_mig.landsat.maximal import (
     CORNER_DEVIATIONS,
@@ -19,7 +19,7 @@ from gtsam_mig.landsat.maximal import (
     select_estimates,
 )
 from gtsam_mig.landsat.mss import TABLE2_DEVIATIONS, MSSGeometry
-from gtsam_mig.landsat.tables import LAYOUTS_KM
+from gtsam_mig.plumbing.errors import InputError
 
 CASES = [(3.0, 2.0, 0.3), (5.0, 1.0, 0.9), (2.0, 2.0, 0.0), (1.0, 4.0, 0.6)]
 

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig.errors import InputError
+from gtsam_mig.experiments.levine1981 import LAYOUTS_KM
 from gtsam_mig.landsat.filter import ControlPoint, ControlPointFilter
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
 from gtsam_mig.landsat.report import plot_error_map, scene_report
-from gtsam_mig.landsat.tables import LAYOUTS_KM
+from gtsam_mig.plumbing.errors import InputError
 
 SIGMAS = np.array([20.0, 24.0])
 
@@ -101,7 +101,7 @@ def test_bad_report_inputs(geometry, layout):
 def test_error_map_names_the_extra_without_matplotlib(geometry, layout, tmp_path, monkeypatch):
     import sys
 
-    from gtsam_mig.errors import MigError
+    from gtsam_mig.plumbing.errors import MigError
 
     report = scene_report(ControlPointFilter(geometry, *SIGMAS, "auto").fit(_zero_points(layout)), grid=5, samples=200)
     monkeypatch.setitem(sys.modules, "matplotlib", None)

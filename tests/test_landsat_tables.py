@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from gtsam_mig.cli import main
-from gtsam_mig.landsat.mss import MSSGeometry
-from gtsam_mig.landsat.tables import (
+from gtsam_mig.experiments.levine1981 import (
     EXAMPLES,
     LAYOUTS_KM,
     PAPER_TABLE3,
@@ -22,6 +21,7 @@ from gtsam_mig.landsat.tables import (
     table3,
     table6_cell,
 )
+from gtsam_mig.landsat.mss import MSSGeometry
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gtsam_mig.experiments.levine1981 import format_report, reproduce
 from gtsam_mig.landsat.filter import ControlPoint, ControlPointFilter
 from gtsam_mig.landsat.mss import DEVIATIONS, MSSGeometry
-from gtsam_mig.landsat.tables import format_report, reproduce
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 
 Every case below once escaped as a generic Python exception (ValueError, LinAlgError,
 ZeroDivisionError, IndexError...) or, worse, was accepted and produced a wrong answer. Each must
-now raise a :class:`~gtsam_mig.errors.MigError` subclass -- never succeed, never raise anything
+now raise a :class:`~gtsam_mig.plumbing.errors.MigError` subclass -- never succeed, never raise anything
 else -- and the file errors must name the file and the field.
 """
 
@@ -16,19 +16,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import CovarianceError, FileFormatError, InputError, MigError, NonFiniteError
-from gtsam_mig.mig import geoposition
-from gtsam_mig.mono import locate_at_height
-from gtsam_mig.observation_file import observation_document, read_observation_file
-from gtsam_mig.observations import ImageObservation
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.estimation.mono import locate_at_height
+from gtsam_mig.experiments.synthetic import SyntheticTestbed
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.io import datasets
+from gtsam_mig.io.observation_file import observation_document, read_observation_file
+from gtsam_mig.io.projector_log import REFERENCE_CRS, read_projector_log
+from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, InputError, MigError, NonFiniteError
 from gtsam_mig.sensors.base import Projection, SensorModel
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.linearized import LinearizedSensorModel
-from gtsam_mig.sensors.projector_log import REFERENCE_CRS, read_projector_log
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
 from gtsam_mig.sensors.rpc_readers import read_rpc
-from gtsam_mig.synthetic import SyntheticTestbed
 
 RPC_DATA = Path(__file__).parent / "data" / "rpc"
 ISD_2017 = datasets.data_path(datasets.WORLDVIEW1_FILES[0])

@@ -11,12 +11,17 @@ import pytest
 pytest.importorskip("cv2")
 pytest.importorskip("rasterio")
 
-from gtsam_mig.errors import DegenerateGeometryError, InputError, MatchingError  # noqa: E402
+from gtsam_mig.imagery.matching import (  # noqa: E402
+    PairMatches,
+    build_tracks,
+    epipolar_curves,
+    match_images,
+    sift_keypoints,
+    triangulate_tracks,
+)
 from gtsam_mig.io.geotiff import open_geotiff  # noqa: E402
 from gtsam_mig.io.tiepoints import TiePoints, read_tiepoints, write_tiepoints  # noqa: E402
-from gtsam_mig.matching import (  # noqa: E402
-    PairMatches, build_tracks, epipolar_curves, match_images, sift_keypoints, triangulate_tracks,
-)
+from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, MatchingError  # noqa: E402
 
 DATA = Path(__file__).parent / "data" / "pleiades"
 PAIR_HEIGHTS = (2000.0, 2600.0)  # La Reunion: the pair's ground is at 2280-2370 m

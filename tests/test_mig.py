@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import InputError
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.mig import geoposition
-from gtsam_mig.observations import ObservationSet
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import InputError
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +150,7 @@ def test_result_frames_are_consistent(result10):
 
 
 def test_closed_form_smallest_eigenvalue():
-    from gtsam_mig.mig import smallest_eigenvalues_3x3
+    from gtsam_mig.estimation.mig import smallest_eigenvalues_3x3
 
     rng = np.random.default_rng(5)
     a = rng.normal(size=(200, 3, 3))

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
 from gtsam_mig.cli import main
-from gtsam_mig.mono import locate_at_height
-from gtsam_mig.observations import ImageObservation
+from gtsam_mig.estimation.mono import locate_at_height
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.io import datasets
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 
 
@@ -27,7 +27,7 @@ def test_known_height_covariance_is_the_horizontal_block_with_height_removed(ima
     rng = np.random.default_rng(0)
     covariance = image.parameter_covariance
     draws = rng.multivariate_normal(np.zeros(18), covariance, size=200)
-    from gtsam_mig.frames import LocalFrame
+    from gtsam_mig.geodesy.frames import LocalFrame
 
     frame = LocalFrame.at(result.point, model.crs)
     # with the truth moved by the parameter errors, the measured pixel maps to a displaced ground point

@@ -7,16 +7,16 @@ import sys
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import MigError
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import MigError
 
 
 def test_missing_extras_name_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "rasterio", None)  # import rasterio now raises ImportError
     monkeypatch.setitem(sys.modules, "cv2", None)
-    from gtsam_mig.dem import DEM
+    from gtsam_mig.geometry.dem import DEM
+    from gtsam_mig.imagery.matching import sift_keypoints
     from gtsam_mig.io.geotiff import open_geotiff
-    from gtsam_mig.matching import sift_keypoints
 
     with pytest.raises(MigError, match=r"gtsam-mig\[raster\]"):
         open_geotiff("image.tif")
@@ -28,7 +28,7 @@ def test_missing_extras_name_the_extra(monkeypatch):
 
 def test_rpc_and_isd_files_need_no_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "rasterio", None)
-    from gtsam_mig.rpc_bundle import load_images
+    from gtsam_mig.imagery.rpc_bundle import load_images
 
     isd, dimap = load_images([datasets.data_path(datasets.WORLDVIEW1_FILES[0]), datasets.data_path(datasets.PLEIADES_TRIPLET[0])])
     assert isd.image_id == "wv1_2017_belgium" and isd.size == (35180, 26828) and not isd.raster

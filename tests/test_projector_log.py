@@ -8,9 +8,9 @@ import re
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import FileFormatError, InputError
-from gtsam_mig.sensors.projector_log import REFERENCE_PARAMETER_SIGMAS, read_projector_log
+from gtsam_mig.io import datasets
+from gtsam_mig.io.projector_log import REFERENCE_PARAMETER_SIGMAS, read_projector_log
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
 
 
 def test_ten_image_log(log10):

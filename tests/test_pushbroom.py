@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import FileFormatError, InputError, OutsideImageError
-from gtsam_mig.frames import ECEF, GEODETIC, transform
+from gtsam_mig.geodesy.frames import ECEF, GEODETIC, transform
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import FileFormatError, InputError, OutsideImageError
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.pushbroom import (
     PARAMETER_STEPS,
@@ -196,7 +196,7 @@ def test_ground_to_image_converges_or_raises_everywhere(belgium):
     model = belgium.model()
     g = belgium.geometry
     centre = _i2g(model, np.array([[g.camera.n_samples / 2, g.n_lines / 2]]), 50.0)[0]
-    from gtsam_mig.frames import LocalFrame
+    from gtsam_mig.geodesy.frames import LocalFrame
 
     frame = LocalFrame(centre)
     inside = outside = 0

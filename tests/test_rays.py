@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import DegenerateGeometryError, InputError
-from gtsam_mig.hourglass import hourglass, hourglass_observations
-from gtsam_mig.mig import geoposition
-from gtsam_mig.rays import RayBundle
+from gtsam_mig.estimation.hourglass import hourglass, hourglass_observations
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.geometry.rays import RayBundle
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError
 
 
 @pytest.fixture(scope="module")

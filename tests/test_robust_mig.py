@@ -7,19 +7,19 @@ import json
 import gtsam
 import numpy as np
 import pytest
+from factor_checks import assert_factor_jacobians
 from scipy import stats
 
-from factor_checks import assert_factor_jacobians
-from gtsam_mig import datasets
-from gtsam_mig.errors import InputError, TooFewImagesError
+from gtsam_mig.estimation.mig import build_graph, geoposition
+from gtsam_mig.estimation.robust import fit_diagnostics, geoposition_robust, robust_solve
+from gtsam_mig.estimation.snooping import block_statistics
 from gtsam_mig.experiments import blunders
 from gtsam_mig.factors import explicit_projection_factor, linearized_projection_factor, projection_factor
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.losses import DEFAULT_THRESHOLDS, RobustLoss
-from gtsam_mig.mig import build_graph, geoposition
-from gtsam_mig.observations import ImageObservation, ObservationSet
-from gtsam_mig.robust import fit_diagnostics, geoposition_robust, robust_solve
-from gtsam_mig.snooping import block_statistics
+from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS, RobustLoss
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import InputError, TooFewImagesError
 
 
 def _blundered(testbed, indices, bad, pixels, seed=0):

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11
 
-from gtsam_mig import datasets
-from gtsam_mig.errors import DegenerateGeometryError, FileFormatError, OutsideImageError, UnknownAccuracyError
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing.errors import DegenerateGeometryError, FileFormatError, OutsideImageError, UnknownAccuracyError
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel, RPCValidityWarning
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel, rpc_observation
 from gtsam_mig.sensors.rpc_readers import read_rpc
@@ -222,7 +222,7 @@ def test_mig_on_the_pleiades_triplet_folded_and_explicit(tmp_path, capsys):
     import json
 
     from gtsam_mig.cli import main
-    from gtsam_mig.mig import geoposition
+    from gtsam_mig.estimation.mig import geoposition
 
     with pytest.warns(AssumedAccuracyWarning):
         models = [BiasedRPCModel(read_rpc(datasets.data_path(f)).model, assumed_bias_m=4.0, assumed_rand_m=0.3)

@@ -12,14 +12,14 @@ rasterio = pytest.importorskip("rasterio")
 pytest.importorskip("cv2")
 
 from gtsam_mig.cli import main  # noqa: E402
-from gtsam_mig.dem import DEM  # noqa: E402
-from gtsam_mig.errors import FileFormatError, InputError, OutsideImageError, UnknownAccuracyError  # noqa: E402
-from gtsam_mig.frames import GEODETIC  # noqa: E402
+from gtsam_mig.geodesy.frames import GEODETIC  # noqa: E402
+from gtsam_mig.geometry.dem import DEM  # noqa: E402
+from gtsam_mig.imagery.matching import match_images  # noqa: E402
+from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, load_images  # noqa: E402
 from gtsam_mig.io.gcp import GroundControlPoint, write_gcp_file  # noqa: E402
 from gtsam_mig.io.reports import ELLIPSE90_SCALE  # noqa: E402
 from gtsam_mig.io.tiepoints import TiePoints, write_tiepoints  # noqa: E402
-from gtsam_mig.matching import match_images  # noqa: E402
-from gtsam_mig.rpc_bundle import adjust, build_problem, load_images  # noqa: E402
+from gtsam_mig.plumbing.errors import FileFormatError, InputError, OutsideImageError, UnknownAccuracyError  # noqa: E402
 from gtsam_mig.sensors.rpc_readers import read_rpc  # noqa: E402
 
 DATA = Path(__file__).parent / "data" / "pleiades" / "triplet"
@@ -153,7 +153,7 @@ def test_cli_bundle_writes_rpcs_gdal_reads_and_reports(tmp_path, capsys, real_ti
 
 def test_err_bias_written_back_is_the_bias_covariance_in_metres(images):
     """The prior C = B_h (ERR_BIAS^2 I) B_h' maps back to ERR_BIAS exactly (what an adjusted RPC file states)."""
-    from gtsam_mig.rpc_bundle import _bias_metres
+    from gtsam_mig.imagery.rpc_bundle import _bias_metres
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
     model = BiasedRPCModel(images[0].rpc, assumed_bias_m=3.3, assumed_rand_m=0.3)
@@ -166,7 +166,7 @@ def test_ellipse90_is_the_90_percent_contour():
     and 90% of normal samples fall inside it."""
     from matplotlib.path import Path as Polygon
 
-    from gtsam_mig.frames import LocalFrame
+    from gtsam_mig.geodesy.frames import LocalFrame
     from gtsam_mig.io.reports import ellipse90
 
     frame = LocalFrame.at([5.44, 43.26, 200.0], GEODETIC)

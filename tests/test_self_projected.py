@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig.errors import InputError, TooFewImagesError
-from gtsam_mig.hourglass import hourglass
-from gtsam_mig.mig import geoposition
-from gtsam_mig.self_projected import projection_factor, self_project, self_projected_covariance
+from gtsam_mig.estimation.hourglass import hourglass
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.estimation.self_projected import projection_factor, self_project, self_projected_covariance
+from gtsam_mig.plumbing.errors import InputError, TooFewImagesError
 
 
 def test_projection_factor():

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from gtsam_mig.errors import InputError
-from gtsam_mig.losses import DEFAULT_THRESHOLDS, RobustLoss
-from gtsam_mig.snooping import FitDiagnostics, block_statistics, check_alpha, snoop
+from gtsam_mig.estimation.snooping import FitDiagnostics, block_statistics, check_alpha, snoop
+from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS, RobustLoss
+from gtsam_mig.plumbing.errors import InputError
 
 
 def linear_problem(rng, n=12, d=2, p=3):
@@ -134,7 +134,7 @@ def test_bad_threshold(threshold):
 def test_closed_form_2x2_spectrum_equals_lapack():
     """The elementwise 2x2 route of block_statistics against the general Cholesky + eigh route,
     on full-rank, rank-one (one redundancy below the floor) and withheld blocks."""
-    from gtsam_mig.snooping import REDUNDANCY_FLOOR, _statistics_2x2, _whitened_spectrum
+    from gtsam_mig.estimation.snooping import REDUNDANCY_FLOOR, _statistics_2x2, _whitened_spectrum
 
     rng = np.random.default_rng(7)
     jac, cov, y = linear_problem(rng, n=300)
@@ -158,7 +158,7 @@ def test_closed_form_2x2_spectrum_equals_lapack():
 def test_chi_square_tail_closed_forms_equal_scipy():
     from scipy import stats
 
-    from gtsam_mig.snooping import chi_square_sf
+    from gtsam_mig.estimation.snooping import chi_square_sf
 
     statistic = np.concatenate([[0.0, 1e-12, 0.5, 3.0, 13.8, 60.0, 700.0, 1400.0]] * 4)
     dof = np.repeat([0, 1, 2, 5], 8)
@@ -168,7 +168,7 @@ def test_chi_square_tail_closed_forms_equal_scipy():
 
 def test_compiled_2x2_statistics_equal_the_numpy_ones(monkeypatch):
     pytest.importorskip("numba")
-    from gtsam_mig.snooping import block_statistics
+    from gtsam_mig.estimation.snooping import block_statistics
 
     rng = np.random.default_rng(5)
     n = 400

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from gtsam_mig.cli import main
-from gtsam_mig.datasets import PAPER_CE90_N1000, PAPER_LE90_N1000
-from gtsam_mig.errors import FileFormatError, InputError
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.mig import geoposition
-from gtsam_mig.mono import locate_at_height
-from gtsam_mig.observations import ImageObservation
-from gtsam_mig.synthetic import N_PER_BASE, SyntheticTestbed, balanced_indices
+from gtsam_mig.estimation.mig import geoposition
+from gtsam_mig.estimation.mono import locate_at_height
+from gtsam_mig.experiments.synthetic import N_PER_BASE, SyntheticTestbed, balanced_indices
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.io.datasets import PAPER_CE90_N1000, PAPER_LE90_N1000
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
 
 
 @pytest.fixture(scope="module")

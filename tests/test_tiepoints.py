@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from gtsam_mig.errors import FileFormatError, InputError
 from gtsam_mig.io.tiepoints import TiePoints, read_tiepoints, write_tiepoints
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
 
 
 def test_round_trip_is_exact(tmp_path):

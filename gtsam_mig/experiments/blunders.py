@@ -3,7 +3,7 @@
 Three studies, run at full size by ``python benchmarks/robust_mig.py`` and reduced in the tests:
 
 * :func:`false_rejection_study` -- clean random n-subsets of the real testbed: the fraction of
-  images :func:`~gtsam_mig.robust.geoposition_robust` rejects should be alpha. The subsets
+  images :func:`~gtsam_mig.estimation.robust.geoposition_robust` rejects should be alpha. The subsets
   share the testbed's 1000 images, so the counts inherit that one population's tail: the
   binomial noise to compare with is that of 1000 images (:attr:`FalseRejectionStudy.z`), not of
   the pooled count (:attr:`FalseRejectionStudy.pooled_z`);
@@ -25,15 +25,15 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-from gtsam_mig import datasets
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.losses import RobustLoss
-from gtsam_mig.mig import GeopositionResult, geoposition
-from gtsam_mig.observations import ImageObservation, ObservationSet
-from gtsam_mig.progress import Progress
-from gtsam_mig.robust import fit_diagnostics, geoposition_robust
-from gtsam_mig.sensors.projector_log import ProjectorLog
-from gtsam_mig.snooping import block_statistics
+from gtsam_mig.estimation.mig import GeopositionResult, geoposition
+from gtsam_mig.estimation.robust import fit_diagnostics, geoposition_robust
+from gtsam_mig.estimation.snooping import block_statistics
+from gtsam_mig.factors.losses import RobustLoss
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
+from gtsam_mig.io import datasets
+from gtsam_mig.io.projector_log import ProjectorLog
+from gtsam_mig.plumbing.progress import Progress
 
 
 def with_blunders(
@@ -127,8 +127,8 @@ def power_study(
     The measurements are simulated on the testbed's linearized models: x_i = g_i(X_true) + e_i,
     e_i ~ N(0, W_i^-1), and image 0 gets b = k d / sqrt(d' W_0 d) along the sample axis d (a
     blunder of k sigma in the image's whitened norm). Each trial is a plain MIG (GTSAM) and the
-    image's statistic through :func:`~gtsam_mig.robust.fit_diagnostics` and
-    :func:`~gtsam_mig.snooping.block_statistics`. Prediction: T_0 ~ chi-square'(2, lambda) with
+    image's statistic through :func:`~gtsam_mig.estimation.robust.fit_diagnostics` and
+    :func:`~gtsam_mig.estimation.snooping.block_statistics`. Prediction: T_0 ~ chi-square'(2, lambda) with
     lambda = b' W_0 Q_v,0 W_0 b, Q_v,0 = W_0^-1 - B_0 C^g B_0' (the residual's mean is
     Q_v,0 W_0 b). `detected`: T_0 fails at `alpha`; `identified`: it also has the largest
     failing statistic (the image snooping removes first).

@@ -1,7 +1,7 @@
 """A bundle-adjustment testbed of RPC images, for tests and the scale benchmark.
 
 Images are RPCs fitted (:func:`~gtsam_mig.sensors.rpc_fit.fit_rpc`, ~0.005 px) to the physical
-WorldView-1-like models of :mod:`gtsam_mig.synthetic` (ten base geometries, each perturbed), with
+WorldView-1-like models of :mod:`gtsam_mig.experiments.synthetic` (ten base geometries, each perturbed), with
 RPC00B accuracies ERR_BIAS / ERR_RAND. Each image gets a true image-space bias drawn from its
 ERR_BIAS prior; tie points are scattered over +/- 2 km around 36 N 117.5 W 1700 m; each image sees
 each point with a given probability; measurements are the biased projections plus ERR_RAND and
@@ -16,13 +16,13 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.bundle import BundleProblem
-from gtsam_mig.frames import GEODETIC, LocalFrame
+from gtsam_mig.estimation.bundle import BundleProblem
+from gtsam_mig.experiments.synthetic import PERTURBATION_SIGMAS, TRUTH_LATLONH, _geometries
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
 from gtsam_mig.sensors.pushbroom import PushbroomModel
 from gtsam_mig.sensors.rpc import RPCModel
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 from gtsam_mig.sensors.rpc_fit import fit_rpc
-from gtsam_mig.synthetic import PERTURBATION_SIGMAS, TRUTH_LATLONH, _geometries
 
 #: The fitting box of the RPCs: +/- 0.03 deg longitude, +/- 0.025 deg latitude, 1500..1900 m.
 BOX = ((TRUTH_LATLONH[1] - 0.03, TRUTH_LATLONH[1] + 0.03), (TRUTH_LATLONH[0] - 0.025, TRUTH_LATLONH[0] + 0.025), (1500.0, 1900.0))

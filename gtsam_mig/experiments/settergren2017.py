@@ -30,14 +30,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig import datasets, distributed
-from gtsam_mig.errors import MigError
-from gtsam_mig.frames import LocalFrame
-from gtsam_mig.hourglass import HourglassResult, sweep
-from gtsam_mig.mig import GeopositionResult, geoposition
-from gtsam_mig.observations import ObservationSet
-from gtsam_mig.progress import Progress
-from gtsam_mig.self_projected import self_projected_covariance
+from gtsam_mig.estimation.hourglass import HourglassResult, sweep
+from gtsam_mig.estimation.mig import GeopositionResult, geoposition
+from gtsam_mig.estimation.self_projected import self_projected_covariance
+from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.observations import ObservationSet
+from gtsam_mig.io import datasets
+from gtsam_mig.plumbing import distributed
+from gtsam_mig.plumbing.errors import MigError
+from gtsam_mig.plumbing.progress import Progress
 
 #: The paper's subset sizes (sec 2.3).
 PAPER_SIZES = tuple(range(4, 101)) + tuple(range(105, 1000, 5))
@@ -216,7 +217,7 @@ def run(
 
     With `config.workers` > 1 the tasks run on an embedded Dask ``LocalCluster`` of that many
     processes (one process, with a warning, when dask is not installed); `scheduler` (an
-    address) or `client` run them on an existing cluster (:mod:`gtsam_mig.distributed`). Every
+    address) or `client` run them on an existing cluster (:mod:`gtsam_mig.plumbing.distributed`). Every
     task is seeded, so the results do not depend on where it ran.
 
     `progress` is called once before the first task (the testbed and the workers take a few

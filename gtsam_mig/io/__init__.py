@@ -1,5 +1,3 @@
-"""Readers and writers of the files gtsam-mig exchanges with other tools (above observations).
-
-Older readers still live where they started (``observation_file``, ``sensors.rpc_readers``,
-``sensors.projector_log``, ``sensors.dg_isd``); new formats go here.
-"""
+"""Every file gtsam-mig reads or writes beyond a sensor model's own: observation documents and
+projector logs, tie points, GCPs, control points, GeoTIFF images, adjusted RPCs, batch results,
+the CSV/GeoJSON reports, and the datasets shipped in the package."""

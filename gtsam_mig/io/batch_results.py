@@ -25,14 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from gtsam_mig.errors import FileFormatError, MigError
-from gtsam_mig.frames import crs_label
+from gtsam_mig.geodesy.frames import crs_label
+from gtsam_mig.plumbing.errors import FileFormatError, MigError
 
 SUFFIXES = (".csv", ".npz", ".parquet")
 
 
 def point_table(result: Any) -> dict[str, np.ndarray]:
-    """The per-point columns (module docstring) of a :class:`~gtsam_mig.batch.BatchResult`."""
+    """The per-point columns (module docstring) of a :class:`~gtsam_mig.estimation.batch.BatchResult`."""
     p = result.points
     n = len(p)
     cov = p["covariance_enu"]

@@ -25,7 +25,7 @@ Columns:
   filter's.
 
 ``# scene:`` names the WRS-2 scene (Landsat 4 or 5, path, row) the CLI needs; a caller may give
-it instead. Every problem raises :class:`~gtsam_mig.errors.FileFormatError` naming file and
+it instead. Every problem raises :class:`~gtsam_mig.plumbing.errors.FileFormatError` naming file and
 line.
 
 Out: :func:`write_residuals` (CSV, one row per control point, rejected ones included) and
@@ -43,8 +43,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import FileFormatError
 from gtsam_mig.io.fields import finite_number
+from gtsam_mig.plumbing.errors import FileFormatError
 
 if TYPE_CHECKING:  # the landsat package imports nothing from here; keep the import one-way at run time
     from gtsam_mig.landsat.filter import ControlPoint, FilterSolution, OutlierResult

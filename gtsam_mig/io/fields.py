@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gtsam_mig.errors import FileFormatError
+from gtsam_mig.plumbing.errors import FileFormatError
 
 
 def finite_number(text: str, what: str, path: str | Path, line: int) -> float:

@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import FileFormatError, InputError
-from gtsam_mig.frames import ECEF, GEODETIC, LocalFrame
+from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame
 from gtsam_mig.io.fields import finite_number
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
 
 SIGMA_FRAMES = ("ecef", "lat_lon_height")
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import FileFormatError, InputError, MigError
+from gtsam_mig.plumbing.errors import FileFormatError, InputError, MigError
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
 from gtsam_mig.sensors.rpc_readers import RPCFile
 

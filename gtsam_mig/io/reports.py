@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import FileFormatError
-from gtsam_mig.frames import GEODETIC, LocalFrame
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.plumbing.errors import FileFormatError
 
 #: sqrt(chi^2_2(0.90)): the 90% ellipse's semi-axes per standard deviation along them.
 ELLIPSE90_SCALE = float(np.sqrt(-2.0 * np.log(0.1)))

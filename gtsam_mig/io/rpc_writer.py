@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gtsam_mig.errors import FileFormatError
+from gtsam_mig.plumbing.errors import FileFormatError
 from gtsam_mig.sensors.rpc import RPCCoefficients
 
 _GDAL_TYPES = {"uint8": "Byte", "int8": "Int8", "uint16": "UInt16", "int16": "Int16", "uint32": "UInt32",

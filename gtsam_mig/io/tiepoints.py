@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import FileFormatError, InputError
-from gtsam_mig.validation import finite_array
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
+from gtsam_mig.plumbing.validation import finite_array
 
 HEADER = ("point_id", "image_id", "col", "row")
 SIGMA_COLUMNS = ("sigma_col", "sigma_row")

@@ -12,7 +12,7 @@ beta t (eq 18-25) the unknowns are (alpha, beta). Here each control point is one
 elimination and the covariance its ``gtsam.Marginals``.
 
 Heights come from the control point (:attr:`ControlPoint.height`), else from a callable
-``height_at(lon, lat)`` given to the filter (a DEM: :meth:`gtsam_mig.dem.DEM.valid_height_at`,
+``height_at(lon, lat)`` given to the filter (a DEM: :meth:`gtsam_mig.geometry.dem.DEM.valid_height_at`,
 which refuses points off the grid or in its holes), else 0 (the paper's ellipsoid).
 
 **Unknown sigmas.** The fit's chi-square sum e' R^-1 e (+ prior terms) is chi-square(2N - p)
@@ -28,7 +28,7 @@ same factor.
 **Outliers** (sec I): the residual of a point *inside* the fit has covariance R - mu C mu', of a
 point *withheld* from it R + mu C mu' (eq 17 as printed; see below). Both tests, the removal loop,
 and the refusal at redundancy 2N - p <= 2 (every in-fit statistic then equals the global
-chi-square, so no single point can be blamed) are :mod:`gtsam_mig.snooping`'s, shared with MIG
+chi-square, so no single point can be blamed) are :mod:`gtsam_mig.estimation.snooping`'s, shared with MIG
 and the bundle adjustment. For this linear model a point's in-fit statistic equals exactly its
 statistic withheld from the fit of the others (checked in the tests), so no separate
 leave-one-out test is needed.
@@ -57,13 +57,20 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
-from gtsam_mig.accuracy import ReferenceVariance
-from gtsam_mig.errors import DegenerateGeometryError, InputError, MigError, NonFiniteError, TooFewImagesError
+from gtsam_mig.estimation.accuracy import ReferenceVariance
+from gtsam_mig.estimation.snooping import (
+    BlockStatistics,
+    FitDiagnostics,
+    SnoopingReport,
+    block_statistics,
+    check_alpha,
+    snoop,
+)
 from gtsam_mig.factors.landsat import control_point_factor, control_point_rate_factor, deviation_prior
 from gtsam_mig.landsat.maximal import CORNER_DEVIATIONS, SELECTION_RULES, Selection, corner_partials, select_estimates
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES, MSSGeometry
-from gtsam_mig.snooping import BlockStatistics, FitDiagnostics, SnoopingReport, block_statistics, check_alpha, snoop
-from gtsam_mig.validation import finite_array, finite_number, positive_sigmas
+from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, MigError, NonFiniteError, TooFewImagesError
+from gtsam_mig.plumbing.validation import finite_array, finite_number, positive_sigmas
 
 ALPHA = gtsam.symbol("a", 0)
 BETA = gtsam.symbol("b", 0)
@@ -758,7 +765,7 @@ class ControlPointFilter:
     ) -> OutlierResult:
         """Fit, then remove the worst control point while its statistic fails the test; refit.
 
-        The test and the loop are :func:`gtsam_mig.snooping.snoop`: the in-fit statistic
+        The test and the loop are :func:`gtsam_mig.estimation.snooping.snoop`: the in-fit statistic
         e' (R - J C J')^+ e ~ chi-square(2). At redundancy 2N - p <= 2 no point can be singled
         out and nothing is removed (the global test in the report still flags a blunder); ties
         are broken by the lowest index and recorded. With ``estimate="auto"`` the set is selected

@@ -35,9 +35,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
-from gtsam_mig.errors import CovarianceError, DegenerateGeometryError, InputError, ShapeError
 from gtsam_mig.landsat.mss import MSSGeometry
-from gtsam_mig.validation import covariance_matrix, finite_array, positive_sigmas
+from gtsam_mig.plumbing.errors import CovarianceError, DegenerateGeometryError, InputError, ShapeError
+from gtsam_mig.plumbing.validation import covariance_matrix, finite_array, positive_sigmas
 
 #: The four deviations of section III, in Levine's numbering 1..4.
 CORNER_DEVIATIONS = ("P", "R", "Y", "RAD")

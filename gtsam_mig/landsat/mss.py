@@ -27,7 +27,7 @@ ground point X0 of ellipsoidal height h when the spacecraft deviates by delta. W
 theta, delta) the point of the h-raised ellipsoid seen at (t, theta), the point is seen where
 G_h = X0, so mu = -J_0 J_h^-1 dG_h/d(delta) with J_h = dG_h/d(t, theta): central differences
 through the whole chain orbit -> look vector -> ray/ellipsoid intersection
-(:func:`gtsam_mig.frames.intersect_ellipsoid`) -> pyproj geodetic -> pyproj SOM. At h = 0,
+(:func:`gtsam_mig.geodesy.frames.intersect_ellipsoid`) -> pyproj geodetic -> pyproj SOM. At h = 0,
 mu = -dG_0/d(delta). The displacement of a point at height h carries, besides mu delta, the
 relief displacement X_nominal - X0 (:meth:`MSSGeometry.relief_displacement`, 72 m at the scan
 edge for 500 m), which the h = 0 systematic correction leaves in the image.
@@ -43,10 +43,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.errors import ConvergenceError, InputError, OutsideImageError
-from gtsam_mig.frames import ECEF, GEODETIC, intersect_ellipsoid, transform
+from gtsam_mig.geodesy.frames import ECEF, GEODETIC, intersect_ellipsoid, transform
 from gtsam_mig.landsat.som import SceneFrame
-from gtsam_mig.validation import finite_array, finite_number
+from gtsam_mig.plumbing.errors import ConvergenceError, InputError, OutsideImageError
+from gtsam_mig.plumbing.validation import finite_array, finite_number
 
 #: Levine's deviation names, in the order of Table 1.
 DEVIATIONS = ("P", "R", "Y", "AT", "CT", "RAD")

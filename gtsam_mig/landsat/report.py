@@ -33,12 +33,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, special, stats
 
-from gtsam_mig.accuracy import _probability_within, circular_error
-from gtsam_mig.errors import InputError, MigError, ShapeError
-from gtsam_mig.validation import finite_number
+from gtsam_mig.estimation.accuracy import _probability_within, circular_error
 from gtsam_mig.landsat.filter import FilterSolution, sigmas_for
-from gtsam_mig.landsat.maximal import CORNER_DEVIATIONS, DistanceError, corner_partials, error_covariance, maximal_errors
+from gtsam_mig.landsat.maximal import (
+    CORNER_DEVIATIONS,
+    DistanceError,
+    corner_partials,
+    error_covariance,
+    maximal_errors,
+)
 from gtsam_mig.landsat.mss import DEVIATIONS, TABLE2_DEVIATIONS, TABLE2_RATES
+from gtsam_mig.plumbing.errors import InputError, MigError, ShapeError
+from gtsam_mig.plumbing.validation import finite_number
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import Proj
 
-from gtsam_mig.errors import InputError, OutsideImageError
-from gtsam_mig.frames import WGS84_A, WGS84_E2
-from gtsam_mig.validation import finite_array
+from gtsam_mig.geodesy.frames import WGS84_A, WGS84_E2
+from gtsam_mig.plumbing.errors import InputError, OutsideImageError
+from gtsam_mig.plumbing.validation import finite_array
 
 WRS2_PATHS = 233
 WRS2_ROWS = 248

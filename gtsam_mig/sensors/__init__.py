@@ -1,7 +1,8 @@
-"""Sensor models behind one interface (:class:`SensorModel`) and the readers that build them.
+"""Sensor models behind one interface (:class:`SensorModel`), one module per model, and the
+readers of the sensor-model files (RPC formats, DigitalGlobe ISD).
 
-Readers live in their own modules (e.g. :mod:`gtsam_mig.sensors.projector_log`), which depend on
-:mod:`gtsam_mig.observations`; this package imports only the models.
+Readers that build observations (projector logs, observation documents) live in
+:mod:`gtsam_mig.io`, above the observations; this package imports only the models.
 """
 
 from gtsam_mig.sensors.base import Projection, SensorModel, SensorStack, StackProjection

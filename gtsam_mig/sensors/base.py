@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 
-from gtsam_mig.errors import ShapeError
-from gtsam_mig.validation import finite_array
+from gtsam_mig.plumbing.errors import ShapeError
+from gtsam_mig.plumbing.validation import finite_array
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from gtsam_mig.errors import FileFormatError, InputError, MigError
+from gtsam_mig.plumbing.errors import FileFormatError, InputError, MigError
 from gtsam_mig.sensors.pushbroom import (
     N_PARAMETERS,
     Attitude,

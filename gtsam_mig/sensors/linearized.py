@@ -15,10 +15,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 
-from gtsam_mig.errors import DegenerateGeometryError, InputError, NonFiniteError
-from gtsam_mig.frames import as_3d_crs
+from gtsam_mig.geodesy.frames import as_3d_crs
+from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, NonFiniteError
+from gtsam_mig.plumbing.validation import covariance_matrix, finite_array
 from gtsam_mig.sensors.base import Projection, SensorModel, SensorStack, StackProjection
-from gtsam_mig.validation import covariance_matrix, finite_array
 
 
 class LinearizedSensorModel(SensorModel):

@@ -37,10 +37,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from gtsam_mig.errors import ConvergenceError, InputError, OutsideImageError
-from gtsam_mig.frames import ECEF, GEODETIC, WGS84_A, WGS84_E2, intersect_ellipsoid, transform
+from gtsam_mig.geodesy.frames import ECEF, GEODETIC, WGS84_A, WGS84_E2, intersect_ellipsoid, transform
+from gtsam_mig.plumbing.errors import ConvergenceError, InputError, OutsideImageError
+from gtsam_mig.plumbing.validation import covariance_matrix, finite_array
 from gtsam_mig.sensors.base import Projection, SensorModel, SensorStack, StackProjection
-from gtsam_mig.validation import covariance_matrix, finite_array
 
 N_PARAMETERS = 18
 PARAMETER_NAMES = tuple(

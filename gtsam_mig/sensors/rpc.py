@@ -23,10 +23,10 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.errors import ConvergenceError, DegenerateGeometryError, InputError, OutsideImageError
-from gtsam_mig.frames import GEODETIC
+from gtsam_mig.geodesy.frames import GEODETIC
+from gtsam_mig.plumbing.errors import ConvergenceError, DegenerateGeometryError, InputError, OutsideImageError
+from gtsam_mig.plumbing.validation import finite_array
 from gtsam_mig.sensors.base import Projection, SensorModel
-from gtsam_mig.validation import finite_array
 
 #: |denominator| below which a rational polynomial counts as singular at a point.
 MIN_DENOMINATOR = 1e-6

@@ -9,9 +9,9 @@ C_offset = B_h (ERR_BIAS^2 I) B_h', and ERR_RAND likewise becomes the measuremen
 Folded (factor a/c) and explicit (factor b) forms then work as for any sensor.
 
 An unknown error (-1 or absent) is never taken as zero: building the model raises
-:class:`~gtsam_mig.errors.UnknownAccuracyError` unless an assumed value is given, in which case a
+:class:`~gtsam_mig.plumbing.errors.UnknownAccuracyError` unless an assumed value is given, in which case a
 warning says so and :attr:`BiasedRPCModel.error_source` records it. Hourglassing needs no error
-model at all (:func:`gtsam_mig.hourglass.hourglass_observations` works on bare RPCs).
+model at all (:func:`gtsam_mig.estimation.hourglass.hourglass_observations` works on bare RPCs).
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.errors import InputError, UnknownAccuracyError
-from gtsam_mig.frames import GEODETIC, LocalFrame
-from gtsam_mig.observations import ImageObservation
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.plumbing.errors import InputError, UnknownAccuracyError
+from gtsam_mig.plumbing.validation import finite_array, finite_number
 from gtsam_mig.sensors.base import Projection, SensorModel
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
-from gtsam_mig.validation import finite_array, finite_number
 
 
 class AssumedAccuracyWarning(UserWarning):

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import InputError
-from gtsam_mig.frames import GEODETIC, transform
+from gtsam_mig.geodesy.frames import GEODETIC, transform
+from gtsam_mig.plumbing.errors import InputError
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.rpc import RPCCoefficients, _terms
 

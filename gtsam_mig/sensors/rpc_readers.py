@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.errors import FileFormatError, InputError
-from gtsam_mig.io import strict_json
+from gtsam_mig.plumbing import strict_json
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
 
 _KEYS = ("LINE_OFF", "SAMP_OFF", "LAT_OFF", "LONG_OFF", "HEIGHT_OFF", "LINE_SCALE", "SAMP_SCALE", "LAT_SCALE", "LONG_SCALE", "HEIGHT_SCALE")

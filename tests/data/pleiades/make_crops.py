@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
+from pyproj import CRS
 from rasterio.rpc import RPC
 from rasterio.windows import Window
 
-from pyproj import CRS
-
-from gtsam_mig.frames import GEODETIC, as_3d_crs, transform
+from gtsam_mig.geodesy.frames import GEODETIC, as_3d_crs, transform
 from gtsam_mig.io.geotiff import open_geotiff
 
 SIZE = 320

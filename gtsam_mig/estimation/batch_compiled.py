@@ -1,0 +1,304 @@
+"""Compiled (numba) forms of the per-row and per-point loops of :mod:`gtsam_mig.estimation.batch`.
+
+Each function here is one loop over the rows of a chunk doing what ``_ChunkSolver`` does with
+numpy passes; :mod:`gtsam_mig.estimation.batch` calls these when :func:`gtsam_mig.plumbing.compiled.enabled` and
+its numpy forms otherwise (tests/test_batch_compiled.py holds each loop equal to its numpy
+form to rounding, and the two routes' results to 1e-8).
+
+A row's linearisation is packed in 20 numbers (``batch._PACKED``): g(X) - x (2), B in ENU
+(2 x 3, row major), W^-1 = C_m + A C_p A' (2 x 2), and the whitened residual L^-1 (g(X) - x)
+(2) and partials L^-1 B (2 x 3) with L L' = W^-1 (Settergren & Merickel 2017, eq 3-5).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gtsam_mig.plumbing.compiled import jit
+
+
+@jit
+def store_rows(linearisation, rows, image, measurements, ground_partials, jacobian, which,
+               sensor_partials, parameter_covariance, measurement_covariances):
+    """Linearise rows of one sensor into `linearisation[rows]`; returns which rows have a
+    positive definite W^-1 (the others get zero whitened terms and are failed by the caller).
+
+    Row i: residual g(X) - x = image[i] - measurements[rows[i]]; B = ground_partials[i] @
+    jacobian[which[i]] (d(image)/d(sensor frame) times d(sensor frame)/d(ENU));
+    W^-1 = C_m + A C_p A' (eq 3) with A = sensor_partials[i]; L the lower Cholesky factor of W^-1.
+    """
+    k = sensor_partials.shape[2]
+    definite = np.empty(len(rows), dtype=np.bool_)
+    for i in range(len(rows)):
+        row = rows[i]
+        out = linearisation[row]
+        r0 = image[i, 0] - measurements[row, 0]
+        r1 = image[i, 1] - measurements[row, 1]
+        out[0], out[1] = r0, r1
+        j = jacobian[which[i]]
+        for a in range(2):
+            for b in range(3):
+                out[2 + 3 * a + b] = (ground_partials[i, a, 0] * j[0, b] + ground_partials[i, a, 1] * j[1, b]
+                                      + ground_partials[i, a, 2] * j[2, b])
+        s11 = measurement_covariances[row, 0, 0]
+        s12 = measurement_covariances[row, 0, 1]
+        s21 = measurement_covariances[row, 1, 0]
+        s22 = measurement_covariances[row, 1, 1]
+        if k:
+            p11 = p12 = p21 = p22 = 0.0
+            for m in range(k):
+                ac0 = 0.0
+                ac1 = 0.0
+                for n in range(k):
+                    ac0 += sensor_partials[i, 0, n] * parameter_covariance[n, m]
+                    ac1 += sensor_partials[i, 1, n] * parameter_covariance[n, m]
+                p11 += ac0 * sensor_partials[i, 0, m]
+                p12 += ac0 * sensor_partials[i, 1, m]
+                p21 += ac1 * sensor_partials[i, 0, m]
+                p22 += ac1 * sensor_partials[i, 1, m]
+            s11 += p11
+            s12 += p12
+            s21 += p21
+            s22 += p22
+        out[8], out[9], out[10], out[11] = s11, s12, s21, s22
+        ok = s11 > 0.0
+        if ok:
+            a11 = np.sqrt(s11)
+            b21 = s21 / a11
+            c2 = s22 - b21 * b21
+            ok = c2 > 1e-12 * abs(s22)
+        definite[i] = ok
+        if ok:
+            inv_a = 1.0 / a11
+            inv_c = 1.0 / np.sqrt(c2)
+        else:
+            inv_a, inv_c, b21 = 0.0, 0.0, 0.0
+        first = r0 * inv_a
+        out[12] = first
+        out[13] = (r1 - b21 * first) * inv_c
+        for b in range(3):
+            top = out[2 + b] * inv_a
+            out[14 + b] = top
+            out[17 + b] = (out[5 + b] - b21 * top) * inv_c
+    return definite
+
+
+@jit
+def normal_equations(linearisation, rows, starts):
+    """Per point (rows ``rows[starts[k]:starts[k + 1]]``): N = sum B'WB (eq 4), B'W f with
+    f = x - g(X), and sum r'Wr, from the whitened columns."""
+    n = len(starts) - 1
+    normal = np.zeros((n, 3, 3))
+    gradient = np.zeros((n, 3))
+    chi_square = np.zeros(n)
+    for p in range(n):
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            r0, r1 = w[12], w[13]
+            for a in range(3):
+                fa, sa = w[14 + a], w[17 + a]
+                gradient[p, a] -= fa * r0 + sa * r1
+                for b in range(a, 3):
+                    normal[p, a, b] += fa * w[14 + b] + sa * w[17 + b]
+            chi_square[p] += r0 * r0 + r1 * r1
+        for a in range(3):
+            for b in range(a):
+                normal[p, a, b] = normal[p, b, a]
+    return normal, gradient, chi_square
+
+
+@jit
+def predicted_chi_square(linearisation, rows, starts, delta):
+    """Per point: sum |L^-1 (B Delta + g(X) - x)|^2, the linearised cost after the step Delta."""
+    n = len(starts) - 1
+    out = np.zeros(n)
+    for p in range(n):
+        d0, d1, d2 = delta[p, 0], delta[p, 1], delta[p, 2]
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            e0 = w[14] * d0 + w[15] * d1 + w[16] * d2 + w[12]
+            e1 = w[17] * d0 + w[18] * d1 + w[19] * d2 + w[13]
+            out[p] += e0 * e0 + e1 * e1
+    return out
+
+
+@jit
+def chi_square(linearisation, rows, starts):
+    """Per point: sum r'Wr at the stored linearisation."""
+    n = len(starts) - 1
+    out = np.zeros(n)
+    for p in range(n):
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            out[p] += w[12] * w[12] + w[13] * w[13]
+    return out
+
+
+@jit
+def advance(linearisation, rows, starts, shift):
+    """r <- r + B shift and L^-1 r <- L^-1 r + L^-1 B shift for the rows of each point."""
+    for p in range(len(starts) - 1):
+        d0, d1, d2 = shift[p, 0], shift[p, 1], shift[p, 2]
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            w[0] += w[2] * d0 + w[3] * d1 + w[4] * d2
+            w[1] += w[5] * d0 + w[6] * d1 + w[7] * d2
+            w[12] += w[14] * d0 + w[15] * d1 + w[16] * d2
+            w[13] += w[17] * d0 + w[18] * d1 + w[19] * d2
+
+
+@jit
+def solution_rows(linearisation, rows, starts, covariance):
+    """What finish() reports per row: the residual v = x - g(X), C_i = W_i^-1, the explained
+    covariance B_i C^g B_i' (eq 6; C^g = covariance[k] of the row's point) and the residual
+    standardised by sqrt(diag(C_i - B_i C^g B_i')), floored at 1e-15 diag(C_i)."""
+    m = len(rows)
+    residual = np.empty((m, 2))
+    image_covariance = np.empty((m, 2, 2))
+    explained = np.empty((m, 2, 2))
+    standardized = np.empty((m, 2))
+    for p in range(len(starts) - 1):
+        c = covariance[p]
+        for q in range(starts[p], starts[p + 1]):
+            w = linearisation[rows[q]]
+            for a in range(2):
+                residual[q, a] = -w[a]
+                image_covariance[q, a, 0] = w[8 + 2 * a]
+                image_covariance[q, a, 1] = w[9 + 2 * a]
+                for b in range(2):
+                    total = 0.0
+                    for i in range(3):
+                        bc = w[2 + 3 * a] * c[0, i] + w[3 + 3 * a] * c[1, i] + w[4 + 3 * a] * c[2, i]
+                        total += bc * w[2 + 3 * b + i]
+                    explained[q, a, b] = total
+                own = image_covariance[q, a, a]
+                standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[q, a, a], 1e-15 * own))
+    return residual, image_covariance, explained, standardized
+
+
+@jit
+def point_covariances(inverse, gradient, normal, to_solution, jacobian):
+    """:func:`gtsam_mig.estimation.batch.point_covariances` in one loop over the points."""
+    n = len(inverse)
+    covariance = np.empty((n, 3, 3))
+    step = np.empty(n)
+    in_sigmas = np.empty(n)
+    covariance_enu = np.empty((n, 3, 3))
+    covariance_crs = np.empty((n, 3, 3))
+    remaining = np.empty(3)
+    rotated = np.empty((3, 3))
+    mapped = np.empty((3, 3))
+    for k in range(n):
+        c = covariance[k]
+        for i in range(3):
+            for j in range(3):
+                c[i, j] = 0.5 * (inverse[k, i, j] + inverse[k, j, i])
+        for i in range(3):  # the remaining step C^g B'W f
+            remaining[i] = c[i, 0] * gradient[k, 0] + c[i, 1] * gradient[k, 1] + c[i, 2] * gradient[k, 2]
+        step[k] = np.sqrt(remaining[0] ** 2 + remaining[1] ** 2 + remaining[2] ** 2)
+        quadratic = 0.0
+        for i in range(3):
+            for j in range(3):
+                quadratic += remaining[i] * normal[k, i, j] * remaining[j]
+        in_sigmas[k] = np.sqrt(max(0.0, quadratic))
+        m = to_solution[k]
+        for i in range(3):  # C M, then M' (C M)
+            for j in range(3):
+                rotated[i, j] = c[i, 0] * m[0, j] + c[i, 1] * m[1, j] + c[i, 2] * m[2, j]
+        e = covariance_enu[k]
+        for i in range(3):
+            for j in range(3):
+                e[i, j] = m[0, i] * rotated[0, j] + m[1, i] * rotated[1, j] + m[2, i] * rotated[2, j]
+        for i in range(3):
+            for j in range(i + 1, 3):
+                e[i, j] = e[j, i] = 0.5 * (e[i, j] + e[j, i])
+        jk = jacobian[k]
+        for i in range(3):  # J E, then (J E) J'
+            for j in range(3):
+                mapped[i, j] = jk[i, 0] * e[0, j] + jk[i, 1] * e[1, j] + jk[i, 2] * e[2, j]
+        for i in range(3):
+            for j in range(3):
+                covariance_crs[k, i, j] = mapped[i, 0] * jk[j, 0] + mapped[i, 1] * jk[j, 1] + mapped[i, 2] * jk[j, 2]
+    return covariance, step, in_sigmas, covariance_enu, covariance_crs
+
+
+@jit
+def _cholesky_3x3(a, lower):
+    """Lower Cholesky factor of the symmetric 3x3 `a` into `lower`; False (and an identity
+    factor) unless positive definite, as :func:`gtsam_mig.estimation.batch._cholesky_3x3`."""
+    l11 = np.sqrt(a[0, 0]) if a[0, 0] > 0 else np.nan
+    l21 = a[1, 0] / l11
+    l31 = a[2, 0] / l11
+    d2 = a[1, 1] - l21 * l21
+    l22 = np.sqrt(d2) if d2 > 0 else np.nan
+    l32 = (a[2, 1] - l31 * l21) / l22
+    d3 = a[2, 2] - l31 * l31 - l32 * l32
+    l33 = np.sqrt(d3) if d3 > 0 else np.nan
+    lower[:] = 0.0
+    ok = l11 > 0 and l22 > 0 and l33 > 0 and np.isfinite(l21) and np.isfinite(l31) and np.isfinite(l32)
+    if not ok:
+        lower[0, 0] = lower[1, 1] = lower[2, 2] = 1.0
+        return False
+    lower[0, 0], lower[1, 0], lower[2, 0] = l11, l21, l31
+    lower[1, 1], lower[2, 1], lower[2, 2] = l22, l32, l33
+    return True
+
+
+@jit
+def solve_3x3(normal, rhs):
+    """:func:`gtsam_mig.estimation.batch.solve_3x3` (eq 4) in one loop."""
+    n = len(normal)
+    x = np.empty((n, 3))
+    ok = np.empty(n, dtype=np.bool_)
+    lower = np.empty((3, 3))
+    for k in range(n):
+        ok[k] = _cholesky_3x3(normal[k], lower)
+        y0 = rhs[k, 0] / lower[0, 0]
+        y1 = (rhs[k, 1] - lower[1, 0] * y0) / lower[1, 1]
+        y2 = (rhs[k, 2] - lower[2, 0] * y0 - lower[2, 1] * y1) / lower[2, 2]
+        x[k, 2] = y2 / lower[2, 2]
+        x[k, 1] = (y1 - lower[2, 1] * x[k, 2]) / lower[1, 1]
+        x[k, 0] = (y0 - lower[1, 0] * x[k, 1] - lower[2, 0] * x[k, 2]) / lower[0, 0]
+    return x, ok
+
+
+@jit
+def inverse_3x3(normal):
+    """:func:`gtsam_mig.estimation.batch.inverse_3x3` (eq 6) in one loop: L^-T L^-1."""
+    n = len(normal)
+    out = np.empty((n, 3, 3))
+    ok = np.empty(n, dtype=np.bool_)
+    lower = np.empty((3, 3))
+    inv = np.zeros((3, 3))
+    for k in range(n):
+        ok[k] = _cholesky_3x3(normal[k], lower)
+        inv[0, 0] = 1.0 / lower[0, 0]
+        inv[1, 1] = 1.0 / lower[1, 1]
+        inv[2, 2] = 1.0 / lower[2, 2]
+        inv[1, 0] = -lower[1, 0] * inv[0, 0] * inv[1, 1]
+        inv[2, 1] = -lower[2, 1] * inv[1, 1] * inv[2, 2]
+        inv[2, 0] = -(lower[2, 0] * inv[0, 0] + lower[2, 1] * inv[1, 0]) * inv[2, 2]
+        for i in range(3):
+            for j in range(3):
+                out[k, i, j] = inv[0, i] * inv[0, j] + inv[1, i] * inv[1, j] + inv[2, i] * inv[2, j]
+    return out, ok
+
+
+@jit
+def screen_inputs(measurements, covariances):
+    """:func:`gtsam_mig.estimation.batch._screen_inputs` in one loop, as bit flags per row: 1 a non-finite
+    measurement, 2 a non-finite covariance, 4 a finite covariance that may not be one."""
+    flags = np.zeros(len(measurements), dtype=np.uint8)
+    tiny = np.finfo(np.float64).tiny
+    for i in range(len(measurements)):
+        if not (np.isfinite(measurements[i, 0]) and np.isfinite(measurements[i, 1])):
+            flags[i] |= 1
+        c11, c12, c21, c22 = covariances[i, 0, 0], covariances[i, 0, 1], covariances[i, 1, 0], covariances[i, 1, 1]
+        if not (np.isfinite(c11) and np.isfinite(c12) and np.isfinite(c21) and np.isfinite(c22)):
+            flags[i] |= 2
+            continue
+        scale = max(max(abs(c11), abs(c22)), max(abs(c12), abs(c21)), tiny)
+        if (abs(c12 - c21) > 1e-12 * scale or c11 < 0 or c22 < 0
+                or (c12 != 0 and c12 * c21 >= (1 - 1e-9) * c11 * c22)):
+            flags[i] |= 4
+    return flags

@@ -1,0 +1,388 @@
+"""The point-block Schur complement of bundle adjustment's normal equations.
+
+Bundle adjustment's unknowns are P ground points X_j (3 each) and N images' parameter
+corrections p_i (k_i each, padded here to k = max k_i; a padded dimension carries unit information
+and a zero right-hand side, so its step is 0 and it never couples to anything). An observation m
+of point j in image i contributes whitened, weighted blocks B_m (2x3) and A_m (2xk) and the
+whitened residual e_m (2,). The Gauss-Newton (or damped) normal equations are
+
+    [H_pp  H_pc] [dX]     [g_p]
+    [H_cp  H_cc] [dp] = - [g_c],    H_pp = blockdiag_j sum_m B_m'B_m,  H_pc,m = B_m'A_m, ...
+
+H_pp is block diagonal, so the points are eliminated in closed form (vectorised over all points):
+with H_pp,j = L_j L_j' (Cholesky), T_m = L_j^-1 H_pc,m (3xk) and Z the (3P x K) matrix whose
+block (j, i) is the sum of T_m over the observations of point j in image i,
+
+    S = H_cc - Z'Z                     the reduced camera system on the image keys,
+    S dp = -g_c + Z'u,                 u_j = L_j^-1 g_p,j,
+    dX_j = -L_j^-T (u_j + Z_j dp)      back-substitution.
+
+S is solved by dense Cholesky when it is small or dense (every image sees every other image's
+points), and otherwise handed to GTSAM as one ``HessianFactor`` per image and one per image pair
+that shares points, so GTSAM's sparse elimination (COLAMD) solves it.
+
+The inverse of the full normal matrix gives every covariance in one vectorised pass:
+
+    C_cc = S^-1   (from GTSAM's Bayes net R, R'R = S, in the sparse case),
+    C_pp,j = L_j^-T (I + Z_j C_cc Z_j') L_j^-1  = H_pp^-1 + H_pp^-1 H_pc C_cc H_cp H_pp^-1,
+    C_pc,m = cov(X_j, p_i) = -L_j^-T (Z_j C_cc)[:, i]
+
+The product Z_j C_cc restricted to the images of observation m, Q_m = sum_{m' of point j}
+T_m' C_cc[i_m', i_m], is all any per-observation quantity needs: Z_j C_cc Z_j' = sum_m Q_m T_m'.
+It is computed either as a dense product Z C_cc (dense blocks) or over the pairs of observations
+that share a point (sparse blocks: 3-8 images per point, a few dozen pairs each).
+"""
+
+from __future__ import annotations
+
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from functools import cache
+
+import gtsam
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+from numpy.typing import NDArray
+from threadpoolctl import ThreadpoolController
+
+from gtsam_mig.factors.keys import parameter_key
+from gtsam_mig.plumbing.errors import CovarianceError, DegenerateGeometryError
+
+#: Z is built dense when at least this fraction of its point-image blocks is filled ...
+DENSE_FILL = 0.1
+#: ... and it has at most this many entries (8 bytes each).
+DENSE_MAX_ENTRIES = 40_000_000
+#: The reduced camera system S is factored densely when it has at most this many image blocks
+#: or at least this fraction of its off-diagonal blocks is nonzero.
+DENSE_S_MAX_IMAGES = 64
+DENSE_S_FILL = 0.25
+#: C_cc is a dense K x K matrix; refuse beyond this K (8 K^2 bytes: 3.2 GB at 20,000).
+MAX_COVARIANCE_DIMENSION = 20_000
+#: Observation pairs handled at once in the sparse covariance pass (bounds the memory to ~0.5 GB).
+PAIR_CHUNK = 2_000_000
+
+
+@cache
+def _controller() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
+@cache
+def _default_threads() -> int:
+    """The BLAS thread count the process started with."""
+    return max([pool.num_threads for pool in _controller().lib_controllers if pool.user_api == "blas"] or [1])
+
+
+#: Matrix products of fewer floating-point operations than this run on one BLAS thread.
+THREADED_PRODUCT_FLOPS = 2e9
+
+
+def blas_threads(flops: float) -> AbstractContextManager:
+    """The BLAS threads for an operation of `flops`: the process default for products of at
+    least :data:`THREADED_PRODUCT_FLOPS`, one otherwise and for LAPACK's Cholesky routines (call
+    with 0). OpenBLAS's threads collapse when the cores are shared: potrf of n = 200 took 31 ms
+    on two threads under load and 0.4 ms on one (n = 2000: 1.3 s against 0.11 s), a 3000 x 200
+    Z'Z 40-97 ms against 12 ms, and numpy's stacks of tiny products (500,000 2x3 by 3x3: 15 ms)
+    took up to 0.2 s when the threads had to be woken, while a 3000 x 2000 Z'Z still gains from
+    two threads (0.42 s against 0.54 s). :func:`gtsam_mig.estimation.bundle.solve_bundle` runs on one thread
+    and opens the default only for the large products."""
+    default = _default_threads()  # read (and cached) at the first call, before any limit is active
+    return _controller().limit(limits=default if flops >= THREADED_PRODUCT_FLOPS else 1, user_api="blas")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Which point and image each observation belongs to, and the point grouping of observations."""
+
+    n_points: int
+    n_images: int
+    k: int
+    point_index: NDArray[np.intp]
+    image_index: NDArray[np.intp]
+    order: NDArray[np.intp] = field(init=False)
+    starts: NDArray[np.intp] = field(init=False)
+    counts: NDArray[np.intp] = field(init=False)
+    n_blocks: int = field(init=False)          # distinct (point, image) pairs
+    unique_blocks: bool = field(init=False)    # no image measures a point twice
+
+    def __post_init__(self) -> None:
+        order = np.argsort(self.point_index, kind="stable")
+        counts = np.bincount(self.point_index, minlength=self.n_points)
+        object.__setattr__(self, "order", order)
+        object.__setattr__(self, "counts", counts)
+        object.__setattr__(self, "starts", np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp))
+        blocks = np.unique(self.point_index * self.n_images + self.image_index).size
+        object.__setattr__(self, "n_blocks", blocks)
+        object.__setattr__(self, "unique_blocks", blocks == len(self.point_index))
+
+    @property
+    def n_parameters(self) -> int:
+        """K = N k, the padded dimension of the reduced camera system."""
+        return self.n_images * self.k
+
+
+def sum_by(index: NDArray[np.intp], values: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    """sum of values[m] over m with index[m] = t, for t in 0..n-1 (any trailing shape)."""
+    flat = values.reshape(len(values), -1)
+    out = np.zeros((n, flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
+    return out.reshape((n,) + values.shape[1:])
+
+
+@dataclass
+class NormalEquations:
+    """The undamped normal-equation blocks of one linearisation (module docstring).
+
+    Attributes
+    ----------
+    layout : Layout
+    h_pp : (P, 3, 3)
+    h_cc : (N, k, k)
+        Image blocks, with unit information on padded dimensions.
+    h_pc : (M, 3, k)
+        B_m' A_m per observation (zero for observations out of the fit).
+    g_p : (P, 3), g_c : (N, k)
+        Gradients J'e.
+    """
+
+    layout: Layout
+    h_pp: NDArray[np.float64]
+    h_cc: NDArray[np.float64]
+    h_pc: NDArray[np.float64]
+    g_p: NDArray[np.float64]
+    g_c: NDArray[np.float64]
+
+    @classmethod
+    def assemble(
+        cls,
+        layout: Layout,
+        wb: NDArray[np.float64],
+        wa: NDArray[np.float64],
+        e: NDArray[np.float64],
+        weights: NDArray[np.float64],
+        point_priors: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]],
+        image_priors: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]],
+        padded: NDArray[np.bool_],
+    ) -> NormalEquations:
+        """Blocks from whitened observation blocks (weights w_m scale each observation's rows
+        squared: IRLS weight times 0/1 fit mask) and whitened prior rows (index, R, residual).
+        `padded` (N, k) marks the padded image dimensions."""
+        w = weights[:, None, None]
+        bt = np.swapaxes(wb, 1, 2)
+        h_pp = sum_by(layout.point_index, bt @ (w * wb), layout.n_points)
+        h_cc = sum_by(layout.image_index, np.swapaxes(wa, 1, 2) @ (w * wa), layout.n_images)
+        h_pc = bt @ (w * wa)
+        we = weights[:, None] * e
+        g_p = sum_by(layout.point_index, np.einsum("mji,mj->mi", wb, we), layout.n_points)
+        g_c = sum_by(layout.image_index, np.einsum("mji,mj->mi", wa, we), layout.n_images)
+        for j, root, r in point_priors:
+            h_pp[j] += root.T @ root
+            g_p[j] += root.T @ r
+        for i, root, r in image_priors:
+            k_i = root.shape[1]
+            h_cc[i, :k_i, :k_i] += root.T @ root
+            g_c[i, :k_i] += root.T @ r
+        h_cc[padded] = 0.0
+        h_cc[:, np.arange(layout.k), np.arange(layout.k)] += padded
+        return cls(layout, h_pp, h_cc, h_pc, g_p, g_c)
+
+    def diagonal(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """diag(J'J) of the points (P, 3) and images (N, k), for Marquardt's damping."""
+        return np.diagonal(self.h_pp, axis1=1, axis2=2).copy(), np.diagonal(self.h_cc, axis1=1, axis2=2).copy()
+
+    def eliminate(self, damping: float = 0.0, diagonal: tuple[NDArray, NDArray] | None = None) -> ReducedSystem:
+        """Eliminate the points from the (Marquardt-damped: + lambda diag(J'J)) normal equations."""
+        h_pp, h_cc = self.h_pp, self.h_cc
+        if damping > 0:
+            d_p, d_c = self.diagonal() if diagonal is None else diagonal
+            h_pp = h_pp + damping * _diag(np.maximum(d_p, 1e-12))
+            h_cc = h_cc + damping * _diag(np.maximum(d_c, 1e-12))
+        return ReducedSystem(self, h_pp, h_cc)
+
+
+def _diag(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    out = np.zeros(d.shape + (d.shape[-1],))
+    idx = np.arange(d.shape[-1])
+    out[..., idx, idx] = d
+    return out
+
+
+class ReducedSystem:
+    """The reduced camera system S of one (damped) normal matrix, its solution and its inverse."""
+
+    def __init__(self, normal: NormalEquations, h_pp: NDArray[np.float64], h_cc: NDArray[np.float64]):
+        self.normal = normal
+        lay = self.layout = normal.layout
+        try:
+            with blas_threads(0):
+                lower = np.linalg.cholesky(h_pp)
+        except np.linalg.LinAlgError as exc:
+            bad = next(j for j in range(lay.n_points) if np.linalg.eigvalsh(h_pp[j])[0] <= 0)
+            raise DegenerateGeometryError(
+                f"ground point {bad} is not determined by its observations (its 3x3 normal block is singular: "
+                "its rays are parallel or it has fewer than two views)"
+            ) from exc
+        self.l_inv = np.linalg.inv(lower)                       # L_j^-1, (P, 3, 3)
+        self.u = np.einsum("pij,pj->pi", self.l_inv, normal.g_p)
+        k, K = lay.k, lay.n_parameters
+        self.t = self.l_inv[lay.point_index] @ normal.h_pc if k else np.zeros((len(lay.point_index), 3, 0))
+        self._c_cc: NDArray[np.float64] | None = None
+        if K == 0:  # no image parameters: the points are independent
+            self.s, self.dense_z, self.dense_s = None, True, True
+            return
+        self.dense_z = lay.n_blocks >= DENSE_FILL * lay.n_points * lay.n_images and 3 * lay.n_points * K <= DENSE_MAX_ENTRIES
+        if self.dense_z:
+            z = np.zeros((lay.n_points, 3, lay.n_images, k))
+            if lay.unique_blocks:
+                z[lay.point_index, :, lay.image_index, :] = self.t
+            else:
+                np.add.at(z, (lay.point_index, slice(None), lay.image_index), self.t)
+            self.z = z.reshape(3 * lay.n_points, K)
+            with blas_threads(3 * lay.n_points * K * K):
+                s = scipy.linalg.blas.dsyrk(-1.0, self.z, trans=1, lower=0)  # -Z'Z, upper triangle only
+            diagonal_rows = (k * np.arange(lay.n_images))[:, None, None] + np.arange(k)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
+            s[diagonal_rows, np.swapaxes(diagonal_rows, 1, 2)] += h_cc  # S = H_cc - Z'Z; Cholesky reads the upper triangle
+        else:
+            rows = 3 * lay.point_index[:, None, None] + np.arange(3)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
+            cols = k * lay.image_index[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, 3, 1), dtype=np.intp)
+            self.z = scipy.sparse.coo_matrix((self.t.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * lay.n_points, K)).tocsr()
+            s = (scipy.sparse.block_diag(list(h_cc), format="csr") - self.z.T @ self.z).tocsr()
+        self.s = s  # dense: upper triangle only
+        self.rhs = -normal.g_c.ravel() + self.z.T @ self.u.ravel()
+        # Z dense (points see a good fraction of all images) makes S at least as dense
+        self.dense_s = self.dense_z or lay.n_images <= DENSE_S_MAX_IMAGES or (
+            _image_pairs(s, lay.n_images, k) >= DENSE_S_FILL * lay.n_images * (lay.n_images - 1) / 2)
+        if self.dense_s:
+            dense = s if isinstance(s, np.ndarray) else s.toarray()
+            try:
+                with blas_threads(0):
+                    self._cholesky = scipy.linalg.cho_factor(dense, lower=False, check_finite=False)
+            except np.linalg.LinAlgError as exc:
+                raise DegenerateGeometryError(
+                    "the reduced camera system is singular: some image parameters are determined neither by "
+                    "observations nor by a prior"
+                ) from exc
+        else:
+            self.graph = reduced_camera_graph(s, self.rhs, lay.n_images, k)
+
+    def solve(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The step (dX (P, 3), dp (N, k)) of these normal equations."""
+        lay = self.layout
+        if lay.n_parameters == 0:
+            dp = np.zeros((lay.n_images, 0))
+            back = self.u
+        else:
+            if self.dense_s:
+                with blas_threads(0):
+                    dp_flat = scipy.linalg.cho_solve(self._cholesky, self.rhs, check_finite=False)
+            else:
+                delta = self.graph.optimize()
+                dp_flat = np.concatenate([delta.at(parameter_key(i)) for i in range(lay.n_images)])
+            dp = dp_flat.reshape(lay.n_images, lay.k)
+            back = self.u + (self.z @ dp_flat).reshape(-1, 3)
+        dx = -np.einsum("pji,pj->pi", self.l_inv, back)
+        if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(dp))):
+            raise DegenerateGeometryError("the normal equations are numerically singular (non-finite step)")
+        return dx, dp
+
+    def parameter_covariance(self) -> NDArray[np.float64]:
+        """C_cc = S^-1 (K x K, padded), dense."""
+        if self._c_cc is not None:
+            return self._c_cc
+        K = self.layout.n_parameters
+        if K > MAX_COVARIANCE_DIMENSION:
+            raise CovarianceError(
+                f"the image-parameter covariance has dimension {K} > {MAX_COVARIANCE_DIMENSION}: too large to hold "
+                "densely; adjust smaller blocks"
+            )
+        if K == 0:
+            self._c_cc = np.zeros((0, 0))
+        elif self.dense_s:
+            with blas_threads(0):
+                inverse, info = scipy.linalg.lapack.dpotri(self._cholesky[0], lower=0)
+            if info != 0:
+                raise CovarianceError(f"LAPACK dpotri failed (info {info}) inverting the reduced camera system")
+            self._c_cc = np.triu(inverse) + np.triu(inverse, 1).T
+        else:
+            self._c_cc = gtsam_inverse(self.graph, self.layout.n_images, self.layout.k)
+        return self._c_cc
+
+    def cross_products(self) -> NDArray[np.float64]:
+        """Q_m = (Z_j C_cc)[:, cols(i_m)] for every observation, (M, 3, k) (module docstring)."""
+        lay = self.layout
+        k = lay.k
+        m = len(lay.point_index)
+        if k == 0:
+            return np.zeros((m, 3, 0))
+        c = self.parameter_covariance()
+        if self.dense_z:
+            with blas_threads(2.0 * self.z.shape[0] * c.shape[0] ** 2):
+                w = (self.z @ c).reshape(lay.n_points, 3, lay.n_images, k)
+            return w[lay.point_index, :, lay.image_index, :]
+        c4 = c.reshape(lay.n_images, k, lay.n_images, k)
+        q = np.zeros((m, 3, k))
+        # pairs (m1, m2) of observations of the same point; m1 runs over the point-sorted order
+        rep = lay.counts[lay.point_index[lay.order]]
+        ends = np.cumsum(rep)
+        first_sorted = 0
+        while first_sorted < m:
+            last = int(np.searchsorted(ends, ends[first_sorted] - rep[first_sorted] + PAIR_CHUNK, side="right"))
+            last = max(last, first_sorted + 1)
+            span = np.arange(first_sorted, last)
+            r = rep[span]
+            offsets = np.arange(r.sum()) - np.repeat(np.cumsum(r) - r, r)
+            m1 = np.repeat(lay.order[span], r)
+            m2 = lay.order[np.repeat(lay.starts[lay.point_index[lay.order[span]]], r) + offsets]
+            block = c4[lay.image_index[m2], :, lay.image_index[m1], :]      # C_cc[i_m2, i_m1], (pairs, k, k)
+            products = self.t[m2] @ block
+            q[lay.order[span]] = np.add.reduceat(products, np.cumsum(r) - r, axis=0)
+            first_sorted = last
+        return q
+
+
+def _image_pairs(s: scipy.sparse.spmatrix, n_images: int, k: int) -> int:
+    """Number of image pairs i < i' with a nonzero block in the sparse S."""
+    coo = s.tocoo()
+    rows, cols = coo.row // k, coo.col // k
+    upper = rows < cols
+    return int(np.unique(rows[upper].astype(np.int64) * n_images + cols[upper]).size)
+
+
+def reduced_camera_graph(s, rhs: NDArray[np.float64], n_images: int, k: int) -> gtsam.GaussianFactorGraph:
+    """S dp = rhs as GTSAM linear factors on the image keys p_i: a ``HessianFactor`` per image
+    (its diagonal block and right-hand side) and one per image pair sharing points (the
+    off-diagonal block; the pair's own diagonal blocks are zero). The factors' summed error is
+    0.5 dp'S dp - dp'rhs, minimised where S dp = rhs."""
+    bsr = scipy.sparse.bsr_matrix(s, blocksize=(k, k))
+    bsr.sort_indices()
+    graph = gtsam.GaussianFactorGraph()
+    zero_block, zero_vector = np.zeros((k, k)), np.zeros(k)
+    rhs = rhs.reshape(n_images, k)
+    for i in range(n_images):
+        for position in range(bsr.indptr[i], bsr.indptr[i + 1]):
+            i2 = int(bsr.indices[position])
+            block = bsr.data[position]
+            if i2 == i:
+                graph.add(gtsam.HessianFactor(parameter_key(i), block, rhs[i], 0.0))
+            elif i2 > i and np.any(block):
+                graph.add(gtsam.HessianFactor(parameter_key(i), parameter_key(i2), zero_block, block, zero_vector,
+                                              zero_block, zero_vector, 0.0))
+    return graph
+
+
+def gtsam_inverse(graph: gtsam.GaussianFactorGraph, n_images: int, k: int) -> NDArray[np.float64]:
+    """S^-1 from GTSAM's sequential elimination (COLAMD order): the Bayes net's upper-triangular
+    R with R'R = S (permuted), inverted by LAPACK ``dpotri``."""
+    ordering = gtsam.Ordering.ColamdGaussianFactorGraph(graph)
+    bayes_net = graph.eliminateSequential(ordering)
+    r, _ = bayes_net.matrix()
+    with blas_threads(0):
+        inverse, info = scipy.linalg.lapack.dpotri(r, lower=0)
+    if info != 0:
+        raise CovarianceError(f"LAPACK dpotri failed (info {info}) on GTSAM's factor of the reduced camera system")
+    inverse = np.triu(inverse) + np.triu(inverse, 1).T
+    symbols = {gtsam.Symbol(ordering.at(t)).index(): t for t in range(ordering.size())}
+    columns = np.concatenate([symbols[i] * k + np.arange(k) for i in range(n_images)])
+    return inverse[np.ix_(columns, columns)]

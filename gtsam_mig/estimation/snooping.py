@@ -1,0 +1,471 @@
+"""Statistical blunder detection (Baarda's data snooping), one implementation for every estimator.
+
+A least-squares fit of measurement blocks y_i (dimension d: an image point, a control point's
+displacement) with covariances C_i leaves residuals v_i = y_i - f_i(x_hat). For a block *inside*
+the fit the residual covariance is
+
+    Q_v,i = C_i - J_i C_x J_i'                                     (in-fit)
+
+(the fitted value J_i x_hat is correlated with y_i; Levine 1981 eq 17 in its corrected form,
+Settergren & Merickel 2017: W_i^-1 - B_i C^g B_i'), and for a block *withheld* from the fit
+
+    Q_v,i = C_i + J_i C_x J_i'                                     (withheld, Levine eq 17)
+
+with J_i C_x J_i' the covariance of the fit's prediction at the block. The test statistic
+
+    T_i = v_i' Q_v,i^+ v_i  ~  chi-square(rank Q_v,i)   when the model holds,
+
+and the block's redundancy number r_i = tr(C_i^-1 Q_v,i) (0: the block is not checked by the
+others at all; d: it does not influence the fit); the r_i of the blocks in a fit add up to its
+redundancy (degrees of freedom) less what priors absorb.
+
+:func:`snoop` runs the iterative procedure: fit, test every block at level `alpha`, remove the
+worst failing block, refit, until no block fails. Two situations make a single blunder
+unidentifiable and stop the removal (the global test is still reported):
+
+* total redundancy <= d: every in-fit statistic equals the global chi-square, so all blocks tie;
+* a tie at the top (statistics equal to 1e-9): the data cannot say which block is wrong. The
+  blocks are still removed deterministically (lowest index first) unless ``refuse_ties`` is set,
+  and the tie is recorded in the :class:`Rejection`.
+
+The estimators supply a fit callback (:class:`FitDiagnostics` for a mask of blocks); which
+estimator does not matter here, so MIG, bundle adjustment and the Landsat filter share it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import special
+
+from gtsam_mig.estimation.accuracy import ReferenceVariance
+from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing.errors import InputError, ShapeError
+from gtsam_mig.plumbing.validation import finite_array, finite_number
+
+#: The per-test significance level used unless one is given (1 in 1000 clean blocks rejected).
+DEFAULT_ALPHA = 0.001
+#: Directions of a block whose share of redundancy (an eigenvalue of C^-1/2 Q_v C^-T/2, in [0, 1])
+#: is below this are not tested: a residual there is noise of the fit, not of the block.
+REDUNDANCY_FLOOR = 1e-6
+#: Relative difference below which two statistics count as tied.
+TIE_RTOL = 1e-9
+
+T = TypeVar("T")
+
+
+def check_alpha(alpha: float, name: str = "alpha") -> float:
+    """`alpha` as a float strictly between 0 and 1, or an InputError."""
+    value = finite_number(alpha, name, minimum=0.0, strict=True)
+    if value >= 1.0:
+        raise InputError(f"{name} must be a probability in (0, 1), got {alpha!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class BlockStatistics:
+    """Per-block test statistics of one fit.
+
+    Attributes
+    ----------
+    statistic : (n,)
+        T_i = v_i' Q_v,i^+ v_i.
+    dof : (n,) int
+        Rank of Q_v,i used (0: the block cannot be tested).
+    p_value : (n,)
+        P(chi-square(dof) >= T_i); 1 for untestable blocks.
+    redundancy : (n,)
+        r_i = tr(C_i^-1 Q_v,i); for withheld blocks this exceeds d.
+    in_fit : (n,) bool
+        Whether the block was inside the fit (in-fit covariance) or withheld.
+    """
+
+    statistic: NDArray[np.float64]
+    dof: NDArray[np.intp]
+    p_value: NDArray[np.float64]
+    redundancy: NDArray[np.float64]
+    in_fit: NDArray[np.bool_]
+
+    def failing(self, alpha: float) -> NDArray[np.bool_]:
+        """Blocks whose p-value is below `alpha` (untestable blocks never fail)."""
+        return (self.dof > 0) & (self.p_value < alpha)
+
+
+def block_statistics(
+    residuals: ArrayLike,
+    measurement_covariances: ArrayLike,
+    explained_covariances: ArrayLike,
+    in_fit: ArrayLike | None = None,
+    testable: ArrayLike | None = None,
+) -> BlockStatistics:
+    """Test statistics of n residual blocks (module docstring).
+
+    Parameters
+    ----------
+    residuals : (n, d)
+        v_i, measured minus fitted.
+    measurement_covariances : (n, d, d)
+        C_i, positive definite.
+    explained_covariances : (n, d, d)
+        J_i C_x J_i', the covariance of the fitted value at each block.
+    in_fit : (n,) bool, optional
+        True (default): the block was in the fit, Q_v = C - J C_x J'; False: withheld, C + J C_x J'.
+    testable : (n,) bool, optional
+        False marks blocks the fit cannot check at all (e.g. the only view left of a bundle
+        adjustment's ground point): dof 0, statistic 0, p-value 1, redundancy 0.
+    """
+    v = finite_array(residuals, (None, None), "residuals")
+    n, d = v.shape
+    c = finite_array(measurement_covariances, (n, d, d), "measurement covariances")
+    p = finite_array(explained_covariances, (n, d, d), "explained covariances")
+    inside = np.ones(n, dtype=bool) if in_fit is None else np.asarray(in_fit, dtype=bool)
+    if inside.shape != (n,):
+        raise ShapeError(f"in_fit must have shape ({n},), got {inside.shape}")
+    closed_form = None
+    if d == 2 and compiled.enabled():
+        closed_form = _statistics_2x2_compiled(c, p, inside, v)
+        closed_form = closed_form[1:] if closed_form[0] else None
+    elif d == 2:
+        q = c - p if in_fit is None else np.where(inside[:, None, None], c - p, c + p)
+        closed_form = _statistics_2x2(c, q, v)
+    if closed_form is not None:
+        eigenvalues, statistic, trace = closed_form
+        keep = eigenvalues > REDUNDANCY_FLOOR
+    else:
+        q = np.where(inside[:, None, None], c - p, c + p)
+        eigenvalues, along, trace = _whitened_spectrum(c, q, v)
+        keep = eigenvalues > REDUNDANCY_FLOOR
+        safe = np.where(keep, eigenvalues, 1.0)
+        statistic = np.sum(np.where(keep, along**2 / safe, 0.0), axis=1)
+    dof = keep[:, 0].astype(np.intp) + keep[:, 1] if d == 2 else keep.sum(axis=1).astype(np.intp)
+    redundancy = np.clip(trace, 0.0, None)
+    if testable is not None:
+        checked = np.asarray(testable, dtype=bool)
+        if checked.shape != (n,):
+            raise ShapeError(f"testable must have shape ({n},), got {checked.shape}")
+        statistic, dof, redundancy = np.where(checked, statistic, 0.0), np.where(checked, dof, 0), np.where(checked, redundancy, 0.0)
+    p_value = chi_square_sf(statistic, dof)
+    return BlockStatistics(
+        statistic=statistic,
+        dof=dof,
+        p_value=p_value,
+        redundancy=redundancy,
+        in_fit=inside,
+    )
+
+
+def chi_square_sf(statistic: NDArray[np.float64], dof: NDArray[np.intp]) -> NDArray[np.float64]:
+    """P(chi^2_dof > T) elementwise, 1 where dof is 0: exp(-T/2) for 2 degrees of freedom (an
+    image measurement) and erfc(sqrt(T/2)) for 1 in closed form, scipy's chdtrc otherwise (the
+    incomplete gamma function costs ~10x the closed forms on a million blocks)."""
+    p_value = np.ones(len(statistic))
+    two, one = dof == 2, dof == 1
+    p_value[two] = np.exp(-0.5 * statistic[two])
+    p_value[one] = special.erfc(np.sqrt(0.5 * statistic[one]))
+    other = dof > 2
+    p_value[other] = special.chdtrc(dof[other], statistic[other])
+    return p_value
+
+
+def _whitened_spectrum(
+    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Whiten by C_i = L L': Q~ = L^-1 Q L^-T, whose eigenvalues lie in [0, 1] (in-fit) -- the
+    directional redundancies. Returns them (ascending, (n, d)), the whitened residual's
+    components on their eigenvectors (n, d) and tr(Q~) (n,)."""
+    inv_lower = np.linalg.inv(np.linalg.cholesky(c))
+    q_white = inv_lower @ q @ np.swapaxes(inv_lower, 1, 2)
+    q_white = 0.5 * (q_white + np.swapaxes(q_white, 1, 2))
+    eigenvalues, vectors = np.linalg.eigh(q_white)
+    v_white = np.einsum("nij,nj->ni", inv_lower, v)
+    return eigenvalues, np.einsum("nji,nj->ni", vectors, v_white), np.trace(q_white, axis1=1, axis2=2)
+
+
+def _whitened_2x2(
+    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], ...] | None:
+    """Q~ = L^-1 Q L^-T (entries a, b, d; symmetrised as the general route does) and L^-1 v
+    (w1, w2) of 2x2 blocks with C_i = L L', elementwise over the n blocks: LAPACK's per-matrix
+    calls on a million tiny matrices cost ~10x this. None when some C_i is not positive
+    definite (the general route then raises LinAlgError)."""
+    c11, c21, c22 = c[:, 0, 0], c[:, 1, 0], c[:, 1, 1]  # the lower triangle, as LAPACK reads it
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l11 = np.sqrt(c11)
+        l21 = c21 / l11
+        l22 = np.sqrt(c22 - l21 * l21)
+    if not (np.all(l11 > 0) and np.all(l22 > 0)):
+        return None
+    # L^-1 = [[i11, 0], [i21, i22]]
+    i11, i22 = 1.0 / l11, 1.0 / l22
+    i21 = -l21 * i11 * i22
+    q11, q12, q21, q22 = q[:, 0, 0], q[:, 0, 1], q[:, 1, 0], q[:, 1, 1]
+    a = i11 * i11 * q11
+    b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
+    d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
+    return a, b, d, i11 * v[:, 0], i21 * v[:, 0] + i22 * v[:, 1]
+
+
+def _statistics_2x2(
+    c: NDArray[np.float64], q: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """:func:`_whitened_spectrum` of 2x2 blocks (image measurements) in closed form, elementwise:
+    eigenvalues m -+ r of Q~ (n, 2), T = v' Q_v^+ v and tr(Q~); None when some C_i is not
+    positive definite.
+
+    Where both directions are tested T = w' Q~^-1 w with w = L^-1 v; only the blocks with a
+    direction below :data:`REDUNDANCY_FLOOR` need the larger eigenvalue's eigenvector
+    (cos t, sin t), t = atan2(2b, a - d) / 2.
+    """
+    whitened = _whitened_2x2(c, q, v)
+    if whitened is None:
+        return None
+    a, b, d, w1, w2 = whitened
+    mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+    eigenvalues = np.column_stack([mean - radius, mean + radius])
+    both = eigenvalues[:, 0] > REDUNDANCY_FLOOR
+    with np.errstate(invalid="ignore", divide="ignore"):
+        statistic = (d * w1 * w1 - 2.0 * b * w1 * w2 + a * w2 * w2) / (a * d - b * b)
+    partial = np.nonzero(~both)[0]
+    if len(partial):
+        angle = 0.5 * np.arctan2(2.0 * b[partial], a[partial] - d[partial])
+        larger = eigenvalues[partial, 1]
+        along = np.cos(angle) * w1[partial] + np.sin(angle) * w2[partial]
+        statistic[partial] = np.where(larger > REDUNDANCY_FLOOR, along**2 / np.where(larger > REDUNDANCY_FLOOR, larger, 1.0), 0.0)
+    return eigenvalues, statistic, a + d
+
+
+@compiled.jit
+def _statistics_2x2_compiled(c, p, inside, v):
+    """:func:`_statistics_2x2` in one compiled loop, with Q_v = C -+ J C_x J' formed per block:
+    (all C_i positive definite, eigenvalues, T, tr(Q~))."""
+    n = len(v)
+    eigenvalues = np.empty((n, 2))
+    statistic = np.empty(n)
+    trace = np.empty(n)
+    for i in range(n):
+        sign = -1.0 if inside[i] else 1.0
+        l11 = np.sqrt(c[i, 0, 0]) if c[i, 0, 0] > 0 else 0.0
+        if not l11 > 0:
+            return False, eigenvalues, statistic, trace
+        l21 = c[i, 1, 0] / l11
+        rest = c[i, 1, 1] - l21 * l21
+        l22 = np.sqrt(rest) if rest > 0 else 0.0
+        if not l22 > 0:
+            return False, eigenvalues, statistic, trace
+        i11, i22 = 1.0 / l11, 1.0 / l22
+        i21 = -l21 * i11 * i22
+        q11 = c[i, 0, 0] + sign * p[i, 0, 0]
+        q12 = c[i, 0, 1] + sign * p[i, 0, 1]
+        q21 = c[i, 1, 0] + sign * p[i, 1, 0]
+        q22 = c[i, 1, 1] + sign * p[i, 1, 1]
+        a = i11 * i11 * q11
+        b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
+        d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
+        w1 = i11 * v[i, 0]
+        w2 = i21 * v[i, 0] + i22 * v[i, 1]
+        mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+        eigenvalues[i, 0], eigenvalues[i, 1] = mean - radius, mean + radius
+        trace[i] = a + d
+        if mean - radius > REDUNDANCY_FLOOR:
+            statistic[i] = (d * w1 * w1 - 2.0 * b * w1 * w2 + a * w2 * w2) / (a * d - b * b)
+        elif mean + radius > REDUNDANCY_FLOOR:
+            angle = 0.5 * np.arctan2(2.0 * b, a - d)
+            along = np.cos(angle) * w1 + np.sin(angle) * w2
+            statistic[i] = along * along / (mean + radius)
+        else:
+            statistic[i] = 0.0
+    return True, eigenvalues, statistic, trace
+
+
+@dataclass(frozen=True)
+class FitDiagnostics:
+    """What :func:`snoop` needs from one fit of the blocks in a mask.
+
+    Attributes
+    ----------
+    residuals : (n, d)
+        For *every* block, also those left out: measured minus predicted by this fit.
+    measurement_covariances : (n, d, d)
+        C_i.
+    explained_covariances : (n, d, d)
+        J_i C_x J_i' for every block (prediction covariance of the fit at the block).
+    chi_square : float
+        The fit's cost: sum over the fitted blocks of v' C^-1 v, plus its priors.
+    dof : int
+        Redundancy of the fit (rows minus unknowns).
+    testable : (n,) bool, optional
+        Blocks the fit can check (default all; see :func:`block_statistics`).
+    """
+
+    residuals: NDArray[np.float64]
+    measurement_covariances: NDArray[np.float64]
+    explained_covariances: NDArray[np.float64]
+    chi_square: float
+    dof: int
+    testable: NDArray[np.bool_] | None = None
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """One block removed by :func:`snoop`, with its statistic when it was removed."""
+
+    index: int
+    statistic: float
+    p_value: float
+    redundancy: float
+    tied_with: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class SnoopingReport:
+    """The outcome of iterative data snooping.
+
+    Attributes
+    ----------
+    alpha : float
+        Per-test significance level.
+    statistics : BlockStatistics
+        Of the final fit: in-fit statistics for inliers, withheld ones for rejected blocks.
+    inlier : (n,) bool
+    rejected : list of Rejection
+        In the order removed.
+    global_before, global_after : ReferenceVariance
+        The reference-variance test of the first fit (all blocks) and of the final one.
+    stopped : str
+        Why the removal stopped.
+    identifiable : bool
+        False when the final fit's redundancy (<= d) cannot single out a block.
+    """
+
+    alpha: float
+    statistics: BlockStatistics
+    inlier: NDArray[np.bool_]
+    rejected: list[Rejection]
+    global_before: ReferenceVariance
+    global_after: ReferenceVariance
+    stopped: str
+    identifiable: bool
+
+    @property
+    def rejected_indices(self) -> list[int]:
+        return [r.index for r in self.rejected]
+
+    def to_dict(self) -> dict:
+        """A JSON-ready summary."""
+        s = self.statistics
+        return {
+            "alpha": self.alpha,
+            "rejected": [
+                {"index": r.index, "statistic": r.statistic, "p_value": r.p_value, "redundancy": r.redundancy,
+                 "tied_with": list(r.tied_with)} for r in self.rejected
+            ],
+            "stopped": self.stopped,
+            "identifiable": self.identifiable,
+            "reference_variance_before": self.global_before.value,
+            "p_value_before": self.global_before.p_value,
+            "reference_variance_after": self.global_after.value,
+            "p_value_after": self.global_after.p_value,
+            "statistic": s.statistic.tolist(),
+            "p_value": s.p_value.tolist(),
+            "redundancy": s.redundancy.tolist(),
+            "inlier": self.inlier.tolist(),
+        }
+
+
+def snoop(
+    fit: Callable[[NDArray[np.bool_]], tuple[T, FitDiagnostics]],
+    n: int,
+    alpha: float = DEFAULT_ALPHA,
+    *,
+    max_rejections: int | None = None,
+    min_inliers: int = 1,
+    refuse_ties: bool = False,
+    initial: NDArray[np.bool_] | None = None,
+) -> tuple[T, SnoopingReport]:
+    """Iterative data snooping: remove the worst failing block and refit while one fails.
+
+    Parameters
+    ----------
+    fit : callable
+        ``fit(mask) -> (result, FitDiagnostics)`` fits the blocks where `mask` is True; it may
+        raise the package's GeometryError when too few remain.
+    n : int
+        Number of blocks.
+    alpha : float
+        Per-test significance level in (0, 1).
+    max_rejections : int, optional
+        Stop after this many removals (default: no limit but `min_inliers`).
+    min_inliers : int
+        Never go below this many blocks in the fit.
+    refuse_ties : bool
+        Stop (reject nothing more) when the worst statistic is tied with another block's.
+    initial : (n,) bool, optional
+        Blocks to start from (default: all).
+
+    Returns
+    -------
+    (result of the final fit, SnoopingReport)
+    """
+    alpha = check_alpha(alpha)
+    if max_rejections is not None and max_rejections < 0:
+        raise InputError(f"max_rejections must be >= 0, got {max_rejections}")
+    mask = np.ones(n, dtype=bool) if initial is None else np.array(initial, dtype=bool)
+    if mask.shape != (n,):
+        raise ShapeError(f"initial mask must have shape ({n},), got {mask.shape}")
+    rejected: list[Rejection] = []
+    result, diagnostics = fit(mask.copy())
+    before = ReferenceVariance.from_chi_square(diagnostics.chi_square, diagnostics.dof)
+    while True:
+        d = diagnostics.residuals.shape[1]
+        statistics = block_statistics(
+            diagnostics.residuals, diagnostics.measurement_covariances, diagnostics.explained_covariances, mask,
+            diagnostics.testable,
+        )
+        identifiable = diagnostics.dof > d
+        failing = statistics.failing(alpha) & mask
+        if not failing.any():
+            stopped = f"no block fails the test at alpha = {alpha:g}"
+            break
+        if not identifiable:
+            stopped = (
+                f"redundancy {diagnostics.dof} <= {d}: every block's statistic equals the global chi-square, so "
+                "a single blunder cannot be identified (global test only)"
+            )
+            break
+        if max_rejections is not None and len(rejected) >= max_rejections:
+            stopped = f"maximum of {max_rejections} rejections reached"
+            break
+        if mask.sum() - 1 < min_inliers:
+            stopped = f"removing another block would leave fewer than {min_inliers}"
+            break
+        candidates = np.flatnonzero(failing)
+        top = statistics.statistic[candidates].max()
+        tied = candidates[statistics.statistic[candidates] >= top * (1.0 - TIE_RTOL)]
+        worst = int(tied[0])  # lowest index among equals: deterministic
+        if refuse_ties and len(tied) > 1:
+            stopped = f"blocks {tied.tolist()} tie at statistic {top:.6g}: the blunder cannot be identified"
+            break
+        rejected.append(Rejection(
+            index=worst,
+            statistic=float(statistics.statistic[worst]),
+            p_value=float(statistics.p_value[worst]),
+            redundancy=float(statistics.redundancy[worst]),
+            tied_with=tuple(int(t) for t in tied[1:]),
+        ))
+        mask[worst] = False
+        result, diagnostics = fit(mask.copy())
+    after = ReferenceVariance.from_chi_square(diagnostics.chi_square, diagnostics.dof)
+    return result, SnoopingReport(
+        alpha=alpha,
+        statistics=statistics,
+        inlier=mask,
+        rejected=rejected,
+        global_before=before,
+        global_after=after,
+        stopped=stopped,
+        identifiable=identifiable,
+    )

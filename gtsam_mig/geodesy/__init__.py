@@ -1,0 +1,1 @@
+"""Geodesy: coordinate frames through pyproj (geodetic, ECEF, UTM, local East-North-Up)."""

@@ -1,0 +1,641 @@
+"""From images and tie points to adjusted RPCs: the pipeline behind ``gtsam-mig bundle``.
+
+1. :func:`load_images` -- each image is a GeoTIFF (or any GDAL raster) with RPC tags, or an RPC
+   file :func:`~gtsam_mig.sensors.rpc_readers.read_rpc` reads (DigitalGlobe ISD, RPC text,
+   DIMAP, VRT, JSON); its id is the file name without extension, as in the tie-point file.
+2. :func:`build_problem` -- every image becomes a :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`
+   (image-space bias, prior from ERR_BIAS or a stated assumption; ERR_RAND plus the matching
+   sigma as measurement noise); tie points are intersected from their rays for a start; GCPs
+   (:mod:`gtsam_mig.io.gcp`) become points with a 3D prior; a DEM (:mod:`gtsam_mig.geometry.dem`) measures
+   the height of every tie point over valid posts (:class:`~gtsam_mig.geometry.dem.DemHeightModel`, one
+   more "image" whose parameters are the DEM's registration shift).
+3. :func:`adjust` -- the robust bundle adjustment (:mod:`gtsam_mig.estimation.bundle`), then per-image
+   residual statistics before and after, the bias with its
+   covariance, every point's CE90/LE90, the per-GCP report, and each image's adjusted RPC
+   (:func:`~gtsam_mig.sensors.rpc_error.fold_parameters`).
+
+:func:`write_outputs` writes the RPCs (:mod:`gtsam_mig.io.rpc_writer`) and the reports
+(:mod:`gtsam_mig.io.reports`).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.estimation import accuracy
+from gtsam_mig.estimation.bundle import BundleProblem, BundleSolution, solve_bundle
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geometry.dem import DEM, DemHeightModel, valid_heights
+from gtsam_mig.imagery.matching import default_height_range, triangulate_tracks
+from gtsam_mig.io.gcp import GroundControlPoint, image_lookup
+from gtsam_mig.io.geotiff import GeoTiffImage, open_geotiff
+from gtsam_mig.io.tiepoints import TiePoints
+from gtsam_mig.plumbing.errors import InputError, OutsideImageError
+from gtsam_mig.plumbing.progress import Progress
+from gtsam_mig.sensors.rpc import RPCModel, RPCValidityWarning
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel, FoldedRPC, fold_parameters
+from gtsam_mig.sensors.rpc_readers import read_rpc
+
+#: File suffixes opened through GDAL (the RPC from the raster's tags or sidecar).
+RASTER_SUFFIXES = (".tif", ".tiff", ".vrt", ".ntf", ".jp2", ".img")
+
+
+@dataclass(frozen=True)
+class StackImage:
+    """One image of the stack.
+
+    Attributes
+    ----------
+    image_id : str
+    path : str
+    rpc : RPCModel
+    size : (columns, rows) or None
+        None when the file does not say (an RPC text file).
+    raster : bool
+        The file is an image GDAL reads (an adjusted VRT can show it).
+    dtype : str
+    """
+
+    image_id: str
+    path: str
+    rpc: RPCModel
+    size: tuple[int, int] | None
+    raster: bool
+    dtype: str = ""
+
+    def contains(self, pixels: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Whether pixels (n, 2) fall on the image (the RPC's image box when the size is unknown)."""
+        pixels = np.atleast_2d(pixels)
+        if self.size is not None:
+            return np.all((pixels >= -0.5) & (pixels <= np.array(self.size) - 0.5), axis=1)
+        c = self.rpc.coefficients
+        return (np.abs(pixels[:, 0] - c.samp_offset) <= abs(c.samp_scale)) & (np.abs(pixels[:, 1] - c.line_offset) <= abs(c.line_scale))
+
+
+def footprint(images: Sequence[StackImage | GeoTiffImage], height_range: tuple[float, float] | None = None, margin_deg: float = 1e-3) -> tuple[float, float, float, float]:
+    """(lon_min, lat_min, lon_max, lat_max) of the images' corners at the ends of `height_range`
+    (default the RPCs' common height range): the part of a DEM the adjustment may touch.
+    Any image with an ``rpc`` and a ``size`` (None: the RPC's image box) will do."""
+    heights = default_height_range([im.rpc for im in images]) if height_range is None else height_range
+    ground = []
+    for im in images:
+        if im.size is not None:
+            w, h = im.size[0] - 0.5, im.size[1] - 0.5
+            corners = np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]])
+        else:
+            c = im.rpc.coefficients
+            corners = np.array([[c.samp_offset + sx * c.samp_scale, c.line_offset + sy * c.line_scale] for sx in (-1, 1) for sy in (-1, 1)])
+        for height in heights:
+            ground.append(im.rpc.image_to_ground_many(corners, height))
+    ground = np.concatenate(ground)
+    return (float(ground[:, 0].min() - margin_deg), float(ground[:, 1].min() - margin_deg),
+            float(ground[:, 0].max() + margin_deg), float(ground[:, 1].max() + margin_deg))
+
+
+def load_images(paths: Sequence[str | Path]) -> list[StackImage]:
+    """Open each image (module docstring, step 1).
+
+    Raises
+    ------
+    FileFormatError
+        An image without an RPC, an unreadable file.
+    InputError
+        Two images with the same id.
+    """
+    images = []
+    for path in map(Path, paths):
+        if path.suffix.lower() in RASTER_SUFFIXES:
+            tiff = open_geotiff(path)
+            images.append(StackImage(tiff.image_id, str(path), tiff.rpc, tiff.size, True, tiff.dtype))
+        else:
+            rpc_file = read_rpc(path)
+            name = path.name.split(".")[0]
+            rpc = RPCModel(rpc_file.model.coefficients, name=name)
+            images.append(StackImage(name, str(path), rpc, rpc_file.image_size, False))
+    ids = [im.image_id for im in images]
+    if len(set(ids)) != len(ids):
+        raise InputError(f"two images share an id (file name without extension): {ids}")
+    return images
+
+
+@dataclass
+class BundleSetup:
+    """The problem and its bookkeeping (module docstring, step 2).
+
+    Attributes
+    ----------
+    problem : BundleProblem
+    images : list of StackImage
+    models : list of BiasedRPCModel
+        One per image; the problem's images are these, then the DEM's model if any.
+    point_ids : list of str
+        Point j's id (tie points, then GCPs).
+    is_gcp : (P,) bool
+    gcps : list of GroundControlPoint
+        In point order after the tie points.
+    gcp_enu : (G, 3)
+        The surveyed GCP positions in the problem's frame.
+    dem : DEM or None
+    dem_model : DemHeightModel or None
+    height_range : (low, high)
+    dropped_single_view : int
+        Tie points seen by one image only (not adjusted).
+    notes : list of str
+    """
+
+    problem: BundleProblem
+    images: list[StackImage]
+    models: list[BiasedRPCModel]
+    point_ids: list[str]
+    is_gcp: NDArray[np.bool_]
+    gcps: list[GroundControlPoint]
+    gcp_enu: NDArray[np.float64]
+    dem: DEM | None
+    dem_model: DemHeightModel | None
+    height_range: tuple[float, float]
+    dropped_single_view: int
+    initial_residuals: NDArray[np.float64]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def dem_rows(self) -> NDArray[np.bool_]:
+        """Observations that are DEM height measurements."""
+        return self.problem.image_index == len(self.models)
+
+
+def _tie_rows(ties: TiePoints, images: Sequence[StackImage]) -> NDArray[np.intp]:
+    """Stack position of every tie-point image; refuses names not in the stack."""
+    positions = image_lookup(ties.image_ids, [im.image_id for im in images], [im.path for im in images])
+    missing = [name for name, k in zip(ties.image_ids, positions) if k is None]
+    if missing:
+        raise InputError(
+            f"the tie-point file names image(s) {', '.join(map(repr, missing))} that are not among the given images "
+            f"({', '.join(im.image_id for im in images)})"
+        )
+    return np.array(positions, dtype=np.intp)
+
+
+def build_problem(
+    images: Sequence[StackImage],
+    ties: TiePoints,
+    gcps: Sequence[GroundControlPoint] = (),
+    dem: DEM | None = None,
+    pixel_sigma: float = 0.3,
+    assumed_bias_m: float | None = None,
+    assumed_rand_m: float | None = None,
+    affine: bool = False,
+    gcp_sigma_frame: str = "ecef",
+    dem_gate: float | None = 3.0,
+) -> BundleSetup:
+    """The bundle problem of the module docstring, step 2.
+
+    Parameters
+    ----------
+    pixel_sigma : float
+        Matching sigma (px) of measurements whose tie-point file row gives none.
+    assumed_bias_m, assumed_rand_m : float, optional
+        ERR_BIAS / ERR_RAND (m) for images whose RPC does not know them (e.g. Pleiades);
+        without them such an image raises :class:`~gtsam_mig.plumbing.errors.UnknownAccuracyError`.
+    dem : DEM, optional
+        Its sigma, horizontal_sigma and offset_sigma are the random error and the registration
+        the adjustment uses (:class:`~gtsam_mig.geometry.dem.DemHeightModel`).
+    dem_gate : float or None
+        Tie points further than this many sigma from the DEM get no DEM measurement
+        (:func:`~gtsam_mig.geometry.dem.valid_heights`).
+
+    Raises
+    ------
+    InputError
+        A tie-point or GCP image not among `images`; no tie point with two views.
+    OutsideImageError
+        A GCP that falls outside every image.
+    UnknownAccuracyError
+        An image's RPC accuracy unknown and no assumption given.
+    """
+    images = list(images)
+    notes: list[str] = []
+    positions = _tie_rows(ties, images)
+    models = [BiasedRPCModel(im.rpc, affine=affine, assumed_bias_m=assumed_bias_m, assumed_rand_m=assumed_rand_m) for im in images]
+    keep = ties.views[ties.point_index] >= 2
+    dropped = int(np.sum(ties.views < 2))
+    if dropped:
+        notes.append(f"{dropped} tie point(s) seen by one image only were left out")
+    kept_points = np.unique(ties.point_index[keep])
+    if len(kept_points) == 0:
+        raise InputError("no tie point is seen by two images")
+    renumber = np.full(len(ties.point_ids), -1)
+    renumber[kept_points] = np.arange(len(kept_points))
+    point_index = renumber[ties.point_index[keep]]
+    image_index = positions[ties.image_index[keep]]
+    pixels = ties.pixels[keep]
+    sigmas = ties.with_default_sigma(pixel_sigma)[keep]
+    point_ids = [ties.point_ids[j] for j in kept_points]
+    height_range = dem.height_range() if dem is not None else default_height_range([im.rpc for im in images])
+    if dem is not None:
+        height_range = (height_range[0] - 10.0, height_range[1] + 10.0)
+    stack_ties = TiePoints(point_ids, [im.image_id for im in images], point_index, image_index, pixels, sigmas)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RPCValidityWarning)
+        geometry = triangulate_tracks(stack_ties, [im.rpc for im in images], height_range)
+    frame = geometry.frame
+    initial = list(geometry.points_enu)
+    is_gcp = [False] * len(point_ids)
+    control: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+    gcp_list: list[GroundControlPoint] = []
+    gcp_enu = []
+    extra_images, extra_points, extra_pixels, extra_sigmas = [], [], [], []
+    for gcp in gcps:
+        where = image_lookup(gcp.images, [im.image_id for im in images], [im.path for im in images])
+        inside_any = any(bool(im.contains(im.rpc.ground_to_image(gcp.lonlath[None, :]))[0]) for im in images)
+        measured = [(k, px, s) for k, px, s in zip(where, gcp.pixels, gcp.pixel_sigmas)
+                    if k is not None and images[k].contains(px[None, :])[0]]
+        if not inside_any:
+            raise OutsideImageError(
+                f"GCP {gcp.gcp_id!r} (lat {gcp.lat:.6f}, lon {gcp.lon:.6f}, h {gcp.height:.1f}) lies outside every given "
+                f"image ({', '.join(im.image_id for im in images)})"
+            )
+        unknown = [name for name, k in zip(gcp.images, where) if k is None]
+        if unknown:
+            notes.append(f"GCP {gcp.gcp_id}: measurements in images not given were ignored ({', '.join(unknown)})")
+        if not measured:
+            notes.append(f"GCP {gcp.gcp_id}: no measurement on a given image; left out")
+            continue
+        j = len(initial)
+        enu = frame.from_crs(gcp.lonlath, GEODETIC)
+        initial.append(enu)
+        point_ids.append(gcp.gcp_id)
+        is_gcp.append(True)
+        control[j] = (enu, gcp.covariance_enu(frame, gcp_sigma_frame))
+        gcp_list.append(gcp)
+        gcp_enu.append(enu)
+        for k, px, s in measured:
+            extra_images.append(k)
+            extra_points.append(j)
+            extra_pixels.append(px)
+            extra_sigmas.append(s)
+    image_index = np.concatenate([image_index, np.array(extra_images, dtype=np.intp)])
+    point_index = np.concatenate([point_index, np.array(extra_points, dtype=np.intp)])
+    pixels = np.concatenate([pixels, np.reshape(extra_pixels, (-1, 2))])
+    sigmas = np.concatenate([sigmas, np.reshape(extra_sigmas, (-1, 2))])
+    covariances = np.array([models[i].random_covariance for i in image_index]) + sigmas[:, :, None] ** 2 * np.eye(2)
+    is_gcp_array = np.array(is_gcp)
+    initial_points = np.array(initial)
+    sensors: list = list(models)
+    dem_model = None
+    if dem is not None:
+        ties_only = np.flatnonzero(~is_gcp_array)
+        lonlath = frame.to_crs(initial_points[ties_only], GEODETIC)
+        over = valid_heights(dem, lonlath, gate=None)
+        measured = ties_only[valid_heights(dem, lonlath, dem_gate)]
+        dem_model = DemHeightModel(dem)
+        sensors.append(dem_model)
+        image_index = np.concatenate([image_index, np.full(len(measured), len(models), dtype=np.intp)])
+        point_index = np.concatenate([point_index, measured])
+        pixels = np.concatenate([pixels, np.zeros((len(measured), 2))])
+        covariances = np.concatenate([covariances, np.broadcast_to(dem_model.measurement_covariance, (len(measured), 2, 2))])
+        notes.append(f"DEM height measurement of {len(measured)} of {len(ties_only)} tie points (sigma {dem.sigma:g} m, "
+                     f"registration {dem.horizontal_sigma:g} m, offset {dem.offset_sigma:g} m; {int(over.sum()) - len(measured)} "
+                     f"over valid posts differ from it by more than {dem_gate} sigma and got none)")
+    problem = BundleProblem(sensors, frame, image_index, point_index, pixels, covariances, initial_points, control)
+    initial_residuals = np.full((problem.n_observations, 2), np.nan)
+    initial_residuals[:len(geometry.residuals)] = geometry.residuals
+    return BundleSetup(problem, images, models, point_ids, is_gcp_array, gcp_list, np.reshape(gcp_enu, (-1, 3)), dem,
+                       dem_model, height_range, dropped, initial_residuals, notes)
+
+
+@dataclass(frozen=True)
+class ImageStatistics:
+    """One image's residuals before and after adjustment, and its estimated bias.
+
+    Attributes
+    ----------
+    image_id : str
+    observations, inliers : int
+        Tie-point measurements (GCP measurements not counted) and those kept.
+    mean_before, rms_before : (2,)
+        (col, row) residuals, observed - projected, of the rays intersected with the RPCs as
+        given (pixels): the relative pointing error.
+    mean_after, rms_after : (2,)
+        Of the inliers after adjustment.
+    bias : (k,)
+        Estimated parameters (col, row bias px; then the affine terms).
+    bias_covariance : (k, k)
+    folded : FoldedRPC
+    """
+
+    image_id: str
+    observations: int
+    inliers: int
+    mean_before: NDArray[np.float64]
+    rms_before: NDArray[np.float64]
+    mean_after: NDArray[np.float64]
+    rms_after: NDArray[np.float64]
+    bias: NDArray[np.float64]
+    bias_covariance: NDArray[np.float64]
+    folded: FoldedRPC
+
+    def to_dict(self) -> dict:
+        return {
+            "image": self.image_id, "observations": self.observations, "inliers": self.inliers,
+            "mean_residual_before_px": self.mean_before.tolist(), "rms_residual_before_px": self.rms_before.tolist(),
+            "mean_residual_after_px": self.mean_after.tolist(), "rms_residual_after_px": self.rms_after.tolist(),
+            "bias_px": self.bias.tolist(), "bias_covariance_px2": self.bias_covariance.tolist(),
+            "bias_sigma_px": np.sqrt(np.diag(self.bias_covariance)).tolist(),
+            "rpc_exact": self.folded.exact, "rpc_note": self.folded.note,
+        }
+
+
+@dataclass
+class AdjustmentResult:
+    """Everything :func:`adjust` found (module docstring, step 3).
+
+    Attributes
+    ----------
+    setup : BundleSetup
+    solution : BundleSolution
+    inlier : (M,) bool
+        Observations kept by the robust estimation.
+    robust : object or None
+        The robust estimator's own result (its ``to_dict()``), when it ran.
+    images : list of ImageStatistics
+    points_enu : (P, 3)
+        Adjusted points in the problem's frame (a point the fit could not estimate: its start).
+    points_lonlath : (P, 3)
+    covariances_enu : (P, 3, 3)
+    ce90, le90, residual_rms : (P,)
+    views : (P,) int
+        Inlier views of each point.
+    point_inlier : (P,) bool
+        Estimated, with at least two inlier views (GCPs: one).
+    dem_difference : (P,) or None
+        Adjusted height minus the DEM's (NaN where it has none).
+    gcp_rows : list of dict
+        Per-GCP report: ground offsets (adjusted - surveyed, ENU m) and image residuals (px).
+    estimator : str
+    notes : list of str
+    dof : int
+        Redundancy (the DEM measurements' unused rows not counted).
+    reference_variance : float
+        chi^2 / dof.
+    """
+
+    setup: BundleSetup
+    solution: BundleSolution
+    inlier: NDArray[np.bool_]
+    robust: object | None
+    images: list[ImageStatistics]
+    points_enu: NDArray[np.float64]
+    points_lonlath: NDArray[np.float64]
+    covariances_enu: NDArray[np.float64]
+    ce90: NDArray[np.float64]
+    le90: NDArray[np.float64]
+    residual_rms: NDArray[np.float64]
+    views: NDArray[np.intp]
+    point_inlier: NDArray[np.bool_]
+    dem_difference: NDArray[np.float64] | None
+    gcp_rows: list[dict]
+    estimator: str
+    notes: list[str]
+    dof: int
+    reference_variance: float
+
+    @property
+    def dem_shift(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The DEM's adjusted registration shift (dE, dN, dU) in metres and its covariance (zero where fixed)."""
+        model = self.setup.dem_model
+        if model is None:
+            return None
+        i = len(self.setup.models)
+        covariance = np.zeros((3, 3))
+        if model.n_parameters:
+            covariance[np.ix_(model._active, model._active)] = self.solution.parameter_covariance(i)
+        return model.shift(self.solution.parameters[i]), covariance
+
+    def to_dict(self) -> dict:
+        """The ``gtsam-mig bundle --json`` summary."""
+        ties = ~self.setup.is_gcp
+        dem_rows = self.setup.dem_rows
+        summary = {
+            "estimator": self.estimator,
+            "images": [s.to_dict() for s in self.images],
+            "observations": int((~dem_rows).sum()), "inlier_observations": int((self.inlier & ~dem_rows).sum()),
+            "rejected_observations": int((~self.inlier & ~dem_rows).sum()),
+            "dem_measurements": int(dem_rows.sum()), "rejected_dem_measurements": int((~self.inlier & dem_rows).sum()),
+            "tie_points": int(ties.sum()), "inlier_tie_points": int((self.point_inlier & ties).sum()),
+            "gcps": len(self.setup.gcps),
+            "reference_variance": float(self.reference_variance), "dof": int(self.dof),
+            "iterations": int(self.solution.iterations), "converged": bool(self.solution.converged),
+            "median_ce90_m": float(np.nanmedian(self.ce90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
+            "median_le90_m": float(np.nanmedian(self.le90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
+            "accuracy": [m.error_source for m in self.setup.models],
+            "gcp_report": self.gcp_rows,
+            "notes": self.notes,
+        }
+        if self.dem_shift is not None:
+            shift, covariance = self.dem_shift
+            summary["dem_shift_enu_m"] = shift.tolist()
+            summary["dem_shift_sigma_m"] = np.sqrt(np.diag(covariance)).tolist()
+        if self.dem_difference is not None:
+            d = self.dem_difference[ties & self.point_inlier]
+            d = d[np.isfinite(d)]
+            summary["dem_height_difference"] = _robust_summary(d)
+        if self.robust is not None and hasattr(self.robust, "to_dict"):
+            robust = self.robust.to_dict()
+            summary["robust"] = {k: robust[k] for k in ("loss", "alpha", "passes") if k in robust}
+        return summary
+
+
+def _robust_summary(values: NDArray[np.float64]) -> dict:
+    """Median, NMAD (1.4826 median |x - median|) and count."""
+    if len(values) == 0:
+        return {"n": 0, "median_m": None, "nmad_m": None}
+    median = float(np.median(values))
+    return {"n": int(len(values)), "median_m": median, "nmad_m": float(1.4826 * np.median(np.abs(values - median)))}
+
+
+def _solve(problem: BundleProblem, loss: str | None, progress: Progress | None) -> tuple[BundleSolution, NDArray[np.bool_], object | None, str]:
+    """The robust estimator of :mod:`gtsam_mig.estimation.bundle` when it has one, else plain least squares."""
+    import gtsam_mig.estimation.bundle as bundle
+
+    robust_fit = getattr(bundle, "adjust_rejecting_outliers", None)
+    if loss is None or robust_fit is None:
+        return solve_bundle(problem), np.ones(problem.n_observations, dtype=bool), None, "least squares (solve_bundle)"
+    robust = robust_fit(problem, loss=loss, progress=progress)
+    return robust.solution, np.asarray(robust.inlier, dtype=bool), robust, f"robust ({loss}) with outlier rejection"
+
+
+def _point_covariances(solution: BundleSolution) -> NDArray[np.float64]:
+    if hasattr(solution, "point_covariances"):
+        return np.asarray(solution.point_covariances())
+    return np.array([solution.point_covariance(j) for j in range(solution.problem.n_points)])
+
+
+def adjust(setup: BundleSetup, loss: str | None = "cauchy", progress: Progress | None = None,
+           compare_dem: DEM | None = None) -> AdjustmentResult:
+    """Solve and report (module docstring).
+
+    Parameters
+    ----------
+    loss : str or None
+        Robust loss of the robust estimator (None: plain least squares, every observation kept).
+    compare_dem : DEM, optional
+        A surface to compare the adjusted heights with (default the DEM measuring them, if
+        any), without constraining them.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RPCValidityWarning)
+        solution, inlier, robust, estimator = _solve(setup.problem, loss, progress)
+    return _report(setup, solution, inlier, robust, estimator, list(setup.notes), setup.dem if compare_dem is None else compare_dem)
+
+
+def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.bool_], robust, estimator: str, notes: list[str],
+            compare_dem: DEM | None) -> AdjustmentResult:
+    problem = setup.problem
+    frame: LocalFrame = problem.frame
+    # a point the robust fit left with fewer than two views is not estimated: reported at its start, as an outlier
+    determined = np.asarray(getattr(solution, "determined", np.ones(problem.n_points, dtype=bool)), dtype=bool)
+    determined &= np.all(np.isfinite(solution.points), axis=1)
+    points = np.where(determined[:, None], solution.points, problem.initial_points)
+    residual = np.empty((problem.n_observations, 2))
+    for i, model in enumerate(problem.images):
+        rows = np.flatnonzero(problem.image_index == i)
+        if len(rows):
+            ground = frame.to_crs(points[problem.point_index[rows]], GEODETIC)
+            residual[rows] = problem.measurements[rows] - model.ground_to_image(ground, solution.parameters[i])
+    image_rows = ~setup.dem_rows
+    tie_rows = ~setup.is_gcp[problem.point_index] & image_rows
+    fitted = solution_rows(solution, inlier)  # inliers on points the fit could estimate
+    stats = []
+    for i, image in enumerate(setup.images):
+        rows = (problem.image_index == i) & tie_rows
+        good = rows & fitted
+        before = setup.initial_residuals[rows]
+        after = residual[good]
+        nan2 = np.full(2, np.nan)
+        stats.append(ImageStatistics(
+            image.image_id, int(rows.sum()), int(good.sum()),
+            before.mean(axis=0) if len(before) else nan2, np.sqrt(np.mean(before**2, axis=0)) if len(before) else nan2,
+            after.mean(axis=0) if len(after) else nan2, np.sqrt(np.mean(after**2, axis=0)) if len(after) else nan2,
+            solution.parameters[i].copy(), solution.parameter_covariance(i),
+            fold_parameters(setup.models[i], solution.parameters[i], setup.height_range),
+        ))
+    n_points = problem.n_points
+    seen = fitted & image_rows
+    views = np.bincount(problem.point_index[seen], minlength=n_points)
+    squared = np.bincount(problem.point_index[seen], weights=np.sum(residual[seen] ** 2, axis=1), minlength=n_points)
+    residual_rms = np.sqrt(squared / np.maximum(views, 1))
+    point_inlier = np.where(setup.is_gcp, views >= 1, views >= 2) & determined
+    covariances = _point_covariances(solution)
+    known = np.all(np.isfinite(covariances), axis=(1, 2))  # a point left with one view has none
+    ce90, le90 = np.full(n_points, np.nan), np.full(n_points, np.nan)
+    ce90[known] = accuracy.ce90_many(covariances[known, :2, :2])
+    le90[known] = accuracy.LE90_FACTOR * np.sqrt(covariances[known, 2, 2])
+    lonlath = frame.to_crs(points, GEODETIC)
+    dem_difference = None
+    if compare_dem is not None:
+        dem_difference = lonlath[:, 2] - compare_dem.height_at(lonlath[:, :2])
+    gcp_rows = []
+    for g, (gcp, surveyed) in enumerate(zip(setup.gcps, setup.gcp_enu)):
+        j = int(np.flatnonzero(setup.is_gcp)[g])
+        offset = points[j] - surveyed
+        rows = np.flatnonzero((problem.point_index == j) & image_rows)
+        gcp_rows.append({
+            "gcp": gcp.gcp_id, "offset_enu_m": offset.tolist(), "horizontal_offset_m": float(np.hypot(*offset[:2])),
+            "height_offset_m": float(offset[2]), "ce90_m": float(ce90[j]), "le90_m": float(le90[j]),
+            "image_residuals_px": {setup.images[int(problem.image_index[r])].image_id: residual[r].tolist() for r in rows},
+        })
+    dem_rows = setup.dem_rows & fitted
+    dof = solution.dof - int(dem_rows.sum())  # the DEM measurements' unused second rows
+    return AdjustmentResult(setup, solution, inlier, robust, stats, points, lonlath, covariances, ce90, le90, residual_rms, views,
+                            point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof))
+
+
+def solution_rows(solution: BundleSolution, inlier: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The observations in the solution's fit (its ``used`` mask where it has one)."""
+    used = getattr(solution, "used", None)
+    return inlier if used is None else np.asarray(used, dtype=bool)
+
+
+IMAGE_HEADER = ("image", "observations", "inliers", "mean_col_before_px", "mean_row_before_px", "rms_col_before_px",
+                "rms_row_before_px", "mean_col_after_px", "mean_row_after_px", "rms_col_after_px", "rms_row_after_px",
+                "bias_col_px", "bias_row_px", "sigma_bias_col_px", "sigma_bias_row_px", "bias_correlation", "rpc_exact")
+
+
+def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object]:
+    """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
+
+    Files: ``<image>_rpc.txt`` (GDAL RPC text; also the sidecar name GDAL looks for next to
+    ``<image>.tif``), ``<image>.vrt`` for raster inputs (the image with the adjusted RPC),
+    ``images.csv``, ``points.csv``, ``points.geojson``, ``gcp_report.csv`` (with GCPs) and
+    ``summary.json``. Returns the summary, with ``rpc_check``: for every image, the largest
+    pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
+    adjusted points.
+    """
+    from gtsam_mig.io.reports import POINT_HEADER, point_rows, write_csv, write_points_geojson
+    from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    setup = result.setup
+    problem = setup.problem
+    written: list[str] = []
+    checks = {}
+    for i, (image, stats, model) in enumerate(zip(setup.images, result.images, setup.models)):
+        coefficients = stats.folded.coefficients
+        # ERR_BIAS: the prior was an assumption -> unknown (-1); from the file -> the posterior bias in metres
+        coefficients = replace(coefficients, err_bias=None, err_rand=image.rpc.coefficients.err_rand)
+        if image.rpc.coefficients.err_bias is not None:
+            coefficients = replace(coefficients, err_bias=_bias_metres(model, stats.bias_covariance[:2, :2]))
+        text = write_rpc_text(out / f"{image.image_id}_rpc.txt", coefficients)
+        written.append(str(text))
+        if image.raster and image.size is not None:
+            written.append(str(write_rpc_vrt(out / f"{image.image_id}.vrt", coefficients, image.path, image.size, image.dtype or "uint16")))
+        reread = read_rpc(text).model
+        rows = np.flatnonzero(problem.image_index == i)
+        if len(rows):
+            ground = result.points_lonlath[problem.point_index[rows]]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RPCValidityWarning)
+                difference = reread.ground_to_image(ground) - model.ground_to_image(ground, result.solution.parameters[i])
+            checks[image.image_id] = float(np.max(np.abs(difference)))
+    image_rows = []
+    for s in result.images:
+        sd = np.sqrt(np.diag(s.bias_covariance))[:2]
+        correlation = s.bias_covariance[0, 1] / (sd[0] * sd[1]) if np.all(sd > 0) else float("nan")
+        image_rows.append([s.image_id, s.observations, s.inliers, *map(float, s.mean_before), *map(float, s.rms_before),
+                           *map(float, s.mean_after), *map(float, s.rms_after), *map(float, s.bias[:2]), *map(float, sd),
+                           float(correlation), int(s.folded.exact)])
+    written.append(str(write_csv(out / "images.csv", IMAGE_HEADER, image_rows)))
+    kinds = ["gcp" if g else "tie" for g in setup.is_gcp]
+    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ())
+    rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
+                      result.views, result.residual_rms, result.point_inlier, result.dem_difference)
+    written.append(str(write_csv(out / "points.csv", header, rows)))
+    written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.points_enu, header, rows,
+                                            result.covariances_enu)))
+    if result.gcp_rows:
+        gcp_table = [[g["gcp"], *g["offset_enu_m"], g["horizontal_offset_m"], g["ce90_m"], g["le90_m"],
+                      ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items())] for g in result.gcp_rows]
+        written.append(str(write_csv(out / "gcp_report.csv", ("gcp", "d_east_m", "d_north_m", "d_up_m", "horizontal_m", "ce90_m",
+                                                              "le90_m", "image_residuals_col_row_px"), gcp_table)))
+    summary = result.to_dict()
+    summary["rpc_check_max_px"] = checks
+    summary["files"] = written + [str(out / "summary.json")]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
+    return summary
+
+
+def _bias_metres(model: BiasedRPCModel, covariance_px: NDArray[np.float64]) -> float:
+    """RPC00B ERR_BIAS (RMS m per horizontal axis) of a bias covariance in pixels: B_h^-1 C B_h^-T."""
+    from gtsam_mig.sensors.rpc_error import ground_to_pixel_scale
+
+    inverse = np.linalg.inv(ground_to_pixel_scale(model.rpc))
+    metres = inverse @ covariance_px @ inverse.T
+    return float(np.sqrt(np.trace(metres) / 2))
