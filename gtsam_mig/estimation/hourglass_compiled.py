@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.estimation.hourglass import (
+from gtsam_mig.estimation.hourglass_tolerances import (
     COINCIDENT_SPREAD_M,
     COPLANAR_SPREAD,
     PARALLEL_SPREAD_RAD,
