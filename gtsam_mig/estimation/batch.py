@@ -42,7 +42,7 @@ from gtsam_mig.estimation.hourglass import sweep, sweep_many
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.geodesy.frames import ECEF, LocalFrames, as_3d_crs, crs_label, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
-from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing import compiled, distributed
 from gtsam_mig.plumbing.errors import (
     ConvergenceError,
     CovarianceError,
@@ -477,17 +477,15 @@ def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size:
            progress: Progress | None, workers: int, scheduler: str | None, client: Any) -> BatchResult:
     """All chunks, in this process or on a Dask cluster, assembled."""
     pieces = chunks(observations, chunk_size, start)
-    from gtsam_mig.plumbing import distributed
-
     if client is None and scheduler is None and workers > 1 and not distributed.dask_available():
         warnings.warn("dask.distributed is not installed (pip install gtsam-mig[dask]): running in one process",
                       RuntimeWarning, stacklevel=3)
         workers = 1
     if client is not None:
-        solved = distributed.map_chunks(client, observations.sensors, pieces, settings, progress)
+        solved = distributed.map_chunks(client, solve_chunk, observations.sensors, pieces, settings, progress)
     elif scheduler is not None or workers > 1:
         with distributed.dask_client(scheduler, workers) as own:
-            solved = distributed.map_chunks(own, observations.sensors, pieces, settings, progress)
+            solved = distributed.map_chunks(own, solve_chunk, observations.sensors, pieces, settings, progress)
     else:
         if progress is not None and compiled.enabled() and not batch_compiled.store_rows.signatures:
             progress(0, observations.n_points, "geopositioning (numba loads or, once, compiles its loops: ~12 s)")

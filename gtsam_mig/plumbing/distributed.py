@@ -7,8 +7,8 @@ Without an address they run on an embedded ``LocalCluster`` of worker processes 
 up); with ``scheduler=ADDRESS`` (``--scheduler`` on the command line) or an existing ``Client``
 they run on that cluster. Every task is deterministic, so the results are those of one process.
 
-Dask is optional (``pip install gtsam-mig[dask]``): nothing here is imported by the core, and
-asking for a cluster without it raises a :class:`~gtsam_mig.plumbing.errors.MigError` that says so.
+Dask is optional (``pip install gtsam-mig[dask]``): this module imports it only when a cluster
+is asked for, and asking for one without it raises a :class:`~gtsam_mig.plumbing.errors.MigError` that says so.
 """
 
 from __future__ import annotations
@@ -88,14 +88,21 @@ def map_tasks(
     return results
 
 
-def map_chunks(client: Any, sensors: Sequence[Any], pieces: Sequence[Any], settings: Any, progress: Progress | None = None) -> list[tuple]:
-    """:func:`gtsam_mig.estimation.batch.solve_chunk` of every chunk on the cluster.
+def map_chunks(
+    client: Any,
+    solve: Callable[[tuple, Any, Any], Any],
+    sensors: Sequence[Any],
+    pieces: Sequence[Any],
+    settings: Any,
+    progress: Progress | None = None,
+) -> list[Any]:
+    """``solve(sensors, piece, settings)`` for every chunk of a batch on the cluster, in order.
 
-    The sensor models go to every worker once (scattered); each task then carries only its
-    chunk's rows, and returns its chunk's structured arrays.
+    `solve` is the batch's chunk solver (:func:`gtsam_mig.estimation.batch.solve_chunk`), handed
+    in so that this runner knows nothing of what it runs. The sensor models go to every worker
+    once (scattered); each task then carries only its chunk (``piece.n_images`` counts its
+    points, for `progress`), and returns that chunk's result.
     """
-    from gtsam_mig.estimation.batch import solve_chunk
-
     # A fresh key per call (hash=False): under dask's default content hash a second call with
     # the same sensors reuses the first call's key, and the first's release can then delete the
     # data under the second's tasks ("lost dependencies", 1 in 20 back-to-back calls).
@@ -109,5 +116,4 @@ def map_chunks(client: Any, sensors: Sequence[Any], pieces: Sequence[Any], setti
         if progress is not None:
             progress(done_points[0], total, "geopositioning")
 
-    return map_tasks(client, solve_chunk, [(shared, piece, settings) for piece in pieces],
-                     [str(p) for p in points], report)
+    return map_tasks(client, solve, [(shared, piece, settings) for piece in pieces], [str(p) for p in points], report)
