@@ -12,9 +12,10 @@ from pyproj import CRS, Transformer
 from gtsam_mig.estimation.mono import locate_at_height
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
 from gtsam_mig.geometry.dem import DEM, DemHeightModel, locate_on_dem
+from gtsam_mig.geometry.observations import rpc_observation
 from gtsam_mig.io import datasets
 from gtsam_mig.plumbing.errors import GeometryError, InputError, OutsideImageError
-from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
 
 DATA = Path(__file__).parent / "data" / "pleiades" / "triplet"

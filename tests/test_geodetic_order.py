@@ -16,8 +16,9 @@ pytest.importorskip("rasterio")
 
 from gtsam_mig.estimation.mono import locate_at_height
 from gtsam_mig.geometry.dem import DEM, locate_on_dem
+from gtsam_mig.geometry.observations import rpc_observation
 from gtsam_mig.io.geotiff import open_geotiff
-from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
 TRIPLET = Path(__file__).parent / "data" / "pleiades" / "triplet"
 

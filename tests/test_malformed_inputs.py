@@ -19,7 +19,7 @@ import pytest
 from gtsam_mig.estimation.mig import geoposition
 from gtsam_mig.estimation.mono import locate_at_height
 from gtsam_mig.experiments.synthetic import SyntheticTestbed
-from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.geometry.observations import ImageObservation, rpc_observation
 from gtsam_mig.io import datasets
 from gtsam_mig.io.observation_file import observation_document, read_observation_file
 from gtsam_mig.io.projector_log import REFERENCE_CRS, read_projector_log
@@ -27,7 +27,7 @@ from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, InputErr
 from gtsam_mig.sensors.base import Projection, SensorModel
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.linearized import LinearizedSensorModel
-from gtsam_mig.sensors.rpc_error import BiasedRPCModel, rpc_observation
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
 
 RPC_DATA = Path(__file__).parent / "data" / "rpc"

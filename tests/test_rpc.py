@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11
 
+from gtsam_mig.geometry.observations import rpc_observation
 from gtsam_mig.io import datasets
 from gtsam_mig.plumbing.errors import DegenerateGeometryError, FileFormatError, OutsideImageError, UnknownAccuracyError
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel, RPCValidityWarning
-from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel, rpc_observation
+from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
 
 DATA = Path(__file__).parent / "data" / "rpc"

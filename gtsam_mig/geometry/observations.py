@@ -3,7 +3,8 @@
 Settergren & Merickel (2017), sec 2.1-2.2: image i contributes the measurement x_i with
 covariance C_m,i, its sensor model g_i with parameter covariance C_p,i, and, linearised at X,
 the residual g_i(X) - x_i, ground partials B_i and the folded image-space covariance
-W_i^-1 = C_m,i + A_i C_p,i A_i' (eq 5, 7).
+W_i^-1 = C_m,i + A_i C_p,i A_i' (eq 5, 7). :func:`rpc_observation` builds the observation of an
+RPC image whose C_m comes from its ERR_RAND.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from pyproj import CRS
 
 from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.plumbing.errors import CovarianceError, NonFiniteError, ShapeError
-from gtsam_mig.plumbing.validation import covariance_matrix, finite_array, index_array
+from gtsam_mig.plumbing.validation import covariance_matrix, finite_array, finite_number, index_array
 from gtsam_mig.sensors.base import SensorModel, SensorStack, StackProjection
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
 # S_22 - S_21^2 / S_11 must exceed this fraction of S_22 for W = S^-1 to count as positive definite.
 _PD_RTOL = 1e-12
@@ -287,3 +289,12 @@ class ObservationSet:
                 )
         self._last = (frame, x.tobytes(), with_partials, linearization)
         return linearization
+
+
+def rpc_observation(
+    model: BiasedRPCModel, measurement: ArrayLike, pixel_sigma: float = 0.0, image_id: str = ""
+) -> ImageObservation:
+    """An RPC image's measurement with C_m = ERR_RAND in pixels plus `pixel_sigma`^2 I (the matching);
+    the image's bias, from ERR_BIAS, is the model's C_p (:class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`)."""
+    covariance = model.random_covariance + finite_number(pixel_sigma, "pixel_sigma", minimum=0.0) ** 2 * np.eye(2)
+    return ImageObservation(model, measurement, covariance, image_id or model.rpc.name)

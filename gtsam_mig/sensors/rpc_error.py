@@ -23,7 +23,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
-from gtsam_mig.geometry.observations import ImageObservation
 from gtsam_mig.plumbing.errors import InputError, UnknownAccuracyError
 from gtsam_mig.plumbing.validation import finite_array, finite_number
 from gtsam_mig.sensors.base import Projection, SensorModel
@@ -168,14 +167,6 @@ class BiasedRPCModel(SensorModel):
                 if not len(active):
                     break
         return self.rpc.image_to_ground_many(raw, height)
-
-
-def rpc_observation(
-    model: BiasedRPCModel, measurement: ArrayLike, pixel_sigma: float = 0.0, image_id: str = ""
-) -> ImageObservation:
-    """An image measurement with C_m = ERR_RAND in pixels plus `pixel_sigma`^2 I (the matching)."""
-    covariance = model.random_covariance + finite_number(pixel_sigma, "pixel_sigma", minimum=0.0) ** 2 * np.eye(2)
-    return ImageObservation(model, measurement, covariance, image_id or model.rpc.name)
 
 
 @dataclass(frozen=True)
