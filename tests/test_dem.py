@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 from pyproj import CRS, Transformer
 
+from gtsam_mig.estimation.dem_location import locate_on_dem
 from gtsam_mig.estimation.mono import locate_at_height
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
-from gtsam_mig.geometry.dem import DEM, DemHeightModel, locate_on_dem
+from gtsam_mig.geometry.dem import DEM
+from gtsam_mig.geometry.dem_height import DemHeightModel
 from gtsam_mig.geometry.observations import rpc_observation
 from gtsam_mig.io import datasets
 from gtsam_mig.plumbing.errors import GeometryError, InputError, OutsideImageError

@@ -14,8 +14,9 @@ import pytest
 
 pytest.importorskip("rasterio")
 
+from gtsam_mig.estimation.dem_location import locate_on_dem
 from gtsam_mig.estimation.mono import locate_at_height
-from gtsam_mig.geometry.dem import DEM, locate_on_dem
+from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.geometry.observations import rpc_observation
 from gtsam_mig.io.geotiff import open_geotiff
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel

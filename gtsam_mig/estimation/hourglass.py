@@ -25,8 +25,6 @@ from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 from pyproj import CRS
 
-from gtsam_mig.geodesy.frames import ECEF, LocalFrame, transform
-from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
 from gtsam_mig.estimation import hourglass_compiled
 from gtsam_mig.estimation.hourglass_tolerances import (
     COINCIDENT_SPREAD_M,
@@ -35,6 +33,8 @@ from gtsam_mig.estimation.hourglass_tolerances import (
     REAL_ROOT_TOL,
     REFINE_FRACTION,
 )
+from gtsam_mig.geodesy.frames import ECEF, LocalFrame, transform
+from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
 from gtsam_mig.geometry.rays import RayBundle
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import DegenerateGeometryError, TooFewImagesError

@@ -36,21 +36,14 @@ from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
 from gtsam_mig.geometry.rays import closest_points
 from gtsam_mig.io.geotiff import GeoTiffImage
 from gtsam_mig.io.tiepoints import TiePoints
-from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, MatchingError, MigError
+from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, MatchingError
+from gtsam_mig.plumbing.extras import require_cv2
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.sensors.rpc import RPCModel
 
 #: Heights (per search range) at which the epipolar curve is sampled: the curve of an RPC pair
 #: over a few hundred metres bends by far less than a pixel between these samples.
 EPIPOLAR_SAMPLES = 7
-
-
-def _require_cv2():
-    try:
-        import cv2
-    except ImportError as exc:
-        raise MigError("feature matching needs OpenCV: pip install gtsam-mig[match]") from exc
-    return cv2
 
 
 @dataclass(frozen=True)
@@ -88,7 +81,7 @@ def sift_keypoints(pixels: NDArray, max_features: int = 0) -> tuple[NDArray[np.f
     per dominant orientation; only the first is kept, so one image feature never makes two
     (perfectly correlated) tie points.
     """
-    cv2 = _require_cv2()
+    cv2 = require_cv2()
     try:
         sift = cv2.SIFT_create(nfeatures=int(max_features), enable_precise_upscale=True)
     except TypeError:  # pragma: no cover - older OpenCV

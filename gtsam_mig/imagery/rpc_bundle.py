@@ -7,7 +7,7 @@
    (image-space bias, prior from ERR_BIAS or a stated assumption; ERR_RAND plus the matching
    sigma as measurement noise); tie points are intersected from their rays for a start; GCPs
    (:mod:`gtsam_mig.io.gcp`) become points with a 3D prior; a DEM (:mod:`gtsam_mig.geometry.dem`) measures
-   the height of every tie point over valid posts (:class:`~gtsam_mig.geometry.dem.DemHeightModel`, one
+   the height of every tie point over valid posts (:class:`~gtsam_mig.geometry.dem_height.DemHeightModel`, one
    more "image" whose parameters are the DEM's registration shift).
 3. :func:`adjust` -- the robust bundle adjustment (:mod:`gtsam_mig.estimation.bundle`), then per-image
    residual statistics before and after, the bias with its
@@ -32,7 +32,8 @@ from numpy.typing import NDArray
 from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.bundle import BundleProblem, BundleSolution, solve_bundle
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
-from gtsam_mig.geometry.dem import DEM, DemHeightModel, valid_heights
+from gtsam_mig.geometry.dem import DEM
+from gtsam_mig.geometry.dem_height import DemHeightModel, valid_heights
 from gtsam_mig.imagery.matching import default_height_range, triangulate_tracks
 from gtsam_mig.io.gcp import GroundControlPoint, image_lookup
 from gtsam_mig.io.geotiff import GeoTiffImage, open_geotiff
@@ -205,10 +206,10 @@ def build_problem(
         without them such an image raises :class:`~gtsam_mig.plumbing.errors.UnknownAccuracyError`.
     dem : DEM, optional
         Its sigma, horizontal_sigma and offset_sigma are the random error and the registration
-        the adjustment uses (:class:`~gtsam_mig.geometry.dem.DemHeightModel`).
+        the adjustment uses (:class:`~gtsam_mig.geometry.dem_height.DemHeightModel`).
     dem_gate : float or None
         Tie points further than this many sigma from the DEM get no DEM measurement
-        (:func:`~gtsam_mig.geometry.dem.valid_heights`).
+        (:func:`~gtsam_mig.geometry.dem_height.valid_heights`).
 
     Raises
     ------

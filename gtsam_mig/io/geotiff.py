@@ -22,18 +22,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.plumbing.errors import FileFormatError, InputError, MigError
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
+from gtsam_mig.plumbing.extras import require_rasterio
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
 from gtsam_mig.sensors.rpc_readers import RPCFile
-
-
-def require_rasterio():
-    """Import rasterio, or raise a MigError naming the extra to install."""
-    try:
-        import rasterio
-    except ImportError as exc:
-        raise MigError("reading GeoTIFFs needs rasterio: pip install gtsam-mig[raster]") from exc
-    return rasterio
 
 
 def _error(value: float | None) -> float | None:
