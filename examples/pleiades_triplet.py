@@ -30,8 +30,9 @@ import numpy as np
 
 from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.imagery.matching import match_images
-from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, load_images
+from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
 from gtsam_mig.io.geotiff import open_geotiff
+from gtsam_mig.io.images import load_images
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
 ASSUMED_BIAS_M = 4.0  # 8.5 m CE90 (Pleiades primary geolocation specification) / 2.146

@@ -633,7 +633,7 @@ def run_match(args: argparse.Namespace) -> dict:
     height_range = tuple(args.height_range) if args.height_range else None
     if args.dem and height_range is None:
         from gtsam_mig.geometry.dem import DEM
-        from gtsam_mig.imagery.rpc_bundle import footprint
+        from gtsam_mig.imagery.stack import footprint
 
         low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
         height_range = (low - 10.0, high + 10.0)
@@ -649,8 +649,11 @@ def run_match(args: argparse.Namespace) -> dict:
 def run_bundle(args: argparse.Namespace) -> dict:
     """The ``bundle`` command: adjusted RPCs and reports in ``--out``; returns the summary."""
     from gtsam_mig.geometry.dem import DEM
-    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, footprint, load_images, write_outputs
+    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
+    from gtsam_mig.imagery.stack import footprint
+    from gtsam_mig.io.bundle_outputs import write_outputs
     from gtsam_mig.io.gcp import read_gcp_file
+    from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
     from gtsam_mig.plumbing.errors import InputError
     from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
-from gtsam_mig.io.gcp import GroundControlPoint, image_lookup, read_gcp_file, write_gcp_file
+from gtsam_mig.geometry.control import GroundControlPoint
+from gtsam_mig.imagery.stack import image_lookup
+from gtsam_mig.io.gcp import read_gcp_file, write_gcp_file
 from gtsam_mig.plumbing.errors import FileFormatError
 
 ASP_SAMPLE = "5 23.7 160.1 427.1 1.0 1.0 1.0 image1.tif 124.5 19.7 1.0 1.0 image2.tif 254.3 73.9 1.0 1.0\n"

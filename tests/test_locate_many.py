@@ -12,9 +12,10 @@ import pytest
 from gtsam_mig.cli import main
 from gtsam_mig.estimation.mig import geoposition
 from gtsam_mig.geometry.observations import rpc_observation
+from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.io import datasets
 from gtsam_mig.io.batch_results import read_batch_npz
-from gtsam_mig.io.tiepoints import TiePoints, read_tiepoints, write_tiepoints
+from gtsam_mig.io.tiepoints import read_tiepoints, write_tiepoints
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
 

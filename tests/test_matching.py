@@ -11,6 +11,7 @@ import pytest
 pytest.importorskip("cv2")
 pytest.importorskip("rasterio")
 
+from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.matching import (  # noqa: E402
     PairMatches,
     build_tracks,
@@ -20,7 +21,7 @@ from gtsam_mig.imagery.matching import (  # noqa: E402
     triangulate_tracks,
 )
 from gtsam_mig.io.geotiff import open_geotiff  # noqa: E402
-from gtsam_mig.io.tiepoints import TiePoints, read_tiepoints, write_tiepoints  # noqa: E402
+from gtsam_mig.io.tiepoints import read_tiepoints, write_tiepoints  # noqa: E402
 from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, MatchingError  # noqa: E402
 
 DATA = Path(__file__).parent / "data" / "pleiades"

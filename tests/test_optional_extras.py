@@ -28,7 +28,7 @@ def test_missing_extras_name_the_extra(monkeypatch):
 
 def test_rpc_and_isd_files_need_no_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "rasterio", None)
-    from gtsam_mig.imagery.rpc_bundle import load_images
+    from gtsam_mig.io.images import load_images
 
     isd, dimap = load_images([datasets.data_path(datasets.WORLDVIEW1_FILES[0]), datasets.data_path(datasets.PLEIADES_TRIPLET[0])])
     assert isd.image_id == "wv1_2017_belgium" and isd.size == (35180, 26828) and not isd.raster

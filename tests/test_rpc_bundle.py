@@ -13,12 +13,15 @@ pytest.importorskip("cv2")
 
 from gtsam_mig.cli import main  # noqa: E402
 from gtsam_mig.geodesy.frames import GEODETIC  # noqa: E402
+from gtsam_mig.geometry.control import GroundControlPoint
 from gtsam_mig.geometry.dem import DEM  # noqa: E402
+from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.matching import match_images  # noqa: E402
-from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, load_images  # noqa: E402
-from gtsam_mig.io.gcp import GroundControlPoint, write_gcp_file  # noqa: E402
+from gtsam_mig.imagery.rpc_bundle import adjust, build_problem  # noqa: E402
+from gtsam_mig.io.gcp import write_gcp_file  # noqa: E402
+from gtsam_mig.io.images import load_images
 from gtsam_mig.io.reports import ELLIPSE90_SCALE  # noqa: E402
-from gtsam_mig.io.tiepoints import TiePoints, write_tiepoints  # noqa: E402
+from gtsam_mig.io.tiepoints import write_tiepoints  # noqa: E402
 from gtsam_mig.plumbing.errors import FileFormatError, InputError, OutsideImageError, UnknownAccuracyError  # noqa: E402
 from gtsam_mig.sensors.rpc_readers import read_rpc  # noqa: E402
 
@@ -153,7 +156,7 @@ def test_cli_bundle_writes_rpcs_gdal_reads_and_reports(tmp_path, capsys, real_ti
 
 def test_err_bias_written_back_is_the_bias_covariance_in_metres(images):
     """The prior C = B_h (ERR_BIAS^2 I) B_h' maps back to ERR_BIAS exactly (what an adjusted RPC file states)."""
-    from gtsam_mig.imagery.rpc_bundle import _bias_metres
+    from gtsam_mig.io.bundle_outputs import _bias_metres
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
     model = BiasedRPCModel(images[0].rpc, assumed_bias_m=3.3, assumed_rand_m=0.3)

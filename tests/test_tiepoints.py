@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from gtsam_mig.io.tiepoints import TiePoints, read_tiepoints, write_tiepoints
+from gtsam_mig.geometry.tiepoints import TiePoints
+from gtsam_mig.io.tiepoints import read_tiepoints, write_tiepoints
 from gtsam_mig.plumbing.errors import FileFormatError, InputError
 
 

@@ -219,7 +219,7 @@ class BatchObservations:
         pixel_sigma: float = 0.5,
         measurement_covariances: Mapping[str, ArrayLike] | None = None,
     ) -> BatchObservations:
-        """From a :class:`~gtsam_mig.io.tiepoints.TiePoints` table and sensors by image id.
+        """From a :class:`~gtsam_mig.geometry.tiepoints.TiePoints` table and sensors by image id.
 
         C_m of a row is diag(sigma_col^2, sigma_row^2) from the file (`pixel_sigma` where it
         gives none), plus ``measurement_covariances[image_id]`` when given (e.g. a

@@ -1,6 +1,7 @@
 """Tie points from real images: keypoints, RPC-guided matching, multi-view tracks.
 
-The chain, for a stack of images with RPCs (GeoTIFFs with RPC tags, :mod:`gtsam_mig.io.geotiff`):
+The chain, for a stack of images with RPCs (:class:`~gtsam_mig.imagery.stack.RasterImage`: GeoTIFFs
+with RPC tags, opened by :func:`gtsam_mig.io.geotiff.open_geotiff`):
 
 1. :func:`detect_features` -- SIFT keypoints and descriptors (OpenCV), read tile by tile so a
    large image is never held whole; each tile is stretched to 8 bits between its 0.5 and 99.5
@@ -17,7 +18,7 @@ The chain, for a stack of images with RPCs (GeoTIFFs with RPC tags, :mod:`gtsam_
 4. :func:`triangulate_tracks` -- each track's rays intersected (least squares, in one ENU frame)
    and reprojected; tracks whose worst reprojection residual exceeds the threshold are dropped.
 
-:func:`match_images` runs the chain and returns :class:`~gtsam_mig.io.tiepoints.TiePoints`
+:func:`match_images` runs the chain and returns :class:`~gtsam_mig.geometry.tiepoints.TiePoints`
 (write them with :func:`~gtsam_mig.io.tiepoints.write_tiepoints`) and a :class:`MatchReport`.
 
 Requires the ``match`` extra (``pip install gtsam-mig[match]``: OpenCV and rasterio).
@@ -34,8 +35,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
 from gtsam_mig.geometry.rays import closest_points
-from gtsam_mig.io.geotiff import GeoTiffImage
-from gtsam_mig.io.tiepoints import TiePoints
+from gtsam_mig.geometry.tiepoints import TiePoints
+from gtsam_mig.imagery.stack import RasterImage, default_height_range
 from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, MatchingError
 from gtsam_mig.plumbing.extras import require_cv2
 from gtsam_mig.plumbing.progress import Progress
@@ -97,7 +98,7 @@ def sift_keypoints(pixels: NDArray, max_features: int = 0) -> tuple[NDArray[np.f
 
 
 def detect_features(
-    image: GeoTiffImage,
+    image: RasterImage,
     max_features: int = 5000,
     tile: int = 1024,
     margin: int = 32,
@@ -433,17 +434,8 @@ class MatchReport:
         return "\n".join(lines)
 
 
-def default_height_range(rpcs: Sequence[RPCModel]) -> tuple[float, float]:
-    """The heights all the RPCs are fitted for: the intersection of their HEIGHT_OFF +/- HEIGHT_SCALE."""
-    low = max(r.coefficients.height_offset - abs(r.coefficients.height_scale) for r in rpcs)
-    high = min(r.coefficients.height_offset + abs(r.coefficients.height_scale) for r in rpcs)
-    if not high > low:
-        raise InputError("the RPCs' height validity ranges do not overlap; give height_range")
-    return float(low), float(high)
-
-
 def match_images(
-    images: Sequence[GeoTiffImage],
+    images: Sequence[RasterImage],
     height_range: tuple[float, float] | None = None,
     epipolar_threshold: float = 1.5,
     ratio: float = 0.8,
@@ -456,7 +448,7 @@ def match_images(
 
     Parameters
     ----------
-    images : GeoTiffImage list (at least two, distinct ids)
+    images : RasterImage list (at least two, distinct ids; e.g. :func:`gtsam_mig.io.geotiff.open_geotiff`)
     height_range : (low, high), optional
         Ellipsoidal heights of the ground (default: :func:`default_height_range`; a DEM's range
         is much tighter, see :meth:`gtsam_mig.geometry.dem.DEM.height_range`).

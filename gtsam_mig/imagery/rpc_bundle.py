@@ -1,129 +1,45 @@
 """From images and tie points to adjusted RPCs: the pipeline behind ``gtsam-mig bundle``.
 
-1. :func:`load_images` -- each image is a GeoTIFF (or any GDAL raster) with RPC tags, or an RPC
-   file :func:`~gtsam_mig.sensors.rpc_readers.read_rpc` reads (DigitalGlobe ISD, RPC text,
-   DIMAP, VRT, JSON); its id is the file name without extension, as in the tie-point file.
+1. The images are a stack of :class:`~gtsam_mig.imagery.stack.StackImage`: each a GeoTIFF (or
+   any GDAL raster) with RPC tags or an RPC file, opened by :func:`gtsam_mig.io.images.load_images`;
+   its id is the file name without extension, as in the tie-point file.
 2. :func:`build_problem` -- every image becomes a :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`
    (image-space bias, prior from ERR_BIAS or a stated assumption; ERR_RAND plus the matching
    sigma as measurement noise); tie points are intersected from their rays for a start; GCPs
-   (:mod:`gtsam_mig.io.gcp`) become points with a 3D prior; a DEM (:mod:`gtsam_mig.geometry.dem`) measures
-   the height of every tie point over valid posts (:class:`~gtsam_mig.geometry.dem_height.DemHeightModel`, one
-   more "image" whose parameters are the DEM's registration shift).
-3. :func:`adjust` -- the robust bundle adjustment (:mod:`gtsam_mig.estimation.bundle`), then per-image
-   residual statistics before and after, the bias with its
-   covariance, every point's CE90/LE90, the per-GCP report, and each image's adjusted RPC
-   (:func:`~gtsam_mig.sensors.rpc_error.fold_parameters`).
+   (:class:`~gtsam_mig.geometry.control.GroundControlPoint`) become points with a 3D prior; a
+   DEM (:class:`~gtsam_mig.geometry.dem.DEM`) measures the height of every tie point over valid
+   posts (:class:`~gtsam_mig.geometry.dem_height.DemHeightModel`, one more "image" whose
+   parameters are the DEM's registration shift).
+3. :func:`adjust` -- the robust bundle adjustment
+   (:func:`~gtsam_mig.estimation.bundle.adjust_rejecting_outliers`), then per-image residual
+   statistics before and after, the bias with its covariance, every point's CE90/LE90, the
+   per-GCP report, and each image's adjusted RPC (:func:`~gtsam_mig.sensors.rpc_error.fold_parameters`).
 
-:func:`write_outputs` writes the RPCs (:mod:`gtsam_mig.io.rpc_writer`) and the reports
-(:mod:`gtsam_mig.io.reports`).
+:func:`gtsam_mig.io.bundle_outputs.write_outputs` writes the adjusted RPCs and the reports.
 """
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.estimation import accuracy
-from gtsam_mig.estimation.bundle import BundleProblem, BundleSolution, solve_bundle
+from gtsam_mig.estimation.bundle import BundleProblem, BundleSolution, adjust_rejecting_outliers, solve_bundle
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geometry.control import GroundControlPoint
 from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.geometry.dem_height import DemHeightModel, valid_heights
-from gtsam_mig.imagery.matching import default_height_range, triangulate_tracks
-from gtsam_mig.io.gcp import GroundControlPoint, image_lookup
-from gtsam_mig.io.geotiff import GeoTiffImage, open_geotiff
-from gtsam_mig.io.tiepoints import TiePoints
+from gtsam_mig.geometry.tiepoints import TiePoints
+from gtsam_mig.imagery.matching import triangulate_tracks
+from gtsam_mig.imagery.stack import StackImage, default_height_range, image_lookup
 from gtsam_mig.plumbing.errors import InputError, OutsideImageError
 from gtsam_mig.plumbing.progress import Progress
-from gtsam_mig.sensors.rpc import RPCModel, RPCValidityWarning
+from gtsam_mig.sensors.rpc import RPCValidityWarning
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, FoldedRPC, fold_parameters
-from gtsam_mig.sensors.rpc_readers import read_rpc
-
-#: File suffixes opened through GDAL (the RPC from the raster's tags or sidecar).
-RASTER_SUFFIXES = (".tif", ".tiff", ".vrt", ".ntf", ".jp2", ".img")
-
-
-@dataclass(frozen=True)
-class StackImage:
-    """One image of the stack.
-
-    Attributes
-    ----------
-    image_id : str
-    path : str
-    rpc : RPCModel
-    size : (columns, rows) or None
-        None when the file does not say (an RPC text file).
-    raster : bool
-        The file is an image GDAL reads (an adjusted VRT can show it).
-    dtype : str
-    """
-
-    image_id: str
-    path: str
-    rpc: RPCModel
-    size: tuple[int, int] | None
-    raster: bool
-    dtype: str = ""
-
-    def contains(self, pixels: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """Whether pixels (n, 2) fall on the image (the RPC's image box when the size is unknown)."""
-        pixels = np.atleast_2d(pixels)
-        if self.size is not None:
-            return np.all((pixels >= -0.5) & (pixels <= np.array(self.size) - 0.5), axis=1)
-        c = self.rpc.coefficients
-        return (np.abs(pixels[:, 0] - c.samp_offset) <= abs(c.samp_scale)) & (np.abs(pixels[:, 1] - c.line_offset) <= abs(c.line_scale))
-
-
-def footprint(images: Sequence[StackImage | GeoTiffImage], height_range: tuple[float, float] | None = None, margin_deg: float = 1e-3) -> tuple[float, float, float, float]:
-    """(lon_min, lat_min, lon_max, lat_max) of the images' corners at the ends of `height_range`
-    (default the RPCs' common height range): the part of a DEM the adjustment may touch.
-    Any image with an ``rpc`` and a ``size`` (None: the RPC's image box) will do."""
-    heights = default_height_range([im.rpc for im in images]) if height_range is None else height_range
-    ground = []
-    for im in images:
-        if im.size is not None:
-            w, h = im.size[0] - 0.5, im.size[1] - 0.5
-            corners = np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]])
-        else:
-            c = im.rpc.coefficients
-            corners = np.array([[c.samp_offset + sx * c.samp_scale, c.line_offset + sy * c.line_scale] for sx in (-1, 1) for sy in (-1, 1)])
-        for height in heights:
-            ground.append(im.rpc.image_to_ground_many(corners, height))
-    ground = np.concatenate(ground)
-    return (float(ground[:, 0].min() - margin_deg), float(ground[:, 1].min() - margin_deg),
-            float(ground[:, 0].max() + margin_deg), float(ground[:, 1].max() + margin_deg))
-
-
-def load_images(paths: Sequence[str | Path]) -> list[StackImage]:
-    """Open each image (module docstring, step 1).
-
-    Raises
-    ------
-    FileFormatError
-        An image without an RPC, an unreadable file.
-    InputError
-        Two images with the same id.
-    """
-    images = []
-    for path in map(Path, paths):
-        if path.suffix.lower() in RASTER_SUFFIXES:
-            tiff = open_geotiff(path)
-            images.append(StackImage(tiff.image_id, str(path), tiff.rpc, tiff.size, True, tiff.dtype))
-        else:
-            rpc_file = read_rpc(path)
-            name = path.name.split(".")[0]
-            rpc = RPCModel(rpc_file.model.coefficients, name=name)
-            images.append(StackImage(name, str(path), rpc, rpc_file.image_size, False))
-    ids = [im.image_id for im in images]
-    if len(set(ids)) != len(ids):
-        raise InputError(f"two images share an id (file name without extension): {ids}")
-    return images
 
 
 @dataclass
@@ -462,20 +378,11 @@ def _robust_summary(values: NDArray[np.float64]) -> dict:
 
 
 def _solve(problem: BundleProblem, loss: str | None, progress: Progress | None) -> tuple[BundleSolution, NDArray[np.bool_], object | None, str]:
-    """The robust estimator of :mod:`gtsam_mig.estimation.bundle` when it has one, else plain least squares."""
-    import gtsam_mig.estimation.bundle as bundle
-
-    robust_fit = getattr(bundle, "adjust_rejecting_outliers", None)
-    if loss is None or robust_fit is None:
+    """The robust estimator with outlier rejection, or plain least squares without a loss."""
+    if loss is None:
         return solve_bundle(problem), np.ones(problem.n_observations, dtype=bool), None, "least squares (solve_bundle)"
-    robust = robust_fit(problem, loss=loss, progress=progress)
+    robust = adjust_rejecting_outliers(problem, loss=loss, progress=progress)
     return robust.solution, np.asarray(robust.inlier, dtype=bool), robust, f"robust ({loss}) with outlier rejection"
-
-
-def _point_covariances(solution: BundleSolution) -> NDArray[np.float64]:
-    if hasattr(solution, "point_covariances"):
-        return np.asarray(solution.point_covariances())
-    return np.array([solution.point_covariance(j) for j in range(solution.problem.n_points)])
 
 
 def adjust(setup: BundleSetup, loss: str | None = "cauchy", progress: Progress | None = None,
@@ -501,8 +408,7 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     problem = setup.problem
     frame: LocalFrame = problem.frame
     # a point the robust fit left with fewer than two views is not estimated: reported at its start, as an outlier
-    determined = np.asarray(getattr(solution, "determined", np.ones(problem.n_points, dtype=bool)), dtype=bool)
-    determined &= np.all(np.isfinite(solution.points), axis=1)
+    determined = solution.determined & np.all(np.isfinite(solution.points), axis=1)
     points = np.where(determined[:, None], solution.points, problem.initial_points)
     residual = np.empty((problem.n_observations, 2))
     for i, model in enumerate(problem.images):
@@ -512,7 +418,7 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
             residual[rows] = problem.measurements[rows] - model.ground_to_image(ground, solution.parameters[i])
     image_rows = ~setup.dem_rows
     tie_rows = ~setup.is_gcp[problem.point_index] & image_rows
-    fitted = solution_rows(solution, inlier)  # inliers on points the fit could estimate
+    fitted = solution.used  # inliers on points the fit could estimate
     stats = []
     for i, image in enumerate(setup.images):
         rows = (problem.image_index == i) & tie_rows
@@ -533,7 +439,7 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     squared = np.bincount(problem.point_index[seen], weights=np.sum(residual[seen] ** 2, axis=1), minlength=n_points)
     residual_rms = np.sqrt(squared / np.maximum(views, 1))
     point_inlier = np.where(setup.is_gcp, views >= 1, views >= 2) & determined
-    covariances = _point_covariances(solution)
+    covariances = solution.point_covariances()
     known = np.all(np.isfinite(covariances), axis=(1, 2))  # a point left with one view has none
     ce90, le90 = np.full(n_points, np.nan), np.full(n_points, np.nan)
     ce90[known] = accuracy.ce90_many(covariances[known, :2, :2])
@@ -556,87 +462,3 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     dof = solution.dof - int(dem_rows.sum())  # the DEM measurements' unused second rows
     return AdjustmentResult(setup, solution, inlier, robust, stats, points, lonlath, covariances, ce90, le90, residual_rms, views,
                             point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof))
-
-
-def solution_rows(solution: BundleSolution, inlier: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """The observations in the solution's fit (its ``used`` mask where it has one)."""
-    used = getattr(solution, "used", None)
-    return inlier if used is None else np.asarray(used, dtype=bool)
-
-
-IMAGE_HEADER = ("image", "observations", "inliers", "mean_col_before_px", "mean_row_before_px", "rms_col_before_px",
-                "rms_row_before_px", "mean_col_after_px", "mean_row_after_px", "rms_col_after_px", "rms_row_after_px",
-                "bias_col_px", "bias_row_px", "sigma_bias_col_px", "sigma_bias_row_px", "bias_correlation", "rpc_exact")
-
-
-def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object]:
-    """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
-
-    Files: ``<image>_rpc.txt`` (GDAL RPC text; also the sidecar name GDAL looks for next to
-    ``<image>.tif``), ``<image>.vrt`` for raster inputs (the image with the adjusted RPC),
-    ``images.csv``, ``points.csv``, ``points.geojson``, ``gcp_report.csv`` (with GCPs) and
-    ``summary.json``. Returns the summary, with ``rpc_check``: for every image, the largest
-    pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
-    adjusted points.
-    """
-    from gtsam_mig.io.reports import POINT_HEADER, point_rows, write_csv, write_points_geojson
-    from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    setup = result.setup
-    problem = setup.problem
-    written: list[str] = []
-    checks = {}
-    for i, (image, stats, model) in enumerate(zip(setup.images, result.images, setup.models)):
-        coefficients = stats.folded.coefficients
-        # ERR_BIAS: the prior was an assumption -> unknown (-1); from the file -> the posterior bias in metres
-        coefficients = replace(coefficients, err_bias=None, err_rand=image.rpc.coefficients.err_rand)
-        if image.rpc.coefficients.err_bias is not None:
-            coefficients = replace(coefficients, err_bias=_bias_metres(model, stats.bias_covariance[:2, :2]))
-        text = write_rpc_text(out / f"{image.image_id}_rpc.txt", coefficients)
-        written.append(str(text))
-        if image.raster and image.size is not None:
-            written.append(str(write_rpc_vrt(out / f"{image.image_id}.vrt", coefficients, image.path, image.size, image.dtype or "uint16")))
-        reread = read_rpc(text).model
-        rows = np.flatnonzero(problem.image_index == i)
-        if len(rows):
-            ground = result.points_lonlath[problem.point_index[rows]]
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RPCValidityWarning)
-                difference = reread.ground_to_image(ground) - model.ground_to_image(ground, result.solution.parameters[i])
-            checks[image.image_id] = float(np.max(np.abs(difference)))
-    image_rows = []
-    for s in result.images:
-        sd = np.sqrt(np.diag(s.bias_covariance))[:2]
-        correlation = s.bias_covariance[0, 1] / (sd[0] * sd[1]) if np.all(sd > 0) else float("nan")
-        image_rows.append([s.image_id, s.observations, s.inliers, *map(float, s.mean_before), *map(float, s.rms_before),
-                           *map(float, s.mean_after), *map(float, s.rms_after), *map(float, s.bias[:2]), *map(float, sd),
-                           float(correlation), int(s.folded.exact)])
-    written.append(str(write_csv(out / "images.csv", IMAGE_HEADER, image_rows)))
-    kinds = ["gcp" if g else "tie" for g in setup.is_gcp]
-    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ())
-    rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
-                      result.views, result.residual_rms, result.point_inlier, result.dem_difference)
-    written.append(str(write_csv(out / "points.csv", header, rows)))
-    written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.points_enu, header, rows,
-                                            result.covariances_enu)))
-    if result.gcp_rows:
-        gcp_table = [[g["gcp"], *g["offset_enu_m"], g["horizontal_offset_m"], g["ce90_m"], g["le90_m"],
-                      ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items())] for g in result.gcp_rows]
-        written.append(str(write_csv(out / "gcp_report.csv", ("gcp", "d_east_m", "d_north_m", "d_up_m", "horizontal_m", "ce90_m",
-                                                              "le90_m", "image_residuals_col_row_px"), gcp_table)))
-    summary = result.to_dict()
-    summary["rpc_check_max_px"] = checks
-    summary["files"] = written + [str(out / "summary.json")]
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
-    return summary
-
-
-def _bias_metres(model: BiasedRPCModel, covariance_px: NDArray[np.float64]) -> float:
-    """RPC00B ERR_BIAS (RMS m per horizontal axis) of a bias covariance in pixels: B_h^-1 C B_h^-T."""
-    from gtsam_mig.sensors.rpc_error import ground_to_pixel_scale
-
-    inverse = np.linalg.inv(ground_to_pixel_scale(model.rpc))
-    metres = inverse @ covariance_px @ inverse.T
-    return float(np.sqrt(np.trace(metres) / 2))

@@ -22,64 +22,13 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
-from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame
+from gtsam_mig.geometry.control import GroundControlPoint
 from gtsam_mig.io.fields import finite_number
 from gtsam_mig.plumbing.errors import FileFormatError, InputError
-
-SIGMA_FRAMES = ("ecef", "lat_lon_height")
-
-
-@dataclass(frozen=True)
-class GroundControlPoint:
-    """A surveyed ground point and where it is measured in images.
-
-    Attributes
-    ----------
-    gcp_id : str
-    lat, lon, height : float
-        Degrees, degrees, metres above the WGS84 ellipsoid.
-    sigmas : (3,)
-        Metres (module docstring for their frame).
-    images : tuple of str
-        Image names as in the file.
-    pixels : (k, 2)
-        (col, row), 0-based pixel centres.
-    pixel_sigmas : (k, 2)
-    """
-
-    gcp_id: str
-    lat: float
-    lon: float
-    height: float
-    sigmas: NDArray[np.float64]
-    images: tuple[str, ...]
-    pixels: NDArray[np.float64]
-    pixel_sigmas: NDArray[np.float64]
-
-    @property
-    def lonlath(self) -> NDArray[np.float64]:
-        return np.array([self.lon, self.lat, self.height])
-
-    def covariance_enu(self, frame: LocalFrame, sigma_frame: str = "ecef") -> NDArray[np.float64]:
-        """The GCP's 3x3 covariance in `frame` (ENU metres).
-
-        ``"ecef"``: diag(sigma^2) on ECEF x, y, z rotated into ENU, R diag R' (ASP's default);
-        ``"lat_lon_height"``: sigmas on north, east, up.
-        """
-        if sigma_frame not in SIGMA_FRAMES:
-            raise InputError(f"sigma_frame must be one of {SIGMA_FRAMES}, got {sigma_frame!r}")
-        s2 = self.sigmas**2
-        if sigma_frame == "lat_lon_height":
-            return np.diag([s2[1], s2[0], s2[2]])
-        at = frame.from_crs(self.lonlath, GEODETIC)
-        rotation = frame.jacobian_to_crs(at, ECEF)  # d(ECEF) / d(ENU): a rotation
-        return rotation.T @ np.diag(s2) @ rotation
 
 
 def read_gcp_file(path: str | Path) -> list[GroundControlPoint]:
@@ -145,12 +94,3 @@ def write_gcp_file(path: str | Path, gcps: Sequence[GroundControlPoint]) -> Path
     except OSError as exc:
         raise FileFormatError(f"cannot write the GCP file: {exc}", path) from exc
     return path
-
-
-def image_lookup(names: Sequence[str], stack_ids: Sequence[str], stack_paths: Sequence[str]) -> list[int | None]:
-    """Position in the stack of each image name (full path, file name or stem), None if absent."""
-    keys: dict[str, int] = {}
-    for k, (image_id, full) in enumerate(zip(stack_ids, stack_paths)):
-        for key in (full, Path(full).name, Path(full).stem, image_id):
-            keys.setdefault(key, k)
-    return [keys.get(n, keys.get(Path(n).name, keys.get(Path(n).stem))) for n in names]

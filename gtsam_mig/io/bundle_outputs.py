@@ -1,0 +1,95 @@
+"""The files of an adjusted bundle: adjusted RPCs, per-image, per-point and GCP reports.
+
+:func:`write_outputs` writes what :func:`gtsam_mig.imagery.rpc_bundle.adjust` found: each
+image's adjusted RPC (:mod:`gtsam_mig.io.rpc_writer`, read back and checked) and the reports
+(:mod:`gtsam_mig.io.reports`) behind ``gtsam-mig bundle --out``.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.imagery.rpc_bundle import AdjustmentResult
+from gtsam_mig.io.reports import POINT_HEADER, point_rows, write_csv, write_points_geojson
+from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
+from gtsam_mig.sensors.rpc import RPCValidityWarning
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel, ground_to_pixel_scale
+from gtsam_mig.sensors.rpc_readers import read_rpc
+
+IMAGE_HEADER = ("image", "observations", "inliers", "mean_col_before_px", "mean_row_before_px", "rms_col_before_px",
+                "rms_row_before_px", "mean_col_after_px", "mean_row_after_px", "rms_col_after_px", "rms_row_after_px",
+                "bias_col_px", "bias_row_px", "sigma_bias_col_px", "sigma_bias_row_px", "bias_correlation", "rpc_exact")
+
+
+def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object]:
+    """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
+
+    Files: ``<image>_rpc.txt`` (GDAL RPC text; also the sidecar name GDAL looks for next to
+    ``<image>.tif``), ``<image>.vrt`` for raster inputs (the image with the adjusted RPC),
+    ``images.csv``, ``points.csv``, ``points.geojson``, ``gcp_report.csv`` (with GCPs) and
+    ``summary.json``. Returns the summary, with ``rpc_check``: for every image, the largest
+    pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
+    adjusted points.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    setup = result.setup
+    problem = setup.problem
+    written: list[str] = []
+    checks = {}
+    for i, (image, stats, model) in enumerate(zip(setup.images, result.images, setup.models)):
+        coefficients = stats.folded.coefficients
+        # ERR_BIAS: the prior was an assumption -> unknown (-1); from the file -> the posterior bias in metres
+        coefficients = replace(coefficients, err_bias=None, err_rand=image.rpc.coefficients.err_rand)
+        if image.rpc.coefficients.err_bias is not None:
+            coefficients = replace(coefficients, err_bias=_bias_metres(model, stats.bias_covariance[:2, :2]))
+        text = write_rpc_text(out / f"{image.image_id}_rpc.txt", coefficients)
+        written.append(str(text))
+        if image.raster and image.size is not None:
+            written.append(str(write_rpc_vrt(out / f"{image.image_id}.vrt", coefficients, image.path, image.size, image.dtype or "uint16")))
+        reread = read_rpc(text).model
+        rows = np.flatnonzero(problem.image_index == i)
+        if len(rows):
+            ground = result.points_lonlath[problem.point_index[rows]]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RPCValidityWarning)
+                difference = reread.ground_to_image(ground) - model.ground_to_image(ground, result.solution.parameters[i])
+            checks[image.image_id] = float(np.max(np.abs(difference)))
+    image_rows = []
+    for s in result.images:
+        sd = np.sqrt(np.diag(s.bias_covariance))[:2]
+        correlation = s.bias_covariance[0, 1] / (sd[0] * sd[1]) if np.all(sd > 0) else float("nan")
+        image_rows.append([s.image_id, s.observations, s.inliers, *map(float, s.mean_before), *map(float, s.rms_before),
+                           *map(float, s.mean_after), *map(float, s.rms_after), *map(float, s.bias[:2]), *map(float, sd),
+                           float(correlation), int(s.folded.exact)])
+    written.append(str(write_csv(out / "images.csv", IMAGE_HEADER, image_rows)))
+    kinds = ["gcp" if g else "tie" for g in setup.is_gcp]
+    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ())
+    rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
+                      result.views, result.residual_rms, result.point_inlier, result.dem_difference)
+    written.append(str(write_csv(out / "points.csv", header, rows)))
+    written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.points_enu, header, rows,
+                                            result.covariances_enu)))
+    if result.gcp_rows:
+        gcp_table = [[g["gcp"], *g["offset_enu_m"], g["horizontal_offset_m"], g["ce90_m"], g["le90_m"],
+                      ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items())] for g in result.gcp_rows]
+        written.append(str(write_csv(out / "gcp_report.csv", ("gcp", "d_east_m", "d_north_m", "d_up_m", "horizontal_m", "ce90_m",
+                                                              "le90_m", "image_residuals_col_row_px"), gcp_table)))
+    summary = result.to_dict()
+    summary["rpc_check_max_px"] = checks
+    summary["files"] = written + [str(out / "summary.json")]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
+    return summary
+
+
+def _bias_metres(model: BiasedRPCModel, covariance_px: NDArray[np.float64]) -> float:
+    """RPC00B ERR_BIAS (RMS m per horizontal axis) of a bias covariance in pixels: B_h^-1 C B_h^-T."""
+    inverse = np.linalg.inv(ground_to_pixel_scale(model.rpc))
+    metres = inverse @ covariance_px @ inverse.T
+    return float(np.sqrt(np.trace(metres) / 2))

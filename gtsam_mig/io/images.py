@@ -1,0 +1,45 @@
+"""Opening the images of a stack: GeoTIFFs (any GDAL raster) with RPC tags, or RPC files.
+
+An image's id is its file name without extension, as in the tie-point and GCP files. Rasters
+need the ``raster`` extra; RPC files (DigitalGlobe ISD, RPC text, DIMAP, VRT, JSON) need none.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from gtsam_mig.imagery.stack import StackImage
+from gtsam_mig.io.geotiff import open_geotiff
+from gtsam_mig.plumbing.errors import InputError
+from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.sensors.rpc_readers import read_rpc
+
+#: File suffixes opened through GDAL (the RPC from the raster's tags or sidecar).
+RASTER_SUFFIXES = (".tif", ".tiff", ".vrt", ".ntf", ".jp2", ".img")
+
+
+def load_images(paths: Sequence[str | Path]) -> list[StackImage]:
+    """Open each image as a :class:`~gtsam_mig.imagery.stack.StackImage` (module docstring).
+
+    Raises
+    ------
+    FileFormatError
+        An image without an RPC, an unreadable file.
+    InputError
+        Two images with the same id.
+    """
+    images = []
+    for path in map(Path, paths):
+        if path.suffix.lower() in RASTER_SUFFIXES:
+            tiff = open_geotiff(path)
+            images.append(StackImage(tiff.image_id, str(path), tiff.rpc, tiff.size, True, tiff.dtype))
+        else:
+            rpc_file = read_rpc(path)
+            name = path.name.split(".")[0]
+            rpc = RPCModel(rpc_file.model.coefficients, name=name)
+            images.append(StackImage(name, str(path), rpc, rpc_file.image_size, False))
+    ids = [im.image_id for im in images]
+    if len(set(ids)) != len(ids):
+        raise InputError(f"two images share an id (file name without extension): {ids}")
+    return images
