@@ -7,8 +7,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig.estimation import bundle, schur
-from gtsam_mig.estimation.bundle import BundleProblem, build_graph, solve_bundle, solve_incremental
+from gtsam_mig.estimation.bundle import BundleProblem, build_graph, schur, solve_bundle, solve_incremental
+from gtsam_mig.estimation.bundle import evaluation as bundle
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.geodesy.frames import LocalFrame

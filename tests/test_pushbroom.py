@@ -13,13 +13,7 @@ from gtsam_mig.geodesy.frames import ECEF, GEODETIC, transform
 from gtsam_mig.io import datasets
 from gtsam_mig.plumbing.errors import FileFormatError, InputError, OutsideImageError
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
-from gtsam_mig.sensors.pushbroom import (
-    PARAMETER_STEPS,
-    Attitude,
-    Corrections,
-    Ephemeris,
-    refraction_displacement,
-)
+from gtsam_mig.sensors.pushbroom import PARAMETER_STEPS, Attitude, Corrections, Ephemeris, refraction_displacement
 
 
 @pytest.fixture(scope="module", params=datasets.WORLDVIEW1_FILES, ids=["wv1_2017", "wv1_2012"])

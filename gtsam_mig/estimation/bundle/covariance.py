@@ -1,0 +1,114 @@
+"""Every covariance of a bundle solution, from plain Gaussian weights on the observations in the fit.
+
+C_pp = H_pp^-1 + H_pp^-1 H_pc C_cc H_cp H_pp^-1 for the points and C_cc, the inverse of the
+reduced camera system, for the images, in one vectorised pass; or, for the reference route,
+``gtsam.Marginals`` of the per-observation linear graph. The joint (X_j, p_i) blocks give each
+observation's explained covariance J C_x J' for data snooping.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.estimation.bundle.evaluation import _Evaluation, _Evaluator
+from gtsam_mig.estimation.bundle.schur import sum_by
+from gtsam_mig.factors.keys import ground_key, parameter_key
+
+
+class _CovarianceEngine:
+    """Covariances of one solution from plain Gaussian weights on the observations in the fit.
+
+    ``schur``: :class:`~gtsam_mig.estimation.bundle.schur.ReducedSystem` of the undamped normal equations, all
+    covariances in one vectorised pass (cached); ``factors``: ``gtsam.Marginals`` of the
+    per-observation linear graph, queried key by key (the reference)."""
+
+    def __init__(self, evaluator: _Evaluator, evaluation: _Evaluation, used, determined, points, parameters, method: str):
+        self.evaluator, self.evaluation, self.determined, self.method = evaluator, evaluation, determined, method
+        weights = used.astype(float)
+        if method == "schur":
+            self.reduced = evaluator.normal_equations(evaluation, weights, determined, points, parameters).eliminate()
+        else:
+            graph = evaluator.factor_graph(evaluation, weights, determined, points, parameters, 0.0, None)
+            zeros = gtsam.VectorValues()
+            for j in range(evaluator.problem.n_points):
+                zeros.insert(ground_key(j), np.zeros(3))
+            for i, img in enumerate(evaluator.problem.images):
+                if img.n_parameters:
+                    zeros.insert(parameter_key(i), np.zeros(img.n_parameters))
+            self.marginals = gtsam.Marginals(graph, zeros)
+        self._points: NDArray[np.float64] | None = None
+        self._q: NDArray[np.float64] | None = None
+
+    def _cross(self) -> NDArray[np.float64]:
+        if self._q is None:
+            self._q = self.reduced.cross_products()
+        return self._q
+
+    def points(self) -> NDArray[np.float64]:
+        if self.method != "schur":
+            return np.array([self.point(j) if self.determined[j] else np.full((3, 3), np.nan) for j in range(len(self.determined))])
+        if self._points is None:
+            r, lay = self.reduced, self.reduced.layout
+            zcz = sum_by(lay.point_index, self._cross() @ np.swapaxes(r.t, 1, 2), lay.n_points)
+            inner = np.eye(3) + zcz
+            cov = np.swapaxes(r.l_inv, 1, 2) @ inner @ r.l_inv
+            cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+            cov[~self.determined] = np.nan
+            self._points = cov
+        return self._points
+
+    def point(self, j: int) -> NDArray[np.float64]:
+        if self.method != "schur":
+            return self.marginals.marginalCovariance(ground_key(j))
+        return self.points()[j].copy()
+
+    def parameter(self, i: int) -> NDArray[np.float64]:
+        k_i = self.evaluator.problem.images[i].n_parameters
+        if self.evaluator.idle[i]:
+            return np.full((k_i, k_i), np.nan)
+        if self.method != "schur":
+            return self.marginals.marginalCovariance(parameter_key(i)) if k_i else np.zeros((0, 0))
+        k = self.evaluator.k
+        c = self.reduced.parameter_covariance()
+        return c[i * k : i * k + k_i, i * k : i * k + k_i].copy()
+
+    def parameters(self) -> list[NDArray[np.float64]]:
+        return [self.parameter(i) for i in range(len(self.evaluator.problem.images))]
+
+    def joint_blocks(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Per observation (point j, image i): cov(X_j) (M,3,3), cov(X_j, p_i) (M,3,k), cov(p_i) (M,k,k)."""
+        ev, lay = self.evaluator, self.evaluator.layout
+        m, k = len(lay.point_index), lay.k
+        if self.method == "schur":
+            c_pp = np.nan_to_num(self.points())[lay.point_index]
+            c_xp = -np.swapaxes(self.reduced.l_inv[lay.point_index], 1, 2) @ self._cross()
+            c = self.reduced.parameter_covariance().reshape(lay.n_images, k, lay.n_images, k)
+            c_images = c[np.arange(lay.n_images), :, np.arange(lay.n_images), :]
+            return c_pp, c_xp, c_images[lay.image_index]
+        c_pp, c_xp, c_ii = np.zeros((m, 3, 3)), np.zeros((m, 3, k)), np.zeros((m, k, k))
+        for row in range(m):
+            j, i = int(lay.point_index[row]), int(lay.image_index[row])
+            if not self.determined[j]:
+                continue
+            k_i = ev.problem.images[i].n_parameters
+            if k_i == 0:
+                c_pp[row] = self.marginals.marginalCovariance(ground_key(j))
+                continue
+            joint = self.marginals.jointMarginalCovariance(gtsam.KeyVector([ground_key(j), parameter_key(i)]))
+            c_pp[row] = joint.at(ground_key(j), ground_key(j))
+            c_xp[row, :, :k_i] = joint.at(ground_key(j), parameter_key(i))
+            c_ii[row, :k_i, :k_i] = joint.at(parameter_key(i), parameter_key(i))
+        return c_pp, c_xp, c_ii
+
+    def explained(self) -> NDArray[np.float64]:
+        """J C_x J' of every observation in pixels^2, from the (X_j, p_i) joint block only."""
+        c_pp, c_xp, c_ii = self.joint_blocks()
+        wb, wa = self.evaluation.wb, self.evaluation.wa
+        cross = wb @ c_xp @ np.swapaxes(wa, 1, 2)
+        white = wb @ c_pp @ np.swapaxes(wb, 1, 2) + cross + np.swapaxes(cross, 1, 2) + wa @ c_ii @ np.swapaxes(wa, 1, 2)
+        lower = self.evaluator.lower
+        explained = lower @ white @ np.swapaxes(lower, 1, 2)
+        explained[~self.determined[self.evaluator.problem.point_index]] = 0.0
+        return 0.5 * (explained + np.swapaxes(explained, 1, 2))

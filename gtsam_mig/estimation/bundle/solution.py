@@ -1,0 +1,147 @@
+"""A solved bundle: adjusted points and image parameters, their covariances and test statistics."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.estimation import accuracy
+from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
+from gtsam_mig.estimation.bundle.problem import BundleProblem
+from gtsam_mig.estimation.snooping import BlockStatistics, FitDiagnostics, block_statistics
+from gtsam_mig.factors import prior_square_root
+from gtsam_mig.plumbing.errors import GeometryError, InputError
+from gtsam_mig.plumbing.validation import index_array
+
+
+@dataclass(frozen=True)
+class PointReport:
+    """One ground point's estimate and accuracy."""
+
+    index: int
+    enu: NDArray[np.float64]
+    geodetic: NDArray[np.float64]
+    covariance_enu: NDArray[np.float64]
+    ce90: float
+    le90: float
+
+
+@dataclass
+class BundleSolution:
+    """The adjusted points and image parameters, with their covariances and test statistics.
+
+    Attributes
+    ----------
+    used : (M,) bool
+        Observations inside the fit: active and on a determined point.
+    determined : (P,) bool
+        Points with two or more views in the fit, or control: the others (left with one view by
+        an observation mask) are held at their starting value and have no covariance.
+    chi_square : float
+        Plain (non-robust) sum of the squared whitened residuals of the fit plus its priors.
+    """
+
+    problem: BundleProblem
+    points: NDArray[np.float64]
+    parameters: list[NDArray[np.float64]]
+    iterations: int
+    converged: bool
+    reason: str
+    chi_square: float
+    used: NDArray[np.bool_]
+    determined: NDArray[np.bool_]
+    _covariances: _CovarianceEngine = field(repr=False)
+
+    @property
+    def dof(self) -> int:
+        """Redundancy: measurement, prior and control rows minus unknowns.
+
+        Only observed images count: an image no measurement refers to is not adjusted (its
+        parameters keep their prior), so neither its prior rows nor its unknowns enter.
+        """
+        p = self.problem
+        observed = [p.images[i] for i in np.unique(p.image_index[self.used]) if p.images[i].n_parameters]
+        rows = 2 * int(self.used.sum()) + 3 * len(p.control)
+        rows += sum(len(prior_square_root(img.parameter_covariance)) for img in observed)
+        return rows - 3 * int(self.determined.sum()) - sum(img.n_parameters for img in observed)
+
+    @property
+    def reference_variance(self) -> float:
+        """chi^2 / dof: near 1 when the measurement and prior covariances are right."""
+        return self.chi_square / self.dof
+
+    def point_covariance(self, j: int) -> NDArray[np.float64]:
+        """The covariance (3, 3) of ground point j (ENU m^2).
+
+        Raises
+        ------
+        InputError
+            `j` is not a point index.
+        GeometryError
+            The point has fewer than two views in this fit.
+        """
+        (j,) = index_array([j], self.problem.n_points, "point index")
+        if not self.determined[j]:
+            raise GeometryError(f"ground point {j} has fewer than two views in this fit: it has no covariance")
+        return self._covariances.point(int(j))
+
+    def parameter_covariance(self, i: int) -> NDArray[np.float64]:
+        """The covariance (k, k) of image i's parameter corrections.
+
+        Raises
+        ------
+        InputError
+            `i` is not an image index, the image has no parameters, or it has neither
+            observations nor a prior, so its parameters are not part of the adjustment.
+        """
+        (i,) = index_array([i], len(self.problem.images), "image index")
+        img = self.problem.images[i]
+        if not img.n_parameters:
+            raise InputError(f"image {i} has no adjustable parameters")
+        if not np.any(self.problem.image_index == i) and not np.any(img.parameter_covariance):
+            raise InputError(f"image {i} has no observations and no prior: its parameters are not part of the adjustment")
+        return self._covariances.parameter(int(i))
+
+    def point_covariances(self) -> NDArray[np.float64]:
+        """Every point's 3x3 ENU covariance, (P, 3, 3), in one vectorised pass; NaN rows for the
+        points that are not :attr:`determined`."""
+        return self._covariances.points()
+
+    def parameter_covariances(self) -> list[NDArray[np.float64]]:
+        """Every image's (k_i, k_i) parameter covariance."""
+        return self._covariances.parameters()
+
+    def residuals(self) -> NDArray[np.float64]:
+        """v = measured - predicted of every observation (M, 2) in pixels, also those out of the fit."""
+        return -self._covariances.evaluation.residual
+
+    def diagnostics(self) -> FitDiagnostics:
+        """Residuals, measurement and explained covariances J C_x J' of every observation (module
+        docstring), chi-square and dof: what :func:`gtsam_mig.estimation.snooping.snoop` needs."""
+        explained = self._covariances.explained()
+        return FitDiagnostics(
+            residuals=self.residuals(),
+            measurement_covariances=self.problem.measurement_covariances,
+            explained_covariances=explained,
+            chi_square=self.chi_square,
+            dof=self.dof,
+            testable=self.determined[self.problem.point_index],
+        )
+
+    def observation_statistics(self) -> BlockStatistics:
+        """Every observation's test statistic, p-value and redundancy number: in-fit for the
+        observations in :attr:`used`, withheld for the others."""
+        d = self.diagnostics()
+        return block_statistics(d.residuals, d.measurement_covariances, d.explained_covariances, self.used, d.testable)
+
+    def report(self, indices: Sequence[int]) -> list[PointReport]:
+        """Covariance, CE90 and LE90 of the chosen points."""
+        out = []
+        for j in indices:
+            cov = self.point_covariance(int(j))
+            out.append(PointReport(int(j), self.points[j].copy(), self.problem.frame.to_geodetic(self.points[j]), cov,
+                                   accuracy.ce90(cov[:2, :2]), accuracy.le90(cov[2, 2])))
+        return out
