@@ -31,8 +31,9 @@ from contextlib import contextmanager, nullcontext
 
 import numpy as np
 
-from gtsam_mig.estimation import batch as batch_module
 from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
+from gtsam_mig.estimation.batch import chunk as chunk_module
+from gtsam_mig.estimation.batch import solve as solve_module
 from gtsam_mig.estimation.mig import geoposition
 from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy import frames as frames_module
@@ -70,17 +71,17 @@ class TimedSensor(SensorModel):
         return self._timed("image-to-ground", self.model.image_to_ground_many, images, height)
 
 
-#: What --phases times, by wrapping these functions of gtsam_mig.estimation.batch: (label, owner, name);
+#: What --phases times, by wrapping these functions of gtsam_mig.estimation.batch's modules: (label, owner, name);
 #: indented rows are part of the row above them.
 PHASES = [
-    ("input checks", batch_module._ChunkSolver, "check_inputs"),
-    ("start: rays and Hourglass", batch_module._ChunkSolver, "initial_points"),
-    ("  Hourglass (frames, sweep, fallbacks)", batch_module, "_hourglass"),
-    ("    sweep_many", batch_module, "sweep_many"),
-    ("Gauss-Newton iteration", batch_module._ChunkSolver, "iterate"),
-    ("covariances and statistics", batch_module._ChunkSolver, "finish"),
-    ("chunking and results", batch_module, "chunks"),
-    ("chunking and results", batch_module, "assemble"),
+    ("input checks", chunk_module._ChunkSolver, "check_inputs"),
+    ("start: rays and Hourglass", chunk_module._ChunkSolver, "initial_points"),
+    ("  Hourglass (frames, sweep, fallbacks)", chunk_module, "_hourglass"),
+    ("    sweep_many", chunk_module, "sweep_many"),
+    ("Gauss-Newton iteration", chunk_module._ChunkSolver, "iterate"),
+    ("covariances and statistics", chunk_module._ChunkSolver, "finish"),
+    ("chunking and results", solve_module, "chunks"),
+    ("chunking and results", solve_module, "assemble"),
     ("pyproj conversions (within the rows above)", frames_module, "_apply"),
 ]
 

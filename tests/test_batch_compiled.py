@@ -129,7 +129,7 @@ def test_linearized_testbed_in_utm(monkeypatch, testbed):
 
 
 def test_3x3_solves_and_inverses(monkeypatch):
-    from gtsam_mig.estimation.batch import inverse_3x3, solve_3x3
+    from gtsam_mig.estimation.batch.closed_form import inverse_3x3, solve_3x3
 
     rng = np.random.default_rng(4)
     root = rng.normal(size=(300, 3, 3))
@@ -186,8 +186,8 @@ def test_geodetic_to_enu_agrees_with_pyproj(monkeypatch):
 
 
 def test_input_screen():
-    from gtsam_mig.estimation.batch import _screen_inputs
-    from gtsam_mig.estimation.batch_compiled import screen_inputs
+    from gtsam_mig.estimation.batch.chunk import _screen_inputs
+    from gtsam_mig.estimation.batch.kernels import screen_inputs
 
     rng = np.random.default_rng(10)
     measurements = rng.normal(size=(500, 2))

@@ -1,11 +1,12 @@
-"""Compiled (numba) forms of the per-row and per-point loops of :mod:`gtsam_mig.estimation.batch`.
+"""Compiled (numba) kernels: the per-row and per-point loops of batch geopositioning.
 
 Each function here is one loop over the rows of a chunk doing what ``_ChunkSolver`` does with
-numpy passes; :mod:`gtsam_mig.estimation.batch` calls these when :func:`gtsam_mig.plumbing.compiled.enabled` and
-its numpy forms otherwise (tests/test_batch_compiled.py holds each loop equal to its numpy
-form to rounding, and the two routes' results to 1e-8).
+numpy passes; :mod:`.chunk` and :mod:`.closed_form` call these when
+:func:`gtsam_mig.plumbing.compiled.enabled` and their numpy forms otherwise
+(tests/test_batch_compiled.py holds each loop equal to its numpy form to rounding, and the two
+routes' results to 1e-8).
 
-A row's linearisation is packed in 20 numbers (``batch._PACKED``): g(X) - x (2), B in ENU
+A row's linearisation is packed in 20 numbers (``chunk._PACKED``): g(X) - x (2), B in ENU
 (2 x 3, row major), W^-1 = C_m + A C_p A' (2 x 2), and the whitened residual L^-1 (g(X) - x)
 (2) and partials L^-1 B (2 x 3) with L L' = W^-1 (Settergren & Merickel 2017, eq 3-5).
 """

@@ -1,35 +1,17 @@
-"""Batch multi-image geopositioning: many ground points, each with its own images, solved together.
+"""One chunk of a batch: the MIG iteration of every point in it at once.
 
-Every point is the MIG problem of :func:`gtsam_mig.estimation.mig.geoposition` (Settergren & Merickel
-2017, sec 2.1-2.2), and the batch solves it the same way -- the same start (the Hourglass point
-of the rays for four or more images, sec 3, else the least-squares ray intersection), the same
-damped Gauss-Newton iteration in the ENU frame of the start, the same convergence test, the
-covariance C^g = (B' W B)^-1 (eq 6) in the ENU frame of the solution -- but with numpy over all
-points at once instead of one GTSAM graph per point:
-
-* the observations are a flat (ragged) table, one row per (point, image) measurement;
-* each sensor is evaluated once per iteration for all the rows it sees (vectorised ``project``);
-* the 3x3 normal equations B' W B Delta = B' W f (eq 4) of all points are solved by one
-  vectorised closed-form Cholesky factorisation;
-* frames, CE90/LE90, reference variances and data-snooping statistics are arrays too;
-* with numba installed (the ``fast`` extra) the per-row and per-point loops run compiled
-  (:mod:`gtsam_mig.estimation.batch_compiled`, :mod:`gtsam_mig.estimation.hourglass_compiled`), else as numpy passes;
-* the covariance is taken from the last linearisation, moved to the reported point to first
-  order, not from one more sensor evaluation.
-
-Points are processed in chunks of ``chunk_size`` (the memory bound, and the unit of work that
-:mod:`gtsam_mig.plumbing.distributed` sends to Dask workers). A point that cannot be geopositioned -- one
-image, a NaN measurement, parallel rays, a sensor that fails on it -- gets a status and a message
-of its own; the rest of the batch goes on. Results are structured numpy arrays
-(:data:`POINT_DTYPE`, :data:`OBSERVATION_DTYPE`) in a :class:`BatchResult`.
+:class:`_ChunkSolver` does for all points of a chunk what :func:`gtsam_mig.estimation.mig.geoposition`
+does for one: the start (Hourglass for four or more images, else the ray intersection), the
+damped Gauss-Newton iteration in the ENU frame of the start, the convergence test, and the
+covariance C^g = (B' W B)^-1 (eq 6) with the data-snooping statistics of every row, taken from
+the last linearisation moved to the reported point to first order. Each sensor is evaluated once
+per iteration for all the rows it sees; a point that fails gets its own status and message.
 """
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,279 +19,26 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 from scipy import special
 
-from gtsam_mig.estimation import accuracy, batch_compiled, snooping
+from gtsam_mig.estimation import accuracy, snooping
+from gtsam_mig.estimation.batch import kernels
+from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_covariances, solve_3x3
+from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.hourglass import sweep, sweep_many
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
-from gtsam_mig.geodesy.frames import ECEF, LocalFrames, as_3d_crs, crs_label, transform
+from gtsam_mig.geodesy.frames import ECEF, LocalFrames, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
-from gtsam_mig.plumbing import compiled, distributed
+from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import (
     ConvergenceError,
     CovarianceError,
     DegenerateGeometryError,
     GeometryError,
-    InputError,
     MigError,
     NonFiniteError,
-    ShapeError,
     TooFewImagesError,
 )
-from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.plumbing.validation import covariance_matrix
 from gtsam_mig.sensors.base import SensorModel
-
-try:
-    from numpy._core import multiarray as np_multiarray
-except ImportError:  # numpy < 2
-    from numpy.core import multiarray as np_multiarray
-
-#: Points per chunk unless told: ~5 images each keep a chunk's arrays at a few tens of MB.
-DEFAULT_CHUNK_SIZE = 20_000
-
-#: How each point's iteration was started (the ``initial_method`` field), as in GeopositionResult.
-INITIAL_METHODS = ("", "hourglass", "ray intersection", "given")
-
-POINT_DTYPE = np.dtype([
-    ("status", "U24"),                 # "ok", or the MigError class that stopped this point
-    ("n_images", "i4"),
-    ("point", "f8", (3,)),              # in the result's CRS
-    ("point_geodetic", "f8", (3,)),     # longitude, latitude (deg), ellipsoidal height (m)
-    ("point_ecef", "f8", (3,)),
-    ("covariance", "f8", (3, 3)),       # C^g in the result's CRS units
-    ("covariance_enu", "f8", (3, 3)),   # C^g in the ENU frame at the point (m^2)
-    ("sigmas_enu", "f8", (3,)),
-    ("ce90", "f8"),
-    ("ce90_circular", "f8"),
-    ("le90", "f8"),
-    ("chi_square", "f8"),
-    ("dof", "i4"),
-    ("reference_variance", "f8"),
-    ("reference_variance_p_value", "f8"),
-    ("iterations", "i4"),
-    ("converged", "?"),
-    ("stalled", "?"),                  # no step along the Gauss-Newton direction decreased the error
-    ("remaining_correction", "f8"),    # |Delta| (m) of one more Gauss-Newton step at the solution
-    ("initial_point", "f8", (3,)),
-    ("initial_method", "U16"),
-    ("worst_observation", "i8"),       # row (input order) with the largest snooping statistic
-    ("worst_statistic", "f8"),
-    ("worst_p_value", "f8"),
-    ("identifiable", "?"),             # redundancy 2n - 3 > 2: a single blunder can be located
-    ("n_rejected", "i4"),              # images removed by data snooping (max_rejections > 0)
-])
-
-OBSERVATION_DTYPE = np.dtype([
-    ("point", "i8"),
-    ("image", "i4"),
-    ("residual", "f8", (2,)),                  # x_i - g_i(X), measured minus predicted
-    ("standardized_residual", "f8", (2,)),
-    ("statistic", "f8"),                       # T_i = v' Q_v^+ v, Q_v = W^-1 - B C^g B'
-    ("statistic_dof", "i4"),
-    ("p_value", "f8"),
-    ("redundancy", "f8"),
-    ("rejected", "?"),                         # removed by data snooping; statistics from the fit that removed it
-])
-
-
-@dataclass(frozen=True)
-class BatchObservations:
-    """The image measurements of N ground points: one row per (point, image).
-
-    Attributes
-    ----------
-    sensors : sequence of SensorModel
-        The images' sensor models; rows refer to them by index.
-    point_index : (M,) int
-        The ground point of each row, 0..N-1 (rows of a point need not be adjacent).
-    image_index : (M,) int
-        The sensor of each row.
-    measurements : (M, 2)
-        x_i in the image coordinates of the row's sensor (NaN rows are reported per point).
-    measurement_covariances : (M, 2, 2)
-        C_m,i (image units squared); zeros where the sensor's parameter covariance alone explains
-        the error.
-    image_ids : sequence of str, optional
-        One name per sensor (default "0", "1", ...).
-    point_ids : sequence of str, optional
-        One name per point (default "0", "1", ...).
-    n_points : int, optional
-        N; default max(point_index) + 1.
-
-    Raises
-    ------
-    ShapeError
-        Arrays of different lengths, indices out of range, a wrong number of ids.
-    """
-
-    sensors: Sequence[SensorModel]
-    point_index: NDArray[np.intp]
-    image_index: NDArray[np.intp]
-    measurements: NDArray[np.float64]
-    measurement_covariances: NDArray[np.float64]
-    image_ids: Sequence[str] | None = None
-    point_ids: Sequence[str] | None = None
-    n_points: int | None = None
-
-    def __post_init__(self) -> None:
-        sensors = tuple(self.sensors)
-        if not sensors:
-            raise ShapeError("at least one sensor is needed")
-        for sensor in sensors:
-            if not isinstance(sensor, SensorModel):
-                raise ShapeError(f"sensors must be SensorModel instances, got {type(sensor).__name__}")
-        point = _index_array(self.point_index, "point_index")
-        m = len(point)
-        image = _index_array(self.image_index, "image_index")
-        if len(image) != m:
-            raise ShapeError(f"image_index has {len(image)} rows, point_index {m}")
-        measurements = np.asarray(self.measurements, dtype=float)
-        if measurements.shape != (m, 2):
-            raise ShapeError(f"measurements must have shape ({m}, 2), got {measurements.shape}")
-        covariances = np.asarray(self.measurement_covariances, dtype=float)
-        if covariances.shape != (m, 2, 2):
-            raise ShapeError(f"measurement_covariances must have shape ({m}, 2, 2), got {covariances.shape}")
-        if m and (image.min() < 0 or image.max() >= len(sensors)):
-            raise ShapeError(f"image_index must be in 0..{len(sensors) - 1}, got {image.min()}..{image.max()}")
-        n = int(point.max()) + 1 if self.n_points is None and m else int(self.n_points or 0)
-        if m and (point.min() < 0 or point.max() >= n):
-            raise ShapeError(f"point_index must be in 0..{n - 1}, got {point.min()}..{point.max()}")
-        image_ids = [str(i) for i in range(len(sensors))] if self.image_ids is None else [str(i) for i in self.image_ids]
-        point_ids = [str(i) for i in range(n)] if self.point_ids is None else [str(i) for i in self.point_ids]
-        if len(image_ids) != len(sensors):
-            raise ShapeError(f"{len(image_ids)} image ids for {len(sensors)} sensors")
-        if len(point_ids) != n:
-            raise ShapeError(f"{len(point_ids)} point ids for {n} points")
-        for name, value in (("sensors", sensors), ("point_index", point), ("image_index", image),
-                            ("measurements", measurements), ("measurement_covariances", covariances),
-                            ("image_ids", image_ids), ("point_ids", point_ids), ("n_points", n)):
-            object.__setattr__(self, name, value)
-
-    def __len__(self) -> int:
-        return len(self.point_index)
-
-    @classmethod
-    def from_counts(
-        cls,
-        sensors: Sequence[SensorModel],
-        counts: ArrayLike,
-        image_index: ArrayLike,
-        measurements: ArrayLike,
-        measurement_covariances: ArrayLike,
-        **ids: Any,
-    ) -> BatchObservations:
-        """From rows grouped by point: the first ``counts[0]`` rows are point 0's, and so on.
-
-        Raises
-        ------
-        ShapeError
-            When the counts do not add up to the number of rows, or one is negative.
-        """
-        n_images = _index_array(counts, "counts")
-        rows = len(np.asarray(image_index).reshape(-1))
-        if np.any(n_images < 0) or int(n_images.sum()) != rows:
-            raise ShapeError(f"the per-point image counts add up to {int(n_images.sum())}, but there are {rows} rows")
-        point = np.repeat(np.arange(len(n_images)), n_images)
-        return cls(sensors, point, image_index, measurements, measurement_covariances, n_points=len(n_images), **ids)
-
-    @classmethod
-    def from_tiepoints(
-        cls,
-        ties: Any,
-        sensors: Mapping[str, SensorModel],
-        pixel_sigma: float = 0.5,
-        measurement_covariances: Mapping[str, ArrayLike] | None = None,
-    ) -> BatchObservations:
-        """From a :class:`~gtsam_mig.geometry.tiepoints.TiePoints` table and sensors by image id.
-
-        C_m of a row is diag(sigma_col^2, sigma_row^2) from the file (`pixel_sigma` where it
-        gives none), plus ``measurement_covariances[image_id]`` when given (e.g. a
-        :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`'s ``random_covariance``).
-
-        Raises
-        ------
-        InputError
-            An image id of the tie points with no sensor.
-        """
-        missing = [i for i in ties.image_ids if i not in sensors]
-        if missing:
-            raise InputError(f"no sensor model for image(s) {missing} of the tie points (have {sorted(sensors)})")
-        sigmas = ties.with_default_sigma(pixel_sigma)
-        covariances = np.zeros((ties.n_measurements, 2, 2))
-        covariances[:, 0, 0], covariances[:, 1, 1] = sigmas[:, 0] ** 2, sigmas[:, 1] ** 2
-        if measurement_covariances:
-            for k, image_id in enumerate(ties.image_ids):
-                if image_id in measurement_covariances:
-                    covariances[ties.image_index == k] += np.asarray(measurement_covariances[image_id], dtype=float)
-        return cls(
-            [sensors[i] for i in ties.image_ids], ties.point_index, ties.image_index, ties.pixels, covariances,
-            image_ids=ties.image_ids, point_ids=ties.point_ids, n_points=len(ties.point_ids),
-        )
-
-
-def _index_array(value: ArrayLike, name: str) -> NDArray[np.intp]:
-    array = np.asarray(value)
-    if array.ndim != 1:
-        raise ShapeError(f"{name} must be one-dimensional, got shape {array.shape}")
-    if array.size and not np.issubdtype(array.dtype, np.integer):
-        raise ShapeError(f"{name} must hold integers, got {array.dtype}")
-    return array.astype(np.intp)
-
-
-@dataclass(frozen=True)
-class BatchResult:
-    """Geopositions of N ground points with covariances and diagnostics, as structured arrays.
-
-    Attributes
-    ----------
-    points : (N,) structured array of :data:`POINT_DTYPE`
-        Fields of failed points (status other than "ok") are NaN / zero except n_images.
-    observations : (M,) structured array of :data:`OBSERVATION_DTYPE`, in input row order
-    crs : CRS
-        The frame of ``points["point"]`` and ``points["covariance"]``.
-    point_ids, image_ids : list of str
-    errors : dict
-        Point index -> the message of the error that stopped it.
-    alpha : float
-        The significance level of the blunder tests.
-    """
-
-    points: NDArray[np.void]
-    observations: NDArray[np.void]
-    crs: CRS
-    point_ids: list[str]
-    image_ids: list[str]
-    errors: dict[int, str] = field(default_factory=dict)
-    alpha: float = snooping.DEFAULT_ALPHA
-
-    def __len__(self) -> int:
-        return len(self.points)
-
-    @property
-    def ok(self) -> NDArray[np.bool_]:
-        """Points that were geopositioned (converged or not: see the ``converged`` field)."""
-        return self.points["status"] == "ok"
-
-    @property
-    def suspect(self) -> NDArray[np.bool_]:
-        """Points whose worst image fails its data-snooping test at :attr:`alpha` (a blunder is
-        likely; when not ``identifiable`` the test cannot say which image)."""
-        return self.ok & (self.points["worst_p_value"] < self.alpha)
-
-    def summary(self) -> dict[str, Any]:
-        """Counts and medians for reports."""
-        ok = self.ok
-        statuses, counts = np.unique(self.points["status"], return_counts=True)
-        good = self.points[ok]
-        return {
-            "points": len(self),
-            "observations": len(self.observations),
-            "status": dict(zip(statuses.tolist(), counts.tolist())),
-            "converged": int(np.sum(good["converged"])),
-            "suspect": int(np.sum(self.suspect)),
-            "median_ce90": float(np.median(good["ce90"])) if len(good) else float("nan"),
-            "median_le90": float(np.median(good["le90"])) if len(good) else float("nan"),
-            "crs": crs_label(self.crs),
-        }
 
 
 @dataclass(frozen=True)
@@ -340,235 +69,6 @@ class Chunk:
     measurement_covariances: NDArray[np.float64]
     initial: NDArray[np.float64] | None = None
     block: slice | None = None
-
-
-def chunks(observations: BatchObservations, chunk_size: int, initial: NDArray[np.float64] | None = None) -> list[Chunk]:
-    """Split a batch into chunks of at most `chunk_size` points: views of the input where its rows
-    are grouped by point in ascending order, else copies in that order (one stable argsort)."""
-    if int(chunk_size) < 1:
-        raise InputError(f"chunk_size must be a positive integer, got {chunk_size}")
-    point = observations.point_index
-    grouped = bool(np.all(point[1:] >= point[:-1]))
-    order = np.arange(len(point)) if grouped else np.argsort(point, kind="stable")
-    n_images = np.bincount(point, minlength=observations.n_points)
-    starts = np.concatenate([[0], np.cumsum(n_images)])
-    out = []
-    for first in range(0, observations.n_points, int(chunk_size)):
-        last = min(first + int(chunk_size), observations.n_points)
-        rows = order[starts[first]:starts[last]]
-        block = slice(int(starts[first]), int(starts[last])) if grouped else None
-        taken = rows if block is None else block
-        out.append(Chunk(
-            first=first,
-            n_images=n_images[first:last],
-            rows=rows,
-            image_index=observations.image_index[taken],
-            measurements=observations.measurements[taken],
-            measurement_covariances=observations.measurement_covariances[taken],
-            initial=None if initial is None else initial[first:last],
-            block=block,
-        ))
-    return out
-
-
-def geoposition_many(
-    observations: BatchObservations,
-    initial: ArrayLike | None = None,
-    *,
-    crs: CRS | str | int | None = None,
-    max_iterations: int = 50,
-    step_tolerance: float = 1e-6,
-    max_condition: float = MAX_CONDITION,
-    alpha: float = snooping.DEFAULT_ALPHA,
-    max_rejections: int = 0,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
-    progress: Progress | None = None,
-    workers: int = 1,
-    scheduler: str | None = None,
-    client: Any = None,
-) -> BatchResult:
-    """Multi-image geoposition N ground points, each with covariance and blunder statistics.
-
-    Per point the same estimate as :func:`gtsam_mig.estimation.mig.geoposition` (to ~1e-10 relative: the
-    differences are rounding, and the finite differences of that route's frame Jacobians).
-
-    Parameters
-    ----------
-    observations : BatchObservations
-    initial : (N, 3), optional
-        Starting points in `crs`; default per point as :func:`gtsam_mig.estimation.mig.geoposition`.
-    crs : CRS, optional
-        The frame of `initial` and of the results; default: the first sensor's frame.
-    max_iterations, step_tolerance, max_condition
-        As :func:`gtsam_mig.estimation.mig.geoposition`.
-    alpha : float
-        Significance level of the per-image data-snooping tests.
-    max_rejections : int
-        Data snooping with removal (as :func:`gtsam_mig.estimation.snooping.snoop`, for all points at
-        once): up to this many rounds in which every point whose worst image fails its test
-        at `alpha`, and is identifiable (2n - 3 > 2), loses that image and is solved again.
-        0 (default): test only, every image stays in.
-    chunk_size : int
-        Points solved together: the working memory grows with it, not with N (only the input
-        and the returned arrays, ~1.2 kB per point of 5 images, grow with N).
-    progress : Progress, optional
-        Called after each chunk with (points done, N, label).
-    workers : int
-        More than one: run the chunks on an embedded Dask ``LocalCluster`` of that many worker
-        processes (:mod:`gtsam_mig.plumbing.distributed`); without dask installed, one process and a
-        warning.
-    scheduler : str, optional
-        The address of an existing Dask scheduler to run the chunks on.
-    client : dask.distributed.Client, optional
-        Run the chunks on this client's cluster. On any cluster the results are the same as in
-        one process.
-
-    Returns
-    -------
-    BatchResult
-
-    Raises
-    ------
-    ShapeError, InputError
-        For the call (wrong shapes, an `initial` that is not (N, 3), a bad chunk size). Problems
-        of single points are reported in the result instead.
-    MigError
-        When a `scheduler` is given but dask.distributed is not installed.
-    """
-    if not isinstance(observations, BatchObservations):
-        raise InputError(f"observations must be BatchObservations, got {type(observations).__name__}")
-    settings = BatchSettings(
-        crs=observations.sensors[0].crs if crs is None else as_3d_crs(crs),
-        max_iterations=int(max_iterations),
-        step_tolerance=float(step_tolerance),
-        max_condition=float(max_condition),
-        alpha=snooping.check_alpha(alpha),
-    )
-    start = None
-    if initial is not None:
-        start = np.asarray(initial, dtype=float)
-        if start.shape != (observations.n_points, 3):
-            raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
-    with _normal_pages():
-        result = _solve(observations, settings, chunk_size, start, progress, int(workers), scheduler, client)
-        return _snoop_many(observations, result, settings, int(max_rejections), chunk_size, start)
-
-
-@contextmanager
-def _normal_pages() -> Iterator[None]:
-    """numpy asks Linux for transparent huge pages for every array of 4 MB or more; where the
-    kernel compacts memory to serve them (transparent_hugepage/defrag = madvise, a common
-    default), the first touch of each can stall: the 0.9 GB of results of a million points took
-    2.7 s to first write against 0.3 s with normal pages (and the whole batch 20.6 s against
-    18.4 s; one-off runs toggling the setting, README "Batch geopositioning"). Normal pages while
-    the batch allocates; the setting is numpy's, process-wide, and restored afterwards."""
-    setting = getattr(np_multiarray, "_set_madvise_hugepage", None)
-    if setting is None:  # not a numpy that advises huge pages
-        yield
-        return
-    before = setting(False)
-    try:
-        yield
-    finally:
-        setting(before)
-
-
-def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size: int, start: NDArray[np.float64] | None,
-           progress: Progress | None, workers: int, scheduler: str | None, client: Any) -> BatchResult:
-    """All chunks, in this process or on a Dask cluster, assembled."""
-    pieces = chunks(observations, chunk_size, start)
-    if client is None and scheduler is None and workers > 1 and not distributed.dask_available():
-        warnings.warn("dask.distributed is not installed (pip install gtsam-mig[dask]): running in one process",
-                      RuntimeWarning, stacklevel=3)
-        workers = 1
-    if client is not None:
-        solved = distributed.map_chunks(client, solve_chunk, observations.sensors, pieces, settings, progress)
-    elif scheduler is not None or workers > 1:
-        with distributed.dask_client(scheduler, workers) as own:
-            solved = distributed.map_chunks(own, solve_chunk, observations.sensors, pieces, settings, progress)
-    else:
-        if progress is not None and compiled.enabled() and not batch_compiled.store_rows.signatures:
-            progress(0, observations.n_points, "geopositioning (numba loads or, once, compiles its loops: ~12 s)")
-        # Each chunk writes its records straight into the result (no copy of millions of records);
-        # its rows too where they are one block of the input.
-        points = np.zeros(observations.n_points, POINT_DTYPE)
-        rows = np.zeros(len(observations), OBSERVATION_DTYPE)
-        solved = []
-        for piece in pieces:
-            solved.append(solve_chunk(observations.sensors, piece, settings,
-                                      points[piece.first:piece.first + len(piece.n_images)],
-                                      None if piece.block is None else rows[piece.block]))
-            if progress is not None:
-                progress(piece.first + len(piece.n_images), observations.n_points, "geopositioning")
-        return assemble(observations, settings, pieces, solved, points, rows)
-    return assemble(observations, settings, pieces, solved)
-
-
-def _snoop_many(observations: BatchObservations, result: BatchResult, settings: BatchSettings, rounds: int,
-                chunk_size: int, start: NDArray[np.float64] | None) -> BatchResult:
-    """Iterative removal of the worst failing image of every identifiable point (``max_rejections``)."""
-    points, rows = result.points, result.observations
-    inlier = np.ones(len(observations), dtype=bool)
-    for _ in range(rounds):
-        failing = (points["status"] == "ok") & points["identifiable"] & (points["worst_p_value"] < settings.alpha)
-        if not failing.any():
-            break
-        chosen = np.nonzero(failing)[0]
-        worst = points["worst_observation"][chosen]
-        inlier[worst] = False
-        rows["rejected"][worst] = True
-        kept = np.nonzero(inlier & failing[observations.point_index])[0]
-        renumber = np.full(observations.n_points, -1)
-        renumber[chosen] = np.arange(len(chosen))
-        again = _solve(BatchObservations(
-            observations.sensors, renumber[observations.point_index[kept]], observations.image_index[kept],
-            observations.measurements[kept], observations.measurement_covariances[kept], n_points=len(chosen),
-        ), settings, chunk_size, None if start is None else start[chosen], None, 1, None, None)
-        solved = again.points
-        has_worst = solved["worst_observation"] >= 0
-        solved["worst_observation"][has_worst] = kept[solved["worst_observation"][has_worst]]
-        solved["n_rejected"] = points["n_rejected"][chosen] + 1
-        points[chosen] = solved
-        refit = again.observations
-        refit["point"], refit["image"] = observations.point_index[kept], observations.image_index[kept]
-        rows[kept] = refit
-        for k, message in again.errors.items():
-            result.errors[int(chosen[k])] = message
-    return result
-
-
-def assemble(
-    observations: BatchObservations, settings: BatchSettings, pieces: Sequence[Chunk], solved: Sequence[tuple],
-    points: NDArray[np.void] | None = None, rows: NDArray[np.void] | None = None,
-) -> BatchResult:
-    """The :class:`BatchResult` of solved chunks (in the order of `pieces`); `points`, `rows`:
-    the result arrays when the chunks already wrote into them (rows: where a chunk's are one
-    block of the input)."""
-    written = rows is not None
-    rows = np.empty(len(observations), OBSERVATION_DTYPE) if rows is None else rows  # every row is some chunk's
-    errors: dict[int, str] = {}
-    for piece, (chunk_points, chunk_rows, chunk_errors) in zip(pieces, solved):
-        worst = chunk_points["worst_observation"]
-        worst[worst >= 0] = piece.rows[worst[worst >= 0]]  # chunk rows -> input rows
-        if piece.block is None:
-            _raw(rows)[piece.rows] = _raw(chunk_rows)
-        elif not written:
-            _raw(rows)[piece.block] = _raw(chunk_rows)
-        errors.update({piece.first + k: message for k, message in chunk_errors.items()})
-    if points is None:
-        points = np.concatenate([_raw(s[0]) for s in solved]).view(POINT_DTYPE) if solved else np.zeros(0, POINT_DTYPE)
-    return BatchResult(points, rows, settings.crs, list(observations.point_ids), list(observations.image_ids),
-                       errors, settings.alpha)
-
-
-def _raw(array: NDArray[np.void]) -> NDArray[np.void]:
-    """A structured array's records as opaque bytes: numpy copies these ~6x faster than the
-    same records field by field, which it does for a structured dtype."""
-    return array.view(np.dtype((np.void, array.dtype.itemsize)))
-
-
-# ---------------------------------------------------------------------------------------------
-# One chunk.
 
 
 class _Failures:
@@ -665,7 +165,7 @@ class _ChunkSolver:
             self.failures.add([k], TooFewImagesError, f"MIG needs at least 2 images, got {int(c.n_images[k])}")
         cov = c.measurement_covariances
         if compiled.enabled():
-            flags = batch_compiled.screen_inputs(c.measurements, cov)
+            flags = kernels.screen_inputs(c.measurements, cov)
             finite, finite_cov, suspicious = (flags & 1) == 0, (flags & 2) == 0, (flags & 4) != 0
         else:
             finite, finite_cov, suspicious = _screen_inputs(c.measurements, cov)
@@ -703,7 +203,7 @@ class _ChunkSolver:
 
             for sub, projection in _guarded(project, np.arange(len(rows)), self.failures, self.row_point[rows]):
                 if compiled.enabled():
-                    definite = batch_compiled.store_rows(
+                    definite = kernels.store_rows(
                         self.linearisation, rows[sub], projection.image, self.chunk.measurements,
                         projection.ground_partials, jacobian, which[sub], projection.sensor_partials,
                         self.parameter_covariances[j], self.chunk.measurement_covariances)
@@ -725,7 +225,7 @@ class _ChunkSolver:
         is far below the rounding of what finish() reports."""
         rows, starts = self.rows_of(points)
         if compiled.enabled():
-            batch_compiled.advance(self.linearisation, rows, starts, shift)
+            kernels.advance(self.linearisation, rows, starts, shift)
             return
         step = shift[np.repeat(np.arange(len(points)), np.diff(starts))]
         self.linearisation[rows, _RESIDUAL] += np.einsum("mki,mi->mk", self.partials[rows], step)
@@ -779,13 +279,13 @@ class _ChunkSolver:
         """sum_i r_i' W_i r_i of each point (twice GTSAM's graph error)."""
         rows, starts = self.rows_of(points)
         if compiled.enabled():
-            return batch_compiled.chi_square(self.linearisation, rows, starts)
+            return kernels.chi_square(self.linearisation, rows, starts)
         return np.add.reduceat(np.sum(self.whitened_residual[rows] ** 2, axis=1), starts[:-1])
 
     def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta."""
         if compiled.enabled():
-            return batch_compiled.predicted_chi_square(self.linearisation, rows, starts, delta)
+            return kernels.predicted_chi_square(self.linearisation, rows, starts, delta)
         predicted = np.einsum("mki,mi->mk", self.whitened_partials[rows], delta[np.repeat(np.arange(len(delta)), np.diff(starts))])
         return np.add.reduceat(np.sum((predicted + self.whitened_residual[rows]) ** 2, axis=1), starts[:-1])
 
@@ -793,7 +293,7 @@ class _ChunkSolver:
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
         rows, starts = self.rows_of(points)
         if compiled.enabled():
-            return (*batch_compiled.normal_equations(self.linearisation, rows, starts), rows, starts)
+            return (*kernels.normal_equations(self.linearisation, rows, starts), rows, starts)
         # Whitened residual (2) and partials (2 x 3) of the rows as 8 contiguous columns; the 6
         # distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one reduceat
         # sums them per point (einsum over the 2 x 3 blocks is ~5x slower).
@@ -964,13 +464,13 @@ class _ChunkSolver:
             at = LocalFrames(ecef)
         point, jacobian = at.point_and_jacobian(np.zeros((len(points), 3)), crs)
         covariance, step, in_sigmas, covariance_enu, covariance_crs = (
-            batch_compiled.point_covariances if compiled.enabled() else point_covariances
+            kernels.point_covariances if compiled.enabled() else point_covariances
         )(inverse, gradient, normal, to_solution, jacobian)
 
         n_images = np.diff(starts)
         owner = np.repeat(np.arange(len(points)), n_images)
         if compiled.enabled():
-            residuals, image_covariance, explained, standardized = batch_compiled.solution_rows(
+            residuals, image_covariance, explained, standardized = kernels.solution_rows(
                 self.linearisation, rows, starts, covariance)
         else:
             residuals = -self.residual[rows]
@@ -1066,11 +566,18 @@ class _ChunkSolver:
 #: Columns of a row's packed linearisation (_ChunkSolver.linearisation): g(X) - x, B (ENU, row
 #: major), W^-1, and the whitened residual and partials L^-1 (g(X) - x), L^-1 B with L L' = W^-1.
 _RESIDUAL, _PARTIALS, _COVARIANCE = slice(0, 2), slice(2, 8), slice(8, 12)
+
+
 _WHITENED_RESIDUAL, _WHITENED_PARTIALS = slice(12, 14), slice(14, 20)
+
+
 _PACKED = 20
+
 
 #: The upper triangle (i <= j) of a 3x3 matrix, and where each of its 9 entries is in that list.
 _UPPER_I, _UPPER_J = np.triu_indices(3)
+
+
 _SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]]).reshape(-1)
 
 
@@ -1139,73 +646,3 @@ def solve_chunk(sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSet
     """Geoposition one chunk: (points (n,) POINT_DTYPE -- `out` when given --, rows in chunk
     order -- `rows_out` when given --, errors by local index); `out` and `rows_out` must be zeros."""
     return _ChunkSolver(sensors, chunk, settings).solve(out, rows_out)
-
-
-def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Lower Cholesky factors of symmetric 3x3 matrices (n, 3, 3) in closed form, and which are
-    positive definite (the others get an identity factor)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        l11 = np.sqrt(a[:, 0, 0])
-        l21 = a[:, 1, 0] / l11
-        l31 = a[:, 2, 0] / l11
-        l22 = np.sqrt(a[:, 1, 1] - l21**2)
-        l32 = (a[:, 2, 1] - l31 * l21) / l22
-        l33 = np.sqrt(a[:, 2, 2] - l31**2 - l32**2)
-    lower = np.zeros_like(a)
-    lower[:, 0, 0], lower[:, 1, 0], lower[:, 2, 0] = l11, l21, l31
-    lower[:, 1, 1], lower[:, 2, 1], lower[:, 2, 2] = l22, l32, l33
-    ok = np.all(np.isfinite(lower), axis=(1, 2)) & (l11 > 0) & (l22 > 0) & (l33 > 0)
-    lower[~ok] = np.eye(3)
-    return lower, ok
-
-
-def solve_3x3(normal: NDArray[np.float64], rhs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Solve N Delta = rhs for n symmetric positive definite 3x3 systems by Cholesky (eq 4)."""
-    if compiled.enabled():
-        return batch_compiled.solve_3x3(normal, rhs)
-    lower, ok = _cholesky_3x3(normal)
-    y = np.empty_like(rhs)
-    y[:, 0] = rhs[:, 0] / lower[:, 0, 0]
-    y[:, 1] = (rhs[:, 1] - lower[:, 1, 0] * y[:, 0]) / lower[:, 1, 1]
-    y[:, 2] = (rhs[:, 2] - lower[:, 2, 0] * y[:, 0] - lower[:, 2, 1] * y[:, 1]) / lower[:, 2, 2]
-    x = np.empty_like(rhs)
-    x[:, 2] = y[:, 2] / lower[:, 2, 2]
-    x[:, 1] = (y[:, 1] - lower[:, 2, 1] * x[:, 2]) / lower[:, 1, 1]
-    x[:, 0] = (y[:, 0] - lower[:, 1, 0] * x[:, 1] - lower[:, 2, 0] * x[:, 2]) / lower[:, 0, 0]
-    return x, ok
-
-
-def point_covariances(inverse: NDArray[np.float64], gradient: NDArray[np.float64], normal: NDArray[np.float64],
-                      to_solution: NDArray[np.float64], jacobian: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-    """From N^-1 in the start's ENU frame: C^g there (eq 6, symmetrised), the remaining step
-    |Delta| = |C^g B'W f| and sqrt(Delta' N Delta), C^g = M' C M in the solution's ENU frame
-    (M = `to_solution`) and J C^g J' in the result's CRS (J = `jacobian`, d(CRS)/d(ENU))."""
-    covariance = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
-    remaining = np.einsum("nij,nj->ni", covariance, gradient)
-    step = np.linalg.norm(remaining, axis=1)
-    in_sigmas = np.sqrt(np.maximum(0.0, np.einsum("ni,nij,nj->n", remaining, normal, remaining)))
-    covariance_enu = np.swapaxes(to_solution, 1, 2) @ covariance @ to_solution
-    covariance_enu = 0.5 * (covariance_enu + np.swapaxes(covariance_enu, 1, 2))
-    return covariance, step, in_sigmas, covariance_enu, jacobian @ covariance_enu @ np.swapaxes(jacobian, 1, 2)
-
-
-def _det_3x3(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Determinants of (n, 3, 3) matrices by cofactors (LAPACK's LU per matrix costs ~10x)."""
-    return (a[:, 0, 0] * (a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 1])
-            - a[:, 0, 1] * (a[:, 1, 0] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 0])
-            + a[:, 0, 2] * (a[:, 1, 0] * a[:, 2, 1] - a[:, 1, 1] * a[:, 2, 0]))
-
-
-def inverse_3x3(normal: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """(B'WB)^-1 = L^-T L^-1 of n symmetric positive definite 3x3 matrices (eq 6)."""
-    if compiled.enabled():
-        return batch_compiled.inverse_3x3(normal)
-    lower, ok = _cholesky_3x3(normal)
-    inv = np.zeros_like(lower)
-    inv[:, 0, 0] = 1.0 / lower[:, 0, 0]
-    inv[:, 1, 1] = 1.0 / lower[:, 1, 1]
-    inv[:, 2, 2] = 1.0 / lower[:, 2, 2]
-    inv[:, 1, 0] = -lower[:, 1, 0] * inv[:, 0, 0] * inv[:, 1, 1]
-    inv[:, 2, 1] = -lower[:, 2, 1] * inv[:, 1, 1] * inv[:, 2, 2]
-    inv[:, 2, 0] = -(lower[:, 2, 0] * inv[:, 0, 0] + lower[:, 2, 1] * inv[:, 1, 0]) * inv[:, 2, 2]
-    return np.swapaxes(inv, 1, 2) @ inv, ok
