@@ -15,7 +15,7 @@ import argparse
 import gtsam
 import numpy as np
 
-from gtsam_mig.cli import format_result
+from gtsam_mig.cli.locate import format_result
 from gtsam_mig.estimation.mig import geoposition
 from gtsam_mig.factors import batched_projection_factor
 from gtsam_mig.geodesy.frames import LocalFrame

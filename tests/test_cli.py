@@ -127,7 +127,7 @@ def test_locate_robust_bad_options(capsys, argv, message):
 def test_every_command_and_option_is_described():
     import argparse
 
-    from gtsam_mig.cli import _parser
+    from gtsam_mig.cli.main import _parser
 
     parser = _parser()
     commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
@@ -176,7 +176,7 @@ def test_a_broken_observation_document_keeps_its_own_error(tmp_path, capsys):
 def test_ecef_points_are_labelled_ecef_and_geodetic_is_lon_lat_h(log10):
     from pyproj import Transformer
 
-    from gtsam_mig.cli import format_result
+    from gtsam_mig.cli.locate import format_result
     from gtsam_mig.estimation.mig import geoposition
     from gtsam_mig.geodesy.frames import ECEF
 
@@ -191,7 +191,7 @@ def test_ecef_points_are_labelled_ecef_and_geodetic_is_lon_lat_h(log10):
 
 
 def test_locate_reports_progress(log10):
-    from gtsam_mig.cli import locate_file
+    from gtsam_mig.cli.locate import locate_file
 
     calls = []
     locate_file(datasets.data_path("hourmig10.txt"), factor="per_image", progress=lambda *a: calls.append(a))
@@ -200,7 +200,7 @@ def test_locate_reports_progress(log10):
 
 
 def test_synthetic_save(tmp_path, capsys, monkeypatch):
-    import gtsam_mig.cli as cli
+    import gtsam_mig.cli.testbeds as cli
 
     code, _, err = _run(capsys, "synthetic", "--save", str(tmp_path / "no" / "such" / "x.npz"))
     assert code == 2 and "does not exist" in err

@@ -1,0 +1,73 @@
+"""``gtsam-mig locate-many``: batch MIG of every point of a tie-point file (:mod:`gtsam_mig.estimation.batch`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from gtsam_mig.cli.common import positive_int
+from gtsam_mig.plumbing.progress import ProgressBar
+
+
+def add_locate_many_parser(commands: argparse._SubParsersAction) -> None:
+    many = commands.add_parser(
+        "locate-many", help="batch MIG of every point of a tie-point file",
+        description="Geoposition every point of a tie-point CSV seen in RPC images, all points solved together "
+        "(gtsam_mig.estimation.batch): one row per point with its position, covariance, CE90/LE90, reference variance, "
+        "convergence and worst image by data snooping; points that cannot be solved get a status, not an abort.",
+    )
+    many.add_argument("tie_file", type=Path, help="tie-point CSV (point_id,image_id,col,row[,sigma_col,sigma_row])")
+    many.add_argument("--images", type=Path, nargs="+", required=True,
+                      help="RPC files; image id = file name without its last extension (rpc_01.xml -> rpc_01)")
+    many.add_argument("--out", type=Path, required=True, help="results: .csv, .npz or .parquet")
+    many.add_argument("--pixel-sigma", type=float, default=0.5, help="pixels, where the file gives none (default 0.5)")
+    many.add_argument("--error-model", choices=("rpc", "matching"), default="rpc",
+                      help="rpc: the files' ERR_BIAS/ERR_RAND as sensor-parameter and measurement covariance "
+                           "(default); matching: only the tie points' pixel sigmas (relative accuracy)")
+    many.add_argument("--assumed-bias", type=float, help="ERR_BIAS (m) to assume where a file has none")
+    many.add_argument("--assumed-rand", type=float, help="ERR_RAND (m) to assume where a file has none")
+    many.add_argument("--crs", help="result frame, e.g. EPSG:32631 (default EPSG:4979, the RPCs' own)")
+    many.add_argument("--chunk-size", type=int, default=20_000, help="points solved together (default 20000)")
+    many.add_argument("--workers", type=positive_int, default=1,
+                      help="Dask worker processes on an embedded local cluster (default 1 = no Dask: on one "
+                           "machine the process alone is faster, shipping results back costs more than computing them)")
+    many.add_argument("--scheduler", help="run on the Dask cluster at this address")
+    many.set_defaults(run=run_locate_many)
+
+
+def run_locate_many(args: argparse.Namespace) -> None:
+    """The ``locate-many`` command: tie points + RPC files -> one result row per point."""
+    from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
+    from gtsam_mig.io.batch_results import write_batch_results
+    from gtsam_mig.io.tiepoints import read_tiepoints
+    from gtsam_mig.plumbing.errors import InputError
+    from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+    from gtsam_mig.sensors.rpc_readers import read_rpc
+
+    sensors, extra = {}, {}
+    for path in args.images:
+        image_id = path.stem
+        if image_id in sensors:
+            raise InputError(f"two RPC files have the image id {image_id!r} (the file name without its extension)")
+        rpc = read_rpc(path).model
+        if args.error_model == "rpc":
+            model = BiasedRPCModel(rpc, assumed_bias_m=args.assumed_bias, assumed_rand_m=args.assumed_rand)
+            extra[image_id] = model.random_covariance
+            sensors[image_id] = model
+        else:
+            sensors[image_id] = rpc
+    ties = read_tiepoints(args.tie_file)
+    observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
+    result = geoposition_many(observations, crs=args.crs, chunk_size=args.chunk_size, progress=ProgressBar(),
+                              workers=args.workers, scheduler=args.scheduler)
+    write_batch_results(args.out, result)
+    summary = result.summary()
+    print(f"{summary['points']} points from {summary['observations']} measurements in {len(sensors)} images: "
+          + ", ".join(f"{k} {v}" for k, v in summary["status"].items())
+          + f"; converged {summary['converged']}, suspect {summary['suspect']}; median CE90 "
+          f"{summary['median_ce90']:.3f} m, LE90 {summary['median_le90']:.3f} m ({summary['crs']})")
+    for k, message in list(result.errors.items())[:10]:
+        print(f"  point {result.point_ids[k]}: {result.points['status'][k]}: {message}")
+    if len(result.errors) > 10:
+        print(f"  ... and {len(result.errors) - 10} more (see the message column)")
+    print(f"wrote {args.out}")

@@ -1,0 +1,151 @@
+"""``gtsam-mig match`` and ``gtsam-mig bundle``: tie points from GeoTIFFs with RPCs, and their
+robust bundle adjustment into adjusted RPCs and reports (:mod:`gtsam_mig.imagery`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+from gtsam_mig.plumbing.progress import ProgressBar
+
+
+def add_match_parser(commands: argparse._SubParsersAction) -> None:
+    match = commands.add_parser(
+        "match", help="tie points from GeoTIFFs with RPC tags (SIFT, RPC-guided)",
+        description="SIFT keypoints read tile by tile from each image, matched pairwise only near the epipolar "
+        "curve the RPCs predict over the height range, chained into multi-view tracks whose rays must meet "
+        "within the threshold; written as a gtsam-mig tie-point CSV (needs the 'match' extra).",
+    )
+    match.add_argument("images", nargs="+", type=Path, help="GeoTIFFs (or GDAL rasters) with RPCs")
+    match.add_argument("--out", type=Path, required=True, help="tie-point CSV to write")
+    match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF: its height range bounds the search")
+    match.add_argument("--height-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="ellipsoidal heights (m) to search")
+    match.add_argument("--threshold", type=float, default=3.0, help="epipolar / reprojection threshold, px (default 3)")
+    match.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio (default 0.8)")
+    match.add_argument("--max-features", type=int, default=5000, help="keypoints per image (default 5000)")
+    match.add_argument("--json", action="store_true", help="print the match report as JSON")
+    match.set_defaults(run=run_match)
+
+
+def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
+    bundle = commands.add_parser(
+        "bundle", help="robust bundle adjustment of RPC images -> adjusted RPCs and reports",
+        description="Images with RPCs + tie points (+ ASP GCP files, + a DEM) -> robust bundle adjustment of "
+        "image-space biases with data snooping -> adjusted RPC files (GDAL _rpc.txt and VRT) and reports: "
+        "images.csv, points.csv, points.geojson with 90% ellipses, gcp_report.csv, summary.json.",
+    )
+    bundle.add_argument("images", nargs="+", type=Path, help="GeoTIFFs with RPC tags, or RPC/ISD/DIMAP files")
+    bundle.add_argument("--ties", type=Path, required=True, help="tie-point CSV (gtsam-mig format)")
+    bundle.add_argument("--gcp", type=Path, action="append", default=[], help="ASP .gcp file (repeatable)")
+    bundle.add_argument("--gcp-sigmas", choices=("ecef", "lat_lon_height"), default="ecef",
+                        help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
+    bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights) measuring the tie points' heights")
+    bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's random vertical sigma, m (required with --dem)")
+    bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0,
+                        help="the DEM's horizontal registration sigma, m per axis (adjusted as a shift; default 0: exact)")
+    bundle.add_argument("--dem-offset-sigma", type=float, default=0.0,
+                        help="sigma of a vertical offset common to the DEM, m (adjusted; default 0: none)")
+    bundle.add_argument("--compare-dem", type=Path, help="DEM/DSM to compare the adjusted heights with (not a prior)")
+    bundle.add_argument("--pixel-sigma", type=float, default=0.3, help="matching sigma, px, where the file gives none")
+    bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
+    bundle.add_argument("--assumed-rand-m", type=float, help="ERR_RAND (m) for RPCs that do not state it")
+    bundle.add_argument("--affine", action="store_true", help="adjust an affine term too (not exact in RPC00B)")
+    bundle.add_argument("--loss", default="cauchy", help="robust loss (huber, cauchy, tukey, ...; 'none' for least squares)")
+    bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
+    bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
+    bundle.set_defaults(run=run_bundle)
+
+
+def run_match(args: argparse.Namespace) -> dict:
+    """The ``match`` command: tie points written to ``--out``; returns the report."""
+    from gtsam_mig.imagery.matching import match_images
+    from gtsam_mig.io.geotiff import open_geotiff
+    from gtsam_mig.io.tiepoints import write_tiepoints
+
+    images = [open_geotiff(p) for p in args.images]
+    height_range = tuple(args.height_range) if args.height_range else None
+    if args.dem and height_range is None:
+        from gtsam_mig.geometry.dem import DEM
+        from gtsam_mig.imagery.stack import footprint
+
+        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
+        height_range = (low - 10.0, high + 10.0)
+    ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
+    comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."
+               f"{report.height_range[1]:.1f} m, threshold {args.threshold} px, ratio {args.ratio}")
+    write_tiepoints(args.out, ties, comment)
+    summary = report.to_dict() | {"file": str(args.out), "tie_points": len(ties.point_ids), "measurements": ties.n_measurements}
+    print(json.dumps(summary, indent=2) if args.json else report.summary() + f"\nwrote {len(ties.point_ids)} tie points to {args.out}")
+    return summary
+
+
+def run_bundle(args: argparse.Namespace) -> dict:
+    """The ``bundle`` command: adjusted RPCs and reports in ``--out``; returns the summary."""
+    from gtsam_mig.geometry.dem import DEM
+    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
+    from gtsam_mig.imagery.stack import footprint
+    from gtsam_mig.io.bundle_outputs import write_outputs
+    from gtsam_mig.io.gcp import read_gcp_file
+    from gtsam_mig.io.images import load_images
+    from gtsam_mig.io.tiepoints import read_tiepoints
+    from gtsam_mig.plumbing.errors import InputError
+    from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
+
+    bar = ProgressBar()
+    images = load_images(args.images)
+    ties = read_tiepoints(args.ties)
+    gcps = [g for path in args.gcp for g in read_gcp_file(path)]
+    dem = None
+    if args.dem:
+        if args.dem_sigma is None:
+            raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
+        dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images),  # only the window under the images
+                       horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma)
+    compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
+    bar(1, 4, "inputs read")
+    with warnings.catch_warnings(record=True) as assumed:
+        warnings.simplefilter("always", AssumedAccuracyWarning)
+        setup = build_problem(images, ties, gcps, dem, pixel_sigma=args.pixel_sigma, assumed_bias_m=args.assumed_bias_m,
+                              assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas)
+    if assumed:
+        print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
+    bar(2, 4, "problem built")
+    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare, progress=ProgressBar())
+    bar(3, 4, "adjusted")
+    summary = write_outputs(result, args.out)
+    bar(4, 4, "written")
+    print(json.dumps(summary, indent=2, default=float) if args.json else format_bundle(summary))
+    return summary
+
+
+def format_bundle(summary: dict) -> str:
+    """A readable report of a ``bundle`` summary."""
+    dem = (f"; DEM heights {summary['dem_measurements']}, rejected {summary['rejected_dem_measurements']}"
+           if summary["dem_measurements"] else "")
+    lines = [f"estimator: {summary['estimator']}; image observations {summary['observations']}, rejected "
+             f"{summary['rejected_observations']}{dem}; reference variance {summary['reference_variance']:.3f} (dof {summary['dof']})",
+             f"{'image':<12} {'n':>6} {'mean before (px)':>18} {'rms before':>14} {'mean after':>16} {'rms after':>14} "
+             f"{'bias (px)':>16} {'sigma':>12}"]
+    for s in summary["images"]:
+        mb, rb, ma, ra = (s[k] for k in ("mean_residual_before_px", "rms_residual_before_px", "mean_residual_after_px", "rms_residual_after_px"))
+        lines.append(f"{s['image']:<12} {s['inliers']:>6} {mb[0]:+8.3f} {mb[1]:+8.3f} {rb[0]:6.3f} {rb[1]:6.3f} "
+                     f"{ma[0]:+7.3f} {ma[1]:+7.3f} {ra[0]:6.3f} {ra[1]:6.3f} {s['bias_px'][0]:+7.3f} {s['bias_px'][1]:+7.3f} "
+                     f"{s['bias_sigma_px'][0]:5.2f} {s['bias_sigma_px'][1]:5.2f}")
+    lines.append(f"tie points {summary['inlier_tie_points']} of {summary['tie_points']} inliers; median CE90 "
+                 f"{summary['median_ce90_m']:.2f} m, LE90 {summary['median_le90_m']:.2f} m ({summary['accuracy'][0]})")
+    if "dem_shift_enu_m" in summary:
+        shift, sd = summary["dem_shift_enu_m"], summary["dem_shift_sigma_m"]
+        lines.append("DEM shift E N U " + " ".join(f"{v:+.3f}" for v in shift) + " m (sigma " + " ".join(f"{v:.3f}" for v in sd) + ")")
+    if "dem_height_difference" in summary:
+        d = summary["dem_height_difference"]
+        lines.append(f"height - DEM: median {d['median_m']:+.3f} m, NMAD {d['nmad_m']:.3f} m over {d['n']} points")
+    for g in summary["gcp_report"]:
+        lines.append(f"GCP {g['gcp']}: offset E N U {g['offset_enu_m'][0]:+.3f} {g['offset_enu_m'][1]:+.3f} "
+                     f"{g['offset_enu_m'][2]:+.3f} m")
+    lines += [f"note: {n}" for n in summary["notes"]]
+    lines.append("RPCs re-read, max difference (px): " + ", ".join(f"{k} {v:.1e}" for k, v in summary["rpc_check_max_px"].items()))
+    lines.append("wrote " + ", ".join(summary["files"]))
+    return "\n".join(lines)

@@ -1,0 +1,269 @@
+"""``gtsam-mig locate`` (plain or ``--robust``) and ``gtsam-mig convert``: one ground point from a file.
+
+``locate FILE`` runs MIG on a projector log (``HOURMIG`` lines, ``.txt`` or ``.txt.xz``), a saved
+synthetic testbed (``.npz``) or a JSON observation document (:mod:`gtsam_mig.io.observation_file`);
+``--robust`` adds a robust loss and data snooping (:mod:`gtsam_mig.estimation.robust`). ``convert``
+writes a projector log as a JSON observation document.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from pyproj import CRS
+
+from gtsam_mig.cli.common import output_file
+from gtsam_mig.estimation.mig import GeopositionResult, geoposition
+from gtsam_mig.estimation.robust import RobustGeopositionResult, geoposition_robust
+from gtsam_mig.geodesy.frames import crs_label
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.io.observation_file import FORMAT_NAME, observation_document, read_observation_file
+from gtsam_mig.io.projector_log import read_projector_log
+from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, InputError
+from gtsam_mig.plumbing.progress import Progress, ProgressBar
+
+#: Words that mark an RPC file in its first 4 kB (text, RPB, DIMAP, VRT, JSON crops).
+RPC_MARKERS = ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "RPC00B", '"rpc"')
+#: What `locate` reads; sensor-model files it recognises get a hint on how to wrap them.
+SENSOR_FILE_HINT = (
+    "locate needs the point's measurement in each image, not only a sensor model: write a JSON observation "
+    'document, e.g. {{"format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979", "images": '
+    '[{{"measurement": [sample, line], "sensor": {{"type": "{kind}", "path": "{name}"}}}}, ...]}} '
+    "(schema: gtsam_mig/io/observation_file.py; README, 'The JSON observation format')"
+)
+
+
+def _is_json(path: Path) -> bool:
+    if path.suffix.lower() == ".json":
+        return True
+    try:
+        with path.open("rb") as handle:
+            return handle.read(64).lstrip().startswith(b"{")
+    except OSError as exc:
+        raise FileFormatError(f"cannot read the file: {exc}", path) from exc
+
+
+def _sensor_file_hint(path: Path) -> str | None:
+    """How to wrap an RPC, ISD or GeoTIFF file in a JSON observation document; None for other files."""
+    with path.open("rb") as handle:
+        head = handle.read(4096)
+    text = head.decode("latin-1")
+    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        what, kind, name = "a TIFF/GeoTIFF image", "rpc", f"{path.stem}.vrt"
+        tail = f" (`gdal_translate -of VRT {path.name} {path.stem}.vrt` writes its RPC tags into a VRT the rpc sensor reads)"
+    elif "<isd" in text or "<IMD" in text:
+        what, kind, name, tail = "a DigitalGlobe ISD file", "digitalglobe_isd", path.name, ""
+    elif path.suffix.lower() == ".rpb" or any(marker in text for marker in RPC_MARKERS):
+        what, kind, name, tail = "an RPC file", "rpc", path.name, ""
+    else:
+        return None
+    return f"{what}, not observations. " + SENSOR_FILE_HINT.format(kind=kind, name=name) + tail
+
+
+def read_observations(path: str | Path, evaluation: int = 0) -> tuple[list[ImageObservation], np.ndarray | None, CRS | None]:
+    """The observations, initial point and CRS of a projector log, ``.npz`` testbed or JSON document.
+
+    Raises
+    ------
+    FileFormatError
+        Missing, unreadable or unknown files; a sensor-model file (RPC, ISD, GeoTIFF) gets a hint
+        on how to wrap it in a JSON observation document.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileFormatError("no such file", path)
+    if path.suffix == ".npz":
+        from gtsam_mig.experiments.synthetic import SyntheticTestbed
+
+        return SyntheticTestbed.load(path).observations(), None, None
+    hint = _sensor_file_hint(path)
+    if _is_json(path):
+        try:
+            document = read_observation_file(path)
+        except FileFormatError as exc:
+            if hint is None or FORMAT_NAME in path.read_text(encoding="latin-1"):
+                raise  # an observation document's own error, not a sensor file
+            raise FileFormatError(hint, path) from exc
+        return document.observations, document.initial_point, document.crs
+    if hint is not None:
+        raise FileFormatError(hint, path)
+    log = read_projector_log(path)
+    return log.observations(evaluation=evaluation), log.start_point, log.crs
+
+
+def _check_explicit_form(observations: Sequence[ImageObservation], path: Path) -> None:
+    """--factor explicit carries only C_m on each measurement: refuse C_m = 0 before solving."""
+    singular = [
+        obs.image_id or str(i)
+        for i, obs in enumerate(observations)
+        if np.linalg.eigvalsh(obs.measurement_covariance)[0] <= 1e-12 * max(np.trace(obs.measurement_covariance), 1e-300)
+    ]
+    if singular:
+        raise CovarianceError(
+            f"{path.name}: --factor explicit needs a positive definite measurement covariance C_m in every image, "
+            f"and {len(singular)} of {len(observations)} images have none (e.g. {singular[0]}; every file shipped "
+            "with gtsam-mig has C_m = 0, all error being in C_p); use the folded form, --factor batched (the "
+            "default) or per_image, which weights each image by W = (C_m + A C_p A')^-1"
+        )
+
+
+def locate_file(
+    path: str | Path, evaluation: int = 0, factor: str = "batched", progress: Progress | None = None
+) -> GeopositionResult:
+    """MIG from a projector log, a saved synthetic testbed (``.npz``) or a JSON observation document."""
+    observations, initial, crs = read_observations(path, evaluation)
+    if factor == "explicit":
+        _check_explicit_form(observations, Path(path))
+    return geoposition(observations, initial, crs=crs, factor=factor, progress=progress)  # type: ignore[arg-type]
+
+
+def crs_name(crs: CRS) -> str:
+    """A label for printed coordinates: ECEF says so (pyproj names EPSG:4978 just "WGS 84")."""
+    if crs.is_geocentric:
+        return "ECEF, EPSG:4978" if crs_label(crs) == "EPSG:4978" else f"ECEF, {crs.name}"
+    label = crs_label(crs)
+    return crs.name if label.startswith(("PROJCRS", "GEOGCRS", "COMPOUNDCRS", "BOUNDCRS")) else f"{crs.name}, {label}"
+
+
+def convert_file(path: str | Path, output: str | Path, evaluation: int = 0) -> dict:
+    """Write the observations of `path` as a JSON observation document at `output`; returns it."""
+    if Path(path).suffix == ".npz":
+        raise FileFormatError(
+            "a synthetic testbed's physical pushbroom models have no JSON form; `gtsam-mig locate` reads the .npz", path
+        )
+    observations, initial, crs = read_observations(path, evaluation)
+    document = observation_document(observations, crs or observations[0].sensor.crs, initial)
+    Path(output).write_text(json.dumps(document, indent=1))
+    return document
+
+
+def locate_file_robust(
+    path: str | Path, loss: str = "cauchy", threshold: float | None = None, alpha: float = 0.001,
+    evaluation: int = 0, factor: str = "batched",
+) -> RobustGeopositionResult:
+    """Robust MIG with data snooping from any file `locate` reads; `loss` 'none': snooping only."""
+    from gtsam_mig.factors.losses import RobustLoss
+
+    observations, initial, crs = read_observations(path, evaluation)
+    kernel = None if loss == "none" else RobustLoss(loss, threshold)  # type: ignore[arg-type]
+    return geoposition_robust(observations, initial, loss=kernel, alpha=alpha, crs=crs, factor=factor)  # type: ignore[arg-type]
+
+
+def format_robust(robust: RobustGeopositionResult) -> str:
+    """The robust report: kernel, global tests, rejected images, then the inliers' MIG."""
+    report = robust.report
+    kernel = "none (data snooping only)" if robust.loss is None else f"{robust.loss.kind} at {robust.loss.threshold:g} sigma"
+
+    def test(t) -> str:
+        return f"{t.value:.4f}   (dof {t.dof}, p = {t.p_value:.3g})"
+
+    lines = [
+        f"robust loss             {kernel}; per-image test alpha = {report.alpha:g}",
+        f"reference variance, all {test(report.global_before)}",
+        f"reference variance, in  {test(report.global_after)}",
+        f"rejected images         {len(report.rejected)} of {len(robust.image_ids)}"
+        + ("" if report.identifiable else "   (redundancy too low to single out an image: global test only)"),
+    ]
+    if report.rejected:
+        width = max(len(i) for i in robust.rejected_image_ids)
+        lines.append(f"  {'image':<{width}}  {'statistic':>10}  {'p-value':>9}  {'redundancy':>10}")
+        for image_id, r in zip(robust.rejected_image_ids, report.rejected):
+            lines.append(f"  {image_id:<{width}}  {r.statistic:10.2f}  {r.p_value:9.2e}  {r.redundancy:10.3f}")
+    return "\n".join(lines) + "\n" + format_result(robust.result)
+
+
+def format_result(result: GeopositionResult, truth: np.ndarray | None = None) -> str:
+    """A readable report of one MIG result."""
+    e, n, u = result.sigmas_enu
+    lon, lat, h = result.point_geodetic
+    lines = [
+        f"images                  {result.n_images}",
+        f"point ({crs_name(result.crs)})  " + "  ".join(f"{v:.4f}" for v in result.point),
+        f"lon, lat, h (WGS 84)    {lon:.9f}  {lat:.9f} deg  {h:.4f} m",
+        f"sigma E, N, U (m)       {e:.4f}  {n:.4f}  {u:.4f}",
+        f"CE90 (m)                {result.ce90:.4f}   (circular-equivalent {result.ce90_circular:.4f})",
+        f"LE90 (m)                {result.le90:.4f}",
+        f"reference variance      {result.reference_variance.value:.4f}   "
+        f"(dof {result.reference_variance.dof}, p = {result.reference_variance.p_value:.3f})",
+        f"iterations              {result.iterations}   converged: {result.converged} ({result.convergence_reason})",
+        f"Theorem 1               delta {result.theorem1.delta:.4g}, lambda_1 {result.theorem1.lambda_1:.4g} "
+        f">= bound {result.theorem1.bound:.4g}: {result.theorem1.holds}",
+    ]
+    if truth is not None:
+        lines.insert(2, "error vs truth          " + "  ".join(f"{v:+.4f}" for v in result.point - truth))
+    return "\n".join(lines)
+
+
+def _add_robust_arguments(locate: argparse.ArgumentParser) -> None:
+    from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS
+
+    locate.add_argument("--robust", action="store_true", help="robust loss + data snooping: reject blundered images")
+    locate.add_argument("--loss", choices=(*sorted(DEFAULT_THRESHOLDS), "none"), help="robust kernel (default cauchy)")
+    locate.add_argument("--threshold", type=float, help="kernel threshold in sigmas (default: the kernel's own)")
+    locate.add_argument("--alpha", type=float, help="per-image test level (default 0.001)")
+
+
+def run_locate_robust(args: argparse.Namespace) -> None:
+    """The ``locate --robust`` command."""
+    robust = locate_file_robust(args.file, args.loss or "cauchy", args.threshold,
+                                0.001 if args.alpha is None else args.alpha, args.evaluation, args.factor)
+    print(json.dumps(robust.to_dict(), indent=2) if args.json else format_robust(robust))
+
+
+def add_locate_parser(commands: argparse._SubParsersAction) -> None:
+    locate = commands.add_parser(
+        "locate", help="MIG of one ground point from an observation file",
+        description="MIG of one ground point: its point, covariance, CE90/LE90 and reference variance from a "
+        "projector log (the testbed format, .txt or .txt.xz), a saved synthetic testbed (.npz) or a JSON "
+        "observation document (gtsam-mig convert writes one; an RPC or ISD file alone is a sensor model, "
+        "not observations: wrap it in a JSON document). Geodetic output is longitude, latitude, height.",
+    )
+    locate.add_argument(
+        "file", type=Path, help="projector log (.txt, .txt.xz), synthetic testbed (.npz) or JSON observation document"
+    )
+    locate.add_argument("--json", action="store_true", help="print one JSON object")
+    locate.add_argument("--evaluation", type=int, default=0, help="projector log: which pass's partials (default 0)")
+    locate.add_argument(
+        "--factor", choices=("batched", "per_image", "explicit"), default="batched",
+        help="graph form: batched (default; one vectorised factor, folded weight W = (C_m + A C_p A')^-1), "
+        "per_image (one Python factor per image, the same weight; slow for many physical models) or explicit "
+        "(sensor parameters as variables with prior C_p; needs a positive definite C_m in every image, which "
+        "no shipped file has)",
+    )
+    _add_robust_arguments(locate)
+    locate.set_defaults(run=run_locate)
+
+
+def run_locate(args: argparse.Namespace) -> None:
+    """The ``locate`` command, plain or ``--robust``."""
+    if args.robust:
+        run_locate_robust(args)
+        return
+    if (args.loss, args.threshold, args.alpha) != (None, None, None):
+        raise InputError("--loss, --threshold and --alpha need --robust")
+    result = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
+    print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
+
+
+def add_convert_parser(commands: argparse._SubParsersAction) -> None:
+    convert = commands.add_parser(
+        "convert", help="write a projector log as a JSON observation document",
+        description="Write the observations of a projector log (or a JSON document, normalised) as a gtsam-mig "
+        "JSON observation document, the format `locate` reads and observation_document() writes; edit it to "
+        "add or drop images. Only linearized sensors have a JSON form (a .npz testbed's pushbroom models do not).",
+    )
+    convert.add_argument("file", type=Path, help="projector log (.txt, .txt.xz) or JSON observation document")
+    convert.add_argument("output", type=Path, help="the JSON document to write")
+    convert.add_argument("--evaluation", type=int, default=0, help="projector log: which pass's partials (default 0)")
+    convert.set_defaults(run=run_convert)
+
+
+def run_convert(args: argparse.Namespace) -> None:
+    """The ``convert`` command."""
+    convert_file(args.file, output_file(args.output, "output"), args.evaluation)
+    print(f"wrote {args.output}", file=sys.stderr)
