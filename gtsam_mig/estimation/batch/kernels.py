@@ -179,7 +179,7 @@ def solution_rows(linearisation, rows, starts, covariance):
 
 @jit
 def point_covariances(inverse, gradient, normal, to_solution, jacobian):
-    """:func:`gtsam_mig.estimation.batch.point_covariances` in one loop over the points."""
+    """:func:`gtsam_mig.estimation.batch.closed_form.point_covariances` in one loop over the points."""
     n = len(inverse)
     covariance = np.empty((n, 3, 3))
     step = np.empty(n)
@@ -226,7 +226,7 @@ def point_covariances(inverse, gradient, normal, to_solution, jacobian):
 @jit
 def _cholesky_3x3(a, lower):
     """Lower Cholesky factor of the symmetric 3x3 `a` into `lower`; False (and an identity
-    factor) unless positive definite, as :func:`gtsam_mig.estimation.batch._cholesky_3x3`."""
+    factor) unless positive definite, as :func:`gtsam_mig.estimation.batch.closed_form._cholesky_3x3`."""
     l11 = np.sqrt(a[0, 0]) if a[0, 0] > 0 else np.nan
     l21 = a[1, 0] / l11
     l31 = a[2, 0] / l11
@@ -247,7 +247,7 @@ def _cholesky_3x3(a, lower):
 
 @jit
 def solve_3x3(normal, rhs):
-    """:func:`gtsam_mig.estimation.batch.solve_3x3` (eq 4) in one loop."""
+    """:func:`gtsam_mig.estimation.batch.closed_form.solve_3x3` (eq 4) in one loop."""
     n = len(normal)
     x = np.empty((n, 3))
     ok = np.empty(n, dtype=np.bool_)
@@ -265,7 +265,7 @@ def solve_3x3(normal, rhs):
 
 @jit
 def inverse_3x3(normal):
-    """:func:`gtsam_mig.estimation.batch.inverse_3x3` (eq 6) in one loop: L^-T L^-1."""
+    """:func:`gtsam_mig.estimation.batch.closed_form.inverse_3x3` (eq 6) in one loop: L^-T L^-1."""
     n = len(normal)
     out = np.empty((n, 3, 3))
     ok = np.empty(n, dtype=np.bool_)
@@ -287,7 +287,7 @@ def inverse_3x3(normal):
 
 @jit
 def screen_inputs(measurements, covariances):
-    """:func:`gtsam_mig.estimation.batch._screen_inputs` in one loop, as bit flags per row: 1 a non-finite
+    """:func:`gtsam_mig.estimation.batch.chunk._screen_inputs` in one loop, as bit flags per row: 1 a non-finite
     measurement, 2 a non-finite covariance, 4 a finite covariance that may not be one."""
     flags = np.zeros(len(measurements), dtype=np.uint8)
     tiny = np.finfo(np.float64).tiny
