@@ -25,7 +25,6 @@ from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 from pyproj import CRS
 
-from gtsam_mig.estimation import hourglass_compiled
 from gtsam_mig.estimation.hourglass_tolerances import (
     COINCIDENT_SPREAD_M,
     COPLANAR_SPREAD,
@@ -507,6 +506,8 @@ def sweep_many(
     body below is the form without it.
     """
     if compiled.enabled():
+        from gtsam_mig.estimation import hourglass_compiled  # its numba functions are built only when used
+
         return hourglass_compiled.sweep_many_compiled(upper, lower, starts, rotate)
     counts = np.diff(starts)
     n = len(counts)

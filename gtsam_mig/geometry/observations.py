@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -21,7 +22,9 @@ from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.plumbing.errors import CovarianceError, NonFiniteError, ShapeError
 from gtsam_mig.plumbing.validation import covariance_matrix, finite_array, finite_number, index_array
 from gtsam_mig.sensors.base import SensorModel, SensorStack, StackProjection
-from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+
+if TYPE_CHECKING:  # for rpc_observation's annotation: no RPC code on the path of every observation
+    from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
 # S_22 - S_21^2 / S_11 must exceed this fraction of S_22 for W = S^-1 to count as positive definite.
 _PD_RTOL = 1e-12
