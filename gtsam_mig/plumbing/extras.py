@@ -7,6 +7,7 @@ numba (``fast``) has its own switch, :mod:`gtsam_mig.plumbing.compiled`, and das
 
 from __future__ import annotations
 
+import importlib
 from types import ModuleType
 
 from gtsam_mig.plumbing.errors import MigError
@@ -14,17 +15,16 @@ from gtsam_mig.plumbing.errors import MigError
 
 def require_rasterio() -> ModuleType:
     """Import rasterio (GDAL), or raise a MigError naming the ``raster`` extra."""
-    try:
-        import rasterio
-    except ImportError as exc:
-        raise MigError("reading GeoTIFFs needs rasterio: pip install gtsam-mig[raster]") from exc
-    return rasterio
+    return _require("rasterio", "reading GeoTIFFs needs rasterio", "raster")
 
 
 def require_cv2() -> ModuleType:
     """Import OpenCV, or raise a MigError naming the ``match`` extra."""
+    return _require("cv2", "feature matching needs OpenCV", "match")
+
+
+def _require(module: str, needed_for: str, extra: str) -> ModuleType:
     try:
-        import cv2
+        return importlib.import_module(module)
     except ImportError as exc:
-        raise MigError("feature matching needs OpenCV: pip install gtsam-mig[match]") from exc
-    return cv2
+        raise MigError(f"{needed_for}: pip install gtsam-mig[{extra}]") from exc
