@@ -96,9 +96,10 @@ def test_every_module_is_in_a_layer():
     assert not stray, f"modules outside every layer (add them to a folder of LAYERS): {stray}"
 
 
-def test_imports_never_run_upward_or_sideways():
+def wrong_imports(graph: dict[str, set[str]]) -> list[str]:
+    """Every import in `graph` that runs upward or sideways, or names no module of the package."""
     wrong = []
-    for module, targets in GRAPH.items():
+    for module, targets in graph.items():
         if module == FACE:
             continue
         mine = folder_of(module)
@@ -112,23 +113,23 @@ def test_imports_never_run_upward_or_sideways():
             elif theirs != mine and RANK[theirs] >= RANK[mine]:
                 side = "beside" if RANK[theirs] == RANK[mine] else "above"
                 wrong.append(f"{module} ({mine}) imports {target} ({theirs}, {side} it)")
-    assert not wrong, "\n".join(wrong)
+    return wrong
 
 
-def test_no_circles():
-    """Tarjan's strongly connected components of the module graph: every one a single module."""
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Tarjan's strongly connected components of `graph` that hold more than one module."""
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []
     on_stack: set[str] = set()
-    circles = []
+    found = []
 
     def visit(module: str) -> None:
         index[module] = low[module] = len(index)
         stack.append(module)
         on_stack.add(module)
-        for target in GRAPH.get(module, ()):
-            if target not in MODULES:
+        for target in graph.get(module, ()):
+            if target not in graph:
                 continue
             if target not in index:
                 visit(target)
@@ -144,35 +145,31 @@ def test_no_circles():
                 if top == module:
                     break
             if len(component) > 1:
-                circles.append(sorted(component))
+                found.append(sorted(component))
 
-    for module in MODULES:
+    for module in graph:
         if module not in index:
             visit(module)
-    assert not circles, f"modules that import each other: {circles}"
+    return found
 
 
-def test_the_layer_test_sees_a_wrong_import(tmp_path):
+def test_imports_never_run_upward_or_sideways():
+    wrong = wrong_imports(GRAPH)
+    assert not wrong, "\n".join(wrong)
+
+
+def test_no_circles():
+    found = circles(GRAPH)
+    assert not found, f"modules that import each other: {found}"
+
+
+def test_the_layer_test_sees_a_wrong_import():
     """The checks above are not vacuous: an upward import is seen, and so is a circle."""
-    global GRAPH
-    kept = GRAPH
-    try:
-        GRAPH = {**kept, "gtsam_mig.plumbing.errors": {"gtsam_mig.geodesy.frames"}}
-        try:
-            test_imports_never_run_upward_or_sideways()
-        except AssertionError as error:
-            assert "gtsam_mig.plumbing.errors (plumbing) imports gtsam_mig.geodesy.frames (geodesy, above it)" in str(error)
-        else:
-            raise AssertionError("an upward import passed the layer test")
-        GRAPH = {**kept, "gtsam_mig.geodesy.frames": kept["gtsam_mig.geodesy.frames"] | {"gtsam_mig.sensors.rpc"}}
-        try:
-            test_no_circles()
-        except AssertionError as error:
-            assert "gtsam_mig.geodesy.frames" in str(error)
-        else:
-            raise AssertionError("a circle passed the layer test")
-    finally:
-        GRAPH = kept
+    upward = {**GRAPH, "gtsam_mig.plumbing.errors": {"gtsam_mig.geodesy.frames"}}
+    assert wrong_imports(upward) == [
+        "gtsam_mig.plumbing.errors (plumbing) imports gtsam_mig.geodesy.frames (geodesy, above it)"]
+    looped = {**GRAPH, "gtsam_mig.geodesy.frames": GRAPH["gtsam_mig.geodesy.frames"] | {"gtsam_mig.sensors.rpc"}}
+    assert any("gtsam_mig.geodesy.frames" in component for component in circles(looped))
 
 
 def test_every_package_folder_is_installed():
