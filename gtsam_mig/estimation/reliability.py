@@ -35,6 +35,7 @@ Baarda's MDB).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import cache
 
@@ -240,12 +241,23 @@ class PointReliability:
         }
 
 
-def point_reliability(reliability: Reliability, point_index: ArrayLike, n_points: int) -> list[PointReliability]:
+def point_reliability(
+    reliability: Reliability, point_index: ArrayLike, n_points: int, used: ArrayLike | None = None
+) -> list[PointReliability]:
     """:class:`PointReliability` of each of `n_points` points from the reliability of the blocks
-    measuring them (block b measures point ``point_index[b]``)."""
+    measuring them (block b measures point ``point_index[b]``); with `used`, only those blocks
+    (the fit's: a block left out of the fit says nothing of the point's reliability)."""
     index = np.asarray(point_index, dtype=np.intp)
     if index.shape != reliability.redundancy.shape:
         raise ShapeError(f"point_index must have shape {reliability.redundancy.shape}, got {index.shape}")
+    if index.size and (index.min() < 0 or index.max() >= n_points):
+        raise InputError(f"point indices must lie in [0, {n_points})")
+    keep = np.ones(index.shape, dtype=bool) if used is None else np.asarray(used, dtype=bool)
+    if keep.shape != index.shape:
+        raise ShapeError(f"used must have shape {index.shape}, got {keep.shape}")
+    blocks = np.flatnonzero(keep)
+    index = index[blocks]
+    reliability = _subset(reliability, blocks)
     seen = np.bincount(index, minlength=n_points)[:n_points] > 0
     untestable = ~seen | (np.bincount(index, weights=reliability.untestable, minlength=n_points)[:n_points] > 0)
 
@@ -257,7 +269,7 @@ def point_reliability(reliability: Reliability, point_index: ArrayLike, n_points
     norm = largest(reliability.shift_norm)
     worst = np.full(n_points, -1)
     hit = reliability.shift_norm == norm[index]
-    worst[index[hit][::-1]] = np.flatnonzero(hit)[::-1]  # the first block reaching the maximum
+    worst[index[hit][::-1]] = blocks[np.flatnonzero(hit)[::-1]]  # the first block reaching the maximum
     horizontal, vertical = largest(reliability.shift_horizontal), largest(reliability.shift_vertical)
     per_sigma = largest(reliability.untestable_shift_per_sigma)
     return [
@@ -271,6 +283,12 @@ def point_reliability(reliability: Reliability, point_index: ArrayLike, n_points
         )
         for j in range(n_points)
     ]
+
+
+def _subset(reliability: Reliability, blocks: NDArray[np.intp]) -> Reliability:
+    """The reliability of the chosen blocks only."""
+    values = {f.name: getattr(reliability, f.name) for f in dataclasses.fields(reliability)}
+    return Reliability(**{name: v if np.ndim(v) == 0 else v[blocks] for name, v in values.items()})
 
 
 def mig_reliability(

@@ -102,6 +102,16 @@ class _CovarianceEngine:
             c_ii[row, :k_i, :k_i] = joint.at(parameter_key(i), parameter_key(i))
         return c_pp, c_xp, c_ii
 
+    def point_gains(self) -> NDArray[np.float64]:
+        """G = cov(X_j, x) J' of every observation (M, 3, 2): the point's rows of C_x J', so that a
+        bias nabla (px) in the observation moves its point by G C_m^-1 nabla (m, ENU)."""
+        c_pp, c_xp, _ = self.joint_blocks()
+        wb, wa = self.evaluation.wb, self.evaluation.wa
+        # J' = (L^-1 J)' L' with L the Cholesky factor of C_m: whitened partials back to pixels
+        gain = (c_pp @ np.swapaxes(wb, 1, 2) + c_xp @ np.swapaxes(wa, 1, 2)) @ np.swapaxes(self.evaluator.lower, 1, 2)
+        gain[~self.determined[self.evaluator.problem.point_index]] = 0.0
+        return gain
+
     def explained(self) -> NDArray[np.float64]:
         """J C_x J' of every observation in pixels^2, from the (X_j, p_i) joint block only."""
         c_pp, c_xp, c_ii = self.joint_blocks()

@@ -142,7 +142,7 @@ class RobustBundleResult:
         return {
             "loss": None if self.loss is None else {"kind": self.loss.kind, "threshold": self.loss.threshold},
             "alpha": self.alpha,
-            "observations": int(len(self.inlier)),
+            "observations": len(self.inlier),
             "inliers": int(self.inlier.sum()),
             "rejected": [{"index": r.index, "statistic": r.statistic, "p_value": r.p_value, "redundancy": r.redundancy}
                          for r in self.rejected],

@@ -11,7 +11,8 @@ from numpy.typing import NDArray
 from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
 from gtsam_mig.estimation.bundle.problem import BundleProblem
-from gtsam_mig.estimation.snooping import BlockStatistics, FitDiagnostics, block_statistics
+from gtsam_mig.estimation.reliability import DEFAULT_POWER, Reliability, block_reliability
+from gtsam_mig.estimation.snooping import DEFAULT_ALPHA, BlockStatistics, FitDiagnostics, block_statistics
 from gtsam_mig.factors import prior_square_root
 from gtsam_mig.plumbing.errors import GeometryError, InputError
 from gtsam_mig.plumbing.validation import index_array
@@ -136,6 +137,23 @@ class BundleSolution:
         observations in :attr:`used`, withheld for the others."""
         d = self.diagnostics()
         return block_statistics(d.residuals, d.measurement_covariances, d.explained_covariances, self.used, d.testable)
+
+    def reliability(self, alpha: float = DEFAULT_ALPHA, power: float = DEFAULT_POWER) -> Reliability:
+        """Baarda's internal and external reliability of every observation in this fit
+        (:mod:`gtsam_mig.estimation.reliability`): MDB (px), directional redundancies and the
+        largest shift (m, ENU) of its point that a bias below the MDB can cause.
+
+        An observation outside the fit (not :attr:`used`) has no in-fit reliability: its row
+        reads as untestable (redundancy 0, MDB inf), as does every view of a point the fit
+        cannot check."""
+        explained = self._covariances.explained()
+        gains = self._covariances.point_gains()
+        c = self.problem.measurement_covariances
+        outside = ~self.used
+        explained, gains = explained.copy(), gains.copy()
+        explained[outside] = c[outside]  # Q_v = 0: no direction of it is checked
+        gains[outside] = 0.0
+        return block_reliability(c, explained, gains, alpha, power)
 
     def report(self, indices: Sequence[int]) -> list[PointReport]:
         """Covariance, CE90 and LE90 of the chosen points."""
