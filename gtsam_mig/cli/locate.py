@@ -19,9 +19,10 @@ from pyproj import CRS
 
 from gtsam_mig.cli.common import output_file
 from gtsam_mig.estimation.mig import GeopositionResult, geoposition
+from gtsam_mig.estimation.reliability import mig_reliability
 from gtsam_mig.estimation.robust import RobustGeopositionResult, geoposition_robust
 from gtsam_mig.geodesy.frames import crs_label
-from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
 from gtsam_mig.io.observation_file import FORMAT_NAME, observation_document, read_observation_file
 from gtsam_mig.io.projector_log import read_projector_log
 from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, InputError
@@ -114,12 +115,41 @@ def _check_explicit_form(observations: Sequence[ImageObservation], path: Path) -
 
 def locate_file(
     path: str | Path, evaluation: int = 0, factor: str = "batched", progress: Progress | None = None
-) -> GeopositionResult:
-    """MIG from a projector log, a saved synthetic testbed (``.npz``) or a JSON observation document."""
+) -> tuple[GeopositionResult, list[ImageObservation]]:
+    """MIG from a projector log, a saved synthetic testbed (``.npz``) or a JSON observation
+    document; the result and the observations it was fitted to."""
     observations, initial, crs = read_observations(path, evaluation)
     if factor == "explicit":
         _check_explicit_form(observations, Path(path))
-    return geoposition(observations, initial, crs=crs, factor=factor, progress=progress)  # type: ignore[arg-type]
+    return geoposition(observations, initial, crs=crs, factor=factor, progress=progress), observations  # type: ignore[arg-type]
+
+
+def reliability_dict(observations: Sequence[ImageObservation], result: GeopositionResult, alpha: float = 0.001) -> dict:
+    """Baarda's reliability of a MIG fit for ``--json``: per image its redundancy, MDB (px) and
+    testable directions, and for the point the largest shift an undetectable blunder can cause
+    (None when some direction is untestable: a point seen twice, along its epipolar line)."""
+    blocks, point = mig_reliability(ObservationSet(observations), result, alpha)
+    return {
+        "alpha": blocks.alpha,
+        "power": blocks.power,
+        **point.to_dict(),
+        "images": [
+            {"image_id": o.image_id, "redundancy": float(blocks.redundancy[i]),
+             "mdb_px": float(blocks.mdb[i]) if np.isfinite(blocks.mdb[i]) else None,
+             "testable_directions": int(blocks.testable_directions[i]),
+             "max_undetectable_shift_m": float(blocks.shift_norm[i])}
+            for i, o in enumerate(observations)
+        ],
+    }
+
+
+def format_reliability(reliability: dict) -> str:
+    """One line of the text report: the largest undetectable shift, or why there is none."""
+    if reliability["untestable"]:
+        return (f"reliability             not testable by residuals in some direction (a blunder there moves the "
+                f"point {reliability['untestable_shift_per_sigma_m']:.3g} m per sigma unseen)")
+    return (f"reliability             largest undetectable shift {reliability['max_undetectable_shift_m']:.4f} m "
+            f"(alpha {reliability['alpha']:g}, power {reliability['power']:g})")
 
 
 def crs_name(crs: CRS) -> str:
@@ -145,13 +175,15 @@ def convert_file(path: str | Path, output: str | Path, evaluation: int = 0) -> d
 def locate_file_robust(
     path: str | Path, loss: str = "cauchy", threshold: float | None = None, alpha: float = 0.001,
     evaluation: int = 0, factor: str = "batched",
-) -> RobustGeopositionResult:
-    """Robust MIG with data snooping from any file `locate` reads; `loss` 'none': snooping only."""
+) -> tuple[RobustGeopositionResult, list[ImageObservation]]:
+    """Robust MIG with data snooping from any file `locate` reads; `loss` 'none': snooping only.
+    Returns the result and the observations (all images, inliers and rejected)."""
     from gtsam_mig.factors.losses import RobustLoss
 
     observations, initial, crs = read_observations(path, evaluation)
     kernel = None if loss == "none" else RobustLoss(loss, threshold)  # type: ignore[arg-type]
-    return geoposition_robust(observations, initial, loss=kernel, alpha=alpha, crs=crs, factor=factor)  # type: ignore[arg-type]
+    robust = geoposition_robust(observations, initial, loss=kernel, alpha=alpha, crs=crs, factor=factor)  # type: ignore[arg-type]
+    return robust, observations
 
 
 def format_robust(robust: RobustGeopositionResult) -> str:
@@ -209,10 +241,16 @@ def _add_robust_arguments(locate: argparse.ArgumentParser) -> None:
 
 
 def run_locate_robust(args: argparse.Namespace) -> None:
-    """The ``locate --robust`` command."""
-    robust = locate_file_robust(args.file, args.loss or "cauchy", args.threshold,
-                                0.001 if args.alpha is None else args.alpha, args.evaluation, args.factor)
-    print(json.dumps(robust.to_dict(), indent=2) if args.json else format_robust(robust))
+    """The ``locate --robust`` command; the reliability is that of the final fit of the inliers."""
+    alpha = 0.001 if args.alpha is None else args.alpha
+    robust, observations = locate_file_robust(args.file, args.loss or "cauchy", args.threshold, alpha, args.evaluation,
+                                              args.factor)
+    inliers = [o for o, keep in zip(observations, robust.inlier) if keep]
+    reliability = reliability_dict(inliers, robust.result, alpha)
+    if args.json:
+        print(json.dumps({**robust.to_dict(), "reliability": reliability}, indent=2))
+    else:
+        print(format_robust(robust) + "\n" + format_reliability(reliability))
 
 
 def add_locate_parser(commands: argparse._SubParsersAction) -> None:
@@ -246,8 +284,12 @@ def run_locate(args: argparse.Namespace) -> None:
         return
     if (args.loss, args.threshold, args.alpha) != (None, None, None):
         raise InputError("--loss, --threshold and --alpha need --robust")
-    result = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
-    print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
+    result, observations = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
+    reliability = reliability_dict(observations, result)
+    if args.json:
+        print(json.dumps({**result.to_dict(), "reliability": reliability}, indent=2))
+    else:
+        print(format_result(result) + "\n" + format_reliability(reliability))
 
 
 def add_convert_parser(commands: argparse._SubParsersAction) -> None:

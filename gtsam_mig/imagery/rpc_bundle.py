@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.bundle import BundleProblem, BundleSolution, adjust_rejecting_outliers, solve_bundle
+from gtsam_mig.estimation.reliability import PointReliability, Reliability, point_reliability
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
 from gtsam_mig.geometry.control import GroundControlPoint
 from gtsam_mig.geometry.dem import DEM
@@ -301,6 +302,13 @@ class AdjustmentResult:
         Redundancy (the DEM measurements' unused rows not counted).
     reference_variance : float
         chi^2 / dof.
+    reliability : Reliability
+        Baarda's internal and external reliability of every observation in the final fit
+        (:meth:`~gtsam_mig.estimation.bundle.BundleSolution.reliability`).
+    point_reliability : list of PointReliability
+        Per point, from the observations in the fit: the largest shift an undetectable blunder
+        can cause, and whether some direction cannot be tested at all (a tie point seen twice:
+        along its epipolar line, i.e. mostly its height).
     """
 
     setup: BundleSetup
@@ -322,6 +330,39 @@ class AdjustmentResult:
     notes: list[str]
     dof: int
     reference_variance: float
+    reliability: Reliability
+    point_reliability: list[PointReliability]
+
+    @property
+    def largest_mdb_px(self) -> NDArray[np.float64]:
+        """Per point, the largest MDB (px) of its image observations in the fit (inf when one has a
+        direction no test checks; NaN for a point with none)."""
+        rows = self.solution.used & ~self.setup.dem_rows
+        index = self.setup.problem.point_index[rows]
+        out = np.full(self.setup.problem.n_points, np.nan)
+        seen = np.zeros(len(out), dtype=bool)
+        seen[index] = True
+        out[seen] = -np.inf
+        np.maximum.at(out, index, self.reliability.mdb[rows])
+        return out
+
+    def reliability_summary(self) -> dict:
+        """Counts for ``summary.json``: the test level and power, observations and tie points
+        with a direction no test can check, the median MDB and the largest undetectable shift."""
+        ties = ~self.setup.is_gcp & self.point_inlier
+        rows = self.solution.used & ~self.setup.dem_rows
+        mdb = self.reliability.mdb[rows]
+        shift = np.array([p.max_shift for p in self.point_reliability])[ties]
+        untestable = np.array([p.untestable for p in self.point_reliability])
+        return {
+            "alpha": self.reliability.alpha, "power": self.reliability.power,
+            "untestable_observations": int(self.reliability.untestable[rows].sum()),
+            "untestable_tie_points": int((untestable & ties).sum()),
+            "testable_tie_points": int((~untestable & ties).sum()),
+            "median_mdb_px": float(np.median(mdb[np.isfinite(mdb)])) if np.isfinite(mdb).any() else None,
+            "median_max_undetectable_shift_m": float(np.median(shift[np.isfinite(shift)])) if np.isfinite(shift).any() else None,
+            "max_undetectable_shift_m": float(np.max(shift[np.isfinite(shift)])) if np.isfinite(shift).any() else None,
+        }
 
     @property
     def dem_shift(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
@@ -353,6 +394,7 @@ class AdjustmentResult:
             "median_le90_m": float(np.nanmedian(self.le90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
             "accuracy": [m.error_source for m in self.setup.models],
             "gcp_report": self.gcp_rows,
+            "reliability": self.reliability_summary(),
             "notes": self.notes,
         }
         if self.dem_shift is not None:
@@ -374,7 +416,7 @@ def _robust_summary(values: NDArray[np.float64]) -> dict:
     if len(values) == 0:
         return {"n": 0, "median_m": None, "nmad_m": None}
     median = float(np.median(values))
-    return {"n": int(len(values)), "median_m": median, "nmad_m": float(1.4826 * np.median(np.abs(values - median)))}
+    return {"n": len(values), "median_m": median, "nmad_m": float(1.4826 * np.median(np.abs(values - median)))}
 
 
 def _solve(problem: BundleProblem, loss: str | None, progress: Progress | None) -> tuple[BundleSolution, NDArray[np.bool_], object | None, str]:
@@ -460,5 +502,8 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
         })
     dem_rows = setup.dem_rows & fitted
     dof = solution.dof - int(dem_rows.sum())  # the DEM measurements' unused second rows
+    reliability = solution.reliability()
+    per_point = point_reliability(reliability, problem.point_index, n_points, fitted)
     return AdjustmentResult(setup, solution, inlier, robust, stats, points, lonlath, covariances, ce90, le90, residual_rms, views,
-                            point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof))
+                            point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof),
+                            reliability, per_point)

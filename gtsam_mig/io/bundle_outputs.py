@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.imagery.rpc_bundle import AdjustmentResult
-from gtsam_mig.io.reports import POINT_HEADER, point_rows, write_csv, write_points_geojson
+from gtsam_mig.io.reports import POINT_HEADER, RELIABILITY_HEADER, point_rows, write_csv, write_points_geojson
 from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
 from gtsam_mig.sensors.rpc import RPCValidityWarning
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel, ground_to_pixel_scale
@@ -70,9 +70,11 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
                            float(correlation), int(s.folded.exact)])
     written.append(str(write_csv(out / "images.csv", IMAGE_HEADER, image_rows)))
     kinds = ["gcp" if g else "tie" for g in setup.is_gcp]
-    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ())
+    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ()) + RELIABILITY_HEADER
+    reliability = (result.largest_mdb_px, np.array([p.max_shift for p in result.point_reliability]),
+                   np.array([not p.untestable for p in result.point_reliability]))
     rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
-                      result.views, result.residual_rms, result.point_inlier, result.dem_difference)
+                      result.views, result.residual_rms, result.point_inlier, result.dem_difference, reliability)
     written.append(str(write_csv(out / "points.csv", header, rows)))
     written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.points_enu, header, rows,
                                             result.covariances_enu)))

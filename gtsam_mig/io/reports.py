@@ -3,8 +3,11 @@
 * per-image CSV: observations, inliers, mean and RMS residual (col, row; px) before and after,
   the estimated bias (px) with its standard deviations and correlation;
 * per-point CSV: ``point_id, kind, lon, lat, height, sigma_e, sigma_n, sigma_u, ce90, le90,
-  n_views, residual_rms_px, inlier`` (+ ``dem_dh`` with a DEM); heights are ellipsoidal (m),
-  sigmas and CE90/LE90 in metres;
+  n_views, residual_rms_px, inlier`` (+ ``dem_dh`` with a DEM; + the reliability columns
+  ``mdb_max_px, max_undetectable_shift_m, testable`` where the caller has them: the largest
+  minimal detectable bias of the point's observations, the largest shift a blunder below it
+  can cause, and 0 when some direction of the point cannot be tested by any residual -- both
+  figures then empty); heights are ellipsoidal (m), sigmas and CE90/LE90 in metres;
 * GeoJSON (RFC 7946, WGS84 lon/lat): for every point a ``Point`` feature with the CSV's fields
   and (when it has a covariance) a ``Polygon`` feature tracing its 90% horizontal error ellipse -- the contour
   x' C^-1 x = chi^2_2(0.90) = -2 ln 0.1 of the East/North covariance (an ellipse holding 90% of
@@ -65,8 +68,14 @@ POINT_HEADER = ("point_id", "kind", "lon", "lat", "height", "sigma_e", "sigma_n"
                 "n_views", "residual_rms_px", "inlier")
 
 
-def point_rows(ids, kinds, lonlath, covariances, ce90, le90, views, residual_rms, inlier, dem_dh=None) -> list[list[object]]:
-    """The per-point CSV rows (module docstring)."""
+#: The per-point reliability columns (module docstring).
+RELIABILITY_HEADER = ("mdb_max_px", "max_undetectable_shift_m", "testable")
+
+
+def point_rows(ids, kinds, lonlath, covariances, ce90, le90, views, residual_rms, inlier, dem_dh=None,
+               reliability=None) -> list[list[object]]:
+    """The per-point CSV rows (module docstring); `reliability` is (largest MDB px, largest
+    undetectable shift m, testable) per point, infinite figures written empty."""
     sigmas = np.sqrt(np.maximum(np.diagonal(covariances, axis1=1, axis2=2), 0.0))
     rows = []
     for j in range(len(ids)):
@@ -74,6 +83,10 @@ def point_rows(ids, kinds, lonlath, covariances, ce90, le90, views, residual_rms
                *(float(s) for s in sigmas[j]), float(ce90[j]), float(le90[j]), int(views[j]), float(residual_rms[j]), int(bool(inlier[j]))]
         if dem_dh is not None:
             row.append(float(dem_dh[j]))
+        if reliability is not None:
+            mdb, shift, testable = (r[j] for r in reliability)
+            row += [float(mdb) if np.isfinite(mdb) else float("nan"), float(shift) if np.isfinite(shift) else float("nan"),
+                    int(bool(testable))]
         rows.append(row)
     return rows
 
