@@ -55,7 +55,8 @@ def test_bundle_reports_which_points_it_can_vouch_for(tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["bundle", *map(str, paths), "--ties", str(ties_file), "--assumed-bias-m", "4", "--assumed-rand-m", "0.3"]
     assert main([*argv, "--out", str(out), "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)["reliability"]
+    full = json.loads(capsys.readouterr().out)
+    summary = full["reliability"]
     rows = [r for r in csv.DictReader((out / "points.csv").open()) if r["inlier"] == "1"]
     two, three = [r for r in rows if r["n_views"] == "2"], [r for r in rows if r["n_views"] == "3"]
     assert two and three
@@ -64,3 +65,19 @@ def test_bundle_reports_which_points_it_can_vouch_for(tmp_path, capsys):
     assert all(r["testable"] == "1" and float(r["max_undetectable_shift_m"]) > 0 for r in three)
     assert summary["untestable_tie_points"] == len(two) and summary["testable_tie_points"] == len(three)
     assert summary["max_undetectable_shift_m"] == pytest.approx(max(float(r["max_undetectable_shift_m"]) for r in three))
+
+    # every image observation has one row of residuals.csv, and the counts agree across the files
+    residuals = list(csv.DictReader((out / "residuals.csv").open()))
+    assert len(residuals) == full["observations"]
+    status = [r["status"] for r in residuals]
+    assert status.count("inlier") == full["inlier_observations"] == full["inlier_tie_observations"]
+    assert status.count("rejected") == full["rejected_observations"]
+    assert status.count("point_dropped") == full["dropped_with_their_point"]
+    assert sum(i["inliers"] for i in full["images"]) == full["inlier_tie_observations"]
+    assert sum(int(r["n_views"]) for r in csv.DictReader((out / "points.csv").open())) == full["inlier_tie_observations"]
+    rejected = [r for r in residuals if r["status"] == "rejected"]
+    assert all(r["rejected_in_pass"] and float(r["p_value"]) < 0.001 and r["mdb_px"] == "" for r in rejected)
+    three_view = {r["point_id"] for r in three}
+    inliers = [r for r in residuals if r["status"] == "inlier"]
+    assert all(r["rejected_in_pass"] == "" and r["redundancy"] != "" for r in inliers)
+    assert all((r["mdb_px"] != "") == (r["point_id"] in three_view) for r in inliers)

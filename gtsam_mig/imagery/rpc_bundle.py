@@ -309,6 +309,9 @@ class AdjustmentResult:
         Per point, from the observations in the fit: the largest shift an undetectable blunder
         can cause, and whether some direction cannot be tested at all (a tie point seen twice:
         along its epipolar line, i.e. mostly its height).
+    residuals : (M, 2)
+        Every observation's residual (measured - projected, px) at the adjusted points and
+        parameters, also for the observations out of the fit.
     """
 
     setup: BundleSetup
@@ -332,6 +335,22 @@ class AdjustmentResult:
     reference_variance: float
     reliability: Reliability
     point_reliability: list[PointReliability]
+    residuals: NDArray[np.float64]
+
+    @property
+    def rejection_pass(self) -> NDArray[np.intp]:
+        """(M,) the robust pass that rejected each observation (0: kept, or no robust estimation)."""
+        passes = getattr(self.robust, "rejection_pass", None)
+        return np.zeros(self.setup.problem.n_observations, dtype=np.intp) if passes is None else passes
+
+    @property
+    def observation_status(self) -> NDArray[np.str_]:
+        """(M,) "inlier" (in the final fit), "rejected" (by a test) or "point_dropped" (kept by the
+        tests but its point was left without enough views, so it is not in the fit either)."""
+        status = np.full(self.setup.problem.n_observations, "inlier", dtype=object)
+        status[~self.inlier] = "rejected"
+        status[self.inlier & ~self.solution.used] = "point_dropped"
+        return status.astype(str)
 
     @property
     def largest_mdb_px(self) -> NDArray[np.float64]:
@@ -380,11 +399,18 @@ class AdjustmentResult:
         """The ``gtsam-mig bundle --json`` summary."""
         ties = ~self.setup.is_gcp
         dem_rows = self.setup.dem_rows
+        status = self.observation_status
+        gcp_rows = self.setup.is_gcp[self.setup.problem.point_index]
         summary = {
             "estimator": self.estimator,
             "images": [s.to_dict() for s in self.images],
-            "observations": int((~dem_rows).sum()), "inlier_observations": int((self.inlier & ~dem_rows).sum()),
-            "rejected_observations": int((~self.inlier & ~dem_rows).sum()),
+            # image observations: inliers (in the final fit) + rejected + dropped with their point = observations;
+            # the tie inliers are images.csv's inliers summed, and points.csv's n_views of the tie points summed
+            "observations": int((~dem_rows).sum()), "inlier_observations": int(((status == "inlier") & ~dem_rows).sum()),
+            "inlier_tie_observations": int(((status == "inlier") & ~dem_rows & ~gcp_rows).sum()),
+            "inlier_gcp_observations": int(((status == "inlier") & ~dem_rows & gcp_rows).sum()),
+            "rejected_observations": int(((status == "rejected") & ~dem_rows).sum()),
+            "dropped_with_their_point": int(((status == "point_dropped") & ~dem_rows).sum()),
             "dem_measurements": int(dem_rows.sum()), "rejected_dem_measurements": int((~self.inlier & dem_rows).sum()),
             "tie_points": int(ties.sum()), "inlier_tie_points": int((self.point_inlier & ties).sum()),
             "gcps": len(self.setup.gcps),
@@ -506,4 +532,4 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     per_point = point_reliability(reliability, problem.point_index, n_points, fitted)
     return AdjustmentResult(setup, solution, inlier, robust, stats, points, lonlath, covariances, ce90, le90, residual_rms, views,
                             point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof),
-                            reliability, per_point)
+                            reliability, per_point, residual)

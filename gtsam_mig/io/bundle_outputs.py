@@ -27,13 +27,45 @@ IMAGE_HEADER = ("image", "observations", "inliers", "mean_col_before_px", "mean_
                 "bias_col_px", "bias_row_px", "sigma_bias_col_px", "sigma_bias_row_px", "bias_correlation", "rpc_exact")
 
 
+#: One row per image observation (tie point or GCP measurement; the DEM's height measurements are
+#: counted in summary.json): its pixel, residual (measured - projected, px) at the adjustment, the
+#: test (for inliers the final fit's in-fit statistic; for a rejected observation the statistic
+#: that rejected it: withheld against the plain fit of the rest, or the robust fit's when its
+#: point went with it; for one dropped with its point, its withheld statistic, untestable), Baarda's
+#: redundancy number and MDB (in-fit only), the outcome and the robust pass that rejected it.
+RESIDUAL_HEADER = ("image", "point_id", "kind", "col", "row", "residual_col_px", "residual_row_px", "statistic", "dof",
+                   "p_value", "redundancy", "mdb_px", "status", "rejected_in_pass")
+
+
+def residual_rows(result: AdjustmentResult) -> list[list[object]]:
+    """The rows of ``residuals.csv`` (:data:`RESIDUAL_HEADER`), in the problem's observation order."""
+    setup = result.setup
+    problem = setup.problem
+    statistics = result.solution.observation_statistics()
+    status, passes = result.observation_status, result.rejection_pass
+    fitted = status == "inlier"
+    statistic, dof, p_value = statistics.statistic.copy(), statistics.dof.copy(), statistics.p_value.copy()
+    for r in getattr(result.robust, "rejected", []):
+        statistic[r.index], dof[r.index], p_value[r.index] = r.statistic, 2, r.p_value
+    rows = []
+    for m in np.flatnonzero(~setup.dem_rows):
+        j, i = int(problem.point_index[m]), int(problem.image_index[m])
+        mdb = float(result.reliability.mdb[m]) if fitted[m] and np.isfinite(result.reliability.mdb[m]) else float("nan")
+        rows.append([setup.images[i].image_id, setup.point_ids[j], "gcp" if setup.is_gcp[j] else "tie",
+                     *map(float, problem.measurements[m]), *map(float, result.residuals[m]), float(statistic[m]),
+                     int(dof[m]), float(p_value[m]),
+                     float(result.reliability.redundancy[m]) if fitted[m] else float("nan"), mdb, str(status[m]),
+                     int(passes[m]) or ""])
+    return rows
+
+
 def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object]:
     """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
 
     Files: ``<image>_rpc.txt`` (GDAL RPC text; also the sidecar name GDAL looks for next to
     ``<image>.tif``), ``<image>.vrt`` for raster inputs (the image with the adjusted RPC),
-    ``images.csv``, ``points.csv``, ``points.geojson``, ``gcp_report.csv`` (with GCPs) and
-    ``summary.json``. Returns the summary, with ``rpc_check``: for every image, the largest
+    ``images.csv``, ``points.csv``, ``points.geojson``, ``residuals.csv`` (every image
+    observation: :data:`RESIDUAL_HEADER`), ``gcp_report.csv`` (with GCPs) and ``summary.json``. Returns the summary, with ``rpc_check``: for every image, the largest
     pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
     adjusted points.
     """
@@ -83,6 +115,7 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
                       ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items())] for g in result.gcp_rows]
         written.append(str(write_csv(out / "gcp_report.csv", ("gcp", "d_east_m", "d_north_m", "d_up_m", "horizontal_m", "ce90_m",
                                                               "le90_m", "image_residuals_col_row_px"), gcp_table)))
+    written.append(str(write_csv(out / "residuals.csv", RESIDUAL_HEADER, residual_rows(result))))
     summary = result.to_dict()
     summary["rpc_check_max_px"] = checks
     summary["files"] = written + [str(out / "summary.json")]

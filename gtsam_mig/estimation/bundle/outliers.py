@@ -136,6 +136,15 @@ class RobustBundleResult:
     def rejected_indices(self) -> list[int]:
         return [r.index for r in self.rejected]
 
+    @property
+    def rejection_pass(self) -> NDArray[np.intp]:
+        """(M,) the 1-based pass that rejected each observation; 0 for the observations kept."""
+        out = np.zeros(len(self.inlier), dtype=np.intp)
+        ends = np.cumsum([p.removed for p in self.passes])
+        for position, r in enumerate(self.rejected):
+            out[r.index] = int(np.searchsorted(ends, position, side="right")) + 1
+        return out
+
     def to_dict(self) -> dict:
         """A JSON-ready summary."""
         s, sol = self.statistics, self.solution
