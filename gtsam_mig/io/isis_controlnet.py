@@ -572,7 +572,13 @@ def _decode(cls: type, data: bytes, start: int, end: int) -> Any:
         if field is None:
             unknown.append(bytes(data[tag_at:next_at]))
             continue
-        value = _decode_value(field, number, wire, tag_at, raw, data)
+        try:
+            value = _decode_value(field, number, wire, tag_at, raw, data)
+        except _WireError as exc:
+            if field.kind != "message" or wire != LENGTH_DELIMITED:
+                raise
+            # name the nested message (e.g. measures[1]) in which the fault lies
+            raise _WireError(f"{field.proto_name}[{len(values.get(field.name, []))}]: {exc}", exc.offset) from None
         if field.repeated:
             values.setdefault(field.name, []).extend(value if isinstance(value, list) else [value])
         else:
