@@ -53,9 +53,11 @@ def test_false_rejection_rate_on_clean_testbed_subsets(testbed):
 
     Band: 3 binomial sd of the 900 tests (fewer than the testbed's 1000 images every subset
     draws from), [0.028, 0.072]. Leaving out the explained covariance B C^g B' (Q_v = W^-1) would
-    reject 0.025 here; the leave-one-out test above pins Q_v itself.
+    reject 0.025 here; the leave-one-out test above pins Q_v itself. The level is that of the
+    tests, so the separability margin (which keeps a clean image that fails but does not stand
+    out) is off here.
     """
-    study = blunders.false_rejection_study(testbed, 6, 150, alpha=0.05)
+    study = blunders.false_rejection_study(testbed, 6, 150, alpha=0.05, separation=None)
     assert abs(study.z) < 3.0, study
 
 

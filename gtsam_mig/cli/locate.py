@@ -198,9 +198,17 @@ def format_robust(robust: RobustGeopositionResult) -> str:
         f"robust loss             {kernel}; per-image test alpha = {report.alpha:g}",
         f"reference variance, all {test(report.global_before)}",
         f"reference variance, in  {test(report.global_after)}",
-        f"rejected images         {len(report.rejected)} of {len(robust.image_ids)}"
-        + ("" if report.identifiable else "   (redundancy too low to single out an image: global test only)"),
+        f"rejected images         {len(report.rejected)} of {len(robust.image_ids)}",
     ]
+    if report.unresolved:
+        a, b = (robust.image_ids[i] for i in report.unresolved)
+        lines.append(f"UNRESOLVED              images {a} and {b} cannot be told apart: neither is rejected, the fit holds "
+                     "a blunder and the covariance below is not that of clean data")
+    elif not report.identifiable:
+        lines.append("                        the inliers' redundancy is too low to single out an image: global test only")
+    if not report.global_test_passed:
+        lines.append(f"GLOBAL TEST FAILS       p = {report.global_after.p_value:.3g} at alpha {report.alpha:g}: the inliers "
+                     "are not explained by the stated errors; the covariance below is not to be trusted")
     if report.rejected:
         width = max(len(i) for i in robust.rejected_image_ids)
         lines.append(f"  {'image':<{width}}  {'statistic':>10}  {'p-value':>9}  {'redundancy':>10}")

@@ -63,6 +63,7 @@ from gtsam_mig.estimation.mig import (
 )
 from gtsam_mig.estimation.snooping import (
     DEFAULT_ALPHA,
+    SEPARATION_GAP,
     BlockStatistics,
     FitDiagnostics,
     Rejection,
@@ -207,6 +208,11 @@ class RobustGeopositionResult:
                 "global_after": _global_dict(report.global_after),
                 "identifiable": report.identifiable,
                 "stopped": report.stopped,
+                # False: a blunder the tests could not attribute is still in the fit, or the global
+                # test fails; the covariance above is then not that of clean data
+                "clean": report.clean,
+                "unresolved": [self.image_ids[i] for i in report.unresolved],
+                "global_test_passed": report.global_test_passed,
                 "rejected": [
                     {"image_id": self.image_ids[r.index], "index": r.index, "statistic": r.statistic,
                      "p_value": r.p_value, "redundancy": r.redundancy}
@@ -328,6 +334,7 @@ def geoposition_robust(
     max_rejections: int | None = None,
     max_iterations: int = 100,
     step_tolerance: float = 1e-6,
+    separation: float | None = SEPARATION_GAP,
 ) -> RobustGeopositionResult:
     """MIG that survives blunders: robust solve, data snooping, plain fit of the inliers (module docstring).
 
@@ -347,6 +354,11 @@ def geoposition_robust(
         (:func:`robust_solve`).
     max_rejections : int, optional
         Reject at most this many images.
+    separation : float or None
+        An image is rejected only when its statistic, in the fit that still holds it, beats every
+        other image's by this margin (:mod:`~gtsam_mig.estimation.snooping`, "Separability");
+        otherwise it stays in and the pair is reported as unresolved
+        (``result.report.unresolved``, ``report.clean`` False). None: no such test.
 
     Returns
     -------
@@ -398,7 +410,8 @@ def geoposition_robust(
     seen: set[bytes] = set()
     while True:
         remaining = None if max_rejections is None else max_rejections - int((~mask).sum())
-        result, report = snoop(fit, n, alpha, max_rejections=remaining, min_inliers=MIN_IMAGES, initial=mask)
+        result, report = snoop(fit, n, alpha, max_rejections=remaining, min_inliers=MIN_IMAGES, initial=mask,
+                               separation=separation)
         for rejection in report.rejected:
             order.setdefault(rejection.index, rejection)
         mask = report.inlier.copy()
@@ -411,6 +424,24 @@ def geoposition_robust(
         for i in np.flatnonzero(back):
             order.pop(int(i), None)
     rejected = [order[i] for i in order if not mask[i]]
+    if separation is not None and not report.unresolved:
+        # the robust fit's withheld images were chosen at the robust point: each must also be
+        # separable from every inlier in the plain fit that holds it, or it goes back in
+        for r in list(rejected):
+            runner = _inseparable(fit, mask, r.index, separation)
+            if runner is not None:
+                mask = mask.copy()
+                mask[r.index] = True
+                rejected.remove(r)
+                result, diagnostics = fit(mask)
+                statistics = block_statistics(diagnostics.residuals, diagnostics.measurement_covariances,
+                                              diagnostics.explained_covariances, mask)
+                after = ReferenceVariance.from_chi_square(diagnostics.chi_square, diagnostics.dof)
+                report = replace(report, statistics=statistics, inlier=mask, global_after=after,
+                                 unresolved=(r.index, runner),
+                                 stopped=f"images {r.index} and {runner} cannot be told apart (their statistics are within "
+                                 f"the separation margin {separation:.3g} in the fit holding both): neither is rejected")
+                break
     report = replace(report, rejected=rejected, global_before=before)
     return RobustGeopositionResult(
         result=result,
@@ -423,6 +454,28 @@ def geoposition_robust(
         initial_point=np.asarray(start, dtype=float),
         initial_method=method,
     )
+
+
+def _inseparable(
+    fit: Callable[[NDArray[np.bool_]], tuple[GeopositionResult, FitDiagnostics]],
+    mask: NDArray[np.bool_],
+    index: int,
+    separation: float,
+) -> int | None:
+    """The inlier whose statistic comes within `separation` of image `index`'s in the plain fit of
+    the inliers plus `index` (None when `index` stands out, or when that fit cannot test images)."""
+    held = mask.copy()
+    held[index] = True
+    _, d = fit(held)
+    if d.dof <= 2:
+        return None
+    s = block_statistics(d.residuals, d.measurement_covariances, d.explained_covariances, held)
+    others = np.flatnonzero(held & (s.dof > 0))
+    others = others[others != index]
+    if not len(others):
+        return None
+    runner = int(others[np.argmax(s.statistic[others])])
+    return runner if s.statistic[index] - s.statistic[runner] < separation else None
 
 
 def _withhold_robust_outliers(

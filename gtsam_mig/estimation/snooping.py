@@ -28,6 +28,26 @@ unidentifiable and stop the removal (the global test is still reported):
   blocks are still removed deterministically (lowest index first) unless ``refuse_ties`` is set,
   and the tie is recorded in the :class:`Rejection`.
 
+**Separability.** A tie is the extreme of a wider problem: two blocks whose residual spaces share
+a direction (always, for two images of a three-image MIG: 2-dimensional spaces in a 3-dimensional
+residual space) cannot be told apart by a blunder along it, and with a blunder near it the worst
+statistic points at the clean block about as often as at the blunder. With ``separation`` set,
+the worst block is removed only when its statistic beats the next block's by at least that
+margin: T_i - T_j is twice the log-likelihood ratio of "the blunder is in i" against "it is in j",
+so a margin of chi^2_0.99(1) = 6.63 (:data:`SEPARATION_GAP`) asks for odds of ~28:1. Otherwise
+the removal stops and both blocks are named in :attr:`SnoopingReport.unresolved`: the fit still
+holds one of them, so its covariance is not that of clean data. On the reference testbed with
+8-sigma blunders in random directions this leaves 0.4% / 0.09% / 0.03% of the confident choices
+wrong at n = 3 / 4 / 5 images (15% / 3% / 1.1% without it) and refuses to choose in 49% / 11% / 4%
+of the detected cases. The tests are not independent (the blocks share one fit): alpha is the
+level of each block's test, not of the whole procedure, and the separability margin is what
+keeps the family's wrong attributions rare.
+
+**The global test.** Removal stops when no block fails its own test; small blunders spread over
+many blocks can leave the global (reference variance) test failing then. The report says so
+(:attr:`SnoopingReport.global_test_passed`, and :attr:`SnoopingReport.stopped` names it) rather
+than calling the data clean.
+
 The estimators supply a fit callback (:class:`FitDiagnostics` for a mask of blocks); which
 estimator does not matter here, so MIG, bundle adjustment and the Landsat filter share it.
 """
@@ -54,6 +74,9 @@ DEFAULT_ALPHA = 0.001
 REDUNDANCY_FLOOR = 1e-6
 #: Relative difference below which two statistics count as tied.
 TIE_RTOL = 1e-9
+#: The margin by which the worst block's statistic must beat the next one's to be removed
+#: (module docstring, "Separability"): chi^2_0.99(1), a likelihood ratio of ~28.
+SEPARATION_GAP = 6.634896601021214
 
 T = TypeVar("T")
 
@@ -339,6 +362,9 @@ class SnoopingReport:
         Why the removal stopped.
     identifiable : bool
         False when the final fit's redundancy (<= d) cannot single out a block.
+    unresolved : tuple of int
+        The two blocks the removal could not tell apart (their statistics within the separation
+        margin), or () when it could: with them, the fit still holds a blunder.
     """
 
     alpha: float
@@ -349,10 +375,22 @@ class SnoopingReport:
     global_after: ReferenceVariance
     stopped: str
     identifiable: bool
+    unresolved: tuple[int, ...] = ()
 
     @property
     def rejected_indices(self) -> list[int]:
         return [r.index for r in self.rejected]
+
+    @property
+    def global_test_passed(self) -> bool:
+        """The final fit's reference-variance test passes at :attr:`alpha`."""
+        return bool(self.global_after.p_value >= self.alpha)
+
+    @property
+    def clean(self) -> bool:
+        """No block left that the tests could not attribute, and the global test passes: the fit's
+        covariance is that of data the model explains."""
+        return not self.unresolved and self.global_test_passed
 
     def to_dict(self) -> dict:
         """A JSON-ready summary."""
@@ -365,6 +403,9 @@ class SnoopingReport:
             ],
             "stopped": self.stopped,
             "identifiable": self.identifiable,
+            "unresolved": list(self.unresolved),
+            "global_test_passed": self.global_test_passed,
+            "clean": self.clean,
             "reference_variance_before": self.global_before.value,
             "p_value_before": self.global_before.p_value,
             "reference_variance_after": self.global_after.value,
@@ -385,6 +426,7 @@ def snoop(
     min_inliers: int = 1,
     refuse_ties: bool = False,
     initial: NDArray[np.bool_] | None = None,
+    separation: float | None = None,
 ) -> tuple[T, SnoopingReport]:
     """Iterative data snooping: remove the worst failing block and refit while one fails.
 
@@ -405,6 +447,10 @@ def snoop(
         Stop (reject nothing more) when the worst statistic is tied with another block's.
     initial : (n,) bool, optional
         Blocks to start from (default: all).
+    separation : float, optional
+        Remove the worst block only when its statistic exceeds the next testable block's by
+        this margin (module docstring; :data:`SEPARATION_GAP`); otherwise stop and report both
+        as unresolved. None: no separability test (ties still follow `refuse_ties`).
 
     Returns
     -------
@@ -413,10 +459,13 @@ def snoop(
     alpha = check_alpha(alpha)
     if max_rejections is not None and max_rejections < 0:
         raise InputError(f"max_rejections must be >= 0, got {max_rejections}")
+    if separation is not None:
+        separation = finite_number(separation, "separation", minimum=0.0)
     mask = np.ones(n, dtype=bool) if initial is None else np.array(initial, dtype=bool)
     if mask.shape != (n,):
         raise ShapeError(f"initial mask must have shape ({n},), got {mask.shape}")
     rejected: list[Rejection] = []
+    unresolved: tuple[int, ...] = ()
     result, diagnostics = fit(mask.copy())
     before = ReferenceVariance.from_chi_square(diagnostics.chi_square, diagnostics.dof)
     while True:
@@ -449,6 +498,20 @@ def snoop(
         if refuse_ties and len(tied) > 1:
             stopped = f"blocks {tied.tolist()} tie at statistic {top:.6g}: the blunder cannot be identified"
             break
+        if separation is not None:
+            others = np.flatnonzero(mask & (statistics.dof > 0))
+            others = others[others != worst]
+            if len(others):
+                runner = int(others[np.argmax(statistics.statistic[others])])
+                gap = top - statistics.statistic[runner]
+                if gap < separation:
+                    unresolved = (worst, runner)
+                    stopped = (
+                        f"blocks {worst} and {runner} cannot be told apart (statistics {top:.4g} and "
+                        f"{statistics.statistic[runner]:.4g}, within the separation margin {separation:.3g}): "
+                        "neither is rejected, and the fit still holds the blunder"
+                    )
+                    break
         rejected.append(Rejection(
             index=worst,
             statistic=float(statistics.statistic[worst]),
@@ -459,6 +522,8 @@ def snoop(
         mask[worst] = False
         result, diagnostics = fit(mask.copy())
     after = ReferenceVariance.from_chi_square(diagnostics.chi_square, diagnostics.dof)
+    if not unresolved and after.p_value < alpha:
+        stopped += f"; the global test still fails (reference variance {after.value:.4g}, p = {after.p_value:.3g})"
     return result, SnoopingReport(
         alpha=alpha,
         statistics=statistics,
@@ -468,4 +533,5 @@ def snoop(
         global_after=after,
         stopped=stopped,
         identifiable=identifiable,
+        unresolved=unresolved,
     )

@@ -27,7 +27,7 @@ from scipy import stats
 
 from gtsam_mig.estimation.mig import GeopositionResult, geoposition
 from gtsam_mig.estimation.robust import fit_diagnostics, geoposition_robust
-from gtsam_mig.estimation.snooping import block_statistics
+from gtsam_mig.estimation.snooping import SEPARATION_GAP, block_statistics
 from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
@@ -84,14 +84,20 @@ def false_rejection_study(
     loss: RobustLoss | str | None = "cauchy",
     seed: int = 9,
     progress: Progress | None = None,
+    separation: float | None = SEPARATION_GAP,
 ) -> FalseRejectionStudy:
-    """Robust MIG with snooping on `subsets` random clean n-subsets of the testbed."""
+    """Robust MIG with snooping on `subsets` random clean n-subsets of the testbed.
+
+    With the separability margin (the default, as :func:`geoposition_robust` has it) a clean
+    image that fails its test is often not separable from the next one and stays in, so fewer
+    than alpha of the images are rejected; ``separation=None`` measures the level of the tests
+    themselves."""
     rng = np.random.default_rng(seed)
     bundle = ObservationSet(testbed.observations())
     rejected = 0
     for s in range(subsets):
         subset = bundle.subset(rng.choice(len(bundle), n, replace=False))
-        rejected += len(geoposition_robust(subset, loss=loss, alpha=alpha).report.rejected)
+        rejected += len(geoposition_robust(subset, loss=loss, alpha=alpha, separation=separation).report.rejected)
         if progress is not None:
             progress(s + 1, subsets, "clean subsets")
     return FalseRejectionStudy(alpha, n, subsets, n * subsets, rejected, len(bundle))
