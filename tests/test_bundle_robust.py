@@ -176,7 +176,8 @@ def test_bad_input(opening):
 
 def test_plain_passes_progress_and_a_twice_seen_point(opening):
     """loss=None runs bulk snooping; progress is reported per pass; a blunder on a point seen by
-    two images fails both views (they share one redundancy): the point goes, the rest is clean."""
+    two images fails both views (they share one redundancy): which view is wrong cannot be told,
+    so the point goes as unresolved (none of its views is called the blunder); the rest is clean."""
     problem, _, _ = opening
     rows = np.flatnonzero(problem.point_index == 5)
     keep = np.ones(problem.n_observations, dtype=bool)
@@ -191,7 +192,8 @@ def test_plain_passes_progress_and_a_twice_seen_point(opening):
     result = adjust_rejecting_outliers(bad, loss=None, progress=lambda done, total, label: calls.append((done, total)))
     assert calls and calls[-1] == (3, 3)
     views = np.flatnonzero(bad.point_index == 5)
-    assert sorted(result.rejected_indices) == views.tolist() and not result.inlier[views].any()
+    assert result.unresolved_points.tolist() == [5] and not result.inlier[views].any()
+    assert not set(result.rejected_indices) & set(views.tolist())
     assert not result.solution.determined[5] and np.all(np.isnan(result.solution.point_covariances()[5]))
     assert result.solution.reference_variance == pytest.approx(1.0, abs=0.3)
     assert not result.statistics.failing(0.001)[result.inlier].any()

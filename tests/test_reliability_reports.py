@@ -73,6 +73,7 @@ def test_bundle_reports_which_points_it_can_vouch_for(tmp_path, capsys):
     assert status.count("inlier") == full["inlier_observations"] == full["inlier_tie_observations"]
     assert status.count("rejected") == full["rejected_observations"]
     assert status.count("point_dropped") == full["dropped_with_their_point"]
+    assert status.count("unresolved") == full["unresolved_observations"] > 0
     assert sum(i["inliers"] for i in full["images"]) == full["inlier_tie_observations"]
     assert sum(int(r["n_views"]) for r in csv.DictReader((out / "points.csv").open())) == full["inlier_tie_observations"]
     rejected = [r for r in residuals if r["status"] == "rejected"]

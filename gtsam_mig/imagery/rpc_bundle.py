@@ -344,11 +344,21 @@ class AdjustmentResult:
         return np.zeros(self.setup.problem.n_observations, dtype=np.intp) if passes is None else passes
 
     @property
+    def unresolved_points(self) -> NDArray[np.bool_]:
+        """(P,) points whose blundered view the tests could not tell from a clean one: out of the
+        fit, with no estimate (:func:`~gtsam_mig.estimation.bundle.adjust_rejecting_outliers`)."""
+        out = np.zeros(self.setup.problem.n_points, dtype=bool)
+        out[getattr(self.robust, "unresolved_points", np.zeros(0, dtype=np.intp))] = True
+        return out
+
+    @property
     def observation_status(self) -> NDArray[np.str_]:
-        """(M,) "inlier" (in the final fit), "rejected" (by a test) or "point_dropped" (kept by the
-        tests but its point was left without enough views, so it is not in the fit either)."""
+        """(M,) "inlier" (in the final fit), "rejected" (by a test), "unresolved" (a view of an
+        unresolved point) or "point_dropped" (kept by the tests but its point was left without
+        enough views, so it is not in the fit either)."""
         status = np.full(self.setup.problem.n_observations, "inlier", dtype=object)
         status[~self.inlier] = "rejected"
+        status[self.unresolved_points[self.setup.problem.point_index]] = "unresolved"
         status[self.inlier & ~self.solution.used] = "point_dropped"
         return status.astype(str)
 
@@ -411,6 +421,8 @@ class AdjustmentResult:
             "inlier_gcp_observations": int(((status == "inlier") & ~dem_rows & gcp_rows).sum()),
             "rejected_observations": int(((status == "rejected") & ~dem_rows).sum()),
             "dropped_with_their_point": int(((status == "point_dropped") & ~dem_rows).sum()),
+            "unresolved_observations": int(((status == "unresolved") & ~dem_rows).sum()),
+            "unresolved_tie_points": int((self.unresolved_points & ties).sum()),
             "dem_measurements": int(dem_rows.sum()), "rejected_dem_measurements": int((~self.inlier & dem_rows).sum()),
             "tie_points": int(ties.sum()), "inlier_tie_points": int((self.point_inlier & ties).sum()),
             "gcps": len(self.setup.gcps),

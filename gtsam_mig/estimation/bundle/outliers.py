@@ -8,7 +8,7 @@ inliers: a robust-weighted normal matrix is not an honest covariance.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,6 +18,7 @@ from gtsam_mig.estimation.bundle.solution import BundleSolution
 from gtsam_mig.estimation.bundle.solve import solve_bundle
 from gtsam_mig.estimation.snooping import (
     DEFAULT_ALPHA,
+    SEPARATION_GAP,
     BlockStatistics,
     FitDiagnostics,
     Rejection,
@@ -122,6 +123,9 @@ class RobustBundleResult:
     passes : list of PassReport
     loss : RobustLoss or None
     alpha : float
+    unresolved_points : (U,) int
+        Points whose blundered view could not be told from a clean one (separability): all their
+        observations are out of the fit, and they have no estimate.
     """
 
     solution: BundleSolution
@@ -131,6 +135,7 @@ class RobustBundleResult:
     passes: list[PassReport]
     loss: RobustLoss | None
     alpha: float
+    unresolved_points: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
 
     @property
     def rejected_indices(self) -> list[int]:
@@ -156,6 +161,7 @@ class RobustBundleResult:
             "rejected": [{"index": r.index, "statistic": r.statistic, "p_value": r.p_value, "redundancy": r.redundancy}
                          for r in self.rejected],
             "passes": [p.to_dict() for p in self.passes],
+            "unresolved_points": self.unresolved_points.tolist(),
             "reference_variance": sol.reference_variance,
             "dof": sol.dof,
             "converged": sol.converged,
@@ -189,6 +195,7 @@ def adjust_rejecting_outliers(
     alpha: float = DEFAULT_ALPHA,
     passes: int = 3,
     progress: Progress | None = None,
+    separation: float | None = SEPARATION_GAP,
 ) -> RobustBundleResult:
     """Multi-pass outlier removal as practitioners run it: robust solve, remove by statistic, re-solve plain.
 
@@ -204,6 +211,12 @@ def adjust_rejecting_outliers(
     final plain fit of the inliers gives the solution and the statistics. ``loss=None`` makes the
     first fit of every pass plain too (bulk data snooping).
 
+    Separability (:mod:`~gtsam_mig.estimation.snooping`): a confirmed suspect is removed alone only
+    when its statistic beats every other view of its point by `separation` in the robust fit;
+    otherwise the views cannot be told apart (always so for a point seen twice), the point's
+    observations all go and the point is reported unresolved (:attr:`RobustBundleResult.unresolved_points`)
+    rather than kept with a clean view thrown out.
+
     Raises
     ------
     InputError
@@ -218,11 +231,13 @@ def adjust_rejecting_outliers(
             raise InputError("a robust threshold needs a loss")
         robust = RobustLoss(robust.kind, threshold)
     inlier = np.ones(problem.n_observations, dtype=bool)
+    unresolved = np.zeros(problem.n_points, dtype=bool)
     rejected: list[Rejection] = []
     reports: list[PassReport] = []
     plain: BundleSolution | None = None
     for number in range(1, int(passes) + 1):
         start = None if plain is None else (plain.points, plain.parameters)
+        views = inlier.copy()  # this pass's fit, the views a suspect is told apart from
         fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start, max_iterations=ROBUST_MAX_ITERATIONS)
         robust_statistics = fitted.observation_statistics()
         suspects = inlier & robust_statistics.failing(alpha)
@@ -236,7 +251,13 @@ def adjust_rejecting_outliers(
         cleared = suspects.sum() - len(confirmed)
         inlier = inlier.copy()
         inlier[confirmed] = False
-        if cleared:  # suspects of the robust fit that the plain fit does not reject go back in
+        ambiguous = np.zeros(problem.n_points, dtype=bool)
+        if separation is not None and len(confirmed):
+            ambiguous = _inseparable_points(problem.point_index, robust_statistics, views, confirmed, separation)
+            unresolved |= ambiguous
+            inlier &= ~unresolved[problem.point_index]
+            confirmed = confirmed[~ambiguous[problem.point_index[confirmed]]]
+        if cleared or ambiguous.any():  # suspects the plain fit does not reject go back in; unresolved points go
             plain = solve_bundle(problem, active=inlier, initial=(plain.points, plain.parameters))
         decided = np.where(alone, robust_statistics.statistic, withheld.statistic)
         for m in confirmed[np.argsort(-decided[confirmed], kind="stable")]:
@@ -251,4 +272,31 @@ def adjust_rejecting_outliers(
     if progress is not None and len(reports) < int(passes):
         progress(int(passes), int(passes), "inliers unchanged")
     assert plain is not None
-    return RobustBundleResult(plain, inlier, plain.observation_statistics(), rejected, reports, robust, alpha)
+    return RobustBundleResult(plain, inlier, plain.observation_statistics(), rejected, reports, robust, alpha,
+                              np.flatnonzero(unresolved))
+
+
+def _inseparable_points(
+    point_index: NDArray[np.intp], statistics: BlockStatistics, views: NDArray[np.bool_], confirmed: NDArray[np.intp],
+    separation: float,
+) -> NDArray[np.bool_]:
+    """Points with a confirmed observation whose statistic does not beat every other testable
+    view of the point (in `views`) by `separation`: which view is wrong cannot be told."""
+    n_points = int(point_index.max()) + 1 if len(point_index) else 0
+    candidate = views & (statistics.dof > 0)
+    rows = np.flatnonzero(candidate)
+    # the two largest statistics of each point's views
+    order = rows[np.lexsort((-statistics.statistic[rows], point_index[rows]))]
+    first = np.full(n_points, -1)
+    second = np.full(n_points, -1)
+    starts = np.flatnonzero(np.r_[True, np.diff(point_index[order]) != 0]) if len(order) else np.array([], dtype=int)
+    first[point_index[order[starts]]] = order[starts]
+    has_second = np.r_[starts[1:], len(order)] - starts > 1
+    second[point_index[order[starts[has_second]]]] = order[starts[has_second] + 1]
+    out = np.zeros(n_points, dtype=bool)
+    for m in confirmed:
+        j = point_index[m]
+        runner = second[j] if first[j] == m else first[j]
+        if runner < 0 or statistics.statistic[m] - statistics.statistic[runner] < separation:
+            out[j] = True
+    return out
