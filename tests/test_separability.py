@@ -99,3 +99,28 @@ def test_a_failing_global_test_is_said(testbed):
     assert report.rejected == [] and report.unresolved == ()
     assert not report.global_test_passed and not report.clean
     assert "global test still fails" in report.stopped
+
+
+def test_bundle_never_keeps_a_blunder_while_a_clean_view_of_its_point_goes():
+    """20 images x 600 points (visibility 0.15: 2-5 views), 3% of the measurements moved 5-100 px:
+    no point keeps a blunder while one of its clean views is rejected (without the separability
+    margin one does here: a Cauchy fit hands a 6 px blunder of a twice-seen point to its clean
+    view); the points that cannot be told apart are unresolved, out of the fit."""
+    from gtsam_mig.estimation.bundle import adjust_rejecting_outliers
+    from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
+
+    problem, _ = rpc_bundle_testbed(n_images=20, n_points=600, visibility=0.15, seed=3)
+    bad, moved = with_blunders(problem, fraction=0.03, pixels=(5.0, 100.0), seed=3)
+    blundered = np.zeros(bad.n_observations, dtype=bool)
+    blundered[moved] = True
+
+    def wrong_and_kept(result):
+        wrong = np.zeros(bad.n_points, dtype=bool)
+        wrong[bad.point_index[~result.inlier & ~blundered]] = True  # a clean view went
+        kept = np.zeros(bad.n_points, dtype=bool)
+        kept[bad.point_index[result.inlier & blundered]] = True  # a blunder stayed
+        return int(np.sum(wrong & kept))
+
+    result = adjust_rejecting_outliers(bad)
+    assert wrong_and_kept(result) == 0 and len(result.unresolved_points) > 0
+    assert wrong_and_kept(adjust_rejecting_outliers(bad, separation=None)) > 0

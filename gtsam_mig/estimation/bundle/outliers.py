@@ -212,7 +212,8 @@ def adjust_rejecting_outliers(
     first fit of every pass plain too (bulk data snooping).
 
     Separability (:mod:`~gtsam_mig.estimation.snooping`): a confirmed suspect is removed alone only
-    when its statistic beats every other view of its point by `separation` in the robust fit;
+    when its statistic beats every other view of its point by `separation` in the plain fit of
+    the pass's inliers (all views in);
     otherwise the views cannot be told apart (always so for a point seen twice), the point's
     observations all go and the point is reported unresolved (:attr:`RobustBundleResult.unresolved_points`)
     rather than kept with a clean view thrown out.
@@ -253,7 +254,12 @@ def adjust_rejecting_outliers(
         inlier[confirmed] = False
         ambiguous = np.zeros(problem.n_points, dtype=bool)
         if separation is not None and len(confirmed):
-            ambiguous = _inseparable_points(problem.point_index, robust_statistics, views, confirmed, separation)
+            # told apart in the plain fit that holds every view (the robust fit's residuals do not
+            # follow the plain Q_v its statistics use: a redescending loss can hand a blunder to
+            # the clean view of a point seen twice)
+            holding = solve_bundle(problem, active=views, initial=(fitted.points, fitted.parameters))
+            ambiguous = _inseparable_points(problem.point_index, holding.observation_statistics(), views, confirmed,
+                                            separation)
             unresolved |= ambiguous
             inlier &= ~unresolved[problem.point_index]
             confirmed = confirmed[~ambiguous[problem.point_index[confirmed]]]
