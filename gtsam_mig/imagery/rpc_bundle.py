@@ -529,15 +529,26 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     if compare_dem is not None:
         dem_difference = lonlath[:, 2] - compare_dem.height_at(lonlath[:, :2])
     gcp_rows = []
+    control_index, control_test = solution.control_statistics()
+    alpha = getattr(robust, "alpha", 0.001)
     for g, (gcp, surveyed) in enumerate(zip(setup.gcps, setup.gcp_enu)):
         j = int(np.flatnonzero(setup.is_gcp)[g])
         offset = points[j] - surveyed
         rows = np.flatnonzero((problem.point_index == j) & image_rows)
+        c = int(np.searchsorted(control_index, j))
+        passed = bool(control_test.p_value[c] >= alpha)
         gcp_rows.append({
             "gcp": gcp.gcp_id, "offset_enu_m": offset.tolist(), "horizontal_offset_m": float(np.hypot(*offset[:2])),
             "height_offset_m": float(offset[2]), "ce90_m": float(ce90[j]), "le90_m": float(le90[j]),
             "image_residuals_px": {setup.images[int(problem.image_index[r])].image_id: residual[r].tolist() for r in rows},
+            # the survey against the fit: a GCP the images (or a DEM) contradict fails here
+            "test_statistic": float(control_test.statistic[c]), "test_dof": int(control_test.dof[c]),
+            "test_p_value": float(control_test.p_value[c]), "test_passed": passed,
         })
+        if not passed:
+            notes.append(f"GCP {gcp.gcp_id} fails its test against the adjustment (statistic {control_test.statistic[c]:.3g}, "
+                         f"p = {control_test.p_value[c]:.2g}): it is {np.linalg.norm(offset):.3g} m from its survey, "
+                         "more than its sigmas and the fit allow")
     dem_rows = setup.dem_rows & fitted
     dof = solution.dof - int(dem_rows.sum())  # the DEM measurements' unused second rows
     reliability = solution.reliability()

@@ -138,6 +138,20 @@ class BundleSolution:
         d = self.diagnostics()
         return block_statistics(d.residuals, d.measurement_covariances, d.explained_covariances, self.used, d.testable)
 
+    def control_statistics(self) -> tuple[NDArray[np.intp], BlockStatistics]:
+        """The test of every control point against the fit: v = surveyed - adjusted (ENU m), in-fit
+        Q_v = C_control - C_x,j, T = v' Q_v^+ v ~ chi-square(3) (for one block equal to the test of
+        the survey withheld from the fit of the rest, as for observations). Returns the control
+        points' indices (the problem's order) and their statistics."""
+        indices = np.array(sorted(self.problem.control), dtype=np.intp)
+        if not len(indices):
+            return indices, block_statistics(np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+        surveyed = np.array([self.problem.control[int(j)][0] for j in indices])
+        covariance = np.array([self.problem.control[int(j)][1] for j in indices])
+        explained = np.nan_to_num(self.point_covariances()[indices])
+        return indices, block_statistics(surveyed - self.points[indices], covariance, explained, None,
+                                         self.determined[indices])
+
     def reliability(self, alpha: float = DEFAULT_ALPHA, power: float = DEFAULT_POWER) -> Reliability:
         """Baarda's internal and external reliability of every observation in this fit
         (:mod:`gtsam_mig.estimation.reliability`): MDB (px), directional redundancies and the
