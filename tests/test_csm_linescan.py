@@ -533,3 +533,36 @@ def test_malformed_files(tmp_path):
     listed.write_text("[1, 2]")
     with pytest.raises(FileFormatError, match="must be a JSON object"):
         read_csm_isd(listed)
+
+
+def test_summing_and_starting_detector(synthetic):
+    """Summed pixels from a later starting detector: s = (detector sample - start) / summing, lines unchanged."""
+    isd, model, _ = synthetic
+    summed = copy.deepcopy(isd)
+    summed.update(detector_sample_summing=2, starting_detector_sample=100, image_samples=900, detector_line_summing=2)
+    other = read_csm_isd(summed)
+    images = np.column_stack([np.linspace(150, 1900, 6), np.linspace(10, 2990, 6)])
+    ground = model.image_to_ground_many(images, 50.0)
+    expected = np.column_stack([(images[:, 0] - 100) / 2, images[:, 1]])
+    np.testing.assert_allclose(other.ground_to_image(ground), expected, atol=1e-6)
+    np.testing.assert_allclose(other.image_to_ground_many(expected, 50.0), ground, atol=1e-5)
+
+
+def test_two_line_scan_rate_blocks(synthetic):
+    """The line rate halves at line 1500.5 (a continuous clock, usgscsm's formula in each block)."""
+    isd, model, _ = synthetic
+    ((start_line, start, dt),) = isd["line_scan_rate"]
+    switch = 1500.5
+    second = start + dt * (switch - start_line + 0.5) - 0.5 * (2 * dt)  # block 2's own half-line offset
+    varied = copy.deepcopy(isd)
+    varied.update(line_scan_rate=[[start_line, start, dt], [switch, second, 2 * dt]], image_lines=2250)
+    other = read_csm_isd(varied)
+    g = other.geometry
+    lines = np.array([10.0, 1500.0, 1500.5, 1501.0, 2200.0])
+    expected = start + dt * np.array([10.0, 1500.0, 1500.5, 1501.5, 2899.5])  # t = T_k + dt_k (L - L_k + 0.5)
+    np.testing.assert_allclose(g.time_of_line(lines), expected, rtol=0, atol=1e-12)
+    images = np.column_stack([np.full(5, 700.0), lines])
+    ground = other.image_to_ground_many(images, 0.0)
+    np.testing.assert_allclose(other.ground_to_image(ground), images, atol=1e-6)
+    # before the switch the two models are the same camera
+    np.testing.assert_allclose(other.ground_to_image(ground[:2]), model.ground_to_image(ground[:2]), atol=1e-9)

@@ -37,8 +37,8 @@ iteration cap), but the stopping rule is on the *line step* (|delta L| < 1e-9), 
 (usgscsm issue #433), and a cap reached raises ConvergenceError instead of a warning.
 
 Image-to-ground at height h intersects the ray with the ellipsoid of semi-axes (a + h, a + h,
-b + h), as usgscsm does: exact on the axes, and off the true ellipsoidal height h by a few
-millimetres at mid latitudes for |h| <= 10 km on Mars (see the tests).
+b + h), as usgscsm does: exact on the axes and off the true ellipsoidal height h elsewhere, by
+2.4 mm per km of h at 18-23 N on Mars (the CTX images; see the tests).
 
 Partials: B = dg/dX and A = dg/dp from the implicit function theorem at the root: with
 G(L, X, p) = r, dL/dz = -G_z / G_L and ds/dz = s_z + s_L dL/dz; G_z and s_z analytic (the chain
@@ -247,7 +247,7 @@ class LinescanGeometry:
     half_swath: float = field(init=False)
     half_time: float = field(init=False)
     reference_point: NDArray[np.float64] = field(init=False)
-    _projective: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] = field(init=False, repr=False)
+    _projective: tuple[NDArray[np.float64], NDArray[np.float64], float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.n_lines < 1 or self.n_samples < 1:
@@ -448,7 +448,7 @@ class LinescanGeometry:
         return origin + s[:, None] * direction
 
     # ------------------------------------------------------------------ ground to image
-    def _fit_projective(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    def _fit_projective(self) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """usgscsm's projective approximation: line = (u0 + u.X) / (1 + v.X) fitted to a 3 x 3 image grid
         at heights 0 and 100 m (ground centred on the reference point and scaled, for conditioning)."""
         fractions = np.array([0.0, 0.5, 1.0])
@@ -460,12 +460,12 @@ class LinescanGeometry:
         x = (ground - centre) / spread
         design = np.column_stack([np.ones(len(x)), x, -lines[:, None] * x])
         coefficients = np.linalg.lstsq(design, lines, rcond=None)[0]
-        return coefficients, centre, np.array([spread])
+        return coefficients, centre, spread
 
     def approximate_line(self, ground: NDArray[np.float64]) -> NDArray[np.float64]:
         """The projective approximation's line of ground points (m,), clamped to the image."""
         u, centre, spread = self._projective
-        x = (ground - centre) / spread[0]
+        x = (ground - centre) / spread
         numerator = u[0] + x @ u[1:4]
         denominator = 1.0 + x @ u[4:7]
         line = np.where(
