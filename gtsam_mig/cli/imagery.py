@@ -49,6 +49,11 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--dem-offset-sigma", type=float, default=0.0,
                         help="sigma of a vertical offset common to the DEM, m (adjusted; default 0: none)")
     bundle.add_argument("--compare-dem", type=Path, help="DEM/DSM to compare the adjusted heights with (not a prior)")
+    bundle.add_argument("--coarse-dem", type=Path,
+                        help="an independent DEM (SRTM, GLO-30) to test every tie point's height against; points that fail are outliers")
+    bundle.add_argument("--coarse-dem-sigma", type=float, help="the coarse DEM's vertical sigma for this terrain, m (required with --coarse-dem)")
+    bundle.add_argument("--coarse-dem-horizontal-sigma", type=float, default=0.0, help="its horizontal registration sigma, m (default 0)")
+    bundle.add_argument("--coarse-alpha", type=float, default=0.001, help="level of the coarse-DEM test (default 0.001)")
     bundle.add_argument("--pixel-sigma", type=float, default=0.3, help="matching sigma, px, where the file gives none")
     bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
     bundle.add_argument("--assumed-rand-m", type=float, help="ERR_RAND (m) for RPCs that do not state it")
@@ -105,6 +110,12 @@ def run_bundle(args: argparse.Namespace) -> dict:
         dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images),  # only the window under the images
                        horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma)
     compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
+    coarse = None
+    if args.coarse_dem:
+        if args.coarse_dem_sigma is None:
+            raise InputError("--coarse-dem needs --coarse-dem-sigma: its vertical standard deviation in metres for this terrain")
+        coarse = DEM.open(args.coarse_dem, sigma=args.coarse_dem_sigma, bounds=footprint(images),
+                          horizontal_sigma=args.coarse_dem_horizontal_sigma)
     bar(1, 4, "inputs read")
     with warnings.catch_warnings(record=True) as assumed:
         warnings.simplefilter("always", AssumedAccuracyWarning)
@@ -113,7 +124,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if assumed:
         print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
     bar(2, 4, "problem built")
-    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare, progress=ProgressBar())
+    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare, progress=ProgressBar(),
+                    coarse_dem=coarse, coarse_alpha=args.coarse_alpha)
     bar(3, 4, "adjusted")
     summary = write_outputs(result, args.out)
     bar(4, 4, "written")

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.bundle import BundleProblem, BundleSolution, adjust_rejecting_outliers, solve_bundle
+from gtsam_mig.estimation.dem_plausibility import DEFAULT_PLAUSIBILITY_ALPHA, DemPlausibility, dem_plausibility
 from gtsam_mig.estimation.reliability import PointReliability, Reliability, point_reliability
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
 from gtsam_mig.geometry.control import GroundControlPoint
@@ -312,6 +313,10 @@ class AdjustmentResult:
     residuals : (M, 2)
         Every observation's residual (measured - projected, px) at the adjusted points and
         parameters, also for the observations out of the fit.
+    plausibility : DemPlausibility or None
+        With a coarse DEM: every point's test against it at the final fit.
+    implausible : (P,) bool or None
+        Tie points the coarse DEM rejected (out of the fit, outliers).
     """
 
     setup: BundleSetup
@@ -336,6 +341,8 @@ class AdjustmentResult:
     reliability: Reliability
     point_reliability: list[PointReliability]
     residuals: NDArray[np.float64]
+    plausibility: DemPlausibility | None = None
+    implausible: NDArray[np.bool_] | None = None
 
     @property
     def rejection_pass(self) -> NDArray[np.intp]:
@@ -359,6 +366,8 @@ class AdjustmentResult:
         status = np.full(self.setup.problem.n_observations, "inlier", dtype=object)
         status[~self.inlier] = "rejected"
         status[self.unresolved_points[self.setup.problem.point_index]] = "unresolved"
+        if self.implausible is not None:
+            status[self.implausible[self.setup.problem.point_index]] = "implausible"
         status[self.inlier & ~self.solution.used] = "point_dropped"
         return status.astype(str)
 
@@ -423,6 +432,7 @@ class AdjustmentResult:
             "dropped_with_their_point": int(((status == "point_dropped") & ~dem_rows).sum()),
             "unresolved_observations": int(((status == "unresolved") & ~dem_rows).sum()),
             "unresolved_tie_points": int((self.unresolved_points & ties).sum()),
+            "implausible_observations": int(((status == "implausible") & ~dem_rows).sum()),
             "dem_measurements": int(dem_rows.sum()), "rejected_dem_measurements": int((~self.inlier & dem_rows).sum()),
             "tie_points": int(ties.sum()), "inlier_tie_points": int((self.point_inlier & ties).sum()),
             "gcps": len(self.setup.gcps),
@@ -435,6 +445,13 @@ class AdjustmentResult:
             "reliability": self.reliability_summary(),
             "notes": self.notes,
         }
+        if self.plausibility is not None and self.implausible is not None:
+            test = self.plausibility
+            summary["coarse_dem"] = {
+                "alpha": test.alpha, "tested_tie_points": int((test.covered & ties).sum()),
+                "implausible_tie_points": int((self.implausible & ties).sum()),
+                "uncovered_tie_points": int((~test.covered & ties).sum()),
+            }
         if self.dem_shift is not None:
             shift, covariance = self.dem_shift
             summary["dem_shift_enu_m"] = shift.tolist()
@@ -466,7 +483,8 @@ def _solve(problem: BundleProblem, loss: str | None, progress: Progress | None) 
 
 
 def adjust(setup: BundleSetup, loss: str | None = "cauchy", progress: Progress | None = None,
-           compare_dem: DEM | None = None) -> AdjustmentResult:
+           compare_dem: DEM | None = None, coarse_dem: DEM | None = None,
+           coarse_alpha: float = DEFAULT_PLAUSIBILITY_ALPHA) -> AdjustmentResult:
     """Solve and report (module docstring).
 
     Parameters
@@ -476,11 +494,48 @@ def adjust(setup: BundleSetup, loss: str | None = "cauchy", progress: Progress |
     compare_dem : DEM, optional
         A surface to compare the adjusted heights with (default the DEM measuring them, if
         any), without constraining them.
+    coarse_dem : DEM, optional
+        An independent height (SRTM, say, with its sigma for this terrain) to test every tie
+        point against (:func:`~gtsam_mig.estimation.dem_plausibility.dem_plausibility` at
+        `coarse_alpha`): a point that fails is an outlier, its observations (a DEM measurement
+        too) leave the fit, which is solved again, until no point fails.
     """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RPCValidityWarning)
         solution, inlier, robust, estimator = _solve(setup.problem, loss, progress)
-    return _report(setup, solution, inlier, robust, estimator, list(setup.notes), setup.dem if compare_dem is None else compare_dem)
+        implausible = np.zeros(setup.problem.n_points, dtype=bool)
+        if coarse_dem is not None:
+            solution, implausible = _drop_implausible(setup, solution, inlier, coarse_dem, coarse_alpha, progress)
+    result = _report(setup, solution, inlier & ~implausible[setup.problem.point_index], robust, estimator,
+                     list(setup.notes), setup.dem if compare_dem is None else compare_dem)
+    if coarse_dem is not None:
+        result.plausibility = dem_plausibility(coarse_dem, setup.problem.frame, result.points_enu,
+                                               result.covariances_enu, coarse_alpha)
+        result.implausible = implausible
+    return result
+
+
+#: The most re-solves the coarse-DEM test may ask for (each drops the points that fail).
+COARSE_DEM_ROUNDS = 5
+
+
+def _drop_implausible(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.bool_], dem: DEM, alpha: float,
+                      progress: Progress | None) -> tuple[BundleSolution, NDArray[np.bool_]]:
+    """Test the estimated tie points against `dem` and re-solve without those that fail, until none does."""
+    problem = setup.problem
+    implausible = np.zeros(problem.n_points, dtype=bool)
+    for round_ in range(COARSE_DEM_ROUNDS):
+        tie = solution.determined & ~setup.is_gcp & ~implausible
+        test = dem_plausibility(dem, problem.frame, solution.points[tie], solution.point_covariances()[tie], alpha)
+        failing = np.flatnonzero(tie)[test.implausible]
+        if not len(failing):
+            break
+        implausible[failing] = True
+        if progress is not None:
+            progress(round_ + 1, COARSE_DEM_ROUNDS, f"coarse DEM: {int(implausible.sum())} points implausible")
+        active = inlier & ~implausible[problem.point_index]
+        solution = solve_bundle(problem, active=active, initial=(solution.points, solution.parameters))
+    return solution, implausible
 
 
 def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.bool_], robust, estimator: str, notes: list[str],
