@@ -102,3 +102,33 @@ def test_a_blunder_along_the_epipolar_line_is_found_by_the_coarse_dem(tmp_path, 
     # the clean points that agree with the DSM are not flagged: few beyond the ten
     assert gated["coarse_dem"]["implausible_tie_points"] <= len(ids) + 0.01 * gated["coarse_dem"]["tested_tie_points"]
     assert plain["inlier_tie_points"] - gated["inlier_tie_points"] == gated["coarse_dem"]["implausible_tie_points"]
+
+
+def test_the_dem_narrows_each_keypoints_epipolar_search():
+    """dem_search_heights brackets where each ray meets the DSM (against a 0.25 m sweep of the ray),
+    and matching with it keeps only tie points whose triangulated height lies in the band."""
+    pytest.importorskip("rasterio")
+    pytest.importorskip("cv2")
+    from gtsam_mig.imagery.matching import dem_search_heights, match_images, triangulate_tracks
+    from gtsam_mig.io.geotiff import open_geotiff
+
+    paths = [TRIPLET / f"img_0{k}.tif" for k in (1, 2, 3)]
+    images = [open_geotiff(p) for p in paths]
+    dsm = DEM.open(TRIPLET / "s2p_dsm.tif", sigma=5.0)
+    pixels = np.array([[60.0, 80.0], [150.0, 150.0], [250.0, 100.0], [300.0, 280.0]])
+    bounds = dem_search_heights(images[0].rpc, pixels, dsm, (0.0, 700.0), k=3.0)
+    sweep = np.arange(0.0, 700.0, 0.25)
+    checked = 0
+    for pixel, (low, high) in zip(pixels, bounds):
+        above = np.array([h - dsm.height_at(images[0].rpc.image_to_ground(pixel, h)[None, :2])[0] for h in sweep])
+        crossing = np.flatnonzero((above[:-1] <= 0) & (above[1:] > 0))
+        if not len(crossing):
+            continue
+        checked += 1
+        surface = sweep[crossing[-1]]
+        assert high - low == pytest.approx(30.0, abs=1e-6) and low < surface < high
+    assert checked >= 2
+    ties, _ = match_images(images, (0.0, 700.0), epipolar_threshold=3.0, search_dem=dsm, search_k=3.0)
+    heights = triangulate_tracks(ties, [im.rpc for im in images], (0.0, 700.0)).points_lonlath
+    off = heights[:, 2] - dsm.height_at(heights[:, :2])
+    assert np.all(np.abs(off[np.isfinite(off)]) <= 15.0 + 1e-6)

@@ -23,6 +23,9 @@ def add_match_parser(commands: argparse._SubParsersAction) -> None:
     match.add_argument("--out", type=Path, required=True, help="tie-point CSV to write")
     match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF: its height range bounds the search")
     match.add_argument("--height-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="ellipsoidal heights (m) to search")
+    match.add_argument("--dem-sigma", type=float,
+                       help="with --dem: each keypoint searches only the DEM height +- k sigma (a coarse DEM such as SRTM)")
+    match.add_argument("--dem-k", type=float, default=3.0, help="k of --dem-sigma (default 3)")
     match.add_argument("--threshold", type=float, default=3.0, help="epipolar / reprojection threshold, px (default 3)")
     match.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio (default 0.8)")
     match.add_argument("--max-features", type=int, default=5000, help="keypoints per image (default 5000)")
@@ -78,7 +81,18 @@ def run_match(args: argparse.Namespace) -> dict:
 
         low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
         height_range = (low - 10.0, high + 10.0)
-    ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
+    search = None
+    if args.dem_sigma is not None:
+        from gtsam_mig.plumbing.errors import InputError
+
+        if not args.dem:
+            raise InputError("--dem-sigma needs --dem")
+        from gtsam_mig.geometry.dem import DEM
+        from gtsam_mig.imagery.stack import footprint
+
+        search = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images))
+    ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar(),
+                                search_dem=search, search_k=args.dem_k)
     comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."
                f"{report.height_range[1]:.1f} m, threshold {args.threshold} px, ratio {args.ratio}")
     write_tiepoints(args.out, ties, comment)

@@ -12,7 +12,10 @@ with RPC tags, opened by :func:`gtsam_mig.io.geotiff.open_geotiff`):
    this traces the *epipolar curve* (sampled at a few heights, a polyline). Only keypoints of B
    within `epipolar_threshold` pixels of that curve are candidates; the one with the nearest
    descriptor wins if it passes Lowe's ratio test against the other candidates, and each
-   keypoint of B keeps only its best partner (one-to-one).
+   keypoint of B keeps only its best partner (one-to-one). With a coarse DEM (SRTM, as s2p
+   uses it) each keypoint's curve covers only the heights D +- k sigma about where its ray
+   meets the DEM (:func:`dem_search_heights`), so a repeated texture far from the surface cannot
+   be matched along the epipolar line, where no later residual would see it.
 3. :func:`build_tracks` -- pairwise matches chained into multi-view tracks (union-find); a track
    that would hold two keypoints of one image is inconsistent and dropped.
 4. :func:`triangulate_tracks` -- each track's rays intersected (least squares, in one ENU frame)
@@ -34,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
+from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.geometry.rays import closest_points
 from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.stack import RasterImage, default_height_range
@@ -134,13 +138,59 @@ def detect_features(
 
 
 def epipolar_curves(rpc_a: RPCModel, rpc_b: RPCModel, pixels_a: ArrayLike, height_range: tuple[float, float],
-                    samples: int = EPIPOLAR_SAMPLES) -> NDArray[np.float64]:
-    """(n, samples, 2): where pixels of A land in B at `samples` heights across `height_range`."""
+                    samples: int = EPIPOLAR_SAMPLES, bounds: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """(n, samples, 2): where pixels of A land in B at `samples` heights across `height_range`,
+    or, with per-pixel height `bounds` (n, 2) inside it, across each pixel's own interval (the
+    curve over the whole range, sampled densely, interpolated in height: an RPC epipolar curve is
+    nearly straight, so linear interpolation between 4 x `samples` heights is far below a pixel)."""
     pixels = np.atleast_2d(np.asarray(pixels_a, dtype=float))
-    curves = np.empty((len(pixels), samples, 2))
-    for k, h in enumerate(np.linspace(height_range[0], height_range[1], samples)):
+    dense = samples if bounds is None else 4 * samples
+    grid = np.linspace(height_range[0], height_range[1], dense)
+    curves = np.empty((len(pixels), dense, 2))
+    for k, h in enumerate(grid):
         curves[:, k] = rpc_b.ground_to_image(rpc_a.image_to_ground_many(pixels, h))
-    return curves
+    if bounds is None:
+        return curves
+    wanted = bounds[:, :1] + (bounds[:, 1:] - bounds[:, :1]) * np.linspace(0.0, 1.0, samples)  # (n, samples)
+    position = np.clip((wanted - grid[0]) / (grid[1] - grid[0]), 0.0, dense - 1.0)
+    left = np.minimum(np.floor(position).astype(int), dense - 2)
+    t = (position - left)[:, :, None]
+    rows = np.arange(len(pixels))[:, None]
+    return (1 - t) * curves[rows, left] + t * curves[rows, left + 1]
+
+
+#: Height samples of the ray-DEM crossing search of :func:`dem_search_heights`.
+DEM_SEARCH_SAMPLES = 33
+
+
+def dem_search_heights(rpc: RPCModel, pixels: ArrayLike, dem: DEM, height_range: tuple[float, float],
+                       k: float = 3.0) -> NDArray[np.float64]:
+    """(n, 2) height intervals D +- k sigma_D for the epipolar search of `pixels` of one image.
+
+    Each pixel's ray is sampled at :data:`DEM_SEARCH_SAMPLES` heights across `height_range` and
+    the first crossing of the DEM surface (from above) is interpolated linearly between samples;
+    sigma_D is the DEM's vertical sigma and offset (``DEM.height_variance`` without slope: the
+    slope's effect is already in where the ray meets the surface). A ray that meets no valid
+    DEM cell keeps the whole `height_range`; intervals are clipped to it.
+    """
+    pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
+    heights = np.linspace(height_range[0], height_range[1], DEM_SEARCH_SAMPLES)
+    above = np.empty((len(pixels), len(heights)))
+    for j, h in enumerate(heights):
+        ground = rpc.image_to_ground_many(pixels, h)
+        above[:, j] = h - dem.height_at(ground[:, :2])  # NaN off the grid or at a hole
+    # the highest sample pair that straddles the surface: ray above at j+1, below at j
+    straddle = (above[:, :-1] <= 0) & (above[:, 1:] > 0)
+    found = straddle.any(axis=1)
+    j = len(heights) - 2 - np.argmax(straddle[:, ::-1], axis=1)
+    rows = np.arange(len(pixels))
+    a0, a1 = above[rows, j], above[rows, j + 1]
+    crossing = heights[j] + (heights[j + 1] - heights[j]) * (-a0) / np.where(found, a1 - a0, 1.0)
+    half = k * float(np.sqrt(dem.height_variance(np.zeros(2))[0]))
+    out = np.tile(np.asarray(height_range, dtype=float), (len(pixels), 1))
+    out[found, 0] = np.maximum(crossing[found] - half, height_range[0])
+    out[found, 1] = np.minimum(crossing[found] + half, height_range[1])
+    return out
 
 
 def _distance_to_polyline(points: NDArray[np.float64], curves: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -225,6 +275,7 @@ def match_pair(
     epipolar_threshold: float = 1.5,
     ratio: float = 0.8,
     positions: tuple[int, int] = (0, 1),
+    search_heights: NDArray[np.float64] | None = None,
 ) -> PairMatches:
     """RPC-guided matching of two images (module docstring, step 2).
 
@@ -237,6 +288,8 @@ def match_pair(
         keypoints' own; Pleiades triplet: ~0.7 px relative pointing error).
     ratio : float
         Lowe's ratio: best descriptor distance / second best among the candidates.
+    search_heights : (n_a, 2), optional
+        Per keypoint of A, the heights to search (:func:`dem_search_heights`) inside `height_range`.
     """
     if not (height_range[1] > height_range[0]):
         raise InputError(f"height_range must be increasing, got {height_range}")
@@ -245,7 +298,7 @@ def match_pair(
     empty = np.zeros(0, dtype=np.intp)
     if len(features_a) == 0 or len(features_b) == 0:
         return PairMatches(*positions, empty, empty, np.zeros(0), np.zeros(0), 0, 0, 0)
-    curves = epipolar_curves(rpc_a, rpc_b, features_a.keypoints, height_range)
+    curves = epipolar_curves(rpc_a, rpc_b, features_a.keypoints, height_range, bounds=search_heights)
     ia, ib = _band_candidates(curves, features_b.keypoints, epipolar_threshold)
     if len(ia) == 0:
         return PairMatches(*positions, empty, empty, np.zeros(0), np.zeros(0), 0, 0, 0)
@@ -443,6 +496,8 @@ def match_images(
     tile: int = 1024,
     min_views: int = 2,
     progress: Progress | None = None,
+    search_dem: DEM | None = None,
+    search_k: float = 3.0,
 ) -> tuple[TiePoints, MatchReport]:
     """Keypoints in every image, RPC-guided matching of every pair, tracks, geometric check.
 
@@ -456,6 +511,9 @@ def match_images(
         Pixels; also the largest reprojection residual a track may keep after intersection.
     min_views : int
         Keep tie points seen by at least this many images.
+    search_dem : DEM, optional
+        A coarse DEM with its sigma: each keypoint searches only D +- `search_k` sigma
+        (:func:`dem_search_heights`); triangulated tracks are kept inside the same band.
 
     Raises
     ------
@@ -478,9 +536,14 @@ def match_images(
         features.append(detect_features(im, max_features, tile))
         if progress:
             progress(k + 1, total, f"keypoints {im.image_id}")
+    bounds = [None] * len(images)
+    if search_dem is not None:
+        bounds = [dem_search_heights(rpcs[i], f.keypoints, search_dem, height_range, search_k) if len(f) else None
+                  for i, f in enumerate(features)]
     matches = []
     for k, (a, b) in enumerate(pairs):
-        matches.append(match_pair(features[a], features[b], rpcs[a], rpcs[b], height_range, epipolar_threshold, ratio, (a, b)))
+        matches.append(match_pair(features[a], features[b], rpcs[a], rpcs[b], height_range, epipolar_threshold, ratio, (a, b),
+                                  bounds[a]))
         if progress:
             progress(len(images) + k + 1, total, f"match {ids[a]}-{ids[b]}")
     tracks, inconsistent = build_tracks(matches, [len(f) for f in features])
@@ -500,6 +563,10 @@ def match_images(
     ties = _in_stack_order(TiePoints.from_rows(point_ids, image_ids, pixels), ids)
     geometry = triangulate_tracks(ties, rpcs, height_range)
     good = geometry.max_residual <= epipolar_threshold
+    if search_dem is not None:  # a chained track can leave every pair's band: hold it to the band too
+        off = geometry.points_lonlath[:, 2] - search_dem.height_at(geometry.points_lonlath[:, :2])
+        half = search_k * float(np.sqrt(search_dem.height_variance(np.zeros(2))[0]))
+        good &= ~(np.abs(off) > half)  # NaN (no DEM there) keeps the track
     ties = _select_points(ties, good, ids)
     if progress:
         progress(total, total, "tracks")
