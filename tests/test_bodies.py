@@ -43,3 +43,61 @@ def test_unknown_radii_make_a_new_ellipsoid_and_bad_radii_are_refused():
         body_from_radii(1.0, 2.0)
     with pytest.raises(InputError, match="no body named"):
         iau_body("Vulcan")
+
+
+def test_the_body_of_a_crs_earth_datums_iau_names_and_radii():
+    from pyproj import CRS
+
+    mars = iau_body("Mars")
+    assert body_of(CRS.from_epsg(26711)) is WGS84  # NAD27 / UTM 11N: Clarke 1866, still Earth
+    assert body_of(CRS("IAU_2015:49900")) is mars  # the sphere's datum names Mars
+    assert body_of(CRS("IAU_2015:49912")) is mars
+    assert body_of(CRS("IAU_2015:30100")) is iau_body("moon")  # the Moon has only its sphere
+    assert body_of(CRS.from_proj4("+proj=longlat +a=3396190 +b=3376200 +type=crs")) is mars
+    vesta = CRS.from_proj4("+proj=longlat +a=286300 +b=223200 +type=crs")
+    assert body_of(vesta) is body_of(vesta) and not body_of(vesta).same_as(mars)
+
+
+def test_common_body_refuses_two_bodies_and_another_ellipsoid_of_the_body():
+    from pyproj import CRS
+
+    from gtsam_mig.geodesy.bodies import common_body
+
+    mars = iau_body("Mars")
+    assert common_body(mars.geodetic, CRS("IAU_2015:49912")) is mars
+    assert common_body(CRS.from_epsg(26711), WGS84.geodetic) is WGS84
+    with pytest.raises(InputError, match="Mars.*the Earth"):
+        common_body(mars.geodetic, WGS84.geocentric)
+    with pytest.raises(InputError, match="ballpark"):
+        common_body(mars.geodetic, CRS("IAU_2015:49900"))
+
+
+def test_planetocentric_coordinates_of_the_point_itself():
+    from pyproj import CRS
+
+    mars = iau_body("Mars")
+    to_xyz = Transformer.from_crs(mars.geodetic, mars.geocentric, always_xy=True)
+    on_surface = np.array(to_xyz.transform(73.9, 18.3, 0.0))
+    lon, lat, radius = mars.planetocentric(on_surface)
+    # on the ellipsoid PROJ's ocentric CRS (the footprint's planetocentric latitude) agrees
+    # (its spherical coordinate system stays latitude first even with always_xy)
+    ocentric = Transformer.from_crs(mars.geodetic, CRS("IAU_2015:49902"), always_xy=True).transform(73.9, 18.3)[::-1]
+    assert (lon, lat) == (pytest.approx(ocentric[0], abs=1e-12), pytest.approx(ocentric[1], abs=1e-12))
+    assert radius == pytest.approx(np.linalg.norm(on_surface))
+    assert lat < 18.3  # planetocentric latitude is closer to the equator than planetographic
+    # 2 km up the point's own planetocentric latitude moves towards the geodetic one
+    above = np.array(to_xyz.transform(73.9, 18.3, 2000.0))
+    assert ocentric[1] < mars.planetocentric(above)[1] < 18.3
+    points = np.array([on_surface, above, -above])
+    np.testing.assert_allclose(mars.from_planetocentric(mars.planetocentric(points)), points, atol=1e-8)
+    assert mars.planetocentric(-above, east_360=True)[0] == pytest.approx(73.9 + 180.0)
+
+
+def test_geographic_2d_is_longitude_east_latitude():
+    from pyproj import CRS
+
+    mars = iau_body("Mars")
+    assert [a.name for a in mars.geographic_2d.axis_info] == ["Longitude", "Latitude"]
+    assert WGS84.geographic_2d == CRS.from_epsg(4326)
+    lon, lat, h = Transformer.from_crs(mars.geographic_2d, mars.geodetic, always_xy=True).transform(73.9, 18.3, 5.0)
+    assert (lon, lat, h) == (pytest.approx(73.9), pytest.approx(18.3), pytest.approx(5.0))
