@@ -3,13 +3,20 @@
 MIG is solved in a :class:`LocalFrame`: East-North-Up metres about a reference point, where the
 unknown is well scaled and "horizontal" and "vertical" mean what CE90 and LE90 need. Sensor
 models keep their own ground frame (UTM for the reference testbed, ECEF for a physical
-pushbroom model, geodetic for RPC); the frame converts points and supplies the Jacobian that
-carries ground partials and covariances between the two.
+pushbroom model, geodetic for RPC, Mars body-fixed for a CSM camera); the frame converts points
+and supplies the Jacobian that carries ground partials and covariances between the two.
+
+Every frame is on one :class:`~gtsam_mig.geodesy.bodies.Body` (default Earth, :data:`WGS84`):
+"ECEF" below means that body's body-fixed Cartesian X, Y, Z (:attr:`Body.geocentric`) and
+"geodetic" its longitude east, geodetic latitude and ellipsoidal height (:attr:`Body.geodetic`).
+:meth:`LocalFrame.at` takes the body from the CRS of the point; converting between CRSs of two
+bodies raises :class:`~gtsam_mig.plumbing.errors.InputError` (:func:`transform` checks every
+pair, :func:`~gtsam_mig.geodesy.bodies.common_body`).
 
 Conventions
 -----------
 * Every CRS is three-dimensional; the third coordinate of a geographic or projected CRS is the
-  height above the WGS84 ellipsoid in metres (:func:`as_3d_crs` promotes a 2D CRS).
+  height above its body's ellipsoid in metres (:func:`as_3d_crs` promotes a 2D CRS).
 * Geographic coordinates are in the pyproj ``always_xy`` order everywhere: longitude, latitude
   (degrees), then height, as the sensors take them and results report them
   (:attr:`~gtsam_mig.estimation.mig.GeopositionResult.point_geodetic`, :meth:`LocalFrame.to_geodetic`).
@@ -22,15 +29,17 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
 from pyproj.enums import TransformDirection
 
+from gtsam_mig.geodesy.bodies import WGS84, Body, body_of, common_body
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import InputError, OutsideImageError, ShapeError
 from gtsam_mig.plumbing.validation import finite_array
 
-#: WGS84 geocentric (ECEF) X, Y, Z in metres.
-ECEF = CRS.from_epsg(4978)
-#: WGS84 geographic 3D: longitude, latitude (degrees), ellipsoidal height (m), always_xy order.
-GEODETIC = CRS.from_epsg(4979)
-#: The WGS84 ellipsoid's semi-axes (m) and first eccentricity squared, as pyproj defines them.
+#: Earth's WGS84 geocentric (ECEF) X, Y, Z in metres (EPSG:4978); another body's is its Body.geocentric.
+ECEF = WGS84.geocentric
+#: Earth's WGS84 geographic 3D (EPSG:4979): longitude, latitude (degrees), ellipsoidal height (m),
+#: always_xy order; another body's is its Body.geodetic.
+GEODETIC = WGS84.geodetic
+#: The WGS84 ellipsoid's semi-axes (m) and first eccentricity squared, as pyproj defines them (Earth only).
 WGS84_A: float = GEODETIC.ellipsoid.semi_major_metre
 WGS84_B: float = GEODETIC.ellipsoid.semi_minor_metre
 WGS84_E2 = 1.0 - (WGS84_B / WGS84_A) ** 2
@@ -85,14 +94,51 @@ _MAX_TRANSFORMERS = 256
 
 
 def _transformer(source: CRS, target: CRS) -> Transformer | None:
-    """The always_xy transformer from `source` to `target`, or None when they are the same CRS."""
+    """The always_xy transformer from `source` to `target`, or None when they are the same CRS.
+
+    Raises
+    ------
+    InputError
+        When the two CRSs are on different bodies (:func:`~gtsam_mig.geodesy.bodies.common_body`).
+    """
     entry = _TRANSFORMERS.get((id(source), id(target)))
     if entry is None:
         if len(_TRANSFORMERS) >= _MAX_TRANSFORMERS:
             _TRANSFORMERS.clear()
-        operation = None if source == target else Transformer.from_crs(source, target, always_xy=True)
+        if source == target:
+            operation = None
+        else:
+            common_body(source, target)  # before PROJ, which mixes an unnamed ellipsoid with any body
+            _check_longitude_east(source)
+            _check_longitude_east(target)
+            operation = Transformer.from_crs(source, target, always_xy=True)
         entry = _TRANSFORMERS[(id(source), id(target))] = (source, target, operation)
     return entry[2]
+
+
+def _check_longitude_east(crs: CRS) -> None:
+    """Refuse an angular CRS that pyproj's always_xy order does not put longitude-east first.
+
+    PROJ normalises latitude-first geographic CRSs to (longitude, latitude), but not those whose
+    longitude grows westward (the IAU ographic CRSs of prograde bodies, IAU_2015:49901) nor the
+    spherical (planetocentric) ones (IAU_2015:49902): the package's (longitude, latitude) points
+    would be read swapped or mirrored, silently. A probe at longitude 10, latitude 20 must keep
+    its longitude (to 0.5 degrees: a prime meridian may differ). Earth's EPSG geographic CRSs all
+    take longitude east, and their other units and meridians (grads, Paris) would fail the probe.
+    """
+    if crs.is_projected or crs.is_geocentric:
+        return
+    body = _body_of(crs)
+    if body.is_earth or crs == body.geodetic:
+        return
+    probe = Transformer.from_crs(body.geodetic, crs, always_xy=True).transform(10.0, 20.0, 0.0)
+    if np.isfinite(probe[0]) and abs(probe[0] - 10.0) > 0.5:
+        raise InputError(
+            f"{crs.name!r} does not take (longitude east, latitude) in pyproj's always_xy order (its longitude "
+            "grows westward, or its axes stay latitude first): give east longitudes in the body's geodetic CRS "
+            "(Body.geodetic; lon_east = -lon_west; Body.planetocentric for planetocentric latitude), or a "
+            "projected CRS of the body"
+        )
 
 
 def _as_points(points: ArrayLike, name: str) -> tuple[NDArray[np.float64], bool]:
@@ -119,21 +165,42 @@ def _finite_output(out: NDArray[np.float64], target: CRS) -> NDArray[np.float64]
 
 
 def transform(points: ArrayLike, source: CRS, target: CRS) -> NDArray[np.float64]:
-    """Transform (3,) or (m, 3) `points` from `source` to `target` (both 3D CRS)."""
+    """Transform (3,) or (m, 3) `points` from `source` to `target` (both 3D CRS, on one body)."""
     array, single = _as_points(points, "points")
     out = _finite_output(_apply(_transformer(source, target), array), target)
     return out[0] if single else out
 
 
+def _body_of(crs: CRS) -> Body:
+    """:func:`~gtsam_mig.geodesy.bodies.body_of` by the CRS's identity (it costs a few us per call)."""
+    entry = _BODIES.get(id(crs))
+    if entry is None:
+        if len(_BODIES) >= _MAX_TRANSFORMERS:
+            _BODIES.clear()
+        entry = _BODIES[id(crs)] = (crs, body_of(crs))
+    return entry[1]
+
+
+_BODIES: dict[int, tuple[CRS, Body]] = {}
+
+
+def _ellipsoid_parameters(body: Body) -> str:
+    """PROJ's ellipsoid parameters of `body` for a pipeline step."""
+    return "+ellps=WGS84" if body is WGS84 else f"+a={body.semi_major_m!r} +b={body.semi_minor_m!r}"
+
+
 class LocalFrame:
     """A local topocentric East-North-Up frame (metres) about an origin on or near the ground.
 
-    The conversion ECEF <-> ENU is PROJ's ``+proj=topocentric`` on the WGS84 ellipsoid.
+    The conversion ECEF <-> ENU is PROJ's ``+proj=topocentric`` on the body's ellipsoid: Up is
+    the ellipsoid normal at the origin, North the meridian's tangent towards the body's north pole.
 
     Parameters
     ----------
     origin_ecef : array_like, shape (3,)
-        The origin in ECEF metres.
+        The origin in the body's body-fixed Cartesian metres (ECEF on Earth).
+    body : Body
+        The body (default Earth's WGS84).
 
     Examples
     --------
@@ -142,42 +209,48 @@ class LocalFrame:
     array([1.0006, 0.0051, 0.    ])
     """
 
-    def __init__(self, origin_ecef: ArrayLike):
+    def __init__(self, origin_ecef: ArrayLike, body: Body = WGS84):
+        if not isinstance(body, Body):
+            raise InputError(f"body must be a Body (gtsam_mig.geodesy.bodies), got {type(body).__name__}")
+        self.body = body
         self.origin_ecef = finite_array(origin_ecef, (3,), "origin_ecef")
-        lon, lat, h = (float(v) for v in transform(self.origin_ecef, ECEF, GEODETIC))
+        lon, lat, h = (float(v) for v in transform(self.origin_ecef, body.geocentric, body.geodetic))
         self.origin_lonlath = np.array([lon, lat, h])
         self._topocentric = Transformer.from_pipeline(
-            f"+proj=topocentric +ellps=WGS84 +lon_0={lon!r} +lat_0={lat!r} +h_0={h!r}"
+            f"+proj=topocentric {_ellipsoid_parameters(body)} +lon_0={lon!r} +lat_0={lat!r} +h_0={h!r}"
         )
 
     @classmethod
     def at(cls, point: ArrayLike, crs: CRS) -> LocalFrame:
-        """The ENU frame whose origin is `point`, given in `crs`."""
-        return cls(transform(point, as_3d_crs(crs), ECEF))
+        """The ENU frame whose origin is `point`, given in `crs`, on the body of `crs`."""
+        crs = as_3d_crs(crs)
+        body = _body_of(crs)
+        return cls(transform(point, crs, body.geocentric), body)
 
     def __repr__(self) -> str:
         lon, lat, h = self.origin_lonlath
-        return f"LocalFrame(lat={lat:.9f}, lon={lon:.9f}, h={h:.4f})"
+        on = "" if self.body is WGS84 else f", body={self.body.label!r}"
+        return f"LocalFrame(lat={lat:.9f}, lon={lon:.9f}, h={h:.4f}{on})"
 
     def from_ecef(self, xyz: ArrayLike) -> NDArray[np.float64]:
-        """ECEF (3,) or (m, 3) -> ENU."""
+        """ECEF (body-fixed Cartesian) (3,) or (m, 3) -> ENU."""
         array, single = _as_points(xyz, "ECEF points")
         out = _apply(self._topocentric, array)
         return out[0] if single else out
 
     def to_ecef(self, enu: ArrayLike) -> NDArray[np.float64]:
-        """ENU (3,) or (m, 3) -> ECEF."""
+        """ENU (3,) or (m, 3) -> ECEF (body-fixed Cartesian)."""
         array, single = _as_points(enu, "ENU points")
         out = _apply(self._topocentric, array, inverse=True)
         return out[0] if single else out
 
     def from_crs(self, points: ArrayLike, crs: CRS) -> NDArray[np.float64]:
-        """Points in `crs` -> ENU."""
-        return self.from_ecef(transform(points, crs, ECEF))
+        """Points in `crs` (on the frame's body) -> ENU."""
+        return self.from_ecef(transform(points, crs, self.body.geocentric))
 
     def _to_crs(self, enu: NDArray[np.float64], crs: CRS) -> NDArray[np.float64]:
         ecef = _apply(self._topocentric, enu, inverse=True)
-        return _finite_output(_apply(_transformer(ECEF, crs), ecef), crs)
+        return _finite_output(_apply(_transformer(self.body.geocentric, crs), ecef), crs)
 
     def to_crs(self, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
         """ENU (3,) or (m, 3) -> points in `crs`."""
@@ -186,8 +259,14 @@ class LocalFrame:
         return out[0] if single else out
 
     def to_geodetic(self, enu: ArrayLike) -> NDArray[np.float64]:
-        """ENU -> longitude, latitude (degrees), ellipsoidal height (m), in that order (always_xy)."""
-        return self.to_crs(enu, GEODETIC)
+        """ENU -> the body's longitude east, geodetic latitude (degrees), ellipsoidal height (m), in
+        that order (always_xy)."""
+        return self.to_crs(enu, self.body.geodetic)
+
+    def to_planetocentric(self, enu: ArrayLike, east_360: bool = False) -> NDArray[np.float64]:
+        """ENU -> longitude east, planetocentric latitude (degrees), radius (m): ISIS's coordinates
+        (:meth:`~gtsam_mig.geodesy.bodies.Body.planetocentric`)."""
+        return self.body.planetocentric(self.to_ecef(enu), east_360)
 
     def point_and_jacobian(self, enu: ArrayLike, crs: CRS) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The point (3,) `enu` in `crs`, and d(coordinates in `crs`) / d(ENU) there (3, 3).
@@ -217,11 +296,14 @@ class LocalFrame:
         return jacobian @ np.asarray(covariance_enu, dtype=float) @ jacobian.T
 
 
-def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float64], height: ArrayLike) -> NDArray[np.float64]:
-    """First intersection of ECEF rays (origins and directions, (m, 3)) with the WGS84 ellipsoid
-    raised by `height` (an approximation of the surface at ellipsoidal height h: exact on the
-    axes, within centimetres over an image). The quadratic is solved in closed form because PROJ
-    has no ray intersection. `height` is one number or one per ray, (m,).
+def intersect_ellipsoid(
+    origin: NDArray[np.float64], direction: NDArray[np.float64], height: ArrayLike, body: Body = WGS84
+) -> NDArray[np.float64]:
+    """First intersection of body-fixed rays (origins and directions, (m, 3)) with the ellipsoid of
+    `body` (default WGS84) raised by `height`, semi-axes (a + h, a + h, b + h) (an approximation of
+    the surface at ellipsoidal height h: exact on the axes, within centimetres over an image; the
+    surface usgscsm intersects). The quadratic is solved in closed form because PROJ has no ray
+    intersection. `height` is one number or one per ray, (m,).
 
     Raises
     ------
@@ -229,15 +311,16 @@ def intersect_ellipsoid(origin: NDArray[np.float64], direction: NDArray[np.float
         When a ray misses the raised ellipsoid, or meets it only behind its origin.
     """
     h = np.asarray(height, dtype=float)
-    scale = 1.0 / (np.array([WGS84_A, WGS84_A, WGS84_B]) + (h[:, None] if h.ndim else h))
+    axes = np.array([body.semi_major_m, body.semi_major_m, body.semi_minor_m])
+    scale = 1.0 / (axes + (h[:, None] if h.ndim else h))
     o, d = origin * scale, direction * scale
     a, b, c = np.sum(d * d, axis=1), 2 * np.sum(o * d, axis=1), np.sum(o * o, axis=1) - 1
     disc = b * b - 4 * a * c
     if np.any(disc < 0):
-        raise OutsideImageError("the line of sight misses the Earth")
+        raise OutsideImageError(f"the line of sight misses {body.label}")
     s = (-b - np.sqrt(disc)) / (2 * a)
     if np.any(s < 0):  # the line meets the ellipsoid, the ray does not: it points away
-        raise OutsideImageError("the line of sight points away from the Earth")
+        raise OutsideImageError(f"the line of sight points away from {body.label}")
     return origin + s[:, None] * direction
 
 
@@ -252,22 +335,28 @@ class LocalFrames:
     Parameters
     ----------
     origins_ecef : (N, 3)
-        The origins in ECEF metres.
+        The origins in the body's body-fixed Cartesian metres (ECEF on Earth).
+    body : Body
+        The body of every frame (default Earth's WGS84).
     """
 
-    def __init__(self, origins_ecef: ArrayLike):
+    def __init__(self, origins_ecef: ArrayLike, body: Body = WGS84):
+        if not isinstance(body, Body):
+            raise InputError(f"body must be a Body (gtsam_mig.geodesy.bodies), got {type(body).__name__}")
+        self.body = body
         origins = finite_array(origins_ecef, (None, 3), "frame origins (ECEF)")
-        self.origin_lonlath = transform(origins, ECEF, GEODETIC) if len(origins) else np.empty((0, 3))
-        self.origin_ecef = _geodetic_to_ecef(self.origin_lonlath)
+        self.origin_lonlath = transform(origins, body.geocentric, body.geodetic) if len(origins) else np.empty((0, 3))
+        self.origin_ecef = _geodetic_to_ecef(self.origin_lonlath, body)
         lon, lat = np.radians(self.origin_lonlath[:, 0]), np.radians(self.origin_lonlath[:, 1])
         self.rotation = _enu_rotation(lon, lat)
 
     @classmethod
     def at(cls, points: ArrayLike, crs: CRS) -> LocalFrames:
-        """The frames whose origins are `points` (N, 3), given in `crs`."""
+        """The frames whose origins are `points` (N, 3), given in `crs`, on the body of `crs`."""
         crs = as_3d_crs(crs)
-        return cls(_geodetic_to_ecef(finite_array(points, (None, 3), "points")) if crs == GEODETIC
-                   else transform(points, crs, ECEF))
+        body = _body_of(crs)
+        return cls(_geodetic_to_ecef(finite_array(points, (None, 3), "points"), body) if crs == body.geodetic
+                   else transform(points, crs, body.geocentric), body)
 
     def __len__(self) -> int:
         return len(self.origin_ecef)
@@ -284,22 +373,23 @@ class LocalFrames:
 
     def to_crs(self, enu: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
         """ENU points (m, 3) -> `crs`."""
-        return transform(self.to_ecef(enu, frame), ECEF, crs)
+        return transform(self.to_ecef(enu, frame), self.body.geocentric, crs)
 
     def from_crs(self, points: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
-        """Points (m, 3) in `crs` -> ENU."""
-        if compiled.enabled() and crs == GEODETIC:
+        """Points (m, 3) in `crs` (on the frames' body) -> ENU."""
+        if compiled.enabled() and crs == self.body.geodetic:
             points = finite_array(points, (None, 3), "points")
             chosen = np.arange(len(points)) if frame is None else np.asarray(frame, dtype=np.intp)
-            return _geodetic_to_enu(points, self.origin_ecef, self.rotation, chosen)
-        return self.from_ecef(transform(points, crs, ECEF), frame)
+            a, e2 = _semi_major_and_e2(self.body)
+            return _geodetic_to_enu(points, self.origin_ecef, self.rotation, chosen, a, e2)
+        return self.from_ecef(transform(points, crs, self.body.geocentric), frame)
 
     def point_and_jacobian(
         self, enu: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The points (m, 3) in `crs` and d(coordinates in `crs`)/d(ENU) there, (m, 3, 3).
 
-        Closed form for geodetic (longitude, latitude in degrees, height) and ECEF coordinates,
+        Closed form for the body's geodetic (longitude, latitude in degrees, height) and ECEF coordinates,
         d(lon, lat, h)/dX = [e'/((N + h) cos(lat)), n'/(M + h), u'] (radians to degrees) with N, M
         the prime-vertical and meridian radii of curvature; for any other CRS the central
         differences of :meth:`LocalFrame.point_and_jacobian`.
@@ -307,16 +397,17 @@ class LocalFrames:
         chosen = slice(None) if frame is None else frame
         ecef = self.to_ecef(enu, frame)
         to_enu = self.rotation[chosen]  # d(ENU)/d(ECEF); its transpose is d(ECEF)/d(ENU)
-        if crs == ECEF:
+        if crs == self.body.geocentric:
             return ecef, np.swapaxes(to_enu, 1, 2).copy()
-        points = transform(ecef, ECEF, crs)
-        if crs == GEODETIC and compiled.enabled():
-            return points, _geodetic_jacobian(points, to_enu)
-        if crs == GEODETIC:
+        points = transform(ecef, self.body.geocentric, crs)
+        a, e2 = _semi_major_and_e2(self.body)
+        if crs == self.body.geodetic and compiled.enabled():
+            return points, _geodetic_jacobian(points, to_enu, a, e2)
+        if crs == self.body.geodetic:
             lon, lat, h = np.radians(points[:, 0]), np.radians(points[:, 1]), points[:, 2]
-            w2 = 1.0 - WGS84_E2 * np.sin(lat) ** 2
-            prime = WGS84_A / np.sqrt(w2)
-            meridian = WGS84_A * (1.0 - WGS84_E2) / w2**1.5
+            w2 = 1.0 - e2 * np.sin(lat) ** 2
+            prime = a / np.sqrt(w2)
+            meridian = a * (1.0 - e2) / w2**1.5
             per_ecef = _enu_rotation(lon, lat)  # the point's own east, north, up rows, scaled:
             per_ecef[:, 0] *= np.degrees(1.0 / ((prime + h) * np.cos(lat)))[:, None]
             per_ecef[:, 1] *= np.degrees(1.0 / (meridian + h))[:, None]
@@ -328,19 +419,27 @@ class LocalFrames:
         return points, (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
 
 
-def _geodetic_to_ecef(lonlath: NDArray[np.float64]) -> NDArray[np.float64]:
-    """WGS84 longitude, latitude, height (m, 3) -> ECEF: the compiled closed form of
-    :func:`_geodetic_to_enu` where numba is on, pyproj otherwise."""
+def _semi_major_and_e2(body: Body) -> tuple[float, float]:
+    """a (m) and e^2 of `body`'s ellipsoid (for WGS84 exactly the module constants)."""
+    return body.semi_major_m, body.eccentricity_squared
+
+
+def _geodetic_to_ecef(lonlath: NDArray[np.float64], body: Body = WGS84) -> NDArray[np.float64]:
+    """The body's longitude, latitude, height (m, 3) -> body-fixed X, Y, Z: the compiled closed form
+    of :func:`_geodetic_to_enu` where numba is on, pyproj otherwise."""
     if not len(lonlath):
         return np.empty((0, 3))
     if compiled.enabled():
-        return _geodetic_to_enu(lonlath, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(lonlath), dtype=np.intp))
-    return transform(lonlath, GEODETIC, ECEF)
+        a, e2 = _semi_major_and_e2(body)
+        origin, frame = np.zeros((1, 3)), np.zeros(len(lonlath), dtype=np.intp)
+        return _geodetic_to_enu(lonlath, origin, np.eye(3)[None], frame, a, e2)
+    return transform(lonlath, body.geodetic, body.geocentric)
 
 
 @compiled.jit
-def _geodetic_to_enu(lonlath, origin_ecef, rotation, frame):
-    """:meth:`LocalFrames.from_crs` of WGS84 longitude, latitude, height in one compiled loop.
+def _geodetic_to_enu(lonlath, origin_ecef, rotation, frame, semi_major, e2):
+    """:meth:`LocalFrames.from_crs` of geodetic longitude, latitude, height on the ellipsoid
+    (`semi_major` a, `e2` e^2) in one compiled loop.
 
     Geodetic to ECEF is the closed form PROJ's ``cart`` evaluates, X = (N + h) cos(lat)
     cos(lon), Y = (N + h) cos(lat) sin(lon), Z = (N (1 - e^2) + h) sin(lat) with N the
@@ -352,29 +451,29 @@ def _geodetic_to_enu(lonlath, origin_ecef, rotation, frame):
     for k in range(n):
         lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
         sp, cp = np.sin(lat), np.cos(lat)
-        prime = WGS84_A / np.sqrt(1.0 - WGS84_E2 * sp * sp)
+        prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
         f = frame[k]
         dx = (prime + h) * cp * np.cos(lon) - origin_ecef[f, 0]
         dy = (prime + h) * cp * np.sin(lon) - origin_ecef[f, 1]
-        dz = (prime * (1.0 - WGS84_E2) + h) * sp - origin_ecef[f, 2]
+        dz = (prime * (1.0 - e2) + h) * sp - origin_ecef[f, 2]
         for i in range(3):
             out[k, i] = rotation[f, i, 0] * dx + rotation[f, i, 1] * dy + rotation[f, i, 2] * dz
     return out
 
 
 @compiled.jit
-def _geodetic_jacobian(lonlath, to_enu):
-    """:meth:`LocalFrames.point_and_jacobian`'s closed form for geodetic coordinates in one
-    compiled loop: d(lon, lat, h)/d(ENU) = diag(scales) R(point) R(frame)'."""
+def _geodetic_jacobian(lonlath, to_enu, semi_major, e2):
+    """:meth:`LocalFrames.point_and_jacobian`'s closed form for geodetic coordinates (ellipsoid
+    `semi_major`, `e2`) in one compiled loop: d(lon, lat, h)/d(ENU) = diag(scales) R(point) R(frame)'."""
     n = len(lonlath)
     out = np.empty((n, 3, 3))
     point = np.empty((3, 3))
     for k in range(n):
         lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
         sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
-        w2 = 1.0 - WGS84_E2 * sp * sp
-        prime = WGS84_A / np.sqrt(w2)
-        meridian = WGS84_A * (1.0 - WGS84_E2) / w2**1.5
+        w2 = 1.0 - e2 * sp * sp
+        prime = semi_major / np.sqrt(w2)
+        meridian = semi_major * (1.0 - e2) / w2**1.5
         east, north = np.degrees(1.0 / ((prime + h) * cp)), np.degrees(1.0 / (meridian + h))
         point[0, 0], point[0, 1], point[0, 2] = -sl * east, cl * east, 0.0
         point[1, 0], point[1, 1], point[1, 2] = -sp * cl * north, -sp * sl * north, cp * north
