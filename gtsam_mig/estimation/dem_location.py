@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.estimation import accuracy
-from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame, transform
+from gtsam_mig.geodesy.frames import LocalFrame, transform
 from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
 from gtsam_mig.plumbing.errors import GeometryError, OutsideImageError
@@ -44,7 +44,8 @@ class DemLocation:
     Attributes
     ----------
     point_geodetic : (3,)
-        Longitude, latitude (deg), ellipsoidal height (m), the order of every result.
+        Longitude (east), latitude (deg), ellipsoidal height (m) on the DEM's body (:attr:`DEM.body`;
+        the sensor must be on it too), the order of every result.
     covariance_enu : (3, 3)
         Module docstring: image weight plus the DEM's sigma, m^2 in the ENU frame at the point.
     ce90, le90 : float
@@ -70,8 +71,9 @@ class DemLocation:
     over_hole: bool
 
 
-def _ray_point(sensor, measurement: NDArray[np.float64], height: float) -> NDArray[np.float64]:
-    return transform(sensor.image_to_ground(measurement, height), sensor.crs, GEODETIC)
+def _ray_point(sensor, measurement: NDArray[np.float64], height: float, dem: DEM) -> NDArray[np.float64]:
+    """The ray's point at `height` in the DEM body's geodetic coordinates (InputError off that body)."""
+    return transform(sensor.image_to_ground(measurement, height), sensor.crs, dem.body.geodetic)
 
 
 def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 1e-4) -> DemLocation:
@@ -89,9 +91,9 @@ def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 
     low, high = low - SWEEP_MARGIN_M, high + SWEEP_MARGIN_M
     # the ray at a few heights (an RPC ray bends slightly), resampled every half post
     knots = np.linspace(high, low, 3)
-    ray = np.array([_ray_point(sensor, x, h) for h in knots])
-    frame = LocalFrame.at(ray[0], GEODETIC)
-    knots_enu = frame.from_crs(ray, GEODETIC)
+    ray = np.array([_ray_point(sensor, x, h, dem) for h in knots])
+    frame = LocalFrame.at(ray[0], dem.body.geodetic)
+    knots_enu = frame.from_crs(ray, dem.body.geodetic)
     length = float(np.linalg.norm(knots_enu[-1, :2] - knots_enu[0, :2]))
     step = 0.5 * dem.post_spacing_m(frame, knots_enu[0])
     n = max(int(np.ceil(length / max(step, 1e-3))), 8) + 1
@@ -121,7 +123,7 @@ def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 
         )
 
     def surface_gap(h: float) -> float:
-        return float(h - dem.height_at(_ray_point(sensor, x, h)[None, :2])[0])
+        return float(h - dem.height_at(_ray_point(sensor, x, h, dem)[None, :2])[0])
 
     top, bottom = float(heights[k - 1]), float(heights[k])
     f_top, f_bottom = surface_gap(top), surface_gap(bottom)
@@ -144,12 +146,12 @@ def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 
             side = -1
         if abs(f_middle) < tolerance_m or top - bottom < tolerance_m:
             break
-    point = _ray_point(sensor, x, middle)
+    point = _ray_point(sensor, x, middle, dem)
     return _with_covariance(observation, dem, point, crossings, bool(np.any(first_gap < k)))
 
 
 def _with_covariance(observation: ImageObservation, dem: DEM, point: NDArray[np.float64], crossings: int, over_hole: bool) -> DemLocation:
-    frame = LocalFrame.at(point, GEODETIC)
+    frame = LocalFrame.at(point, dem.body.geodetic)
     linearization = ObservationSet([observation]).linearize(frame, np.zeros(3))
     wb = linearization.whitened_partials[0]
     gradient = dem.gradient_enu(frame, np.zeros(3))[0]

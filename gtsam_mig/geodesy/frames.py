@@ -109,15 +109,15 @@ def _transformer(source: CRS, target: CRS) -> Transformer | None:
             operation = None
         else:
             common_body(source, target)  # before PROJ, which mixes an unnamed ellipsoid with any body
-            _check_longitude_east(source)
-            _check_longitude_east(target)
+            require_longitude_east(source)
+            require_longitude_east(target)
             operation = Transformer.from_crs(source, target, always_xy=True)
         entry = _TRANSFORMERS[(id(source), id(target))] = (source, target, operation)
     return entry[2]
 
 
-def _check_longitude_east(crs: CRS) -> None:
-    """Refuse an angular CRS that pyproj's always_xy order does not put longitude-east first.
+def require_longitude_east(crs: CRS) -> None:
+    """Refuse (InputError) an angular CRS that pyproj's always_xy order does not put longitude-east first.
 
     PROJ normalises latitude-first geographic CRSs to (longitude, latitude), but not those whose
     longitude grows westward (the IAU ographic CRSs of prograde bodies, IAU_2015:49901) nor the

@@ -1,9 +1,11 @@
 """Digital elevation / surface models: a height grid, its heights and slopes anywhere in it.
 
 A :class:`DEM` is a grid of ellipsoidal heights (m) in any horizontal CRS pyproj can relate to
-WGS84 (a UTM DSM, a geographic DEM...), with NaN holes and its own vertical uncertainty sigma_d,
-its horizontal registration sigma_xy and a common vertical offset sigma_z.
-Queries come in longitude/latitude and go through pyproj into the grid's CRS; heights are
+its body's geodetic coordinates (a UTM DSM, a geographic DEM, a Mars equirectangular DTM...), with
+NaN holes and its own vertical uncertainty sigma_d, its horizontal registration sigma_xy and a
+common vertical offset sigma_z. The body is the grid CRS's (:attr:`DEM.body`, Earth's WGS84 for any
+terrestrial CRS). Queries come in the body's longitude (east)/latitude and go through pyproj into
+the grid's CRS; heights are
 bilinear between posts (the posts are the pixel centres, GDAL's pixel-is-area convention).
 :meth:`DEM.height_variance` is the variance of the DEM's height at a fixed place,
 
@@ -27,7 +29,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
 
-from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geodesy.bodies import Body, body_of
+from gtsam_mig.geodesy.frames import LocalFrame, require_longitude_east
 from gtsam_mig.plumbing.errors import FileFormatError, GeometryError, InputError, OutsideImageError
 from gtsam_mig.plumbing.extras import require_rasterio
 from gtsam_mig.plumbing.validation import finite_array
@@ -84,27 +87,35 @@ class DEM:
         if crs.is_vertical or (crs.is_compound and any(sub.is_vertical for sub in crs.sub_crs_list)):
             raise InputError(
                 f"the DEM's CRS {crs.name!r} has a vertical datum (heights above a geoid?); convert its heights to "
-                "ellipsoidal (WGS84) and give a horizontal CRS"
+                "ellipsoidal (WGS84 on Earth) and give a horizontal CRS"
             )
+        body = body_of(crs)
+        require_longitude_east(crs)
         try:
-            to_grid = Transformer.from_crs(CRS.from_epsg(4326), crs, always_xy=True)
+            to_grid = Transformer.from_crs(body.geographic_2d, crs, always_xy=True)
             probe = np.array(to_grid.transform(*self.centre_lonlat(t, heights.shape, crs)))
         except Exception as exc:  # pyproj raises several types for unrelated datums
-            raise InputError(f"pyproj cannot relate the DEM's CRS {crs.name!r} to WGS84: {exc}") from exc
+            raise InputError(f"pyproj cannot relate the DEM's CRS {crs.name!r} to {body.name}: {exc}") from exc
         if not np.all(np.isfinite(probe)):
-            raise InputError(f"pyproj cannot relate the DEM's CRS {crs.name!r} to WGS84 (non-finite coordinates)")
+            raise InputError(f"pyproj cannot relate the DEM's CRS {crs.name!r} to {body.name} (non-finite coordinates)")
         object.__setattr__(self, "heights", heights)
         object.__setattr__(self, "transform", t)
         object.__setattr__(self, "crs", crs)
         object.__setattr__(self, "sigma", float(self.sigma))
         object.__setattr__(self, "_to_grid", to_grid)
-        object.__setattr__(self, "_to_lonlat", Transformer.from_crs(crs, CRS.from_epsg(4326), always_xy=True))
+        object.__setattr__(self, "_to_lonlat", Transformer.from_crs(crs, body.geographic_2d, always_xy=True))
+
+    @property
+    def body(self) -> Body:
+        """The body the grid is on (its CRS's; Earth's WGS84 for any terrestrial CRS)."""
+        return body_of(self.crs)
 
     @staticmethod
     def centre_lonlat(t: NDArray[np.float64], shape: tuple[int, int], crs: CRS) -> tuple[float, float]:
+        """Longitude, latitude of the grid's centre on its body (degrees)."""
         col, row = shape[1] / 2, shape[0] / 2
         x, y = t[0] + t[1] * col + t[2] * row, t[3] + t[4] * col + t[5] * row
-        lon, lat = Transformer.from_crs(crs, CRS.from_epsg(4326), always_xy=True).transform(x, y)
+        lon, lat = Transformer.from_crs(crs, body_of(crs).geographic_2d, always_xy=True).transform(x, y)
         return lon, lat
 
     @classmethod
@@ -117,14 +128,14 @@ class DEM:
         sigma : float
             Vertical 1-sigma of the heights (m); for a product quoting LE90, LE90 / 1.6449.
         bounds : (lon_min, lat_min, lon_max, lat_max), optional
-            Read only the posts covering this box (plus `margin` posts).
+            On the grid's body (longitude east). Read only the posts covering this box (plus `margin` posts).
 
         Raises
         ------
         FileFormatError
             Unreadable by GDAL.
         InputError
-            No CRS; a CRS pyproj cannot relate to WGS84; `bounds` outside the grid.
+            No CRS; a CRS pyproj cannot relate to its body's geodetic coordinates; `bounds` outside the grid.
         """
         rasterio = require_rasterio()
         from rasterio.windows import Window
@@ -140,7 +151,7 @@ class DEM:
             crs = CRS.from_wkt(dataset.crs.to_wkt())
             window = Window(0, 0, dataset.width, dataset.height)
             if bounds is not None:
-                to_grid = Transformer.from_crs(CRS.from_epsg(4326), crs, always_xy=True)
+                to_grid = Transformer.from_crs(body_of(crs).geographic_2d, crs, always_xy=True)
                 lon = np.array([bounds[0], bounds[2], bounds[2], bounds[0]])
                 lat = np.array([bounds[1], bounds[1], bounds[3], bounds[3]])
                 x, y = to_grid.transform(lon, lat)
@@ -235,7 +246,7 @@ class DEM:
         (the surface :meth:`height_at` interpolates); NaN where that cell has a hole."""
         points = np.atleast_2d(np.asarray(enu, dtype=float))
         probes = np.concatenate([points, points + [1.0, 0, 0], points + [0, 1.0, 0]])
-        col, row = self._grid_xy(frame.to_crs(probes, GEODETIC))
+        col, row = self._grid_xy(frame.to_crs(probes, self.body.geodetic))
         col, row = col.reshape(3, -1), row.reshape(3, -1)
         jacobian = np.stack([np.stack([col[1] - col[0], col[2] - col[0]], -1), np.stack([row[1] - row[0], row[2] - row[0]], -1)], 1)
         return np.einsum("ni,nij->nj", self._cell_slope(col[0], row[0]), jacobian)
@@ -263,11 +274,11 @@ class DEM:
 
     def post_spacing_m(self, frame: LocalFrame, enu: NDArray[np.float64]) -> float:
         """One post spacing in metres near `enu` (the grid may be in degrees)."""
-        lon, lat, _ = frame.to_crs(enu, GEODETIC)
+        lon, lat, _ = frame.to_crs(enu, self.body.geodetic)
         x, y = self._to_grid.transform(lon, lat)  # type: ignore[attr-defined]
         t = self.transform
         ends = np.array([[lon, lat], self._to_lonlat.transform(x + t[1], y + t[4])])  # type: ignore[attr-defined]
-        enu_ends = frame.from_crs(np.column_stack([ends, np.zeros(2)]), GEODETIC)
+        enu_ends = frame.from_crs(np.column_stack([ends, np.zeros(2)]), self.body.geodetic)
         return float(np.linalg.norm(enu_ends[1, :2] - enu_ends[0, :2]))
 
 

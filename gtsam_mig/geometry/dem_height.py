@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.plumbing.errors import InputError, OutsideImageError
 from gtsam_mig.sensors.base import Projection, SensorModel
@@ -47,14 +47,14 @@ class DemHeightModel(SensorModel):
     ----------
     dem : DEM
         sigma_d = ``dem.sigma``, sigma_xy = ``dem.horizontal_sigma``, sigma_z = ``dem.offset_sigma``.
+        The model's ground frame (:attr:`crs`) is the DEM body's geodetic CRS.
     """
-
-    crs = GEODETIC
 
     def __init__(self, dem: DEM):
         from scipy import ndimage
 
         self.dem = dem
+        self.crs = dem.body.geodetic
         holes = np.isnan(dem.heights)
         nearest = ndimage.distance_transform_edt(holes, return_distances=False, return_indices=True)
         pad = EDGE_PADDING_POSTS
@@ -66,8 +66,8 @@ class DemHeightModel(SensorModel):
         self._covariance = np.diag(sigmas[self._active] ** 2)
         lon, lat = DEM.centre_lonlat(dem.transform, dem.heights.shape, dem.crs)
         # metres -> degrees at the grid's centre, for the small shift p (metres East, North)
-        frame = LocalFrame.at([lon, lat, 0.0], GEODETIC)
-        self._degrees_per_metre = np.abs(np.diag(frame.jacobian_to_crs(np.zeros(3), GEODETIC))[:2])
+        frame = LocalFrame.at([lon, lat, 0.0], self.crs)
+        self._degrees_per_metre = np.abs(np.diag(frame.jacobian_to_crs(np.zeros(3), self.crs))[:2])
 
     @property
     def n_parameters(self) -> int:
