@@ -20,6 +20,7 @@ from pyproj import CRS
 from gtsam_mig.cli.common import output_file
 from gtsam_mig.estimation.mig import GeopositionResult, geoposition
 from gtsam_mig.estimation.robust import RobustGeopositionResult, geoposition_robust
+from gtsam_mig.geodesy.bodies import body_of
 from gtsam_mig.geodesy.frames import crs_label
 from gtsam_mig.geometry.observations import ImageObservation
 from gtsam_mig.io.observation_file import FORMAT_NAME, observation_document, read_observation_file
@@ -123,9 +124,12 @@ def locate_file(
 
 
 def crs_name(crs: CRS) -> str:
-    """A label for printed coordinates: ECEF says so (pyproj names EPSG:4978 just "WGS 84")."""
+    """A label for printed coordinates: ECEF says so (pyproj names EPSG:4978 just "WGS 84"), and
+    another body's Cartesian frame is "body-fixed"."""
     if crs.is_geocentric:
-        return "ECEF, EPSG:4978" if crs_label(crs) == "EPSG:4978" else f"ECEF, {crs.name}"
+        if crs_label(crs) == "EPSG:4978":
+            return "ECEF, EPSG:4978"
+        return f"ECEF, {crs.name}" if body_of(crs).is_earth else crs.name
     label = crs_label(crs)
     return crs.name if label.startswith(("PROJCRS", "GEOGCRS", "COMPOUNDCRS", "BOUNDCRS")) else f"{crs.name}, {label}"
 
@@ -181,10 +185,11 @@ def format_result(result: GeopositionResult, truth: np.ndarray | None = None) ->
     """A readable report of one MIG result."""
     e, n, u = result.sigmas_enu
     lon, lat, h = result.point_geodetic
+    datum = "WGS 84" if result.body.is_earth else result.body.name
     lines = [
         f"images                  {result.n_images}",
         f"point ({crs_name(result.crs)})  " + "  ".join(f"{v:.4f}" for v in result.point),
-        f"lon, lat, h (WGS 84)    {lon:.9f}  {lat:.9f} deg  {h:.4f} m",
+        f"{f'lon, lat, h ({datum})':<23} {lon:.9f}  {lat:.9f} deg  {h:.4f} m",
         f"sigma E, N, U (m)       {e:.4f}  {n:.4f}  {u:.4f}",
         f"CE90 (m)                {result.ce90:.4f}   (circular-equivalent {result.ce90_circular:.4f})",
         f"LE90 (m)                {result.le90:.4f}",

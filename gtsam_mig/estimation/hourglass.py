@@ -32,7 +32,7 @@ from gtsam_mig.estimation.hourglass_tolerances import (
     REAL_ROOT_TOL,
     REFINE_FRACTION,
 )
-from gtsam_mig.geodesy.frames import ECEF, LocalFrame, transform
+from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
 from gtsam_mig.geometry.rays import RayBundle
 from gtsam_mig.plumbing import compiled
@@ -244,7 +244,7 @@ def hourglass(bundle: RayBundle, rotate: bool = False) -> HourglassResult:
     """
     if len(bundle) < 3:
         raise TooFewImagesError(f"Hourglassing needs at least 3 rays, got {len(bundle)}")
-    frame = LocalFrame(transform(0.5 * (bundle.upper + bundle.lower).mean(axis=0), bundle.crs, ECEF))
+    frame = LocalFrame.at(0.5 * (bundle.upper + bundle.lower).mean(axis=0), bundle.crs)
     upper, lower = bundle.in_frame(frame)
     result = sweep(upper, lower, rotate)
     return replace(result, point=frame.to_crs(result.point, bundle.crs), crs=bundle.crs)

@@ -32,6 +32,7 @@ from gtsam_mig.factors import (
     sensor_parameter_prior,
 )
 from gtsam_mig.factors.losses import RobustLoss
+from gtsam_mig.geodesy.bodies import Body
 from gtsam_mig.geodesy.frames import LocalFrame, as_3d_crs, crs_label
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet, RayLinearization
 from gtsam_mig.geometry.rays import RayBundle, ray_directions
@@ -120,15 +121,16 @@ class GeopositionResult:
         The estimate in :attr:`crs` (the input frame).
     crs : CRS
     point_ecef : (3,)
+        Body-fixed Cartesian X, Y, Z (m) on the body of :attr:`crs` (:attr:`body`; ECEF on Earth).
     point_geodetic : (3,)
-        Longitude, latitude (degrees), ellipsoidal height (m): pyproj's ``always_xy`` order, as
-        the sensors take it (:meth:`to_dict` names the keys).
+        Longitude (east), geodetic latitude (degrees), height above the body's ellipsoid (m):
+        pyproj's ``always_xy`` order, as the sensors take it (:meth:`to_dict` names the keys).
     covariance : (3, 3)
         C^g (eq 6) in :attr:`crs` units.
     covariance_enu : (3, 3)
         C^g in the ENU frame at the estimate (m^2), from ``gtsam.Marginals``.
     frame : LocalFrame
-        ENU frame at the estimate.
+        ENU frame at the estimate, on the body of :attr:`crs`.
     reference_variance : ReferenceVariance
         r' W r / (2n - 3) and its chi-square p-value.
     residuals : (n, 2)
@@ -175,18 +177,34 @@ class GeopositionResult:
         return len(self.residuals)
 
     @property
+    def body(self) -> Body:
+        """The body the point is on (:attr:`frame`'s)."""
+        return self.frame.body
+
+    @property
+    def point_planetocentric(self) -> NDArray[np.float64]:
+        """Longitude east, planetocentric latitude (degrees), radius (m), as ISIS reports points."""
+        return self.body.planetocentric(self.point_ecef)
+
+    @property
     def sigmas_enu(self) -> NDArray[np.float64]:
         """Standard deviations (m) in East, North, Up."""
         return np.sqrt(np.diag(self.covariance_enu))
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready summary (the ``gtsam-mig locate --json`` object)."""
+        """A JSON-ready summary (the ``gtsam-mig locate --json`` object): geodetic coordinates are
+        the ``body``'s; off Earth the planetocentric ones (ISIS's) are added."""
+        extra = {} if self.body.is_earth else {
+            "point_planetocentric": dict(zip(("longitude", "latitude", "radius"), self.point_planetocentric.tolist()))
+        }
         return {
             "point": self.point.tolist(),
             "crs": crs_label(self.crs),
+            "body": self.body.name,
             "covariance": self.covariance.tolist(),
             "point_ecef": self.point_ecef.tolist(),
             "point_geodetic": dict(zip(("longitude", "latitude", "height"), self.point_geodetic.tolist())),
+            **extra,
             "covariance_enu": self.covariance_enu.tolist(),
             "reference_variance": self.reference_variance.value,
             "reference_variance_p_value": self.reference_variance.p_value,

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from pyproj import CRS
 
 from gtsam_mig.estimation import accuracy
+from gtsam_mig.geodesy.bodies import WGS84, Body
 from gtsam_mig.geodesy.frames import LocalFrame, as_3d_crs
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
 from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError
@@ -31,13 +32,15 @@ class MonoResult:
         In :attr:`crs`.
     crs : CRS
     point_geodetic : (3,)
-        Longitude, latitude (deg), ellipsoidal height (m): pyproj's ``always_xy`` order, as the
-        sensors take it.
+        Longitude (east), latitude (deg), ellipsoidal height (m) on the sensor's body: pyproj's
+        ``always_xy`` order, as the sensors take it.
     covariance_horizontal : (2, 2)
         East/North covariance (m^2) in the ENU frame at the point.
     ce90 : float
         Exact CE90 of that covariance (m).
     ce90_circular : float
+    body : Body
+        The body of the sensor's CRS (Earth's WGS84 for every terrestrial CRS).
     """
 
     point: NDArray[np.float64]
@@ -46,6 +49,7 @@ class MonoResult:
     covariance_horizontal: NDArray[np.float64]
     ce90: float
     ce90_circular: float
+    body: Body = WGS84
 
 
 def locate_at_height(observation: ImageObservation, height: float, crs: CRS | None = None) -> MonoResult:
@@ -72,4 +76,5 @@ def locate_at_height(observation: ImageObservation, height: float, crs: CRS | No
         covariance_horizontal=covariance,
         ce90=accuracy.ce90(covariance),
         ce90_circular=accuracy.ce90_circular(covariance),
+        body=frame.body,
     )

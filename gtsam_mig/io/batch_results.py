@@ -5,7 +5,8 @@ One row per ground point (CSV, Parquet) with the columns of :func:`point_table`:
 * ``point_id``, ``status`` ("ok" or the error class), ``message`` (the error, empty when ok);
 * ``x, y, z``: the point in the result CRS (named in the ``crs`` column: an EPSG code such as
   EPSG:4979 for longitude, latitude in degrees and ellipsoidal height);
-* ``lon, lat, h``: geodetic (degrees, m above the WGS84 ellipsoid; the package's one order);
+* ``lon, lat, h``: geodetic on the result CRS's body (longitude east, degrees, m above its
+  ellipsoid: WGS84 on Earth, e.g. Mars (2015) for a Mars CRS; the package's one order);
 * ``sigma_e, sigma_n, sigma_u`` (m) and the six distinct entries of the ENU covariance
   ``cov_ee, cov_en, cov_eu, cov_nn, cov_nu, cov_uu`` (m^2);
 * ``ce90, ce90_circular, le90`` (m), ``reference_variance``, its ``dof`` and ``p_value``;

@@ -3,13 +3,19 @@
 * per-image CSV: observations, inliers, mean and RMS residual (col, row; px) before and after,
   the estimated bias (px) with its standard deviations and correlation;
 * per-point CSV: ``point_id, kind, lon, lat, height, sigma_e, sigma_n, sigma_u, ce90, le90,
-  n_views, residual_rms_px, inlier`` (+ ``dem_dh`` with a DEM); heights are ellipsoidal (m),
-  sigmas and CE90/LE90 in metres;
-* GeoJSON (RFC 7946, WGS84 lon/lat): for every point a ``Point`` feature with the CSV's fields
+  n_views, residual_rms_px, inlier`` (+ ``dem_dh`` with a DEM); longitude east and geodetic
+  latitude on the frame's body, heights above its ellipsoid (m), sigmas and CE90/LE90 in metres;
+* GeoJSON (RFC 7946, WGS84 lon/lat, on Earth): for every point a ``Point`` feature with the CSV's fields
   and (when it has a covariance) a ``Polygon`` feature tracing its 90% horizontal error ellipse -- the contour
   x' C^-1 x = chi^2_2(0.90) = -2 ln 0.1 of the East/North covariance (an ellipse holding 90% of
   the probability; CE90 is the radius of the *circle* that does);
 * per-GCP CSV: ground offsets (adjusted - surveyed, E N U m), CE90/LE90, image residuals.
+
+RFC 7946 allows only WGS84 longitude/latitude. On another body (a Mars frame) the GeoJSON's
+coordinates are the body's longitude east, geodetic latitude and ellipsoidal height, and the file
+names that CRS in a top-level ``crs`` member, the GeoJSON 2008 convention GDAL/OGR still reads:
+``{"type": "name", "properties": {"name": <the CRS's WKT2>}}``. Such a file is not RFC 7946
+GeoJSON; tools that assume WGS84 would misplace it on Earth, which is why the member is there.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geodesy.bodies import Body
+from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.plumbing.errors import FileFormatError
 
 #: sqrt(chi^2_2(0.90)): the 90% ellipse's semi-axes per standard deviation along them.
@@ -30,7 +37,8 @@ ELLIPSE90_SCALE = float(np.sqrt(-2.0 * np.log(0.1)))
 
 
 def ellipse90(frame: LocalFrame, enu: NDArray[np.float64], covariance_en: NDArray[np.float64], vertices: int = 36) -> NDArray[np.float64]:
-    """(vertices + 1, 2) lon/lat ring of the 90% ellipse of `covariance_en` about `enu` (closed)."""
+    """(vertices + 1, 2) lon/lat ring (on the frame's body) of the 90% ellipse of `covariance_en`
+    about `enu` (closed)."""
     values, vectors = np.linalg.eigh(0.5 * (covariance_en + covariance_en.T))
     if np.linalg.det(vectors) < 0:  # a rotation, so the ring runs counter-clockwise (RFC 7946)
         vectors[:, 1] *= -1
@@ -38,9 +46,14 @@ def ellipse90(frame: LocalFrame, enu: NDArray[np.float64], covariance_en: NDArra
     unit = np.column_stack([np.cos(angle), np.sin(angle)]) * (ELLIPSE90_SCALE * np.sqrt(np.maximum(values, 0.0)))
     offsets = unit @ vectors.T
     ring = np.column_stack([enu[0] + offsets[:, 0], enu[1] + offsets[:, 1], np.full(len(angle), enu[2])])
-    lonlat = frame.to_crs(ring, GEODETIC)[:, :2]
+    lonlat = frame.to_crs(ring, frame.body.geodetic)[:, :2]
     lonlat[-1] = lonlat[0]
     return lonlat
+
+
+def geojson_crs_member(body: Body) -> dict[str, object]:
+    """The GeoJSON 2008 ``crs`` member naming `body`'s geodetic CRS by its WKT2 (module docstring)."""
+    return {"type": "name", "properties": {"name": body.geodetic.to_wkt()}}
 
 
 def _open(path: Path):
@@ -80,7 +93,8 @@ def point_rows(ids, kinds, lonlath, covariances, ce90, le90, views, residual_rms
 
 def write_points_geojson(path: str | Path, frame: LocalFrame, enu: NDArray[np.float64], header: Sequence[str],
                          rows: Sequence[Sequence[object]], covariances: NDArray[np.float64]) -> Path:
-    """Point features (properties: the CSV row) and their 90% ellipses (module docstring)."""
+    """Point features (properties: the CSV row, whose lon/lat/height are on the frame's body) and
+    their 90% ellipses; off Earth with the body's CRS as a ``crs`` member (module docstring)."""
     path = Path(path)
     features = []
     for j, row in enumerate(rows):
@@ -96,7 +110,10 @@ def write_points_geojson(path: str | Path, frame: LocalFrame, enu: NDArray[np.fl
             "properties": {"point_id": properties["point_id"], "kind": "ellipse90", "probability": 0.9},
         })
     try:
-        path.write_text(json.dumps({"type": "FeatureCollection", "features": features}), encoding="utf-8")
+        collection: dict[str, object] = {"type": "FeatureCollection", "features": features}
+        if not frame.body.is_earth:
+            collection["crs"] = geojson_crs_member(frame.body)
+        path.write_text(json.dumps(collection), encoding="utf-8")
     except OSError as exc:
         raise FileFormatError(f"cannot write the GeoJSON: {exc}", path) from exc
     return path

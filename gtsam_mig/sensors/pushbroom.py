@@ -25,7 +25,10 @@ velocity aberration (the sensor moves at v + omega x S in the inertial frame: u'
 Together they move a WorldView-1 pixel by ~26 pixels; without them the model disagrees with the
 file's own RPC by that much (see the validation test).
 
-Image coordinates are (x, y) = (sample, line), zero-based. The ground frame is ECEF.
+Image coordinates are (x, y) = (sample, line), zero-based. The ground frame is ECEF: the model
+is Earth's by nature (WGS84 heights, the Earth's rotation and atmosphere in its corrections), so
+its :attr:`PushbroomModel.crs` is always EPSG:4978 and a frame on another body refuses it
+(:func:`gtsam_mig.geodesy.bodies.common_body`); planetary linescan cameras are the CSM model's.
 """
 
 from __future__ import annotations

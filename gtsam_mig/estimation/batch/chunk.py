@@ -25,7 +25,7 @@ from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.hourglass import sweep, sweep_many
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
-from gtsam_mig.geodesy.frames import ECEF, LocalFrames, transform
+from gtsam_mig.geodesy.frames import LocalFrames, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import (
@@ -429,8 +429,9 @@ class _ChunkSolver:
         if not len(points):
             return
         start_index = frames.index(points)
-        ecef = transform(frames.frames.to_crs(x[points], crs, start_index), crs, ECEF)
-        at = LocalFrames(ecef)
+        body = frames.frames.body
+        ecef = transform(frames.frames.to_crs(x[points], crs, start_index), crs, body.geocentric)
+        at = LocalFrames(ecef, body)
         # The solution's frame origin is its ECEF point after a round trip through geodetic
         # coordinates (~1e-7 m with PROJ), where mig.geoposition evaluates: step there.
         self.advance(points, frames.frames.from_ecef(at.origin_ecef, start_index) - self.linearised_at[points])
@@ -461,7 +462,7 @@ class _ChunkSolver:
                 return
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
             inverse, ecef, to_solution = inverse[~degenerate], ecef[~degenerate], to_solution[~degenerate]
-            at = LocalFrames(ecef)
+            at = LocalFrames(ecef, body)
         point, jacobian = at.point_and_jacobian(np.zeros((len(points), 3)), crs)
         covariance, step, in_sigmas, covariance_enu, covariance_crs = (
             kernels.point_covariances if compiled.enabled() else point_covariances
