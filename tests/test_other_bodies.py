@@ -396,3 +396,19 @@ def test_geojson_on_mars_names_the_body_crs(tmp_path):
         tmp_path / "earth.geojson", LocalFrame.at(EARTH_TRUTH, WGS84.geodetic), enu, header, rows, covariances
     )
     assert "crs" not in json.loads(earth.read_text())
+
+
+def test_a_control_point_on_mars_and_its_ecef_sigmas():
+    from gtsam_mig.geometry.control import GroundControlPoint
+
+    lon, lat, h = MARS_TRUTH
+    frame = LocalFrame.at(MARS_TRUTH, MARS.geodetic)
+    gcp = GroundControlPoint(
+        "m1", lat, lon, h, np.array([10.0, 20.0, 30.0]), (), np.empty((0, 2)), np.empty((0, 2)), MARS
+    )
+    # body-fixed x, y, z sigmas seen in ENU: R' diag R with R's columns the Mars E, N, U axes
+    axes = frame.jacobian_to_crs(np.zeros(3), MARS.geocentric)
+    np.testing.assert_allclose(gcp.covariance_enu(frame), axes.T @ np.diag([100.0, 400.0, 900.0]) @ axes, atol=1e-6)
+    earth = GroundControlPoint("e1", lat, lon, h, np.ones(3), (), np.empty((0, 2)), np.empty((0, 2)))
+    with pytest.raises(InputError, match="Mars"):
+        earth.covariance_enu(frame)

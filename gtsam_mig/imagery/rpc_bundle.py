@@ -185,7 +185,7 @@ def build_problem(
             notes.append(f"GCP {gcp.gcp_id}: no measurement on a given image; left out")
             continue
         j = len(initial)
-        enu = frame.from_crs(gcp.lonlath, GEODETIC)
+        enu = frame.from_crs(gcp.lonlath, gcp.body.geodetic)
         initial.append(enu)
         point_ids.append(gcp.gcp_id)
         is_gcp.append(True)
