@@ -5,9 +5,9 @@ A synthetic, CTX-like scene over Syrtis Major (73.9 E, 18.3 N, 2 km below the Ma
 third 19 degrees off (the geometry of the P15 / P17 / G21 CTX images in
 ../shared/data/planetary/ctx_syrtis). Each image is a linearized sensor model in Mars geodetic
 coordinates (longitude east, planetographic latitude, ellipsoidal height) with 0.3 px measurement
-noise and a 2 px pointing prior (the measurements are exact, so the reference variance is 0). MIG runs in a local East-North-Up frame *on Mars*; the same
-geometry placed on Earth gives the same ENU covariance, CE90 and LE90, and asking for an Earth
-CRS is refused.
+noise and a 2 px pointing prior (the measurements are exact, so the reference variance is 0). MIG
+runs in a local East-North-Up frame *on Mars*; the same geometry placed on Earth gives the same
+ENU covariance, CE90 and LE90, and asking for an Earth CRS is refused.
 
     python examples/mars_geoposition.py [--out DIR]
 """
