@@ -412,3 +412,32 @@ def test_a_control_point_on_mars_and_its_ecef_sigmas():
     earth = GroundControlPoint("e1", lat, lon, h, np.ones(3), (), np.empty((0, 2)), np.empty((0, 2)))
     with pytest.raises(InputError, match="Mars"):
         earth.covariance_enu(frame)
+
+
+def test_a_bundle_adjustment_on_mars_reports_mars_points(mars_scene):
+    from gtsam_mig.estimation.bundle import BundleProblem, solve_bundle
+
+    _, observations, _ = mars_scene
+    sensors = [o.sensor for o in observations]
+    frame = LocalFrame.at(MARS_TRUTH, MARS.geodetic)
+    rng = np.random.default_rng(5)
+    truth_enu = np.column_stack([rng.uniform(-2000, 2000, (6, 2)), rng.uniform(-300, 300, 6)])
+    truth = frame.to_ecef(truth_enu)
+    image_index, point_index = np.tile([0, 1, 2], 6), np.repeat(np.arange(6), 3)
+    measurements = np.array([sensors[i].ground_to_image(truth[j]) for i, j in zip(image_index, point_index)])
+    problem = BundleProblem(
+        sensors,
+        frame,
+        image_index,
+        point_index,
+        measurements,
+        np.broadcast_to(C_M, (18, 2, 2)),
+        truth_enu + rng.normal(scale=5.0, size=(6, 3)),
+    )
+    solution = solve_bundle(problem)
+    np.testing.assert_allclose(solution.points, truth_enu, atol=1e-4)
+    reports = solution.report(range(6))
+    expected = transform(truth, MARS.geocentric, MARS.geodetic)
+    geodetic = np.array([r.geodetic for r in reports])
+    np.testing.assert_allclose(geodetic[:, :2], expected[:, :2], atol=1e-9)  # degrees: 0.06 mm
+    np.testing.assert_allclose(geodetic[:, 2], expected[:, 2], atol=1e-4)
