@@ -441,3 +441,20 @@ def test_a_bundle_adjustment_on_mars_reports_mars_points(mars_scene):
     geodetic = np.array([r.geodetic for r in reports])
     np.testing.assert_allclose(geodetic[:, :2], expected[:, :2], atol=1e-9)  # degrees: 0.06 mm
     np.testing.assert_allclose(geodetic[:, 2], expected[:, 2], atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["Moon", "Mercury", "Europa"])
+def test_frames_on_other_catalogued_bodies(name):
+    body = iau_body(name)
+    origin = np.array([-30.0, 45.0, 1500.0])
+    frame = LocalFrame.at(origin, body.geodetic)
+    assert frame.body is body
+    points = origin + np.array([[0.01, -0.02, 100.0], [-0.03, 0.01, -800.0]])
+    xyz = transform(points, body.geodetic, body.geocentric)
+    enu = frame.from_crs(points, body.geodetic)
+    np.testing.assert_allclose(frame.to_ecef(enu), xyz, atol=1e-6)
+    axes = frame.jacobian_to_crs(np.zeros(3), body.geocentric)
+    footprint = transform([origin[0], origin[1], 0.0], body.geodetic, body.geocentric)
+    normal = footprint / np.array([body.semi_major_m**2, body.semi_major_m**2, body.semi_minor_m**2])
+    np.testing.assert_allclose(axes[:, 2], normal / np.linalg.norm(normal), atol=1e-9)
+    np.testing.assert_allclose(axes.T @ axes, np.eye(3), atol=1e-9)
