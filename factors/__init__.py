@@ -7,7 +7,9 @@ Every factor here is an ordinary GTSAM factor and can be added to any user's
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.projection import (
     batched_projection_factor,
+    correlated_projection_factor,
     explicit_projection_factor,
+    joint_parameter_prior,
     linearized_projection_factor,
     prior_square_root,
     projection_factor,
@@ -16,8 +18,10 @@ from gtsam_mig.factors.projection import (
 
 __all__ = [
     "batched_projection_factor",
+    "correlated_projection_factor",
     "explicit_projection_factor",
     "ground_key",
+    "joint_parameter_prior",
     "linearized_projection_factor",
     "parameter_key",
     "prior_square_root",

@@ -16,6 +16,10 @@ in a :class:`~gtsam_mig.geodesy.frames.LocalFrame` (ENU metres):
 :func:`linearized_projection_factor` is (a) linearised at a point as a built-in GTSAM factor,
 for optimizers that clone factors (``gtsam.GncLMOptimizer``).
 
+Correlated images (:mod:`gtsam_mig.geometry.correlation`): :func:`correlated_projection_factor` is
+form (c) with the joint 2n x 2n Sigma = C_m + A C_p A', and :func:`joint_parameter_prior` the
+prior of form (b) over the parameter keys of one correlation group.
+
 The Jacobians are analytic: L^-1 B for (a)/(c) (with W = L^-T L^-1), [B, A] for (b); every shape
 is checked before it reaches GTSAM, where a wrong-height Jacobian would crash the interpreter.
 
@@ -38,6 +42,7 @@ from numpy.typing import NDArray
 
 from gtsam_mig.factors.losses import RobustLoss, as_loss
 from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.correlation import JointParameterCovariance
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
 from gtsam_mig.plumbing.errors import CovarianceError, InputError, ShapeError
 from gtsam_mig.plumbing.validation import covariance_matrix
@@ -303,3 +308,89 @@ def sensor_parameter_prior(
     else:
         default = gtsam.noiseModel.Gaussian.SqrtInformation(np.vstack([root, np.zeros((k - len(root), k))]), False)
     return gtsam.PriorFactorVector(parameter_key, np.zeros(k), _noise(default, noise_model, loss, "parameter prior"))
+
+
+def _correlated_error(
+    observations: ObservationSet,
+    correlation: JointParameterCovariance,
+    frame: LocalFrame,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: list[NDArray[np.float64]] | None,
+) -> NDArray[np.float64]:
+    """L^-1 (g(X) - x) of all images with Sigma = L L' the joint image covariance (2n,), and L^-1 B."""
+    joint = correlation.linearize(observations.linearize(frame, values.atPoint3(this.keys()[0])))
+    error = joint.whitened_residual
+    if jacobians is not None:
+        jacobians[0] = checked_jacobian(joint.whitened_partials, error.size, 3, "correlated projection factor")
+    return error
+
+
+def correlated_projection_factor(
+    observations: Sequence[ImageObservation] | ObservationSet,
+    correlation: JointParameterCovariance,
+    frame: LocalFrame,
+    ground_key: int,
+) -> gtsam.CustomFactor:
+    """Form (c) for correlated images: one factor on the point whose noise is the full 2n x 2n
+    Sigma = C_m + A C_p A' of :mod:`gtsam_mig.geometry.correlation` (eq 5, 7 with the joint C_p).
+
+    The error is whitened inside the factor by the Cholesky factor of Sigma, re-evaluated at
+    every linearisation as W is in form (c); at a fixed linearisation point it equals
+    ``gtsam.noiseModel.Gaussian.Covariance(Sigma)`` on the raw error g(X) - x (tested).
+    ``factor.error(values)`` = 0.5 r' Sigma^-1 r.
+
+    Raises
+    ------
+    ShapeError, InputError, CovarianceError
+        `correlation` is not the joint of these images (:meth:`JointParameterCovariance.check_observations`).
+    """
+    bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
+    correlation.check_observations(bundle)
+    return gtsam.CustomFactor(
+        gtsam.noiseModel.Unit.Create(2 * len(bundle)), [ground_key], partial(_correlated_error, bundle, correlation, frame)
+    )
+
+
+def _stacked_parameters(
+    sizes: tuple[int, ...], this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[NDArray[np.float64]] | None
+) -> NDArray[np.float64]:
+    """(p_1, ..., p_m) stacked; d/dp_j is the identity in rows offsets[j]:offsets[j + 1]."""
+    keys = this.keys()
+    if jacobians is not None:
+        total, start = sum(sizes), 0
+        for j, k in enumerate(sizes):
+            block = np.zeros((total, k))
+            block[start : start + k] = np.eye(k)
+            jacobians[j] = block
+            start += k
+    return np.concatenate([values.atVector(key) for key in keys])
+
+
+def joint_parameter_prior(correlation: JointParameterCovariance, group: int, keys: Sequence[int]) -> gtsam.CustomFactor:
+    """The prior (p_i)_(i in group) ~ N(0, C_p,group) over the parameter keys of one correlation
+    group: the explicit form (b) of correlated images, a GTSAM factor on several keys.
+
+    Replaces the group's per-image :func:`sensor_parameter_prior`; the images' projection factors
+    and any factors of a user's own graph on the same keys compose with it. A singular joint
+    constrains its range only (:func:`prior_square_root`).
+
+    Raises
+    ------
+    InputError
+        `group` out of range, or not one key per image of the group.
+    """
+    if not 0 <= group < len(correlation.groups):
+        raise InputError(f"correlation group {group} does not exist (the joint has {len(correlation.groups)})")
+    members = correlation.groups[group]
+    keys = list(keys)
+    if len(keys) != len(members.images):
+        raise InputError(f"{len(keys)} keys for the {len(members.images)} images of correlation group {group}")
+    covariance = members.matrix
+    root = prior_square_root(covariance)
+    if len(root) == len(covariance):
+        noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
+    else:
+        noise = gtsam.noiseModel.Gaussian.SqrtInformation(np.vstack([root, np.zeros((len(covariance) - len(root), len(covariance)))]), False)
+    sizes = tuple(int(s) for s in np.diff(members.offsets))
+    return gtsam.CustomFactor(noise, keys, partial(_stacked_parameters, sizes))

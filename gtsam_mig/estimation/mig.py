@@ -4,6 +4,13 @@ Settergren & Merickel (2017), sec 2.1-2.2: minimise sum_i r_i' W_i r_i over the 
 r_i = x_i - g_i(X), W_i = (C_m,i + A_i C_p,i A_i')^-1 (eq 5, 7); the normal equations
 B' W B Delta = B' W f (eq 4) are what GTSAM's elimination solves at every iteration, and the
 ground covariance C^g = (B' W B)^-1 (eq 6) is the ground point's ``gtsam.Marginals`` covariance.
+
+With known correlations between images (``correlation=``, a
+:class:`~gtsam_mig.geometry.correlation.JointParameterCovariance`) W is the inverse of the full
+2n x 2n Sigma = C_m + A C_p A': one factor on the point whose noise is Sigma ('batched'), or
+the explicit parameters with one joint prior per correlation group ('explicit'); the result then
+carries Theorem 1 with correlation (:mod:`gtsam_mig.estimation.correlation_floor`) beside the
+paper's diagnostic.
 """
 
 from __future__ import annotations
@@ -20,11 +27,14 @@ from pyproj import CRS
 
 from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.accuracy import ReferenceVariance
+from gtsam_mig.estimation.correlation_floor import CorrelationDiagnostic
 from gtsam_mig.estimation.hourglass import hourglass
 from gtsam_mig.factors import (
     batched_projection_factor,
+    correlated_projection_factor,
     explicit_projection_factor,
     ground_key,
+    joint_parameter_prior,
     linearized_projection_factor,
     parameter_key,
     prior_square_root,
@@ -33,6 +43,7 @@ from gtsam_mig.factors import (
 )
 from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geodesy.frames import LocalFrame, as_3d_crs, crs_label
+from gtsam_mig.geometry.correlation import JointLinearization, JointParameterCovariance
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet, RayLinearization
 from gtsam_mig.geometry.rays import RayBundle, ray_directions
 from gtsam_mig.plumbing.errors import (
@@ -143,10 +154,14 @@ class GeopositionResult:
         Metres; CE90 exact for the elliptical horizontal error, the circular-equivalent figure
         2.1460 sqrt((s_E^2 + s_N^2)/2), LE90 = 1.6449 s_U.
     theorem1 : Theorem1Diagnostic
+        The paper's diagnostic, of the images taken independent.
     initial_point : (3,)
         The start of the iteration, in :attr:`crs`.
     initial_method : str
         How the start was found: "given", "hourglass" or "ray intersection".
+    correlation : CorrelationDiagnostic or None
+        With a joint C_p: Theorem 1 with correlation (the covariance floor, the effective number
+        of images); None for independent images.
     """
 
     point: NDArray[np.float64]
@@ -169,6 +184,7 @@ class GeopositionResult:
     theorem1: Theorem1Diagnostic
     initial_point: NDArray[np.float64]
     initial_method: str
+    correlation: CorrelationDiagnostic | None = None
 
     @property
     def n_images(self) -> int:
@@ -206,6 +222,7 @@ class GeopositionResult:
                 "bound": self.theorem1.bound,
                 "holds": self.theorem1.holds,
             },
+            "correlation": None if self.correlation is None else self.correlation.to_dict(),
             "residuals": {i: r.tolist() for i, r in zip(self.image_ids, self.residuals)},
             "standardized_residuals": {i: r.tolist() for i, r in zip(self.image_ids, self.standardized_residuals)},
         }
@@ -218,8 +235,16 @@ def build_graph(
     form: GraphForm,
     *,
     loss: RobustLoss | str | None = None,
+    correlation: JointParameterCovariance | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The MIG factor graph of one ground point at the origin of `frame`, and its initial Values.
+
+    With `correlation` (correlated images) the 'batched' form is one
+    :func:`~gtsam_mig.factors.correlated_projection_factor`, and the 'explicit' form gives each
+    correlation group one :func:`~gtsam_mig.factors.joint_parameter_prior` over its images'
+    parameter keys (the other images keep their own prior); the per-image forms cannot carry a
+    correlation between images and refuse it, as does a robust loss (an image's residual is no
+    longer whitened alone).
 
     With `loss`, every image's factor gets GTSAM's robust kernel (threshold in sigmas of that
     image); the parameter priors of the explicit form stay Gaussian, and the batched form
@@ -233,7 +258,9 @@ def build_graph(
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     values.insertPoint3(key, np.zeros(3))
-    if form == "batched":
+    if correlation is not None:
+        _correlated_graph(observations, frame, key, form, loss, correlation, graph, values)
+    elif form == "batched":
         graph.add(batched_projection_factor(observations, frame, key, loss=loss))
     elif form == "per_image":
         for observation in observations.observations:
@@ -254,6 +281,41 @@ def build_graph(
     else:
         raise InputError(f"unknown factor form {form!r}; use 'batched', 'per_image', 'explicit' or 'linearized'")
     return graph, values
+
+
+def _correlated_graph(
+    observations: ObservationSet,
+    frame: LocalFrame,
+    key: int,
+    form: GraphForm,
+    loss: RobustLoss | str | None,
+    correlation: JointParameterCovariance,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+) -> None:
+    """:func:`build_graph`'s forms with a joint C_p (its docstring)."""
+    if loss is not None:
+        raise InputError("a robust loss acts on one image's whitened residual; correlated images are whitened together")
+    if form not in ("batched", "explicit"):
+        raise InputError(f"the {form!r} form has one factor per image and cannot carry correlations between images; "
+                         "use 'batched' or 'explicit'")
+    correlation.check_observations(observations)
+    if form == "batched":
+        graph.add(correlated_projection_factor(observations, correlation, frame, key))
+        return
+    grouped = correlation.group_index
+    for i, observation in enumerate(observations.observations):
+        graph.add(explicit_projection_factor(observation, frame, key, parameter_key(i)))
+        values.insert(parameter_key(i), np.zeros(observation.sensor.n_parameters))
+        if grouped[i] < 0:
+            graph.add(sensor_parameter_prior(observation.sensor, parameter_key(i)))
+    for g, group in enumerate(correlation.groups):
+        if len(prior_square_root(group.matrix)) < len(group.matrix):
+            raise CovarianceError(
+                f"correlation group {g}: the explicit form needs a full-rank joint C_p (a zero-variance direction would "
+                "be free here); use factor='batched'"
+            )
+        graph.add(joint_parameter_prior(correlation, g, [parameter_key(int(i)) for i in group.images]))
 
 
 def _initial_point(
@@ -277,11 +339,19 @@ def _initial_point(
     return rays.closest_point(), "ray intersection"
 
 
-def _check_geometry(linearization: RayLinearization, max_condition: float) -> None:
-    normal = linearization.normal_terms.sum(axis=0)
+def _normal(linearization: RayLinearization | JointLinearization) -> NDArray[np.float64]:
+    """B' W B, per image summed or of the joint."""
+    if isinstance(linearization, JointLinearization):
+        return linearization.normal
+    return linearization.normal_terms.sum(axis=0)
+
+
+def _check_geometry(linearization: RayLinearization | JointLinearization, max_condition: float) -> None:
+    normal = _normal(linearization)
     eigenvalues = np.linalg.eigvalsh(normal)
     if eigenvalues[0] <= 0 or eigenvalues[-1] > max_condition * eigenvalues[0]:
-        directions = ray_directions(linearization.ground_partials)
+        base = linearization.base if isinstance(linearization, JointLinearization) else linearization
+        directions = ray_directions(base.ground_partials)
         mean = directions[0]
         spread = np.degrees(np.arccos(np.clip(np.abs(directions @ mean), 0.0, 1.0))).max()
         raise DegenerateGeometryError(
@@ -349,7 +419,8 @@ def _iterate(
 def _explained_singularity(
     bundle: ObservationSet, frame: LocalFrame, point: Callable[[], NDArray[np.float64]], max_condition: float, what: str
 ) -> Iterator[None]:
-    """Turn GTSAM's IndeterminantLinearSystemException into a DegenerateGeometryError that says why."""
+    """Turn GTSAM's IndeterminantLinearSystemException into a DegenerateGeometryError that says why
+    (the rays' geometry, which is what makes B' W B singular whatever the weights)."""
     try:
         yield
     except RuntimeError as exc:
@@ -367,7 +438,7 @@ def _negligible(step: float, in_sigmas: float, step_tolerance: float) -> bool:
     return step <= step_tolerance or in_sigmas <= SIGMA_TOLERANCE
 
 
-def _gauss_newton_step(linearization: RayLinearization) -> tuple[float, float]:
+def _gauss_newton_step(linearization: RayLinearization | JointLinearization) -> tuple[float, float]:
     """|Delta| (m) and sqrt(Delta' N Delta) of eq (4) at the current point, Delta = (B'WB)^-1 B'W f."""
     wb = linearization.whitened_partials.reshape(-1, 3)
     wf = -linearization.whitened_residual.ravel()
@@ -386,6 +457,7 @@ def geoposition(
     step_tolerance: float = 1e-6,
     max_condition: float = MAX_CONDITION,
     progress: Progress | None = None,
+    correlation: JointParameterCovariance | None = None,
 ) -> GeopositionResult:
     """Multi-image geoposition one ground point, with covariance from ``gtsam.Marginals``.
 
@@ -411,6 +483,9 @@ def geoposition(
     progress : Progress, optional
         Called after each Gauss-Newton step and once the marginals are computed (a run of 1000
         per-image factors on physical models takes minutes).
+    correlation : JointParameterCovariance, optional
+        Known correlations between the images' parameter errors (its images in the order of
+        `observations`); with it `factor` must be 'batched' or 'explicit' (:func:`build_graph`).
 
     Returns
     -------
@@ -437,12 +512,14 @@ def geoposition(
         raise TooFewImagesError(f"MIG needs at least 2 images, got {len(bundle)}")
     if factor not in get_args(FactorForm):
         raise InputError(f"unknown factor form {factor!r}; use 'batched', 'per_image' or 'explicit'")
+    if correlation is not None:
+        correlation.check_observations(bundle)
     crs = bundle.crs_list[0] if crs is None else as_3d_crs(crs)
     start, seed = _initial_point(bundle, crs, initial)
     key = ground_key(0)
 
     frame = LocalFrame.at(start, crs)
-    graph, values = build_graph(bundle, frame, key, factor)
+    graph, values = build_graph(bundle, frame, key, factor, correlation=correlation)
     state = _IterationState(values)
     with _explained_singularity(bundle, frame, lambda: state.values.atPoint3(key), max_condition, "solve the normal equations"):
         _iterate(graph, state, key, max_iterations, step_tolerance, progress)
@@ -450,15 +527,16 @@ def geoposition(
 
     # Marginals, residuals and diagnostics in the ENU frame at the solution.
     frame = LocalFrame.at(solution, crs)
-    graph, values = build_graph(bundle, frame, key, factor)
+    graph, values = build_graph(bundle, frame, key, factor, correlation=correlation)
     with _explained_singularity(bundle, frame, lambda: np.zeros(3), max_condition, "compute the marginals"):
         covariance_enu = gtsam.Marginals(graph, values).marginalCovariance(key)
     if progress:
         progress(state.iterations + 1, state.iterations + 1, "marginals")
     covariance_enu = 0.5 * (covariance_enu + covariance_enu.T)
     linearization = bundle.linearize(frame, np.zeros(3))
-    _check_geometry(linearization, max_condition)
-    remaining, in_sigmas = _gauss_newton_step(linearization)
+    joint = None if correlation is None else correlation.linearize(linearization)
+    _check_geometry(linearization if joint is None else joint, max_condition)
+    remaining, in_sigmas = _gauss_newton_step(linearization if joint is None else joint)
     converged = _negligible(remaining, in_sigmas, step_tolerance)
     if converged:
         reason = f"Gauss-Newton correction {remaining:.2e} m ({in_sigmas:.1e} sigma) is negligible"
@@ -466,7 +544,7 @@ def geoposition(
         reason = f"no step along the Gauss-Newton direction decreases the error; remaining correction {remaining:.3g} m"
     else:
         reason = f"maximum of {max_iterations} iterations reached; remaining correction {remaining:.3g} m"
-    return _result(bundle, crs, frame, linearization, covariance_enu, state.iterations, converged, reason, start, seed)
+    return _result(bundle, crs, frame, linearization, covariance_enu, state.iterations, converged, reason, start, seed, joint)
 
 
 def _result(
@@ -480,12 +558,14 @@ def _result(
     reason: str,
     start: NDArray[np.float64],
     seed: str,
+    joint: JointLinearization | None = None,
 ) -> GeopositionResult:
     n = len(bundle)
     origin = np.zeros(3)
     residuals = -linearization.residual
-    reference_variance = ReferenceVariance.from_chi_square(linearization.chi_square(), 2 * n - 3)
-    # Residual covariance of an image inside the fit: W_i^-1 - B_i C^g B_i'.
+    reference_variance = ReferenceVariance.from_chi_square((linearization if joint is None else joint).chi_square(), 2 * n - 3)
+    # Residual covariance of an image inside the fit: W_i^-1 - B_i C^g B_i' (the diagonal block of
+    # Sigma - B C^g B', correlated images or not).
     b = linearization.ground_partials
     residual_covariance = linearization.image_covariance - b @ covariance_enu @ np.transpose(b, (0, 2, 1))
     variance = np.diagonal(residual_covariance, axis1=1, axis2=2)
@@ -514,4 +594,5 @@ def _result(
         theorem1=Theorem1Diagnostic.from_normal_terms(linearization.normal_terms),
         initial_point=start,
         initial_method=seed,
+        correlation=None if joint is None else CorrelationDiagnostic.from_linearization(joint, covariance_enu),
     )

@@ -114,12 +114,16 @@ class RayLinearization:
         W_i^-1 = C_m,i + A_i C_p,i A_i' (eq 7).
     whitener : (n, 2, 2)
         L_i^-1 with L_i L_i' = W_i^-1, so W_i = L_i^-T L_i^-1.
+    sensor_partials : tuple of (2, k_i), optional
+        A_i, when every sensor stack provides them (the cross-image terms of correlated images,
+        :mod:`gtsam_mig.geometry.correlation`).
     """
 
     residual: NDArray[np.float64]
     ground_partials: NDArray[np.float64]
     image_covariance: NDArray[np.float64]
     whitener: NDArray[np.float64]
+    sensor_partials: tuple[NDArray[np.float64], ...] | None = None
 
     @cached_property
     def whitened_residual(self) -> NDArray[np.float64]:
@@ -261,6 +265,7 @@ class ObservationSet:
         image = np.empty((n, 2))
         partials = np.empty((n, 2, 3))
         covariance = self.measurement_covariances.copy()
+        sensor_partials: list[NDArray[np.float64] | None] = [None] * n
         for indices, stack in self._groups:
             if with_partials:
                 point, jacobian = frame.point_and_jacobian(x, stack.crs)
@@ -271,12 +276,16 @@ class ObservationSet:
                 partials[indices] = evaluated.ground_partials
             image[indices] = evaluated.image
             covariance[indices] += evaluated.parameter_image_covariance
+            if evaluated.sensor_partials is not None:
+                for i, a in zip(indices, evaluated.sensor_partials):
+                    sensor_partials[i] = a
         lower = cholesky_2x2(covariance, self.image_ids)
         linearization = RayLinearization(
             residual=image - self.measurements,
             ground_partials=partials,
             image_covariance=covariance,
             whitener=inverse_lower_2x2(lower),
+            sensor_partials=None if any(a is None for a in sensor_partials) else tuple(sensor_partials),
         )
         # B' W B is finite iff its trace, the sum of squares of the whitened partials, is (it is
         # positive semidefinite, so no entry exceeds the trace).

@@ -53,11 +53,15 @@ class StackProjection:
         B_i in the models' common ground frame.
     parameter_image_covariance : (n, 2, 2)
         A_i C_p,i A_i^T, the sensor-parameter covariance carried into image space (eq 5, 7).
+    sensor_partials : tuple of (2, k_i), optional
+        A_i, for the cross-image terms A_i C_p,ij A_j' of correlated images
+        (:mod:`gtsam_mig.geometry.correlation`); None when the stack does not provide them.
     """
 
     image: NDArray[np.float64]
     ground_partials: NDArray[np.float64]
     parameter_image_covariance: NDArray[np.float64]
+    sensor_partials: tuple[NDArray[np.float64], ...] | None = None
 
 
 class SensorModel(ABC):
@@ -170,4 +174,4 @@ class LoopStack(SensorStack):
         acat = np.array(
             [p.sensor_partials[0] @ c @ p.sensor_partials[0].T for p, c in zip(projections, self._covariances)]
         )
-        return StackProjection(image, b, acat)
+        return StackProjection(image, b, acat, tuple(p.sensor_partials[0] for p in projections))

@@ -61,6 +61,10 @@ class DigitalGlobeImage:
     corners : (4, 3)
         IMD/BAND_P UL, UR, LR, LL longitude, latitude, HAE.
     path : str
+    acquisition_time : numpy.datetime64, optional
+        UTC of the image's middle line (IMD/IMAGE/FIRSTLINETIME + NUMROWS / 2 / AVGLINERATE):
+        the time a temporal correlation model between images is evaluated at
+        (:mod:`gtsam_mig.geometry.correlation`).
     """
 
     geometry: PushbroomGeometry
@@ -70,6 +74,7 @@ class DigitalGlobeImage:
     view: dict[str, float]
     corners: NDArray[np.float64]
     path: str
+    acquisition_time: np.datetime64 | None = None
 
     def model(self, corrections: Corrections | None = None) -> PushbroomModel:
         """The pushbroom model with the file's own covariance (and optionally other corrections)."""
@@ -181,16 +186,16 @@ def read_rpb(reader: _Reader, where: str = "RPB/IMAGE") -> RPCCoefficients:
         # absent or -1: unknown; empty or not a number: malformed (as read_rpc says it)
         return accuracy_field(None if not found else found[0].text or "", name, reader.path)
 
-    fields = dict(
-        line_num=coefficients("LINENUMCOEF"), line_den=coefficients("LINEDENCOEF"),
-        samp_num=coefficients("SAMPNUMCOEF"), samp_den=coefficients("SAMPDENCOEF"),
-        line_offset=reader.number(f"{where}/LINEOFFSET"), line_scale=reader.number(f"{where}/LINESCALE"),
-        samp_offset=reader.number(f"{where}/SAMPOFFSET"), samp_scale=reader.number(f"{where}/SAMPSCALE"),
-        lat_offset=reader.number(f"{where}/LATOFFSET"), lat_scale=reader.number(f"{where}/LATSCALE"),
-        lon_offset=reader.number(f"{where}/LONGOFFSET"), lon_scale=reader.number(f"{where}/LONGSCALE"),
-        height_offset=reader.number(f"{where}/HEIGHTOFFSET"), height_scale=reader.number(f"{where}/HEIGHTSCALE"),
-        err_bias=error("ERRBIAS"), err_rand=error("ERRRAND"),
-    )
+    fields = {
+        "line_num": coefficients("LINENUMCOEF"), "line_den": coefficients("LINEDENCOEF"),
+        "samp_num": coefficients("SAMPNUMCOEF"), "samp_den": coefficients("SAMPDENCOEF"),
+        "line_offset": reader.number(f"{where}/LINEOFFSET"), "line_scale": reader.number(f"{where}/LINESCALE"),
+        "samp_offset": reader.number(f"{where}/SAMPOFFSET"), "samp_scale": reader.number(f"{where}/SAMPSCALE"),
+        "lat_offset": reader.number(f"{where}/LATOFFSET"), "lat_scale": reader.number(f"{where}/LATSCALE"),
+        "lon_offset": reader.number(f"{where}/LONGOFFSET"), "lon_scale": reader.number(f"{where}/LONGSCALE"),
+        "height_offset": reader.number(f"{where}/HEIGHTOFFSET"), "height_scale": reader.number(f"{where}/HEIGHTSCALE"),
+        "err_bias": error("ERRBIAS"), "err_rand": error("ERRRAND"),
+    }
     try:
         return RPCCoefficients(**fields)
     except InputError as exc:  # e.g. all-zero coefficients, a zero scale
@@ -274,6 +279,7 @@ def read_digitalglobe_isd(path: str | Path, corrections: Corrections = Correctio
         view=view,
         corners=corners,
         path=str(path),
+        acquisition_time=r.time("IMD/IMAGE/FIRSTLINETIME") + np.timedelta64(round(lines / 2 / rate * 1e9), "ns"),
     )
 
 

@@ -132,7 +132,7 @@ class _LinearizedStack(SensorStack):
 
     def project(self, ground: NDArray[np.float64]) -> StackProjection:
         image = self._x0 + np.einsum("nij,nj->ni", self._b, ground - self._X0)
-        return StackProjection(image, self._b, self._acat)
+        return StackProjection(image, self._b, self._acat, tuple(m.sensor_partials for m in self.models))
 
     def image_to_ground(self, images: NDArray[np.float64], height: float) -> NDArray[np.float64]:
         horizontal = self._b[:, :, :2]

@@ -611,11 +611,12 @@ class PushbroomStack(SensorStack):
     def project(self, ground: NDArray[np.float64]) -> StackProjection:
         n = len(self.models)
         image, b, acat = np.empty((n, 2)), np.empty((n, 2, 3)), np.empty((n, 2, 2))
+        a = np.empty((n, 2, N_PARAMETERS))
         for idx, geometry, params in self._groups:
             g, bb, aa = _project_with_partials(geometry, np.broadcast_to(ground, (len(idx), 3)).copy(), params)
-            image[idx], b[idx] = g, bb
+            image[idx], b[idx], a[idx] = g, bb, aa
             acat[idx] = aa @ self._covariances[idx] @ np.transpose(aa, (0, 2, 1))
-        return StackProjection(image, b, acat)
+        return StackProjection(image, b, acat, tuple(a))
 
     def image_to_ground(self, images: NDArray[np.float64], height: float) -> NDArray[np.float64]:
         out = np.empty((len(self.models), 3))
