@@ -114,7 +114,7 @@ class ImageAcquisition:
     image_id : str
     sensor_id : str, optional
         The satellite (an ISD's IMD/IMAGE/SATID).
-    time : numpy.datetime64, optional
+    time : numpy.datetime64, ISO 8601 string or seconds, optional
         UTC of acquisition.
     pass_id : str, optional
         The pass, when known; :func:`pass_labels` otherwise groups a sensor's images by time.
@@ -122,7 +122,7 @@ class ImageAcquisition:
 
     image_id: str
     sensor_id: str | None = None
-    time: np.datetime64 | None = None
+    time: np.datetime64 | str | float | None = None
     pass_id: str | None = None
 
     @classmethod
@@ -146,21 +146,22 @@ def pass_labels(acquisitions: Sequence[ImageAcquisition], max_gap: float = PASS_
     """
     max_gap = finite_number(max_gap, "max_gap", minimum=0.0)
     labels: list[str | None] = [a.pass_id for a in acquisitions]
-    timed: dict[str, list[tuple[np.datetime64, int]]] = {}
+    seconds = _seconds([a.time for a in acquisitions])
+    timed: dict[str, list[tuple[float, int]]] = {}
     for i, a in enumerate(acquisitions):
         if a.pass_id is not None:
             continue
-        if a.sensor_id is None or a.time is None:
+        if a.sensor_id is None or seconds[i] is None:
             missing = "sensor id" if a.sensor_id is None else "acquisition time"
             raise InputError(f"image {i} ({a.image_id or '?'}) has no {missing}, so its pass is unknown: give a pass id")
-        timed.setdefault(a.sensor_id, []).append((np.datetime64(a.time, "ns"), i))
+        timed.setdefault(a.sensor_id, []).append((float(seconds[i]), i))
     for sensor, images in timed.items():
         images.sort()
-        start = images[0][0]
+        start = 0
         for k, (t, i) in enumerate(images):
-            if k and (t - images[k - 1][0]) / np.timedelta64(1, "s") >= max_gap:
-                start = t
-            labels[i] = f"{sensor}@{start}"
+            if k and t - images[k - 1][0] >= max_gap:
+                start = k
+            labels[i] = f"{sensor} pass {start}"
     return [str(label) for label in labels]
 
 
@@ -172,7 +173,7 @@ def _seconds(times: Sequence[np.datetime64 | float | str | None]) -> list[float 
     if kinds <= {float, int, np.float64}:
         return [None if t is None else finite_number(t, "acquisition time") for t in times]
     try:
-        stamps = [None if t is None else np.datetime64(t, "ns") for t in times]
+        stamps = [None if t is None else np.datetime64(t.rstrip("Z") if isinstance(t, str) else t, "ns") for t in times]
     except (ValueError, TypeError) as exc:
         raise InputError(f"acquisition times must all be datetimes (or ISO strings) or all seconds: {exc}") from None
     epoch = min(s for s in stamps if s is not None)

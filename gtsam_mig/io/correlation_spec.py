@@ -1,0 +1,184 @@
+"""The gtsam-mig JSON correlation document (``gtsam-mig locate FILE --correlation SPEC.json``).
+
+It says how the images of an observation set correlate; their own C_p stay the sensors'. One of
+three models (:mod:`gtsam_mig.geometry.correlation`)::
+
+    {
+      "format": "gtsam-mig-correlation",
+      "version": 1,
+      "model": "same_pass",                 # or "temporal" or "blocks"
+      "images": {                           # optional: what the image files do not carry
+        "07DEC19182720_ERROR00": {"sensor": "WV01", "time": "2007-12-19T18:27:20Z", "pass": "p1"}
+      },
+
+      # "same_pass": images of one pass share a fraction rho of each parameter's error
+      "rho": 0.5,
+      "max_gap_seconds": 600,               # optional: a sensor's images closer in time are one pass
+
+      # "temporal": CSM 3.0.3 four-parameter model per correlation group of parameter indices
+      "parameter_groups": [{"parameters": [0, 1, 2], "a": 1.0, "alpha": 0.3, "beta": 0.5, "tau": 60.0}],
+
+      # "blocks": explicit C_p,ij (k_i x k_j) by image id or index
+      "cross_covariances": [{"images": ["id_i", "id_j"], "matrix": [[...]]}],
+      "shared_fraction": 0.3                # optional: for the covariance floor
+    }
+
+Image keys are the observations' image ids. An image's sensor, time and pass come from
+``"images"`` where given, else from what the caller read from the image files
+(:class:`~gtsam_mig.geometry.correlation.ImageAcquisition`, e.g. an ISD's SATID and line times).
+Times are ISO 8601 UTC strings or seconds (all of one kind).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from gtsam_mig.geometry.correlation import (
+    PASS_GAP,
+    FourParameterCorrelation,
+    ImageAcquisition,
+    JointParameterCovariance,
+    ParameterGroup,
+    pass_labels,
+)
+from gtsam_mig.geometry.observations import ImageObservation
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
+from gtsam_mig.plumbing.strict_json import check_keys
+from gtsam_mig.plumbing.strict_json import load as load_json
+
+FORMAT_NAME = "gtsam-mig-correlation"
+FORMAT_VERSION = 1
+MODELS = ("same_pass", "temporal", "blocks")
+_COMMON = ("format", "version", "model", "images")
+_KEYS = {
+    "same_pass": _COMMON + ("rho", "max_gap_seconds"),
+    "temporal": _COMMON + ("parameter_groups",),
+    "blocks": _COMMON + ("cross_covariances", "shared_fraction"),
+}
+
+
+def read_correlation_spec(
+    path: str | Path,
+    observations: Sequence[ImageObservation],
+    acquisitions: Sequence[ImageAcquisition] | None = None,
+) -> JointParameterCovariance:
+    """The joint C_p of `observations` that the document at `path` describes.
+
+    Raises
+    ------
+    FileFormatError
+        Not such a document, unknown keys, a model's field missing or of the wrong type, an
+        image id the observations do not have.
+    InputError, CovarianceError
+        What :class:`~gtsam_mig.geometry.correlation.JointParameterCovariance` refuses (a missing
+        time, parameters outside their domain, a joint that is not PSD), with the file named.
+    """
+    document = load_json(path)
+    try:
+        return correlation_from_document(document, observations, acquisitions)
+    except FileFormatError as exc:
+        if exc.path is not None:
+            raise
+        raise FileFormatError(str(exc), path) from exc
+    except InputError as exc:
+        raise type(exc)(f"{path}: {exc}") from exc
+
+
+def correlation_from_document(
+    document: Any, observations: Sequence[ImageObservation], acquisitions: Sequence[ImageAcquisition] | None = None
+) -> JointParameterCovariance:
+    """:func:`read_correlation_spec` of a parsed document."""
+    if not isinstance(document, dict) or document.get("format") != FORMAT_NAME:
+        raise FileFormatError(f'not a gtsam-mig correlation document (need "format": "{FORMAT_NAME}")')
+    if document.get("version") != FORMAT_VERSION:
+        raise FileFormatError(f"unsupported version {document.get('version')!r} (this reader: {FORMAT_VERSION})")
+    model = document.get("model")
+    if model not in MODELS:
+        raise FileFormatError(f'"model" must be one of {", ".join(MODELS)}, got {model!r}')
+    check_keys(document, _KEYS[model], f"{model} correlation document")
+    ids = [o.image_id for o in observations]
+    acquired = _acquisitions(document.get("images", {}), ids, acquisitions)
+    covariances = [o.sensor.parameter_covariance for o in observations]
+    try:
+        if model == "same_pass":
+            rho = _number(document, "rho")
+            gap = _number(document, "max_gap_seconds") if "max_gap_seconds" in document else PASS_GAP
+            return JointParameterCovariance.same_pass(covariances, pass_labels(acquired, gap), rho, ids)
+        if model == "temporal":
+            groups = document.get("parameter_groups")
+            if not isinstance(groups, list) or not groups:
+                raise FileFormatError('"parameter_groups" must be a non-empty list')
+            return JointParameterCovariance.temporal(
+                covariances, [a.sensor_id for a in acquired], [a.time for a in acquired],
+                [_parameter_group(g, k) for k, g in enumerate(groups)], ids,
+            )
+        blocks = document.get("cross_covariances")
+        if not isinstance(blocks, list):
+            raise FileFormatError('"cross_covariances" must be a list')
+        cross = {}
+        for k, entry in enumerate(blocks):
+            where = f"cross_covariances[{k}]"
+            if not isinstance(entry, dict):
+                raise FileFormatError(f"{where} must be an object")
+            check_keys(entry, ("images", "matrix"), where)
+            pair = entry.get("images")
+            if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(p, (str, int)) for p in pair):
+                raise FileFormatError(f'{where}: "images" must be two image ids or indices')
+            if not isinstance(entry.get("matrix"), list):
+                raise FileFormatError(f'{where}: "matrix" must be a list of rows')
+            cross[(pair[0], pair[1])] = entry["matrix"]
+        shared = _number(document, "shared_fraction") if "shared_fraction" in document else None
+        return JointParameterCovariance.from_blocks(covariances, cross, ids, shared_fraction=shared)
+    except (ValueError, TypeError) as exc:
+        if isinstance(exc, (InputError, FileFormatError)):
+            raise
+        raise FileFormatError(f"{model} correlation document: {exc}") from exc
+
+
+def _number(document: dict[str, Any], key: str) -> float:
+    value = document.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FileFormatError(f'"{key}" must be a number, got {value!r}')
+    return float(value)
+
+
+def _parameter_group(entry: Any, k: int) -> ParameterGroup:
+    where = f"parameter_groups[{k}]"
+    if not isinstance(entry, dict):
+        raise FileFormatError(f"{where} must be an object")
+    check_keys(entry, ("parameters", "a", "alpha", "beta", "tau"), where)
+    parameters = entry.get("parameters")
+    if not isinstance(parameters, list) or not all(isinstance(p, int) and not isinstance(p, bool) and p >= 0 for p in parameters):
+        raise FileFormatError(f'{where}: "parameters" must be a list of parameter indices')
+    values = {name: _number(entry, name) for name in ("a", "alpha", "beta", "tau")}
+    return ParameterGroup(tuple(parameters), FourParameterCorrelation(**values))
+
+
+def _acquisitions(
+    images: Any, ids: Sequence[str], known: Sequence[ImageAcquisition] | None
+) -> list[ImageAcquisition]:
+    """Per observation: the document's "images" entry over what the files said."""
+    if not isinstance(images, dict):
+        raise FileFormatError('"images" must be an object keyed by image id')
+    unknown = sorted(set(images) - set(ids))
+    if unknown:
+        raise FileFormatError(f'"images" names {unknown[0]!r}, which is not an image of the observations')
+    if known is not None and len(known) != len(ids):
+        raise InputError(f"{len(known)} acquisitions for {len(ids)} observations")
+    out = []
+    for i, name in enumerate(ids):
+        base = known[i] if known is not None else ImageAcquisition(name)
+        entry = images.get(name, {})
+        if not isinstance(entry, dict):
+            raise FileFormatError(f'images[{name!r}] must be an object')
+        check_keys(entry, ("sensor", "time", "pass"), f"images[{name!r}]")
+        time = entry.get("time", base.time)
+        if isinstance(time, bool) or not (time is None or isinstance(time, (str, int, float)) or hasattr(time, "dtype")):
+            raise FileFormatError(f'images[{name!r}]: "time" must be an ISO 8601 string or seconds, got {time!r}')
+        for key in ("sensor", "pass"):
+            if key in entry and not isinstance(entry[key], str):
+                raise FileFormatError(f'images[{name!r}]: "{key}" must be a string')
+        out.append(ImageAcquisition(name, entry.get("sensor", base.sensor_id), time, entry.get("pass", base.pass_id)))
+    return out
