@@ -364,3 +364,75 @@ def test_json_carries_floor_and_effective_images(observations):
     assert out["correlation"]["effective_images"] < 20
     assert out["correlation"]["floor_ce90"] > 0
     assert geoposition(observations).to_dict()["correlation"] is None
+
+
+# ---------------------------------------------------------------------- robust MIG and data snooping
+
+
+def _dense_snoop(observations, joint, alpha):
+    """Baarda's iterative snooping from the equations: the residual covariance of every image is
+    the marginal block of M Sigma M', M = I - B G P_F the linear map from the errors e to the
+    residuals v = x - g(X_F) of a fit of the images F (G its GLS gain, P_F the selection of F)."""
+    from scipy import stats
+
+    n = len(observations)
+    x = np.concatenate([o.measurement for o in observations])
+    x0 = np.concatenate([o.sensor.image_point for o in observations])
+    B = np.vstack([o.sensor.ground_partials for o in observations])
+    X0 = np.array([o.sensor.ground_point for o in observations])
+    A = linalg.block_diag(*[o.sensor.sensor_partials for o in observations])
+    sigma = linalg.block_diag(*[o.measurement_covariance for o in observations]) + A @ joint.dense() @ A.T
+    reduced = x - x0 + np.einsum("nij,nj->ni", B.reshape(-1, 2, 3), X0).ravel()
+    mask = np.ones(n, dtype=bool)
+    while True:
+        rows = np.repeat(mask, 2)
+        information = B[rows].T @ np.linalg.solve(sigma[np.ix_(rows, rows)], B[rows])
+        gain = np.zeros((3, 2 * n))
+        gain[:, rows] = np.linalg.solve(information, B[rows].T @ np.linalg.inv(sigma[np.ix_(rows, rows)]))
+        X = gain @ reduced
+        v = (reduced - B @ X).reshape(n, 2)
+        M = np.eye(2 * n) - B @ gain
+        Q = (M @ sigma @ M.T).reshape(n, 2, n, 2)[np.arange(n), :, np.arange(n), :]
+        C = sigma.reshape(n, 2, n, 2)[np.arange(n), :, np.arange(n), :]
+        T = np.einsum("ni,nij,nj->n", v, np.linalg.inv(Q), v)
+        r = np.einsum("nij,nji->n", np.linalg.inv(C), Q)
+        failing = mask & (stats.chi2.sf(T, 2) < alpha)
+        if not failing.any():
+            return X, T, r, mask
+        mask[int(np.argmax(np.where(failing, T, -np.inf)))] = False
+
+
+@pytest.mark.parametrize("loss", [None, "cauchy"])
+def test_robust_mig_with_correlation_equals_dense_snooping(observations, loss):
+    from gtsam_mig.estimation.robust import geoposition_robust
+
+    blundered = list(observations)
+    for i, shift in ((3, [25.0, -10.0]), (12, [-40.0, 60.0])):
+        blundered[i] = dataclasses.replace(blundered[i], measurement=blundered[i].measurement + np.array(shift))
+    joint = _joints(observations)["same_pass"]
+    point, T, r, mask = _dense_snoop(blundered, joint, 0.001)
+    assert sorted(np.flatnonzero(~mask)) == [3, 12]
+    robust = geoposition_robust(blundered, loss=loss, correlation=joint, step_tolerance=1e-9)
+    np.testing.assert_array_equal(robust.inlier, mask)
+    np.testing.assert_allclose(robust.result.point, point, atol=1e-7)
+    statistics = robust.report.statistics
+    # the redundancies do not depend on the point: to 1e-9; the statistics through a point good to 1e-7 m
+    np.testing.assert_allclose(statistics.redundancy, r, rtol=1e-9)
+    np.testing.assert_allclose(statistics.statistic, T, rtol=1e-6)
+    assert robust.result.correlation is not None
+
+
+def test_withheld_statistic_needs_the_cross_covariance(observations):
+    """The same snooping with independence assumed in the withheld test gives other statistics:
+    the correlation term is not negligible (so the test above can fail)."""
+    from gtsam_mig.estimation.robust import fit_diagnostics
+
+    joint = _joints(observations)["same_pass"]
+    mask = np.ones(len(observations), dtype=bool)
+    mask[[3, 12]] = False
+    bundle = ObservationSet(observations)
+    result = geoposition(bundle.subset(np.flatnonzero(mask)), correlation=joint.subset(np.flatnonzero(mask)))
+    with_cross = fit_diagnostics(bundle, result, joint, mask).explained_covariances
+    without = fit_diagnostics(bundle, result).explained_covariances
+    assert np.abs(with_cross[3] - without[3]).max() > 0.1 * np.abs(without[3]).max()
+    np.testing.assert_array_equal(with_cross[mask], without[mask])

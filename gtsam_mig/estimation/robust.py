@@ -31,6 +31,20 @@ not to zero its blunder still biases the point while the covariance says nothing
 an honest covariance of the estimate; the inlier fit's C^g is (it is eq 6 for the images kept,
 and the tests check its CE90/LE90 coverage).
 
+Correlated images (``correlation=``, a :class:`~gtsam_mig.geometry.correlation.JointParameterCovariance`):
+the plain fits are MIG with the joint Sigma = C_m + A C_p A', so an image inside the fit has the
+marginal block Q_v,i = Sigma_ii - B_i C^g B_i' of Sigma - B C^g B' (the 2-dof test takes that
+block, Sigma_ii = W_i^-1 as before), and a withheld image, whose error correlates with the fitted
+images', Q_v,i = Sigma_ii + B_i C^g B_i' - B_i C^g u_i - u_i' C^g B_i' with u_i = B_F' Sigma_FF^-1
+Sigma_F,i (F the fitted images). The robust solve of step 1 keeps each image's own whitening
+(its point only chooses where removal starts). What losing independence means for `alpha`: each
+T_i is still chi-square(2) when the model holds, so a clean image fails with probability alpha
+as before; but the n tests are now correlated beyond what the fit alone makes them, so the
+chance that *some* clean image fails is no longer ~n alpha for small alpha -- it stays below n
+alpha (Bonferroni needs no independence) and falls towards alpha as the images' residuals
+become strongly correlated. A blunder in one image also leaks, through Sigma's off-diagonal
+blocks, into the fitted residuals of the images it correlates with.
+
 Identifiability: with n' = 2 images the fit has one degree of freedom (2n' - 3 <= 2), every
 image's statistic equals the global chi-square, and no single image can be blamed: the global
 reference-variance test is reported and nothing is rejected. The removal never goes below two
@@ -74,6 +88,7 @@ from gtsam_mig.estimation.snooping import (
 from gtsam_mig.factors import ground_key
 from gtsam_mig.factors.losses import RobustLoss, as_loss
 from gtsam_mig.geodesy.frames import LocalFrame, as_3d_crs
+from gtsam_mig.geometry.correlation import JointParameterCovariance
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet, RayLinearization
 from gtsam_mig.plumbing.errors import ConvergenceError, InputError, TooFewImagesError
 
@@ -83,19 +98,42 @@ MIN_IMAGES = 2
 MIN_TESTABLE_IMAGES = 3
 
 
-def fit_diagnostics(observations: ObservationSet, result: GeopositionResult) -> FitDiagnostics:
+def fit_diagnostics(
+    observations: ObservationSet,
+    result: GeopositionResult,
+    correlation: JointParameterCovariance | None = None,
+    fitted: NDArray[np.bool_] | None = None,
+) -> FitDiagnostics:
     """What :func:`~gtsam_mig.estimation.snooping.snoop` needs from a MIG fit, for *every* image of `observations`.
 
     Residuals v_i = x_i - g_i(X) at the fitted point, C_i = W_i^-1 (eq 7) and the explained
     covariance B_i C^g B_i' (the covariance of the fit's prediction g_i(X), eq 6 carried through
-    B_i), also for images the fit left out; chi-square and 2n' - 3 from the fit.
+    B_i), also for images the fit left out; chi-square and 2n' - 3 from the fit. With
+    `correlation` (the joint of all images) and the mask of `fitted` images, a withheld image's
+    explained covariance also carries its correlation with the fitted images (module
+    docstring), so that C_i + explained is its residual covariance.
     """
     linearization = observations.linearize(result.frame, np.zeros(3))
     b = linearization.ground_partials
+    cg = result.covariance_enu
+    explained = b @ cg @ np.transpose(b, (0, 2, 1))
+    if correlation is not None and fitted is not None and not fitted.all():
+        joint = correlation.linearize(linearization)
+        for g, group in enumerate(correlation.groups):
+            inside = np.flatnonzero(fitted[group.images])
+            outside = np.flatnonzero(~fitted[group.images])
+            if not len(inside) or not len(outside):
+                continue
+            # u_i = B_F' Sigma_FF^-1 Sigma_F,i for the group's withheld images, (3, 2) each
+            solved = np.linalg.solve(joint.cross_covariance(g, inside, inside), joint.cross_covariance(g, inside, outside))
+            u = (b[group.images[inside]].reshape(-1, 3).T @ solved).reshape(3, len(outside), 2).transpose(1, 0, 2)
+            for k, i in enumerate(group.images[outside]):
+                shared = b[i] @ cg @ u[k]
+                explained[i] -= shared + shared.T
     return FitDiagnostics(
         residuals=-linearization.residual,
         measurement_covariances=linearization.image_covariance,
-        explained_covariances=b @ result.covariance_enu @ np.transpose(b, (0, 2, 1)),
+        explained_covariances=explained,
         chi_square=result.reference_variance.chi_square,
         dof=result.reference_variance.dof,
     )
@@ -328,6 +366,7 @@ def geoposition_robust(
     max_rejections: int | None = None,
     max_iterations: int = 100,
     step_tolerance: float = 1e-6,
+    correlation: JointParameterCovariance | None = None,
 ) -> RobustGeopositionResult:
     """MIG that survives blunders: robust solve, data snooping, plain fit of the inliers (module docstring).
 
@@ -347,6 +386,8 @@ def geoposition_robust(
         (:func:`robust_solve`).
     max_rejections : int, optional
         Reject at most this many images.
+    correlation : JointParameterCovariance, optional
+        Known correlations between the images (module docstring); `factor` 'batched' or 'explicit'.
 
     Returns
     -------
@@ -368,14 +409,19 @@ def geoposition_robust(
     if n < MIN_IMAGES:
         raise TooFewImagesError(f"MIG needs at least {MIN_IMAGES} images, got {n}")
     crs = bundle.crs_list[0] if crs is None else as_3d_crs(crs)
+    if correlation is not None:
+        correlation.check_observations(bundle)
+
+    def joint_of(mask: NDArray[np.bool_]) -> JointParameterCovariance | None:
+        return None if correlation is None else correlation.subset(np.flatnonzero(mask))
 
     everything = np.ones(n, dtype=bool)
     fits: dict[bytes, tuple[GeopositionResult, FitDiagnostics]] = {}
     if robust is None:
         weights, iterations = np.ones(n), 0
         plain = geoposition(bundle, initial, crs=crs, factor=factor, max_iterations=max_iterations,
-                            step_tolerance=step_tolerance)
-        fits[everything.tobytes()] = plain, fit_diagnostics(bundle, plain)
+                            step_tolerance=step_tolerance, correlation=correlation)
+        fits[everything.tobytes()] = plain, fit_diagnostics(bundle, plain, correlation, everything)
         robust_point, start, method = plain.point, plain.initial_point, plain.initial_method
     else:
         robust_point, weights, iterations, start, method = robust_solve(
@@ -386,8 +432,8 @@ def geoposition_robust(
         """Plain MIG of the images in `mask`, started at the robust point (each mask fitted once)."""
         if mask.tobytes() not in fits:
             result = geoposition(bundle.subset(np.flatnonzero(mask)), robust_point, crs=crs, factor=factor,
-                                 max_iterations=max_iterations, step_tolerance=step_tolerance)
-            fits[mask.tobytes()] = result, fit_diagnostics(bundle, result)
+                                 max_iterations=max_iterations, step_tolerance=step_tolerance, correlation=joint_of(mask))
+            fits[mask.tobytes()] = result, fit_diagnostics(bundle, result, correlation, mask)
         return fits[mask.tobytes()]
 
     _, diagnostics = fit(everything)

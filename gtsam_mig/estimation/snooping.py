@@ -28,6 +28,13 @@ unidentifiable and stop the removal (the global test is still reported):
   blocks are still removed deterministically (lowest index first) unless ``refuse_ties`` is set,
   and the tie is recorded in the :class:`Rejection`.
 
+Blocks whose errors correlate (images sharing a pass, :mod:`gtsam_mig.geometry.correlation`):
+Q_v,i is then the marginal d x d block of the full residual covariance, which the estimator
+passes in as C_i and J_i C_x J_i' (for a withheld block including its correlation with the fitted
+ones, :func:`gtsam_mig.estimation.robust.fit_diagnostics`); each T_i keeps its chi-square law,
+so `alpha` stays the per-test level, but the tests are dependent: the family-wise rate is
+bounded by n alpha (Bonferroni) rather than equal to 1 - (1 - alpha)^n.
+
 The estimators supply a fit callback (:class:`FitDiagnostics` for a mask of blocks); which
 estimator does not matter here, so MIG, bundle adjustment and the Landsat filter share it.
 """
