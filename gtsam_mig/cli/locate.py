@@ -3,7 +3,9 @@
 ``locate FILE`` runs MIG on a projector log (``HOURMIG`` lines, ``.txt`` or ``.txt.xz``), a saved
 synthetic testbed (``.npz``) or a JSON observation document (:mod:`gtsam_mig.io.observation_file`);
 ``--robust`` adds a robust loss and data snooping (:mod:`gtsam_mig.estimation.robust`). ``convert``
-writes a projector log as a JSON observation document.
+writes a projector log as a JSON observation document. ``--correlation SPEC.json`` (a
+:mod:`gtsam_mig.io.correlation_spec` document) or ``--same-pass-rho R`` (the passes read from the
+images' sensor files) declares known correlations between the images.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from gtsam_mig.cli.common import output_file
 from gtsam_mig.estimation.mig import GeopositionResult, geoposition
 from gtsam_mig.estimation.robust import RobustGeopositionResult, geoposition_robust
 from gtsam_mig.geodesy.frames import crs_label
+from gtsam_mig.geometry.correlation import ImageAcquisition, JointParameterCovariance, pass_labels
 from gtsam_mig.geometry.observations import ImageObservation
 from gtsam_mig.io.observation_file import FORMAT_NAME, observation_document, read_observation_file
 from gtsam_mig.io.projector_log import read_projector_log
@@ -112,14 +115,46 @@ def _check_explicit_form(observations: Sequence[ImageObservation], path: Path) -
         )
 
 
+def read_correlation(
+    path: str | Path, observations: Sequence[ImageObservation], spec: str | Path | None = None,
+    same_pass_rho: float | None = None,
+) -> JointParameterCovariance | None:
+    """The joint C_p of `observations` (read from the file at `path`) from a correlation document
+    `spec` or the same-pass fraction `same_pass_rho`, with sensor ids and times from the image
+    files where they carry them; None when neither is given."""
+    from gtsam_mig.io.correlation_spec import observation_file_acquisitions, read_correlation_spec
+
+    if spec is None and same_pass_rho is None:
+        return None
+    if spec is not None and same_pass_rho is not None:
+        raise InputError("give --correlation or --same-pass-rho, not both")
+    path = Path(path)
+    acquisitions = (
+        observation_file_acquisitions(path) if path.suffix != ".npz" and _is_json(path)
+        else [ImageAcquisition(o.image_id) for o in observations]
+    )
+    if spec is not None:
+        return read_correlation_spec(spec, observations, acquisitions)
+    try:
+        passes = pass_labels(acquisitions)
+    except InputError as exc:
+        raise InputError(f"{path.name}: {exc} (or declare the passes in a --correlation document)") from exc
+    return JointParameterCovariance.same_pass(
+        [o.sensor.parameter_covariance for o in observations], passes, same_pass_rho, [o.image_id for o in observations]
+    )
+
+
 def locate_file(
-    path: str | Path, evaluation: int = 0, factor: str = "batched", progress: Progress | None = None
+    path: str | Path, evaluation: int = 0, factor: str = "batched", progress: Progress | None = None,
+    correlation: str | Path | None = None, same_pass_rho: float | None = None,
 ) -> GeopositionResult:
-    """MIG from a projector log, a saved synthetic testbed (``.npz``) or a JSON observation document."""
+    """MIG from a projector log, a saved synthetic testbed (``.npz``) or a JSON observation document,
+    optionally with known correlations (:func:`read_correlation`)."""
     observations, initial, crs = read_observations(path, evaluation)
     if factor == "explicit":
         _check_explicit_form(observations, Path(path))
-    return geoposition(observations, initial, crs=crs, factor=factor, progress=progress)  # type: ignore[arg-type]
+    joint = read_correlation(path, observations, correlation, same_pass_rho)
+    return geoposition(observations, initial, crs=crs, factor=factor, progress=progress, correlation=joint)  # type: ignore[arg-type]
 
 
 def crs_name(crs: CRS) -> str:
@@ -144,14 +179,17 @@ def convert_file(path: str | Path, output: str | Path, evaluation: int = 0) -> d
 
 def locate_file_robust(
     path: str | Path, loss: str = "cauchy", threshold: float | None = None, alpha: float = 0.001,
-    evaluation: int = 0, factor: str = "batched",
+    evaluation: int = 0, factor: str = "batched", correlation: str | Path | None = None,
+    same_pass_rho: float | None = None,
 ) -> RobustGeopositionResult:
     """Robust MIG with data snooping from any file `locate` reads; `loss` 'none': snooping only."""
     from gtsam_mig.factors.losses import RobustLoss
 
     observations, initial, crs = read_observations(path, evaluation)
     kernel = None if loss == "none" else RobustLoss(loss, threshold)  # type: ignore[arg-type]
-    return geoposition_robust(observations, initial, loss=kernel, alpha=alpha, crs=crs, factor=factor)  # type: ignore[arg-type]
+    joint = read_correlation(path, observations, correlation, same_pass_rho)
+    return geoposition_robust(observations, initial, loss=kernel, alpha=alpha, crs=crs, factor=factor,  # type: ignore[arg-type]
+                              correlation=joint)
 
 
 def format_robust(robust: RobustGeopositionResult) -> str:
@@ -194,6 +232,14 @@ def format_result(result: GeopositionResult, truth: np.ndarray | None = None) ->
         f"Theorem 1               delta {result.theorem1.delta:.4g}, lambda_1 {result.theorem1.lambda_1:.4g} "
         f">= bound {result.theorem1.bound:.4g}: {result.theorem1.holds}",
     ]
+    if result.correlation is not None:
+        c = result.correlation
+        floor = "none declared" if c.floor_enu is None else f"CE90 {c.floor_ce90:.4f} m, LE90 {c.floor_le90:.4f} m"
+        lines += [
+            (f"correlation             {c.model}: {c.n_groups} correlated groups, effective images "
+             f"{c.effective_images:.1f} of {c.n_images}"),
+            f"covariance floor        {floor}   (independence assumed: CE90 {c.independent_ce90:.4f} m)",
+        ]
     if truth is not None:
         lines.insert(2, "error vs truth          " + "  ".join(f"{v:+.4f}" for v in result.point - truth))
     return "\n".join(lines)
@@ -211,7 +257,8 @@ def _add_robust_arguments(locate: argparse.ArgumentParser) -> None:
 def run_locate_robust(args: argparse.Namespace) -> None:
     """The ``locate --robust`` command."""
     robust = locate_file_robust(args.file, args.loss or "cauchy", args.threshold,
-                                0.001 if args.alpha is None else args.alpha, args.evaluation, args.factor)
+                                0.001 if args.alpha is None else args.alpha, args.evaluation, args.factor,
+                                args.correlation, args.same_pass_rho)
     print(json.dumps(robust.to_dict(), indent=2) if args.json else format_robust(robust))
 
 
@@ -235,6 +282,11 @@ def add_locate_parser(commands: argparse._SubParsersAction) -> None:
         "(sensor parameters as variables with prior C_p; needs a positive definite C_m in every image, which "
         "no shipped file has)",
     )
+    locate.add_argument("--correlation", type=Path, metavar="SPEC.json",
+                        help="known correlations between the images (a gtsam-mig-correlation JSON document)")
+    locate.add_argument("--same-pass-rho", type=float, metavar="R",
+                        help="images of one pass (from the images' sensor files) share a fraction R of each "
+                        "parameter's error")
     _add_robust_arguments(locate)
     locate.set_defaults(run=run_locate)
 
@@ -246,7 +298,8 @@ def run_locate(args: argparse.Namespace) -> None:
         return
     if (args.loss, args.threshold, args.alpha) != (None, None, None):
         raise InputError("--loss, --threshold and --alpha need --robust")
-    result = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
+    result = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0), args.correlation,
+                         args.same_pass_rho)
     print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
 
 

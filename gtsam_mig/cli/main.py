@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from gtsam_mig.cli import batch, experiment, imagery, landsat, locate, testbeds
+from gtsam_mig.cli import batch, correlation, experiment, imagery, landsat, locate, testbeds
 from gtsam_mig.plumbing.errors import MigError
 
 
@@ -22,6 +22,7 @@ def _parser() -> argparse.ArgumentParser:
     testbeds.add_testbed_parser(commands)
     locate.add_locate_parser(commands)
     experiment.add_experiment_parser(commands)
+    correlation.add_correlation_experiment_parser(commands)
     batch.add_locate_many_parser(commands)
     testbeds.add_synthetic_parser(commands)
     landsat.add_landsat_parser(commands)

@@ -19,7 +19,9 @@ with one geometry and fraction rho, C^g = (rho + (1 - rho)/n) C_1 and F = rho C_
 
 The effective number of independent images is n_eff = n tr(C^g_indep) / tr(C^g), C^g_indep =
 (sum_i B_i' W_i B_i)^-1 the covariance the same images would have if independent: n_eff = n
-for rho = 0 and n / (1 + (n - 1) rho) in the one-pass case above (the design effect).
+for rho = 0 and n / (1 + (n - 1) rho) in the one-pass case above (the design effect). It can
+exceed n: correlated images that look from different directions let GLS separate part of their
+shared error from the point, which independent images cannot.
 """
 
 from __future__ import annotations
@@ -61,11 +63,19 @@ class CorrelationDiagnostic:
 
     @property
     def floor_ce90(self) -> float | None:
-        return None if self.floor_enu is None else accuracy.ce90(self.floor_enu[:2, :2])
+        """CE90 of the floor; 0 without one (independent images), the 1-D 90% radius when it is flat."""
+        if self.floor_enu is None:
+            return None
+        l1, l2 = np.linalg.eigvalsh(self.floor_enu[:2, :2])
+        if l2 <= 0:
+            return 0.0
+        if l1 <= 1e-12 * l2:
+            return accuracy.le90(l2)
+        return accuracy.ce90(self.floor_enu[:2, :2])
 
     @property
     def floor_le90(self) -> float | None:
-        return None if self.floor_enu is None else accuracy.le90(self.floor_enu[2, 2])
+        return None if self.floor_enu is None else accuracy.le90(max(float(self.floor_enu[2, 2]), 0.0))
 
     @property
     def independent_ce90(self) -> float:

@@ -38,7 +38,8 @@ from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import linalg
+from scipy import linalg, sparse
+from scipy.sparse import csgraph
 
 from gtsam_mig.geometry.observations import ObservationSet, RayLinearization
 from gtsam_mig.plumbing.errors import CovarianceError, InputError, ShapeError
@@ -208,6 +209,21 @@ class CorrelationGroup:
         """C_p,ij of the group's a-th and b-th images."""
         o = self.offsets
         return self.matrix[o[a] : o[a + 1], o[b] : o[b + 1]]
+
+    @cached_property
+    def components(self) -> list[NDArray[np.intp]]:
+        """:func:`independent_blocks` of :attr:`matrix`."""
+        return independent_blocks(self.matrix)
+
+
+def independent_blocks(matrix: NDArray[np.float64]) -> list[NDArray[np.intp]]:
+    """The rows of `matrix` split into sets no non-zero entry links (connected components of its
+    pattern): the matrix is block diagonal after permuting them, so it is PSD iff every block
+    is, and a square root is one per block. CSM's one-parameter groups with a diagonal C_p
+    split an m-image group into k blocks of m: (m k)^3 work becomes k m^3."""
+    count, labels = csgraph.connected_components(sparse.csr_matrix(matrix != 0), directed=False)
+    order = np.argsort(labels, kind="stable")
+    return np.split(order, np.cumsum(np.bincount(labels, minlength=count))[:-1])
 
 
 def _offsets(sizes: Sequence[int]) -> NDArray[np.intp]:
@@ -497,14 +513,17 @@ class JointParameterCovariance:
             _check_psd(matrix, offsets, images, ids)
             groups.append(CorrelationGroup(np.array(images, dtype=np.intp), matrix, offsets))
         _check_memory_total(groups, memory_limit)
-        replicas = []
-        for i, b in enumerate(blocks):
-            replica = np.zeros_like(b)
+        replicas = [np.zeros_like(b) for b in blocks]
+        for sizes in {len(b) for b in blocks}:
+            same = [i for i, b in enumerate(blocks) if len(b) == sizes]
+            s = np.array([sigma[i] for i in same])
+            stacked = np.zeros((len(same), sizes, sizes))
             for group in parameter_groups:
                 p = np.array(group.parameters, dtype=np.intp)
-                if len(p) and p.max() < len(b):
-                    replica[np.ix_(p, p)] = group.model.a * np.outer(sigma[i][p], sigma[i][p])
-            replicas.append(replica)
+                if len(p) and p.max() < sizes:
+                    stacked[:, p[:, None], p[None, :]] = group.model.a * s[:, p, None] * s[:, None, p]
+            for i, replica in zip(same, stacked):
+                replicas[i] = replica
         return cls(ids, blocks, tuple(groups), tuple(replicas), "CSM four-parameter temporal correlation")
 
     # ----------------------------------------------------------------- use with observations
@@ -764,30 +783,34 @@ def _check_memory_total(groups: Sequence[CorrelationGroup], limit: int) -> None:
 def _check_psd(matrix: NDArray[np.float64], offsets: NDArray[np.intp], images: Sequence[int], ids: Sequence[str]) -> None:
     """CovarianceError naming the images that carry a negative direction of `matrix`.
 
-    Decided on the correlation matrix (unit diagonal; the parameters mix units): a Cholesky
-    factorisation with a PSD_TOLERANCE shift succeeds exactly when no eigenvalue is below
-    -PSD_TOLERANCE (to rounding); only a failure pays for the eigendecomposition that names the images.
+    Decided per :func:`independent_blocks` on the correlation matrix (unit diagonal; the
+    parameters mix units): a Cholesky factorisation with a PSD_TOLERANCE shift succeeds exactly
+    when no eigenvalue is below -PSD_TOLERANCE (to rounding); only a failure pays for the
+    eigendecomposition that names the images.
     """
     sigma = np.sqrt(np.clip(np.diag(matrix), 0.0, None))
-    used = np.flatnonzero(sigma > 0)
-    unused = np.flatnonzero(sigma == 0)
     owner = np.searchsorted(offsets, np.arange(len(matrix)), side="right") - 1
+    unused = np.flatnonzero(sigma == 0)
     if len(unused) and np.any(matrix[unused]):
         i = images[owner[unused[np.argmax(np.abs(matrix[unused]).max(axis=1))]]]
         raise CovarianceError(f"the joint parameter covariance correlates a zero-variance parameter of image "
                               f"{ids[i] or i} with others: it is not positive semi-definite")
-    correlation = matrix[np.ix_(used, used)] / np.outer(sigma[used], sigma[used])
-    try:
-        linalg.cholesky(correlation + PSD_TOLERANCE * np.eye(len(used)), lower=True, check_finite=False)
-        return
-    except linalg.LinAlgError:
-        pass
-    eigenvalues, vectors = np.linalg.eigh(correlation)
-    weight = np.bincount(owner[used], weights=vectors[:, 0] ** 2, minlength=len(images))
-    order = np.argsort(-weight)
-    culprits = order[: max(1, int(np.searchsorted(np.cumsum(weight[order]), 0.9)) + 1)][:6]
-    names = ", ".join(ids[images[a]] or str(images[a]) for a in culprits)
-    raise CovarianceError(
-        f"the joint parameter covariance is not positive semi-definite: its correlation matrix has eigenvalue "
-        f"{eigenvalues[0]:.3g}, carried by images {names}"
-    )
+    for rows in independent_blocks(matrix):
+        used = rows[sigma[rows] > 0]
+        if len(used) < 2:
+            continue
+        correlation = matrix[np.ix_(used, used)] / np.outer(sigma[used], sigma[used])
+        try:
+            linalg.cholesky(correlation + PSD_TOLERANCE * np.eye(len(used)), lower=True, check_finite=False)
+            continue
+        except linalg.LinAlgError:
+            pass
+        eigenvalues, vectors = np.linalg.eigh(correlation)
+        weight = np.bincount(owner[used], weights=vectors[:, 0] ** 2, minlength=len(images))
+        order = np.argsort(-weight)
+        culprits = order[: max(1, int(np.searchsorted(np.cumsum(weight[order]), 0.9)) + 1)][:6]
+        names = ", ".join(ids[images[a]] or str(images[a]) for a in culprits)
+        raise CovarianceError(
+            f"the joint parameter covariance is not positive semi-definite: its correlation matrix has eigenvalue "
+            f"{eigenvalues[0]:.3g}, carried by images {names}"
+        )

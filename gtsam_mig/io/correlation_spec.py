@@ -182,3 +182,24 @@ def _acquisitions(
                 raise FileFormatError(f'images[{name!r}]: "{key}" must be a string')
         out.append(ImageAcquisition(name, entry.get("sensor", base.sensor_id), time, entry.get("pass", base.pass_id)))
     return out
+
+
+def observation_file_acquisitions(path: str | Path) -> list[ImageAcquisition]:
+    """Sensor id and acquisition time of each image of a JSON observation document, where its
+    sensor file carries them (``digitalglobe_isd``: SATID and the middle line's time); other
+    images get their id only. The document must be valid (:func:`~gtsam_mig.io.observation_file.read_observation_file`)."""
+    from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
+
+    path = Path(path)
+    document = load_json(path)
+    out = []
+    for index, entry in enumerate(document["images"]):
+        name = str(entry.get("id", index))
+        sensor = entry["sensor"]
+        if sensor.get("type") == "digitalglobe_isd":
+            file = Path(sensor["path"])
+            image = read_digitalglobe_isd(file if file.is_absolute() else path.parent / file)
+            out.append(ImageAcquisition.from_digitalglobe(image, name))
+        else:
+            out.append(ImageAcquisition(name))
+    return out
