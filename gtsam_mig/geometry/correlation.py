@@ -533,14 +533,24 @@ class JointParameterCovariance:
         or a diagonal block that is not the sensor's own C_p (CovarianceError naming the image)."""
         if len(observations) != len(self):
             raise ShapeError(f"the joint parameter covariance has {len(self)} images, the observations {len(observations)}")
-        for i, (obs, name, block) in enumerate(zip(observations.observations, self.image_ids, self.covariances)):
+        for i, (obs, name) in enumerate(zip(observations.observations, self.image_ids)):
             if name and obs.image_id and name != obs.image_id:
                 raise InputError(f"image {i} is {obs.image_id!r} in the observations but {name!r} in the joint covariance")
-            own = obs.sensor.parameter_covariance
-            if own.shape != block.shape or not np.allclose(block, own, rtol=DIAGONAL_RTOL, atol=DIAGONAL_RTOL * np.abs(own).max()):
-                raise CovarianceError(
-                    f"image {i} ({obs.image_id or '?'}): the joint covariance's diagonal block is not the sensor's own C_p"
-                )
+        own = [obs.sensor.parameter_covariance for obs in observations.observations]
+        same = [a.shape == b.shape for a, b in zip(own, self.covariances)]
+        if all(same) and len({a.shape for a in own}) == 1:  # one vectorised comparison
+            theirs, ours = np.array(own), np.array(self.covariances)
+            scale = np.abs(theirs).max(axis=(1, 2), keepdims=True)
+            same = list(np.all(np.abs(theirs - ours) <= DIAGONAL_RTOL * (np.abs(theirs) + scale), axis=(1, 2)))
+        else:
+            same = [s and np.allclose(b, a, rtol=DIAGONAL_RTOL, atol=DIAGONAL_RTOL * np.abs(a).max())
+                    for s, a, b in zip(same, own, self.covariances)]
+        if not all(same):
+            i = same.index(False)
+            raise CovarianceError(
+                f"image {i} ({observations.image_ids[i] or '?'}): the joint covariance's diagonal block is not the "
+                "sensor's own C_p"
+            )
 
     def linearize(self, linearization: RayLinearization) -> JointLinearization:
         """Fold the joint C_p into image space at a linearisation (the module docstring's Sigma).
@@ -558,8 +568,8 @@ class JointParameterCovariance:
         if n != len(self):
             raise ShapeError(f"the joint parameter covariance has {len(self)} images, the linearisation {n}")
         covariances, lowers = [], []
-        for group in self.groups:
-            sigma = _image_covariance(group, linearization)
+        for g, group in enumerate(self.groups):
+            sigma = self._folded(g, linearization)
             try:
                 lower = linalg.cholesky(sigma, lower=True, check_finite=False)
             except linalg.LinAlgError:
@@ -571,6 +581,22 @@ class JointParameterCovariance:
             covariances.append(sigma)
             lowers.append(lower)
         return JointLinearization(linearization, self, tuple(covariances), tuple(lowers))
+
+    @cached_property
+    def _fold_cache(self) -> dict[int, tuple[bytes, NDArray[np.float64]]]:
+        return {}
+
+    def _folded(self, g: int, linearization: RayLinearization) -> NDArray[np.float64]:
+        """Group g's Sigma at `linearization`, reused while its A_i and W_i^-1 are unchanged (a
+        linearized model's are constant: the solver folds ten times at the same values)."""
+        group = self.groups[g]
+        key = b"".join(linearization.sensor_partials[i].tobytes() for i in group.images)
+        key += linearization.image_covariance[group.images].tobytes()
+        cached = self._fold_cache.get(g)
+        if cached is None or cached[0] != key:
+            cached = (key, _image_covariance(group, linearization))
+            self._fold_cache[g] = cached
+        return cached[1]
 
     def replica_image_covariance(
         self, linearization: RayLinearization
