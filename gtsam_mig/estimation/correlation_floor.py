@@ -10,8 +10,10 @@ X = G x, G = C^g B' Sigma^-1, C^g = (B' Sigma^-1 B)^-1, keeps
 however many images are added within the declared groups: Sigma_inf is the image-space
 covariance of the errors a copy of an image would share with it (A_i R_i A_i' on the diagonal,
 the joint's A_i C_p,ij A_j' off it, no C_m). Replicating image i m times, the copies' mean
-error has covariance A_i R_i A_i' + (W_i^-1 - A_i R_i A_i') / m -> A_i R_i A_i': the floor is the
-covariance of this estimator in that limit. Since Sigma - Sigma_inf = diag(C_m,i + A_i (C_p,i -
+error has covariance A_i R_i A_i' + (W_i^-1 - A_i R_i A_i') / m -> A_i R_i A_i': F is what this
+estimator's gain G keeps once every image's own share is averaged away -- exactly the limit as n
+grows when the images of a group share one geometry (tested in closed form), an approximation of
+it (with the current images' gain) otherwise. Since Sigma - Sigma_inf = diag(C_m,i + A_i (C_p,i -
 R_i) A_i') is PSD whenever C_p,i - R_i is (every constructor's R_i but a user's odd shared
 fraction), C^g - F = G (Sigma - Sigma_inf) G' >= 0: the reported covariance never falls below F.
 For independent images R_i = 0 and F = 0 (the paper's 1/sqrt(n)); for n images of one pass
