@@ -37,11 +37,11 @@ margin: T_i - T_j is twice the log-likelihood ratio of "the blunder is in i" aga
 so a margin of chi^2_0.99(1) = 6.63 (:data:`SEPARATION_GAP`) asks for odds of ~28:1. Otherwise
 the removal stops and both blocks are named in :attr:`SnoopingReport.unresolved`: the fit still
 holds one of them, so its covariance is not that of clean data. On the reference testbed with
-8-sigma blunders in random directions this leaves 0.4% / 0.09% / 0.03% of the confident choices
-wrong at n = 3 / 4 / 5 images (15% / 3% / 1.1% without it) and refuses to choose in 49% / 11% / 4%
-of the detected cases. The tests are not independent (the blocks share one fit): alpha is the
-level of each block's test, not of the whole procedure, and the separability margin is what
-keeps the family's wrong attributions rare.
+8-sigma blunders in random directions this leaves 0.54% / 0.07% / 0.04% of the confident choices
+wrong at n = 3 / 4 / 5 images (15% / 3.0% / 0.8% without it) and refuses to choose in 50% / 12% /
+4.3% of the detected cases (``python benchmarks/separability.py``). The tests are not
+independent (the blocks share one fit): alpha is the level of each block's test, not of the whole
+procedure, and the separability margin is what keeps the family's wrong attributions rare.
 
 **The global test.** Removal stops when no block fails its own test; small blunders spread over
 many blocks can leave the global (reference variance) test failing then. The report says so
