@@ -14,7 +14,11 @@ from gtsam_mig.plumbing.errors import FileFormatError
 
 
 def _run(capsys, *argv):
-    code = main(list(argv))
+    """Exit status, stdout and stderr of one command (argparse's refusals exit 2 as the console script does)."""
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:
+        code = exc.code
     captured = capsys.readouterr()
     return code, captured.out, captured.err
 
@@ -236,5 +240,7 @@ def test_convert_writes_the_json_document(tmp_path, capsys, log10):
     np.testing.assert_allclose(json.loads(located)["point"], log10.solution.point, atol=1e-3)
     code, _, err = _run(capsys, "convert", str(datasets.data_path("hourmig10.txt")), str(tmp_path / "none" / "x.json"))
     assert code == 2 and "does not exist" in err
-    code, _, err = _run(capsys, "convert", str(tmp_path / "bed.npz"), str(out))
+    code, _, err = _run(capsys, "convert", str(tmp_path / "bed.npz"), str(out), "--force")
     assert code == 2 and "no JSON form" in err
+    code, _, err = _run(capsys, "convert", str(datasets.data_path("hourmig10.txt")), str(out))
+    assert code == 2 and "--force" in err  # the previous run's document is replaced only on request

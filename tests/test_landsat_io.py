@@ -123,8 +123,9 @@ def test_cli_landsat_filter_needs_a_scene(table, tmp_path, capsys):
     assert "--scene" in capsys.readouterr().err
     assert main(["landsat-filter", str(path), "--scene", "5", "44", "34", "--sigma", "15", "18", "--body-frame", "inertial"]) == 0
     assert "inertial body frame" in capsys.readouterr().out
-    assert main(["landsat-filter", str(path), "--scene", "5", "44", "34", "--alpha", "nan"]) == 2
-    assert "alpha" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:  # argparse refuses it, naming the flag
+        main(["landsat-filter", str(path), "--scene", "5", "44", "34", "--alpha", "nan"])
+    assert refused.value.code == 2 and "--alpha" in capsys.readouterr().err
 
 
 def test_cli_error_map(table, tmp_path, capsys):

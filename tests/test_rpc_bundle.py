@@ -223,5 +223,6 @@ def test_cli_match_reports_and_refuses_zero_matches(tmp_path, capsys):
     assert main(["match", str(pair / "img_01.tif"), str(pair / "img_02.tif"), "--height-range", "2000", "2600", "--out", str(out), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["tie_points"] > 300 and out.exists()
-    assert main(["match", str(pair / "img_01.tif"), str(marseille), "--height-range", "100", "300", "--out", str(out)]) == 2
+    assert main(["match", str(pair / "img_01.tif"), str(marseille), "--height-range", "100", "300", "--out", str(out),
+                 "--force"]) == 2
     assert "no tie points" in capsys.readouterr().err

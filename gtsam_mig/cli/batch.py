@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import argparse
+from importlib.util import find_spec
 from pathlib import Path
 
-from gtsam_mig.cli.common import positive_int
+from gtsam_mig.cli.common import (
+    add_force_argument,
+    command,
+    nonnegative_float,
+    output_file,
+    positive_float,
+    positive_int,
+)
 from gtsam_mig.plumbing.progress import ProgressBar
 
 
@@ -18,16 +26,18 @@ def add_locate_many_parser(commands: argparse._SubParsersAction) -> None:
     )
     many.add_argument("tie_file", type=Path, help="tie-point CSV (point_id,image_id,col,row[,sigma_col,sigma_row])")
     many.add_argument("--images", type=Path, nargs="+", required=True,
-                      help="RPC files; image id = file name without its last extension (rpc_01.xml -> rpc_01)")
+                      help="the images as `match` and `bundle` read them: GeoTIFFs with RPC tags, VRTs, or RPC files "
+                           "(ISD, RPC text, DIMAP, JSON); image id = file name up to its first dot (rpc_01.xml -> rpc_01)")
     many.add_argument("--out", type=Path, required=True, help="results: .csv, .npz or .parquet")
-    many.add_argument("--pixel-sigma", type=float, default=0.5, help="pixels, where the file gives none (default 0.5)")
+    add_force_argument(many)
+    many.add_argument("--pixel-sigma", type=positive_float, default=0.5, help="pixels, where the file gives none (default 0.5)")
     many.add_argument("--error-model", choices=("rpc", "matching"), default="rpc",
                       help="rpc: the files' ERR_BIAS/ERR_RAND as sensor-parameter and measurement covariance "
                            "(default); matching: only the tie points' pixel sigmas (relative accuracy)")
-    many.add_argument("--assumed-bias", type=float, help="ERR_BIAS (m) to assume where a file has none")
-    many.add_argument("--assumed-rand", type=float, help="ERR_RAND (m) to assume where a file has none")
+    many.add_argument("--assumed-bias", type=nonnegative_float, help="ERR_BIAS (m) to assume where a file has none")
+    many.add_argument("--assumed-rand", type=nonnegative_float, help="ERR_RAND (m) to assume where a file has none")
     many.add_argument("--crs", help="result frame, e.g. EPSG:32631 (default EPSG:4979, the RPCs' own)")
-    many.add_argument("--chunk-size", type=int, default=20_000, help="points solved together (default 20000)")
+    many.add_argument("--chunk-size", type=positive_int, default=20_000, help="points solved together (default 20000)")
     many.add_argument("--workers", type=positive_int, default=1,
                       help="Dask worker processes on an embedded local cluster (default 1 = no Dask: on one "
                            "machine the process alone is faster, shipping results back costs more than computing them)")
@@ -35,27 +45,29 @@ def add_locate_many_parser(commands: argparse._SubParsersAction) -> None:
     many.set_defaults(run=run_locate_many)
 
 
+@command
 def run_locate_many(args: argparse.Namespace) -> None:
-    """The ``locate-many`` command: tie points + RPC files -> one result row per point."""
+    """The ``locate-many`` command: tie points + images (as `match` and `bundle` read them) -> one result row per point."""
     from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
-    from gtsam_mig.io.batch_results import write_batch_results
+    from gtsam_mig.io.batch_results import SUFFIXES, write_batch_results
+    from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
-    from gtsam_mig.plumbing.errors import InputError
+    from gtsam_mig.plumbing.errors import FileFormatError, MigError
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
-    from gtsam_mig.sensors.rpc_readers import read_rpc
 
+    if args.out.suffix.lower() not in SUFFIXES:
+        raise FileFormatError(f"unknown result format {args.out.suffix!r}: use one of {', '.join(SUFFIXES)}", args.out)
+    if args.out.suffix.lower() == ".parquet" and find_spec("pyarrow") is None:
+        raise MigError("writing Parquet needs pyarrow: pip install pyarrow (or write .csv / .npz)")
+    output_file(args.out, "--out", args.force)
     sensors, extra = {}, {}
-    for path in args.images:
-        image_id = path.stem
-        if image_id in sensors:
-            raise InputError(f"two RPC files have the image id {image_id!r} (the file name without its extension)")
-        rpc = read_rpc(path).model
+    for image in load_images(args.images):
         if args.error_model == "rpc":
-            model = BiasedRPCModel(rpc, assumed_bias_m=args.assumed_bias, assumed_rand_m=args.assumed_rand)
-            extra[image_id] = model.random_covariance
-            sensors[image_id] = model
+            model = BiasedRPCModel(image.rpc, assumed_bias_m=args.assumed_bias, assumed_rand_m=args.assumed_rand)
+            extra[image.image_id] = model.random_covariance
+            sensors[image.image_id] = model
         else:
-            sensors[image_id] = rpc
+            sensors[image.image_id] = image.rpc
     ties = read_tiepoints(args.tie_file)
     observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
     result = geoposition_many(observations, crs=args.crs, chunk_size=args.chunk_size, progress=ProgressBar(),

@@ -6,8 +6,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from gtsam_mig.cli.common import positive_int
+from gtsam_mig.cli.common import add_force_argument, command, output_folder, positive_int
 from gtsam_mig.plumbing.progress import ProgressBar
+
+#: What the command writes into --out (gtsam_mig.experiments.settergren2017.write_outputs).
+OUTPUT_NAMES = ("subsets.csv", "summary.md", "self_projected.csv", *(f"figure{k}.png" for k in range(1, 7)))
 
 
 def add_experiment_parser(commands: argparse._SubParsersAction) -> None:
@@ -20,6 +23,7 @@ def add_experiment_parser(commands: argparse._SubParsersAction) -> None:
     )
     experiment.add_argument("--quick", action="store_true", help="a small run (seconds) instead of the paper's")
     experiment.add_argument("--out", type=Path, default=Path("output/experiment"), help="output folder")
+    add_force_argument(experiment)
     experiment.add_argument(
         "--workers", type=positive_int, default=None, help="processes (default: 1 with --quick, where starting a worker "
         "costs more than the run, else 2)"
@@ -34,11 +38,14 @@ def add_experiment_parser(commands: argparse._SubParsersAction) -> None:
     experiment.set_defaults(run=run_experiment)
 
 
+@command
 def run_experiment(args: argparse.Namespace) -> None:
     """The ``experiment`` command."""
     from dataclasses import replace
 
     from gtsam_mig.experiments import settergren2017 as paper
+
+    output_folder(args.out, "--out", args.force, OUTPUT_NAMES)
 
     config = paper.ExperimentConfig.quick() if args.quick else paper.ExperimentConfig()
     config = replace(config, seed=args.seed, rotate=args.rotate, workers=args.workers or config.workers)

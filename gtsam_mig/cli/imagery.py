@@ -9,7 +9,19 @@ import sys
 import warnings
 from pathlib import Path
 
-from gtsam_mig.plumbing.progress import ProgressBar
+from gtsam_mig.cli.common import (
+    LOSS_NAMES,
+    add_force_argument,
+    command,
+    height_range,
+    nonnegative_float,
+    output_file,
+    output_folder,
+    positive_float,
+    positive_int,
+    unit_interval,
+)
+from gtsam_mig.plumbing.progress import ProgressBar, end_line
 
 
 def add_match_parser(commands: argparse._SubParsersAction) -> None:
@@ -21,11 +33,12 @@ def add_match_parser(commands: argparse._SubParsersAction) -> None:
     )
     match.add_argument("images", nargs="+", type=Path, help="GeoTIFFs (or GDAL rasters) with RPCs")
     match.add_argument("--out", type=Path, required=True, help="tie-point CSV to write")
+    add_force_argument(match)
     match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF: its height range bounds the search")
     match.add_argument("--height-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="ellipsoidal heights (m) to search")
-    match.add_argument("--threshold", type=float, default=3.0, help="epipolar / reprojection threshold, px (default 3)")
-    match.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio (default 0.8)")
-    match.add_argument("--max-features", type=int, default=5000, help="keypoints per image (default 5000)")
+    match.add_argument("--threshold", type=positive_float, default=3.0, help="epipolar / reprojection threshold, px (default 3)")
+    match.add_argument("--ratio", type=unit_interval, default=0.8, help="Lowe's ratio (default 0.8)")
+    match.add_argument("--max-features", type=positive_int, default=5000, help="keypoints per image (default 5000)")
     match.add_argument("--json", action="store_true", help="print the match report as JSON")
     match.set_defaults(run=run_match)
 
@@ -43,37 +56,42 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--gcp-sigmas", choices=("ecef", "lat_lon_height"), default="ecef",
                         help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
     bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights) measuring the tie points' heights")
-    bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's random vertical sigma, m (required with --dem)")
-    bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0,
+    bundle.add_argument("--dem-sigma", type=positive_float, default=None,
+                        help="the DEM's random vertical sigma, m (required with --dem)")
+    bundle.add_argument("--dem-horizontal-sigma", type=nonnegative_float, default=0.0,
                         help="the DEM's horizontal registration sigma, m per axis (adjusted as a shift; default 0: exact)")
-    bundle.add_argument("--dem-offset-sigma", type=float, default=0.0,
+    bundle.add_argument("--dem-offset-sigma", type=nonnegative_float, default=0.0,
                         help="sigma of a vertical offset common to the DEM, m (adjusted; default 0: none)")
     bundle.add_argument("--compare-dem", type=Path, help="DEM/DSM to compare the adjusted heights with (not a prior)")
-    bundle.add_argument("--pixel-sigma", type=float, default=0.3, help="matching sigma, px, where the file gives none")
-    bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
-    bundle.add_argument("--assumed-rand-m", type=float, help="ERR_RAND (m) for RPCs that do not state it")
+    bundle.add_argument("--pixel-sigma", type=positive_float, default=0.3, help="matching sigma, px, where the file gives none")
+    bundle.add_argument("--assumed-bias-m", type=nonnegative_float, help="ERR_BIAS (m) for RPCs that do not state it")
+    bundle.add_argument("--assumed-rand-m", type=nonnegative_float, help="ERR_RAND (m) for RPCs that do not state it")
     bundle.add_argument("--affine", action="store_true", help="adjust an affine term too (not exact in RPC00B)")
-    bundle.add_argument("--loss", default="cauchy", help="robust loss (huber, cauchy, tukey, ...; 'none' for least squares)")
+    bundle.add_argument("--loss", type=str.lower, choices=(*LOSS_NAMES, "none"), default="cauchy",
+                        help="robust loss (default cauchy; 'none' for least squares)")
     bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
+    add_force_argument(bundle)
     bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
     bundle.set_defaults(run=run_bundle)
 
 
+@command
 def run_match(args: argparse.Namespace) -> dict:
     """The ``match`` command: tie points written to ``--out``; returns the report."""
     from gtsam_mig.imagery.matching import match_images
     from gtsam_mig.io.geotiff import open_geotiff
     from gtsam_mig.io.tiepoints import write_tiepoints
 
+    heights = height_range(args.height_range)
+    output_file(args.out, "--out", args.force, kind="text")
     images = [open_geotiff(p) for p in args.images]
-    height_range = tuple(args.height_range) if args.height_range else None
-    if args.dem and height_range is None:
+    if args.dem and heights is None:
         from gtsam_mig.geometry.dem import DEM
         from gtsam_mig.imagery.stack import footprint
 
         low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
-        height_range = (low - 10.0, high + 10.0)
-    ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
+        heights = (low - 10.0, high + 10.0)
+    ties, report = match_images(images, heights, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
     comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."
                f"{report.height_range[1]:.1f} m, threshold {args.threshold} px, ratio {args.ratio}")
     write_tiepoints(args.out, ties, comment)
@@ -82,38 +100,47 @@ def run_match(args: argparse.Namespace) -> dict:
     return summary
 
 
+@command
 def run_bundle(args: argparse.Namespace) -> dict:
     """The ``bundle`` command: adjusted RPCs and reports in ``--out``; returns the summary."""
     from gtsam_mig.geometry.dem import DEM
     from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
     from gtsam_mig.imagery.stack import footprint
-    from gtsam_mig.io.bundle_outputs import write_outputs
+    from gtsam_mig.io.bundle_outputs import output_names, write_outputs
     from gtsam_mig.io.gcp import read_gcp_file
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
     from gtsam_mig.plumbing.errors import InputError
     from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
-    bar = ProgressBar()
+    if args.dem and args.dem_sigma is None:
+        raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
+    bar = ProgressBar(eta=False)
     images = load_images(args.images)
+    output_folder(args.out, "--out", args.force, output_names([im.image_id for im in images]))
     ties = read_tiepoints(args.ties)
     gcps = [g for path in args.gcp for g in read_gcp_file(path)]
     dem = None
     if args.dem:
-        if args.dem_sigma is None:
-            raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
         dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images),  # only the window under the images
                        horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma)
     compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
     bar(1, 4, "inputs read")
-    with warnings.catch_warnings(record=True) as assumed:
+    with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumedAccuracyWarning)
         setup = build_problem(images, ties, gcps, dem, pixel_sigma=args.pixel_sigma, assumed_bias_m=args.assumed_bias_m,
                               assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas)
+    assumed = [w for w in caught if issubclass(w.category, AssumedAccuracyWarning)]
+    for other in caught:  # anything else goes on to the command's worded warnings
+        if other not in assumed:
+            warnings.warn_explicit(other.message, other.category, other.filename, other.lineno)
     if assumed:
+        end_line()
         print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
     bar(2, 4, "problem built")
-    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare, progress=ProgressBar())
+    solving = ProgressBar(eta=False)  # robust passes differ in cost: the first is the longest
+    solving(0, 1, "first robust pass" if args.loss != "none" else "least squares")
+    result = adjust(setup, loss=None if args.loss == "none" else args.loss, compare_dem=compare, progress=solving)
     bar(3, 4, "adjusted")
     summary = write_outputs(result, args.out)
     bar(4, 4, "written")

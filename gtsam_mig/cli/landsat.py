@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gtsam_mig.cli.common import positive_int
+from gtsam_mig.cli.common import add_force_argument, command, output_file, positive_float, positive_int, probability
 from gtsam_mig.plumbing.errors import FileFormatError
 from gtsam_mig.plumbing.progress import ProgressBar
 
@@ -27,6 +27,7 @@ def add_landsat_parser(commands: argparse._SubParsersAction) -> None:
     landsat.set_defaults(run=run_landsat)
 
 
+@command
 def run_landsat(args: argparse.Namespace) -> None:
     """The ``landsat`` command."""
     from gtsam_mig.experiments.levine1981 import format_report, reproduce
@@ -46,11 +47,11 @@ def add_landsat_filter_parser(commands: argparse._SubParsersAction) -> None:
     sub.add_argument("--dem", type=Path, help="DEM GeoTIFF of ellipsoidal (WGS84) heights for the control points whose "
                      "height is empty (default: 0 m); a point off the DEM or in a hole is an error")
     sub.add_argument("--json", action="store_true", help="print one JSON object")
-    sub.add_argument("--sigma", type=float, nargs=2, default=(10.0, 12.0), metavar=("S1", "S2"),
+    sub.add_argument("--sigma", type=positive_float, nargs=2, default=(10.0, 12.0), metavar=("S1", "S2"),
                      help="cross-/along-track sigmas (m) of points without their own (default 10 12)")
     sub.add_argument("--estimate", default="auto", help="'auto' (sec V, default) or names, e.g. P,R,Y,RAD")
     sub.add_argument("--rule", choices=("exact", "eq36"), default="exact", help="90%% rule of the selection")
-    sub.add_argument("--alpha", type=float, default=0.01, help="outlier test level per point (0.01 = chi-square 9.21)")
+    sub.add_argument("--alpha", type=probability, default=0.01, help="outlier test level per point (0.01 = chi-square 9.21)")
     sub.add_argument("--scale-covariance", action="store_true", help="scale the covariance by sigma0^2")
     sub.add_argument("--body-frame", choices=("earth_fixed", "inertial"), default="earth_fixed",
                      help="attitude axes follow the Earth-fixed (default) or the inertial velocity")
@@ -58,9 +59,11 @@ def add_landsat_filter_parser(commands: argparse._SubParsersAction) -> None:
     sub.add_argument("--residuals", type=Path, help="also write the per-point residual CSV")
     sub.add_argument("--out", type=Path, help="also write the JSON document to this file")
     sub.add_argument("--map", type=Path, help="also write the predicted 90%% error map (PNG, needs matplotlib)")
+    add_force_argument(sub)
     sub.set_defaults(run=print_landsat_filter)
 
 
+@command
 def print_landsat_filter(args: argparse.Namespace) -> None:
     """The ``landsat-filter`` command: the text report or the JSON document on stdout."""
     document = run_landsat_filter(args)
@@ -75,6 +78,9 @@ def run_landsat_filter(args: argparse.Namespace) -> dict:
     from gtsam_mig.landsat.report import plot_error_map, scene_report
     from gtsam_mig.landsat.som import SceneFrame
 
+    for option, kind in (("residuals", None), ("out", None), ("map", "a PNG image")):
+        if getattr(args, option):
+            output_file(getattr(args, option), f"--{option}", args.force, kind)
     table = read_control_points(args.cp_file)
     if args.scene:
         lsat, path, row = args.scene

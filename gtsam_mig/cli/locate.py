@@ -13,19 +13,20 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from pyproj import CRS
 
-from gtsam_mig.cli.common import output_file
-from gtsam_mig.estimation.mig import GeopositionResult, geoposition
-from gtsam_mig.estimation.robust import RobustGeopositionResult, geoposition_robust
-from gtsam_mig.geodesy.frames import crs_label
-from gtsam_mig.geometry.observations import ImageObservation
-from gtsam_mig.io.observation_file import FORMAT_NAME, observation_document, read_observation_file
-from gtsam_mig.io.projector_log import read_projector_log
+from gtsam_mig.cli.common import LOSS_NAMES, add_force_argument, command, output_file, positive_float, probability
 from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, InputError
 from gtsam_mig.plumbing.progress import Progress, ProgressBar
+
+if TYPE_CHECKING:  # the estimators, sensors and pyproj load when a command runs, not to print --help
+    from pyproj import CRS
+
+    from gtsam_mig.estimation.mig import GeopositionResult
+    from gtsam_mig.estimation.robust import RobustGeopositionResult
+    from gtsam_mig.geometry.observations import ImageObservation
 
 #: Words that mark an RPC file in its first 4 kB (text, RPB, DIMAP, VRT, JSON crops).
 RPC_MARKERS = ("LINE_OFF", "lineOffset", "LINE_NUM_COEFF", "Rational_Function_Model", "RPC00B", '"rpc"')
@@ -74,6 +75,9 @@ def read_observations(path: str | Path, evaluation: int = 0) -> tuple[list[Image
         Missing, unreadable or unknown files; a sensor-model file (RPC, ISD, GeoTIFF) gets a hint
         on how to wrap it in a JSON observation document.
     """
+    from gtsam_mig.io.observation_file import FORMAT_NAME, read_observation_file
+    from gtsam_mig.io.projector_log import read_projector_log
+
     path = Path(path)
     if not path.exists():
         raise FileFormatError("no such file", path)
@@ -116,6 +120,8 @@ def locate_file(
     path: str | Path, evaluation: int = 0, factor: str = "batched", progress: Progress | None = None
 ) -> GeopositionResult:
     """MIG from a projector log, a saved synthetic testbed (``.npz``) or a JSON observation document."""
+    from gtsam_mig.estimation.mig import geoposition
+
     observations, initial, crs = read_observations(path, evaluation)
     if factor == "explicit":
         _check_explicit_form(observations, Path(path))
@@ -124,6 +130,8 @@ def locate_file(
 
 def crs_name(crs: CRS) -> str:
     """A label for printed coordinates: ECEF says so (pyproj names EPSG:4978 just "WGS 84")."""
+    from gtsam_mig.geodesy.frames import crs_label
+
     if crs.is_geocentric:
         return "ECEF, EPSG:4978" if crs_label(crs) == "EPSG:4978" else f"ECEF, {crs.name}"
     label = crs_label(crs)
@@ -132,6 +140,8 @@ def crs_name(crs: CRS) -> str:
 
 def convert_file(path: str | Path, output: str | Path, evaluation: int = 0) -> dict:
     """Write the observations of `path` as a JSON observation document at `output`; returns it."""
+    from gtsam_mig.io.observation_file import observation_document
+
     if Path(path).suffix == ".npz":
         raise FileFormatError(
             "a synthetic testbed's physical pushbroom models have no JSON form; `gtsam-mig locate` reads the .npz", path
@@ -147,6 +157,7 @@ def locate_file_robust(
     evaluation: int = 0, factor: str = "batched",
 ) -> RobustGeopositionResult:
     """Robust MIG with data snooping from any file `locate` reads; `loss` 'none': snooping only."""
+    from gtsam_mig.estimation.robust import geoposition_robust
     from gtsam_mig.factors.losses import RobustLoss
 
     observations, initial, crs = read_observations(path, evaluation)
@@ -200,12 +211,10 @@ def format_result(result: GeopositionResult, truth: np.ndarray | None = None) ->
 
 
 def _add_robust_arguments(locate: argparse.ArgumentParser) -> None:
-    from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS
-
     locate.add_argument("--robust", action="store_true", help="robust loss + data snooping: reject blundered images")
-    locate.add_argument("--loss", choices=(*sorted(DEFAULT_THRESHOLDS), "none"), help="robust kernel (default cauchy)")
-    locate.add_argument("--threshold", type=float, help="kernel threshold in sigmas (default: the kernel's own)")
-    locate.add_argument("--alpha", type=float, help="per-image test level (default 0.001)")
+    locate.add_argument("--loss", choices=(*LOSS_NAMES, "none"), help="robust kernel (default cauchy)")
+    locate.add_argument("--threshold", type=positive_float, help="kernel threshold in sigmas (default: the kernel's own)")
+    locate.add_argument("--alpha", type=probability, help="per-image test level (default 0.001)")
 
 
 def run_locate_robust(args: argparse.Namespace) -> None:
@@ -239,6 +248,7 @@ def add_locate_parser(commands: argparse._SubParsersAction) -> None:
     locate.set_defaults(run=run_locate)
 
 
+@command
 def run_locate(args: argparse.Namespace) -> None:
     """The ``locate`` command, plain or ``--robust``."""
     if args.robust:
@@ -259,11 +269,13 @@ def add_convert_parser(commands: argparse._SubParsersAction) -> None:
     )
     convert.add_argument("file", type=Path, help="projector log (.txt, .txt.xz) or JSON observation document")
     convert.add_argument("output", type=Path, help="the JSON document to write")
+    add_force_argument(convert)
     convert.add_argument("--evaluation", type=int, default=0, help="projector log: which pass's partials (default 0)")
     convert.set_defaults(run=run_convert)
 
 
+@command
 def run_convert(args: argparse.Namespace) -> None:
     """The ``convert`` command."""
-    convert_file(args.file, output_file(args.output, "output"), args.evaluation)
+    convert_file(args.file, output_file(args.output, "OUTPUT", args.force), args.evaluation)
     print(f"wrote {args.output}", file=sys.stderr)

@@ -7,11 +7,13 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from gtsam_mig.cli.common import output_file
-from gtsam_mig.estimation.mig import GeopositionResult, geoposition
-from gtsam_mig.io import datasets
+from gtsam_mig.cli.common import add_force_argument, command, output_file
 from gtsam_mig.plumbing.progress import Progress, ProgressBar
+
+if TYPE_CHECKING:  # the estimator loads when a command runs, not to print --help
+    from gtsam_mig.estimation.mig import GeopositionResult
 
 
 def synthetic_table(
@@ -22,6 +24,7 @@ def synthetic_table(
     `progress` is called after the testbed is built and after each MIG (the 1000-image one
     dominates: each physical model iterates its own ground-to-image).
     """
+    from gtsam_mig.estimation.mig import geoposition
     from gtsam_mig.experiments.synthetic import SyntheticTestbed, balanced_indices
     from gtsam_mig.geodesy.frames import LocalFrame
 
@@ -50,6 +53,9 @@ def synthetic_table(
 
 def testbed_table(sizes: Sequence[int] = (10, 100, 1000)) -> tuple[list[GeopositionResult], str]:
     """MIG on balanced subsets of the shipped testbed, and the table printed by ``testbed``."""
+    from gtsam_mig.estimation.mig import geoposition
+    from gtsam_mig.io import datasets
+
     log = datasets.reference_testbed()
     results = [
         geoposition(log.observations(datasets.balanced_subset(n)), crs=log.crs) for n in sizes
@@ -87,6 +93,7 @@ def add_testbed_parser(commands: argparse._SubParsersAction) -> None:
     testbed.set_defaults(run=run_testbed)
 
 
+@command
 def run_testbed(args: argparse.Namespace) -> None:
     """The ``testbed`` command."""
     results, table = testbed_table()
@@ -104,18 +111,22 @@ def add_synthetic_parser(commands: argparse._SubParsersAction) -> None:
     )
     synthetic.add_argument("--seed", type=int, default=2017, help="seed of the perturbations (default 2017)")
     synthetic.add_argument("--save", type=Path, help="also write the testbed (.npz) for `locate`")
+    add_force_argument(synthetic)
     synthetic.add_argument("--json", action="store_true", help="print the three results as JSON")
     synthetic.set_defaults(run=run_synthetic)
 
 
+@command
 def run_synthetic(args: argparse.Namespace) -> None:
     """The ``synthetic`` command."""
     if args.save:
         from gtsam_mig.experiments.synthetic import SyntheticTestbed
 
-        output_file(args.save, "--save")
+        if args.save.suffix != ".npz":  # numpy's savez adds the suffix
+            args.save = args.save.with_name(args.save.name + ".npz")
+        output_file(args.save, "--save", args.force)
         SyntheticTestbed.generate(args.seed).save(args.save)
         print(f"wrote the synthetic testbed (seed {args.seed}) to {args.save}; `gtsam-mig locate {args.save}` "
               "runs MIG on it", file=sys.stderr)
-    results, table = synthetic_table(args.seed, progress=ProgressBar())
+    results, table = synthetic_table(args.seed, progress=ProgressBar(eta=False))  # its steps differ 100-fold in cost
     print(json.dumps([r.to_dict() for r in results], indent=2) if args.json else table)

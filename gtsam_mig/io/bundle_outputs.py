@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -86,6 +87,12 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
     summary["files"] = written + [str(out / "summary.json")]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
     return summary
+
+
+def output_names(image_ids: Sequence[str]) -> list[str]:
+    """The names of the files :func:`write_outputs` may write for images `image_ids` (checked before a run)."""
+    per_image = [name for i in image_ids for name in (f"{i}_rpc.txt", f"{i}.vrt")]
+    return per_image + ["images.csv", "points.csv", "points.geojson", "gcp_report.csv", "summary.json"]
 
 
 def _bias_metres(model: BiasedRPCModel, covariance_px: NDArray[np.float64]) -> float:
