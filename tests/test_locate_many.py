@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import shutil
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -106,3 +107,35 @@ def test_parquet_where_pyarrow_is_installed(scene, capsys):
     assert code == 0
     table = pq.read_table(out).to_pydict()
     assert table["point_id"] == ["p1", "p2", "lonely", "p3"] and table["status"][2] == "TooFewImagesError"
+
+
+def test_locate_many_reads_the_images_match_and_bundle_read(tmp_path, capsys):
+    """One chain: GeoTIFFs with RPC tags, a VRT and an RPC text file, ids as `match` writes them; the
+    same rows from each form of the same RPC, and warnings as words, not Python's."""
+    pytest.importorskip("rasterio")
+    from gtsam_mig.io.geotiff import open_geotiff
+    from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
+
+    folder = Path(__file__).parent / "data" / "pleiades" / "triplet"
+    tiffs = [open_geotiff(folder / f"img_0{k}.tif") for k in (1, 2, 3)]
+    centre = tiffs[1].rpc.image_to_ground(np.array([160.0, 160.0]), 200.0)
+    rng = np.random.default_rng(3)
+    rows = [(f"t{j}", im.image_id, im.rpc.ground_to_image(centre + [dx, dy, dh]) + rng.normal(0, 0.2, 2))
+            for j, (dx, dy, dh) in enumerate(rng.uniform([-4e-4, -4e-4, -40], [4e-4, 4e-4, 40], (5, 3))) for im in tiffs]
+    ties = write_tiepoints(tmp_path / "ties.csv", TiePoints.from_rows(*zip(*rows)))
+    vrt = write_rpc_vrt(tmp_path / "img_02.vrt", tiffs[1].rpc.coefficients, tiffs[1].path, tiffs[1].size, tiffs[1].dtype)
+    text = write_rpc_text(tmp_path / "img_03.rpc.txt", tiffs[2].rpc.coefficients)
+    results = []
+    for k, images in enumerate([[t.path for t in tiffs], [tiffs[0].path, vrt, text]]):
+        out = tmp_path / f"r{k}.csv"
+        assert main(["locate-many", str(ties), "--images", *map(str, images), "--out", str(out),
+                     "--assumed-bias", "4", "--assumed-rand", "0.3"]) == 0
+        err = capsys.readouterr().err
+        assert "gtsam-mig: warning: ERR_BIAS of img_01 is unknown; assuming 4 m" in err
+        assert "Warning:" not in err and ".py:" not in err  # no "UserWarning: ..." with a file and line
+        with out.open() as handle:
+            results.append({r["point_id"]: r for r in csv.DictReader(handle)})
+    assert set(results[0]) == {f"t{j}" for j in range(5)} and all(r["status"] == "ok" for r in results[0].values())
+    for j in results[0]:
+        np.testing.assert_allclose([float(results[1][j][c]) for c in ("x", "y", "z", "ce90")],
+                                   [float(results[0][j][c]) for c in ("x", "y", "z", "ce90")], rtol=1e-9)
