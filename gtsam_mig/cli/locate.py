@@ -44,7 +44,7 @@ def _is_json(path: Path) -> bool:
         return True
     try:
         with path.open("rb") as handle:
-            return handle.read(64).lstrip().startswith(b"{")
+            return handle.read(64).removeprefix(b"\xef\xbb\xbf").lstrip().startswith(b"{")  # after a UTF-8 BOM
     except OSError as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
 

@@ -143,7 +143,7 @@ def read_control_points(path: str | Path) -> ControlPointTable:
     """
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise FileFormatError(f"cannot read the control-point file: {exc}", path) from exc
     meta: dict[str, tuple[dict[str, str], int]] = {}

@@ -43,7 +43,7 @@ def read_gcp_file(path: str | Path) -> list[GroundControlPoint]:
     """
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise FileFormatError(f"cannot read the GCP file: {exc}", path) from exc
     gcps: list[GroundControlPoint] = []

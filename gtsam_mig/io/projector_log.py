@@ -270,9 +270,9 @@ def _read_block(
 def _read_text(path: Path) -> str:
     try:
         if path.suffix == ".xz":
-            with lzma.open(path, "rt", encoding="utf-8", errors="replace") as handle:
+            with lzma.open(path, "rt", encoding="utf-8-sig", errors="replace") as handle:
                 return handle.read()
-        return path.read_text(encoding="utf-8", errors="replace")
+        return path.read_text(encoding="utf-8-sig", errors="replace")
     except (OSError, EOFError, lzma.LZMAError) as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
 

@@ -46,7 +46,7 @@ def read_tiepoints(path: str | Path) -> TiePoints:
     """
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise FileFormatError(f"cannot read the tie-point file: {exc}", path) from exc
     numbered = [(k + 1, line) for k, line in enumerate(lines) if line.strip() and not line.lstrip().startswith("#")]

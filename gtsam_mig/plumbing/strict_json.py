@@ -51,7 +51,7 @@ def load(path: str | Path) -> Any:
         Unreadable, not UTF-8, or as :func:`loads`.
     """
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = Path(path).read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
     except UnicodeDecodeError as exc:

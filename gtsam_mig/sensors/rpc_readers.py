@@ -313,10 +313,10 @@ def read_rpc(path: str | Path, band: int = 1) -> RPCFile:
     path = Path(path)
     try:
         if path.suffix == ".xz":
-            with lzma.open(path, "rt", encoding="utf-8", errors="replace") as handle:
+            with lzma.open(path, "rt", encoding="utf-8-sig", errors="replace") as handle:
                 text = handle.read()
         else:
-            text = path.read_text(encoding="utf-8", errors="replace")
+            text = path.read_text(encoding="utf-8-sig", errors="replace")
     except (OSError, EOFError, lzma.LZMAError) as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
     stripped = text.lstrip()
