@@ -192,3 +192,22 @@ def test_the_parser_names_every_robust_loss():
     from gtsam_mig.factors.losses import DEFAULT_THRESHOLDS
 
     assert LOSS_NAMES == tuple(sorted(DEFAULT_THRESHOLDS))
+
+
+def test_locate_refuses_an_image_listed_twice_as_bundle_does(capsys, tmp_path):
+    import json
+
+    document = tmp_path / "obs.json"
+    assert main(["convert", str(datasets.data_path("hourmig10.txt")), str(document)]) == 0
+    content = json.loads(document.read_text())
+    content["images"].append(dict(content["images"][2]))
+    twice = tmp_path / "twice.json"
+    twice.write_text(json.dumps(content))
+    code, err = _run(capsys, "locate", str(twice))
+    image_id = content["images"][2]["id"]
+    assert code == 2 and f"image id {image_id!r} appears twice (images 2 and 10)" in err
+    log = datasets.data_path("hourmig10.txt").read_text()
+    doubled = tmp_path / "log.txt"
+    doubled.write_text(log.replace("07DEC19182805_ERROR00", "07DEC19182720_ERROR00"))  # image 1 named as image 0
+    code, err = _run(capsys, "locate", str(doubled))
+    assert code == 2 and "is listed twice (as image 0 and 1)" in err

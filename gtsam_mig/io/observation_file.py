@@ -164,7 +164,7 @@ def read_observation_file(path: str | Path) -> ObservationFile:
     ------
     FileFormatError
         Not JSON, wrong format name or version, a missing or malformed entry (the message names
-        the image and the key), an unknown sensor type.
+        the image and the key), an unknown sensor type, an image id listed twice.
     """
     path = Path(path)
     document = load_json(path)
@@ -179,6 +179,7 @@ def read_observation_file(path: str | Path) -> ObservationFile:
         if not isinstance(images, list) or not images:
             raise FileFormatError('"images" must be a non-empty list', path)
         observations = [_observation(entry, i, path.parent, crs) for i, entry in enumerate(images)]
+        _refuse_repeated_ids([o.image_id for o in observations])
         initial = document.get("initial_point")
         initial = None if initial is None else finite_array(initial, (3,), "initial_point")
     except FileFormatError as exc:
@@ -190,6 +191,16 @@ def read_observation_file(path: str | Path) -> ObservationFile:
     except (MigError, TypeError, ValueError) as exc:
         raise FileFormatError(str(exc), path) from exc
     return ObservationFile(observations, crs, initial, str(path))
+
+
+def _refuse_repeated_ids(ids: list[str]) -> None:
+    """One image measured twice would count its measurement twice (``bundle`` refuses it alike)."""
+    seen: dict[str, int] = {}
+    for k, image_id in enumerate(ids):
+        if image_id in seen:
+            raise FileFormatError(f"image id {image_id!r} appears twice (images {seen[image_id]} and {k}): "
+                                  "each image may be listed once")
+        seen[image_id] = k
 
 
 def _observation(entry: Any, index: int, base: Path, crs: CRS) -> ImageObservation:

@@ -283,7 +283,8 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
     Raises
     ------
     FileFormatError
-        On any malformed, missing, repeated or inconsistent record, with its line number: no images,
+        On any malformed, missing, repeated or inconsistent record, with its line number: no images, an
+        image name listed twice,
         an image without IPXY or without its three ray points, a count ``NIMG`` that differs
         from the images listed, a truncated or misnumbered matrix block, a block for an
         unknown image, passes of unequal length, FINAL without COV and REFVAR.
@@ -308,6 +309,8 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
         if tag == "IMG":
             if len(tokens) != 4 or tokens[2] != str(len(names)):
                 raise cursor.error(f"expected 'HOURMIG IMG {len(names)} NAME', found {line!r}")
+            if tokens[3] in names:  # one image measured twice would count its measurement twice
+                raise cursor.error(f"image {tokens[3]!r} is listed twice (as image {names.index(tokens[3])} and {len(names)})")
             names.append(tokens[3])
         elif tag in ("IPXY", "GPHI", "GPMD", "GPLO"):
             if not names:
