@@ -5,7 +5,9 @@ Francisco Bay, path 44 row 34), unknown spacecraft attitude and position errors 
 Levine's Table 2, and N control points on terrain up to 1500 m high, each imaged through the ray /
 ellipsoid intersection with those errors and shown in the h = 0 systematically corrected image
 with 20 m measurement errors, one of them a blunder. It writes them as a control-point file
-(:mod:`gtsam_mig.io.control_points`), reads it back and runs the MSS control-point filter:
+(:mod:`gtsam_mig.io.control_points`) with each point's sigmas, so that ``gtsam-mig landsat-filter
+DIR/control_points.csv`` with its defaults finds what this script does; reads it back and runs
+the MSS control-point filter:
 automatic selection of the deviations to estimate, the GTSAM solve with the points' heights,
 outlier rejection, the global test, and the predicted 90% errors per pixel and at the worst pixel,
 against the residual actually left over the frame.
@@ -51,8 +53,10 @@ def main(argv: list[str] | None = None) -> None:
     t, theta = geometry.time_and_angle(reference, heights, truth)  # where the real spacecraft saw them
     image = geometry.image(t, theta) + rng.normal(0.0, sigmas, size=(args.points, 2))
     image[0] += [120.0, -90.0]  # a blunder
+    # each CP's own sigmas go into the file, so `gtsam-mig landsat-filter control_points.csv` with its
+    # default sigmas (10/12 m, for CPs without their own) weighs these 20/24 m measurements as they are
     table = ControlPointTable([f"CP{k}" for k in range(args.points)], image, scene.from_local(reference), heights,
-                              np.full((args.points, 2), np.nan), {"lsat": 5, "path": 44, "row": 34})
+                              np.tile(sigmas, (args.points, 1)), {"lsat": 5, "path": 44, "row": 34})
 
     with tempfile.TemporaryDirectory() as scratch:
         out = args.out or Path(scratch)
