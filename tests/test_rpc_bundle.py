@@ -226,3 +226,29 @@ def test_cli_match_reports_and_refuses_zero_matches(tmp_path, capsys):
     assert main(["match", str(pair / "img_01.tif"), str(marseille), "--height-range", "100", "300", "--out", str(out),
                  "--force"]) == 2
     assert "no tie points" in capsys.readouterr().err
+
+
+def test_cli_bundle_robust_outliers_have_no_residual_and_vrts_point_relatively(tmp_path, capsys, real_ties):
+    """Rejected points leave residual_rms_px empty (they have no residual, not a zero one), and each
+    VRT refers to its image relative to itself, so the folder holding both can move."""
+    import csv
+    import shutil
+    import xml.etree.ElementTree as ET
+
+    _, ties_file = real_ties
+    tree = tmp_path / "project"
+    (tree / "images").mkdir(parents=True)
+    images = [shutil.copy(p, tree / "images" / p.name) for p in PATHS]
+    assert main(["bundle", *map(str, images), "--ties", str(ties_file), "--assumed-bias-m", "4", "--assumed-rand-m", "0.3",
+                 "--out", str(tree / "run")]) == 0
+    capsys.readouterr()
+    with (tree / "run" / "points.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    outliers = [r for r in rows if r["inlier"] == "0"]
+    assert outliers and all(r["residual_rms_px"] == "" for r in outliers)
+    assert all(float(r["residual_rms_px"]) >= 0 for r in rows if r["inlier"] == "1")
+    source = ET.parse(tree / "run" / "img_01.vrt").find(".//SourceFilename")
+    assert source.get("relativeToVRT") == "1" and source.text == "../images/img_01.tif"
+    moved = Path(shutil.move(tree, tmp_path / "elsewhere"))
+    with rasterio.open(moved / "run" / "img_01.vrt") as vrt:
+        assert vrt.read(1).shape == (vrt.height, vrt.width) and vrt.rpcs is not None

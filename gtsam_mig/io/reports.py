@@ -66,12 +66,14 @@ POINT_HEADER = ("point_id", "kind", "lon", "lat", "height", "sigma_e", "sigma_n"
 
 
 def point_rows(ids, kinds, lonlath, covariances, ce90, le90, views, residual_rms, inlier, dem_dh=None) -> list[list[object]]:
-    """The per-point CSV rows (module docstring)."""
+    """The per-point CSV rows (module docstring); an outlier's residual is left empty (NaN), not 0: with
+    its observations rejected it has none."""
     sigmas = np.sqrt(np.maximum(np.diagonal(covariances, axis1=1, axis2=2), 0.0))
     rows = []
     for j in range(len(ids)):
         row = [ids[j], kinds[j], float(lonlath[j, 0]), float(lonlath[j, 1]), float(lonlath[j, 2]),
-               *(float(s) for s in sigmas[j]), float(ce90[j]), float(le90[j]), int(views[j]), float(residual_rms[j]), int(bool(inlier[j]))]
+               *(float(s) for s in sigmas[j]), float(ce90[j]), float(le90[j]), int(views[j]),
+               float(residual_rms[j]) if inlier[j] else float("nan"), int(bool(inlier[j]))]
         if dem_dh is not None:
             row.append(float(dem_dh[j]))
         rows.append(row)

@@ -4,8 +4,8 @@
   sidecar (GDAL's RPC text layout: ``LINE_OFF: ... pixels``, ``LINE_NUM_COEFF_1`` .. ``_20``),
   which rpcm, s2p and ASP also read, and :func:`gtsam_mig.sensors.rpc_readers.read_rpc` reads
   back. Image coordinates are GDAL's: 0-based, (0, 0) the centre of the first pixel.
-* :func:`write_rpc_vrt` -- a GDAL VRT that shows an existing image (not copied) with this RPC in
-  its ``RPC`` metadata domain: any GDAL-based tool (rasterio, s2p, QGIS, gdalwarp -rpc) opens the
+* :func:`write_rpc_vrt` -- a GDAL VRT that shows an existing image (not copied; by a path relative
+  to the VRT where there is one) with this RPC in its ``RPC`` metadata domain: any GDAL-based tool (rasterio, s2p, QGIS, gdalwarp -rpc) opens the
   image with the adjusted RPC; the VRT's own RPC wins over the source image's tags.
 
 ERR_BIAS / ERR_RAND of None (unknown) are written as -1, RPC00B's "unknown".
@@ -13,6 +13,7 @@ ERR_BIAS / ERR_RAND of None (unknown) are written as -1, RPC00B's "unknown".
 
 from __future__ import annotations
 
+import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -62,6 +63,16 @@ def write_rpc_text(path: str | Path, coefficients: RPCCoefficients) -> Path:
     return path
 
 
+def _source_name(image: Path, vrt: Path) -> tuple[str, bool]:
+    """The image's name as the VRT refers to it: relative to the VRT's folder when there is such a
+    path (GDAL's own habit: the folder holding both can move), else absolute (another drive on Windows)."""
+    image, folder = image.resolve(), vrt.resolve().parent
+    try:
+        return Path(os.path.relpath(image, folder)).as_posix(), True
+    except ValueError:
+        return str(image), False
+
+
 def write_rpc_vrt(path: str | Path, coefficients: RPCCoefficients, image: str | Path, size: tuple[int, int],
                   dtype: str, bands: int = 1) -> Path:
     """Write a VRT showing `image` (columns x rows `size`, numpy `dtype`) with this RPC (module docstring)."""
@@ -73,11 +84,11 @@ def write_rpc_vrt(path: str | Path, coefficients: RPCCoefficients, image: str | 
     metadata = ET.SubElement(root, "Metadata", domain="RPC")
     for key, value in rpc_fields(coefficients).items():
         ET.SubElement(metadata, "MDI", key=key).text = value
-    source_name = str(Path(image).resolve())
+    source_name, relative = _source_name(Path(image), path)
     for band in range(1, bands + 1):
         element = ET.SubElement(root, "VRTRasterBand", dataType=_GDAL_TYPES[dtype], band=str(band))
         source = ET.SubElement(element, "SimpleSource")
-        ET.SubElement(source, "SourceFilename", relativeToVRT="0").text = source_name
+        ET.SubElement(source, "SourceFilename", relativeToVRT=str(int(relative))).text = source_name
         ET.SubElement(source, "SourceBand").text = str(band)
         rect = {"xOff": "0", "yOff": "0", "xSize": str(width), "ySize": str(height)}
         ET.SubElement(source, "SrcRect", rect)
