@@ -252,3 +252,36 @@ def test_cli_bundle_robust_outliers_have_no_residual_and_vrts_point_relatively(t
     moved = Path(shutil.move(tree, tmp_path / "elsewhere"))
     with rasterio.open(moved / "run" / "img_01.vrt") as vrt:
         assert vrt.read(1).shape == (vrt.height, vrt.width) and vrt.rpcs is not None
+
+
+def test_cli_bundle_reports_every_gcp_outcome_and_the_global_test(images, tmp_path, capsys):
+    """A GCP measured 80 px off (in every image) is reported rejected with its statistics and residuals, never as a zero offset;
+    the global test (statistic, dof, p) is on stdout and in summary.json, with a warning when it fails."""
+    biases = np.array([[3.0, -2.0], [2.5, -1.5], [2.0, -2.0]])
+    _, ties, gcps = synthetic(images, biases)
+    wrong = gcps[0]
+    gcps[0] = GroundControlPoint(wrong.gcp_id, wrong.lat, wrong.lon, wrong.height, wrong.sigmas, wrong.images,
+                                 wrong.pixels + [80.0, 0.0], wrong.pixel_sigmas)
+    argv = ["bundle", *map(str, PATHS), "--ties", str(write_tiepoints(tmp_path / "t.csv", ties)),
+            "--gcp", str(write_gcp_file(tmp_path / "control.gcp", gcps)), "--pixel-sigma", "0.2",
+            "--assumed-bias-m", "4", "--assumed-rand-m", "0.001"]
+    assert main([*argv, "--out", str(tmp_path / "run")]) == 0
+    printed = capsys.readouterr()
+    line = next(x for x in printed.out.splitlines() if x.startswith("GCP g0:"))
+    assert line.startswith("GCP g0: REJECTED") and "+0.000 +0.000 +0.000" not in line and "(rejected)" in line
+    assert all(next(x for x in printed.out.splitlines() if x.startswith(f"GCP g{k}:")).startswith(f"GCP g{k}: used")
+               for k in (1, 2, 3))
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    g0 = summary["gcp_report"][0]
+    assert g0["status"] == "rejected" and g0["offset_enu_m"] == [None, None, None]
+    assert all(not v["used"] and v["statistic"] > 1e3 and abs(v["residual_px"][0]) > 70 for v in g0["images"].values())
+    test = summary["global_test"]
+    assert test["passed"] and test["dof"] == summary["dof"] and 0.05 <= test["p_value"] <= 1
+    assert f"global test: chi-square {test['statistic']:.1f} on {test['dof']} dof" in printed.out
+    assert "global test fails" not in printed.err
+    # stated sigmas 20 times too small: the test fails, and says so
+    assert main([*argv, "--pixel-sigma", "0.01", "--loss", "none", "--out", str(tmp_path / "tight")]) == 0
+    printed = capsys.readouterr()
+    test = json.loads((tmp_path / "tight" / "summary.json").read_text())["global_test"]
+    assert not test["passed"] and test["p_value"] < 1e-10 and "FAILED at 0.05" in printed.out
+    assert "gtsam-mig: warning: the global test fails at 0.05" in printed.err

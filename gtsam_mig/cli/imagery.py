@@ -19,6 +19,7 @@ from gtsam_mig.cli.common import (
     output_folder,
     positive_float,
     positive_int,
+    probability,
     unit_interval,
 )
 from gtsam_mig.plumbing.progress import ProgressBar, end_line
@@ -69,6 +70,8 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--affine", action="store_true", help="adjust an affine term too (not exact in RPC00B)")
     bundle.add_argument("--loss", type=str.lower, choices=(*LOSS_NAMES, "none"), default="cauchy",
                         help="robust loss (default cauchy; 'none' for least squares)")
+    bundle.add_argument("--global-alpha", type=probability, default=0.05,
+                        help="level of the global (chi-square) test of the adjustment (default 0.05)")
     bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
     add_force_argument(bundle)
     bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -142,10 +145,42 @@ def run_bundle(args: argparse.Namespace) -> dict:
     solving(0, 1, "first robust pass" if args.loss != "none" else "least squares")
     result = adjust(setup, loss=None if args.loss == "none" else args.loss, compare_dem=compare, progress=solving)
     bar(3, 4, "adjusted")
-    summary = write_outputs(result, args.out)
+    summary = write_outputs(result, args.out, args.global_alpha)
     bar(4, 4, "written")
     print(json.dumps(summary, indent=2, default=float) if args.json else format_bundle(summary))
+    warning = global_test_warning(summary["global_test"])
+    if warning:
+        print(warning, file=sys.stderr)
     return summary
+
+
+def format_global_test(test: dict) -> str:
+    """The global test line of the ``bundle`` report."""
+    if test["p_value"] is None:
+        return f"global test: no redundancy (dof {test['dof']}), nothing to test"
+    verdict = "passed" if test["passed"] else "FAILED"
+    return (f"global test: chi-square {test['statistic']:.1f} on {test['dof']} dof (reference variance "
+            f"{test['reference_variance']:.3f}), p = {test['p_value']:.3g}: {verdict} at {test['alpha']:g}")
+
+
+def format_gcp(g: dict) -> str:
+    """One GCP's outcome: used with its ground offset, or rejected with each image's statistic and residual."""
+    images = "; ".join(f"{k} {v['residual_px'][0]:+.2f} {v['residual_px'][1]:+.2f} px, statistic {v['statistic']:.4g}"
+                       + ("" if v["used"] else " (rejected)") for k, v in g["images"].items())
+    if g["status"] == "used":
+        e, n, u = g["offset_enu_m"]
+        return f"GCP {g['gcp']}: used, offset E N U {e:+.3f} {n:+.3f} {u:+.3f} m (adjusted - surveyed); {images}"
+    return f"GCP {g['gcp']}: REJECTED, every observation of it failed its test (no offset estimated); {images}"
+
+
+def global_test_warning(test: dict) -> str | None:
+    """The warning a failed global test prints on stderr, or None."""
+    if test["passed"] is not False:
+        return None
+    return (f"gtsam-mig: warning: the global test fails at {test['alpha']:g}: reference variance "
+            f"{test['reference_variance']:.3g} on {test['dof']} dof, p = {test['p_value']:.3g}; the residuals are larger "
+            "than the stated sigmas allow (tie points from other images? --pixel-sigma, ERR_RAND or the GCP sigmas too "
+            "small?): the covariances written are too optimistic")
 
 
 def format_bundle(summary: dict) -> str:
@@ -169,9 +204,8 @@ def format_bundle(summary: dict) -> str:
     if "dem_height_difference" in summary:
         d = summary["dem_height_difference"]
         lines.append(f"height - DEM: median {d['median_m']:+.3f} m, NMAD {d['nmad_m']:.3f} m over {d['n']} points")
-    for g in summary["gcp_report"]:
-        lines.append(f"GCP {g['gcp']}: offset E N U {g['offset_enu_m'][0]:+.3f} {g['offset_enu_m'][1]:+.3f} "
-                     f"{g['offset_enu_m'][2]:+.3f} m")
+    lines.append(format_global_test(summary["global_test"]))
+    lines += [format_gcp(g) for g in summary["gcp_report"]]
     lines += [f"note: {n}" for n in summary["notes"]]
     lines.append("RPCs re-read, max difference (px): " + ", ".join(f"{k} {v:.1e}" for k, v in summary["rpc_check_max_px"].items()))
     lines.append("wrote " + ", ".join(summary["files"]))

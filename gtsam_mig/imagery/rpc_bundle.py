@@ -269,6 +269,10 @@ class ImageStatistics:
         }
 
 
+#: Level of the global test in the bundle summary (one-sided: residuals too large for their sigmas).
+GLOBAL_ALPHA = 0.05
+
+
 @dataclass
 class AdjustmentResult:
     """Everything :func:`adjust` found (module docstring, step 3).
@@ -335,8 +339,19 @@ class AdjustmentResult:
             covariance[np.ix_(model._active, model._active)] = self.solution.parameter_covariance(i)
         return model.shift(self.solution.parameters[i]), covariance
 
-    def to_dict(self) -> dict:
-        """The ``gtsam-mig bundle --json`` summary."""
+    def global_test(self, alpha: float = GLOBAL_ALPHA) -> dict:
+        """The global test of the adjustment: chi^2 = r' W r of the inliers on `dof`, p = P(chi2_dof >= chi^2)
+        (:class:`~gtsam_mig.estimation.accuracy.ReferenceVariance`); passed when p >= `alpha`. A failure
+        says the residuals are larger than the stated sigmas (pixel sigma, ERR_RAND, GCP sigmas) allow."""
+        chi_square = float(self.reference_variance * self.dof)
+        if self.dof < 1:
+            return {"statistic": chi_square, "dof": int(self.dof), "p_value": None, "alpha": alpha, "passed": None}
+        test = accuracy.ReferenceVariance.from_chi_square(chi_square, int(self.dof))
+        return {"statistic": test.chi_square, "dof": test.dof, "reference_variance": test.value, "p_value": test.p_value,
+                "alpha": alpha, "passed": bool(test.p_value >= alpha)}
+
+    def to_dict(self, global_alpha: float = GLOBAL_ALPHA) -> dict:
+        """The ``gtsam-mig bundle --json`` summary (the global test at level `global_alpha`)."""
         ties = ~self.setup.is_gcp
         dem_rows = self.setup.dem_rows
         summary = {
@@ -348,6 +363,7 @@ class AdjustmentResult:
             "tie_points": int(ties.sum()), "inlier_tie_points": int((self.point_inlier & ties).sum()),
             "gcps": len(self.setup.gcps),
             "reference_variance": float(self.reference_variance), "dof": int(self.dof),
+            "global_test": self.global_test(global_alpha),
             "iterations": int(self.solution.iterations), "converged": bool(self.solution.converged),
             "median_ce90_m": float(np.nanmedian(self.ce90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
             "median_le90_m": float(np.nanmedian(self.le90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
@@ -367,6 +383,41 @@ class AdjustmentResult:
             robust = self.robust.to_dict()
             summary["robust"] = {k: robust[k] for k in ("loss", "alpha", "passes") if k in robust}
         return summary
+
+
+def _gcp_rows(setup: BundleSetup, solution: BundleSolution, robust, inlier: NDArray[np.bool_], points: NDArray[np.float64],
+              residual: NDArray[np.float64], ce90: NDArray[np.float64], le90: NDArray[np.float64],
+              point_inlier: NDArray[np.bool_]) -> list[dict]:
+    """Each GCP's outcome: "used" (an inlier point: its ground offset, adjusted - surveyed, ENU m) or
+    "rejected" (every image observation of it rejected: it constrains nothing, its offset is not
+    estimated and is None), with each image's residual (px), 2-dof test statistic and p-value, and
+    whether that observation was kept. A rejected observation's statistic is the one it was
+    rejected with."""
+    if not setup.gcps:
+        return []
+    problem = setup.problem
+    statistics = solution.observation_statistics()
+    at_rejection = {r.index: r for r in getattr(robust, "rejected", [])}
+    rows_out = []
+    for g, (gcp, surveyed) in enumerate(zip(setup.gcps, setup.gcp_enu)):
+        j = int(np.flatnonzero(setup.is_gcp)[g])
+        used = bool(point_inlier[j])
+        offset = points[j] - surveyed if used else np.full(3, np.nan)
+        images = {}
+        for r in np.flatnonzero((problem.point_index == j) & ~setup.dem_rows):
+            statistic, p_value = float(statistics.statistic[r]), float(statistics.p_value[r])
+            if not inlier[r] and r in at_rejection:
+                statistic, p_value = at_rejection[r].statistic, at_rejection[r].p_value
+            images[setup.images[int(problem.image_index[r])].image_id] = {
+                "residual_px": residual[r].tolist(), "statistic": statistic, "p_value": p_value, "used": bool(inlier[r])}
+        rows_out.append({
+            "gcp": gcp.gcp_id, "status": "used" if used else "rejected",
+            "offset_enu_m": [None if not np.isfinite(v) else float(v) for v in offset],
+            "horizontal_offset_m": float(np.hypot(*offset[:2])) if used else None,
+            "height_offset_m": float(offset[2]) if used else None, "ce90_m": float(ce90[j]), "le90_m": float(le90[j]),
+            "image_residuals_px": {k: v["residual_px"] for k, v in images.items()}, "images": images,
+        })
+    return rows_out
 
 
 def _robust_summary(values: NDArray[np.float64]) -> dict:
@@ -448,16 +499,7 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     dem_difference = None
     if compare_dem is not None:
         dem_difference = lonlath[:, 2] - compare_dem.height_at(lonlath[:, :2])
-    gcp_rows = []
-    for g, (gcp, surveyed) in enumerate(zip(setup.gcps, setup.gcp_enu)):
-        j = int(np.flatnonzero(setup.is_gcp)[g])
-        offset = points[j] - surveyed
-        rows = np.flatnonzero((problem.point_index == j) & image_rows)
-        gcp_rows.append({
-            "gcp": gcp.gcp_id, "offset_enu_m": offset.tolist(), "horizontal_offset_m": float(np.hypot(*offset[:2])),
-            "height_offset_m": float(offset[2]), "ce90_m": float(ce90[j]), "le90_m": float(le90[j]),
-            "image_residuals_px": {setup.images[int(problem.image_index[r])].image_id: residual[r].tolist() for r in rows},
-        })
+    gcp_rows = _gcp_rows(setup, solution, robust, inlier, points, residual, ce90, le90, point_inlier)
     dem_rows = setup.dem_rows & fitted
     dof = solution.dof - int(dem_rows.sum())  # the DEM measurements' unused second rows
     return AdjustmentResult(setup, solution, inlier, robust, stats, points, lonlath, covariances, ce90, le90, residual_rms, views,

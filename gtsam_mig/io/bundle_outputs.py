@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.imagery.rpc_bundle import AdjustmentResult
+from gtsam_mig.imagery.rpc_bundle import GLOBAL_ALPHA, AdjustmentResult
 from gtsam_mig.io.reports import POINT_HEADER, point_rows, write_csv, write_points_geojson
 from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
 from gtsam_mig.sensors.rpc import RPCValidityWarning
@@ -28,7 +28,7 @@ IMAGE_HEADER = ("image", "observations", "inliers", "mean_col_before_px", "mean_
                 "bias_col_px", "bias_row_px", "sigma_bias_col_px", "sigma_bias_row_px", "bias_correlation", "rpc_exact")
 
 
-def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object]:
+def write_outputs(result: AdjustmentResult, out: str | Path, global_alpha: float = GLOBAL_ALPHA) -> dict[str, object]:
     """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
 
     Files: ``<image>_rpc.txt`` (GDAL RPC text; also the sidecar name GDAL looks for next to
@@ -36,7 +36,7 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
     ``images.csv``, ``points.csv``, ``points.geojson``, ``gcp_report.csv`` (with GCPs) and
     ``summary.json``. Returns the summary, with ``rpc_check``: for every image, the largest
     pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
-    adjusted points.
+    adjusted points, and the global test at level `global_alpha`.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -79,10 +79,13 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
                                             result.covariances_enu)))
     if result.gcp_rows:
         gcp_table = [[g["gcp"], *g["offset_enu_m"], g["horizontal_offset_m"], g["ce90_m"], g["le90_m"],
-                      ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items())] for g in result.gcp_rows]
+                      ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items()), g["status"],
+                      ";".join(f"{k}:{v['statistic']:.4g}{'' if v['used'] else '(rejected)'}" for k, v in g["images"].items())]
+                     for g in result.gcp_rows]
         written.append(str(write_csv(out / "gcp_report.csv", ("gcp", "d_east_m", "d_north_m", "d_up_m", "horizontal_m", "ce90_m",
-                                                              "le90_m", "image_residuals_col_row_px"), gcp_table)))
-    summary = result.to_dict()
+                                                              "le90_m", "image_residuals_col_row_px", "status",
+                                                              "image_statistics"), gcp_table)))
+    summary = result.to_dict(global_alpha)
     summary["rpc_check_max_px"] = checks
     summary["files"] = written + [str(out / "summary.json")]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
