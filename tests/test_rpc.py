@@ -245,8 +245,9 @@ def test_mig_on_the_pleiades_triplet_folded_and_explicit(tmp_path, capsys):
     }
     path = tmp_path / "triplet.json"
     path.write_text(json.dumps(document))
-    with pytest.warns(AssumedAccuracyWarning):
-        assert main(["locate", str(path), "--json"]) == 0
-    result = json.loads(capsys.readouterr().out)
+    assert main(["locate", str(path), "--json"]) == 0
+    printed = capsys.readouterr()
+    assert "gtsam-mig: warning: ERR_BIAS of rpc_01.xml is unknown; assuming 4 m" in printed.err  # worded, not raised
+    result = json.loads(printed.out)
     np.testing.assert_allclose(result["point"], truth, atol=1e-7)
     assert result["n_images"] == 3
