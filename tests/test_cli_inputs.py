@@ -142,6 +142,7 @@ def test_locate_many_checks_before_reading_the_images(capsys, monkeypatch, tmp_p
         (["--out", str(tmp_path / "r.csv"), "--pixel-sigma", "-1"], "argument --pixel-sigma"),
         (["--out", str(tmp_path / "r.csv"), "--chunk-size", "0"], "argument --chunk-size"),
         (["--out", str(tmp_path / "r.csv"), "--assumed-bias", "-4"], "argument --assumed-bias"),
+        (["--out", str(tmp_path / "r.csv"), "--crs", "EPSG:99999"], "--crs EPSG:99999: unknown coordinate reference system"),
     ]:
         code, err = _run(capsys, "locate-many", str(ties), "--images", *rpcs, *extra)
         assert code == 2 and message in err, err

@@ -52,7 +52,7 @@ def run_locate_many(args: argparse.Namespace) -> None:
     from gtsam_mig.io.batch_results import SUFFIXES, write_batch_results
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
-    from gtsam_mig.plumbing.errors import FileFormatError, MigError
+    from gtsam_mig.plumbing.errors import FileFormatError, InputError, MigError
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
     if args.out.suffix.lower() not in SUFFIXES:
@@ -60,6 +60,13 @@ def run_locate_many(args: argparse.Namespace) -> None:
     if args.out.suffix.lower() == ".parquet" and find_spec("pyarrow") is None:
         raise MigError("writing Parquet needs pyarrow: pip install pyarrow (or write .csv / .npz)")
     output_file(args.out, "--out", args.force)
+    if args.crs is not None:
+        from gtsam_mig.geodesy.frames import as_3d_crs
+
+        try:
+            as_3d_crs(args.crs)
+        except InputError as exc:
+            raise InputError(f"--crs {args.crs}: {exc}") from None
     sensors, extra = {}, {}
     for image in load_images(args.images):
         if args.error_model == "rpc":
