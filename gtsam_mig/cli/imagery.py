@@ -94,7 +94,8 @@ def run_match(args: argparse.Namespace) -> dict:
 
         low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
         heights = (low - 10.0, high + 10.0)
-    ties, report = match_images(images, heights, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
+    bar = ProgressBar(eta=False)  # keypoints of an image and matches of a pair: steps of unlike cost, no eta
+    ties, report = match_images(images, heights, args.threshold, args.ratio, args.max_features, progress=bar)
     comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."
                f"{report.height_range[1]:.1f} m, threshold {args.threshold} px, ratio {args.ratio}")
     write_tiepoints(args.out, ties, comment)

@@ -32,7 +32,8 @@ def run_landsat(args: argparse.Namespace) -> None:
     """The ``landsat`` command."""
     from gtsam_mig.experiments.levine1981 import format_report, reproduce
 
-    report = reproduce(args.sets, args.samples, args.quick, args.seed, progress=ProgressBar(delay=2.0))
+    bar = ProgressBar(delay=2.0, eta=False)  # examples and table cells of unlike cost: no eta
+    report = reproduce(args.sets, args.samples, args.quick, args.seed, progress=bar)
     print(json.dumps(report, indent=2, default=float) if args.json else format_report(report))
 
 

@@ -256,7 +256,8 @@ def run_locate(args: argparse.Namespace) -> None:
         return
     if (args.loss, args.threshold, args.alpha) != (None, None, None):
         raise InputError("--loss, --threshold and --alpha need --robust")
-    result = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
+    bar = ProgressBar(delay=2.0, eta=False)  # Gauss-Newton steps: their number is not known ahead
+    result = locate_file(args.file, args.evaluation, args.factor, bar)
     print(json.dumps(result.to_dict(), indent=2) if args.json else format_result(result))
 
 
