@@ -212,3 +212,19 @@ def test_locate_refuses_an_image_listed_twice_as_bundle_does(capsys, tmp_path):
     doubled.write_text(log.replace("07DEC19182805_ERROR00", "07DEC19182720_ERROR00"))  # image 1 named as image 0
     code, err = _run(capsys, "locate", str(doubled))
     assert code == 2 and "is listed twice (as image 0 and 1)" in err
+
+
+def test_every_command_words_its_warnings_and_checks_its_outputs():
+    """Every command's run function goes through cli.common.command, and every output option is
+    replaced only with --force."""
+    import argparse
+
+    from gtsam_mig.cli.main import _parser
+
+    commands = next(a for a in _parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, parser in commands.choices.items():
+        run = parser.get_default("run")
+        assert hasattr(run, "__wrapped__"), f"{name}: its run function is not decorated with cli.common.command"
+        options = {o for a in parser._actions for o in a.option_strings}
+        writes = {"--out", "--save", "--residuals", "--map"} & options or ({"OUTPUT"} if name == "convert" else set())
+        assert not writes or "--force" in options, f"{name} writes {writes} but has no --force"
