@@ -71,6 +71,20 @@ def test_a_silent_phase_still_shows_its_elapsed_time():
     assert stream.getvalue() == after  # a finished bar stops redrawing
 
 
+def test_nothing_is_drawn_after_the_command_has_ended_the_line():
+    """A delayed bar whose run ended early (end_line, as every command does on its way out) stays quiet."""
+    stream = io.StringIO()
+    bar = ProgressBar(stream, delay=0.2, heartbeat=0.05)
+    bar(0, 3, "reading")  # within the delay: not drawn
+    end_line()
+    time.sleep(0.4)
+    assert stream.getvalue() == ""
+    bar(1, 3, "reading")  # called again: it draws (the delay has passed) and ticks
+    time.sleep(0.2)
+    assert stream.getvalue().count("reading") >= 2
+    end_line()
+
+
 def test_warnings_are_worded_once_and_errors_start_a_fresh_line(capsys):
     @command
     def run(args: argparse.Namespace) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from typing import TextIO
 
@@ -20,12 +21,16 @@ Progress = Callable[[int, int, str], None]
 
 _lock = threading.Lock()
 _open: ProgressBar | None = None  # the bar whose line is drawn and not yet ended
+_live: weakref.WeakSet[ProgressBar] = weakref.WeakSet()  # bars whose heartbeat may still redraw
 
 
 def end_line() -> None:
-    """End the line of the bar drawn last, if it is unfinished (no-op otherwise)."""
+    """End the line of the bar drawn last, if it is unfinished, and stop every bar's heartbeat
+    until that bar is called again (so nothing is redrawn after the command's own output)."""
     global _open
     with _lock:
+        for bar in _live:
+            bar.paused = True
         if _open is not None:
             _open.stream.write("\n")
             _open.stream.flush()
@@ -52,11 +57,14 @@ class ProgressBar:
         self.heartbeat = heartbeat
         self.drawn = False
         self.state: tuple[int, int, str] | None = None
+        self.paused = False
         self._ticker: threading.Thread | None = None
 
     def __call__(self, done: int, total: int, label: str) -> None:
         with _lock:
             self.state = (done, total, label)
+            self.paused = False
+            _live.add(self)
             self._draw()
         if self.heartbeat and self._ticker is None and done < total:
             self._ticker = threading.Thread(target=self._tick, name="progress-heartbeat", daemon=True)
@@ -95,7 +103,7 @@ class ProgressBar:
             with _lock:
                 assert self.state is not None
                 finished = self.state[0] >= self.state[1]
-                if finished or (self.drawn and _open is not self):
+                if finished or self.paused or (self.drawn and _open is not self):
                     self._ticker = None
                     return
                 self._draw()
