@@ -123,3 +123,32 @@ def test_help_imports_no_heavy_module_and_costs_little_more_than_numpy():
     assert not [m for m in imported if m in HEAVY or m.split(".")[0] in HEAVY]
     baseline = _fastest("import argparse, json, numpy")
     assert _fastest(HELP) < 2.0 * baseline + 0.05
+
+
+def test_synthetic_shows_the_solver_phase_of_its_long_step(monkeypatch):
+    """`synthetic` sat at 3/4 for a minute: its MIG's own phases now reach the bar's label, in the same step."""
+    import numpy as np
+
+    from gtsam_mig.cli.testbeds import synthetic_table
+    from gtsam_mig.experiments import synthetic
+    from gtsam_mig.io import datasets
+    from gtsam_mig.io.projector_log import read_projector_log
+
+    log = read_projector_log(datasets.data_path("hourmig10.txt"))
+
+    class Small:  # the shipped 10-image log stands in for the 1000 pushbroom models
+        truth_ecef = np.zeros(3)
+
+        def observation_set(self):
+            return self
+
+        def subset(self, indices):
+            return log.observations()
+
+    monkeypatch.setattr(synthetic.SyntheticTestbed, "generate", classmethod(lambda cls, seed: Small()))
+    monkeypatch.setattr(synthetic, "balanced_indices", lambda n: list(range(n)))
+    calls = []
+    synthetic_table(sizes=(10, 100), progress=lambda *a: calls.append(a))
+    solver = [c for c in calls if c[2].startswith("MIG n=100, ")]
+    assert solver and all(c[:2] == (2, 3) for c in solver) and solver[-1][2] == "MIG n=100, marginals"
+    assert any("Gauss-Newton step" in c[2] for c in solver) and calls[-1] == (3, 3, "done")

@@ -22,7 +22,8 @@ def synthetic_table(
     """MIG on balanced subsets of the synthetic testbed, and the table printed by ``synthetic``.
 
     `progress` is called after the testbed is built and after each MIG (the 1000-image one
-    dominates: each physical model iterates its own ground-to-image).
+    dominates: each physical model iterates its own ground-to-image), and with each MIG's own
+    phase (Gauss-Newton step, marginals) in the label.
     """
     from gtsam_mig.estimation.mig import geoposition
     from gtsam_mig.experiments.synthetic import SyntheticTestbed, balanced_indices
@@ -36,9 +37,14 @@ def synthetic_table(
     truth = LocalFrame(testbed.truth_ecef)
     results = []
     for k, n in enumerate(sizes):
+        step = None
         if progress:
             progress(1 + k, steps, f"MIG n={n}")
-        results.append(geoposition(bundle.subset(balanced_indices(n))))
+
+            def step(done: int, total: int, label: str, k: int = k, n: int = n) -> None:
+                progress(1 + k, steps, f"MIG n={n}, {label}")  # the solver's own phase, in the same step
+
+        results.append(geoposition(bundle.subset(balanced_indices(n)), progress=step))
     if progress:
         progress(steps, steps, "done")
     header = f"{'n':>5} {'dE':>8} {'dN':>8} {'dU':>8} {'CE90':>7} {'LE90':>7} {'refvar':>7} {'p':>6} {'iter':>5}"
