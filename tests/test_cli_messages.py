@@ -152,3 +152,14 @@ def test_synthetic_shows_the_solver_phase_of_its_long_step(monkeypatch):
     solver = [c for c in calls if c[2].startswith("MIG n=100, ")]
     assert solver and all(c[:2] == (2, 3) for c in solver) and solver[-1][2] == "MIG n=100, marginals"
     assert any("Gauss-Newton step" in c[2] for c in solver) and calls[-1] == (3, 3, "done")
+
+
+def test_library_deprecations_stay_hidden_as_python_hides_them(capsys):
+    @command
+    def run(args: argparse.Namespace) -> None:
+        warnings.warn("numpy.something is deprecated", DeprecationWarning, stacklevel=1)
+        warnings.warn("the RPC is used outside its validity box", UserWarning, stacklevel=1)
+
+    run(argparse.Namespace())
+    err = capsys.readouterr().err
+    assert "deprecated" not in err and "gtsam-mig: warning: the RPC is used outside its validity box" in err

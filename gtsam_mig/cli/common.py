@@ -210,7 +210,9 @@ def command(run: Callable[[argparse.Namespace], T]) -> Callable[[argparse.Namesp
     @functools.wraps(run)
     def wrapped(args: argparse.Namespace) -> T:
         with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+            warnings.simplefilter("always")  # each occurrence recorded; counted below
+            for hidden in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                warnings.simplefilter("ignore", hidden)  # what Python hides by default stays hidden
             try:
                 return run(args)
             finally:
