@@ -223,5 +223,65 @@ def test_cli_match_reports_and_refuses_zero_matches(tmp_path, capsys):
     assert main(["match", str(pair / "img_01.tif"), str(pair / "img_02.tif"), "--height-range", "2000", "2600", "--out", str(out), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["tie_points"] > 300 and out.exists()
-    assert main(["match", str(pair / "img_01.tif"), str(marseille), "--height-range", "100", "300", "--out", str(out)]) == 2
+    assert main(["match", str(pair / "img_01.tif"), str(marseille), "--height-range", "100", "300", "--out", str(out),
+                 "--force"]) == 2
     assert "no tie points" in capsys.readouterr().err
+
+
+def test_cli_bundle_robust_outliers_have_no_residual_and_vrts_point_relatively(tmp_path, capsys, real_ties):
+    """Rejected points leave residual_rms_px empty (they have no residual, not a zero one), and each
+    VRT refers to its image relative to itself, so the folder holding both can move."""
+    import csv
+    import shutil
+    import xml.etree.ElementTree as ET
+
+    _, ties_file = real_ties
+    tree = tmp_path / "project"
+    (tree / "images").mkdir(parents=True)
+    images = [shutil.copy(p, tree / "images" / p.name) for p in PATHS]
+    assert main(["bundle", *map(str, images), "--ties", str(ties_file), "--assumed-bias-m", "4", "--assumed-rand-m", "0.3",
+                 "--out", str(tree / "run")]) == 0
+    capsys.readouterr()
+    with (tree / "run" / "points.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    outliers = [r for r in rows if r["inlier"] == "0"]
+    assert outliers and all(r["residual_rms_px"] == "" for r in outliers)
+    assert all(float(r["residual_rms_px"]) >= 0 for r in rows if r["inlier"] == "1")
+    source = ET.parse(tree / "run" / "img_01.vrt").find(".//SourceFilename")
+    assert source.get("relativeToVRT") == "1" and source.text == "../images/img_01.tif"
+    moved = Path(shutil.move(tree, tmp_path / "elsewhere"))
+    with rasterio.open(moved / "run" / "img_01.vrt") as vrt:
+        assert vrt.read(1).shape == (vrt.height, vrt.width) and vrt.rpcs is not None
+
+
+def test_cli_bundle_reports_every_gcp_outcome_and_the_global_test(images, tmp_path, capsys):
+    """A GCP measured 80 px off (in every image) is reported rejected with its statistics and residuals, never as a zero offset;
+    the global test (statistic, dof, p) is on stdout and in summary.json, with a warning when it fails."""
+    biases = np.array([[3.0, -2.0], [2.5, -1.5], [2.0, -2.0]])
+    _, ties, gcps = synthetic(images, biases)
+    wrong = gcps[0]
+    gcps[0] = GroundControlPoint(wrong.gcp_id, wrong.lat, wrong.lon, wrong.height, wrong.sigmas, wrong.images,
+                                 wrong.pixels + [80.0, 0.0], wrong.pixel_sigmas)
+    argv = ["bundle", *map(str, PATHS), "--ties", str(write_tiepoints(tmp_path / "t.csv", ties)),
+            "--gcp", str(write_gcp_file(tmp_path / "control.gcp", gcps)), "--pixel-sigma", "0.2",
+            "--assumed-bias-m", "4", "--assumed-rand-m", "0.001"]
+    assert main([*argv, "--out", str(tmp_path / "run")]) == 0
+    printed = capsys.readouterr()
+    line = next(x for x in printed.out.splitlines() if x.startswith("GCP g0:"))
+    assert line.startswith("GCP g0: REJECTED") and "+0.000 +0.000 +0.000" not in line and "(rejected)" in line
+    assert all(next(x for x in printed.out.splitlines() if x.startswith(f"GCP g{k}:")).startswith(f"GCP g{k}: used")
+               for k in (1, 2, 3))
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    g0 = summary["gcp_report"][0]
+    assert g0["status"] == "rejected" and g0["offset_enu_m"] == [None, None, None]
+    assert all(not v["used"] and v["statistic"] > 1e3 and abs(v["residual_px"][0]) > 70 for v in g0["images"].values())
+    test = summary["global_test"]
+    assert test["passed"] and test["dof"] == summary["dof"] and 0.05 <= test["p_value"] <= 1
+    assert f"global test: chi-square {test['statistic']:.1f} on {test['dof']} dof" in printed.out
+    assert "global test fails" not in printed.err
+    # stated sigmas 20 times too small: the test fails, and says so
+    assert main([*argv, "--pixel-sigma", "0.01", "--loss", "none", "--out", str(tmp_path / "tight")]) == 0
+    printed = capsys.readouterr()
+    test = json.loads((tmp_path / "tight" / "summary.json").read_text())["global_test"]
+    assert not test["passed"] and test["p_value"] < 1e-10 and "FAILED at 0.05" in printed.out
+    assert "gtsam-mig: warning: the global test fails at 0.05" in printed.err

@@ -9,7 +9,20 @@ import sys
 import warnings
 from pathlib import Path
 
-from gtsam_mig.plumbing.progress import ProgressBar
+from gtsam_mig.cli.common import (
+    LOSS_NAMES,
+    add_force_argument,
+    command,
+    height_range,
+    nonnegative_float,
+    output_file,
+    output_folder,
+    positive_float,
+    positive_int,
+    probability,
+    unit_interval,
+)
+from gtsam_mig.plumbing.progress import ProgressBar, end_line
 
 
 def add_match_parser(commands: argparse._SubParsersAction) -> None:
@@ -21,14 +34,15 @@ def add_match_parser(commands: argparse._SubParsersAction) -> None:
     )
     match.add_argument("images", nargs="+", type=Path, help="GeoTIFFs (or GDAL rasters) with RPCs")
     match.add_argument("--out", type=Path, required=True, help="tie-point CSV to write")
+    add_force_argument(match)
     match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF: its height range bounds the search")
     match.add_argument("--height-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="ellipsoidal heights (m) to search")
-    match.add_argument("--dem-sigma", type=float,
+    match.add_argument("--dem-sigma", type=positive_float,
                        help="with --dem: each keypoint searches only the DEM height +- k sigma (a coarse DEM such as SRTM)")
-    match.add_argument("--dem-k", type=float, default=3.0, help="k of --dem-sigma (default 3)")
-    match.add_argument("--threshold", type=float, default=3.0, help="epipolar / reprojection threshold, px (default 3)")
-    match.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio (default 0.8)")
-    match.add_argument("--max-features", type=int, default=5000, help="keypoints per image (default 5000)")
+    match.add_argument("--dem-k", type=positive_float, default=3.0, help="k of --dem-sigma (default 3)")
+    match.add_argument("--threshold", type=positive_float, default=3.0, help="epipolar / reprojection threshold, px (default 3)")
+    match.add_argument("--ratio", type=unit_interval, default=0.8, help="Lowe's ratio (default 0.8)")
+    match.add_argument("--max-features", type=positive_int, default=5000, help="keypoints per image (default 5000)")
     match.add_argument("--json", action="store_true", help="print the match report as JSON")
     match.set_defaults(run=run_match)
 
@@ -46,52 +60,62 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--gcp-sigmas", choices=("ecef", "lat_lon_height"), default="ecef",
                         help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
     bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights) measuring the tie points' heights")
-    bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's random vertical sigma, m (required with --dem)")
-    bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0,
+    bundle.add_argument("--dem-sigma", type=positive_float, default=None,
+                        help="the DEM's random vertical sigma, m (required with --dem)")
+    bundle.add_argument("--dem-horizontal-sigma", type=nonnegative_float, default=0.0,
                         help="the DEM's horizontal registration sigma, m per axis (adjusted as a shift; default 0: exact)")
-    bundle.add_argument("--dem-offset-sigma", type=float, default=0.0,
+    bundle.add_argument("--dem-offset-sigma", type=nonnegative_float, default=0.0,
                         help="sigma of a vertical offset common to the DEM, m (adjusted; default 0: none)")
     bundle.add_argument("--compare-dem", type=Path, help="DEM/DSM to compare the adjusted heights with (not a prior)")
     bundle.add_argument("--coarse-dem", type=Path,
                         help="an independent DEM (SRTM, GLO-30) to test every tie point's height against; points that fail are outliers")
-    bundle.add_argument("--coarse-dem-sigma", type=float, help="the coarse DEM's vertical sigma for this terrain, m (required with --coarse-dem)")
-    bundle.add_argument("--coarse-dem-horizontal-sigma", type=float, default=0.0, help="its horizontal registration sigma, m (default 0)")
-    bundle.add_argument("--coarse-alpha", type=float, default=0.001, help="level of the coarse-DEM test (default 0.001)")
-    bundle.add_argument("--pixel-sigma", type=float, default=0.3, help="matching sigma, px, where the file gives none")
-    bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
-    bundle.add_argument("--assumed-rand-m", type=float, help="ERR_RAND (m) for RPCs that do not state it")
+    bundle.add_argument("--coarse-dem-sigma", type=positive_float,
+                        help="the coarse DEM's vertical sigma for this terrain, m (required with --coarse-dem)")
+    bundle.add_argument("--coarse-dem-horizontal-sigma", type=nonnegative_float, default=0.0,
+                        help="its horizontal registration sigma, m (default 0)")
+    bundle.add_argument("--coarse-alpha", type=probability, default=0.001, help="level of the coarse-DEM test (default 0.001)")
+    bundle.add_argument("--pixel-sigma", type=positive_float, default=0.3, help="matching sigma, px, where the file gives none")
+    bundle.add_argument("--assumed-bias-m", type=nonnegative_float, help="ERR_BIAS (m) for RPCs that do not state it")
+    bundle.add_argument("--assumed-rand-m", type=nonnegative_float, help="ERR_RAND (m) for RPCs that do not state it")
     bundle.add_argument("--affine", action="store_true", help="adjust an affine term too (not exact in RPC00B)")
-    bundle.add_argument("--loss", default="cauchy", help="robust loss (huber, cauchy, tukey, ...; 'none' for least squares)")
+    bundle.add_argument("--loss", type=str.lower, choices=(*LOSS_NAMES, "none"), default="cauchy",
+                        help="robust loss (default cauchy; 'none' for least squares)")
+    bundle.add_argument("--global-alpha", type=probability, default=0.05,
+                        help="level of the global (chi-square) test of the adjustment (default 0.05)")
     bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
+    add_force_argument(bundle)
     bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
     bundle.set_defaults(run=run_bundle)
 
 
+@command
 def run_match(args: argparse.Namespace) -> dict:
     """The ``match`` command: tie points written to ``--out``; returns the report."""
     from gtsam_mig.imagery.matching import match_images
     from gtsam_mig.io.geotiff import open_geotiff
     from gtsam_mig.io.tiepoints import write_tiepoints
 
+    heights = height_range(args.height_range)
+    if args.dem_sigma is not None and not args.dem:
+        from gtsam_mig.plumbing.errors import InputError
+
+        raise InputError("--dem-sigma needs --dem")
+    output_file(args.out, "--out", args.force, kind="text")
     images = [open_geotiff(p) for p in args.images]
-    height_range = tuple(args.height_range) if args.height_range else None
-    if args.dem and height_range is None:
+    if args.dem and heights is None:
         from gtsam_mig.geometry.dem import DEM
         from gtsam_mig.imagery.stack import footprint
 
         low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
-        height_range = (low - 10.0, high + 10.0)
+        heights = (low - 10.0, high + 10.0)
     search = None
     if args.dem_sigma is not None:
-        from gtsam_mig.plumbing.errors import InputError
-
-        if not args.dem:
-            raise InputError("--dem-sigma needs --dem")
         from gtsam_mig.geometry.dem import DEM
         from gtsam_mig.imagery.stack import footprint
 
         search = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images))
-    ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar(),
+    bar = ProgressBar(eta=False)  # keypoints of an image and matches of a pair: steps of unlike cost, no eta
+    ties, report = match_images(images, heights, args.threshold, args.ratio, args.max_features, progress=bar,
                                 search_dem=search, search_k=args.dem_k)
     comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."
                f"{report.height_range[1]:.1f} m, threshold {args.threshold} px, ratio {args.ratio}")
@@ -101,50 +125,91 @@ def run_match(args: argparse.Namespace) -> dict:
     return summary
 
 
+@command
 def run_bundle(args: argparse.Namespace) -> dict:
     """The ``bundle`` command: adjusted RPCs and reports in ``--out``; returns the summary."""
     from gtsam_mig.geometry.dem import DEM
     from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
     from gtsam_mig.imagery.stack import footprint
-    from gtsam_mig.io.bundle_outputs import write_outputs
+    from gtsam_mig.io.bundle_outputs import output_names, write_outputs
     from gtsam_mig.io.gcp import read_gcp_file
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
     from gtsam_mig.plumbing.errors import InputError
     from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
-    bar = ProgressBar()
+    if args.dem and args.dem_sigma is None:
+        raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
+    if args.coarse_dem and args.coarse_dem_sigma is None:
+        raise InputError("--coarse-dem needs --coarse-dem-sigma: its vertical standard deviation in metres for this terrain")
+    bar = ProgressBar(eta=False)
     images = load_images(args.images)
+    output_folder(args.out, "--out", args.force, output_names([im.image_id for im in images]))
     ties = read_tiepoints(args.ties)
     gcps = [g for path in args.gcp for g in read_gcp_file(path)]
     dem = None
     if args.dem:
-        if args.dem_sigma is None:
-            raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
         dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images),  # only the window under the images
                        horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma)
     compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
     coarse = None
     if args.coarse_dem:
-        if args.coarse_dem_sigma is None:
-            raise InputError("--coarse-dem needs --coarse-dem-sigma: its vertical standard deviation in metres for this terrain")
         coarse = DEM.open(args.coarse_dem, sigma=args.coarse_dem_sigma, bounds=footprint(images),
                           horizontal_sigma=args.coarse_dem_horizontal_sigma)
     bar(1, 4, "inputs read")
-    with warnings.catch_warnings(record=True) as assumed:
+    with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumedAccuracyWarning)
         setup = build_problem(images, ties, gcps, dem, pixel_sigma=args.pixel_sigma, assumed_bias_m=args.assumed_bias_m,
                               assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas)
+    assumed = [w for w in caught if issubclass(w.category, AssumedAccuracyWarning)]
+    for other in caught:  # anything else goes on to the command's worded warnings
+        if other not in assumed:
+            warnings.warn_explicit(other.message, other.category, other.filename, other.lineno)
     if assumed:
+        end_line()
         print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
     bar(2, 4, "problem built")
-    result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare, progress=ProgressBar(),
+    solving = ProgressBar(eta=False)  # robust passes differ in cost: the first is the longest
+    solving(0, 1, "first robust pass" if args.loss != "none" else "least squares")
+    result = adjust(setup, loss=None if args.loss == "none" else args.loss, compare_dem=compare, progress=solving,
                     coarse_dem=coarse, coarse_alpha=args.coarse_alpha)
     bar(3, 4, "adjusted")
-    summary = write_outputs(result, args.out)
+    summary = write_outputs(result, args.out, args.global_alpha)
     bar(4, 4, "written")
     print(json.dumps(summary, indent=2, default=float) if args.json else format_bundle(summary))
+    warning = global_test_warning(summary["global_test"])
+    if warning:
+        print(warning, file=sys.stderr)
     return summary
+
+
+def format_global_test(test: dict) -> str:
+    """The global test line of the ``bundle`` report."""
+    if test["p_value"] is None:
+        return f"global test: no redundancy (dof {test['dof']}), nothing to test"
+    verdict = "passed" if test["passed"] else "FAILED"
+    return (f"global test: chi-square {test['statistic']:.1f} on {test['dof']} dof (reference variance "
+            f"{test['reference_variance']:.3f}), p = {test['p_value']:.3g}: {verdict} at {test['alpha']:g}")
+
+
+def format_gcp(g: dict) -> str:
+    """One GCP's outcome: used with its ground offset, or rejected with each image's statistic and residual."""
+    images = "; ".join(f"{k} {v['residual_px'][0]:+.2f} {v['residual_px'][1]:+.2f} px, statistic {v['statistic']:.4g}"
+                       + ("" if v["used"] else " (rejected)") for k, v in g["images"].items())
+    if g["status"] == "used":
+        e, n, u = g["offset_enu_m"]
+        return f"GCP {g['gcp']}: used, offset E N U {e:+.3f} {n:+.3f} {u:+.3f} m (adjusted - surveyed); {images}"
+    return f"GCP {g['gcp']}: REJECTED, every observation of it failed its test (no offset estimated); {images}"
+
+
+def global_test_warning(test: dict) -> str | None:
+    """The warning a failed global test prints on stderr, or None."""
+    if test["passed"] is not False:
+        return None
+    return (f"gtsam-mig: warning: the global test fails at {test['alpha']:g}: reference variance "
+            f"{test['reference_variance']:.3g} on {test['dof']} dof, p = {test['p_value']:.3g}; the residuals are larger "
+            "than the stated sigmas allow (tie points from other images? --pixel-sigma, ERR_RAND or the GCP sigmas too "
+            "small?): the covariances written are too optimistic")
 
 
 def format_bundle(summary: dict) -> str:
@@ -168,9 +233,8 @@ def format_bundle(summary: dict) -> str:
     if "dem_height_difference" in summary:
         d = summary["dem_height_difference"]
         lines.append(f"height - DEM: median {d['median_m']:+.3f} m, NMAD {d['nmad_m']:.3f} m over {d['n']} points")
-    for g in summary["gcp_report"]:
-        lines.append(f"GCP {g['gcp']}: offset E N U {g['offset_enu_m'][0]:+.3f} {g['offset_enu_m'][1]:+.3f} "
-                     f"{g['offset_enu_m'][2]:+.3f} m")
+    lines.append(format_global_test(summary["global_test"]))
+    lines += [format_gcp(g) for g in summary["gcp_report"]]
     lines += [f"note: {n}" for n in summary["notes"]]
     lines.append("RPCs re-read, max difference (px): " + ", ".join(f"{k} {v:.1e}" for k, v in summary["rpc_check_max_px"].items()))
     lines.append("wrote " + ", ".join(summary["files"]))

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.imagery.rpc_bundle import AdjustmentResult
+from gtsam_mig.imagery.rpc_bundle import GLOBAL_ALPHA, AdjustmentResult
 from gtsam_mig.io.reports import POINT_HEADER, RELIABILITY_HEADER, point_rows, write_csv, write_points_geojson
 from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
 from gtsam_mig.sensors.rpc import RPCValidityWarning
@@ -59,15 +60,16 @@ def residual_rows(result: AdjustmentResult) -> list[list[object]]:
     return rows
 
 
-def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object]:
+def write_outputs(result: AdjustmentResult, out: str | Path, global_alpha: float = GLOBAL_ALPHA) -> dict[str, object]:
     """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
 
     Files: ``<image>_rpc.txt`` (GDAL RPC text; also the sidecar name GDAL looks for next to
     ``<image>.tif``), ``<image>.vrt`` for raster inputs (the image with the adjusted RPC),
     ``images.csv``, ``points.csv``, ``points.geojson``, ``residuals.csv`` (every image
-    observation: :data:`RESIDUAL_HEADER`), ``gcp_report.csv`` (with GCPs) and ``summary.json``. Returns the summary, with ``rpc_check``: for every image, the largest
+    observation: :data:`RESIDUAL_HEADER`), ``gcp_report.csv`` (with GCPs) and ``summary.json``.
+    Returns the summary, with ``rpc_check``: for every image, the largest
     pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
-    adjusted points.
+    adjusted points, and the global test at level `global_alpha`.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,15 +114,24 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
                                             result.covariances_enu)))
     if result.gcp_rows:
         gcp_table = [[g["gcp"], *g["offset_enu_m"], g["horizontal_offset_m"], g["ce90_m"], g["le90_m"],
-                      ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items())] for g in result.gcp_rows]
+                      ";".join(f"{k}:{v[0]:+.3f}/{v[1]:+.3f}" for k, v in g["image_residuals_px"].items()), g["status"],
+                      ";".join(f"{k}:{v['statistic']:.4g}{'' if v['used'] else '(rejected)'}" for k, v in g["images"].items())]
+                     for g in result.gcp_rows]
         written.append(str(write_csv(out / "gcp_report.csv", ("gcp", "d_east_m", "d_north_m", "d_up_m", "horizontal_m", "ce90_m",
-                                                              "le90_m", "image_residuals_col_row_px"), gcp_table)))
+                                                              "le90_m", "image_residuals_col_row_px", "status",
+                                                              "image_statistics"), gcp_table)))
     written.append(str(write_csv(out / "residuals.csv", RESIDUAL_HEADER, residual_rows(result))))
-    summary = result.to_dict()
+    summary = result.to_dict(global_alpha)
     summary["rpc_check_max_px"] = checks
     summary["files"] = written + [str(out / "summary.json")]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
     return summary
+
+
+def output_names(image_ids: Sequence[str]) -> list[str]:
+    """The names of the files :func:`write_outputs` may write for images `image_ids` (checked before a run)."""
+    per_image = [name for i in image_ids for name in (f"{i}_rpc.txt", f"{i}.vrt")]
+    return per_image + ["images.csv", "points.csv", "points.geojson", "gcp_report.csv", "summary.json"]
 
 
 def _bias_metres(model: BiasedRPCModel, covariance_px: NDArray[np.float64]) -> float:

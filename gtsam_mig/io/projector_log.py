@@ -270,9 +270,9 @@ def _read_block(
 def _read_text(path: Path) -> str:
     try:
         if path.suffix == ".xz":
-            with lzma.open(path, "rt", encoding="utf-8", errors="replace") as handle:
+            with lzma.open(path, "rt", encoding="utf-8-sig", errors="replace") as handle:
                 return handle.read()
-        return path.read_text(encoding="utf-8", errors="replace")
+        return path.read_text(encoding="utf-8-sig", errors="replace")
     except (OSError, EOFError, lzma.LZMAError) as exc:
         raise FileFormatError(f"cannot read the file: {exc}", path) from exc
 
@@ -283,7 +283,8 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
     Raises
     ------
     FileFormatError
-        On any malformed, missing, repeated or inconsistent record, with its line number: no images,
+        On any malformed, missing, repeated or inconsistent record, with its line number: no images, an
+        image name listed twice,
         an image without IPXY or without its three ray points, a count ``NIMG`` that differs
         from the images listed, a truncated or misnumbered matrix block, a block for an
         unknown image, passes of unequal length, FINAL without COV and REFVAR.
@@ -308,6 +309,8 @@ def read_projector_log(path: str | Path) -> ProjectorLog:
         if tag == "IMG":
             if len(tokens) != 4 or tokens[2] != str(len(names)):
                 raise cursor.error(f"expected 'HOURMIG IMG {len(names)} NAME', found {line!r}")
+            if tokens[3] in names:  # one image measured twice would count its measurement twice
+                raise cursor.error(f"image {tokens[3]!r} is listed twice (as image {names.index(tokens[3])} and {len(names)})")
             names.append(tokens[3])
         elif tag in ("IPXY", "GPHI", "GPMD", "GPLO"):
             if not names:
