@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from gtsam_mig.cli.common import positive_int
+from gtsam_mig.cli.common import add_force_argument, command, output_folder, positive_int
 from gtsam_mig.plumbing.progress import ProgressBar
 
 
@@ -25,15 +25,22 @@ def add_correlation_experiment_parser(commands: argparse._SubParsersAction) -> N
     experiment.add_argument("--seed", type=int, default=18, help="random seed (default 18)")
     experiment.add_argument("--out", type=Path, default=Path("output/correlation"), help="output folder")
     experiment.add_argument("--no-figures", action="store_true", help="skip the PNG figure (no matplotlib needed)")
+    add_force_argument(experiment)
     experiment.set_defaults(run=run_correlation_experiment)
 
 
+#: The files `correlation-experiment` writes into --out.
+OUTPUT_NAMES = ("correlation.csv", "correlation.md", "correlation_ce90.png")
+
+
+@command
 def run_correlation_experiment(args: argparse.Namespace) -> None:
     """The ``correlation-experiment`` command."""
     from dataclasses import replace
 
     from gtsam_mig.experiments import correlated_images as experiment
 
+    output_folder(args.out, "--out", args.force, OUTPUT_NAMES)
     config = experiment.CorrelationExperimentConfig.quick() if args.quick else experiment.CorrelationExperimentConfig()
     config = replace(config, seed=args.seed, trials=args.trials or config.trials)
     rows = experiment.run(config, ProgressBar())
