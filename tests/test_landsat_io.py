@@ -136,8 +136,9 @@ def test_cli_error_map(table, tmp_path, capsys):
 
 def _plane(lon, lat):
     """A tilted plane of ellipsoidal heights over the scene (~500-1850 m); bilinear
-    interpolation on a lon/lat grid reproduces it exactly."""
-    return 200.0 + 400.0 * (np.asarray(lon) + 124.0) + 150.0 * (np.asarray(lat) - 36.0)
+    interpolation on a lon/lat grid reproduces it exactly. Capped at 8 km where a grid is put far
+    from the scene (DEM refuses heights no terrain has)."""
+    return np.minimum(200.0 + 400.0 * (np.asarray(lon) + 124.0) + 150.0 * (np.asarray(lat) - 36.0), 8000.0)
 
 
 def _write_dem(path, west=-124.0, east=-120.5, south=36.0, north=39.0, step=0.01, holes=None):

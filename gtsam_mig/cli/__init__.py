@@ -20,16 +20,16 @@
     the same table as ``testbed``; ``locate FILE.npz`` runs MIG on a saved one.
 ``gtsam-mig landsat [--quick] [--json] [--sets N]``
     Levine (1981), Tables 1 and 3-6, next to the paper's numbers (:mod:`gtsam_mig.experiments.levine1981`).
-``gtsam-mig landsat-filter CP_FILE [--dem DEM] [--json] [--residuals CSV] [--map PNG]``
+``gtsam-mig landsat-filter CP_FILE [--dem DEM [--geoid GRID]] [--json] [--residuals CSV] [--map PNG]``
     The MSS control-point filter on one scene's control points (:mod:`gtsam_mig.io.control_points`):
     automatic selection, outliers, global test, predicted 90% errors per pixel and worst pixel;
-    heights of control points without one from a DEM GeoTIFF (:meth:`gtsam_mig.geometry.dem.DEM.valid_height_at`).
+    heights of control points without one from a DEM GeoTIFF or SRTM tile (:meth:`gtsam_mig.geometry.dem.DEM.valid_height_at`).
 ``gtsam-mig convert FILE OUT.json``
     A projector log as a JSON observation document (what
     :func:`~gtsam_mig.io.observation_file.observation_document` writes).
-``gtsam-mig match IMAGE... --out TIES.csv [--dem DEM] [--height-range LOW HIGH]``
+``gtsam-mig match IMAGE... --out TIES.csv [--dem DEM [--geoid GRID]] [--height-range LOW HIGH]``
     Tie points from GeoTIFFs with RPC tags (:mod:`gtsam_mig.imagery.matching`).
-``gtsam-mig bundle IMAGE... --ties TIES.csv [--gcp FILE.gcp] [--dem DEM] --out DIR``
+``gtsam-mig bundle IMAGE... --ties TIES.csv [--gcp FILE.gcp] [--dem DEM [--geoid GRID]] --out DIR``
     Robust bundle adjustment of RPC images into adjusted RPC files and reports
     (:mod:`gtsam_mig.imagery.rpc_bundle`).
 

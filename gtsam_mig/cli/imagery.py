@@ -21,7 +21,10 @@ def add_match_parser(commands: argparse._SubParsersAction) -> None:
     )
     match.add_argument("images", nargs="+", type=Path, help="GeoTIFFs (or GDAL rasters) with RPCs")
     match.add_argument("--out", type=Path, required=True, help="tie-point CSV to write")
-    match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF: its height range bounds the search")
+    match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF or SRTM .hgt(.zip): its height range bounds the search")
+    match.add_argument("--geoid", type=Path, metavar="GRID",
+                       help="undulation grid (GTX/GeoTIFF) for a DEM whose heights are above a geoid "
+                       "(SRTM: EGM96; default: PROJ's data directory)")
     match.add_argument("--height-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="ellipsoidal heights (m) to search")
     match.add_argument("--threshold", type=float, default=3.0, help="epipolar / reprojection threshold, px (default 3)")
     match.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio (default 0.8)")
@@ -42,7 +45,11 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--gcp", type=Path, action="append", default=[], help="ASP .gcp file (repeatable)")
     bundle.add_argument("--gcp-sigmas", choices=("ecef", "lat_lon_height"), default="ecef",
                         help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
-    bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights) measuring the tie points' heights")
+    bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF or SRTM .hgt(.zip) measuring the tie points' heights "
+                        "(heights above a geoid are made ellipsoidal)")
+    bundle.add_argument("--geoid", type=Path, metavar="GRID",
+                        help="undulation grid (GTX/GeoTIFF) for --dem and --compare-dem files whose heights are above a geoid "
+                        "(SRTM: EGM96; default: PROJ's data directory)")
     bundle.add_argument("--dem-sigma", type=float, default=None, help="the DEM's random vertical sigma, m (required with --dem)")
     bundle.add_argument("--dem-horizontal-sigma", type=float, default=0.0,
                         help="the DEM's horizontal registration sigma, m per axis (adjusted as a shift; default 0: exact)")
@@ -71,7 +78,7 @@ def run_match(args: argparse.Namespace) -> dict:
         from gtsam_mig.geometry.dem import DEM
         from gtsam_mig.imagery.stack import footprint
 
-        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
+        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images), geoid=args.geoid).height_range()
         height_range = (low - 10.0, high + 10.0)
     ties, report = match_images(images, height_range, args.threshold, args.ratio, args.max_features, progress=ProgressBar())
     comment = (f"gtsam-mig match: {' '.join(str(p) for p in args.images)}; heights {report.height_range[0]:.1f}.."
@@ -103,8 +110,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
         if args.dem_sigma is None:
             raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
         dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images),  # only the window under the images
-                       horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma)
-    compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
+                       horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma, geoid=args.geoid)
+    compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images), geoid=args.geoid) if args.compare_dem else None
     bar(1, 4, "inputs read")
     with warnings.catch_warnings(record=True) as assumed:
         warnings.simplefilter("always", AssumedAccuracyWarning)

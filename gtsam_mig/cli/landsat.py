@@ -43,8 +43,11 @@ def add_landsat_filter_parser(commands: argparse._SubParsersAction) -> None:
         "predicted 90% errors per pixel and at the worst pixel of the scene.",
     )
     sub.add_argument("cp_file", type=Path, help="control-point CSV (gtsam_mig.io.control_points)")
-    sub.add_argument("--dem", type=Path, help="DEM GeoTIFF of ellipsoidal (WGS84) heights for the control points whose "
-                     "height is empty (default: 0 m); a point off the DEM or in a hole is an error")
+    sub.add_argument("--dem", type=Path, help="DEM GeoTIFF or SRTM .hgt(.zip) for the control points whose height is empty "
+                     "(default: 0 m; heights above a geoid are made ellipsoidal); a point off the DEM or in a hole is an error")
+    sub.add_argument("--geoid", type=Path, metavar="GRID",
+                     help="undulation grid (GTX/GeoTIFF) for a DEM whose heights are above a geoid "
+                     "(SRTM: EGM96; default: PROJ's data directory)")
     sub.add_argument("--json", action="store_true", help="print one JSON object")
     sub.add_argument("--sigma", type=float, nargs=2, default=(10.0, 12.0), metavar=("S1", "S2"),
                      help="cross-/along-track sigmas (m) of points without their own (default 10 12)")
@@ -91,7 +94,7 @@ def run_landsat_filter(args: argparse.Namespace) -> dict:
         missing = np.isnan(table.heights)
         box = table.lonlat[missing] if missing.any() else table.lonlat  # read the file even if no CP needs it
         bounds = (*box.min(axis=0), *box.max(axis=0))
-        height_at = DEM.open(args.dem, sigma=1.0, bounds=bounds).valid_height_at  # sigma unused: heights taken as exact
+        height_at = DEM.open(args.dem, sigma=1.0, bounds=bounds, geoid=args.geoid).valid_height_at  # sigma unused: heights taken as exact
         from_dem = [name for name, m in zip(table.ids, missing) if m]
     filt = ControlPointFilter(geometry, *args.sigma, estimate, selection_rule=args.rule, scale_covariance=args.scale_covariance,
                               height_at=height_at)

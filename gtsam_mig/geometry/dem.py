@@ -15,7 +15,11 @@ measurement in bundle adjustment) and :meth:`DEM.valid_height_at` (heights at (l
 must exist, off the grid or in a hole is an error: the Landsat filter's ``height_at``).
 
 Reading GeoTIFFs needs the ``raster`` extra (``pip install gtsam-mig[raster]``); a DEM can also
-be built from arrays.
+be built from arrays. :meth:`DEM.open` reads any GDAL raster, SRTM ``.hgt`` and ``.hgt.zip`` tiles
+too; heights whose file declares a vertical CRS on a geoid (a compound CRS such as
+EPSG:4326+5773, and every SRTM tile: EGM96) become ellipsoidal, h = H + N, through
+:class:`gtsam_mig.geodesy.geoid.GeoidModel`. A file that declares no vertical CRS is taken as
+ellipsoidal.
 """
 
 from __future__ import annotations
@@ -28,9 +32,13 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
 
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geodesy.geoid import SRTM_VERTICAL_CRS, GeoidModel
 from gtsam_mig.plumbing.errors import FileFormatError, GeometryError, InputError, OutsideImageError
 from gtsam_mig.plumbing.extras import require_rasterio
 from gtsam_mig.plumbing.validation import finite_array
+
+#: Plausible heights (m) above the ellipsoid: below the deepest trench, above the highest summit.
+_LOWEST, _HIGHEST = -12_000.0, 10_000.0
 
 
 @dataclass(frozen=True)
@@ -54,6 +62,9 @@ class DEM:
     offset_sigma : float
         Standard deviation (m) of a vertical offset common to all posts (the part of the
         vertical error that does not average out over many points).
+    geoid : str
+        The geoid whose undulation :meth:`open` added to the file's orthometric heights, and its
+        source (empty: the file's heights were ellipsoidal).
     """
 
     heights: NDArray[np.float64]
@@ -63,6 +74,7 @@ class DEM:
     path: str = ""
     horizontal_sigma: float = 0.0
     offset_sigma: float = 0.0
+    geoid: str = ""
 
     def __post_init__(self) -> None:
         heights = np.asarray(self.heights, dtype=float)
@@ -71,6 +83,14 @@ class DEM:
         if not np.any(np.isfinite(heights)):
             raise InputError(f"the DEM {self.path or ''} has no valid height")
         heights = np.where(np.isfinite(heights), heights, np.nan)
+        implausible = np.isfinite(heights) & ((heights < _LOWEST) | (heights > _HIGHEST))
+        if implausible.any():
+            k = np.unravel_index(np.argmax(implausible), heights.shape)
+            raise InputError(
+                f"the DEM {self.path or ''} has {int(implausible.sum())} post(s) at heights no place on Earth has "
+                f"(e.g. {heights[k]:.6g} m at row {k[0]}, col {k[1]}): an undeclared nodata value? declare it "
+                "(gdal_edit.py -a_nodata VALUE) or set those posts to NaN"
+            )
         t = finite_array(self.transform, (6,), "geotransform")
         if t[1] * t[5] - t[2] * t[4] == 0:
             raise InputError("the DEM geotransform is singular")
@@ -83,8 +103,8 @@ class DEM:
         crs = CRS.from_user_input(self.crs)
         if crs.is_vertical or (crs.is_compound and any(sub.is_vertical for sub in crs.sub_crs_list)):
             raise InputError(
-                f"the DEM's CRS {crs.name!r} has a vertical datum (heights above a geoid?); convert its heights to "
-                "ellipsoidal (WGS84) and give a horizontal CRS"
+                f"the DEM's CRS {crs.name!r} has a vertical datum (heights above a geoid?); give ellipsoidal (WGS84) "
+                "heights and a horizontal CRS, or read the file with DEM.open, which converts them"
             )
         try:
             to_grid = Transformer.from_crs(CRS.from_epsg(4326), crs, always_xy=True)
@@ -109,8 +129,10 @@ class DEM:
 
     @classmethod
     def open(cls, path: str | Path, sigma: float, bounds: tuple[float, float, float, float] | None = None,
-             margin: int = 2, horizontal_sigma: float = 0.0, offset_sigma: float = 0.0) -> DEM:
-        """Read a GeoTIFF (any GDAL raster) DEM, only the window covering `bounds` when given.
+             margin: int = 2, horizontal_sigma: float = 0.0, offset_sigma: float = 0.0,
+             geoid: str | Path | None = None) -> DEM:
+        """Read a GeoTIFF (any GDAL raster, SRTM ``.hgt`` / ``.hgt.zip``) DEM, only the window
+        covering `bounds` when given; heights above a geoid become ellipsoidal (module docstring).
 
         Parameters
         ----------
@@ -118,13 +140,17 @@ class DEM:
             Vertical 1-sigma of the heights (m); for a product quoting LE90, LE90 / 1.6449.
         bounds : (lon_min, lat_min, lon_max, lat_max), optional
             Read only the posts covering this box (plus `margin` posts).
+        geoid : path, optional
+            The undulation grid (GTX, GeoTIFF) of the file's vertical CRS; by default PROJ's own
+            (from its data directory). Unused for a file of ellipsoidal heights.
 
         Raises
         ------
         FileFormatError
             Unreadable by GDAL.
         InputError
-            No CRS; a CRS pyproj cannot relate to WGS84; `bounds` outside the grid.
+            No CRS; a CRS pyproj cannot relate to WGS84; `bounds` outside the grid; heights on a
+            geoid with no grid found or a grid not covering the posts.
         """
         rasterio = require_rasterio()
         from rasterio.windows import Window
@@ -138,6 +164,11 @@ class DEM:
             if dataset.crs is None:
                 raise InputError(f"the DEM {path} has no CRS: its posts cannot be placed on the ground")
             crs = CRS.from_wkt(dataset.crs.to_wkt())
+            vertical = None
+            if crs.is_compound:
+                crs, vertical = crs.sub_crs_list[0], crs.sub_crs_list[1]
+            elif dataset.driver == "SRTMHGT":  # SRTM heights are EGM96 by the product's definition, the tile says nothing
+                vertical = SRTM_VERTICAL_CRS
             window = Window(0, 0, dataset.width, dataset.height)
             if bounds is not None:
                 to_grid = Transformer.from_crs(CRS.from_epsg(4326), crs, always_xy=True)
@@ -156,7 +187,16 @@ class DEM:
                 window = Window(c0, r0, c1 - c0, r1 - r0)
             heights = dataset.read(1, window=window, masked=True).astype(float).filled(np.nan)
             t = dataset.window_transform(window)
-        return cls(heights, np.array([t.c, t.a, t.b, t.f, t.d, t.e]), crs, sigma, str(path), horizontal_sigma, offset_sigma)
+        transform = np.array([t.c, t.a, t.b, t.f, t.d, t.e])
+        geoid_source = ""
+        if vertical is not None:
+            model = GeoidModel.of(vertical, geoid)
+            cols, rows = np.meshgrid(np.arange(heights.shape[1]) + 0.5, np.arange(heights.shape[0]) + 0.5)  # posts
+            x, y = t.c + t.a * cols + t.b * rows, t.f + t.d * cols + t.e * rows
+            lon, lat = Transformer.from_crs(crs, CRS.from_epsg(4326), always_xy=True).transform(x, y)
+            heights = model.ellipsoidal_heights(lon, lat, heights)
+            geoid_source = f"{vertical.name} ({model.source})"
+        return cls(heights, transform, crs, sigma, str(path), horizontal_sigma, offset_sigma, geoid_source)
 
     def height_variance(self, gradient: ArrayLike) -> NDArray[np.float64]:
         """s^2 = sigma_d^2 + sigma_z^2 + |grad D|^2 sigma_xy^2 at one place, for gradients (n, 2) (module docstring)."""
