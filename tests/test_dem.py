@@ -209,3 +209,47 @@ def test_dem_height_model_partials_are_its_derivatives():
     assert DemHeightModel(plane_dem()).n_parameters == 0  # exact registration: nothing to adjust
     with pytest.raises(OutsideImageError, match="off the DEM"):
         model.project(np.array([[lon + 0.01, lat, 200.0]]))  # ~800 m: beyond the grid and its padding
+
+
+SHARED_TRIPLET = Path("/work/shared/data/images/pleiades_triplet")
+
+
+def _crossings_next_to_holes(folder: Path, offset: tuple[float, float]):
+    """img_01 pixels whose ray stays above valid surface for 10-26 m of height, then crosses a valid
+    cell on the near side of a hole (issue 19): located on that cell, the first crossing from the top."""
+    pytest.importorskip("rasterio")
+    from gtsam_mig.estimation.dem_location import _ray_point
+    from gtsam_mig.io.geotiff import open_geotiff
+
+    dsm = DEM.open(folder / "s2p_dsm.tif", sigma=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        biased = BiasedRPCModel(open_geotiff(folder / "img_01.tif").rpc, assumed_bias_m=4.0, assumed_rand_m=0.3)
+    pixels = [(510, 860), (638.6, 560), (831.4, 260), (220.2, 654.0)]
+    located = 0
+    for pixel in np.array(pixels) - offset:
+        if not (0 <= pixel[0] < 320 or folder == SHARED_TRIPLET) or not (0 <= pixel[1] < 320 or folder == SHARED_TRIPLET):
+            continue  # outside the crop
+        found = locate_on_dem(rpc_observation(biased, pixel, 0.3), dsm)
+        h = found.point_geodetic[2]
+        assert abs(h - dsm.height_at(found.point_geodetic[None, :2])[0]) < 1e-3  # on a valid cell
+        assert np.allclose(biased.ground_to_image(found.point_geodetic), pixel, atol=1e-4)
+        # the ray sampled every 10 cm from the grid's top down to the point is never below a valid surface
+        heights = np.arange(dsm.height_range()[1] + 1.0, h + 0.005, -0.1)
+        ray = np.array([_ray_point(biased, pixel, z) for z in heights])
+        gap = heights - dsm.height_at(ray[:, :2])
+        assert np.all(gap[np.isfinite(gap)] > -1e-3)
+        beyond = np.array([_ray_point(biased, pixel, z) for z in h - np.arange(0.05, 2.0, 0.05)])
+        assert np.isnan(dsm.height_at(beyond[:, :2])).any()  # the hole the sweep's next sample fell in
+        assert found.crossings >= 1
+        located += 1
+    return located
+
+
+def test_a_crossing_next_to_a_hole_is_bracketed_on_the_crop():
+    assert _crossings_next_to_holes(DATA, (338, 378)) == 1  # (638.6, 560): the one inside the crops
+
+
+@pytest.mark.skipif(not SHARED_TRIPLET.exists(), reason="the full triplet is not here")
+def test_crossings_next_to_holes_on_the_full_triplet_dsm():
+    assert _crossings_next_to_holes(SHARED_TRIPLET, (0, 0)) == 4

@@ -3,8 +3,10 @@
 :func:`locate_on_dem` sweeps the heights of the grid's range from the top: the first sign
 change of h - D(ray(h)) with both ends on valid posts is the visible surface (later crossings
 are occluded; their number is reported), and regula falsi (Illinois) on the sensor's own
-image-to-ground refines it. A crossing inside a hole or a ray that leaves the grid is refused,
-never guessed.
+image-to-ground refines it. Where the first sample below the surface follows samples over a
+hole, the crossing is looked for between the last sample above a valid surface and the hole
+(the ray can meet valid cells on the hole's near side within one sampling step). A crossing
+inside a hole or a ray that leaves the grid is refused, never guessed.
 
 Its covariance treats the DEM as a measurement: unknowns X = (E, N, U) at the point, the image
 equation with weight W = (C_m + A C_p A')^-1 (Settergren & Merickel 2017, eq 5) and the surface
@@ -114,16 +116,26 @@ def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 
             raise GeometryError(f"the ray of pixel {x.tolist()} meets the DEM only in a hole (NaN) of {dem.path or 'the grid'}")
         raise OutsideImageError(f"the ray of pixel {x.tolist()} leaves the DEM {dem.path or ''} without meeting the surface")
     k = int(first_below[0])
-    if k == 0 or not valid[k - 1] or above[k - 1] < 0:
-        raise GeometryError(
-            f"the ray of pixel {x.tolist()} meets the DEM {dem.path or ''} next to a hole (NaN) or at the top of its "
-            "height range: the surface height there is unknown"
-        )
 
     def surface_gap(h: float) -> float:
         return float(h - dem.height_at(_ray_point(sensor, x, h)[None, :2])[0])
 
-    top, bottom = float(heights[k - 1]), float(heights[k])
+    bracket, last_above = None, k - 1
+    if k > 0 and valid[k - 1]:
+        bracket = float(heights[k - 1]), float(heights[k])
+    elif k > 0:
+        # a hole between the last sample above a valid surface and the first below: the ray may still
+        # cross valid cells on the near side of the hole, within the sampling step
+        last_above = int(np.flatnonzero(valid[:k])[-1]) if valid[:k].any() else -1
+        if last_above >= 0 and above[last_above] >= 0:
+            bracket = _before_the_hole(surface_gap, float(heights[last_above]), float(heights[last_above + 1]), tolerance_m)
+            crossings += bracket is not None  # not among the sign changes counted between valid samples
+    if bracket is None:
+        raise GeometryError(
+            f"the ray of pixel {x.tolist()} meets the DEM {dem.path or ''} in or next to a hole (NaN) or at the top of its "
+            "height range: the surface height there is unknown"
+        )
+    top, bottom = bracket
     f_top, f_bottom = surface_gap(top), surface_gap(bottom)
     if not (np.isfinite(f_top) and np.isfinite(f_bottom)) or f_top < 0 or f_bottom > 0:
         raise GeometryError(f"the ray of pixel {x.tolist()} meets the DEM next to a hole (NaN)")
@@ -145,7 +157,25 @@ def locate_on_dem(observation: ImageObservation, dem: DEM, tolerance_m: float = 
         if abs(f_middle) < tolerance_m or top - bottom < tolerance_m:
             break
     point = _ray_point(sensor, x, middle)
-    return _with_covariance(observation, dem, point, crossings, bool(np.any(first_gap < k)))
+    return _with_covariance(observation, dem, point, crossings, bool(np.any(first_gap < last_above)))
+
+
+def _before_the_hole(surface_gap, top: float, bottom: float, tolerance_m: float) -> tuple[float, float] | None:
+    """Heights (above, below) of a valid surface bracketing the first crossing between `top` (the ray
+    above a valid surface) and `bottom` (over a hole), or None if the ray reaches the hole first:
+    the interval is resampled, each time between the last valid-above sample and the first in the hole."""
+    while top - bottom > tolerance_m:
+        for h in np.linspace(top, bottom, 9)[1:]:
+            gap = surface_gap(float(h))
+            if not np.isfinite(gap):
+                bottom = float(h)
+                break
+            if gap < 0:
+                return top, float(h)
+            top = float(h)
+        else:  # `bottom` itself evaluated on valid surface and above it: no hole, no crossing here
+            return None
+    return None
 
 
 def _with_covariance(observation: ImageObservation, dem: DEM, point: NDArray[np.float64], crossings: int, over_hole: bool) -> DemLocation:
