@@ -13,10 +13,13 @@ pytest.importorskip("rasterio")
 
 from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.matching import (  # noqa: E402
+    Features,
     PairMatches,
     build_tracks,
+    chained_beyond_threshold,
     epipolar_curves,
     match_images,
+    match_pair,
     sift_keypoints,
     triangulate_tracks,
 )
@@ -112,3 +115,57 @@ def test_triangulation_refuses_parallel_rays(pair):
     twin = TiePoints.from_rows(["p", "p"], ["a", "b"], [[100.0, 120.0], [100.0, 120.0]])
     with pytest.raises(DegenerateGeometryError, match="'p'.*parallel"):
         triangulate_tracks(twin, [rpc, rpc], PAIR_HEIGHTS)
+
+
+def test_the_epipolar_band_is_the_threshold_in_pixels(pair):
+    """A keypoint 2.5 px across the curve is a candidate at a 3 px threshold, one 3.5 px across is not
+    (kills comparing the squared distance, px^2, with the threshold in px; the second case crashed
+    when every keypoint of the band's cover was beyond the threshold)."""
+    (a, b), _, _ = pair
+    curve = epipolar_curves(a.rpc, b.rpc, [[150.0, 170.0]], PAIR_HEIGHTS)[0]
+    middle = len(curve) // 2
+    along = (curve[middle + 1] - curve[middle - 1]) / np.linalg.norm(curve[middle + 1] - curve[middle - 1])
+    across = np.array([-along[1], along[0]])
+    descriptor = np.full((1, 128), 7.0, np.float32)
+    for offset, matched in ((2.5, True), (3.5, False)):
+        features_b = Features("b", (curve[middle] + offset * across)[None, :], descriptor)
+        found = match_pair(Features("a", np.array([[150.0, 170.0]]), descriptor), features_b, a.rpc, b.rpc, PAIR_HEIGHTS,
+                           epipolar_threshold=3.0)
+        assert len(found) == int(matched)
+        if matched:
+            assert abs(found.epipolar_distance[0] - offset) < 0.01
+
+
+@pytest.fixture(scope="module")
+def triplet():
+    images = [open_geotiff(DATA / "triplet" / f"img_0{k}.tif") for k in (1, 2, 3)]
+    return images, *match_images(images, TRIPLET_HEIGHTS, epipolar_threshold=3.0)
+
+
+TRIPLET_HEIGHTS = (50.0, 320.0)  # Marseille: the triplet's ground is at 68-275 m
+
+
+def test_every_pair_of_a_chained_track_is_within_the_threshold(triplet):
+    """01-02 and 02-03 within 3 px chain into tracks whose 01-03 pair was beyond it (6 on these crops)."""
+    images, ties, report = triplet
+    assert report.chained_beyond_threshold > 0 and report.to_dict()["chained_beyond_threshold"] == report.chained_beyond_threshold
+    for i in range(3):
+        for j in range(i + 1, 3):
+            in_i = dict(zip(ties.point_index[ties.image_index == i], ties.pixels[ties.image_index == i]))
+            in_j = dict(zip(ties.point_index[ties.image_index == j], ties.pixels[ties.image_index == j]))
+            both = sorted(set(in_i) & set(in_j))
+            curves = epipolar_curves(images[i].rpc, images[j].rpc, [in_i[k] for k in both], TRIPLET_HEIGHTS)
+            # distance to the polyline, each segment resampled every 0.01 of its length
+            t = np.linspace(0, 1, 101)[None, None, :, None]
+            dense = (curves[:, :-1, None] * (1 - t) + curves[:, 1:, None] * t).reshape(len(both), -1, 2)
+            distance = np.min(np.linalg.norm(dense - np.array([in_j[k] for k in both])[:, None], axis=2), axis=1)
+            assert len(both) > 500 and distance.max() < 3.0 + 1e-3
+
+
+def test_chained_pairs_are_tested_like_matched_ones(pair):
+    (a, b), _, _ = pair
+    curve = epipolar_curves(a.rpc, b.rpc, [[150.0, 170.0]], PAIR_HEIGHTS)[0]
+    along = (curve[4] - curve[2]) / np.linalg.norm(curve[4] - curve[2])
+    keypoints = [np.array([[150.0, 170.0]]), np.array([curve[3], curve[3] + 3.5 * np.array([-along[1], along[0]])])]
+    tracks = [np.array([[0, 0], [1, 0]]), np.array([[0, 0], [1, 1]])]
+    assert chained_beyond_threshold(tracks, keypoints, [a.rpc, b.rpc], PAIR_HEIGHTS, 3.0).tolist() == [False, True]

@@ -14,7 +14,9 @@ with RPC tags, opened by :func:`gtsam_mig.io.geotiff.open_geotiff`):
    descriptor wins if it passes Lowe's ratio test against the other candidates, and each
    keypoint of B keeps only its best partner (one-to-one).
 3. :func:`build_tracks` -- pairwise matches chained into multi-view tracks (union-find); a track
-   that would hold two keypoints of one image is inconsistent and dropped.
+   that would hold two keypoints of one image is inconsistent and dropped, and so is a track two
+   of whose views, chained through a third and never matched directly, lie farther than
+   `epipolar_threshold` from each other's epipolar curve (:func:`chained_beyond_threshold`).
 4. :func:`triangulate_tracks` -- each track's rays intersected (least squares, in one ENU frame)
    and reprojected; tracks whose worst reprojection residual exceeds the threshold are dropped.
 
@@ -252,6 +254,8 @@ def match_pair(
     distance = _distance_to_polyline(features_b.keypoints[ib], curves[ia])
     keep = distance < epipolar_threshold
     ia, ib, distance = ia[keep], ib[keep], distance[keep]
+    if len(ia) == 0:  # the band's cover holds keypoints, none within the threshold
+        return PairMatches(*positions, empty, empty, np.zeros(0), np.zeros(0), 0, 0, 0)
     descriptor = np.linalg.norm(features_a.descriptors[ia] - features_b.descriptors[ib], axis=1)
     # best and second-best candidate of every keypoint of A (sort by A, then descriptor distance)
     order = np.lexsort((descriptor, ia))
@@ -307,6 +311,25 @@ def build_tracks(matches: Sequence[PairMatches], n_keypoints: Sequence[int]) -> 
             continue
         tracks.append(np.column_stack([images, used[members] - offsets[images]]))
     return tracks, inconsistent
+
+
+def chained_beyond_threshold(tracks: Sequence[NDArray[np.intp]], keypoints: Sequence[NDArray[np.float64]],
+                             rpcs: Sequence[RPCModel], height_range: tuple[float, float], threshold: float) -> NDArray[np.bool_]:
+    """Whether each track holds two views (a, b), a before b in the stack, whose keypoint in b lies
+    `threshold` pixels or more from the epipolar curve of its keypoint in a: the test
+    :func:`match_pair` applies to direct matches, applied to every pair chaining made (01-02 and
+    02-03 within 3 px can put 01-03 at 4 px)."""
+    beyond = np.zeros(len(tracks), dtype=bool)
+    views = [dict(zip(t[:, 0].tolist(), t[:, 1].tolist())) for t in tracks]
+    for a, b in combinations(range(len(rpcs)), 2):
+        both = np.array([j for j, v in enumerate(views) if a in v and b in v], dtype=np.intp)
+        if len(both) == 0:
+            continue
+        pixels_a = keypoints[a][[views[j][a] for j in both]]
+        pixels_b = keypoints[b][[views[j][b] for j in both]]
+        distance = _distance_to_polyline(pixels_b, epipolar_curves(rpcs[a], rpcs[b], pixels_a, height_range))
+        beyond[both[distance >= threshold]] = True
+    return beyond
 
 
 @dataclass(frozen=True)
@@ -394,6 +417,9 @@ class MatchReport:
         Tracks built from the pairwise matches.
     inconsistent_tracks : int
         Dropped: two keypoints of one image.
+    chained_beyond_threshold : int
+        Dropped: two views chained through others lie beyond the epipolar threshold
+        (:func:`chained_beyond_threshold`).
     rejected_tracks : int
         Dropped: a reprojection residual above the threshold after intersection.
     height_range : (low, high)
@@ -406,6 +432,7 @@ class MatchReport:
     pairs: list[PairMatches] = field(repr=False)
     tracks: int
     inconsistent_tracks: int
+    chained_beyond_threshold: int
     rejected_tracks: int
     height_range: tuple[float, float]
     views: dict[int, int]
@@ -419,6 +446,7 @@ class MatchReport:
                        "median_epipolar_distance_px": float(np.median(p.epipolar_distance)) if len(p) else None}
                       for p in self.pairs],
             "tracks": self.tracks, "inconsistent_tracks": self.inconsistent_tracks,
+            "chained_beyond_threshold": self.chained_beyond_threshold,
             "rejected_tracks": self.rejected_tracks, "tie_points_by_views": {str(k): v for k, v in self.views.items()},
         }
 
@@ -429,8 +457,9 @@ class MatchReport:
             lines.append(f"{self.image_ids[p.image_a]} - {self.image_ids[p.image_b]}: {len(p)} matches "
                          f"({p.candidates} with candidates, {p.rejected_ratio} failed the ratio test, "
                          f"{p.rejected_duplicate} duplicates){median}")
-        lines.append(f"tracks {self.tracks}: {self.inconsistent_tracks} inconsistent and {self.rejected_tracks} "
-                     f"over the reprojection threshold dropped; tie points by views {self.views}")
+        lines.append(f"tracks {self.tracks}: {self.inconsistent_tracks} inconsistent, {self.chained_beyond_threshold} "
+                     f"with a chained pair beyond the epipolar threshold and {self.rejected_tracks} over the reprojection "
+                     f"threshold dropped; tie points by views {self.views}")
         return "\n".join(lines)
 
 
@@ -485,6 +514,9 @@ def match_images(
             progress(len(images) + k + 1, total, f"match {ids[a]}-{ids[b]}")
     tracks, inconsistent = build_tracks(matches, [len(f) for f in features])
     tracks = [t for t in tracks if len(t) >= max(min_views, 2)]
+    n_tracks = len(tracks)
+    beyond = chained_beyond_threshold(tracks, [f.keypoints for f in features], rpcs, height_range, epipolar_threshold)
+    tracks = [t for t, far in zip(tracks, beyond) if not far]
     if not tracks:
         raise MatchingError(
             f"no tie points found between {', '.join(ids)} (pair matches: {[len(m) for m in matches]}): the images may not "
@@ -506,7 +538,7 @@ def match_images(
     if ties.n_measurements == 0:
         raise MatchingError(f"no track of {', '.join(ids)} intersects within {epipolar_threshold} px")
     views = np.bincount(ties.views)
-    report = MatchReport(ids, [len(f) for f in features], matches, len(tracks), inconsistent, int(np.sum(~good)),
+    report = MatchReport(ids, [len(f) for f in features], matches, n_tracks, inconsistent, int(beyond.sum()), int(np.sum(~good)),
                          height_range, {k: int(v) for k, v in enumerate(views) if v and k})
     return ties, report
 
