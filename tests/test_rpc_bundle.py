@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,12 @@ def test_bad_input_is_refused_clearly(images, tmp_path, capsys):
     far = GroundControlPoint("far", 43.5, 5.0, 100.0, np.ones(3), ("img_01",), np.array([[10.0, 10.0]]), np.ones((1, 2)))
     with pytest.raises(OutsideImageError, match="outside every given image"):
         build_problem(images, good_ties, [far], assumed_bias_m=4.0, assumed_rand_m=0.3)
+    _, _, gcps = synthetic(images, np.zeros((3, 2)), n=10)
+    with pytest.raises(InputError, match="'g1' given twice"):
+        build_problem(images, good_ties, [*gcps, gcps[1]], assumed_bias_m=4.0, assumed_rand_m=0.3)
+    named_as_tie = replace(gcps[0], gcp_id=good_ties.point_ids[0])
+    with pytest.raises(InputError, match=f"'{good_ties.point_ids[0]}' are also tie-point ids"):
+        build_problem(images, good_ties, [named_as_tie], assumed_bias_m=4.0, assumed_rand_m=0.3)
     plain = tmp_path / "plain.tif"
     with rasterio.open(plain, "w", driver="GTiff", width=8, height=8, count=1, dtype="uint8") as dst:
         dst.write(np.zeros((8, 8), np.uint8), 1)

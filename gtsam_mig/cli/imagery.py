@@ -95,7 +95,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
     from gtsam_mig.imagery.stack import footprint
     from gtsam_mig.io.bundle_outputs import write_outputs
-    from gtsam_mig.io.gcp import read_gcp_file
+    from gtsam_mig.io.gcp import read_gcp_files
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
     from gtsam_mig.plumbing.errors import InputError
@@ -104,7 +104,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     bar = ProgressBar()
     images = load_images(args.images)
     ties = read_tiepoints(args.ties)
-    gcps = [g for path in args.gcp for g in read_gcp_file(path)]
+    gcps = read_gcp_files(args.gcp)
     dem = None
     if args.dem:
         if args.dem_sigma is None:

@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import warnings
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -35,7 +36,7 @@ from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.geometry.dem_height import DemHeightModel, valid_heights
 from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.matching import triangulate_tracks
-from gtsam_mig.imagery.stack import StackImage, default_height_range, image_lookup
+from gtsam_mig.imagery.stack import StackImage, default_height_range, gcp_image_lookup, image_lookup
 from gtsam_mig.plumbing.errors import InputError, OutsideImageError
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.sensors.rpc import RPCValidityWarning
@@ -130,7 +131,8 @@ def build_problem(
     Raises
     ------
     InputError
-        A tie-point or GCP image not among `images`; no tie point with two views.
+        A tie-point or GCP image not among `images`; no tie point with two views; a GCP id
+        repeated or equal to a tie-point id.
     OutsideImageError
         A GCP that falls outside every image.
     UnknownAccuracyError
@@ -168,8 +170,14 @@ def build_problem(
     gcp_list: list[GroundControlPoint] = []
     gcp_enu = []
     extra_images, extra_points, extra_pixels, extra_sigmas = [], [], [], []
+    twice = sorted(i for i, n in Counter(g.gcp_id for g in gcps).items() if n > 1)
+    if twice:
+        raise InputError(f"GCP id(s) {', '.join(map(repr, twice))} given twice: each control point needs its own id")
+    shared = sorted({g.gcp_id for g in gcps} & set(ties.point_ids))
+    if shared:
+        raise InputError(f"GCP id(s) {', '.join(map(repr, shared))} are also tie-point ids: one id would name two points")
     for gcp in gcps:
-        where = image_lookup(gcp.images, [im.image_id for im in images], [im.path for im in images])
+        where = gcp_image_lookup(gcp.images, [im.image_id for im in images], [im.path for im in images])
         inside_any = any(bool(im.contains(im.rpc.ground_to_image(gcp.lonlath[None, :]))[0]) for im in images)
         measured = [(k, px, s) for k, px, s in zip(where, gcp.pixels, gcp.pixel_sigmas)
                     if k is not None and images[k].contains(px[None, :])[0]]

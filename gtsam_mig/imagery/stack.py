@@ -3,12 +3,13 @@
 A :class:`StackImage` is one image of the stack (its id, the file it came from, its RPC, its
 size when known); :mod:`gtsam_mig.io.images` opens them from GeoTIFFs and RPC files. Matching
 reads pixels through :class:`RasterImage`, which :class:`~gtsam_mig.io.geotiff.GeoTiffImage`
-is. Images are named in tie-point and GCP files by file name, full path or stem
-(:func:`image_lookup`).
+is. Images are named in tie-point files by file name, full path or stem (:func:`image_lookup`),
+in GCP files by exact path or, without a folder, file name (:func:`gcp_image_lookup`).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.plumbing.errors import InputError
+
+
+class ImageNameWarning(UserWarning):
+    """A GCP file names an image by its stem only: taken, but the name could fit another file."""
 from gtsam_mig.sensors.rpc import RPCModel
 
 
@@ -108,3 +113,37 @@ def image_lookup(names: Sequence[str], stack_ids: Sequence[str], stack_paths: Se
         for key in (full, Path(full).name, Path(full).stem, image_id):
             keys.setdefault(key, k)
     return [keys.get(n, keys.get(Path(n).name, keys.get(Path(n).stem))) for n in names]
+
+
+def gcp_image_lookup(names: Sequence[str], stack_ids: Sequence[str], stack_paths: Sequence[str]) -> list[int | None]:
+    """Position in the stack of each image a GCP file names, None if absent: the exact path (as
+    given, or the same file), else, for a name without a folder, the file name -- as ASP
+    matches them (a pair's ``pair/img_01.tif`` is not the triplet's ``img_01.tif``). A name
+    matching only an image's stem or id is taken with an :class:`ImageNameWarning`.
+
+    Raises
+    ------
+    InputError
+        A file name that fits two images of the stack.
+    """
+    resolved = [Path(p).resolve() for p in stack_paths]
+    found: list[int | None] = []
+    for name in names:
+        path = Path(name)
+        exact = [k for k, full in enumerate(stack_paths) if name == full or path.resolve() == resolved[k]]
+        by_name = [k for k, full in enumerate(stack_paths) if path.name == name and Path(full).name == name]
+        by_stem = [k for k, (image_id, full) in enumerate(zip(stack_ids, stack_paths))
+                   if path.name == name and name in (image_id, Path(full).stem)]
+        for matches in (exact, by_name, by_stem):
+            if len(set(matches)) > 1:
+                raise InputError(f"the GCP image {name!r} fits {len(set(matches))} images: "
+                                 f"{', '.join(stack_paths[k] for k in sorted(set(matches)))}")
+            if matches:
+                if matches is by_stem:
+                    warnings.warn(f"the GCP image {name!r} is taken for {stack_paths[matches[0]]} by its stem only",
+                                  ImageNameWarning, stacklevel=2)
+                found.append(matches[0])
+                break
+        else:
+            found.append(None)
+    return found
