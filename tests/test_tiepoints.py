@@ -35,6 +35,7 @@ def test_round_trip_is_exact(tmp_path):
         ("point_id,image_id,col,row\np,i,1\n", "fields"),
         ("point_id,image_id,col,row\n,i,1,2\n", "empty"),
         ("", "no header"),
+        ("point_id,image_id,col,row,col\np,i,1,2,3\n", "names column.* col more than once"),
     ],
 )
 def test_malformed_files_name_file_and_line(tmp_path, text, message):
@@ -48,3 +49,12 @@ def test_malformed_files_name_file_and_line(tmp_path, text, message):
 def test_duplicate_pair_in_memory():
     with pytest.raises(InputError, match="more than once"):
         TiePoints.from_rows(["a", "a"], ["i", "i"], [[1, 2], [3, 4]])
+
+
+def test_ids_starting_with_a_hash_survive_the_file(tmp_path):
+    """A point id '#1' written bare would start a comment line and its rows would be lost."""
+    ties = TiePoints.from_rows(["#1", "#1", " #2", " #2", "p#3", "p#3"], ["i1", "i2"] * 3, np.arange(12.0).reshape(6, 2),
+                               [[0.3, 0.3], [np.nan, np.nan]] * 3)
+    back = read_tiepoints(write_tiepoints(tmp_path / "t.csv", ties))
+    assert back.point_ids == ["#1", "#2", "p#3"] and back.n_measurements == 6  # the reader strips the blank
+    assert np.array_equal(back.pixels, ties.pixels) and np.isnan(back.sigmas[1::2]).all()

@@ -41,8 +41,8 @@ def read_tiepoints(path: str | Path) -> TiePoints:
     Raises
     ------
     FileFormatError
-        Missing columns, a non-numeric or non-finite pixel, a non-positive sigma, a duplicated
-        (point, image) pair; the message names the file and line.
+        Missing columns or a column named twice, a non-numeric or non-finite pixel, a
+        non-positive sigma, a duplicated (point, image) pair; the message names the file and line.
     """
     path = Path(path)
     try:
@@ -57,6 +57,9 @@ def read_tiepoints(path: str | Path) -> TiePoints:
     missing = [c for c in HEADER if c not in columns]
     if missing:
         raise FileFormatError(f"the header lacks column(s) {', '.join(missing)} (need {','.join(HEADER)})", path, header_line)
+    twice = sorted({c for c in columns if c and columns.count(c) > 1})
+    if twice:
+        raise FileFormatError(f"the header names column(s) {', '.join(twice)} more than once", path, header_line)
     has_sigma = [c in columns for c in SIGMA_COLUMNS]
     if any(has_sigma) and not all(has_sigma):
         raise FileFormatError("give both sigma_col and sigma_row, or neither", path, header_line)
@@ -92,7 +95,8 @@ def read_tiepoints(path: str | Path) -> TiePoints:
 
 
 def write_tiepoints(path: str | Path, ties: TiePoints, comment: str | None = None) -> Path:
-    """Write `ties` in the tie-point format (sigma columns only where some are known)."""
+    """Write `ties` in the tie-point format (sigma columns only where some are known); a row whose
+    point id starts with ``#`` is quoted, so that it is not read as a comment."""
     path = Path(path)
     with_sigma = not np.all(np.isnan(ties.sigmas))
     try:
@@ -101,13 +105,14 @@ def write_tiepoints(path: str | Path, ties: TiePoints, comment: str | None = Non
             for line in (comment or "").splitlines():
                 out.write(f"# {line}\n")
             writer = csv.writer(out, lineterminator="\n")
+            quoted = csv.writer(out, lineterminator="\n", quoting=csv.QUOTE_ALL)
             writer.writerow(HEADER + (SIGMA_COLUMNS if with_sigma else ()))
             for k in range(ties.n_measurements):
                 row = [ties.point_ids[ties.point_index[k]], ties.image_ids[ties.image_index[k]],
                        repr(float(ties.pixels[k, 0])), repr(float(ties.pixels[k, 1]))]
                 if with_sigma:
                     row += ["" if np.isnan(s) else repr(float(s)) for s in ties.sigmas[k]]
-                writer.writerow(row)
+                (quoted if row[0].lstrip().startswith("#") else writer).writerow(row)
     except OSError as exc:
         raise FileFormatError(f"cannot write the tie-point file: {exc}", path) from exc
     return path
