@@ -114,3 +114,53 @@ def test_folding_the_bias_into_the_rpc(affine, parameters, exact):
     else:  # refitted: the cross term is not an RPC00B ratio, and the report says how far off the fit is
         assert "refitted" in folded.note and 0 < folded.max_error < 0.05
         assert np.abs(difference).max() < 5 * folded.max_error
+
+
+
+def _with_tag(tmp_path, **changes) -> Path:
+    """The pair's img_01 crop with its RPC tags (binary doubles in the TIFF) changed through GDAL."""
+    import shutil
+
+    path = tmp_path / "tagged.tif"
+    shutil.copy(DATA / "pair" / "img_01.tif", path)
+    path.chmod(0o644)
+    with rasterio.open(path, "r+") as dataset:
+        dataset.update_tags(ns="RPC", **changes)
+    return path
+
+
+def _with_sidecar(tmp_path, **changes) -> Path:
+    """A plain TIFF whose RPC is an ``_rpc.txt`` sidecar (text, which GDAL reads) of the crop's tags, changed."""
+    with rasterio.open(DATA / "pair" / "img_01.tif") as dataset:
+        tags = dataset.tags(ns="RPC") | changes
+    lines = []
+    for key, value in tags.items():
+        lines += [f"{key}_{k + 1}: {v}" for k, v in enumerate(value.split())] if "COEFF" in key else [f"{key}: {value}"]
+    path = tmp_path / "sidecar.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=8, height=8, count=1, dtype="uint8") as dst:
+        dst.write(np.zeros((8, 8), np.uint8), 1)
+    (tmp_path / "sidecar_rpc.txt").write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("where, changes, message", [
+    (_with_sidecar, {"LAT_OFF": "abc"}, r"LAT_OFF is not numeric: 'abc'"),  # GDAL's parser reads it as 0
+    (_with_sidecar, {"ERR_BIAS": "n/a"}, r"ERR_BIAS is not a number"),
+    (_with_tag, {"LAT_OFF": "95"}, r"lat_offset 95.0 is outside \[-90, 90\]"),
+    (_with_tag, {"LONG_OFF": "-181"}, r"lon_offset -181.0 is outside \[-180, 180\]"),
+    (_with_tag, {"LINE_NUM_COEFF": "1 " * 19}, r"LINE_NUM_COEFF is all zeros: GDAL writes zeros"),  # GDAL: 20 zeros
+])
+def test_every_rpc_tag_is_validated(tmp_path, where, changes, message):
+    path = where(tmp_path, **changes)
+    with pytest.raises(FileFormatError, match=message) as info:
+        open_geotiff(path)
+    assert path.name in str(info.value)
+
+
+def test_tags_read_as_text_give_gdals_numbers(tmp_path):
+    for path in (_with_tag(tmp_path), _with_sidecar(tmp_path, SAMP_SCALE="512 pixels")):  # units after the number
+        with rasterio.open(path) as dataset:
+            gdal = dataset.rpcs
+        c = open_geotiff(path).rpc.coefficients
+        assert (c.lat_offset, c.lon_offset, c.samp_scale, c.height_offset) == (gdal.lat_off, gdal.long_off, gdal.samp_scale, gdal.height_off)
+        assert np.array_equal(c.samp_num, gdal.samp_num_coeff) and np.array_equal(c.line_den, gdal.line_den_coeff)

@@ -24,27 +24,8 @@ from numpy.typing import NDArray
 
 from gtsam_mig.plumbing.errors import FileFormatError, InputError
 from gtsam_mig.plumbing.extras import require_rasterio
-from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
-from gtsam_mig.sensors.rpc_readers import RPCFile
-
-
-def _error(value: float | None) -> float | None:
-    return None if value is None or value < 0 else float(value)
-
-
-def coefficients_from_gdal(rpcs, path: str | Path) -> RPCCoefficients:
-    """RPCCoefficients from a ``rasterio.rpc.RPC`` (GDAL's RPC metadata domain)."""
-    try:
-        return RPCCoefficients(
-            line_num=np.asarray(rpcs.line_num_coeff, float), line_den=np.asarray(rpcs.line_den_coeff, float),
-            samp_num=np.asarray(rpcs.samp_num_coeff, float), samp_den=np.asarray(rpcs.samp_den_coeff, float),
-            line_offset=rpcs.line_off, line_scale=rpcs.line_scale, samp_offset=rpcs.samp_off, samp_scale=rpcs.samp_scale,
-            lat_offset=rpcs.lat_off, lat_scale=rpcs.lat_scale, lon_offset=rpcs.long_off, lon_scale=rpcs.long_scale,
-            height_offset=rpcs.height_off, height_scale=rpcs.height_scale,
-            err_bias=_error(rpcs.err_bias), err_rand=_error(rpcs.err_rand),
-        )
-    except (InputError, TypeError, ValueError) as exc:
-        raise FileFormatError(f"malformed RPC tags: {exc}", path) from exc
+from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.sensors.rpc_readers import RPCFile, coefficients_from_metadata
 
 
 @dataclass(frozen=True)
@@ -90,21 +71,22 @@ def open_geotiff(path: str | Path, image_id: str | None = None) -> GeoTiffImage:
     Raises
     ------
     FileFormatError
-        Not readable by GDAL, or no RPC (neither tags nor an ``.RPB`` / ``_rpc.txt`` sidecar,
-        which GDAL also reads).
+        Not readable by GDAL, no RPC (neither tags nor an ``.RPB`` / ``_rpc.txt`` sidecar,
+        which GDAL also reads), or a malformed RPC field
+        (:func:`~gtsam_mig.sensors.rpc_readers.coefficients_from_metadata`).
     """
     rasterio = require_rasterio()
     path = Path(path)
     try:
         with rasterio.open(path) as dataset:
-            rpcs = dataset.rpcs
+            rpcs = dataset.tags(ns="RPC")  # the text: rasterio's parsed RPC takes GDAL's 0 for a non-number
             size = (dataset.width, dataset.height)
             dtype = dataset.dtypes[0]
     except rasterio.errors.RasterioIOError as exc:
         raise FileFormatError(f"GDAL cannot read the image: {exc}", path) from exc
-    if rpcs is None:
+    if not rpcs:
         raise FileFormatError(
             "the image has no RPC (no RPC tags, no .RPB or _rpc.txt sidecar); give the RPC file instead", path
         )
     name = path.stem if image_id is None else image_id
-    return GeoTiffImage(path, name, RPCModel(coefficients_from_gdal(rpcs, path), name=name), size, dtype)
+    return GeoTiffImage(path, name, RPCModel(coefficients_from_metadata(rpcs, path), name=name), size, dtype)

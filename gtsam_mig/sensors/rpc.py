@@ -120,6 +120,9 @@ class RPCCoefficients:
         for name in ("line_scale", "samp_scale", "lat_scale", "lon_scale", "height_scale"):
             if getattr(self, name) == 0:
                 raise InputError(f"RPC {name} is zero")
+        for name, limit in (("lat_offset", 90.0), ("lon_offset", 180.0)):  # RPC00B's ranges
+            if abs(getattr(self, name)) > limit:
+                raise InputError(f"RPC {name} {getattr(self, name)} is outside [-{limit:g}, {limit:g}] degrees")
         for name in ("err_bias", "err_rand"):
             value = getattr(self, name)
             if value is not None and (not np.isfinite(value) or value < 0):

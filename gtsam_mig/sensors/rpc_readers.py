@@ -77,7 +77,7 @@ def _coefficients(values: dict[str, object], path: Path, err_bias: float | None,
             else:
                 numbers[key] = float(values[key])  # type: ignore[arg-type]
         except (TypeError, ValueError) as exc:
-            raise FileFormatError(f"RPC field {key} is not numeric: {exc}", path) from exc
+            raise FileFormatError(f"RPC field {key} is not numeric: {values[key]!r}", path) from exc
     for name, poly in polys.items():
         if poly.shape != (20,):
             raise FileFormatError(f"{name} needs 20 coefficients, has {poly.size}", path)
@@ -94,6 +94,34 @@ def _coefficients(values: dict[str, object], path: Path, err_bias: float | None,
         )
     except InputError as exc:
         raise FileFormatError(str(exc), path) from exc
+
+
+def coefficients_from_metadata(tags: dict[str, str], path: str | Path) -> RPCCoefficients:
+    """RPCCoefficients from GDAL's RPC metadata domain as text (GeoTIFF RPC tags, ``.RPB`` and
+    ``_rpc.txt`` sidecars), every field parsed and checked here: GDAL's own parser reads a
+    non-numeric value as 0, and GDAL writes a coefficient list of other than 20 numbers as zeros.
+
+    Raises
+    ------
+    FileFormatError
+        A missing or non-numeric field, a coefficient list of other than 20 numbers, a value out
+        of range (:class:`~gtsam_mig.sensors.rpc.RPCCoefficients`); the message names the field.
+    """
+    path = Path(path)
+    # a scalar's first token is its value: sidecars carry units ("LINE_OFF: 17961.5 pixels")
+    values: dict[str, object] = {k: (str(tags[k]).split() or [""])[0] if tags.get(k) is not None else None for k in _KEYS}
+    for key in _POLYNOMIALS:
+        if tags.get(key) is not None:
+            tokens = str(tags[key]).split()
+            try:
+                values[key] = [float(t) for t in tokens]
+            except ValueError:
+                raise FileFormatError(f"RPC field {key} is not a list of numbers: {tags[key]!r}", path) from None
+            if len(tokens) == 20 and not any(values[key]):  # type: ignore[arg-type]
+                raise FileFormatError(f"RPC field {key} is all zeros: GDAL writes zeros in place of a list it cannot "
+                                      "parse (other than 20 numbers) when it writes the RPC tags", path)
+    err_bias, err_rand = (accuracy_field(tags.get(k), k, path) for k in ("ERR_BIAS", "ERR_RAND"))
+    return _coefficients(values, path, err_bias, err_rand)
 
 
 def accuracy_field(value: object, field: str, path: str | Path) -> float | None:
