@@ -215,6 +215,30 @@ def test_ragged_arrays_that_do_not_add_up(block):
         geoposition_many(batch, chunk_size=0)
 
 
+@pytest.mark.parametrize("settings, message", [
+    ({"max_iterations": 0}, "max_iterations"), ({"max_iterations": -3}, "max_iterations"), ({"max_iterations": 2.5}, "max_iterations"),
+    ({"step_tolerance": float("nan")}, "step_tolerance"), ({"step_tolerance": 0.0}, "step_tolerance"),
+    ({"max_condition": float("nan")}, "max_condition"), ({"max_condition": 0.5}, "max_condition"),
+])
+def test_solver_settings_are_checked_as_geoposition_checks_them(block, settings, message):
+    """One validation: what geoposition refuses, geoposition_many refuses with the same message."""
+    batch, _ = _small(block)
+    with pytest.raises(InputError, match=message) as single:
+        geoposition(observations_of(batch, 0), **settings)
+    with pytest.raises(InputError, match=message) as many:
+        geoposition_many(batch, **settings)
+    assert str(single.value) == str(many.value)
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, "2", True])
+def test_max_rejections_is_checked_as_snoop_checks_it(block, value):
+    batch, _ = _small(block)
+    with pytest.raises(InputError, match="max_rejections must be an integer >= 0"):
+        geoposition_many(batch, max_rejections=value)
+    with pytest.raises(InputError, match="max_rejections must be an integer >= 0"):
+        snooping.snoop(lambda mask: None, 3, max_rejections=value)
+
+
 def test_bad_points_are_reported_per_point_and_do_not_stop_the_batch(block):
     batch, full = _small(block)
     keep = ~((batch.point_index == 1) & (batch.image_index > 0))  # point 1: one image left

@@ -376,6 +376,22 @@ def _gauss_newton_step(linearization: RayLinearization) -> tuple[float, float]:
     return float(np.linalg.norm(delta)), float(np.sqrt(max(0.0, delta @ normal @ delta)))
 
 
+def check_solver_settings(max_iterations: int, step_tolerance: float, max_condition: float) -> tuple[int, float, float]:
+    """The iteration settings of :func:`geoposition` and
+    :func:`~gtsam_mig.estimation.batch.geoposition_many`, checked alike: a positive integer, a
+    positive finite tolerance (m), a finite condition bound > 1.
+
+    Raises
+    ------
+    InputError
+    """
+    step_tolerance = finite_number(step_tolerance, "step_tolerance", minimum=0.0, strict=True)
+    max_condition = finite_number(max_condition, "max_condition", minimum=1.0, strict=True)
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise InputError(f"max_iterations must be a positive integer, got {max_iterations!r}")
+    return int(max_iterations), step_tolerance, max_condition
+
+
 def geoposition(
     observations: Sequence[ImageObservation],
     initial: ArrayLike | None = None,
@@ -428,10 +444,7 @@ def geoposition(
     ConvergenceError
         The optimiser produced a non-finite estimate.
     """
-    step_tolerance = finite_number(step_tolerance, "step_tolerance", minimum=0.0, strict=True)
-    max_condition = finite_number(max_condition, "max_condition", minimum=1.0, strict=True)
-    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
-        raise InputError(f"max_iterations must be a positive integer, got {max_iterations!r}")
+    max_iterations, step_tolerance, max_condition = check_solver_settings(max_iterations, step_tolerance, max_condition)
     bundle = observations if isinstance(observations, ObservationSet) else ObservationSet(observations)
     if len(bundle) < 2:
         raise TooFewImagesError(f"MIG needs at least 2 images, got {len(bundle)}")

@@ -58,6 +58,13 @@ TIE_RTOL = 1e-9
 T = TypeVar("T")
 
 
+def check_max_rejections(value: int) -> int:
+    """A number of rejections: an integer >= 0, or an InputError (:func:`snoop`, ``geoposition_many``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise InputError(f"max_rejections must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
 def check_alpha(alpha: float, name: str = "alpha") -> float:
     """`alpha` as a float strictly between 0 and 1, or an InputError."""
     value = finite_number(alpha, name, minimum=0.0, strict=True)
@@ -411,8 +418,8 @@ def snoop(
     (result of the final fit, SnoopingReport)
     """
     alpha = check_alpha(alpha)
-    if max_rejections is not None and max_rejections < 0:
-        raise InputError(f"max_rejections must be >= 0, got {max_rejections}")
+    if max_rejections is not None:
+        max_rejections = check_max_rejections(max_rejections)
     mask = np.ones(n, dtype=bool) if initial is None else np.array(initial, dtype=bool)
     if mask.shape != (n,):
         raise ShapeError(f"initial mask must have shape ({n},), got {mask.shape}")

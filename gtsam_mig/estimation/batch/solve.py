@@ -22,7 +22,7 @@ from gtsam_mig.estimation.batch import kernels
 from gtsam_mig.estimation.batch.chunk import BatchSettings, Chunk, solve_chunk
 from gtsam_mig.estimation.batch.inputs import BatchObservations
 from gtsam_mig.estimation.batch.results import OBSERVATION_DTYPE, POINT_DTYPE, BatchResult, _raw
-from gtsam_mig.estimation.mig import MAX_CONDITION
+from gtsam_mig.estimation.mig import MAX_CONDITION, check_solver_settings
 from gtsam_mig.geodesy.frames import as_3d_crs
 from gtsam_mig.plumbing import compiled, distributed
 from gtsam_mig.plumbing.errors import InputError, ShapeError
@@ -133,11 +133,13 @@ def geoposition_many(
     """
     if not isinstance(observations, BatchObservations):
         raise InputError(f"observations must be BatchObservations, got {type(observations).__name__}")
+    max_iterations, step_tolerance, max_condition = check_solver_settings(max_iterations, step_tolerance, max_condition)
+    max_rejections = snooping.check_max_rejections(max_rejections)
     settings = BatchSettings(
         crs=observations.sensors[0].crs if crs is None else as_3d_crs(crs),
-        max_iterations=int(max_iterations),
-        step_tolerance=float(step_tolerance),
-        max_condition=float(max_condition),
+        max_iterations=max_iterations,
+        step_tolerance=step_tolerance,
+        max_condition=max_condition,
         alpha=snooping.check_alpha(alpha),
     )
     start = None
@@ -147,7 +149,7 @@ def geoposition_many(
             raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
     with _normal_pages():
         result = _solve(observations, settings, chunk_size, start, progress, int(workers), scheduler, client)
-        return _snoop_many(observations, result, settings, int(max_rejections), chunk_size, start)
+        return _snoop_many(observations, result, settings, max_rejections, chunk_size, start)
 
 
 @contextmanager
