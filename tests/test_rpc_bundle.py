@@ -232,3 +232,21 @@ def test_cli_match_reports_and_refuses_zero_matches(tmp_path, capsys):
     assert report["tie_points"] > 300 and out.exists()
     assert main(["match", str(pair / "img_01.tif"), str(marseille), "--height-range", "100", "300", "--out", str(out)]) == 2
     assert "no tie points" in capsys.readouterr().err
+
+
+def test_bundle_left_without_redundancy_says_so(images, real_ties, tmp_path, capsys):
+    """A grossly wrong RPC (SAMP_NUM_COEFF_12 = 1e6) on one image of a pair: the robust passes reject
+    every observation and the reference variance has no dof (it was a ZeroDivisionError traceback)."""
+    from gtsam_mig.io.rpc_writer import write_rpc_text
+
+    ties, _ = real_ties
+    pair = ties.image_index < 2
+    two = TiePoints.from_rows([ties.point_ids[j] for j in ties.point_index[pair]], [ties.image_ids[i] for i in ties.image_index[pair]],
+                              ties.pixels[pair])
+    c = images[1].rpc.coefficients
+    wrong = replace(c, samp_num=np.where(np.arange(20) == 11, 1e6, c.samp_num))
+    rpc = write_rpc_text(tmp_path / "img_02.txt", wrong)
+    code = main(["bundle", str(PATHS[0]), str(rpc), "--ties", str(write_tiepoints(tmp_path / "two.csv", two)),
+                 "--assumed-bias-m", "4", "--assumed-rand-m", "0.3", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "no redundancy (dof 0" in err and "Traceback" not in err

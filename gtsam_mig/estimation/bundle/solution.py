@@ -70,8 +70,21 @@ class BundleSolution:
 
     @property
     def reference_variance(self) -> float:
-        """chi^2 / dof: near 1 when the measurement and prior covariances are right."""
-        return self.chi_square / self.dof
+        """chi^2 / dof: near 1 when the measurement and prior covariances are right.
+
+        Raises
+        ------
+        GeometryError
+            No redundancy (dof <= 0): nothing to estimate it from.
+        """
+        dof = self.dof
+        if dof <= 0:
+            raise GeometryError(
+                f"the fit has no redundancy (dof {dof}, {int(self.used.sum())} of {self.problem.n_observations} observations "
+                f"in use): its reference variance and tests are undefined; after outlier rejection the images disagree "
+                "grossly (a wrong RPC?)"
+            )
+        return self.chi_square / dof
 
     def point_covariance(self, j: int) -> NDArray[np.float64]:
         """The covariance (3, 3) of ground point j (ENU m^2).
