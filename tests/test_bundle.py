@@ -197,3 +197,17 @@ def test_bad_problems(small):
         solve_bundle(problem, active=np.ones(3, dtype=bool))
     with pytest.raises(InputError, match="method"):
         solve_bundle(problem, method="dense")
+
+
+def test_a_start_far_off_the_ground_is_refused(small, solution):
+    """Started 1e12 m away, LM returned points 2.7e14 m off with only converged=False."""
+    problem, _ = small
+    parameters = [np.zeros(img.n_parameters) for img in problem.images]
+    with pytest.raises(InputError, match=r"40 starting point\(s\) lie off the Earth's surface by more than 1000 km"):
+        solve_bundle(problem, initial=(problem.initial_points + 1e12, parameters))
+    one = problem.initial_points.copy()
+    one[7] += [0.0, 0.0, 2e6]  # one point 2000 km up
+    with pytest.raises(InputError, match="point 7 at 2e\\+06 m from the frame origin"):
+        solve_bundle(problem, initial=(one, parameters))
+    near = problem.initial_points + [300.0, -200.0, 500.0]  # a poor start on the ground is still a start
+    assert np.allclose(solve_bundle(problem, initial=(near, parameters)).points, solution.points, atol=1e-6)

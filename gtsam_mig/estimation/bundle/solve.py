@@ -33,6 +33,10 @@ from gtsam_mig.plumbing.validation import finite_array
 
 Method = Literal["schur", "factors"]
 
+#: Geocentric distances (m) a ground point may start at: the Earth's surface, give or take 1000 km
+#: (a start farther out is no ground point any sensor here images, and LM only drifts from it).
+GROUND_SHELL_M = (5.4e6, 7.4e6)
+
 
 #: A robust (IRLS) solve has converged when no point or image moves by more than this many of its
 #: sigmas in one iteration (:meth:`.evaluation._Evaluator.step_in_sigmas`); see :func:`solve_bundle`.
@@ -96,7 +100,8 @@ def solve_bundle(
     ConvergenceError
         When the iteration produces non-finite values.
     InputError
-        For a negative or non-finite `step_tolerance`.
+        For a negative or non-finite `step_tolerance`; starting points more than 1000 km off
+        the Earth's surface (:data:`GROUND_SHELL_M`).
     DegenerateGeometryError
         When a point or an image parameter is not determined.
     """
@@ -104,9 +109,24 @@ def solve_bundle(
         raise InputError(f"method must be 'schur' or 'factors', got {method!r}")
     if not (np.isfinite(step_tolerance) and step_tolerance >= 0):
         raise InputError(f"step_tolerance must be a finite number of sigmas >= 0, got {step_tolerance!r}")
+    _check_start(problem, problem.initial_points if initial is None else initial[0])
     with blas_threads(0):  # one BLAS thread but for the large products (schur.blas_threads)
         return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
                              initial, method, progress, float(step_tolerance))
+
+
+def _check_start(problem: BundleProblem, points: ArrayLike) -> None:
+    """Refuse starting points off the ground shell (:data:`GROUND_SHELL_M`)."""
+    points = finite_array(points, (problem.n_points, 3), "initial points")
+    radius = np.linalg.norm(problem.frame.to_ecef(points), axis=1)
+    off = np.flatnonzero((radius < GROUND_SHELL_M[0]) | (radius > GROUND_SHELL_M[1]))
+    if len(off):
+        j = int(off[np.argmax(np.abs(radius[off] - 6.371e6))])
+        raise InputError(
+            f"{len(off)} starting point(s) lie off the Earth's surface by more than 1000 km (point {j} at "
+            f"{np.linalg.norm(points[j]):.3g} m from the frame origin, {radius[j]:.3g} m from the geocentre): "
+            "no sensor images a ground point there; start from the triangulated points"
+        )
 
 
 def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
