@@ -169,3 +169,17 @@ def test_chained_pairs_are_tested_like_matched_ones(pair):
     keypoints = [np.array([[150.0, 170.0]]), np.array([curve[3], curve[3] + 3.5 * np.array([-along[1], along[0]])])]
     tracks = [np.array([[0, 0], [1, 0]]), np.array([[0, 0], [1, 1]])]
     assert chained_beyond_threshold(tracks, keypoints, [a.rpc, b.rpc], PAIR_HEIGHTS, 3.0).tolist() == [False, True]
+
+
+def test_a_tie_pixel_far_outside_the_image_is_named(triplet):
+    """A pixel at 1e7 px: the RPC's inverse diverges; said so with the tie point, not 'ground points contain NaN'."""
+    from gtsam_mig.plumbing.errors import ConvergenceError, OutsideImageError
+
+    (a, b, _), _, _ = triplet
+    far = TiePoints.from_rows(["p", "p", "q", "q"], ["img_01", "img_02"] * 2, [[100.0, 120.0], [101.0, 119.0], [1e7, 128.0], [99.0, 130.0]])
+    with pytest.raises(OutsideImageError, match=r"tie point 'q': pixel \(1e\+07, 128\) of img_01 has no ray: .*diverged"):
+        triangulate_tracks(far, [a.rpc, b.rpc], TRIPLET_HEIGHTS)
+    for inverse in (lambda: a.rpc.image_to_ground(np.array([1e7, 128.0]), 50.0),
+                    lambda: a.rpc.image_to_ground_many(np.array([[100.0, 120.0], [1e7, 128.0]]), 50.0)):
+        with pytest.raises(ConvergenceError, match=r"img_01 diverged for image point \[10000000.0, 128.0\]"):
+            inverse()

@@ -39,7 +39,7 @@ from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
 from gtsam_mig.geometry.rays import closest_points
 from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.stack import RasterImage, default_height_range
-from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError, MatchingError
+from gtsam_mig.plumbing.errors import ConvergenceError, DegenerateGeometryError, InputError, MatchingError, OutsideImageError
 from gtsam_mig.plumbing.extras import require_cv2
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.sensors.rpc import RPCModel
@@ -366,6 +366,9 @@ def triangulate_tracks(ties: TiePoints, rpcs: Sequence[RPCModel], height_range: 
     ------
     InputError
         When `rpcs` does not match the tie points' images, or a point has fewer than two views.
+    OutsideImageError
+        When a measurement has no ray (the RPC's inverse diverges: far outside its image
+        domain); the message names the tie point.
     DegenerateGeometryError
         When a point's rays are (nearly) parallel (:func:`gtsam_mig.geometry.rays.closest_points`).
     """
@@ -379,8 +382,17 @@ def triangulate_tracks(ties: TiePoints, rpcs: Sequence[RPCModel], height_range: 
     for i, rpc in enumerate(rpcs):
         rows = np.flatnonzero(ties.image_index == i)
         if len(rows):
-            for end, h in zip(ends, height_range):
-                end[rows] = rpc.image_to_ground_many(ties.pixels[rows], h)
+            try:
+                for end, h in zip(ends, height_range):
+                    end[rows] = rpc.image_to_ground_many(ties.pixels[rows], h)
+            except ConvergenceError as exc:  # name the tie point farthest outside the RPC's image domain
+                c = rpc.coefficients
+                scaled = np.abs((ties.pixels[rows] - [c.samp_offset, c.line_offset]) / [c.samp_scale, c.line_scale])
+                k = rows[int(np.argmax(scaled.max(axis=1)))]
+                raise OutsideImageError(
+                    f"tie point {ties.point_ids[ties.point_index[k]]!r}: pixel ({ties.pixels[k, 0]:.6g}, {ties.pixels[k, 1]:.6g}) "
+                    f"of {ties.image_ids[i]} has no ray: {exc}"
+                ) from exc
     order = np.argsort(ties.point_index, kind="stable")  # closest_points takes each point's rays as one run
     starts = np.concatenate([[0], np.cumsum(ties.views)])
     lonlath, parallel = closest_points(ends[1][order], ends[0][order], GEODETIC, starts)

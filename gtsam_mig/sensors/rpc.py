@@ -261,7 +261,20 @@ class RPCModel(SensorModel):
                 )
             step = np.linalg.solve(horizontal, residual)
             ground[0, :2] += step
+            if self._lost(ground)[0]:
+                raise ConvergenceError(self._diverged(target, height))
         raise ConvergenceError(f"RPC image-to-ground did not converge for image point {target.tolist()} at h = {height}")
+
+    def _lost(self, ground: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Newton iterates that left for good: non-finite, or 1000 validity boxes from the RPC's centre."""
+        c = self.coefficients
+        with np.errstate(invalid="ignore", over="ignore"):
+            scaled = np.abs((ground[:, :2] - [c.lon_offset, c.lat_offset]) / [c.lon_scale, c.lat_scale])
+        return ~np.all(np.isfinite(ground), axis=1) | ~np.all(scaled < 1e3, axis=1)
+
+    def _diverged(self, image: NDArray[np.float64], height: float) -> str:
+        return (f"RPC image-to-ground of {self.name or 'the image'} diverged for image point {image.tolist()} at h = {height}: "
+                "no ground point near the RPC's validity box projects there (a pixel far outside the image?)")
 
     def image_to_ground_many(self, images: ArrayLike, height: float, tolerance: float = 1e-6) -> NDArray[np.float64]:
         """:meth:`image_to_ground` of (m, 2) image points at one `height`: the same Newton
@@ -286,6 +299,9 @@ class RPCModel(SensorModel):
             det = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]  # 2x2 solve by Cramer's rule
             ground[active, 0] += (b[:, 1, 1] * residual[:, 0] - b[:, 0, 1] * residual[:, 1]) / det
             ground[active, 1] += (b[:, 0, 0] * residual[:, 1] - b[:, 1, 0] * residual[:, 0]) / det
+            lost = self._lost(ground[active])
+            if lost.any():
+                raise ConvergenceError(self._diverged(targets[active[np.argmax(lost)]], height))
         raise ConvergenceError(
             f"RPC image-to-ground did not converge for image point {targets[active[0]].tolist()} at h = {height}"
         )
