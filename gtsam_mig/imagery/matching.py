@@ -39,7 +39,13 @@ from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
 from gtsam_mig.geometry.rays import closest_points
 from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.stack import RasterImage, default_height_range
-from gtsam_mig.plumbing.errors import ConvergenceError, DegenerateGeometryError, InputError, MatchingError, OutsideImageError
+from gtsam_mig.plumbing.errors import (
+    ConvergenceError,
+    DegenerateGeometryError,
+    InputError,
+    MatchingError,
+    OutsideImageError,
+)
 from gtsam_mig.plumbing.extras import require_cv2
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.sensors.rpc import RPCModel
