@@ -493,3 +493,21 @@ def test_numpy_integers_and_degenerate_reports_still_work(geometry, layout):
     single = _filter(geometry, prior=TABLE2_DEVIATIONS).fit(_cps(layout, 1))
     report = scene_report(single, grid=5, samples=200)
     assert np.isfinite(report.worst90["dist"]) and report.worst90["dist"] > report.scene90["dist"]
+
+
+def test_global_test_dof_counts_the_prior_rows(geometry, layout):
+    """With a prior on every estimate and truth drawn from it, data + prior terms are chi-square(2N + l - p) = chi-square(2N):
+    Monte Carlo (kills the dof that leaves out the prior rows, 2N - p)."""
+    rng = np.random.default_rng(21)
+    filt = ControlPointFilter(geometry, S1, S2, FOUR_ESTIMATES, prior=TABLE2_DEVIATIONS)
+    mu, times = filt.design(layout)
+    prior_sd = np.array([TABLE2_DEVIATIONS[n] for n in FOUR_ESTIMATES])
+    chi2 = []
+    for _ in range(300):
+        dx = mu @ rng.normal(0, prior_sd) + rng.normal(0, [S1, S2], size=(len(layout), 2))
+        solution = filt.solve(_points(layout, dx), mu, times)
+        chi2.append(solution.chi_square)
+    assert stats.kstest(chi2, stats.chi2(2 * len(layout)).cdf).pvalue > 0.01
+    assert stats.kstest(chi2, stats.chi2(2 * len(layout) - 4).cdf).pvalue < 1e-6  # the test can tell the two apart
+    assert solution.dof == 2 * len(layout)
+    assert solution.global_test().reference_variance.dof == 2 * len(layout)
