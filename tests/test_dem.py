@@ -253,3 +253,18 @@ def test_a_crossing_next_to_a_hole_is_bracketed_on_the_crop():
 @pytest.mark.skipif(not SHARED_TRIPLET.exists(), reason="the full triplet is not here")
 def test_crossings_next_to_holes_on_the_full_triplet_dsm():
     assert _crossings_next_to_holes(SHARED_TRIPLET, (0, 0)) == 4
+
+
+def test_height_variance_is_the_variance_of_the_shifted_surface():
+    """s^2 - sigma_d^2 - sigma_z^2 is the variance of D at a place when the grid is shifted by (dE, dN) ~ N(0, sigma_xy^2 I):
+    on a plane the four shifts +-sqrt(2) sigma_xy along E and N have that covariance exactly (kills sigma_xy for sigma_xy^2)."""
+    sigma_xy = 3.0
+    dem = plane_dem(slope=(0.3, -0.2), sigma=1.5, horizontal_sigma=sigma_xy, offset_sigma=0.7)
+    lon, lat = Transformer.from_crs(UTM, CRS.from_epsg(4326), always_xy=True).transform(*CENTRE_UTM)
+    frame = LocalFrame.at(np.array([lon, lat, 200.0]), GEODETIC)
+    shifts = np.sqrt(2.0) * sigma_xy * np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
+    heights = dem.height_at(frame.to_crs(shifts, GEODETIC)[:, :2])  # D(p + d): the grid moved by -d
+    registration = np.mean((heights - np.mean(heights)) ** 2)
+    gradient = dem.gradient_enu(frame, np.zeros(3))
+    assert registration > 1.0  # 0.13 |grad|^2 x 9 m^2: not negligible
+    assert dem.height_variance(gradient)[0] == pytest.approx(1.5**2 + 0.7**2 + registration, rel=1e-6)
