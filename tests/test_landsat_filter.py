@@ -511,3 +511,13 @@ def test_global_test_dof_counts_the_prior_rows(geometry, layout):
     assert stats.kstest(chi2, stats.chi2(2 * len(layout) - 4).cdf).pvalue < 1e-6  # the test can tell the two apart
     assert solution.dof == 2 * len(layout)
     assert solution.global_test().reference_variance.dof == 2 * len(layout)
+
+
+def test_automatic_selection_on_control_points_along_one_line(geometry):
+    """5 CPs at x = 0: Y and RAD are barely determined (their maximal errors are ~1000x the others); the selection
+    leaves them out instead of ending in a traceback of the quantile's root search."""
+    ys = np.linspace(-0.8, 0.8, 5) * geometry.half_size[1]
+    points = [ControlPoint([0.0, y], [3.0 * k, -2.0 * k], f"C{k}") for k, y in enumerate(ys)]
+    solution = ControlPointFilter(geometry, S1, S2, "auto").fit(points)
+    s = solution.selection
+    assert solution.names == ("P", "R") and s.gamma1_with_rad > 100 * s.gamma1_without_rad

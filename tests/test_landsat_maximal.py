@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import integrate, stats
+from scipy import integrate, optimize, stats
 
 from gtsam_mig.experiments.levine1981 import LAYOUTS_KM
 from gtsam_mig.landsat.filter import FOUR_ESTIMATES, ControlPoint, ControlPointFilter
@@ -144,3 +144,21 @@ def test_bad_parameters():
         MaximalError(1.0, 1.0, 1.5)
     with pytest.raises(InputError):
         MaximalError(1.0, 1.0, 0.5).quantile(1.2)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.5, 0.95])
+def test_exact_distribution_when_one_sd_is_far_larger(rho):
+    """S2/S1 = 1000: the 90% quantile of (1, 1000, 0) is 1645.65 by adaptive quadrature over the small variable's own
+    support (it was 1618.0: the rule integrated over the small-sd variable, whose density fell between its nodes)."""
+    def exact_cdf(a, s_small=1.0, s_large=1000.0):
+        r = np.sqrt(1 - rho**2)
+        m = lambda x: rho * s_large * x / s_small  # noqa: E731
+        inner = lambda x: stats.norm.cdf((a - x - m(x)) / (s_large * r)) - stats.norm.cdf((-(a - x) - m(x)) / (s_large * r))  # noqa: E731
+        f = lambda x: stats.norm.pdf(x / s_small) / s_small * inner(x)  # noqa: E731
+        return 2 * integrate.quad(f, 0.0, min(a, 40.0 * s_small), epsabs=1e-13, epsrel=1e-12, limit=200)[0]
+
+    exact = optimize.brentq(lambda a: exact_cdf(a) - 0.9, 1.0, 1e4, xtol=1e-9)
+    if rho == 0:
+        assert exact == pytest.approx(1645.65, abs=0.01)
+    for g in (MaximalError(1.0, 1000.0, rho), MaximalError(1000.0, 1.0, rho)):
+        assert g.quantile(0.9) == pytest.approx(exact, rel=1e-6)

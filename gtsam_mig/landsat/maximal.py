@@ -44,6 +44,8 @@ CORNER_DEVIATIONS = ("P", "R", "Y", "RAD")
 #: Gauss-Legendre nodes for the exact distribution of gamma.
 _NODES = 96
 _NODE_X, _NODE_W = np.polynomial.legendre.leggauss(_NODES)
+#: Standard deviations of the integration variable the rule covers.
+_SUPPORT = 10.0
 
 
 @dataclass(frozen=True)
@@ -101,21 +103,27 @@ class MaximalError:
         2 * integral over x in (0, A) of phi(x / S1) / S1 * Pr(|b - m(x)| < A - x | x), the
         conditional b | x being normal with mean rho S2 x / S1 and sd S2 r. The integrand is
         analytic in x, so Gauss-Legendre with :data:`_NODES` nodes on (0, A) is exact to
-        rounding (checked against adaptive quadrature in the tests); vectorised over A.
+        rounding (checked against adaptive quadrature in the tests); vectorised over A. x is
+        the variable of the smaller sd (gamma is symmetric in the two), integrated over
+        (0, min(A, 10 S1)), where its density lives: on the whole of (0, A) it would fill a
+        sliver and fall between the nodes (S1 = 1, S2 = 1000 gave a 90% quantile of 1618.0 for
+        1645.65), and over the larger-sd variable the inner probability is a step too sharp for
+        the rule when rho > 0.
         """
         values = np.atleast_1d(np.asarray(a, dtype=float))
-        s1, s2, rho, r = self.s1, self.s2, self.rho, self._r
+        s1, s2, rho, r = min(self.s1, self.s2), max(self.s1, self.s2), self.rho, self._r
         out = np.zeros_like(values)
         positive = values > 0
         if s1 == 0 or s2 == 0 or r < 1e-12:
             out[positive] = 2 * stats.norm.cdf(values[positive] / (s1 + s2)) - 1
         else:
-            x = values[positive, None] * (_NODE_X[None, :] + 1) / 2
+            upper = np.minimum(values[positive], _SUPPORT * s1)[:, None]  # phi(10) ~ 8e-23: nothing beyond
+            x = upper * (_NODE_X[None, :] + 1) / 2
             half = values[positive, None] - x
             m = rho * s2 * x / s1
             inner = stats.norm.cdf((half - m) / (s2 * r)) - stats.norm.cdf((-half - m) / (s2 * r))
             density = stats.norm.pdf(x / s1) / s1
-            out[positive] = values[positive] * np.sum(_NODE_W * density * inner, axis=1)
+            out[positive] = upper[:, 0] * np.sum(_NODE_W * density * inner, axis=1)
         out = np.clip(out, 0.0, 1.0)
         return float(out[0]) if np.ndim(a) == 0 else out
 
