@@ -152,10 +152,13 @@ def test_exact_distribution_when_one_sd_is_far_larger(rho):
     support (it was 1618.0: the rule integrated over the small-sd variable, whose density fell between its nodes)."""
     def exact_cdf(a, s_small=1.0, s_large=1000.0):
         r = np.sqrt(1 - rho**2)
-        m = lambda x: rho * s_large * x / s_small  # noqa: E731
-        inner = lambda x: stats.norm.cdf((a - x - m(x)) / (s_large * r)) - stats.norm.cdf((-(a - x) - m(x)) / (s_large * r))  # noqa: E731
-        f = lambda x: stats.norm.pdf(x / s_small) / s_small * inner(x)  # noqa: E731
-        return 2 * integrate.quad(f, 0.0, min(a, 40.0 * s_small), epsabs=1e-13, epsrel=1e-12, limit=200)[0]
+
+        def integrand(x):  # x the small-sd variable; the large one given x is normal
+            m = rho * s_large * x / s_small
+            inner = stats.norm.cdf((a - x - m) / (s_large * r)) - stats.norm.cdf((-(a - x) - m) / (s_large * r))
+            return stats.norm.pdf(x / s_small) / s_small * inner
+
+        return 2 * integrate.quad(integrand, 0.0, min(a, 40.0 * s_small), epsabs=1e-13, epsrel=1e-12, limit=200)[0]
 
     exact = optimize.brentq(lambda a: exact_cdf(a) - 0.9, 1.0, 1e4, xtol=1e-9)
     if rho == 0:
