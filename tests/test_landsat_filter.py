@@ -521,3 +521,24 @@ def test_automatic_selection_on_control_points_along_one_line(geometry):
     solution = ControlPointFilter(geometry, S1, S2, "auto").fit(points)
     s = solution.selection
     assert solution.names == ("P", "R") and s.gamma1_with_rad > 100 * s.gamma1_without_rad
+
+
+def test_the_global_test_is_two_sided(geometry, layout):
+    """Sigmas stated twice too large give sigma0^2 ~ 0.25 and fail (they passed a one-sided test); with the right sigmas
+    each tail rejects alpha / 2 of the runs (Monte Carlo)."""
+    rng = np.random.default_rng(8)
+    right, loose = ControlPointFilter(geometry, S1, S2), ControlPointFilter(geometry, 2 * S1, 2 * S2)
+    mu, times = right.design(layout)
+    truth = np.array([40.0, -25.0, 150.0, 20.0])
+    high = low = 0
+    for _ in range(400):
+        dx = mu @ truth + rng.normal(0, [S1, S2], size=(len(layout), 2))
+        test = right.solve(_points(layout, dx), mu, times).global_test(0.2)
+        high += test.p_value_high < 0.1
+        low += test.p_value_low < 0.1
+        assert test.passed == (test.interval[0] <= test.reference_variance.value <= test.interval[1])
+    assert abs(high / 400 - 0.1) < 0.045 and abs(low / 400 - 0.1) < 0.045
+    too_large = loose.solve(_points(layout, dx), mu, times).global_test()
+    assert too_large.reference_variance.value < 0.5 and not too_large.passed
+    assert too_large.verdict == "REJECTED: residuals too small (sigmas too large)"
+    assert too_large.reference_variance.p_value > 0.9  # the upper tail alone passed it

@@ -130,8 +130,8 @@ def format_landsat_filter(document: dict) -> str:
         lines.append(f"  {name:>3} = {value:10.2f} +/- {sd:8.2f}")
     if "global_test" in sol:
         g = sol["global_test"]
-        lines.append(f"global test: sigma0^2 = {g['variance_factor']:.3f} (dof {sol['dof']}, p = {g['p_value']:.3f}), "
-                     f"{'passed' if g['passed'] else 'REJECTED'} at {g['alpha']:g}; by chance in "
+        lines.append(f"global test: sigma0^2 = {g['variance_factor']:.3f} (dof {sol['dof']}, p this large {g['p_value']:.3f}, "
+                     f"this small {g['p_value_low']:.3f}), {g['verdict']} at {g['alpha']:g} two-sided; by chance in "
                      f"[{g['interval'][0]:.2f}, {g['interval'][1]:.2f}]"
                      + ("; covariance scaled" if sol["variance_factor_applied"] else ""))
     s, w = rep["scene"], rep["worst_pixel"]

@@ -16,7 +16,8 @@ Heights come from the control point (:attr:`ControlPoint.height`), else from a c
 which refuses points off the grid or in its holes), else 0 (the paper's ellipsoid).
 
 **Unknown sigmas.** The fit's chi-square sum e' R^-1 e (+ prior terms) is chi-square(2N - p)
-when sigma1, sigma2 are right (p unknowns; a prior adds its rows): :meth:`FilterSolution.global_test`.
+when sigma1, sigma2 are right (p unknowns; a prior adds its rows): :meth:`FilterSolution.global_test`,
+two-sided (sigmas stated too large leave residuals too small, and fail too).
 The a-posteriori variance factor sigma0^2 = chi-square / (2N - p) rescales the covariance
 (:meth:`FilterSolution.scaled`, or ``scale_covariance=True``). Which to trust: with few
 degrees of freedom sigma0^2 is itself very uncertain (2N - p = 4: its 90% interval is
@@ -178,24 +179,38 @@ class ControlPointDesign:
 
 @dataclass(frozen=True)
 class GlobalTest:
-    """The global chi-square(2N - p) test of one fit and its variance factor.
+    """The global chi-square(2N - p) test of one fit and its variance factor, two-sided: stated
+    sigmas too small (residuals too large) and too large (residuals too small) both fail.
 
     Attributes
     ----------
     reference_variance : ReferenceVariance
-        sigma0^2 = chi-square / dof, with its p-value.
+        sigma0^2 = chi-square / dof, with its (upper-tail) p-value.
     alpha : float
     passed : bool
-        p-value >= alpha: the a-priori sigmas are consistent with the residuals.
+        sigma0^2 inside :attr:`interval`: both tails' p-values >= alpha / 2.
     interval : (float, float)
         The (1 - alpha) two-sided interval of sigma0^2 under the model: how far from 1 it may
         wander by chance with this many degrees of freedom.
+    p_value_high, p_value_low : float
+        P(chi-square >= the fit's): residuals this large or larger (sigmas too small); and
+        P(chi-square <= the fit's): this small or smaller (sigmas too large).
     """
 
     reference_variance: ReferenceVariance
     alpha: float
     passed: bool
     interval: tuple[float, float]
+    p_value_high: float
+    p_value_low: float
+
+    @property
+    def verdict(self) -> str:
+        """Which way it failed, in words."""
+        if self.passed:
+            return "passed"
+        return "REJECTED: residuals too large (sigmas too small)" if self.p_value_high < self.p_value_low else \
+            "REJECTED: residuals too small (sigmas too large)"
 
 
 @dataclass(frozen=True)
@@ -344,7 +359,9 @@ class FilterSolution:
         alpha = check_alpha(alpha)
         rv = self.reference_variance
         low, high = stats.chi2.ppf([alpha / 2, 1 - alpha / 2], rv.dof) / rv.dof
-        return GlobalTest(rv, alpha, rv.p_value >= alpha, (float(low), float(high)))
+        p_low = float(stats.chi2.cdf(rv.chi_square, rv.dof))
+        passed = rv.p_value >= alpha / 2 and p_low >= alpha / 2
+        return GlobalTest(rv, alpha, passed, (float(low), float(high)), rv.p_value, p_low)
 
     def scaled(self) -> FilterSolution:
         """The same solution with its covariance times sigma0^2 (and eq 17's R with it)."""
@@ -391,7 +408,8 @@ class FilterSolution:
         if self.dof >= 1:
             test = self.global_test()
             out["global_test"] = {"variance_factor": test.reference_variance.value, "p_value": test.reference_variance.p_value,
-                                  "alpha": test.alpha, "passed": test.passed, "interval": list(test.interval)}
+                                  "p_value_low": test.p_value_low, "alpha": test.alpha, "passed": test.passed,
+                                  "verdict": test.verdict, "interval": list(test.interval)}
         return out
 
 
