@@ -66,10 +66,10 @@ BAD = [
     ("id,x,lat,lon\nA,1,3,4\n", "exactly one", 1),
     ("id,x,y,lat,lon,colour\nA,1,2,3,4,red\n", "unknown column", 1),
     ("id,x,y,lat,lon\nA,1,2,3\n", "4 fields", 2),
-    ("id,x,y,lat,lon\nA,1,two,3,4\n", "y is not a number", 2),
+    ("id,x,y,lat,lon\nA,1,two,3,4\n", "control point 'A': y is not a number", 2),
     ("id,x,y,lat,lon\nA,1,nan,3,4\n", "not finite", 2),
-    ("id,x,y,lat,lon\nA,1,2,95,4\n", "out of range", 2),
-    ("id,x,y,lat,lon,sigma\nA,1,2,3,4,-5\n", "positive", 2),
+    ("id,x,y,lat,lon\nA,1,2,95,4\n", "control point 'A': lat, lon = 95.0, 4.0 out of range", 2),
+    ("id,x,y,lat,lon,sigma\nB7,1,2,3,4,-5\n", "control point 'B7': sigmas must be positive", 2),
     ("id,x,y,lat,lon,sigma_x,sigma_y\nA,1,2,3,4,5,\n", "both or neither", 2),
     ("id,x,y,lat,lon,sigma_x\nA,1,2,3,4,5\n", "sigma_x and sigma_y", 1),
     ("id,x,y,lat,lon\nA,1,2,3,4\n\nA,1,2,3,4\n", "again", 4),
@@ -91,6 +91,16 @@ def test_bad_files_name_file_and_line(tmp_path, text, match, line):
     assert caught.value.path == str(path) and caught.value.line == line
     with pytest.raises(FileFormatError, match="cannot read"):
         read_control_points(tmp_path / "missing.csv")
+
+
+def test_a_record_the_filter_refuses_names_file_line_and_id(table, geometry, tmp_path):
+    far = ControlPointTable(table.ids, table.image_xy + np.where(np.arange(len(table.ids)) == 3, 1e7, 0.0)[:, None],
+                            table.lonlat, table.heights, table.sigmas, SCENE)
+    path = write_control_points(tmp_path / "far.csv", far)
+    record = 1 + next(k for k, line in enumerate(path.read_text().splitlines()) if line.startswith(table.ids[3] + ","))
+    with pytest.raises(FileFormatError, match=f"control point '{table.ids[3]}': displacement") as caught:
+        read_control_points(path).control_points(geometry.scene)
+    assert caught.value.path == str(path) and caught.value.line == record
 
 
 def test_cli_landsat_filter(table, geometry, tmp_path, capsys):
@@ -222,7 +232,7 @@ def test_dem_holes_and_no_overlap_are_refused(terrain_table, geometry, tmp_path,
         table.ids, table.image_xy, table.lonlat, np.full(len(table.ids), np.nan), table.sigmas, SCENE))
     points = read_control_points(blank).control_points(geometry.scene)
     holed = _write_dem(tmp_path / "holed.tif", holes=[table.lonlat[2]])
-    with pytest.raises(GeometryError, match="hole"):
+    with pytest.raises(GeometryError, match=f"control point '{table.ids[2]}': .*hole"):  # the DEM's error, with the CP
         ControlPointFilter(geometry, height_at=DEM.open(holed, sigma=1.0).valid_height_at).fit(points)
     assert main(["landsat-filter", str(blank), "--dem", str(holed)]) == 2
     assert f"lon {table.lonlat[2, 0]:.6f}" in capsys.readouterr().err

@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.io.fields import finite_number
-from gtsam_mig.plumbing.errors import FileFormatError
+from gtsam_mig.plumbing.errors import FileFormatError, InputError
 
 if TYPE_CHECKING:  # the landsat package imports nothing from here; keep the import one-way at run time
     from gtsam_mig.landsat.filter import ControlPoint, FilterSolution, OutlierResult
@@ -92,6 +92,10 @@ class ControlPointTable:
     scene : dict or None
         ``lsat``, ``path``, ``row`` from the ``# scene:`` line.
     image : ImageGrid or None
+    path : str
+        The file read ("" if built in memory).
+    lines : tuple of int
+        Each record's line in it (empty if built in memory).
     """
 
     ids: list[str]
@@ -101,17 +105,29 @@ class ControlPointTable:
     sigmas: NDArray[np.float64]
     scene: dict[str, int] | None = None
     image: ImageGrid | None = None
+    path: str = ""
+    lines: tuple[int, ...] = ()
 
     def control_points(self, scene: SceneFrame) -> list[ControlPoint]:
         """:class:`~gtsam_mig.landsat.filter.ControlPoint` s in `scene` (a SceneFrame):
-        location = the reference point in local SOM, displacement = image - reference."""
+        location = the reference point in local SOM, displacement = image - reference.
+
+        Raises
+        ------
+        FileFormatError
+            A record the filter refuses (e.g. a displacement beyond the scene's), naming the
+            control point and, for a table read from a file, its file and line.
+        """
         from gtsam_mig.landsat.filter import ControlPoint
 
         reference = scene.to_local(self.lonlat[:, 0], self.lonlat[:, 1])
-        return [
-            ControlPoint(loc, xy - loc, name, None if np.isnan(h) else float(h), None if np.isnan(s).any() else s)
-            for name, loc, xy, h, s in zip(self.ids, reference, self.image_xy, self.heights, self.sigmas)
-        ]
+        points = []
+        for k, (name, loc, xy, h, s) in enumerate(zip(self.ids, reference, self.image_xy, self.heights, self.sigmas)):
+            try:
+                points.append(ControlPoint(loc, xy - loc, name, None if np.isnan(h) else float(h), None if np.isnan(s).any() else s))
+            except InputError as exc:
+                raise FileFormatError(str(exc), self.path or None, self.lines[k] if self.lines else None) from exc
+        return points
 
 
 def _metadata(line: str, path: Path, number: int) -> tuple[str, dict[str, str]] | None:
@@ -195,7 +211,7 @@ def read_control_points(path: str | Path) -> ControlPointTable:
         except ValueError as exc:
             raise FileFormatError(f"# scene: lsat, path and row must be integers: {exc}", path, number) from exc
     at = {c: columns.index(c) for c in columns}
-    ids, position, lonlat, heights, sigmas = [], [], [], [], []
+    ids, position, lonlat, heights, sigmas, record_lines = [], [], [], [], [], []
     seen: dict[str, int] = {}
     for number, line in numbered[1:]:
         fields = [f.strip() for f in next(csv.reader([line]))]
@@ -210,12 +226,12 @@ def read_control_points(path: str | Path) -> ControlPointTable:
 
         def number_in(column: str, optional: bool = False) -> float:
             text = fields[at[column]]
-            return np.nan if optional and not text else finite_number(text, column, path, number)
+            return np.nan if optional and not text else finite_number(text, f"control point {name!r}: {column}", path, number)
 
         pos = [number_in(c) for c in POSITION[kind]]
         lat, lon = number_in("lat"), number_in("lon")
         if not (-90 <= lat <= 90 and -180 <= lon <= 360):
-            raise FileFormatError(f"lat, lon = {lat}, {lon} out of range (degrees)", path, number)
+            raise FileFormatError(f"control point {name!r}: lat, lon = {lat}, {lon} out of range (degrees)", path, number)
         h = number_in("height", optional=True) if "height" in at else np.nan
         if "sigma" in at:
             s = [number_in("sigma", optional=True)] * 2
@@ -224,8 +240,9 @@ def read_control_points(path: str | Path) -> ControlPointTable:
         else:
             s = [np.nan, np.nan]
         if np.isnan(s).sum() == 1 or any(v <= 0 for v in s if not np.isnan(v)):
-            raise FileFormatError(f"sigmas must be positive metres, both or neither, got {s}", path, number)
+            raise FileFormatError(f"control point {name!r}: sigmas must be positive metres, both or neither, got {s}", path, number)
         ids.append(name)
+        record_lines.append(number)
         position.append(pos)
         lonlat.append([lon, lat])
         heights.append(h)
@@ -234,7 +251,8 @@ def read_control_points(path: str | Path) -> ControlPointTable:
         raise FileFormatError("the file holds no control points", path)
     p = np.array(position)
     xy = p if grid is None else grid.to_local(p[:, 0], p[:, 1])
-    return ControlPointTable(ids, xy, np.array(lonlat), np.array(heights), np.array(sigmas), scene, grid)
+    return ControlPointTable(ids, xy, np.array(lonlat), np.array(heights), np.array(sigmas), scene, grid, str(path),
+                             tuple(record_lines))
 
 
 def write_control_points(path: str | Path, table: ControlPointTable, comment: str | None = None) -> Path:

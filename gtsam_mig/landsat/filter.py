@@ -575,7 +575,12 @@ class ControlPointFilter:
             lonlat = self.geometry.scene.from_local(np.array([cp.location for cp in points])[missing])
             try:
                 found = self.height_at(lonlat[:, 0], lonlat[:, 1])
-            except MigError:
+            except MigError as exc:  # name the first control point it fails on (by asking point by point)
+                for name, (lon, lat) in zip(np.array(_names(points), dtype=object)[missing], lonlat):
+                    try:
+                        self.height_at(np.array([lon]), np.array([lat]))
+                    except MigError as single:
+                        raise type(single)(f"control point {name!r}: {single}") from exc
                 raise
             except Exception as exc:  # a user's callable: say where it failed
                 raise InputError(f"height_at(lon, lat) failed: {type(exc).__name__}: {exc}") from exc
