@@ -181,3 +181,20 @@ def test_bad_scene_and_points(geometry):
         geometry.partials([[0.0, 0.0]], ("P", "Q"))
     with pytest.raises(InputError, match="heights"):
         geometry.partials([[0.0, 0.0]], heights=[12000.0])
+
+
+def test_relief_displacement_is_h_tan_incidence_not_h_tan_theta():
+    """At the scan edge: relief / h = tan(incidence from the ellipsoid normal), 12% above tan(scan angle)."""
+    from gtsam_mig.geodesy.frames import ECEF, GEODETIC, intersect_ellipsoid, transform
+
+    g = MSSGeometry()
+    edge = np.array([[0.999 * g.half_size[0], 0.0]])
+    relief = g.relief_displacement(edge, np.array([500.0]))[0, 0] / 500.0
+    t, theta = g.time_and_angle(edge)
+    position, _, c, r = g._spacecraft(t)
+    look = -np.cos(theta)[:, None] * r + np.sin(theta)[:, None] * c
+    lon, lat, _ = np.radians(transform(intersect_ellipsoid(position, look, np.zeros(1)), ECEF, GEODETIC)[0])
+    normal = np.array([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)])
+    incidence = np.arccos(-look[0] @ normal)
+    assert relief == pytest.approx(np.tan(incidence), rel=2e-3)
+    assert relief / np.tan(theta[0]) == pytest.approx(1.12, abs=0.01)

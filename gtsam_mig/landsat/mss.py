@@ -220,7 +220,11 @@ class MSSGeometry:
     def relief_displacement(self, points: ArrayLike, heights: ArrayLike | None = None) -> NDArray[np.float64]:
         """X_nominal - X0 (m, 2): where the h = 0 systematic correction puts points of height h.
 
-        Zero at h = 0; ~h tan(theta) cross-track (72 m at the scan edge for 500 m).
+        Zero at h = 0; ~h tan(incidence) cross-track, the incidence measured from the ellipsoid
+        normal at the ground (72 m at the scan edge for 500 m: incidence 8.25 deg where the scan
+        angle theta is 7.38 deg, so h tan(theta) would be 11% low). The scan angle is measured
+        from the geocentric radial (the body frame's r), which leans 0.19 deg from the geodetic
+        normal here: a raised point shifts ~3 mm per metre of height along track even at nadir.
         """
         p = finite_array(np.atleast_2d(points), (None, 2), "frame points")
         h = self._heights(heights, len(p))
