@@ -174,3 +174,23 @@ def test_every_command_with_dem_takes_geoid(command):
 
     args = _parser().parse_args([*command, "--dem", "srtm.hgt", "--geoid", "egm96_15.gtx"])
     assert args.geoid == Path("egm96_15.gtx")
+
+
+def test_files_that_declare_no_vertical_crs(tmp_path):
+    """A Copernicus DEM tile (by its product name) holds EGM2008 heights; vertical_crs declares another file's."""
+    rasterio = pytest.importorskip("rasterio")
+    transform = rasterio.transform.from_origin(5.40, 43.30, 0.004, 0.003)
+    write_geotiff(tmp_path / "Copernicus_DSM_COG_10_N43_00_E005_00_DEM.tif", np.full((4, 4), 100.0), transform, "EPSG:4326")
+    if not proj_finds_an_egm96_grid():  # no EGM2008 grid either: the refusal names it
+        with pytest.raises(InputError, match=r"EGM2008 height.*need a geoid grid"):
+            DEM.open(tmp_path / "Copernicus_DSM_COG_10_N43_00_E005_00_DEM.tif", sigma=1.0)
+    write_geotiff(tmp_path / "plain.tif", np.full((4, 4), 100.0), transform, "EPSG:4326")
+    assert DEM.open(tmp_path / "plain.tif", sigma=1.0).geoid == ""  # ellipsoidal unless told
+    told = DEM.open(tmp_path / "plain.tif", sigma=1.0, vertical_crs="EPSG:5773", geoid=GRID)
+    n = GeoidModel.of("EPSG:5773", GRID).undulation(np.array([5.402]), np.array([43.2985]))
+    assert "EGM96" in told.geoid and told.heights[0, 0] == pytest.approx(100.0 + n[0], abs=1e-6)
+    with pytest.raises(InputError, match="must be a vertical CRS"):
+        DEM.open(tmp_path / "plain.tif", sigma=1.0, vertical_crs="EPSG:4326")
+    write_geotiff(tmp_path / "declared.tif", np.full((4, 4), 100.0), transform, "EPSG:4326+5773")
+    with pytest.raises(InputError, match="declares its vertical CRS"):
+        DEM.open(tmp_path / "declared.tif", sigma=1.0, vertical_crs="EPSG:3855", geoid=GRID)

@@ -27,6 +27,8 @@ from gtsam_mig.plumbing.errors import InputError
 
 #: The vertical CRS of SRTM heights (.hgt tiles say nothing themselves): EGM96 height.
 SRTM_VERTICAL_CRS = CRS.from_epsg(5773)
+#: The vertical CRS of Copernicus DEM GLO-30/GLO-90 heights (stated in the product's documentation): EGM2008 height.
+COPERNICUS_VERTICAL_CRS = CRS.from_epsg(3855)
 _WGS84_2D, _WGS84_3D = CRS.from_epsg(4326), CRS.from_epsg(4979)
 
 

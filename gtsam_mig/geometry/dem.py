@@ -17,9 +17,9 @@ must exist, off the grid or in a hole is an error: the Landsat filter's ``height
 Reading GeoTIFFs needs the ``raster`` extra (``pip install gtsam-mig[raster]``); a DEM can also
 be built from arrays. :meth:`DEM.open` reads any GDAL raster, SRTM ``.hgt`` and ``.hgt.zip`` tiles
 too; heights whose file declares a vertical CRS on a geoid (a compound CRS such as
-EPSG:4326+5773, and every SRTM tile: EGM96) become ellipsoidal, h = H + N, through
-:class:`gtsam_mig.geodesy.geoid.GeoidModel`. A file that declares no vertical CRS is taken as
-ellipsoidal.
+EPSG:4326+5773; every SRTM tile: EGM96; a Copernicus DEM tile by its product name: EGM2008)
+become ellipsoidal, h = H + N, through :class:`gtsam_mig.geodesy.geoid.GeoidModel`. Another
+file that declares no vertical CRS is taken as ellipsoidal unless ``vertical_crs`` says.
 """
 
 from __future__ import annotations
@@ -32,11 +32,13 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
 
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
-from gtsam_mig.geodesy.geoid import SRTM_VERTICAL_CRS, GeoidModel
+from gtsam_mig.geodesy.geoid import COPERNICUS_VERTICAL_CRS, SRTM_VERTICAL_CRS, GeoidModel
 from gtsam_mig.plumbing.errors import FileFormatError, GeometryError, InputError, OutsideImageError
 from gtsam_mig.plumbing.extras import require_rasterio
 from gtsam_mig.plumbing.validation import finite_array
 
+#: How Copernicus DEM tiles are named (``Copernicus_DSM_COG_10_N43_00_E005_00_DEM.tif``).
+COPERNICUS_PREFIX = "Copernicus_DSM_"
 #: Plausible heights (m) above the ellipsoid: below the deepest trench, above the highest summit.
 _LOWEST, _HIGHEST = -12_000.0, 10_000.0
 
@@ -130,7 +132,7 @@ class DEM:
     @classmethod
     def open(cls, path: str | Path, sigma: float, bounds: tuple[float, float, float, float] | None = None,
              margin: int = 2, horizontal_sigma: float = 0.0, offset_sigma: float = 0.0,
-             geoid: str | Path | None = None) -> DEM:
+             geoid: str | Path | None = None, vertical_crs: str | None = None) -> DEM:
         """Read a GeoTIFF (any GDAL raster, SRTM ``.hgt`` / ``.hgt.zip``) DEM, only the window
         covering `bounds` when given; heights above a geoid become ellipsoidal (module docstring).
 
@@ -143,6 +145,10 @@ class DEM:
         geoid : path, optional
             The undulation grid (GTX, GeoTIFF) of the file's vertical CRS; by default PROJ's own
             (from its data directory). Unused for a file of ellipsoidal heights.
+        vertical_crs : str, optional
+            The vertical CRS of a file that declares none (e.g. ``"EPSG:3855"``, EGM2008 height);
+            by default such a file's heights are ellipsoidal, but for an SRTM tile (EGM96) and a
+            Copernicus DEM tile named ``Copernicus_DSM_...`` (EGM2008).
 
         Raises
         ------
@@ -167,8 +173,17 @@ class DEM:
             vertical = None
             if crs.is_compound:
                 crs, vertical = crs.sub_crs_list[0], crs.sub_crs_list[1]
+                if vertical_crs is not None:
+                    raise InputError(f"the DEM {path} declares its vertical CRS ({vertical.name}); vertical_crs is for files "
+                                     "that declare none")
+            elif vertical_crs is not None:
+                vertical = CRS.from_user_input(vertical_crs)
+                if not vertical.is_vertical:
+                    raise InputError(f"vertical_crs must be a vertical CRS (e.g. EPSG:3855, EGM2008 height), got {vertical.name!r}")
             elif dataset.driver == "SRTMHGT":  # SRTM heights are EGM96 by the product's definition, the tile says nothing
                 vertical = SRTM_VERTICAL_CRS
+            elif path.name.startswith(COPERNICUS_PREFIX):  # GLO-30/90 tiles state EGM2008 only in their documentation
+                vertical = COPERNICUS_VERTICAL_CRS
             window = Window(0, 0, dataset.width, dataset.height)
             if bounds is not None:
                 to_grid = Transformer.from_crs(CRS.from_epsg(4326), crs, always_xy=True)
