@@ -37,7 +37,7 @@ def proj_finds_an_egm96_grid() -> bool:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         group = pyproj.transformer.TransformerGroup(CRS("EPSG:4326+5773"), CRS("EPSG:4979"), always_xy=True)
-    return any("ballpark" not in t.description.lower() for t in group.transformers)
+    return any("ballpark vertical" not in t.description.lower() for t in group.transformers)
 
 
 def test_undulation_equals_ngas_published_egm96_value():

@@ -78,7 +78,8 @@ class GeoidModel:
                 group = TransformerGroup(source, _WGS84_3D, always_xy=True)
         except ProjError as exc:
             raise InputError(f"pyproj cannot relate {vertical.name!r} to WGS84 ellipsoidal heights: {exc}") from exc
-        usable = [t for t in group.transformers if "ballpark" not in t.description.lower()]
+        # a ballpark horizontal step (WGS 84 for a national datum's frame) is harmless to heights; a ballpark vertical one is N = 0
+        usable = [t for t in group.transformers if "ballpark vertical" not in t.description.lower()]
         if not usable:
             grids = sorted({g.short_name for op in group.unavailable_operations for g in op.grids if not g.available})
             needed = f" (PROJ looks for {', '.join(grids)})" if grids else ""
