@@ -57,8 +57,18 @@ def test_the_committed_crop_holds_the_full_grids_values():
 
 def write_geotiff(path, heights, transform, crs):
     rasterio = pytest.importorskip("rasterio")
-    with rasterio.open(path, "w", driver="GTiff", width=heights.shape[1], height=heights.shape[0], count=1, dtype="float32",
-                       crs=rasterio.crs.CRS.from_wkt(CRS(crs).to_wkt()), transform=transform, nodata=np.nan) as dst:
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        width=heights.shape[1],
+        height=heights.shape[0],
+        count=1,
+        dtype="float32",
+        crs=rasterio.crs.CRS.from_wkt(CRS(crs).to_wkt()),
+        transform=transform,
+        nodata=np.nan,
+    ) as dst:
         dst.write(heights.astype(np.float32), 1)
 
 
@@ -117,8 +127,12 @@ def test_srtm_hgt_and_zipped_tiles_open_as_egm96_heights(tmp_path):
     assert np.array_equal(opened[0].heights, opened[1].heights)
     # the same tile as a GeoTIFF declaring EGM96 (pixel-is-area corners half a post out) reads the same
     step = 1 / 1200
-    write_geotiff(tmp_path / "tile.tif", heights.astype(float), rasterio.transform.from_origin(5 - step / 2, 44 + step / 2, step, step),
-                  "EPSG:4326+5773")
+    write_geotiff(
+        tmp_path / "tile.tif",
+        heights.astype(float),
+        rasterio.transform.from_origin(5 - step / 2, 44 + step / 2, step, step),
+        "EPSG:4326+5773",
+    )
     tif = DEM.open(tmp_path / "tile.tif", sigma=5.0, bounds=bounds, geoid=GRID)
     assert np.allclose(tif.transform, opened[0].transform, rtol=0, atol=1e-12)
     assert np.allclose(tif.heights, opened[0].heights, atol=1e-4)
@@ -133,8 +147,9 @@ def test_the_real_srtm_tile_over_the_triplet():
     dsm = DEM.open(DSM, sigma=1.0)
     rows, cols = np.mgrid[0:320:8, 0:320:8]
     t = dsm.transform
-    lon, lat = Transformer.from_crs(dsm.crs, "EPSG:4326", always_xy=True).transform(t[0] + t[1] * (cols.ravel() + 0.5),
-                                                                                   t[3] + t[5] * (rows.ravel() + 0.5))
+    lon, lat = Transformer.from_crs(dsm.crs, "EPSG:4326", always_xy=True).transform(
+        t[0] + t[1] * (cols.ravel() + 0.5), t[3] + t[5] * (rows.ravel() + 0.5)
+    )
     lonlat = np.column_stack([lon, lat])
     d = dsm.height_at(lonlat)
     ok = np.isfinite(d)
@@ -143,8 +158,12 @@ def test_the_real_srtm_tile_over_the_triplet():
 
 def test_no_grid_is_a_clear_error(tmp_path):
     rasterio = pytest.importorskip("rasterio")
-    write_geotiff(tmp_path / "egm96.tif", np.full((4, 4), 100.0), rasterio.transform.from_origin(5.40, 43.30, 0.004, 0.003),
-                  "EPSG:4326+5773")
+    write_geotiff(
+        tmp_path / "egm96.tif",
+        np.full((4, 4), 100.0),
+        rasterio.transform.from_origin(5.40, 43.30, 0.004, 0.003),
+        "EPSG:4326+5773",
+    )
     if proj_finds_an_egm96_grid():
         pytest.skip("this PROJ installation has an EGM96 grid of its own")
     with pytest.raises(InputError, match=r"EGM96 height.*need a geoid grid.*us_nga_egm96_15\.tif.*--geoid"):
@@ -154,8 +173,12 @@ def test_no_grid_is_a_clear_error(tmp_path):
     (tmp_path / "bad.gtx").write_bytes(b"not a grid")
     with pytest.raises(InputError, match="cannot read the geoid grid"):
         DEM.open(tmp_path / "egm96.tif", sigma=1.0, geoid=tmp_path / "bad.gtx")
-    write_geotiff(tmp_path / "north.tif", np.full((4, 4), 100.0), rasterio.transform.from_origin(5.40, 50.0, 0.004, 0.003),
-                  "EPSG:4326+5773")
+    write_geotiff(
+        tmp_path / "north.tif",
+        np.full((4, 4), 100.0),
+        rasterio.transform.from_origin(5.40, 50.0, 0.004, 0.003),
+        "EPSG:4326+5773",
+    )
     with pytest.raises(InputError, match="does not cover lon 5.40"):
         DEM.open(tmp_path / "north.tif", sigma=1.0, geoid=GRID)  # the crop ends at 45 N
 
@@ -167,8 +190,10 @@ def test_an_undeclared_nodata_value_is_named_as_such():
         DEM(heights, np.array([698000.0, 1, 0, 4793000.0, 0, -1.0]), CRS.from_epsg(32631), sigma=1.0)
 
 
-@pytest.mark.parametrize("command", [["match", "a.tif", "--out", "t.csv"], ["bundle", "a.tif", "--ties", "t.csv"],
-                                     ["landsat-filter", "cp.csv"]])
+@pytest.mark.parametrize(
+    "command",
+    [["match", "a.tif", "--out", "t.csv"], ["bundle", "a.tif", "--ties", "t.csv"], ["landsat-filter", "cp.csv"]],
+)
 def test_every_command_with_dem_takes_geoid(command):
     from gtsam_mig.cli.main import _parser
 
@@ -180,7 +205,9 @@ def test_files_that_declare_no_vertical_crs(tmp_path):
     """A Copernicus DEM tile (by its product name) holds EGM2008 heights; vertical_crs declares another file's."""
     rasterio = pytest.importorskip("rasterio")
     transform = rasterio.transform.from_origin(5.40, 43.30, 0.004, 0.003)
-    write_geotiff(tmp_path / "Copernicus_DSM_COG_10_N43_00_E005_00_DEM.tif", np.full((4, 4), 100.0), transform, "EPSG:4326")
+    write_geotiff(
+        tmp_path / "Copernicus_DSM_COG_10_N43_00_E005_00_DEM.tif", np.full((4, 4), 100.0), transform, "EPSG:4326"
+    )
     if not proj_finds_an_egm96_grid():  # no EGM2008 grid either: the refusal names it
         with pytest.raises(InputError, match=r"EGM2008 height.*need a geoid grid"):
             DEM.open(tmp_path / "Copernicus_DSM_COG_10_N43_00_E005_00_DEM.tif", sigma=1.0)

@@ -64,12 +64,16 @@ class GeoidModel:
             if not path.is_file():
                 raise InputError(f"the geoid grid {grid} does not exist")
             # vgridshift's forward direction adds the grid value: z_out = z_in + N (PROJ's multiplier)
-            pipeline = (f"+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
-                        f"+step +proj=vgridshift +grids={path} +multiplier=1 +step +proj=unitconvert +xy_in=rad +xy_out=deg")
+            pipeline = (
+                f"+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
+                f"+step +proj=vgridshift +grids={path} +multiplier=1 +step +proj=unitconvert +xy_in=rad +xy_out=deg"
+            )
             try:
                 transformer = Transformer.from_pipeline(pipeline)
             except ProjError as exc:
-                raise InputError(f"PROJ cannot read the geoid grid {grid} (GTX or GeoTIFF of undulations): {exc}") from exc
+                raise InputError(
+                    f"PROJ cannot read the geoid grid {grid} (GTX or GeoTIFF of undulations): {exc}"
+                ) from exc
             return cls(vertical, f"grid {path}", transformer)
         source = CompoundCRS(f"WGS 84 + {vertical.name}", [_WGS84_2D, vertical])
         try:
@@ -78,7 +82,8 @@ class GeoidModel:
                 group = TransformerGroup(source, _WGS84_3D, always_xy=True)
         except ProjError as exc:
             raise InputError(f"pyproj cannot relate {vertical.name!r} to WGS84 ellipsoidal heights: {exc}") from exc
-        # a ballpark horizontal step (WGS 84 for a national datum's frame) is harmless to heights; a ballpark vertical one is N = 0
+        # a ballpark horizontal step (WGS 84 for a national datum's frame) leaves heights alone; a ballpark
+        # vertical one is N = 0
         usable = [t for t in group.transformers if "ballpark vertical" not in t.description.lower()]
         if not usable:
             grids = sorted({g.short_name for op in group.unavailable_operations for g in op.grids if not g.available})
@@ -103,8 +108,10 @@ class GeoidModel:
         bad = ~np.isfinite(n)
         if bad.any():
             k = np.unravel_index(np.argmax(bad), bad.shape)
-            raise InputError(f"the geoid ({self.source}) does not cover lon {lon[k]:.6f}, lat {lat[k]:.6f} "
-                             f"({int(bad.sum())} point(s) outside it)")
+            raise InputError(
+                f"the geoid ({self.source}) does not cover lon {lon[k]:.6f}, lat {lat[k]:.6f} "
+                f"({int(bad.sum())} point(s) outside it)"
+            )
         return n
 
     def ellipsoidal_heights(self, lon: ArrayLike, lat: ArrayLike, orthometric: ArrayLike) -> NDArray[np.float64]:

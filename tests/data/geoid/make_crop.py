@@ -3,8 +3,8 @@
     python tests/data/geoid/make_crop.py /work/shared/data/geoid/egm96_15.gtx
 
 writes ``egm96_15.gtx`` here (the full grid's name, so that PROJ finds it in a data directory):
-the posts of latitudes 38..45 N and longitudes 1 W..7 E, unchanged float32 values, covering the Pleiades triplet (Marseille, 43.26 N 5.44 E) and NGA's
-EGM96 test point at 38.625473 N 0.0005 W. GTX: a big-endian header (lat0, lon0, dlat, dlon as
+the posts of latitudes 38..45 N and longitudes 1 W..7 E, unchanged float32 values, covering the
+Pleiades triplet (Marseille, 43.26 N 5.44 E) and NGA's EGM96 test point at 38.625473 N 0.0005 W. GTX: a big-endian header (lat0, lon0, dlat, dlon as
 float64, rows, cols as int32), then rows of float32 from the southern one up.
 """
 
