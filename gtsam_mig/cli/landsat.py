@@ -94,7 +94,8 @@ def run_landsat_filter(args: argparse.Namespace) -> dict:
         missing = np.isnan(table.heights)
         box = table.lonlat[missing] if missing.any() else table.lonlat  # read the file even if no CP needs it
         bounds = (*box.min(axis=0), *box.max(axis=0))
-        height_at = DEM.open(args.dem, sigma=1.0, bounds=bounds, geoid=args.geoid).valid_height_at  # sigma unused: heights taken as exact
+        # sigma unused: the heights are taken as exact
+        height_at = DEM.open(args.dem, sigma=1.0, bounds=bounds, geoid=args.geoid).valid_height_at
         from_dem = [name for name, m in zip(table.ids, missing) if m]
     filt = ControlPointFilter(geometry, *args.sigma, estimate, selection_rule=args.rule, scale_covariance=args.scale_covariance,
                               height_at=height_at)

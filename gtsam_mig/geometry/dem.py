@@ -179,7 +179,8 @@ class DEM:
             elif vertical_crs is not None:
                 vertical = CRS.from_user_input(vertical_crs)
                 if not vertical.is_vertical:
-                    raise InputError(f"vertical_crs must be a vertical CRS (e.g. EPSG:3855, EGM2008 height), got {vertical.name!r}")
+                    raise InputError(f"vertical_crs must be a vertical CRS (e.g. EPSG:3855, EGM2008 height), got "
+                                     f"{vertical.name!r}")
             elif dataset.driver == "SRTMHGT":  # SRTM heights are EGM96 by the product's definition, the tile says nothing
                 vertical = SRTM_VERTICAL_CRS
             elif path.name.startswith(COPERNICUS_PREFIX):  # GLO-30/90 tiles state EGM2008 only in their documentation

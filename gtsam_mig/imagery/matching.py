@@ -319,8 +319,13 @@ def build_tracks(matches: Sequence[PairMatches], n_keypoints: Sequence[int]) -> 
     return tracks, inconsistent
 
 
-def chained_beyond_threshold(tracks: Sequence[NDArray[np.intp]], keypoints: Sequence[NDArray[np.float64]],
-                             rpcs: Sequence[RPCModel], height_range: tuple[float, float], threshold: float) -> NDArray[np.bool_]:
+def chained_beyond_threshold(
+    tracks: Sequence[NDArray[np.intp]],
+    keypoints: Sequence[NDArray[np.float64]],
+    rpcs: Sequence[RPCModel],
+    height_range: tuple[float, float],
+    threshold: float,
+) -> NDArray[np.bool_]:
     """Whether each track holds two views (a, b), a before b in the stack, whose keypoint in b lies
     `threshold` pixels or more from the epipolar curve of its keypoint in a: the test
     :func:`match_pair` applies to direct matches, applied to every pair chaining made (01-02 and
@@ -396,8 +401,8 @@ def triangulate_tracks(ties: TiePoints, rpcs: Sequence[RPCModel], height_range: 
                 scaled = np.abs((ties.pixels[rows] - [c.samp_offset, c.line_offset]) / [c.samp_scale, c.line_scale])
                 k = rows[int(np.argmax(scaled.max(axis=1)))]
                 raise OutsideImageError(
-                    f"tie point {ties.point_ids[ties.point_index[k]]!r}: pixel ({ties.pixels[k, 0]:.6g}, {ties.pixels[k, 1]:.6g}) "
-                    f"of {ties.image_ids[i]} has no ray: {exc}"
+                    f"tie point {ties.point_ids[ties.point_index[k]]!r}: pixel ({ties.pixels[k, 0]:.6g}, "
+                    f"{ties.pixels[k, 1]:.6g}) of {ties.image_ids[i]} has no ray: {exc}"
                 ) from exc
     order = np.argsort(ties.point_index, kind="stable")  # closest_points takes each point's rays as one run
     starts = np.concatenate([[0], np.cumsum(ties.views)])
@@ -556,8 +561,8 @@ def match_images(
     if ties.n_measurements == 0:
         raise MatchingError(f"no track of {', '.join(ids)} intersects within {epipolar_threshold} px")
     views = np.bincount(ties.views)
-    report = MatchReport(ids, [len(f) for f in features], matches, n_tracks, inconsistent, int(beyond.sum()), int(np.sum(~good)),
-                         height_range, {k: int(v) for k, v in enumerate(views) if v and k})
+    report = MatchReport(ids, [len(f) for f in features], matches, n_tracks, inconsistent, int(beyond.sum()),
+                         int(np.sum(~good)), height_range, {k: int(v) for k, v in enumerate(views) if v and k})
     return ties, report
 
 

@@ -124,7 +124,8 @@ class ControlPointTable:
         points = []
         for k, (name, loc, xy, h, s) in enumerate(zip(self.ids, reference, self.image_xy, self.heights, self.sigmas)):
             try:
-                points.append(ControlPoint(loc, xy - loc, name, None if np.isnan(h) else float(h), None if np.isnan(s).any() else s))
+                height, sigmas = None if np.isnan(h) else float(h), None if np.isnan(s).any() else s
+                points.append(ControlPoint(loc, xy - loc, name, height, sigmas))
             except InputError as exc:
                 raise FileFormatError(str(exc), self.path or None, self.lines[k] if self.lines else None) from exc
         return points
@@ -240,7 +241,8 @@ def read_control_points(path: str | Path) -> ControlPointTable:
         else:
             s = [np.nan, np.nan]
         if np.isnan(s).sum() == 1 or any(v <= 0 for v in s if not np.isnan(v)):
-            raise FileFormatError(f"control point {name!r}: sigmas must be positive metres, both or neither, got {s}", path, number)
+            raise FileFormatError(f"control point {name!r}: sigmas must be positive metres, both or neither, got {s}",
+                                  path, number)
         ids.append(name)
         record_lines.append(number)
         position.append(pos)

@@ -94,7 +94,8 @@ def read_gcp_files(paths: Sequence[str | Path]) -> list[GroundControlPoint]:
     for path in map(Path, paths):
         for gcp in read_gcp_file(path):
             if gcp.gcp_id in first:
-                raise FileFormatError(f"GCP id {gcp.gcp_id!r} is also in {first[gcp.gcp_id]}: ids must be unique across files", path)
+                raise FileFormatError(f"GCP id {gcp.gcp_id!r} is also in {first[gcp.gcp_id]}: ids must be unique across "
+                                      "files", path)
             first[gcp.gcp_id] = path
             gcps.append(gcp)
     return gcps
