@@ -209,3 +209,62 @@ def test_dem_height_model_partials_are_its_derivatives():
     assert DemHeightModel(plane_dem()).n_parameters == 0  # exact registration: nothing to adjust
     with pytest.raises(OutsideImageError, match="off the DEM"):
         model.project(np.array([[lon + 0.01, lat, 200.0]]))  # ~800 m: beyond the grid and its padding
+
+
+SHARED_TRIPLET = Path("/work/shared/data/images/pleiades_triplet")
+
+
+def _crossings_next_to_holes(folder: Path, offset: tuple[float, float]):
+    """img_01 pixels whose ray stays above valid surface for 10-26 m of height, then crosses a valid
+    cell on the near side of a hole (issue 19): located on that cell, the first crossing from the top."""
+    pytest.importorskip("rasterio")
+    from gtsam_mig.estimation.dem_location import _ray_point
+    from gtsam_mig.io.geotiff import open_geotiff
+
+    dsm = DEM.open(folder / "s2p_dsm.tif", sigma=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        biased = BiasedRPCModel(open_geotiff(folder / "img_01.tif").rpc, assumed_bias_m=4.0, assumed_rand_m=0.3)
+    pixels = [(510, 860), (638.6, 560), (831.4, 260), (220.2, 654.0)]
+    located = 0
+    for pixel in np.array(pixels) - offset:
+        if not (0 <= pixel[0] < 320 or folder == SHARED_TRIPLET) or not (0 <= pixel[1] < 320 or folder == SHARED_TRIPLET):
+            continue  # outside the crop
+        found = locate_on_dem(rpc_observation(biased, pixel, 0.3), dsm)
+        h = found.point_geodetic[2]
+        assert abs(h - dsm.height_at(found.point_geodetic[None, :2])[0]) < 1e-3  # on a valid cell
+        assert np.allclose(biased.ground_to_image(found.point_geodetic), pixel, atol=1e-4)
+        # the ray sampled every 10 cm from the grid's top down to the point is never below a valid surface
+        heights = np.arange(dsm.height_range()[1] + 1.0, h + 0.005, -0.1)
+        ray = np.array([_ray_point(biased, pixel, z) for z in heights])
+        gap = heights - dsm.height_at(ray[:, :2])
+        assert np.all(gap[np.isfinite(gap)] > -1e-3)
+        beyond = np.array([_ray_point(biased, pixel, z) for z in h - np.arange(0.05, 2.0, 0.05)])
+        assert np.isnan(dsm.height_at(beyond[:, :2])).any()  # the hole the sweep's next sample fell in
+        assert found.crossings >= 1
+        located += 1
+    return located
+
+
+def test_a_crossing_next_to_a_hole_is_bracketed_on_the_crop():
+    assert _crossings_next_to_holes(DATA, (338, 378)) == 1  # (638.6, 560): the one inside the crops
+
+
+@pytest.mark.skipif(not SHARED_TRIPLET.exists(), reason="the full triplet is not here")
+def test_crossings_next_to_holes_on_the_full_triplet_dsm():
+    assert _crossings_next_to_holes(SHARED_TRIPLET, (0, 0)) == 4
+
+
+def test_height_variance_is_the_variance_of_the_shifted_surface():
+    """s^2 - sigma_d^2 - sigma_z^2 is the variance of D at a place when the grid is shifted by (dE, dN) ~ N(0, sigma_xy^2 I):
+    on a plane the four shifts +-sqrt(2) sigma_xy along E and N have that covariance exactly (kills sigma_xy for sigma_xy^2)."""
+    sigma_xy = 3.0
+    dem = plane_dem(slope=(0.3, -0.2), sigma=1.5, horizontal_sigma=sigma_xy, offset_sigma=0.7)
+    lon, lat = Transformer.from_crs(UTM, CRS.from_epsg(4326), always_xy=True).transform(*CENTRE_UTM)
+    frame = LocalFrame.at(np.array([lon, lat, 200.0]), GEODETIC)
+    shifts = np.sqrt(2.0) * sigma_xy * np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
+    heights = dem.height_at(frame.to_crs(shifts, GEODETIC)[:, :2])  # D(p + d): the grid moved by -d
+    registration = np.mean((heights - np.mean(heights)) ** 2)
+    gradient = dem.gradient_enu(frame, np.zeros(3))
+    assert registration > 1.0  # 0.13 |grad|^2 x 9 m^2: not negligible
+    assert dem.height_variance(gradient)[0] == pytest.approx(1.5**2 + 0.7**2 + registration, rel=1e-6)

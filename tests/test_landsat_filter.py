@@ -493,3 +493,52 @@ def test_numpy_integers_and_degenerate_reports_still_work(geometry, layout):
     single = _filter(geometry, prior=TABLE2_DEVIATIONS).fit(_cps(layout, 1))
     report = scene_report(single, grid=5, samples=200)
     assert np.isfinite(report.worst90["dist"]) and report.worst90["dist"] > report.scene90["dist"]
+
+
+def test_global_test_dof_counts_the_prior_rows(geometry, layout):
+    """With a prior on every estimate and truth drawn from it, data + prior terms are chi-square(2N + l - p) = chi-square(2N):
+    Monte Carlo (kills the dof that leaves out the prior rows, 2N - p)."""
+    rng = np.random.default_rng(21)
+    filt = ControlPointFilter(geometry, S1, S2, FOUR_ESTIMATES, prior=TABLE2_DEVIATIONS)
+    mu, times = filt.design(layout)
+    prior_sd = np.array([TABLE2_DEVIATIONS[n] for n in FOUR_ESTIMATES])
+    chi2 = []
+    for _ in range(300):
+        dx = mu @ rng.normal(0, prior_sd) + rng.normal(0, [S1, S2], size=(len(layout), 2))
+        solution = filt.solve(_points(layout, dx), mu, times)
+        chi2.append(solution.chi_square)
+    assert stats.kstest(chi2, stats.chi2(2 * len(layout)).cdf).pvalue > 0.01
+    assert stats.kstest(chi2, stats.chi2(2 * len(layout) - 4).cdf).pvalue < 1e-6  # the test can tell the two apart
+    assert solution.dof == 2 * len(layout)
+    assert solution.global_test().reference_variance.dof == 2 * len(layout)
+
+
+def test_automatic_selection_on_control_points_along_one_line(geometry):
+    """5 CPs at x = 0: Y and RAD are barely determined (their maximal errors are ~1000x the others); the selection
+    leaves them out instead of ending in a traceback of the quantile's root search."""
+    ys = np.linspace(-0.8, 0.8, 5) * geometry.half_size[1]
+    points = [ControlPoint([0.0, y], [3.0 * k, -2.0 * k], f"C{k}") for k, y in enumerate(ys)]
+    solution = ControlPointFilter(geometry, S1, S2, "auto").fit(points)
+    s = solution.selection
+    assert solution.names == ("P", "R") and s.gamma1_with_rad > 100 * s.gamma1_without_rad
+
+
+def test_the_global_test_is_two_sided(geometry, layout):
+    """Sigmas stated twice too large give sigma0^2 ~ 0.25 and fail (they passed a one-sided test); with the right sigmas
+    each tail rejects alpha / 2 of the runs (Monte Carlo)."""
+    rng = np.random.default_rng(8)
+    right, loose = ControlPointFilter(geometry, S1, S2), ControlPointFilter(geometry, 2 * S1, 2 * S2)
+    mu, times = right.design(layout)
+    truth = np.array([40.0, -25.0, 150.0, 20.0])
+    high = low = 0
+    for _ in range(400):
+        dx = mu @ truth + rng.normal(0, [S1, S2], size=(len(layout), 2))
+        test = right.solve(_points(layout, dx), mu, times).global_test(0.2)
+        high += test.p_value_high < 0.1
+        low += test.p_value_low < 0.1
+        assert test.passed == (test.interval[0] <= test.reference_variance.value <= test.interval[1])
+    assert abs(high / 400 - 0.1) < 0.045 and abs(low / 400 - 0.1) < 0.045
+    too_large = loose.solve(_points(layout, dx), mu, times).global_test()
+    assert too_large.reference_variance.value < 0.5 and not too_large.passed
+    assert too_large.verdict == "REJECTED: residuals too small (sigmas too large)"
+    assert too_large.reference_variance.p_value > 0.9  # the upper tail alone passed it

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,12 @@ def test_bad_input_is_refused_clearly(images, tmp_path, capsys):
     far = GroundControlPoint("far", 43.5, 5.0, 100.0, np.ones(3), ("img_01",), np.array([[10.0, 10.0]]), np.ones((1, 2)))
     with pytest.raises(OutsideImageError, match="outside every given image"):
         build_problem(images, good_ties, [far], assumed_bias_m=4.0, assumed_rand_m=0.3)
+    _, _, gcps = synthetic(images, np.zeros((3, 2)), n=10)
+    with pytest.raises(InputError, match="'g1' given twice"):
+        build_problem(images, good_ties, [*gcps, gcps[1]], assumed_bias_m=4.0, assumed_rand_m=0.3)
+    named_as_tie = replace(gcps[0], gcp_id=good_ties.point_ids[0])
+    with pytest.raises(InputError, match=f"'{good_ties.point_ids[0]}' are also tie-point ids"):
+        build_problem(images, good_ties, [named_as_tie], assumed_bias_m=4.0, assumed_rand_m=0.3)
     plain = tmp_path / "plain.tif"
     with rasterio.open(plain, "w", driver="GTiff", width=8, height=8, count=1, dtype="uint8") as dst:
         dst.write(np.zeros((8, 8), np.uint8), 1)
@@ -285,3 +292,21 @@ def test_cli_bundle_reports_every_gcp_outcome_and_the_global_test(images, tmp_pa
     test = json.loads((tmp_path / "tight" / "summary.json").read_text())["global_test"]
     assert not test["passed"] and test["p_value"] < 1e-10 and "FAILED at 0.05" in printed.out
     assert "gtsam-mig: warning: the global test fails at 0.05" in printed.err
+
+
+def test_bundle_left_without_redundancy_says_so(images, real_ties, tmp_path, capsys):
+    """A grossly wrong RPC (SAMP_NUM_COEFF_12 = 1e6) on one image of a pair: the robust passes reject
+    every observation and the reference variance has no dof (it was a ZeroDivisionError traceback)."""
+    from gtsam_mig.io.rpc_writer import write_rpc_text
+
+    ties, _ = real_ties
+    pair = ties.image_index < 2
+    two = TiePoints.from_rows([ties.point_ids[j] for j in ties.point_index[pair]], [ties.image_ids[i] for i in ties.image_index[pair]],
+                              ties.pixels[pair])
+    c = images[1].rpc.coefficients
+    wrong = replace(c, samp_num=np.where(np.arange(20) == 11, 1e6, c.samp_num))
+    rpc = write_rpc_text(tmp_path / "img_02.txt", wrong)
+    code = main(["bundle", str(PATHS[0]), str(rpc), "--ties", str(write_tiepoints(tmp_path / "two.csv", two)),
+                 "--assumed-bias-m", "4", "--assumed-rand-m", "0.3", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "no redundancy (dof 0" in err and "Traceback" not in err

@@ -35,7 +35,10 @@ def add_match_parser(commands: argparse._SubParsersAction) -> None:
     match.add_argument("images", nargs="+", type=Path, help="GeoTIFFs (or GDAL rasters) with RPCs")
     match.add_argument("--out", type=Path, required=True, help="tie-point CSV to write")
     add_force_argument(match)
-    match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF: its height range bounds the search")
+    match.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF or SRTM .hgt(.zip): its height range bounds the search")
+    match.add_argument("--geoid", type=Path, metavar="GRID",
+                       help="undulation grid (GTX/GeoTIFF) for a DEM whose heights are above a geoid "
+                       "(SRTM: EGM96; default: PROJ's data directory)")
     match.add_argument("--height-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="ellipsoidal heights (m) to search")
     match.add_argument("--dem-sigma", type=positive_float,
                        help="with --dem: each keypoint searches only the DEM height +- k sigma (a coarse DEM such as SRTM)")
@@ -59,7 +62,11 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--gcp", type=Path, action="append", default=[], help="ASP .gcp file (repeatable)")
     bundle.add_argument("--gcp-sigmas", choices=("ecef", "lat_lon_height"), default="ecef",
                         help="frame of the GCP sigmas (ASP default ecef; lat_lon_height as --use-lon-lat-height-gcp-error)")
-    bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF (ellipsoidal heights) measuring the tie points' heights")
+    bundle.add_argument("--dem", type=Path, help="DEM/DSM GeoTIFF or SRTM .hgt(.zip) measuring the tie points' heights "
+                        "(heights above a geoid are made ellipsoidal)")
+    bundle.add_argument("--geoid", type=Path, metavar="GRID",
+                        help="undulation grid (GTX/GeoTIFF) for --dem, --compare-dem and --coarse-dem files whose heights "
+                        "are above a geoid (SRTM: EGM96; default: PROJ's data directory)")
     bundle.add_argument("--dem-sigma", type=positive_float, default=None,
                         help="the DEM's random vertical sigma, m (required with --dem)")
     bundle.add_argument("--dem-horizontal-sigma", type=nonnegative_float, default=0.0,
@@ -106,14 +113,14 @@ def run_match(args: argparse.Namespace) -> dict:
         from gtsam_mig.geometry.dem import DEM
         from gtsam_mig.imagery.stack import footprint
 
-        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images)).height_range()
+        low, high = DEM.open(args.dem, sigma=1.0, bounds=footprint(images), geoid=args.geoid).height_range()
         heights = (low - 10.0, high + 10.0)
     search = None
     if args.dem_sigma is not None:
         from gtsam_mig.geometry.dem import DEM
         from gtsam_mig.imagery.stack import footprint
 
-        search = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images))
+        search = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images), geoid=args.geoid)
     bar = ProgressBar(eta=False)  # keypoints of an image and matches of a pair: steps of unlike cost, no eta
     ties, report = match_images(images, heights, args.threshold, args.ratio, args.max_features, progress=bar,
                                 search_dem=search, search_k=args.dem_k)
@@ -132,7 +139,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
     from gtsam_mig.imagery.stack import footprint
     from gtsam_mig.io.bundle_outputs import output_names, write_outputs
-    from gtsam_mig.io.gcp import read_gcp_file
+    from gtsam_mig.io.gcp import read_gcp_files
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
     from gtsam_mig.plumbing.errors import InputError
@@ -146,16 +153,16 @@ def run_bundle(args: argparse.Namespace) -> dict:
     images = load_images(args.images)
     output_folder(args.out, "--out", args.force, output_names([im.image_id for im in images]))
     ties = read_tiepoints(args.ties)
-    gcps = [g for path in args.gcp for g in read_gcp_file(path)]
+    gcps = read_gcp_files(args.gcp)
     dem = None
     if args.dem:
         dem = DEM.open(args.dem, sigma=args.dem_sigma, bounds=footprint(images),  # only the window under the images
-                       horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma)
-    compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images)) if args.compare_dem else None
+                       horizontal_sigma=args.dem_horizontal_sigma, offset_sigma=args.dem_offset_sigma, geoid=args.geoid)
+    compare = DEM.open(args.compare_dem, sigma=1.0, bounds=footprint(images), geoid=args.geoid) if args.compare_dem else None
     coarse = None
     if args.coarse_dem:
         coarse = DEM.open(args.coarse_dem, sigma=args.coarse_dem_sigma, bounds=footprint(images),
-                          horizontal_sigma=args.coarse_dem_horizontal_sigma)
+                          horizontal_sigma=args.coarse_dem_horizontal_sigma, geoid=args.geoid)
     bar(1, 4, "inputs read")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumedAccuracyWarning)

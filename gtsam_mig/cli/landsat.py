@@ -45,8 +45,11 @@ def add_landsat_filter_parser(commands: argparse._SubParsersAction) -> None:
         "predicted 90% errors per pixel and at the worst pixel of the scene.",
     )
     sub.add_argument("cp_file", type=Path, help="control-point CSV (gtsam_mig.io.control_points)")
-    sub.add_argument("--dem", type=Path, help="DEM GeoTIFF of ellipsoidal (WGS84) heights for the control points whose "
-                     "height is empty (default: 0 m); a point off the DEM or in a hole is an error")
+    sub.add_argument("--dem", type=Path, help="DEM GeoTIFF or SRTM .hgt(.zip) for the control points whose height is empty "
+                     "(default: 0 m; heights above a geoid are made ellipsoidal); a point off the DEM or in a hole is an error")
+    sub.add_argument("--geoid", type=Path, metavar="GRID",
+                     help="undulation grid (GTX/GeoTIFF) for a DEM whose heights are above a geoid "
+                     "(SRTM: EGM96; default: PROJ's data directory)")
     sub.add_argument("--json", action="store_true", help="print one JSON object")
     sub.add_argument("--sigma", type=positive_float, nargs=2, default=(10.0, 12.0), metavar=("S1", "S2"),
                      help="cross-/along-track sigmas (m) of points without their own (default 10 12)")
@@ -98,7 +101,8 @@ def run_landsat_filter(args: argparse.Namespace) -> dict:
         missing = np.isnan(table.heights)
         box = table.lonlat[missing] if missing.any() else table.lonlat  # read the file even if no CP needs it
         bounds = (*box.min(axis=0), *box.max(axis=0))
-        height_at = DEM.open(args.dem, sigma=1.0, bounds=bounds).valid_height_at  # sigma unused: heights taken as exact
+        # sigma unused: the heights are taken as exact
+        height_at = DEM.open(args.dem, sigma=1.0, bounds=bounds, geoid=args.geoid).valid_height_at
         from_dem = [name for name, m in zip(table.ids, missing) if m]
     filt = ControlPointFilter(geometry, *args.sigma, estimate, selection_rule=args.rule, scale_covariance=args.scale_covariance,
                               height_at=height_at)
@@ -134,8 +138,8 @@ def format_landsat_filter(document: dict) -> str:
         lines.append(f"  {name:>3} = {value:10.2f} +/- {sd:8.2f}")
     if "global_test" in sol:
         g = sol["global_test"]
-        lines.append(f"global test: sigma0^2 = {g['variance_factor']:.3f} (dof {sol['dof']}, p = {g['p_value']:.3f}), "
-                     f"{'passed' if g['passed'] else 'REJECTED'} at {g['alpha']:g}; by chance in "
+        lines.append(f"global test: sigma0^2 = {g['variance_factor']:.3f} (dof {sol['dof']}, p this large {g['p_value']:.3f}, "
+                     f"this small {g['p_value_low']:.3f}), {g['verdict']} at {g['alpha']:g} two-sided; by chance in "
                      f"[{g['interval'][0]:.2f}, {g['interval'][1]:.2f}]"
                      + ("; covariance scaled" if sol["variance_factor_applied"] else ""))
     s, w = rep["scene"], rep["worst_pixel"]
