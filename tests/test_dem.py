@@ -236,10 +236,10 @@ def _crossings_next_to_holes(folder: Path, offset: tuple[float, float]):
         assert np.allclose(biased.ground_to_image(found.point_geodetic), pixel, atol=1e-4)
         # the ray sampled every 10 cm from the grid's top down to the point is never below a valid surface
         heights = np.arange(dsm.height_range()[1] + 1.0, h + 0.005, -0.1)
-        ray = np.array([_ray_point(biased, pixel, z) for z in heights])
+        ray = np.array([_ray_point(biased, pixel, z, dsm) for z in heights])
         gap = heights - dsm.height_at(ray[:, :2])
         assert np.all(gap[np.isfinite(gap)] > -1e-3)
-        beyond = np.array([_ray_point(biased, pixel, z) for z in h - np.arange(0.05, 2.0, 0.05)])
+        beyond = np.array([_ray_point(biased, pixel, z, dsm) for z in h - np.arange(0.05, 2.0, 0.05)])
         assert np.isnan(dsm.height_at(beyond[:, :2])).any()  # the hole the sweep's next sample fell in
         assert found.crossings >= 1
         located += 1
