@@ -1,23 +1,35 @@
-"""Batch geopositioning: N ground points x 5 RPC images, against its own sensor evaluations.
+"""Batch geopositioning: N ground points x 5 RPC images, against its own RPC evaluations replayed alone.
 
 The block is simulated (:func:`gtsam_mig.experiments.synthetic.rpc_block`: RPC00B fits of five
 WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0.3 m plus
-0.3 px matching noise). One run measures, for the compiled loops (numba, the ``fast`` extra)
-and for the numpy forms (``GTSAM_MIG_NUMBA=0``) in turn,
+0.3 px matching noise). For the compiled loops (numba, the ``fast`` extra) and the numpy forms
+(``GTSAM_MIG_NUMBA=0``) in turn, one run measures
 
   batch        geoposition_many(): start, iteration, covariances, CE90/LE90, snooping statistics
-  sensors      the time spent inside the sensor models during that run (ground-to-image with
-               partials, image-to-ground for the start), measured by wrapping each model
+               (wall time of a run with nothing wrapped);
+  RPC evals    the RPC evaluations with partials (``RPCModel.project``: ground-to-image and its
+               2x3 ground partials) that the batch made, recorded in a second run of the same
+               batch and then replayed alone, call by call with the same arrays -- the Newton
+               steps of the start's image-to-ground and the iteration's linearisations, without
+               the bookkeeping around them;
+  evals/obs    how many RPC evaluations each observation (point x image) needed: in the start
+               (image-to-ground) and in the iteration;
 
 then
 
-  per point    geoposition() (GTSAM) on the first --baseline points, extrapolated to N
-  dask         (--dask) the batch on an embedded LocalCluster of 1 and of 2 worker processes
+  per point    geoposition() (GTSAM) on the first --baseline points (rows grouped by point once,
+               so only the calls are timed), extrapolated to N;
+  dask         (--dask) the batch on an embedded LocalCluster of 1 and of 2 worker processes.
 
-and prints the ratios batch / sensors and per point / batch, and the peak memory. The one-time
-compilation (or loading from numba's cache) of the compiled loops is timed separately. Run:
+Every ratio printed says what it divides by: "batch / RPC evals" is the batch time divided by the
+replayed evaluations' time, "per point / batch" the extrapolated per-point time divided by the
+fastest batch. The one-time compilation (or loading from numba's cache) of the compiled loops is
+timed separately. Run:
 
-    python benchmarks/bench_batch.py [--points 1000000] [--chunk-size 20000] [--phases] [--dask]
+    python benchmarks/bench_batch.py [--points 100000] [--chunk-size 20000] [--phases] [--dask]
+
+(the default, 10^5 points, runs in well under a minute; ``--points 1000000`` is the million-point
+block of the README).
 """
 
 from __future__ import annotations
@@ -41,11 +53,12 @@ from gtsam_mig.geometry.observations import ImageObservation
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.progress import ProgressBar
 from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.sensors.rpc import RPCModel
 
 
 class TimedSensor(SensorModel):
-    """A sensor model that adds the wall time of its evaluations to a shared clock (seconds by
-    kind: "ground-to-image", "image-to-ground")."""
+    """A sensor model that adds the wall time of its calls to a shared clock (seconds by kind:
+    "ground-to-image", "image-to-ground"); used only in the recording run (--phases)."""
 
     def __init__(self, model: SensorModel, clock: dict[str, float]):
         self.model, self.clock, self.crs = model, clock, model.crs
@@ -69,6 +82,45 @@ class TimedSensor(SensorModel):
 
     def image_to_ground_many(self, images, height):
         return self._timed("image-to-ground", self.model.image_to_ground_many, images, height)
+
+
+@contextmanager
+def recorded_evaluations(rpcs: list[RPCModel], calls: list[tuple[RPCModel, np.ndarray, str]]):
+    """Record every ``RPCModel.project`` call of `rpcs` (the model, a copy of its ground points,
+    and whether it came from image-to-ground, "start", or else, "iteration") into `calls`.
+
+    The wrappers are instance attributes, so they catch the calls image-to-ground makes through
+    ``self.project`` as well as those of the biased models around the RPCs.
+    """
+    phase = ["iteration"]
+    for rpc in rpcs:
+        project, image_to_ground_many = rpc.project, rpc.image_to_ground_many
+
+        def recording(ground, parameters=None, _rpc=rpc, _project=project):
+            calls.append((_rpc, np.array(ground, dtype=float), phase[0]))
+            return _project(ground, parameters)
+
+        def in_start(*args, _function=image_to_ground_many, **kwargs):
+            phase[0] = "start"
+            try:
+                return _function(*args, **kwargs)
+            finally:
+                phase[0] = "iteration"
+
+        rpc.project, rpc.image_to_ground_many = recording, in_start
+    try:
+        yield
+    finally:
+        for rpc in rpcs:
+            del rpc.project, rpc.image_to_ground_many
+
+
+def replay_seconds(calls: list[tuple[RPCModel, np.ndarray, str]]) -> float:
+    """Wall time of the recorded RPC evaluations replayed alone, call by call."""
+    started = time.perf_counter()
+    for rpc, ground, _ in calls:
+        rpc.project(ground)
+    return time.perf_counter() - started
 
 
 #: What --phases times, by wrapping these functions of gtsam_mig.estimation.batch's modules: (label, owner, name);
@@ -110,19 +162,23 @@ def timed_phases(seconds: dict[str, float]):
 
 
 def per_point_seconds(batch: BatchObservations, count: int) -> float:
-    """Mean wall time of geoposition() over the first `count` points of the block."""
-    rows = np.argsort(batch.point_index, kind="stable")
+    """Mean wall time of geoposition() over the first `count` points of the block (their rows
+    found once, by one stable argsort, outside the timed loop)."""
+    order = np.argsort(batch.point_index, kind="stable")
+    bounds = np.searchsorted(batch.point_index[order], np.arange(count + 1))
+    bundles = [[ImageObservation(batch.sensors[batch.image_index[r]], batch.measurements[r],
+                                 batch.measurement_covariances[r]) for r in order[bounds[k]:bounds[k + 1]]]
+               for k in range(count)]
     started = time.perf_counter()
-    for k in range(count):
-        mine = rows[batch.point_index[rows] == k]
-        geoposition([ImageObservation(batch.sensors[batch.image_index[r]], batch.measurements[r],
-                                      batch.measurement_covariances[r]) for r in mine])
+    for bundle in bundles:
+        geoposition(bundle)
     return (time.perf_counter() - started) / count
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--points", type=int, default=1_000_000)
+    parser.add_argument("--points", type=int, default=100_000, help="ground points (default 100000; the README's "
+                        "million-point block is --points 1000000)")
     parser.add_argument("--images", type=int, default=5)
     parser.add_argument("--chunk-size", type=int, default=20_000)
     parser.add_argument("--baseline", type=int, default=200, help="points run through geoposition() (default 200)")
@@ -135,11 +191,13 @@ def main() -> None:
 
     started = time.perf_counter()
     batch, _ = rpc_block(args.points, args.images, seed=1)
-    print(f"block: {args.points} points x {args.images} images ({len(batch)} measurements), "
-          f"simulated in {time.perf_counter() - started:.1f} s")
+    observations = len(batch)
+    print(f"block: {args.points} points x {args.images} images ({observations} observations), "
+          f"simulated in {time.perf_counter() - started:.1f} s; load average {os.getloadavg()[0]:.2f} at the start")
     clock: dict[str, float] = {}
     timed = BatchObservations([TimedSensor(s, clock) for s in batch.sensors], batch.point_index, batch.image_index,
                               batch.measurements, batch.measurement_covariances)
+    rpcs = [s.rpc for s in batch.sensors]
     routes = ["compiled", "numpy"] if compiled.available() and not args.numpy_only else ["numpy"]
     if "compiled" in routes:
         started = time.perf_counter()
@@ -148,13 +206,20 @@ def main() -> None:
     rows, first, phases, setting = [], None, {}, os.environ.get("GTSAM_MIG_NUMBA")
     for route in routes:
         os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
+        started = time.perf_counter()
+        result = geoposition_many(batch, chunk_size=args.chunk_size, progress=ProgressBar())
+        seconds = time.perf_counter() - started
+        # The same batch again, recording its RPC evaluations (and, with --phases, timing its phases).
+        calls: list = []
         clock.clear()
-        with timed_phases(phases) if args.phases and route == routes[0] else nullcontext():
-            started = time.perf_counter()
-            result = geoposition_many(timed, chunk_size=args.chunk_size, progress=ProgressBar())
-            seconds = time.perf_counter() - started
-        rows.append((route, seconds, sum(clock.values()), result.summary()))
-        if phases:
+        with recorded_evaluations(rpcs, calls), (timed_phases(phases) if args.phases and route == routes[0]
+                                                 else nullcontext()):
+            geoposition_many(timed, chunk_size=args.chunk_size)
+        replayed = replay_seconds(calls)
+        counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations for phase in ("start", "iteration")}
+        del calls
+        rows.append((route, seconds, replayed, counts, result.summary()))
+        if phases and route == routes[0]:
             sensor_clock = dict(clock)
         if first is None:
             first = result.points
@@ -170,24 +235,30 @@ def main() -> None:
         os.environ["GTSAM_MIG_NUMBA"] = setting
     per_point = per_point_seconds(batch, args.baseline)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    fastest = min(seconds for _, seconds, _, _ in rows)
-    print(f"\n{'':<34}{'seconds':>10}{'sensors':>10}{'batch/sensors':>15}")
-    for route, seconds, sensors, _ in rows:
-        print(f"{'batch, ' + route + ' loops':<34}{seconds:>10.2f}{sensors:>10.2f}{seconds / sensors:>15.2f}")
-    print(f"{'per point, geoposition() x N':<34}{per_point * args.points:>10.1f}"
-          f"{'':>10}{'':>15}  ({per_point * args.points / fastest:.1f}x the fastest batch)")
+    fastest = min(seconds for _, seconds, _, _, _ in rows)
+    print(f"\n{args.points} points x {args.images} images; 'RPC evals' is the batch's RPC evaluations with partials "
+          f"replayed alone, 'batch / RPC evals' the batch time divided by it; evaluations per observation "
+          f"(point x image) in the start's image-to-ground and in the iteration:")
+    print(f"{'':<30}{'seconds':>9}{'RPC evals':>11}{'batch / RPC evals':>19}{'evals/obs: start':>18}{'iteration':>11}")
+    for route, seconds, replayed, counts, _ in rows:
+        print(f"{'batch, ' + route + ' loops':<30}{seconds:>9.2f}{replayed:>11.2f}{seconds / replayed:>19.2f}"
+              f"{counts['start']:>18.2f}{counts['iteration']:>11.2f}")
+    print(f"{'per point, geoposition() x N':<30}{per_point * args.points:>9.1f}   (the first {args.baseline} points "
+          f"extrapolated; per point / fastest batch = {per_point * args.points / fastest:.1f}x)")
     if phases:
         total = rows[0][1]
-        print(f"\nwhere the {routes[0]} batch's {total:.2f} s went (--phases; indented rows are part of the row above):")
+        print(f"\nwhere the {routes[0]} batch's time went (--phases; the recording run, whose wrappers add to it; "
+              f"percentages of the unwrapped batch's {total:.2f} s; indented rows are part of the row above):")
         within = {"start: rays and Hourglass": "image-to-ground", "Gauss-Newton iteration": "ground-to-image"}
         for label in dict.fromkeys(label for label, _, _ in PHASES):
             print(f"  {label:<46}{phases.get(label, 0.0):>8.2f} s{100 * phases.get(label, 0.0) / total:>7.1f}%")
             if label in within:
                 value = sensor_clock.get(within[label], 0.0)
-                print(f"  {'  sensor models, ' + within[label]:<46}{value:>8.2f} s{100 * value / total:>7.1f}%")
-    summary = rows[0][3]
+                print(f"  {'  in sensor calls, ' + within[label]:<46}{value:>8.2f} s{100 * value / total:>7.1f}%")
+    summary = rows[0][4]
     print(f"points/s: batch {args.points / fastest:,.0f}, per point {1 / per_point:,.0f}; peak RSS {peak:.2f} GB; "
-          f"status {summary['status']}, converged {summary['converged']}, median CE90 {summary['median_ce90']:.3f} m")
+          f"status {summary['status']}, converged {summary['converged']}, median CE90 {summary['median_ce90']:.3f} m; "
+          f"load average {os.getloadavg()[0]:.2f} at the end")
 
     if args.dask:
         from gtsam_mig.plumbing.distributed import dask_client
@@ -203,7 +274,7 @@ def main() -> None:
                 out = geoposition_many(part, chunk_size=args.chunk_size, client=client)
                 seconds = time.perf_counter() - started
             same = all(np.array_equal(out.points[n], reference.points[n]) for n in out.points.dtype.names)
-            print(f"{workers:>8}{seconds:>10.2f}{args.dask_points / seconds:>12,.0f}{str(same):>11}")
+            print(f"{workers:>8}{seconds:>10.2f}{args.dask_points / seconds:>12,.0f}{same!s:>11}")
 
 
 if __name__ == "__main__":
