@@ -6,12 +6,12 @@ WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0
 (``GTSAM_MIG_NUMBA=0``) in turn, one run measures
 
   batch        geoposition_many(): start, iteration, covariances, CE90/LE90, snooping statistics
-               (wall time of a run with nothing wrapped);
+               (wall time of a run with nothing wrapped, the fastest of --repeats);
   RPC evals    the RPC evaluations with partials (``RPCModel.project``: ground-to-image and its
                2x3 ground partials) that the batch made, recorded in a second run of the same
-               batch and then replayed alone, call by call with the same arrays -- the Newton
-               steps of the start's image-to-ground and the iteration's linearisations, without
-               the bookkeeping around them;
+               batch and then replayed alone, call by call with the same arrays (the fastest of
+               --repeats replays): the Newton steps of the start's image-to-ground and the
+               iteration's linearisations, without the bookkeeping around them;
   evals/obs    how many RPC evaluations each observation (point x image) needed: in the start
                (image-to-ground) and in the iteration;
 
@@ -26,7 +26,7 @@ replayed evaluations' time, "per point / batch" the extrapolated per-point time 
 fastest batch. The one-time compilation (or loading from numba's cache) of the compiled loops is
 timed separately. Run:
 
-    python benchmarks/bench_batch.py [--points 100000] [--chunk-size 20000] [--phases] [--dask]
+    python benchmarks/bench_batch.py [--points 100000] [--repeats 3] [--chunk-size 20000] [--phases] [--dask]
 
 (the default, 10^5 points, runs in well under a minute; ``--points 1000000`` is the million-point
 block of the README).
@@ -42,6 +42,7 @@ import warnings
 from contextlib import contextmanager, nullcontext
 
 import numpy as np
+from timing import best_time
 
 from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
 from gtsam_mig.estimation.batch import chunk as chunk_module
@@ -83,6 +84,9 @@ class TimedSensor(SensorModel):
     def image_to_ground_many(self, images, height):
         return self._timed("image-to-ground", self.model.image_to_ground_many, images, height)
 
+    def image_to_ground_many_with_partials(self, images, height):
+        return self._timed("image-to-ground", self.model.image_to_ground_many_with_partials, images, height)
+
 
 @contextmanager
 def recorded_evaluations(rpcs: list[RPCModel], calls: list[tuple[RPCModel, np.ndarray, str]]):
@@ -93,26 +97,32 @@ def recorded_evaluations(rpcs: list[RPCModel], calls: list[tuple[RPCModel, np.nd
     ``self.project`` as well as those of the biased models around the RPCs.
     """
     phase = ["iteration"]
+    starts = ("image_to_ground_many", "image_to_ground_many_with_partials")
     for rpc in rpcs:
-        project, image_to_ground_many = rpc.project, rpc.image_to_ground_many
+        project = rpc.project
 
         def recording(ground, parameters=None, _rpc=rpc, _project=project):
             calls.append((_rpc, np.array(ground, dtype=float), phase[0]))
             return _project(ground, parameters)
 
-        def in_start(*args, _function=image_to_ground_many, **kwargs):
-            phase[0] = "start"
-            try:
-                return _function(*args, **kwargs)
-            finally:
-                phase[0] = "iteration"
+        def in_start(function):
+            def wrapper(*args, **kwargs):
+                before, phase[0] = phase[0], "start"
+                try:
+                    return function(*args, **kwargs)
+                finally:
+                    phase[0] = before
+            return wrapper
 
-        rpc.project, rpc.image_to_ground_many = recording, in_start
+        rpc.project = recording
+        for name in starts:
+            setattr(rpc, name, in_start(getattr(rpc, name)))
     try:
         yield
     finally:
         for rpc in rpcs:
-            del rpc.project, rpc.image_to_ground_many
+            for name in ("project", *starts):
+                delattr(rpc, name)
 
 
 def replay_seconds(calls: list[tuple[RPCModel, np.ndarray, str]]) -> float:
@@ -181,6 +191,8 @@ def main() -> None:
                         "million-point block is --points 1000000)")
     parser.add_argument("--images", type=int, default=5)
     parser.add_argument("--chunk-size", type=int, default=20_000)
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each batch and of each replay; the fastest "
+                        "counts (default 3)")
     parser.add_argument("--baseline", type=int, default=200, help="points run through geoposition() (default 200)")
     parser.add_argument("--dask", action="store_true", help="also run on 1 and 2 Dask worker processes")
     parser.add_argument("--dask-points", type=int, default=200_000)
@@ -206,16 +218,15 @@ def main() -> None:
     rows, first, phases, setting = [], None, {}, os.environ.get("GTSAM_MIG_NUMBA")
     for route in routes:
         os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
-        started = time.perf_counter()
-        result = geoposition_many(batch, chunk_size=args.chunk_size, progress=ProgressBar())
-        seconds = time.perf_counter() - started
+        seconds, result = best_time(lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=ProgressBar()),
+                                    args.repeats)
         # The same batch again, recording its RPC evaluations (and, with --phases, timing its phases).
         calls: list = []
         clock.clear()
         with recorded_evaluations(rpcs, calls), (timed_phases(phases) if args.phases and route == routes[0]
                                                  else nullcontext()):
             geoposition_many(timed, chunk_size=args.chunk_size)
-        replayed = replay_seconds(calls)
+        replayed = min(replay_seconds(calls) for _ in range(args.repeats))
         counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations for phase in ("start", "iteration")}
         del calls
         rows.append((route, seconds, replayed, counts, result.summary()))

@@ -9,12 +9,14 @@ import pytest
 
 from gtsam_mig.estimation import snooping
 from gtsam_mig.estimation.batch import BatchObservations, chunks, geoposition_many
+from gtsam_mig.estimation.hourglass import hourglass
 from gtsam_mig.estimation.mig import geoposition
 from gtsam_mig.experiments.synthetic import SyntheticTestbed, rpc_block
 from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.geometry.observations import ImageObservation, ObservationSet
+from gtsam_mig.geometry.rays import RayBundle
 from gtsam_mig.io import datasets
-from gtsam_mig.plumbing.errors import InputError, ShapeError
+from gtsam_mig.plumbing.errors import GeometryError, InputError, ShapeError
 from gtsam_mig.sensors.rpc import RPCModel
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
@@ -44,7 +46,10 @@ def assert_same_as_geoposition(batch: BatchObservations, result, points, rtol: f
         frame = LocalFrame.at(single.point, single.crs)
         # metres: 1e-7 m is 1e-14 of the geocentric coordinates and 1e-7 of the standard deviations
         assert np.linalg.norm(frame.from_crs(row["point"], result.crs)) < 100 * rtol
-        np.testing.assert_allclose(row["initial_point"], single.initial_point, rtol=1e-12, atol=1e-9)
+        # The batch's rays are tangents at the middle height (one image-to-ground), geoposition's
+        # pass through both heights: the starts differ by the rays' curvature over +/-50 m.
+        assert np.linalg.norm(frame.from_crs(row["initial_point"], result.crs)
+                              - frame.from_crs(single.initial_point, single.crs)) < 1e-3
         for name, value in (("covariance_enu", single.covariance_enu), ("covariance", single.covariance)):
             assert np.abs(row[name] - value).max() <= rtol * np.abs(value).max(), name
         np.testing.assert_allclose([row["ce90"], row["ce90_circular"], row["le90"]],
@@ -55,6 +60,46 @@ def assert_same_as_geoposition(batch: BatchObservations, result, points, rtol: f
         rows = result.observations[result.observations["point"] == k]
         np.testing.assert_allclose(rows["residual"], single.residuals, atol=10 * rtol)  # pixels
         np.testing.assert_allclose(rows["standardized_residual"], single.standardized_residuals, atol=100 * rtol)
+
+
+def two_height_start(batch: BatchObservations, crs) -> np.ndarray:
+    """The batch's start before it took its rays from one image-to-ground and B's null vector:
+    per point, rays through image-to-ground at the median reference height +/- 50 m, their
+    Hourglass point (>= 4 rays; the ray intersection where Hourglassing refuses, or < 4 rays)."""
+    start = np.empty((batch.n_points, 3))
+    for k in range(batch.n_points):
+        rays = RayBundle.from_observations(ObservationSet(observations_of(batch, k)), crs)
+        try:
+            start[k] = hourglass(rays).point if len(rays) >= 4 else rays.closest_point()
+        except GeometryError:
+            start[k] = rays.closest_point()
+    return start
+
+
+def test_same_solutions_as_the_two_height_start():
+    """The start from one image-to-ground per ray changes where the iteration begins, not where it
+    ends: on a fixed block of 2-5 images per point, every point, covariance, residual and
+    iteration count equals that of the same batch begun at the two-height rays' start (1e-8 m)."""
+    batch, _ = rpc_block(60, n_images=5, seed=11)
+    keep = np.ones(len(batch), dtype=bool)
+    for k, dropped in zip(range(45), [3, 2, 1] * 15):  # points 0-44: 2, 3 or 4 of the 5 images
+        keep[5 * k:5 * k + dropped] = False
+    thinned = BatchObservations(batch.sensors, batch.point_index[keep], batch.image_index[keep],
+                                batch.measurements[keep], batch.measurement_covariances[keep])
+    result = geoposition_many(thinned, chunk_size=25)
+    reference = geoposition_many(thinned, initial=two_height_start(thinned, result.crs), chunk_size=25)
+    assert np.all(result.ok) and np.all(reference.ok) and np.all(result.points["converged"])
+    assert set(result.points["initial_method"]) == {"hourglass", "ray intersection"}
+    now, then = result.points, reference.points
+    assert np.linalg.norm(now["point_ecef"] - then["point_ecef"], axis=1).max() < 1e-8
+    starts = [np.linalg.norm(LocalFrame.at(b, result.crs).from_crs(a, result.crs))
+              for a, b in zip(now["initial_point"], then["initial_point"])]
+    assert max(starts) < 1e-3  # the tangent's departure from the ray over +/-50 m
+    np.testing.assert_array_equal(now["iterations"], then["iterations"])
+    scale = np.abs(then["covariance_enu"]).max(axis=(1, 2), keepdims=True)
+    assert (np.abs(now["covariance_enu"] - then["covariance_enu"]) / scale).max() < 1e-9
+    np.testing.assert_allclose(result.observations["residual"], reference.observations["residual"], atol=1e-7)
+    np.testing.assert_allclose(now["chi_square"], then["chi_square"], rtol=1e-7, atol=1e-9)
 
 
 @pytest.fixture(scope="module")

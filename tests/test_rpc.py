@@ -13,6 +13,7 @@ from gtsam.utils.numerical_derivative import numericalDerivative11
 from gtsam_mig.geometry.observations import rpc_observation
 from gtsam_mig.io import datasets
 from gtsam_mig.plumbing.errors import DegenerateGeometryError, FileFormatError, OutsideImageError, UnknownAccuracyError
+from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel, RPCValidityWarning
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
@@ -174,6 +175,29 @@ def test_biased_model_partials_and_prior():
     assert np.all((2.0 < sigma_px) & (sigma_px < 6.0))
     obs = rpc_observation(model, projection.image[0], pixel_sigma=0.2)
     assert np.all(np.diag(obs.measurement_covariance) > 0.04)
+
+
+@pytest.mark.parametrize("affine", [False, True])
+def test_image_to_ground_with_partials_is_image_to_ground_and_project_there(affine):
+    """The Newton iteration's last evaluation is at the point it returns: the same point as
+    image_to_ground one by one, and the partials of project() there, for the plain RPC, the
+    biased model (affine terms too) and the interface's default (image-to-ground, then project)."""
+    rpc = read_rpc(DATA / "rpc_IKONOS.txt").model
+    model = BiasedRPCModel(rpc, affine=affine, parameters=[0.5, -0.3, 0.01, -0.02, 0.03, 0.005] if affine else [0.5, -0.3])
+    c = rpc.coefficients
+    rng = np.random.default_rng(4)
+    images = np.column_stack([c.samp_offset + rng.uniform(-0.9, 0.9, 20) * c.samp_scale,
+                              c.line_offset + rng.uniform(-0.9, 0.9, 20) * c.line_scale])
+    height = c.height_offset + 120.0
+    for sensor in (rpc, model):
+        ground, partials = sensor.image_to_ground_many_with_partials(images, height)
+        np.testing.assert_allclose(ground, [sensor.image_to_ground(x, height) for x in images], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(partials, sensor.project(ground).ground_partials, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(sensor.ground_to_image(ground), images, atol=1e-5)
+        default = SensorModel.image_to_ground_many_with_partials(sensor, images, height)
+        np.testing.assert_allclose(default[1], partials, rtol=1e-12, atol=0)
+    ground, partials = rpc.image_to_ground_many_with_partials(np.empty((0, 2)), height)
+    assert ground.shape == (0, 3) and partials.shape == (0, 2, 3)
 
 
 def test_validity_box_and_denominators():

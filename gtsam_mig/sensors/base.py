@@ -110,6 +110,18 @@ class SensorModel(ABC):
             return np.empty((0, 3))
         return type(self).stack([self] * len(targets)).image_to_ground(targets, float(height))
 
+    def image_to_ground_many_with_partials(
+        self, images: ArrayLike, height: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`image_to_ground_many` (m, 3) and the ground partials of :meth:`project` there
+        (m, 2, 3), whose null vector is the ray's direction (Settergren & Merickel 2017, sec 2.2).
+
+        The default evaluates :meth:`project` at the points found; models whose image-to-ground
+        ends with an evaluation there (a Newton iteration) override it to return that one.
+        """
+        ground = self.image_to_ground_many(images, height)
+        return ground, self.project(ground).ground_partials
+
     def ground_to_image(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
         """g(p, X) for (3,) or (m, 3) ground points."""
         array = np.asarray(ground, dtype=float)

@@ -269,17 +269,36 @@ class RPCModel(SensorModel):
         ConvergenceError
             Naming the first image point not reached in 30 iterations.
         """
+        return self.image_to_ground_many_with_partials(images, height, tolerance)[0]
+
+    def image_to_ground_many_with_partials(
+        self, images: ArrayLike, height: float, tolerance: float = 1e-6
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`image_to_ground_many` and the ground partials at the points found: those of
+        the Newton iteration's last evaluation, which is at them (no evaluation more).
+
+        Every point starts at the RPC's offsets, so the first evaluation is of one point, shared.
+        """
         targets = finite_array(images, (None, 2), "image points")
         c = self.coefficients
-        ground = np.tile([c.lon_offset, c.lat_offset, float(height)], (len(targets), 1))
-        active = np.arange(len(targets))
-        for _ in range(30):
-            projection = self.project(ground[active])
-            residual = targets[active] - projection.image
+        m = len(targets)
+        ground = np.tile([c.lon_offset, c.lat_offset, float(height)], (m, 1))
+        partials = np.empty((m, 2, 3))
+        if not m:
+            return ground, partials
+        active = np.arange(m)
+        first = self.project(ground[:1])
+        image, b = np.broadcast_to(first.image, (m, 2)), np.broadcast_to(first.ground_partials, (m, 2, 3))
+        for iteration in range(30):
+            if iteration:
+                projection = self.project(ground[active])
+                image, b = projection.image, projection.ground_partials
+            residual = targets[active] - image
             moving = np.max(np.abs(residual), axis=1) >= tolerance
-            active, residual, b = active[moving], residual[moving], projection.ground_partials[moving, :, :2]
+            partials[active[~moving]] = b[~moving]
+            active, residual, b = active[moving], residual[moving], b[moving, :, :2]
             if not len(active):
-                return ground
+                return ground, partials
             det = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]  # 2x2 solve by Cramer's rule
             ground[active, 0] += (b[:, 1, 1] * residual[:, 0] - b[:, 0, 1] * residual[:, 1]) / det
             ground[active, 1] += (b[:, 0, 0] * residual[:, 1] - b[:, 1, 0] * residual[:, 0]) / det

@@ -153,6 +153,22 @@ class BiasedRPCModel(SensorModel):
 
     def image_to_ground_many(self, images: ArrayLike, height: float) -> NDArray[np.float64]:
         """:meth:`image_to_ground` of (m, 2) image points, vectorised (the same fixed point per point)."""
+        return self.rpc.image_to_ground_many(self._unbiased(images), height)
+
+    def image_to_ground_many_with_partials(
+        self, images: ArrayLike, height: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`image_to_ground_many` and :meth:`project`'s ground partials there, from the
+        RPC's last Newton evaluation (the affine terms' factor applied as in :meth:`project`)."""
+        ground, b = self.rpc.image_to_ground_many_with_partials(self._unbiased(images), height)
+        if self.affine:
+            c = self.rpc.coefficients
+            b = (np.eye(2) + self.parameters[2:].reshape(2, 2) / np.array([c.samp_scale, c.line_scale])) @ b
+        return ground, b
+
+    def _unbiased(self, images: ArrayLike) -> NDArray[np.float64]:
+        """(m, 2) image points with the bias removed: the RPC's image points (the fixed point of
+        :meth:`image_to_ground` per point)."""
         p = self.parameters
         x = finite_array(images, (None, 2), "image points") - p[:2]
         raw = x.copy()
@@ -166,7 +182,7 @@ class BiasedRPCModel(SensorModel):
                 active = active[moving]
                 if not len(active):
                     break
-        return self.rpc.image_to_ground_many(raw, height)
+        return raw
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """One chunk of a batch: the MIG iteration of every point in it at once.
 
 :class:`_ChunkSolver` does for all points of a chunk what :func:`gtsam_mig.estimation.mig.geoposition`
-does for one: the start (Hourglass for four or more images, else the ray intersection), the
+does for one: the start (Hourglass for four or more images, else the ray intersection, of rays
+that are tangents at one height: :func:`_ray_ends`), the
 damped Gauss-Newton iteration in the ENU frame of the start, the convergence test, and the
 covariance C^g = (B' W B)^-1 (eq 6) with the data-snooping statistics of every row, taken from
 the last linearisation moved to the reported point to first order. Each sensor is evaluated once
@@ -25,7 +26,7 @@ from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.hourglass import sweep, sweep_many
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
-from gtsam_mig.geodesy.frames import ECEF, LocalFrames, transform
+from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrames, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import (
@@ -332,16 +333,14 @@ class _ChunkSolver:
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
         ends = np.full((2, len(c.image_index), 3), np.nan)
-        for end, sign in ((0, 1.0), (1, -1.0)):
-            for j, local, h in groups:
-                sensor, height = self.sensors[j], h + sign * DEFAULT_HALF_SEPARATION_M
+        for j, local, h in groups:
 
-                def rays(sub: NDArray[np.intp], sensor=sensor, local=local, height=height):
-                    ground = sensor.image_to_ground_many(c.measurements[local[sub]], height)
-                    return transform(ground, sensor.crs, crs)
+            def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h):
+                ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
+                return _ray_ends(ground, partials, sensor.crs, crs)
 
-                for sub, ground in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
-                    ends[end, local[sub]] = ground
+            for sub, (upper, lower) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
+                ends[0, local[sub]], ends[1, local[sub]] = upper, lower
         points = self.alive(points)
         hourglass_ok = np.zeros(self.n, dtype=bool)
         many = points[c.n_images[points] >= 4]
@@ -596,6 +595,33 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
     )
     return finite, finite_cov, suspicious
+
+
+def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS, crs: CRS
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The rays' points (in `crs`) at DEFAULT_HALF_SEPARATION_M above and below `ground`, the rays'
+    points (sensor frame) at one height: along the null vector of each ray's ground partials B
+    (sec 2.2), the ray's tangent there, extrapolated linearly in longitude, latitude and height.
+
+    Over +/-50 m the tangent stays within ~1e-4 m of the ray through image-to-ground at the two
+    heights (mig's start); the start only seeds the iteration, whose solution does not move.
+    """
+    direction = np.cross(partials[:, 0], partials[:, 1])
+    if sensor_crs == GEODETIC:
+        point, ahead = ground, ground + direction
+    else:  # a metre along the ray, in the sensor's metric frame, to see its height rate
+        point = transform(ground, sensor_crs, GEODETIC)
+        ahead = transform(ground + direction / np.linalg.norm(direction, axis=1, keepdims=True), sensor_crs, GEODETIC)
+    rise = ahead[:, 2] - point[:, 2]
+    flat = ~(np.abs(rise) > 1e-9 * np.abs(ahead - point).max(axis=1))
+    if flat.any():
+        raise DegenerateGeometryError(f"a ray is horizontal at {point[np.argmax(flat)].tolist()}: it does not cross "
+                                      "the height planes of the start")
+    rate = DEFAULT_HALF_SEPARATION_M * (ahead - point) / rise[:, None]  # (lon, lat, h) per 50 m of height
+    upper, lower = point + rate, point - rate
+    if crs == GEODETIC:
+        return upper, lower
+    return transform(upper, GEODETIC, crs), transform(lower, GEODETIC, crs)
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
