@@ -286,7 +286,8 @@ class RPCModel(SensorModel):
         partials = np.empty((m, 2, 3))
         if not m:
             return ground, partials
-        active = np.arange(m)
+        # Until some point converges every row is active: whole arrays, no gathers and scatters.
+        active: slice | NDArray[np.intp] = slice(None)
         first = self.project(ground[:1])
         image, b = np.broadcast_to(first.image, (m, 2)), np.broadcast_to(first.ground_partials, (m, 2, 3))
         for iteration in range(30):
@@ -294,14 +295,19 @@ class RPCModel(SensorModel):
                 projection = self.project(ground[active])
                 image, b = projection.image, projection.ground_partials
             residual = targets[active] - image
-            moving = np.max(np.abs(residual), axis=1) >= tolerance
-            partials[active[~moving]] = b[~moving]
-            active, residual, b = active[moving], residual[moving], b[moving, :, :2]
-            if not len(active):
-                return ground, partials
+            moving = (np.abs(residual[:, 0]) >= tolerance) | (np.abs(residual[:, 1]) >= tolerance)
+            if not moving.all():
+                if isinstance(active, slice):
+                    active = np.arange(m)
+                partials[active[~moving]] = b[~moving]
+                active, residual, b = active[moving], residual[moving], b[moving]
+                if not len(active):
+                    return ground, partials
             det = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]  # 2x2 solve by Cramer's rule
             ground[active, 0] += (b[:, 1, 1] * residual[:, 0] - b[:, 0, 1] * residual[:, 1]) / det
             ground[active, 1] += (b[:, 0, 0] * residual[:, 1] - b[:, 1, 0] * residual[:, 0]) / det
+        if isinstance(active, slice):
+            active = np.arange(m)
         raise ConvergenceError(
             f"RPC image-to-ground did not converge for image point {targets[active[0]].tolist()} at h = {height}"
         )
