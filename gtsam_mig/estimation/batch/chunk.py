@@ -599,25 +599,29 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
 
 def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS, crs: CRS
               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The rays' points (in `crs`) at DEFAULT_HALF_SEPARATION_M above and below `ground`, the rays'
-    points (sensor frame) at one height: along the null vector of each ray's ground partials B
-    (sec 2.2), the ray's tangent there, extrapolated linearly in longitude, latitude and height.
+    """Rays through `ground` (their points at one height, sensor frame) as their points (in `crs`)
+    DEFAULT_HALF_SEPARATION_M above and below it: along the null vector of each ray's ground
+    partials B there (sec 2.2), the ray's tangent, linear in longitude, latitude and height.
 
     Over +/-50 m the tangent stays within ~1e-4 m of the ray through image-to-ground at the two
     heights (mig's start); the start only seeds the iteration, whose solution does not move.
     """
-    direction = np.cross(partials[:, 0], partials[:, 1])
+    b = partials  # the cross product of B's rows, by columns (np.cross costs several times more)
+    direction = np.empty((len(b), 3))
+    direction[:, 0] = b[:, 0, 1] * b[:, 1, 2] - b[:, 0, 2] * b[:, 1, 1]
+    direction[:, 1] = b[:, 0, 2] * b[:, 1, 0] - b[:, 0, 0] * b[:, 1, 2]
+    direction[:, 2] = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]
     if sensor_crs == GEODETIC:
-        point, ahead = ground, ground + direction
+        point, step = ground, direction
     else:  # a metre along the ray, in the sensor's metric frame, to see its height rate
         point = transform(ground, sensor_crs, GEODETIC)
-        ahead = transform(ground + direction / np.linalg.norm(direction, axis=1, keepdims=True), sensor_crs, GEODETIC)
-    rise = ahead[:, 2] - point[:, 2]
-    flat = ~(np.abs(rise) > 1e-9 * np.abs(ahead - point).max(axis=1))
+        step = transform(ground + direction / np.linalg.norm(direction, axis=1, keepdims=True), sensor_crs, GEODETIC) - point
+    rise = step[:, 2]
+    flat = ~(np.abs(rise) > 1e-9 * np.maximum(np.abs(step[:, 0]), np.abs(step[:, 1])))
     if flat.any():
         raise DegenerateGeometryError(f"a ray is horizontal at {point[np.argmax(flat)].tolist()}: it does not cross "
                                       "the height planes of the start")
-    rate = DEFAULT_HALF_SEPARATION_M * (ahead - point) / rise[:, None]  # (lon, lat, h) per 50 m of height
+    rate = step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]  # (lon, lat, h) per 50 m of height
     upper, lower = point + rate, point - rate
     if crs == GEODETIC:
         return upper, lower
