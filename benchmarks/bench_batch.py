@@ -8,10 +8,11 @@ WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0
   batch        geoposition_many(): start, iteration, covariances, CE90/LE90, snooping statistics
                (wall time of a run with nothing wrapped, the fastest of --repeats);
   RPC evals    the RPC evaluations with partials (``RPCModel.project``: ground-to-image and its
-               2x3 ground partials) that the batch made, recorded in a second run of the same
-               batch and then replayed alone, call by call with the same arrays (the fastest of
-               --repeats replays): the Newton steps of the start's image-to-ground and the
-               iteration's linearisations, without the bookkeeping around them;
+               2x3 ground partials) that the batch makes, recorded in one more run of the same
+               batch and replayed alone, call by call with the same arrays, after each timed
+               batch run (the fastest of --repeats replays): the Newton steps of the start's
+               image-to-ground and the iteration's linearisations, without the bookkeeping
+               around them;
   evals/obs    how many RPC evaluations each observation (point x image) needed: in the start
                (image-to-ground) and in the iteration;
 
@@ -42,7 +43,6 @@ import warnings
 from contextlib import contextmanager, nullcontext
 
 import numpy as np
-from timing import best_time
 
 from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
 from gtsam_mig.estimation.batch import chunk as chunk_module
@@ -116,13 +116,15 @@ def recorded_evaluations(rpcs: list[RPCModel], calls: list[tuple[RPCModel, np.nd
 
         rpc.project = recording
         for name in starts:
-            setattr(rpc, name, in_start(getattr(rpc, name)))
+            if hasattr(rpc, name):  # (either may be absent: the script also runs on earlier versions)
+                setattr(rpc, name, in_start(getattr(rpc, name)))
     try:
         yield
     finally:
         for rpc in rpcs:
             for name in ("project", *starts):
-                delattr(rpc, name)
+                if name in vars(rpc):
+                    delattr(rpc, name)
 
 
 def replay_seconds(calls: list[tuple[RPCModel, np.ndarray, str]]) -> float:
@@ -218,15 +220,20 @@ def main() -> None:
     rows, first, phases, setting = [], None, {}, os.environ.get("GTSAM_MIG_NUMBA")
     for route in routes:
         os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
-        seconds, result = best_time(lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=ProgressBar()),
-                                    args.repeats)
-        # The same batch again, recording its RPC evaluations (and, with --phases, timing its phases).
+        # The batch once recording its RPC evaluations (and, with --phases, timing its phases); then
+        # the batch and the replay of its evaluations in turn, so that both see the same load.
         calls: list = []
         clock.clear()
         with recorded_evaluations(rpcs, calls), (timed_phases(phases) if args.phases and route == routes[0]
                                                  else nullcontext()):
             geoposition_many(timed, chunk_size=args.chunk_size)
-        replayed = min(replay_seconds(calls) for _ in range(args.repeats))
+        batch_times, replay_times = [], []
+        for _ in range(args.repeats):
+            started = time.perf_counter()
+            result = geoposition_many(batch, chunk_size=args.chunk_size, progress=ProgressBar())
+            batch_times.append(time.perf_counter() - started)
+            replay_times.append(replay_seconds(calls))
+        seconds, replayed = min(batch_times), min(replay_times)
         counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations for phase in ("start", "iteration")}
         del calls
         rows.append((route, seconds, replayed, counts, result.summary()))
