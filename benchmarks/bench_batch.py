@@ -41,6 +41,7 @@ import resource
 import time
 import warnings
 from contextlib import contextmanager, nullcontext
+from functools import partial
 
 import numpy as np
 
@@ -127,12 +128,17 @@ def recorded_evaluations(rpcs: list[RPCModel], calls: list[tuple[RPCModel, np.nd
                     delattr(rpc, name)
 
 
-def replay_seconds(calls: list[tuple[RPCModel, np.ndarray, str]]) -> float:
-    """Wall time of the recorded RPC evaluations replayed alone, call by call."""
-    started = time.perf_counter()
+def seconds_of(function) -> tuple[float, float, object]:
+    """(wall seconds, CPU seconds of this process, result) of `function`()."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = function()
+    return time.perf_counter() - wall, time.process_time() - cpu, result
+
+
+def replay(calls: list[tuple[RPCModel, np.ndarray, str]]) -> None:
+    """The recorded RPC evaluations, replayed alone, call by call."""
     for rpc, ground, _ in calls:
         rpc.project(ground)
-    return time.perf_counter() - started
 
 
 #: What --phases times, by wrapping these functions of gtsam_mig.estimation.batch's modules: (label, owner, name);
@@ -173,18 +179,16 @@ def timed_phases(seconds: dict[str, float]):
             setattr(owner, name, function)
 
 
-def per_point_seconds(batch: BatchObservations, count: int) -> float:
-    """Mean wall time of geoposition() over the first `count` points of the block (their rows
-    found once, by one stable argsort, outside the timed loop)."""
+def per_point_seconds(batch: BatchObservations, count: int) -> tuple[float, float]:
+    """Mean wall and CPU time of geoposition() over the first `count` points of the block (their
+    rows found once, by one stable argsort, outside the timed loop)."""
     order = np.argsort(batch.point_index, kind="stable")
     bounds = np.searchsorted(batch.point_index[order], np.arange(count + 1))
     bundles = [[ImageObservation(batch.sensors[batch.image_index[r]], batch.measurements[r],
                                  batch.measurement_covariances[r]) for r in order[bounds[k]:bounds[k + 1]]]
                for k in range(count)]
-    started = time.perf_counter()
-    for bundle in bundles:
-        geoposition(bundle)
-    return (time.perf_counter() - started) / count
+    wall, cpu, _ = seconds_of(lambda: [geoposition(bundle) for bundle in bundles])
+    return wall / count, cpu / count
 
 
 def main() -> None:
@@ -229,11 +233,11 @@ def main() -> None:
             geoposition_many(timed, chunk_size=args.chunk_size)
         batch_times, replay_times = [], []
         for _ in range(args.repeats):
-            started = time.perf_counter()
-            result = geoposition_many(batch, chunk_size=args.chunk_size, progress=ProgressBar())
-            batch_times.append(time.perf_counter() - started)
-            replay_times.append(replay_seconds(calls))
-        seconds, replayed = min(batch_times), min(replay_times)
+            *times, result = seconds_of(lambda: geoposition_many(batch, chunk_size=args.chunk_size,
+                                                                 progress=ProgressBar()))
+            batch_times.append(times)
+            replay_times.append(seconds_of(partial(replay, calls))[:2])
+        seconds, replayed = np.min(batch_times, axis=0), np.min(replay_times, axis=0)  # (wall, CPU), each the fastest
         counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations for phase in ("start", "iteration")}
         del calls
         rows.append((route, seconds, replayed, counts, result.summary()))
@@ -253,20 +257,25 @@ def main() -> None:
         os.environ["GTSAM_MIG_NUMBA"] = setting
     per_point = per_point_seconds(batch, args.baseline)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    fastest = min(seconds for _, seconds, _, _, _ in rows)
-    print(f"\n{args.points} points x {args.images} images; 'RPC evals' is the batch's RPC evaluations with partials "
-          f"replayed alone, 'batch / RPC evals' the batch time divided by it; evaluations per observation "
-          f"(point x image) in the start's image-to-ground and in the iteration:")
-    print(f"{'':<30}{'seconds':>9}{'RPC evals':>11}{'batch / RPC evals':>19}{'evals/obs: start':>18}{'iteration':>11}")
+    fastest = min(seconds[1] for _, seconds, _, _, _ in rows)  # CPU s
+    print(f"\n{args.points} points x {args.images} images. 'RPC evals': the batch's RPC evaluations with partials "
+          f"replayed alone; 'batch / RPC evals': the batch's time divided by theirs, in CPU seconds of this process "
+          f"(what the ratio is taken in: a shared machine's load inflates wall time) and in wall seconds; "
+          f"'evals/obs': evaluations per observation (point x image) in the start's image-to-ground and in the "
+          f"iteration. Each time is the fastest of {args.repeats}.")
+    print(f"{'':<26}{'batch':>16}{'RPC evals':>16}{'batch / RPC evals':>20}{'evals/obs':>18}")
+    print(f"{'':<26}{'wall s':>8}{'CPU s':>8}{'wall s':>8}{'CPU s':>8}{'CPU':>10}{'wall':>10}{'start':>9}{'iteration':>10}")
     for route, seconds, replayed, counts, _ in rows:
-        print(f"{'batch, ' + route + ' loops':<30}{seconds:>9.2f}{replayed:>11.2f}{seconds / replayed:>19.2f}"
-              f"{counts['start']:>18.2f}{counts['iteration']:>11.2f}")
-    print(f"{'per point, geoposition() x N':<30}{per_point * args.points:>9.1f}   (the first {args.baseline} points "
-          f"extrapolated; per point / fastest batch = {per_point * args.points / fastest:.1f}x)")
+        print(f"{'batch, ' + route + ' loops':<26}{seconds[0]:>8.2f}{seconds[1]:>8.2f}{replayed[0]:>8.2f}{replayed[1]:>8.2f}"
+              f"{seconds[1] / replayed[1]:>10.2f}{seconds[0] / replayed[0]:>10.2f}{counts['start']:>9.2f}"
+              f"{counts['iteration']:>10.2f}")
+    print(f"per point, geoposition() x N: {per_point[0] * args.points:.1f} s wall, {per_point[1] * args.points:.1f} "
+          f"CPU s (the first {args.baseline} points extrapolated); per point / fastest batch, CPU s: "
+          f"{per_point[1] * args.points / fastest:.1f}x")
     if phases:
-        total = rows[0][1]
+        total = rows[0][1][0]
         print(f"\nwhere the {routes[0]} batch's time went (--phases; the recording run, whose wrappers add to it; "
-              f"percentages of the unwrapped batch's {total:.2f} s; indented rows are part of the row above):")
+              f"percentages of the unwrapped batch's {total:.2f} s wall; indented rows are part of the row above):")
         within = {"start: rays and Hourglass": "image-to-ground", "Gauss-Newton iteration": "ground-to-image"}
         for label in dict.fromkeys(label for label, _, _ in PHASES):
             print(f"  {label:<46}{phases.get(label, 0.0):>8.2f} s{100 * phases.get(label, 0.0) / total:>7.1f}%")
@@ -274,7 +283,7 @@ def main() -> None:
                 value = sensor_clock.get(within[label], 0.0)
                 print(f"  {'  in sensor calls, ' + within[label]:<46}{value:>8.2f} s{100 * value / total:>7.1f}%")
     summary = rows[0][4]
-    print(f"points/s: batch {args.points / fastest:,.0f}, per point {1 / per_point:,.0f}; peak RSS {peak:.2f} GB; "
+    print(f"points per CPU s: batch {args.points / fastest:,.0f}, per point {1 / per_point[1]:,.0f}; peak RSS {peak:.2f} GB; "
           f"status {summary['status']}, converged {summary['converged']}, median CE90 {summary['median_ce90']:.3f} m; "
           f"load average {os.getloadavg()[0]:.2f} at the end")
 
