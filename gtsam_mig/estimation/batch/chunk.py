@@ -214,9 +214,9 @@ class _ChunkSolver:
                 a = projection.sensor_partials
                 if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
                     ac = np.einsum("mik,kl->mil", a, self.parameter_covariances[j])  # not BLAS: see rpc.py
-                    covariance = covariance + ac @ np.swapaxes(a, 1, 2)
+                    covariance = covariance + _products(ac, np.swapaxes(a, 1, 2))
                 self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
-                            projection.ground_partials @ jacobian[which[sub]], covariance)
+                            _products(projection.ground_partials, jacobian[which[sub]]), covariance)
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -475,7 +475,7 @@ class _ChunkSolver:
             residuals = -self.residual[rows]
             image_covariance = self.covariance[rows]
             b = self.partials[rows]
-            explained = b @ covariance[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
+            explained = _products(_products(b, covariance[owner]), np.swapaxes(b, 1, 2))  # B_i C^g B_i'
             variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
             floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
             standardized = residuals / np.sqrt(np.maximum(variance, floor))
@@ -626,6 +626,15 @@ def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor
     if crs == GEODETIC:
         return upper, lower
     return transform(upper, GEODETIC, crs), transform(lower, GEODETIC, crs)
+
+
+def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
+    """left @ right for stacks of small matrices, (m, i, k) @ (m, k, j), summed over k in numpy
+    passes of whole columns: numpy's batched matmul of 2x3 by 3x3 blocks takes ~2.5x as long."""
+    out = left[:, :, :1] * right[:, :1, :]
+    for k in range(1, left.shape[2]):
+        out += left[:, :, k:k + 1] * right[:, k:k + 1, :]
+    return out
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
