@@ -59,7 +59,7 @@ from gtsam_mig.sensors.rpc import RPCModel
 
 
 class TimedSensor(SensorModel):
-    """A sensor model that adds the wall time of its calls to a shared clock (seconds by kind:
+    """A sensor model that adds the CPU time of its calls to a shared clock (seconds by kind:
     "ground-to-image", "image-to-ground"); used only in the recording run (--phases)."""
 
     def __init__(self, model: SensorModel, clock: dict[str, float]):
@@ -70,11 +70,11 @@ class TimedSensor(SensorModel):
     reference_height = property(lambda self: self.model.reference_height)
 
     def _timed(self, kind, function, *args):
-        start = time.perf_counter()
+        start = time.process_time()
         try:
             return function(*args)
         finally:
-            self.clock[kind] = self.clock.get(kind, 0.0) + time.perf_counter() - start
+            self.clock[kind] = self.clock.get(kind, 0.0) + time.process_time() - start
 
     def project(self, ground, parameters=None):
         return self._timed("ground-to-image", self.model.project, ground, parameters)
@@ -158,18 +158,18 @@ PHASES = [
 
 @contextmanager
 def timed_phases(seconds: dict[str, float]):
-    """Wrap the :data:`PHASES` functions so that their wall times add up in `seconds`."""
+    """Wrap the :data:`PHASES` functions so that their CPU times add up in `seconds`."""
     originals = []
     for label, owner, name in PHASES:
         function = getattr(owner, name)
         originals.append((owner, name, function))
 
         def wrapper(*args, _function=function, _label=label, **kwargs):
-            started = time.perf_counter()
+            started = time.process_time()
             try:
                 return _function(*args, **kwargs)
             finally:
-                seconds[_label] = seconds.get(_label, 0.0) + time.perf_counter() - started
+                seconds[_label] = seconds.get(_label, 0.0) + time.process_time() - started
 
         setattr(owner, name, wrapper)
     try:
@@ -230,7 +230,7 @@ def main() -> None:
         clock.clear()
         with recorded_evaluations(rpcs, calls), (timed_phases(phases) if args.phases and route == routes[0]
                                                  else nullcontext()):
-            geoposition_many(timed, chunk_size=args.chunk_size)
+            recording_cpu = seconds_of(lambda: geoposition_many(timed, chunk_size=args.chunk_size))[1]
         batch_times, replay_times = [], []
         for _ in range(args.repeats):
             *times, result = seconds_of(lambda: geoposition_many(batch, chunk_size=args.chunk_size,
@@ -242,7 +242,7 @@ def main() -> None:
         del calls
         rows.append((route, seconds, replayed, counts, result.summary()))
         if phases and route == routes[0]:
-            sensor_clock = dict(clock)
+            sensor_clock, total = dict(clock), recording_cpu
         if first is None:
             first = result.points
         else:  # the routes' results, compared
@@ -273,9 +273,8 @@ def main() -> None:
           f"CPU s (the first {args.baseline} points extrapolated); per point / fastest batch, CPU s: "
           f"{per_point[1] * args.points / fastest:.1f}x")
     if phases:
-        total = rows[0][1][0]
-        print(f"\nwhere the {routes[0]} batch's time went (--phases; the recording run, whose wrappers add to it; "
-              f"percentages of the unwrapped batch's {total:.2f} s wall; indented rows are part of the row above):")
+        print(f"\nwhere the {routes[0]} batch's time went (--phases: CPU s of the recording run, {total:.2f} s in all "
+              f"with the wrappers' own time, and percentages of that; indented rows are part of the row above):")
         within = {"start: rays and Hourglass": "image-to-ground", "Gauss-Newton iteration": "ground-to-image"}
         for label in dict.fromkeys(label for label, _, _ in PHASES):
             print(f"  {label:<46}{phases.get(label, 0.0):>8.2f} s{100 * phases.get(label, 0.0) / total:>7.1f}%")
