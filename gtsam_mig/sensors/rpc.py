@@ -296,13 +296,14 @@ class RPCModel(SensorModel):
                 image, b = projection.image, projection.ground_partials
             residual = targets[active] - image
             moving = (np.abs(residual[:, 0]) >= tolerance) | (np.abs(residual[:, 1]) >= tolerance)
+            if not moving.any():
+                partials[active] = b
+                return ground, partials
             if not moving.all():
                 if isinstance(active, slice):
                     active = np.arange(m)
                 partials[active[~moving]] = b[~moving]
                 active, residual, b = active[moving], residual[moving], b[moving]
-                if not len(active):
-                    return ground, partials
             det = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]  # 2x2 solve by Cramer's rule
             ground[active, 0] += (b[:, 1, 1] * residual[:, 0] - b[:, 0, 1] * residual[:, 1]) / det
             ground[active, 1] += (b[:, 0, 0] * residual[:, 1] - b[:, 1, 0] * residual[:, 0]) / det
