@@ -6,7 +6,7 @@ WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0
 (``GTSAM_MIG_NUMBA=0``) in turn, one run measures
 
   batch        geoposition_many(): start, iteration, covariances, CE90/LE90, snooping statistics
-               (wall time of a run with nothing wrapped, the fastest of --repeats);
+               (a run with nothing wrapped, the fastest of --repeats);
   RPC evals    the RPC evaluations with partials (``RPCModel.project``: ground-to-image and its
                2x3 ground partials) that the batch makes, recorded in one more run of the same
                batch and replayed alone, call by call with the same arrays, after each timed
@@ -20,17 +20,20 @@ then
 
   per point    geoposition() (GTSAM) on the first --baseline points (rows grouped by point once,
                so only the calls are timed), extrapolated to N;
+  phases       (--phases) the CPU time of the batch's steps, in the recording run;
   dask         (--dask) the batch on an embedded LocalCluster of 1 and of 2 worker processes.
 
-Every ratio printed says what it divides by: "batch / RPC evals" is the batch time divided by the
-replayed evaluations' time, "per point / batch" the extrapolated per-point time divided by the
-fastest batch. The one-time compilation (or loading from numba's cache) of the compiled loops is
-timed separately. Run:
+Each time is taken as wall seconds and as CPU seconds of this process (everything here runs on
+one thread; on a shared machine other processes' load inflates wall time, unevenly, and CPU time
+much less). Every ratio printed says what it divides by: "batch / RPC evals" is the batch's time
+divided by the replayed evaluations' time (in CPU seconds, and in wall seconds), "per point /
+fastest batch" the extrapolated per-point CPU time divided by the faster batch's. The one-time
+compilation (or loading from numba's cache) of the compiled loops is timed separately. Run:
 
     python benchmarks/bench_batch.py [--points 100000] [--repeats 3] [--chunk-size 20000] [--phases] [--dask]
 
-(the default, 10^5 points, runs in well under a minute; ``--points 1000000`` is the million-point
-block of the README).
+(the default, 10^5 points, runs in well under a minute on a quiet machine; ``--points 1000000``
+is the million-point block of the README).
 """
 
 from __future__ import annotations
