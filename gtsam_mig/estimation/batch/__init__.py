@@ -4,7 +4,7 @@ Every point is the MIG problem of :func:`gtsam_mig.estimation.mig.geoposition` (
 2017, sec 2.1-2.2), and the batch solves it the same way -- the same start (the Hourglass point
 of the rays for four or more images, sec 3, else the least-squares ray intersection; each ray
 from one image-to-ground at the middle height and the null vector of its ground partials there,
-where the per-point route intersects two heights: ~1e-4 m apart, the same solution), the same
+where the per-point route intersects two heights: < 1e-3 m apart, the same solution), the same
 damped Gauss-Newton iteration in the ENU frame of the start, the same convergence test, the
 covariance C^g = (B' W B)^-1 (eq 6) in the ENU frame of the solution -- but with numpy over all
 points at once instead of one GTSAM graph per point:

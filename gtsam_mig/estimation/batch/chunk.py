@@ -603,8 +603,9 @@ def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor
     DEFAULT_HALF_SEPARATION_M above and below it: along the null vector of each ray's ground
     partials B there (sec 2.2), the ray's tangent, linear in longitude, latitude and height.
 
-    Over +/-50 m the tangent stays within ~1e-4 m of the ray through image-to-ground at the two
-    heights (mig's start); the start only seeds the iteration, whose solution does not move.
+    The start found from these rays is within 1e-3 m of the one from image-to-ground at the two
+    heights (mig's start; tests/test_batch.py); it only seeds the iteration, whose solution does
+    not move (1e-8 m).
     """
     b = partials  # the cross product of B's rows, by columns (np.cross costs several times more)
     direction = np.empty((len(b), 3))
