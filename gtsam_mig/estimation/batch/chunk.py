@@ -1,7 +1,8 @@
 """One chunk of a batch: the MIG iteration of every point in it at once.
 
 :class:`_ChunkSolver` does for all points of a chunk what :func:`gtsam_mig.estimation.mig.geoposition`
-does for one: the start (Hourglass for four or more images, else the ray intersection), the
+does for one: the start (Hourglass for four or more images, else the ray intersection, of rays
+that are tangents at one height: :func:`_ray_ends`), the
 damped Gauss-Newton iteration in the ENU frame of the start, the convergence test, and the
 covariance C^g = (B' W B)^-1 (eq 6) with the data-snooping statistics of every row, taken from
 the last linearisation moved to the reported point to first order. Each sensor is evaluated once
@@ -25,7 +26,8 @@ from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.hourglass import sweep, sweep_many
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
-from gtsam_mig.geodesy.frames import LocalFrames, transform
+from gtsam_mig.geodesy.bodies import body_of
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import (
@@ -213,9 +215,9 @@ class _ChunkSolver:
                 a = projection.sensor_partials
                 if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
                     ac = np.einsum("mik,kl->mil", a, self.parameter_covariances[j])  # not BLAS: see rpc.py
-                    covariance = covariance + ac @ np.swapaxes(a, 1, 2)
+                    covariance = covariance + _products(ac, np.swapaxes(a, 1, 2))
                 self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
-                            projection.ground_partials @ jacobian[which[sub]], covariance)
+                            _products(projection.ground_partials, jacobian[which[sub]]), covariance)
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -332,16 +334,14 @@ class _ChunkSolver:
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
         ends = np.full((2, len(c.image_index), 3), np.nan)
-        for end, sign in ((0, 1.0), (1, -1.0)):
-            for j, local, h in groups:
-                sensor, height = self.sensors[j], h + sign * DEFAULT_HALF_SEPARATION_M
+        for j, local, h in groups:
 
-                def rays(sub: NDArray[np.intp], sensor=sensor, local=local, height=height):
-                    ground = sensor.image_to_ground_many(c.measurements[local[sub]], height)
-                    return transform(ground, sensor.crs, crs)
+            def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h):
+                ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
+                return _ray_ends(ground, partials, sensor.crs, crs)
 
-                for sub, ground in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
-                    ends[end, local[sub]] = ground
+            for sub, (upper, lower) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
+                ends[0, local[sub]], ends[1, local[sub]] = upper, lower
         points = self.alive(points)
         hourglass_ok = np.zeros(self.n, dtype=bool)
         many = points[c.n_images[points] >= 4]
@@ -477,7 +477,7 @@ class _ChunkSolver:
             residuals = -self.residual[rows]
             image_covariance = self.covariance[rows]
             b = self.partials[rows]
-            explained = b @ covariance[owner] @ np.swapaxes(b, 1, 2)  # B_i C^g B_i'
+            explained = _products(_products(b, covariance[owner]), np.swapaxes(b, 1, 2))  # B_i C^g B_i'
             variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
             floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
             standardized = residuals / np.sqrt(np.maximum(variance, floor))
@@ -597,6 +597,48 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
     )
     return finite, finite_cov, suspicious
+
+
+def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS, crs: CRS
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Rays through `ground` (their points at one height, sensor frame) as their points (in `crs`)
+    DEFAULT_HALF_SEPARATION_M above and below it: along the null vector of each ray's ground
+    partials B there (sec 2.2), the ray's tangent, linear in longitude, latitude and height.
+
+    The start found from these rays is within 1e-3 m of the one from image-to-ground at the two
+    heights (mig's start; tests/test_batch.py); it only seeds the iteration, whose solution does
+    not move (1e-8 m).
+    """
+    b = partials  # the cross product of B's rows, by columns (np.cross costs several times more)
+    direction = np.empty((len(b), 3))
+    direction[:, 0] = b[:, 0, 1] * b[:, 1, 2] - b[:, 0, 2] * b[:, 1, 1]
+    direction[:, 1] = b[:, 0, 2] * b[:, 1, 0] - b[:, 0, 0] * b[:, 1, 2]
+    direction[:, 2] = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]
+    geodetic = body_of(sensor_crs).geodetic  # the sensor's body: heights above its ellipsoid
+    if sensor_crs == GEODETIC or sensor_crs == geodetic:
+        point, step = ground, direction
+    else:  # a metre along the ray, in the sensor's metric frame, to see its height rate
+        point = transform(ground, sensor_crs, geodetic)
+        step = transform(ground + direction / np.linalg.norm(direction, axis=1, keepdims=True), sensor_crs, geodetic) - point
+    rise = step[:, 2]
+    flat = ~(np.abs(rise) > 1e-9 * np.maximum(np.abs(step[:, 0]), np.abs(step[:, 1])))
+    if flat.any():
+        raise DegenerateGeometryError(f"a ray is horizontal at {point[np.argmax(flat)].tolist()}: it does not cross "
+                                      "the height planes of the start")
+    rate = step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]  # (lon, lat, h) per 50 m of height
+    upper, lower = point + rate, point - rate
+    if crs == geodetic:
+        return upper, lower
+    return transform(upper, geodetic, crs), transform(lower, geodetic, crs)
+
+
+def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
+    """left @ right for stacks of small matrices, (m, i, k) @ (m, k, j), summed over k in numpy
+    passes of whole columns: numpy's batched matmul of 2x3 by 3x3 blocks takes ~2.5x as long."""
+    out = left[:, :, :1] * right[:, :1, :]
+    for k in range(1, left.shape[2]):
+        out += left[:, :, k:k + 1] * right[:, k:k + 1, :]
+    return out
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
