@@ -56,6 +56,8 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--loss", default="cauchy", help="robust loss (huber, cauchy, tukey, ...; 'none' for least squares)")
     bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
     bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
+    bundle.add_argument("--report", action="store_true",
+                        help="also write report.html in --out: one self-contained page of figures and tests (no extra needed)")
     bundle.set_defaults(run=run_bundle)
 
 
@@ -116,8 +118,14 @@ def run_bundle(args: argparse.Namespace) -> dict:
     result = adjust(setup, loss=None if args.loss.lower() == "none" else args.loss, compare_dem=compare, progress=ProgressBar())
     bar(3, 4, "adjusted")
     summary = write_outputs(result, args.out)
+    if args.report:
+        from gtsam_mig.io.report_html import bundle_report, write_report
+
+        report = write_report(args.out / "report.html", bundle_report(result, summary))  # summary.json is as written
     bar(4, 4, "written")
     print(json.dumps(summary, indent=2, default=float) if args.json else format_bundle(summary))
+    if args.report:
+        print(f"wrote {report}", file=sys.stderr)
     return summary
 
 

@@ -247,8 +247,10 @@ def run_locate_robust(args: argparse.Namespace) -> None:
                                               args.factor)
     inliers = [o for o, keep in zip(observations, robust.inlier) if keep]
     reliability = reliability_dict(inliers, robust.result, alpha)
+    document = {**robust.to_dict(), "reliability": reliability}
+    _write_report(args, document)
     if args.json:
-        print(json.dumps({**robust.to_dict(), "reliability": reliability}, indent=2))
+        print(json.dumps(document, indent=2))
     else:
         print(format_robust(robust) + "\n" + format_reliability(reliability))
 
@@ -274,11 +276,25 @@ def add_locate_parser(commands: argparse._SubParsersAction) -> None:
         "no shipped file has)",
     )
     _add_robust_arguments(locate)
+    locate.add_argument("--report", type=Path, nargs="?", const=Path("report.html"), metavar="HTML",
+                        help="also write a self-contained HTML page of the point's ellipse, residuals and tests "
+                        "(default report.html; no extra needed)")
     locate.set_defaults(run=run_locate)
+
+
+def _write_report(args: argparse.Namespace, document: dict) -> None:
+    """``--report``: the page of the ``--json`` object."""
+    if args.report is not None:
+        from gtsam_mig.io.report_html import locate_report, write_report
+
+        written = write_report(args.report, locate_report(document, f"gtsam-mig locate {args.file.name}"))
+        print(f"wrote {written}", file=sys.stderr)
 
 
 def run_locate(args: argparse.Namespace) -> None:
     """The ``locate`` command, plain or ``--robust``."""
+    if args.report is not None:
+        output_file(args.report, "--report")
     if args.robust:
         run_locate_robust(args)
         return
@@ -286,8 +302,10 @@ def run_locate(args: argparse.Namespace) -> None:
         raise InputError("--loss, --threshold and --alpha need --robust")
     result, observations = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
     reliability = reliability_dict(observations, result)
+    document = {**result.to_dict(), "reliability": reliability}
+    _write_report(args, document)
     if args.json:
-        print(json.dumps({**result.to_dict(), "reliability": reliability}, indent=2))
+        print(json.dumps(document, indent=2))
     else:
         print(format_result(result) + "\n" + format_reliability(reliability))
 

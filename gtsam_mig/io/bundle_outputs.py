@@ -59,6 +59,18 @@ def residual_rows(result: AdjustmentResult) -> list[list[object]]:
     return rows
 
 
+def point_table(result: AdjustmentResult) -> tuple[tuple[str, ...], list[list[object]]]:
+    """The header and rows of ``points.csv`` (:func:`gtsam_mig.io.reports.point_rows`, with reliability)."""
+    setup = result.setup
+    kinds = ["gcp" if g else "tie" for g in setup.is_gcp]
+    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ()) + RELIABILITY_HEADER
+    reliability = (result.largest_mdb_px, np.array([p.max_shift for p in result.point_reliability]),
+                   np.array([not p.untestable for p in result.point_reliability]))
+    rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
+                      result.views, result.residual_rms, result.point_inlier, result.dem_difference, reliability)
+    return header, rows
+
+
 def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object]:
     """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
 
@@ -101,12 +113,7 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
                            *map(float, s.mean_after), *map(float, s.rms_after), *map(float, s.bias[:2]), *map(float, sd),
                            float(correlation), int(s.folded.exact)])
     written.append(str(write_csv(out / "images.csv", IMAGE_HEADER, image_rows)))
-    kinds = ["gcp" if g else "tie" for g in setup.is_gcp]
-    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ()) + RELIABILITY_HEADER
-    reliability = (result.largest_mdb_px, np.array([p.max_shift for p in result.point_reliability]),
-                   np.array([not p.untestable for p in result.point_reliability]))
-    rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
-                      result.views, result.residual_rms, result.point_inlier, result.dem_difference, reliability)
+    header, rows = point_table(result)
     written.append(str(write_csv(out / "points.csv", header, rows)))
     written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.points_enu, header, rows,
                                             result.covariances_enu)))
