@@ -185,6 +185,8 @@ def test_bundle_report_shows_the_summary(bundle_run):
     text = (out / "report.html").read_text(encoding="utf-8")
     assert not re.search(r"(?<![\w-])(?:src|href)\s*=|url\((?!#)|@import", text)  # self-contained: nothing to fetch
     check_bundle_page(_Page(text), out, printed)
+    clips = re.findall(r'<clipPath id="([^"]+)"', text)
+    assert len(clips) == 7 == len(set(clips))  # each plot clipped to its own frame
 
 
 def test_locate_report_shows_the_json(tmp_path, capsys):
@@ -284,3 +286,39 @@ def test_a_blank_figure_or_a_console_message_is_caught():
         check_rendered(page, pixels, [*console, 'INFO:CONSOLE:7] "Uncaught TypeError", source: file:///x.html (7)'])
     with pytest.raises(AssertionError, match="not captured"):
         check_rendered(page, pixels, [])
+
+
+def test_convergence_angles_and_a_stated_global_test_are_shown_when_the_summary_has_them():
+    """Entries other commands may add to summary.json (convergence angles, the global test's
+    p-value, per-image figures) are shown from it; without them the page has no such section."""
+    pytest.importorskip("rasterio")
+    from gtsam_mig.geometry.tiepoints import TiePoints
+    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
+    from gtsam_mig.io.images import load_images
+    from gtsam_mig.io.report_html import bundle_report
+
+    images = load_images([TRIPLET / f"img_0{k}.tif" for k in (1, 2, 3)])
+    rng = np.random.default_rng(3)
+    centre = images[1].rpc.image_to_ground(np.array([160.0, 160.0]), 200.0)
+    rows = [(f"t{j}", im.image_id, im.rpc.ground_to_image(np.array([centre[0] + dx, centre[1] + dy, 200.0])) + rng.normal(0, 0.2, 2))
+            for j, (dx, dy) in enumerate(rng.uniform(-5e-4, 5e-4, (12, 2))) for im in images]
+    result = adjust(build_problem(images, TiePoints.from_rows(*zip(*rows)), assumed_bias_m=4.0, assumed_rand_m=1e-3), loss=None)
+    summary = result.to_dict()
+    plain_text = bundle_report(result, summary)
+    plain = _Page(plain_text)
+    assert "Convergence angles" not in plain_text and "global_p_value" in plain.blocks["derived"]
+    assert "None: every observation is in the final fit" in plain_text  # least squares: nothing rejected
+    check_numbers(plain)
+
+    summary["global_test"] = {"statistic": 12.5, "dof": summary["dof"], "p_value": 0.25, "alpha": 0.001, "passed": True}
+    summary["convergence_angles_deg"] = [{"images": ["img_01", "img_02"], "median_deg": 9.75}, {"images": ["img_02", "img_03"],
+                                                                                                 "median_deg": 11.5}]
+    for k, im in enumerate(summary["images"]):
+        im["convergence_median_deg"] = 10.0 + k
+        im["variance_component"] = 0.5 + k
+    text = bundle_report(result, summary)
+    page = _Page(text)
+    shown = check_numbers(page)
+    assert "<h2>Convergence angles</h2>" in text and "global_p_value" not in page.blocks["derived"]
+    assert {"summary:global_test/p_value", "summary:convergence_angles_deg/1/median_deg", "summary:images/2/convergence_median_deg",
+            "summary:images/1/variance_component"} <= shown

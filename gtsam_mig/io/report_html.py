@@ -25,6 +25,7 @@ the reliability of the fit.
 from __future__ import annotations
 
 import html
+import itertools
 import json
 import math
 from collections.abc import Sequence
@@ -44,6 +45,11 @@ from gtsam_mig.plumbing.errors import FileFormatError
 INLIER, REJECTED, DROPPED, GCP = "#1f5fa8", "#d62728", "#9a9a9a", "#000000"
 #: viridis at five stops, for the CE90 colour scale.
 VIRIDIS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=float)
+#: The entries of summary.json's images shown in the page's image table (others get a table of their own).
+IMAGE_KEYS_SHOWN = ("image", "observations", "inliers", "mean_residual_before_px", "rms_residual_before_px", "mean_residual_after_px",
+                    "rms_residual_after_px", "bias_px", "bias_covariance_px2", "bias_sigma_px", "rpc_exact", "rpc_note")
+#: Numbers for the plots' clip paths (ids must be unique within a page).
+_CLIP_IDS = itertools.count()
 #: Rejected observations listed in full up to this many (the largest statistics first).
 MAX_REJECTED_ROWS = 500
 
@@ -51,7 +57,7 @@ STYLE = """
 body{font-family:system-ui,Helvetica,Arial,sans-serif;margin:1.5em auto;max-width:1180px;color:#222}
 h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
 table{border-collapse:collapse;margin:.5em 0;font-size:.88em}
-td,th{border:1px solid #ddd;padding:.2em .5em;text-align:right}th{background:#f3f3f3}
+td,th{border:1px solid #ddd;padding:.2em .5em;text-align:right}td{white-space:nowrap}th{background:#f3f3f3}
 td.t,th.t{text-align:left}.figs{display:flex;flex-wrap:wrap;gap:1em}
 figure{margin:0;border:1px solid #e3e3e3;padding:.4em}figcaption{font-size:.8em;color:#555;max-width:420px}
 p.note{font-size:.85em;color:#555}
@@ -140,6 +146,12 @@ def _generic(numbers: _Numbers, src: str, key: list[str | int]) -> str:
 # --- SVG ---------------------------------------------------------------------------------------------------------
 
 
+def _nice_floor(value: float) -> float:
+    """The largest of 1, 2 or 5 times a power of ten not above `value` (> 0)."""
+    power = 10 ** math.floor(math.log10(value))
+    return next(m * power for m in (5, 2, 1) if m * power <= value * (1 + 1e-12))
+
+
 def _nice_step(span: float, target: int = 5) -> float:
     """1, 2 or 5 times a power of ten, near span / target."""
     raw = span / target if span > 0 else 1.0
@@ -216,11 +228,12 @@ class _Axes:
     def svg(self, xlabel: str, ylabel: str) -> str:
         w, h, left, top = self.width, self.height, self.left, self.top
         inner_w, inner_h = w - left - self.right, h - top - self.bottom
+        clip = f"clip{next(_CLIP_IDS)}"  # unique in the page: each plot is clipped to its own frame
         parts = [(f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" '
                  f'font-family="Helvetica,Arial,sans-serif">'),
                  f'<rect x="0" y="0" width="{w}" height="{h}" fill="#ffffff"/>',
-                 f'<clipPath id="c{id(self)}"><rect x="{left}" y="{top}" width="{inner_w}" height="{inner_h}"/></clipPath>',
-                 f'<g clip-path="url(#c{id(self)})">', *self.items, "</g>",
+                 f'<clipPath id="{clip}"><rect x="{left}" y="{top}" width="{inner_w}" height="{inner_h}"/></clipPath>',
+                 f'<g clip-path="url(#{clip})">', *self.items, "</g>",
                  f'<rect x="{left}" y="{top}" width="{inner_w}" height="{inner_h}" fill="none" stroke="#444"/>']
         for axis, (v0, v1) in (("x", self.xlim), ("y", self.ylim)):
             step = _nice_step(v1 - v0)
@@ -276,7 +289,7 @@ def _law_figures(prefix: str, statistic: NDArray[np.float64], dof: NDArray[np.in
         axes.bars(edges, counts, INLIER)
         axes.line(grid, density, REJECTED, 1.5)
         figures.append(_figure(f"{prefix}-hist-dof{d}", axes.svg(f"T (chi-square, {d} dof)", "count"),
-                               f"{what} with {d} dof ({len(t)}): histogram of T = v' Q_v^+ v (the last bin holds all beyond) "
+                               f"{what} with {d} dof: histogram of T = v' Q_v^+ v (the last bin holds all beyond) "
                                f"against the chi-square({d}) density (red) for the same count."))
     tested = dof > 0
     z = stats.norm.ppf(np.clip(stats.chi2.cdf(statistic[tested], dof[tested]), 1e-300, 1 - 1e-16))
@@ -285,13 +298,20 @@ def _law_figures(prefix: str, statistic: NDArray[np.float64], dof: NDArray[np.in
     return figures
 
 
-def _qq_figure(figure_id: str, z: NDArray[np.float64], caption: str) -> str:
+def _qq_figure(figure_id: str, z: NDArray[np.float64], caption: str, most: int = 1500) -> str:
+    """QQ plot of sorted `z` against N(0, 1); past `most` order statistics, every k-th is drawn,
+    and all of the outer 1% on each side."""
     n = len(z)
     expected = stats.norm.ppf((np.arange(1, n + 1) - 0.5) / n)
+    drawn = np.arange(n)
+    if n > most:
+        tail = max(1, n // 100)
+        drawn = np.unique(np.concatenate([np.arange(tail), np.linspace(0, n - 1, most).astype(int), np.arange(n - tail, n)]))
+        caption += f" Thinned to every k-th order statistic, {most} in all, and all of the outer 1%."
     limit = float(max(np.max(np.abs(expected)), np.max(np.abs(z)), 1.0)) * 1.05
     axes = _Axes((-limit, limit), (-limit, limit), width=340, height=320, equal=True)
     axes.line([-limit, limit], [-limit, limit], "#888", 1.0, "4 3")
-    axes.dots(expected, z, INLIER, 1.8)
+    axes.dots(expected[drawn], z[drawn], INLIER, 1.8)
     return _figure(figure_id, axes.svg("N(0, 1) quantile", "sample quantile"), caption)
 
 
@@ -326,52 +346,59 @@ def _derived(summary: dict, residuals: list[list[object]], points: dict) -> dict
     ce90 = [float(r[k["ce90"]]) for r in points["rows"] if r[k["inlier"]] == 1 and np.isfinite(float(r[k["ce90"]]))]
     derived: dict[str, Any] = {"images": per_image, "ce90_min_m": min(ce90) if ce90 else None,
                                "ce90_max_m": max(ce90) if ce90 else None}
-    if _global_test_key(summary) is None and summary.get("dof"):
+    if not _states_p_value(summary) and summary.get("dof"):
         dof = int(summary["dof"])
         derived["global_p_value"] = float(stats.chi2.sf(summary["reference_variance"] * dof, dof))
     return derived
 
 
-def _global_test_key(summary: dict) -> str | None:
-    """The summary's own global test (an object with a p-value), if it has one."""
-    return next((k for k, v in summary.items() if isinstance(v, dict) and "p_value" in v and "global" in k), None)
+def _global_test_keys(summary: dict) -> list[str]:
+    """The summary's own entries of the global test beyond reference variance and dof (its
+    p-value, chi-square, an object holding the test), in the summary's order."""
+    return [k for k in summary if k not in ("reference_variance", "dof") and any(w in k for w in ("global", "p_value", "chi_square"))]
+
+
+def _states_p_value(summary: dict) -> bool:
+    return any("p_value" in k or (isinstance(summary[k], dict) and "p_value" in summary[k]) for k in _global_test_keys(summary))
 
 
 def _residual_figures(result: AdjustmentResult, numbers: _Numbers) -> list[str]:
-    """Per image: residual vectors (measured - projected) at their pixels, exaggerated."""
+    """Per image: residual vectors (measured - projected) at their pixels, all images exaggerated
+    by one factor so that they compare."""
     column = {name: k for k, name in enumerate(RESIDUAL_HEADER)}
     rows = numbers.blocks["residuals"]["rows"]
-    figures = []
+    pixels = np.array([[r[column["col"]], r[column["row"]]] for r in rows], dtype=float).reshape(-1, 2)
+    residuals = np.array([[r[column["residual_col_px"]], r[column["residual_row_px"]]] for r in rows], dtype=float).reshape(-1, 2)
+    status = np.array([r[column["status"]] for r in rows], dtype=object)
+    names = np.array([r[column["image"]] for r in rows], dtype=object)
+    gcp = np.array([r[column["kind"]] == "gcp" for r in rows], dtype=bool)
+    frames = []
     for image in result.setup.images:
-        mine = [r for r in rows if r[column["image"]] == image.image_id]
-        pixel = np.array([[r[column["col"]], r[column["row"]]] for r in mine], dtype=float).reshape(-1, 2)
-        v = np.array([[r[column["residual_col_px"]], r[column["residual_row_px"]]] for r in mine], dtype=float).reshape(-1, 2)
-        status = [r[column["status"]] for r in mine]
-        gcp = np.array([r[column["kind"]] == "gcp" for r in mine], dtype=bool)
-        if image.size is not None:
-            width, height = image.size
-        else:
-            width, height = (np.max(pixel, axis=0) + 1 if len(pixel) else (1.0, 1.0))
-        inliers = np.array([s == "inlier" for s in status], dtype=bool)
-        length = np.hypot(v[:, 0], v[:, 1])
-        typical = float(np.quantile(length[inliers], 0.9)) if inliers.any() else 1.0
-        # the 90th-percentile inlier residual drawn 4% of the frame long, the factor rounded to 1, 2, 5 x 10^k
-        scale = _nice_step(0.04 * max(width, height) / max(typical, 1e-9) * 5)
+        mine = pixels[names == image.image_id]
+        frames.append(image.size if image.size is not None else tuple(np.max(mine, axis=0) + 1 if len(mine) else (1.0, 1.0)))
+    inliers = status == "inlier"
+    typical = float(np.quantile(np.hypot(*residuals[inliers].T), 0.9)) if inliers.any() else 1.0
+    largest = max(max(f) for f in frames)
+    # the 90th-percentile inlier residual drawn at most 1.5% of the largest frame long, the factor 1, 2 or 5 x 10^k
+    scale = _nice_floor(0.015 * largest / max(typical, 1e-9))
+    bar = _nice_floor(0.08 * largest / scale)  # a reference residual drawn ~8% of the frame long
+    figures = []
+    for image, (width, height) in zip(result.setup.images, frames):
         axes = _Axes((-0.5, width - 0.5), (-0.5, height - 0.5), width=420, height=420, equal=True, y_down=True)
+        mine = names == image.image_id
         for name, colour in (("point_dropped", DROPPED), ("inlier", INLIER), ("rejected", REJECTED)):
-            keep = np.array([s == name for s in status], dtype=bool)
-            end = pixel[keep] + scale * v[keep]
-            axes.segments(pixel[keep, 0], pixel[keep, 1], end[:, 0], end[:, 1], colour, 1.2 if name == "rejected" else 0.9)
-            axes.dots(pixel[keep, 0], pixel[keep, 1], colour, 1.0 if name != "rejected" else 1.8)
-        if gcp.any():
-            axes.triangles(pixel[gcp, 0], pixel[gcp, 1], GCP)
-        bar = _nice_step(typical, 1)  # a reference residual of 1, 2 or 5 x 10^k px
+            keep = mine & (status == name)
+            end = pixels[keep] + scale * residuals[keep]
+            axes.segments(pixels[keep, 0], pixels[keep, 1], end[:, 0], end[:, 1], colour, 1.2 if name == "rejected" else 0.9)
+            axes.dots(pixels[keep, 0], pixels[keep, 1], colour, 1.0 if name != "rejected" else 1.8)
+        if (mine & gcp).any():
+            axes.triangles(pixels[mine & gcp, 0], pixels[mine & gcp, 1], GCP)
         x0, y0 = 0.05 * width, 0.95 * height
         axes.segments([x0], [y0], [x0 + scale * bar], [y0], GCP, 2.0)
         axes.text(x0, y0 - 0.02 * height, f"{bar:g} px residual (x {scale:g})")
-        caption = (f"{html.escape(image.image_id)}: residuals (measured - projected) of {len(mine)} observations at their "
-                   f"pixels, drawn {scale:g} times their length; blue in the fit, red rejected, grey dropped with their "
-                   f"point{', triangles GCPs' if gcp.any() else ''}. Rows run down.")
+        caption = (f"{html.escape(image.image_id)}: each observation's residual (measured - projected) at its pixel, "
+                   f"drawn {scale:g} times its length (every image alike); blue in the fit, red rejected, grey dropped "
+                   f"with its point{', triangles GCPs' if (mine & gcp).any() else ''}. Rows run down.")
         figures.append(_figure(f"fig-residuals-{image.image_id}", axes.svg("column (px)", "row (px)"), caption))
     return figures
 
@@ -381,15 +408,15 @@ def _map_figure(result: AdjustmentResult, numbers: _Numbers) -> str:
     enu = result.points_enu
     shown = result.point_inlier & ~result.setup.is_gcp & np.isfinite(result.ce90)
     low, high = numbers.blocks["derived"]["ce90_min_m"], numbers.blocks["derived"]["ce90_max_m"]
-    pad = 0.05 * float(np.ptp(enu[:, :2])) + 1.0
+    pad = 0.05 * float(np.max(np.ptp(enu[:, :2], axis=0))) + 1.0
     axes = _Axes((float(enu[:, 0].min()) - pad, float(enu[:, 0].max()) + pad),
                  (float(enu[:, 1].min()) - pad, float(enu[:, 1].max()) + pad), width=560, height=520, equal=True)
     colours = _viridis((result.ce90 - (low or 0.0)) / max((high or 1.0) - (low or 0.0), 1e-12))
-    # the median ellipse drawn ~2% of the map wide, the factor rounded to 1, 2, 5 x 10^k (never shrunk)
+    # the median CE90 drawn at most 1% of the map wide, the factor 1, 2 or 5 x 10^k (never shrunk)
     typical = float(np.median(result.ce90[shown])) if shown.any() else 1.0
-    scale = max(1.0, _nice_step(0.02 * (axes.xlim[1] - axes.xlim[0]) / max(typical, 1e-9) * 5))
+    scale = max(1.0, _nice_floor(0.01 * (axes.xlim[1] - axes.xlim[0]) / max(typical, 1e-9)))
     for j in np.flatnonzero(shown):
-        ring = enu[j, :2] + scale * _ellipse(result.covariances_enu[j, :2, :2])
+        ring = enu[j, :2] + scale * _ellipse(result.covariances_enu[j, :2, :2], 24)
         axes.line(ring[:, 0], ring[:, 1], colours[j], 0.6)
     axes.dots(enu[shown, 0], enu[shown, 1], [colours[j] for j in np.flatnonzero(shown)], 2.2)
     out = ~result.point_inlier & ~result.setup.is_gcp
@@ -423,18 +450,16 @@ def bundle_report(result: AdjustmentResult, summary: dict, title: str = "gtsam-m
     n = numbers.num
     s = numbers.blocks["summary"]
     body = [f"<h1>{html.escape(title)}</h1>",
-            (f"<p>{html.escape(s['estimator'])}; {len(s['images'])} images, {n('summary', ['tie_points'], 'd')} tie points "
+            (f"<p>{html.escape(s['estimator'])}; images {html.escape(', '.join(im['image'] for im in s['images']))}; "
+             f"{n('summary', ['tie_points'], 'd')} tie points "
             f"({n('summary', ['inlier_tie_points'], 'd')} inliers), {n('summary', ['gcps'], 'd')} GCPs; median CE90 "
             f"{n('summary', ['median_ce90_m'], '.2f')} m, LE90 {n('summary', ['median_le90_m'], '.2f')} m.</p>")]
 
     body.append("<h2>Global test</h2>")
-    global_key = _global_test_key(s)
     rows_ = [["reference variance (chi&sup2; / dof)", n("summary", ["reference_variance"], ".4f")],
              ["degrees of freedom", n("summary", ["dof"], "d")]]
-    if global_key is not None:
-        rows_ += [[html.escape(k), _generic(numbers, "summary", [global_key, k])] for k in s[global_key]
-                  if k not in ("reference_variance", "dof")]
-    elif "global_p_value" in numbers.blocks["derived"]:
+    rows_ += [[html.escape(k), _generic(numbers, "summary", [k])] for k in _global_test_keys(s)]
+    if "global_p_value" in numbers.blocks["derived"]:
         rows_.append(["p-value, P(chi&sup2;(dof) &ge; dof &times; reference variance)", n("derived", ["global_p_value"], ".3g")])
     rows_ += [["image observations", n("summary", ["observations"], "d")],
               ["in the final fit", n("summary", ["inlier_observations"], "d")],
@@ -449,18 +474,27 @@ def bundle_report(result: AdjustmentResult, summary: dict, title: str = "gtsam-m
     body.append("<h2>Images</h2>")
     image_rows = []
     for i, im in enumerate(s["images"]):
+        pair = [", ".join(n("summary", ["images", i, key, a], fmt) for a in (0, 1)) for key, fmt in (
+            ("mean_residual_before_px", "+.3f"), ("rms_residual_before_px", ".3f"), ("mean_residual_after_px", "+.3f"),
+            ("rms_residual_after_px", ".3f"))]
         image_rows.append([html.escape(im["image"]), n("summary", ["images", i, "observations"], "d"),
                            n("summary", ["images", i, "inliers"], "d"), n("derived", ["images", i, "rejected"], "d"),
-                           n("derived", ["images", i, "min_p_value_in_fit"], ".3g"),
-                           *(n("summary", ["images", i, key, a], ".3f") for key in ("rms_residual_before_px", "rms_residual_after_px")
-                             for a in (0, 1)),
+                           n("derived", ["images", i, "min_p_value_in_fit"], ".3g"), *pair,
                            *(f"{n('summary', ['images', i, 'bias_px', a], '+.3f')} &plusmn; "
-                             f"{n('summary', ['images', i, 'bias_sigma_px', a], '.3f')}" for a in (0, 1))])
-    body.append(_table(("image", "tie obs.", "in fit", "rejected", "smallest in-fit p", "rms col before", "rms row before",
-                        "rms col after", "rms row after", "bias col &plusmn; sigma (px)", "bias row &plusmn; sigma (px)"), image_rows))
+                             f"{n('summary', ['images', i, 'bias_sigma_px', a], '.3f')}" for a in (0, 1)),
+                           n("summary", ["images", i, "rpc_exact"])])
+    body.append(_table(("image", "tie obs.", "in fit", "rejected", "smallest in-fit p", "mean before (col, row)",
+                        "rms before", "mean after", "rms after", "bias col &plusmn; sigma", "bias row &plusmn; sigma",
+                        "RPC exact"), image_rows))
+    others = [k for k in dict.fromkeys(k for im in s["images"] for k in im) if k not in IMAGE_KEYS_SHOWN and "convergence" not in k]
+    if others:  # per-image figures the summary has beyond those above
+        body.append(_table(("image", *map(html.escape, others)), [
+            [html.escape(im["image"]), *(_generic(numbers, "summary", ["images", i, k]) if k in im else "" for k in others)]
+            for i, im in enumerate(s["images"])]))
     body.append("<p class=note>Each observation is tested by T = v' Q_v^+ v against chi&sup2;(dof) (in-fit for those in "
-                "the fit); 'smallest in-fit p' is the image's smallest p-value among them. Residuals in pixels, "
-                "measured - projected.</p>")
+                "the fit); 'smallest in-fit p' is the image's smallest p-value among them. Residuals (measured - "
+                "projected) and biases in pixels; before: the rays intersected with the RPCs as given. 'RPC exact': the "
+                "adjusted RPC reproduces the adjusted model exactly (a shift folds into RPC00B; an affine term may not).</p>")
     body.append('<div class="figs">' + "".join(_residual_figures(result, numbers)) + "</div>")
 
     body.append("<h2>Standardised residuals against their law</h2>")
@@ -519,7 +553,8 @@ def _rejected_table(numbers: _Numbers) -> str:
               html.escape(rows[k][column["status"]]),
               numbers.num("residuals", ["rows", k, column["rejected_in_pass"]], "d") if rows[k][column["rejected_in_pass"]] != "" else ""]
              for k in shown]
-    note = (f"<p class=note>{len(rejected)} observations out of the fit"
+    note = (f"<p class=note>{numbers.num('summary', ['rejected_observations'], 'd')} observations rejected and "
+            f"{numbers.num('summary', ['dropped_with_their_point'], 'd')} dropped with their point"
             + (f"; the {MAX_REJECTED_ROWS} with the largest statistics shown (all in residuals.csv)" if len(rejected) > len(shown) else "")
             + ". The statistic is the one that rejected the observation (withheld against the fit of the rest); "
               "'point_dropped': kept by the tests, but its point was left with too few views.</p>")
@@ -589,8 +624,8 @@ def locate_report(document: dict, title: str = "gtsam-mig locate") -> str:
                            "Each image's residual (measured - projected) over the standard deviations of its components "
                            "(the w-tests); dashed: radius sqrt(chi&sup2;_2(0.999))."))
     flat = z.ravel()
-    figures.append(_normal_histogram("fig-law-hist", flat, f"The {len(flat)} standardised residual components against the "
-                                                           "N(0, 1) density (red) for the same count."))
+    figures.append(_normal_histogram("fig-law-hist", flat, "The standardised residual components (two per image) against "
+                                                           "the N(0, 1) density (red) for the same count."))
     figures.append(_qq_figure("fig-law-qq", np.sort(flat), "QQ plot of the standardised residual components against N(0, 1)."))
     body.append('<div class="figs">' + "".join(figures) + "</div>")
 
