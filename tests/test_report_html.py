@@ -198,6 +198,25 @@ def test_locate_report_shows_the_json(tmp_path, capsys):
         page = _Page(page_path.read_text(encoding="utf-8"))
         check_locate_page(page, printed)
     assert {f"summary:robust/images/{k}/p_value" for k in range(10)} <= check_numbers(page)
+    # a blundered image: --robust rejects it, and the page lists it with its withheld test
+    from dataclasses import replace
+
+    from gtsam_mig.io.observation_file import observation_document
+
+    observations = datasets.reference_log10().observations()
+    blundered = [replace(o, measurement=o.measurement + [60.0, -40.0]) if k == 4 else o for k, o in enumerate(observations)]
+    document = tmp_path / "blunder.json"
+    document.write_text(json.dumps(observation_document(blundered, observations[0].sensor.crs)))
+    assert main(["locate", str(document), "--robust", "--json", "--report", str(tmp_path / "blunder.html")]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    text = (tmp_path / "blunder.html").read_text(encoding="utf-8")
+    page = _Page(text)
+    check_locate_page(page, printed)
+    rejected = printed["robust"]["rejected"]
+    assert [r["image_id"] for r in rejected] == [observations[4].image_id] and f"Rejected images: {observations[4].image_id}" in text
+    k = next(i for i, r in enumerate(printed["robust"]["images"]) if not r["inlier"])
+    assert {f"summary:robust/images/{k}/statistic", f"summary:robust/images/{k}/p_value"} <= check_numbers(page)
+
     assert main(["locate", str(log), "--report", str(tmp_path / "missing" / "r.html")]) != 0  # refused before any work
     captured = capsys.readouterr()
     assert "--report" in captured.err and "does not exist" in captured.err and captured.out == ""
@@ -322,3 +341,11 @@ def test_convergence_angles_and_a_stated_global_test_are_shown_when_the_summary_
     assert "<h2>Convergence angles</h2>" in text and "global_p_value" not in page.blocks["derived"]
     assert {"summary:global_test/p_value", "summary:convergence_angles_deg/1/median_deg", "summary:images/2/convergence_median_deg",
             "summary:images/1/variance_component"} <= shown
+
+
+def test_bundle_refuses_a_report_path_that_is_a_folder_before_any_work(tmp_path, capsys):
+    (tmp_path / "report.html").mkdir()
+    assert main(["bundle", str(tmp_path / "absent.tif"), "--ties", str(tmp_path / "absent.csv"), "--out", str(tmp_path),
+                 "--report"]) != 0
+    err = capsys.readouterr().err
+    assert "--report" in err and "is a folder" in err and "absent" not in err  # the images were not opened

@@ -96,6 +96,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
     from gtsam_mig.plumbing.errors import InputError
     from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
+    if args.report and (args.out / "report.html").is_dir():
+        raise InputError(f"--report: {args.out / 'report.html'} is a folder")
     bar = ProgressBar()
     images = load_images(args.images)
     ties = read_tiepoints(args.ties)

@@ -248,11 +248,11 @@ def run_locate_robust(args: argparse.Namespace) -> None:
     inliers = [o for o, keep in zip(observations, robust.inlier) if keep]
     reliability = reliability_dict(inliers, robust.result, alpha)
     document = {**robust.to_dict(), "reliability": reliability}
-    _write_report(args, document)
     if args.json:
         print(json.dumps(document, indent=2))
     else:
         print(format_robust(robust) + "\n" + format_reliability(reliability))
+    _write_report(args, document)
 
 
 def add_locate_parser(commands: argparse._SubParsersAction) -> None:
@@ -303,11 +303,11 @@ def run_locate(args: argparse.Namespace) -> None:
     result, observations = locate_file(args.file, args.evaluation, args.factor, ProgressBar(delay=2.0))
     reliability = reliability_dict(observations, result)
     document = {**result.to_dict(), "reliability": reliability}
-    _write_report(args, document)
     if args.json:
         print(json.dumps(document, indent=2))
     else:
         print(format_result(result) + "\n" + format_reliability(reliability))
+    _write_report(args, document)
 
 
 def add_convert_parser(commands: argparse._SubParsersAction) -> None:
