@@ -126,6 +126,9 @@ def check_bundle_page(page: _Page, out: Path, printed: dict) -> None:
     assert derived["ce90_max_m"] == max(float(r["ce90"]) for r in points)
     assert derived["global_p_value"] == pytest.approx(stats.chi2.sf(summary["reference_variance"] * summary["dof"], summary["dof"]))
 
+    components = [d["variance_component"] for d in derived["images"]]  # shares of the fit's chi-square and dof
+    assert sum(c["omega"] for c in components) <= summary["reference_variance"] * summary["dof"] * (1 + 1e-9)
+    assert sum(c["redundancy"] for c in components) <= summary["dof"]
     shown = check_numbers(page)
     assert {"summary:reference_variance", "summary:dof", "derived:global_p_value", "summary:rejected_observations",
             "summary:reliability/max_undetectable_shift_m", "summary:reliability/untestable_tie_points"} <= shown
@@ -307,21 +310,49 @@ def test_a_blank_figure_or_a_console_message_is_caught():
         check_rendered(page, pixels, [])
 
 
-def test_convergence_angles_and_a_stated_global_test_are_shown_when_the_summary_has_them():
-    """Entries other commands may add to summary.json (convergence angles, the global test's
-    p-value, per-image figures) are shown from it; without them the page has no such section."""
+def _synthetic_adjustment(noise_px=(0.2, 0.2, 0.2), points=12, seed=3):
+    """A least-squares adjustment of the triplet's RPCs on tie points measured through them with
+    the given noise per image (stated sigma 0.2 px)."""
     pytest.importorskip("rasterio")
     from gtsam_mig.geometry.tiepoints import TiePoints
     from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
     from gtsam_mig.io.images import load_images
-    from gtsam_mig.io.report_html import bundle_report
 
     images = load_images([TRIPLET / f"img_0{k}.tif" for k in (1, 2, 3)])
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     centre = images[1].rpc.image_to_ground(np.array([160.0, 160.0]), 200.0)
-    rows = [(f"t{j}", im.image_id, im.rpc.ground_to_image(np.array([centre[0] + dx, centre[1] + dy, 200.0])) + rng.normal(0, 0.2, 2))
-            for j, (dx, dy) in enumerate(rng.uniform(-5e-4, 5e-4, (12, 2))) for im in images]
-    result = adjust(build_problem(images, TiePoints.from_rows(*zip(*rows)), assumed_bias_m=4.0, assumed_rand_m=1e-3), loss=None)
+    offsets = rng.uniform(-5e-4, 5e-4, (points, 2))
+    rows = [(f"t{j}", im.image_id, im.rpc.ground_to_image(np.array([centre[0] + dx, centre[1] + dy, 200.0])) + rng.normal(0, s, 2))
+            for j, (dx, dy) in enumerate(offsets) for im, s in zip(images, noise_px)]
+    setup = build_problem(images, TiePoints.from_rows(*zip(*rows)), pixel_sigma=0.2, assumed_bias_m=4.0, assumed_rand_m=1e-3)
+    return adjust(setup, loss=None)
+
+
+def test_the_variance_components_point_at_the_noisy_image():
+    from gtsam_mig.io.report_html import bundle_report
+
+    result = _synthetic_adjustment((0.2, 0.2, 0.5), points=30)
+    summary = result.to_dict()
+    page = _Page(bundle_report(result, summary))
+    components = [d["variance_component"] for d in page.blocks["derived"]["images"]]
+    values = [c["value"] for c in components]
+    # (0.5 / 0.2)^2 = 6.25 in img_03; through the points it shares, it raises the others' too (this is
+    # the first step of Foerstner's estimate, not iterated), but img_03 stands out
+    assert values[2] > 3.0 and max(values[:2]) < values[2] / 1.5
+    # the images' shares add up to the fit's chi-square and dof, less the bias priors' small share
+    chi_square = summary["reference_variance"] * summary["dof"]
+    assert 0.98 * chi_square < sum(c["omega"] for c in components) <= chi_square * (1 + 1e-9)
+    assert summary["dof"] - 6 <= sum(c["redundancy"] for c in components) <= summary["dof"]
+    assert {f"derived:images/{i}/variance_component/{k}" for i in range(3) for k in ("value", "p_value")} <= check_numbers(page)
+    assert components[2]["p_value"] < 1e-6 < min(c["p_value"] for c in components[:2])
+
+
+def test_convergence_angles_and_a_stated_global_test_are_shown_when_the_summary_has_them():
+    """Entries other commands may add to summary.json (convergence angles, the global test's
+    p-value, per-image figures) are shown from it; without them the page has no such section."""
+    from gtsam_mig.io.report_html import bundle_report
+
+    result = _synthetic_adjustment()
     summary = result.to_dict()
     plain_text = bundle_report(result, summary)
     plain = _Page(plain_text)

@@ -6,16 +6,18 @@ the command prints (``summary.json`` of ``gtsam-mig bundle``, the ``--json`` obj
 ``gtsam-mig locate``); nothing is solved again. The data behind every number is embedded as JSON
 blocks (``<script type="application/json" id="summary">`` holds the summary verbatim; the bundle
 page adds ``residuals`` and ``points``, the rows of ``residuals.csv`` and ``points.csv``, and
-``derived``, the few figures the page computes from them), and every number shown is a
+``derived``, the few figures the page computes: counts from those rows, each image's variance
+component, the global p-value where the summary states none), and every number shown is a
 ``<span class="num" data-src=... data-key=... data-fmt=...>`` read from those blocks at that key,
 so a test can check the page against the files.
 
 Bundle page: per-image residual vectors over the image frame (exaggerated by a stated factor),
 the standardised residuals against their law (the in-fit statistics T_i = v_i' Q_v,i^+ v_i
-against chi^2(dof_i), eq. of :func:`gtsam_mig.estimation.snooping.block_statistics`, and a QQ
+against chi^2(dof_i), as :func:`gtsam_mig.estimation.snooping.block_statistics` tests them, and a QQ
 plot of their normal scores z_i = Phi^-1(1 - p_i), N(0, 1) under the model), a map of the points
 coloured by CE90 with their 90% ellipses (x' C^-1 x = chi^2_2(0.90),
 :data:`gtsam_mig.io.reports.ELLIPSE90_SCALE`) and the GCPs, the global and per-image tests,
+each image's variance component (:mod:`gtsam_mig.estimation.variance_components`),
 convergence angles when the summary has them, the rejected observations and Baarda's
 reliability figures. Locate page: the point's 90% ellipse and CE90 circle, the per-image
 standardised residuals and tests (``--robust``: the per-image statistics of the final fit) and
@@ -36,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
+from gtsam_mig.estimation.variance_components import variance_components
 from gtsam_mig.imagery.rpc_bundle import AdjustmentResult
 from gtsam_mig.io.bundle_outputs import RESIDUAL_HEADER, point_table, residual_rows
 from gtsam_mig.io.reports import ELLIPSE90_SCALE
@@ -330,18 +333,25 @@ def _normal_histogram(figure_id: str, z: NDArray[np.float64], caption: str) -> s
 # --- the bundle page ---------------------------------------------------------------------------------------------
 
 
-def _derived(summary: dict, residuals: list[list[object]], points: dict) -> dict:
-    """The figures the page computes from the tables: per image the rejected observations and the
-    smallest in-fit p-value; the CE90 range of the points shown; the global test's p-value,
-    P(chi^2(dof) >= dof * reference variance), when the summary does not state one."""
+def _derived(result: AdjustmentResult, summary: dict, residuals: list[list[object]], points: dict) -> dict:
+    """The figures the page computes: per image the rejected observations and the smallest in-fit
+    p-value (from the residual table) and its variance component (of its observations in the fit,
+    GCP measurements included: :mod:`gtsam_mig.estimation.variance_components`); the CE90 range of
+    the points shown; the global test's p-value, P(chi^2(dof) >= dof * reference variance), when
+    the summary does not state one."""
     column = {name: k for k, name in enumerate(RESIDUAL_HEADER)}
+    problem = result.setup.problem
+    fitted = result.solution.used & ~result.setup.dem_rows
+    components = variance_components(result.residuals, problem.measurement_covariances, result.reliability.redundancy,
+                                     np.where(fitted, problem.image_index, -1), len(result.setup.images))
     per_image = []
-    for s in summary["images"]:
+    for s, component in zip(summary["images"], components):
         rows = [r for r in residuals if r[column["image"]] == s["image"]]
         tested = [float(r[column["p_value"]]) for r in rows if r[column["status"]] == "inlier" and int(r[column["dof"]]) > 0]
         per_image.append({"image": s["image"], "rejected": sum(r[column["status"]] == "rejected" for r in rows),
                           "dropped_with_their_point": sum(r[column["status"]] == "point_dropped" for r in rows),
-                          "tested_in_fit": len(tested), "min_p_value_in_fit": min(tested) if tested else None})
+                          "tested_in_fit": len(tested), "min_p_value_in_fit": min(tested) if tested else None,
+                          "variance_component": component.to_dict()})
     k = {name: i for i, name in enumerate(points["header"])}
     ce90 = [float(r[k["ce90"]]) for r in points["rows"] if r[k["inlier"]] == 1 and np.isfinite(float(r[k["ce90"]]))]
     derived: dict[str, Any] = {"images": per_image, "ce90_min_m": min(ce90) if ce90 else None,
@@ -446,7 +456,7 @@ def bundle_report(result: AdjustmentResult, summary: dict, title: str = "gtsam-m
     header, rows = point_table(result)
     points = {"header": list(header), "rows": rows}
     numbers = _Numbers({"summary": summary, "residuals": {"header": list(RESIDUAL_HEADER), "rows": residuals},
-                        "points": points, "derived": _derived(summary, residuals, points)})
+                        "points": points, "derived": _derived(result, summary, residuals, points)})
     n = numbers.num
     s = numbers.blocks["summary"]
     body = [f"<h1>{html.escape(title)}</h1>",
@@ -479,11 +489,15 @@ def bundle_report(result: AdjustmentResult, summary: dict, title: str = "gtsam-m
             ("rms_residual_after_px", ".3f"))]
         image_rows.append([html.escape(im["image"]), n("summary", ["images", i, "observations"], "d"),
                            n("summary", ["images", i, "inliers"], "d"), n("derived", ["images", i, "rejected"], "d"),
-                           n("derived", ["images", i, "min_p_value_in_fit"], ".3g"), *pair,
+                           n("derived", ["images", i, "min_p_value_in_fit"], ".3g"),
+                           n("derived", ["images", i, "variance_component", "value"], ".4f"),
+                           n("derived", ["images", i, "variance_component", "redundancy"], ".1f"),
+                           n("derived", ["images", i, "variance_component", "p_value"], ".3g"), *pair,
                            *(f"{n('summary', ['images', i, 'bias_px', a], '+.3f')} &plusmn; "
                              f"{n('summary', ['images', i, 'bias_sigma_px', a], '.3f')}" for a in (0, 1)),
                            n("summary", ["images", i, "rpc_exact"])])
-    body.append(_table(("image", "tie obs.", "in fit", "rejected", "smallest in-fit p", "mean before (col, row)",
+    body.append(_table(("image", "tie obs.", "in fit", "rejected", "smallest in-fit p", "s&sup2; (variance component)",
+                        "its dof r", "p, approx.", "mean before (col, row)",
                         "rms before", "mean after", "rms after", "bias col &plusmn; sigma", "bias row &plusmn; sigma",
                         "RPC exact"), image_rows))
     others = [k for k in dict.fromkeys(k for im in s["images"] for k in im) if k not in IMAGE_KEYS_SHOWN and "convergence" not in k]
@@ -492,7 +506,11 @@ def bundle_report(result: AdjustmentResult, summary: dict, title: str = "gtsam-m
             [html.escape(im["image"]), *(_generic(numbers, "summary", ["images", i, k]) if k in im else "" for k in others)]
             for i, im in enumerate(s["images"])]))
     body.append("<p class=note>Each observation is tested by T = v' Q_v^+ v against chi&sup2;(dof) (in-fit for those in "
-                "the fit); 'smallest in-fit p' is the image's smallest p-value among them. Residuals (measured - "
+                "the fit); 'smallest in-fit p' is the image's smallest p-value among them. The image's variance "
+                "component s&sup2; = &Sigma; v' C^-1 v / r over its observations in the fit, r the sum of their redundancy "
+                "numbers (Foerstner 1979; near 1 when the stated sigmas are right, like the reference variance; a noisy "
+                "image raises the others' too through the points they share), with the approximate p-value "
+                "P(chi&sup2;(r) &ge; &Sigma; v' C^-1 v). Residuals (measured - "
                 "projected) and biases in pixels; before: the rays intersected with the RPCs as given. 'RPC exact': the "
                 "adjusted RPC reproduces the adjusted model exactly (a shift folds into RPC00B; an affine term may not).</p>")
     body.append('<div class="figs">' + "".join(_residual_figures(result, numbers)) + "</div>")
