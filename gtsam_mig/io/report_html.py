@@ -57,7 +57,8 @@ _CLIP_IDS = itertools.count()
 MAX_REJECTED_ROWS = 500
 
 STYLE = """
-body{font-family:system-ui,Helvetica,Arial,sans-serif;margin:1.5em auto;max-width:1180px;color:#222}
+body{font-family:system-ui,Helvetica,Arial,sans-serif;margin:1.5em auto;max-width:1280px;color:#222}
+div.wide{overflow-x:auto}
 h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
 table{border-collapse:collapse;margin:.5em 0;font-size:.88em}
 td,th{border:1px solid #ddd;padding:.2em .5em;text-align:right}td{white-space:nowrap}th{background:#f3f3f3}
@@ -126,7 +127,7 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], text_columns: i
     head = "".join(f'<th class="{"t" if k < text_columns else ""}">{h}</th>' for k, h in enumerate(header))
     body = "".join("<tr>" + "".join(f'<td class="{"t" if k < text_columns else ""}">{c}</td>' for k, c in enumerate(row))
                    + "</tr>" for row in rows)
-    return f"<table>{f'<tr>{head}</tr>' if any(header) else ''}{body}</table>"
+    return f"<div class=\"wide\"><table>{f'<tr>{head}</tr>' if any(header) else ''}{body}</table></div>"
 
 
 def _generic(numbers: _Numbers, src: str, key: list[str | int]) -> str:
@@ -490,14 +491,14 @@ def bundle_report(result: AdjustmentResult, summary: dict, title: str = "gtsam-m
         image_rows.append([html.escape(im["image"]), n("summary", ["images", i, "observations"], "d"),
                            n("summary", ["images", i, "inliers"], "d"), n("derived", ["images", i, "rejected"], "d"),
                            n("derived", ["images", i, "min_p_value_in_fit"], ".3g"),
-                           n("derived", ["images", i, "variance_component", "value"], ".4f"),
-                           n("derived", ["images", i, "variance_component", "redundancy"], ".1f"),
-                           n("derived", ["images", i, "variance_component", "p_value"], ".3g"), *pair,
+                           f"{n('derived', ['images', i, 'variance_component', 'value'], '.4f')} (r "
+                           f"{n('derived', ['images', i, 'variance_component', 'redundancy'], '.1f')}, p "
+                           f"{n('derived', ['images', i, 'variance_component', 'p_value'], '.3g')})", *pair,
                            *(f"{n('summary', ['images', i, 'bias_px', a], '+.3f')} &plusmn; "
                              f"{n('summary', ['images', i, 'bias_sigma_px', a], '.3f')}" for a in (0, 1)),
                            n("summary", ["images", i, "rpc_exact"])])
-    body.append(_table(("image", "tie obs.", "in fit", "rejected", "smallest in-fit p", "s&sup2; (variance component)",
-                        "its dof r", "p, approx.", "mean before (col, row)",
+    body.append(_table(("image", "tie obs.", "in fit", "rejected", "smallest in-fit p", "variance component s&sup2; (r, p)",
+                        "mean before (col, row)",
                         "rms before", "mean after", "rms after", "bias col &plusmn; sigma", "bias row &plusmn; sigma",
                         "RPC exact"), image_rows))
     others = [k for k in dict.fromkeys(k for im in s["images"] for k in im) if k not in IMAGE_KEYS_SHOWN and "convergence" not in k]
