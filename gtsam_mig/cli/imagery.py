@@ -92,6 +92,8 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
     add_force_argument(bundle)
     bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
+    bundle.add_argument("--report", action="store_true",
+                        help="also write report.html in --out: one self-contained page of figures and tests (no extra needed)")
     bundle.set_defaults(run=run_bundle)
 
 
@@ -149,6 +151,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
         raise InputError("--dem needs --dem-sigma: the DEM's vertical standard deviation in metres")
     if args.coarse_dem and args.coarse_dem_sigma is None:
         raise InputError("--coarse-dem needs --coarse-dem-sigma: its vertical standard deviation in metres for this terrain")
+    if args.report and (args.out / "report.html").is_dir():
+        raise InputError(f"--report: {args.out / 'report.html'} is a folder")
     bar = ProgressBar(eta=False)
     images = load_images(args.images)
     output_folder(args.out, "--out", args.force, output_names([im.image_id for im in images]))
@@ -182,11 +186,17 @@ def run_bundle(args: argparse.Namespace) -> dict:
                     coarse_dem=coarse, coarse_alpha=args.coarse_alpha)
     bar(3, 4, "adjusted")
     summary = write_outputs(result, args.out, args.global_alpha)
+    if args.report:
+        from gtsam_mig.io.report_html import bundle_report, write_report
+
+        report = write_report(args.out / "report.html", bundle_report(result, summary))  # summary.json is as written
     bar(4, 4, "written")
     print(json.dumps(summary, indent=2, default=float) if args.json else format_bundle(summary))
     warning = global_test_warning(summary["global_test"])
     if warning:
         print(warning, file=sys.stderr)
+    if args.report:
+        print(f"wrote {report}", file=sys.stderr)
     return summary
 
 

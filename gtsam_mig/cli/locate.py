@@ -324,10 +324,12 @@ def run_locate_robust(args: argparse.Namespace) -> None:
                                               args.factor, args.correlation, args.same_pass_rho)
     inliers = [o for o, keep in zip(observations, robust.inlier) if keep]
     reliability = reliability_dict(inliers, robust.result, alpha)
+    document = {**robust.to_dict(), "reliability": reliability}
     if args.json:
-        print(json.dumps({**robust.to_dict(), "reliability": reliability}, indent=2))
+        print(json.dumps(document, indent=2))
     else:
         print(format_robust(robust) + "\n" + format_reliability(reliability))
+    _write_report(args, document)
 
 
 def add_locate_parser(commands: argparse._SubParsersAction) -> None:
@@ -356,12 +358,27 @@ def add_locate_parser(commands: argparse._SubParsersAction) -> None:
                         help="images of one pass (from the images' sensor files) share a fraction R of each "
                         "parameter's error")
     _add_robust_arguments(locate)
+    locate.add_argument("--report", type=Path, nargs="?", const=Path("report.html"), metavar="HTML",
+                        help="also write a self-contained HTML page of the point's ellipse, residuals and tests "
+                        "(default report.html; no extra needed)")
+    add_force_argument(locate)
     locate.set_defaults(run=run_locate)
+
+
+def _write_report(args: argparse.Namespace, document: dict) -> None:
+    """``--report``: the page of the ``--json`` object."""
+    if args.report is not None:
+        from gtsam_mig.io.report_html import locate_report, write_report
+
+        written = write_report(args.report, locate_report(document, f"gtsam-mig locate {args.file.name}"))
+        print(f"wrote {written}", file=sys.stderr)
 
 
 @command
 def run_locate(args: argparse.Namespace) -> None:
     """The ``locate`` command, plain or ``--robust``."""
+    if args.report is not None:
+        output_file(args.report, "--report", args.force)
     if args.robust:
         run_locate_robust(args)
         return
@@ -370,10 +387,12 @@ def run_locate(args: argparse.Namespace) -> None:
     bar = ProgressBar(delay=2.0, eta=False)  # Gauss-Newton steps: their number is not known ahead
     result, observations = locate_file(args.file, args.evaluation, args.factor, bar, args.correlation, args.same_pass_rho)
     reliability = reliability_dict(observations, result)
+    document = {**result.to_dict(), "reliability": reliability}
     if args.json:
-        print(json.dumps({**result.to_dict(), "reliability": reliability}, indent=2))
+        print(json.dumps(document, indent=2))
     else:
         print(format_result(result) + "\n" + format_reliability(reliability))
+    _write_report(args, document)
 
 
 def add_convert_parser(commands: argparse._SubParsersAction) -> None:
