@@ -124,20 +124,24 @@ def check_bundle_page(page: _Page, out: Path, printed: dict) -> None:
     points = [r for r in csv.DictReader((out / "points.csv").open()) if r["inlier"] == "1" and r["ce90"]]
     assert derived["ce90_min_m"] == min(float(r["ce90"]) for r in points)
     assert derived["ce90_max_m"] == max(float(r["ce90"]) for r in points)
-    assert derived["global_p_value"] == pytest.approx(stats.chi2.sf(summary["reference_variance"] * summary["dof"], summary["dof"]))
+    # the summary carries the global test (gtsam-mig bundle's own): the page shows its p-value, not one of its own
+    assert "global_p_value" not in derived
+    assert summary["global_test"]["p_value"] == pytest.approx(stats.chi2.sf(summary["reference_variance"] * summary["dof"],
+                                                                            summary["dof"]))
 
     components = [d["variance_component"] for d in derived["images"]]  # shares of the fit's chi-square and dof
     assert sum(c["omega"] for c in components) <= summary["reference_variance"] * summary["dof"] * (1 + 1e-9)
     assert sum(c["redundancy"] for c in components) <= summary["dof"]
     shown = check_numbers(page)
-    assert {"summary:reference_variance", "summary:dof", "derived:global_p_value", "summary:rejected_observations",
+    assert {"summary:reference_variance", "summary:dof", "summary:global_test/p_value", "summary:rejected_observations",
             "summary:reliability/max_undetectable_shift_m", "summary:reliability/untestable_tie_points"} <= shown
     assert {f"summary:images/{i}/inliers" for i in range(3)} <= shown
     assert {f"summary:gcp_report/{g}/ce90_m" for g in range(len(summary["gcp_report"]))} <= shown
     status = page.blocks["residuals"]["header"].index("status")
     statistic = page.blocks["residuals"]["header"].index("statistic")
     rejected = [k for k, r in enumerate(page.blocks["residuals"]["rows"]) if r[status] != "inlier"]
-    assert len(rejected) == summary["rejected_observations"] + summary["dropped_with_their_point"] > 0
+    assert len(rejected) == (summary["rejected_observations"] + summary["dropped_with_their_point"]
+                             + summary["unresolved_observations"] + summary["implausible_observations"]) > 0
     assert {f"residuals:rows/{k}/{statistic}" for k in rejected} <= shown
     assert set(page.figures) == {"fig-residuals-img_01", "fig-residuals-img_02", "fig-residuals-img_03", "fig-law-hist-dof1",
                                  "fig-law-hist-dof2", "fig-law-qq", "fig-map"}
@@ -354,6 +358,7 @@ def test_convergence_angles_and_a_stated_global_test_are_shown_when_the_summary_
 
     result = _synthetic_adjustment()
     summary = result.to_dict()
+    del summary["global_test"]  # as a summary without one (a Python caller's own dict)
     plain_text = bundle_report(result, summary)
     plain = _Page(plain_text)
     assert "Convergence angles" not in plain_text and "global_p_value" in plain.blocks["derived"]
