@@ -117,9 +117,9 @@ def test_the_dem_narrows_each_keypoints_epipolar_search():
     dsm = DEM.open(TRIPLET / "s2p_dsm.tif", sigma=5.0)
     pixels = np.array([[60.0, 80.0], [150.0, 150.0], [250.0, 100.0], [300.0, 280.0]])
     bounds = dem_search_heights(images[0].rpc, pixels, dsm, (0.0, 700.0), k=3.0)
-    sweep = np.arange(0.0, 700.0, 0.25)
     checked = 0
     for pixel, (low, high) in zip(pixels, bounds):
+        sweep = np.arange(low - 20.0, high + 20.0, 0.25)  # the crossing must lie inside the band: look around it
         above = np.array([h - dsm.height_at(images[0].rpc.image_to_ground(pixel, h)[None, :2])[0] for h in sweep])
         crossing = np.flatnonzero((above[:-1] <= 0) & (above[1:] > 0))
         if not len(crossing):
@@ -132,3 +132,23 @@ def test_the_dem_narrows_each_keypoints_epipolar_search():
     heights = triangulate_tracks(ties, [im.rpc for im in images], (0.0, 700.0)).points_lonlath
     off = heights[:, 2] - dsm.height_at(heights[:, :2])
     assert np.all(np.abs(off[np.isfinite(off)]) <= 15.0 + 1e-6)
+
+
+def test_a_common_offset_of_the_coarse_dem_is_estimated_not_taken_for_blunders():
+    """Points on a surface 17 m below the DEM (SRTM over the triplet sits so above the s2p DSM):
+    tested as given most fail; with the offset estimated (a median) none does, and a 150 m blunder
+    among them still does."""
+    frame = LocalFrame.at([5.4, 43.26, 100.0], GEODETIC)
+    dem = _plane_dem(frame)
+    rng = np.random.default_rng(4)
+    enu = np.column_stack([rng.uniform(-300, 300, (200, 2)), np.zeros(200)])
+    lonlat = frame.to_crs(enu, GEODETIC)[:, :2]
+    surface = np.column_stack([lonlat, dem.height_at(lonlat) - 17.0 + rng.normal(0, 2.0, 200)])
+    points = frame.from_crs(surface, GEODETIC)
+    points[7, 2] += 150.0
+    covariances = np.tile(np.diag([1.0, 1.0, 4.0]), (200, 1, 1))
+    as_given = dem_plausibility(dem, frame, points, covariances, alpha=0.01)
+    assert as_given.implausible.sum() > 150
+    estimated = dem_plausibility(dem, frame, points, covariances, alpha=0.01, estimate_offset=True)
+    assert estimated.offset == pytest.approx(-17.0, abs=0.5)
+    assert np.flatnonzero(estimated.implausible).tolist() == [7]

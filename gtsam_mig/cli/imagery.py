@@ -81,6 +81,8 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--coarse-dem-horizontal-sigma", type=nonnegative_float, default=0.0,
                         help="its horizontal registration sigma, m (default 0)")
     bundle.add_argument("--coarse-alpha", type=probability, default=0.001, help="level of the coarse-DEM test (default 0.001)")
+    bundle.add_argument("--coarse-dem-offset", choices=("estimate", "none"), default="estimate",
+                        help="the coarse DEM's common vertical offset: estimated from the points (default) or taken as 0")
     bundle.add_argument("--pixel-sigma", type=positive_float, default=0.3, help="matching sigma, px, where the file gives none")
     bundle.add_argument("--assumed-bias-m", type=nonnegative_float, help="ERR_BIAS (m) for RPCs that do not state it")
     bundle.add_argument("--assumed-rand-m", type=nonnegative_float, help="ERR_RAND (m) for RPCs that do not state it")
@@ -183,7 +185,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     solving = ProgressBar(eta=False)  # robust passes differ in cost: the first is the longest
     solving(0, 1, "first robust pass" if args.loss != "none" else "least squares")
     result = adjust(setup, loss=None if args.loss == "none" else args.loss, compare_dem=compare, progress=solving,
-                    coarse_dem=coarse, coarse_alpha=args.coarse_alpha)
+                    coarse_dem=coarse, coarse_alpha=args.coarse_alpha, coarse_offset=args.coarse_dem_offset == "estimate")
     bar(3, 4, "adjusted")
     summary = write_outputs(result, args.out, args.global_alpha)
     if args.report:

@@ -16,6 +16,12 @@ standard normal for a point that lies on the surface the DEM describes; |z| abov
 critical value at `alpha` marks the point implausible. A DEM's errors are not Gaussian (a tens
 of metres hillside error in SRTM, buildings and trees in a DSM), so its sigma is what the user
 states for this terrain and the test is a gate for gross blunders, not an accuracy check.
+
+A coarse DEM is often offset as a whole from the block (SRTM over the Pleiades triplet sits
+16.8 m above the s2p DSM, the median over its tie points): with ``estimate_offset`` the common
+vertical offset is estimated from the points themselves, robustly as the median of d (the mean
+would follow the blunders), and each point is tested on d - offset; the offset's own variance,
+(pi / 2) mean(s^2) / n for a median, replaces the DEM's ``offset_sigma`` term.
 """
 
 from __future__ import annotations
@@ -56,6 +62,8 @@ class DemPlausibility:
     covered : (n,) bool
         The DEM has a height there.
     alpha : float
+    offset : float
+        The common vertical offset taken out of d (m; 0 unless estimated).
     """
 
     difference: NDArray[np.float64]
@@ -65,6 +73,7 @@ class DemPlausibility:
     implausible: NDArray[np.bool_]
     covered: NDArray[np.bool_]
     alpha: float
+    offset: float = 0.0
 
 
 def dem_plausibility(
@@ -73,11 +82,13 @@ def dem_plausibility(
     points_enu: ArrayLike,
     covariances_enu: ArrayLike,
     alpha: float = DEFAULT_PLAUSIBILITY_ALPHA,
+    estimate_offset: bool = False,
 ) -> DemPlausibility:
     """Test n points (ENU of `frame`, with their (n, 3, 3) covariances) against `dem`.
 
     A point without a covariance (NaN rows: not estimated) is tested with the DEM's variance
-    alone and its horizontal position taken as exact.
+    alone and its horizontal position taken as exact. With `estimate_offset` the DEM's common
+    vertical offset is estimated from the points (module docstring).
     """
     alpha = check_alpha(alpha)
     points = finite_array(points_enu, (None, 3), "points")
@@ -93,8 +104,14 @@ def dem_plausibility(
     gradient = np.nan_to_num(gradient)
     g = np.column_stack([-gradient, np.ones(len(points))])
     point_variance = np.einsum("ni,nij,nj->n", g, np.nan_to_num(covariances), g)
-    sigma = np.sqrt(point_variance + dem.height_variance(gradient))
+    variance = point_variance + dem.height_variance(gradient)
     difference = np.where(covered, lonlath[:, 2] - surface, np.nan)
-    statistic = np.where(covered, difference / sigma, 0.0)
+    offset = 0.0
+    if estimate_offset and covered.any():
+        offset = float(np.median(difference[covered]))
+        # the median's variance replaces the DEM's common offset term
+        variance = variance - dem.offset_sigma**2 + 0.5 * np.pi * float(np.mean(variance[covered])) / int(covered.sum())
+    sigma = np.sqrt(variance)
+    statistic = np.where(covered, (difference - offset) / sigma, 0.0)
     p_value = np.where(covered, special.erfc(np.abs(statistic) / np.sqrt(2.0)), 1.0)
-    return DemPlausibility(difference, sigma, statistic, p_value, covered & (p_value < alpha), covered, alpha)
+    return DemPlausibility(difference, sigma, statistic, p_value, covered & (p_value < alpha), covered, alpha, offset)

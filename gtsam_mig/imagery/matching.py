@@ -499,6 +499,8 @@ class MatchReport:
     rejected_tracks : int
         Dropped: a reprojection residual above the threshold after intersection.
     height_range : (low, high)
+    outside_dem_band : int
+        Dropped (with a search DEM): intersected more than k sigma from the DEM's height.
     views : dict
         Number of tie points seen by k images, for each k.
     """
@@ -512,6 +514,7 @@ class MatchReport:
     rejected_tracks: int
     height_range: tuple[float, float]
     views: dict[int, int]
+    outside_dem_band: int = 0
 
     def to_dict(self) -> dict:
         return {
@@ -523,7 +526,7 @@ class MatchReport:
                       for p in self.pairs],
             "tracks": self.tracks, "inconsistent_tracks": self.inconsistent_tracks,
             "chained_beyond_threshold": self.chained_beyond_threshold,
-            "rejected_tracks": self.rejected_tracks, "tie_points_by_views": {str(k): v for k, v in self.views.items()},
+            "rejected_tracks": self.rejected_tracks, "outside_dem_band": self.outside_dem_band, "tie_points_by_views": {str(k): v for k, v in self.views.items()},
         }
 
     def summary(self) -> str:
@@ -534,8 +537,8 @@ class MatchReport:
                          f"({p.candidates} with candidates, {p.rejected_ratio} failed the ratio test, "
                          f"{p.rejected_duplicate} duplicates){median}")
         lines.append(f"tracks {self.tracks}: {self.inconsistent_tracks} inconsistent, {self.chained_beyond_threshold} "
-                     f"with a chained pair beyond the epipolar threshold and {self.rejected_tracks} over the reprojection "
-                     f"threshold dropped; tie points by views {self.views}")
+                     f"with a chained pair beyond the epipolar threshold, {self.rejected_tracks} over the reprojection "
+                     f"threshold and {self.outside_dem_band} outside the DEM's band dropped; tie points by views {self.views}")
         return "\n".join(lines)
 
 
@@ -618,18 +621,20 @@ def match_images(
     ties = _in_stack_order(TiePoints.from_rows(point_ids, image_ids, pixels), ids)
     geometry = triangulate_tracks(ties, rpcs, height_range)
     good = geometry.max_residual <= epipolar_threshold
+    in_band = np.ones(len(good), dtype=bool)
     if search_dem is not None:  # a chained track can leave every pair's band: hold it to the band too
         off = geometry.points_lonlath[:, 2] - search_dem.height_at(geometry.points_lonlath[:, :2])
         half = search_k * float(np.sqrt(search_dem.height_variance(np.zeros(2))[0]))
-        good &= ~(np.abs(off) > half)  # NaN (no DEM there) keeps the track
-    ties = _select_points(ties, good, ids)
+        in_band = ~(np.abs(off) > half)  # NaN (no DEM there) keeps the track
+    ties = _select_points(ties, good & in_band, ids)
     if progress:
         progress(total, total, "tracks")
     if ties.n_measurements == 0:
         raise MatchingError(f"no track of {', '.join(ids)} intersects within {epipolar_threshold} px")
     views = np.bincount(ties.views)
     report = MatchReport(ids, [len(f) for f in features], matches, n_tracks, inconsistent, int(beyond.sum()),
-                         int(np.sum(~good)), height_range, {k: int(v) for k, v in enumerate(views) if v and k})
+                         int(np.sum(~good)), height_range, {k: int(v) for k, v in enumerate(views) if v and k},
+                         int(np.sum(good & ~in_band)))
     return ties, report
 
 

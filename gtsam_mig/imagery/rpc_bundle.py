@@ -472,7 +472,7 @@ class AdjustmentResult:
         if self.plausibility is not None and self.implausible is not None:
             test = self.plausibility
             summary["coarse_dem"] = {
-                "alpha": test.alpha, "tested_tie_points": int((test.covered & ties).sum()),
+                "alpha": test.alpha, "offset_m": test.offset, "tested_tie_points": int((test.covered & ties).sum()),
                 "implausible_tie_points": int((self.implausible & ties).sum()),
                 "uncovered_tie_points": int((~test.covered & ties).sum()),
             }
@@ -543,7 +543,7 @@ def _solve(problem: BundleProblem, loss: str | None, progress: Progress | None) 
 
 def adjust(setup: BundleSetup, loss: str | None = "cauchy", progress: Progress | None = None,
            compare_dem: DEM | None = None, coarse_dem: DEM | None = None,
-           coarse_alpha: float = DEFAULT_PLAUSIBILITY_ALPHA) -> AdjustmentResult:
+           coarse_alpha: float = DEFAULT_PLAUSIBILITY_ALPHA, coarse_offset: bool = True) -> AdjustmentResult:
     """Solve and report (module docstring).
 
     Parameters
@@ -557,19 +557,21 @@ def adjust(setup: BundleSetup, loss: str | None = "cauchy", progress: Progress |
         An independent height (SRTM, say, with its sigma for this terrain) to test every tie
         point against (:func:`~gtsam_mig.estimation.dem_plausibility.dem_plausibility` at
         `coarse_alpha`): a point that fails is an outlier, its observations (a DEM measurement
-        too) leave the fit, which is solved again, until no point fails.
+        too) leave the fit, which is solved again, until no point fails. With `coarse_offset`
+        (the default) the coarse DEM's common vertical offset is estimated from the points.
     """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RPCValidityWarning)
         solution, inlier, robust, estimator = _solve(setup.problem, loss, progress)
         implausible = np.zeros(setup.problem.n_points, dtype=bool)
         if coarse_dem is not None:
-            solution, implausible = _drop_implausible(setup, solution, inlier, coarse_dem, coarse_alpha, progress)
+            solution, implausible = _drop_implausible(setup, solution, inlier, coarse_dem, coarse_alpha, coarse_offset,
+                                                      progress)
     result = _report(setup, solution, inlier & ~implausible[setup.problem.point_index], robust, estimator,
                      list(setup.notes), setup.dem if compare_dem is None else compare_dem)
     if coarse_dem is not None:
-        result.plausibility = dem_plausibility(coarse_dem, setup.problem.frame, result.points_enu,
-                                               result.covariances_enu, coarse_alpha)
+        result.plausibility = dem_plausibility(coarse_dem, setup.problem.frame, result.points_enu, result.covariances_enu,
+                                               coarse_alpha, coarse_offset)
         result.implausible = implausible
     return result
 
@@ -579,13 +581,13 @@ COARSE_DEM_ROUNDS = 5
 
 
 def _drop_implausible(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.bool_], dem: DEM, alpha: float,
-                      progress: Progress | None) -> tuple[BundleSolution, NDArray[np.bool_]]:
+                      offset: bool, progress: Progress | None) -> tuple[BundleSolution, NDArray[np.bool_]]:
     """Test the estimated tie points against `dem` and re-solve without those that fail, until none does."""
     problem = setup.problem
     implausible = np.zeros(problem.n_points, dtype=bool)
     for round_ in range(COARSE_DEM_ROUNDS):
         tie = solution.determined & ~setup.is_gcp & ~implausible
-        test = dem_plausibility(dem, problem.frame, solution.points[tie], solution.point_covariances()[tie], alpha)
+        test = dem_plausibility(dem, problem.frame, solution.points[tie], solution.point_covariances()[tie], alpha, offset)
         failing = np.flatnonzero(tie)[test.implausible]
         if not len(failing):
             break
