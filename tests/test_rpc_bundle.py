@@ -145,7 +145,10 @@ def test_cli_bundle_writes_rpcs_gdal_reads_and_reports(tmp_path, capsys, real_ti
     with rasterio.open(PATHS[0]) as src, rasterio.open(out / "img_01.vrt") as vrt:
         assert np.isclose(vrt.rpcs.samp_off, src.rpcs.samp_off + bias[0]) and np.isclose(vrt.rpcs.line_off, src.rpcs.line_off + bias[1])
         assert np.isclose(rpc.samp_offset, src.rpcs.samp_off + bias[0])
-        assert vrt.rpcs.err_bias == -1  # the prior was an assumption: the file says "unknown"
+        # the prior was an assumption: the posterior, valid given it, is written and summary.json says what it rests on
+        written = summary["accuracy_written"][0]
+        assert written["rests_on_assumption"] and np.isclose(vrt.rpcs.err_bias, written["err_bias_m"])
+        assert 0 < vrt.rpcs.err_bias < 4.0 and np.isclose(vrt.rpcs.err_rand, 0.3)
     points = np.genfromtxt(out / "points.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     assert len(points) == summary["tie_points"] and np.all(points["ce90"] > 0) and set(points["n_views"]) <= {2, 3}
     geojson = json.loads((out / "points.geojson").read_text())
@@ -160,8 +163,8 @@ def test_err_bias_written_back_is_the_bias_covariance_in_metres(images):
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
     model = BiasedRPCModel(images[0].rpc, assumed_bias_m=3.3, assumed_rand_m=0.3)
-    assert np.isclose(_bias_metres(model, model.parameter_covariance), 3.3, rtol=1e-12)
-    assert np.isclose(_bias_metres(model, model.parameter_covariance / 4), 3.3 / 2, rtol=1e-12)
+    assert np.isclose(_bias_metres(model.rpc, model.parameter_covariance), 3.3, rtol=1e-12)
+    assert np.isclose(_bias_metres(model.rpc, model.parameter_covariance / 4), 3.3 / 2, rtol=1e-12)
 
 
 def test_ellipse90_is_the_90_percent_contour():

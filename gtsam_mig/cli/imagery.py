@@ -61,6 +61,12 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--assumed-bias-m", type=float, help="ERR_BIAS (m) for RPCs that do not state it")
     bundle.add_argument("--assumed-rand-m", type=float, help="ERR_RAND (m) for RPCs that do not state it")
     bundle.add_argument("--affine", action="store_true", help="adjust an affine term too (not exact in RPC00B)")
+    bundle.add_argument("--adjust", metavar="GROUPS",
+                        help="DigitalGlobe ISD images: adjust their physical pushbroom model's parameter groups, joined by + "
+                        "(position, attitude, position+attitude), priors from the ISD's EPH/ATT covariances; "
+                        "RPC images keep their image-space bias (default: every image as an RPC)")
+    bundle.add_argument("--fixed-image", metavar="NAME", action="append", default=[],
+                        help="hold this image's parameters as given (repeatable; RPC and ISD images alike)")
     bundle.add_argument("--loss", default="cauchy", help="robust loss (huber, cauchy, tukey, ...; 'none' for least squares)")
     bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
     bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -134,7 +140,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
     with warnings.catch_warnings(record=True) as assumed:
         warnings.simplefilter("always", AssumedAccuracyWarning)
         setup = build_problem(images, ties, gcps, dem, pixel_sigma=args.pixel_sigma, assumed_bias_m=args.assumed_bias_m,
-                              assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas)
+                              assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas,
+                              physical=args.adjust, fixed=args.fixed_image)
     if assumed:
         print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
     bar(2, 4, "problem built")
@@ -171,6 +178,12 @@ def format_bundle(summary: dict) -> str:
     for g in summary["gcp_report"]:
         lines.append(f"GCP {g['gcp']}: offset E N U {g['offset_enu_m'][0]:+.3f} {g['offset_enu_m'][1]:+.3f} "
                      f"{g['offset_enu_m'][2]:+.3f} m")
+    for s in summary["images"]:
+        if "parameters" in s and s["parameters"]:
+            lines.append(f"{s['image']} ({s['model']}): " + ", ".join(f"{p['name']} {p['value']:+.4g} +- {p['sigma']:.2g}" for p in s["parameters"]))
+    if summary.get("convergence"):
+        pairs = summary["convergence"]["pairs"]
+        lines.append("convergence (median deg): " + ", ".join(f"{a}/{b} {p['median_deg']:.1f}" for p in pairs for a, b in [p["images"]]))
     lines += [f"note: {n}" for n in summary["notes"]]
     lines.append("RPCs re-read, max difference (px): " + ", ".join(f"{k} {v:.1e}" for k, v in summary["rpc_check_max_px"].items()))
     lines.append("wrote " + ", ".join(summary["files"]))

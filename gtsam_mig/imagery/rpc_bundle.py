@@ -5,7 +5,10 @@
    its id is the file name without extension, as in the tie-point file.
 2. :func:`build_problem` -- every image becomes a :class:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel`
    (image-space bias, prior from ERR_BIAS or a stated assumption; ERR_RAND plus the matching
-   sigma as measurement noise); tie points are intersected from their rays for a start; GCPs
+   sigma as measurement noise), or, for a DigitalGlobe ISD with `physical` groups, its pushbroom
+   model with those of its 18 parameters adjustable
+   (:class:`~gtsam_mig.sensors.parameter_subset.ParameterSubset`, prior from the file's EPH/ATT
+   covariance); a fixed image adjusts nothing (an empty subset); tie points are intersected from their rays for a start; GCPs
    (:class:`~gtsam_mig.geometry.control.GroundControlPoint`) become points with a 3D prior; a
    DEM (:class:`~gtsam_mig.geometry.dem.DEM`) measures the height of every tie point over valid
    posts (:class:`~gtsam_mig.geometry.dem_height.DemHeightModel`, one more "image" whose
@@ -13,7 +16,9 @@
 3. :func:`adjust` -- the robust bundle adjustment
    (:func:`~gtsam_mig.estimation.bundle.adjust_rejecting_outliers`), then per-image residual
    statistics before and after, the bias with its covariance, every point's CE90/LE90, the
-   per-GCP report, and each image's adjusted RPC (:func:`~gtsam_mig.sensors.rpc_error.fold_parameters`).
+   per-GCP report, the convergence angles (:mod:`gtsam_mig.geometry.convergence`), and each
+   image's adjusted RPC (:func:`~gtsam_mig.sensors.rpc_error.fold_parameters`; a physical model
+   refitted by :func:`~gtsam_mig.sensors.rpc_fit.fit_rpc`, its fit error reported).
 
 :func:`gtsam_mig.io.bundle_outputs.write_outputs` writes the adjusted RPCs and the reports.
 """
@@ -31,8 +36,9 @@ from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.bundle import BundleProblem, BundleSolution, adjust_rejecting_outliers, solve_bundle
 from gtsam_mig.estimation.dem_plausibility import DEFAULT_PLAUSIBILITY_ALPHA, DemPlausibility, dem_plausibility
 from gtsam_mig.estimation.reliability import PointReliability, Reliability, point_reliability
-from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame, transform
 from gtsam_mig.geometry.control import GroundControlPoint
+from gtsam_mig.geometry.convergence import ConvergenceAngles, convergence_angles
 from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.geometry.dem_height import DemHeightModel, valid_heights
 from gtsam_mig.geometry.tiepoints import TiePoints
@@ -40,8 +46,11 @@ from gtsam_mig.imagery.matching import triangulate_tracks
 from gtsam_mig.imagery.stack import StackImage, default_height_range, image_lookup
 from gtsam_mig.plumbing.errors import InputError, OutsideImageError
 from gtsam_mig.plumbing.progress import Progress
+from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.sensors.parameter_subset import ParameterSubset, pushbroom_indices
 from gtsam_mig.sensors.rpc import RPCValidityWarning
-from gtsam_mig.sensors.rpc_error import BiasedRPCModel, FoldedRPC, fold_parameters
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel, FoldedRPC, fold_parameters, random_covariance
+from gtsam_mig.sensors.rpc_fit import fit_rpc
 
 
 @dataclass
@@ -52,8 +61,9 @@ class BundleSetup:
     ----------
     problem : BundleProblem
     images : list of StackImage
-    models : list of BiasedRPCModel
-        One per image; the problem's images are these, then the DEM's model if any.
+    models : list of SensorModel
+        One per image (a BiasedRPCModel; a ParameterSubset of an ISD's pushbroom model or of a
+        fixed image's model); the problem's images are these, then the DEM's model if any.
     point_ids : list of str
         Point j's id (tie points, then GCPs).
     is_gcp : (P,) bool
@@ -71,7 +81,7 @@ class BundleSetup:
 
     problem: BundleProblem
     images: list[StackImage]
-    models: list[BiasedRPCModel]
+    models: list[SensorModel]
     point_ids: list[str]
     is_gcp: NDArray[np.bool_]
     gcps: list[GroundControlPoint]
@@ -82,6 +92,7 @@ class BundleSetup:
     dropped_single_view: int
     initial_residuals: NDArray[np.float64]
     notes: list[str] = field(default_factory=list)
+    fixed: NDArray[np.bool_] | None = None
 
     @property
     def dem_rows(self) -> NDArray[np.bool_]:
@@ -101,6 +112,78 @@ def _tie_rows(ties: TiePoints, images: Sequence[StackImage]) -> NDArray[np.intp]
     return np.array(positions, dtype=np.intp)
 
 
+def _physical_model(image: StackImage, indices: tuple[int, ...], assumed_rand_m: float | None) -> ParameterSubset:
+    """An ISD image's pushbroom model with `indices` adjustable, its prior the file's EPH/ATT covariance.
+
+    The ISD gives covariances of position and attitude only (:mod:`gtsam_mig.sensors.dg_isd`); a
+    parameter without one would be adjusted with no prior at all, so it is refused.
+    """
+    assert image.isd is not None
+    model = image.isd.model()
+    sigma = np.sqrt(np.diag(model.parameter_covariance))
+    missing = [k for k in indices if not sigma[k] > 0]
+    if missing:
+        from gtsam_mig.sensors.pushbroom import PARAMETER_NAMES
+
+        raise InputError(
+            f"{image.image_id}: the ISD gives no covariance for {', '.join(PARAMETER_NAMES[k] for k in missing)} "
+            "(its EPH/ATT sections carry position and attitude only); adjust 'position', 'attitude' or 'position+attitude'"
+        )
+    subset = ParameterSubset(model, indices)
+    _, rand_source = random_covariance(image.rpc, assumed_rand_m)
+    stated = ", ".join(f"{name} {sigma[k]:.3g}" for name, k in zip(subset.names, indices))
+    subset.error_source = f"pushbroom ({len(indices)} of 18 parameters), prior from the ISD's EPH/ATT covariance ({stated}); {rand_source}"
+    return subset
+
+
+def image_models(images: Sequence[StackImage], affine: bool = False, assumed_bias_m: float | None = None,
+                 assumed_rand_m: float | None = None, physical: str | None = None,
+                 fixed: Sequence[str] = ()) -> tuple[list[SensorModel], list[NDArray[np.float64]], NDArray[np.bool_]]:
+    """Each image's model (module docstring, step 2), its ERR_RAND in pixels, and which are fixed.
+
+    Parameters
+    ----------
+    physical : str, optional
+        Pushbroom parameter groups ("attitude", "position+attitude"; see
+        :func:`~gtsam_mig.sensors.parameter_subset.pushbroom_indices`) adjusted in every ISD
+        image; RPC images keep their image-space bias. None: every image is an RPC.
+    fixed : sequence of str
+        Names of images whose parameters are held (their model as given, no parameter adjusted).
+
+    Raises
+    ------
+    InputError
+        A fixed image not among `images`; `physical` without any ISD image; a group the ISD
+        gives no covariance for.
+    """
+    ids, paths = [im.image_id for im in images], [im.path for im in images]
+    where = image_lookup(list(fixed), ids, paths)
+    unknown = [name for name, k in zip(fixed, where) if k is None]
+    if unknown:
+        raise InputError(f"--fixed-image {', '.join(map(repr, unknown))} is not among the given images ({', '.join(ids)})")
+    is_fixed = np.zeros(len(images), dtype=bool)
+    is_fixed[[k for k in where if k is not None]] = True
+    indices = pushbroom_indices(physical) if physical is not None else None
+    if indices is not None and not any(im.isd is not None for im in images):
+        raise InputError(f"--adjust {physical} needs DigitalGlobe ISD images (a physical model); none was given")
+    models: list[SensorModel] = []
+    random: list[NDArray[np.float64]] = []
+    for im, held in zip(images, is_fixed):
+        if indices is not None and im.isd is not None:
+            model: SensorModel = _physical_model(im, () if held else indices, assumed_rand_m)
+            rand, _ = random_covariance(im.rpc, assumed_rand_m)
+        else:
+            rpc_model = BiasedRPCModel(im.rpc, affine=affine, assumed_bias_m=assumed_bias_m, assumed_rand_m=assumed_rand_m)
+            model, rand = rpc_model, rpc_model.random_covariance
+            if held:
+                model = ParameterSubset(rpc_model, (), error_source=rpc_model.error_source)
+        if held:
+            model.error_source = f"fixed (held as given); {model.error_source}"
+        models.append(model)
+        random.append(rand)
+    return models, random, is_fixed
+
+
 def build_problem(
     images: Sequence[StackImage],
     ties: TiePoints,
@@ -112,6 +195,8 @@ def build_problem(
     affine: bool = False,
     gcp_sigma_frame: str = "ecef",
     dem_gate: float | None = 3.0,
+    physical: str | None = None,
+    fixed: Sequence[str] = (),
 ) -> BundleSetup:
     """The bundle problem of the module docstring, step 2.
 
@@ -128,11 +213,14 @@ def build_problem(
     dem_gate : float or None
         Tie points further than this many sigma from the DEM get no DEM measurement
         (:func:`~gtsam_mig.geometry.dem_height.valid_heights`).
+    physical, fixed
+        Physical models of ISD images and images held fixed (:func:`image_models`).
 
     Raises
     ------
     InputError
-        A tie-point or GCP image not among `images`; no tie point with two views.
+        A tie-point, GCP or fixed image not among `images`; no tie point with two views; a
+        physical parameter group the ISD gives no covariance for.
     OutsideImageError
         A GCP that falls outside every image.
     UnknownAccuracyError
@@ -141,7 +229,7 @@ def build_problem(
     images = list(images)
     notes: list[str] = []
     positions = _tie_rows(ties, images)
-    models = [BiasedRPCModel(im.rpc, affine=affine, assumed_bias_m=assumed_bias_m, assumed_rand_m=assumed_rand_m) for im in images]
+    models, random, is_fixed = image_models(images, affine, assumed_bias_m, assumed_rand_m, physical, fixed)
     keep = ties.views[ties.point_index] >= 2
     dropped = int(np.sum(ties.views < 2))
     if dropped:
@@ -203,7 +291,7 @@ def build_problem(
     point_index = np.concatenate([point_index, np.array(extra_points, dtype=np.intp)])
     pixels = np.concatenate([pixels, np.reshape(extra_pixels, (-1, 2))])
     sigmas = np.concatenate([sigmas, np.reshape(extra_sigmas, (-1, 2))])
-    covariances = np.array([models[i].random_covariance for i in image_index]) + sigmas[:, :, None] ** 2 * np.eye(2)
+    covariances = np.array([random[i] for i in image_index]) + sigmas[:, :, None] ** 2 * np.eye(2)
     is_gcp_array = np.array(is_gcp)
     initial_points = np.array(initial)
     sensors: list = list(models)
@@ -226,7 +314,7 @@ def build_problem(
     initial_residuals = np.full((problem.n_observations, 2), np.nan)
     initial_residuals[:len(geometry.residuals)] = geometry.residuals
     return BundleSetup(problem, images, models, point_ids, is_gcp_array, gcp_list, np.reshape(gcp_enu, (-1, 3)), dem,
-                       dem_model, height_range, dropped, initial_residuals, notes)
+                       dem_model, height_range, dropped, initial_residuals, notes, is_fixed)
 
 
 @dataclass(frozen=True)
@@ -244,9 +332,21 @@ class ImageStatistics:
     mean_after, rms_after : (2,)
         Of the inliers after adjustment.
     bias : (k,)
-        Estimated parameters (col, row bias px; then the affine terms).
+        Estimated parameters (col, row bias px; then the affine terms; a physical model's in
+        :attr:`parameter_names`; none for a fixed image).
     bias_covariance : (k, k)
     folded : FoldedRPC
+    shift_px : (2,)
+        The adjustment's image displacement at the image's centre (the RPC's ground offset
+        point), g(p, X_c) - g(0, X_c): an RPC image's bias itself.
+    shift_covariance_px : (2, 2)
+        Its covariance A C_p A' (the bias covariance of an RPC image): the image covariance
+        the adjusted RPC's ERR_BIAS carries.
+    model : str
+        "rpc bias", "rpc affine", "pushbroom" (an ISD's physical model), or one of these + " (fixed)".
+    parameter_names : tuple of str
+    median_convergence_deg : float
+        Median of the convergence angles of this image's pairs (NaN in none).
     """
 
     image_id: str
@@ -259,16 +359,33 @@ class ImageStatistics:
     bias: NDArray[np.float64]
     bias_covariance: NDArray[np.float64]
     folded: FoldedRPC
+    shift_px: NDArray[np.float64] = field(default_factory=lambda: np.zeros(2))
+    shift_covariance_px: NDArray[np.float64] = field(default_factory=lambda: np.zeros((2, 2)))
+    model: str = "rpc bias"
+    parameter_names: tuple[str, ...] = ("bias col", "bias row")
+    median_convergence_deg: float = float("nan")
 
     def to_dict(self) -> dict:
-        return {
+        rpc_model = self.model.startswith("rpc")
+        out = {
             "image": self.image_id, "observations": self.observations, "inliers": self.inliers,
             "mean_residual_before_px": self.mean_before.tolist(), "rms_residual_before_px": self.rms_before.tolist(),
             "mean_residual_after_px": self.mean_after.tolist(), "rms_residual_after_px": self.rms_after.tolist(),
-            "bias_px": self.bias.tolist(), "bias_covariance_px2": self.bias_covariance.tolist(),
-            "bias_sigma_px": np.sqrt(np.diag(self.bias_covariance)).tolist(),
+            # an RPC image: its parameters; a physical or fixed one: the displacement at the image centre
+            "bias_px": (self.bias if rpc_model and len(self.bias) else self.shift_px).tolist(),
+            "bias_covariance_px2": (self.bias_covariance if rpc_model and len(self.bias) else self.shift_covariance_px).tolist(),
+            "bias_sigma_px": np.sqrt(np.diag(self.bias_covariance if rpc_model and len(self.bias) else self.shift_covariance_px)).tolist(),
+            "model": self.model,
+            "image_covariance_px2": self.shift_covariance_px.tolist(),
             "rpc_exact": self.folded.exact, "rpc_note": self.folded.note,
+            "rpc_fit_max_px": self.folded.max_error, "rpc_fit_rms_px": self.folded.rms_error,
+            "median_convergence_deg": None if not np.isfinite(self.median_convergence_deg) else float(self.median_convergence_deg),
         }
+        if not rpc_model:
+            sd = np.sqrt(np.diag(self.bias_covariance))
+            out["parameters"] = [{"name": n, "value": float(v), "sigma": float(s)} for n, v, s in zip(self.parameter_names, self.bias, sd)]
+            out["parameter_covariance"] = self.bias_covariance.tolist()
+        return out
 
 
 @dataclass
@@ -313,6 +430,8 @@ class AdjustmentResult:
     residuals : (M, 2)
         Every observation's residual (measured - projected, px) at the adjusted points and
         parameters, also for the observations out of the fit.
+    convergence : ConvergenceAngles
+        Of the inlier image observations at the adjusted points (per pair and per point).
     plausibility : DemPlausibility or None
         With a coarse DEM: every point's test against it at the final fit.
     implausible : (P,) bool or None
@@ -343,6 +462,12 @@ class AdjustmentResult:
     residuals: NDArray[np.float64]
     plausibility: DemPlausibility | None = None
     implausible: NDArray[np.bool_] | None = None
+    convergence: ConvergenceAngles | None = None
+
+    @property
+    def _fixed(self) -> NDArray[np.bool_]:
+        fixed = self.setup.fixed
+        return np.zeros(len(self.setup.images), dtype=bool) if fixed is None else fixed
 
     @property
     def rejection_pass(self) -> NDArray[np.intp]:
@@ -441,10 +566,21 @@ class AdjustmentResult:
             "median_ce90_m": float(np.nanmedian(self.ce90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
             "median_le90_m": float(np.nanmedian(self.le90[ties & self.point_inlier])) if np.any(ties & self.point_inlier) else None,
             "accuracy": [m.error_source for m in self.setup.models],
+            "fixed_images": [im.image_id for im, held in zip(self.setup.images, self._fixed) if held],
             "gcp_report": self.gcp_rows,
             "reliability": self.reliability_summary(),
             "notes": self.notes,
         }
+        if self.convergence is not None:
+            c = self.convergence
+            ids = [im.image_id for im in self.setup.images]
+            point_angles = c.point_median_deg[ties & self.point_inlier]
+            point_angles = point_angles[np.isfinite(point_angles)]
+            summary["convergence"] = {
+                "pairs": [{"images": [ids[a], ids[b]], "shared_points": int(n), "median_deg": float(m)}
+                          for (a, b), n, m in zip(c.pairs, c.pair_points, c.pair_median_deg)],
+                "median_of_tie_points_deg": float(np.median(point_angles)) if len(point_angles) else None,
+            }
         if self.plausibility is not None and self.implausible is not None:
             test = self.plausibility
             summary["coarse_dem"] = {
@@ -549,11 +685,13 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     for i, model in enumerate(problem.images):
         rows = np.flatnonzero(problem.image_index == i)
         if len(rows):
-            ground = frame.to_crs(points[problem.point_index[rows]], GEODETIC)
+            ground = frame.to_crs(points[problem.point_index[rows]], model.crs)
             residual[rows] = problem.measurements[rows] - model.ground_to_image(ground, solution.parameters[i])
     image_rows = ~setup.dem_rows
     tie_rows = ~setup.is_gcp[problem.point_index] & image_rows
     fitted = solution.used  # inliers on points the fit could estimate
+    convergence = _convergence(setup, solution, points, fitted & image_rows)
+    per_image_convergence = convergence.image_median_deg(len(setup.images))
     stats = []
     for i, image in enumerate(setup.images):
         rows = (problem.image_index == i) & tie_rows
@@ -561,12 +699,16 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
         before = setup.initial_residuals[rows]
         after = residual[good]
         nan2 = np.full(2, np.nan)
+        covariance = solution.parameter_covariance(i) if setup.models[i].n_parameters else np.zeros((0, 0))
+        shift, shift_covariance = image_shift(setup.models[i], image, solution.parameters[i], covariance)
         stats.append(ImageStatistics(
             image.image_id, int(rows.sum()), int(good.sum()),
             before.mean(axis=0) if len(before) else nan2, np.sqrt(np.mean(before**2, axis=0)) if len(before) else nan2,
             after.mean(axis=0) if len(after) else nan2, np.sqrt(np.mean(after**2, axis=0)) if len(after) else nan2,
-            solution.parameters[i].copy(), solution.parameter_covariance(i),
-            fold_parameters(setup.models[i], solution.parameters[i], setup.height_range),
+            solution.parameters[i].copy(), covariance,
+            adjusted_rpc(setup.models[i], image, solution.parameters[i], setup.height_range),
+            shift, shift_covariance, _model_kind(setup.models[i]), _parameter_names(setup.models[i]),
+            float(per_image_convergence[i]),
         ))
     n_points = problem.n_points
     seen = fitted & image_rows
@@ -610,4 +752,81 @@ def _report(setup: BundleSetup, solution: BundleSolution, inlier: NDArray[np.boo
     per_point = point_reliability(reliability, problem.point_index, n_points, fitted)
     return AdjustmentResult(setup, solution, inlier, robust, stats, points, lonlath, covariances, ce90, le90, residual_rms, views,
                             point_inlier, dem_difference, gcp_rows, estimator, notes, dof, float(solution.chi_square / dof),
-                            reliability, per_point, residual)
+                            reliability, per_point, residual, convergence=convergence)
+
+
+def _convergence(setup: BundleSetup, solution: BundleSolution, points: NDArray[np.float64],
+                 rows: NDArray[np.bool_]) -> ConvergenceAngles:
+    """Convergence angles of the observations `rows` from each image's ground partials at the adjusted points."""
+    problem = setup.problem
+    frame = problem.frame
+    b = np.empty((problem.n_observations, 2, 3))
+    for i in range(len(setup.models)):
+        mine = np.flatnonzero(rows & (problem.image_index == i))
+        if len(mine):
+            model = problem.images[i]
+            enu = points[problem.point_index[mine]]
+            native = model.project(frame.to_crs(enu, model.crs), solution.parameters[i]).ground_partials
+            b[mine] = native @ frame.jacobian_to_crs(enu, model.crs)
+    chosen = np.flatnonzero(rows)
+    return convergence_angles(b[chosen], problem.point_index[chosen], problem.image_index[chosen], problem.n_points)
+
+
+def _model_kind(model: SensorModel) -> str:
+    base = model.base if isinstance(model, ParameterSubset) else model
+    kind = ("rpc affine" if base.affine else "rpc bias") if isinstance(base, BiasedRPCModel) else "pushbroom"
+    return kind + (" (fixed)" if model.n_parameters == 0 else "")
+
+
+def _parameter_names(model: SensorModel) -> tuple[str, ...]:
+    if isinstance(model, ParameterSubset):
+        return model.names
+    return ("bias col", "bias row") + (("affine col col", "affine col row", "affine row col", "affine row row") if model.n_parameters == 6 else ())
+
+
+def image_shift(model: SensorModel, image: StackImage, parameters: NDArray[np.float64],
+                covariance: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The adjustment's displacement g(p, X_c) - g(0, X_c) at the image centre X_c (the RPC's ground
+    offset point) and its covariance A C_p A' (:class:`ImageStatistics`)."""
+    if isinstance(model, BiasedRPCModel):
+        return parameters[:2].copy(), covariance[:2, :2].copy()
+    if model.n_parameters == 0:
+        return np.zeros(2), np.zeros((2, 2))
+    c = image.rpc.coefficients
+    centre = transform(np.array([[c.lon_offset, c.lat_offset, c.height_offset]]), GEODETIC, model.crs)
+    projection = model.project(centre, parameters)
+    a = projection.sensor_partials[0]
+    return projection.image[0] - model.ground_to_image(centre)[0], a @ covariance @ a.T
+
+
+def adjusted_rpc(model: SensorModel, image: StackImage, parameters: NDArray[np.float64],
+                 height_range: tuple[float, float]) -> FoldedRPC:
+    """The adjusted model as RPC00B: an RPC's parameters folded in (exact but for affine cross terms);
+    a pushbroom model refitted over its RPC's ground box and heights, the fit error reported."""
+    if isinstance(model, BiasedRPCModel):
+        return fold_parameters(model, parameters, height_range)
+    assert isinstance(model, ParameterSubset)
+    if model.n_parameters == 0:
+        return FoldedRPC(image.rpc.coefficients, True, 0.0, 0.0, "fixed image: its RPC as given")
+    if isinstance(model.base, BiasedRPCModel):
+        return fold_parameters(model.base, model.full(parameters), height_range)
+    c = image.rpc.coefficients
+    fit = fit_rpc(_Unbounded(model), (c.lon_offset - c.lon_scale, c.lon_offset + c.lon_scale),
+                  (c.lat_offset - c.lat_scale, c.lat_offset + c.lat_scale),
+                  (c.height_offset - c.height_scale, c.height_offset + c.height_scale),
+                  err_bias=c.err_bias, err_rand=c.err_rand, parameters=parameters)
+    return FoldedRPC(fit.coefficients, False, fit.max_error, fit.rms_error,
+                     f"pushbroom refitted to RPC00B over the RPC's ground box (max {fit.max_error:.3g} px, RMS {fit.rms_error:.3g} px)")
+
+
+class _Unbounded:
+    """What :func:`~gtsam_mig.sensors.rpc_fit.fit_rpc` asks of a sensor (its crs and ground_to_image), for a
+    pushbroom subset without the image-bounds check: the RPC's ground box overhangs the image's corners."""
+
+    def __init__(self, model: ParameterSubset):
+        self.model, self.crs = model, model.crs
+
+    def ground_to_image(self, ground: NDArray[np.float64], parameters: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        base = self.model.base
+        p = np.broadcast_to(base.parameters + self.model.full(parameters), (len(ground), len(base.parameters))).copy()
+        return base.geometry.ground_to_image(ground, p, check_bounds=False)

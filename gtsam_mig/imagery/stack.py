@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.plumbing.errors import InputError
+from gtsam_mig.sensors.dg_isd import DigitalGlobeImage
 from gtsam_mig.sensors.rpc import RPCModel
 
 
@@ -54,6 +55,9 @@ class StackImage:
     raster : bool
         The file is an image GDAL reads (an adjusted VRT can show it).
     dtype : str
+    isd : DigitalGlobeImage or None
+        The physical model of a DigitalGlobe ISD (its RPC is :attr:`rpc`): the bundle can adjust
+        a subset of its 18 parameters instead of an image-space bias.
     """
 
     image_id: str
@@ -62,6 +66,7 @@ class StackImage:
     size: tuple[int, int] | None
     raster: bool
     dtype: str = ""
+    isd: DigitalGlobeImage | None = None
 
     def contains(self, pixels: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Whether pixels (n, 2) fall on the image (the RPC's image box when the size is unknown)."""

@@ -1,8 +1,22 @@
 """The files of an adjusted bundle: adjusted RPCs, per-image, per-point and GCP reports.
 
 :func:`write_outputs` writes what :func:`gtsam_mig.imagery.rpc_bundle.adjust` found: each
-image's adjusted RPC (:mod:`gtsam_mig.io.rpc_writer`, read back and checked) and the reports
+image's adjusted RPC (:mod:`gtsam_mig.io.rpc_writer`, read back and checked), an ISD image's
+adjusted ISD (:mod:`gtsam_mig.sensors.dg_isd_writer`, read back and checked) and the reports
 (:mod:`gtsam_mig.io.reports`) behind ``gtsam-mig bundle --out``.
+
+The accuracy written back (:func:`accuracy_written`): every adjusted RPC carries the
+adjustment's own accuracy of its image, so that a tool reading it (GDAL, rpcm, ``gtsam-mig
+locate``) works with the adjusted accuracy. ERR_BIAS is the image covariance of the adjustment
+at the image centre, C = A C_p,post A' (px; an RPC image's posterior bias covariance), carried
+to the ground at the image's scale B_h (:func:`~gtsam_mig.sensors.rpc_error.ground_to_pixel_scale`,
+px per metre East / North at the RPC's offset point), C_g = B_h^-1 C B_h^-T, and written as RMS
+per horizontal axis, sqrt(trace(C_g) / 2): the scalar RPC00B field cannot carry C_g's
+anisotropy or the posterior correlation between images. ERR_RAND is the point-to-point error
+the adjustment used (the file's, or the stated assumption). When the prior rested on an
+assumption (``--assumed-bias-m``), the posterior is valid given it and is written all the same;
+``summary.json``'s ``accuracy_written`` says so per image. A fixed image is not adjusted: its
+RPC and accuracy are written as given.
 """
 
 from __future__ import annotations
@@ -15,16 +29,23 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.imagery.rpc_bundle import AdjustmentResult
+from gtsam_mig.imagery.rpc_bundle import AdjustmentResult, ImageStatistics
+from gtsam_mig.imagery.stack import StackImage
 from gtsam_mig.io.reports import POINT_HEADER, RELIABILITY_HEADER, point_rows, write_csv, write_points_geojson
 from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
-from gtsam_mig.sensors.rpc import RPCValidityWarning
-from gtsam_mig.sensors.rpc_error import BiasedRPCModel, ground_to_pixel_scale
+from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
+from gtsam_mig.sensors.dg_isd_writer import adjusted_samples, write_adjusted_isd
+from gtsam_mig.sensors.parameter_subset import ParameterSubset
+from gtsam_mig.sensors.pushbroom import PushbroomModel
+from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel, RPCValidityWarning
+from gtsam_mig.sensors.rpc_error import ground_to_pixel_scale
 from gtsam_mig.sensors.rpc_readers import read_rpc
 
 IMAGE_HEADER = ("image", "observations", "inliers", "mean_col_before_px", "mean_row_before_px", "rms_col_before_px",
                 "rms_row_before_px", "mean_col_after_px", "mean_row_after_px", "rms_col_after_px", "rms_row_after_px",
-                "bias_col_px", "bias_row_px", "sigma_bias_col_px", "sigma_bias_row_px", "bias_correlation", "rpc_exact")
+                "bias_col_px", "bias_row_px", "sigma_bias_col_px", "sigma_bias_row_px", "bias_correlation", "rpc_exact",
+                "model", "err_bias_m", "err_rand_m", "rpc_fit_max_px", "median_convergence_deg")
 
 
 #: One row per image observation (tie point or GCP measurement; the DEM's height measurements are
@@ -74,13 +95,13 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
     setup = result.setup
     problem = setup.problem
     written: list[str] = []
-    checks = {}
+    checks, isd_checks = {}, {}
+    accuracy = accuracy_written(result)
     for i, (image, stats, model) in enumerate(zip(setup.images, result.images, setup.models)):
-        coefficients = stats.folded.coefficients
-        # ERR_BIAS: the prior was an assumption -> unknown (-1); from the file -> the posterior bias in metres
-        coefficients = replace(coefficients, err_bias=None, err_rand=image.rpc.coefficients.err_rand)
-        if image.rpc.coefficients.err_bias is not None:
-            coefficients = replace(coefficients, err_bias=_bias_metres(model, stats.bias_covariance[:2, :2]))
+        coefficients = replace(stats.folded.coefficients, err_bias=accuracy[i]["err_bias_m"], err_rand=accuracy[i]["err_rand_m"])
+        if isinstance(model, ParameterSubset) and isinstance(model.base, PushbroomModel) and model.n_parameters and image.isd:
+            isd, isd_checks[image.image_id] = _write_isd(out, image, model, stats, coefficients, result, i)
+            written.append(str(isd))
         text = write_rpc_text(out / f"{image.image_id}_rpc.txt", coefficients)
         written.append(str(text))
         if image.raster and image.size is not None:
@@ -91,22 +112,28 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
             ground = result.points_lonlath[problem.point_index[rows]]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RPCValidityWarning)
-                difference = reread.ground_to_image(ground) - model.ground_to_image(ground, result.solution.parameters[i])
+                native = problem.frame.to_crs(result.points_enu[problem.point_index[rows]], model.crs)
+                difference = reread.ground_to_image(ground) - model.ground_to_image(native, result.solution.parameters[i])
             checks[image.image_id] = float(np.max(np.abs(difference)))
     image_rows = []
-    for s in result.images:
-        sd = np.sqrt(np.diag(s.bias_covariance))[:2]
-        correlation = s.bias_covariance[0, 1] / (sd[0] * sd[1]) if np.all(sd > 0) else float("nan")
+    for s, written_accuracy in zip(result.images, accuracy):
+        sd = np.sqrt(np.diag(s.shift_covariance_px))
+        correlation = s.shift_covariance_px[0, 1] / (sd[0] * sd[1]) if np.all(sd > 0) else float("nan")
         image_rows.append([s.image_id, s.observations, s.inliers, *map(float, s.mean_before), *map(float, s.rms_before),
-                           *map(float, s.mean_after), *map(float, s.rms_after), *map(float, s.bias[:2]), *map(float, sd),
-                           float(correlation), int(s.folded.exact)])
+                           *map(float, s.mean_after), *map(float, s.rms_after), *map(float, s.shift_px), *map(float, sd),
+                           float(correlation), int(s.folded.exact), s.model,
+                           *(float("nan") if written_accuracy[k] is None else float(written_accuracy[k]) for k in ("err_bias_m", "err_rand_m")),
+                           float(s.folded.max_error), float(s.median_convergence_deg)])
     written.append(str(write_csv(out / "images.csv", IMAGE_HEADER, image_rows)))
     kinds = ["gcp" if g else "tie" for g in setup.is_gcp]
-    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ()) + RELIABILITY_HEADER
+    header = POINT_HEADER + (("dem_dh",) if result.dem_difference is not None else ()) + RELIABILITY_HEADER + ("convergence_deg",)
     reliability = (result.largest_mdb_px, np.array([p.max_shift for p in result.point_reliability]),
                    np.array([not p.untestable for p in result.point_reliability]))
     rows = point_rows(setup.point_ids, kinds, result.points_lonlath, result.covariances_enu, result.ce90, result.le90,
                       result.views, result.residual_rms, result.point_inlier, result.dem_difference, reliability)
+    convergence = result.convergence.point_median_deg if result.convergence is not None else np.full(len(rows), np.nan)
+    for row, angle in zip(rows, convergence):
+        row.append(float(angle))
     written.append(str(write_csv(out / "points.csv", header, rows)))
     written.append(str(write_points_geojson(out / "points.geojson", problem.frame, result.points_enu, header, rows,
                                             result.covariances_enu)))
@@ -118,13 +145,77 @@ def write_outputs(result: AdjustmentResult, out: str | Path) -> dict[str, object
     written.append(str(write_csv(out / "residuals.csv", RESIDUAL_HEADER, residual_rows(result))))
     summary = result.to_dict()
     summary["rpc_check_max_px"] = checks
+    summary["accuracy_written"] = accuracy
+    if isd_checks:
+        summary["isd_check_max_px"] = isd_checks
     summary["files"] = written + [str(out / "summary.json")]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
     return summary
 
 
-def _bias_metres(model: BiasedRPCModel, covariance_px: NDArray[np.float64]) -> float:
+def _bias_metres(rpc: RPCModel, covariance_px: NDArray[np.float64]) -> float:
     """RPC00B ERR_BIAS (RMS m per horizontal axis) of a bias covariance in pixels: B_h^-1 C B_h^-T."""
-    inverse = np.linalg.inv(ground_to_pixel_scale(model.rpc))
+    inverse = np.linalg.inv(ground_to_pixel_scale(rpc))
     metres = inverse @ covariance_px @ inverse.T
     return float(np.sqrt(np.trace(metres) / 2))
+
+
+def _error_metres(model: SensorModel, rpc: RPCModel) -> float | None:
+    """The ERR_RAND (m) the adjustment used for an image: the measurement part of its model."""
+    base = model.base if isinstance(model, ParameterSubset) else model
+    stated = rpc.coefficients.err_rand
+    if stated is not None:
+        return stated
+    source = getattr(base, "error_source", "") or getattr(model, "error_source", "")
+    marker = "ERR_RAND "
+    if marker in source:  # "ERR_RAND 0.3 m (assumed; file: unknown)"
+        return float(source.split(marker, 1)[1].split(" ", 1)[0])
+    return None
+
+
+def accuracy_written(result: AdjustmentResult) -> list[dict]:
+    """Per image, the ERR_BIAS / ERR_RAND (m) its adjusted RPC carries and where they come from (module docstring)."""
+    rows = []
+    for image, stats, model in zip(result.setup.images, result.images, result.setup.models):
+        source = getattr(model, "error_source", "")
+        assumed = "assumed" in source
+        rand = _error_metres(model, image.rpc)
+        if model.n_parameters == 0:
+            rows.append({"image": image.image_id, "err_bias_m": image.rpc.coefficients.err_bias, "err_rand_m": rand,
+                         "source": "fixed image: its RPC's accuracy as given", "rests_on_assumption": assumed})
+            continue
+        rows.append({"image": image.image_id, "err_bias_m": _bias_metres(image.rpc, stats.shift_covariance_px), "err_rand_m": rand,
+                     "source": "posterior image covariance A C_p A' at the image centre, in metres at the image's scale "
+                     "(RMS per horizontal axis)", "rests_on_assumption": assumed,
+                     "image_covariance_ground_m2": _ground_covariance(image.rpc, stats).tolist()})
+    return rows
+
+
+def _ground_covariance(rpc: RPCModel, stats: ImageStatistics) -> NDArray[np.float64]:
+    """C_g = B_h^-1 C B_h^-T (m^2, East / North): the anisotropic form ERR_BIAS summarises."""
+    inverse = np.linalg.inv(ground_to_pixel_scale(rpc))
+    return inverse @ stats.shift_covariance_px @ inverse.T
+
+
+def _write_isd(out: Path, image: StackImage, model: ParameterSubset, stats: ImageStatistics, rpc: RPCCoefficients,
+               result: AdjustmentResult, i: int) -> tuple[Path, float]:
+    """``<image>_isd.xml``: the ISD with the adjusted samples, posterior covariances and refitted RPC,
+    re-read and compared with the adjusted model at the adjusted points (px)."""
+    base = model.base
+    assert isinstance(base, PushbroomModel)
+    full = base.parameters + model.full(stats.bias)
+    covariance = np.zeros((len(full), len(full)))
+    covariance[np.ix_(model.indices, model.indices)] = stats.bias_covariance
+    estimated = np.zeros(len(full), dtype=bool)
+    estimated[model.indices] = True
+    ephemeris, attitude = adjusted_samples(base.geometry, full, covariance, estimated)
+    path = write_adjusted_isd(image.path, out / f"{image.image_id}_isd.xml", ephemeris, attitude, rpc)
+    reread = read_digitalglobe_isd(path).model()
+    problem = result.setup.problem
+    rows = np.flatnonzero(problem.image_index == i)
+    if not len(rows):
+        return path, 0.0
+    ground = problem.frame.to_crs(result.points_enu[problem.point_index[rows]], base.crs)
+    difference = reread.geometry.ground_to_image(ground, np.zeros((len(ground), len(full))), check_bounds=False) - \
+        base.geometry.ground_to_image(ground, np.broadcast_to(full, (len(ground), len(full))).copy(), check_bounds=False)
+    return path, float(np.max(np.abs(difference)))

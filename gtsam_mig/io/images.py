@@ -1,7 +1,9 @@
 """Opening the images of a stack: GeoTIFFs (any GDAL raster) with RPC tags, or RPC files.
 
 An image's id is its file name without extension, as in the tie-point and GCP files. Rasters
-need the ``raster`` extra; RPC files (DigitalGlobe ISD, RPC text, DIMAP, VRT, JSON) need none.
+need the ``raster`` extra; RPC files (DigitalGlobe ISD, RPC text, DIMAP, VRT, JSON) need none. A
+DigitalGlobe ISD brings its physical pushbroom model too
+(:func:`~gtsam_mig.sensors.dg_isd.read_digitalglobe_isd`, :attr:`StackImage.isd`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from pathlib import Path
 from gtsam_mig.imagery.stack import StackImage
 from gtsam_mig.io.geotiff import open_geotiff
 from gtsam_mig.plumbing.errors import InputError
+from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.rpc import RPCModel
 from gtsam_mig.sensors.rpc_readers import read_rpc
 
@@ -38,7 +41,8 @@ def load_images(paths: Sequence[str | Path]) -> list[StackImage]:
             rpc_file = read_rpc(path)
             name = path.name.split(".")[0]
             rpc = RPCModel(rpc_file.model.coefficients, name=name)
-            images.append(StackImage(name, str(path), rpc, rpc_file.image_size, False))
+            isd = read_digitalglobe_isd(path) if rpc_file.format == "digitalglobe_isd" else None
+            images.append(StackImage(name, str(path), rpc, rpc_file.image_size, False, isd=isd))
     ids = [im.image_id for im in images]
     if len(set(ids)) != len(ids):
         raise InputError(f"two images share an id (file name without extension): {ids}")

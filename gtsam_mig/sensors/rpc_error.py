@@ -54,6 +54,23 @@ def _accuracy(value: float | None, assumed: float | None, field: str, name: str)
     return float(assumed), f"{field} {assumed:g} m (assumed; file: unknown)"
 
 
+def random_covariance(rpc: RPCModel, assumed_rand_m: float | None = None) -> tuple[NDArray[np.float64], str]:
+    """ERR_RAND carried into pixels, B_h (ERR_RAND^2 I) B_h' (2 x 2), and where the value came from.
+
+    The measurement covariance of a point in an image whose bias is adjusted by another model
+    (an ISD's pushbroom parameters); :class:`BiasedRPCModel` computes the same.
+
+    Raises
+    ------
+    UnknownAccuracyError
+        ERR_RAND unknown and no assumption given.
+    """
+    assumed = None if assumed_rand_m is None else finite_number(assumed_rand_m, "assumed_rand_m", minimum=0.0)
+    rand, source = _accuracy(rpc.coefficients.err_rand, assumed, "ERR_RAND", rpc.name)
+    scale = ground_to_pixel_scale(rpc)
+    return rand**2 * scale @ scale.T, source
+
+
 class BiasedRPCModel(SensorModel):
     """An RPC with image-space bias parameters whose prior comes from ERR_BIAS.
 
