@@ -276,3 +276,21 @@ def test_err_bias_is_the_image_covariance_in_metres_at_the_images_scale(mixed_ru
         np.testing.assert_allclose(written["image_covariance_ground_m2"], ground, rtol=2e-3, atol=1e-6)
         assert np.isclose(c.err_bias, np.sqrt(np.trace(ground) / 2), rtol=2e-3) and c.err_rand == 0.0
         assert not written["rests_on_assumption"]
+
+
+def test_a_fixed_rpc_image_keeps_its_rpc_and_the_others_adjust(mixed_run):
+    """--fixed-image on an RPC image: no parameter of it is estimated, its folded RPC is the file's own, and
+    its accuracy is written as given; the ISD images (physical, position + attitude) adjust around it."""
+    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
+    from gtsam_mig.io.images import load_images
+    from gtsam_mig.io.tiepoints import read_tiepoints
+
+    block, _, _ = mixed_run
+    images = load_images(block.images)
+    setup = build_problem(images, read_tiepoints(block.ties), physical="position+attitude", fixed=[block.images[-1].name])
+    assert [m.n_parameters for m in setup.models] == [6, 6, 6, 0] and setup.fixed.tolist() == [False, False, False, True]
+    result = adjust(setup, loss=None)
+    stats = result.images[-1]
+    assert stats.model == "rpc bias (fixed)" and stats.folded.coefficients == images[-1].rpc.coefficients
+    assert np.all(stats.shift_px == 0) and result.to_dict()["fixed_images"] == [images[-1].image_id]
+    assert all(np.all(np.isfinite(s.bias)) and len(s.bias) == 6 for s in result.images[:3])
