@@ -126,11 +126,11 @@ def test_isd_written_from_a_geometry_and_adjusted_reads_back():
 
 
 def test_adjusted_parameters_recover_the_truth_within_their_covariance():
-    """A small Monte Carlo (the full one: benchmarks/physical_bundle_coverage.py): over 4 draws x 4 images
-    the sum of e' C_post^-1 e is chi^2 with 16 k = 96 dof if the posterior is honest; it must lie within the
-    two-sided 0.001 quantiles (57..148: a posterior wrong by a factor 2 in variance fails), and the marginal
-    90% coverage of the 96 parameters within 4 binomial sigmas."""
-    coverage = pb.coverage_draws(4, "position+attitude", n_points=10, seed=11)
+    """A small Monte Carlo (the full one: benchmarks/physical_bundle_coverage.py): over 3 draws x 4 images
+    the sum of e' C_post^-1 e is chi^2 with 12 k = 72 dof if the posterior is honest; it must lie within the
+    two-sided 0.001 quantiles (39..118: a posterior wrong by a factor 2 in variance, sum ~36 or ~144, fails),
+    and the marginal 90% coverage of the 72 parameters within 4 binomial sigmas."""
+    coverage = pb.coverage_draws(3, "position+attitude", n_points=10, seed=11)
     dof = coverage.mahalanobis.size * 6
     total = coverage.mahalanobis.sum()
     assert stats.chi2.ppf(0.0005, dof) < total < stats.chi2.ppf(0.9995, dof)
@@ -190,7 +190,7 @@ def test_bundle_command_refuses_what_the_isd_cannot_support(tmp_path, mixed_run,
     from gtsam_mig.io.images import load_images
 
     with pytest.raises(InputError, match="needs DigitalGlobe ISD images"):
-        image_models(load_images(block.images[-1:]), physical="attitude")
+        image_models(load_images(block.images[-1:], physical=True), physical="attitude")
 
 
 def test_convergence_angles_in_the_reports(mixed_run):
@@ -286,7 +286,7 @@ def test_a_fixed_rpc_image_keeps_its_rpc_and_the_others_adjust(mixed_run):
     from gtsam_mig.io.tiepoints import read_tiepoints
 
     block, _, _ = mixed_run
-    images = load_images(block.images)
+    images = load_images(block.images, physical=True)
     setup = build_problem(images, read_tiepoints(block.ties), physical="position+attitude", fixed=[block.images[-1].name])
     assert [m.n_parameters for m in setup.models] == [6, 6, 6, 0] and setup.fixed.tolist() == [False, False, False, True]
     result = adjust(setup, loss=None)

@@ -120,7 +120,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning
 
     bar = ProgressBar()
-    images = load_images(args.images)
+    images = load_images(args.images, physical=args.adjust is not None)
     ties = read_tiepoints(args.ties)
     gcps = [g for path in args.gcp for g in read_gcp_file(path)]
     dem = None

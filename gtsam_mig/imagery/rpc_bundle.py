@@ -132,7 +132,8 @@ def _physical_model(image: StackImage, indices: tuple[int, ...], assumed_rand_m:
     subset = ParameterSubset(model, indices)
     _, rand_source = random_covariance(image.rpc, assumed_rand_m)
     stated = ", ".join(f"{name} {sigma[k]:.3g}" for name, k in zip(subset.names, indices))
-    subset.error_source = f"pushbroom ({len(indices)} of 18 parameters), prior from the ISD's EPH/ATT covariance ({stated}); {rand_source}"
+    subset.error_source = (f"pushbroom ({len(indices)} of 18 parameters), prior from the ISD's EPH/ATT covariance ({stated}); {rand_source}"
+                           if indices else f"pushbroom; {rand_source}")
     return subset
 
 

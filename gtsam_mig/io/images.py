@@ -22,8 +22,11 @@ from gtsam_mig.sensors.rpc_readers import read_rpc
 RASTER_SUFFIXES = (".tif", ".tiff", ".vrt", ".ntf", ".jp2", ".img")
 
 
-def load_images(paths: Sequence[str | Path]) -> list[StackImage]:
+def load_images(paths: Sequence[str | Path], physical: bool = False) -> list[StackImage]:
     """Open each image as a :class:`~gtsam_mig.imagery.stack.StackImage` (module docstring).
+
+    With `physical`, a DigitalGlobe ISD's pushbroom model is read too (a stricter reader than
+    its RPC's: optical distortion or non-uniform line timing are refused).
 
     Raises
     ------
@@ -41,7 +44,7 @@ def load_images(paths: Sequence[str | Path]) -> list[StackImage]:
             rpc_file = read_rpc(path)
             name = path.name.split(".")[0]
             rpc = RPCModel(rpc_file.model.coefficients, name=name)
-            isd = read_digitalglobe_isd(path) if rpc_file.format == "digitalglobe_isd" else None
+            isd = read_digitalglobe_isd(path) if physical and rpc_file.format == "digitalglobe_isd" else None
             images.append(StackImage(name, str(path), rpc, rpc_file.image_size, False, isd=isd))
     ids = [im.image_id for im in images]
     if len(set(ids)) != len(ids):
