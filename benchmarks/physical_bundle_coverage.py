@@ -30,16 +30,20 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--groups", nargs="+", default=["position+attitude", "attitude"])
     args = parser.parse_args()
-    print(f"{'groups':<20} {'draws':>6} {'images':>7} {'joint 90%':>10} {'+-':>6} {'marginal 90%':>13} {'+-':>6} "
-          f"{'mean d2':>8} {'k':>3} {'s/draw':>7}")
+    print(
+        f"{'groups':<20} {'draws':>6} {'images':>7} {'joint 90%':>10} {'+-':>6} {'marginal 90%':>13} {'+-':>6} "
+        f"{'mean d2':>8} {'k':>3} {'s/draw':>7}"
+    )
     for groups in args.groups:
         start = time.perf_counter()
         cov = coverage_draws(args.draws, groups, args.points, seed=args.seed, progress=ProgressBar(delay=2.0))
         elapsed = (time.perf_counter() - start) / args.draws
         k = cov.marginal.shape[2]
         marginal_se = np.sqrt(0.09 / cov.marginal.size)
-        print(f"{groups:<20} {args.draws:>6} {cov.joint.size:>7} {cov.joint_rate:>10.3f} {cov.binomial_sigma():>6.3f} "
-              f"{cov.marginal_rate:>13.3f} {marginal_se:>6.3f} {cov.mahalanobis.mean():>8.2f} {k:>3} {elapsed:>7.2f}")
+        print(
+            f"{groups:<20} {args.draws:>6} {cov.joint.size:>7} {cov.joint_rate:>10.3f} {cov.binomial_sigma():>6.3f} "
+            f"{cov.marginal_rate:>13.3f} {marginal_se:>6.3f} {cov.mahalanobis.mean():>8.2f} {k:>3} {elapsed:>7.2f}"
+        )
 
 
 if __name__ == "__main__":

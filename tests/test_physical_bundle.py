@@ -106,23 +106,44 @@ def test_isd_written_from_a_geometry_and_adjusted_reads_back():
     import tempfile
 
     with tempfile.TemporaryDirectory() as folder:
-        out = write_adjusted_isd(TEMPLATE, Path(folder) / "adjusted.xml", *adjusted_samples(model.geometry, p, posterior, estimated))
+        out = write_adjusted_isd(
+            TEMPLATE, Path(folder) / "adjusted.xml", *adjusted_samples(model.geometry, p, posterior, estimated)
+        )
         again = read_digitalglobe_isd(out)
         c = real.rpc.coefficients
-        ground = transform(np.array([[c.lon_offset + dx * c.lon_scale * 0.8, c.lat_offset + dy * c.lat_scale * 0.8, c.height_offset]
-                                     for dx in (-1, 0, 1) for dy in (-1, 0, 1)]), GEODETIC, ECEF)
+        ground = transform(
+            np.array(
+                [
+                    [c.lon_offset + dx * c.lon_scale * 0.8, c.lat_offset + dy * c.lat_scale * 0.8, c.height_offset]
+                    for dx in (-1, 0, 1)
+                    for dy in (-1, 0, 1)
+                ]
+            ),
+            GEODETIC,
+            ECEF,
+        )
         moved = model.ground_to_image(ground, p) - model.ground_to_image(ground)
         assert np.abs(moved).max() > 3  # the correction matters
         assert np.abs(again.model().ground_to_image(ground) - model.ground_to_image(ground, p)).max() < 1e-4
-        np.testing.assert_allclose(again.parameter_covariance[0:3, 0:3], posterior[0:3, 0:3], atol=1e-7)  # frames at t_ref
+        np.testing.assert_allclose(
+            again.parameter_covariance[0:3, 0:3], posterior[0:3, 0:3], atol=1e-7
+        )  # frames at t_ref
         np.testing.assert_allclose(again.parameter_covariance[9:12, 9:12], posterior[9:12, 9:12], rtol=1e-6, atol=1e-17)
         files = pb.write_isd_files(folder, TEMPLATE, (0,))
         synthetic = read_digitalglobe_isd(files[0])
         geometry = pb.stack_images((0,))[0].isd.geometry
-        points = transform(pb.draw(pb.stack_images((0,)), "attitude", 5, np.random.default_rng(0)).points_lonlath, GEODETIC, ECEF)
-        assert np.abs(synthetic.model().ground_to_image(points) - PushbroomModel(geometry).ground_to_image(points)).max() < 1e-6
-        np.testing.assert_allclose(np.sqrt(np.diag(synthetic.parameter_covariance))[[0, 1, 2, 9, 10, 11]],
-                                   [pb.POSITION_SIGMA] * 3 + [pb.ATTITUDE_SIGMA] * 3, rtol=1e-6)
+        points = transform(
+            pb.draw(pb.stack_images((0,)), "attitude", 5, np.random.default_rng(0)).points_lonlath, GEODETIC, ECEF
+        )
+        assert (
+            np.abs(synthetic.model().ground_to_image(points) - PushbroomModel(geometry).ground_to_image(points)).max()
+            < 1e-6
+        )
+        np.testing.assert_allclose(
+            np.sqrt(np.diag(synthetic.parameter_covariance))[[0, 1, 2, 9, 10, 11]],
+            [pb.POSITION_SIGMA] * 3 + [pb.ATTITUDE_SIGMA] * 3,
+            rtol=1e-6,
+        )
 
 
 def test_adjusted_parameters_recover_the_truth_within_their_covariance():
@@ -143,8 +164,21 @@ def mixed_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("physical")
     block = pb.write_block(folder / "in", TEMPLATE, n_points=12, seed=2, groups="attitude")
     out = folder / "out"
-    args = ["bundle", *map(str, block.images), "--ties", str(block.ties), "--adjust", "attitude",
-            "--fixed-image", block.images[0].name, "--loss", "none", "--out", str(out), "--json"]
+    args = [
+        "bundle",
+        *map(str, block.images),
+        "--ties",
+        str(block.ties),
+        "--adjust",
+        "attitude",
+        "--fixed-image",
+        block.images[0].name,
+        "--loss",
+        "none",
+        "--out",
+        str(out),
+        "--json",
+    ]
     import contextlib
     import io
 
@@ -163,7 +197,10 @@ def test_bundle_command_adjusts_isd_images_with_a_fixed_one(mixed_run):
     names = [p["name"] for p in summary["images"][1]["parameters"]]
     assert names == ["roll", "pitch", "yaw"]
     # the adjusted ISDs re-read equal the adjusted models; the refitted RPCs' fit error is reported
-    assert set(summary["isd_check_max_px"]) == {"pair0-aft", "pair1-fwd"} and max(summary["isd_check_max_px"].values()) < 1e-3
+    assert (
+        set(summary["isd_check_max_px"]) == {"pair0-aft", "pair1-fwd"}
+        and max(summary["isd_check_max_px"].values()) < 1e-3
+    )
     for s in summary["images"][1:3]:
         assert not s["rpc_exact"] and 0 <= s["rpc_fit_max_px"] < 0.05
     assert max(summary["rpc_check_max_px"].values()) < 0.05
@@ -223,8 +260,11 @@ def test_located_with_the_adjusted_rpcs_accuracy_reproduces_the_adjustments(mixe
     from gtsam_mig.io.tiepoints import read_tiepoints
 
     ties = read_tiepoints(block.ties)
-    first = {ties.image_ids[i].split(".")[0]: (ties.pixels[m], ties.sigmas[m, 0])
-             for m, i in enumerate(ties.image_index) if ties.point_index[m] == 0}
+    first = {
+        ties.image_ids[i].split(".")[0]: (ties.pixels[m], ties.sigmas[m, 0])
+        for m, i in enumerate(ties.image_index)
+        if ties.point_index[m] == 0
+    }
     images = []
     own = []
     ratios = []
@@ -232,8 +272,14 @@ def test_located_with_the_adjusted_rpcs_accuracy_reproduces_the_adjustments(mixe
         measured, sigma = first[image_id]
         pixel = [float(v) for v in measured]
         rpc_path = out / f"{image_id}_rpc.txt"
-        images.append({"id": image_id, "measurement": pixel, "measurement_covariance": (sigma**2 * np.eye(2)).tolist(),
-                       "sensor": {"type": "rpc", "path": str(rpc_path)}})
+        images.append(
+            {
+                "id": image_id,
+                "measurement": pixel,
+                "measurement_covariance": (sigma**2 * np.eye(2)).tolist(),
+                "sensor": {"type": "rpc", "path": str(rpc_path)},
+            }
+        )
         model = BiasedRPCModel(read_rpc(rpc_path).model)
         model._covariance = np.array(rows[image_id]["image_covariance_px2"])  # the adjustment's own, anisotropic
         own.append(ImageObservation(model, pixel, sigma**2 * np.eye(2), image_id=image_id))
@@ -241,7 +287,9 @@ def test_located_with_the_adjusted_rpcs_accuracy_reproduces_the_adjustments(mixe
         assert np.isclose(written[image_id]["err_bias_m"], np.sqrt(ground.sum() / 2))
         ratios.append((ground.sum() / 2 / ground[1], ground.sum() / 2 / ground[0]))
     document = tmp_path / "p0.json"
-    document.write_text(json.dumps({"format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979", "images": images}))
+    document.write_text(
+        json.dumps({"format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979", "images": images})
+    )
     import contextlib
     import io
 
@@ -269,8 +317,12 @@ def test_err_bias_is_the_image_covariance_in_metres_at_the_images_scale(mixed_ru
         c = rpc.coefficients
         centre = np.array([c.lon_offset, c.lat_offset, c.height_offset])
         frame = LocalFrame.at(centre, GEODETIC)
-        scale = np.column_stack([(rpc.ground_to_image(frame.to_crs(e, GEODETIC)) - rpc.ground_to_image(frame.to_crs(-e, GEODETIC))) / 2
-                                 for e in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))])
+        scale = np.column_stack(
+            [
+                (rpc.ground_to_image(frame.to_crs(e, GEODETIC)) - rpc.ground_to_image(frame.to_crs(-e, GEODETIC))) / 2
+                for e in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+            ]
+        )
         inverse = np.linalg.inv(scale)
         ground = inverse @ np.array(s["image_covariance_px2"]) @ inverse.T
         np.testing.assert_allclose(written["image_covariance_ground_m2"], ground, rtol=2e-3, atol=1e-6)
@@ -287,8 +339,15 @@ def test_a_fixed_rpc_image_keeps_its_rpc_and_the_others_adjust(mixed_run):
 
     block, _, _ = mixed_run
     images = load_images(block.images, physical=True)
-    setup = build_problem(images, read_tiepoints(block.ties), physical="position+attitude", fixed=[block.images[-1].name])
-    assert [m.n_parameters for m in setup.models] == [6, 6, 6, 0] and setup.fixed.tolist() == [False, False, False, True]
+    setup = build_problem(
+        images, read_tiepoints(block.ties), physical="position+attitude", fixed=[block.images[-1].name]
+    )
+    assert [m.n_parameters for m in setup.models] == [6, 6, 6, 0] and setup.fixed.tolist() == [
+        False,
+        False,
+        False,
+        True,
+    ]
     result = adjust(setup, loss=None)
     stats = result.images[-1]
     assert stats.model == "rpc bias (fixed)" and stats.folded.coefficients == images[-1].rpc.coefficients

@@ -46,7 +46,9 @@ ATTITUDE_SIGMA = 5e-6
 IMAGES = (0, 1, 2, 3)
 
 
-def prior_covariance(position_sigma: float = POSITION_SIGMA, attitude_sigma: float = ATTITUDE_SIGMA) -> NDArray[np.float64]:
+def prior_covariance(
+    position_sigma: float = POSITION_SIGMA, attitude_sigma: float = ATTITUDE_SIGMA
+) -> NDArray[np.float64]:
     """C_p (18 x 18) of an ISD that states position and attitude covariances only."""
     sigma = np.zeros(N_PARAMETERS)
     sigma[0:3], sigma[9:12] = position_sigma, attitude_sigma
@@ -65,19 +67,36 @@ def _rpcs(images: tuple[int, ...], half_size_deg: float) -> tuple[RPCModel, ...]
     return tuple(out)
 
 
-def stack_images(images: tuple[int, ...] = IMAGES, position_sigma: float = POSITION_SIGMA,
-                 attitude_sigma: float = ATTITUDE_SIGMA, half_size_deg: float = 0.02) -> list[StackImage]:
+def stack_images(
+    images: tuple[int, ...] = IMAGES,
+    position_sigma: float = POSITION_SIGMA,
+    attitude_sigma: float = ATTITUDE_SIGMA,
+    half_size_deg: float = 0.02,
+) -> list[StackImage]:
     """The images as a bundle stack: each an ISD (in memory) with its pushbroom model and fitted RPC."""
     covariance = prior_covariance(position_sigma, attitude_sigma)
     out = []
     for k, rpc in zip(images, _rpcs(tuple(images), half_size_deg)):
         geometry = _geometries()[k]
         c = rpc.coefficients
-        corners = np.array([[c.lon_offset + sx * c.lon_scale, c.lat_offset + sy * c.lat_scale, c.height_offset]
-                            for sx, sy in ((-1, 1), (1, 1), (1, -1), (-1, -1))])
+        corners = np.array(
+            [
+                [c.lon_offset + sx * c.lon_scale, c.lat_offset + sy * c.lat_scale, c.height_offset]
+                for sx, sy in ((-1, 1), (1, 1), (1, -1), (-1, -1))
+            ]
+        )
         view = {"InTrackViewAngle": 0.0, "CrossTrackViewAngle": 0.0, "OffNadirViewAngle": 0.0, "GSD": 0.5}
         isd = DigitalGlobeImage(geometry, rpc, covariance, "WV01", view, corners, "")
-        out.append(StackImage(geometry.name, f"{geometry.name}.xml", rpc, (geometry.camera.n_samples, geometry.n_lines), False, isd=isd))
+        out.append(
+            StackImage(
+                geometry.name,
+                f"{geometry.name}.xml",
+                rpc,
+                (geometry.camera.n_samples, geometry.n_lines),
+                False,
+                isd=isd,
+            )
+        )
     return out
 
 
@@ -85,13 +104,19 @@ def stack_images(images: tuple[int, ...] = IMAGES, position_sigma: float = POSIT
 class PhysicalDraw:
     """One draw of the testbed: true corrections and tie points measured through the true models."""
 
-    truth: NDArray[np.float64]          # (N, 18) true corrections
+    truth: NDArray[np.float64]  # (N, 18) true corrections
     points_lonlath: NDArray[np.float64]  # (P, 3)
     ties: TiePoints
 
 
-def draw(images: list[StackImage], groups: str, n_points: int, rng: np.random.Generator, pixel_sigma: float = 0.3,
-         half_size_deg: float = 0.015) -> PhysicalDraw:
+def draw(
+    images: list[StackImage],
+    groups: str,
+    n_points: int,
+    rng: np.random.Generator,
+    pixel_sigma: float = 0.3,
+    half_size_deg: float = 0.015,
+) -> PhysicalDraw:
     """True corrections of `groups` from the images' prior, and `n_points` tie points seen by every image."""
     indices = np.array(pushbroom_indices(groups))
     truth = np.zeros((len(images), N_PARAMETERS))
@@ -100,14 +125,27 @@ def draw(images: list[StackImage], groups: str, n_points: int, rng: np.random.Ge
         c = im.isd.parameter_covariance[np.ix_(indices, indices)]
         truth[i, indices] = rng.multivariate_normal(np.zeros(len(indices)), c)
     lat, lon, _ = TRUTH_LATLONH
-    lonlath = np.column_stack([lon + rng.uniform(-half_size_deg, half_size_deg, n_points),
-                               lat + rng.uniform(-half_size_deg, half_size_deg, n_points), rng.uniform(1600.0, 1800.0, n_points)])
+    lonlath = np.column_stack(
+        [
+            lon + rng.uniform(-half_size_deg, half_size_deg, n_points),
+            lat + rng.uniform(-half_size_deg, half_size_deg, n_points),
+            rng.uniform(1600.0, 1800.0, n_points),
+        ]
+    )
     ecef = transform(lonlath, GEODETIC, ECEF)
-    pixels = np.stack([PushbroomModel(im.isd.geometry).ground_to_image(ecef, truth[i]) for i, im in enumerate(images)], axis=1)
+    pixels = np.stack(
+        [PushbroomModel(im.isd.geometry).ground_to_image(ecef, truth[i]) for i, im in enumerate(images)], axis=1
+    )
     pixels = pixels + rng.normal(0.0, pixel_sigma, pixels.shape)
     n = len(images)
-    ties = TiePoints([f"p{j}" for j in range(n_points)], [im.image_id for im in images], np.repeat(np.arange(n_points), n),
-                     np.tile(np.arange(n), n_points), pixels.reshape(-1, 2), np.full((n_points * n, 2), pixel_sigma))
+    ties = TiePoints(
+        [f"p{j}" for j in range(n_points)],
+        [im.image_id for im in images],
+        np.repeat(np.arange(n_points), n),
+        np.tile(np.arange(n), n_points),
+        pixels.reshape(-1, 2),
+        np.full((n_points * n, 2), pixel_sigma),
+    )
     return PhysicalDraw(truth, lonlath, ties)
 
 
@@ -142,8 +180,15 @@ class Coverage:
         return float(np.sqrt(rate * (1 - rate) / self.joint.size))
 
 
-def coverage_draws(n_draws: int, groups: str = "position+attitude", n_points: int = 10, seed: int = 0,
-                   images: tuple[int, ...] = IMAGES, pixel_sigma: float = 0.3, progress: Progress | None = None) -> Coverage:
+def coverage_draws(
+    n_draws: int,
+    groups: str = "position+attitude",
+    n_points: int = 10,
+    seed: int = 0,
+    images: tuple[int, ...] = IMAGES,
+    pixel_sigma: float = 0.3,
+    progress: Progress | None = None,
+) -> Coverage:
     """`n_draws` adjustments of fresh draws (:func:`draw`), each by :func:`~gtsam_mig.estimation.bundle.solve_bundle`.
 
     Raises
@@ -176,28 +221,50 @@ def coverage_draws(n_draws: int, groups: str = "position+attitude", n_points: in
     return Coverage(joint, marginal, distance)
 
 
-def write_isd_files(folder: str | Path, template: str | Path, images: tuple[int, ...] = IMAGES,
-                    epoch: str = "2020-06-01T18:00:00.000000") -> list[Path]:
+def write_isd_files(
+    folder: str | Path,
+    template: str | Path,
+    images: tuple[int, ...] = IMAGES,
+    epoch: str = "2020-06-01T18:00:00.000000",
+) -> list[Path]:
     """The stack's images as ISD files ``<name>.xml`` in `folder` (:func:`~gtsam_mig.sensors.dg_isd_writer.write_isd`
     on `template`, a real ISD whose other sections are kept), with the prior's EPH/ATT covariances."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    return [write_isd(template, folder / f"{im.image_id}.xml", im.isd.geometry, im.rpc.coefficients, np.datetime64(epoch, "ns"),
-                      im.isd.parameter_covariance) for im in stack_images(images) if im.isd is not None]
+    return [
+        write_isd(
+            template,
+            folder / f"{im.image_id}.xml",
+            im.isd.geometry,
+            im.rpc.coefficients,
+            np.datetime64(epoch, "ns"),
+            im.isd.parameter_covariance,
+        )
+        for im in stack_images(images)
+        if im.isd is not None
+    ]
 
 
 @dataclass(frozen=True)
 class BlockFiles:
     """A mixed block on disk (:func:`write_block`)."""
 
-    images: list[Path]            # ISD files, then the RPC file
+    images: list[Path]  # ISD files, then the RPC file
     ties: Path
-    truth: NDArray[np.float64]    # (N, 18) true corrections of every image's physical model
+    truth: NDArray[np.float64]  # (N, 18) true corrections of every image's physical model
     points_lonlath: NDArray[np.float64]
 
 
-def write_block(folder: str | Path, template: str | Path, n_points: int = 12, seed: int = 0, n_isd: int = 3,
-                rpc_err_bias: float = 2.5, groups: str = "position+attitude", pixel_sigma: float = 0.3) -> BlockFiles:
+def write_block(
+    folder: str | Path,
+    template: str | Path,
+    n_points: int = 12,
+    seed: int = 0,
+    n_isd: int = 3,
+    rpc_err_bias: float = 2.5,
+    groups: str = "position+attitude",
+    pixel_sigma: float = 0.3,
+) -> BlockFiles:
     """`n_isd` images as ISDs and the next one as an RPC text file (ERR_BIAS `rpc_err_bias` m, its bias
     the true corrections of its physical model), with tie points seen by all, in `folder`."""
     from gtsam_mig.io.rpc_writer import write_rpc_text
@@ -210,9 +277,17 @@ def write_block(folder: str | Path, template: str | Path, n_points: int = 12, se
     rpc = stack[n_isd].rpc.coefficients
     from dataclasses import replace
 
-    rpc_file = write_rpc_text(folder / f"{stack[n_isd].image_id}_rpc.txt", replace(rpc, err_bias=rpc_err_bias, err_rand=0.0))
+    rpc_file = write_rpc_text(
+        folder / f"{stack[n_isd].image_id}_rpc.txt", replace(rpc, err_bias=rpc_err_bias, err_rand=0.0)
+    )
     names = [p.name for p in isd_files] + [rpc_file.name]
-    ties = TiePoints(sample.ties.point_ids, names, sample.ties.point_index, sample.ties.image_index, sample.ties.pixels,
-                     sample.ties.sigmas)
+    ties = TiePoints(
+        sample.ties.point_ids,
+        names,
+        sample.ties.point_index,
+        sample.ties.image_index,
+        sample.ties.pixels,
+        sample.ties.sigmas,
+    )
     ties_file = write_tiepoints(folder / "ties.csv", ties, "physical_bundle.write_block")
     return BlockFiles(isd_files + [rpc_file], ties_file, sample.truth, sample.points_lonlath)

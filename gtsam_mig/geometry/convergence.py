@@ -57,8 +57,9 @@ def ray_directions(ground_partials: NDArray[np.float64]) -> NDArray[np.float64]:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def convergence_angles(ground_partials: NDArray[np.float64], point_index: NDArray[np.intp], image_index: NDArray[np.intp],
-                       n_points: int) -> ConvergenceAngles:
+def convergence_angles(
+    ground_partials: NDArray[np.float64], point_index: NDArray[np.intp], image_index: NDArray[np.intp], n_points: int
+) -> ConvergenceAngles:
     """Convergence angles of observations (B of each, in one common ground frame) of `n_points` points.
 
     Every point's observations are paired two by two (an image seen twice at one point is not
@@ -71,7 +72,7 @@ def convergence_angles(ground_partials: NDArray[np.float64], point_index: NDArra
     pair_angles: dict[tuple[int, int], list[float]] = {}
     point_median = np.full(n_points, np.nan)
     for j in range(n_points):
-        rows = order[starts[j]:starts[j + 1]]
+        rows = order[starts[j] : starts[j + 1]]
         if len(rows) < 2:
             continue
         first, second = np.triu_indices(len(rows), 1)

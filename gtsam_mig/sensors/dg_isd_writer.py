@@ -43,12 +43,17 @@ _UPPER4 = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3
 def _xi(q: NDArray[np.float64]) -> NDArray[np.float64]:
     """Xi(q) (n, 4, 3) of (n, 4) quaternions (x, y, z, s): d q = Xi(q) dtheta / 2."""
     x, y, z, s = q.T
-    return np.stack([np.stack([s, -z, y], -1), np.stack([z, s, -x], -1), np.stack([-y, x, s], -1), np.stack([-x, -y, -z], -1)], 1)
+    return np.stack(
+        [np.stack([s, -z, y], -1), np.stack([z, s, -x], -1), np.stack([-y, x, s], -1), np.stack([-x, -y, -z], -1)], 1
+    )
 
 
-def adjusted_samples(geometry: PushbroomGeometry, parameters: NDArray[np.float64],
-                     covariance: NDArray[np.float64] | None = None,
-                     estimated: NDArray[np.bool_] | None = None) -> tuple[Ephemeris, Attitude]:
+def adjusted_samples(
+    geometry: PushbroomGeometry,
+    parameters: NDArray[np.float64],
+    covariance: NDArray[np.float64] | None = None,
+    estimated: NDArray[np.bool_] | None = None,
+) -> tuple[Ephemeris, Attitude]:
     """The ephemeris and attitude samples with corrections `parameters` (18,) applied (module docstring).
 
     Parameters
@@ -108,10 +113,18 @@ def _set(root: ET.Element, where: str, text: str, path: Path) -> None:
 
 def write_rpb(root: ET.Element, rpc: RPCCoefficients, path: Path, where: str = "RPB/IMAGE") -> None:
     """Set the RPB section's RPC00B fields (ERRBIAS / ERRRAND -1 when unknown) in an ISD tree."""
-    fields = {"LINEOFFSET": rpc.line_offset, "LINESCALE": rpc.line_scale, "SAMPOFFSET": rpc.samp_offset,
-              "SAMPSCALE": rpc.samp_scale, "LATOFFSET": rpc.lat_offset, "LATSCALE": rpc.lat_scale,
-              "LONGOFFSET": rpc.lon_offset, "LONGSCALE": rpc.lon_scale, "HEIGHTOFFSET": rpc.height_offset,
-              "HEIGHTSCALE": rpc.height_scale}
+    fields = {
+        "LINEOFFSET": rpc.line_offset,
+        "LINESCALE": rpc.line_scale,
+        "SAMPOFFSET": rpc.samp_offset,
+        "SAMPSCALE": rpc.samp_scale,
+        "LATOFFSET": rpc.lat_offset,
+        "LATSCALE": rpc.lat_scale,
+        "LONGOFFSET": rpc.lon_offset,
+        "LONGSCALE": rpc.lon_scale,
+        "HEIGHTOFFSET": rpc.height_offset,
+        "HEIGHTSCALE": rpc.height_scale,
+    }
     for name, value in fields.items():
         _set(root, f"{where}/{name}", _number(value), path)
     for name, value in (("ERRBIAS", rpc.err_bias), ("ERRRAND", rpc.err_rand)):
@@ -119,13 +132,18 @@ def write_rpb(root: ET.Element, rpc: RPCCoefficients, path: Path, where: str = "
         if element is None:
             element = ET.SubElement(root.find(where), name)  # type: ignore[arg-type]
         element.text = "-1" if value is None else _number(value)
-    for name, values in (("LINENUMCOEF", rpc.line_num), ("LINEDENCOEF", rpc.line_den), ("SAMPNUMCOEF", rpc.samp_num),
-                         ("SAMPDENCOEF", rpc.samp_den)):
+    for name, values in (
+        ("LINENUMCOEF", rpc.line_num),
+        ("LINEDENCOEF", rpc.line_den),
+        ("SAMPNUMCOEF", rpc.samp_num),
+        ("SAMPDENCOEF", rpc.samp_den),
+    ):
         _set(root, f"{where}/{name}List/{name}", " ".join(_number(v) for v in values), path)
 
 
-def write_adjusted_isd(source: str | Path, out: str | Path, ephemeris: Ephemeris, attitude: Attitude,
-                       rpc: RPCCoefficients | None = None) -> Path:
+def write_adjusted_isd(
+    source: str | Path, out: str | Path, ephemeris: Ephemeris, attitude: Attitude, rpc: RPCCoefficients | None = None
+) -> Path:
     """The ISD `source` with its EPH and ATT rows replaced by `ephemeris` and `attitude` (same sample
     times: :func:`adjusted_samples`) and its RPB by `rpc`; everything else as in the file.
 
@@ -147,9 +165,18 @@ def write_adjusted_isd(source: str | Path, out: str | Path, ephemeris: Ephemeris
         raise FileFormatError("not a DigitalGlobe ISD with EPH and ATT lists", source)
     eph_cov = np.zeros((len(ephemeris.times), 3, 3)) if ephemeris.covariances is None else ephemeris.covariances
     att_cov = np.zeros((len(attitude.times), 4, 4)) if attitude.covariances is None else attitude.covariances
-    _rows(eph, "EPHEMLIST", np.column_stack([ephemeris.positions, ephemeris.velocities,
-                                             np.array([[c[i, j] for i, j in _UPPER3] for c in eph_cov])]))
-    _rows(att, "ATTLIST", np.column_stack([attitude.quaternions, np.array([[c[i, j] for i, j in _UPPER4] for c in att_cov])]))
+    _rows(
+        eph,
+        "EPHEMLIST",
+        np.column_stack(
+            [ephemeris.positions, ephemeris.velocities, np.array([[c[i, j] for i, j in _UPPER3] for c in eph_cov])]
+        ),
+    )
+    _rows(
+        att,
+        "ATTLIST",
+        np.column_stack([attitude.quaternions, np.array([[c[i, j] for i, j in _UPPER4] for c in att_cov])]),
+    )
     if rpc is not None:
         if root.find("RPB/IMAGE") is None:
             raise FileFormatError("the ISD has no RPB section to write the adjusted RPC into", source)
@@ -176,8 +203,14 @@ def _time(epoch: np.datetime64, seconds: float) -> str:
     return str(epoch + np.timedelta64(round(seconds * 1e9), "ns")) + "Z"
 
 
-def write_isd(template: str | Path, out: str | Path, geometry: PushbroomGeometry, rpc: RPCCoefficients, epoch: np.datetime64,
-              parameter_covariance: NDArray[np.float64] | None = None) -> Path:
+def write_isd(
+    template: str | Path,
+    out: str | Path,
+    geometry: PushbroomGeometry,
+    rpc: RPCCoefficients,
+    epoch: np.datetime64,
+    parameter_covariance: NDArray[np.float64] | None = None,
+) -> Path:
     """A pushbroom geometry as an ISD: `template`'s tree with its EPH, ATT, timing, camera and RPB replaced.
 
     The ephemeris times are seconds from `epoch` (EPH/STARTTIME), starting at 0, evenly spaced
@@ -196,7 +229,9 @@ def write_isd(template: str | Path, out: str | Path, geometry: PushbroomGeometry
     if abs(eph.times[0]) > 1e-9:
         raise InputError("the ephemeris must start at the epoch (time 0) to be written as an ISD")
     if parameter_covariance is not None:
-        eph, att = adjusted_samples(geometry, np.zeros(N_PARAMETERS), parameter_covariance, np.ones(N_PARAMETERS, dtype=bool))
+        eph, att = adjusted_samples(
+            geometry, np.zeros(N_PARAMETERS), parameter_covariance, np.ones(N_PARAMETERS, dtype=bool)
+        )
     try:
         tree = ET.parse(template)
     except (ET.ParseError, OSError) as exc:
@@ -207,8 +242,20 @@ def write_isd(template: str | Path, out: str | Path, geometry: PushbroomGeometry
     eph_cov = np.zeros((len(eph.times), 3, 3)) if eph.covariances is None else eph.covariances
     att_cov = np.zeros((len(att.times), 4, 4)) if att.covariances is None else att.covariances
     for section, data, times, tag, columns in (
-        ("EPH", eph, eph.times, "EPHEMLIST", np.column_stack([eph.positions, eph.velocities, [[c[i, j] for i, j in _UPPER3] for c in eph_cov]])),
-        ("ATT", att, att.times, "ATTLIST", np.column_stack([att.quaternions, [[c[i, j] for i, j in _UPPER4] for c in att_cov]])),
+        (
+            "EPH",
+            eph,
+            eph.times,
+            "EPHEMLIST",
+            np.column_stack([eph.positions, eph.velocities, [[c[i, j] for i, j in _UPPER3] for c in eph_cov]]),
+        ),
+        (
+            "ATT",
+            att,
+            att.times,
+            "ATTLIST",
+            np.column_stack([att.quaternions, [[c[i, j] for i, j in _UPPER4] for c in att_cov]]),
+        ),
     ):
         _set(root, f"{section}/STARTTIME", _time(epoch, float(times[0])), template)
         _set(root, f"{section}/NUMPOINTS", str(len(times)), template)
@@ -229,8 +276,12 @@ def write_isd(template: str | Path, out: str | Path, geometry: PushbroomGeometry
     camera = geometry.camera
     detector = "GEO/DETECTOR_MOUNTING/BAND_P/DETECTOR_ARRAY"
     _set(root, "GEO/PRINCIPAL_DISTANCE/PD", _number(camera.principal_distance), template)
-    for name, value in (("DETORIGINX", camera.origin_x), ("DETORIGINY", camera.origin_y), ("DETPITCH", camera.pitch),
-                        ("DETROTANGLE", np.degrees(camera.rotation_angle))):
+    for name, value in (
+        ("DETORIGINX", camera.origin_x),
+        ("DETORIGINY", camera.origin_y),
+        ("DETPITCH", camera.pitch),
+        ("DETROTANGLE", np.degrees(camera.rotation_angle)),
+    ):
         _set(root, f"{detector}/{name}", _number(value), template)
     for k, value in enumerate(camera.camera_to_body.as_quat(), 1):
         _set(root, f"GEO/CAMERA_ATTITUDE/QCS{k}", _number(value), template)

@@ -73,16 +73,27 @@ class ParameterSubset(SensorModel):
         Indices out of range or repeated.
     """
 
-    def __init__(self, base: SensorModel, indices: Sequence[int], names: Sequence[str] | None = None, error_source: str = ""):
+    def __init__(
+        self, base: SensorModel, indices: Sequence[int], names: Sequence[str] | None = None, error_source: str = ""
+    ):
         index = np.asarray(indices, dtype=np.intp).reshape(-1)
         if np.any((index < 0) | (index >= base.n_parameters)) or len(np.unique(index)) != len(index):
-            raise InputError(f"parameter indices must be distinct and in 0..{base.n_parameters - 1}, got {list(indices)}")
+            raise InputError(
+                f"parameter indices must be distinct and in 0..{base.n_parameters - 1}, got {list(indices)}"
+            )
         self.base = base
         self.indices = index
         self.crs = base.crs
         self.error_source = error_source or getattr(base, "error_source", "")
-        all_names = tuple(names) if names is not None else (PARAMETER_NAMES if base.n_parameters == N_PARAMETERS else
-                                                            tuple(f"p{k}" for k in range(base.n_parameters)))
+        all_names = (
+            tuple(names)
+            if names is not None
+            else (
+                PARAMETER_NAMES
+                if base.n_parameters == N_PARAMETERS
+                else tuple(f"p{k}" for k in range(base.n_parameters))
+            )
+        )
         #: Names of the adjusted parameters.
         self.names = tuple(all_names[k] for k in index)
         self._covariance = base.parameter_covariance[np.ix_(index, index)].copy()
@@ -112,7 +123,9 @@ class ParameterSubset(SensorModel):
     def ground_to_image(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
         return self.base.ground_to_image(ground, self.full(parameters))
 
-    def image_to_ground(self, image: ArrayLike, height: float, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
+    def image_to_ground(
+        self, image: ArrayLike, height: float, parameters: ArrayLike | None = None
+    ) -> NDArray[np.float64]:
         return self.base.image_to_ground(image, height, self.full(parameters))
 
     def image_to_ground_many(self, images: ArrayLike, height: float) -> NDArray[np.float64]:
