@@ -36,10 +36,11 @@ def false_rejections(testbed, subsets: int) -> None:
     full = ObservationSet(testbed.observations())
     d = fit_diagnostics(full, geoposition(full))
     population = block_statistics(d.residuals, d.measurement_covariances, d.explained_covariances).p_value
-    print(f"\n1. False rejections, clean random 20-subsets of the real testbed ({subsets} subsets, Cauchy + snooping)")
+    print(f"\n1. False rejections, clean random 20-subsets of the real testbed ({subsets} subsets, Cauchy + snooping;"
+          " the level of the tests, so without the separability margin)")
     print(f"{'alpha':>7} {'tested':>7} {'rejected':>9} {'rate':>8} {'z (1000)':>9} {'z (pooled)':>11} {'n=1000 fit fails':>17}")
     for alpha in (0.05, 0.01, 0.001):
-        study = blunders.false_rejection_study(testbed, 20, subsets, alpha, progress=ProgressBar())
+        study = blunders.false_rejection_study(testbed, 20, subsets, alpha, progress=ProgressBar(), separation=None)
         print(f"{alpha:7.3f} {study.tested:7d} {study.rejected:9d} {study.rate:8.5f} {study.z:+9.2f} {study.pooled_z:+11.2f} "
               f"{np.mean(population < alpha):17.4f}")
 

@@ -87,6 +87,12 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
     bundle.add_argument("--assumed-bias-m", type=nonnegative_float, help="ERR_BIAS (m) for RPCs that do not state it")
     bundle.add_argument("--assumed-rand-m", type=nonnegative_float, help="ERR_RAND (m) for RPCs that do not state it")
     bundle.add_argument("--affine", action="store_true", help="adjust an affine term too (not exact in RPC00B)")
+    bundle.add_argument("--adjust", metavar="GROUPS",
+                        help="DigitalGlobe ISD images: adjust their physical pushbroom model's parameter groups, joined by + "
+                        "(position, attitude, position+attitude), priors from the ISD's EPH/ATT covariances; "
+                        "RPC images keep their image-space bias (default: every image as an RPC)")
+    bundle.add_argument("--fixed-image", metavar="NAME", action="append", default=[],
+                        help="hold this image's parameters as given (repeatable; RPC and ISD images alike)")
     bundle.add_argument("--loss", type=str.lower, choices=(*LOSS_NAMES, "none"), default="cauchy",
                         help="robust loss (default cauchy; 'none' for least squares)")
     bundle.add_argument("--global-alpha", type=probability, default=0.05,
@@ -156,7 +162,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if args.report and (args.out / "report.html").is_dir():
         raise InputError(f"--report: {args.out / 'report.html'} is a folder")
     bar = ProgressBar(eta=False)
-    images = load_images(args.images)
+    images = load_images(args.images, physical=args.adjust is not None)
     output_folder(args.out, "--out", args.force, output_names([im.image_id for im in images]))
     ties = read_tiepoints(args.ties)
     gcps = read_gcp_files(args.gcp)
@@ -173,7 +179,8 @@ def run_bundle(args: argparse.Namespace) -> dict:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumedAccuracyWarning)
         setup = build_problem(images, ties, gcps, dem, pixel_sigma=args.pixel_sigma, assumed_bias_m=args.assumed_bias_m,
-                              assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas)
+                              assumed_rand_m=args.assumed_rand_m, affine=args.affine, gcp_sigma_frame=args.gcp_sigmas,
+                              physical=args.adjust, fixed=args.fixed_image)
     assumed = [w for w in caught if issubclass(w.category, AssumedAccuracyWarning)]
     for other in caught:  # anything else goes on to the command's worded warnings
         if other not in assumed:
@@ -254,6 +261,12 @@ def format_bundle(summary: dict) -> str:
         lines.append(f"height - DEM: median {d['median_m']:+.3f} m, NMAD {d['nmad_m']:.3f} m over {d['n']} points")
     lines.append(format_global_test(summary["global_test"]))
     lines += [format_gcp(g) for g in summary["gcp_report"]]
+    for s in summary["images"]:
+        if "parameters" in s and s["parameters"]:
+            lines.append(f"{s['image']} ({s['model']}): " + ", ".join(f"{p['name']} {p['value']:+.4g} +- {p['sigma']:.2g}" for p in s["parameters"]))
+    if summary.get("convergence"):
+        pairs = summary["convergence"]["pairs"]
+        lines.append("convergence (median deg): " + ", ".join(f"{a}/{b} {p['median_deg']:.1f}" for p in pairs for a, b in [p["images"]]))
     lines += [f"note: {n}" for n in summary["notes"]]
     lines.append("RPCs re-read, max difference (px): " + ", ".join(f"{k} {v:.1e}" for k, v in summary["rpc_check_max_px"].items()))
     lines.append("wrote " + ", ".join(summary["files"]))
