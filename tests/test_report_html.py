@@ -358,7 +358,10 @@ def test_convergence_angles_and_a_stated_global_test_are_shown_when_the_summary_
 
     result = _synthetic_adjustment()
     summary = result.to_dict()
-    del summary["global_test"]  # as a summary without one (a Python caller's own dict)
+    del summary["global_test"]  # as a summary without them (a Python caller's own dict)
+    summary.pop("convergence", None)
+    for im in summary["images"]:
+        im.pop("median_convergence_deg", None)
     plain_text = bundle_report(result, summary)
     plain = _Page(plain_text)
     assert "Convergence angles" not in plain_text and "global_p_value" in plain.blocks["derived"]
