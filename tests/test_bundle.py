@@ -7,7 +7,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig.estimation.bundle import BundleProblem, build_graph, schur, solve_bundle, solve_incremental
+from gtsam_mig.estimation.bundle import BundleProblem, banded, build_graph, schur, solve_bundle, solve_incremental
 from gtsam_mig.estimation.bundle import evaluation as bundle
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.factors.keys import ground_key, parameter_key
@@ -36,8 +36,11 @@ def test_converges_and_is_consistent(small, solution):
     assert truth.rpc_fit_error < 0.01
 
 
-# dense Z and S; sparse Z, dense S; sparse Z and S solved by GTSAM's HessianFactor graph
-PATHS = {"dense": {}, "sparse-z": {"DENSE_FILL": 2.0}, "gtsam": {"DENSE_FILL": 2.0, "DENSE_S_MAX_IMAGES": 0, "DENSE_S_FILL": 2.0}}
+# dense Z and S; sparse Z, dense S; sparse Z, S block-banded (3 blocks of 4 images: the selected
+# inverse's off-diagonal blocks are used); sparse Z and S solved by GTSAM's HessianFactor graph
+SPARSE_S = {"DENSE_FILL": 2.0, "DENSE_S_MAX_IMAGES": 0, "DENSE_S_FILL": 2.0}
+PATHS = {"dense": {}, "sparse-z": {"DENSE_FILL": 2.0}, "banded": SPARSE_S, "gtsam": {**SPARSE_S, "BANDED_MAX_BLOCK": 0}}
+ROUTE = {"dense": (True, True, False), "sparse-z": (False, True, False), "banded": (False, False, True), "gtsam": (False, False, False)}
 
 
 @pytest.mark.parametrize("path", PATHS)
@@ -46,10 +49,13 @@ def test_schur_equals_the_per_observation_route(path, monkeypatch):
     J C_x J' agree to 1e-9 with one GTSAM JacobianFactor per observation and gtsam.Marginals."""
     for name, value in PATHS[path].items():
         monkeypatch.setattr(schur, name, value)
-    problem, _ = sparse_bundle_testbed(n_images=12, n_points=60, n_control=3, seed=2, distinct_geometries=4)
+    monkeypatch.setattr(banded, "MIN_GROUP", 1)
+    problem, _ = sparse_bundle_testbed(n_images=12, n_points=60, views=(2, 4), n_control=3, seed=2, distinct_geometries=4)
     fast, reference = solve_bundle(problem), solve_bundle(problem, method="factors")
     reduced = fast._covariances.reduced
-    assert (reduced.dense_z, reduced.dense_s) == {"dense": (True, True), "sparse-z": (False, True), "gtsam": (False, False)}[path]
+    assert (reduced.dense_z, reduced.dense_s, reduced.banded is not None) == ROUTE[path]
+    if path == "banded":
+        assert reduced.banded.layout.n_blocks >= 3
     assert fast.iterations == reference.iterations
     assert _relative(fast.points, reference.points) < 1e-9
     assert _relative(np.array(fast.parameters), np.array(reference.parameters)) < 1e-9

@@ -1,7 +1,8 @@
 """Every covariance of a bundle solution, from plain Gaussian weights on the observations in the fit.
 
 C_pp = H_pp^-1 + H_pp^-1 H_pc C_cc H_cp H_pp^-1 for the points and C_cc, the inverse of the
-reduced camera system, for the images, in one vectorised pass; or, for the reference route,
+reduced camera system, for the images, in one vectorised pass (only the blocks of C_cc of images
+that share a point are needed: on the banded route only those are computed, :mod:`.banded`); or, for the reference route,
 ``gtsam.Marginals`` of the per-observation linear graph. The joint (X_j, p_i) blocks give each
 observation's explained covariance J C_x J' for data snooping.
 """
@@ -70,12 +71,20 @@ class _CovarianceEngine:
             return np.full((k_i, k_i), np.nan)
         if self.method != "schur":
             return self.marginals.marginalCovariance(parameter_key(i)) if k_i else np.zeros((0, 0))
-        k = self.evaluator.k
-        c = self.reduced.parameter_covariance()
-        return c[i * k : i * k + k_i, i * k : i * k + k_i].copy()
+        return self.reduced.image_covariances([i], [i])[0, :k_i, :k_i].copy()
 
     def parameters(self) -> list[NDArray[np.float64]]:
-        return [self.parameter(i) for i in range(len(self.evaluator.problem.images))]
+        if self.method != "schur":
+            return [self.parameter(i) for i in range(len(self.evaluator.problem.images))]
+        images = self.evaluator.problem.images
+        blocks = self._image_blocks()
+        return [np.full((img.n_parameters,) * 2, np.nan) if idle else block[: img.n_parameters, : img.n_parameters].copy()
+                for img, idle, block in zip(images, self.evaluator.idle, blocks)]
+
+    def _image_blocks(self) -> NDArray[np.float64]:
+        """C_cc[i, i] of every image (N, k, k), padded."""
+        n = len(self.evaluator.problem.images)
+        return self.reduced.image_covariances(np.arange(n), np.arange(n))
 
     def joint_blocks(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Per observation (point j, image i): cov(X_j) (M,3,3), cov(X_j, p_i) (M,3,k), cov(p_i) (M,k,k)."""
@@ -84,9 +93,7 @@ class _CovarianceEngine:
         if self.method == "schur":
             c_pp = np.nan_to_num(self.points())[lay.point_index]
             c_xp = -np.swapaxes(self.reduced.l_inv[lay.point_index], 1, 2) @ self._cross()
-            c = self.reduced.parameter_covariance().reshape(lay.n_images, k, lay.n_images, k)
-            c_images = c[np.arange(lay.n_images), :, np.arange(lay.n_images), :]
-            return c_pp, c_xp, c_images[lay.image_index]
+            return c_pp, c_xp, self._image_blocks()[lay.image_index]
         c_pp, c_xp, c_ii = np.zeros((m, 3, 3)), np.zeros((m, 3, k)), np.zeros((m, k, k))
         for row in range(m):
             j, i = int(lay.point_index[row]), int(lay.image_index[row])

@@ -46,6 +46,7 @@ import scipy.sparse
 from numpy.typing import NDArray
 from threadpoolctl import ThreadpoolController
 
+from gtsam_mig.estimation.bundle.banded import BandedCholesky, BandedLayout, SelectedInverse
 from gtsam_mig.factors.keys import parameter_key
 from gtsam_mig.plumbing.errors import CovarianceError, DegenerateGeometryError
 
@@ -57,7 +58,10 @@ DENSE_MAX_ENTRIES = 40_000_000
 #: or at least this fraction of its off-diagonal blocks is nonzero.
 DENSE_S_MAX_IMAGES = 64
 DENSE_S_FILL = 0.25
-#: C_cc is a dense K x K matrix; refuse beyond this K (8 K^2 bytes: 3.2 GB at 20,000).
+#: Otherwise S is factored as a block-banded matrix (:mod:`.banded`) when its blocks (image
+#: bandwidth times k scalars) have at most this size, else by GTSAM's sparse elimination.
+BANDED_MAX_BLOCK = 256
+#: C_cc is a dense K x K matrix (dense and GTSAM routes); refuse beyond this K (8 K^2 bytes: 3.2 GB at 20,000).
 MAX_COVARIANCE_DIMENSION = 20_000
 #: Observation pairs handled at once in the sparse covariance pass (bounds the memory to ~0.5 GB).
 PAIR_CHUNK = 2_000_000
@@ -229,6 +233,8 @@ class ReducedSystem:
         k, K = lay.k, lay.n_parameters
         self.t = self.l_inv[lay.point_index] @ normal.h_pc if k else np.zeros((len(lay.point_index), 3, 0))
         self._c_cc: NDArray[np.float64] | None = None
+        self.banded: BandedCholesky | None = None
+        self._selected: SelectedInverse | None = None
         if K == 0:  # no image parameters: the points are independent
             self.s, self.dense_z, self.dense_s = None, True, True
             return
@@ -252,8 +258,9 @@ class ReducedSystem:
         self.s = s  # dense: upper triangle only
         self.rhs = -normal.g_c.ravel() + self.z.T @ self.u.ravel()
         # Z dense (points see a good fraction of all images) makes S at least as dense
+        pairs = None if self.dense_z else _image_pairs(s, k)
         self.dense_s = self.dense_z or lay.n_images <= DENSE_S_MAX_IMAGES or (
-            _image_pairs(s, lay.n_images, k) >= DENSE_S_FILL * lay.n_images * (lay.n_images - 1) / 2)
+            len(pairs[0]) >= DENSE_S_FILL * lay.n_images * (lay.n_images - 1) / 2)
         if self.dense_s:
             dense = s if isinstance(s, np.ndarray) else s.toarray()
             try:
@@ -264,6 +271,12 @@ class ReducedSystem:
                     "the reduced camera system is singular: some image parameters are determined neither by "
                     "observations nor by a prior"
                 ) from exc
+            return
+        banded_layout = BandedLayout.of(*pairs, lay.n_images, k)
+        if banded_layout.size <= BANDED_MAX_BLOCK:
+            coo = s.tocoo()
+            diagonal, upper = banded_layout.band_blocks(coo.row // k, coo.row % k, coo.col // k, coo.col % k, coo.data)
+            self.banded = BandedCholesky(banded_layout, diagonal, upper)
         else:
             self.graph = reduced_camera_graph(s, self.rhs, lay.n_images, k)
 
@@ -277,6 +290,8 @@ class ReducedSystem:
             if self.dense_s:
                 with blas_threads(0):
                     dp_flat = scipy.linalg.cho_solve(self._cholesky, self.rhs, check_finite=False)
+            elif self.banded is not None:
+                dp_flat = self.banded.solve(self.rhs)
             else:
                 delta = self.graph.optimize()
                 dp_flat = np.concatenate([delta.at(parameter_key(i)) for i in range(lay.n_images)])
@@ -288,7 +303,9 @@ class ReducedSystem:
         return dx, dp
 
     def parameter_covariance(self) -> NDArray[np.float64]:
-        """C_cc = S^-1 (K x K, padded), dense."""
+        """C_cc = S^-1 (K x K, padded), dense: only on the dense and GTSAM routes."""
+        if self.banded is not None:
+            raise CovarianceError("the banded route holds only the blocks of C_cc within its band (image_covariances)")
         if self._c_cc is not None:
             return self._c_cc
         K = self.layout.n_parameters
@@ -309,6 +326,18 @@ class ReducedSystem:
             self._c_cc = gtsam_inverse(self.graph, self.layout.n_images, self.layout.k)
         return self._c_cc
 
+    def image_covariances(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> NDArray[np.float64]:
+        """C_cc[image rows[t], image cols[t]] (n, k, k): on the banded route from the selected
+        inverse (pairs of images that share points, or the same image), else from the dense C_cc."""
+        rows, cols = np.asarray(rows, dtype=np.intp), np.asarray(cols, dtype=np.intp)
+        k = self.layout.k
+        if self.banded is not None:
+            if self._selected is None:
+                self._selected = self.banded.selected_inverse()
+            return self._selected.blocks(rows, cols)
+        c4 = self.parameter_covariance().reshape(self.layout.n_images, k, self.layout.n_images, k)
+        return c4[rows, :, cols, :]
+
     def cross_products(self) -> NDArray[np.float64]:
         """Q_m = (Z_j C_cc)[:, cols(i_m)] for every observation, (M, 3, k) (module docstring)."""
         lay = self.layout
@@ -316,12 +345,11 @@ class ReducedSystem:
         m = len(lay.point_index)
         if k == 0:
             return np.zeros((m, 3, 0))
-        c = self.parameter_covariance()
         if self.dense_z:
+            c = self.parameter_covariance()
             with blas_threads(2.0 * self.z.shape[0] * c.shape[0] ** 2):
                 w = (self.z @ c).reshape(lay.n_points, 3, lay.n_images, k)
             return w[lay.point_index, :, lay.image_index, :]
-        c4 = c.reshape(lay.n_images, k, lay.n_images, k)
         q = np.zeros((m, 3, k))
         # pairs (m1, m2) of observations of the same point; m1 runs over the point-sorted order
         rep = lay.counts[lay.point_index[lay.order]]
@@ -335,19 +363,21 @@ class ReducedSystem:
             offsets = np.arange(r.sum()) - np.repeat(np.cumsum(r) - r, r)
             m1 = np.repeat(lay.order[span], r)
             m2 = lay.order[np.repeat(lay.starts[lay.point_index[lay.order[span]]], r) + offsets]
-            block = c4[lay.image_index[m2], :, lay.image_index[m1], :]      # C_cc[i_m2, i_m1], (pairs, k, k)
+            block = self.image_covariances(lay.image_index[m2], lay.image_index[m1])  # C_cc[i_m2, i_m1], (pairs, k, k)
             products = self.t[m2] @ block
             q[lay.order[span]] = np.add.reduceat(products, np.cumsum(r) - r, axis=0)
             first_sorted = last
         return q
 
 
-def _image_pairs(s: scipy.sparse.spmatrix, n_images: int, k: int) -> int:
-    """Number of image pairs i < i' with a nonzero block in the sparse S."""
+def _image_pairs(s: scipy.sparse.spmatrix, k: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The image pairs (i, i'), i < i', with a nonzero block in the sparse S."""
     coo = s.tocoo()
     rows, cols = coo.row // k, coo.col // k
     upper = rows < cols
-    return int(np.unique(rows[upper].astype(np.int64) * n_images + cols[upper]).size)
+    n = max(int(cols.max(initial=0)) + 1, 1)
+    pairs = np.unique(rows[upper].astype(np.int64) * n + cols[upper])
+    return (pairs // n).astype(np.intp), (pairs % n).astype(np.intp)
 
 
 def reduced_camera_graph(s, rhs: NDArray[np.float64], n_images: int, k: int) -> gtsam.GaussianFactorGraph:
