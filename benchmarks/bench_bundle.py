@@ -9,10 +9,15 @@ benchmarked before; both must give the same points and covariances. The Schur ro
 the best of 3 runs up to 100 images (one run beyond), the reference's one run.
 
 Sparse strips (`sparse_bundle_testbed`): images along a strip, each point in 3-8 consecutive
-images, growing to 2000 images x 200,000 points (~1.1M observations); each size runs in its own
-process so that its peak memory (VmHWM) is its own. Problem generation is not timed.
+images, from 20 images x 2,000 points (~11k observations) to 2000 x 200,000 (~1.1M) by default
+and 20,000 x 2,000,000 (~11M) on request (`--sizes`); each size runs in its own process so that
+its peak memory (VmHWM) is its own. Problem generation is not timed. Each size is also solved by
+the floor (:func:`floor_solve`: a minimal numpy Levenberg-Marquardt with the same schedule, same
+sensor calls, scipy's sparse LU on the reduced camera system, no covariances) in the same
+process; the table prints the project's solve time over the floor's and the least-squares slope
+of log(time with every covariance) against log(observations): 1 is linear.
 
-    python benchmarks/bench_bundle.py [--reference-max 100] [--sparse-max 2000]
+    python benchmarks/bench_bundle.py [--reference-max 100] [--sizes 20x2000,...] [--floor-max 2000]
 """
 
 from __future__ import annotations
@@ -25,12 +30,89 @@ import sys
 import time
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 from gtsam_mig.estimation.bundle import solve_bundle
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.plumbing.progress import ProgressBar
 
-SPARSE_SIZES = ((250, 25_000), (500, 50_000), (1000, 100_000), (2000, 200_000))
+SPARSE_SIZES = "20x2000,200x20000,500x50000,1000x100000,2000x200000"
+
+
+def floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = 1e-4):
+    """The floor: a minimal numpy Levenberg-Marquardt with solve_bundle's schedule (Marquardt's
+    lambda diag(J'J), x10 on a rejected step, /10 on an accepted one, stop at a relative cost
+    decrease below `relative_tolerance`), for one CRS and images of equal k with proper priors;
+    points eliminated in closed form, the reduced camera system solved by scipy's sparse LU.
+    Returns (points, parameters (N, k), iterations)."""
+    images, frame, n, p = problem.images, problem.frame, len(problem.images), problem.n_points
+    k, crs = images[0].n_parameters, images[0].crs
+    order = np.argsort(problem.image_index, kind="stable")  # everything in image order
+    pts, img = problem.point_index[order], problem.image_index[order]
+    bounds = np.searchsorted(img, np.arange(n + 1))
+    meas = problem.measurements[order]
+    whiten = np.linalg.inv(np.linalg.cholesky(problem.measurement_covariances[order]))
+    prior = np.array([np.linalg.cholesky(np.linalg.inv(im.parameter_covariance)).T for im in images])  # R'R = C^-1
+    control = np.array(list(problem.control))
+    control_root = np.array([np.linalg.cholesky(np.linalg.inv(c)).T for _, c in problem.control.values()])
+    control_mean = np.array([m for m, _ in problem.control.values()])
+    rows = (3 * pts[:, None, None] + np.arange(3)[None, :, None] + np.zeros((1, 1, k), dtype=int)).ravel()
+    cols = (k * img[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, 3, 1), dtype=int)).ravel()
+
+    def evaluate(x, c):
+        ground = frame.to_crs(x, crs)[pts]
+        jac = frame.jacobian_to_crs(x, crs)[pts]
+        e, a, b = np.empty((len(pts), 2)), np.empty((len(pts), 2, k)), np.empty((len(pts), 2, 3))
+        for i in range(n):
+            lo, hi = bounds[i], bounds[i + 1]
+            proj = images[i].project(ground[lo:hi], c[i])
+            e[lo:hi], a[lo:hi], b[lo:hi] = proj.image - meas[lo:hi], proj.sensor_partials, proj.ground_partials
+        e = np.einsum("mij,mj->mi", whiten, e)
+        cost = np.sum(e**2) + np.sum(np.einsum("nij,nj->ni", prior, c) ** 2)
+        cost += np.sum(np.einsum("cij,cj->ci", control_root, x[control] - control_mean) ** 2)
+        return cost, e, whiten @ (b @ jac), whiten @ a
+
+    def by(index, values, size):
+        flat = values.reshape(len(values), -1)
+        return np.stack([np.bincount(index, flat[:, t], size) for t in range(flat.shape[1])], 1).reshape((size,) + values.shape[1:])
+
+    x, c = problem.initial_points.copy(), np.zeros((n, k))
+    cost, e, wb, wa = evaluate(x, c)
+    iterations = 0
+    while iterations < max_iterations:
+        iterations += 1
+        bt = np.swapaxes(wb, 1, 2)
+        h_pp = by(pts, bt @ wb, p)
+        h_pp[control] += np.swapaxes(control_root, 1, 2) @ control_root
+        h_cc = by(img, np.swapaxes(wa, 1, 2) @ wa, n) + np.swapaxes(prior, 1, 2) @ prior
+        h_pc = bt @ wa
+        g_p = by(pts, np.einsum("mji,mj->mi", wb, e), p)
+        g_p[control] += np.einsum("cji,cj->ci", control_root, np.einsum("cij,cj->ci", control_root, x[control] - control_mean))
+        g_c = by(img, np.einsum("mji,mj->mi", wa, e), n) + np.einsum("nji,nj->ni", prior, np.einsum("nij,nj->ni", prior, c))
+        while True:
+            hp = h_pp + damping * np.einsum("pi,ij->pij", np.diagonal(h_pp, axis1=1, axis2=2), np.eye(3))
+            hc = h_cc + damping * np.einsum("ni,ij->nij", np.diagonal(h_cc, axis1=1, axis2=2), np.eye(k))
+            l_inv = np.linalg.inv(np.linalg.cholesky(hp))
+            t = l_inv[pts] @ h_pc
+            z = scipy.sparse.csr_matrix((t.ravel(), (rows, cols)), shape=(3 * p, n * k))
+            u = np.einsum("pij,pj->pi", l_inv, g_p)
+            s = scipy.sparse.block_diag(list(hc), format="csc") - (z.T @ z).tocsc()
+            dc = scipy.sparse.linalg.spsolve(s, -g_c.ravel() + z.T @ u.ravel())
+            dx = -np.einsum("pji,pj->pi", l_inv, u + (z @ dc).reshape(-1, 3))
+            new = evaluate(x + dx, c + dc.reshape(n, k))
+            if new[0] <= cost * (1 + 1e-12) or new[0] - cost <= relative_tolerance * cost or damping > 1e12:
+                break
+            damping *= 10.0
+        if new[0] > cost * (1 + 1e-12):
+            break
+        decrease = (cost - new[0]) / cost
+        x, c = x + dx, c + dc.reshape(n, k)
+        cost, e, wb, wa = new
+        damping = max(damping / 10.0, 1e-12)
+        if decrease < relative_tolerance:
+            break
+    return x, c, iterations
 
 
 def _schur(problem):
@@ -81,8 +163,9 @@ def peak_memory_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
 
 
-def sparse_child(n_images: int, n_points: int) -> None:
-    """One sparse size, in its own process; prints one JSON line."""
+def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
+    """One sparse size, in its own process; prints one JSON line. The floor runs after the
+    project (so that VmHWM is the project's own when the floor needs more), both timed here."""
     problem, _ = sparse_bundle_testbed(n_images, n_points)
     bar = ProgressBar() if n_images >= 2000 else None
     start = time.perf_counter()
@@ -90,29 +173,47 @@ def sparse_child(n_images: int, n_points: int) -> None:
     solved = time.perf_counter() - start
     points, parameters = solution.point_covariances(), solution.parameter_covariances()
     total = time.perf_counter() - start
+    peak = peak_memory_gb()
     reduced = solution._covariances.reduced
+    finite = bool(np.all(np.isfinite(points)) and all(np.all(np.isfinite(p)) for p in parameters))
+    floor_time, floor_dx, floor_iterations = float("nan"), float("nan"), 0
+    if floor:
+        del points, parameters
+        start = time.perf_counter()
+        floor_points, _, floor_iterations = floor_solve(problem)
+        floor_time = time.perf_counter() - start
+        floor_dx = float(np.abs(floor_points - solution.points).max())
+    route = "dense" if reduced.dense_s else "banded" if reduced.banded is not None else "gtsam"
     print(json.dumps({
         "images": n_images, "points": n_points, "observations": problem.n_observations, "iterations": solution.iterations,
-        "solve": solved, "total": total, "peak_gb": peak_memory_gb(),
-        "refvar": solution.reference_variance, "gtsam": not reduced.dense_s,
-        "finite": bool(np.all(np.isfinite(points)) and all(np.all(np.isfinite(p)) for p in parameters)),
+        "solve": solved, "total": total, "peak_gb": peak, "refvar": solution.reference_variance, "route": route,
+        "finite": finite, "floor": floor_time, "floor_dx": floor_dx, "floor_iterations": floor_iterations,
     }))
 
 
 def sparse(args: argparse.Namespace) -> None:
-    print("\nSparse strips (each point in 3-8 consecutive images): Schur route, reduced system by GTSAM, all covariances")
-    print(f"{'images':>6} {'points':>7} {'obs':>8} {'iters':>5} {'solve s':>8} {'+all cov s':>10} {'us/obs':>7} "
-          f"{'peak GB':>8} {'refvar':>7} {'solver':>6}")
-    for n_images, n_points in SPARSE_SIZES:
-        if n_images > args.sparse_max:
-            break
-        out = subprocess.run([sys.executable, __file__, "--child", str(n_images), str(n_points)],
+    print("\nSparse strips (each point in 3-8 consecutive images): Schur route with every covariance, and the floor")
+    print(f"{'images':>6} {'points':>8} {'obs':>9} {'iters':>5} {'solve s':>8} {'+all cov s':>10} {'us/obs':>7} "
+          f"{'peak GB':>8} {'floor s':>8} {'/floor':>6} {'|dX| m':>7} {'refvar':>7} {'route':>6}")
+    sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",") if size]
+    observations, totals = [], []
+    for n_images, n_points in sizes:
+        floor = n_images <= args.floor_max
+        out = subprocess.run([sys.executable, __file__, "--child", str(n_images), str(n_points), str(int(floor))],
                              capture_output=True, text=True, check=True)
         r = json.loads(out.stdout.strip().splitlines()[-1])
-        assert r["finite"]
-        print(f"{r['images']:>6} {r['points']:>7} {r['observations']:>8} {r['iterations']:>5} {r['solve']:8.2f} "
-              f"{r['total']:10.2f} {1e6 * r['total'] / r['observations']:7.1f} {r['peak_gb']:8.2f} {r['refvar']:7.3f} "
-              f"{'gtsam' if r['gtsam'] else 'dense':>6}", flush=True)
+        assert r["finite"] and (not floor or r["floor_iterations"] == r["iterations"])
+        observations.append(r["observations"])
+        totals.append(r["total"])
+        print(f"{r['images']:>6} {r['points']:>8} {r['observations']:>9} {r['iterations']:>5} {r['solve']:8.2f} "
+              f"{r['total']:10.2f} {1e6 * r['total'] / r['observations']:7.1f} {r['peak_gb']:8.2f} {r['floor']:8.2f} "
+              f"{r['solve'] / r['floor']:6.2f} {r['floor_dx']:7.1e} {r['refvar']:7.3f} {r['route']:>6}", flush=True)
+    if len(sizes) > 1:
+        per = np.array(totals) / np.array(observations)
+        slope = np.polyfit(np.log(observations), np.log(totals), 1)[0]
+        print(f"time with every covariance ~ observations^{slope:.3f} (least squares over {len(sizes)} sizes); "
+              f"time per observation {per.min() * 1e6:.1f}-{per.max() * 1e6:.1f} us, "
+              f"max/min {per.max() / per.min():.2f}, each within {100 * np.abs(per / np.median(per) - 1).max():.0f}% of the median")
 
 
 def main() -> None:
@@ -121,12 +222,13 @@ def main() -> None:
     parser.add_argument("--reference-max", type=int, default=100, help="largest image count for the reference route")
     parser.add_argument("--all-covariances-max", type=int, default=100,
                         help="largest image count for which the reference route computes every covariance")
-    parser.add_argument("--sparse-max", type=int, default=2000, help="largest sparse image count (0: none)")
+    parser.add_argument("--sizes", default=SPARSE_SIZES, help="sparse strips, IMAGESxPOINTS,... ('' for none)")
+    parser.add_argument("--floor-max", type=int, default=2000, help="largest sparse image count solved by the floor too")
     parser.add_argument("--no-dense", action="store_true", help="only the sparse strips")
-    parser.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=3, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        sparse_child(*args.child)
+        sparse_child(args.child[0], args.child[1], bool(args.child[2]))
         return
     if not args.no_dense:
         dense(args)

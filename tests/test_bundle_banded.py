@@ -29,9 +29,10 @@ def _shuffled_strip(n: int, k: int, bandwidth: int, seed: int = 0):
 def _factor(s, pairs, k):
     off = pairs[pairs[:, 0] != pairs[:, 1]]
     layout = banded.BandedLayout.of(off[:, 0], off[:, 1], len(s) // k, k)
-    rows, cols = np.nonzero(s)
-    diagonal, upper = layout.band_blocks(rows // k, rows % k, cols // k, cols % k, s[rows, cols])
-    return banded.BandedCholesky(layout, diagonal, upper)
+    both = np.concatenate([pairs, off[:, ::-1]])
+    stacked = np.zeros((layout.n_image_blocks + 1, k, k))
+    stacked[layout.image_block_index(both[:, 0], both[:, 1])] = [s[i * k : i * k + k, j * k : j * k + k] for i, j in both]
+    return banded.BandedCholesky(layout, *layout.band_blocks(stacked[:-1]))
 
 
 @pytest.mark.parametrize(("n", "k", "bandwidth", "min_group"), [(50, 2, 3, 1), (41, 3, 5, 4), (7, 2, 2, 16)])

@@ -81,28 +81,32 @@ class BandedLayout:
         position, bandwidth = band_order(pairs_i, pairs_j, n_images)
         return cls(position, k, min(max(bandwidth, MIN_GROUP), max(n_images, 1)))
 
-    def scalar(self, image: NDArray[np.intp], component: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-        """(block, row within block) of parameter `component` of `image`."""
-        flat = self.position[image] * self.k + component
-        return flat // self.size, flat % self.size
+    @property
+    def n_image_blocks(self) -> int:
+        """Size of the stacked k x k block storage: diagonal blocks (n_blocks, g, g), then upper (n_blocks - 1, g, g)."""
+        return (2 * self.n_blocks - 1) * self.group**2
 
-    def band_blocks(self, rows_image, rows_component, cols_image, cols_component, values) -> tuple[NDArray, NDArray]:
-        """Diagonal blocks D (n_blocks, s, s) and upper off-diagonal blocks E (n_blocks - 1, s, s)
-        of the permuted symmetric matrix with these entries (every entry given, both triangles;
-        repeated entries are summed). Entries outside the block band raise InputError."""
-        s, nb = self.size, self.n_blocks
-        br, r = self.scalar(rows_image, rows_component)
-        bc, c = self.scalar(cols_image, cols_component)
+    def image_block_index(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> NDArray[np.intp]:
+        """Where the k x k block (image rows, image cols) of the permuted S sits in the stacked
+        storage, or n_image_blocks for a block below the block diagonal (the transpose of a
+        stored one). Pairs outside the band raise InputError."""
+        g, nb = self.group, self.n_blocks
+        pr, pc = self.position[rows], self.position[cols]
+        br, bc = pr // g, pc // g
         if np.any(np.abs(br - bc) > 1):
-            raise InputError("the matrix has entries outside its block band")
-        diagonal = br == bc
-        d = np.bincount((br[diagonal] * s + r[diagonal]) * s + c[diagonal], weights=values[diagonal],
-                        minlength=nb * s * s).reshape(nb, s, s)
-        upper = bc == br + 1
-        e = np.bincount((br[upper] * s + r[upper]) * s + c[upper], weights=values[upper],
-                        minlength=(nb - 1) * s * s).reshape(nb - 1, s, s)
-        padding = np.arange(len(self.position) * self.k, nb * s)
-        d[padding // s, padding % s, padding % s] = 1.0  # padded scalars: unit diagonal, coupled to nothing
+            raise InputError("an image pair outside the band was asked for")
+        local = (pr % g) * g + pc % g
+        upper = np.where(bc == br + 1, (nb + br) * g * g + local, self.n_image_blocks)
+        return np.where(br == bc, br * g * g + local, upper)
+
+    def band_blocks(self, stacked: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Diagonal blocks D (n_blocks, s, s) and upper blocks E (n_blocks - 1, s, s) from the
+        stacked image blocks (n_image_blocks, k, k); padded scalars get a unit diagonal."""
+        g, k, nb, s = self.group, self.k, self.n_blocks, self.size
+        d = stacked[: nb * g * g].reshape(nb, g, g, k, k).transpose(0, 1, 3, 2, 4).reshape(nb, s, s).copy()
+        e = stacked[nb * g * g :].reshape(nb - 1, g, g, k, k).transpose(0, 1, 3, 2, 4).reshape(nb - 1, s, s)
+        padding = np.arange(len(self.position) * k, nb * s)
+        d[padding // s, padding % s, padding % s] = 1.0  # coupled to nothing
         return d, e
 
 
@@ -172,22 +176,17 @@ class SelectedInverse:
         InputError
             A pair lies outside the band, where this selected inverse holds nothing.
         """
-        lay, k = self.layout, self.layout.k
-        component = np.arange(k)
-        br, r = lay.scalar(np.asarray(rows)[:, None], component[None, :])  # (n, k)
-        bc, c = lay.scalar(np.asarray(cols)[:, None], component[None, :])
-        out = np.empty((len(br), k, k))
-        if len(br) == 0:
-            return out
-        # an image's k rows lie in one block unless it straddles a block boundary: index per scalar
-        br3, r3 = br[:, :, None], r[:, :, None]
-        bc3, c3 = bc[:, None, :], c[:, None, :]
-        same, above, below = br3 == bc3, bc3 == br3 + 1, br3 == bc3 + 1
+        lay = self.layout
+        g, k, nb = lay.group, lay.k, lay.n_blocks
+        pr, pc = lay.position[np.asarray(rows)], lay.position[np.asarray(cols)]
+        br, bc, lr, lc = pr // g, pc // g, pr % g, pc % g
+        same, above, below = br == bc, bc == br + 1, br == bc + 1
         if not np.all(same | above | below):
             raise InputError("an image pair outside the band of the selected inverse was asked for")
-        shape = np.broadcast_shapes(br3.shape, bc3.shape)
-        br3, r3, bc3, c3 = (np.broadcast_to(a, shape) for a in (br3, r3, bc3, c3))
-        out[same] = self.diagonal[br3[same], r3[same], c3[same]]
-        out[above] = self.upper[br3[above], r3[above], c3[above]]
-        out[below] = self.upper[bc3[below], c3[below], r3[below]]
+        diagonal = self.diagonal.reshape(nb, g, k, g, k)
+        upper = self.upper.reshape(nb - 1, g, k, g, k)
+        out = np.empty(pr.shape + (k, k))
+        out[same] = diagonal[br[same], lr[same], :, lc[same], :]
+        out[above] = upper[br[above], lr[above], :, lc[above], :]
+        out[below] = np.swapaxes(upper[bc[below], lc[below], :, lr[below], :], -1, -2)
         return out

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.estimation.bundle.problem import BundleProblem
-from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, sum_by
+from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, distinct, sum_by
 from gtsam_mig.factors import prior_square_root
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
@@ -124,7 +124,7 @@ class _Evaluator:
         if self.layout.unique_blocks:  # no image measures a point twice: views are counts
             views = np.bincount(p.point_index[mask], minlength=p.n_points)
         else:
-            blocks = np.unique(p.point_index[mask].astype(np.int64) * len(p.images) + p.image_index[mask])
+            blocks = distinct(p.point_index[mask].astype(np.int64) * len(p.images) + p.image_index[mask])
             views = np.bincount(blocks // len(p.images), minlength=p.n_points)
         determined = views >= 2
         determined[list(p.control)] = True

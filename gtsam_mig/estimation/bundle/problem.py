@@ -14,6 +14,7 @@ import scipy.linalg
 import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
+from gtsam_mig.estimation.bundle.schur import distinct
 from gtsam_mig.factors import prior_square_root
 from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.geometry.observations import cholesky_2x2, inverse_lower_2x2
@@ -97,8 +98,10 @@ def _check_datum(problem: BundleProblem) -> None:
     whitener = inverse_lower_2x2(cholesky_2x2(problem.measurement_covariances))
     wb = np.empty((n_obs, 2, 3))
     wa: dict[int, NDArray[np.float64]] = {}  # image i -> (rows of i, 2, k_i): W A of its observations
+    by_image = np.argsort(problem.image_index, kind="stable")  # the rows of image i: one slice (not N scans of M)
+    bounds = np.searchsorted(problem.image_index[by_image], np.arange(len(problem.images) + 1))
     for i in np.flatnonzero(observed):
-        img, rows = problem.images[i], np.flatnonzero(problem.image_index == i)
+        img, rows = problem.images[i], by_image[bounds[i] : bounds[i + 1]]
         enu = problem.initial_points[problem.point_index[rows]]
         projection = img.project(problem.frame.to_crs(enu, img.crs))
         for what, value, shape in (
@@ -141,7 +144,7 @@ def _check_datum(problem: BundleProblem) -> None:
     reduced = np.zeros((total, total))
     entries = []
     for i, basis in bases.items():
-        rows = np.flatnonzero(problem.image_index == i)
+        rows = by_image[bounds[i] : bounds[i + 1]]
         wab = wa[i] @ basis  # (r, 2, f)
         f, first = basis.shape[1], starts[i]
         reduced[first : first + f, first : first + f] = np.einsum("rki,rkj->ij", wab, wab)
@@ -228,8 +231,9 @@ class BundleProblem:
                 raise InputError(f"control point {j}: expected (mean (3,), covariance (3, 3))") from None
             control[int(index)] = (finite_array(mean, (3,), f"control point {j}"), covariance_matrix(cov, 3, f"control point {j} covariance"))
         self.control = control
-        views = np.zeros(n_points, dtype=int)
-        np.add.at(views, np.unique(np.column_stack([self.point_index, self.image_index]), axis=0)[:, 0], 1)
+        n_images = len(self.images)
+        views = np.bincount(distinct(self.point_index.astype(np.int64) * n_images + self.image_index) // n_images,
+                            minlength=n_points)
         lonely = [j for j in np.flatnonzero(views < 2) if j not in self.control]
         if lonely:
             raise InputError(

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, cached_property
 
 import gtsam
 import numpy as np
@@ -63,8 +63,8 @@ DENSE_S_FILL = 0.25
 BANDED_MAX_BLOCK = 256
 #: C_cc is a dense K x K matrix (dense and GTSAM routes); refuse beyond this K (8 K^2 bytes: 3.2 GB at 20,000).
 MAX_COVARIANCE_DIMENSION = 20_000
-#: Observation pairs handled at once in the sparse covariance pass (bounds the memory to ~0.5 GB).
-PAIR_CHUNK = 2_000_000
+#: Points handled at once in the batched products over view groups (bounds their memory to ~0.5 GB).
+POINT_CHUNK = 100_000
 
 
 @cache
@@ -116,7 +116,7 @@ class Layout:
         object.__setattr__(self, "order", order)
         object.__setattr__(self, "counts", counts)
         object.__setattr__(self, "starts", np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp))
-        blocks = np.unique(self.point_index * self.n_images + self.image_index).size
+        blocks = distinct(self.point_index.astype(np.int64) * self.n_images + self.image_index).size
         object.__setattr__(self, "n_blocks", blocks)
         object.__setattr__(self, "unique_blocks", blocks == len(self.point_index))
 
@@ -124,6 +124,43 @@ class Layout:
     def n_parameters(self) -> int:
         """K = N k, the padded dimension of the reduced camera system."""
         return self.n_images * self.k
+
+    @cached_property
+    def view_groups(self) -> list[NDArray[np.intp]]:
+        """The observations of the points seen c times, one (points, c) array for each c: Z_j of
+        every point of a group is one batch of equal shape."""
+        return [self.order[self.starts[np.flatnonzero(self.counts == c)][:, None] + np.arange(c)]
+                for c in np.unique(self.counts[self.counts > 0])]
+
+    @cached_property
+    def image_pairs(self) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """The image pairs (i, i'), i < i', that share a point: the off-diagonal blocks of S."""
+        codes = []
+        for obs in self.view_groups:
+            images = self.image_index[obs].astype(np.int64)
+            a, b = np.triu_indices(obs.shape[1], 1)
+            low, high = np.minimum(images[:, a], images[:, b]), np.maximum(images[:, a], images[:, b])
+            codes.append((low * self.n_images + high)[low < high])
+        pairs = distinct(np.concatenate(codes)) if codes else np.zeros(0, dtype=np.int64)
+        return (pairs // self.n_images).astype(np.intp), (pairs % self.n_images).astype(np.intp)
+
+    @cached_property
+    def banded(self) -> BandedLayout:
+        """The band order of the images and its blocks (:mod:`.banded`)."""
+        return BandedLayout.of(*self.image_pairs, self.n_images, self.k)
+
+    @cached_property
+    def band_targets(self) -> list[NDArray[np.intp]]:
+        """For each view group, where each (point, view a, view b) block of Z_j'Z_j goes in the
+        banded layout's stacked storage (points x c x c, flattened)."""
+        return [self.banded.image_block_index(self.image_index[obs][:, :, None], self.image_index[obs][:, None, :]).ravel()
+                for obs in self.view_groups]
+
+
+def distinct(codes: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The sorted distinct values of integer codes (np.unique by a sort: its hash table is ~10x slower here)."""
+    ordered = np.sort(codes)
+    return ordered[np.concatenate([[True], ordered[1:] != ordered[:-1]])] if len(ordered) else ordered
 
 
 def sum_by(index: NDArray[np.intp], values: NDArray[np.float64], n: int) -> NDArray[np.float64]:
@@ -239,6 +276,15 @@ class ReducedSystem:
             self.s, self.dense_z, self.dense_s = None, True, True
             return
         self.dense_z = lay.n_blocks >= DENSE_FILL * lay.n_points * lay.n_images and 3 * lay.n_points * K <= DENSE_MAX_ENTRIES
+        # Z dense (points see a good fraction of all images) makes S at least as dense
+        self.dense_s = self.dense_z or lay.n_images <= DENSE_S_MAX_IMAGES or (
+            len(lay.image_pairs[0]) >= DENSE_S_FILL * lay.n_images * (lay.n_images - 1) / 2)
+        if not self.dense_s and lay.banded.size <= BANDED_MAX_BLOCK:
+            self.z = None  # Z is never formed: S, Z'u and Z dp come from the T_m directly
+            self.rhs = -normal.g_c.ravel() + sum_by(lay.image_index, np.einsum("mtk,mt->mk", self.t, self.u[lay.point_index]),
+                                                    lay.n_images).ravel()
+            self.banded = BandedCholesky(lay.banded, *lay.banded.band_blocks(self._banded_s(h_cc)))
+            return
         if self.dense_z:
             z = np.zeros((lay.n_points, 3, lay.n_images, k))
             if lay.unique_blocks:
@@ -255,12 +301,7 @@ class ReducedSystem:
             cols = k * lay.image_index[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, 3, 1), dtype=np.intp)
             self.z = scipy.sparse.coo_matrix((self.t.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * lay.n_points, K)).tocsr()
             s = (scipy.sparse.block_diag(list(h_cc), format="csr") - self.z.T @ self.z).tocsr()
-        self.s = s  # dense: upper triangle only
         self.rhs = -normal.g_c.ravel() + self.z.T @ self.u.ravel()
-        # Z dense (points see a good fraction of all images) makes S at least as dense
-        pairs = None if self.dense_z else _image_pairs(s, k)
-        self.dense_s = self.dense_z or lay.n_images <= DENSE_S_MAX_IMAGES or (
-            len(pairs[0]) >= DENSE_S_FILL * lay.n_images * (lay.n_images - 1) / 2)
         if self.dense_s:
             dense = s if isinstance(s, np.ndarray) else s.toarray()
             try:
@@ -271,14 +312,28 @@ class ReducedSystem:
                     "the reduced camera system is singular: some image parameters are determined neither by "
                     "observations nor by a prior"
                 ) from exc
-            return
-        banded_layout = BandedLayout.of(*pairs, lay.n_images, k)
-        if banded_layout.size <= BANDED_MAX_BLOCK:
-            coo = s.tocoo()
-            diagonal, upper = banded_layout.band_blocks(coo.row // k, coo.row % k, coo.col // k, coo.col % k, coo.data)
-            self.banded = BandedCholesky(banded_layout, diagonal, upper)
         else:
             self.graph = reduced_camera_graph(s, self.rhs, lay.n_images, k)
+
+    def _banded_s(self, h_cc: NDArray[np.float64]) -> NDArray[np.float64]:
+        """S = H_cc - sum_j Z_j'Z_j in the banded layout's stacked k x k blocks: per view group,
+        Z_j'Z_j of every point as one batched product, summed into its image blocks by bincount."""
+        lay = self.layout
+        band, k = lay.banded, lay.k
+        stacked = np.zeros((band.n_image_blocks + 1, k, k))  # + a dummy for the blocks below the diagonal
+        for obs, target in zip(lay.view_groups, lay.band_targets):
+            c = obs.shape[1]
+            for lo in range(0, len(obs), POINT_CHUNK):
+                chunk = obs[lo : lo + POINT_CHUNK]
+                z_j = np.swapaxes(self.t[chunk], 1, 2).reshape(len(chunk), 3, c * k)          # (points, 3, c k)
+                products = (np.swapaxes(z_j, 1, 2) @ z_j).reshape(len(chunk), c, k, c, k)
+                where = target[lo * c * c : (lo + len(chunk)) * c * c]
+                for r in range(k):
+                    for q in range(k):
+                        stacked[:, r, q] -= np.bincount(where, products[:, :, r, :, q].ravel(), len(stacked))
+        everyone = np.arange(lay.n_images)
+        stacked[band.image_block_index(everyone, everyone)] += h_cc
+        return stacked[:-1]
 
     def solve(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The step (dX (P, 3), dp (N, k)) of these normal equations."""
@@ -296,7 +351,10 @@ class ReducedSystem:
                 delta = self.graph.optimize()
                 dp_flat = np.concatenate([delta.at(parameter_key(i)) for i in range(lay.n_images)])
             dp = dp_flat.reshape(lay.n_images, lay.k)
-            back = self.u + (self.z @ dp_flat).reshape(-1, 3)
+            if self.z is None:
+                back = self.u + sum_by(lay.point_index, np.einsum("mtk,mk->mt", self.t, dp[lay.image_index]), lay.n_points)
+            else:
+                back = self.u + (self.z @ dp_flat).reshape(-1, 3)
         dx = -np.einsum("pji,pj->pi", self.l_inv, back)
         if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(dp))):
             raise DegenerateGeometryError("the normal equations are numerically singular (non-finite step)")
@@ -351,33 +409,15 @@ class ReducedSystem:
                 w = (self.z @ c).reshape(lay.n_points, 3, lay.n_images, k)
             return w[lay.point_index, :, lay.image_index, :]
         q = np.zeros((m, 3, k))
-        # pairs (m1, m2) of observations of the same point; m1 runs over the point-sorted order
-        rep = lay.counts[lay.point_index[lay.order]]
-        ends = np.cumsum(rep)
-        first_sorted = 0
-        while first_sorted < m:
-            last = int(np.searchsorted(ends, ends[first_sorted] - rep[first_sorted] + PAIR_CHUNK, side="right"))
-            last = max(last, first_sorted + 1)
-            span = np.arange(first_sorted, last)
-            r = rep[span]
-            offsets = np.arange(r.sum()) - np.repeat(np.cumsum(r) - r, r)
-            m1 = np.repeat(lay.order[span], r)
-            m2 = lay.order[np.repeat(lay.starts[lay.point_index[lay.order[span]]], r) + offsets]
-            block = self.image_covariances(lay.image_index[m2], lay.image_index[m1])  # C_cc[i_m2, i_m1], (pairs, k, k)
-            products = self.t[m2] @ block
-            q[lay.order[span]] = np.add.reduceat(products, np.cumsum(r) - r, axis=0)
-            first_sorted = last
+        for obs in lay.view_groups:  # Q[j, a] = sum_b T[j, b] C_cc[i_b, i_a], all views a, b of a point at once
+            c = obs.shape[1]
+            for lo in range(0, len(obs), POINT_CHUNK):
+                chunk = obs[lo : lo + POINT_CHUNK]
+                images = lay.image_index[chunk]
+                blocks = self.image_covariances(np.repeat(images, c, axis=1), np.tile(images, (1, c)))
+                blocks = blocks.reshape(len(chunk), c, c, k, k)      # [j, a, b] = C_cc[i_a, i_b]
+                q[chunk] = np.einsum("pbtk,pabkl->patl", self.t[chunk], np.swapaxes(blocks, 3, 4))
         return q
-
-
-def _image_pairs(s: scipy.sparse.spmatrix, k: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """The image pairs (i, i'), i < i', with a nonzero block in the sparse S."""
-    coo = s.tocoo()
-    rows, cols = coo.row // k, coo.col // k
-    upper = rows < cols
-    n = max(int(cols.max(initial=0)) + 1, 1)
-    pairs = np.unique(rows[upper].astype(np.int64) * n + cols[upper])
-    return (pairs // n).astype(np.intp), (pairs % n).astype(np.intp)
 
 
 def reduced_camera_graph(s, rhs: NDArray[np.float64], n_images: int, k: int) -> gtsam.GaussianFactorGraph:
