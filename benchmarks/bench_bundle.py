@@ -14,8 +14,9 @@ and 20,000 x 2,000,000 (~11M) on request (`--sizes`); each size runs in its own 
 its peak memory (VmHWM) is its own. Problem generation is not timed. Each size is also solved by
 the floor (:func:`floor_solve`: a minimal numpy Levenberg-Marquardt with the same schedule, same
 sensor calls, scipy's sparse LU on the reduced camera system, no covariances) in the same
-process; the table prints the project's solve time over the floor's and the least-squares slope
-of log(time with every covariance) against log(observations): 1 is linear.
+process, after a warm-up of both on a tiny block; the table prints the project's solve time over
+the floor's (wall and this process's CPU time) and the least-squares slope of log(time with every
+covariance) against log(observations): 1 is linear.
 
     python benchmarks/bench_bundle.py [--reference-max 100] [--sizes 20x2000,...] [--floor-max 2000]
 """
@@ -166,37 +167,41 @@ def peak_memory_gb() -> float:
 def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
     """One sparse size, in its own process; prints one JSON line. The floor runs after the
     project (so that VmHWM is the project's own when the floor needs more), both timed here."""
+    warm, _ = sparse_bundle_testbed(12, 200, n_control=3)  # imports, PROJ transformers, thread pools: not timed
+    solve_bundle(warm).point_covariances()
+    floor_solve(warm)
     problem, _ = sparse_bundle_testbed(n_images, n_points)
     bar = ProgressBar() if n_images >= 2000 else None
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     solution = solve_bundle(problem, progress=bar)
-    solved = time.perf_counter() - start
+    solved, solved_cpu = time.perf_counter() - start, time.process_time() - cpu
     points, parameters = solution.point_covariances(), solution.parameter_covariances()
-    total = time.perf_counter() - start
+    total, total_cpu = time.perf_counter() - start, time.process_time() - cpu
     peak = peak_memory_gb()
     reduced = solution._covariances.reduced
     finite = bool(np.all(np.isfinite(points)) and all(np.all(np.isfinite(p)) for p in parameters))
-    floor_time, floor_dx, floor_iterations = float("nan"), float("nan"), 0
+    floor_time, floor_cpu, floor_dx, floor_iterations = float("nan"), float("nan"), float("nan"), 0
     if floor:
         del points, parameters
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         floor_points, _, floor_iterations = floor_solve(problem)
-        floor_time = time.perf_counter() - start
+        floor_time, floor_cpu = time.perf_counter() - start, time.process_time() - cpu
         floor_dx = float(np.abs(floor_points - solution.points).max())
     route = "dense" if reduced.dense_s else "banded" if reduced.banded is not None else "gtsam"
     print(json.dumps({
         "images": n_images, "points": n_points, "observations": problem.n_observations, "iterations": solution.iterations,
-        "solve": solved, "total": total, "peak_gb": peak, "refvar": solution.reference_variance, "route": route,
+        "solve": solved, "total": total, "solve_cpu": solved_cpu, "total_cpu": total_cpu, "floor_cpu": floor_cpu, "peak_gb": peak, "refvar": solution.reference_variance, "route": route,
         "finite": finite, "floor": floor_time, "floor_dx": floor_dx, "floor_iterations": floor_iterations,
     }))
 
 
 def sparse(args: argparse.Namespace) -> None:
-    print("\nSparse strips (each point in 3-8 consecutive images): Schur route with every covariance, and the floor")
-    print(f"{'images':>6} {'points':>8} {'obs':>9} {'iters':>5} {'solve s':>8} {'+all cov s':>10} {'us/obs':>7} "
-          f"{'peak GB':>8} {'floor s':>8} {'/floor':>6} {'|dX| m':>7} {'refvar':>7} {'route':>6}")
+    print("\nSparse strips (each point in 3-8 consecutive images): Schur route with every covariance, and the floor;")
+    print("wall seconds, and in brackets this process's CPU seconds (the machine is shared: CPU time is what load distorts least)")
+    print(f"{'images':>6} {'points':>8} {'obs':>9} {'iters':>5} {'solve s':>16} {'+all cov s':>16} {'us/obs':>11} "
+          f"{'peak GB':>7} {'floor s':>16} {'/floor':>11} {'|dX| m':>7} {'refvar':>6} {'route':>6}")
     sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",") if size]
-    observations, totals = [], []
+    observations, totals, cpus = [], [], []
     for n_images, n_points in sizes:
         floor = n_images <= args.floor_max
         out = subprocess.run([sys.executable, __file__, "--child", str(n_images), str(n_points), str(int(floor))],
@@ -205,15 +210,20 @@ def sparse(args: argparse.Namespace) -> None:
         assert r["finite"] and (not floor or r["floor_iterations"] == r["iterations"])
         observations.append(r["observations"])
         totals.append(r["total"])
-        print(f"{r['images']:>6} {r['points']:>8} {r['observations']:>9} {r['iterations']:>5} {r['solve']:8.2f} "
-              f"{r['total']:10.2f} {1e6 * r['total'] / r['observations']:7.1f} {r['peak_gb']:8.2f} {r['floor']:8.2f} "
-              f"{r['solve'] / r['floor']:6.2f} {r['floor_dx']:7.1e} {r['refvar']:7.3f} {r['route']:>6}", flush=True)
+        cpus.append(r["total_cpu"])
+        print(f"{r['images']:>6} {r['points']:>8} {r['observations']:>9} {r['iterations']:>5} "
+              f"{r['solve']:7.2f} ({r['solve_cpu']:6.2f}) {r['total']:7.2f} ({r['total_cpu']:6.2f}) "
+              f"{1e6 * r['total'] / r['observations']:5.1f} ({1e6 * r['total_cpu'] / r['observations']:4.1f}) "
+              f"{r['peak_gb']:7.2f} {r['floor']:7.2f} ({r['floor_cpu']:6.2f}) "
+              f"{r['solve'] / r['floor']:4.2f} ({r['solve_cpu'] / r['floor_cpu']:4.2f}) {r['floor_dx']:7.1e} "
+              f"{r['refvar']:6.3f} {r['route']:>6}", flush=True)
     if len(sizes) > 1:
-        per = np.array(totals) / np.array(observations)
-        slope = np.polyfit(np.log(observations), np.log(totals), 1)[0]
-        print(f"time with every covariance ~ observations^{slope:.3f} (least squares over {len(sizes)} sizes); "
-              f"time per observation {per.min() * 1e6:.1f}-{per.max() * 1e6:.1f} us, "
-              f"max/min {per.max() / per.min():.2f}, each within {100 * np.abs(per / np.median(per) - 1).max():.0f}% of the median")
+        for name, times in (("wall", totals), ("CPU", cpus)):
+            per = np.array(times) / np.array(observations)
+            slope = np.polyfit(np.log(observations), np.log(times), 1)[0]
+            print(f"{name} time with every covariance ~ observations^{slope:.3f} (least squares over {len(sizes)} sizes); "
+                  f"per observation {per.min() * 1e6:.1f}-{per.max() * 1e6:.1f} us, max/min {per.max() / per.min():.2f}, "
+                  f"each within {100 * np.abs(per / np.median(per) - 1).max():.0f}% of the median")
 
 
 def main() -> None:

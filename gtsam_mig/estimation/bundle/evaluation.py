@@ -64,7 +64,9 @@ class _Evaluator:
         self.crs_list = list(crs_of.values())
         # sorted positions of the observations in each sensor frame (all of them, usually)
         frame_of = np.array([id(img.crs) for img in images])[problem.image_index[self.order]]
-        self.crs_rows = {key: np.flatnonzero(frame_of == key) for key in crs_of}
+        rows_of = {key: np.flatnonzero(frame_of == key) for key in crs_of}
+        # one frame (the usual case): a slice, so that the per-frame gathers below are views
+        self.crs_rows = {key: slice(None) if len(rows) == len(frame_of) else rows for key, rows in rows_of.items()}
 
     def evaluate(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]], partials: bool) -> _Evaluation:
         """Each point is carried into each sensor frame (and, for partials, its frame Jacobian
