@@ -210,12 +210,15 @@ class NormalEquations:
         """Blocks from whitened observation blocks (weights w_m scale each observation's rows
         squared: IRLS weight times 0/1 fit mask) and whitened prior rows (index, R, residual).
         `padded` (N, k) marks the padded image dimensions."""
-        w = weights[:, None, None]
         bt = np.swapaxes(wb, 1, 2)
-        h_pp = sum_by(layout.point_index, bt @ (w * wb), layout.n_points)
-        h_cc = sum_by(layout.image_index, np.swapaxes(wa, 1, 2) @ (w * wa), layout.n_images)
-        h_pc = bt @ (w * wa)
-        we = weights[:, None] * e
+        if np.all(weights == 1.0):  # plain least squares, every observation in the fit: no weighted copies
+            w_wb, w_wa, we = wb, wa, e
+        else:
+            w = weights[:, None, None]
+            w_wb, w_wa, we = w * wb, w * wa, weights[:, None] * e
+        h_pp = sum_by(layout.point_index, bt @ w_wb, layout.n_points)
+        h_cc = sum_by(layout.image_index, np.swapaxes(wa, 1, 2) @ w_wa, layout.n_images)
+        h_pc = bt @ w_wa
         g_p = sum_by(layout.point_index, np.einsum("mji,mj->mi", wb, we), layout.n_points)
         g_c = sum_by(layout.image_index, np.einsum("mji,mj->mi", wa, we), layout.n_images)
         for j, root, r in point_priors:
@@ -415,8 +418,10 @@ class ReducedSystem:
                 chunk = obs[lo : lo + POINT_CHUNK]
                 images = lay.image_index[chunk]
                 blocks = self.image_covariances(np.repeat(images, c, axis=1), np.tile(images, (1, c)))
-                blocks = blocks.reshape(len(chunk), c, c, k, k)      # [j, a, b] = C_cc[i_a, i_b]
-                q[chunk] = np.einsum("pbtk,pabkl->patl", self.t[chunk], np.swapaxes(blocks, 3, 4))
+                # [j, a, (b, r), l] = C_cc[i_b, i_a][r, l] = C_cc[i_a, i_b][l, r]
+                blocks = np.swapaxes(blocks.reshape(len(chunk), c, c, k, k), 3, 4).reshape(len(chunk), c, c * k, k)
+                z_j = np.swapaxes(self.t[chunk], 1, 2).reshape(len(chunk), 1, 3, c * k)  # [j, t, (b, r)] = T[j, b][t, r]
+                q[chunk] = z_j @ blocks
         return q
 
 
