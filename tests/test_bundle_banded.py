@@ -31,7 +31,9 @@ def _factor(s, pairs, k):
     layout = banded.BandedLayout.of(off[:, 0], off[:, 1], len(s) // k, k)
     both = np.concatenate([pairs, off[:, ::-1]])
     stacked = np.zeros((layout.n_image_blocks + 1, k, k))
-    stacked[layout.image_block_index(both[:, 0], both[:, 1])] = [s[i * k : i * k + k, j * k : j * k + k] for i, j in both]
+    stacked[layout.image_block_index(both[:, 0], both[:, 1])] = [
+        s[i * k : i * k + k, j * k : j * k + k] for i, j in both
+    ]
     return banded.BandedCholesky(layout, *layout.band_blocks(stacked[:-1]))
 
 
@@ -43,7 +45,9 @@ def test_selected_inverse_equals_the_dense_inverse_within_the_band(n, k, bandwid
     assert factor.layout.group == min(max(bandwidth, min_group), n)  # reverse Cuthill-McKee undid the shuffle
     inverse = np.linalg.inv(s)
     rhs = np.random.default_rng(1).normal(size=n * k)
-    np.testing.assert_allclose(factor.solve(rhs), np.linalg.solve(s, rhs), rtol=0, atol=1e-12 * np.abs(np.linalg.solve(s, rhs)).max())
+    np.testing.assert_allclose(
+        factor.solve(rhs), np.linalg.solve(s, rhs), rtol=0, atol=1e-12 * np.abs(np.linalg.solve(s, rhs)).max()
+    )
     selected = factor.selected_inverse()
     for a, b in ((pairs[:, 0], pairs[:, 1]), (pairs[:, 1], pairs[:, 0])):
         want = np.array([inverse[i * k : i * k + k, j * k : j * k + k] for i, j in zip(a, b)])

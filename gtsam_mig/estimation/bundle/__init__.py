@@ -11,9 +11,11 @@ Routes to the same least-squares solution and covariances (tested equal):
   observations with numpy (each ground point transformed into each sensor frame once, one
   vectorised sensor call per image). By default (``method="schur"``) the 3x3 point blocks are
   eliminated in vectorised numpy and the reduced camera system on the image keys is solved by
-  dense Cholesky or by GTSAM's sparse elimination (:mod:`.schur`); a rejected step
+  dense Cholesky, by a block-banded Cholesky when the images can be ordered into a narrow band
+  (strips; :mod:`.banded`), or by GTSAM's sparse elimination (:mod:`.schur`); a rejected step
   re-solves the same linearisation with more damping. Every point's and every image's covariance
-  comes from one vectorised pass. ``method="factors"`` is the reference route: one two-key
+  comes from one vectorised pass (on the banded route from the selected inverse: the blocks of
+  C_cc within the band, in time linear in the observations). ``method="factors"`` is the reference route: one two-key
   ``JacobianFactor`` per observation, GTSAM's elimination and ``gtsam.Marginals``.
 * :func:`build_graph` -- for composition: the same problem as ordinary nonlinear factors
   (:func:`~gtsam_mig.factors.explicit_projection_factor`, one ``CustomFactor`` per observation)
@@ -45,6 +47,7 @@ covariances here always come from plain Gaussian weights on the observations in 
 
 The modules, in the order data flows through them: :mod:`.problem` (the problem and its
 datum check), :mod:`.schur` (the point-block Schur complement and the reduced camera system),
+:mod:`.banded` (the block-banded Cholesky of that system and its selected inverse),
 :mod:`.evaluation` (every observation at once, the normal equations), :mod:`.covariance` (every
 covariance in one pass), :mod:`.solution` (the result), :mod:`.solve` (Levenberg-Marquardt),
 :mod:`.graph` (GTSAM factors for your own graph, ISAM2) and :mod:`.outliers` (snooping and the

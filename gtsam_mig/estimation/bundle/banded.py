@@ -117,8 +117,8 @@ class BandedCholesky:
         self.layout = layout
         nb = len(diagonal)
         potrf, trtri = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dtrtri
-        self.u_inv = np.empty_like(diagonal)   # U_bb^-1 (upper triangular)
-        self.u_off = np.empty_like(upper)      # U_b,b+1
+        self.u_inv = np.empty_like(diagonal)  # U_bb^-1 (upper triangular)
+        self.u_off = np.empty_like(upper)  # U_b,b+1
         for b in range(nb):
             a = diagonal[b] if b == 0 else diagonal[b] - self.u_off[b - 1].T @ self.u_off[b - 1]
             u, info = potrf(a, lower=0, clean=1)

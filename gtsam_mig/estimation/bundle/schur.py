@@ -18,19 +18,24 @@ block (j, i) is the sum of T_m over the observations of point j in image i,
     dX_j = -L_j^-T (u_j + Z_j dp)      back-substitution.
 
 S is solved by dense Cholesky when it is small or dense (every image sees every other image's
-points), and otherwise handed to GTSAM as one ``HessianFactor`` per image and one per image pair
-that shares points, so GTSAM's sparse elimination (COLAMD) solves it.
+points); otherwise, when the images can be ordered so that each shares points only with images
+a few places away (strips: :mod:`.banded`), by a block-banded Cholesky with S formed block by
+block from the T_m (Z is never built); otherwise it is handed to GTSAM as one ``HessianFactor``
+per image and one per image pair that shares points, so GTSAM's sparse elimination (COLAMD)
+solves it.
 
 The inverse of the full normal matrix gives every covariance in one vectorised pass:
 
-    C_cc = S^-1   (from GTSAM's Bayes net R, R'R = S, in the sparse case),
+    C_cc = S^-1   (banded: only its blocks within the band, by Takahashi's recursion; GTSAM:
+                   from the Bayes net R, R'R = S),
     C_pp,j = L_j^-T (I + Z_j C_cc Z_j') L_j^-1  = H_pp^-1 + H_pp^-1 H_pc C_cc H_cp H_pp^-1,
     C_pc,m = cov(X_j, p_i) = -L_j^-T (Z_j C_cc)[:, i]
 
 The product Z_j C_cc restricted to the images of observation m, Q_m = sum_{m' of point j}
 T_m' C_cc[i_m', i_m], is all any per-observation quantity needs: Z_j C_cc Z_j' = sum_m Q_m T_m'.
-It is computed either as a dense product Z C_cc (dense blocks) or over the pairs of observations
-that share a point (sparse blocks: 3-8 images per point, a few dozen pairs each).
+It is computed either as a dense product Z C_cc (dense blocks) or per point over the pairs of its
+views (sparse blocks: 3-8 images per point; the points of equal view count as one batch), which
+needs C_cc only for pairs of images that share a point: the blocks the banded route computes.
 """
 
 from __future__ import annotations
