@@ -96,10 +96,17 @@ class _Evaluator:
         residual[self.order] = image - self.sorted_measurements
         b = a = None
         if partials:
+            # the chain rule in the caller's observation order: the frame Jacobians are gathered by
+            # point in that order (usually grouped by point: sequential), not in the image order
             b, a = np.empty((m, 2, 3)), np.empty((m, 2, self.k))
+            b[self.order] = b_native
             for crs in self.crs_list:
-                rows = self.crs_rows[id(crs)]
-                b[self.order[rows]] = b_native[rows] @ frame.jacobian_to_crs(points, crs)[self.sorted_points[rows]]
+                rows, jacobian = self.crs_rows[id(crs)], frame.jacobian_to_crs(points, crs)
+                if isinstance(rows, slice):  # every observation is in this frame
+                    b = b @ jacobian[p.point_index]
+                else:
+                    original = self.order[rows]
+                    b[original] = b[original] @ jacobian[p.point_index[original]]
             a[self.order] = a_sorted
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
