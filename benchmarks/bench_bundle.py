@@ -14,7 +14,8 @@ and 20,000 x 2,000,000 (~11M) on request (`--sizes`); each size runs in its own 
 its peak memory (VmHWM) is its own. Problem generation is not timed. Each size is also solved by
 the floor (:func:`floor_solve`: a minimal numpy Levenberg-Marquardt with the same schedule, same
 sensor calls, scipy's sparse LU on the reduced camera system, no covariances) in the same
-process, after a warm-up of both on a tiny block; the table prints the project's solve time over
+process, after a warm-up of both on a tiny block (best of 3 runs below 200k observations, one
+run beyond); the table prints the project's solve time over
 the floor's (wall and this process's CPU time) and the least-squares slope of log(time with every
 covariance) against log(observations): 1 is linear.
 
@@ -172,20 +173,28 @@ def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
     floor_solve(warm)
     problem, _ = sparse_bundle_testbed(n_images, n_points)
     bar = ProgressBar() if n_images >= 2000 else None
-    start, cpu = time.perf_counter(), time.process_time()
-    solution = solve_bundle(problem, progress=bar)
-    solved, solved_cpu = time.perf_counter() - start, time.process_time() - cpu
-    points, parameters = solution.point_covariances(), solution.parameter_covariances()
-    total, total_cpu = time.perf_counter() - start, time.process_time() - cpu
+    repeats = 3 if problem.n_observations < 200_000 else 1  # small blocks: the best of 3 (the machine is shared)
+    best = None
+    for _ in range(repeats):
+        start, cpu = time.perf_counter(), time.process_time()
+        solution = solve_bundle(problem, progress=bar)
+        solved, solved_cpu = time.perf_counter() - start, time.process_time() - cpu
+        points, parameters = solution.point_covariances(), solution.parameter_covariances()
+        total, total_cpu = time.perf_counter() - start, time.process_time() - cpu
+        if best is None or total < best[2]:
+            best = (solved, solved_cpu, total, total_cpu)
+    solved, solved_cpu, total, total_cpu = best
     peak = peak_memory_gb()
     reduced = solution._covariances.reduced
     finite = bool(np.all(np.isfinite(points)) and all(np.all(np.isfinite(p)) for p in parameters))
     floor_time, floor_cpu, floor_dx, floor_iterations = float("nan"), float("nan"), float("nan"), 0
     if floor:
         del points, parameters
-        start, cpu = time.perf_counter(), time.process_time()
-        floor_points, _, floor_iterations = floor_solve(problem)
-        floor_time, floor_cpu = time.perf_counter() - start, time.process_time() - cpu
+        for _ in range(repeats):
+            start, cpu = time.perf_counter(), time.process_time()
+            floor_points, _, floor_iterations = floor_solve(problem)
+            if not floor_time <= time.perf_counter() - start:  # first run (nan) or faster
+                floor_time, floor_cpu = time.perf_counter() - start, time.process_time() - cpu
         floor_dx = float(np.abs(floor_points - solution.points).max())
     route = "dense" if reduced.dense_s else "banded" if reduced.banded is not None else "gtsam"
     print(json.dumps({
