@@ -4,10 +4,12 @@ algebra, and the banded route of the bundle adjustment against the dense route i
 from __future__ import annotations
 
 import numpy as np
+import pyproj
 import pytest
 
 from gtsam_mig.estimation.bundle import banded, schur, solve_bundle
 from gtsam_mig.experiments.bundle_testbed import sparse_bundle_testbed
+from gtsam_mig.geodesy.frames import GEODETIC
 from gtsam_mig.plumbing.errors import DegenerateGeometryError, InputError
 
 
@@ -90,3 +92,18 @@ def test_banded_route_equals_the_dense_route(monkeypatch):
     _, d_xp, d_ii = dense._covariances.joint_blocks()
     assert relative(c_xp, d_xp) < 1e-9 and relative(c_ii, d_ii) < 1e-9
     assert relative(fast.diagnostics().explained_covariances, dense.diagnostics().explained_covariances) < 1e-9
+
+
+def test_images_in_several_ground_frames_give_the_same_solution():
+    """The evaluator groups observations by their sensors' ground CRS: images split over two (equal)
+    CRS objects take the per-frame gathers and must give what one frame gives."""
+    problem, _ = sparse_bundle_testbed(n_images=12, n_points=60, n_control=3, seed=2, distinct_geometries=4)
+    one = solve_bundle(problem)
+    split, _ = sparse_bundle_testbed(n_images=12, n_points=60, n_control=3, seed=2, distinct_geometries=4)
+    other = pyproj.CRS.from_wkt(GEODETIC.to_wkt())  # equal, but another frame to the evaluator
+    for img in split.images[::3]:
+        img.crs = other
+    two = solve_bundle(split)
+    assert len(two._covariances.evaluator.crs_list) == 2
+    np.testing.assert_allclose(two.points, one.points, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(two.point_covariances(), one.point_covariances(), rtol=1e-9, atol=0)

@@ -74,10 +74,13 @@ class _Evaluator:
         of the image-sorted observations."""
         p = self.problem
         frame, m = p.frame, p.n_observations
-        ground = np.empty((m, 3))
-        for crs in self.crs_list:
-            rows = self.crs_rows[id(crs)]
-            ground[rows] = frame.to_crs(points, crs)[self.sorted_points[rows]]
+        if len(self.crs_list) == 1:
+            ground = frame.to_crs(points, self.crs_list[0])[self.sorted_points]
+        else:
+            ground = np.empty((m, 3))
+            for crs in self.crs_list:
+                rows = self.crs_rows[id(crs)]
+                ground[rows] = frame.to_crs(points, crs)[self.sorted_points[rows]]
         image = np.empty((m, 2))
         b_native = np.empty((m, 2, 3)) if partials else None
         a_sorted = np.zeros((m, 2, self.k)) if partials else None
@@ -92,26 +95,31 @@ class _Evaluator:
                 a_sorted[lo:hi, :, : sensor.n_parameters] = projection.sensor_partials
             else:
                 image[lo:hi] = sensor.ground_to_image(ground[lo:hi], parameters[i])
+        # Large blocks: every fresh (M, ...) array costs the kernel zeroing its pages, so the
+        # image-ordered buffers take the products once they are scattered.
         residual = np.empty((m, 2))
-        residual[self.order] = image - self.sorted_measurements
-        b = a = None
+        residual[self.order] = np.subtract(image, self.sorted_measurements, out=image)
+        wb = wa = None
         if partials:
             # the chain rule in the caller's observation order: the frame Jacobians are gathered by
             # point in that order (usually grouped by point: sequential), not in the image order
-            b, a = np.empty((m, 2, 3)), np.empty((m, 2, self.k))
-            b[self.order] = b_native
+            chained = np.empty((m, 2, 3))
+            chained[self.order] = b_native
             for crs in self.crs_list:
                 rows, jacobian = self.crs_rows[id(crs)], frame.jacobian_to_crs(points, crs)
                 if isinstance(rows, slice):  # every observation is in this frame
-                    b = b @ jacobian[p.point_index]
+                    chained, b_native = np.matmul(chained, jacobian[p.point_index], out=b_native), chained
                 else:
                     original = self.order[rows]
-                    b[original] = b[original] @ jacobian[p.point_index[original]]
+                    chained[original] = chained[original] @ jacobian[p.point_index[original]]
+            wb = np.matmul(self.whitener, chained, out=b_native)
+            a = np.empty((m, 2, self.k))
             a[self.order] = a_sorted
+            wa = np.matmul(self.whitener, a, out=a_sorted)
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
             raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")
-        return _Evaluation(residual, whitened, None if b is None else self.whitener @ b, None if a is None else self.whitener @ a)
+        return _Evaluation(residual, whitened, wb, wa)
 
     def prior_terms(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]):
         """Whitened residuals of the parameter priors, as (image i, square root, residual), and of
