@@ -14,8 +14,8 @@ and 20,000 x 2,000,000 (~11M) on request (`--sizes`); each size runs in its own 
 its peak memory (VmHWM) is its own. Problem generation is not timed. Each size is also solved by
 the floor (:func:`floor_solve`: a minimal numpy Levenberg-Marquardt with the same schedule, same
 sensor calls, scipy's sparse LU on the reduced camera system, no covariances) in the same
-process, after a warm-up of both on a tiny block (best of 3 runs below 200k observations, one
-run beyond); the table prints the project's solve time over
+process, after a warm-up of both on a tiny block; their runs alternate and each keeps its fastest
+(3 runs below 200k observations, 2 below 2M, then one); the table prints the project's solve time over
 the floor's (wall and this process's CPU time) and the least-squares slope of log(time with every
 covariance) against log(observations): 1 is linear.
 
@@ -166,15 +166,17 @@ def peak_memory_gb() -> float:
 
 
 def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
-    """One sparse size, in its own process; prints one JSON line. The floor runs after the
-    project (so that VmHWM is the project's own when the floor needs more), both timed here."""
+    """One sparse size, in its own process; prints one JSON line. Peak memory is read after the
+    project's first run, before the floor's (so that it is the project's own)."""
     warm, _ = sparse_bundle_testbed(12, 200, n_control=3)  # imports, PROJ transformers, thread pools: not timed
     solve_bundle(warm).point_covariances()
     floor_solve(warm)
     problem, _ = sparse_bundle_testbed(n_images, n_points)
     bar = ProgressBar() if n_images >= 2000 else None
-    repeats = 3 if problem.n_observations < 200_000 else 1  # small blocks: the best of 3 (the machine is shared)
-    best = None
+    # the machine is shared: the project's and the floor's runs alternate, and each keeps its fastest
+    # (3 runs each below 200k observations, 2 below 2M, then one)
+    repeats = 3 if problem.n_observations < 200_000 else 2 if problem.n_observations < 2_000_000 else 1
+    best = floor_best = peak = None
     for _ in range(repeats):
         start, cpu = time.perf_counter(), time.process_time()
         solution = solve_bundle(problem, progress=bar)
@@ -183,19 +185,22 @@ def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
         total, total_cpu = time.perf_counter() - start, time.process_time() - cpu
         if best is None or total < best[2]:
             best = (solved, solved_cpu, total, total_cpu)
-    solved, solved_cpu, total, total_cpu = best
-    peak = peak_memory_gb()
-    reduced = solution._covariances.reduced
-    finite = bool(np.all(np.isfinite(points)) and all(np.all(np.isfinite(p)) for p in parameters))
-    floor_time, floor_cpu, floor_dx, floor_iterations = float("nan"), float("nan"), float("nan"), 0
-    if floor:
-        del points, parameters
-        for _ in range(repeats):
+        peak = peak_memory_gb() if peak is None else peak  # the project's own (the floor below may need more)
+        if floor:
             start, cpu = time.perf_counter(), time.process_time()
             floor_points, _, floor_iterations = floor_solve(problem)
-            if not floor_time <= time.perf_counter() - start:  # first run (nan) or faster
-                floor_time, floor_cpu = time.perf_counter() - start, time.process_time() - cpu
+            run = (time.perf_counter() - start, time.process_time() - cpu)
+            if floor_best is None or run[0] < floor_best[0]:
+                floor_best = run
+    solved, solved_cpu, total, total_cpu = best
+    reduced = solution._covariances.reduced
+    finite = bool(np.all(np.isfinite(points)) and all(np.all(np.isfinite(p)) for p in parameters))
+    floor_time, floor_cpu, floor_dx = float("nan"), float("nan"), float("nan")
+    if floor:
+        floor_time, floor_cpu = floor_best
         floor_dx = float(np.abs(floor_points - solution.points).max())
+    else:
+        floor_iterations = 0
     route = "dense" if reduced.dense_s else "banded" if reduced.banded is not None else "gtsam"
     print(json.dumps({
         "images": n_images, "points": n_points, "observations": problem.n_observations, "iterations": solution.iterations,
