@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.estimation.bundle.problem import BundleProblem
-from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, sum_by
+from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, distinct, sum_by
 from gtsam_mig.factors import prior_square_root
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
@@ -64,7 +64,9 @@ class _Evaluator:
         self.crs_list = list(crs_of.values())
         # sorted positions of the observations in each sensor frame (all of them, usually)
         frame_of = np.array([id(img.crs) for img in images])[problem.image_index[self.order]]
-        self.crs_rows = {key: np.flatnonzero(frame_of == key) for key in crs_of}
+        rows_of = {key: np.flatnonzero(frame_of == key) for key in crs_of}
+        # one frame (the usual case): a slice, so that the per-frame gathers below are views
+        self.crs_rows = {key: slice(None) if len(rows) == len(frame_of) else rows for key, rows in rows_of.items()}
 
     def evaluate(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]], partials: bool) -> _Evaluation:
         """Each point is carried into each sensor frame (and, for partials, its frame Jacobian
@@ -72,10 +74,13 @@ class _Evaluator:
         of the image-sorted observations."""
         p = self.problem
         frame, m = p.frame, p.n_observations
-        ground = np.empty((m, 3))
-        for crs in self.crs_list:
-            rows = self.crs_rows[id(crs)]
-            ground[rows] = frame.to_crs(points, crs)[self.sorted_points[rows]]
+        if len(self.crs_list) == 1:
+            ground = frame.to_crs(points, self.crs_list[0])[self.sorted_points]
+        else:
+            ground = np.empty((m, 3))
+            for crs in self.crs_list:
+                rows = self.crs_rows[id(crs)]
+                ground[rows] = frame.to_crs(points, crs)[self.sorted_points[rows]]
         image = np.empty((m, 2))
         b_native = np.empty((m, 2, 3)) if partials else None
         a_sorted = np.zeros((m, 2, self.k)) if partials else None
@@ -90,19 +95,31 @@ class _Evaluator:
                 a_sorted[lo:hi, :, : sensor.n_parameters] = projection.sensor_partials
             else:
                 image[lo:hi] = sensor.ground_to_image(ground[lo:hi], parameters[i])
+        # Large blocks: every fresh (M, ...) array costs the kernel zeroing its pages, so the
+        # image-ordered buffers take the products once they are scattered.
         residual = np.empty((m, 2))
-        residual[self.order] = image - self.sorted_measurements
-        b = a = None
+        residual[self.order] = np.subtract(image, self.sorted_measurements, out=image)
+        wb = wa = None
         if partials:
-            b, a = np.empty((m, 2, 3)), np.empty((m, 2, self.k))
+            # the chain rule in the caller's observation order: the frame Jacobians are gathered by
+            # point in that order (usually grouped by point: sequential), not in the image order
+            chained = np.empty((m, 2, 3))
+            chained[self.order] = b_native
             for crs in self.crs_list:
-                rows = self.crs_rows[id(crs)]
-                b[self.order[rows]] = b_native[rows] @ frame.jacobian_to_crs(points, crs)[self.sorted_points[rows]]
+                rows, jacobian = self.crs_rows[id(crs)], frame.jacobian_to_crs(points, crs)
+                if isinstance(rows, slice):  # every observation is in this frame
+                    chained, b_native = np.matmul(chained, jacobian[p.point_index], out=b_native), chained
+                else:
+                    original = self.order[rows]
+                    chained[original] = chained[original] @ jacobian[p.point_index[original]]
+            wb = np.matmul(self.whitener, chained, out=b_native)
+            a = np.empty((m, 2, self.k))
             a[self.order] = a_sorted
+            wa = np.matmul(self.whitener, a, out=a_sorted)
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
             raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")
-        return _Evaluation(residual, whitened, None if b is None else self.whitener @ b, None if a is None else self.whitener @ a)
+        return _Evaluation(residual, whitened, wb, wa)
 
     def prior_terms(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]]):
         """Whitened residuals of the parameter priors, as (image i, square root, residual), and of
@@ -124,7 +141,7 @@ class _Evaluator:
         if self.layout.unique_blocks:  # no image measures a point twice: views are counts
             views = np.bincount(p.point_index[mask], minlength=p.n_points)
         else:
-            blocks = np.unique(p.point_index[mask].astype(np.int64) * len(p.images) + p.image_index[mask])
+            blocks = distinct(p.point_index[mask].astype(np.int64) * len(p.images) + p.image_index[mask])
             views = np.bincount(blocks // len(p.images), minlength=p.n_points)
         determined = views >= 2
         determined[list(p.control)] = True

@@ -18,26 +18,31 @@ block (j, i) is the sum of T_m over the observations of point j in image i,
     dX_j = -L_j^-T (u_j + Z_j dp)      back-substitution.
 
 S is solved by dense Cholesky when it is small or dense (every image sees every other image's
-points), and otherwise handed to GTSAM as one ``HessianFactor`` per image and one per image pair
-that shares points, so GTSAM's sparse elimination (COLAMD) solves it.
+points); otherwise, when the images can be ordered so that each shares points only with images
+a few places away (strips: :mod:`.banded`), by a block-banded Cholesky with S formed block by
+block from the T_m (Z is never built); otherwise it is handed to GTSAM as one ``HessianFactor``
+per image and one per image pair that shares points, so GTSAM's sparse elimination (COLAMD)
+solves it.
 
 The inverse of the full normal matrix gives every covariance in one vectorised pass:
 
-    C_cc = S^-1   (from GTSAM's Bayes net R, R'R = S, in the sparse case),
+    C_cc = S^-1   (banded: only its blocks within the band, by Takahashi's recursion; GTSAM:
+                   from the Bayes net R, R'R = S),
     C_pp,j = L_j^-T (I + Z_j C_cc Z_j') L_j^-1  = H_pp^-1 + H_pp^-1 H_pc C_cc H_cp H_pp^-1,
     C_pc,m = cov(X_j, p_i) = -L_j^-T (Z_j C_cc)[:, i]
 
 The product Z_j C_cc restricted to the images of observation m, Q_m = sum_{m' of point j}
 T_m' C_cc[i_m', i_m], is all any per-observation quantity needs: Z_j C_cc Z_j' = sum_m Q_m T_m'.
-It is computed either as a dense product Z C_cc (dense blocks) or over the pairs of observations
-that share a point (sparse blocks: 3-8 images per point, a few dozen pairs each).
+It is computed either as a dense product Z C_cc (dense blocks) or per point over the pairs of its
+views (sparse blocks: 3-8 images per point; the points of equal view count as one batch), which
+needs C_cc only for pairs of images that share a point: the blocks the banded route computes.
 """
 
 from __future__ import annotations
 
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, cached_property
 
 import gtsam
 import numpy as np
@@ -46,6 +51,7 @@ import scipy.sparse
 from numpy.typing import NDArray
 from threadpoolctl import ThreadpoolController
 
+from gtsam_mig.estimation.bundle.banded import BandedCholesky, BandedLayout, SelectedInverse
 from gtsam_mig.factors.keys import parameter_key
 from gtsam_mig.plumbing.errors import CovarianceError, DegenerateGeometryError
 
@@ -57,10 +63,13 @@ DENSE_MAX_ENTRIES = 40_000_000
 #: or at least this fraction of its off-diagonal blocks is nonzero.
 DENSE_S_MAX_IMAGES = 64
 DENSE_S_FILL = 0.25
-#: C_cc is a dense K x K matrix; refuse beyond this K (8 K^2 bytes: 3.2 GB at 20,000).
+#: Otherwise S is factored as a block-banded matrix (:mod:`.banded`) when its blocks (image
+#: bandwidth times k scalars) have at most this size, else by GTSAM's sparse elimination.
+BANDED_MAX_BLOCK = 256
+#: C_cc is a dense K x K matrix (dense and GTSAM routes); refuse beyond this K (8 K^2 bytes: 3.2 GB at 20,000).
 MAX_COVARIANCE_DIMENSION = 20_000
-#: Observation pairs handled at once in the sparse covariance pass (bounds the memory to ~0.5 GB).
-PAIR_CHUNK = 2_000_000
+#: Points handled at once in the batched products over view groups (bounds their memory to ~0.5 GB).
+POINT_CHUNK = 100_000
 
 
 @cache
@@ -112,7 +121,7 @@ class Layout:
         object.__setattr__(self, "order", order)
         object.__setattr__(self, "counts", counts)
         object.__setattr__(self, "starts", np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp))
-        blocks = np.unique(self.point_index * self.n_images + self.image_index).size
+        blocks = distinct(self.point_index.astype(np.int64) * self.n_images + self.image_index).size
         object.__setattr__(self, "n_blocks", blocks)
         object.__setattr__(self, "unique_blocks", blocks == len(self.point_index))
 
@@ -120,6 +129,43 @@ class Layout:
     def n_parameters(self) -> int:
         """K = N k, the padded dimension of the reduced camera system."""
         return self.n_images * self.k
+
+    @cached_property
+    def view_groups(self) -> list[NDArray[np.intp]]:
+        """The observations of the points seen c times, one (points, c) array for each c: Z_j of
+        every point of a group is one batch of equal shape."""
+        return [self.order[self.starts[np.flatnonzero(self.counts == c)][:, None] + np.arange(c)]
+                for c in np.unique(self.counts[self.counts > 0])]
+
+    @cached_property
+    def image_pairs(self) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """The image pairs (i, i'), i < i', that share a point: the off-diagonal blocks of S."""
+        codes = []
+        for obs in self.view_groups:
+            images = self.image_index[obs].astype(np.int64)
+            a, b = np.triu_indices(obs.shape[1], 1)
+            low, high = np.minimum(images[:, a], images[:, b]), np.maximum(images[:, a], images[:, b])
+            codes.append((low * self.n_images + high)[low < high])
+        pairs = distinct(np.concatenate(codes)) if codes else np.zeros(0, dtype=np.int64)
+        return (pairs // self.n_images).astype(np.intp), (pairs % self.n_images).astype(np.intp)
+
+    @cached_property
+    def banded(self) -> BandedLayout:
+        """The band order of the images and its blocks (:mod:`.banded`)."""
+        return BandedLayout.of(*self.image_pairs, self.n_images, self.k)
+
+    @cached_property
+    def band_targets(self) -> list[NDArray[np.intp]]:
+        """For each view group, where each (point, view a, view b) block of Z_j'Z_j goes in the
+        banded layout's stacked storage (points x c x c, flattened)."""
+        return [self.banded.image_block_index(self.image_index[obs][:, :, None], self.image_index[obs][:, None, :]).ravel()
+                for obs in self.view_groups]
+
+
+def distinct(codes: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The sorted distinct values of integer codes (np.unique by a sort: its hash table is ~10x slower here)."""
+    ordered = np.sort(codes)
+    return ordered[np.concatenate([[True], ordered[1:] != ordered[:-1]])] if len(ordered) else ordered
 
 
 def sum_by(index: NDArray[np.intp], values: NDArray[np.float64], n: int) -> NDArray[np.float64]:
@@ -169,12 +215,15 @@ class NormalEquations:
         """Blocks from whitened observation blocks (weights w_m scale each observation's rows
         squared: IRLS weight times 0/1 fit mask) and whitened prior rows (index, R, residual).
         `padded` (N, k) marks the padded image dimensions."""
-        w = weights[:, None, None]
         bt = np.swapaxes(wb, 1, 2)
-        h_pp = sum_by(layout.point_index, bt @ (w * wb), layout.n_points)
-        h_cc = sum_by(layout.image_index, np.swapaxes(wa, 1, 2) @ (w * wa), layout.n_images)
-        h_pc = bt @ (w * wa)
-        we = weights[:, None] * e
+        if np.all(weights == 1.0):  # plain least squares, every observation in the fit: no weighted copies
+            w_wb, w_wa, we = wb, wa, e
+        else:
+            w = weights[:, None, None]
+            w_wb, w_wa, we = w * wb, w * wa, weights[:, None] * e
+        h_pp = sum_by(layout.point_index, bt @ w_wb, layout.n_points)
+        h_cc = sum_by(layout.image_index, np.swapaxes(wa, 1, 2) @ w_wa, layout.n_images)
+        h_pc = bt @ w_wa
         g_p = sum_by(layout.point_index, np.einsum("mji,mj->mi", wb, we), layout.n_points)
         g_c = sum_by(layout.image_index, np.einsum("mji,mj->mi", wa, we), layout.n_images)
         for j, root, r in point_priors:
@@ -229,10 +278,21 @@ class ReducedSystem:
         k, K = lay.k, lay.n_parameters
         self.t = self.l_inv[lay.point_index] @ normal.h_pc if k else np.zeros((len(lay.point_index), 3, 0))
         self._c_cc: NDArray[np.float64] | None = None
+        self.banded: BandedCholesky | None = None
+        self._selected: SelectedInverse | None = None
         if K == 0:  # no image parameters: the points are independent
             self.s, self.dense_z, self.dense_s = None, True, True
             return
         self.dense_z = lay.n_blocks >= DENSE_FILL * lay.n_points * lay.n_images and 3 * lay.n_points * K <= DENSE_MAX_ENTRIES
+        # Z dense (points see a good fraction of all images) makes S at least as dense
+        self.dense_s = self.dense_z or lay.n_images <= DENSE_S_MAX_IMAGES or (
+            len(lay.image_pairs[0]) >= DENSE_S_FILL * lay.n_images * (lay.n_images - 1) / 2)
+        if not self.dense_s and lay.banded.size <= BANDED_MAX_BLOCK:
+            self.z = None  # Z is never formed: S, Z'u and Z dp come from the T_m directly
+            self.rhs = -normal.g_c.ravel() + sum_by(lay.image_index, np.einsum("mtk,mt->mk", self.t, self.u[lay.point_index]),
+                                                    lay.n_images).ravel()
+            self.banded = BandedCholesky(lay.banded, *lay.banded.band_blocks(self._banded_s(h_cc)))
+            return
         if self.dense_z:
             z = np.zeros((lay.n_points, 3, lay.n_images, k))
             if lay.unique_blocks:
@@ -249,11 +309,7 @@ class ReducedSystem:
             cols = k * lay.image_index[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, 3, 1), dtype=np.intp)
             self.z = scipy.sparse.coo_matrix((self.t.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * lay.n_points, K)).tocsr()
             s = (scipy.sparse.block_diag(list(h_cc), format="csr") - self.z.T @ self.z).tocsr()
-        self.s = s  # dense: upper triangle only
         self.rhs = -normal.g_c.ravel() + self.z.T @ self.u.ravel()
-        # Z dense (points see a good fraction of all images) makes S at least as dense
-        self.dense_s = self.dense_z or lay.n_images <= DENSE_S_MAX_IMAGES or (
-            _image_pairs(s, lay.n_images, k) >= DENSE_S_FILL * lay.n_images * (lay.n_images - 1) / 2)
         if self.dense_s:
             dense = s if isinstance(s, np.ndarray) else s.toarray()
             try:
@@ -267,6 +323,26 @@ class ReducedSystem:
         else:
             self.graph = reduced_camera_graph(s, self.rhs, lay.n_images, k)
 
+    def _banded_s(self, h_cc: NDArray[np.float64]) -> NDArray[np.float64]:
+        """S = H_cc - sum_j Z_j'Z_j in the banded layout's stacked k x k blocks: per view group,
+        Z_j'Z_j of every point as one batched product, summed into its image blocks by bincount."""
+        lay = self.layout
+        band, k = lay.banded, lay.k
+        stacked = np.zeros((band.n_image_blocks + 1, k, k))  # + a dummy for the blocks below the diagonal
+        for obs, target in zip(lay.view_groups, lay.band_targets):
+            c = obs.shape[1]
+            for lo in range(0, len(obs), POINT_CHUNK):
+                chunk = obs[lo : lo + POINT_CHUNK]
+                z_j = np.swapaxes(self.t[chunk], 1, 2).reshape(len(chunk), 3, c * k)          # (points, 3, c k)
+                products = (np.swapaxes(z_j, 1, 2) @ z_j).reshape(len(chunk), c, k, c, k)
+                where = target[lo * c * c : (lo + len(chunk)) * c * c]
+                for r in range(k):
+                    for q in range(k):
+                        stacked[:, r, q] -= np.bincount(where, products[:, :, r, :, q].ravel(), len(stacked))
+        everyone = np.arange(lay.n_images)
+        stacked[band.image_block_index(everyone, everyone)] += h_cc
+        return stacked[:-1]
+
     def solve(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The step (dX (P, 3), dp (N, k)) of these normal equations."""
         lay = self.layout
@@ -277,18 +353,25 @@ class ReducedSystem:
             if self.dense_s:
                 with blas_threads(0):
                     dp_flat = scipy.linalg.cho_solve(self._cholesky, self.rhs, check_finite=False)
+            elif self.banded is not None:
+                dp_flat = self.banded.solve(self.rhs)
             else:
                 delta = self.graph.optimize()
                 dp_flat = np.concatenate([delta.at(parameter_key(i)) for i in range(lay.n_images)])
             dp = dp_flat.reshape(lay.n_images, lay.k)
-            back = self.u + (self.z @ dp_flat).reshape(-1, 3)
+            if self.z is None:
+                back = self.u + sum_by(lay.point_index, np.einsum("mtk,mk->mt", self.t, dp[lay.image_index]), lay.n_points)
+            else:
+                back = self.u + (self.z @ dp_flat).reshape(-1, 3)
         dx = -np.einsum("pji,pj->pi", self.l_inv, back)
         if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(dp))):
             raise DegenerateGeometryError("the normal equations are numerically singular (non-finite step)")
         return dx, dp
 
     def parameter_covariance(self) -> NDArray[np.float64]:
-        """C_cc = S^-1 (K x K, padded), dense."""
+        """C_cc = S^-1 (K x K, padded), dense: only on the dense and GTSAM routes."""
+        if self.banded is not None:
+            raise CovarianceError("the banded route holds only the blocks of C_cc within its band (image_covariances)")
         if self._c_cc is not None:
             return self._c_cc
         K = self.layout.n_parameters
@@ -309,6 +392,18 @@ class ReducedSystem:
             self._c_cc = gtsam_inverse(self.graph, self.layout.n_images, self.layout.k)
         return self._c_cc
 
+    def image_covariances(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> NDArray[np.float64]:
+        """C_cc[image rows[t], image cols[t]] (n, k, k): on the banded route from the selected
+        inverse (pairs of images that share points, or the same image), else from the dense C_cc."""
+        rows, cols = np.asarray(rows, dtype=np.intp), np.asarray(cols, dtype=np.intp)
+        k = self.layout.k
+        if self.banded is not None:
+            if self._selected is None:
+                self._selected = self.banded.selected_inverse()
+            return self._selected.blocks(rows, cols)
+        c4 = self.parameter_covariance().reshape(self.layout.n_images, k, self.layout.n_images, k)
+        return c4[rows, :, cols, :]
+
     def cross_products(self) -> NDArray[np.float64]:
         """Q_m = (Z_j C_cc)[:, cols(i_m)] for every observation, (M, 3, k) (module docstring)."""
         lay = self.layout
@@ -316,38 +411,23 @@ class ReducedSystem:
         m = len(lay.point_index)
         if k == 0:
             return np.zeros((m, 3, 0))
-        c = self.parameter_covariance()
         if self.dense_z:
+            c = self.parameter_covariance()
             with blas_threads(2.0 * self.z.shape[0] * c.shape[0] ** 2):
                 w = (self.z @ c).reshape(lay.n_points, 3, lay.n_images, k)
             return w[lay.point_index, :, lay.image_index, :]
-        c4 = c.reshape(lay.n_images, k, lay.n_images, k)
         q = np.zeros((m, 3, k))
-        # pairs (m1, m2) of observations of the same point; m1 runs over the point-sorted order
-        rep = lay.counts[lay.point_index[lay.order]]
-        ends = np.cumsum(rep)
-        first_sorted = 0
-        while first_sorted < m:
-            last = int(np.searchsorted(ends, ends[first_sorted] - rep[first_sorted] + PAIR_CHUNK, side="right"))
-            last = max(last, first_sorted + 1)
-            span = np.arange(first_sorted, last)
-            r = rep[span]
-            offsets = np.arange(r.sum()) - np.repeat(np.cumsum(r) - r, r)
-            m1 = np.repeat(lay.order[span], r)
-            m2 = lay.order[np.repeat(lay.starts[lay.point_index[lay.order[span]]], r) + offsets]
-            block = c4[lay.image_index[m2], :, lay.image_index[m1], :]      # C_cc[i_m2, i_m1], (pairs, k, k)
-            products = self.t[m2] @ block
-            q[lay.order[span]] = np.add.reduceat(products, np.cumsum(r) - r, axis=0)
-            first_sorted = last
+        for obs in lay.view_groups:  # Q[j, a] = sum_b T[j, b] C_cc[i_b, i_a], all views a, b of a point at once
+            c = obs.shape[1]
+            for lo in range(0, len(obs), POINT_CHUNK):
+                chunk = obs[lo : lo + POINT_CHUNK]
+                images = lay.image_index[chunk]
+                blocks = self.image_covariances(np.repeat(images, c, axis=1), np.tile(images, (1, c)))
+                # [j, a, (b, r), l] = C_cc[i_b, i_a][r, l] = C_cc[i_a, i_b][l, r]
+                blocks = np.swapaxes(blocks.reshape(len(chunk), c, c, k, k), 3, 4).reshape(len(chunk), c, c * k, k)
+                z_j = np.swapaxes(self.t[chunk], 1, 2).reshape(len(chunk), 1, 3, c * k)  # [j, t, (b, r)] = T[j, b][t, r]
+                q[chunk] = z_j @ blocks
         return q
-
-
-def _image_pairs(s: scipy.sparse.spmatrix, n_images: int, k: int) -> int:
-    """Number of image pairs i < i' with a nonzero block in the sparse S."""
-    coo = s.tocoo()
-    rows, cols = coo.row // k, coo.col // k
-    upper = rows < cols
-    return int(np.unique(rows[upper].astype(np.int64) * n_images + cols[upper]).size)
 
 
 def reduced_camera_graph(s, rhs: NDArray[np.float64], n_images: int, k: int) -> gtsam.GaussianFactorGraph:
