@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from gtsam_mig.cli import batch, correlation, experiment, imagery, landsat, locate, testbeds
+from gtsam_mig.cli import batch, correlation, experiment, imagery, landsat, locate, planetary, testbeds
 from gtsam_mig.plumbing.errors import MigError
 
 
@@ -30,6 +30,7 @@ def _parser() -> argparse.ArgumentParser:
     locate.add_convert_parser(commands)
     imagery.add_match_parser(commands)
     imagery.add_bundle_parser(commands)
+    planetary.add_bundle_network_parser(commands)
     return parser
 
 
