@@ -370,7 +370,8 @@ def write_network_outputs(
 
 
 def mig_summary(mig: BatchResult, images: NetworkImages) -> dict[str, dict[str, float]]:
-    """Per view set: points located and median MIG CE90 / LE90 (m)."""
+    """Per view set: points located, converged (and the largest |Delta| one more Gauss-Newton step
+    would make, m), median MIG CE90 / LE90 (m)."""
     labels = np.array(images.view_sets())
     ok = mig.ok
     out = {}
@@ -380,6 +381,10 @@ def mig_summary(mig: BatchResult, images: NetworkImages) -> dict[str, dict[str, 
             "points": int(np.sum(labels == label)),
             "located": int(rows.sum()),
             "converged": int(np.sum(mig.points["converged"][rows])),
+            # the batch's 1e-6 m step test meets the CSM line search's rounding: say how far from converged
+            "max_remaining_correction_m": float(np.max(mig.points["remaining_correction"][rows]))
+            if rows.any()
+            else 0.0,
             "median_ce90_m": float(np.median(mig.points["ce90"][rows])) if rows.any() else float("nan"),
             "median_le90_m": float(np.median(mig.points["le90"][rows])) if rows.any() else float("nan"),
         }
