@@ -189,6 +189,7 @@ def test_bundle_network_command(images, tmp_path, capsys):
             "50",
             "--parameters",
             "position-attitude",
+            "--mig",
             "--json",
         ]
     )
@@ -196,6 +197,8 @@ def test_bundle_network_command(images, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["settings"]["height_sigma"] == 50.0 and summary["points"] == 30
     assert len(summary["adjusted_parameters"]) == 6
+    assert sum(row["located"] for row in summary["mig"].values()) == 30
+    assert len((out / "mig_points.csv").read_text().splitlines()) == 31
     assert {p.name for p in out.iterdir()} >= {
         "SYRTIS_MAJOR_CTX_adjusted.net",
         "points.csv",
@@ -219,7 +222,7 @@ def test_simulated_network_covariances_are_honest(images):
     names = dict(zip(images.serial_numbers, images.names))
     sigma, horizontal, vertical, trials = 0.5, 1000.0, 75.0, 30
     frames = [LocalFrame(x, images.body) for x in truth]
-    chi_square, inside_ce, inside_le = [], [], []
+    chi_square, inside_ce, inside_le, parameter_chi_square = [], [], [], []
     for _ in range(trials):
         perturbations = {
             s: np.linalg.cholesky(m.parameter_covariance) @ rng.standard_normal(N_PARAMETERS) for s, m in models.items()
@@ -261,6 +264,9 @@ def test_simulated_network_covariances_are_honest(images):
         error = solution.points - problem.frame.from_ecef(truth)
         covariance = solution.point_covariances()
         chi_square.append(np.einsum("pi,pij,pj->p", error, np.linalg.inv(covariance), error))
+        for i, serial in enumerate(simulated.serial_numbers):
+            miss = solution.parameters[i] - perturbations[serial]
+            parameter_chi_square.append(miss @ np.linalg.solve(solution.parameter_covariance(i), miss))
         rotations = local_to_frame_rotations(problem.frame, truth)
         local_error = np.einsum("pji,pj->pi", rotations, error)
         local_cov = np.transpose(rotations, (0, 2, 1)) @ covariance @ rotations
@@ -270,7 +276,8 @@ def test_simulated_network_covariances_are_honest(images):
         inside_ce.append(np.linalg.norm(local_error[:, :2], axis=1) <= ce90)
     chi_square = np.array(chi_square)
     print(
-        f"chi-square mean {chi_square.mean():.3f}, LE90 coverage {np.mean(inside_le):.3f}, CE90 {np.mean(inside_ce):.3f}"
+        f"chi-square mean {chi_square.mean():.3f} (3), parameters {np.mean(parameter_chi_square):.2f} (16), "
+        f"LE90 coverage {np.mean(inside_le):.3f}, CE90 {np.mean(inside_ce):.3f}"
     )
     trial_means = chi_square.mean(axis=1)  # independent across trials (within one the points share parameters)
     standard_error = trial_means.std(ddof=1) / np.sqrt(trials)
@@ -280,5 +287,8 @@ def test_simulated_network_covariances_are_honest(images):
         for inside in (inside_le, inside_ce):
             hits = int(np.sum(np.array(inside)[:, column]))
             assert stats.binom.cdf(hits, trials, 0.9) > 1e-3 and stats.binom.sf(hits - 1, trials, 0.9) > 1e-3
+    # the images' 16 parameters: chi-square(16) each; the three images of a trial share its points
+    parameter_means = np.array(parameter_chi_square).reshape(trials, 3).mean(axis=1)
+    assert abs(parameter_means.mean() - 16.0) < 4 * parameter_means.std(ddof=1) / np.sqrt(trials) + 0.5
     for inside in (inside_le, inside_ce):
         assert 0.8 < np.array(inside).mean() < 0.97  # pooled (correlated within a trial: loose bounds)
