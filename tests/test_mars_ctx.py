@@ -30,7 +30,7 @@ from gtsam_mig.io.network_bundle import (
     parse_parameter_set,
     write_network_outputs,
 )
-from gtsam_mig.plumbing.errors import InputError
+from gtsam_mig.plumbing.errors import InputError, OutsideImageError
 from gtsam_mig.sensors.active_parameters import ActiveParameters
 from gtsam_mig.sensors.csm_linescan import N_PARAMETERS
 
@@ -292,3 +292,32 @@ def test_simulated_network_covariances_are_honest(images):
     assert abs(parameter_means.mean() - 16.0) < 4 * parameter_means.std(ddof=1) / np.sqrt(trials) + 0.5
     for inside in (inside_le, inside_ce):
         assert 0.8 < np.array(inside).mean() < 0.97  # pooled (correlated within a trial: loose bounds)
+
+
+def test_a_start_outside_the_image_is_adjusted_in(images):
+    """A measured point lies inside its images, but the start (or an iterate) may project past an
+    edge: the models of the adjustment do not refuse it (a model reading the ISD does)."""
+    p15 = np.flatnonzero(images.image_index == 0)
+    edge = int(p15[np.argmin(images.pixels[p15, 0])])  # the P15 measure nearest the first sample
+    j = int(images.point_index[edge])
+    model = images.models[0]
+    height = LocalFrame(images.apriori_points()[j], images.body).origin_lonlath[2]
+    outside = model.image_to_ground([-2.0, images.pixels[edge, 1]], height)  # 2 px left of the image
+    with pytest.raises(OutsideImageError):
+        model.ground_to_image(outside)
+    np.testing.assert_allclose(
+        model.with_bounds_check(False).ground_to_image(outside), [-2.0, images.pixels[edge, 1]], atol=1e-6
+    )
+    labels = images.view_sets()
+    others = [k for k in range(images.n_points) if labels[k] == labels[j] and k != j][:12]
+    start = dict(zip(("apriori_x", "apriori_y", "apriori_z"), map(float, outside)))
+    points = [dataclasses.replace(images.network.points[j], **start)] + [images.network.points[k] for k in others]
+    moved = network_images(
+        ControlNetwork(images.network.header, tuple(points)),
+        dict(zip(images.serial_numbers, images.models)),
+        dict(zip(images.serial_numbers, images.names)),
+    )
+    solution = solve_bundle(moved.bundle_problem(0.5, HEIGHT_SIGMA, 1000.0))
+    assert solution.converged
+    rows = moved.point_index == 0
+    assert np.all(np.abs(solution.residuals()[rows]) < 2.0)  # from 26 px at the start

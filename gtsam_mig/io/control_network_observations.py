@@ -200,9 +200,9 @@ class NetworkImages:
         points = self.apriori_points()
         frame = frame or LocalFrame(points.mean(axis=0), self.body)
         means, covariances = surface_prior(frame, points, horizontal_sigma, height_sigma)
-        images: list[SensorModel] = (
-            list(self.models) if active is None else [ActiveParameters(m, active) for m in self.models]
-        )
+        # an estimate may project a fraction of a pixel past an edge on its way: no bounds check
+        models = [m.with_bounds_check(False) for m in self.models]
+        images: list[SensorModel] = models if active is None else [ActiveParameters(m, active) for m in models]
         return BundleProblem(
             images,
             frame,

@@ -252,11 +252,8 @@ def adjust_network(
     for i, model in enumerate(images.models):
         rows = np.flatnonzero(images.image_index == i)
         # the start may project a little outside the image: no bounds check for the 'before' figure
-        before[rows] = images.pixels[rows] - model.geometry.ground_to_image(
-            apriori[images.point_index[rows]],
-            np.broadcast_to(model.parameters, (len(rows), N_PARAMETERS)).copy(),
-            check_bounds=False,
-        )
+        unbounded = model.with_bounds_check(False)
+        before[rows] = images.pixels[rows] - unbounded.ground_to_image(apriori[images.point_index[rows]])
     robust = adjust_rejecting_outliers(problem, loss=loss, alpha=alpha, passes=passes, progress=progress)
     covariances = robust.solution.point_covariances()
     rotations = local_to_frame_rotations(problem.frame, apriori)

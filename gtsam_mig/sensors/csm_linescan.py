@@ -592,6 +592,11 @@ class CsmLinescanModel(SensorModel):
         C_p of the corrections; default usgscsm's (:meth:`LinescanGeometry.default_covariance`).
     reference_height : float, optional
         Default the middle of the ISD's ``reference_height`` range.
+    check_bounds : bool
+        Refuse ground points that project outside the image (OutsideImageError; default). An
+        adjustment turns it off (:meth:`with_bounds_check`): a measured point lies inside, but an
+        estimate on its way may project a fraction of a pixel past the edge, where the model
+        still holds (the line search still refuses points far outside).
     """
 
     def __init__(
@@ -600,6 +605,7 @@ class CsmLinescanModel(SensorModel):
         parameters: ArrayLike | None = None,
         parameter_covariance: ArrayLike | None = None,
         reference_height: float | None = None,
+        check_bounds: bool = True,
     ):
         self.geometry = geometry
         self.crs = geometry.crs
@@ -608,6 +614,7 @@ class CsmLinescanModel(SensorModel):
         )
         covariance = geometry.default_covariance() if parameter_covariance is None else parameter_covariance
         self._covariance = covariance_matrix(covariance, N_PARAMETERS, "parameter_covariance", allow_singular=True)
+        self.check_bounds = bool(check_bounds)
         self._reference_height = (
             float(np.mean(geometry.height_range)) if reference_height is None else float(reference_height)
         )
@@ -631,7 +638,11 @@ class CsmLinescanModel(SensorModel):
     def with_parameters(self, parameters: ArrayLike, parameter_covariance: ArrayLike | None = None) -> CsmLinescanModel:
         """The same image with other nominal parameter values (and covariance)."""
         cov = self._covariance if parameter_covariance is None else parameter_covariance
-        return CsmLinescanModel(self.geometry, parameters, cov, self._reference_height)
+        return CsmLinescanModel(self.geometry, parameters, cov, self._reference_height, self.check_bounds)
+
+    def with_bounds_check(self, check_bounds: bool) -> CsmLinescanModel:
+        """The same image, refusing points outside it or not (the class docstring's `check_bounds`)."""
+        return CsmLinescanModel(self.geometry, self.parameters, self._covariance, self._reference_height, check_bounds)
 
     def _parameters(self, parameters: ArrayLike | None, m: int) -> NDArray[np.float64]:
         return np.broadcast_to(self.parameters + self.checked_parameters(parameters), (m, N_PARAMETERS)).copy()
@@ -639,12 +650,12 @@ class CsmLinescanModel(SensorModel):
     def ground_to_image(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> NDArray[np.float64]:
         array = np.asarray(ground, dtype=float)
         points = finite_array(np.atleast_2d(array), (None, 3), "ground points (body-fixed)")
-        image = self.geometry.ground_to_image(points, self._parameters(parameters, len(points)))
+        image = self.geometry.ground_to_image(points, self._parameters(parameters, len(points)), self.check_bounds)
         return image[0] if array.ndim == 1 else image
 
     def project(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> Projection:
         points = finite_array(ground, (None, 3), "ground points (body-fixed)")
-        image, b, a = self.geometry.project(points, self._parameters(parameters, len(points)))
+        image, b, a = self.geometry.project(points, self._parameters(parameters, len(points)), self.check_bounds)
         return Projection(image, b, a)
 
     def image_to_ground(
