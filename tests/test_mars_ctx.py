@@ -321,3 +321,16 @@ def test_a_start_outside_the_image_is_adjusted_in(images):
     assert solution.converged
     rows = moved.point_index == 0
     assert np.all(np.abs(solution.residuals()[rows]) < 2.0)  # from 26 px at the start
+
+
+def test_bad_inputs_are_refused(images):
+    with pytest.raises(InputError, match="pixel_sigma"):
+        images.measurement_covariances(0.0)
+    with pytest.raises(InputError, match="height_sigma"):
+        images.bundle_problem(0.5, -1.0, 1000.0)
+    with pytest.raises(InputError, match="point index"):
+        images.point_observations(images.n_points, 0.5)
+    with pytest.raises(InputError, match="no sensor model"):
+        network_images(images.network, {}, {})
+    with pytest.raises(InputError, match="models for"):
+        images.with_models(images.models[:2])
