@@ -31,8 +31,8 @@ from gtsam_mig.io.network_bundle import (
     write_network_outputs,
 )
 from gtsam_mig.plumbing.errors import InputError, OutsideImageError
-from gtsam_mig.sensors.active_parameters import ActiveParameters
 from gtsam_mig.sensors.csm_linescan import N_PARAMETERS
+from gtsam_mig.sensors.parameter_subset import ParameterSubset
 
 CTX = Path(__file__).parent / "data" / "ctx_syrtis"
 ISDS = sorted(CTX.glob("*.json"))
@@ -76,9 +76,9 @@ def test_surface_prior_is_vertical_at_each_point(images):
     )
 
 
-def test_active_parameters_are_columns_and_blocks_of_the_model(images):
+def test_a_parameter_subset_is_columns_and_blocks_of_the_model(images):
     model = images.models[2]
-    active = ActiveParameters(model, [0, 6, 15])
+    active = ParameterSubset(model, [0, 6, 15])
     ground = images.apriori_points()[images.point_index[images.image_index == 2][:4]]
     p = np.array([3.0, -2.0, 5.0])
     full = np.zeros(N_PARAMETERS)
@@ -102,7 +102,7 @@ def test_active_parameters_are_columns_and_blocks_of_the_model(images):
     np.testing.assert_allclose(active.full_covariance(np.eye(3))[np.ix_([0, 6, 15], [0, 6, 15])], np.eye(3))
     for bad in ([0, 0], [16], [-1], [[0, 1]]):
         with pytest.raises(InputError):
-            ActiveParameters(model, bad)
+            ParameterSubset(model, bad)
     assert parse_parameter_set("position-attitude") == (0, 1, 2, 6, 7, 8)
     assert parse_parameter_set("0,3,15") == (0, 3, 15)
     for bad in ("0,16", "1,1", "orbit"):

@@ -36,10 +36,10 @@ from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.geometry.observations import ImageObservation
 from gtsam_mig.io.isis_controlnet import ControlNetwork, images_for_serials, read_control_network
 from gtsam_mig.plumbing.errors import InputError
-from gtsam_mig.sensors.active_parameters import ActiveParameters
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.csm_isd import read_csm_isd
 from gtsam_mig.sensors.csm_linescan import CsmLinescanModel
+from gtsam_mig.sensors.parameter_subset import ParameterSubset
 
 
 def _positive(value: float, name: str) -> float:
@@ -202,7 +202,7 @@ class NetworkImages:
         means, covariances = surface_prior(frame, points, horizontal_sigma, height_sigma)
         # an estimate may project a fraction of a pixel past an edge on its way: no bounds check
         models = [m.with_bounds_check(False) for m in self.models]
-        images: list[SensorModel] = models if active is None else [ActiveParameters(m, active) for m in models]
+        images: list[SensorModel] = models if active is None else [ParameterSubset(m, active) for m in models]
         return BundleProblem(
             images,
             frame,

@@ -36,8 +36,8 @@ from gtsam_mig.io.isis_controlnet import write_control_network
 from gtsam_mig.io.reports import POINT_HEADER, point_rows, write_csv, write_points_geojson
 from gtsam_mig.plumbing.errors import FileFormatError, InputError
 from gtsam_mig.plumbing.progress import Progress
-from gtsam_mig.sensors.active_parameters import ActiveParameters
 from gtsam_mig.sensors.csm_linescan import N_PARAMETERS, PARAMETER_NAMES, CsmLinescanModel
+from gtsam_mig.sensors.parameter_subset import ParameterSubset
 
 #: Defaults of the command and the example, justified in the README section: a-priori points
 #: from a DEM known to 75 m in height and only loosely (1 km) in position; 0.5 px per axis for
@@ -144,7 +144,7 @@ class NetworkAdjustment:
 
     def _full(self, i: int, values: NDArray[np.float64]) -> NDArray[np.float64]:
         image = self.solution.problem.images[i]
-        return image.full_parameters(values) if isinstance(image, ActiveParameters) else np.asarray(values, dtype=float)
+        return image.full(values) if isinstance(image, ParameterSubset) else np.asarray(values, dtype=float)
 
     def adjusted_models(self) -> list[CsmLinescanModel]:
         """The images' models with the adjusted parameters as their nominal values and the
@@ -153,7 +153,7 @@ class NetworkAdjustment:
         for i, (model, values) in enumerate(zip(self.images.models, self.parameters())):
             covariance = self.solution.parameter_covariance(i)
             image = self.solution.problem.images[i]
-            full = image.full_covariance(covariance) if isinstance(image, ActiveParameters) else covariance
+            full = image.full_covariance(covariance) if isinstance(image, ParameterSubset) else covariance
             out.append(model.with_parameters(model.parameters + values, full))
         return out
 

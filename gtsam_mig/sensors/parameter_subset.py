@@ -6,7 +6,10 @@ the other corrections held at zero: g_s(p_s, X) = g(E p_s, X), E the (k x |s|) e
 into the full vector, so A_s = A E (the columns s of A) and C_p,s = E' C_p E (the rows and
 columns s). The parameters left out are not estimated and carry no covariance: they are taken
 as known, exactly as the model states them. An empty subset holds the image fixed
-(``--fixed-image``): no parameter of it is adjusted, while its measurements still count.
+(``--fixed-image``): no parameter of it is adjusted, while its measurements still count. The
+usual choice of photogrammetry programs (ISIS jigsaw's ``CAMSOLVE``/``SPSOLVE``, ASP's
+``--fixed-camera-params``), for any sensor: the pushbroom's groups below, usgscsm's 16 linescan
+parameters in ``gtsam-mig bundle-network --parameters``.
 
 :data:`PUSHBROOM_GROUPS` names the blocks of the 18 pushbroom parameters
 (:data:`~gtsam_mig.sensors.pushbroom.PARAMETER_NAMES`) that ``gtsam-mig bundle --adjust`` takes.
@@ -76,7 +79,10 @@ class ParameterSubset(SensorModel):
     def __init__(
         self, base: SensorModel, indices: Sequence[int], names: Sequence[str] | None = None, error_source: str = ""
     ):
-        index = np.asarray(indices, dtype=np.intp).reshape(-1)
+        raw = np.asarray(indices)
+        if raw.ndim != 1 or (len(raw) and not np.issubdtype(raw.dtype, np.integer)):
+            raise InputError(f"parameter indices must be a sequence of integers, got {indices!r}")
+        index = raw.astype(np.intp)
         if np.any((index < 0) | (index >= base.n_parameters)) or len(np.unique(index)) != len(index):
             raise InputError(
                 f"parameter indices must be distinct and in 0..{base.n_parameters - 1}, got {list(indices)}"
@@ -115,6 +121,16 @@ class ParameterSubset(SensorModel):
         out = np.zeros(self.base.n_parameters)
         out[self.indices] = self.checked_parameters(parameters)
         return out
+
+    def full_covariance(self, covariance: ArrayLike) -> NDArray[np.float64]:
+        """E C E': a (k_s, k_s) covariance of the subset in `base`'s (k, k), zero elsewhere."""
+        k, n = self.n_parameters, self.base.n_parameters
+        block = np.asarray(covariance, dtype=float)
+        if block.shape != (k, k):
+            raise InputError(f"covariance of the adjusted parameters must be ({k}, {k}), got {block.shape}")
+        full = np.zeros((n, n))
+        full[np.ix_(self.indices, self.indices)] = block
+        return full
 
     def project(self, ground: ArrayLike, parameters: ArrayLike | None = None) -> Projection:
         projection = self.base.project(ground, self.full(parameters))
