@@ -79,12 +79,16 @@ def run_locate_many(args: argparse.Namespace) -> None:
     observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
     result = geoposition_many(observations, crs=args.crs, chunk_size=args.chunk_size, progress=ProgressBar(),
                               workers=args.workers, scheduler=args.scheduler)
-    write_batch_results(args.out, result)
+    from gtsam_mig.estimation.reliability import batch_reliability
+
+    reliability = batch_reliability(observations, result)
+    write_batch_results(args.out, result, reliability)
     summary = result.summary()
     print(f"{summary['points']} points from {summary['observations']} measurements in {len(sensors)} images: "
           + ", ".join(f"{k} {v}" for k, v in summary["status"].items())
           + f"; converged {summary['converged']}, suspect {summary['suspect']}; median CE90 "
-          f"{summary['median_ce90']:.3f} m, LE90 {summary['median_le90']:.3f} m ({summary['crs']})")
+          f"{summary['median_ce90']:.3f} m, LE90 {summary['median_le90']:.3f} m ({summary['crs']}); "
+          f"{int((~reliability.testable & result.ok).sum())} points not testable by residuals in some direction")
     for k, message in list(result.errors.items())[:10]:
         print(f"  point {result.point_ids[k]}: {result.points['status'][k]}: {message}")
     if len(result.errors) > 10:

@@ -7,6 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
+from gtsam_mig.cli.common import LOSS_NAMES, add_force_argument, command, output_folder, positive_float, probability
 from gtsam_mig.plumbing.progress import ProgressBar
 
 
@@ -25,19 +26,19 @@ def add_bundle_network_parser(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--isd", type=Path, nargs="+", required=True, help="usgscsm ISDs (JSON) of the images")
     parser.add_argument(
         "--pixel-sigma",
-        type=float,
+        type=positive_float,
         default=PIXEL_SIGMA,
         help=f"measurement sigma, px, where the network gives none (default {PIXEL_SIGMA})",
     )
     parser.add_argument(
         "--height-sigma",
-        type=float,
+        type=positive_float,
         default=HEIGHT_SIGMA,
         help=f"sigma of the a-priori points' heights, m (they lie on a DEM; default {HEIGHT_SIGMA:g})",
     )
     parser.add_argument(
         "--horizontal-sigma",
-        type=float,
+        type=positive_float,
         default=HORIZONTAL_SIGMA,
         help=f"sigma of the a-priori points' horizontal position, m per axis (default {HORIZONTAL_SIGMA:g})",
     )
@@ -47,8 +48,9 @@ def add_bundle_network_parser(commands: argparse._SubParsersAction) -> None:
         help=f"CSM parameters to adjust: {', '.join(PARAMETER_SETS)} or indices 0..15 like 0,1,2,6,7,8 "
         "(default all, with usgscsm's a-priori covariance)",
     )
-    parser.add_argument("--loss", default="cauchy", help="robust loss of the snooping passes ('none': plain snooping)")
-    parser.add_argument("--alpha", type=float, default=0.001, help="level of the residual tests (default 0.001)")
+    parser.add_argument("--loss", type=str.lower, choices=(*LOSS_NAMES, "none"), default="cauchy",
+                        help="robust loss of the snooping passes ('none': plain snooping)")
+    parser.add_argument("--alpha", type=probability, default=0.001, help="level of the residual tests (default 0.001)")
     parser.add_argument(
         "--mig",
         action="store_true",
@@ -56,9 +58,15 @@ def add_bundle_network_parser(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--out", type=Path, default=Path("output/bundle-network"), help="output folder")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_force_argument(parser)
     parser.set_defaults(run=run_bundle_network)
 
 
+#: The files `bundle-network` writes into --out (the adjusted network is named after the network's id).
+OUTPUT_NAMES = ("points.csv", "points.geojson", "summary.json", "mig_points.csv")
+
+
+@command
 def run_bundle_network(args: argparse.Namespace) -> dict:
     """The ``bundle-network`` command: outputs written to ``--out``; returns the summary."""
     from gtsam_mig.io.control_network_observations import read_network_images
@@ -71,6 +79,7 @@ def run_bundle_network(args: argparse.Namespace) -> dict:
     )
 
     active = parse_parameter_set(args.parameters)
+    output_folder(args.out, "--out", args.force, OUTPUT_NAMES)
     images = read_network_images(args.network, args.isd)
     loss = None if args.loss.lower() == "none" else args.loss
     adjustment = adjust_network(

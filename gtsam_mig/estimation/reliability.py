@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from functools import cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -45,8 +46,13 @@ from scipy import optimize, stats
 
 from gtsam_mig.estimation.mig import GeopositionResult
 from gtsam_mig.estimation.snooping import DEFAULT_ALPHA, REDUNDANCY_FLOOR, check_alpha
+from gtsam_mig.geodesy.bodies import body_of
+from gtsam_mig.geodesy.frames import LocalFrames
 from gtsam_mig.geometry.observations import ObservationSet
 from gtsam_mig.plumbing.errors import InputError, ShapeError
+
+if TYPE_CHECKING:
+    from gtsam_mig.estimation.batch import BatchObservations, BatchResult
 from gtsam_mig.plumbing.validation import finite_array
 
 #: The probability of detecting a bias of MDB size that is stated unless another is given
@@ -305,3 +311,61 @@ def mig_reliability(
     gain = result.covariance_enu @ np.transpose(b, (0, 2, 1))
     blocks = block_reliability(linearization.image_covariance, b @ gain, gain, alpha, power)
     return blocks, point_reliability(blocks, np.zeros(len(b), dtype=np.intp), 1)[0]
+
+
+@dataclass(frozen=True)
+class BatchReliability:
+    """Reliability of a batch geopositioning's rows and points (:func:`batch_reliability`).
+
+    Attributes
+    ----------
+    rows : Reliability
+        Of every row, in input order (untestable, MDB inf, for rows outside their point's final
+        fit: rejected by snooping, or of a point that failed).
+    max_shift : (N,)
+        Per point, the largest shift (m) a blunder below its rows' MDB can cause; inf where some
+        direction is untestable (2 images) or the point failed.
+    testable : (N,) bool
+        Every direction of every row of the point is checked by the others.
+    """
+
+    rows: Reliability
+    max_shift: NDArray[np.float64]
+    testable: NDArray[np.bool_]
+
+
+def batch_reliability(observations: BatchObservations, result: BatchResult, alpha: float | None = None, power: float = DEFAULT_POWER) -> BatchReliability:
+    """Baarda's reliability of every row and point of :func:`~gtsam_mig.estimation.batch.geoposition_many`.
+
+    Each row is linearised once more at its point's solution (one sensor evaluation per row):
+    B_i in the ENU frame at the solution, C_i = W_i^-1 = C_m + A C_p A' (eq 7), explained
+    B_i C^g B_i' and gain C^g B_i' with the result's C^g (ENU); then :func:`block_reliability`
+    and :func:`point_reliability` as for one MIG fit. `alpha` defaults to the result's.
+    """
+    alpha = result.alpha if alpha is None else alpha
+    points, rows_out = result.points, result.observations
+    n_rows = len(observations.point_index)
+    ok = points["status"] == "ok"
+    used = ok[observations.point_index] & ~rows_out["rejected"]
+    c = np.tile(np.eye(2), (n_rows, 1, 1))
+    explained = c.copy()  # rows outside the fit: Q_v = 0, nothing tested
+    gains = np.zeros((n_rows, 3, 2))
+    covariance = points["covariance_enu"]
+    for i, sensor in enumerate(observations.sensors):
+        rows = np.flatnonzero(used & (observations.image_index == i))
+        if not len(rows):
+            continue
+        j = observations.point_index[rows]
+        frames = LocalFrames(points["point_ecef"][j], body_of(sensor.crs))
+        ground, jacobian = frames.point_and_jacobian(np.zeros((len(rows), 3)), sensor.crs)
+        projection = sensor.project(ground)
+        b = projection.ground_partials @ jacobian
+        a = projection.sensor_partials
+        c[rows] = observations.measurement_covariances[rows] + a @ sensor.parameter_covariance @ np.swapaxes(a, 1, 2)
+        gains[rows] = covariance[j] @ np.swapaxes(b, 1, 2)
+        explained[rows] = b @ gains[rows]
+    blocks = block_reliability(c, explained, gains, alpha, power)
+    per_point = point_reliability(blocks, observations.point_index, len(points), used)
+    max_shift = np.array([p.max_shift for p in per_point])
+    testable = np.array([not p.untestable for p in per_point]) & ok
+    return BatchReliability(blocks, np.where(ok, max_shift, np.inf), testable)

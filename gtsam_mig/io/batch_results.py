@@ -12,7 +12,10 @@ One row per ground point (CSV, Parquet) with the columns of :func:`point_table`:
 * ``ce90, ce90_circular, le90`` (m), ``reference_variance``, its ``dof`` and ``p_value``;
 * ``n_images, iterations, converged``; ``worst_image`` (the image id of the largest
   data-snooping statistic), ``worst_p_value``, ``identifiable`` and ``suspect`` (worst p-value
-  below the test level).
+  below the test level);
+* with the reliability given (:func:`~gtsam_mig.estimation.reliability.batch_reliability`):
+  ``max_undetectable_shift_m`` (the largest shift a blunder below its images' MDB can cause;
+  empty where some direction is untestable) and ``testable`` (false for a point seen twice).
 
 The ``.npz`` holds the full structured arrays (``points``, ``observations``, with every 3x3
 covariance) plus ``point_ids``, ``image_ids``, ``crs`` and ``messages``.
@@ -32,8 +35,9 @@ from gtsam_mig.plumbing.errors import FileFormatError, MigError
 SUFFIXES = (".csv", ".npz", ".parquet")
 
 
-def point_table(result: Any) -> dict[str, np.ndarray]:
-    """The per-point columns (module docstring) of a :class:`~gtsam_mig.estimation.batch.BatchResult`."""
+def point_table(result: Any, reliability: Any = None) -> dict[str, np.ndarray]:
+    """The per-point columns (module docstring) of a :class:`~gtsam_mig.estimation.batch.BatchResult`,
+    with the reliability columns when `reliability` (a ``BatchReliability``) is given."""
     p = result.points
     n = len(p)
     cov = p["covariance_enu"]
@@ -55,13 +59,19 @@ def point_table(result: Any) -> dict[str, np.ndarray]:
         "n_images": p["n_images"], "iterations": p["iterations"], "converged": p["converged"],
         "worst_image": worst_image, "worst_p_value": p["worst_p_value"], "identifiable": p["identifiable"],
         "suspect": result.suspect,
-        "message": messages,
     }
+    if reliability is not None:
+        shift = reliability.max_shift
+        columns["max_undetectable_shift_m"] = np.where(np.isfinite(shift), shift, np.nan)
+        columns["testable"] = reliability.testable
+    columns["message"] = messages
     return columns
 
 
-def write_batch_results(path: str | Path, result: Any) -> Path:
-    """Write `result` as CSV, ``.npz`` or Parquet, by the suffix of `path`.
+def write_batch_results(path: str | Path, result: Any, reliability: Any = None) -> Path:
+    """Write `result` as CSV, ``.npz`` or Parquet, by the suffix of `path` (with `reliability`,
+    a ``BatchReliability``, its columns too; the ``.npz`` then adds ``max_undetectable_shift``,
+    ``testable`` and the rows' ``mdb``).
 
     Raises
     ------
@@ -81,9 +91,11 @@ def write_batch_results(path: str | Path, result: Any) -> Path:
                 point_ids=np.array(result.point_ids), image_ids=np.array(result.image_ids),
                 crs=np.array(crs_label(result.crs)),
                 messages=np.array([result.errors.get(k, "") for k in range(len(result.points))]),
+                **({} if reliability is None else {"max_undetectable_shift": reliability.max_shift,
+                                                   "testable": reliability.testable, "mdb": reliability.rows.mdb}),
             )
             return path
-        columns = point_table(result)
+        columns = point_table(result, reliability)
         if suffix == ".parquet":
             try:
                 import pyarrow as pa
