@@ -3,6 +3,7 @@ multi-pass outlier removal, against independent facts (GTSAM's graph and Margina
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import gtsam
@@ -240,3 +241,22 @@ def test_loss_curvature_is_the_second_derivative(kind):
     h = 1e-4
     numerical = (loss.loss(s + h) - 2 * loss.loss(s) + loss.loss(s - h)) / h**2
     np.testing.assert_allclose(loss.curvature(s), numerical, atol=1e-5)
+
+
+def test_a_point_every_view_of_which_the_loss_discards_is_reported_undetermined(opening):
+    """A point seen twice with a 3000 px blunder: the Cauchy fit weighs both its views to nothing
+    (the cost is flat in it), so the point is undetermined, with no covariance, not 'converged' at
+    a place no view supports."""
+    problem, _, _ = opening
+    rows = np.flatnonzero(problem.point_index == 5)
+    keep = np.ones(problem.n_observations, dtype=bool)
+    keep[rows[2:]] = False
+    measurements = problem.measurements.copy()
+    measurements[rows[0]] += [3000.0, 0.0]
+    bad = dataclasses.replace(problem, measurements=measurements)
+    fit = solve_bundle(bad, loss="cauchy", active=keep)
+    assert not fit.determined[5] and np.all(np.isnan(fit.point_covariances()[5]))
+    assert "undetermined" in fit.reason
+    assert fit.determined[[4, 6]].all()
+    kept = solve_bundle(bad, loss="cauchy", active=keep, weight_floor=None)
+    assert kept.determined[5]

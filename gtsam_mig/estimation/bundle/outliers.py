@@ -239,7 +239,8 @@ def adjust_rejecting_outliers(
     for number in range(1, int(passes) + 1):
         start = None if plain is None else (plain.points, plain.parameters)
         views = inlier.copy()  # this pass's fit, the views a suspect is told apart from
-        fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start, max_iterations=ROBUST_MAX_ITERATIONS)
+        fitted = solve_bundle(problem, loss=robust, active=inlier, initial=start, max_iterations=ROBUST_MAX_ITERATIONS,
+                              weight_floor=None)  # its down-weighted views are the suspects, tested below
         robust_statistics = fitted.observation_statistics()
         suspects = inlier & robust_statistics.failing(alpha)
         plain = solve_bundle(problem, active=inlier & ~suspects, initial=(fitted.points, fitted.parameters))

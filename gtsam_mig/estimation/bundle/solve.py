@@ -39,6 +39,12 @@ Method = Literal["schur", "factors"]
 GROUND_SHELL_M = 1.0e6
 
 
+#: A view whose robust (IRLS) weight at the solution is below this is no longer in the fit: a point
+#: left with fewer than two such views (and no control) is undetermined (Cauchy: |s| > 75 sigma).
+#: A robust fit can carry such a point anywhere (a 2-view point 8 km off, every residual huge, the
+#: cost flat in it) and stop "converged"; it is reported undetermined, without a covariance.
+WEIGHT_FLOOR = 1e-3
+
 #: A robust (IRLS) solve has converged when no point or image moves by more than this many of its
 #: sigmas in one iteration (:meth:`.evaluation._Evaluator.step_in_sigmas`); see :func:`solve_bundle`.
 STEP_TOLERANCE = 1e-2
@@ -56,6 +62,7 @@ def solve_bundle(
     initial: tuple[ArrayLike, Sequence[ArrayLike]] | None = None,
     method: Method = "schur",
     progress: Progress | None = None,
+    weight_floor: float | None = WEIGHT_FLOOR,
 ) -> BundleSolution:
     """Levenberg-Marquardt on vectorised linearisations (module docstring).
 
@@ -72,6 +79,10 @@ def solve_bundle(
     method : {'schur', 'factors'}
         The linear solver: point-block Schur complement (default), or the reference route of one
         GTSAM JacobianFactor per observation with ``gtsam.Marginals``.
+    weight_floor : float or None
+        With a loss: a point left with fewer than two views whose final IRLS weight reaches this
+        (:data:`WEIGHT_FLOOR`) is reported undetermined, with no covariance (None: keep it;
+        :func:`~gtsam_mig.estimation.bundle.adjust_rejecting_outliers` does, and tests it).
     step_tolerance : float
         With a loss, the iteration also stops when no point or image moves by more than this
         many of its sigmas (default 0.01).
@@ -113,7 +124,7 @@ def solve_bundle(
     _check_start(problem, problem.initial_points if initial is None else initial[0])
     with blas_threads(0):  # one BLAS thread but for the large products (schur.blas_threads)
         return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
-                             initial, method, progress, float(step_tolerance))
+                             initial, method, progress, float(step_tolerance), weight_floor)
 
 
 def _check_start(problem: BundleProblem, points: ArrayLike) -> None:
@@ -133,7 +144,7 @@ def _check_start(problem: BundleProblem, points: ArrayLike) -> None:
 
 
 def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
-                  progress, step_tolerance) -> BundleSolution:
+                  progress, step_tolerance, weight_floor) -> BundleSolution:
     ev = _Evaluator(problem)
     used, determined = ev.fit_set(active)
     if initial is None:
@@ -192,6 +203,15 @@ def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, 
         reason = f"maximum of {max_iterations} iterations reached" + (f" ({reason})" if reason else "")
     if progress is not None:
         progress(max_iterations, max_iterations, reason[:24])
+    if robust is not None and weight_floor is not None:
+        weighed = used & (ev.weights(evaluation, used, robust) >= weight_floor)
+        _, holding = ev.fit_set(weighed)
+        lost = determined & ~holding
+        if lost.any():
+            determined = determined & ~lost
+            used = used & determined[problem.point_index]
+            reason += (f"; {int(lost.sum())} point(s) undetermined: the robust loss down-weighted all but one of their "
+                       f"views below {weight_floor:g}")
     chi_square = ev.cost(evaluation, used, None, points, parameters)
     engine = _CovarianceEngine(ev, evaluation, used, determined, points, parameters, method)
     return BundleSolution(problem, points, parameters, iterations, converged, reason, chi_square, used, determined, engine)
