@@ -37,6 +37,10 @@ _HOMES: dict[str, str] = {
     "adjust_rejecting_outliers": "gtsam_mig.estimation.bundle",
     "snoop_bundle": "gtsam_mig.estimation.bundle",
     "RobustLoss": "gtsam_mig.factors.losses",
+    # what the fit can vouch for
+    "mig_reliability": "gtsam_mig.estimation.reliability",
+    "mig_relative_accuracy": "gtsam_mig.estimation.relative",
+    "JointParameterCovariance": "gtsam_mig.geometry.correlation",
     # what the estimators see, and where
     "ImageObservation": "gtsam_mig.geometry.observations",
     "ObservationSet": "gtsam_mig.geometry.observations",
@@ -46,6 +50,7 @@ _HOMES: dict[str, str] = {
     "GroundControlPoint": "gtsam_mig.geometry.control",
     "DEM": "gtsam_mig.geometry.dem",
     "LocalFrame": "gtsam_mig.geodesy.frames",
+    "iau_body": "gtsam_mig.geodesy.bodies",
     # sensors
     "SensorModel": "gtsam_mig.sensors.base",
     "LinearizedSensorModel": "gtsam_mig.sensors.linearized",
@@ -54,6 +59,9 @@ _HOMES: dict[str, str] = {
     "BiasedRPCModel": "gtsam_mig.sensors.rpc_error",
     "read_rpc": "gtsam_mig.sensors.rpc_readers",
     "read_digitalglobe_isd": "gtsam_mig.sensors.dg_isd",
+    "ParameterSubset": "gtsam_mig.sensors.parameter_subset",
+    "CsmLinescanModel": "gtsam_mig.sensors.csm_linescan",
+    "read_csm_isd": "gtsam_mig.sensors.csm_isd",
     # real images
     "match_images": "gtsam_mig.imagery.matching",
     # files
@@ -64,6 +72,8 @@ _HOMES: dict[str, str] = {
     "read_gcp_file": "gtsam_mig.io.gcp",
     "read_observation_file": "gtsam_mig.io.observation_file",
     "read_projector_log": "gtsam_mig.io.projector_log",
+    "read_control_network": "gtsam_mig.io.isis_controlnet",
+    "adjust_network": "gtsam_mig.io.network_bundle",
     # Landsat-D MSS control-point filter
     "ControlPoint": "gtsam_mig.landsat.filter",
     "ControlPointFilter": "gtsam_mig.landsat.filter",
@@ -110,11 +120,15 @@ if TYPE_CHECKING:  # the same names for type checkers and editors (tests/test_pu
     from gtsam_mig.estimation.hourglass import HourglassResult, hourglass, hourglass_observations
     from gtsam_mig.estimation.mig import GeopositionResult, geoposition
     from gtsam_mig.estimation.mono import locate_at_height
+    from gtsam_mig.estimation.relative import mig_relative_accuracy
+    from gtsam_mig.estimation.reliability import mig_reliability
     from gtsam_mig.estimation.robust import RobustGeopositionResult, geoposition_robust
     from gtsam_mig.estimation.self_projected import self_projected_covariance
     from gtsam_mig.factors.losses import RobustLoss
+    from gtsam_mig.geodesy.bodies import iau_body
     from gtsam_mig.geodesy.frames import LocalFrame
     from gtsam_mig.geometry.control import GroundControlPoint
+    from gtsam_mig.geometry.correlation import JointParameterCovariance
     from gtsam_mig.geometry.dem import DEM
     from gtsam_mig.geometry.observations import ImageObservation, ObservationSet, rpc_observation
     from gtsam_mig.geometry.rays import RayBundle
@@ -124,6 +138,8 @@ if TYPE_CHECKING:  # the same names for type checkers and editors (tests/test_pu
     from gtsam_mig.io.gcp import read_gcp_file
     from gtsam_mig.io.geotiff import open_geotiff
     from gtsam_mig.io.images import load_images
+    from gtsam_mig.io.isis_controlnet import read_control_network
+    from gtsam_mig.io.network_bundle import adjust_network
     from gtsam_mig.io.observation_file import read_observation_file
     from gtsam_mig.io.projector_log import read_projector_log
     from gtsam_mig.io.tiepoints import read_tiepoints, write_tiepoints
@@ -133,8 +149,11 @@ if TYPE_CHECKING:  # the same names for type checkers and editors (tests/test_pu
     from gtsam_mig.plumbing import errors
     from gtsam_mig.plumbing.errors import MigError
     from gtsam_mig.sensors.base import SensorModel
+    from gtsam_mig.sensors.csm_isd import read_csm_isd
+    from gtsam_mig.sensors.csm_linescan import CsmLinescanModel
     from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
     from gtsam_mig.sensors.linearized import LinearizedSensorModel
+    from gtsam_mig.sensors.parameter_subset import ParameterSubset
     from gtsam_mig.sensors.pushbroom import PushbroomModel
     from gtsam_mig.sensors.rpc import RPCModel
     from gtsam_mig.sensors.rpc_error import BiasedRPCModel
