@@ -324,12 +324,8 @@ def run_locate_robust(args: argparse.Namespace) -> None:
                                               args.factor, args.correlation, args.same_pass_rho)
     inliers = [o for o, keep in zip(observations, robust.inlier) if keep]
     reliability = reliability_dict(inliers, robust.result, alpha)
-    document = {**robust.to_dict(), "reliability": reliability}
-    if args.json:
-        print(json.dumps(document, indent=2))
-    else:
-        print(format_robust(robust) + "\n" + format_reliability(reliability))
-    _write_report(args, document)
+    _print_and_report(args, {**robust.to_dict(), "reliability": reliability},
+                      format_robust(robust) + "\n" + format_reliability(reliability))
 
 
 def add_locate_parser(commands: argparse._SubParsersAction) -> None:
@@ -365,6 +361,12 @@ def add_locate_parser(commands: argparse._SubParsersAction) -> None:
     locate.set_defaults(run=run_locate)
 
 
+def _print_and_report(args: argparse.Namespace, document: dict, text: str) -> None:
+    """The ``--json`` object or the text report on stdout, then ``--report``'s page of the object."""
+    print(json.dumps(document, indent=2) if args.json else text)
+    _write_report(args, document)
+
+
 def _write_report(args: argparse.Namespace, document: dict) -> None:
     """``--report``: the page of the ``--json`` object."""
     if args.report is not None:
@@ -387,12 +389,8 @@ def run_locate(args: argparse.Namespace) -> None:
     bar = ProgressBar(delay=2.0, eta=False)  # Gauss-Newton steps: their number is not known ahead
     result, observations = locate_file(args.file, args.evaluation, args.factor, bar, args.correlation, args.same_pass_rho)
     reliability = reliability_dict(observations, result)
-    document = {**result.to_dict(), "reliability": reliability}
-    if args.json:
-        print(json.dumps(document, indent=2))
-    else:
-        print(format_result(result) + "\n" + format_reliability(reliability))
-    _write_report(args, document)
+    _print_and_report(args, {**result.to_dict(), "reliability": reliability},
+                      format_result(result) + "\n" + format_reliability(reliability))
 
 
 def add_convert_parser(commands: argparse._SubParsersAction) -> None:
