@@ -334,3 +334,13 @@ def test_bad_inputs_are_refused(images):
         network_images(images.network, {}, {})
     with pytest.raises(InputError, match="models for"):
         images.with_models(images.models[:2])
+
+
+def test_the_command_line_defaults_are_the_adjustments():
+    """bundle-network's parser names the defaults itself (so that --help imports no estimator)."""
+    from gtsam_mig.cli import planetary
+    from gtsam_mig.io import network_bundle
+
+    assert (planetary.PIXEL_SIGMA, planetary.HEIGHT_SIGMA, planetary.HORIZONTAL_SIGMA) == (
+        network_bundle.PIXEL_SIGMA, network_bundle.HEIGHT_SIGMA, network_bundle.HORIZONTAL_SIGMA)
+    assert planetary.PARAMETER_SET_NAMES == tuple(network_bundle.PARAMETER_SETS)

@@ -11,9 +11,13 @@ from gtsam_mig.cli.common import LOSS_NAMES, add_force_argument, command, output
 from gtsam_mig.plumbing.progress import ProgressBar
 
 
-def add_bundle_network_parser(commands: argparse._SubParsersAction) -> None:
-    from gtsam_mig.io.network_bundle import HEIGHT_SIGMA, HORIZONTAL_SIGMA, PARAMETER_SETS, PIXEL_SIGMA
+#: The defaults of :mod:`gtsam_mig.io.network_bundle`, named here so that building the parser (``--help``)
+#: imports no sensor model or estimator (tests/test_mars_ctx.py holds the two equal).
+PIXEL_SIGMA, HEIGHT_SIGMA, HORIZONTAL_SIGMA = 0.5, 75.0, 1000.0
+PARAMETER_SET_NAMES = ("all", "position-attitude", "attitude")
 
+
+def add_bundle_network_parser(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "bundle-network",
         help="bundle-adjust the CSM images of an ISIS control network (Mars CTX, ...)",
@@ -45,7 +49,7 @@ def add_bundle_network_parser(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--parameters",
         default="all",
-        help=f"CSM parameters to adjust: {', '.join(PARAMETER_SETS)} or indices 0..15 like 0,1,2,6,7,8 "
+        help=f"CSM parameters to adjust: {', '.join(PARAMETER_SET_NAMES)} or indices 0..15 like 0,1,2,6,7,8 "
         "(default all, with usgscsm's a-priori covariance)",
     )
     parser.add_argument("--loss", type=str.lower, choices=(*LOSS_NAMES, "none"), default="cauchy",
