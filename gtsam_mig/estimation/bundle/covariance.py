@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from gtsam_mig.estimation.bundle.evaluation import _Evaluation, _Evaluator
 from gtsam_mig.estimation.bundle.schur import sum_by
 from gtsam_mig.factors.keys import ground_key, parameter_key
+from gtsam_mig.plumbing.errors import CovarianceError, InputError
 
 
 class _CovarianceEngine:
@@ -59,6 +60,39 @@ class _CovarianceEngine:
             cov[~self.determined] = np.nan
             self._points = cov
         return self._points
+
+    def point_pair(self, j: int, k: int) -> NDArray[np.float64]:
+        """cov(X_j, X_k) (3, 3): delta_jk H_jj^-1 + H_jj^-1 H_jc C_cc H_ck H_kk^-1
+        = L_j^-T (delta_jk I + Z_j C_cc Z_k') L_k^-1, with Z_j C_cc Z_k' = sum over the views m of j
+        and m' of k of T_m C_cc[i_m, i_m'] T_m'' (:mod:`.schur`); the factors route: GTSAM's joint marginal.
+
+        Raises
+        ------
+        CovarianceError
+            The route holds no C_cc block between an image of j and one of k (banded: pairs
+            outside the band).
+        """
+        if self.method != "schur":
+            joint = self.marginals.jointMarginalCovariance(gtsam.KeyVector([ground_key(j), ground_key(k)]))
+            return joint.at(ground_key(j), ground_key(k))
+        r, lay = self.reduced, self.reduced.layout
+        inner = np.eye(3) if j == k else np.zeros((3, 3))
+        if lay.k:
+            views_j = lay.order[lay.starts[j] : lay.starts[j] + lay.counts[j]]
+            views_k = lay.order[lay.starts[k] : lay.starts[k] + lay.counts[k]]
+            images_j, images_k = lay.image_index[views_j], lay.image_index[views_k]
+            try:
+                blocks = r.image_covariances(np.repeat(images_j, len(views_k)), np.tile(images_k, len(views_j)))
+            except InputError as exc:
+                raise CovarianceError(
+                    f"points {j} and {k}: the banded route of the reduced camera system holds C_cc only between images "
+                    f"within its band, and images {sorted(set(images_j.tolist()))} and {sorted(set(images_k.tolist()))} "
+                    "are not all within it; their joint covariance needs the dense C_cc (a smaller block, or "
+                    "method='factors')"
+                ) from exc
+            blocks = blocks.reshape(len(views_j), len(views_k), lay.k, lay.k)
+            inner = inner + np.einsum("atk,abkl,bsl->ts", r.t[views_j], blocks, r.t[views_k])
+        return r.l_inv[j].T @ inner @ r.l_inv[k]
 
     def point(self, j: int) -> NDArray[np.float64]:
         if self.method != "schur":

@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.estimation.bundle.problem import BundleProblem
 from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, distinct, sum_by
-from gtsam_mig.factors import prior_square_root
+from gtsam_mig.factors import joint_parameter_prior, prior_square_root
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geometry.observations import cholesky_2x2, inverse_lower_2x2
@@ -50,6 +50,15 @@ class _Evaluator:
         self.lower = cholesky_2x2(problem.measurement_covariances)
         self.whitener = inverse_lower_2x2(self.lower)
         self.prior_roots = [prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in images]
+        # correlated groups: one joint prior each (rows R, R'R = C_p,group^+), replacing their members' own
+        joint = problem.parameter_correlation
+        self.joint_priors = [(g.images, g.offsets, prior_square_root(g.matrix)) for g in (joint.groups if joint else ())]
+        pairs = []
+        for members, _, _ in self.joint_priors:
+            for i in members:
+                self.prior_roots[i] = np.zeros((0, images[i].n_parameters))
+            a, b = np.triu_indices(len(members), 1)
+            pairs.append(members[a].astype(np.int64) * len(images) + members[b])
         self.control = [(j, np.linalg.inv(np.linalg.cholesky(cov)), mean) for j, (mean, cov) in problem.control.items()]
         self.k = max(img.n_parameters for img in images)
         self.padded = np.arange(self.k)[None, :] >= np.array([img.n_parameters for img in images])[:, None]
@@ -57,7 +66,8 @@ class _Evaluator:
         # parameters are held at zero like padded dimensions (unit information, no gradient).
         self.idle = np.array([not len(rows) and not np.any(img.parameter_covariance) for rows, img in zip(self.by_image, images)])
         self.padded |= self.idle[:, None]
-        self.layout = Layout(problem.n_points, len(images), self.k, problem.point_index, problem.image_index)
+        self.layout = Layout(problem.n_points, len(images), self.k, problem.point_index, problem.image_index,
+                             np.concatenate(pairs) if pairs else np.zeros(0, dtype=np.int64))
         crs_of: dict[int, object] = {}
         for img in images:
             crs_of.setdefault(id(img.crs), img.crs)
@@ -128,6 +138,11 @@ class _Evaluator:
         control = [(j, root, root @ (points[j] - mean)) for j, root, mean in self.control]
         return images, control
 
+    def joint_terms(self, parameters: list[NDArray[np.float64]]):
+        """Whitened residuals of the correlated groups' joint priors, as (images, offsets, R, R p_group)."""
+        return [(images, offsets, root, root @ np.concatenate([parameters[i] for i in images]))
+                for images, offsets, root in self.joint_priors]
+
     def fit_set(self, active: ArrayLike | None) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
         """(used observations, determined points) for an observation mask: a point left with fewer than
         two views in the fit, and no control, is not determined (held at its start)."""
@@ -153,7 +168,8 @@ class _Evaluator:
         s2 = np.sum(evaluation.whitened[used] ** 2, axis=1)
         total = float(np.sum(s2)) if loss is None else float(np.sum(2.0 * loss.loss(np.sqrt(s2))))
         images, control = self.prior_terms(points, parameters)
-        return total + sum(float(np.sum(r**2)) for _, _, r in images + control)
+        joint = sum(float(np.sum(r**2)) for *_, r in self.joint_terms(parameters))
+        return total + joint + sum(float(np.sum(r**2)) for _, _, r in images + control)
 
     def weights(self, evaluation: _Evaluation, used: NDArray[np.bool_], loss: RobustLoss | None) -> NDArray[np.float64]:
         """IRLS weight of every observation: GTSAM's w(s) = rho'(s)/s at the whitened norm, 0 outside the fit."""
@@ -180,6 +196,11 @@ class _Evaluator:
         for i, root, _ in images:
             n = root.shape[1]
             h_images[i, :n, :n] += root.T @ root
+        for members, offsets, root, _ in self.joint_terms(parameters):  # each image's block, the others held
+            information = root.T @ root
+            for a, i in enumerate(members):
+                n = offsets[a + 1] - offsets[a]
+                h_images[i, :n, :n] += information[offsets[a] : offsets[a + 1], offsets[a] : offsets[a + 1]]
         padded = np.zeros((len(p.images), self.k))
         for i, d in enumerate(dp):
             padded[i, : len(d)] = d
@@ -209,7 +230,7 @@ class _Evaluator:
                          points: NDArray[np.float64], parameters: list[NDArray[np.float64]]) -> NormalEquations:
         images, control = self.prior_terms(points, parameters)
         normal = NormalEquations.assemble(self.layout, evaluation.wb, evaluation.wa, evaluation.whitened, weights,
-                                          control, images, self.padded)
+                                          control, images, self.padded, self.joint_terms(parameters))
         normal.h_pp[~determined] = np.eye(3)  # held fixed: a zero step, coupled to nothing
         normal.g_p[~determined] = 0.0
         return normal
@@ -239,6 +260,13 @@ class _Evaluator:
             graph.add(gtsam.JacobianFactor(parameter_key(i), root, -r, gtsam.noiseModel.Unit.Create(len(root))))
         for j, root, r in control:
             graph.add(gtsam.JacobianFactor(ground_key(j), root, -r, gtsam.noiseModel.Unit.Create(3)))
+        if p.parameter_correlation is not None:  # GTSAM's own linearisation of the joint prior factor
+            at = gtsam.Values()
+            for g, group in enumerate(p.parameter_correlation.groups):
+                keys = [parameter_key(int(i)) for i in group.images]
+                for key, i in zip(keys, group.images):  # groups are disjoint: each key once
+                    at.insert(key, parameters[i])
+                graph.add(joint_parameter_prior(p.parameter_correlation, g, keys).linearize(at))
         for j in np.flatnonzero(~determined):
             graph.add(gtsam.JacobianFactor(ground_key(int(j)), np.eye(3), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))
         if damping > 0:

@@ -17,11 +17,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.estimation.bundle.problem import BundleProblem
-from gtsam_mig.factors import explicit_projection_factor, sensor_parameter_prior
+from gtsam_mig.factors import explicit_projection_factor, joint_parameter_prior, sensor_parameter_prior
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geometry.observations import ImageObservation
-from gtsam_mig.plumbing.errors import GaugeError
+from gtsam_mig.plumbing.errors import GaugeError, InputError
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.plumbing.validation import index_array
 
@@ -38,8 +38,10 @@ def build_graph(
 
     One explicit-parameter factor per observation (noise C_m; robust with `loss`, threshold in
     sigmas; only the `active` ones when a mask is given), then one parameter prior per image with
-    a prior and one ``PriorFactorPoint3`` per control point; Values at the initial guesses. The
-    observation factors come first, so factor index m is observation m when no mask is given.
+    a prior -- one :func:`~gtsam_mig.factors.joint_parameter_prior` per correlated group of the
+    problem's ``parameter_correlation`` instead of its members' own -- and one
+    ``PriorFactorPoint3`` per control point; Values at the initial guesses. The observation
+    factors come first, so factor index m is observation m when no mask is given.
     """
     pk = [ground_key(j) for j in range(problem.n_points)] if point_keys is None else list(point_keys)
     ik = [parameter_key(i) for i in range(len(problem.images))] if image_keys is None else list(image_keys)
@@ -52,10 +54,15 @@ def build_graph(
         i, j = int(problem.image_index[row]), int(problem.point_index[row])
         obs = ImageObservation(problem.images[i], problem.measurements[row], problem.measurement_covariances[row])
         graph.add(explicit_projection_factor(obs, problem.frame, pk[j], ik[i], loss=loss))
+    joint = problem.parameter_correlation
+    grouped = np.zeros(len(problem.images), dtype=bool)
+    for g, group in enumerate(joint.groups if joint is not None else ()):
+        grouped[group.images] = True
+        graph.add(joint_parameter_prior(joint, g, [ik[int(i)] for i in group.images]))
     for i, img in enumerate(problem.images):
         if img.n_parameters:
             values.insert(ik[i], np.zeros(img.n_parameters))
-            if np.any(img.parameter_covariance):
+            if np.any(img.parameter_covariance) and not grouped[i]:
                 graph.add(sensor_parameter_prior(img, ik[i]))
     for j, (mean, cov) in problem.control.items():
         graph.add(gtsam.PriorFactorPoint3(pk[j], mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
@@ -78,8 +85,17 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
         When an update leaves some variable undetermined (GTSAM's IndeterminantLinearSystem):
         the images added so far do not fix their own datum.
     InputError
-        `order` is not a permutation-like list of distinct image indices.
+        `order` is not a permutation-like list of distinct image indices, or the problem has a
+        joint parameter prior over correlated images (one factor over all of a group's images,
+        it could enter only with the last of them, leaving the others without a prior until then:
+        use :func:`build_graph` with your own ``gtsam.ISAM2`` updates, or
+        :func:`~gtsam_mig.estimation.bundle.solve_bundle`).
     """
+    if problem.parameter_correlation is not None and problem.parameter_correlation.groups:
+        raise InputError(
+            "solve_incremental adds one image's own prior at a time and cannot split a joint prior over correlated "
+            "images; use build_graph (one joint_parameter_prior per group) with gtsam.ISAM2, or solve_bundle"
+        )
     order = np.arange(len(problem.images)) if order is None else index_array(order, len(problem.images), "order", distinct=True)
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)

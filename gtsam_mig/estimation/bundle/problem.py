@@ -17,6 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 from gtsam_mig.estimation.bundle.schur import distinct
 from gtsam_mig.factors import prior_square_root
 from gtsam_mig.geodesy.frames import LocalFrame
+from gtsam_mig.geometry.correlation import DIAGONAL_RTOL, JointParameterCovariance
 from gtsam_mig.geometry.observations import cholesky_2x2, inverse_lower_2x2
 from gtsam_mig.plumbing.errors import (
     CovarianceError,
@@ -58,6 +59,25 @@ def _refuse_repeated_observations(image_index: NDArray[np.intp], point_index: ND
             f"observations {first} and {second} both measure point {point_index[first]} in image {image_index[first]} "
             f"({repeated.size} repeated pairs); merge them into one measurement"
         )
+
+
+def _check_correlation(problem: BundleProblem) -> None:
+    """Refuse a joint prior that is not over these images: another count, or a diagonal block that
+    is not the image's own C_p (the per-image priors and the datum check read those)."""
+    joint = problem.parameter_correlation
+    if joint is None:
+        return
+    if not isinstance(joint, JointParameterCovariance):
+        raise InputError(f"parameter_correlation must be a JointParameterCovariance, got {type(joint).__name__}")
+    if len(joint) != len(problem.images):
+        raise ShapeError(f"the joint parameter covariance has {len(joint)} images, the bundle {len(problem.images)}")
+    for i, (img, block) in enumerate(zip(problem.images, joint.covariances)):
+        own = np.asarray(img.parameter_covariance, dtype=float)
+        scale = float(np.abs(own).max(initial=0.0))
+        if own.shape != block.shape or not np.allclose(block, own, rtol=DIAGONAL_RTOL, atol=DIAGONAL_RTOL * scale):
+            raise CovarianceError(
+                f"image {i} ({joint.image_ids[i] or '?'}): the joint covariance's diagonal block is not the image's own C_p"
+            )
 
 
 #: A direction of the image parameters that no prior reaches is free when the data's reduced
@@ -188,6 +208,12 @@ class BundleProblem:
     initial_points : (P, 3)
         Starting ground points, ENU.
     control : dict point index -> (mean (3,), covariance (3, 3)) in ENU
+    parameter_correlation : JointParameterCovariance, optional
+        The joint prior C_p of the images' parameter corrections (images of one pass or one
+        sensor sharing their errors, :mod:`gtsam_mig.geometry.correlation`): one prior
+        (p_i)_(i in group) ~ N(0, C_p,group) per correlated group replaces that group's per-image
+        priors; its diagonal blocks must be the images' own C_p,i. Its information enters the
+        reduced camera system as off-diagonal image blocks (:mod:`.schur`). None: independent images.
     """
 
     images: list[SensorModel]
@@ -198,6 +224,7 @@ class BundleProblem:
     measurement_covariances: NDArray[np.float64]
     initial_points: NDArray[np.float64]
     control: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
+    parameter_correlation: JointParameterCovariance | None = None
 
     def __post_init__(self) -> None:
         self.images = list(self.images)
@@ -240,6 +267,7 @@ class BundleProblem:
                 f"tie point {lonely[0]} is seen by {views[lonely[0]]} image(s): a tie point needs two views "
                 f"({len(lonely)} such points; drop them or give them a control prior)"
             )
+        _check_correlation(self)
         _check_datum(self)
 
     @property

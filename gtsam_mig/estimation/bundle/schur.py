@@ -109,6 +109,9 @@ class Layout:
     k: int
     point_index: NDArray[np.intp]
     image_index: NDArray[np.intp]
+    #: Image pairs (i, i'), i < i', that a joint parameter prior couples, as codes i N + i'
+    #: (:attr:`BundleProblem.parameter_correlation`): off-diagonal blocks of S like shared points.
+    prior_pairs: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     order: NDArray[np.intp] = field(init=False)
     starts: NDArray[np.intp] = field(init=False)
     counts: NDArray[np.intp] = field(init=False)
@@ -139,8 +142,10 @@ class Layout:
 
     @cached_property
     def image_pairs(self) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-        """The image pairs (i, i'), i < i', that share a point: the off-diagonal blocks of S."""
-        codes = []
+        """The image pairs (i, i'), i < i', that share a point or a joint prior: the off-diagonal
+        blocks of S (so the band order and the dense/banded/GTSAM choice see the prior's couplings:
+        a prior coupling images far apart widens the band, past :data:`BANDED_MAX_BLOCK` to GTSAM)."""
+        codes = [np.asarray(self.prior_pairs, dtype=np.int64)]
         for obs in self.view_groups:
             images = self.image_index[obs].astype(np.int64)
             a, b = np.triu_indices(obs.shape[1], 1)
@@ -191,6 +196,8 @@ class NormalEquations:
         B_m' A_m per observation (zero for observations out of the fit).
     g_p : (P, 3), g_c : (N, k)
         Gradients J'e.
+    cross : (rows (n,), cols (n,), blocks (n, k, k))
+        The off-diagonal image blocks H_cc[i, i'] (i < i') of joint parameter priors (padded).
     """
 
     layout: Layout
@@ -199,6 +206,7 @@ class NormalEquations:
     h_pc: NDArray[np.float64]
     g_p: NDArray[np.float64]
     g_c: NDArray[np.float64]
+    cross: tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]] | None = None
 
     @classmethod
     def assemble(
@@ -211,10 +219,13 @@ class NormalEquations:
         point_priors: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]],
         image_priors: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]],
         padded: NDArray[np.bool_],
+        joint_priors: list[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64], NDArray[np.float64]]] = (),
     ) -> NormalEquations:
         """Blocks from whitened observation blocks (weights w_m scale each observation's rows
         squared: IRLS weight times 0/1 fit mask) and whitened prior rows (index, R, residual).
-        `padded` (N, k) marks the padded image dimensions."""
+        `padded` (N, k) marks the padded image dimensions. `joint_priors` are (images, offsets,
+        R, residual) of correlated groups: R'R adds to the group's diagonal image blocks and
+        gives the off-diagonal blocks :attr:`cross`."""
         bt = np.swapaxes(wb, 1, 2)
         if np.all(weights == 1.0):  # plain least squares, every observation in the fit: no weighted copies
             w_wb, w_wa, we = wb, wa, e
@@ -233,9 +244,22 @@ class NormalEquations:
             k_i = root.shape[1]
             h_cc[i, :k_i, :k_i] += root.T @ root
             g_c[i, :k_i] += root.T @ r
+        rows, cols, blocks = [], [], []
+        for images, offsets, root, r in joint_priors:
+            information, gradient = root.T @ root, root.T @ r
+            for a, i in enumerate(images):
+                ra = slice(offsets[a], offsets[a + 1])
+                h_cc[i, : ra.stop - ra.start, : ra.stop - ra.start] += information[ra, ra]
+                g_c[i, : ra.stop - ra.start] += gradient[ra]
+                for b in range(a + 1, len(images)):
+                    rb = slice(offsets[b], offsets[b + 1])
+                    block = np.zeros((layout.k, layout.k))
+                    block[: ra.stop - ra.start, : rb.stop - rb.start] = information[ra, rb]
+                    rows.append(i), cols.append(images[b]), blocks.append(block)
         h_cc[padded] = 0.0
         h_cc[:, np.arange(layout.k), np.arange(layout.k)] += padded
-        return cls(layout, h_pp, h_cc, h_pc, g_p, g_c)
+        cross = (np.array(rows, dtype=np.intp), np.array(cols, dtype=np.intp), np.array(blocks)) if rows else None
+        return cls(layout, h_pp, h_cc, h_pc, g_p, g_c, cross)
 
     def diagonal(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """diag(J'J) of the points (P, 3) and images (N, k), for Marquardt's damping."""
@@ -304,11 +328,18 @@ class ReducedSystem:
                 s = scipy.linalg.blas.dsyrk(-1.0, self.z, trans=1, lower=0)  # -Z'Z, upper triangle only
             diagonal_rows = (k * np.arange(lay.n_images))[:, None, None] + np.arange(k)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
             s[diagonal_rows, np.swapaxes(diagonal_rows, 1, 2)] += h_cc  # S = H_cc - Z'Z; Cholesky reads the upper triangle
+            if normal.cross is not None:  # i < i': blocks of the upper triangle
+                rows, cols, blocks = normal.cross
+                r_index = k * rows[:, None, None] + np.arange(k)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
+                c_index = k * cols[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, k, 1), dtype=np.intp)
+                np.add.at(s, (r_index, c_index), blocks)
         else:
             rows = 3 * lay.point_index[:, None, None] + np.arange(3)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
             cols = k * lay.image_index[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, 3, 1), dtype=np.intp)
             self.z = scipy.sparse.coo_matrix((self.t.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * lay.n_points, K)).tocsr()
             s = (scipy.sparse.block_diag(list(h_cc), format="csr") - self.z.T @ self.z).tocsr()
+            if normal.cross is not None:
+                s = (s + _cross_matrix(normal.cross, lay.n_images, k)).tocsr()
         self.rhs = -normal.g_c.ravel() + self.z.T @ self.u.ravel()
         if self.dense_s:
             dense = s if isinstance(s, np.ndarray) else s.toarray()
@@ -341,6 +372,10 @@ class ReducedSystem:
                         stacked[:, r, q] -= np.bincount(where, products[:, :, r, :, q].ravel(), len(stacked))
         everyone = np.arange(lay.n_images)
         stacked[band.image_block_index(everyone, everyone)] += h_cc
+        if self.normal.cross is not None:  # both orientations: the one below the block diagonal lands in the dummy
+            rows, cols, blocks = self.normal.cross
+            np.add.at(stacked, band.image_block_index(rows, cols), blocks)
+            np.add.at(stacked, band.image_block_index(cols, rows), np.swapaxes(blocks, 1, 2))
         return stacked[:-1]
 
     def solve(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -430,6 +465,15 @@ class ReducedSystem:
         return q
 
 
+def _cross_matrix(cross, n_images: int, k: int) -> scipy.sparse.csr_matrix:
+    """The joint priors' off-diagonal image blocks (i < i'), both triangles, as a sparse K x K matrix."""
+    rows, cols, blocks = cross
+    r_index = k * rows[:, None, None] + np.arange(k)[None, :, None] + np.zeros((1, 1, k), dtype=np.intp)
+    c_index = k * cols[:, None, None] + np.arange(k)[None, None, :] + np.zeros((1, k, 1), dtype=np.intp)
+    upper = scipy.sparse.coo_matrix((blocks.ravel(), (r_index.ravel(), c_index.ravel())), shape=(n_images * k,) * 2)
+    return (upper + upper.T).tocsr()
+
+
 def reduced_camera_graph(s, rhs: NDArray[np.float64], n_images: int, k: int) -> gtsam.GaussianFactorGraph:
     """S dp = rhs as GTSAM linear factors on the image keys p_i: a ``HessianFactor`` per image
     (its diagonal block and right-hand side) and one per image pair sharing points (the
@@ -454,15 +498,16 @@ def reduced_camera_graph(s, rhs: NDArray[np.float64], n_images: int, k: int) -> 
 
 def gtsam_inverse(graph: gtsam.GaussianFactorGraph, n_images: int, k: int) -> NDArray[np.float64]:
     """S^-1 from GTSAM's sequential elimination (COLAMD order): the Bayes net's upper-triangular
-    R with R'R = S (permuted), inverted by LAPACK ``dpotri``."""
+    R with R'R = S (permuted to the order of its conditionals, which the elimination tree may
+    reorder away from COLAMD's: a joint prior over images far apart does), inverted by LAPACK ``dpotri``."""
     ordering = gtsam.Ordering.ColamdGaussianFactorGraph(graph)
     bayes_net = graph.eliminateSequential(ordering)
-    r, _ = bayes_net.matrix()
+    r, _ = bayes_net.matrix()  # columns in the Bayes net's conditional order (the elimination tree's, not `ordering`'s)
     with blas_threads(0):
         inverse, info = scipy.linalg.lapack.dpotri(r, lower=0)
     if info != 0:
         raise CovarianceError(f"LAPACK dpotri failed (info {info}) on GTSAM's factor of the reduced camera system")
     inverse = np.triu(inverse) + np.triu(inverse, 1).T
-    symbols = {gtsam.Symbol(ordering.at(t)).index(): t for t in range(ordering.size())}
+    symbols = {gtsam.Symbol(bayes_net.at(t).keys()[0]).index(): t for t in range(bayes_net.size())}  # one frontal each
     columns = np.concatenate([symbols[i] * k + np.arange(k) for i in range(n_images)])
     return inverse[np.ix_(columns, columns)]

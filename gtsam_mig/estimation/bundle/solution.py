@@ -11,9 +11,11 @@ from numpy.typing import NDArray
 from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
 from gtsam_mig.estimation.bundle.problem import BundleProblem
+from gtsam_mig.estimation.relative import RelativeAccuracy, relative_accuracy
 from gtsam_mig.estimation.reliability import DEFAULT_POWER, Reliability, block_reliability
 from gtsam_mig.estimation.snooping import DEFAULT_ALPHA, BlockStatistics, FitDiagnostics, block_statistics
 from gtsam_mig.factors import prior_square_root
+from gtsam_mig.geodesy.frames import LocalFrame
 from gtsam_mig.plumbing.errors import GeometryError, InputError
 from gtsam_mig.plumbing.validation import index_array
 
@@ -61,12 +63,22 @@ class BundleSolution:
         """Redundancy: measurement, prior and control rows minus unknowns.
 
         Only observed images count: an image no measurement refers to is not adjusted (its
-        parameters keep their prior), so neither its prior rows nor its unknowns enter.
+        parameters keep their prior), so neither its prior rows nor its unknowns enter. A
+        correlated group's joint prior counts its rank, less the unknowns of its unobserved
+        members (which it estimates).
         """
         p = self.problem
-        observed = [p.images[i] for i in np.unique(p.image_index[self.used]) if p.images[i].n_parameters]
+        seen = np.unique(p.image_index[self.used])
+        joint = p.parameter_correlation
+        grouped = np.zeros(len(p.images), dtype=bool)
         rows = 2 * int(self.used.sum()) + 3 * len(p.control)
-        rows += sum(len(prior_square_root(img.parameter_covariance)) for img in observed)
+        for group in joint.groups if joint is not None else ():
+            grouped[group.images] = True
+            unseen = np.setdiff1d(group.images, seen)
+            rows += len(prior_square_root(group.matrix)) - sum(p.images[i].n_parameters for i in unseen)
+        observed = [p.images[i] for i in seen if p.images[i].n_parameters]
+        rows += sum(len(prior_square_root(p.images[i].parameter_covariance)) for i in seen
+                    if p.images[i].n_parameters and not grouped[i])
         return rows - 3 * int(self.determined.sum()) - sum(img.n_parameters for img in observed)
 
     @property
@@ -101,6 +113,54 @@ class BundleSolution:
         if not self.determined[j]:
             raise GeometryError(f"ground point {j} has fewer than two views in this fit: it has no covariance")
         return self._covariances.point(int(j))
+
+    def point_pair_covariance(self, j: int, k: int) -> NDArray[np.float64]:
+        """cov(X_j, X_k) (3, 3, ENU m^2): the (j, k) block of the inverse normal matrix,
+        delta_jk H_jj^-1 + H_jj^-1 H_jc C_cc H_ck H_kk^-1 (:mod:`.schur`); the points share errors
+        through the images that see them (and through images correlated with those).
+
+        Raises
+        ------
+        InputError
+            `j` or `k` is not a point index.
+        GeometryError
+            A point has fewer than two views in this fit.
+        CovarianceError
+            The banded route holds no C_cc block between some image of j and some image of k.
+        """
+        j, k = (int(t) for t in index_array([j, k], self.problem.n_points, "point index"))
+        for t in (j, k):
+            if not self.determined[t]:
+                raise GeometryError(f"ground point {t} has fewer than two views in this fit: it has no covariance")
+        return self._covariances.point_pair(j, k)
+
+    def relative_accuracy(self, j: int, k: int) -> RelativeAccuracy:
+        """Distance and height difference of points j and k with their sigmas and 90% intervals
+        (:func:`~gtsam_mig.estimation.relative.relative_accuracy`): the joint ENU covariance
+        [[C_jj, C_jk], [C_kj, C_kk]] carried into body-fixed Cartesian coordinates with the frame's
+        Jacobian at each point; the independent sigmas beside (C_jk = 0).
+
+        Raises
+        ------
+        InputError, GeometryError, CovarianceError
+            As :meth:`point_pair_covariance`; InputError also when the points coincide.
+        """
+        c_jk = self.point_pair_covariance(j, k)
+        frame = self.problem.frame
+        enu = self.points[[j, k]]
+        r = frame.jacobian_to_crs(enu, frame.body.geocentric)  # d(body-fixed)/d(ENU) at each point
+        joint = np.zeros((6, 6))
+        joint[:3, :3] = r[0] @ self.point_covariance(j) @ r[0].T
+        joint[3:, 3:] = r[1] @ self.point_covariance(k) @ r[1].T
+        joint[:3, 3:] = r[0] @ c_jk @ r[1].T
+        joint[3:, :3] = joint[:3, 3:].T
+        ecef = frame.to_ecef(enu)
+        # the ellipsoid normal at each point: the up axis of a local frame there
+        normals = tuple(LocalFrame(x, frame.body).jacobian_to_crs(np.zeros(3), frame.body.geocentric)[:, 2] for x in ecef)
+        heights = frame.to_geodetic(enu)[:, 2]
+        seen = [set(self.problem.image_index[self.used & (self.problem.point_index == t)].tolist()) for t in (j, k)]
+        shared = tuple(str(i) for i in sorted(seen[0] & seen[1]))
+        return relative_accuracy((ecef[0], ecef[1]), normals, (float(heights[0]), float(heights[1])), joint, shared)
 
     def parameter_covariance(self, i: int) -> NDArray[np.float64]:
         """The covariance (k, k) of image i's parameter corrections.
