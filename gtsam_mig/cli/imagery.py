@@ -97,6 +97,12 @@ def add_bundle_parser(commands: argparse._SubParsersAction) -> None:
                         help="robust loss (default cauchy; 'none' for least squares)")
     bundle.add_argument("--global-alpha", type=probability, default=0.05,
                         help="level of the global (chi-square) test of the adjustment (default 0.05)")
+    bundle.add_argument("--correlation", type=Path, metavar="SPEC.json",
+                        help="a gtsam-mig-correlation document over the images (same pass, CSM temporal or explicit "
+                        "cross blocks): one joint prior over each correlated group instead of independent image priors")
+    bundle.add_argument("--pairs", type=Path, metavar="PAIRS.csv",
+                        help="CSV of point-id pairs: writes pairs.csv with each pair's distance and height difference, "
+                        "their sigmas and 90%% intervals from the points' joint covariance")
     bundle.add_argument("--out", type=Path, default=Path("output/bundle"), help="output folder")
     add_force_argument(bundle)
     bundle.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -145,10 +151,12 @@ def run_match(args: argparse.Namespace) -> dict:
 @command
 def run_bundle(args: argparse.Namespace) -> dict:
     """The ``bundle`` command: adjusted RPCs and reports in ``--out``; returns the summary."""
+    from gtsam_mig.geometry.correlation import ImageAcquisition
     from gtsam_mig.geometry.dem import DEM
-    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem
+    from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, with_parameter_correlation
     from gtsam_mig.imagery.stack import footprint
-    from gtsam_mig.io.bundle_outputs import output_names, write_outputs
+    from gtsam_mig.io.bundle_outputs import check_point_pairs, output_names, read_point_pairs, write_outputs
+    from gtsam_mig.io.correlation_spec import read_image_correlation_spec
     from gtsam_mig.io.gcp import read_gcp_files
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
@@ -161,6 +169,9 @@ def run_bundle(args: argparse.Namespace) -> dict:
         raise InputError("--coarse-dem needs --coarse-dem-sigma: its vertical standard deviation in metres for this terrain")
     if args.report and (args.out / "report.html").is_dir():
         raise InputError(f"--report: {args.out / 'report.html'} is a folder")
+    if args.correlation is not None and not args.correlation.is_file():
+        raise InputError(f"--correlation {args.correlation}: no such file")
+    pairs = read_point_pairs(args.pairs) if args.pairs is not None else None  # before any work
     bar = ProgressBar(eta=False)
     images = load_images(args.images, physical=args.adjust is not None)
     output_folder(args.out, "--out", args.force, output_names([im.image_id for im in images]))
@@ -188,13 +199,21 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if assumed:
         end_line()
         print(f"gtsam-mig: {len(assumed)} accuracy assumption(s): {setup.models[0].error_source}", file=sys.stderr)
+    if pairs is not None:
+        check_point_pairs(pairs, setup.point_ids, args.pairs)
+    if args.correlation is not None:
+        acquisitions = [ImageAcquisition.from_digitalglobe(im.isd, im.image_id) if im.isd is not None
+                        else ImageAcquisition(im.image_id) for im in images]
+        joint = read_image_correlation_spec(args.correlation, [im.image_id for im in images],
+                                            [m.parameter_covariance for m in setup.models], acquisitions)
+        setup = with_parameter_correlation(setup, joint)
     bar(2, 4, "problem built")
     solving = ProgressBar(eta=False)  # robust passes differ in cost: the first is the longest
     solving(0, 1, "first robust pass" if args.loss != "none" else "least squares")
     result = adjust(setup, loss=None if args.loss == "none" else args.loss, compare_dem=compare, progress=solving,
                     coarse_dem=coarse, coarse_alpha=args.coarse_alpha, coarse_offset=args.coarse_dem_offset == "estimate")
     bar(3, 4, "adjusted")
-    summary = write_outputs(result, args.out, args.global_alpha)
+    summary = write_outputs(result, args.out, args.global_alpha, pairs)
     if args.report:
         from gtsam_mig.io.report_html import bundle_report, write_report
 
@@ -262,7 +281,7 @@ def format_bundle(summary: dict) -> str:
     lines.append(format_global_test(summary["global_test"]))
     lines += [format_gcp(g) for g in summary["gcp_report"]]
     for s in summary["images"]:
-        if "parameters" in s and s["parameters"]:
+        if s.get("parameters"):
             lines.append(f"{s['image']} ({s['model']}): " + ", ".join(f"{p['name']} {p['value']:+.4g} +- {p['sigma']:.2g}" for p in s["parameters"]))
     if summary.get("convergence"):
         pairs = summary["convergence"]["pairs"]

@@ -28,7 +28,7 @@ from __future__ import annotations
 import warnings
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,12 +40,13 @@ from gtsam_mig.estimation.reliability import PointReliability, Reliability, poin
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame, transform
 from gtsam_mig.geometry.control import GroundControlPoint
 from gtsam_mig.geometry.convergence import ConvergenceAngles, convergence_angles
+from gtsam_mig.geometry.correlation import JointParameterCovariance
 from gtsam_mig.geometry.dem import DEM
 from gtsam_mig.geometry.dem_height import DemHeightModel, valid_heights
 from gtsam_mig.geometry.tiepoints import TiePoints
 from gtsam_mig.imagery.matching import triangulate_tracks
 from gtsam_mig.imagery.stack import StackImage, default_height_range, gcp_image_lookup, image_lookup
-from gtsam_mig.plumbing.errors import InputError, OutsideImageError
+from gtsam_mig.plumbing.errors import InputError, OutsideImageError, ShapeError
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.parameter_subset import ParameterSubset, pushbroom_indices
@@ -325,6 +326,39 @@ def build_problem(
                        dem_model, height_range, dropped, initial_residuals, notes, is_fixed)
 
 
+def _correlation_summary(setup: BundleSetup) -> dict | None:
+    """summary.json's account of the joint prior: its model and the images of each correlated group."""
+    joint = setup.problem.parameter_correlation
+    if joint is None:
+        return None
+    return {"model": joint.model, "groups": [[setup.images[int(i)].image_id for i in g.images] for g in joint.groups]}
+
+
+def with_parameter_correlation(setup: BundleSetup, joint: JointParameterCovariance) -> BundleSetup:
+    """The setup with a joint prior C_p over its images (``gtsam-mig bundle --correlation``): `joint`
+    covers :attr:`BundleSetup.models` in order; the DEM's height model, when there is one, is
+    appended as an independent image. The problem is re-checked
+    (:attr:`~gtsam_mig.estimation.bundle.BundleProblem.parameter_correlation`: diagonal blocks the
+    images' own C_p, which the setup's models define) and a note says what was declared.
+
+    Raises
+    ------
+    ShapeError, CovarianceError
+        `joint` is not over these images.
+    """
+    if len(joint) != len(setup.models):
+        raise ShapeError(f"the joint parameter covariance has {len(joint)} images, the bundle {len(setup.models)}")
+    if setup.dem_model is not None:
+        dem = setup.problem.images[-1]
+        joint = JointParameterCovariance(
+            joint.image_ids + ("dem",), joint.covariances + (np.asarray(dem.parameter_covariance, dtype=float),),
+            joint.groups, None if joint.replicas is None else joint.replicas + (np.zeros_like(dem.parameter_covariance),),
+            joint.model)
+    groups = ["+".join(setup.images[int(i)].image_id for i in g.images) for g in joint.groups]
+    note = f"joint parameter prior ({joint.model}) over the correlated images {', '.join(groups) or 'none'}"
+    return replace(setup, problem=replace(setup.problem, parameter_correlation=joint), notes=[*setup.notes, note])
+
+
 @dataclass(frozen=True)
 class ImageStatistics:
     """One image's residuals before and after adjustment, and its estimated bias.
@@ -594,6 +628,7 @@ class AdjustmentResult:
             "gcp_report": self.gcp_rows,
             "reliability": self.reliability_summary(),
             "notes": self.notes,
+            "parameter_correlation": _correlation_summary(self.setup),
         }
         if self.convergence is not None:
             c = self.convergence

@@ -21,6 +21,7 @@ RPC and accuracy are written as given.
 
 from __future__ import annotations
 
+import csv
 import json
 import warnings
 from collections.abc import Sequence
@@ -34,6 +35,7 @@ from gtsam_mig.imagery.rpc_bundle import GLOBAL_ALPHA, AdjustmentResult, ImageSt
 from gtsam_mig.imagery.stack import StackImage
 from gtsam_mig.io.reports import POINT_HEADER, RELIABILITY_HEADER, point_rows, write_csv, write_points_geojson
 from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
+from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, GeometryError, InputError
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 from gtsam_mig.sensors.dg_isd_writer import adjusted_samples, write_adjusted_isd
@@ -97,13 +99,82 @@ def point_table(result: AdjustmentResult) -> tuple[tuple[str, ...], list[list[ob
     return header, rows
 
 
-def write_outputs(result: AdjustmentResult, out: str | Path, global_alpha: float = GLOBAL_ALPHA) -> dict[str, object]:
+#: ``pairs.csv`` (``gtsam-mig bundle --pairs``): per pair of points, the distance and the ellipsoidal
+#: height difference (second - first) with their sigmas and 90% intervals from the points' joint
+#: covariance (:meth:`~gtsam_mig.estimation.bundle.BundleSolution.relative_accuracy`), and the
+#: sigmas were the two points' errors independent (what their shared images save); status "ok" or
+#: why a pair has no numbers (a point rejected from the fit).
+PAIR_HEADER = ("point_id_1", "point_id_2", "distance_m", "distance_sigma_m", "distance_low90_m", "distance_high90_m",
+               "height_difference_m", "height_difference_sigma_m", "height_difference_low90_m",
+               "height_difference_high90_m", "independent_distance_sigma_m", "independent_height_difference_sigma_m",
+               "status")
+
+
+def read_point_pairs(path: str | Path) -> list[tuple[str, str]]:
+    """The point-id pairs of a ``--pairs`` file: CSV of two ids a row; an optional header row
+    ``point_id_1,point_id_2``; blank rows and rows starting with # are skipped.
+
+    Raises
+    ------
+    FileFormatError
+        A row without exactly two non-empty ids, a pair of one point with itself, or no pair.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FileFormatError(f"cannot read the point pairs: {exc}", path) from exc
+    pairs = []
+    for line, row in enumerate(csv.reader(text.splitlines()), start=1):
+        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+            continue
+        ids = [v.strip() for v in row]
+        if line == 1 and ids == ["point_id_1", "point_id_2"]:
+            continue
+        if len(ids) != 2 or not all(ids):
+            raise FileFormatError(f"expected two point ids, got {row!r}", path, line)
+        if ids[0] == ids[1]:
+            raise FileFormatError(f"point {ids[0]!r} paired with itself: a distance needs two points", path, line)
+        pairs.append((ids[0], ids[1]))
+    if not pairs:
+        raise FileFormatError("no point pairs", path)
+    return pairs
+
+
+def check_point_pairs(pairs: Sequence[tuple[str, str]], point_ids: Sequence[str], path: str | Path) -> None:
+    """Refuse (before the adjustment) a pair naming a point the bundle does not have."""
+    known = set(point_ids)
+    for a, b in pairs:
+        for name in (a, b):
+            if name not in known:
+                raise InputError(f"--pairs {path}: point {name!r} is not a tie point or GCP of the bundle")
+
+
+def pair_rows(result: AdjustmentResult, pairs: Sequence[tuple[str, str]]) -> list[list[object]]:
+    """The rows of ``pairs.csv`` (:data:`PAIR_HEADER`)."""
+    index = {name: j for j, name in enumerate(result.setup.point_ids)}
+    rows = []
+    for a, b in pairs:
+        try:
+            r = result.solution.relative_accuracy(index[a], index[b])
+        except (GeometryError, CovarianceError) as exc:
+            rows.append([a, b, *[float("nan")] * 10, str(exc)])
+            continue
+        rows.append([a, b, r.distance, r.distance_sigma, *map(float, r.distance_interval90), r.height_difference,
+                     r.height_difference_sigma, *map(float, r.height_difference_interval90), r.independent_distance_sigma,
+                     r.independent_height_difference_sigma, "ok"])
+    return rows
+
+
+def write_outputs(result: AdjustmentResult, out: str | Path, global_alpha: float = GLOBAL_ALPHA,
+                  pairs: Sequence[tuple[str, str]] | None = None) -> dict[str, object]:
     """Adjusted RPCs and reports into folder `out`; each RPC is read back and checked.
 
     Files: ``<image>_rpc.txt`` (GDAL RPC text; also the sidecar name GDAL looks for next to
     ``<image>.tif``), ``<image>.vrt`` for raster inputs (the image with the adjusted RPC),
     ``images.csv``, ``points.csv``, ``points.geojson``, ``residuals.csv`` (every image
-    observation: :data:`RESIDUAL_HEADER`), ``gcp_report.csv`` (with GCPs) and ``summary.json``.
+    observation: :data:`RESIDUAL_HEADER`), ``gcp_report.csv`` (with GCPs), ``pairs.csv`` (with
+    `pairs`: :data:`PAIR_HEADER`) and ``summary.json``.
     Returns the summary, with ``rpc_check``: for every image, the largest
     pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
     adjusted points, and the global test at level `global_alpha`.
@@ -156,6 +227,8 @@ def write_outputs(result: AdjustmentResult, out: str | Path, global_alpha: float
                                                               "le90_m", "image_residuals_col_row_px", "status",
                                                               "image_statistics"), gcp_table)))
     written.append(str(write_csv(out / "residuals.csv", RESIDUAL_HEADER, residual_rows(result))))
+    if pairs:
+        written.append(str(write_csv(out / "pairs.csv", PAIR_HEADER, pair_rows(result, pairs))))
     summary = result.to_dict(global_alpha)
     summary["rpc_check_max_px"] = checks
     summary["accuracy_written"] = accuracy
@@ -170,7 +243,7 @@ def output_names(image_ids: Sequence[str]) -> list[str]:
     """The names of the files :func:`write_outputs` may write for images `image_ids` (checked before a run)."""
     per_image = [name for i in image_ids for name in (f"{i}_rpc.txt", f"{i}.vrt", f"{i}_isd.xml")]
     return per_image + ["images.csv", "points.csv", "points.geojson", "gcp_report.csv", "residuals.csv", "summary.json",
-                        "report.html"]
+                        "report.html", "pairs.csv"]
 
 
 def _bias_metres(rpc: RPCModel, covariance_px: NDArray[np.float64]) -> float:

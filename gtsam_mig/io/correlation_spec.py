@@ -35,6 +35,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
 from gtsam_mig.geometry.correlation import (
     PASS_GAP,
     FourParameterCorrelation,
@@ -75,9 +78,21 @@ def read_correlation_spec(
         What :class:`~gtsam_mig.geometry.correlation.JointParameterCovariance` refuses (a missing
         time, parameters outside their domain, a joint that is not PSD), with the file named.
     """
+    return read_image_correlation_spec(path, [o.image_id for o in observations],
+                                       [o.sensor.parameter_covariance for o in observations], acquisitions)
+
+
+def read_image_correlation_spec(
+    path: str | Path,
+    image_ids: Sequence[str],
+    covariances: Sequence[NDArray[np.float64]],
+    acquisitions: Sequence[ImageAcquisition] | None = None,
+) -> JointParameterCovariance:
+    """:func:`read_correlation_spec` over images given by their ids and own C_p,i (a bundle's
+    images, ``gtsam-mig bundle --correlation``); raises as it does."""
     document = load_json(path)
     try:
-        return correlation_from_document(document, observations, acquisitions)
+        return _correlation(document, list(image_ids), list(covariances), acquisitions)
     except FileFormatError as exc:
         if exc.path is not None:
             raise
@@ -90,6 +105,13 @@ def correlation_from_document(
     document: Any, observations: Sequence[ImageObservation], acquisitions: Sequence[ImageAcquisition] | None = None
 ) -> JointParameterCovariance:
     """:func:`read_correlation_spec` of a parsed document."""
+    return _correlation(document, [o.image_id for o in observations], [o.sensor.parameter_covariance for o in observations],
+                        acquisitions)
+
+
+def _correlation(
+    document: Any, ids: list[str], covariances: list[NDArray[np.float64]], acquisitions: Sequence[ImageAcquisition] | None
+) -> JointParameterCovariance:
     if not isinstance(document, dict) or document.get("format") != FORMAT_NAME:
         raise FileFormatError(f'not a gtsam-mig correlation document (need "format": "{FORMAT_NAME}")')
     if document.get("version") != FORMAT_VERSION:
@@ -98,9 +120,7 @@ def correlation_from_document(
     if model not in MODELS:
         raise FileFormatError(f'"model" must be one of {", ".join(MODELS)}, got {model!r}')
     check_keys(document, _KEYS[model], f"{model} correlation document")
-    ids = [o.image_id for o in observations]
     acquired = _acquisitions(document.get("images", {}), ids, acquisitions)
-    covariances = [o.sensor.parameter_covariance for o in observations]
     try:
         if model == "same_pass":
             rho = _number(document, "rho")
