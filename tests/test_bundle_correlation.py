@@ -9,12 +9,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from gtsam_mig.estimation.accuracy import LE90_FACTOR
 from gtsam_mig.estimation.bundle import banded, build_graph, schur, solve_bundle, solve_incremental
 from gtsam_mig.estimation.bundle import evaluation as bundle
+from gtsam_mig.experiments.bundle_relative import relative_monte_carlo
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.factors.keys import ground_key, parameter_key
-from gtsam_mig.geodesy.frames import GEODETIC
 from gtsam_mig.geometry.correlation import JointParameterCovariance
 from gtsam_mig.plumbing.errors import CovarianceError, InputError, ShapeError
 
@@ -184,33 +183,14 @@ def test_a_joint_over_other_images_is_refused(block):
         dataclasses.replace(problem, parameter_correlation=wrong)
 
 
-def test_relative_accuracy_by_monte_carlo(block, solved):
+def test_relative_accuracy_by_monte_carlo():
     """Measurement noise and the images' biases redrawn (jointly from the declared C_p), the block
-    re-solved from the truth: the errors of distance and height difference of point pairs
-    against the reported sigmas (coverage of the 90% interval, within a 3-sigma binomial bound)."""
-    problem, truth = block
-    frame = problem.frame
-    geodetic = frame.to_crs(truth.points, GEODETIC)
-    joint = problem.parameter_correlation.dense()
-    rng = np.random.default_rng(7)
-    pairs = [(0, 1), (2, 7), (4, 20), (10, 25)]
-    true_d = [np.linalg.norm(frame.to_ecef(truth.points[[k]]) - frame.to_ecef(truth.points[[j]])) for j, k in pairs]
-    true_h = [geodetic[k, 2] - geodetic[j, 2] for j, k in pairs]
-    reported = [solved.relative_accuracy(j, k) for j, k in pairs]
-    z_d, z_h = [], []
-    for _ in range(40):
-        bias = rng.multivariate_normal(np.zeros(len(joint)), joint).reshape(len(problem.images), 2)
-        measurements = np.empty_like(problem.measurements)
-        for i, img in enumerate(problem.images):
-            rows = np.flatnonzero(problem.image_index == i)
-            noise = rng.multivariate_normal(np.zeros(2), problem.measurement_covariances[rows[0]], len(rows))
-            measurements[rows] = img.rpc.ground_to_image(geodetic[problem.point_index[rows]]) + bias[i] + noise
-        trial = solve_bundle(dataclasses.replace(problem, measurements=measurements, initial_points=truth.points))
-        for t, (j, k) in enumerate(pairs):
-            a = trial.relative_accuracy(j, k)
-            z_d.append((a.distance - true_d[t]) / reported[t].distance_sigma)
-            z_h.append((a.height_difference - true_h[t]) / reported[t].height_difference_sigma)
-    z = np.abs(np.concatenate([z_d, z_h]))
-    coverage = float(np.mean(z <= LE90_FACTOR))
-    assert abs(coverage - 0.90) < 3 * np.sqrt(0.09 / len(z))
-    assert 0.75 < float(np.sqrt(np.mean(np.square(z)))) < 1.25
+    re-solved from the truth (:mod:`gtsam_mig.experiments.bundle_relative`): the errors of distance
+    and height difference of point pairs against the reported sigmas (coverage of the 90% interval
+    within a 3-sigma binomial bound), and the shared errors cancelling in the differences."""
+    result = relative_monte_carlo(40)
+    n = 2 * result.distance_z.size
+    assert abs(result.coverage() - 0.90) < 3 * np.sqrt(0.09 / n)
+    assert 0.75 < result.rms() < 1.25
+    assert np.all(result.distance_sigma < 0.2 * result.independent_distance_sigma)
+    assert np.all(result.height_sigma < result.independent_height_sigma)
