@@ -157,5 +157,6 @@ def with_blunders(
     measurements = problem.measurements.copy()
     measurements[moved] += size[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
     bad = BundleProblem(problem.images, problem.frame, problem.image_index, problem.point_index, measurements,
-                        problem.measurement_covariances, problem.initial_points, problem.control)
+                        problem.measurement_covariances, problem.initial_points, problem.control,
+                        problem.parameter_correlation)
     return bad, moved

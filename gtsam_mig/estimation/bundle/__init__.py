@@ -24,6 +24,13 @@ Routes to the same least-squares solution and covariances (tested equal):
   cloning each factor and GTSAM's ``CustomFactor`` has no ``clone()``) and for
   :func:`solve_incremental` (ISAM2, images added one at a time).
 
+Images that share their errors (one pass, one sensor): ``BundleProblem(...,
+parameter_correlation=JointParameterCovariance)`` puts one joint prior over each correlated group
+in place of its members' own; its off-diagonal information enters the reduced camera system on
+every route (:mod:`.schur`), ``build_graph`` adds one ``joint_parameter_prior`` per group, and
+:meth:`BundleSolution.point_pair_covariance` / :meth:`BundleSolution.relative_accuracy` give the
+joint covariance, distance and height difference of two adjusted points.
+
 Blunders (Baarda's data snooping, robust losses, multi-pass outlier removal):
 
 * every solution gives each observation's 2-dof test statistic v' Q_v^+ v (1 dof for the two
