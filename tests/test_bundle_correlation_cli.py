@@ -73,7 +73,7 @@ def test_correlation_and_pairs(inputs, capsys):
 
 
 def test_bad_pairs_and_correlation_are_refused_before_the_work(inputs, tmp_path, capsys):
-    folder, ties, spec, _ = inputs
+    _, ties, _, _ = inputs
     unknown = tmp_path / "unknown.csv"
     unknown.write_text("t0,nowhere\n")
     for extra, message in (
