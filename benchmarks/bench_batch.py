@@ -148,9 +148,9 @@ def replay(calls: list[tuple[RPCModel, np.ndarray, str]]) -> None:
 #: indented rows are part of the row above them.
 PHASES = [
     ("input checks", chunk_module._ChunkSolver, "check_inputs"),
-    ("start: rays and Hourglass", chunk_module._ChunkSolver, "initial_points"),
-    ("  Hourglass (frames, sweep, fallbacks)", chunk_module, "_hourglass"),
-    ("    sweep_many", chunk_module, "sweep_many"),
+    ("start: rays and their intersections", chunk_module._ChunkSolver, "initial_points"),
+    ("  rays' least-squares intersections", chunk_module.kernels, "ray_intersections"),
+    ("  rays' least-squares intersections", chunk_module, "_ray_intersections"),
     ("Gauss-Newton iteration", chunk_module._ChunkSolver, "iterate"),
     ("covariances and statistics", chunk_module._ChunkSolver, "finish"),
     ("chunking and results", solve_module, "chunks"),
@@ -278,7 +278,7 @@ def main() -> None:
     if phases:
         print(f"\nwhere the {routes[0]} batch's time went (--phases: CPU s of the recording run, {total:.2f} s in all "
               f"with the wrappers' own time, and percentages of that; indented rows are part of the row above):")
-        within = {"start: rays and Hourglass": "image-to-ground", "Gauss-Newton iteration": "ground-to-image"}
+        within = {"start: rays and their intersections": "image-to-ground", "Gauss-Newton iteration": "ground-to-image"}
         for label in dict.fromkeys(label for label, _, _ in PHASES):
             print(f"  {label:<46}{phases.get(label, 0.0):>8.2f} s{100 * phases.get(label, 0.0) / total:>7.1f}%")
             if label in within:

@@ -40,16 +40,17 @@ def assert_same_as_geoposition(batch: BatchObservations, result, points, rtol: f
         single = geoposition(observations_of(batch, k), crs=result.crs)
         row = result.points[k]
         assert row["status"] == "ok"
-        assert row["initial_method"] == single.initial_method
+        assert row["initial_method"] == "ray intersection"  # geoposition's is the Hourglass point for >= 4 images
         assert row["iterations"] == single.iterations
         assert bool(row["converged"]) == single.converged
         frame = LocalFrame.at(single.point, single.crs)
         # metres: 1e-7 m is 1e-14 of the geocentric coordinates and 1e-7 of the standard deviations
         assert np.linalg.norm(frame.from_crs(row["point"], result.crs)) < 100 * rtol
         # The batch's rays are tangents at the middle height (one image-to-ground), geoposition's
-        # pass through both heights: the starts differ by the rays' curvature over +/-50 m.
+        # pass through both heights: the ray intersections differ by the rays' curvature over +/-50 m.
+        rays = RayBundle.from_observations(ObservationSet(observations_of(batch, k)), result.crs)
         assert np.linalg.norm(frame.from_crs(row["initial_point"], result.crs)
-                              - frame.from_crs(single.initial_point, single.crs)) < 1e-3
+                              - frame.from_crs(rays.closest_point(), result.crs)) < 1e-3
         for name, value in (("covariance_enu", single.covariance_enu), ("covariance", single.covariance)):
             assert np.abs(row[name] - value).max() <= rtol * np.abs(value).max(), name
         np.testing.assert_allclose([row["ce90"], row["ce90_circular"], row["le90"]],
@@ -62,24 +63,27 @@ def assert_same_as_geoposition(batch: BatchObservations, result, points, rtol: f
         np.testing.assert_allclose(rows["standardized_residual"], single.standardized_residuals, atol=100 * rtol)
 
 
-def two_height_start(batch: BatchObservations, crs) -> np.ndarray:
-    """The batch's start before it took its rays from one image-to-ground and B's null vector:
-    per point, rays through image-to-ground at the median reference height +/- 50 m, their
-    Hourglass point (>= 4 rays; the ray intersection where Hourglassing refuses, or < 4 rays)."""
-    start = np.empty((batch.n_points, 3))
+def two_height_starts(batch: BatchObservations, crs) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, from rays through image-to-ground at the median reference height +/- 50 m (mig's
+    rays): mig's start (the Hourglass point for >= 4 rays; the ray intersection where Hourglassing
+    refuses, or < 4 rays), and the rays' least-squares intersection."""
+    start, intersection = np.empty((batch.n_points, 3)), np.empty((batch.n_points, 3))
     for k in range(batch.n_points):
         rays = RayBundle.from_observations(ObservationSet(observations_of(batch, k)), crs)
+        intersection[k] = rays.closest_point()
         try:
-            start[k] = hourglass(rays).point if len(rays) >= 4 else rays.closest_point()
+            start[k] = hourglass(rays).point if len(rays) >= 4 else intersection[k]
         except GeometryError:
-            start[k] = rays.closest_point()
-    return start
+            start[k] = intersection[k]
+    return start, intersection
 
 
-def test_same_solutions_as_the_two_height_start():
-    """The start from one image-to-ground per ray changes where the iteration begins, not where it
-    ends: on a fixed block of 2-5 images per point, every point, covariance, residual and
-    iteration count equals that of the same batch begun at the two-height rays' start (1e-8 m)."""
+def test_same_solutions_as_the_hourglass_start():
+    """The batch starts at the least-squares intersection of tangent rays (one image-to-ground per
+    ray), not at geoposition's start (the Hourglass point of rays through two heights for >= 4
+    images): that changes where the iteration begins, not where it ends. On a fixed block of 2-5
+    images per point, every point, covariance, residual and iteration count equals that of the
+    same batch begun at geoposition's start (1e-8 m)."""
     batch, _ = rpc_block(60, n_images=5, seed=11)
     keep = np.ones(len(batch), dtype=bool)
     for k, dropped in zip(range(45), [3, 2, 1] * 15):  # points 0-44: 2, 3 or 4 of the 5 images
@@ -87,13 +91,18 @@ def test_same_solutions_as_the_two_height_start():
     thinned = BatchObservations(batch.sensors, batch.point_index[keep], batch.image_index[keep],
                                 batch.measurements[keep], batch.measurement_covariances[keep])
     result = geoposition_many(thinned, chunk_size=25)
-    reference = geoposition_many(thinned, initial=two_height_start(thinned, result.crs), chunk_size=25)
+    mig_start, intersection = two_height_starts(thinned, result.crs)
+    reference = geoposition_many(thinned, initial=mig_start, chunk_size=25)
     assert np.all(result.ok) and np.all(reference.ok) and np.all(result.points["converged"])
-    assert set(result.points["initial_method"]) == {"hourglass", "ray intersection"}
+    assert set(result.points["initial_method"]) == {"ray intersection"}
     now, then = result.points, reference.points
     assert np.linalg.norm(now["point_ecef"] - then["point_ecef"], axis=1).max() < 1e-8
+    hourglass_points = np.diff(np.flatnonzero(np.r_[True, np.diff(thinned.point_index) != 0, True])) >= 4
+    moved = [np.linalg.norm(LocalFrame.at(b, result.crs).from_crs(a, result.crs))
+             for a, b in zip(now["initial_point"], mig_start)]
+    assert min(np.array(moved)[hourglass_points]) > 1e-3  # the starts differ where mig Hourglasses
     starts = [np.linalg.norm(LocalFrame.at(b, result.crs).from_crs(a, result.crs))
-              for a, b in zip(now["initial_point"], then["initial_point"])]
+              for a, b in zip(now["initial_point"], intersection)]
     assert max(starts) < 1e-3  # the tangent's departure from the ray over +/-50 m
     np.testing.assert_array_equal(now["iterations"], then["iterations"])
     scale = np.abs(then["covariance_enu"]).max(axis=(1, 2), keepdims=True)
@@ -109,10 +118,10 @@ def block():
 
 
 def test_five_rpc_images_equal_per_point_mig(block):
-    """Hourglass start (n = 5), RPC sensors with ERR_BIAS parameters folded into W."""
+    """Ray-intersection start (n = 5), RPC sensors with ERR_BIAS parameters folded into W."""
     batch, _, result = block
     assert np.all(result.ok) and np.all(result.points["converged"])
-    assert set(result.points["initial_method"]) == {"hourglass"}
+    assert set(result.points["initial_method"]) == {"ray intersection"}
     assert_same_as_geoposition(batch, result, [0, 17, 39])
 
 
@@ -164,7 +173,7 @@ def test_linearized_sensors_ragged_subsets_of_the_testbed(testbed):
                               np.array([observations[j].measurement for j in image]), np.zeros((len(image), 2, 2)))
     result = geoposition_many(batch)
     assert np.all(result.ok)
-    assert set(result.points["initial_method"]) == {"hourglass", "ray intersection"}
+    assert set(result.points["initial_method"]) == {"ray intersection"}
     assert_same_as_geoposition(batch, result, range(len(sizes)))
 
 

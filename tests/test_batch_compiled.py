@@ -15,10 +15,11 @@ import pytest
 
 pytest.importorskip("numba")
 
-from gtsam_mig.estimation.batch import BatchObservations, geoposition_many  # noqa: E402
-from gtsam_mig.experiments.synthetic import rpc_block  # noqa: E402
-from gtsam_mig.plumbing import compiled  # noqa: E402
-from gtsam_mig.sensors.base import Projection, SensorModel  # noqa: E402
+from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
+from gtsam_mig.experiments.synthetic import rpc_block
+from gtsam_mig.geodesy.bodies import WGS84
+from gtsam_mig.plumbing import compiled
+from gtsam_mig.sensors.base import Projection, SensorModel
 
 
 def both_routes(monkeypatch, batch: BatchObservations, **options):
@@ -206,3 +207,34 @@ def test_input_screen():
     np.testing.assert_array_equal((flags & 2) == 0, finite_cov)
     np.testing.assert_array_equal((flags & 4) != 0, suspicious)
     assert suspicious[:50].all() and not suspicious[50:70].any() and (~finite_cov[60:70]).all()
+
+
+def test_ray_intersections_equal_the_bundles_closest_points(monkeypatch):
+    """The start's least-squares ray intersections, compiled and numpy (in ECEF), equal
+    RayBundle.closest_point (solved in a local ENU frame) bundle by bundle, and flag parallel rays."""
+    from gtsam_mig.estimation.batch import kernels
+    from gtsam_mig.estimation.batch.chunk import _parallel, _ray_intersections
+    from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
+    from gtsam_mig.geometry.rays import RayBundle
+
+    rng = np.random.default_rng(4)
+    counts = np.array([2, 3, 5, 4, 3])
+    starts = np.r_[0, np.cumsum(counts)]
+    centre = np.column_stack([rng.uniform(-170, 170, 5), rng.uniform(-80, 80, 5), rng.uniform(-100, 3000, 5)])
+    owner = np.repeat(np.arange(5), counts)
+    tilt = rng.uniform(-3e-4, 3e-4, (len(owner), 2))  # degrees per 50 m: rays ~20-30 deg off vertical
+    tilt[starts[4]:] = tilt[starts[4]]  # the last bundle's rays are parallel
+    lower = centre[owner] + np.column_stack([tilt, np.full(len(owner), -50.0)])
+    upper = centre[owner] + np.column_stack([-tilt, np.full(len(owner), 50.0)])
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
+    plain, plain_normal = _ray_intersections(upper, lower, starts, WGS84)
+    a, e2 = WGS84.semi_major_m, WGS84.eccentricity_squared
+    fast, fast_normal = kernels.ray_intersections(upper, lower, starts, a, e2)
+    np.testing.assert_array_equal(_parallel(plain_normal), [False] * 4 + [True])
+    np.testing.assert_array_equal(_parallel(fast_normal), [False] * 4 + [True])
+    np.testing.assert_allclose(fast_normal, plain_normal, atol=1e-12)
+    for k in range(4):
+        expected = RayBundle(upper[starts[k]:starts[k + 1]], lower[starts[k]:starts[k + 1]], GEODETIC).closest_point()
+        frame = LocalFrame.at(expected, GEODETIC)
+        for found in (plain[k], fast[k]):
+            assert np.linalg.norm(frame.from_crs(transform(found, ECEF, GEODETIC), GEODETIC)) < 1e-6

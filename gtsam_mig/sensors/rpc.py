@@ -268,9 +268,12 @@ class RPCModel(SensorModel):
     def _lost(self, ground: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Newton iterates that left for good: non-finite, or 1000 validity boxes from the RPC's centre."""
         c = self.coefficients
+        # By columns, without reductions over an axis of 2 or 3 (the Newton loop's largest
+        # bookkeeping cost otherwise); a NaN or infinite coordinate fails the comparisons.
         with np.errstate(invalid="ignore", over="ignore"):
-            scaled = np.abs((ground[:, :2] - [c.lon_offset, c.lat_offset]) / [c.lon_scale, c.lat_scale])
-        return ~np.all(np.isfinite(ground), axis=1) | ~np.all(scaled < 1e3, axis=1)
+            near = (np.abs(ground[:, 0] - c.lon_offset) < 1e3 * abs(c.lon_scale)) & (
+                np.abs(ground[:, 1] - c.lat_offset) < 1e3 * abs(c.lat_scale))
+        return ~(near & np.isfinite(ground[:, 2]))
 
     def _diverged(self, image: NDArray[np.float64], height: float) -> str:
         return (f"RPC image-to-ground of {self.name or 'the image'} diverged for image point {image.tolist()} at h = {height}: "

@@ -1,10 +1,11 @@
 """Batch multi-image geopositioning: many ground points, each with its own images, solved together.
 
 Every point is the MIG problem of :func:`gtsam_mig.estimation.mig.geoposition` (Settergren & Merickel
-2017, sec 2.1-2.2), and the batch solves it the same way -- the same start (the Hourglass point
-of the rays for four or more images, sec 3, else the least-squares ray intersection; each ray
-from one image-to-ground at the middle height and the null vector of its ground partials there,
-where the per-point route intersects two heights: < 1e-3 m apart, the same solution), the same
+2017, sec 2.1-2.2), and the batch solves it the same way -- from a start of its own (the
+least-squares intersection of the rays, each from one image-to-ground at the middle height and
+the null vector of its ground partials there, in one compiled loop; the per-point route starts
+at the Hourglass point of rays through two heights for four or more images, sec 3, which costs
+the batch a fifth of its time and ends at the same solution, 1e-8 m), the same
 damped Gauss-Newton iteration in the ENU frame of the start, the same convergence test, the
 covariance C^g = (B' W B)^-1 (eq 6) in the ENU frame of the solution -- but with numpy over all
 points at once instead of one GTSAM graph per point:
@@ -15,7 +16,7 @@ points at once instead of one GTSAM graph per point:
   vectorised closed-form Cholesky factorisation;
 * frames, CE90/LE90, reference variances and data-snooping statistics are arrays too;
 * with numba installed (the ``fast`` extra) the per-row and per-point loops run compiled
-  (:mod:`.kernels`, :mod:`gtsam_mig.estimation.hourglass_compiled`), else as numpy passes;
+  (:mod:`.kernels`), else as numpy passes;
 * the covariance is taken from the last linearisation, moved to the reported point to first
   order, not from one more sensor evaluation.
 

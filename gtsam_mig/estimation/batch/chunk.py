@@ -1,9 +1,9 @@
 """One chunk of a batch: the MIG iteration of every point in it at once.
 
 :class:`_ChunkSolver` does for all points of a chunk what :func:`gtsam_mig.estimation.mig.geoposition`
-does for one: the start (Hourglass for four or more images, else the ray intersection, of rays
-that are tangents at one height: :func:`_ray_ends`), the
-damped Gauss-Newton iteration in the ENU frame of the start, the convergence test, and the
+does for one, from a start of its own (the least-squares intersection of rays that are tangents
+at one height, :func:`_ray_ends`, for any number of images: mig's Hourglass point for four or
+more leads to the same solution, tests/test_batch.py), the damped Gauss-Newton iteration in the ENU frame of the start, the convergence test, and the
 covariance C^g = (B' W B)^-1 (eq 6) with the data-snooping statistics of every row, taken from
 the last linearisation moved to the reported point to first order. Each sensor is evaluated once
 per iteration for all the rows it sees; a point that fails gets its own status and message.
@@ -24,17 +24,15 @@ from gtsam_mig.estimation import accuracy, snooping
 from gtsam_mig.estimation.batch import kernels
 from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_covariances, solve_3x3
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
-from gtsam_mig.estimation.hourglass import sweep, sweep_many
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.geodesy.bodies import body_of
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, transform
-from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
+from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, ray_directions
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import (
     ConvergenceError,
     CovarianceError,
     DegenerateGeometryError,
-    GeometryError,
     MigError,
     NonFiniteError,
     TooFewImagesError,
@@ -338,29 +336,29 @@ class _ChunkSolver:
 
             def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h):
                 ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
-                return _ray_ends(ground, partials, sensor.crs, crs)
+                return _ray_ends(ground, partials, sensor.crs)
 
             for sub, (upper, lower) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
                 ends[0, local[sub]], ends[1, local[sub]] = upper, lower
         points = self.alive(points)
-        hourglass_ok = np.zeros(self.n, dtype=bool)
-        many = points[c.n_images[points] >= 4]
-        if len(many):
-            rows, starts = self.rows_of(many)
-            found, done = _hourglass(ends[0, rows], ends[1, rows], starts, crs)
-            start[many[done]] = found[done]
-            hourglass_ok[many[done]] = True
-        method[points[hourglass_ok[points]]] = INITIAL_METHODS.index("hourglass")
-        rest = points[~hourglass_ok[points]]
-        if len(rest):
-            rows, starts = self.rows_of(rest)
-            found, parallel = closest_points(ends[0, rows], ends[1, rows], crs, starts)
-            start[rest] = found
-            method[rest] = INITIAL_METHODS.index("ray intersection")
-            rays = np.diff(starts)
-            for k in np.nonzero(parallel)[0]:
-                self.failures.add([rest[k]], DegenerateGeometryError,
-                                  f"the {rays[k]} rays are (nearly) parallel: the ray-intersection normal matrix is singular")
+        if not len(points):
+            return
+        rows, starts = self.rows_of(points)
+        body = body_of(crs)
+        if compiled.enabled():
+            ecef, normal = kernels.ray_intersections(ends[0, rows], ends[1, rows], starts, body.semi_major_m,
+                                                     body.eccentricity_squared)
+        else:
+            ecef, normal = _ray_intersections(ends[0, rows], ends[1, rows], starts, body)
+        parallel = _parallel(normal)
+        start[points] = np.nan
+        if not parallel.all():
+            start[points[~parallel]] = transform(ecef[~parallel], body.geocentric, crs)
+        method[points] = INITIAL_METHODS.index("ray intersection")
+        rays = np.diff(starts)
+        for k in np.nonzero(parallel)[0]:
+            self.failures.add([points[k]], DegenerateGeometryError,
+                              f"the {rays[k]} rays are (nearly) parallel: the ray-intersection normal matrix is singular")
 
     # -- the iteration (mig._iterate) -----------------------------------------------------------
     def iterate(self, frames: _Frames, x: NDArray[np.float64], iterations: NDArray[np.intp], stalled: NDArray[np.bool_]) -> None:
@@ -599,10 +597,10 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
     return finite, finite_cov, suspicious
 
 
-def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS, crs: CRS
+def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS
               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Rays through `ground` (their points at one height, sensor frame) as their points (in `crs`)
-    DEFAULT_HALF_SEPARATION_M above and below it: along the null vector of each ray's ground
+    """Rays through `ground` (their points at one height, sensor frame) as their points (geodetic
+    coordinates of the sensor's body) DEFAULT_HALF_SEPARATION_M above and below it: along the null vector of each ray's ground
     partials B there (sec 2.2), the ray's tangent, linear in longitude, latitude and height.
 
     The start found from these rays is within 1e-3 m of the one from image-to-ground at the two
@@ -626,10 +624,7 @@ def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor
         raise DegenerateGeometryError(f"a ray is horizontal at {point[np.argmax(flat)].tolist()}: it does not cross "
                                       "the height planes of the start")
     rate = step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]  # (lon, lat, h) per 50 m of height
-    upper, lower = point + rate, point - rate
-    if crs == geodetic:
-        return upper, lower
-    return transform(upper, geodetic, crs), transform(lower, geodetic, crs)
+    return point + rate, point - rate
 
 
 def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -652,24 +647,40 @@ def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDA
     return np.repeat(median, counts)
 
 
-def _hourglass(upper: NDArray[np.float64], lower: NDArray[np.float64], starts: NDArray[np.intp], crs: CRS):
-    """:func:`gtsam_mig.estimation.hourglass.hourglass` of bundles of >= 4 rays (in `crs`): points (N, 3) in
-    `crs` and which bundles it settled (the others, refused by Hourglassing, are NaN)."""
+def _ray_intersections(upper: NDArray[np.float64], lower: NDArray[np.float64], starts: NDArray[np.intp], body
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `upper` and
+    `lower` of `body`: the point (ECEF) least-squares closest to them, the solution of
+    sum_i (I - d_i d_i') (X - P_i) = 0 (:meth:`RayBundle.closest_point`, solved in ECEF about each
+    bundle's first point, not in an ENU frame: the same point, the frame is a rotation), and the
+    normal matrices sum_i (I - d_i d_i')."""
+    up, low = transform(upper, body.geodetic, body.geocentric), transform(lower, body.geodetic, body.geocentric)
     counts = np.diff(starts)
-    owner = np.repeat(np.arange(len(counts)), counts)
-    frames = LocalFrames.at(np.add.reduceat(0.5 * (upper + lower), starts[:-1], axis=0) / counts[:, None], crs)
-    up, low = frames.from_crs(upper, crs, owner), frames.from_crs(lower, crs, owner)
-    local, done = sweep_many(up, low, starts)
-    for k in np.nonzero(~done)[0]:
-        try:
-            local[k] = sweep(up[starts[k]:starts[k + 1]], low[starts[k]:starts[k + 1]]).point
-            done[k] = True
-        except GeometryError:
-            pass
-    out = np.full((len(counts), 3), np.nan)
-    if done.any():
-        out[done] = frames.to_crs(local[done], crs, np.nonzero(done)[0])
-    return out, done
+    origin = low[starts[:-1]]
+    p = (low - np.repeat(origin, counts, axis=0)).T
+    d = (up - low).T
+    d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
+    terms = np.empty((9, len(along)))
+    terms[:6] = (_UPPER_I == _UPPER_J)[:, None] - d[_UPPER_I] * d[_UPPER_J]
+    terms[6:9] = p - d * along
+    sums = np.add.reduceat(terms, starts[:-1], axis=1)
+    normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
+    x, _ = solve_3x3(normal, np.ascontiguousarray(sums[6:9].T))
+    return origin + x, normal
+
+
+def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Bundles whose ray-intersection normal matrix has lambda_min <= 1e-10 lambda_max
+    (:func:`gtsam_mig.geometry.rays.closest_points`' test), the eigenvalues computed only where
+    tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it."""
+    trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
+    parallel = np.zeros(len(normal), dtype=bool)
+    unsure = np.nonzero(~(trace**3 <= 4e10 * det))[0]
+    if len(unsure):
+        eigenvalues = np.linalg.eigvalsh(np.where(np.isfinite(normal[unsure]), normal[unsure], 0.0))
+        parallel[unsure] = ~(eigenvalues[:, 0] > 1e-10 * eigenvalues[:, -1])
+    return parallel
 
 
 class _Frames:

@@ -303,3 +303,57 @@ def screen_inputs(measurements, covariances):
                 or (c12 != 0 and c12 * c21 >= (1 - 1e-9) * c11 * c22)):
             flags[i] |= 4
     return flags
+
+
+@jit(inline=True)
+def _to_ecef(lonlath, semi_major, e2, out):
+    """Geodetic (lon, lat in degrees, h) on the ellipsoid (a, e^2) -> body-fixed X, Y, Z into `out`:
+    the closed form of ``frames._geodetic_to_enu`` (PROJ's ``cart``), inlined in the loop below."""
+    lon, lat, h = np.radians(lonlath[0]), np.radians(lonlath[1]), lonlath[2]
+    sp, cp = np.sin(lat), np.cos(lat)
+    prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
+    out[0] = (prime + h) * cp * np.cos(lon)
+    out[1] = (prime + h) * cp * np.sin(lon)
+    out[2] = (prime * (1.0 - e2) + h) * sp
+
+
+@jit
+def ray_intersections(upper, lower, starts, semi_major, e2):
+    """:func:`gtsam_mig.estimation.batch.chunk._ray_intersections` in one loop: per bundle (rows
+    ``starts[k]:starts[k+1]``) of rays through geodetic points `upper` and `lower`, the point
+    (ECEF) least-squares closest to them and the normal matrix sum_i (I - d_i d_i')."""
+    n = len(starts) - 1
+    points = np.empty((n, 3))
+    normal = np.empty((n, 3, 3))
+    up, low, origin, d, rhs = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    a = np.empty((3, 3))
+    lower_factor = np.empty((3, 3))
+    for k in range(n):
+        a[:] = 0.0
+        rhs[:] = 0.0
+        _to_ecef(lower[starts[k]], semi_major, e2, origin)  # coordinates about the first ray's point
+        for i in range(starts[k], starts[k + 1]):
+            _to_ecef(upper[i], semi_major, e2, up)
+            _to_ecef(lower[i], semi_major, e2, low)
+            for j in range(3):
+                d[j] = up[j] - low[j]
+                low[j] -= origin[j]
+            norm = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            for j in range(3):
+                d[j] /= norm
+            along = d[0] * low[0] + d[1] * low[1] + d[2] * low[2]
+            for j in range(3):
+                rhs[j] += low[j] - d[j] * along
+                for m in range(3):
+                    a[j, m] -= d[j] * d[m]
+                a[j, j] += 1.0
+        normal[k] = a
+        _cholesky_3x3(a, lower_factor)
+        y0 = rhs[0] / lower_factor[0, 0]
+        y1 = (rhs[1] - lower_factor[1, 0] * y0) / lower_factor[1, 1]
+        y2 = (rhs[2] - lower_factor[2, 0] * y0 - lower_factor[2, 1] * y1) / lower_factor[2, 2]
+        x2 = y2 / lower_factor[2, 2]
+        x1 = (y1 - lower_factor[2, 1] * x2) / lower_factor[1, 1]
+        x0 = (y0 - lower_factor[1, 0] * x1 - lower_factor[2, 0] * x2) / lower_factor[0, 0]
+        points[k, 0], points[k, 1], points[k, 2] = origin[0] + x0, origin[1] + x1, origin[2] + x2
+    return points, normal

@@ -17,7 +17,8 @@ from pyproj import CRS
 from gtsam_mig.estimation import snooping
 from gtsam_mig.geodesy.frames import crs_label
 
-#: How each point's iteration was started (the ``initial_method`` field), as in GeopositionResult.
+#: How each point's iteration was started (the ``initial_method`` field), GeopositionResult's names (the
+#: batch's own start is "ray intersection"; "hourglass" is geoposition's, kept so the codes stay put).
 INITIAL_METHODS = ("", "hourglass", "ray intersection", "given")
 
 
