@@ -163,7 +163,10 @@ def test_geodetic_frame_jacobians(monkeypatch):
     for flag in ("0", "1"):
         monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
         out[flag] = frames.point_and_jacobian(enu, GEODETIC, which)
-    np.testing.assert_array_equal(out["0"][0], out["1"][0])
+    # The compiled route's ECEF to geodetic is PROJ's formula, evaluated with other rounding:
+    # 1e-13 deg and 1e-8 m (~10 ulps of a 6e6 m coordinate); the numpy route's is pyproj's.
+    np.testing.assert_allclose(out["1"][0][:, :2], out["0"][0][:, :2], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(out["1"][0][:, 2], out["0"][0][:, 2], rtol=0, atol=1e-8)
     scale = np.abs(out["0"][1]).max(axis=2, keepdims=True)  # per row: entries near 0 are rounding
     assert np.all(np.abs(out["1"][1] - out["0"][1]) <= 1e-13 * scale)
 
@@ -238,3 +241,39 @@ def test_ray_intersections_equal_the_bundles_closest_points(monkeypatch):
         frame = LocalFrame.at(expected, GEODETIC)
         for found in (plain[k], fast[k]):
             assert np.linalg.norm(frame.from_crs(transform(found, ECEF, GEODETIC), GEODETIC)) < 1e-6
+
+
+def test_ecef_to_geodetic_agrees_with_pyproj(monkeypatch):
+    """The compiled ECEF-to-geodetic (LocalFrames' origins, to_crs, point_and_jacobian) is pyproj's
+    to rounding (1e-8 m), also where PROJ's one-step formula is ~1e-6 m off the exact inverse (it
+    is PROJ's formula, not another one); near a pole pyproj converts."""
+    from pyproj import CRS
+
+    from gtsam_mig.geodesy.bodies import body_of
+    from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrames, transform
+
+    rng = np.random.default_rng(12)
+    geodetic = np.column_stack([rng.uniform(-180, 180, 4000), rng.uniform(-89.99, 89.99, 4000),
+                                rng.uniform(-500, 30000, 4000)])
+    geodetic[:3] = [[10.0, 90.0, 100.0], [-20.0, -89.99999999, 5.0], [0.0, 0.0, 0.0]]  # two poles: pyproj's
+    ecef = transform(geodetic, GEODETIC, ECEF)
+    expected = transform(ecef, ECEF, GEODETIC)
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
+    frames = LocalFrames(ecef[3:])
+    found = np.vstack([LocalFrames(ecef[:3]).origin_lonlath, frames.origin_lonlath])
+    metres = np.radians(found - expected) * 6.4e6
+    metres[:, 0] = np.where(np.abs(metres[:, 0]) > 1e6, 0.0, metres[:, 0]) * np.cos(np.radians(expected[:, 1]))  # +/-180
+    metres[:, 2] = found[:, 2] - expected[:, 2]
+    assert np.abs(metres).max() < 1e-8
+    assert np.abs(expected[3:, 2] - geodetic[3:, 2]).max() > 1e-7  # where PROJ's formula is not exact
+    enu = rng.normal(scale=300.0, size=(len(frames), 3))
+    points, _ = frames.point_and_jacobian(enu, GEODETIC)
+    np.testing.assert_allclose(frames.to_crs(enu, GEODETIC), points, rtol=0, atol=1e-9)
+    reference = transform(frames.to_ecef(enu), ECEF, GEODETIC)
+    np.testing.assert_allclose(points[:, :2], reference[:, :2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(points[:, 2], reference[:, 2], rtol=0, atol=1e-8)
+    mars = body_of(CRS("IAU_2015:49900").to_3d())
+    on_mars = transform(geodetic[3:50] * [1, 1, 0.1], mars.geodetic, mars.geocentric)
+    expected = transform(on_mars, mars.geocentric, mars.geodetic)  # on Mars's ellipsoid, not Earth's
+    found = LocalFrames(on_mars, mars).origin_lonlath
+    np.testing.assert_allclose(found[:, 1:], expected[:, 1:], rtol=0, atol=1e-8)

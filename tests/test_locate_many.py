@@ -72,7 +72,9 @@ def test_locate_many_writes_csv_and_npz(scene, capsys):
            for r, j in enumerate(table.image_index) if table.point_index[r] == k]
     single = geoposition(obs)
     row = rows["p2"]
-    np.testing.assert_allclose([float(row["x"]), float(row["y"]), float(row["z"])], single.point, rtol=1e-12)
+    np.testing.assert_allclose([float(row["x"]), float(row["y"])], single.point[:2], rtol=1e-12)
+    # the batch's ECEF to geodetic is PROJ's formula compiled, with other rounding (~1e-9 m)
+    np.testing.assert_allclose(float(row["z"]), single.point[2], rtol=0, atol=1e-8)
     np.testing.assert_allclose(float(row["ce90"]), single.ce90, rtol=1e-9)
     np.testing.assert_allclose(float(row["cov_uu"]), single.covariance_enu[2, 2], rtol=1e-9)
     assert row["crs"] == "EPSG:4979" and row["converged"] == "true"

@@ -171,6 +171,24 @@ def transform(points: ArrayLike, source: CRS, target: CRS) -> NDArray[np.float64
     return out[0] if single else out
 
 
+def to_geocentric(points: NDArray[np.float64], crs: CRS, body: Body) -> NDArray[np.float64]:
+    """:func:`transform` of (m, 3) `points` from `crs` to `body`'s body-fixed X, Y, Z: the compiled
+    closed form for the body's geodetic coordinates where numba is on (:func:`_geodetic_to_ecef`)."""
+    if compiled.enabled() and crs == body.geodetic:
+        return _geodetic_to_ecef(finite_array(points, (None, 3), "points"), body)
+    return transform(points, crs, body.geocentric)
+
+
+def from_geocentric(xyz: NDArray[np.float64], body: Body, crs: CRS) -> NDArray[np.float64]:
+    """:func:`transform` of (m, 3) body-fixed `xyz` of `body` to `crs`: the compiled form of
+    PROJ's inverse (:func:`_enu_to_geodetic`) for the body's geodetic coordinates where numba is on."""
+    if crs == body.geodetic:
+        found = _compiled_geodetic(xyz, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(xyz), dtype=np.intp), body, False)
+        if found is not None:
+            return found[0]
+    return transform(xyz, body.geocentric, crs)
+
+
 def _body_of(crs: CRS) -> Body:
     """:func:`~gtsam_mig.geodesy.bodies.body_of` by the CRS's identity (it costs a few us per call)."""
     entry = _BODIES.get(id(crs))
@@ -345,7 +363,12 @@ class LocalFrames:
             raise InputError(f"body must be a Body (gtsam_mig.geodesy.bodies), got {type(body).__name__}")
         self.body = body
         origins = finite_array(origins_ecef, (None, 3), "frame origins (ECEF)")
-        self.origin_lonlath = transform(origins, body.geocentric, body.geodetic) if len(origins) else np.empty((0, 3))
+        compiled_form = _compiled_geodetic(origins, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(origins), dtype=np.intp),
+                                           body, False)
+        if compiled_form is not None:
+            self.origin_lonlath = compiled_form[0]
+        else:
+            self.origin_lonlath = transform(origins, body.geocentric, body.geodetic) if len(origins) else np.empty((0, 3))
         self.origin_ecef = _geodetic_to_ecef(self.origin_lonlath, body)
         lon, lat = np.radians(self.origin_lonlath[:, 0]), np.radians(self.origin_lonlath[:, 1])
         self.rotation = _enu_rotation(lon, lat)
@@ -373,7 +396,15 @@ class LocalFrames:
 
     def to_crs(self, enu: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
         """ENU points (m, 3) -> `crs`."""
+        if crs == self.body.geodetic:
+            compiled_form = _compiled_geodetic(enu, self.origin_ecef, self.rotation, self._frames(enu, frame), self.body, False)
+            if compiled_form is not None:
+                return compiled_form[0]
         return transform(self.to_ecef(enu, frame), self.body.geocentric, crs)
+
+    @staticmethod
+    def _frames(enu: NDArray[np.float64], frame: NDArray[np.intp] | None) -> NDArray[np.intp]:
+        return np.arange(len(enu)) if frame is None else np.asarray(frame, dtype=np.intp)
 
     def from_crs(self, points: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
         """Points (m, 3) in `crs` (on the frames' body) -> ENU."""
@@ -394,6 +425,10 @@ class LocalFrames:
         the prime-vertical and meridian radii of curvature; for any other CRS the central
         differences of :meth:`LocalFrame.point_and_jacobian`.
         """
+        if crs == self.body.geodetic:
+            compiled_form = _compiled_geodetic(enu, self.origin_ecef, self.rotation, self._frames(enu, frame), self.body, True)
+            if compiled_form is not None:
+                return compiled_form
         chosen = slice(None) if frame is None else frame
         ecef = self.to_ecef(enu, frame)
         to_enu = self.rotation[chosen]  # d(ENU)/d(ECEF); its transpose is d(ECEF)/d(ENU)
@@ -417,6 +452,19 @@ class LocalFrames:
         repeated = np.repeat(np.arange(len(enu)) if frame is None else np.asarray(frame), 6)
         mapped = self.to_crs(probes.reshape(-1, 3), crs, repeated).reshape(len(enu), 6, 3)
         return points, (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
+
+
+def _compiled_geodetic(enu: NDArray[np.float64], origin_ecef: NDArray[np.float64], rotation: NDArray[np.float64],
+                       frame: NDArray[np.intp], body: Body, with_jacobian: bool
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """:func:`_enu_to_geodetic`'s points and Jacobians where numba is on; None where it is off
+    or some point is near a pole or not finite (pyproj then converts, and refuses what it must)."""
+    if not compiled.enabled() or not len(enu):
+        return None
+    a, e2 = _semi_major_and_e2(body)
+    points, jacobians, polar = _enu_to_geodetic(np.asarray(enu, dtype=float), origin_ecef, rotation, frame, a, e2,
+                                                with_jacobian)
+    return None if polar else (points, jacobians)
 
 
 def _semi_major_and_e2(body: Body) -> tuple[float, float]:
@@ -483,6 +531,66 @@ def _geodetic_jacobian(lonlath, to_enu, semi_major, e2):
             for j in range(3):
                 out[k, i, j] = point[i, 0] * frame[j, 0] + point[i, 1] * frame[j, 1] + point[i, 2] * frame[j, 2]
     return out
+
+
+@compiled.jit
+def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jacobian):
+    """:meth:`LocalFrames.point_and_jacobian` for the body's geodetic coordinates in one compiled
+    loop: ENU of frame ``frame[k]`` -> ECEF X = X0 + R' ENU -> longitude, latitude, height, and
+    (`with_jacobian`) d(lon, lat, h)/d(ENU) as in :func:`_geodetic_jacobian`. Returns the points,
+    the Jacobians (empty without) and whether a point is within 1e-6 rad of a pole (the caller
+    then asks pyproj).
+
+    ECEF to geodetic is the formula PROJ's ``cart`` evaluates (Bowring's 1976 one-step form, as
+    in Heiskanen & Moritz eq 5-36, 5-37, PROJ >= 9.2's rounding: the angle's sine and cosine by a
+    normalised vector, not a trigonometric round trip), so that the results agree with pyproj's
+    to rounding, not only to the formula's ~1e-6 m (tests/test_batch_compiled.py). Hand-written
+    only to fuse it with the frame and its Jacobian: PROJ has no batched Jacobian and a call
+    through pyproj costs as much as the rest of the iteration's bookkeeping.
+    """
+    n = len(enu)
+    points = np.empty((n, 3))
+    jacobians = np.empty((n if with_jacobian else 0, 3, 3))
+    b_over_a = np.sqrt(1.0 - e2)
+    second = e2 / (1.0 - e2)
+    polar = False
+    point = np.empty((3, 3))
+    for k in range(n):
+        f = frame[k]
+        r = rotation[f]
+        x = origin_ecef[f, 0] + r[0, 0] * enu[k, 0] + r[1, 0] * enu[k, 1] + r[2, 0] * enu[k, 2]
+        y = origin_ecef[f, 1] + r[0, 1] * enu[k, 0] + r[1, 1] * enu[k, 1] + r[2, 1] * enu[k, 2]
+        z = origin_ecef[f, 2] + r[0, 2] * enu[k, 0] + r[1, 2] * enu[k, 1] + r[2, 2] * enu[k, 2]
+        xa, ya, za = x / semi_major, y / semi_major, z / semi_major
+        pa = np.sqrt(xa * xa + ya * ya)
+        pb = pa * b_over_a
+        norm = np.sqrt(za * za + pb * pb)
+        c, s = (pb / norm, za / norm) if norm != 0.0 else (1.0, 0.0)
+        y_phi = za + second * b_over_a * s * s * s
+        x_phi = pa - e2 * c * c * c
+        norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
+        cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
+        if not (x_phi > 0.0 and cos_phi >= 1e-6):
+            polar = True
+            continue
+        lat = np.arctan(y_phi / x_phi)
+        lon = np.arctan2(ya, xa)
+        prime = semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
+        h = semi_major * pa / cos_phi - prime
+        points[k, 0], points[k, 1], points[k, 2] = np.degrees(lon), np.degrees(lat), h
+        if not with_jacobian:
+            continue
+        sl, cl = np.sin(lon), np.cos(lon)
+        w2 = 1.0 - e2 * sin_phi * sin_phi
+        meridian = semi_major * (1.0 - e2) / w2**1.5
+        east, north = np.degrees(1.0 / ((prime + h) * cos_phi)), np.degrees(1.0 / (meridian + h))
+        point[0, 0], point[0, 1], point[0, 2] = -sl * east, cl * east, 0.0
+        point[1, 0], point[1, 1], point[1, 2] = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
+        point[2, 0], point[2, 1], point[2, 2] = cos_phi * cl, cos_phi * sl, sin_phi
+        for i in range(3):
+            for j in range(3):
+                jacobians[k, i, j] = point[i, 0] * r[j, 0] + point[i, 1] * r[j, 1] + point[i, 2] * r[j, 2]
+    return points, jacobians, polar
 
 
 def _enu_rotation(lon: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:

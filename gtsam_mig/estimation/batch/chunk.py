@@ -26,7 +26,7 @@ from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.geodesy.bodies import body_of
-from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, transform
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, from_geocentric, to_geocentric, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, ray_directions
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import (
@@ -353,7 +353,7 @@ class _ChunkSolver:
         parallel = _parallel(normal)
         start[points] = np.nan
         if not parallel.all():
-            start[points[~parallel]] = transform(ecef[~parallel], body.geocentric, crs)
+            start[points[~parallel]] = from_geocentric(ecef[~parallel], body, crs)
         method[points] = INITIAL_METHODS.index("ray intersection")
         rays = np.diff(starts)
         for k in np.nonzero(parallel)[0]:
@@ -428,7 +428,7 @@ class _ChunkSolver:
             return
         start_index = frames.index(points)
         body = frames.frames.body
-        ecef = transform(frames.frames.to_crs(x[points], crs, start_index), crs, body.geocentric)
+        ecef = to_geocentric(frames.frames.to_crs(x[points], crs, start_index), crs, body)
         at = LocalFrames(ecef, body)
         # The solution's frame origin is its ECEF point after a round trip through geodetic
         # coordinates (~1e-7 m with PROJ), where mig.geoposition evaluates: step there.
