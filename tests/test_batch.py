@@ -103,7 +103,7 @@ def test_same_solutions_as_the_hourglass_start():
     assert min(np.array(moved)[hourglass_points]) > 1e-3  # the starts differ where mig Hourglasses
     starts = [np.linalg.norm(LocalFrame.at(b, result.crs).from_crs(a, result.crs))
               for a, b in zip(now["initial_point"], intersection)]
-    assert max(starts) < 1e-3  # the tangent's departure from the ray over +/-50 m
+    assert max(starts) < 1e-4  # the ECEF tangent's departure from the RPC's ray over +/-50 m
     np.testing.assert_array_equal(now["iterations"], then["iterations"])
     scale = np.abs(then["covariance_enu"]).max(axis=(1, 2), keepdims=True)
     assert (np.abs(now["covariance_enu"] - then["covariance_enu"]) / scale).max() < 1e-9

@@ -213,8 +213,9 @@ def test_input_screen():
 
 
 def test_ray_intersections_equal_the_bundles_closest_points(monkeypatch):
-    """The start's least-squares ray intersections, compiled and numpy (in ECEF), equal
-    RayBundle.closest_point (solved in a local ENU frame) bundle by bundle, and flag parallel rays."""
+    """The start's least-squares ray intersections, compiled and numpy (tangent lines in ECEF from
+    a geodetic point and direction), equal RayBundle.closest_point (the lines through two points
+    each, in a local ENU frame) bundle by bundle, for straight lines in ECEF; parallel rays flagged."""
     from gtsam_mig.estimation.batch import kernels
     from gtsam_mig.estimation.batch.chunk import _parallel, _ray_intersections
     from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
@@ -225,14 +226,21 @@ def test_ray_intersections_equal_the_bundles_closest_points(monkeypatch):
     starts = np.r_[0, np.cumsum(counts)]
     centre = np.column_stack([rng.uniform(-170, 170, 5), rng.uniform(-80, 80, 5), rng.uniform(-100, 3000, 5)])
     owner = np.repeat(np.arange(5), counts)
-    tilt = rng.uniform(-3e-4, 3e-4, (len(owner), 2))  # degrees per 50 m: rays ~20-30 deg off vertical
-    tilt[starts[4]:] = tilt[starts[4]]  # the last bundle's rays are parallel
-    lower = centre[owner] + np.column_stack([tilt, np.full(len(owner), -50.0)])
-    upper = centre[owner] + np.column_stack([-tilt, np.full(len(owner), 50.0)])
+    # lines of sight 10-40 deg off vertical, through points up to 30 m from the bundle's centre
+    frames = [LocalFrame.at(c, GEODETIC) for c in centre]
+    tilt = np.radians(rng.uniform(10, 40, len(owner)))
+    azimuth = rng.uniform(0, 2 * np.pi, len(owner))
+    local = np.column_stack([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+    local[starts[4]:] = local[starts[4]]  # the last bundle's rays are parallel
+    offset = rng.normal(scale=10.0, size=(len(owner), 3))
+    through = np.array([frames[k].to_crs(offset[i], GEODETIC) for i, k in enumerate(owner)])
+    upper = np.array([frames[k].to_crs(offset[i] + 50 * local[i], GEODETIC) for i, k in enumerate(owner)])
+    lower = np.array([frames[k].to_crs(offset[i] - 50 * local[i], GEODETIC) for i, k in enumerate(owner)])
+    rate = 0.5 * (upper - lower)  # the chord's direction: the tangent's to ~1e-10
     monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
-    plain, plain_normal = _ray_intersections(upper, lower, starts, WGS84)
+    plain, plain_normal = _ray_intersections(through, rate, starts, WGS84)
     a, e2 = WGS84.semi_major_m, WGS84.eccentricity_squared
-    fast, fast_normal = kernels.ray_intersections(upper, lower, starts, a, e2)
+    fast, fast_normal = kernels.ray_intersections(through, rate, starts, a, e2)
     np.testing.assert_array_equal(_parallel(plain_normal), [False] * 4 + [True])
     np.testing.assert_array_equal(_parallel(fast_normal), [False] * 4 + [True])
     np.testing.assert_allclose(fast_normal, plain_normal, atol=1e-12)

@@ -338,8 +338,8 @@ class _ChunkSolver:
                 ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
                 return _ray_ends(ground, partials, sensor.crs)
 
-            for sub, (upper, lower) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
-                ends[0, local[sub]], ends[1, local[sub]] = upper, lower
+            for sub, (point, rate) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
+                ends[0, local[sub]], ends[1, local[sub]] = point, rate
         points = self.alive(points)
         if not len(points):
             return
@@ -599,13 +599,15 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
 
 def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS
               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Rays through `ground` (their points at one height, sensor frame) as their points (geodetic
-    coordinates of the sensor's body) DEFAULT_HALF_SEPARATION_M above and below it: along the null vector of each ray's ground
-    partials B there (sec 2.2), the ray's tangent, linear in longitude, latitude and height.
+    """Rays through `ground` (their points at one height, sensor frame) as those points and the
+    rays' directions there, in geodetic coordinates of the sensor's body (degrees, degrees, m per
+    DEFAULT_HALF_SEPARATION_M of height): the null vector of each ray's ground partials B (sec
+    2.2), the ray's tangent.
 
-    The start found from these rays is within 1e-3 m of the one from image-to-ground at the two
-    heights (mig's start; tests/test_batch.py); it only seeds the iteration, whose solution does
-    not move (1e-8 m).
+    :func:`_ray_intersections` takes the tangent lines in ECEF, where a line of sight is straight:
+    their intersection is within 1e-3 m of that of the rays through image-to-ground at two
+    heights (mig's rays; tests/test_batch.py). It only seeds the iteration, whose solution does not
+    move (1e-8 m).
     """
     b = partials  # the cross product of B's rows, by columns (np.cross costs several times more)
     direction = np.empty((len(b), 3))
@@ -623,8 +625,7 @@ def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor
     if flat.any():
         raise DegenerateGeometryError(f"a ray is horizontal at {point[np.argmax(flat)].tolist()}: it does not cross "
                                       "the height planes of the start")
-    rate = step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]  # (lon, lat, h) per 50 m of height
-    return point + rate, point - rate
+    return point, step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]
 
 
 def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -647,19 +648,34 @@ def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDA
     return np.repeat(median, counts)
 
 
-def _ray_intersections(upper: NDArray[np.float64], lower: NDArray[np.float64], starts: NDArray[np.intp], body
+def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body
                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `upper` and
-    `lower` of `body`: the point (ECEF) least-squares closest to them, the solution of
-    sum_i (I - d_i d_i') (X - P_i) = 0 (:meth:`RayBundle.closest_point`, solved in ECEF about each
-    bundle's first point, not in an ENU frame: the same point, the frame is a rotation), and the
-    normal matrices sum_i (I - d_i d_i')."""
-    up, low = transform(upper, body.geodetic, body.geocentric), transform(lower, body.geodetic, body.geocentric)
-    counts = np.diff(starts)
-    origin = low[starts[:-1]]
-    p = (low - np.repeat(origin, counts, axis=0)).T
-    d = (up - low).T
+    """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
+    along geodetic directions `rate` (:func:`_ray_ends`): the point (ECEF) least-squares closest
+    to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
+    (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
+    the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
+
+    d_i = (dX/d(lon, lat, h)) rate_i with the derivative of the closed form of
+    :func:`gtsam_mig.geodesy.frames.to_geocentric`: dX/dlat along the meridian has length M + h,
+    dX/dlon along the parallel (N + h) cos(lat), dX/dh the normal (N, M the prime-vertical and
+    meridian radii of curvature).
+    """
+    ecef = to_geocentric(point, body.geodetic, body)
+    lon, lat, h = np.radians(point[:, 0]), np.radians(point[:, 1]), point[:, 2]
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    a, e2 = body.semi_major_m, body.eccentricity_squared
+    w2 = 1.0 - e2 * sp * sp
+    along_parallel = (a / np.sqrt(w2) + h) * cp * np.radians(rate[:, 0])
+    along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[:, 1])
+    d = np.empty((3, len(point)))
+    d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[:, 2] * cp * cl
+    d[1] = along_parallel * cl - along_meridian * sp * sl + rate[:, 2] * cp * sl
+    d[2] = along_meridian * cp + rate[:, 2] * sp
     d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    counts = np.diff(starts)
+    origin = ecef[starts[:-1]]
+    p = (ecef - np.repeat(origin, counts, axis=0)).T
     along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
     terms = np.empty((9, len(along)))
     terms[:6] = (_UPPER_I == _UPPER_J)[:, None] - d[_UPPER_I] * d[_UPPER_J]

@@ -306,44 +306,51 @@ def screen_inputs(measurements, covariances):
 
 
 @jit(inline=True)
-def _to_ecef(lonlath, semi_major, e2, out):
-    """Geodetic (lon, lat in degrees, h) on the ellipsoid (a, e^2) -> body-fixed X, Y, Z into `out`:
-    the closed form of ``frames._geodetic_to_enu`` (PROJ's ``cart``), inlined in the loop below."""
-    lon, lat, h = np.radians(lonlath[0]), np.radians(lonlath[1]), lonlath[2]
-    sp, cp = np.sin(lat), np.cos(lat)
-    prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
-    out[0] = (prime + h) * cp * np.cos(lon)
-    out[1] = (prime + h) * cp * np.sin(lon)
-    out[2] = (prime * (1.0 - e2) + h) * sp
+def _tangent_in_ecef(point, rate, semi_major, e2, ecef, direction):
+    """The geodetic point (lon, lat in degrees, h) and direction `rate` (degrees, degrees, m) on the
+    ellipsoid (a, e^2) as body-fixed X, Y, Z into `ecef` and the unit direction dX/d(lon, lat, h)
+    rate into `direction`: the closed forms of ``chunk._ray_intersections``, inlined below."""
+    lon, lat, h = np.radians(point[0]), np.radians(point[1]), point[2]
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    w2 = 1.0 - e2 * sp * sp
+    prime = semi_major / np.sqrt(w2)
+    ecef[0] = (prime + h) * cp * cl
+    ecef[1] = (prime + h) * cp * sl
+    ecef[2] = (prime * (1.0 - e2) + h) * sp
+    along_parallel = (prime + h) * cp * np.radians(rate[0])
+    along_meridian = (semi_major * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[1])
+    direction[0] = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
+    direction[1] = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
+    direction[2] = along_meridian * cp + rate[2] * sp
+    norm = np.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
+    for j in range(3):
+        direction[j] /= norm
 
 
 @jit
-def ray_intersections(upper, lower, starts, semi_major, e2):
+def ray_intersections(point, rate, starts, semi_major, e2):
     """:func:`gtsam_mig.estimation.batch.chunk._ray_intersections` in one loop: per bundle (rows
-    ``starts[k]:starts[k+1]``) of rays through geodetic points `upper` and `lower`, the point
-    (ECEF) least-squares closest to them and the normal matrix sum_i (I - d_i d_i')."""
+    ``starts[k]:starts[k+1]``) of rays through geodetic points `point` along geodetic directions
+    `rate`, the point (ECEF) least-squares closest to their tangent lines in ECEF and the normal
+    matrix sum_i (I - d_i d_i')."""
     n = len(starts) - 1
     points = np.empty((n, 3))
     normal = np.empty((n, 3, 3))
-    up, low, origin, d, rhs = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    p, origin, d, rhs = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     a = np.empty((3, 3))
     lower_factor = np.empty((3, 3))
     for k in range(n):
         a[:] = 0.0
         rhs[:] = 0.0
-        _to_ecef(lower[starts[k]], semi_major, e2, origin)  # coordinates about the first ray's point
         for i in range(starts[k], starts[k + 1]):
-            _to_ecef(upper[i], semi_major, e2, up)
-            _to_ecef(lower[i], semi_major, e2, low)
+            _tangent_in_ecef(point[i], rate[i], semi_major, e2, p, d)
+            if i == starts[k]:  # coordinates about the first ray's point
+                origin[:] = p
             for j in range(3):
-                d[j] = up[j] - low[j]
-                low[j] -= origin[j]
-            norm = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+                p[j] -= origin[j]
+            along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
             for j in range(3):
-                d[j] /= norm
-            along = d[0] * low[0] + d[1] * low[1] + d[2] * low[2]
-            for j in range(3):
-                rhs[j] += low[j] - d[j] * along
+                rhs[j] += p[j] - d[j] * along
                 for m in range(3):
                     a[j, m] -= d[j] * d[m]
                 a[j, j] += 1.0
