@@ -275,13 +275,6 @@ class _ChunkSolver:
             _guarded(convert, np.arange(len(points)), self.failures, points)
             return None
 
-    def chi_square(self, points: NDArray[np.intp]) -> NDArray[np.float64]:
-        """sum_i r_i' W_i r_i of each point (twice GTSAM's graph error)."""
-        rows, starts = self.rows_of(points)
-        if compiled.enabled():
-            return kernels.chi_square(self.linearisation, rows, starts)
-        return np.add.reduceat(np.sum(self.whitened_residual[rows] ** 2, axis=1), starts[:-1])
-
     def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta."""
         if compiled.enabled():
@@ -331,7 +324,7 @@ class _ChunkSolver:
             same = len(mine) and np.all(heights == heights[0])
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
-        ends = np.full((2, len(c.image_index), 3), np.nan)
+        ends = np.empty((2, len(c.image_index), 3))  # every row of an alive point is set below
         for j, local, h in groups:
 
             def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h):
@@ -346,7 +339,7 @@ class _ChunkSolver:
         rows, starts = self.rows_of(points)
         body = body_of(crs)
         if compiled.enabled():
-            ecef, normal = kernels.ray_intersections(ends[0, rows], ends[1, rows], starts, body.semi_major_m,
+            ecef, normal = kernels.ray_intersections(ends[0], ends[1], rows, starts, body.semi_major_m,
                                                      body.eccentricity_squared)
         else:
             ecef, normal = _ray_intersections(ends[0, rows], ends[1, rows], starts, body)
@@ -367,13 +360,23 @@ class _ChunkSolver:
         points = np.nonzero(self.failures.alive)[0]
         points = self.evaluate(frames, x[points], points)
         self.current[points] = True
+        # The normal equations of each point's stored linearisation, formed once after each
+        # evaluation: their sum r'Wr is the error that accepts or rejects the step, and an
+        # accepted point's next step starts from them (one pass over the rows, not two).
+        normals, gradients, chi_squares = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros(self.n)
+
+        def linearised(evaluated: NDArray[np.intp]) -> None:
+            normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
+
+        linearised(points)
         error = np.zeros(self.n)
-        error[points] = 0.5 * self.chi_square(points)
+        error[points] = 0.5 * chi_squares[points]
         while len(points):
             points = points[iterations[points] < s.max_iterations]
             if not len(points):
                 return
-            normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+            normal, gradient, chi_square = normals[points], gradients[points], chi_squares[points]
+            rows, starts = self.rows_of(points)
             delta, solvable = solve_3x3(normal, gradient)
             iterations[points] += 1
             step = np.linalg.norm(delta, axis=1)
@@ -402,7 +405,8 @@ class _ChunkSolver:
                 trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
                 if not len(trial):
                     break
-                candidate_error = 0.5 * self.chi_square(trial)
+                linearised(trial)
+                candidate_error = 0.5 * chi_squares[trial]
                 accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
                 x[trial[accept]] = candidate[accept]
                 self.current[trial[accept]] = True

@@ -124,18 +124,6 @@ def predicted_chi_square(linearisation, rows, starts, delta):
 
 
 @jit
-def chi_square(linearisation, rows, starts):
-    """Per point: sum r'Wr at the stored linearisation."""
-    n = len(starts) - 1
-    out = np.zeros(n)
-    for p in range(n):
-        for q in range(starts[p], starts[p + 1]):
-            w = linearisation[rows[q]]
-            out[p] += w[12] * w[12] + w[13] * w[13]
-    return out
-
-
-@jit
 def advance(linearisation, rows, starts, shift):
     """r <- r + B shift and L^-1 r <- L^-1 r + L^-1 B shift for the rows of each point."""
     for p in range(len(starts) - 1):
@@ -318,7 +306,7 @@ def _tangent_in_ecef(point, rate, semi_major, e2, ecef, direction):
     ecef[1] = (prime + h) * cp * sl
     ecef[2] = (prime * (1.0 - e2) + h) * sp
     along_parallel = (prime + h) * cp * np.radians(rate[0])
-    along_meridian = (semi_major * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[1])
+    along_meridian = (semi_major * (1.0 - e2) / (w2 * np.sqrt(w2)) + h) * np.radians(rate[1])
     direction[0] = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
     direction[1] = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
     direction[2] = along_meridian * cp + rate[2] * sp
@@ -328,11 +316,11 @@ def _tangent_in_ecef(point, rate, semi_major, e2, ecef, direction):
 
 
 @jit
-def ray_intersections(point, rate, starts, semi_major, e2):
+def ray_intersections(point, rate, rows, starts, semi_major, e2):
     """:func:`gtsam_mig.estimation.batch.chunk._ray_intersections` in one loop: per bundle (rows
-    ``starts[k]:starts[k+1]``) of rays through geodetic points `point` along geodetic directions
-    `rate`, the point (ECEF) least-squares closest to their tangent lines in ECEF and the normal
-    matrix sum_i (I - d_i d_i')."""
+    ``rows[starts[k]:starts[k+1]]``) of rays through geodetic points `point` along geodetic
+    directions `rate`, the point (ECEF) least-squares closest to their tangent lines in ECEF and
+    the normal matrix sum_i (I - d_i d_i')."""
     n = len(starts) - 1
     points = np.empty((n, 3))
     normal = np.empty((n, 3, 3))
@@ -343,7 +331,7 @@ def ray_intersections(point, rate, starts, semi_major, e2):
         a[:] = 0.0
         rhs[:] = 0.0
         for i in range(starts[k], starts[k + 1]):
-            _tangent_in_ecef(point[i], rate[i], semi_major, e2, p, d)
+            _tangent_in_ecef(point[rows[i]], rate[rows[i]], semi_major, e2, p, d)
             if i == starts[k]:  # coordinates about the first ray's point
                 origin[:] = p
             for j in range(3):
