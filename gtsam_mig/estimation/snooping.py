@@ -275,6 +275,38 @@ def _statistics_2x2(
     return eigenvalues, statistic, a + d
 
 
+@compiled.jit(inline=True)
+def block_2x2(c11, c12, c21, c22, q11, q12, q21, q22, v1, v2):
+    """:func:`_statistics_2x2` of one block (C_i, Q_v = C_i -+ J C_x J', v_i by their entries),
+    for compiled loops: (C_i positive definite, the eigenvalues of Q~ ascending, T, tr(Q~)); the
+    last four are 0 when C_i is not positive definite."""
+    l11 = np.sqrt(c11) if c11 > 0 else 0.0
+    if not l11 > 0:
+        return False, 0.0, 0.0, 0.0, 0.0
+    l21 = c21 / l11
+    rest = c22 - l21 * l21
+    l22 = np.sqrt(rest) if rest > 0 else 0.0
+    if not l22 > 0:
+        return False, 0.0, 0.0, 0.0, 0.0
+    i11, i22 = 1.0 / l11, 1.0 / l22
+    i21 = -l21 * i11 * i22
+    a = i11 * i11 * q11
+    b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
+    d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
+    w1 = i11 * v1
+    w2 = i21 * v1 + i22 * v2
+    mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+    if mean - radius > REDUNDANCY_FLOOR:
+        statistic = (d * w1 * w1 - 2.0 * b * w1 * w2 + a * w2 * w2) / (a * d - b * b)
+    elif mean + radius > REDUNDANCY_FLOOR:
+        angle = 0.5 * np.arctan2(2.0 * b, a - d)
+        along = np.cos(angle) * w1 + np.sin(angle) * w2
+        statistic = along * along / (mean + radius)
+    else:
+        statistic = 0.0
+    return True, mean - radius, mean + radius, statistic, a + d
+
+
 @compiled.jit
 def _statistics_2x2_compiled(c, p, inside, v):
     """:func:`_statistics_2x2` in one compiled loop, with Q_v = C -+ J C_x J' formed per block:
@@ -285,36 +317,12 @@ def _statistics_2x2_compiled(c, p, inside, v):
     trace = np.empty(n)
     for i in range(n):
         sign = -1.0 if inside[i] else 1.0
-        l11 = np.sqrt(c[i, 0, 0]) if c[i, 0, 0] > 0 else 0.0
-        if not l11 > 0:
+        ok, low, high, statistic[i], trace[i] = block_2x2(
+            c[i, 0, 0], c[i, 0, 1], c[i, 1, 0], c[i, 1, 1], c[i, 0, 0] + sign * p[i, 0, 0], c[i, 0, 1] + sign * p[i, 0, 1],
+            c[i, 1, 0] + sign * p[i, 1, 0], c[i, 1, 1] + sign * p[i, 1, 1], v[i, 0], v[i, 1])
+        if not ok:
             return False, eigenvalues, statistic, trace
-        l21 = c[i, 1, 0] / l11
-        rest = c[i, 1, 1] - l21 * l21
-        l22 = np.sqrt(rest) if rest > 0 else 0.0
-        if not l22 > 0:
-            return False, eigenvalues, statistic, trace
-        i11, i22 = 1.0 / l11, 1.0 / l22
-        i21 = -l21 * i11 * i22
-        q11 = c[i, 0, 0] + sign * p[i, 0, 0]
-        q12 = c[i, 0, 1] + sign * p[i, 0, 1]
-        q21 = c[i, 1, 0] + sign * p[i, 1, 0]
-        q22 = c[i, 1, 1] + sign * p[i, 1, 1]
-        a = i11 * i11 * q11
-        b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
-        d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
-        w1 = i11 * v[i, 0]
-        w2 = i21 * v[i, 0] + i22 * v[i, 1]
-        mean, radius = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
-        eigenvalues[i, 0], eigenvalues[i, 1] = mean - radius, mean + radius
-        trace[i] = a + d
-        if mean - radius > REDUNDANCY_FLOOR:
-            statistic[i] = (d * w1 * w1 - 2.0 * b * w1 * w2 + a * w2 * w2) / (a * d - b * b)
-        elif mean + radius > REDUNDANCY_FLOOR:
-            angle = 0.5 * np.arctan2(2.0 * b, a - d)
-            along = np.cos(angle) * w1 + np.sin(angle) * w2
-            statistic[i] = along * along / (mean + radius)
-        else:
-            statistic[i] = 0.0
+        eigenvalues[i, 0], eigenvalues[i, 1] = low, high
     return True, eigenvalues, statistic, trace
 
 

@@ -471,11 +471,13 @@ class _ChunkSolver:
         )(inverse, gradient, normal, to_solution, jacobian)
 
         n_images = np.diff(starts)
-        owner = np.repeat(np.arange(len(points)), n_images)
+        fused = None
         if compiled.enabled():
-            residuals, image_covariance, explained, standardized = kernels.solution_rows(
-                self.linearisation, rows, starts, covariance)
+            *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
+            residuals, image_covariance, explained, standardized = fused[:4]
+            fused = fused[4:] if definite else None
         else:
+            owner = np.repeat(np.arange(len(points)), n_images)
             residuals = -self.residual[rows]
             image_covariance = self.covariance[rows]
             b = self.partials[rows]
@@ -483,10 +485,16 @@ class _ChunkSolver:
             variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
             floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
             standardized = residuals / np.sqrt(np.maximum(variance, floor))
-        statistics = snooping.block_statistics(residuals, image_covariance, explained)
-        worst_statistic = np.maximum.reduceat(statistics.statistic, starts[:-1])
-        is_worst = statistics.statistic == worst_statistic[owner]
-        worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])
+        if fused is not None:
+            statistic, statistic_dof, p_value, redundancy, worst = fused
+        else:
+            statistics = snooping.block_statistics(residuals, image_covariance, explained)
+            statistic, statistic_dof = statistics.statistic, statistics.dof
+            p_value, redundancy = statistics.p_value, statistics.redundancy
+            owner = np.repeat(np.arange(len(points)), n_images)
+            worst_statistic = np.maximum.reduceat(statistic, starts[:-1])
+            is_worst = statistic == worst_statistic[owner]
+            worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])
 
         horizontal = covariance_enu[:, :2, :2]
         dof = 2 * n_images - 3
@@ -508,18 +516,18 @@ class _ChunkSolver:
         o["converged"] = (step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE)
         o["remaining_correction"] = step
         o["worst_observation"] = rows[worst]  # chunk rows here; assemble() maps them to input rows
-        o["worst_statistic"] = statistics.statistic[worst]
-        o["worst_p_value"] = statistics.p_value[worst]
+        o["worst_statistic"] = statistic[worst]
+        o["worst_p_value"] = p_value[worst]
         o["identifiable"] = dof > 2
         if not whole:
             _raw(out)[points] = _raw(o)
         r = rows_out if whole else _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
         r["residual"] = residuals
         r["standardized_residual"] = standardized
-        r["statistic"] = statistics.statistic
-        r["statistic_dof"] = statistics.dof
-        r["p_value"] = statistics.p_value
-        r["redundancy"] = statistics.redundancy
+        r["statistic"] = statistic
+        r["statistic_dof"] = statistic_dof
+        r["p_value"] = p_value
+        r["redundancy"] = redundancy
         if not whole:
             _raw(rows_out)[rows] = _raw(r)
 

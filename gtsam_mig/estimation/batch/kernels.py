@@ -13,8 +13,11 @@ A row's linearisation is packed in 20 numbers (``chunk._PACKED``): g(X) - x (2),
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from gtsam_mig.estimation.snooping import REDUNDANCY_FLOOR, block_2x2
 from gtsam_mig.plumbing.compiled import jit
 
 
@@ -139,15 +142,28 @@ def advance(linearisation, rows, starts, shift):
 @jit
 def solution_rows(linearisation, rows, starts, covariance):
     """What finish() reports per row: the residual v = x - g(X), C_i = W_i^-1, the explained
-    covariance B_i C^g B_i' (eq 6; C^g = covariance[k] of the row's point) and the residual
-    standardised by sqrt(diag(C_i - B_i C^g B_i')), floored at 1e-15 diag(C_i)."""
+    covariance B_i C^g B_i' (eq 6; C^g = covariance[k] of the row's point), the residual
+    standardised by sqrt(diag(C_i - B_i C^g B_i')), floored at 1e-15 diag(C_i), and the block's
+    data-snooping statistic with Q_v = C_i - B_i C^g B_i' (:func:`gtsam_mig.estimation.snooping.block_statistics`
+    of in-fit 2x2 blocks, fused: T, its degrees of freedom, p-value and redundancy tr(Q~)); per
+    point, the position (in `rows`) of its row with the largest T, the first of equals. The last
+    value is False when some C_i is not positive definite (then the statistics are not set and
+    the caller asks block_statistics, which refuses it in its own words).
+    """
     m = len(rows)
     residual = np.empty((m, 2))
     image_covariance = np.empty((m, 2, 2))
     explained = np.empty((m, 2, 2))
     standardized = np.empty((m, 2))
+    statistic = np.empty(m)
+    dof = np.empty(m, dtype=np.intp)
+    p_value = np.empty(m)
+    redundancy = np.empty(m)
+    worst = np.empty(len(starts) - 1, dtype=np.intp)
+    definite = True
     for p in range(len(starts) - 1):
         c = covariance[p]
+        worst[p] = starts[p]
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
             for a in range(2):
@@ -162,7 +178,17 @@ def solution_rows(linearisation, rows, starts, covariance):
                     explained[q, a, b] = total
                 own = image_covariance[q, a, a]
                 standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[q, a, a], 1e-15 * own))
-    return residual, image_covariance, explained, standardized
+            ok, low, high, t, trace = block_2x2(
+                w[8], w[9], w[10], w[11], w[8] - explained[q, 0, 0], w[9] - explained[q, 0, 1],
+                w[10] - explained[q, 1, 0], w[11] - explained[q, 1, 1], residual[q, 0], residual[q, 1])
+            definite = definite and ok
+            k = (low > REDUNDANCY_FLOOR) + (high > REDUNDANCY_FLOOR)
+            statistic[q], dof[q], redundancy[q] = t, k, max(trace, 0.0)
+            # snooping.chi_square_sf's closed forms for 2 and 1 degrees of freedom
+            p_value[q] = np.exp(-0.5 * t) if k == 2 else (math.erfc(np.sqrt(0.5 * t)) if k == 1 else 1.0)
+            if t > statistic[worst[p]]:
+                worst[p] = q
+    return residual, image_covariance, explained, standardized, statistic, dof, p_value, redundancy, worst, definite
 
 
 @jit
