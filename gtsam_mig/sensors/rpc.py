@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.geodesy.frames import GEODETIC
+from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import ConvergenceError, DegenerateGeometryError, InputError, OutsideImageError
 from gtsam_mig.plumbing.validation import finite_array
 from gtsam_mig.sensors.base import Projection, SensorModel
@@ -309,10 +310,21 @@ class RPCModel(SensorModel):
         active: slice | NDArray[np.intp] = slice(None)
         first = self.project(ground[:1])
         image, b = np.broadcast_to(first.image, (m, 2)), np.broadcast_to(first.ground_partials, (m, 2, 3))
+        limits = np.array([c.lon_offset, c.lat_offset, 1e3 * abs(c.lon_scale), 1e3 * abs(c.lat_scale), tolerance])
         for iteration in range(30):
             if iteration:
                 projection = self.project(ground[active])
                 image, b = projection.image, projection.ground_partials
+            if compiled.enabled():  # the step's bookkeeping in one loop over the active rows
+                rows = np.arange(m) if isinstance(active, slice) else active
+                moving, lost = _newton_step(targets, image, b, ground, rows, partials, limits)
+                if lost >= 0:
+                    raise ConvergenceError(self._diverged(targets[lost], height))
+                if not len(moving):
+                    return ground, partials
+                if len(moving) < len(rows):
+                    active = moving
+                continue
             residual = targets[active] - image
             moving = (np.abs(residual[:, 0]) >= tolerance) | (np.abs(residual[:, 1]) >= tolerance)
             if not moving.any():
@@ -335,3 +347,29 @@ class RPCModel(SensorModel):
         raise ConvergenceError(
             f"RPC image-to-ground did not converge for image point {targets[active[0]].tolist()} at h = {height}"
         )
+
+
+@compiled.jit
+def _newton_step(targets, image, b, ground, rows, partials, limits):
+    """One Newton step of :meth:`RPCModel.image_to_ground_many_with_partials` over `rows` (whose
+    evaluations are `image`, `b`, in order) in one compiled loop: rows within ``limits[4]`` pixels
+    keep their partials and stop; the others step by Cramer's rule. Returns the rows still moving
+    and the first row lost for good (:meth:`RPCModel._lost`: non-finite, or 1000 validity boxes
+    from the offsets ``limits[:2]``, half-widths ``limits[2:4]``), -1 if none."""
+    moving = np.empty(len(rows), dtype=np.intp)
+    count = 0
+    for i in range(len(rows)):
+        row = rows[i]
+        r0, r1 = targets[row, 0] - image[i, 0], targets[row, 1] - image[i, 1]
+        if not (abs(r0) >= limits[4] or abs(r1) >= limits[4]):
+            partials[row] = b[i]
+            continue
+        det = b[i, 0, 0] * b[i, 1, 1] - b[i, 0, 1] * b[i, 1, 0]
+        ground[row, 0] += (b[i, 1, 1] * r0 - b[i, 0, 1] * r1) / det
+        ground[row, 1] += (b[i, 0, 0] * r1 - b[i, 1, 0] * r0) / det
+        if not (abs(ground[row, 0] - limits[0]) < limits[2] and abs(ground[row, 1] - limits[1]) < limits[3]
+                and np.isfinite(ground[row, 2])):
+            return moving[:0], row
+        moving[count] = row
+        count += 1
+    return moving[:count], -1
