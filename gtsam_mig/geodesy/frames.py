@@ -363,12 +363,12 @@ class LocalFrames:
             raise InputError(f"body must be a Body (gtsam_mig.geodesy.bodies), got {type(body).__name__}")
         self.body = body
         origins = finite_array(origins_ecef, (None, 3), "frame origins (ECEF)")
-        compiled_form = _compiled_geodetic(origins, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(origins), dtype=np.intp),
-                                           body, False)
-        if compiled_form is not None:
-            self.origin_lonlath = compiled_form[0]
-        else:
-            self.origin_lonlath = transform(origins, body.geocentric, body.geodetic) if len(origins) else np.empty((0, 3))
+        if compiled.enabled() and len(origins):
+            a, e2 = _semi_major_and_e2(body)
+            self.origin_lonlath, self.origin_ecef, self.rotation, polar = _frames_at(origins, a, e2)
+            if not polar:
+                return
+        self.origin_lonlath = transform(origins, body.geocentric, body.geodetic) if len(origins) else np.empty((0, 3))
         self.origin_ecef = _geodetic_to_ecef(self.origin_lonlath, body)
         lon, lat = np.radians(self.origin_lonlath[:, 0]), np.radians(self.origin_lonlath[:, 1])
         self.rotation = _enu_rotation(lon, lat)
@@ -591,6 +591,34 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
             for j in range(3):
                 jacobians[k, i, j] = point[i, 0] * r[j, 0] + point[i, 1] * r[j, 1] + point[i, 2] * r[j, 2]
     return points, jacobians, polar
+
+
+@compiled.jit
+def _frames_at(origins_ecef, semi_major, e2):
+    """:class:`LocalFrames`' construction in one compiled loop: each origin to geodetic
+    (:func:`_enu_to_geodetic`'s form of PROJ's), back to ECEF (:func:`_geodetic_to_enu`'s closed
+    form) and the rows east, north, up there (:func:`_enu_rotation`); and whether some origin is
+    within 1e-6 rad of a pole (the caller then asks pyproj)."""
+    n = len(origins_ecef)
+    identity = np.zeros(n, dtype=np.intp)
+    lonlath, _, polar = _enu_to_geodetic(origins_ecef, np.zeros((1, 3)), np.eye(3).reshape(1, 3, 3), identity,
+                                         semi_major, e2, False)
+    ecef = np.empty((n, 3))
+    rotation = np.empty((n, 3, 3))
+    if polar:
+        return lonlath, ecef, rotation, polar
+    for k in range(n):
+        lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
+        sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+        prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
+        ecef[k, 0] = (prime + h) * cp * cl
+        ecef[k, 1] = (prime + h) * cp * sl
+        ecef[k, 2] = (prime * (1.0 - e2) + h) * sp
+        r = rotation[k]
+        r[0, 0], r[0, 1], r[0, 2] = -sl, cl, 0.0
+        r[1, 0], r[1, 1], r[1, 2] = -sp * cl, -sp * sl, cp
+        r[2, 0], r[2, 1], r[2, 2] = cp * cl, cp * sl, sp
+    return lonlath, ecef, rotation, polar
 
 
 def _enu_rotation(lon: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:
