@@ -439,7 +439,10 @@ class _ChunkSolver:
         self.advance(points, frames.frames.from_ecef(at.origin_ecef, start_index) - self.linearised_at[points])
         # d(start ENU)/d(solution ENU) = R_start R_solution': B at the solution is B M, so
         # C^g there is M' C^g M; eigenvalues, steps and statistics do not depend on the frame.
-        to_solution = frames.frames.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
+        if compiled.enabled():
+            to_solution = kernels.frame_changes(frames.frames.rotation, start_index, at.rotation)
+        else:
+            to_solution = frames.frames.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
         normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
@@ -471,13 +474,14 @@ class _ChunkSolver:
         )(inverse, gradient, normal, to_solution, jacobian)
 
         n_images = np.diff(starts)
+        owner = np.repeat(np.arange(len(points)), n_images)
         fused = None
         if compiled.enabled():
-            *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
-            residuals, image_covariance, explained, standardized = fused[:4]
-            fused = fused[4:] if definite else None
+            residuals, standardized, *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
+            fused = fused if definite else None
+        if fused is not None:
+            statistic, statistic_dof, p_value, redundancy, worst = fused
         else:
-            owner = np.repeat(np.arange(len(points)), n_images)
             residuals = -self.residual[rows]
             image_covariance = self.covariance[rows]
             b = self.partials[rows]
@@ -485,13 +489,9 @@ class _ChunkSolver:
             variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
             floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
             standardized = residuals / np.sqrt(np.maximum(variance, floor))
-        if fused is not None:
-            statistic, statistic_dof, p_value, redundancy, worst = fused
-        else:
             statistics = snooping.block_statistics(residuals, image_covariance, explained)
             statistic, statistic_dof = statistics.statistic, statistics.dof
             p_value, redundancy = statistics.p_value, statistics.redundancy
-            owner = np.repeat(np.arange(len(points)), n_images)
             worst_statistic = np.maximum.reduceat(statistic, starts[:-1])
             is_worst = statistic == worst_statistic[owner]
             worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])

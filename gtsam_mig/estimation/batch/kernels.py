@@ -141,19 +141,19 @@ def advance(linearisation, rows, starts, shift):
 
 @jit
 def solution_rows(linearisation, rows, starts, covariance):
-    """What finish() reports per row: the residual v = x - g(X), C_i = W_i^-1, the explained
-    covariance B_i C^g B_i' (eq 6; C^g = covariance[k] of the row's point), the residual
-    standardised by sqrt(diag(C_i - B_i C^g B_i')), floored at 1e-15 diag(C_i), and the block's
-    data-snooping statistic with Q_v = C_i - B_i C^g B_i' (:func:`gtsam_mig.estimation.snooping.block_statistics`
-    of in-fit 2x2 blocks, fused: T, its degrees of freedom, p-value and redundancy tr(Q~)); per
-    point, the position (in `rows`) of its row with the largest T, the first of equals. The last
-    value is False when some C_i is not positive definite (then the statistics are not set and
-    the caller asks block_statistics, which refuses it in its own words).
+    """What finish() reports per row: the residual v = x - g(X), standardised by
+    sqrt(diag(C_i - B_i C^g B_i')) (floored at 1e-15 diag(C_i); C_i = W_i^-1, B_i C^g B_i' the
+    explained covariance, eq 6, C^g = covariance[k] of the row's point), and the block's
+    data-snooping statistic with Q_v = C_i - B_i C^g B_i'
+    (:func:`gtsam_mig.estimation.snooping.block_statistics` of in-fit 2x2 blocks, fused: T, its
+    degrees of freedom, p-value and redundancy tr(Q~)); per point, the position (in `rows`) of
+    its row with the largest T, the first of equals. The last value is False when some C_i is
+    not positive definite (the statistics are then not set: the caller asks block_statistics,
+    which refuses it in its own words).
     """
     m = len(rows)
     residual = np.empty((m, 2))
-    image_covariance = np.empty((m, 2, 2))
-    explained = np.empty((m, 2, 2))
+    explained = np.empty((2, 2))
     standardized = np.empty((m, 2))
     statistic = np.empty(m)
     dof = np.empty(m, dtype=np.intp)
@@ -168,19 +168,17 @@ def solution_rows(linearisation, rows, starts, covariance):
             w = linearisation[rows[q]]
             for a in range(2):
                 residual[q, a] = -w[a]
-                image_covariance[q, a, 0] = w[8 + 2 * a]
-                image_covariance[q, a, 1] = w[9 + 2 * a]
                 for b in range(2):
                     total = 0.0
                     for i in range(3):
                         bc = w[2 + 3 * a] * c[0, i] + w[3 + 3 * a] * c[1, i] + w[4 + 3 * a] * c[2, i]
                         total += bc * w[2 + 3 * b + i]
-                    explained[q, a, b] = total
-                own = image_covariance[q, a, a]
-                standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[q, a, a], 1e-15 * own))
+                    explained[a, b] = total
+                own = w[8 + 3 * a]  # C_i's diagonal: columns 8 and 11
+                standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[a, a], 1e-15 * own))
             ok, low, high, t, trace = block_2x2(
-                w[8], w[9], w[10], w[11], w[8] - explained[q, 0, 0], w[9] - explained[q, 0, 1],
-                w[10] - explained[q, 1, 0], w[11] - explained[q, 1, 1], residual[q, 0], residual[q, 1])
+                w[8], w[9], w[10], w[11], w[8] - explained[0, 0], w[9] - explained[0, 1],
+                w[10] - explained[1, 0], w[11] - explained[1, 1], residual[q, 0], residual[q, 1])
             definite = definite and ok
             k = (low > REDUNDANCY_FLOOR) + (high > REDUNDANCY_FLOOR)
             statistic[q], dof[q], redundancy[q] = t, k, max(trace, 0.0)
@@ -188,7 +186,21 @@ def solution_rows(linearisation, rows, starts, covariance):
             p_value[q] = np.exp(-0.5 * t) if k == 2 else (math.erfc(np.sqrt(0.5 * t)) if k == 1 else 1.0)
             if t > statistic[worst[p]]:
                 worst[p] = q
-    return residual, image_covariance, explained, standardized, statistic, dof, p_value, redundancy, worst, definite
+    return residual, standardized, statistic, dof, p_value, redundancy, worst, definite
+
+
+@jit
+def frame_changes(start_rotation, start_index, solution_rotation):
+    """R_start R_solution' per point (frame ``start_index[k]`` of the start's frames): d(start
+    ENU)/d(solution ENU), the numpy form's ``start_rotation[start_index] @ solution_rotation^T``."""
+    n = len(start_index)
+    out = np.empty((n, 3, 3))
+    for k in range(n):
+        a, b = start_rotation[start_index[k]], solution_rotation[k]
+        for i in range(3):
+            for j in range(3):
+                out[k, i, j] = a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2]
+    return out
 
 
 @jit
