@@ -651,6 +651,8 @@ def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
     """The median of `values` over each run of equal `owner`, broadcast back to the rows."""
+    if not len(values) or np.all(values == values[0]):  # the sensors agree on the reference height
+        return values.copy()
     starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
     counts = np.diff(np.r_[starts, len(owner)])
     lowest, highest = np.minimum.reduceat(values, starts), np.maximum.reduceat(values, starts)
