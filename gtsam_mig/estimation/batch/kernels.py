@@ -332,25 +332,23 @@ def screen_inputs(measurements, covariances):
 
 
 @jit(inline=True)
-def _tangent_in_ecef(point, rate, semi_major, e2, ecef, direction):
+def _tangent_in_ecef(point, rate, semi_major, e2):
     """The geodetic point (lon, lat in degrees, h) and direction `rate` (degrees, degrees, m) on the
-    ellipsoid (a, e^2) as body-fixed X, Y, Z into `ecef` and the unit direction dX/d(lon, lat, h)
-    rate into `direction`: the closed forms of ``chunk._ray_intersections``, inlined below."""
+    ellipsoid (a, e^2) as body-fixed X, Y, Z and the unit direction dX/d(lon, lat, h) rate: the
+    closed forms of ``chunk._ray_intersections``, inlined below (scalars: numba keeps them in
+    registers)."""
     lon, lat, h = np.radians(point[0]), np.radians(point[1]), point[2]
     sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
     w2 = 1.0 - e2 * sp * sp
     prime = semi_major / np.sqrt(w2)
-    ecef[0] = (prime + h) * cp * cl
-    ecef[1] = (prime + h) * cp * sl
-    ecef[2] = (prime * (1.0 - e2) + h) * sp
+    x, y, z = (prime + h) * cp * cl, (prime + h) * cp * sl, (prime * (1.0 - e2) + h) * sp
     along_parallel = (prime + h) * cp * np.radians(rate[0])
     along_meridian = (semi_major * (1.0 - e2) / (w2 * np.sqrt(w2)) + h) * np.radians(rate[1])
-    direction[0] = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
-    direction[1] = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
-    direction[2] = along_meridian * cp + rate[2] * sp
-    norm = np.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
-    for j in range(3):
-        direction[j] /= norm
+    d0 = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
+    d1 = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
+    d2 = along_meridian * cp + rate[2] * sp
+    norm = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return x, y, z, d0 / norm, d1 / norm, d2 / norm
 
 
 @jit
@@ -362,31 +360,35 @@ def ray_intersections(point, rate, rows, starts, semi_major, e2):
     n = len(starts) - 1
     points = np.empty((n, 3))
     normal = np.empty((n, 3, 3))
-    p, origin, d, rhs = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    a = np.empty((3, 3))
     lower_factor = np.empty((3, 3))
     for k in range(n):
-        a[:] = 0.0
-        rhs[:] = 0.0
+        a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
+        o0 = o1 = o2 = 0.0
         for i in range(starts[k], starts[k + 1]):
-            _tangent_in_ecef(point[rows[i]], rate[rows[i]], semi_major, e2, p, d)
+            x, y, z, d0, d1, d2 = _tangent_in_ecef(point[rows[i]], rate[rows[i]], semi_major, e2)
             if i == starts[k]:  # coordinates about the first ray's point
-                origin[:] = p
-            for j in range(3):
-                p[j] -= origin[j]
-            along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
-            for j in range(3):
-                rhs[j] += p[j] - d[j] * along
-                for m in range(3):
-                    a[j, m] -= d[j] * d[m]
-                a[j, j] += 1.0
-        normal[k] = a
+                o0, o1, o2 = x, y, z
+            p0, p1, p2 = x - o0, y - o1, z - o2
+            along = d0 * p0 + d1 * p1 + d2 * p2
+            r0 += p0 - d0 * along
+            r1 += p1 - d1 * along
+            r2 += p2 - d2 * along
+            a00 += 1.0 - d0 * d0
+            a01 -= d0 * d1
+            a02 -= d0 * d2
+            a11 += 1.0 - d1 * d1
+            a12 -= d1 * d2
+            a22 += 1.0 - d2 * d2
+        a = normal[k]
+        a[0, 0], a[0, 1], a[0, 2] = a00, a01, a02
+        a[1, 0], a[1, 1], a[1, 2] = a01, a11, a12
+        a[2, 0], a[2, 1], a[2, 2] = a02, a12, a22
         _cholesky_3x3(a, lower_factor)
-        y0 = rhs[0] / lower_factor[0, 0]
-        y1 = (rhs[1] - lower_factor[1, 0] * y0) / lower_factor[1, 1]
-        y2 = (rhs[2] - lower_factor[2, 0] * y0 - lower_factor[2, 1] * y1) / lower_factor[2, 2]
+        y0 = r0 / lower_factor[0, 0]
+        y1 = (r1 - lower_factor[1, 0] * y0) / lower_factor[1, 1]
+        y2 = (r2 - lower_factor[2, 0] * y0 - lower_factor[2, 1] * y1) / lower_factor[2, 2]
         x2 = y2 / lower_factor[2, 2]
         x1 = (y1 - lower_factor[2, 1] * x2) / lower_factor[1, 1]
         x0 = (y0 - lower_factor[1, 0] * x1 - lower_factor[2, 0] * x2) / lower_factor[0, 0]
-        points[k, 0], points[k, 1], points[k, 2] = origin[0] + x0, origin[1] + x1, origin[2] + x2
+        points[k, 0], points[k, 1], points[k, 2] = o0 + x0, o1 + x1, o2 + x2
     return points, normal
