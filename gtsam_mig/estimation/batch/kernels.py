@@ -92,22 +92,31 @@ def normal_equations(linearisation, rows, starts):
     """Per point (rows ``rows[starts[k]:starts[k + 1]]``): N = sum B'WB (eq 4), B'W f with
     f = x - g(X), and sum r'Wr, from the whitened columns."""
     n = len(starts) - 1
-    normal = np.zeros((n, 3, 3))
-    gradient = np.zeros((n, 3))
-    chi_square = np.zeros(n)
-    for p in range(n):
+    normal = np.empty((n, 3, 3))
+    gradient = np.empty((n, 3))
+    chi_square = np.empty(n)
+    for p in range(n):  # scalar sums, in registers; the same order of additions as entry by entry
+        n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = c = 0.0
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
             r0, r1 = w[12], w[13]
-            for a in range(3):
-                fa, sa = w[14 + a], w[17 + a]
-                gradient[p, a] -= fa * r0 + sa * r1
-                for b in range(a, 3):
-                    normal[p, a, b] += fa * w[14 + b] + sa * w[17 + b]
-            chi_square[p] += r0 * r0 + r1 * r1
-        for a in range(3):
-            for b in range(a):
-                normal[p, a, b] = normal[p, b, a]
+            f0, f1, f2, s0, s1, s2 = w[14], w[15], w[16], w[17], w[18], w[19]
+            g0 -= f0 * r0 + s0 * r1
+            g1 -= f1 * r0 + s1 * r1
+            g2 -= f2 * r0 + s2 * r1
+            n00 += f0 * f0 + s0 * s0
+            n01 += f0 * f1 + s0 * s1
+            n02 += f0 * f2 + s0 * s2
+            n11 += f1 * f1 + s1 * s1
+            n12 += f1 * f2 + s1 * s2
+            n22 += f2 * f2 + s2 * s2
+            c += r0 * r0 + r1 * r1
+        out = normal[p]
+        out[0, 0], out[0, 1], out[0, 2] = n00, n01, n02
+        out[1, 0], out[1, 1], out[1, 2] = n01, n11, n12
+        out[2, 0], out[2, 1], out[2, 2] = n02, n12, n22
+        gradient[p, 0], gradient[p, 1], gradient[p, 2] = g0, g1, g2
+        chi_square[p] = c
     return normal, gradient, chi_square
 
 
@@ -115,14 +124,16 @@ def normal_equations(linearisation, rows, starts):
 def predicted_chi_square(linearisation, rows, starts, delta):
     """Per point: sum |L^-1 (B Delta + g(X) - x)|^2, the linearised cost after the step Delta."""
     n = len(starts) - 1
-    out = np.zeros(n)
+    out = np.empty(n)
     for p in range(n):
         d0, d1, d2 = delta[p, 0], delta[p, 1], delta[p, 2]
+        total = 0.0
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
             e0 = w[14] * d0 + w[15] * d1 + w[16] * d2 + w[12]
             e1 = w[17] * d0 + w[18] * d1 + w[19] * d2 + w[13]
-            out[p] += e0 * e0 + e1 * e1
+            total += e0 * e0 + e1 * e1
+        out[p] = total
     return out
 
 
