@@ -164,7 +164,6 @@ def solution_rows(linearisation, rows, starts, covariance):
     """
     m = len(rows)
     residual = np.empty((m, 2))
-    explained = np.empty((2, 2))
     standardized = np.empty((m, 2))
     statistic = np.empty(m)
     dof = np.empty(m, dtype=np.intp)
@@ -177,19 +176,23 @@ def solution_rows(linearisation, rows, starts, covariance):
         worst[p] = starts[p]
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
-            for a in range(2):
-                residual[q, a] = -w[a]
-                for b in range(2):
-                    total = 0.0
-                    for i in range(3):
-                        bc = w[2 + 3 * a] * c[0, i] + w[3 + 3 * a] * c[1, i] + w[4 + 3 * a] * c[2, i]
-                        total += bc * w[2 + 3 * b + i]
-                    explained[a, b] = total
-                own = w[8 + 3 * a]  # C_i's diagonal: columns 8 and 11
-                standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[a, a], 1e-15 * own))
-            ok, low, high, t, trace = block_2x2(
-                w[8], w[9], w[10], w[11], w[8] - explained[0, 0], w[9] - explained[0, 1],
-                w[10] - explained[1, 0], w[11] - explained[1, 1], residual[q, 0], residual[q, 1])
+            # B_i C^g (2 x 3) once, then B_i C^g B_i', in scalars
+            u0 = w[2] * c[0, 0] + w[3] * c[1, 0] + w[4] * c[2, 0]
+            u1 = w[2] * c[0, 1] + w[3] * c[1, 1] + w[4] * c[2, 1]
+            u2 = w[2] * c[0, 2] + w[3] * c[1, 2] + w[4] * c[2, 2]
+            v0 = w[5] * c[0, 0] + w[6] * c[1, 0] + w[7] * c[2, 0]
+            v1 = w[5] * c[0, 1] + w[6] * c[1, 1] + w[7] * c[2, 1]
+            v2 = w[5] * c[0, 2] + w[6] * c[1, 2] + w[7] * c[2, 2]
+            e00 = u0 * w[2] + u1 * w[3] + u2 * w[4]
+            e01 = u0 * w[5] + u1 * w[6] + u2 * w[7]
+            e10 = v0 * w[2] + v1 * w[3] + v2 * w[4]
+            e11 = v0 * w[5] + v1 * w[6] + v2 * w[7]
+            x0, x1 = -w[0], -w[1]
+            residual[q, 0], residual[q, 1] = x0, x1
+            standardized[q, 0] = x0 / np.sqrt(max(w[8] - e00, 1e-15 * w[8]))  # C_i's diagonal: columns 8, 11
+            standardized[q, 1] = x1 / np.sqrt(max(w[11] - e11, 1e-15 * w[11]))
+            ok, low, high, t, trace = block_2x2(w[8], w[9], w[10], w[11], w[8] - e00, w[9] - e01, w[10] - e10,
+                                                w[11] - e11, x0, x1)
             definite = definite and ok
             k = (low > REDUNDANCY_FLOOR) + (high > REDUNDANCY_FLOOR)
             statistic[q], dof[q], redundancy[q] = t, k, max(trace, 0.0)
