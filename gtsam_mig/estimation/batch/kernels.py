@@ -40,10 +40,14 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
         r1 = image[i, 1] - measurements[row, 1]
         out[0], out[1] = r0, r1
         j = jacobian[which[i]]
-        for a in range(2):
-            for b in range(3):
-                out[2 + 3 * a + b] = (ground_partials[i, a, 0] * j[0, b] + ground_partials[i, a, 1] * j[1, b]
-                                      + ground_partials[i, a, 2] * j[2, b])
+        g = ground_partials[i]
+        b0 = g[0, 0] * j[0, 0] + g[0, 1] * j[1, 0] + g[0, 2] * j[2, 0]  # B's rows, in scalars
+        b1 = g[0, 0] * j[0, 1] + g[0, 1] * j[1, 1] + g[0, 2] * j[2, 1]
+        b2 = g[0, 0] * j[0, 2] + g[0, 1] * j[1, 2] + g[0, 2] * j[2, 2]
+        b3 = g[1, 0] * j[0, 0] + g[1, 1] * j[1, 0] + g[1, 2] * j[2, 0]
+        b4 = g[1, 0] * j[0, 1] + g[1, 1] * j[1, 1] + g[1, 2] * j[2, 1]
+        b5 = g[1, 0] * j[0, 2] + g[1, 1] * j[1, 2] + g[1, 2] * j[2, 2]
+        out[2], out[3], out[4], out[5], out[6], out[7] = b0, b1, b2, b3, b4, b5
         s11 = measurement_covariances[row, 0, 0]
         s12 = measurement_covariances[row, 0, 1]
         s21 = measurement_covariances[row, 1, 0]
@@ -80,10 +84,9 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
         first = r0 * inv_a
         out[12] = first
         out[13] = (r1 - b21 * first) * inv_c
-        for b in range(3):
-            top = out[2 + b] * inv_a
-            out[14 + b] = top
-            out[17 + b] = (out[5 + b] - b21 * top) * inv_c
+        t0, t1, t2 = b0 * inv_a, b1 * inv_a, b2 * inv_a
+        out[14], out[15], out[16] = t0, t1, t2
+        out[17], out[18], out[19] = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c, (b5 - b21 * t2) * inv_c
     return definite
 
 
