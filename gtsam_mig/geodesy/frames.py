@@ -554,7 +554,6 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
     b_over_a = np.sqrt(1.0 - e2)
     second = e2 / (1.0 - e2)
     polar = False
-    point = np.empty((3, 3))
     for k in range(n):
         f = frame[k]
         r = rotation[f]
@@ -584,12 +583,15 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
         w2 = 1.0 - e2 * sin_phi * sin_phi
         meridian = semi_major * (1.0 - e2) / w2**1.5
         east, north = np.degrees(1.0 / ((prime + h) * cos_phi)), np.degrees(1.0 / (meridian + h))
-        point[0, 0], point[0, 1], point[0, 2] = -sl * east, cl * east, 0.0
-        point[1, 0], point[1, 1], point[1, 2] = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
-        point[2, 0], point[2, 1], point[2, 2] = cos_phi * cl, cos_phi * sl, sin_phi
-        for i in range(3):
-            for j in range(3):
-                jacobians[k, i, j] = point[i, 0] * r[j, 0] + point[i, 1] * r[j, 1] + point[i, 2] * r[j, 2]
+        # the point's scaled east, north, up rows (scalars: numba keeps them in registers), times R'
+        e0, e1 = -sl * east, cl * east
+        n0, n1, n2 = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
+        u0, u1, u2 = cos_phi * cl, cos_phi * sl, sin_phi
+        out = jacobians[k]
+        for j in range(3):
+            out[0, j] = e0 * r[j, 0] + e1 * r[j, 1]
+            out[1, j] = n0 * r[j, 0] + n1 * r[j, 1] + n2 * r[j, 2]
+            out[2, j] = u0 * r[j, 0] + u1 * r[j, 1] + u2 * r[j, 2]
     return points, jacobians, polar
 
 
