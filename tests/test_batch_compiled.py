@@ -270,7 +270,8 @@ def test_ecef_to_geodetic_agrees_with_pyproj(monkeypatch):
     frames = LocalFrames(ecef[3:])
     found = np.vstack([LocalFrames(ecef[:3]).origin_lonlath, frames.origin_lonlath])
     metres = np.radians(found - expected) * 6.4e6
-    metres[:, 0] = np.where(np.abs(metres[:, 0]) > 1e6, 0.0, metres[:, 0]) * np.cos(np.radians(expected[:, 1]))  # +/-180
+    wrapped = np.abs(metres[:, 0]) > 1e6  # +/-180 deg
+    metres[:, 0] = np.where(wrapped, 0.0, metres[:, 0]) * np.cos(np.radians(expected[:, 1]))
     metres[:, 2] = found[:, 2] - expected[:, 2]
     assert np.abs(metres).max() < 1e-8
     assert np.abs(expected[3:, 2] - geodetic[3:, 2]).max() > 1e-7  # where PROJ's formula is not exact

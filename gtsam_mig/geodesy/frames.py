@@ -183,7 +183,8 @@ def from_geocentric(xyz: NDArray[np.float64], body: Body, crs: CRS) -> NDArray[n
     """:func:`transform` of (m, 3) body-fixed `xyz` of `body` to `crs`: the compiled form of
     PROJ's inverse (:func:`_enu_to_geodetic`) for the body's geodetic coordinates where numba is on."""
     if crs == body.geodetic:
-        found = _compiled_geodetic(xyz, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(xyz), dtype=np.intp), body, False)
+        found = _compiled_geodetic(xyz, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(xyz), dtype=np.intp), body,
+                                   False)
         if found is not None:
             return found[0]
     return transform(xyz, body.geocentric, crs)
@@ -397,7 +398,8 @@ class LocalFrames:
     def to_crs(self, enu: NDArray[np.float64], crs: CRS, frame: NDArray[np.intp] | None = None) -> NDArray[np.float64]:
         """ENU points (m, 3) -> `crs`."""
         if crs == self.body.geodetic:
-            compiled_form = _compiled_geodetic(enu, self.origin_ecef, self.rotation, self._frames(enu, frame), self.body, False)
+            compiled_form = _compiled_geodetic(enu, self.origin_ecef, self.rotation, self._frames(enu, frame), self.body,
+                                               False)
             if compiled_form is not None:
                 return compiled_form[0]
         return transform(self.to_ecef(enu, frame), self.body.geocentric, crs)
@@ -426,7 +428,8 @@ class LocalFrames:
         differences of :meth:`LocalFrame.point_and_jacobian`.
         """
         if crs == self.body.geodetic:
-            compiled_form = _compiled_geodetic(enu, self.origin_ecef, self.rotation, self._frames(enu, frame), self.body, True)
+            compiled_form = _compiled_geodetic(enu, self.origin_ecef, self.rotation, self._frames(enu, frame), self.body,
+                                               True)
             if compiled_form is not None:
                 return compiled_form
         chosen = slice(None) if frame is None else frame

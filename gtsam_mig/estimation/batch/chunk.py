@@ -3,9 +3,10 @@
 :class:`_ChunkSolver` does for all points of a chunk what :func:`gtsam_mig.estimation.mig.geoposition`
 does for one, from a start of its own (the least-squares intersection of rays that are tangents
 at one height, :func:`_ray_ends`, for any number of images: mig's Hourglass point for four or
-more leads to the same solution, tests/test_batch.py), the damped Gauss-Newton iteration in the ENU frame of the start, the convergence test, and the
-covariance C^g = (B' W B)^-1 (eq 6) with the data-snooping statistics of every row, taken from
-the last linearisation moved to the reported point to first order. Each sensor is evaluated once
+more leads to the same solution, tests/test_batch.py), the damped Gauss-Newton iteration in the
+ENU frame of the start, the convergence test, and the covariance C^g = (B' W B)^-1 (eq 6) with
+the data-snooping statistics of every row, taken from the last linearisation moved to the
+reported point to first order. Each sensor is evaluated once
 per iteration for all the rows it sees; a point that fails gets its own status and message.
 """
 
