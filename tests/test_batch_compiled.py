@@ -15,10 +15,11 @@ import pytest
 
 pytest.importorskip("numba")
 
-from gtsam_mig.estimation.batch import BatchObservations, geoposition_many  # noqa: E402
-from gtsam_mig.experiments.synthetic import rpc_block  # noqa: E402
-from gtsam_mig.plumbing import compiled  # noqa: E402
-from gtsam_mig.sensors.base import Projection, SensorModel  # noqa: E402
+from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
+from gtsam_mig.experiments.synthetic import rpc_block
+from gtsam_mig.geodesy.bodies import WGS84
+from gtsam_mig.plumbing import compiled
+from gtsam_mig.sensors.base import Projection, SensorModel
 
 
 def both_routes(monkeypatch, batch: BatchObservations, **options):
@@ -162,7 +163,10 @@ def test_geodetic_frame_jacobians(monkeypatch):
     for flag in ("0", "1"):
         monkeypatch.setenv("GTSAM_MIG_NUMBA", flag)
         out[flag] = frames.point_and_jacobian(enu, GEODETIC, which)
-    np.testing.assert_array_equal(out["0"][0], out["1"][0])
+    # The compiled route's ECEF to geodetic is PROJ's formula, evaluated with other rounding:
+    # 1e-13 deg and 1e-8 m (~10 ulps of a 6e6 m coordinate); the numpy route's is pyproj's.
+    np.testing.assert_allclose(out["1"][0][:, :2], out["0"][0][:, :2], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(out["1"][0][:, 2], out["0"][0][:, 2], rtol=0, atol=1e-8)
     scale = np.abs(out["0"][1]).max(axis=2, keepdims=True)  # per row: entries near 0 are rounding
     assert np.all(np.abs(out["1"][1] - out["0"][1]) <= 1e-13 * scale)
 
@@ -206,3 +210,79 @@ def test_input_screen():
     np.testing.assert_array_equal((flags & 2) == 0, finite_cov)
     np.testing.assert_array_equal((flags & 4) != 0, suspicious)
     assert suspicious[:50].all() and not suspicious[50:70].any() and (~finite_cov[60:70]).all()
+
+
+def test_ray_intersections_equal_the_bundles_closest_points(monkeypatch):
+    """The start's least-squares ray intersections, compiled and numpy (tangent lines in ECEF from
+    a geodetic point and direction), equal RayBundle.closest_point (the lines through two points
+    each, in a local ENU frame) bundle by bundle, for straight lines in ECEF; parallel rays flagged."""
+    from gtsam_mig.estimation.batch import kernels
+    from gtsam_mig.estimation.batch.chunk import _parallel, _ray_intersections
+    from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrame, transform
+    from gtsam_mig.geometry.rays import RayBundle
+
+    rng = np.random.default_rng(4)
+    counts = np.array([2, 3, 5, 4, 3])
+    starts = np.r_[0, np.cumsum(counts)]
+    centre = np.column_stack([rng.uniform(-170, 170, 5), rng.uniform(-80, 80, 5), rng.uniform(-100, 3000, 5)])
+    owner = np.repeat(np.arange(5), counts)
+    # lines of sight 10-40 deg off vertical, through points up to 30 m from the bundle's centre
+    frames = [LocalFrame.at(c, GEODETIC) for c in centre]
+    tilt = np.radians(rng.uniform(10, 40, len(owner)))
+    azimuth = rng.uniform(0, 2 * np.pi, len(owner))
+    local = np.column_stack([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+    local[starts[4]:] = local[starts[4]]  # the last bundle's rays are parallel
+    offset = rng.normal(scale=10.0, size=(len(owner), 3))
+    through = np.array([frames[k].to_crs(offset[i], GEODETIC) for i, k in enumerate(owner)])
+    upper = np.array([frames[k].to_crs(offset[i] + 50 * local[i], GEODETIC) for i, k in enumerate(owner)])
+    lower = np.array([frames[k].to_crs(offset[i] - 50 * local[i], GEODETIC) for i, k in enumerate(owner)])
+    rate = 0.5 * (upper - lower)  # the chord's direction: the tangent's to ~1e-10
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
+    plain, plain_normal = _ray_intersections(through, rate, starts, WGS84)
+    a, e2 = WGS84.semi_major_m, WGS84.eccentricity_squared
+    fast, fast_normal = kernels.ray_intersections(through, rate, np.arange(len(through)), starts, a, e2)
+    np.testing.assert_array_equal(_parallel(plain_normal), [False] * 4 + [True])
+    np.testing.assert_array_equal(_parallel(fast_normal), [False] * 4 + [True])
+    np.testing.assert_allclose(fast_normal, plain_normal, atol=1e-12)
+    for k in range(4):
+        expected = RayBundle(upper[starts[k]:starts[k + 1]], lower[starts[k]:starts[k + 1]], GEODETIC).closest_point()
+        frame = LocalFrame.at(expected, GEODETIC)
+        for found in (plain[k], fast[k]):
+            assert np.linalg.norm(frame.from_crs(transform(found, ECEF, GEODETIC), GEODETIC)) < 1e-6
+
+
+def test_ecef_to_geodetic_agrees_with_pyproj(monkeypatch):
+    """The compiled ECEF-to-geodetic (LocalFrames' origins, to_crs, point_and_jacobian) is pyproj's
+    to rounding (1e-8 m), also where PROJ's one-step formula is ~1e-6 m off the exact inverse (it
+    is PROJ's formula, not another one); near a pole pyproj converts."""
+    from pyproj import CRS
+
+    from gtsam_mig.geodesy.bodies import body_of
+    from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrames, transform
+
+    rng = np.random.default_rng(12)
+    geodetic = np.column_stack([rng.uniform(-180, 180, 4000), rng.uniform(-89.99, 89.99, 4000),
+                                rng.uniform(-500, 30000, 4000)])
+    geodetic[:3] = [[10.0, 90.0, 100.0], [-20.0, -89.99999999, 5.0], [0.0, 0.0, 0.0]]  # two poles: pyproj's
+    ecef = transform(geodetic, GEODETIC, ECEF)
+    expected = transform(ecef, ECEF, GEODETIC)
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
+    frames = LocalFrames(ecef[3:])
+    found = np.vstack([LocalFrames(ecef[:3]).origin_lonlath, frames.origin_lonlath])
+    metres = np.radians(found - expected) * 6.4e6
+    wrapped = np.abs(metres[:, 0]) > 1e6  # +/-180 deg
+    metres[:, 0] = np.where(wrapped, 0.0, metres[:, 0]) * np.cos(np.radians(expected[:, 1]))
+    metres[:, 2] = found[:, 2] - expected[:, 2]
+    assert np.abs(metres).max() < 1e-8
+    assert np.abs(expected[3:, 2] - geodetic[3:, 2]).max() > 1e-7  # where PROJ's formula is not exact
+    enu = rng.normal(scale=300.0, size=(len(frames), 3))
+    points, _ = frames.point_and_jacobian(enu, GEODETIC)
+    np.testing.assert_allclose(frames.to_crs(enu, GEODETIC), points, rtol=0, atol=1e-9)
+    reference = transform(frames.to_ecef(enu), ECEF, GEODETIC)
+    np.testing.assert_allclose(points[:, :2], reference[:, :2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(points[:, 2], reference[:, 2], rtol=0, atol=1e-8)
+    mars = body_of(CRS("IAU_2015:49900").to_3d())
+    on_mars = transform(geodetic[3:50] * [1, 1, 0.1], mars.geodetic, mars.geocentric)
+    expected = transform(on_mars, mars.geocentric, mars.geodetic)  # on Mars's ellipsoid, not Earth's
+    found = LocalFrames(on_mars, mars).origin_lonlath
+    np.testing.assert_allclose(found[:, 1:], expected[:, 1:], rtol=0, atol=1e-8)

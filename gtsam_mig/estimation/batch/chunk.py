@@ -1,11 +1,12 @@
 """One chunk of a batch: the MIG iteration of every point in it at once.
 
 :class:`_ChunkSolver` does for all points of a chunk what :func:`gtsam_mig.estimation.mig.geoposition`
-does for one: the start (Hourglass for four or more images, else the ray intersection, of rays
-that are tangents at one height: :func:`_ray_ends`), the
-damped Gauss-Newton iteration in the ENU frame of the start, the convergence test, and the
-covariance C^g = (B' W B)^-1 (eq 6) with the data-snooping statistics of every row, taken from
-the last linearisation moved to the reported point to first order. Each sensor is evaluated once
+does for one, from a start of its own (the least-squares intersection of rays that are tangents
+at one height, :func:`_ray_ends`, for any number of images: mig's Hourglass point for four or
+more leads to the same solution, tests/test_batch.py), the damped Gauss-Newton iteration in the
+ENU frame of the start, the convergence test, and the covariance C^g = (B' W B)^-1 (eq 6) with
+the data-snooping statistics of every row, taken from the last linearisation moved to the
+reported point to first order. Each sensor is evaluated once
 per iteration for all the rows it sees; a point that fails gets its own status and message.
 """
 
@@ -24,17 +25,15 @@ from gtsam_mig.estimation import accuracy, snooping
 from gtsam_mig.estimation.batch import kernels
 from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_covariances, solve_3x3
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
-from gtsam_mig.estimation.hourglass import sweep, sweep_many
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.geodesy.bodies import body_of
-from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, transform
-from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, closest_points, ray_directions
+from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, from_geocentric, to_geocentric, transform
+from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, ray_directions
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import (
     ConvergenceError,
     CovarianceError,
     DegenerateGeometryError,
-    GeometryError,
     MigError,
     NonFiniteError,
     TooFewImagesError,
@@ -277,13 +276,6 @@ class _ChunkSolver:
             _guarded(convert, np.arange(len(points)), self.failures, points)
             return None
 
-    def chi_square(self, points: NDArray[np.intp]) -> NDArray[np.float64]:
-        """sum_i r_i' W_i r_i of each point (twice GTSAM's graph error)."""
-        rows, starts = self.rows_of(points)
-        if compiled.enabled():
-            return kernels.chi_square(self.linearisation, rows, starts)
-        return np.add.reduceat(np.sum(self.whitened_residual[rows] ** 2, axis=1), starts[:-1])
-
     def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta."""
         if compiled.enabled():
@@ -333,34 +325,34 @@ class _ChunkSolver:
             same = len(mine) and np.all(heights == heights[0])
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
-        ends = np.full((2, len(c.image_index), 3), np.nan)
+        ends = np.empty((2, len(c.image_index), 3))  # every row of an alive point is set below
         for j, local, h in groups:
 
             def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h):
                 ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
-                return _ray_ends(ground, partials, sensor.crs, crs)
+                return _ray_ends(ground, partials, sensor.crs)
 
-            for sub, (upper, lower) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
-                ends[0, local[sub]], ends[1, local[sub]] = upper, lower
+            for sub, (point, rate) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
+                ends[0, local[sub]], ends[1, local[sub]] = point, rate
         points = self.alive(points)
-        hourglass_ok = np.zeros(self.n, dtype=bool)
-        many = points[c.n_images[points] >= 4]
-        if len(many):
-            rows, starts = self.rows_of(many)
-            found, done = _hourglass(ends[0, rows], ends[1, rows], starts, crs)
-            start[many[done]] = found[done]
-            hourglass_ok[many[done]] = True
-        method[points[hourglass_ok[points]]] = INITIAL_METHODS.index("hourglass")
-        rest = points[~hourglass_ok[points]]
-        if len(rest):
-            rows, starts = self.rows_of(rest)
-            found, parallel = closest_points(ends[0, rows], ends[1, rows], crs, starts)
-            start[rest] = found
-            method[rest] = INITIAL_METHODS.index("ray intersection")
-            rays = np.diff(starts)
-            for k in np.nonzero(parallel)[0]:
-                self.failures.add([rest[k]], DegenerateGeometryError,
-                                  f"the {rays[k]} rays are (nearly) parallel: the ray-intersection normal matrix is singular")
+        if not len(points):
+            return
+        rows, starts = self.rows_of(points)
+        body = body_of(crs)
+        if compiled.enabled():
+            ecef, normal = kernels.ray_intersections(ends[0], ends[1], rows, starts, body.semi_major_m,
+                                                     body.eccentricity_squared)
+        else:
+            ecef, normal = _ray_intersections(ends[0, rows], ends[1, rows], starts, body)
+        parallel = _parallel(normal)
+        start[points] = np.nan
+        if not parallel.all():
+            start[points[~parallel]] = from_geocentric(ecef[~parallel], body, crs)
+        method[points] = INITIAL_METHODS.index("ray intersection")
+        rays = np.diff(starts)
+        for k in np.nonzero(parallel)[0]:
+            self.failures.add([points[k]], DegenerateGeometryError,
+                              f"the {rays[k]} rays are (nearly) parallel: the ray-intersection normal matrix is singular")
 
     # -- the iteration (mig._iterate) -----------------------------------------------------------
     def iterate(self, frames: _Frames, x: NDArray[np.float64], iterations: NDArray[np.intp], stalled: NDArray[np.bool_]) -> None:
@@ -369,13 +361,23 @@ class _ChunkSolver:
         points = np.nonzero(self.failures.alive)[0]
         points = self.evaluate(frames, x[points], points)
         self.current[points] = True
+        # The normal equations of each point's stored linearisation, formed once after each
+        # evaluation: their sum r'Wr is the error that accepts or rejects the step, and an
+        # accepted point's next step starts from them (one pass over the rows, not two).
+        normals, gradients, chi_squares = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros(self.n)
+
+        def linearised(evaluated: NDArray[np.intp]) -> None:
+            normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
+
+        linearised(points)
         error = np.zeros(self.n)
-        error[points] = 0.5 * self.chi_square(points)
+        error[points] = 0.5 * chi_squares[points]
         while len(points):
             points = points[iterations[points] < s.max_iterations]
             if not len(points):
                 return
-            normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+            normal, gradient, chi_square = normals[points], gradients[points], chi_squares[points]
+            rows, starts = self.rows_of(points)
             delta, solvable = solve_3x3(normal, gradient)
             iterations[points] += 1
             step = np.linalg.norm(delta, axis=1)
@@ -404,7 +406,8 @@ class _ChunkSolver:
                 trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
                 if not len(trial):
                     break
-                candidate_error = 0.5 * self.chi_square(trial)
+                linearised(trial)
+                candidate_error = 0.5 * chi_squares[trial]
                 accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
                 x[trial[accept]] = candidate[accept]
                 self.current[trial[accept]] = True
@@ -430,14 +433,17 @@ class _ChunkSolver:
             return
         start_index = frames.index(points)
         body = frames.frames.body
-        ecef = transform(frames.frames.to_crs(x[points], crs, start_index), crs, body.geocentric)
+        ecef = to_geocentric(frames.frames.to_crs(x[points], crs, start_index), crs, body)
         at = LocalFrames(ecef, body)
         # The solution's frame origin is its ECEF point after a round trip through geodetic
         # coordinates (~1e-7 m with PROJ), where mig.geoposition evaluates: step there.
         self.advance(points, frames.frames.from_ecef(at.origin_ecef, start_index) - self.linearised_at[points])
         # d(start ENU)/d(solution ENU) = R_start R_solution': B at the solution is B M, so
         # C^g there is M' C^g M; eigenvalues, steps and statistics do not depend on the frame.
-        to_solution = frames.frames.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
+        if compiled.enabled():
+            to_solution = kernels.frame_changes(frames.frames.rotation, start_index, at.rotation)
+        else:
+            to_solution = frames.frames.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
         normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
@@ -470,9 +476,12 @@ class _ChunkSolver:
 
         n_images = np.diff(starts)
         owner = np.repeat(np.arange(len(points)), n_images)
+        fused = None
         if compiled.enabled():
-            residuals, image_covariance, explained, standardized = kernels.solution_rows(
-                self.linearisation, rows, starts, covariance)
+            residuals, standardized, *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
+            fused = fused if definite else None
+        if fused is not None:
+            statistic, statistic_dof, p_value, redundancy, worst = fused
         else:
             residuals = -self.residual[rows]
             image_covariance = self.covariance[rows]
@@ -481,10 +490,12 @@ class _ChunkSolver:
             variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
             floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
             standardized = residuals / np.sqrt(np.maximum(variance, floor))
-        statistics = snooping.block_statistics(residuals, image_covariance, explained)
-        worst_statistic = np.maximum.reduceat(statistics.statistic, starts[:-1])
-        is_worst = statistics.statistic == worst_statistic[owner]
-        worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])
+            statistics = snooping.block_statistics(residuals, image_covariance, explained)
+            statistic, statistic_dof = statistics.statistic, statistics.dof
+            p_value, redundancy = statistics.p_value, statistics.redundancy
+            worst_statistic = np.maximum.reduceat(statistic, starts[:-1])
+            is_worst = statistic == worst_statistic[owner]
+            worst = np.minimum.reduceat(np.where(is_worst, np.arange(len(rows)), len(rows)), starts[:-1])
 
         horizontal = covariance_enu[:, :2, :2]
         dof = 2 * n_images - 3
@@ -506,18 +517,18 @@ class _ChunkSolver:
         o["converged"] = (step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE)
         o["remaining_correction"] = step
         o["worst_observation"] = rows[worst]  # chunk rows here; assemble() maps them to input rows
-        o["worst_statistic"] = statistics.statistic[worst]
-        o["worst_p_value"] = statistics.p_value[worst]
+        o["worst_statistic"] = statistic[worst]
+        o["worst_p_value"] = p_value[worst]
         o["identifiable"] = dof > 2
         if not whole:
             _raw(out)[points] = _raw(o)
         r = rows_out if whole else _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
         r["residual"] = residuals
         r["standardized_residual"] = standardized
-        r["statistic"] = statistics.statistic
-        r["statistic_dof"] = statistics.dof
-        r["p_value"] = statistics.p_value
-        r["redundancy"] = statistics.redundancy
+        r["statistic"] = statistic
+        r["statistic_dof"] = statistic_dof
+        r["p_value"] = p_value
+        r["redundancy"] = redundancy
         if not whole:
             _raw(rows_out)[rows] = _raw(r)
 
@@ -599,15 +610,17 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
     return finite, finite_cov, suspicious
 
 
-def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS, crs: CRS
+def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS
               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Rays through `ground` (their points at one height, sensor frame) as their points (in `crs`)
-    DEFAULT_HALF_SEPARATION_M above and below it: along the null vector of each ray's ground
-    partials B there (sec 2.2), the ray's tangent, linear in longitude, latitude and height.
+    """Rays through `ground` (their points at one height, sensor frame) as those points and the
+    rays' directions there, in geodetic coordinates of the sensor's body (degrees, degrees, m per
+    DEFAULT_HALF_SEPARATION_M of height): the null vector of each ray's ground partials B (sec
+    2.2), the ray's tangent.
 
-    The start found from these rays is within 1e-3 m of the one from image-to-ground at the two
-    heights (mig's start; tests/test_batch.py); it only seeds the iteration, whose solution does
-    not move (1e-8 m).
+    :func:`_ray_intersections` takes the tangent lines in ECEF, where a line of sight is straight:
+    their intersection is within 1e-3 m of that of the rays through image-to-ground at two
+    heights (mig's rays; tests/test_batch.py). It only seeds the iteration, whose solution does not
+    move (1e-8 m).
     """
     b = partials  # the cross product of B's rows, by columns (np.cross costs several times more)
     direction = np.empty((len(b), 3))
@@ -625,11 +638,7 @@ def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor
     if flat.any():
         raise DegenerateGeometryError(f"a ray is horizontal at {point[np.argmax(flat)].tolist()}: it does not cross "
                                       "the height planes of the start")
-    rate = step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]  # (lon, lat, h) per 50 m of height
-    upper, lower = point + rate, point - rate
-    if crs == geodetic:
-        return upper, lower
-    return transform(upper, geodetic, crs), transform(lower, geodetic, crs)
+    return point, step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]
 
 
 def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -643,6 +652,8 @@ def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
     """The median of `values` over each run of equal `owner`, broadcast back to the rows."""
+    if not len(values) or np.all(values == values[0]):  # the sensors agree on the reference height
+        return values.copy()
     starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
     counts = np.diff(np.r_[starts, len(owner)])
     lowest, highest = np.minimum.reduceat(values, starts), np.maximum.reduceat(values, starts)
@@ -652,24 +663,55 @@ def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDA
     return np.repeat(median, counts)
 
 
-def _hourglass(upper: NDArray[np.float64], lower: NDArray[np.float64], starts: NDArray[np.intp], crs: CRS):
-    """:func:`gtsam_mig.estimation.hourglass.hourglass` of bundles of >= 4 rays (in `crs`): points (N, 3) in
-    `crs` and which bundles it settled (the others, refused by Hourglassing, are NaN)."""
+def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
+    along geodetic directions `rate` (:func:`_ray_ends`): the point (ECEF) least-squares closest
+    to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
+    (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
+    the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
+
+    d_i = (dX/d(lon, lat, h)) rate_i with the derivative of the closed form of
+    :func:`gtsam_mig.geodesy.frames.to_geocentric`: dX/dlat along the meridian has length M + h,
+    dX/dlon along the parallel (N + h) cos(lat), dX/dh the normal (N, M the prime-vertical and
+    meridian radii of curvature).
+    """
+    ecef = to_geocentric(point, body.geodetic, body)
+    lon, lat, h = np.radians(point[:, 0]), np.radians(point[:, 1]), point[:, 2]
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    a, e2 = body.semi_major_m, body.eccentricity_squared
+    w2 = 1.0 - e2 * sp * sp
+    along_parallel = (a / np.sqrt(w2) + h) * cp * np.radians(rate[:, 0])
+    along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[:, 1])
+    d = np.empty((3, len(point)))
+    d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[:, 2] * cp * cl
+    d[1] = along_parallel * cl - along_meridian * sp * sl + rate[:, 2] * cp * sl
+    d[2] = along_meridian * cp + rate[:, 2] * sp
+    d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
     counts = np.diff(starts)
-    owner = np.repeat(np.arange(len(counts)), counts)
-    frames = LocalFrames.at(np.add.reduceat(0.5 * (upper + lower), starts[:-1], axis=0) / counts[:, None], crs)
-    up, low = frames.from_crs(upper, crs, owner), frames.from_crs(lower, crs, owner)
-    local, done = sweep_many(up, low, starts)
-    for k in np.nonzero(~done)[0]:
-        try:
-            local[k] = sweep(up[starts[k]:starts[k + 1]], low[starts[k]:starts[k + 1]]).point
-            done[k] = True
-        except GeometryError:
-            pass
-    out = np.full((len(counts), 3), np.nan)
-    if done.any():
-        out[done] = frames.to_crs(local[done], crs, np.nonzero(done)[0])
-    return out, done
+    origin = ecef[starts[:-1]]
+    p = (ecef - np.repeat(origin, counts, axis=0)).T
+    along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
+    terms = np.empty((9, len(along)))
+    terms[:6] = (_UPPER_I == _UPPER_J)[:, None] - d[_UPPER_I] * d[_UPPER_J]
+    terms[6:9] = p - d * along
+    sums = np.add.reduceat(terms, starts[:-1], axis=1)
+    normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
+    x, _ = solve_3x3(normal, np.ascontiguousarray(sums[6:9].T))
+    return origin + x, normal
+
+
+def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Bundles whose ray-intersection normal matrix has lambda_min <= 1e-10 lambda_max
+    (:func:`gtsam_mig.geometry.rays.closest_points`' test), the eigenvalues computed only where
+    tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it."""
+    trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
+    parallel = np.zeros(len(normal), dtype=bool)
+    unsure = np.nonzero(~(trace**3 <= 4e10 * det))[0]
+    if len(unsure):
+        eigenvalues = np.linalg.eigvalsh(np.where(np.isfinite(normal[unsure]), normal[unsure], 0.0))
+        parallel[unsure] = ~(eigenvalues[:, 0] > 1e-10 * eigenvalues[:, -1])
+    return parallel
 
 
 class _Frames:

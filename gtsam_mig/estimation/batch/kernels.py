@@ -13,8 +13,11 @@ A row's linearisation is packed in 20 numbers (``chunk._PACKED``): g(X) - x (2),
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from gtsam_mig.estimation.snooping import REDUNDANCY_FLOOR, block_2x2
 from gtsam_mig.plumbing.compiled import jit
 
 
@@ -37,10 +40,14 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
         r1 = image[i, 1] - measurements[row, 1]
         out[0], out[1] = r0, r1
         j = jacobian[which[i]]
-        for a in range(2):
-            for b in range(3):
-                out[2 + 3 * a + b] = (ground_partials[i, a, 0] * j[0, b] + ground_partials[i, a, 1] * j[1, b]
-                                      + ground_partials[i, a, 2] * j[2, b])
+        g = ground_partials[i]
+        b0 = g[0, 0] * j[0, 0] + g[0, 1] * j[1, 0] + g[0, 2] * j[2, 0]  # B's rows, in scalars
+        b1 = g[0, 0] * j[0, 1] + g[0, 1] * j[1, 1] + g[0, 2] * j[2, 1]
+        b2 = g[0, 0] * j[0, 2] + g[0, 1] * j[1, 2] + g[0, 2] * j[2, 2]
+        b3 = g[1, 0] * j[0, 0] + g[1, 1] * j[1, 0] + g[1, 2] * j[2, 0]
+        b4 = g[1, 0] * j[0, 1] + g[1, 1] * j[1, 1] + g[1, 2] * j[2, 1]
+        b5 = g[1, 0] * j[0, 2] + g[1, 1] * j[1, 2] + g[1, 2] * j[2, 2]
+        out[2], out[3], out[4], out[5], out[6], out[7] = b0, b1, b2, b3, b4, b5
         s11 = measurement_covariances[row, 0, 0]
         s12 = measurement_covariances[row, 0, 1]
         s21 = measurement_covariances[row, 1, 0]
@@ -77,10 +84,9 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
         first = r0 * inv_a
         out[12] = first
         out[13] = (r1 - b21 * first) * inv_c
-        for b in range(3):
-            top = out[2 + b] * inv_a
-            out[14 + b] = top
-            out[17 + b] = (out[5 + b] - b21 * top) * inv_c
+        t0, t1, t2 = b0 * inv_a, b1 * inv_a, b2 * inv_a
+        out[14], out[15], out[16] = t0, t1, t2
+        out[17], out[18], out[19] = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c, (b5 - b21 * t2) * inv_c
     return definite
 
 
@@ -89,22 +95,31 @@ def normal_equations(linearisation, rows, starts):
     """Per point (rows ``rows[starts[k]:starts[k + 1]]``): N = sum B'WB (eq 4), B'W f with
     f = x - g(X), and sum r'Wr, from the whitened columns."""
     n = len(starts) - 1
-    normal = np.zeros((n, 3, 3))
-    gradient = np.zeros((n, 3))
-    chi_square = np.zeros(n)
-    for p in range(n):
+    normal = np.empty((n, 3, 3))
+    gradient = np.empty((n, 3))
+    chi_square = np.empty(n)
+    for p in range(n):  # scalar sums, in registers; the same order of additions as entry by entry
+        n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = c = 0.0
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
             r0, r1 = w[12], w[13]
-            for a in range(3):
-                fa, sa = w[14 + a], w[17 + a]
-                gradient[p, a] -= fa * r0 + sa * r1
-                for b in range(a, 3):
-                    normal[p, a, b] += fa * w[14 + b] + sa * w[17 + b]
-            chi_square[p] += r0 * r0 + r1 * r1
-        for a in range(3):
-            for b in range(a):
-                normal[p, a, b] = normal[p, b, a]
+            f0, f1, f2, s0, s1, s2 = w[14], w[15], w[16], w[17], w[18], w[19]
+            g0 -= f0 * r0 + s0 * r1
+            g1 -= f1 * r0 + s1 * r1
+            g2 -= f2 * r0 + s2 * r1
+            n00 += f0 * f0 + s0 * s0
+            n01 += f0 * f1 + s0 * s1
+            n02 += f0 * f2 + s0 * s2
+            n11 += f1 * f1 + s1 * s1
+            n12 += f1 * f2 + s1 * s2
+            n22 += f2 * f2 + s2 * s2
+            c += r0 * r0 + r1 * r1
+        out = normal[p]
+        out[0, 0], out[0, 1], out[0, 2] = n00, n01, n02
+        out[1, 0], out[1, 1], out[1, 2] = n01, n11, n12
+        out[2, 0], out[2, 1], out[2, 2] = n02, n12, n22
+        gradient[p, 0], gradient[p, 1], gradient[p, 2] = g0, g1, g2
+        chi_square[p] = c
     return normal, gradient, chi_square
 
 
@@ -112,26 +127,16 @@ def normal_equations(linearisation, rows, starts):
 def predicted_chi_square(linearisation, rows, starts, delta):
     """Per point: sum |L^-1 (B Delta + g(X) - x)|^2, the linearised cost after the step Delta."""
     n = len(starts) - 1
-    out = np.zeros(n)
+    out = np.empty(n)
     for p in range(n):
         d0, d1, d2 = delta[p, 0], delta[p, 1], delta[p, 2]
+        total = 0.0
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
             e0 = w[14] * d0 + w[15] * d1 + w[16] * d2 + w[12]
             e1 = w[17] * d0 + w[18] * d1 + w[19] * d2 + w[13]
-            out[p] += e0 * e0 + e1 * e1
-    return out
-
-
-@jit
-def chi_square(linearisation, rows, starts):
-    """Per point: sum r'Wr at the stored linearisation."""
-    n = len(starts) - 1
-    out = np.zeros(n)
-    for p in range(n):
-        for q in range(starts[p], starts[p + 1]):
-            w = linearisation[rows[q]]
-            out[p] += w[12] * w[12] + w[13] * w[13]
+            total += e0 * e0 + e1 * e1
+        out[p] = total
     return out
 
 
@@ -150,31 +155,69 @@ def advance(linearisation, rows, starts, shift):
 
 @jit
 def solution_rows(linearisation, rows, starts, covariance):
-    """What finish() reports per row: the residual v = x - g(X), C_i = W_i^-1, the explained
-    covariance B_i C^g B_i' (eq 6; C^g = covariance[k] of the row's point) and the residual
-    standardised by sqrt(diag(C_i - B_i C^g B_i')), floored at 1e-15 diag(C_i)."""
+    """What finish() reports per row: the residual v = x - g(X), standardised by
+    sqrt(diag(C_i - B_i C^g B_i')) (floored at 1e-15 diag(C_i); C_i = W_i^-1, B_i C^g B_i' the
+    explained covariance, eq 6, C^g = covariance[k] of the row's point), and the block's
+    data-snooping statistic with Q_v = C_i - B_i C^g B_i'
+    (:func:`gtsam_mig.estimation.snooping.block_statistics` of in-fit 2x2 blocks, fused: T, its
+    degrees of freedom, p-value and redundancy tr(Q~)); per point, the position (in `rows`) of
+    its row with the largest T, the first of equals. The last value is False when some C_i is
+    not positive definite (the statistics are then not set: the caller asks block_statistics,
+    which refuses it in its own words).
+    """
     m = len(rows)
     residual = np.empty((m, 2))
-    image_covariance = np.empty((m, 2, 2))
-    explained = np.empty((m, 2, 2))
     standardized = np.empty((m, 2))
+    statistic = np.empty(m)
+    dof = np.empty(m, dtype=np.intp)
+    p_value = np.empty(m)
+    redundancy = np.empty(m)
+    worst = np.empty(len(starts) - 1, dtype=np.intp)
+    definite = True
     for p in range(len(starts) - 1):
         c = covariance[p]
+        worst[p] = starts[p]
         for q in range(starts[p], starts[p + 1]):
             w = linearisation[rows[q]]
-            for a in range(2):
-                residual[q, a] = -w[a]
-                image_covariance[q, a, 0] = w[8 + 2 * a]
-                image_covariance[q, a, 1] = w[9 + 2 * a]
-                for b in range(2):
-                    total = 0.0
-                    for i in range(3):
-                        bc = w[2 + 3 * a] * c[0, i] + w[3 + 3 * a] * c[1, i] + w[4 + 3 * a] * c[2, i]
-                        total += bc * w[2 + 3 * b + i]
-                    explained[q, a, b] = total
-                own = image_covariance[q, a, a]
-                standardized[q, a] = residual[q, a] / np.sqrt(max(own - explained[q, a, a], 1e-15 * own))
-    return residual, image_covariance, explained, standardized
+            # B_i C^g (2 x 3) once, then B_i C^g B_i', in scalars
+            u0 = w[2] * c[0, 0] + w[3] * c[1, 0] + w[4] * c[2, 0]
+            u1 = w[2] * c[0, 1] + w[3] * c[1, 1] + w[4] * c[2, 1]
+            u2 = w[2] * c[0, 2] + w[3] * c[1, 2] + w[4] * c[2, 2]
+            v0 = w[5] * c[0, 0] + w[6] * c[1, 0] + w[7] * c[2, 0]
+            v1 = w[5] * c[0, 1] + w[6] * c[1, 1] + w[7] * c[2, 1]
+            v2 = w[5] * c[0, 2] + w[6] * c[1, 2] + w[7] * c[2, 2]
+            e00 = u0 * w[2] + u1 * w[3] + u2 * w[4]
+            e01 = u0 * w[5] + u1 * w[6] + u2 * w[7]
+            e10 = v0 * w[2] + v1 * w[3] + v2 * w[4]
+            e11 = v0 * w[5] + v1 * w[6] + v2 * w[7]
+            x0, x1 = -w[0], -w[1]
+            residual[q, 0], residual[q, 1] = x0, x1
+            standardized[q, 0] = x0 / np.sqrt(max(w[8] - e00, 1e-15 * w[8]))  # C_i's diagonal: columns 8, 11
+            standardized[q, 1] = x1 / np.sqrt(max(w[11] - e11, 1e-15 * w[11]))
+            ok, low, high, t, trace = block_2x2(w[8], w[9], w[10], w[11], w[8] - e00, w[9] - e01, w[10] - e10,
+                                                w[11] - e11, x0, x1)
+            definite = definite and ok
+            k = (low > REDUNDANCY_FLOOR) + (high > REDUNDANCY_FLOOR)
+            statistic[q], dof[q], redundancy[q] = t, k, max(trace, 0.0)
+            # snooping.chi_square_sf's closed forms for 2 and 1 degrees of freedom
+            p_value[q] = np.exp(-0.5 * t) if k == 2 else (math.erfc(np.sqrt(0.5 * t)) if k == 1 else 1.0)
+            if t > statistic[worst[p]]:
+                worst[p] = q
+    return residual, standardized, statistic, dof, p_value, redundancy, worst, definite
+
+
+@jit
+def frame_changes(start_rotation, start_index, solution_rotation):
+    """R_start R_solution' per point (frame ``start_index[k]`` of the start's frames): d(start
+    ENU)/d(solution ENU), the numpy form's ``start_rotation[start_index] @ solution_rotation^T``."""
+    n = len(start_index)
+    out = np.empty((n, 3, 3))
+    for k in range(n):
+        a, b = start_rotation[start_index[k]], solution_rotation[k]
+        for i in range(3):
+            for j in range(3):
+                out[k, i, j] = a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2]
+    return out
 
 
 @jit
@@ -303,3 +346,66 @@ def screen_inputs(measurements, covariances):
                 or (c12 != 0 and c12 * c21 >= (1 - 1e-9) * c11 * c22)):
             flags[i] |= 4
     return flags
+
+
+@jit(inline=True)
+def _tangent_in_ecef(point, rate, semi_major, e2):
+    """The geodetic point (lon, lat in degrees, h) and direction `rate` (degrees, degrees, m) on the
+    ellipsoid (a, e^2) as body-fixed X, Y, Z and the unit direction dX/d(lon, lat, h) rate: the
+    closed forms of ``chunk._ray_intersections``, inlined below (scalars: numba keeps them in
+    registers)."""
+    lon, lat, h = np.radians(point[0]), np.radians(point[1]), point[2]
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    w2 = 1.0 - e2 * sp * sp
+    prime = semi_major / np.sqrt(w2)
+    x, y, z = (prime + h) * cp * cl, (prime + h) * cp * sl, (prime * (1.0 - e2) + h) * sp
+    along_parallel = (prime + h) * cp * np.radians(rate[0])
+    along_meridian = (semi_major * (1.0 - e2) / (w2 * np.sqrt(w2)) + h) * np.radians(rate[1])
+    d0 = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
+    d1 = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
+    d2 = along_meridian * cp + rate[2] * sp
+    norm = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return x, y, z, d0 / norm, d1 / norm, d2 / norm
+
+
+@jit
+def ray_intersections(point, rate, rows, starts, semi_major, e2):
+    """:func:`gtsam_mig.estimation.batch.chunk._ray_intersections` in one loop: per bundle (rows
+    ``rows[starts[k]:starts[k+1]]``) of rays through geodetic points `point` along geodetic
+    directions `rate`, the point (ECEF) least-squares closest to their tangent lines in ECEF and
+    the normal matrix sum_i (I - d_i d_i')."""
+    n = len(starts) - 1
+    points = np.empty((n, 3))
+    normal = np.empty((n, 3, 3))
+    lower_factor = np.empty((3, 3))
+    for k in range(n):
+        a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
+        o0 = o1 = o2 = 0.0
+        for i in range(starts[k], starts[k + 1]):
+            x, y, z, d0, d1, d2 = _tangent_in_ecef(point[rows[i]], rate[rows[i]], semi_major, e2)
+            if i == starts[k]:  # coordinates about the first ray's point
+                o0, o1, o2 = x, y, z
+            p0, p1, p2 = x - o0, y - o1, z - o2
+            along = d0 * p0 + d1 * p1 + d2 * p2
+            r0 += p0 - d0 * along
+            r1 += p1 - d1 * along
+            r2 += p2 - d2 * along
+            a00 += 1.0 - d0 * d0
+            a01 -= d0 * d1
+            a02 -= d0 * d2
+            a11 += 1.0 - d1 * d1
+            a12 -= d1 * d2
+            a22 += 1.0 - d2 * d2
+        a = normal[k]
+        a[0, 0], a[0, 1], a[0, 2] = a00, a01, a02
+        a[1, 0], a[1, 1], a[1, 2] = a01, a11, a12
+        a[2, 0], a[2, 1], a[2, 2] = a02, a12, a22
+        _cholesky_3x3(a, lower_factor)
+        y0 = r0 / lower_factor[0, 0]
+        y1 = (r1 - lower_factor[1, 0] * y0) / lower_factor[1, 1]
+        y2 = (r2 - lower_factor[2, 0] * y0 - lower_factor[2, 1] * y1) / lower_factor[2, 2]
+        x2 = y2 / lower_factor[2, 2]
+        x1 = (y1 - lower_factor[2, 1] * x2) / lower_factor[1, 1]
+        x0 = (y0 - lower_factor[1, 0] * x1 - lower_factor[2, 0] * x2) / lower_factor[0, 0]
+        points[k, 0], points[k, 1], points[k, 2] = o0 + x0, o1 + x1, o2 + x2
+    return points, normal
