@@ -15,7 +15,7 @@ from gtsam_mig.experiments.bundle_relative import relative_monte_carlo
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.geometry.correlation import JointParameterCovariance
-from gtsam_mig.plumbing.errors import CovarianceError, InputError, ShapeError
+from gtsam_mig.plumbing.errors import CovarianceError, ShapeError
 
 PASSES = [0, 0, 0, 1, 1, 1]
 
@@ -105,8 +105,21 @@ def test_build_graph_has_one_joint_prior_per_group(block, solved):
     for j in (0, 11):
         np.testing.assert_allclose(marginals.marginalCovariance(ground_key(j)), solved.point_covariance(j), rtol=1e-5)
     np.testing.assert_allclose(marginals.marginalCovariance(parameter_key(4)), solved.parameter_covariance(4), rtol=1e-5)
-    with pytest.raises(InputError, match="joint prior"):
-        solve_incremental(problem)
+
+
+def test_isam2_swaps_the_members_own_priors_for_the_joint_one(block, solved):
+    """Images added one by one, in an order that interleaves the two passes: each enters with its
+    own prior, the last of a pass replaces its pass's own priors by the joint one, and ISAM2 ends
+    at solve_bundle's solution and covariances."""
+    problem, _ = block
+    points, isam = solve_incremental(problem, order=[0, 3, 1, 4, 2, 5])
+    np.testing.assert_allclose(points, solved.points, atol=1e-4)
+    graph = isam.getFactorsUnsafe()
+    live = [graph.at(k) for k in range(graph.size()) if graph.exists(k)]
+    assert len(live) == problem.n_observations + 2  # the observations and the two joint priors, nothing else
+    for j in (0, 11):
+        np.testing.assert_allclose(isam.marginalCovariance(ground_key(j)), solved.point_covariance(j), rtol=1e-4)
+    np.testing.assert_allclose(isam.marginalCovariance(parameter_key(4)), solved.parameter_covariance(4), rtol=1e-4)
 
 
 def test_shared_errors_do_not_average_out(block, solved):

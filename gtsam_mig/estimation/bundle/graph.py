@@ -21,7 +21,7 @@ from gtsam_mig.factors import explicit_projection_factor, joint_parameter_prior,
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geometry.observations import ImageObservation
-from gtsam_mig.plumbing.errors import GaugeError, InputError
+from gtsam_mig.plumbing.errors import GaugeError
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.plumbing.validation import index_array
 
@@ -85,17 +85,19 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
         When an update leaves some variable undetermined (GTSAM's IndeterminantLinearSystem):
         the images added so far do not fix their own datum.
     InputError
-        `order` is not a permutation-like list of distinct image indices, or the problem has a
-        joint parameter prior over correlated images (one factor over all of a group's images,
-        it could enter only with the last of them, leaving the others without a prior until then:
-        use :func:`build_graph` with your own ``gtsam.ISAM2`` updates, or
-        :func:`~gtsam_mig.estimation.bundle.solve_bundle`).
+        `order` is not a permutation-like list of distinct image indices.
+
+    A joint parameter prior over correlated images (the problem's ``parameter_correlation``) is one
+    factor over all of a group's images: each image enters with its own marginal prior (C_p,i, the
+    joint's diagonal block), and when the group's last image enters, the members' own priors are
+    removed from ISAM2 in the same update that adds the joint one, so the final graph is
+    :func:`build_graph`'s.
     """
-    if problem.parameter_correlation is not None and problem.parameter_correlation.groups:
-        raise InputError(
-            "solve_incremental adds one image's own prior at a time and cannot split a joint prior over correlated "
-            "images; use build_graph (one joint_parameter_prior per group) with gtsam.ISAM2, or solve_bundle"
-        )
+    joint = problem.parameter_correlation
+    groups = [] if joint is None else list(joint.groups)
+    group_of = {int(i): g for g, group in enumerate(groups) for i in group.images}
+    waiting = {g: {int(i) for i in group.images} for g, group in enumerate(groups)}
+    own_prior: dict[int, int] = {}  # image -> ISAM2 index of its own (marginal) prior
     order = np.arange(len(problem.images)) if order is None else index_array(order, len(problem.images), "order", distinct=True)
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
@@ -107,9 +109,19 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         img = problem.images[i]
         observed = bool(np.any(problem.image_index == i))
-        if img.n_parameters and (observed or np.any(img.parameter_covariance)):  # else: not part of the adjustment
+        own_at, remove = None, []
+        g = group_of.get(int(i))
+        if g is not None:
+            waiting[g].discard(int(i))
+        completes = g is not None and not waiting[g]
+        if img.n_parameters and (observed or np.any(img.parameter_covariance) or g is not None):  # else: not adjusted
             values.insert(parameter_key(int(i)), np.zeros(img.n_parameters))
-            if np.any(img.parameter_covariance):
+            if completes:  # the joint prior replaces the members' own priors, this image's too
+                members = [int(m) for m in groups[g].images]
+                graph.add(joint_parameter_prior(joint, g, [parameter_key(m) for m in members]))
+                remove = [own_prior.pop(m) for m in members if m in own_prior]
+            elif np.any(img.parameter_covariance):
+                own_at = graph.size()
                 graph.add(sensor_parameter_prior(img, parameter_key(int(i))))
         for row in np.flatnonzero(problem.image_index == i):
             j = int(problem.point_index[row])
@@ -128,13 +140,15 @@ def solve_incremental(problem: BundleProblem, order: ArrayLike | None = None, re
                 obs = ImageObservation(problem.images[k], problem.measurements[r], problem.measurement_covariances[r])
                 graph.add(explicit_projection_factor(obs, problem.frame, ground_key(j), parameter_key(k)))
         try:
-            isam.update(graph, values)
+            result = isam.update(graph, values, remove)
         except RuntimeError as exc:
             raise GaugeError(
                 f"ISAM2 could not add image {int(i)}: the images added so far do not yet determine their parameters "
                 "and points (e.g. a parameter without a prior, seen with no control point). Add first the images whose "
                 f"priors or control points fix the datum (order=), or use solve_bundle. GTSAM: {str(exc).strip().splitlines()[0]}"
             ) from exc
+        if own_at is not None and g is not None:
+            own_prior[int(i)] = int(result.getNewFactorsIndices()[own_at])
         if progress is not None:
             progress(added, len(order), f"image {int(i)}")
     for _ in range(3):
