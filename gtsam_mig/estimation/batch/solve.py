@@ -24,6 +24,7 @@ from gtsam_mig.estimation.batch.inputs import BatchObservations
 from gtsam_mig.estimation.batch.results import OBSERVATION_DTYPE, POINT_DTYPE, BatchResult, _raw
 from gtsam_mig.estimation.mig import MAX_CONDITION, check_solver_settings
 from gtsam_mig.geodesy.frames import as_3d_crs
+from gtsam_mig.geometry.correlation import JointParameterCovariance
 from gtsam_mig.plumbing import compiled, distributed
 from gtsam_mig.plumbing.errors import InputError, ShapeError
 from gtsam_mig.plumbing.progress import Progress
@@ -82,6 +83,7 @@ def geoposition_many(
     workers: int = 1,
     scheduler: str | None = None,
     client: Any = None,
+    correlation: JointParameterCovariance | None = None,
 ) -> BatchResult:
     """Multi-image geoposition N ground points, each with covariance and blunder statistics.
 
@@ -118,6 +120,11 @@ def geoposition_many(
     client : dask.distributed.Client, optional
         Run the chunks on this client's cluster. On any cluster the results are the same as in
         one process.
+    correlation : JointParameterCovariance, optional
+        Known correlations between the sensors' parameter errors (one block per sensor): every
+        point is then re-solved from its independent solution with its full 2n x 2n weight
+        (:mod:`gtsam_mig.estimation.batch.correlated`; with ``max_rejections`` the rejections are
+        decided with independent images first).
 
     Returns
     -------
@@ -149,7 +156,12 @@ def geoposition_many(
             raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
     with _normal_pages():
         result = _solve(observations, settings, chunk_size, start, progress, int(workers), scheduler, client)
-        return _snoop_many(observations, result, settings, max_rejections, chunk_size, start)
+        result = _snoop_many(observations, result, settings, max_rejections, chunk_size, start)
+    if correlation is not None:
+        from gtsam_mig.estimation.batch.correlated import refine_correlated
+
+        result = refine_correlated(observations, result, correlation, step_tolerance)
+    return result
 
 
 @contextmanager
