@@ -156,7 +156,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
     from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, with_parameter_correlation
     from gtsam_mig.imagery.stack import footprint
     from gtsam_mig.io.bundle_outputs import check_point_pairs, output_names, read_point_pairs, write_outputs
-    from gtsam_mig.io.correlation_spec import read_image_correlation_spec
+    from gtsam_mig.io.correlation_spec import file_acquisition, read_image_correlation_spec
     from gtsam_mig.io.gcp import read_gcp_files
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
@@ -203,7 +203,7 @@ def run_bundle(args: argparse.Namespace) -> dict:
         check_point_pairs(pairs, setup.point_ids, args.pairs)
     if args.correlation is not None:
         acquisitions = [ImageAcquisition.from_digitalglobe(im.isd, im.image_id) if im.isd is not None
-                        else ImageAcquisition(im.image_id) for im in images]
+                        else file_acquisition(im.path, im.image_id) for im in images]
         joint = read_image_correlation_spec(args.correlation, [im.image_id for im in images],
                                             [m.parameter_covariance for m in setup.models], acquisitions)
         setup = with_parameter_correlation(setup, joint)

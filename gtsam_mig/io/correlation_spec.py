@@ -31,6 +31,7 @@ Times are ISO 8601 UTC strings or seconds (all of one kind).
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -206,8 +207,8 @@ def _acquisitions(
 
 def observation_file_acquisitions(path: str | Path) -> list[ImageAcquisition]:
     """Sensor id and acquisition time of each image of a JSON observation document, where its
-    sensor file carries them (``digitalglobe_isd``: SATID and the middle line's time); other
-    images get their id only. The document must be valid (:func:`~gtsam_mig.io.observation_file.read_observation_file`)."""
+    sensor file carries them (``digitalglobe_isd``: SATID and the middle line's time; an RPC file:
+    :func:`file_acquisition`); other images get their id only. The document must be valid (:func:`~gtsam_mig.io.observation_file.read_observation_file`)."""
     from gtsam_mig.sensors.dg_isd import read_digitalglobe_isd
 
     path = Path(path)
@@ -216,10 +217,63 @@ def observation_file_acquisitions(path: str | Path) -> list[ImageAcquisition]:
     for index, entry in enumerate(document["images"]):
         name = str(entry.get("id", index))
         sensor = entry["sensor"]
-        if sensor.get("type") == "digitalglobe_isd":
-            file = Path(sensor["path"])
-            image = read_digitalglobe_isd(file if file.is_absolute() else path.parent / file)
-            out.append(ImageAcquisition.from_digitalglobe(image, name))
+        file = Path(sensor["path"]) if isinstance(sensor.get("path"), str) else None
+        file = None if file is None else (file if file.is_absolute() else path.parent / file)
+        if sensor.get("type") == "digitalglobe_isd" and file is not None:
+            out.append(ImageAcquisition.from_digitalglobe(read_digitalglobe_isd(file), name))
+        elif file is not None and file.exists():
+            out.append(file_acquisition(file, name))
         else:
             out.append(ImageAcquisition(name))
     return out
+
+
+#: Where RPC and image metadata files state the sensor and the acquisition time (first match wins):
+#: DigitalGlobe RPC/IMD XML (SATID; FIRSTLINETIME, EARLIESTACQTIME), Airbus DIMAP (MISSION and
+#: MISSION_INDEX; IMAGING_DATE + IMAGING_TIME), JSON RPC documents (``sensor``/``acquisition_date``),
+#: GDAL metadata of NITF and GeoTIFF files (NITF_ISORCE / NITF_IDATIM).
+_XML_TIMES = ("FIRSTLINETIME", "EARLIESTACQTIME", "IMAGING_TIME")
+_XML_SENSORS = ("SATID", "MISSION")
+
+
+def file_acquisition(path: str | Path, image_id: str) -> ImageAcquisition:
+    """The sensor id and acquisition time an image's RPC or metadata file states (see
+    :data:`_XML_TIMES`), else the id alone: a time the file does not carry is never invented, and a
+    temporal model then refuses the image (:meth:`JointParameterCovariance.temporal`)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    sensor: str | None = None
+    time: str | None = None
+    if suffix in (".xml", ".dim"):
+        text = path.read_text(encoding="utf-8-sig", errors="replace")
+        for tag in _XML_SENSORS:
+            found = re.search(rf"<{tag}>\s*([^<\s]+)\s*</{tag}>", text)
+            if found:
+                index = re.search(r"<MISSION_INDEX>\s*([^<\s]+)\s*</MISSION_INDEX>", text) if tag == "MISSION" else None
+                sensor = found.group(1) + (index.group(1) if index else "")
+                break
+        for tag in _XML_TIMES:
+            found = re.search(rf"<{tag}>\s*([^<\s]+)\s*</{tag}>", text)
+            if found:
+                time = found.group(1)
+                if tag == "IMAGING_TIME":
+                    date = re.search(r"<IMAGING_DATE>\s*([^<\s]+)\s*</IMAGING_DATE>", text)
+                    time = f"{date.group(1)}T{time}" if date else None
+                break
+    elif suffix == ".json":
+        document = load_json(path)
+        if isinstance(document, dict):
+            stamp = str(document.get("acquisition_date", "") or "")
+            if re.fullmatch(r"\d{14}", stamp):  # yyyymmddhhmmss, as the JAX/IARPA RPC documents give it
+                time = f"{stamp[:4]}-{stamp[4:6]}-{stamp[6:8]}T{stamp[8:10]}:{stamp[10:12]}:{stamp[12:14]}"
+            sensor = document.get("sensor") if isinstance(document.get("sensor"), str) else None
+    elif suffix in (".ntf", ".nitf", ".tif", ".tiff"):
+        from gtsam_mig.plumbing.extras import require_rasterio
+
+        with require_rasterio().open(path) as dataset:
+            tags = dataset.tags()
+        stamp = tags.get("NITF_IDATIM", "")
+        if re.fullmatch(r"\d{14}", stamp):
+            time = f"{stamp[:4]}-{stamp[4:6]}-{stamp[6:8]}T{stamp[8:10]}:{stamp[10:12]}:{stamp[12:14]}"
+        sensor = tags.get("NITF_ISORCE") or None
+    return ImageAcquisition(image_id, sensor, np.datetime64(time.rstrip("Z")) if time else None)
