@@ -84,6 +84,7 @@ from gtsam_mig.estimation.snooping import (
     SnoopingReport,
     block_statistics,
     check_alpha,
+    inseparable_from,
     snoop,
 )
 from gtsam_mig.factors import ground_key
@@ -516,12 +517,7 @@ def _inseparable(
     if d.dof <= 2:
         return None
     s = block_statistics(d.residuals, d.measurement_covariances, d.explained_covariances, held)
-    others = np.flatnonzero(held & (s.dof > 0))
-    others = others[others != index]
-    if not len(others):
-        return None
-    runner = int(others[np.argmax(s.statistic[others])])
-    return runner if s.statistic[index] - s.statistic[runner] < separation else None
+    return inseparable_from(s, held, index, separation)
 
 
 def _withhold_robust_outliers(

@@ -439,6 +439,18 @@ class SnoopingReport:
         }
 
 
+def inseparable_from(statistics: BlockStatistics, blocks: NDArray[np.bool_], index: int, separation: float) -> int | None:
+    """The testable block among `blocks`, other than `index`, whose statistic comes within
+    `separation` of block `index`'s (module docstring, "Separability"), or None when `index` stands
+    out or has no rival."""
+    others = np.flatnonzero(blocks & (statistics.dof > 0))
+    others = others[others != index]
+    if not len(others):
+        return None
+    runner = int(others[np.argmax(statistics.statistic[others])])
+    return runner if statistics.statistic[index] - statistics.statistic[runner] < separation else None
+
+
 def snoop(
     fit: Callable[[NDArray[np.bool_]], tuple[T, FitDiagnostics]],
     n: int,
@@ -521,19 +533,15 @@ def snoop(
             stopped = f"blocks {tied.tolist()} tie at statistic {top:.6g}: the blunder cannot be identified"
             break
         if separation is not None:
-            others = np.flatnonzero(mask & (statistics.dof > 0))
-            others = others[others != worst]
-            if len(others):
-                runner = int(others[np.argmax(statistics.statistic[others])])
-                gap = top - statistics.statistic[runner]
-                if gap < separation:
-                    unresolved = (worst, runner)
-                    stopped = (
-                        f"blocks {worst} and {runner} cannot be told apart (statistics {top:.4g} and "
-                        f"{statistics.statistic[runner]:.4g}, within the separation margin {separation:.3g}): "
-                        "neither is rejected, and the fit still holds the blunder"
-                    )
-                    break
+            runner = inseparable_from(statistics, mask, worst, separation)
+            if runner is not None:
+                unresolved = (worst, runner)
+                stopped = (
+                    f"blocks {worst} and {runner} cannot be told apart (statistics {top:.4g} and "
+                    f"{statistics.statistic[runner]:.4g}, within the separation margin {separation:.3g}): "
+                    "neither is rejected, and the fit still holds the blunder"
+                )
+                break
         rejected.append(Rejection(
             index=worst,
             statistic=float(statistics.statistic[worst]),

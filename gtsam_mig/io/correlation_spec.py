@@ -263,17 +263,20 @@ def file_acquisition(path: str | Path, image_id: str) -> ImageAcquisition:
     elif suffix == ".json":
         document = load_json(path)
         if isinstance(document, dict):
-            stamp = str(document.get("acquisition_date", "") or "")
-            if re.fullmatch(r"\d{14}", stamp):  # yyyymmddhhmmss, as the JAX/IARPA RPC documents give it
-                time = f"{stamp[:4]}-{stamp[4:6]}-{stamp[6:8]}T{stamp[8:10]}:{stamp[10:12]}:{stamp[12:14]}"
+            time = _compact_time(str(document.get("acquisition_date", "") or ""))  # as JAX/IARPA RPC documents give it
             sensor = document.get("sensor") if isinstance(document.get("sensor"), str) else None
     elif suffix in (".ntf", ".nitf", ".tif", ".tiff"):
         from gtsam_mig.plumbing.extras import require_rasterio
 
         with require_rasterio().open(path) as dataset:
             tags = dataset.tags()
-        stamp = tags.get("NITF_IDATIM", "")
-        if re.fullmatch(r"\d{14}", stamp):
-            time = f"{stamp[:4]}-{stamp[4:6]}-{stamp[6:8]}T{stamp[8:10]}:{stamp[10:12]}:{stamp[12:14]}"
+        time = _compact_time(tags.get("NITF_IDATIM", ""))
         sensor = tags.get("NITF_ISORCE") or None
     return ImageAcquisition(image_id, sensor, np.datetime64(time.rstrip("Z")) if time else None)
+
+
+def _compact_time(stamp: str) -> str | None:
+    """yyyymmddhhmmss as ISO 8601, or None for anything else."""
+    if not re.fullmatch(r"\d{14}", stamp):
+        return None
+    return f"{stamp[:4]}-{stamp[4:6]}-{stamp[6:8]}T{stamp[8:10]}:{stamp[10:12]}:{stamp[12:14]}"

@@ -29,7 +29,7 @@ from gtsam_mig.estimation import accuracy, snooping
 from gtsam_mig.estimation.batch.inputs import BatchObservations
 from gtsam_mig.estimation.batch.results import BatchResult
 from gtsam_mig.geodesy.bodies import body_of
-from gtsam_mig.geodesy.frames import LocalFrames, transform
+from gtsam_mig.geodesy.frames import LocalFrames
 from gtsam_mig.geometry.correlation import JointParameterCovariance
 from gtsam_mig.plumbing.errors import ShapeError
 
@@ -111,7 +111,7 @@ def refine_correlated(observations: BatchObservations, result: BatchResult, corr
         point, jacobian = single.point_and_jacobian(np.zeros((len(group), 3)), crs)
         o = points[group]
         o["point"], o["point_ecef"] = point, ecef
-        o["point_geodetic"] = transform(ecef, body.geocentric, body.geodetic)
+        o["point_geodetic"] = single.origin_lonlath
         o["covariance_enu"] = covariance
         o["covariance"] = jacobian @ covariance @ np.swapaxes(jacobian, 1, 2)
         o["sigmas_enu"] = np.sqrt(np.diagonal(covariance, axis1=1, axis2=2))
