@@ -500,13 +500,9 @@ def _geodetic_to_enu(lonlath, origin_ecef, rotation, frame, semi_major, e2):
     n = len(lonlath)
     out = np.empty((n, 3))
     for k in range(n):
-        lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
-        sp, cp = np.sin(lat), np.cos(lat)
-        prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
+        x, y, z, _, _, _, _ = geodetic_to_ecef_point(lonlath[k, 0], lonlath[k, 1], lonlath[k, 2], semi_major, e2)
         f = frame[k]
-        dx = (prime + h) * cp * np.cos(lon) - origin_ecef[f, 0]
-        dy = (prime + h) * cp * np.sin(lon) - origin_ecef[f, 1]
-        dz = (prime * (1.0 - e2) + h) * sp - origin_ecef[f, 2]
+        dx, dy, dz = x - origin_ecef[f, 0], y - origin_ecef[f, 1], z - origin_ecef[f, 2]
         for i in range(3):
             out[k, i] = rotation[f, i, 0] * dx + rotation[f, i, 1] * dy + rotation[f, i, 2] * dz
     return out
@@ -554,8 +550,6 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
     n = len(enu)
     points = np.empty((n, 3))
     jacobians = np.empty((n if with_jacobian else 0, 3, 3))
-    b_over_a = np.sqrt(1.0 - e2)
-    second = e2 / (1.0 - e2)
     polar = False
     for k in range(n):
         f = frame[k]
@@ -563,39 +557,60 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
         x = origin_ecef[f, 0] + r[0, 0] * enu[k, 0] + r[1, 0] * enu[k, 1] + r[2, 0] * enu[k, 2]
         y = origin_ecef[f, 1] + r[0, 1] * enu[k, 0] + r[1, 1] * enu[k, 1] + r[2, 1] * enu[k, 2]
         z = origin_ecef[f, 2] + r[0, 2] * enu[k, 0] + r[1, 2] * enu[k, 1] + r[2, 2] * enu[k, 2]
-        xa, ya, za = x / semi_major, y / semi_major, z / semi_major
-        pa = np.sqrt(xa * xa + ya * ya)
-        pb = pa * b_over_a
-        norm = np.sqrt(za * za + pb * pb)
-        c, s = (pb / norm, za / norm) if norm != 0.0 else (1.0, 0.0)
-        y_phi = za + second * b_over_a * s * s * s
-        x_phi = pa - e2 * c * c * c
-        norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
-        cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
-        if not (x_phi > 0.0 and cos_phi >= 1e-6):
+        ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(x, y, z, semi_major, e2)
+        if not ok:
             polar = True
             continue
-        lat = np.arctan(y_phi / x_phi)
-        lon = np.arctan2(ya, xa)
-        prime = semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
-        h = semi_major * pa / cos_phi - prime
         points[k, 0], points[k, 1], points[k, 2] = np.degrees(lon), np.degrees(lat), h
-        if not with_jacobian:
-            continue
-        sl, cl = np.sin(lon), np.cos(lon)
-        w2 = 1.0 - e2 * sin_phi * sin_phi
-        meridian = semi_major * (1.0 - e2) / w2**1.5
-        east, north = np.degrees(1.0 / ((prime + h) * cos_phi)), np.degrees(1.0 / (meridian + h))
-        # the point's scaled east, north, up rows (scalars: numba keeps them in registers), times R'
-        e0, e1 = -sl * east, cl * east
-        n0, n1, n2 = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
-        u0, u1, u2 = cos_phi * cl, cos_phi * sl, sin_phi
-        out = jacobians[k]
-        for j in range(3):
-            out[0, j] = e0 * r[j, 0] + e1 * r[j, 1]
-            out[1, j] = n0 * r[j, 0] + n1 * r[j, 1] + n2 * r[j, 2]
-            out[2, j] = u0 * r[j, 0] + u1 * r[j, 1] + u2 * r[j, 2]
+        if with_jacobian:
+            geodetic_jacobian_point(lon, sin_phi, cos_phi, h, r, semi_major, e2, jacobians[k])
     return points, jacobians, polar
+
+
+@compiled.jit(inline=True)
+def ecef_to_geodetic_point(x, y, z, semi_major, e2):
+    """One body-fixed point X, Y, Z to geodetic (ok, lon, lat in radians, h, sin lat, cos lat),
+    for compiled loops: the formula PROJ's ``cart`` evaluates (see :func:`_enu_to_geodetic`);
+    not ok within 1e-6 rad of a pole or for a non-finite point."""
+    b_over_a = np.sqrt(1.0 - e2)
+    second = e2 / (1.0 - e2)
+    xa, ya, za = x / semi_major, y / semi_major, z / semi_major
+    pa = np.sqrt(xa * xa + ya * ya)
+    pb = pa * b_over_a
+    norm = np.sqrt(za * za + pb * pb)
+    c, s = (pb / norm, za / norm) if norm != 0.0 else (1.0, 0.0)
+    y_phi = za + second * b_over_a * s * s * s
+    x_phi = pa - e2 * c * c * c
+    norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
+    cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
+    if not (x_phi > 0.0 and cos_phi >= 1e-6):
+        return False, 0.0, 0.0, 0.0, 0.0, 1.0
+    lat = np.arctan(y_phi / x_phi)
+    lon = np.arctan2(ya, xa)
+    prime = semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
+    h = semi_major * pa / cos_phi - prime
+    return True, lon, lat, h, sin_phi, cos_phi
+
+
+@compiled.jit(inline=True)
+def geodetic_jacobian_point(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2, out):
+    """d(lon, lat in degrees, h)/d(ENU) (into the 3x3 `out`) at a geodetic point (`lon` in radians,
+    sin and cos of its latitude, `h`) for the ENU frame whose rows in ECEF are `to_enu`:
+    diag(scales) R(point) R(frame)' as in :func:`_geodetic_jacobian`, for compiled loops."""
+    sl, cl = np.sin(lon), np.cos(lon)
+    w2 = 1.0 - e2 * sin_phi * sin_phi
+    prime = semi_major / np.sqrt(w2)
+    meridian = semi_major * (1.0 - e2) / w2**1.5
+    east, north = np.degrees(1.0 / ((prime + h) * cos_phi)), np.degrees(1.0 / (meridian + h))
+    # the point's scaled east, north, up rows (scalars: numba keeps them in registers), times R'
+    e0, e1 = -sl * east, cl * east
+    n0, n1, n2 = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
+    u0, u1, u2 = cos_phi * cl, cos_phi * sl, sin_phi
+    r = to_enu
+    for j in range(3):
+        out[0, j] = e0 * r[j, 0] + e1 * r[j, 1]
+        out[1, j] = n0 * r[j, 0] + n1 * r[j, 1] + n2 * r[j, 2]
+        out[2, j] = u0 * r[j, 0] + u1 * r[j, 1] + u2 * r[j, 2]
 
 
 @compiled.jit
@@ -613,17 +628,30 @@ def _frames_at(origins_ecef, semi_major, e2):
     if polar:
         return lonlath, ecef, rotation, polar
     for k in range(n):
-        lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
-        sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
-        prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
-        ecef[k, 0] = (prime + h) * cp * cl
-        ecef[k, 1] = (prime + h) * cp * sl
-        ecef[k, 2] = (prime * (1.0 - e2) + h) * sp
-        r = rotation[k]
-        r[0, 0], r[0, 1], r[0, 2] = -sl, cl, 0.0
-        r[1, 0], r[1, 1], r[1, 2] = -sp * cl, -sp * sl, cp
-        r[2, 0], r[2, 1], r[2, 2] = cp * cl, cp * sl, sp
+        ecef[k, 0], ecef[k, 1], ecef[k, 2], sl, cl, sp, cp = geodetic_to_ecef_point(
+            lonlath[k, 0], lonlath[k, 1], lonlath[k, 2], semi_major, e2)
+        enu_rotation_point(sl, cl, sp, cp, rotation[k])
     return lonlath, ecef, rotation, polar
+
+
+@compiled.jit(inline=True)
+def geodetic_to_ecef_point(lon, lat, h, semi_major, e2):
+    """One geodetic point (lon, lat in degrees, h) to body-fixed X, Y, Z, with the sines and
+    cosines of its longitude and latitude, for compiled loops: the closed form of
+    :func:`_geodetic_to_enu`."""
+    lon, lat = np.radians(lon), np.radians(lat)
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
+    return (prime + h) * cp * cl, (prime + h) * cp * sl, (prime * (1.0 - e2) + h) * sp, sl, cl, sp, cp
+
+
+@compiled.jit(inline=True)
+def enu_rotation_point(sl, cl, sp, cp, out):
+    """:func:`_enu_rotation` of one point (the sines and cosines of its longitude and latitude)
+    into the 3x3 `out`, for compiled loops."""
+    out[0, 0], out[0, 1], out[0, 2] = -sl, cl, 0.0
+    out[1, 0], out[1, 1], out[1, 2] = -sp * cl, -sp * sl, cp
+    out[2, 0], out[2, 1], out[2, 2] = cp * cl, cp * sl, sp
 
 
 def _enu_rotation(lon: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -72,6 +72,27 @@ class Chunk:
     block: slice | None = None
 
 
+class Workspace:
+    """Scratch arrays that successive chunks of one batch reuse.
+
+    A chunk's row arrays are tens of MB; allocated afresh for each chunk, every one of their
+    pages is zeroed by the kernel on first touch (a tenth of the batch's time at 10^5 points,
+    as system time). One workspace serves one chunk at a time: the serial loop of
+    :func:`gtsam_mig.estimation.batch.geoposition_many` shares one; Dask tasks each get none.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, NDArray[np.float64]] = {}
+
+    def take(self, name: str, shape: tuple[int, ...]) -> NDArray[np.float64]:
+        """An uninitialised float array of `shape`, the same memory for the same `name` each time."""
+        size = int(np.prod(shape))
+        buffer = self._buffers.get(name)
+        if buffer is None or len(buffer) < size:
+            buffer = self._buffers[name] = np.empty(size)
+        return buffer[:size].reshape(shape)
+
+
 class _Failures:
     """Per-point errors of one chunk: the first error of a point is the one reported."""
 
@@ -116,8 +137,10 @@ class _ChunkSolver:
     sensor evaluation per Gauss-Newton iteration, where GTSAM's route needs two).
     """
 
-    def __init__(self, sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings):
+    def __init__(self, sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings,
+                 workspace: Workspace | None = None):
         self.sensors = sensors
+        self.workspace = Workspace() if workspace is None else workspace
         self.chunk = chunk
         self.settings = settings
         self.n = len(chunk.n_images)
@@ -137,7 +160,8 @@ class _ChunkSolver:
         m = len(self.row_point)
         # The current linearisation of every row (module docstring of observations.py), packed in
         # one row of 20 numbers so that storing an evaluation is one scatter, not five.
-        self.linearisation = np.zeros((m, _PACKED))
+        # (every row is written by evaluate() before it is read)
+        self.linearisation = self.workspace.take("linearisation", (m, _PACKED))
         self.residual = self.linearisation[:, _RESIDUAL]                            # g(X) - x
         self.partials = self.linearisation[:, _PARTIALS].reshape(m, 2, 3)           # B in ENU
         self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)       # W^-1 = C_m + A C_p A'
@@ -277,9 +301,8 @@ class _ChunkSolver:
             return None
 
     def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
-        """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta."""
-        if compiled.enabled():
-            return kernels.predicted_chi_square(self.linearisation, rows, starts, delta)
+        """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
+        (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
         predicted = np.einsum("mki,mi->mk", self.whitened_partials[rows], delta[np.repeat(np.arange(len(delta)), np.diff(starts))])
         return np.add.reduceat(np.sum((predicted + self.whitened_residual[rows]) ** 2, axis=1), starts[:-1])
 
@@ -325,15 +348,19 @@ class _ChunkSolver:
             same = len(mine) and np.all(heights == heights[0])
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
-        ends = np.empty((2, len(c.image_index), 3))  # every row of an alive point is set below
+        ends = self.workspace.take("ends", (2, len(c.image_index), 3))  # every row of an alive point is set below
         for j, local, h in groups:
 
-            def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h):
+            def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h) -> None:
                 ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
-                return _ray_ends(ground, partials, sensor.crs)
+                if compiled.enabled() and sensor.crs == body_of(sensor.crs).geodetic:
+                    flat = kernels.ray_ends(ends, local[sub], ground, partials, DEFAULT_HALF_SEPARATION_M)
+                    if flat >= 0:
+                        raise _horizontal_ray(ground[flat])
+                    return
+                ends[0, local[sub]], ends[1, local[sub]] = _ray_ends(ground, partials, sensor.crs)
 
-            for sub, (point, rate) in _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local]):
-                ends[0, local[sub]], ends[1, local[sub]] = point, rate
+            _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local])
         points = self.alive(points)
         if not len(points):
             return
@@ -376,25 +403,16 @@ class _ChunkSolver:
             points = points[iterations[points] < s.max_iterations]
             if not len(points):
                 return
-            normal, gradient, chi_square = normals[points], gradients[points], chi_squares[points]
-            rows, starts = self.rows_of(points)
-            delta, solvable = solve_3x3(normal, gradient)
             iterations[points] += 1
-            step = np.linalg.norm(delta, axis=1)
-            self.failures.add(points[~solvable], DegenerateGeometryError,
+            delta, kind = self.steps(points, normals[points], gradients[points], chi_squares[points])
+            self.failures.add(points[kind == _SINGULAR], DegenerateGeometryError,
                               "the normal equations B'WB are singular: the rays are (nearly) parallel")
-            infinite = solvable & ~np.isfinite(step)
-            for k in np.nonzero(infinite)[0]:
+            for k in np.nonzero(kind == _NOT_FINITE)[0]:
                 self.failures.add([points[k]], ConvergenceError,
                                   f"the Gauss-Newton step is not finite at iteration {iterations[points[k]]}")
-            good = solvable & ~infinite
-            # The linearised error drop error(0) - error(Delta) = Delta' N Delta / 2, formed as
-            # GTSAM's linear.error differences are (mig._iterate).
-            drop = 0.5 * chi_square - 0.5 * self.predicted_chi_square(np.where(good[:, None], delta, 0.0), rows, starts)
-            in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * drop))
-            negligible = good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))
+            negligible, trying = kind == _NEGLIGIBLE, kind == _TRIAL
             x[points[negligible]] += delta[negligible]  # not evaluated there: finish() steps to first order
-            trial, trial_delta = points[good & ~negligible], delta[good & ~negligible]
+            trial, trial_delta = points[trying], delta[trying]
             accepted = []
             for _ in range(MAX_HALVINGS):
                 if not len(trial):
@@ -418,32 +436,68 @@ class _ChunkSolver:
             points = np.sort(np.concatenate(accepted)) if accepted else points[:0]
             points = self.alive(points)
 
+    def solution_frames(self, frames: _Frames, x: NDArray[np.float64], points: NDArray[np.intp]):
+        """Per point of `points` at its solution `x[points]` (ENU of `frames`): the point in the
+        result CRS, geodetic, and ECEF; the shift (start ENU) from where its linearisation was
+        taken to there; d(start ENU)/d(solution ENU) = R_start R_solution' (B at the solution is
+        B M, so C^g there is M' C^g M; eigenvalues, steps and statistics do not depend on the
+        frame); and d(result CRS)/d(solution ENU)."""
+        start_index = frames.index(points)
+        local, crs = frames.frames, self.settings.crs
+        body = local.body
+        if compiled.enabled() and crs == body.geodetic:
+            *found, away_from_poles = kernels.solution_frames(
+                x[points], local.origin_ecef, local.rotation, start_index, self.linearised_at[points],
+                body.semi_major_m, body.eccentricity_squared)
+            if away_from_poles:
+                return tuple(found)
+        ecef = to_geocentric(local.to_crs(x[points], crs, start_index), crs, body)
+        at = LocalFrames(ecef, body)
+        # The solution's frame origin is its ECEF point after a round trip through geodetic
+        # coordinates (~1e-7 m with PROJ), where mig.geoposition evaluates: step there.
+        shift = local.from_ecef(at.origin_ecef, start_index) - self.linearised_at[points]
+        to_solution = local.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
+        point, jacobian = at.point_and_jacobian(np.zeros((len(points), 3)), crs)
+        return point, at.origin_lonlath, ecef, shift, to_solution, jacobian
+
+    def steps(self, points: NDArray[np.intp], normal: NDArray[np.float64], gradient: NDArray[np.float64],
+              chi_square: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+        """Per point: the Gauss-Newton step Delta = N^-1 B'W f (eq 4) and its kind (_TRIAL,
+        _NEGLIGIBLE, _SINGULAR, _NOT_FINITE)."""
+        s = self.settings
+        rows, starts = self.rows_of(points)
+        if compiled.enabled():
+            delta, _, kind = kernels.gauss_newton_steps(normal, gradient, chi_square, self.linearisation, rows, starts,
+                                                        s.step_tolerance, SIGMA_TOLERANCE)
+            return delta, kind
+        delta, solvable = solve_3x3(normal, gradient)
+        step = np.linalg.norm(delta, axis=1)
+        infinite = solvable & ~np.isfinite(step)
+        good = solvable & ~infinite
+        # The linearised error drop error(0) - error(Delta) = Delta' N Delta / 2, formed as
+        # GTSAM's linear.error differences are (mig._iterate).
+        drop = 0.5 * chi_square - 0.5 * self.predicted_chi_square(np.where(good[:, None], delta, 0.0), rows, starts)
+        in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * drop))
+        kind = np.full(len(points), _TRIAL, dtype=np.int8)
+        kind[good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))] = _NEGLIGIBLE
+        kind[~solvable], kind[infinite] = _SINGULAR, _NOT_FINITE
+        return delta, kind
+
     # -- the solution's covariance and diagnostics (mig.geoposition after the iteration) ----------
     def finish(self, frames: _Frames, x: NDArray[np.float64], points: NDArray[np.intp], out: NDArray[np.void],
                rows_out: NDArray[np.void]) -> None:
         """Covariance, CE90/LE90 and statistics of `points` at their solutions `x[points]` (ENU of
         `frames`), from the last linearisation (points whose last trial step was rejected are
         evaluated again); C^g is reported in the ENU frame at the solution."""
-        s, crs = self.settings, self.settings.crs
+        s = self.settings
         stale = points[~self.current[points]]
         if len(stale):
             self.evaluate(frames, x[stale], stale)
         points = self.alive(points)
         if not len(points):
             return
-        start_index = frames.index(points)
-        body = frames.frames.body
-        ecef = to_geocentric(frames.frames.to_crs(x[points], crs, start_index), crs, body)
-        at = LocalFrames(ecef, body)
-        # The solution's frame origin is its ECEF point after a round trip through geodetic
-        # coordinates (~1e-7 m with PROJ), where mig.geoposition evaluates: step there.
-        self.advance(points, frames.frames.from_ecef(at.origin_ecef, start_index) - self.linearised_at[points])
-        # d(start ENU)/d(solution ENU) = R_start R_solution': B at the solution is B M, so
-        # C^g there is M' C^g M; eigenvalues, steps and statistics do not depend on the frame.
-        if compiled.enabled():
-            to_solution = kernels.frame_changes(frames.frames.rotation, start_index, at.rotation)
-        else:
-            to_solution = frames.frames.rotation[start_index] @ np.swapaxes(at.rotation, 1, 2)
+        point, geodetic, ecef, shift, to_solution, jacobian = self.solution_frames(frames, x, points)
+        self.advance(points, shift)
         normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
@@ -467,9 +521,8 @@ class _ChunkSolver:
             if not len(points):
                 return
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
-            inverse, ecef, to_solution = inverse[~degenerate], ecef[~degenerate], to_solution[~degenerate]
-            at = LocalFrames(ecef, body)
-        point, jacobian = at.point_and_jacobian(np.zeros((len(points), 3)), crs)
+            inverse, to_solution, jacobian = inverse[~degenerate], to_solution[~degenerate], jacobian[~degenerate]
+            point, geodetic, ecef = point[~degenerate], geodetic[~degenerate], ecef[~degenerate]
         covariance, step, in_sigmas, covariance_enu, covariance_crs = (
             kernels.point_covariances if compiled.enabled() else point_covariances
         )(inverse, gradient, normal, to_solution, jacobian)
@@ -503,7 +556,7 @@ class _ChunkSolver:
         o = out if whole else _raw(out)[points].view(POINT_DTYPE)
         o["point"] = point
         o["point_ecef"] = ecef
-        o["point_geodetic"] = at.origin_lonlath
+        o["point_geodetic"] = geodetic
         o["covariance"] = covariance_crs
         o["covariance_enu"] = covariance_enu
         o["sigmas_enu"] = np.sqrt(np.diagonal(covariance_enu, axis1=1, axis2=2))
@@ -586,6 +639,10 @@ _WHITENED_RESIDUAL, _WHITENED_PARTIALS = slice(12, 14), slice(14, 20)
 _PACKED = 20
 
 
+#: Kinds of a Gauss-Newton step (kernels.gauss_newton_steps).
+_TRIAL, _NEGLIGIBLE, _SINGULAR, _NOT_FINITE = 0, 1, 2, 3
+
+
 #: The upper triangle (i <= j) of a 3x3 matrix, and where each of its 9 entries is in that list.
 _UPPER_I, _UPPER_J = np.triu_indices(3)
 
@@ -636,9 +693,13 @@ def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor
     rise = step[:, 2]
     flat = ~(np.abs(rise) > 1e-9 * np.maximum(np.abs(step[:, 0]), np.abs(step[:, 1])))
     if flat.any():
-        raise DegenerateGeometryError(f"a ray is horizontal at {point[np.argmax(flat)].tolist()}: it does not cross "
-                                      "the height planes of the start")
+        raise _horizontal_ray(point[np.argmax(flat)])
     return point, step * (DEFAULT_HALF_SEPARATION_M / rise)[:, None]
+
+
+def _horizontal_ray(point: NDArray[np.float64]) -> DegenerateGeometryError:
+    return DegenerateGeometryError(f"a ray is horizontal at {point.tolist()}: it does not cross the height planes "
+                                   "of the start")
 
 
 def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -727,7 +788,8 @@ class _Frames:
 
 
 def solve_chunk(sensors: Sequence[SensorModel], chunk: Chunk, settings: BatchSettings, out: NDArray[np.void] | None = None,
-                rows_out: NDArray[np.void] | None = None):
+                rows_out: NDArray[np.void] | None = None, workspace: Workspace | None = None):
     """Geoposition one chunk: (points (n,) POINT_DTYPE -- `out` when given --, rows in chunk
-    order -- `rows_out` when given --, errors by local index); `out` and `rows_out` must be zeros."""
-    return _ChunkSolver(sensors, chunk, settings).solve(out, rows_out)
+    order -- `rows_out` when given --, errors by local index); `out` and `rows_out` must be zeros;
+    `workspace` the scratch arrays to reuse (:class:`Workspace`)."""
+    return _ChunkSolver(sensors, chunk, settings, workspace).solve(out, rows_out)

@@ -18,6 +18,12 @@ import math
 import numpy as np
 
 from gtsam_mig.estimation.snooping import REDUNDANCY_FLOOR, block_2x2
+from gtsam_mig.geodesy.frames import (
+    ecef_to_geodetic_point,
+    enu_rotation_point,
+    geodetic_jacobian_point,
+    geodetic_to_ecef_point,
+)
 from gtsam_mig.plumbing.compiled import jit
 
 
@@ -124,23 +130,6 @@ def normal_equations(linearisation, rows, starts):
 
 
 @jit
-def predicted_chi_square(linearisation, rows, starts, delta):
-    """Per point: sum |L^-1 (B Delta + g(X) - x)|^2, the linearised cost after the step Delta."""
-    n = len(starts) - 1
-    out = np.empty(n)
-    for p in range(n):
-        d0, d1, d2 = delta[p, 0], delta[p, 1], delta[p, 2]
-        total = 0.0
-        for q in range(starts[p], starts[p + 1]):
-            w = linearisation[rows[q]]
-            e0 = w[14] * d0 + w[15] * d1 + w[16] * d2 + w[12]
-            e1 = w[17] * d0 + w[18] * d1 + w[19] * d2 + w[13]
-            total += e0 * e0 + e1 * e1
-        out[p] = total
-    return out
-
-
-@jit
 def advance(linearisation, rows, starts, shift):
     """r <- r + B shift and L^-1 r <- L^-1 r + L^-1 B shift for the rows of each point."""
     for p in range(len(starts) - 1):
@@ -204,20 +193,6 @@ def solution_rows(linearisation, rows, starts, covariance):
             if t > statistic[worst[p]]:
                 worst[p] = q
     return residual, standardized, statistic, dof, p_value, redundancy, worst, definite
-
-
-@jit
-def frame_changes(start_rotation, start_index, solution_rotation):
-    """R_start R_solution' per point (frame ``start_index[k]`` of the start's frames): d(start
-    ENU)/d(solution ENU), the numpy form's ``start_rotation[start_index] @ solution_rotation^T``."""
-    n = len(start_index)
-    out = np.empty((n, 3, 3))
-    for k in range(n):
-        a, b = start_rotation[start_index[k]], solution_rotation[k]
-        for i in range(3):
-            for j in range(3):
-                out[k, i, j] = a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2]
-    return out
 
 
 @jit
@@ -409,3 +384,112 @@ def ray_intersections(point, rate, rows, starts, semi_major, e2):
         x0 = (y0 - lower_factor[1, 0] * x1 - lower_factor[2, 0] * x2) / lower_factor[0, 0]
         points[k, 0], points[k, 1], points[k, 2] = o0 + x0, o1 + x1, o2 + x2
     return points, normal
+
+
+@jit
+def ray_ends(ends, local, ground, partials, half_separation):
+    """``chunk._ray_ends`` of one sensor whose frame is its body's geodetic coordinates, written
+    into the start's rows: ``ends[0, local[i]]`` the ray's point `ground[i]` and ``ends[1, local[i]]``
+    its direction, the null vector of the ground partials B (sec 2.2), per `half_separation` m of
+    height. Returns the first row whose ray is horizontal (the caller refuses it), -1 if none."""
+    for i in range(len(local)):
+        b = partials[i]
+        d0 = b[0, 1] * b[1, 2] - b[0, 2] * b[1, 1]
+        d1 = b[0, 2] * b[1, 0] - b[0, 0] * b[1, 2]
+        d2 = b[0, 0] * b[1, 1] - b[0, 1] * b[1, 0]
+        if not (abs(d2) > 1e-9 * max(abs(d0), abs(d1))):
+            return i
+        scale = half_separation / d2
+        row = local[i]
+        ends[0, row, 0], ends[0, row, 1], ends[0, row, 2] = ground[i, 0], ground[i, 1], ground[i, 2]
+        ends[1, row, 0], ends[1, row, 1], ends[1, row, 2] = d0 * scale, d1 * scale, d2 * scale
+    return -1
+
+
+@jit
+def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts, step_tolerance, sigma_tolerance):
+    """Per point (rows ``rows[starts[k]:starts[k + 1]]``): the Gauss-Newton step Delta = N^-1 B'W f
+    (eq 4; :func:`solve_3x3`), its length, and its kind: 0 a step to try, 1 negligible (length <=
+    `step_tolerance` m, or the linearised error drop Delta' N Delta, from the cost before and
+    after, <= `sigma_tolerance` squared), 2 N singular,
+    3 not finite."""
+    n = len(starts) - 1
+    delta = np.empty((n, 3))
+    step = np.empty(n)
+    kind = np.empty(n, dtype=np.int8)
+    lower = np.empty((3, 3))
+    for k in range(n):
+        if not _cholesky_3x3(normal[k], lower):
+            delta[k, 0] = delta[k, 1] = delta[k, 2] = 0.0
+            step[k], kind[k] = 0.0, 2
+            continue
+        y0 = gradient[k, 0] / lower[0, 0]
+        y1 = (gradient[k, 1] - lower[1, 0] * y0) / lower[1, 1]
+        y2 = (gradient[k, 2] - lower[2, 0] * y0 - lower[2, 1] * y1) / lower[2, 2]
+        d2 = y2 / lower[2, 2]
+        d1 = (y1 - lower[2, 1] * d2) / lower[1, 1]
+        d0 = (y0 - lower[1, 0] * d1 - lower[2, 0] * d2) / lower[0, 0]
+        delta[k, 0], delta[k, 1], delta[k, 2] = d0, d1, d2
+        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        step[k] = length
+        if not np.isfinite(length):
+            kind[k] = 3
+            continue
+        total = 0.0
+        for q in range(starts[k], starts[k + 1]):
+            w = linearisation[rows[q]]
+            e0 = w[14] * d0 + w[15] * d1 + w[16] * d2 + w[12]
+            e1 = w[17] * d0 + w[18] * d1 + w[19] * d2 + w[13]
+            total += e0 * e0 + e1 * e1
+        drop = 0.5 * chi_square[k] - 0.5 * total
+        in_sigmas = np.sqrt(max(0.0, 2.0 * drop))
+        kind[k] = 1 if (length <= step_tolerance or in_sigmas <= sigma_tolerance) else 0
+    return delta, step, kind
+
+
+@jit
+def solution_frames(x, origin_ecef, rotation, start_index, linearised_at, semi_major, e2):
+    """``_ChunkSolver.solution_frames`` in one loop where the result is in the body's geodetic
+    coordinates, with the numbers of its chain of compiled conversions (so, to rounding, the
+    numpy form's): the solution `x[k]` (ENU of start frame ``start_index[k]``) to geodetic p1 and
+    its ECEF point X1 (reported); the solution's frame at X1 (origin X2 after the round trip
+    through geodetic p2, where mig.geoposition evaluates, and rotation R2); the shift R_start (X2 -
+    X0) - ``linearised_at[k]``; R_start R2'; and the geodetic p3 of the frame's origin with d(p3)/d(ENU).
+    Returns (p3, p2, X1, shift, R_start R2', d(p3)/d(ENU), away from the poles); the last is False
+    when some point is within 1e-6 rad of a pole (the caller then takes pyproj's route)."""
+    n = len(x)
+    point = np.empty((n, 3))
+    geodetic = np.empty((n, 3))
+    ecef = np.empty((n, 3))
+    shift = np.empty((n, 3))
+    to_solution = np.empty((n, 3, 3))
+    jacobian = np.empty((n, 3, 3))
+    here = np.empty((3, 3))
+    for k in range(n):
+        f = start_index[k]
+        r, o = rotation[f], origin_ecef[f]
+        x0, x1, x2 = x[k, 0], x[k, 1], x[k, 2]
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(o[0] + r[0, 0] * x0 + r[1, 0] * x1 + r[2, 0] * x2,
+                                                       o[1] + r[0, 1] * x0 + r[1, 1] * x1 + r[2, 1] * x2,
+                                                       o[2] + r[0, 2] * x0 + r[1, 2] * x1 + r[2, 2] * x2, semi_major, e2)
+        if not ok:
+            return point, geodetic, ecef, shift, to_solution, jacobian, False
+        e = ecef[k]
+        e[0], e[1], e[2], _, _, _, _ = geodetic_to_ecef_point(np.degrees(lon), np.degrees(lat), h, semi_major, e2)
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(e[0], e[1], e[2], semi_major, e2)
+        if not ok:
+            return point, geodetic, ecef, shift, to_solution, jacobian, False
+        g = geodetic[k]
+        g[0], g[1], g[2] = np.degrees(lon), np.degrees(lat), h
+        o0, o1, o2, sl, cl, sp, cp = geodetic_to_ecef_point(g[0], g[1], g[2], semi_major, e2)
+        enu_rotation_point(sl, cl, sp, cp, here)
+        for i in range(3):
+            shift[k, i] = r[i, 0] * (o0 - o[0]) + r[i, 1] * (o1 - o[1]) + r[i, 2] * (o2 - o[2]) - linearised_at[k, i]
+            for j in range(3):
+                to_solution[k, i, j] = r[i, 0] * here[j, 0] + r[i, 1] * here[j, 1] + r[i, 2] * here[j, 2]
+        ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(o0, o1, o2, semi_major, e2)
+        if not ok:
+            return point, geodetic, ecef, shift, to_solution, jacobian, False
+        point[k, 0], point[k, 1], point[k, 2] = np.degrees(lon), np.degrees(lat), h
+        geodetic_jacobian_point(lon, sin_phi, cos_phi, h, here, semi_major, e2, jacobian[k])
+    return point, geodetic, ecef, shift, to_solution, jacobian, True

@@ -19,7 +19,7 @@ from pyproj import CRS
 
 from gtsam_mig.estimation import snooping
 from gtsam_mig.estimation.batch import kernels
-from gtsam_mig.estimation.batch.chunk import BatchSettings, Chunk, solve_chunk
+from gtsam_mig.estimation.batch.chunk import BatchSettings, Chunk, Workspace, solve_chunk
 from gtsam_mig.estimation.batch.inputs import BatchObservations
 from gtsam_mig.estimation.batch.results import OBSERVATION_DTYPE, POINT_DTYPE, BatchResult, _raw
 from gtsam_mig.estimation.mig import MAX_CONDITION, check_solver_settings
@@ -203,11 +203,11 @@ def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size:
         # its rows too where they are one block of the input.
         points = np.zeros(observations.n_points, POINT_DTYPE)
         rows = np.zeros(len(observations), OBSERVATION_DTYPE)
-        solved = []
+        solved, workspace = [], Workspace()
         for piece in pieces:
             solved.append(solve_chunk(observations.sensors, piece, settings,
                                       points[piece.first:piece.first + len(piece.n_images)],
-                                      None if piece.block is None else rows[piece.block]))
+                                      None if piece.block is None else rows[piece.block], workspace))
             if progress is not None:
                 progress(piece.first + len(piece.n_images), observations.n_points, "geopositioning")
         return assemble(observations, settings, pieces, solved, points, rows)
