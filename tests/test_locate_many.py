@@ -141,3 +141,60 @@ def test_locate_many_reads_the_images_match_and_bundle_read(tmp_path, capsys):
     for j in results[0]:
         np.testing.assert_allclose([float(results[1][j][c]) for c in ("x", "y", "z", "ce90")],
                                    [float(results[0][j][c]) for c in ("x", "y", "z", "ce90")], rtol=1e-9)
+
+
+def test_locate_many_with_correlated_images(scene, capsys):
+    """--correlation: each point equals correlated MIG on its own images (geoposition(...,
+    correlation=) over the same joint C_p), and differs from the independent batch."""
+    import json
+
+    from gtsam_mig.geometry.correlation import JointParameterCovariance
+
+    folder, paths, ties, rpcs = scene
+    ids = [p.stem for p in paths]
+    spec = folder / "pass.json"
+    spec.write_text(json.dumps({"format": "gtsam-mig-correlation", "version": 1, "model": "same_pass", "rho": 0.8,
+                                "images": {i: {"pass": "p1"} for i in ids}}))
+    argv = ["locate-many", str(ties), "--images", *map(str, paths), "--pixel-sigma", "0.3",
+            "--assumed-bias", "4", "--assumed-rand", "0.3", "--force", "--out"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumedAccuracyWarning)
+        assert main([*argv, str(folder / "plain.npz")]) == 0
+        assert main([*argv, str(folder / "joint.npz"), "--correlation", str(spec)]) == 0
+        models = [BiasedRPCModel(r, assumed_bias_m=4.0, assumed_rand_m=0.3) for r in rpcs]
+    assert "images correlated (1 group(s)): reliability not computed" in capsys.readouterr().out
+    plain, joint = read_batch_npz(folder / "plain.npz"), read_batch_npz(folder / "joint.npz")
+    assert "max_undetectable_shift" in plain and "max_undetectable_shift" not in joint
+    table = read_tiepoints(ties)
+    for name in ("p1", "p2", "p3"):
+        k = table.point_ids.index(name)
+        rows = [r for r in range(len(table.image_index)) if table.point_index[r] == k]
+        obs = [rpc_observation(models[ids.index(table.image_ids[table.image_index[r]])], table.pixels[r], 0.3)
+               for r in rows]
+        shared = JointParameterCovariance.same_pass([o.sensor.parameter_covariance for o in obs], ["p1"] * len(obs),
+                                                    0.8, [o.image_id for o in obs])
+        single = geoposition(obs, correlation=shared)
+        found = joint["points"][k]
+        np.testing.assert_allclose(found["covariance_enu"], single.covariance_enu, rtol=0,
+                                   atol=1e-9 * np.abs(single.covariance_enu).max())
+        np.testing.assert_allclose(found["ce90"], single.ce90, rtol=1e-9)
+        np.testing.assert_allclose(found["chi_square"], single.reference_variance.chi_square, rtol=1e-7, atol=1e-9)
+        # a shared bias does not average out over the images: the point is less certain than independence says
+        assert found["ce90"] > plain["points"][k]["ce90"] * 1.2
+
+
+def test_locate_many_correlation_refusals(scene, capsys):
+    folder, paths, ties, _ = scene
+    base = ["locate-many", str(ties), "--images", *map(str, paths), "--out", str(folder / "r.csv"), "--force"]
+    assert main([*base, "--error-model", "matching", "--same-pass-rho", "0.5"]) == 2
+    assert "need --error-model rpc" in capsys.readouterr().err
+    assert main([*base, "--correlation", str(folder / "missing.json"), "--assumed-bias", "4",
+                 "--assumed-rand", "0.3"]) == 2
+    assert "missing.json: no such file" in capsys.readouterr().err
+    assert main([*base, "--correlation", str(folder / "missing.json"), "--same-pass-rho", "0.5"]) == 2
+    assert "not both" in capsys.readouterr().err
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumedAccuracyWarning)
+        code = main([*base, "--same-pass-rho", "0.5", "--assumed-bias", "4", "--assumed-rand", "0.3"])
+    # the triplet's RPC files state no sensor or time: the passes cannot be read from them
+    assert code == 2 and "--same-pass-rho" in capsys.readouterr().err

@@ -37,6 +37,11 @@ def add_locate_many_parser(commands: argparse._SubParsersAction) -> None:
     many.add_argument("--assumed-bias", type=nonnegative_float, help="ERR_BIAS (m) to assume where a file has none")
     many.add_argument("--assumed-rand", type=nonnegative_float, help="ERR_RAND (m) to assume where a file has none")
     many.add_argument("--crs", help="result frame, e.g. EPSG:32631 (default EPSG:4979, the RPCs' own)")
+    many.add_argument("--correlation", type=Path, metavar="SPEC.json",
+                      help="known correlations between the images (a gtsam-mig-correlation JSON document): every "
+                           "point is then solved with its full 2n x 2n weight C_m + A C_p A' (needs --error-model rpc)")
+    many.add_argument("--same-pass-rho", type=float, metavar="R",
+                      help="images of one pass (from the images' files) share a fraction R of each parameter's error")
     many.add_argument("--chunk-size", type=positive_int, default=20_000, help="points solved together (default 20000)")
     many.add_argument("--workers", type=positive_int, default=1,
                       help="Dask worker processes on an embedded local cluster (default 1 = no Dask: on one "
@@ -67,8 +72,17 @@ def run_locate_many(args: argparse.Namespace) -> None:
             as_3d_crs(args.crs)
         except InputError as exc:
             raise InputError(f"--crs {args.crs}: {exc}") from None
+    correlated = args.correlation is not None or args.same_pass_rho is not None
+    if args.correlation is not None and args.same_pass_rho is not None:
+        raise InputError("give --correlation or --same-pass-rho, not both")
+    if correlated and args.error_model != "rpc":
+        raise InputError("--correlation and --same-pass-rho correlate the images' sensor-parameter errors: they need "
+                         "--error-model rpc (with --error-model matching the images have none)")
+    if args.correlation is not None and not args.correlation.is_file():
+        raise InputError(f"--correlation {args.correlation}: no such file")
     sensors, extra = {}, {}
-    for image in load_images(args.images):
+    images = load_images(args.images)
+    for image in images:
         if args.error_model == "rpc":
             model = BiasedRPCModel(image.rpc, assumed_bias_m=args.assumed_bias, assumed_rand_m=args.assumed_rand)
             extra[image.image_id] = model.random_covariance
@@ -77,20 +91,44 @@ def run_locate_many(args: argparse.Namespace) -> None:
             sensors[image.image_id] = image.rpc
     ties = read_tiepoints(args.tie_file)
     observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
+    joint = _joint_covariance(args, observations, images) if correlated else None
     result = geoposition_many(observations, crs=args.crs, chunk_size=args.chunk_size, progress=ProgressBar(),
-                              workers=args.workers, scheduler=args.scheduler)
+                              workers=args.workers, scheduler=args.scheduler, correlation=joint)
     from gtsam_mig.estimation.reliability import batch_reliability
 
-    reliability = batch_reliability(observations, result)
+    # Baarda's reliability figures assume independent images (as `locate` says for one point).
+    reliability = None if joint is not None else batch_reliability(observations, result)
     write_batch_results(args.out, result, reliability)
     summary = result.summary()
     print(f"{summary['points']} points from {summary['observations']} measurements in {len(sensors)} images: "
           + ", ".join(f"{k} {v}" for k, v in summary["status"].items())
           + f"; converged {summary['converged']}, suspect {summary['suspect']}; median CE90 "
           f"{summary['median_ce90']:.3f} m, LE90 {summary['median_le90']:.3f} m ({summary['crs']}); "
-          f"{int((~reliability.testable & result.ok).sum())} points not testable by residuals in some direction")
+          + (f"{int((~reliability.testable & result.ok).sum())} points not testable by residuals in some direction"
+             if reliability is not None else
+             f"images correlated ({len(joint.groups)} group(s)): reliability not computed, it assumes independent images"))
     for k, message in list(result.errors.items())[:10]:
         print(f"  point {result.point_ids[k]}: {result.points['status'][k]}: {message}")
     if len(result.errors) > 10:
         print(f"  ... and {len(result.errors) - 10} more (see the message column)")
     print(f"wrote {args.out}")
+
+
+def _joint_covariance(args: argparse.Namespace, observations, images):
+    """The images' joint C_p from --correlation or --same-pass-rho, in the batch's image order,
+    with sensor ids and times from the images' files (:func:`gtsam_mig.io.correlation_spec.image_acquisition`)."""
+    from gtsam_mig.geometry.correlation import JointParameterCovariance, pass_labels
+    from gtsam_mig.io.correlation_spec import image_acquisition, read_image_correlation_spec
+    from gtsam_mig.plumbing.errors import InputError
+
+    by_id = {image.image_id: image for image in images}
+    ids = list(observations.image_ids)
+    covariances = [sensor.parameter_covariance for sensor in observations.sensors]
+    acquisitions = [image_acquisition(by_id[i]) for i in ids]
+    if args.correlation is not None:
+        return read_image_correlation_spec(args.correlation, ids, covariances, acquisitions)
+    try:
+        passes = pass_labels(acquisitions)
+    except InputError as exc:
+        raise InputError(f"--same-pass-rho: {exc} (or declare the passes in a --correlation document)") from exc
+    return JointParameterCovariance.same_pass(covariances, passes, args.same_pass_rho, ids)

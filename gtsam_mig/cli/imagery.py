@@ -151,12 +151,11 @@ def run_match(args: argparse.Namespace) -> dict:
 @command
 def run_bundle(args: argparse.Namespace) -> dict:
     """The ``bundle`` command: adjusted RPCs and reports in ``--out``; returns the summary."""
-    from gtsam_mig.geometry.correlation import ImageAcquisition
     from gtsam_mig.geometry.dem import DEM
     from gtsam_mig.imagery.rpc_bundle import adjust, build_problem, with_parameter_correlation
     from gtsam_mig.imagery.stack import footprint
     from gtsam_mig.io.bundle_outputs import check_point_pairs, output_names, read_point_pairs, write_outputs
-    from gtsam_mig.io.correlation_spec import file_acquisition, read_image_correlation_spec
+    from gtsam_mig.io.correlation_spec import image_acquisition, read_image_correlation_spec
     from gtsam_mig.io.gcp import read_gcp_files
     from gtsam_mig.io.images import load_images
     from gtsam_mig.io.tiepoints import read_tiepoints
@@ -202,10 +201,9 @@ def run_bundle(args: argparse.Namespace) -> dict:
     if pairs is not None:
         check_point_pairs(pairs, setup.point_ids, args.pairs)
     if args.correlation is not None:
-        acquisitions = [ImageAcquisition.from_digitalglobe(im.isd, im.image_id) if im.isd is not None
-                        else file_acquisition(im.path, im.image_id) for im in images]
         joint = read_image_correlation_spec(args.correlation, [im.image_id for im in images],
-                                            [m.parameter_covariance for m in setup.models], acquisitions)
+                                            [m.parameter_covariance for m in setup.models],
+                                            [image_acquisition(im) for im in images])
         setup = with_parameter_correlation(setup, joint)
     bar(2, 4, "problem built")
     solving = ProgressBar(eta=False)  # robust passes differ in cost: the first is the longest

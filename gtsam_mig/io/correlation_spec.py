@@ -34,7 +34,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,6 +51,9 @@ from gtsam_mig.geometry.observations import ImageObservation
 from gtsam_mig.plumbing.errors import FileFormatError, InputError
 from gtsam_mig.plumbing.strict_json import check_keys
 from gtsam_mig.plumbing.strict_json import load as load_json
+
+if TYPE_CHECKING:
+    from gtsam_mig.imagery.stack import StackImage
 
 FORMAT_NAME = "gtsam-mig-correlation"
 FORMAT_VERSION = 1
@@ -234,6 +237,14 @@ def observation_file_acquisitions(path: str | Path) -> list[ImageAcquisition]:
 #: GDAL metadata of NITF and GeoTIFF files (NITF_ISORCE / NITF_IDATIM).
 _XML_TIMES = ("FIRSTLINETIME", "EARLIESTACQTIME", "IMAGING_TIME")
 _XML_SENSORS = ("SATID", "MISSION")
+
+
+def image_acquisition(image: StackImage) -> ImageAcquisition:
+    """The sensor id and acquisition time of a loaded image: from its DigitalGlobe ISD where one
+    was read (physical models), else what its file states (:func:`file_acquisition`)."""
+    if image.isd is not None:
+        return ImageAcquisition.from_digitalglobe(image.isd, image.image_id)
+    return file_acquisition(image.path, image.image_id)
 
 
 def file_acquisition(path: str | Path, image_id: str) -> ImageAcquisition:
