@@ -111,22 +111,28 @@ class _Failures:
                 self.messages[int(k)] = message if message is not None else str(error)
 
 
-def _guarded(evaluate: Callable[[NDArray[np.intp]], Any], rows: NDArray[np.intp], failures: _Failures,
-             row_point: NDArray[np.intp]) -> list[tuple[NDArray[np.intp], Any]]:
-    """`evaluate` on `rows`, splitting in halves around rows that raise a MigError.
+def _guarded(evaluate: Callable[[slice | NDArray[np.intp]], Any], count: int, failures: _Failures,
+             point_of: Callable[[NDArray[np.intp]], NDArray[np.intp]], subset: NDArray[np.intp] | None = None,
+             ) -> list[tuple[slice | NDArray[np.intp], Any]]:
+    """`evaluate` on positions `subset` of `count` (all of them, as ``slice(None)``, when None),
+    splitting in halves around positions that raise a MigError.
 
     A sensor refuses a whole vectorised call for one bad point (outside its domain, a
-    non-converging image-to-ground); bisection finds those rows in O(k log m) calls, fails
-    their points with the sensor's own message, and keeps the results of all other rows.
+    non-converging image-to-ground); bisection finds those positions in O(k log m) calls, fails
+    their points (``point_of(positions)``) with the sensor's own message, and keeps the results of
+    all other positions.
     """
+    where = slice(None) if subset is None else subset
     try:
-        return [(rows, evaluate(rows))]
+        return [(where, evaluate(where))]
     except MigError as error:
-        if len(rows) == 1:
-            failures.add(row_point[rows], error)
+        subset = np.arange(count) if subset is None else subset
+        if len(subset) == 1:
+            failures.add(point_of(subset), error)
             return []
-        half = len(rows) // 2
-        return _guarded(evaluate, rows[:half], failures, row_point) + _guarded(evaluate, rows[half:], failures, row_point)
+        half = len(subset) // 2
+        return (_guarded(evaluate, count, failures, point_of, subset[:half])
+                + _guarded(evaluate, count, failures, point_of, subset[half:]))
 
 
 class _ChunkSolver:
@@ -157,6 +163,7 @@ class _ChunkSolver:
             self.frame_of_sensor.append(match)
         self.parameter_covariances = [np.asarray(s.parameter_covariance, dtype=float) for s in sensors]
         self.rows_by_sensor = [np.nonzero(chunk.image_index == j)[0] for j in range(len(sensors))]
+        self.points_by_sensor = [self.row_point[rows] for rows in self.rows_by_sensor]
         m = len(self.row_point)
         # The current linearisation of every row (module docstring of observations.py), packed in
         # one row of 20 numbers so that storing an evaluation is one scatter, not five.
@@ -213,20 +220,30 @@ class _ChunkSolver:
         if grounds is None:
             alive = self.failures.alive[points]
             return self.evaluate(frames, enu[alive], points[alive]) if alive.any() else points[:0]
-        position = np.full(self.n, -1)
-        position[points] = np.arange(len(points))
+        every = len(points) == self.n  # all points, in order: each row's point is its own position
+        if not every:
+            position = np.full(self.n, -1)
+            position[points] = np.arange(len(points))
         for j, sensor_rows in enumerate(self.rows_by_sensor):
-            which = position[self.row_point[sensor_rows]]
-            taken = which >= 0
-            if not taken.any():
+            which = self.points_by_sensor[j]
+            if not every:
+                which = position[which]
+                taken = which >= 0
+                if not taken.any():
+                    continue
+                sensor_rows, which = sensor_rows[taken], which[taken]
+            if not len(sensor_rows):
                 continue
-            rows, which = sensor_rows[taken], which[taken]
+            rows = sensor_rows
             ground, jacobian = grounds[self.frame_of_sensor[j]]
 
-            def project(sub: NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which):
+            def project(sub: slice | NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which):
                 return sensor.project(ground[which[sub]])
 
-            for sub, projection in _guarded(project, np.arange(len(rows)), self.failures, self.row_point[rows]):
+            def point_of(sub: NDArray[np.intp], rows=rows) -> NDArray[np.intp]:
+                return self.row_point[rows[sub]]
+
+            for sub, projection in _guarded(project, len(rows), self.failures, point_of):
                 if compiled.enabled():
                     definite = kernels.store_rows(
                         self.linearisation, rows[sub], projection.image, self.chunk.measurements,
@@ -297,7 +314,7 @@ class _ChunkSolver:
             def convert(sub: NDArray[np.intp]):
                 return [frames.frames.point_and_jacobian(enu[sub], crs, frames.index(points[sub])) for crs in self.frames_used]
 
-            _guarded(convert, np.arange(len(points)), self.failures, points)
+            _guarded(convert, len(points), self.failures, lambda sub: points[sub])
             return None
 
     def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
@@ -351,7 +368,7 @@ class _ChunkSolver:
         ends = self.workspace.take("ends", (2, len(c.image_index), 3))  # every row of an alive point is set below
         for j, local, h in groups:
 
-            def rays(sub: NDArray[np.intp], sensor=self.sensors[j], local=local, h=h) -> None:
+            def rays(sub: slice | NDArray[np.intp], sensor=self.sensors[j], local=local, h=h) -> None:
                 ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
                 if compiled.enabled() and sensor.crs == body_of(sensor.crs).geodetic:
                     flat = kernels.ray_ends(ends, local[sub], ground, partials, DEFAULT_HALF_SEPARATION_M)
@@ -360,7 +377,7 @@ class _ChunkSolver:
                     return
                 ends[0, local[sub]], ends[1, local[sub]] = _ray_ends(ground, partials, sensor.crs)
 
-            _guarded(rays, np.arange(len(local)), self.failures, self.row_point[local])
+            _guarded(rays, len(local), self.failures, lambda sub, local=local: self.row_point[local[sub]])
         points = self.alive(points)
         if not len(points):
             return
