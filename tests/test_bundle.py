@@ -12,7 +12,7 @@ from gtsam_mig.estimation.bundle import evaluation as bundle
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.geodesy.frames import LocalFrame
-from gtsam_mig.plumbing.errors import GaugeError, GeometryError, InputError, ShapeError
+from gtsam_mig.plumbing.errors import CovarianceError, GaugeError, GeometryError, InputError, ShapeError
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +64,16 @@ def test_schur_equals_the_per_observation_route(path, monkeypatch):
         assert _relative(points[j], reference.point_covariance(j)) < 1e-9
     for i, cov in enumerate(fast.parameter_covariances()):
         assert _relative(cov, reference.parameter_covariance(i)) < 1e-9
+    # images 3 and 4 share points (strip neighbours): their cross-covariance is on every route
+    assert _relative(fast.parameter_pair_covariance(3, 4), reference.parameter_pair_covariance(3, 4)) < 1e-9
+    assert _relative(fast.parameter_pair_covariance(4, 3), reference.parameter_pair_covariance(3, 4).T) < 1e-9
+    if path == "banded":  # far apart on the strip: outside the band
+        with pytest.raises(CovarianceError, match="within its band"):
+            fast.parameter_pair_covariance(0, 11)
+    else:
+        assert _relative(fast.parameter_pair_covariance(0, 11), reference.parameter_pair_covariance(0, 11)) < 1e-9
+    with pytest.raises(InputError, match="twice"):
+        fast.parameter_pair_covariance(2, 2)
     assert _relative(fast.diagnostics().explained_covariances, reference.diagnostics().explained_covariances) < 1e-9
 
 

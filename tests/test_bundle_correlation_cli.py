@@ -86,3 +86,60 @@ def test_bad_pairs_and_correlation_are_refused_before_the_work(inputs, tmp_path,
         assert code != 0
         assert message in capsys.readouterr().err
         assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_adjusted_rpcs_with_their_posterior_reproduce_the_block_accuracy(inputs, capsys):
+    """bundle writes posterior_correlation.json; locate-many on the adjusted RPCs with it gives
+    every tie point the bundle's own CE90 and LE90, which the RPC files alone (scalar ERR_BIAS,
+    independent images) understate."""
+    folder, ties, _, _ = inputs
+    summary = _run(folder, ties, "posterior")
+    out = folder / "posterior"
+    assert summary["posterior_correlation"] == {"file": "posterior_correlation.json", "images": ["img_01", "img_02", "img_03"],
+                                                "pairs": 3, "pairs_uncorrelated": 0}
+    document = json.loads((out / "posterior_correlation.json").read_text())
+    assert [c["image"] for c in document["covariances"]] == ["img_01", "img_02", "img_03"]
+    adjusted = [str(out / f"img_0{k}.vrt") for k in (1, 2, 3)]
+    located = {}
+    for name, extra in (("alone", []), ("posterior", ["--correlation", str(out / "posterior_correlation.json")])):
+        target = folder / f"located_{name}.csv"
+        assert main(["locate-many", str(ties), "--images", *adjusted, "--pixel-sigma", "0.2", "--force",
+                     "--out", str(target), *extra]) == 0
+        with target.open() as handle:
+            located[name] = {r["point_id"]: r for r in csv.DictReader(handle)}
+    capsys.readouterr()
+    with (out / "points.csv").open() as handle:
+        block = {r["point_id"]: r for r in csv.DictReader(handle) if r["kind"] == "tie"}
+    assert len(block) == 40
+    for key in ("ce90", "le90"):
+        posterior = [float(located["posterior"][p][key]) / float(block[p][key]) for p in block]
+        alone = [float(located["alone"][p][key]) / float(block[p][key]) for p in block]
+        np.testing.assert_allclose(posterior, 1.0, rtol=1e-3)
+        assert max(alone) < 0.8  # the images' shared posterior error averaged down as if independent
+
+
+def test_posterior_document_is_refused_where_its_covariances_are_not_applied(inputs, tmp_path, capsys):
+    """A reader that does not put the document's own C_p into its sensors gets an error, not an answer
+    with the file's ERR_BIAS in their place."""
+    from gtsam_mig.io.correlation_spec import read_image_correlation_spec, replaced_covariances
+    from gtsam_mig.plumbing.errors import FileFormatError, InputError
+
+    folder = inputs[0]
+    path = folder / "posterior" / "posterior_correlation.json"
+    if not path.exists():
+        _run(folder, inputs[1], "posterior")
+    own = replaced_covariances(path)
+    ids = ["img_01", "img_02", "img_03"]
+    joint = read_image_correlation_spec(path, ids, [own[i] for i in ids])
+    np.testing.assert_array_equal(joint.block(0, 0), own["img_01"])
+    with pytest.raises(InputError, match="does not have it"):
+        read_image_correlation_spec(path, ids, [4.0 * own[i] for i in ids])
+    document = json.loads(path.read_text())
+    document["covariances"].append(document["covariances"][0])
+    twice = tmp_path / "twice.json"
+    twice.write_text(json.dumps(document))
+    with pytest.raises(FileFormatError, match="given twice"):
+        replaced_covariances(twice)
+    code = main(["locate-many", str(inputs[1]), "--images", *map(str, PATHS[:2]), "--assumed-bias", "4",
+                 "--assumed-rand", "0.1", "--out", str(tmp_path / "r.csv"), "--correlation", str(path)])
+    assert code == 2 and "replaces the C_p of image 'img_03', which is not among --images" in capsys.readouterr().err

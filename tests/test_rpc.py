@@ -177,6 +177,24 @@ def test_biased_model_partials_and_prior():
     assert np.all(np.diag(obs.measurement_covariance) > 0.04)
 
 
+def test_parameter_covariance_replaced():
+    """with_parameter_covariance: C_p replaced (checked), ERR_RAND's part kept and the source said."""
+    from gtsam_mig.plumbing.errors import CovarianceError, ShapeError
+
+    model = BiasedRPCModel(read_rpc(DATA / "rpc_IKONOS.txt").model)
+    prior = model.parameter_covariance.copy()
+    posterior = np.array([[3.0, 0.4], [0.4, 1.5]])
+    replaced = model.with_parameter_covariance(posterior, "a bundle's posterior")
+    np.testing.assert_array_equal(replaced.parameter_covariance, posterior)
+    np.testing.assert_array_equal(replaced.random_covariance, model.random_covariance)
+    assert replaced.error_source.startswith("C_p from a bundle's posterior; ") and "ERR_RAND" in replaced.error_source
+    np.testing.assert_array_equal(model.parameter_covariance, prior)  # the original is untouched
+    with pytest.raises(ShapeError):
+        model.with_parameter_covariance(np.eye(3), "x")
+    with pytest.raises(CovarianceError):
+        model.with_parameter_covariance([[1.0, 2.0], [2.0, 1.0]], "x")
+
+
 @pytest.mark.parametrize("affine", [False, True])
 def test_image_to_ground_with_partials_is_image_to_ground_and_project_there(affine):
     """The Newton iteration's last evaluation is at the point it returns: the same point as

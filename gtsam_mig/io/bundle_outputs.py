@@ -33,6 +33,8 @@ from numpy.typing import NDArray
 
 from gtsam_mig.imagery.rpc_bundle import GLOBAL_ALPHA, AdjustmentResult, ImageStatistics
 from gtsam_mig.imagery.stack import StackImage
+from gtsam_mig.io.posterior_correlation import FILE_NAME as POSTERIOR_FILE
+from gtsam_mig.io.posterior_correlation import posterior_correlation
 from gtsam_mig.io.reports import POINT_HEADER, RELIABILITY_HEADER, point_rows, write_csv, write_points_geojson
 from gtsam_mig.io.rpc_writer import write_rpc_text, write_rpc_vrt
 from gtsam_mig.plumbing.errors import CovarianceError, FileFormatError, GeometryError, InputError
@@ -174,7 +176,8 @@ def write_outputs(result: AdjustmentResult, out: str | Path, global_alpha: float
     ``<image>.tif``), ``<image>.vrt`` for raster inputs (the image with the adjusted RPC),
     ``images.csv``, ``points.csv``, ``points.geojson``, ``residuals.csv`` (every image
     observation: :data:`RESIDUAL_HEADER`), ``gcp_report.csv`` (with GCPs), ``pairs.csv`` (with
-    `pairs`: :data:`PAIR_HEADER`) and ``summary.json``.
+    `pairs`: :data:`PAIR_HEADER`), ``posterior_correlation.json`` (the adjusted RPC images' full posterior, for
+    ``locate-many --correlation``: :mod:`gtsam_mig.io.posterior_correlation`) and ``summary.json``.
     Returns the summary, with ``rpc_check``: for every image, the largest
     pixel difference between the re-read RPC (by :func:`read_rpc`) and the adjusted model at the
     adjusted points, and the global test at level `global_alpha`.
@@ -229,7 +232,13 @@ def write_outputs(result: AdjustmentResult, out: str | Path, global_alpha: float
     written.append(str(write_csv(out / "residuals.csv", RESIDUAL_HEADER, residual_rows(result))))
     if pairs:
         written.append(str(write_csv(out / "pairs.csv", PAIR_HEADER, pair_rows(result, pairs))))
+    document, posterior = posterior_correlation(result)
+    if document is not None:
+        path = out / POSTERIOR_FILE
+        path.write_text(json.dumps(document, indent=1), encoding="utf-8")
+        written.append(str(path))
     summary = result.to_dict(global_alpha)
+    summary["posterior_correlation"] = posterior
     summary["rpc_check_max_px"] = checks
     summary["accuracy_written"] = accuracy
     if isd_checks:
@@ -243,7 +252,7 @@ def output_names(image_ids: Sequence[str]) -> list[str]:
     """The names of the files :func:`write_outputs` may write for images `image_ids` (checked before a run)."""
     per_image = [name for i in image_ids for name in (f"{i}_rpc.txt", f"{i}.vrt", f"{i}_isd.xml")]
     return per_image + ["images.csv", "points.csv", "points.geojson", "gcp_report.csv", "residuals.csv", "summary.json",
-                        "report.html", "pairs.csv"]
+                        "report.html", "pairs.csv", POSTERIOR_FILE]
 
 
 def _bias_metres(rpc: RPCModel, covariance_px: NDArray[np.float64]) -> float:

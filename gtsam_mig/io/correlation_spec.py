@@ -62,7 +62,7 @@ _COMMON = ("format", "version", "model", "images")
 _KEYS = {
     "same_pass": _COMMON + ("rho", "max_gap_seconds"),
     "temporal": _COMMON + ("parameter_groups",),
-    "blocks": _COMMON + ("cross_covariances", "shared_fraction"),
+    "blocks": _COMMON + ("cross_covariances", "shared_fraction", "covariances"),
 }
 
 
@@ -154,11 +154,51 @@ def _correlation(
                 raise FileFormatError(f'{where}: "matrix" must be a list of rows')
             cross[(pair[0], pair[1])] = entry["matrix"]
         shared = _number(document, "shared_fraction") if "shared_fraction" in document else None
+        for name, own in _replaced(document).items():  # they must be in the sensors already
+            given = covariances[ids.index(name)] if name in ids else None
+            if given is None or np.shape(given) != own.shape or not np.allclose(given, own, rtol=1e-9, atol=0.0):
+                raise InputError(f"the document replaces the own C_p of image {name!r} (an adjustment's posterior, which "
+                                 "the image's file cannot carry), and the sensor here does not have it: give the "
+                                 "images to a reader that applies them first (gtsam-mig locate-many --correlation, or "
+                                 "gtsam_mig.io.correlation_spec.replaced_covariances)")
         return JointParameterCovariance.from_blocks(covariances, cross, ids, shared_fraction=shared)
     except (ValueError, TypeError) as exc:
         if isinstance(exc, (InputError, FileFormatError)):
             raise
         raise FileFormatError(f"{model} correlation document: {exc}") from exc
+
+
+def replaced_covariances(path: str | Path) -> dict[str, NDArray[np.float64]]:
+    """The images' own C_p,i that a ``blocks`` document replaces (its ``"covariances"``: a bundle
+    adjustment's posterior, :mod:`gtsam_mig.io.posterior_correlation`), by image id; empty when it
+    replaces none. A reader applies them to its sensors before building the joint
+    (:meth:`~gtsam_mig.sensors.rpc_error.BiasedRPCModel.with_parameter_covariance`)."""
+    document = load_json(path)
+    try:
+        return _replaced(document) if isinstance(document, dict) else {}
+    except FileFormatError as exc:
+        raise FileFormatError(str(exc), path) from exc
+
+
+def _replaced(document: dict[str, Any]) -> dict[str, NDArray[np.float64]]:
+    entries = document.get("covariances", [])
+    if not isinstance(entries, list):
+        raise FileFormatError('"covariances" must be a list')
+    out = {}
+    for k, entry in enumerate(entries):
+        where = f"covariances[{k}]"
+        if not isinstance(entry, dict):
+            raise FileFormatError(f"{where} must be an object")
+        check_keys(entry, ("image", "matrix"), where)
+        if not isinstance(entry.get("image"), str) or not isinstance(entry.get("matrix"), list):
+            raise FileFormatError(f'{where}: "image" must be an image id and "matrix" a list of rows')
+        if entry["image"] in out:
+            raise FileFormatError(f"{where}: image {entry['image']!r} is given twice")
+        try:
+            out[entry["image"]] = np.asarray(entry["matrix"], dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise FileFormatError(f"{where}: the matrix is not numbers: {exc}") from exc
+    return out
 
 
 def _number(document: dict[str, Any], key: str) -> float:

@@ -16,6 +16,7 @@ model at all (:func:`gtsam_mig.estimation.hourglass.hourglass_observations` work
 
 from __future__ import annotations
 
+import copy
 import warnings
 from dataclasses import dataclass
 
@@ -24,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrame
 from gtsam_mig.plumbing.errors import InputError, UnknownAccuracyError
-from gtsam_mig.plumbing.validation import finite_array, finite_number
+from gtsam_mig.plumbing.validation import covariance_matrix, finite_array, finite_number
 from gtsam_mig.sensors.base import Projection, SensorModel
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel
 
@@ -129,6 +130,17 @@ class BiasedRPCModel(SensorModel):
     @property
     def parameter_covariance(self) -> NDArray[np.float64]:
         return self._covariance
+
+    def with_parameter_covariance(self, covariance: ArrayLike, source: str) -> BiasedRPCModel:
+        """This model with C_p replaced by `covariance` (k x k, symmetric positive semi-definite),
+        e.g. a bundle adjustment's full posterior, which the file's scalar ERR_BIAS cannot carry;
+        `source` says where it comes from (in :attr:`error_source`). ERR_RAND is kept."""
+        k = self.n_parameters
+        replaced = covariance_matrix(covariance, k, "parameter covariance", allow_singular=True)
+        model = copy.copy(self)
+        model._covariance = replaced
+        model.error_source = f"C_p from {source}; {self.error_source.split('; ', 1)[-1]}"
+        return model
 
     @property
     def reference_height(self) -> float:

@@ -107,6 +107,27 @@ class _CovarianceEngine:
             return self.marginals.marginalCovariance(parameter_key(i)) if k_i else np.zeros((0, 0))
         return self.reduced.image_covariances([i], [i])[0, :k_i, :k_i].copy()
 
+    def parameter_pair(self, i: int, j: int) -> NDArray[np.float64]:
+        """cov(p_i, p_j) (k_i, k_j): C_cc[i, j] of the reduced camera system; the factors route:
+        GTSAM's joint marginal.
+
+        Raises
+        ------
+        CovarianceError
+            The banded route holds no block for images outside its band.
+        """
+        k_i, k_j = (self.evaluator.problem.images[t].n_parameters for t in (i, j))
+        if self.evaluator.idle[i] or self.evaluator.idle[j]:
+            return np.full((k_i, k_j), np.nan)
+        if self.method != "schur":
+            joint = self.marginals.jointMarginalCovariance(gtsam.KeyVector([parameter_key(i), parameter_key(j)]))
+            return joint.at(parameter_key(i), parameter_key(j))
+        try:
+            return self.reduced.image_covariances([i], [j])[0, :k_i, :k_j].copy()
+        except InputError as exc:
+            raise CovarianceError(f"images {i} and {j}: the banded route of the reduced camera system holds C_cc only "
+                                  "between images within its band") from exc
+
     def parameters(self) -> list[NDArray[np.float64]]:
         if self.method != "schur":
             return [self.parameter(i) for i in range(len(self.evaluator.problem.images))]

@@ -179,6 +179,24 @@ class BundleSolution:
             raise InputError(f"image {i} has no observations and no prior: its parameters are not part of the adjustment")
         return self._covariances.parameter(int(i))
 
+    def parameter_pair_covariance(self, i: int, j: int) -> NDArray[np.float64]:
+        """The cross-covariance (k_i, k_j) of images i's and j's parameter corrections (i != j):
+        their block of C_cc, the inverse of the reduced camera system (NaN for an image whose
+        parameters are not part of the adjustment).
+
+        Raises
+        ------
+        InputError
+            `i` or `j` is not an image index, or they are the same image.
+        CovarianceError
+            On the banded route, for images that are not within its band (they share no point
+            with each other or with images between them).
+        """
+        i, j = index_array([i, j], len(self.problem.images), "image index")
+        if i == j:
+            raise InputError(f"image {i} twice: its own block is parameter_covariance({i})")
+        return self._covariances.parameter_pair(int(i), int(j))
+
     def point_covariances(self) -> NDArray[np.float64]:
         """Every point's 3x3 ENU covariance, (P, 3, 3), in one vectorised pass; NaN rows for the
         points that are not :attr:`determined`."""
