@@ -116,11 +116,25 @@ def test_adjusted_rpcs_with_their_posterior_reproduce_the_block_accuracy(inputs,
         alone = [float(located["alone"][p][key]) / float(block[p][key]) for p in block]
         np.testing.assert_allclose(posterior, 1.0, rtol=1e-3)
         assert max(alone) < 0.8  # the images' shared posterior error averaged down as if independent
+    # one point with `locate`: an observation document over the adjusted RPC files
+    from gtsam_mig.io.tiepoints import read_tiepoints
+
+    read = read_tiepoints(ties)
+    table = {(read.point_ids[p], read.image_ids[i]): xy for p, i, xy in zip(read.point_index, read.image_index, read.pixels)}
+    document = {"format": "gtsam-mig-observations", "version": 1, "crs": "EPSG:4979", "images": [
+        {"id": f"img_0{k}", "measurement": table[("t5", f"img_0{k}")].tolist(),
+         "measurement_covariance": [[0.04, 0.0], [0.0, 0.04]],
+         "sensor": {"type": "rpc", "path": str(out / f"img_0{k}_rpc.txt")}} for k in (1, 2, 3)]}
+    observations = folder / "t5.json"
+    observations.write_text(json.dumps(document))
+    assert main(["locate", str(observations), "--json", "--correlation", str(out / "posterior_correlation.json")]) == 0
+    single = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(single["ce90"], float(block["t5"]["ce90"]), rtol=1e-3)
 
 
-def test_posterior_document_is_refused_where_its_covariances_are_not_applied(inputs, tmp_path, capsys):
-    """A reader that does not put the document's own C_p into its sensors gets an error, not an answer
-    with the file's ERR_BIAS in their place."""
+def test_posterior_document_is_refused_where_its_covariances_cannot_be_applied(inputs, tmp_path, capsys):
+    """A joint read over sensors without the document's own C_p, or over a subset of its images, is an
+    error, not an answer with the files' ERR_BIAS in their place."""
     from gtsam_mig.io.correlation_spec import read_image_correlation_spec, replaced_covariances
     from gtsam_mig.plumbing.errors import FileFormatError, InputError
 
@@ -142,4 +156,4 @@ def test_posterior_document_is_refused_where_its_covariances_are_not_applied(inp
         replaced_covariances(twice)
     code = main(["locate-many", str(inputs[1]), "--images", *map(str, PATHS[:2]), "--assumed-bias", "4",
                  "--assumed-rand", "0.1", "--out", str(tmp_path / "r.csv"), "--correlation", str(path)])
-    assert code == 2 and "replaces the C_p of image 'img_03', which is not among --images" in capsys.readouterr().err
+    assert code == 2 and "replaces the C_p of image 'img_03', which is not among the images" in capsys.readouterr().err

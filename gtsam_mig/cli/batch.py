@@ -89,14 +89,10 @@ def run_locate_many(args: argparse.Namespace) -> None:
             sensors[image.image_id] = model
         else:
             sensors[image.image_id] = image.rpc
-    if args.correlation is not None:
-        from gtsam_mig.io.correlation_spec import replaced_covariances
+    if args.correlation is not None:  # a bundle's posterior replaces the files' ERR_BIAS
+        from gtsam_mig.io.correlation_spec import with_replaced_covariances
 
-        for image_id, covariance in replaced_covariances(args.correlation).items():
-            if image_id not in sensors:
-                raise InputError(f"--correlation {args.correlation}: it replaces the C_p of image {image_id!r}, "
-                                 f"which is not among --images (have {sorted(sensors)})")
-            sensors[image_id] = sensors[image_id].with_parameter_covariance(covariance, str(args.correlation))
+        sensors = with_replaced_covariances(sensors, args.correlation)
     ties = read_tiepoints(args.tie_file)
     observations = BatchObservations.from_tiepoints(ties, sensors, args.pixel_sigma, extra)
     joint = _joint_covariance(args, observations, images) if correlated else None

@@ -11,6 +11,7 @@ images' sensor files) declares known correlations between the images.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -149,6 +150,17 @@ def read_correlation(
     )
 
 
+def _with_replaced_covariances(observations: list[ImageObservation], spec: str | Path | None) -> list[ImageObservation]:
+    """`observations` with the sensors' C_p that the correlation document `spec` replaces (a
+    bundle's posterior, :func:`gtsam_mig.io.correlation_spec.with_replaced_covariances`)."""
+    if spec is None:
+        return observations
+    from gtsam_mig.io.correlation_spec import with_replaced_covariances
+
+    sensors = with_replaced_covariances({o.image_id: o.sensor for o in observations}, spec)
+    return [dataclasses.replace(o, sensor=sensors[o.image_id]) for o in observations]
+
+
 def locate_file(
     path: str | Path, evaluation: int = 0, factor: str = "batched", progress: Progress | None = None,
     correlation: str | Path | None = None, same_pass_rho: float | None = None,
@@ -159,6 +171,7 @@ def locate_file(
     from gtsam_mig.estimation.mig import geoposition
 
     observations, initial, crs = read_observations(path, evaluation)
+    observations = _with_replaced_covariances(observations, correlation)
     if factor == "explicit":
         _check_explicit_form(observations, Path(path))
     joint = read_correlation(path, observations, correlation, same_pass_rho)
@@ -241,6 +254,7 @@ def locate_file_robust(
     from gtsam_mig.factors.losses import RobustLoss
 
     observations, initial, crs = read_observations(path, evaluation)
+    observations = _with_replaced_covariances(observations, correlation)
     kernel = None if loss == "none" else RobustLoss(loss, threshold)  # type: ignore[arg-type]
     joint = read_correlation(path, observations, correlation, same_pass_rho)
     robust = geoposition_robust(observations, initial, loss=kernel, alpha=alpha, crs=crs, factor=factor,  # type: ignore[arg-type]

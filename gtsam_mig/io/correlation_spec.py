@@ -32,7 +32,7 @@ Times are ISO 8601 UTC strings or seconds (all of one kind).
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -54,6 +54,7 @@ from gtsam_mig.plumbing.strict_json import load as load_json
 
 if TYPE_CHECKING:
     from gtsam_mig.imagery.stack import StackImage
+    from gtsam_mig.sensors.base import SensorModel
 
 FORMAT_NAME = "gtsam-mig-correlation"
 FORMAT_VERSION = 1
@@ -178,6 +179,29 @@ def replaced_covariances(path: str | Path) -> dict[str, NDArray[np.float64]]:
         return _replaced(document) if isinstance(document, dict) else {}
     except FileFormatError as exc:
         raise FileFormatError(str(exc), path) from exc
+
+
+def with_replaced_covariances(sensors: Mapping[str, SensorModel], path: str | Path) -> dict[str, SensorModel]:
+    """`sensors` (by image id) with the C_p,i that the document at `path` replaces
+    (:func:`replaced_covariances`) put in, through each sensor's ``with_parameter_covariance``.
+
+    Raises
+    ------
+    InputError
+        The document replaces the C_p of an image not in `sensors`, or of one whose sensor model
+        cannot take another (only an RPC's bias model can: what a bundle's posterior is in).
+    """
+    out = dict(sensors)
+    for image_id, covariance in replaced_covariances(path).items():
+        if image_id not in out:
+            raise InputError(f"{path}: it replaces the C_p of image {image_id!r}, which is not among the images "
+                             f"(have {sorted(out)})")
+        replace = getattr(out[image_id], "with_parameter_covariance", None)
+        if replace is None:
+            raise InputError(f"{path}: it replaces the C_p of image {image_id!r}, whose sensor model "
+                             f"({type(out[image_id]).__name__}) cannot take another")
+        out[image_id] = replace(covariance, str(path))
+    return out
 
 
 def _replaced(document: dict[str, Any]) -> dict[str, NDArray[np.float64]]:
