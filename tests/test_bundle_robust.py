@@ -18,6 +18,7 @@ from gtsam_mig.estimation.bundle import (
     snoop_bundle,
     solve_bundle,
 )
+from gtsam_mig.estimation.bundle.renumbering import RenumberedEngine
 from gtsam_mig.estimation.snooping import block_statistics
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, with_blunders
 from gtsam_mig.factors.keys import ground_key, parameter_key
@@ -220,10 +221,12 @@ def test_robust_fit_converges_on_twice_seen_points_with_moderate_errors():
     assert _sigma_distance(fit.points, limit.points, covariances).max() < 0.05
     np.testing.assert_array_equal(fit.observation_statistics().failing(1e-3), limit.observation_statistics().failing(1e-3))
 
-    def ridges(solution):
-        engine = solution._covariances
-        return engine.evaluator.ridge_points(engine.evaluation, solution.used, solution.determined, cauchy,
-                                             solution.points, solution.parameters)
+    def ridges(solution):  # on the solver's own (renumbered) points and observations
+        engine, used, determined, points = solution._covariances, solution.used, solution.determined, solution.points
+        if isinstance(engine, RenumberedEngine):
+            r, engine = engine.renumbering, engine.engine
+            used, determined, points = r.internal_observations(used), r.internal_points(determined), r.internal_points(points)
+        return engine.evaluator.ridge_points(engine.evaluation, used, determined, cauchy, points, solution.parameters)
 
     early = solve_bundle(bad, loss=cauchy, max_iterations=3, step_tolerance=0.0)
     assert ridges(early) > 0 and ridges(fit) == 0  # a small step on a ridge does not end the fit

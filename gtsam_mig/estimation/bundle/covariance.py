@@ -9,14 +9,34 @@ observation's explained covariance J C_x J' for data snooping.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import TypeVar
+
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.estimation.bundle.evaluation import _Evaluation, _Evaluator
-from gtsam_mig.estimation.bundle.schur import sum_by
+from gtsam_mig.estimation.bundle.schur import blas_threads, sum_by
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.plumbing.errors import CovarianceError, InputError
+from gtsam_mig.plumbing.heap import retained_heap
+
+_R = TypeVar("_R")
+
+
+def _vectorised_pass(method: Callable[..., _R]) -> Callable[..., _R]:
+    """Run a pass over every observation as :func:`~gtsam_mig.estimation.bundle.solve_bundle` runs
+    its iterations: one BLAS thread (its products are tiny and many; woken threads only spin) and
+    large temporaries reusing the heap's pages (:mod:`gtsam_mig.plumbing.heap`)."""
+
+    @functools.wraps(method)
+    def wrapped(*args, **kwargs) -> _R:
+        with blas_threads(0), retained_heap():
+            return method(*args, **kwargs)
+
+    return wrapped
 
 
 class _CovarianceEngine:
@@ -48,6 +68,7 @@ class _CovarianceEngine:
             self._q = self.reduced.cross_products()
         return self._q
 
+    @_vectorised_pass
     def points(self) -> NDArray[np.float64]:
         if self.method != "schur":
             return np.array([self.point(j) if self.determined[j] else np.full((3, 3), np.nan) for j in range(len(self.determined))])
@@ -85,7 +106,7 @@ class _CovarianceEngine:
                 blocks = r.image_covariances(np.repeat(images_j, len(views_k)), np.tile(images_k, len(views_j)))
             except InputError as exc:
                 raise CovarianceError(
-                    f"points {j} and {k}: the banded route of the reduced camera system holds C_cc only between images "
+                    f"points {lay.label(j)} and {lay.label(k)}: the banded route of the reduced camera system holds C_cc only between images "
                     f"within its band, and images {sorted(set(images_j.tolist()))} and {sorted(set(images_k.tolist()))} "
                     "are not all within it; their joint covariance needs the dense C_cc (a smaller block, or "
                     "method='factors')"
@@ -107,6 +128,7 @@ class _CovarianceEngine:
             return self.marginals.marginalCovariance(parameter_key(i)) if k_i else np.zeros((0, 0))
         return self.reduced.image_covariances([i], [i])[0, :k_i, :k_i].copy()
 
+    @_vectorised_pass
     def parameters(self) -> list[NDArray[np.float64]]:
         if self.method != "schur":
             return [self.parameter(i) for i in range(len(self.evaluator.problem.images))]
@@ -120,6 +142,7 @@ class _CovarianceEngine:
         n = len(self.evaluator.problem.images)
         return self.reduced.image_covariances(np.arange(n), np.arange(n))
 
+    @_vectorised_pass
     def joint_blocks(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Per observation (point j, image i): cov(X_j) (M,3,3), cov(X_j, p_i) (M,3,k), cov(p_i) (M,k,k)."""
         ev, lay = self.evaluator, self.evaluator.layout
@@ -143,6 +166,7 @@ class _CovarianceEngine:
             c_ii[row, :k_i, :k_i] = joint.at(parameter_key(i), parameter_key(i))
         return c_pp, c_xp, c_ii
 
+    @_vectorised_pass
     def point_gains(self) -> NDArray[np.float64]:
         """G = cov(X_j, x) J' of every observation (M, 3, 2): the point's rows of C_x J', so that a
         bias nabla (px) in the observation moves its point by G C_m^-1 nabla (m, ENU)."""
@@ -153,6 +177,7 @@ class _CovarianceEngine:
         gain[~self.determined[self.evaluator.problem.point_index]] = 0.0
         return gain
 
+    @_vectorised_pass
     def explained(self) -> NDArray[np.float64]:
         """J C_x J' of every observation in pixels^2, from the (X_j, p_i) joint block only."""
         c_pp, c_xp, c_ii = self.joint_blocks()

@@ -35,10 +35,20 @@ class _Evaluation:
     wa: NDArray[np.float64] | None
 
 
+def observation_mask(active: ArrayLike | None, m: int) -> NDArray[np.bool_]:
+    """The (m,) boolean mask of the observations in the fit (None: all)."""
+    if active is None:
+        return np.ones(m, dtype=bool)
+    mask = np.asarray(active)
+    if mask.shape != (m,) or mask.dtype != bool:
+        raise ShapeError(f"the observation mask must be a boolean array of shape ({m},)")
+    return mask
+
+
 class _Evaluator:
     """Vectorised evaluation of every observation, prior and control point of a problem."""
 
-    def __init__(self, problem: BundleProblem):
+    def __init__(self, problem: BundleProblem, point_labels: NDArray[np.intp] | None = None):
         self.problem = problem
         images = problem.images
         # observations sorted by image: each image's rows are one contiguous slice
@@ -67,7 +77,7 @@ class _Evaluator:
         self.idle = np.array([not len(rows) and not np.any(img.parameter_covariance) for rows, img in zip(self.by_image, images)])
         self.padded |= self.idle[:, None]
         self.layout = Layout(problem.n_points, len(images), self.k, problem.point_index, problem.image_index,
-                             np.concatenate(pairs) if pairs else np.zeros(0, dtype=np.int64))
+                             np.concatenate(pairs) if pairs else np.zeros(0, dtype=np.int64), point_labels)
         crs_of: dict[int, object] = {}
         for img in images:
             crs_of.setdefault(id(img.crs), img.crs)
@@ -147,12 +157,7 @@ class _Evaluator:
         """(used observations, determined points) for an observation mask: a point left with fewer than
         two views in the fit, and no control, is not determined (held at its start)."""
         p = self.problem
-        if active is None:
-            mask = np.ones(p.n_observations, dtype=bool)
-        else:
-            mask = np.asarray(active)
-            if mask.shape != (p.n_observations,) or mask.dtype != bool:
-                raise ShapeError(f"the observation mask must be a boolean array of shape ({p.n_observations},)")
+        mask = observation_mask(active, p.n_observations)
         if self.layout.unique_blocks:  # no image measures a point twice: views are counts
             views = np.bincount(p.point_index[mask], minlength=p.n_points)
         else:

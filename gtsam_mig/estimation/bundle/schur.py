@@ -112,6 +112,9 @@ class Layout:
     #: Image pairs (i, i'), i < i', that a joint parameter prior couples, as codes i N + i'
     #: (:attr:`BundleProblem.parameter_correlation`): off-diagonal blocks of S like shared points.
     prior_pairs: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: The caller's index of each point when the solver works on renumbered points (:mod:`.renumbering`),
+    #: for messages; None: the same numbering.
+    point_labels: NDArray[np.intp] | None = None
     order: NDArray[np.intp] = field(init=False)
     starts: NDArray[np.intp] = field(init=False)
     counts: NDArray[np.intp] = field(init=False)
@@ -127,6 +130,10 @@ class Layout:
         blocks = distinct(self.point_index.astype(np.int64) * self.n_images + self.image_index).size
         object.__setattr__(self, "n_blocks", blocks)
         object.__setattr__(self, "unique_blocks", blocks == len(self.point_index))
+
+    def label(self, j: int) -> int:
+        """The caller's index of point j."""
+        return int(j if self.point_labels is None else self.point_labels[j])
 
     @property
     def n_parameters(self) -> int:
@@ -294,7 +301,7 @@ class ReducedSystem:
         except np.linalg.LinAlgError as exc:
             bad = next(j for j in range(lay.n_points) if np.linalg.eigvalsh(h_pp[j])[0] <= 0)
             raise DegenerateGeometryError(
-                f"ground point {bad} is not determined by its observations (its 3x3 normal block is singular: "
+                f"ground point {lay.label(bad)} is not determined by its observations (its 3x3 normal block is singular: "
                 "its rays are parallel or it has fewer than two views)"
             ) from exc
         self.l_inv = np.linalg.inv(lower)                       # L_j^-1, (P, 3, 3)

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from gtsam_mig.estimation import accuracy
 from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
 from gtsam_mig.estimation.bundle.problem import BundleProblem
+from gtsam_mig.estimation.bundle.renumbering import RenumberedEngine
 from gtsam_mig.estimation.relative import RelativeAccuracy, relative_accuracy
 from gtsam_mig.estimation.reliability import DEFAULT_POWER, Reliability, block_reliability
 from gtsam_mig.estimation.snooping import DEFAULT_ALPHA, BlockStatistics, FitDiagnostics, block_statistics
@@ -56,7 +57,7 @@ class BundleSolution:
     chi_square: float
     used: NDArray[np.bool_]
     determined: NDArray[np.bool_]
-    _covariances: _CovarianceEngine = field(repr=False)
+    _covariances: _CovarianceEngine | RenumberedEngine = field(repr=False)
 
     @property
     def dof(self) -> int:

@@ -21,13 +21,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
-from gtsam_mig.estimation.bundle.evaluation import _Evaluator
+from gtsam_mig.estimation.bundle.evaluation import _Evaluator, observation_mask
 from gtsam_mig.estimation.bundle.problem import BundleProblem
+from gtsam_mig.estimation.bundle.renumbering import RenumberedEngine, Renumbering
 from gtsam_mig.estimation.bundle.schur import blas_threads
 from gtsam_mig.estimation.bundle.solution import BundleSolution
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss, as_loss
 from gtsam_mig.plumbing.errors import ConvergenceError, InputError
+from gtsam_mig.plumbing.heap import retained_heap
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.plumbing.validation import finite_array
 
@@ -122,7 +124,9 @@ def solve_bundle(
     if not (np.isfinite(step_tolerance) and step_tolerance >= 0):
         raise InputError(f"step_tolerance must be a finite number of sigmas >= 0, got {step_tolerance!r}")
     _check_start(problem, problem.initial_points if initial is None else initial[0])
-    with blas_threads(0):  # one BLAS thread but for the large products (schur.blas_threads)
+    # one BLAS thread but for the large products (schur.blas_threads); each iteration's large
+    # temporaries reuse the previous one's pages instead of fresh, kernel-zeroed ones (plumbing.heap)
+    with blas_threads(0), retained_heap():
         return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
                              initial, method, progress, float(step_tolerance), weight_floor)
 
@@ -145,7 +149,26 @@ def _check_start(problem: BundleProblem, points: ArrayLike) -> None:
 
 def _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
                   progress, step_tolerance, weight_floor) -> BundleSolution:
-    ev = _Evaluator(problem)
+    """The Schur route solves the problem with its points renumbered along the images
+    (:mod:`.renumbering`: sequential gathers) and answers in the caller's numbering."""
+    renumbering = Renumbering.of(problem) if method == "schur" else None
+    if renumbering is None:
+        return _solve(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
+                      progress, step_tolerance, weight_floor)
+    if active is not None:
+        active = renumbering.internal_observations(observation_mask(active, problem.n_observations))
+    if initial is not None:
+        initial = (renumbering.internal_points(finite_array(initial[0], (problem.n_points, 3), "initial points")), initial[1])
+    inner = _solve(renumbering.problem(problem), max_iterations, relative_tolerance, initial_damping, robust, active,
+                   initial, method, progress, step_tolerance, weight_floor, renumbering.caller_point)
+    return BundleSolution(problem, renumbering.caller_points(inner.points), inner.parameters, inner.iterations,
+                          inner.converged, inner.reason, inner.chi_square, renumbering.caller_observations(inner.used),
+                          renumbering.caller_points(inner.determined), RenumberedEngine(inner._covariances, renumbering))
+
+
+def _solve(problem, max_iterations, relative_tolerance, initial_damping, robust, active, initial, method,
+           progress, step_tolerance, weight_floor, point_labels=None) -> BundleSolution:
+    ev = _Evaluator(problem, point_labels)
     used, determined = ev.fit_set(active)
     if initial is None:
         points, parameters = problem.initial_points.copy(), [np.zeros(img.n_parameters) for img in problem.images]

@@ -1,0 +1,82 @@
+"""Keep freed memory in the process heap for the length of a large computation: :func:`retained_heap`.
+
+glibc's malloc serves every request above its mmap threshold (at most 32 MB) with a fresh
+``mmap`` and returns it with ``munmap`` when freed, so each large numpy temporary costs the
+kernel faulting in and zeroing its pages again. A bundle adjustment of 11M observations makes
+~20 GB of such temporaries per Levenberg-Marquardt iteration (the same shapes each time), and the
+kernel's page zeroing was ~35% of its CPU time. Inside :func:`retained_heap` malloc takes large
+blocks from its heap instead (``M_MMAP_MAX`` = 0) and keeps what is freed there (``M_TRIM_THRESHOLD``
+huge), so the next iteration's temporaries reuse pages already mapped; on leaving, the
+settings are put back to glibc's defaults and ``malloc_trim`` returns the free pages to the
+system. The arithmetic is untouched: only where the arrays live changes.
+
+Not glibc (macOS, musl, Windows): a no-op. Setting either parameter ends glibc's dynamic
+adjustment of its mmap threshold for the rest of the process (it stays at its 128 KiB default),
+which only means large blocks are mapped afresh, as they are when a process starts.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from functools import cache
+
+# glibc's malloc.h
+M_TRIM_THRESHOLD = -1
+M_MMAP_MAX = -4
+#: glibc's defaults, restored on leaving.
+DEFAULT_TRIM_THRESHOLD = 128 * 1024
+DEFAULT_MMAP_MAX = 65536
+#: "never trim" inside the scope (a size_t-sized int: glibc reads an int).
+RETAIN_TRIM_THRESHOLD = 2**31 - 1
+
+_lock = threading.Lock()
+_depth = 0
+
+
+@cache
+def _glibc() -> ctypes.CDLL | None:
+    """The C library if it is glibc (it has mallopt and malloc_trim), else None."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        libc.gnu_get_libc_version  # only glibc has it  # noqa: B018
+        libc.mallopt, libc.malloc_trim  # noqa: B018
+    except (OSError, AttributeError, TypeError):
+        return None
+    libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return libc
+
+
+def available() -> bool:
+    """Whether :func:`retained_heap` does anything here (glibc)."""
+    return _glibc() is not None
+
+
+@contextmanager
+def retained_heap() -> Iterator[None]:
+    """Large allocations from the heap, and freed memory kept there, until the outermost such
+    scope ends (module docstring). Re-entrant and thread-safe; a no-op without glibc."""
+    global _depth
+    libc = _glibc()
+    if libc is None:
+        yield
+        return
+    with _lock:
+        _depth += 1
+        if _depth == 1:
+            libc.mallopt(M_TRIM_THRESHOLD, RETAIN_TRIM_THRESHOLD)
+            libc.mallopt(M_MMAP_MAX, 0)
+    try:
+        yield
+    finally:
+        with _lock:
+            _depth -= 1
+            if _depth == 0:
+                libc.mallopt(M_MMAP_MAX, DEFAULT_MMAP_MAX)
+                libc.mallopt(M_TRIM_THRESHOLD, DEFAULT_TRIM_THRESHOLD)
+                libc.malloc_trim(0)
