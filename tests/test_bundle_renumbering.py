@@ -18,14 +18,16 @@ def _relative(a, b) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-300))
 
 
-def test_points_are_numbered_by_their_first_image_and_the_observations_by_point():
+def test_points_are_numbered_by_their_first_image_and_the_observations_by_image_and_point():
     problem, _ = sparse_bundle_testbed(n_images=30, n_points=300, n_control=3, seed=5, distinct_geometries=3)
     r = Renumbering.of(problem)
     assert r is not None
     inner = r.problem(problem)
     first = np.full(problem.n_points, problem.n_observations)
     np.minimum.at(first, inner.point_index, inner.image_index)
-    assert np.all(np.diff(first) >= 0) and np.all(np.diff(inner.point_index) >= 0)
+    assert np.all(np.diff(first) >= 0)
+    codes = inner.image_index * problem.n_points + inner.point_index
+    assert np.all(np.diff(codes) > 0)  # by image, then point (no image sees a point twice here)
     # each internal observation is its caller observation, its point renumbered
     np.testing.assert_array_equal(inner.point_index, r.point[problem.point_index[r.observation]])
     np.testing.assert_array_equal(inner.measurements, problem.measurements[r.observation])

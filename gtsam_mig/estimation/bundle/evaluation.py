@@ -53,6 +53,7 @@ class _Evaluator:
         images = problem.images
         # observations sorted by image: each image's rows are one contiguous slice
         self.order = np.argsort(problem.image_index, kind="stable")
+        self.image_ordered = bool(np.all(np.diff(problem.image_index) >= 0))  # order is the identity
         self.bounds = np.concatenate([[0], np.cumsum(np.bincount(problem.image_index, minlength=len(images)))])
         self.by_image = [self.order[lo:hi] for lo, hi in zip(self.bounds[:-1], self.bounds[1:])]
         self.sorted_points = problem.point_index[self.order]
@@ -117,25 +118,31 @@ class _Evaluator:
                 image[lo:hi] = sensor.ground_to_image(ground[lo:hi], parameters[i])
         # Large blocks: every fresh (M, ...) array costs the kernel zeroing its pages, so the
         # image-ordered buffers take the products once they are scattered.
-        residual = np.empty((m, 2))
-        residual[self.order] = np.subtract(image, self.sorted_measurements, out=image)
+        # observations already in image order (a renumbered problem, :mod:`.renumbering`): no scatter
+        if self.image_ordered:
+            residual = np.subtract(image, self.sorted_measurements, out=image)
+        else:
+            residual = np.empty((m, 2))
+            residual[self.order] = np.subtract(image, self.sorted_measurements, out=image)
         wb = wa = None
         if partials:
             # the chain rule in the caller's observation order: the frame Jacobians are gathered by
             # point in that order (usually grouped by point: sequential), not in the image order
-            chained = np.empty((m, 2, 3))
-            chained[self.order] = b_native
+            if self.image_ordered:
+                chained, spare, a = b_native, np.empty((m, 2, 3)), a_sorted
+            else:
+                chained, spare, a = np.empty((m, 2, 3)), b_native, np.empty((m, 2, self.k))
+                chained[self.order] = b_native
+                a[self.order] = a_sorted
             for crs in self.crs_list:
                 rows, jacobian = self.crs_rows[id(crs)], frame.jacobian_to_crs(points, crs)
                 if isinstance(rows, slice):  # every observation is in this frame
-                    chained, b_native = np.matmul(chained, jacobian[p.point_index], out=b_native), chained
+                    chained, spare = np.matmul(chained, jacobian[p.point_index], out=spare), chained
                 else:
                     original = self.order[rows]
                     chained[original] = chained[original] @ jacobian[p.point_index[original]]
-            wb = np.matmul(self.whitener, chained, out=b_native)
-            a = np.empty((m, 2, self.k))
-            a[self.order] = a_sorted
-            wa = np.matmul(self.whitener, a, out=a_sorted)
+            wb = np.matmul(self.whitener, chained, out=spare)
+            wa = np.matmul(self.whitener, a, out=None if a is a_sorted else a_sorted)
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
             raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")

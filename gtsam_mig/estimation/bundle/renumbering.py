@@ -7,9 +7,10 @@ them), every image's gather jumps across the whole point array: at 2,000,000 poi
 arrays (48 MB of coordinates, 144 MB of frame Jacobians) are far outside the caches, and a
 random gather of 11M rows took 6-7x a sequential one (0.70 s against 0.12 s for 3 coordinates).
 :class:`Renumbering` numbers the points by the first image (in the problem's image numbering)
-that sees them and sorts the observations by point, so that an image's points are a few
-contiguous runs of the point arrays and a point's observations one contiguous run of the
-observation arrays. :func:`~gtsam_mig.estimation.bundle.solve_bundle` solves the renumbered copy
+that sees them and sorts the observations by image and, within an image, by point: each image's
+sensor call reads and writes one contiguous slice of the observation arrays with no scatter
+between image and observation order, and an image's points are a few contiguous runs of the
+point arrays (as are the observations of a run of points). :func:`~gtsam_mig.estimation.bundle.solve_bundle` solves the renumbered copy
 and maps every result back through :class:`RenumberedEngine`: the same sums in another order
 (the same solution to rounding).
 """
@@ -39,13 +40,14 @@ class Renumbering:
     @classmethod
     def of(cls, problem: BundleProblem) -> Renumbering | None:
         """Points by the first image that sees them (ties keep the caller's order), observations
-        by point (each point's keep the caller's order); None when that is the caller's order."""
+        by image and then point; None when that is the caller's order."""
         first = np.full(problem.n_points, len(problem.images), dtype=np.intp)
         np.minimum.at(first, problem.point_index, problem.image_index)
         order = np.argsort(first, kind="stable")
         point = np.empty(problem.n_points, dtype=np.intp)
         point[order] = np.arange(problem.n_points)
-        observation = np.argsort(point[problem.point_index], kind="stable")
+        observation = np.argsort(problem.image_index.astype(np.int64) * problem.n_points + point[problem.point_index],
+                                 kind="stable")
         if np.array_equal(order, np.arange(problem.n_points)) and np.array_equal(observation, np.arange(problem.n_observations)):
             return None
         return cls(point, observation)
