@@ -6,7 +6,7 @@ kernel faulting in and zeroing its pages again. A bundle adjustment of 11M obser
 ~20 GB of such temporaries per Levenberg-Marquardt iteration (the same shapes each time), and the
 kernel's page zeroing was ~35% of its CPU time. Inside :func:`retained_heap` malloc takes large
 blocks from its heap instead (``M_MMAP_MAX`` = 0) and keeps what is freed there (``M_TRIM_THRESHOLD``
-huge), so the next iteration's temporaries reuse pages already mapped; on leaving, the
+= -1: never trimmed), so the next iteration's temporaries reuse pages already mapped; on leaving, the
 settings are put back to glibc's defaults and ``malloc_trim`` returns the free pages to the
 system. The arithmetic is untouched: only where the arrays live changes.
 
@@ -30,8 +30,9 @@ M_MMAP_MAX = -4
 #: glibc's defaults, restored on leaving.
 DEFAULT_TRIM_THRESHOLD = 128 * 1024
 DEFAULT_MMAP_MAX = 65536
-#: "never trim" inside the scope (a size_t-sized int: glibc reads an int).
-RETAIN_TRIM_THRESHOLD = 2**31 - 1
+#: Never trim inside the scope (mallopt(3): -1 disables trimming; any int threshold, at most 2 GB,
+#: still hands the top of the heap back and re-faults it when 11M observations free more than that).
+RETAIN_TRIM_THRESHOLD = -1
 
 _lock = threading.Lock()
 _depth = 0
