@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gtsam_mig.estimation.bundle import solve_bundle
+from gtsam_mig.estimation.bundle import evaluation, solve_bundle
 from gtsam_mig.estimation.bundle.renumbering import RenumberedEngine, Renumbering
 from gtsam_mig.experiments.bundle_testbed import sparse_bundle_testbed
 from gtsam_mig.plumbing import heap
@@ -91,4 +91,16 @@ def test_retained_heap_is_reentrant_and_restores_on_errors():
     assert heap._depth == 0
     with pytest.raises(ValueError, match="inside"), heap.retained_heap():
         raise ValueError("inside")
+    assert heap._depth == 0
+
+
+def test_solutions_in_the_retained_heap_are_the_same(monkeypatch):
+    """The heap only moves where the arrays live: forced on for a small block, the same solution."""
+    problem, _ = sparse_bundle_testbed(n_images=80, n_points=800, n_control=5, seed=3, distinct_geometries=4)
+    plain = solve_bundle(problem)
+    monkeypatch.setattr(evaluation, "RETAINED_HEAP_MIN_OBSERVATIONS", 0)
+    kept = solve_bundle(problem)
+    assert kept.iterations == plain.iterations
+    assert _relative(kept.points, plain.points) < 1e-12
+    assert _relative(kept.point_covariances(), plain.point_covariances()) < 1e-12
     assert heap._depth == 0

@@ -59,12 +59,14 @@ def available() -> bool:
 
 
 @contextmanager
-def retained_heap() -> Iterator[None]:
+def retained_heap(enabled: bool = True) -> Iterator[None]:
     """Large allocations from the heap, and freed memory kept there, until the outermost such
-    scope ends (module docstring). Re-entrant and thread-safe; a no-op without glibc."""
+    scope ends (module docstring). Re-entrant and thread-safe; a no-op without glibc or when not
+    `enabled` (small computations: glibc's own threshold keeps blocks up to 32 MB in the heap, and
+    leaving the scope costs a trim)."""
     global _depth
     libc = _glibc()
-    if libc is None:
+    if libc is None or not enabled:
         yield
         return
     with _lock:

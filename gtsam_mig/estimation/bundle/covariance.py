@@ -17,6 +17,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from gtsam_mig.estimation.bundle import evaluation as _evaluation_module
 from gtsam_mig.estimation.bundle.evaluation import _Evaluation, _Evaluator
 from gtsam_mig.estimation.bundle.schur import blas_threads, sum_by
 from gtsam_mig.factors.keys import ground_key, parameter_key
@@ -32,9 +33,10 @@ def _vectorised_pass(method: Callable[..., _R]) -> Callable[..., _R]:
     large temporaries reusing the heap's pages (:mod:`gtsam_mig.plumbing.heap`)."""
 
     @functools.wraps(method)
-    def wrapped(*args, **kwargs) -> _R:
-        with blas_threads(0), retained_heap():
-            return method(*args, **kwargs)
+    def wrapped(self, *args, **kwargs) -> _R:
+        large = self.evaluator.problem.n_observations >= _evaluation_module.RETAINED_HEAP_MIN_OBSERVATIONS
+        with blas_threads(0), retained_heap(large):
+            return method(self, *args, **kwargs)
 
     return wrapped
 

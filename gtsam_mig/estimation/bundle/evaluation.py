@@ -23,6 +23,11 @@ from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geometry.observations import cholesky_2x2, inverse_lower_2x2
 from gtsam_mig.plumbing.errors import ConvergenceError, ShapeError
 
+#: From this many observations the solver's per-observation arrays (72 bytes an observation for a
+#: 3x3 block) outgrow glibc's largest mmap threshold (32 MB) and are kept in the heap across
+#: iterations (:func:`gtsam_mig.plumbing.heap.retained_heap`); below, glibc keeps them there itself.
+RETAINED_HEAP_MIN_OBSERVATIONS = 400_000
+
 
 @dataclass(frozen=True)
 class _Evaluation:

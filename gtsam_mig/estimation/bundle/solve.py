@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from gtsam_mig.estimation.bundle import evaluation as evaluation_module
 from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
 from gtsam_mig.estimation.bundle.evaluation import _Evaluator, observation_mask
 from gtsam_mig.estimation.bundle.problem import BundleProblem
@@ -126,7 +127,7 @@ def solve_bundle(
     _check_start(problem, problem.initial_points if initial is None else initial[0])
     # one BLAS thread but for the large products (schur.blas_threads); each iteration's large
     # temporaries reuse the previous one's pages instead of fresh, kernel-zeroed ones (plumbing.heap)
-    with blas_threads(0), retained_heap():
+    with blas_threads(0), retained_heap(problem.n_observations >= evaluation_module.RETAINED_HEAP_MIN_OBSERVATIONS):
         return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
                              initial, method, progress, float(step_tolerance), weight_floor)
 
