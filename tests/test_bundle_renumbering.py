@@ -33,7 +33,9 @@ def test_points_are_numbered_by_their_first_image_and_the_observations_by_image_
     np.testing.assert_array_equal(inner.measurements, problem.measurements[r.observation])
     np.testing.assert_array_equal(inner.initial_points[r.point], problem.initial_points)
     assert {int(r.caller_point[j]) for j in inner.control} == set(problem.control)
-    np.testing.assert_array_equal(r.caller_observations(r.internal_observations(problem.image_index)), problem.image_index)
+    np.testing.assert_array_equal(
+        r.caller_observations(r.internal_observations(problem.image_index)), problem.image_index
+    )
     assert Renumbering.of(inner) is None  # already in that order: solved as given
 
 
@@ -75,8 +77,9 @@ def test_messages_and_refusals_name_the_callers_points():
         solve_bundle(problem, active=np.ones(problem.n_observations, dtype=int))
     solution = solve_bundle(problem)
     images = [set(problem.image_index[problem.point_index == j].tolist()) for j in range(problem.n_points)]
-    j, k = next((j, k) for j in range(problem.n_points) for k in range(problem.n_points)
-                if max(images[k]) - min(images[j]) > 40)  # far apart along the strip: outside the band
+    j, k = next(
+        (j, k) for j in range(problem.n_points) for k in range(problem.n_points) if max(images[k]) - min(images[j]) > 40
+    )  # far apart along the strip: outside the band
     with pytest.raises(CovarianceError, match=f"points {j} and {k}:"):
         solution.point_pair_covariance(j, k)
 

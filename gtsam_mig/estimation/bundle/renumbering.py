@@ -46,9 +46,12 @@ class Renumbering:
         order = np.argsort(first, kind="stable")
         point = np.empty(problem.n_points, dtype=np.intp)
         point[order] = np.arange(problem.n_points)
-        observation = np.argsort(problem.image_index.astype(np.int64) * problem.n_points + point[problem.point_index],
-                                 kind="stable")
-        if np.array_equal(order, np.arange(problem.n_points)) and np.array_equal(observation, np.arange(problem.n_observations)):
+        observation = np.argsort(
+            problem.image_index.astype(np.int64) * problem.n_points + point[problem.point_index], kind="stable"
+        )
+        if np.array_equal(order, np.arange(problem.n_points)) and np.array_equal(
+            observation, np.arange(problem.n_observations)
+        ):
             return None
         return cls(point, observation)
 
@@ -105,8 +108,12 @@ class RenumberedEngine:
     @cached_property
     def evaluation(self) -> _Evaluation:
         e, back = self.engine.evaluation, self.renumbering.caller_observations
-        return _Evaluation(back(e.residual), back(e.whitened), None if e.wb is None else back(e.wb),
-                           None if e.wa is None else back(e.wa))
+        return _Evaluation(
+            back(e.residual),
+            back(e.whitened),
+            None if e.wb is None else back(e.wb),
+            None if e.wa is None else back(e.wa),
+        )
 
     def points(self) -> NDArray[np.float64]:
         return self.renumbering.caller_points(self.engine.points())
