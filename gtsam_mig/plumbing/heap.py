@@ -11,8 +11,8 @@ settings are put back to glibc's defaults and ``malloc_trim`` returns the free p
 system. The arithmetic is untouched: only where the arrays live changes.
 
 Not glibc (macOS, musl, Windows): a no-op. Setting either parameter ends glibc's dynamic
-adjustment of its mmap threshold for the rest of the process (it stays at its 128 KiB default),
-which only means large blocks are mapped afresh, as they are when a process starts.
+adjustment of its mmap threshold for the rest of the process (it stays where it was, 128 KiB to
+32 MB): outside the scope, blocks above it are mapped afresh, as they are when a process starts.
 """
 
 from __future__ import annotations
