@@ -23,6 +23,11 @@ from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geometry.observations import cholesky_2x2, inverse_lower_2x2
 from gtsam_mig.plumbing.errors import ConvergenceError, ShapeError
 
+#: From this many observations the solver's per-observation arrays (72 bytes an observation for a
+#: 3x3 block) outgrow glibc's largest mmap threshold (32 MB) and are kept in the heap across
+#: iterations (:func:`gtsam_mig.plumbing.heap.retained_heap`); below, glibc keeps them there itself.
+RETAINED_HEAP_MIN_OBSERVATIONS = 400_000
+
 
 @dataclass(frozen=True)
 class _Evaluation:
@@ -35,14 +40,25 @@ class _Evaluation:
     wa: NDArray[np.float64] | None
 
 
+def observation_mask(active: ArrayLike | None, m: int) -> NDArray[np.bool_]:
+    """The (m,) boolean mask of the observations in the fit (None: all)."""
+    if active is None:
+        return np.ones(m, dtype=bool)
+    mask = np.asarray(active)
+    if mask.shape != (m,) or mask.dtype != bool:
+        raise ShapeError(f"the observation mask must be a boolean array of shape ({m},)")
+    return mask
+
+
 class _Evaluator:
     """Vectorised evaluation of every observation, prior and control point of a problem."""
 
-    def __init__(self, problem: BundleProblem):
+    def __init__(self, problem: BundleProblem, point_labels: NDArray[np.intp] | None = None):
         self.problem = problem
         images = problem.images
         # observations sorted by image: each image's rows are one contiguous slice
         self.order = np.argsort(problem.image_index, kind="stable")
+        self.image_ordered = bool(np.all(np.diff(problem.image_index) >= 0))  # order is the identity
         self.bounds = np.concatenate([[0], np.cumsum(np.bincount(problem.image_index, minlength=len(images)))])
         self.by_image = [self.order[lo:hi] for lo, hi in zip(self.bounds[:-1], self.bounds[1:])]
         self.sorted_points = problem.point_index[self.order]
@@ -67,7 +83,7 @@ class _Evaluator:
         self.idle = np.array([not len(rows) and not np.any(img.parameter_covariance) for rows, img in zip(self.by_image, images)])
         self.padded |= self.idle[:, None]
         self.layout = Layout(problem.n_points, len(images), self.k, problem.point_index, problem.image_index,
-                             np.concatenate(pairs) if pairs else np.zeros(0, dtype=np.int64))
+                             np.concatenate(pairs) if pairs else np.zeros(0, dtype=np.int64), point_labels)
         crs_of: dict[int, object] = {}
         for img in images:
             crs_of.setdefault(id(img.crs), img.crs)
@@ -107,25 +123,31 @@ class _Evaluator:
                 image[lo:hi] = sensor.ground_to_image(ground[lo:hi], parameters[i])
         # Large blocks: every fresh (M, ...) array costs the kernel zeroing its pages, so the
         # image-ordered buffers take the products once they are scattered.
-        residual = np.empty((m, 2))
-        residual[self.order] = np.subtract(image, self.sorted_measurements, out=image)
+        # observations already in image order (a renumbered problem, :mod:`.renumbering`): no scatter
+        if self.image_ordered:
+            residual = np.subtract(image, self.sorted_measurements, out=image)
+        else:
+            residual = np.empty((m, 2))
+            residual[self.order] = np.subtract(image, self.sorted_measurements, out=image)
         wb = wa = None
         if partials:
             # the chain rule in the caller's observation order: the frame Jacobians are gathered by
             # point in that order (usually grouped by point: sequential), not in the image order
-            chained = np.empty((m, 2, 3))
-            chained[self.order] = b_native
+            if self.image_ordered:
+                chained, spare, a = b_native, np.empty((m, 2, 3)), a_sorted
+            else:
+                chained, spare, a = np.empty((m, 2, 3)), b_native, np.empty((m, 2, self.k))
+                chained[self.order] = b_native
+                a[self.order] = a_sorted
             for crs in self.crs_list:
                 rows, jacobian = self.crs_rows[id(crs)], frame.jacobian_to_crs(points, crs)
                 if isinstance(rows, slice):  # every observation is in this frame
-                    chained, b_native = np.matmul(chained, jacobian[p.point_index], out=b_native), chained
+                    chained, spare = np.matmul(chained, jacobian[p.point_index], out=spare), chained
                 else:
                     original = self.order[rows]
                     chained[original] = chained[original] @ jacobian[p.point_index[original]]
-            wb = np.matmul(self.whitener, chained, out=b_native)
-            a = np.empty((m, 2, self.k))
-            a[self.order] = a_sorted
-            wa = np.matmul(self.whitener, a, out=a_sorted)
+            wb = np.matmul(self.whitener, chained, out=spare)
+            wa = np.matmul(self.whitener, a, out=None if a is a_sorted else a_sorted)
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
             raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")
@@ -147,12 +169,7 @@ class _Evaluator:
         """(used observations, determined points) for an observation mask: a point left with fewer than
         two views in the fit, and no control, is not determined (held at its start)."""
         p = self.problem
-        if active is None:
-            mask = np.ones(p.n_observations, dtype=bool)
-        else:
-            mask = np.asarray(active)
-            if mask.shape != (p.n_observations,) or mask.dtype != bool:
-                raise ShapeError(f"the observation mask must be a boolean array of shape ({p.n_observations},)")
+        mask = observation_mask(active, p.n_observations)
         if self.layout.unique_blocks:  # no image measures a point twice: views are counts
             views = np.bincount(p.point_index[mask], minlength=p.n_points)
         else:
