@@ -97,6 +97,27 @@ def test_retained_heap_is_reentrant_and_restores_on_errors():
     assert heap._depth == 0
 
 
+def test_retained_heap_leaves_glibc_as_its_own_adjustment_would(monkeypatch):
+    """On leaving, the thresholds are glibc's dynamic ones at their ceiling, not its start-up
+    128 KiB (which would map and zero every numpy temporary above 128 KiB afresh from then on)."""
+    calls = []
+
+    class FakeLibc:
+        def mallopt(self, option, value):
+            calls.append((option, value))
+            return 1
+
+        def malloc_trim(self, pad):
+            calls.append(("trim", pad))
+            return 1
+
+    monkeypatch.setattr(heap, "_glibc", lambda: FakeLibc())
+    with heap.retained_heap():
+        assert calls == [(heap.M_TRIM_THRESHOLD, -1), (heap.M_MMAP_MAX, 0)]
+    assert calls[2:] == [(heap.M_MMAP_MAX, 65536), (heap.M_MMAP_THRESHOLD, 32 * 1024 * 1024),
+                         (heap.M_TRIM_THRESHOLD, 64 * 1024 * 1024), ("trim", 0)]
+
+
 def test_solutions_in_the_retained_heap_are_the_same(monkeypatch):
     """The heap only moves where the arrays live: forced on for a small block, the same solution."""
     problem, _ = sparse_bundle_testbed(n_images=80, n_points=800, n_control=5, seed=3, distinct_geometries=4)

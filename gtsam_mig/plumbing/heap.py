@@ -10,9 +10,15 @@ blocks from its heap instead (``M_MMAP_MAX`` = 0) and keeps what is freed there 
 settings are put back to glibc's defaults and ``malloc_trim`` returns the free pages to the
 system. The arithmetic is untouched: only where the arrays live changes.
 
-Not glibc (macOS, musl, Windows): a no-op. Setting either parameter ends glibc's dynamic
-adjustment of its mmap threshold for the rest of the process (it stays where it was, 128 KiB to
-32 MB): outside the scope, blocks above it are mapped afresh, as they are when a process starts.
+Setting any of these parameters ends glibc's dynamic adjustment of its thresholds for the rest
+of the process, and glibc's start-up values (mmap above 128 KiB, trim above 128 KiB) would then
+map and zero every numpy temporary above 128 KiB afresh for good: a batch geopositioning of 10^5
+points run after the scope took 0.87 CPU s with 225k page faults against 0.56 s and 35k before
+it. So the scope leaves the thresholds where glibc's dynamic adjustment takes them in a
+process that has freed large arrays (mmap threshold 32 MiB, its ceiling on 64-bit; trim threshold
+twice that), and the process goes on as it did before the scope.
+
+Not glibc (macOS, musl, Windows): a no-op.
 """
 
 from __future__ import annotations
@@ -26,10 +32,13 @@ from functools import cache
 
 # glibc's malloc.h
 M_TRIM_THRESHOLD = -1
+M_MMAP_THRESHOLD = -3
 M_MMAP_MAX = -4
-#: glibc's defaults, restored on leaving.
-DEFAULT_TRIM_THRESHOLD = 128 * 1024
+#: Left on leaving (module docstring): glibc's default M_MMAP_MAX, and the thresholds of its dynamic
+#: adjustment at their ceiling (DEFAULT_MMAP_THRESHOLD_MAX on 64-bit, trim = 2 x mmap).
 DEFAULT_MMAP_MAX = 65536
+SETTLED_MMAP_THRESHOLD = 32 * 1024 * 1024
+SETTLED_TRIM_THRESHOLD = 2 * SETTLED_MMAP_THRESHOLD
 #: Never trim inside the scope (mallopt(3): -1 disables trimming; any int threshold, at most 2 GB,
 #: still hands the top of the heap back and re-faults it when 11M observations free more than that).
 RETAIN_TRIM_THRESHOLD = -1
@@ -81,5 +90,6 @@ def retained_heap(enabled: bool = True) -> Iterator[None]:
             _depth -= 1
             if _depth == 0:
                 libc.mallopt(M_MMAP_MAX, DEFAULT_MMAP_MAX)
-                libc.mallopt(M_TRIM_THRESHOLD, DEFAULT_TRIM_THRESHOLD)
+                libc.mallopt(M_MMAP_THRESHOLD, SETTLED_MMAP_THRESHOLD)
+                libc.mallopt(M_TRIM_THRESHOLD, SETTLED_TRIM_THRESHOLD)
                 libc.malloc_trim(0)
