@@ -10,10 +10,9 @@ WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0
   RPC evals    the RPC evaluations with partials (``RPCModel.project``: ground-to-image and its
                2x3 ground partials) that the batch makes, recorded in one more run of the same
                batch and replayed alone, call by call with the same arrays, after each timed
-               batch run (the fastest of --repeats replays; under the batch's allocator policy,
-               plumbing.heap.retained_heap from RETAINED_HEAP_MIN_OBSERVATIONS): the Newton steps
-               of the start's image-to-ground and the iteration's linearisations, without the
-               bookkeeping around them;
+               batch run (the fastest of --repeats replays): the Newton steps of the start's
+               image-to-ground and the iteration's linearisations, without the bookkeeping
+               around them;
   evals/obs    how many RPC evaluations each observation (point x image) needed: in the start
                (image-to-ground) and in the iteration;
 
@@ -57,7 +56,6 @@ from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy import frames as frames_module
 from gtsam_mig.geometry.observations import ImageObservation
 from gtsam_mig.plumbing import compiled
-from gtsam_mig.plumbing.heap import retained_heap
 from gtsam_mig.plumbing.progress import ProgressBar
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.rpc import RPCModel
@@ -140,13 +138,10 @@ def seconds_of(function) -> tuple[float, float, object]:
     return time.perf_counter() - wall, time.process_time() - cpu, result
 
 
-def replay(calls: list[tuple[RPCModel, np.ndarray, str]], observations: int) -> None:
-    """The recorded RPC evaluations, replayed alone, call by call, under the allocator policy the
-    batch of `observations` runs under (``retained_heap``: its evaluations' temporaries reuse the
-    heap's pages there, and so they do here)."""
-    with retained_heap(observations >= solve_module.RETAINED_HEAP_MIN_OBSERVATIONS):
-        for rpc, ground, _ in calls:
-            rpc.project(ground)
+def replay(calls: list[tuple[RPCModel, np.ndarray, str]]) -> None:
+    """The recorded RPC evaluations, replayed alone, call by call."""
+    for rpc, ground, _ in calls:
+        rpc.project(ground)
 
 
 #: What --phases times, by wrapping these functions of gtsam_mig.estimation.batch's modules: (label, owner, name);
@@ -244,7 +239,7 @@ def main() -> None:
             *times, result = seconds_of(lambda: geoposition_many(batch, chunk_size=args.chunk_size,
                                                                  progress=ProgressBar()))
             batch_times.append(times)
-            replay_times.append(seconds_of(partial(replay, calls, observations))[:2])
+            replay_times.append(seconds_of(partial(replay, calls))[:2])
         seconds, replayed = np.min(batch_times, axis=0), np.min(replay_times, axis=0)  # (wall, CPU), each the fastest
         counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations for phase in ("start", "iteration")}
         del calls

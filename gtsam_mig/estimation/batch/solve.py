@@ -27,7 +27,6 @@ from gtsam_mig.geodesy.frames import as_3d_crs
 from gtsam_mig.geometry.correlation import JointParameterCovariance
 from gtsam_mig.plumbing import compiled, distributed
 from gtsam_mig.plumbing.errors import InputError, ShapeError
-from gtsam_mig.plumbing.heap import retained_heap
 from gtsam_mig.plumbing.progress import Progress
 
 try:
@@ -155,7 +154,7 @@ def geoposition_many(
         start = np.asarray(initial, dtype=float)
         if start.shape != (observations.n_points, 3):
             raise ShapeError(f"initial must have shape ({observations.n_points}, 3), got {start.shape}")
-    with _normal_pages(), retained_heap(len(observations) >= RETAINED_HEAP_MIN_OBSERVATIONS):
+    with _normal_pages():
         result = _solve(observations, settings, chunk_size, start, progress, int(workers), scheduler, client)
         result = _snoop_many(observations, result, settings, max_rejections, chunk_size, start)
     if correlation is not None:
@@ -163,13 +162,6 @@ def geoposition_many(
 
         result = refine_correlated(observations, result, correlation, step_tolerance)
     return result
-
-
-#: From this many observations the batch runs in :func:`gtsam_mig.plumbing.heap.retained_heap`: its
-#: chunks' temporaries (tens of MB, the same shapes chunk after chunk) then reuse the heap's pages
-#: instead of fresh kernel-zeroed ones (at 10^5 points x 5 images: 35k page faults -> none, 0.56 ->
-#: 0.47 CPU s); below, leaving the scope's trim costs more than it saves.
-RETAINED_HEAP_MIN_OBSERVATIONS = 100_000
 
 
 @contextmanager
