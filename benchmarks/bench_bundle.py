@@ -36,6 +36,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from gtsam_mig.estimation.bundle import solve_bundle
+from gtsam_mig.estimation.bundle.schur import blas_threads
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.plumbing.progress import ProgressBar
 
@@ -43,6 +44,14 @@ SPARSE_SIZES = "20x2000,200x20000,500x50000,1000x100000,2000x200000"
 
 
 def floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = 1e-4):
+    """:func:`_floor_solve` on one BLAS thread, as solve_bundle runs: with the default two, its
+    threads go on spinning after it returns and their CPU time lands on the project's next run
+    (14.4 us/obs of CPU against 8.1 of wall at 20 x 2000 in an earlier README run)."""
+    with blas_threads(0):
+        return _floor_solve(problem, max_iterations, relative_tolerance, damping)
+
+
+def _floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = 1e-4):
     """The floor: a minimal numpy Levenberg-Marquardt with solve_bundle's schedule (Marquardt's
     lambda diag(J'J), x10 on a rejected step, /10 on an accepted one, stop at a relative cost
     decrease below `relative_tolerance`), for one CRS and images of equal k with proper priors;
