@@ -224,7 +224,7 @@ def sparse(args: argparse.Namespace) -> None:
     print(f"{'images':>6} {'points':>8} {'obs':>9} {'iters':>5} {'solve s':>16} {'+all cov s':>16} {'us/obs':>11} "
           f"{'peak GB':>7} {'floor s':>16} {'/floor':>11} {'|dX| m':>7} {'refvar':>6} {'route':>6}")
     sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",") if size]
-    observations, totals, cpus = [], [], []
+    observations, totals, cpus, iteration_solves = [], [], [], []
     for n_images, n_points in sizes:
         floor = n_images <= args.floor_max
         out = subprocess.run([sys.executable, __file__, "--child", str(n_images), str(n_points), str(int(floor))],
@@ -234,6 +234,7 @@ def sparse(args: argparse.Namespace) -> None:
         observations.append(r["observations"])
         totals.append(r["total"])
         cpus.append(r["total_cpu"])
+        iteration_solves.append(r["solve"] / r["iterations"])
         print(f"{r['images']:>6} {r['points']:>8} {r['observations']:>9} {r['iterations']:>5} "
               f"{r['solve']:7.2f} ({r['solve_cpu']:6.2f}) {r['total']:7.2f} ({r['total_cpu']:6.2f}) "
               f"{1e6 * r['total'] / r['observations']:5.1f} ({1e6 * r['total_cpu'] / r['observations']:4.1f}) "
@@ -247,6 +248,12 @@ def sparse(args: argparse.Namespace) -> None:
             print(f"{name} time with every covariance ~ observations^{slope:.3f} (least squares over {len(sizes)} sizes); "
                   f"per observation {per.min() * 1e6:.1f}-{per.max() * 1e6:.1f} us, max/min {per.max() / per.min():.2f}, "
                   f"each within {100 * np.abs(per / np.median(per) - 1).max():.0f}% of the median")
+        # the sizes may need different numbers of LM iterations (the stopping test's); per iteration:
+        per = np.array(iteration_solves) / np.array(observations)
+        slope = np.polyfit(np.log(observations), np.log(iteration_solves), 1)[0]
+        print(f"wall solve time per LM iteration ~ observations^{slope:.3f}; per observation per iteration "
+              f"{per.min() * 1e6:.2f}-{per.max() * 1e6:.2f} us, each within "
+              f"{100 * np.abs(per / np.median(per) - 1).max():.0f}% of the median")
 
 
 def main() -> None:
