@@ -511,24 +511,14 @@ def _geodetic_to_enu(lonlath, origin_ecef, rotation, frame, semi_major, e2):
 @compiled.jit
 def _geodetic_jacobian(lonlath, to_enu, semi_major, e2):
     """:meth:`LocalFrames.point_and_jacobian`'s closed form for geodetic coordinates (ellipsoid
-    `semi_major`, `e2`) in one compiled loop: d(lon, lat, h)/d(ENU) = diag(scales) R(point) R(frame)'."""
+    `semi_major`, `e2`) in one compiled loop: d(lon, lat, h)/d(ENU) = diag(scales) R(point) R(frame)'
+    (:func:`geodetic_jacobian_point`)."""
     n = len(lonlath)
     out = np.empty((n, 3, 3))
-    point = np.empty((3, 3))
     for k in range(n):
-        lon, lat, h = np.radians(lonlath[k, 0]), np.radians(lonlath[k, 1]), lonlath[k, 2]
-        sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
-        w2 = 1.0 - e2 * sp * sp
-        prime = semi_major / np.sqrt(w2)
-        meridian = semi_major * (1.0 - e2) / w2**1.5
-        east, north = np.degrees(1.0 / ((prime + h) * cp)), np.degrees(1.0 / (meridian + h))
-        point[0, 0], point[0, 1], point[0, 2] = -sl * east, cl * east, 0.0
-        point[1, 0], point[1, 1], point[1, 2] = -sp * cl * north, -sp * sl * north, cp * north
-        point[2, 0], point[2, 1], point[2, 2] = cp * cl, cp * sl, sp
-        frame = to_enu[k]
-        for i in range(3):
-            for j in range(3):
-                out[k, i, j] = point[i, 0] * frame[j, 0] + point[i, 1] * frame[j, 1] + point[i, 2] * frame[j, 2]
+        lat = np.radians(lonlath[k, 1])
+        geodetic_jacobian_point(np.radians(lonlath[k, 0]), np.sin(lat), np.cos(lat), lonlath[k, 2], to_enu[k],
+                                semi_major, e2, out[k])
     return out
 
 
@@ -596,7 +586,7 @@ def ecef_to_geodetic_point(x, y, z, semi_major, e2):
 def geodetic_jacobian_point(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2, out):
     """d(lon, lat in degrees, h)/d(ENU) (into the 3x3 `out`) at a geodetic point (`lon` in radians,
     sin and cos of its latitude, `h`) for the ENU frame whose rows in ECEF are `to_enu`:
-    diag(scales) R(point) R(frame)' as in :func:`_geodetic_jacobian`, for compiled loops."""
+    diag(scales) R(point) R(frame)', for compiled loops."""
     sl, cl = np.sin(lon), np.cos(lon)
     w2 = 1.0 - e2 * sin_phi * sin_phi
     prime = semi_major / np.sqrt(w2)

@@ -263,6 +263,18 @@ def _cholesky_3x3(a, lower):
     return True
 
 
+@jit(inline=True)
+def _cholesky_solve(lower, b0, b1, b2):
+    """x with L L' x = b for the lower factor `lower` (:func:`_cholesky_3x3`): forward, then back substitution."""
+    y0 = b0 / lower[0, 0]
+    y1 = (b1 - lower[1, 0] * y0) / lower[1, 1]
+    y2 = (b2 - lower[2, 0] * y0 - lower[2, 1] * y1) / lower[2, 2]
+    x2 = y2 / lower[2, 2]
+    x1 = (y1 - lower[2, 1] * x2) / lower[1, 1]
+    x0 = (y0 - lower[1, 0] * x1 - lower[2, 0] * x2) / lower[0, 0]
+    return x0, x1, x2
+
+
 @jit
 def solve_3x3(normal, rhs):
     """:func:`gtsam_mig.estimation.batch.closed_form.solve_3x3` (eq 4) in one loop."""
@@ -272,12 +284,7 @@ def solve_3x3(normal, rhs):
     lower = np.empty((3, 3))
     for k in range(n):
         ok[k] = _cholesky_3x3(normal[k], lower)
-        y0 = rhs[k, 0] / lower[0, 0]
-        y1 = (rhs[k, 1] - lower[1, 0] * y0) / lower[1, 1]
-        y2 = (rhs[k, 2] - lower[2, 0] * y0 - lower[2, 1] * y1) / lower[2, 2]
-        x[k, 2] = y2 / lower[2, 2]
-        x[k, 1] = (y1 - lower[2, 1] * x[k, 2]) / lower[1, 1]
-        x[k, 0] = (y0 - lower[1, 0] * x[k, 1] - lower[2, 0] * x[k, 2]) / lower[0, 0]
+        x[k, 0], x[k, 1], x[k, 2] = _cholesky_solve(lower, rhs[k, 0], rhs[k, 1], rhs[k, 2])
     return x, ok
 
 
@@ -376,12 +383,7 @@ def ray_intersections(point, rate, rows, starts, semi_major, e2):
         a[1, 0], a[1, 1], a[1, 2] = a01, a11, a12
         a[2, 0], a[2, 1], a[2, 2] = a02, a12, a22
         _cholesky_3x3(a, lower_factor)
-        y0 = r0 / lower_factor[0, 0]
-        y1 = (r1 - lower_factor[1, 0] * y0) / lower_factor[1, 1]
-        y2 = (r2 - lower_factor[2, 0] * y0 - lower_factor[2, 1] * y1) / lower_factor[2, 2]
-        x2 = y2 / lower_factor[2, 2]
-        x1 = (y1 - lower_factor[2, 1] * x2) / lower_factor[1, 1]
-        x0 = (y0 - lower_factor[1, 0] * x1 - lower_factor[2, 0] * x2) / lower_factor[0, 0]
+        x0, x1, x2 = _cholesky_solve(lower_factor, r0, r1, r2)
         points[k, 0], points[k, 1], points[k, 2] = o0 + x0, o1 + x1, o2 + x2
     return points, normal
 
@@ -423,12 +425,7 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
             delta[k, 0] = delta[k, 1] = delta[k, 2] = 0.0
             step[k], kind[k] = 0.0, 2
             continue
-        y0 = gradient[k, 0] / lower[0, 0]
-        y1 = (gradient[k, 1] - lower[1, 0] * y0) / lower[1, 1]
-        y2 = (gradient[k, 2] - lower[2, 0] * y0 - lower[2, 1] * y1) / lower[2, 2]
-        d2 = y2 / lower[2, 2]
-        d1 = (y1 - lower[2, 1] * d2) / lower[1, 1]
-        d0 = (y0 - lower[1, 0] * d1 - lower[2, 0] * d2) / lower[0, 0]
+        d0, d1, d2 = _cholesky_solve(lower, gradient[k, 0], gradient[k, 1], gradient[k, 2])
         delta[k, 0], delta[k, 1], delta[k, 2] = d0, d1, d2
         length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         step[k] = length
