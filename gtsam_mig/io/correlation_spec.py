@@ -32,7 +32,7 @@ Times are ISO 8601 UTC strings or seconds (all of one kind).
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -139,15 +139,8 @@ def _correlation(
                 covariances, [a.sensor_id for a in acquired], [a.time for a in acquired],
                 [_parameter_group(g, k) for k, g in enumerate(groups)], ids,
             )
-        blocks = document.get("cross_covariances")
-        if not isinstance(blocks, list):
-            raise FileFormatError('"cross_covariances" must be a list')
         cross = {}
-        for k, entry in enumerate(blocks):
-            where = f"cross_covariances[{k}]"
-            if not isinstance(entry, dict):
-                raise FileFormatError(f"{where} must be an object")
-            check_keys(entry, ("images", "matrix"), where)
+        for where, entry in _entries(document, "cross_covariances", ("images", "matrix"), required=True):
             pair = entry.get("images")
             if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(p, (str, int)) for p in pair):
                 raise FileFormatError(f'{where}: "images" must be two image ids or indices')
@@ -204,16 +197,24 @@ def with_replaced_covariances(sensors: Mapping[str, SensorModel], path: str | Pa
     return out
 
 
-def _replaced(document: dict[str, Any]) -> dict[str, NDArray[np.float64]]:
-    entries = document.get("covariances", [])
+def _entries(document: dict[str, Any], key: str, keys: tuple[str, ...], required: bool = False
+             ) -> Iterator[tuple[str, dict[str, Any]]]:
+    """The objects of the document's list `key` (each with only `keys`), with where each stands
+    for messages; an absent list is an error when `required`, else empty."""
+    entries = document.get(key) if required else document.get(key, [])
     if not isinstance(entries, list):
-        raise FileFormatError('"covariances" must be a list')
-    out = {}
+        raise FileFormatError(f'"{key}" must be a list')
     for k, entry in enumerate(entries):
-        where = f"covariances[{k}]"
+        where = f"{key}[{k}]"
         if not isinstance(entry, dict):
             raise FileFormatError(f"{where} must be an object")
-        check_keys(entry, ("image", "matrix"), where)
+        check_keys(entry, keys, where)
+        yield where, entry
+
+
+def _replaced(document: dict[str, Any]) -> dict[str, NDArray[np.float64]]:
+    out = {}
+    for where, entry in _entries(document, "covariances", ("image", "matrix")):
         if not isinstance(entry.get("image"), str) or not isinstance(entry.get("matrix"), list):
             raise FileFormatError(f'{where}: "image" must be an image id and "matrix" a list of rows')
         if entry["image"] in out:
