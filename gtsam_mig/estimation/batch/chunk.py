@@ -224,17 +224,14 @@ class _ChunkSolver:
         if not every:
             position = np.full(self.n, -1)
             position[points] = np.arange(len(points))
-        for j, sensor_rows in enumerate(self.rows_by_sensor):
+        for j, rows in enumerate(self.rows_by_sensor):
             which = self.points_by_sensor[j]
             if not every:
                 which = position[which]
                 taken = which >= 0
-                if not taken.any():
-                    continue
-                sensor_rows, which = sensor_rows[taken], which[taken]
-            if not len(sensor_rows):
+                rows, which = rows[taken], which[taken]
+            if not len(rows):
                 continue
-            rows = sensor_rows
             ground, jacobian = grounds[self.frame_of_sensor[j]]
 
             def project(sub: slice | NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which):
@@ -484,9 +481,8 @@ class _ChunkSolver:
         s = self.settings
         rows, starts = self.rows_of(points)
         if compiled.enabled():
-            delta, _, kind = kernels.gauss_newton_steps(normal, gradient, chi_square, self.linearisation, rows, starts,
-                                                        s.step_tolerance, SIGMA_TOLERANCE)
-            return delta, kind
+            return kernels.gauss_newton_steps(normal, gradient, chi_square, self.linearisation, rows, starts,
+                                              s.step_tolerance, SIGMA_TOLERANCE)
         delta, solvable = solve_3x3(normal, gradient)
         step = np.linalg.norm(delta, axis=1)
         infinite = solvable & ~np.isfinite(step)

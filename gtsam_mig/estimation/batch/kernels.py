@@ -411,24 +411,21 @@ def ray_ends(ends, local, ground, partials, half_separation):
 @jit
 def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts, step_tolerance, sigma_tolerance):
     """Per point (rows ``rows[starts[k]:starts[k + 1]]``): the Gauss-Newton step Delta = N^-1 B'W f
-    (eq 4; :func:`solve_3x3`), its length, and its kind: 0 a step to try, 1 negligible (length <=
-    `step_tolerance` m, or the linearised error drop Delta' N Delta, from the cost before and
-    after, <= `sigma_tolerance` squared), 2 N singular,
-    3 not finite."""
+    (eq 4; :func:`solve_3x3`) and its kind: 0 a step to try, 1 negligible (length <= `step_tolerance`
+    m, or the linearised error drop Delta' N Delta, from the cost before and after, <=
+    `sigma_tolerance` squared), 2 N singular, 3 not finite."""
     n = len(starts) - 1
     delta = np.empty((n, 3))
-    step = np.empty(n)
     kind = np.empty(n, dtype=np.int8)
     lower = np.empty((3, 3))
     for k in range(n):
         if not _cholesky_3x3(normal[k], lower):
             delta[k, 0] = delta[k, 1] = delta[k, 2] = 0.0
-            step[k], kind[k] = 0.0, 2
+            kind[k] = 2
             continue
         d0, d1, d2 = _cholesky_solve(lower, gradient[k, 0], gradient[k, 1], gradient[k, 2])
         delta[k, 0], delta[k, 1], delta[k, 2] = d0, d1, d2
         length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        step[k] = length
         if not np.isfinite(length):
             kind[k] = 3
             continue
@@ -441,7 +438,7 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
         drop = 0.5 * chi_square[k] - 0.5 * total
         in_sigmas = np.sqrt(max(0.0, 2.0 * drop))
         kind[k] = 1 if (length <= step_tolerance or in_sigmas <= sigma_tolerance) else 0
-    return delta, step, kind
+    return delta, kind
 
 
 @jit
