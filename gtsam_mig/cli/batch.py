@@ -121,18 +121,10 @@ def run_locate_many(args: argparse.Namespace) -> None:
 def _joint_covariance(args: argparse.Namespace, observations, images):
     """The images' joint C_p from --correlation or --same-pass-rho, in the batch's image order,
     with sensor ids and times from the images' files (:func:`gtsam_mig.io.correlation_spec.image_acquisition`)."""
-    from gtsam_mig.geometry.correlation import JointParameterCovariance, pass_labels
-    from gtsam_mig.io.correlation_spec import image_acquisition, read_image_correlation_spec
-    from gtsam_mig.plumbing.errors import InputError
+    from gtsam_mig.io.correlation_spec import declared_correlation, image_acquisition
 
     by_id = {image.image_id: image for image in images}
     ids = list(observations.image_ids)
-    covariances = [sensor.parameter_covariance for sensor in observations.sensors]
-    acquisitions = [image_acquisition(by_id[i]) for i in ids]
-    if args.correlation is not None:
-        return read_image_correlation_spec(args.correlation, ids, covariances, acquisitions)
-    try:
-        passes = pass_labels(acquisitions)
-    except InputError as exc:
-        raise InputError(f"--same-pass-rho: {exc} (or declare the passes in a --correlation document)") from exc
-    return JointParameterCovariance.same_pass(covariances, passes, args.same_pass_rho, ids)
+    return declared_correlation(ids, [sensor.parameter_covariance for sensor in observations.sensors],
+                                [image_acquisition(by_id[i]) for i in ids], args.correlation, args.same_pass_rho,
+                                "--same-pass-rho")

@@ -127,8 +127,8 @@ def read_correlation(
     """The joint C_p of `observations` (read from the file at `path`) from a correlation document
     `spec` or the same-pass fraction `same_pass_rho`, with sensor ids and times from the image
     files where they carry them; None when neither is given."""
-    from gtsam_mig.geometry.correlation import ImageAcquisition, JointParameterCovariance, pass_labels
-    from gtsam_mig.io.correlation_spec import observation_file_acquisitions, read_correlation_spec
+    from gtsam_mig.geometry.correlation import ImageAcquisition
+    from gtsam_mig.io.correlation_spec import declared_correlation, observation_file_acquisitions
 
     if spec is None and same_pass_rho is None:
         return None
@@ -139,15 +139,8 @@ def read_correlation(
         observation_file_acquisitions(path) if path.suffix != ".npz" and _is_json(path)
         else [ImageAcquisition(o.image_id) for o in observations]
     )
-    if spec is not None:
-        return read_correlation_spec(spec, observations, acquisitions)
-    try:
-        passes = pass_labels(acquisitions)
-    except InputError as exc:
-        raise InputError(f"{path.name}: {exc} (or declare the passes in a --correlation document)") from exc
-    return JointParameterCovariance.same_pass(
-        [o.sensor.parameter_covariance for o in observations], passes, same_pass_rho, [o.image_id for o in observations]
-    )
+    return declared_correlation([o.image_id for o in observations], [o.sensor.parameter_covariance for o in observations],
+                                acquisitions, spec, same_pass_rho, path.name)
 
 
 def _with_replaced_covariances(observations: list[ImageObservation], spec: str | Path | None) -> list[ImageObservation]:

@@ -106,6 +106,27 @@ def read_image_correlation_spec(
         raise type(exc)(f"{path}: {exc}") from exc
 
 
+def declared_correlation(
+    ids: Sequence[str],
+    covariances: Sequence[NDArray[np.float64]],
+    acquisitions: Sequence[ImageAcquisition],
+    spec: str | Path | None,
+    same_pass_rho: float | None,
+    where: str,
+) -> JointParameterCovariance:
+    """The joint C_p of images `ids` (own C_p,i `covariances`, `acquisitions` as their files state
+    them) from the document at `spec` (:func:`read_image_correlation_spec`) or, without one, images
+    of one pass sharing the fraction `same_pass_rho` of their error (the passes from the
+    acquisitions; `where` names their source in the error when they cannot be told)."""
+    if spec is not None:
+        return read_image_correlation_spec(spec, ids, covariances, acquisitions)
+    try:
+        passes = pass_labels(acquisitions)
+    except InputError as exc:
+        raise InputError(f"{where}: {exc} (or declare the passes in a --correlation document)") from exc
+    return JointParameterCovariance.same_pass(covariances, passes, same_pass_rho, list(ids))
+
+
 def correlation_from_document(
     document: Any, observations: Sequence[ImageObservation], acquisitions: Sequence[ImageAcquisition] | None = None
 ) -> JointParameterCovariance:
