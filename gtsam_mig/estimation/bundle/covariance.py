@@ -17,25 +17,21 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gtsam_mig.estimation.bundle import evaluation as _evaluation_module
-from gtsam_mig.estimation.bundle.evaluation import _Evaluation, _Evaluator
-from gtsam_mig.estimation.bundle.schur import blas_threads, sum_by
+from gtsam_mig.estimation.bundle.evaluation import _Evaluation, _Evaluator, vectorised_passes
+from gtsam_mig.estimation.bundle.schur import sum_by
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.plumbing.errors import CovarianceError, InputError
-from gtsam_mig.plumbing.heap import retained_heap
 
 _R = TypeVar("_R")
 
 
 def _vectorised_pass(method: Callable[..., _R]) -> Callable[..., _R]:
     """Run a pass over every observation as :func:`~gtsam_mig.estimation.bundle.solve_bundle` runs
-    its iterations: one BLAS thread (its products are tiny and many; woken threads only spin) and
-    large temporaries reusing the heap's pages (:mod:`gtsam_mig.plumbing.heap`)."""
+    its iterations (:func:`~.evaluation.vectorised_passes`)."""
 
     @functools.wraps(method)
     def wrapped(self, *args, **kwargs) -> _R:
-        large = self.evaluator.problem.n_observations >= _evaluation_module.RETAINED_HEAP_MIN_OBSERVATIONS
-        with blas_threads(0), retained_heap(large):
+        with vectorised_passes(self.evaluator.problem):
             return method(self, *args, **kwargs)
 
     return wrapped

@@ -9,6 +9,8 @@ and, for the reference route, the same linearisation as one GTSAM JacobianFactor
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import gtsam
@@ -16,17 +18,28 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.estimation.bundle.problem import BundleProblem
-from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, distinct, sum_by
+from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, blas_threads, distinct, sum_by
 from gtsam_mig.factors import joint_parameter_prior, prior_square_root
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geometry.observations import cholesky_2x2, inverse_lower_2x2
 from gtsam_mig.plumbing.errors import ConvergenceError, ShapeError
+from gtsam_mig.plumbing.heap import retained_heap
 
 #: From this many observations the solver's per-observation arrays (72 bytes an observation for a
 #: 3x3 block) outgrow glibc's largest mmap threshold (32 MB) and are kept in the heap across
 #: iterations (:func:`gtsam_mig.plumbing.heap.retained_heap`); below, glibc keeps them there itself.
 RETAINED_HEAP_MIN_OBSERVATIONS = 400_000
+
+
+@contextmanager
+def vectorised_passes(problem: BundleProblem) -> Iterator[None]:
+    """How the solver's passes over every observation run (its iterations and the covariance
+    passes): one BLAS thread but for the large products (:func:`~.schur.blas_threads`: its products
+    are tiny and many, woken threads only spin), and from :data:`RETAINED_HEAP_MIN_OBSERVATIONS`
+    large temporaries reusing the heap's pages instead of fresh, kernel-zeroed ones."""
+    with blas_threads(0), retained_heap(problem.n_observations >= RETAINED_HEAP_MIN_OBSERVATIONS):
+        yield
 
 
 @dataclass(frozen=True)

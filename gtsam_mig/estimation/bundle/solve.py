@@ -20,17 +20,14 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gtsam_mig.estimation.bundle import evaluation as evaluation_module
 from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
-from gtsam_mig.estimation.bundle.evaluation import _Evaluator, observation_mask
+from gtsam_mig.estimation.bundle.evaluation import _Evaluator, observation_mask, vectorised_passes
 from gtsam_mig.estimation.bundle.problem import BundleProblem
 from gtsam_mig.estimation.bundle.renumbering import RenumberedEngine, Renumbering
-from gtsam_mig.estimation.bundle.schur import blas_threads
 from gtsam_mig.estimation.bundle.solution import BundleSolution
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss, as_loss
 from gtsam_mig.plumbing.errors import ConvergenceError, InputError
-from gtsam_mig.plumbing.heap import retained_heap
 from gtsam_mig.plumbing.progress import Progress
 from gtsam_mig.plumbing.validation import finite_array
 
@@ -125,9 +122,7 @@ def solve_bundle(
     if not (np.isfinite(step_tolerance) and step_tolerance >= 0):
         raise InputError(f"step_tolerance must be a finite number of sigmas >= 0, got {step_tolerance!r}")
     _check_start(problem, problem.initial_points if initial is None else initial[0])
-    # one BLAS thread but for the large products (schur.blas_threads); each iteration's large
-    # temporaries reuse the previous one's pages instead of fresh, kernel-zeroed ones (plumbing.heap)
-    with blas_threads(0), retained_heap(problem.n_observations >= evaluation_module.RETAINED_HEAP_MIN_OBSERVATIONS):
+    with vectorised_passes(problem):
         return _solve_bundle(problem, max_iterations, relative_tolerance, initial_damping, as_loss(loss), active,
                              initial, method, progress, float(step_tolerance), weight_floor)
 
