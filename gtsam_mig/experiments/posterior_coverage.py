@@ -68,8 +68,9 @@ class PosteriorCoverage:
         return float(self._inside(figure)[:, :, route].mean())
 
     def interval(self, figure: str, route: int, level: float = 0.95) -> tuple[float, float]:
-        """The binomial `level` interval of :meth:`rate`, its variance from the spread of the
-        trials' rates (the check points of a trial share its datum error: not m*T independent draws)."""
+        """The `level` interval of :meth:`rate` in the normal approximation, its variance from the
+        spread of the trials' rates (the check points of a trial share its datum error: not m*T
+        independent draws)."""
         from scipy import stats
 
         per_trial = self._inside(figure)[:, :, route].mean(axis=1)
