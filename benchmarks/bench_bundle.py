@@ -37,13 +37,14 @@ import scipy.sparse.linalg
 
 from gtsam_mig.estimation.bundle import solve_bundle
 from gtsam_mig.estimation.bundle.schur import blas_threads
+from gtsam_mig.estimation.bundle.solve import INITIAL_DAMPING
 from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bundle_testbed
 from gtsam_mig.plumbing.progress import ProgressBar
 
 SPARSE_SIZES = "20x2000,200x20000,500x50000,1000x100000,2000x200000"
 
 
-def floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = 1e-4):
+def floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = INITIAL_DAMPING):
     """:func:`_floor_solve` on one BLAS thread, as solve_bundle runs: with the default two, its
     threads go on spinning after it returns and their CPU time lands on the project's next run
     (14.4 us/obs of CPU against 8.1 of wall at 20 x 2000 in an earlier README run)."""
@@ -51,9 +52,9 @@ def floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1
         return _floor_solve(problem, max_iterations, relative_tolerance, damping)
 
 
-def _floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = 1e-4):
+def _floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = INITIAL_DAMPING):
     """The floor: a minimal numpy Levenberg-Marquardt with solve_bundle's schedule (Marquardt's
-    lambda diag(J'J), x10 on a rejected step, /10 on an accepted one, stop at a relative cost
+    lambda diag(J'J) from solve_bundle's INITIAL_DAMPING, x10 on a rejected step, /10 on an accepted one, stop at a relative cost
     decrease below `relative_tolerance`), for one CRS and images of equal k with proper priors;
     points eliminated in closed form, the reduced camera system solved by scipy's sparse LU.
     Returns (points, parameters (N, k), iterations)."""

@@ -107,3 +107,17 @@ def test_images_in_several_ground_frames_give_the_same_solution():
     assert len(two._covariances.evaluator.crs_list) == 2
     np.testing.assert_allclose(two.points, one.points, rtol=0, atol=1e-9)
     np.testing.assert_allclose(two.point_covariances(), one.point_covariances(), rtol=1e-9, atol=0)
+
+
+def test_longer_strips_need_no_more_iterations():
+    """Marquardt's damping slows a strip's weak long-wavelength modes most (solve.INITIAL_DAMPING):
+    the iterations must not grow with the strip, and the stop must not come early (a solve run to
+    the cost's noise agrees)."""
+    counts = []
+    for n_images in (20, 200):
+        problem, _ = sparse_bundle_testbed(n_images, 100 * n_images)
+        solution = solve_bundle(problem)
+        tight = solve_bundle(problem, relative_tolerance=0.0, max_iterations=8)
+        counts.append(solution.iterations)
+        assert solution.converged and np.abs(solution.points - tight.points).max() < 1e-7
+    assert counts[1] <= counts[0] <= 3

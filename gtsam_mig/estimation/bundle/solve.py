@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.estimation.bundle.covariance import _CovarianceEngine
 from gtsam_mig.estimation.bundle.evaluation import _Evaluator, observation_mask, vectorised_passes
@@ -37,6 +37,8 @@ Method = Literal["schur", "factors"]
 #: ground point any sensor here images, and LM only drifts from it. The shell is the body's:
 #: the frame's ellipsoid +- this, but never below a tenth of its polar radius.
 GROUND_SHELL_M = 1.0e6
+#: Trial steps longer than this (m) are checked against the ground shell.
+LEAP_M = 1.0e4
 
 
 #: A view whose robust (IRLS) weight at the solution is below this is no longer in the fit: a point
@@ -48,13 +50,19 @@ WEIGHT_FLOOR = 1e-3
 #: A robust (IRLS) solve has converged when no point or image moves by more than this many of its
 #: sigmas in one iteration (:meth:`.evaluation._Evaluator.step_in_sigmas`); see :func:`solve_bundle`.
 STEP_TOLERANCE = 1e-2
+#: Marquardt's starting damping lambda (of lambda diag(J'J)). Damping shrinks the step of a mode
+#: of curvature mu by lambda d / (mu + lambda d); a strip's long-wavelength modes (biases held by
+#: their priors and distant control) have mu / d falling with the strip's length, so 1e-4 made
+#: the iterations grow with the block (4 at 1.1M observations, 5 at 3.3M and 11M, the 4-iteration
+#: answers still ~2 um from converged). Every step that raises the cost still multiplies it by 10.
+INITIAL_DAMPING = 1e-6
 
 
 def solve_bundle(
     problem: BundleProblem,
     max_iterations: int = 50,
     relative_tolerance: float = 1e-10,
-    initial_damping: float = 1e-4,
+    initial_damping: float = INITIAL_DAMPING,
     *,
     loss: RobustLoss | str | None = None,
     step_tolerance: float = STEP_TOLERANCE,
@@ -127,13 +135,20 @@ def solve_bundle(
                              initial, method, progress, float(step_tolerance), weight_floor)
 
 
+def _off_shell(problem: BundleProblem, points: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """The positions of `points` (ENU of the problem's frame) off the ground shell of the frame's
+    body (:data:`GROUND_SHELL_M`), and every point's distance from the body's centre."""
+    body = problem.frame.body
+    low = max(body.semi_minor_m - GROUND_SHELL_M, 0.1 * body.semi_minor_m)
+    radius = np.linalg.norm(problem.frame.to_ecef(points), axis=1)
+    return np.flatnonzero((radius < low) | (radius > body.semi_major_m + GROUND_SHELL_M)), radius
+
+
 def _check_start(problem: BundleProblem, points: ArrayLike) -> None:
     """Refuse starting points off the ground shell of the frame's body (:data:`GROUND_SHELL_M`)."""
     points = finite_array(points, (problem.n_points, 3), "initial points")
     body = problem.frame.body
-    low = max(body.semi_minor_m - GROUND_SHELL_M, 0.1 * body.semi_minor_m)
-    radius = np.linalg.norm(problem.frame.to_ecef(points), axis=1)
-    off = np.flatnonzero((radius < low) | (radius > body.semi_major_m + GROUND_SHELL_M))
+    off, radius = _off_shell(problem, points)
     if len(off):
         j = int(off[np.argmax(np.abs(radius[off] - body.semi_major_m))])
         raise InputError(
@@ -191,13 +206,23 @@ def _solve(problem, max_iterations, relative_tolerance, initial_damping, robust,
                 new_parameters = [p_i + delta.at(parameter_key(i)) if len(p_i) else p_i for i, p_i in enumerate(parameters)]
             if not np.all(np.isfinite(new_points)):
                 raise ConvergenceError(f"bundle adjustment diverged at iteration {iterations}")
+            # A trial that throws points off the body (a grossly wrong sensor: no image sees them
+            # there) is a failed step like one that raises the cost; only long steps are checked.
+            leaps = np.flatnonzero(np.einsum("pi,pi->p", new_points - points, new_points - points) > LEAP_M**2)
+            if len(leaps) and len(_off_shell(problem, new_points[leaps])[0]) and damping <= 1e12:
+                damping *= 10.0
+                continue
             new_evaluation = ev.evaluate(new_points, new_parameters, partials=True)
             new_cost = ev.cost(new_evaluation, used, robust, new_points, new_parameters)
             if new_cost <= cost * (1 + 1e-12) or new_cost - cost <= relative_tolerance * cost or damping > 1e12:
                 break
             damping *= 10.0
         if new_cost > cost * (1 + 1e-12):
-            if new_cost - cost <= relative_tolerance * cost:  # at the rounding floor of the cost
+            if new_cost - cost <= relative_tolerance * cost:
+                # The cost's rounding noise is ~1e-11 to 1e-10 of itself (steps of 4e-9 m move it
+                # by +-4e-11 on a 60-point block), more than a last step of 1e-5 m changes it: the
+                # step, first order in the gradient, is the better judge there. Take it.
+                points, parameters, cost, evaluation = new_points, new_parameters, new_cost, new_evaluation
                 converged, reason = True, f"cost within {relative_tolerance:.0e} of its floor"
             else:
                 reason = "no damped step decreases the cost"
