@@ -1,0 +1,791 @@
+"""A floor for batch geopositioning: the least a fused compiled loop must do, against its RPC evaluations alone.
+
+bench_batch.py puts geoposition_many() at ~3.3x (compiled loops) and ~8.8x (numpy) the time of
+its RPC evaluations replayed alone. This script asks how low a ratio any fused design can reach:
+it geopositions the same simulated block (:func:`gtsam_mig.experiments.synthetic.rpc_block`,
+bench_batch's call) with one compiled (numba) loop over the points and their rows that does only
+the arithmetic the answer needs, and times, in one process (CPU seconds of this process, and wall):
+
+  floor          per point, in registers and a few scalars of scratch (no arrays of size N but the
+                 inputs and outputs): the batch's start -- per row, image-to-ground at the images'
+                 reference height by Newton's method (the first evaluation, at the RPC's offsets,
+                 shared per image, as ``RPCModel.image_to_ground_many_with_partials`` shares it),
+                 the ray's tangent (the null vector of its ground partials) and the least-squares
+                 intersection of the tangents in ECEF (``kernels.ray_intersections``), with the
+                 batch's round trips through geodetic coordinates to the frame's origin --; then
+                 the damped Gauss-Newton iteration in the ENU frame of the start, as
+                 ``_ChunkSolver.iterate`` with the compiled kernels does it, operation for
+                 operation (every evaluation converts its ENU point to geodetic coordinates with
+                 d(lon, lat, h)/d(ENU), :func:`~gtsam_mig.geodesy.frames.ecef_to_geodetic_point`
+                 and :func:`~gtsam_mig.geodesy.frames.geodetic_jacobian_point`; B = (RPC partials)
+                 times that; the residual and B whitened by the Cholesky factor of the combined
+                 W^-1 = C_m + A C_p A', eq 3, here C_m + C_p: A = I for BiasedRPCModel's offsets,
+                 so W is formed once per row; the normal equations, eq 4; the convergence test
+                 and the step halving); and C^g = (B'WB)^-1 (eq 6) rotated to the ENU frame at
+                 the solution. No input checks, failure handling, snooping statistics, CE90/LE90
+                 or result records;
+  compiled evals the same inline RPC function (RPC00B value and 2x3 ground partials, plus the
+                 image bias) in a compiled loop over exactly the evaluation points the floor
+                 evaluates (recorded in one untimed run of the floor), their 8 numbers summed;
+  numpy evals    ``RPCModel.project`` (what bench_batch replays) over the same recorded points, per
+                 image in calls of --chunk-size rows (the batch's calls are at most that long);
+  batch          geoposition_many() with the compiled loops (and, with --numpy, the numpy forms),
+                 as bench_batch times it;
+
+and, with --breakdown, what the floor's bookkeeping costs without the RPC: the floor with the RPC
+replaced by a trivially cheap stand-in (its first-order Taylor form at the image's offsets, 12
+flops), and the floor's ENU -> geodetic conversions with their Jacobians replayed alone over the
+recorded ENU points.
+
+Every time is the fastest of --repeats; every ratio says what it divides by. The floor's points
+and covariances are compared with the batch's. Run:
+
+    python benchmarks/bench_batch_floor.py [--points 100000] [--repeats 2] [--breakdown] [--numpy]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
+from gtsam_mig.estimation.batch.kernels import _tangent_in_ecef
+from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_HALVINGS, SIGMA_TOLERANCE
+from gtsam_mig.experiments.synthetic import rpc_block
+from gtsam_mig.geodesy.bodies import WGS84
+from gtsam_mig.geodesy.frames import (
+    ecef_to_geodetic_point,
+    enu_rotation_point,
+    geodetic_jacobian_point,
+    geodetic_to_ecef_point,
+)
+from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M
+from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing.errors import InputError
+from gtsam_mig.plumbing.progress import ProgressBar
+from gtsam_mig.sensors.rpc import RPCModel
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+
+jit = compiled.jit
+
+#: The normalisation columns of :class:`RPCTables` (offsets and scales, in this order).
+LON_OFF, LON_SCALE, LAT_OFF, LAT_SCALE, H_OFF, H_SCALE, SAMP_OFF, SAMP_SCALE, LINE_OFF, LINE_SCALE = range(10)
+
+#: Floor status per point: solved; image-to-ground of some row not within 1e-6 px in 30 Newton
+#: iterations; B'WB (or the start's normal matrix) not positive definite; a point at a pole.
+OK, START_FAILED, SINGULAR, POLAR = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class RPCTables:
+    """The numbers of a block's RPC images as arrays for the compiled loops.
+
+    Attributes
+    ----------
+    coefficients : (J, 4, 20)
+        Per image the RPC00B sample numerator, sample denominator, line numerator and line
+        denominator (:attr:`RPCModel._polynomials`' order).
+    normalisation : (J, 10)
+        Offsets and scales (columns LON_OFF .. LINE_SCALE).
+    bias : (J, 2)
+        BiasedRPCModel's nominal image offsets (pixels; zero for a bare RPCModel).
+    parameter_covariance : (J, 2, 2)
+        A C_p A' = C_p of the offsets (A = I, eq 3); zero for a bare RPCModel.
+    first : (J, 8)
+        The RPC at its offsets and the reference height: image (2) and ground partials (2 x 3,
+        row major), where every row's Newton iteration starts.
+    reference_height : float
+        The images' common reference height (m), the start's height.
+    """
+
+    coefficients: NDArray[np.float64]
+    normalisation: NDArray[np.float64]
+    bias: NDArray[np.float64]
+    parameter_covariance: NDArray[np.float64]
+    first: NDArray[np.float64]
+    reference_height: float
+
+
+def rpc_tables(sensors) -> RPCTables:
+    """:class:`RPCTables` of `sensors` (RPCModel, or BiasedRPCModel with offsets only).
+
+    Raises
+    ------
+    InputError
+        Another sensor model, affine parameters, or images whose reference heights differ (the
+        batch then starts at their median per point, which the floor does not do).
+    """
+    coefficients, normalisation, bias, covariance = [], [], [], []
+    for sensor in sensors:
+        if isinstance(sensor, BiasedRPCModel) and not sensor.affine:
+            rpc, p, c_p = sensor.rpc, sensor.parameters, sensor.parameter_covariance
+        elif isinstance(sensor, RPCModel):
+            rpc, p, c_p = sensor, np.zeros(2), np.zeros((2, 2))
+        else:
+            raise InputError(f"the floor evaluates RPC images (with image offsets), got {type(sensor).__name__}")
+        c = rpc.coefficients
+        coefficients.append(np.stack([c.samp_num, c.samp_den, c.line_num, c.line_den]))
+        normalisation.append([c.lon_offset, c.lon_scale, c.lat_offset, c.lat_scale, c.height_offset, c.height_scale,
+                              c.samp_offset, c.samp_scale, c.line_offset, c.line_scale])
+        bias.append(p[:2])
+        covariance.append(c_p)
+    heights = {float(s.reference_height) for s in sensors}
+    if len(heights) != 1:
+        raise InputError(f"the floor needs images of one reference height, got {sorted(heights)}")
+    height = heights.pop()
+    normalisation = np.array(normalisation)
+    first = np.empty((len(sensors), 8))
+    for j, sensor in enumerate(sensors):
+        rpc = sensor.rpc if isinstance(sensor, BiasedRPCModel) else sensor
+        projection = rpc.project([[normalisation[j, LON_OFF], normalisation[j, LAT_OFF], height]])
+        first[j, :2], first[j, 2:] = projection.image[0], projection.ground_partials[0].ravel()
+    return RPCTables(np.array(coefficients), normalisation, np.array(bias), np.array(covariance), first, height)
+
+
+@jit(inline=True)
+def _polynomial(c, l, p, h, lp, lh, ph, ll, pp, hh):
+    """One RPC00B cubic (coefficients `c`, 20) at normalised (L, P, H) and its gradient
+    d/d(L, P, H), from the degree-2 monomials (``rpc._derivative_maps``, written out)."""
+    value = (c[0] + c[1] * l + c[2] * p + c[3] * h + c[4] * lp + c[5] * lh + c[6] * ph + c[7] * ll + c[8] * pp
+             + c[9] * hh + c[10] * lp * h + c[11] * ll * l + c[12] * l * pp + c[13] * l * hh + c[14] * ll * p
+             + c[15] * pp * p + c[16] * p * hh + c[17] * ll * h + c[18] * pp * h + c[19] * hh * h)
+    d_l = (c[1] + c[4] * p + c[5] * h + 2.0 * c[7] * l + c[10] * ph + 3.0 * c[11] * ll + c[12] * pp + c[13] * hh
+           + 2.0 * c[14] * lp + 2.0 * c[17] * lh)
+    d_p = (c[2] + c[4] * l + c[6] * h + 2.0 * c[8] * p + c[10] * lh + 2.0 * c[12] * lp + c[14] * ll
+           + 3.0 * c[15] * pp + c[16] * hh + 2.0 * c[18] * ph)
+    d_h = (c[3] + c[5] * l + c[6] * p + 2.0 * c[9] * h + c[10] * lp + 2.0 * c[13] * lh + 2.0 * c[16] * ph
+           + c[17] * ll + c[18] * pp + 3.0 * c[19] * hh)
+    return value, d_l, d_p, d_h
+
+
+@jit(inline=True)
+def rpc_point(coefficients, normalisation, bias, j, lon, lat, height):
+    """Image j's RPC00B at one ground point (lon, lat in degrees, h): (x, y) = (sample, line)
+    plus the image offsets, and the ground partials d(x, y)/d(lon, lat, h), row major -- 8 numbers,
+    :meth:`RPCModel.project` (and BiasedRPCModel's) for one point, without its checks."""
+    s = normalisation[j]
+    l = (lon - s[0]) / s[1]
+    p = (lat - s[2]) / s[3]
+    h = (height - s[4]) / s[5]
+    lp, lh, ph, ll, pp, hh = l * p, l * h, p * h, l * l, p * p, h * h
+    c = coefficients[j]
+    sn, sn_l, sn_p, sn_h = _polynomial(c[0], l, p, h, lp, lh, ph, ll, pp, hh)
+    sd, sd_l, sd_p, sd_h = _polynomial(c[1], l, p, h, lp, lh, ph, ll, pp, hh)
+    ln, ln_l, ln_p, ln_h = _polynomial(c[2], l, p, h, lp, lh, ph, ll, pp, hh)
+    ld, ld_l, ld_p, ld_h = _polynomial(c[3], l, p, h, lp, lh, ph, ll, pp, hh)
+    x = sn / sd * s[7] + s[6] + bias[j, 0]
+    y = ln / ld * s[9] + s[8] + bias[j, 1]
+    qs = s[7] / (sd * sd)  # the quotient rule, scaled to pixels per degree (per metre in h)
+    ql = s[9] / (ld * ld)
+    return (x, y,
+            (sn_l * sd - sn * sd_l) * qs / s[1], (sn_p * sd - sn * sd_p) * qs / s[3], (sn_h * sd - sn * sd_h) * qs / s[5],
+            (ln_l * ld - ln * ld_l) * ql / s[1], (ln_p * ld - ln * ld_p) * ql / s[3], (ln_h * ld - ln * ld_h) * ql / s[5])
+
+
+@jit(inline=True)
+def stand_in_point(first, normalisation, bias, j, lon, lat, height, reference_height):
+    """A trivially cheap stand-in for :func:`rpc_point` (--breakdown): its first-order Taylor form
+    at the image's offsets and the reference height, with constant partials."""
+    f = first[j]
+    dl, dp, dh = lon - normalisation[j, 0], lat - normalisation[j, 2], height - reference_height
+    return (f[0] + f[2] * dl + f[3] * dp + f[4] * dh + bias[j, 0], f[1] + f[5] * dl + f[6] * dp + f[7] * dh + bias[j, 1],
+            f[2], f[3], f[4], f[5], f[6], f[7])
+
+
+@jit(inline=True)
+def _cholesky(n00, n01, n02, n11, n12, n22):
+    """(ok, L) of the symmetric 3x3 N: ``kernels._cholesky_3x3`` in scalars (the same operations)."""
+    l00 = np.sqrt(n00) if n00 > 0 else np.nan
+    l10 = n01 / l00
+    l20 = n02 / l00
+    d2 = n11 - l10 * l10
+    l11 = np.sqrt(d2) if d2 > 0 else np.nan
+    l21 = (n12 - l20 * l10) / l11
+    d3 = n22 - l20 * l20 - l21 * l21
+    l22 = np.sqrt(d3) if d3 > 0 else np.nan
+    ok = l00 > 0 and l11 > 0 and l22 > 0 and np.isfinite(l10) and np.isfinite(l20) and np.isfinite(l21)
+    return ok, l00, l10, l20, l11, l21, l22
+
+
+@jit(inline=True)
+def _cholesky_solve(l00, l10, l20, l11, l21, l22, b0, b1, b2):
+    """x with L L' x = b: ``kernels._cholesky_solve`` in scalars."""
+    y0 = b0 / l00
+    y1 = (b1 - l10 * y0) / l11
+    y2 = (b2 - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    return x0, x1, x2
+
+
+@jit(inline=True)
+def _linearise(x0, x1, x2, origin, rotation, q0, q1, image_index, measurements, whitening, lin, jacobian,
+               coefficients, normalisation, bias, first, reference_height, stand_in, semi_major, e2,
+               record, rpc_image, rpc_ground, enu_frame, enu_point, counts, phase, k):
+    """Linearise the rows q0..q1 of one point at ENU `x` of its start frame (`origin`, `rotation`):
+    the ground point and d(lon, lat, h)/d(ENU) (``frames._enu_to_geodetic``), each row's RPC and
+    B, its whitened residual and B into `lin` (``kernels.store_rows``, L from `whitening`), and the
+    sums of the normal equations (``kernels.normal_equations``): (ok, N (6), B'W f (3), r'Wr)."""
+    r = rotation
+    ex = origin[0] + r[0, 0] * x0 + r[1, 0] * x1 + r[2, 0] * x2
+    ey = origin[1] + r[0, 1] * x0 + r[1, 1] * x1 + r[2, 1] * x2
+    ez = origin[2] + r[0, 2] * x0 + r[1, 2] * x1 + r[2, 2] * x2
+    ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(ex, ey, ez, semi_major, e2)
+    if record:
+        at = counts[2]
+        enu_frame[at] = k
+        enu_point[at, 0], enu_point[at, 1], enu_point[at, 2] = x0, x1, x2
+    counts[2] += 1
+    n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = c = 0.0
+    if not ok:
+        return False, n00, n01, n02, n11, n12, n22, g0, g1, g2, c
+    geodetic_jacobian_point(lon, sin_phi, cos_phi, h, r, semi_major, e2, jacobian)
+    lon_deg, lat_deg = np.degrees(lon), np.degrees(lat)
+    j = jacobian
+    for q in range(q0, q1):
+        i = image_index[q]
+        if record:
+            at = counts[0] + counts[1]
+            rpc_image[at] = i
+            rpc_ground[at, 0], rpc_ground[at, 1], rpc_ground[at, 2] = lon_deg, lat_deg, h
+        counts[phase] += 1
+        if stand_in:
+            im0, im1, g00, g01, g02, g10, g11, g12 = stand_in_point(first, normalisation, bias, i, lon_deg, lat_deg, h,
+                                                                    reference_height)
+        else:
+            im0, im1, g00, g01, g02, g10, g11, g12 = rpc_point(coefficients, normalisation, bias, i, lon_deg, lat_deg, h)
+        r0 = im0 - measurements[q, 0]
+        r1 = im1 - measurements[q, 1]
+        b0 = g00 * j[0, 0] + g01 * j[1, 0] + g02 * j[2, 0]
+        b1 = g00 * j[0, 1] + g01 * j[1, 1] + g02 * j[2, 1]
+        b2 = g00 * j[0, 2] + g01 * j[1, 2] + g02 * j[2, 2]
+        b3 = g10 * j[0, 0] + g11 * j[1, 0] + g12 * j[2, 0]
+        b4 = g10 * j[0, 1] + g11 * j[1, 1] + g12 * j[2, 1]
+        b5 = g10 * j[0, 2] + g11 * j[1, 2] + g12 * j[2, 2]
+        w = whitening[q - q0]
+        inv_a, b21, inv_c = w[0], w[1], w[2]
+        first_r = r0 * inv_a
+        wr1 = (r1 - b21 * first_r) * inv_c
+        t0, t1, t2 = b0 * inv_a, b1 * inv_a, b2 * inv_a
+        s0, s1, s2 = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c, (b5 - b21 * t2) * inv_c
+        out = lin[q - q0]
+        out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = first_r, wr1, t0, t1, t2, s0, s1, s2
+        g0 -= t0 * first_r + s0 * wr1
+        g1 -= t1 * first_r + s1 * wr1
+        g2 -= t2 * first_r + s2 * wr1
+        n00 += t0 * t0 + s0 * s0
+        n01 += t0 * t1 + s0 * s1
+        n02 += t0 * t2 + s0 * s2
+        n11 += t1 * t1 + s1 * s1
+        n12 += t1 * t2 + s1 * s2
+        n22 += t2 * t2 + s2 * s2
+        c += first_r * first_r + wr1 * wr1
+    return True, n00, n01, n02, n11, n12, n22, g0, g1, g2, c
+
+
+@jit
+def floor_points(first_point, last_point, starts, image_index, measurements, measurement_covariances,
+                 coefficients, normalisation, bias, parameter_covariance, first, reference_height, stand_in,
+                 semi_major, e2, max_iterations, step_tolerance, sigma_tolerance, error_noise, max_halvings,
+                 half_separation, out_ecef, out_covariance, out_iterations, out_status,
+                 record, rpc_image, rpc_ground, enu_frame, enu_point, frame_origin, frame_rotation, counts):
+    """Geoposition points first_point .. last_point - 1 (rows ``starts[k]:starts[k + 1]``): the
+    start, the iteration and C^g in the ENU frame at the solution (see the module docstring),
+    into `out_ecef` (the solution, ECEF), `out_covariance`, `out_iterations`, `out_status`.
+
+    `counts` adds up the RPC evaluations of the start (0) and of the iteration (1) and the ENU ->
+    geodetic conversions (2); with `record` each RPC evaluation's image and ground point go to
+    `rpc_image`, `rpc_ground`, and each conversion's point and ENU to `enu_frame`, `enu_point`,
+    at those counts, and each point's start frame to `frame_origin`, `frame_rotation`. `stand_in` evaluates :func:`stand_in_point` instead of the RPC.
+    """
+    most = 0
+    for k in range(first_point, last_point):
+        most = max(most, starts[k + 1] - starts[k])
+    whitening = np.empty((most, 3))  # per row of the point: 1/a, b21, 1/c of L L' = W^-1
+    lin = np.empty((most, 8))  # per row: the whitened residual (2) and B (2 x 3) of the current linearisation
+    jacobian = np.empty((3, 3))
+    rotation = np.empty((3, 3))
+    here = np.empty((3, 3))
+    origin = np.empty(3)
+    tolerance = 1e-6  # pixels: RPCModel.image_to_ground_many's
+    for k in range(first_point, last_point):
+        q0, q1 = starts[k], starts[k + 1]
+        out_status[k] = OK
+        out_iterations[k] = 0
+        # -- the start: per row image-to-ground at the reference height, its tangent, their intersection
+        a00 = a01 = a02 = a11 = a12 = a22 = s0 = s1 = s2 = o0 = o1 = o2 = 0.0
+        for q in range(q0, q1):
+            i = image_index[q]
+            t0, t1 = measurements[q, 0] - bias[i, 0], measurements[q, 1] - bias[i, 1]
+            lon, lat = normalisation[i, 0], normalisation[i, 2]
+            f = first[i]
+            im0, im1, b00, b01, b02, b10, b11, b12 = f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7]
+            converged = False
+            for iteration in range(30):
+                if iteration:
+                    if record:
+                        at = counts[0] + counts[1]
+                        rpc_image[at] = i
+                        rpc_ground[at, 0], rpc_ground[at, 1], rpc_ground[at, 2] = lon, lat, reference_height
+                    counts[0] += 1
+                    if stand_in:
+                        im0, im1, b00, b01, b02, b10, b11, b12 = stand_in_point(
+                            first, normalisation, bias, i, lon, lat, reference_height, reference_height)
+                    else:
+                        im0, im1, b00, b01, b02, b10, b11, b12 = rpc_point(
+                            coefficients, normalisation, bias, i, lon, lat, reference_height)
+                    im0, im1 = im0 - bias[i, 0], im1 - bias[i, 1]  # the RPC's own image, as the Newton steps see it
+                r0, r1 = t0 - im0, t1 - im1
+                if not (abs(r0) >= tolerance or abs(r1) >= tolerance):
+                    converged = True
+                    break
+                det = b00 * b11 - b01 * b10
+                lon += (b11 * r0 - b01 * r1) / det
+                lat += (b00 * r1 - b10 * r0) / det
+            if not converged:
+                out_status[k] = START_FAILED
+                break
+            d0 = b01 * b12 - b02 * b11  # the ray's direction: the null vector of B (kernels.ray_ends)
+            d1 = b02 * b10 - b00 * b12
+            d2 = b00 * b11 - b01 * b10
+            scale = half_separation / d2
+            x, y, z, u0, u1, u2 = _tangent_in_ecef((lon, lat, reference_height), (d0 * scale, d1 * scale, d2 * scale),
+                                                   semi_major, e2)
+            if q == q0:  # coordinates about the first ray's point (kernels.ray_intersections)
+                o0, o1, o2 = x, y, z
+            p0, p1, p2 = x - o0, y - o1, z - o2
+            along = u0 * p0 + u1 * p1 + u2 * p2
+            s0 += p0 - u0 * along
+            s1 += p1 - u1 * along
+            s2 += p2 - u2 * along
+            a00 += 1.0 - u0 * u0
+            a01 -= u0 * u1
+            a02 -= u0 * u2
+            a11 += 1.0 - u1 * u1
+            a12 -= u1 * u2
+            a22 += 1.0 - u2 * u2
+            # W^-1 = C_m + A C_p A' with A = I, and its lower Cholesky factor (kernels.store_rows)
+            c11 = measurement_covariances[q, 0, 0] + parameter_covariance[i, 0, 0]
+            c21 = measurement_covariances[q, 1, 0] + parameter_covariance[i, 1, 0]
+            c22 = measurement_covariances[q, 1, 1] + parameter_covariance[i, 1, 1]
+            l11 = np.sqrt(c11)
+            l21 = c21 / l11
+            w = whitening[q - q0]
+            w[0], w[1], w[2] = 1.0 / l11, l21, 1.0 / np.sqrt(c22 - l21 * l21)
+        if out_status[k] != OK:
+            continue
+        ok, l00, l10, l20, l11, l21, l22 = _cholesky(a00, a01, a02, a11, a12, a22)
+        x0, x1, x2 = _cholesky_solve(l00, l10, l20, l11, l21, l22, s0, s1, s2)
+        # The start's frame: the intersection to geodetic (from_geocentric), back to ECEF
+        # (LocalFrames.at) and once more (LocalFrames' construction): the batch's round trips.
+        ok1, lon, lat, h, _, _ = ecef_to_geodetic_point(o0 + x0, o1 + x1, o2 + x2, semi_major, e2)
+        ex, ey, ez, _, _, _, _ = geodetic_to_ecef_point(np.degrees(lon), np.degrees(lat), h, semi_major, e2)
+        ok2, lon, lat, h, _, _ = ecef_to_geodetic_point(ex, ey, ez, semi_major, e2)
+        origin[0], origin[1], origin[2], sl, cl, sp, cp = geodetic_to_ecef_point(np.degrees(lon), np.degrees(lat), h,
+                                                                               semi_major, e2)
+        enu_rotation_point(sl, cl, sp, cp, rotation)
+        if record:
+            frame_origin[k] = origin
+            frame_rotation[k] = rotation
+        if not (ok and ok1 and ok2):
+            out_status[k] = SINGULAR if not ok else POLAR
+            continue
+        # -- the damped Gauss-Newton iteration (_ChunkSolver.iterate, kernels.gauss_newton_steps)
+        x0 = x1 = x2 = 0.0
+        ok, n00, n01, n02, n11, n12, n22, g0, g1, g2, chi = _linearise(
+            x0, x1, x2, origin, rotation, q0, q1, image_index, measurements, whitening, lin, jacobian, coefficients,
+            normalisation, bias, first, reference_height, stand_in, semi_major, e2, record, rpc_image, rpc_ground,
+            enu_frame, enu_point, counts, 1, k)
+        if not ok:
+            out_status[k] = POLAR
+            continue
+        error = 0.5 * chi
+        for iteration in range(max_iterations):
+            out_iterations[k] = iteration + 1
+            ok, l00, l10, l20, l11, l21, l22 = _cholesky(n00, n01, n02, n11, n12, n22)
+            if not ok:
+                out_status[k] = SINGULAR
+                break
+            d0, d1, d2 = _cholesky_solve(l00, l10, l20, l11, l21, l22, g0, g1, g2)
+            length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            total = 0.0
+            for q in range(q1 - q0):
+                w = lin[q]
+                e0 = w[2] * d0 + w[3] * d1 + w[4] * d2 + w[0]
+                e1 = w[5] * d0 + w[6] * d1 + w[7] * d2 + w[1]
+                total += e0 * e0 + e1 * e1
+            in_sigmas = np.sqrt(max(0.0, 2.0 * (0.5 * chi - 0.5 * total)))
+            if length <= step_tolerance or in_sigmas <= sigma_tolerance:
+                x0, x1, x2 = x0 + d0, x1 + d1, x2 + d2  # not evaluated there: C^g is from the last linearisation
+                break
+            accepted = False
+            for _ in range(max_halvings):
+                c0, c1, c2 = x0 + d0, x1 + d1, x2 + d2
+                ok, m00, m01, m02, m11, m12, m22, h0, h1, h2, trial = _linearise(
+                    c0, c1, c2, origin, rotation, q0, q1, image_index, measurements, whitening, lin, jacobian,
+                    coefficients, normalisation, bias, first, reference_height, stand_in, semi_major, e2, record,
+                    rpc_image, rpc_ground, enu_frame, enu_point, counts, 1, k)
+                if ok and 0.5 * trial <= error * (1.0 + error_noise) + error_noise:
+                    accepted = True
+                    x0, x1, x2 = c0, c1, c2
+                    n00, n01, n02, n11, n12, n22, g0, g1, g2, chi = m00, m01, m02, m11, m12, m22, h0, h1, h2, trial
+                    error = 0.5 * trial
+                    break
+                d0, d1, d2 = 0.5 * d0, 0.5 * d1, 0.5 * d2
+            if not accepted:  # stalled: `lin` holds a rejected trial, N and B'W f are still those at x
+                break
+        if out_status[k] != OK:
+            continue
+        # -- C^g = (B'WB)^-1 (eq 6) as L^-T L^-1 (kernels.inverse_3x3), to the ENU frame at the solution
+        ok, l00, l10, l20, l11, l21, l22 = _cholesky(n00, n01, n02, n11, n12, n22)
+        if not ok:
+            out_status[k] = SINGULAR
+            continue
+        i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+        i10 = -l10 * i00 * i11
+        i21 = -l21 * i11 * i22
+        i20 = -(l20 * i00 + l21 * i10) * i22
+        c00 = i00 * i00 + i10 * i10 + i20 * i20
+        c01 = i10 * i11 + i20 * i21
+        c02 = i20 * i22
+        c11 = i11 * i11 + i21 * i21
+        c12 = i21 * i22
+        c22 = i22 * i22
+        r = rotation
+        ex = origin[0] + r[0, 0] * x0 + r[1, 0] * x1 + r[2, 0] * x2
+        ey = origin[1] + r[0, 1] * x0 + r[1, 1] * x1 + r[2, 1] * x2
+        ez = origin[2] + r[0, 2] * x0 + r[1, 2] * x1 + r[2, 2] * x2
+        out_ecef[k, 0], out_ecef[k, 1], out_ecef[k, 2] = ex, ey, ez
+        ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(ex, ey, ez, semi_major, e2)
+        if not ok:
+            out_status[k] = POLAR
+            continue
+        enu_rotation_point(np.sin(lon), np.cos(lon), sin_phi, cos_phi, here)
+        # M = R_start R_solution' (d(start ENU)/d(solution ENU)); C_solution = M' C^g M
+        cov = out_covariance[k]
+        for a in range(3):
+            m0 = r[0, 0] * here[a, 0] + r[0, 1] * here[a, 1] + r[0, 2] * here[a, 2]  # M[:, a]
+            m1 = r[1, 0] * here[a, 0] + r[1, 1] * here[a, 1] + r[1, 2] * here[a, 2]
+            m2 = r[2, 0] * here[a, 0] + r[2, 1] * here[a, 1] + r[2, 2] * here[a, 2]
+            v0 = c00 * m0 + c01 * m1 + c02 * m2  # C^g M[:, a]
+            v1 = c01 * m0 + c11 * m1 + c12 * m2
+            v2 = c02 * m0 + c12 * m1 + c22 * m2
+            for b in range(a + 1):
+                n0 = r[0, 0] * here[b, 0] + r[0, 1] * here[b, 1] + r[0, 2] * here[b, 2]
+                n1 = r[1, 0] * here[b, 0] + r[1, 1] * here[b, 1] + r[1, 2] * here[b, 2]
+                n2 = r[2, 0] * here[b, 0] + r[2, 1] * here[b, 1] + r[2, 2] * here[b, 2]
+                cov[a, b] = cov[b, a] = n0 * v0 + n1 * v1 + n2 * v2
+
+
+@jit
+def replay_rpc(j, ground, coefficients, normalisation, bias, start, stop):
+    """Image j's RPC at the recorded ground points ``ground[start:stop]`` through :func:`rpc_point`;
+    the sum of their 8 numbers (so that none is optimised away)."""
+    total = 0.0
+    for e in range(start, stop):
+        v = rpc_point(coefficients, normalisation, bias, j, ground[e, 0], ground[e, 1], ground[e, 2])
+        total += v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]
+    return total
+
+
+@jit
+def replay_conversions(enu_frame, enu_point, origins, rotations, semi_major, e2, start, stop):
+    """The floor's recorded ENU -> geodetic conversions start .. stop - 1 with d(lon, lat, h)/d(ENU)
+    (the first lines of :func:`_linearise`), alone; the sum of their numbers."""
+    jacobian = np.empty((3, 3))
+    total = 0.0
+    for e in range(start, stop):
+        f = enu_frame[e]
+        r, o = rotations[f], origins[f]
+        x0, x1, x2 = enu_point[e, 0], enu_point[e, 1], enu_point[e, 2]
+        _, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(o[0] + r[0, 0] * x0 + r[1, 0] * x1 + r[2, 0] * x2,
+                                                                   o[1] + r[0, 1] * x0 + r[1, 1] * x1 + r[2, 1] * x2,
+                                                                   o[2] + r[0, 2] * x0 + r[1, 2] * x1 + r[2, 2] * x2,
+                                                                   semi_major, e2)
+        geodetic_jacobian_point(lon, sin_phi, cos_phi, h, r, semi_major, e2, jacobian)
+        total += np.degrees(lon) + np.degrees(lat) + h + jacobian.sum()
+    return total
+
+
+@dataclass
+class FloorResult:
+    """The floor's answer: per point the solution (ECEF, m), C^g in the ENU frame at it, the
+    Gauss-Newton iterations and a status (OK, ...); the evaluation counts (RPC evaluations of the
+    start and of the iteration, ENU -> geodetic conversions); the recordings, when asked for."""
+
+    ecef: NDArray[np.float64]
+    covariance_enu: NDArray[np.float64]
+    iterations: NDArray[np.intp]
+    status: NDArray[np.int8]
+    counts: NDArray[np.int64]
+    rpc_image: NDArray[np.intp] | None = None
+    rpc_ground: NDArray[np.float64] | None = None
+    enu_frame: NDArray[np.intp] | None = None
+    enu_point: NDArray[np.float64] | None = None
+    frame_origin: NDArray[np.float64] | None = None
+    frame_rotation: NDArray[np.float64] | None = None
+
+
+def point_starts(batch: BatchObservations) -> NDArray[np.intp]:
+    """Row offsets of each point; the floor reads a point's rows as one run.
+
+    Raises
+    ------
+    InputError
+        Rows not grouped by point in ascending order.
+    """
+    point = batch.point_index
+    if np.any(point[1:] < point[:-1]):
+        raise InputError("the floor needs rows grouped by point in ascending order")
+    return np.concatenate([[0], np.cumsum(np.bincount(point, minlength=batch.n_points))]).astype(np.intp)
+
+
+def geoposition_floor(batch: BatchObservations, tables: RPCTables, *, stand_in: bool = False,
+                      counts: NDArray[np.int64] | None = None, chunk: int = 20_000, progress=None,
+                      max_iterations: int = 50, step_tolerance: float = 1e-6) -> FloorResult:
+    """The floor over every point of `batch` (in compiled calls of `chunk` points, between which
+    `progress` is told); with `counts` (from an earlier run of the same inputs) the evaluation
+    points are recorded."""
+    starts = point_starts(batch)
+    n = batch.n_points
+    ecef, covariance = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
+    iterations, status = np.zeros(n, dtype=np.intp), np.zeros(n, dtype=np.int8)
+    record = counts is not None
+    rpc_image = np.empty(int(counts[0] + counts[1]) if record else 0, dtype=np.intp)
+    rpc_ground = np.empty((len(rpc_image), 3))
+    enu_frame = np.empty(int(counts[2]) if record else 0, dtype=np.intp)
+    enu_point = np.empty((len(enu_frame), 3))
+    frame_origin, frame_rotation = np.empty((n if record else 0, 3)), np.empty((n if record else 0, 3, 3))
+    found = np.zeros(3, dtype=np.int64)
+    image_index = np.ascontiguousarray(batch.image_index, dtype=np.intp)
+    measurements = np.ascontiguousarray(batch.measurements, dtype=float)
+    covariances = np.ascontiguousarray(batch.measurement_covariances, dtype=float)
+    for first in range(0, n, chunk):
+        last = min(first + chunk, n)
+        floor_points(first, last, starts, image_index, measurements, covariances, tables.coefficients,
+                     tables.normalisation, tables.bias, tables.parameter_covariance, tables.first,
+                     tables.reference_height, stand_in, WGS84.semi_major_m, WGS84.eccentricity_squared,
+                     max_iterations, step_tolerance, SIGMA_TOLERANCE, ERROR_NOISE, MAX_HALVINGS,
+                     DEFAULT_HALF_SEPARATION_M, ecef, covariance, iterations, status, record, rpc_image, rpc_ground,
+                     enu_frame, enu_point, frame_origin, frame_rotation, found)
+        if progress:
+            progress(last, n, "floor" + (" (stand-in)" if stand_in else ""))
+    if record:
+        return FloorResult(ecef, covariance, iterations, status, found, rpc_image, rpc_ground, enu_frame, enu_point,
+                           frame_origin, frame_rotation)
+    return FloorResult(ecef, covariance, iterations, status, found)
+
+
+def seconds_of(function) -> tuple[float, float, object]:
+    """(wall seconds, CPU seconds of this process, result) of `function`()."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = function()
+    return time.perf_counter() - wall, time.process_time() - cpu, result
+
+
+class _Tally(list):
+    """A stand-in for bench_batch's list of recorded calls that keeps only the rows per phase."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rows = {"start": 0, "iteration": 0}
+
+    def append(self, call) -> None:
+        self.rows[call[2]] += len(call[1])
+
+
+def batch_evaluations(batch: BatchObservations, chunk_size: int) -> dict[str, int]:
+    """The batch's RPC evaluations (rows of ``RPCModel.project`` calls) in its start and its
+    iteration, counted by bench_batch's recorder in one untimed run."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from bench_batch import recorded_evaluations
+
+    tally = _Tally()
+    with recorded_evaluations([s.rpc for s in batch.sensors], tally):
+        geoposition_many(batch, chunk_size=chunk_size)
+    return tally.rows
+
+
+def numpy_replay(rpcs: list[RPCModel], by_image: list[NDArray[np.float64]], chunk: int, progress=None) -> None:
+    """``RPCModel.project`` over each image's recorded ground points, in calls of `chunk` rows."""
+    total, done = sum(len(g) for g in by_image), 0
+    for rpc, ground in zip(rpcs, by_image):
+        for first in range(0, len(ground), chunk):
+            rpc.project(ground[first:first + chunk])
+            done += min(chunk, len(ground) - first)
+            if progress:
+                progress(done, total, "numpy RPC evals")
+
+
+def compiled_replay(by_image: list[NDArray[np.float64]], tables: RPCTables, progress=None, step: int = 1_000_000
+                    ) -> float:
+    """:func:`replay_rpc` over each image's recorded ground points, in calls of `step`."""
+    total, done, sink = sum(len(g) for g in by_image), 0, 0.0
+    for j, ground in enumerate(by_image):
+        for first in range(0, len(ground), step):
+            last = min(first + step, len(ground))
+            sink += replay_rpc(j, ground, tables.coefficients, tables.normalisation, tables.bias, first, last)
+            done += last - first
+            if progress:
+                progress(done, total, "compiled RPC evals")
+    return sink
+
+
+def conversions_replay(recorded: FloorResult, progress=None, step: int = 1_000_000) -> float:
+    """:func:`replay_conversions` over all recorded ENU points, in calls of `step`."""
+    total, sink = len(recorded.enu_frame), 0.0
+    for first in range(0, total, step):
+        sink += replay_conversions(recorded.enu_frame, recorded.enu_point, recorded.frame_origin,
+                                   recorded.frame_rotation, WGS84.semi_major_m, WGS84.eccentricity_squared, first,
+                                   min(first + step, total))
+        if progress:
+            progress(min(first + step, total), total, "conversions")
+    return sink
+
+
+def agreement(floor: FloorResult, points: NDArray[np.void]) -> tuple[float, float, float, int]:
+    """Max |floor - batch| (m) over the points both solved, max |C_floor - C_batch| / max |C_batch|
+    per point, the fraction of points with the batch's number of iterations, and how many points
+    either did not solve."""
+    both = (floor.status == OK) & (points["status"] == "ok")
+    moved = np.linalg.norm(floor.ecef[both] - points["point_ecef"][both], axis=1)
+    reference = points["covariance_enu"][both]
+    scale = np.abs(reference).max(axis=(1, 2))
+    relative = np.abs(floor.covariance_enu[both] - reference).max(axis=(1, 2)) / scale
+    same = np.mean(floor.iterations[both] == points["iterations"][both])
+    return float(moved.max()), float(relative.max()), float(same), int(np.sum(~both))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--points", type=int, default=100_000, help="ground points (default 100000)")
+    parser.add_argument("--images", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=2, help="runs of each; the fastest counts (default 2)")
+    parser.add_argument("--chunk-size", type=int, default=20_000, help="the batch's chunk (points) and the numpy "
+                        "replay's calls (rows); default 20000")
+    parser.add_argument("--breakdown", action="store_true", help="also time the floor with a stand-in for the RPC "
+                        "and its ENU -> geodetic conversions alone")
+    parser.add_argument("--numpy", action="store_true", help="also time the batch with its numpy forms")
+    args = parser.parse_args()
+    if not compiled.available():
+        sys.exit("bench_batch_floor.py needs numba (pip install gtsam-mig[fast]): the floor is a compiled loop")
+    warnings.simplefilter("ignore")
+    setting = os.environ.get("GTSAM_MIG_NUMBA")
+    os.environ["GTSAM_MIG_NUMBA"] = "1"
+
+    started = time.perf_counter()
+    batch, _ = rpc_block(args.points, args.images, seed=1)
+    observations = len(batch)
+    print(f"block: {args.points} points x {args.images} images ({observations} observations), simulated in "
+          f"{time.perf_counter() - started:.1f} s; load average {os.getloadavg()[0]:.2f} at the start")
+    tables = rpc_tables(batch.sensors)
+
+    started = time.perf_counter()
+    small = rpc_block(50, args.images, seed=3)[0]  # compiles every loop (or loads it from numba's cache)
+    small_tables = rpc_tables(small.sensors)
+    warm = geoposition_floor(small, small_tables, counts=geoposition_floor(small, small_tables).counts)
+    geoposition_floor(small, small_tables, stand_in=True)
+    compiled_replay([warm.rpc_ground[warm.rpc_image == j] for j in range(args.images)], small_tables)
+    conversions_replay(warm)
+    geoposition_many(small)
+    print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
+
+    def bar() -> ProgressBar:
+        return ProgressBar(delay=5.0)
+
+    # One untimed run counts the evaluations, a second records them; the batch's own are counted too.
+    counts = geoposition_floor(batch, tables, progress=bar()).counts
+    recorded = geoposition_floor(batch, tables, counts=counts, progress=bar())
+    rpcs = [s.rpc if isinstance(s, BiasedRPCModel) else s for s in batch.sensors]
+    by_image = [recorded.rpc_ground[recorded.rpc_image == j] for j in range(len(rpcs))]  # replayed image by image
+    recorded.rpc_image = recorded.rpc_ground = None
+    batch_counts = batch_evaluations(batch, args.chunk_size)
+
+    runs = {
+        "floor": lambda: geoposition_floor(batch, tables, progress=bar()),
+        "compiled RPC evals": lambda: compiled_replay(by_image, tables, bar()),
+        "numpy RPC evals": lambda: numpy_replay(rpcs, by_image, args.chunk_size, bar()),
+        "batch, compiled loops": lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=bar()),
+    }
+    if args.numpy:
+        runs["batch, numpy loops"] = lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=bar())
+    if args.breakdown:
+        runs["floor, RPC -> stand-in"] = lambda: geoposition_floor(batch, tables, stand_in=True, progress=bar())
+        runs["ENU -> geodetic + Jacobian"] = lambda: conversions_replay(recorded, bar())
+    times: dict[str, list] = {name: [] for name in runs}
+    results: dict[str, object] = {}
+    for _ in range(args.repeats):  # each in turn, so that all see the same load
+        for name, run in runs.items():
+            os.environ["GTSAM_MIG_NUMBA"] = "0" if name == "batch, numpy loops" else "1"
+            wall, cpu, results[name] = seconds_of(run)
+            times[name].append((wall, cpu))
+    if setting is None:
+        os.environ.pop("GTSAM_MIG_NUMBA")
+    else:
+        os.environ["GTSAM_MIG_NUMBA"] = setting
+    best = {name: np.min(t, axis=0) for name, t in times.items()}  # (wall, CPU), each the fastest
+
+    floor, batch_points = results["floor"], results["batch, compiled loops"].points
+    moved, relative, same, unsolved = agreement(floor, batch_points)
+    evals = {"start": counts[0] / observations, "iteration": counts[1] / observations}
+    print(f"\n{args.points} points x {args.images} images. Times are the fastest of {args.repeats}, in wall seconds "
+          f"and CPU seconds of this process (what ratios are taken in: a shared machine's load inflates wall time).")
+    print(f"{'':<34}{'wall s':>9}{'CPU s':>9}   what it is")
+    what = {
+        "floor": "one fused compiled loop: start, iteration, C^g",
+        "compiled RPC evals": "the floor's RPC evaluations, same inline function, alone",
+        "numpy RPC evals": f"RPCModel.project over the same points, calls of {args.chunk_size} rows",
+        "batch, compiled loops": "geoposition_many(), numba kernels (bench_batch's 'batch')",
+        "batch, numpy loops": "geoposition_many(), GTSAM_MIG_NUMBA=0",
+        "floor, RPC -> stand-in": "the floor with a 12-flop linear stand-in for the RPC",
+        "ENU -> geodetic + Jacobian": "the floor's ENU -> geodetic conversions and Jacobians alone",
+    }
+    for name, (wall, cpu) in best.items():
+        print(f"{name:<34}{wall:>9.3f}{cpu:>9.3f}   {what[name]}")
+
+    def ratio(top: str, bottom: str, label: str) -> None:
+        (wall_top, cpu_top), (wall_bottom, cpu_bottom) = best[top], best[bottom]
+        print(f"  {label:<58}{cpu_top / cpu_bottom:>8.2f}{wall_top / wall_bottom:>8.2f}")
+
+    print(f"\nratios{'':<54}{'CPU':>8}{'wall':>8}")
+    ratio("floor", "compiled RPC evals", "floor / compiled RPC evals")
+    ratio("floor", "numpy RPC evals", "floor / numpy RPC evals")
+    ratio("batch, compiled loops", "floor", "batch (compiled) / floor")
+    ratio("batch, compiled loops", "numpy RPC evals", "batch (compiled) / numpy RPC evals (the README's ratio)")
+    ratio("batch, compiled loops", "compiled RPC evals", "batch (compiled) / compiled RPC evals")
+    if args.numpy:
+        ratio("batch, numpy loops", "numpy RPC evals", "batch (numpy) / numpy RPC evals")
+    if args.breakdown:
+        cpu = best["floor"][1]
+        rpc, conversions, stand_in = best["compiled RPC evals"][1], best["ENU -> geodetic + Jacobian"][1], \
+            best["floor, RPC -> stand-in"][1]
+        stand_in_counts = results["floor, RPC -> stand-in"].counts
+        print(f"\nbreakdown of the floor's {cpu:.2f} CPU s: RPC evaluations {rpc:.2f} s ({100 * rpc / cpu:.0f}%), "
+              f"ENU -> geodetic conversions with their Jacobians {conversions:.2f} s ({100 * conversions / cpu:.0f}%), "
+              f"the rest (chain rule, whitening, normal equations, 3x3 solves, convergence tests, the start's rays "
+              f"and intersection, C^g) {cpu - rpc - conversions:.2f} s ({100 * (cpu - rpc - conversions) / cpu:.0f}%)."
+              f"\nthe floor with the stand-in: {stand_in:.2f} CPU s ({100 * stand_in / cpu:.0f}% of the floor), "
+              f"{(stand_in_counts[0] + stand_in_counts[1]) / observations:.2f} evaluations per observation "
+              f"(the floor's: {(counts[0] + counts[1]) / observations:.2f}); the bookkeeping per evaluation: "
+              f"{1e9 * stand_in / (stand_in_counts[0] + stand_in_counts[1]):.0f} ns with the stand-in, "
+              f"{1e9 * (cpu - rpc) / (counts[0] + counts[1]):.0f} ns as floor - evals; an RPC evaluation "
+              f"{1e9 * rpc / (counts[0] + counts[1]):.0f} ns")
+    print(f"\nevaluations per observation (point x image): floor start {evals['start']:.2f}, iteration "
+          f"{evals['iteration']:.2f}; batch start {batch_counts['start'] / observations:.2f}, iteration "
+          f"{batch_counts['iteration'] / observations:.2f}; ENU -> geodetic conversions per point "
+          f"{counts[2] / args.points:.2f}")
+    print(f"floor vs batch: points within {moved:.1e} m, covariances within {relative:.1e} relative (of each point's "
+          f"largest entry), the same iterations for {100 * same:.2f}% of points, {unsolved} not solved by either; "
+          f"load average {os.getloadavg()[0]:.2f} at the end")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""benchmarks/bench_batch_floor.py's floor: the same answer as geoposition_many, from the same RPC.
+
+The floor is a benchmark's minimal fused geopositioning; its timings mean something only if it
+computes what the batch computes: these tests hold its points, covariances and iterations to the
+batch's, its inline RPC to ``RPCModel.project``, and its partials to central differences.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from gtsam_mig.estimation.batch import geoposition_many
+from gtsam_mig.experiments.synthetic import rpc_block
+from gtsam_mig.plumbing.errors import InputError
+from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_batch_floor.py"
+
+
+@pytest.fixture(scope="module")
+def floor():
+    spec = importlib.util.spec_from_file_location("bench_batch_floor", _PATH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop(spec.name, None)
+
+
+@pytest.fixture(scope="module")
+def block():
+    return rpc_block(300, 5, seed=1)
+
+
+@pytest.fixture(autouse=True)
+def compiled_batch(monkeypatch):
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
+
+
+def test_floor_agrees_with_the_batch(floor, block):
+    batch, truth = block
+    tables = floor.rpc_tables(batch.sensors)
+    found = floor.geoposition_floor(batch, tables, chunk=128)  # several calls of the compiled loop
+    points = geoposition_many(batch).points
+    assert np.all(found.status == floor.OK) and np.all(points["status"] == "ok")
+    assert np.abs(found.ecef - points["point_ecef"]).max() <= 1e-6
+    reference = points["covariance_enu"]
+    scale = np.abs(reference).max(axis=(1, 2), keepdims=True)
+    assert (np.abs(found.covariance_enu - reference) / scale).max() <= 1e-6
+    assert np.array_equal(found.iterations, points["iterations"])
+    # the counts are the batch's: 2 evaluations per observation in the iteration, 2 conversions per point
+    assert found.counts[1] == 2 * len(batch) and found.counts[2] == 2 * batch.n_points
+    # the solutions are near the truth the block was simulated from (not merely equal to the batch)
+    assert np.abs(points["point_geodetic"][:, :2] - truth[:, :2]).max() < 1e-4
+
+
+def test_recording_replays_the_same_evaluations(floor, block):
+    batch, _ = block
+    tables = floor.rpc_tables(batch.sensors)
+    counts = floor.geoposition_floor(batch, tables).counts
+    recorded = floor.geoposition_floor(batch, tables, counts=counts)
+    assert np.array_equal(recorded.counts, counts)
+    assert len(recorded.rpc_image) == counts[0] + counts[1] and np.all(np.isfinite(recorded.rpc_ground))
+    # the first conversion of each point is at the origin of its start frame
+    first = np.flatnonzero(np.r_[True, recorded.enu_frame[1:] != recorded.enu_frame[:-1]])
+    assert np.array_equal(recorded.enu_frame[first], np.arange(batch.n_points))
+    assert np.all(recorded.enu_point[first] == 0.0)
+    by_image = [recorded.rpc_ground[recorded.rpc_image == j] for j in range(len(batch.sensors))]
+    expected = sum(float(s.rpc.project(g).image.sum() + s.rpc.project(g).ground_partials.sum())
+                   for s, g in zip(batch.sensors, by_image))
+    assert floor.compiled_replay(by_image, tables, step=500) == pytest.approx(expected, rel=1e-12)
+
+
+def _evaluations(floor, tables, j, ground):
+    return np.array([floor.rpc_point(tables.coefficients, tables.normalisation, tables.bias, j, *g) for g in ground])
+
+
+def test_inline_rpc_equals_project_and_central_differences(floor, block):
+    batch, _ = block
+    sensors = list(batch.sensors)
+    sensors[1] = BiasedRPCModel(sensors[1].rpc, parameters=[0.7, -1.3])  # the image bias is added
+    tables = floor.rpc_tables(sensors)
+    rng = np.random.default_rng(4)
+    for j, sensor in enumerate(sensors):
+        c = sensor.rpc.coefficients
+        ground = np.column_stack([c.lon_offset + c.lon_scale * rng.uniform(-1, 1, 20),
+                                  c.lat_offset + c.lat_scale * rng.uniform(-1, 1, 20),
+                                  c.height_offset + c.height_scale * rng.uniform(-1, 1, 20)])
+        mine = _evaluations(floor, tables, j, ground)
+        projection = sensor.project(ground)
+        np.testing.assert_allclose(mine[:, :2], projection.image, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(mine[:, 2:].reshape(-1, 2, 3), projection.ground_partials, rtol=1e-9,
+                                   atol=1e-9 * np.abs(projection.ground_partials).max())
+        steps = np.array([1e-7, 1e-7, 1e-3])  # degrees, degrees, metres
+        for axis in range(3):
+            shift = np.zeros(3)
+            shift[axis] = steps[axis]
+            central = (_evaluations(floor, tables, j, ground + shift)[:, :2]
+                       - _evaluations(floor, tables, j, ground - shift)[:, :2]) / (2 * steps[axis])
+            np.testing.assert_allclose(mine[:, 2 + axis::3], central, rtol=1e-6,
+                                       atol=1e-6 * np.abs(mine[:, 2:]).max())
+
+
+def test_stand_in_partials_are_its_central_differences(floor, block):
+    batch, _ = block
+    tables = floor.rpc_tables(batch.sensors)
+    c = batch.sensors[0].rpc.coefficients
+    point = np.array([c.lon_offset + 0.003, c.lat_offset - 0.002, 1750.0])
+    value = np.array(floor.stand_in_point(tables.first, tables.normalisation, tables.bias, 0, *point,
+                                          tables.reference_height))
+    for axis, step in enumerate((1e-6, 1e-6, 1.0)):
+        shift = np.zeros(3)
+        shift[axis] = step
+        up, down = (np.array(floor.stand_in_point(tables.first, tables.normalisation, tables.bias, 0, *(point + s),
+                                                  tables.reference_height)) for s in (shift, -shift))
+        np.testing.assert_allclose(value[2 + axis::3], (up[:2] - down[:2]) / (2 * step), rtol=1e-6)
+
+
+def test_floor_refuses_what_it_does_not_model(floor, block):
+    batch, _ = block
+    affine = BiasedRPCModel(batch.sensors[0].rpc, affine=True)
+    with pytest.raises(InputError, match="offsets"):
+        floor.rpc_tables([affine, *batch.sensors[1:]])
+
