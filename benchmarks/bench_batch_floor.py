@@ -293,7 +293,7 @@ def _linearise(x0, x1, x2, origin, rotation, q0, q1, image_index, measurements, 
 
 @jit
 def floor_points(first_point, last_point, starts, image_index, measurements, measurement_covariances,
-                 coefficients, normalisation, bias, parameter_covariance, first, reference_height, stand_in,
+                 coefficients, normalisation, bias, parameter_covariance, first, reference_height, stand_in, start_only,
                  semi_major, e2, max_iterations, step_tolerance, sigma_tolerance, error_noise, max_halvings,
                  half_separation, out_ecef, out_covariance, out_iterations, out_status,
                  record, rpc_image, rpc_ground, enu_frame, enu_point, frame_origin, frame_rotation, counts):
@@ -301,10 +301,12 @@ def floor_points(first_point, last_point, starts, image_index, measurements, mea
     start, the iteration and C^g in the ENU frame at the solution (see the module docstring),
     into `out_ecef` (the solution, ECEF), `out_covariance`, `out_iterations`, `out_status`.
 
-    `counts` adds up the RPC evaluations of the start (0) and of the iteration (1) and the ENU ->
-    geodetic conversions (2); with `record` each RPC evaluation's image and ground point go to
+    `counts` adds up the RPC evaluations of the start (0) and of the iteration (1), the ENU ->
+    geodetic conversions (2) and the 3x3 Cholesky factorisations (3); with `record` each RPC evaluation's image and ground point go to
     `rpc_image`, `rpc_ground`, and each conversion's point and ENU to `enu_frame`, `enu_point`,
-    at those counts, and each point's start frame to `frame_origin`, `frame_rotation`. `stand_in` evaluates :func:`stand_in_point` instead of the RPC.
+    at those counts, and each point's start frame to `frame_origin`,
+    `frame_rotation`. `stand_in` evaluates :func:`stand_in_point` instead of the RPC; `start_only`
+    stops after the start (its ECEF point the output, --breakdown).
     """
     most = 0
     for k in range(first_point, last_point):
@@ -383,6 +385,7 @@ def floor_points(first_point, last_point, starts, image_index, measurements, mea
         if out_status[k] != OK:
             continue
         ok, l00, l10, l20, l11, l21, l22 = _cholesky(a00, a01, a02, a11, a12, a22)
+        counts[3] += 1
         x0, x1, x2 = _cholesky_solve(l00, l10, l20, l11, l21, l22, s0, s1, s2)
         # The start's frame: the intersection to geodetic (from_geocentric), back to ECEF
         # (LocalFrames.at) and once more (LocalFrames' construction): the batch's round trips.
@@ -398,6 +401,9 @@ def floor_points(first_point, last_point, starts, image_index, measurements, mea
         if not (ok and ok1 and ok2):
             out_status[k] = SINGULAR if not ok else POLAR
             continue
+        if start_only:
+            out_ecef[k, 0], out_ecef[k, 1], out_ecef[k, 2] = origin[0], origin[1], origin[2]
+            continue
         # -- the damped Gauss-Newton iteration (_ChunkSolver.iterate, kernels.gauss_newton_steps)
         x0 = x1 = x2 = 0.0
         ok, n00, n01, n02, n11, n12, n22, g0, g1, g2, chi = _linearise(
@@ -411,6 +417,7 @@ def floor_points(first_point, last_point, starts, image_index, measurements, mea
         for iteration in range(max_iterations):
             out_iterations[k] = iteration + 1
             ok, l00, l10, l20, l11, l21, l22 = _cholesky(n00, n01, n02, n11, n12, n22)
+            counts[3] += 1
             if not ok:
                 out_status[k] = SINGULAR
                 break
@@ -446,6 +453,7 @@ def floor_points(first_point, last_point, starts, image_index, measurements, mea
             continue
         # -- C^g = (B'WB)^-1 (eq 6) as L^-T L^-1 (kernels.inverse_3x3), to the ENU frame at the solution
         ok, l00, l10, l20, l11, l21, l22 = _cholesky(n00, n01, n02, n11, n12, n22)
+        counts[3] += 1
         if not ok:
             out_status[k] = SINGULAR
             continue
@@ -515,6 +523,20 @@ def replay_conversions(enu_frame, enu_point, origins, rotations, semi_major, e2,
     return total
 
 
+@jit
+def replay_solves(matrices, count):
+    """`count` 3x3 Cholesky factorisations with one solve each (:func:`_cholesky`,
+    :func:`_cholesky_solve`), cycling over the symmetric positive definite `matrices`; a sum."""
+    total = 0.0
+    n = len(matrices)
+    for e in range(count):
+        a = matrices[e % n]
+        _, l00, l10, l20, l11, l21, l22 = _cholesky(a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2])
+        x0, x1, x2 = _cholesky_solve(l00, l10, l20, l11, l21, l22, a[0, 0], a[1, 0], a[2, 0])
+        total += x0 + x1 + x2
+    return total
+
+
 @dataclass
 class FloorResult:
     """The floor's answer: per point the solution (ECEF, m), C^g in the ENU frame at it, the
@@ -548,7 +570,7 @@ def point_starts(batch: BatchObservations) -> NDArray[np.intp]:
     return np.concatenate([[0], np.cumsum(np.bincount(point, minlength=batch.n_points))]).astype(np.intp)
 
 
-def geoposition_floor(batch: BatchObservations, tables: RPCTables, *, stand_in: bool = False,
+def geoposition_floor(batch: BatchObservations, tables: RPCTables, *, stand_in: bool = False, start_only: bool = False,
                       counts: NDArray[np.int64] | None = None, chunk: int = 20_000, progress=None,
                       max_iterations: int = 50, step_tolerance: float = 1e-6) -> FloorResult:
     """The floor over every point of `batch` (in compiled calls of `chunk` points, between which
@@ -564,7 +586,7 @@ def geoposition_floor(batch: BatchObservations, tables: RPCTables, *, stand_in: 
     enu_frame = np.empty(int(counts[2]) if record else 0, dtype=np.intp)
     enu_point = np.empty((len(enu_frame), 3))
     frame_origin, frame_rotation = np.empty((n if record else 0, 3)), np.empty((n if record else 0, 3, 3))
-    found = np.zeros(3, dtype=np.int64)
+    found = np.zeros(4, dtype=np.int64)
     image_index = np.ascontiguousarray(batch.image_index, dtype=np.intp)
     measurements = np.ascontiguousarray(batch.measurements, dtype=float)
     covariances = np.ascontiguousarray(batch.measurement_covariances, dtype=float)
@@ -572,12 +594,12 @@ def geoposition_floor(batch: BatchObservations, tables: RPCTables, *, stand_in: 
         last = min(first + chunk, n)
         floor_points(first, last, starts, image_index, measurements, covariances, tables.coefficients,
                      tables.normalisation, tables.bias, tables.parameter_covariance, tables.first,
-                     tables.reference_height, stand_in, WGS84.semi_major_m, WGS84.eccentricity_squared,
+                     tables.reference_height, stand_in, start_only, WGS84.semi_major_m, WGS84.eccentricity_squared,
                      max_iterations, step_tolerance, SIGMA_TOLERANCE, ERROR_NOISE, MAX_HALVINGS,
                      DEFAULT_HALF_SEPARATION_M, ecef, covariance, iterations, status, record, rpc_image, rpc_ground,
                      enu_frame, enu_point, frame_origin, frame_rotation, found)
         if progress:
-            progress(last, n, "floor" + (" (stand-in)" if stand_in else ""))
+            progress(last, n, "floor" + (" (stand-in)" if stand_in else " (start)" if start_only else ""))
     if record:
         return FloorResult(ecef, covariance, iterations, status, found, rpc_image, rpc_ground, enu_frame, enu_point,
                            frame_origin, frame_rotation)
@@ -693,6 +715,8 @@ def main() -> None:
     small_tables = rpc_tables(small.sensors)
     warm = geoposition_floor(small, small_tables, counts=geoposition_floor(small, small_tables).counts)
     geoposition_floor(small, small_tables, stand_in=True)
+    geoposition_floor(small, small_tables, start_only=True)
+    replay_solves(warm.covariance_enu, 10)
     compiled_replay([warm.rpc_ground[warm.rpc_image == j] for j in range(args.images)], small_tables)
     conversions_replay(warm)
     geoposition_many(small)
@@ -719,7 +743,9 @@ def main() -> None:
         runs["batch, numpy loops"] = lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=bar())
     if args.breakdown:
         runs["floor, RPC -> stand-in"] = lambda: geoposition_floor(batch, tables, stand_in=True, progress=bar())
+        runs["floor, start only"] = lambda: geoposition_floor(batch, tables, start_only=True, progress=bar())
         runs["ENU -> geodetic + Jacobian"] = lambda: conversions_replay(recorded, bar())
+        runs["3x3 factorisations + solves"] = lambda: replay_solves(recorded.covariance_enu, int(counts[3]))
     times: dict[str, list] = {name: [] for name in runs}
     results: dict[str, object] = {}
     for _ in range(args.repeats):  # each in turn, so that all see the same load
@@ -746,6 +772,8 @@ def main() -> None:
         "batch, compiled loops": "geoposition_many(), numba kernels (bench_batch's 'batch')",
         "batch, numpy loops": "geoposition_many(), GTSAM_MIG_NUMBA=0",
         "floor, RPC -> stand-in": "the floor with a 12-flop linear stand-in for the RPC",
+        "floor, start only": "the floor stopped after the start (rays and their intersection)",
+        "3x3 factorisations + solves": "as many Cholesky factorisations and solves as the floor's, alone",
         "ENU -> geodetic + Jacobian": "the floor's ENU -> geodetic conversions and Jacobians alone",
     }
     for name, (wall, cpu) in best.items():
@@ -765,19 +793,29 @@ def main() -> None:
         ratio("batch, numpy loops", "numpy RPC evals", "batch (numpy) / numpy RPC evals")
     if args.breakdown:
         cpu = best["floor"][1]
-        rpc, conversions, stand_in = best["compiled RPC evals"][1], best["ENU -> geodetic + Jacobian"][1], \
-            best["floor, RPC -> stand-in"][1]
-        stand_in_counts = results["floor, RPC -> stand-in"].counts
-        print(f"\nbreakdown of the floor's {cpu:.2f} CPU s: RPC evaluations {rpc:.2f} s ({100 * rpc / cpu:.0f}%), "
-              f"ENU -> geodetic conversions with their Jacobians {conversions:.2f} s ({100 * conversions / cpu:.0f}%), "
-              f"the rest (chain rule, whitening, normal equations, 3x3 solves, convergence tests, the start's rays "
-              f"and intersection, C^g) {cpu - rpc - conversions:.2f} s ({100 * (cpu - rpc - conversions) / cpu:.0f}%)."
-              f"\nthe floor with the stand-in: {stand_in:.2f} CPU s ({100 * stand_in / cpu:.0f}% of the floor), "
-              f"{(stand_in_counts[0] + stand_in_counts[1]) / observations:.2f} evaluations per observation "
-              f"(the floor's: {(counts[0] + counts[1]) / observations:.2f}); the bookkeeping per evaluation: "
-              f"{1e9 * stand_in / (stand_in_counts[0] + stand_in_counts[1]):.0f} ns with the stand-in, "
-              f"{1e9 * (cpu - rpc) / (counts[0] + counts[1]):.0f} ns as floor - evals; an RPC evaluation "
-              f"{1e9 * rpc / (counts[0] + counts[1]):.0f} ns")
+        per_eval = best["compiled RPC evals"][1] / (counts[0] + counts[1])  # CPU s per RPC evaluation
+        start = best["floor, start only"][1]
+        rpc_start, rpc_iteration = per_eval * counts[0], per_eval * counts[1]
+        conversions, solves = best["ENU -> geodetic + Jacobian"][1], best["3x3 factorisations + solves"][1]
+        rest = cpu - start - rpc_iteration - conversions
+        print(f"\nwhere the floor's {cpu:.3f} CPU s go (replayed pieces and differences; % of the floor):")
+        for label, value in (
+            ("start (floor stopped after it)", start),
+            (f"  its RPC evaluations ({counts[0] / observations:.2f} per observation)", rpc_start),
+            ("  the rest: Newton steps, tangents, intersections, frames", start - rpc_start),
+            ("iteration and C^g (floor - start)", cpu - start),
+            (f"  its RPC evaluations ({counts[1] / observations:.2f} per observation)", rpc_iteration),
+            (f"  ENU -> geodetic with Jacobians ({counts[2] / args.points:.2f} per point)", conversions),
+            ("  the rest: chain rule, whitening, normal equations, tests", rest),
+            (f"  of which 3x3 Cholesky + solves ({counts[3] / args.points:.2f} per point)", solves),
+        ):
+            print(f"  {label:<64}{value:>8.3f} s{100 * value / cpu:>6.0f}%")
+        stand_in, stand_in_counts = best["floor, RPC -> stand-in"][1], results["floor, RPC -> stand-in"].counts
+        print(f"the floor with the stand-in: {stand_in:.3f} CPU s ({100 * stand_in / cpu:.0f}% of the floor) for "
+              f"{(stand_in_counts[0] + stand_in_counts[1]) / observations:.2f} evaluations per observation (the floor: "
+              f"{(counts[0] + counts[1]) / observations:.2f}): bookkeeping {1e9 * stand_in / (stand_in_counts[0] + stand_in_counts[1]):.0f} ns "
+              f"per evaluation, against {1e9 * (cpu - rpc_start - rpc_iteration) / (counts[0] + counts[1]):.0f} ns as "
+              f"(floor - its evaluations) and {1e9 * per_eval:.0f} ns per RPC evaluation")
     print(f"\nevaluations per observation (point x image): floor start {evals['start']:.2f}, iteration "
           f"{evals['iteration']:.2f}; batch start {batch_counts['start'] / observations:.2f}, iteration "
           f"{batch_counts['iteration'] / observations:.2f}; ENU -> geodetic conversions per point "

@@ -18,6 +18,8 @@ pytest.importorskip("numba")
 
 from gtsam_mig.estimation.batch import geoposition_many
 from gtsam_mig.experiments.synthetic import rpc_block
+from gtsam_mig.geodesy.bodies import WGS84
+from gtsam_mig.geodesy.frames import GEODETIC, to_geocentric
 from gtsam_mig.plumbing.errors import InputError
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
@@ -57,8 +59,19 @@ def test_floor_agrees_with_the_batch(floor, block):
     assert np.array_equal(found.iterations, points["iterations"])
     # the counts are the batch's: 2 evaluations per observation in the iteration, 2 conversions per point
     assert found.counts[1] == 2 * len(batch) and found.counts[2] == 2 * batch.n_points
+    # one 3x3 factorisation for the start, one per iteration, one for C^g
+    assert found.counts[3] == np.sum(found.iterations + 2)
     # the solutions are near the truth the block was simulated from (not merely equal to the batch)
     assert np.abs(points["point_geodetic"][:, :2] - truth[:, :2]).max() < 1e-4
+
+
+def test_start_is_the_batchs(floor, block):
+    batch, _ = block
+    start = floor.geoposition_floor(batch, floor.rpc_tables(batch.sensors), start_only=True)
+    points = geoposition_many(batch).points
+    initial = to_geocentric(points["initial_point"], GEODETIC, WGS84)
+    assert np.all(start.status == floor.OK) and np.all(start.iterations == 0)
+    assert np.abs(start.ecef - initial).max() <= 1e-6
 
 
 def test_recording_replays_the_same_evaluations(floor, block):
