@@ -148,3 +148,27 @@ def test_intersect_ellipsoid_along_the_normal(height):
         intersect_ellipsoid(above, np.cross(above, [0.0, 0.0, 1.0]), height)
     with pytest.raises(OutsideImageError, match="points away"):
         intersect_ellipsoid(above, above - ground, height)
+
+
+@pytest.mark.parametrize("numba", [True, False])
+def test_geodetic_and_ecef_jacobians_equal_central_differences_through_pyproj(frame, numba, monkeypatch):
+    """The closed forms of jacobian_to_crs against d(pyproj's conversion)/d(ENU) by central differences."""
+    from gtsam_mig.plumbing import compiled
+
+    if not numba:
+        monkeypatch.setattr(compiled, "enabled", lambda: False)
+    enu = np.array([[0.0, 0.0, 0.0], [3000.0, -2000.0, 150.0], [-40000.0, 25000.0, -300.0]])
+    step = 1.0
+    for crs, rtol in ((GEODETIC, 1e-7), (ECEF, 1e-9)):
+        jacobian = frame.jacobian_to_crs(enu, crs)
+        for k, x in enumerate(enu):
+            columns = [(frame.to_crs(x + step * e, crs) - frame.to_crs(x - step * e, crs)) / (2 * step) for e in np.eye(3)]
+            np.testing.assert_allclose(jacobian[k], np.column_stack(columns), rtol=rtol, atol=rtol * np.abs(jacobian[k]).max())
+        np.testing.assert_allclose(frame.jacobian_to_crs(enu[1], crs), jacobian[1], rtol=1e-14)
+
+
+def test_geodetic_jacobian_at_a_pole_falls_back_to_differences():
+    polar = LocalFrame.at([0.0, 90.0, 0.0], GEODETIC)
+    jacobian = polar.jacobian_to_crs(np.zeros(3), GEODETIC)
+    assert np.all(np.isfinite(jacobian))
+    np.testing.assert_allclose(jacobian[2], [0.0, 0.0, 1.0], atol=1e-6)

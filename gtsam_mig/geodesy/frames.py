@@ -24,6 +24,8 @@ Conventions
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS, Transformer
@@ -49,6 +51,9 @@ WGS84_E2 = 1.0 - (WGS84_B / WGS84_A) ** 2
 #: of the map projections' third derivatives (~1/R^2) is ~1e-13. PROJ exposes no Jacobian of a
 #: general conversion, hence the differences.
 JACOBIAN_STEP_M = 10.0
+#: |latitude| (degrees) from which the closed-form geodetic Jacobian gives way to differences
+#: (1e-6 rad from a pole, the compiled conversions' limit).
+POLAR_LATITUDE = 90.0 - np.degrees(1e-6)
 
 
 def as_3d_crs(crs: CRS | str | int) -> CRS:
@@ -301,13 +306,30 @@ class LocalFrame:
         return mapped[0], (mapped[1:4] - mapped[4:7]).T / (2 * JACOBIAN_STEP_M)
 
     def jacobian_to_crs(self, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
-        """d(coordinates in `crs`) / d(ENU) at `enu`, shape (3, 3) (or (m, 3, 3)); see :meth:`point_and_jacobian`."""
+        """d(coordinates in `crs`) / d(ENU) at `enu`, shape (3, 3) (or (m, 3, 3)).
+
+        Closed form for the body's ECEF (the frame's rotation, transposed) and geodetic coordinates
+        (:func:`geodetic_jacobian`, at the points pyproj converts); for any other CRS the central
+        differences of :meth:`point_and_jacobian`.
+        """
         array, single = _as_points(enu, "ENU points")
-        steps = JACOBIAN_STEP_M * np.eye(3)
-        probes = np.concatenate([array[:, None, :] + steps, array[:, None, :] - steps], axis=1)
-        mapped = self._to_crs(probes.reshape(-1, 3), crs).reshape(len(array), 6, 3)
-        jacobian = (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
+        geodetic = self._to_crs(array, crs) if crs == self.body.geodetic else None
+        if crs == self.body.geocentric:
+            jacobian = np.repeat(self._to_enu.T[None], len(array), axis=0)
+        elif geodetic is not None and np.all(np.abs(geodetic[:, 1]) < POLAR_LATITUDE):
+            jacobian = geodetic_jacobian(geodetic, self._to_enu, self.body)
+        else:  # at a pole longitude has no derivative: the differences give large finite ones
+            steps = JACOBIAN_STEP_M * np.eye(3)
+            probes = np.concatenate([array[:, None, :] + steps, array[:, None, :] - steps], axis=1)
+            mapped = self._to_crs(probes.reshape(-1, 3), crs).reshape(len(array), 6, 3)
+            jacobian = (mapped[:, :3, :] - mapped[:, 3:, :]).transpose(0, 2, 1) / (2 * JACOBIAN_STEP_M)
         return jacobian[0] if single else jacobian
+
+    @cached_property
+    def _to_enu(self) -> NDArray[np.float64]:
+        """d(ENU)/d(ECEF): the rows east, north, up at the origin (PROJ's topocentric rotation)."""
+        lon, lat = np.radians(self.origin_lonlath[:2])
+        return _enu_rotation(np.array([lon]), np.array([lat]))[0]
 
     def covariance_to_crs(self, covariance_enu: ArrayLike, enu: ArrayLike, crs: CRS) -> NDArray[np.float64]:
         """Propagate a 3x3 ENU covariance at `enu` into `crs`: J C J^T."""
@@ -438,18 +460,8 @@ class LocalFrames:
         if crs == self.body.geocentric:
             return ecef, np.swapaxes(to_enu, 1, 2).copy()
         points = transform(ecef, self.body.geocentric, crs)
-        a, e2 = _semi_major_and_e2(self.body)
-        if crs == self.body.geodetic and compiled.enabled():
-            return points, _geodetic_jacobian(points, to_enu, a, e2)
         if crs == self.body.geodetic:
-            lon, lat, h = np.radians(points[:, 0]), np.radians(points[:, 1]), points[:, 2]
-            w2 = 1.0 - e2 * np.sin(lat) ** 2
-            prime = a / np.sqrt(w2)
-            meridian = a * (1.0 - e2) / w2**1.5
-            per_ecef = _enu_rotation(lon, lat)  # the point's own east, north, up rows, scaled:
-            per_ecef[:, 0] *= np.degrees(1.0 / ((prime + h) * np.cos(lat)))[:, None]
-            per_ecef[:, 1] *= np.degrees(1.0 / (meridian + h))[:, None]
-            return points, per_ecef @ np.swapaxes(to_enu, 1, 2)
+            return points, geodetic_jacobian(points, to_enu, self.body)
         steps = JACOBIAN_STEP_M * np.eye(3)
         probes = np.concatenate([enu[:, None, :] + steps, enu[:, None, :] - steps], axis=1)
         repeated = np.repeat(np.arange(len(enu)) if frame is None else np.asarray(frame), 6)
@@ -506,6 +518,25 @@ def _geodetic_to_enu(lonlath, origin_ecef, rotation, frame, semi_major, e2):
         for i in range(3):
             out[k, i] = rotation[f, i, 0] * dx + rotation[f, i, 1] * dy + rotation[f, i, 2] * dz
     return out
+
+
+def geodetic_jacobian(lonlath: NDArray[np.float64], to_enu: NDArray[np.float64], body: Body) -> NDArray[np.float64]:
+    """d(lon, lat, h)/d(ENU) (m, 3, 3) at geodetic points (m, 3) (degrees, m) of `body`, for ENU
+    frames of rotation `to_enu` = d(ENU)/d(ECEF), (3, 3) for one frame or (m, 3, 3) for one per
+    point: [e'/((N + h) cos(lat)), n'/(M + h), u'] R' (radians to degrees), e, n, u the point's
+    own east, north, up and N, M the prime-vertical and meridian radii of curvature."""
+    a, e2 = _semi_major_and_e2(body)
+    if compiled.enabled():
+        stack = to_enu if to_enu.ndim == 3 else np.broadcast_to(to_enu, (len(lonlath), 3, 3))
+        return _geodetic_jacobian(np.ascontiguousarray(lonlath, dtype=float), stack, a, e2)
+    lon, lat, h = np.radians(lonlath[:, 0]), np.radians(lonlath[:, 1]), lonlath[:, 2]
+    w2 = 1.0 - e2 * np.sin(lat) ** 2
+    prime = a / np.sqrt(w2)
+    meridian = a * (1.0 - e2) / w2**1.5
+    per_ecef = _enu_rotation(lon, lat)  # the point's own east, north, up rows, scaled:
+    per_ecef[:, 0] *= np.degrees(1.0 / ((prime + h) * np.cos(lat)))[:, None]
+    per_ecef[:, 1] *= np.degrees(1.0 / (meridian + h))[:, None]
+    return per_ecef @ np.swapaxes(to_enu, -1, -2)
 
 
 @compiled.jit
