@@ -54,8 +54,9 @@ def floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1
 
 def _floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 1e-10, damping: float = INITIAL_DAMPING):
     """The floor: a minimal numpy Levenberg-Marquardt with solve_bundle's schedule (Marquardt's
-    lambda diag(J'J) from solve_bundle's INITIAL_DAMPING, x10 on a rejected step, /10 on an accepted one, stop at a relative cost
-    decrease below `relative_tolerance`), for one CRS and images of equal k with proper priors;
+    lambda diag(J'J) from solve_bundle's INITIAL_DAMPING, x10 on a rejected step, /10 on an accepted
+    one, stop at a relative cost decrease below `relative_tolerance`, a last step whose cost rises by
+    less than that taken), for one CRS and images of equal k with proper priors;
     points eliminated in closed form, the reduced camera system solved by scipy's sparse LU.
     Returns (points, parameters (N, k), iterations)."""
     images, frame, n, p = problem.images, problem.frame, len(problem.images), problem.n_points
@@ -116,13 +117,13 @@ def _floor_solve(problem, max_iterations: int = 50, relative_tolerance: float = 
             if new[0] <= cost * (1 + 1e-12) or new[0] - cost <= relative_tolerance * cost or damping > 1e12:
                 break
             damping *= 10.0
-        if new[0] > cost * (1 + 1e-12):
+        if new[0] > cost * (1 + 1e-12) and new[0] - cost > relative_tolerance * cost:
             break
         decrease = (cost - new[0]) / cost
         x, c = x + dx, c + dc.reshape(n, k)
         cost, e, wb, wa = new
         damping = max(damping / 10.0, 1e-12)
-        if decrease < relative_tolerance:
+        if decrease < relative_tolerance:  # (a rise within the cost's rounding noise too: taken, as solve_bundle does)
             break
     return x, c, iterations
 
