@@ -37,10 +37,30 @@ replaced by a trivially cheap stand-in (its first-order Taylor form at the image
 flops), and the floor's ENU -> geodetic conversions with their Jacobians replayed alone over the
 recorded ENU points.
 
-Every time is the fastest of --repeats; every ratio says what it divides by. The floor's points
+With --numpy-floor (and always, alone, when numba is not installed) the same questions for a
+numpy-only design:
+
+  numpy floor    the compiled floor's algorithm -- the same start, iteration, convergence test and
+                 C^g -- as vectorised numpy over the (images, points) arrays of each chunk of
+                 --chunk-size points (:func:`geoposition_numpy_floor`): ``RPCModel.project`` for
+                 exactly the batch's calls (per image the rows still moving), W's factors once per
+                 row, the chain rule and whitening as in-place passes, the normal equations of all
+                 rows as one einsum, closed-form 3x3 Cholesky over arrays, points that still
+                 iterate only; ENU <-> geodetic as numpy forms of frames.py's compiled closed forms
+                 (PROJ's formulas: pyproj's numbers to rounding). Rows must be a grid (every point
+                 seen by every image, grouped by point), rpc_block's layout;
+  ... frames.py  the same with frames.py's numpy route for every conversion (pyproj, and
+                 LocalFrames.point_and_jacobian's numpy Jacobian), as the numpy batch converts;
+  numpy evals    the numpy floor's ``RPCModel.project`` calls, recorded in an untimed run and
+                 replayed alone call by call (as bench_batch replays the batch's);
+  batch, numpy   geoposition_many() with GTSAM_MIG_NUMBA=0;
+
+with a breakdown of the numpy floor's CPU time by stage (timed inside it).
+
+Every time is the fastest of --repeats; every ratio says what it divides by. The floors' points
 and covariances are compared with the batch's. Run:
 
-    python benchmarks/bench_batch_floor.py [--points 100000] [--repeats 2] [--breakdown] [--numpy]
+    python benchmarks/bench_batch_floor.py [--points 100000] [--repeats 2] [--breakdown] [--numpy] [--numpy-floor]
 """
 
 from __future__ import annotations
@@ -61,10 +81,14 @@ from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy.bodies import WGS84
 from gtsam_mig.geodesy.frames import (
+    GEODETIC,
+    LocalFrames,
     ecef_to_geodetic_point,
     enu_rotation_point,
+    from_geocentric,
     geodetic_jacobian_point,
     geodetic_to_ecef_point,
+    to_geocentric,
 )
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M
 from gtsam_mig.plumbing import compiled
@@ -606,6 +630,448 @@ def geoposition_floor(batch: BatchObservations, tables: RPCTables, *, stand_in: 
     return FloorResult(ecef, covariance, iterations, status, found)
 
 
+# -- the numpy floor (--numpy-floor) ----------------------------------------------------------------
+
+
+class StageClock(dict):
+    """CPU seconds of the numpy floor's stages, added up over its calls (``with clock("name"):``)."""
+
+    def __call__(self, name: str) -> _Stage:
+        return _Stage(self, name)
+
+
+class _Stage:
+    def __init__(self, clock: StageClock, name: str) -> None:
+        self.clock, self.name = clock, name
+
+    def __enter__(self) -> None:
+        self.started = time.process_time()
+
+    def __exit__(self, *_) -> None:
+        self.clock[self.name] = self.clock.get(self.name, 0.0) + time.process_time() - self.started
+
+
+@dataclass(frozen=True)
+class GridLayout:
+    """A batch whose rows are a point-major grid: point k's rows are ``k * J .. k * J + J - 1``,
+    images 0 .. J - 1 in order (every point seen by every image once), as :func:`rpc_block` makes them.
+
+    The numpy floor's arrays are then (J, points) without gathers: a numpy design could take this
+    fast path for such input and the general one otherwise; the floor only has the fast one."""
+
+    n_images: int
+
+
+def grid_layout(batch: BatchObservations) -> GridLayout:
+    """The :class:`GridLayout` of `batch`.
+
+    Raises
+    ------
+    InputError
+        Rows not a point-major grid of every image.
+    """
+    j, n = len(batch.sensors), batch.n_points
+    if len(batch) != j * n or not (np.array_equal(batch.point_index, np.repeat(np.arange(n), j))
+                                   and np.array_equal(batch.image_index, np.tile(np.arange(j), n))):
+        raise InputError("the numpy floor needs every point seen by every image, rows grouped by point, images in order")
+    return GridLayout(j)
+
+
+def _geodetic_numpy(x, y, z, semi_major: float, e2: float):
+    """ECEF (arrays) -> (lon, lat in radians, h, sin lat, cos lat): :func:`ecef_to_geodetic_point`
+    (the formula PROJ's ``cart`` evaluates, Bowring's one step) as numpy passes, without its polar
+    test. It gives pyproj's numbers to rounding (tests/test_bench_batch_floor.py) at a fraction of a
+    pyproj call's cost; ``geodesy="pyproj"`` takes the project's numpy route (frames.py) instead."""
+    b_over_a = np.sqrt(1.0 - e2)
+    second = e2 / (1.0 - e2)
+    xa, ya, za = x / semi_major, y / semi_major, z / semi_major
+    pa = np.sqrt(xa * xa + ya * ya)
+    pb = pa * b_over_a
+    norm = np.sqrt(za * za + pb * pb)
+    c, s = pb / norm, za / norm
+    y_phi = za + (second * b_over_a) * (s * s * s)
+    x_phi = pa - e2 * (c * c * c)
+    norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
+    cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
+    lat = np.arctan(y_phi / x_phi)
+    lon = np.arctan2(ya, xa)
+    h = semi_major * pa / cos_phi - semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
+    return lon, lat, h, sin_phi, cos_phi
+
+
+def _ecef_numpy(lon, lat, h, semi_major: float, e2: float):
+    """Geodetic (lon, lat in degrees, h; arrays) -> ECEF and the sines and cosines of lon, lat:
+    :func:`geodetic_to_ecef_point` (PROJ's closed form) as numpy passes."""
+    lon, lat = np.radians(lon), np.radians(lat)
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
+    ph = (prime + h) * cp
+    return ph * cl, ph * sl, (prime * (1.0 - e2) + h) * sp, sl, cl, sp, cp
+
+
+def _rotation_numpy(sl, cl, sp, cp) -> NDArray[np.float64]:
+    """ENU rows in ECEF (3, 3, n): :func:`enu_rotation_point` as arrays, entry [i, j] over the points."""
+    r = np.empty((3, 3, len(sl)))
+    r[0, 0], r[0, 1], r[0, 2] = -sl, cl, 0.0
+    r[1, 0], r[1, 1], r[1, 2] = -sp * cl, -sp * sl, cp
+    r[2, 0], r[2, 1], r[2, 2] = cp * cl, cp * sl, sp
+    return r
+
+
+def _cholesky_numpy(n00, n01, n02, n11, n12, n22):
+    """The lower Cholesky factor (l00, l10, l20, l11, l21, l22) of symmetric 3x3 matrices given by
+    their six entries (arrays): ``closed_form._cholesky_3x3`` without the (n, 3, 3) arrays and tests."""
+    l00 = np.sqrt(n00)
+    l10 = n01 / l00
+    l20 = n02 / l00
+    l11 = np.sqrt(n11 - l10 * l10)
+    l21 = (n12 - l20 * l10) / l11
+    l22 = np.sqrt(n22 - l20 * l20 - l21 * l21)
+    return l00, l10, l20, l11, l21, l22
+
+
+def _cholesky_solve_numpy(lower, b0, b1, b2):
+    """x with L L' x = b (arrays): ``closed_form.solve_3x3``'s substitutions."""
+    l00, l10, l20, l11, l21, l22 = lower
+    y0 = b0 / l00
+    y1 = (b1 - l10 * y0) / l11
+    y2 = (b2 - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    return x0, x1, x2
+
+
+class _NumpyFloorChunk:
+    """The numpy floor of one chunk of a :class:`GridLayout` batch (see :func:`geoposition_numpy_floor`)."""
+
+    def __init__(self, rpcs, tables: RPCTables, measurements, covariances, geodesy: str, clock: StageClock,
+                 calls: list | None, counts: NDArray[np.int64]):
+        self.rpcs, self.tables, self.geodesy, self.clock, self.calls, self.counts = (
+            rpcs, tables, geodesy, clock, calls, counts)
+        self.a, self.e2 = WGS84.semi_major_m, WGS84.eccentricity_squared
+        with clock("setup: rows as (J, n), W's factors"):
+            self._rows(measurements, covariances)
+
+    def _rows(self, measurements, covariances) -> None:
+        tables, n_images = self.tables, len(self.rpcs)
+        # (J, n) views of the grid's rows: image j of every point
+        self.measurements = np.ascontiguousarray(measurements.reshape(-1, n_images, 2).transpose(1, 2, 0))  # (J, 2, n)
+        self.measurements -= tables.bias[:, :, None]  # x - bias: what the RPC's own image is compared with
+        self.n = self.measurements.shape[2]
+        c = covariances.reshape(-1, n_images, 2, 2)
+        # W^-1 = C_m + A C_p A' with A = I (eq 3), and its lower Cholesky factor, once per row
+        c11 = c[:, :, 0, 0].T + tables.parameter_covariance[:, 0, 0, None]
+        c21 = c[:, :, 1, 0].T + tables.parameter_covariance[:, 1, 0, None]
+        c22 = c[:, :, 1, 1].T + tables.parameter_covariance[:, 1, 1, None]
+        l11 = np.sqrt(c11)
+        self.l21 = c21 / l11
+        self.inv_a = 1.0 / l11
+        self.inv_c = 1.0 / np.sqrt(c22 - self.l21 * self.l21)
+
+    def project(self, j: int, ground: NDArray[np.float64], phase: int):
+        """``RPCModel.project`` of image j (recorded for the replay when asked)."""
+        with self.clock(("start" if phase == 0 else "iteration") + ": RPC evaluations"):
+            projection = self.rpcs[j].project(ground)
+        if self.calls is not None:
+            self.calls.append((self.rpcs[j], ground.copy()))
+        self.counts[phase] += len(ground)
+        return projection
+
+    # -- the start ----------------------------------------------------------------------------------
+    def newton(self, j: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Image-to-ground of image j's rows at the reference height by Newton's method from the
+        RPC's offsets (``RPCModel.image_to_ground_many_with_partials``: the first evaluation shared,
+        then only the rows still moving): lon, lat (degrees) and the ground partials (n, 2, 3) there."""
+        t = self.tables
+        h = t.reference_height
+        tolerance = 1e-6
+        first = self.project(j, np.array([[t.normalisation[j, LON_OFF], t.normalisation[j, LAT_OFF], h]]), 0)
+        lon_out, lat_out, partials = np.empty(self.n), np.empty(self.n), np.empty((self.n, 2, 3))
+        target0, target1 = self.measurements[j, 0], self.measurements[j, 1]
+        image, b = first.image, first.ground_partials
+        lon = np.full(self.n, t.normalisation[j, LON_OFF])
+        lat = np.full(self.n, t.normalisation[j, LAT_OFF])
+        rows = None  # all rows, in order, until some stop
+        ground = np.empty((self.n, 3))
+        for iteration in range(30):
+            if iteration:
+                ground[:len(lon), 0], ground[:len(lon), 1], ground[:len(lon), 2] = lon, lat, h
+                projection = self.project(j, ground[:len(lon)], 0)
+                image, b = projection.image, projection.ground_partials
+            with self.clock("start: Newton steps"):
+                r0, r1 = target0 - image[:, 0], target1 - image[:, 1]
+                moving = (np.abs(r0) >= tolerance) | (np.abs(r1) >= tolerance)
+                if not moving.all():
+                    done = ~moving
+                    if rows is None:
+                        rows = np.arange(self.n)
+                    stop = rows[done]
+                    lon_out[stop], lat_out[stop], partials[stop] = lon[done], lat[done], np.broadcast_to(
+                        b, (len(done), 2, 3))[done]
+                    if not moving.any():
+                        return lon_out, lat_out, partials
+                    rows, lon, lat, target0, target1 = rows[moving], lon[moving], lat[moving], target0[moving], target1[moving]
+                    r0, r1 = r0[moving], r1[moving]
+                    if len(b) > 1:
+                        b = b[moving]
+                b00, b01, b10, b11 = b[:, 0, 0], b[:, 0, 1], b[:, 1, 0], b[:, 1, 1]
+                det = b00 * b11 - b01 * b10  # Cramer's rule, as RPCModel's numpy step
+                lon = lon + (b11 * r0 - b01 * r1) / det
+                lat = lat + (b00 * r1 - b10 * r0) / det
+        raise AssertionError("the floor's inputs reach the image in 30 Newton steps (no failure handling)")
+
+    def start(self):
+        """The batch's start: per row the tangent of its ray at the reference height, their
+        least-squares intersection (``chunk._ray_intersections``), and the start's ENU frame
+        after the batch's round trips (from_geocentric, LocalFrames.at): (origin (3, n), R (3, 3, n))."""
+        n_images, n, h = len(self.rpcs), self.n, self.tables.reference_height
+        lon, lat = np.empty((n_images, n)), np.empty((n_images, n))
+        rate = np.empty((3, n_images, n))
+        for j in range(n_images):
+            lon[j], lat[j], b = self.newton(j)
+            with self.clock("start: tangents and intersection"):
+                # the ray's direction, the null vector of B (chunk._ray_ends), per DEFAULT_HALF_SEPARATION_M of height
+                b00, b01, b02, b10, b11, b12 = (b[:, 0, 0], b[:, 0, 1], b[:, 0, 2], b[:, 1, 0], b[:, 1, 1], b[:, 1, 2])
+                d2 = b00 * b11 - b01 * b10
+                scale = DEFAULT_HALF_SEPARATION_M / d2
+                rate[0, j] = (b01 * b12 - b02 * b11) * scale
+                rate[1, j] = (b02 * b10 - b00 * b12) * scale
+                rate[2, j] = d2 * scale
+        a, e2 = self.a, self.e2
+        if self.geodesy == "pyproj":
+            with self.clock("start: conversions"):
+                ecef = to_geocentric(np.stack([lon.ravel(), lat.ravel(), np.full(lon.size, h)], axis=1), GEODETIC,
+                                     WGS84).T.reshape(3, n_images, n)
+        with self.clock("start: tangents and intersection"):
+            if self.geodesy == "pyproj":
+                phi = np.radians(lat)
+                sl, cl = np.sin(np.radians(lon)), np.cos(np.radians(lon))
+                sp, cp = np.sin(phi), np.cos(phi)
+            else:
+                x, y, z, sl, cl, sp, cp = _ecef_numpy(lon, lat, h, a, e2)
+                ecef = np.stack([x, y, z])
+            # d = (dX/d(lon, lat, h)) rate, unit: the derivative of the closed form (chunk._ray_intersections)
+            w2 = 1.0 - e2 * sp * sp
+            along_parallel = (a / np.sqrt(w2) + h) * cp * np.radians(rate[0])
+            along_meridian = (a * (1.0 - e2) / (w2 * np.sqrt(w2)) + h) * np.radians(rate[1])
+            d = np.empty((3, n_images, n))
+            d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
+            d[1] = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
+            d[2] = along_meridian * cp + rate[2] * sp
+            d /= np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            origin = ecef[:, 0]  # about the first ray's point
+            p = ecef - origin[:, None]
+            along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
+            s = (p - d * along).sum(axis=1)
+            dd = np.einsum("ajn,bjn->abn", d, d)
+            normal = (np.eye(3)[:, :, None] * n_images) - dd
+        with self.clock("start: 3x3 solves"):
+            lower = _cholesky_numpy(normal[0, 0], normal[0, 1], normal[0, 2], normal[1, 1], normal[1, 2], normal[2, 2])
+            x0, x1, x2 = _cholesky_solve_numpy(lower, s[0], s[1], s[2])
+            self.counts[3] += n
+        with self.clock("start: conversions"):
+            # the intersection to geodetic (from_geocentric), to ECEF (LocalFrames.at), and once more
+            # (LocalFrames' construction): the batch's round trips to the frame's origin
+            if self.geodesy == "pyproj":
+                frames = LocalFrames.at(from_geocentric(np.stack([origin[0] + x0, origin[1] + x1, origin[2] + x2],
+                                                                 axis=1), WGS84, GEODETIC), GEODETIC)
+                return np.ascontiguousarray(frames.origin_ecef.T), np.ascontiguousarray(frames.rotation.transpose(1, 2, 0))
+            lon, lat, h, _, _ = _geodetic_numpy(origin[0] + x0, origin[1] + x1, origin[2] + x2, a, e2)
+            x, y, z, *_ = _ecef_numpy(np.degrees(lon), np.degrees(lat), h, a, e2)
+            lon, lat, h, _, _ = _geodetic_numpy(x, y, z, a, e2)
+            x, y, z, sl, cl, sp, cp = _ecef_numpy(np.degrees(lon), np.degrees(lat), h, a, e2)
+            return np.stack([x, y, z]), _rotation_numpy(sl, cl, sp, cp)
+
+    # -- the iteration --------------------------------------------------------------------------------
+    def linearise(self, enu: NDArray[np.float64], origin: NDArray[np.float64], rotation: NDArray[np.float64],
+                  points: NDArray[np.intp] | None) -> NDArray[np.float64]:
+        """The whitened linearisation of the rows of `points` (None: all) at ENU `enu` (3, k) of
+        their start frames: (4, 2J, k), [0] L^-1 (g(X) - x), [1:4] L^-1 B by ENU axis, rows 0 .. J - 1
+        the sample's whitened row and J .. 2J - 1 the line's (L L' = W^-1, eq 3, 5); B = d(image)/d(lon,
+        lat, h) d(lon, lat, h)/d(ENU) (``frames._enu_to_geodetic``'s Jacobian)."""
+        a, e2 = self.a, self.e2
+        k = enu.shape[1]
+        with self.clock("iteration: conversions"):
+            if self.geodesy == "pyproj":  # LocalFrames' numpy route, for frames given as arrays
+                local = LocalFrames.__new__(LocalFrames)
+                local.body, local.origin_ecef = WGS84, np.ascontiguousarray(origin.T)
+                local.rotation = np.ascontiguousarray(rotation.transpose(2, 0, 1))
+                ground, jacobian = local.point_and_jacobian(np.ascontiguousarray(enu.T), GEODETIC)
+                jacobian = jacobian.transpose(1, 2, 0)
+            else:
+                ecef = origin + np.einsum("jin,jn->in", rotation, enu)  # X = X0 + R' ENU
+                lon, lat, h, sp, cp = _geodetic_numpy(ecef[0], ecef[1], ecef[2], a, e2)
+                ground = np.empty((k, 3))
+                ground[:, 0], ground[:, 1], ground[:, 2] = np.degrees(lon), np.degrees(lat), h
+                # d(lon, lat, h)/d(ENU) = diag(scales) R(point) R(frame)' (geodetic_jacobian_point)
+                sl, cl = np.sin(lon), np.cos(lon)
+                w2 = 1.0 - e2 * sp * sp
+                east = (180.0 / np.pi) / ((a / np.sqrt(w2) + h) * cp)
+                north = (180.0 / np.pi) / (a * (1.0 - e2) / (w2 * np.sqrt(w2)) + h)
+                rows = np.empty((3, 3, k))
+                rows[0, 0], rows[0, 1], rows[0, 2] = -sl * east, cl * east, 0.0
+                rows[1, 0], rows[1, 1], rows[1, 2] = -sp * cl * north, -sp * sl * north, cp * north
+                rows[2, 0], rows[2, 1], rows[2, 2] = cp * cl, cp * sl, sp
+                jacobian = np.einsum("abn,cbn->acn", rows, rotation)
+            self.counts[2] += k
+        n_images = len(self.rpcs)
+        lin = np.empty((4, 2, n_images, k))
+        for j in range(n_images):
+            projection = self.project(j, ground, 1)
+            with self.clock("iteration: chain rule and whitening"):
+                g = projection.ground_partials.reshape(k, 6).T  # (6, k) strided views, row major
+                for row in range(2):
+                    out = lin[1:, row, j]
+                    np.multiply(g[3 * row], jacobian[0], out=out)
+                    out += g[3 * row + 1] * jacobian[1]
+                    out += g[3 * row + 2] * jacobian[2]
+                lin[0, :, j] = projection.image.T
+        with self.clock("iteration: chain rule and whitening"):
+            measured = self.measurements if points is None else self.measurements[:, :, points]
+            l21, inv_a, inv_c = ((self.l21, self.inv_a, self.inv_c) if points is None
+                                 else (self.l21[:, points], self.inv_a[:, points], self.inv_c[:, points]))
+            lin[0] -= measured.transpose(1, 0, 2)
+            lin[:, 0] *= inv_a
+            lin[:, 1] -= l21 * lin[:, 0]
+            lin[:, 1] *= inv_c
+        return lin.reshape(4, 2 * n_images, k)
+
+    def normal_equations(self, lin: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The 4 x 4 Gram matrix of the whitened columns per point, (4, 4, k): [0, 0] r'Wr,
+        [1:, 0] -B'W f, [1:, 1:] N = B'WB (eq 4)."""
+        with self.clock("iteration: normal equations"):
+            return np.einsum("aik,bik->abk", lin, lin)
+
+    def step(self, gram: NDArray[np.float64], lin: NDArray[np.float64], step_tolerance: float):
+        """The Gauss-Newton step N^-1 B'W f (eq 4, closed-form Cholesky) and whether it is negligible
+        (``kernels.gauss_newton_steps``' test: the linearised cost after the step from the rows)."""
+        with self.clock("iteration: 3x3 solves"):
+            lower = _cholesky_numpy(gram[1, 1], gram[1, 2], gram[1, 3], gram[2, 2], gram[2, 3], gram[3, 3])
+            delta = np.stack(_cholesky_solve_numpy(lower, -gram[1, 0], -gram[2, 0], -gram[3, 0]))
+            self.counts[3] += delta.shape[1]
+        with self.clock("iteration: convergence tests"):
+            predicted = lin[0] + lin[1] * delta[0] + lin[2] * delta[1] + lin[3] * delta[2]
+            total = np.einsum("ik,ik->k", predicted, predicted)
+            length = np.sqrt(np.einsum("ik,ik->k", delta, delta))
+            in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * (0.5 * gram[0, 0] - 0.5 * total)))
+            return delta, (length <= step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE)
+
+    def solve(self, max_iterations: int, step_tolerance: float):
+        """Start, iteration, C^g: (ECEF (n, 3), C^g in the solution's ENU frame (n, 3, 3), iterations)."""
+        origin, rotation = self.start()
+        n = self.n
+        x = np.zeros((3, n))
+        iterations = np.zeros(n, dtype=np.intp)
+        lin = self.linearise(x, origin, rotation, None)
+        gram = self.normal_equations(lin)
+        delta, negligible = self.step(gram, lin, step_tolerance)
+        points = np.arange(n)  # still iterating, with their step `delta` and its test
+        while len(points):
+            keep = iterations[points] < max_iterations
+            if not keep.all():
+                points, delta, negligible = points[keep], delta[:, keep], negligible[keep]
+            iterations[points] += 1
+            with self.clock("iteration: bookkeeping"):
+                if negligible.any():  # not evaluated there: C^g is from the last linearisation
+                    x[:, points[negligible]] += delta[:, negligible]
+                trial, trial_delta = points[~negligible], delta[:, ~negligible]
+                x_trial = x[:, trial]
+                error = 0.5 * gram[0, 0, trial]
+            accepted, steps, tests = [], [], []
+            for _ in range(MAX_HALVINGS):
+                if not len(trial):
+                    break
+                candidate = x_trial + trial_delta
+                whole = len(trial) == n
+                lin = self.linearise(candidate, origin if whole else origin[:, trial],
+                                     rotation if whole else rotation[:, :, trial], None if whole else trial)
+                candidate_gram = self.normal_equations(lin)
+                with self.clock("iteration: bookkeeping"):
+                    accept = 0.5 * candidate_gram[0, 0] <= error * (1.0 + ERROR_NOISE) + ERROR_NOISE
+                    if accept.all():
+                        taken, lin_taken, gram_taken = trial, lin, candidate_gram
+                    else:
+                        taken, lin_taken, gram_taken = trial[accept], lin[:, :, accept], candidate_gram[:, :, accept]
+                    x[:, taken] = candidate[:, accept]
+                    gram[:, :, taken] = gram_taken
+                # the accepted points' next step, from the rows in hand (one evaluation per iteration)
+                next_delta, next_negligible = self.step(gram_taken, lin_taken, step_tolerance)
+                accepted.append(taken), steps.append(next_delta), tests.append(next_negligible)
+                with self.clock("iteration: bookkeeping"):
+                    rejected = ~accept
+                    trial, x_trial, trial_delta, error = (trial[rejected], x_trial[:, rejected],
+                                                          0.5 * trial_delta[:, rejected], error[rejected])
+            with self.clock("iteration: bookkeeping"):
+                if len(accepted) > 1:
+                    points = np.concatenate(accepted)
+                    order = np.argsort(points)
+                    points, delta, negligible = points[order], np.concatenate(steps, axis=1)[:, order], np.concatenate(
+                        tests)[order]
+                elif accepted:
+                    points, delta, negligible = accepted[0], steps[0], tests[0]
+                else:
+                    points = points[:0]
+        with self.clock("C^g"):
+            return self.covariances(x, gram, origin, rotation), iterations
+
+    def covariances(self, x, gram, origin, rotation):
+        """The solution (ECEF) and C^g = (B'WB)^-1 (eq 6, L^-T L^-1) in the ENU frame at it, M' C^g M
+        with M = R_start R_solution'."""
+        ecef = origin + np.einsum("jin,jn->in", rotation, x)
+        l00, l10, l20, l11, l21, l22 = _cholesky_numpy(gram[1, 1], gram[1, 2], gram[1, 3], gram[2, 2], gram[2, 3],
+                                                       gram[3, 3])
+        self.counts[3] += self.n
+        inverse = np.zeros((3, 3, self.n))  # L^-1, lower
+        inverse[0, 0], inverse[1, 1], inverse[2, 2] = 1.0 / l00, 1.0 / l11, 1.0 / l22
+        inverse[1, 0] = -l10 * inverse[0, 0] * inverse[1, 1]
+        inverse[2, 1] = -l21 * inverse[1, 1] * inverse[2, 2]
+        inverse[2, 0] = -(l20 * inverse[0, 0] + l21 * inverse[1, 0]) * inverse[2, 2]
+        lon, _, _, sp, cp = _geodetic_numpy(ecef[0], ecef[1], ecef[2], self.a, self.e2)
+        here = _rotation_numpy(np.sin(lon), np.cos(lon), sp, cp)
+        m = np.einsum("ikn,jkn->ijn", rotation, here)  # R_start R_solution'
+        lm = np.einsum("ikn,kjn->ijn", inverse, m)  # L^-1 M, so that M' C^g M = (L^-1 M)' (L^-1 M)
+        covariance = np.einsum("kin,kjn->nij", lm, lm)
+        return ecef.T, covariance
+
+
+def geoposition_numpy_floor(batch: BatchObservations, tables: RPCTables, *, chunk: int = 20_000,
+                            geodesy: str = "closed", clock: StageClock | None = None, calls: list | None = None,
+                            progress=None, max_iterations: int = 50, step_tolerance: float = 1e-6
+                            ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp], NDArray[np.int64]]:
+    """The numpy floor: the compiled floor's algorithm (:func:`floor_points`: the batch's start,
+    its damped Gauss-Newton iteration in the start's ENU frame, C^g) as vectorised numpy passes over
+    the (J, points) arrays of chunks of `chunk` points, evaluating with ``RPCModel.project`` the
+    batch's calls (per image, the rows still moving). `geodesy` "closed" converts with numpy forms
+    of frames.py's compiled closed forms, "pyproj" with frames.py's numpy route (pyproj and its
+    numpy Jacobian); `clock` adds up the stages' CPU seconds; `calls` records every RPC call
+    (model, ground points) for the replay. Returns (ECEF (n, 3), C^g in the solution's ENU frame
+    (n, 3, 3), Gauss-Newton iterations, counts as :class:`FloorResult`'s)."""
+    layout = grid_layout(batch)
+    rpcs = [s.rpc if isinstance(s, BiasedRPCModel) else s for s in batch.sensors]
+    clock = StageClock() if clock is None else clock
+    n, j = batch.n_points, layout.n_images
+    ecef, covariance, iterations = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty(n, dtype=np.intp)
+    counts = np.zeros(4, dtype=np.int64)
+    setting = os.environ.get("GTSAM_MIG_NUMBA")
+    os.environ["GTSAM_MIG_NUMBA"] = "0"  # frames.py's numpy forms, where the floor calls them
+    try:
+        for first in range(0, n, chunk):
+            last = min(first + chunk, n)
+            solver = _NumpyFloorChunk(rpcs, tables, batch.measurements[first * j:last * j],
+                                      batch.measurement_covariances[first * j:last * j], geodesy, clock, calls, counts)
+            (ecef[first:last], covariance[first:last]), iterations[first:last] = solver.solve(max_iterations,
+                                                                                              step_tolerance)
+            if progress:
+                progress(last, n, "numpy floor")
+    finally:
+        if setting is None:
+            os.environ.pop("GTSAM_MIG_NUMBA")
+        else:
+            os.environ["GTSAM_MIG_NUMBA"] = setting
+    return ecef, covariance, iterations, counts
+
+
 def seconds_of(function) -> tuple[float, float, object]:
     """(wall seconds, CPU seconds of this process, result) of `function`()."""
     wall, cpu = time.perf_counter(), time.process_time()
@@ -696,19 +1162,20 @@ def main() -> None:
     parser.add_argument("--breakdown", action="store_true", help="also time the floor with a stand-in for the RPC "
                         "and its ENU -> geodetic conversions alone")
     parser.add_argument("--numpy", action="store_true", help="also time the batch with its numpy forms")
+    parser.add_argument("--numpy-floor", action="store_true", help="also time the numpy floor (the only part run "
+                        "without numba)")
     args = parser.parse_args()
-    if not compiled.available():
-        sys.exit("bench_batch_floor.py needs numba (pip install gtsam-mig[fast]): the floor is a compiled loop")
     warnings.simplefilter("ignore")
+    if not compiled.available():
+        print("numba is not installed: the compiled floor is skipped, the numpy floor runs")
+        batch, tables = simulated_block(args)
+        numpy_floor_report(batch, tables, args)
+        return
     setting = os.environ.get("GTSAM_MIG_NUMBA")
     os.environ["GTSAM_MIG_NUMBA"] = "1"
 
-    started = time.perf_counter()
-    batch, _ = rpc_block(args.points, args.images, seed=1)
+    batch, tables = simulated_block(args)
     observations = len(batch)
-    print(f"block: {args.points} points x {args.images} images ({observations} observations), simulated in "
-          f"{time.perf_counter() - started:.1f} s; load average {os.getloadavg()[0]:.2f} at the start")
-    tables = rpc_tables(batch.sensors)
 
     started = time.perf_counter()
     small = rpc_block(50, args.images, seed=3)[0]  # compiles every loop (or loads it from numba's cache)
@@ -823,6 +1290,136 @@ def main() -> None:
     print(f"floor vs batch: points within {moved:.1e} m, covariances within {relative:.1e} relative (of each point's "
           f"largest entry), the same iterations for {100 * same:.2f}% of points, {unsolved} not solved by either; "
           f"load average {os.getloadavg()[0]:.2f} at the end")
+    if args.numpy_floor:
+        del recorded, by_image, results
+        numpy_floor_report(batch, tables, args)
+
+
+def simulated_block(args) -> tuple[BatchObservations, RPCTables]:
+    """bench_batch's block (:func:`rpc_block`, seed 1) and its :class:`RPCTables`."""
+    started = time.perf_counter()
+    batch, _ = rpc_block(args.points, args.images, seed=1)
+    print(f"block: {args.points} points x {args.images} images ({len(batch)} observations), simulated in "
+          f"{time.perf_counter() - started:.1f} s; load average {os.getloadavg()[0]:.2f} at the start")
+    return batch, rpc_tables(batch.sensors)
+
+
+def replay_calls(calls: list) -> None:
+    """``RPCModel.project`` of each recorded call (model, ground points), call by call (bench_batch's replay)."""
+    for rpc, ground in calls:
+        rpc.project(ground)
+
+
+#: The numpy floor's stages, in the order of its breakdown.
+NUMPY_STAGES = {
+    "start": ["start: RPC evaluations", "start: Newton steps", "start: tangents and intersection",
+              "start: conversions", "start: 3x3 solves"],
+    "iteration": ["iteration: RPC evaluations", "iteration: conversions", "iteration: chain rule and whitening",
+                  "iteration: normal equations", "iteration: 3x3 solves", "iteration: convergence tests",
+                  "iteration: bookkeeping"],
+    "other": ["setup: rows as (J, n), W's factors", "C^g"],
+}
+
+
+def numpy_floor_report(batch: BatchObservations, tables: RPCTables, args) -> None:
+    """Time the numpy floor (:func:`geoposition_numpy_floor`, with both `geodesy` routes) against its
+    RPC evaluations replayed alone and the batch's numpy route, in one process; print the table,
+    the ratios, the breakdown and the agreement with the batch."""
+    setting = os.environ.get("GTSAM_MIG_NUMBA")
+    os.environ["GTSAM_MIG_NUMBA"] = "0"
+    small = rpc_block(50, args.images, seed=3)[0]  # the first calls' one-time costs (pyproj's transformers)
+    geoposition_numpy_floor(small, rpc_tables(small.sensors), geodesy="pyproj")
+    geoposition_many(small)
+    observations = len(batch)
+    calls: list = []
+    geoposition_numpy_floor(batch, tables, chunk=args.chunk_size, calls=calls)  # untimed: records the evaluations
+    recorded = sum(len(g) for _, g in calls)
+    clocks: dict[str, list] = {"closed": [], "pyproj": []}
+
+    def floor(geodesy: str):
+        clock = StageClock()
+        clocks[geodesy].append(clock)
+        return geoposition_numpy_floor(batch, tables, chunk=args.chunk_size, geodesy=geodesy, clock=clock,
+                                       progress=ProgressBar(delay=5.0))
+
+    runs = {
+        "numpy floor": lambda: floor("closed"),
+        "numpy floor, frames.py route": lambda: floor("pyproj"),
+        "numpy RPC evals": lambda: replay_calls(calls),
+        "batch, numpy loops": lambda: geoposition_many(batch, chunk_size=args.chunk_size,
+                                                       progress=ProgressBar(delay=5.0)),
+    }
+    times: dict[str, list] = {name: [] for name in runs}
+    results: dict[str, object] = {}
+    for _ in range(args.repeats):  # each in turn, so that all see the same load
+        for name, run in runs.items():
+            wall, cpu, results[name] = seconds_of(run)
+            times[name].append((wall, cpu))
+    if setting is None:
+        os.environ.pop("GTSAM_MIG_NUMBA")
+    else:
+        os.environ["GTSAM_MIG_NUMBA"] = setting
+    best = {name: np.min(t, axis=0) for name, t in times.items()}
+    print(f"\nthe numpy floor: {args.points} points x {args.images} images, numpy only (GTSAM_MIG_NUMBA=0), chunks of "
+          f"{args.chunk_size} points. Times are the fastest of {args.repeats}, wall and CPU seconds of this process.")
+    print(f"{'':<34}{'wall s':>9}{'CPU s':>9}   what it is")
+    what = {
+        "numpy floor": "vectorised numpy: start, iteration, C^g; closed-form conversions",
+        "numpy floor, frames.py route": "the same, converting through frames.py's numpy route (pyproj)",
+        "numpy RPC evals": f"the numpy floor's RPCModel.project calls replayed alone ({len(calls)} calls)",
+        "batch, numpy loops": "geoposition_many(), GTSAM_MIG_NUMBA=0 (bench_batch's numpy 'batch')",
+    }
+    for name, (wall, cpu) in best.items():
+        print(f"{name:<34}{wall:>9.3f}{cpu:>9.3f}   {what[name]}")
+
+    def ratio(top: str, bottom: str, label: str) -> None:
+        (wall_top, cpu_top), (wall_bottom, cpu_bottom) = best[top], best[bottom]
+        print(f"  {label:<66}{cpu_top / cpu_bottom:>8.2f}{wall_top / wall_bottom:>8.2f}")
+
+    print(f"\nratios{'':<62}{'CPU':>8}{'wall':>8}")
+    ratio("numpy floor", "numpy RPC evals", "numpy floor / numpy RPC evals (replayed)")
+    ratio("numpy floor, frames.py route", "numpy RPC evals", "numpy floor, frames.py route / numpy RPC evals")
+    ratio("batch, numpy loops", "numpy RPC evals", "batch (numpy) / numpy RPC evals (the issue's <= 4x)")
+    ratio("batch, numpy loops", "numpy floor", "batch (numpy) / numpy floor")
+    ratio("batch, numpy loops", "numpy floor, frames.py route", "batch (numpy) / numpy floor, frames.py route")
+
+    cpu = {geodesy: best["numpy floor" if geodesy == "closed" else "numpy floor, frames.py route"][1]
+           for geodesy in clocks}
+    stages = {geodesy: {name: min(c.get(name, 0.0) for c in found) for name in found[0]}
+              for geodesy, found in clocks.items()}  # each stage's fastest over the repeats
+    print(f"\nwhere the numpy floor's time goes (CPU s of its stages, the fastest of {args.repeats} each; % of the "
+          f"floor's {cpu['closed']:.3f} s and of the frames.py route's {cpu['pyproj']:.3f} s):")
+    print(f"  {'':<46}{'closed forms':>18}{'frames.py route':>20}")
+    for names in NUMPY_STAGES.values():
+        for name in names:
+            values = [stages[g].get(name, 0.0) for g in ("closed", "pyproj")]
+            print(f"  {name:<46}{values[0]:>9.3f} s{100 * values[0] / cpu['closed']:>6.0f}%"
+                  f"{values[1]:>11.3f} s{100 * values[1] / cpu['pyproj']:>6.0f}%")
+    for label, names in (("RPC evaluations (inline, both phases)", ["start: RPC evaluations",
+                                                                     "iteration: RPC evaluations"]),
+                         ("conversions (both phases)", ["start: conversions", "iteration: conversions"]),
+                         ("3x3 solves (both phases)", ["start: 3x3 solves", "iteration: 3x3 solves"])):
+        values = [sum(stages[g].get(name, 0.0) for name in names) for g in ("closed", "pyproj")]
+        print(f"  {'= ' + label:<46}{values[0]:>9.3f} s{100 * values[0] / cpu['closed']:>6.0f}%"
+              f"{values[1]:>11.3f} s{100 * values[1] / cpu['pyproj']:>6.0f}%")
+    values = [cpu[g] - sum(stages[g].values()) for g in ("closed", "pyproj")]
+    print(f"  {'not in a stage (loops, calls, chunk slicing)':<46}{values[0]:>9.3f} s{100 * values[0] / cpu['closed']:>6.0f}%"
+          f"{values[1]:>11.3f} s{100 * values[1] / cpu['pyproj']:>6.0f}%")
+
+    ecef, covariance, iterations, counts = results["numpy floor"]
+    points = results["batch, numpy loops"].points
+    reference = points["covariance_enu"]
+    scale = np.abs(reference).max(axis=(1, 2), keepdims=True)
+    print(f"\nevaluations per observation (point x image): numpy floor start {counts[0] / observations:.2f}, iteration "
+          f"{counts[1] / observations:.2f} ({recorded} rows recorded); conversions per point "
+          f"{counts[2] / args.points:.2f}; 3x3 factorisations per point {counts[3] / args.points:.2f}")
+    for name in ("numpy floor", "numpy floor, frames.py route"):
+        ecef, covariance, iterations, _ = results[name]
+        print(f"{name} vs batch (numpy): points within {np.abs(ecef - points['point_ecef']).max():.1e} m, covariances "
+              f"within {(np.abs(covariance - reference) / scale).max():.1e} relative (of each point's largest entry), "
+              f"the same iterations for {100 * np.mean(iterations == points['iterations']):.2f}% of points, "
+              f"{int(np.sum(points['status'] != 'ok'))} not solved by the batch")
+    print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
 if __name__ == "__main__":

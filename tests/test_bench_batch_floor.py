@@ -1,8 +1,10 @@
-"""benchmarks/bench_batch_floor.py's floor: the same answer as geoposition_many, from the same RPC.
+"""benchmarks/bench_batch_floor.py's floors: the same answer as geoposition_many, from the same RPC.
 
-The floor is a benchmark's minimal fused geopositioning; its timings mean something only if it
-computes what the batch computes: these tests hold its points, covariances and iterations to the
-batch's, its inline RPC to ``RPCModel.project``, and its partials to central differences.
+The floors are a benchmark's minimal geopositioning (one fused compiled loop; vectorised numpy);
+their timings mean something only if they compute what the batch computes: these tests hold their
+points, covariances and iterations to the batch's, the compiled floor's inline RPC to
+``RPCModel.project`` and its partials to central differences, and the numpy floor's evaluations
+to the batch's calls. The numpy floor's tests run without numba.
 """
 
 from __future__ import annotations
@@ -14,14 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("numba")
-
 from gtsam_mig.estimation.batch import geoposition_many
 from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy.bodies import WGS84
-from gtsam_mig.geodesy.frames import GEODETIC, to_geocentric
+from gtsam_mig.geodesy.frames import GEODETIC, to_geocentric, transform
+from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import InputError
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel
+
+needs_numba = pytest.mark.skipif(not compiled.available(), reason="the compiled floor needs numba")
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_batch_floor.py"
 
@@ -46,6 +49,7 @@ def compiled_batch(monkeypatch):
     monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
 
 
+@needs_numba
 def test_floor_agrees_with_the_batch(floor, block):
     batch, truth = block
     tables = floor.rpc_tables(batch.sensors)
@@ -65,6 +69,7 @@ def test_floor_agrees_with_the_batch(floor, block):
     assert np.abs(points["point_geodetic"][:, :2] - truth[:, :2]).max() < 1e-4
 
 
+@needs_numba
 def test_start_is_the_batchs(floor, block):
     batch, _ = block
     start = floor.geoposition_floor(batch, floor.rpc_tables(batch.sensors), start_only=True)
@@ -74,6 +79,7 @@ def test_start_is_the_batchs(floor, block):
     assert np.abs(start.ecef - initial).max() <= 1e-6
 
 
+@needs_numba
 def test_recording_replays_the_same_evaluations(floor, block):
     batch, _ = block
     tables = floor.rpc_tables(batch.sensors)
@@ -95,6 +101,7 @@ def _evaluations(floor, tables, j, ground):
     return np.array([floor.rpc_point(tables.coefficients, tables.normalisation, tables.bias, j, *g) for g in ground])
 
 
+@needs_numba
 def test_inline_rpc_equals_project_and_central_differences(floor, block):
     batch, _ = block
     sensors = list(batch.sensors)
@@ -121,6 +128,7 @@ def test_inline_rpc_equals_project_and_central_differences(floor, block):
                                        atol=1e-6 * np.abs(mine[:, 2:]).max())
 
 
+@needs_numba
 def test_stand_in_partials_are_its_central_differences(floor, block):
     batch, _ = block
     tables = floor.rpc_tables(batch.sensors)
@@ -142,3 +150,51 @@ def test_floor_refuses_what_it_does_not_model(floor, block):
     with pytest.raises(InputError, match="offsets"):
         floor.rpc_tables([affine, *batch.sensors[1:]])
 
+
+
+def test_numpy_floor_agrees_with_the_numpy_batch(floor, block, monkeypatch):
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
+    batch, _ = block
+    tables = floor.rpc_tables(batch.sensors)
+    points = geoposition_many(batch, chunk_size=128).points
+    assert np.all(points["status"] == "ok")
+    reference = points["covariance_enu"]
+    scale = np.abs(reference).max(axis=(1, 2), keepdims=True)
+    batch_rows = floor.batch_evaluations(batch, 128)  # the batch's RPCModel.project rows per phase
+    for geodesy in ("closed", "pyproj"):
+        calls = []
+        ecef, covariance, iterations, counts = floor.geoposition_numpy_floor(batch, tables, chunk=128,
+                                                                            geodesy=geodesy, calls=calls)
+        assert np.abs(ecef - points["point_ecef"]).max() <= 1e-6
+        assert (np.abs(covariance - reference) / scale).max() <= 1e-6
+        assert np.array_equal(iterations, points["iterations"])
+        assert (counts[0], counts[1]) == (batch_rows["start"], batch_rows["iteration"])
+        assert sum(len(g) for _, g in calls) == counts[0] + counts[1]
+        assert counts[2] == 2 * batch.n_points and counts[3] == 4 * batch.n_points
+    assert floor.compiled.enabled() is False  # the numpy floor leaves the caller's setting as it found it
+
+
+def test_numpy_conversions_are_pyprojs(floor):
+    rng = np.random.default_rng(7)
+    geodetic = np.column_stack([rng.uniform(-180, 180, 200), rng.uniform(-89, 89, 200), rng.uniform(-500, 9000, 200)])
+    ecef = transform(geodetic, GEODETIC, WGS84.geocentric)
+    x, y, z, sl, cl, sp, cp = floor._ecef_numpy(*geodetic.T, WGS84.semi_major_m, WGS84.eccentricity_squared)
+    np.testing.assert_allclose(np.column_stack([x, y, z]), ecef, rtol=0, atol=1e-8)
+    lon, lat, h, sin_phi, cos_phi = floor._geodetic_numpy(*ecef.T, WGS84.semi_major_m, WGS84.eccentricity_squared)
+    pyprojs = transform(ecef, WGS84.geocentric, GEODETIC)  # PROJ's one-step formula, not the exact inverse (~1e-6 m)
+    np.testing.assert_allclose(np.degrees(lon), pyprojs[:, 0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.degrees(lat), pyprojs[:, 1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(h, pyprojs[:, 2], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.column_stack([sin_phi, cos_phi]), np.column_stack([np.sin(lat), np.cos(lat)]),
+                               rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.column_stack([sl, cl, sp, cp]), np.column_stack(
+        [np.sin(np.radians(geodetic[:, 0])), np.cos(np.radians(geodetic[:, 0])), np.sin(np.radians(geodetic[:, 1])),
+         np.cos(np.radians(geodetic[:, 1]))]), rtol=0, atol=0)
+
+
+def test_numpy_floor_refuses_other_layouts(floor, block):
+    batch, _ = block
+    shuffled = type(batch)(batch.sensors, batch.point_index[::-1].copy(), batch.image_index[::-1].copy(),
+                           batch.measurements[::-1].copy(), batch.measurement_covariances[::-1].copy())
+    with pytest.raises(InputError, match="every point seen by every image"):
+        floor.grid_layout(shuffled)
