@@ -716,11 +716,18 @@ def _horizontal_ray(point: NDArray[np.float64]) -> DegenerateGeometryError:
 
 
 def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
-    """left @ right for stacks of small matrices, (m, i, k) @ (m, k, j), summed over k in numpy
-    passes of whole columns: numpy's batched matmul of 2x3 by 3x3 blocks takes ~2.5x as long."""
-    out = left[:, :, :1] * right[:, :1, :]
-    for k in range(1, left.shape[2]):
-        out += left[:, :, k:k + 1] * right[:, k:k + 1, :]
+    """left @ right for stacks of small matrices, (m, i, k) @ (m, k, j), entry by entry in numpy
+    passes over the m matrices, summed over k in order: broadcasting over the blocks' tiny axes
+    (an inner loop of 3) takes ~2.5x as long at 2 x 3 by 3 x 3, numpy's batched matmul ~1.6x."""
+    m, rows, inner = left.shape
+    out = np.empty((m, rows, right.shape[2]))
+    term = np.empty(m)
+    for i in range(rows):
+        for j in range(right.shape[2]):
+            entry = out[:, i, j]
+            np.multiply(left[:, i, 0], right[:, 0, j], out=entry)
+            for k in range(1, inner):
+                entry += np.multiply(left[:, i, k], right[:, k, j], out=term)
     return out
 
 
