@@ -251,6 +251,8 @@ class _ChunkSolver:
                 covariance = self.chunk.measurement_covariances[rows[sub]]
                 a = projection.sensor_partials
                 if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
+                    if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
+                        a = a[:1]
                     ac = np.einsum("mik,kl->mil", a, self.parameter_covariances[j])  # not BLAS: see rpc.py
                     covariance = covariance + _products(ac, np.swapaxes(a, 1, 2))
                 self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
@@ -290,8 +292,9 @@ class _ChunkSolver:
         packed[:, _COVARIANCE] = covariance.reshape(-1, 4)
         first = packed[:, 12] = residual[:, 0] * inv_a
         packed[:, 13] = (residual[:, 1] - b * first) * inv_c
-        first_row = packed[:, 14:17] = partials[:, 0, :] * inv_a[:, None]
-        packed[:, 17:20] = (partials[:, 1, :] - b[:, None] * first_row) * inv_c[:, None]
+        for k in range(3):  # column by column: broadcasting over a block's 3 columns costs ~2x
+            first_row = np.multiply(partials[:, 0, k], inv_a, out=packed[:, 14 + k])
+            np.multiply(partials[:, 1, k] - b * first_row, inv_c, out=packed[:, 17 + k])
         self.linearisation[rows] = packed
 
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
