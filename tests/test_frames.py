@@ -9,6 +9,7 @@ from pyproj import Proj
 from gtsam_mig.geodesy.frames import (
     ECEF,
     GEODETIC,
+    JACOBIAN_STEP_M,
     LocalFrame,
     as_3d_crs,
     crs_label,
@@ -148,3 +149,44 @@ def test_intersect_ellipsoid_along_the_normal(height):
         intersect_ellipsoid(above, np.cross(above, [0.0, 0.0, 1.0]), height)
     with pytest.raises(OutsideImageError, match="points away"):
         intersect_ellipsoid(above, above - ground, height)
+
+
+def test_numpy_closed_forms_are_pyprojs(monkeypatch):
+    """Without numba, LocalFrames converts with numpy twins of the compiled closed forms (PROJ's
+    formulas): pyproj's numbers to rounding, a Jacobian equal to central differences of pyproj's
+    conversions, and pyproj itself near a pole."""
+    from gtsam_mig.geodesy.bodies import WGS84
+    from gtsam_mig.geodesy.frames import LocalFrames, from_geocentric, to_geocentric
+
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
+    rng = np.random.default_rng(21)
+    geodetic = np.column_stack([rng.uniform(-180, 180, 500), rng.uniform(-89.9, 89.9, 500),
+                                rng.uniform(-500, 30000, 500)])
+    ecef = transform(geodetic, GEODETIC, ECEF)
+    np.testing.assert_allclose(to_geocentric(geodetic, GEODETIC, WGS84), ecef, rtol=0, atol=2e-8)
+    expected = transform(ecef, ECEF, GEODETIC)  # PROJ's one-step formula, ~1e-6 m off the exact inverse
+    found = from_geocentric(ecef, WGS84, GEODETIC)
+    np.testing.assert_allclose(found[:, :2], expected[:, :2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(found[:, 2], expected[:, 2], rtol=0, atol=1e-8)
+    frames = LocalFrames(ecef)
+    np.testing.assert_allclose(frames.origin_lonlath[:, 1:], expected[:, 1:], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(frames.origin_ecef, transform(frames.origin_lonlath, GEODETIC, ECEF), rtol=0, atol=2e-8)
+    for k in (0, 137, 499):
+        np.testing.assert_allclose(frames.rotation[k], textbook_enu_rotation(*frames.origin_lonlath[k, 1::-1]),
+                                   rtol=0, atol=1e-15)
+    enu = rng.normal(scale=300.0, size=(200, 3))
+    which = rng.integers(0, 500, 200)
+    points, jacobian = frames.point_and_jacobian(enu, GEODETIC, which)
+    reference = transform(frames.to_ecef(enu, which), ECEF, GEODETIC)
+    np.testing.assert_allclose(points[:, :2], reference[:, :2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(points[:, 2], reference[:, 2], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(frames.to_crs(enu, GEODETIC, which), points, rtol=0, atol=0)
+    scale = np.abs(jacobian).max(axis=2)  # per point and coordinate: the largest rate over the ENU axes
+    for axis in range(3):
+        shift = np.zeros(3)
+        shift[axis] = JACOBIAN_STEP_M  # pyproj's rounding (1e-9 m) over 20 m: 1e-10 of a unit rate
+        up, down = (transform(frames.to_ecef(enu + s, which), ECEF, GEODETIC) for s in (shift, -shift))
+        central = (up - down) / (2 * JACOBIAN_STEP_M)
+        assert np.all(np.abs(jacobian[:, :, axis] - central) <= 1e-7 * scale)
+    polar = transform(np.array([[10.0, 90.0, 100.0], [-20.0, -89.99999999, 5.0]]), GEODETIC, ECEF)
+    np.testing.assert_allclose(LocalFrames(polar).origin_lonlath, transform(polar, ECEF, GEODETIC), rtol=0, atol=0)

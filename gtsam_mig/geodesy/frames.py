@@ -172,16 +172,17 @@ def transform(points: ArrayLike, source: CRS, target: CRS) -> NDArray[np.float64
 
 
 def to_geocentric(points: NDArray[np.float64], crs: CRS, body: Body) -> NDArray[np.float64]:
-    """:func:`transform` of (m, 3) `points` from `crs` to `body`'s body-fixed X, Y, Z: the compiled
-    closed form for the body's geodetic coordinates where numba is on (:func:`_geodetic_to_ecef`)."""
-    if compiled.enabled() and crs == body.geodetic:
+    """:func:`transform` of (m, 3) `points` from `crs` to `body`'s body-fixed X, Y, Z: the closed
+    form for the body's geodetic coordinates (:func:`_geodetic_to_ecef`, compiled where numba is on)."""
+    if crs == body.geodetic:
         return _geodetic_to_ecef(finite_array(points, (None, 3), "points"), body)
     return transform(points, crs, body.geocentric)
 
 
 def from_geocentric(xyz: NDArray[np.float64], body: Body, crs: CRS) -> NDArray[np.float64]:
-    """:func:`transform` of (m, 3) body-fixed `xyz` of `body` to `crs`: the compiled form of
-    PROJ's inverse (:func:`_enu_to_geodetic`) for the body's geodetic coordinates where numba is on."""
+    """:func:`transform` of (m, 3) body-fixed `xyz` of `body` to `crs`: PROJ's inverse in closed
+    form (:func:`_enu_to_geodetic`, its numpy twin where numba is off) for the body's geodetic
+    coordinates, pyproj near the poles."""
     if crs == body.geodetic:
         found = _compiled_geodetic(xyz, np.zeros((1, 3)), np.eye(3)[None], np.zeros(len(xyz), dtype=np.intp), body,
                                    False)
@@ -364,9 +365,10 @@ class LocalFrames:
             raise InputError(f"body must be a Body (gtsam_mig.geodesy.bodies), got {type(body).__name__}")
         self.body = body
         origins = finite_array(origins_ecef, (None, 3), "frame origins (ECEF)")
-        if compiled.enabled() and len(origins):
+        if len(origins):
             a, e2 = _semi_major_and_e2(body)
-            self.origin_lonlath, self.origin_ecef, self.rotation, polar = _frames_at(origins, a, e2)
+            self.origin_lonlath, self.origin_ecef, self.rotation, polar = (
+                _frames_at if compiled.enabled() else _frames_at_numpy)(origins, a, e2)
             if not polar:
                 return
         self.origin_lonlath = transform(origins, body.geocentric, body.geodetic) if len(origins) else np.empty((0, 3))
@@ -460,13 +462,14 @@ class LocalFrames:
 def _compiled_geodetic(enu: NDArray[np.float64], origin_ecef: NDArray[np.float64], rotation: NDArray[np.float64],
                        frame: NDArray[np.intp], body: Body, with_jacobian: bool
                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-    """:func:`_enu_to_geodetic`'s points and Jacobians where numba is on; None where it is off
-    or some point is near a pole or not finite (pyproj then converts, and refuses what it must)."""
-    if not compiled.enabled() or not len(enu):
+    """:func:`_enu_to_geodetic`'s points and Jacobians (its numpy twin :func:`_enu_to_geodetic_numpy`
+    where numba is off); None where some point is near a pole or not finite (pyproj then
+    converts, and refuses what it must)."""
+    if not len(enu):
         return None
     a, e2 = _semi_major_and_e2(body)
-    points, jacobians, polar = _enu_to_geodetic(np.asarray(enu, dtype=float), origin_ecef, rotation, frame, a, e2,
-                                                with_jacobian)
+    points, jacobians, polar = (_enu_to_geodetic if compiled.enabled() else _enu_to_geodetic_numpy)(
+        np.asarray(enu, dtype=float), origin_ecef, rotation, frame, a, e2, with_jacobian)
     return None if polar else (points, jacobians)
 
 
@@ -476,15 +479,30 @@ def _semi_major_and_e2(body: Body) -> tuple[float, float]:
 
 
 def _geodetic_to_ecef(lonlath: NDArray[np.float64], body: Body = WGS84) -> NDArray[np.float64]:
-    """The body's longitude, latitude, height (m, 3) -> body-fixed X, Y, Z: the compiled closed form
-    of :func:`_geodetic_to_enu` where numba is on, pyproj otherwise."""
+    """The body's longitude, latitude, height (m, 3) -> body-fixed X, Y, Z: the closed form of
+    :func:`_geodetic_to_enu`, compiled where numba is on, numpy passes otherwise."""
     if not len(lonlath):
         return np.empty((0, 3))
+    a, e2 = _semi_major_and_e2(body)
     if compiled.enabled():
-        a, e2 = _semi_major_and_e2(body)
         origin, frame = np.zeros((1, 3)), np.zeros(len(lonlath), dtype=np.intp)
         return _geodetic_to_enu(lonlath, origin, np.eye(3)[None], frame, a, e2)
-    return transform(lonlath, body.geodetic, body.geocentric)
+    return _geodetic_to_ecef_numpy(lonlath, a, e2)[0]
+
+
+def _geodetic_to_ecef_numpy(lonlath: NDArray[np.float64], semi_major: float, e2: float
+                            ) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], ...]]:
+    """:func:`geodetic_to_ecef_point` as numpy passes over (m, 3) longitudes, latitudes (degrees) and
+    heights: body-fixed X, Y, Z (m, 3) and the sines and cosines of the longitudes and latitudes."""
+    lon, lat = np.radians(lonlath[:, 0]), np.radians(lonlath[:, 1])
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
+    h = lonlath[:, 2]
+    out = np.empty((len(lonlath), 3))
+    out[:, 0] = (prime + h) * cp * cl
+    out[:, 1] = (prime + h) * cp * sl
+    out[:, 2] = (prime * (1.0 - e2) + h) * sp
+    return out, (sl, cl, sp, cp)
 
 
 @compiled.jit
@@ -555,6 +573,68 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
         if with_jacobian:
             geodetic_jacobian_point(lon, sin_phi, cos_phi, h, r, semi_major, e2, jacobians[k])
     return points, jacobians, polar
+
+
+def _enu_to_geodetic_numpy(enu, origin_ecef, rotation, frame, semi_major, e2, with_jacobian):
+    """:func:`_enu_to_geodetic` as numpy passes, for the numpy route (numba off): the same formulas
+    in the same order (:func:`ecef_to_geodetic_point`, :func:`geodetic_jacobian_point`), so that
+    both routes give pyproj's numbers to rounding. Hand-written for the reason given there: a
+    pyproj call and the Jacobian around it cost the numpy batch ~3x these passes (~10% of its time)."""
+    one = len(rotation) == 1  # a single frame (from_geocentric's identity): broadcast, not gathered
+    r = rotation if one else rotation[frame]
+    o = origin_ecef if one else origin_ecef[frame]
+    x = o[:, 0] + r[:, 0, 0] * enu[:, 0] + r[:, 1, 0] * enu[:, 1] + r[:, 2, 0] * enu[:, 2]
+    y = o[:, 1] + r[:, 0, 1] * enu[:, 0] + r[:, 1, 1] * enu[:, 1] + r[:, 2, 1] * enu[:, 2]
+    z = o[:, 2] + r[:, 0, 2] * enu[:, 0] + r[:, 1, 2] * enu[:, 1] + r[:, 2, 2] * enu[:, 2]
+    b_over_a = np.sqrt(1.0 - e2)
+    second = e2 / (1.0 - e2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xa, ya, za = x / semi_major, y / semi_major, z / semi_major
+        pa = np.sqrt(xa * xa + ya * ya)
+        pb = pa * b_over_a
+        norm = np.sqrt(za * za + pb * pb)
+        c, s = pb / norm, za / norm
+        y_phi = za + second * b_over_a * s * s * s
+        x_phi = pa - e2 * c * c * c
+        norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
+        cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
+        polar = not np.all((x_phi > 0.0) & (cos_phi >= 1e-6))  # and any point not finite
+    n = len(enu)
+    points = np.empty((n, 3))
+    jacobians = np.empty((n if with_jacobian else 0, 3, 3))
+    if polar:
+        return points, jacobians, True
+    lon = np.arctan2(ya, xa)
+    points[:, 0], points[:, 1] = np.degrees(lon), np.degrees(np.arctan(y_phi / x_phi))
+    prime = semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
+    h = points[:, 2] = semi_major * pa / cos_phi - prime
+    if with_jacobian:
+        if one:
+            r = np.broadcast_to(r, (n, 3, 3))
+        sl, cl = np.sin(lon), np.cos(lon)
+        w2 = 1.0 - e2 * sin_phi * sin_phi
+        east = np.degrees(1.0 / ((semi_major / np.sqrt(w2) + h) * cos_phi))
+        north = np.degrees(1.0 / (semi_major * (1.0 - e2) / w2**1.5 + h))
+        e0, e1 = -sl * east, cl * east
+        n0, n1, n2 = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
+        u0, u1, u2 = cos_phi * cl, cos_phi * sl, sin_phi
+        for j in range(3):
+            jacobians[:, 0, j] = e0 * r[:, j, 0] + e1 * r[:, j, 1]
+            jacobians[:, 1, j] = n0 * r[:, j, 0] + n1 * r[:, j, 1] + n2 * r[:, j, 2]
+            jacobians[:, 2, j] = u0 * r[:, j, 0] + u1 * r[:, j, 1] + u2 * r[:, j, 2]
+    return points, jacobians, False
+
+
+def _frames_at_numpy(origins_ecef, semi_major, e2):
+    """:func:`_frames_at` as numpy passes (numba off): the origins to geodetic, back to ECEF and
+    the rows east, north, up there; and whether some origin is near a pole (then pyproj)."""
+    n = len(origins_ecef)
+    lonlath, _, polar = _enu_to_geodetic_numpy(origins_ecef, np.zeros((1, 3)), np.eye(3)[None],
+                                               np.zeros(n, dtype=np.intp), semi_major, e2, False)
+    if polar:
+        return lonlath, np.empty((n, 3)), np.empty((n, 3, 3)), polar
+    ecef, sines = _geodetic_to_ecef_numpy(lonlath, semi_major, e2)
+    return lonlath, ecef, _enu_rows(*sines), polar
 
 
 @compiled.jit(inline=True)
@@ -646,8 +726,12 @@ def enu_rotation_point(sl, cl, sp, cp, out):
 
 def _enu_rotation(lon: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rows east, north, up (in ECEF) at geodetic `lon`, `lat` (radians): (N, 3, 3)."""
-    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
-    rows = np.empty((len(lon), 3, 3))
+    return _enu_rows(np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat))
+
+
+def _enu_rows(sl, cl, sp, cp) -> NDArray[np.float64]:
+    """:func:`_enu_rotation` from the sines and cosines of the longitudes and latitudes."""
+    rows = np.empty((len(sl), 3, 3))
     rows[:, 0, 0], rows[:, 0, 1], rows[:, 0, 2] = -sl, cl, 0.0
     rows[:, 1, 0], rows[:, 1, 1], rows[:, 1, 2] = -sp * cl, -sp * sl, cp
     rows[:, 2, 0], rows[:, 2, 1], rows[:, 2, 2] = cp * cl, cp * sl, sp
