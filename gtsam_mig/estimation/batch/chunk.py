@@ -269,8 +269,14 @@ class _ChunkSolver:
             kernels.advance(self.linearisation, rows, starts, shift)
             return
         step = shift[np.repeat(np.arange(len(points)), np.diff(starts))]
-        self.linearisation[rows, _RESIDUAL] += np.einsum("mki,mi->mk", self.partials[rows], step)
-        self.linearisation[rows, _WHITENED_RESIDUAL] += np.einsum("mki,mi->mk", self.whitened_partials[rows], step)
+        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
+        w = self.linearisation if every else self.linearisation[rows]
+        for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
+            moved = w[:, residual] + _row_products(w[:, partials], step)
+            if every:
+                self.linearisation[:, residual] = moved
+            else:
+                self.linearisation[rows, residual] = moved
 
     def _store(self, rows: NDArray[np.intp], residual: NDArray[np.float64], partials: NDArray[np.float64],
                covariance: NDArray[np.float64]) -> None:
@@ -320,8 +326,10 @@ class _ChunkSolver:
     def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
         (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
-        predicted = np.einsum("mki,mi->mk", self.whitened_partials[rows], delta[np.repeat(np.arange(len(delta)), np.diff(starts))])
-        return np.add.reduceat(np.sum((predicted + self.whitened_residual[rows]) ** 2, axis=1), starts[:-1])
+        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
+        w = self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]
+        after = _row_products(w[:, 2:], delta[np.repeat(np.arange(len(delta)), np.diff(starts))]) + w[:, :2]
+        return np.add.reduceat(after[:, 0] ** 2 + after[:, 1] ** 2, starts[:-1])
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
@@ -731,6 +739,19 @@ def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[
             np.multiply(left[:, i, 0], right[:, 0, j], out=entry)
             for k in range(1, inner):
                 entry += np.multiply(left[:, i, k], right[:, k, j], out=term)
+    return out
+
+
+def _row_products(partials: NDArray[np.float64], step: NDArray[np.float64]) -> NDArray[np.float64]:
+    """B_i step_i per row, (m, 2): `partials` the rows' 2 x 3 blocks as 6 columns (row major),
+    `step` (m, 3); in numpy passes over columns, summed in order (as einsum sums them)."""
+    out = np.empty((len(step), 2))
+    term = np.empty(len(step))
+    for k in range(2):
+        entry = out[:, k]
+        np.multiply(partials[:, 3 * k], step[:, 0], out=entry)
+        entry += np.multiply(partials[:, 3 * k + 1], step[:, 1], out=term)
+        entry += np.multiply(partials[:, 3 * k + 2], step[:, 2], out=term)
     return out
 
 
