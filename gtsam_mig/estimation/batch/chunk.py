@@ -779,14 +779,19 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     d_i = (dX/d(lon, lat, h)) rate_i with the derivative of the closed form of
     :func:`gtsam_mig.geodesy.frames.to_geocentric`: dX/dlat along the meridian has length M + h,
     dX/dlon along the parallel (N + h) cos(lat), dX/dh the normal (N, M the prime-vertical and
-    meridian radii of curvature).
+    meridian radii of curvature). The points' ECEF coordinates are that closed form too, from the
+    sines and cosines needed here (as kernels.ray_intersections does; to_geocentric's numbers).
     """
-    ecef = to_geocentric(point, body.geodetic, body)
     lon, lat, h = np.radians(point[:, 0]), np.radians(point[:, 1]), point[:, 2]
     sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
     a, e2 = body.semi_major_m, body.eccentricity_squared
     w2 = 1.0 - e2 * sp * sp
-    along_parallel = (a / np.sqrt(w2) + h) * cp * np.radians(rate[:, 0])
+    prime = a / np.sqrt(w2)
+    ecef = np.empty((3, len(point)))  # by coordinate
+    ecef[0] = (prime + h) * cp * cl
+    ecef[1] = (prime + h) * cp * sl
+    ecef[2] = (prime * (1.0 - e2) + h) * sp
+    along_parallel = (prime + h) * cp * np.radians(rate[:, 0])
     along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[:, 1])
     d = np.empty((3, len(point)))
     d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[:, 2] * cp * cl
@@ -794,16 +799,17 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     d[2] = along_meridian * cp + rate[:, 2] * sp
     d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
     counts = np.diff(starts)
-    origin = ecef[starts[:-1]]
-    p = (ecef - np.repeat(origin, counts, axis=0)).T
+    origin = ecef[:, starts[:-1]]
+    p = ecef - np.repeat(origin, counts, axis=1)
     along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
     terms = np.empty((9, len(along)))
-    terms[:6] = (_UPPER_I == _UPPER_J)[:, None] - d[_UPPER_I] * d[_UPPER_J]
-    terms[6:9] = p - d * along
+    for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):  # row by row: no gathered copies of d
+        np.subtract(float(i == j), np.multiply(d[i], d[j], out=terms[entry]), out=terms[entry])
+    np.subtract(p, np.multiply(d, along, out=terms[6:9]), out=terms[6:9])
     sums = np.add.reduceat(terms, starts[:-1], axis=1)
     normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
     x, _ = solve_3x3(normal, np.ascontiguousarray(sums[6:9].T))
-    return origin + x, normal
+    return origin.T + x, normal
 
 
 def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
