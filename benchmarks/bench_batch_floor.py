@@ -49,8 +49,9 @@ numpy-only design:
                  iterate only; ENU <-> geodetic as numpy forms of frames.py's compiled closed forms
                  (PROJ's formulas: pyproj's numbers to rounding). Rows must be a grid (every point
                  seen by every image, grouped by point), rpc_block's layout;
-  ... frames.py  the same with frames.py's numpy route for every conversion (pyproj, and
-                 LocalFrames.point_and_jacobian's numpy Jacobian), as the numpy batch converts;
+  ... frames.py  the same converting through frames.py's numpy functions, as the numpy batch
+                 does (to_geocentric, from_geocentric, LocalFrames.at, LocalFrames.point_and_jacobian:
+                 once pyproj and a batched matmul, now numpy twins of the compiled closed forms);
   numpy evals    the numpy floor's ``RPCModel.project`` calls, recorded in an untimed run and
                  replayed alone call by call (as bench_batch replays the batch's);
   batch, numpy   geoposition_many() with GTSAM_MIG_NUMBA=0;
@@ -681,7 +682,7 @@ def _geodetic_numpy(x, y, z, semi_major: float, e2: float):
     """ECEF (arrays) -> (lon, lat in radians, h, sin lat, cos lat): :func:`ecef_to_geodetic_point`
     (the formula PROJ's ``cart`` evaluates, Bowring's one step) as numpy passes, without its polar
     test. It gives pyproj's numbers to rounding (tests/test_bench_batch_floor.py) at a fraction of a
-    pyproj call's cost; ``geodesy="pyproj"`` takes the project's numpy route (frames.py) instead."""
+    pyproj call's cost; ``geodesy="frames"`` converts through frames.py's numpy functions instead."""
     b_over_a = np.sqrt(1.0 - e2)
     second = e2 / (1.0 - e2)
     xa, ya, za = x / semi_major, y / semi_major, z / semi_major
@@ -839,12 +840,12 @@ class _NumpyFloorChunk:
                 rate[1, j] = (b02 * b10 - b00 * b12) * scale
                 rate[2, j] = d2 * scale
         a, e2 = self.a, self.e2
-        if self.geodesy == "pyproj":
+        if self.geodesy == "frames":
             with self.clock("start: conversions"):
                 ecef = to_geocentric(np.stack([lon.ravel(), lat.ravel(), np.full(lon.size, h)], axis=1), GEODETIC,
                                      WGS84).T.reshape(3, n_images, n)
         with self.clock("start: tangents and intersection"):
-            if self.geodesy == "pyproj":
+            if self.geodesy == "frames":
                 phi = np.radians(lat)
                 sl, cl = np.sin(np.radians(lon)), np.cos(np.radians(lon))
                 sp, cp = np.sin(phi), np.cos(phi)
@@ -873,7 +874,7 @@ class _NumpyFloorChunk:
         with self.clock("start: conversions"):
             # the intersection to geodetic (from_geocentric), to ECEF (LocalFrames.at), and once more
             # (LocalFrames' construction): the batch's round trips to the frame's origin
-            if self.geodesy == "pyproj":
+            if self.geodesy == "frames":
                 frames = LocalFrames.at(from_geocentric(np.stack([origin[0] + x0, origin[1] + x1, origin[2] + x2],
                                                                  axis=1), WGS84, GEODETIC), GEODETIC)
                 return np.ascontiguousarray(frames.origin_ecef.T), np.ascontiguousarray(frames.rotation.transpose(1, 2, 0))
@@ -893,7 +894,7 @@ class _NumpyFloorChunk:
         a, e2 = self.a, self.e2
         k = enu.shape[1]
         with self.clock("iteration: conversions"):
-            if self.geodesy == "pyproj":  # LocalFrames' numpy route, for frames given as arrays
+            if self.geodesy == "frames":  # LocalFrames' numpy route, for frames given as arrays
                 local = LocalFrames.__new__(LocalFrames)
                 local.body, local.origin_ecef = WGS84, np.ascontiguousarray(origin.T)
                 local.rotation = np.ascontiguousarray(rotation.transpose(2, 0, 1))
@@ -1043,8 +1044,8 @@ def geoposition_numpy_floor(batch: BatchObservations, tables: RPCTables, *, chun
     its damped Gauss-Newton iteration in the start's ENU frame, C^g) as vectorised numpy passes over
     the (J, points) arrays of chunks of `chunk` points, evaluating with ``RPCModel.project`` the
     batch's calls (per image, the rows still moving). `geodesy` "closed" converts with numpy forms
-    of frames.py's compiled closed forms, "pyproj" with frames.py's numpy route (pyproj and its
-    numpy Jacobian); `clock` adds up the stages' CPU seconds; `calls` records every RPC call
+    of frames.py's compiled closed forms, "frames" through frames.py's numpy functions (the
+    numpy batch's conversions); `clock` adds up the stages' CPU seconds; `calls` records every RPC call
     (model, ground points) for the replay. Returns (ECEF (n, 3), C^g in the solution's ENU frame
     (n, 3, 3), Gauss-Newton iterations, counts as :class:`FloorResult`'s)."""
     layout = grid_layout(batch)
@@ -1328,13 +1329,13 @@ def numpy_floor_report(batch: BatchObservations, tables: RPCTables, args) -> Non
     setting = os.environ.get("GTSAM_MIG_NUMBA")
     os.environ["GTSAM_MIG_NUMBA"] = "0"
     small = rpc_block(50, args.images, seed=3)[0]  # the first calls' one-time costs (pyproj's transformers)
-    geoposition_numpy_floor(small, rpc_tables(small.sensors), geodesy="pyproj")
+    geoposition_numpy_floor(small, rpc_tables(small.sensors), geodesy="frames")
     geoposition_many(small)
     observations = len(batch)
     calls: list = []
     geoposition_numpy_floor(batch, tables, chunk=args.chunk_size, calls=calls)  # untimed: records the evaluations
     recorded = sum(len(g) for _, g in calls)
-    clocks: dict[str, list] = {"closed": [], "pyproj": []}
+    clocks: dict[str, list] = {"closed": [], "frames": []}
 
     def floor(geodesy: str):
         clock = StageClock()
@@ -1344,7 +1345,7 @@ def numpy_floor_report(batch: BatchObservations, tables: RPCTables, args) -> Non
 
     runs = {
         "numpy floor": lambda: floor("closed"),
-        "numpy floor, frames.py route": lambda: floor("pyproj"),
+        "numpy floor, frames.py route": lambda: floor("frames"),
         "numpy RPC evals": lambda: replay_calls(calls),
         "batch, numpy loops": lambda: geoposition_many(batch, chunk_size=args.chunk_size,
                                                        progress=ProgressBar(delay=5.0)),
@@ -1365,7 +1366,7 @@ def numpy_floor_report(batch: BatchObservations, tables: RPCTables, args) -> Non
     print(f"{'':<34}{'wall s':>9}{'CPU s':>9}   what it is")
     what = {
         "numpy floor": "vectorised numpy: start, iteration, C^g; closed-form conversions",
-        "numpy floor, frames.py route": "the same, converting through frames.py's numpy route (pyproj)",
+        "numpy floor, frames.py route": "the same, converting through frames.py's numpy functions",
         "numpy RPC evals": f"the numpy floor's RPCModel.project calls replayed alone ({len(calls)} calls)",
         "batch, numpy loops": "geoposition_many(), GTSAM_MIG_NUMBA=0 (bench_batch's numpy 'batch')",
     }
@@ -1388,23 +1389,23 @@ def numpy_floor_report(batch: BatchObservations, tables: RPCTables, args) -> Non
     stages = {geodesy: {name: min(c.get(name, 0.0) for c in found) for name in found[0]}
               for geodesy, found in clocks.items()}  # each stage's fastest over the repeats
     print(f"\nwhere the numpy floor's time goes (CPU s of its stages, the fastest of {args.repeats} each; % of the "
-          f"floor's {cpu['closed']:.3f} s and of the frames.py route's {cpu['pyproj']:.3f} s):")
+          f"floor's {cpu['closed']:.3f} s and of the frames.py route's {cpu['frames']:.3f} s):")
     print(f"  {'':<46}{'closed forms':>18}{'frames.py route':>20}")
     for names in NUMPY_STAGES.values():
         for name in names:
-            values = [stages[g].get(name, 0.0) for g in ("closed", "pyproj")]
+            values = [stages[g].get(name, 0.0) for g in ("closed", "frames")]
             print(f"  {name:<46}{values[0]:>9.3f} s{100 * values[0] / cpu['closed']:>6.0f}%"
-                  f"{values[1]:>11.3f} s{100 * values[1] / cpu['pyproj']:>6.0f}%")
+                  f"{values[1]:>11.3f} s{100 * values[1] / cpu['frames']:>6.0f}%")
     for label, names in (("RPC evaluations (inline, both phases)", ["start: RPC evaluations",
                                                                      "iteration: RPC evaluations"]),
                          ("conversions (both phases)", ["start: conversions", "iteration: conversions"]),
                          ("3x3 solves (both phases)", ["start: 3x3 solves", "iteration: 3x3 solves"])):
-        values = [sum(stages[g].get(name, 0.0) for name in names) for g in ("closed", "pyproj")]
+        values = [sum(stages[g].get(name, 0.0) for name in names) for g in ("closed", "frames")]
         print(f"  {'= ' + label:<46}{values[0]:>9.3f} s{100 * values[0] / cpu['closed']:>6.0f}%"
-              f"{values[1]:>11.3f} s{100 * values[1] / cpu['pyproj']:>6.0f}%")
-    values = [cpu[g] - sum(stages[g].values()) for g in ("closed", "pyproj")]
+              f"{values[1]:>11.3f} s{100 * values[1] / cpu['frames']:>6.0f}%")
+    values = [cpu[g] - sum(stages[g].values()) for g in ("closed", "frames")]
     print(f"  {'not in a stage (loops, calls, chunk slicing)':<46}{values[0]:>9.3f} s{100 * values[0] / cpu['closed']:>6.0f}%"
-          f"{values[1]:>11.3f} s{100 * values[1] / cpu['pyproj']:>6.0f}%")
+          f"{values[1]:>11.3f} s{100 * values[1] / cpu['frames']:>6.0f}%")
 
     ecef, covariance, iterations, counts = results["numpy floor"]
     points = results["batch, numpy loops"].points

@@ -161,7 +161,7 @@ def test_numpy_floor_agrees_with_the_numpy_batch(floor, block, monkeypatch):
     reference = points["covariance_enu"]
     scale = np.abs(reference).max(axis=(1, 2), keepdims=True)
     batch_rows = floor.batch_evaluations(batch, 128)  # the batch's RPCModel.project rows per phase
-    for geodesy in ("closed", "pyproj"):
+    for geodesy in ("closed", "frames"):
         calls = []
         ecef, covariance, iterations, counts = floor.geoposition_numpy_floor(batch, tables, chunk=128,
                                                                             geodesy=geodesy, calls=calls)
