@@ -190,3 +190,5 @@ def test_numpy_closed_forms_are_pyprojs(monkeypatch):
         assert np.all(np.abs(jacobian[:, :, axis] - central) <= 1e-7 * scale)
     polar = transform(np.array([[10.0, 90.0, 100.0], [-20.0, -89.99999999, 5.0]]), GEODETIC, ECEF)
     np.testing.assert_allclose(LocalFrames(polar).origin_lonlath, transform(polar, ECEF, GEODETIC), rtol=0, atol=0)
+    with pytest.raises(InputError, match="outside the domain"):  # beyond a pole: pyproj's refusal
+        LocalFrames.at(np.array([[10.0, 95.0, 0.0]]), GEODETIC)

@@ -487,6 +487,8 @@ def _geodetic_to_ecef(lonlath: NDArray[np.float64], body: Body = WGS84) -> NDArr
     if compiled.enabled():
         origin, frame = np.zeros((1, 3)), np.zeros(len(lonlath), dtype=np.intp)
         return _geodetic_to_enu(lonlath, origin, np.eye(3)[None], frame, a, e2)
+    if not np.all(np.abs(lonlath[:, 1]) <= 90.0):  # pyproj refuses a latitude beyond a pole (InputError)
+        return transform(lonlath, body.geodetic, body.geocentric)
     return _geodetic_to_ecef_numpy(lonlath, a, e2)[0]
 
 
