@@ -251,6 +251,8 @@ class _ChunkSolver:
                 covariance = self.chunk.measurement_covariances[rows[sub]]
                 a = projection.sensor_partials
                 if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
+                    if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
+                        a = a[:1]
                     ac = np.einsum("mik,kl->mil", a, self.parameter_covariances[j])  # not BLAS: see rpc.py
                     covariance = covariance + _products(ac, np.swapaxes(a, 1, 2))
                 self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
@@ -267,8 +269,14 @@ class _ChunkSolver:
             kernels.advance(self.linearisation, rows, starts, shift)
             return
         step = shift[np.repeat(np.arange(len(points)), np.diff(starts))]
-        self.linearisation[rows, _RESIDUAL] += np.einsum("mki,mi->mk", self.partials[rows], step)
-        self.linearisation[rows, _WHITENED_RESIDUAL] += np.einsum("mki,mi->mk", self.whitened_partials[rows], step)
+        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
+        w = self.linearisation if every else self.linearisation[rows]
+        for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
+            moved = w[:, residual] + _row_products(w[:, partials], step)
+            if every:
+                self.linearisation[:, residual] = moved
+            else:
+                self.linearisation[rows, residual] = moved
 
     def _store(self, rows: NDArray[np.intp], residual: NDArray[np.float64], partials: NDArray[np.float64],
                covariance: NDArray[np.float64]) -> None:
@@ -290,8 +298,9 @@ class _ChunkSolver:
         packed[:, _COVARIANCE] = covariance.reshape(-1, 4)
         first = packed[:, 12] = residual[:, 0] * inv_a
         packed[:, 13] = (residual[:, 1] - b * first) * inv_c
-        first_row = packed[:, 14:17] = partials[:, 0, :] * inv_a[:, None]
-        packed[:, 17:20] = (partials[:, 1, :] - b[:, None] * first_row) * inv_c[:, None]
+        for k in range(3):  # column by column: broadcasting over a block's 3 columns costs ~2x
+            first_row = np.multiply(partials[:, 0, k], inv_a, out=packed[:, 14 + k])
+            np.multiply(partials[:, 1, k] - b * first_row, inv_c, out=packed[:, 17 + k])
         self.linearisation[rows] = packed
 
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
@@ -317,8 +326,10 @@ class _ChunkSolver:
     def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
         (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
-        predicted = np.einsum("mki,mi->mk", self.whitened_partials[rows], delta[np.repeat(np.arange(len(delta)), np.diff(starts))])
-        return np.add.reduceat(np.sum((predicted + self.whitened_residual[rows]) ** 2, axis=1), starts[:-1])
+        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
+        w = self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]
+        after = _row_products(w[:, 2:], delta[np.repeat(np.arange(len(delta)), np.diff(starts))]) + w[:, :2]
+        return np.add.reduceat(after[:, 0] ** 2 + after[:, 1] ** 2, starts[:-1])
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
@@ -716,11 +727,31 @@ def _horizontal_ray(point: NDArray[np.float64]) -> DegenerateGeometryError:
 
 
 def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
-    """left @ right for stacks of small matrices, (m, i, k) @ (m, k, j), summed over k in numpy
-    passes of whole columns: numpy's batched matmul of 2x3 by 3x3 blocks takes ~2.5x as long."""
-    out = left[:, :, :1] * right[:, :1, :]
-    for k in range(1, left.shape[2]):
-        out += left[:, :, k:k + 1] * right[:, k:k + 1, :]
+    """left @ right for stacks of small matrices, (m, i, k) @ (m, k, j), entry by entry in numpy
+    passes over the m matrices, summed over k in order: broadcasting over the blocks' tiny axes
+    (an inner loop of 3) takes ~2.5x as long at 2 x 3 by 3 x 3, numpy's batched matmul ~1.6x."""
+    m, rows, inner = left.shape
+    out = np.empty((m, rows, right.shape[2]))
+    term = np.empty(m)
+    for i in range(rows):
+        for j in range(right.shape[2]):
+            entry = out[:, i, j]
+            np.multiply(left[:, i, 0], right[:, 0, j], out=entry)
+            for k in range(1, inner):
+                entry += np.multiply(left[:, i, k], right[:, k, j], out=term)
+    return out
+
+
+def _row_products(partials: NDArray[np.float64], step: NDArray[np.float64]) -> NDArray[np.float64]:
+    """B_i step_i per row, (m, 2): `partials` the rows' 2 x 3 blocks as 6 columns (row major),
+    `step` (m, 3); in numpy passes over columns, summed in order (as einsum sums them)."""
+    out = np.empty((len(step), 2))
+    term = np.empty(len(step))
+    for k in range(2):
+        entry = out[:, k]
+        np.multiply(partials[:, 3 * k], step[:, 0], out=entry)
+        entry += np.multiply(partials[:, 3 * k + 1], step[:, 1], out=term)
+        entry += np.multiply(partials[:, 3 * k + 2], step[:, 2], out=term)
     return out
 
 
@@ -748,14 +779,19 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     d_i = (dX/d(lon, lat, h)) rate_i with the derivative of the closed form of
     :func:`gtsam_mig.geodesy.frames.to_geocentric`: dX/dlat along the meridian has length M + h,
     dX/dlon along the parallel (N + h) cos(lat), dX/dh the normal (N, M the prime-vertical and
-    meridian radii of curvature).
+    meridian radii of curvature). The points' ECEF coordinates are that closed form too, from the
+    sines and cosines needed here (as kernels.ray_intersections does; to_geocentric's numbers).
     """
-    ecef = to_geocentric(point, body.geodetic, body)
     lon, lat, h = np.radians(point[:, 0]), np.radians(point[:, 1]), point[:, 2]
     sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
     a, e2 = body.semi_major_m, body.eccentricity_squared
     w2 = 1.0 - e2 * sp * sp
-    along_parallel = (a / np.sqrt(w2) + h) * cp * np.radians(rate[:, 0])
+    prime = a / np.sqrt(w2)
+    ecef = np.empty((3, len(point)))  # by coordinate
+    ecef[0] = (prime + h) * cp * cl
+    ecef[1] = (prime + h) * cp * sl
+    ecef[2] = (prime * (1.0 - e2) + h) * sp
+    along_parallel = (prime + h) * cp * np.radians(rate[:, 0])
     along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[:, 1])
     d = np.empty((3, len(point)))
     d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[:, 2] * cp * cl
@@ -763,16 +799,17 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     d[2] = along_meridian * cp + rate[:, 2] * sp
     d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
     counts = np.diff(starts)
-    origin = ecef[starts[:-1]]
-    p = (ecef - np.repeat(origin, counts, axis=0)).T
+    origin = ecef[:, starts[:-1]]
+    p = ecef - np.repeat(origin, counts, axis=1)
     along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
     terms = np.empty((9, len(along)))
-    terms[:6] = (_UPPER_I == _UPPER_J)[:, None] - d[_UPPER_I] * d[_UPPER_J]
-    terms[6:9] = p - d * along
+    for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):  # row by row: no gathered copies of d
+        np.subtract(float(i == j), np.multiply(d[i], d[j], out=terms[entry]), out=terms[entry])
+    np.subtract(p, np.multiply(d, along, out=terms[6:9]), out=terms[6:9])
     sums = np.add.reduceat(terms, starts[:-1], axis=1)
     normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
     x, _ = solve_3x3(normal, np.ascontiguousarray(sums[6:9].T))
-    return origin + x, normal
+    return origin.T + x, normal
 
 
 def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
