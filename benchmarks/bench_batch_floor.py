@@ -1153,6 +1153,20 @@ def agreement(floor: FloorResult, points: NDArray[np.void]) -> tuple[float, floa
     return float(moved.max()), float(relative.max()), float(same), int(np.sum(~both))
 
 
+def _print_times(best: dict[str, tuple[float, float]], what: dict[str, str], width: int):
+    """Print each timing (wall, CPU) with what it is, then the ratios' header; returns the function
+    that prints one ratio of two timings, CPU and wall, under it."""
+    for name, (wall, cpu) in best.items():
+        print(f"{name:<34}{wall:>9.3f}{cpu:>9.3f}   {what[name]}")
+
+    def ratio(top: str, bottom: str, label: str) -> None:
+        (wall_top, cpu_top), (wall_bottom, cpu_bottom) = best[top], best[bottom]
+        print(f"  {label:<{width}}{cpu_top / cpu_bottom:>8.2f}{wall_top / wall_bottom:>8.2f}")
+
+    print(f"\nratios{'':<{width - 4}}{'CPU':>8}{'wall':>8}")
+    return ratio
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--points", type=int, default=100_000, help="ground points (default 100000)")
@@ -1244,14 +1258,7 @@ def main() -> None:
         "3x3 factorisations + solves": "as many Cholesky factorisations and solves as the floor's, alone",
         "ENU -> geodetic + Jacobian": "the floor's ENU -> geodetic conversions and Jacobians alone",
     }
-    for name, (wall, cpu) in best.items():
-        print(f"{name:<34}{wall:>9.3f}{cpu:>9.3f}   {what[name]}")
-
-    def ratio(top: str, bottom: str, label: str) -> None:
-        (wall_top, cpu_top), (wall_bottom, cpu_bottom) = best[top], best[bottom]
-        print(f"  {label:<58}{cpu_top / cpu_bottom:>8.2f}{wall_top / wall_bottom:>8.2f}")
-
-    print(f"\nratios{'':<54}{'CPU':>8}{'wall':>8}")
+    ratio = _print_times(best, what, width=58)
     ratio("floor", "compiled RPC evals", "floor / compiled RPC evals")
     ratio("floor", "numpy RPC evals", "floor / numpy RPC evals")
     ratio("batch, compiled loops", "floor", "batch (compiled) / floor")
@@ -1370,14 +1377,7 @@ def numpy_floor_report(batch: BatchObservations, tables: RPCTables, args) -> Non
         "numpy RPC evals": f"the numpy floor's RPCModel.project calls replayed alone ({len(calls)} calls)",
         "batch, numpy loops": "geoposition_many(), GTSAM_MIG_NUMBA=0 (bench_batch's numpy 'batch')",
     }
-    for name, (wall, cpu) in best.items():
-        print(f"{name:<34}{wall:>9.3f}{cpu:>9.3f}   {what[name]}")
-
-    def ratio(top: str, bottom: str, label: str) -> None:
-        (wall_top, cpu_top), (wall_bottom, cpu_bottom) = best[top], best[bottom]
-        print(f"  {label:<66}{cpu_top / cpu_bottom:>8.2f}{wall_top / wall_bottom:>8.2f}")
-
-    print(f"\nratios{'':<62}{'CPU':>8}{'wall':>8}")
+    ratio = _print_times(best, what, width=66)
     ratio("numpy floor", "numpy RPC evals", "numpy floor / numpy RPC evals (replayed)")
     ratio("numpy floor, frames.py route", "numpy RPC evals", "numpy floor, frames.py route / numpy RPC evals")
     ratio("batch, numpy loops", "numpy RPC evals", "batch (numpy) / numpy RPC evals (the issue's <= 4x)")
