@@ -77,7 +77,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
-from gtsam_mig.estimation.batch.kernels import _tangent_in_ecef
+from gtsam_mig.estimation.batch.kernels import tangent_in_ecef
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy.bodies import WGS84
@@ -384,7 +384,7 @@ def floor_points(first_point, last_point, starts, image_index, measurements, mea
             d1 = b02 * b10 - b00 * b12
             d2 = b00 * b11 - b01 * b10
             scale = half_separation / d2
-            x, y, z, u0, u1, u2 = _tangent_in_ecef((lon, lat, reference_height), (d0 * scale, d1 * scale, d2 * scale),
+            x, y, z, u0, u1, u2 = tangent_in_ecef((lon, lat, reference_height), (d0 * scale, d1 * scale, d2 * scale),
                                                    semi_major, e2)
             if q == q0:  # coordinates about the first ray's point (kernels.ray_intersections)
                 o0, o1, o2 = x, y, z

@@ -331,7 +331,7 @@ def screen_inputs(measurements, covariances):
 
 
 @jit(inline=True)
-def _tangent_in_ecef(point, rate, semi_major, e2):
+def tangent_in_ecef(point, rate, semi_major, e2):
     """The geodetic point (lon, lat in degrees, h) and direction `rate` (degrees, degrees, m) on the
     ellipsoid (a, e^2) as body-fixed X, Y, Z and the unit direction dX/d(lon, lat, h) rate: the
     closed forms of ``chunk._ray_intersections``, inlined below (scalars: numba keeps them in
@@ -364,7 +364,7 @@ def ray_intersections(point, rate, rows, starts, semi_major, e2):
         a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
         o0 = o1 = o2 = 0.0
         for i in range(starts[k], starts[k + 1]):
-            x, y, z, d0, d1, d2 = _tangent_in_ecef(point[rows[i]], rate[rows[i]], semi_major, e2)
+            x, y, z, d0, d1, d2 = tangent_in_ecef(point[rows[i]], rate[rows[i]], semi_major, e2)
             if i == starts[k]:  # coordinates about the first ray's point
                 o0, o1, o2 = x, y, z
             p0, p1, p2 = x - o0, y - o1, z - o2
