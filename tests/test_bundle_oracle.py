@@ -12,7 +12,7 @@ point covariances equal to the blocks of (J'J)^-1.
 
 The floor of the comparison is the rounding of the residual itself (ENU -> geodetic longitude
 and latitude carry ~1e-14 deg, ~1.5e-9 m): a Gauss-Newton step on the oracle's Jacobian from
-either optimum is ~3e-9 m, and the two optima agree to ~3e-9 m and ~3e-9 px.
+either optimum is 3e-9..5e-9 m, and the two optima agree to <= 3.5e-9 m and <= 2.8e-9 px.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from gtsam_mig.experiments.bundle_testbed import rpc_bundle_testbed, sparse_bund
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
 #: Central-difference steps: 0.1 m keeps the geodetic rounding (~1.5e-9 m) at ~1e-8 of a
-#: derivative while the RPCs' curvature over 0.1 m is far below that; the bias is linear.
+#: derivative while the RPCs' curvature over 0.1 m (0.1 px of a parameter) is far below that.
 POINT_STEP_M = 0.1
 PARAMETER_STEP = 0.1
 
@@ -39,7 +39,7 @@ POINT_ATOL_M = 1e-7
 PARAMETER_ATOL = 1e-7
 COST_RTOL = 1e-9
 COVARIANCE_RTOL = 1e-6
-#: The largest Gauss-Newton step from the oracle's optimum (measured <= 3.5e-9).
+#: The largest Gauss-Newton step from the oracle's optimum (measured <= 4.6e-9 on every problem below).
 ORACLE_STEP_FLOOR = 3e-8
 
 
