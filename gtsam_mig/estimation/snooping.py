@@ -195,12 +195,28 @@ def block_statistics(
     )
 
 
+def _in_fit_statistics_2x2(c11, c21, c22, q11, q12, q21, q22, v1, v2) -> BlockStatistics | None:
+    """:func:`block_statistics` of in-fit 2x2 blocks given by their entries (C_i's lower triangle,
+    Q_v = C_i - J C_x J' and v_i, arrays (n,) each) in numpy passes, without the input checks;
+    None when some C_i is not positive definite (block_statistics then says why)."""
+    closed_form = _statistics_of_whitened(_whitened_2x2_entries(c11, c21, c22, q11, q12, q21, q22, v1, v2))
+    if closed_form is None:
+        return None
+    eigenvalues, statistic, trace = closed_form
+    keep = eigenvalues > REDUNDANCY_FLOOR
+    dof = keep[:, 0].astype(np.intp) + keep[:, 1]
+    return BlockStatistics(statistic=statistic, dof=dof, p_value=chi_square_sf(statistic, dof),
+                           redundancy=np.clip(trace, 0.0, None), in_fit=np.ones(len(statistic), dtype=bool))
+
+
 def chi_square_sf(statistic: NDArray[np.float64], dof: NDArray[np.intp]) -> NDArray[np.float64]:
     """P(chi^2_dof > T) elementwise, 1 where dof is 0: exp(-T/2) for 2 degrees of freedom (an
     image measurement) and erfc(sqrt(T/2)) for 1 in closed form, scipy's chdtrc otherwise (the
     incomplete gamma function costs ~10x the closed forms on a million blocks)."""
-    p_value = np.ones(len(statistic))
     two, one = dof == 2, dof == 1
+    if two.all():  # every block tested in both directions (the batch's images): no gathers
+        return np.exp(-0.5 * statistic)
+    p_value = np.ones(len(statistic))
     p_value[two] = np.exp(-0.5 * statistic[two])
     p_value[one] = special.erfc(np.sqrt(0.5 * statistic[one]))
     other = dof > 2
@@ -229,7 +245,14 @@ def _whitened_2x2(
     (w1, w2) of 2x2 blocks with C_i = L L', elementwise over the n blocks: LAPACK's per-matrix
     calls on a million tiny matrices cost ~10x this. None when some C_i is not positive
     definite (the general route then raises LinAlgError)."""
-    c11, c21, c22 = c[:, 0, 0], c[:, 1, 0], c[:, 1, 1]  # the lower triangle, as LAPACK reads it
+    # the lower triangle of C, as LAPACK reads it
+    return _whitened_2x2_entries(c[:, 0, 0], c[:, 1, 0], c[:, 1, 1], q[:, 0, 0], q[:, 0, 1], q[:, 1, 0], q[:, 1, 1],
+                                 v[:, 0], v[:, 1])
+
+
+def _whitened_2x2_entries(c11, c21, c22, q11, q12, q21, q22, v1, v2) -> tuple[NDArray[np.float64], ...] | None:
+    """:func:`_whitened_2x2` of blocks given by their entries, arrays (n,) each (the batch keeps its
+    rows' blocks by column)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         l11 = np.sqrt(c11)
         l21 = c21 / l11
@@ -239,11 +262,10 @@ def _whitened_2x2(
     # L^-1 = [[i11, 0], [i21, i22]]
     i11, i22 = 1.0 / l11, 1.0 / l22
     i21 = -l21 * i11 * i22
-    q11, q12, q21, q22 = q[:, 0, 0], q[:, 0, 1], q[:, 1, 0], q[:, 1, 1]
     a = i11 * i11 * q11
     b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
     d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
-    return a, b, d, i11 * v[:, 0], i21 * v[:, 0] + i22 * v[:, 1]
+    return a, b, d, i11 * v1, i21 * v1 + i22 * v2
 
 
 def _statistics_2x2(
@@ -257,7 +279,12 @@ def _statistics_2x2(
     direction below :data:`REDUNDANCY_FLOOR` need the larger eigenvalue's eigenvector
     (cos t, sin t), t = atan2(2b, a - d) / 2.
     """
-    whitened = _whitened_2x2(c, q, v)
+    return _statistics_of_whitened(_whitened_2x2(c, q, v))
+
+
+def _statistics_of_whitened(whitened: tuple[NDArray[np.float64], ...] | None
+                            ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """:func:`_statistics_2x2` from the whitened blocks (:func:`_whitened_2x2`; None: None)."""
     if whitened is None:
         return None
     a, b, d, w1, w2 = whitened

@@ -336,19 +336,30 @@ class _ChunkSolver:
         rows, starts = self.rows_of(points)
         if compiled.enabled():
             return (*kernels.normal_equations(self.linearisation, rows, starts), rows, starts)
-        # Whitened residual (2) and partials (2 x 3) of the rows as 8 contiguous columns; the 6
-        # distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one reduceat
-        # sums them per point (einsum over the 2 x 3 blocks is ~5x slower).
+        # Whitened residual (2) and partials (2 x 3) of the rows as 8 contiguous columns.
         every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
         w = np.ascontiguousarray((self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]).T)
-        r1, r2, first, second = w[0], w[1], w[2:5], w[5:8]
-        terms = np.empty((10, len(rows)))
-        terms[:6] = first[_UPPER_I] * first[_UPPER_J] + second[_UPPER_I] * second[_UPPER_J]
-        terms[6:9] = -(first * r1 + second * r2)
-        terms[9] = r1 * r1 + r2 * r2
-        sums = np.add.reduceat(terms, starts[:-1], axis=1)
-        normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
-        return normal, np.ascontiguousarray(sums[6:9].T), sums[9], rows, starts
+        return (*_normal_sums(w, starts), rows, starts)
+
+    def _moved_columns(self, rows: NDArray[np.intp], starts: NDArray[np.intp], shift: NDArray[np.float64]
+                       ) -> NDArray[np.float64]:
+        """The packed linearisation of `rows` (ascending) by column, (_PACKED, len(rows)), moved by
+        their points' `shift` to first order: advance()'s numbers, in passes over contiguous
+        columns (a column of the packed rows is strided; a pass over it costs ~7x)."""
+        m = len(rows)
+        columns = self.workspace.take("columns", (_PACKED, m))
+        np.copyto(columns, (self.linearisation if m == len(self.linearisation) else self.linearisation[rows]).T)
+        counts = np.diff(starts)
+        step = [np.repeat(shift[:, k], counts) for k in range(3)]
+        entry, term = np.empty(m), np.empty(m)
+        for residual, partials in ((_RESIDUAL.start, _PARTIALS.start), (_WHITENED_RESIDUAL.start, _WHITENED_PARTIALS.start)):
+            for k in range(2):  # r <- r + B step, summed in _row_products' order
+                b = columns[partials + 3 * k:partials + 3 * k + 3]
+                np.multiply(b[0], step[0], out=entry)
+                entry += np.multiply(b[1], step[1], out=term)
+                entry += np.multiply(b[2], step[2], out=term)
+                columns[residual + k] += entry
+        return columns
 
     # -- the start (mig._initial_point) ---------------------------------------------------------
     def initial_points(self, points: NDArray[np.intp], start: NDArray[np.float64], method: NDArray[np.intp]) -> None:
@@ -521,8 +532,14 @@ class _ChunkSolver:
         if not len(points):
             return
         point, geodetic, ecef, shift, to_solution, jacobian = self.solution_frames(frames, x, points)
-        self.advance(points, shift)
-        normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+        columns = None
+        if compiled.enabled():
+            self.advance(points, shift)
+            normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+        else:  # advance() and normal_equations() on the rows by column, which the statistics read too
+            rows, starts = self.rows_of(points)
+            columns = self._moved_columns(rows, starts, shift)
+            normal, gradient, chi_square = _normal_sums(columns[_WHITENED_RESIDUAL.start:], starts)
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
         # only where tr^3 / (4 det) -- a bound on the condition number, as lambda_max <= tr and
@@ -544,7 +561,12 @@ class _ChunkSolver:
             points = points[~degenerate]
             if not len(points):
                 return
-            normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+            if columns is None:
+                normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+            else:  # a point's sums are its rows' alone
+                kept, counts = np.repeat(~degenerate, np.diff(starts)), np.diff(starts)[~degenerate]
+                rows, columns, starts = rows[kept], columns[:, kept], np.concatenate([[0], np.cumsum(counts)])
+                normal, gradient, chi_square = normal[~degenerate], gradient[~degenerate], chi_square[~degenerate]
             inverse, to_solution, jacobian = inverse[~degenerate], to_solution[~degenerate], jacobian[~degenerate]
             point, geodetic, ecef = point[~degenerate], geodetic[~degenerate], ecef[~degenerate]
         covariance, step, in_sigmas, covariance_enu, covariance_crs = (
@@ -557,17 +579,22 @@ class _ChunkSolver:
         if compiled.enabled():
             residuals, standardized, *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
             fused = fused if definite else None
+        statistics = None
+        if columns is not None:
+            residual_columns, standardized_columns, statistics = _solution_rows(columns, n_images, covariance)
+            residuals, standardized = residual_columns.T, standardized_columns.T
         if fused is not None:
             statistic, statistic_dof, p_value, redundancy, worst = fused
         else:
-            residuals = -self.residual[rows]
-            image_covariance = self.covariance[rows]
-            b = self.partials[rows]
-            explained = _products(_products(b, covariance[owner]), np.swapaxes(b, 1, 2))  # B_i C^g B_i'
-            variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
-            floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
-            standardized = residuals / np.sqrt(np.maximum(variance, floor))
-            statistics = snooping.block_statistics(residuals, image_covariance, explained)
+            if statistics is None:
+                residuals = -self.residual[rows]
+                image_covariance = self.covariance[rows]
+                b = self.partials[rows]
+                explained = _products(_products(b, covariance[owner]), np.swapaxes(b, 1, 2))  # B_i C^g B_i'
+                variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
+                floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
+                standardized = residuals / np.sqrt(np.maximum(variance, floor))
+                statistics = snooping.block_statistics(residuals, image_covariance, explained)
             statistic, statistic_dof = statistics.statistic, statistics.dof
             p_value, redundancy = statistics.p_value, statistics.redundancy
             worst_statistic = np.maximum.reduceat(statistic, starts[:-1])
@@ -753,6 +780,64 @@ def _row_products(partials: NDArray[np.float64], step: NDArray[np.float64]) -> N
         entry += np.multiply(partials[:, 3 * k + 1], step[:, 1], out=term)
         entry += np.multiply(partials[:, 3 * k + 2], step[:, 2], out=term)
     return out
+
+
+def _normal_sums(w: NDArray[np.float64], starts: NDArray[np.intp]
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per point (rows ``starts[k]:starts[k+1]``): N = sum B'WB (eq 4, 7), B'W f and sum r'Wr from
+    the rows' whitened residual (2) and partials (2 x 3, row major) as 8 contiguous columns `w`:
+    the 6 distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one
+    reduceat sums them per point (einsum over the 2 x 3 blocks is ~5x slower)."""
+    r1, r2, first, second = w[0], w[1], w[2:5], w[5:8]
+    terms = np.empty((10, w.shape[1]))
+    term = np.empty(w.shape[1])
+    for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):
+        np.multiply(first[i], first[j], out=terms[entry])
+        terms[entry] += np.multiply(second[i], second[j], out=term)
+    for k in range(3):  # -(b1 r1 + b2 r2)
+        gradient = np.multiply(first[k], r1, out=terms[6 + k])
+        gradient += np.multiply(second[k], r2, out=term)
+        np.negative(gradient, out=gradient)
+    np.multiply(r1, r1, out=terms[9])
+    terms[9] += np.multiply(r2, r2, out=term)
+    sums = np.add.reduceat(terms, starts[:-1], axis=1)
+    normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
+    return normal, np.ascontiguousarray(sums[6:9].T), sums[9]
+
+
+def _solution_rows(columns: NDArray[np.float64], counts: NDArray[np.intp], covariance: NDArray[np.float64]
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64], snooping.BlockStatistics]:
+    """The numpy route's row diagnostics at the solution from the rows' packed linearisation by
+    column (:meth:`_ChunkSolver._moved_columns`) and their points' C^g (`covariance`, n x 3 x 3,
+    symmetric; `counts` rows each): residuals x - g(X) and standardized residuals, (2, m) each,
+    and the snooping statistics of Q_v = W^-1 - B C^g B' (:func:`snooping.block_statistics`),
+    B C^g B' summed in :func:`_products`' order, in passes over contiguous columns."""
+    m = columns.shape[1]
+    b = columns[_PARTIALS]
+    c = {(i, j): np.repeat(covariance[:, i, j], counts) for i, j in zip(_UPPER_I, _UPPER_J)}
+    term = np.empty(m)
+    t = np.empty((6, m))  # B C^g, row major
+    for i in range(2):
+        for j in range(3):
+            entry = np.multiply(b[3 * i], c[0, j], out=t[3 * i + j])
+            entry += np.multiply(b[3 * i + 1], c[min(1, j), max(1, j)], out=term)
+            entry += np.multiply(b[3 * i + 2], c[j, 2], out=term)
+    explained = np.empty((4, m))  # B C^g B', row major
+    for i in range(2):
+        for j in range(2):
+            entry = np.multiply(t[3 * i], b[3 * j], out=explained[2 * i + j])
+            entry += np.multiply(t[3 * i + 1], b[3 * j + 1], out=term)
+            entry += np.multiply(t[3 * i + 2], b[3 * j + 2], out=term)
+    s = columns[_COVARIANCE]  # W^-1, row major
+    q = s - explained  # Q_v = W^-1 - B C^g B'
+    residuals = np.negative(columns[_RESIDUAL])
+    standardized = np.empty((2, m))
+    for k in range(2):
+        np.divide(residuals[k], np.sqrt(np.maximum(q[3 * k], 1e-15 * s[3 * k])), out=standardized[k])
+    statistics = snooping._in_fit_statistics_2x2(s[0], s[2], s[3], q[0], q[1], q[2], q[3], residuals[0], residuals[1])
+    if statistics is None:  # some W^-1 not positive definite: block_statistics words the error
+        statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2), explained.T.reshape(-1, 2, 2))
+    return residuals, standardized, statistics
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
