@@ -52,14 +52,58 @@ def point_covariances(inverse: NDArray[np.float64], gradient: NDArray[np.float64
                       to_solution: NDArray[np.float64], jacobian: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
     """From N^-1 in the start's ENU frame: C^g there (eq 6, symmetrised), the remaining step
     |Delta| = |C^g B'W f| and sqrt(Delta' N Delta), C^g = M' C M in the solution's ENU frame
-    (M = `to_solution`) and J C^g J' in the result's CRS (J = `jacobian`, d(CRS)/d(ENU))."""
-    covariance = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
-    remaining = np.einsum("nij,nj->ni", covariance, gradient)
-    step = np.linalg.norm(remaining, axis=1)
-    in_sigmas = np.sqrt(np.maximum(0.0, np.einsum("ni,nij,nj->n", remaining, normal, remaining)))
-    covariance_enu = np.swapaxes(to_solution, 1, 2) @ covariance @ to_solution
-    covariance_enu = 0.5 * (covariance_enu + np.swapaxes(covariance_enu, 1, 2))
-    return covariance, step, in_sigmas, covariance_enu, jacobian @ covariance_enu @ np.swapaxes(jacobian, 1, 2)
+    (M = `to_solution`) and J C^g J' in the result's CRS (J = `jacobian`, d(CRS)/d(ENU)).
+
+    Entry by entry over the points' matrices by column, in the order of the compiled twin
+    (kernels.point_covariances): numpy's matmul calls BLAS once per 3x3 matrix (~6x the time).
+    The matrices returned are views of (9, n) columns (entry (i, j) of each contiguous).
+    """
+    n = len(inverse)
+    inv, g, big_n, m, jac = (_by_column(a) for a in (inverse, gradient[:, :, None], normal, to_solution, jacobian))
+    covariance = np.empty((9, n))
+    for i in range(3):
+        for j in range(3):
+            np.multiply(0.5, inv[3 * i + j] + inv[3 * j + i], out=covariance[3 * i + j])
+    remaining = _products_by_column(covariance, g, 3, 1)  # the remaining step C^g B'W f
+    step = np.sqrt(remaining[0] ** 2 + remaining[1] ** 2 + remaining[2] ** 2)
+    quadratic = np.zeros(n)
+    for i in range(3):
+        for j in range(3):
+            quadratic += remaining[i] * big_n[3 * i + j] * remaining[j]
+    in_sigmas = np.sqrt(np.maximum(0.0, quadratic))
+    rotated = _products_by_column(covariance, m, 3, 3)  # C M, then M' (C M)
+    enu = _products_by_column(m[_TRANSPOSED], rotated, 3, 3)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            enu[3 * i + j] = enu[3 * j + i] = 0.5 * (enu[3 * i + j] + enu[3 * j + i])
+    mapped = _products_by_column(jac, enu, 3, 3)  # J E, then (J E) J'
+    crs = _products_by_column(mapped, jac[_TRANSPOSED], 3, 3)
+    return (*(c.T.reshape(n, 3, 3) for c in (covariance, )), step, in_sigmas,
+            *(c.T.reshape(n, 3, 3) for c in (enu, crs)))
+
+
+#: Entry (j, i) of a 3x3 matrix for each entry (i, j), row major: a transposed matrix by column.
+_TRANSPOSED = np.array([0, 3, 6, 1, 4, 7, 2, 5, 8])
+
+
+def _by_column(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Matrices (n, r, c) as r*c contiguous columns (n,), row major."""
+    return np.ascontiguousarray(a.reshape(len(a), -1).T)
+
+
+def _products_by_column(left: NDArray[np.float64], right: NDArray[np.float64], rows: int, columns: int
+                        ) -> NDArray[np.float64]:
+    """left @ right of (rows x 3) by (3 x columns) matrices given by column (:func:`_by_column`),
+    summed over the inner index in order."""
+    n = left.shape[1]
+    out = np.empty((rows * columns, n))
+    term = np.empty(n)
+    for i in range(rows):
+        for j in range(columns):
+            entry = np.multiply(left[3 * i], right[j], out=out[columns * i + j])
+            entry += np.multiply(left[3 * i + 1], right[columns + j], out=term)
+            entry += np.multiply(left[3 * i + 2], right[2 * columns + j], out=term)
+    return out
 
 
 def _det_3x3(a: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -70,15 +114,21 @@ def _det_3x3(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def inverse_3x3(normal: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """(B'WB)^-1 = L^-T L^-1 of n symmetric positive definite 3x3 matrices (eq 6)."""
+    """(B'WB)^-1 = L^-T L^-1 of n symmetric positive definite 3x3 matrices (eq 6), entry by entry
+    (inv' inv summed as kernels.inverse_3x3 sums it, its zeros left out: numpy's matmul calls BLAS
+    per 3x3 matrix)."""
     if compiled.enabled():
         return kernels.inverse_3x3(normal)
     lower, ok = _cholesky_3x3(normal)
-    inv = np.zeros_like(lower)
-    inv[:, 0, 0] = 1.0 / lower[:, 0, 0]
-    inv[:, 1, 1] = 1.0 / lower[:, 1, 1]
-    inv[:, 2, 2] = 1.0 / lower[:, 2, 2]
-    inv[:, 1, 0] = -lower[:, 1, 0] * inv[:, 0, 0] * inv[:, 1, 1]
-    inv[:, 2, 1] = -lower[:, 2, 1] * inv[:, 1, 1] * inv[:, 2, 2]
-    inv[:, 2, 0] = -(lower[:, 2, 0] * inv[:, 0, 0] + lower[:, 2, 1] * inv[:, 1, 0]) * inv[:, 2, 2]
-    return np.swapaxes(inv, 1, 2) @ inv, ok
+    i00, i11, i22 = 1.0 / lower[:, 0, 0], 1.0 / lower[:, 1, 1], 1.0 / lower[:, 2, 2]
+    i10 = -lower[:, 1, 0] * i00 * i11
+    i21 = -lower[:, 2, 1] * i11 * i22
+    i20 = -(lower[:, 2, 0] * i00 + lower[:, 2, 1] * i10) * i22
+    out = np.empty((9, len(normal)))
+    out[0] = i00 * i00 + i10 * i10 + i20 * i20
+    out[1] = out[3] = i10 * i11 + i20 * i21
+    out[2] = out[6] = i20 * i22
+    out[4] = i11 * i11 + i21 * i21
+    out[5] = out[7] = i21 * i22
+    out[8] = i22 * i22
+    return out.T.reshape(-1, 3, 3), ok
