@@ -619,6 +619,13 @@ def _enu_to_geodetic_numpy(enu, origin_ecef, rotation, frame, semi_major, e2, wi
     x = o[:, 0] + r[:, 0, 0] * enu[:, 0] + r[:, 1, 0] * enu[:, 1] + r[:, 2, 0] * enu[:, 2]
     y = o[:, 1] + r[:, 0, 1] * enu[:, 0] + r[:, 1, 1] * enu[:, 1] + r[:, 2, 1] * enu[:, 2]
     z = o[:, 2] + r[:, 0, 2] * enu[:, 0] + r[:, 1, 2] * enu[:, 1] + r[:, 2, 2] * enu[:, 2]
+    return _ecef_to_geodetic_numpy(x, y, z, r, semi_major, e2, with_jacobian)
+
+
+def _ecef_to_geodetic_numpy(x, y, z, to_enu, semi_major, e2, with_jacobian):
+    """:func:`_enu_to_geodetic_numpy` from the body-fixed X, Y, Z (arrays (n,)), the Jacobians
+    (`with_jacobian`) for the ENU frames of rotation `to_enu` ((n, 3, 3), or (1, 3, 3) for one)."""
+    r = to_enu
     b_over_a = np.sqrt(1.0 - e2)
     second = e2 / (1.0 - e2)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -632,7 +639,7 @@ def _enu_to_geodetic_numpy(enu, origin_ecef, rotation, frame, semi_major, e2, wi
         norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
         cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
         polar = not np.all((x_phi > 0.0) & (cos_phi >= 1e-6))  # and any point not finite
-    n = len(enu)
+    n = len(x)
     points = np.empty((n, 3))
     jacobians = np.empty((n if with_jacobian else 0, 3, 3))
     if polar:
@@ -642,7 +649,7 @@ def _enu_to_geodetic_numpy(enu, origin_ecef, rotation, frame, semi_major, e2, wi
     prime = semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
     h = points[:, 2] = semi_major * pa / cos_phi - prime
     if with_jacobian:
-        if one:
+        if len(r) == 1:
             r = np.broadcast_to(r, (n, 3, 3))
         sl, cl = np.sin(lon), np.cos(lon)
         w2 = 1.0 - e2 * sin_phi * sin_phi

@@ -26,6 +26,7 @@ from gtsam_mig.estimation.batch import kernels
 from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_covariances, solve_3x3
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
+from gtsam_mig.geodesy import frames as frames_module
 from gtsam_mig.geodesy.bodies import body_of
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, from_geocentric, to_geocentric, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, ray_directions
@@ -487,6 +488,11 @@ class _ChunkSolver:
                 body.semi_major_m, body.eccentricity_squared)
             if away_from_poles:
                 return tuple(found)
+        elif crs == body.geodetic:
+            found = _solution_frames(x[points], local.origin_ecef, local.rotation, start_index, self.linearised_at[points],
+                                     body.semi_major_m, body.eccentricity_squared)
+            if found is not None:
+                return found
         ecef = to_geocentric(local.to_crs(x[points], crs, start_index), crs, body)
         at = LocalFrames(ecef, body)
         # The solution's frame origin is its ECEF point after a round trip through geodetic
@@ -838,6 +844,39 @@ def _solution_rows(columns: NDArray[np.float64], counts: NDArray[np.intp], covar
     if statistics is None:  # some W^-1 not positive definite: block_statistics words the error
         statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2), explained.T.reshape(-1, 2, 2))
     return residuals, standardized, statistics
+
+
+def _solution_frames(x: NDArray[np.float64], origin_ecef: NDArray[np.float64], rotation: NDArray[np.float64],
+                     start_index: NDArray[np.intp], linearised_at: NDArray[np.float64], semi_major: float, e2: float
+                     ) -> tuple[NDArray[np.float64], ...] | None:
+    """:meth:`_ChunkSolver.solution_frames` for the body's geodetic coordinates in numpy passes
+    (kernels.solution_frames' chain), with the numbers of the LocalFrames route it replaces: the
+    same conversions on the same arguments, without its gathers of the solution frames (which
+    are the points' own), its ENU step of zero and its matmul (BLAS per 3x3 matrix; here R_start R2'
+    is summed in order). None when some point is within 1e-6 rad of a pole (then pyproj)."""
+    identity = np.eye(3)[None]
+    p1, _, polar = frames_module._enu_to_geodetic_numpy(x, origin_ecef, rotation, start_index, semi_major, e2, False)
+    if polar:
+        return None
+    ecef = frames_module._geodetic_to_ecef_numpy(p1, semi_major, e2)[0]  # X1, reported
+    # the solution's frame: the origin X2 after X1's round trip through geodetic p2, rows R2
+    geodetic, _, polar = frames_module._ecef_to_geodetic_numpy(ecef[:, 0], ecef[:, 1], ecef[:, 2], identity,
+                                                               semi_major, e2, False)
+    if polar:
+        return None
+    origin, sines = frames_module._geodetic_to_ecef_numpy(geodetic, semi_major, e2)
+    here = frames_module._enu_rows(*sines)
+    point, jacobian, polar = frames_module._ecef_to_geodetic_numpy(origin[:, 0], origin[:, 1], origin[:, 2], here,
+                                                                   semi_major, e2, True)
+    if polar:
+        return None
+    r = rotation[start_index]
+    shift = np.einsum("mij,mj->mi", r, origin - origin_ecef[start_index]) - linearised_at  # LocalFrames.from_ecef
+    to_solution = np.empty((len(x), 3, 3))
+    for i in range(3):
+        for j in range(3):
+            to_solution[:, i, j] = r[:, i, 0] * here[:, j, 0] + r[:, i, 1] * here[:, j, 1] + r[:, i, 2] * here[:, j, 2]
+    return point, geodetic, ecef, shift, to_solution, jacobian
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
