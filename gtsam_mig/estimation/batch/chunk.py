@@ -330,7 +330,7 @@ class _ChunkSolver:
         every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
         w = self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]
         after = _row_products(w[:, 2:], delta[np.repeat(np.arange(len(delta)), np.diff(starts))]) + w[:, :2]
-        return np.add.reduceat(after[:, 0] ** 2 + after[:, 1] ** 2, starts[:-1])
+        return _segment_sums(after[:, 0] ** 2 + after[:, 1] ** 2, starts)
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
@@ -793,7 +793,7 @@ def _normal_sums(w: NDArray[np.float64], starts: NDArray[np.intp]
     """Per point (rows ``starts[k]:starts[k+1]``): N = sum B'WB (eq 4, 7), B'W f and sum r'Wr from
     the rows' whitened residual (2) and partials (2 x 3, row major) as 8 contiguous columns `w`:
     the 6 distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one
-    reduceat sums them per point (einsum over the 2 x 3 blocks is ~5x slower)."""
+    segment sum adds them up per point (einsum over the 2 x 3 blocks is ~5x slower)."""
     r1, r2, first, second = w[0], w[1], w[2:5], w[5:8]
     terms = np.empty((10, w.shape[1]))
     term = np.empty(w.shape[1])
@@ -806,9 +806,27 @@ def _normal_sums(w: NDArray[np.float64], starts: NDArray[np.intp]
         np.negative(gradient, out=gradient)
     np.multiply(r1, r1, out=terms[9])
     terms[9] += np.multiply(r2, r2, out=term)
-    sums = np.add.reduceat(terms, starts[:-1], axis=1)
+    sums = _segment_sums(terms, starts)
     normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
     return normal, np.ascontiguousarray(sums[6:9].T), sums[9]
+
+
+def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+    """``np.add.reduceat(terms, starts[:-1], axis=-1)`` (segments not empty), with its numbers: where
+    every segment has the same length k <= 8 (the usual block: each point seen by the same
+    images), as k strided passes in reduceat's association a_0 + (((a_1 + a_2) + a_3) + ...) (a
+    segment of up to 8 is summed in order; reduceat's calls per segment cost ~2x these passes)."""
+    counts = np.diff(starts)
+    k = int(counts[0]) if len(counts) else 0
+    if not 2 <= k <= 8 or not np.all(counts == k):
+        return np.add.reduceat(terms, starts[:-1], axis=-1)
+    by_segment = terms.reshape(*terms.shape[:-1], len(counts), k)
+    if k == 2:
+        return by_segment[..., 0] + by_segment[..., 1]
+    rest = by_segment[..., 1] + by_segment[..., 2]
+    for j in range(3, k):
+        rest += by_segment[..., j]
+    return np.add(by_segment[..., 0], rest, out=rest)
 
 
 def _solution_rows(columns: NDArray[np.float64], counts: NDArray[np.intp], covariance: NDArray[np.float64]
@@ -872,11 +890,15 @@ def _solution_frames(x: NDArray[np.float64], origin_ecef: NDArray[np.float64], r
         return None
     r = rotation[start_index]
     shift = np.einsum("mij,mj->mi", r, origin - origin_ecef[start_index]) - linearised_at  # LocalFrames.from_ecef
-    to_solution = np.empty((len(x), 3, 3))
+    start_rows, solution_rows = (np.ascontiguousarray(a.reshape(-1, 9).T) for a in (r, here))  # by column
+    to_solution = np.empty((9, len(x)))
+    term = np.empty(len(x))
     for i in range(3):
         for j in range(3):
-            to_solution[:, i, j] = r[:, i, 0] * here[:, j, 0] + r[:, i, 1] * here[:, j, 1] + r[:, i, 2] * here[:, j, 2]
-    return point, geodetic, ecef, shift, to_solution, jacobian
+            entry = np.multiply(start_rows[3 * i], solution_rows[3 * j], out=to_solution[3 * i + j])
+            entry += np.multiply(start_rows[3 * i + 1], solution_rows[3 * j + 1], out=term)
+            entry += np.multiply(start_rows[3 * i + 2], solution_rows[3 * j + 2], out=term)
+    return point, geodetic, ecef, shift, to_solution.T.reshape(-1, 3, 3), jacobian
 
 
 def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.float64]:
