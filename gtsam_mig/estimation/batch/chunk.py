@@ -349,7 +349,9 @@ class _ChunkSolver:
         columns (a column of the packed rows is strided; a pass over it costs ~7x)."""
         m = len(rows)
         columns = self.workspace.take("columns", (_PACKED, m))
-        np.copyto(columns, (self.linearisation if m == len(self.linearisation) else self.linearisation[rows]).T)
+        packed = self.linearisation if m == len(self.linearisation) else self.linearisation[rows]
+        for first in range(0, m, _COPY_BLOCK):  # transposed in blocks that stay in cache (~25% faster cold)
+            np.copyto(columns[:, first:first + _COPY_BLOCK], packed[first:first + _COPY_BLOCK].T)
         counts = np.diff(starts)
         step = [np.repeat(shift[:, k], counts) for k in range(3)]
         entry, term = np.empty(m), np.empty(m)
@@ -694,6 +696,10 @@ _WHITENED_RESIDUAL, _WHITENED_PARTIALS = slice(12, 14), slice(14, 20)
 
 
 _PACKED = 20
+
+
+#: Rows per block of the packed rows' transposed copy (_ChunkSolver._moved_columns): 4096 x 20 doubles, 640 kB.
+_COPY_BLOCK = 4096
 
 
 #: Kinds of a Gauss-Newton step (kernels.gauss_newton_steps).
