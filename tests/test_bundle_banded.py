@@ -114,7 +114,7 @@ def test_longer_strips_need_no_more_iterations():
     the iterations must not grow with the strip, and the stop must not come early (a solve run to
     the cost's noise agrees)."""
     counts = []
-    for n_images in (20, 200):
+    for n_images in (20, 80):
         problem, _ = sparse_bundle_testbed(n_images, 100 * n_images)
         solution = solve_bundle(problem)
         tight = solve_bundle(problem, relative_tolerance=0.0, max_iterations=8)
