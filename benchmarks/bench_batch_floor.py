@@ -84,6 +84,7 @@ from gtsam_mig.geodesy.bodies import WGS84
 from gtsam_mig.geodesy.frames import (
     GEODETIC,
     LocalFrames,
+    ecef_to_geodetic_arrays,
     ecef_to_geodetic_point,
     enu_rotation_point,
     from_geocentric,
@@ -678,28 +679,6 @@ def grid_layout(batch: BatchObservations) -> GridLayout:
     return GridLayout(j)
 
 
-def _geodetic_numpy(x, y, z, semi_major: float, e2: float):
-    """ECEF (arrays) -> (lon, lat in radians, h, sin lat, cos lat): :func:`ecef_to_geodetic_point`
-    (the formula PROJ's ``cart`` evaluates, Bowring's one step) as numpy passes, without its polar
-    test. It gives pyproj's numbers to rounding (tests/test_bench_batch_floor.py) at a fraction of a
-    pyproj call's cost; ``geodesy="frames"`` converts through frames.py's numpy functions instead."""
-    b_over_a = np.sqrt(1.0 - e2)
-    second = e2 / (1.0 - e2)
-    xa, ya, za = x / semi_major, y / semi_major, z / semi_major
-    pa = np.sqrt(xa * xa + ya * ya)
-    pb = pa * b_over_a
-    norm = np.sqrt(za * za + pb * pb)
-    c, s = pb / norm, za / norm
-    y_phi = za + (second * b_over_a) * (s * s * s)
-    x_phi = pa - e2 * (c * c * c)
-    norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
-    cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
-    lat = np.arctan(y_phi / x_phi)
-    lon = np.arctan2(ya, xa)
-    h = semi_major * pa / cos_phi - semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
-    return lon, lat, h, sin_phi, cos_phi
-
-
 def _ecef_numpy(lon, lat, h, semi_major: float, e2: float):
     """Geodetic (lon, lat in degrees, h; arrays) -> ECEF and the sines and cosines of lon, lat:
     :func:`geodetic_to_ecef_point` (PROJ's closed form) as numpy passes."""
@@ -878,9 +857,9 @@ class _NumpyFloorChunk:
                 frames = LocalFrames.at(from_geocentric(np.stack([origin[0] + x0, origin[1] + x1, origin[2] + x2],
                                                                  axis=1), WGS84, GEODETIC), GEODETIC)
                 return np.ascontiguousarray(frames.origin_ecef.T), np.ascontiguousarray(frames.rotation.transpose(1, 2, 0))
-            lon, lat, h, _, _ = _geodetic_numpy(origin[0] + x0, origin[1] + x1, origin[2] + x2, a, e2)
+            _, lon, lat, h, _, _ = ecef_to_geodetic_arrays(origin[0] + x0, origin[1] + x1, origin[2] + x2, a, e2)
             x, y, z, *_ = _ecef_numpy(np.degrees(lon), np.degrees(lat), h, a, e2)
-            lon, lat, h, _, _ = _geodetic_numpy(x, y, z, a, e2)
+            _, lon, lat, h, _, _ = ecef_to_geodetic_arrays(x, y, z, a, e2)
             x, y, z, sl, cl, sp, cp = _ecef_numpy(np.degrees(lon), np.degrees(lat), h, a, e2)
             return np.stack([x, y, z]), _rotation_numpy(sl, cl, sp, cp)
 
@@ -902,7 +881,7 @@ class _NumpyFloorChunk:
                 jacobian = jacobian.transpose(1, 2, 0)
             else:
                 ecef = origin + np.einsum("jin,jn->in", rotation, enu)  # X = X0 + R' ENU
-                lon, lat, h, sp, cp = _geodetic_numpy(ecef[0], ecef[1], ecef[2], a, e2)
+                _, lon, lat, h, sp, cp = ecef_to_geodetic_arrays(ecef[0], ecef[1], ecef[2], a, e2)
                 ground = np.empty((k, 3))
                 ground[:, 0], ground[:, 1], ground[:, 2] = np.degrees(lon), np.degrees(lat), h
                 # d(lon, lat, h)/d(ENU) = diag(scales) R(point) R(frame)' (geodetic_jacobian_point)
@@ -1028,7 +1007,7 @@ class _NumpyFloorChunk:
         inverse[1, 0] = -l10 * inverse[0, 0] * inverse[1, 1]
         inverse[2, 1] = -l21 * inverse[1, 1] * inverse[2, 2]
         inverse[2, 0] = -(l20 * inverse[0, 0] + l21 * inverse[1, 0]) * inverse[2, 2]
-        lon, _, _, sp, cp = _geodetic_numpy(ecef[0], ecef[1], ecef[2], self.a, self.e2)
+        _, lon, _, _, sp, cp = ecef_to_geodetic_arrays(ecef[0], ecef[1], ecef[2], self.a, self.e2)
         here = _rotation_numpy(np.sin(lon), np.cos(lon), sp, cp)
         m = np.einsum("ikn,jkn->ijn", rotation, here)  # R_start R_solution'
         lm = np.einsum("ikn,kjn->ijn", inverse, m)  # L^-1 M, so that M' C^g M = (L^-1 M)' (L^-1 M)

@@ -19,7 +19,7 @@ import pytest
 from gtsam_mig.estimation.batch import geoposition_many
 from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy.bodies import WGS84
-from gtsam_mig.geodesy.frames import GEODETIC, to_geocentric, transform
+from gtsam_mig.geodesy.frames import GEODETIC, ecef_to_geodetic_arrays, to_geocentric, transform
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.plumbing.errors import InputError
 from gtsam_mig.sensors.rpc_error import BiasedRPCModel
@@ -180,7 +180,8 @@ def test_numpy_conversions_are_pyprojs(floor):
     ecef = transform(geodetic, GEODETIC, WGS84.geocentric)
     x, y, z, sl, cl, sp, cp = floor._ecef_numpy(*geodetic.T, WGS84.semi_major_m, WGS84.eccentricity_squared)
     np.testing.assert_allclose(np.column_stack([x, y, z]), ecef, rtol=0, atol=1e-8)
-    lon, lat, h, sin_phi, cos_phi = floor._geodetic_numpy(*ecef.T, WGS84.semi_major_m, WGS84.eccentricity_squared)
+    ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_arrays(*ecef.T, WGS84.semi_major_m, WGS84.eccentricity_squared)
+    assert ok.all()
     pyprojs = transform(ecef, WGS84.geocentric, GEODETIC)  # PROJ's one-step formula, not the exact inverse (~1e-6 m)
     np.testing.assert_allclose(np.degrees(lon), pyprojs[:, 0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.degrees(lat), pyprojs[:, 1], rtol=0, atol=1e-12)

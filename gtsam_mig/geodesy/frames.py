@@ -546,17 +546,12 @@ def geodetic_jacobian(lonlath: NDArray[np.float64], to_enu: NDArray[np.float64],
     point: [e'/((N + h) cos(lat)), n'/(M + h), u'] R' (radians to degrees), e, n, u the point's
     own east, north, up and N, M the prime-vertical and meridian radii of curvature."""
     a, e2 = _semi_major_and_e2(body)
+    stack = to_enu if to_enu.ndim == 3 else to_enu[None]
     if compiled.enabled():
-        stack = to_enu if to_enu.ndim == 3 else np.broadcast_to(to_enu, (len(lonlath), 3, 3))
+        stack = np.broadcast_to(stack, (len(lonlath), 3, 3))
         return _geodetic_jacobian(np.ascontiguousarray(lonlath, dtype=float), stack, a, e2)
-    lon, lat, h = np.radians(lonlath[:, 0]), np.radians(lonlath[:, 1]), lonlath[:, 2]
-    w2 = 1.0 - e2 * np.sin(lat) ** 2
-    prime = a / np.sqrt(w2)
-    meridian = a * (1.0 - e2) / w2**1.5
-    per_ecef = _enu_rotation(lon, lat)  # the point's own east, north, up rows, scaled:
-    per_ecef[:, 0] *= np.degrees(1.0 / ((prime + h) * np.cos(lat)))[:, None]
-    per_ecef[:, 1] *= np.degrees(1.0 / (meridian + h))[:, None]
-    return per_ecef @ np.swapaxes(to_enu, -1, -2)
+    lat = np.radians(lonlath[:, 1])
+    return _geodetic_jacobian_numpy(np.radians(lonlath[:, 0]), np.sin(lat), np.cos(lat), lonlath[:, 2], stack, a, e2)
 
 
 @compiled.jit
@@ -625,7 +620,22 @@ def _enu_to_geodetic_numpy(enu, origin_ecef, rotation, frame, semi_major, e2, wi
 def _ecef_to_geodetic_numpy(x, y, z, to_enu, semi_major, e2, with_jacobian):
     """:func:`_enu_to_geodetic_numpy` from the body-fixed X, Y, Z (arrays (n,)), the Jacobians
     (`with_jacobian`) for the ENU frames of rotation `to_enu` ((n, 3, 3), or (1, 3, 3) for one)."""
-    r = to_enu
+    ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_arrays(x, y, z, semi_major, e2)
+    n = len(x)
+    points = np.empty((n, 3))
+    if not np.all(ok):
+        return points, np.empty((n if with_jacobian else 0, 3, 3)), True
+    points[:, 0], points[:, 1], points[:, 2] = np.degrees(lon), np.degrees(lat), h
+    jacobians = _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2) if with_jacobian \
+        else np.empty((0, 3, 3))
+    return points, jacobians, False
+
+
+def ecef_to_geodetic_arrays(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64], semi_major: float,
+                            e2: float) -> tuple[NDArray[np.float64], ...]:
+    """:func:`ecef_to_geodetic_point` as numpy passes over arrays (n,): (ok, lon, lat in radians,
+    h, sin lat, cos lat), ok False within 1e-6 rad of a pole or for a non-finite point (its other
+    numbers are then meaningless)."""
     b_over_a = np.sqrt(1.0 - e2)
     second = e2 / (1.0 - e2)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -638,31 +648,31 @@ def _ecef_to_geodetic_numpy(x, y, z, to_enu, semi_major, e2, with_jacobian):
         x_phi = pa - e2 * c * c * c
         norm_phi = np.sqrt(y_phi * y_phi + x_phi * x_phi)
         cos_phi, sin_phi = x_phi / norm_phi, y_phi / norm_phi
-        polar = not np.all((x_phi > 0.0) & (cos_phi >= 1e-6))  # and any point not finite
-    n = len(x)
-    points = np.empty((n, 3))
-    jacobians = np.empty((n if with_jacobian else 0, 3, 3))
-    if polar:
-        return points, jacobians, True
-    lon = np.arctan2(ya, xa)
-    points[:, 0], points[:, 1] = np.degrees(lon), np.degrees(np.arctan(y_phi / x_phi))
-    prime = semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
-    h = points[:, 2] = semi_major * pa / cos_phi - prime
-    if with_jacobian:
-        if len(r) == 1:
-            r = np.broadcast_to(r, (n, 3, 3))
-        sl, cl = np.sin(lon), np.cos(lon)
-        w2 = 1.0 - e2 * sin_phi * sin_phi
-        east = np.degrees(1.0 / ((semi_major / np.sqrt(w2) + h) * cos_phi))
-        north = np.degrees(1.0 / (semi_major * (1.0 - e2) / w2**1.5 + h))
-        e0, e1 = -sl * east, cl * east
-        n0, n1, n2 = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
-        u0, u1, u2 = cos_phi * cl, cos_phi * sl, sin_phi
-        for j in range(3):
-            jacobians[:, 0, j] = e0 * r[:, j, 0] + e1 * r[:, j, 1]
-            jacobians[:, 1, j] = n0 * r[:, j, 0] + n1 * r[:, j, 1] + n2 * r[:, j, 2]
-            jacobians[:, 2, j] = u0 * r[:, j, 0] + u1 * r[:, j, 1] + u2 * r[:, j, 2]
-    return points, jacobians, False
+        ok = (x_phi > 0.0) & (cos_phi >= 1e-6)
+        lat = np.arctan(y_phi / x_phi)
+        h = semi_major * pa / cos_phi - semi_major / np.sqrt(1.0 - e2 * sin_phi * sin_phi)
+    return ok, np.arctan2(ya, xa), lat, h, sin_phi, cos_phi
+
+
+def _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2):
+    """:func:`geodetic_jacobian_point` as numpy passes: d(lon, lat in degrees, h)/d(ENU) (n, 3, 3) at
+    geodetic points (`lon` in radians, sines and cosines of their latitudes, heights; arrays (n,))
+    for ENU frames of rotation `to_enu` ((n, 3, 3), or (1, 3, 3) for one), in its order of sums."""
+    n = len(lon)
+    r = np.broadcast_to(to_enu, (n, 3, 3)) if len(to_enu) == 1 else to_enu
+    sl, cl = np.sin(lon), np.cos(lon)
+    w2 = 1.0 - e2 * sin_phi * sin_phi
+    east = np.degrees(1.0 / ((semi_major / np.sqrt(w2) + h) * cos_phi))
+    north = np.degrees(1.0 / (semi_major * (1.0 - e2) / w2**1.5 + h))
+    e0, e1 = -sl * east, cl * east
+    n0, n1, n2 = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
+    u0, u1, u2 = cos_phi * cl, cos_phi * sl, sin_phi
+    jacobians = np.empty((n, 3, 3))
+    for j in range(3):
+        jacobians[:, 0, j] = e0 * r[:, j, 0] + e1 * r[:, j, 1]
+        jacobians[:, 1, j] = n0 * r[:, j, 0] + n1 * r[:, j, 1] + n2 * r[:, j, 2]
+        jacobians[:, 2, j] = u0 * r[:, j, 0] + u1 * r[:, j, 1] + u2 * r[:, j, 2]
+    return jacobians
 
 
 def _frames_at_numpy(origins_ecef, semi_major, e2):
