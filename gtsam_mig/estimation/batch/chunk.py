@@ -23,7 +23,14 @@ from scipy import special
 
 from gtsam_mig.estimation import accuracy, snooping
 from gtsam_mig.estimation.batch import kernels
-from gtsam_mig.estimation.batch.closed_form import _det_3x3, inverse_3x3, point_covariances, solve_3x3
+from gtsam_mig.estimation.batch.closed_form import (
+    _TRANSPOSED,
+    _det_3x3,
+    _products_by_column,
+    inverse_3x3,
+    point_covariances,
+    solve_3x3,
+)
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.geodesy import frames as frames_module
@@ -354,14 +361,8 @@ class _ChunkSolver:
             np.copyto(columns[:, first:first + _COPY_BLOCK], packed[first:first + _COPY_BLOCK].T)
         counts = np.diff(starts)
         step = [np.repeat(shift[:, k], counts) for k in range(3)]
-        entry, term = np.empty(m), np.empty(m)
-        for residual, partials in ((_RESIDUAL.start, _PARTIALS.start), (_WHITENED_RESIDUAL.start, _WHITENED_PARTIALS.start)):
-            for k in range(2):  # r <- r + B step, summed in _row_products' order
-                b = columns[partials + 3 * k:partials + 3 * k + 3]
-                np.multiply(b[0], step[0], out=entry)
-                entry += np.multiply(b[1], step[1], out=term)
-                entry += np.multiply(b[2], step[2], out=term)
-                columns[residual + k] += entry
+        for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
+            columns[residual] += _products_by_column(columns[partials], step, 2, 1)  # r <- r + B step
         return columns
 
     # -- the start (mig._initial_point) ---------------------------------------------------------
@@ -698,6 +699,9 @@ _WHITENED_RESIDUAL, _WHITENED_PARTIALS = slice(12, 14), slice(14, 20)
 _PACKED = 20
 
 
+#: Entry (j, i) of a 2x3 matrix (row major) for each entry (i, j) of its 3x2 transpose: B' by column.
+_B_TRANSPOSED = np.array([0, 3, 1, 4, 2, 5])
+
 #: Rows per block of the packed rows' transposed copy (_ChunkSolver._moved_columns): 4096 x 20 doubles, 640 kB.
 _COPY_BLOCK = 4096
 
@@ -845,19 +849,9 @@ def _solution_rows(columns: NDArray[np.float64], counts: NDArray[np.intp], covar
     m = columns.shape[1]
     b = columns[_PARTIALS]
     c = {(i, j): np.repeat(covariance[:, i, j], counts) for i, j in zip(_UPPER_I, _UPPER_J)}
-    term = np.empty(m)
-    t = np.empty((6, m))  # B C^g, row major
-    for i in range(2):
-        for j in range(3):
-            entry = np.multiply(b[3 * i], c[0, j], out=t[3 * i + j])
-            entry += np.multiply(b[3 * i + 1], c[min(1, j), max(1, j)], out=term)
-            entry += np.multiply(b[3 * i + 2], c[j, 2], out=term)
-    explained = np.empty((4, m))  # B C^g B', row major
-    for i in range(2):
-        for j in range(2):
-            entry = np.multiply(t[3 * i], b[3 * j], out=explained[2 * i + j])
-            entry += np.multiply(t[3 * i + 1], b[3 * j + 1], out=term)
-            entry += np.multiply(t[3 * i + 2], b[3 * j + 2], out=term)
+    symmetric = [c[min(k, j), max(k, j)] for k in range(3) for j in range(3)]  # C^g by column, row major
+    t = _products_by_column(b, symmetric, 2, 3)  # B C^g
+    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2)  # B C^g B', row major
     s = columns[_COVARIANCE]  # W^-1, row major
     q = s - explained  # Q_v = W^-1 - B C^g B'
     residuals = np.negative(columns[_RESIDUAL])
@@ -897,13 +891,7 @@ def _solution_frames(x: NDArray[np.float64], origin_ecef: NDArray[np.float64], r
     r = rotation[start_index]
     shift = np.einsum("mij,mj->mi", r, origin - origin_ecef[start_index]) - linearised_at  # LocalFrames.from_ecef
     start_rows, solution_rows = (np.ascontiguousarray(a.reshape(-1, 9).T) for a in (r, here))  # by column
-    to_solution = np.empty((9, len(x)))
-    term = np.empty(len(x))
-    for i in range(3):
-        for j in range(3):
-            entry = np.multiply(start_rows[3 * i], solution_rows[3 * j], out=to_solution[3 * i + j])
-            entry += np.multiply(start_rows[3 * i + 1], solution_rows[3 * j + 1], out=term)
-            entry += np.multiply(start_rows[3 * i + 2], solution_rows[3 * j + 2], out=term)
+    to_solution = _products_by_column(start_rows, [solution_rows[k] for k in _TRANSPOSED], 3, 3)  # R_start R2'
     return point, geodetic, ecef, shift, to_solution.T.reshape(-1, 3, 3), jacobian
 
 

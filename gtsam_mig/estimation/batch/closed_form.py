@@ -93,8 +93,9 @@ def _by_column(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _products_by_column(left: NDArray[np.float64], right: NDArray[np.float64], rows: int, columns: int
                         ) -> NDArray[np.float64]:
-    """left @ right of (rows x 3) by (3 x columns) matrices given by column (:func:`_by_column`),
-    summed over the inner index in order."""
+    """left @ right of (rows x 3) by (3 x columns) matrices given by column (:func:`_by_column`:
+    entry (i, k) of left is ``left[3 i + k]``, entry (k, j) of right ``right[columns k + j]``; either
+    may be a sequence of such columns), summed over the inner index in order."""
     n = left.shape[1]
     out = np.empty((rows * columns, n))
     term = np.empty(n)
