@@ -178,21 +178,25 @@ def block_statistics(
         keep = eigenvalues > REDUNDANCY_FLOOR
         safe = np.where(keep, eigenvalues, 1.0)
         statistic = np.sum(np.where(keep, along**2 / safe, 0.0), axis=1)
-    dof = keep[:, 0].astype(np.intp) + keep[:, 1] if d == 2 else keep.sum(axis=1).astype(np.intp)
-    redundancy = np.clip(trace, 0.0, None)
+    checked = None
     if testable is not None:
         checked = np.asarray(testable, dtype=bool)
         if checked.shape != (n,):
             raise ShapeError(f"testable must have shape ({n},), got {checked.shape}")
+    return _block_statistics_of(statistic, keep, trace, inside, checked)
+
+
+def _block_statistics_of(statistic: NDArray[np.float64], keep: NDArray[np.bool_], trace: NDArray[np.float64],
+                         inside: NDArray[np.bool_], checked: NDArray[np.bool_] | None) -> BlockStatistics:
+    """The :class:`BlockStatistics` of blocks whose whitened Q_v has the eigenvalues above
+    :data:`REDUNDANCY_FLOOR` marked in `keep` (n, d) and the trace `trace`; blocks not `checked`
+    (None: all are) get dof 0, statistic 0, p-value 1, redundancy 0."""
+    dof = keep[:, 0].astype(np.intp) + keep[:, 1] if keep.shape[1] == 2 else keep.sum(axis=1).astype(np.intp)
+    redundancy = np.clip(trace, 0.0, None)
+    if checked is not None:
         statistic, dof, redundancy = np.where(checked, statistic, 0.0), np.where(checked, dof, 0), np.where(checked, redundancy, 0.0)
-    p_value = chi_square_sf(statistic, dof)
-    return BlockStatistics(
-        statistic=statistic,
-        dof=dof,
-        p_value=p_value,
-        redundancy=redundancy,
-        in_fit=inside,
-    )
+    return BlockStatistics(statistic=statistic, dof=dof, p_value=chi_square_sf(statistic, dof), redundancy=redundancy,
+                           in_fit=inside)
 
 
 def _in_fit_statistics_2x2(c11, c21, c22, q11, q12, q21, q22, v1, v2) -> BlockStatistics | None:
@@ -203,10 +207,8 @@ def _in_fit_statistics_2x2(c11, c21, c22, q11, q12, q21, q22, v1, v2) -> BlockSt
     if closed_form is None:
         return None
     eigenvalues, statistic, trace = closed_form
-    keep = eigenvalues > REDUNDANCY_FLOOR
-    dof = keep[:, 0].astype(np.intp) + keep[:, 1]
-    return BlockStatistics(statistic=statistic, dof=dof, p_value=chi_square_sf(statistic, dof),
-                           redundancy=np.clip(trace, 0.0, None), in_fit=np.ones(len(statistic), dtype=bool))
+    return _block_statistics_of(statistic, eigenvalues > REDUNDANCY_FLOOR, trace, np.ones(len(statistic), dtype=bool),
+                                None)
 
 
 def chi_square_sf(statistic: NDArray[np.float64], dof: NDArray[np.intp]) -> NDArray[np.float64]:
