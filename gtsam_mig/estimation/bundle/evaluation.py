@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gtsam_mig.estimation.bundle.problem import BundleProblem
-from gtsam_mig.estimation.bundle.schur import Layout, NormalEquations, blas_threads, distinct, sum_by
+from gtsam_mig.estimation.bundle.schur import ROW_CHUNK, Layout, NormalEquations, blas_threads, distinct, sum_by
 from gtsam_mig.factors import joint_parameter_prior, prior_square_root
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
@@ -74,8 +74,8 @@ class _Evaluator:
         self.image_ordered = bool(np.all(np.diff(problem.image_index) >= 0))  # order is the identity
         self.bounds = np.concatenate([[0], np.cumsum(np.bincount(problem.image_index, minlength=len(images)))])
         self.by_image = [self.order[lo:hi] for lo, hi in zip(self.bounds[:-1], self.bounds[1:])]
-        self.sorted_points = problem.point_index[self.order]
-        self.sorted_measurements = problem.measurements[self.order]
+        self.sorted_points = problem.point_index if self.image_ordered else problem.point_index[self.order]
+        self.sorted_measurements = problem.measurements if self.image_ordered else problem.measurements[self.order]
         self.lower = cholesky_2x2(problem.measurement_covariances)
         self.whitener = inverse_lower_2x2(self.lower)
         self.prior_roots = [prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in images]
@@ -113,13 +113,7 @@ class _Evaluator:
         of the image-sorted observations."""
         p = self.problem
         frame, m = p.frame, p.n_observations
-        if len(self.crs_list) == 1:
-            ground = frame.to_crs(points, self.crs_list[0])[self.sorted_points]
-        else:
-            ground = np.empty((m, 3))
-            for crs in self.crs_list:
-                rows = self.crs_rows[id(crs)]
-                ground[rows] = frame.to_crs(points, crs)[self.sorted_points[rows]]
+        native = {id(crs): frame.to_crs(points, crs) for crs in self.crs_list}
         image = np.empty((m, 2))
         b_native = np.empty((m, 2, 3)) if partials else None
         a_sorted = np.zeros((m, 2, self.k)) if partials else None
@@ -127,16 +121,17 @@ class _Evaluator:
             if lo == hi:
                 continue
             sensor = p.images[i]
+            ground = native[id(sensor.crs)][self.sorted_points[lo:hi]]
             if partials:
-                projection = sensor.project(ground[lo:hi], parameters[i])
+                projection = sensor.project(ground, parameters[i])
                 image[lo:hi] = projection.image
                 b_native[lo:hi] = projection.ground_partials
                 a_sorted[lo:hi, :, : sensor.n_parameters] = projection.sensor_partials
             else:
-                image[lo:hi] = sensor.ground_to_image(ground[lo:hi], parameters[i])
+                image[lo:hi] = sensor.ground_to_image(ground, parameters[i])
         # Large blocks: every fresh (M, ...) array costs the kernel zeroing its pages, so the
-        # image-ordered buffers take the products once they are scattered.
-        # observations already in image order (a renumbered problem, :mod:`.renumbering`): no scatter
+        # buffers the sensors filled take the products (observations already in image order, as
+        # in a renumbered problem, :mod:`.renumbering`: no scatter either).
         if self.image_ordered:
             residual = np.subtract(image, self.sorted_measurements, out=image)
         else:
@@ -147,20 +142,23 @@ class _Evaluator:
             # the chain rule in the caller's observation order: the frame Jacobians are gathered by
             # point in that order (usually grouped by point: sequential), not in the image order
             if self.image_ordered:
-                chained, spare, a = b_native, np.empty((m, 2, 3)), a_sorted
+                wb, wa = b_native, a_sorted
             else:
-                chained, spare, a = np.empty((m, 2, 3)), b_native, np.empty((m, 2, self.k))
-                chained[self.order] = b_native
-                a[self.order] = a_sorted
-            for crs in self.crs_list:
-                rows, jacobian = self.crs_rows[id(crs)], frame.jacobian_to_crs(points, crs)
-                if isinstance(rows, slice):  # every observation is in this frame
-                    chained, spare = np.matmul(chained, jacobian[p.point_index], out=spare), chained
-                else:
-                    original = self.order[rows]
-                    chained[original] = chained[original] @ jacobian[p.point_index[original]]
-            wb = np.matmul(self.whitener, chained, out=spare)
-            wa = np.matmul(self.whitener, a, out=None if a is a_sorted else a_sorted)
+                wb, wa = np.empty((m, 2, 3)), np.empty((m, 2, self.k))
+                wb[self.order], wa[self.order] = b_native, a_sorted
+                del b_native, a_sorted
+            jacobians = {id(crs): frame.jacobian_to_crs(points, crs) for crs in self.crs_list}
+            if len(self.crs_list) > 1:  # each frame's rows through their own Jacobians, then whitened below
+                for crs in self.crs_list:
+                    original = self.order[self.crs_rows[id(crs)]]
+                    wb[original] = wb[original] @ jacobians[id(crs)][p.point_index[original]]
+            # in place, a pass of rows at a time (:data:`~.schur.ROW_CHUNK`)
+            single = jacobians[id(self.crs_list[0])] if len(self.crs_list) == 1 else None
+            for lo in range(0, m, ROW_CHUNK):
+                rows = slice(lo, lo + ROW_CHUNK)
+                chained = wb[rows] if single is None else wb[rows] @ single[p.point_index[rows]]
+                wb[rows] = self.whitener[rows] @ chained
+                wa[rows] = self.whitener[rows] @ wa[rows]
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
             raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")

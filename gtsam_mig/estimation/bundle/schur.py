@@ -70,6 +70,10 @@ BANDED_MAX_BLOCK = 256
 MAX_COVARIANCE_DIMENSION = 20_000
 #: Points handled at once in the batched products over view groups (bounds their memory to ~0.5 GB).
 POINT_CHUNK = 100_000
+#: Observations per pass where a per-observation product needs its point's block gathered (the
+#: chain rule by the frame Jacobians, T_m = L_j^-1 H_pc,m): the gathered (rows, 3, 3) blocks and the
+#: products stay in cache, and no (M, 3, 3) gather is made (72 bytes an observation at the peak).
+ROW_CHUNK = 16_384
 
 
 @cache
@@ -307,7 +311,10 @@ class ReducedSystem:
         self.l_inv = np.linalg.inv(lower)                       # L_j^-1, (P, 3, 3)
         self.u = np.einsum("pij,pj->pi", self.l_inv, normal.g_p)
         k, K = lay.k, lay.n_parameters
-        self.t = self.l_inv[lay.point_index] @ normal.h_pc if k else np.zeros((len(lay.point_index), 3, 0))
+        self.t = np.empty_like(normal.h_pc)
+        for lo in range(0, len(lay.point_index), ROW_CHUNK):
+            rows = slice(lo, lo + ROW_CHUNK)
+            np.matmul(self.l_inv[lay.point_index[rows]], normal.h_pc[rows], out=self.t[rows])
         self._c_cc: NDArray[np.float64] | None = None
         self.banded: BandedCholesky | None = None
         self._selected: SelectedInverse | None = None
