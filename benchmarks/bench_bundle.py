@@ -15,7 +15,9 @@ its peak memory (VmHWM) is its own. Problem generation is not timed. Each size i
 the floor (:func:`floor_solve`: a minimal numpy Levenberg-Marquardt with the same schedule, same
 sensor calls, scipy's sparse LU on the reduced camera system, no covariances) in the same
 process, after a warm-up of both on a tiny block; their runs alternate and each keeps its fastest
-(3 runs below 200k observations, 2 below 2M, then one); the table prints the project's solve time over
+(3 runs below 200k observations, else 2; each size's first run is printed as well, and the
+scaling is fitted to the first runs too: only they pay in full for first touching memory); the
+table prints the project's solve time over
 the floor's (wall and this process's CPU time) and the least-squares slope of log(time with every
 covariance) against log(observations): 1 is linear.
 
@@ -185,15 +187,19 @@ def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
     problem, _ = sparse_bundle_testbed(n_images, n_points)
     bar = ProgressBar() if n_images >= 2000 else None
     # the machine is shared: the project's and the floor's runs alternate, and each keeps its fastest
-    # (3 runs each below 200k observations, 2 below 2M, then one)
-    repeats = 3 if problem.n_observations < 200_000 else 2 if problem.n_observations < 2_000_000 else 1
-    best = floor_best = peak = None
+    # (3 runs each below 200k observations, then 2). The first run is kept too: on this VM, memory
+    # the process first touches costs ~1-2 s per GB of system time, pages it freed and takes back
+    # far less (2 GB allocated three times in one process: 1.9, 1.1 and 0.13 s), so a later run is
+    # warmer; every size is compared both ways
+    repeats = 3 if problem.n_observations < 200_000 else 2
+    best = first = floor_best = peak = None
     for _ in range(repeats):
         start, cpu = time.perf_counter(), time.process_time()
         solution = solve_bundle(problem, progress=bar)
         solved, solved_cpu = time.perf_counter() - start, time.process_time() - cpu
         points, parameters = solution.point_covariances(), solution.parameter_covariances()
         total, total_cpu = time.perf_counter() - start, time.process_time() - cpu
+        first = (total, total_cpu) if first is None else first
         if best is None or total < best[2]:
             best = (solved, solved_cpu, total, total_cpu)
         peak = peak_memory_gb() if peak is None else peak  # the project's own (the floor below may need more)
@@ -215,7 +221,8 @@ def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
     route = "dense" if reduced.dense_s else "banded" if reduced.banded is not None else "gtsam"
     print(json.dumps({
         "images": n_images, "points": n_points, "observations": problem.n_observations, "iterations": solution.iterations,
-        "solve": solved, "total": total, "solve_cpu": solved_cpu, "total_cpu": total_cpu, "floor_cpu": floor_cpu, "peak_gb": peak, "refvar": solution.reference_variance, "route": route,
+        "solve": solved, "total": total, "solve_cpu": solved_cpu, "total_cpu": total_cpu, "first": first[0],
+        "first_cpu": first[1], "floor_cpu": floor_cpu, "peak_gb": peak, "refvar": solution.reference_variance, "route": route,
         "finite": finite, "floor": floor_time, "floor_dx": floor_dx, "floor_iterations": floor_iterations,
     }))
 
@@ -223,10 +230,11 @@ def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
 def sparse(args: argparse.Namespace) -> None:
     print("\nSparse strips (each point in 3-8 consecutive images): Schur route with every covariance, and the floor;")
     print("wall seconds, and in brackets this process's CPU seconds (the machine is shared: CPU time is what load distorts least)")
+    print("(best of 3 runs below 200k observations, else of 2; 'first run' is each size's first, cold run)")
     print(f"{'images':>6} {'points':>8} {'obs':>9} {'iters':>5} {'solve s':>16} {'+all cov s':>16} {'us/obs':>11} "
-          f"{'peak GB':>7} {'floor s':>16} {'/floor':>11} {'|dX| m':>7} {'refvar':>6} {'route':>6}")
+          f"{'first run s':>16} {'peak GB':>7} {'floor s':>16} {'/floor':>11} {'|dX| m':>7} {'refvar':>6} {'route':>6}")
     sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",") if size]
-    observations, totals, cpus, iteration_solves = [], [], [], []
+    observations, totals, cpus, firsts, first_cpus, iteration_solves = [], [], [], [], [], []
     for n_images, n_points in sizes:
         floor = n_images <= args.floor_max
         out = subprocess.run([sys.executable, __file__, "--child", str(n_images), str(n_points), str(int(floor))],
@@ -236,15 +244,18 @@ def sparse(args: argparse.Namespace) -> None:
         observations.append(r["observations"])
         totals.append(r["total"])
         cpus.append(r["total_cpu"])
+        firsts.append(r["first"])
+        first_cpus.append(r["first_cpu"])
         iteration_solves.append(r["solve"] / r["iterations"])
         print(f"{r['images']:>6} {r['points']:>8} {r['observations']:>9} {r['iterations']:>5} "
               f"{r['solve']:7.2f} ({r['solve_cpu']:6.2f}) {r['total']:7.2f} ({r['total_cpu']:6.2f}) "
               f"{1e6 * r['total'] / r['observations']:5.1f} ({1e6 * r['total_cpu'] / r['observations']:4.1f}) "
+              f"{r['first']:7.2f} ({r['first_cpu']:6.2f}) "
               f"{r['peak_gb']:7.2f} {r['floor']:7.2f} ({r['floor_cpu']:6.2f}) "
               f"{r['solve'] / r['floor']:4.2f} ({r['solve_cpu'] / r['floor_cpu']:4.2f}) {r['floor_dx']:7.1e} "
               f"{r['refvar']:6.3f} {r['route']:>6}", flush=True)
     if len(sizes) > 1:
-        for name, times in (("wall", totals), ("CPU", cpus)):
+        for name, times in (("wall", totals), ("CPU", cpus), ("first-run wall", firsts), ("first-run CPU", first_cpus)):
             per = np.array(times) / np.array(observations)
             slope = np.polyfit(np.log(observations), np.log(times), 1)[0]
             print(f"{name} time with every covariance ~ observations^{slope:.3f} (least squares over {len(sizes)} sizes); "
