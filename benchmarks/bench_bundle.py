@@ -194,6 +194,7 @@ def sparse_child(n_images: int, n_points: int, floor: bool) -> None:
     repeats = 3 if problem.n_observations < 200_000 else 2
     best = first = floor_best = peak = None
     for _ in range(repeats):
+        solution = points = parameters = None  # the last run's memory is free before the next (11M: ~9 GB)
         start, cpu = time.perf_counter(), time.process_time()
         solution = solve_bundle(problem, progress=bar)
         solved, solved_cpu = time.perf_counter() - start, time.process_time() - cpu
