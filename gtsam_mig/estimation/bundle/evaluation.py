@@ -76,8 +76,7 @@ class _Evaluator:
         self.by_image = [self.order[lo:hi] for lo, hi in zip(self.bounds[:-1], self.bounds[1:])]
         self.sorted_points = problem.point_index if self.image_ordered else problem.point_index[self.order]
         self.sorted_measurements = problem.measurements if self.image_ordered else problem.measurements[self.order]
-        self.lower = cholesky_2x2(problem.measurement_covariances)
-        self.whitener = inverse_lower_2x2(self.lower)
+        self.whitener = inverse_lower_2x2(cholesky_2x2(problem.measurement_covariances))
         self.prior_roots = [prior_square_root(img.parameter_covariance) if img.n_parameters else np.zeros((0, 0)) for img in images]
         # correlated groups: one joint prior each (rows R, R'R = C_p,group^+), replacing their members' own
         joint = problem.parameter_correlation
@@ -106,6 +105,12 @@ class _Evaluator:
         rows_of = {key: np.flatnonzero(frame_of == key) for key in crs_of}
         # one frame (the usual case): a slice, so that the per-frame gathers below are views
         self.crs_rows = {key: slice(None) if len(rows) == len(frame_of) else rows for key, rows in rows_of.items()}
+
+    @property
+    def lower(self) -> NDArray[np.float64]:
+        """L with L L' = C_m for every observation (M, 2, 2), made when asked: the covariance passes
+        need it once, the iterations never (32 bytes an observation not kept)."""
+        return cholesky_2x2(self.problem.measurement_covariances)
 
     def evaluate(self, points: NDArray[np.float64], parameters: list[NDArray[np.float64]], partials: bool) -> _Evaluation:
         """Each point is carried into each sensor frame (and, for partials, its frame Jacobian

@@ -68,8 +68,9 @@ DENSE_S_FILL = 0.25
 BANDED_MAX_BLOCK = 256
 #: C_cc is a dense K x K matrix (dense and GTSAM routes); refuse beyond this K (8 K^2 bytes: 3.2 GB at 20,000).
 MAX_COVARIANCE_DIMENSION = 20_000
-#: Points handled at once in the batched products over view groups (bounds their memory to ~0.5 GB).
-POINT_CHUNK = 100_000
+#: Points handled at once in the batched products over view groups: (c k)^2 numbers a point, 33 MB for
+#: 8 views of k = 2 (100,000 took ~0.2 GB and ran 4% slower at 1.1M observations: out of cache).
+POINT_CHUNK = 16_384
 #: Observations per pass where a per-observation product needs its point's block gathered (the
 #: chain rule by the frame Jacobians, T_m = L_j^-1 H_pc,m): the gathered (rows, 3, 3) blocks and the
 #: products stay in cache, and no (M, 3, 3) gather is made (72 bytes an observation at the peak).
