@@ -23,6 +23,7 @@ from gtsam_mig.factors import joint_parameter_prior, prior_square_root
 from gtsam_mig.factors.keys import ground_key, parameter_key
 from gtsam_mig.factors.losses import RobustLoss
 from gtsam_mig.geometry.observations import cholesky_2x2, inverse_lower_2x2
+from gtsam_mig.plumbing import stacked
 from gtsam_mig.plumbing.errors import ConvergenceError, ShapeError
 from gtsam_mig.plumbing.heap import retained_heap
 
@@ -161,9 +162,9 @@ class _Evaluator:
             single = jacobians[id(self.crs_list[0])] if len(self.crs_list) == 1 else None
             for lo in range(0, m, ROW_CHUNK):
                 rows = slice(lo, lo + ROW_CHUNK)
-                chained = wb[rows] if single is None else wb[rows] @ single[p.point_index[rows]]
-                wb[rows] = self.whitener[rows] @ chained
-                wa[rows] = self.whitener[rows] @ wa[rows]
+                chained = wb[rows].copy() if single is None else stacked.matmul(wb[rows], single[p.point_index[rows]])
+                stacked.matmul(self.whitener[rows], chained, out=wb[rows])
+                wa[rows] = stacked.matmul(self.whitener[rows], wa[rows])
         whitened = np.einsum("mij,mj->mi", self.whitener, residual)
         if not np.all(np.isfinite(whitened)):
             raise ConvergenceError("the sensor models returned non-finite image coordinates at the current estimate")

@@ -53,6 +53,7 @@ from threadpoolctl import ThreadpoolController
 
 from gtsam_mig.estimation.bundle.banded import BandedCholesky, BandedLayout, SelectedInverse
 from gtsam_mig.factors.keys import parameter_key
+from gtsam_mig.plumbing import stacked
 from gtsam_mig.plumbing.errors import CovarianceError, DegenerateGeometryError
 
 #: Z is built dense when at least this fraction of its point-image blocks is filled ...
@@ -238,15 +239,15 @@ class NormalEquations:
         `padded` (N, k) marks the padded image dimensions. `joint_priors` are (images, offsets,
         R, residual) of correlated groups: R'R adds to the group's diagonal image blocks and
         gives the off-diagonal blocks :attr:`cross`."""
-        bt = np.swapaxes(wb, 1, 2)
         if np.all(weights == 1.0):  # plain least squares, every observation in the fit: no weighted copies
-            w_wb, w_wa, we = wb, wa, e
+            w, w_wa, we = None, wa, e
         else:
-            w = weights[:, None, None]
-            w_wb, w_wa, we = w * wb, w * wa, weights[:, None] * e
-        h_pp = sum_by(layout.point_index, bt @ w_wb, layout.n_points)
-        h_cc = sum_by(layout.image_index, np.swapaxes(wa, 1, 2) @ w_wa, layout.n_images)
-        h_pc = bt @ w_wa
+            w, w_wa, we = weights, weights[:, None, None] * wa, weights[:, None] * e
+        # B'WB, A'WA and B'WA entry by entry (:mod:`gtsam_mig.plumbing.stacked`: matmul's BLAS call per
+        # 3 x 3 matrix took 3-10x as long)
+        h_pp = sum_by(layout.point_index, stacked.gram(wb, w), layout.n_points)
+        h_cc = sum_by(layout.image_index, stacked.gram(wa, w), layout.n_images)
+        h_pc = stacked.matmul(np.swapaxes(wb, 1, 2), w_wa)
         g_p = sum_by(layout.point_index, np.einsum("mji,mj->mi", wb, we), layout.n_points)
         g_c = sum_by(layout.image_index, np.einsum("mji,mj->mi", wa, we), layout.n_images)
         for j, root, r in point_priors:
@@ -315,7 +316,7 @@ class ReducedSystem:
         self.t = np.empty_like(normal.h_pc)
         for lo in range(0, len(lay.point_index), ROW_CHUNK):
             rows = slice(lo, lo + ROW_CHUNK)
-            np.matmul(self.l_inv[lay.point_index[rows]], normal.h_pc[rows], out=self.t[rows])
+            stacked.matmul(self.l_inv[lay.point_index[rows]], normal.h_pc[rows], out=self.t[rows])
         self._c_cc: NDArray[np.float64] | None = None
         self.banded: BandedCholesky | None = None
         self._selected: SelectedInverse | None = None
