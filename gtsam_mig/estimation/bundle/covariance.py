@@ -20,9 +20,15 @@ from numpy.typing import NDArray
 from gtsam_mig.estimation.bundle.evaluation import _Evaluation, _Evaluator, vectorised_passes
 from gtsam_mig.estimation.bundle.schur import sum_by
 from gtsam_mig.factors.keys import ground_key, parameter_key
+from gtsam_mig.plumbing import stacked
 from gtsam_mig.plumbing.errors import CovarianceError, InputError
 
 _R = TypeVar("_R")
+
+
+def _sandwich(left: NDArray[np.float64], middle: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
+    """left @ middle @ right of stacks, entry by entry (:mod:`gtsam_mig.plumbing.stacked`)."""
+    return stacked.matmul(stacked.matmul(left, middle), right)
 
 
 def _vectorised_pass(method: Callable[..., _R]) -> Callable[..., _R]:
@@ -72,9 +78,9 @@ class _CovarianceEngine:
             return np.array([self.point(j) if self.determined[j] else np.full((3, 3), np.nan) for j in range(len(self.determined))])
         if self._points is None:
             r, lay = self.reduced, self.reduced.layout
-            zcz = sum_by(lay.point_index, self._cross() @ np.swapaxes(r.t, 1, 2), lay.n_points)
+            zcz = sum_by(lay.point_index, stacked.matmul(self._cross(), np.swapaxes(r.t, 1, 2)), lay.n_points)
             inner = np.eye(3) + zcz
-            cov = np.swapaxes(r.l_inv, 1, 2) @ inner @ r.l_inv
+            cov = stacked.matmul(stacked.matmul(np.swapaxes(r.l_inv, 1, 2), inner), r.l_inv)
             cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
             cov[~self.determined] = np.nan
             self._points = cov
@@ -168,7 +174,7 @@ class _CovarianceEngine:
         m, k = len(lay.point_index), lay.k
         if self.method == "schur":
             c_pp = np.nan_to_num(self.points())[lay.point_index]
-            c_xp = -np.swapaxes(self.reduced.l_inv[lay.point_index], 1, 2) @ self._cross()
+            c_xp = -stacked.matmul(np.swapaxes(self.reduced.l_inv[lay.point_index], 1, 2), self._cross())
             return c_pp, c_xp, self._image_blocks()[lay.image_index]
         c_pp, c_xp, c_ii = np.zeros((m, 3, 3)), np.zeros((m, 3, k)), np.zeros((m, k, k))
         for row in range(m):
@@ -192,7 +198,8 @@ class _CovarianceEngine:
         c_pp, c_xp, _ = self.joint_blocks()
         wb, wa = self.evaluation.wb, self.evaluation.wa
         # J' = (L^-1 J)' L' with L the Cholesky factor of C_m: whitened partials back to pixels
-        gain = (c_pp @ np.swapaxes(wb, 1, 2) + c_xp @ np.swapaxes(wa, 1, 2)) @ np.swapaxes(self.evaluator.lower, 1, 2)
+        gain = stacked.matmul(stacked.matmul(c_pp, np.swapaxes(wb, 1, 2)) + stacked.matmul(c_xp, np.swapaxes(wa, 1, 2)),
+                              np.swapaxes(self.evaluator.lower, 1, 2))
         gain[~self.determined[self.evaluator.problem.point_index]] = 0.0
         return gain
 
@@ -201,9 +208,9 @@ class _CovarianceEngine:
         """J C_x J' of every observation in pixels^2, from the (X_j, p_i) joint block only."""
         c_pp, c_xp, c_ii = self.joint_blocks()
         wb, wa = self.evaluation.wb, self.evaluation.wa
-        cross = wb @ c_xp @ np.swapaxes(wa, 1, 2)
-        white = wb @ c_pp @ np.swapaxes(wb, 1, 2) + cross + np.swapaxes(cross, 1, 2) + wa @ c_ii @ np.swapaxes(wa, 1, 2)
+        cross = _sandwich(wb, c_xp, np.swapaxes(wa, 1, 2))
+        white = _sandwich(wb, c_pp, np.swapaxes(wb, 1, 2)) + cross + np.swapaxes(cross, 1, 2) + _sandwich(wa, c_ii, np.swapaxes(wa, 1, 2))
         lower = self.evaluator.lower
-        explained = lower @ white @ np.swapaxes(lower, 1, 2)
+        explained = _sandwich(lower, white, np.swapaxes(lower, 1, 2))
         explained[~self.determined[self.evaluator.problem.point_index]] = 0.0
         return 0.5 * (explained + np.swapaxes(explained, 1, 2))
