@@ -40,3 +40,13 @@ def test_gram_is_the_weighted_symmetric_product():
     assert np.allclose(plain, np.swapaxes(a, 1, 2) @ a, rtol=0, atol=1e-14)
     assert np.allclose(weighted, np.swapaxes(a, 1, 2) @ (w[:, None, None] * a), rtol=0, atol=1e-14)
     assert np.array_equal(weighted, np.swapaxes(weighted, 1, 2))  # mirrored exactly
+
+
+def test_inverse_of_lower_triangular_matrices():
+    rng = np.random.default_rng(10)
+    a = rng.normal(size=(500, 3, 3))
+    lower = np.linalg.cholesky(a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(3))
+    inverse = stacked.inverse_lower_3x3(lower)
+    assert np.allclose(inverse @ lower, np.eye(3), rtol=0, atol=1e-10)
+    assert np.allclose(inverse, np.linalg.inv(lower), rtol=1e-12, atol=1e-12)
+    assert np.all(np.triu(inverse, 1) == 0.0)

@@ -310,7 +310,7 @@ class ReducedSystem:
                 f"ground point {lay.label(bad)} is not determined by its observations (its 3x3 normal block is singular: "
                 "its rays are parallel or it has fewer than two views)"
             ) from exc
-        self.l_inv = np.linalg.inv(lower)                       # L_j^-1, (P, 3, 3)
+        self.l_inv = stacked.inverse_lower_3x3(lower)  # L_j^-1, (P, 3, 3)
         self.u = np.einsum("pij,pj->pi", self.l_inv, normal.g_p)
         k, K = lay.k, lay.n_parameters
         self.t = np.empty_like(normal.h_pc)
