@@ -57,12 +57,16 @@ Run:
 from __future__ import annotations
 
 import argparse
+import hashlib
+import importlib.util
 import os
 import sys
+import tempfile
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import NDArray
@@ -241,12 +245,28 @@ def linearise_image(C, D, meta, j, point, rows, sums, n):
 """
 
 
-def _generated(template: str, name: str, namespace: dict):
-    """Compile one kernel from its template (the RPC's coefficient loads and cubics inserted)."""
-    source = template.format(loads="\n".join(_loads("    ")), constants="\n".join("    " + c for c in _CONSTANTS),
-                             core="\n".join(_core_source("        ")), image="\n".join(_image_source("        ")))
-    exec(compile(source, f"<floor_second_opinion {name}>", "exec"), namespace)  # noqa: S102 - our own template
-    return njit(inline="always", error_model="numpy")(namespace[name])
+def _generated_kernels(namespace: dict) -> ModuleType:
+    """The kernels' source (the templates with the RPC's coefficient loads and cubics inserted)
+    written once to a file named by its hash in the temporary directory and imported from there,
+    so that numba can cache what calls them (an exec'd function has no file to cache against)."""
+    source = "import numpy as np\n\n" + "\n".join(
+        template.format(loads="\n".join(_loads("    ")), constants="\n".join("    " + c for c in _CONSTANTS),
+                        core="\n".join(_core_source("        ")), image="\n".join(_image_source("        ")))
+        for template in (_EVALUATE, _START, _LINEARISE))
+    folder = Path(tempfile.gettempdir()) / "gtsam_mig_floor_second_opinion"
+    folder.mkdir(exist_ok=True)
+    path = folder / f"kernels_{hashlib.sha1(source.encode()).hexdigest()[:16]}.py"
+    if not path.exists():
+        scratch = path.with_suffix(f".{os.getpid()}.tmp")
+        scratch.write_text(source)
+        scratch.replace(path)  # atomic: a concurrent run sees the whole file or none
+    spec = importlib.util.spec_from_file_location(f"floor_second_opinion_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    vars(module).update(namespace)
+    for name in ("evaluate_image", "start_image", "linearise_image"):
+        setattr(module, name, njit(inline="always", error_model="numpy")(getattr(module, name)))
+    return module
 
 
 @dataclass(frozen=True)
@@ -369,12 +389,10 @@ if njit is not None:
         return (c00, c01, c02, c11, c12, c22, c00 * g0 + c01 * g1 + c02 * g2, c01 * g0 + c11 * g1 + c12 * g2,
                 c02 * g0 + c12 * g1 + c22 * g2)
 
-    _namespace = {"np": np, "small_sin_cos": small_sin_cos, "BLOCK": BLOCK}
-    evaluate_image = _generated(_EVALUATE, "evaluate_image", _namespace)
-    start_image = _generated(_START, "start_image", _namespace)
-    linearise_image = _generated(_LINEARISE, "linearise_image", _namespace)
+    _kernels = _generated_kernels({"small_sin_cos": small_sin_cos, "BLOCK": BLOCK})
+    evaluate_image, start_image, linearise_image = _kernels.evaluate_image, _kernels.start_image, _kernels.linearise_image
 
-    @njit(error_model="numpy")
+    @njit(error_model="numpy", cache=True)
     def rows_of(measurements, covariances, parameter_covariance, J, first, n, rows):
         """A block's rows (grid rows (first + k) J + j) as rows[(5 j + c) BLOCK + k]: the
         measurement (c = 0, 1) and 1/l11, l21, 1/l22 of L L' = W^-1 = C_m + A C_p A' (c = 2, 3, 4)."""
@@ -437,7 +455,7 @@ if njit is not None:
         return solve_3x3(sums[k], sums[BLOCK + k], sums[2 * BLOCK + k], sums[3 * BLOCK + k], sums[4 * BLOCK + k],
                          sums[5 * BLOCK + k], 0.0, 0.0, 0.0)
 
-    @njit(error_model="numpy")
+    @njit(error_model="numpy", cache=True)
     def linearise_block(C, D, meta, J, n, frame, x, semi_major, e2, ref, rows, point, sums, flags):
         """All rows of a block at the ENU points x[c BLOCK + k] of their start frames: the points'
         geodetic coordinates and Jacobians, then image by image the RPC and the normal equations'
@@ -449,7 +467,7 @@ if njit is not None:
         for j in range(J):
             linearise_image(C, D, meta, j, point, rows, sums, n)
 
-    @njit(error_model="numpy")
+    @njit(error_model="numpy", cache=True)
     def floor_points(C, D, Q, meta, measurements, covariances, parameter_covariance, J, n_points, start_tolerance,
                      semi_major, e2, lon_ref, lat_ref, ecef, covariance, iterations, off_path, record, recorded, counts):
         """The second-opinion floor over all points (see the module docstring), BLOCK points at a
@@ -568,7 +586,17 @@ if njit is not None:
                 if not (np.isfinite(ex) and np.isfinite(out[0, 0]) and np.isfinite(out[1, 1]) and np.isfinite(out[2, 2])):
                     off_path[p] = True
 
-    @njit(error_model="numpy")
+    @njit(error_model="numpy", cache=True)
+    def evaluate_rows(C, D, meta, j, ground, first, out, n):
+        """:func:`evaluate_image` alone (for tests)."""
+        evaluate_image(C, D, meta, j, ground, first, out, n)
+
+    @njit(error_model="numpy", cache=True)
+    def start_rows(C, D, Q, meta, j, rows, rays, n, semi_major, e2):
+        """:func:`start_image` alone on one block (for :func:`start_residuals`)."""
+        start_image(C, D, Q, meta, j, rows, rays, n, 1e-3, semi_major, e2, SERIES_LIMIT)
+
+    @njit(error_model="numpy", cache=True)
     def _record(point, J, n, lon_ref, lat_ref, recorded, counts):
         """The evaluation points of one linearisation of a block, per image (untimed runs only)."""
         for j in range(J):
@@ -579,7 +607,7 @@ if njit is not None:
                 recorded[j, 2, at] = point[2 * BLOCK + k]
                 counts[j] += 1
 
-    @njit(error_model="numpy")
+    @njit(error_model="numpy", cache=True)
     def replay_evaluations(C, D, meta, recorded, counts):
         """The recorded evaluations alone through the floor's RPC function (:func:`evaluate_image`),
         per image in blocks of BLOCK points; a checksum of one evaluation per block (the outputs
@@ -667,8 +695,7 @@ def start_residuals(batch: BatchObservations) -> NDArray[np.float64]:
         rows_of(measurements, covariances, t.parameter_covariance, J, first, m, rows)
         for j, sensor in enumerate(batch.sensors):
             rpc = sensor.rpc if isinstance(sensor, BiasedRPCModel) else sensor
-            start_image(t.C, t.D, t.Q, t.meta, j, rows, rays, m, 1e-3, WGS84.semi_major_m, WGS84.eccentricity_squared,
-                        SERIES_LIMIT)
+            start_rows(t.C, t.D, t.Q, t.meta, j, rows, rays, m, WGS84.semi_major_m, WGS84.eccentricity_squared)
             targets = measurements[(first + np.arange(m)) * J + j] - t.meta[j, BIAS_S:BIAS_L + 1]
             guess = rays[(9 * j + 7) * BLOCK:(9 * j + 9) * BLOCK].reshape(2, BLOCK)[:, :m]
             ground = _stepped_ground(rpc, targets, guess[0], guess[1], t.meta[j])
