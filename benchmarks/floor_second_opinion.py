@@ -169,12 +169,12 @@ def start_image(C, D, Q, meta, j, rows, rays, n, tolerance, semi_major, e2, limi
     one_e2 = 1.0 - e2
     to_rad = np.pi / 180.0
     for k in range(n):
-        t0 = rows[j * 5 * BLOCK + k] - bias_s; t1 = rows[(j * 5 + 1) * BLOCK + k] - bias_l
+        t0 = rows[k] - bias_s; t1 = rows[BLOCK + k] - bias_l
         u = (t0 - s_off) / s_scale; v = (t1 - l_off) / l_scale
         uu = u * u; uv = u * v; vv = v * v
         L = q00 + q01 * u + q02 * v + q03 * uu + q04 * uv + q05 * vv + q06 * uu * u + q07 * uu * v + q08 * u * vv + q09 * vv * v
         P = q10 + q11 * u + q12 * v + q13 * uu + q14 * uv + q15 * vv + q16 * uu * u + q17 * uu * v + q18 * u * vv + q19 * vv * v
-        rays[(j * 9 + 7) * BLOCK + k] = L; rays[(j * 9 + 8) * BLOCK + k] = P
+        rays[7 * BLOCK + k] = L; rays[8 * BLOCK + k] = P
 {core}
 {image}
         r0 = t0 - x; r1 = t1 - y
@@ -192,16 +192,16 @@ def start_image(C, D, Q, meta, j, rows, rays, n, tolerance, semi_major, e2, limi
         sp = s_lat * cp_ + c_lat * sp_; cp = c_lat * cp_ - s_lat * sp_
         w2 = 1.0 - e2 * sp * sp
         prime = semi_major / np.sqrt(w2)
-        rays[j * 9 * BLOCK + k] = (prime + href) * cp * cl; rays[(j * 9 + 1) * BLOCK + k] = (prime + href) * cp * sl
-        rays[(j * 9 + 2) * BLOCK + k] = (prime * one_e2 + href) * sp
+        rays[k] = (prime + href) * cp * cl; rays[BLOCK + k] = (prime + href) * cp * sl
+        rays[2 * BLOCK + k] = (prime * one_e2 + href) * sp
         along_parallel = (prime + href) * cp * rate0
         along_meridian = (semi_major * one_e2 / (w2 * np.sqrt(w2)) + href) * rate1
         a0 = -along_parallel * sl - along_meridian * sp * cl + rate2 * cp * cl
         a1 = along_parallel * cl - along_meridian * sp * sl + rate2 * cp * sl
         a2 = along_meridian * cp + rate2 * sp
         norm = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        rays[(j * 9 + 3) * BLOCK + k] = a0 / norm; rays[(j * 9 + 4) * BLOCK + k] = a1 / norm; rays[(j * 9 + 5) * BLOCK + k] = a2 / norm
-        rays[(j * 9 + 6) * BLOCK + k] = max(max(abs(r0), abs(r1)) / tolerance, max(abs(dl), abs(dp)) / limit)
+        rays[3 * BLOCK + k] = a0 / norm; rays[4 * BLOCK + k] = a1 / norm; rays[5 * BLOCK + k] = a2 / norm
+        rays[6 * BLOCK + k] = max(max(abs(r0), abs(r1)) / tolerance, max(abs(dl), abs(dp)) / limit)
 """
 
 _LINEARISE = """
@@ -219,7 +219,7 @@ def linearise_image(C, D, meta, j, point, rows, sums, n):
         L = (point[k] - l_shift) * i_lon; P = (point[BLOCK + k] - p_shift) * i_lat; H = (point[2 * BLOCK + k] - h_off) * i_h
 {core}
 {image}
-        r0 = x + bias_s - rows[j * 5 * BLOCK + k]; r1 = y + bias_l - rows[(j * 5 + 1) * BLOCK + k]
+        r0 = x + bias_s - rows[k]; r1 = y + bias_l - rows[BLOCK + k]
         gx0 = bx0 * i_lon; gx1 = bx1 * i_lat; gx2 = bx2 * i_h
         gy0 = by0 * i_lon; gy1 = by1 * i_lat; gy2 = by2 * i_h
         b0 = gx0 * point[3 * BLOCK + k] + gx1 * point[6 * BLOCK + k] + gx2 * point[9 * BLOCK + k]
@@ -228,7 +228,7 @@ def linearise_image(C, D, meta, j, point, rows, sums, n):
         b3 = gy0 * point[3 * BLOCK + k] + gy1 * point[6 * BLOCK + k] + gy2 * point[9 * BLOCK + k]
         b4 = gy0 * point[4 * BLOCK + k] + gy1 * point[7 * BLOCK + k] + gy2 * point[10 * BLOCK + k]
         b5 = gy0 * point[5 * BLOCK + k] + gy1 * point[8 * BLOCK + k] + gy2 * point[11 * BLOCK + k]
-        i11 = rows[(j * 5 + 2) * BLOCK + k]; l21 = rows[(j * 5 + 3) * BLOCK + k]; i22 = rows[(j * 5 + 4) * BLOCK + k]
+        i11 = rows[2 * BLOCK + k]; l21 = rows[3 * BLOCK + k]; i22 = rows[4 * BLOCK + k]
         w0 = r0 * i11; w1 = (r1 - l21 * w0) * i22
         t0 = b0 * i11; t1 = b1 * i11; t2 = b2 * i11
         s0 = (b3 - l21 * t0) * i22; s1 = (b4 - l21 * t1) * i22; s2 = (b5 - l21 * t2) * i22
@@ -465,15 +465,18 @@ if njit is not None:
                                               ref[1], ref[2], ref[3], point) / SERIES_LIMIT)
         sums[:] = 0.0
         for j in range(J):
-            linearise_image(C, D, meta, j, point, rows, sums, n)
+            linearise_image(C, D, meta, j, point, rows[5 * j * BLOCK:5 * (j + 1) * BLOCK], sums, n)
 
     @njit(error_model="numpy", cache=True)
     def floor_points(C, D, Q, meta, measurements, covariances, parameter_covariance, J, n_points, start_tolerance,
-                     semi_major, e2, lon_ref, lat_ref, ecef, covariance, iterations, off_path, record, recorded, counts):
+                     semi_major, e2, lon_ref, lat_ref, ecef, covariance, iterations, off_path, record, recorded, counts,
+                     stages):
         """The second-opinion floor over all points (see the module docstring), BLOCK points at a
         time: ECEF solutions, C^g in ENU at them, iterations, and off_path[k] = True for points not
         on the fast path (their outputs unset). With `record`, every RPC evaluation's (lon, lat,
-        h) goes to recorded[j, :, counts[j]] (counts per image)."""
+        h) goes to recorded[j, :, counts[j]] (counts per image). `stages` < 6 stops each block after
+        that many of its stages (--breakdown): the rows, their rays, the frames, the first and the
+        second linearisation."""
         rows = np.empty(5 * J * BLOCK)
         rays = np.empty(9 * J * BLOCK)
         frame = np.empty(12 * BLOCK)
@@ -489,9 +492,12 @@ if njit is not None:
         for first in range(0, n_points, BLOCK):
             n = min(BLOCK, n_points - first)
             rows_of(measurements, covariances, parameter_covariance, J, first, n, rows)
+            if stages == 1:
+                continue
             # -- the start: per image the rays of the block's rows, then each point's intersection
             for j in range(J):
-                start_image(C, D, Q, meta, j, rows, rays, n, start_tolerance, semi_major, e2, SERIES_LIMIT)
+                start_image(C, D, Q, meta, j, rows[5 * j * BLOCK:5 * (j + 1) * BLOCK], rays[9 * j * BLOCK:9 * (j + 1) * BLOCK],
+                            n, start_tolerance, semi_major, e2, SERIES_LIMIT)
             if record:
                 for j in range(J):
                     for k in range(n):
@@ -500,15 +506,17 @@ if njit is not None:
                         recorded[j, 1, at] = meta[j, 2] + rays[(9 * j + 8) * BLOCK + k] * meta[j, 3]
                         recorded[j, 2, at] = meta[j, 4] + meta[j, 12] * meta[j, 5]
                         counts[j] += 1
+            if stages == 2:
+                continue
             flags[:] = 0.0
             sums0[:] = 0.0
             for j in range(J):  # sum_i (I - u u') and sum_i (I - u u') p_i, p about the first ray's point
-                at = 9 * j * BLOCK
+                ray = rays[9 * j * BLOCK:9 * (j + 1) * BLOCK]
                 for k in range(n):
-                    u0, u1, u2 = rays[at + 3 * BLOCK + k], rays[at + 4 * BLOCK + k], rays[at + 5 * BLOCK + k]
-                    p0 = rays[at + k] - rays[k]
-                    p1 = rays[at + BLOCK + k] - rays[BLOCK + k]
-                    p2 = rays[at + 2 * BLOCK + k] - rays[2 * BLOCK + k]
+                    u0, u1, u2 = ray[3 * BLOCK + k], ray[4 * BLOCK + k], ray[5 * BLOCK + k]
+                    p0 = ray[k] - rays[k]
+                    p1 = ray[BLOCK + k] - rays[BLOCK + k]
+                    p2 = ray[2 * BLOCK + k] - rays[2 * BLOCK + k]
                     along = u0 * p0 + u1 * p1 + u2 * p2
                     sums0[k] += 1.0 - u0 * u0
                     sums0[BLOCK + k] -= u0 * u1
@@ -519,7 +527,7 @@ if njit is not None:
                     sums0[6 * BLOCK + k] += p0 - u0 * along
                     sums0[7 * BLOCK + k] += p1 - u1 * along
                     sums0[8 * BLOCK + k] += p2 - u2 * along
-                    flags[k] = max(flags[k], rays[at + 6 * BLOCK + k])
+                    flags[k] = max(flags[k], ray[6 * BLOCK + k])
             for k in range(n):  # the intersection: the start frame's origin, and its east, north, up axes
                 _, _, _, _, _, _, d0, d1, d2 = _solve(sums0, k, True)
                 ox, oy, oz = rays[k] + d0, rays[BLOCK + k] + d1, rays[2 * BLOCK + k] + d2
@@ -528,16 +536,22 @@ if njit is not None:
                 frame[3 * BLOCK + k], frame[4 * BLOCK + k], frame[5 * BLOCK + k] = -sl, cl, 0.0
                 frame[6 * BLOCK + k], frame[7 * BLOCK + k], frame[8 * BLOCK + k] = -sp * cl, -sp * sl, cp
                 frame[9 * BLOCK + k], frame[10 * BLOCK + k], frame[11 * BLOCK + k] = cp * cl, cp * sl, sp
+            if stages == 3:
+                continue
             # -- Gauss-Newton: the linearisation at the start (x = 0), its step, the trial point's
             x[:] = 0.0
             linearise_block(C, D, meta, J, n, frame, x, semi_major, e2, ref, rows, point, sums0, flags)
             if record:
                 _record(point, J, n, lon_ref, lat_ref, recorded, counts)
+            if stages == 4:
+                continue
             for k in range(n):
                 _, _, _, _, _, _, x[k], x[BLOCK + k], x[2 * BLOCK + k] = _solve(sums0, k, True)
             linearise_block(C, D, meta, J, n, frame, x, semi_major, e2, ref, rows, point, sums1, flags)
             if record:
                 _record(point, J, n, lon_ref, lat_ref, recorded, counts)
+            if stages == 5:
+                continue
             # -- the tests, the second step and C^g at the last linearisation, in ENU at the solution
             for k in range(n):
                 p = first + k
@@ -594,7 +608,8 @@ if njit is not None:
     @njit(error_model="numpy", cache=True)
     def start_rows(C, D, Q, meta, j, rows, rays, n, semi_major, e2):
         """:func:`start_image` alone on one block (for :func:`start_residuals`)."""
-        start_image(C, D, Q, meta, j, rows, rays, n, 1e-3, semi_major, e2, SERIES_LIMIT)
+        start_image(C, D, Q, meta, j, rows[5 * j * BLOCK:5 * (j + 1) * BLOCK], rays[9 * j * BLOCK:9 * (j + 1) * BLOCK], n,
+                    1e-3, semi_major, e2, SERIES_LIMIT)
 
     @njit(error_model="numpy", cache=True)
     def _record(point, J, n, lon_ref, lat_ref, recorded, counts):
@@ -650,8 +665,8 @@ def grid_images(batch: BatchObservations) -> int:
     return J
 
 
-def second_opinion_floor(batch: BatchObservations, *, start_tolerance: float = 1e-3,
-                         record: bool = False) -> FloorResult:
+def second_opinion_floor(batch: BatchObservations, *, start_tolerance: float = 1e-3, record: bool = False,
+                         stages: int = 6) -> FloorResult:
     """Geoposition every point of `batch` with the second-opinion floor: the tables, the fused
     loops over blocks of BLOCK points, and geoposition_many for the points off the fast path.
     With `record` the evaluation points are kept for the replays (an untimed run)."""
@@ -665,7 +680,9 @@ def second_opinion_floor(batch: BatchObservations, *, start_tolerance: float = 1
     floor_points(tables.C, tables.D, tables.Q, tables.meta, np.ascontiguousarray(batch.measurements, dtype=float),
                  np.ascontiguousarray(batch.measurement_covariances, dtype=float), tables.parameter_covariance, J, n,
                  start_tolerance, WGS84.semi_major_m, WGS84.eccentricity_squared, tables.reference[0],
-                 tables.reference[1], ecef, covariance, iterations, off_path, record, recorded, counts)
+                 tables.reference[1], ecef, covariance, iterations, off_path, record, recorded, counts, stages)
+    if stages < 6:  # a partial run (--breakdown): no answer
+        return FloorResult(ecef, covariance, iterations, 0, counts)
     if off_path.any():  # the rare points off the fast path: the batch itself, for the same answer
         rows = np.flatnonzero(np.repeat(off_path, J))
         points = np.flatnonzero(off_path)
