@@ -65,6 +65,7 @@ import tempfile
 import time
 import warnings
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from types import ModuleType
 
@@ -398,16 +399,16 @@ if njit is not None:
         measurement (c = 0, 1) and 1/l11, l21, 1/l22 of L L' = W^-1 = C_m + A C_p A' (c = 2, 3, 4)."""
         for j in range(J):
             p00, p10, p11 = parameter_covariance[j, 0, 0], parameter_covariance[j, 1, 0], parameter_covariance[j, 1, 1]
-            at = 5 * j * BLOCK
+            row = rows[5 * j * BLOCK:5 * (j + 1) * BLOCK]
             for k in range(n):
                 q = (first + k) * J + j
                 l11 = np.sqrt(covariances[q, 0, 0] + p00)
                 l21 = (covariances[q, 1, 0] + p10) / l11
-                rows[at + k] = measurements[q, 0]
-                rows[at + BLOCK + k] = measurements[q, 1]
-                rows[at + 2 * BLOCK + k] = 1.0 / l11
-                rows[at + 3 * BLOCK + k] = l21
-                rows[at + 4 * BLOCK + k] = 1.0 / np.sqrt(covariances[q, 1, 1] + p11 - l21 * l21)
+                row[k] = measurements[q, 0]
+                row[BLOCK + k] = measurements[q, 1]
+                row[2 * BLOCK + k] = 1.0 / l11
+                row[3 * BLOCK + k] = l21
+                row[4 * BLOCK + k] = 1.0 / np.sqrt(covariances[q, 1, 1] + p11 - l21 * l21)
 
     @njit(inline="always", error_model="numpy")
     def point_at(frame, x0, x1, x2, k, semi_major, e2, s_ref, c_ref, sp_ref, cp_ref, point):
@@ -485,7 +486,6 @@ if njit is not None:
         sums1 = np.empty(10 * BLOCK)
         x = np.zeros(3 * BLOCK)
         flags = np.empty(BLOCK)
-        m = np.empty((3, 3))
         to_rad = np.pi / 180.0
         ref = np.array([np.sin(lon_ref * to_rad), np.cos(lon_ref * to_rad), np.sin(lat_ref * to_rad),
                         np.cos(lat_ref * to_rad)])
@@ -552,53 +552,61 @@ if njit is not None:
                 _record(point, J, n, lon_ref, lat_ref, recorded, counts)
             if stages == 5:
                 continue
-            # -- the tests, the second step and C^g at the last linearisation, in ENU at the solution
+            # -- the tests, the second step and C^g at the last linearisation, in ENU at the solution:
+            # branch-free (selects), so that this loop too runs on vectors
+            tolerance2 = SIGMA_TOLERANCE**2
             for k in range(n):
-                p = first + k
                 d0, d1, d2 = x[k], x[BLOCK + k], x[2 * BLOCK + k]
                 drop = d0 * sums0[6 * BLOCK + k] + d1 * sums0[7 * BLOCK + k] + d2 * sums0[8 * BLOCK + k]  # d'N d
-                last = sums0
-                iterations[p] = 1
-                if not (np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= STEP_TOLERANCE or drop <= SIGMA_TOLERANCE**2):
-                    error = 0.5 * sums0[9 * BLOCK + k]
-                    if not 0.5 * sums1[9 * BLOCK + k] <= error * (1.0 + ERROR_NOISE) + ERROR_NOISE:
-                        off_path[p] = True  # a step to halve
-                        continue
-                    last = sums1
-                    _, _, _, _, _, _, e0, e1, e2_ = _solve(sums1, k, True)
-                    drop = e0 * sums1[6 * BLOCK + k] + e1 * sums1[7 * BLOCK + k] + e2_ * sums1[8 * BLOCK + k]
-                    if not (np.sqrt(e0 * e0 + e1 * e1 + e2_ * e2_) <= STEP_TOLERANCE or drop <= SIGMA_TOLERANCE**2):
-                        off_path[p] = True  # a third iteration
-                        continue
-                    d0, d1, d2 = d0 + e0, d1 + e1, d2 + e2_
-                    iterations[p] = 2
-                if not flags[k] <= 1.0:
-                    off_path[p] = True  # a start not certainly within 1e-6 px, or a series beyond its range
-                    continue
-                c00, c01, c02, c11, c12, c22, _, _, _ = _solve(last, k, False)
+                first_done = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= STEP_TOLERANCE or drop <= tolerance2
+                error = 0.5 * sums0[9 * BLOCK + k]
+                accepted = 0.5 * sums1[9 * BLOCK + k] <= error * (1.0 + ERROR_NOISE) + ERROR_NOISE
+                c00, c01, c02, c11, c12, c22, e0, e1, e2_ = _solve(sums1, k, True)
+                drop = e0 * sums1[6 * BLOCK + k] + e1 * sums1[7 * BLOCK + k] + e2_ * sums1[8 * BLOCK + k]
+                second_done = np.sqrt(e0 * e0 + e1 * e1 + e2_ * e2_) <= STEP_TOLERANCE or drop <= tolerance2
+                # off the fast path: a step to halve, a third iteration, a start not certainly within
+                # 1e-6 px or a series beyond its range
+                off = not (first_done or (accepted and second_done)) or not flags[k] <= 1.0
+                if first_done:  # C^g from the start's linearisation, the point one step from it
+                    c00, c01, c02, c11, c12, c22, _, _, _ = _solve(sums0, k, False)
+                    e0 = e1 = e2_ = 0.0
+                d0, d1, d2 = d0 + e0, d1 + e1, d2 + e2_
+                iterations[first + k] = 1 if first_done else 2
                 ex = frame[k] + d0 * frame[3 * BLOCK + k] + d1 * frame[6 * BLOCK + k] + d2 * frame[9 * BLOCK + k]
                 ey = frame[BLOCK + k] + d0 * frame[4 * BLOCK + k] + d1 * frame[7 * BLOCK + k] + d2 * frame[10 * BLOCK + k]
                 ez = frame[2 * BLOCK + k] + d0 * frame[5 * BLOCK + k] + d1 * frame[8 * BLOCK + k] + d2 * frame[11 * BLOCK + k]
-                ecef[p, 0], ecef[p, 1], ecef[p, 2] = ex, ey, ez
                 sl, cl, sp, cp, _ = geodetic_of(ex, ey, ez, semi_major, e2)
-                # M = R_start R_solution' (column a: the solution's axis a in the start frame); C = M' C^g M
-                e0, e1, e2_ = -sl, cl, 0.0
-                f0, f1, f2 = -sp * cl, -sp * sl, cp
-                g0, g1, g2 = cp * cl, cp * sl, sp
-                for i in range(3):
-                    a0, a1, a2 = frame[(3 + 3 * i) * BLOCK + k], frame[(4 + 3 * i) * BLOCK + k], frame[(5 + 3 * i) * BLOCK + k]
-                    m[i, 0] = a0 * e0 + a1 * e1 + a2 * e2_
-                    m[i, 1] = a0 * f0 + a1 * f1 + a2 * f2
-                    m[i, 2] = a0 * g0 + a1 * g1 + a2 * g2
+                # M = R_start R_solution' (M[i, a]: the start's axis i . the solution's axis a); C = M' C^g M
+                a0, a1 = frame[3 * BLOCK + k], frame[4 * BLOCK + k]
+                b0, b1, b2 = frame[6 * BLOCK + k], frame[7 * BLOCK + k], frame[8 * BLOCK + k]
+                g0, g1, g2 = frame[9 * BLOCK + k], frame[10 * BLOCK + k], frame[11 * BLOCK + k]
+                n0, n1, n2 = -sp * cl, -sp * sl, cp
+                u0, u1, u2 = cp * cl, cp * sl, sp
+                m00, m01, m02 = -a0 * sl + a1 * cl, a0 * n0 + a1 * n1, a0 * u0 + a1 * u1
+                m10, m11, m12 = -b0 * sl + b1 * cl, b0 * n0 + b1 * n1 + b2 * n2, b0 * u0 + b1 * u1 + b2 * u2
+                m20, m21, m22 = -g0 * sl + g1 * cl, g0 * n0 + g1 * n1 + g2 * n2, g0 * u0 + g1 * u1 + g2 * u2
+                v00 = c00 * m00 + c01 * m10 + c02 * m20  # C^g M, column by column
+                v10 = c01 * m00 + c11 * m10 + c12 * m20
+                v20 = c02 * m00 + c12 * m10 + c22 * m20
+                v01 = c00 * m01 + c01 * m11 + c02 * m21
+                v11 = c01 * m01 + c11 * m11 + c12 * m21
+                v21 = c02 * m01 + c12 * m11 + c22 * m21
+                v02 = c00 * m02 + c01 * m12 + c02 * m22
+                v12 = c01 * m02 + c11 * m12 + c12 * m22
+                v22 = c02 * m02 + c12 * m12 + c22 * m22
+                q00 = m00 * v00 + m10 * v10 + m20 * v20
+                q01 = m00 * v01 + m10 * v11 + m20 * v21
+                q02 = m00 * v02 + m10 * v12 + m20 * v22
+                q11 = m01 * v01 + m11 * v11 + m21 * v21
+                q12 = m01 * v02 + m11 * v12 + m21 * v22
+                q22 = m02 * v02 + m12 * v12 + m22 * v22
+                p = first + k
+                ecef[p, 0], ecef[p, 1], ecef[p, 2] = ex, ey, ez
                 out = covariance[p]
-                for a in range(3):
-                    v0 = c00 * m[0, a] + c01 * m[1, a] + c02 * m[2, a]  # C^g M[:, a]
-                    v1 = c01 * m[0, a] + c11 * m[1, a] + c12 * m[2, a]
-                    v2 = c02 * m[0, a] + c12 * m[1, a] + c22 * m[2, a]
-                    for b in range(a + 1):
-                        out[a, b] = out[b, a] = m[0, b] * v0 + m[1, b] * v1 + m[2, b] * v2
-                if not (np.isfinite(ex) and np.isfinite(out[0, 0]) and np.isfinite(out[1, 1]) and np.isfinite(out[2, 2])):
-                    off_path[p] = True
+                out[0, 0], out[0, 1], out[0, 2] = q00, q01, q02
+                out[1, 0], out[1, 1], out[1, 2] = q01, q11, q12
+                out[2, 0], out[2, 1], out[2, 2] = q02, q12, q22
+                off_path[p] = off or not (np.isfinite(ex + ey + ez) and np.isfinite(q00 + q11 + q22))
 
     @njit(error_model="numpy", cache=True)
     def evaluate_rows(C, D, meta, j, ground, first, out, n):
@@ -695,17 +703,17 @@ def second_opinion_floor(batch: BatchObservations, *, start_tolerance: float = 1
                        recorded if record else None)
 
 
-def start_residuals(batch: BatchObservations) -> NDArray[np.float64]:
-    """Per row (image, point), the image residual (px, the larger coordinate) at the start's
-    image-to-ground point -- one Newton step from the fast path's evaluation at the cubic
-    inverse's guess -- by RPCModel.project and ground_to_image: what the batch's Newton iteration
-    holds below 1e-6 px."""
+def start_residuals(batch: BatchObservations) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per row (image, point), the image residual (px, the larger coordinate) at the cubic
+    inverse's guess and at the start's image-to-ground point -- one Newton step from the fast
+    path's evaluation at the guess -- by RPCModel.project and ground_to_image: the second is what
+    the batch's Newton iteration holds below 1e-6 px."""
     J = grid_images(batch)
     t = tables_of(batch.sensors)
     n = batch.n_points
     measurements = np.ascontiguousarray(batch.measurements, dtype=float)
     covariances = np.ascontiguousarray(batch.measurement_covariances, dtype=float)
-    worst = np.empty((J, n))
+    worst, guessed = np.empty((J, n)), np.empty((J, n))
     rows, rays = np.empty(5 * J * BLOCK), np.empty(9 * J * BLOCK)
     for first in range(0, n, BLOCK):
         m = min(BLOCK, n - first)
@@ -715,13 +723,15 @@ def start_residuals(batch: BatchObservations) -> NDArray[np.float64]:
             start_rows(t.C, t.D, t.Q, t.meta, j, rows, rays, m, WGS84.semi_major_m, WGS84.eccentricity_squared)
             targets = measurements[(first + np.arange(m)) * J + j] - t.meta[j, BIAS_S:BIAS_L + 1]
             guess = rays[(9 * j + 7) * BLOCK:(9 * j + 9) * BLOCK].reshape(2, BLOCK)[:, :m]
-            ground = _stepped_ground(rpc, targets, guess[0], guess[1], t.meta[j])
+            ground, at_guess = _stepped_ground(rpc, targets, guess[0], guess[1], t.meta[j])
             worst[j, first:first + m] = np.abs(rpc.ground_to_image(ground) - targets).max(axis=1)
-    return worst
+            guessed[j, first:first + m] = np.abs(at_guess).max(axis=1)
+    return guessed, worst
 
 
-def _stepped_ground(rpc: RPCModel, targets, L, P, meta) -> NDArray[np.float64]:
-    """The start's ground point: one Newton step (RPCModel.project's partials) from the guess (L, P)."""
+def _stepped_ground(rpc: RPCModel, targets, L, P, meta) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The start's ground point, one Newton step (RPCModel.project's partials) from the guess
+    (L, P), and the image residual at the guess."""
     c = rpc.coefficients
     href = meta[H_OFF] + meta[H_REF] * meta[H_SCALE]
     ground = np.column_stack([c.lon_offset + L * c.lon_scale, c.lat_offset + P * c.lat_scale, np.full(len(L), href)])
@@ -729,7 +739,7 @@ def _stepped_ground(rpc: RPCModel, targets, L, P, meta) -> NDArray[np.float64]:
     residual = targets - projection.image
     step = np.linalg.solve(projection.ground_partials[:, :, :2], residual[:, :, None])[:, :, 0]
     ground[:, :2] += step
-    return ground
+    return ground, residual
 
 
 def agreement(found: FloorResult, points) -> tuple[float, float, bool]:
@@ -755,6 +765,7 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=100_000)
     parser.add_argument("--images", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=3, help="runs of each timing; the fastest counts (default 3)")
+    parser.add_argument("--breakdown", action="store_true", help="also time the floor stopped after each stage")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     if njit is None:
@@ -792,8 +803,10 @@ def main() -> None:
         timed("numpy", lambda: numpy_replay(rpcs, recorded.recorded))
         timed("batch evals", lambda: replay(calls))
         points = timed("batch", lambda: geoposition_many(batch)).points
+        for stages in range(1, 6) if args.breakdown else ():
+            timed(f"stages {stages}", partial(second_opinion_floor, batch, stages=stages))
     moved, relative, same_iterations = agreement(found, points)
-    residual = start_residuals(batch).max()
+    guessed, residual = (r.max() for r in start_residuals(batch))
     observations = len(batch)
     own = int(recorded.evaluations.sum())
     what = {
@@ -819,6 +832,8 @@ def main() -> None:
     ratio("floor", "batch evals", "floor / the batch's RPC evals replayed (the issue's denominator)")
     ratio("batch", "batch evals", "batch / the batch's RPC evals replayed (bench_batch's ratio)")
     ratio("batch", "floor", "batch / floor")
+    print(f"  {'floor / its own compiled evals had it made the batch ' + format(batch_evaluations / observations, '.2f') + ' per obs':<62}"
+          f"{floor / (best['own'][1] * batch_evaluations / own):>7.2f}")
     per_eval = best["own"][1] / own * 1e9
     print(f"RPC evaluations per observation: floor {own / observations:.2f} (start 1, iteration 2), batch "
           f"{batch_evaluations / observations:.2f}; {per_eval:.1f} ns per compiled evaluation, "
@@ -826,8 +841,20 @@ def main() -> None:
           f"observation; room under 2.0x the batch's RPC evals: {2 * best['batch evals'][1] - floor:.3f} CPU s")
     print(f"agreement with geoposition_many: points within {moved:.1e} m, covariances within {relative:.1e} relative, "
           f"iterations equal: {same_iterations}; points off the fast path (solved by geoposition_many): "
-          f"{found.off_path}; start's image residual at most {residual:.1e} px; load average "
+          f"{found.off_path}; start's image residual at most {guessed:.1e} px at the cubic inverse's guess, "
+          f"{residual:.1e} px after its Newton step; load average "
           f"{os.getloadavg()[0]:.2f} at the end")
+    if args.breakdown:
+        print("\nwhere the floor's time goes (--breakdown: the floor stopped after each stage, fastest of "
+              f"{args.repeats}; each row the difference to the row above):")
+        labels = ["tables, rows' measurements and whitening", "start: per row cubic guess, 1 RPC eval, Newton step, ray",
+                  "start: intersections, frames", "linearisation 1: per point geodetic + Jacobian, per row RPC + sums",
+                  "step 1, linearisation 2", "tests, step 2, C^g in ENU at the solution, outputs"]
+        before = 0.0
+        for stages, label in enumerate(labels, 1):
+            now = best[f"stages {stages}"][1] if stages < 6 else floor
+            print(f"  {label:<72}{now - before:>8.4f} s{100 * (now - before) / floor:>7.1f}%")
+            before = now
     if not (moved <= 1e-7 and relative <= 1e-10):
         raise SystemExit("the second-opinion floor does not get the batch's answer")
 

@@ -75,7 +75,9 @@ def test_points_off_the_fast_path_get_the_batchs_answer(floor, block):
 
 def test_start_is_within_the_batchs_newton_tolerance(floor, block):
     batch, _ = block
-    assert floor.start_residuals(batch).max() < 1e-6  # px: RPCModel.image_to_ground_many's tolerance
+    guessed, stepped = floor.start_residuals(batch)
+    assert guessed.max() <= 1e-3  # px: the cubic inverse's guesses are all on the fast path ...
+    assert stepped.max() < 1e-6  # ... and one Newton step from them is within RPCModel.image_to_ground_many's tolerance
 
 
 def test_recording_counts_three_evaluations_per_observation(floor, block):
