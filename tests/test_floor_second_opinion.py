@@ -66,10 +66,13 @@ def test_floor_gets_the_batchs_answer_on_its_fast_path(floor, block):
     assert np.abs(geodetic[:, :2] - truth[:, :2]).max() < 1e-4  # near the simulated truth, not only the batch
 
 
-def test_points_off_the_fast_path_get_the_batchs_answer(floor, block):
+@pytest.mark.parametrize("tolerance", [0.0, 3e-5])
+def test_points_off_the_fast_path_get_the_batchs_answer(floor, block, tolerance):
     batch, _ = block
-    found = floor.second_opinion_floor(batch, start_tolerance=0.0)  # no start certainly within 1e-6 px
-    assert found.off_path == batch.n_points
+    guessed, _ = floor.start_residuals(batch)
+    off = np.count_nonzero((guessed >= tolerance).any(axis=0))  # points with a guess not trusted at `tolerance`
+    found = floor.second_opinion_floor(batch, start_tolerance=tolerance)
+    assert found.off_path == off and (off == batch.n_points if tolerance == 0.0 else 0 < off < batch.n_points)
     _held_to_the_batch(found, geoposition_many(batch).points)
 
 
