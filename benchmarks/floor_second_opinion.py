@@ -11,18 +11,20 @@ BiasedRPCModel's image offsets); C^g = (B'WB)^-1 at the last linearisation (eq 6
 frame at the solution -- laid out for SIMD:
 
   * blocks of BLOCK = 256 points, every loop over the points of a block (images outer), arrays
-    (components, points): LLVM vectorises them (4 doubles per AVX2 instruction) because the
-    loops have no calls, no branches and no Python division checks (error_model="numpy"); the
-    RPC's 200 coefficients are loaded into scalars before each loop (the kernels' source is
+    flat as (component, point) at offsets c BLOCK + k known at compile time, one slice per image:
+    LLVM vectorises them (2 doubles a vector on this znver5, its cost model's choice) because
+    the loops have no calls, no branches, no Python division checks (error_model="numpy") and no
+    runtime offsets in their stores (numba's negative-index wraparound makes those scatters);
+    the RPC's 200 coefficients are loaded into scalars before each loop (the kernels' source is
     generated from the RPC00B exponent table for that), so nothing aliases the outputs;
   * the RPC00B cubics from the 10 shared monomials of degree <= 2 and the 10 cubic ones, the
     gradients from per-image derivative coefficients (3 c_i folded in once per image);
   * the start's Newton iteration begins at a per-image cubic inverse (normalised lon, lat of
     normalised sample, line at the reference height, fitted once per image to 25 x 25 RPC
     evaluations): one evaluation with partials and one Newton step reach the image point to
-    ~1e-9 px; a row whose residual before that step exceeds --start-tolerance px (then the step
-    would not certainly end within 1e-6 px) is not on the fast path; the tangent is taken from
-    that evaluation's partials;
+    ~1e-9 px; a row whose residual before that step exceeds `start_tolerance` (1e-3 px: then
+    the step would not certainly end within 1e-6 px) is not on the fast path; the tangent is
+    taken from that evaluation's partials;
   * no trigonometric call anywhere on the fast path (numba has no vectorised sin/atan here): the
     sines and cosines of each row's longitude and latitude by angle addition from the image's
     offsets with Taylor series exact to rounding (|angle| <= 0.05 rad, else off the fast path),
