@@ -66,6 +66,14 @@ def test_floor_gets_the_batchs_answer_on_its_fast_path(floor, block):
     assert np.abs(geodetic[:, :2] - truth[:, :2]).max() < 1e-4  # near the simulated truth, not only the batch
 
 
+@pytest.mark.parametrize("images", [2, 3, 8])
+def test_other_numbers_of_images(floor, images):
+    batch, _ = rpc_block(120, images, seed=5)
+    found = floor.second_opinion_floor(batch)
+    assert found.off_path == 0
+    _held_to_the_batch(found, geoposition_many(batch).points)
+
+
 @pytest.mark.parametrize("tolerance", [0.0, 3e-5])
 def test_points_off_the_fast_path_get_the_batchs_answer(floor, block, tolerance):
     batch, _ = block
