@@ -9,12 +9,9 @@ to the batch's calls. The numpy floor's tests run without numba.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from benchmark_modules import benchmark_module
 
 from gtsam_mig.estimation.batch import geoposition_many
 from gtsam_mig.experiments.synthetic import rpc_block
@@ -26,17 +23,11 @@ from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
 needs_numba = pytest.mark.skipif(not compiled.available(), reason="the compiled floor needs numba")
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_batch_floor.py"
 
 
 @pytest.fixture(scope="module")
 def floor():
-    spec = importlib.util.spec_from_file_location("bench_batch_floor", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop(spec.name, None)
+    yield from benchmark_module("bench_batch_floor")
 
 
 @pytest.fixture(scope="module")

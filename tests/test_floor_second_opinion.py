@@ -8,12 +8,9 @@ tolerance (1e-6 px), and its trig-free series and ECEF -> geodetic to numpy and 
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from benchmark_modules import benchmark_module
 
 from gtsam_mig.estimation.batch import geoposition_many
 from gtsam_mig.experiments.synthetic import rpc_block
@@ -25,17 +22,11 @@ from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="the second-opinion floor needs numba")
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "floor_second_opinion.py"
 
 
 @pytest.fixture(scope="module")
 def floor():
-    spec = importlib.util.spec_from_file_location("floor_second_opinion", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop(spec.name, None)
+    yield from benchmark_module("floor_second_opinion")
 
 
 @pytest.fixture(scope="module")
