@@ -24,7 +24,6 @@ from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 needs_numba = pytest.mark.skipif(not compiled.available(), reason="the compiled floor needs numba")
 
 
-
 @pytest.fixture(scope="module")
 def floor():
     yield from benchmark_module("bench_batch_floor")

@@ -23,7 +23,6 @@ from gtsam_mig.sensors.rpc_error import BiasedRPCModel
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="the second-opinion floor needs numba")
 
 
-
 @pytest.fixture(scope="module")
 def floor():
     yield from benchmark_module("floor_second_opinion")
