@@ -286,7 +286,8 @@ def main() -> None:
         return
     if not args.no_dense:
         dense(args)
-    sparse(args)
+    if args.sizes:
+        sparse(args)
 
 
 if __name__ == "__main__":
