@@ -83,28 +83,30 @@ class BandedLayout:
 
     @property
     def n_image_blocks(self) -> int:
-        """Size of the stacked k x k block storage: diagonal blocks (n_blocks, g, g), then upper (n_blocks - 1, g, g)."""
-        return (2 * self.n_blocks - 1) * self.group**2
+        """Size of the stacked k x k block storage: block row b's diagonal (g, g) image blocks, then
+        its upper ones (unused in the last row), row after row -- so that the blocks of images
+        close in the band order are close in the storage (:meth:`image_block_index`)."""
+        return 2 * self.n_blocks * self.group**2
 
     def image_block_index(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> NDArray[np.intp]:
         """Where the k x k block (image rows, image cols) of the permuted S sits in the stacked
         storage, or n_image_blocks for a block below the block diagonal (the transpose of a
         stored one). Pairs outside the band raise InputError."""
-        g, nb = self.group, self.n_blocks
+        g = self.group
         pr, pc = self.position[rows], self.position[cols]
         br, bc = pr // g, pc // g
         if np.any(np.abs(br - bc) > 1):
             raise InputError("an image pair outside the band was asked for")
-        local = (pr % g) * g + pc % g
-        upper = np.where(bc == br + 1, (nb + br) * g * g + local, self.n_image_blocks)
-        return np.where(br == bc, br * g * g + local, upper)
+        local = 2 * br * g * g + (pr % g) * g + pc % g
+        return np.where(br == bc, local, np.where(bc == br + 1, local + g * g, self.n_image_blocks))
 
     def band_blocks(self, stacked: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Diagonal blocks D (n_blocks, s, s) and upper blocks E (n_blocks - 1, s, s) from the
         stacked image blocks (n_image_blocks, k, k); padded scalars get a unit diagonal."""
         g, k, nb, s = self.group, self.k, self.n_blocks, self.size
-        d = stacked[: nb * g * g].reshape(nb, g, g, k, k).transpose(0, 1, 3, 2, 4).reshape(nb, s, s).copy()
-        e = stacked[nb * g * g :].reshape(nb - 1, g, g, k, k).transpose(0, 1, 3, 2, 4).reshape(nb - 1, s, s)
+        rows = stacked.reshape(nb, 2, g, g, k, k)
+        d = rows[:, 0].transpose(0, 1, 3, 2, 4).reshape(nb, s, s).copy()
+        e = rows[: nb - 1, 1].transpose(0, 1, 3, 2, 4).reshape(nb - 1, s, s)
         padding = np.arange(len(self.position) * k, nb * s)
         d[padding // s, padding % s, padding % s] = 1.0  # coupled to nothing
         return d, e

@@ -173,12 +173,26 @@ class Layout:
         return BandedLayout.of(*self.image_pairs, self.n_images, self.k)
 
     @cached_property
-    def band_targets(self) -> list[NDArray[np.intp]]:
-        """For each view group, where each (point, view a, view b) block of Z_j'Z_j goes in the
-        banded layout's stacked storage (points x c x c, flattened)."""
-        return [self.banded.image_block_index(self.image_index[obs][:, :, None], self.image_index[obs][:, None, :]).ravel()
-                for obs in self.view_groups]
-
+    def band_targets(self) -> list[list[tuple[slice, int, int, NDArray[np.intp]]]]:
+        """For each view group, in passes of :data:`POINT_CHUNK` points, where each (point, view a,
+        view b) block of Z_j'Z_j goes in the banded layout's stacked storage: (the pass's points,
+        first target t0, span n, targets - t0 with the blocks below the diagonal at n). A pass's
+        points see images close in the band order, so its targets fill a short run of the storage:
+        summed there, not over the whole storage (at 20,000 images, 640k blocks a pass)."""
+        below = self.banded.n_image_blocks
+        groups = []
+        for obs in self.view_groups:
+            images = self.image_index[obs]
+            passes = []
+            for lo in range(0, len(obs), POINT_CHUNK):
+                rows = slice(lo, lo + POINT_CHUNK)
+                target = self.banded.image_block_index(images[rows, :, None], images[rows, None, :]).ravel()
+                stored = target < below  # a point's own views give diagonal blocks: never empty
+                first = int(target[stored].min())
+                span = int(target[stored].max()) - first + 1
+                passes.append((rows, first, span, np.where(stored, target - first, span)))
+            groups.append(passes)
+        return groups
 
 def distinct(codes: NDArray[np.int64]) -> NDArray[np.int64]:
     """The sorted distinct values of integer codes (np.unique by a sort: its hash table is ~10x slower here)."""
@@ -376,16 +390,16 @@ class ReducedSystem:
         lay = self.layout
         band, k = lay.banded, lay.k
         stacked = np.zeros((band.n_image_blocks + 1, k, k))  # + a dummy for the blocks below the diagonal
-        for obs, target in zip(lay.view_groups, lay.band_targets):
+        for obs, passes in zip(lay.view_groups, lay.band_targets):
             c = obs.shape[1]
-            for lo in range(0, len(obs), POINT_CHUNK):
-                chunk = obs[lo : lo + POINT_CHUNK]
+            for rows, first, span, where in passes:
+                chunk = obs[rows]
                 z_j = np.swapaxes(self.t[chunk], 1, 2).reshape(len(chunk), 3, c * k)          # (points, 3, c k)
                 products = (np.swapaxes(z_j, 1, 2) @ z_j).reshape(len(chunk), c, k, c, k)
-                where = target[lo * c * c : (lo + len(chunk)) * c * c]
+                run = stacked[first : first + span]
                 for r in range(k):
-                    for q in range(k):
-                        stacked[:, r, q] -= np.bincount(where, products[:, :, r, :, q].ravel(), len(stacked))
+                    for q in range(k):  # the blocks below the diagonal are summed into slot `span`, dropped
+                        run[:, r, q] -= np.bincount(where, products[:, :, r, :, q].ravel(), span + 1)[:span]
         everyone = np.arange(lay.n_images)
         stacked[band.image_block_index(everyone, everyone)] += h_cc
         if self.normal.cross is not None:  # both orientations: the one below the block diagonal lands in the dummy
