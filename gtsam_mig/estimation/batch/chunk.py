@@ -47,7 +47,7 @@ from gtsam_mig.plumbing.errors import (
     TooFewImagesError,
 )
 from gtsam_mig.plumbing.validation import covariance_matrix
-from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.sensors.base import Projection, SensorModel
 
 
 @dataclass(frozen=True)
@@ -173,15 +173,28 @@ class _ChunkSolver:
         self.rows_by_sensor = [np.nonzero(chunk.image_index == j)[0] for j in range(len(sensors))]
         self.points_by_sensor = [self.row_point[rows] for rows in self.rows_by_sensor]
         m = len(self.row_point)
-        # The current linearisation of every row (module docstring of observations.py), packed in
-        # one row of 20 numbers so that storing an evaluation is one scatter, not five.
+        # The current linearisation of every row (module docstring of observations.py), 20
+        # numbers per row (_PACKED). The compiled kernels read a row's 20 numbers together: packed
+        # rows (m, 20) in chunk order, storing an evaluation is one scatter. The numpy route's
+        # passes read one number of every row: by column (20, m), each a contiguous array (a pass
+        # over a strided column of packed rows costs ~7x), and, where every point is seen by the
+        # same k images in the same order (the usual block), image-major, column c being
+        # (k, n) (images, points) (:meth:`_slots`): each image's evaluation is then stored in
+        # place in contiguous runs, and a point's sums are k contiguous passes.
         # (every row is written by evaluate() before it is read)
-        self.linearisation = self.workspace.take("linearisation", (m, _PACKED))
-        self.residual = self.linearisation[:, _RESIDUAL]                            # g(X) - x
-        self.partials = self.linearisation[:, _PARTIALS].reshape(m, 2, 3)           # B in ENU
-        self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)       # W^-1 = C_m + A C_p A'
-        self.whitened_residual = self.linearisation[:, _WHITENED_RESIDUAL]
-        self.whitened_partials = self.linearisation[:, _WHITENED_PARTIALS].reshape(m, 2, 3)
+        #: k where the numpy route stores the rows image-major, else None (chunk order).
+        self.images_per_point: int | None = None
+        if compiled.enabled():
+            self.linearisation = self.workspace.take("linearisation", (m, _PACKED))
+            self.residual = self.linearisation[:, _RESIDUAL]                          # g(X) - x
+            self.partials = self.linearisation[:, _PARTIALS].reshape(m, 2, 3)         # B in ENU
+            self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)     # W^-1 = C_m + A C_p A'
+        else:
+            self.linearisation = self.workspace.take("linearisation", (_PACKED, m))
+            k = int(chunk.n_images[0]) if self.n else 0
+            if 2 <= k <= _MOST_SUMMED and np.all(chunk.n_images == k) and np.all(
+                    chunk.image_index.reshape(self.n, k) == chunk.image_index[:k]):
+                self.images_per_point = k
         #: Where each point's stored linearisation was taken (ENU of the iteration's frame), and
         #: whether that is its current estimate or a first-order step from it (a rejected trial
         #: step leaves it at the trial point).
@@ -256,60 +269,96 @@ class _ChunkSolver:
                         self.parameter_covariances[j], self.chunk.measurement_covariances)
                     self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
                     continue
-                covariance = self.chunk.measurement_covariances[rows[sub]]
-                a = projection.sensor_partials
-                if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
-                    if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
-                        a = a[:1]
-                    ac = np.einsum("mik,kl->mil", a, self.parameter_covariances[j])  # not BLAS: see rpc.py
-                    covariance = covariance + _products(ac, np.swapaxes(a, 1, 2))
-                self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
-                            _products(projection.ground_partials, jacobian[which[sub]]), covariance)
+                self._store(rows[sub], projection, jacobian[_evenly_spaced(which[sub])], self.parameter_covariances[j])
         self.linearised_at[points] = enu
         return self.alive(points)
 
     def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]) -> None:
         """Move the stored linearisation of `points` by `shift` (ENU, m) to first order,
-        r <- r + B shift: for shifts below the convergence tolerance the second-order remainder
-        is far below the rounding of what finish() reports."""
+        r <- r + B shift (compiled route; the numpy one is :meth:`_moved_columns`): for shifts below
+        the convergence tolerance the second-order remainder is far below the rounding of what
+        finish() reports."""
         rows, starts = self.rows_of(points)
-        if compiled.enabled():
-            kernels.advance(self.linearisation, rows, starts, shift)
-            return
-        step = shift[np.repeat(np.arange(len(points)), np.diff(starts))]
-        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
-        w = self.linearisation if every else self.linearisation[rows]
-        for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
-            moved = w[:, residual] + _row_products(w[:, partials], step)
-            if every:
-                self.linearisation[:, residual] = moved
-            else:
-                self.linearisation[rows, residual] = moved
+        kernels.advance(self.linearisation, rows, starts, shift)
 
-    def _store(self, rows: NDArray[np.intp], residual: NDArray[np.float64], partials: NDArray[np.float64],
-               covariance: NDArray[np.float64]) -> None:
-        """Keep a linearisation of `rows` and its whitened form: W_i = L^-T L^-1 with L L' = W_i^-1
-        (observations.cholesky_2x2), applied elementwise."""
-        s11, s21, s22 = covariance[:, 0, 0], covariance[:, 1, 0], covariance[:, 1, 1]
+    def _store(self, rows: NDArray[np.intp], projection: Projection, jacobian: NDArray[np.float64],
+               parameter_covariance: NDArray[np.float64]) -> None:
+        """Keep the linearisation of `rows` from their sensor's `projection` and d(sensor CRS)/d(ENU)
+        `jacobian` (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`, W^-1 =
+        C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
+        (observations.cholesky_2x2), applied elementwise. Rows whose columns are one run (an
+        image's rows of an image-major layout) are written in place, others scattered once."""
+        slots = _evenly_spaced(self._slots(rows))
+        in_place = isinstance(slots, slice)
+        block = self.linearisation[:, slots] if in_place else np.empty((_PACKED, len(rows)))
+        c = self.chunk
+        given = _evenly_spaced(rows)
+        image, measured, ground_partials = projection.image, c.measurements[given], projection.ground_partials
+        for k in range(2):
+            np.subtract(image[:, k], measured[:, k], out=block[k])
+        term = np.empty(block.shape[1])
+        for i in range(2):  # B = (dg/d(sensor CRS)) jacobian, entry by entry summed in order (as _products)
+            for j in range(3):
+                entry = np.multiply(ground_partials[:, i, 0], jacobian[:, 0, j], out=block[2 + 3 * i + j])
+                entry += np.multiply(ground_partials[:, i, 1], jacobian[:, 1, j], out=term)
+                entry += np.multiply(ground_partials[:, i, 2], jacobian[:, 2, j], out=term)
+        measurement_covariance = c.measurement_covariances[given]
+        a = projection.sensor_partials
+        if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
+            if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
+                a = a[:1]
+            ac = np.einsum("mik,kl->mil", a, parameter_covariance)  # not BLAS: see rpc.py
+            folded = _products(ac, np.swapaxes(a, 1, 2))
+            for i in range(2):
+                for j in range(2):
+                    np.add(measurement_covariance[:, i, j], folded[:, i, j], out=block[8 + 2 * i + j])
+        else:
+            for i in range(2):
+                for j in range(2):
+                    block[8 + 2 * i + j] = measurement_covariance[:, i, j]
+        s11, s21, s22 = block[8], block[10], block[11]
         with np.errstate(divide="ignore", invalid="ignore"):
             a = np.sqrt(s11)
             b = s21 / a
             c2 = s22 - b * b
         definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
         if not definite.all():
-            self._refuse_indefinite(rows[~definite], covariance[~definite])
+            self._refuse_indefinite(rows[~definite], block[_COVARIANCE].T.reshape(-1, 2, 2)[~definite])
             a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
         inv_a, inv_c = 1.0 / a, 1.0 / np.sqrt(c2)
-        packed = np.empty((len(rows), _PACKED))
-        packed[:, _RESIDUAL] = residual
-        packed[:, _PARTIALS] = partials.reshape(-1, 6)
-        packed[:, _COVARIANCE] = covariance.reshape(-1, 4)
-        first = packed[:, 12] = residual[:, 0] * inv_a
-        packed[:, 13] = (residual[:, 1] - b * first) * inv_c
+        first = np.multiply(block[0], inv_a, out=block[12])
+        np.multiply(block[1] - b * first, inv_c, out=block[13])
         for k in range(3):  # column by column: broadcasting over a block's 3 columns costs ~2x
-            first_row = np.multiply(partials[:, 0, k], inv_a, out=packed[:, 14 + k])
-            np.multiply(partials[:, 1, k] - b * first_row, inv_c, out=packed[:, 17 + k])
-        self.linearisation[rows] = packed
+            first_row = np.multiply(block[2 + k], inv_a, out=block[14 + k])
+            np.multiply(block[5 + k] - b * first_row, inv_c, out=block[17 + k])
+        if not in_place:
+            self.linearisation[:, slots] = block
+
+    def _slots(self, rows: NDArray[np.intp]) -> NDArray[np.intp]:
+        """Where chunk `rows` are in the numpy route's columns: themselves, or row q of point p
+        at q n + p in the image-major layout (images_per_point)."""
+        k = self.images_per_point
+        return rows if k is None else (rows % k) * self.n + rows // k
+
+    def _columns(self, first: int, points: NDArray[np.intp], rows: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Columns ``first:`` of the rows of `points` (ascending; `rows` theirs) in their stored
+        order (numpy route): the stored columns themselves for all points, else a gathered copy."""
+        if len(rows) == self.linearisation.shape[1]:
+            return self.linearisation[first:]
+        k = self.images_per_point
+        if k is None:
+            return self.linearisation[first:, rows]
+        return self.linearisation.reshape(_PACKED, k, self.n)[first:, :, points].reshape(_PACKED - first, -1)
+
+    def _point_sums(self, terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Per point, the sum of `terms` (..., rows) over its rows, given in stored order
+        (:meth:`_columns`): :func:`_segment_sums`' numbers."""
+        return _segment_sums(terms, starts, self.images_per_point is not None)
+
+    def _per_row(self, values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Per-point `values` for each of the points' rows in stored order (:meth:`_columns`)."""
+        k = self.images_per_point
+        return np.repeat(values, np.diff(starts)) if k is None else np.tile(values, k)
 
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
         """Fail the points of `rows`, whose combined covariances are not positive definite."""
@@ -331,34 +380,36 @@ class _ChunkSolver:
             _guarded(convert, len(points), self.failures, lambda sub: points[sub])
             return None
 
-    def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+    def predicted_chi_square(self, delta: NDArray[np.float64], points: NDArray[np.intp], rows: NDArray[np.intp],
+                             starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
         (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
-        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
-        w = self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]
-        after = _row_products(w[:, 2:], delta[np.repeat(np.arange(len(delta)), np.diff(starts))]) + w[:, :2]
-        return _segment_sums(after[:, 0] ** 2 + after[:, 1] ** 2, starts)
+        w = self._columns(_WHITENED_RESIDUAL.start, points, rows)
+        after = _products_by_column(w[2:], [self._per_row(delta[:, k], starts) for k in range(3)], 2, 1)
+        after += w[:2]
+        return self._point_sums(after[0] ** 2 + after[1] ** 2, starts)
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
         rows, starts = self.rows_of(points)
         if compiled.enabled():
             return (*kernels.normal_equations(self.linearisation, rows, starts), rows, starts)
-        # Whitened residual (2) and partials (2 x 3) of the rows as 8 contiguous columns.
-        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
-        w = np.ascontiguousarray((self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]).T)
-        return (*_normal_sums(w, starts), rows, starts)
+        terms = _normal_terms(self._columns(_WHITENED_RESIDUAL.start, points, rows))
+        return (*_normal_matrices(self._point_sums(terms, starts)), rows, starts)
 
-    def _moved_columns(self, rows: NDArray[np.intp], starts: NDArray[np.intp], shift: NDArray[np.float64]
-                       ) -> NDArray[np.float64]:
-        """The packed linearisation of `rows` (ascending) by column, (_PACKED, len(rows)), moved by
-        their points' `shift` to first order: advance()'s numbers, in passes over contiguous
-        columns (a column of the packed rows is strided; a pass over it costs ~7x)."""
-        m = len(rows)
-        columns = self.workspace.take("columns", (_PACKED, m))
-        packed = self.linearisation if m == len(self.linearisation) else self.linearisation[rows]
-        for first in range(0, m, _COPY_BLOCK):  # transposed in blocks that stay in cache (~25% faster cold)
-            np.copyto(columns[:, first:first + _COPY_BLOCK], packed[first:first + _COPY_BLOCK].T)
+    def _moved_columns(self, points: NDArray[np.intp], rows: NDArray[np.intp], starts: NDArray[np.intp],
+                       shift: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The linearisation of the rows of `points` (ascending; `rows` theirs) by column in chunk
+        order, (_PACKED, len(rows)), moved by their points' `shift` to first order, r <- r + B
+        shift (numpy route; the compiled one is :meth:`advance`): the stored columns moved in
+        place for all rows in chunk order, else a moved copy."""
+        stored = self._columns(0, points, rows)
+        k = self.images_per_point
+        if k is None:
+            columns = stored
+        else:  # image-major to chunk order: (images, points) -> (points, images)
+            columns = self.workspace.take("columns", stored.shape)
+            np.copyto(columns.reshape(_PACKED, -1, k), stored.reshape(_PACKED, k, -1).transpose(0, 2, 1))
         counts = np.diff(starts)
         step = [np.repeat(shift[:, k], counts) for k in range(3)]
         for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
@@ -520,7 +571,7 @@ class _ChunkSolver:
         good = solvable & ~infinite
         # The linearised error drop error(0) - error(Delta) = Delta' N Delta / 2, formed as
         # GTSAM's linear.error differences are (mig._iterate).
-        drop = 0.5 * chi_square - 0.5 * self.predicted_chi_square(np.where(good[:, None], delta, 0.0), rows, starts)
+        drop = 0.5 * chi_square - 0.5 * self.predicted_chi_square(np.where(good[:, None], delta, 0.0), points, rows, starts)
         in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * drop))
         kind = np.full(len(points), _TRIAL, dtype=np.int8)
         kind[good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))] = _NEGLIGIBLE
@@ -547,8 +598,9 @@ class _ChunkSolver:
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         else:  # advance() and normal_equations() on the rows by column, which the statistics read too
             rows, starts = self.rows_of(points)
-            columns = self._moved_columns(rows, starts, shift)
-            normal, gradient, chi_square = _normal_sums(columns[_WHITENED_RESIDUAL.start:], starts)
+            columns = self._moved_columns(points, rows, starts, shift)
+            normal, gradient, chi_square = _normal_matrices(_segment_sums(
+                _normal_terms(columns[_WHITENED_RESIDUAL.start:]), starts))
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
         # only where tr^3 / (4 det) -- a bound on the condition number, as lambda_max <= tr and
@@ -559,7 +611,9 @@ class _ChunkSolver:
         eigenvalues[unsure] = np.linalg.eigvalsh(np.where(solvable[unsure, None, None], normal[unsure], np.eye(3)))
         degenerate = ~solvable | (eigenvalues[:, 0] <= 0) | (eigenvalues[:, -1] > s.max_condition * eigenvalues[:, 0])
         for k in np.nonzero(degenerate)[0]:  # mig._check_geometry's message
-            directions = ray_directions(self.partials[rows[starts[k]:starts[k + 1]]])
+            own = slice(starts[k], starts[k + 1])
+            directions = ray_directions(self.partials[rows[own]] if columns is None
+                                        else columns[_PARTIALS, own].T.reshape(-1, 2, 3))
             spread = np.degrees(np.arccos(np.clip(np.abs(directions @ directions[0]), 0.0, 1.0))).max()
             lam = eigenvalues[k]
             self.failures.add([points[k]], DegenerateGeometryError,
@@ -702,8 +756,8 @@ _PACKED = 20
 #: Entry (j, i) of a 2x3 matrix (row major) for each entry (i, j) of its 3x2 transpose: B' by column.
 _B_TRANSPOSED = np.array([0, 3, 1, 4, 2, 5])
 
-#: Rows per block of the packed rows' transposed copy (_ChunkSolver._moved_columns): 4096 x 20 doubles, 640 kB.
-_COPY_BLOCK = 4096
+#: The longest segments :func:`_segment_sums` adds in passes (reduceat's association, in order up to 8).
+_MOST_SUMMED = 8
 
 
 #: Kinds of a Gauss-Newton step (kernels.gauss_newton_steps).
@@ -732,6 +786,17 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
     )
     return finite, finite_cov, suspicious
+
+
+def _evenly_spaced(index: NDArray[np.intp]) -> slice | NDArray[np.intp]:
+    """`index` as the equal slice where its entries are evenly spaced and ascending (then arrays
+    indexed by it are views, written and read in place), else itself."""
+    if len(index) < 2:
+        return index
+    step = int(index[1] - index[0])
+    if step <= 0 or int(index[-1] - index[0]) != step * (len(index) - 1) or np.any(np.diff(index) != step):
+        return index
+    return slice(int(index[0]), int(index[-1]) + 1, step)
 
 
 def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS
@@ -785,25 +850,11 @@ def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[
     return out
 
 
-def _row_products(partials: NDArray[np.float64], step: NDArray[np.float64]) -> NDArray[np.float64]:
-    """B_i step_i per row, (m, 2): `partials` the rows' 2 x 3 blocks as 6 columns (row major),
-    `step` (m, 3); in numpy passes over columns, summed in order (as einsum sums them)."""
-    out = np.empty((len(step), 2))
-    term = np.empty(len(step))
-    for k in range(2):
-        entry = out[:, k]
-        np.multiply(partials[:, 3 * k], step[:, 0], out=entry)
-        entry += np.multiply(partials[:, 3 * k + 1], step[:, 1], out=term)
-        entry += np.multiply(partials[:, 3 * k + 2], step[:, 2], out=term)
-    return out
-
-
-def _normal_sums(w: NDArray[np.float64], starts: NDArray[np.intp]
-                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Per point (rows ``starts[k]:starts[k+1]``): N = sum B'WB (eq 4, 7), B'W f and sum r'Wr from
-    the rows' whitened residual (2) and partials (2 x 3, row major) as 8 contiguous columns `w`:
-    the 6 distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one
-    segment sum adds them up per point (einsum over the 2 x 3 blocks is ~5x slower)."""
+def _normal_terms(w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per row, from its whitened residual (2) and partials (2 x 3, row major) as 8 columns `w`:
+    the 6 distinct entries of B'WB, B'W f and r'Wr side by side (10, rows), so that one segment
+    sum adds them up per point (:func:`_normal_matrices`; einsum over the 2 x 3 blocks is ~5x
+    slower)."""
     r1, r2, first, second = w[0], w[1], w[2:5], w[5:8]
     terms = np.empty((10, w.shape[1]))
     term = np.empty(w.shape[1])
@@ -816,21 +867,33 @@ def _normal_sums(w: NDArray[np.float64], starts: NDArray[np.intp]
         np.negative(gradient, out=gradient)
     np.multiply(r1, r1, out=terms[9])
     terms[9] += np.multiply(r2, r2, out=term)
-    sums = _segment_sums(terms, starts)
+    return terms
+
+
+def _normal_matrices(sums: NDArray[np.float64]
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per point from its sums of :func:`_normal_terms` (10, points): N = sum B'WB (eq 4, 7),
+    B'W f and sum r'Wr."""
     normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
     return normal, np.ascontiguousarray(sums[6:9].T), sums[9]
 
 
-def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp], image_major: bool = False
+                  ) -> NDArray[np.float64]:
     """``np.add.reduceat(terms, starts[:-1], axis=-1)`` (segments not empty), with its numbers: where
-    every segment has the same length k <= 8 (the usual block: each point seen by the same
-    images), as k strided passes in reduceat's association a_0 + (((a_1 + a_2) + a_3) + ...) (a
-    segment of up to 8 is summed in order; reduceat's calls per segment cost ~2x these passes)."""
+    every segment has the same length k <= _MOST_SUMMED (the usual block: each point seen by the
+    same images), as k passes in reduceat's association a_0 + (((a_1 + a_2) + a_3) + ...) (a
+    segment of up to 8 is summed in order; reduceat's calls per segment cost ~2x these passes).
+    `image_major`: the rows of `terms` are in :meth:`_ChunkSolver._slots`' image-major order (each
+    segment's j-th rows one contiguous run), of equal segments."""
     counts = np.diff(starts)
     k = int(counts[0]) if len(counts) else 0
-    if not 2 <= k <= 8 or not np.all(counts == k):
+    if not image_major and (not 2 <= k <= _MOST_SUMMED or not np.all(counts == k)):
         return np.add.reduceat(terms, starts[:-1], axis=-1)
-    by_segment = terms.reshape(*terms.shape[:-1], len(counts), k)
+    if image_major:
+        by_segment = np.moveaxis(terms.reshape(*terms.shape[:-1], k, len(counts)), -2, -1)
+    else:
+        by_segment = terms.reshape(*terms.shape[:-1], len(counts), k)
     if k == 2:
         return by_segment[..., 0] + by_segment[..., 1]
     rest = by_segment[..., 1] + by_segment[..., 2]
