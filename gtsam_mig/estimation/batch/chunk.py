@@ -340,23 +340,25 @@ class _ChunkSolver:
         k = self.images_per_point
         return rows if k is None else (rows % k) * self.n + rows // k
 
-    def _columns(self, first: int, points: NDArray[np.intp], rows: NDArray[np.intp]) -> NDArray[np.float64]:
-        """Columns ``first:`` of the rows of `points` (ascending; `rows` theirs) in their stored
-        order (numpy route): the stored columns themselves for all points, else a gathered copy."""
-        if len(rows) == self.linearisation.shape[1]:
-            return self.linearisation[first:]
+    def _gathered(self, stored: NDArray[np.float64], points: NDArray[np.intp], rows: NDArray[np.intp]
+                  ) -> NDArray[np.float64]:
+        """Of numbers (..., rows) of every row in the numpy route's stored order (:meth:`_slots`),
+        those of the rows of `points` (ascending; `rows` theirs) in their stored order: `stored`
+        itself for all points, else a gathered copy."""
+        if len(rows) == stored.shape[-1]:
+            return stored
         k = self.images_per_point
         if k is None:
-            return self.linearisation[first:, rows]
-        return self.linearisation.reshape(_PACKED, k, self.n)[first:, :, points].reshape(_PACKED - first, -1)
+            return stored[..., rows]
+        return stored.reshape(*stored.shape[:-1], k, self.n)[..., points].reshape(*stored.shape[:-1], -1)
 
     def _point_sums(self, terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point, the sum of `terms` (..., rows) over its rows, given in stored order
-        (:meth:`_columns`): :func:`_segment_sums`' numbers."""
+        (:meth:`_gathered`): :func:`_segment_sums`' numbers."""
         return _segment_sums(terms, starts, self.images_per_point is not None)
 
     def _per_row(self, values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
-        """Per-point `values` for each of the points' rows in stored order (:meth:`_columns`)."""
+        """Per-point `values` for each of the points' rows in stored order (:meth:`_gathered`)."""
         k = self.images_per_point
         return np.repeat(values, np.diff(starts)) if k is None else np.tile(values, k)
 
@@ -384,7 +386,7 @@ class _ChunkSolver:
                              starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
         (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
-        w = self._columns(_WHITENED_RESIDUAL.start, points, rows)
+        w = self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows)
         after = _products_by_column(w[2:], [self._per_row(delta[:, k], starts) for k in range(3)], 2, 1)
         after += w[:2]
         return self._point_sums(after[0] ** 2 + after[1] ** 2, starts)
@@ -394,7 +396,7 @@ class _ChunkSolver:
         rows, starts = self.rows_of(points)
         if compiled.enabled():
             return (*kernels.normal_equations(self.linearisation, rows, starts), rows, starts)
-        terms = _normal_terms(self._columns(_WHITENED_RESIDUAL.start, points, rows))
+        terms = _normal_terms(self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
         return (*_normal_matrices(self._point_sums(terms, starts)), rows, starts)
 
     def _moved_columns(self, points: NDArray[np.intp], rows: NDArray[np.intp], starts: NDArray[np.intp],
@@ -403,7 +405,7 @@ class _ChunkSolver:
         order, (_PACKED, len(rows)), moved by their points' `shift` to first order, r <- r + B
         shift (numpy route; the compiled one is :meth:`advance`): the stored columns moved in
         place for all rows in chunk order, else a moved copy."""
-        stored = self._columns(0, points, rows)
+        stored = self._gathered(self.linearisation, points, rows)
         k = self.images_per_point
         if k is None:
             columns = stored
@@ -439,7 +441,10 @@ class _ChunkSolver:
             same = len(mine) and np.all(heights == heights[0])
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
-        ends = self.workspace.take("ends", (2, len(c.image_index), 3))  # every row of an alive point is set below
+        # The rays' points and directions (2, rows, 3) for the compiled loops; by coordinate in the
+        # numpy route's stored order (2, 3, rows; :meth:`_slots`). Every row of an alive point is set below.
+        m = len(c.image_index)
+        ends = self.workspace.take("ends", (2, m, 3) if compiled.enabled() else (2, 3, m))
         for j, local, h in groups:
 
             def rays(sub: slice | NDArray[np.intp], sensor=self.sensors[j], local=local, h=h) -> None:
@@ -449,7 +454,12 @@ class _ChunkSolver:
                     if flat >= 0:
                         raise _horizontal_ray(ground[flat])
                     return
-                ends[0, local[sub]], ends[1, local[sub]] = _ray_ends(ground, partials, sensor.crs)
+                point, step = _ray_ends(ground, partials, sensor.crs)
+                if compiled.enabled():
+                    ends[0, local[sub]], ends[1, local[sub]] = point, step
+                else:
+                    slots = _evenly_spaced(self._slots(local[sub]))
+                    ends[0][:, slots], ends[1][:, slots] = point.T, step.T
 
             _guarded(rays, len(local), self.failures, lambda sub, local=local: self.row_point[local[sub]])
         points = self.alive(points)
@@ -461,7 +471,8 @@ class _ChunkSolver:
             ecef, normal = kernels.ray_intersections(ends[0], ends[1], rows, starts, body.semi_major_m,
                                                      body.eccentricity_squared)
         else:
-            ecef, normal = _ray_intersections(ends[0, rows], ends[1, rows], starts, body)
+            point, rate = self._gathered(ends, points, rows)
+            ecef, normal = _ray_intersections(point.T, rate.T, starts, body, self.images_per_point is not None)
         parallel = _parallel(normal)
         start[points] = np.nan
         if not parallel.all():
@@ -971,10 +982,11 @@ def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDA
     return np.repeat(median, counts)
 
 
-def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body
-                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body,
+                       image_major: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
-    along geodetic directions `rate` (:func:`_ray_ends`): the point (ECEF) least-squares closest
+    along geodetic directions `rate` (:func:`_ray_ends`; (rows, 3), the rows image-major where
+    `image_major`, :meth:`_ChunkSolver._slots`): the point (ECEF) least-squares closest
     to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
     (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
     the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
@@ -1002,14 +1014,18 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     d[2] = along_meridian * cp + rate[:, 2] * sp
     d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
     counts = np.diff(starts)
-    origin = ecef[:, starts[:-1]]
-    p = ecef - np.repeat(origin, counts, axis=1)
+    if image_major:  # each bundle's first ray is in the first run
+        origin = ecef[:, :len(counts)]
+        p = (ecef.reshape(3, -1, len(counts)) - origin[:, None, :]).reshape(3, -1)
+    else:
+        origin = ecef[:, starts[:-1]]
+        p = ecef - np.repeat(origin, counts, axis=1)
     along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
     terms = np.empty((9, len(along)))
     for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):  # row by row: no gathered copies of d
         np.subtract(float(i == j), np.multiply(d[i], d[j], out=terms[entry]), out=terms[entry])
     np.subtract(p, np.multiply(d, along, out=terms[6:9]), out=terms[6:9])
-    sums = np.add.reduceat(terms, starts[:-1], axis=1)
+    sums = _segment_sums(terms, starts, image_major)
     normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
     x, _ = solve_3x3(normal, np.ascontiguousarray(sums[6:9].T))
     return origin.T + x, normal
