@@ -782,16 +782,22 @@ _UPPER_I, _UPPER_J = np.triu_indices(3)
 _SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]]).reshape(-1)
 
 
+_TINY = np.finfo(float).tiny
+
+
 def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.float64]) -> tuple[NDArray[np.bool_], ...]:
     """Rows with finite measurements, with finite covariances, and those whose covariance may
     not be symmetric positive semidefinite (asymmetric, a negative variance, |rho| >= 1; a zero
     C_m, as in the reference testbed, is valid and not flagged)."""
-    finite = np.all(np.isfinite(measurements), axis=1)
-    finite_cov = np.all(np.isfinite(covariances), axis=(1, 2))
-    safe = np.where(finite_cov[:, None, None], covariances, 0.0)
+    # entry by entry: np.all over a row's 2 or 4 entries costs ~3x these passes
+    finite = np.isfinite(measurements[:, 0]) & np.isfinite(measurements[:, 1])
+    finite_cov = np.isfinite(covariances[:, 0, 0])
+    for i, j in ((0, 1), (1, 0), (1, 1)):
+        finite_cov &= np.isfinite(covariances[:, i, j])
+    safe = covariances if finite_cov.all() else np.where(finite_cov[:, None, None], covariances, 0.0)
     c11, c22, c12, c21 = safe[:, 0, 0], safe[:, 1, 1], safe[:, 0, 1], safe[:, 1, 0]
     scale = np.maximum(np.maximum(np.abs(c11), np.abs(c22)), np.maximum(np.abs(c12), np.abs(c21)))
-    scale = np.maximum(scale, np.finfo(float).tiny)
+    np.maximum(scale, _TINY, out=scale)
     suspicious = finite_cov & (
         (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
