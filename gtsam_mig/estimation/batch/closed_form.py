@@ -27,8 +27,11 @@ def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
     lower = np.zeros_like(a)
     lower[:, 0, 0], lower[:, 1, 0], lower[:, 2, 0] = l11, l21, l31
     lower[:, 1, 1], lower[:, 2, 1], lower[:, 2, 2] = l22, l32, l33
-    ok = np.all(np.isfinite(lower), axis=(1, 2)) & (l11 > 0) & (l22 > 0) & (l33 > 0)
-    lower[~ok] = np.eye(3)
+    ok = (l11 > 0) & (l22 > 0) & (l33 > 0)  # and all finite, entry by entry (np.all over 9 entries costs ~3x)
+    for entry in (l11, l21, l31, l22, l32, l33):
+        ok &= np.isfinite(entry)
+    if not ok.all():
+        lower[~ok] = np.eye(3)
     return lower, ok
 
 
