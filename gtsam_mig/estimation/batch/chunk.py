@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -401,22 +402,24 @@ class _ChunkSolver:
 
     def _moved_columns(self, points: NDArray[np.intp], rows: NDArray[np.intp], starts: NDArray[np.intp],
                        shift: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The linearisation of the rows of `points` (ascending; `rows` theirs) by column in chunk
-        order, (_PACKED, len(rows)), moved by their points' `shift` to first order, r <- r + B
-        shift (numpy route; the compiled one is :meth:`advance`): the stored columns moved in
-        place for all rows in chunk order, else a moved copy."""
-        stored = self._gathered(self.linearisation, points, rows)
-        k = self.images_per_point
-        if k is None:
-            columns = stored
-        else:  # image-major to chunk order: (images, points) -> (points, images)
-            columns = self.workspace.take("columns", stored.shape)
-            np.copyto(columns.reshape(_PACKED, -1, k), stored.reshape(_PACKED, k, -1).transpose(0, 2, 1))
-        counts = np.diff(starts)
-        step = [np.repeat(shift[:, k], counts) for k in range(3)]
+        """The linearisation of the rows of `points` (ascending; `rows` theirs) by column in their
+        stored order (:meth:`_gathered`), (_PACKED, len(rows)), moved by their points' `shift` to
+        first order, r <- r + B shift (numpy route; the compiled one is :meth:`advance`): the
+        stored columns moved in place for all points, else a moved copy."""
+        columns = self._gathered(self.linearisation, points, rows)
+        step = [self._per_row(shift[:, k], starts) for k in range(3)]
         for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
             columns[residual] += _products_by_column(columns[partials], step, 2, 1)  # r <- r + B step
         return columns
+
+    def _by_point(self, columns: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Numbers (c, rows) of the rows of some points in their stored order as (c, points, their
+        rows), in chunk order (a view where image-major; `starts`: the points' row offsets, equal
+        counts)."""
+        k = self.images_per_point
+        if k is None:
+            return columns.reshape(len(columns), len(starts) - 1, -1)
+        return columns.reshape(len(columns), k, -1).transpose(0, 2, 1)
 
     # -- the start (mig._initial_point) ---------------------------------------------------------
     def initial_points(self, points: NDArray[np.intp], start: NDArray[np.float64], method: NDArray[np.intp]) -> None:
@@ -609,8 +612,8 @@ class _ChunkSolver:
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         else:  # advance() and normal_equations() on the rows by column, which the statistics read too
             rows, starts = self.rows_of(points)
-            columns = self._moved_columns(points, rows, starts, shift)
-            normal, gradient, chi_square = _normal_matrices(_segment_sums(
+            columns = self._moved_columns(points, rows, starts, shift)  # in stored order (_slots)
+            normal, gradient, chi_square = _normal_matrices(self._point_sums(
                 _normal_terms(columns[_WHITENED_RESIDUAL.start:]), starts))
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
@@ -622,9 +625,13 @@ class _ChunkSolver:
         eigenvalues[unsure] = np.linalg.eigvalsh(np.where(solvable[unsure, None, None], normal[unsure], np.eye(3)))
         degenerate = ~solvable | (eigenvalues[:, 0] <= 0) | (eigenvalues[:, -1] > s.max_condition * eigenvalues[:, 0])
         for k in np.nonzero(degenerate)[0]:  # mig._check_geometry's message
-            own = slice(starts[k], starts[k + 1])
-            directions = ray_directions(self.partials[rows[own]] if columns is None
-                                        else columns[_PARTIALS, own].T.reshape(-1, 2, 3))
+            if columns is None:
+                partials = self.partials[rows[starts[k]:starts[k + 1]]]
+            elif self.images_per_point is None:
+                partials = columns[_PARTIALS, starts[k]:starts[k + 1]].T.reshape(-1, 2, 3)
+            else:
+                partials = self._by_point(columns[_PARTIALS], starts)[:, k].T.reshape(-1, 2, 3)
+            directions = ray_directions(partials)
             spread = np.degrees(np.arccos(np.clip(np.abs(directions @ directions[0]), 0.0, 1.0))).max()
             lam = eigenvalues[k]
             self.failures.add([points[k]], DegenerateGeometryError,
@@ -639,7 +646,11 @@ class _ChunkSolver:
                 normal, gradient, chi_square, rows, starts = self.normal_equations(points)
             else:  # a point's sums are its rows' alone
                 kept, counts = np.repeat(~degenerate, np.diff(starts)), np.diff(starts)[~degenerate]
-                rows, columns, starts = rows[kept], columns[:, kept], np.concatenate([[0], np.cumsum(counts)])
+                if self.images_per_point is None:
+                    columns = columns[:, kept]
+                else:
+                    columns = columns.reshape(_PACKED, self.images_per_point, -1)[:, :, ~degenerate].reshape(_PACKED, -1)
+                rows, starts = rows[kept], np.concatenate([[0], np.cumsum(counts)])
                 normal, gradient, chi_square = normal[~degenerate], gradient[~degenerate], chi_square[~degenerate]
             inverse, to_solution, jacobian = inverse[~degenerate], to_solution[~degenerate], jacobian[~degenerate]
             point, geodetic, ecef = point[~degenerate], geodetic[~degenerate], ecef[~degenerate]
@@ -654,11 +665,19 @@ class _ChunkSolver:
             residuals, standardized, *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
             fused = fused if definite else None
         statistics = None
+        in_chunk_order = columns is None or self.images_per_point is None
         if columns is not None:
-            residual_columns, standardized_columns, statistics = _solution_rows(columns, n_images, covariance)
-            residuals, standardized = residual_columns.T, standardized_columns.T
+            residuals, standardized, statistics = _solution_rows(columns, covariance, partial(self._per_row, starts=starts))
+            if in_chunk_order:
+                residuals, standardized = residuals.T, standardized.T
         if fused is not None:
             statistic, statistic_dof, p_value, redundancy, worst = fused
+        elif not in_chunk_order:  # image-major (k, points): each point's worst row along the first axis
+            statistic, statistic_dof = statistics.statistic, statistics.dof
+            p_value, redundancy = statistics.p_value, statistics.redundancy
+            by_image = statistic.reshape(self.images_per_point, -1)
+            # the first of a point's rows with its largest statistic (as the chunk-order route picks it)
+            worst = starts[:-1] + np.argmax(by_image == by_image.max(axis=0), axis=0)
         else:
             if statistics is None:
                 residuals = -self.residual[rows]
@@ -695,18 +714,26 @@ class _ChunkSolver:
         o["converged"] = (step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE)
         o["remaining_correction"] = step
         o["worst_observation"] = rows[worst]  # chunk rows here; assemble() maps them to input rows
-        o["worst_statistic"] = statistic[worst]
-        o["worst_p_value"] = p_value[worst]
+        at = worst if in_chunk_order else _image_major(worst, starts)  # worst in the statistics' order
+        o["worst_statistic"] = statistic[at]
+        o["worst_p_value"] = p_value[at]
         o["identifiable"] = dof > 2
         if not whole:
             _raw(out)[points] = _raw(o)
         r = rows_out if whole else _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
-        r["residual"] = residuals
-        r["standardized_residual"] = standardized
-        r["statistic"] = statistic
-        r["statistic_dof"] = statistic_dof
-        r["p_value"] = p_value
-        r["redundancy"] = redundancy
+        if in_chunk_order:
+            r["residual"] = residuals
+            r["standardized_residual"] = standardized
+            for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
+                                 ("redundancy", redundancy)):
+                r[name] = values
+        else:  # from image-major (.., k, points), written straight into the records (points, k, ..)
+            k = self.images_per_point
+            for name, values in (("residual", residuals), ("standardized_residual", standardized)):
+                r[name].reshape(-1, k, 2)[...] = values.reshape(2, k, -1).transpose(2, 1, 0)
+            for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
+                                 ("redundancy", redundancy)):
+                r[name].reshape(-1, k)[...] = values.reshape(k, -1).T
         if not whole:
             _raw(rows_out)[rows] = _raw(r)
 
@@ -803,6 +830,13 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
     )
     return finite, finite_cov, suspicious
+
+
+def _image_major(positions: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.intp]:
+    """Where positions in the rows of some points (chunk order, equal counts, offsets `starts`)
+    are in those rows' image-major order."""
+    k, n = int(starts[1] - starts[0]), len(starts) - 1
+    return (positions % k) * n + positions // k
 
 
 def _evenly_spaced(index: NDArray[np.intp]) -> slice | NDArray[np.intp]:
@@ -919,16 +953,18 @@ def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp], image_ma
     return np.add(by_segment[..., 0], rest, out=rest)
 
 
-def _solution_rows(columns: NDArray[np.float64], counts: NDArray[np.intp], covariance: NDArray[np.float64]
+def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64],
+                   per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]]
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], snooping.BlockStatistics]:
-    """The numpy route's row diagnostics at the solution from the rows' packed linearisation by
-    column (:meth:`_ChunkSolver._moved_columns`) and their points' C^g (`covariance`, n x 3 x 3,
-    symmetric; `counts` rows each): residuals x - g(X) and standardized residuals, (2, m) each,
-    and the snooping statistics of Q_v = W^-1 - B C^g B' (:func:`snooping.block_statistics`),
-    B C^g B' summed in :func:`_products`' order, in passes over contiguous columns."""
+    """The numpy route's row diagnostics at the solution from the rows' linearisation by column
+    (:meth:`_ChunkSolver._moved_columns`, in any order of the rows) and their points' C^g
+    (`covariance`, n x 3 x 3, symmetric; `per_row` gives a per-point number to each row, in the
+    columns' order): residuals x - g(X) and standardized residuals, (2, m) each, and the snooping
+    statistics of Q_v = W^-1 - B C^g B' (:func:`snooping.block_statistics`), B C^g B' summed in
+    :func:`_products`' order, in passes over contiguous columns."""
     m = columns.shape[1]
     b = columns[_PARTIALS]
-    c = {(i, j): np.repeat(covariance[:, i, j], counts) for i, j in zip(_UPPER_I, _UPPER_J)}
+    c = {(i, j): per_row(covariance[:, i, j]) for i, j in zip(_UPPER_I, _UPPER_J)}
     symmetric = [c[min(k, j), max(k, j)] for k in range(3) for j in range(3)]  # C^g by column, row major
     t = _products_by_column(b, symmetric, 2, 3)  # B C^g
     explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2)  # B C^g B', row major
