@@ -196,6 +196,16 @@ class _ChunkSolver:
             if 2 <= k <= _MOST_SUMMED and np.all(chunk.n_images == k) and np.all(
                     chunk.image_index.reshape(self.n, k) == chunk.image_index[:k]):
                 self.images_per_point = k
+            #: The measurements x (2) and their covariances C_m (4, row major) in stored order, by
+            #: column, read by every evaluation (a strided column of the inputs costs ~4x a contiguous one).
+            self.inputs = self.workspace.take("inputs", (6, m))
+            for first, given in ((0, chunk.measurements), (2, chunk.measurement_covariances.reshape(m, 4))):
+                width = given.shape[1]
+                target = self.inputs[first:first + width]
+                if self.images_per_point is None:
+                    np.copyto(target, given.T)
+                else:
+                    np.copyto(target.reshape(width, k, self.n), given.reshape(self.n, k, width).transpose(2, 1, 0))
         #: Where each point's stored linearisation was taken (ENU of the iteration's frame), and
         #: whether that is its current estimate or a first-order step from it (a rejected trial
         #: step leaves it at the trial point).
@@ -270,7 +280,10 @@ class _ChunkSolver:
                         self.parameter_covariances[j], self.chunk.measurement_covariances)
                     self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
                     continue
-                self._store(rows[sub], projection, jacobian[_evenly_spaced(which[sub])], self.parameter_covariances[j])
+                if jacobian.ndim == 3:  # by column (9, points), once per evaluation for all its sensors
+                    jacobian = np.ascontiguousarray(jacobian.reshape(-1, 9).T)
+                    grounds[self.frame_of_sensor[j]] = ground, jacobian
+                self._store(rows[sub], projection, jacobian[:, _evenly_spaced(which[sub])], self.parameter_covariances[j])
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -285,38 +298,33 @@ class _ChunkSolver:
     def _store(self, rows: NDArray[np.intp], projection: Projection, jacobian: NDArray[np.float64],
                parameter_covariance: NDArray[np.float64]) -> None:
         """Keep the linearisation of `rows` from their sensor's `projection` and d(sensor CRS)/d(ENU)
-        `jacobian` (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`, W^-1 =
+        `jacobian` (their points', by column (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`, W^-1 =
         C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
         (observations.cholesky_2x2), applied elementwise. Rows whose columns are one run (an
         image's rows of an image-major layout) are written in place, others scattered once."""
         slots = _evenly_spaced(self._slots(rows))
         in_place = isinstance(slots, slice)
         block = self.linearisation[:, slots] if in_place else np.empty((_PACKED, len(rows)))
-        c = self.chunk
-        given = _evenly_spaced(rows)
-        image, measured, ground_partials = projection.image, c.measurements[given], projection.ground_partials
+        measured, measurement_covariance = self.inputs[:2, slots], self.inputs[2:, slots]
         for k in range(2):
-            np.subtract(image[:, k], measured[:, k], out=block[k])
+            np.subtract(projection.image[:, k], measured[k], out=block[k])
+        g = np.ascontiguousarray(projection.ground_partials.reshape(-1, 6).T)  # by column: each is read 3 times
         term = np.empty(block.shape[1])
         for i in range(2):  # B = (dg/d(sensor CRS)) jacobian, entry by entry summed in order (as _products)
             for j in range(3):
-                entry = np.multiply(ground_partials[:, i, 0], jacobian[:, 0, j], out=block[2 + 3 * i + j])
-                entry += np.multiply(ground_partials[:, i, 1], jacobian[:, 1, j], out=term)
-                entry += np.multiply(ground_partials[:, i, 2], jacobian[:, 2, j], out=term)
-        measurement_covariance = c.measurement_covariances[given]
+                entry = np.multiply(g[3 * i], jacobian[j], out=block[2 + 3 * i + j])
+                entry += np.multiply(g[3 * i + 1], jacobian[3 + j], out=term)
+                entry += np.multiply(g[3 * i + 2], jacobian[6 + j], out=term)
         a = projection.sensor_partials
         if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
             if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
                 a = a[:1]
             ac = np.einsum("mik,kl->mil", a, parameter_covariance)  # not BLAS: see rpc.py
-            folded = _products(ac, np.swapaxes(a, 1, 2))
-            for i in range(2):
-                for j in range(2):
-                    np.add(measurement_covariance[:, i, j], folded[:, i, j], out=block[8 + 2 * i + j])
+            folded = _products(ac, np.swapaxes(a, 1, 2)).reshape(-1, 4)
+            for entry in range(4):
+                np.add(measurement_covariance[entry], folded[:, entry], out=block[8 + entry])
         else:
-            for i in range(2):
-                for j in range(2):
-                    block[8 + 2 * i + j] = measurement_covariance[:, i, j]
+            block[_COVARIANCE] = measurement_covariance
         s11, s21, s22 = block[8], block[10], block[11]
         with np.errstate(divide="ignore", invalid="ignore"):
             a = np.sqrt(s11)
