@@ -367,9 +367,16 @@ class _ChunkSolver:
         return _segment_sums(terms, starts, self.images_per_point is not None)
 
     def _per_row(self, values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
-        """Per-point `values` for each of the points' rows in stored order (:meth:`_gathered`)."""
+        """Per-point `values` for each of the points' rows, as an operand of numbers of those rows
+        in :meth:`_by_image` form: repeated in chunk order, or `values` themselves (broadcast over
+        the images) where image-major."""
+        return np.repeat(values, np.diff(starts)) if self.images_per_point is None else values
+
+    def _by_image(self, columns: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Numbers (c, rows) of the rows of some points in stored order (:meth:`_gathered`) as
+        (c, images, points) where image-major (a view), else themselves."""
         k = self.images_per_point
-        return np.repeat(values, np.diff(starts)) if k is None else np.tile(values, k)
+        return columns if k is None else columns.reshape(len(columns), k, -1)
 
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
         """Fail the points of `rows`, whose combined covariances are not positive definite."""
@@ -395,10 +402,10 @@ class _ChunkSolver:
                              starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
         (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
-        w = self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows)
+        w = self._by_image(self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
         after = _products_by_column(w[2:], [self._per_row(delta[:, k], starts) for k in range(3)], 2, 1)
         after += w[:2]
-        return self._point_sums(after[0] ** 2 + after[1] ** 2, starts)
+        return self._point_sums((after[0] ** 2 + after[1] ** 2).reshape(-1), starts)
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
@@ -416,8 +423,9 @@ class _ChunkSolver:
         stored columns moved in place for all points, else a moved copy."""
         columns = self._gathered(self.linearisation, points, rows)
         step = [self._per_row(shift[:, k], starts) for k in range(3)]
+        by_image = self._by_image(columns)
         for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
-            columns[residual] += _products_by_column(columns[partials], step, 2, 1)  # r <- r + B step
+            by_image[residual] += _products_by_column(by_image[partials], step, 2, 1)  # r <- r + B step
         return columns
 
     def _by_point(self, columns: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
@@ -675,7 +683,8 @@ class _ChunkSolver:
         statistics = None
         in_chunk_order = columns is None or self.images_per_point is None
         if columns is not None:
-            residuals, standardized, statistics = _solution_rows(columns, covariance, partial(self._per_row, starts=starts))
+            residuals, standardized, statistics = _solution_rows(self._by_image(columns), covariance,
+                                                                 partial(self._per_row, starts=starts))
             if in_chunk_order:
                 residuals, standardized = residuals.T, standardized.T
         if fused is not None:
@@ -965,21 +974,21 @@ def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64]
                    per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]]
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], snooping.BlockStatistics]:
     """The numpy route's row diagnostics at the solution from the rows' linearisation by column
-    (:meth:`_ChunkSolver._moved_columns`, in any order of the rows) and their points' C^g
-    (`covariance`, n x 3 x 3, symmetric; `per_row` gives a per-point number to each row, in the
-    columns' order): residuals x - g(X) and standardized residuals, (2, m) each, and the snooping
-    statistics of Q_v = W^-1 - B C^g B' (:func:`snooping.block_statistics`), B C^g B' summed in
-    :func:`_products`' order, in passes over contiguous columns."""
-    m = columns.shape[1]
+    (:meth:`_ChunkSolver._moved_columns`, (_PACKED, ...) in any order and shape of the rows) and
+    their points' C^g (`covariance`, n x 3 x 3, symmetric; `per_row` gives a per-point number
+    to each row, as an operand of the columns' entries): residuals x - g(X) and standardized
+    residuals, (2, m) each, and the snooping statistics of Q_v = W^-1 - B C^g B'
+    (:func:`snooping.block_statistics`), B C^g B' summed in :func:`_products`' order, in passes
+    over contiguous columns."""
     b = columns[_PARTIALS]
     c = {(i, j): per_row(covariance[:, i, j]) for i, j in zip(_UPPER_I, _UPPER_J)}
     symmetric = [c[min(k, j), max(k, j)] for k in range(3) for j in range(3)]  # C^g by column, row major
     t = _products_by_column(b, symmetric, 2, 3)  # B C^g
-    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2)  # B C^g B', row major
-    s = columns[_COVARIANCE]  # W^-1, row major
+    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2).reshape(4, -1)  # B C^g B', row major
+    s = columns[_COVARIANCE].reshape(4, -1)  # W^-1, row major
     q = s - explained  # Q_v = W^-1 - B C^g B'
-    residuals = np.negative(columns[_RESIDUAL])
-    standardized = np.empty((2, m))
+    residuals = np.negative(columns[_RESIDUAL]).reshape(2, -1)
+    standardized = np.empty(residuals.shape)
     for k in range(2):
         np.divide(residuals[k], np.sqrt(np.maximum(q[3 * k], 1e-15 * s[3 * k])), out=standardized[k])
     statistics = snooping._in_fit_statistics_2x2(s[0], s[2], s[3], q[0], q[1], q[2], q[3], residuals[0], residuals[1])

@@ -98,10 +98,11 @@ def _products_by_column(left: NDArray[np.float64], right: NDArray[np.float64], r
                         ) -> NDArray[np.float64]:
     """left @ right of (rows x 3) by (3 x columns) matrices given by column (:func:`_by_column`:
     entry (i, k) of left is ``left[3 i + k]``, entry (k, j) of right ``right[columns k + j]``; either
-    may be a sequence of such columns), summed over the inner index in order."""
-    n = left.shape[1]
-    out = np.empty((rows * columns, n))
-    term = np.empty(n)
+    may be a sequence of such columns; entries may be arrays of any shape, right's broadcast against
+    left's), summed over the inner index in order."""
+    shape = left.shape[1:] if isinstance(left, np.ndarray) else np.shape(left[0])
+    out = np.empty((rows * columns, *shape))
+    term = np.empty(shape)
     for i in range(rows):
         for j in range(columns):
             entry = np.multiply(left[3 * i], right[j], out=out[columns * i + j])
