@@ -513,9 +513,15 @@ class _ChunkSolver:
         # evaluation: their sum r'Wr is the error that accepts or rejects the step, and an
         # accepted point's next step starts from them (one pass over the rows, not two).
         normals, gradients, chi_squares = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros(self.n)
+        if not compiled.enabled():  # by entry, as the numpy closed forms read them (_normal_matrices)
+            normals, gradients = np.zeros((9, self.n)).T.reshape(-1, 3, 3), np.zeros((3, self.n)).T
 
         def linearised(evaluated: NDArray[np.intp]) -> None:
             normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
+
+        def of(values: NDArray[np.float64], points: NDArray[np.intp]) -> NDArray[np.float64]:
+            """`values` of `points` (ascending): themselves for all points."""
+            return values if len(points) == self.n else values[points]
 
         linearised(points)
         error = np.zeros(self.n)
@@ -525,7 +531,7 @@ class _ChunkSolver:
             if not len(points):
                 return
             iterations[points] += 1
-            delta, kind = self.steps(points, normals[points], gradients[points], chi_squares[points])
+            delta, kind = self.steps(points, of(normals, points), of(gradients, points), of(chi_squares, points))
             self.failures.add(points[kind == _SINGULAR], DegenerateGeometryError,
                               "the normal equations B'WB are singular: the rays are (nearly) parallel")
             for k in np.nonzero(kind == _NOT_FINITE)[0]:
@@ -941,9 +947,9 @@ def _normal_terms(w: NDArray[np.float64]) -> NDArray[np.float64]:
 def _normal_matrices(sums: NDArray[np.float64]
                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Per point from its sums of :func:`_normal_terms` (10, points): N = sum B'WB (eq 4, 7),
-    B'W f and sum r'Wr."""
-    normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
-    return normal, np.ascontiguousarray(sums[6:9].T), sums[9]
+    B'W f and sum r'Wr; N (n, 3, 3) and B'W f (n, 3) laid out by entry (each entry's n numbers
+    contiguous: the closed forms read them entry by entry)."""
+    return sums[_SYMMETRIC].T.reshape(-1, 3, 3), sums[6:9].T, sums[9]
 
 
 def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp], image_major: bool = False
@@ -1085,8 +1091,8 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
         np.subtract(float(i == j), np.multiply(d[i], d[j], out=terms[entry]), out=terms[entry])
     np.subtract(p, np.multiply(d, along, out=terms[6:9]), out=terms[6:9])
     sums = _segment_sums(terms, starts, image_major)
-    normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
-    x, _ = solve_3x3(normal, np.ascontiguousarray(sums[6:9].T))
+    normal = sums[_SYMMETRIC].T.reshape(-1, 3, 3)  # by entry, as the closed forms read it
+    x, _ = solve_3x3(normal, sums[6:9].T)
     return origin.T + x, normal
 
 
