@@ -12,7 +12,7 @@ per iteration for all the rows it sees; a point that fails gets its own status a
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -415,18 +415,31 @@ class _ChunkSolver:
         terms = _normal_terms(self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
         return (*_normal_matrices(self._point_sums(terms, starts)), rows, starts)
 
-    def _moved_columns(self, points: NDArray[np.intp], rows: NDArray[np.intp], starts: NDArray[np.intp],
-                       shift: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The linearisation of the rows of `points` (ascending; `rows` theirs) by column in their
-        stored order (:meth:`_gathered`), (_PACKED, len(rows)), moved by their points' `shift` to
-        first order, r <- r + B shift (numpy route; the compiled one is :meth:`advance`): the
-        stored columns moved in place for all points, else a moved copy."""
-        columns = self._gathered(self.linearisation, points, rows)
+    def _blocks(self, starts: NDArray[np.intp]) -> Iterator[tuple[slice, NDArray[np.intp]]]:
+        """The points of `starts` (row offsets, stored order of :meth:`_gathered`) in blocks of
+        _BLOCK points, with each block's row offsets: row-wise passes over a block keep their
+        temporaries in cache and in the heap (at a chunk's size, ~20 MB of them, the allocator
+        hands their pages back after each chunk, and the next chunk's first touches cost ~10%
+        of the numpy batch's time)."""
+        n = len(starts) - 1
+        for first in range(0, n, _BLOCK):
+            block = slice(first, min(first + _BLOCK, n))
+            yield block, starts[first:block.stop + 1] - starts[first]
+
+    def _block(self, columns: NDArray[np.float64], block: slice, starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """The numbers (c, rows) of the points of `starts` (stored order) for the points `block`:
+        a view, (c, images, block) where image-major (:meth:`_by_image`), else (c, block's rows)."""
+        if self.images_per_point is None:
+            return columns[:, starts[block.start]:starts[block.stop]]
+        return self._by_image(columns)[:, :, block]
+
+    def _move(self, columns: NDArray[np.float64], shift: NDArray[np.float64], starts: NDArray[np.intp]) -> None:
+        """Move the linearisation (_PACKED, ...) of some points' rows (:meth:`_block`) in place by
+        their `shift` to first order, r <- r + B shift (numpy route; the compiled one is
+        :meth:`advance`)."""
         step = [self._per_row(shift[:, k], starts) for k in range(3)]
-        by_image = self._by_image(columns)
         for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
-            by_image[residual] += _products_by_column(by_image[partials], step, 2, 1)  # r <- r + B step
-        return columns
+            columns[residual] += _products_by_column(columns[partials], step, 2, 1)  # r <- r + B step
 
     def _by_point(self, columns: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Numbers (c, rows) of the rows of some points in their stored order as (c, points, their
@@ -490,8 +503,11 @@ class _ChunkSolver:
             ecef, normal = kernels.ray_intersections(ends[0], ends[1], rows, starts, body.semi_major_m,
                                                      body.eccentricity_squared)
         else:
-            point, rate = self._gathered(ends, points, rows)
-            ecef, normal = _ray_intersections(point.T, rate.T, starts, body, self.images_per_point is not None)
+            ecef, normal = np.empty((len(points), 3)), np.empty((9, len(points))).T.reshape(-1, 3, 3)  # N by entry
+            for block, block_starts in self._blocks(starts):
+                point, rate = self._gathered(ends, points[block], rows[starts[block.start]:starts[block.stop]])
+                ecef[block], normal[block] = _ray_intersections(point.T, rate.T, block_starts, body,
+                                                                self.images_per_point is not None)
         parallel = _parallel(normal)
         start[points] = np.nan
         if not parallel.all():
@@ -634,9 +650,14 @@ class _ChunkSolver:
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         else:  # advance() and normal_equations() on the rows by column, which the statistics read too
             rows, starts = self.rows_of(points)
-            columns = self._moved_columns(points, rows, starts, shift)  # in stored order (_slots)
-            normal, gradient, chi_square = _normal_matrices(self._point_sums(
-                _normal_terms(columns[_WHITENED_RESIDUAL.start:]), starts))
+            columns = self._gathered(self.linearisation, points, rows)  # stored order; all points': in place
+            sums = np.empty((10, len(points)))
+            for block, block_starts in self._blocks(starts):
+                view = self._block(columns, block, starts)
+                self._move(view, shift[block], block_starts)
+                terms = _normal_terms(view[_WHITENED_RESIDUAL.start:])
+                sums[:, block] = self._point_sums(terms.reshape(10, -1), block_starts)
+            normal, gradient, chi_square = _normal_matrices(sums)
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
         # only where tr^3 / (4 det) -- a bound on the condition number, as lambda_max <= tr and
@@ -688,16 +709,27 @@ class _ChunkSolver:
             fused = fused if definite else None
         statistics = None
         in_chunk_order = columns is None or self.images_per_point is None
-        if columns is not None:
-            residuals, standardized, statistics = _solution_rows(self._by_image(columns), covariance,
-                                                                 partial(self._per_row, starts=starts))
+        if columns is not None:  # in blocks of points (_blocks), into arrays in stored order
+            m = len(rows)
+            residuals, standardized = np.empty((2, m)), np.empty((2, m))
+            statistic, statistic_dof, p_value, redundancy = np.empty(m), np.empty(m, dtype=np.intp), np.empty(m), np.empty(m)
+            for block, block_starts in self._blocks(starts):
+                part_residuals, part_standardized, part = _solution_rows(
+                    self._block(columns, block, starts), covariance[block], partial(self._per_row, starts=block_starts))
+                for whole, values in ((residuals, part_residuals), (standardized, part_standardized),
+                                      *((a[None], b[None]) for a, b in ((statistic, part.statistic),
+                                                                        (statistic_dof, part.dof),
+                                                                        (p_value, part.p_value),
+                                                                        (redundancy, part.redundancy)))):
+                    target = self._block(whole, block, starts)
+                    target[...] = values.reshape(target.shape)
+            statistics = snooping.BlockStatistics(statistic=statistic, dof=statistic_dof, p_value=p_value,
+                                                  redundancy=redundancy, in_fit=np.ones(m, dtype=bool))
             if in_chunk_order:
                 residuals, standardized = residuals.T, standardized.T
         if fused is not None:
             statistic, statistic_dof, p_value, redundancy, worst = fused
         elif not in_chunk_order:  # image-major (k, points): each point's worst row along the first axis
-            statistic, statistic_dof = statistics.statistic, statistics.dof
-            p_value, redundancy = statistics.p_value, statistics.redundancy
             by_image = statistic.reshape(self.images_per_point, -1)
             # the first of a point's rows with its largest statistic (as the chunk-order route picks it)
             worst = starts[:-1] + np.argmax(by_image == by_image.max(axis=0), axis=0)
@@ -817,6 +849,10 @@ _PACKED = 20
 #: Entry (j, i) of a 2x3 matrix (row major) for each entry (i, j) of its 3x2 transpose: B' by column.
 _B_TRANSPOSED = np.array([0, 3, 1, 4, 2, 5])
 
+#: Points per block of the numpy route's row-wise passes over a chunk (_ChunkSolver._blocks).
+_BLOCK = 2048
+
+
 #: The longest segments :func:`_segment_sums` adds in passes (reduceat's association, in order up to 8).
 _MOST_SUMMED = 8
 
@@ -925,13 +961,13 @@ def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[
 
 
 def _normal_terms(w: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Per row, from its whitened residual (2) and partials (2 x 3, row major) as 8 columns `w`:
-    the 6 distinct entries of B'WB, B'W f and r'Wr side by side (10, rows), so that one segment
+    """Per row, from its whitened residual (2) and partials (2 x 3, row major) as 8 columns `w`
+    (8, ...): the 6 distinct entries of B'WB, B'W f and r'Wr side by side (10, ...), so that one segment
     sum adds them up per point (:func:`_normal_matrices`; einsum over the 2 x 3 blocks is ~5x
     slower)."""
     r1, r2, first, second = w[0], w[1], w[2:5], w[5:8]
-    terms = np.empty((10, w.shape[1]))
-    term = np.empty(w.shape[1])
+    terms = np.empty((10, *w.shape[1:]))
+    term = np.empty(w.shape[1:])
     for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):
         np.multiply(first[i], first[j], out=terms[entry])
         terms[entry] += np.multiply(second[i], second[j], out=term)
