@@ -198,6 +198,10 @@ class _ChunkSolver:
                 self.images_per_point = k
             #: The measurements x (2) and their covariances C_m (4, row major) in stored order, by
             #: column, read by every evaluation (a strided column of the inputs costs ~4x a contiguous one).
+            #: Each sensor's rows in stored order and its points, as slices where they are evenly
+            #: spaced (image-major: one run each), for evaluations of all points.
+            self.sensor_slots = [_evenly_spaced(self._slots(rows)) for rows in self.rows_by_sensor]
+            self.sensor_points = [_evenly_spaced(points) for points in self.points_by_sensor]
             self.inputs = self.workspace.take("inputs", (6, m))
             for first, given in ((0, chunk.measurements), (2, chunk.measurement_covariances.reshape(m, 4))):
                 width = given.shape[1]
@@ -283,7 +287,11 @@ class _ChunkSolver:
                 if jacobian.ndim == 3:  # by column (9, points), once per evaluation for all its sensors
                     jacobian = np.ascontiguousarray(jacobian.reshape(-1, 9).T)
                     grounds[self.frame_of_sensor[j]] = ground, jacobian
-                self._store(rows[sub], projection, jacobian[:, _evenly_spaced(which[sub])], self.parameter_covariances[j])
+                if every and isinstance(sub, slice):  # all of the sensor's rows
+                    slots, at = self.sensor_slots[j], self.sensor_points[j]
+                else:
+                    slots, at = _evenly_spaced(self._slots(rows[sub])), _evenly_spaced(which[sub])
+                self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j])
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -295,14 +303,14 @@ class _ChunkSolver:
         rows, starts = self.rows_of(points)
         kernels.advance(self.linearisation, rows, starts, shift)
 
-    def _store(self, rows: NDArray[np.intp], projection: Projection, jacobian: NDArray[np.float64],
-               parameter_covariance: NDArray[np.float64]) -> None:
-        """Keep the linearisation of `rows` from their sensor's `projection` and d(sensor CRS)/d(ENU)
-        `jacobian` (their points', by column (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`, W^-1 =
-        C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
+    def _store(self, rows: NDArray[np.intp], slots: slice | NDArray[np.intp], projection: Projection,
+               jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64]) -> None:
+        """Keep the linearisation of `rows` (at `slots` of the stored columns, :meth:`_slots`) from
+        their sensor's `projection` and d(sensor CRS)/d(ENU) `jacobian` (their points', by column
+        (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`,
+        W^-1 = C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
         (observations.cholesky_2x2), applied elementwise. Rows whose columns are one run (an
         image's rows of an image-major layout) are written in place, others scattered once."""
-        slots = _evenly_spaced(self._slots(rows))
         in_place = isinstance(slots, slice)
         block = self.linearisation[:, slots] if in_place else np.empty((_PACKED, len(rows)))
         measured, measurement_covariance = self.inputs[:2, slots], self.inputs[2:, slots]
