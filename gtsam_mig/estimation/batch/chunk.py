@@ -173,6 +173,8 @@ class _ChunkSolver:
         self.parameter_covariances = [np.asarray(s.parameter_covariance, dtype=float) for s in sensors]
         self.rows_by_sensor = [np.nonzero(chunk.image_index == j)[0] for j in range(len(sensors))]
         self.points_by_sensor = [self.row_point[rows] for rows in self.rows_by_sensor]
+        #: The same as slices where evenly spaced (every point seen by the sensor, in order).
+        self.sensor_points = [_evenly_spaced(points) for points in self.points_by_sensor]
         m = len(self.row_point)
         # The current linearisation of every row (module docstring of observations.py), 20
         # numbers per row (_PACKED). The compiled kernels read a row's 20 numbers together: packed
@@ -198,10 +200,9 @@ class _ChunkSolver:
                 self.images_per_point = k
             #: The measurements x (2) and their covariances C_m (4, row major) in stored order, by
             #: column, read by every evaluation (a strided column of the inputs costs ~4x a contiguous one).
-            #: Each sensor's rows in stored order and its points, as slices where they are evenly
-            #: spaced (image-major: one run each), for evaluations of all points.
+            #: Each sensor's rows in stored order, as a slice where evenly spaced (image-major:
+            #: one run each), for evaluations of all points.
             self.sensor_slots = [_evenly_spaced(self._slots(rows)) for rows in self.rows_by_sensor]
-            self.sensor_points = [_evenly_spaced(points) for points in self.points_by_sensor]
             self.inputs = self.workspace.take("inputs", (6, m))
             for first, given in ((0, chunk.measurements), (2, chunk.measurement_covariances.reshape(m, 4))):
                 width = given.shape[1]
@@ -270,8 +271,12 @@ class _ChunkSolver:
                 continue
             ground, jacobian = grounds[self.frame_of_sensor[j]]
 
-            def project(sub: slice | NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which):
-                return sensor.project(ground[which[sub]])
+            def project(sub: slice | NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which,
+                        every=every, j=j):
+                # all points of the chunk, each seen by the sensor: the points themselves, not a gathered copy
+                at = self.sensor_points[j]
+                whole = every and isinstance(sub, slice) and isinstance(at, slice) and at == slice(0, len(ground), 1)
+                return sensor.project(ground if whole else ground[which[sub]])
 
             def point_of(sub: NDArray[np.intp], rows=rows) -> NDArray[np.intp]:
                 return self.row_point[rows[sub]]
