@@ -160,6 +160,7 @@ class _ChunkSolver:
         self.settings = settings
         self.n = len(chunk.n_images)
         self.row_point = np.repeat(np.arange(self.n), chunk.n_images)
+        self._all_rows: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None  # rows_of(all points)
         self.failures = _Failures(self.n)
         # One representative CRS per distinct sensor frame, so each point is transformed once.
         self.frames_used: list[CRS] = []
@@ -218,7 +219,11 @@ class _ChunkSolver:
         self.current = np.zeros(self.n, dtype=bool)
 
     def rows_of(self, points: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-        """The rows of `points` (ascending) and their segment offsets."""
+        """The rows of `points` (ascending) and their segment offsets (not to be written to)."""
+        if len(points) == self.n:  # all points: every row, the same arrays each time
+            if self._all_rows is None:
+                self._all_rows = np.arange(len(self.row_point)), np.concatenate([[0], np.cumsum(self.chunk.n_images)])
+            return self._all_rows
         mask = np.zeros(self.n, dtype=bool)
         mask[points] = True
         rows = np.nonzero(mask[self.row_point])[0]
@@ -567,7 +572,11 @@ class _ChunkSolver:
                 self.failures.add([points[k]], ConvergenceError,
                                   f"the Gauss-Newton step is not finite at iteration {iterations[points[k]]}")
             negligible, trying = kind == _NEGLIGIBLE, kind == _TRIAL
-            x[points[negligible]] += delta[negligible]  # not evaluated there: finish() steps to first order
+            # not evaluated there: finish() steps to first order
+            if len(points) == self.n and negligible.all():
+                x += delta
+            else:
+                x[points[negligible]] += delta[negligible]
             trial, trial_delta = points[trying], delta[trying]
             accepted = []
             for _ in range(MAX_HALVINGS):
