@@ -307,7 +307,7 @@ class _ChunkSolver:
 
     def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]) -> None:
         """Move the stored linearisation of `points` by `shift` (ENU, m) to first order,
-        r <- r + B shift (compiled route; the numpy one is :meth:`_moved_columns`): for shifts below
+        r <- r + B shift (compiled route; the numpy one is :meth:`_move`): for shifts below
         the convergence tolerance the second-order remainder is far below the rounding of what
         finish() reports."""
         rows, starts = self.rows_of(points)
@@ -1038,7 +1038,7 @@ def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64]
                    per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]]
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], snooping.BlockStatistics]:
     """The numpy route's row diagnostics at the solution from the rows' linearisation by column
-    (:meth:`_ChunkSolver._moved_columns`, (_PACKED, ...) in any order and shape of the rows) and
+    (moved by :meth:`_ChunkSolver._move`; (_PACKED, ...) in any order and shape of the rows) and
     their points' C^g (`covariance`, n x 3 x 3, symmetric; `per_row` gives a per-point number
     to each row, as an operand of the columns' entries): residuals x - g(X) and standardized
     residuals, (2, m) each, and the snooping statistics of Q_v = W^-1 - B C^g B'
