@@ -12,8 +12,9 @@ per iteration for all the rows it sees; a point that fails gets its own status a
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -47,7 +48,7 @@ from gtsam_mig.plumbing.errors import (
     TooFewImagesError,
 )
 from gtsam_mig.plumbing.validation import covariance_matrix
-from gtsam_mig.sensors.base import SensorModel
+from gtsam_mig.sensors.base import Projection, SensorModel
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,7 @@ class _ChunkSolver:
         self.settings = settings
         self.n = len(chunk.n_images)
         self.row_point = np.repeat(np.arange(self.n), chunk.n_images)
+        self._all_rows: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None  # rows_of(all points)
         self.failures = _Failures(self.n)
         # One representative CRS per distinct sensor frame, so each point is transformed once.
         self.frames_used: list[CRS] = []
@@ -172,16 +174,44 @@ class _ChunkSolver:
         self.parameter_covariances = [np.asarray(s.parameter_covariance, dtype=float) for s in sensors]
         self.rows_by_sensor = [np.nonzero(chunk.image_index == j)[0] for j in range(len(sensors))]
         self.points_by_sensor = [self.row_point[rows] for rows in self.rows_by_sensor]
+        #: The same as slices where evenly spaced (every point seen by the sensor, in order).
+        self.sensor_points = [_evenly_spaced(points) for points in self.points_by_sensor]
         m = len(self.row_point)
-        # The current linearisation of every row (module docstring of observations.py), packed in
-        # one row of 20 numbers so that storing an evaluation is one scatter, not five.
+        # The current linearisation of every row (module docstring of observations.py), 20
+        # numbers per row (_PACKED). The compiled kernels read a row's 20 numbers together: packed
+        # rows (m, 20) in chunk order, storing an evaluation is one scatter. The numpy route's
+        # passes read one number of every row: by column (20, m), each a contiguous array (a pass
+        # over a strided column of packed rows costs ~7x), and, where every point is seen by the
+        # same k images in the same order (the usual block), image-major, column c being
+        # (k, n) (images, points) (:meth:`_slots`): each image's evaluation is then stored in
+        # place in contiguous runs, and a point's sums are k contiguous passes.
         # (every row is written by evaluate() before it is read)
-        self.linearisation = self.workspace.take("linearisation", (m, _PACKED))
-        self.residual = self.linearisation[:, _RESIDUAL]                            # g(X) - x
-        self.partials = self.linearisation[:, _PARTIALS].reshape(m, 2, 3)           # B in ENU
-        self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)       # W^-1 = C_m + A C_p A'
-        self.whitened_residual = self.linearisation[:, _WHITENED_RESIDUAL]
-        self.whitened_partials = self.linearisation[:, _WHITENED_PARTIALS].reshape(m, 2, 3)
+        #: k where the numpy route stores the rows image-major, else None (chunk order).
+        self.images_per_point: int | None = None
+        if compiled.enabled():
+            self.linearisation = self.workspace.take("linearisation", (m, _PACKED))
+            self.residual = self.linearisation[:, _RESIDUAL]                          # g(X) - x
+            self.partials = self.linearisation[:, _PARTIALS].reshape(m, 2, 3)         # B in ENU
+            self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)     # W^-1 = C_m + A C_p A'
+        else:
+            self.linearisation = self.workspace.take("linearisation", (_PACKED, m))
+            k = int(chunk.n_images[0]) if self.n else 0
+            if 2 <= k <= _MOST_SUMMED and np.all(chunk.n_images == k) and np.all(
+                    chunk.image_index.reshape(self.n, k) == chunk.image_index[:k]):
+                self.images_per_point = k
+            #: The measurements x (2) and their covariances C_m (4, row major) in stored order, by
+            #: column, read by every evaluation (a strided column of the inputs costs ~4x a contiguous one).
+            #: Each sensor's rows in stored order, as a slice where evenly spaced (image-major:
+            #: one run each), for evaluations of all points.
+            self.sensor_slots = [_evenly_spaced(self._slots(rows)) for rows in self.rows_by_sensor]
+            self.inputs = self.workspace.take("inputs", (6, m))
+            for first, given in ((0, chunk.measurements), (2, chunk.measurement_covariances.reshape(m, 4))):
+                width = given.shape[1]
+                target = self.inputs[first:first + width]
+                if self.images_per_point is None:
+                    np.copyto(target, given.T)
+                else:
+                    np.copyto(target.reshape(width, k, self.n), given.reshape(self.n, k, width).transpose(2, 1, 0))
         #: Where each point's stored linearisation was taken (ENU of the iteration's frame), and
         #: whether that is its current estimate or a first-order step from it (a rejected trial
         #: step leaves it at the trial point).
@@ -189,7 +219,11 @@ class _ChunkSolver:
         self.current = np.zeros(self.n, dtype=bool)
 
     def rows_of(self, points: NDArray[np.intp]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-        """The rows of `points` (ascending) and their segment offsets."""
+        """The rows of `points` (ascending) and their segment offsets (not to be written to)."""
+        if len(points) == self.n:  # all points: every row, the same arrays each time
+            if self._all_rows is None:
+                self._all_rows = np.arange(len(self.row_point)), np.concatenate([[0], np.cumsum(self.chunk.n_images)])
+            return self._all_rows
         mask = np.zeros(self.n, dtype=bool)
         mask[points] = True
         rows = np.nonzero(mask[self.row_point])[0]
@@ -242,8 +276,12 @@ class _ChunkSolver:
                 continue
             ground, jacobian = grounds[self.frame_of_sensor[j]]
 
-            def project(sub: slice | NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which):
-                return sensor.project(ground[which[sub]])
+            def project(sub: slice | NDArray[np.intp], sensor=self.sensors[j], ground=ground, which=which,
+                        every=every, j=j):
+                # all points of the chunk, each seen by the sensor: the points themselves, not a gathered copy
+                at = self.sensor_points[j]
+                whole = every and isinstance(sub, slice) and isinstance(at, slice) and at == slice(0, len(ground), 1)
+                return sensor.project(ground if whole else ground[which[sub]])
 
             def point_of(sub: NDArray[np.intp], rows=rows) -> NDArray[np.intp]:
                 return self.row_point[rows[sub]]
@@ -256,60 +294,107 @@ class _ChunkSolver:
                         self.parameter_covariances[j], self.chunk.measurement_covariances)
                     self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
                     continue
-                covariance = self.chunk.measurement_covariances[rows[sub]]
-                a = projection.sensor_partials
-                if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
-                    if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
-                        a = a[:1]
-                    ac = np.einsum("mik,kl->mil", a, self.parameter_covariances[j])  # not BLAS: see rpc.py
-                    covariance = covariance + _products(ac, np.swapaxes(a, 1, 2))
-                self._store(rows[sub], projection.image - self.chunk.measurements[rows[sub]],
-                            _products(projection.ground_partials, jacobian[which[sub]]), covariance)
+                if jacobian.ndim == 3:  # by column (9, points), once per evaluation for all its sensors
+                    jacobian = np.ascontiguousarray(jacobian.reshape(-1, 9).T)
+                    grounds[self.frame_of_sensor[j]] = ground, jacobian
+                if every and isinstance(sub, slice):  # all of the sensor's rows
+                    slots, at = self.sensor_slots[j], self.sensor_points[j]
+                else:
+                    slots, at = _evenly_spaced(self._slots(rows[sub])), _evenly_spaced(which[sub])
+                self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j])
         self.linearised_at[points] = enu
         return self.alive(points)
 
     def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]) -> None:
         """Move the stored linearisation of `points` by `shift` (ENU, m) to first order,
-        r <- r + B shift: for shifts below the convergence tolerance the second-order remainder
-        is far below the rounding of what finish() reports."""
+        r <- r + B shift (compiled route; the numpy one is :meth:`_move`): for shifts below
+        the convergence tolerance the second-order remainder is far below the rounding of what
+        finish() reports."""
         rows, starts = self.rows_of(points)
-        if compiled.enabled():
-            kernels.advance(self.linearisation, rows, starts, shift)
-            return
-        step = shift[np.repeat(np.arange(len(points)), np.diff(starts))]
-        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
-        w = self.linearisation if every else self.linearisation[rows]
-        for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
-            moved = w[:, residual] + _row_products(w[:, partials], step)
-            if every:
-                self.linearisation[:, residual] = moved
-            else:
-                self.linearisation[rows, residual] = moved
+        kernels.advance(self.linearisation, rows, starts, shift)
 
-    def _store(self, rows: NDArray[np.intp], residual: NDArray[np.float64], partials: NDArray[np.float64],
-               covariance: NDArray[np.float64]) -> None:
-        """Keep a linearisation of `rows` and its whitened form: W_i = L^-T L^-1 with L L' = W_i^-1
-        (observations.cholesky_2x2), applied elementwise."""
-        s11, s21, s22 = covariance[:, 0, 0], covariance[:, 1, 0], covariance[:, 1, 1]
+    def _store(self, rows: NDArray[np.intp], slots: slice | NDArray[np.intp], projection: Projection,
+               jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64]) -> None:
+        """Keep the linearisation of `rows` (at `slots` of the stored columns, :meth:`_slots`) from
+        their sensor's `projection` and d(sensor CRS)/d(ENU) `jacobian` (their points', by column
+        (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`,
+        W^-1 = C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
+        (observations.cholesky_2x2), applied elementwise. Rows whose columns are one run (an
+        image's rows of an image-major layout) are written in place, others scattered once."""
+        in_place = isinstance(slots, slice)
+        block = self.linearisation[:, slots] if in_place else np.empty((_PACKED, len(rows)))
+        measured, measurement_covariance = self.inputs[:2, slots], self.inputs[2:, slots]
+        for k in range(2):
+            np.subtract(projection.image[:, k], measured[k], out=block[k])
+        g = np.ascontiguousarray(projection.ground_partials.reshape(-1, 6).T)  # by column: each is read 3 times
+        term = np.empty(block.shape[1])
+        for i in range(2):  # B = (dg/d(sensor CRS)) jacobian, entry by entry summed in order (as _products)
+            for j in range(3):
+                entry = np.multiply(g[3 * i], jacobian[j], out=block[2 + 3 * i + j])
+                entry += np.multiply(g[3 * i + 1], jacobian[3 + j], out=term)
+                entry += np.multiply(g[3 * i + 2], jacobian[6 + j], out=term)
+        a = projection.sensor_partials
+        if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
+            if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
+                a = a[:1]
+            ac = np.einsum("mik,kl->mil", a, parameter_covariance)  # not BLAS: see rpc.py
+            folded = _products(ac, np.swapaxes(a, 1, 2)).reshape(-1, 4)
+            for entry in range(4):
+                np.add(measurement_covariance[entry], folded[:, entry], out=block[8 + entry])
+        else:
+            block[_COVARIANCE] = measurement_covariance
+        s11, s21, s22 = block[8], block[10], block[11]
         with np.errstate(divide="ignore", invalid="ignore"):
             a = np.sqrt(s11)
             b = s21 / a
             c2 = s22 - b * b
         definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
         if not definite.all():
-            self._refuse_indefinite(rows[~definite], covariance[~definite])
+            self._refuse_indefinite(rows[~definite], block[_COVARIANCE].T.reshape(-1, 2, 2)[~definite])
             a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
         inv_a, inv_c = 1.0 / a, 1.0 / np.sqrt(c2)
-        packed = np.empty((len(rows), _PACKED))
-        packed[:, _RESIDUAL] = residual
-        packed[:, _PARTIALS] = partials.reshape(-1, 6)
-        packed[:, _COVARIANCE] = covariance.reshape(-1, 4)
-        first = packed[:, 12] = residual[:, 0] * inv_a
-        packed[:, 13] = (residual[:, 1] - b * first) * inv_c
+        first = np.multiply(block[0], inv_a, out=block[12])
+        np.multiply(block[1] - b * first, inv_c, out=block[13])
         for k in range(3):  # column by column: broadcasting over a block's 3 columns costs ~2x
-            first_row = np.multiply(partials[:, 0, k], inv_a, out=packed[:, 14 + k])
-            np.multiply(partials[:, 1, k] - b * first_row, inv_c, out=packed[:, 17 + k])
-        self.linearisation[rows] = packed
+            first_row = np.multiply(block[2 + k], inv_a, out=block[14 + k])
+            np.multiply(block[5 + k] - b * first_row, inv_c, out=block[17 + k])
+        if not in_place:
+            self.linearisation[:, slots] = block
+
+    def _slots(self, rows: NDArray[np.intp]) -> NDArray[np.intp]:
+        """Where chunk `rows` are in the numpy route's columns: themselves, or row q of point p
+        at q n + p in the image-major layout (images_per_point)."""
+        k = self.images_per_point
+        return rows if k is None else (rows % k) * self.n + rows // k
+
+    def _gathered(self, stored: NDArray[np.float64], points: NDArray[np.intp], rows: NDArray[np.intp]
+                  ) -> NDArray[np.float64]:
+        """Of numbers (..., rows) of every row in the numpy route's stored order (:meth:`_slots`),
+        those of the rows of `points` (ascending; `rows` theirs) in their stored order: `stored`
+        itself for all points, else a gathered copy."""
+        if len(rows) == stored.shape[-1]:
+            return stored
+        k = self.images_per_point
+        if k is None:
+            return stored[..., rows]
+        return stored.reshape(*stored.shape[:-1], k, self.n)[..., points].reshape(*stored.shape[:-1], -1)
+
+    def _point_sums(self, terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Per point, the sum of `terms` (..., rows) over its rows, given in stored order
+        (:meth:`_gathered`): :func:`_segment_sums`' numbers."""
+        return _segment_sums(terms, starts, self.images_per_point is not None)
+
+    def _per_row(self, values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Per-point `values` for each of the points' rows, as an operand of numbers of those rows
+        in :meth:`_by_image` form: repeated in chunk order, or `values` themselves (broadcast over
+        the images) where image-major."""
+        return np.repeat(values, np.diff(starts)) if self.images_per_point is None else values
+
+    def _by_image(self, columns: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Numbers (c, rows) of the rows of some points in stored order (:meth:`_gathered`) as
+        (c, images, points) where image-major (a view), else themselves."""
+        k = self.images_per_point
+        return columns if k is None else columns.reshape(len(columns), k, -1)
 
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
         """Fail the points of `rows`, whose combined covariances are not positive definite."""
@@ -331,39 +416,57 @@ class _ChunkSolver:
             _guarded(convert, len(points), self.failures, lambda sub: points[sub])
             return None
 
-    def predicted_chi_square(self, delta: NDArray[np.float64], rows: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+    def predicted_chi_square(self, delta: NDArray[np.float64], points: NDArray[np.intp], rows: NDArray[np.intp],
+                             starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
         (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
-        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
-        w = self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]
-        after = _row_products(w[:, 2:], delta[np.repeat(np.arange(len(delta)), np.diff(starts))]) + w[:, :2]
-        return _segment_sums(after[:, 0] ** 2 + after[:, 1] ** 2, starts)
+        w = self._by_image(self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
+        after = _products_by_column(w[2:], [self._per_row(delta[:, k], starts) for k in range(3)], 2, 1)
+        after += w[:2]
+        return self._point_sums((after[0] ** 2 + after[1] ** 2).reshape(-1), starts)
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
         rows, starts = self.rows_of(points)
         if compiled.enabled():
             return (*kernels.normal_equations(self.linearisation, rows, starts), rows, starts)
-        # Whitened residual (2) and partials (2 x 3) of the rows as 8 contiguous columns.
-        every = len(rows) == len(self.linearisation)  # rows are ascending and distinct: all of them, in order
-        w = np.ascontiguousarray((self.linearisation[:, 12:] if every else self.linearisation[rows, 12:]).T)
-        return (*_normal_sums(w, starts), rows, starts)
+        terms = _normal_terms(self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
+        return (*_normal_matrices(self._point_sums(terms, starts)), rows, starts)
 
-    def _moved_columns(self, rows: NDArray[np.intp], starts: NDArray[np.intp], shift: NDArray[np.float64]
-                       ) -> NDArray[np.float64]:
-        """The packed linearisation of `rows` (ascending) by column, (_PACKED, len(rows)), moved by
-        their points' `shift` to first order: advance()'s numbers, in passes over contiguous
-        columns (a column of the packed rows is strided; a pass over it costs ~7x)."""
-        m = len(rows)
-        columns = self.workspace.take("columns", (_PACKED, m))
-        packed = self.linearisation if m == len(self.linearisation) else self.linearisation[rows]
-        for first in range(0, m, _COPY_BLOCK):  # transposed in blocks that stay in cache (~25% faster cold)
-            np.copyto(columns[:, first:first + _COPY_BLOCK], packed[first:first + _COPY_BLOCK].T)
-        counts = np.diff(starts)
-        step = [np.repeat(shift[:, k], counts) for k in range(3)]
+    def _blocks(self, starts: NDArray[np.intp]) -> Iterator[tuple[slice, NDArray[np.intp]]]:
+        """The points of `starts` (row offsets, stored order of :meth:`_gathered`) in blocks of
+        _BLOCK points, with each block's row offsets: row-wise passes over a block keep their
+        temporaries in cache and in the heap (at a chunk's size, ~20 MB of them, the allocator
+        hands their pages back after each chunk, and the next chunk's first touches cost ~10%
+        of the numpy batch's time)."""
+        n = len(starts) - 1
+        for first in range(0, n, _BLOCK):
+            block = slice(first, min(first + _BLOCK, n))
+            yield block, starts[first:block.stop + 1] - starts[first]
+
+    def _block(self, columns: NDArray[np.float64], block: slice, starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """The numbers (c, rows) of the points of `starts` (stored order) for the points `block`:
+        a view, (c, images, block) where image-major (:meth:`_by_image`), else (c, block's rows)."""
+        if self.images_per_point is None:
+            return columns[:, starts[block.start]:starts[block.stop]]
+        return self._by_image(columns)[:, :, block]
+
+    def _move(self, columns: NDArray[np.float64], shift: NDArray[np.float64], starts: NDArray[np.intp]) -> None:
+        """Move the linearisation (_PACKED, ...) of some points' rows (:meth:`_block`) in place by
+        their `shift` to first order, r <- r + B shift (numpy route; the compiled one is
+        :meth:`advance`)."""
+        step = [self._per_row(shift[:, k], starts) for k in range(3)]
         for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
             columns[residual] += _products_by_column(columns[partials], step, 2, 1)  # r <- r + B step
-        return columns
+
+    def _by_point(self, columns: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+        """Numbers (c, rows) of the rows of some points in their stored order as (c, points, their
+        rows), in chunk order (a view where image-major; `starts`: the points' row offsets, equal
+        counts)."""
+        k = self.images_per_point
+        if k is None:
+            return columns.reshape(len(columns), len(starts) - 1, -1)
+        return columns.reshape(len(columns), k, -1).transpose(0, 2, 1)
 
     # -- the start (mig._initial_point) ---------------------------------------------------------
     def initial_points(self, points: NDArray[np.intp], start: NDArray[np.float64], method: NDArray[np.intp]) -> None:
@@ -388,7 +491,10 @@ class _ChunkSolver:
             same = len(mine) and np.all(heights == heights[0])
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
-        ends = self.workspace.take("ends", (2, len(c.image_index), 3))  # every row of an alive point is set below
+        # The rays' points and directions (2, rows, 3) for the compiled loops; by coordinate in the
+        # numpy route's stored order (2, 3, rows; :meth:`_slots`). Every row of an alive point is set below.
+        m = len(c.image_index)
+        ends = self.workspace.take("ends", (2, m, 3) if compiled.enabled() else (2, 3, m))
         for j, local, h in groups:
 
             def rays(sub: slice | NDArray[np.intp], sensor=self.sensors[j], local=local, h=h) -> None:
@@ -398,7 +504,12 @@ class _ChunkSolver:
                     if flat >= 0:
                         raise _horizontal_ray(ground[flat])
                     return
-                ends[0, local[sub]], ends[1, local[sub]] = _ray_ends(ground, partials, sensor.crs)
+                point, step = _ray_ends(ground, partials, sensor.crs)
+                if compiled.enabled():
+                    ends[0, local[sub]], ends[1, local[sub]] = point, step
+                else:
+                    slots = _evenly_spaced(self._slots(local[sub]))
+                    ends[0][:, slots], ends[1][:, slots] = point.T, step.T
 
             _guarded(rays, len(local), self.failures, lambda sub, local=local: self.row_point[local[sub]])
         points = self.alive(points)
@@ -410,7 +521,11 @@ class _ChunkSolver:
             ecef, normal = kernels.ray_intersections(ends[0], ends[1], rows, starts, body.semi_major_m,
                                                      body.eccentricity_squared)
         else:
-            ecef, normal = _ray_intersections(ends[0, rows], ends[1, rows], starts, body)
+            ecef, normal = np.empty((len(points), 3)), np.empty((9, len(points))).T.reshape(-1, 3, 3)  # N by entry
+            for block, block_starts in self._blocks(starts):
+                point, rate = self._gathered(ends, points[block], rows[starts[block.start]:starts[block.stop]])
+                ecef[block], normal[block] = _ray_intersections(point.T, rate.T, block_starts, body,
+                                                                self.images_per_point is not None)
         parallel = _parallel(normal)
         start[points] = np.nan
         if not parallel.all():
@@ -432,9 +547,15 @@ class _ChunkSolver:
         # evaluation: their sum r'Wr is the error that accepts or rejects the step, and an
         # accepted point's next step starts from them (one pass over the rows, not two).
         normals, gradients, chi_squares = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros(self.n)
+        if not compiled.enabled():  # by entry, as the numpy closed forms read them (_normal_matrices)
+            normals, gradients = np.zeros((9, self.n)).T.reshape(-1, 3, 3), np.zeros((3, self.n)).T
 
         def linearised(evaluated: NDArray[np.intp]) -> None:
             normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
+
+        def of(values: NDArray[np.float64], points: NDArray[np.intp]) -> NDArray[np.float64]:
+            """`values` of `points` (ascending): themselves for all points."""
+            return values if len(points) == self.n else values[points]
 
         linearised(points)
         error = np.zeros(self.n)
@@ -444,14 +565,18 @@ class _ChunkSolver:
             if not len(points):
                 return
             iterations[points] += 1
-            delta, kind = self.steps(points, normals[points], gradients[points], chi_squares[points])
+            delta, kind = self.steps(points, of(normals, points), of(gradients, points), of(chi_squares, points))
             self.failures.add(points[kind == _SINGULAR], DegenerateGeometryError,
                               "the normal equations B'WB are singular: the rays are (nearly) parallel")
             for k in np.nonzero(kind == _NOT_FINITE)[0]:
                 self.failures.add([points[k]], ConvergenceError,
                                   f"the Gauss-Newton step is not finite at iteration {iterations[points[k]]}")
             negligible, trying = kind == _NEGLIGIBLE, kind == _TRIAL
-            x[points[negligible]] += delta[negligible]  # not evaluated there: finish() steps to first order
+            # not evaluated there: finish() steps to first order
+            if len(points) == self.n and negligible.all():
+                x += delta
+            else:
+                x[points[negligible]] += delta[negligible]
             trial, trial_delta = points[trying], delta[trying]
             accepted = []
             for _ in range(MAX_HALVINGS):
@@ -520,7 +645,7 @@ class _ChunkSolver:
         good = solvable & ~infinite
         # The linearised error drop error(0) - error(Delta) = Delta' N Delta / 2, formed as
         # GTSAM's linear.error differences are (mig._iterate).
-        drop = 0.5 * chi_square - 0.5 * self.predicted_chi_square(np.where(good[:, None], delta, 0.0), rows, starts)
+        drop = 0.5 * chi_square - 0.5 * self.predicted_chi_square(np.where(good[:, None], delta, 0.0), points, rows, starts)
         in_sigmas = np.sqrt(np.maximum(0.0, 2.0 * drop))
         kind = np.full(len(points), _TRIAL, dtype=np.int8)
         kind[good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))] = _NEGLIGIBLE
@@ -547,8 +672,14 @@ class _ChunkSolver:
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         else:  # advance() and normal_equations() on the rows by column, which the statistics read too
             rows, starts = self.rows_of(points)
-            columns = self._moved_columns(rows, starts, shift)
-            normal, gradient, chi_square = _normal_sums(columns[_WHITENED_RESIDUAL.start:], starts)
+            columns = self._gathered(self.linearisation, points, rows)  # stored order; all points': in place
+            sums = np.empty((10, len(points)))
+            for block, block_starts in self._blocks(starts):
+                view = self._block(columns, block, starts)
+                self._move(view, shift[block], block_starts)
+                terms = _normal_terms(view[_WHITENED_RESIDUAL.start:])
+                sums[:, block] = self._point_sums(terms.reshape(10, -1), block_starts)
+            normal, gradient, chi_square = _normal_matrices(sums)
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
         # only where tr^3 / (4 det) -- a bound on the condition number, as lambda_max <= tr and
@@ -559,7 +690,13 @@ class _ChunkSolver:
         eigenvalues[unsure] = np.linalg.eigvalsh(np.where(solvable[unsure, None, None], normal[unsure], np.eye(3)))
         degenerate = ~solvable | (eigenvalues[:, 0] <= 0) | (eigenvalues[:, -1] > s.max_condition * eigenvalues[:, 0])
         for k in np.nonzero(degenerate)[0]:  # mig._check_geometry's message
-            directions = ray_directions(self.partials[rows[starts[k]:starts[k + 1]]])
+            if columns is None:
+                partials = self.partials[rows[starts[k]:starts[k + 1]]]
+            elif self.images_per_point is None:
+                partials = columns[_PARTIALS, starts[k]:starts[k + 1]].T.reshape(-1, 2, 3)
+            else:
+                partials = self._by_point(columns[_PARTIALS], starts)[:, k].T.reshape(-1, 2, 3)
+            directions = ray_directions(partials)
             spread = np.degrees(np.arccos(np.clip(np.abs(directions @ directions[0]), 0.0, 1.0))).max()
             lam = eigenvalues[k]
             self.failures.add([points[k]], DegenerateGeometryError,
@@ -574,7 +711,11 @@ class _ChunkSolver:
                 normal, gradient, chi_square, rows, starts = self.normal_equations(points)
             else:  # a point's sums are its rows' alone
                 kept, counts = np.repeat(~degenerate, np.diff(starts)), np.diff(starts)[~degenerate]
-                rows, columns, starts = rows[kept], columns[:, kept], np.concatenate([[0], np.cumsum(counts)])
+                if self.images_per_point is None:
+                    columns = columns[:, kept]
+                else:
+                    columns = columns.reshape(_PACKED, self.images_per_point, -1)[:, :, ~degenerate].reshape(_PACKED, -1)
+                rows, starts = rows[kept], np.concatenate([[0], np.cumsum(counts)])
                 normal, gradient, chi_square = normal[~degenerate], gradient[~degenerate], chi_square[~degenerate]
             inverse, to_solution, jacobian = inverse[~degenerate], to_solution[~degenerate], jacobian[~degenerate]
             point, geodetic, ecef = point[~degenerate], geodetic[~degenerate], ecef[~degenerate]
@@ -589,11 +730,31 @@ class _ChunkSolver:
             residuals, standardized, *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
             fused = fused if definite else None
         statistics = None
-        if columns is not None:
-            residual_columns, standardized_columns, statistics = _solution_rows(columns, n_images, covariance)
-            residuals, standardized = residual_columns.T, standardized_columns.T
+        in_chunk_order = columns is None or self.images_per_point is None
+        if columns is not None:  # in blocks of points (_blocks), into arrays in stored order
+            m = len(rows)
+            residuals, standardized = np.empty((2, m)), np.empty((2, m))
+            statistic, statistic_dof, p_value, redundancy = np.empty(m), np.empty(m, dtype=np.intp), np.empty(m), np.empty(m)
+            for block, block_starts in self._blocks(starts):
+                part_residuals, part_standardized, part = _solution_rows(
+                    self._block(columns, block, starts), covariance[block], partial(self._per_row, starts=block_starts))
+                for whole, values in ((residuals, part_residuals), (standardized, part_standardized),
+                                      *((a[None], b[None]) for a, b in ((statistic, part.statistic),
+                                                                        (statistic_dof, part.dof),
+                                                                        (p_value, part.p_value),
+                                                                        (redundancy, part.redundancy)))):
+                    target = self._block(whole, block, starts)
+                    target[...] = values.reshape(target.shape)
+            statistics = snooping.BlockStatistics(statistic=statistic, dof=statistic_dof, p_value=p_value,
+                                                  redundancy=redundancy, in_fit=np.ones(m, dtype=bool))
+            if in_chunk_order:
+                residuals, standardized = residuals.T, standardized.T
         if fused is not None:
             statistic, statistic_dof, p_value, redundancy, worst = fused
+        elif not in_chunk_order:  # image-major (k, points): each point's worst row along the first axis
+            by_image = statistic.reshape(self.images_per_point, -1)
+            # the first of a point's rows with its largest statistic (as the chunk-order route picks it)
+            worst = starts[:-1] + np.argmax(by_image == by_image.max(axis=0), axis=0)
         else:
             if statistics is None:
                 residuals = -self.residual[rows]
@@ -630,18 +791,26 @@ class _ChunkSolver:
         o["converged"] = (step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE)
         o["remaining_correction"] = step
         o["worst_observation"] = rows[worst]  # chunk rows here; assemble() maps them to input rows
-        o["worst_statistic"] = statistic[worst]
-        o["worst_p_value"] = p_value[worst]
+        at = worst if in_chunk_order else _image_major(worst, starts)  # worst in the statistics' order
+        o["worst_statistic"] = statistic[at]
+        o["worst_p_value"] = p_value[at]
         o["identifiable"] = dof > 2
         if not whole:
             _raw(out)[points] = _raw(o)
         r = rows_out if whole else _raw(rows_out)[rows].view(OBSERVATION_DTYPE)
-        r["residual"] = residuals
-        r["standardized_residual"] = standardized
-        r["statistic"] = statistic
-        r["statistic_dof"] = statistic_dof
-        r["p_value"] = p_value
-        r["redundancy"] = redundancy
+        if in_chunk_order:
+            r["residual"] = residuals
+            r["standardized_residual"] = standardized
+            for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
+                                 ("redundancy", redundancy)):
+                r[name] = values
+        else:  # from image-major (.., k, points), written straight into the records (points, k, ..)
+            k = self.images_per_point
+            for name, values in (("residual", residuals), ("standardized_residual", standardized)):
+                r[name].reshape(-1, k, 2)[...] = values.reshape(2, k, -1).transpose(2, 1, 0)
+            for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
+                                 ("redundancy", redundancy)):
+                r[name].reshape(-1, k)[...] = values.reshape(k, -1).T
         if not whole:
             _raw(rows_out)[rows] = _raw(r)
 
@@ -702,8 +871,12 @@ _PACKED = 20
 #: Entry (j, i) of a 2x3 matrix (row major) for each entry (i, j) of its 3x2 transpose: B' by column.
 _B_TRANSPOSED = np.array([0, 3, 1, 4, 2, 5])
 
-#: Rows per block of the packed rows' transposed copy (_ChunkSolver._moved_columns): 4096 x 20 doubles, 640 kB.
-_COPY_BLOCK = 4096
+#: Points per block of the numpy route's row-wise passes over a chunk (_ChunkSolver._blocks).
+_BLOCK = 2048
+
+
+#: The longest segments :func:`_segment_sums` adds in passes (reduceat's association, in order up to 8).
+_MOST_SUMMED = 8
 
 
 #: Kinds of a Gauss-Newton step (kernels.gauss_newton_steps).
@@ -717,21 +890,45 @@ _UPPER_I, _UPPER_J = np.triu_indices(3)
 _SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]]).reshape(-1)
 
 
+_TINY = np.finfo(float).tiny
+
+
 def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.float64]) -> tuple[NDArray[np.bool_], ...]:
     """Rows with finite measurements, with finite covariances, and those whose covariance may
     not be symmetric positive semidefinite (asymmetric, a negative variance, |rho| >= 1; a zero
     C_m, as in the reference testbed, is valid and not flagged)."""
-    finite = np.all(np.isfinite(measurements), axis=1)
-    finite_cov = np.all(np.isfinite(covariances), axis=(1, 2))
-    safe = np.where(finite_cov[:, None, None], covariances, 0.0)
+    # entry by entry: np.all over a row's 2 or 4 entries costs ~3x these passes
+    finite = np.isfinite(measurements[:, 0]) & np.isfinite(measurements[:, 1])
+    finite_cov = np.isfinite(covariances[:, 0, 0])
+    for i, j in ((0, 1), (1, 0), (1, 1)):
+        finite_cov &= np.isfinite(covariances[:, i, j])
+    safe = covariances if finite_cov.all() else np.where(finite_cov[:, None, None], covariances, 0.0)
     c11, c22, c12, c21 = safe[:, 0, 0], safe[:, 1, 1], safe[:, 0, 1], safe[:, 1, 0]
     scale = np.maximum(np.maximum(np.abs(c11), np.abs(c22)), np.maximum(np.abs(c12), np.abs(c21)))
-    scale = np.maximum(scale, np.finfo(float).tiny)
+    np.maximum(scale, _TINY, out=scale)
     suspicious = finite_cov & (
         (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
     )
     return finite, finite_cov, suspicious
+
+
+def _image_major(positions: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.intp]:
+    """Where positions in the rows of some points (chunk order, equal counts, offsets `starts`)
+    are in those rows' image-major order."""
+    k, n = int(starts[1] - starts[0]), len(starts) - 1
+    return (positions % k) * n + positions // k
+
+
+def _evenly_spaced(index: NDArray[np.intp]) -> slice | NDArray[np.intp]:
+    """`index` as the equal slice where its entries are evenly spaced and ascending (then arrays
+    indexed by it are views, written and read in place), else itself."""
+    if len(index) < 2:
+        return index
+    step = int(index[1] - index[0])
+    if step <= 0 or int(index[-1] - index[0]) != step * (len(index) - 1) or np.any(np.diff(index) != step):
+        return index
+    return slice(int(index[0]), int(index[-1]) + 1, step)
 
 
 def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS
@@ -785,28 +982,14 @@ def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[
     return out
 
 
-def _row_products(partials: NDArray[np.float64], step: NDArray[np.float64]) -> NDArray[np.float64]:
-    """B_i step_i per row, (m, 2): `partials` the rows' 2 x 3 blocks as 6 columns (row major),
-    `step` (m, 3); in numpy passes over columns, summed in order (as einsum sums them)."""
-    out = np.empty((len(step), 2))
-    term = np.empty(len(step))
-    for k in range(2):
-        entry = out[:, k]
-        np.multiply(partials[:, 3 * k], step[:, 0], out=entry)
-        entry += np.multiply(partials[:, 3 * k + 1], step[:, 1], out=term)
-        entry += np.multiply(partials[:, 3 * k + 2], step[:, 2], out=term)
-    return out
-
-
-def _normal_sums(w: NDArray[np.float64], starts: NDArray[np.intp]
-                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Per point (rows ``starts[k]:starts[k+1]``): N = sum B'WB (eq 4, 7), B'W f and sum r'Wr from
-    the rows' whitened residual (2) and partials (2 x 3, row major) as 8 contiguous columns `w`:
-    the 6 distinct entries of B'WB, B'W f and r'Wr of every row side by side, so that one
-    segment sum adds them up per point (einsum over the 2 x 3 blocks is ~5x slower)."""
+def _normal_terms(w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per row, from its whitened residual (2) and partials (2 x 3, row major) as 8 columns `w`
+    (8, ...): the 6 distinct entries of B'WB, B'W f and r'Wr side by side (10, ...), so that one segment
+    sum adds them up per point (:func:`_normal_matrices`; einsum over the 2 x 3 blocks is ~5x
+    slower)."""
     r1, r2, first, second = w[0], w[1], w[2:5], w[5:8]
-    terms = np.empty((10, w.shape[1]))
-    term = np.empty(w.shape[1])
+    terms = np.empty((10, *w.shape[1:]))
+    term = np.empty(w.shape[1:])
     for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):
         np.multiply(first[i], first[j], out=terms[entry])
         terms[entry] += np.multiply(second[i], second[j], out=term)
@@ -816,21 +999,33 @@ def _normal_sums(w: NDArray[np.float64], starts: NDArray[np.intp]
         np.negative(gradient, out=gradient)
     np.multiply(r1, r1, out=terms[9])
     terms[9] += np.multiply(r2, r2, out=term)
-    sums = _segment_sums(terms, starts)
-    normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
-    return normal, np.ascontiguousarray(sums[6:9].T), sums[9]
+    return terms
 
 
-def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+def _normal_matrices(sums: NDArray[np.float64]
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per point from its sums of :func:`_normal_terms` (10, points): N = sum B'WB (eq 4, 7),
+    B'W f and sum r'Wr; N (n, 3, 3) and B'W f (n, 3) laid out by entry (each entry's n numbers
+    contiguous: the closed forms read them entry by entry)."""
+    return sums[_SYMMETRIC].T.reshape(-1, 3, 3), sums[6:9].T, sums[9]
+
+
+def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp], image_major: bool = False
+                  ) -> NDArray[np.float64]:
     """``np.add.reduceat(terms, starts[:-1], axis=-1)`` (segments not empty), with its numbers: where
-    every segment has the same length k <= 8 (the usual block: each point seen by the same
-    images), as k strided passes in reduceat's association a_0 + (((a_1 + a_2) + a_3) + ...) (a
-    segment of up to 8 is summed in order; reduceat's calls per segment cost ~2x these passes)."""
+    every segment has the same length k <= _MOST_SUMMED (the usual block: each point seen by the
+    same images), as k passes in reduceat's association a_0 + (((a_1 + a_2) + a_3) + ...) (a
+    segment of up to 8 is summed in order; reduceat's calls per segment cost ~2x these passes).
+    `image_major`: the rows of `terms` are in :meth:`_ChunkSolver._slots`' image-major order (each
+    segment's j-th rows one contiguous run), of equal segments."""
     counts = np.diff(starts)
     k = int(counts[0]) if len(counts) else 0
-    if not 2 <= k <= 8 or not np.all(counts == k):
+    if not image_major and (not 2 <= k <= _MOST_SUMMED or not np.all(counts == k)):
         return np.add.reduceat(terms, starts[:-1], axis=-1)
-    by_segment = terms.reshape(*terms.shape[:-1], len(counts), k)
+    if image_major:
+        by_segment = np.moveaxis(terms.reshape(*terms.shape[:-1], k, len(counts)), -2, -1)
+    else:
+        by_segment = terms.reshape(*terms.shape[:-1], len(counts), k)
     if k == 2:
         return by_segment[..., 0] + by_segment[..., 1]
     rest = by_segment[..., 1] + by_segment[..., 2]
@@ -839,23 +1034,25 @@ def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArr
     return np.add(by_segment[..., 0], rest, out=rest)
 
 
-def _solution_rows(columns: NDArray[np.float64], counts: NDArray[np.intp], covariance: NDArray[np.float64]
+def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64],
+                   per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]]
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], snooping.BlockStatistics]:
-    """The numpy route's row diagnostics at the solution from the rows' packed linearisation by
-    column (:meth:`_ChunkSolver._moved_columns`) and their points' C^g (`covariance`, n x 3 x 3,
-    symmetric; `counts` rows each): residuals x - g(X) and standardized residuals, (2, m) each,
-    and the snooping statistics of Q_v = W^-1 - B C^g B' (:func:`snooping.block_statistics`),
-    B C^g B' summed in :func:`_products`' order, in passes over contiguous columns."""
-    m = columns.shape[1]
+    """The numpy route's row diagnostics at the solution from the rows' linearisation by column
+    (moved by :meth:`_ChunkSolver._move`; (_PACKED, ...) in any order and shape of the rows) and
+    their points' C^g (`covariance`, n x 3 x 3, symmetric; `per_row` gives a per-point number
+    to each row, as an operand of the columns' entries): residuals x - g(X) and standardized
+    residuals, (2, m) each, and the snooping statistics of Q_v = W^-1 - B C^g B'
+    (:func:`snooping.block_statistics`), B C^g B' summed in :func:`_products`' order, in passes
+    over contiguous columns."""
     b = columns[_PARTIALS]
-    c = {(i, j): np.repeat(covariance[:, i, j], counts) for i, j in zip(_UPPER_I, _UPPER_J)}
+    c = {(i, j): per_row(covariance[:, i, j]) for i, j in zip(_UPPER_I, _UPPER_J)}
     symmetric = [c[min(k, j), max(k, j)] for k in range(3) for j in range(3)]  # C^g by column, row major
     t = _products_by_column(b, symmetric, 2, 3)  # B C^g
-    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2)  # B C^g B', row major
-    s = columns[_COVARIANCE]  # W^-1, row major
+    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2).reshape(4, -1)  # B C^g B', row major
+    s = columns[_COVARIANCE].reshape(4, -1)  # W^-1, row major
     q = s - explained  # Q_v = W^-1 - B C^g B'
-    residuals = np.negative(columns[_RESIDUAL])
-    standardized = np.empty((2, m))
+    residuals = np.negative(columns[_RESIDUAL]).reshape(2, -1)
+    standardized = np.empty(residuals.shape)
     for k in range(2):
         np.divide(residuals[k], np.sqrt(np.maximum(q[3 * k], 1e-15 * s[3 * k])), out=standardized[k])
     statistics = snooping._in_fit_statistics_2x2(s[0], s[2], s[3], q[0], q[1], q[2], q[3], residuals[0], residuals[1])
@@ -908,10 +1105,11 @@ def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDA
     return np.repeat(median, counts)
 
 
-def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body
-                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body,
+                       image_major: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
-    along geodetic directions `rate` (:func:`_ray_ends`): the point (ECEF) least-squares closest
+    along geodetic directions `rate` (:func:`_ray_ends`; (rows, 3), the rows image-major where
+    `image_major`, :meth:`_ChunkSolver._slots`): the point (ECEF) least-squares closest
     to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
     (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
     the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
@@ -939,16 +1137,20 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     d[2] = along_meridian * cp + rate[:, 2] * sp
     d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
     counts = np.diff(starts)
-    origin = ecef[:, starts[:-1]]
-    p = ecef - np.repeat(origin, counts, axis=1)
+    if image_major:  # each bundle's first ray is in the first run
+        origin = ecef[:, :len(counts)]
+        p = (ecef.reshape(3, -1, len(counts)) - origin[:, None, :]).reshape(3, -1)
+    else:
+        origin = ecef[:, starts[:-1]]
+        p = ecef - np.repeat(origin, counts, axis=1)
     along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
     terms = np.empty((9, len(along)))
     for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):  # row by row: no gathered copies of d
         np.subtract(float(i == j), np.multiply(d[i], d[j], out=terms[entry]), out=terms[entry])
     np.subtract(p, np.multiply(d, along, out=terms[6:9]), out=terms[6:9])
-    sums = np.add.reduceat(terms, starts[:-1], axis=1)
-    normal = np.ascontiguousarray(sums[_SYMMETRIC].T).reshape(-1, 3, 3)
-    x, _ = solve_3x3(normal, np.ascontiguousarray(sums[6:9].T))
+    sums = _segment_sums(terms, starts, image_major)
+    normal = sums[_SYMMETRIC].T.reshape(-1, 3, 3)  # by entry, as the closed forms read it
+    x, _ = solve_3x3(normal, sums[6:9].T)
     return origin.T + x, normal
 
 
