@@ -38,7 +38,7 @@ from gtsam_mig.geodesy import frames as frames_module
 from gtsam_mig.geodesy.bodies import body_of
 from gtsam_mig.geodesy.frames import GEODETIC, LocalFrames, from_geocentric, to_geocentric, transform
 from gtsam_mig.geometry.rays import DEFAULT_HALF_SEPARATION_M, ray_directions
-from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing import compiled, stacked
 from gtsam_mig.plumbing.errors import (
     ConvergenceError,
     CovarianceError,
@@ -328,7 +328,7 @@ class _ChunkSolver:
             np.subtract(projection.image[:, k], measured[k], out=block[k])
         g = np.ascontiguousarray(projection.ground_partials.reshape(-1, 6).T)  # by column: each is read 3 times
         term = np.empty(block.shape[1])
-        for i in range(2):  # B = (dg/d(sensor CRS)) jacobian, entry by entry summed in order (as _products)
+        for i in range(2):  # B = (dg/d(sensor CRS)) jacobian, entry by entry summed in order (as stacked.matmul)
             for j in range(3):
                 entry = np.multiply(g[3 * i], jacobian[j], out=block[2 + 3 * i + j])
                 entry += np.multiply(g[3 * i + 1], jacobian[3 + j], out=term)
@@ -338,7 +338,7 @@ class _ChunkSolver:
             if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
                 a = a[:1]
             ac = np.einsum("mik,kl->mil", a, parameter_covariance)  # not BLAS: see rpc.py
-            folded = _products(ac, np.swapaxes(a, 1, 2)).reshape(-1, 4)
+            folded = stacked.matmul(ac, np.swapaxes(a, 1, 2)).reshape(-1, 4)
             for entry in range(4):
                 np.add(measurement_covariance[entry], folded[:, entry], out=block[8 + entry])
         else:
@@ -760,7 +760,7 @@ class _ChunkSolver:
                 residuals = -self.residual[rows]
                 image_covariance = self.covariance[rows]
                 b = self.partials[rows]
-                explained = _products(_products(b, covariance[owner]), np.swapaxes(b, 1, 2))  # B_i C^g B_i'
+                explained = stacked.matmul(stacked.matmul(b, covariance[owner]), np.swapaxes(b, 1, 2))  # B_i C^g B_i'
                 variance = np.diagonal(image_covariance - explained, axis1=1, axis2=2)
                 floor = 1e-15 * np.diagonal(image_covariance, axis1=1, axis2=2)
                 standardized = residuals / np.sqrt(np.maximum(variance, floor))
@@ -966,22 +966,6 @@ def _horizontal_ray(point: NDArray[np.float64]) -> DegenerateGeometryError:
                                    "of the start")
 
 
-def _products(left: NDArray[np.float64], right: NDArray[np.float64]) -> NDArray[np.float64]:
-    """left @ right for stacks of small matrices, (m, i, k) @ (m, k, j), entry by entry in numpy
-    passes over the m matrices, summed over k in order: broadcasting over the blocks' tiny axes
-    (an inner loop of 3) takes ~2.5x as long at 2 x 3 by 3 x 3, numpy's batched matmul ~1.6x."""
-    m, rows, inner = left.shape
-    out = np.empty((m, rows, right.shape[2]))
-    term = np.empty(m)
-    for i in range(rows):
-        for j in range(right.shape[2]):
-            entry = out[:, i, j]
-            np.multiply(left[:, i, 0], right[:, 0, j], out=entry)
-            for k in range(1, inner):
-                entry += np.multiply(left[:, i, k], right[:, k, j], out=term)
-    return out
-
-
 def _normal_terms(w: NDArray[np.float64]) -> NDArray[np.float64]:
     """Per row, from its whitened residual (2) and partials (2 x 3, row major) as 8 columns `w`
     (8, ...): the 6 distinct entries of B'WB, B'W f and r'Wr side by side (10, ...), so that one segment
@@ -1042,7 +1026,7 @@ def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64]
     their points' C^g (`covariance`, n x 3 x 3, symmetric; `per_row` gives a per-point number
     to each row, as an operand of the columns' entries): residuals x - g(X) and standardized
     residuals, (2, m) each, and the snooping statistics of Q_v = W^-1 - B C^g B'
-    (:func:`snooping.block_statistics`), B C^g B' summed in :func:`_products`' order, in passes
+    (:func:`snooping.block_statistics`), B C^g B' summed in :func:`~gtsam_mig.plumbing.stacked.matmul`'s order, in passes
     over contiguous columns."""
     b = columns[_PARTIALS]
     c = {(i, j): per_row(covariance[:, i, j]) for i, j in zip(_UPPER_I, _UPPER_J)}
