@@ -194,6 +194,7 @@ class Layout:
             groups.append(passes)
         return groups
 
+
 def distinct(codes: NDArray[np.int64]) -> NDArray[np.int64]:
     """The sorted distinct values of integer codes (np.unique by a sort: its hash table is ~10x slower here)."""
     ordered = np.sort(codes)
@@ -385,28 +386,28 @@ class ReducedSystem:
             self.graph = reduced_camera_graph(s, self.rhs, lay.n_images, k)
 
     def _banded_s(self, h_cc: NDArray[np.float64]) -> NDArray[np.float64]:
-        """S = H_cc - sum_j Z_j'Z_j in the banded layout's stacked k x k blocks: per view group,
+        """S = H_cc - sum_j Z_j'Z_j in the banded layout's stored k x k blocks: per view group,
         Z_j'Z_j of every point as one batched product, summed into its image blocks by bincount."""
         lay = self.layout
         band, k = lay.banded, lay.k
-        stacked = np.zeros((band.n_image_blocks + 1, k, k))  # + a dummy for the blocks below the diagonal
+        storage = np.zeros((band.n_image_blocks + 1, k, k))  # + a dummy for the blocks below the diagonal
         for obs, passes in zip(lay.view_groups, lay.band_targets):
             c = obs.shape[1]
             for rows, first, span, where in passes:
                 chunk = obs[rows]
                 z_j = np.swapaxes(self.t[chunk], 1, 2).reshape(len(chunk), 3, c * k)          # (points, 3, c k)
                 products = (np.swapaxes(z_j, 1, 2) @ z_j).reshape(len(chunk), c, k, c, k)
-                run = stacked[first : first + span]
+                run = storage[first : first + span]
                 for r in range(k):
                     for q in range(k):  # the blocks below the diagonal are summed into slot `span`, dropped
                         run[:, r, q] -= np.bincount(where, products[:, :, r, :, q].ravel(), span + 1)[:span]
         everyone = np.arange(lay.n_images)
-        stacked[band.image_block_index(everyone, everyone)] += h_cc
+        storage[band.image_block_index(everyone, everyone)] += h_cc
         if self.normal.cross is not None:  # both orientations: the one below the block diagonal lands in the dummy
             rows, cols, blocks = self.normal.cross
-            np.add.at(stacked, band.image_block_index(rows, cols), blocks)
-            np.add.at(stacked, band.image_block_index(cols, rows), np.swapaxes(blocks, 1, 2))
-        return stacked[:-1]
+            np.add.at(storage, band.image_block_index(rows, cols), blocks)
+            np.add.at(storage, band.image_block_index(cols, rows), np.swapaxes(blocks, 1, 2))
+        return storage[:-1]
 
     def solve(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The step (dX (P, 3), dp (N, k)) of these normal equations."""
