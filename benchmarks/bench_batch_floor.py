@@ -1133,8 +1133,9 @@ def agreement(floor: FloorResult, points: NDArray[np.void]) -> tuple[float, floa
 
 
 def _print_times(best: dict[str, tuple[float, float]], what: dict[str, str], width: int):
-    """Print each timing (wall, CPU) with what it is, then the ratios' header; returns the function
-    that prints one ratio of two timings, CPU and wall, under it."""
+    """Print the timings' header and each timing (wall, CPU) with what it is, then the ratios' header;
+    returns the function that prints one ratio of two timings, CPU and wall, under it."""
+    print(f"{'':<34}{'wall s':>9}{'CPU s':>9}   what it is")
     for name, (wall, cpu) in best.items():
         print(f"{name:<34}{wall:>9.3f}{cpu:>9.3f}   {what[name]}")
 
@@ -1225,7 +1226,6 @@ def main() -> None:
     evals = {"start": counts[0] / observations, "iteration": counts[1] / observations}
     print(f"\n{args.points} points x {args.images} images. Times are the fastest of {args.repeats}, in wall seconds "
           f"and CPU seconds of this process (what ratios are taken in: a shared machine's load inflates wall time).")
-    print(f"{'':<34}{'wall s':>9}{'CPU s':>9}   what it is")
     what = {
         "floor": "one fused compiled loop: start, iteration, C^g",
         "compiled RPC evals": "the floor's RPC evaluations, same inline function, alone",
@@ -1349,7 +1349,6 @@ def numpy_floor_report(batch: BatchObservations, tables: RPCTables, args) -> Non
     best = {name: np.min(t, axis=0) for name, t in times.items()}
     print(f"\nthe numpy floor: {args.points} points x {args.images} images, numpy only (GTSAM_MIG_NUMBA=0), chunks of "
           f"{args.chunk_size} points. Times are the fastest of {args.repeats}, wall and CPU seconds of this process.")
-    print(f"{'':<34}{'wall s':>9}{'CPU s':>9}   what it is")
     what = {
         "numpy floor": "vectorised numpy: start, iteration, C^g; closed-form conversions",
         "numpy floor, frames.py route": "the same, converting through frames.py's numpy functions",
