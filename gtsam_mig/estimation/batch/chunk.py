@@ -1101,18 +1101,14 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     d_i = (dX/d(lon, lat, h)) rate_i with the derivative of the closed form of
     :func:`gtsam_mig.geodesy.frames.to_geocentric`: dX/dlat along the meridian has length M + h,
     dX/dlon along the parallel (N + h) cos(lat), dX/dh the normal (N, M the prime-vertical and
-    meridian radii of curvature). The points' ECEF coordinates are that closed form too, from the
-    sines and cosines needed here (as kernels.ray_intersections does; to_geocentric's numbers).
+    meridian radii of curvature). The points' ECEF coordinates are that closed form too
+    (frames' numpy twin of to_geocentric, whose sines and cosines the directions reuse).
     """
-    lon, lat, h = np.radians(point[:, 0]), np.radians(point[:, 1]), point[:, 2]
-    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
-    a, e2 = body.semi_major_m, body.eccentricity_squared
+    a, e2, h = body.semi_major_m, body.eccentricity_squared, point[:, 2]
+    xyz, (sl, cl, sp, cp) = frames_module._geodetic_to_ecef_numpy(point, a, e2)
+    ecef = np.ascontiguousarray(xyz.T)  # by coordinate
     w2 = 1.0 - e2 * sp * sp
     prime = a / np.sqrt(w2)
-    ecef = np.empty((3, len(point)))  # by coordinate
-    ecef[0] = (prime + h) * cp * cl
-    ecef[1] = (prime + h) * cp * sl
-    ecef[2] = (prime * (1.0 - e2) + h) * sp
     along_parallel = (prime + h) * cp * np.radians(rate[:, 0])
     along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[:, 1])
     d = np.empty((3, len(point)))

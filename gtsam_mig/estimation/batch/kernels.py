@@ -336,11 +336,10 @@ def tangent_in_ecef(point, rate, semi_major, e2):
     ellipsoid (a, e^2) as body-fixed X, Y, Z and the unit direction dX/d(lon, lat, h) rate: the
     closed forms of ``chunk._ray_intersections``, inlined below (scalars: numba keeps them in
     registers)."""
-    lon, lat, h = np.radians(point[0]), np.radians(point[1]), point[2]
-    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    h = point[2]
+    x, y, z, sl, cl, sp, cp = geodetic_to_ecef_point(point[0], point[1], h, semi_major, e2)
     w2 = 1.0 - e2 * sp * sp
     prime = semi_major / np.sqrt(w2)
-    x, y, z = (prime + h) * cp * cl, (prime + h) * cp * sl, (prime * (1.0 - e2) + h) * sp
     along_parallel = (prime + h) * cp * np.radians(rate[0])
     along_meridian = (semi_major * (1.0 - e2) / (w2 * np.sqrt(w2)) + h) * np.radians(rate[1])
     d0 = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
