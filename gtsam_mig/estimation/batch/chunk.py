@@ -327,12 +327,7 @@ class _ChunkSolver:
         for k in range(2):
             np.subtract(projection.image[:, k], measured[k], out=block[k])
         g = np.ascontiguousarray(projection.ground_partials.reshape(-1, 6).T)  # by column: each is read 3 times
-        term = np.empty(block.shape[1])
-        for i in range(2):  # B = (dg/d(sensor CRS)) jacobian, entry by entry summed in order (as stacked.matmul)
-            for j in range(3):
-                entry = np.multiply(g[3 * i], jacobian[j], out=block[2 + 3 * i + j])
-                entry += np.multiply(g[3 * i + 1], jacobian[3 + j], out=term)
-                entry += np.multiply(g[3 * i + 2], jacobian[6 + j], out=term)
+        _products_by_column(g, jacobian, 2, 3, out=block[_PARTIALS])  # B = (dg/d(sensor CRS)) jacobian
         a = projection.sensor_partials
         if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
             if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once

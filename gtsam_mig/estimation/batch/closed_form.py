@@ -94,14 +94,15 @@ def _by_column(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.ascontiguousarray(a.reshape(len(a), -1).T)
 
 
-def _products_by_column(left: NDArray[np.float64], right: NDArray[np.float64], rows: int, columns: int
-                        ) -> NDArray[np.float64]:
+def _products_by_column(left: NDArray[np.float64], right: NDArray[np.float64], rows: int, columns: int,
+                        out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """left @ right of (rows x 3) by (3 x columns) matrices given by column (:func:`_by_column`:
     entry (i, k) of left is ``left[3 i + k]``, entry (k, j) of right ``right[columns k + j]``; either
     may be a sequence of such columns; entries may be arrays of any shape, right's broadcast against
-    left's), summed over the inner index in order."""
+    left's), summed over the inner index in order; into `out` (rows * columns, ...) if given, which
+    must not overlap them."""
     shape = left.shape[1:] if isinstance(left, np.ndarray) else np.shape(left[0])
-    out = np.empty((rows * columns, *shape))
+    out = np.empty((rows * columns, *shape)) if out is None else out
     term = np.empty(shape)
     for i in range(rows):
         for j in range(columns):
