@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gtsam_mig.estimation.batch import kernels
-from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing import compiled, stacked
 
 
 def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
@@ -126,10 +126,8 @@ def inverse_3x3(normal: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArr
     if compiled.enabled():
         return kernels.inverse_3x3(normal)
     lower, ok = _cholesky_3x3(normal)
-    i00, i11, i22 = 1.0 / lower[:, 0, 0], 1.0 / lower[:, 1, 1], 1.0 / lower[:, 2, 2]
-    i10 = -lower[:, 1, 0] * i00 * i11
-    i21 = -lower[:, 2, 1] * i11 * i22
-    i20 = -(lower[:, 2, 0] * i00 + lower[:, 2, 1] * i10) * i22
+    inv = stacked.inverse_lower_3x3(lower)
+    i00, i11, i22, i10, i21, i20 = inv[:, 0, 0], inv[:, 1, 1], inv[:, 2, 2], inv[:, 1, 0], inv[:, 2, 1], inv[:, 2, 0]
     out = np.empty((9, len(normal)))
     out[0] = i00 * i00 + i10 * i10 + i20 * i20
     out[1] = out[3] = i10 * i11 + i20 * i21
