@@ -235,19 +235,14 @@ def sparse(args: argparse.Namespace) -> None:
     print(f"{'images':>6} {'points':>8} {'obs':>9} {'iters':>5} {'solve s':>16} {'+all cov s':>16} {'us/obs':>11} "
           f"{'first run s':>16} {'peak GB':>7} {'floor s':>16} {'/floor':>11} {'|dX| m':>7} {'refvar':>6} {'route':>6}")
     sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",") if size]
-    observations, totals, cpus, firsts, first_cpus, iteration_solves = [], [], [], [], [], []
+    results = []
     for n_images, n_points in sizes:
         floor = n_images <= args.floor_max
         out = subprocess.run([sys.executable, __file__, "--child", str(n_images), str(n_points), str(int(floor))],
                              capture_output=True, text=True, check=True)
         r = json.loads(out.stdout.strip().splitlines()[-1])
         assert r["finite"] and (not floor or r["floor_iterations"] == r["iterations"])
-        observations.append(r["observations"])
-        totals.append(r["total"])
-        cpus.append(r["total_cpu"])
-        firsts.append(r["first"])
-        first_cpus.append(r["first_cpu"])
-        iteration_solves.append(r["solve"] / r["iterations"])
+        results.append(r)
         print(f"{r['images']:>6} {r['points']:>8} {r['observations']:>9} {r['iterations']:>5} "
               f"{r['solve']:7.2f} ({r['solve_cpu']:6.2f}) {r['total']:7.2f} ({r['total_cpu']:6.2f}) "
               f"{1e6 * r['total'] / r['observations']:5.1f} ({1e6 * r['total_cpu'] / r['observations']:4.1f}) "
@@ -256,14 +251,17 @@ def sparse(args: argparse.Namespace) -> None:
               f"{r['solve'] / r['floor']:4.2f} ({r['solve_cpu'] / r['floor_cpu']:4.2f}) {r['floor_dx']:7.1e} "
               f"{r['refvar']:6.3f} {r['route']:>6}", flush=True)
     if len(sizes) > 1:
-        for name, times in (("wall", totals), ("CPU", cpus), ("first-run wall", firsts), ("first-run CPU", first_cpus)):
-            per = np.array(times) / np.array(observations)
+        observations = np.array([r["observations"] for r in results])
+        for name, key in (("wall", "total"), ("CPU", "total_cpu"), ("first-run wall", "first"), ("first-run CPU", "first_cpu")):
+            times = np.array([r[key] for r in results])
+            per = times / observations
             slope = np.polyfit(np.log(observations), np.log(times), 1)[0]
             print(f"{name} time with every covariance ~ observations^{slope:.3f} (least squares over {len(sizes)} sizes); "
                   f"per observation {per.min() * 1e6:.1f}-{per.max() * 1e6:.1f} us, max/min {per.max() / per.min():.2f}, "
                   f"each within {100 * np.abs(per / np.median(per) - 1).max():.0f}% of the median")
         # the sizes may need different numbers of LM iterations (the stopping test's); per iteration:
-        per = np.array(iteration_solves) / np.array(observations)
+        iteration_solves = np.array([r["solve"] / r["iterations"] for r in results])
+        per = iteration_solves / observations
         slope = np.polyfit(np.log(observations), np.log(iteration_solves), 1)[0]
         print(f"wall solve time per LM iteration ~ observations^{slope:.3f}; per observation per iteration "
               f"{per.min() * 1e6:.2f}-{per.max() * 1e6:.2f} us, each within "
