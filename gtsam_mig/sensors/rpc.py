@@ -331,9 +331,11 @@ class RPCModel(SensorModel):
                 partials[active] = b
                 return ground, partials
             if not moving.all():
-                if isinstance(active, slice):
+                if isinstance(active, slice):  # all rows: one contiguous copy, the moving rows' overwritten later
+                    partials[:] = b
                     active = np.arange(m)
-                partials[active[~moving]] = b[~moving]
+                else:
+                    partials[active[~moving]] = b[~moving]
                 active, residual, b = active[moving], residual[moving], b[moving]
             det = b[:, 0, 0] * b[:, 1, 1] - b[:, 0, 1] * b[:, 1, 0]  # 2x2 solve by Cramer's rule
             ground[active, 0] += (b[:, 1, 1] * residual[:, 0] - b[:, 0, 1] * residual[:, 1]) / det

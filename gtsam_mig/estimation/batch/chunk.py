@@ -867,7 +867,7 @@ _PACKED = 20
 _B_TRANSPOSED = np.array([0, 3, 1, 4, 2, 5])
 
 #: Points per block of the numpy route's row-wise passes over a chunk (_ChunkSolver._blocks).
-_BLOCK = 2048
+_BLOCK = 8192
 
 
 #: The longest segments :func:`_segment_sums` adds in passes (reduceat's association, in order up to 8).
