@@ -12,7 +12,7 @@ per iteration for all the rows it sees; a point that fails gets its own status a
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -32,6 +32,7 @@ from gtsam_mig.estimation.batch.closed_form import (
     point_covariances,
     solve_3x3,
 )
+from gtsam_mig.estimation.batch.layout import RowLayout, evenly_spaced, segment_sums
 from gtsam_mig.estimation.batch.results import INITIAL_METHODS, OBSERVATION_DTYPE, POINT_DTYPE, _raw
 from gtsam_mig.estimation.mig import ERROR_NOISE, MAX_CONDITION, MAX_HALVINGS, SIGMA_TOLERANCE
 from gtsam_mig.geodesy import frames as frames_module
@@ -175,19 +176,17 @@ class _ChunkSolver:
         self.rows_by_sensor = [np.nonzero(chunk.image_index == j)[0] for j in range(len(sensors))]
         self.points_by_sensor = [self.row_point[rows] for rows in self.rows_by_sensor]
         #: The same as slices where evenly spaced (every point seen by the sensor, in order).
-        self.sensor_points = [_evenly_spaced(points) for points in self.points_by_sensor]
+        self.sensor_points = [evenly_spaced(points) for points in self.points_by_sensor]
         m = len(self.row_point)
         # The current linearisation of every row (module docstring of observations.py), 20
         # numbers per row (_PACKED). The compiled kernels read a row's 20 numbers together: packed
         # rows (m, 20) in chunk order, storing an evaluation is one scatter. The numpy route's
         # passes read one number of every row: by column (20, m), each a contiguous array (a pass
         # over a strided column of packed rows costs ~7x), and, where every point is seen by the
-        # same k images in the same order (the usual block), image-major, column c being
-        # (k, n) (images, points) (:meth:`_slots`): each image's evaluation is then stored in
-        # place in contiguous runs, and a point's sums are k contiguous passes.
+        # same k images in the same order (the usual block), image-major (layout.RowLayout).
         # (every row is written by evaluate() before it is read)
-        #: k where the numpy route stores the rows image-major, else None (chunk order).
-        self.images_per_point: int | None = None
+        #: Where the numpy route stores the rows (chunk order for the compiled kernels' packed rows).
+        self.layout = RowLayout(self.n)
         if compiled.enabled():
             self.linearisation = self.workspace.take("linearisation", (m, _PACKED))
             self.residual = self.linearisation[:, _RESIDUAL]                          # g(X) - x
@@ -195,20 +194,18 @@ class _ChunkSolver:
             self.covariance = self.linearisation[:, _COVARIANCE].reshape(m, 2, 2)     # W^-1 = C_m + A C_p A'
         else:
             self.linearisation = self.workspace.take("linearisation", (_PACKED, m))
-            k = int(chunk.n_images[0]) if self.n else 0
-            if 2 <= k <= _MOST_SUMMED and np.all(chunk.n_images == k) and np.all(
-                    chunk.image_index.reshape(self.n, k) == chunk.image_index[:k]):
-                self.images_per_point = k
+            self.layout = RowLayout.of(chunk.n_images, chunk.image_index)
             #: The measurements x (2) and their covariances C_m (4, row major) in stored order, by
             #: column, read by every evaluation (a strided column of the inputs costs ~4x a contiguous one).
             #: Each sensor's rows in stored order, as a slice where evenly spaced (image-major:
             #: one run each), for evaluations of all points.
-            self.sensor_slots = [_evenly_spaced(self._slots(rows)) for rows in self.rows_by_sensor]
+            self.sensor_slots = [evenly_spaced(self.layout.slots(rows)) for rows in self.rows_by_sensor]
             self.inputs = self.workspace.take("inputs", (6, m))
+            k = self.layout.images_per_point
             for first, given in ((0, chunk.measurements), (2, chunk.measurement_covariances.reshape(m, 4))):
                 width = given.shape[1]
                 target = self.inputs[first:first + width]
-                if self.images_per_point is None:
+                if k is None:
                     np.copyto(target, given.T)
                 else:
                     np.copyto(target.reshape(width, k, self.n), given.reshape(self.n, k, width).transpose(2, 1, 0))
@@ -300,7 +297,7 @@ class _ChunkSolver:
                 if every and isinstance(sub, slice):  # all of the sensor's rows
                     slots, at = self.sensor_slots[j], self.sensor_points[j]
                 else:
-                    slots, at = _evenly_spaced(self._slots(rows[sub])), _evenly_spaced(which[sub])
+                    slots, at = evenly_spaced(self.layout.slots(rows[sub])), evenly_spaced(which[sub])
                 self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j])
         self.linearised_at[points] = enu
         return self.alive(points)
@@ -315,7 +312,7 @@ class _ChunkSolver:
 
     def _store(self, rows: NDArray[np.intp], slots: slice | NDArray[np.intp], projection: Projection,
                jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64]) -> None:
-        """Keep the linearisation of `rows` (at `slots` of the stored columns, :meth:`_slots`) from
+        """Keep the linearisation of `rows` (at `slots` of the stored columns, :meth:`RowLayout.slots`) from
         their sensor's `projection` and d(sensor CRS)/d(ENU) `jacobian` (their points', by column
         (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`,
         W^-1 = C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
@@ -356,41 +353,6 @@ class _ChunkSolver:
         if not in_place:
             self.linearisation[:, slots] = block
 
-    def _slots(self, rows: NDArray[np.intp]) -> NDArray[np.intp]:
-        """Where chunk `rows` are in the numpy route's columns: themselves, or row q of point p
-        at q n + p in the image-major layout (images_per_point)."""
-        k = self.images_per_point
-        return rows if k is None else (rows % k) * self.n + rows // k
-
-    def _gathered(self, stored: NDArray[np.float64], points: NDArray[np.intp], rows: NDArray[np.intp]
-                  ) -> NDArray[np.float64]:
-        """Of numbers (..., rows) of every row in the numpy route's stored order (:meth:`_slots`),
-        those of the rows of `points` (ascending; `rows` theirs) in their stored order: `stored`
-        itself for all points, else a gathered copy."""
-        if len(rows) == stored.shape[-1]:
-            return stored
-        k = self.images_per_point
-        if k is None:
-            return stored[..., rows]
-        return stored.reshape(*stored.shape[:-1], k, self.n)[..., points].reshape(*stored.shape[:-1], -1)
-
-    def _point_sums(self, terms: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
-        """Per point, the sum of `terms` (..., rows) over its rows, given in stored order
-        (:meth:`_gathered`): :func:`_segment_sums`' numbers."""
-        return _segment_sums(terms, starts, self.images_per_point is not None)
-
-    def _per_row(self, values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
-        """Per-point `values` for each of the points' rows, as an operand of numbers of those rows
-        in :meth:`_by_image` form: repeated in chunk order, or `values` themselves (broadcast over
-        the images) where image-major."""
-        return np.repeat(values, np.diff(starts)) if self.images_per_point is None else values
-
-    def _by_image(self, columns: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Numbers (c, rows) of the rows of some points in stored order (:meth:`_gathered`) as
-        (c, images, points) where image-major (a view), else themselves."""
-        k = self.images_per_point
-        return columns if k is None else columns.reshape(len(columns), k, -1)
-
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
         """Fail the points of `rows`, whose combined covariances are not positive definite."""
         for row, covariance in zip(rows, covariances):
@@ -415,53 +377,26 @@ class _ChunkSolver:
                              starts: NDArray[np.intp]) -> NDArray[np.float64]:
         """Per point: the linearised cost sum |L^-1 (B Delta + g(X) - x)|^2 after the step Delta
         (numpy route; the compiled one fuses it into kernels.gauss_newton_steps)."""
-        w = self._by_image(self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
-        after = _products_by_column(w[2:], [self._per_row(delta[:, k], starts) for k in range(3)], 2, 1)
+        w = self.layout.by_image(self.layout.gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
+        after = _products_by_column(w[2:], [self.layout.per_row(delta[:, k], starts) for k in range(3)], 2, 1)
         after += w[:2]
-        return self._point_sums((after[0] ** 2 + after[1] ** 2).reshape(-1), starts)
+        return self.layout.point_sums((after[0] ** 2 + after[1] ** 2).reshape(-1), starts)
 
     def normal_equations(self, points: NDArray[np.intp]):
         """Per point: N = sum B'WB (eq 4, 7), B'W f, sum r'Wr; and the rows and their offsets."""
         rows, starts = self.rows_of(points)
         if compiled.enabled():
             return (*kernels.normal_equations(self.linearisation, rows, starts), rows, starts)
-        terms = _normal_terms(self._gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
-        return (*_normal_matrices(self._point_sums(terms, starts)), rows, starts)
-
-    def _blocks(self, starts: NDArray[np.intp]) -> Iterator[tuple[slice, NDArray[np.intp]]]:
-        """The points of `starts` (row offsets, stored order of :meth:`_gathered`) in blocks of
-        _BLOCK points, with each block's row offsets: row-wise passes over a block keep their
-        temporaries in cache and in the heap (at a chunk's size, ~20 MB of them, the allocator
-        hands their pages back after each chunk, and the next chunk's first touches cost ~10%
-        of the numpy batch's time)."""
-        n = len(starts) - 1
-        for first in range(0, n, _BLOCK):
-            block = slice(first, min(first + _BLOCK, n))
-            yield block, starts[first:block.stop + 1] - starts[first]
-
-    def _block(self, columns: NDArray[np.float64], block: slice, starts: NDArray[np.intp]) -> NDArray[np.float64]:
-        """The numbers (c, rows) of the points of `starts` (stored order) for the points `block`:
-        a view, (c, images, block) where image-major (:meth:`_by_image`), else (c, block's rows)."""
-        if self.images_per_point is None:
-            return columns[:, starts[block.start]:starts[block.stop]]
-        return self._by_image(columns)[:, :, block]
+        terms = _normal_terms(self.layout.gathered(self.linearisation[_WHITENED_RESIDUAL.start:], points, rows))
+        return (*_normal_matrices(self.layout.point_sums(terms, starts)), rows, starts)
 
     def _move(self, columns: NDArray[np.float64], shift: NDArray[np.float64], starts: NDArray[np.intp]) -> None:
-        """Move the linearisation (_PACKED, ...) of some points' rows (:meth:`_block`) in place by
+        """Move the linearisation (_PACKED, ...) of some points' rows (:meth:`RowLayout.block`) in place by
         their `shift` to first order, r <- r + B shift (numpy route; the compiled one is
         :meth:`advance`)."""
-        step = [self._per_row(shift[:, k], starts) for k in range(3)]
+        step = [self.layout.per_row(shift[:, k], starts) for k in range(3)]
         for residual, partials in ((_RESIDUAL, _PARTIALS), (_WHITENED_RESIDUAL, _WHITENED_PARTIALS)):
             columns[residual] += _products_by_column(columns[partials], step, 2, 1)  # r <- r + B step
-
-    def _by_point(self, columns: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
-        """Numbers (c, rows) of the rows of some points in their stored order as (c, points, their
-        rows), in chunk order (a view where image-major; `starts`: the points' row offsets, equal
-        counts)."""
-        k = self.images_per_point
-        if k is None:
-            return columns.reshape(len(columns), len(starts) - 1, -1)
-        return columns.reshape(len(columns), k, -1).transpose(0, 2, 1)
 
     # -- the start (mig._initial_point) ---------------------------------------------------------
     def initial_points(self, points: NDArray[np.intp], start: NDArray[np.float64], method: NDArray[np.intp]) -> None:
@@ -487,7 +422,7 @@ class _ChunkSolver:
             for h in (heights[:1] if same else np.unique(heights)):
                 groups.append((j, mine if same else mine[heights == h], float(h)))
         # The rays' points and directions (2, rows, 3) for the compiled loops; by coordinate in the
-        # numpy route's stored order (2, 3, rows; :meth:`_slots`). Every row of an alive point is set below.
+        # numpy route's stored order (2, 3, rows; :meth:`RowLayout.slots`). Every row of an alive point is set below.
         m = len(c.image_index)
         ends = self.workspace.take("ends", (2, m, 3) if compiled.enabled() else (2, 3, m))
         for j, local, h in groups:
@@ -503,7 +438,7 @@ class _ChunkSolver:
                 if compiled.enabled():
                     ends[0, local[sub]], ends[1, local[sub]] = point, step
                 else:
-                    slots = _evenly_spaced(self._slots(local[sub]))
+                    slots = evenly_spaced(self.layout.slots(local[sub]))
                     ends[0][:, slots], ends[1][:, slots] = point.T, step.T
 
             _guarded(rays, len(local), self.failures, lambda sub, local=local: self.row_point[local[sub]])
@@ -517,10 +452,10 @@ class _ChunkSolver:
                                                      body.eccentricity_squared)
         else:
             ecef, normal = np.empty((len(points), 3)), np.empty((9, len(points))).T.reshape(-1, 3, 3)  # N by entry
-            for block, block_starts in self._blocks(starts):
-                point, rate = self._gathered(ends, points[block], rows[starts[block.start]:starts[block.stop]])
+            for block, block_starts in self.layout.blocks(starts):
+                point, rate = self.layout.gathered(ends, points[block], rows[starts[block.start]:starts[block.stop]])
                 ecef[block], normal[block] = _ray_intersections(point.T, rate.T, block_starts, body,
-                                                                self.images_per_point is not None)
+                                                                self.layout.image_major)
         parallel = _parallel(normal)
         start[points] = np.nan
         if not parallel.all():
@@ -667,13 +602,13 @@ class _ChunkSolver:
             normal, gradient, chi_square, rows, starts = self.normal_equations(points)
         else:  # advance() and normal_equations() on the rows by column, which the statistics read too
             rows, starts = self.rows_of(points)
-            columns = self._gathered(self.linearisation, points, rows)  # stored order; all points': in place
+            columns = self.layout.gathered(self.linearisation, points, rows)  # stored order; all points': in place
             sums = np.empty((10, len(points)))
-            for block, block_starts in self._blocks(starts):
-                view = self._block(columns, block, starts)
+            for block, block_starts in self.layout.blocks(starts):
+                view = self.layout.block(columns, block, starts)
                 self._move(view, shift[block], block_starts)
                 terms = _normal_terms(view[_WHITENED_RESIDUAL.start:])
-                sums[:, block] = self._point_sums(terms.reshape(10, -1), block_starts)
+                sums[:, block] = self.layout.point_sums(terms.reshape(10, -1), block_starts)
             normal, gradient, chi_square = _normal_matrices(sums)
         inverse, solvable = inverse_3x3(normal)
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
@@ -687,10 +622,10 @@ class _ChunkSolver:
         for k in np.nonzero(degenerate)[0]:  # mig._check_geometry's message
             if columns is None:
                 partials = self.partials[rows[starts[k]:starts[k + 1]]]
-            elif self.images_per_point is None:
+            elif not self.layout.image_major:
                 partials = columns[_PARTIALS, starts[k]:starts[k + 1]].T.reshape(-1, 2, 3)
             else:
-                partials = self._by_point(columns[_PARTIALS], starts)[:, k].T.reshape(-1, 2, 3)
+                partials = self.layout.by_point(columns[_PARTIALS], starts)[:, k].T.reshape(-1, 2, 3)
             directions = ray_directions(partials)
             spread = np.degrees(np.arccos(np.clip(np.abs(directions @ directions[0]), 0.0, 1.0))).max()
             lam = eigenvalues[k]
@@ -705,12 +640,9 @@ class _ChunkSolver:
             if columns is None:
                 normal, gradient, chi_square, rows, starts = self.normal_equations(points)
             else:  # a point's sums are its rows' alone
-                kept, counts = np.repeat(~degenerate, np.diff(starts)), np.diff(starts)[~degenerate]
-                if self.images_per_point is None:
-                    columns = columns[:, kept]
-                else:
-                    columns = columns.reshape(_PACKED, self.images_per_point, -1)[:, :, ~degenerate].reshape(_PACKED, -1)
-                rows, starts = rows[kept], np.concatenate([[0], np.cumsum(counts)])
+                counts = np.diff(starts)[~degenerate]
+                columns = self.layout.kept(columns, ~degenerate, starts)
+                rows, starts = rows[np.repeat(~degenerate, np.diff(starts))], np.concatenate([[0], np.cumsum(counts)])
                 normal, gradient, chi_square = normal[~degenerate], gradient[~degenerate], chi_square[~degenerate]
             inverse, to_solution, jacobian = inverse[~degenerate], to_solution[~degenerate], jacobian[~degenerate]
             point, geodetic, ecef = point[~degenerate], geodetic[~degenerate], ecef[~degenerate]
@@ -725,20 +657,20 @@ class _ChunkSolver:
             residuals, standardized, *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
             fused = fused if definite else None
         statistics = None
-        in_chunk_order = columns is None or self.images_per_point is None
+        in_chunk_order = columns is None or not self.layout.image_major
         if columns is not None:  # in blocks of points (_blocks), into arrays in stored order
             m = len(rows)
             residuals, standardized = np.empty((2, m)), np.empty((2, m))
             statistic, statistic_dof, p_value, redundancy = np.empty(m), np.empty(m, dtype=np.intp), np.empty(m), np.empty(m)
-            for block, block_starts in self._blocks(starts):
+            for block, block_starts in self.layout.blocks(starts):
                 part_residuals, part_standardized, part = _solution_rows(
-                    self._block(columns, block, starts), covariance[block], partial(self._per_row, starts=block_starts))
+                    self.layout.block(columns, block, starts), covariance[block], partial(self.layout.per_row, starts=block_starts))
                 for whole, values in ((residuals, part_residuals), (standardized, part_standardized),
                                       *((a[None], b[None]) for a, b in ((statistic, part.statistic),
                                                                         (statistic_dof, part.dof),
                                                                         (p_value, part.p_value),
                                                                         (redundancy, part.redundancy)))):
-                    target = self._block(whole, block, starts)
+                    target = self.layout.block(whole, block, starts)
                     target[...] = values.reshape(target.shape)
             statistics = snooping.BlockStatistics(statistic=statistic, dof=statistic_dof, p_value=p_value,
                                                   redundancy=redundancy, in_fit=np.ones(m, dtype=bool))
@@ -747,7 +679,7 @@ class _ChunkSolver:
         if fused is not None:
             statistic, statistic_dof, p_value, redundancy, worst = fused
         elif not in_chunk_order:  # image-major (k, points): each point's worst row along the first axis
-            by_image = statistic.reshape(self.images_per_point, -1)
+            by_image = self.layout.by_image(statistic[None])[0]
             # the first of a point's rows with its largest statistic (as the chunk-order route picks it)
             worst = starts[:-1] + np.argmax(by_image == by_image.max(axis=0), axis=0)
         else:
@@ -786,7 +718,7 @@ class _ChunkSolver:
         o["converged"] = (step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE)
         o["remaining_correction"] = step
         o["worst_observation"] = rows[worst]  # chunk rows here; assemble() maps them to input rows
-        at = worst if in_chunk_order else _image_major(worst, starts)  # worst in the statistics' order
+        at = worst if in_chunk_order else self.layout.positions(worst, starts)  # worst in the statistics' order
         o["worst_statistic"] = statistic[at]
         o["worst_p_value"] = p_value[at]
         o["identifiable"] = dof > 2
@@ -800,7 +732,7 @@ class _ChunkSolver:
                                  ("redundancy", redundancy)):
                 r[name] = values
         else:  # from image-major (.., k, points), written straight into the records (points, k, ..)
-            k = self.images_per_point
+            k = self.layout.images_per_point
             for name, values in (("residual", residuals), ("standardized_residual", standardized)):
                 r[name].reshape(-1, k, 2)[...] = values.reshape(2, k, -1).transpose(2, 1, 0)
             for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
@@ -866,13 +798,6 @@ _PACKED = 20
 #: Entry (j, i) of a 2x3 matrix (row major) for each entry (i, j) of its 3x2 transpose: B' by column.
 _B_TRANSPOSED = np.array([0, 3, 1, 4, 2, 5])
 
-#: Points per block of the numpy route's row-wise passes over a chunk (_ChunkSolver._blocks).
-_BLOCK = 8192
-
-
-#: The longest segments :func:`_segment_sums` adds in passes (reduceat's association, in order up to 8).
-_MOST_SUMMED = 8
-
 
 #: Kinds of a Gauss-Newton step (kernels.gauss_newton_steps).
 _TRIAL, _NEGLIGIBLE, _SINGULAR, _NOT_FINITE = 0, 1, 2, 3
@@ -907,23 +832,6 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
     )
     return finite, finite_cov, suspicious
 
-
-def _image_major(positions: NDArray[np.intp], starts: NDArray[np.intp]) -> NDArray[np.intp]:
-    """Where positions in the rows of some points (chunk order, equal counts, offsets `starts`)
-    are in those rows' image-major order."""
-    k, n = int(starts[1] - starts[0]), len(starts) - 1
-    return (positions % k) * n + positions // k
-
-
-def _evenly_spaced(index: NDArray[np.intp]) -> slice | NDArray[np.intp]:
-    """`index` as the equal slice where its entries are evenly spaced and ascending (then arrays
-    indexed by it are views, written and read in place), else itself."""
-    if len(index) < 2:
-        return index
-    step = int(index[1] - index[0])
-    if step <= 0 or int(index[-1] - index[0]) != step * (len(index) - 1) or np.any(np.diff(index) != step):
-        return index
-    return slice(int(index[0]), int(index[-1]) + 1, step)
 
 
 def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS
@@ -988,29 +896,6 @@ def _normal_matrices(sums: NDArray[np.float64]
     contiguous: the closed forms read them entry by entry)."""
     return sums[_SYMMETRIC].T.reshape(-1, 3, 3), sums[6:9].T, sums[9]
 
-
-def _segment_sums(terms: NDArray[np.float64], starts: NDArray[np.intp], image_major: bool = False
-                  ) -> NDArray[np.float64]:
-    """``np.add.reduceat(terms, starts[:-1], axis=-1)`` (segments not empty), with its numbers: where
-    every segment has the same length k <= _MOST_SUMMED (the usual block: each point seen by the
-    same images), as k passes in reduceat's association a_0 + (((a_1 + a_2) + a_3) + ...) (a
-    segment of up to 8 is summed in order; reduceat's calls per segment cost ~2x these passes).
-    `image_major`: the rows of `terms` are in :meth:`_ChunkSolver._slots`' image-major order (each
-    segment's j-th rows one contiguous run), of equal segments."""
-    counts = np.diff(starts)
-    k = int(counts[0]) if len(counts) else 0
-    if not image_major and (not 2 <= k <= _MOST_SUMMED or not np.all(counts == k)):
-        return np.add.reduceat(terms, starts[:-1], axis=-1)
-    if image_major:
-        by_segment = np.moveaxis(terms.reshape(*terms.shape[:-1], k, len(counts)), -2, -1)
-    else:
-        by_segment = terms.reshape(*terms.shape[:-1], len(counts), k)
-    if k == 2:
-        return by_segment[..., 0] + by_segment[..., 1]
-    rest = by_segment[..., 1] + by_segment[..., 2]
-    for j in range(3, k):
-        rest += by_segment[..., j]
-    return np.add(by_segment[..., 0], rest, out=rest)
 
 
 def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64],
@@ -1088,7 +973,7 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
                        image_major: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
     along geodetic directions `rate` (:func:`_ray_ends`; (rows, 3), the rows image-major where
-    `image_major`, :meth:`_ChunkSolver._slots`): the point (ECEF) least-squares closest
+    `image_major`, :meth:`RowLayout.slots`): the point (ECEF) least-squares closest
     to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
     (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
     the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
@@ -1123,7 +1008,7 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):  # row by row: no gathered copies of d
         np.subtract(float(i == j), np.multiply(d[i], d[j], out=terms[entry]), out=terms[entry])
     np.subtract(p, np.multiply(d, along, out=terms[6:9]), out=terms[6:9])
-    sums = _segment_sums(terms, starts, image_major)
+    sums = segment_sums(terms, starts, image_major)
     normal = sums[_SYMMETRIC].T.reshape(-1, 3, 3)  # by entry, as the closed forms read it
     x, _ = solve_3x3(normal, sums[6:9].T)
     return origin.T + x, normal
