@@ -18,6 +18,9 @@ WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0
 
 then
 
+  records      allocating the batch's returned records (points and observations) and writing one
+               number into every page of them, as the batch does (normal pages): what any design
+               that returns these records spends at least (the fastest of --repeats);
   per point    geoposition() (GTSAM) on the first --baseline points (rows grouped by point once,
                so only the calls are timed), extrapolated to N;
   phases       (--phases) the CPU time of the batch's steps, in the recording run;
@@ -51,6 +54,7 @@ import numpy as np
 from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
 from gtsam_mig.estimation.batch import chunk as chunk_module
 from gtsam_mig.estimation.batch import solve as solve_module
+from gtsam_mig.estimation.batch.results import OBSERVATION_DTYPE, POINT_DTYPE
 from gtsam_mig.estimation.mig import geoposition
 from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy import frames as frames_module
@@ -194,6 +198,18 @@ def per_point_seconds(batch: BatchObservations, count: int) -> tuple[float, floa
     return wall / count, cpu / count
 
 
+def records_seconds(n_points: int, n_rows: int) -> tuple[float, float]:
+    """Wall and CPU seconds of allocating `n_points` point records and `n_rows` observation records
+    and writing one field of each (every page of them: on this VM the first touch of fresh memory
+    costs ~0.3-0.4 s per GB), with the normal pages the batch asks for."""
+    def allocate() -> None:
+        with solve_module._normal_pages():
+            points, rows = np.zeros(n_points, POINT_DTYPE), np.zeros(n_rows, OBSERVATION_DTYPE)
+            points["n_images"], rows["image"] = 1, 1
+
+    return seconds_of(allocate)[:2]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--points", type=int, default=100_000, help="ground points (default 100000; the README's "
@@ -259,6 +275,7 @@ def main() -> None:
     else:
         os.environ["GTSAM_MIG_NUMBA"] = setting
     per_point = per_point_seconds(batch, args.baseline)
+    records = np.min([records_seconds(args.points, observations) for _ in range(args.repeats)], axis=0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     fastest = min(seconds[1] for _, seconds, _, _, _ in rows)  # CPU s
     print(f"\n{args.points} points x {args.images} images. 'RPC evals': the batch's RPC evaluations with partials "
@@ -272,6 +289,9 @@ def main() -> None:
         print(f"{'batch, ' + route + ' loops':<26}{seconds[0]:>8.2f}{seconds[1]:>8.2f}{replayed[0]:>8.2f}{replayed[1]:>8.2f}"
               f"{seconds[1] / replayed[1]:>10.2f}{seconds[0] / replayed[0]:>10.2f}{counts['start']:>9.2f}"
               f"{counts['iteration']:>10.2f}")
+    evals = min(replayed[1] for _, _, replayed, _, _ in rows)
+    print(f"result records alone (allocated, every page written once): {records[0]:.3f} s wall, {records[1]:.3f} CPU s, "
+          f"{records[1] / evals:.2f}x the faster route's RPC evals (CPU)")
     print(f"per point, geoposition() x N: {per_point[0] * args.points:.1f} s wall, {per_point[1] * args.points:.1f} "
           f"CPU s (the first {args.baseline} points extrapolated); per point / fastest batch, CPU s: "
           f"{per_point[1] * args.points / fastest:.1f}x")
