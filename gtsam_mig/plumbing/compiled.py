@@ -35,16 +35,20 @@ def enabled() -> bool:
     return numba is not None and os.environ.get("GTSAM_MIG_NUMBA", "1").strip() not in ("0", "false", "no")
 
 
-def jit(function: F | None = None, *, inline: bool = False) -> Any:
+def jit(function: F | None = None, *, inline: bool = False, ieee_division: bool = False) -> Any:
     """Compile `function` with numba in nopython mode (cached on disk) when numba is installed.
 
     Without numba the plain Python function is returned: callers dispatch on :func:`enabled`
     and never run it uncompiled on large inputs. ``@jit(inline=True)`` has numba inline the
     function into its compiled callers, for small helpers in hot loops (a call from one
     compiled function to another costs tens of nanoseconds, arrays passed or not).
+    ``@jit(ieee_division=True)`` divides as numpy does (x / 0 is inf or nan, numba's
+    ``error_model="numpy"``) instead of raising ZeroDivisionError as Python does: for loops whose
+    numpy forms divide so, it drops a test and a branch from every division.
     """
     if function is None:
-        return lambda f: jit(f, inline=inline)
+        return lambda f: jit(f, inline=inline, ieee_division=ieee_division)
     if numba is None:
         return function
-    return numba.njit(cache=True, nogil=True, inline="always" if inline else "never")(function)
+    return numba.njit(cache=True, nogil=True, inline="always" if inline else "never",
+                      error_model="numpy" if ieee_division else "python")(function)

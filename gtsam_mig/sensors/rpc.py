@@ -351,26 +351,31 @@ class RPCModel(SensorModel):
         )
 
 
-@compiled.jit
+@compiled.jit(ieee_division=True)
 def _newton_step(targets, image, b, ground, rows, partials, limits):
     """One Newton step of :meth:`RPCModel.image_to_ground_many_with_partials` over `rows` (whose
     evaluations are `image`, `b`, in order) in one compiled loop: rows within ``limits[4]`` pixels
     keep their partials and stop; the others step by Cramer's rule. Returns the rows still moving
     and the first row lost for good (:meth:`RPCModel._lost`: non-finite, or 1000 validity boxes
-    from the offsets ``limits[:2]``, half-widths ``limits[2:4]``), -1 if none."""
+    from the offsets ``limits[:2]``, half-widths ``limits[2:4]``), -1 if none. A singular B
+    divides as numpy does: the row's point is then not finite, and lost."""
     moving = np.empty(len(rows), dtype=np.intp)
     count = 0
+    tolerance, offset0, offset1, half0, half1 = limits[4], limits[0], limits[1], limits[2], limits[3]
     for i in range(len(rows)):
         row = rows[i]
         r0, r1 = targets[row, 0] - image[i, 0], targets[row, 1] - image[i, 1]
-        if not (abs(r0) >= limits[4] or abs(r1) >= limits[4]):
-            partials[row] = b[i]
+        # B in scalars: a slice assignment partials[row] = b[i] costs more than the rest of the step
+        b00, b01, b02, b10, b11, b12 = b[i, 0, 0], b[i, 0, 1], b[i, 0, 2], b[i, 1, 0], b[i, 1, 1], b[i, 1, 2]
+        if not (abs(r0) >= tolerance or abs(r1) >= tolerance):
+            partials[row, 0, 0], partials[row, 0, 1], partials[row, 0, 2] = b00, b01, b02
+            partials[row, 1, 0], partials[row, 1, 1], partials[row, 1, 2] = b10, b11, b12
             continue
-        det = b[i, 0, 0] * b[i, 1, 1] - b[i, 0, 1] * b[i, 1, 0]
-        ground[row, 0] += (b[i, 1, 1] * r0 - b[i, 0, 1] * r1) / det
-        ground[row, 1] += (b[i, 0, 0] * r1 - b[i, 1, 0] * r0) / det
-        if not (abs(ground[row, 0] - limits[0]) < limits[2] and abs(ground[row, 1] - limits[1]) < limits[3]
-                and np.isfinite(ground[row, 2])):
+        det = b00 * b11 - b01 * b10
+        g0 = ground[row, 0] + (b11 * r0 - b01 * r1) / det
+        g1 = ground[row, 1] + (b00 * r1 - b10 * r0) / det
+        ground[row, 0], ground[row, 1] = g0, g1
+        if not (abs(g0 - offset0) < half0 and abs(g1 - offset1) < half1 and np.isfinite(ground[row, 2])):
             return moving[:0], row
         moving[count] = row
         count += 1
