@@ -302,13 +302,13 @@ class _ChunkSolver:
         self.linearised_at[points] = enu
         return self.alive(points)
 
-    def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]) -> None:
+    def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]):
         """Move the stored linearisation of `points` by `shift` (ENU, m) to first order,
         r <- r + B shift (compiled route; the numpy one is :meth:`_move`): for shifts below
         the convergence tolerance the second-order remainder is far below the rounding of what
-        finish() reports."""
+        finish() reports. Returns :meth:`normal_equations` there, summed in the same pass."""
         rows, starts = self.rows_of(points)
-        kernels.advance(self.linearisation, rows, starts, shift)
+        return (*kernels.moved_normal_equations(self.linearisation, rows, starts, shift), rows, starts)
 
     def _store(self, rows: NDArray[np.intp], slots: slice | NDArray[np.intp], projection: Projection,
                jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64]) -> None:
@@ -598,8 +598,7 @@ class _ChunkSolver:
         point, geodetic, ecef, shift, to_solution, jacobian = self.solution_frames(frames, x, points)
         columns = None
         if compiled.enabled():
-            self.advance(points, shift)
-            normal, gradient, chi_square, rows, starts = self.normal_equations(points)
+            normal, gradient, chi_square, rows, starts = self.advance(points, shift)
         else:  # advance() and normal_equations() on the rows by column, which the statistics read too
             rows, starts = self.rows_of(points)
             columns = self.layout.gathered(self.linearisation, points, rows)  # stored order; all points': in place

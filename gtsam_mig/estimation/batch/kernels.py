@@ -27,7 +27,7 @@ from gtsam_mig.geodesy.frames import (
 from gtsam_mig.plumbing.compiled import jit
 
 
-@jit
+@jit(ieee_division=True)
 def store_rows(linearisation, rows, image, measurements, ground_partials, jacobian, which,
                sensor_partials, parameter_covariance, measurement_covariances):
     """Linearise rows of one sensor into `linearisation[rows]`; returns which rows have a
@@ -39,21 +39,22 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
     """
     k = sensor_partials.shape[2]
     definite = np.empty(len(rows), dtype=np.bool_)
+    out = linearisation  # indexed entry by entry: a view per row (out[row], jacobian[p]) costs ~10% of the loop
     for i in range(len(rows)):
-        row = rows[i]
-        out = linearisation[row]
+        row, p = rows[i], which[i]
         r0 = image[i, 0] - measurements[row, 0]
         r1 = image[i, 1] - measurements[row, 1]
-        out[0], out[1] = r0, r1
-        j = jacobian[which[i]]
-        g = ground_partials[i]
-        b0 = g[0, 0] * j[0, 0] + g[0, 1] * j[1, 0] + g[0, 2] * j[2, 0]  # B's rows, in scalars
-        b1 = g[0, 0] * j[0, 1] + g[0, 1] * j[1, 1] + g[0, 2] * j[2, 1]
-        b2 = g[0, 0] * j[0, 2] + g[0, 1] * j[1, 2] + g[0, 2] * j[2, 2]
-        b3 = g[1, 0] * j[0, 0] + g[1, 1] * j[1, 0] + g[1, 2] * j[2, 0]
-        b4 = g[1, 0] * j[0, 1] + g[1, 1] * j[1, 1] + g[1, 2] * j[2, 1]
-        b5 = g[1, 0] * j[0, 2] + g[1, 1] * j[1, 2] + g[1, 2] * j[2, 2]
-        out[2], out[3], out[4], out[5], out[6], out[7] = b0, b1, b2, b3, b4, b5
+        g00, g01, g02 = ground_partials[i, 0, 0], ground_partials[i, 0, 1], ground_partials[i, 0, 2]
+        g10, g11, g12 = ground_partials[i, 1, 0], ground_partials[i, 1, 1], ground_partials[i, 1, 2]
+        j00, j01, j02 = jacobian[p, 0, 0], jacobian[p, 0, 1], jacobian[p, 0, 2]
+        j10, j11, j12 = jacobian[p, 1, 0], jacobian[p, 1, 1], jacobian[p, 1, 2]
+        j20, j21, j22 = jacobian[p, 2, 0], jacobian[p, 2, 1], jacobian[p, 2, 2]
+        b0 = g00 * j00 + g01 * j10 + g02 * j20  # B's rows, in scalars
+        b1 = g00 * j01 + g01 * j11 + g02 * j21
+        b2 = g00 * j02 + g01 * j12 + g02 * j22
+        b3 = g10 * j00 + g11 * j10 + g12 * j20
+        b4 = g10 * j01 + g11 * j11 + g12 * j21
+        b5 = g10 * j02 + g11 * j12 + g12 * j22
         s11 = measurement_covariances[row, 0, 0]
         s12 = measurement_covariances[row, 0, 1]
         s21 = measurement_covariances[row, 1, 0]
@@ -74,25 +75,28 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
             s12 += p12
             s21 += p21
             s22 += p22
-        out[8], out[9], out[10], out[11] = s11, s12, s21, s22
+        inv_a, inv_c, b21 = 0.0, 0.0, 0.0
         ok = s11 > 0.0
         if ok:
             a11 = np.sqrt(s11)
             b21 = s21 / a11
             c2 = s22 - b21 * b21
             ok = c2 > 1e-12 * abs(s22)
+            if ok:
+                inv_a = 1.0 / a11
+                inv_c = 1.0 / np.sqrt(c2)
+            else:
+                b21 = 0.0
         definite[i] = ok
-        if ok:
-            inv_a = 1.0 / a11
-            inv_c = 1.0 / np.sqrt(c2)
-        else:
-            inv_a, inv_c, b21 = 0.0, 0.0, 0.0
         first = r0 * inv_a
-        out[12] = first
-        out[13] = (r1 - b21 * first) * inv_c
         t0, t1, t2 = b0 * inv_a, b1 * inv_a, b2 * inv_a
-        out[14], out[15], out[16] = t0, t1, t2
-        out[17], out[18], out[19] = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c, (b5 - b21 * t2) * inv_c
+        out[row, 0], out[row, 1] = r0, r1
+        out[row, 2], out[row, 3], out[row, 4], out[row, 5], out[row, 6], out[row, 7] = b0, b1, b2, b3, b4, b5
+        out[row, 8], out[row, 9], out[row, 10], out[row, 11] = s11, s12, s21, s22
+        out[row, 12] = first
+        out[row, 13] = (r1 - b21 * first) * inv_c
+        out[row, 14], out[row, 15], out[row, 16] = t0, t1, t2
+        out[row, 17], out[row, 18], out[row, 19] = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c, (b5 - b21 * t2) * inv_c
     return definite
 
 
@@ -100,16 +104,33 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
 def normal_equations(linearisation, rows, starts):
     """Per point (rows ``rows[starts[k]:starts[k + 1]]``): N = sum B'WB (eq 4), B'W f with
     f = x - g(X), and sum r'Wr, from the whitened columns."""
+    return moved_normal_equations(linearisation, rows, starts, np.zeros((0, 3)))
+
+
+@jit(inline=True)
+def moved_normal_equations(linearisation, rows, starts, shift):
+    """:func:`normal_equations` after moving the rows of each point by its `shift` (a row per
+    point; none, (0, 3), to leave them) to first order, in the same pass over the rows:
+    r <- r + B shift and L^-1 r <- L^-1 r + L^-1 B shift (the compiled form of chunk's _move)."""
     n = len(starts) - 1
     normal = np.empty((n, 3, 3))
     gradient = np.empty((n, 3))
     chi_square = np.empty(n)
+    moving = len(shift) > 0
+    w = linearisation  # entry by entry: a view per row costs ~10% of the loop
     for p in range(n):  # scalar sums, in registers; the same order of additions as entry by entry
         n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = c = 0.0
         for q in range(starts[p], starts[p + 1]):
-            w = linearisation[rows[q]]
-            r0, r1 = w[12], w[13]
-            f0, f1, f2, s0, s1, s2 = w[14], w[15], w[16], w[17], w[18], w[19]
+            row = rows[q]
+            f0, f1, f2, s0, s1, s2 = w[row, 14], w[row, 15], w[row, 16], w[row, 17], w[row, 18], w[row, 19]
+            r0, r1 = w[row, 12], w[row, 13]
+            if moving:
+                d0, d1, d2 = shift[p, 0], shift[p, 1], shift[p, 2]
+                w[row, 0] += w[row, 2] * d0 + w[row, 3] * d1 + w[row, 4] * d2
+                w[row, 1] += w[row, 5] * d0 + w[row, 6] * d1 + w[row, 7] * d2
+                r0 += f0 * d0 + f1 * d1 + f2 * d2
+                r1 += s0 * d0 + s1 * d1 + s2 * d2
+                w[row, 12], w[row, 13] = r0, r1
             g0 -= f0 * r0 + s0 * r1
             g1 -= f1 * r0 + s1 * r1
             g2 -= f2 * r0 + s2 * r1
@@ -120,29 +141,15 @@ def normal_equations(linearisation, rows, starts):
             n12 += f1 * f2 + s1 * s2
             n22 += f2 * f2 + s2 * s2
             c += r0 * r0 + r1 * r1
-        out = normal[p]
-        out[0, 0], out[0, 1], out[0, 2] = n00, n01, n02
-        out[1, 0], out[1, 1], out[1, 2] = n01, n11, n12
-        out[2, 0], out[2, 1], out[2, 2] = n02, n12, n22
+        normal[p, 0, 0], normal[p, 0, 1], normal[p, 0, 2] = n00, n01, n02
+        normal[p, 1, 0], normal[p, 1, 1], normal[p, 1, 2] = n01, n11, n12
+        normal[p, 2, 0], normal[p, 2, 1], normal[p, 2, 2] = n02, n12, n22
         gradient[p, 0], gradient[p, 1], gradient[p, 2] = g0, g1, g2
         chi_square[p] = c
     return normal, gradient, chi_square
 
 
-@jit
-def advance(linearisation, rows, starts, shift):
-    """r <- r + B shift and L^-1 r <- L^-1 r + L^-1 B shift for the rows of each point."""
-    for p in range(len(starts) - 1):
-        d0, d1, d2 = shift[p, 0], shift[p, 1], shift[p, 2]
-        for q in range(starts[p], starts[p + 1]):
-            w = linearisation[rows[q]]
-            w[0] += w[2] * d0 + w[3] * d1 + w[4] * d2
-            w[1] += w[5] * d0 + w[6] * d1 + w[7] * d2
-            w[12] += w[14] * d0 + w[15] * d1 + w[16] * d2
-            w[13] += w[17] * d0 + w[18] * d1 + w[19] * d2
-
-
-@jit
+@jit(ieee_division=True)
 def solution_rows(linearisation, rows, starts, covariance):
     """What finish() reports per row: the residual v = x - g(X), standardised by
     sqrt(diag(C_i - B_i C^g B_i')) (floored at 1e-15 diag(C_i); C_i = W_i^-1, B_i C^g B_i' the
@@ -164,34 +171,38 @@ def solution_rows(linearisation, rows, starts, covariance):
     worst = np.empty(len(starts) - 1, dtype=np.intp)
     definite = True
     for p in range(len(starts) - 1):
-        c = covariance[p]
-        worst[p] = starts[p]
+        c00, c01, c02 = covariance[p, 0, 0], covariance[p, 0, 1], covariance[p, 0, 2]
+        c10, c11, c12 = covariance[p, 1, 0], covariance[p, 1, 1], covariance[p, 1, 2]
+        c20, c21, c22 = covariance[p, 2, 0], covariance[p, 2, 1], covariance[p, 2, 2]
+        largest, worst[p] = 0.0, starts[p]
         for q in range(starts[p], starts[p + 1]):
-            w = linearisation[rows[q]]
+            row = rows[q]  # entry by entry: a view per row costs ~10% of the loop
+            w2, w3, w4 = linearisation[row, 2], linearisation[row, 3], linearisation[row, 4]
+            w5, w6, w7 = linearisation[row, 5], linearisation[row, 6], linearisation[row, 7]
+            w8, w9, w10, w11 = linearisation[row, 8], linearisation[row, 9], linearisation[row, 10], linearisation[row, 11]
             # B_i C^g (2 x 3) once, then B_i C^g B_i', in scalars
-            u0 = w[2] * c[0, 0] + w[3] * c[1, 0] + w[4] * c[2, 0]
-            u1 = w[2] * c[0, 1] + w[3] * c[1, 1] + w[4] * c[2, 1]
-            u2 = w[2] * c[0, 2] + w[3] * c[1, 2] + w[4] * c[2, 2]
-            v0 = w[5] * c[0, 0] + w[6] * c[1, 0] + w[7] * c[2, 0]
-            v1 = w[5] * c[0, 1] + w[6] * c[1, 1] + w[7] * c[2, 1]
-            v2 = w[5] * c[0, 2] + w[6] * c[1, 2] + w[7] * c[2, 2]
-            e00 = u0 * w[2] + u1 * w[3] + u2 * w[4]
-            e01 = u0 * w[5] + u1 * w[6] + u2 * w[7]
-            e10 = v0 * w[2] + v1 * w[3] + v2 * w[4]
-            e11 = v0 * w[5] + v1 * w[6] + v2 * w[7]
-            x0, x1 = -w[0], -w[1]
+            u0 = w2 * c00 + w3 * c10 + w4 * c20
+            u1 = w2 * c01 + w3 * c11 + w4 * c21
+            u2 = w2 * c02 + w3 * c12 + w4 * c22
+            v0 = w5 * c00 + w6 * c10 + w7 * c20
+            v1 = w5 * c01 + w6 * c11 + w7 * c21
+            v2 = w5 * c02 + w6 * c12 + w7 * c22
+            e00 = u0 * w2 + u1 * w3 + u2 * w4
+            e01 = u0 * w5 + u1 * w6 + u2 * w7
+            e10 = v0 * w2 + v1 * w3 + v2 * w4
+            e11 = v0 * w5 + v1 * w6 + v2 * w7
+            x0, x1 = -linearisation[row, 0], -linearisation[row, 1]
             residual[q, 0], residual[q, 1] = x0, x1
-            standardized[q, 0] = x0 / np.sqrt(max(w[8] - e00, 1e-15 * w[8]))  # C_i's diagonal: columns 8, 11
-            standardized[q, 1] = x1 / np.sqrt(max(w[11] - e11, 1e-15 * w[11]))
-            ok, low, high, t, trace = block_2x2(w[8], w[9], w[10], w[11], w[8] - e00, w[9] - e01, w[10] - e10,
-                                                w[11] - e11, x0, x1)
+            standardized[q, 0] = x0 / np.sqrt(max(w8 - e00, 1e-15 * w8))  # C_i's diagonal: columns 8, 11
+            standardized[q, 1] = x1 / np.sqrt(max(w11 - e11, 1e-15 * w11))
+            ok, low, high, t, trace = block_2x2(w8, w9, w10, w11, w8 - e00, w9 - e01, w10 - e10, w11 - e11, x0, x1)
             definite = definite and ok
             k = (low > REDUNDANCY_FLOOR) + (high > REDUNDANCY_FLOOR)
             statistic[q], dof[q], redundancy[q] = t, k, max(trace, 0.0)
             # snooping.chi_square_sf's closed forms for 2 and 1 degrees of freedom
             p_value[q] = np.exp(-0.5 * t) if k == 2 else (math.erfc(np.sqrt(0.5 * t)) if k == 1 else 1.0)
-            if t > statistic[worst[p]]:
-                worst[p] = q
+            if q == starts[p] or t > largest:  # the first of the largest (a NaN first stays)
+                largest, worst[p] = t, q
     return residual, standardized, statistic, dof, p_value, redundancy, worst, definite
 
 
@@ -407,7 +418,7 @@ def ray_ends(ends, local, ground, partials, half_separation):
     return -1
 
 
-@jit
+@jit(ieee_division=True)
 def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts, step_tolerance, sigma_tolerance):
     """Per point (rows ``rows[starts[k]:starts[k + 1]]``): the Gauss-Newton step Delta = N^-1 B'W f
     (eq 4; :func:`solve_3x3`) and its kind: 0 a step to try, 1 negligible (length <= `step_tolerance`
@@ -429,10 +440,11 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
             kind[k] = 3
             continue
         total = 0.0
+        w = linearisation  # entry by entry: a view per row costs ~10% of the loop
         for q in range(starts[k], starts[k + 1]):
-            w = linearisation[rows[q]]
-            e0 = w[14] * d0 + w[15] * d1 + w[16] * d2 + w[12]
-            e1 = w[17] * d0 + w[18] * d1 + w[19] * d2 + w[13]
+            row = rows[q]
+            e0 = w[row, 14] * d0 + w[row, 15] * d1 + w[row, 16] * d2 + w[row, 12]
+            e1 = w[row, 17] * d0 + w[row, 18] * d1 + w[row, 19] * d2 + w[row, 13]
             total += e0 * e0 + e1 * e1
         drop = 0.5 * chi_square[k] - 0.5 * total
         in_sigmas = np.sqrt(max(0.0, 2.0 * drop))
