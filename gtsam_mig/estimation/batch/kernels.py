@@ -360,24 +360,30 @@ def tangent_in_ecef(point, rate, semi_major, e2):
     return x, y, z, d0 / norm, d1 / norm, d2 / norm
 
 
-@jit
+@jit(ieee_division=True)
 def ray_intersections(point, rate, rows, starts, semi_major, e2):
-    """:func:`gtsam_mig.estimation.batch.chunk._ray_intersections` in one loop: per bundle (rows
+    """:func:`gtsam_mig.estimation.batch.chunk._ray_intersections` in two loops: per bundle (rows
     ``rows[starts[k]:starts[k+1]]``) of rays through geodetic points `point` along geodetic
     directions `rate`, the point (ECEF) least-squares closest to their tangent lines in ECEF and
-    the normal matrix sum_i (I - d_i d_i')."""
+    the normal matrix sum_i (I - d_i d_i'). The tangent lines first, ray by ray, then the sums
+    and solves per bundle (loops short enough for the processor to overlap successive rays: one
+    loop costs ~20% more)."""
     n = len(starts) - 1
     points = np.empty((n, 3))
     normal = np.empty((n, 3, 3))
     lower_factor = np.empty((3, 3))
+    lines = np.empty((len(rows), 6))  # each ray's point and unit direction in ECEF
+    for i in range(len(rows)):
+        row = rows[i]
+        lines[i, 0], lines[i, 1], lines[i, 2], lines[i, 3], lines[i, 4], lines[i, 5] = tangent_in_ecef(
+            point[row], rate[row], semi_major, e2)
     for k in range(n):
         a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
-        o0 = o1 = o2 = 0.0
-        for i in range(starts[k], starts[k + 1]):
-            x, y, z, d0, d1, d2 = tangent_in_ecef(point[rows[i]], rate[rows[i]], semi_major, e2)
-            if i == starts[k]:  # coordinates about the first ray's point
-                o0, o1, o2 = x, y, z
-            p0, p1, p2 = x - o0, y - o1, z - o2
+        first = starts[k]  # coordinates about the first ray's point
+        o0, o1, o2 = lines[first, 0], lines[first, 1], lines[first, 2]
+        for i in range(first, starts[k + 1]):
+            d0, d1, d2 = lines[i, 3], lines[i, 4], lines[i, 5]
+            p0, p1, p2 = lines[i, 0] - o0, lines[i, 1] - o1, lines[i, 2] - o2
             along = d0 * p0 + d1 * p1 + d2 * p2
             r0 += p0 - d0 * along
             r1 += p1 - d1 * along
@@ -452,10 +458,11 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
     return delta, kind
 
 
-@jit
+@jit(ieee_division=True)
 def solution_frames(x, origin_ecef, rotation, start_index, linearised_at, semi_major, e2):
-    """``_ChunkSolver.solution_frames`` in one loop where the result is in the body's geodetic
-    coordinates, with the numbers of its chain of compiled conversions (so, to rounding, the
+    """``_ChunkSolver.solution_frames`` where the result is in the body's geodetic coordinates, in
+    three loops (each short enough for the processor to overlap successive points: one loop costs
+    ~20% more), with the numbers of its chain of compiled conversions (so, to rounding, the
     numpy form's): the solution `x[k]` (ENU of start frame ``start_index[k]``) to geodetic p1 and
     its ECEF point X1 (reported); the solution's frame at X1 (origin X2 after the round trip
     through geodetic p2, where mig.geoposition evaluates, and rotation R2); the shift R_start (X2 -
@@ -470,28 +477,30 @@ def solution_frames(x, origin_ecef, rotation, start_index, linearised_at, semi_m
     to_solution = np.empty((n, 3, 3))
     jacobian = np.empty((n, 3, 3))
     here = np.empty((3, 3))
-    for k in range(n):
+    for k in range(n):  # pass 1: the solution to geodetic p1 and its ECEF point X1 (each pass short: OOO overlaps points)
         f = start_index[k]
-        r, o = rotation[f], origin_ecef[f]
         x0, x1, x2 = x[k, 0], x[k, 1], x[k, 2]
-        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(o[0] + r[0, 0] * x0 + r[1, 0] * x1 + r[2, 0] * x2,
-                                                       o[1] + r[0, 1] * x0 + r[1, 1] * x1 + r[2, 1] * x2,
-                                                       o[2] + r[0, 2] * x0 + r[1, 2] * x1 + r[2, 2] * x2, semi_major, e2)
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(
+            origin_ecef[f, 0] + rotation[f, 0, 0] * x0 + rotation[f, 1, 0] * x1 + rotation[f, 2, 0] * x2,
+            origin_ecef[f, 1] + rotation[f, 0, 1] * x0 + rotation[f, 1, 1] * x1 + rotation[f, 2, 1] * x2,
+            origin_ecef[f, 2] + rotation[f, 0, 2] * x0 + rotation[f, 1, 2] * x1 + rotation[f, 2, 2] * x2, semi_major, e2)
         if not ok:
             return point, geodetic, ecef, shift, to_solution, jacobian, False
-        e = ecef[k]
-        e[0], e[1], e[2], _, _, _, _ = geodetic_to_ecef_point(np.degrees(lon), np.degrees(lat), h, semi_major, e2)
-        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(e[0], e[1], e[2], semi_major, e2)
+        ecef[k, 0], ecef[k, 1], ecef[k, 2], _, _, _, _ = geodetic_to_ecef_point(np.degrees(lon), np.degrees(lat), h, semi_major, e2)
+    for k in range(n):  # pass 2: X1 to geodetic p2
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(ecef[k, 0], ecef[k, 1], ecef[k, 2], semi_major, e2)
         if not ok:
             return point, geodetic, ecef, shift, to_solution, jacobian, False
-        g = geodetic[k]
-        g[0], g[1], g[2] = np.degrees(lon), np.degrees(lat), h
-        o0, o1, o2, sl, cl, sp, cp = geodetic_to_ecef_point(g[0], g[1], g[2], semi_major, e2)
+        geodetic[k, 0], geodetic[k, 1], geodetic[k, 2] = np.degrees(lon), np.degrees(lat), h
+    for k in range(n):  # pass 3: the frame at p2 (origin X2, rows R2), p3 and d(p3)/d(ENU)
+        f = start_index[k]
+        o0, o1, o2, sl, cl, sp, cp = geodetic_to_ecef_point(geodetic[k, 0], geodetic[k, 1], geodetic[k, 2], semi_major, e2)
         enu_rotation_point(sl, cl, sp, cp, here)
         for i in range(3):
-            shift[k, i] = r[i, 0] * (o0 - o[0]) + r[i, 1] * (o1 - o[1]) + r[i, 2] * (o2 - o[2]) - linearised_at[k, i]
+            shift[k, i] = (rotation[f, i, 0] * (o0 - origin_ecef[f, 0]) + rotation[f, i, 1] * (o1 - origin_ecef[f, 1])
+                           + rotation[f, i, 2] * (o2 - origin_ecef[f, 2]) - linearised_at[k, i])
             for j in range(3):
-                to_solution[k, i, j] = r[i, 0] * here[j, 0] + r[i, 1] * here[j, 1] + r[i, 2] * here[j, 2]
+                to_solution[k, i, j] = rotation[f, i, 0] * here[j, 0] + rotation[f, i, 1] * here[j, 1] + rotation[f, i, 2] * here[j, 2]
         ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(o0, o1, o2, semi_major, e2)
         if not ok:
             return point, geodetic, ecef, shift, to_solution, jacobian, False
