@@ -158,6 +158,24 @@ def test_3x3_solves_and_inverses(monkeypatch):
     np.testing.assert_allclose(np.einsum("nij,nj->ni", normal[25:], x1[25:]), rhs[25:], atol=1e-8)
 
 
+def test_condition_bound_decides_as_numpy_and_never_hides_an_ill_conditioned_matrix():
+    from gtsam_mig.estimation.batch import kernels
+    from gtsam_mig.estimation.batch.closed_form import _det_3x3
+
+    rng = np.random.default_rng(6)
+    root = rng.normal(size=(400, 3, 3))
+    normal = root @ np.swapaxes(root, 1, 2)
+    normal[:50] *= np.array([1.0, 1.0, 1e-5])[:, None] * np.array([1.0, 1.0, 1e-5])  # condition ~1e10
+    normal[50:55] = np.outer([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])  # singular
+    normal[55], normal[56] = np.nan, -np.eye(3)
+    for largest in (1e4, 1e10):
+        settled = kernels.condition_bounded(normal, largest)
+        np.testing.assert_array_equal(settled, np.trace(normal, axis1=1, axis2=2) ** 3 <= 4.0 * _det_3x3(normal) * largest)
+        eigenvalues = np.linalg.eigvalsh(normal[settled])
+        assert np.all(eigenvalues[:, -1] <= largest * eigenvalues[:, 0])  # a settled matrix is well conditioned
+        assert not settled[50:57].any() and settled.any() and not settled.all()
+
+
 def test_geodetic_frame_jacobians(monkeypatch):
     from gtsam_mig.geodesy.frames import ECEF, GEODETIC, LocalFrames, transform
 

@@ -613,8 +613,12 @@ class _ChunkSolver:
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
         # only where tr^3 / (4 det) -- a bound on the condition number, as lambda_max <= tr and
         # lambda_min >= det / (lambda_mid lambda_max) >= 4 det / tr^2 -- does not settle it.
-        trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
-        unsure = np.nonzero(~solvable | ~(trace**3 <= 4.0 * det * s.max_condition))[0]
+        if compiled.enabled():
+            settled = kernels.condition_bounded(normal, s.max_condition)
+        else:
+            trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
+            settled = trace**3 <= 4.0 * det * s.max_condition
+        unsure = np.nonzero(~solvable | ~settled)[0]
         eigenvalues = np.ones((len(points), 3))
         eigenvalues[unsure] = np.linalg.eigvalsh(np.where(solvable[unsure, None, None], normal[unsure], np.eye(3)))
         degenerate = ~solvable | (eigenvalues[:, 0] <= 0) | (eigenvalues[:, -1] > s.max_condition * eigenvalues[:, 0])
@@ -1017,9 +1021,13 @@ def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
     """Bundles whose ray-intersection normal matrix has lambda_min <= 1e-10 lambda_max
     (:func:`gtsam_mig.geometry.rays.closest_points`' test), the eigenvalues computed only where
     tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it."""
-    trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
+    if compiled.enabled():
+        settled = kernels.condition_bounded(normal, 1e10)
+    else:
+        trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
+        settled = trace**3 <= 4e10 * det
     parallel = np.zeros(len(normal), dtype=bool)
-    unsure = np.nonzero(~(trace**3 <= 4e10 * det))[0]
+    unsure = np.nonzero(~settled)[0]
     if len(unsure):
         eigenvalues = np.linalg.eigvalsh(np.where(np.isfinite(normal[unsure]), normal[unsure], 0.0))
         parallel[unsure] = ~(eigenvalues[:, 0] > 1e-10 * eigenvalues[:, -1])

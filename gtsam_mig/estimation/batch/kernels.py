@@ -322,6 +322,25 @@ def inverse_3x3(normal):
 
 
 @jit
+def condition_bounded(normal, largest):
+    """Per symmetric 3x3 N: whether tr(N)^3 <= 4 det(N) `largest` (False for NaN), which settles
+    lambda_max <= `largest` lambda_min without the eigenvalues (lambda_max <= tr, lambda_min >=
+    4 det / tr^2; chunk's finish() and _parallel), in one loop: numpy's trace, cofactor determinant
+    (closed_form._det_3x3, in its order) and power cost ~10x this. The test only decides where the
+    eigenvalues are computed, so its rounding never reaches a result."""
+    n = len(normal)
+    settled = np.empty(n, dtype=np.bool_)
+    for k in range(n):
+        a = normal[k]
+        trace = a[0, 0] + a[1, 1] + a[2, 2]
+        det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+               - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+               + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+        settled[k] = trace * trace * trace <= 4.0 * det * largest
+    return settled
+
+
+@jit
 def screen_inputs(measurements, covariances):
     """:func:`gtsam_mig.estimation.batch.chunk._screen_inputs` in one loop, as bit flags per row: 1 a non-finite
     measurement, 2 a non-finite covariance, 4 a finite covariance that may not be one."""
