@@ -448,10 +448,12 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
     """Per point (rows ``rows[starts[k]:starts[k + 1]]``): the Gauss-Newton step Delta = N^-1 B'W f
     (eq 4; :func:`solve_3x3`) and its kind: 0 a step to try, 1 negligible (length <= `step_tolerance`
     m, or the linearised error drop Delta' N Delta, from the cost before and after, <=
-    `sigma_tolerance` squared), 2 N singular, 3 not finite."""
+    `sigma_tolerance` squared), 2 N singular, 3 not finite. The steps first, then the costs
+    after them from the rows (two short loops the processor overlaps better than one)."""
     n = len(starts) - 1
     delta = np.empty((n, 3))
     kind = np.empty(n, dtype=np.int8)
+    length = np.empty(n)
     lower = np.empty((3, 3))
     for k in range(n):
         if not _cholesky_3x3(normal[k], lower):
@@ -460,12 +462,14 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
             continue
         d0, d1, d2 = _cholesky_solve(lower, gradient[k, 0], gradient[k, 1], gradient[k, 2])
         delta[k, 0], delta[k, 1], delta[k, 2] = d0, d1, d2
-        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if not np.isfinite(length):
-            kind[k] = 3
+        length[k] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        kind[k] = 0 if np.isfinite(length[k]) else 3
+    w = linearisation  # entry by entry: a view per row costs ~10% of the loop
+    for k in range(n):
+        if kind[k] != 0:
             continue
+        d0, d1, d2 = delta[k, 0], delta[k, 1], delta[k, 2]
         total = 0.0
-        w = linearisation  # entry by entry: a view per row costs ~10% of the loop
         for q in range(starts[k], starts[k + 1]):
             row = rows[q]
             e0 = w[row, 14] * d0 + w[row, 15] * d1 + w[row, 16] * d2 + w[row, 12]
@@ -473,7 +477,7 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
             total += e0 * e0 + e1 * e1
         drop = 0.5 * chi_square[k] - 0.5 * total
         in_sigmas = np.sqrt(max(0.0, 2.0 * drop))
-        kind[k] = 1 if (length <= step_tolerance or in_sigmas <= sigma_tolerance) else 0
+        kind[k] = 1 if (length[k] <= step_tolerance or in_sigmas <= sigma_tolerance) else 0
     return delta, kind
 
 
