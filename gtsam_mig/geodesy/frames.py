@@ -582,7 +582,7 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
     to rounding, not only to the formula's ~1e-6 m (tests/test_batch_compiled.py). Hand-written
     only to fuse it with the frame and its Jacobian: PROJ has no batched Jacobian and a call
     through pyproj costs as much as the rest of the iteration's bookkeeping. The Jacobians are a
-    second loop (two short loops let the processor overlap successive points: one costs ~20% more).
+    second loop (two short loops let the processor overlap successive points: one costs ~1.1x).
     """
     n = len(enu)
     points = np.empty((n, 3))
@@ -591,10 +591,10 @@ def _enu_to_geodetic(enu, origin_ecef, rotation, frame, semi_major, e2, with_jac
     polar = False
     for k in range(n):
         f = frame[k]
-        e0, e1, e2_ = enu[k, 0], enu[k, 1], enu[k, 2]
-        x = origin_ecef[f, 0] + rotation[f, 0, 0] * e0 + rotation[f, 1, 0] * e1 + rotation[f, 2, 0] * e2_
-        y = origin_ecef[f, 1] + rotation[f, 0, 1] * e0 + rotation[f, 1, 1] * e1 + rotation[f, 2, 1] * e2_
-        z = origin_ecef[f, 2] + rotation[f, 0, 2] * e0 + rotation[f, 1, 2] * e1 + rotation[f, 2, 2] * e2_
+        east, north, up = enu[k, 0], enu[k, 1], enu[k, 2]
+        x = origin_ecef[f, 0] + rotation[f, 0, 0] * east + rotation[f, 1, 0] * north + rotation[f, 2, 0] * up
+        y = origin_ecef[f, 1] + rotation[f, 0, 1] * east + rotation[f, 1, 1] * north + rotation[f, 2, 1] * up
+        z = origin_ecef[f, 2] + rotation[f, 0, 2] * east + rotation[f, 1, 2] * north + rotation[f, 2, 2] * up
         ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(x, y, z, semi_major, e2)
         if not ok:
             polar = True

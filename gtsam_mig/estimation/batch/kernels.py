@@ -1,10 +1,10 @@
 """Compiled (numba) kernels: the per-row and per-point loops of batch geopositioning.
 
-Each function here is one loop over the rows of a chunk doing what ``_ChunkSolver`` does with
-numpy passes; :mod:`.chunk` and :mod:`.closed_form` call these when
-:func:`gtsam_mig.plumbing.compiled.enabled` and their numpy forms otherwise
-(tests/test_batch_compiled.py holds each loop equal to its numpy form to rounding, and the two
-routes' results to 1e-8).
+Each function here is one compiled pass over the rows of a chunk (a loop, or a few short ones the
+processor overlaps better) doing what ``_ChunkSolver`` does with numpy passes; :mod:`.chunk` and
+:mod:`.closed_form` call these when :func:`gtsam_mig.plumbing.compiled.enabled` and their numpy
+forms otherwise (tests/test_batch_compiled.py holds each loop equal to its numpy form to rounding,
+and the two routes' results to 1e-8).
 
 A row's linearisation is packed in 20 numbers (``chunk._PACKED``): g(X) - x (2), B in ENU
 (2 x 3, row major), W^-1 = C_m + A C_p A' (2 x 2), and the whitened residual L^-1 (g(X) - x)
@@ -327,7 +327,8 @@ def condition_bounded(normal, largest):
     lambda_max <= `largest` lambda_min without the eigenvalues (lambda_max <= tr, lambda_min >=
     4 det / tr^2; chunk's finish() and _parallel), in one loop: numpy's trace, cofactor determinant
     (closed_form._det_3x3, in its order) and power cost ~10x this. The test only decides where the
-    eigenvalues are computed, so its rounding never reaches a result."""
+    eigenvalues are computed: a matrix it settles has a condition number <= tr^3 / (4 det) <=
+    `largest` (to rounding), so the eigenvalues would not have failed it."""
     n = len(normal)
     settled = np.empty(n, dtype=np.bool_)
     for k in range(n):
@@ -386,7 +387,7 @@ def ray_intersections(point, rate, rows, starts, semi_major, e2):
     directions `rate`, the point (ECEF) least-squares closest to their tangent lines in ECEF and
     the normal matrix sum_i (I - d_i d_i'). The tangent lines first, ray by ray, then the sums
     and solves per bundle (loops short enough for the processor to overlap successive rays: one
-    loop costs ~20% more)."""
+    loop costs ~1.6x)."""
     n = len(starts) - 1
     points = np.empty((n, 3))
     normal = np.empty((n, 3, 3))
@@ -485,7 +486,7 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
 def solution_frames(x, origin_ecef, rotation, start_index, linearised_at, semi_major, e2):
     """``_ChunkSolver.solution_frames`` where the result is in the body's geodetic coordinates, in
     three loops (each short enough for the processor to overlap successive points: one loop costs
-    ~20% more), with the numbers of its chain of compiled conversions (so, to rounding, the
+    ~1.25x), with the numbers of its chain of compiled conversions (so, to rounding, the
     numpy form's): the solution `x[k]` (ENU of start frame ``start_index[k]``) to geodetic p1 and
     its ECEF point X1 (reported); the solution's frame at X1 (origin X2 after the round trip
     through geodetic p2, where mig.geoposition evaluates, and rotation R2); the shift R_start (X2 -
@@ -500,7 +501,7 @@ def solution_frames(x, origin_ecef, rotation, start_index, linearised_at, semi_m
     to_solution = np.empty((n, 3, 3))
     jacobian = np.empty((n, 3, 3))
     here = np.empty((3, 3))
-    for k in range(n):  # pass 1: the solution to geodetic p1 and its ECEF point X1 (each pass short: OOO overlaps points)
+    for k in range(n):  # pass 1: the solution to geodetic p1 and its ECEF point X1
         f = start_index[k]
         x0, x1, x2 = x[k, 0], x[k, 1], x[k, 2]
         ok, lon, lat, h, _, _ = ecef_to_geodetic_point(
