@@ -399,8 +399,10 @@ def ray_intersections(point, rate, rows, starts, semi_major, e2):
             point[row], rate[row], semi_major, e2)
     for k in range(n):
         a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
-        first = starts[k]  # coordinates about the first ray's point
-        o0, o1, o2 = lines[first, 0], lines[first, 1], lines[first, 2]
+        first = starts[k]  # coordinates about the first ray's point (none: the origin)
+        o0 = o1 = o2 = 0.0
+        if first < starts[k + 1]:
+            o0, o1, o2 = lines[first, 0], lines[first, 1], lines[first, 2]
         for i in range(first, starts[k + 1]):
             d0, d1, d2 = lines[i, 3], lines[i, 4], lines[i, 5]
             p0, p1, p2 = lines[i, 0] - o0, lines[i, 1] - o1, lines[i, 2] - o2
