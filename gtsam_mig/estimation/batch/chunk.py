@@ -209,6 +209,12 @@ class _ChunkSolver:
                     np.copyto(target, given.T)
                 else:
                     np.copyto(target.reshape(width, k, self.n), given.reshape(self.n, k, width).transpose(2, 1, 0))
+            #: Per sensor, the C_m (4, row major) all its rows share (the usual: one per image), else None.
+            self.alike_measurement_covariances = []
+            for slots in self.sensor_slots:
+                given = self.inputs[2:, slots]
+                same = given.shape[1] and (given == given[:, :1]).all()
+                self.alike_measurement_covariances.append(given[:, 0].copy() if same else None)
         #: Where each point's stored linearisation was taken (ENU of the iteration's frame), and
         #: whether that is its current estimate or a first-order step from it (a rejected trial
         #: step leaves it at the trial point).
@@ -298,7 +304,8 @@ class _ChunkSolver:
                     slots, at = self.sensor_slots[j], self.sensor_points[j]
                 else:
                     slots, at = evenly_spaced(self.layout.slots(rows[sub])), evenly_spaced(which[sub])
-                self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j])
+                self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j],
+                            self.alike_measurement_covariances[j])
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -311,13 +318,15 @@ class _ChunkSolver:
         kernels.advance(self.linearisation, rows, starts, shift)
 
     def _store(self, rows: NDArray[np.intp], slots: slice | NDArray[np.intp], projection: Projection,
-               jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64]) -> None:
+               jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64],
+               alike_measurement_covariance: NDArray[np.float64] | None = None) -> None:
         """Keep the linearisation of `rows` (at `slots` of the stored columns, :meth:`RowLayout.slots`) from
         their sensor's `projection` and d(sensor CRS)/d(ENU) `jacobian` (their points', by column
         (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`,
         W^-1 = C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
         (observations.cholesky_2x2), applied elementwise. Rows whose columns are one run (an
-        image's rows of an image-major layout) are written in place, others scattered once."""
+        image's rows of an image-major layout) are written in place, others scattered once.
+        `alike_measurement_covariance`: the C_m (4,) every row shares, if it does."""
         in_place = isinstance(slots, slice)
         block = self.linearisation[:, slots] if in_place else np.empty((_PACKED, len(rows)))
         measured, measurement_covariance = self.inputs[:2, slots], self.inputs[2:, slots]
@@ -326,21 +335,29 @@ class _ChunkSolver:
         g = np.ascontiguousarray(projection.ground_partials.reshape(-1, 6).T)  # by column: each is read 3 times
         _products_by_column(g, jacobian, 2, 3, out=block[_PARTIALS])  # B = (dg/d(sensor CRS)) jacobian
         a = projection.sensor_partials
+        folded = None
         if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
             if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
                 a = a[:1]
             ac = np.einsum("mik,kl->mil", a, parameter_covariance)  # not BLAS: see rpc.py
             folded = stacked.matmul(ac, np.swapaxes(a, 1, 2)).reshape(-1, 4)
-            for entry in range(4):
-                np.add(measurement_covariance[entry], folded[:, entry], out=block[8 + entry])
+        if alike_measurement_covariance is not None and (folded is None or len(folded) == 1):
+            # one W^-1 for all rows: its factor once, the same numbers as row by row
+            alike = alike_measurement_covariance if folded is None else alike_measurement_covariance + folded[0]
+            block[_COVARIANCE] = alike[:, None]
+            s11, s21, s22 = alike[0], alike[2], alike[3]
         else:
-            block[_COVARIANCE] = measurement_covariance
-        s11, s21, s22 = block[8], block[10], block[11]
+            if folded is None:
+                block[_COVARIANCE] = measurement_covariance
+            else:
+                for entry in range(4):
+                    np.add(measurement_covariance[entry], folded[:, entry], out=block[8 + entry])
+            s11, s21, s22 = block[8], block[10], block[11]
         with np.errstate(divide="ignore", invalid="ignore"):
             a = np.sqrt(s11)
             b = s21 / a
             c2 = s22 - b * b
-        definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
+        definite = np.broadcast_to((s11 > 0) & (c2 > 1e-12 * np.abs(s22)), (len(rows),))
         if not definite.all():
             self._refuse_indefinite(rows[~definite], block[_COVARIANCE].T.reshape(-1, 2, 2)[~definite])
             a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
