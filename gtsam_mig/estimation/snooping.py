@@ -201,9 +201,11 @@ def _block_statistics_of(statistic: NDArray[np.float64], keep: NDArray[np.bool_]
 
 def _in_fit_statistics_2x2(c11, c21, c22, q11, q12, q21, q22, v1, v2) -> BlockStatistics | None:
     """:func:`block_statistics` of in-fit 2x2 blocks given by their entries (C_i's lower triangle,
-    Q_v = C_i - J C_x J' and v_i, arrays (n,) each) in numpy passes, without the input checks;
-    None when some C_i is not positive definite (block_statistics then says why)."""
-    closed_form = _statistics_of_whitened(_whitened_2x2_entries(c11, c21, c22, q11, q12, q21, q22, v1, v2))
+    Q_v = C_i - J C_x J' and v_i, arrays (n,) each, or of any shape that broadcasts, C_i's against
+    the others': the statistics are then of their flattened blocks) in numpy passes, without the
+    input checks; None when some C_i is not positive definite (block_statistics then says why)."""
+    whitened = _whitened_2x2_entries(c11, c21, c22, q11, q12, q21, q22, v1, v2)
+    closed_form = _statistics_of_whitened(None if whitened is None else tuple(w.reshape(-1) for w in whitened))
     if closed_form is None:
         return None
     eigenvalues, statistic, trace = closed_form
@@ -265,8 +267,14 @@ def _whitened_2x2_entries(c11, c21, c22, q11, q12, q21, q22, v1, v2) -> tuple[ND
     i11, i22 = 1.0 / l11, 1.0 / l22
     i21 = -l21 * i11 * i22
     a = i11 * i11 * q11
-    b = 0.5 * ((i11 * (i21 * q11 + i22 * q12)) + (i11 * (i21 * q11 + i22 * q21)))
-    d = i21 * (i21 * q11 + i22 * q12) + i22 * (i21 * q21 + i22 * q22)
+    # b and d of Q~ = L^-1 Q L^-T with their shared products formed once (the same sums in the same order)
+    left = i21 * q11
+    upper = left + i22 * q12
+    b = i11 * upper
+    b += i11 * (left + i22 * q21)
+    b *= 0.5
+    d = i21 * upper
+    d += i22 * (i21 * q21 + i22 * q22)
     return a, b, d, i11 * v1, i21 * v1 + i22 * v2
 
 

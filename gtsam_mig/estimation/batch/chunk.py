@@ -215,6 +215,8 @@ class _ChunkSolver:
                 given = self.inputs[2:, slots]
                 same = given.shape[1] and (given == given[:, :1]).all()
                 self.alike_measurement_covariances.append(given[:, 0].copy() if same else None)
+            #: Per sensor (once stored), the W^-1 (4,) all its stored rows share, else None.
+            self.shared_covariances: dict[int, NDArray[np.float64] | None] = {}
         #: Where each point's stored linearisation was taken (ENU of the iteration's frame), and
         #: whether that is its current estimate or a first-order step from it (a rejected trial
         #: step leaves it at the trial point).
@@ -304,8 +306,11 @@ class _ChunkSolver:
                     slots, at = self.sensor_slots[j], self.sensor_points[j]
                 else:
                     slots, at = evenly_spaced(self.layout.slots(rows[sub])), evenly_spaced(which[sub])
-                self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j],
-                            self.alike_measurement_covariances[j])
+                shared = self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j],
+                                     self.alike_measurement_covariances[j])
+                known = self.shared_covariances.get(j, shared)
+                self.shared_covariances[j] = None if shared is None or known is None or not np.array_equal(known, shared) \
+                    else known
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -319,14 +324,15 @@ class _ChunkSolver:
 
     def _store(self, rows: NDArray[np.intp], slots: slice | NDArray[np.intp], projection: Projection,
                jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64],
-               alike_measurement_covariance: NDArray[np.float64] | None = None) -> None:
+               alike_measurement_covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64] | None:
         """Keep the linearisation of `rows` (at `slots` of the stored columns, :meth:`RowLayout.slots`) from
         their sensor's `projection` and d(sensor CRS)/d(ENU) `jacobian` (their points', by column
         (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`,
         W^-1 = C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
         (observations.cholesky_2x2), applied elementwise. Rows whose columns are one run (an
         image's rows of an image-major layout) are written in place, others scattered once.
-        `alike_measurement_covariance`: the C_m (4,) every row shares, if it does."""
+        `alike_measurement_covariance`: the C_m (4,) every row shares, if it does. Returns the
+        W^-1 (4,) every row got where it is one, else None."""
         in_place = isinstance(slots, slice)
         block = self.linearisation[:, slots] if in_place else np.empty((_PACKED, len(rows)))
         measured, measurement_covariance = self.inputs[:2, slots], self.inputs[2:, slots]
@@ -347,6 +353,7 @@ class _ChunkSolver:
             block[_COVARIANCE] = alike[:, None]
             s11, s21, s22 = alike[0], alike[2], alike[3]
         else:
+            alike = None
             if folded is None:
                 block[_COVARIANCE] = measurement_covariance
             else:
@@ -369,6 +376,7 @@ class _ChunkSolver:
             np.multiply(block[5 + k] - b * first_row, inv_c, out=block[17 + k])
         if not in_place:
             self.linearisation[:, slots] = block
+        return alike
 
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
         """Fail the points of `rows`, whose combined covariances are not positive definite."""
@@ -677,11 +685,17 @@ class _ChunkSolver:
         in_chunk_order = columns is None or not self.layout.image_major
         if columns is not None:  # in blocks of points (_blocks), into arrays in stored order
             m = len(rows)
+            shared = None  # image-major with one W^-1 per image: (4, images, 1), broadcast over the points
+            if self.layout.image_major:
+                per_image = [self.shared_covariances.get(int(j)) for j in self.chunk.image_index[:self.layout.images_per_point]]
+                if all(c is not None for c in per_image):
+                    shared = np.stack(per_image, axis=1)[:, :, None]
             residuals, standardized = np.empty((2, m)), np.empty((2, m))
             statistic, statistic_dof, p_value, redundancy = np.empty(m), np.empty(m, dtype=np.intp), np.empty(m), np.empty(m)
             for block, block_starts in self.layout.blocks(starts):
                 part_residuals, part_standardized, part = _solution_rows(
-                    self.layout.block(columns, block, starts), covariance[block], partial(self.layout.per_row, starts=block_starts))
+                    self.layout.block(columns, block, starts), covariance[block], partial(self.layout.per_row, starts=block_starts),
+                    shared)
                 for whole, values in ((residuals, part_residuals), (standardized, part_standardized),
                                       *((a[None], b[None]) for a, b in ((statistic, part.statistic),
                                                                         (statistic_dof, part.dof),
@@ -916,7 +930,8 @@ def _normal_matrices(sums: NDArray[np.float64]
 
 
 def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64],
-                   per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]]
+                   per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+                   shared: NDArray[np.float64] | None = None
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], snooping.BlockStatistics]:
     """The numpy route's row diagnostics at the solution from the rows' linearisation by column
     (moved by :meth:`_ChunkSolver._move`; (_PACKED, ...) in any order and shape of the rows) and
@@ -924,21 +939,24 @@ def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64]
     to each row, as an operand of the columns' entries): residuals x - g(X) and standardized
     residuals, (2, m) each, and the snooping statistics of Q_v = W^-1 - B C^g B'
     (:func:`snooping.block_statistics`), B C^g B' summed in :func:`~gtsam_mig.plumbing.stacked.matmul`'s order, in passes
-    over contiguous columns."""
+    over contiguous columns; `shared`: the rows' W^-1 (4, ...) where they share them (one per image,
+    broadcast over the points: each factored once), else they are read from the columns."""
     b = columns[_PARTIALS]
     c = {(i, j): per_row(covariance[:, i, j]) for i, j in zip(_UPPER_I, _UPPER_J)}
     symmetric = [c[min(k, j), max(k, j)] for k in range(3) for j in range(3)]  # C^g by column, row major
     t = _products_by_column(b, symmetric, 2, 3)  # B C^g
-    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2).reshape(4, -1)  # B C^g B', row major
-    s = columns[_COVARIANCE].reshape(4, -1)  # W^-1, row major
+    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2)  # B C^g B', row major
+    s = columns[_COVARIANCE] if shared is None else shared  # W^-1, row major
     q = s - explained  # Q_v = W^-1 - B C^g B'
-    residuals = np.negative(columns[_RESIDUAL]).reshape(2, -1)
+    residuals = np.negative(columns[_RESIDUAL])
     standardized = np.empty(residuals.shape)
     for k in range(2):
         np.divide(residuals[k], np.sqrt(np.maximum(q[3 * k], 1e-15 * s[3 * k])), out=standardized[k])
     statistics = snooping._in_fit_statistics_2x2(s[0], s[2], s[3], q[0], q[1], q[2], q[3], residuals[0], residuals[1])
+    residuals, standardized = residuals.reshape(2, -1), standardized.reshape(2, -1)
     if statistics is None:  # some W^-1 not positive definite: block_statistics words the error
-        statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2), explained.T.reshape(-1, 2, 2))
+        s = np.broadcast_to(s, q.shape).reshape(4, -1)
+        statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2), explained.reshape(4, -1).T.reshape(-1, 2, 2))
     return residuals, standardized, statistics
 
 
