@@ -608,13 +608,21 @@ def _enu_to_geodetic_numpy(enu, origin_ecef, rotation, frame, semi_major, e2, wi
     in the same order (:func:`ecef_to_geodetic_point`, :func:`geodetic_jacobian_point`), so that
     both routes give pyproj's numbers to rounding. Hand-written for the reason given there: a
     pyproj call and the Jacobian around it cost the numpy batch ~3x these passes (~10% of its time)."""
-    one = len(rotation) == 1  # a single frame (from_geocentric's identity): broadcast, not gathered
-    r = rotation if one else rotation[frame]
-    o = origin_ecef if one else origin_ecef[frame]
+    # a single frame (from_geocentric's identity) is broadcast, and frame k for each point k (a
+    # batch's evaluation of all its points) taken as it is: gathered copies of the frames cost ~4x the test
+    one = len(rotation) == 1
+    own = not one and len(frame) == len(rotation) and _is_identity(frame)
+    r = rotation if one or own else rotation[frame]
+    o = origin_ecef if one or own else origin_ecef[frame]
     x = o[:, 0] + r[:, 0, 0] * enu[:, 0] + r[:, 1, 0] * enu[:, 1] + r[:, 2, 0] * enu[:, 2]
     y = o[:, 1] + r[:, 0, 1] * enu[:, 0] + r[:, 1, 1] * enu[:, 1] + r[:, 2, 1] * enu[:, 2]
     z = o[:, 2] + r[:, 0, 2] * enu[:, 0] + r[:, 1, 2] * enu[:, 1] + r[:, 2, 2] * enu[:, 2]
     return _ecef_to_geodetic_numpy(x, y, z, r, semi_major, e2, with_jacobian)
+
+
+def _is_identity(index: NDArray[np.intp]) -> bool:
+    """Whether `index` is 0, 1, ..., len - 1."""
+    return bool(len(index) and index[0] == 0 and index[-1] == len(index) - 1 and np.all(np.diff(index) == 1))
 
 
 def _ecef_to_geodetic_numpy(x, y, z, to_enu, semi_major, e2, with_jacobian):
