@@ -245,7 +245,7 @@ def test_ray_intersections_equal_the_bundles_closest_points(monkeypatch):
     lower = np.array([frames[k].to_crs(offset[i] - 50 * local[i], GEODETIC) for i, k in enumerate(owner)])
     rate = 0.5 * (upper - lower)  # the chord's direction: the tangent's to ~1e-10
     monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
-    plain, plain_normal = _ray_intersections(through, rate, starts, WGS84)
+    plain, plain_normal = _ray_intersections(through.T, rate.T, starts, WGS84)
     a, e2 = WGS84.semi_major_m, WGS84.eccentricity_squared
     fast, fast_normal = kernels.ray_intersections(through, rate, np.arange(len(through)), starts, a, e2)
     np.testing.assert_array_equal(_parallel(plain_normal), [False] * 4 + [True])

@@ -508,15 +508,23 @@ def _geodetic_to_ecef_numpy(lonlath: NDArray[np.float64], semi_major: float, e2:
                             ) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], ...]]:
     """:func:`geodetic_to_ecef_point` as numpy passes over (m, 3) longitudes, latitudes (degrees) and
     heights: body-fixed X, Y, Z (m, 3) and the sines and cosines of the longitudes and latitudes."""
-    lon, lat = np.radians(lonlath[:, 0]), np.radians(lonlath[:, 1])
+    out = np.empty((len(lonlath), 3))
+    sines, _ = geodetic_to_ecef_columns(lonlath.T, semi_major, e2, out.T)
+    return out, sines
+
+
+def geodetic_to_ecef_columns(lonlath: NDArray[np.float64], semi_major: float, e2: float, out: NDArray[np.float64]
+                             ) -> tuple[tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
+    """:func:`_geodetic_to_ecef_numpy` by coordinate: longitudes, latitudes (degrees) and heights
+    `lonlath` (3, ...) to X, Y, Z into `out` (3, ...); returns the sines and cosines of the
+    longitudes and latitudes and the prime-vertical radii N."""
+    lon, lat, h = np.radians(lonlath[0]), np.radians(lonlath[1]), lonlath[2]
     sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
     prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
-    h = lonlath[:, 2]
-    out = np.empty((len(lonlath), 3))
-    out[:, 0] = (prime + h) * cp * cl
-    out[:, 1] = (prime + h) * cp * sl
-    out[:, 2] = (prime * (1.0 - e2) + h) * sp
-    return out, (sl, cl, sp, cp)
+    out[0] = (prime + h) * cp * cl
+    out[1] = (prime + h) * cp * sl
+    out[2] = (prime * (1.0 - e2) + h) * sp
+    return (sl, cl, sp, cp), prime
 
 
 @compiled.jit

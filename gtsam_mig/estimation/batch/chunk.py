@@ -364,8 +364,9 @@ class _ChunkSolver:
             a = np.sqrt(s11)
             b = s21 / a
             c2 = s22 - b * b
-        definite = np.broadcast_to((s11 > 0) & (c2 > 1e-12 * np.abs(s22)), (len(rows),))
-        if not definite.all():
+        definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
+        if not np.all(definite):
+            definite = np.broadcast_to(definite, (len(rows),))
             self._refuse_indefinite(rows[~definite], block[_COVARIANCE].T.reshape(-1, 2, 2)[~definite])
             a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
         inv_a, inv_c = 1.0 / a, 1.0 / np.sqrt(c2)
@@ -477,9 +478,10 @@ class _ChunkSolver:
                                                      body.eccentricity_squared)
         else:
             ecef, normal = np.empty((len(points), 3)), np.empty((9, len(points))).T.reshape(-1, 3, 3)  # N by entry
+            columns = self.layout.gathered(ends.reshape(6, -1), points, rows)  # all points': in place
             for block, block_starts in self.layout.blocks(starts):
-                point, rate = self.layout.gathered(ends, points[block], rows[starts[block.start]:starts[block.stop]])
-                ecef[block], normal[block] = _ray_intersections(point.T, rate.T, block_starts, body,
+                view = self.layout.block(columns, block, starts)
+                ecef[block], normal[block] = _ray_intersections(view[:3], view[3:], block_starts, body,
                                                                 self.layout.image_major)
         parallel = _parallel(normal)
         start[points] = np.nan
@@ -1007,8 +1009,8 @@ def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDA
 def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body,
                        image_major: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
-    along geodetic directions `rate` (:func:`_ray_ends`; (rows, 3), the rows image-major where
-    `image_major`, :meth:`RowLayout.slots`): the point (ECEF) least-squares closest
+    along geodetic directions `rate` (:func:`_ray_ends`; by coordinate, (3, rows), or (3, images,
+    bundles) with the rows image-major where `image_major`, :meth:`RowLayout.by_image`): the point (ECEF) least-squares closest
     to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
     (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
     the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
@@ -1019,25 +1021,25 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     meridian radii of curvature). The points' ECEF coordinates are that closed form too
     (frames' numpy twin of to_geocentric, whose sines and cosines the directions reuse).
     """
-    a, e2, h = body.semi_major_m, body.eccentricity_squared, point[:, 2]
-    xyz, (sl, cl, sp, cp) = frames_module._geodetic_to_ecef_numpy(point, a, e2)
-    ecef = np.ascontiguousarray(xyz.T)  # by coordinate
-    w2 = 1.0 - e2 * sp * sp
-    prime = a / np.sqrt(w2)
-    along_parallel = (prime + h) * cp * np.radians(rate[:, 0])
-    along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[:, 1])
-    d = np.empty((3, len(point)))
-    d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[:, 2] * cp * cl
-    d[1] = along_parallel * cl - along_meridian * sp * sl + rate[:, 2] * cp * sl
-    d[2] = along_meridian * cp + rate[:, 2] * sp
+    a, e2, h = body.semi_major_m, body.eccentricity_squared, point[2]
+    ecef = np.empty(point.shape)
+    (sl, cl, sp, cp), prime = frames_module.geodetic_to_ecef_columns(point, a, e2, ecef)
+    w2 = 1.0 - e2 * sp * sp  # N = a / sqrt(w2)
+    along_parallel = (prime + h) * cp * np.radians(rate[0])
+    along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[1])
+    d = np.empty(point.shape)
+    d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
+    d[1] = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
+    d[2] = along_meridian * cp + rate[2] * sp
     d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
     counts = np.diff(starts)
     if image_major:  # each bundle's first ray is in the first run
-        origin = ecef[:, :len(counts)]
-        p = (ecef.reshape(3, -1, len(counts)) - origin[:, None, :]).reshape(3, -1)
+        origin = ecef[:, 0]
+        p = ecef - origin[:, None, :]
     else:
         origin = ecef[:, starts[:-1]]
         p = ecef - np.repeat(origin, counts, axis=1)
+    ecef, d, p = ecef.reshape(3, -1), d.reshape(3, -1), p.reshape(3, -1)
     along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
     terms = np.empty((9, len(along)))
     for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):  # row by row: no gathered copies of d
