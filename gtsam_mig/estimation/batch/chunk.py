@@ -213,7 +213,7 @@ class _ChunkSolver:
             self.alike_measurement_covariances = []
             for slots in self.sensor_slots:
                 given = self.inputs[2:, slots]
-                same = given.shape[1] and (given == given[:, :1]).all()
+                same = given.shape[1] and np.array_equal(given[:, 1:], given[:, :-1])
                 self.alike_measurement_covariances.append(given[:, 0].copy() if same else None)
             #: Per sensor (once stored), the W^-1 (4,) all its stored rows share, else None.
             self.shared_covariances: dict[int, NDArray[np.float64] | None] = {}
@@ -343,7 +343,9 @@ class _ChunkSolver:
         a = projection.sensor_partials
         folded = None
         if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
-            if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
+            # one A for all rows (image offsets): A C_p A' once (each row against the next: a broadcast
+            # comparison with the first costs ~6x)
+            if len(a) > 1 and np.array_equal(a[1:], a[:-1]):
                 a = a[:1]
             ac = np.einsum("mik,kl->mil", a, parameter_covariance)  # not BLAS: see rpc.py
             folded = stacked.matmul(ac, np.swapaxes(a, 1, 2)).reshape(-1, 4)
