@@ -988,8 +988,9 @@ def _solution_frames(x: NDArray[np.float64], origin_ecef: NDArray[np.float64], r
                                                                    semi_major, e2, True)
     if polar:
         return None
-    r = rotation[start_index]
-    shift = np.einsum("mij,mj->mi", r, origin - origin_ecef[start_index]) - linearised_at  # LocalFrames.from_ecef
+    own = frames_module._is_identity(start_index)  # each point's start frame is its own: not gathered
+    r, start_origin = (rotation, origin_ecef) if own else (rotation[start_index], origin_ecef[start_index])
+    shift = np.einsum("mij,mj->mi", r, origin - start_origin) - linearised_at  # LocalFrames.from_ecef
     start_rows, solution_rows = (np.ascontiguousarray(a.reshape(-1, 9).T) for a in (r, here))  # by column
     to_solution = _products_by_column(start_rows, [solution_rows[k] for k in _TRANSPOSED], 3, 3)  # R_start R2'
     return point, geodetic, ecef, shift, to_solution.T.reshape(-1, 3, 3), jacobian

@@ -16,7 +16,8 @@ from gtsam_mig.plumbing import compiled, stacked
 
 def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Lower Cholesky factors of symmetric 3x3 matrices (n, 3, 3) in closed form, and which are
-    positive definite (the others get an identity factor)."""
+    positive definite (the others get an identity factor); the factors laid out by entry (each
+    entry's n numbers contiguous: written and read entry by entry)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         l11 = np.sqrt(a[:, 0, 0])
         l21 = a[:, 1, 0] / l11
@@ -24,7 +25,7 @@ def _cholesky_3x3(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
         l22 = np.sqrt(a[:, 1, 1] - l21**2)
         l32 = (a[:, 2, 1] - l31 * l21) / l22
         l33 = np.sqrt(a[:, 2, 2] - l31**2 - l32**2)
-    lower = np.zeros_like(a)
+    lower = np.zeros((9, len(a))).T.reshape(-1, 3, 3)
     lower[:, 0, 0], lower[:, 1, 0], lower[:, 2, 0] = l11, l21, l31
     lower[:, 1, 1], lower[:, 2, 1], lower[:, 2, 2] = l22, l32, l33
     ok = (l11 > 0) & (l22 > 0) & (l33 > 0)  # and all finite, entry by entry (np.all over 9 entries costs ~3x)
