@@ -696,16 +696,27 @@ class _ChunkSolver:
                     shared = np.stack(per_image, axis=1)[:, :, None]
             residuals, standardized = np.empty((2, m)), np.empty((2, m))
             statistic, statistic_dof, p_value, redundancy = np.empty(m), np.empty(m, dtype=np.intp), np.empty(m), np.empty(m)
+            # image-major rows of all points: each block's rows go straight into their records
+            # (points, k), without the whole arrays, while its numbers are in cache
+            k = self.layout.images_per_point
+            records = rows_out.reshape(-1, k) if not in_chunk_order and len(points) == self.n else None
             for block, block_starts in self.layout.blocks(starts):
                 part_residuals, part_standardized, part = _solution_rows(
                     self.layout.block(columns, block, starts), covariance[block], partial(self.layout.per_row, starts=block_starts),
                     shared)
-                for whole, values in ((residuals, part_residuals), (standardized, part_standardized),
-                                      *((a[None], b[None]) for a, b in ((statistic, part.statistic),
-                                                                        (statistic_dof, part.dof),
-                                                                        (p_value, part.p_value),
-                                                                        (redundancy, part.redundancy)))):
-                    target = self.layout.block(whole, block, starts)
+                kept = ((statistic, part.statistic), (p_value, part.p_value))  # the worst rows' are read below
+                if records is None:
+                    kept += ((residuals, part_residuals), (standardized, part_standardized), (statistic_dof, part.dof),
+                             (redundancy, part.redundancy))
+                else:
+                    mine = records[block]
+                    for name, values in (("residual", part_residuals), ("standardized_residual", part_standardized)):
+                        mine[name] = values.reshape(2, k, -1).transpose(2, 1, 0)
+                    for name, values in (("statistic", part.statistic), ("statistic_dof", part.dof),
+                                         ("p_value", part.p_value), ("redundancy", part.redundancy)):
+                        mine[name] = values.reshape(k, -1).T
+                for whole, values in kept:
+                    target = self.layout.block(whole.reshape(-1, m), block, starts)
                     target[...] = values.reshape(target.shape)
             statistics = snooping.BlockStatistics(statistic=statistic, dof=statistic_dof, p_value=p_value,
                                                   redundancy=redundancy, in_fit=np.ones(m, dtype=bool))
@@ -766,8 +777,7 @@ class _ChunkSolver:
             for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
                                  ("redundancy", redundancy)):
                 r[name] = values
-        else:  # from image-major (.., k, points), written straight into the records (points, k, ..)
-            k = self.layout.images_per_point
+        elif records is None:  # from image-major (.., k, points), straight into the records (points, k, ..)
             for name, values in (("residual", residuals), ("standardized_residual", standardized)):
                 r[name].reshape(-1, k, 2)[...] = values.reshape(2, k, -1).transpose(2, 1, 0)
             for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
