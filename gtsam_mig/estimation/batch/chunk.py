@@ -247,7 +247,12 @@ class _ChunkSolver:
             flags = kernels.screen_inputs(c.measurements, cov)
             finite, finite_cov, suspicious = (flags & 1) == 0, (flags & 2) == 0, (flags & 4) != 0
         else:
-            finite, finite_cov, suspicious = _screen_inputs(c.measurements, cov)
+            shared = self.alike_measurement_covariances  # one C_m per sensor (the usual): each screened once
+            if all(a is not None for a in shared):
+                finite, finite_cov, suspicious = _screen_inputs(c.measurements, np.array(shared).reshape(-1, 2, 2),
+                                                                c.image_index)
+            else:
+                finite, finite_cov, suspicious = _screen_inputs(c.measurements, cov)
         self.failures.add(self.row_point[~finite], NonFiniteError, "a measurement contains NaN or infinite values")
         self.failures.add(self.row_point[~finite_cov], NonFiniteError,
                           "a measurement covariance contains NaN or infinite values")
@@ -858,10 +863,12 @@ _SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]]).reshape(-1)
 _TINY = np.finfo(float).tiny
 
 
-def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.float64]) -> tuple[NDArray[np.bool_], ...]:
+def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.float64],
+                   covariance_of: NDArray[np.intp] | None = None) -> tuple[NDArray[np.bool_], ...]:
     """Rows with finite measurements, with finite covariances, and those whose covariance may
     not be symmetric positive semidefinite (asymmetric, a negative variance, |rho| >= 1; a zero
-    C_m, as in the reference testbed, is valid and not flagged)."""
+    C_m, as in the reference testbed, is valid and not flagged); `covariance_of`: row i's
+    covariance is ``covariances[covariance_of[i]]`` (distinct ones, screened once), else row i's."""
     # entry by entry: np.all over a row's 2 or 4 entries costs ~3x these passes
     finite = np.isfinite(measurements[:, 0]) & np.isfinite(measurements[:, 1])
     finite_cov = np.isfinite(covariances[:, 0, 0])
@@ -875,6 +882,8 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
         (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
     )
+    if covariance_of is not None:
+        finite_cov, suspicious = finite_cov[covariance_of], suspicious[covariance_of]
     return finite, finite_cov, suspicious
 
 
