@@ -642,10 +642,9 @@ def _ecef_to_geodetic_numpy(x, y, z, to_enu, semi_major, e2, with_jacobian):
     if not np.all(ok):
         return points, np.empty((n if with_jacobian else 0, 3, 3)), True
     points[:, 0], points[:, 1], points[:, 2] = np.degrees(lon), np.degrees(lat), h
-    if not with_jacobian:
-        return points, np.empty((0, 3, 3)), False
-    p = np.sqrt(x * x + y * y)  # the longitude's sine and cosine from X, Y: numpy's sin and cos cost ~8x
-    return points, _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2, y / p, x / p), False
+    jacobians = _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2) if with_jacobian \
+        else np.empty((0, 3, 3))
+    return points, jacobians, False
 
 
 def ecef_to_geodetic_arrays(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64], semi_major: float,
@@ -671,15 +670,14 @@ def ecef_to_geodetic_arrays(x: NDArray[np.float64], y: NDArray[np.float64], z: N
     return ok, np.arctan2(ya, xa), lat, h, sin_phi, cos_phi
 
 
-def _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2, sin_lon=None, cos_lon=None):
+def _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2):
     """:func:`geodetic_jacobian_point` as numpy passes: d(lon, lat in degrees, h)/d(ENU) (n, 3, 3) at
-    geodetic points (`lon` in radians, sines and cosines of their latitudes, heights; arrays (n,);
-    the longitudes' sines and cosines where the caller has them) for ENU frames of rotation
-    `to_enu` ((n, 3, 3), or (1, 3, 3) for one), in its order of sums; laid out by entry (each
-    entry's n numbers contiguous: the batch reads them so)."""
+    geodetic points (`lon` in radians, sines and cosines of their latitudes, heights; arrays (n,))
+    for ENU frames of rotation `to_enu` ((n, 3, 3), or (1, 3, 3) for one), in its order of sums;
+    laid out by entry (each entry's n numbers contiguous: the batch reads them so)."""
     n = len(lon)
     r = np.broadcast_to(to_enu, (n, 3, 3)) if len(to_enu) == 1 else to_enu
-    sl, cl = (np.sin(lon), np.cos(lon)) if sin_lon is None else (sin_lon, cos_lon)
+    sl, cl = np.sin(lon), np.cos(lon)
     w2 = 1.0 - e2 * sin_phi * sin_phi
     east = np.degrees(1.0 / ((semi_major / np.sqrt(w2) + h) * cos_phi))
     north = np.degrees(1.0 / (semi_major * (1.0 - e2) / w2**1.5 + h))
