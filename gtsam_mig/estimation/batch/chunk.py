@@ -638,6 +638,7 @@ class _ChunkSolver:
             rows, starts = self.rows_of(points)
             columns = self.layout.gathered(self.linearisation, points, rows)  # stored order; all points': in place
             sums = np.empty((10, len(points)))
+            shift = np.ascontiguousarray(shift.T).T  # by coordinate: each one's numbers an operand of contiguous passes
             for block, block_starts in self.layout.blocks(starts):
                 view = self.layout.block(columns, block, starts)
                 self._move(view, shift[block], block_starts)
