@@ -314,8 +314,8 @@ class _ChunkSolver:
                 shared = self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j],
                                      self.alike_measurement_covariances[j])
                 known = self.shared_covariances.get(j, shared)
-                self.shared_covariances[j] = None if shared is None or known is None or not np.array_equal(known, shared) \
-                    else known
+                alike = shared is not None and known is not None and np.array_equal(known, shared)
+                self.shared_covariances[j] = known if alike else None
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -697,7 +697,8 @@ class _ChunkSolver:
             m = len(rows)
             shared = None  # image-major with one W^-1 per image: (4, images, 1), broadcast over the points
             if self.layout.image_major:
-                per_image = [self.shared_covariances.get(int(j)) for j in self.chunk.image_index[:self.layout.images_per_point]]
+                images = self.chunk.image_index[:self.layout.images_per_point]
+                per_image = [self.shared_covariances.get(int(j)) for j in images]
                 if all(c is not None for c in per_image):
                     shared = np.stack(per_image, axis=1)[:, :, None]
             residuals, standardized = np.empty((2, m)), np.empty((2, m))
@@ -708,8 +709,8 @@ class _ChunkSolver:
             records = rows_out.reshape(-1, k) if not in_chunk_order and len(points) == self.n else None
             for block, block_starts in self.layout.blocks(starts):
                 part_residuals, part_standardized, part = _solution_rows(
-                    self.layout.block(columns, block, starts), covariance[block], partial(self.layout.per_row, starts=block_starts),
-                    shared)
+                    self.layout.block(columns, block, starts), covariance[block],
+                    partial(self.layout.per_row, starts=block_starts), shared)
                 kept = ((statistic, part.statistic), (p_value, part.p_value))  # the worst rows' are read below
                 if records is None:
                     kept += ((residuals, part_residuals), (standardized, part_standardized), (statistic_dof, part.dof),
@@ -980,7 +981,8 @@ def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64]
     residuals, standardized = residuals.reshape(2, -1), standardized.reshape(2, -1)
     if statistics is None:  # some W^-1 not positive definite: block_statistics words the error
         s = np.broadcast_to(s, q.shape).reshape(4, -1)
-        statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2), explained.reshape(4, -1).T.reshape(-1, 2, 2))
+        statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2),
+                                               explained.reshape(4, -1).T.reshape(-1, 2, 2))
     return residuals, standardized, statistics
 
 
@@ -1033,8 +1035,9 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
                        image_major: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
     along geodetic directions `rate` (:func:`_ray_ends`; by coordinate, (3, rows), or (3, images,
-    bundles) with the rows image-major where `image_major`, :meth:`RowLayout.by_image`): the point (ECEF) least-squares closest
-    to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
+    bundles) with the rows image-major where `image_major`, :meth:`RowLayout.by_image`): the point
+    (ECEF) least-squares closest to the rays' tangent lines in ECEF, the solution of
+    sum_i (I - d_i d_i') (X - P_i) = 0
     (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
     the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
 
@@ -1042,7 +1045,7 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     :func:`gtsam_mig.geodesy.frames.to_geocentric`: dX/dlat along the meridian has length M + h,
     dX/dlon along the parallel (N + h) cos(lat), dX/dh the normal (N, M the prime-vertical and
     meridian radii of curvature). The points' ECEF coordinates are that closed form too
-    (frames' numpy twin of to_geocentric, whose sines and cosines the directions reuse).
+    (frames' numpy twin of to_geocentric, whose sines, cosines and N the directions reuse).
     """
     a, e2, h = body.semi_major_m, body.eccentricity_squared, point[2]
     ecef = np.empty(point.shape)
