@@ -508,15 +508,23 @@ def _geodetic_to_ecef_numpy(lonlath: NDArray[np.float64], semi_major: float, e2:
                             ) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], ...]]:
     """:func:`geodetic_to_ecef_point` as numpy passes over (m, 3) longitudes, latitudes (degrees) and
     heights: body-fixed X, Y, Z (m, 3) and the sines and cosines of the longitudes and latitudes."""
-    lon, lat = np.radians(lonlath[:, 0]), np.radians(lonlath[:, 1])
+    out = np.empty((len(lonlath), 3))
+    sines, _ = geodetic_to_ecef_columns(lonlath.T, semi_major, e2, out.T)
+    return out, sines
+
+
+def geodetic_to_ecef_columns(lonlath: NDArray[np.float64], semi_major: float, e2: float, out: NDArray[np.float64]
+                             ) -> tuple[tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
+    """:func:`_geodetic_to_ecef_numpy` by coordinate: longitudes, latitudes (degrees) and heights
+    `lonlath` (3, ...) to X, Y, Z into `out` (3, ...); returns the sines and cosines of the
+    longitudes and latitudes and the prime-vertical radii N."""
+    lon, lat, h = np.radians(lonlath[0]), np.radians(lonlath[1]), lonlath[2]
     sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
     prime = semi_major / np.sqrt(1.0 - e2 * sp * sp)
-    h = lonlath[:, 2]
-    out = np.empty((len(lonlath), 3))
-    out[:, 0] = (prime + h) * cp * cl
-    out[:, 1] = (prime + h) * cp * sl
-    out[:, 2] = (prime * (1.0 - e2) + h) * sp
-    return out, (sl, cl, sp, cp)
+    out[0] = (prime + h) * cp * cl
+    out[1] = (prime + h) * cp * sl
+    out[2] = (prime * (1.0 - e2) + h) * sp
+    return (sl, cl, sp, cp), prime
 
 
 @compiled.jit
@@ -614,13 +622,21 @@ def _enu_to_geodetic_numpy(enu, origin_ecef, rotation, frame, semi_major, e2, wi
     in the same order (:func:`ecef_to_geodetic_point`, :func:`geodetic_jacobian_point`), so that
     both routes give pyproj's numbers to rounding. Hand-written for the reason given there: a
     pyproj call and the Jacobian around it cost the numpy batch ~3x these passes (~10% of its time)."""
-    one = len(rotation) == 1  # a single frame (from_geocentric's identity): broadcast, not gathered
-    r = rotation if one else rotation[frame]
-    o = origin_ecef if one else origin_ecef[frame]
+    # a single frame (from_geocentric's identity) is broadcast, and frame k for each point k (a
+    # batch's evaluation of all its points) taken as it is: gathered copies of the frames cost ~4x the test
+    one = len(rotation) == 1
+    own = not one and len(frame) == len(rotation) and _is_identity(frame)
+    r = rotation if one or own else rotation[frame]
+    o = origin_ecef if one or own else origin_ecef[frame]
     x = o[:, 0] + r[:, 0, 0] * enu[:, 0] + r[:, 1, 0] * enu[:, 1] + r[:, 2, 0] * enu[:, 2]
     y = o[:, 1] + r[:, 0, 1] * enu[:, 0] + r[:, 1, 1] * enu[:, 1] + r[:, 2, 1] * enu[:, 2]
     z = o[:, 2] + r[:, 0, 2] * enu[:, 0] + r[:, 1, 2] * enu[:, 1] + r[:, 2, 2] * enu[:, 2]
     return _ecef_to_geodetic_numpy(x, y, z, r, semi_major, e2, with_jacobian)
+
+
+def _is_identity(index: NDArray[np.intp]) -> bool:
+    """Whether `index` is 0, 1, ..., len - 1."""
+    return bool(len(index) and index[0] == 0 and index[-1] == len(index) - 1 and np.all(np.diff(index) == 1))
 
 
 def _ecef_to_geodetic_numpy(x, y, z, to_enu, semi_major, e2, with_jacobian):
@@ -663,7 +679,8 @@ def ecef_to_geodetic_arrays(x: NDArray[np.float64], y: NDArray[np.float64], z: N
 def _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2):
     """:func:`geodetic_jacobian_point` as numpy passes: d(lon, lat in degrees, h)/d(ENU) (n, 3, 3) at
     geodetic points (`lon` in radians, sines and cosines of their latitudes, heights; arrays (n,))
-    for ENU frames of rotation `to_enu` ((n, 3, 3), or (1, 3, 3) for one), in its order of sums."""
+    for ENU frames of rotation `to_enu` ((n, 3, 3), or (1, 3, 3) for one), in its order of sums;
+    laid out by entry (each entry's n numbers contiguous: the batch reads them so)."""
     n = len(lon)
     r = np.broadcast_to(to_enu, (n, 3, 3)) if len(to_enu) == 1 else to_enu
     sl, cl = np.sin(lon), np.cos(lon)
@@ -673,12 +690,12 @@ def _geodetic_jacobian_numpy(lon, sin_phi, cos_phi, h, to_enu, semi_major, e2):
     e0, e1 = -sl * east, cl * east
     n0, n1, n2 = -sin_phi * cl * north, -sin_phi * sl * north, cos_phi * north
     u0, u1, u2 = cos_phi * cl, cos_phi * sl, sin_phi
-    jacobians = np.empty((n, 3, 3))
+    by_entry = np.empty((3, 3, n))
     for j in range(3):
-        jacobians[:, 0, j] = e0 * r[:, j, 0] + e1 * r[:, j, 1]
-        jacobians[:, 1, j] = n0 * r[:, j, 0] + n1 * r[:, j, 1] + n2 * r[:, j, 2]
-        jacobians[:, 2, j] = u0 * r[:, j, 0] + u1 * r[:, j, 1] + u2 * r[:, j, 2]
-    return jacobians
+        by_entry[0, j] = e0 * r[:, j, 0] + e1 * r[:, j, 1]
+        by_entry[1, j] = n0 * r[:, j, 0] + n1 * r[:, j, 1] + n2 * r[:, j, 2]
+        by_entry[2, j] = u0 * r[:, j, 0] + u1 * r[:, j, 1] + u2 * r[:, j, 2]
+    return by_entry.reshape(9, n).T.reshape(n, 3, 3)
 
 
 def _frames_at_numpy(origins_ecef, semi_major, e2):

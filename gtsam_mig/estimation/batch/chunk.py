@@ -209,6 +209,14 @@ class _ChunkSolver:
                     np.copyto(target, given.T)
                 else:
                     np.copyto(target.reshape(width, k, self.n), given.reshape(self.n, k, width).transpose(2, 1, 0))
+            #: Per sensor, the C_m (4, row major) all its rows share (the usual: one per image), else None.
+            self.alike_measurement_covariances = []
+            for slots in self.sensor_slots:
+                given = self.inputs[2:, slots]
+                same = given.shape[1] and np.array_equal(given[:, 1:], given[:, :-1])
+                self.alike_measurement_covariances.append(given[:, 0].copy() if same else None)
+            #: Per sensor (once stored), the W^-1 (4,) all its stored rows share, else None.
+            self.shared_covariances: dict[int, NDArray[np.float64] | None] = {}
         #: Where each point's stored linearisation was taken (ENU of the iteration's frame), and
         #: whether that is its current estimate or a first-order step from it (a rejected trial
         #: step leaves it at the trial point).
@@ -239,7 +247,12 @@ class _ChunkSolver:
             flags = kernels.screen_inputs(c.measurements, cov)
             finite, finite_cov, suspicious = (flags & 1) == 0, (flags & 2) == 0, (flags & 4) != 0
         else:
-            finite, finite_cov, suspicious = _screen_inputs(c.measurements, cov)
+            shared = self.alike_measurement_covariances  # one C_m per sensor (the usual): each screened once
+            if all(a is not None for a in shared):
+                finite, finite_cov, suspicious = _screen_inputs(c.measurements, np.array(shared).reshape(-1, 2, 2),
+                                                                c.image_index)
+            else:
+                finite, finite_cov, suspicious = _screen_inputs(c.measurements, cov)
         self.failures.add(self.row_point[~finite], NonFiniteError, "a measurement contains NaN or infinite values")
         self.failures.add(self.row_point[~finite_cov], NonFiniteError,
                           "a measurement covariance contains NaN or infinite values")
@@ -298,7 +311,11 @@ class _ChunkSolver:
                     slots, at = self.sensor_slots[j], self.sensor_points[j]
                 else:
                     slots, at = evenly_spaced(self.layout.slots(rows[sub])), evenly_spaced(which[sub])
-                self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j])
+                shared = self._store(rows[sub], slots, projection, jacobian[:, at], self.parameter_covariances[j],
+                                     self.alike_measurement_covariances[j])
+                known = self.shared_covariances.get(j, shared)
+                alike = shared is not None and known is not None and np.array_equal(known, shared)
+                self.shared_covariances[j] = known if alike else None
         self.linearised_at[points] = enu
         return self.alive(points)
 
@@ -311,13 +328,16 @@ class _ChunkSolver:
         return (*kernels.moved_normal_equations(self.linearisation, rows, starts, shift), rows, starts)
 
     def _store(self, rows: NDArray[np.intp], slots: slice | NDArray[np.intp], projection: Projection,
-               jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64]) -> None:
+               jacobian: NDArray[np.float64], parameter_covariance: NDArray[np.float64],
+               alike_measurement_covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64] | None:
         """Keep the linearisation of `rows` (at `slots` of the stored columns, :meth:`RowLayout.slots`) from
         their sensor's `projection` and d(sensor CRS)/d(ENU) `jacobian` (their points', by column
         (9, rows), row major) (numpy route, by column): g(X) - x, B = (dg/d(sensor CRS)) `jacobian`,
         W^-1 = C_m + A C_p A' and the whitened form, W_i = L^-T L^-1 with L L' = W_i^-1
         (observations.cholesky_2x2), applied elementwise. Rows whose columns are one run (an
-        image's rows of an image-major layout) are written in place, others scattered once."""
+        image's rows of an image-major layout) are written in place, others scattered once.
+        `alike_measurement_covariance`: the C_m (4,) every row shares, if it does. Returns the
+        W^-1 (4,) every row got where it is one, else None."""
         in_place = isinstance(slots, slice)
         block = self.linearisation[:, slots] if in_place else np.empty((_PACKED, len(rows)))
         measured, measurement_covariance = self.inputs[:2, slots], self.inputs[2:, slots]
@@ -326,22 +346,34 @@ class _ChunkSolver:
         g = np.ascontiguousarray(projection.ground_partials.reshape(-1, 6).T)  # by column: each is read 3 times
         _products_by_column(g, jacobian, 2, 3, out=block[_PARTIALS])  # B = (dg/d(sensor CRS)) jacobian
         a = projection.sensor_partials
+        folded = None
         if a.shape[2]:  # A C_p A', with C_p applied as one matrix product
-            if len(a) > 1 and (a == a[:1]).all():  # one A for all rows (image offsets): A C_p A' once
+            # one A for all rows (image offsets): A C_p A' once (each row against the next: a broadcast
+            # comparison with the first costs ~6x)
+            if len(a) > 1 and np.array_equal(a[1:], a[:-1]):
                 a = a[:1]
             ac = np.einsum("mik,kl->mil", a, parameter_covariance)  # not BLAS: see rpc.py
             folded = stacked.matmul(ac, np.swapaxes(a, 1, 2)).reshape(-1, 4)
-            for entry in range(4):
-                np.add(measurement_covariance[entry], folded[:, entry], out=block[8 + entry])
+        if alike_measurement_covariance is not None and (folded is None or len(folded) == 1):
+            # one W^-1 for all rows: its factor once, the same numbers as row by row
+            alike = alike_measurement_covariance if folded is None else alike_measurement_covariance + folded[0]
+            block[_COVARIANCE] = alike[:, None]
+            s11, s21, s22 = alike[0], alike[2], alike[3]
         else:
-            block[_COVARIANCE] = measurement_covariance
-        s11, s21, s22 = block[8], block[10], block[11]
+            alike = None
+            if folded is None:
+                block[_COVARIANCE] = measurement_covariance
+            else:
+                for entry in range(4):
+                    np.add(measurement_covariance[entry], folded[:, entry], out=block[8 + entry])
+            s11, s21, s22 = block[8], block[10], block[11]
         with np.errstate(divide="ignore", invalid="ignore"):
             a = np.sqrt(s11)
             b = s21 / a
             c2 = s22 - b * b
         definite = (s11 > 0) & (c2 > 1e-12 * np.abs(s22))
-        if not definite.all():
+        if not np.all(definite):
+            definite = np.broadcast_to(definite, (len(rows),))
             self._refuse_indefinite(rows[~definite], block[_COVARIANCE].T.reshape(-1, 2, 2)[~definite])
             a, b, c2 = np.where(definite, a, np.inf), np.where(definite, b, 0.0), np.where(definite, c2, np.inf)
         inv_a, inv_c = 1.0 / a, 1.0 / np.sqrt(c2)
@@ -352,6 +384,7 @@ class _ChunkSolver:
             np.multiply(block[5 + k] - b * first_row, inv_c, out=block[17 + k])
         if not in_place:
             self.linearisation[:, slots] = block
+        return alike
 
     def _refuse_indefinite(self, rows: NDArray[np.intp], covariances: NDArray[np.float64]) -> None:
         """Fail the points of `rows`, whose combined covariances are not positive definite."""
@@ -452,9 +485,10 @@ class _ChunkSolver:
                                                      body.eccentricity_squared)
         else:
             ecef, normal = np.empty((len(points), 3)), np.empty((9, len(points))).T.reshape(-1, 3, 3)  # N by entry
+            columns = self.layout.gathered(ends.reshape(6, -1), points, rows)  # all points': in place
             for block, block_starts in self.layout.blocks(starts):
-                point, rate = self.layout.gathered(ends, points[block], rows[starts[block.start]:starts[block.stop]])
-                ecef[block], normal[block] = _ray_intersections(point.T, rate.T, block_starts, body,
+                view = self.layout.block(columns, block, starts)
+                ecef[block], normal[block] = _ray_intersections(view[:3], view[3:], block_starts, body,
                                                                 self.layout.image_major)
         parallel = _parallel(normal)
         start[points] = np.nan
@@ -603,6 +637,7 @@ class _ChunkSolver:
             rows, starts = self.rows_of(points)
             columns = self.layout.gathered(self.linearisation, points, rows)  # stored order; all points': in place
             sums = np.empty((10, len(points)))
+            shift = np.ascontiguousarray(shift.T).T  # by coordinate: each one's numbers an operand of contiguous passes
             for block, block_starts in self.layout.blocks(starts):
                 view = self.layout.block(columns, block, starts)
                 self._move(view, shift[block], block_starts)
@@ -663,17 +698,35 @@ class _ChunkSolver:
         in_chunk_order = columns is None or not self.layout.image_major
         if columns is not None:  # in blocks of points (_blocks), into arrays in stored order
             m = len(rows)
+            shared = None  # image-major with one W^-1 per image: (4, images, 1), broadcast over the points
+            if self.layout.image_major:
+                images = self.chunk.image_index[:self.layout.images_per_point]
+                per_image = [self.shared_covariances.get(int(j)) for j in images]
+                if all(c is not None for c in per_image):
+                    shared = np.stack(per_image, axis=1)[:, :, None]
             residuals, standardized = np.empty((2, m)), np.empty((2, m))
             statistic, statistic_dof, p_value, redundancy = np.empty(m), np.empty(m, dtype=np.intp), np.empty(m), np.empty(m)
+            # image-major rows of all points: each block's rows go straight into their records
+            # (points, k), without the whole arrays, while its numbers are in cache
+            k = self.layout.images_per_point
+            records = rows_out.reshape(-1, k) if not in_chunk_order and len(points) == self.n else None
             for block, block_starts in self.layout.blocks(starts):
                 part_residuals, part_standardized, part = _solution_rows(
-                    self.layout.block(columns, block, starts), covariance[block], partial(self.layout.per_row, starts=block_starts))
-                for whole, values in ((residuals, part_residuals), (standardized, part_standardized),
-                                      *((a[None], b[None]) for a, b in ((statistic, part.statistic),
-                                                                        (statistic_dof, part.dof),
-                                                                        (p_value, part.p_value),
-                                                                        (redundancy, part.redundancy)))):
-                    target = self.layout.block(whole, block, starts)
+                    self.layout.block(columns, block, starts), covariance[block],
+                    partial(self.layout.per_row, starts=block_starts), shared)
+                kept = ((statistic, part.statistic), (p_value, part.p_value))  # the worst rows' are read below
+                if records is None:
+                    kept += ((residuals, part_residuals), (standardized, part_standardized), (statistic_dof, part.dof),
+                             (redundancy, part.redundancy))
+                else:
+                    mine = records[block]
+                    for name, values in (("residual", part_residuals), ("standardized_residual", part_standardized)):
+                        mine[name] = values.reshape(2, k, -1).transpose(2, 1, 0)
+                    for name, values in (("statistic", part.statistic), ("statistic_dof", part.dof),
+                                         ("p_value", part.p_value), ("redundancy", part.redundancy)):
+                        mine[name] = values.reshape(k, -1).T
+                for whole, values in kept:
+                    target = self.layout.block(whole.reshape(-1, m), block, starts)
                     target[...] = values.reshape(target.shape)
             statistics = snooping.BlockStatistics(statistic=statistic, dof=statistic_dof, p_value=p_value,
                                                   redundancy=redundancy, in_fit=np.ones(m, dtype=bool))
@@ -734,8 +787,7 @@ class _ChunkSolver:
             for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
                                  ("redundancy", redundancy)):
                 r[name] = values
-        else:  # from image-major (.., k, points), written straight into the records (points, k, ..)
-            k = self.layout.images_per_point
+        elif records is None:  # from image-major (.., k, points), straight into the records (points, k, ..)
             for name, values in (("residual", residuals), ("standardized_residual", standardized)):
                 r[name].reshape(-1, k, 2)[...] = values.reshape(2, k, -1).transpose(2, 1, 0)
             for name, values in (("statistic", statistic), ("statistic_dof", statistic_dof), ("p_value", p_value),
@@ -816,10 +868,12 @@ _SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]]).reshape(-1)
 _TINY = np.finfo(float).tiny
 
 
-def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.float64]) -> tuple[NDArray[np.bool_], ...]:
+def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.float64],
+                   covariance_of: NDArray[np.intp] | None = None) -> tuple[NDArray[np.bool_], ...]:
     """Rows with finite measurements, with finite covariances, and those whose covariance may
     not be symmetric positive semidefinite (asymmetric, a negative variance, |rho| >= 1; a zero
-    C_m, as in the reference testbed, is valid and not flagged)."""
+    C_m, as in the reference testbed, is valid and not flagged); `covariance_of`: row i's
+    covariance is ``covariances[covariance_of[i]]`` (distinct ones, screened once), else row i's."""
     # entry by entry: np.all over a row's 2 or 4 entries costs ~3x these passes
     finite = np.isfinite(measurements[:, 0]) & np.isfinite(measurements[:, 1])
     finite_cov = np.isfinite(covariances[:, 0, 0])
@@ -833,6 +887,8 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
         (np.abs(c12 - c21) > 1e-12 * scale) | (c11 < 0) | (c22 < 0)
         | ((c12 != 0) & (c12 * c21 >= (1 - 1e-9) * c11 * c22))
     )
+    if covariance_of is not None:
+        finite_cov, suspicious = finite_cov[covariance_of], suspicious[covariance_of]
     return finite, finite_cov, suspicious
 
 
@@ -902,7 +958,8 @@ def _normal_matrices(sums: NDArray[np.float64]
 
 
 def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64],
-                   per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]]
+                   per_row: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+                   shared: NDArray[np.float64] | None = None
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], snooping.BlockStatistics]:
     """The numpy route's row diagnostics at the solution from the rows' linearisation by column
     (moved by :meth:`_ChunkSolver._move`; (_PACKED, ...) in any order and shape of the rows) and
@@ -910,21 +967,25 @@ def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64]
     to each row, as an operand of the columns' entries): residuals x - g(X) and standardized
     residuals, (2, m) each, and the snooping statistics of Q_v = W^-1 - B C^g B'
     (:func:`snooping.block_statistics`), B C^g B' summed in :func:`~gtsam_mig.plumbing.stacked.matmul`'s order, in passes
-    over contiguous columns."""
+    over contiguous columns; `shared`: the rows' W^-1 (4, ...) where they share them (one per image,
+    broadcast over the points: each factored once), else they are read from the columns."""
     b = columns[_PARTIALS]
     c = {(i, j): per_row(covariance[:, i, j]) for i, j in zip(_UPPER_I, _UPPER_J)}
     symmetric = [c[min(k, j), max(k, j)] for k in range(3) for j in range(3)]  # C^g by column, row major
     t = _products_by_column(b, symmetric, 2, 3)  # B C^g
-    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2).reshape(4, -1)  # B C^g B', row major
-    s = columns[_COVARIANCE].reshape(4, -1)  # W^-1, row major
+    explained = _products_by_column(t, [b[k] for k in _B_TRANSPOSED], 2, 2)  # B C^g B', row major
+    s = columns[_COVARIANCE] if shared is None else shared  # W^-1, row major
     q = s - explained  # Q_v = W^-1 - B C^g B'
-    residuals = np.negative(columns[_RESIDUAL]).reshape(2, -1)
+    residuals = np.negative(columns[_RESIDUAL])
     standardized = np.empty(residuals.shape)
     for k in range(2):
         np.divide(residuals[k], np.sqrt(np.maximum(q[3 * k], 1e-15 * s[3 * k])), out=standardized[k])
     statistics = snooping._in_fit_statistics_2x2(s[0], s[2], s[3], q[0], q[1], q[2], q[3], residuals[0], residuals[1])
+    residuals, standardized = residuals.reshape(2, -1), standardized.reshape(2, -1)
     if statistics is None:  # some W^-1 not positive definite: block_statistics words the error
-        statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2), explained.T.reshape(-1, 2, 2))
+        s = np.broadcast_to(s, q.shape).reshape(4, -1)
+        statistics = snooping.block_statistics(residuals.T, s.T.reshape(-1, 2, 2),
+                                               explained.reshape(4, -1).T.reshape(-1, 2, 2))
     return residuals, standardized, statistics
 
 
@@ -952,8 +1013,9 @@ def _solution_frames(x: NDArray[np.float64], origin_ecef: NDArray[np.float64], r
                                                                    semi_major, e2, True)
     if polar:
         return None
-    r = rotation[start_index]
-    shift = np.einsum("mij,mj->mi", r, origin - origin_ecef[start_index]) - linearised_at  # LocalFrames.from_ecef
+    own = frames_module._is_identity(start_index)  # each point's start frame is its own: not gathered
+    r, start_origin = (rotation, origin_ecef) if own else (rotation[start_index], origin_ecef[start_index])
+    shift = np.einsum("mij,mj->mi", r, origin - start_origin) - linearised_at  # LocalFrames.from_ecef
     start_rows, solution_rows = (np.ascontiguousarray(a.reshape(-1, 9).T) for a in (r, here))  # by column
     to_solution = _products_by_column(start_rows, [solution_rows[k] for k in _TRANSPOSED], 3, 3)  # R_start R2'
     return point, geodetic, ecef, shift, to_solution.T.reshape(-1, 3, 3), jacobian
@@ -975,9 +1037,10 @@ def _segment_median(values: NDArray[np.float64], owner: NDArray[np.intp]) -> NDA
 def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], starts: NDArray[np.intp], body,
                        image_major: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per bundle (rows ``starts[k]:starts[k+1]``) of rays through geodetic points `point` of `body`
-    along geodetic directions `rate` (:func:`_ray_ends`; (rows, 3), the rows image-major where
-    `image_major`, :meth:`RowLayout.slots`): the point (ECEF) least-squares closest
-    to the rays' tangent lines in ECEF, the solution of sum_i (I - d_i d_i') (X - P_i) = 0
+    along geodetic directions `rate` (:func:`_ray_ends`; by coordinate, (3, rows), or (3, images,
+    bundles) with the rows image-major where `image_major`, :meth:`RowLayout.by_image`): the point
+    (ECEF) least-squares closest to the rays' tangent lines in ECEF, the solution of
+    sum_i (I - d_i d_i') (X - P_i) = 0
     (:meth:`RayBundle.closest_point`, solved about each bundle's first point, not in an ENU frame:
     the same point, the frame is a rotation), and the normal matrices sum_i (I - d_i d_i').
 
@@ -985,27 +1048,27 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     :func:`gtsam_mig.geodesy.frames.to_geocentric`: dX/dlat along the meridian has length M + h,
     dX/dlon along the parallel (N + h) cos(lat), dX/dh the normal (N, M the prime-vertical and
     meridian radii of curvature). The points' ECEF coordinates are that closed form too
-    (frames' numpy twin of to_geocentric, whose sines and cosines the directions reuse).
+    (frames' numpy twin of to_geocentric, whose sines, cosines and N the directions reuse).
     """
-    a, e2, h = body.semi_major_m, body.eccentricity_squared, point[:, 2]
-    xyz, (sl, cl, sp, cp) = frames_module._geodetic_to_ecef_numpy(point, a, e2)
-    ecef = np.ascontiguousarray(xyz.T)  # by coordinate
-    w2 = 1.0 - e2 * sp * sp
-    prime = a / np.sqrt(w2)
-    along_parallel = (prime + h) * cp * np.radians(rate[:, 0])
-    along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[:, 1])
-    d = np.empty((3, len(point)))
-    d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[:, 2] * cp * cl
-    d[1] = along_parallel * cl - along_meridian * sp * sl + rate[:, 2] * cp * sl
-    d[2] = along_meridian * cp + rate[:, 2] * sp
+    a, e2, h = body.semi_major_m, body.eccentricity_squared, point[2]
+    ecef = np.empty(point.shape)
+    (sl, cl, sp, cp), prime = frames_module.geodetic_to_ecef_columns(point, a, e2, ecef)
+    w2 = 1.0 - e2 * sp * sp  # N = a / sqrt(w2)
+    along_parallel = (prime + h) * cp * np.radians(rate[0])
+    along_meridian = (a * (1.0 - e2) / w2**1.5 + h) * np.radians(rate[1])
+    d = np.empty(point.shape)
+    d[0] = -along_parallel * sl - along_meridian * sp * cl + rate[2] * cp * cl
+    d[1] = along_parallel * cl - along_meridian * sp * sl + rate[2] * cp * sl
+    d[2] = along_meridian * cp + rate[2] * sp
     d /= np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
     counts = np.diff(starts)
     if image_major:  # each bundle's first ray is in the first run
-        origin = ecef[:, :len(counts)]
-        p = (ecef.reshape(3, -1, len(counts)) - origin[:, None, :]).reshape(3, -1)
+        origin = ecef[:, 0]
+        p = ecef - origin[:, None, :]
     else:
         origin = ecef[:, starts[:-1]]
         p = ecef - np.repeat(origin, counts, axis=1)
+    ecef, d, p = ecef.reshape(3, -1), d.reshape(3, -1), p.reshape(3, -1)
     along = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
     terms = np.empty((9, len(along)))
     for entry, (i, j) in enumerate(zip(_UPPER_I, _UPPER_J)):  # row by row: no gathered copies of d
