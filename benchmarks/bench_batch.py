@@ -15,6 +15,8 @@ WorldView-1-like pushbroom images, ERR_BIAS 1 m as sensor parameters, ERR_RAND 0
                around them;
   evals/obs    how many RPC evaluations each observation (point x image) needed: in the start
                (image-to-ground) and in the iteration;
+  paired       each timed batch run divided by the replay timed right after it, and their median
+               (both see the same load: the spread says how far one ratio is to be trusted);
 
 then
 
@@ -241,6 +243,7 @@ def main() -> None:
         geoposition_many(rpc_block(50, args.images, seed=3)[0])  # compiles the loops, or loads them from the cache
         print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
     rows, first, phases, setting = [], None, {}, os.environ.get("GTSAM_MIG_NUMBA")
+    paired: dict[str, np.ndarray] = {}
     for route in routes:
         os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
         # The batch once recording its RPC evaluations (and, with --phases, timing its phases); then
@@ -257,6 +260,7 @@ def main() -> None:
             batch_times.append(times)
             replay_times.append(seconds_of(partial(replay, calls))[:2])
         seconds, replayed = np.min(batch_times, axis=0), np.min(replay_times, axis=0)  # (wall, CPU), each the fastest
+        paired[route] = np.array(batch_times)[:, 1] / np.array(replay_times)[:, 1]  # each run / the replay after it
         counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations for phase in ("start", "iteration")}
         del calls
         rows.append((route, seconds, replayed, counts, result.summary()))
@@ -289,6 +293,9 @@ def main() -> None:
         print(f"{'batch, ' + route + ' loops':<26}{seconds[0]:>8.2f}{seconds[1]:>8.2f}{replayed[0]:>8.2f}{replayed[1]:>8.2f}"
               f"{seconds[1] / replayed[1]:>10.2f}{seconds[0] / replayed[0]:>10.2f}{counts['start']:>9.2f}"
               f"{counts['iteration']:>10.2f}")
+    for route, ratios in paired.items():
+        print(f"batch, {route} loops, each run / the replay right after it (CPU): "
+              f"{' '.join(f'{r:.2f}' for r in ratios)}; median {np.median(ratios):.2f}")
     evals = min(replayed[1] for _, _, replayed, _, _ in rows)
     print(f"result records alone (allocated, every page written once): {records[0]:.3f} s wall, {records[1]:.3f} CPU s, "
           f"{records[1] / evals:.2f}x the faster route's RPC evals (CPU)")
