@@ -26,8 +26,8 @@ from gtsam_mig.estimation import accuracy, snooping
 from gtsam_mig.estimation.batch import kernels
 from gtsam_mig.estimation.batch.closed_form import (
     _TRANSPOSED,
-    _det_3x3,
     _products_by_column,
+    condition_bounded,
     inverse_3x3,
     point_covariances,
     solve_3x3,
@@ -648,12 +648,7 @@ class _ChunkSolver:
         # mig._check_geometry's test lambda_max <= max_condition lambda_min needs the eigenvalues
         # only where tr^3 / (4 det) -- a bound on the condition number, as lambda_max <= tr and
         # lambda_min >= det / (lambda_mid lambda_max) >= 4 det / tr^2 -- does not settle it.
-        if compiled.enabled():
-            settled = kernels.condition_bounded(normal, s.max_condition)
-        else:
-            trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
-            settled = trace**3 <= 4.0 * det * s.max_condition
-        unsure = np.nonzero(~solvable | ~settled)[0]
+        unsure = np.nonzero(~solvable | ~condition_bounded(normal, s.max_condition))[0]
         eigenvalues = np.ones((len(points), 3))
         eigenvalues[unsure] = np.linalg.eigvalsh(np.where(solvable[unsure, None, None], normal[unsure], np.eye(3)))
         degenerate = ~solvable | (eigenvalues[:, 0] <= 0) | (eigenvalues[:, -1] > s.max_condition * eigenvalues[:, 0])
@@ -892,7 +887,6 @@ def _screen_inputs(measurements: NDArray[np.float64], covariances: NDArray[np.fl
     return finite, finite_cov, suspicious
 
 
-
 def _ray_ends(ground: NDArray[np.float64], partials: NDArray[np.float64], sensor_crs: CRS
               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Rays through `ground` (their points at one height, sensor frame) as those points and the
@@ -954,7 +948,6 @@ def _normal_matrices(sums: NDArray[np.float64]
     B'W f and sum r'Wr; N (n, 3, 3) and B'W f (n, 3) laid out by entry (each entry's n numbers
     contiguous: the closed forms read them entry by entry)."""
     return sums[_SYMMETRIC].T.reshape(-1, 3, 3), sums[6:9].T, sums[9]
-
 
 
 def _solution_rows(columns: NDArray[np.float64], covariance: NDArray[np.float64],
@@ -1084,13 +1077,8 @@ def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
     """Bundles whose ray-intersection normal matrix has lambda_min <= 1e-10 lambda_max
     (:func:`gtsam_mig.geometry.rays.closest_points`' test), the eigenvalues computed only where
     tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it."""
-    if compiled.enabled():
-        settled = kernels.condition_bounded(normal, 1e10)
-    else:
-        trace, det = np.trace(normal, axis1=1, axis2=2), _det_3x3(normal)
-        settled = trace**3 <= 4e10 * det
     parallel = np.zeros(len(normal), dtype=bool)
-    unsure = np.nonzero(~settled)[0]
+    unsure = np.nonzero(~condition_bounded(normal, 1e10))[0]
     if len(unsure):
         eigenvalues = np.linalg.eigvalsh(np.where(np.isfinite(normal[unsure]), normal[unsure], 0.0))
         parallel[unsure] = ~(eigenvalues[:, 0] > 1e-10 * eigenvalues[:, -1])

@@ -120,6 +120,15 @@ def _det_3x3(a: NDArray[np.float64]) -> NDArray[np.float64]:
             + a[:, 0, 2] * (a[:, 1, 0] * a[:, 2, 1] - a[:, 1, 1] * a[:, 2, 0]))
 
 
+def condition_bounded(normal: NDArray[np.float64], largest: float) -> NDArray[np.bool_]:
+    """Per symmetric 3x3 N (n, 3, 3): whether tr(N)^3 <= 4 det(N) `largest` (False for NaN), which
+    settles lambda_max <= `largest` lambda_min without the eigenvalues (lambda_max <= tr,
+    lambda_min >= 4 det / tr^2); the callers compute eigenvalues only where it does not."""
+    if compiled.enabled():
+        return kernels.condition_bounded(normal, largest)
+    return np.trace(normal, axis1=1, axis2=2) ** 3 <= 4.0 * _det_3x3(normal) * largest
+
+
 def inverse_3x3(normal: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """(B'WB)^-1 = L^-T L^-1 of n symmetric positive definite 3x3 matrices (eq 6), entry by entry
     (inv' inv summed as kernels.inverse_3x3 sums it, its zeros left out: numpy's matmul calls BLAS
