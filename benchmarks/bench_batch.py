@@ -297,8 +297,8 @@ def main() -> None:
         print(f"batch, {route} loops, each run / the replay right after it (CPU): "
               f"{' '.join(f'{r:.2f}' for r in ratios)}; median {np.median(ratios):.2f}")
     evals = min(replayed[1] for _, _, replayed, _, _ in rows)
-    print(f"result records alone (allocated, every page written once): {records[0]:.3f} s wall, {records[1]:.3f} CPU s, "
-          f"{records[1] / evals:.2f}x the faster route's RPC evals (CPU)")
+    print(f"result records alone (allocated, every page written once): {records[0]:.3f} s wall, "
+          f"{records[1]:.3f} CPU s, {records[1] / evals:.2f}x the faster route's RPC evals (CPU)")
     print(f"per point, geoposition() x N: {per_point[0] * args.points:.1f} s wall, {per_point[1] * args.points:.1f} "
           f"CPU s (the first {args.baseline} points extrapolated); per point / fastest batch, CPU s: "
           f"{per_point[1] * args.points / fastest:.1f}x")

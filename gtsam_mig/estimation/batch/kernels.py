@@ -96,7 +96,8 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
         out[row, 12] = first
         out[row, 13] = (r1 - b21 * first) * inv_c
         out[row, 14], out[row, 15], out[row, 16] = t0, t1, t2
-        out[row, 17], out[row, 18], out[row, 19] = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c, (b5 - b21 * t2) * inv_c
+        out[row, 17], out[row, 18] = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c
+        out[row, 19] = (b5 - b21 * t2) * inv_c
     return definite
 
 
@@ -179,7 +180,8 @@ def solution_rows(linearisation, rows, starts, covariance):
             row = rows[q]  # entry by entry: a view per row costs ~10% of the loop
             w2, w3, w4 = linearisation[row, 2], linearisation[row, 3], linearisation[row, 4]
             w5, w6, w7 = linearisation[row, 5], linearisation[row, 6], linearisation[row, 7]
-            w8, w9, w10, w11 = linearisation[row, 8], linearisation[row, 9], linearisation[row, 10], linearisation[row, 11]
+            w8, w9 = linearisation[row, 8], linearisation[row, 9]
+            w10, w11 = linearisation[row, 10], linearisation[row, 11]
             # B_i C^g (2 x 3) once, then B_i C^g B_i', in scalars
             u0 = w2 * c00 + w3 * c10 + w4 * c20
             u1 = w2 * c01 + w3 * c11 + w4 * c21
@@ -509,10 +511,12 @@ def solution_frames(x, origin_ecef, rotation, start_index, linearised_at, semi_m
         ok, lon, lat, h, _, _ = ecef_to_geodetic_point(
             origin_ecef[f, 0] + rotation[f, 0, 0] * x0 + rotation[f, 1, 0] * x1 + rotation[f, 2, 0] * x2,
             origin_ecef[f, 1] + rotation[f, 0, 1] * x0 + rotation[f, 1, 1] * x1 + rotation[f, 2, 1] * x2,
-            origin_ecef[f, 2] + rotation[f, 0, 2] * x0 + rotation[f, 1, 2] * x1 + rotation[f, 2, 2] * x2, semi_major, e2)
+            origin_ecef[f, 2] + rotation[f, 0, 2] * x0 + rotation[f, 1, 2] * x1 + rotation[f, 2, 2] * x2,
+            semi_major, e2)
         if not ok:
             return point, geodetic, ecef, shift, to_solution, jacobian, False
-        ecef[k, 0], ecef[k, 1], ecef[k, 2], _, _, _, _ = geodetic_to_ecef_point(np.degrees(lon), np.degrees(lat), h, semi_major, e2)
+        ecef[k, 0], ecef[k, 1], ecef[k, 2], _, _, _, _ = geodetic_to_ecef_point(np.degrees(lon), np.degrees(lat), h,
+                                                                                semi_major, e2)
     for k in range(n):  # pass 2: X1 to geodetic p2
         ok, lon, lat, h, _, _ = ecef_to_geodetic_point(ecef[k, 0], ecef[k, 1], ecef[k, 2], semi_major, e2)
         if not ok:
@@ -520,13 +524,15 @@ def solution_frames(x, origin_ecef, rotation, start_index, linearised_at, semi_m
         geodetic[k, 0], geodetic[k, 1], geodetic[k, 2] = np.degrees(lon), np.degrees(lat), h
     for k in range(n):  # pass 3: the frame at p2 (origin X2, rows R2), p3 and d(p3)/d(ENU)
         f = start_index[k]
-        o0, o1, o2, sl, cl, sp, cp = geodetic_to_ecef_point(geodetic[k, 0], geodetic[k, 1], geodetic[k, 2], semi_major, e2)
+        o0, o1, o2, sl, cl, sp, cp = geodetic_to_ecef_point(geodetic[k, 0], geodetic[k, 1], geodetic[k, 2],
+                                                            semi_major, e2)
         enu_rotation_point(sl, cl, sp, cp, here)
         for i in range(3):
             shift[k, i] = (rotation[f, i, 0] * (o0 - origin_ecef[f, 0]) + rotation[f, i, 1] * (o1 - origin_ecef[f, 1])
                            + rotation[f, i, 2] * (o2 - origin_ecef[f, 2]) - linearised_at[k, i])
             for j in range(3):
-                to_solution[k, i, j] = rotation[f, i, 0] * here[j, 0] + rotation[f, i, 1] * here[j, 1] + rotation[f, i, 2] * here[j, 2]
+                to_solution[k, i, j] = (rotation[f, i, 0] * here[j, 0] + rotation[f, i, 1] * here[j, 1]
+                                        + rotation[f, i, 2] * here[j, 2])
         ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(o0, o1, o2, semi_major, e2)
         if not ok:
             return point, geodetic, ecef, shift, to_solution, jacobian, False
