@@ -12,7 +12,14 @@ from gtsam.utils.numerical_derivative import numericalDerivative11
 
 from gtsam_mig.geometry.observations import rpc_observation
 from gtsam_mig.io import datasets
-from gtsam_mig.plumbing.errors import DegenerateGeometryError, FileFormatError, OutsideImageError, UnknownAccuracyError
+from gtsam_mig.plumbing import compiled
+from gtsam_mig.plumbing.errors import (
+    ConvergenceError,
+    DegenerateGeometryError,
+    FileFormatError,
+    OutsideImageError,
+    UnknownAccuracyError,
+)
 from gtsam_mig.sensors.base import SensorModel
 from gtsam_mig.sensors.rpc import RPCCoefficients, RPCModel, RPCValidityWarning
 from gtsam_mig.sensors.rpc_error import AssumedAccuracyWarning, BiasedRPCModel
@@ -293,3 +300,22 @@ def test_mig_on_the_pleiades_triplet_folded_and_explicit(tmp_path, capsys):
     result = json.loads(printed.out)
     np.testing.assert_allclose(result["point"], truth, atol=1e-7)
     assert result["n_images"] == 3
+
+
+@pytest.mark.parametrize("route", ["numpy", "compiled"])
+def test_image_to_ground_with_singular_horizontal_partials_is_a_convergence_error(route, monkeypatch):
+    """Sample and line both vary with longitude alone: Newton's 2x2 step divides by a zero
+    determinant, and both routes (the compiled step divides as numpy does) report the pixels as
+    unreachable instead of raising ZeroDivisionError or returning non-finite points."""
+    if route == "compiled" and not compiled.available():
+        pytest.skip("needs numba")
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1" if route == "compiled" else "0")
+    c = read_rpc(DATA / "rpc_IKONOS.txt").model.coefficients
+    along, twice, one = np.zeros(20), np.zeros(20), np.zeros(20)
+    along[1], twice[1], one[0] = 1.0, 2.0, 1.0  # line = L, sample = 2 L (L: normalised longitude)
+    degenerate = RPCModel(RPCCoefficients(along, one, twice, one, c.line_offset, c.line_scale, c.samp_offset,
+                                          c.samp_scale, c.lat_offset, c.lat_scale, c.lon_offset, c.lon_scale,
+                                          c.height_offset, c.height_scale))
+    targets = np.array([[c.samp_offset + 10.0, c.line_offset + 30.0], [c.samp_offset - 5.0, c.line_offset + 7.0]])
+    with np.errstate(divide="ignore", invalid="ignore"), pytest.raises(ConvergenceError, match="diverged"):
+        degenerate.image_to_ground_many_with_partials(targets, c.height_offset)
