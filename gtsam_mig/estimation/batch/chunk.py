@@ -679,6 +679,9 @@ class _ChunkSolver:
                 normal, gradient, chi_square = normal[~degenerate], gradient[~degenerate], chi_square[~degenerate]
             inverse, to_solution, jacobian = inverse[~degenerate], to_solution[~degenerate], jacobian[~degenerate]
             point, geodetic, ecef = point[~degenerate], geodetic[~degenerate], ecef[~degenerate]
+        if compiled.enabled() and self._records(points, rows, starts, inverse, gradient, normal, chi_square, to_solution,
+                                                jacobian, point, geodetic, ecef, out, rows_out):
+            return
         covariance, step, in_sigmas, covariance_enu, covariance_crs = (
             kernels.point_covariances if compiled.enabled() else point_covariances
         )(inverse, gradient, normal, to_solution, jacobian)
@@ -790,6 +793,34 @@ class _ChunkSolver:
                 r[name].reshape(-1, k)[...] = values.reshape(k, -1).T
         if not whole:
             _raw(rows_out)[rows] = _raw(r)
+
+    def _records(self, points: NDArray[np.intp], rows: NDArray[np.intp], starts: NDArray[np.intp],
+                 inverse: NDArray[np.float64], gradient: NDArray[np.float64], normal: NDArray[np.float64],
+                 chi_square: NDArray[np.float64], to_solution: NDArray[np.float64], jacobian: NDArray[np.float64],
+                 point: NDArray[np.float64], geodetic: NDArray[np.float64], ecef: NDArray[np.float64],
+                 out: NDArray[np.void], rows_out: NDArray[np.void]) -> bool:
+        """finish()'s records of `points` (compiled route): C^g, its statistics and the rows'
+        diagnostics in one pass (kernels.solution_records) straight into the fields of `out` and
+        `rows_out`, then CE90 and the reference variance's p-value (numpy's and scipy's forms).
+        False, with the records partly written, when some row's W^-1 is not positive definite:
+        finish()'s general form then writes every field of them (and words the error)."""
+        s = self.settings
+        horizontal, definite = kernels.solution_records(
+            self.linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
+            point, geodetic, ecef, s.step_tolerance, SIGMA_TOLERANCE, accuracy.CE90_CIRCULAR_FACTOR,
+            accuracy.LE90_FACTOR, tuple(out[name] for name in kernels.RECORD_POINT_FIELDS),
+            tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
+        if not definite:
+            return False
+        dof = 2 * np.diff(starts) - 3
+        whole = len(points) == self.n
+        for name, values in (("ce90", accuracy.ce90_many(horizontal)),
+                             ("reference_variance_p_value", special.gammaincc(0.5 * dof, 0.5 * chi_square))):
+            if whole:
+                out[name] = values
+            else:
+                out[name][points] = values
+        return True
 
     def solve(self, out: NDArray[np.void] | None = None, rows_out: NDArray[np.void] | None = None
               ) -> tuple[NDArray[np.void], NDArray[np.void], dict[int, str]]:

@@ -177,32 +177,11 @@ def solution_rows(linearisation, rows, starts, covariance):
         c20, c21, c22 = covariance[p, 2, 0], covariance[p, 2, 1], covariance[p, 2, 2]
         largest, worst[p] = 0.0, starts[p]
         for q in range(starts[p], starts[p + 1]):
-            row = rows[q]  # entry by entry: a view per row costs ~10% of the loop
-            w2, w3, w4 = linearisation[row, 2], linearisation[row, 3], linearisation[row, 4]
-            w5, w6, w7 = linearisation[row, 5], linearisation[row, 6], linearisation[row, 7]
-            w8, w9 = linearisation[row, 8], linearisation[row, 9]
-            w10, w11 = linearisation[row, 10], linearisation[row, 11]
-            # B_i C^g (2 x 3) once, then B_i C^g B_i', in scalars
-            u0 = w2 * c00 + w3 * c10 + w4 * c20
-            u1 = w2 * c01 + w3 * c11 + w4 * c21
-            u2 = w2 * c02 + w3 * c12 + w4 * c22
-            v0 = w5 * c00 + w6 * c10 + w7 * c20
-            v1 = w5 * c01 + w6 * c11 + w7 * c21
-            v2 = w5 * c02 + w6 * c12 + w7 * c22
-            e00 = u0 * w2 + u1 * w3 + u2 * w4
-            e01 = u0 * w5 + u1 * w6 + u2 * w7
-            e10 = v0 * w2 + v1 * w3 + v2 * w4
-            e11 = v0 * w5 + v1 * w6 + v2 * w7
-            x0, x1 = -linearisation[row, 0], -linearisation[row, 1]
-            residual[q, 0], residual[q, 1] = x0, x1
-            standardized[q, 0] = x0 / np.sqrt(max(w8 - e00, 1e-15 * w8))  # C_i's diagonal: columns 8, 11
-            standardized[q, 1] = x1 / np.sqrt(max(w11 - e11, 1e-15 * w11))
-            ok, low, high, t, trace = block_2x2(w8, w9, w10, w11, w8 - e00, w9 - e01, w10 - e10, w11 - e11, x0, x1)
+            # entry by entry: a view per row costs ~10% of the loop
+            (ok, residual[q, 0], residual[q, 1], standardized[q, 0], standardized[q, 1], t, dof[q], p_value[q],
+             redundancy[q]) = _row_diagnostics(linearisation, rows[q], c00, c01, c02, c10, c11, c12, c20, c21, c22)
+            statistic[q] = t
             definite = definite and ok
-            k = (low > REDUNDANCY_FLOOR) + (high > REDUNDANCY_FLOOR)
-            statistic[q], dof[q], redundancy[q] = t, k, max(trace, 0.0)
-            # snooping.chi_square_sf's closed forms for 2 and 1 degrees of freedom
-            p_value[q] = np.exp(-0.5 * t) if k == 2 else (math.erfc(np.sqrt(0.5 * t)) if k == 1 else 1.0)
             if q == starts[p] or t > largest:  # the first of the largest (a NaN first stays)
                 largest, worst[p] = t, q
     return residual, standardized, statistic, dof, p_value, redundancy, worst, definite
@@ -221,37 +200,143 @@ def point_covariances(inverse, gradient, normal, to_solution, jacobian):
     rotated = np.empty((3, 3))
     mapped = np.empty((3, 3))
     for k in range(n):
-        c = covariance[k]
-        for i in range(3):
-            for j in range(3):
-                c[i, j] = 0.5 * (inverse[k, i, j] + inverse[k, j, i])
-        for i in range(3):  # the remaining step C^g B'W f
-            remaining[i] = c[i, 0] * gradient[k, 0] + c[i, 1] * gradient[k, 1] + c[i, 2] * gradient[k, 2]
-        step[k] = np.sqrt(remaining[0] ** 2 + remaining[1] ** 2 + remaining[2] ** 2)
-        quadratic = 0.0
-        for i in range(3):
-            for j in range(3):
-                quadratic += remaining[i] * normal[k, i, j] * remaining[j]
-        in_sigmas[k] = np.sqrt(max(0.0, quadratic))
-        m = to_solution[k]
-        for i in range(3):  # C M, then M' (C M)
-            for j in range(3):
-                rotated[i, j] = c[i, 0] * m[0, j] + c[i, 1] * m[1, j] + c[i, 2] * m[2, j]
-        e = covariance_enu[k]
-        for i in range(3):
-            for j in range(3):
-                e[i, j] = m[0, i] * rotated[0, j] + m[1, i] * rotated[1, j] + m[2, i] * rotated[2, j]
-        for i in range(3):
-            for j in range(i + 1, 3):
-                e[i, j] = e[j, i] = 0.5 * (e[i, j] + e[j, i])
-        jk = jacobian[k]
-        for i in range(3):  # J E, then (J E) J'
-            for j in range(3):
-                mapped[i, j] = jk[i, 0] * e[0, j] + jk[i, 1] * e[1, j] + jk[i, 2] * e[2, j]
-        for i in range(3):
-            for j in range(3):
-                covariance_crs[k, i, j] = mapped[i, 0] * jk[j, 0] + mapped[i, 1] * jk[j, 1] + mapped[i, 2] * jk[j, 2]
+        step[k], in_sigmas[k] = _point_covariance(inverse[k], gradient[k], normal[k], to_solution[k], jacobian[k],
+                                                  covariance[k], remaining, rotated, covariance_enu[k], mapped,
+                                                  covariance_crs[k])
     return covariance, step, in_sigmas, covariance_enu, covariance_crs
+
+
+@jit(inline=True)
+def _row_diagnostics(linearisation, row, c00, c01, c02, c10, c11, c12, c20, c21, c22):
+    """:func:`solution_rows` of one row with its point's C^g (by entries): (its W^-1 positive
+    definite, the residual v = x - g(X) (2), standardized (2), T, its dof, p-value and redundancy)."""
+    w2, w3, w4 = linearisation[row, 2], linearisation[row, 3], linearisation[row, 4]
+    w5, w6, w7 = linearisation[row, 5], linearisation[row, 6], linearisation[row, 7]
+    w8, w9 = linearisation[row, 8], linearisation[row, 9]
+    w10, w11 = linearisation[row, 10], linearisation[row, 11]
+    # B_i C^g (2 x 3) once, then B_i C^g B_i', in scalars
+    u0 = w2 * c00 + w3 * c10 + w4 * c20
+    u1 = w2 * c01 + w3 * c11 + w4 * c21
+    u2 = w2 * c02 + w3 * c12 + w4 * c22
+    v0 = w5 * c00 + w6 * c10 + w7 * c20
+    v1 = w5 * c01 + w6 * c11 + w7 * c21
+    v2 = w5 * c02 + w6 * c12 + w7 * c22
+    e00 = u0 * w2 + u1 * w3 + u2 * w4
+    e01 = u0 * w5 + u1 * w6 + u2 * w7
+    e10 = v0 * w2 + v1 * w3 + v2 * w4
+    e11 = v0 * w5 + v1 * w6 + v2 * w7
+    x0, x1 = -linearisation[row, 0], -linearisation[row, 1]
+    standardized0 = x0 / np.sqrt(max(w8 - e00, 1e-15 * w8))  # C_i's diagonal: columns 8, 11
+    standardized1 = x1 / np.sqrt(max(w11 - e11, 1e-15 * w11))
+    ok, low, high, t, trace = block_2x2(w8, w9, w10, w11, w8 - e00, w9 - e01, w10 - e10, w11 - e11, x0, x1)
+    k = (low > REDUNDANCY_FLOOR) + (high > REDUNDANCY_FLOOR)
+    # snooping.chi_square_sf's closed forms for 2 and 1 degrees of freedom
+    p_value = np.exp(-0.5 * t) if k == 2 else (math.erfc(np.sqrt(0.5 * t)) if k == 1 else 1.0)
+    return ok, x0, x1, standardized0, standardized1, t, k, p_value, max(trace, 0.0)
+
+
+@jit(inline=True)
+def _point_covariance(inverse, gradient, normal, m, jk, c, remaining, rotated, e, mapped, crs):
+    """:func:`point_covariances` of one point (its N^-1, B'W f, N, M and J) into its C^g `c`, C^g
+    in the solution's ENU frame `e` and in the result's CRS `crs` (3 x 3 each; `remaining`,
+    `rotated` and `mapped` scratch); returns the remaining step |Delta| and sqrt(Delta' N Delta)."""
+    for i in range(3):
+        for j in range(3):
+            c[i, j] = 0.5 * (inverse[i, j] + inverse[j, i])
+    for i in range(3):  # the remaining step C^g B'W f
+        remaining[i] = c[i, 0] * gradient[0] + c[i, 1] * gradient[1] + c[i, 2] * gradient[2]
+    step = np.sqrt(remaining[0] ** 2 + remaining[1] ** 2 + remaining[2] ** 2)
+    quadratic = 0.0
+    for i in range(3):
+        for j in range(3):
+            quadratic += remaining[i] * normal[i, j] * remaining[j]
+    in_sigmas = np.sqrt(max(0.0, quadratic))
+    for i in range(3):  # C M, then M' (C M)
+        for j in range(3):
+            rotated[i, j] = c[i, 0] * m[0, j] + c[i, 1] * m[1, j] + c[i, 2] * m[2, j]
+    for i in range(3):
+        for j in range(3):
+            e[i, j] = m[0, i] * rotated[0, j] + m[1, i] * rotated[1, j] + m[2, i] * rotated[2, j]
+    for i in range(3):
+        for j in range(i + 1, 3):
+            e[i, j] = e[j, i] = 0.5 * (e[i, j] + e[j, i])
+    for i in range(3):  # J E, then (J E) J'
+        for j in range(3):
+            mapped[i, j] = jk[i, 0] * e[0, j] + jk[i, 1] * e[1, j] + jk[i, 2] * e[2, j]
+    for i in range(3):
+        for j in range(3):
+            crs[i, j] = mapped[i, 0] * jk[j, 0] + mapped[i, 1] * jk[j, 1] + mapped[i, 2] * jk[j, 2]
+    return step, in_sigmas
+
+
+#: The point fields (POINT_DTYPE's names, in this order) :func:`solution_records` writes.
+RECORD_POINT_FIELDS = ("point", "point_geodetic", "point_ecef", "covariance", "covariance_enu", "sigmas_enu",
+                       "ce90_circular", "le90", "chi_square", "dof", "reference_variance", "converged",
+                       "remaining_correction", "worst_observation", "worst_statistic", "worst_p_value", "identifiable")
+
+
+#: The row fields (OBSERVATION_DTYPE's names, in this order) :func:`solution_records` writes.
+RECORD_ROW_FIELDS = ("residual", "standardized_residual", "statistic", "statistic_dof", "p_value", "redundancy")
+
+
+@jit(ieee_division=True)
+def solution_records(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
+                     point, geodetic, ecef, step_tolerance, sigma_tolerance, circular_factor, linear_factor,
+                     point_fields, row_fields):
+    """:func:`point_covariances` and :func:`solution_rows` fused in one pass over the points and
+    their rows (rows ``rows[starts[k]:starts[k + 1]]`` of point ``points[k]``), written straight
+    into the records: `point_fields` the views ``out[name]`` of :data:`RECORD_POINT_FIELDS`,
+    `row_fields` the views ``rows_out[name]`` of :data:`RECORD_ROW_FIELDS` (record ``points[k]``,
+    ``rows[q]``), with the numbers finish() gives them from those kernels' results: the solution
+    `point`, `geodetic`, `ecef`; C^g in the CRS and ENU, the ENU sigmas, CE90_circular =
+    `circular_factor` sqrt(tr C_h / 2), LE90 = `linear_factor` sigma_up, chi^2, dof = 2 n - 3, the
+    reference variance chi^2 / dof, converged (remaining step <= `step_tolerance` or <=
+    `sigma_tolerance` sigmas) and the remaining step, the worst row (chunk index), its T and
+    p-value, identifiable (dof > 2); each row's residual, standardized residual, T, dof,
+    p-value and redundancy. Returns the horizontal C^g in ENU (points, 2, 2), for CE90, and
+    whether every C_i is positive definite (if not, the records are partly written and the
+    caller writes them in its general form)."""
+    (o_point, o_geodetic, o_ecef, o_covariance, o_enu, o_sigmas, o_circular, o_linear, o_chi_square, o_dof,
+     o_variance, o_converged, o_remaining, o_worst, o_worst_statistic, o_worst_p_value, o_identifiable) = point_fields
+    r_residual, r_standardized, r_statistic, r_dof, r_p_value, r_redundancy = row_fields
+    n = len(points)
+    horizontal = np.empty((n, 2, 2))
+    c = np.empty((3, 3))
+    remaining = np.empty(3)
+    rotated = np.empty((3, 3))
+    mapped = np.empty((3, 3))
+    for p in range(n):
+        k = points[p]
+        for i in range(3):
+            o_point[k, i], o_geodetic[k, i], o_ecef[k, i] = point[p, i], geodetic[p, i], ecef[p, i]
+        e = o_enu[k]
+        step, in_sigmas = _point_covariance(inverse[p], gradient[p], normal[p], to_solution[p], jacobian[p], c,
+                                            remaining, rotated, e, mapped, o_covariance[k])
+        for i in range(3):
+            o_sigmas[k, i] = np.sqrt(e[i, i])
+        horizontal[p, 0, 0], horizontal[p, 0, 1], horizontal[p, 1, 0], horizontal[p, 1, 1] = (
+            e[0, 0], e[0, 1], e[1, 0], e[1, 1])
+        o_circular[k] = circular_factor * np.sqrt(0.5 * (e[0, 0] + e[1, 1]))
+        o_linear[k] = linear_factor * np.sqrt(e[2, 2])
+        dof = 2 * (starts[p + 1] - starts[p]) - 3
+        o_chi_square[k], o_dof[k], o_variance[k] = chi_square[p], dof, chi_square[p] / dof
+        o_converged[k] = (step <= step_tolerance) or (in_sigmas <= sigma_tolerance)
+        o_remaining[k], o_identifiable[k] = step, dof > 2
+        c00, c01, c02, c10, c11, c12, c20, c21, c22 = (c[0, 0], c[0, 1], c[0, 2], c[1, 0], c[1, 1], c[1, 2], c[2, 0],
+                                                       c[2, 1], c[2, 2])
+        largest, worst, worst_p_value = 0.0, starts[p], 0.0
+        for q in range(starts[p], starts[p + 1]):
+            row = rows[q]
+            ok, x0, x1, s0, s1, t, t_dof, t_p_value, redundancy = _row_diagnostics(
+                linearisation, row, c00, c01, c02, c10, c11, c12, c20, c21, c22)
+            if not ok:
+                return horizontal, False
+            r_residual[row, 0], r_residual[row, 1], r_standardized[row, 0], r_standardized[row, 1] = x0, x1, s0, s1
+            r_statistic[row], r_dof[row], r_p_value[row], r_redundancy[row] = t, t_dof, t_p_value, redundancy
+            if q == starts[p] or t > largest:  # the first of the largest (a NaN first stays)
+                largest, worst, worst_p_value = t, q, t_p_value
+        o_worst[k], o_worst_statistic[k], o_worst_p_value[k] = rows[worst], largest, worst_p_value
+    return horizontal, True
 
 
 @jit
