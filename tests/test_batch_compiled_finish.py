@@ -1,0 +1,198 @@
+"""The compiled route's fused finish() (kernels.solution_records) gives the numbers of the kernels
+and numpy statements it replaces, bit for bit.
+
+finish() writes the covariances, statistics and row diagnostics of the compiled route in one
+pass straight into the records; its general form (kernels.point_covariances, kernels.solution_rows
+and numpy copies into the records) stays as the fallback for a W^-1 that is not positive
+definite. Here the fused kernel is held to those kernels on random inputs, and whole batches --
+ragged, failing points, rejections, points whose condition number needs the eigenvalues, a UTM
+result frame (pyproj's solution frames) -- to the general form, every field of every record
+identical.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from gtsam_mig.estimation import accuracy
+from gtsam_mig.estimation.batch import BatchObservations, chunk, geoposition_many, kernels
+from gtsam_mig.estimation.batch.results import OBSERVATION_DTYPE, POINT_DTYPE
+from gtsam_mig.estimation.mig import SIGMA_TOLERANCE
+from gtsam_mig.experiments.synthetic import rpc_block
+
+
+def random_chunk(rng: np.random.Generator, n_points: int = 60):
+    """A chunk's packed linearisation (rows shuffled, W^-1 positive definite) with, per point, its
+    rows, N^-1 of an SPD N, B'W f, chi^2, a rotation M and a Jacobian J."""
+    counts = rng.integers(2, 7, n_points)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    m = int(starts[-1])
+    linearisation = rng.normal(size=(m + 7, 20))
+    sigma = rng.uniform(0.2, 3.0, (m + 7, 2))
+    rho = rng.uniform(-0.8, 0.8, m + 7)
+    linearisation[:, 8], linearisation[:, 11] = sigma[:, 0] ** 2, sigma[:, 1] ** 2
+    linearisation[:, 9] = linearisation[:, 10] = rho * sigma[:, 0] * sigma[:, 1]
+    rows = rng.permutation(m + 7)[:m]  # not every row, in no order
+    a = rng.normal(size=(n_points, 3, 3))
+    normal = a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(3)
+    inverse = np.linalg.inv(normal)
+    gradient = 1e-4 * rng.normal(size=(n_points, 3))
+    chi_square = rng.uniform(0.0, 20.0, n_points)
+    to_solution = np.linalg.qr(rng.normal(size=(n_points, 3, 3)))[0]
+    jacobian = rng.normal(size=(n_points, 3, 3))
+    return linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian
+
+
+def general_form(linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian, step_tolerance):
+    """finish()'s general form for the compiled route: the kernels and numpy statements of its records."""
+    covariance, step, in_sigmas, covariance_enu, covariance_crs = kernels.point_covariances(
+        inverse, gradient, normal, to_solution, jacobian)
+    residuals, standardized, statistic, statistic_dof, p_value, redundancy, worst, definite = kernels.solution_rows(
+        linearisation, rows, starts, covariance)
+    assert definite
+    horizontal = covariance_enu[:, :2, :2]
+    dof = 2 * np.diff(starts) - 3
+    points = {
+        "covariance": covariance_crs, "covariance_enu": covariance_enu,
+        "sigmas_enu": np.sqrt(np.diagonal(covariance_enu, axis1=1, axis2=2)),
+        "ce90_circular": accuracy.CE90_CIRCULAR_FACTOR * np.sqrt(0.5 * np.trace(horizontal, axis1=1, axis2=2)),
+        "le90": accuracy.LE90_FACTOR * np.sqrt(covariance_enu[:, 2, 2]), "chi_square": chi_square, "dof": dof,
+        "reference_variance": chi_square / dof,
+        "converged": (step <= step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE), "remaining_correction": step,
+        "worst_observation": rows[worst], "worst_statistic": statistic[worst], "worst_p_value": p_value[worst],
+        "identifiable": dof > 2,
+    }
+    observations = {"residual": residuals, "standardized_residual": standardized, "statistic": statistic,
+                    "statistic_dof": statistic_dof, "p_value": p_value, "redundancy": redundancy}
+    return points, observations, horizontal
+
+
+def fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
+          solution, step_tolerance, out, rows_out):
+    return kernels.solution_records(
+        linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian, *solution,
+        step_tolerance, SIGMA_TOLERANCE, accuracy.CE90_CIRCULAR_FACTOR, accuracy.LE90_FACTOR,
+        tuple(out[name] for name in kernels.RECORD_POINT_FIELDS), tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
+
+
+def test_solution_records_are_the_general_forms_numbers_bit_for_bit():
+    rng = np.random.default_rng(11)
+    linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian = random_chunk(rng)
+    n = len(inverse)
+    solution = tuple(rng.normal(size=(n, 3)) for _ in range(3))
+    points = np.sort(rng.permutation(n + 9)[:n])  # the records of some points of a larger chunk
+    out, rows_out = np.zeros(n + 9, POINT_DTYPE), np.zeros(len(linearisation), OBSERVATION_DTYPE)
+    step_tolerance = float(np.median(np.linalg.norm(np.einsum("kij,kj->ki", inverse, gradient), axis=1)))
+    before = linearisation.copy()
+    horizontal, definite = fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution,
+                                 jacobian, solution, step_tolerance, out, rows_out)
+    assert definite
+    assert np.array_equal(linearisation, before)  # read only
+    expected_points, expected_rows, expected_horizontal = general_form(
+        linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian, step_tolerance)
+    assert np.array_equal(horizontal, expected_horizontal)
+    for name, values in zip(("point", "point_geodetic", "point_ecef"), solution):
+        assert np.array_equal(out[name][points], values), name
+    for name, values in expected_points.items():
+        assert np.array_equal(out[name][points], values.astype(out.dtype[name].base)), name
+    for name, values in expected_rows.items():
+        assert np.array_equal(rows_out[name][rows], values.astype(rows_out.dtype[name].base)), name
+    assert 0 < out["converged"][points].sum() < n  # both outcomes of the convergence test were taken
+    assert len(np.unique(out["worst_observation"][points] - rows[starts[:-1]])) > 1
+    # the records of other points and rows are left as they were
+    others = np.setdiff1d(np.arange(n + 9), points)
+    assert not np.any(out[others].view(np.uint8))
+    assert not np.any(np.delete(rows_out, rows).view(np.uint8))
+
+
+def test_solution_records_report_a_covariance_that_is_not_positive_definite():
+    rng = np.random.default_rng(12)
+    linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian = random_chunk(rng, 10)
+    linearisation[rows[starts[4] + 1], 11] = -1.0  # a negative variance
+    out, rows_out = np.zeros(10, POINT_DTYPE), np.zeros(len(linearisation), OBSERVATION_DTYPE)
+    solution = tuple(np.zeros((10, 3)) for _ in range(3))
+    _, definite = fused(linearisation, rows, starts, np.arange(10), inverse, gradient, normal, chi_square, to_solution,
+                        jacobian, solution, 1e-6, out, rows_out)
+    assert not definite
+    linearisation[rows[starts[4] + 1], 11] = 2.0
+    assert fused(linearisation, rows, starts, np.arange(10), inverse, gradient, normal, chi_square, to_solution,
+                 jacobian, solution, 1e-6, out, rows_out)[1]
+
+
+@pytest.fixture(scope="module")
+def ragged():
+    """60 points x 5 RPC images, images dropped to leave 2..5 per point, with bad points and a blunder."""
+    warnings.simplefilter("ignore")
+    batch, _ = rpc_block(60, n_images=5, seed=5)
+    rng = np.random.default_rng(8)
+    keep = rng.random(len(batch)) > 0.3
+    keep[batch.point_index < 3] = True
+    measurements = batch.measurements.copy()
+    covariances = batch.measurement_covariances.copy()
+    measurements[np.nonzero(batch.point_index == 5)[0][0]] = np.nan
+    covariances[np.nonzero(batch.point_index == 6)[0][0]] = [[1.0, 2.0], [2.0, 1.0]]
+    measurements[np.nonzero(batch.point_index == 1)[0][1]] += [40.0, -25.0]  # a blunder
+    return BatchObservations(batch.sensors, batch.point_index[keep], batch.image_index[keep], measurements[keep],
+                             covariances[keep], n_points=batch.n_points)
+
+
+def fused_and_general(monkeypatch, batch, **options):
+    """geoposition_many on the compiled route with finish()'s fused records, then with its general form."""
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
+    fast = geoposition_many(batch, **options)
+    with monkeypatch.context() as patched:
+        patched.setattr(chunk._ChunkSolver, "_records", lambda self, *args: False)
+        general = geoposition_many(batch, **options)
+    return fast, general
+
+
+def assert_identical(a, b) -> None:
+    for table in ("points", "observations"):
+        x, y = getattr(a, table), getattr(b, table)
+        for name in x.dtype.names:
+            assert np.array_equal(x[name], y[name], equal_nan=x.dtype[name].base.kind == "f"), (table, name)
+    assert a.errors == b.errors
+
+
+@pytest.mark.parametrize("options", [{"chunk_size": 16}, {"max_rejections": 2}, {}], ids=["chunks", "rejections", "one"])
+def test_fused_finish_is_the_general_form_bit_for_bit(monkeypatch, ragged, options):
+    fast, general = fused_and_general(monkeypatch, ragged, **options)
+    assert set(fast.points["status"]) > {"ok"}
+    assert_identical(fast, general)
+
+
+def test_fused_finish_with_points_that_need_their_eigenvalues(monkeypatch, ragged):
+    """max_condition amid the points' condition numbers: some fail finish()'s geometry test (the
+    others' records are written as a subset), some are settled only by their eigenvalues."""
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
+    plain = geoposition_many(ragged)
+    ok = plain.ok
+    condition = []
+    for k in np.nonzero(ok)[0]:  # C^g's condition number is B'WB's
+        condition.append(np.linalg.cond(plain.points["covariance_enu"][k]))
+    limit = float(np.median(condition))
+    fast, general = fused_and_general(monkeypatch, ragged, max_condition=limit)
+    degenerate = fast.points["status"] == "DegenerateGeometryError"
+    assert degenerate.sum() > ok.sum() // 4 and fast.ok.sum() > ok.sum() // 4
+    assert_identical(fast, general)
+
+
+def test_fused_finish_in_utm(monkeypatch, testbed):
+    """A result frame other than geodetic: the solution frames from pyproj's route."""
+    rng = np.random.default_rng(3)
+    sizes = [2, 3, 4, 6, 9, 5]
+    chosen = [rng.choice(1000, n, replace=False) for n in sizes]
+    used = np.unique(np.concatenate(chosen))
+    observations = testbed.observations(used)
+    position = {int(i): k for k, i in enumerate(used)}
+    image = np.array([position[int(i)] for c in chosen for i in c])
+    batch = BatchObservations([o.sensor for o in observations], np.repeat(np.arange(len(sizes)), sizes), image,
+                              np.array([observations[j].measurement for j in image]), np.zeros((len(image), 2, 2)))
+    fast, general = fused_and_general(monkeypatch, batch)
+    assert np.all(fast.ok)
+    assert_identical(fast, general)
