@@ -1,5 +1,5 @@
 """The compiled route's fused finish() (kernels.solution_records) gives the numbers of the kernels
-and numpy statements it replaces, bit for bit.
+and numpy statements it replaces (CE90's accuracy.ce90_many among them), bit for bit.
 
 finish() writes the covariances, statistics and row diagnostics of the compiled route in one
 pass straight into the records; its general form (kernels.point_covariances, kernels.solution_rows
@@ -59,7 +59,7 @@ def general_form(linearisation, rows, starts, inverse, gradient, normal, chi_squ
     dof = 2 * np.diff(starts) - 3
     points = {
         "covariance": covariance_crs, "covariance_enu": covariance_enu,
-        "sigmas_enu": np.sqrt(np.diagonal(covariance_enu, axis1=1, axis2=2)),
+        "sigmas_enu": np.sqrt(np.diagonal(covariance_enu, axis1=1, axis2=2)), "ce90": accuracy.ce90_many(horizontal),
         "ce90_circular": accuracy.CE90_CIRCULAR_FACTOR * np.sqrt(0.5 * np.trace(horizontal, axis1=1, axis2=2)),
         "le90": accuracy.LE90_FACTOR * np.sqrt(covariance_enu[:, 2, 2]), "chi_square": chi_square, "dof": dof,
         "reference_variance": chi_square / dof,
@@ -69,14 +69,15 @@ def general_form(linearisation, rows, starts, inverse, gradient, normal, chi_squ
     }
     observations = {"residual": residuals, "standardized_residual": standardized, "statistic": statistic,
                     "statistic_dof": statistic_dof, "p_value": p_value, "redundancy": redundancy}
-    return points, observations, horizontal
+    return points, observations
 
 
 def fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
           solution, step_tolerance, out, rows_out):
     return kernels.solution_records(
         linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian, *solution,
-        step_tolerance, SIGMA_TOLERANCE, accuracy.CE90_CIRCULAR_FACTOR, accuracy.LE90_FACTOR,
+        step_tolerance, SIGMA_TOLERANCE, accuracy._circular_error_factor(0.9), accuracy.CE90_CIRCULAR_FACTOR,
+        accuracy.LE90_FACTOR,
         tuple(out[name] for name in kernels.RECORD_POINT_FIELDS), tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
 
 
@@ -89,13 +90,11 @@ def test_solution_records_are_the_general_forms_numbers_bit_for_bit():
     out, rows_out = np.zeros(n + 9, POINT_DTYPE), np.zeros(len(linearisation), OBSERVATION_DTYPE)
     step_tolerance = float(np.median(np.linalg.norm(np.einsum("kij,kj->ki", inverse, gradient), axis=1)))
     before = linearisation.copy()
-    horizontal, definite = fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution,
-                                 jacobian, solution, step_tolerance, out, rows_out)
-    assert definite
+    assert fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
+                 solution, step_tolerance, out, rows_out)
     assert np.array_equal(linearisation, before)  # read only
-    expected_points, expected_rows, expected_horizontal = general_form(
+    expected_points, expected_rows = general_form(
         linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian, step_tolerance)
-    assert np.array_equal(horizontal, expected_horizontal)
     for name, values in zip(("point", "point_geodetic", "point_ecef"), solution):
         assert np.array_equal(out[name][points], values), name
     for name, values in expected_points.items():
@@ -116,12 +115,34 @@ def test_solution_records_report_a_covariance_that_is_not_positive_definite():
     linearisation[rows[starts[4] + 1], 11] = -1.0  # a negative variance
     out, rows_out = np.zeros(10, POINT_DTYPE), np.zeros(len(linearisation), OBSERVATION_DTYPE)
     solution = tuple(np.zeros((10, 3)) for _ in range(3))
-    _, definite = fused(linearisation, rows, starts, np.arange(10), inverse, gradient, normal, chi_square, to_solution,
-                        jacobian, solution, 1e-6, out, rows_out)
-    assert not definite
+    assert not fused(linearisation, rows, starts, np.arange(10), inverse, gradient, normal, chi_square, to_solution,
+                     jacobian, solution, 1e-6, out, rows_out)
     linearisation[rows[starts[4] + 1], 11] = 2.0
     assert fused(linearisation, rows, starts, np.arange(10), inverse, gradient, normal, chi_square, to_solution,
-                 jacobian, solution, 1e-6, out, rows_out)[1]
+                 jacobian, solution, 1e-6, out, rows_out)
+
+
+def test_ce90_is_ce90_many_bit_for_bit():
+    """The records' CE90 (kernels._ce90_argument and _chebyshev_series) against accuracy.ce90_many,
+    also where its eigenvalues need numpy's maximum and clip: singular, zero, asymmetric, indefinite,
+    NaN and infinite covariances, and more values than one block of the series."""
+    rng = np.random.default_rng(13)
+    a = rng.normal(size=(300, 2, 2)) * np.exp(3.0 * rng.normal(size=(300, 1, 1)))
+    covariances = a @ np.swapaxes(a, 1, 2)
+    covariances[:20, 0, 1] += 1e-3 * rng.normal(size=20)
+    covariances[20:25] = 0.0
+    covariances[25:30] = np.diag([0.0, 2.0])
+    covariances[30:35] = np.diag([3.0, 3.0])
+    covariances[35:40, 1, 1] = -1.0
+    covariances[40:45, 0, 0] = np.nan
+    covariances[45:50, 0, 0] = np.inf
+    argument, scale = np.array([kernels._ce90_argument(c[0, 0], c[0, 1], c[1, 0], c[1, 1]) for c in covariances]).T
+    series = np.empty(len(covariances))
+    kernels._chebyshev_series(argument, accuracy._circular_error_factor(0.9), series)
+    with np.errstate(invalid="ignore"):
+        expected = accuracy.ce90_many(covariances)
+    assert np.array_equal(scale * series, expected, equal_nan=True)
+    assert np.isfinite(expected[:40]).sum() >= 35 and np.isnan(expected[40:50]).all()
 
 
 @pytest.fixture(scope="module")

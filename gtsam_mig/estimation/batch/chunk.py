@@ -800,26 +800,25 @@ class _ChunkSolver:
                  point: NDArray[np.float64], geodetic: NDArray[np.float64], ecef: NDArray[np.float64],
                  out: NDArray[np.void], rows_out: NDArray[np.void]) -> bool:
         """finish()'s records of `points` (compiled route): C^g, its statistics and the rows'
-        diagnostics in one pass (kernels.solution_records) straight into the fields of `out` and
-        `rows_out`, then CE90 and the reference variance's p-value (numpy's and scipy's forms).
-        False, with the records partly written, when some row's W^-1 is not positive definite:
-        finish()'s general form then writes every field of them (and words the error)."""
+        diagnostics with CE90 in one pass (kernels.solution_records) straight into the fields of
+        `out` and `rows_out`, then the reference variance's p-value (scipy's). False, with the
+        records partly written, when some row's W^-1 is not positive definite: finish()'s general
+        form then writes every field of them (and words the error)."""
         s = self.settings
-        horizontal, definite = kernels.solution_records(
+        definite = kernels.solution_records(
             self.linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
-            point, geodetic, ecef, s.step_tolerance, SIGMA_TOLERANCE, accuracy.CE90_CIRCULAR_FACTOR,
-            accuracy.LE90_FACTOR, tuple(out[name] for name in kernels.RECORD_POINT_FIELDS),
+            point, geodetic, ecef, s.step_tolerance, SIGMA_TOLERANCE, accuracy._circular_error_factor(0.9),
+            accuracy.CE90_CIRCULAR_FACTOR, accuracy.LE90_FACTOR,
+            tuple(out[name] for name in kernels.RECORD_POINT_FIELDS),
             tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
         if not definite:
             return False
         dof = 2 * np.diff(starts) - 3
-        whole = len(points) == self.n
-        for name, values in (("ce90", accuracy.ce90_many(horizontal)),
-                             ("reference_variance_p_value", special.gammaincc(0.5 * dof, 0.5 * chi_square))):
-            if whole:
-                out[name] = values
-            else:
-                out[name][points] = values
+        p_value = special.gammaincc(0.5 * dof, 0.5 * chi_square)
+        if len(points) == self.n:
+            out["reference_variance_p_value"] = p_value
+        else:
+            out["reference_variance_p_value"][points] = p_value
         return True
 
     def solve(self, out: NDArray[np.void] | None = None, rows_out: NDArray[np.void] | None = None

@@ -206,7 +206,7 @@ def point_covariances(inverse, gradient, normal, to_solution, jacobian):
     return covariance, step, in_sigmas, covariance_enu, covariance_crs
 
 
-@jit(inline=True)
+@jit(inline=True, ieee_division=True)
 def _row_diagnostics(linearisation, row, c00, c01, c02, c10, c11, c12, c20, c21, c22):
     """:func:`solution_rows` of one row with its point's C^g (by entries): (its W^-1 positive
     definite, the residual v = x - g(X) (2), standardized (2), T, its dof, p-value and redundancy)."""
@@ -270,7 +270,7 @@ def _point_covariance(inverse, gradient, normal, m, jk, c, remaining, rotated, e
 
 
 #: The point fields (POINT_DTYPE's names, in this order) :func:`solution_records` writes.
-RECORD_POINT_FIELDS = ("point", "point_geodetic", "point_ecef", "covariance", "covariance_enu", "sigmas_enu",
+RECORD_POINT_FIELDS = ("point", "point_geodetic", "point_ecef", "covariance", "covariance_enu", "sigmas_enu", "ce90",
                        "ce90_circular", "le90", "chi_square", "dof", "reference_variance", "converged",
                        "remaining_correction", "worst_observation", "worst_statistic", "worst_p_value", "identifiable")
 
@@ -279,28 +279,66 @@ RECORD_POINT_FIELDS = ("point", "point_geodetic", "point_ecef", "covariance", "c
 RECORD_ROW_FIELDS = ("residual", "standardized_residual", "statistic", "statistic_dof", "p_value", "redundancy")
 
 
+@jit(inline=True, ieee_division=True)
+def _ce90_argument(a, b01, b10, c):
+    """:func:`gtsam_mig.estimation.accuracy.ce90_many`'s eigenvalues of one horizontal covariance
+    [[a, b01], [b10, c]], in its operations (numpy's maximum and clip, NaN kept): the argument 2 s - 1
+    of its Chebyshev series (s = sqrt(l1 / l2)) and the scale sqrt(l2)."""
+    b = 0.5 * (b01 + b10)
+    half_gap = np.hypot(0.5 * (a - c), b)
+    low = 0.5 * (a + c) - half_gap
+    l1 = low if (low >= 0.0 or np.isnan(low)) else 0.0
+    l2 = 0.5 * (a + c) + half_gap
+    ratio = l1 / l2
+    if not np.isnan(ratio):
+        ratio = min(max(ratio, 0.0), 1.0)
+    return 2.0 * np.sqrt(ratio) - 1.0, np.sqrt(l2)
+
+
+@jit(inline=True)
+def _chebyshev_series(x, coefficients, out):
+    """numpy's chebval of `coefficients` (3 or more) at every `x` into `out`, in its Clenshaw
+    recursion's operations: for blocks of values at a time (the recursion is a chain of 2 per
+    coefficient; over a block the processor runs the values' chains side by side)."""
+    last = len(coefficients) - 1
+    width = 64
+    c0 = np.empty(width)
+    c1 = np.empty(width)
+    for first in range(0, len(x), width):
+        m = min(width, len(x) - first)
+        for j in range(m):
+            c0[j], c1[j] = coefficients[last - 1], coefficients[last]
+        for i in range(3, last + 2):
+            c = coefficients[last + 1 - i]
+            for j in range(m):
+                previous = c0[j]
+                c0[j] = c - c1[j]
+                c1[j] = previous + c1[j] * (2.0 * x[first + j])
+        for j in range(m):
+            out[first + j] = c0[j] + c1[j] * x[first + j]
+
+
 @jit(ieee_division=True)
 def solution_records(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
-                     point, geodetic, ecef, step_tolerance, sigma_tolerance, circular_factor, linear_factor,
-                     point_fields, row_fields):
+                     point, geodetic, ecef, step_tolerance, sigma_tolerance, ce90_coefficients, circular_factor,
+                     linear_factor, point_fields, row_fields):
     """:func:`point_covariances` and :func:`solution_rows` fused in one pass over the points and
     their rows (rows ``rows[starts[k]:starts[k + 1]]`` of point ``points[k]``), written straight
     into the records: `point_fields` the views ``out[name]`` of :data:`RECORD_POINT_FIELDS`,
     `row_fields` the views ``rows_out[name]`` of :data:`RECORD_ROW_FIELDS` (record ``points[k]``,
     ``rows[q]``), with the numbers finish() gives them from those kernels' results: the solution
-    `point`, `geodetic`, `ecef`; C^g in the CRS and ENU, the ENU sigmas, CE90_circular =
-    `circular_factor` sqrt(tr C_h / 2), LE90 = `linear_factor` sigma_up, chi^2, dof = 2 n - 3, the
+    `point`, `geodetic`, `ecef`; C^g in the CRS and ENU, the ENU sigmas, CE90 (accuracy.ce90_many's
+    numbers, with its Chebyshev `ce90_coefficients`), CE90_circular = `circular_factor` sqrt(tr C_h / 2), LE90 = `linear_factor` sigma_up, chi^2, dof = 2 n - 3, the
     reference variance chi^2 / dof, converged (remaining step <= `step_tolerance` or <=
     `sigma_tolerance` sigmas) and the remaining step, the worst row (chunk index), its T and
     p-value, identifiable (dof > 2); each row's residual, standardized residual, T, dof,
-    p-value and redundancy. Returns the horizontal C^g in ENU (points, 2, 2), for CE90, and
-    whether every C_i is positive definite (if not, the records are partly written and the
-    caller writes them in its general form)."""
-    (o_point, o_geodetic, o_ecef, o_covariance, o_enu, o_sigmas, o_circular, o_linear, o_chi_square, o_dof,
+    p-value and redundancy. Returns whether every C_i is positive definite (if not, the records
+    are partly written and the caller writes them in its general form)."""
+    (o_point, o_geodetic, o_ecef, o_covariance, o_enu, o_sigmas, o_ce90, o_circular, o_linear, o_chi_square, o_dof,
      o_variance, o_converged, o_remaining, o_worst, o_worst_statistic, o_worst_p_value, o_identifiable) = point_fields
     r_residual, r_standardized, r_statistic, r_dof, r_p_value, r_redundancy = row_fields
     n = len(points)
-    horizontal = np.empty((n, 2, 2))
+    argument, scale = np.empty(n), np.empty(n)  # of each point's CE90 series, summed for all at the end
     c = np.empty((3, 3))
     remaining = np.empty(3)
     rotated = np.empty((3, 3))
@@ -314,8 +352,7 @@ def solution_records(linearisation, rows, starts, points, inverse, gradient, nor
                                             remaining, rotated, e, mapped, o_covariance[k])
         for i in range(3):
             o_sigmas[k, i] = np.sqrt(e[i, i])
-        horizontal[p, 0, 0], horizontal[p, 0, 1], horizontal[p, 1, 0], horizontal[p, 1, 1] = (
-            e[0, 0], e[0, 1], e[1, 0], e[1, 1])
+        argument[p], scale[p] = _ce90_argument(e[0, 0], e[0, 1], e[1, 0], e[1, 1])
         o_circular[k] = circular_factor * np.sqrt(0.5 * (e[0, 0] + e[1, 1]))
         o_linear[k] = linear_factor * np.sqrt(e[2, 2])
         dof = 2 * (starts[p + 1] - starts[p]) - 3
@@ -330,13 +367,17 @@ def solution_records(linearisation, rows, starts, points, inverse, gradient, nor
             ok, x0, x1, s0, s1, t, t_dof, t_p_value, redundancy = _row_diagnostics(
                 linearisation, row, c00, c01, c02, c10, c11, c12, c20, c21, c22)
             if not ok:
-                return horizontal, False
+                return False
             r_residual[row, 0], r_residual[row, 1], r_standardized[row, 0], r_standardized[row, 1] = x0, x1, s0, s1
             r_statistic[row], r_dof[row], r_p_value[row], r_redundancy[row] = t, t_dof, t_p_value, redundancy
             if q == starts[p] or t > largest:  # the first of the largest (a NaN first stays)
                 largest, worst, worst_p_value = t, q, t_p_value
         o_worst[k], o_worst_statistic[k], o_worst_p_value[k] = rows[worst], largest, worst_p_value
-    return horizontal, True
+    series = np.empty(n)
+    _chebyshev_series(argument, ce90_coefficients, series)
+    for p in range(n):
+        o_ce90[points[p]] = scale[p] * series[p]
+    return True
 
 
 @jit
