@@ -1,13 +1,15 @@
 """The compiled route's fused finish() (kernels.solution_records) gives the numbers of the kernels
-and numpy statements it replaces (CE90's accuracy.ce90_many among them), bit for bit.
+and numpy statements it replaces.
 
 finish() writes the covariances, statistics and row diagnostics of the compiled route in one
-pass straight into the records; its general form (kernels.point_covariances, kernels.solution_rows
-and numpy copies into the records) stays as the fallback for a W^-1 that is not positive
-definite. Here the fused kernel is held to those kernels on random inputs, and whole batches --
-ragged, failing points, rejections, points whose condition number needs the eigenvalues, a UTM
-result frame (pyproj's solution frames) -- to the general form, every field of every record
-identical.
+pass straight into the records; its general form (kernels.point_covariances, numpy copies into
+the records and snooping.block_statistics) stays as the fallback for a W^-1 that is not positive
+definite. Here the fused kernel is held to those forms on random inputs -- bit for bit where
+they are the same operations (C^g and all that follows from it, CE90 as accuracy.ce90_many, the
+residuals), to rounding where numpy's statistics are a different sum -- and whole batches
+(ragged, failing points, rejections, points whose condition number needs the eigenvalues, a UTM
+result frame: pyproj's solution frames) to the general form. (Bit for bit against the compiled
+route of main, 10e1c45: /work/notes/fusedfinish_README.md.)
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import pytest
 
 pytest.importorskip("numba")
 
-from gtsam_mig.estimation import accuracy
+from gtsam_mig.estimation import accuracy, snooping
 from gtsam_mig.estimation.batch import BatchObservations, chunk, geoposition_many, kernels
 from gtsam_mig.estimation.batch.results import OBSERVATION_DTYPE, POINT_DTYPE
 from gtsam_mig.estimation.mig import SIGMA_TOLERANCE
@@ -48,13 +50,13 @@ def random_chunk(rng: np.random.Generator, n_points: int = 60):
     return linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian
 
 
-def general_form(linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian, step_tolerance):
-    """finish()'s general form for the compiled route: the kernels and numpy statements of its records."""
+def general_form(linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian,
+                 step_tolerance):
+    """finish()'s general form of the records: kernels.point_covariances and finish()'s numpy
+    statements, and the rows' statistics by snooping.block_statistics' numpy form, with B C^g B'
+    and the standardized residuals summed in _row_diagnostics' order."""
     covariance, step, in_sigmas, covariance_enu, covariance_crs = kernels.point_covariances(
         inverse, gradient, normal, to_solution, jacobian)
-    residuals, standardized, statistic, statistic_dof, p_value, redundancy, worst, definite = kernels.solution_rows(
-        linearisation, rows, starts, covariance)
-    assert definite
     horizontal = covariance_enu[:, :2, :2]
     dof = 2 * np.diff(starts) - 3
     points = {
@@ -64,12 +66,31 @@ def general_form(linearisation, rows, starts, inverse, gradient, normal, chi_squ
         "le90": accuracy.LE90_FACTOR * np.sqrt(covariance_enu[:, 2, 2]), "chi_square": chi_square, "dof": dof,
         "reference_variance": chi_square / dof,
         "converged": (step <= step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE), "remaining_correction": step,
-        "worst_observation": rows[worst], "worst_statistic": statistic[worst], "worst_p_value": p_value[worst],
         "identifiable": dof > 2,
     }
-    observations = {"residual": residuals, "standardized_residual": standardized, "statistic": statistic,
-                    "statistic_dof": statistic_dof, "p_value": p_value, "redundancy": redundancy}
+    w = linearisation[rows]
+    b, image_covariance = w[:, 2:8].reshape(-1, 2, 3), w[:, 8:12].reshape(-1, 2, 2)
+    c = covariance[np.repeat(np.arange(len(inverse)), np.diff(starts))]
+    u = [[b[:, i, 0] * c[:, 0, j] + b[:, i, 1] * c[:, 1, j] + b[:, i, 2] * c[:, 2, j] for j in range(3)]
+         for i in range(2)]  # B C^g, then (B C^g) B'
+    explained = np.stack([np.stack([u[i][0] * b[:, k, 0] + u[i][1] * b[:, k, 1] + u[i][2] * b[:, k, 2]
+                                    for k in range(2)], axis=1) for i in range(2)], axis=1)
+    residuals = -w[:, :2]
+    diagonal, explained_diagonal = (np.diagonal(a, axis1=1, axis2=2) for a in (image_covariance, explained))
+    standardized = residuals / np.sqrt(np.maximum(diagonal - explained_diagonal, 1e-15 * diagonal))
+    statistics = snooping.block_statistics(residuals, image_covariance, explained)
+    worst = np.array([starts[k] + np.argmax(statistics.statistic[starts[k]:starts[k + 1]])
+                      for k in range(len(inverse))])
+    points.update(worst_observation=rows[worst], worst_statistic=statistics.statistic[worst],
+                  worst_p_value=statistics.p_value[worst])
+    observations = {"residual": residuals, "standardized_residual": standardized, "statistic": statistics.statistic,
+                    "statistic_dof": statistics.dof, "p_value": statistics.p_value,
+                    "redundancy": statistics.redundancy}
     return points, observations
+
+
+#: Fields that numpy's statistics give to rounding (a different sum), not bit for bit.
+ROUNDED = {"statistic", "p_value", "redundancy", "worst_statistic", "worst_p_value"}
 
 
 def fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
@@ -81,7 +102,8 @@ def fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_sq
         tuple(out[name] for name in kernels.RECORD_POINT_FIELDS), tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
 
 
-def test_solution_records_are_the_general_forms_numbers_bit_for_bit():
+def test_solution_records_are_the_general_forms_numbers(monkeypatch):
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")  # block_statistics' numpy form (the kernels run compiled)
     rng = np.random.default_rng(11)
     linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian = random_chunk(rng)
     n = len(inverse)
@@ -97,12 +119,15 @@ def test_solution_records_are_the_general_forms_numbers_bit_for_bit():
         linearisation, rows, starts, inverse, gradient, normal, chi_square, to_solution, jacobian, step_tolerance)
     for name, values in zip(("point", "point_geodetic", "point_ecef"), solution):
         assert np.array_equal(out[name][points], values), name
-    for name, values in expected_points.items():
-        assert np.array_equal(out[name][points], values.astype(out.dtype[name].base)), name
-    for name, values in expected_rows.items():
-        assert np.array_equal(rows_out[name][rows], values.astype(rows_out.dtype[name].base)), name
+    for records, expected in ((out[points], expected_points), (rows_out[rows], expected_rows)):
+        for name, values in expected.items():
+            if name in ROUNDED:
+                np.testing.assert_allclose(records[name], values, rtol=1e-12, atol=1e-14, err_msg=name)
+            else:
+                assert np.array_equal(records[name], values.astype(records.dtype[name].base)), name
     assert 0 < out["converged"][points].sum() < n  # both outcomes of the convergence test were taken
     assert len(np.unique(out["worst_observation"][points] - rows[starts[:-1]])) > 1
+    assert set(rows_out["statistic_dof"][rows]) == {0, 1, 2}  # each of the p-value's closed forms
     # the records of other points and rows are left as they were
     others = np.setdiff1d(np.arange(n + 9), points)
     assert not np.any(out[others].view(np.uint8))
@@ -172,19 +197,25 @@ def fused_and_general(monkeypatch, batch, **options):
     return fast, general
 
 
-def assert_identical(a, b) -> None:
+def assert_same(fast, general) -> None:
+    """Every field of every record identical, but for the rows' statistics (numpy's in the general
+    form: to rounding) and what follows from them."""
     for table in ("points", "observations"):
-        x, y = getattr(a, table), getattr(b, table)
+        x, y = getattr(fast, table), getattr(general, table)
         for name in x.dtype.names:
-            assert np.array_equal(x[name], y[name], equal_nan=x.dtype[name].base.kind == "f"), (table, name)
-    assert a.errors == b.errors
+            if name in ROUNDED | {"standardized_residual"}:  # the general form sums B C^g B' by stacked.matmul
+                assert np.array_equal(np.isnan(x[name]), np.isnan(y[name])), name
+                np.testing.assert_allclose(x[name], y[name], rtol=1e-10, atol=1e-12, err_msg=name)
+            else:
+                assert np.array_equal(x[name], y[name], equal_nan=x.dtype[name].base.kind == "f"), (table, name)
+    assert fast.errors == general.errors
 
 
 @pytest.mark.parametrize("options", [{"chunk_size": 16}, {"max_rejections": 2}, {}], ids=["chunks", "rejections", "one"])
-def test_fused_finish_is_the_general_form_bit_for_bit(monkeypatch, ragged, options):
+def test_fused_finish_is_the_general_form(monkeypatch, ragged, options):
     fast, general = fused_and_general(monkeypatch, ragged, **options)
     assert set(fast.points["status"]) > {"ok"}
-    assert_identical(fast, general)
+    assert_same(fast, general)
 
 
 def test_fused_finish_with_points_that_need_their_eigenvalues(monkeypatch, ragged):
@@ -200,7 +231,7 @@ def test_fused_finish_with_points_that_need_their_eigenvalues(monkeypatch, ragge
     fast, general = fused_and_general(monkeypatch, ragged, max_condition=limit)
     degenerate = fast.points["status"] == "DegenerateGeometryError"
     assert degenerate.sum() > ok.sum() // 4 and fast.ok.sum() > ok.sum() // 4
-    assert_identical(fast, general)
+    assert_same(fast, general)
 
 
 def test_fused_finish_in_utm(monkeypatch, testbed):
@@ -216,4 +247,4 @@ def test_fused_finish_in_utm(monkeypatch, testbed):
                               np.array([observations[j].measurement for j in image]), np.zeros((len(image), 2, 2)))
     fast, general = fused_and_general(monkeypatch, batch)
     assert np.all(fast.ok)
-    assert_identical(fast, general)
+    assert_same(fast, general)

@@ -682,16 +682,14 @@ class _ChunkSolver:
         if compiled.enabled() and self._records(points, rows, starts, inverse, gradient, normal, chi_square, to_solution,
                                                 jacobian, point, geodetic, ecef, out, rows_out):
             return
+        # The numpy route, and the compiled one's where some W^-1 is not positive definite (its
+        # rows' statistics then from block_statistics, which words the error).
         covariance, step, in_sigmas, covariance_enu, covariance_crs = (
             kernels.point_covariances if compiled.enabled() else point_covariances
         )(inverse, gradient, normal, to_solution, jacobian)
 
         n_images = np.diff(starts)
         owner = np.repeat(np.arange(len(points)), n_images)
-        fused = None
-        if compiled.enabled():
-            residuals, standardized, *fused, definite = kernels.solution_rows(self.linearisation, rows, starts, covariance)
-            fused = fused if definite else None
         statistics = None
         in_chunk_order = columns is None or not self.layout.image_major
         if columns is not None:  # in blocks of points (_blocks), into arrays in stored order
@@ -730,9 +728,7 @@ class _ChunkSolver:
                                                   redundancy=redundancy, in_fit=np.ones(m, dtype=bool))
             if in_chunk_order:
                 residuals, standardized = residuals.T, standardized.T
-        if fused is not None:
-            statistic, statistic_dof, p_value, redundancy, worst = fused
-        elif not in_chunk_order:  # image-major (k, points): each point's worst row along the first axis
+        if not in_chunk_order:  # image-major (k, points): each point's worst row along the first axis
             by_image = self.layout.by_image(statistic[None])[0]
             # the first of a point's rows with its largest statistic (as the chunk-order route picks it)
             worst = starts[:-1] + np.argmax(by_image == by_image.max(axis=0), axis=0)

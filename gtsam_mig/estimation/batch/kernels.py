@@ -150,43 +150,6 @@ def moved_normal_equations(linearisation, rows, starts, shift):
     return normal, gradient, chi_square
 
 
-@jit(ieee_division=True)
-def solution_rows(linearisation, rows, starts, covariance):
-    """What finish() reports per row: the residual v = x - g(X), standardised by
-    sqrt(diag(C_i - B_i C^g B_i')) (floored at 1e-15 diag(C_i); C_i = W_i^-1, B_i C^g B_i' the
-    explained covariance, eq 6, C^g = covariance[k] of the row's point), and the block's
-    data-snooping statistic with Q_v = C_i - B_i C^g B_i'
-    (:func:`gtsam_mig.estimation.snooping.block_statistics` of in-fit 2x2 blocks, fused: T, its
-    degrees of freedom, p-value and redundancy tr(Q~)); per point, the position (in `rows`) of
-    its row with the largest T, the first of equals. The last value is False when some C_i is
-    not positive definite (the statistics are then not set: the caller asks block_statistics,
-    which refuses it in its own words).
-    """
-    m = len(rows)
-    residual = np.empty((m, 2))
-    standardized = np.empty((m, 2))
-    statistic = np.empty(m)
-    dof = np.empty(m, dtype=np.intp)
-    p_value = np.empty(m)
-    redundancy = np.empty(m)
-    worst = np.empty(len(starts) - 1, dtype=np.intp)
-    definite = True
-    for p in range(len(starts) - 1):
-        c00, c01, c02 = covariance[p, 0, 0], covariance[p, 0, 1], covariance[p, 0, 2]
-        c10, c11, c12 = covariance[p, 1, 0], covariance[p, 1, 1], covariance[p, 1, 2]
-        c20, c21, c22 = covariance[p, 2, 0], covariance[p, 2, 1], covariance[p, 2, 2]
-        largest, worst[p] = 0.0, starts[p]
-        for q in range(starts[p], starts[p + 1]):
-            # entry by entry: a view per row costs ~10% of the loop
-            (ok, residual[q, 0], residual[q, 1], standardized[q, 0], standardized[q, 1], t, dof[q], p_value[q],
-             redundancy[q]) = _row_diagnostics(linearisation, rows[q], c00, c01, c02, c10, c11, c12, c20, c21, c22)
-            statistic[q] = t
-            definite = definite and ok
-            if q == starts[p] or t > largest:  # the first of the largest (a NaN first stays)
-                largest, worst[p] = t, q
-    return residual, standardized, statistic, dof, p_value, redundancy, worst, definite
-
-
 @jit
 def point_covariances(inverse, gradient, normal, to_solution, jacobian):
     """:func:`gtsam_mig.estimation.batch.closed_form.point_covariances` in one loop over the points."""
@@ -208,8 +171,12 @@ def point_covariances(inverse, gradient, normal, to_solution, jacobian):
 
 @jit(inline=True, ieee_division=True)
 def _row_diagnostics(linearisation, row, c00, c01, c02, c10, c11, c12, c20, c21, c22):
-    """:func:`solution_rows` of one row with its point's C^g (by entries): (its W^-1 positive
-    definite, the residual v = x - g(X) (2), standardized (2), T, its dof, p-value and redundancy)."""
+    """What finish() reports of one row from its linearisation and its point's C^g (by entries):
+    whether its C_i = W_i^-1 is positive definite; the residual v = x - g(X), standardised by
+    sqrt(diag(C_i - B_i C^g B_i')) (floored at 1e-15 diag(C_i); B_i C^g B_i' the explained
+    covariance, eq 6); and the block's data-snooping statistic with Q_v = C_i - B_i C^g B_i'
+    (:func:`gtsam_mig.estimation.snooping.block_statistics` of an in-fit 2x2 block, fused: T, its
+    degrees of freedom, p-value and redundancy tr(Q~); 0 when C_i is not positive definite)."""
     w2, w3, w4 = linearisation[row, 2], linearisation[row, 3], linearisation[row, 4]
     w5, w6, w7 = linearisation[row, 5], linearisation[row, 6], linearisation[row, 7]
     w8, w9 = linearisation[row, 8], linearisation[row, 9]
@@ -322,18 +289,19 @@ def _chebyshev_series(x, coefficients, out):
 def solution_records(linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
                      point, geodetic, ecef, step_tolerance, sigma_tolerance, ce90_coefficients, circular_factor,
                      linear_factor, point_fields, row_fields):
-    """:func:`point_covariances` and :func:`solution_rows` fused in one pass over the points and
-    their rows (rows ``rows[starts[k]:starts[k + 1]]`` of point ``points[k]``), written straight
-    into the records: `point_fields` the views ``out[name]`` of :data:`RECORD_POINT_FIELDS`,
-    `row_fields` the views ``rows_out[name]`` of :data:`RECORD_ROW_FIELDS` (record ``points[k]``,
-    ``rows[q]``), with the numbers finish() gives them from those kernels' results: the solution
-    `point`, `geodetic`, `ecef`; C^g in the CRS and ENU, the ENU sigmas, CE90 (accuracy.ce90_many's
-    numbers, with its Chebyshev `ce90_coefficients`), CE90_circular = `circular_factor` sqrt(tr C_h / 2), LE90 = `linear_factor` sigma_up, chi^2, dof = 2 n - 3, the
-    reference variance chi^2 / dof, converged (remaining step <= `step_tolerance` or <=
-    `sigma_tolerance` sigmas) and the remaining step, the worst row (chunk index), its T and
-    p-value, identifiable (dof > 2); each row's residual, standardized residual, T, dof,
-    p-value and redundancy. Returns whether every C_i is positive definite (if not, the records
-    are partly written and the caller writes them in its general form)."""
+    """What finish() reports of points ``points[k]`` (rows ``rows[starts[k]:starts[k + 1]]``) at
+    their solutions, in one pass over the points and their rows, written straight into the
+    records: `point_fields` the views ``out[name]`` of :data:`RECORD_POINT_FIELDS`, `row_fields`
+    the views ``rows_out[name]`` of :data:`RECORD_ROW_FIELDS` (record ``points[k]``, ``rows[q]``).
+    Per point: the solution `point`, `geodetic`, `ecef`; :func:`point_covariances`' C^g in the
+    CRS and in ENU; the ENU sigmas; CE90 (accuracy.ce90_many's numbers, with its Chebyshev
+    `ce90_coefficients`), CE90_circular = `circular_factor` sqrt(tr C_h / 2), LE90 =
+    `linear_factor` sigma_up; chi^2, dof = 2 n - 3, the reference variance chi^2 / dof; converged
+    (remaining step <= `step_tolerance` m or <= `sigma_tolerance` sigmas) and the remaining step;
+    its row with the largest T (the first of equals; its chunk index), that T and its p-value;
+    identifiable (dof > 2). Per row, :func:`_row_diagnostics`: the residual, standardized
+    residual, T, its dof, p-value and redundancy. Returns whether every C_i is positive definite
+    (if not, the records are partly written and the caller writes them in its general form)."""
     (o_point, o_geodetic, o_ecef, o_covariance, o_enu, o_sigmas, o_ce90, o_circular, o_linear, o_chi_square, o_dof,
      o_variance, o_converged, o_remaining, o_worst, o_worst_statistic, o_worst_p_value, o_identifiable) = point_fields
     r_residual, r_standardized, r_statistic, r_dof, r_p_value, r_redundancy = row_fields
