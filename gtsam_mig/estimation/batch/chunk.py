@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
+from functools import cached_property, partial
 from typing import Any
 
 import numpy as np
@@ -119,6 +119,20 @@ class _Failures:
                 self.alive[k] = False
                 self.status[k] = kind.__name__
                 self.messages[int(k)] = message if message is not None else str(error)
+
+
+class _Deferred:
+    """Failures kept (the calls to :meth:`_Failures.add`), to be recorded later in their order."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def add(self, *call) -> None:
+        self.calls.append(call)
+
+    def replay(self, failures: _Failures) -> None:
+        for call in self.calls:
+            failures.add(*call)
 
 
 def _guarded(evaluate: Callable[[slice | NDArray[np.intp]], Any], count: int, failures: _Failures,
@@ -268,14 +282,25 @@ class _ChunkSolver:
     def evaluate(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp]) -> NDArray[np.intp]:
         """Linearise the rows of `points` (ascending) at ENU points `enu` (len(points), 3) of
         their frames, into the row arrays; returns the points that evaluated."""
-        grounds = self._grounds(frames, enu, points)
+        return self.linearise(frames, enu, points)[0]
+
+    def linearise(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp],
+                  into: tuple[NDArray[np.float64], ...] | None = None,
+                  grounds: list[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
+                  ) -> tuple[NDArray[np.intp], bool]:
+        """:meth:`evaluate` (`grounds`: :meth:`_grounds` of `enu` where known), and whether the
+        compiled route summed the points' :meth:`normal_equations` (N, B'W f, r'Wr) into `into`
+        (arrays by chunk index) in the pass that stored the rows (where every row of every point
+        evaluated)."""
+        grounds = self._grounds(frames, enu, points) if grounds is None else grounds
         if grounds is None:
             alive = self.failures.alive[points]
-            return self.evaluate(frames, enu[alive], points[alive]) if alive.any() else points[:0]
+            return self.linearise(frames, enu[alive], points[alive], into) if alive.any() else (points[:0], False)
         every = len(points) == self.n  # all points, in order: each row's point is its own position
         if not every:
             position = np.full(self.n, -1)
             position[points] = np.arange(len(points))
+        projected = []  # compiled route: each sensor's evaluations, stored once all sensors evaluated
         for j, rows in enumerate(self.rows_by_sensor):
             which = self.points_by_sensor[j]
             if not every:
@@ -296,14 +321,11 @@ class _ChunkSolver:
             def point_of(sub: NDArray[np.intp], rows=rows) -> NDArray[np.intp]:
                 return self.row_point[rows[sub]]
 
+            if compiled.enabled():  # the sensor's failures kept, to be recorded in the order the rows are stored
+                raised = _Deferred()
+                projected.append((j, rows, which, _guarded(project, len(rows), raised, point_of), raised))
+                continue
             for sub, projection in _guarded(project, len(rows), self.failures, point_of):
-                if compiled.enabled():
-                    definite = kernels.store_rows(
-                        self.linearisation, rows[sub], projection.image, self.chunk.measurements,
-                        projection.ground_partials, jacobian, which[sub], projection.sensor_partials,
-                        self.parameter_covariances[j], self.chunk.measurement_covariances)
-                    self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
-                    continue
                 if jacobian.ndim == 3:  # by column (9, points), once per evaluation for all its sensors
                     jacobian = np.ascontiguousarray(jacobian.reshape(-1, 9).T)
                     grounds[self.frame_of_sensor[j]] = ground, jacobian
@@ -316,8 +338,51 @@ class _ChunkSolver:
                 known = self.shared_covariances.get(j, shared)
                 alike = shared is not None and known is not None and np.array_equal(known, shared)
                 self.shared_covariances[j] = known if alike else None
+        summed = compiled.enabled() and self._store_compiled(projected, grounds, points, into)
         self.linearised_at[points] = enu
-        return self.alive(points)
+        return self.alive(points), summed
+
+    def _store_compiled(self, projected: list, grounds: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+                        points: NDArray[np.intp], into: tuple[NDArray[np.float64], ...] | None) -> bool:
+        """Store the sensors' evaluations `projected` (compiled route; :meth:`linearise`): where every
+        sensor evaluated all its rows, in one pass over the rows with their points' normal
+        equations into `into` where given (kernels.linearise_rows, where each point's rows are in
+        the order of their images, as it sums them); else (or where some W^-1 is not positive
+        definite) sensor by sensor, each sensor's failures recorded before its refused rows, as
+        the sensors were evaluated. Returns whether the normal equations are in `into`."""
+        if self._in_image_order and all(not raised.calls for *_, raised in projected):
+            by_sensor = [(np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
+                          np.empty((0, 2, 0)))] * len(self.sensors)
+            for j, rows, which, ((_, projection),), _ in projected:
+                by_sensor[j] = (rows, which, *(np.ascontiguousarray(a, dtype=float) for a in (
+                    projection.image, projection.ground_partials, projection.sensor_partials)))
+            rows, which, images, ground_partials, sensor_partials = (tuple(a) for a in zip(*by_sensor))
+            summing = into is not None
+            into = into if summing else (np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0))
+            if kernels.linearise_rows(
+                    self.linearisation, rows, which, images, ground_partials, sensor_partials,
+                    tuple(np.ascontiguousarray(c) for c in self.parameter_covariances),
+                    np.array(self.frame_of_sensor, dtype=np.intp),
+                    tuple(np.ascontiguousarray(jacobian, dtype=float) for _, jacobian in grounds),
+                    self.chunk.measurements, self.chunk.measurement_covariances,
+                    tuple(np.empty(len(r), dtype=np.bool_) for r in rows), *into, points if summing else points[:0]):
+                return summing
+        for j, rows, which, evaluations, raised in projected:
+            raised.replay(self.failures)
+            jacobian = grounds[self.frame_of_sensor[j]][1]
+            for sub, projection in evaluations:
+                definite = kernels.store_rows(
+                    self.linearisation, rows[sub], projection.image, self.chunk.measurements,
+                    projection.ground_partials, jacobian, which[sub], projection.sensor_partials,
+                    self.parameter_covariances[j], self.chunk.measurement_covariances)
+                self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
+        return False
+
+    @cached_property
+    def _in_image_order(self) -> bool:
+        """Whether each point's rows come in the order of their images (kernels.linearise_rows)."""
+        index, point = self.chunk.image_index, self.row_point
+        return not np.any((index[1:] < index[:-1]) & (point[1:] == point[:-1]))
 
     def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]):
         """Move the stored linearisation of `points` by `shift` (ENU, m) to first order,
@@ -505,23 +570,26 @@ class _ChunkSolver:
         """X <- X + Delta (eq 4) until Delta is negligible, halving steps that increase the error."""
         s = self.settings
         points = np.nonzero(self.failures.alive)[0]
-        points = self.evaluate(frames, x[points], points)
-        self.current[points] = True
         # The normal equations of each point's stored linearisation, formed once after each
         # evaluation: their sum r'Wr is the error that accepts or rejects the step, and an
-        # accepted point's next step starts from them (one pass over the rows, not two).
+        # accepted point's next step starts from them (one pass over the rows, not two; the
+        # compiled route sums them where it stores the rows, into these arrays).
         normals, gradients, chi_squares = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros(self.n)
         if not compiled.enabled():  # by entry, as the numpy closed forms read them (_normal_matrices)
             normals, gradients = np.zeros((9, self.n)).T.reshape(-1, 3, 3), np.zeros((3, self.n)).T
+        into = normals, gradients, chi_squares
+        points, summed = self.linearise(frames, x[points], points, into)
+        self.current[points] = True
 
-        def linearised(evaluated: NDArray[np.intp]) -> None:
-            normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
+        def linearised(evaluated: NDArray[np.intp], summed: bool) -> None:
+            if not summed:
+                normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
 
         def of(values: NDArray[np.float64], points: NDArray[np.intp]) -> NDArray[np.float64]:
             """`values` of `points` (ascending): themselves for all points."""
             return values if len(points) == self.n else values[points]
 
-        linearised(points)
+        linearised(points, summed)
         error = np.zeros(self.n)
         error[points] = 0.5 * chi_squares[points]
         while len(points):
@@ -547,13 +615,13 @@ class _ChunkSolver:
                 if not len(trial):
                     break
                 candidate = x[trial] + trial_delta
-                survivors = self.evaluate(frames, candidate, trial)
+                survivors, summed = self.linearise(frames, candidate, trial, into)
                 self.current[trial] = False
                 keep = np.isin(trial, survivors)
                 trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
                 if not len(trial):
                     break
-                linearised(trial)
+                linearised(trial, summed)
                 candidate_error = 0.5 * chi_squares[trial]
                 accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
                 x[trial[accept]] = candidate[accept]

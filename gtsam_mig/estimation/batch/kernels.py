@@ -37,67 +37,10 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
     jacobian[which[i]] (d(image)/d(sensor frame) times d(sensor frame)/d(ENU));
     W^-1 = C_m + A C_p A' (eq 3) with A = sensor_partials[i]; L the lower Cholesky factor of W^-1.
     """
-    k = sensor_partials.shape[2]
     definite = np.empty(len(rows), dtype=np.bool_)
-    out = linearisation  # indexed entry by entry: a view per row (out[row], jacobian[p]) costs ~10% of the loop
-    for i in range(len(rows)):
-        row, p = rows[i], which[i]
-        r0 = image[i, 0] - measurements[row, 0]
-        r1 = image[i, 1] - measurements[row, 1]
-        g00, g01, g02 = ground_partials[i, 0, 0], ground_partials[i, 0, 1], ground_partials[i, 0, 2]
-        g10, g11, g12 = ground_partials[i, 1, 0], ground_partials[i, 1, 1], ground_partials[i, 1, 2]
-        j00, j01, j02 = jacobian[p, 0, 0], jacobian[p, 0, 1], jacobian[p, 0, 2]
-        j10, j11, j12 = jacobian[p, 1, 0], jacobian[p, 1, 1], jacobian[p, 1, 2]
-        j20, j21, j22 = jacobian[p, 2, 0], jacobian[p, 2, 1], jacobian[p, 2, 2]
-        b0 = g00 * j00 + g01 * j10 + g02 * j20  # B's rows, in scalars
-        b1 = g00 * j01 + g01 * j11 + g02 * j21
-        b2 = g00 * j02 + g01 * j12 + g02 * j22
-        b3 = g10 * j00 + g11 * j10 + g12 * j20
-        b4 = g10 * j01 + g11 * j11 + g12 * j21
-        b5 = g10 * j02 + g11 * j12 + g12 * j22
-        s11 = measurement_covariances[row, 0, 0]
-        s12 = measurement_covariances[row, 0, 1]
-        s21 = measurement_covariances[row, 1, 0]
-        s22 = measurement_covariances[row, 1, 1]
-        if k:
-            p11 = p12 = p21 = p22 = 0.0
-            for m in range(k):
-                ac0 = 0.0
-                ac1 = 0.0
-                for n in range(k):
-                    ac0 += sensor_partials[i, 0, n] * parameter_covariance[n, m]
-                    ac1 += sensor_partials[i, 1, n] * parameter_covariance[n, m]
-                p11 += ac0 * sensor_partials[i, 0, m]
-                p12 += ac0 * sensor_partials[i, 1, m]
-                p21 += ac1 * sensor_partials[i, 0, m]
-                p22 += ac1 * sensor_partials[i, 1, m]
-            s11 += p11
-            s12 += p12
-            s21 += p21
-            s22 += p22
-        inv_a, inv_c, b21 = 0.0, 0.0, 0.0
-        ok = s11 > 0.0
-        if ok:
-            a11 = np.sqrt(s11)
-            b21 = s21 / a11
-            c2 = s22 - b21 * b21
-            ok = c2 > 1e-12 * abs(s22)
-            if ok:
-                inv_a = 1.0 / a11
-                inv_c = 1.0 / np.sqrt(c2)
-            else:
-                b21 = 0.0
-        definite[i] = ok
-        first = r0 * inv_a
-        t0, t1, t2 = b0 * inv_a, b1 * inv_a, b2 * inv_a
-        out[row, 0], out[row, 1] = r0, r1
-        out[row, 2], out[row, 3], out[row, 4], out[row, 5], out[row, 6], out[row, 7] = b0, b1, b2, b3, b4, b5
-        out[row, 8], out[row, 9], out[row, 10], out[row, 11] = s11, s12, s21, s22
-        out[row, 12] = first
-        out[row, 13] = (r1 - b21 * first) * inv_c
-        out[row, 14], out[row, 15], out[row, 16] = t0, t1, t2
-        out[row, 17], out[row, 18] = (b3 - b21 * t0) * inv_c, (b4 - b21 * t1) * inv_c
-        out[row, 19] = (b5 - b21 * t2) * inv_c
+    linearise_rows(linearisation, (rows,), (which,), (image,), (ground_partials,), (sensor_partials,),
+                   (parameter_covariance,), np.zeros(1, dtype=np.intp), (jacobian,), measurements, measurement_covariances,
+                   (definite,), np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.intp))
     return definite
 
 
@@ -484,6 +427,114 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
         in_sigmas = np.sqrt(max(0.0, 2.0 * drop))
         kind[k] = 1 if (length[k] <= step_tolerance or in_sigmas <= sigma_tolerance) else 0
     return delta, kind
+
+
+@jit(ieee_division=True)
+def linearise_rows(linearisation, sensor_rows, positions, images, sensor_ground_partials, sensor_sensor_partials,
+                   parameter_covariances, frame_of_sensor, jacobians, measurements, measurement_covariances,
+                   definite_rows, normal, gradient, chi_square, slots):
+    """:func:`store_rows` of sensor after sensor j (tuples, one entry per sensor: its rows, their
+    points' positions, its projections, C_p and the rows' definiteness to fill;
+    d(sensor frame)/d(ENU) ``jacobians[frame_of_sensor[j]]``); and, unless `slots` is empty, the
+    points' :func:`normal_equations` summed while the rows are stored (in its order where each
+    point's rows come in the order of their images) into ``normal[slots[p]]``, ``gradient[slots[p]]``
+    and ``chi_square[slots[p]]`` for the point at position p (no temporaries: a fresh array's
+    pages cost more than the sums). Returns whether every W^-1 is positive definite."""
+    summing = len(slots) > 0
+    for p in range(len(slots)):
+        at = slots[p]
+        gradient[at, 0] = gradient[at, 1] = gradient[at, 2] = chi_square[at] = 0.0
+        normal[at, 0, 0] = normal[at, 0, 1] = normal[at, 0, 2] = normal[at, 1, 1] = normal[at, 1, 2] = 0.0
+        normal[at, 2, 2] = 0.0
+    all_definite = True
+    out = linearisation  # indexed entry by entry: a view per row (out[row], jacobian[p]) costs ~10% of the loop
+    for j in range(len(sensor_rows)):  # each sensor's arrays taken once (a tuple item per row costs ~2x the loop)
+        rows, which, image, ground_partials = sensor_rows[j], positions[j], images[j], sensor_ground_partials[j]
+        sensor_partials, parameter_covariance = sensor_sensor_partials[j], parameter_covariances[j]
+        jacobian, definite = jacobians[frame_of_sensor[j]], definite_rows[j]
+        k = sensor_partials.shape[2]
+        f11 = f21 = f22 = np.nan  # the factor's W^-1 entries (none yet: NaN equals nothing)
+        ok, inv_a, inv_c, b21 = False, 0.0, 0.0, 0.0
+        for i in range(len(rows)):
+            row, p = rows[i], which[i]
+            r0 = image[i, 0] - measurements[row, 0]
+            r1 = image[i, 1] - measurements[row, 1]
+            g00, g01, g02 = ground_partials[i, 0, 0], ground_partials[i, 0, 1], ground_partials[i, 0, 2]
+            g10, g11, g12 = ground_partials[i, 1, 0], ground_partials[i, 1, 1], ground_partials[i, 1, 2]
+            j00, j01, j02 = jacobian[p, 0, 0], jacobian[p, 0, 1], jacobian[p, 0, 2]
+            j10, j11, j12 = jacobian[p, 1, 0], jacobian[p, 1, 1], jacobian[p, 1, 2]
+            j20, j21, j22 = jacobian[p, 2, 0], jacobian[p, 2, 1], jacobian[p, 2, 2]
+            b0 = g00 * j00 + g01 * j10 + g02 * j20  # B's rows, in scalars
+            b1 = g00 * j01 + g01 * j11 + g02 * j21
+            b2 = g00 * j02 + g01 * j12 + g02 * j22
+            b3 = g10 * j00 + g11 * j10 + g12 * j20
+            b4 = g10 * j01 + g11 * j11 + g12 * j21
+            b5 = g10 * j02 + g11 * j12 + g12 * j22
+            s11 = measurement_covariances[row, 0, 0]
+            s12 = measurement_covariances[row, 0, 1]
+            s21 = measurement_covariances[row, 1, 0]
+            s22 = measurement_covariances[row, 1, 1]
+            if k:
+                p11 = p12 = p21 = p22 = 0.0
+                for m in range(k):
+                    ac0 = 0.0
+                    ac1 = 0.0
+                    for n in range(k):
+                        ac0 += sensor_partials[i, 0, n] * parameter_covariance[n, m]
+                        ac1 += sensor_partials[i, 1, n] * parameter_covariance[n, m]
+                    p11 += ac0 * sensor_partials[i, 0, m]
+                    p12 += ac0 * sensor_partials[i, 1, m]
+                    p21 += ac1 * sensor_partials[i, 0, m]
+                    p22 += ac1 * sensor_partials[i, 1, m]
+                s11 += p11
+                s12 += p12
+                s21 += p21
+                s22 += p22
+            # W^-1's factor as the previous row's where it is of the same numbers (an image's rows share
+            # their C_m: two square roots and three divisions are a third of the loop), the sign of a
+            # zero s21 included (it signs L21, and so the terms it multiplies)
+            if not (s11 == f11 and s21 == f21 and s22 == f22 and math.copysign(1.0, s21) == math.copysign(1.0, f21)):
+                f11, f21, f22 = s11, s21, s22
+                inv_a, inv_c, b21 = 0.0, 0.0, 0.0
+                ok = s11 > 0.0
+                if ok:
+                    a11 = np.sqrt(s11)
+                    b21 = s21 / a11
+                    c2 = s22 - b21 * b21
+                    ok = c2 > 1e-12 * abs(s22)
+                    if ok:
+                        inv_a = 1.0 / a11
+                        inv_c = 1.0 / np.sqrt(c2)
+                    else:
+                        b21 = 0.0
+            definite[i] = ok
+            all_definite = all_definite and ok
+            r0_ = r0 * inv_a  # the whitened residual L^-1 (g(X) - x) and partials L^-1 B
+            r1_ = (r1 - b21 * r0_) * inv_c
+            f0, f1, f2 = b0 * inv_a, b1 * inv_a, b2 * inv_a
+            s0, s1, s2 = (b3 - b21 * f0) * inv_c, (b4 - b21 * f1) * inv_c, (b5 - b21 * f2) * inv_c
+            out[row, 0], out[row, 1] = r0, r1
+            out[row, 2], out[row, 3], out[row, 4], out[row, 5], out[row, 6], out[row, 7] = b0, b1, b2, b3, b4, b5
+            out[row, 8], out[row, 9], out[row, 10], out[row, 11] = s11, s12, s21, s22
+            out[row, 12], out[row, 13] = r0_, r1_
+            out[row, 14], out[row, 15], out[row, 16] = f0, f1, f2
+            out[row, 17], out[row, 18], out[row, 19] = s0, s1, s2
+            if summing:  # normal_equations' sums, in its order (each point's rows in this order)
+                r0, r1, at = r0_, r1_, slots[p]
+                gradient[at, 0] -= f0 * r0 + s0 * r1
+                gradient[at, 1] -= f1 * r0 + s1 * r1
+                gradient[at, 2] -= f2 * r0 + s2 * r1
+                normal[at, 0, 0] += f0 * f0 + s0 * s0
+                normal[at, 0, 1] += f0 * f1 + s0 * s1
+                normal[at, 0, 2] += f0 * f2 + s0 * s2
+                normal[at, 1, 1] += f1 * f1 + s1 * s1
+                normal[at, 1, 2] += f1 * f2 + s1 * s2
+                normal[at, 2, 2] += f2 * f2 + s2 * s2
+                chi_square[at] += r0 * r0 + r1 * r1
+    for p in range(len(slots)):
+        at = slots[p]
+        normal[at, 1, 0], normal[at, 2, 0], normal[at, 2, 1] = normal[at, 0, 1], normal[at, 0, 2], normal[at, 1, 2]
+    return all_definite
 
 
 @jit(ieee_division=True)
