@@ -155,7 +155,7 @@ def replay(calls: list[tuple[RPCModel, np.ndarray, str]]) -> None:
 PHASES = [
     ("input checks", chunk_module._ChunkSolver, "check_inputs"),
     ("start: rays and their intersections", chunk_module._ChunkSolver, "initial_points"),
-    ("  rays' least-squares intersections", chunk_module.kernels, "ray_intersections"),
+    ("  rays' least-squares intersections", chunk_module.kernels, "ray_starts"),  # compiled: with the start's frames
     ("  rays' least-squares intersections", chunk_module, "_ray_intersections"),
     ("Gauss-Newton iteration", chunk_module._ChunkSolver, "iterate"),
     ("covariances and statistics", chunk_module._ChunkSolver, "finish"),

@@ -11,7 +11,7 @@ the arithmetic the answer needs, and times, in one process (CPU seconds of this 
                  reference height by Newton's method (the first evaluation, at the RPC's offsets,
                  shared per image, as ``RPCModel.image_to_ground_many_with_partials`` shares it),
                  the ray's tangent (the null vector of its ground partials) and the least-squares
-                 intersection of the tangents in ECEF (``kernels.ray_intersections``), with the
+                 intersection of the tangents in ECEF (``kernels.ray_starts``), with the
                  batch's round trips through geodetic coordinates to the frame's origin --; then
                  the damped Gauss-Newton iteration in the ENU frame of the start, as
                  ``_ChunkSolver.iterate`` with the compiled kernels does it, operation for
@@ -381,13 +381,13 @@ def floor_points(first_point, last_point, starts, image_index, measurements, mea
             if not converged:
                 out_status[k] = START_FAILED
                 break
-            d0 = b01 * b12 - b02 * b11  # the ray's direction: the null vector of B (kernels.ray_ends)
+            d0 = b01 * b12 - b02 * b11  # the ray's direction: the null vector of B (kernels.ray_lines)
             d1 = b02 * b10 - b00 * b12
             d2 = b00 * b11 - b01 * b10
             scale = half_separation / d2
             x, y, z, u0, u1, u2 = tangent_in_ecef((lon, lat, reference_height), (d0 * scale, d1 * scale, d2 * scale),
                                                    semi_major, e2)
-            if q == q0:  # coordinates about the first ray's point (kernels.ray_intersections)
+            if q == q0:  # coordinates about the first ray's point (kernels.ray_starts)
                 o0, o1, o2 = x, y, z
             p0, p1, p2 = x - o0, y - o1, z - o2
             along = u0 * p0 + u1 * p1 + u2 * p2

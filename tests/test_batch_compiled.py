@@ -265,7 +265,9 @@ def test_ray_intersections_equal_the_bundles_closest_points(monkeypatch):
     monkeypatch.setenv("GTSAM_MIG_NUMBA", "0")
     plain, plain_normal = _ray_intersections(through.T, rate.T, starts, WGS84)
     a, e2 = WGS84.semi_major_m, WGS84.eccentricity_squared
-    fast, fast_normal = kernels.ray_intersections(through, rate, np.arange(len(through)), starts, a, e2)
+    lines, rows = np.empty((len(through), 6)), np.arange(len(through))
+    assert kernels.ray_lines(lines, rows, through, np.empty((0, 2, 3)), rate, 1.0, a, e2) == -1
+    fast, fast_normal, *_ = kernels.ray_starts(lines, rows, starts, 1e10, a, e2)
     np.testing.assert_array_equal(_parallel(plain_normal), [False] * 4 + [True])
     np.testing.assert_array_equal(_parallel(fast_normal), [False] * 4 + [True])
     np.testing.assert_allclose(fast_normal, plain_normal, atol=1e-12)

@@ -399,6 +399,17 @@ class LocalFrames:
         self.rotation = _enu_rotation(lon, lat)
 
     @classmethod
+    def of(cls, origin_lonlath: NDArray[np.float64], origin_ecef: NDArray[np.float64], rotation: NDArray[np.float64],
+           body: Body = WGS84) -> LocalFrames:
+        """The frames whose origins' geodetic coordinates, ECEF points and rotations were computed
+        as the constructor computes them (the batch's compiled start fuses that with its own
+        conversions: gtsam_mig.estimation.batch.kernels.ray_starts)."""
+        frames = cls.__new__(cls)
+        frames.body, frames.origin_lonlath = body, origin_lonlath
+        frames.origin_ecef, frames.rotation = origin_ecef, rotation
+        return frames
+
+    @classmethod
     def at(cls, points: ArrayLike, crs: CRS) -> LocalFrames:
         """The frames whose origins are `points` (N, 3), given in `crs`, on the body of `crs`."""
         crs = as_3d_crs(crs)

@@ -521,20 +521,23 @@ class _ChunkSolver:
                 groups.append((j, mine if same else mine[heights == h], float(h)))
         # The rays' points and directions (2, rows, 3) for the compiled loops; by coordinate in the
         # numpy route's stored order (2, 3, rows; :meth:`RowLayout.slots`). Every row of an alive point is set below.
-        m = len(c.image_index)
-        ends = self.workspace.take("ends", (2, m, 3) if compiled.enabled() else (2, 3, m))
+        # The compiled loops take each ray as its tangent line in ECEF (kernels.ray_lines, 6 numbers a row).
+        m, body = len(c.image_index), body_of(crs)
+        ends = self.workspace.take("ends", (m, 6) if compiled.enabled() else (2, 3, m))
         for j, local, h in groups:
 
             def rays(sub: slice | NDArray[np.intp], sensor=self.sensors[j], local=local, h=h) -> None:
                 ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
                 if compiled.enabled() and sensor.crs == body_of(sensor.crs).geodetic:
-                    flat = kernels.ray_ends(ends, local[sub], ground, partials, DEFAULT_HALF_SEPARATION_M)
+                    flat = kernels.ray_lines(ends, local[sub], ground, partials, np.empty((0, 3)),
+                                             DEFAULT_HALF_SEPARATION_M, body.semi_major_m, body.eccentricity_squared)
                     if flat >= 0:
                         raise _horizontal_ray(ground[flat])
                     return
                 point, step = _ray_ends(ground, partials, sensor.crs)
                 if compiled.enabled():
-                    ends[0, local[sub]], ends[1, local[sub]] = point, step
+                    kernels.ray_lines(ends, local[sub], point, partials, step, DEFAULT_HALF_SEPARATION_M,
+                                      body.semi_major_m, body.eccentricity_squared)
                 else:
                     slots = evenly_spaced(self.layout.slots(local[sub]))
                     ends[0][:, slots], ends[1][:, slots] = point.T, step.T
@@ -544,10 +547,10 @@ class _ChunkSolver:
         if not len(points):
             return
         rows, starts = self.rows_of(points)
-        body = body_of(crs)
+        settled = fused = None
         if compiled.enabled():
-            ecef, normal = kernels.ray_intersections(ends[0], ends[1], rows, starts, body.semi_major_m,
-                                                     body.eccentricity_squared)
+            ecef, normal, settled, *fused = kernels.ray_starts(ends, rows, starts, 1e10, body.semi_major_m,
+                                                               body.eccentricity_squared)
         else:
             ecef, normal = np.empty((len(points), 3)), np.empty((9, len(points))).T.reshape(-1, 3, 3)  # N by entry
             columns = self.layout.gathered(ends.reshape(6, -1), points, rows)  # all points': in place
@@ -555,15 +558,43 @@ class _ChunkSolver:
                 view = self.layout.block(columns, block, starts)
                 ecef[block], normal[block] = _ray_intersections(view[:3], view[3:], block_starts, body,
                                                                 self.layout.image_major)
-        parallel = _parallel(normal)
+        parallel = _parallel(normal, settled)
         start[points] = np.nan
-        if not parallel.all():
+        if parallel.all():
+            pass
+        elif fused is not None and crs == body.geodetic and fused[0][~parallel].all():
+            self._fused_start(points, parallel, start, fused, body)
+        else:
             start[points[~parallel]] = from_geocentric(ecef[~parallel], body, crs)
         method[points] = INITIAL_METHODS.index("ray intersection")
         rays = np.diff(starts)
         for k in np.nonzero(parallel)[0]:
             self.failures.add([points[k]], DegenerateGeometryError,
                               f"the {rays[k]} rays are (nearly) parallel: the ray-intersection normal matrix is singular")
+
+    #: The compiled start's frames of the points it started, and their first evaluation's
+    #: :meth:`_grounds` (None: not known), for solve() and iterate() (:meth:`_fused_start`).
+    start_frames: _Frames | None = None
+    start_grounds: list[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
+
+    def _fused_start(self, points: NDArray[np.intp], parallel: NDArray[np.bool_], start: NDArray[np.float64],
+                     fused: list[NDArray[np.float64]], body) -> None:
+        """Take what kernels.ray_starts made of the start of each non-`parallel` bundle of `points`
+        (all of them converted in closed form): the start in the body's geodetic coordinates, its
+        frames and, where those are the only sensor frame and none is near a pole, the first
+        evaluation's points and Jacobians (the numbers of the routes they replace, without them)."""
+        _, geodetic, lonlath, origin, rotation, evaluated, ground, jacobian = fused  # all converted
+        kept = ~parallel
+        if not parallel.any():  # the usual: every bundle's, not gathered copies
+            started = points
+        else:
+            started = points[kept]
+            geodetic, lonlath, origin, rotation, evaluated, ground, jacobian = (
+                a[kept] for a in (geodetic, lonlath, origin, rotation, evaluated, ground, jacobian))
+        start[started] = geodetic
+        self.start_frames = _Frames(LocalFrames.of(lonlath, origin, rotation, body), started, self.n)
+        if self.frames_used == [body.geodetic] and evaluated.all():
+            self.start_grounds = [(ground, jacobian)]
 
     # -- the iteration (mig._iterate) -----------------------------------------------------------
     def iterate(self, frames: _Frames, x: NDArray[np.float64], iterations: NDArray[np.intp], stalled: NDArray[np.bool_]) -> None:
@@ -578,7 +609,10 @@ class _ChunkSolver:
         if not compiled.enabled():  # by entry, as the numpy closed forms read them (_normal_matrices)
             normals, gradients = np.zeros((9, self.n)).T.reshape(-1, 3, 3), np.zeros((3, self.n)).T
         into = normals, gradients, chi_squares
-        points, summed = self.linearise(frames, x[points], points, into)
+        grounds = self.start_grounds  # at the start (x is 0), where the compiled start evaluated them
+        if grounds is not None and (frames is not self.start_frames or len(grounds[0][0]) != len(points)):
+            grounds = None
+        points, summed = self.linearise(frames, x[points], points, into, grounds)
         self.current[points] = True
 
         def linearised(evaluated: NDArray[np.intp], summed: bool) -> None:
@@ -880,7 +914,9 @@ class _ChunkSolver:
             self.initial_points(points, start, method)
         points = np.nonzero(self.failures.alive)[0]
         if len(points):
-            frames = _Frames(LocalFrames.at(start[points], self.settings.crs), points, self.n)
+            frames = self.start_frames  # the compiled start's, of these points, where it made them
+            if frames is None or len(frames.frames) != len(points):
+                frames = _Frames(LocalFrames.at(start[points], self.settings.crs), points, self.n)
             self.iterate(frames, x, iterations, stalled)
             points = np.nonzero(self.failures.alive)[0]
             if len(points):
@@ -1141,12 +1177,13 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     return origin.T + x, normal
 
 
-def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
+def _parallel(normal: NDArray[np.float64], settled: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
     """Bundles whose ray-intersection normal matrix has lambda_min <= 1e-10 lambda_max
     (:func:`gtsam_mig.geometry.rays.closest_points`' test), the eigenvalues computed only where
-    tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it."""
+    tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it
+    (`settled`: where it does, when known)."""
     parallel = np.zeros(len(normal), dtype=bool)
-    unsure = np.nonzero(~condition_bounded(normal, 1e10))[0]
+    unsure = np.nonzero(~(condition_bounded(normal, 1e10) if settled is None else settled))[0]
     if len(unsure):
         eigenvalues = np.linalg.eigvalsh(np.where(np.isfinite(normal[unsure]), normal[unsure], 0.0))
         parallel[unsure] = ~(eigenvalues[:, 0] > 1e-10 * eigenvalues[:, -1])

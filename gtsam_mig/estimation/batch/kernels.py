@@ -39,8 +39,8 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
     """
     definite = np.empty(len(rows), dtype=np.bool_)
     linearise_rows(linearisation, (rows,), (which,), (image,), (ground_partials,), (sensor_partials,),
-                   (parameter_covariance,), np.zeros(1, dtype=np.intp), (jacobian,), measurements, measurement_covariances,
-                   (definite,), np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.intp))
+                   (parameter_covariance,), np.zeros(1, dtype=np.intp), (jacobian,), measurements,
+                   measurement_covariances, (definite,), np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.intp))
     return definite
 
 
@@ -310,8 +310,8 @@ def screen_inputs(measurements, covariances):
 def tangent_in_ecef(point, rate, semi_major, e2):
     """The geodetic point (lon, lat in degrees, h) and direction `rate` (degrees, degrees, m) on the
     ellipsoid (a, e^2) as body-fixed X, Y, Z and the unit direction dX/d(lon, lat, h) rate: the
-    closed forms of ``chunk._ray_intersections``, inlined below (scalars: numba keeps them in
-    registers)."""
+    closed forms of ``chunk._ray_intersections``, inlined in :func:`ray_lines` (scalars: numba keeps
+    them in registers)."""
     h = point[2]
     x, y, z, sl, cl, sp, cp = geodetic_to_ecef_point(point[0], point[1], h, semi_major, e2)
     w2 = 1.0 - e2 * sp * sp
@@ -323,72 +323,6 @@ def tangent_in_ecef(point, rate, semi_major, e2):
     d2 = along_meridian * cp + rate[2] * sp
     norm = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
     return x, y, z, d0 / norm, d1 / norm, d2 / norm
-
-
-@jit(ieee_division=True)
-def ray_intersections(point, rate, rows, starts, semi_major, e2):
-    """:func:`gtsam_mig.estimation.batch.chunk._ray_intersections` in two loops: per bundle (rows
-    ``rows[starts[k]:starts[k+1]]``) of rays through geodetic points `point` along geodetic
-    directions `rate`, the point (ECEF) least-squares closest to their tangent lines in ECEF and
-    the normal matrix sum_i (I - d_i d_i'). The tangent lines first, ray by ray, then the sums
-    and solves per bundle (loops short enough for the processor to overlap successive rays: one
-    loop costs ~1.6x)."""
-    n = len(starts) - 1
-    points = np.empty((n, 3))
-    normal = np.empty((n, 3, 3))
-    lower_factor = np.empty((3, 3))
-    lines = np.empty((len(rows), 6))  # each ray's point and unit direction in ECEF
-    for i in range(len(rows)):
-        row = rows[i]
-        lines[i, 0], lines[i, 1], lines[i, 2], lines[i, 3], lines[i, 4], lines[i, 5] = tangent_in_ecef(
-            point[row], rate[row], semi_major, e2)
-    for k in range(n):
-        a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
-        first = starts[k]  # coordinates about the first ray's point (none: the origin)
-        o0 = o1 = o2 = 0.0
-        if first < starts[k + 1]:
-            o0, o1, o2 = lines[first, 0], lines[first, 1], lines[first, 2]
-        for i in range(first, starts[k + 1]):
-            d0, d1, d2 = lines[i, 3], lines[i, 4], lines[i, 5]
-            p0, p1, p2 = lines[i, 0] - o0, lines[i, 1] - o1, lines[i, 2] - o2
-            along = d0 * p0 + d1 * p1 + d2 * p2
-            r0 += p0 - d0 * along
-            r1 += p1 - d1 * along
-            r2 += p2 - d2 * along
-            a00 += 1.0 - d0 * d0
-            a01 -= d0 * d1
-            a02 -= d0 * d2
-            a11 += 1.0 - d1 * d1
-            a12 -= d1 * d2
-            a22 += 1.0 - d2 * d2
-        a = normal[k]
-        a[0, 0], a[0, 1], a[0, 2] = a00, a01, a02
-        a[1, 0], a[1, 1], a[1, 2] = a01, a11, a12
-        a[2, 0], a[2, 1], a[2, 2] = a02, a12, a22
-        _cholesky_3x3(a, lower_factor)
-        x0, x1, x2 = _cholesky_solve(lower_factor, r0, r1, r2)
-        points[k, 0], points[k, 1], points[k, 2] = o0 + x0, o1 + x1, o2 + x2
-    return points, normal
-
-
-@jit
-def ray_ends(ends, local, ground, partials, half_separation):
-    """``chunk._ray_ends`` of one sensor whose frame is its body's geodetic coordinates, written
-    into the start's rows: ``ends[0, local[i]]`` the ray's point `ground[i]` and ``ends[1, local[i]]``
-    its direction, the null vector of the ground partials B (sec 2.2), per `half_separation` m of
-    height. Returns the first row whose ray is horizontal (the caller refuses it), -1 if none."""
-    for i in range(len(local)):
-        b = partials[i]
-        d0 = b[0, 1] * b[1, 2] - b[0, 2] * b[1, 1]
-        d1 = b[0, 2] * b[1, 0] - b[0, 0] * b[1, 2]
-        d2 = b[0, 0] * b[1, 1] - b[0, 1] * b[1, 0]
-        if not (abs(d2) > 1e-9 * max(abs(d0), abs(d1))):
-            return i
-        scale = half_separation / d2
-        row = local[i]
-        ends[0, row, 0], ends[0, row, 1], ends[0, row, 2] = ground[i, 0], ground[i, 1], ground[i, 2]
-        ends[1, row, 0], ends[1, row, 1], ends[1, row, 2] = d0 * scale, d1 * scale, d2 * scale
-    return -1
 
 
 @jit(ieee_division=True)
@@ -427,6 +361,134 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
         in_sigmas = np.sqrt(max(0.0, 2.0 * drop))
         kind[k] = 1 if (length[k] <= step_tolerance or in_sigmas <= sigma_tolerance) else 0
     return delta, kind
+
+
+@jit
+def ray_lines(lines, local, point, partials, rate, half_separation, semi_major, e2):
+    """The rays of the start's rows ``local[i]`` as their tangent lines in ECEF, ``lines[local[i]]``
+    (point X, Y, Z and unit direction; :func:`tangent_in_ecef`): through geodetic `point[i]` along
+    geodetic ``rate[i]`` (``chunk._ray_ends``' of a sensor in another frame) or, `rate` empty (a
+    sensor in its body's geodetic coordinates), along the null vector of the ground partials
+    ``partials[i]`` (sec 2.2) per `half_separation` m of height (``chunk._ray_ends``' in scalars).
+    Returns the first row whose ray is horizontal (the caller refuses it), -1 if none."""
+    given = len(rate) > 0
+    for i in range(len(local)):
+        if given:
+            r0, r1, r2 = rate[i, 0], rate[i, 1], rate[i, 2]
+        else:
+            b = partials[i]
+            d0 = b[0, 1] * b[1, 2] - b[0, 2] * b[1, 1]
+            d1 = b[0, 2] * b[1, 0] - b[0, 0] * b[1, 2]
+            d2 = b[0, 0] * b[1, 1] - b[0, 1] * b[1, 0]
+            if not (abs(d2) > 1e-9 * max(abs(d0), abs(d1))):
+                return i
+            scale = half_separation / d2
+            r0, r1, r2 = d0 * scale, d1 * scale, d2 * scale
+        row = local[i]
+        lines[row, 0], lines[row, 1], lines[row, 2], lines[row, 3], lines[row, 4], lines[row, 5] = tangent_in_ecef(
+            (point[i, 0], point[i, 1], point[i, 2]), (r0, r1, r2), semi_major, e2)
+    return -1
+
+
+@jit(ieee_division=True)
+def ray_starts(lines, rows, starts, largest, semi_major, e2):
+    """Per bundle k of rays (rows ``rows[starts[k]:starts[k+1]]`` of `lines`, :func:`ray_lines`): the
+    point (ECEF) least-squares closest to their tangent lines, the solution of
+    sum_i (I - d_i d_i') (X - P_i) = 0 about the first ray's point, and the normal matrix
+    sum_i (I - d_i d_i') (``chunk._ray_intersections``' sums and solve, in their order); whether
+    :func:`condition_bounded` settles its condition below `largest`; and, fused, what the start
+    makes of the point in the body's geodetic coordinates, each with the numbers of the
+    conversions it replaces: the start p (``frames.from_geocentric``), its frame
+    (``LocalFrames.at(p)``: the origin's geodetic coordinates, ECEF point and rotation) and the
+    first evaluation's point at ENU zero of that frame with d(lon, lat, h)/d(ENU)
+    (``LocalFrames.point_and_jacobian``). `converted[k]` and `evaluated[k]` are False where those
+    conversions would have left the closed forms (within 1e-6 rad of a pole, or not finite: the
+    caller then takes their route).
+
+    Returns (X, N, settled, converted, p, origin geodetic, origin ECEF, rotation, evaluated,
+    point, Jacobian).
+    """
+    n = len(starts) - 1
+    points = np.empty((n, 3))
+    normal = np.empty((n, 3, 3))
+    settled = np.empty(n, dtype=np.bool_)
+    converted = np.empty(n, dtype=np.bool_)
+    start = np.empty((n, 3))
+    origin_lonlath = np.empty((n, 3))
+    origin_ecef = np.empty((n, 3))
+    rotation = np.empty((n, 3, 3))
+    evaluated = np.empty(n, dtype=np.bool_)
+    ground = np.empty((n, 3))
+    jacobian = np.empty((n, 3, 3))
+    lower_factor = np.empty((3, 3))
+    for k in range(n):
+        a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
+        first = starts[k]  # coordinates about the first ray's point (none: the origin)
+        o0 = o1 = o2 = 0.0
+        if first < starts[k + 1]:
+            o0, o1, o2 = lines[rows[first], 0], lines[rows[first], 1], lines[rows[first], 2]
+        for i in range(first, starts[k + 1]):
+            row = rows[i]
+            d0, d1, d2 = lines[row, 3], lines[row, 4], lines[row, 5]
+            p0, p1, p2 = lines[row, 0] - o0, lines[row, 1] - o1, lines[row, 2] - o2
+            along = d0 * p0 + d1 * p1 + d2 * p2
+            r0 += p0 - d0 * along
+            r1 += p1 - d1 * along
+            r2 += p2 - d2 * along
+            a00 += 1.0 - d0 * d0
+            a01 -= d0 * d1
+            a02 -= d0 * d2
+            a11 += 1.0 - d1 * d1
+            a12 -= d1 * d2
+            a22 += 1.0 - d2 * d2
+        a = normal[k]
+        a[0, 0], a[0, 1], a[0, 2] = a00, a01, a02
+        a[1, 0], a[1, 1], a[1, 2] = a01, a11, a12
+        a[2, 0], a[2, 1], a[2, 2] = a02, a12, a22
+        _cholesky_3x3(a, lower_factor)
+        x0, x1, x2 = _cholesky_solve(lower_factor, r0, r1, r2)
+        big_x, big_y, big_z = o0 + x0, o1 + x1, o2 + x2
+        points[k, 0], points[k, 1], points[k, 2] = big_x, big_y, big_z
+        trace = a[0, 0] + a[1, 1] + a[2, 2]  # condition_bounded's test
+        det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+               - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+               + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+        settled[k] = trace * trace * trace <= 4.0 * det * largest
+    # the conversions in short loops (one loop of them all costs ~1.4x: too few registers)
+    for k in range(n):  # the start p: from_geocentric's _enu_to_geodetic about the identity frame
+        big_x, big_y, big_z = points[k, 0], points[k, 1], points[k, 2]
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(0.0 + 1.0 * big_x + 0.0 * big_y + 0.0 * big_z,
+                                                       0.0 + 0.0 * big_x + 1.0 * big_y + 0.0 * big_z,
+                                                       0.0 + 0.0 * big_x + 0.0 * big_y + 1.0 * big_z, semi_major, e2)
+        converted[k] = ok
+        start[k, 0], start[k, 1], start[k, 2] = np.degrees(lon), np.degrees(lat), h
+    for k in range(n):  # its frame: LocalFrames.at's _geodetic_to_enu about the identity frame, then _frames_at
+        x, y, z, _, _, _, _ = geodetic_to_ecef_point(start[k, 0], start[k, 1], start[k, 2], semi_major, e2)
+        dx, dy, dz = x - 0.0, y - 0.0, z - 0.0
+        c0, c1, c2 = 1.0 * dx + 0.0 * dy + 0.0 * dz, 0.0 * dx + 1.0 * dy + 0.0 * dz, 0.0 * dx + 0.0 * dy + 1.0 * dz
+        finite = np.isfinite(c0) and np.isfinite(c1) and np.isfinite(c2)
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(0.0 + 1.0 * c0 + 0.0 * c1 + 0.0 * c2,
+                                                       0.0 + 0.0 * c0 + 1.0 * c1 + 0.0 * c2,
+                                                       0.0 + 0.0 * c0 + 0.0 * c1 + 1.0 * c2, semi_major, e2)
+        converted[k] = converted[k] and finite and ok
+        origin_lonlath[k, 0], origin_lonlath[k, 1], origin_lonlath[k, 2] = np.degrees(lon), np.degrees(lat), h
+    for k in range(n):
+        origin_ecef[k, 0], origin_ecef[k, 1], origin_ecef[k, 2], sl, cl, sp, cp = geodetic_to_ecef_point(
+            origin_lonlath[k, 0], origin_lonlath[k, 1], origin_lonlath[k, 2], semi_major, e2)
+        enu_rotation_point(sl, cl, sp, cp, rotation[k])
+    at = np.empty((n, 3))  # the first evaluation's lon (radians), sin lat, cos lat
+    for k in range(n):  # the first evaluation, at ENU zero: point_and_jacobian's _enu_to_geodetic
+        r = rotation[k]
+        ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(
+            origin_ecef[k, 0] + r[0, 0] * 0.0 + r[1, 0] * 0.0 + r[2, 0] * 0.0,
+            origin_ecef[k, 1] + r[0, 1] * 0.0 + r[1, 1] * 0.0 + r[2, 1] * 0.0,
+            origin_ecef[k, 2] + r[0, 2] * 0.0 + r[1, 2] * 0.0 + r[2, 2] * 0.0, semi_major, e2)
+        evaluated[k] = ok
+        ground[k, 0], ground[k, 1], ground[k, 2] = np.degrees(lon), np.degrees(lat), h
+        at[k, 0], at[k, 1], at[k, 2] = lon, sin_phi, cos_phi
+    for k in range(n):
+        geodetic_jacobian_point(at[k, 0], at[k, 1], at[k, 2], ground[k, 2], rotation[k], semi_major, e2, jacobian[k])
+    return points, normal, settled, converted, start, origin_lonlath, origin_ecef, rotation, evaluated, ground, jacobian
 
 
 @jit(ieee_division=True)
