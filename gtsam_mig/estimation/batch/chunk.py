@@ -631,7 +631,8 @@ class _ChunkSolver:
             if not len(points):
                 return
             iterations[points] += 1
-            delta, kind = self.steps(points, of(normals, points), of(gradients, points), of(chi_squares, points))
+            delta, kind, trials = self.steps(points, of(normals, points), of(gradients, points),
+                                             of(chi_squares, points), frames, x)
             self.failures.add(points[kind == _SINGULAR], DegenerateGeometryError,
                               "the normal equations B'WB are singular: the rays are (nearly) parallel")
             for k in np.nonzero(kind == _NOT_FINITE)[0]:
@@ -648,24 +649,39 @@ class _ChunkSolver:
             for _ in range(MAX_HALVINGS):
                 if not len(trial):
                     break
-                candidate = x[trial] + trial_delta
-                survivors, summed = self.linearise(frames, candidate, trial, into)
+                # the first candidates where steps() made them (with their grounds where it could)
+                candidate, grounds = (x[trial] + trial_delta, None) if trials is None else trials
+                trials = None
+                survivors, summed = self.linearise(frames, candidate, trial, into, grounds)
                 self.current[trial] = False
-                keep = np.isin(trial, survivors)
-                trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
+                if len(survivors) < len(trial):  # (survivors are some of trial: else all of them)
+                    keep = np.isin(trial, survivors)
+                    trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
                 if not len(trial):
                     break
                 linearised(trial, summed)
-                candidate_error = 0.5 * chi_squares[trial]
-                accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
-                x[trial[accept]] = candidate[accept]
-                self.current[trial[accept]] = True
-                error[trial[accept]] = candidate_error[accept]
-                accepted.append(trial[accept])
+                candidate_error = 0.5 * of(chi_squares, trial)
+                accept = candidate_error <= of(error, trial) * (1.0 + ERROR_NOISE) + ERROR_NOISE
+                if accept.all():  # the usual: no gathered copies
+                    taken, moved, moved_error = trial, candidate, candidate_error
+                else:
+                    taken, moved, moved_error = trial[accept], candidate[accept], candidate_error[accept]
+                x[taken] = moved
+                self.current[taken] = True
+                error[taken] = moved_error
+                accepted.append(taken)
                 trial, trial_delta = trial[~accept], 0.5 * trial_delta[~accept]
             stalled[trial] = True
-            points = np.sort(np.concatenate(accepted)) if accepted else points[:0]
+            if len(accepted) > 1:
+                points = np.sort(np.concatenate(accepted))
+            else:  # (each accepted set is ascending)
+                points = accepted[0] if accepted else points[:0]
             points = self.alive(points)
+
+    @cached_property
+    def _sensors_geodetic(self) -> bool:
+        """Whether every sensor takes the body's geodetic coordinates (:meth:`_grounds` in closed form)."""
+        return self.frames_used == [body_of(self.settings.crs).geodetic]
 
     def solution_frames(self, frames: _Frames, x: NDArray[np.float64], points: NDArray[np.intp]):
         """Per point of `points` at its solution `x[points]` (ENU of `frames`): the point in the
@@ -697,14 +713,25 @@ class _ChunkSolver:
         return point, at.origin_lonlath, ecef, shift, to_solution, jacobian
 
     def steps(self, points: NDArray[np.intp], normal: NDArray[np.float64], gradient: NDArray[np.float64],
-              chi_square: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+              chi_square: NDArray[np.float64], frames: _Frames | None = None, x: NDArray[np.float64] | None = None):
         """Per point: the Gauss-Newton step Delta = N^-1 B'W f (eq 4) and its kind (_TRIAL,
-        _NEGLIGIBLE, _SINGULAR, _NOT_FINITE)."""
+        _NEGLIGIBLE, _SINGULAR, _NOT_FINITE); and, on the compiled route given the points' `frames`
+        and estimates `x` (ENU of them) where the sensors take the body's geodetic coordinates,
+        the candidates X + Delta of the points with a step to try and their :meth:`_grounds`
+        (None where some is near a pole), else None."""
         s = self.settings
         rows, starts = self.rows_of(points)
+        if compiled.enabled() and frames is not None and self._sensors_geodetic:
+            local = frames.frames
+            body = local.body
+            delta, kind, candidate, ground, jacobian, polar = kernels.gauss_newton_trials(
+                normal, gradient, chi_square, self.linearisation, rows, starts, s.step_tolerance, SIGMA_TOLERANCE,
+                x, points, frames._index, local.origin_ecef, local.rotation, body.semi_major_m,
+                body.eccentricity_squared)
+            return delta, kind, (candidate, None if polar or not len(candidate) else [(ground, jacobian)])
         if compiled.enabled():
-            return kernels.gauss_newton_steps(normal, gradient, chi_square, self.linearisation, rows, starts,
-                                              s.step_tolerance, SIGMA_TOLERANCE)
+            return (*kernels.gauss_newton_steps(normal, gradient, chi_square, self.linearisation, rows, starts,
+                                                s.step_tolerance, SIGMA_TOLERANCE), None)
         delta, solvable = solve_3x3(normal, gradient)
         step = np.linalg.norm(delta, axis=1)
         infinite = solvable & ~np.isfinite(step)
@@ -716,7 +743,7 @@ class _ChunkSolver:
         kind = np.full(len(points), _TRIAL, dtype=np.int8)
         kind[good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))] = _NEGLIGIBLE
         kind[~solvable], kind[infinite] = _SINGULAR, _NOT_FINITE
-        return delta, kind
+        return delta, kind, None
 
     # -- the solution's covariance and diagnostics (mig.geoposition after the iteration) ----------
     def finish(self, frames: _Frames, x: NDArray[np.float64], points: NDArray[np.intp], out: NDArray[np.void],

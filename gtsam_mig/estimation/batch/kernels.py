@@ -492,6 +492,52 @@ def ray_starts(lines, rows, starts, largest, semi_major, e2):
 
 
 @jit(ieee_division=True)
+def gauss_newton_trials(normal, gradient, chi_square, linearisation, rows, starts, step_tolerance, sigma_tolerance,
+                        x, points, frame, origin_ecef, rotation, semi_major, e2):
+    """:func:`gauss_newton_steps` of `points` (chunk indices, ascending), and for the points with a
+    step to try (kind 0), in their order, the candidate X + Delta (`x` by chunk index, ENU of frame
+    ``frame[point]``) and its first evaluation's geodetic point with d(lon, lat, h)/d(ENU)
+    (``frames._enu_to_geodetic``'s, in its two loops). Returns (Delta, kind, candidates, their
+    points, Jacobians, whether some candidate is within 1e-6 rad of a pole: its points and
+    Jacobians are then not set, the caller converts them its own way)."""
+    delta, kind = gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts, step_tolerance,
+                                     sigma_tolerance)
+    m = 0
+    for k in range(len(kind)):
+        m += kind[k] == 0
+    candidate = np.empty((m, 3))
+    ground = np.empty((m, 3))
+    jacobian = np.empty((m, 3, 3))
+    at = np.empty((m, 3))  # lon (radians), sin lat, cos lat of each candidate
+    polar = False
+    t = 0
+    for k in range(len(kind)):
+        if kind[k] != 0:
+            continue
+        p = points[k]
+        f = frame[p]
+        east, north, up = x[p, 0] + delta[k, 0], x[p, 1] + delta[k, 1], x[p, 2] + delta[k, 2]
+        candidate[t, 0], candidate[t, 1], candidate[t, 2] = east, north, up
+        ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(
+            origin_ecef[f, 0] + rotation[f, 0, 0] * east + rotation[f, 1, 0] * north + rotation[f, 2, 0] * up,
+            origin_ecef[f, 1] + rotation[f, 0, 1] * east + rotation[f, 1, 1] * north + rotation[f, 2, 1] * up,
+            origin_ecef[f, 2] + rotation[f, 0, 2] * east + rotation[f, 1, 2] * north + rotation[f, 2, 2] * up,
+            semi_major, e2)
+        polar = polar or not ok
+        ground[t, 0], ground[t, 1], ground[t, 2] = np.degrees(lon), np.degrees(lat), h
+        at[t, 0], at[t, 1], at[t, 2] = lon, sin_phi, cos_phi
+        t += 1
+    if not polar:
+        t = 0
+        for k in range(len(kind)):
+            if kind[k] == 0:
+                geodetic_jacobian_point(at[t, 0], at[t, 1], at[t, 2], ground[t, 2], rotation[frame[points[k]]],
+                                        semi_major, e2, jacobian[t])
+                t += 1
+    return delta, kind, candidate, ground, jacobian, polar
+
+
+@jit(ieee_division=True)
 def linearise_rows(linearisation, sensor_rows, positions, images, sensor_ground_partials, sensor_sensor_partials,
                    parameter_covariances, frame_of_sensor, jacobians, measurements, measurement_covariances,
                    definite_rows, normal, gradient, chi_square, slots):
