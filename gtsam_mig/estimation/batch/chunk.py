@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
+from functools import cached_property, partial
 from typing import Any
 
 import numpy as np
@@ -119,6 +119,20 @@ class _Failures:
                 self.alive[k] = False
                 self.status[k] = kind.__name__
                 self.messages[int(k)] = message if message is not None else str(error)
+
+
+class _Deferred:
+    """Failures kept (the calls to :meth:`_Failures.add`), to be recorded later in their order."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def add(self, *call) -> None:
+        self.calls.append(call)
+
+    def replay(self, failures: _Failures) -> None:
+        for call in self.calls:
+            failures.add(*call)
 
 
 def _guarded(evaluate: Callable[[slice | NDArray[np.intp]], Any], count: int, failures: _Failures,
@@ -268,14 +282,25 @@ class _ChunkSolver:
     def evaluate(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp]) -> NDArray[np.intp]:
         """Linearise the rows of `points` (ascending) at ENU points `enu` (len(points), 3) of
         their frames, into the row arrays; returns the points that evaluated."""
-        grounds = self._grounds(frames, enu, points)
+        return self.linearise(frames, enu, points)[0]
+
+    def linearise(self, frames: _Frames, enu: NDArray[np.float64], points: NDArray[np.intp],
+                  into: tuple[NDArray[np.float64], ...] | None = None,
+                  grounds: list[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
+                  ) -> tuple[NDArray[np.intp], bool]:
+        """:meth:`evaluate` (`grounds`: :meth:`_grounds` of `enu` where known), and whether the
+        compiled route summed the points' :meth:`normal_equations` (N, B'W f, r'Wr) into `into`
+        (arrays by chunk index) in the pass that stored the rows (where every row of every point
+        evaluated)."""
+        grounds = self._grounds(frames, enu, points) if grounds is None else grounds
         if grounds is None:
             alive = self.failures.alive[points]
-            return self.evaluate(frames, enu[alive], points[alive]) if alive.any() else points[:0]
+            return self.linearise(frames, enu[alive], points[alive], into) if alive.any() else (points[:0], False)
         every = len(points) == self.n  # all points, in order: each row's point is its own position
         if not every:
             position = np.full(self.n, -1)
             position[points] = np.arange(len(points))
+        projected = []  # compiled route: each sensor's evaluations, stored once all sensors evaluated
         for j, rows in enumerate(self.rows_by_sensor):
             which = self.points_by_sensor[j]
             if not every:
@@ -296,14 +321,11 @@ class _ChunkSolver:
             def point_of(sub: NDArray[np.intp], rows=rows) -> NDArray[np.intp]:
                 return self.row_point[rows[sub]]
 
+            if compiled.enabled():  # the sensor's failures kept, to be recorded in the order the rows are stored
+                raised = _Deferred()
+                projected.append((j, rows, which, _guarded(project, len(rows), raised, point_of), raised))
+                continue
             for sub, projection in _guarded(project, len(rows), self.failures, point_of):
-                if compiled.enabled():
-                    definite = kernels.store_rows(
-                        self.linearisation, rows[sub], projection.image, self.chunk.measurements,
-                        projection.ground_partials, jacobian, which[sub], projection.sensor_partials,
-                        self.parameter_covariances[j], self.chunk.measurement_covariances)
-                    self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
-                    continue
                 if jacobian.ndim == 3:  # by column (9, points), once per evaluation for all its sensors
                     jacobian = np.ascontiguousarray(jacobian.reshape(-1, 9).T)
                     grounds[self.frame_of_sensor[j]] = ground, jacobian
@@ -316,8 +338,51 @@ class _ChunkSolver:
                 known = self.shared_covariances.get(j, shared)
                 alike = shared is not None and known is not None and np.array_equal(known, shared)
                 self.shared_covariances[j] = known if alike else None
+        summed = compiled.enabled() and self._store_compiled(projected, grounds, points, into)
         self.linearised_at[points] = enu
-        return self.alive(points)
+        return self.alive(points), summed
+
+    def _store_compiled(self, projected: list, grounds: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+                        points: NDArray[np.intp], into: tuple[NDArray[np.float64], ...] | None) -> bool:
+        """Store the sensors' evaluations `projected` (compiled route; :meth:`linearise`): where every
+        sensor evaluated all its rows, in one pass over the rows with their points' normal
+        equations into `into` where given (kernels.linearise_rows, where each point's rows are in
+        the order of their images, as it sums them); else (or where some W^-1 is not positive
+        definite) sensor by sensor, each sensor's failures recorded before its refused rows, as
+        the sensors were evaluated. Returns whether the normal equations are in `into`."""
+        if self._in_image_order and all(not raised.calls for *_, raised in projected):
+            by_sensor = [(np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
+                          np.empty((0, 2, 0)))] * len(self.sensors)
+            for j, rows, which, ((_, projection),), _ in projected:
+                by_sensor[j] = (rows, which, *(np.ascontiguousarray(a, dtype=float) for a in (
+                    projection.image, projection.ground_partials, projection.sensor_partials)))
+            rows, which, images, ground_partials, sensor_partials = (tuple(a) for a in zip(*by_sensor))
+            summing = into is not None
+            into = into if summing else (np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0))
+            if kernels.linearise_rows(
+                    self.linearisation, rows, which, images, ground_partials, sensor_partials,
+                    tuple(np.ascontiguousarray(c) for c in self.parameter_covariances),
+                    np.array(self.frame_of_sensor, dtype=np.intp),
+                    tuple(np.ascontiguousarray(jacobian, dtype=float) for _, jacobian in grounds),
+                    self.chunk.measurements, self.chunk.measurement_covariances,
+                    tuple(np.empty(len(r), dtype=np.bool_) for r in rows), *into, points if summing else points[:0]):
+                return summing
+        for j, rows, which, evaluations, raised in projected:
+            raised.replay(self.failures)
+            jacobian = grounds[self.frame_of_sensor[j]][1]
+            for sub, projection in evaluations:
+                definite = kernels.store_rows(
+                    self.linearisation, rows[sub], projection.image, self.chunk.measurements,
+                    projection.ground_partials, jacobian, which[sub], projection.sensor_partials,
+                    self.parameter_covariances[j], self.chunk.measurement_covariances)
+                self._refuse_indefinite(rows[sub][~definite], self.covariance[rows[sub][~definite]])
+        return False
+
+    @cached_property
+    def _in_image_order(self) -> bool:
+        """Whether each point's rows come in the order of their images (kernels.linearise_rows)."""
+        index, point = self.chunk.image_index, self.row_point
+        return not np.any((index[1:] < index[:-1]) & (point[1:] == point[:-1]))
 
     def advance(self, points: NDArray[np.intp], shift: NDArray[np.float64]):
         """Move the stored linearisation of `points` by `shift` (ENU, m) to first order,
@@ -456,20 +521,23 @@ class _ChunkSolver:
                 groups.append((j, mine if same else mine[heights == h], float(h)))
         # The rays' points and directions (2, rows, 3) for the compiled loops; by coordinate in the
         # numpy route's stored order (2, 3, rows; :meth:`RowLayout.slots`). Every row of an alive point is set below.
-        m = len(c.image_index)
-        ends = self.workspace.take("ends", (2, m, 3) if compiled.enabled() else (2, 3, m))
+        # The compiled loops take each ray as its tangent line in ECEF (kernels.ray_lines, 6 numbers a row).
+        m, body = len(c.image_index), body_of(crs)
+        ends = self.workspace.take("ends", (m, 6) if compiled.enabled() else (2, 3, m))
         for j, local, h in groups:
 
             def rays(sub: slice | NDArray[np.intp], sensor=self.sensors[j], local=local, h=h) -> None:
                 ground, partials = sensor.image_to_ground_many_with_partials(c.measurements[local[sub]], h)
                 if compiled.enabled() and sensor.crs == body_of(sensor.crs).geodetic:
-                    flat = kernels.ray_ends(ends, local[sub], ground, partials, DEFAULT_HALF_SEPARATION_M)
+                    flat = kernels.ray_lines(ends, local[sub], ground, partials, np.empty((0, 3)),
+                                             DEFAULT_HALF_SEPARATION_M, body.semi_major_m, body.eccentricity_squared)
                     if flat >= 0:
                         raise _horizontal_ray(ground[flat])
                     return
                 point, step = _ray_ends(ground, partials, sensor.crs)
                 if compiled.enabled():
-                    ends[0, local[sub]], ends[1, local[sub]] = point, step
+                    kernels.ray_lines(ends, local[sub], point, partials, step, DEFAULT_HALF_SEPARATION_M,
+                                      body.semi_major_m, body.eccentricity_squared)
                 else:
                     slots = evenly_spaced(self.layout.slots(local[sub]))
                     ends[0][:, slots], ends[1][:, slots] = point.T, step.T
@@ -479,10 +547,10 @@ class _ChunkSolver:
         if not len(points):
             return
         rows, starts = self.rows_of(points)
-        body = body_of(crs)
+        settled = fused = None
         if compiled.enabled():
-            ecef, normal = kernels.ray_intersections(ends[0], ends[1], rows, starts, body.semi_major_m,
-                                                     body.eccentricity_squared)
+            ecef, normal, settled, *fused = kernels.ray_starts(ends, rows, starts, 1e10, body.semi_major_m,
+                                                               body.eccentricity_squared)
         else:
             ecef, normal = np.empty((len(points), 3)), np.empty((9, len(points))).T.reshape(-1, 3, 3)  # N by entry
             columns = self.layout.gathered(ends.reshape(6, -1), points, rows)  # all points': in place
@@ -490,9 +558,13 @@ class _ChunkSolver:
                 view = self.layout.block(columns, block, starts)
                 ecef[block], normal[block] = _ray_intersections(view[:3], view[3:], block_starts, body,
                                                                 self.layout.image_major)
-        parallel = _parallel(normal)
+        parallel = _parallel(normal, settled)
         start[points] = np.nan
-        if not parallel.all():
+        if parallel.all():
+            pass
+        elif fused is not None and crs == body.geodetic and fused[0][~parallel].all():
+            self._fused_start(points, parallel, start, fused, body)
+        else:
             start[points[~parallel]] = from_geocentric(ecef[~parallel], body, crs)
         method[points] = INITIAL_METHODS.index("ray intersection")
         rays = np.diff(starts)
@@ -500,28 +572,58 @@ class _ChunkSolver:
             self.failures.add([points[k]], DegenerateGeometryError,
                               f"the {rays[k]} rays are (nearly) parallel: the ray-intersection normal matrix is singular")
 
+    #: The compiled start's frames of the points it started, and their first evaluation's
+    #: :meth:`_grounds` (None: not known), for solve() and iterate() (:meth:`_fused_start`).
+    start_frames: _Frames | None = None
+    start_grounds: list[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
+
+    def _fused_start(self, points: NDArray[np.intp], parallel: NDArray[np.bool_], start: NDArray[np.float64],
+                     fused: list[NDArray[np.float64]], body) -> None:
+        """Take what kernels.ray_starts made of the start of each non-`parallel` bundle of `points`
+        (all of them converted in closed form): the start in the body's geodetic coordinates, its
+        frames and, where those are the only sensor frame and none is near a pole, the first
+        evaluation's points and Jacobians (the numbers of the routes they replace, without them)."""
+        _, geodetic, lonlath, origin, rotation, evaluated, ground, jacobian = fused  # all converted
+        kept = ~parallel
+        if not parallel.any():  # the usual: every bundle's, not gathered copies
+            started = points
+        else:
+            started = points[kept]
+            geodetic, lonlath, origin, rotation, evaluated, ground, jacobian = (
+                a[kept] for a in (geodetic, lonlath, origin, rotation, evaluated, ground, jacobian))
+        start[started] = geodetic
+        self.start_frames = _Frames(LocalFrames.of(lonlath, origin, rotation, body), started, self.n)
+        if self.frames_used == [body.geodetic] and evaluated.all():
+            self.start_grounds = [(ground, jacobian)]
+
     # -- the iteration (mig._iterate) -----------------------------------------------------------
     def iterate(self, frames: _Frames, x: NDArray[np.float64], iterations: NDArray[np.intp], stalled: NDArray[np.bool_]) -> None:
         """X <- X + Delta (eq 4) until Delta is negligible, halving steps that increase the error."""
         s = self.settings
         points = np.nonzero(self.failures.alive)[0]
-        points = self.evaluate(frames, x[points], points)
-        self.current[points] = True
         # The normal equations of each point's stored linearisation, formed once after each
         # evaluation: their sum r'Wr is the error that accepts or rejects the step, and an
-        # accepted point's next step starts from them (one pass over the rows, not two).
+        # accepted point's next step starts from them (one pass over the rows, not two; the
+        # compiled route sums them where it stores the rows, into these arrays).
         normals, gradients, chi_squares = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros(self.n)
         if not compiled.enabled():  # by entry, as the numpy closed forms read them (_normal_matrices)
             normals, gradients = np.zeros((9, self.n)).T.reshape(-1, 3, 3), np.zeros((3, self.n)).T
+        into = normals, gradients, chi_squares
+        grounds = self.start_grounds  # at the start (x is 0), where the compiled start evaluated them
+        if grounds is not None and (frames is not self.start_frames or len(grounds[0][0]) != len(points)):
+            grounds = None
+        points, summed = self.linearise(frames, x[points], points, into, grounds)
+        self.current[points] = True
 
-        def linearised(evaluated: NDArray[np.intp]) -> None:
-            normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
+        def linearised(evaluated: NDArray[np.intp], summed: bool) -> None:
+            if not summed:
+                normals[evaluated], gradients[evaluated], chi_squares[evaluated] = self.normal_equations(evaluated)[:3]
 
         def of(values: NDArray[np.float64], points: NDArray[np.intp]) -> NDArray[np.float64]:
             """`values` of `points` (ascending): themselves for all points."""
             return values if len(points) == self.n else values[points]
 
-        linearised(points)
+        linearised(points, summed)
         error = np.zeros(self.n)
         error[points] = 0.5 * chi_squares[points]
         while len(points):
@@ -529,7 +631,8 @@ class _ChunkSolver:
             if not len(points):
                 return
             iterations[points] += 1
-            delta, kind = self.steps(points, of(normals, points), of(gradients, points), of(chi_squares, points))
+            delta, kind, trials = self.steps(points, of(normals, points), of(gradients, points),
+                                             of(chi_squares, points), frames, x)
             self.failures.add(points[kind == _SINGULAR], DegenerateGeometryError,
                               "the normal equations B'WB are singular: the rays are (nearly) parallel")
             for k in np.nonzero(kind == _NOT_FINITE)[0]:
@@ -546,24 +649,39 @@ class _ChunkSolver:
             for _ in range(MAX_HALVINGS):
                 if not len(trial):
                     break
-                candidate = x[trial] + trial_delta
-                survivors = self.evaluate(frames, candidate, trial)
+                # the first candidates where steps() made them (with their grounds where it could)
+                candidate, grounds = (x[trial] + trial_delta, None) if trials is None else trials
+                trials = None
+                survivors, summed = self.linearise(frames, candidate, trial, into, grounds)
                 self.current[trial] = False
-                keep = np.isin(trial, survivors)
-                trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
+                if len(survivors) < len(trial):  # (survivors are some of trial: else all of them)
+                    keep = np.isin(trial, survivors)
+                    trial, trial_delta, candidate = trial[keep], trial_delta[keep], candidate[keep]
                 if not len(trial):
                     break
-                linearised(trial)
-                candidate_error = 0.5 * chi_squares[trial]
-                accept = candidate_error <= error[trial] * (1.0 + ERROR_NOISE) + ERROR_NOISE
-                x[trial[accept]] = candidate[accept]
-                self.current[trial[accept]] = True
-                error[trial[accept]] = candidate_error[accept]
-                accepted.append(trial[accept])
+                linearised(trial, summed)
+                candidate_error = 0.5 * of(chi_squares, trial)
+                accept = candidate_error <= of(error, trial) * (1.0 + ERROR_NOISE) + ERROR_NOISE
+                if accept.all():  # the usual: no gathered copies
+                    taken, moved, moved_error = trial, candidate, candidate_error
+                else:
+                    taken, moved, moved_error = trial[accept], candidate[accept], candidate_error[accept]
+                x[taken] = moved
+                self.current[taken] = True
+                error[taken] = moved_error
+                accepted.append(taken)
                 trial, trial_delta = trial[~accept], 0.5 * trial_delta[~accept]
             stalled[trial] = True
-            points = np.sort(np.concatenate(accepted)) if accepted else points[:0]
+            if len(accepted) > 1:
+                points = np.sort(np.concatenate(accepted))
+            else:  # (each accepted set is ascending)
+                points = accepted[0] if accepted else points[:0]
             points = self.alive(points)
+
+    @cached_property
+    def _sensors_geodetic(self) -> bool:
+        """Whether every sensor takes the body's geodetic coordinates (:meth:`_grounds` in closed form)."""
+        return self.frames_used == [body_of(self.settings.crs).geodetic]
 
     def solution_frames(self, frames: _Frames, x: NDArray[np.float64], points: NDArray[np.intp]):
         """Per point of `points` at its solution `x[points]` (ENU of `frames`): the point in the
@@ -595,14 +713,25 @@ class _ChunkSolver:
         return point, at.origin_lonlath, ecef, shift, to_solution, jacobian
 
     def steps(self, points: NDArray[np.intp], normal: NDArray[np.float64], gradient: NDArray[np.float64],
-              chi_square: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+              chi_square: NDArray[np.float64], frames: _Frames | None = None, x: NDArray[np.float64] | None = None):
         """Per point: the Gauss-Newton step Delta = N^-1 B'W f (eq 4) and its kind (_TRIAL,
-        _NEGLIGIBLE, _SINGULAR, _NOT_FINITE)."""
+        _NEGLIGIBLE, _SINGULAR, _NOT_FINITE); and, on the compiled route given the points' `frames`
+        and estimates `x` (ENU of them) where the sensors take the body's geodetic coordinates,
+        the candidates X + Delta of the points with a step to try and their :meth:`_grounds`
+        (None where some is near a pole), else None."""
         s = self.settings
         rows, starts = self.rows_of(points)
+        if compiled.enabled() and frames is not None and self._sensors_geodetic:
+            local = frames.frames
+            body = local.body
+            delta, kind, candidate, ground, jacobian, polar = kernels.gauss_newton_trials(
+                normal, gradient, chi_square, self.linearisation, rows, starts, s.step_tolerance, SIGMA_TOLERANCE,
+                x, points, frames._index, local.origin_ecef, local.rotation, body.semi_major_m,
+                body.eccentricity_squared)
+            return delta, kind, (candidate, None if polar or not len(candidate) else [(ground, jacobian)])
         if compiled.enabled():
-            return kernels.gauss_newton_steps(normal, gradient, chi_square, self.linearisation, rows, starts,
-                                              s.step_tolerance, SIGMA_TOLERANCE)
+            return (*kernels.gauss_newton_steps(normal, gradient, chi_square, self.linearisation, rows, starts,
+                                                s.step_tolerance, SIGMA_TOLERANCE), None)
         delta, solvable = solve_3x3(normal, gradient)
         step = np.linalg.norm(delta, axis=1)
         infinite = solvable & ~np.isfinite(step)
@@ -614,7 +743,7 @@ class _ChunkSolver:
         kind = np.full(len(points), _TRIAL, dtype=np.int8)
         kind[good & ((step <= s.step_tolerance) | (in_sigmas <= SIGMA_TOLERANCE))] = _NEGLIGIBLE
         kind[~solvable], kind[infinite] = _SINGULAR, _NOT_FINITE
-        return delta, kind
+        return delta, kind, None
 
     # -- the solution's covariance and diagnostics (mig.geoposition after the iteration) ----------
     def finish(self, frames: _Frames, x: NDArray[np.float64], points: NDArray[np.intp], out: NDArray[np.void],
@@ -838,7 +967,9 @@ class _ChunkSolver:
             self.initial_points(points, start, method)
         points = np.nonzero(self.failures.alive)[0]
         if len(points):
-            frames = _Frames(LocalFrames.at(start[points], self.settings.crs), points, self.n)
+            frames = self.start_frames  # the compiled start's, of these points, where it made them
+            if frames is None or len(frames.frames) != len(points):
+                frames = _Frames(LocalFrames.at(start[points], self.settings.crs), points, self.n)
             self.iterate(frames, x, iterations, stalled)
             points = np.nonzero(self.failures.alive)[0]
             if len(points):
@@ -1099,12 +1230,13 @@ def _ray_intersections(point: NDArray[np.float64], rate: NDArray[np.float64], st
     return origin.T + x, normal
 
 
-def _parallel(normal: NDArray[np.float64]) -> NDArray[np.bool_]:
+def _parallel(normal: NDArray[np.float64], settled: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
     """Bundles whose ray-intersection normal matrix has lambda_min <= 1e-10 lambda_max
     (:func:`gtsam_mig.geometry.rays.closest_points`' test), the eigenvalues computed only where
-    tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it."""
+    tr^3 / (4 det), a bound on the condition number (see finish()), does not settle it
+    (`settled`: where it does, when known)."""
     parallel = np.zeros(len(normal), dtype=bool)
-    unsure = np.nonzero(~condition_bounded(normal, 1e10))[0]
+    unsure = np.nonzero(~(condition_bounded(normal, 1e10) if settled is None else settled))[0]
     if len(unsure):
         eigenvalues = np.linalg.eigvalsh(np.where(np.isfinite(normal[unsure]), normal[unsure], 0.0))
         parallel[unsure] = ~(eigenvalues[:, 0] > 1e-10 * eigenvalues[:, -1])
