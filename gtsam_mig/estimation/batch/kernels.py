@@ -4,7 +4,8 @@ Each function here is one compiled pass over the rows of a chunk (a loop, or a f
 processor overlaps better) doing what ``_ChunkSolver`` does with numpy passes; :mod:`.chunk` and
 :mod:`.closed_form` call these when :func:`gtsam_mig.plumbing.compiled.enabled` and their numpy
 forms otherwise (tests/test_batch_compiled.py holds each loop equal to its numpy form to rounding,
-and the two routes' results to 1e-8).
+and the two routes' results to 1e-8; tests/test_batch_compiled_finish.py finish()'s fused records,
+:func:`solution_records`, to the forms they replace).
 
 A row's linearisation is packed in 20 numbers (``chunk._PACKED``): g(X) - x (2), B in ENU
 (2 x 3, row major), W^-1 = C_m + A C_p A' (2 x 2), and the whitened residual L^-1 (g(X) - x)
