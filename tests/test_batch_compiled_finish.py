@@ -248,3 +248,20 @@ def test_fused_finish_in_utm(monkeypatch, testbed):
     fast, general = fused_and_general(monkeypatch, batch)
     assert np.all(fast.ok)
     assert_same(fast, general)
+
+
+def test_fused_finish_with_pyprojs_solution_frames(monkeypatch, ragged):
+    """Where kernels.solution_frames finds a point near a pole, the solution frames are pyproj's:
+    the fused records take them as they take the kernel's (here forced for every chunk)."""
+    monkeypatch.setenv("GTSAM_MIG_NUMBA", "1")
+    compiled_frames = geoposition_many(ragged, chunk_size=16)
+    original = kernels.solution_frames
+    monkeypatch.setattr(kernels, "solution_frames", lambda *args: (*original(*args)[:-1], False))
+    fast, general = fused_and_general(monkeypatch, ragged, chunk_size=16)
+    assert_same(fast, general)
+    ok = compiled_frames.ok
+    assert np.array_equal(fast.ok, ok) and ok.sum() > 20
+    # pyproj's route ran: the same formulas (PROJ's cart), its own frame Jacobians
+    assert not np.array_equal(fast.points["covariance"][ok], compiled_frames.points["covariance"][ok])
+    for name in ("point", "covariance", "covariance_enu", "ce90", "le90"):
+        np.testing.assert_allclose(fast.points[name][ok], compiled_frames.points[name][ok], rtol=1e-9, err_msg=name)

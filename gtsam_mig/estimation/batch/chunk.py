@@ -621,7 +621,9 @@ class _ChunkSolver:
                rows_out: NDArray[np.void]) -> None:
         """Covariance, CE90/LE90 and statistics of `points` at their solutions `x[points]` (ENU of
         `frames`), from the last linearisation (points whose last trial step was rejected are
-        evaluated again); C^g is reported in the ENU frame at the solution."""
+        evaluated again); C^g is reported in the ENU frame at the solution. The compiled route
+        writes the records in one fused pass (:meth:`_records`), the numpy route in passes by
+        column and into the records field by field."""
         s = self.settings
         stale = points[~self.current[points]]
         if len(stale):
@@ -803,7 +805,8 @@ class _ChunkSolver:
         s = self.settings
         definite = kernels.solution_records(
             self.linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
-            point, geodetic, ecef, s.step_tolerance, SIGMA_TOLERANCE, accuracy._circular_error_factor(0.9),
+            point, geodetic, ecef, s.step_tolerance, SIGMA_TOLERANCE,
+            accuracy._circular_error_factor(0.9),  # ce90_many's series at its default probability
             accuracy.CE90_CIRCULAR_FACTOR, accuracy.LE90_FACTOR,
             tuple(out[name] for name in kernels.RECORD_POINT_FIELDS),
             tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
