@@ -575,8 +575,9 @@ class _ChunkSolver:
         local, crs = frames.frames, self.settings.crs
         body = local.body
         if compiled.enabled() and crs == body.geodetic:
+            mine = slice(None) if len(points) == self.n else points  # all points: theirs, not gathered copies
             *found, away_from_poles = kernels.solution_frames(
-                x[points], local.origin_ecef, local.rotation, start_index, self.linearised_at[points],
+                x[mine], local.origin_ecef, local.rotation, start_index, self.linearised_at[mine],
                 body.semi_major_m, body.eccentricity_squared)
             if away_from_poles:
                 return tuple(found)
