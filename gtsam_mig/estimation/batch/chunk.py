@@ -506,22 +506,31 @@ class _ChunkSolver:
             self.failures.add(points[bad], NonFiniteError, "the initial point contains NaN or infinite values")
             method[points] = INITIAL_METHODS.index("given")
             return
-        rows, _ = self.rows_of(points)
-        reference = np.array([s.reference_height for s in self.sensors])[c.image_index[rows]]
-        middle = np.zeros(len(c.image_index))
-        middle[rows] = _segment_median(reference, self.row_point[rows])
-        chosen = np.zeros(self.n, dtype=bool)
-        chosen[points] = True
+        every = len(points) == self.n
+        if not every:
+            chosen = np.zeros(self.n, dtype=bool)
+            chosen[points] = True
         groups = []  # (sensor, the rows it sees, their middle height): one per sensor and height
-        for j, sensor_rows in enumerate(self.rows_by_sensor):
-            mine = sensor_rows[chosen[self.row_point[sensor_rows]]]
-            heights = middle[mine]
-            same = len(mine) and np.all(heights == heights[0])
-            for h in (heights[:1] if same else np.unique(heights)):
-                groups.append((j, mine if same else mine[heights == h], float(h)))
-        # The rays' points and directions (2, rows, 3) for the compiled loops; by coordinate in the
-        # numpy route's stored order (2, 3, rows; :meth:`RowLayout.slots`). Every row of an alive point is set below.
-        # The compiled loops take each ray as its tangent line in ECEF (kernels.ray_lines, 6 numbers a row).
+        references = [s.reference_height for s in self.sensors]
+        if all(h == references[0] for h in references):  # the usual: every row's median is that height
+            for j, sensor_rows in enumerate(self.rows_by_sensor):
+                mine = sensor_rows if every else sensor_rows[chosen[self.row_point[sensor_rows]]]
+                if len(mine):
+                    groups.append((j, mine, float(references[0])))
+        else:
+            rows, _ = self.rows_of(points)
+            reference = np.array(references)[c.image_index[rows]]
+            middle = np.zeros(len(c.image_index))
+            middle[rows] = _segment_median(reference, self.row_point[rows])
+            for j, sensor_rows in enumerate(self.rows_by_sensor):
+                mine = sensor_rows if every else sensor_rows[chosen[self.row_point[sensor_rows]]]
+                heights = middle[mine]
+                same = len(mine) and np.all(heights == heights[0])
+                for h in (heights[:1] if same else np.unique(heights)):
+                    groups.append((j, mine if same else mine[heights == h], float(h)))
+        # The rays as their tangent lines in ECEF for the compiled loops (rows, 6: kernels.ray_lines);
+        # their points and directions by coordinate in the numpy route's stored order (2, 3, rows;
+        # :meth:`RowLayout.slots`). Every row of an alive point is set below.
         m, body = len(c.image_index), body_of(crs)
         ends = self.workspace.take("ends", (m, 6) if compiled.enabled() else (2, 3, m))
         for j, local, h in groups:
@@ -559,7 +568,7 @@ class _ChunkSolver:
                 ecef[block], normal[block] = _ray_intersections(view[:3], view[3:], block_starts, body,
                                                                 self.layout.image_major)
         parallel = _parallel(normal, settled)
-        start[points] = np.nan
+        start[points[parallel]] = np.nan
         if parallel.all():
             pass
         elif fused is not None and crs == body.geodetic and fused[0][~parallel].all():
