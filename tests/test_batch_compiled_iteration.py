@@ -81,12 +81,12 @@ def same_bits(x, y) -> bool:
                                        and np.array_equal(np.signbit(x), np.signbit(y)))
 
 
-def sensor_rows(seed: int = 1):
-    """Rows of 30 points seen by 4 sensors (2 to 4 each, in image order): sensor 1 with a C_m per
-    row, sensor 2 with 3 parameters, sensor 3 with s21 = +-0 and residuals of -0 (the zero's
-    sign is the whitening's), one row not positive definite."""
+def sensor_rows(images: int, seed: int = 1):
+    """Rows of 30 points seen by `images` sensors (2 to all of them each, in image order): sensor 1
+    with a C_m per row, sensor 2 with 3 parameters, sensor 3 with s21 = +-0 and residuals of -0
+    (the zero's sign is the whitening's), one row not positive definite."""
     rng = np.random.default_rng(seed)
-    n, images = 30, 4
+    n = 30
     seen = rng.random((n, images)) < 0.75
     seen[:, :2] = True
     point_index, image_index = np.nonzero(seen)
@@ -111,17 +111,23 @@ def sensor_rows(seed: int = 1):
     return n, point_index, image_index, measurements, c_m, jacobian, projections
 
 
-def test_linearise_rows_is_store_rows_then_normal_equations():
-    n, point_index, image_index, measurements, c_m, jacobian, projections = sensor_rows()
+@pytest.mark.parametrize("images", [4, 11])
+def test_linearise_rows_is_store_rows_then_normal_equations(images):
+    """In groups of kernels.GROUP sensors (tuples padded with empty entries), as chunk calls it."""
+    n, point_index, image_index, measurements, c_m, jacobian, projections = sensor_rows(images)
     m = len(point_index)
     fused, stored = np.full((m, 20), np.nan), np.full((m, 20), np.nan)
     normal, gradient, chi_square = np.full((n + 3, 3, 3), np.nan), np.full((n + 3, 3), np.nan), np.full(n + 3, np.nan)
     slots = np.arange(n) + 2  # the points' places in the output arrays
-    definite = tuple(np.empty(len(p[0]), dtype=bool) for p in projections)
-    all_definite = kernels.linearise_rows(
-        fused, *(tuple(p[i] for p in projections) for i in range(5)), tuple(p[5] for p in projections),
-        np.zeros(len(projections), dtype=np.intp), (jacobian,), measurements, c_m, definite,
-        normal, gradient, chi_square, slots)
+    empty = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
+             np.empty((0, 2, 0)), np.empty((0, 0)), np.empty((0, 3, 3)), np.empty(0, dtype=bool))
+    entries = [(*p, jacobian, np.empty(len(p[0]), dtype=bool)) for p in projections]
+    all_definite = True
+    for first in range(0, len(entries), kernels.GROUP):
+        group = entries[first:first + kernels.GROUP]
+        *arrays, definite = zip(*group, *[empty] * (kernels.GROUP - len(group)))
+        all_definite &= kernels.linearise_rows(fused, *arrays, measurements, c_m, definite, normal, gradient,
+                                               chi_square, slots, first == 0)
     assert not all_definite
     for rows, which, image, g, a, c_p in projections:
         ok = kernels.store_rows(stored, rows, image, measurements, g, jacobian, which, a, c_p, c_m)
@@ -131,7 +137,7 @@ def test_linearise_rows_is_store_rows_then_normal_equations():
             assert same_bits(stored[row], expected), row
             assert ok[i] == expected_ok
     assert same_bits(fused, stored)
-    assert np.concatenate(definite).sum() == m - 1
+    assert sum(e[-1].sum() for e in entries) == m - 1
     starts = np.r_[0, np.cumsum(np.bincount(point_index, minlength=n))]
     sums = kernels.normal_equations(stored, np.arange(m), starts)
     for found, expected in zip((normal, gradient, chi_square), sums):

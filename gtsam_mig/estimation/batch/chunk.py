@@ -351,21 +351,24 @@ class _ChunkSolver:
         definite) sensor by sensor, each sensor's failures recorded before its refused rows, as
         the sensors were evaluated. Returns whether the normal equations are in `into`."""
         if self._in_image_order and all(not raised.calls for *_, raised in projected):
-            by_sensor = [(np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
-                          np.empty((0, 2, 0)))] * len(self.sensors)
-            for j, rows, which, ((_, projection),), _ in projected:
-                by_sensor[j] = (rows, which, *(np.ascontiguousarray(a, dtype=float) for a in (
-                    projection.image, projection.ground_partials, projection.sensor_partials)))
-            rows, which, images, ground_partials, sensor_partials = (tuple(a) for a in zip(*by_sensor))
+            empty = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
+                     np.empty((0, 2, 0)), np.empty((0, 0)), np.empty((0, 3, 3)), np.empty(0, dtype=np.bool_))
+            by_sensor = [
+                (rows, which, *(np.ascontiguousarray(a, dtype=float) for a in (
+                    projection.image, projection.ground_partials, projection.sensor_partials)),
+                 np.ascontiguousarray(self.parameter_covariances[j], dtype=float),
+                 np.ascontiguousarray(grounds[self.frame_of_sensor[j]][1], dtype=float), np.empty(len(rows), dtype=bool))
+                for j, rows, which, ((_, projection),), _ in projected]
             summing = into is not None
             into = into if summing else (np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0))
-            if kernels.linearise_rows(
-                    self.linearisation, rows, which, images, ground_partials, sensor_partials,
-                    tuple(np.ascontiguousarray(c) for c in self.parameter_covariances),
-                    np.array(self.frame_of_sensor, dtype=np.intp),
-                    tuple(np.ascontiguousarray(jacobian, dtype=float) for _, jacobian in grounds),
-                    self.chunk.measurements, self.chunk.measurement_covariances,
-                    tuple(np.empty(len(r), dtype=np.bool_) for r in rows), *into, points if summing else points[:0]):
+            definite = True
+            for first in range(0, max(len(by_sensor), 1), kernels.GROUP):  # (in the sensors' order)
+                group = by_sensor[first:first + kernels.GROUP]
+                *arrays, definite_rows = zip(*group, *[empty] * (kernels.GROUP - len(group)))
+                definite &= kernels.linearise_rows(
+                    self.linearisation, *arrays, self.chunk.measurements, self.chunk.measurement_covariances,
+                    definite_rows, *into, points if summing else points[:0], first == 0)
+            if definite:
                 return summing
         for j, rows, which, evaluations, raised in projected:
             raised.replay(self.failures)

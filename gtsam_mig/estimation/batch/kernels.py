@@ -39,8 +39,8 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
     """
     definite = np.empty(len(rows), dtype=np.bool_)
     linearise_rows(linearisation, (rows,), (which,), (image,), (ground_partials,), (sensor_partials,),
-                   (parameter_covariance,), np.zeros(1, dtype=np.intp), (jacobian,), measurements,
-                   measurement_covariances, (definite,), np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.intp))
+                   (parameter_covariance,), (jacobian,), measurements, measurement_covariances, (definite,),
+                   np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.intp), False)
     return definite
 
 
@@ -537,19 +537,25 @@ def gauss_newton_trials(normal, gradient, chi_square, linearisation, rows, start
     return delta, kind, candidate, ground, jacobian, polar
 
 
+#: Sensors per call of :func:`linearise_rows` (its tuples always this long, padded with empty
+#: entries: one compiled form for any number of sensors).
+GROUP = 8
+
+
 @jit(ieee_division=True)
 def linearise_rows(linearisation, sensor_rows, positions, images, sensor_ground_partials, sensor_sensor_partials,
-                   parameter_covariances, frame_of_sensor, jacobians, measurements, measurement_covariances,
-                   definite_rows, normal, gradient, chi_square, slots):
+                   parameter_covariances, jacobians, measurements, measurement_covariances, definite_rows,
+                   normal, gradient, chi_square, slots, first):
     """:func:`store_rows` of sensor after sensor j (tuples, one entry per sensor: its rows, their
-    points' positions, its projections, C_p and the rows' definiteness to fill;
-    d(sensor frame)/d(ENU) ``jacobians[frame_of_sensor[j]]``); and, unless `slots` is empty, the
-    points' :func:`normal_equations` summed while the rows are stored (in its order where each
-    point's rows come in the order of their images) into ``normal[slots[p]]``, ``gradient[slots[p]]``
-    and ``chi_square[slots[p]]`` for the point at position p (no temporaries: a fresh array's
-    pages cost more than the sums). Returns whether every W^-1 is positive definite."""
+    points' positions, its projections, C_p, d(sensor frame)/d(ENU) by position and the rows'
+    definiteness to fill); and, unless `slots` is empty, the points' :func:`normal_equations`
+    summed while the rows are stored (in its order where each point's rows come in the order of
+    their images) into ``normal[slots[p]]``, ``gradient[slots[p]]`` and ``chi_square[slots[p]]``
+    for the point at position p (no temporaries: a fresh array's pages cost more than the sums),
+    from zero where `first`, else on from the sums there (the sensors of a batch in groups of
+    :data:`GROUP`). Returns whether every W^-1 is positive definite."""
     summing = len(slots) > 0
-    for p in range(len(slots)):
+    for p in range(len(slots) if first else 0):
         at = slots[p]
         gradient[at, 0] = gradient[at, 1] = gradient[at, 2] = chi_square[at] = 0.0
         normal[at, 0, 0] = normal[at, 0, 1] = normal[at, 0, 2] = normal[at, 1, 1] = normal[at, 1, 2] = 0.0
@@ -559,7 +565,7 @@ def linearise_rows(linearisation, sensor_rows, positions, images, sensor_ground_
     for j in range(len(sensor_rows)):  # each sensor's arrays taken once (a tuple item per row costs ~2x the loop)
         rows, which, image, ground_partials = sensor_rows[j], positions[j], images[j], sensor_ground_partials[j]
         sensor_partials, parameter_covariance = sensor_sensor_partials[j], parameter_covariances[j]
-        jacobian, definite = jacobians[frame_of_sensor[j]], definite_rows[j]
+        jacobian, definite = jacobians[j], definite_rows[j]
         k = sensor_partials.shape[2]
         f11 = f21 = f22 = np.nan  # the factor's W^-1 entries (none yet: NaN equals nothing)
         ok, inv_a, inv_c, b21 = False, 0.0, 0.0, 0.0
