@@ -197,7 +197,7 @@ def _solve(observations: BatchObservations, settings: BatchSettings, chunk_size:
         with distributed.dask_client(scheduler, workers) as own:
             solved = distributed.map_chunks(own, solve_chunk, observations.sensors, pieces, settings, progress)
     else:
-        if progress is not None and compiled.enabled() and not kernels.store_rows.signatures:
+        if progress is not None and compiled.enabled() and not kernels.linearise_rows.signatures:
             progress(0, observations.n_points, "geopositioning (numba loads or, once, compiles its loops: ~12 s)")
         # Each chunk writes its records straight into the result (no copy of millions of records);
         # its rows too where they are one block of the input.
