@@ -351,21 +351,24 @@ class _ChunkSolver:
         definite) sensor by sensor, each sensor's failures recorded before its refused rows, as
         the sensors were evaluated. Returns whether the normal equations are in `into`."""
         if self._in_image_order and all(not raised.calls for *_, raised in projected):
-            by_sensor = [(np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
-                          np.empty((0, 2, 0)))] * len(self.sensors)
-            for j, rows, which, ((_, projection),), _ in projected:
-                by_sensor[j] = (rows, which, *(np.ascontiguousarray(a, dtype=float) for a in (
-                    projection.image, projection.ground_partials, projection.sensor_partials)))
-            rows, which, images, ground_partials, sensor_partials = (tuple(a) for a in zip(*by_sensor))
+            empty = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
+                     np.empty((0, 2, 0)), np.empty((0, 0)), np.empty((0, 3, 3)), np.empty(0, dtype=np.bool_))
+            by_sensor = [
+                (rows, which, *(np.ascontiguousarray(a, dtype=float) for a in (
+                    projection.image, projection.ground_partials, projection.sensor_partials)),
+                 np.ascontiguousarray(self.parameter_covariances[j], dtype=float),
+                 np.ascontiguousarray(grounds[self.frame_of_sensor[j]][1], dtype=float), np.empty(len(rows), dtype=bool))
+                for j, rows, which, ((_, projection),), _ in projected]
             summing = into is not None
             into = into if summing else (np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0))
-            if kernels.linearise_rows(
-                    self.linearisation, rows, which, images, ground_partials, sensor_partials,
-                    tuple(np.ascontiguousarray(c) for c in self.parameter_covariances),
-                    np.array(self.frame_of_sensor, dtype=np.intp),
-                    tuple(np.ascontiguousarray(jacobian, dtype=float) for _, jacobian in grounds),
-                    self.chunk.measurements, self.chunk.measurement_covariances,
-                    tuple(np.empty(len(r), dtype=np.bool_) for r in rows), *into, points if summing else points[:0]):
+            definite = True
+            for first in range(0, max(len(by_sensor), 1), kernels.GROUP):  # (in the sensors' order)
+                group = by_sensor[first:first + kernels.GROUP]
+                *arrays, definite_rows = zip(*group, *[empty] * (kernels.GROUP - len(group)))
+                definite &= kernels.linearise_rows(
+                    self.linearisation, *arrays, self.chunk.measurements, self.chunk.measurement_covariances,
+                    definite_rows, *into, points if summing else points[:0], first == 0)
+            if definite:
                 return summing
         for j, rows, which, evaluations, raised in projected:
             raised.replay(self.failures)
@@ -506,22 +509,31 @@ class _ChunkSolver:
             self.failures.add(points[bad], NonFiniteError, "the initial point contains NaN or infinite values")
             method[points] = INITIAL_METHODS.index("given")
             return
-        rows, _ = self.rows_of(points)
-        reference = np.array([s.reference_height for s in self.sensors])[c.image_index[rows]]
-        middle = np.zeros(len(c.image_index))
-        middle[rows] = _segment_median(reference, self.row_point[rows])
-        chosen = np.zeros(self.n, dtype=bool)
-        chosen[points] = True
+        every = len(points) == self.n
+        if not every:
+            chosen = np.zeros(self.n, dtype=bool)
+            chosen[points] = True
         groups = []  # (sensor, the rows it sees, their middle height): one per sensor and height
-        for j, sensor_rows in enumerate(self.rows_by_sensor):
-            mine = sensor_rows[chosen[self.row_point[sensor_rows]]]
-            heights = middle[mine]
-            same = len(mine) and np.all(heights == heights[0])
-            for h in (heights[:1] if same else np.unique(heights)):
-                groups.append((j, mine if same else mine[heights == h], float(h)))
-        # The rays' points and directions (2, rows, 3) for the compiled loops; by coordinate in the
-        # numpy route's stored order (2, 3, rows; :meth:`RowLayout.slots`). Every row of an alive point is set below.
-        # The compiled loops take each ray as its tangent line in ECEF (kernels.ray_lines, 6 numbers a row).
+        references = [s.reference_height for s in self.sensors]
+        if all(h == references[0] for h in references):  # the usual: every row's median is that height
+            for j, sensor_rows in enumerate(self.rows_by_sensor):
+                mine = sensor_rows if every else sensor_rows[chosen[self.row_point[sensor_rows]]]
+                if len(mine):
+                    groups.append((j, mine, float(references[0])))
+        else:
+            rows, _ = self.rows_of(points)
+            reference = np.array(references)[c.image_index[rows]]
+            middle = np.zeros(len(c.image_index))
+            middle[rows] = _segment_median(reference, self.row_point[rows])
+            for j, sensor_rows in enumerate(self.rows_by_sensor):
+                mine = sensor_rows if every else sensor_rows[chosen[self.row_point[sensor_rows]]]
+                heights = middle[mine]
+                same = len(mine) and np.all(heights == heights[0])
+                for h in (heights[:1] if same else np.unique(heights)):
+                    groups.append((j, mine if same else mine[heights == h], float(h)))
+        # The rays as their tangent lines in ECEF for the compiled loops (rows, 6: kernels.ray_lines);
+        # their points and directions by coordinate in the numpy route's stored order (2, 3, rows;
+        # :meth:`RowLayout.slots`). Every row of an alive point is set below.
         m, body = len(c.image_index), body_of(crs)
         ends = self.workspace.take("ends", (m, 6) if compiled.enabled() else (2, 3, m))
         for j, local, h in groups:
@@ -559,7 +571,7 @@ class _ChunkSolver:
                 ecef[block], normal[block] = _ray_intersections(view[:3], view[3:], block_starts, body,
                                                                 self.layout.image_major)
         parallel = _parallel(normal, settled)
-        start[points] = np.nan
+        start[points[parallel]] = np.nan
         if parallel.all():
             pass
         elif fused is not None and crs == body.geodetic and fused[0][~parallel].all():
