@@ -363,7 +363,7 @@ def gauss_newton_steps(normal, gradient, chi_square, linearisation, rows, starts
     return delta, kind
 
 
-@jit
+@jit(ieee_division=True)  # tangent_in_ecef divides as in ray_intersections, which it replaces
 def ray_lines(lines, local, point, partials, rate, half_separation, semi_major, e2):
     """The rays of the start's rows ``local[i]`` as their tangent lines in ECEF, ``lines[local[i]]``
     (point X, Y, Z and unit direction; :func:`tangent_in_ecef`): through geodetic `point[i]` along
