@@ -572,12 +572,11 @@ class _ChunkSolver:
                                                                 self.layout.image_major)
         parallel = _parallel(normal, settled)
         start[points[parallel]] = np.nan
-        if parallel.all():
-            pass
-        elif fused is not None and crs == body.geodetic and fused[0][~parallel].all():
-            self._fused_start(points, parallel, start, fused, body)
-        else:
-            start[points[~parallel]] = from_geocentric(ecef[~parallel], body, crs)
+        if not parallel.all():
+            if fused is not None and crs == body.geodetic and fused[0][~parallel].all():
+                self._fused_start(points, parallel, start, fused, body)
+            else:
+                start[points[~parallel]] = from_geocentric(ecef[~parallel], body, crs)
         method[points] = INITIAL_METHODS.index("ray intersection")
         rays = np.diff(starts)
         for k in np.nonzero(parallel)[0]:
