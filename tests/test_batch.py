@@ -6,6 +6,7 @@ import warnings
 
 import numpy as np
 import pytest
+from batch_blocks import SUBSET_SIZES, testbed_subsets
 
 from gtsam_mig.estimation import snooping
 from gtsam_mig.estimation.batch import BatchObservations, chunks, geoposition_many
@@ -161,20 +162,11 @@ def test_real_pleiades_triplet_with_ragged_views():
 def test_linearized_sensors_ragged_subsets_of_the_testbed(testbed):
     """The authors' testbed (linearized sensors in UTM, zero C_m): every point a different
     ragged subset of 2..9 images, so both starts and the generic frame Jacobian are exercised."""
-    rng = np.random.default_rng(1)
-    sizes = [2, 3, 4, 6, 9, 5]
-    chosen = [rng.choice(1000, n, replace=False) for n in sizes]
-    used = np.unique(np.concatenate(chosen))
-    observations = testbed.observations(used)
-    position = {int(i): k for k, i in enumerate(used)}
-    image = np.array([position[int(i)] for c in chosen for i in c])
-    point = np.repeat(np.arange(len(sizes)), sizes)
-    batch = BatchObservations([o.sensor for o in observations], point, image,
-                              np.array([observations[j].measurement for j in image]), np.zeros((len(image), 2, 2)))
+    batch = testbed_subsets(testbed)
     result = geoposition_many(batch)
     assert np.all(result.ok)
     assert set(result.points["initial_method"]) == {"ray intersection"}
-    assert_same_as_geoposition(batch, result, range(len(sizes)))
+    assert_same_as_geoposition(batch, result, range(len(SUBSET_SIZES)))
 
 
 def test_physical_pushbroom_models():

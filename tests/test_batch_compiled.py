@@ -8,15 +8,14 @@ field must agree to rounding.
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 
 pytest.importorskip("numba")
 
+from batch_blocks import ragged_rpc_block
+
 from gtsam_mig.estimation.batch import BatchObservations, geoposition_many
-from gtsam_mig.experiments.synthetic import rpc_block
 from gtsam_mig.geodesy.bodies import WGS84
 from gtsam_mig.plumbing import compiled
 from gtsam_mig.sensors.base import Projection, SensorModel
@@ -61,18 +60,7 @@ def assert_same(plain, fast, rtol: float = 1e-8) -> None:
 @pytest.fixture(scope="module")
 def ragged():
     """40 points x 5 RPC images, with images dropped to leave 2..5 per point and bad points."""
-    warnings.simplefilter("ignore")
-    batch, _ = rpc_block(40, n_images=5, seed=3)
-    rng = np.random.default_rng(7)
-    keep = rng.random(len(batch)) > 0.3
-    keep[batch.point_index < 3] = True
-    measurements = batch.measurements.copy()
-    covariances = batch.measurement_covariances.copy()
-    measurements[np.nonzero(batch.point_index == 5)[0][0]] = np.nan
-    covariances[np.nonzero(batch.point_index == 6)[0][0]] = [[1.0, 2.0], [2.0, 1.0]]
-    measurements[np.nonzero(batch.point_index == 1)[0][1]] += [40.0, -25.0]  # a blunder
-    return BatchObservations(batch.sensors, batch.point_index[keep], batch.image_index[keep], measurements[keep],
-                             covariances[keep], n_points=batch.n_points)
+    return ragged_rpc_block(40, seed=3, keep_seed=7)
 
 
 def test_ragged_block_with_failures(monkeypatch, ragged):

@@ -14,18 +14,17 @@ route of main, 10e1c45: /work/notes/fusedfinish_README.md.)
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 
 pytest.importorskip("numba")
 
+from batch_blocks import ragged_rpc_block, testbed_subsets
+
 from gtsam_mig.estimation import accuracy, snooping
-from gtsam_mig.estimation.batch import BatchObservations, chunk, geoposition_many, kernels
+from gtsam_mig.estimation.batch import chunk, geoposition_many, kernels
 from gtsam_mig.estimation.batch.results import OBSERVATION_DTYPE, POINT_DTYPE
 from gtsam_mig.estimation.mig import SIGMA_TOLERANCE
-from gtsam_mig.experiments.synthetic import rpc_block
 
 
 def random_chunk(rng: np.random.Generator, n_points: int = 60):
@@ -173,18 +172,7 @@ def test_ce90_is_ce90_many_bit_for_bit():
 @pytest.fixture(scope="module")
 def ragged():
     """60 points x 5 RPC images, images dropped to leave 2..5 per point, with bad points and a blunder."""
-    warnings.simplefilter("ignore")
-    batch, _ = rpc_block(60, n_images=5, seed=5)
-    rng = np.random.default_rng(8)
-    keep = rng.random(len(batch)) > 0.3
-    keep[batch.point_index < 3] = True
-    measurements = batch.measurements.copy()
-    covariances = batch.measurement_covariances.copy()
-    measurements[np.nonzero(batch.point_index == 5)[0][0]] = np.nan
-    covariances[np.nonzero(batch.point_index == 6)[0][0]] = [[1.0, 2.0], [2.0, 1.0]]
-    measurements[np.nonzero(batch.point_index == 1)[0][1]] += [40.0, -25.0]  # a blunder
-    return BatchObservations(batch.sensors, batch.point_index[keep], batch.image_index[keep], measurements[keep],
-                             covariances[keep], n_points=batch.n_points)
+    return ragged_rpc_block(60, seed=5, keep_seed=8)
 
 
 def fused_and_general(monkeypatch, batch, **options):
@@ -236,15 +224,7 @@ def test_fused_finish_with_points_that_need_their_eigenvalues(monkeypatch, ragge
 
 def test_fused_finish_in_utm(monkeypatch, testbed):
     """A result frame other than geodetic: the solution frames from pyproj's route."""
-    rng = np.random.default_rng(3)
-    sizes = [2, 3, 4, 6, 9, 5]
-    chosen = [rng.choice(1000, n, replace=False) for n in sizes]
-    used = np.unique(np.concatenate(chosen))
-    observations = testbed.observations(used)
-    position = {int(i): k for k, i in enumerate(used)}
-    image = np.array([position[int(i)] for c in chosen for i in c])
-    batch = BatchObservations([o.sensor for o in observations], np.repeat(np.arange(len(sizes)), sizes), image,
-                              np.array([observations[j].measurement for j in image]), np.zeros((len(image), 2, 2)))
+    batch = testbed_subsets(testbed, seed=3)
     fast, general = fused_and_general(monkeypatch, batch)
     assert np.all(fast.ok)
     assert_same(fast, general)
