@@ -28,11 +28,11 @@ def ragged_rpc_block(n_points: int, seed: int, keep_seed: int) -> BatchObservati
                              covariances[keep], n_points=batch.n_points)
 
 
-#: Images per point of :func:`testbed_subsets`.
+#: Images per point of :func:`subsets_of_testbed`.
 SUBSET_SIZES = [2, 3, 4, 6, 9, 5]
 
 
-def testbed_subsets(testbed, seed: int = 1) -> BatchObservations:
+def subsets_of_testbed(testbed, seed: int = 1) -> BatchObservations:
     """The authors' testbed (linearized sensors in UTM, zero C_m): each point of
     :data:`SUBSET_SIZES` a different random subset (`seed`) of its 1000 images."""
     rng = np.random.default_rng(seed)

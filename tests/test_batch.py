@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 import pytest
-from batch_blocks import SUBSET_SIZES, testbed_subsets
+from batch_blocks import SUBSET_SIZES, subsets_of_testbed
 
 from gtsam_mig.estimation import snooping
 from gtsam_mig.estimation.batch import BatchObservations, chunks, geoposition_many
@@ -162,7 +162,7 @@ def test_real_pleiades_triplet_with_ragged_views():
 def test_linearized_sensors_ragged_subsets_of_the_testbed(testbed):
     """The authors' testbed (linearized sensors in UTM, zero C_m): every point a different
     ragged subset of 2..9 images, so both starts and the generic frame Jacobian are exercised."""
-    batch = testbed_subsets(testbed)
+    batch = subsets_of_testbed(testbed)
     result = geoposition_many(batch)
     assert np.all(result.ok)
     assert set(result.points["initial_method"]) == {"ray intersection"}

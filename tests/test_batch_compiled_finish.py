@@ -19,7 +19,7 @@ import pytest
 
 pytest.importorskip("numba")
 
-from batch_blocks import ragged_rpc_block, testbed_subsets
+from batch_blocks import ragged_rpc_block, subsets_of_testbed
 
 from gtsam_mig.estimation import accuracy, snooping
 from gtsam_mig.estimation.batch import chunk, geoposition_many, kernels
@@ -224,7 +224,7 @@ def test_fused_finish_with_points_that_need_their_eigenvalues(monkeypatch, ragge
 
 def test_fused_finish_in_utm(monkeypatch, testbed):
     """A result frame other than geodetic: the solution frames from pyproj's route."""
-    batch = testbed_subsets(testbed, seed=3)
+    batch = subsets_of_testbed(testbed, seed=3)
     fast, general = fused_and_general(monkeypatch, batch)
     assert np.all(fast.ok)
     assert_same(fast, general)
