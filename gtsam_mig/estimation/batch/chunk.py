@@ -351,8 +351,6 @@ class _ChunkSolver:
         definite) sensor by sensor, each sensor's failures recorded before its refused rows, as
         the sensors were evaluated. Returns whether the normal equations are in `into`."""
         if self._in_image_order and all(not raised.calls for *_, raised in projected):
-            empty = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
-                     np.empty((0, 2, 0)), np.empty((0, 0)), np.empty((0, 3, 3)), np.empty(0, dtype=np.bool_))
             by_sensor = [
                 (rows, which, *(np.ascontiguousarray(a, dtype=float) for a in (
                     projection.image, projection.ground_partials, projection.sensor_partials)),
@@ -364,7 +362,7 @@ class _ChunkSolver:
             definite = True
             for first in range(0, max(len(by_sensor), 1), kernels.GROUP):  # (in the sensors' order)
                 group = by_sensor[first:first + kernels.GROUP]
-                *arrays, definite_rows = zip(*group, *[empty] * (kernels.GROUP - len(group)))
+                *arrays, definite_rows = zip(*group, *[kernels.ABSENT_SENSOR] * (kernels.GROUP - len(group)))
                 definite &= kernels.linearise_rows(
                     self.linearisation, *arrays, self.chunk.measurements, self.chunk.measurement_covariances,
                     definite_rows, *into, points if summing else points[:0], first == 0)
@@ -773,6 +771,7 @@ class _ChunkSolver:
         if not len(points):
             return
         point, geodetic, ecef, shift, to_solution, jacobian = self.solution_frames(frames, x, points)
+        jacobian = np.ascontiguousarray(jacobian)  # pyproj's frames give a view: one compiled form of the kernels
         columns = None
         if compiled.enabled():
             normal, gradient, chi_square, rows, starts = self.advance(points, shift)

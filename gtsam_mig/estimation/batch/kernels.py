@@ -28,7 +28,6 @@ from gtsam_mig.geodesy.frames import (
 from gtsam_mig.plumbing.compiled import jit
 
 
-@jit(ieee_division=True)
 def store_rows(linearisation, rows, image, measurements, ground_partials, jacobian, which,
                sensor_partials, parameter_covariance, measurement_covariances):
     """Linearise rows of one sensor into `linearisation[rows]`; returns which rows have a
@@ -37,10 +36,15 @@ def store_rows(linearisation, rows, image, measurements, ground_partials, jacobi
     Row i: residual g(X) - x = image[i] - measurements[rows[i]]; B = ground_partials[i] @
     jacobian[which[i]] (d(image)/d(sensor frame) times d(sensor frame)/d(ENU));
     W^-1 = C_m + A C_p A' (eq 3) with A = sensor_partials[i]; L the lower Cholesky factor of W^-1.
+    :func:`linearise_rows` with the sensor alone in a group, its arrays contiguous as in the
+    batch's usual call: both share one compiled form (each form costs seconds to compile).
     """
     definite = np.empty(len(rows), dtype=np.bool_)
-    linearise_rows(linearisation, (rows,), (which,), (image,), (ground_partials,), (sensor_partials,),
-                   (parameter_covariance,), (jacobian,), measurements, measurement_covariances, (definite,),
+    sensor = (np.ascontiguousarray(rows, dtype=np.intp), np.ascontiguousarray(which, dtype=np.intp),
+              *(np.ascontiguousarray(a, dtype=float) for a in (image, ground_partials, sensor_partials,
+                                                               parameter_covariance, jacobian)), definite)
+    *arrays, definite_rows = zip(sensor, *[ABSENT_SENSOR] * (GROUP - 1))
+    linearise_rows(linearisation, *arrays, measurements, measurement_covariances, definite_rows,
                    np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.intp), False)
     return definite
 
@@ -635,6 +639,12 @@ def gauss_newton_trials(normal, gradient, chi_square, linearisation, rows, start
 #: Sensors per call of :func:`linearise_rows` (its tuples always this long, padded with empty
 #: entries: one compiled form for any number of sensors).
 GROUP = 8
+
+
+#: A group's entry for no sensor (:func:`linearise_rows`): empty arrays of each per-sensor
+#: argument's type (rows, positions, projections, partials, C_p, Jacobians, definiteness).
+ABSENT_SENSOR = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty((0, 2)), np.empty((0, 2, 3)),
+                 np.empty((0, 2, 0)), np.empty((0, 0)), np.empty((0, 3, 3)), np.empty(0, dtype=np.bool_))
 
 
 @jit(ieee_division=True)
