@@ -376,13 +376,18 @@ def condition_bounded(normal, largest):
     n = len(normal)
     settled = np.empty(n, dtype=np.bool_)
     for k in range(n):
-        a = normal[k]
-        trace = a[0, 0] + a[1, 1] + a[2, 2]
-        det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-               - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-               + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
-        settled[k] = trace * trace * trace <= 4.0 * det * largest
+        settled[k] = _condition_settled(normal[k], largest)
     return settled
+
+
+@jit(inline=True)
+def _condition_settled(a, largest):
+    """:func:`condition_bounded` of one 3x3 matrix `a`."""
+    trace = a[0, 0] + a[1, 1] + a[2, 2]
+    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+           - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+           + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+    return trace * trace * trace <= 4.0 * det * largest
 
 
 @jit
@@ -548,11 +553,7 @@ def ray_starts(lines, rows, starts, largest, semi_major, e2):
         x0, x1, x2 = _cholesky_solve(lower_factor, r0, r1, r2)
         big_x, big_y, big_z = o0 + x0, o1 + x1, o2 + x2
         points[k, 0], points[k, 1], points[k, 2] = big_x, big_y, big_z
-        trace = a[0, 0] + a[1, 1] + a[2, 2]  # condition_bounded's test
-        det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-               - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-               + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
-        settled[k] = trace * trace * trace <= 4.0 * det * largest
+        settled[k] = _condition_settled(a, largest)
     # the conversions in short loops (one loop of them all costs ~1.4x: too few registers)
     for k in range(n):  # the start p: from_geocentric's _enu_to_geodetic about the identity frame
         big_x, big_y, big_z = points[k, 0], points[k, 1], points[k, 2]
