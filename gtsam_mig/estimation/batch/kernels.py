@@ -554,22 +554,18 @@ def ray_starts(lines, rows, starts, largest, semi_major, e2):
         big_x, big_y, big_z = o0 + x0, o1 + x1, o2 + x2
         points[k, 0], points[k, 1], points[k, 2] = big_x, big_y, big_z
         settled[k] = _condition_settled(a, largest)
-    # the conversions in short loops (one loop of them all costs ~1.4x: too few registers)
-    for k in range(n):  # the start p: from_geocentric's _enu_to_geodetic about the identity frame
-        big_x, big_y, big_z = points[k, 0], points[k, 1], points[k, 2]
-        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(0.0 + 1.0 * big_x + 0.0 * big_y + 0.0 * big_z,
-                                                       0.0 + 0.0 * big_x + 1.0 * big_y + 0.0 * big_z,
-                                                       0.0 + 0.0 * big_x + 0.0 * big_y + 1.0 * big_z, semi_major, e2)
+    # the conversions in short loops (one loop of them all costs ~1.4x: too few registers); the routes
+    # replaced convert about the identity frame, whose rotation and zero origin leave finite
+    # coordinates as they are (where not finite, or a zero's sign would matter -- at a pole -- the
+    # point is not converted either way)
+    for k in range(n):  # the start p: from_geocentric's _enu_to_geodetic
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(points[k, 0], points[k, 1], points[k, 2], semi_major, e2)
         converted[k] = ok
         start[k, 0], start[k, 1], start[k, 2] = np.degrees(lon), np.degrees(lat), h
-    for k in range(n):  # its frame: LocalFrames.at's _geodetic_to_enu about the identity frame, then _frames_at
+    for k in range(n):  # its frame: LocalFrames.at's _geodetic_to_enu, then _frames_at
         x, y, z, _, _, _, _ = geodetic_to_ecef_point(start[k, 0], start[k, 1], start[k, 2], semi_major, e2)
-        dx, dy, dz = x - 0.0, y - 0.0, z - 0.0
-        c0, c1, c2 = 1.0 * dx + 0.0 * dy + 0.0 * dz, 0.0 * dx + 1.0 * dy + 0.0 * dz, 0.0 * dx + 0.0 * dy + 1.0 * dz
-        finite = np.isfinite(c0) and np.isfinite(c1) and np.isfinite(c2)
-        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(0.0 + 1.0 * c0 + 0.0 * c1 + 0.0 * c2,
-                                                       0.0 + 0.0 * c0 + 1.0 * c1 + 0.0 * c2,
-                                                       0.0 + 0.0 * c0 + 0.0 * c1 + 1.0 * c2, semi_major, e2)
+        finite = np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
+        ok, lon, lat, h, _, _ = ecef_to_geodetic_point(x, y, z, semi_major, e2)
         converted[k] = converted[k] and finite and ok
         origin_lonlath[k, 0], origin_lonlath[k, 1], origin_lonlath[k, 2] = np.degrees(lon), np.degrees(lat), h
     for k in range(n):
@@ -577,12 +573,9 @@ def ray_starts(lines, rows, starts, largest, semi_major, e2):
             origin_lonlath[k, 0], origin_lonlath[k, 1], origin_lonlath[k, 2], semi_major, e2)
         enu_rotation_point(sl, cl, sp, cp, rotation[k])
     at = np.empty((n, 3))  # the first evaluation's lon (radians), sin lat, cos lat
-    for k in range(n):  # the first evaluation, at ENU zero: point_and_jacobian's _enu_to_geodetic
-        r = rotation[k]
-        ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(
-            origin_ecef[k, 0] + r[0, 0] * 0.0 + r[1, 0] * 0.0 + r[2, 0] * 0.0,
-            origin_ecef[k, 1] + r[0, 1] * 0.0 + r[1, 1] * 0.0 + r[2, 1] * 0.0,
-            origin_ecef[k, 2] + r[0, 2] * 0.0 + r[1, 2] * 0.0 + r[2, 2] * 0.0, semi_major, e2)
+    for k in range(n):  # the first evaluation, at ENU zero (the frame's origin): point_and_jacobian's _enu_to_geodetic
+        ok, lon, lat, h, sin_phi, cos_phi = ecef_to_geodetic_point(origin_ecef[k, 0], origin_ecef[k, 1],
+                                                                   origin_ecef[k, 2], semi_major, e2)
         evaluated[k] = ok
         ground[k, 0], ground[k, 1], ground[k, 2] = np.degrees(lon), np.degrees(lat), h
         at[k, 0], at[k, 1], at[k, 2] = lon, sin_phi, cos_phi
