@@ -242,42 +242,42 @@ def main() -> None:
         started = time.perf_counter()
         geoposition_many(rpc_block(50, args.images, seed=3)[0])  # compiles the loops, or loads them from the cache
         print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
-    rows, first, phases, setting = [], None, {}, os.environ.get("GTSAM_MIG_NUMBA")
+    rows, first, phases = [], None, {}
     paired: dict[str, np.ndarray] = {}
-    for route in routes:
-        os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
-        # The batch once recording its RPC evaluations (and, with --phases, timing its phases); then
-        # the batch and the replay of its evaluations in turn, so that both see the same load.
-        calls: list = []
-        clock.clear()
-        with recorded_evaluations(rpcs, calls), (timed_phases(phases) if args.phases and route == routes[0]
-                                                 else nullcontext()):
-            recording_cpu = seconds_of(lambda: geoposition_many(timed, chunk_size=args.chunk_size))[1]
-        batch_times, replay_times = [], []
-        for _ in range(args.repeats):
-            *times, result = seconds_of(lambda: geoposition_many(batch, chunk_size=args.chunk_size,
-                                                                 progress=ProgressBar()))
-            batch_times.append(times)
-            replay_times.append(seconds_of(partial(replay, calls))[:2])
-        seconds, replayed = np.min(batch_times, axis=0), np.min(replay_times, axis=0)  # (wall, CPU), each the fastest
-        paired[route] = np.array(batch_times)[:, 1] / np.array(replay_times)[:, 1]  # each run / the replay after it
-        counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations for phase in ("start", "iteration")}
-        del calls
-        rows.append((route, seconds, replayed, counts, result.summary()))
-        if phases and route == routes[0]:
-            sensor_clock, total = dict(clock), recording_cpu
-        if first is None:
-            first = result.points
-        else:  # the routes' results, compared
-            moved = np.abs(result.points["point_ecef"] - first["point_ecef"]).max()
-            scale = np.abs(first["covariance_enu"]).max(axis=(1, 2), keepdims=True)
-            relative = (np.abs(result.points["covariance_enu"] - first["covariance_enu"]) / scale).max()
-            print(f"\n{route} vs {routes[0]}: points within {moved:.1e} m, covariances within {relative:.1e} relative")
-        del result
-    if setting is None:  # the Dask workers below inherit the caller's choice
-        os.environ.pop("GTSAM_MIG_NUMBA")
-    else:
-        os.environ["GTSAM_MIG_NUMBA"] = setting
+    with compiled.setting_kept():  # the Dask workers below inherit the caller's choice
+        for route in routes:
+            os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
+            # The batch once recording its RPC evaluations (and, with --phases, timing its phases); then
+            # the batch and the replay of its evaluations in turn, so that both see the same load.
+            calls: list = []
+            clock.clear()
+            with recorded_evaluations(rpcs, calls), (timed_phases(phases) if args.phases and route == routes[0]
+                                                     else nullcontext()):
+                recording_cpu = seconds_of(lambda: geoposition_many(timed, chunk_size=args.chunk_size))[1]
+            batch_times, replay_times = [], []
+            for _ in range(args.repeats):
+                *times, result = seconds_of(lambda: geoposition_many(batch, chunk_size=args.chunk_size,
+                                                                     progress=ProgressBar()))
+                batch_times.append(times)
+                replay_times.append(seconds_of(partial(replay, calls))[:2])
+            # (wall, CPU), each the fastest
+            seconds, replayed = np.min(batch_times, axis=0), np.min(replay_times, axis=0)
+            paired[route] = np.array(batch_times)[:, 1] / np.array(replay_times)[:, 1]  # each run / the replay after it
+            counts = {phase: sum(len(g) for _, g, p in calls if p == phase) / observations
+                      for phase in ("start", "iteration")}
+            del calls
+            rows.append((route, seconds, replayed, counts, result.summary()))
+            if phases and route == routes[0]:
+                sensor_clock, total = dict(clock), recording_cpu
+            if first is None:
+                first = result.points
+            else:  # the routes' results, compared
+                moved = np.abs(result.points["point_ecef"] - first["point_ecef"]).max()
+                scale = np.abs(first["covariance_enu"]).max(axis=(1, 2), keepdims=True)
+                relative = (np.abs(result.points["covariance_enu"] - first["covariance_enu"]) / scale).max()
+                print(f"\n{route} vs {routes[0]}: points within {moved:.1e} m, "
+                      f"covariances within {relative:.1e} relative")
+            del result
     per_point = per_point_seconds(batch, args.baseline)
     records = np.min([records_seconds(args.points, observations) for _ in range(args.repeats)], axis=0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2

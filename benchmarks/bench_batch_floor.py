@@ -1033,9 +1033,8 @@ def geoposition_numpy_floor(batch: BatchObservations, tables: RPCTables, *, chun
     n, j = batch.n_points, layout.n_images
     ecef, covariance, iterations = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty(n, dtype=np.intp)
     counts = np.zeros(4, dtype=np.int64)
-    setting = os.environ.get("GTSAM_MIG_NUMBA")
-    os.environ["GTSAM_MIG_NUMBA"] = "0"  # frames.py's numpy forms, where the floor calls them
-    try:
+    with compiled.setting_kept():
+        os.environ["GTSAM_MIG_NUMBA"] = "0"  # frames.py's numpy forms, where the floor calls them
         for first in range(0, n, chunk):
             last = min(first + chunk, n)
             solver = _NumpyFloorChunk(rpcs, tables, batch.measurements[first * j:last * j],
@@ -1044,11 +1043,6 @@ def geoposition_numpy_floor(batch: BatchObservations, tables: RPCTables, *, chun
                                                                                               step_tolerance)
             if progress:
                 progress(last, n, "numpy floor")
-    finally:
-        if setting is None:
-            os.environ.pop("GTSAM_MIG_NUMBA")
-        else:
-            os.environ["GTSAM_MIG_NUMBA"] = setting
     return ecef, covariance, iterations, counts
 
 
@@ -1166,59 +1160,55 @@ def main() -> None:
         batch, tables = simulated_block(args)
         numpy_floor_report(batch, tables, args)
         return
-    setting = os.environ.get("GTSAM_MIG_NUMBA")
-    os.environ["GTSAM_MIG_NUMBA"] = "1"
+    with compiled.setting_kept():
+        os.environ["GTSAM_MIG_NUMBA"] = "1"
 
-    batch, tables = simulated_block(args)
-    observations = len(batch)
+        batch, tables = simulated_block(args)
+        observations = len(batch)
 
-    started = time.perf_counter()
-    small = rpc_block(50, args.images, seed=3)[0]  # compiles every loop (or loads it from numba's cache)
-    small_tables = rpc_tables(small.sensors)
-    warm = geoposition_floor(small, small_tables, counts=geoposition_floor(small, small_tables).counts)
-    geoposition_floor(small, small_tables, stand_in=True)
-    geoposition_floor(small, small_tables, start_only=True)
-    replay_solves(warm.covariance_enu, 10)
-    compiled_replay([warm.rpc_ground[warm.rpc_image == j] for j in range(args.images)], small_tables)
-    conversions_replay(warm)
-    geoposition_many(small)
-    print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
+        started = time.perf_counter()
+        small = rpc_block(50, args.images, seed=3)[0]  # compiles every loop (or loads it from numba's cache)
+        small_tables = rpc_tables(small.sensors)
+        warm = geoposition_floor(small, small_tables, counts=geoposition_floor(small, small_tables).counts)
+        geoposition_floor(small, small_tables, stand_in=True)
+        geoposition_floor(small, small_tables, start_only=True)
+        replay_solves(warm.covariance_enu, 10)
+        compiled_replay([warm.rpc_ground[warm.rpc_image == j] for j in range(args.images)], small_tables)
+        conversions_replay(warm)
+        geoposition_many(small)
+        print(f"compiled loops (numba {compiled.numba.__version__}) ready in {time.perf_counter() - started:.1f} s")
 
-    def bar() -> ProgressBar:
-        return ProgressBar(delay=5.0)
+        def bar() -> ProgressBar:
+            return ProgressBar(delay=5.0)
 
-    # One untimed run counts the evaluations, a second records them; the batch's own are counted too.
-    counts = geoposition_floor(batch, tables, progress=bar()).counts
-    recorded = geoposition_floor(batch, tables, counts=counts, progress=bar())
-    rpcs = [s.rpc if isinstance(s, BiasedRPCModel) else s for s in batch.sensors]
-    by_image = [recorded.rpc_ground[recorded.rpc_image == j] for j in range(len(rpcs))]  # replayed image by image
-    recorded.rpc_image = recorded.rpc_ground = None
-    batch_counts = batch_evaluations(batch, args.chunk_size)
+        # One untimed run counts the evaluations, a second records them; the batch's own are counted too.
+        counts = geoposition_floor(batch, tables, progress=bar()).counts
+        recorded = geoposition_floor(batch, tables, counts=counts, progress=bar())
+        rpcs = [s.rpc if isinstance(s, BiasedRPCModel) else s for s in batch.sensors]
+        by_image = [recorded.rpc_ground[recorded.rpc_image == j] for j in range(len(rpcs))]  # replayed image by image
+        recorded.rpc_image = recorded.rpc_ground = None
+        batch_counts = batch_evaluations(batch, args.chunk_size)
 
-    runs = {
-        "floor": lambda: geoposition_floor(batch, tables, progress=bar()),
-        "compiled RPC evals": lambda: compiled_replay(by_image, tables, bar()),
-        "numpy RPC evals": lambda: numpy_replay(rpcs, by_image, args.chunk_size, bar()),
-        "batch, compiled loops": lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=bar()),
-    }
-    if args.numpy:
-        runs["batch, numpy loops"] = lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=bar())
-    if args.breakdown:
-        runs["floor, RPC -> stand-in"] = lambda: geoposition_floor(batch, tables, stand_in=True, progress=bar())
-        runs["floor, start only"] = lambda: geoposition_floor(batch, tables, start_only=True, progress=bar())
-        runs["ENU -> geodetic + Jacobian"] = lambda: conversions_replay(recorded, bar())
-        runs["3x3 factorisations + solves"] = lambda: replay_solves(recorded.covariance_enu, int(counts[3]))
-    times: dict[str, list] = {name: [] for name in runs}
-    results: dict[str, object] = {}
-    for _ in range(args.repeats):  # each in turn, so that all see the same load
-        for name, run in runs.items():
-            os.environ["GTSAM_MIG_NUMBA"] = "0" if name == "batch, numpy loops" else "1"
-            wall, cpu, results[name] = seconds_of(run)
-            times[name].append((wall, cpu))
-    if setting is None:
-        os.environ.pop("GTSAM_MIG_NUMBA")
-    else:
-        os.environ["GTSAM_MIG_NUMBA"] = setting
+        runs = {
+            "floor": lambda: geoposition_floor(batch, tables, progress=bar()),
+            "compiled RPC evals": lambda: compiled_replay(by_image, tables, bar()),
+            "numpy RPC evals": lambda: numpy_replay(rpcs, by_image, args.chunk_size, bar()),
+            "batch, compiled loops": lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=bar()),
+        }
+        if args.numpy:
+            runs["batch, numpy loops"] = lambda: geoposition_many(batch, chunk_size=args.chunk_size, progress=bar())
+        if args.breakdown:
+            runs["floor, RPC -> stand-in"] = lambda: geoposition_floor(batch, tables, stand_in=True, progress=bar())
+            runs["floor, start only"] = lambda: geoposition_floor(batch, tables, start_only=True, progress=bar())
+            runs["ENU -> geodetic + Jacobian"] = lambda: conversions_replay(recorded, bar())
+            runs["3x3 factorisations + solves"] = lambda: replay_solves(recorded.covariance_enu, int(counts[3]))
+        times: dict[str, list] = {name: [] for name in runs}
+        results: dict[str, object] = {}
+        for _ in range(args.repeats):  # each in turn, so that all see the same load
+            for name, run in runs.items():
+                os.environ["GTSAM_MIG_NUMBA"] = "0" if name == "batch, numpy loops" else "1"
+                wall, cpu, results[name] = seconds_of(run)
+                times[name].append((wall, cpu))
     best = {name: np.min(t, axis=0) for name, t in times.items()}  # (wall, CPU), each the fastest
 
     floor, batch_points = results["floor"], results["batch, compiled loops"].points

@@ -50,19 +50,14 @@ def main() -> None:
     args = parser.parse_args()
     batch, _ = rpc_block(args.points, args.images, seed=args.seed)
     routes = (["compiled"] if compiled.available() else []) + ["numpy"]
-    setting, given = os.environ.get("GTSAM_MIG_NUMBA"), {}
+    given = {}
     print(f"{args.points} points x {args.images} images; every measurement moved by one unit in the last place:")
     print(f"{'route':<10}{'largest move m':>16}{'99.9% m':>12}{'moved':>9}")
-    try:
+    with compiled.setting_kept():
         for route in routes:
             os.environ["GTSAM_MIG_NUMBA"] = "1" if route == "compiled" else "0"
             given[route], moved = moves(batch, args.seed)
             print(f"{route:<10}{moved.max():>16.2e}{np.quantile(moved, 0.999):>12.2e}{np.mean(moved > 0):>9.1%}")
-    finally:
-        if setting is None:
-            os.environ.pop("GTSAM_MIG_NUMBA", None)
-        else:
-            os.environ["GTSAM_MIG_NUMBA"] = setting
     if len(given) == 2:
         apart = np.linalg.norm(given["compiled"] - given["numpy"], axis=1)
         print(f"the two routes' points as given: {apart.max():.2e} m apart at most")

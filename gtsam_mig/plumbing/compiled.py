@@ -14,7 +14,8 @@ cached next to the modules).
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -33,6 +34,20 @@ def available() -> bool:
 def enabled() -> bool:
     """True when the compiled loops are used: numba is installed and ``GTSAM_MIG_NUMBA`` is not 0."""
     return numba is not None and os.environ.get("GTSAM_MIG_NUMBA", "1").strip() not in ("0", "false", "no")
+
+
+@contextmanager
+def setting_kept() -> Iterator[None]:
+    """Leave ``GTSAM_MIG_NUMBA`` as it was (set to its value, or unset) when the block ends, for
+    code that switches between the routes within it (the benchmarks that time both)."""
+    setting = os.environ.get("GTSAM_MIG_NUMBA")
+    try:
+        yield
+    finally:
+        if setting is None:
+            os.environ.pop("GTSAM_MIG_NUMBA", None)
+        else:
+            os.environ["GTSAM_MIG_NUMBA"] = setting
 
 
 def jit(function: F | None = None, *, inline: bool = False, ieee_division: bool = False) -> Any:
