@@ -96,7 +96,7 @@ def fused(linearisation, rows, starts, points, inverse, gradient, normal, chi_sq
           solution, step_tolerance, out, rows_out):
     return kernels.solution_records(
         linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian, *solution,
-        step_tolerance, SIGMA_TOLERANCE, accuracy._circular_error_factor(0.9), accuracy.CE90_CIRCULAR_FACTOR,
+        step_tolerance, SIGMA_TOLERANCE, accuracy.circular_error_coefficients(0.9), accuracy.CE90_CIRCULAR_FACTOR,
         accuracy.LE90_FACTOR,
         tuple(out[name] for name in kernels.RECORD_POINT_FIELDS), tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
 
@@ -162,7 +162,7 @@ def test_ce90_is_ce90_many_bit_for_bit():
     covariances[45:50, 0, 0] = np.inf
     argument, scale = np.array([kernels._ce90_argument(c[0, 0], c[0, 1], c[1, 0], c[1, 1]) for c in covariances]).T
     series = np.empty(len(covariances))
-    kernels._chebyshev_series(argument, accuracy._circular_error_factor(0.9), series)
+    kernels._chebyshev_series(argument, accuracy.circular_error_coefficients(0.9), series)
     with np.errstate(invalid="ignore"):
         expected = accuracy.ce90_many(covariances)
     assert np.array_equal(scale * series, expected, equal_nan=True)

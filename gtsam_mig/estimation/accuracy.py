@@ -142,7 +142,7 @@ def ce90_many(covariances_2d: ArrayLike, probability: float = 0.9) -> NDArray[np
     l2 = 0.5 * (a + c) + half_gap
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.sqrt(np.clip(l1 / l2, 0.0, 1.0))
-    return np.sqrt(l2) * chebyshev.chebval(2.0 * s - 1.0, _circular_error_factor(float(probability)))
+    return np.sqrt(l2) * chebyshev.chebval(2.0 * s - 1.0, circular_error_coefficients(float(probability)))
 
 
 #: Degree of the Chebyshev interpolant of the CE factor in s = sqrt(l1 / l2) (see ce90_many).
@@ -150,8 +150,9 @@ _FACTOR_DEGREE = 50
 
 
 @lru_cache(maxsize=8)
-def _circular_error_factor(probability: float) -> NDArray[np.float64]:
-    """Chebyshev coefficients (in 2 s - 1) of circular_error(diag(s^2, 1), probability)."""
+def circular_error_coefficients(probability: float) -> NDArray[np.float64]:
+    """Chebyshev coefficients (in 2 s - 1) of circular_error(diag(s^2, 1), probability): the series
+    :func:`ce90_many` scales by sqrt(l2) (the batch's compiled records sum it themselves)."""
     x = np.cos(np.pi * (np.arange(_FACTOR_DEGREE + 1) + 0.5) / (_FACTOR_DEGREE + 1))
     s = 0.5 * (x + 1.0)
     values = [circular_error(np.diag([v * v, 1.0]), probability) for v in s]

@@ -946,7 +946,7 @@ class _ChunkSolver:
         definite = kernels.solution_records(
             self.linearisation, rows, starts, points, inverse, gradient, normal, chi_square, to_solution, jacobian,
             point, geodetic, ecef, s.step_tolerance, SIGMA_TOLERANCE,
-            accuracy._circular_error_factor(0.9),  # ce90_many's series at its default probability
+            accuracy.circular_error_coefficients(0.9),  # ce90_many's series at its default probability
             accuracy.CE90_CIRCULAR_FACTOR, accuracy.LE90_FACTOR,
             tuple(out[name] for name in kernels.RECORD_POINT_FIELDS),
             tuple(rows_out[name] for name in kernels.RECORD_ROW_FIELDS))
